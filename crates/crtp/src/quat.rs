@@ -1,0 +1,1 @@
+//! STUB: `quat` (to be written).

@@ -1,0 +1,1 @@
+//! STUB: `safelink` (to be written).

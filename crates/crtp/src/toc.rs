@@ -1,0 +1,1 @@
+//! STUB: `toc` (to be written).

@@ -1,0 +1,1 @@
+//! STUB: `uri` (to be written).

@@ -1,0 +1,1 @@
+//! STUB: `usb` (to be written).

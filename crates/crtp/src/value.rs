@@ -1,0 +1,1 @@
+//! STUB: `value` (to be written).
