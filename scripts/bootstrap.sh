@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# Install everything the test suite needs on a fresh Debian machine. Idempotent: each step is
+# skipped when its tool is already there, so a second run costs seconds.
+#   - Debian: gcc-arm-none-eabi (firmware Cortex-M4F build check), python3-venv.
+#   - Python: a venv in .venv with pytest, and the real peers we check byte-compatibility
+#     against (cflib from PyPI).
+#   - Rust: the toolchain pinned in rust-toolchain.toml (rustup installs it on first use).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SUDO=""
+if [ "$(id -u)" -ne 0 ] && command -v sudo >/dev/null 2>&1; then SUDO="sudo"; fi
+
+need_apt=()
+command -v arm-none-eabi-gcc >/dev/null 2>&1 || need_apt+=(gcc-arm-none-eabi libnewlib-arm-none-eabi)
+command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
+command -v make >/dev/null 2>&1 || need_apt+=(make)
+python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "bootstrap: apt-get install ${need_apt[*]}"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need_apt[@]}" >/dev/null
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  echo "bootstrap: creating .venv"
+  python3 -m venv .venv
+fi
+if ! .venv/bin/python -c 'import pytest, cflib' >/dev/null 2>&1; then
+  echo "bootstrap: pip install -r tests/requirements.txt"
+  .venv/bin/pip install -q --disable-pip-version-check -r tests/requirements.txt
+fi
+
+command -v cargo >/dev/null 2>&1 || { echo "bootstrap: cargo (rustup) is required" >&2; exit 1; }

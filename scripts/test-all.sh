@@ -1,0 +1,23 @@
+#!/usr/bin/env bash
+# The whole test suite: Rust (unit, property, integration), firmware host tests under
+# sanitizers, the firmware's Cortex-M4F build check, and the Python real-peer conformance tests.
+# Installs what it needs first (scripts/bootstrap.sh). Exits non-zero on any failure.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+scripts/bootstrap.sh
+
+echo "== cargo test"
+cargo test --workspace --all-targets --locked
+cargo test --workspace --doc --locked
+
+if [ -f firmware/Makefile ]; then
+  echo "== firmware host tests (plain and ASan/UBSan)"
+  make -C firmware test
+  echo "== firmware Cortex-M4F build check"
+  make -C firmware arm
+fi
+
+echo "== conformance against real peers (pytest)"
+cargo build -q --locked -p crazyctl
+CRAZYCTL="$PWD/target/debug/crazyctl" .venv/bin/python -m pytest -q tests/python
