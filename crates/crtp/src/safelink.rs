@@ -791,6 +791,30 @@ mod tests {
     }
 
     #[test]
+    fn lost_ack_is_not_a_double_write() {
+        // The Crazyflie gets the packet but its ack is lost: the resend carries the same up
+        // bit, so the Crazyflie recognises it and the write happens once.
+        let mut cf = FakeCrazyflie::new(vec![vec![0x20, 0xAA]]);
+        let mut link = Safelink::new(LinkConfig::default(), t(0));
+        let hs = link.poll_transmit().expect("handshake");
+        link.handle_ack(t(0), &Ack::received(0, &cf.receive(&hs.bytes)));
+        link.send(&[0x2E, 1, 0, 5]).expect("param write");
+        let tx = link.poll_transmit().expect("tx");
+        cf.receive(&tx.bytes);
+        assert_eq!(link.handle_ack(t(1), &Ack::lost()), None);
+        let again = link.poll_transmit().expect("resend");
+        assert_eq!(again.bytes, tx.bytes);
+        let reply = cf.receive(&again.bytes);
+        // The downlink consumed by the lost ack is repeated and accepted exactly once.
+        assert_eq!(
+            link.handle_ack(t(2), &Ack::received(0, &reply)),
+            Some(frame(&[0x20, 0xAA]))
+        );
+        assert_eq!(cf.delivered.len(), 1);
+        assert_eq!(link.stats().uplink_delivered, 1);
+    }
+
+    #[test]
     fn duplicate_downlink_discarded() {
         let mut link = connect(t(0));
         link.poll_transmit();

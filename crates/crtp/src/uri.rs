@@ -527,13 +527,46 @@ impl fmt::Display for Uri {
                 }
                 Ok(())
             }
-            Uri::RadioBroadcast(b) => {
-                write!(f, "radiobroadcast://{}/{}/{}", b.dongle, b.channel, b.rate)
-            }
+            Uri::RadioBroadcast(b) => b.fmt(f),
             Uri::Udp(u) if u.host.contains(':') => write!(f, "udp://[{}]:{}", u.host, u.port),
             Uri::Udp(u) => write!(f, "udp://{}:{}", u.host, u.port),
             Uri::Sim(n) => write!(f, "sim://{n}"),
         }
+    }
+}
+
+impl From<RadioUri> for Uri {
+    fn from(r: RadioUri) -> Uri {
+        Uri::Radio(r)
+    }
+}
+
+impl From<BroadcastUri> for Uri {
+    fn from(b: BroadcastUri) -> Uri {
+        Uri::RadioBroadcast(b)
+    }
+}
+
+impl From<UdpUri> for Uri {
+    fn from(u: UdpUri) -> Uri {
+        Uri::Udp(u)
+    }
+}
+
+impl fmt::Display for RadioUri {
+    /// The same text as the [`Uri`] it belongs to.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        Uri::Radio(self.clone()).fmt(f)
+    }
+}
+
+impl fmt::Display for BroadcastUri {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "radiobroadcast://{}/{}/{}",
+            self.dongle, self.channel, self.rate
+        )
     }
 }
 
