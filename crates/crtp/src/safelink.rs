@@ -988,6 +988,14 @@ mod tests {
         assert_eq!(idle.stats().unexpected_acks, 1);
     }
 
+    #[cfg(feature = "serde")]
+    #[test]
+    fn config_serde_round_trip() {
+        let c = LinkConfig::default();
+        let j = serde_json::to_string(&c).expect("ser");
+        assert_eq!(serde_json::from_str::<LinkConfig>(&j).ok(), Some(c));
+    }
+
     proptest! {
         /// Over a lossy channel (packet or ack lost), every uplink packet is delivered exactly
         /// once and in order, and every downlink packet is handed out exactly once and in order.

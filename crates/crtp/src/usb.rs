@@ -1551,6 +1551,22 @@ mod tests {
         assert!(ScanChannels::new(ch(0), ch(5), &[]).is_err());
     }
 
+    #[cfg(feature = "serde")]
+    #[test]
+    fn settings_serde() {
+        let s = RadioSettings::default();
+        let j = serde_json::to_string(&s).expect("ser");
+        assert_eq!(
+            j,
+            r#"{"channel":2,"rate":"2M","address":"E7E7E7E7E7","ack":true,"arc":3,"ard":160,"power":"dbm0"}"#
+        );
+        assert_eq!(serde_json::from_str::<RadioSettings>(&j).ok(), Some(s));
+        let bad = j.replace(r#""arc":3"#, r#""arc":16"#);
+        assert!(serde_json::from_str::<RadioSettings>(&bad).is_err());
+        let bad = j.replace(r#""ard":160"#, r#""ard":161"#);
+        assert!(serde_json::from_str::<RadioSettings>(&bad).is_err());
+    }
+
     fn arb_inline_settings() -> impl Strategy<Value = InlineSettings> {
         (0u8..=125, 0u16..3, 0..=Address::MAX, any::<bool>()).prop_map(|(c, r, a, ack)| {
             InlineSettings {
