@@ -27,6 +27,23 @@ pub const GROUP_START: u8 = 0x81;
 /// Raw type byte of a group stop marker.
 pub const GROUP_STOP: u8 = 0x80;
 
+/// Read a NUL-terminated TOC name, which must be UTF-8 and at most 30 bytes.
+pub(crate) fn read_name(
+    r: &mut crate::wire::Reader<'_>,
+    what: &'static str,
+) -> Result<TocName, crate::error::DecodeError> {
+    let bytes = r.cstr(what)?;
+    let s = core::str::from_utf8(bytes).map_err(|_| crate::error::DecodeError::Invalid {
+        field: what,
+        reason: "not UTF-8",
+    })?;
+    TocName::from(s).map_err(|_| crate::error::DecodeError::TooLong {
+        what,
+        len: bytes.len(),
+        max: 30,
+    })
+}
+
 /// The GET_INFO_V2 reply's TOC size and fingerprint.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
