@@ -17,7 +17,7 @@
 use crate::error::{DecodeError, EncodeError};
 use crate::header::{Channel, Direction, Port};
 use crate::message::Service;
-use crate::toc::{read_name, TocName};
+use crate::toc::{read_name, TocEntry, TocInfo, TocName};
 use crate::value::{Errno, LogType};
 use crate::wire::{Reader, Writer};
 use arrayvec::ArrayVec;
@@ -52,14 +52,17 @@ const CMD_START_BLOCK_V2: u8 = 0x08;
 #[cfg_attr(feature = "serde", serde(tag = "source", rename_all = "snake_case"))]
 pub enum LogVariable {
     /// A TOC variable. The firmware ignores `storage_type` (it knows it from its table); cflib
-    /// fills it in anyway, so keeping it makes encoding byte-identical.
+    /// fills that nibble with the fetch type, so keeping it makes encoding byte-identical
+    /// ([`LogVariable::toc`] builds exactly what cflib sends).
     Toc {
         var_id: u16,
         fetch_type: LogType,
         #[cfg_attr(feature = "serde", serde(default))]
         storage_type: Option<LogType>,
     },
-    /// Raw memory at `address`, stored as `storage_type`, sent as `fetch_type`.
+    /// Raw memory at `address`, stored as `storage_type`, sent as `fetch_type`. Encoded as the
+    /// firmware's V2 parser reads it (`type, FF FF, address u32`); cflib's memory variables omit
+    /// the `FF FF` marker, which the V2 firmware would misread, so there is nothing to match.
     Memory {
         address: u32,
         fetch_type: LogType,
@@ -68,7 +71,7 @@ pub enum LogVariable {
 }
 
 impl LogVariable {
-    /// A TOC variable the way cflib requests it: fetched as stored.
+    /// A TOC variable the way cflib requests it: `ty` in both nibbles.
     pub const fn toc(var_id: u16, ty: LogType) -> LogVariable {
         LogVariable::Toc {
             var_id,
@@ -245,6 +248,35 @@ impl Log {
             block_id,
             period_ms,
         })
+    }
+
+    /// The TOC entry a GET_ITEM_V2 reply describes.
+    pub fn toc_entry(&self) -> Option<TocEntry<LogType>> {
+        match self {
+            Log::TocGetItemV2Reply {
+                id,
+                log_type,
+                group,
+                name,
+            } => Some(TocEntry {
+                id: *id,
+                group: *group,
+                name: *name,
+                ty: *log_type,
+            }),
+            _ => None,
+        }
+    }
+
+    /// The TOC size and CRC a GET_INFO_V2 reply reports.
+    pub fn toc_info(&self) -> Option<TocInfo> {
+        match self {
+            Log::TocGetInfoV2Reply { count, crc, .. } => Some(TocInfo {
+                count: *count,
+                crc: *crc,
+            }),
+            _ => None,
+        }
     }
 
     fn unknown(what: &'static str, value: u8) -> DecodeError {
@@ -553,7 +585,19 @@ mod tests {
                 0x5C, 0x02, 0x05, 0x00, 0x07, b'p', b'm', 0, b'v', b'b', b'a', b't', 0,
             ],
         );
+        let item = Log::decode(
+            down,
+            Channel::C0,
+            &[
+                0x02, 0x05, 0x00, 0x07, b'p', b'm', 0, b'v', b'b', b'a', b't', 0,
+            ],
+        )
+        .unwrap();
+        let entry = item.toc_entry().unwrap();
+        assert_eq!((entry.id, entry.ty), (5, LogType::F32));
+        assert_eq!((entry.group.as_str(), entry.name.as_str()), ("pm", "vbat"));
         golden(down, Log::TocGetItemV2OutOfRange {}, &[0x5C, 0x02]);
+        assert!(Log::TocGetItemV2OutOfRange {}.toc_entry().is_none());
         golden(
             down,
             Log::TocGetInfoV2Reply {

@@ -20,7 +20,7 @@
 use crate::error::{DecodeError, EncodeError};
 use crate::header::{Channel, Direction, Port};
 use crate::message::Service;
-use crate::toc::{read_name, TocName};
+use crate::toc::{read_name, TocEntry, TocInfo, TocName};
 use crate::value::{Errno, ParamKind, ParamType, ParamValue};
 use crate::wire::{Reader, Writer};
 use arrayvec::ArrayVec;
@@ -233,6 +233,35 @@ impl Param {
     pub fn value(&self, kind: impl Into<ParamKind>) -> Option<Result<ParamValue, DecodeError>> {
         match self.value_bytes() {
             Some(b) if !b.is_empty() => Some(ParamValue::decode(kind, b)),
+            _ => None,
+        }
+    }
+
+    /// The TOC entry a GET_ITEM_V2 reply describes.
+    pub fn toc_entry(&self) -> Option<TocEntry<ParamType>> {
+        match self {
+            Param::TocGetItemV2Reply {
+                id,
+                param_type,
+                group,
+                name,
+            } => Some(TocEntry {
+                id: *id,
+                group: *group,
+                name: *name,
+                ty: *param_type,
+            }),
+            _ => None,
+        }
+    }
+
+    /// The TOC size and CRC a GET_INFO_V2 reply reports.
+    pub fn toc_info(&self) -> Option<TocInfo> {
+        match self {
+            Param::TocGetInfoV2Reply { count, crc } => Some(TocInfo {
+                count: *count,
+                crc: *crc,
+            }),
             _ => None,
         }
     }
@@ -608,6 +637,8 @@ mod tests {
             ],
         );
         golden(DOWN, Param::TocGetItemV2OutOfRange {}, &[0x2C, 0x02]);
+        let info = Param::TocGetInfoV2Reply { count: 3, crc: 9 }.toc_info();
+        assert_eq!(info, Some(TocInfo { count: 3, crc: 9 }));
         golden(
             DOWN,
             Param::TocGetInfoV2Reply {
