@@ -847,7 +847,11 @@ pub(crate) mod tests {
             for v in &vals {
                 v.encode(&mut w).unwrap();
             }
-            // Bytes round trip, except NaN payloads in fp16 may change on re-encode.
+            // Bytes round trip exactly, except fp16 NaN payloads, which widening may change.
+            let fp16_nan = vals.iter().any(|v| matches!(v, LogValue::Fp16(x) if x.is_nan()));
+            if !fp16_nan {
+                prop_assert_eq!(w.as_slice(), data);
+            }
             let back = decode_log_values(&types, w.as_slice()).unwrap();
             prop_assert_eq!(back.len(), vals.len());
         }
