@@ -8,6 +8,9 @@ use std::io::{BufRead, Write};
 
 use anyhow::{anyhow, Context};
 use clap::{Args, Subcommand, ValueEnum};
+use crtp::log::Log;
+use crtp::param::Param;
+use crtp::value::{decode_log_values, LogType, ParamKind, ParamValue};
 use crtp::{Direction, Message};
 use serde_json::{Map, Value};
 
@@ -57,6 +60,14 @@ pub(crate) struct DecodeArgs {
     /// Print one JSON object per packet instead of text.
     #[arg(long)]
     json: bool,
+    /// Variable types of a log block (comma-separated: u8,u16,u32,i8,i16,i32,f32,fp16), to
+    /// decode log data packets into typed values.
+    #[arg(long, value_delimiter = ',')]
+    log_types: Vec<String>,
+    /// Type of the parameter in param read/write packets (u8..u64, i8..i64, fp16, f32, f64),
+    /// to decode their value bytes.
+    #[arg(long)]
+    param_type: Option<String>,
 }
 
 #[derive(Debug, Args)]
@@ -76,12 +87,26 @@ pub(crate) fn run(cmd: CrtpCommand) -> Result<(), CliError> {
 }
 
 fn decode(args: DecodeArgs) -> Result<(), CliError> {
+    let log_types = args
+        .log_types
+        .iter()
+        .map(|t| parse_named::<LogType>(t, "log type"))
+        .collect::<anyhow::Result<Vec<_>>>()
+        .map_err(CliError::usage)?;
+    let param_kind = args
+        .param_type
+        .as_deref()
+        .map(|t| parse_named::<ParamKind>(t, "param type"))
+        .transpose()
+        .map_err(CliError::usage)?;
     let mut out = std::io::stdout().lock();
     for text in &args.hex {
         let bytes = parse_hex(text).map_err(CliError::usage)?;
         let msg = Message::decode(args.direction.into(), &bytes)
             .map_err(|e| CliError::usage(anyhow!("invalid packet {}: {e}", to_hex(&bytes))))?;
-        let view = PacketView::new(&bytes, &msg).map_err(CliError::usage)?;
+        let mut view = PacketView::new(&bytes, &msg).map_err(CliError::usage)?;
+        view.add_typed_values(&msg, &log_types, param_kind)
+            .map_err(|e| CliError::usage(anyhow!("packet {}: {e}", to_hex(&bytes))))?;
         let line = if args.json {
             view.to_json().to_string()
         } else {
@@ -254,6 +279,45 @@ impl PacketView {
         })
     }
 
+    /// Log data and param values are bytes until the TOC says their types; with the types
+    /// given on the command line, show them as typed values too.
+    fn add_typed_values(
+        &mut self,
+        msg: &Message,
+        log_types: &[LogType],
+        param_kind: Option<ParamKind>,
+    ) -> anyhow::Result<()> {
+        match msg {
+            Message::Log(Log::Data { values, .. }) if !log_types.is_empty() => {
+                let decoded = decode_log_values(log_types, values).map_err(|e| anyhow!("{e}"))?;
+                for (i, v) in decoded.iter().enumerate() {
+                    self.fields.push(Field {
+                        name: format!("value.{i}.{}", json_name(&v.log_type())),
+                        value: inner_value(v),
+                        unit: None,
+                    });
+                }
+            }
+            Message::Param(
+                Param::ReadReply { value, .. }
+                | Param::Write { value, .. }
+                | Param::WriteReply { value, .. }
+                | Param::ValueUpdated { value, .. },
+            ) => {
+                if let Some(kind) = param_kind {
+                    let v = ParamValue::decode(kind, value).map_err(|e| anyhow!("{e}"))?;
+                    self.fields.push(Field {
+                        name: format!("value.{}", json_name(&kind)),
+                        value: inner_value(&v),
+                        unit: None,
+                    });
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
     fn to_json(&self) -> Value {
         let fields: Vec<Value> = self
             .fields
@@ -289,6 +353,7 @@ impl PacketView {
         for f in &self.fields {
             let v = match &f.value {
                 Value::String(t) => format!("{t:?}"),
+                Value::Number(n) if n.is_f64() => short_float(n.as_f64().unwrap_or(f64::NAN)),
                 other => other.to_string(),
             };
             s.push_str(&format!("\n  {}: {v}", f.name));
@@ -361,6 +426,43 @@ fn split_unit(name: &str) -> (&str, Option<&'static str>) {
         }
     }
     (name, None)
+}
+
+/// Most wire floats are f32: print them at f32 precision (0.3, not 0.30000001192092896).
+fn short_float(x: f64) -> String {
+    let narrow = x as f32;
+    if f64::from(narrow) == x {
+        format!("{narrow:?}")
+    } else {
+        format!("{x:?}")
+    }
+}
+
+/// Parse a type name through its serde form (`"f32"`, `"u16"`, …).
+fn parse_named<T: serde::de::DeserializeOwned>(name: &str, what: &str) -> anyhow::Result<T> {
+    serde_json::from_value(Value::String(name.trim().to_string()))
+        .map_err(|_| anyhow!("unknown {what} `{name}`"))
+}
+
+/// The number inside a typed value's serde form (`{"type": "f32", "value": 0.1}` or
+/// `{"f32": 0.1}`), so f32 values print at f32 precision.
+fn inner_value<T: serde::Serialize>(v: &T) -> Value {
+    match serde_json::to_value(v) {
+        Ok(Value::Object(map)) => match map.get("value") {
+            Some(inner) => inner.clone(),
+            None => map.values().next().cloned().unwrap_or(Value::Null),
+        },
+        Ok(other) => other,
+        Err(_) => Value::Null,
+    }
+}
+
+/// The serde name of a unit-like enum value.
+fn json_name<T: serde::Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(Value::String(s)) => s,
+        _ => String::from("?"),
+    }
 }
 
 fn parse_hex(text: &str) -> anyhow::Result<Vec<u8>> {
