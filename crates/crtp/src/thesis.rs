@@ -1,75 +1,1543 @@
-//! STUB: port module `thesis` (to be written).
+//! Ports 10–12: the thesis's services, exactly as `docs/protocol.md` specifies them.
+//!
+//! Port 10, controller update ([`Controller`]):
+//!
+//! | ch | dir | payload | bytes | kind |
+//! |---|---|---|---|---|
+//! | 0 | up | `[0x00]` | 1 | `type_query` |
+//! | 0 | down | `[0x00, type]` | 2 | `type_reply` |
+//! | 0 | up | `[0x01, type]` | 2 | `select` |
+//! | 0 | down | `[0x01, type, status]` | 3 | `select_reply` |
+//! | 1 | up | `[0x01, index, kp f32, ki f32, kd f32, i_limit f32]` | 18 | `pid_gains` |
+//! | 1 | down | `[0x01, index, status]` | 3 | `pid_reply` |
+//! | 1 | up | `[0x02, row, col, n, k f32 × n]`, 1 ≤ n ≤ 6 | 4 + 4n | `sgsf_gains` |
+//! | 1 | down | `[0x02, row, col, status]` | 4 | `sgsf_reply` |
+//! | 2 | up | `[enable]` (0 or 1) | 1 | `thrust_control` |
+//! | 2 | down | `[enable, status]` | 2 | `thrust_control_reply` |
+//!
+//! Port 11, computation ([`Computation`]):
+//!
+//! | ch | dir | payload | bytes | kind |
+//! |---|---|---|---|---|
+//! | 0 | up | `[0x00]` | 1 | `type_query` |
+//! | 0 | down | `[0x00, type, enabled, rate_hz u16]` | 5 | `type_reply` |
+//! | 1 | both | `[0x01, src, x̂, ŷ, ẑ, α, β, γ, range]` (f32) | 30 | `localization_data` |
+//! | 1 | both | `[type ≠ 1, src, data ≤ 28]` | 2 + n | `data` |
+//! | 2 | up | `[0x00, enable]` | 2 | `enable` |
+//! | 2 | up | `[0x01, 0x01, step_h, k1, k2, k3 f32, agent, tdma_slot]` | 20 | `update_localization` |
+//! | 2 | up | `[0x01, type ≠ 1, data ≤ 28]` | 2 + n | `update` |
+//! | 2 | up | `[0x02, rate_hz u16]`, 1–1000 | 3 | `set_rate` |
+//! | 2 | down | `[opcode, status]` | 2 | `configure_reply` |
+//!
+//! Port 12, thesis commander ([`ThesisCommander`], send-only, NED frame, m and rad):
+//!
+//! | ch | payload | bytes | kind |
+//! |---|---|---|---|
+//! | 0 | `[x, y, z, yaw f32]` | 16 | `position_data` |
+//! | 1 | `[x, y, z, yaw f32, base_thrust u16, flags u8]` | 19 | `setpoint` |
+//!
+//! Validation: the codec refuses, in both directions, what the layout cannot carry or the doc
+//! calls invalid for a request (non-finite floats, PID index > 8, SGSF block outside the 4×24
+//! matrix, negative `i_limit`, localization update parameters out of range, rate outside
+//! 1–1000 Hz, thrust enable other than 0/1). Enumerations whose unknown values the firmware
+//! answers with a status (`select`'s controller type, computation types) keep them as
+//! `Other(u8)`. Reply fields that echo request bytes (PID index, SGSF row/col) stay raw `u8`,
+//! because the firmware echoes an out-of-range index together with `ERANGE`.
 
 use crate::error::{DecodeError, EncodeError};
 use crate::header::{Channel, Direction, Port};
 use crate::message::Service;
-use crate::wire::Writer;
+use crate::wire::{Reader, Writer};
+use arrayvec::ArrayVec;
 
+/// A status byte: a C errno number, as in the stock firmware (0 is success).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum Status {
+    Ok,
+    /// 2
+    Enoent,
+    /// 5
+    Eio,
+    /// 7
+    E2big,
+    /// 8: unknown command.
+    Enoexec,
+    /// 12
+    Enomem,
+    /// 13
+    Eacces,
+    /// 16: busy (e.g. the supervisor blocks a high-level command).
+    Ebusy,
+    /// 17
+    Eexist,
+    /// 22: invalid argument.
+    Einval,
+    /// 34: out of range.
+    Erange,
+    /// Any other errno value, kept as is.
+    Other(u8),
+}
+
+impl Status {
+    pub const fn is_ok(self) -> bool {
+        matches!(self, Status::Ok)
+    }
+}
+
+impl From<u8> for Status {
+    fn from(b: u8) -> Status {
+        match b {
+            0 => Status::Ok,
+            2 => Status::Enoent,
+            5 => Status::Eio,
+            7 => Status::E2big,
+            8 => Status::Enoexec,
+            12 => Status::Enomem,
+            13 => Status::Eacces,
+            16 => Status::Ebusy,
+            17 => Status::Eexist,
+            22 => Status::Einval,
+            34 => Status::Erange,
+            other => Status::Other(other),
+        }
+    }
+}
+
+impl From<Status> for u8 {
+    fn from(s: Status) -> u8 {
+        match s {
+            Status::Ok => 0,
+            Status::Enoent => 2,
+            Status::Eio => 5,
+            Status::E2big => 7,
+            Status::Enoexec => 8,
+            Status::Enomem => 12,
+            Status::Eacces => 13,
+            Status::Ebusy => 16,
+            Status::Eexist => 17,
+            Status::Einval => 22,
+            Status::Erange => 34,
+            Status::Other(b) => b,
+        }
+    }
+}
+
+/// The controller a port-10 packet selects or reports.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum ControllerType {
+    /// 0: motors follow the base thrust only.
+    Bypass,
+    /// 1: nine nested PIDs (thesis 7.1).
+    Pid,
+    /// 2: 4×24 static-gain state feedback (thesis 7.2).
+    Sgsf,
+    /// A value the doc does not define; the firmware answers `EINVAL`.
+    Other(u8),
+}
+
+impl From<u8> for ControllerType {
+    fn from(b: u8) -> Self {
+        match b {
+            0 => ControllerType::Bypass,
+            1 => ControllerType::Pid,
+            2 => ControllerType::Sgsf,
+            o => ControllerType::Other(o),
+        }
+    }
+}
+
+impl From<ControllerType> for u8 {
+    fn from(t: ControllerType) -> u8 {
+        match t {
+            ControllerType::Bypass => 0,
+            ControllerType::Pid => 1,
+            ControllerType::Sgsf => 2,
+            ControllerType::Other(o) => o,
+        }
+    }
+}
+
+/// The distributed computation a port-11 packet concerns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum ComputationType {
+    /// 0: no computation installed.
+    None,
+    /// 1: distributed localization (thesis chapter 8).
+    Localization,
+    /// Any other type: carried as opaque data.
+    Other(u8),
+}
+
+impl From<u8> for ComputationType {
+    fn from(b: u8) -> Self {
+        match b {
+            0 => ComputationType::None,
+            1 => ComputationType::Localization,
+            o => ComputationType::Other(o),
+        }
+    }
+}
+
+impl From<ComputationType> for u8 {
+    fn from(t: ComputationType) -> u8 {
+        match t {
+            ComputationType::None => 0,
+            ComputationType::Localization => 1,
+            ComputationType::Other(o) => o,
+        }
+    }
+}
+
+/// Which of the nine PIDs a gain packet writes (thesis figure 4.1 order).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum PidIndex {
+    X,
+    Y,
+    Z,
+    Roll,
+    Pitch,
+    Yaw,
+    RollRate,
+    PitchRate,
+    YawRate,
+}
+
+impl PidIndex {
+    pub const ALL: [PidIndex; 9] = [
+        PidIndex::X,
+        PidIndex::Y,
+        PidIndex::Z,
+        PidIndex::Roll,
+        PidIndex::Pitch,
+        PidIndex::Yaw,
+        PidIndex::RollRate,
+        PidIndex::PitchRate,
+        PidIndex::YawRate,
+    ];
+
+    /// The index byte, 0–8.
+    pub const fn get(self) -> u8 {
+        self as u8
+    }
+
+    /// The PID for an index byte, if it is 0–8.
+    pub fn new(b: u8) -> Option<PidIndex> {
+        PidIndex::ALL.get(usize::from(b)).copied()
+    }
+}
+
+/// SGSF matrix shape: 4 input rows, 12 states plus 12 error integrals.
+pub const SGSF_ROWS: u8 = 4;
+pub const SGSF_COLS: u8 = 24;
+/// Most gains one SGSF packet carries.
+pub const SGSF_MAX_PER_PACKET: usize = 6;
+/// Most opaque data bytes in a computation data or update packet.
+pub const MAX_COMPUTATION_DATA: usize = 28;
+
+/// Port 10.
 #[derive(Debug, Clone, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[cfg_attr(feature = "serde", serde(tag = "kind", rename_all = "snake_case"))]
 pub enum Controller {
-    Placeholder {},
+    /// Ch 0 up: which controller is active?
+    TypeQuery {},
+    /// Ch 0 down.
+    TypeReply { controller: ControllerType },
+    /// Ch 0 up: switch (bumplessly) to `controller`.
+    Select { controller: ControllerType },
+    /// Ch 0 down: `controller` is the one now active.
+    SelectReply {
+        controller: ControllerType,
+        status: Status,
+    },
+    /// Ch 1 up. Gains are in the firmware's units; all finite, `i_limit ≥ 0`.
+    PidGains {
+        index: PidIndex,
+        kp: f32,
+        ki: f32,
+        kd: f32,
+        i_limit: f32,
+    },
+    /// Ch 1 down. `index` is the request's byte echoed (possibly > 8, with `ERANGE`).
+    PidReply { index: u8, status: Status },
+    /// Ch 1 up: `K[row][col .. col + k.len()]`.
+    SgsfGains {
+        row: u8,
+        col: u8,
+        k: ArrayVec<f32, SGSF_MAX_PER_PACKET>,
+    },
+    /// Ch 1 down.
+    SgsfReply { row: u8, col: u8, status: Status },
+    /// Ch 2 up: thrust controller on or off.
+    ThrustControl { enable: bool },
+    /// Ch 2 down.
+    ThrustControlReply { enable: bool, status: Status },
+}
+
+fn unknown(port: Port, what: &'static str, value: u8) -> DecodeError {
+    DecodeError::UnknownType {
+        port: port.get(),
+        what,
+        value,
+    }
+}
+
+fn unknown_channel(port: Port, channel: Channel) -> DecodeError {
+    DecodeError::UnknownChannel {
+        port: port.get(),
+        channel: channel.get(),
+    }
+}
+
+/// A strict 0/1 byte, for the layouts that answer other values with `EINVAL`.
+fn strict_bool(b: u8, field: &'static str) -> Result<bool, DecodeError> {
+    match b {
+        0 => Ok(false),
+        1 => Ok(true),
+        _ => Err(DecodeError::Invalid {
+            field,
+            reason: "must be 0 or 1",
+        }),
+    }
+}
+
+fn check_pid(i_limit: f32) -> Result<(), &'static str> {
+    if i_limit >= 0.0 {
+        Ok(())
+    } else {
+        Err("must be >= 0")
+    }
+}
+
+fn check_sgsf(row: u8, col: u8, n: usize) -> Result<(), (&'static str, &'static str)> {
+    if !(1..=SGSF_MAX_PER_PACKET).contains(&n) {
+        return Err(("n", "1 to 6 gains per packet"));
+    }
+    if row >= SGSF_ROWS {
+        return Err(("row", "the SGSF matrix has rows 0-3"));
+    }
+    if usize::from(col) + n > usize::from(SGSF_COLS) {
+        return Err(("col", "col + n exceeds the 24 SGSF columns"));
+    }
+    Ok(())
 }
 
 impl Service for Controller {
     const PORT: Port = Port::CONTROLLER;
-    fn decode(_dir: Direction, channel: Channel, _payload: &[u8]) -> Result<Self, DecodeError> {
-        Err(DecodeError::UnknownChannel {
-            port: Self::PORT.get(),
-            channel: channel.get(),
-        })
+
+    fn decode(dir: Direction, channel: Channel, payload: &[u8]) -> Result<Self, DecodeError> {
+        let mut r = Reader::new(payload);
+        let up = dir == Direction::Uplink;
+        let m = match channel.get() {
+            0 => match (r.u8("controller command")?, up) {
+                (0, true) => Controller::TypeQuery {},
+                (0, false) => Controller::TypeReply {
+                    controller: r.u8("controller type")?.into(),
+                },
+                (1, true) => Controller::Select {
+                    controller: r.u8("controller type")?.into(),
+                },
+                (1, false) => Controller::SelectReply {
+                    controller: r.u8("controller type")?.into(),
+                    status: r.u8("status")?.into(),
+                },
+                (v, _) => return Err(unknown(Self::PORT, "controller command", v)),
+            },
+            1 => match (r.u8("controller")?, up) {
+                (1, true) => {
+                    let b = r.u8("index")?;
+                    let index = PidIndex::new(b).ok_or(DecodeError::Invalid {
+                        field: "index",
+                        reason: "PID index must be 0-8",
+                    })?;
+                    let kp = r.f32_finite("kp")?;
+                    let ki = r.f32_finite("ki")?;
+                    let kd = r.f32_finite("kd")?;
+                    let i_limit = r.f32_finite("i_limit")?;
+                    check_pid(i_limit).map_err(|reason| DecodeError::Invalid {
+                        field: "i_limit",
+                        reason,
+                    })?;
+                    Controller::PidGains {
+                        index,
+                        kp,
+                        ki,
+                        kd,
+                        i_limit,
+                    }
+                }
+                (1, false) => Controller::PidReply {
+                    index: r.u8("index")?,
+                    status: r.u8("status")?.into(),
+                },
+                (2, true) => {
+                    let row = r.u8("row")?;
+                    let col = r.u8("col")?;
+                    let n = usize::from(r.u8("n")?);
+                    check_sgsf(row, col, n)
+                        .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
+                    let mut k = ArrayVec::new();
+                    for _ in 0..n {
+                        // Cannot overflow: n ≤ SGSF_MAX_PER_PACKET was checked.
+                        let _ = k.try_push(r.f32_finite("k")?);
+                    }
+                    Controller::SgsfGains { row, col, k }
+                }
+                (2, false) => Controller::SgsfReply {
+                    row: r.u8("row")?,
+                    col: r.u8("col")?,
+                    status: r.u8("status")?.into(),
+                },
+                (v, _) => return Err(unknown(Self::PORT, "controller", v)),
+            },
+            2 => {
+                let enable = strict_bool(r.u8("enable")?, "enable")?;
+                if up {
+                    Controller::ThrustControl { enable }
+                } else {
+                    Controller::ThrustControlReply {
+                        enable,
+                        status: r.u8("status")?.into(),
+                    }
+                }
+            }
+            _ => return Err(unknown_channel(Self::PORT, channel)),
+        };
+        r.finish("controller packet")?;
+        Ok(m)
     }
+
     fn channel(&self) -> Channel {
-        Channel::C0
+        use Controller::*;
+        match self {
+            TypeQuery {} | TypeReply { .. } | Select { .. } | SelectReply { .. } => Channel::C0,
+            PidGains { .. } | PidReply { .. } | SgsfGains { .. } | SgsfReply { .. } => Channel::C1,
+            ThrustControl { .. } | ThrustControlReply { .. } => Channel::C2,
+        }
     }
-    fn encode_payload(&self, _w: &mut Writer) -> Result<(), EncodeError> {
-        Ok(())
+
+    fn encode_payload(&self, w: &mut Writer) -> Result<(), EncodeError> {
+        use Controller::*;
+        match self {
+            TypeQuery {} => w.u8(0),
+            TypeReply { controller } => {
+                w.u8(0)?;
+                w.u8((*controller).into())
+            }
+            Select { controller } => {
+                w.u8(1)?;
+                w.u8((*controller).into())
+            }
+            SelectReply { controller, status } => {
+                w.u8(1)?;
+                w.u8((*controller).into())?;
+                w.u8((*status).into())
+            }
+            PidGains {
+                index,
+                kp,
+                ki,
+                kd,
+                i_limit,
+            } => {
+                w.u8(1)?;
+                w.u8(index.get())?;
+                w.f32_finite(*kp, "kp")?;
+                w.f32_finite(*ki, "ki")?;
+                w.f32_finite(*kd, "kd")?;
+                w.f32_finite(*i_limit, "i_limit")?;
+                check_pid(*i_limit).map_err(|reason| EncodeError::Invalid {
+                    field: "i_limit",
+                    reason,
+                })
+            }
+            PidReply { index, status } => {
+                w.u8(1)?;
+                w.u8(*index)?;
+                w.u8((*status).into())
+            }
+            SgsfGains { row, col, k } => {
+                check_sgsf(*row, *col, k.len())
+                    .map_err(|(field, reason)| EncodeError::Invalid { field, reason })?;
+                w.u8(2)?;
+                w.u8(*row)?;
+                w.u8(*col)?;
+                // k.len() ≤ 6 was just checked.
+                w.u8(k.len() as u8)?;
+                for &v in k {
+                    w.f32_finite(v, "k")?;
+                }
+                Ok(())
+            }
+            SgsfReply { row, col, status } => {
+                w.u8(2)?;
+                w.u8(*row)?;
+                w.u8(*col)?;
+                w.u8((*status).into())
+            }
+            ThrustControl { enable } => w.u8(u8::from(*enable)),
+            ThrustControlReply { enable, status } => {
+                w.u8(u8::from(*enable))?;
+                w.u8((*status).into())
+            }
+        }
     }
 }
 
+/// Port 11.
 #[derive(Debug, Clone, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[cfg_attr(feature = "serde", serde(tag = "kind", rename_all = "snake_case"))]
 pub enum Computation {
-    Placeholder {},
+    /// Ch 0 up.
+    TypeQuery {},
+    /// Ch 0 down.
+    TypeReply {
+        computation: ComputationType,
+        enabled: bool,
+        rate_hz: u16,
+    },
+    /// Ch 1, either direction: one agent's localization state (NED, m). The seven estimates
+    /// must be finite; `range_m` is for logging and may be anything.
+    LocalizationData {
+        src_agent: u8,
+        x_hat_m: f32,
+        y_hat_m: f32,
+        z_hat_m: f32,
+        alpha: f32,
+        beta: f32,
+        gamma: f32,
+        range_m: f32,
+    },
+    /// Ch 1, either direction: data of a computation type other than localization.
+    Data {
+        computation: ComputationType,
+        src_agent: u8,
+        #[cfg_attr(feature = "serde", serde(with = "crate::serde_util::hex_bytes"))]
+        data: ArrayVec<u8, MAX_COMPUTATION_DATA>,
+    },
+    /// Ch 2 up, opcode 0. Any non-zero byte decodes as `true`.
+    Enable { enable: bool },
+    /// Ch 2 up, opcode 1 for type 1. `step_h > 0`, gains finite and `≥ 0`, `agent < 16`,
+    /// `tdma_slot < 8`.
+    UpdateLocalization {
+        step_h: f32,
+        k1: f32,
+        k2: f32,
+        k3: f32,
+        agent: u8,
+        tdma_slot: u8,
+    },
+    /// Ch 2 up, opcode 1 for another type: opaque parameters.
+    Update {
+        computation: ComputationType,
+        #[cfg_attr(feature = "serde", serde(with = "crate::serde_util::hex_bytes"))]
+        data: ArrayVec<u8, MAX_COMPUTATION_DATA>,
+    },
+    /// Ch 2 up, opcode 2: 1–1000 Hz.
+    SetRate { rate_hz: u16 },
+    /// Ch 2 down: the reply to any opcode.
+    ConfigureReply { opcode: u8, status: Status },
+}
+
+/// Most agents and TDMA slots the localization update may name.
+pub const MAX_AGENTS: u8 = 16;
+pub const MAX_TDMA_SLOTS: u8 = 8;
+/// Allowed computation rates.
+pub const RATE_HZ: std::ops::RangeInclusive<u16> = 1..=1000;
+
+fn check_update(
+    step_h: f32,
+    gains: [f32; 3],
+    agent: u8,
+    tdma_slot: u8,
+) -> Result<(), (&'static str, &'static str)> {
+    if step_h.is_nan() || step_h <= 0.0 {
+        return Err(("step_h", "must be > 0"));
+    }
+    if gains.iter().any(|&g| g < 0.0) {
+        return Err(("k", "gains must be >= 0"));
+    }
+    if agent >= MAX_AGENTS {
+        return Err(("agent", "must be < 16"));
+    }
+    if tdma_slot >= MAX_TDMA_SLOTS {
+        return Err(("tdma_slot", "must be < 8"));
+    }
+    Ok(())
+}
+
+fn check_rate(rate_hz: u16) -> Result<(), (&'static str, &'static str)> {
+    if RATE_HZ.contains(&rate_hz) {
+        Ok(())
+    } else {
+        Err(("rate_hz", "must be 1-1000 Hz"))
+    }
+}
+
+/// The rest of the payload as opaque computation data (at most [`MAX_COMPUTATION_DATA`]).
+fn opaque(r: &mut Reader) -> Result<ArrayVec<u8, MAX_COMPUTATION_DATA>, DecodeError> {
+    let prefix = r.position();
+    let rest = r.rest();
+    let mut out = ArrayVec::new();
+    out.try_extend_from_slice(rest)
+        .map_err(|_| DecodeError::TooLong {
+            what: "computation data",
+            len: prefix + rest.len(),
+            max: prefix + MAX_COMPUTATION_DATA,
+        })?;
+    Ok(out)
 }
 
 impl Service for Computation {
     const PORT: Port = Port::COMPUTATION;
-    fn decode(_dir: Direction, channel: Channel, _payload: &[u8]) -> Result<Self, DecodeError> {
-        Err(DecodeError::UnknownChannel {
-            port: Self::PORT.get(),
-            channel: channel.get(),
-        })
+
+    fn decode(dir: Direction, channel: Channel, payload: &[u8]) -> Result<Self, DecodeError> {
+        let mut r = Reader::new(payload);
+        let up = dir == Direction::Uplink;
+        let m = match channel.get() {
+            0 => match r.u8("computation command")? {
+                0 if up => Computation::TypeQuery {},
+                0 => Computation::TypeReply {
+                    computation: r.u8("computation type")?.into(),
+                    enabled: r.u8("enabled")? != 0,
+                    rate_hz: r.u16("rate_hz")?,
+                },
+                v => return Err(unknown(Self::PORT, "computation command", v)),
+            },
+            1 => match r.u8("computation type")? {
+                1 => Computation::LocalizationData {
+                    src_agent: r.u8("src_agent")?,
+                    x_hat_m: r.f32_finite("x_hat_m")?,
+                    y_hat_m: r.f32_finite("y_hat_m")?,
+                    z_hat_m: r.f32_finite("z_hat_m")?,
+                    alpha: r.f32_finite("alpha")?,
+                    beta: r.f32_finite("beta")?,
+                    gamma: r.f32_finite("gamma")?,
+                    range_m: r.f32("range_m")?,
+                },
+                t => {
+                    let src_agent = r.u8("src_agent")?;
+                    Computation::Data {
+                        computation: t.into(),
+                        src_agent,
+                        data: opaque(&mut r)?,
+                    }
+                }
+            },
+            2 if up => match r.u8("configure opcode")? {
+                0 => Computation::Enable {
+                    enable: r.u8("enable")? != 0,
+                },
+                1 => match r.u8("computation type")? {
+                    1 => {
+                        let step_h = r.f32_finite("step_h")?;
+                        let k1 = r.f32_finite("k1")?;
+                        let k2 = r.f32_finite("k2")?;
+                        let k3 = r.f32_finite("k3")?;
+                        let agent = r.u8("agent")?;
+                        let tdma_slot = r.u8("tdma_slot")?;
+                        check_update(step_h, [k1, k2, k3], agent, tdma_slot)
+                            .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
+                        Computation::UpdateLocalization {
+                            step_h,
+                            k1,
+                            k2,
+                            k3,
+                            agent,
+                            tdma_slot,
+                        }
+                    }
+                    t => Computation::Update {
+                        computation: t.into(),
+                        data: opaque(&mut r)?,
+                    },
+                },
+                2 => {
+                    let rate_hz = r.u16("rate_hz")?;
+                    check_rate(rate_hz)
+                        .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
+                    Computation::SetRate { rate_hz }
+                }
+                v => return Err(unknown(Self::PORT, "configure opcode", v)),
+            },
+            2 => Computation::ConfigureReply {
+                opcode: r.u8("opcode")?,
+                status: r.u8("status")?.into(),
+            },
+            _ => return Err(unknown_channel(Self::PORT, channel)),
+        };
+        r.finish("computation packet")?;
+        Ok(m)
     }
+
     fn channel(&self) -> Channel {
-        Channel::C0
+        use Computation::*;
+        match self {
+            TypeQuery {} | TypeReply { .. } => Channel::C0,
+            LocalizationData { .. } | Data { .. } => Channel::C1,
+            Enable { .. }
+            | UpdateLocalization { .. }
+            | Update { .. }
+            | SetRate { .. }
+            | ConfigureReply { .. } => Channel::C2,
+        }
     }
-    fn encode_payload(&self, _w: &mut Writer) -> Result<(), EncodeError> {
-        Ok(())
+
+    fn encode_payload(&self, w: &mut Writer) -> Result<(), EncodeError> {
+        use Computation::*;
+        let not_localization = |t: ComputationType| {
+            if t == ComputationType::Localization {
+                Err(EncodeError::Invalid {
+                    field: "computation",
+                    reason: "type 1 has its own layout: use the localization variant",
+                })
+            } else {
+                Ok(u8::from(t))
+            }
+        };
+        match self {
+            TypeQuery {} => w.u8(0),
+            TypeReply {
+                computation,
+                enabled,
+                rate_hz,
+            } => {
+                w.u8(0)?;
+                w.u8((*computation).into())?;
+                w.u8(u8::from(*enabled))?;
+                w.u16(*rate_hz)
+            }
+            LocalizationData {
+                src_agent,
+                x_hat_m,
+                y_hat_m,
+                z_hat_m,
+                alpha,
+                beta,
+                gamma,
+                range_m,
+            } => {
+                w.u8(1)?;
+                w.u8(*src_agent)?;
+                w.f32_finite(*x_hat_m, "x_hat_m")?;
+                w.f32_finite(*y_hat_m, "y_hat_m")?;
+                w.f32_finite(*z_hat_m, "z_hat_m")?;
+                w.f32_finite(*alpha, "alpha")?;
+                w.f32_finite(*beta, "beta")?;
+                w.f32_finite(*gamma, "gamma")?;
+                w.f32(*range_m)
+            }
+            Data {
+                computation,
+                src_agent,
+                data,
+            } => {
+                w.u8(not_localization(*computation)?)?;
+                w.u8(*src_agent)?;
+                w.bytes(data)
+            }
+            Enable { enable } => {
+                w.u8(0)?;
+                w.u8(u8::from(*enable))
+            }
+            UpdateLocalization {
+                step_h,
+                k1,
+                k2,
+                k3,
+                agent,
+                tdma_slot,
+            } => {
+                w.u8(1)?;
+                w.u8(1)?;
+                w.f32_finite(*step_h, "step_h")?;
+                w.f32_finite(*k1, "k1")?;
+                w.f32_finite(*k2, "k2")?;
+                w.f32_finite(*k3, "k3")?;
+                w.u8(*agent)?;
+                w.u8(*tdma_slot)?;
+                check_update(*step_h, [*k1, *k2, *k3], *agent, *tdma_slot)
+                    .map_err(|(field, reason)| EncodeError::Invalid { field, reason })
+            }
+            Update { computation, data } => {
+                w.u8(1)?;
+                w.u8(not_localization(*computation)?)?;
+                w.bytes(data)
+            }
+            SetRate { rate_hz } => {
+                check_rate(*rate_hz)
+                    .map_err(|(field, reason)| EncodeError::Invalid { field, reason })?;
+                w.u8(2)?;
+                w.u16(*rate_hz)
+            }
+            ConfigureReply { opcode, status } => {
+                w.u8(*opcode)?;
+                w.u8((*status).into())
+            }
+        }
     }
 }
 
-#[derive(Debug, Clone, PartialEq)]
+/// Bit 0 of the setpoint flags: reset every controller's integrators.
+pub const FLAG_RESET_CONTROLLERS: u8 = 0x01;
+
+/// Port 12 (send-only, NED frame).
+#[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[cfg_attr(feature = "serde", serde(tag = "kind", rename_all = "snake_case"))]
 pub enum ThesisCommander {
-    Placeholder {},
+    /// Ch 0: the vehicle's pose from motion capture.
+    PositionData {
+        x_m: f32,
+        y_m: f32,
+        z_m: f32,
+        yaw_rad: f32,
+    },
+    /// Ch 1: the position setpoint.
+    Setpoint {
+        x_m: f32,
+        y_m: f32,
+        z_m: f32,
+        yaw_rad: f32,
+        base_thrust: u16,
+        /// Flags bit 0: clear integrators and skip the derivative on the next step.
+        reset_controllers: bool,
+        /// Flags bits 1–7 in place (bit 0 clear); reserved, normally 0, kept so bytes
+        /// round-trip.
+        #[cfg_attr(feature = "serde", serde(default))]
+        reserved_flags: u8,
+    },
 }
 
 impl Service for ThesisCommander {
     const PORT: Port = Port::THESIS_COMMANDER;
-    fn decode(_dir: Direction, channel: Channel, _payload: &[u8]) -> Result<Self, DecodeError> {
-        Err(DecodeError::UnknownChannel {
-            port: Self::PORT.get(),
-            channel: channel.get(),
-        })
+
+    fn decode(_dir: Direction, channel: Channel, payload: &[u8]) -> Result<Self, DecodeError> {
+        let mut r = Reader::new(payload);
+        let m = match channel.get() {
+            0 => ThesisCommander::PositionData {
+                x_m: r.f32_finite("x_m")?,
+                y_m: r.f32_finite("y_m")?,
+                z_m: r.f32_finite("z_m")?,
+                yaw_rad: r.f32_finite("yaw_rad")?,
+            },
+            1 => {
+                let x_m = r.f32_finite("x_m")?;
+                let y_m = r.f32_finite("y_m")?;
+                let z_m = r.f32_finite("z_m")?;
+                let yaw_rad = r.f32_finite("yaw_rad")?;
+                let base_thrust = r.u16("base_thrust")?;
+                let flags = r.u8("flags")?;
+                ThesisCommander::Setpoint {
+                    x_m,
+                    y_m,
+                    z_m,
+                    yaw_rad,
+                    base_thrust,
+                    reset_controllers: flags & FLAG_RESET_CONTROLLERS != 0,
+                    reserved_flags: flags & !FLAG_RESET_CONTROLLERS,
+                }
+            }
+            _ => return Err(unknown_channel(Self::PORT, channel)),
+        };
+        r.finish("thesis commander packet")?;
+        Ok(m)
     }
+
     fn channel(&self) -> Channel {
-        Channel::C0
+        match self {
+            ThesisCommander::PositionData { .. } => Channel::C0,
+            ThesisCommander::Setpoint { .. } => Channel::C1,
+        }
     }
-    fn encode_payload(&self, _w: &mut Writer) -> Result<(), EncodeError> {
+
+    fn encode_payload(&self, w: &mut Writer) -> Result<(), EncodeError> {
+        match *self {
+            ThesisCommander::PositionData {
+                x_m,
+                y_m,
+                z_m,
+                yaw_rad,
+            } => {
+                w.f32_finite(x_m, "x_m")?;
+                w.f32_finite(y_m, "y_m")?;
+                w.f32_finite(z_m, "z_m")?;
+                w.f32_finite(yaw_rad, "yaw_rad")
+            }
+            ThesisCommander::Setpoint {
+                x_m,
+                y_m,
+                z_m,
+                yaw_rad,
+                base_thrust,
+                reset_controllers,
+                reserved_flags,
+            } => {
+                if reserved_flags & FLAG_RESET_CONTROLLERS != 0 {
+                    return Err(EncodeError::Invalid {
+                        field: "reserved_flags",
+                        reason: "bit 0 is reset_controllers",
+                    });
+                }
+                w.f32_finite(x_m, "x_m")?;
+                w.f32_finite(y_m, "y_m")?;
+                w.f32_finite(z_m, "z_m")?;
+                w.f32_finite(yaw_rad, "yaw_rad")?;
+                w.u16(base_thrust)?;
+                w.u8(reserved_flags | u8::from(reset_controllers))
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::message::Message;
+    use proptest::prelude::*;
+
+    const UP: Direction = Direction::Uplink;
+    const DOWN: Direction = Direction::Downlink;
+
+    fn f(v: &[f32]) -> Vec<u8> {
+        v.iter().flat_map(|x| x.to_le_bytes()).collect()
+    }
+
+    fn check<S: Service + PartialEq + std::fmt::Debug>(dir: Direction, m: S, payload: &[u8]) {
+        let raw = m.to_raw().unwrap();
+        assert_eq!(raw.payload.as_slice(), payload, "{m:?}");
+        assert_eq!(S::decode(dir, raw.header.channel, payload).unwrap(), m);
+    }
+
+    #[test]
+    fn golden_controller() {
+        use Controller::*;
+        check(UP, TypeQuery {}, &[0]);
+        check(
+            DOWN,
+            TypeReply {
+                controller: ControllerType::Sgsf,
+            },
+            &[0, 2],
+        );
+        check(
+            UP,
+            Select {
+                controller: ControllerType::Pid,
+            },
+            &[1, 1],
+        );
+        check(
+            UP,
+            Select {
+                controller: ControllerType::Other(9),
+            },
+            &[1, 9],
+        );
+        check(
+            DOWN,
+            SelectReply {
+                controller: ControllerType::Bypass,
+                status: Status::Einval,
+            },
+            &[1, 0, 22],
+        );
+        let mut pid = vec![1, 6];
+        pid.extend(f(&[250.0, 500.0, 2.5, 33.3]));
+        check(
+            UP,
+            PidGains {
+                index: PidIndex::RollRate,
+                kp: 250.0,
+                ki: 500.0,
+                kd: 2.5,
+                i_limit: 33.3,
+            },
+            &pid,
+        );
+        check(
+            DOWN,
+            PidReply {
+                index: 9,
+                status: Status::Erange,
+            },
+            &[1, 9, 34],
+        );
+        let mut sgsf = vec![2, 3, 18, 6];
+        sgsf.extend(f(&[1.0, 2.0, 3.0, 4.0, 5.0, 40000.0]));
+        check(
+            UP,
+            SgsfGains {
+                row: 3,
+                col: 18,
+                k: [1.0, 2.0, 3.0, 4.0, 5.0, 40000.0].into_iter().collect(),
+            },
+            &sgsf,
+        );
+        check(
+            DOWN,
+            SgsfReply {
+                row: 3,
+                col: 18,
+                status: Status::Ok,
+            },
+            &[2, 3, 18, 0],
+        );
+        check(UP, ThrustControl { enable: true }, &[1]);
+        check(
+            DOWN,
+            ThrustControlReply {
+                enable: false,
+                status: Status::Ok,
+            },
+            &[0, 0],
+        );
+        // Header: port 10 channel 1 with cflib link bits.
+        let b = Message::Controller(ThrustControl { enable: false })
+            .to_bytes()
+            .unwrap();
+        assert_eq!(b.as_slice(), &[0xAE, 0]);
+    }
+
+    #[test]
+    fn controller_errors() {
+        let d = |dir, ch, p: &[u8]| Controller::decode(dir, Channel::new(ch).unwrap(), p);
+        let mut pid = vec![1, 9];
+        pid.extend(f(&[1.0, 1.0, 1.0, 1.0]));
+        assert!(matches!(
+            d(UP, 1, &pid),
+            Err(DecodeError::Invalid { field: "index", .. })
+        ));
+        pid[1] = 0;
+        pid[14..18].copy_from_slice(&(-1.0f32).to_le_bytes());
+        assert!(matches!(
+            d(UP, 1, &pid),
+            Err(DecodeError::Invalid {
+                field: "i_limit",
+                ..
+            })
+        ));
+        pid[2..6].copy_from_slice(&f32::NAN.to_le_bytes());
+        assert_eq!(d(UP, 1, &pid), Err(DecodeError::NonFinite { field: "kp" }));
+        assert!(matches!(
+            d(UP, 1, &pid[..17]),
+            Err(DecodeError::Truncated { .. }) | Err(DecodeError::NonFinite { .. })
+        ));
+        assert!(matches!(
+            d(UP, 1, &[0, 0]),
+            Err(DecodeError::UnknownType {
+                what: "controller",
+                value: 0,
+                ..
+            })
+        ));
+        assert!(matches!(
+            d(UP, 0, &[2, 0]),
+            Err(DecodeError::UnknownType { .. })
+        ));
+        assert!(matches!(
+            d(UP, 0, &[0, 0]),
+            Err(DecodeError::TooLong { .. })
+        ));
+        assert!(matches!(d(UP, 2, &[2]), Err(DecodeError::Invalid { .. })));
+        assert!(matches!(
+            d(UP, 3, &[0]),
+            Err(DecodeError::UnknownChannel {
+                port: 10,
+                channel: 3
+            })
+        ));
+        // SGSF block bounds.
+        assert!(matches!(
+            d(UP, 1, &[2, 4, 0, 1, 0, 0, 0, 0]),
+            Err(DecodeError::Invalid { field: "row", .. })
+        ));
+        assert!(matches!(
+            d(UP, 1, &[2, 0, 23, 2, 0, 0, 0, 0, 0, 0, 0, 0]),
+            Err(DecodeError::Invalid { field: "col", .. })
+        ));
+        assert!(matches!(
+            d(UP, 1, &[2, 0, 0, 0]),
+            Err(DecodeError::Invalid { field: "n", .. })
+        ));
+        assert!(matches!(
+            d(UP, 1, &[2, 0, 0, 2, 0, 0, 0, 0]),
+            Err(DecodeError::Truncated { .. })
+        ));
+        let bad = Controller::SgsfGains {
+            row: 0,
+            col: 20,
+            k: [0.0; 5].into_iter().collect(),
+        };
+        assert!(bad.to_raw().is_err());
+        let empty = Controller::SgsfGains {
+            row: 0,
+            col: 0,
+            k: ArrayVec::new(),
+        };
+        assert!(empty.to_raw().is_err());
+    }
+
+    #[test]
+    fn golden_computation() {
+        use Computation::*;
+        check(UP, TypeQuery {}, &[0]);
+        check(
+            DOWN,
+            TypeReply {
+                computation: ComputationType::Localization,
+                enabled: true,
+                rate_hz: 50,
+            },
+            &[0, 1, 1, 50, 0],
+        );
+        let mut loc = vec![1, 3];
+        loc.extend(f(&[1.0, 2.0, -0.5, 0.1, 0.2, 0.3, 4.5]));
+        assert_eq!(loc.len(), 30);
+        let m = LocalizationData {
+            src_agent: 3,
+            x_hat_m: 1.0,
+            y_hat_m: 2.0,
+            z_hat_m: -0.5,
+            alpha: 0.1,
+            beta: 0.2,
+            gamma: 0.3,
+            range_m: 4.5,
+        };
+        check(UP, m.clone(), &loc);
+        check(DOWN, m, &loc);
+        check(
+            DOWN,
+            Data {
+                computation: ComputationType::Other(7),
+                src_agent: 2,
+                data: [0xAA, 0xBB].into_iter().collect(),
+            },
+            &[7, 2, 0xAA, 0xBB],
+        );
+        check(UP, Enable { enable: true }, &[0, 1]);
+        let mut upd = vec![1, 1];
+        upd.extend(f(&[0.01, 1.0, 2.0, 0.0]));
+        upd.extend([5, 7]);
+        assert_eq!(upd.len(), 20);
+        check(
+            UP,
+            UpdateLocalization {
+                step_h: 0.01,
+                k1: 1.0,
+                k2: 2.0,
+                k3: 0.0,
+                agent: 5,
+                tdma_slot: 7,
+            },
+            &upd,
+        );
+        check(
+            UP,
+            Update {
+                computation: ComputationType::Other(4),
+                data: [1u8, 2, 3].into_iter().collect(),
+            },
+            &[1, 4, 1, 2, 3],
+        );
+        check(UP, SetRate { rate_hz: 1000 }, &[2, 0xE8, 0x03]);
+        check(
+            DOWN,
+            ConfigureReply {
+                opcode: 9,
+                status: Status::Enoexec,
+            },
+            &[9, 8],
+        );
+    }
+
+    #[test]
+    fn computation_errors() {
+        let d = |dir, ch, p: &[u8]| Computation::decode(dir, Channel::new(ch).unwrap(), p);
+        assert!(matches!(
+            d(UP, 2, &[2, 0, 0]),
+            Err(DecodeError::Invalid {
+                field: "rate_hz",
+                ..
+            })
+        ));
+        assert!(matches!(
+            d(UP, 2, &[2, 0xE9, 0x03]),
+            Err(DecodeError::Invalid { .. })
+        ));
+        assert!(matches!(
+            d(UP, 2, &[3]),
+            Err(DecodeError::UnknownType { value: 3, .. })
+        ));
+        assert!(matches!(
+            d(UP, 0, &[1]),
+            Err(DecodeError::UnknownType { .. })
+        ));
+        let mut upd = vec![1, 1];
+        upd.extend(f(&[0.0, 1.0, 2.0, 0.0]));
+        upd.extend([5, 7]);
+        assert!(matches!(
+            d(UP, 2, &upd),
+            Err(DecodeError::Invalid {
+                field: "step_h",
+                ..
+            })
+        ));
+        upd[2..6].copy_from_slice(&0.1f32.to_le_bytes());
+        upd[18] = 16;
+        assert!(matches!(
+            d(UP, 2, &upd),
+            Err(DecodeError::Invalid { field: "agent", .. })
+        ));
+        upd[18] = 0;
+        upd[19] = 8;
+        assert!(matches!(
+            d(UP, 2, &upd),
+            Err(DecodeError::Invalid {
+                field: "tdma_slot",
+                ..
+            })
+        ));
+        upd[19] = 0;
+        upd[6..10].copy_from_slice(&(-1.0f32).to_le_bytes());
+        assert!(matches!(
+            d(UP, 2, &upd),
+            Err(DecodeError::Invalid { field: "k", .. })
+        ));
+        assert!(matches!(
+            d(UP, 2, &upd[..19]),
+            Err(DecodeError::Truncated { .. })
+        ));
+        let mut loc = vec![1, 3];
+        loc.extend(f(&[1.0, f32::INFINITY, -0.5, 0.1, 0.2, 0.3, 4.5]));
+        assert_eq!(
+            d(UP, 1, &loc),
+            Err(DecodeError::NonFinite { field: "y_hat_m" })
+        );
+        assert!(matches!(
+            d(UP, 1, &loc[..29]),
+            Err(DecodeError::NonFinite { .. })
+        ));
+        loc[6..10].copy_from_slice(&0.0f32.to_le_bytes());
+        assert!(matches!(
+            d(UP, 1, &loc[..29]),
+            Err(DecodeError::Truncated { .. })
+        ));
+        assert!(matches!(d(UP, 1, &[5]), Err(DecodeError::Truncated { .. })));
+        assert!(matches!(
+            d(UP, 3, &[]),
+            Err(DecodeError::UnknownChannel { .. })
+        ));
+        let m = Computation::Data {
+            computation: ComputationType::Localization,
+            src_agent: 0,
+            data: ArrayVec::new(),
+        };
+        assert!(m.to_raw().is_err());
+        assert!(Computation::SetRate { rate_hz: 0 }.to_raw().is_err());
+    }
+
+    #[test]
+    fn golden_thesis_commander() {
+        let m = ThesisCommander::PositionData {
+            x_m: 1.0,
+            y_m: -2.0,
+            z_m: -0.3,
+            yaw_rad: 0.5,
+        };
+        check(UP, m, &f(&[1.0, -2.0, -0.3, 0.5]));
+        let mut sp = f(&[0.0, 0.0, -1.0, 0.0]);
+        sp.extend([0x30, 0x75, 0x81]);
+        let m = ThesisCommander::Setpoint {
+            x_m: 0.0,
+            y_m: 0.0,
+            z_m: -1.0,
+            yaw_rad: 0.0,
+            base_thrust: 30000,
+            reset_controllers: true,
+            reserved_flags: 0x80,
+        };
+        check(UP, m, &sp);
+        let b = Message::ThesisCommander(m).to_bytes().unwrap();
+        assert_eq!(b.first(), Some(&0xCD));
+        let mut nan = sp.clone();
+        nan[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
+        assert_eq!(
+            ThesisCommander::decode(UP, Channel::C1, &nan),
+            Err(DecodeError::NonFinite { field: "x_m" })
+        );
+        assert!(matches!(
+            ThesisCommander::decode(UP, Channel::C1, &sp[..18]),
+            Err(DecodeError::Truncated { .. })
+        ));
+        assert!(matches!(
+            ThesisCommander::decode(UP, Channel::C2, &sp),
+            Err(DecodeError::UnknownChannel { .. })
+        ));
+        let bad = ThesisCommander::Setpoint {
+            x_m: 0.0,
+            y_m: 0.0,
+            z_m: 0.0,
+            yaw_rad: 0.0,
+            base_thrust: 0,
+            reset_controllers: false,
+            reserved_flags: 1,
+        };
+        assert!(bad.to_raw().is_err());
+    }
+
+    #[cfg(feature = "serde")]
+    #[test]
+    fn json() {
+        let m = Message::Controller(Controller::PidGains {
+            index: PidIndex::YawRate,
+            kp: 1.0,
+            ki: 0.0,
+            kd: 0.0,
+            i_limit: 0.0,
+        });
+        let j = serde_json::to_string(&m).unwrap();
+        assert_eq!(
+            j,
+            r#"{"service":"controller","kind":"pid_gains","index":"yaw_rate","kp":1.0,"ki":0.0,"kd":0.0,"i_limit":0.0}"#
+        );
+        assert_eq!(serde_json::from_str::<Message>(&j).unwrap(), m);
+        let r = Message::Controller(Controller::SelectReply {
+            controller: ControllerType::Other(7),
+            status: Status::Other(99),
+        });
+        let j = serde_json::to_string(&r).unwrap();
+        assert_eq!(
+            j,
+            r#"{"service":"controller","kind":"select_reply","controller":{"other":7},"status":{"other":99}}"#
+        );
+        assert_eq!(serde_json::from_str::<Message>(&j).unwrap(), r);
+        let s: Message = serde_json::from_str(
+            r#"{"service":"thesis_commander","kind":"setpoint","x_m":0,"y_m":0,"z_m":-1,"yaw_rad":0,"base_thrust":100,"reset_controllers":false}"#,
+        )
+        .unwrap();
+        assert!(s.encode().is_ok());
+        let c: Message = serde_json::from_str(
+            r#"{"service":"computation","kind":"data","computation":"none","src_agent":1,"data":"0102"}"#,
+        )
+        .unwrap();
+        assert_eq!(c.to_bytes().unwrap().as_slice(), &[0xBD, 0, 1, 1, 2]);
+    }
+
+    #[test]
+    fn enums_round_trip() {
+        for b in 0..=255u8 {
+            assert_eq!(u8::from(Status::from(b)), b);
+            assert_eq!(u8::from(ControllerType::from(b)), b);
+            assert_eq!(u8::from(ComputationType::from(b)), b);
+            if let Some(i) = PidIndex::new(b) {
+                assert_eq!(i.get(), b);
+            } else {
+                assert!(b > 8);
+            }
+        }
+    }
+
+    fn fin() -> impl Strategy<Value = f32> + Clone {
+        -1e6f32..1e6
+    }
+    fn nonneg() -> impl Strategy<Value = f32> + Clone {
+        0.0f32..1e6
+    }
+
+    fn arb_controller() -> impl Strategy<Value = (Direction, Controller)> {
+        use Controller::*;
+        let ct = any::<u8>().prop_map(ControllerType::from);
+        let st = any::<u8>().prop_map(Status::from);
+        prop_oneof![
+            Just((UP, TypeQuery {})),
+            ct.clone()
+                .prop_map(|controller| (DOWN, TypeReply { controller })),
+            ct.clone()
+                .prop_map(|controller| (UP, Select { controller })),
+            (ct, st.clone())
+                .prop_map(|(controller, status)| (DOWN, SelectReply { controller, status })),
+            (0u8..9, fin(), fin(), fin(), nonneg()).prop_map(|(i, kp, ki, kd, i_limit)| (
+                UP,
+                PidGains {
+                    index: PidIndex::new(i).unwrap(),
+                    kp,
+                    ki,
+                    kd,
+                    i_limit
+                }
+            )),
+            (any::<u8>(), st.clone())
+                .prop_map(|(index, status)| (DOWN, PidReply { index, status })),
+            (0u8..4, 1usize..=6)
+                .prop_flat_map(|(row, n)| (
+                    Just(row),
+                    0u8..=(24 - n as u8),
+                    prop::collection::vec(fin(), n)
+                ))
+                .prop_map(|(row, col, k)| (
+                    UP,
+                    SgsfGains {
+                        row,
+                        col,
+                        k: k.into_iter().collect()
+                    }
+                )),
+            (any::<u8>(), any::<u8>(), st.clone())
+                .prop_map(|(row, col, status)| (DOWN, SgsfReply { row, col, status })),
+            any::<bool>().prop_map(|enable| (UP, ThrustControl { enable })),
+            (any::<bool>(), st)
+                .prop_map(|(enable, status)| (DOWN, ThrustControlReply { enable, status })),
+        ]
+    }
+
+    fn arb_computation() -> impl Strategy<Value = (Direction, Computation)> {
+        use Computation::*;
+        let other = any::<u8>()
+            .prop_filter("not localization", |&t| t != 1)
+            .prop_map(ComputationType::from);
+        let data = prop::collection::vec(any::<u8>(), 0..=28)
+            .prop_map(|v| v.into_iter().collect::<ArrayVec<u8, 28>>());
+        let dir = prop_oneof![Just(UP), Just(DOWN)];
+        prop_oneof![
+            Just((UP, TypeQuery {})),
+            (any::<u8>(), any::<bool>(), any::<u16>()).prop_map(|(t, enabled, rate_hz)| (
+                DOWN,
+                TypeReply {
+                    computation: t.into(),
+                    enabled,
+                    rate_hz
+                }
+            )),
+            (dir.clone(), any::<u8>(), prop::array::uniform7(fin())).prop_map(
+                |(d, src_agent, v)| (
+                    d,
+                    LocalizationData {
+                        src_agent,
+                        x_hat_m: v[0],
+                        y_hat_m: v[1],
+                        z_hat_m: v[2],
+                        alpha: v[3],
+                        beta: v[4],
+                        gamma: v[5],
+                        range_m: v[6]
+                    }
+                )
+            ),
+            (dir, other.clone(), any::<u8>(), data.clone()).prop_map(
+                |(d, computation, src_agent, data)| (
+                    d,
+                    Data {
+                        computation,
+                        src_agent,
+                        data
+                    }
+                )
+            ),
+            any::<bool>().prop_map(|enable| (UP, Enable { enable })),
+            (
+                0.001f32..10.0,
+                nonneg(),
+                nonneg(),
+                nonneg(),
+                0u8..16,
+                0u8..8
+            )
+                .prop_map(|(step_h, k1, k2, k3, agent, tdma_slot)| (
+                    UP,
+                    UpdateLocalization {
+                        step_h,
+                        k1,
+                        k2,
+                        k3,
+                        agent,
+                        tdma_slot
+                    }
+                )),
+            (other, data).prop_map(|(computation, data)| (UP, Update { computation, data })),
+            (1u16..=1000).prop_map(|rate_hz| (UP, SetRate { rate_hz })),
+            (any::<u8>(), any::<u8>()).prop_map(|(opcode, s)| (
+                DOWN,
+                ConfigureReply {
+                    opcode,
+                    status: s.into()
+                }
+            )),
+        ]
+    }
+
+    fn arb_commander() -> impl Strategy<Value = ThesisCommander> {
+        prop_oneof![
+            prop::array::uniform4(fin()).prop_map(|v| ThesisCommander::PositionData {
+                x_m: v[0],
+                y_m: v[1],
+                z_m: v[2],
+                yaw_rad: v[3]
+            }),
+            (prop::array::uniform4(fin()), any::<u16>(), any::<u8>()).prop_map(
+                |(v, base_thrust, flags)| ThesisCommander::Setpoint {
+                    x_m: v[0],
+                    y_m: v[1],
+                    z_m: v[2],
+                    yaw_rad: v[3],
+                    base_thrust,
+                    reset_controllers: flags & 1 != 0,
+                    reserved_flags: flags & 0xFE
+                }
+            ),
+        ]
+    }
+
+    fn rt<S: Service + PartialEq + std::fmt::Debug>(
+        dir: Direction,
+        m: &S,
+    ) -> Result<(), TestCaseError> {
+        let raw = m.to_raw().unwrap();
+        prop_assert_eq!(
+            &S::decode(dir, raw.header.channel, &raw.payload).unwrap(),
+            m
+        );
         Ok(())
+    }
+
+    proptest! {
+        #[test]
+        fn controller_round_trip((dir, m) in arb_controller()) {
+            rt(dir, &m)?;
+            #[cfg(feature = "serde")]
+            prop_assert_eq!(serde_json::from_str::<Controller>(&serde_json::to_string(&m).unwrap()).unwrap(), m);
+        }
+
+        #[test]
+        fn computation_round_trip((dir, m) in arb_computation()) {
+            rt(dir, &m)?;
+            #[cfg(feature = "serde")]
+            prop_assert_eq!(serde_json::from_str::<Computation>(&serde_json::to_string(&m).unwrap()).unwrap(), m);
+        }
+
+        #[test]
+        fn commander_round_trip(m in arb_commander()) {
+            rt(UP, &m)?;
+            #[cfg(feature = "serde")]
+            prop_assert_eq!(serde_json::from_str::<ThesisCommander>(&serde_json::to_string(&m).unwrap()).unwrap(), m);
+        }
+
+        #[test]
+        fn never_panics(up in any::<bool>(), ch in 0u8..4, bytes in prop::collection::vec(any::<u8>(), 0..40)) {
+            let dir = if up { UP } else { DOWN };
+            let ch = Channel::new(ch).unwrap();
+            let _ = Controller::decode(dir, ch, &bytes);
+            let _ = Computation::decode(dir, ch, &bytes);
+            let _ = ThesisCommander::decode(dir, ch, &bytes);
+        }
     }
 }
