@@ -270,7 +270,9 @@ fn items<T, const N: usize>(
     Ok(out)
 }
 
-fn rest<const N: usize>(
+/// The rest of the payload as an inline buffer of at most `N` bytes (shared by the services
+/// that carry opaque bytes: GNSS, LPP, computation data, platform text).
+pub(crate) fn rest_bytes<const N: usize>(
     r: &mut Reader,
     what: &'static str,
 ) -> Result<ArrayVec<u8, N>, DecodeError> {
@@ -338,7 +340,7 @@ fn decode_generic(dir: Direction, payload: &[u8]) -> Result<Localization, Decode
         },
         2 if up => LppShort {
             dest: r.u8("dest")?,
-            data: rest(r, "lpp short data")?,
+            data: rest_bytes(r, "lpp short data")?,
         },
         2 => LppShortReply {
             detail: r.u8("detail")?,
@@ -347,10 +349,10 @@ fn decode_generic(dir: Direction, payload: &[u8]) -> Result<Localization, Decode
         3 => EmergencyStop {},
         4 => EmergencyStopWatchdog {},
         6 => GnssNmea {
-            data: rest(r, "gnss data")?,
+            data: rest_bytes(r, "gnss data")?,
         },
         7 => GnssProprietary {
-            data: rest(r, "gnss data")?,
+            data: rest_bytes(r, "gnss data")?,
         },
         8 => ExtPose {
             x_m: r.f32_finite("x_m")?,

@@ -20,6 +20,7 @@
 
 use crate::error::{DecodeError, EncodeError};
 use crate::header::{Channel, Direction, Port, MAX_PAYLOAD};
+use crate::localization::rest_bytes;
 use crate::message::Service;
 use crate::wire::{Reader, Writer};
 use arrayvec::ArrayVec;
@@ -93,18 +94,6 @@ fn flag(r: &mut Reader, what: &'static str) -> Result<bool, DecodeError> {
     Ok(r.u8(what)? != 0)
 }
 
-fn text(r: &mut Reader) -> Result<ArrayVec<u8, MAX_TEXT>, DecodeError> {
-    let rest = r.rest();
-    let mut out = ArrayVec::new();
-    out.try_extend_from_slice(rest)
-        .map_err(|_| DecodeError::TooLong {
-            what: "version text",
-            len: rest.len(),
-            max: MAX_TEXT,
-        })?;
-    Ok(out)
-}
-
 impl Service for Platform {
     const PORT: Port = Port::PLATFORM;
 
@@ -152,24 +141,17 @@ impl Service for Platform {
                 },
                 (1, true) => FirmwareVersionQuery {},
                 (1, false) => FirmwareVersion {
-                    text: text(&mut r)?,
+                    text: rest_bytes(&mut r, "version text")?,
                 },
                 (2, true) => DeviceTypeQuery {},
                 (2, false) => DeviceType {
-                    text: text(&mut r)?,
+                    text: rest_bytes(&mut r, "version text")?,
                 },
                 (v, _) => return Err(unknown("version command", v)),
             },
-            2 => {
-                let mut data = ArrayVec::new();
-                data.try_extend_from_slice(r.rest())
-                    .map_err(|_| DecodeError::TooLong {
-                        what: "app channel data",
-                        len: payload.len(),
-                        max: MAX_PAYLOAD,
-                    })?;
-                AppChannel { data }
-            }
+            2 => AppChannel {
+                data: rest_bytes(&mut r, "app channel data")?,
+            },
             ch => {
                 return Err(DecodeError::UnknownChannel {
                     port: Self::PORT.get(),

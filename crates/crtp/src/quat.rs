@@ -16,6 +16,10 @@
 //! 9 bits cover exactly that range. The resolution is therefore `1/(511·√2) ≈ 1.4e-3` per
 //! component. Rounding is half-up, computed in `f64`, which is what cflib's Python (doubles)
 //! produces, so the encoded bits match cflib's.
+//!
+//! When the largest component is negative the whole quaternion is negated first; like cflib
+//! and the firmware, the sign bit is computed as `(q_j < 0) XOR negated`, so a zero component
+//! of a negated quaternion carries a set sign bit (it decodes as `-0.0`).
 
 use crate::error::EncodeError;
 

@@ -46,6 +46,7 @@
 
 use crate::error::{DecodeError, EncodeError};
 use crate::header::{Channel, Direction, Port};
+use crate::localization::rest_bytes;
 use crate::message::Service;
 use crate::wire::{Reader, Writer};
 use arrayvec::ArrayVec;
@@ -583,20 +584,6 @@ fn check_rate(rate_hz: u16) -> Result<(), (&'static str, &'static str)> {
     }
 }
 
-/// The rest of the payload as opaque computation data (at most [`MAX_COMPUTATION_DATA`]).
-fn opaque(r: &mut Reader) -> Result<ArrayVec<u8, MAX_COMPUTATION_DATA>, DecodeError> {
-    let prefix = r.position();
-    let rest = r.rest();
-    let mut out = ArrayVec::new();
-    out.try_extend_from_slice(rest)
-        .map_err(|_| DecodeError::TooLong {
-            what: "computation data",
-            len: prefix + rest.len(),
-            max: prefix + MAX_COMPUTATION_DATA,
-        })?;
-    Ok(out)
-}
-
 impl Service for Computation {
     const PORT: Port = Port::COMPUTATION;
 
@@ -629,7 +616,7 @@ impl Service for Computation {
                     Computation::Data {
                         computation: t.into(),
                         src_agent,
-                        data: opaque(&mut r)?,
+                        data: rest_bytes(&mut r, "computation data")?,
                     }
                 }
             },
@@ -658,7 +645,7 @@ impl Service for Computation {
                     }
                     t => Computation::Update {
                         computation: t.into(),
-                        data: opaque(&mut r)?,
+                        data: rest_bytes(&mut r, "computation data")?,
                     },
                 },
                 2 => {
