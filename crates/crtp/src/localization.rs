@@ -6,7 +6,7 @@
 //! | 1 | 0 | down | 1–5 × `{anchor u8, range f32}` | `range_stream` |
 //! | 1 | 1 | down | 1–5 × `{anchor u8, range fp16}` | `range_stream_fp16` |
 //! | 1 | 2 | up | `[dest u8, data ≤ 28]` | `lpp_short` |
-//! | 1 | 2 | down | `[detail u8, success u8]` | `lpp_short_reply` |
+//! | 1 | 2 | down | `[dest u8, success u8]` (the request's bytes 0–1 kept) | `lpp_short_reply` |
 //! | 1 | 3 | up | — (deprecated → supervisor 0x03) | `emergency_stop` |
 //! | 1 | 4 | up | — (deprecated → supervisor 0x04) | `emergency_stop_watchdog` |
 //! | 1 | 6 / 7 | both | raw stream bytes ≤ 29 | `gnss_nmea` / `gnss_proprietary` |
@@ -25,9 +25,10 @@
 //! [`Localization::ext_position_packets`] / [`Localization::ext_pose_packets`] split a swarm
 //! into packets.
 //!
-//! Assumption: the layout of type 12 is taken from the reference as "type 10 plus one byte";
-//! the extra byte is placed after the sweeps. Lists decode with 0 items too (the firmware
-//! handles `size / item` items), and an incomplete trailing item is `Truncated`.
+//! Type 12's extra byte follows the sweeps (as crazyflie-lib-rs reads it). In types 10/12 the
+//! fp16 `diffs_rad` are the first sensor's angle minus each other sensor's. Lists decode with 0
+//! items too (the firmware handles `size / item` items), and an incomplete trailing item is
+//! `Truncated`.
 
 use crate::error::{DecodeError, EncodeError};
 use crate::generic::scaled_i16;
@@ -143,8 +144,8 @@ pub enum Localization {
         #[cfg_attr(feature = "serde", serde(with = "crate::serde_util::hex_bytes"))]
         data: ArrayVec<u8, MAX_LPP_DATA>,
     },
-    /// Type 2 down: `detail` is the byte the firmware puts after the type.
-    LppShortReply { detail: u8, success: bool },
+    /// Type 2 down: the firmware answers in the request's buffer, so `dest` is the request's.
+    LppShortReply { dest: u8, success: bool },
     /// Type 3.
     EmergencyStop {},
     /// Type 4.
@@ -343,7 +344,7 @@ fn decode_generic(dir: Direction, payload: &[u8]) -> Result<Localization, Decode
             data: rest_bytes(r, "lpp short data")?,
         },
         2 => LppShortReply {
-            detail: r.u8("detail")?,
+            dest: r.u8("dest")?,
             success: r.u8("success")? != 0,
         },
         3 => EmergencyStop {},
@@ -480,8 +481,8 @@ impl Service for Localization {
                 w.u8(*dest)?;
                 w.bytes(data)
             }
-            LppShortReply { detail, success } => {
-                w.u8(*detail)?;
+            LppShortReply { dest, success } => {
+                w.u8(*dest)?;
                 w.u8(u8::from(*success))
             }
             EmergencyStop {} | EmergencyStopWatchdog {} => Ok(()),
@@ -642,7 +643,7 @@ mod tests {
         check(
             DOWN,
             LppShortReply {
-                detail: 1,
+                dest: 1,
                 success: true,
             },
             &[0x6D, 2, 1, 1],
@@ -954,7 +955,7 @@ mod tests {
                 }
             )),
             (any::<u8>(), any::<bool>())
-                .prop_map(|(detail, success)| (DOWN, LppShortReply { detail, success })),
+                .prop_map(|(dest, success)| (DOWN, LppShortReply { dest, success })),
             Just((UP, EmergencyStop {})),
             Just((UP, EmergencyStopWatchdog {})),
             (dir.clone(), bytes(MAX_GNSS_DATA)).prop_map(|(d, v)| (
