@@ -51,79 +51,9 @@ use crate::message::Service;
 use crate::wire::{Reader, Writer};
 use arrayvec::ArrayVec;
 
-/// A status byte: a C errno number, as in the stock firmware (0 is success).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
-#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
-pub enum Status {
-    Ok,
-    /// 2
-    Enoent,
-    /// 5
-    Eio,
-    /// 7
-    E2big,
-    /// 8: unknown command.
-    Enoexec,
-    /// 12
-    Enomem,
-    /// 13
-    Eacces,
-    /// 16: busy (e.g. the supervisor blocks a high-level command).
-    Ebusy,
-    /// 17
-    Eexist,
-    /// 22: invalid argument.
-    Einval,
-    /// 34: out of range.
-    Erange,
-    /// Any other errno value, kept as is.
-    Other(u8),
-}
-
-impl Status {
-    pub const fn is_ok(self) -> bool {
-        matches!(self, Status::Ok)
-    }
-}
-
-impl From<u8> for Status {
-    fn from(b: u8) -> Status {
-        match b {
-            0 => Status::Ok,
-            2 => Status::Enoent,
-            5 => Status::Eio,
-            7 => Status::E2big,
-            8 => Status::Enoexec,
-            12 => Status::Enomem,
-            13 => Status::Eacces,
-            16 => Status::Ebusy,
-            17 => Status::Eexist,
-            22 => Status::Einval,
-            34 => Status::Erange,
-            other => Status::Other(other),
-        }
-    }
-}
-
-impl From<Status> for u8 {
-    fn from(s: Status) -> u8 {
-        match s {
-            Status::Ok => 0,
-            Status::Enoent => 2,
-            Status::Eio => 5,
-            Status::E2big => 7,
-            Status::Enoexec => 8,
-            Status::Enomem => 12,
-            Status::Eacces => 13,
-            Status::Ebusy => 16,
-            Status::Eexist => 17,
-            Status::Einval => 22,
-            Status::Erange => 34,
-            Status::Other(b) => b,
-        }
-    }
-}
+/// Status bytes on ports 10–12 are C errno numbers, like the stock services' results: one
+/// type for all of them.
+pub use crate::value::Errno as Status;
 
 /// The controller a port-10 packet selects or reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -1305,7 +1235,7 @@ mod tests {
         let j = serde_json::to_string(&r).unwrap();
         assert_eq!(
             j,
-            r#"{"service":"controller","kind":"select_reply","controller":{"other":7},"status":{"other":99}}"#
+            r#"{"service":"controller","kind":"select_reply","controller":{"other":7},"status":99}"#
         );
         assert_eq!(serde_json::from_str::<Message>(&j).unwrap(), r);
         let s: Message = serde_json::from_str(

@@ -551,8 +551,10 @@ pub enum Errno {
     Ebusy,
     /// 17: the log block id is in use (cflib treats this as success).
     Eexist,
-    /// 22: invalid argument (e.g. set-by-name type mismatch).
+    /// 22: invalid argument (e.g. set-by-name type mismatch, a NaN gain).
     Einval,
+    /// 34: out of range (thesis ports: PID index, SGSF block, computation rate).
+    Erange,
     /// Any other code, kept as sent.
     #[cfg_attr(feature = "serde", serde(untagged))]
     Other(u8),
@@ -571,6 +573,7 @@ impl Errno {
             16 => Errno::Ebusy,
             17 => Errno::Eexist,
             22 => Errno::Einval,
+            34 => Errno::Erange,
             n => Errno::Other(n),
         }
     }
@@ -587,6 +590,7 @@ impl Errno {
             Errno::Ebusy => 16,
             Errno::Eexist => 17,
             Errno::Einval => 22,
+            Errno::Erange => 34,
             Errno::Other(n) => n,
         }
     }
