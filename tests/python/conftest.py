@@ -80,6 +80,8 @@ class Recorder:
         self.sent = []
         self.platform = SimpleNamespace(get_protocol_version=lambda: protocol_version)
         self.callbacks = []
+        # cflib's Caller: services register for disconnect notifications.
+        self.disconnected = SimpleNamespace(add_callback=lambda cb: None)
 
     def send_packet(self, pk, expected_reply=(), resend=False, timeout=0.2):
         self.sent.append(bytes([pk.header]) + bytes(pk.data))

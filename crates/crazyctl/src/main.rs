@@ -30,6 +30,8 @@ fn main() -> ExitCode {
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader went away (`crazyctl ... | head`): not an error.
+        Err(e) if e.is_broken_pipe() => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("crazyctl: {e:#}");
             ExitCode::from(e.exit_code())
@@ -58,6 +60,12 @@ impl CliError {
             code: 1,
             error: error.into(),
         }
+    }
+
+    fn is_broken_pipe(&self) -> bool {
+        self.error
+            .downcast_ref::<std::io::Error>()
+            .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
     }
 
     fn exit_code(&self) -> u8 {

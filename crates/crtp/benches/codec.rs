@@ -32,7 +32,7 @@ fn packets() -> Vec<(&'static str, Direction, Vec<u8>)> {
         (
             "rpyt",
             Direction::Uplink,
-            hex("3c0000803f000000c0000000000050c3"),
+            hex("3c0000803f000000c00000000050c3"),
         ),
         ("generic_position", Direction::Uplink, position),
         (

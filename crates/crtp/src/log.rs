@@ -26,6 +26,9 @@ use core::time::Duration;
 /// The result byte of a control reply.
 pub type LogResult = Errno;
 
+/// Bytes of one TOC variable in a create/append packet: type, id u16.
+const TOC_VARIABLE_BYTES: usize = 3;
+
 /// At most 9 three-byte variables fit after `[cmd, block_id]` in 30 bytes.
 pub const MAX_BLOCK_VARIABLES: usize = 9;
 /// Log data carries at most 26 value bytes.
@@ -193,11 +196,33 @@ pub enum Log {
     CreateBlockV2 {
         block_id: u8,
         variables: ArrayVec<LogVariable, MAX_BLOCK_VARIABLES>,
+        /// Bytes after the last whole variable (fewer than one entry), ignored by the firmware.
+        /// cflib leaves the type byte of the variable that did not fit here before it moves
+        /// that variable to an append packet, so its full 30-byte creates end in one such byte.
+        #[cfg_attr(
+            feature = "serde",
+            serde(
+                default,
+                skip_serializing_if = "ArrayVec::is_empty",
+                with = "crate::serde_util::hex_bytes"
+            )
+        )]
+        trailing: ArrayVec<u8, 2>,
     },
     /// Ch 1 up: add variables to block `block_id`.
     AppendBlockV2 {
         block_id: u8,
         variables: ArrayVec<LogVariable, MAX_BLOCK_VARIABLES>,
+        /// As for `create_block_v2`.
+        #[cfg_attr(
+            feature = "serde",
+            serde(
+                default,
+                skip_serializing_if = "ArrayVec::is_empty",
+                with = "crate::serde_util::hex_bytes"
+            )
+        )]
+        trailing: ArrayVec<u8, 2>,
     },
     /// Ch 1 up: start with a period in whole milliseconds.
     StartBlockV2 { block_id: u8, period_ms: u16 },
@@ -349,7 +374,20 @@ impl Log {
             CMD_CREATE_BLOCK_V2 | CMD_APPEND_BLOCK_V2 => {
                 let block_id = r.u8("log block id")?;
                 let mut variables = ArrayVec::new();
+                let mut trailing = ArrayVec::new();
                 while r.remaining() > 0 {
+                    if r.remaining() < TOC_VARIABLE_BYTES {
+                        // A fragment the firmware's `(len - 2) / 3` never reads; see `trailing`.
+                        let rest = r.rest();
+                        trailing
+                            .try_extend_from_slice(rest)
+                            .map_err(|_| DecodeError::TooLong {
+                                what: "log block trailing bytes",
+                                len: rest.len(),
+                                max: 2,
+                            })?;
+                        break;
+                    }
                     let v = LogVariable::read(&mut r)?;
                     variables.try_push(v).map_err(|_| DecodeError::TooLong {
                         what: "log block variables",
@@ -361,11 +399,13 @@ impl Log {
                     Log::CreateBlockV2 {
                         block_id,
                         variables,
+                        trailing,
                     }
                 } else {
                     Log::AppendBlockV2 {
                         block_id,
                         variables,
+                        trailing,
                     }
                 }
             }
@@ -489,10 +529,12 @@ impl Service for Log {
             Log::CreateBlockV2 {
                 block_id,
                 variables,
+                trailing,
             }
             | Log::AppendBlockV2 {
                 block_id,
                 variables,
+                trailing,
             } => {
                 let cmd = if matches!(self, Log::CreateBlockV2 { .. }) {
                     CMD_CREATE_BLOCK_V2
@@ -503,7 +545,7 @@ impl Service for Log {
                 for v in variables {
                     v.write(w)?;
                 }
-                Ok(())
+                w.bytes(trailing)
             }
             Log::StartBlockV2 {
                 block_id,
@@ -637,6 +679,7 @@ mod tests {
                         storage_type: Some(LogType::F32),
                     },
                 ]),
+                trailing: ArrayVec::new(),
             },
             &[0x5D, 6, 1, 0x77, 0x10, 0x00, 0x78, 0x03, 0x02],
         );
@@ -649,6 +692,7 @@ mod tests {
                     fetch_type: LogType::U16,
                     storage_type: LogType::U32,
                 }]),
+                trailing: ArrayVec::new(),
             },
             &[0x5D, 7, 1, 0x32, 0xFF, 0xFF, 0x34, 0x12, 0x00, 0x20],
         );
@@ -758,9 +802,19 @@ mod tests {
             Log::decode(up, Channel::C1, &[0x00, 1]),
             Err(DecodeError::UnknownType { value: 0, .. })
         ));
-        // A half variable entry.
+        // A fragment shorter than one entry is kept (cflib sends one), not guessed at.
+        let fragment = Log::decode(up, Channel::C1, &[6, 1, 0x77, 0x10]).unwrap();
         assert!(matches!(
-            Log::decode(up, Channel::C1, &[6, 1, 0x77, 0x10]),
+            &fragment,
+            Log::CreateBlockV2 { variables, trailing, .. }
+                if variables.is_empty() && trailing.as_slice() == [0x77, 0x10]
+        ));
+        let mut w = Writer::new(30);
+        fragment.encode_payload(&mut w).unwrap();
+        assert_eq!(w.as_slice(), &[6, 1, 0x77, 0x10]);
+        // A memory variable cut inside its address is truncated.
+        assert!(matches!(
+            Log::decode(up, Channel::C1, &[6, 1, 0x32, 0xFF, 0xFF, 0x34]),
             Err(DecodeError::Truncated { .. })
         ));
         // Bad fetch / storage nibbles.
@@ -823,6 +877,7 @@ mod tests {
         let reserved = Log::CreateBlockV2 {
             block_id: 1,
             variables: vars(&[LogVariable::toc(0xFFFF, LogType::U8)]),
+            trailing: ArrayVec::new(),
         };
         assert!(reserved.to_raw().is_err());
         let ts = Log::Data {
@@ -840,6 +895,7 @@ mod tests {
         let big = Log::CreateBlockV2 {
             block_id: 1,
             variables: vars(&[mem; 9]),
+            trailing: ArrayVec::new(),
         };
         assert!(matches!(big.to_raw(), Err(EncodeError::TooLong { .. })));
     }
@@ -874,6 +930,7 @@ mod tests {
         let m = Message::Log(Log::CreateBlockV2 {
             block_id: 1,
             variables: vars(&[LogVariable::toc(3, LogType::F32)]),
+            trailing: ArrayVec::new(),
         });
         let j = serde_json::to_string(&m).unwrap();
         assert_eq!(
@@ -1008,14 +1065,16 @@ mod tests {
                 up,
                 Log::CreateBlockV2 {
                     block_id,
-                    variables
+                    variables,
+                    trailing: ArrayVec::new(),
                 }
             )),
             (any::<u8>(), any_variables()).prop_map(move |(block_id, variables)| (
                 up,
                 Log::AppendBlockV2 {
                     block_id,
-                    variables
+                    variables,
+                    trailing: ArrayVec::new(),
                 }
             )),
             (any::<u8>(), any::<u16>()).prop_map(move |(block_id, period_ms)| (

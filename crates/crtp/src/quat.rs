@@ -106,6 +106,26 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    /// Produced by cflib 0.1.34's `cflib.utils.encoding.compress_quaternion` (a real peer),
+    /// for the quaternion (x, y, z, w) on the left.
+    const CFLIB_VECTORS: [([f32; 4], u32); 8] = [
+        ([0.0, 0.0, 0.0, 1.0], 0xC0000000),
+        ([0.0, 0.0, 0.7071, 0.7071], 0x800001FF),
+        ([0.1, -0.2, 0.3, 0.927], 0xC48A44D9),
+        ([0.0, 0.0, 0.0, -1.0], 0xE0080200),
+        ([0.5, 0.5, 0.5, 0.5], 0x1695A569),
+        ([-0.6, 0.1, 0.2, 0.768], 0xFB212091),
+        ([0.01, 0.99, -0.1, 0.05], 0x40792424),
+        ([0.3, -0.3, -0.8, 0.4], 0xADB36F24),
+    ];
+
+    #[test]
+    fn matches_cflib() {
+        for (q, want) in CFLIB_VECTORS {
+            assert_eq!(compress(q).unwrap(), want, "{q:?}");
+        }
+    }
+
     /// Resolution of one small component: half a 9-bit step, plus f32 slack.
     const TOL: f32 = 0.5 / 511.0 * std::f32::consts::SQRT_2 + 1e-5;
 
