@@ -108,6 +108,8 @@ mod tests {
 
     /// Produced by cflib 0.1.34's `cflib.utils.encoding.compress_quaternion` (a real peer),
     /// for the quaternion (x, y, z, w) on the left.
+    // 0.7071 is the literal cflib was given, not an approximation of 1/√2 to tidy up.
+    #[allow(clippy::approx_constant)]
     const CFLIB_VECTORS: [([f32; 4], u32); 8] = [
         ([0.0, 0.0, 0.0, 1.0], 0xC0000000),
         ([0.0, 0.0, 0.7071, 0.7071], 0x800001FF),
