@@ -1,0 +1,82 @@
+# Host tests, ARM cross-build check and bench for the on-board core.
+# Outputs go to build/ (git-ignored).
+MAKEFLAGS += --no-print-directory
+
+CC ?= cc
+ARM_CC ?= arm-none-eabi-gcc
+ARM_SIZE ?= arm-none-eabi-size
+BUILD := build
+
+WARN := -std=c99 -Wall -Wextra -Werror -Wdouble-promotion -Wconversion -Wshadow \
+        -Wpedantic -Wstrict-prototypes -Wmissing-prototypes -Wcast-qual -Wundef
+# The tests use printf (which promotes to double) through explicit casts and
+# otherwise the same warnings as the core, except -Wmissing-prototypes.
+TWARN := -std=c99 -Wall -Wextra -Werror -Wdouble-promotion -Wconversion -Wshadow -Wpedantic
+
+INC := -Icore/include
+CORE_SRC := $(wildcard core/src/*.c)
+TEST_SRC := $(wildcard tests/*.c)
+SAN := -fsanitize=address,undefined -fno-sanitize-recover=all
+
+ARM_FLAGS := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -Os \
+             -ffunction-sections -fdata-sections
+ARM_OBJ := $(patsubst core/src/%.c,$(BUILD)/arm/%.o,$(CORE_SRC))
+
+.PHONY: all test test-plain test-san arm bench clean
+
+all: test
+
+$(BUILD)/test_plain: $(CORE_SRC) $(TEST_SRC) $(wildcard core/include/rfw/*.h) tests/test.h
+	@mkdir -p $(BUILD)
+	$(CC) $(TWARN) -O2 -g $(INC) $(CORE_SRC) $(TEST_SRC) -lm -o $@
+
+$(BUILD)/test_san: $(CORE_SRC) $(TEST_SRC) $(wildcard core/include/rfw/*.h) tests/test.h
+	@mkdir -p $(BUILD)
+	$(CC) $(TWARN) -O1 -g -fno-omit-frame-pointer $(SAN) $(INC) $(CORE_SRC) $(TEST_SRC) -lm -o $@
+
+# The core alone with the strict warning set (adds -Wmissing-prototypes etc.).
+$(BUILD)/core_strict.stamp: $(CORE_SRC) $(wildcard core/include/rfw/*.h)
+	@mkdir -p $(BUILD)/strict
+	@for f in $(CORE_SRC); do \
+	  $(CC) $(WARN) -O2 $(INC) -c $$f -o $(BUILD)/strict/$$(basename $$f .c).o || exit 1; \
+	done
+	@touch $@
+
+test: $(BUILD)/core_strict.stamp $(BUILD)/test_plain $(BUILD)/test_san
+	@echo "== plain"; ./$(BUILD)/test_plain > $(BUILD)/plain.log; rc=$$?; \
+	  grep -E '^(FAIL|  FAIL)' $(BUILD)/plain.log; tail -n 1 $(BUILD)/plain.log; \
+	  echo "== asan+ubsan"; ./$(BUILD)/test_san > $(BUILD)/san.log 2>&1; rc2=$$?; \
+	  grep -E '^(FAIL|  FAIL)|runtime error|ERROR' $(BUILD)/san.log; tail -n 1 $(BUILD)/san.log; \
+	  p1=$$(tail -n 1 $(BUILD)/plain.log | awk '{print $$1}'); f1=$$(tail -n 1 $(BUILD)/plain.log | awk '{print $$3}'); \
+	  p2=$$(tail -n 1 $(BUILD)/san.log | awk '{print $$1}'); f2=$$(tail -n 1 $(BUILD)/san.log | awk '{print $$3}'); \
+	  case "$$p1$$f1$$p2$$f2" in *[!0-9]*|"") p1=0; f1=1; p2=0; f2=1;; esac; \
+	  if [ $$rc -ne 0 ] || [ $$rc2 -ne 0 ]; then [ $$f1 -eq 0 ] && f1=1; fi; \
+	  echo "$$((p1 + p2)) passed, $$((f1 + f2)) failed"; \
+	  [ $$rc -eq 0 ] && [ $$rc2 -eq 0 ]
+
+arm:
+	@command -v $(ARM_CC) >/dev/null 2>&1 || { \
+	  echo "error: $(ARM_CC) not found; install it with: apt-get install -y gcc-arm-none-eabi" >&2; exit 1; }
+	@mkdir -p $(BUILD)/arm
+	@for f in $(CORE_SRC); do \
+	  o=$(BUILD)/arm/$$(basename $$f .c).o; \
+	  echo "  ARMCC $$f"; \
+	  $(ARM_CC) $(WARN) $(ARM_FLAGS) $(INC) -c $$f -o $$o || exit 1; \
+	done
+	@$(ARM_CC) --version | head -n 1
+	@echo "Per object (text = code + const, data + bss = static RAM):"
+	@$(ARM_SIZE) -t $(ARM_OBJ)
+	@echo "sizeof(rfw_vehicle) (the caller-owned state, one per vehicle):"
+	@printf '#include "rfw/rfw.h"\nchar rfw_vehicle_size[sizeof(rfw_vehicle)];\n' > $(BUILD)/arm/vsize.c
+	@$(ARM_CC) $(ARM_FLAGS) $(INC) -c $(BUILD)/arm/vsize.c -o $(BUILD)/arm/vsize.o
+	@$(ARM_SIZE) $(BUILD)/arm/vsize.o | awk 'NR==2 {print "  " $$3 " bytes (bss of a single static instance)"}'
+
+bench: $(BUILD)/bench
+	./$(BUILD)/bench
+
+$(BUILD)/bench: $(CORE_SRC) bench/bench.c $(wildcard core/include/rfw/*.h)
+	@mkdir -p $(BUILD)
+	$(CC) $(TWARN) -D_POSIX_C_SOURCE=199309L -O2 $(INC) $(CORE_SRC) bench/bench.c -lm -o $@
+
+clean:
+	rm -rf $(BUILD)

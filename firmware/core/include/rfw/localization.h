@@ -1,0 +1,68 @@
+/*
+ * rfw/localization.h - distributed range-only localization (thesis ch. 8).
+ *
+ * Forward-Euler (eq. 8.10) integration of the primal-dual dynamics, eq. 8.9,
+ * for agent i:
+ *   mu_dot  = |p_hat - p|^2 - (a - r)^2                         (8.9a)
+ *   a_dot   = 2 (2 mu_dot + mu)(a - r) - 2 a                    (8.9b)
+ *   x_dot   = -2 (2 mu_dot + mu)(x_hat - x) - (L alpha)_i
+ *             - 2 k1 (L x_hat)_i                                 (8.9c, d, e)
+ *   alpha_dot = (L x_hat)_i                                      (8.9f, g, h)
+ * with (L v)_i = e_i^T L v = deg_i v_i - sum over current neighbours v_j,
+ * deg_i being the number of neighbours currently in the table. Every
+ * derivative is evaluated at step n before any state is advanced.
+ */
+#ifndef RFW_LOCALIZATION_H
+#define RFW_LOCALIZATION_H
+
+#include "rfw/types.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+#define RFW_MAX_AGENTS 16
+#define RFW_MAX_TDMA_SLOT 8
+
+/* The six shared variables of 8.4.2. */
+typedef struct {
+    float x_hat, y_hat, z_hat; /* estimate of the target, m, NED */
+    float alpha, beta, gamma;  /* duals of L x_hat = 0 etc. */
+} rfw_loc_shared;
+
+typedef struct {
+    float step_h;    /* Euler step, s of the algorithm's own time */
+    float k1, k2, k3; /* consensus penalty gains */
+    uint8_t agent;   /* this agent's number, < RFW_MAX_AGENTS */
+    uint8_t tdma_slot; /* UWB TDMA slot, < RFW_MAX_TDMA_SLOT */
+} rfw_loc_params;
+
+typedef struct {
+    rfw_loc_params prm;
+    rfw_loc_shared s;  /* shared with neighbours */
+    float a, mu;       /* private primal and dual */
+    /* Last step's terms, for logging and term-by-term tests. */
+    float mu_dot, a_dot;
+    float d_shared[6]; /* derivatives of x y z alpha beta gamma */
+    float lx[3];       /* (L x_hat)_i, (L y_hat)_i, (L z_hat)_i */
+    float la[3];       /* (L alpha)_i, (L beta)_i, (L gamma)_i */
+    float degree;
+} rfw_localization;
+
+/* Defaults: h = 0.01 (8.5.1), k1 = k2 = k3 = 1, agent 0, slot 0. */
+void rfw_loc_default_params(rfw_loc_params *p);
+/* Sets params and restarts the state with the estimate at initial_guess and
+ * a = mu = alpha = beta = gamma = 0. */
+void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 initial_guess);
+/* One Euler step. own: this agent's position (m, NED); range_m: its measured
+ * distance to the target; nb: the n_nb neighbours' shared variables. */
+void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
+                  const rfw_loc_shared *nb, int n_nb);
+/* Nonzero when the params satisfy docs/protocol.md (h > 0, finite gains
+ * >= 0, agent < 16, slot < 8). */
+int rfw_loc_params_valid(const rfw_loc_params *p);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

@@ -1,0 +1,225 @@
+/*
+ * rfw/vehicle.h - the top-level on-board core: one struct holding every
+ * piece of state, driven by three entry points.
+ *
+ *   rfw_handle_packet()      a CRTP packet for ports 10-12 arrived
+ *   rfw_step_500hz()         one stabilizer tick: sensing, control, mixer
+ *   rfw_computation_step()   the computation task's tick (port 11)
+ *
+ * Nothing here reads a clock, allocates, or blocks: `now_us` is passed in by
+ * the caller (the app shim on the Crazyflie, the simulator on a host). The
+ * core is not reentrant; on the vehicle the shim serialises the calls (see
+ * firmware/app/rfw_app.c). All fields are public so that a simulator can
+ * inspect them, but the accessors at the end are the stable logging API.
+ */
+#ifndef RFW_VEHICLE_H
+#define RFW_VEHICLE_H
+
+#include "rfw/types.h"
+#include "rfw/pid.h"
+#include "rfw/sensing.h"
+#include "rfw/mixer.h"
+#include "rfw/sgsf.h"
+#include "rfw/localization.h"
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
+/* PID indices, as on the wire (docs/protocol.md, thesis figure 4.1). */
+enum {
+    RFW_PID_X = 0, RFW_PID_Y, RFW_PID_Z,
+    RFW_PID_ROLL, RFW_PID_PITCH, RFW_PID_YAW,
+    RFW_PID_ROLL_RATE, RFW_PID_PITCH_RATE, RFW_PID_YAW_RATE,
+    RFW_PID_COUNT
+};
+
+#define RFW_INNER_DT_S 0.002f /* 500 Hz: rate loops, roll/pitch angle, SGSF */
+#define RFW_OUTER_DT_S 0.01f  /* 100 Hz: yaw angle and x, y, z position */
+#define RFW_OUTER_DIVIDER 5u
+
+/* Setpoint flags (port 12 channel 1). */
+#define RFW_SP_FLAG_RESET 0x01u
+
+/* Flight mode, driven by the position watchdog. */
+typedef enum {
+    RFW_MODE_IDLE = 0,     /* not armed, no position, or base thrust 0: motors off */
+    RFW_MODE_FLY = 1,      /* normal control */
+    RFW_MODE_FALLBACK = 2, /* position stale: level attitude, thrust ramp down */
+    RFW_MODE_CUT = 3       /* position lost for the cutoff time: motors off until re-armed */
+} rfw_mode;
+
+typedef struct {
+    rfw_controller_type controller; /* active at start (PID) */
+    rfw_thrust_comp thrust_comp;    /* SCALE (eq. 5.2) */
+    uint8_t thrust_ctrl_enabled;    /* 1: u_T = base + controller thrust */
+    uint32_t position_timeout_ms;   /* 300: start of the fallback */
+    uint32_t position_cutoff_ms;    /* 2000: the thesis's watchdog */
+    float fallback_decay_per_s;     /* 0.10: thrust lost per second, fraction of entry thrust */
+    float fallback_min_frac;        /* 0.75: floor of the ramp, fraction of entry thrust */
+    float mahony_kp, mahony_ki;     /* 0.8, 0.002 */
+    rfw_pid_gains pid[RFW_PID_COUNT]; /* table 7.1 */
+    float sgsf_k[RFW_SGSF_INPUTS][RFW_SGSF_COLS];
+    rfw_computation_type computation; /* installed computation (LOCALIZATION) */
+    uint16_t computation_rate_hz;     /* 100 */
+    rfw_loc_params loc;
+    uint32_t neighbour_timeout_ms;    /* 1000 (thesis 8.4.2) */
+} rfw_config;
+
+/* The controller's setpoint (port 12 channel 1), NED metres and radians. */
+typedef struct {
+    float x, y, z, yaw;
+    uint16_t base_thrust;
+    uint8_t flags;
+} rfw_setpoint;
+
+/* What the computation hooks may read (thesis 4.2.3). */
+typedef struct {
+    int have_position;
+    rfw_vec3 pos_m;      /* mocap, NED */
+    rfw_vec3 vel_m_s;    /* numerical derivative of pos_m */
+    float yaw_mocap;     /* rad */
+    rfw_euler attitude;  /* roll, pitch from Mahony, yaw from Mahony (rad) */
+    rfw_vec3 rate_rad_s; /* body p q r */
+    rfw_mode mode;
+} rfw_state;
+
+typedef struct {
+    uint8_t valid;
+    uint64_t last_rx_us;
+    rfw_loc_shared s;
+    float range_m;
+} rfw_neighbour;
+
+/* Counters of rejected input, for logging. */
+typedef struct {
+    uint32_t rejected;       /* packets answered with an error or dropped */
+    uint32_t nonfinite;      /* dropped for a NaN/inf field */
+    uint32_t position_rx;
+    uint32_t setpoint_rx;
+    uint32_t neighbour_rx;
+    uint32_t watchdog_fallbacks;
+    uint32_t watchdog_cuts;
+} rfw_counters;
+
+typedef struct {
+    rfw_config cfg;
+
+    /* sensing */
+    rfw_mahony mahony;
+    rfw_vec3 gyro_rad_s; /* body */
+    rfw_vec3 acc_g;      /* body specific force */
+    rfw_euler att;       /* rad */
+    float vbat_v;
+
+    /* port 12 inputs */
+    uint8_t have_pos;
+    uint64_t pos_rx_us;
+    rfw_vec3 pos_m;
+    float yaw_mocap;
+    rfw_vec3 vel_m_s;
+    uint8_t have_sp;
+    uint8_t armed;
+    rfw_setpoint sp;
+
+    /* control */
+    rfw_mode mode;
+    rfw_controller_type ctrl;
+    uint8_t thrust_ctrl_enabled;
+    rfw_pid pid[RFW_PID_COUNT];
+    float roll_ref_deg, pitch_ref_deg, yaw_rate_ref_dps; /* outer loop outputs */
+    float roll_rate_ref_dps, pitch_rate_ref_dps;
+    float z_thrust;          /* z loop output, held between 100 Hz ticks */
+    rfw_sgsf sgsf;
+    uint32_t outer_phase;    /* outer loops run when it is 0 (mod 5) */
+    uint8_t seed_pending;    /* bumpless transfer on the next step */
+    rfw_mixer_in u_raw;      /* controller output before the transfer */
+    rfw_mixer_in u;          /* mixer input applied (before compensation) */
+    float thrust_scale;
+    float motor_cmd[4];      /* after compensation, before clamping */
+    rfw_motor_out motors;
+    uint64_t fallback_t0_us;
+    float fallback_thrust0;
+    uint32_t steps;
+
+    /* computation (port 11) */
+    rfw_computation_type comp;
+    uint8_t comp_enabled;
+    uint16_t comp_rate_hz;
+    uint8_t comp_started;
+    uint64_t comp_next_us;
+    uint32_t comp_steps;
+    rfw_localization loc;
+    uint8_t have_range;
+    float range_m;
+    rfw_neighbour nb[RFW_MAX_AGENTS];
+
+    rfw_counters count;
+} rfw_vehicle;
+
+/* Fills cfg with the defaults listed beside each field. */
+void rfw_config_default(rfw_config *cfg);
+/* Table 7.1 gains (with the yaw-angle ki of 0.0, not figure 4.1's 2.0). */
+void rfw_pid_default_gains(rfw_pid_gains g[RFW_PID_COUNT]);
+/* Starts the vehicle idle, motors off. Returns RFW_EINVAL (and leaves v
+ * unspecified) if cfg holds an out-of-range value. */
+int rfw_init(rfw_vehicle *v, const rfw_config *cfg);
+
+/* Handles one CRTP payload for port 10, 11 or 12. reply_buf must hold
+ * RFW_MAX_PAYLOAD bytes; *reply_len is set to the reply's length (0: send
+ * nothing, the case for ports 12 and 11/1). Returns RFW_OK or the errno
+ * that was put in the reply (or that caused a silent drop); a rejected
+ * packet leaves the vehicle's state unchanged except for v->count. Other
+ * ports return RFW_ENOENT with no reply. */
+int rfw_handle_packet(rfw_vehicle *v, uint64_t now_us, uint8_t port, uint8_t channel,
+                      const uint8_t *payload, size_t len, uint8_t *reply_buf,
+                      size_t *reply_len);
+
+/* One 500 Hz stabilizer step: sensing, watchdog, controller (outer loops on
+ * every 5th call), thrust compensation, mixer. Writes the motor commands. */
+void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
+                    rfw_motor_out *out);
+
+/* Runs the installed computation if it is enabled and due at now_us (its
+ * own rate, independent of packet arrival). Returns 1 and fills out_packet
+ * (port 11 channel 1 payload, RFW_MAX_PAYLOAD bytes) when a packet should be
+ * sent to the neighbours, else 0. */
+int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out_packet,
+                         size_t *out_len);
+/* Microseconds between computation steps at the current rate. */
+uint32_t rfw_computation_period_us(const rfw_vehicle *v);
+
+/* Feeds this agent's measured range to the localization target (m). */
+void rfw_set_range(rfw_vehicle *v, uint64_t now_us, float range_m);
+
+/* Computation hooks (thesis 4.2.3): read the state, read and modify the
+ * setpoint. rfw_set_setpoint changes the target only; it neither arms the
+ * vehicle nor resets the controllers (flags are ignored). */
+void rfw_get_state(const rfw_vehicle *v, rfw_state *s);
+void rfw_get_setpoint(const rfw_vehicle *v, rfw_setpoint *sp);
+void rfw_set_setpoint(rfw_vehicle *v, const rfw_setpoint *sp);
+
+/* Logging accessors. */
+typedef struct {
+    rfw_mode mode;
+    rfw_controller_type controller;
+    rfw_setpoint setpoint;
+    float roll_ref_deg, pitch_ref_deg, yaw_rate_ref_dps;
+    float roll_rate_ref_dps, pitch_rate_ref_dps, z_thrust;
+    float pid_out[RFW_PID_COUNT];
+    float pid_p[RFW_PID_COUNT], pid_i[RFW_PID_COUNT], pid_d[RFW_PID_COUNT];
+    float sgsf_u[RFW_SGSF_INPUTS];
+    float sgsf_xi[RFW_SGSF_COLS];
+    rfw_mixer_in u;
+    float thrust_scale;
+    uint16_t motors[4];
+    rfw_loc_shared loc;
+    float loc_a, loc_mu, loc_range_m;
+    uint8_t loc_neighbours;
+} rfw_log;
+void rfw_get_log(const rfw_vehicle *v, rfw_log *log);
+
+#ifdef __cplusplus
+}
+#endif
+#endif

@@ -1,0 +1,860 @@
+#include "rfw/vehicle.h"
+#include "rfw/wire.h"
+
+#include <math.h>
+#include <string.h>
+
+#define RAD2DEG 57.2957795f
+#define DEG2RAD 0.0174532925f
+#define NO_BYTE 0xFFu
+
+/* ------------------------------------------------------------------ config */
+
+void rfw_pid_default_gains(rfw_pid_gains g[RFW_PID_COUNT])
+{
+    /* Table 7.1. Columns are labelled p q r phi theta psi Y X Z. */
+    static const float t[RFW_PID_COUNT][4] = {
+        /* kp        ki       kd        i_limit */
+        {-20.0f, -1.0f, -22.0f, 40.0f},          /* x */
+        {20.0f, 1.0f, 22.0f, 40.0f},             /* y */
+        {-10000.0f, -2000.0f, -15000.0f, 10000.0f}, /* z */
+        {6.0f, 1.0f, 0.0f, 20.0f},               /* roll angle */
+        {6.0f, 1.0f, 0.0f, 20.0f},               /* pitch angle */
+        {6.0f, 0.0f, 0.35f, 360.0f},             /* yaw angle: ki 0.0, figure 4.1 says 2.0 */
+        {250.0f, 500.0f, 2.5f, 33.3f},           /* roll rate */
+        {250.0f, 500.0f, 2.5f, 33.3f},           /* pitch rate */
+        {70.0f, 16.7f, 0.0f, 166.7f},            /* yaw rate */
+    };
+    int i;
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        g[i].kp = t[i][0];
+        g[i].ki = t[i][1];
+        g[i].kd = t[i][2];
+        g[i].i_limit = t[i][3];
+    }
+}
+
+void rfw_config_default(rfw_config *c)
+{
+    memset(c, 0, sizeof *c);
+    c->controller = RFW_CTRL_PID;
+    c->thrust_comp = RFW_THRUST_COMP_SCALE;
+    c->thrust_ctrl_enabled = 1;
+    c->position_timeout_ms = 300;
+    c->position_cutoff_ms = 2000;
+    c->fallback_decay_per_s = 0.10f;
+    c->fallback_min_frac = 0.75f;
+    c->mahony_kp = 0.8f;
+    c->mahony_ki = 0.002f;
+    rfw_pid_default_gains(c->pid);
+    rfw_sgsf_default_gains(c->sgsf_k);
+    c->computation = RFW_COMP_LOCALIZATION;
+    c->computation_rate_hz = 100;
+    rfw_loc_default_params(&c->loc);
+    c->neighbour_timeout_ms = 1000;
+}
+
+static int gains_valid(const rfw_pid_gains *g)
+{
+    return rfw_is_finite(g->kp) && rfw_is_finite(g->ki) && rfw_is_finite(g->kd) &&
+           rfw_is_finite(g->i_limit) && g->i_limit >= 0.0f;
+}
+
+int rfw_init(rfw_vehicle *v, const rfw_config *cfg)
+{
+    int i, j;
+    if ((unsigned)cfg->controller > 2u ||
+        (unsigned)cfg->thrust_comp > 2u ||
+        cfg->thrust_ctrl_enabled > 1 || cfg->position_timeout_ms == 0 ||
+        cfg->position_cutoff_ms < cfg->position_timeout_ms ||
+        !rfw_is_finite(cfg->fallback_decay_per_s) || cfg->fallback_decay_per_s < 0.0f ||
+        !rfw_is_finite(cfg->fallback_min_frac) || cfg->fallback_min_frac < 0.0f ||
+        cfg->fallback_min_frac > 1.0f || !rfw_is_finite(cfg->mahony_kp) ||
+        !rfw_is_finite(cfg->mahony_ki) || (unsigned)cfg->computation > 1u ||
+        cfg->computation_rate_hz < 1 ||
+        cfg->computation_rate_hz > 1000 || !rfw_loc_params_valid(&cfg->loc) ||
+        cfg->neighbour_timeout_ms == 0) {
+        return RFW_EINVAL;
+    }
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        if (!gains_valid(&cfg->pid[i])) {
+            return RFW_EINVAL;
+        }
+    }
+    for (i = 0; i < RFW_SGSF_INPUTS; i++) {
+        for (j = 0; j < RFW_SGSF_COLS; j++) {
+            if (!rfw_is_finite(cfg->sgsf_k[i][j])) {
+                return RFW_EINVAL;
+            }
+        }
+    }
+    memset(v, 0, sizeof *v);
+    v->cfg = *cfg;
+    rfw_mahony_init(&v->mahony, cfg->mahony_kp, cfg->mahony_ki);
+    v->ctrl = cfg->controller;
+    v->thrust_ctrl_enabled = cfg->thrust_ctrl_enabled;
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        rfw_pid_init(&v->pid[i], &cfg->pid[i]);
+    }
+    rfw_sgsf_init(&v->sgsf);
+    memcpy(v->sgsf.k, cfg->sgsf_k, sizeof v->sgsf.k);
+    v->thrust_scale = 1.0f;
+    v->mode = RFW_MODE_IDLE;
+    v->comp = cfg->computation;
+    v->comp_rate_hz = cfg->computation_rate_hz;
+    rfw_loc_init(&v->loc, &cfg->loc, v->pos_m);
+    return RFW_OK;
+}
+
+/* ------------------------------------------------------------- controllers */
+
+static void reset_pids(rfw_vehicle *v)
+{
+    int i;
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        rfw_pid_reset(&v->pid[i]);
+    }
+    v->roll_ref_deg = 0.0f;
+    v->pitch_ref_deg = 0.0f;
+    v->yaw_rate_ref_dps = 0.0f;
+    v->roll_rate_ref_dps = 0.0f;
+    v->pitch_rate_ref_dps = 0.0f;
+    v->z_thrust = 0.0f;
+    v->outer_phase = 0;
+}
+
+static void reset_controllers(rfw_vehicle *v)
+{
+    reset_pids(v);
+    rfw_sgsf_reset(&v->sgsf);
+}
+
+static void run_outer_pid(rfw_vehicle *v)
+{
+    float cy = cosf(v->yaw_mocap), sy = sinf(v->yaw_mocap);
+    float ex = v->sp.x - v->pos_m.x;
+    float ey = v->sp.y - v->pos_m.y;
+    float ez = v->sp.z - v->pos_m.z;
+    float eyaw = rfw_wrap_pi(v->sp.yaw - v->yaw_mocap) * RAD2DEG;
+    /* Eq. 7.3 prints R_z(psi); projecting an inertial error on the body axes
+     * needs its transpose (docs/firmware.md, "Yaw rotation"). */
+    float exb = cy * ex + sy * ey;
+    float eyb = -sy * ex + cy * ey;
+    v->pitch_ref_deg = rfw_pid_update(&v->pid[RFW_PID_X], exb, RFW_OUTER_DT_S);
+    v->roll_ref_deg = rfw_pid_update(&v->pid[RFW_PID_Y], eyb, RFW_OUTER_DT_S);
+    v->z_thrust = rfw_pid_update(&v->pid[RFW_PID_Z], ez, RFW_OUTER_DT_S);
+    v->yaw_rate_ref_dps = rfw_pid_update(&v->pid[RFW_PID_YAW], eyaw, RFW_OUTER_DT_S);
+}
+
+/* Roll/pitch angle loops and the three rate loops (500 Hz). */
+static void run_inner_pid(rfw_vehicle *v, rfw_mixer_in *u)
+{
+    v->roll_rate_ref_dps = rfw_pid_update(&v->pid[RFW_PID_ROLL],
+                                          v->roll_ref_deg - v->att.roll * RAD2DEG,
+                                          RFW_INNER_DT_S);
+    v->pitch_rate_ref_dps = rfw_pid_update(&v->pid[RFW_PID_PITCH],
+                                           v->pitch_ref_deg - v->att.pitch * RAD2DEG,
+                                           RFW_INNER_DT_S);
+    u->u_a = rfw_pid_update(&v->pid[RFW_PID_ROLL_RATE],
+                            v->roll_rate_ref_dps - v->gyro_rad_s.x * RAD2DEG, RFW_INNER_DT_S);
+    u->u_e = rfw_pid_update(&v->pid[RFW_PID_PITCH_RATE],
+                            v->pitch_rate_ref_dps - v->gyro_rad_s.y * RAD2DEG, RFW_INNER_DT_S);
+    u->u_r = rfw_pid_update(&v->pid[RFW_PID_YAW_RATE],
+                            v->yaw_rate_ref_dps - v->gyro_rad_s.z * RAD2DEG, RFW_INNER_DT_S);
+}
+
+static float base_thrust(const rfw_vehicle *v)
+{
+    return (float)v->sp.base_thrust;
+}
+
+static void run_controller(rfw_vehicle *v, rfw_mixer_in *u)
+{
+    float base = base_thrust(v);
+    u->u_t = base;
+    u->u_a = 0.0f;
+    u->u_e = 0.0f;
+    u->u_r = 0.0f;
+    if (v->ctrl == RFW_CTRL_PID) {
+        if (v->outer_phase == 0) {
+            run_outer_pid(v);
+        }
+        v->outer_phase = (v->outer_phase + 1u) % RFW_OUTER_DIVIDER;
+        run_inner_pid(v, u);
+        if (v->thrust_ctrl_enabled) {
+            u->u_t = base + v->z_thrust;
+        }
+    } else if (v->ctrl == RFW_CTRL_SGSF) {
+        rfw_sgsf_state s;
+        rfw_sgsf_ref r;
+        float out[RFW_SGSF_INPUTS];
+        s.pos_m = v->pos_m;
+        s.vel_m_s = v->vel_m_s;
+        s.rate_rad_s = v->gyro_rad_s;
+        s.roll = v->att.roll;
+        s.pitch = v->att.pitch;
+        s.yaw = v->yaw_mocap;
+        r.pos_m.x = v->sp.x;
+        r.pos_m.y = v->sp.y;
+        r.pos_m.z = v->sp.z;
+        r.yaw = v->sp.yaw;
+        rfw_sgsf_update(&v->sgsf, &s, &r, RFW_INNER_DT_S, out);
+        if (v->thrust_ctrl_enabled) {
+            u->u_t = base + out[0];
+        }
+        u->u_a = out[1];
+        u->u_e = out[2];
+        u->u_r = out[3];
+    }
+}
+
+/* Bumpless transfer: move the new controller's integrators so that its
+ * output equals what was applied on the previous step. Only integrators of
+ * loops that feed the mixer directly are touched. */
+static void transfer(rfw_vehicle *v, rfw_mixer_in *u, int pid_inner_only)
+{
+    const rfw_mixer_in *prev = &v->u;
+    if (v->ctrl == RFW_CTRL_PID || pid_inner_only) {
+        if (!pid_inner_only && v->thrust_ctrl_enabled) {
+            v->z_thrust += rfw_pid_absorb(&v->pid[RFW_PID_Z], prev->u_t - u->u_t);
+            u->u_t = base_thrust(v) + v->z_thrust;
+        }
+        u->u_a += rfw_pid_absorb(&v->pid[RFW_PID_ROLL_RATE], prev->u_a - u->u_a);
+        u->u_e += rfw_pid_absorb(&v->pid[RFW_PID_PITCH_RATE], prev->u_e - u->u_e);
+        u->u_r += rfw_pid_absorb(&v->pid[RFW_PID_YAW_RATE], prev->u_r - u->u_r);
+    } else if (v->ctrl == RFW_CTRL_SGSF) {
+        float target[RFW_SGSF_INPUTS];
+        float base = base_thrust(v);
+        target[0] = v->thrust_ctrl_enabled ? prev->u_t - base : v->sgsf.u[0];
+        target[1] = prev->u_a;
+        target[2] = prev->u_e;
+        target[3] = prev->u_r;
+        rfw_sgsf_absorb(&v->sgsf, target);
+        if (v->thrust_ctrl_enabled) {
+            u->u_t = base + v->sgsf.u[0];
+        }
+        u->u_a = v->sgsf.u[1];
+        u->u_e = v->sgsf.u[2];
+        u->u_r = v->sgsf.u[3];
+    }
+}
+
+static void fallback_control(rfw_vehicle *v, uint64_t now_us, rfw_mixer_in *u)
+{
+    float t = (float)(now_us - v->fallback_t0_us) * 1e-6f;
+    float frac = 1.0f - v->cfg.fallback_decay_per_s * t;
+    if (frac < v->cfg.fallback_min_frac) {
+        frac = v->cfg.fallback_min_frac;
+    }
+    v->roll_ref_deg = 0.0f;
+    v->pitch_ref_deg = 0.0f;
+    v->yaw_rate_ref_dps = 0.0f;
+    run_inner_pid(v, u);
+    u->u_t = v->fallback_thrust0 * frac;
+}
+
+/* ---------------------------------------------------------------- stepping */
+
+static void motors_off(rfw_vehicle *v, rfw_motor_out *out)
+{
+    int i;
+    memset(&v->u, 0, sizeof v->u);
+    memset(&v->u_raw, 0, sizeof v->u_raw);
+    for (i = 0; i < 4; i++) {
+        v->motor_cmd[i] = 0.0f;
+        v->motors.m[i] = 0;
+    }
+    *out = v->motors;
+}
+
+static void update_mode(rfw_vehicle *v, uint64_t now_us)
+{
+    uint64_t age_us = v->have_pos && now_us >= v->pos_rx_us ? now_us - v->pos_rx_us : UINT64_MAX;
+    uint64_t timeout_us = (uint64_t)v->cfg.position_timeout_ms * 1000u;
+    uint64_t cutoff_us = (uint64_t)v->cfg.position_cutoff_ms * 1000u;
+    int can_fly = v->armed && v->sp.base_thrust > 0;
+
+    switch (v->mode) {
+    case RFW_MODE_IDLE:
+    case RFW_MODE_CUT:
+        if (can_fly && age_us < timeout_us) {
+            reset_controllers(v);
+            v->mode = RFW_MODE_FLY;
+        }
+        break;
+    case RFW_MODE_FLY:
+        if (!can_fly) {
+            v->mode = RFW_MODE_IDLE;
+        } else if (age_us >= timeout_us) {
+            v->mode = RFW_MODE_FALLBACK;
+            v->fallback_t0_us = now_us;
+            v->fallback_thrust0 = v->u.u_t;
+            v->count.watchdog_fallbacks++;
+            if (v->ctrl != RFW_CTRL_PID) {
+                reset_pids(v);
+            }
+            v->seed_pending = 1;
+        }
+        break;
+    case RFW_MODE_FALLBACK:
+        if (!can_fly) {
+            v->mode = RFW_MODE_IDLE;
+        } else if (age_us >= cutoff_us) {
+            v->mode = RFW_MODE_CUT;
+            v->armed = 0;
+            v->count.watchdog_cuts++;
+        } else if (age_us < timeout_us) {
+            v->mode = RFW_MODE_FLY;
+            if (v->ctrl != RFW_CTRL_PID) {
+                rfw_sgsf_reset(&v->sgsf);
+            }
+            v->outer_phase = 0;
+            v->seed_pending = 1;
+        }
+        break;
+    }
+}
+
+void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
+                    rfw_motor_out *out)
+{
+    rfw_vec3 g;
+    rfw_mixer_in u;
+    float m[4];
+    int i;
+
+    v->steps++;
+    /* Sensing (5.2): chip frame -> NED body, gravity = -acc (fixes 1, 2). */
+    v->gyro_rad_s = rfw_sensor_to_body(imu->gyro_dps);
+    v->gyro_rad_s.x *= DEG2RAD;
+    v->gyro_rad_s.y *= DEG2RAD;
+    v->gyro_rad_s.z *= DEG2RAD;
+    v->acc_g = rfw_sensor_to_body(imu->acc_g);
+    g.x = -v->acc_g.x;
+    g.y = -v->acc_g.y;
+    g.z = -v->acc_g.z;
+    if (!rfw_is_finite(g.x) || !rfw_is_finite(g.y) || !rfw_is_finite(g.z)) {
+        g.x = g.y = g.z = 0.0f;
+    }
+    if (rfw_is_finite(v->gyro_rad_s.x) && rfw_is_finite(v->gyro_rad_s.y) &&
+        rfw_is_finite(v->gyro_rad_s.z)) {
+        rfw_mahony_update(&v->mahony, v->gyro_rad_s, g, RFW_INNER_DT_S);
+    } else {
+        v->gyro_rad_s.x = v->gyro_rad_s.y = v->gyro_rad_s.z = 0.0f;
+    }
+    v->att = rfw_quat_to_euler(v->mahony.q);
+    v->vbat_v = imu->vbat_v;
+
+    update_mode(v, now_us);
+    if (v->mode == RFW_MODE_IDLE || v->mode == RFW_MODE_CUT) {
+        reset_controllers(v);
+        v->seed_pending = 0;
+        motors_off(v, out);
+        return;
+    }
+
+    if (v->mode == RFW_MODE_FALLBACK) {
+        fallback_control(v, now_us, &u);
+        v->u_raw = u;
+        if (v->seed_pending) {
+            transfer(v, &u, 1);
+            v->seed_pending = 0;
+        }
+    } else {
+        run_controller(v, &u);
+        v->u_raw = u;
+        if (v->seed_pending) {
+            transfer(v, &u, 0);
+            v->seed_pending = 0;
+        }
+    }
+    v->u = u;
+
+    /* Thrust compensation (5.3.1) and mixing (5.3.2). */
+    v->thrust_scale = 1.0f;
+    if (v->cfg.thrust_comp == RFW_THRUST_COMP_SCALE) {
+        v->thrust_scale = rfw_thrust_scale(v->vbat_v);
+        u.u_t *= v->thrust_scale;
+    }
+    rfw_mix(&u, m);
+    for (i = 0; i < 4; i++) {
+        if (v->cfg.thrust_comp == RFW_THRUST_COMP_STOCK) {
+            m[i] = rfw_thrust_stock_remap(m[i] < 0.0f ? 0.0f : m[i], v->vbat_v);
+        }
+        v->motor_cmd[i] = m[i];
+        v->motors.m[i] = rfw_motor_clamp(m[i]);
+    }
+    *out = v->motors;
+}
+
+/* ------------------------------------------------------------- port 10 */
+
+static int reply3(uint8_t *r, size_t *rl, uint8_t a, uint8_t b, uint8_t c)
+{
+    r[0] = a;
+    r[1] = b;
+    r[2] = c;
+    *rl = 3;
+    return c;
+}
+
+static int reply2(uint8_t *r, size_t *rl, uint8_t a, uint8_t b)
+{
+    r[0] = a;
+    r[1] = b;
+    *rl = 2;
+    return b;
+}
+
+static void select_controller(rfw_vehicle *v, rfw_controller_type t)
+{
+    if (t == v->ctrl) {
+        return;
+    }
+    v->ctrl = t;
+    if (t == RFW_CTRL_PID) {
+        reset_pids(v);
+    } else if (t == RFW_CTRL_SGSF) {
+        rfw_sgsf_reset(&v->sgsf);
+    }
+    /* Bypass has no state to seed: switching to it is not bumpless. */
+    v->seed_pending = (uint8_t)(t != RFW_CTRL_BYPASS);
+}
+
+static int port10_ch0(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, size_t *rl)
+{
+    uint8_t op = len > 0 ? p[0] : NO_BYTE;
+    if (op == 0x00 && len == 1) {
+        return reply2(r, rl, 0x00, (uint8_t)v->ctrl);
+    }
+    if (op == 0x01 && len == 2) {
+        if (p[1] > (uint8_t)RFW_CTRL_SGSF) {
+            return reply3(r, rl, 0x01, (uint8_t)v->ctrl, RFW_EINVAL);
+        }
+        select_controller(v, (rfw_controller_type)p[1]);
+        return reply3(r, rl, 0x01, (uint8_t)v->ctrl, RFW_OK);
+    }
+    return reply3(r, rl, op, (uint8_t)v->ctrl, RFW_EINVAL);
+}
+
+static int port10_ch1(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, size_t *rl)
+{
+    uint8_t which = len > 0 ? p[0] : NO_BYTE;
+    if (which == (uint8_t)RFW_CTRL_PID) {
+        uint8_t idx = len > 1 ? p[1] : NO_BYTE;
+        rfw_pid_gains g;
+        if (len != 18) {
+            return reply3(r, rl, which, idx, RFW_EINVAL);
+        }
+        if (idx >= RFW_PID_COUNT) {
+            return reply3(r, rl, which, idx, RFW_ERANGE);
+        }
+        g.kp = rfw_get_f32(p + 2);
+        g.ki = rfw_get_f32(p + 6);
+        g.kd = rfw_get_f32(p + 10);
+        g.i_limit = rfw_get_f32(p + 14);
+        if (!gains_valid(&g)) {
+            return reply3(r, rl, which, idx, RFW_EINVAL);
+        }
+        rfw_pid_set_gains(&v->pid[idx], &g);
+        return reply3(r, rl, which, idx, RFW_OK);
+    }
+    if (which == (uint8_t)RFW_CTRL_SGSF) {
+        uint8_t row = len > 1 ? p[1] : NO_BYTE;
+        uint8_t col = len > 2 ? p[2] : NO_BYTE;
+        uint8_t n = len > 3 ? p[3] : 0;
+        float k[6];
+        unsigned i;
+        r[0] = which;
+        r[1] = row;
+        r[2] = col;
+        *rl = 4;
+        if (len < 4 || n < 1 || n > 6 || len != 4u + 4u * (size_t)n) {
+            r[3] = RFW_EINVAL;
+            return RFW_EINVAL;
+        }
+        if (row >= RFW_SGSF_INPUTS || (unsigned)col + n > RFW_SGSF_COLS) {
+            r[3] = RFW_ERANGE;
+            return RFW_ERANGE;
+        }
+        for (i = 0; i < n; i++) {
+            k[i] = rfw_get_f32(p + 4 + 4 * i);
+            if (!rfw_is_finite(k[i])) {
+                r[3] = RFW_EINVAL;
+                return RFW_EINVAL;
+            }
+        }
+        for (i = 0; i < n; i++) {
+            v->sgsf.k[row][col + i] = k[i];
+        }
+        r[3] = RFW_OK;
+        return RFW_OK;
+    }
+    /* Bypass has no parameters; anything else is not a controller. */
+    return reply3(r, rl, which, len > 1 ? p[1] : NO_BYTE, RFW_EINVAL);
+}
+
+static int port10_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, size_t *rl)
+{
+    if (len != 1 || p[0] > 1) {
+        return reply2(r, rl, v->thrust_ctrl_enabled, RFW_EINVAL);
+    }
+    if (p[0] != v->thrust_ctrl_enabled) {
+        v->thrust_ctrl_enabled = p[0];
+        /* Turning the height loop on mid-air must not kick the thrust: its
+         * integrator takes over the difference on the next step. */
+        if (v->thrust_ctrl_enabled) {
+            rfw_pid_reset(&v->pid[RFW_PID_Z]);
+            v->sgsf.integ[RFW_S_Z] = 0.0f;
+            v->outer_phase = 0;
+            v->seed_pending = (uint8_t)(v->ctrl != RFW_CTRL_BYPASS);
+        }
+    }
+    return reply2(r, rl, v->thrust_ctrl_enabled, RFW_OK);
+}
+
+/* ------------------------------------------------------------- port 11 */
+
+static void comp_enable(rfw_vehicle *v, uint8_t en)
+{
+    if (en && !v->comp_enabled) {
+        /* Starting each agent at its own position keeps the first steps'
+         * range residuals small (docs/firmware.md, localization). */
+        rfw_vec3 guess = v->pos_m;
+        rfw_loc_init(&v->loc, &v->loc.prm, guess);
+        v->comp_started = 0;
+        v->comp_steps = 0;
+    }
+    v->comp_enabled = en;
+}
+
+static int port11_ch0(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, size_t *rl)
+{
+    if (len != 1 || p[0] != 0x00) {
+        return reply2(r, rl, len > 0 ? p[0] : NO_BYTE, RFW_EINVAL);
+    }
+    r[0] = 0x00;
+    r[1] = (uint8_t)v->comp;
+    r[2] = v->comp_enabled;
+    rfw_put_u16(r + 3, v->comp_rate_hz);
+    *rl = 5;
+    return RFW_OK;
+}
+
+static int port11_ch1(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t len)
+{
+    rfw_neighbour nb;
+    float f[7];
+    int i;
+    if (len < 2 || p[0] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION) {
+        return RFW_EINVAL;
+    }
+    if (len != 30 || p[1] >= RFW_MAX_AGENTS) {
+        return RFW_EINVAL;
+    }
+    for (i = 0; i < 7; i++) {
+        f[i] = rfw_get_f32(p + 2 + 4 * i);
+        if (!rfw_is_finite(f[i])) {
+            v->count.nonfinite++;
+            return RFW_EINVAL;
+        }
+    }
+    if (p[1] == v->loc.prm.agent) {
+        /* our own broadcast echoed back: not a neighbour */
+        return RFW_OK;
+    }
+    nb.valid = 1;
+    nb.last_rx_us = now_us;
+    nb.s.x_hat = f[0];
+    nb.s.y_hat = f[1];
+    nb.s.z_hat = f[2];
+    nb.s.alpha = f[3];
+    nb.s.beta = f[4];
+    nb.s.gamma = f[5];
+    nb.range_m = f[6];
+    v->nb[p[1]] = nb;
+    v->count.neighbour_rx++;
+    return RFW_OK;
+}
+
+static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, size_t *rl)
+{
+    uint8_t op = len > 0 ? p[0] : NO_BYTE;
+    if (len == 0) {
+        return reply2(r, rl, op, RFW_EINVAL);
+    }
+    switch (op) {
+    case 0x00:
+        if (len != 2 || p[1] > 1) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        comp_enable(v, p[1]);
+        return reply2(r, rl, op, RFW_OK);
+    case 0x01: {
+        rfw_loc_params prm;
+        if (len < 2 || p[1] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION ||
+            len != 20) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        prm.step_h = rfw_get_f32(p + 2);
+        prm.k1 = rfw_get_f32(p + 6);
+        prm.k2 = rfw_get_f32(p + 10);
+        prm.k3 = rfw_get_f32(p + 14);
+        prm.agent = p[18];
+        prm.tdma_slot = p[19];
+        if (!rfw_loc_params_valid(&prm)) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        v->loc.prm = prm;
+        return reply2(r, rl, op, RFW_OK);
+    }
+    case 0x02: {
+        uint16_t hz;
+        if (len != 3) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        hz = rfw_get_u16(p + 1);
+        if (hz < 1 || hz > 1000) {
+            return reply2(r, rl, op, RFW_ERANGE);
+        }
+        v->comp_rate_hz = hz;
+        return reply2(r, rl, op, RFW_OK);
+    }
+    default:
+        return reply2(r, rl, op, RFW_ENOEXEC);
+    }
+}
+
+/* ------------------------------------------------------------- port 12 */
+
+static int port12(rfw_vehicle *v, uint64_t now_us, uint8_t ch, const uint8_t *p, size_t len)
+{
+    float f[4];
+    int i;
+    if ((ch == 0 && len != 16) || (ch == 1 && len != 19) || ch > 1) {
+        return RFW_EINVAL;
+    }
+    for (i = 0; i < 4; i++) {
+        f[i] = rfw_get_f32(p + 4 * i);
+        if (!rfw_is_finite(f[i])) {
+            v->count.nonfinite++;
+            return RFW_EINVAL;
+        }
+    }
+    if (ch == 0) {
+        rfw_vec3 pos;
+        pos.x = f[0];
+        pos.y = f[1];
+        pos.z = f[2];
+        /* Backward difference between successive mocap samples (7.2.2);
+         * a gap longer than the watchdog timeout makes it meaningless. */
+        if (v->have_pos && now_us > v->pos_rx_us &&
+            now_us - v->pos_rx_us <= (uint64_t)v->cfg.position_timeout_ms * 1000u) {
+            float dt = (float)(now_us - v->pos_rx_us) * 1e-6f;
+            v->vel_m_s.x = (pos.x - v->pos_m.x) / dt;
+            v->vel_m_s.y = (pos.y - v->pos_m.y) / dt;
+            v->vel_m_s.z = (pos.z - v->pos_m.z) / dt;
+        } else {
+            v->vel_m_s.x = v->vel_m_s.y = v->vel_m_s.z = 0.0f;
+        }
+        v->pos_m = pos;
+        v->yaw_mocap = rfw_wrap_pi(f[3]);
+        v->have_pos = 1;
+        v->pos_rx_us = now_us;
+        v->count.position_rx++;
+        return RFW_OK;
+    }
+    v->sp.x = f[0];
+    v->sp.y = f[1];
+    v->sp.z = f[2];
+    v->sp.yaw = rfw_wrap_pi(f[3]);
+    v->sp.base_thrust = rfw_get_u16(p + 16);
+    v->sp.flags = p[18];
+    v->have_sp = 1;
+    v->armed = 1;
+    if (p[18] & RFW_SP_FLAG_RESET) {
+        reset_controllers(v);
+        v->seed_pending = 0;
+    }
+    v->count.setpoint_rx++;
+    return RFW_OK;
+}
+
+int rfw_handle_packet(rfw_vehicle *v, uint64_t now_us, uint8_t port, uint8_t channel,
+                      const uint8_t *payload, size_t len, uint8_t *reply_buf,
+                      size_t *reply_len)
+{
+    int st;
+    *reply_len = 0;
+    if (len > RFW_MAX_PAYLOAD || (payload == NULL && len > 0)) {
+        v->count.rejected++;
+        return RFW_E2BIG;
+    }
+    switch (port) {
+    case RFW_PORT_CONTROLLER:
+        if (channel == 0) {
+            st = port10_ch0(v, payload, len, reply_buf, reply_len);
+        } else if (channel == 1) {
+            st = port10_ch1(v, payload, len, reply_buf, reply_len);
+        } else if (channel == 2) {
+            st = port10_ch2(v, payload, len, reply_buf, reply_len);
+        } else {
+            st = RFW_ENOENT;
+        }
+        break;
+    case RFW_PORT_COMPUTATION:
+        if (channel == 0) {
+            st = port11_ch0(v, payload, len, reply_buf, reply_len);
+        } else if (channel == 1) {
+            st = port11_ch1(v, now_us, payload, len);
+        } else if (channel == 2) {
+            st = port11_ch2(v, payload, len, reply_buf, reply_len);
+        } else {
+            st = RFW_ENOENT;
+        }
+        break;
+    case RFW_PORT_COMMANDER:
+        st = port12(v, now_us, channel, payload, len);
+        break;
+    default:
+        st = RFW_ENOENT;
+        break;
+    }
+    if (st != RFW_OK) {
+        v->count.rejected++;
+    }
+    return st;
+}
+
+/* --------------------------------------------------------- computation */
+
+uint32_t rfw_computation_period_us(const rfw_vehicle *v)
+{
+    return 1000000u / (uint32_t)v->comp_rate_hz;
+}
+
+void rfw_set_range(rfw_vehicle *v, uint64_t now_us, float range_m)
+{
+    (void)now_us;
+    if (rfw_is_finite(range_m) && range_m >= 0.0f) {
+        v->range_m = range_m;
+        v->have_range = 1;
+    }
+}
+
+int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *out_len)
+{
+    rfw_loc_shared nb[RFW_MAX_AGENTS];
+    uint64_t period = rfw_computation_period_us(v);
+    uint64_t stale_us = (uint64_t)v->cfg.neighbour_timeout_ms * 1000u;
+    int n = 0, i;
+
+    *out_len = 0;
+    if (v->comp != RFW_COMP_LOCALIZATION || !v->comp_enabled) {
+        return 0;
+    }
+    if (!v->comp_started) {
+        v->comp_started = 1;
+        v->comp_next_us = now_us;
+    }
+    if (now_us < v->comp_next_us) {
+        return 0;
+    }
+    v->comp_next_us += period;
+    if (v->comp_next_us <= now_us) {
+        /* fell behind by more than a period: skip, do not burst */
+        v->comp_next_us = now_us + period;
+    }
+    for (i = 0; i < RFW_MAX_AGENTS; i++) {
+        if (v->nb[i].valid && now_us - v->nb[i].last_rx_us > stale_us) {
+            v->nb[i].valid = 0;
+        }
+        if (v->nb[i].valid && i != v->loc.prm.agent) {
+            nb[n++] = v->nb[i].s;
+        }
+    }
+    if (!v->have_pos || !v->have_range) {
+        return 0;
+    }
+    rfw_loc_step(&v->loc, v->pos_m, v->range_m, nb, n);
+    v->comp_steps++;
+    out[0] = (uint8_t)RFW_COMP_LOCALIZATION;
+    out[1] = v->loc.prm.agent;
+    rfw_put_f32(out + 2, v->loc.s.x_hat);
+    rfw_put_f32(out + 6, v->loc.s.y_hat);
+    rfw_put_f32(out + 10, v->loc.s.z_hat);
+    rfw_put_f32(out + 14, v->loc.s.alpha);
+    rfw_put_f32(out + 18, v->loc.s.beta);
+    rfw_put_f32(out + 22, v->loc.s.gamma);
+    rfw_put_f32(out + 26, v->range_m);
+    *out_len = 30;
+    return 1;
+}
+
+/* ------------------------------------------------------------- accessors */
+
+void rfw_get_state(const rfw_vehicle *v, rfw_state *s)
+{
+    s->have_position = v->have_pos;
+    s->pos_m = v->pos_m;
+    s->vel_m_s = v->vel_m_s;
+    s->yaw_mocap = v->yaw_mocap;
+    s->attitude = v->att;
+    s->rate_rad_s = v->gyro_rad_s;
+    s->mode = v->mode;
+}
+
+void rfw_get_setpoint(const rfw_vehicle *v, rfw_setpoint *sp)
+{
+    *sp = v->sp;
+}
+
+void rfw_set_setpoint(rfw_vehicle *v, const rfw_setpoint *sp)
+{
+    if (!rfw_is_finite(sp->x) || !rfw_is_finite(sp->y) || !rfw_is_finite(sp->z) ||
+        !rfw_is_finite(sp->yaw)) {
+        v->count.nonfinite++;
+        return;
+    }
+    v->sp.x = sp->x;
+    v->sp.y = sp->y;
+    v->sp.z = sp->z;
+    v->sp.yaw = rfw_wrap_pi(sp->yaw);
+    v->sp.base_thrust = sp->base_thrust;
+}
+
+void rfw_get_log(const rfw_vehicle *v, rfw_log *log)
+{
+    int i, n = 0;
+    memset(log, 0, sizeof *log);
+    log->mode = v->mode;
+    log->controller = v->ctrl;
+    log->setpoint = v->sp;
+    log->roll_ref_deg = v->roll_ref_deg;
+    log->pitch_ref_deg = v->pitch_ref_deg;
+    log->yaw_rate_ref_dps = v->yaw_rate_ref_dps;
+    log->roll_rate_ref_dps = v->roll_rate_ref_dps;
+    log->pitch_rate_ref_dps = v->pitch_rate_ref_dps;
+    log->z_thrust = v->z_thrust;
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        log->pid_out[i] = v->pid[i].output;
+        log->pid_p[i] = v->pid[i].p_term;
+        log->pid_i[i] = v->pid[i].i_term;
+        log->pid_d[i] = v->pid[i].d_term;
+    }
+    memcpy(log->sgsf_u, v->sgsf.u, sizeof log->sgsf_u);
+    memcpy(log->sgsf_xi, v->sgsf.xi, sizeof log->sgsf_xi);
+    log->u = v->u;
+    log->thrust_scale = v->thrust_scale;
+    for (i = 0; i < 4; i++) {
+        log->motors[i] = v->motors.m[i];
+    }
+    log->loc = v->loc.s;
+    log->loc_a = v->loc.a;
+    log->loc_mu = v->loc.mu;
+    log->loc_range_m = v->range_m;
+    for (i = 0; i < RFW_MAX_AGENTS; i++) {
+        n += v->nb[i].valid ? 1 : 0;
+    }
+    log->loc_neighbours = (uint8_t)n;
+}
