@@ -1,6 +1,6 @@
 /*
  * rfw/rfw.h - umbrella header of the on-board core ("research firmware").
- * A simulator links core/src/*.c and includes only this file.
+ * A simulator compiles every file of core/src and includes only this file.
  */
 #ifndef RFW_RFW_H
 #define RFW_RFW_H
