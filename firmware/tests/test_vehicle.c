@@ -1,2 +1,357 @@
 #include "test.h"
-void suite_vehicle(void) {}
+#include "util.h"
+
+#include <stdlib.h>
+#include <string.h>
+
+static rfw_vehicle veh;
+
+static void step_n(rfw_vehicle *v, uint64_t *now, int n, const rfw_imu_sample *imu,
+                   rfw_motor_out *m)
+{
+    int i;
+    for (i = 0; i < n; i++) {
+        *now += 2000u;
+        rfw_step_500hz(v, *now, imu, m);
+    }
+}
+
+/* Steps n times with mocap arriving every 5th step (100 Hz). */
+static void fly_n(rfw_vehicle *v, uint64_t *now, int n, const rfw_imu_sample *imu,
+                  rfw_motor_out *m, float x, float y, float z, float yaw)
+{
+    int i;
+    for (i = 0; i < n; i++) {
+        if (i % 5 == 0) {
+            send_position(v, *now, x, y, z, yaw);
+        }
+        step_n(v, now, 1, imu, m);
+    }
+}
+
+static int max_motor_jump(const rfw_motor_out *a, const rfw_motor_out *b)
+{
+    int i, j = 0;
+    for (i = 0; i < 4; i++) {
+        int d = abs((int)a->m[i] - (int)b->m[i]);
+        j = d > j ? d : j;
+    }
+    return j;
+}
+
+static void test_idle_until_armed(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    rfw_config_default(&cfg);
+    rfw_init(&veh, &cfg);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 10, &imu, &m);
+    CHECK(m.m[0] == 0 && veh.mode == RFW_MODE_IDLE); /* no position, no setpoint */
+    send_position(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f);
+    step_n(&veh, &now, 10, &imu, &m);
+    CHECK(m.m[0] == 0 && veh.mode == RFW_MODE_IDLE); /* no setpoint */
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 0, 0);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(m.m[0] == 0 && veh.mode == RFW_MODE_IDLE); /* base thrust 0 */
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 30000, 0);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY && m.m[0] > 29000);
+}
+
+/* Rate and roll/pitch loops every step, yaw and x y z every 5th. */
+static void test_loop_rates(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    float ix0, ir0;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    send_position(&veh, 0, -0.1f, 0.0f, -1.0f, 0.0f); /* 10 cm behind */
+    imu_at(&imu, DEG(2.0f), 0.0f, 0.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 1, &imu, &m);
+    for (i = 1; i <= 10; i++) {
+        ix0 = veh.pid[RFW_PID_X].integ;
+        ir0 = veh.pid[RFW_PID_ROLL].integ;
+        step_n(&veh, &now, 1, &imu, &m);
+        if (i % 5 == 0) {
+            CHECK_NEAR(veh.pid[RFW_PID_X].integ - ix0, 0.01f * 0.1f, 1e-6);
+        } else {
+            CHECK_NEAR(veh.pid[RFW_PID_X].integ - ix0, 0.0f, 0.0);
+        }
+        CHECK(veh.pid[RFW_PID_ROLL].integ < ir0); /* every step */
+    }
+}
+
+/* Eq. 7.3 as used: nose east, setpoint east = ahead => pitch down. */
+static void test_pid_yaw_rotation(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    rfw_config_default(&cfg);
+    rfw_init(&veh, &cfg);
+    send_position(&veh, 0, 0.0f, 0.0f, -1.0f, PI_F / 2.0f);
+    send_setpoint(&veh, 0, 0.0f, 0.5f, -1.0f, PI_F / 2.0f, 40000, RFW_SP_FLAG_RESET);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK_NEAR(veh.pitch_ref_deg, -20.0f * 0.5f + -1.0f * 0.5f * 0.01f, 1e-3);
+    CHECK_NEAR(veh.roll_ref_deg, 0.0f, 1e-3);
+}
+
+static void select_ctrl(rfw_vehicle *v, uint64_t now, uint8_t t)
+{
+    uint8_t b[2], r[RFW_MAX_PAYLOAD];
+    size_t rl;
+    b[0] = 1;
+    b[1] = t;
+    CHECK(send(v, now, 10, 0, b, 2, r, &rl) == RFW_OK);
+    CHECK(rl == 3 && r[0] == 1 && r[1] == t && r[2] == 0);
+}
+
+/* Hovering slightly off the setpoint with a small tilt, so every loop has
+ * a non-zero output and integrators hold trim; switching controllers must
+ * not move the motors more than one step of natural evolution does. */
+static void test_bumpless_switch_in_hover(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m, prev;
+    uint64_t now = 0;
+    int natural, jump;
+    float raw_gap;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, DEG(1.0f), DEG(-0.5f), 0.0f, 0.0f, 0.0f);
+    fly_n(&veh, &now, 1000, &imu, &m, 0.03f, -0.02f, -0.96f, 0.05f); /* 2 s of PID */
+    prev = m;
+    step_n(&veh, &now, 1, &imu, &m);
+    natural = max_motor_jump(&prev, &m);
+    prev = m;
+    select_ctrl(&veh, now, RFW_CTRL_SGSF);
+    step_n(&veh, &now, 1, &imu, &m);
+    jump = max_motor_jump(&prev, &m);
+    raw_gap = fabsf(veh.u_raw.u_a - veh.u.u_a) + fabsf(veh.u_raw.u_t - veh.u.u_t);
+    printf("  PID->SGSF: natural step %d, switch step %d, unseeded gap %.0f\n", natural,
+           jump, (double)raw_gap);
+    CHECK(jump <= natural + 2);
+    CHECK(raw_gap > 500.0f); /* without the transfer it would jump */
+    CHECK(veh.ctrl == RFW_CTRL_SGSF);
+    fly_n(&veh, &now, 500, &imu, &m, 0.03f, -0.02f, -0.96f, 0.05f); /* 1 s of SGSF */
+    prev = m;
+    step_n(&veh, &now, 1, &imu, &m);
+    natural = max_motor_jump(&prev, &m);
+    prev = m;
+    select_ctrl(&veh, now, RFW_CTRL_PID);
+    step_n(&veh, &now, 1, &imu, &m);
+    jump = max_motor_jump(&prev, &m);
+    printf("  SGSF->PID: natural step %d, switch step %d\n", natural, jump);
+    CHECK(jump <= natural + 2);
+    /* and it stays smooth over the following outer-loop ticks */
+    prev = m;
+    step_n(&veh, &now, 5, &imu, &m);
+    CHECK(max_motor_jump(&prev, &m) < 200);
+}
+
+static void test_thrust_controller_enable(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m, prev;
+    uint64_t now = 0;
+    uint8_t b[1], r[RFW_MAX_PAYLOAD];
+    size_t rl;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 35000);
+    send_position(&veh, 0, 0.0f, 0.0f, -0.9f, 0.0f); /* 10 cm low */
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    b[0] = 0;
+    CHECK(send(&veh, 0, 10, 2, b, 1, r, &rl) == RFW_OK && rl == 2 && r[0] == 0 && r[1] == 0);
+    step_n(&veh, &now, 50, &imu, &m);
+    CHECK_NEAR(veh.u.u_t, 35000.0f, 0.0); /* base thrust, unmodified */
+    prev = m;
+    b[0] = 1;
+    CHECK(send(&veh, now, 10, 2, b, 1, r, &rl) == RFW_OK && r[0] == 1 && r[1] == 0);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(max_motor_jump(&prev, &m) <= 2);
+    step_n(&veh, &now, 100, &imu, &m);
+    CHECK(veh.u.u_t > 35000.0f); /* the height loop now adds thrust */
+}
+
+static void test_reset_flag(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    send_position(&veh, 0, 0.2f, 0.1f, -0.9f, 0.1f);
+    imu_at(&imu, DEG(3.0f), 0.0f, 5.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 100, &imu, &m);
+    CHECK(veh.pid[RFW_PID_Z].integ != 0.0f && veh.pid[RFW_PID_ROLL_RATE].integ != 0.0f);
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, RFW_SP_FLAG_RESET | 0xF0u);
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        CHECK(veh.pid[i].integ == 0.0f && veh.pid[i].has_prev == 0);
+    }
+    step_n(&veh, &now, 1, &imu, &m);
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        CHECK(veh.pid[i].d_term == 0.0f); /* no derivative kick after reset */
+    }
+}
+
+/* No position for 300 ms: level and descend; for 2 s: motors stop. */
+static void test_watchdog_fallback_and_cut(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m, prev;
+    uint64_t now = 0, last;
+    float t0;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    /* 1 s of mocap at 100 Hz, 2 cm off: the loops hold some trim, but with
+     * no physics in the loop nothing winds up to its integral limit */
+    for (i = 0; i < 100; i++) {
+        send_position(&veh, now, 0.02f, 0.0f, -1.0f, 0.0f);
+        step_n(&veh, &now, 5, &imu, &m);
+    }
+    last = veh.pos_rx_us;
+    while (now + 2000u < last + 300000u) {
+        step_n(&veh, &now, 1, &imu, &m);
+    }
+    CHECK(veh.mode == RFW_MODE_FLY);
+    prev = m;
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    printf("  fallback entry jump %d\n", max_motor_jump(&prev, &m));
+    CHECK(max_motor_jump(&prev, &m) < 100); /* entering fallback is smooth */
+    CHECK_NEAR(veh.roll_ref_deg, 0.0f, 0.0);
+    CHECK_NEAR(veh.pitch_ref_deg, 0.0f, 0.0);
+    t0 = veh.fallback_thrust0;
+    step_n(&veh, &now, 500, &imu, &m); /* 1 s later: 10 % less thrust */
+    CHECK_NEAR(veh.u.u_t, t0 * 0.9f, t0 * 0.003f);
+    while (now + 2000u < last + 2000000u) {
+        step_n(&veh, &now, 1, &imu, &m);
+    }
+    CHECK(veh.mode == RFW_MODE_FALLBACK && m.m[0] > 0);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_CUT);
+    CHECK(m.m[0] == 0 && m.m[1] == 0 && m.m[2] == 0 && m.m[3] == 0);
+    /* position comes back: stays off until a new setpoint re-arms */
+    send_position(&veh, now, 0.1f, 0.0f, -1.0f, 0.0f);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(m.m[0] == 0);
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, 0);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY && m.m[0] > 0);
+    CHECK(veh.count.watchdog_fallbacks == 1 && veh.count.watchdog_cuts == 1);
+}
+
+/* Position returning during the fallback resumes control without a jump. */
+static void test_watchdog_recovery(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m, prev;
+    uint64_t now = 0;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 250, &imu, &m); /* 0.5 s without position */
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    prev = m;
+    send_position(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY);
+    CHECK(max_motor_jump(&prev, &m) <= 2);
+}
+
+static void test_bypass(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    rfw_config_default(&cfg);
+    cfg.thrust_comp = RFW_THRUST_COMP_NONE;
+    fly_setup(&veh, &cfg, 40000);
+    select_ctrl(&veh, 0, RFW_CTRL_BYPASS);
+    imu_at(&imu, DEG(10.0f), 0.0f, 50.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 3, &imu, &m);
+    CHECK(m.m[0] == 40000 && m.m[1] == 40000 && m.m[2] == 40000 && m.m[3] == 40000);
+}
+
+/* Computation hooks: state read, setpoint read and modified. */
+static void test_computation_hooks(void)
+{
+    rfw_config cfg;
+    rfw_state s;
+    rfw_setpoint sp;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    rfw_get_state(&veh, &s);
+    CHECK(s.have_position && s.pos_m.z == -1.0f);
+    rfw_get_setpoint(&veh, &sp);
+    CHECK(sp.base_thrust == 40000);
+    sp.x = 0.5f;
+    sp.flags = RFW_SP_FLAG_RESET;
+    rfw_set_setpoint(&veh, &sp);
+    CHECK(veh.sp.x == 0.5f && veh.sp.flags == RFW_SP_FLAG_RESET);
+    sp.y = 0.0f / 0.0f;
+    rfw_set_setpoint(&veh, &sp);
+    CHECK(veh.sp.y == 0.0f && veh.count.nonfinite == 1);
+}
+
+static void test_init_rejects_bad_config(void)
+{
+    rfw_config cfg;
+    rfw_config_default(&cfg);
+    CHECK(rfw_init(&veh, &cfg) == RFW_OK);
+    cfg.computation_rate_hz = 0;
+    CHECK(rfw_init(&veh, &cfg) == RFW_EINVAL);
+    rfw_config_default(&cfg);
+    cfg.pid[4].kp = 1.0f / 0.0f;
+    CHECK(rfw_init(&veh, &cfg) == RFW_EINVAL);
+    rfw_config_default(&cfg);
+    cfg.position_cutoff_ms = 100;
+    CHECK(rfw_init(&veh, &cfg) == RFW_EINVAL);
+}
+
+static void test_default_gains_table_7_1(void)
+{
+    rfw_pid_gains g[RFW_PID_COUNT];
+    rfw_pid_default_gains(g);
+    CHECK(g[RFW_PID_X].kp == -20.0f && g[RFW_PID_X].kd == -22.0f);
+    CHECK(g[RFW_PID_Y].kp == 20.0f && g[RFW_PID_Y].i_limit == 40.0f);
+    CHECK(g[RFW_PID_Z].kp == -10000.0f && g[RFW_PID_Z].ki == -2000.0f);
+    CHECK(g[RFW_PID_Z].kd == -15000.0f && g[RFW_PID_Z].i_limit == 10000.0f);
+    CHECK(g[RFW_PID_YAW].ki == 0.0f && g[RFW_PID_YAW].kd == 0.35f);
+    CHECK(g[RFW_PID_ROLL_RATE].kp == 250.0f && g[RFW_PID_ROLL_RATE].i_limit == 33.3f);
+    CHECK(g[RFW_PID_YAW_RATE].ki == 16.7f && g[RFW_PID_YAW_RATE].i_limit == 166.7f);
+}
+
+void suite_vehicle(void)
+{
+    RUN(test_idle_until_armed);
+    RUN(test_loop_rates);
+    RUN(test_pid_yaw_rotation);
+    RUN(test_bumpless_switch_in_hover);
+    RUN(test_thrust_controller_enable);
+    RUN(test_reset_flag);
+    RUN(test_watchdog_fallback_and_cut);
+    RUN(test_watchdog_recovery);
+    RUN(test_bypass);
+    RUN(test_computation_hooks);
+    RUN(test_init_rejects_bad_config);
+    RUN(test_default_gains_table_7_1);
+}
