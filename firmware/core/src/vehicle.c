@@ -425,7 +425,8 @@ static int port10_ch0(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
 {
     uint8_t op = len > 0 ? p[0] : NO_BYTE;
     if (op == 0x00 && len == 1) {
-        return reply2(r, rl, 0x00, (uint8_t)v->ctrl);
+        (void)reply2(r, rl, 0x00, (uint8_t)v->ctrl);
+        return RFW_OK;
     }
     if (op == 0x01 && len == 2) {
         if (p[1] > (uint8_t)RFW_CTRL_SGSF) {
