@@ -70,6 +70,11 @@ arm:
 	@printf '#include "rfw/rfw.h"\nchar rfw_vehicle_size[sizeof(rfw_vehicle)];\n' > $(BUILD)/arm/vsize.c
 	@$(ARM_CC) $(ARM_FLAGS) $(INC) -c $(BUILD)/arm/vsize.c -o $(BUILD)/arm/vsize.o
 	@$(ARM_SIZE) $(BUILD)/arm/vsize.o | awk 'NR==2 {print "  " $$3 " bytes (bss of a single static instance)"}'
+	@echo "Linked image (core + the libm/libgcc it pulls in, newlib-nano, gc-sections):"
+	@$(ARM_CC) $(ARM_FLAGS) $(INC) --specs=nano.specs --specs=nosys.specs -Wl,--gc-sections \
+	  bench/arm_main.c $(ARM_OBJ) -lm -o $(BUILD)/arm/rfw_link.elf
+	@$(ARM_SIZE) $(BUILD)/arm/rfw_link.elf
+	@echo "(the linked image includes newlib startup and a minimal main; the core's own share is the TOTALS line)"
 
 bench: $(BUILD)/bench
 	./$(BUILD)/bench

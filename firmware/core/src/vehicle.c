@@ -824,6 +824,12 @@ void rfw_set_setpoint(rfw_vehicle *v, const rfw_setpoint *sp)
     v->sp.base_thrust = sp->base_thrust;
 }
 
+void rfw_get_mixer_input(const rfw_vehicle *v, rfw_mixer_in *u)
+{
+    *u = v->u;
+    u->u_t *= v->thrust_scale;
+}
+
 void rfw_get_log(const rfw_vehicle *v, rfw_log *log)
 {
     int i, n = 0;

@@ -199,6 +199,12 @@ void rfw_get_state(const rfw_vehicle *v, rfw_state *s);
 void rfw_get_setpoint(const rfw_vehicle *v, rfw_setpoint *sp);
 void rfw_set_setpoint(rfw_vehicle *v, const rfw_setpoint *sp);
 
+/* The mixer inputs of the last step after thrust compensation (u_T times
+ * eq. 5.2's scale when that method is selected), i.e. exactly what went
+ * into eq. 5.3. For a host whose own power distribution implements eq. 5.3
+ * (the stock firmware's legacy mode does) this is what it must be given. */
+void rfw_get_mixer_input(const rfw_vehicle *v, rfw_mixer_in *u);
+
 /* Logging accessors. */
 typedef struct {
     rfw_mode mode;
