@@ -22,7 +22,7 @@ ARM_FLAGS := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -Os \
              -ffunction-sections -fdata-sections
 ARM_OBJ := $(patsubst core/src/%.c,$(BUILD)/arm/%.o,$(CORE_SRC))
 
-.PHONY: all test test-plain test-san arm bench clean
+.PHONY: all test arm arm-count bench clean
 
 all: test
 
@@ -75,6 +75,25 @@ arm:
 	  bench/arm_main.c $(ARM_OBJ) -lm -o $(BUILD)/arm/rfw_link.elf
 	@$(ARM_SIZE) $(BUILD)/arm/rfw_link.elf
 	@echo "(the linked image includes newlib startup and a minimal main; the core's own share is the TOTALS line)"
+
+# Executed Cortex-M4 instructions per step, counted under qemu-arm (optional;
+# needs qemu-user). Two builds differing only in the step count; the
+# difference over 100 steps removes startup and setup.
+arm-count:
+	@command -v $(ARM_CC) >/dev/null 2>&1 || { echo "error: $(ARM_CC) not found" >&2; exit 1; }
+	@command -v qemu-arm >/dev/null 2>&1 || { echo "error: qemu-arm not found (apt-get install -y qemu-user)" >&2; exit 1; }
+	@mkdir -p $(BUILD)/count
+	@for w in 0 1 2; do for n in 100 200; do \
+	  $(ARM_CC) $(ARM_FLAGS) $(INC) -DRFW_PROBE_START -DWHAT=$$w -DN_STEPS=$$n -nostartfiles \
+	    --specs=nano.specs --specs=nosys.specs -Wl,--gc-sections bench/arm_count.c $(CORE_SRC) -lm \
+	    -o $(BUILD)/count/p$$w-$$n.elf || exit 1; \
+	  qemu-arm -singlestep -d exec,nochain -D $(BUILD)/count/p$$w-$$n.log $(BUILD)/count/p$$w-$$n.elf 2>/dev/null; \
+	done; done; \
+	for w in 0 1 2; do \
+	  a=$$(grep -c Trace $(BUILD)/count/p$$w-100.log); b=$$(grep -c Trace $(BUILD)/count/p$$w-200.log); \
+	  case $$w in 0) what="500 Hz step, PID ";; 1) what="500 Hz step, SGSF";; 2) what="localization step";; esac; \
+	  echo "$$what: $$(( (b - a) / 100 )) instructions"; \
+	done
 
 bench: $(BUILD)/bench
 	./$(BUILD)/bench
