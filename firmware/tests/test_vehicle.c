@@ -238,8 +238,8 @@ static void test_watchdog_fallback_and_cut(void)
     CHECK_NEAR(veh.roll_ref_deg, 0.0f, 0.0);
     CHECK_NEAR(veh.pitch_ref_deg, 0.0f, 0.0);
     t0 = veh.fallback_thrust0;
-    step_n(&veh, &now, 500, &imu, &m); /* 1 s later: 10 % less thrust */
-    CHECK_NEAR(veh.u.u_t, t0 * 0.9f, t0 * 0.003f);
+    step_n(&veh, &now, 500, &imu, &m); /* 1 s later: 2 % less thrust */
+    CHECK_NEAR(veh.u.u_t, t0 * 0.98f, t0 * 0.001f);
     while (now + 2000u < last + 2000000u) {
         step_n(&veh, &now, 1, &imu, &m);
     }

@@ -42,8 +42,8 @@ void rfw_config_default(rfw_config *c)
     c->thrust_ctrl_enabled = 1;
     c->position_timeout_ms = 300;
     c->position_cutoff_ms = 2000;
-    c->fallback_decay_per_s = 0.10f;
-    c->fallback_min_frac = 0.75f;
+    c->fallback_decay_per_s = 0.02f;
+    c->fallback_min_frac = 0.90f;
     c->mahony_kp = 0.8f;
     c->mahony_ki = 0.002f;
     rfw_pid_default_gains(c->pid);

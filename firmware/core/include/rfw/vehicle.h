@@ -55,8 +55,8 @@ typedef struct {
     uint8_t thrust_ctrl_enabled;    /* 1: u_T = base + controller thrust */
     uint32_t position_timeout_ms;   /* 300: start of the fallback */
     uint32_t position_cutoff_ms;    /* 2000: the thesis's watchdog */
-    float fallback_decay_per_s;     /* 0.10: thrust lost per second, fraction of entry thrust */
-    float fallback_min_frac;        /* 0.75: floor of the ramp, fraction of entry thrust */
+    float fallback_decay_per_s;     /* 0.02: command lost per second, fraction of entry thrust */
+    float fallback_min_frac;        /* 0.90: floor of the ramp, fraction of entry thrust */
     float mahony_kp, mahony_ki;     /* 0.8, 0.002 */
     rfw_pid_gains pid[RFW_PID_COUNT]; /* table 7.1 */
     float sgsf_k[RFW_SGSF_INPUTS][RFW_SGSF_COLS];
