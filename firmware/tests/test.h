@@ -47,5 +47,6 @@ void suite_sgsf(void);
 void suite_localization(void);
 void suite_vehicle(void);
 void suite_protocol(void);
+void suite_closed_loop(void);
 
 #endif

@@ -13,6 +13,7 @@ int main(void)
     suite_localization();
     suite_vehicle();
     suite_protocol();
+    suite_closed_loop();
     printf("%d passed, %d failed\n", t_passed, t_failed);
     return t_failed == 0 ? 0 : 1;
 }
