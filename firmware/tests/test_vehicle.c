@@ -105,6 +105,25 @@ static void test_pid_yaw_rotation(void)
     CHECK_NEAR(veh.roll_ref_deg, 0.0f, 1e-3);
 }
 
+/* Passing the point opposite the yaw setpoint flips the wrapped error
+ * from +180 to -180 deg: no derivative kick. */
+static void test_yaw_wrap_no_kick(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    rfw_config_default(&cfg);
+    rfw_init(&veh, &cfg);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    send_position(&veh, 0, 0.0f, 0.0f, -1.0f, DEG(-1.5f));
+    send_setpoint(&veh, 0, 0.0f, 0.0f, -1.0f, DEG(179.0f), 40000, RFW_SP_FLAG_RESET);
+    step_n(&veh, &now, 5, &imu, &m); /* error -179.5 deg (wrapped) */
+    send_position(&veh, now, 0.0f, 0.0f, -1.0f, DEG(0.5f));
+    step_n(&veh, &now, 5, &imu, &m); /* error +178.5 deg: moved 2 deg */
+    CHECK_NEAR(veh.pid[RFW_PID_YAW].d_term, 0.35f * -2.0f / 0.01f, 0.5);
+}
+
 static void select_ctrl(rfw_vehicle *v, uint64_t now, uint8_t t)
 {
     uint8_t b[2], r[RFW_MAX_PAYLOAD];
@@ -345,6 +364,7 @@ void suite_vehicle(void)
     RUN(test_idle_until_armed);
     RUN(test_loop_rates);
     RUN(test_pid_yaw_rotation);
+    RUN(test_yaw_wrap_no_kick);
     RUN(test_bumpless_switch_in_hover);
     RUN(test_thrust_controller_enable);
     RUN(test_reset_flag);

@@ -143,7 +143,21 @@ static void run_outer_pid(rfw_vehicle *v)
     v->pitch_ref_deg = rfw_pid_update(&v->pid[RFW_PID_X], exb, RFW_OUTER_DT_S);
     v->roll_ref_deg = rfw_pid_update(&v->pid[RFW_PID_Y], eyb, RFW_OUTER_DT_S);
     v->z_thrust = rfw_pid_update(&v->pid[RFW_PID_Z], ez, RFW_OUTER_DT_S);
-    v->yaw_rate_ref_dps = rfw_pid_update(&v->pid[RFW_PID_YAW], eyaw, RFW_OUTER_DT_S);
+    {
+        /* The wrapped error jumps by 360 deg when the vehicle passes the
+         * point opposite its setpoint; unwrap the previous error so that
+         * the derivative sees the real 2-deg change, not a 358-deg kick. */
+        rfw_pid *py = &v->pid[RFW_PID_YAW];
+        if (py->has_prev) {
+            float d = eyaw - py->prev_error;
+            if (d > 180.0f) {
+                py->prev_error += 360.0f;
+            } else if (d < -180.0f) {
+                py->prev_error -= 360.0f;
+            }
+        }
+        v->yaw_rate_ref_dps = rfw_pid_update(py, eyaw, RFW_OUTER_DT_S);
+    }
 }
 
 /* Roll/pitch angle loops and the three rate loops (500 Hz). */
