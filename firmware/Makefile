@@ -22,7 +22,7 @@ ARM_FLAGS := -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -Os \
              -ffunction-sections -fdata-sections
 ARM_OBJ := $(patsubst core/src/%.c,$(BUILD)/arm/%.o,$(CORE_SRC))
 
-.PHONY: all test arm arm-count bench clean
+.PHONY: all test arm arm-count app-check bench clean
 
 all: test
 
@@ -75,6 +75,16 @@ arm:
 	  bench/arm_main.c $(ARM_OBJ) -lm -o $(BUILD)/arm/rfw_link.elf
 	@$(ARM_SIZE) $(BUILD)/arm/rfw_link.elf
 	@echo "(the linked image includes newlib startup and a minimal main; the core's own share is the TOTALS line)"
+
+# Compiles the app shim for the M4 against stand-in API declarations
+# (app/check/README): catches slips in the shim without a firmware checkout.
+# C11 because the firmware's CRTPPacket uses anonymous structs/unions.
+app-check:
+	@command -v $(ARM_CC) >/dev/null 2>&1 || { echo "error: $(ARM_CC) not found" >&2; exit 1; }
+	@mkdir -p $(BUILD)/arm
+	$(ARM_CC) -std=gnu11 -Wall -Wextra -Werror -Wdouble-promotion -Wconversion -Wshadow $(ARM_FLAGS) \
+	  -Iapp/check $(INC) -c app/rfw_app.c -o $(BUILD)/arm/rfw_app.o
+	@$(ARM_SIZE) $(BUILD)/arm/rfw_app.o
 
 # Executed Cortex-M4 instructions per step, counted under qemu-arm (optional;
 # needs qemu-user). Two builds differing only in the step count; the

@@ -1,0 +1,3 @@
+/* stand-in, see README */
+#pragma once
+void appMain(void);

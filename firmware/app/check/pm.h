@@ -1,0 +1,3 @@
+/* stand-in, see README */
+#pragma once
+float pmGetBatteryVoltage(void);

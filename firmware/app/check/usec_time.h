@@ -1,0 +1,4 @@
+/* stand-in, see README */
+#pragma once
+#include <stdint.h>
+uint64_t usecTimestamp(void);
