@@ -288,6 +288,17 @@ static void test_other_ports_and_oversize(void)
     REJECT_SILENT(10, 3, b, 1, RFW_ENOENT);
     REJECT_SILENT(11, 3, b, 1, RFW_ENOENT);
     REJECT_SILENT(10, 0, b, 31, RFW_E2BIG);
+    {
+        /* a NULL payload of length 0 is an empty packet, not a crash */
+        uint8_t r[RFW_MAX_PAYLOAD];
+        size_t rl;
+        memcpy(&snap, &pv, sizeof pv);
+        CHECK(rfw_handle_packet(&pv, 0, 11, 2, NULL, 0, r, &rl) == RFW_EINVAL && rl == 2);
+        CHECK(rfw_handle_packet(&pv, 0, 12, 0, NULL, 0, r, &rl) == RFW_EINVAL && rl == 0);
+        CHECK(rfw_handle_packet(&pv, 0, 12, 0, NULL, 16, r, &rl) == RFW_EINVAL && rl == 0);
+        CHECK(untouched());
+    }
+    CHECK(rfw_vehicle_size() == sizeof(rfw_vehicle));
 }
 
 /* A valid setpoint and position packet land exactly where documented. */

@@ -34,6 +34,16 @@ void rfw_pid_default_gains(rfw_pid_gains g[RFW_PID_COUNT])
     }
 }
 
+size_t rfw_vehicle_size(void)
+{
+    return sizeof(rfw_vehicle);
+}
+
+size_t rfw_config_size(void)
+{
+    return sizeof(rfw_config);
+}
+
 void rfw_config_default(rfw_config *c)
 {
     memset(c, 0, sizeof *c);
@@ -701,9 +711,13 @@ int rfw_handle_packet(rfw_vehicle *v, uint64_t now_us, uint8_t port, uint8_t cha
 {
     int st;
     *reply_len = 0;
-    if (len > RFW_MAX_PAYLOAD || (payload == NULL && len > 0)) {
+    if (len > RFW_MAX_PAYLOAD) {
         v->count.rejected++;
         return RFW_E2BIG;
+    }
+    if (payload == NULL && len > 0) {
+        v->count.rejected++;
+        return RFW_EINVAL;
     }
     switch (port) {
     case RFW_PORT_CONTROLLER:

@@ -157,6 +157,11 @@ typedef struct {
     rfw_counters count;
 } rfw_vehicle;
 
+/* sizeof(rfw_vehicle) and sizeof(rfw_config), for FFI callers that treat
+ * the structs as opaque, suitably aligned (8-byte) buffers. */
+size_t rfw_vehicle_size(void);
+size_t rfw_config_size(void);
+
 /* Fills cfg with the defaults listed beside each field. */
 void rfw_config_default(rfw_config *cfg);
 /* Table 7.1 gains (with the yaw-angle ki of 0.0, not figure 4.1's 2.0). */
