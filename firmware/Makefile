@@ -67,7 +67,7 @@ arm:
 	@echo "Per object (text = code + const, data + bss = static RAM):"
 	@$(ARM_SIZE) -t $(ARM_OBJ)
 	@echo "sizeof(rfw_vehicle) (the caller-owned state, one per vehicle):"
-	@printf '#include "rfw/rfw.h"\nchar rfw_vehicle_size[sizeof(rfw_vehicle)];\n' > $(BUILD)/arm/vsize.c
+	@printf '#include "rfw/rfw.h"\nchar rfw_probe_vehicle_bytes[sizeof(rfw_vehicle)];\n' > $(BUILD)/arm/vsize.c
 	@$(ARM_CC) $(ARM_FLAGS) $(INC) -c $(BUILD)/arm/vsize.c -o $(BUILD)/arm/vsize.o
 	@$(ARM_SIZE) $(BUILD)/arm/vsize.o | awk 'NR==2 {print "  " $$3 " bytes (bss of a single static instance)"}'
 	@echo "Linked image (core + the libm/libgcc it pulls in, newlib-nano, gc-sections):"
