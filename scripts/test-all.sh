@@ -13,9 +13,9 @@ cargo test --workspace --doc --locked
 
 if [ -f firmware/Makefile ]; then
   echo "== firmware host tests (plain and ASan/UBSan)"
-  make -C firmware test
+  make -s -C firmware test
   echo "== firmware Cortex-M4F build check"
-  make -C firmware arm
+  make -s -C firmware arm
 fi
 
 echo "== conformance against real peers (pytest)"
