@@ -1,0 +1,27 @@
+//! radiod: the ground-station daemon for a Crazyflie swarm.
+//!
+//! This library is the daemon; a thin `main.rs` (later) only parses flags, sets up tracing and
+//! signals, and calls into it. Today it holds the radio layer: [`radio::Radio`], the trait a
+//! per-radio scheduler drives, with the real Crazyradio backend ([`radio::Crazyradio`] over
+//! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests.
+//!
+//! # Invariants
+//! - Only radiod links tokio and rusb; `crtp` stays sans-IO, and all Crazyradio framing comes
+//!   from `crtp::usb` (nothing here builds a transfer by hand).
+//! - No unbounded queue anywhere. Every flow documents, where its queue is built, what happens
+//!   when it is full (for radio commands: the caller waits; a command is never dropped).
+//! - One OS thread owns each blocking USB handle; async code reaches it only through a
+//!   [`radio::RadioHandle`] (a bounded command channel with oneshot replies).
+//! - Bad input from any edge (the air, USB, a config file, a client) becomes a typed error, not
+//!   a panic: outside tests this crate denies `unwrap`, `expect`, `panic!` and slice indexing.
+#![cfg_attr(
+    not(test),
+    deny(
+        clippy::unwrap_used,
+        clippy::expect_used,
+        clippy::panic,
+        clippy::indexing_slicing
+    )
+)]
+
+pub mod radio;

@@ -1,0 +1,352 @@
+//! One OS thread per dongle, and the async handle that feeds it.
+//!
+//! libusb's synchronous calls block for up to their timeout, which must never happen on a tokio
+//! worker. So each [`Crazyradio`] lives on a thread of its own that does nothing but take a
+//! command, run it to completion and send the result back on the command's oneshot. Commands
+//! are executed strictly in order: the radio is half-duplex, and the scheduler that owns the
+//! [`RadioHandle`] has already decided the order.
+//!
+//! # Backpressure
+//! The command queue holds [`COMMAND_QUEUE_CAPACITY`] commands. When it is full the caller's
+//! `await` waits for a slot: commands are never dropped and never fail for being too many. A
+//! scheduler that awaits each exchange (the normal case) has at most one command in flight, so
+//! the bound only matters for callers that pipeline.
+//!
+//! # Exit
+//! The thread exits when the handle is dropped (the queue closes; whatever is running finishes
+//! first), or right after a command reports [`RadioError::Disconnected`]. In both cases it drops
+//! the USB handle and then publishes a [`ThreadExit`]. Commands still queued at that point are
+//! dropped unrun, and their callers get `Disconnected`, as does every later call.
+
+use std::thread;
+
+use tokio::sync::{mpsc, oneshot, watch};
+
+use crtp::safelink::Frame;
+
+use super::{
+    to_frame, AckReply, BroadcastTarget, Crazyradio, OpenConfig, Radio, RadioConfig, RadioError,
+    RadioInfo, RadioStats, ScanHit, ScanRequest, Target, UsbDevice,
+};
+
+/// Commands a radio thread queues. Small, because a caller that has more than this many
+/// commands outstanding is queueing air time it cannot take back; big enough that a pipelining
+/// caller (a pair of broadcasts plus an exchange) does not stall on the queue itself.
+pub const COMMAND_QUEUE_CAPACITY: usize = 8;
+
+type Reply<T> = oneshot::Sender<Result<T, RadioError>>;
+
+enum Command {
+    Exchange {
+        target: Target,
+        packet: Frame,
+        reply: Reply<AckReply>,
+    },
+    Broadcast {
+        target: BroadcastTarget,
+        packet: Frame,
+        reply: Reply<()>,
+    },
+    BroadcastPair {
+        target: BroadcastTarget,
+        a: Frame,
+        b: Frame,
+        reply: Reply<()>,
+    },
+    Configure {
+        config: RadioConfig,
+        reply: Reply<()>,
+    },
+    Scan {
+        request: ScanRequest,
+        reply: Reply<Vec<ScanHit>>,
+    },
+    Stats {
+        reply: Reply<RadioStats>,
+    },
+}
+
+/// Why a radio thread stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ThreadExit {
+    /// Its handle was dropped.
+    HandleDropped,
+    /// The dongle went away.
+    Disconnected,
+    /// Opening the dongle failed (the error went to the caller of [`RadioThread::open`]).
+    OpenFailed,
+    /// The thread ended without saying why: it panicked.
+    Panicked,
+}
+
+/// Starts radio threads.
+#[derive(Debug)]
+pub struct RadioThread;
+
+impl RadioThread {
+    /// Move an already open dongle onto its own thread.
+    pub fn spawn<D: UsbDevice + Send + 'static>(
+        radio: Crazyradio<D>,
+    ) -> Result<RadioHandle, RadioError> {
+        let info = radio.info().clone();
+        let (commands, rx) = mpsc::channel(COMMAND_QUEUE_CAPACITY);
+        let (exit_tx, exit) = watch::channel(None);
+        spawn_named(&info, move || serve(radio, rx, exit_tx))?;
+        Ok(RadioHandle {
+            commands,
+            info,
+            exit,
+        })
+    }
+
+    /// Open `device` on a new thread (the open sequence blocks for several transfers too) and
+    /// return its handle once the dongle is ready.
+    pub async fn open<D: UsbDevice + Send + 'static>(
+        device: D,
+        config: OpenConfig,
+    ) -> Result<RadioHandle, RadioError> {
+        let (commands, rx) = mpsc::channel(COMMAND_QUEUE_CAPACITY);
+        let (exit_tx, exit) = watch::channel(None);
+        let (ready_tx, ready) = oneshot::channel();
+        let name = "radio".to_owned();
+        thread::Builder::new()
+            .name(name)
+            .spawn(move || match Crazyradio::open(device, config) {
+                Ok(radio) => {
+                    if ready_tx.send(Ok(radio.info().clone())).is_ok() {
+                        serve(radio, rx, exit_tx);
+                    } else {
+                        // Nobody is waiting for this radio any more.
+                        drop(radio);
+                        exit_tx.send_replace(Some(ThreadExit::HandleDropped));
+                    }
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    exit_tx.send_replace(Some(ThreadExit::OpenFailed));
+                }
+            })
+            .map_err(|e| RadioError::ThreadSpawn(e.to_string()))?;
+        let info = ready.await.map_err(|_| RadioError::Disconnected)??;
+        Ok(RadioHandle {
+            commands,
+            info,
+            exit,
+        })
+    }
+}
+
+fn spawn_named(info: &RadioInfo, f: impl FnOnce() + Send + 'static) -> Result<(), RadioError> {
+    let name = match &info.serial {
+        Some(s) => format!("radio-{s}"),
+        None => "radio".to_owned(),
+    };
+    thread::Builder::new()
+        .name(name)
+        .spawn(f)
+        .map(drop)
+        .map_err(|e| RadioError::ThreadSpawn(e.to_string()))
+}
+
+/// The thread's loop. `blocking_recv` is tokio's way to receive outside a runtime: this thread
+/// has none, and needs none.
+fn serve<D: UsbDevice>(
+    mut radio: Crazyradio<D>,
+    mut commands: mpsc::Receiver<Command>,
+    exit: watch::Sender<Option<ThreadExit>>,
+) {
+    fn answer<T>(reply: Reply<T>, result: Result<T, RadioError>) -> bool {
+        let fatal = result.as_ref().is_err_and(RadioError::is_fatal);
+        // A caller that stopped waiting does not change what happened on the air.
+        let _ = reply.send(result);
+        fatal
+    }
+    let reason = loop {
+        let Some(cmd) = commands.blocking_recv() else {
+            break ThreadExit::HandleDropped;
+        };
+        let fatal = match cmd {
+            Command::Exchange {
+                target,
+                packet,
+                reply,
+            } => answer(reply, radio.exchange(target, &packet)),
+            Command::Broadcast {
+                target,
+                packet,
+                reply,
+            } => answer(reply, radio.broadcast(target, &packet)),
+            Command::BroadcastPair {
+                target,
+                a,
+                b,
+                reply,
+            } => answer(reply, radio.broadcast_pair(target, &a, &b)),
+            Command::Configure { config, reply } => answer(reply, radio.configure(config)),
+            Command::Scan { request, reply } => answer(reply, radio.scan(&request)),
+            Command::Stats { reply } => answer(reply, Ok(radio.stats())),
+        };
+        if fatal {
+            break ThreadExit::Disconnected;
+        }
+    };
+    // Queued commands are dropped with the receiver; their callers see `Disconnected`.
+    drop(commands);
+    // Release the USB handle before telling anyone we are gone, so a reopen can claim it.
+    drop(radio);
+    exit.send_replace(Some(reason));
+}
+
+/// The async side of a radio thread. Not `Clone`: one scheduler owns a radio. Dropping it stops
+/// the thread.
+#[derive(Debug)]
+pub struct RadioHandle {
+    commands: mpsc::Sender<Command>,
+    info: RadioInfo,
+    exit: watch::Receiver<Option<ThreadExit>>,
+}
+
+impl RadioHandle {
+    async fn call<T>(&self, make: impl FnOnce(Reply<T>) -> Command) -> Result<T, RadioError> {
+        let (tx, rx) = oneshot::channel();
+        // Waits while the queue is full (the documented policy); fails only once the thread
+        // has gone.
+        self.commands
+            .send(make(tx))
+            .await
+            .map_err(|_| RadioError::Disconnected)?;
+        rx.await.map_err(|_| RadioError::Disconnected)?
+    }
+
+    pub async fn exchange(&self, target: Target, packet: &[u8]) -> Result<AckReply, RadioError> {
+        let packet = to_frame(packet, "radio packet")?;
+        self.call(|reply| Command::Exchange {
+            target,
+            packet,
+            reply,
+        })
+        .await
+    }
+
+    pub async fn broadcast(
+        &self,
+        target: BroadcastTarget,
+        packet: &[u8],
+    ) -> Result<(), RadioError> {
+        let packet = to_frame(packet, "broadcast packet")?;
+        self.call(|reply| Command::Broadcast {
+            target,
+            packet,
+            reply,
+        })
+        .await
+    }
+
+    pub async fn broadcast_pair(
+        &self,
+        target: BroadcastTarget,
+        a: &[u8],
+        b: &[u8],
+    ) -> Result<(), RadioError> {
+        let a = to_frame(a, "broadcast packet")?;
+        let b = to_frame(b, "broadcast packet")?;
+        self.call(|reply| Command::BroadcastPair {
+            target,
+            a,
+            b,
+            reply,
+        })
+        .await
+    }
+
+    pub async fn configure(&self, config: RadioConfig) -> Result<(), RadioError> {
+        self.call(|reply| Command::Configure { config, reply })
+            .await
+    }
+
+    pub async fn scan(&self, request: ScanRequest) -> Result<Vec<ScanHit>, RadioError> {
+        self.call(|reply| Command::Scan { request, reply }).await
+    }
+
+    pub async fn stats(&self) -> Result<RadioStats, RadioError> {
+        self.call(|reply| Command::Stats { reply }).await
+    }
+
+    pub fn info(&self) -> &RadioInfo {
+        &self.info
+    }
+
+    /// Free command slots right now (0 means the next call waits).
+    pub fn queue_free(&self) -> usize {
+        self.commands.capacity()
+    }
+
+    /// Why the thread stopped, if it has.
+    pub fn exit_status(&self) -> Option<ThreadExit> {
+        *self.exit.borrow()
+    }
+
+    /// Resolves when the thread has stopped and released the dongle. Usable after the handle is
+    /// gone: hold on to the returned future's receiver by calling this before dropping it.
+    pub fn exited(&self) -> impl core::future::Future<Output = ThreadExit> + Send + 'static {
+        let mut exit = self.exit.clone();
+        async move {
+            match exit.wait_for(Option::is_some).await {
+                Ok(e) => e.unwrap_or(ThreadExit::Panicked),
+                // The sender went without a word: the thread unwound.
+                Err(_) => ThreadExit::Panicked,
+            }
+        }
+    }
+}
+
+impl Radio for RadioHandle {
+    fn exchange(
+        &mut self,
+        target: Target,
+        packet: &[u8],
+    ) -> impl core::future::Future<Output = Result<AckReply, RadioError>> + Send {
+        RadioHandle::exchange(self, target, packet)
+    }
+
+    fn broadcast(
+        &mut self,
+        target: BroadcastTarget,
+        packet: &[u8],
+    ) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
+        RadioHandle::broadcast(self, target, packet)
+    }
+
+    fn broadcast_pair(
+        &mut self,
+        target: BroadcastTarget,
+        a: &[u8],
+        b: &[u8],
+    ) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
+        RadioHandle::broadcast_pair(self, target, a, b)
+    }
+
+    fn configure(
+        &mut self,
+        config: RadioConfig,
+    ) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
+        RadioHandle::configure(self, config)
+    }
+
+    fn scan(
+        &mut self,
+        request: ScanRequest,
+    ) -> impl core::future::Future<Output = Result<Vec<ScanHit>, RadioError>> + Send {
+        RadioHandle::scan(self, request)
+    }
+
+    fn stats(
+        &mut self,
+    ) -> impl core::future::Future<Output = Result<RadioStats, RadioError>> + Send {
+        RadioHandle::stats(self)
+    }
+
+    fn info(&self) -> &RadioInfo {
+        RadioHandle::info(self)
+    }
+}
