@@ -585,3 +585,625 @@ impl<D: UsbDevice> Crazyradio<D> {
         RadioError::from_usb(e, &self.name)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::radio::fake::{versions, ControlRecord, FakeCrazyflie, FakeCrazyradio};
+    use crtp::usb::{Power, RadioSettings};
+
+    fn ch(n: u8) -> RadioChannel {
+        RadioChannel::new(n).expect("channel")
+    }
+    fn addr(a: u64) -> Address {
+        Address::new(a).expect("40 bits")
+    }
+    fn target(channel: u8, address: u64) -> Target {
+        Target {
+            channel: ch(channel),
+            rate: DataRate::Rate2M,
+            address: addr(address),
+        }
+    }
+    fn bc(channel: u8) -> BroadcastTarget {
+        BroadcastTarget {
+            channel: ch(channel),
+            rate: DataRate::Rate2M,
+        }
+    }
+    fn cf(channel: u8, rate: DataRate, address: u64) -> FakeCrazyflie {
+        FakeCrazyflie::new(ch(channel), rate, addr(address))
+    }
+    fn rec(t: &ControlTransfer) -> ControlRecord {
+        ControlRecord {
+            request_type: t.request_type,
+            request: t.request,
+            value: t.value,
+            index: t.index,
+            data: t.data.to_vec(),
+        }
+    }
+    fn config(inline_mode: InlineMode) -> OpenConfig {
+        OpenConfig {
+            usb_reset: true,
+            inline_mode,
+            ..OpenConfig::default()
+        }
+    }
+    /// Open, then forget the open sequence's transfers.
+    fn open(fake: &FakeCrazyradio) -> Crazyradio<FakeCrazyradio> {
+        let radio = Crazyradio::open(fake.clone(), config(InlineMode::OnWithRssi)).expect("opens");
+        fake.take_controls();
+        fake.state().bulk_out.clear();
+        radio
+    }
+    fn requests(fake: &FakeCrazyradio) -> Vec<(u8, u16, Vec<u8>)> {
+        fake.take_controls()
+            .into_iter()
+            .map(|c| (c.request, c.value, c.data))
+            .collect()
+    }
+
+    #[test]
+    fn open_sends_the_host_init_sequence_exactly() {
+        let fake = FakeCrazyradio::pa();
+        let radio = Crazyradio::open(fake.clone(), config(InlineMode::OnWithRssi)).expect("opens");
+        let want: Vec<ControlRecord> = host_init_sequence().iter().map(rec).collect();
+        // A PA has neither radio mode nor inline mode: nothing after the init sequence.
+        assert_eq!(fake.take_controls(), want);
+        let st = fake.state();
+        assert_eq!((st.resets, st.claimed), (1, true));
+        assert_eq!(st.settings, RadioSettings::default());
+        drop(st);
+        assert_eq!(radio.cached_settings(), Some(RadioSettings::default()));
+        assert_eq!(radio.info().inline_mode, InlineMode::Off);
+        assert_eq!(radio.info().serial.as_deref(), Some("FAKE0001"));
+        assert_eq!(radio.stats().control_transfers, 8);
+    }
+
+    #[test]
+    fn open_on_a_crazyradio2_forces_normal_mode_and_enables_inline_mode() {
+        let fake = FakeCrazyradio::cr2();
+        let radio = Crazyradio::open(fake.clone(), config(InlineMode::OnWithRssi)).expect("opens");
+        let mut want: Vec<ControlRecord> = host_init_sequence().iter().map(rec).collect();
+        want.push(ControlRecord {
+            request_type: 0x40,
+            request: 0x24,
+            value: 0,
+            index: 0,
+            data: vec![],
+        });
+        want.push(ControlRecord {
+            request_type: 0x40,
+            request: 0x23,
+            value: 2,
+            index: 0,
+            data: vec![],
+        });
+        assert_eq!(fake.take_controls(), want);
+        assert_eq!(radio.info().inline_mode, InlineMode::OnWithRssi);
+        assert_eq!(fake.state().inline_mode, InlineMode::OnWithRssi);
+
+        // Inline mode can be declined.
+        let fake = FakeCrazyradio::cr2();
+        let radio = Crazyradio::open(fake.clone(), config(InlineMode::Off)).expect("opens");
+        assert_eq!(radio.info().inline_mode, InlineMode::Off);
+        assert!(fake.take_controls().iter().all(|c| c.request != 0x23));
+    }
+
+    #[test]
+    fn open_without_reset_and_with_a_radio_config() {
+        let fake = FakeCrazyradio::pa();
+        let cfg = OpenConfig {
+            usb_reset: false,
+            radio: RadioConfig {
+                power: Power::Neg6Dbm,
+                ..RadioConfig::default()
+            },
+            ..OpenConfig::default()
+        };
+        Crazyradio::open(fake.clone(), cfg).expect("opens");
+        let reqs = requests(&fake);
+        assert_eq!(reqs.len(), 9);
+        assert_eq!(reqs.last(), Some(&(0x04, 2, vec![])));
+        assert_eq!(fake.state().resets, 0);
+    }
+
+    #[test]
+    fn open_drains_stale_in_data() {
+        let fake = FakeCrazyradio::pa().with_crazyflie(cf(80, DataRate::Rate2M, 0xE7E7E7E701));
+        fake.push_stale_in(&[0x01, 0xAA]);
+        fake.push_stale_in(&[0x01, 0xBB]);
+        let mut radio = open(&fake);
+        assert!(fake.state().pending_in.is_empty());
+        let reply = radio
+            .exchange(target(80, 0xE7E7E7E701), &[0xFF])
+            .expect("exchange");
+        assert!(reply.acked());
+        assert!(reply.payload().is_empty(), "a stale reply was read");
+    }
+
+    #[test]
+    fn version_gate() {
+        let fake = FakeCrazyradio::new(0x0029);
+        let err = Crazyradio::open(fake.clone(), config(InlineMode::Off)).expect_err("too old");
+        assert_eq!(
+            err,
+            RadioError::UnsupportedFirmware(usb::FirmwareVersion::from_bcd_device(0x0029))
+        );
+        assert!(err.to_string().contains("0.29"), "{err}");
+        // Turned away before anything was sent to it.
+        assert!(fake.take_controls().is_empty());
+        assert_eq!(fake.state().resets, 0);
+
+        let radio = Crazyradio::open(FakeCrazyradio::new(0x0030), config(InlineMode::Off))
+            .expect("0.3 works");
+        assert!(radio.info().outdated);
+        let radio =
+            Crazyradio::open(FakeCrazyradio::pa(), config(InlineMode::Off)).expect("0.54 works");
+        assert!(!radio.info().outdated);
+    }
+
+    #[test]
+    fn settings_cache_spends_transfers_only_on_changes() {
+        let (a, b) = (0xE7E7E7E701, 0xE7E7E7E702);
+        let fake = FakeCrazyradio::pa()
+            .with_crazyflie(cf(80, DataRate::Rate2M, a))
+            .with_crazyflie(cf(80, DataRate::Rate2M, b));
+        let mut radio = open(&fake);
+        radio.exchange(target(80, a), &[0xFF]).expect("a");
+        assert_eq!(
+            requests(&fake),
+            vec![
+                (0x01, 80, vec![]),
+                (0x02, 0, vec![0xE7, 0xE7, 0xE7, 0xE7, 0x01])
+            ]
+        );
+        // The other Crazyflie on the same channel: the address only.
+        radio.exchange(target(80, b), &[0xFF]).expect("b");
+        assert_eq!(
+            requests(&fake),
+            vec![(0x02, 0, vec![0xE7, 0xE7, 0xE7, 0xE7, 0x02])]
+        );
+        // Same settings again: nothing.
+        radio.exchange(target(80, b), &[0xFF]).expect("b again");
+        assert!(requests(&fake).is_empty());
+        radio
+            .configure(RadioConfig::default())
+            .expect("same config");
+        assert!(requests(&fake).is_empty());
+        let before = radio.stats().control_transfers;
+        for _ in 0..10 {
+            radio.exchange(target(80, a), &[0xFF]).expect("a");
+            radio.exchange(target(80, b), &[0xFF]).expect("b");
+        }
+        assert_eq!(radio.stats().control_transfers - before, 20);
+        assert_eq!(fake.state().settings.address, addr(b));
+    }
+
+    #[test]
+    fn configure_sends_only_what_changed() {
+        let fake = FakeCrazyradio::pa();
+        let mut radio = open(&fake);
+        radio
+            .configure(RadioConfig {
+                arc: AutoRetry::new(10).expect("0-15"),
+                ..RadioConfig::default()
+            })
+            .expect("configure");
+        assert_eq!(requests(&fake), vec![(0x06, 10, vec![])]);
+        assert_eq!(fake.state().settings.arc.get(), 10);
+    }
+
+    #[test]
+    fn legacy_exchange_with_ack_and_payload() {
+        let a = 0xE7E7E7E701;
+        let mut cf1 = cf(80, DataRate::Rate2M, a);
+        cf1.retries_needed = 2;
+        cf1.ack_payloads
+            .push_back([0x3C, 1, 2].into_iter().collect());
+        let fake = FakeCrazyradio::pa().with_crazyflie(cf1);
+        let mut radio = open(&fake);
+        let reply = radio
+            .exchange(target(80, a), &[0x30, 0xAB])
+            .expect("exchange");
+        assert!(reply.acked());
+        assert_eq!(reply.ack.status.retries, 2);
+        assert!(reply.ack.status.power_detector);
+        assert_eq!(reply.payload(), &[0x3C, 1, 2]);
+        assert_eq!(reply.rssi_dbm, None);
+        let link = reply.to_link_ack();
+        assert!(link.acked && link.retries == 2);
+        let st = fake.state();
+        // Legacy framing: the raw packet out, one read back.
+        assert_eq!(st.bulk_out, vec![vec![0x30, 0xAB]]);
+        assert_eq!(st.crazyflies[0].received.len(), 1);
+        assert_eq!(st.crazyflies[0].received[0].as_slice(), &[0x30, 0xAB]);
+        drop(st);
+        let s = radio.stats();
+        assert_eq!(
+            (s.exchanges, s.acked, s.retries, s.bulk_out, s.bulk_in),
+            (1, 1, 2, 1, 1)
+        );
+    }
+
+    #[test]
+    fn no_ack_reports_the_retries_spent() {
+        let fake = FakeCrazyradio::pa();
+        let mut radio = open(&fake);
+        let reply = radio
+            .exchange(target(80, 0xE7E7E7E701), &[0xFF])
+            .expect("exchange");
+        assert!(!reply.acked());
+        assert_eq!(reply.ack.status.retries, 3, "the whole ARC");
+        assert!(reply.payload().is_empty());
+        // A link too lossy for the ARC looks the same.
+        let mut far = cf(80, DataRate::Rate2M, 0xE7E7E7E702);
+        far.retries_needed = 4;
+        fake.state().crazyflies.push(far);
+        let reply = radio
+            .exchange(target(80, 0xE7E7E7E702), &[0xFF])
+            .expect("exchange");
+        assert!(!reply.acked());
+        assert_eq!(radio.stats().not_acked, 2);
+    }
+
+    #[test]
+    fn inline_mode_carries_settings_in_each_frame() {
+        let (a, b) = (0xE7E7E7E701, 0xE7E7E7E702);
+        let mut cf1 = cf(80, DataRate::Rate2M, a);
+        cf1.ack_payloads.push_back([0x50, 7].into_iter().collect());
+        cf1.rssi_dbm = 55;
+        let fake =
+            FakeCrazyradio::cr2()
+                .with_crazyflie(cf1)
+                .with_crazyflie(cf(90, DataRate::Rate1M, b));
+        let mut radio = open(&fake);
+        assert_eq!(radio.info().inline_mode, InlineMode::OnWithRssi);
+        let reply = radio.exchange(target(80, a), &[0x30, 1]).expect("a");
+        assert!(reply.acked());
+        assert_eq!(reply.payload(), &[0x50, 7]);
+        assert_eq!(reply.rssi_dbm, Some(55));
+        let tb = Target {
+            rate: DataRate::Rate1M,
+            ..target(90, b)
+        };
+        assert!(radio.exchange(tb, &[0xFF]).expect("b").acked());
+        // Switching Crazyflies, even channel and rate, costs no control transfer.
+        assert!(fake.take_controls().is_empty());
+        let st = fake.state();
+        let frame_a = encode_inline(
+            &InlineSettings {
+                channel: ch(80),
+                rate: DataRate::Rate2M,
+                address: addr(a),
+                ack: true,
+            },
+            &[0x30, 1],
+        )
+        .expect("frame");
+        assert_eq!(st.bulk_out[0], frame_a.to_vec());
+        assert_eq!(st.bulk_out[1][..3], [9, 0x11, 90]);
+        assert_eq!(st.inline_mode, InlineMode::OnWithRssi, "still inline");
+        drop(st);
+        // Power, ARC and ARD still go through EP0, without leaving inline mode.
+        radio
+            .configure(RadioConfig {
+                power: Power::Neg12Dbm,
+                ..RadioConfig::default()
+            })
+            .expect("configure");
+        assert_eq!(requests(&fake), vec![(0x04, 1, vec![])]);
+        assert_eq!(fake.state().inline_mode, InlineMode::OnWithRssi);
+    }
+
+    #[test]
+    fn crazyradio2_limits_are_refused_before_any_transfer() {
+        for inline in [InlineMode::OnWithRssi, InlineMode::Off] {
+            let fake = FakeCrazyradio::cr2();
+            let mut radio = Crazyradio::open(fake.clone(), config(inline)).expect("opens");
+            fake.take_controls();
+            let slow = Target {
+                rate: DataRate::Rate250K,
+                ..target(80, 0xE7E7E7E701)
+            };
+            assert_eq!(
+                radio.exchange(slow, &[0xFF]),
+                Err(RadioError::InvalidSettings {
+                    channel: ch(80),
+                    rate: DataRate::Rate250K
+                })
+            );
+            assert!(matches!(
+                radio.exchange(target(101, 0xE7E7E7E701), &[0xFF]),
+                Err(RadioError::InvalidSettings { .. })
+            ));
+            assert!(fake.take_controls().is_empty());
+            assert!(fake.state().bulk_out.is_empty());
+        }
+    }
+
+    #[test]
+    fn inline_invalid_settings_flag_is_reported() {
+        // Whatever the host checks, the dongle's own refusal must come through as the same
+        // error: pretend the driver thinks channel 110 is fine by lying about the version.
+        let fake = FakeCrazyradio::cr2();
+        let mut radio = open(&fake);
+        radio.caps.max_tx_channel = 125;
+        assert!(matches!(
+            radio.exchange(target(110, 0xE7E7E7E701), &[0xFF]),
+            Err(RadioError::InvalidSettings { .. })
+        ));
+    }
+
+    #[test]
+    fn broadcast_turns_ack_off_reads_nothing_and_unicast_turns_it_back_on() {
+        let a = 0xE7E7E7E701;
+        let fake = FakeCrazyradio::pa_dev().with_crazyflie(cf(80, DataRate::Rate2M, a));
+        let mut radio = open(&fake);
+        radio.exchange(target(80, a), &[0xFF]).expect("unicast");
+        fake.take_controls();
+        let reads = fake.state().bulk_in;
+
+        radio
+            .broadcast(bc(80), &[0x60, 1, 2, 3])
+            .expect("broadcast");
+        assert_eq!(
+            requests(&fake),
+            vec![
+                (0x02, 0, vec![0xFF, 0xE7, 0xE7, 0xE7, 0xE7]),
+                (0x10, 0, vec![])
+            ]
+        );
+        let st = fake.state();
+        assert_eq!(st.bulk_in, reads, "no IN read after a no-ack send");
+        assert!(st.pending_in.is_empty());
+        assert_eq!(st.bulk_out.last(), Some(&vec![0x60, 1, 2, 3]));
+        assert_eq!(
+            st.crazyflies[0].received.last().map(|f| f.to_vec()),
+            Some(vec![0x60, 1, 2, 3])
+        );
+        let air = st.air.last().expect("on air");
+        assert_eq!((air.address, air.ack), (Address::BROADCAST, false));
+        drop(st);
+
+        // A second broadcast costs no control transfer.
+        radio.broadcast(bc(80), &[0x60, 4]).expect("broadcast");
+        assert!(requests(&fake).is_empty());
+
+        // The next unicast restores address and ack before its packet goes out.
+        let reply = radio.exchange(target(80, a), &[0x30]).expect("unicast");
+        assert!(reply.acked());
+        assert_eq!(
+            requests(&fake),
+            vec![
+                (0x02, 0, vec![0xE7, 0xE7, 0xE7, 0xE7, 0x01]),
+                (0x10, 1, vec![])
+            ]
+        );
+        assert_eq!(radio.stats().broadcast_packets, 2);
+    }
+
+    #[test]
+    fn broadcast_pair_is_one_transfer_split_by_the_dongle() {
+        let fake = FakeCrazyradio::pa_dev()
+            .with_crazyflie(cf(80, DataRate::Rate2M, 0xE7E7E7E701))
+            .with_crazyflie(cf(80, DataRate::Rate2M, 0xE7E7E7E702));
+        let mut radio = open(&fake);
+        let (a, b) = ([0x61u8; 20], [0x62u8; 20]);
+        radio.broadcast_pair(bc(80), &a, &b).expect("pair");
+        let st = fake.state();
+        assert_eq!(st.bulk_out.len(), 1);
+        assert_eq!(st.bulk_out[0].len(), 40);
+        assert_eq!(st.air.len(), 2);
+        for cf in &st.crazyflies {
+            let got: Vec<Vec<u8>> = cf.received.iter().map(|f| f.to_vec()).collect();
+            assert_eq!(got, vec![a.to_vec(), b.to_vec()]);
+        }
+        drop(st);
+        assert_eq!(radio.stats().broadcast_packets, 2);
+        assert!(matches!(
+            radio.broadcast_pair(bc(80), &a, &b[..19]),
+            Err(RadioError::Framing(
+                UsbError::BroadcastLengthMismatch { .. }
+            ))
+        ));
+        assert!(matches!(
+            radio.broadcast_pair(bc(80), &a[..10], &b[..10]),
+            Err(RadioError::Framing(UsbError::BroadcastPairTooShort { .. }))
+        ));
+    }
+
+    #[test]
+    fn broadcast_in_inline_mode_is_two_no_ack_frames() {
+        let fake = FakeCrazyradio::cr2().with_crazyflie(cf(80, DataRate::Rate2M, 0xE7E7E7E701));
+        let mut radio = open(&fake);
+        let (a, b) = ([0x61u8; 20], [0x62u8; 20]);
+        radio.broadcast_pair(bc(80), &a, &b).expect("pair");
+        assert!(fake.take_controls().is_empty());
+        let st = fake.state();
+        assert_eq!(st.bulk_out.len(), 2);
+        // Ack flag clear, broadcast address in the frame.
+        assert_eq!(
+            st.bulk_out[0][..8],
+            [28, 0x02, 80, 0xFF, 0xE7, 0xE7, 0xE7, 0xE7]
+        );
+        assert_eq!(st.crazyflies[0].received.len(), 2);
+        assert!(st.pending_in.is_empty(), "both responses read");
+    }
+
+    #[test]
+    fn broadcast_needs_firmware_that_has_it() {
+        let mut radio = open(&FakeCrazyradio::pa());
+        assert!(matches!(
+            radio.broadcast(bc(80), &[0x60]),
+            Err(RadioError::Unsupported { .. })
+        ));
+    }
+
+    #[test]
+    fn host_scan_finds_each_crazyflie_and_restores_arc() {
+        let a = 0xE7E7E7E7E7;
+        let fake = FakeCrazyradio::pa()
+            .with_crazyflie(cf(80, DataRate::Rate2M, a))
+            .with_crazyflie(cf(10, DataRate::Rate250K, a))
+            .with_crazyflie(cf(20, DataRate::Rate1M, 0xE7E7E7E701));
+        let mut radio = open(&fake);
+        let hits = radio.scan(&ScanRequest::all(addr(a))).expect("scan");
+        assert_eq!(
+            hits,
+            vec![
+                ScanHit {
+                    channel: ch(10),
+                    rate: DataRate::Rate250K,
+                    address: addr(a)
+                },
+                ScanHit {
+                    channel: ch(80),
+                    rate: DataRate::Rate2M,
+                    address: addr(a)
+                },
+            ]
+        );
+        assert_eq!(
+            hits[1].to_uri(crtp::uri::Dongle::Index(0)).to_string(),
+            "radio://0/80/2M/E7E7E7E7E7"
+        );
+        let st = fake.state();
+        assert_eq!(st.settings.arc, AutoRetry::SCAN);
+        assert_eq!(st.air.len(), 3 * 126);
+        assert!(st.air.iter().all(|p| p.payload.as_slice() == SCAN_PROBE));
+        drop(st);
+        fake.take_controls();
+        radio.exchange(target(80, a), &[0xFF]).expect("unicast");
+        assert!(
+            requests(&fake).contains(&(0x06, 3, vec![])),
+            "ARC back to 3"
+        );
+    }
+
+    #[test]
+    fn host_scan_on_a_crazyradio2_skips_what_it_cannot_send() {
+        let a = 0xE7E7E7E7E7;
+        let fake = FakeCrazyradio::cr2()
+            .with_crazyflie(cf(80, DataRate::Rate2M, a))
+            .with_crazyflie(cf(10, DataRate::Rate250K, a));
+        let mut radio = open(&fake);
+        let hits = radio.scan(&ScanRequest::all(addr(a))).expect("scan");
+        assert_eq!(hits.len(), 1);
+        assert_eq!(hits[0].channel, ch(80));
+        // 1M and 2M, channels 0-100, and no EP0 traffic but the ARC change (inline mode).
+        assert_eq!(fake.state().air.len(), 2 * 101);
+        assert_eq!(requests(&fake), vec![(0x06, 1, vec![])]);
+    }
+
+    #[test]
+    fn firmware_scan() {
+        let a = 0xE7E7E7E7E7;
+        let fake = FakeCrazyradio::pa()
+            .with_crazyflie(cf(80, DataRate::Rate2M, a))
+            .with_crazyflie(cf(33, DataRate::Rate1M, a))
+            // Odd channel at 2M: the firmware steps by 2 and never gets there.
+            .with_crazyflie(cf(81, DataRate::Rate2M, a));
+        let mut radio = open(&fake);
+        let req = ScanRequest {
+            rates: vec![DataRate::Rate1M, DataRate::Rate2M],
+            method: ScanMethod::Firmware,
+            ..ScanRequest::all(addr(a))
+        };
+        let hits = radio.scan(&req).expect("scan");
+        let got: Vec<(u8, DataRate)> = hits.iter().map(|h| (h.channel.get(), h.rate)).collect();
+        assert_eq!(got, vec![(33, DataRate::Rate1M), (80, DataRate::Rate2M)]);
+        let scans: Vec<(u8, u8, u16)> = fake
+            .take_controls()
+            .iter()
+            .filter(|c| c.request == 0x21)
+            .map(|c| (c.request_type, c.request, c.index))
+            .collect();
+        assert_eq!(
+            scans,
+            vec![
+                (0x40, 0x21, 125),
+                (0xC0, 0x21, 0),
+                (0x40, 0x21, 125),
+                (0xC0, 0x21, 0)
+            ]
+        );
+        // The radio was left somewhere: the next packet re-sends every setting.
+        radio.exchange(target(80, a), &[0xFF]).expect("unicast");
+        assert_eq!(fake.take_controls().len(), 7);
+        assert!(matches!(
+            open(&FakeCrazyradio::new(0x0040)).scan(&req),
+            Err(RadioError::Unsupported { .. })
+        ));
+    }
+
+    #[test]
+    fn firmware_scan_in_inline_mode_leaves_and_reenters_it() {
+        let a = 0xE7E7E7E7E7;
+        let fake = FakeCrazyradio::cr2().with_crazyflie(cf(80, DataRate::Rate2M, a));
+        let mut radio = open(&fake);
+        let req = ScanRequest {
+            rates: vec![DataRate::Rate2M],
+            method: ScanMethod::Firmware,
+            ..ScanRequest::all(addr(a))
+        };
+        let hits = radio.scan(&req).expect("scan");
+        assert_eq!(hits.len(), 1);
+        let reqs = requests(&fake);
+        assert_eq!(reqs.first(), Some(&(0x23, 0, vec![])));
+        assert_eq!(reqs.last(), Some(&(0x23, 2, vec![])));
+        assert_eq!(fake.state().inline_mode, InlineMode::OnWithRssi);
+        assert!(radio
+            .exchange(target(80, a), &[0xFF])
+            .expect("unicast")
+            .acked());
+        assert_eq!(versions::CR2, fake.state().bcd_device);
+    }
+
+    #[test]
+    fn timeouts_are_counted_and_not_fatal() {
+        let a = 0xE7E7E7E701;
+        let fake = FakeCrazyradio::pa().with_crazyflie(cf(80, DataRate::Rate2M, a));
+        let mut radio = open(&fake);
+        radio.exchange(target(80, a), &[0xFF]).expect("first");
+        // Behind the driver's back the dongle stops acking, so no reply ever comes.
+        fake.state().settings.ack = false;
+        assert_eq!(
+            radio.exchange(target(80, a), &[0xFF]),
+            Err(RadioError::Timeout)
+        );
+        assert_eq!(radio.stats().timeouts, 1);
+        assert!(!RadioError::Timeout.is_fatal());
+    }
+
+    #[test]
+    fn unplug_mid_exchange_is_disconnected() {
+        let a = 0xE7E7E7E701;
+        let fake = FakeCrazyradio::pa().with_crazyflie(cf(80, DataRate::Rate2M, a));
+        let mut radio = open(&fake);
+        fake.unplug_during_next_exchange();
+        assert_eq!(
+            radio.exchange(target(80, a), &[0xFF]),
+            Err(RadioError::Disconnected)
+        );
+        assert_eq!(fake.state().bulk_out.len(), 1, "the packet went out first");
+        assert_eq!(
+            radio.exchange(target(80, a), &[0xFF]),
+            Err(RadioError::Disconnected)
+        );
+    }
+
+    #[test]
+    fn bad_packets_are_refused() {
+        let mut radio = open(&FakeCrazyradio::pa());
+        assert!(matches!(
+            radio.exchange(target(80, 1), &[]),
+            Err(RadioError::Framing(UsbError::Empty { .. }))
+        ));
+        assert!(matches!(
+            radio.exchange(target(80, 1), &[0; 33]),
+            Err(RadioError::Framing(UsbError::TooLong { len: 33, .. }))
+        ));
+    }
+}
