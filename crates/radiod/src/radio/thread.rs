@@ -350,3 +350,210 @@ impl Radio for RadioHandle {
         RadioHandle::info(self)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use super::*;
+    use crate::radio::fake::{FakeCrazyflie, FakeCrazyradio};
+    use crtp::uri::{Address, DataRate, RadioChannel};
+    use crtp::usb::InlineMode;
+
+    const A: u64 = 0xE7E7E7E701;
+
+    fn target() -> Target {
+        Target {
+            channel: RadioChannel::new(80).expect("channel"),
+            rate: DataRate::Rate2M,
+            address: Address::new(A).expect("40 bits"),
+        }
+    }
+    fn fake() -> FakeCrazyradio {
+        let t = target();
+        FakeCrazyradio::pa_dev().with_crazyflie(FakeCrazyflie::new(t.channel, t.rate, t.address))
+    }
+    fn config() -> OpenConfig {
+        OpenConfig {
+            usb_reset: true,
+            inline_mode: InlineMode::OnWithRssi,
+            ..OpenConfig::default()
+        }
+    }
+    /// Poll `cond` for up to 2 s of real time: the radio thread runs outside the runtime.
+    async fn wait_until(mut cond: impl FnMut() -> bool) {
+        for _ in 0..1000 {
+            if cond() {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(2)).await;
+        }
+        panic!("condition not reached in time");
+    }
+    async fn within<F: core::future::Future>(f: F) -> F::Output {
+        tokio::time::timeout(Duration::from_secs(5), f)
+            .await
+            .expect("finished in time")
+    }
+
+    /// What a scheduler will look like: generic over the backend.
+    async fn poll_once<R: Radio>(radio: &mut R) -> Result<AckReply, RadioError> {
+        radio.exchange(target(), &[0xFF]).await
+    }
+
+    #[tokio::test]
+    async fn exchanges_through_the_handle() {
+        let fake = fake();
+        let mut handle = RadioThread::open(fake.clone(), config())
+            .await
+            .expect("opens");
+        assert_eq!(handle.info().serial.as_deref(), Some("FAKE0001"));
+        let reply = poll_once(&mut handle).await.expect("exchange");
+        assert!(reply.acked());
+        let bc = BroadcastTarget {
+            channel: target().channel,
+            rate: DataRate::Rate2M,
+        };
+        Radio::broadcast(&mut handle, bc, &[0x60, 1])
+            .await
+            .expect("broadcast");
+        Radio::broadcast_pair(&mut handle, bc, &[1; 20], &[2; 20])
+            .await
+            .expect("pair");
+        let hits = Radio::scan(&mut handle, ScanRequest::all(target().address))
+            .await
+            .expect("scan");
+        assert_eq!(hits.len(), 1);
+        Radio::configure(&mut handle, RadioConfig::default())
+            .await
+            .expect("configure");
+        let stats = Radio::stats(&mut handle).await.expect("stats");
+        assert_eq!(stats.broadcast_packets, 3);
+        assert_eq!(stats.exchanges, 1 + 3 * 126);
+        // Bad input fails on the caller's side, before reaching the queue.
+        assert!(matches!(
+            handle.exchange(target(), &[]).await,
+            Err(RadioError::Framing(_))
+        ));
+        assert_eq!(handle.exit_status(), None);
+    }
+
+    #[tokio::test]
+    async fn spawn_takes_an_open_radio() {
+        let fake = fake();
+        let radio = Crazyradio::open(fake.clone(), config()).expect("opens");
+        let handle = RadioThread::spawn(radio).expect("spawns");
+        assert!(handle
+            .exchange(target(), &[0xFF])
+            .await
+            .expect("ok")
+            .acked());
+    }
+
+    #[tokio::test]
+    async fn open_errors_reach_the_caller() {
+        let fake = FakeCrazyradio::new(0x0029);
+        let err = RadioThread::open(fake.clone(), config())
+            .await
+            .expect_err("too old");
+        assert!(matches!(err, RadioError::UnsupportedFirmware(_)));
+        wait_until(|| fake.other_handles() == 0).await;
+    }
+
+    #[tokio::test]
+    async fn unplug_mid_exchange_reports_disconnected_and_the_thread_exits() {
+        let fake = fake();
+        let handle = RadioThread::open(fake.clone(), config())
+            .await
+            .expect("opens");
+        let exited = handle.exited();
+        fake.unplug_during_next_exchange();
+        assert_eq!(
+            handle.exchange(target(), &[0xFF]).await,
+            Err(RadioError::Disconnected)
+        );
+        assert_eq!(within(exited).await, ThreadExit::Disconnected);
+        assert_eq!(handle.exit_status(), Some(ThreadExit::Disconnected));
+        // The thread has let go of the device.
+        assert_eq!(fake.other_handles(), 0);
+        assert_eq!(
+            handle.exchange(target(), &[0xFF]).await,
+            Err(RadioError::Disconnected)
+        );
+        assert_eq!(handle.stats().await, Err(RadioError::Disconnected));
+    }
+
+    #[tokio::test]
+    async fn dropping_the_handle_stops_the_thread() {
+        let fake = fake();
+        let handle = RadioThread::open(fake.clone(), config())
+            .await
+            .expect("opens");
+        let exited = handle.exited();
+        drop(handle);
+        assert_eq!(within(exited).await, ThreadExit::HandleDropped);
+        assert_eq!(fake.other_handles(), 0);
+    }
+
+    #[tokio::test]
+    async fn the_queue_is_bounded_and_a_full_queue_makes_callers_wait() {
+        let fake = fake();
+        let handle = Arc::new(
+            RadioThread::open(fake.clone(), config())
+                .await
+                .expect("opens"),
+        );
+        assert_eq!(handle.queue_free(), COMMAND_QUEUE_CAPACITY);
+        fake.hold_bulk_out(true);
+        let n = COMMAND_QUEUE_CAPACITY + 2;
+        let tasks: Vec<_> = (0..n)
+            .map(|i| {
+                let h = Arc::clone(&handle);
+                tokio::spawn(async move { h.exchange(target(), &[0x30, i as u8]).await })
+            })
+            .collect();
+        // One command stuck in the dongle, CAPACITY queued behind it, one caller waiting.
+        wait_until(|| fake.state().held_writes == 1 && handle.queue_free() == 0).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        assert!(
+            tasks.iter().all(|t| !t.is_finished()),
+            "nobody failed or got dropped"
+        );
+        assert_eq!(fake.state().bulk_out.len(), 0);
+        fake.hold_bulk_out(false);
+        for t in tasks {
+            assert!(within(t).await.expect("task").expect("exchange").acked());
+        }
+        // Every command went out, in the order it was issued.
+        let sent: Vec<u8> = fake.state().bulk_out.iter().map(|b| b[1]).collect();
+        assert_eq!(sent, (0..n as u8).collect::<Vec<_>>());
+        assert_eq!(handle.queue_free(), COMMAND_QUEUE_CAPACITY);
+    }
+
+    #[tokio::test]
+    async fn queued_commands_fail_with_disconnected_when_the_dongle_goes() {
+        let fake = fake();
+        let handle = Arc::new(
+            RadioThread::open(fake.clone(), config())
+                .await
+                .expect("opens"),
+        );
+        fake.hold_bulk_out(true);
+        let tasks: Vec<_> = (0..4)
+            .map(|_| {
+                let h = Arc::clone(&handle);
+                tokio::spawn(async move { h.exchange(target(), &[0xFF]).await })
+            })
+            .collect();
+        wait_until(|| fake.state().held_writes == 1).await;
+        fake.unplug();
+        for t in tasks {
+            assert_eq!(
+                within(t).await.expect("task"),
+                Err(RadioError::Disconnected)
+            );
+        }
+        assert_eq!(within(handle.exited()).await, ThreadExit::Disconnected);
+    }
+}
