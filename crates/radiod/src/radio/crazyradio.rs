@@ -692,6 +692,26 @@ mod tests {
     }
 
     #[test]
+    fn inline_mode_falls_back_to_no_rssi_and_then_to_legacy() {
+        let fake = FakeCrazyradio::cr2();
+        fake.state().stall.push((0x23, 2));
+        let radio = Crazyradio::open(fake.clone(), config(InlineMode::OnWithRssi)).expect("opens");
+        assert_eq!(radio.info().inline_mode, InlineMode::On);
+        assert_eq!(fake.state().inline_mode, InlineMode::On);
+
+        let fake = FakeCrazyradio::cr2().with_crazyflie(cf(80, DataRate::Rate2M, 0xE7E7E7E701));
+        fake.state().stall.extend([(0x23, 2), (0x23, 1), (0x24, 0)]);
+        let mut radio =
+            Crazyradio::open(fake.clone(), config(InlineMode::OnWithRssi)).expect("opens");
+        assert_eq!(radio.info().inline_mode, InlineMode::Off);
+        let reply = radio
+            .exchange(target(80, 0xE7E7E7E701), &[0xFF])
+            .expect("legacy exchange");
+        assert!(reply.acked());
+        assert_eq!(fake.state().bulk_out.last(), Some(&vec![0xFF]));
+    }
+
+    #[test]
     fn open_without_reset_and_with_a_radio_config() {
         let fake = FakeCrazyradio::pa();
         let cfg = OpenConfig {

@@ -131,6 +131,9 @@ pub struct FakeState {
     /// The last firmware scan's result, as `GET_SCAN_CHANNELS` returns it.
     pub scan_result: Vec<u8>,
     pub bootloader_launched: bool,
+    /// `(bRequest, wValue)` pairs to STALL whatever the firmware version says, to model
+    /// firmware variants (an inline mode without RSSI, say).
+    pub stall: Vec<(u8, u16)>,
 }
 
 #[derive(Debug)]
@@ -178,6 +181,7 @@ impl FakeCrazyradio {
             held_writes: 0,
             scan_result: Vec::new(),
             bootloader_launched: false,
+            stall: Vec::new(),
         };
         FakeCrazyradio {
             shared: Arc::new(Shared {
@@ -502,7 +506,7 @@ impl UsbDevice for FakeCrazyradio {
             index,
             data: data.to_vec(),
         });
-        if request_type != REQUEST_TYPE_OUT {
+        if request_type != REQUEST_TYPE_OUT || st.stall.contains(&(request, value)) {
             return Err(rusb::Error::Pipe);
         }
         st.vendor_out(request, value, index, data)?;

@@ -37,7 +37,7 @@ use crtp::usb::{AckResponse, Ard, AutoRetry, FirmwareVersion, Power, UsbError};
 
 pub use crazyradio::{Crazyradio, OpenConfig, UsbTimeouts};
 pub use thread::{RadioHandle, RadioThread, ThreadExit, COMMAND_QUEUE_CAPACITY};
-pub use usb_backend::{list_dongles, open_dongle, DongleInfo, UsbDevice};
+pub use usb_backend::{list_dongles, open_crazyradio, open_dongle, DongleInfo, UsbDevice};
 
 /// Where the udev rule this crate ships lives, for error messages.
 pub const UDEV_RULE_PATH: &str = "crates/radiod/udev/99-crazyradio.rules";

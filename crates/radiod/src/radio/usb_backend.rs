@@ -251,6 +251,31 @@ pub fn open_dongle(
     Err(last)
 }
 
+/// Find, open and initialise the dongle `wanted` names: [`open_dongle`] then
+/// [`super::Crazyradio::open`]. Blocking; call it from the radio's thread or before the runtime
+/// starts (or hand the raw handle to [`super::RadioThread::open`] instead).
+pub fn open_crazyradio(
+    ctx: &rusb::Context,
+    wanted: &Dongle,
+    config: super::OpenConfig,
+) -> Result<
+    (
+        super::Crazyradio<rusb::DeviceHandle<rusb::Context>>,
+        DongleInfo,
+    ),
+    RadioError,
+> {
+    let (handle, info) = open_dongle(ctx, wanted)?;
+    let radio = super::Crazyradio::open(handle, config).map_err(|e| match e {
+        // The open sequence names no dongle; the caller wants to know which one refused.
+        RadioError::PermissionDenied { .. } => RadioError::PermissionDenied {
+            device: info.describe(),
+        },
+        other => other,
+    })?;
+    Ok((radio, info))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
