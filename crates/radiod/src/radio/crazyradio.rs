@@ -131,6 +131,7 @@ impl<D: UsbDevice> Crazyradio<D> {
                 version,
                 serial,
                 inline_mode: InlineMode::Off,
+                capabilities: version.capabilities(),
                 outdated,
             },
             caps: version.capabilities(),
@@ -650,7 +651,25 @@ mod tests {
         let radio = Crazyradio::open(fake.clone(), config(InlineMode::OnWithRssi)).expect("opens");
         let want: Vec<ControlRecord> = host_init_sequence().iter().map(rec).collect();
         // A PA has neither radio mode nor inline mode: nothing after the init sequence.
-        assert_eq!(fake.take_controls(), want);
+        let got = fake.take_controls();
+        assert_eq!(got, want);
+        // The same, spelled out (reference §2.2): rate 2M, channel 2, carrier off, address
+        // E7E7E7E7E7, power 0 dBm, ARC 3, ARD 0x80|32, ack on; all vendor OUT, wIndex 0.
+        let golden: Vec<(u8, u8, u16, u16, Vec<u8>)> = vec![
+            (0x40, 0x03, 2, 0, vec![]),
+            (0x40, 0x01, 2, 0, vec![]),
+            (0x40, 0x20, 0, 0, vec![]),
+            (0x40, 0x02, 0, 0, vec![0xE7; 5]),
+            (0x40, 0x04, 3, 0, vec![]),
+            (0x40, 0x06, 3, 0, vec![]),
+            (0x40, 0x05, 0xA0, 0, vec![]),
+            (0x40, 0x10, 1, 0, vec![]),
+        ];
+        let got: Vec<_> = got
+            .into_iter()
+            .map(|c| (c.request_type, c.request, c.value, c.index, c.data))
+            .collect();
+        assert_eq!(got, golden);
         let st = fake.state();
         assert_eq!((st.resets, st.claimed), (1, true));
         assert_eq!(st.settings, RadioSettings::default());

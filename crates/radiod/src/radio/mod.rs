@@ -57,6 +57,9 @@ pub enum RadioError {
          --reload-rules && sudo udevadm trigger`, be in group plugdev) and replug the dongle"
     )]
     PermissionDenied { device: String },
+    /// Another process (cfclient, a second radiod) has the dongle open.
+    #[error("Crazyradio {device} is in use by another program")]
+    Busy { device: String },
     /// The dongle went away (unplugged, or reset into something else). The radio thread exits
     /// after reporting this; every later command gets it too.
     #[error("Crazyradio disconnected")]
@@ -101,6 +104,9 @@ impl RadioError {
             // reset, for instance): the handle is as good as unplugged.
             rusb::Error::NoDevice | rusb::Error::NotFound => RadioError::Disconnected,
             rusb::Error::Access => RadioError::PermissionDenied {
+                device: device.to_owned(),
+            },
+            rusb::Error::Busy => RadioError::Busy {
                 device: device.to_owned(),
             },
             rusb::Error::Timeout => RadioError::Timeout,
@@ -261,6 +267,9 @@ pub struct RadioInfo {
     pub serial: Option<String>,
     /// The inline mode the dongle is in (Crazyradio 2.0 ≥ 5.0; `Off` elsewhere).
     pub inline_mode: crtp::usb::InlineMode,
+    /// What the firmware can do (broadcast, firmware scan, 250K, highest channel): the
+    /// scheduler plans with these (whether to pair broadcasts, which URIs are reachable).
+    pub capabilities: crtp::usb::Capabilities,
     /// Older than 0.4: usable, but worth an update.
     pub outdated: bool,
 }

@@ -10,7 +10,9 @@
 //! The command queue holds [`COMMAND_QUEUE_CAPACITY`] commands. When it is full the caller's
 //! `await` waits for a slot: commands are never dropped and never fail for being too many. A
 //! scheduler that awaits each exchange (the normal case) has at most one command in flight, so
-//! the bound only matters for callers that pipeline.
+//! the bound only matters for callers that pipeline. The queue is FIFO, so anything urgent (an
+//! emergency stop) waits behind whatever is already queued: the scheduler keeps at most one
+//! command in flight so that this is at most one exchange.
 //!
 //! # Exit
 //! The thread exits when the handle is dropped (the queue closes; whatever is running finishes
@@ -286,8 +288,8 @@ impl RadioHandle {
         *self.exit.borrow()
     }
 
-    /// Resolves when the thread has stopped and released the dongle. Usable after the handle is
-    /// gone: hold on to the returned future's receiver by calling this before dropping it.
+    /// Resolves when the thread has stopped and released the dongle. The future does not
+    /// borrow the handle: take it before dropping the handle to wait for the thread to finish.
     pub fn exited(&self) -> impl core::future::Future<Output = ThreadExit> + Send + 'static {
         let mut exit = self.exit.clone();
         async move {

@@ -235,12 +235,15 @@ pub fn open_dongle(
     let infos: Vec<DongleInfo> = found.iter().map(|(_, i)| i.clone()).collect();
     let first = select_dongle(&infos, wanted)?;
     let candidates = found.iter().skip(first).filter(|(_, i)| i.accessible);
-    let mut last = RadioError::Usb(rusb::Error::Busy);
+    let mut last = RadioError::NotFound {
+        wanted: wanted.to_string(),
+        found: infos.len(),
+    };
     for (dev, info) in candidates {
         match dev.open() {
             Ok(h) => return Ok((h, info.clone())),
             Err(rusb::Error::Busy) if *wanted == Dongle::Any => {
-                last = RadioError::Usb(rusb::Error::Busy);
+                last = RadioError::from_usb(rusb::Error::Busy, &info.describe());
             }
             Err(e) => return Err(RadioError::from_usb(e, &info.describe())),
         }
@@ -269,6 +272,9 @@ pub fn open_crazyradio(
     let radio = super::Crazyradio::open(handle, config).map_err(|e| match e {
         // The open sequence names no dongle; the caller wants to know which one refused.
         RadioError::PermissionDenied { .. } => RadioError::PermissionDenied {
+            device: info.describe(),
+        },
+        RadioError::Busy { .. } => RadioError::Busy {
             device: info.describe(),
         },
         other => other,
