@@ -88,7 +88,6 @@ const MAX_DRAIN_READS: usize = 16;
 pub struct Crazyradio<D> {
     dev: D,
     info: RadioInfo,
-    caps: Capabilities,
     config: RadioConfig,
     /// What the dongle's registers hold, when known.
     dongle: Option<RadioSettings>,
@@ -134,7 +133,6 @@ impl<D: UsbDevice> Crazyradio<D> {
                 capabilities: version.capabilities(),
                 outdated,
             },
-            caps: version.capabilities(),
             config: RadioConfig::default(),
             dongle: None,
             stats: RadioStats::default(),
@@ -146,12 +144,12 @@ impl<D: UsbDevice> Crazyradio<D> {
             radio.control(&t)?;
         }
         radio.dongle = Some(RadioSettings::default());
-        if radio.caps.radio_mode {
+        if radio.info.capabilities.radio_mode {
             // A sniffer-mode 2.0 would not answer as a PTX; a refusal means the firmware has
             // no such mode to be stuck in.
             radio.control_optional(VendorRequest::SetRadioMode(RadioMode::Normal))?;
         }
-        if radio.caps.inline_mode && config.inline_mode != InlineMode::Off {
+        if radio.info.capabilities.inline_mode && config.inline_mode != InlineMode::Off {
             let tries: &[InlineMode] = match config.inline_mode {
                 InlineMode::OnWithRssi => &[InlineMode::OnWithRssi, InlineMode::On],
                 _ => &[InlineMode::On],
@@ -172,7 +170,7 @@ impl<D: UsbDevice> Crazyradio<D> {
     }
 
     pub fn capabilities(&self) -> Capabilities {
-        self.caps
+        self.info.capabilities
     }
 
     pub fn stats(&self) -> RadioStats {
@@ -276,17 +274,20 @@ impl<D: UsbDevice> Crazyradio<D> {
 
     /// Channels of `request` this dongle can transmit on at `rate`.
     fn scan_channels(&self, request: &ScanRequest, rate: DataRate) -> Vec<RadioChannel> {
-        if rate == DataRate::Rate250K && !self.caps.rate_250k {
+        if rate == DataRate::Rate250K && !self.info.capabilities.rate_250k {
             return Vec::new();
         }
-        let last = request.last.get().min(self.caps.max_tx_channel);
+        let last = request
+            .last
+            .get()
+            .min(self.info.capabilities.max_tx_channel);
         (request.first.get()..=last)
             .filter_map(RadioChannel::new)
             .collect()
     }
 
     fn scan_firmware(&mut self, request: &ScanRequest) -> Result<Vec<ScanHit>, RadioError> {
-        if !self.caps.firmware_scan {
+        if !self.info.capabilities.firmware_scan {
             return Err(RadioError::Unsupported {
                 what: "firmware channel scan",
                 version: self.info.version,
@@ -329,7 +330,7 @@ impl<D: UsbDevice> Crazyradio<D> {
             hits.extend(
                 found
                     .into_iter()
-                    .filter(|c| c.get() <= self.caps.max_tx_channel)
+                    .filter(|c| c.get() <= self.info.capabilities.max_tx_channel)
                     .map(|channel| ScanHit {
                         channel,
                         rate,
@@ -361,8 +362,8 @@ impl<D: UsbDevice> Crazyradio<D> {
     /// Refuse settings the dongle would accept and then not transmit with, before spending a
     /// transfer on them.
     fn check_air(&self, channel: RadioChannel, rate: DataRate) -> Result<(), RadioError> {
-        if (rate == DataRate::Rate250K && !self.caps.rate_250k)
-            || channel.get() > self.caps.max_tx_channel
+        if (rate == DataRate::Rate250K && !self.info.capabilities.rate_250k)
+            || channel.get() > self.info.capabilities.max_tx_channel
         {
             Err(RadioError::InvalidSettings { channel, rate })
         } else {
@@ -371,7 +372,7 @@ impl<D: UsbDevice> Crazyradio<D> {
     }
 
     fn check_broadcast(&self, target: BroadcastTarget) -> Result<(), RadioError> {
-        if !self.caps.broadcast {
+        if !self.info.capabilities.broadcast {
             return Err(RadioError::Unsupported {
                 what: "no-ack broadcast",
                 version: self.info.version,
@@ -968,7 +969,7 @@ mod tests {
         // error: pretend the driver thinks channel 110 is fine by lying about the version.
         let fake = FakeCrazyradio::cr2();
         let mut radio = open(&fake);
-        radio.caps.max_tx_channel = 125;
+        radio.info.capabilities.max_tx_channel = 125;
         assert!(matches!(
             radio.exchange(target(110, 0xE7E7E7E701), &[0xFF]),
             Err(RadioError::InvalidSettings { .. })
