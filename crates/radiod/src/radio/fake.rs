@@ -643,3 +643,95 @@ impl UsbDevice for FakeCrazyradio {
         Ok(st.serial.clone())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const T: Duration = Duration::from_millis(10);
+
+    fn out(f: &mut FakeCrazyradio, request: u8, value: u16, data: &[u8]) -> rusb::Result<usize> {
+        f.write_control(REQUEST_TYPE_OUT, request, value, 0, data, T)
+    }
+
+    #[test]
+    fn ep0_channel_address_rate_and_ack_leave_inline_mode() {
+        use usb::request as r;
+        for (req, value, data) in [
+            (r::SET_RADIO_CHANNEL, 10, &[][..]),
+            (r::SET_RADIO_ADDRESS, 0, &[1, 2, 3, 4, 5][..]),
+            (r::SET_DATA_RATE, 1, &[][..]),
+            (r::ACK_ENABLE, 1, &[][..]),
+        ] {
+            let mut f = FakeCrazyradio::cr2();
+            out(&mut f, r::SET_INLINE_MODE, 1, &[]).expect("2.0 has inline mode");
+            out(&mut f, r::SET_RADIO_POWER, 2, &[]).expect("power");
+            assert_eq!(f.state().inline_mode, InlineMode::On, "power keeps it");
+            out(&mut f, req, value, data).expect("accepted");
+            assert_eq!(f.state().inline_mode, InlineMode::Off, "request {req:#04x}");
+        }
+    }
+
+    #[test]
+    fn requests_the_firmware_lacks_stall() {
+        use usb::request as r;
+        let mut pa = FakeCrazyradio::pa();
+        assert_eq!(
+            out(&mut pa, r::SET_INLINE_MODE, 1, &[]),
+            Err(rusb::Error::Pipe)
+        );
+        assert_eq!(
+            out(&mut pa, r::SET_RADIO_MODE, 0, &[]),
+            Err(rusb::Error::Pipe)
+        );
+        assert_eq!(out(&mut pa, 0x77, 0, &[]), Err(rusb::Error::Pipe));
+        let mut old = FakeCrazyradio::new(0x0040);
+        assert_eq!(
+            out(&mut old, r::SCAN_CHANNELS, 0, &[0xFF]),
+            Err(rusb::Error::Pipe)
+        );
+        let mut cr2 = FakeCrazyradio::cr2();
+        assert_eq!(
+            out(&mut cr2, r::SET_INLINE_MODE, 3, &[]),
+            Err(rusb::Error::Pipe)
+        );
+        assert_eq!(
+            out(&mut cr2, r::SET_RADIO_MODE, 2, &[]),
+            Err(rusb::Error::Pipe)
+        );
+        assert_eq!(
+            out(&mut cr2, r::SET_RADIO_ADDRESS, 0, &[1, 2, 3]),
+            Err(rusb::Error::Pipe)
+        );
+        // Everything is logged, refused or not.
+        assert_eq!(cr2.take_controls().len(), 3);
+    }
+
+    #[test]
+    fn no_ack_transfers_split_in_halves() {
+        let mut f = FakeCrazyradio::pa_dev();
+        out(&mut f, usb::request::ACK_ENABLE, 0, &[]).expect("ack off");
+        f.write_bulk(EP_OUT, &[7; 40], T).expect("pair");
+        f.write_bulk(EP_OUT, &[8; 12], T).expect("single");
+        assert_eq!(f.write_bulk(EP_OUT, &[9; 33], T), Err(rusb::Error::Pipe));
+        let st = f.state();
+        let lens: Vec<usize> = st.air.iter().map(|p| p.payload.len()).collect();
+        assert_eq!(lens, vec![20, 20, 12]);
+        assert!(st.pending_in.is_empty(), "nothing to read with ack off");
+        drop(st);
+        let mut buf = [0; 64];
+        assert_eq!(f.read_bulk(EP_IN, &mut buf, T), Err(rusb::Error::Timeout));
+    }
+
+    #[test]
+    fn bootloader_and_unplug_take_the_device_away() {
+        let mut f = FakeCrazyradio::pa();
+        out(&mut f, usb::request::LAUNCH_BOOTLOADER, 0, &[]).expect("accepted");
+        assert!(f.state().bootloader_launched);
+        assert_eq!(f.bcd_device(), Err(rusb::Error::NoDevice));
+        let mut g = FakeCrazyradio::cr2();
+        g.unplug();
+        assert_eq!(g.write_bulk(EP_OUT, &[0xFF], T), Err(rusb::Error::NoDevice));
+        assert_eq!(g.reset(), Err(rusb::Error::NoDevice));
+    }
+}
