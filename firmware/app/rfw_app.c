@@ -5,7 +5,7 @@
  * Target: bitcraze/crazyflie-firmware 2023.11 (Kbuild out-of-tree builds,
  * out-of-tree controller taking a stabilizerStep_t). Written from the
  * firmware's public headers (app.h, crtp.h, controller.h, stabilizer_types.h,
- * pm.h, usec_time.h, log.h); no firmware code is copied. Not built or flown
+ * pm.h, usec_time.h, log.h, configblock.h); no firmware code is copied. Not built or flown
  * here: no firmware checkout is available, so this file is reviewed only.
  *
  * What runs where:
@@ -31,6 +31,7 @@
 #include "task.h"
 
 #include "app.h"
+#include "configblock.h"
 #include "controller.h"
 #include "crtp.h"
 #include "log.h"
@@ -154,6 +155,8 @@ void appMain(void)
     TickType_t last_wake;
 
     rfw_config_default(&cfg);
+    /* Packed position data (port 12 channel 2) is keyed by the address's low byte. */
+    cfg.address_id = (uint8_t)(configblockGetRadioAddress() & 0xFFu);
     rfw_init(&vehicle, &cfg);
     lock = xSemaphoreCreateMutexStatic(&lock_buf);
 

@@ -278,6 +278,38 @@ static void test_port12_rejects(void)
     enc_position(b, 1.0f, 2.0f, 3.0f, 0.0f);
     REJECT_SILENT(12, 2, b, 16, RFW_EINVAL);
     REJECT_SILENT(12, 0, b, 0, RFW_EINVAL);
+    /* packed: whole 9-byte items only, 1 to 3 of them */
+    REJECT_SILENT(12, 2, b, 0, RFW_EINVAL);
+    REJECT_SILENT(12, 2, b, 10, RFW_EINVAL);
+    REJECT_SILENT(12, 3, b, 9, RFW_ENOENT);
+}
+
+static void put_packed(uint8_t *it, uint8_t id, int16_t x, int16_t y, int16_t z, int16_t yaw)
+{
+    it[0] = id;
+    rfw_put_u16(it + 1, (uint16_t)x);
+    rfw_put_u16(it + 3, (uint16_t)y);
+    rfw_put_u16(it + 5, (uint16_t)z);
+    rfw_put_u16(it + 7, (uint16_t)yaw);
+}
+
+/* Channel 2: a vehicle takes only the item carrying its address byte. */
+static void test_port12_packed(void)
+{
+    uint8_t b[27];
+    uint8_t r[RFW_MAX_PAYLOAD];
+    size_t rl;
+    fresh();
+    put_packed(b, 0x01, 100, 200, -300, 0);
+    put_packed(b + 9, 0xE7, 1500, -250, -1000, 15708);
+    put_packed(b + 18, 0x03, 0, 0, 0, 0);
+    CHECK(send(&pv, 11, 12, 2, b, 27, r, &rl) == RFW_OK && rl == 0);
+    CHECK(pv.pos_m.x == 1.5f && pv.pos_m.y == -0.25f && pv.pos_m.z == -1.0f);
+    CHECK(pv.yaw_mocap > 1.5707f && pv.yaw_mocap < 1.5709f && pv.pos_rx_us == 11);
+    /* another vehicle's items only: valid, and nothing changes */
+    put_packed(b, 0x02, 1, 2, 3, 4);
+    memcpy(&snap, &pv, sizeof pv);
+    CHECK(send(&pv, 12, 12, 2, b, 9, r, &rl) == RFW_OK && untouched());
 }
 
 static void test_other_ports_and_oversize(void)
@@ -325,4 +357,5 @@ void suite_protocol(void)
     RUN(test_port12_rejects);
     RUN(test_other_ports_and_oversize);
     RUN(test_port12_layout);
+    RUN(test_port12_packed);
 }

@@ -708,7 +708,7 @@ impl Service for Computation {
 pub const FLAG_RESET_CONTROLLERS: u8 = 0x01;
 
 /// Port 12 (send-only, NED frame).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
 #[cfg_attr(feature = "serde", serde(tag = "kind", rename_all = "snake_case"))]
 pub enum ThesisCommander {
@@ -733,6 +733,68 @@ pub enum ThesisCommander {
         #[cfg_attr(feature = "serde", serde(default))]
         reserved_flags: u8,
     },
+    /// Ch 2: position data for up to three vehicles in one (broadcast) packet; each vehicle
+    /// takes the item whose `id` is the low byte of its radio address.
+    PositionPacked {
+        items: ArrayVec<PackedPosition, MAX_PACKED_POSITIONS>,
+    },
+}
+
+/// Items in one port-12 channel-2 packet: 3 × 9 bytes fit in 30.
+pub const MAX_PACKED_POSITIONS: usize = 3;
+
+/// One vehicle's item in [`ThesisCommander::PositionPacked`]: `{id u8, x, y, z i16 mm,
+/// yaw i16 in 1e-4 rad}`. Millimetres cover ±32.767 m; 1e-4 rad covers ±π with room to spare.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct PackedPosition {
+    /// Low byte of the target vehicle's radio address.
+    pub id: u8,
+    pub x_mm: i16,
+    pub y_mm: i16,
+    pub z_mm: i16,
+    /// Yaw in units of 1e-4 rad.
+    pub yaw_e4rad: i16,
+}
+
+impl PackedPosition {
+    /// From metres and radians, rounded to the wire's resolution. Refuses non-finite values
+    /// and values the wire cannot carry.
+    pub fn from_si(id: u8, pos_m: [f32; 3], yaw_rad: f32) -> Result<PackedPosition, EncodeError> {
+        fn scaled(v: f32, scale: f32, field: &'static str) -> Result<i16, EncodeError> {
+            if !v.is_finite() {
+                return Err(EncodeError::NonFinite { field });
+            }
+            let s = (v * scale).round();
+            if s < f32::from(i16::MIN) || s > f32::from(i16::MAX) {
+                return Err(EncodeError::Invalid {
+                    field,
+                    reason: "outside the packed range",
+                });
+            }
+            // In range and integral: the cast is exact.
+            Ok(s as i16)
+        }
+        Ok(PackedPosition {
+            id,
+            x_mm: scaled(pos_m[0], 1000.0, "x_m")?,
+            y_mm: scaled(pos_m[1], 1000.0, "y_m")?,
+            z_mm: scaled(pos_m[2], 1000.0, "z_m")?,
+            yaw_e4rad: scaled(yaw_rad, 10_000.0, "yaw_rad")?,
+        })
+    }
+
+    /// Metres and radians.
+    pub fn to_si(&self) -> ([f32; 3], f32) {
+        (
+            [
+                f32::from(self.x_mm) / 1000.0,
+                f32::from(self.y_mm) / 1000.0,
+                f32::from(self.z_mm) / 1000.0,
+            ],
+            f32::from(self.yaw_e4rad) / 10_000.0,
+        )
+    }
 }
 
 impl Service for ThesisCommander {
@@ -764,6 +826,30 @@ impl Service for ThesisCommander {
                     reserved_flags: flags & !FLAG_RESET_CONTROLLERS,
                 }
             }
+            2 => {
+                if payload.is_empty() || payload.len() % 9 != 0 {
+                    return Err(DecodeError::Invalid {
+                        field: "packed positions",
+                        reason: "not a whole number of 9-byte items",
+                    });
+                }
+                let mut items = ArrayVec::new();
+                while r.remaining() > 0 {
+                    let item = PackedPosition {
+                        id: r.u8("id")?,
+                        x_mm: r.i16("x_mm")?,
+                        y_mm: r.i16("y_mm")?,
+                        z_mm: r.i16("z_mm")?,
+                        yaw_e4rad: r.i16("yaw_e4rad")?,
+                    };
+                    items.try_push(item).map_err(|_| DecodeError::TooLong {
+                        what: "packed positions",
+                        len: payload.len() / 9,
+                        max: MAX_PACKED_POSITIONS,
+                    })?;
+                }
+                ThesisCommander::PositionPacked { items }
+            }
             _ => return Err(unknown_channel(Self::PORT, channel)),
         };
         r.finish("thesis commander packet")?;
@@ -774,11 +860,28 @@ impl Service for ThesisCommander {
         match self {
             ThesisCommander::PositionData { .. } => Channel::C0,
             ThesisCommander::Setpoint { .. } => Channel::C1,
+            ThesisCommander::PositionPacked { .. } => Channel::C2,
         }
     }
 
     fn encode_payload(&self, w: &mut Writer) -> Result<(), EncodeError> {
         match *self {
+            ThesisCommander::PositionPacked { ref items } => {
+                if items.is_empty() {
+                    return Err(EncodeError::Invalid {
+                        field: "items",
+                        reason: "a packed position packet needs at least one item",
+                    });
+                }
+                for it in items {
+                    w.u8(it.id)?;
+                    w.i16(it.x_mm)?;
+                    w.i16(it.y_mm)?;
+                    w.i16(it.z_mm)?;
+                    w.i16(it.yaw_e4rad)?;
+                }
+                Ok(())
+            }
             ThesisCommander::PositionData {
                 x_m,
                 y_m,
@@ -1183,7 +1286,7 @@ mod tests {
             reset_controllers: true,
             reserved_flags: 0x80,
         };
-        check(UP, m, &sp);
+        check(UP, m.clone(), &sp);
         let b = Message::ThesisCommander(m).to_bytes().unwrap();
         assert_eq!(b.first(), Some(&0xCD));
         let mut nan = sp.clone();
@@ -1197,9 +1300,38 @@ mod tests {
             Err(DecodeError::Truncated { .. })
         ));
         assert!(matches!(
-            ThesisCommander::decode(UP, Channel::C2, &sp),
+            ThesisCommander::decode(UP, Channel::C3, &sp),
             Err(DecodeError::UnknownChannel { .. })
         ));
+        // Packed: whole 9-byte items, one to three.
+        assert!(ThesisCommander::decode(UP, Channel::C2, &sp).is_err());
+        assert!(ThesisCommander::decode(UP, Channel::C2, &[]).is_err());
+        assert!(ThesisCommander::decode(UP, Channel::C2, &[0; 10]).is_err());
+        let packed = ThesisCommander::decode(
+            UP,
+            Channel::C2,
+            &[0xE7, 0xDC, 0x05, 0x06, 0xFF, 0x18, 0xFC, 0x5C, 0x3D],
+        )
+        .unwrap();
+        let ThesisCommander::PositionPacked { items } = &packed else {
+            panic!("{packed:?}")
+        };
+        assert_eq!(
+            items.as_slice(),
+            &[PackedPosition {
+                id: 0xE7,
+                x_mm: 1500,
+                y_mm: -250,
+                z_mm: -1000,
+                yaw_e4rad: 15708
+            }]
+        );
+        assert_eq!(
+            PackedPosition::from_si(0xE7, [1.5, -0.25, -1.0], std::f32::consts::FRAC_PI_2).unwrap(),
+            items[0]
+        );
+        assert!(PackedPosition::from_si(1, [40.0, 0.0, 0.0], 0.0).is_err());
+        assert!(PackedPosition::from_si(1, [f32::NAN, 0.0, 0.0], 0.0).is_err());
         let bad = ThesisCommander::Setpoint {
             x_m: 0.0,
             y_m: 0.0,
@@ -1411,6 +1543,22 @@ mod tests {
                     reserved_flags: flags & 0xFE
                 }
             ),
+            prop::collection::vec(
+                (any::<u8>(), any::<i16>(), any::<i16>(), any::<i16>(), any::<i16>()),
+                1..=MAX_PACKED_POSITIONS
+            )
+            .prop_map(|v| ThesisCommander::PositionPacked {
+                items: v
+                    .into_iter()
+                    .map(|(id, x_mm, y_mm, z_mm, yaw_e4rad)| PackedPosition {
+                        id,
+                        x_mm,
+                        y_mm,
+                        z_mm,
+                        yaw_e4rad
+                    })
+                    .collect()
+            }),
         ]
     }
 

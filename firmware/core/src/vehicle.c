@@ -62,6 +62,7 @@ void rfw_config_default(rfw_config *c)
     c->computation_rate_hz = 100;
     rfw_loc_default_params(&c->loc);
     c->neighbour_timeout_ms = 1000;
+    c->address_id = 0xE7u; /* factory address E7E7E7E7E7 */
 }
 
 static int gains_valid(const rfw_pid_gains *g)
@@ -652,11 +653,62 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
 
 /* ------------------------------------------------------------- port 12 */
 
+/* One mocap sample (port 12 channel 0, or this vehicle's item of channel 2). */
+static void accept_position(rfw_vehicle *v, uint64_t now_us, rfw_vec3 pos, float yaw)
+{
+    /* Backward difference between successive mocap samples (7.2.2);
+     * a gap longer than the watchdog timeout makes it meaningless. */
+    if (v->have_pos && now_us > v->pos_rx_us &&
+        now_us - v->pos_rx_us <= (uint64_t)v->cfg.position_timeout_ms * 1000u) {
+        float dt = (float)(now_us - v->pos_rx_us) * 1e-6f;
+        v->vel_m_s.x = (pos.x - v->pos_m.x) / dt;
+        v->vel_m_s.y = (pos.y - v->pos_m.y) / dt;
+        v->vel_m_s.z = (pos.z - v->pos_m.z) / dt;
+    } else {
+        v->vel_m_s.x = v->vel_m_s.y = v->vel_m_s.z = 0.0f;
+    }
+    v->pos_m = pos;
+    v->yaw_mocap = rfw_wrap_pi(yaw);
+    v->have_pos = 1;
+    v->pos_rx_us = now_us;
+    v->count.position_rx++;
+}
+
+/* Channel 2: 1-3 items of {id u8, x, y, z i16 mm, yaw i16 in 1e-4 rad}, broadcast to every
+ * vehicle on the channel; each takes the item whose id is its address byte. A packet without
+ * this vehicle's item is valid and changes nothing. */
+static int port12_packed(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t len)
+{
+    size_t i;
+    if (len == 0 || len > RFW_PACKED_POS_MAX * RFW_PACKED_POS_BYTES ||
+        len % RFW_PACKED_POS_BYTES != 0) {
+        return RFW_EINVAL;
+    }
+    for (i = 0; i < len; i += RFW_PACKED_POS_BYTES) {
+        const uint8_t *it = p + i;
+        if (it[0] == v->cfg.address_id) {
+            rfw_vec3 pos;
+            pos.x = (float)(int16_t)rfw_get_u16(it + 1) / 1000.0f;
+            pos.y = (float)(int16_t)rfw_get_u16(it + 3) / 1000.0f;
+            pos.z = (float)(int16_t)rfw_get_u16(it + 5) / 1000.0f;
+            accept_position(v, now_us, pos, (float)(int16_t)rfw_get_u16(it + 7) / 10000.0f);
+            return RFW_OK;
+        }
+    }
+    return RFW_OK;
+}
+
 static int port12(rfw_vehicle *v, uint64_t now_us, uint8_t ch, const uint8_t *p, size_t len)
 {
     float f[4];
     int i;
-    if ((ch == 0 && len != 16) || (ch == 1 && len != 19) || ch > 1) {
+    if (ch == 2) {
+        return port12_packed(v, now_us, p, len);
+    }
+    if (ch > 2) {
+        return RFW_ENOENT;
+    }
+    if ((ch == 0 && len != 16) || (ch == 1 && len != 19)) {
         return RFW_EINVAL;
     }
     for (i = 0; i < 4; i++) {
@@ -671,22 +723,7 @@ static int port12(rfw_vehicle *v, uint64_t now_us, uint8_t ch, const uint8_t *p,
         pos.x = f[0];
         pos.y = f[1];
         pos.z = f[2];
-        /* Backward difference between successive mocap samples (7.2.2);
-         * a gap longer than the watchdog timeout makes it meaningless. */
-        if (v->have_pos && now_us > v->pos_rx_us &&
-            now_us - v->pos_rx_us <= (uint64_t)v->cfg.position_timeout_ms * 1000u) {
-            float dt = (float)(now_us - v->pos_rx_us) * 1e-6f;
-            v->vel_m_s.x = (pos.x - v->pos_m.x) / dt;
-            v->vel_m_s.y = (pos.y - v->pos_m.y) / dt;
-            v->vel_m_s.z = (pos.z - v->pos_m.z) / dt;
-        } else {
-            v->vel_m_s.x = v->vel_m_s.y = v->vel_m_s.z = 0.0f;
-        }
-        v->pos_m = pos;
-        v->yaw_mocap = rfw_wrap_pi(f[3]);
-        v->have_pos = 1;
-        v->pos_rx_us = now_us;
-        v->count.position_rx++;
+        accept_position(v, now_us, pos, f[3]);
         return RFW_OK;
     }
     v->sp.x = f[0];

@@ -41,6 +41,10 @@ enum {
 /* Setpoint flags (port 12 channel 1). */
 #define RFW_SP_FLAG_RESET 0x01u
 
+/* Port 12 channel 2: packed position data, up to 3 vehicles per (broadcast) packet. */
+#define RFW_PACKED_POS_BYTES 9u
+#define RFW_PACKED_POS_MAX 3u
+
 /* Flight mode, driven by the position watchdog. */
 typedef enum {
     RFW_MODE_IDLE = 0,     /* not armed, no position, or base thrust 0: motors off */
@@ -64,6 +68,8 @@ typedef struct {
     uint16_t computation_rate_hz;     /* 100 */
     rfw_loc_params loc;
     uint32_t neighbour_timeout_ms;    /* 1000 (thesis 8.4.2) */
+    uint8_t address_id;               /* 0xE7: low byte of the radio address, picks this
+                                       * vehicle's item out of packed position data */
 } rfw_config;
 
 /* The controller's setpoint (port 12 channel 1), NED metres and radians. */
