@@ -196,24 +196,17 @@ impl NatNetClient {
 
     /// Feeds one received datagram (from the command or the data socket).
     pub fn handle_datagram(&mut self, now: Duration, bytes: &[u8]) -> Result<(), NatNetError> {
-        // SERVERINFO and text messages decode without a version; use a placeholder until the
-        // server has told us its own.
-        let version = self.version();
-        let msg = match decode(bytes, version.unwrap_or(Version::V3_0), &self.config.limits) {
-            Err(NatNetError::UnsupportedVersion { .. } | NatNetError::Truncated { .. })
-                if version.is_none() && is_versioned(bytes) =>
-            {
-                return Err(NatNetError::VersionUnknown {
-                    what: "frame or model definition",
-                });
-            }
-            other => other?,
-        };
-        if version.is_none() && matches!(msg, Message::FrameOfData(_) | Message::ModelDef(_)) {
+        // Frames and model definitions can only be read once SERVERINFO has said which
+        // bitstream the server speaks; everything else decodes the same in every version.
+        let Some(version) = self
+            .version()
+            .or_else(|| (!is_versioned(bytes)).then_some(Version::V3_0))
+        else {
             return Err(NatNetError::VersionUnknown {
                 what: "frame or model definition",
             });
-        }
+        };
+        let msg = decode(bytes, version, &self.config.limits)?;
         match msg {
             Message::ServerInfo(info) => {
                 let first = self.server.is_none();
