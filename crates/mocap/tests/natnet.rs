@@ -812,3 +812,84 @@ proptest! {
         round_trip(&msg, Version::V4_1);
     }
 }
+
+#[test]
+fn client_retries_and_keeps_alive_only_in_unicast() {
+    let kinds = |c: &mut NatNetClient, now: Duration| -> Vec<u16> {
+        std::iter::from_fn(|| c.poll_transmit(now))
+            .map(|p| u16::from_le_bytes([p[0], p[1]]))
+            .collect()
+    };
+    let mut c = NatNetClient::new(ClientConfig::default());
+    c.start(Duration::ZERO);
+    assert_eq!(kinds(&mut c, Duration::ZERO), vec![id::NAT_CONNECT]);
+    assert_eq!(kinds(&mut c, Duration::from_millis(500)), vec![]);
+    assert_eq!(c.poll_timeout(), Some(Duration::from_secs(1)));
+    // Unanswered: NAT_CONNECT again after the retry interval.
+    assert_eq!(kinds(&mut c, Duration::from_secs(1)), vec![id::NAT_CONNECT]);
+
+    // Multicast server: model definitions are requested, no keep-alives follow.
+    let info = server_info();
+    let bytes = encode(&Message::ServerInfo(info), Version::V4_1).unwrap();
+    c.handle_datagram(Duration::from_secs(2), &bytes).unwrap();
+    assert_eq!(
+        kinds(&mut c, Duration::from_secs(2)),
+        vec![id::NAT_REQUEST_MODELDEF]
+    );
+    let models = ModelDef::default();
+    let bytes = encode(&Message::ModelDef(models), Version::V4_1).unwrap();
+    c.handle_datagram(Duration::from_secs(2), &bytes).unwrap();
+    assert!(!c.is_unicast());
+    assert_eq!(kinds(&mut c, Duration::from_secs(20)), vec![]);
+    assert_eq!(c.poll_timeout(), None);
+
+    // A frame flagging a model change triggers one new MODELDEF request.
+    let mut f = expected_frame(true);
+    f.params = 0x02;
+    let bytes = encode(&Message::FrameOfData(f), Version::V4_1).unwrap();
+    c.handle_datagram(Duration::from_secs(21), &bytes).unwrap();
+    c.handle_datagram(Duration::from_secs(21), &bytes).unwrap();
+    assert_eq!(
+        kinds(&mut c, Duration::from_secs(21)),
+        vec![id::NAT_REQUEST_MODELDEF]
+    );
+
+    // Unicast: keep-alives at the configured period.
+    let mut c = NatNetClient::new(ClientConfig::default());
+    c.start(Duration::ZERO);
+    let _ = kinds(&mut c, Duration::ZERO);
+    let mut info = server_info();
+    info.connection.as_mut().unwrap().multicast = false;
+    let bytes = encode(&Message::ServerInfo(info), Version::V4_1).unwrap();
+    c.handle_datagram(Duration::ZERO, &bytes).unwrap();
+    let bytes = encode(&Message::ModelDef(ModelDef::default()), Version::V4_1).unwrap();
+    c.handle_datagram(Duration::ZERO, &bytes).unwrap();
+    assert_eq!(
+        kinds(&mut c, Duration::ZERO),
+        vec![id::NAT_REQUEST_MODELDEF]
+    );
+    assert_eq!(kinds(&mut c, Duration::from_millis(999)), vec![]);
+    assert_eq!(
+        kinds(&mut c, Duration::from_secs(1)),
+        vec![id::NAT_KEEPALIVE]
+    );
+    assert_eq!(
+        kinds(&mut c, Duration::from_secs(2)),
+        vec![id::NAT_KEEPALIVE]
+    );
+}
+
+#[test]
+fn client_event_queue_is_bounded() {
+    let mut c = NatNetClient::new(ClientConfig::default());
+    c.start(Duration::ZERO);
+    let bytes = encode(&Message::ServerInfo(server_info()), Version::V4_1).unwrap();
+    c.handle_datagram(Duration::ZERO, &bytes).unwrap();
+    let frame = encode(&Message::FrameOfData(expected_frame(true)), Version::V4_1).unwrap();
+    for _ in 0..1000 {
+        c.handle_datagram(Duration::ZERO, &frame).unwrap();
+    }
+    let n = std::iter::from_fn(|| c.poll_event()).count();
+    assert_eq!(n, 64);
+    assert_eq!(c.dropped_events(), 1001 - 64);
+}

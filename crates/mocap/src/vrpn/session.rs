@@ -547,6 +547,12 @@ impl VrpnSession {
     }
 
     fn on_ping(&mut self, m: RawMessage<'_>) {
+        // A peer that pings without reading must not grow the outbox: past the cap, pings go
+        // unanswered (the peer's liveness check will then complain, which is accurate).
+        if self.outbox_bytes >= self.config.limits.max_outbox_bytes {
+            self.stats.skipped += 1;
+            return;
+        }
         let Some(name) = self.remote_senders.get(&m.header.sender).cloned() else {
             self.stats.unknown_sender += 1;
             return;
