@@ -526,6 +526,27 @@ fn bad_input_is_typed() {
     let mut bytes = golden_frame_4_1();
     bytes[4 + 8] = 99; // marker set byte size
     assert!(decode(&bytes, Version::V4_1, &lim).is_err());
+    // Bytes left over: after the declared payload, and inside it after the last field.
+    let mut long = golden_frame_3_1();
+    long.push(0);
+    assert_eq!(
+        decode(&long, Version::V3_1, &lim),
+        Err(NatNetError::TrailingBytes {
+            what: "datagram",
+            count: 1
+        })
+    );
+    let mut g = G(golden_frame_3_1()[4..].to_vec());
+    g.u32(0xDEAD_BEEF);
+    let padded = g.packet(id::NAT_FRAMEOFDATA);
+    assert!(matches!(
+        decode(&padded, Version::V3_1, &lim),
+        Err(NatNetError::TrailingBytes { what: "frame", .. })
+    ));
+    // ... tolerated past 4.1, whose additions this crate does not know.
+    let mut g = G(golden_frame_4_1()[4..].to_vec());
+    g.u32(0xDEAD_BEEF);
+    assert!(decode(&g.packet(id::NAT_FRAMEOFDATA), Version::new(4, 2), &lim).is_ok());
     // Oversize datagram.
     assert!(matches!(
         decode(&vec![0u8; 70_000], v, &lim),

@@ -156,6 +156,8 @@ pub enum NatNetError {
     UnknownDataset { kind: i32 },
     #[error("NatNet version {major}.{minor} is not supported (3.x and 4.x are)")]
     UnsupportedVersion { major: u8, minor: u8 },
+    #[error("NatNet {what} has {count} bytes left over after its last field")]
+    TrailingBytes { what: &'static str, count: usize },
     #[error("NatNet {what} arrived before SERVERINFO gave the stream version")]
     VersionUnknown { what: &'static str },
 }
@@ -427,8 +429,12 @@ impl Message {
 /// Decodes one datagram. `version` is the bitstream version the server streams (from its
 /// SERVERINFO); it only matters for NAT_MODELDEF and NAT_FRAMEOFDATA.
 ///
-/// Bytes after the declared payload are ignored (the header's length is authoritative); a
-/// payload shorter than declared is [`NatNetError::Truncated`].
+/// Layouts are exact: a datagram longer or shorter than its header declares, and a frame or
+/// model definition with bytes left over after its last field, are refused
+/// ([`NatNetError::TrailingBytes`], [`NatNetError::Truncated`]). Two tolerances, both for real
+/// servers: a frame's end-of-data tag may be absent, and versions past 4.1 (decoded with the
+/// 4.1 layout) may append fields after it. SERVERINFO and NAT_CONNECT are read by their known
+/// prefix, since clients and servers send several lengths of them.
 pub fn decode(packet: &[u8], version: Version, limits: &Limits) -> Result<Message, NatNetError> {
     if packet.len() > MAX_PACKET {
         return Err(NatNetError::PacketTooLarge {
@@ -440,6 +446,12 @@ pub fn decode(packet: &[u8], version: Version, limits: &Limits) -> Result<Messag
     let msg_id = r.u16("message id")?;
     let len = usize::from(r.u16("payload length")?);
     let payload = r.take(len, "payload")?;
+    if r.remaining() > 0 {
+        return Err(NatNetError::TrailingBytes {
+            what: "datagram",
+            count: r.remaining(),
+        });
+    }
     let mut p = Reader::new(payload, Order::Little);
     let d = Decoder { version, limits };
     Ok(match msg_id {
@@ -450,12 +462,16 @@ pub fn decode(packet: &[u8], version: Version, limits: &Limits) -> Result<Messag
         id::NAT_REQUEST_MODELDEF => Message::RequestModelDef,
         id::NAT_MODELDEF => {
             version.check_supported()?;
-            Message::ModelDef(d.model_def(&mut p)?)
+            let m = d.model_def(&mut p)?;
+            d.finish(&p, "model definitions")?;
+            Message::ModelDef(m)
         }
         id::NAT_REQUEST_FRAMEOFDATA => Message::RequestFrameOfData,
         id::NAT_FRAMEOFDATA => {
             version.check_supported()?;
-            Message::FrameOfData(d.frame(&mut p)?)
+            let f = d.frame(&mut p)?;
+            d.finish(&p, "frame")?;
+            Message::FrameOfData(f)
         }
         id::NAT_MESSAGESTRING => Message::MessageString(d.text(payload, "message string")?),
         id::NAT_DISCONNECT => Message::Disconnect,
@@ -471,6 +487,17 @@ struct Decoder<'l> {
 }
 
 impl Decoder<'_> {
+    fn finish(&self, r: &Reader<'_>, what: &'static str) -> Result<(), NatNetError> {
+        let newer = (self.version.major, self.version.minor) > (4, 1);
+        if r.remaining() > 0 && !newer {
+            return Err(NatNetError::TrailingBytes {
+                what,
+                count: r.remaining(),
+            });
+        }
+        Ok(())
+    }
+
     /// A fixed 256-byte, NUL-padded name field.
     fn fixed_name(&self, r: &mut Reader<'_>, what: &'static str) -> Result<String, NatNetError> {
         let raw = r.take(MAX_NAME_LEN + 1, what)?;
