@@ -10,8 +10,8 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use super::codec::{
-    decode, encode, ConnectRequest, Frame, Limits, Message, ModelDef, NatNetError, ServerInfo,
-    Version,
+    build_connect, build_keepalive, build_request_modeldef, decode, encode, Frame, Limits, Message,
+    ModelDef, NatNetError, ServerInfo, Version,
 };
 
 /// How frames reach the client.
@@ -110,13 +110,16 @@ impl NatNetClient {
 
     /// The NAT_CONNECT packet this client sends.
     pub fn connect_packet(&self) -> Vec<u8> {
-        let msg = Message::Connect(ConnectRequest {
-            app_name: self.config.app_name.chars().take(200).collect(),
-            app_version: [0, 1, 0, 0],
-            requested_version: self.config.requested_version,
-        });
-        // Only the fixed-size name can fail, and it was truncated to fit above.
-        encode(&msg, Version::V4_1).unwrap_or_default()
+        // The name field holds 255 bytes: cut at a character boundary that fits, and drop NULs,
+        // so that encoding cannot fail.
+        let mut name = String::new();
+        for c in self.config.app_name.chars().filter(|&c| c != '\0') {
+            if name.len() + c.len_utf8() > super::MAX_NAME_LEN {
+                break;
+            }
+            name.push(c);
+        }
+        build_connect(&name, self.config.requested_version).unwrap_or_default()
     }
 
     /// Queues NAT_CONNECT. Call once the command socket is ready.
@@ -132,7 +135,7 @@ impl NatNetClient {
     }
 
     fn queue_modeldef(&mut self, now: Duration) {
-        self.push_out(encode_simple(&Message::RequestModelDef));
+        self.push_out(build_request_modeldef());
         self.modeldef_sent_at = Some(now);
         self.modeldef_pending = true;
     }
@@ -257,7 +260,7 @@ impl NatNetClient {
                     .last_sent_at
                     .is_none_or(|t| now.saturating_sub(t) >= self.config.keepalive_interval)
             {
-                self.push_out(encode_simple(&Message::KeepAlive));
+                self.push_out(build_keepalive());
             }
         }
         let p = self.outbox.pop_front()?;

@@ -989,6 +989,32 @@ pub fn encode(msg: &Message, version: Version) -> Result<Vec<u8>, EncodeError> {
     Ok(w.buf)
 }
 
+/// NAT_CONNECT asking for `requested` (or the server's own bitstream when `None`).
+pub fn build_connect(app_name: &str, requested: Option<Version>) -> Result<Vec<u8>, EncodeError> {
+    let msg = Message::Connect(ConnectRequest {
+        app_name: app_name.to_owned(),
+        app_version: [0, 1, 0, 0],
+        requested_version: requested,
+    });
+    encode(&msg, Version::V4_1)
+}
+
+/// NAT_REQUEST_MODELDEF.
+pub fn build_request_modeldef() -> Vec<u8> {
+    header_only(super::id::NAT_REQUEST_MODELDEF)
+}
+
+/// NAT_KEEPALIVE.
+pub fn build_keepalive() -> Vec<u8> {
+    header_only(super::id::NAT_KEEPALIVE)
+}
+
+fn header_only(msg_id: u16) -> Vec<u8> {
+    let mut b = msg_id.to_le_bytes().to_vec();
+    b.extend(0u16.to_le_bytes());
+    b
+}
+
 fn check_version(v: Version) -> Result<(), EncodeError> {
     v.check_supported().map_err(|_| EncodeError::Unsupported {
         what: "version",

@@ -27,10 +27,10 @@ pub mod server;
 
 pub use client::{ClientConfig, ClientEvent, NatNetClient, StreamMode};
 pub use codec::{
-    decode, encode, AnalogData, ConnectRequest, ConnectionInfo, DataDescription, EncodeError,
-    Frame, LabeledMarker, Limits, MarkerSetData, Message, ModelDef, NatNetError, RigidBodyData,
-    RigidBodyDescription, RigidBodyMarker, ServerInfo, SkeletonData, Version, HEADER_LEN,
-    MAX_NAME_LEN, MAX_PACKET,
+    build_connect, build_keepalive, build_request_modeldef, decode, encode, AnalogData,
+    ConnectRequest, ConnectionInfo, DataDescription, EncodeError, Frame, LabeledMarker, Limits,
+    MarkerSetData, Message, ModelDef, NatNetError, RigidBodyData, RigidBodyDescription,
+    RigidBodyMarker, ServerInfo, SkeletonData, Version, HEADER_LEN, MAX_NAME_LEN, MAX_PACKET,
 };
 pub use server::{NatNetServer, ServerConfig};
 
