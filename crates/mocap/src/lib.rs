@@ -22,6 +22,22 @@
 //!   name length, and the TCP reassembly buffer by a cap. Every queue drops oldest when full
 //!   and says so where it is defined.
 //! - A tracked pose with a NaN or infinite component is an error, never an output.
+//! - Layouts are exact where the protocol allows it: a NatNet frame or model definition with
+//!   bytes missing or left over is refused (see [`natnet::decode`] for the two tolerances).
+//!
+//! # Checked against real peers
+//! - `tests/natnet_peer.rs`: the `natnet` crate (an independent Rust implementation) decodes
+//!   our frames, SERVERINFO and MODELDEF for 3.0–4.1, and we decode its synthetic frames.
+//! - `tests/python/mocap/test_motioncapture_peer.py`: libmotioncapture's Python bindings
+//!   (`motioncapture` on PyPI, with VRPN 07.38 inside) read cf1/cf2 from the `emit` example over
+//!   NatNet 3.0/3.1/4.0/4.1 unicast and over VRPN in both connection styles.
+//!
+//! # Libraries
+//! `natnet` (crates.io) is used as a test peer only, not as the decoder: this crate needs one
+//! sans-IO shape for NatNet and VRPN, client and emitter, with its own bounds and error types,
+//! and `natnet` requires Rust 1.92 (above the workspace's declared 1.85; fine for tests on the
+//! pinned toolchain). No VRPN crate exists worth depending on; the protocol facts come from
+//! VRPN's public `vrpn_Connection.C`, re-implemented here.
 #![cfg_attr(
     not(test),
     deny(

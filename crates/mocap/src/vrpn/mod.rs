@@ -5,8 +5,10 @@
 //! - **Connection styles.** *TCP-only*: the client connects to the server's port (3883 by
 //!   default). *UDP-then-TCP callback* (VRPN's default): the client listens on a TCP port and
 //!   lobs a UDP datagram `"<host> <port>\0"` ([`LobRequest`]) at the server's port; the server
-//!   connects back over TCP. Either way the rest runs over that TCP stream, driven by
-//!   [`VrpnSession`], identical for both styles.
+//!   connects back over TCP ([`CallbackRequester`] schedules the retries). Either way the rest
+//!   runs over that TCP stream, driven by [`VrpnSession`], identical for both styles; in the
+//!   callback style the client usually also announces a UDP port, and servers then send
+//!   tracker reports there ([`VrpnSession::handle_datagram`]).
 //! - **Cookie.** Each side first writes a 24-byte cookie: `"vrpn: ver. 07.35"`, two spaces, the
 //!   ASCII digit of the log mode it asks of its peer, then NULs ([`encode_cookie`]). A peer's
 //!   cookie must match up to the last `.` (the major version); a different minor version is
@@ -393,6 +395,58 @@ impl LobRequest {
     }
 }
 
+/// The client half of the callback style before the TCP stream exists: re-sends the lob
+/// datagram every `interval` until the caller reports that the server has connected back (VRPN
+/// clients do the same, since the datagram may be lost).
+#[derive(Debug, Clone)]
+pub struct CallbackRequester {
+    lob: Vec<u8>,
+    interval: std::time::Duration,
+    last_sent: Option<std::time::Duration>,
+    connected: bool,
+}
+
+impl CallbackRequester {
+    /// `listen` is where this client accepts the server's TCP connection.
+    pub fn new(listen: &LobRequest, interval: std::time::Duration) -> Result<Self, VrpnError> {
+        Ok(Self {
+            lob: listen.encode()?,
+            interval,
+            last_sent: None,
+            connected: false,
+        })
+    }
+
+    /// The lob datagram to send to the server's port now, if one is due.
+    pub fn poll_transmit(&mut self, now: std::time::Duration) -> Option<Vec<u8>> {
+        if self.connected
+            || self
+                .last_sent
+                .is_some_and(|t| now.saturating_sub(t) < self.interval)
+        {
+            return None;
+        }
+        self.last_sent = Some(now);
+        Some(self.lob.clone())
+    }
+
+    /// When the next lob is due (`None` once connected).
+    pub fn poll_timeout(&self) -> Option<std::time::Duration> {
+        if self.connected {
+            return None;
+        }
+        Some(
+            self.last_sent
+                .map_or(std::time::Duration::ZERO, |t| t + self.interval),
+        )
+    }
+
+    /// The server connected back: stop lobbing and start a [`VrpnSession`] on that stream.
+    pub fn handle_connected(&mut self) {
+        self.connected = true;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -428,6 +482,23 @@ mod tests {
         assert_eq!(used, 32);
         assert_eq!(raw.payload, b"abc");
         assert!(decode_message(&m[..31], 1 << 16).unwrap().is_none());
+    }
+
+    #[test]
+    fn callback_requester_retries_until_connected() {
+        use std::time::Duration;
+        let l = LobRequest {
+            host: "127.0.0.1".into(),
+            port: 4500,
+        };
+        let mut c = CallbackRequester::new(&l, Duration::from_secs(1)).unwrap();
+        assert_eq!(c.poll_transmit(Duration::ZERO), Some(l.encode().unwrap()));
+        assert_eq!(c.poll_transmit(Duration::from_millis(900)), None);
+        assert_eq!(c.poll_timeout(), Some(Duration::from_secs(1)));
+        assert!(c.poll_transmit(Duration::from_secs(1)).is_some());
+        c.handle_connected();
+        assert_eq!(c.poll_transmit(Duration::from_secs(5)), None);
+        assert_eq!(c.poll_timeout(), None);
     }
 
     #[test]
