@@ -36,8 +36,9 @@
 //! `natnet` (crates.io) is used as a test peer only, not as the decoder: this crate needs one
 //! sans-IO shape for NatNet and VRPN, client and emitter, with its own bounds and error types,
 //! and `natnet` requires Rust 1.92 (above the workspace's declared 1.85; fine for tests on the
-//! pinned toolchain). No VRPN crate exists worth depending on; the protocol facts come from
-//! VRPN's public `vrpn_Connection.C`, re-implemented here.
+//! pinned toolchain). For VRPN there is no crate to take: the VRPN project's own Rust port
+//! (vrpn-rs) is experimental, built around tokio, and not served by crates.io here. The
+//! protocol facts come from VRPN's public `vrpn_Connection.C` and are re-implemented here.
 #![cfg_attr(
     not(test),
     deny(
