@@ -8,7 +8,15 @@
 //! ```text
 //! cargo run -p mocap --example emit -- --natnet 127.0.0.1:1510 [--natnet-data-port 1511]
 //!     [--natnet-version 4.1] [--vrpn 127.0.0.1:3883] [--rate-hz 100] [--duration-s 30]
+//!     [--vrpn-capture FILE] [--vrpn-udp]
 //! ```
+//!
+//! `--vrpn-udp` sends tracker reports over UDP to the port a client announces (as VRPN servers
+//! do for low-latency messages in the callback style); without it everything goes over TCP.
+//!
+//! `--vrpn-capture` saves the first 64 KiB a VRPN client sends on its first connection (used to
+//! record real clients' handshakes as test vectors). On each VRPN disconnect the session's
+//! counters are logged, so a test can check that nothing a real client sent was rejected.
 //!
 //! NatNet is served unicast: NAT_CONNECT/NAT_REQUEST_MODELDEF on the command address are
 //! answered, and frames go to the data port on the IP of every client that connected (where
@@ -53,6 +61,8 @@ struct Args {
     vrpn: Option<SocketAddr>,
     rate_hz: f64,
     duration: Duration,
+    vrpn_capture: Option<std::path::PathBuf>,
+    vrpn_udp: bool,
 }
 
 fn parse_args() -> Result<Args> {
@@ -63,6 +73,8 @@ fn parse_args() -> Result<Args> {
         vrpn: None,
         rate_hz: 100.0,
         duration: Duration::from_secs(30),
+        vrpn_capture: None,
+        vrpn_udp: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -78,6 +90,8 @@ fn parse_args() -> Result<Args> {
             "--vrpn" => a.vrpn = Some(val()?.parse()?),
             "--rate-hz" => a.rate_hz = val()?.parse()?,
             "--duration-s" => a.duration = Duration::from_secs_f64(val()?.parse()?),
+            "--vrpn-capture" => a.vrpn_capture = Some(val()?.into()),
+            "--vrpn-udp" => a.vrpn_udp = true,
             other => bail!("unknown argument {other}"),
         }
     }
@@ -225,7 +239,11 @@ struct VrpnConn {
     session: VrpnSession,
     pending: Vec<u8>,
     alive: bool,
+    capture: Option<(std::path::PathBuf, Vec<u8>)>,
+    udp_sent: u64,
 }
+
+const MAX_CAPTURE_BYTES: usize = 64 * 1024;
 
 struct VrpnEmitter {
     listener: TcpListener,
@@ -233,10 +251,16 @@ struct VrpnEmitter {
     udp_out: UdpSocket,
     conns: Vec<VrpnConn>,
     lobbed: BTreeSet<SocketAddr>,
+    capture: Option<std::path::PathBuf>,
+    prefer_udp: bool,
 }
 
 impl VrpnEmitter {
-    fn new(addr: SocketAddr) -> Result<Self> {
+    fn new(
+        addr: SocketAddr,
+        capture: Option<std::path::PathBuf>,
+        prefer_udp: bool,
+    ) -> Result<Self> {
         let listener = TcpListener::bind(addr).with_context(|| format!("bind VRPN TCP {addr}"))?;
         listener.set_nonblocking(true)?;
         let lob_sock = UdpSocket::bind(addr).with_context(|| format!("bind VRPN UDP {addr}"))?;
@@ -249,6 +273,8 @@ impl VrpnEmitter {
             udp_out,
             conns: Vec::new(),
             lobbed: BTreeSet::new(),
+            capture,
+            prefer_udp,
         })
     }
 
@@ -260,13 +286,17 @@ impl VrpnEmitter {
         stream.set_nonblocking(true)?;
         stream.set_nodelay(true)?;
         eprintln!("vrpn: {how} {peer}");
-        let names = BODIES.iter().map(|b| b.0);
+        let mut config = SessionConfig::server(BODIES.iter().map(|b| b.0));
+        config.prefer_udp = self.prefer_udp;
         self.conns.push(VrpnConn {
             stream,
             peer,
-            session: VrpnSession::new(SessionConfig::server(names)),
+            session: VrpnSession::new(config),
             pending: Vec::new(),
             alive: true,
+            // Only the first connection is captured.
+            capture: self.capture.take().map(|p| (p, Vec::new())),
+            udp_sent: 0,
         });
         Ok(())
     }
@@ -304,7 +334,11 @@ impl VrpnEmitter {
         }
         self.conns.retain(|c| {
             if !c.alive {
-                eprintln!("vrpn: {} closed", c.peer);
+                let st = c.session.stats();
+                eprintln!(
+                    "vrpn: {} closed: messages={} rejected={} unknown_type={} unknown_sender={} udp_sent={}",
+                    c.peer, st.messages, st.rejected, st.unknown_type, st.unknown_sender, c.udp_sent
+                );
             }
             c.alive
         });
@@ -341,7 +375,15 @@ impl VrpnConn {
                     break;
                 }
                 Ok(n) => {
-                    if let Err(e) = self.session.handle_bytes(buf.get(..n).unwrap_or(&[])) {
+                    let bytes = buf.get(..n).unwrap_or(&[]);
+                    if let Some((path, cap)) = self.capture.as_mut() {
+                        let room = MAX_CAPTURE_BYTES.saturating_sub(cap.len());
+                        cap.extend_from_slice(bytes.get(..room.min(n)).unwrap_or(&[]));
+                        if let Err(e) = std::fs::write(&*path, &*cap) {
+                            eprintln!("vrpn: capture to {}: {e}", path.display());
+                        }
+                    }
+                    if let Err(e) = self.session.handle_bytes(bytes) {
                         eprintln!("vrpn: {}: {e}", self.peer);
                         self.alive = false;
                         break;
@@ -363,8 +405,15 @@ impl VrpnConn {
             match t.channel {
                 Channel::Tcp => self.pending.extend_from_slice(&t.bytes),
                 Channel::Udp => {
+                    // The peer's UDP port, on the IP its TCP stream comes from (not the host it
+                    // named), so the emitter only sends where it is already talking.
                     if let Some((_, port)) = self.session.peer_udp() {
-                        let _ = udp_out.send_to(&t.bytes, SocketAddr::new(self.peer.ip(), port));
+                        if udp_out
+                            .send_to(&t.bytes, SocketAddr::new(self.peer.ip(), port))
+                            .is_ok()
+                        {
+                            self.udp_sent += 1;
+                        }
                     }
                 }
             }
@@ -403,7 +452,11 @@ fn main() -> Result<()> {
         None => None,
     };
     let mut vrpn = match args.vrpn {
-        Some(addr) => Some(VrpnEmitter::new(addr)?),
+        Some(addr) => Some(VrpnEmitter::new(
+            addr,
+            args.vrpn_capture.clone(),
+            args.vrpn_udp,
+        )?),
         None => None,
     };
     let start = Instant::now();

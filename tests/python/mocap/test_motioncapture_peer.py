@@ -161,28 +161,42 @@ def test_natnet_unicast(emit_bin, version):
         )
         check_bodies(seen)
         assert "natnet: client 127.0.0.1" in em.log()
+        # The real client's own packets (NAT_CONNECT, NAT_REQUEST_MODELDEF) all decoded.
+        assert "bad command" not in em.log(), em.log()
     finally:
         em.stop()
 
 
+def wait_for(em, text, timeout_s=3.0):
+    deadline = time.time() + timeout_s
+    while text not in em.log() and time.time() < deadline:
+        time.sleep(0.05)
+    return text in em.log()
+
+
 @pytest.mark.parametrize(
-    "style,prefix,log_line",
+    "style,prefix,extra,log_line",
     [
-        ("udp-then-tcp-callback", "", "vrpn: called back"),
-        ("tcp-only", "tcp://", "vrpn: accepted"),
+        ("udp-then-tcp-callback", "", [], "vrpn: called back"),
+        # As real VRPN servers do: tracker reports over UDP to the port the client announced.
+        ("udp-then-tcp-callback, reports over udp", "", ["--vrpn-udp"], "vrpn: called back"),
+        ("tcp-only", "tcp://", [], "vrpn: accepted"),
     ],
 )
-def test_vrpn(emit_bin, style, prefix, log_line):
+def test_vrpn(emit_bin, style, prefix, extra, log_line):
     port = free_port()
-    em = Emitter(emit_bin, ["--vrpn", f"127.0.0.1:{port}"])
+    em = Emitter(emit_bin, ["--vrpn", f"127.0.0.1:{port}", *extra])
     try:
         seen = run_client("vrpn", {"hostname": f"{prefix}127.0.0.1:{port}"}, em)
         check_bodies(seen)
-        # Wait briefly for the log line: the emitter logs asynchronously to the client.
-        deadline = time.time() + 2
-        while log_line not in em.log() and time.time() < deadline:
-            time.sleep(0.05)
-        assert log_line in em.log(), f"{style}: connection style not used\n{em.log()}"
+        assert wait_for(em, log_line), f"{style}: connection style not used\n{em.log()}"
         assert "cookie ok" in em.log()
+        # The client has exited, so the emitter logs the session's counters on close: every
+        # message the real client sent (its name tables, pings) decoded and none was refused.
+        assert wait_for(em, " closed: "), em.log()
+        closed = [l for l in em.log().splitlines() if " closed: " in l][-1]
+        assert "rejected=0" in closed and "unknown_type=0" in closed, closed
+        if extra:
+            assert "udp_sent=0" not in closed, closed
     finally:
         em.stop()
