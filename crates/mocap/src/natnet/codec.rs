@@ -498,12 +498,14 @@ impl Decoder<'_> {
         Ok(())
     }
 
-    /// A fixed 256-byte, NUL-padded name field.
+    /// A fixed 256-byte, NUL-padded application name. Read lossily: it is only ever
+    /// displayed, and refusing a whole NAT_CONNECT or SERVERINFO over one odd byte in a client's
+    /// or server's name would cost a connection for nothing.
     fn fixed_name(&self, r: &mut Reader<'_>, what: &'static str) -> Result<String, NatNetError> {
         let raw = r.take(MAX_NAME_LEN + 1, what)?;
         let end = raw.iter().position(|&b| b == 0).unwrap_or(raw.len());
         let bytes = raw.get(..end).unwrap_or(raw);
-        String::from_utf8(bytes.to_vec()).map_err(|_| NatNetError::InvalidUtf8 { what })
+        Ok(String::from_utf8_lossy(bytes).into_owned())
     }
 
     fn name(&self, r: &mut Reader<'_>, what: &'static str) -> Result<String, NatNetError> {
