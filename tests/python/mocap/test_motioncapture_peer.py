@@ -147,7 +147,10 @@ def check_bodies(seen):
 
 @pytest.mark.parametrize("version", ["3.0", "3.1", "4.0", "4.1"])
 def test_natnet_unicast(emit_bin, version):
-    cmd, data = free_port(), free_port()
+    cmd = free_port()
+    data = free_port()
+    while data == cmd:
+        data = free_port()
     em = Emitter(
         emit_bin,
         ["--natnet", f"127.0.0.1:{cmd}", "--natnet-data-port", str(data),
