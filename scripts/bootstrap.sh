@@ -26,9 +26,12 @@ if [ ! -x .venv/bin/python ]; then
   echo "bootstrap: creating .venv"
   python3 -m venv .venv
 fi
-if ! .venv/bin/python -c 'import pytest, cflib' >/dev/null 2>&1; then
+# Reinstall whenever the pinned requirements change (a stamp holds their hash).
+want=$(sha256sum tests/requirements.txt | cut -d' ' -f1)
+if [ "$(cat .venv/.requirements.sha256 2>/dev/null)" != "$want" ]; then
   echo "bootstrap: pip install -r tests/requirements.txt"
   .venv/bin/pip install -q --disable-pip-version-check -r tests/requirements.txt
+  echo "$want" > .venv/.requirements.sha256
 fi
 
 command -v cargo >/dev/null 2>&1 || { echo "bootstrap: cargo (rustup) is required" >&2; exit 1; }
