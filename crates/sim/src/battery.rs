@@ -1,0 +1,223 @@
+//! A 1S LiPo: open-circuit voltage from state of charge, minus an internal-resistance sag.
+//!
+//! `V_terminal = OCV(SoC) − I·R_int`, and `dSoC/dt = −I·speedup / (3600·C)`. The OCV curve is a
+//! typical 1S LiPo discharge curve at low rate (4.20 V full, a plateau near 3.8 V, a knee below
+//! 10 %), with 4.10 V at 90 % so that the default start (SoC 0.9) matches the "charged up to
+//! 4.1 V" of thesis §5.3.1; under a hover load the end of a flight reaches the 3.2 V it mentions.
+//!
+//! The load current of a step is the one computed at the end of the step before (a one-step
+//! lag of 1 ms or less) so that voltage and current are never solved simultaneously. The
+//! `speedup` factor only scales charge use, so a test can replay a whole flight's discharge in
+//! seconds of simulated time without changing the dynamics.
+
+use crate::params::{LipoParams, PowerSource};
+
+/// (SoC, OCV in volts), increasing in SoC.
+const OCV_CURVE: [(f64, f64); 12] = [
+    (0.00, 3.30),
+    (0.05, 3.55),
+    (0.10, 3.65),
+    (0.20, 3.71),
+    (0.30, 3.75),
+    (0.40, 3.79),
+    (0.50, 3.83),
+    (0.60, 3.87),
+    (0.70, 3.93),
+    (0.80, 4.01),
+    (0.90, 4.10),
+    (1.00, 4.20),
+];
+
+/// The open-circuit voltage at `soc` (clamped to [0, 1]), linearly interpolated.
+pub fn open_circuit_voltage_v(soc: f64) -> f64 {
+    let soc = if soc.is_finite() {
+        soc.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let mut prev = OCV_CURVE[0];
+    for &(s, v) in &OCV_CURVE[1..] {
+        if soc <= s {
+            let t = (soc - prev.0) / (s - prev.0);
+            return prev.1 + t * (v - prev.1);
+        }
+        prev = (s, v);
+    }
+    prev.1
+}
+
+/// Battery settings a world chooses (the pack itself comes from the profile).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BatteryConfig {
+    /// State of charge at t = 0, in [0, 1]. Default 0.9 (4.10 V at rest).
+    pub initial_soc: f64,
+    /// Multiplies the charge drawn; 1.0 is real time. Must be finite and ≥ 0.
+    pub discharge_speedup: f64,
+}
+
+impl Default for BatteryConfig {
+    fn default() -> Self {
+        Self {
+            initial_soc: 0.9,
+            discharge_speedup: 1.0,
+        }
+    }
+}
+
+/// The state of one vehicle's power source.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Battery {
+    source: PowerSource,
+    speedup: f64,
+    soc: f64,
+    load_current_a: f64,
+    charge_used_mah: f64,
+}
+
+impl Battery {
+    pub fn new(source: PowerSource, config: &BatteryConfig) -> Self {
+        let soc = if config.initial_soc.is_finite() {
+            config.initial_soc.clamp(0.0, 1.0)
+        } else {
+            1.0
+        };
+        let speedup = if config.discharge_speedup.is_finite() {
+            config.discharge_speedup.max(0.0)
+        } else {
+            1.0
+        };
+        Self {
+            source,
+            speedup,
+            soc,
+            load_current_a: 0.0,
+            charge_used_mah: 0.0,
+        }
+    }
+
+    /// Terminal voltage under the last load (V), never negative.
+    pub fn terminal_voltage_v(&self) -> f64 {
+        match self.source {
+            PowerSource::Bench { voltage_v } => voltage_v,
+            PowerSource::Lipo(LipoParams {
+                internal_resistance_ohm,
+                ..
+            }) => (open_circuit_voltage_v(self.soc)
+                - self.load_current_a * internal_resistance_ohm)
+                .max(0.0),
+        }
+    }
+
+    /// Open-circuit voltage (V): what a voltmeter shows with the motors off.
+    pub fn open_circuit_voltage_v(&self) -> f64 {
+        match self.source {
+            PowerSource::Bench { voltage_v } => voltage_v,
+            PowerSource::Lipo(_) => open_circuit_voltage_v(self.soc),
+        }
+    }
+
+    pub fn state_of_charge(&self) -> f64 {
+        self.soc
+    }
+
+    pub fn load_current_a(&self) -> f64 {
+        self.load_current_a
+    }
+
+    /// Charge drawn so far (mAh, after the speed-up factor).
+    pub fn charge_used_mah(&self) -> f64 {
+        self.charge_used_mah
+    }
+
+    /// Draws `current_a` (clamped to ≥ 0; the ESCs cannot charge the pack) for `dt_s`.
+    pub fn draw(&mut self, current_a: f64, dt_s: f64) {
+        let current_a = if current_a.is_finite() {
+            current_a.max(0.0)
+        } else {
+            0.0
+        };
+        self.load_current_a = current_a;
+        let used_mah = current_a * dt_s * self.speedup * (1000.0 / 3600.0);
+        self.charge_used_mah += used_mah;
+        if let PowerSource::Lipo(l) = self.source {
+            self.soc = (self.soc - used_mah / l.capacity_mah).max(0.0);
+        }
+    }
+
+    /// Every float of the state (SoC, load current, charge used), for hashing.
+    pub fn state_words(&self) -> [f64; 3] {
+        [self.soc, self.load_current_a, self.charge_used_mah]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::params::THESIS_240MAH;
+
+    #[test]
+    fn ocv_curve_is_monotone_and_clamped() {
+        let mut last = 0.0;
+        for i in 0..=100 {
+            let v = open_circuit_voltage_v(f64::from(i) / 100.0);
+            assert!(v >= last);
+            last = v;
+        }
+        assert_eq!(open_circuit_voltage_v(-1.0), 3.30);
+        assert_eq!(open_circuit_voltage_v(2.0), 4.20);
+        assert_eq!(open_circuit_voltage_v(f64::NAN), 3.30);
+        assert!((open_circuit_voltage_v(0.9) - 4.10).abs() < 1e-12);
+    }
+
+    #[test]
+    fn sag_under_load_and_a_flight_from_4v1_to_3v2() {
+        let mut b = Battery::new(THESIS_240MAH.power, &BatteryConfig::default());
+        assert!((b.terminal_voltage_v() - 4.10).abs() < 1e-9, "rest voltage");
+        // The thesis vehicle hovers on ≈ 9.94 W of battery power (4 motors × 1.006 A at
+        // u·V = 2.469 V; see powertrain tests), so the current rises as the voltage falls.
+        let hover_power_w = 9.94;
+        let dt = 0.001;
+        let mut t = 0.0;
+        let mut first_loaded = None;
+        while b.terminal_voltage_v() > 3.2 && t < 1000.0 {
+            let v = b.terminal_voltage_v().max(1.0);
+            b.draw(hover_power_w / v, dt);
+            first_loaded.get_or_insert(b.terminal_voltage_v());
+            t += dt;
+        }
+        let first = first_loaded.unwrap();
+        // Immediate sag on load: ≈ 2.4 A × 0.1 Ω.
+        assert!(first < 3.9 && first > 3.8, "loaded start {first}");
+        // The flight ends (3.2 V under load) after a plausible Crazyflie flight time.
+        assert!(t > 180.0 && t < 400.0, "flight time {t} s");
+        assert!(b.state_of_charge() < 0.1);
+        // Removing the load brings the rest voltage back above 3.2 V: the sag is resistive.
+        b.draw(0.0, dt);
+        assert!(b.terminal_voltage_v() > 3.3);
+    }
+
+    #[test]
+    fn speedup_scales_charge_only() {
+        let cfg = BatteryConfig {
+            initial_soc: 1.0,
+            discharge_speedup: 60.0,
+        };
+        let mut b = Battery::new(THESIS_240MAH.power, &cfg);
+        for _ in 0..1000 {
+            b.draw(2.4, 0.001);
+        }
+        // 2.4 A for 1 s × 60 = 40 mAh of 240.
+        assert!((b.charge_used_mah() - 40.0).abs() < 1e-9);
+        assert!((b.state_of_charge() - (1.0 - 40.0 / 240.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bench_supply_is_stiff() {
+        let mut b = Battery::new(
+            PowerSource::Bench { voltage_v: 3.7 },
+            &BatteryConfig::default(),
+        );
+        b.draw(5.0, 1.0);
+        assert_eq!(b.terminal_voltage_v(), 3.7);
+    }
+}

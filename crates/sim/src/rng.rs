@@ -1,0 +1,169 @@
+//! One portable, seeded PRNG: xoshiro256** (Blackman & Vigna), seeded through SplitMix64.
+//!
+//! Every random stream in a [`World`](crate::World) is derived from the world seed by
+//! [`derive_seed`] along a path such as `[vehicle index, Stream::Imu]`. A stream therefore depends
+//! only on the world seed and its own path: adding a vehicle, or turning a sensor on, never shifts
+//! another vehicle's or sensor's numbers. Nothing here reads OS randomness.
+
+/// The SplitMix64 output function: a strong 64-bit mixer, used for seeding and seed derivation.
+pub const fn mix64(mut z: u64) -> u64 {
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+const GOLDEN_GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
+
+/// SplitMix64 (Steele, Lea & Flood), the generator the xoshiro authors recommend for seeding.
+#[derive(Clone, Debug)]
+pub struct SplitMix64(u64);
+
+impl SplitMix64 {
+    pub const fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(GOLDEN_GAMMA);
+        mix64(self.0)
+    }
+}
+
+/// Named random streams of one vehicle. The discriminant is part of the derivation path, so
+/// these values must never be renumbered (that would change every recorded run).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u64)]
+pub enum Stream {
+    Imu = 1,
+    Mocap = 2,
+    Uwb = 3,
+}
+
+/// The seed of the stream at `path` under `master`. Each path element is mixed in turn, so
+/// `[1, 2]` and `[2, 1]` and `[1]` all give unrelated seeds.
+pub fn derive_seed(master: u64, path: &[u64]) -> u64 {
+    let mut h = mix64(master ^ GOLDEN_GAMMA);
+    for &p in path {
+        h = mix64(h ^ mix64(p.wrapping_add(GOLDEN_GAMMA)));
+    }
+    h
+}
+
+/// xoshiro256**: 256 bits of state, period 2^256 − 1, and identical output on every platform.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Rng {
+    s: [u64; 4],
+}
+
+impl Rng {
+    pub fn from_seed(seed: u64) -> Self {
+        let mut sm = SplitMix64::new(seed);
+        let mut s = [sm.next_u64(), sm.next_u64(), sm.next_u64(), sm.next_u64()];
+        // The all-zero state is the one fixed point of xoshiro; SplitMix64 cannot realistically
+        // produce it, but a guard costs nothing.
+        if s == [0; 4] {
+            s[0] = GOLDEN_GAMMA;
+        }
+        Self { s }
+    }
+
+    /// The generator for `path` under `master` (see [`derive_seed`]).
+    pub fn derived(master: u64, path: &[u64]) -> Self {
+        Self::from_seed(derive_seed(master, path))
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        let s = &mut self.s;
+        let result = s[1].wrapping_mul(5).rotate_left(7).wrapping_mul(9);
+        let t = s[1] << 17;
+        s[2] ^= s[0];
+        s[3] ^= s[1];
+        s[1] ^= s[2];
+        s[0] ^= s[3];
+        s[2] ^= t;
+        s[3] = s[3].rotate_left(45);
+        result
+    }
+
+    /// Uniform in `[0, 1)`, from the top 53 bits.
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// A pair of independent standard normals (Box–Muller). Both are returned because the
+    /// transcendental calls are the cost; callers use them in pairs.
+    pub fn normal_pair(&mut self) -> (f64, f64) {
+        // 1 − U is in (0, 1], so the logarithm is finite.
+        let u1 = 1.0 - self.next_f64();
+        let u2 = self.next_f64();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (core::f64::consts::TAU * u2).sin_cos();
+        (r * c, r * s)
+    }
+
+    /// One standard normal (the pair's second half is discarded).
+    pub fn normal(&mut self) -> f64 {
+        self.normal_pair().0
+    }
+
+    /// True with probability `p` (`p` ≤ 0 never, `p` ≥ 1 always).
+    pub fn bernoulli(&mut self, p: f64) -> bool {
+        self.next_f64() < p
+    }
+
+    /// The raw state, for [`World::state_hash`](crate::World::state_hash).
+    pub fn state_words(&self) -> [u64; 4] {
+        self.s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splitmix_reference_vector() {
+        // First outputs of SplitMix64 seeded with 1234567 (Vigna's reference splitmix64.c).
+        let mut sm = SplitMix64::new(1_234_567);
+        assert_eq!(sm.next_u64(), 6_457_827_717_110_365_317);
+        assert_eq!(sm.next_u64(), 3_203_168_211_198_807_973);
+    }
+
+    #[test]
+    fn xoshiro_golden_vector() {
+        // Computed by an independent Python transcription of xoshiro256** + SplitMix64 seeding:
+        // the stream must be the same on every platform and every release of this crate.
+        let mut r = Rng::from_seed(42);
+        assert_eq!(r.next_u64(), 1_546_998_764_402_558_742);
+        assert_eq!(r.next_u64(), 6_990_951_692_964_543_102);
+        assert_eq!(r.next_u64(), 12_544_586_762_248_559_009);
+    }
+
+    #[test]
+    fn streams_are_independent_of_each_other() {
+        let a = derive_seed(7, &[1, Stream::Imu as u64]);
+        let b = derive_seed(7, &[2, Stream::Imu as u64]);
+        let c = derive_seed(7, &[1, Stream::Mocap as u64]);
+        let d = derive_seed(8, &[1, Stream::Imu as u64]);
+        assert!(a != b && a != c && a != d && b != c);
+        assert_eq!(a, derive_seed(7, &[1, Stream::Imu as u64]));
+    }
+
+    #[test]
+    fn uniform_and_normal_moments() {
+        let mut r = Rng::from_seed(42);
+        let n = 200_000;
+        let (mut s1, mut s2, mut u) = (0.0, 0.0, 0.0);
+        for _ in 0..n {
+            let (a, b) = r.normal_pair();
+            s1 += a + b;
+            s2 += a * a + b * b;
+            u += r.next_f64();
+        }
+        let m = s1 / (2 * n) as f64;
+        let var = s2 / (2 * n) as f64 - m * m;
+        assert!(m.abs() < 0.01, "mean {m}");
+        assert!((var - 1.0).abs() < 0.01, "var {var}");
+        assert!((u / n as f64 - 0.5).abs() < 0.005);
+    }
+}
