@@ -26,8 +26,24 @@
 )]
 
 pub mod battery;
+pub mod ground;
 pub mod math;
 pub mod params;
 pub mod powertrain;
 pub mod rigid_body;
 pub mod rng;
+pub mod sensors;
+pub mod time;
+mod vehicle;
+pub mod world;
+
+pub use battery::BatteryConfig;
+pub use math::{Quat, Vec3};
+pub use params::{Profile, UnknownProfile};
+pub use rigid_body::{RigidBodyState, State12};
+pub use sensors::{ImuConfig, ImuSample, MocapConfig, MocapFrame, UwbConfig, UwbRange};
+pub use time::SimTime;
+pub use vehicle::{Violation, QUAT_NORM_TOLERANCE};
+pub use world::{
+    ConfigError, FlightController, SensorCounters, Truth, World, WorldConfig, WorldError,
+};

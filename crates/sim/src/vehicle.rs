@@ -1,0 +1,306 @@
+//! One simulated vehicle: rigid body + four rotors integrated jointly by RK4, the battery, ground
+//! contact and its sensors.
+//!
+//! Within a step the motor commands and the battery voltage are held (zero-order hold, as the
+//! firmware's PWM and the battery's slow dynamics are); rotor speeds are part of the RK4 state,
+//! so thrust changes smoothly inside the step.
+
+use crate::battery::Battery;
+use crate::ground::{self, Contact};
+use crate::math::{Quat, Vec3};
+use crate::params::{Profile, GRAVITY_M_S2};
+use crate::powertrain::Powertrain;
+use crate::rigid_body::{self, MassProperties, RigidBodyState};
+use crate::sensors::{ImuModel, ImuSample, MocapModel, UwbModel, UwbRange};
+use crate::time::SimTime;
+use crate::world::Fnv;
+
+/// Tolerance on |q| − 1 at a step boundary (after renormalisation it is ~1e-16).
+pub const QUAT_NORM_TOLERANCE: f64 = 1e-9;
+
+/// Why a vehicle's state failed its invariants.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Violation {
+    NonFiniteState,
+    QuaternionNotUnit,
+    NegativeRotorSpeed,
+    BelowFloor,
+    NonFiniteBattery,
+}
+
+impl core::fmt::Display for Violation {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            Violation::NonFiniteState => "state is not finite",
+            Violation::QuaternionNotUnit => "attitude quaternion is not unit",
+            Violation::NegativeRotorSpeed => "a rotor speed is negative or not finite",
+            Violation::BelowFloor => "vehicle is below the floor (z > 0)",
+            Violation::NonFiniteBattery => "battery state is not finite",
+        })
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Joint {
+    body: RigidBodyState,
+    omega: [f64; 4],
+}
+
+impl Joint {
+    fn axpy(&self, k: &Joint, h: f64) -> Joint {
+        let mut omega = self.omega;
+        for (o, k) in omega.iter_mut().zip(k.omega) {
+            *o += k * h;
+        }
+        Joint {
+            body: self.body.axpy(&k.body, h),
+            omega,
+        }
+    }
+}
+
+/// Samples a vehicle's sensors produced on one step (at most one of each).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(crate) struct StepSamples {
+    pub(crate) imu: Option<ImuSample>,
+    pub(crate) uwb: Option<UwbRange>,
+}
+
+#[derive(Clone, Debug)]
+pub(crate) struct Vehicle {
+    pub(crate) name: String,
+    pub(crate) mass: MassProperties,
+    pub(crate) powertrain: Powertrain,
+    pub(crate) body: RigidBodyState,
+    pub(crate) omega: [f64; 4],
+    pub(crate) commands: [u16; 4],
+    pub(crate) battery: Battery,
+    pub(crate) contact: Contact,
+    /// True specific force (non-gravitational force / mass) at the end of the last step, body axes.
+    pub(crate) specific_force_body: Vec3,
+    pub(crate) imu: ImuModel,
+    pub(crate) mocap: Option<MocapModel>,
+    pub(crate) uwb: Option<UwbModel>,
+}
+
+impl Vehicle {
+    pub(crate) fn new(
+        name: String,
+        profile: &Profile,
+        start_ned_m: Vec3,
+        battery: Battery,
+        imu: ImuModel,
+        mocap: Option<MocapModel>,
+        uwb: Option<UwbModel>,
+    ) -> Self {
+        let mut v = Self {
+            name,
+            mass: MassProperties {
+                mass_kg: profile.mass_kg,
+                inertia_kg_m2: profile.inertia_kg_m2,
+            },
+            powertrain: Powertrain::new(profile),
+            body: RigidBodyState::at_rest(start_ned_m, 0.0),
+            omega: [0.0; 4],
+            commands: [0; 4],
+            battery,
+            contact: Contact::Grounded,
+            specific_force_body: Vec3::ZERO,
+            imu,
+            mocap,
+            uwb,
+        };
+        v.place(v.body);
+        v
+    }
+
+    pub(crate) fn weight_n(&self) -> f64 {
+        self.mass.mass_kg * GRAVITY_M_S2
+    }
+
+    /// Puts the body in state `s` (already validated finite, z ≤ 0): grounded if on the floor.
+    pub(crate) fn place(&mut self, s: RigidBodyState) {
+        self.body = s;
+        self.body.attitude = self.body.attitude.normalized();
+        if self.body.position_ned_m.z >= 0.0 {
+            ground::settle(&mut self.body);
+            self.contact = Contact::Grounded;
+        } else {
+            self.contact = Contact::Airborne;
+        }
+        self.specific_force_body = self.current_specific_force();
+    }
+
+    fn total_thrust_n(&self, omega: &[f64; 4]) -> f64 {
+        -self.powertrain.wrench(omega).0.z
+    }
+
+    fn current_specific_force(&self) -> Vec3 {
+        match self.contact {
+            // The floor pushes up with whatever the rotors do not carry: total = m·g up.
+            Contact::Grounded => self
+                .body
+                .attitude
+                .rotate_inv(Vec3::new(0.0, 0.0, -GRAVITY_M_S2)),
+            Contact::Airborne => self.powertrain.wrench(&self.omega).0 * (1.0 / self.mass.mass_kg),
+        }
+    }
+
+    fn derivative(&self, x: &Joint, v_b: f64) -> Joint {
+        let (thrust, torque) = self.powertrain.wrench(&x.omega);
+        let force =
+            thrust + rigid_body::gravity_body_n(x.body.attitude, self.mass.mass_kg, GRAVITY_M_S2);
+        let mut omega = [0.0; 4];
+        for ((o, &w), &c) in omega.iter_mut().zip(&x.omega).zip(&self.commands) {
+            *o = self.powertrain.rotor_acceleration(w, c, v_b);
+        }
+        Joint {
+            body: rigid_body::derivative(&x.body, &self.mass, force, torque),
+            omega,
+        }
+    }
+
+    fn rotor_derivative(&self, omega: &[f64; 4], v_b: f64) -> [f64; 4] {
+        let mut d = [0.0; 4];
+        for ((o, &w), &c) in d.iter_mut().zip(omega).zip(&self.commands) {
+            *o = self.powertrain.rotor_acceleration(w, c, v_b);
+        }
+        d
+    }
+
+    /// Advances the physics by `dt_s`.
+    pub(crate) fn step_physics(&mut self, dt_s: f64) {
+        let v_b = self.battery.terminal_voltage_v();
+        let held = self.contact == Contact::Grounded
+            && self.total_thrust_n(&self.omega) <= self.weight_n();
+        if held {
+            // Only the rotors move; RK4 on the four motor ODEs.
+            let w0 = self.omega;
+            let add = |a: &[f64; 4], k: &[f64; 4], h: f64| {
+                let mut o = *a;
+                for (o, k) in o.iter_mut().zip(k) {
+                    *o += k * h;
+                }
+                o
+            };
+            let k1 = self.rotor_derivative(&w0, v_b);
+            let k2 = self.rotor_derivative(&add(&w0, &k1, dt_s * 0.5), v_b);
+            let k3 = self.rotor_derivative(&add(&w0, &k2, dt_s * 0.5), v_b);
+            let k4 = self.rotor_derivative(&add(&w0, &k3, dt_s), v_b);
+            let h = dt_s / 6.0;
+            self.omega = add(
+                &add(&add(&add(&w0, &k1, h), &k2, 2.0 * h), &k3, 2.0 * h),
+                &k4,
+                h,
+            );
+        } else {
+            self.contact = Contact::Airborne;
+            let x0 = Joint {
+                body: self.body,
+                omega: self.omega,
+            };
+            let k1 = self.derivative(&x0, v_b);
+            let k2 = self.derivative(&x0.axpy(&k1, dt_s * 0.5), v_b);
+            let k3 = self.derivative(&x0.axpy(&k2, dt_s * 0.5), v_b);
+            let k4 = self.derivative(&x0.axpy(&k3, dt_s), v_b);
+            let h = dt_s / 6.0;
+            let x1 = x0
+                .axpy(&k1, h)
+                .axpy(&k2, 2.0 * h)
+                .axpy(&k3, 2.0 * h)
+                .axpy(&k4, h);
+            self.body = x1.body;
+            self.omega = x1.omega;
+            self.body.attitude = self.body.attitude.normalized();
+        }
+        // The motor can't run backwards (see powertrain); RK4 can overshoot zero on spin-down.
+        // A NaN is left alone for the invariant check to report.
+        for w in &mut self.omega {
+            if *w < 0.0 {
+                *w = 0.0;
+            }
+        }
+        if self.contact == Contact::Airborne {
+            let thrust = self.total_thrust_n(&self.omega);
+            let weight = self.weight_n();
+            self.contact = ground::resolve(&mut self.body, thrust, weight);
+        }
+        self.specific_force_body = self.current_specific_force();
+        let current = self
+            .powertrain
+            .battery_current_a(&self.omega, &self.commands, v_b);
+        self.battery.draw(current, dt_s);
+    }
+
+    /// Runs the sensors due at `now` (after the physics of this step).
+    pub(crate) fn step_sensors(&mut self, now: SimTime) -> StepSamples {
+        let mut out = StepSamples::default();
+        if self.imu.schedule.fire(now) {
+            out.imu = Some(self.imu.sample(
+                now,
+                self.body.rate_body_rad_s,
+                self.specific_force_body,
+            ));
+        }
+        if let Some(m) = &mut self.mocap {
+            if m.schedule.fire(now) {
+                m.capture(now, self.body.position_ned_m, self.body.attitude);
+            }
+        }
+        if let Some(u) = &mut self.uwb {
+            if u.schedule.fire(now) {
+                out.uwb = Some(u.measure(now, self.body.position_ned_m));
+            }
+        }
+        out
+    }
+
+    pub(crate) fn check_invariants(&self) -> Result<(), Violation> {
+        if !self.body.is_finite() || !self.specific_force_body.is_finite() {
+            return Err(Violation::NonFiniteState);
+        }
+        if (self.body.attitude.norm() - 1.0).abs() > QUAT_NORM_TOLERANCE {
+            return Err(Violation::QuaternionNotUnit);
+        }
+        if self.omega.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+            return Err(Violation::NegativeRotorSpeed);
+        }
+        if self.body.position_ned_m.z > 0.0 {
+            return Err(Violation::BelowFloor);
+        }
+        if self.battery.state_words().iter().any(|v| !v.is_finite()) {
+            return Err(Violation::NonFiniteBattery);
+        }
+        Ok(())
+    }
+
+    pub(crate) fn hash_into(&self, h: &mut Fnv) {
+        let b = &self.body;
+        h.vec3(b.position_ned_m);
+        h.vec3(b.velocity_body_m_s);
+        let Quat { w, x, y, z } = b.attitude;
+        h.f64(w);
+        h.f64(x);
+        h.f64(y);
+        h.f64(z);
+        h.vec3(b.rate_body_rad_s);
+        for w in self.omega {
+            h.f64(w);
+        }
+        for c in self.commands {
+            h.u64(u64::from(c));
+        }
+        for v in self.battery.state_words() {
+            h.f64(v);
+        }
+        h.u64(u64::from(self.contact == Contact::Grounded));
+        h.vec3(self.specific_force_body);
+        self.imu.hash_into(h);
+        if let Some(m) = &self.mocap {
+            m.hash_into(h);
+        }
+        if let Some(u) = &self.uwb {
+            u.hash_into(h);
+        }
+    }
+}

@@ -1,0 +1,676 @@
+//! [`World`]: a sans-IO, fixed-step stepper over N vehicles.
+//!
+//! Inputs are each vehicle's four motor commands ([`World::set_motor_commands`]) or, once one is
+//! attached, a [`FlightController`] that turns IMU samples into motor commands. Outputs are
+//! polled: [`World::poll_imu`], [`World::poll_mocap`] (after latency), [`World::poll_uwb`], and
+//! ground truth through [`World::truth`].
+//!
+//! Order within [`World::step`], per vehicle: physics over `dt` (commands and battery voltage
+//! held) → invariants → sensors due at the new time → the controller, if any, on a new IMU
+//! sample, whose commands apply from the next step (one step of actuation delay, as on the real
+//! vehicle where the motors are written after the stabilizer runs).
+//!
+//! # Where the firmware plugs in
+//! The firmware core (C, called at 500 Hz with an IMU sample, returning four motor commands) is
+//! wrapped by whoever builds the firmware-in-the-loop as an implementation of
+//! [`FlightController`] and attached per vehicle with [`World::attach_controller`]. Position data
+//! reaches the firmware over CRTP, which the world does not model: the CRTP emulation polls
+//! [`World::poll_mocap`], encodes frames as the ground station would, and delivers them to the
+//! controller through [`World::controller_mut`] (extend the trait with the handler it needs).
+
+use crate::battery::{Battery, BatteryConfig};
+use crate::math::Vec3;
+use crate::params::{InvalidProfile, Profile, THESIS_240MAH};
+use crate::rigid_body::{RigidBodyState, State12};
+use crate::rng::{Rng, Stream};
+use crate::sensors::{
+    ImuConfig, ImuModel, ImuSample, MocapConfig, MocapFrame, MocapModel, UwbConfig, UwbModel,
+    UwbRange, MOCAP_PIPELINE,
+};
+use crate::time::SimTime;
+use crate::vehicle::{Vehicle, Violation};
+use core::fmt;
+use thiserror::Error;
+
+/// Shortest step accepted (ns): 20 kHz.
+pub const DT_MIN_NS: u64 = 50_000;
+/// Longest step accepted (ns): 1 kHz, the slowest rate at which RK4 resolves the motor lag and
+/// the firmware's 500 Hz loop.
+pub const DT_MAX_NS: u64 = 1_000_000;
+/// Most vehicles in one world (a bound, so that a config cannot ask for unbounded memory).
+pub const MAX_VEHICLES: usize = 1024;
+
+/// The seam for the on-board control loop (the firmware core, later). Implementations must be
+/// deterministic: no clock, no randomness of their own, no IO.
+pub trait FlightController: Send {
+    /// Called once per IMU sample (500 Hz by default), like the firmware's stabilizer task, with
+    /// the battery's terminal voltage (what `pmGetBatteryVoltage()` reads). Returns the motor
+    /// commands to hold until the next call.
+    fn handle_imu(&mut self, now: SimTime, imu: &ImuSample, battery_voltage_v: f32) -> [u16; 4];
+}
+
+struct ControllerSlot(Option<Box<dyn FlightController>>);
+
+impl fmt::Debug for ControllerSlot {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "Controller"
+        } else {
+            "Manual"
+        })
+    }
+}
+
+/// Everything a world is made from.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct WorldConfig {
+    pub profile: Profile,
+    pub vehicle_count: usize,
+    /// Fixed step (ns), in [`DT_MIN_NS`, `DT_MAX_NS`]. Default 1 ms; 0.5 ms also works well.
+    pub dt_ns: u64,
+    /// The only source of randomness.
+    pub seed: u64,
+    /// Vehicles start on the floor on a square-ish grid with this spacing (m). Default 0.5.
+    pub grid_spacing_m: f64,
+    pub battery: BatteryConfig,
+    pub imu: ImuConfig,
+    /// `None` turns motion capture off. Default on.
+    pub mocap: Option<MocapConfig>,
+    /// `None` (the default) turns UWB ranging off.
+    pub uwb: Option<UwbConfig>,
+}
+
+impl Default for WorldConfig {
+    fn default() -> Self {
+        Self {
+            profile: THESIS_240MAH,
+            vehicle_count: 1,
+            dt_ns: 1_000_000,
+            seed: 0,
+            grid_spacing_m: 0.5,
+            battery: BatteryConfig::default(),
+            imu: ImuConfig::default(),
+            mocap: Some(MocapConfig::default()),
+            uwb: None,
+        }
+    }
+}
+
+/// A configuration that cannot make a world.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ConfigError {
+    #[error(transparent)]
+    Profile(#[from] InvalidProfile),
+    #[error("step size {dt_ns} ns is outside [{DT_MIN_NS}, {DT_MAX_NS}] ns")]
+    StepSize { dt_ns: u64 },
+    #[error("vehicle count {count} is outside 1..={MAX_VEHICLES}")]
+    VehicleCount { count: usize },
+    #[error("{sensor} rate {rate_hz} Hz must be finite, > 0 and at most the step rate ({step_rate_hz} Hz)")]
+    SensorRate {
+        sensor: &'static str,
+        rate_hz: f64,
+        step_rate_hz: f64,
+    },
+    #[error("mocap latency {latency_ns} ns at {rate_hz} Hz needs more than {MOCAP_PIPELINE} frames in flight")]
+    MocapLatency { latency_ns: u64, rate_hz: f64 },
+    #[error("{field} = {value} is out of range ({expected})")]
+    Invalid {
+        field: &'static str,
+        value: f64,
+        expected: &'static str,
+    },
+}
+
+/// A call the world cannot honour, or a simulation that has gone wrong.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum WorldError {
+    #[error("no vehicle {index} (the world has {count})")]
+    NoSuchVehicle { index: usize, count: usize },
+    #[error("vehicle {index} failed its invariants at {time}: {violation}")]
+    Diverged {
+        index: usize,
+        time: SimTime,
+        violation: Violation,
+    },
+    #[error("rejected vehicle state: {reason}")]
+    InvalidState { reason: &'static str },
+}
+
+/// Counters of sensor data that was lost, per vehicle.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SensorCounters {
+    /// IMU samples replaced by a newer one before being polled (latest wins).
+    pub imu_overwritten: u64,
+    /// UWB ranges replaced by a newer one before being polled (latest wins).
+    pub uwb_overwritten: u64,
+    /// Mocap frames lost to simulated occlusion.
+    pub mocap_dropouts: u64,
+    /// Mocap frames dropped because nobody polled and the pipeline was full (oldest first).
+    pub mocap_overflows: u64,
+}
+
+#[derive(Clone, Copy, Debug, Default)]
+struct Outbox {
+    imu: Option<ImuSample>,
+    uwb: Option<UwbRange>,
+    imu_overwritten: u64,
+    uwb_overwritten: u64,
+}
+
+/// Ground truth of one vehicle.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Truth {
+    pub body: RigidBodyState,
+    /// The thesis's 12-state vector (eq 3.4), Euler angles in its convention.
+    pub state12: State12,
+    pub velocity_ned_m_s: Vec3,
+    pub rotor_speed_rad_s: [f64; 4],
+    pub motor_commands: [u16; 4],
+    pub battery_voltage_v: f64,
+    pub battery_soc: f64,
+    pub battery_current_a: f64,
+    pub grounded: bool,
+    /// What a perfect accelerometer would read, body axes (m/s²).
+    pub specific_force_body_m_s2: Vec3,
+    pub gyro_bias_body_rad_s: Vec3,
+    pub accel_bias_body_m_s2: Vec3,
+}
+
+/// The simulated fleet. See the module docs for the step order and the firmware seam.
+#[derive(Debug)]
+pub struct World {
+    time: SimTime,
+    dt_ns: u64,
+    dt_s: f64,
+    seed: u64,
+    vehicles: Vec<Vehicle>,
+    outboxes: Vec<Outbox>,
+    controllers: Vec<ControllerSlot>,
+    uwb_target: Option<Vec3>,
+}
+
+fn period_ns(sensor: &'static str, rate_hz: f64, dt_ns: u64) -> Result<u64, ConfigError> {
+    let step_rate_hz = 1e9 / dt_ns as f64;
+    if !(rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= step_rate_hz * (1.0 + 1e-9)) {
+        return Err(ConfigError::SensorRate {
+            sensor,
+            rate_hz,
+            step_rate_hz,
+        });
+    }
+    Ok(((1e9 / rate_hz).round() as u64).max(dt_ns))
+}
+
+fn check(
+    field: &'static str,
+    value: f64,
+    ok: bool,
+    expected: &'static str,
+) -> Result<(), ConfigError> {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid {
+            field,
+            value,
+            expected,
+        })
+    }
+}
+
+impl World {
+    pub fn new(config: WorldConfig) -> Result<World, ConfigError> {
+        config.profile.validate()?;
+        if !(DT_MIN_NS..=DT_MAX_NS).contains(&config.dt_ns) {
+            return Err(ConfigError::StepSize {
+                dt_ns: config.dt_ns,
+            });
+        }
+        let n = config.vehicle_count;
+        if n == 0 || n > MAX_VEHICLES {
+            return Err(ConfigError::VehicleCount { count: n });
+        }
+        let g = config.grid_spacing_m;
+        check("grid_spacing_m", g, g >= 0.0, "finite and >= 0")?;
+        let b = config.battery;
+        check(
+            "battery.initial_soc",
+            b.initial_soc,
+            (0.0..=1.0).contains(&b.initial_soc),
+            "in [0, 1]",
+        )?;
+        check(
+            "battery.discharge_speedup",
+            b.discharge_speedup,
+            b.discharge_speedup >= 0.0,
+            "finite and >= 0",
+        )?;
+        let imu_period = period_ns("imu", config.imu.rate_hz, config.dt_ns)?;
+        for (field, v) in [
+            (
+                "imu.gyro_noise_density",
+                config.imu.gyro_noise_density_rad_s_per_sqrt_hz,
+            ),
+            (
+                "imu.gyro_bias_initial_std",
+                config.imu.gyro_bias_initial_std_rad_s,
+            ),
+            (
+                "imu.gyro_bias_walk",
+                config.imu.gyro_bias_walk_rad_s_per_sqrt_s,
+            ),
+            (
+                "imu.accel_noise_density",
+                config.imu.accel_noise_density_m_s2_per_sqrt_hz,
+            ),
+            (
+                "imu.accel_bias_initial_std",
+                config.imu.accel_bias_initial_std_m_s2,
+            ),
+            (
+                "imu.accel_bias_walk",
+                config.imu.accel_bias_walk_m_s2_per_sqrt_s,
+            ),
+            ("imu.gyro_range", config.imu.gyro_range_rad_s),
+            ("imu.accel_range", config.imu.accel_range_m_s2),
+        ] {
+            check(field, v, v >= 0.0, "finite and >= 0")?;
+        }
+        let mocap_period = match &config.mocap {
+            Some(m) => {
+                let p = period_ns("mocap", m.rate_hz, config.dt_ns)?;
+                check(
+                    "mocap.position_noise_std_m",
+                    m.position_noise_std_m,
+                    m.position_noise_std_m >= 0.0,
+                    "finite and >= 0",
+                )?;
+                check(
+                    "mocap.attitude_noise_std_rad",
+                    m.attitude_noise_std_rad,
+                    m.attitude_noise_std_rad >= 0.0,
+                    "finite and >= 0",
+                )?;
+                check(
+                    "mocap.dropout_probability",
+                    m.dropout_probability,
+                    (0.0..=1.0).contains(&m.dropout_probability),
+                    "in [0, 1]",
+                )?;
+                if m.latency_ns / p + 2 > MOCAP_PIPELINE as u64 {
+                    return Err(ConfigError::MocapLatency {
+                        latency_ns: m.latency_ns,
+                        rate_hz: m.rate_hz,
+                    });
+                }
+                Some(p)
+            }
+            None => None,
+        };
+        let uwb_period = match &config.uwb {
+            Some(u) => {
+                let p = period_ns("uwb", u.rate_hz, config.dt_ns)?;
+                check("uwb.bias_m", u.bias_m, true, "finite")?;
+                check(
+                    "uwb.noise_std_m",
+                    u.noise_std_m,
+                    u.noise_std_m >= 0.0,
+                    "finite and >= 0",
+                )?;
+                if !u.target_position_ned_m.is_finite() {
+                    return Err(ConfigError::Invalid {
+                        field: "uwb.target_position_ned_m",
+                        value: f64::NAN,
+                        expected: "finite",
+                    });
+                }
+                Some(p)
+            }
+            None => None,
+        };
+
+        let mut columns = 1usize;
+        while columns * columns < n {
+            columns += 1;
+        }
+        let mut vehicles = Vec::with_capacity(n);
+        for i in 0..n {
+            // Stream paths start at 1 so that vehicle 0's path differs from the empty path.
+            let id = i as u64 + 1;
+            let start = Vec3::new((i / columns) as f64 * g, (i % columns) as f64 * g, 0.0);
+            let imu = ImuModel::new(
+                config.imu,
+                imu_period,
+                Rng::derived(config.seed, &[id, Stream::Imu as u64]),
+            );
+            let mocap = config.mocap.zip(mocap_period).map(|(m, p)| {
+                MocapModel::new(m, p, Rng::derived(config.seed, &[id, Stream::Mocap as u64]))
+            });
+            let uwb = config.uwb.zip(uwb_period).map(|(u, p)| {
+                UwbModel::new(u, p, Rng::derived(config.seed, &[id, Stream::Uwb as u64]))
+            });
+            vehicles.push(Vehicle::new(
+                format!("cf{}", i + 1),
+                &config.profile,
+                start,
+                Battery::new(config.profile.power, &config.battery),
+                imu,
+                mocap,
+                uwb,
+            ));
+        }
+        let mut controllers = Vec::with_capacity(n);
+        controllers.resize_with(n, || ControllerSlot(None));
+        Ok(World {
+            time: SimTime::ZERO,
+            dt_ns: config.dt_ns,
+            dt_s: config.dt_ns as f64 * 1e-9,
+            seed: config.seed,
+            vehicles,
+            outboxes: vec![Outbox::default(); n],
+            controllers,
+            uwb_target: config.uwb.map(|u| u.target_position_ned_m),
+        })
+    }
+
+    /// Advances every vehicle by one step. On a failed invariant the step still completes for
+    /// every vehicle (time stays consistent) and the first violation is returned.
+    pub fn step(&mut self) -> Result<SimTime, WorldError> {
+        let now = self.time.saturating_add_nanos(self.dt_ns);
+        let mut first_error = None;
+        for (index, ((v, out), ctrl)) in self
+            .vehicles
+            .iter_mut()
+            .zip(self.outboxes.iter_mut())
+            .zip(self.controllers.iter_mut())
+            .enumerate()
+        {
+            v.step_physics(self.dt_s);
+            if let Err(violation) = v.check_invariants() {
+                first_error.get_or_insert(WorldError::Diverged {
+                    index,
+                    time: now,
+                    violation,
+                });
+            }
+            let samples = v.step_sensors(now);
+            if let Some(imu) = samples.imu {
+                if out.imu.replace(imu).is_some() {
+                    out.imu_overwritten += 1;
+                }
+                if let Some(c) = ctrl.0.as_mut() {
+                    v.commands = c.handle_imu(now, &imu, v.battery.terminal_voltage_v() as f32);
+                }
+            }
+            if let Some(r) = samples.uwb {
+                if out.uwb.replace(r).is_some() {
+                    out.uwb_overwritten += 1;
+                }
+            }
+        }
+        self.time = now;
+        match first_error {
+            Some(e) => Err(e),
+            None => Ok(now),
+        }
+    }
+
+    /// Steps until `until` (or past it by less than one step).
+    pub fn run_until(&mut self, until: SimTime) -> Result<SimTime, WorldError> {
+        while self.time < until {
+            self.step()?;
+        }
+        Ok(self.time)
+    }
+
+    pub fn now(&self) -> SimTime {
+        self.time
+    }
+
+    pub fn dt_ns(&self) -> u64 {
+        self.dt_ns
+    }
+
+    pub fn seed(&self) -> u64 {
+        self.seed
+    }
+
+    pub fn vehicle_count(&self) -> usize {
+        self.vehicles.len()
+    }
+
+    fn vehicle(&self, index: usize) -> Result<&Vehicle, WorldError> {
+        self.vehicles.get(index).ok_or(WorldError::NoSuchVehicle {
+            index,
+            count: self.vehicles.len(),
+        })
+    }
+
+    fn vehicle_mut(&mut self, index: usize) -> Result<&mut Vehicle, WorldError> {
+        let count = self.vehicles.len();
+        self.vehicles
+            .get_mut(index)
+            .ok_or(WorldError::NoSuchVehicle { index, count })
+    }
+
+    /// `cf1` … `cfN`.
+    pub fn vehicle_name(&self, index: usize) -> Result<&str, WorldError> {
+        Ok(&self.vehicle(index)?.name)
+    }
+
+    pub fn vehicle_index(&self, name: &str) -> Option<usize> {
+        self.vehicles.iter().position(|v| v.name == name)
+    }
+
+    /// Sets the four motor commands (rotors 1..4, eq 5.3's numbering), held until changed. With a
+    /// controller attached they last only until its next IMU sample.
+    pub fn set_motor_commands(
+        &mut self,
+        index: usize,
+        commands: [u16; 4],
+    ) -> Result<(), WorldError> {
+        self.vehicle_mut(index)?.commands = commands;
+        Ok(())
+    }
+
+    /// The equal command that would hover vehicle `index` at its present battery voltage.
+    pub fn hover_command(&self, index: usize) -> Result<Option<u16>, WorldError> {
+        let v = self.vehicle(index)?;
+        Ok(v.powertrain
+            .hover_command(v.mass.mass_kg, v.battery.terminal_voltage_v()))
+    }
+
+    /// Moves a vehicle (for tests and scenario set-up): on the floor if `z ≥ 0`, else airborne.
+    pub fn place_vehicle(&mut self, index: usize, state: RigidBodyState) -> Result<(), WorldError> {
+        if !state.is_finite() {
+            return Err(WorldError::InvalidState {
+                reason: "non-finite state",
+            });
+        }
+        if state.attitude.norm() < 1e-6 {
+            return Err(WorldError::InvalidState {
+                reason: "zero attitude quaternion",
+            });
+        }
+        if state.position_ned_m.z > 0.0 {
+            return Err(WorldError::InvalidState {
+                reason: "below the floor (z > 0)",
+            });
+        }
+        self.vehicle_mut(index)?.place(state);
+        Ok(())
+    }
+
+    /// Sets the rotor speeds (rad/s, clamped at ≥ 0), e.g. to start a vehicle in hover.
+    pub fn set_rotor_speeds(
+        &mut self,
+        index: usize,
+        omega_rad_s: [f64; 4],
+    ) -> Result<(), WorldError> {
+        if omega_rad_s.iter().any(|w| !w.is_finite()) {
+            return Err(WorldError::InvalidState {
+                reason: "non-finite rotor speed",
+            });
+        }
+        self.vehicle_mut(index)?.omega = omega_rad_s.map(|w| w.max(0.0));
+        Ok(())
+    }
+
+    /// The IMU sample of the latest IMU tick, if not yet polled (latest wins).
+    pub fn poll_imu(&mut self, index: usize) -> Result<Option<ImuSample>, WorldError> {
+        let count = self.outboxes.len();
+        Ok(self
+            .outboxes
+            .get_mut(index)
+            .ok_or(WorldError::NoSuchVehicle { index, count })?
+            .imu
+            .take())
+    }
+
+    /// The oldest mocap frame whose latency has elapsed, if any.
+    pub fn poll_mocap(&mut self, index: usize) -> Result<Option<MocapFrame>, WorldError> {
+        let now = self.time;
+        Ok(self
+            .vehicle_mut(index)?
+            .mocap
+            .as_mut()
+            .and_then(|m| m.poll(now)))
+    }
+
+    /// The latest UWB range, if not yet polled (latest wins).
+    pub fn poll_uwb(&mut self, index: usize) -> Result<Option<UwbRange>, WorldError> {
+        let count = self.outboxes.len();
+        Ok(self
+            .outboxes
+            .get_mut(index)
+            .ok_or(WorldError::NoSuchVehicle { index, count })?
+            .uwb
+            .take())
+    }
+
+    /// The UWB target node's true position (for scoring), if UWB is on.
+    pub fn uwb_target_position_ned_m(&self) -> Option<Vec3> {
+        self.uwb_target
+    }
+
+    pub fn sensor_counters(&self, index: usize) -> Result<SensorCounters, WorldError> {
+        let v = self.vehicle(index)?;
+        let o = self.outboxes.get(index).copied().unwrap_or_default();
+        Ok(SensorCounters {
+            imu_overwritten: o.imu_overwritten,
+            uwb_overwritten: o.uwb_overwritten,
+            mocap_dropouts: v.mocap.as_ref().map_or(0, |m| m.dropouts),
+            mocap_overflows: v.mocap.as_ref().map_or(0, |m| m.overflows),
+        })
+    }
+
+    pub fn truth(&self, index: usize) -> Result<Truth, WorldError> {
+        let v = self.vehicle(index)?;
+        let (gyro_bias, accel_bias) = v.imu.biases_body();
+        Ok(Truth {
+            body: v.body,
+            state12: v.body.to_state12(),
+            velocity_ned_m_s: v.body.velocity_ned_m_s(),
+            rotor_speed_rad_s: v.omega,
+            motor_commands: v.commands,
+            battery_voltage_v: v.battery.terminal_voltage_v(),
+            battery_soc: v.battery.state_of_charge(),
+            battery_current_a: v.battery.load_current_a(),
+            grounded: v.contact == crate::ground::Contact::Grounded,
+            specific_force_body_m_s2: v.specific_force_body,
+            gyro_bias_body_rad_s: gyro_bias,
+            accel_bias_body_m_s2: accel_bias,
+        })
+    }
+
+    /// Attaches the on-board control loop of vehicle `index` (replacing any before it).
+    pub fn attach_controller(
+        &mut self,
+        index: usize,
+        controller: Box<dyn FlightController>,
+    ) -> Result<(), WorldError> {
+        let count = self.controllers.len();
+        self.controllers
+            .get_mut(index)
+            .ok_or(WorldError::NoSuchVehicle { index, count })?
+            .0 = Some(controller);
+        Ok(())
+    }
+
+    /// Detaches and returns vehicle `index`'s controller; its last commands stay applied.
+    pub fn detach_controller(
+        &mut self,
+        index: usize,
+    ) -> Result<Option<Box<dyn FlightController>>, WorldError> {
+        let count = self.controllers.len();
+        Ok(self
+            .controllers
+            .get_mut(index)
+            .ok_or(WorldError::NoSuchVehicle { index, count })?
+            .0
+            .take())
+    }
+
+    /// The attached controller, for delivering what arrives over CRTP.
+    pub fn controller_mut(
+        &mut self,
+        index: usize,
+    ) -> Option<&mut (dyn FlightController + 'static)> {
+        self.controllers.get_mut(index)?.0.as_deref_mut()
+    }
+
+    /// FNV-1a over the bit patterns of every state float and counter: time, and per vehicle the
+    /// rigid body, rotors, commands, battery, contact, sensor biases, schedules, queued mocap
+    /// frames and PRNG states. Equal hashes after the same steps mean bit-identical runs.
+    pub fn state_hash(&self) -> u64 {
+        let mut h = Fnv::new();
+        h.u64(self.time.0);
+        h.u64(self.vehicles.len() as u64);
+        for (v, o) in self.vehicles.iter().zip(&self.outboxes) {
+            v.hash_into(&mut h);
+            h.u64(o.imu_overwritten);
+            h.u64(o.uwb_overwritten);
+        }
+        h.finish()
+    }
+}
+
+/// 64-bit FNV-1a, fed word by word.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Fnv(u64);
+
+impl Fnv {
+    const OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+    const PRIME: u64 = 0x0000_0100_0000_01b3;
+
+    pub(crate) fn new() -> Self {
+        Self(Self::OFFSET)
+    }
+
+    pub(crate) fn u64(&mut self, v: u64) {
+        for b in v.to_le_bytes() {
+            self.0 ^= u64::from(b);
+            self.0 = self.0.wrapping_mul(Self::PRIME);
+        }
+    }
+
+    pub(crate) fn f64(&mut self, v: f64) {
+        self.u64(v.to_bits());
+    }
+
+    pub(crate) fn vec3(&mut self, v: Vec3) {
+        self.f64(v.x);
+        self.f64(v.y);
+        self.f64(v.z);
+    }
+
+    pub(crate) fn words(&mut self, w: &[u64]) {
+        for &x in w {
+            self.u64(x);
+        }
+    }
+
+    pub(crate) fn finish(self) -> u64 {
+        self.0
+    }
+}
