@@ -41,7 +41,8 @@ impl fmt::Display for SimTime {
     }
 }
 
-/// A periodic event on the simulated clock: due at `next`, then every `period_ns`. If a step is
+/// A periodic event on the simulated clock: due at every multiple of `period_ns` (the first at
+/// `period_ns`, since t = 0 is never the end of a step). If a step is
 /// longer than the period, one event fires per step (sensor rates are validated to be at most
 /// the step rate, so this does not happen in a valid world).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -54,7 +55,7 @@ impl Schedule {
     pub(crate) fn new(period_ns: u64) -> Self {
         Self {
             period_ns,
-            next_ns: 0,
+            next_ns: period_ns,
         }
     }
 

@@ -166,7 +166,10 @@ pub struct Truth {
     pub velocity_ned_m_s: Vec3,
     pub rotor_speed_rad_s: [f64; 4],
     pub motor_commands: [u16; 4],
+    /// Terminal voltage under the present load (V).
     pub battery_voltage_v: f64,
+    /// Open-circuit voltage at the present state of charge (V).
+    pub battery_open_circuit_v: f64,
     pub battery_soc: f64,
     pub battery_current_a: f64,
     pub grounded: bool,
@@ -574,6 +577,7 @@ impl World {
             rotor_speed_rad_s: v.omega,
             motor_commands: v.commands,
             battery_voltage_v: v.battery.terminal_voltage_v(),
+            battery_open_circuit_v: v.battery.open_circuit_voltage_v(),
             battery_soc: v.battery.state_of_charge(),
             battery_current_a: v.battery.load_current_a(),
             grounded: v.contact == crate::ground::Contact::Grounded,
