@@ -28,25 +28,64 @@ pub const SPIN_AXIS_Z: [f64; 4] = [-1.0, 1.0, -1.0, 1.0];
 
 const RPM_TO_RAD_S: f64 = 2.0 * core::f64::consts::PI / 60.0;
 
+/// Per-rotor drive held over a step: for the DC motor `duty·V_b` (V), for a first-order motor
+/// the target speed (rad/s). Computed once per step by [`Powertrain::drive`] so that the RK4
+/// stages do no division and no command decoding.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct Drive(pub [f64; 4]);
+
+/// The motor constants, pre-divided (the RK4 inner loop runs 16 times per vehicle per step).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Fast {
+    Dc {
+        inv_kv: f64,
+        inv_r: f64,
+        i_f: f64,
+        /// 1 / (K_Q·J_r): current → angular acceleration.
+        inv_kq_jr: f64,
+        /// K_d / J_r.
+        kd_over_jr: f64,
+    },
+    FirstOrder {
+        inv_tau: f64,
+    },
+}
+
 /// One vehicle's four motors and rotors (the constants only; speeds live in the vehicle state).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Powertrain {
     kt: f64,
     kd: f64,
-    jr: f64,
     motor: MotorModel,
+    fast: Fast,
     limits: CommandLimits,
+    inv_full_scale: f64,
     hubs_body_m: [Vec3; 4],
 }
 
 impl Powertrain {
     pub fn new(profile: &Profile) -> Self {
+        let jr = profile.rotor.inertia_kg_m2;
+        let kd = profile.rotor.drag_coeff_nm_per_rad2_s2;
+        let fast = match &profile.motor {
+            MotorModel::DcMotor(m) => Fast::Dc {
+                inv_kv: 1.0 / m.kv_rad_per_v_s,
+                inv_r: 1.0 / m.winding_resistance_ohm,
+                i_f: m.no_load_current_a,
+                inv_kq_jr: 1.0 / (m.kq_a_per_nm * jr),
+                kd_over_jr: kd / jr,
+            },
+            MotorModel::FirstOrder(f) => Fast::FirstOrder {
+                inv_tau: 1.0 / f.time_constant_s,
+            },
+        };
         Self {
             kt: profile.rotor.thrust_coeff_n_per_rad2_s2,
-            kd: profile.rotor.drag_coeff_nm_per_rad2_s2,
-            jr: profile.rotor.inertia_kg_m2,
+            kd,
             motor: profile.motor,
+            fast,
             limits: profile.commands,
+            inv_full_scale: 1.0 / f64::from(profile.commands.full_scale),
             hubs_body_m: profile.geometry.hub_positions_body_m(),
         }
     }
@@ -56,36 +95,54 @@ impl Powertrain {
         if command < self.limits.min_to_spin || command <= self.limits.min {
             0.0
         } else {
-            (f64::from(command) / f64::from(self.limits.full_scale)).min(1.0)
+            (f64::from(command) * self.inv_full_scale).min(1.0)
         }
     }
 
-    /// Thrust of one rotor at `omega` (N).
-    pub fn thrust_n(&self, omega_rad_s: f64) -> f64 {
-        let w = omega_rad_s.max(0.0);
-        self.kt * w * w
+    /// The drive of each rotor for `commands` at battery voltage `v_b`, held over a step.
+    pub fn drive(&self, commands: &[u16; 4], v_b: f64) -> Drive {
+        Drive(commands.map(|c| match self.fast {
+            Fast::Dc { .. } => self.duty(c) * v_b,
+            Fast::FirstOrder { .. } => self.first_order_target_rad_s(c),
+        }))
+    }
+
+    /// dω/dt of each rotor (rad/s²) at speeds `omega` under `drive`.
+    #[inline]
+    pub fn rotor_accelerations(&self, omega_rad_s: &[f64; 4], drive: &Drive) -> [f64; 4] {
+        let mut out = [0.0; 4];
+        match self.fast {
+            Fast::Dc {
+                inv_kv,
+                inv_r,
+                i_f,
+                inv_kq_jr,
+                kd_over_jr,
+            } => {
+                for ((o, &omega), &dv) in out.iter_mut().zip(omega_rad_s).zip(&drive.0) {
+                    let w = omega.max(0.0);
+                    let i_m = ((dv - w * inv_kv) * inv_r).max(0.0);
+                    *o = if w <= 0.0 {
+                        // Static: friction holds the rotor until the drive exceeds it.
+                        (i_m - i_f).max(0.0) * inv_kq_jr
+                    } else {
+                        (i_m - i_f) * inv_kq_jr - kd_over_jr * w * w
+                    };
+                }
+            }
+            Fast::FirstOrder { inv_tau } => {
+                for ((o, &omega), &target) in out.iter_mut().zip(omega_rad_s).zip(&drive.0) {
+                    *o = (target - omega.max(0.0)) * inv_tau;
+                }
+            }
+        }
+        out
     }
 
     /// dω/dt of one rotor (rad/s²) at speed `omega` under `command` and battery voltage `v_b`.
     pub fn rotor_acceleration(&self, omega_rad_s: f64, command: u16, v_b: f64) -> f64 {
-        let w = omega_rad_s.max(0.0);
-        match &self.motor {
-            MotorModel::DcMotor(m) => {
-                let duty = self.duty(command);
-                let i_m = ((duty * v_b - w / m.kv_rad_per_v_s) / m.winding_resistance_ohm).max(0.0);
-                let drive = i_m / m.kq_a_per_nm;
-                let friction = m.no_load_current_a / m.kq_a_per_nm;
-                if w <= 0.0 {
-                    // Static: friction holds the rotor until the drive exceeds it.
-                    ((drive - friction).max(0.0)) / self.jr
-                } else {
-                    (drive - friction - self.kd * w * w) / self.jr
-                }
-            }
-            MotorModel::FirstOrder(f) => {
-                (self.first_order_target_rad_s(command) - w) / f.time_constant_s
-            }
-        }
+        let d = self.drive(&[command; 4], v_b);
+        self.rotor_accelerations(&[omega_rad_s; 4], &d)[0]
     }
 
     fn first_order_target_rad_s(&self, command: u16) -> f64 {
@@ -97,7 +154,20 @@ impl Powertrain {
         }
     }
 
+    /// Thrust of one rotor at `omega` (N).
+    pub fn thrust_n(&self, omega_rad_s: f64) -> f64 {
+        let w = omega_rad_s.max(0.0);
+        self.kt * w * w
+    }
+
+    /// Total thrust of the four rotors (N).
+    #[inline]
+    pub fn total_thrust_n(&self, omega_rad_s: &[f64; 4]) -> f64 {
+        omega_rad_s.iter().map(|&w| self.thrust_n(w)).sum()
+    }
+
     /// Body force (thrust only; gravity is the rigid body's) and torque for rotor speeds (rad/s).
+    #[inline]
     pub fn wrench(&self, omega_rad_s: &[f64; 4]) -> (Vec3, Vec3) {
         let mut thrust = 0.0;
         let mut torque = Vec3::ZERO;
@@ -117,11 +187,12 @@ impl Powertrain {
         for (&omega, &command) in omega_rad_s.iter().zip(commands) {
             let w = omega.max(0.0);
             let duty = self.duty(command);
-            total += match &self.motor {
-                MotorModel::DcMotor(m) => {
-                    duty * ((duty * v_b - w / m.kv_rad_per_v_s) / m.winding_resistance_ohm).max(0.0)
+            total += match (&self.motor, self.fast) {
+                (_, Fast::Dc { inv_kv, inv_r, .. }) => {
+                    duty * ((duty * v_b - w * inv_kv) * inv_r).max(0.0)
                 }
-                MotorModel::FirstOrder(f) => {
+                (MotorModel::DcMotor(_), Fast::FirstOrder { .. }) => 0.0,
+                (MotorModel::FirstOrder(f), Fast::FirstOrder { .. }) => {
                     // Shaft torque (drag) in current terms, and the duty that voltage needs.
                     let m = &f.electrical;
                     if w <= 0.0 || v_b <= 0.0 {

@@ -25,6 +25,25 @@ pub struct MassProperties {
     pub inertia_kg_m2: Vec3,
 }
 
+/// Mass properties with their reciprocals, for [`derivative_inv`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct InverseMass {
+    pub inv_mass_per_kg: f64,
+    pub inertia_kg_m2: Vec3,
+    pub inv_inertia: Vec3,
+}
+
+impl MassProperties {
+    pub fn inverse(&self) -> InverseMass {
+        let j = self.inertia_kg_m2;
+        InverseMass {
+            inv_mass_per_kg: 1.0 / self.mass_kg,
+            inertia_kg_m2: j,
+            inv_inertia: Vec3::new(1.0 / j.x, 1.0 / j.y, 1.0 / j.z),
+        }
+    }
+}
+
 /// The integrated state: NED position, body velocity, attitude (body → NED), body rates.
 #[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct RigidBodyState {
@@ -135,9 +154,17 @@ impl RigidBodyState {
     }
 }
 
-/// Gravity as a body-frame force for attitude `q` (N).
+/// Gravity as a body-frame force for attitude `q` (N): m·g times the third column of the
+/// NED → body matrix of §3.1.2, which is cheaper than a general rotation.
+#[inline]
 pub fn gravity_body_n(q: Quat, mass_kg: f64, gravity_m_s2: f64) -> Vec3 {
-    q.rotate_inv(Vec3::new(0.0, 0.0, mass_kg * gravity_m_s2))
+    let mg = mass_kg * gravity_m_s2;
+    let Quat { w, x, y, z } = q;
+    Vec3::new(
+        2.0 * (x * z - w * y) * mg,
+        2.0 * (y * z + w * x) * mg,
+        (w * w - x * x - y * y + z * z) * mg,
+    )
 }
 
 /// The time derivative of the state (returned in the same struct; the attitude field is q̇).
@@ -148,16 +175,26 @@ pub fn derivative(
     force_body_n: Vec3,
     torque_body_nm: Vec3,
 ) -> RigidBodyState {
+    derivative_inv(s, &m.inverse(), force_body_n, torque_body_nm)
+}
+
+/// [`derivative`] with the divisions done once ([`MassProperties::inverse`]): the integrator
+/// evaluates it four times a step per vehicle.
+#[inline]
+pub fn derivative_inv(
+    s: &RigidBodyState,
+    m: &InverseMass,
+    force_body_n: Vec3,
+    torque_body_nm: Vec3,
+) -> RigidBodyState {
     let v = s.velocity_body_m_s;
     let w = s.rate_body_rad_s;
-    let j = m.inertia_kg_m2;
-    let jw = j.hadamard(w);
-    let rhs = torque_body_nm - w.cross(jw);
+    let rhs = torque_body_nm - w.cross(m.inertia_kg_m2.hadamard(w));
     RigidBodyState {
         position_ned_m: s.attitude.rotate(v),
-        velocity_body_m_s: force_body_n * (1.0 / m.mass_kg) - w.cross(v),
+        velocity_body_m_s: force_body_n * m.inv_mass_per_kg - w.cross(v),
         attitude: s.attitude.derivative(w),
-        rate_body_rad_s: Vec3::new(rhs.x / j.x, rhs.y / j.y, rhs.z / j.z),
+        rate_body_rad_s: rhs.hadamard(m.inv_inertia),
     }
 }
 

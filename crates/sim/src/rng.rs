@@ -49,6 +49,49 @@ pub fn derive_seed(master: u64, path: &[u64]) -> u64 {
     h
 }
 
+const ZIG_R: f64 = 3.442_619_855_899;
+
+/// Ziggurat tables (Marsaglia & Tsang's `zigset`): `kn` acceptance thresholds, `wn` widths,
+/// `fn_` densities at the layer edges.
+struct Zig {
+    kn: [u32; 128],
+    wn: [f64; 128],
+    fn_: [f64; 128],
+}
+
+fn zig() -> &'static Zig {
+    // Computed once; a `OnceLock` is a lazy initialiser, not a thread.
+    static ZIG: std::sync::OnceLock<Zig> = std::sync::OnceLock::new();
+    // Constant indices into fixed arrays, and i in 1..=126: the indexing cannot fail.
+    #[allow(clippy::indexing_slicing)]
+    ZIG.get_or_init(|| {
+        let m1 = 2_147_483_648.0_f64;
+        let vn = 9.912_563_035_262_17e-3_f64;
+        let mut dn = ZIG_R;
+        let mut tn = dn;
+        let q = vn / (-0.5 * dn * dn).exp();
+        let mut z = Zig {
+            kn: [0; 128],
+            wn: [0.0; 128],
+            fn_: [0.0; 128],
+        };
+        z.kn[0] = ((dn / q) * m1) as u32;
+        z.kn[1] = 0;
+        z.wn[0] = q / m1;
+        z.wn[127] = dn / m1;
+        z.fn_[0] = 1.0;
+        z.fn_[127] = (-0.5 * dn * dn).exp();
+        for i in (1..=126).rev() {
+            dn = (-2.0 * (vn / dn + (-0.5 * dn * dn).exp()).ln()).sqrt();
+            z.kn[i + 1] = ((dn / tn) * m1) as u32;
+            tn = dn;
+            z.fn_[i] = (-0.5 * dn * dn).exp();
+            z.wn[i] = dn / m1;
+        }
+        z
+    })
+}
+
 /// xoshiro256**: 256 bits of state, period 2^256 − 1, and identical output on every platform.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Rng {
@@ -90,8 +133,8 @@ impl Rng {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
 
-    /// A pair of independent standard normals (Box–Muller). Both are returned because the
-    /// transcendental calls are the cost; callers use them in pairs.
+    /// A pair of independent standard normals (Box–Muller). Exact but slow (a logarithm and a
+    /// sine/cosine); the sensors use [`Rng::normal`].
     pub fn normal_pair(&mut self) -> (f64, f64) {
         // 1 − U is in (0, 1], so the logarithm is finite.
         let u1 = 1.0 - self.next_f64();
@@ -101,9 +144,36 @@ impl Rng {
         (r * c, r * s)
     }
 
-    /// One standard normal (the pair's second half is discarded).
+    /// One standard normal by Marsaglia & Tsang's ziggurat (128 layers, 32-bit draws; JSS 2000):
+    /// ≈ 99 % of draws cost one `u64` and a multiply, against a logarithm and a sine/cosine for
+    /// Box–Muller, which made noise generation the largest cost of a step.
+    // iz = hz & 127 < 128, and iz ≥ 1 wherever iz − 1 is used: the indexing cannot fail.
+    #[allow(clippy::indexing_slicing)]
     pub fn normal(&mut self) -> f64 {
-        self.normal_pair().0
+        let z = zig();
+        loop {
+            let hz = self.next_u64() as u32 as i32;
+            let iz = (hz & 127) as usize;
+            let (k, w) = (z.kn[iz], z.wn[iz]);
+            if hz.unsigned_abs() < k {
+                return f64::from(hz) * w;
+            }
+            let x = f64::from(hz) * w;
+            if iz == 0 {
+                // The tail beyond r, by Marsaglia's exponential method.
+                loop {
+                    let x = -(1.0 - self.next_f64()).ln() / ZIG_R;
+                    let y = -(1.0 - self.next_f64()).ln();
+                    if y + y >= x * x {
+                        return if hz > 0 { ZIG_R + x } else { -ZIG_R - x };
+                    }
+                }
+            }
+            let (f_hi, f_lo) = (z.fn_[iz - 1], z.fn_[iz]);
+            if f_lo + self.next_f64() * (f_hi - f_lo) < (-0.5 * x * x).exp() {
+                return x;
+            }
+        }
     }
 
     /// True with probability `p` (`p` ≤ 0 never, `p` ≥ 1 always).
@@ -147,6 +217,29 @@ mod tests {
         let d = derive_seed(8, &[1, Stream::Imu as u64]);
         assert!(a != b && a != c && a != d && b != c);
         assert_eq!(a, derive_seed(7, &[1, Stream::Imu as u64]));
+    }
+
+    #[test]
+    fn ziggurat_normal_moments_and_tails() {
+        let mut r = Rng::from_seed(7);
+        let n = 400_000;
+        let (mut s1, mut s2, mut s4, mut tail3, mut tail1) = (0.0, 0.0, 0.0, 0u32, 0u32);
+        for _ in 0..n {
+            let x = r.normal();
+            s1 += x;
+            s2 += x * x;
+            s4 += x * x * x * x;
+            tail3 += u32::from(x.abs() > 3.0);
+            tail1 += u32::from(x.abs() > 1.0);
+        }
+        let nf = f64::from(n);
+        let (m, v, k) = (s1 / nf, s2 / nf, s4 / nf);
+        assert!(m.abs() < 0.005, "mean {m}");
+        assert!((v - 1.0).abs() < 0.01, "var {v}");
+        assert!((k - 3.0).abs() < 0.06, "fourth moment {k}");
+        // P(|X| > 1) = 0.3173, P(|X| > 3) = 0.0027.
+        assert!((f64::from(tail1) / nf - 0.3173).abs() < 0.003);
+        assert!((f64::from(tail3) / nf - 0.0027).abs() < 0.0004, "{tail3}");
     }
 
     #[test]

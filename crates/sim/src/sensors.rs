@@ -154,17 +154,13 @@ impl ImuModel {
         rate_body: Vec3,
         specific_force_body: Vec3,
     ) -> ImuSample {
-        // Six normals for the noise and six for the bias walk: six Box–Muller pairs.
-        let (a, b) = self.rng.normal_pair();
-        let (c, d) = self.rng.normal_pair();
-        let (e, f) = self.rng.normal_pair();
-        let (g, h) = self.rng.normal_pair();
-        let (i, j) = self.rng.normal_pair();
-        let (k, l) = self.rng.normal_pair();
-        self.gyro_bias += Vec3::new(g, h, i) * self.gyro_walk;
-        self.accel_bias += Vec3::new(j, k, l) * self.accel_walk;
-        let gyro = rate_body + self.gyro_bias + Vec3::new(a, b, c) * self.gyro_sigma;
-        let accel = specific_force_body + self.accel_bias + Vec3::new(d, e, f) * self.accel_sigma;
+        // Always twelve draws in the same order, so the stream position depends only on the
+        // sample count.
+        self.gyro_bias += normal3(&mut self.rng) * self.gyro_walk;
+        self.accel_bias += normal3(&mut self.rng) * self.accel_walk;
+        let gyro = rate_body + self.gyro_bias + normal3(&mut self.rng) * self.gyro_sigma;
+        let accel =
+            specific_force_body + self.accel_bias + normal3(&mut self.rng) * self.accel_sigma;
         let sat = |v: Vec3, r: f64| Vec3::new(v.x.clamp(-r, r), v.y.clamp(-r, r), v.z.clamp(-r, r));
         ImuSample {
             time,
@@ -187,8 +183,9 @@ impl ImuModel {
 }
 
 fn normal3(rng: &mut Rng) -> Vec3 {
-    let (a, b) = rng.normal_pair();
-    Vec3::new(a, b, rng.normal())
+    let x = rng.normal();
+    let y = rng.normal();
+    Vec3::new(x, y, rng.normal())
 }
 
 /// Motion-capture settings. Frames are in the world's NED frame (a z-up mocap system's frames
@@ -264,9 +261,8 @@ impl MocapModel {
         // Draw the same numbers whether or not the frame drops, so a dropout does not shift the
         // noise of every later frame.
         let drop = self.rng.bernoulli(self.cfg.dropout_probability);
-        let (a, b) = self.rng.normal_pair();
-        let (c, d) = self.rng.normal_pair();
-        let (e, f) = self.rng.normal_pair();
+        let dp = normal3(&mut self.rng);
+        let da = normal3(&mut self.rng);
         if drop {
             self.dropouts += 1;
             return;
@@ -274,10 +270,10 @@ impl MocapModel {
         let sp = self.cfg.position_noise_std_m;
         let sa = self.cfg.attitude_noise_std_rad;
         let (roll, pitch, yaw) = attitude.to_euler();
-        let noisy = Quat::from_euler(roll + d * sa, pitch + e * sa, yaw + f * sa);
+        let noisy = Quat::from_euler(roll + da.x * sa, pitch + da.y * sa, yaw + da.z * sa);
         let frame = MocapFrame {
             captured_at: time,
-            position_ned_m: position_ned_m + Vec3::new(a, b, c) * sp,
+            position_ned_m: position_ned_m + dp * sp,
             attitude: noisy,
             yaw_rad: noisy.to_euler().2,
         };

@@ -9,8 +9,8 @@ use crate::battery::Battery;
 use crate::ground::{self, Contact};
 use crate::math::{Quat, Vec3};
 use crate::params::{Profile, GRAVITY_M_S2};
-use crate::powertrain::Powertrain;
-use crate::rigid_body::{self, MassProperties, RigidBodyState};
+use crate::powertrain::{Drive, Powertrain};
+use crate::rigid_body::{self, InverseMass, MassProperties, RigidBodyState};
 use crate::sensors::{ImuModel, ImuSample, MocapModel, UwbModel, UwbRange};
 use crate::time::SimTime;
 use crate::world::Fnv;
@@ -70,6 +70,7 @@ pub(crate) struct StepSamples {
 pub(crate) struct Vehicle {
     pub(crate) name: String,
     pub(crate) mass: MassProperties,
+    inv_mass: InverseMass,
     pub(crate) powertrain: Powertrain,
     pub(crate) body: RigidBodyState,
     pub(crate) omega: [f64; 4],
@@ -93,12 +94,14 @@ impl Vehicle {
         mocap: Option<MocapModel>,
         uwb: Option<UwbModel>,
     ) -> Self {
+        let mass = MassProperties {
+            mass_kg: profile.mass_kg,
+            inertia_kg_m2: profile.inertia_kg_m2,
+        };
         let mut v = Self {
             name,
-            mass: MassProperties {
-                mass_kg: profile.mass_kg,
-                inertia_kg_m2: profile.inertia_kg_m2,
-            },
+            mass,
+            inv_mass: mass.inverse(),
             powertrain: Powertrain::new(profile),
             body: RigidBodyState::at_rest(start_ned_m, 0.0),
             omega: [0.0; 4],
@@ -132,7 +135,7 @@ impl Vehicle {
     }
 
     fn total_thrust_n(&self, omega: &[f64; 4]) -> f64 {
-        -self.powertrain.wrench(omega).0.z
+        self.powertrain.total_thrust_n(omega)
     }
 
     fn current_specific_force(&self) -> Vec3 {
@@ -142,35 +145,32 @@ impl Vehicle {
                 .body
                 .attitude
                 .rotate_inv(Vec3::new(0.0, 0.0, -GRAVITY_M_S2)),
-            Contact::Airborne => self.powertrain.wrench(&self.omega).0 * (1.0 / self.mass.mass_kg),
+            Contact::Airborne => Vec3::new(
+                0.0,
+                0.0,
+                -self.total_thrust_n(&self.omega) * self.inv_mass.inv_mass_per_kg,
+            ),
         }
     }
 
-    fn derivative(&self, x: &Joint, v_b: f64) -> Joint {
+    fn derivative(&self, x: &Joint, drive: &Drive) -> Joint {
         let (thrust, torque) = self.powertrain.wrench(&x.omega);
         let force =
             thrust + rigid_body::gravity_body_n(x.body.attitude, self.mass.mass_kg, GRAVITY_M_S2);
-        let mut omega = [0.0; 4];
-        for ((o, &w), &c) in omega.iter_mut().zip(&x.omega).zip(&self.commands) {
-            *o = self.powertrain.rotor_acceleration(w, c, v_b);
-        }
         Joint {
-            body: rigid_body::derivative(&x.body, &self.mass, force, torque),
-            omega,
+            body: rigid_body::derivative_inv(&x.body, &self.inv_mass, force, torque),
+            omega: self.powertrain.rotor_accelerations(&x.omega, drive),
         }
     }
 
-    fn rotor_derivative(&self, omega: &[f64; 4], v_b: f64) -> [f64; 4] {
-        let mut d = [0.0; 4];
-        for ((o, &w), &c) in d.iter_mut().zip(omega).zip(&self.commands) {
-            *o = self.powertrain.rotor_acceleration(w, c, v_b);
-        }
-        d
+    fn rotor_derivative(&self, omega: &[f64; 4], drive: &Drive) -> [f64; 4] {
+        self.powertrain.rotor_accelerations(omega, drive)
     }
 
     /// Advances the physics by `dt_s`.
     pub(crate) fn step_physics(&mut self, dt_s: f64) {
         let v_b = self.battery.terminal_voltage_v();
+        let drive = self.powertrain.drive(&self.commands, v_b);
         let held = self.contact == Contact::Grounded
             && self.total_thrust_n(&self.omega) <= self.weight_n();
         if held {
@@ -183,10 +183,10 @@ impl Vehicle {
                 }
                 o
             };
-            let k1 = self.rotor_derivative(&w0, v_b);
-            let k2 = self.rotor_derivative(&add(&w0, &k1, dt_s * 0.5), v_b);
-            let k3 = self.rotor_derivative(&add(&w0, &k2, dt_s * 0.5), v_b);
-            let k4 = self.rotor_derivative(&add(&w0, &k3, dt_s), v_b);
+            let k1 = self.rotor_derivative(&w0, &drive);
+            let k2 = self.rotor_derivative(&add(&w0, &k1, dt_s * 0.5), &drive);
+            let k3 = self.rotor_derivative(&add(&w0, &k2, dt_s * 0.5), &drive);
+            let k4 = self.rotor_derivative(&add(&w0, &k3, dt_s), &drive);
             let h = dt_s / 6.0;
             self.omega = add(
                 &add(&add(&add(&w0, &k1, h), &k2, 2.0 * h), &k3, 2.0 * h),
@@ -199,10 +199,10 @@ impl Vehicle {
                 body: self.body,
                 omega: self.omega,
             };
-            let k1 = self.derivative(&x0, v_b);
-            let k2 = self.derivative(&x0.axpy(&k1, dt_s * 0.5), v_b);
-            let k3 = self.derivative(&x0.axpy(&k2, dt_s * 0.5), v_b);
-            let k4 = self.derivative(&x0.axpy(&k3, dt_s), v_b);
+            let k1 = self.derivative(&x0, &drive);
+            let k2 = self.derivative(&x0.axpy(&k1, dt_s * 0.5), &drive);
+            let k3 = self.derivative(&x0.axpy(&k2, dt_s * 0.5), &drive);
+            let k4 = self.derivative(&x0.axpy(&k3, dt_s), &drive);
             let h = dt_s / 6.0;
             let x1 = x0
                 .axpy(&k1, h)

@@ -1,0 +1,168 @@
+//! The same seed gives the same run, bit for bit; streams are independent per vehicle.
+//!
+//! `SIM_SEED_LOOP=1 cargo test -p sim --test determinism` also runs a loop over fresh random
+//! seeds (`SIM_SEED_LOOP_COUNT`, default 50) and prints `SIM_SEED=…` for the first that fails;
+//! `SIM_SEED=… cargo test -p sim --test determinism replay` replays one.
+
+use proptest::prelude::*;
+use sim::powertrain::mix_eq_5_3;
+use sim::{MocapConfig, SimTime, UwbConfig, Vec3, World, WorldConfig};
+
+/// A scenario that exercises everything: takeoff, manoeuvres, landing, every sensor on. The
+/// commands are a deterministic function of the step and vehicle index.
+fn scenario(seed: u64, vehicles: usize, steps: u64) -> Result<(u64, World), String> {
+    let mut w = World::new(WorldConfig {
+        vehicle_count: vehicles,
+        seed,
+        mocap: Some(MocapConfig {
+            dropout_probability: 0.05,
+            ..MocapConfig::default()
+        }),
+        uwb: Some(UwbConfig {
+            target_position_ned_m: Vec3::new(0.5, 0.5, -0.2),
+            ..UwbConfig::default()
+        }),
+        ..WorldConfig::default()
+    })
+    .map_err(|e| e.to_string())?;
+    for k in 0..steps {
+        for i in 0..vehicles {
+            let phase = (k / 100 + i as u64) % 4;
+            let base = if k < steps / 2 { 50_000.0 } else { 20_000.0 };
+            let cmds = match phase {
+                0 => mix_eq_5_3(base, 300.0, 0.0, 0.0),
+                1 => mix_eq_5_3(base, 0.0, -300.0, 0.0),
+                2 => mix_eq_5_3(base, 0.0, 0.0, 800.0),
+                _ => mix_eq_5_3(base, -200.0, 200.0, -800.0),
+            };
+            w.set_motor_commands(i, cmds).map_err(|e| e.to_string())?;
+            let _ = w.poll_imu(i);
+            if k % 3 == 0 {
+                while let Ok(Some(_)) = w.poll_mocap(i) {}
+            }
+        }
+        w.step().map_err(|e| format!("step {k}: {e}"))?;
+    }
+    Ok((w.state_hash(), w))
+}
+
+fn check_seed(seed: u64) -> Result<(), String> {
+    let (a, wa) = scenario(seed, 3, 1500)?;
+    let (b, _) = scenario(seed, 3, 1500)?;
+    if a != b {
+        return Err(format!("hashes differ: {a:#x} vs {b:#x}"));
+    }
+    if wa.now() != SimTime::from_millis(1500) {
+        return Err("time did not advance by dt per step".into());
+    }
+    for i in 0..3 {
+        let t = wa.truth(i).map_err(|e| e.to_string())?;
+        if t.body.position_ned_m.z > 0.0 || !t.body.is_finite() {
+            return Err(format!("vehicle {i} invalid: {:?}", t.body));
+        }
+    }
+    Ok(())
+}
+
+#[test]
+fn same_seed_same_hash() {
+    let (a, _) = scenario(42, 3, 2000).unwrap();
+    let (b, _) = scenario(42, 3, 2000).unwrap();
+    assert_eq!(a, b);
+    let (c, _) = scenario(43, 3, 2000).unwrap();
+    assert_ne!(a, c, "the seed must matter");
+}
+
+#[test]
+fn adding_a_vehicle_does_not_perturb_the_others() {
+    // Vehicle 0's sensor streams in a 1-vehicle and a 5-vehicle world: identical readings.
+    let record = |n: usize| {
+        let mut w = World::new(WorldConfig {
+            vehicle_count: n,
+            seed: 7,
+            uwb: Some(UwbConfig::default()),
+            ..WorldConfig::default()
+        })
+        .unwrap();
+        let mut out = Vec::new();
+        for _ in 0..500 {
+            w.step().unwrap();
+            out.push((
+                w.poll_imu(0).unwrap(),
+                w.poll_mocap(0).unwrap(),
+                w.poll_uwb(0).unwrap(),
+            ));
+        }
+        out
+    };
+    assert_eq!(record(1), record(5));
+}
+
+#[test]
+fn hash_covers_the_state() {
+    let (_, mut w) = scenario(1, 2, 10).unwrap();
+    let h0 = w.state_hash();
+    w.set_motor_commands(1, [1, 2, 3, 4]).unwrap();
+    assert_ne!(h0, w.state_hash());
+}
+
+#[test]
+fn replay() {
+    // `SIM_SEED=… cargo test -p sim --test determinism replay` to reproduce a failing seed.
+    let seed = std::env::var("SIM_SEED")
+        .ok()
+        .and_then(|s| s.parse::<u64>().ok())
+        .unwrap_or(2026);
+    if let Err(e) = check_seed(seed) {
+        panic!("SIM_SEED={seed}: {e}");
+    }
+}
+
+#[test]
+fn random_seed_loop() {
+    if std::env::var("SIM_SEED_LOOP").as_deref() != Ok("1") {
+        return;
+    }
+    let count: u64 = std::env::var("SIM_SEED_LOOP_COUNT")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(50);
+    // Fresh seeds from the OS hasher keys: allowed in a test, never in the library.
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    for k in 0..count {
+        h.write_u64(k);
+        let seed = h.finish();
+        if let Err(e) = check_seed(seed) {
+            eprintln!("SIM_SEED={seed}");
+            panic!("SIM_SEED={seed}: {e}");
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 12, ..ProptestConfig::default() })]
+
+    #[test]
+    fn prop_same_seed_twice_same_hash(seed in any::<u64>(), n in 1usize..4, steps in 1u64..400) {
+        let (a, _) = scenario(seed, n, steps).unwrap();
+        let (b, _) = scenario(seed, n, steps).unwrap();
+        prop_assert_eq!(a, b);
+    }
+
+    #[test]
+    fn prop_arbitrary_commands_never_break_invariants(
+        seed in any::<u64>(),
+        cmds in proptest::collection::vec(any::<[u16; 4]>(), 1..40),
+    ) {
+        let mut w = World::new(WorldConfig { seed, ..WorldConfig::default() }).unwrap();
+        for c in &cmds {
+            w.set_motor_commands(0, *c).unwrap();
+            for _ in 0..25 {
+                // step() checks the invariants and returns Diverged on a violation.
+                w.step().unwrap();
+            }
+        }
+        prop_assert!(w.truth(0).unwrap().body.position_ned_m.z <= 0.0);
+    }
+}
