@@ -283,6 +283,32 @@ pub fn mix_eq_5_3(u_t: f64, u_a: f64, u_e: f64, u_r: f64) -> [u16; 4] {
     ]
 }
 
+/// The thesis's thrust compensation (eq 5.2): `s = 1 + (3.7 − V_b)/3.7`, `T_a = s·T_c`,
+/// saturated to the `u16` range. At 3.7 V full software thrust is full motor command.
+pub fn thrust_compensation_eq_5_2(thrust_command: f64, battery_voltage_v: f64) -> u16 {
+    let s = 1.0 + (3.7 - battery_voltage_v) / 3.7;
+    let t = s * thrust_command;
+    if t.is_nan() {
+        0
+    } else {
+        t.clamp(0.0, f64::from(u16::MAX)) as u16
+    }
+}
+
+/// The stock firmware's brushed-motor remap quoted in thesis §5.3.1, for comparison:
+/// `thrust = cmd/65536·60; volts = −0.0006239·thrust² + 0.088·thrust;
+/// ratio = min(volts / V_b, 1)·65535`.
+pub fn stock_thrust_remap(thrust_command: u16, battery_voltage_v: f64) -> u16 {
+    let thrust = f64::from(thrust_command) / 65536.0 * 60.0;
+    let volts = -0.0006239 * thrust * thrust + 0.088 * thrust;
+    let percentage = (volts / battery_voltage_v).min(1.0);
+    if percentage.is_nan() {
+        0
+    } else {
+        (percentage.max(0.0) * f64::from(u16::MAX)) as u16
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -342,6 +368,25 @@ mod tests {
             .hover_command(CF2X.mass_kg, 3.7)
             .unwrap();
         assert!((38_700..38_800).contains(&cf), "cf2x hover cmd {cf}");
+    }
+
+    #[test]
+    fn thrust_compensation_lift_figures_of_section_5_3_1() {
+        let pt = Powertrain::new(&THESIS_240MAH);
+        let lift_kg =
+            |cmd: u16| 4.0 * pt.thrust_n(pt.steady_state_speed_rad_s(cmd, 3.7)) / GRAVITY_M_S2;
+        // "the Crazyflie can only lift 37 grams (including itself) with the battery at 3.7V"
+        let stock = lift_kg(stock_thrust_remap(u16::MAX, 3.7));
+        assert!(
+            (stock - 0.037).abs() < 0.001,
+            "stock remap lifts {stock} kg"
+        );
+        // "This allows the Crazyflie to lift 49 grams (including itself) with the battery at 3.7V."
+        let eq52 = lift_kg(thrust_compensation_eq_5_2(f64::from(u16::MAX), 3.7));
+        assert!((eq52 - 0.049).abs() < 0.001, "eq 5.2 lifts {eq52} kg");
+        // Eq 5.2 scales up as the battery drops: s(3.2 V) = 1 + 0.5/3.7.
+        assert_eq!(thrust_compensation_eq_5_2(40_000.0, 3.2), 45_405);
+        assert_eq!(thrust_compensation_eq_5_2(f64::NAN, 3.2), 0);
     }
 
     #[test]

@@ -368,3 +368,44 @@ fn fleet_starts_on_a_named_grid() {
     assert_eq!(p(4), Vec3::new(0.5, 0.5, 0.0));
     assert!((0..5).all(|i| w.truth(i).unwrap().grounded));
 }
+
+#[test]
+fn a_compensated_hover_drains_the_battery_from_4v1_to_3v2() {
+    // Thesis §5.3.1: "at the beginning of a flight the battery may be charged up to 4.1V, and
+    // then at the end the battery may be down to 3.2V". Hover the 240 mAh vehicle with ideal
+    // thrust compensation (the hover command for the present voltage), 60× discharge speed-up.
+    let mut cfg = quiet(THESIS_240MAH);
+    cfg.battery.discharge_speedup = 60.0;
+    let mut w = World::new(cfg).unwrap();
+    assert!((w.truth(0).unwrap().battery_voltage_v - 4.10).abs() < 1e-9);
+    let cmd = w.hover_command(0).unwrap().unwrap();
+    hovering(&mut w, 0, -1.0, cmd, 4.1, &THESIS_240MAH);
+    let mut first_loaded = None;
+    while w.truth(0).unwrap().battery_voltage_v > 3.2 && w.now() < SimTime::from_millis(20_000) {
+        let cmd = w.hover_command(0).unwrap().unwrap();
+        w.set_motor_commands(0, [cmd; 4]).unwrap();
+        w.step().unwrap();
+        first_loaded.get_or_insert(w.truth(0).unwrap().battery_voltage_v);
+        let t = w.truth(0).unwrap();
+        assert!(
+            !t.grounded && (t.body.position_ned_m.z + 1.0).abs() < 0.1,
+            "lost altitude at {}",
+            w.now()
+        );
+    }
+    let t = w.truth(0).unwrap();
+    assert!(t.battery_voltage_v <= 3.2);
+    let first = first_loaded.unwrap();
+    assert!(
+        first > 3.8 && first < 3.9,
+        "loaded voltage at take-off {first}"
+    );
+    // Flight time at real speed: 60 × simulated time; a 240 mAh Crazyflie flies minutes.
+    let minutes = w.now().as_secs_f64() * 60.0 / 60.0;
+    eprintln!(
+        "flight: {minutes:.2} min, take-off {first:.3} V, end soc {:.3}",
+        t.battery_soc
+    );
+    assert!((3.0..7.0).contains(&minutes), "flight of {minutes} min");
+    assert!(t.battery_soc < 0.1, "soc at 3.2 V: {}", t.battery_soc);
+}
