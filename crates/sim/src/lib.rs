@@ -5,16 +5,55 @@
 //! "up" is negative z), K_Q as an inverse torque constant, the X rotor layout, and rotor spin
 //! directions that agree with the mixer of eq 5.3.
 //!
+//! # Map
+//! - [`params`]: named vehicle profiles (`thesis-none`, `thesis-240mah`, `thesis-380mah`, `cf2x`).
+//! - [`rigid_body`]: eq 3.6 with a quaternion attitude, RK4.
+//! - [`powertrain`]: PWM command → DC motor (§3.3.2) → thrust and drag torque; the mixer of
+//!   eq 5.3 and the thrust compensations of §5.3.1 as reference functions.
+//! - [`battery`]: 1S LiPo with internal resistance and an OCV(SoC) curve.
+//! - [`ground`]: the floor as a constraint.
+//! - [`sensors`]: IMU (MPU-9250 axes), motion capture, UWB ranging; all seeded.
+//! - [`rng`]: xoshiro256** with per-vehicle, per-sensor derived streams.
+//! - [`world`]: [`World`], the fixed-step stepper, and [`FlightController`], the seam where the
+//!   firmware's control loop is attached.
+//!
+//! ```
+//! use sim::{World, WorldConfig, SimTime};
+//!
+//! let mut world = World::new(WorldConfig { vehicle_count: 2, seed: 7, ..WorldConfig::default() })?;
+//! world.set_motor_commands(0, [50_000; 4])?; // cf1 takes off, cf2 stays on the floor
+//! while world.now() < SimTime::from_millis(1000) {
+//!     world.step()?;
+//!     if let Some(imu) = world.poll_imu(0)? {
+//!         let _gyro_sensor_axes = imu.gyro_sensor_rad_s; // what the firmware would read
+//!     }
+//!     while let Some(_frame) = world.poll_mocap(0)? {}
+//! }
+//! assert!(world.truth(0)?.body.position_ned_m.z < -0.1); // up is negative z
+//! assert!(world.truth(1)?.grounded);
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+//!
 //! # Invariants
 //! - No IO, no wall clock, no threads, no OS randomness. Time is [`SimTime`], advanced only by
 //!   [`World::step`] in fixed steps; every random number comes from one seeded
-//!   [`rng::Rng`] per (vehicle, sensor) stream derived from the world seed.
-//! - The same seed and the same inputs give the same run, bit for bit
-//!   ([`World::state_hash`]).
+//!   [`rng::Rng`] per (vehicle, sensor) stream derived from the world seed, so adding a vehicle
+//!   or a sensor leaves every other stream unchanged.
+//! - The same seed and the same inputs give the same run, bit for bit ([`World::state_hash`]),
+//!   on a given platform and toolchain. (The physics uses only IEEE-exact operations; the noise
+//!   and Euler conversions call libm's `exp`/`ln`/`sin`/`atan2`, which other platforms may round
+//!   differently in the last bit.)
 //! - At every step boundary each vehicle's state is finite, its attitude quaternion is unit
-//!   (renormalised each step, checked within 1e-9), its rotor speeds are ≥ 0 and it is at or
-//!   above the floor (z ≤ 0). A violation is a [`WorldError::Diverged`], never a panic.
-//! - Bad input is a typed error or is clamped, never a panic; stepping allocates nothing.
+//!   (renormalised each step, checked within [`QUAT_NORM_TOLERANCE`]), its rotor speeds are ≥ 0
+//!   and it is at or above the floor (z ≤ 0). A violation is a [`WorldError::Diverged`], never a
+//!   panic.
+//! - Bad input is a typed error or is clamped, never a panic. Stepping allocates nothing; every
+//!   queue is bounded (mocap [`sensors::MOCAP_PIPELINE`], latest-wins slots for IMU and UWB).
+//!
+//! # Deliberately absent
+//! Aerodynamic drag and blade flapping (K_H = δT = 0, as the thesis sets them, §6.5), rotor
+//! gyroscopic and acceleration-reaction torques (eq 3.6 has none), ground effect, wind,
+//! tip-overs and crashes (landings are legs-down, see [`ground`]), CRTP and the firmware itself.
 #![cfg_attr(
     not(test),
     deny(
