@@ -59,28 +59,40 @@ fn bench(c: &mut Criterion) {
     }
     g.finish();
 
-    // A plain summary line per size, so the real-time factor needs no arithmetic. Wall time
-    // suffers when the machine is shared (CI, parallel builds); this thread's CPU time, from
-    // /proc/thread-self/schedstat where Linux provides it, does not.
+    // A plain summary line per size, so the real-time factor needs no arithmetic (only under
+    // `cargo bench`, not when `cargo test --all-targets` smoke-tests this file). Wall time
+    // suffers when the machine is shared (CI, parallel builds): the best run is reported. This
+    // thread's CPU time (/proc/thread-self/schedstat, tick-granular, so summed over all runs)
+    // does not suffer.
+    if !std::env::args().any(|a| a == "--bench") {
+        return;
+    }
     for n in [1usize, 10, 50] {
-        let reps = (200 / n).max(4);
+        let reps = 2000 / n;
         let mut best_wall = f64::INFINITY;
-        let mut best_cpu = f64::INFINITY;
+        let mut cpu_total = 0.0;
+        let mut cpu_ok = true;
         for _ in 0..reps {
             let mut w = hovering_world(n);
             let (t0, c0) = (Instant::now(), thread_cpu_s());
             one_second(&mut w, n);
             best_wall = best_wall.min(t0.elapsed().as_secs_f64());
-            if let (Some(a), Some(b)) = (c0, thread_cpu_s()) {
-                best_cpu = best_cpu.min(b - a);
+            match (c0, thread_cpu_s()) {
+                (Some(a), Some(b)) => cpu_total += b - a,
+                _ => cpu_ok = false,
             }
         }
+        let cpu = if cpu_ok {
+            cpu_total / reps as f64
+        } else {
+            f64::NAN
+        };
         println!(
-            "real-time factor, {n:>2} vehicle(s): wall {:>6.0}x ({:.3} ms/sim-s), cpu {:>6.0}x ({:.3} ms/sim-s), best of {reps}",
+            "real-time factor, {n:>2} vehicle(s): wall (best) {:>6.0}x ({:.3} ms/sim-s), cpu (mean) {:>6.0}x ({:.3} ms/sim-s), {reps} runs",
             1.0 / best_wall,
             best_wall * 1e3,
-            1.0 / best_cpu,
-            best_cpu * 1e3
+            1.0 / cpu,
+            cpu * 1e3
         );
     }
 }

@@ -39,4 +39,11 @@ fn main() {
         }
     }
     println!("{:x}", w.state_hash());
+    if std::env::var("PROFILE_STEP_DEBUG").is_ok() {
+        for i in [0, n - 1] {
+            if let Ok(t) = w.truth(i) {
+                println!("{i}: {:?}", t.body);
+            }
+        }
+    }
 }

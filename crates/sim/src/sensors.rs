@@ -235,7 +235,9 @@ pub(crate) struct MocapModel {
     cfg: MocapConfig,
     pub(crate) schedule: Schedule,
     rng: Rng,
-    queue: [MocapFrame; MOCAP_PIPELINE],
+    /// Boxed (once, at construction) so the 4.6 KB ring does not sit between the hot fields of
+    /// neighbouring vehicles.
+    queue: Box<[MocapFrame; MOCAP_PIPELINE]>,
     head: usize,
     len: usize,
     pub(crate) dropouts: u64,
@@ -248,7 +250,7 @@ impl MocapModel {
             cfg,
             schedule: Schedule::new(period_ns),
             rng,
-            queue: [MocapFrame::default(); MOCAP_PIPELINE],
+            queue: Box::new([MocapFrame::default(); MOCAP_PIPELINE]),
             head: 0,
             len: 0,
             dropouts: 0,
