@@ -418,6 +418,20 @@ impl World {
         }
     }
 
+    /// Checks every vehicle's invariants now (the same check [`World::step`] makes after each
+    /// step): finite state, unit quaternion, rotor speeds ≥ 0, on or above the floor.
+    pub fn check_invariants(&self) -> Result<(), WorldError> {
+        for (index, v) in self.vehicles.iter().enumerate() {
+            v.check_invariants()
+                .map_err(|violation| WorldError::Diverged {
+                    index,
+                    time: self.time,
+                    violation,
+                })?;
+        }
+        Ok(())
+    }
+
     /// Steps until `until` (or past it by less than one step).
     pub fn run_until(&mut self, until: SimTime) -> Result<SimTime, WorldError> {
         while self.time < until {

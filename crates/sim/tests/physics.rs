@@ -349,6 +349,19 @@ fn bad_inputs_are_errors_not_panics() {
 }
 
 #[test]
+fn world_is_send_and_starts_valid() {
+    // radiod runs the world inside a tokio task.
+    fn assert_send<T: Send>() {}
+    assert_send::<World>();
+    let w = World::new(WorldConfig {
+        vehicle_count: 50,
+        ..WorldConfig::default()
+    })
+    .unwrap();
+    w.check_invariants().unwrap();
+}
+
+#[test]
 fn fleet_starts_on_a_named_grid() {
     let w = World::new(WorldConfig {
         vehicle_count: 5,
