@@ -145,6 +145,12 @@ impl Quat {
         (roll, pitch, yaw)
     }
 
+    /// Yaw ψ alone (the third formula of [`Quat::to_euler`]).
+    pub fn yaw(self) -> f64 {
+        let Quat { w, x, y, z } = self;
+        (2.0 * (w * z + x * y)).atan2(w * w + x * x - y * y - z * z)
+    }
+
     pub fn norm(self) -> f64 {
         (self.w * self.w + self.x * self.x + self.y * self.y + self.z * self.z).sqrt()
     }

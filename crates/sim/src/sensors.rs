@@ -126,12 +126,18 @@ pub(crate) struct ImuModel {
     accel_sigma: f64,
     gyro_walk: f64,
     accel_walk: f64,
+    samples: u64,
 }
+
+/// The biases random-walk once every this many samples (with the step variance scaled to
+/// match): at 500 Hz that is every 20 ms, far faster than a MEMS bias wanders, and it halves the
+/// normals drawn per sample.
+pub const BIAS_WALK_EVERY_SAMPLES: u64 = 10;
 
 impl ImuModel {
     pub(crate) fn new(cfg: ImuConfig, period_ns: u64, mut rng: Rng) -> Self {
         let half_bw = (cfg.rate_hz * 0.5).sqrt();
-        let dt_sqrt = (period_ns as f64 * 1e-9).sqrt();
+        let dt_sqrt = (period_ns as f64 * 1e-9 * BIAS_WALK_EVERY_SAMPLES as f64).sqrt();
         let gyro_bias = normal3(&mut rng) * cfg.gyro_bias_initial_std_rad_s;
         let accel_bias = normal3(&mut rng) * cfg.accel_bias_initial_std_m_s2;
         Self {
@@ -144,6 +150,7 @@ impl ImuModel {
             accel_sigma: cfg.accel_noise_density_m_s2_per_sqrt_hz * half_bw,
             gyro_walk: cfg.gyro_bias_walk_rad_s_per_sqrt_s * dt_sqrt,
             accel_walk: cfg.accel_bias_walk_m_s2_per_sqrt_s * dt_sqrt,
+            samples: 0,
         }
     }
 
@@ -154,10 +161,12 @@ impl ImuModel {
         rate_body: Vec3,
         specific_force_body: Vec3,
     ) -> ImuSample {
-        // Always twelve draws in the same order, so the stream position depends only on the
-        // sample count.
-        self.gyro_bias += normal3(&mut self.rng) * self.gyro_walk;
-        self.accel_bias += normal3(&mut self.rng) * self.accel_walk;
+        // The number and order of draws depend only on the sample count.
+        self.samples += 1;
+        if self.samples % BIAS_WALK_EVERY_SAMPLES == 0 {
+            self.gyro_bias += normal3(&mut self.rng) * self.gyro_walk;
+            self.accel_bias += normal3(&mut self.rng) * self.accel_walk;
+        }
         let gyro = rate_body + self.gyro_bias + normal3(&mut self.rng) * self.gyro_sigma;
         let accel =
             specific_force_body + self.accel_bias + normal3(&mut self.rng) * self.accel_sigma;
@@ -179,6 +188,7 @@ impl ImuModel {
         h.vec3(self.gyro_bias);
         h.vec3(self.accel_bias);
         h.u64(self.schedule.next_ns);
+        h.u64(self.samples);
     }
 }
 
@@ -198,7 +208,7 @@ pub struct MocapConfig {
     pub latency_ns: u64,
     /// Per-axis position noise σ (m). Default 0.5 mm.
     pub position_noise_std_m: f64,
-    /// Per-Euler-angle attitude noise σ (rad). Default 0.2°.
+    /// Attitude noise σ per body axis (rad), applied as a small rotation. Default 0.2°.
     pub attitude_noise_std_rad: f64,
     /// Probability that a frame is lost (marker occlusion), independently per frame. Default 1 %.
     pub dropout_probability: f64,
@@ -271,13 +281,16 @@ impl MocapModel {
         }
         let sp = self.cfg.position_noise_std_m;
         let sa = self.cfg.attitude_noise_std_rad;
-        let (roll, pitch, yaw) = attitude.to_euler();
-        let noisy = Quat::from_euler(roll + da.x * sa, pitch + da.y * sa, yaw + da.z * sa);
+        // A small body-frame rotation by the noise vector: no trigonometry needed.
+        let h = da * (0.5 * sa);
+        let noisy = attitude
+            .mul_quat(Quat::new(1.0, h.x, h.y, h.z))
+            .normalized();
         let frame = MocapFrame {
             captured_at: time,
             position_ned_m: position_ned_m + dp * sp,
             attitude: noisy,
-            yaw_rad: noisy.to_euler().2,
+            yaw_rad: noisy.yaw(),
         };
         if self.len == MOCAP_PIPELINE {
             self.head = (self.head + 1) % MOCAP_PIPELINE;
