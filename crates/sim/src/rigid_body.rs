@@ -327,6 +327,29 @@ mod tests {
     }
 
     #[test]
+    fn looping_through_vertical_pitch_has_no_gimbal_lock() {
+        // A full loop about b_y (θ passes ±90°, where eq 3.6's A_EB divides by cos θ = 0).
+        let m = mass();
+        let mut s = RigidBodyState::at_rest(Vec3::ZERO, 0.5);
+        s.rate_body_rad_s = Vec3::new(0.0, core::f64::consts::TAU, 0.0);
+        let mut max_pitch: f64 = 0.0;
+        for _ in 0..1000 {
+            s = rk4_step_constant_wrench(&s, &m, Vec3::ZERO, Vec3::ZERO, 0.0, 0.001);
+            let e = s.to_state12();
+            assert!(e.to_array().iter().all(|v| v.is_finite()));
+            max_pitch = max_pitch.max(e.theta);
+        }
+        assert!(
+            (max_pitch - core::f64::consts::FRAC_PI_2).abs() < 1e-3,
+            "max θ {max_pitch}"
+        );
+        // Back where it started after one revolution.
+        let q0 = Quat::from_euler(0.0, 0.0, 0.5);
+        let dq = s.attitude.mul_quat(q0.conjugate());
+        assert!((dq.w.abs() - 1.0).abs() < 1e-9, "{:?}", s.attitude);
+    }
+
+    #[test]
     fn rk4_converges_at_fourth_order() {
         // Halving dt should cut the error by ≈ 16 against a fine reference.
         let m = mass();
