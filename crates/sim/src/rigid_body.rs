@@ -261,7 +261,7 @@ pub fn rk4_step_constant_wrench(
     out
 }
 
-/// `s + dt/6·(k1 + 2k2 + 2k3 + k4)`.
+/// `s + dt/6·(k1 + 2k2 + 2k3 + k4)`, in one pass per component.
 pub fn combine_rk4(
     s: &RigidBodyState,
     k1: &RigidBodyState,
@@ -271,10 +271,50 @@ pub fn combine_rk4(
     dt_s: f64,
 ) -> RigidBodyState {
     let h = dt_s / 6.0;
-    s.axpy(k1, h)
-        .axpy(k2, 2.0 * h)
-        .axpy(k3, 2.0 * h)
-        .axpy(k4, h)
+    let c = |x: f64, a: f64, b: f64, cc: f64, d: f64| x + h * (a + 2.0 * (b + cc) + d);
+    let v = |x: Vec3, a: Vec3, b: Vec3, cc: Vec3, d: Vec3| {
+        Vec3::new(
+            c(x.x, a.x, b.x, cc.x, d.x),
+            c(x.y, a.y, b.y, cc.y, d.y),
+            c(x.z, a.z, b.z, cc.z, d.z),
+        )
+    };
+    let (q, q1, q2, q3, q4) = (
+        s.attitude,
+        k1.attitude,
+        k2.attitude,
+        k3.attitude,
+        k4.attitude,
+    );
+    RigidBodyState {
+        position_ned_m: v(
+            s.position_ned_m,
+            k1.position_ned_m,
+            k2.position_ned_m,
+            k3.position_ned_m,
+            k4.position_ned_m,
+        ),
+        velocity_body_m_s: v(
+            s.velocity_body_m_s,
+            k1.velocity_body_m_s,
+            k2.velocity_body_m_s,
+            k3.velocity_body_m_s,
+            k4.velocity_body_m_s,
+        ),
+        attitude: Quat::new(
+            c(q.w, q1.w, q2.w, q3.w, q4.w),
+            c(q.x, q1.x, q2.x, q3.x, q4.x),
+            c(q.y, q1.y, q2.y, q3.y, q4.y),
+            c(q.z, q1.z, q2.z, q3.z, q4.z),
+        ),
+        rate_body_rad_s: v(
+            s.rate_body_rad_s,
+            k1.rate_body_rad_s,
+            k2.rate_body_rad_s,
+            k3.rate_body_rad_s,
+            k4.rate_body_rad_s,
+        ),
+    }
 }
 
 #[cfg(test)]

@@ -204,13 +204,18 @@ impl Vehicle {
             let k3 = self.derivative(&x0.axpy(&k2, dt_s * 0.5), &drive);
             let k4 = self.derivative(&x0.axpy(&k3, dt_s), &drive);
             let h = dt_s / 6.0;
-            let x1 = x0
-                .axpy(&k1, h)
-                .axpy(&k2, 2.0 * h)
-                .axpy(&k3, 2.0 * h)
-                .axpy(&k4, h);
-            self.body = x1.body;
-            self.omega = x1.omega;
+            self.body =
+                rigid_body::combine_rk4(&x0.body, &k1.body, &k2.body, &k3.body, &k4.body, dt_s);
+            let ks = x0
+                .omega
+                .iter()
+                .zip(k1.omega)
+                .zip(k2.omega)
+                .zip(k3.omega)
+                .zip(k4.omega);
+            for (w, ((((&x, a), b), c), d)) in self.omega.iter_mut().zip(ks) {
+                *w = x + h * (a + 2.0 * (b + c) + d);
+            }
             self.body.attitude = self.body.attitude.normalized();
         }
         // The motor can't run backwards (see powertrain); RK4 can overshoot zero on spin-down.
