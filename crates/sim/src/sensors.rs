@@ -340,6 +340,9 @@ impl MocapModel {
 pub struct UwbConfig {
     /// Ranging rate per vehicle (Hz). Default 62.5: TDMA with 4 ms slots for 4 tags (§8.4.1).
     pub rate_hz: f64,
+    /// TDMA slot length (ns). Vehicle `i` ranges in slot `i mod (period / slot)`, so the fleet's
+    /// ranges are staggered as on the real system. Default 4 ms; 0 puts every vehicle in slot 0.
+    pub tdma_slot_ns: u64,
     /// Constant range bias (m). Default +0.3: the ≈ 30 cm error of §8.4.1's figure 8.2.
     pub bias_m: f64,
     /// White range noise σ (m). Default 0.1, the system's advertised accuracy.
@@ -352,6 +355,7 @@ impl Default for UwbConfig {
     fn default() -> Self {
         Self {
             rate_hz: 62.5,
+            tdma_slot_ns: 4_000_000,
             bias_m: 0.3,
             noise_std_m: 0.1,
             target_position_ned_m: Vec3::new(1.0, 1.0, 0.0),
@@ -377,12 +381,13 @@ pub(crate) struct UwbModel {
 }
 
 impl UwbModel {
-    pub(crate) fn new(cfg: UwbConfig, period_ns: u64, rng: Rng) -> Self {
-        Self {
-            cfg,
-            schedule: Schedule::new(period_ns),
-            rng,
+    /// `slot` is the vehicle's TDMA slot index (any value; it wraps to the slots available).
+    pub(crate) fn new(cfg: UwbConfig, period_ns: u64, slot: u64, rng: Rng) -> Self {
+        let mut schedule = Schedule::new(period_ns);
+        if let Some(slots) = period_ns.checked_div(cfg.tdma_slot_ns) {
+            schedule.next_ns += (slot % slots.max(1)) * cfg.tdma_slot_ns;
         }
+        Self { cfg, schedule, rng }
     }
 
     pub(crate) fn measure(&mut self, time: SimTime, position_ned_m: Vec3) -> UwbRange {
@@ -533,7 +538,7 @@ mod tests {
     #[test]
     fn uwb_bias_and_noise() {
         let cfg = UwbConfig::default();
-        let mut u = UwbModel::new(cfg, 16_000_000, Rng::from_seed(77));
+        let mut u = UwbModel::new(cfg, 16_000_000, 0, Rng::from_seed(77));
         let p = Vec3::new(-1.0, 3.0, -1.0);
         let n = 20_000;
         let (mut s, mut s2) = (0.0, 0.0);

@@ -45,7 +45,9 @@ pub const MAX_VEHICLES: usize = 1024;
 pub trait FlightController: Send {
     /// Called once per IMU sample (500 Hz by default), like the firmware's stabilizer task, with
     /// the battery's terminal voltage (what `pmGetBatteryVoltage()` reads). Returns the motor
-    /// commands to hold until the next call.
+    /// commands to hold until the next call, in eq 5.3's order `[m1, m2, m3, m4]`: front-right,
+    /// rear-right, rear-left, front-left (clockwise seen from above; m1 and m3 spin
+    /// counter-clockwise).
     fn handle_imu(&mut self, now: SimTime, imu: &ImuSample, battery_voltage_v: f32) -> [u16; 4];
 }
 
@@ -350,7 +352,12 @@ impl World {
                 MocapModel::new(m, p, Rng::derived(config.seed, &[id, Stream::Mocap as u64]))
             });
             let uwb = config.uwb.zip(uwb_period).map(|(u, p)| {
-                UwbModel::new(u, p, Rng::derived(config.seed, &[id, Stream::Uwb as u64]))
+                UwbModel::new(
+                    u,
+                    p,
+                    i as u64,
+                    Rng::derived(config.seed, &[id, Stream::Uwb as u64]),
+                )
             });
             vehicles.push(Vehicle::new(
                 format!("cf{}", i + 1),
@@ -479,7 +486,8 @@ impl World {
         self.vehicles.iter().position(|v| v.name == name)
     }
 
-    /// Sets the four motor commands (rotors 1..4, eq 5.3's numbering), held until changed. With a
+    /// Sets the four motor commands (rotors 1..4, eq 5.3's numbering: front-right, rear-right,
+    /// rear-left, front-left), held until changed. With a
     /// controller attached they last only until its next IMU sample.
     pub fn set_motor_commands(
         &mut self,

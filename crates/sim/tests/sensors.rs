@@ -148,18 +148,25 @@ fn uwb_ranges_carry_the_configured_bias() {
     .unwrap();
     assert_eq!(w.uwb_target_position_ned_m(), Some(target));
     let mut errors = Vec::new();
+    let mut first = [None; 4];
     for _ in 0..20_000 {
         w.step().unwrap();
-        for i in 0..4 {
+        for (i, f) in first.iter_mut().enumerate() {
             if let Some(r) = w.poll_uwb(i).unwrap() {
                 let p = w.truth(i).unwrap().body.position_ned_m;
                 assert!((r.true_range_m - (p - target).norm()).abs() < 1e-12);
                 errors.push(r.range_m - r.true_range_m);
+                f.get_or_insert(r.time);
             }
         }
     }
-    // 62.5 Hz × 20 s × 4 vehicles.
-    assert_eq!(errors.len(), 5000);
+    // TDMA: vehicle i ranges in the 4 ms slot i of each 16 ms frame.
+    assert_eq!(
+        first.map(|t| t.unwrap().as_nanos() / 1_000_000),
+        [16, 20, 24, 28]
+    );
+    // 62.5 Hz × 20 s × 4 vehicles, less the last frame's slots 1–3 that fall after 20 s.
+    assert_eq!(errors.len(), 5000 - 3);
     let n = errors.len() as f64;
     let mean = errors.iter().sum::<f64>() / n;
     let sd = (errors.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / n).sqrt();
