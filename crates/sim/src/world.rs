@@ -49,6 +49,19 @@ pub trait FlightController: Send {
     /// rear-right, rear-left, front-left (clockwise seen from above; m1 and m3 spin
     /// counter-clockwise).
     fn handle_imu(&mut self, now: SimTime, imu: &ImuSample, battery_voltage_v: f32) -> [u16; 4];
+
+    /// A CRTP packet from the ground (external position, setpoints, parameters, computation
+    /// traffic), as the radio delivered it. The default drops it.
+    fn handle_packet(&mut self, now: SimTime, packet: &crtp::RawPacket) {
+        let _ = (now, packet);
+    }
+
+    /// The next CRTP packet the firmware has for the ground (log data, console, replies), if
+    /// any; the radio emulation decides when it is carried. The default has none.
+    fn poll_packet(&mut self, now: SimTime) -> Option<crtp::RawPacket> {
+        let _ = now;
+        None
+    }
 }
 
 struct ControllerSlot(Option<Box<dyn FlightController>>);
@@ -136,6 +149,8 @@ pub enum WorldError {
     },
     #[error("rejected vehicle state: {reason}")]
     InvalidState { reason: &'static str },
+    #[error("vehicle {index} has no flight controller attached")]
+    NoController { index: usize },
 }
 
 /// Counters of sensor data that was lost, per vehicle.
@@ -637,7 +652,37 @@ impl World {
             .take())
     }
 
-    /// The attached controller, for delivering what arrives over CRTP.
+    /// Delivers a CRTP packet to vehicle `index`'s controller at the present time.
+    pub fn handle_packet(
+        &mut self,
+        index: usize,
+        packet: &crtp::RawPacket,
+    ) -> Result<(), WorldError> {
+        let now = self.time;
+        self.controller_or_err(index)?.handle_packet(now, packet);
+        Ok(())
+    }
+
+    /// The next packet vehicle `index`'s controller has for the ground, if any.
+    pub fn poll_packet(&mut self, index: usize) -> Result<Option<crtp::RawPacket>, WorldError> {
+        let now = self.time;
+        Ok(self.controller_or_err(index)?.poll_packet(now))
+    }
+
+    fn controller_or_err(
+        &mut self,
+        index: usize,
+    ) -> Result<&mut (dyn FlightController + 'static), WorldError> {
+        let count = self.controllers.len();
+        self.controllers
+            .get_mut(index)
+            .ok_or(WorldError::NoSuchVehicle { index, count })?
+            .0
+            .as_deref_mut()
+            .ok_or(WorldError::NoController { index })
+    }
+
+    /// The attached controller, if any.
     pub fn controller_mut(
         &mut self,
         index: usize,

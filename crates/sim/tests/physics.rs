@@ -295,6 +295,52 @@ fn an_attached_controller_runs_at_the_imu_rate_and_damps_rates() {
     assert!(w.controller_mut(0).is_none());
 }
 
+/// Echoes each packet back with the time it arrived in its payload.
+#[derive(Default)]
+struct Echo {
+    pending: Option<crtp::RawPacket>,
+}
+
+impl FlightController for Echo {
+    fn handle_imu(&mut self, _now: SimTime, _imu: &ImuSample, _v: f32) -> [u16; 4] {
+        [0; 4]
+    }
+    fn handle_packet(&mut self, now: SimTime, packet: &crtp::RawPacket) {
+        let mut p = packet.clone();
+        p.payload.clear();
+        p.payload.extend(now.as_nanos().to_le_bytes());
+        self.pending = Some(p);
+    }
+    fn poll_packet(&mut self, _now: SimTime) -> Option<crtp::RawPacket> {
+        self.pending.take()
+    }
+}
+
+#[test]
+fn crtp_packets_reach_the_controller_and_come_back() {
+    let mut w = World::new(WorldConfig {
+        vehicle_count: 2,
+        ..WorldConfig::default()
+    })
+    .unwrap();
+    let pkt = crtp::RawPacket::parse(&[0x7c, 0x07, 1, 2, 3]).unwrap();
+    assert_eq!(
+        w.handle_packet(0, &pkt),
+        Err(WorldError::NoController { index: 0 })
+    );
+    assert!(matches!(
+        w.poll_packet(5),
+        Err(WorldError::NoSuchVehicle { .. })
+    ));
+    w.attach_controller(1, Box::new(Echo::default())).unwrap();
+    w.run_until(SimTime::from_millis(3)).unwrap();
+    w.handle_packet(1, &pkt).unwrap();
+    let back = w.poll_packet(1).unwrap().unwrap();
+    assert_eq!(back.header, pkt.header);
+    assert_eq!(back.payload.as_slice(), 3_000_000u64.to_le_bytes());
+    assert_eq!(w.poll_packet(1).unwrap(), None);
+}
+
 #[test]
 fn bad_inputs_are_errors_not_panics() {
     let mut w = World::new(WorldConfig::default()).unwrap();
