@@ -385,7 +385,9 @@ impl UwbModel {
     pub(crate) fn new(cfg: UwbConfig, period_ns: u64, slot: u64, rng: Rng) -> Self {
         let mut schedule = Schedule::new(period_ns);
         if let Some(slots) = period_ns.checked_div(cfg.tdma_slot_ns) {
-            schedule.next_ns += (slot % slots.max(1)) * cfg.tdma_slot_ns;
+            schedule.next_ns = schedule
+                .next_ns
+                .saturating_add((slot % slots.max(1)) * cfg.tdma_slot_ns);
         }
         Self { cfg, schedule, rng }
     }
