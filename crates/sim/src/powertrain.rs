@@ -108,7 +108,7 @@ impl Powertrain {
     }
 
     /// dω/dt of each rotor (rad/s²) at speeds `omega` under `drive`.
-    #[inline]
+    #[inline(always)]
     pub fn rotor_accelerations(&self, omega_rad_s: &[f64; 4], drive: &Drive) -> [f64; 4] {
         let mut out = [0.0; 4];
         match self.fast {
@@ -167,7 +167,7 @@ impl Powertrain {
     }
 
     /// Body force (thrust only; gravity is the rigid body's) and torque for rotor speeds (rad/s).
-    #[inline]
+    #[inline(always)]
     pub fn wrench(&self, omega_rad_s: &[f64; 4]) -> (Vec3, Vec3) {
         let mut thrust = 0.0;
         let mut torque = Vec3::ZERO;

@@ -180,7 +180,7 @@ pub fn derivative(
 
 /// [`derivative`] with the divisions done once ([`MassProperties::inverse`]): the integrator
 /// evaluates it four times a step per vehicle.
-#[inline]
+#[inline(always)]
 pub fn derivative_inv(
     s: &RigidBodyState,
     m: &InverseMass,

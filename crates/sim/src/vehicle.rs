@@ -153,6 +153,7 @@ impl Vehicle {
         }
     }
 
+    #[inline(always)]
     fn derivative(&self, x: &Joint, drive: &Drive) -> Joint {
         let (thrust, torque) = self.powertrain.wrench(&x.omega);
         let force =
