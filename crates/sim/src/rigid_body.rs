@@ -262,6 +262,7 @@ pub fn rk4_step_constant_wrench(
 }
 
 /// `s + dt/6·(k1 + 2k2 + 2k3 + k4)`, in one pass per component.
+#[inline(always)]
 pub fn combine_rk4(
     s: &RigidBodyState,
     k1: &RigidBodyState,

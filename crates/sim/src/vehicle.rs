@@ -265,7 +265,10 @@ impl Vehicle {
         if !self.body.is_finite() || !self.specific_force_body.is_finite() {
             return Err(Violation::NonFiniteState);
         }
-        if (self.body.attitude.norm() - 1.0).abs() > QUAT_NORM_TOLERANCE {
+        // |q|² − 1 ≈ 2(|q| − 1) near 1: the same test without a square root.
+        let q = self.body.attitude;
+        let n2 = q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z;
+        if (n2 - 1.0).abs() > 2.0 * QUAT_NORM_TOLERANCE {
             return Err(Violation::QuaternionNotUnit);
         }
         if self.omega.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
