@@ -68,7 +68,10 @@ impl Default for BatteryConfig {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Battery {
     source: PowerSource,
-    speedup: f64,
+    /// mAh per A·s, including the speed-up factor.
+    mah_per_amp_second: f64,
+    /// 1 / capacity (per mAh); 0 for a bench supply, which never empties.
+    inv_capacity_per_mah: f64,
     soc: f64,
     load_current_a: f64,
     charge_used_mah: f64,
@@ -86,9 +89,14 @@ impl Battery {
         } else {
             1.0
         };
+        let inv_capacity_per_mah = match source {
+            PowerSource::Lipo(l) if l.capacity_mah > 0.0 => 1.0 / l.capacity_mah,
+            _ => 0.0,
+        };
         Self {
             source,
-            speedup,
+            mah_per_amp_second: speedup * (1000.0 / 3600.0),
+            inv_capacity_per_mah,
             soc,
             load_current_a: 0.0,
             charge_used_mah: 0.0,
@@ -137,11 +145,10 @@ impl Battery {
             0.0
         };
         self.load_current_a = current_a;
-        let used_mah = current_a * dt_s * self.speedup * (1000.0 / 3600.0);
+        let used_mah = current_a * dt_s * self.mah_per_amp_second;
         self.charge_used_mah += used_mah;
-        if let PowerSource::Lipo(l) = self.source {
-            self.soc = (self.soc - used_mah / l.capacity_mah).max(0.0);
-        }
+        // A multiply, not a division: this runs every step for every vehicle.
+        self.soc = (self.soc - used_mah * self.inv_capacity_per_mah).max(0.0);
     }
 
     /// Every float of the state (SoC, load current, charge used), for hashing.
