@@ -28,6 +28,26 @@ const OCV_CURVE: [(f64, f64); 12] = [
     (1.00, 4.20),
 ];
 
+/// OCV at full charge (V), the curve's last point.
+const OCV_FULL_V: f64 = 4.20;
+
+/// Volts per unit SoC of each segment of [`OCV_CURVE`], computed at compile time so that the
+/// per-step lookup does not divide.
+const OCV_SLOPE: [f64; 11] = ocv_slopes();
+
+// Fixed indices 0..=11 into fixed-size arrays, evaluated at compile time: an out-of-range index
+// would fail the build, not the run.
+#[allow(clippy::indexing_slicing)]
+const fn ocv_slopes() -> [f64; 11] {
+    let mut out = [0.0; 11];
+    let mut i = 0;
+    while i < 11 {
+        out[i] = (OCV_CURVE[i + 1].1 - OCV_CURVE[i].1) / (OCV_CURVE[i + 1].0 - OCV_CURVE[i].0);
+        i += 1;
+    }
+    out
+}
+
 /// The open-circuit voltage at `soc` (clamped to [0, 1]), linearly interpolated.
 pub fn open_circuit_voltage_v(soc: f64) -> f64 {
     let soc = if soc.is_finite() {
@@ -35,15 +55,15 @@ pub fn open_circuit_voltage_v(soc: f64) -> f64 {
     } else {
         0.0
     };
-    let mut prev = OCV_CURVE[0];
-    for &(s, v) in &OCV_CURVE[1..] {
-        if soc <= s {
-            let t = (soc - prev.0) / (s - prev.0);
-            return prev.1 + t * (v - prev.1);
+    for (&(s0, v0), (&(s1, _), &slope)) in OCV_CURVE
+        .iter()
+        .zip(OCV_CURVE.iter().skip(1).zip(&OCV_SLOPE))
+    {
+        if soc <= s1 {
+            return v0 + (soc - s0) * slope;
         }
-        prev = (s, v);
     }
-    prev.1
+    OCV_FULL_V
 }
 
 /// Battery settings a world chooses (the pack itself comes from the profile).
@@ -164,6 +184,7 @@ mod tests {
 
     #[test]
     fn ocv_curve_is_monotone_and_clamped() {
+        assert_eq!(OCV_CURVE.last().map(|p| p.1), Some(OCV_FULL_V));
         let mut last = 0.0;
         for i in 0..=100 {
             let v = open_circuit_voltage_v(f64::from(i) / 100.0);
