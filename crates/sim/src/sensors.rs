@@ -15,8 +15,8 @@
 //! White noise is given as a density (per √Hz) and sampled with a bandwidth of half the output
 //! rate: σ = density·√(rate/2). Biases start from N(0, σ₀) and random-walk by σ_walk·√Δt
 //! every [`BIAS_WALK_EVERY_SAMPLES`] samples (Δt being that interval). Defaults are MPU-9250
-//! datasheet noise densities (gyro 0.01 °/s/√Hz, accel 300 µg/√Hz); bias figures are typical of consumer MEMS after the firmware's startup
-//! calibration, chosen here, not measured.
+//! datasheet noise densities (gyro 0.01 °/s/√Hz, accel 300 µg/√Hz); bias figures are typical
+//! of consumer MEMS after the firmware's startup calibration, chosen here, not measured.
 
 use crate::math::{Quat, Vec3};
 use crate::rng::Rng;
