@@ -1544,7 +1544,13 @@ mod tests {
                 }
             ),
             prop::collection::vec(
-                (any::<u8>(), any::<i16>(), any::<i16>(), any::<i16>(), any::<i16>()),
+                (
+                    any::<u8>(),
+                    any::<i16>(),
+                    any::<i16>(),
+                    any::<i16>(),
+                    any::<i16>()
+                ),
                 1..=MAX_PACKED_POSITIONS
             )
             .prop_map(|v| ThesisCommander::PositionPacked {
