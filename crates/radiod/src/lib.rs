@@ -1,7 +1,8 @@
 //! radiod: the ground-station daemon for a Crazyflie swarm.
 //!
 //! This library is the daemon; a thin `main.rs` (later) only parses flags, sets up tracing and
-//! signals, and calls into it. Today it holds the radio layer: [`radio::Radio`], the trait a
+//! signals, and calls into it. Today it holds the configuration ([`config::Config`]: the TOML
+//! file, its validation, and the embedded `--sim N` fleet) and the radio layer: [`radio::Radio`], the trait a
 //! per-radio scheduler drives, with the real Crazyradio backend ([`radio::Crazyradio`] over
 //! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests.
 //!
@@ -24,4 +25,5 @@
     )
 )]
 
+pub mod config;
 pub mod radio;

@@ -1,0 +1,299 @@
+//! radiod's configuration: one TOML file, or none with `radiod --sim N`.
+//!
+//! # Sections
+//! | section | what |
+//! |---|---|
+//! | `[daemon]` | gRPC `listen` (default `127.0.0.1:50051`), `tls_cert`/`tls_key`, `token`, `recording_dir`, `log_level` |
+//! | `[[radio]]` | `name`, `dongle` (index or USB serial), `kind` (`"pa"`, `"2.0"`, `"sim"`), `power_dbm`, `arc` |
+//! | `[[crazyflie]]` | `name`, `uri`, `radio`, `agent`, `rigid_body`, `firmware`, `controller`, `computation`, `takeoff`, `[[crazyflie.log]]`, `groups` |
+//! | `[takeoff.<name>]` | `steps = [{ base_thrust, until = { elapsed_s } \| { height_m } }, …, { base_thrust }]` |
+//! | `[[mocap]]` | `kind` (`natnet`, `vrpn`, `sim`), `address`, `multicast_group`, `interface`, `frame`, `stale_after_ms` |
+//! | `[network]` | `topology` (+ `columns`, `k`, `hub`) or `edges` or `adjacency`; `default_link`, `[[network.edge_link]]`, `[[network.partitions]]` |
+//! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame) |
+//! | `[safety]` | `mocap_stale_ms`, `on_stale`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms` |
+//!
+//! The structs are in [`schema`]; `examples/sim.toml` and `examples/lab.toml` are annotated
+//! examples, and `radiod --sim 4 --print-config` prints [`Config::sim`] through
+//! [`Config::to_toml`].
+//!
+//! # Frames
+//! - **World frame** (geofence, takeoff heights, what people measure in the room): metres,
+//!   right-handed, z **up**, floor at z = 0.
+//! - **NED** (what goes on the air on port 12, thesis-errata): `(x, −y, −z)` of the world
+//!   frame. So the takeoff condition `height_m = 0.3` is the thesis's `z < −0.3 m`
+//!   ([`schema::Until::ned_z_threshold_m`]).
+//! - Each `[[mocap]]` source's `frame` maps its own coordinates to NED; `"zup_to_ned"` (the
+//!   default) is right for a source that already reports the world frame.
+//!
+//! # Invariants
+//! - Loading is two passes. serde rejects unknown keys, wrong types and missing keys; then
+//!   [`validate`] checks what relates values to each other (unique names and agents,
+//!   references, ranges, finite numbers, matrix shapes, graph edges). A [`Config`] that
+//!   [`Config::from_str_with_origin`] returns has passed both.
+//! - Every error is one [`ConfigError`] whose `Display` is `file:line:column: message`
+//!   naming the key path; validation errors are located by looking their key path up in the
+//!   span-carrying TOML tree (a defaulted key points to its table).
+//! - `Config::from_str(to_toml(c)) == c` for every valid `c` (tested for [`Config::sim`]).
+//! - Nothing here panics on any input text.
+
+pub mod defaults;
+pub mod error;
+pub mod schema;
+pub mod validate;
+
+#[cfg(test)]
+mod tests;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+
+use crtp::uri::Uri;
+use toml::de::DeTable;
+
+pub use error::{ConfigError, ErrorKind, KeyPath, Location, Problem};
+pub use schema::*;
+
+/// Crazyflies per simulated radio in [`Config::sim`]: four poses fill one broadcast packet,
+/// so each radio's poses go out in a single packet per cycle (and the limit,
+/// [`validate::MAX_CRAZYFLIES_PER_RADIO`], leaves room to add more by hand).
+pub const SIM_CRAZYFLIES_PER_RADIO: usize = 4;
+
+impl Config {
+    /// Reads, parses and validates a file; errors name the file as given.
+    pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
+        let path = path.as_ref();
+        let origin = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+            origin: origin.clone(),
+            location: None,
+            kind: Box::new(ErrorKind::Io {
+                message: e.to_string(),
+            }),
+        })?;
+        Config::from_str_with_origin(&text, &origin)
+    }
+
+    /// Parses and validates `text`; `origin` names it in errors (a path, `<stdin>`).
+    pub fn from_str_with_origin(text: &str, origin: &str) -> Result<Config, ConfigError> {
+        let config: Config =
+            toml::from_str(text).map_err(|e| ConfigError::from_toml(origin, text, &e))?;
+        // The text parsed, so it parses again into the tree that locates keys.
+        let tree = DeTable::parse(text).ok();
+        let tree = tree.as_ref().map(|t| t.get_ref());
+        match validate::validate(&config).into_iter().next() {
+            None => Ok(config),
+            Some((path, problem)) => Err(ConfigError::invalid(origin, tree, text, path, problem)),
+        }
+    }
+
+    /// Runs the second pass on a config built in code.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        match validate::validate(self).into_iter().next() {
+            None => Ok(()),
+            Some((path, problem)) => Err(ConfigError::invalid("<config>", None, "", path, problem)),
+        }
+    }
+
+    /// The TOML text of this config (what `--print-config` shows).
+    pub fn to_toml(&self) -> Result<String, ConfigError> {
+        toml::to_string_pretty(self).map_err(|e| ConfigError {
+            origin: "<config>".to_owned(),
+            location: None,
+            kind: Box::new(ErrorKind::Serialize {
+                message: e.to_string(),
+            }),
+        })
+    }
+
+    /// The embedded config of `radiod --sim N`: `cf1..cfN` on `sim://1..N`, four per
+    /// simulated radio (`sim0`, `sim1`, …), thesis firmware, PID with table 7.1, simulated
+    /// mocap, the default geofence, table-4.1 takeoff, and the localization computation on a
+    /// ring. Localization ranges in one of 8 TDMA slots, so the first 8 Crazyflies are agents
+    /// 0–7 on the ring and any further ones fly without a computation.
+    pub fn sim(n: usize) -> Config {
+        let radios = (0..n.div_ceil(SIM_CRAZYFLIES_PER_RADIO))
+            .map(|r| RadioSection {
+                name: format!("sim{r}"),
+                dongle: None,
+                kind: RadioKind::Sim,
+                power_dbm: 0,
+                arc: Default::default(),
+            })
+            .collect();
+        let crazyflies = (1..=n)
+            .map(|k| {
+                let agent = u8::try_from(k - 1)
+                    .ok()
+                    .filter(|a| *a < validate::MAX_TDMA_SLOTS);
+                let computation = match agent {
+                    Some(_) => ComputationConfig {
+                        kind: ComputationKind::Localization,
+                        localization: Some(LocalizationParams::default()),
+                        ..ComputationConfig::default()
+                    },
+                    None => ComputationConfig::default(),
+                };
+                CrazyflieConfig {
+                    name: format!("cf{k}"),
+                    uri: Uri::Sim(u32::try_from(k).unwrap_or(u32::MAX)),
+                    radio: Some(format!("sim{}", (k - 1) / SIM_CRAZYFLIES_PER_RADIO)),
+                    agent,
+                    rigid_body: None,
+                    firmware: Firmware::Thesis,
+                    controller: ControllerConfig {
+                        kind: ControllerKind::Pid,
+                        pid: Some(defaults::pid_table_7_1()),
+                        sgsf: None,
+                    },
+                    computation,
+                    takeoff: None,
+                    log: vec![
+                        LogBlock {
+                            name: "battery".to_owned(),
+                            period_ms: 500,
+                            variables: vec!["pm.vbat".to_owned()],
+                        },
+                        LogBlock {
+                            name: "state".to_owned(),
+                            period_ms: 20,
+                            variables: ["x", "y", "z", "roll", "pitch", "yaw"]
+                                .iter()
+                                .map(|v| format!("stateEstimate.{v}"))
+                                .collect(),
+                        },
+                    ],
+                    groups: Vec::new(),
+                }
+            })
+            .collect();
+        Config {
+            daemon: DaemonConfig::default(),
+            radios,
+            crazyflies,
+            takeoff: BTreeMap::from([(DEFAULT_TAKEOFF.to_owned(), TakeoffRoutine::default())]),
+            mocap: vec![MocapConfig {
+                kind: MocapKind::Sim,
+                address: None,
+                multicast_group: None,
+                interface: None,
+                frame: FrameTransform::default(),
+                stale_after_ms: defaults::stale_ms(),
+            }],
+            network: NetworkConfig {
+                topology: Some(Topology::Ring),
+                ..NetworkConfig::default()
+            },
+            geofence: Geofence::default(),
+            safety: SafetyConfig::default(),
+        }
+    }
+
+    /// The routine a Crazyflie takes off with (the built-in table 4.1 for
+    /// [`DEFAULT_TAKEOFF`] unless the file overrides it).
+    pub fn takeoff_for(&self, cf: &CrazyflieConfig) -> Option<TakeoffRoutine> {
+        match &cf.takeoff {
+            Some(TakeoffRef::Inline(r)) => Some(r.clone()),
+            _ => {
+                let name = cf.takeoff_name().unwrap_or(DEFAULT_TAKEOFF);
+                match self.takeoff.get(name) {
+                    Some(r) => Some(r.clone()),
+                    None if name == DEFAULT_TAKEOFF => Some(TakeoffRoutine::default()),
+                    None => None,
+                }
+            }
+        }
+    }
+
+    /// The agent numbers in use, ascending.
+    pub fn agents(&self) -> Vec<u8> {
+        let set: BTreeSet<u8> = self.crazyflies.iter().filter_map(|c| c.agent).collect();
+        set.into_iter().collect()
+    }
+
+    /// The directed edges of the computation network, for every topology except `knn`
+    /// (which needs positions: [`NetworkConfig::knn_edges`]).
+    pub fn network_edges(&self) -> Option<Vec<[u8; 2]>> {
+        self.network.edges_for(&self.agents())
+    }
+}
+
+impl NetworkConfig {
+    /// Directed edges over `agents` (ascending), or `None` for `knn`.
+    pub fn edges_for(&self, agents: &[u8]) -> Option<Vec<[u8; 2]>> {
+        let both = |pairs: Vec<(u8, u8)>| -> Vec<[u8; 2]> {
+            let mut set = BTreeSet::new();
+            for (a, b) in pairs {
+                if a != b {
+                    set.insert([a, b]);
+                    set.insert([b, a]);
+                }
+            }
+            set.into_iter().collect()
+        };
+        let n = agents.len();
+        let pairs_of = |f: &dyn Fn(usize, usize) -> bool| -> Vec<(u8, u8)> {
+            let mut v = Vec::new();
+            for (i, &a) in agents.iter().enumerate() {
+                for (j, &b) in agents.iter().enumerate() {
+                    if i < j && f(i, j) {
+                        v.push((a, b));
+                    }
+                }
+            }
+            v
+        };
+        if let Some(e) = &self.edges {
+            return Some(e.clone());
+        }
+        if let Some(m) = &self.adjacency {
+            let mut v = Vec::new();
+            for (r, row) in m.iter().enumerate() {
+                for (c, &x) in row.iter().enumerate() {
+                    if let (1, Some(&a), Some(&b)) = (x, agents.get(r), agents.get(c)) {
+                        v.push([a, b]);
+                    }
+                }
+            }
+            return Some(v);
+        }
+        let edges = match self.topology {
+            None => Vec::new(),
+            Some(Topology::Ring) => both(pairs_of(&|i, j| j == i + 1 || (i == 0 && j + 1 == n))),
+            Some(Topology::Line) => both(pairs_of(&|i, j| j == i + 1)),
+            Some(Topology::Complete) => both(pairs_of(&|_, _| true)),
+            Some(Topology::Star) => {
+                let hub = self.hub.or_else(|| agents.first().copied());
+                both(agents.iter().filter_map(|&a| hub.map(|h| (h, a))).collect())
+            }
+            Some(Topology::Grid) => {
+                let cols = self.columns.unwrap_or(1).max(1);
+                both(pairs_of(&|i, j| {
+                    (j == i + 1 && j % cols != 0) || j == i + cols
+                }))
+            }
+            Some(Topology::Knn) => return None,
+        };
+        Some(edges)
+    }
+
+    /// `knn`: each agent to its `k` nearest (by the given positions), both ways.
+    pub fn knn_edges(k: usize, positions_m: &BTreeMap<u8, [f64; 3]>) -> Vec<[u8; 2]> {
+        let mut set = BTreeSet::new();
+        for (&a, pa) in positions_m {
+            let mut others: Vec<(f64, u8)> = positions_m
+                .iter()
+                .filter(|(&b, _)| b != a)
+                .map(|(&b, pb)| {
+                    let d2: f64 = pa.iter().zip(pb).map(|(x, y)| (x - y) * (x - y)).sum();
+                    (d2, b)
+                })
+                .collect();
+            others.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            for &(_, b) in others.iter().take(k) {
+                set.insert([a, b]);
+                set.insert([b, a]);
+            }
+        }
+        set.into_iter().collect()
+    }
+}

@@ -1,0 +1,813 @@
+//! The config file's sections as plain serde structs.
+//!
+//! Every struct denies unknown keys, so a typo is an error rather than a silently ignored
+//! setting. Defaults live next to the field they fill (`#[serde(default = …)]`) or, for
+//! sections that are all defaults, in the section's `Default`. Everything here is data: the
+//! checks that relate one value to another are in [`super::validate`].
+
+use std::collections::BTreeMap;
+use std::net::{Ipv4Addr, SocketAddr};
+use std::path::PathBuf;
+
+use crtp::uri::Uri;
+use crtp::usb::AutoRetry;
+use serde::de::{self, MapAccess, Visitor};
+use serde::{Deserialize, Deserializer, Serialize};
+
+use super::defaults;
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    #[serde(default)]
+    pub daemon: DaemonConfig,
+    /// `[[radio]]`: the Crazyradio dongles (or simulated radios).
+    #[serde(default, rename = "radio", skip_serializing_if = "Vec::is_empty")]
+    pub radios: Vec<RadioSection>,
+    /// `[[crazyflie]]`: the fleet.
+    #[serde(default, rename = "crazyflie", skip_serializing_if = "Vec::is_empty")]
+    pub crazyflies: Vec<CrazyflieConfig>,
+    /// `[takeoff.<name>]`: named takeoff routines. [`DEFAULT_TAKEOFF`] (table 4.1) exists
+    /// without being written; a file may override it.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub takeoff: BTreeMap<String, TakeoffRoutine>,
+    /// `[[mocap]]`: motion-capture sources.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub mocap: Vec<MocapConfig>,
+    #[serde(default)]
+    pub network: NetworkConfig,
+    #[serde(default)]
+    pub geofence: Geofence,
+    #[serde(default)]
+    pub safety: SafetyConfig,
+}
+
+/// The routine a Crazyflie uses when it names none.
+pub const DEFAULT_TAKEOFF: &str = "default";
+
+/// `[daemon]`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DaemonConfig {
+    /// The gRPC listen address.
+    pub listen: SocketAddr,
+    /// PEM certificate chain; TLS is on when this and `tls_key` are set.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_cert: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_key: Option<PathBuf>,
+    /// Bearer token clients must present. Required for a non-loopback `listen`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub token: Option<String>,
+    /// Where recordings (MCAP) go.
+    pub recording_dir: PathBuf,
+    /// A tracing filter: `info`, or directives like `info,radiod::radio=debug`.
+    pub log_level: String,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        DaemonConfig {
+            listen: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            tls_cert: None,
+            tls_key: None,
+            token: None,
+            recording_dir: PathBuf::from("recordings"),
+            log_level: "info".to_owned(),
+        }
+    }
+}
+
+/// `[[radio]]`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RadioSection {
+    /// What `crazyflie.radio` refers to.
+    pub name: String,
+    /// Which dongle: an index (`0`) or a USB serial (`"E7E7E7E7E7"`). Not for `kind = "sim"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dongle: Option<DongleSpec>,
+    /// What the dongle is expected to be; radiod checks it at open.
+    #[serde(default)]
+    pub kind: RadioKind,
+    /// Transmit power in dBm: -18, -12, -6 or 0.
+    #[serde(default)]
+    pub power_dbm: i8,
+    /// Auto-retransmit count, 0–15.
+    #[serde(default)]
+    pub arc: AutoRetry,
+}
+
+/// `radio.kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+pub enum RadioKind {
+    /// Crazyradio PA.
+    #[default]
+    #[serde(rename = "pa", alias = "PA")]
+    Pa,
+    /// Crazyradio 2.0.
+    #[serde(rename = "2.0")]
+    Crazyradio2,
+    /// A simulated radio (no USB).
+    #[serde(rename = "sim")]
+    Sim,
+}
+
+/// `radio.dongle`: an index or a serial.
+#[derive(Debug, Clone, PartialEq, Eq, Hash, Serialize)]
+#[serde(untagged)]
+pub enum DongleSpec {
+    Index(u32),
+    Serial(String),
+}
+
+impl<'de> Deserialize<'de> for DongleSpec {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl Visitor<'_> for V {
+            type Value = DongleSpec;
+            fn expecting(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+                f.write_str("a dongle index (0, 1, …) or a USB serial string")
+            }
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<DongleSpec, E> {
+                u32::try_from(v)
+                    .map(DongleSpec::Index)
+                    .map_err(|_| E::custom(format!("dongle index {v} is out of range")))
+            }
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<DongleSpec, E> {
+                u32::try_from(v)
+                    .map(DongleSpec::Index)
+                    .map_err(|_| E::custom(format!("dongle index {v} is out of range")))
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<DongleSpec, E> {
+                // Same rule as the URI's dongle segment, so a serial here is one there too.
+                crtp::uri::Serial::new(v)
+                    .map(|s| DongleSpec::Serial(s.as_str().to_owned()))
+                    .map_err(E::custom)
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// `[[crazyflie]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CrazyflieConfig {
+    /// Unique; clients address the Crazyflie by it.
+    pub name: String,
+    /// `radio://…`, `sim://n` or `udp://host:port`.
+    pub uri: Uri,
+    /// The `[[radio]]` that carries it. May be left out when exactly one radio of the right
+    /// kind exists, and for `udp://`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub radio: Option<String>,
+    /// Agent number in the computation network, 0–15, unique. Required when the computation
+    /// is not `none`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent: Option<u8>,
+    /// The mocap rigid body that tracks it; defaults to `name`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rigid_body: Option<String>,
+    #[serde(default)]
+    pub firmware: Firmware,
+    #[serde(default)]
+    pub controller: ControllerConfig,
+    #[serde(default)]
+    pub computation: ComputationConfig,
+    /// A routine name from `[takeoff]`, or an inline routine. Default: [`DEFAULT_TAKEOFF`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub takeoff: Option<TakeoffRef>,
+    /// `[[crazyflie.log]]`: log blocks started at connect.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub log: Vec<LogBlock>,
+    /// Groups a client can address together (`"front"`, `"all-pid"`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub groups: Vec<String>,
+}
+
+impl CrazyflieConfig {
+    /// The rigid-body name mocap reports it under.
+    pub fn rigid_body(&self) -> &str {
+        self.rigid_body.as_deref().unwrap_or(&self.name)
+    }
+
+    /// The takeoff routine's name, if it names one (not inline).
+    pub fn takeoff_name(&self) -> Option<&str> {
+        match &self.takeoff {
+            None => Some(DEFAULT_TAKEOFF),
+            Some(TakeoffRef::Named(n)) => Some(n),
+            Some(TakeoffRef::Inline(_)) => None,
+        }
+    }
+}
+
+/// `crazyflie.firmware`: what the Crazyflie runs, which decides the wire formats.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Firmware {
+    /// The thesis's additions (`firmware/`): positions and setpoints on port 12 (NED),
+    /// controller selection and gains on port 10, computation on port 11.
+    #[default]
+    Thesis,
+    /// Stock Crazyflie firmware: external position on the localization port, setpoints via the
+    /// commander; no port 10/11, so no SGSF, bypass, gain upload or computation.
+    Stock,
+}
+
+/// `crazyflie.controller`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    /// The controller selected at connect.
+    #[serde(rename = "type")]
+    pub kind: ControllerKind,
+    /// PID gains to upload; absent means table 7.1 ([`PidTable::default`]). Loops left out
+    /// of a given table also keep their table-7.1 gains.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pid: Option<PidTable>,
+    /// SGSF gains to upload; absent means the firmware's defaults ([`SgsfGains::default`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sgsf: Option<SgsfGains>,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig {
+            kind: ControllerKind::Pid,
+            pid: None,
+            sgsf: None,
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// The PID gains in effect.
+    pub fn pid_gains(&self) -> PidTable {
+        self.pid.clone().unwrap_or_default()
+    }
+    /// The SGSF gains in effect.
+    pub fn sgsf_gains(&self) -> SgsfGains {
+        self.sgsf.clone().unwrap_or_default()
+    }
+}
+
+/// `controller.type`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControllerKind {
+    Pid,
+    Sgsf,
+    Bypass,
+}
+
+impl From<ControllerKind> for crtp::thesis::ControllerType {
+    fn from(k: ControllerKind) -> Self {
+        match k {
+            ControllerKind::Pid => crtp::thesis::ControllerType::Pid,
+            ControllerKind::Sgsf => crtp::thesis::ControllerType::Sgsf,
+            ControllerKind::Bypass => crtp::thesis::ControllerType::Bypass,
+        }
+    }
+}
+
+/// One PID's gains, in the firmware's units (thesis-errata "Firmware PID units").
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PidGains {
+    pub kp: f64,
+    pub ki: f64,
+    pub kd: f64,
+    /// Bound on the integral state (error·s), ≥ 0.
+    pub i_limit: f64,
+}
+
+/// `controller.pid`: the nine loops by name, each defaulting to table 7.1.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PidTable {
+    pub x: PidGains,
+    pub y: PidGains,
+    pub z: PidGains,
+    pub roll: PidGains,
+    pub pitch: PidGains,
+    pub yaw: PidGains,
+    pub roll_rate: PidGains,
+    pub pitch_rate: PidGains,
+    pub yaw_rate: PidGains,
+}
+
+impl Default for PidTable {
+    fn default() -> Self {
+        defaults::pid_table_7_1()
+    }
+}
+
+impl PidTable {
+    /// The gains of one loop.
+    pub fn get(&self, index: crtp::thesis::PidIndex) -> PidGains {
+        use crtp::thesis::PidIndex as I;
+        match index {
+            I::X => self.x,
+            I::Y => self.y,
+            I::Z => self.z,
+            I::Roll => self.roll,
+            I::Pitch => self.pitch,
+            I::Yaw => self.yaw,
+            I::RollRate => self.roll_rate,
+            I::PitchRate => self.pitch_rate,
+            I::YawRate => self.yaw_rate,
+        }
+    }
+
+    /// The config key of each loop, in port-10 index order.
+    pub const KEYS: [&'static str; 9] = [
+        "x",
+        "y",
+        "z",
+        "roll",
+        "pitch",
+        "yaw",
+        "roll_rate",
+        "pitch_rate",
+        "yaw_rate",
+    ];
+}
+
+/// `controller.sgsf`: `K = [K_s | K_i]`, rows `u_T, u_A, u_E, u_R`, columns the states
+/// `[u v w p q r x y z φ θ ψ]` (docs/protocol.md). Kept as nested vectors so that a wrong
+/// shape is a validation error that says which row is wrong, not a serde length error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SgsfGains {
+    /// 4×12 state gains.
+    pub k_s: Vec<Vec<f64>>,
+    /// 4×12 gains on the state errors' integrals.
+    pub k_i: Vec<Vec<f64>>,
+}
+
+impl Default for SgsfGains {
+    fn default() -> Self {
+        defaults::sgsf_thesis()
+    }
+}
+
+/// `crazyflie.computation`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ComputationConfig {
+    #[serde(rename = "type")]
+    pub kind: ComputationKind,
+    /// Computation rate, 1–1000 Hz (table 4.5 opcode 2; the thesis ran at 100 Hz).
+    #[serde(default = "defaults::computation_rate_hz")]
+    pub rate_hz: u16,
+    /// Whether the computation runs from connect (table 4.5 opcode 0).
+    #[serde(default = "defaults::yes")]
+    pub enabled: bool,
+    /// Parameters for `type = "localization"`; absent means [`LocalizationParams::default`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub localization: Option<LocalizationParams>,
+}
+
+impl Default for ComputationConfig {
+    fn default() -> Self {
+        ComputationConfig {
+            kind: ComputationKind::None,
+            rate_hz: defaults::computation_rate_hz(),
+            enabled: true,
+            localization: None,
+        }
+    }
+}
+
+/// `computation.type`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ComputationKind {
+    None,
+    Localization,
+}
+
+/// `computation.localization`: the port-11 localization update (chapter 8).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LocalizationParams {
+    /// Forward-Euler step h of eq. 8.10, in seconds (> 0; the thesis used 0.01).
+    pub step_h: f64,
+    /// Consensus penalty gains k1, k2, k3 of eq. 8.6 (≥ 0).
+    pub k1: f64,
+    pub k2: f64,
+    pub k3: f64,
+    /// UWB TDMA slot 0–7; defaults to the agent number (which must then be < 8).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tdma_slot: Option<u8>,
+}
+
+impl Default for LocalizationParams {
+    /// The firmware's defaults (firmware/core/src/localization.c).
+    fn default() -> Self {
+        LocalizationParams {
+            step_h: 0.01,
+            k1: 1.0,
+            k2: 1.0,
+            k3: 1.0,
+            tdma_slot: None,
+        }
+    }
+}
+
+/// `crazyflie.takeoff`: a name or an inline routine.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum TakeoffRef {
+    Named(String),
+    Inline(TakeoffRoutine),
+}
+
+impl<'de> Deserialize<'de> for TakeoffRef {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = TakeoffRef;
+            fn expecting(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+                f.write_str("a takeoff routine name or an inline { steps = [...] }")
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<TakeoffRef, E> {
+                Ok(TakeoffRef::Named(v.to_owned()))
+            }
+            fn visit_map<A: MapAccess<'de>>(self, m: A) -> Result<TakeoffRef, A::Error> {
+                TakeoffRoutine::deserialize(de::value::MapAccessDeserializer::new(m))
+                    .map(TakeoffRef::Inline)
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// `[takeoff.<name>]`: base-thrust steps with the z controller off (thesis 4.1.4.2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TakeoffRoutine {
+    /// Every step but the last has an `until`; the last holds its thrust while the z
+    /// controller takes over.
+    pub steps: Vec<TakeoffStep>,
+}
+
+impl Default for TakeoffRoutine {
+    fn default() -> Self {
+        defaults::takeoff_table_4_1()
+    }
+}
+
+/// One takeoff step.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TakeoffStep {
+    /// Base thrust, motor-command units (0–65535).
+    pub base_thrust: u16,
+    /// When to move to the next step; absent on the final step.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub until: Option<Until>,
+}
+
+/// `step.until`: `{ elapsed_s = 1.0 }` or `{ height_m = 0.3 }`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Until {
+    /// Seconds since this step began.
+    ElapsedS(f64),
+    /// Height above the floor, metres, **positive up**. The thesis writes this condition in
+    /// its NED frame as `z < −0.3 m`; see [`Until::ned_z_threshold_m`].
+    HeightM(f64),
+}
+
+impl Until {
+    /// For a height condition, the NED `z` the vehicle must go below: `−height_m`. The world
+    /// frame has its floor at z = 0 and z up, and NED z is down, so "0.3 m above the floor"
+    /// is `z_ned < −0.3`, the thesis's table 4.1 wording.
+    pub fn ned_z_threshold_m(self) -> Option<f64> {
+        match self {
+            Until::HeightM(h) => Some(-h),
+            Until::ElapsedS(_) => None,
+        }
+    }
+}
+
+/// `[[crazyflie.log]]`: a log block.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LogBlock {
+    pub name: String,
+    /// Sampling period in whole milliseconds, 1–65535: the block is started with
+    /// START_BLOCK_V2 (1 ms units), which both firmwares support; the V1 START_BLOCK's
+    /// 10 ms units would forbid e.g. 5 ms.
+    pub period_ms: u16,
+    /// TOC names, `group.name`.
+    pub variables: Vec<String>,
+}
+
+/// `[[mocap]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MocapConfig {
+    pub kind: MocapKind,
+    /// NatNet: the server's address (`"192.168.1.10"` or with a command port
+    /// `"192.168.1.10:1510"`). VRPN: `"host[:port]"`. Not for `sim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub address: Option<String>,
+    /// NatNet multicast group for frame data (Motive's default is 239.255.42.99); absent
+    /// means unicast.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub multicast_group: Option<Ipv4Addr>,
+    /// Local interface address to join the multicast group on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub interface: Option<Ipv4Addr>,
+    /// How this source's coordinates map into the thesis's NED frame.
+    #[serde(default)]
+    pub frame: FrameTransform,
+    /// A rigid body not reported for this long counts as lost.
+    #[serde(default = "defaults::stale_ms")]
+    pub stale_after_ms: u32,
+}
+
+/// `mocap.kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MocapKind {
+    Natnet,
+    Vrpn,
+    Sim,
+}
+
+/// `mocap.frame`: a preset name or `{ matrix = [[…], […], […]], offset_m = [x, y, z] }`,
+/// meaning `p_ned = matrix · p_source + offset_m`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(untagged)]
+pub enum FrameTransform {
+    Preset(FramePreset),
+    Explicit(ExplicitTransform),
+}
+
+impl Default for FrameTransform {
+    fn default() -> Self {
+        FrameTransform::Preset(FramePreset::ZupToNed)
+    }
+}
+
+impl FrameTransform {
+    /// The rotation/reflection and offset this transform stands for.
+    pub fn explicit(&self) -> ExplicitTransform {
+        match self {
+            FrameTransform::Explicit(e) => e.clone(),
+            FrameTransform::Preset(p) => p.explicit(),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for FrameTransform {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl<'de> Visitor<'de> for V {
+            type Value = FrameTransform;
+            fn expecting(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+                f.write_str(
+                    "\"zup_to_ned\", \"yup_to_ned\", \"identity\", \"thesis\" or \
+                     { matrix = [[..], [..], [..]], offset_m = [x, y, z] }",
+                )
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<FrameTransform, E> {
+                FramePreset::deserialize(de::value::StrDeserializer::<E>::new(v))
+                    .map(FrameTransform::Preset)
+            }
+            fn visit_map<A: MapAccess<'de>>(self, m: A) -> Result<FrameTransform, A::Error> {
+                ExplicitTransform::deserialize(de::value::MapAccessDeserializer::new(m))
+                    .map(FrameTransform::Explicit)
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+/// Named frame transforms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FramePreset {
+    /// Source is right-handed z-up (x forward, y left): NED is `(x, −y, −z)`. Motive with
+    /// "Up axis: Z", VRPN servers, our sim.
+    ZupToNed,
+    /// Source is Motive's default y-up (x, y up, z): NED is `(x, z, −y)`.
+    YupToNed,
+    /// Source already reports NED.
+    Identity,
+    /// The thesis lab's convention: the camera system's z-up frame taken straight into the
+    /// vehicles' NED axes by flipping y and z, i.e. the same as `zup_to_ned`. Kept as a name
+    /// so a config can say where it comes from.
+    Thesis,
+}
+
+impl FramePreset {
+    pub fn explicit(self) -> ExplicitTransform {
+        let matrix = match self {
+            FramePreset::ZupToNed | FramePreset::Thesis => {
+                [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
+            }
+            FramePreset::YupToNed => [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]],
+            FramePreset::Identity => [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        };
+        ExplicitTransform {
+            matrix: matrix.iter().map(|r| r.to_vec()).collect(),
+            offset_m: vec![0.0; 3],
+        }
+    }
+}
+
+/// An explicit transform. Nested vectors, so the shape check can say which row is wrong.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExplicitTransform {
+    /// 3×3, orthonormal (a rotation, or a rotation with a reflection).
+    pub matrix: Vec<Vec<f64>>,
+    /// Added after the rotation, metres, NED.
+    #[serde(default = "defaults::zero3")]
+    pub offset_m: Vec<f64>,
+}
+
+/// `[network]`: the computation network graph over agent numbers (thesis 4.1.5) and how
+/// each link behaves.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetworkConfig {
+    /// A generated graph. At most one of `topology`, `edges`, `adjacency`; none means no
+    /// edges. Generated graphs are undirected (each edge both ways), over the agents in
+    /// ascending order.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub topology: Option<Topology>,
+    /// `topology = "grid"`: agents per row (row-major over ascending agents).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub columns: Option<usize>,
+    /// `topology = "knn"`: neighbours per agent, by distance at startup.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub k: Option<usize>,
+    /// `topology = "star"`: the hub agent (default: the lowest agent number).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub hub: Option<u8>,
+    /// Directed edges `[from, to]` by agent number.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub edges: Option<Vec<[u8; 2]>>,
+    /// 0/1 matrix, row = from, column = to, over the agents in ascending order (as the
+    /// thesis prints it in figure 4.1).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adjacency: Option<Vec<Vec<u8>>>,
+    /// The link model of every edge without an override.
+    pub default_link: LinkModel,
+    /// `[[network.edge_link]]`: per-edge link models.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub edge_link: Vec<EdgeLink>,
+    /// `[[network.partitions]]`: agents cut off from the rest for a while.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub partitions: Vec<Partition>,
+}
+
+/// `network.topology`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Topology {
+    Ring,
+    Line,
+    Star,
+    Complete,
+    Grid,
+    Knn,
+}
+
+/// How one directed link delivers packets (netemu's link model).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkModel {
+    /// Fixed one-way delay.
+    pub delay_ms: f64,
+    /// Uniform extra delay in `[0, jitter_ms)`.
+    pub jitter_ms: f64,
+    /// Independent loss probability, 0–1 (applies when `burst` is absent).
+    pub loss: f64,
+    /// Gilbert–Elliott bursty loss; replaces `loss` when present.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub burst: Option<GilbertElliott>,
+    /// Probability a delivered packet is delivered twice, 0–1.
+    pub duplicate: f64,
+    /// Link capacity; absent means unlimited.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bandwidth_bps: Option<u64>,
+}
+
+/// Two-state bursty loss: per packet, move good→bad with `p_good_to_bad` and bad→good with
+/// `p_bad_to_good`; lose with `loss_good` or `loss_bad` in each state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GilbertElliott {
+    pub p_good_to_bad: f64,
+    pub p_bad_to_good: f64,
+    #[serde(default)]
+    pub loss_good: f64,
+    #[serde(default = "defaults::one")]
+    pub loss_bad: f64,
+}
+
+/// `[[network.edge_link]]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EdgeLink {
+    pub from: u8,
+    pub to: u8,
+    /// Also apply to `to → from`.
+    #[serde(default)]
+    pub both_ways: bool,
+    pub link: LinkModel,
+}
+
+/// `[[network.partitions]]`: during `[start_s, end_s)`, no packet crosses between `agents`
+/// and the other agents.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Partition {
+    pub agents: Vec<u8>,
+    pub start_s: f64,
+    pub end_s: f64,
+}
+
+/// `[geofence]`: the allowed box, metres, in the world frame (z up, floor at z = 0; see the
+/// module docs for how it relates to NED).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Geofence {
+    /// `[x, y, z]` lower corner.
+    pub min_m: [f64; 3],
+    /// `[x, y, z]` upper corner.
+    pub max_m: [f64; 3],
+}
+
+impl Default for Geofence {
+    /// 4 m × 4 m centred on the origin, 2.5 m high.
+    fn default() -> Self {
+        Geofence {
+            min_m: [-2.0, -2.0, 0.0],
+            max_m: [2.0, 2.0, 2.5],
+        }
+    }
+}
+
+impl Geofence {
+    /// Whether a world-frame point (z up) is inside the box (bounds included).
+    pub fn contains_world(&self, p_m: [f64; 3]) -> bool {
+        self.min_m
+            .iter()
+            .zip(&self.max_m)
+            .zip(&p_m)
+            .all(|((lo, hi), v)| lo <= v && v <= hi)
+    }
+
+    /// Whether an NED point is inside: world = `(x, −y, −z)` of NED.
+    pub fn contains_ned(&self, p_ned_m: [f64; 3]) -> bool {
+        let [x, y, z] = p_ned_m;
+        self.contains_world([x, -y, -z])
+    }
+}
+
+/// `[safety]`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetyConfig {
+    /// A flying Crazyflie whose pose is older than this triggers `on_stale`. Must be below
+    /// the firmware's own 2 s watchdog, after which the motors stop anyway.
+    pub mocap_stale_ms: u32,
+    pub on_stale: OnStale,
+    /// How many times an emergency stop is sent (it is unacknowledged on broadcast).
+    pub estop_repeats: u8,
+    /// Reconnect backoff, doubling from min to max.
+    pub reconnect_backoff_min_ms: u32,
+    pub reconnect_backoff_max_ms: u32,
+}
+
+impl Default for SafetyConfig {
+    fn default() -> Self {
+        SafetyConfig {
+            mocap_stale_ms: defaults::stale_ms(),
+            on_stale: OnStale::Land,
+            estop_repeats: 5,
+            reconnect_backoff_min_ms: 100,
+            reconnect_backoff_max_ms: 5000,
+        }
+    }
+}
+
+/// `safety.on_stale`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OnStale {
+    /// Keep the last setpoint and wait for mocap (the firmware's own fallback takes over at
+    /// its position timeout).
+    Hold,
+    /// Land where it is.
+    Land,
+}

@@ -1,0 +1,938 @@
+//! The second pass: what serde cannot see because it relates values to each other or to
+//! physical limits.
+//!
+//! Every finding carries the [`KeyPath`] of the value it is about, so that the caller can
+//! point to its line. Findings come in document order (sections in file order, then keys).
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use crtp::uri::Uri;
+
+use super::error::{KeyPath, Problem};
+use super::schema::*;
+
+/// The highest agent number + 1 (the firmware's neighbour table, docs/protocol.md).
+pub const MAX_AGENTS: u8 = 16;
+/// UWB TDMA slots (docs/protocol.md).
+pub const MAX_TDMA_SLOTS: u8 = 8;
+/// Most Crazyflies one radio carries. The scheduler packs four poses per broadcast packet;
+/// beyond two such packets per cycle each vehicle's pose rate drops below what the thesis
+/// flew with.
+pub const MAX_CRAZYFLIES_PER_RADIO: usize = 8;
+
+/// One finding.
+pub type Finding = (KeyPath, Problem);
+
+/// All findings, in document order.
+pub fn validate(c: &Config) -> Vec<Finding> {
+    let mut v = Validator::default();
+    v.daemon(&c.daemon);
+    v.radios(&c.radios);
+    v.crazyflies(c);
+    v.takeoffs(c);
+    v.mocaps(&c.mocap);
+    v.network(c);
+    v.geofence(&c.geofence);
+    v.safety(&c.safety);
+    v.out
+}
+
+#[derive(Default)]
+struct Validator {
+    out: Vec<Finding>,
+}
+
+fn other(s: impl Into<String>) -> Problem {
+    Problem::Other(s.into())
+}
+
+fn range(value: impl ToString, expected: &str) -> Problem {
+    Problem::OutOfRange {
+        value: value.to_string(),
+        expected: expected.to_owned(),
+    }
+}
+
+/// Names clients type and the file cross-references: no spaces, no quoting surprises.
+fn is_ident(s: &str) -> bool {
+    !s.is_empty()
+        && s.len() <= 64
+        && s.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+}
+
+impl Validator {
+    fn push(&mut self, path: KeyPath, p: Problem) {
+        self.out.push((path, p));
+    }
+
+    fn finite(&mut self, path: KeyPath, x: f64) -> bool {
+        if x.is_finite() {
+            // The wire carries f32: a finite f64 beyond its range would become infinite.
+            if x.abs() > f64::from(f32::MAX) {
+                self.push(path, range(x, "it must fit an f32 (|x| ≤ 3.4e38)"));
+                return false;
+            }
+            true
+        } else {
+            self.push(path, Problem::NotFinite { value: x });
+            false
+        }
+    }
+
+    fn name(&mut self, path: KeyPath, s: &str) {
+        if !is_ident(s) {
+            self.push(
+                path,
+                other(format!(
+                    "{s:?} is not a valid name: use 1-64 letters, digits, '_' or '-'"
+                )),
+            );
+        }
+    }
+
+    /// Records `name` at `path`, reporting a duplicate of an earlier one.
+    fn unique(
+        &mut self,
+        seen: &mut BTreeMap<String, KeyPath>,
+        what: &'static str,
+        name: String,
+        path: KeyPath,
+    ) {
+        if let Some(first) = seen.get(&name) {
+            self.push(
+                path,
+                Problem::Duplicate {
+                    what,
+                    name,
+                    first: first.clone(),
+                },
+            );
+        } else {
+            seen.insert(name, path);
+        }
+    }
+
+    fn daemon(&mut self, d: &DaemonConfig) {
+        let p = KeyPath::root().key("daemon");
+        if d.tls_cert.is_some() != d.tls_key.is_some() {
+            let missing = if d.tls_cert.is_some() {
+                "tls_key"
+            } else {
+                "tls_cert"
+            };
+            self.push(
+                p.key(if d.tls_cert.is_some() {
+                    "tls_cert"
+                } else {
+                    "tls_key"
+                }),
+                other(format!(
+                    "TLS needs both tls_cert and tls_key; {missing} is missing"
+                )),
+            );
+        }
+        if !d.listen.ip().is_loopback() && d.token.is_none() {
+            self.push(
+                p.key("listen"),
+                other(format!(
+                    "listening on {} (not loopback) needs a token: anyone on the network could \
+                     fly the fleet",
+                    d.listen
+                )),
+            );
+        }
+        if matches!(&d.token, Some(t) if t.len() < 16) {
+            self.push(
+                p.key("token"),
+                other("the token must be at least 16 characters"),
+            );
+        }
+        if d.log_level.trim().is_empty() {
+            self.push(
+                p.key("log_level"),
+                other("must not be empty (e.g. \"info\")"),
+            );
+        }
+        if d.recording_dir.as_os_str().is_empty() {
+            self.push(p.key("recording_dir"), other("must not be empty"));
+        }
+    }
+
+    fn radios(&mut self, radios: &[RadioSection]) {
+        let mut names = BTreeMap::new();
+        let mut dongles = BTreeMap::new();
+        for (i, r) in radios.iter().enumerate() {
+            let p = KeyPath::root().key("radio").index(i);
+            self.name(p.key("name"), &r.name);
+            self.unique(&mut names, "radio name", r.name.clone(), p.key("name"));
+            match (&r.dongle, r.kind) {
+                (Some(_), RadioKind::Sim) => self.push(
+                    p.key("dongle"),
+                    other("a simulated radio has no dongle; remove `dongle` or change `kind`"),
+                ),
+                (None, RadioKind::Pa | RadioKind::Crazyradio2) => self.push(
+                    p.key("dongle"),
+                    other("a Crazyradio needs `dongle` (an index like 0, or its USB serial)"),
+                ),
+                (Some(d), _) => {
+                    let key = match d {
+                        DongleSpec::Index(n) => n.to_string(),
+                        DongleSpec::Serial(s) => s.to_ascii_uppercase(),
+                    };
+                    self.unique(&mut dongles, "dongle", key, p.key("dongle"));
+                }
+                (None, RadioKind::Sim) => {}
+            }
+            if ![-18, -12, -6, 0].contains(&r.power_dbm) {
+                self.push(
+                    p.key("power_dbm"),
+                    range(r.power_dbm, "one of -18, -12, -6, 0"),
+                );
+            }
+        }
+    }
+
+    fn crazyflies(&mut self, c: &Config) {
+        let mut names = BTreeMap::new();
+        let mut agents = BTreeMap::new();
+        let mut slots = BTreeMap::new();
+        let mut per_radio: BTreeMap<&str, usize> = BTreeMap::new();
+        for (i, cf) in c.crazyflies.iter().enumerate() {
+            let p = KeyPath::root().key("crazyflie").index(i);
+            self.name(p.key("name"), &cf.name);
+            self.unique(&mut names, "crazyflie name", cf.name.clone(), p.key("name"));
+            if let Some(a) = cf.agent {
+                if a >= MAX_AGENTS {
+                    self.push(p.key("agent"), range(a, "0-15"));
+                }
+                self.unique(&mut agents, "agent number", a.to_string(), p.key("agent"));
+            }
+            if let Some(radio) = self.radio_of(c, cf, &p) {
+                let n = per_radio.entry(radio).or_default();
+                *n += 1;
+                if *n == MAX_CRAZYFLIES_PER_RADIO + 1 {
+                    self.push(
+                        p.key("radio"),
+                        range(
+                            format!("crazyflie #{} on radio {radio:?}", *n),
+                            &format!("at most {MAX_CRAZYFLIES_PER_RADIO} per radio"),
+                        ),
+                    );
+                }
+            }
+            if matches!(&cf.rigid_body, Some(b) if b.trim().is_empty()) {
+                self.push(p.key("rigid_body"), other("must not be empty"));
+            }
+            self.controller(&p.key("controller"), cf);
+            self.computation(&p.key("computation"), cf, &mut slots);
+            if let Some(TakeoffRef::Inline(r)) = &cf.takeoff {
+                self.routine(&p.key("takeoff"), r, &c.geofence);
+            }
+            let mut blocks = BTreeMap::new();
+            for (j, b) in cf.log.iter().enumerate() {
+                let bp = p.key("log").index(j);
+                self.name(bp.key("name"), &b.name);
+                self.unique(
+                    &mut blocks,
+                    "log block name",
+                    b.name.clone(),
+                    bp.key("name"),
+                );
+                self.log_block(&bp, b);
+            }
+            for (j, g) in cf.groups.iter().enumerate() {
+                self.name(p.key("groups").index(j), g);
+            }
+        }
+    }
+
+    /// Checks `crazyflie.radio` against the URI and the `[[radio]]` list; returns the radio
+    /// this Crazyflie ends up on, if any.
+    fn radio_of<'c>(
+        &mut self,
+        c: &'c Config,
+        cf: &'c CrazyflieConfig,
+        p: &KeyPath,
+    ) -> Option<&'c str> {
+        let wanted: &[RadioKind] = match &cf.uri {
+            Uri::Radio(_) | Uri::RadioBroadcast(_) => &[RadioKind::Pa, RadioKind::Crazyradio2],
+            Uri::Sim(_) => &[RadioKind::Sim],
+            Uri::Udp(_) => &[],
+        };
+        let kind_word = if wanted.contains(&RadioKind::Sim) {
+            "simulated"
+        } else {
+            "Crazyradio"
+        };
+        match &cf.radio {
+            Some(name) => {
+                let Some(r) = c.radios.iter().find(|r| &r.name == name) else {
+                    let known: Vec<_> = c.radios.iter().map(|r| r.name.as_str()).collect();
+                    self.push(
+                        p.key("radio"),
+                        Problem::UnknownReference {
+                            what: "radio",
+                            name: name.clone(),
+                            hint: if known.is_empty() {
+                                " (there is no [[radio]] section)".to_owned()
+                            } else {
+                                format!(" (known radios: {})", known.join(", "))
+                            },
+                        },
+                    );
+                    return None;
+                };
+                if wanted.is_empty() {
+                    self.push(
+                        p.key("radio"),
+                        other("a udp:// Crazyflie is not reached through a radio; remove `radio`"),
+                    );
+                    return None;
+                }
+                if !wanted.contains(&r.kind) {
+                    self.push(
+                        p.key("radio"),
+                        other(format!(
+                            "{} needs a {kind_word} radio, but radio {name:?} is kind {:?}",
+                            cf.uri, r.kind
+                        )),
+                    );
+                }
+                Some(&r.name)
+            }
+            None if wanted.is_empty() => None,
+            None => {
+                let fitting: Vec<_> = c
+                    .radios
+                    .iter()
+                    .filter(|r| wanted.contains(&r.kind))
+                    .collect();
+                match fitting.as_slice() {
+                    [only] => Some(&only.name),
+                    [] => {
+                        self.push(
+                            p.key("uri"),
+                            other(format!(
+                                "{} needs a {kind_word} [[radio]]; none is defined",
+                                cf.uri
+                            )),
+                        );
+                        None
+                    }
+                    _ => {
+                        self.push(
+                            p.key("uri"),
+                            other(format!(
+                                "there are {} {kind_word} radios: say which with `radio = \"…\"`",
+                                fitting.len()
+                            )),
+                        );
+                        None
+                    }
+                }
+            }
+        }
+    }
+
+    fn controller(&mut self, p: &KeyPath, cf: &CrazyflieConfig) {
+        let ctl = &cf.controller;
+        if cf.firmware == Firmware::Stock {
+            let thesis_only = match ctl.kind {
+                ControllerKind::Sgsf => Some("controller type \"sgsf\""),
+                ControllerKind::Bypass => Some("controller type \"bypass\""),
+                ControllerKind::Pid if ctl.pid.is_some() => Some("uploading PID gains"),
+                ControllerKind::Pid if ctl.sgsf.is_some() => Some("uploading SGSF gains"),
+                ControllerKind::Pid => None,
+            };
+            if let Some(what) = thesis_only {
+                let key = match ctl.kind {
+                    ControllerKind::Pid if ctl.pid.is_some() => "pid",
+                    ControllerKind::Pid => "sgsf",
+                    _ => "type",
+                };
+                self.push(
+                    p.key(key),
+                    other(format!(
+                        "{what} needs firmware = \"thesis\" (port 10); stock firmware runs its own PID"
+                    )),
+                );
+            }
+        }
+        if let Some(t) = &ctl.pid {
+            for (key, idx) in PidTable::KEYS.iter().zip(crtp::thesis::PidIndex::ALL) {
+                let gp = p.key("pid").key(key);
+                let gains = t.get(idx);
+                for (name, value) in [
+                    ("kp", gains.kp),
+                    ("ki", gains.ki),
+                    ("kd", gains.kd),
+                    ("i_limit", gains.i_limit),
+                ] {
+                    if self.finite(gp.key(name), value) && name == "i_limit" && value < 0.0 {
+                        self.push(gp.key(name), range(value, "i_limit must be ≥ 0"));
+                    }
+                }
+            }
+        }
+        if let Some(s) = &ctl.sgsf {
+            let sp = p.key("sgsf");
+            self.matrix(&sp.key("k_s"), &s.k_s, 4, 12);
+            self.matrix(&sp.key("k_i"), &s.k_i, 4, 12);
+        }
+    }
+
+    /// `rows × cols`, every entry finite; reports the first wrong row.
+    fn matrix(&mut self, p: &KeyPath, m: &[Vec<f64>], rows: usize, cols: usize) {
+        let shape = format!("{rows}×{cols}");
+        if m.len() != rows {
+            self.push(
+                p.clone(),
+                Problem::Shape {
+                    expected: format!("{shape} ({rows} rows)"),
+                    found: format!("{} rows", m.len()),
+                },
+            );
+            return;
+        }
+        for (r, row) in m.iter().enumerate() {
+            if row.len() != cols {
+                self.push(
+                    p.index(r),
+                    Problem::Shape {
+                        expected: format!("{shape} ({cols} columns in every row)"),
+                        found: format!("{} columns in row {}", row.len(), r + 1),
+                    },
+                );
+                return;
+            }
+            for (k, &x) in row.iter().enumerate() {
+                if !self.finite(p.index(r).index(k), x) {
+                    return;
+                }
+            }
+        }
+    }
+
+    fn computation(
+        &mut self,
+        p: &KeyPath,
+        cf: &CrazyflieConfig,
+        slots: &mut BTreeMap<String, KeyPath>,
+    ) {
+        let comp = &cf.computation;
+        if !(1..=1000).contains(&comp.rate_hz) {
+            self.push(p.key("rate_hz"), range(comp.rate_hz, "1-1000 Hz"));
+        }
+        match comp.kind {
+            ComputationKind::None => {
+                if comp.localization.is_some() {
+                    self.push(
+                        p.key("localization"),
+                        other("localization parameters with type = \"none\" (did you mean type = \"localization\"?)"),
+                    );
+                }
+            }
+            ComputationKind::Localization => {
+                if cf.firmware == Firmware::Stock {
+                    self.push(
+                        p.key("type"),
+                        other("a computation needs firmware = \"thesis\" (port 11)"),
+                    );
+                }
+                let Some(agent) = cf.agent else {
+                    self.push(
+                        p.key("type"),
+                        other("a computation needs the Crazyflie's `agent` number"),
+                    );
+                    return;
+                };
+                let l = comp.localization.unwrap_or_default();
+                let lp = p.key("localization");
+                if self.finite(lp.key("step_h"), l.step_h) && l.step_h <= 0.0 {
+                    self.push(lp.key("step_h"), range(l.step_h, "step_h must be > 0 s"));
+                }
+                for (k, v) in [("k1", l.k1), ("k2", l.k2), ("k3", l.k3)] {
+                    if self.finite(lp.key(k), v) && v < 0.0 {
+                        self.push(lp.key(k), range(v, "gains must be ≥ 0"));
+                    }
+                }
+                let slot = l.tdma_slot.unwrap_or(agent);
+                if slot >= MAX_TDMA_SLOTS {
+                    let why = if l.tdma_slot.is_some() {
+                        "0-7"
+                    } else {
+                        "0-7: it defaults to the agent number, so set tdma_slot explicitly"
+                    };
+                    self.push(lp.key("tdma_slot"), range(slot, why));
+                } else if comp.enabled {
+                    // Two decks ranging in one slot collide.
+                    self.unique(slots, "TDMA slot", slot.to_string(), lp.key("tdma_slot"));
+                }
+            }
+        }
+    }
+
+    fn takeoffs(&mut self, c: &Config) {
+        for (name, r) in &c.takeoff {
+            let p = KeyPath::root().key("takeoff").key(name);
+            self.name(p.clone(), name);
+            self.routine(&p, r, &c.geofence);
+        }
+        for (i, cf) in c.crazyflies.iter().enumerate() {
+            if let Some(TakeoffRef::Named(n)) = &cf.takeoff {
+                if n != DEFAULT_TAKEOFF && !c.takeoff.contains_key(n) {
+                    let mut known: Vec<_> = c.takeoff.keys().map(String::as_str).collect();
+                    if !known.contains(&DEFAULT_TAKEOFF) {
+                        known.insert(0, DEFAULT_TAKEOFF);
+                    }
+                    self.push(
+                        KeyPath::root().key("crazyflie").index(i).key("takeoff"),
+                        Problem::UnknownReference {
+                            what: "takeoff routine",
+                            name: n.clone(),
+                            hint: format!(" (known: {})", known.join(", ")),
+                        },
+                    );
+                }
+            }
+        }
+    }
+
+    fn routine(&mut self, p: &KeyPath, r: &TakeoffRoutine, fence: &Geofence) {
+        if r.steps.is_empty() {
+            self.push(
+                p.key("steps"),
+                other("a takeoff routine needs at least one step"),
+            );
+            return;
+        }
+        let last = r.steps.len() - 1;
+        for (i, s) in r.steps.iter().enumerate() {
+            let sp = p.key("steps").index(i);
+            match (s.until, i == last) {
+                (Some(_), true) => self.push(
+                    sp.key("until"),
+                    other("the final step holds its thrust until the z controller takes over; remove `until`"),
+                ),
+                (None, false) => self.push(
+                    sp.clone(),
+                    other("every step but the last needs `until = { elapsed_s = … }` or `{ height_m = … }`"),
+                ),
+                (Some(Until::ElapsedS(t)), false) => {
+                    let up = sp.key("until").key("elapsed_s");
+                    if self.finite(up.clone(), t) && t <= 0.0 {
+                        self.push(up, range(t, "elapsed_s must be > 0"));
+                    }
+                }
+                (Some(Until::HeightM(h)), false) => {
+                    let up = sp.key("until").key("height_m");
+                    let ceiling = fence.max_m[2];
+                    if self.finite(up.clone(), h) && (h <= 0.0 || h >= ceiling) {
+                        self.push(
+                            up,
+                            range(
+                                h,
+                                &format!(
+                                    "height_m is metres above the floor (positive up), > 0 and below the geofence top ({ceiling} m)"
+                                ),
+                            ),
+                        );
+                    }
+                }
+                (None, true) => {}
+            }
+        }
+    }
+
+    fn log_block(&mut self, p: &KeyPath, b: &LogBlock) {
+        if b.period_ms == 0 {
+            self.push(
+                p.key("period_ms"),
+                range(
+                    0,
+                    "1-65535 ms (whole milliseconds, started with START_BLOCK_V2)",
+                ),
+            );
+        }
+        if b.variables.is_empty() {
+            self.push(
+                p.key("variables"),
+                other("a log block needs at least one variable"),
+            );
+        }
+        let mut seen = BTreeMap::new();
+        for (i, v) in b.variables.iter().enumerate() {
+            let vp = p.key("variables").index(i);
+            let ok = matches!(v.split_once('.'), Some((g, n))
+                if !g.is_empty() && !n.is_empty() && !n.contains('.')
+                    && v.bytes().all(|c| c.is_ascii_alphanumeric() || c == b'_' || c == b'.'));
+            if !ok {
+                self.push(
+                    vp.clone(),
+                    other(format!(
+                        "{v:?} is not a log variable name: expected \"group.name\""
+                    )),
+                );
+            }
+            self.unique(&mut seen, "log variable", v.clone(), vp);
+        }
+    }
+
+    fn mocaps(&mut self, sources: &[MocapConfig]) {
+        for (i, m) in sources.iter().enumerate() {
+            let p = KeyPath::root().key("mocap").index(i);
+            match (m.kind, &m.address) {
+                (MocapKind::Natnet | MocapKind::Vrpn, None) => self.push(
+                    p.key("address"),
+                    other("this mocap kind needs the server's `address`"),
+                ),
+                (MocapKind::Sim, Some(_)) => {
+                    self.push(p.key("address"), other("simulated mocap has no address"))
+                }
+                (_, Some(a)) if a.trim().is_empty() || a.contains(char::is_whitespace) => self
+                    .push(
+                        p.key("address"),
+                        other(format!("{a:?} is not a host or host:port")),
+                    ),
+                _ => {}
+            }
+            if m.kind != MocapKind::Natnet {
+                for (key, set) in [
+                    ("multicast_group", m.multicast_group.is_some()),
+                    ("interface", m.interface.is_some()),
+                ] {
+                    if set {
+                        self.push(p.key(key), other("multicast applies to NatNet only"));
+                    }
+                }
+            }
+            if let Some(g) = m.multicast_group {
+                if !g.is_multicast() {
+                    self.push(
+                        p.key("multicast_group"),
+                        range(g, "a multicast address, 224.0.0.0-239.255.255.255"),
+                    );
+                }
+            }
+            if m.stale_after_ms == 0 {
+                self.push(p.key("stale_after_ms"), range(0, "> 0 ms"));
+            }
+            if let FrameTransform::Explicit(e) = &m.frame {
+                let fp = p.key("frame");
+                let before = self.out.len();
+                self.matrix(&fp.key("matrix"), &e.matrix, 3, 3);
+                if e.offset_m.len() != 3 {
+                    self.push(
+                        fp.key("offset_m"),
+                        Problem::Shape {
+                            expected: "[x, y, z]".to_owned(),
+                            found: format!("{} values", e.offset_m.len()),
+                        },
+                    );
+                } else {
+                    for (k, &x) in e.offset_m.iter().enumerate() {
+                        self.finite(fp.key("offset_m").index(k), x);
+                    }
+                }
+                if self.out.len() == before && !orthonormal(&e.matrix) {
+                    self.push(
+                        fp.key("matrix"),
+                        other("the matrix must be orthonormal (a rotation, possibly with a reflection): mocap poses are rigid"),
+                    );
+                }
+            }
+        }
+    }
+
+    fn network(&mut self, c: &Config) {
+        let n = &c.network;
+        let p = KeyPath::root().key("network");
+        let agents: BTreeSet<u8> = c.crazyflies.iter().filter_map(|cf| cf.agent).collect();
+        let given: Vec<&str> = [
+            ("topology", n.topology.is_some()),
+            ("edges", n.edges.is_some()),
+            ("adjacency", n.adjacency.is_some()),
+        ]
+        .iter()
+        .filter(|(_, s)| *s)
+        .map(|(k, _)| *k)
+        .collect();
+        if given.len() > 1 {
+            self.push(
+                p.key(given.get(1).copied().unwrap_or("topology")),
+                other(format!(
+                    "give one of topology, edges or adjacency, not {}",
+                    given.join(" and ")
+                )),
+            );
+        }
+        // Parameters belong to one topology each.
+        for (key, set, owner) in [
+            ("columns", n.columns.is_some(), Topology::Grid),
+            ("k", n.k.is_some(), Topology::Knn),
+            ("hub", n.hub.is_some(), Topology::Star),
+        ] {
+            if set && n.topology != Some(owner) {
+                self.push(
+                    p.key(key),
+                    other(format!(
+                        "`{key}` applies only to topology = {:?}",
+                        format!("{owner:?}").to_lowercase()
+                    )),
+                );
+            }
+        }
+        match n.topology {
+            Some(Topology::Grid) => match n.columns {
+                None => self.push(
+                    p.key("topology"),
+                    other("topology = \"grid\" needs `columns`"),
+                ),
+                Some(0) => self.push(p.key("columns"), range(0, "≥ 1")),
+                Some(_) => {}
+            },
+            Some(Topology::Knn) => match n.k {
+                None => self.push(p.key("topology"), other("topology = \"knn\" needs `k`")),
+                Some(k) if k == 0 || k >= agents.len().max(1) => self.push(
+                    p.key("k"),
+                    range(
+                        k,
+                        &format!("1 to agents − 1 = {}", agents.len().saturating_sub(1)),
+                    ),
+                ),
+                Some(_) => {}
+            },
+            Some(Topology::Star) => {
+                if let Some(h) = n.hub {
+                    if !agents.contains(&h) {
+                        self.unknown_agent(p.key("hub"), h, &agents);
+                    }
+                }
+            }
+            _ => {}
+        }
+        if let Some(edges) = &n.edges {
+            for (i, [a, b]) in edges.iter().enumerate() {
+                let ep = p.key("edges").index(i);
+                self.edge(ep, *a, *b, &agents);
+            }
+        }
+        if let Some(m) = &n.adjacency {
+            let size = agents.len();
+            let ap = p.key("adjacency");
+            if m.len() != size {
+                self.push(
+                    ap.clone(),
+                    Problem::Shape {
+                        expected: format!("{size}×{size} (one row per agent, ascending)"),
+                        found: format!("{} rows", m.len()),
+                    },
+                );
+            } else {
+                'rows: for (r, row) in m.iter().enumerate() {
+                    if row.len() != size {
+                        self.push(
+                            ap.index(r),
+                            Problem::Shape {
+                                expected: format!("{size} columns"),
+                                found: format!("{} in row {}", row.len(), r + 1),
+                            },
+                        );
+                        break;
+                    }
+                    for (k, &x) in row.iter().enumerate() {
+                        if x > 1 {
+                            self.push(ap.index(r).index(k), range(x, "0 or 1"));
+                            break 'rows;
+                        }
+                        if x == 1 && r == k {
+                            self.push(
+                                ap.index(r).index(k),
+                                other("self-loop: the diagonal must be 0"),
+                            );
+                            break 'rows;
+                        }
+                    }
+                }
+            }
+        }
+        self.link(&p.key("default_link"), &n.default_link);
+        for (i, e) in n.edge_link.iter().enumerate() {
+            let ep = p.key("edge_link").index(i);
+            self.edge(ep.clone(), e.from, e.to, &agents);
+            self.link(&ep.key("link"), &e.link);
+        }
+        for (i, part) in n.partitions.iter().enumerate() {
+            let pp = p.key("partitions").index(i);
+            if part.agents.is_empty() {
+                self.push(
+                    pp.key("agents"),
+                    other("a partition needs at least one agent"),
+                );
+            }
+            for (j, a) in part.agents.iter().enumerate() {
+                if !agents.contains(a) {
+                    self.unknown_agent(pp.key("agents").index(j), *a, &agents);
+                }
+            }
+            let ok = self.finite(pp.key("start_s"), part.start_s)
+                & self.finite(pp.key("end_s"), part.end_s);
+            if ok && part.start_s < 0.0 {
+                self.push(pp.key("start_s"), range(part.start_s, "≥ 0 s"));
+            }
+            if ok && part.end_s <= part.start_s {
+                self.push(
+                    pp.key("end_s"),
+                    range(part.end_s, &format!("> start_s ({})", part.start_s)),
+                );
+            }
+        }
+    }
+
+    fn edge(&mut self, p: KeyPath, a: u8, b: u8, agents: &BTreeSet<u8>) {
+        if a == b {
+            self.push(
+                p,
+                other(format!(
+                    "self-loop {a} → {a}: an agent does not send to itself"
+                )),
+            );
+            return;
+        }
+        for (i, x) in [a, b].into_iter().enumerate() {
+            if !agents.contains(&x) {
+                self.unknown_agent(p.index(i), x, agents);
+            }
+        }
+    }
+
+    fn unknown_agent(&mut self, p: KeyPath, a: u8, agents: &BTreeSet<u8>) {
+        let known: Vec<String> = agents.iter().map(u8::to_string).collect();
+        self.push(
+            p,
+            Problem::UnknownReference {
+                what: "agent",
+                name: a.to_string(),
+                hint: if known.is_empty() {
+                    " (no crazyflie has an `agent` number)".to_owned()
+                } else {
+                    format!(" (agents: {})", known.join(", "))
+                },
+            },
+        );
+    }
+
+    fn link(&mut self, p: &KeyPath, l: &LinkModel) {
+        for (k, v) in [("delay_ms", l.delay_ms), ("jitter_ms", l.jitter_ms)] {
+            if self.finite(p.key(k), v) && v < 0.0 {
+                self.push(p.key(k), range(v, "≥ 0 ms"));
+            }
+        }
+        self.probability(p.key("loss"), l.loss);
+        self.probability(p.key("duplicate"), l.duplicate);
+        if let Some(b) = &l.burst {
+            let bp = p.key("burst");
+            for (k, v) in [
+                ("p_good_to_bad", b.p_good_to_bad),
+                ("p_bad_to_good", b.p_bad_to_good),
+                ("loss_good", b.loss_good),
+                ("loss_bad", b.loss_bad),
+            ] {
+                self.probability(bp.key(k), v);
+            }
+        }
+        if l.bandwidth_bps == Some(0) {
+            self.push(
+                p.key("bandwidth_bps"),
+                range(0, "> 0 (leave it out for unlimited)"),
+            );
+        }
+    }
+
+    fn probability(&mut self, p: KeyPath, v: f64) {
+        if self.finite(p.clone(), v) && !(0.0..=1.0).contains(&v) {
+            self.push(p, range(v, "a probability, 0-1"));
+        }
+    }
+
+    fn geofence(&mut self, g: &Geofence) {
+        let p = KeyPath::root().key("geofence");
+        let mut ok = true;
+        for (k, arr) in [("min_m", &g.min_m), ("max_m", &g.max_m)] {
+            for (i, &x) in arr.iter().enumerate() {
+                ok &= self.finite(p.key(k).index(i), x);
+            }
+        }
+        if !ok {
+            return;
+        }
+        for (i, ((axis, &lo), &hi)) in ["x", "y", "z"]
+            .iter()
+            .zip(&g.min_m)
+            .zip(&g.max_m)
+            .enumerate()
+        {
+            if lo >= hi {
+                self.push(
+                    p.key("max_m").index(i),
+                    range(hi, &format!("max {axis} must be > min {axis} ({lo})")),
+                );
+            }
+        }
+        if g.max_m[2] <= 0.0 {
+            self.push(
+                p.key("max_m").index(2),
+                other("the top of the box must be above the floor (z up)"),
+            );
+        }
+    }
+
+    fn safety(&mut self, s: &SafetyConfig) {
+        let p = KeyPath::root().key("safety");
+        if !(1..=2000).contains(&s.mocap_stale_ms) {
+            self.push(
+                p.key("mocap_stale_ms"),
+                range(
+                    s.mocap_stale_ms,
+                    "1-2000 ms: the firmware stops the motors itself after 2 s",
+                ),
+            );
+        }
+        if s.estop_repeats == 0 {
+            self.push(p.key("estop_repeats"), range(0, "≥ 1"));
+        }
+        if s.reconnect_backoff_min_ms == 0 {
+            self.push(p.key("reconnect_backoff_min_ms"), range(0, "> 0 ms"));
+        }
+        if s.reconnect_backoff_max_ms < s.reconnect_backoff_min_ms {
+            self.push(
+                p.key("reconnect_backoff_max_ms"),
+                range(
+                    s.reconnect_backoff_max_ms,
+                    &format!(
+                        "≥ reconnect_backoff_min_ms ({})",
+                        s.reconnect_backoff_min_ms
+                    ),
+                ),
+            );
+        }
+    }
+}
+
+/// `MᵀM ≈ I` for a 3×3 matrix.
+fn orthonormal(m: &[Vec<f64>]) -> bool {
+    let at = |r: usize, c: usize| {
+        m.get(r)
+            .and_then(|row| row.get(c))
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    (0..3).all(|i| {
+        (0..3).all(|j| {
+            let dot: f64 = (0..3).map(|k| at(k, i) * at(k, j)).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            (dot - want).abs() < 1e-6
+        })
+    })
+}
