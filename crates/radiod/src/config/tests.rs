@@ -1,9 +1,572 @@
 use super::*;
+use std::path::PathBuf;
+
+fn examples_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples")
+}
+
+fn load(text: &str) -> Result<Config, ConfigError> {
+    Config::from_str_with_origin(text, "t.toml")
+}
+
+/// The error `text` produces, as displayed.
+fn err(text: &str) -> String {
+    load(text)
+        .expect_err("config should be rejected")
+        .to_string()
+}
+
+/// One simulated radio and a Crazyflie on it, with extra lines appended to the Crazyflie.
+fn one_cf(extra: &str) -> String {
+    format!(
+        "[[radio]]\nname = \"s\"\nkind = \"sim\"\n\n[[crazyflie]]\nname = \"cf1\"\nuri = \"sim://1\"\n{extra}"
+    )
+}
+
+// ---------------------------------------------------------------- examples
 
 #[test]
-fn sim_round_trips_through_toml() {
+fn every_example_loads_and_validates() {
+    let mut n = 0;
+    for entry in std::fs::read_dir(examples_dir()).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            Config::load(&path).unwrap_or_else(|e| panic!("{e}"));
+            n += 1;
+        }
+    }
+    assert!(n >= 2, "expected sim.toml and lab.toml, found {n} examples");
+}
+
+#[test]
+fn sim_example_is_sim_4() {
+    let c = Config::load(examples_dir().join("sim.toml")).unwrap();
+    assert_eq!(c, Config::sim(4));
+}
+
+#[test]
+fn lab_example_has_what_it_says() {
+    let c = Config::load(examples_dir().join("lab.toml")).unwrap();
+    assert_eq!(c.radios.len(), 2);
+    assert!(c
+        .radios
+        .iter()
+        .all(|r| r.kind == RadioKind::Pa && matches!(r.dongle, Some(DongleSpec::Serial(_)))));
+    assert_eq!(c.crazyflies.len(), 4);
+    let kinds: Vec<_> = c.crazyflies.iter().map(|cf| cf.controller.kind).collect();
+    assert_eq!(
+        kinds,
+        [
+            ControllerKind::Pid,
+            ControllerKind::Pid,
+            ControllerKind::Pid,
+            ControllerKind::Sgsf
+        ]
+    );
+    assert!(c.crazyflies.iter().all(|cf| cf.firmware == Firmware::Thesis
+        && cf.computation.kind == ComputationKind::Localization));
+    // cf2 overrides z only; the other loops keep table 7.1.
+    let cf2 = c.controller_of("cf2");
+    assert_eq!(cf2.pid_gains().z.kp, -11000.0);
+    assert_eq!(cf2.pid_gains().x, defaults::pid_table_7_1().x);
+    assert_eq!(c.crazyflies[0].rigid_body(), "CF_01");
+    assert_eq!(
+        c.takeoff_for(&c.crazyflies[0]),
+        Some(defaults::takeoff_table_4_1())
+    );
+    let m = &c.mocap[0];
+    assert_eq!(m.kind, MocapKind::Natnet);
+    assert!(m.multicast_group.unwrap().is_multicast());
+    assert_eq!(c.network_edges().unwrap().len(), 8);
+    assert!(c.geofence.contains_world([2.0, 1.5, 2.0]));
+    assert!(!c.geofence.contains_world([2.4, 0.0, 1.0]));
+    assert!(c.daemon.token.is_some());
+}
+
+impl Config {
+    fn controller_of(&self, name: &str) -> &ControllerConfig {
+        &self
+            .crazyflies
+            .iter()
+            .find(|c| c.name == name)
+            .unwrap()
+            .controller
+    }
+}
+
+// ---------------------------------------------------------------- defaults
+
+#[test]
+fn an_empty_file_is_all_defaults() {
+    let c = load("").unwrap();
+    assert_eq!(c.daemon.listen.to_string(), "127.0.0.1:50051");
+    assert_eq!(c.daemon.recording_dir, PathBuf::from("recordings"));
+    assert_eq!(c.daemon.log_level, "info");
+    assert!(c.daemon.token.is_none() && c.daemon.tls_cert.is_none());
+    assert!(c.radios.is_empty() && c.crazyflies.is_empty() && c.mocap.is_empty());
+    assert_eq!(c.geofence.min_m, [-2.0, -2.0, 0.0]);
+    assert_eq!(c.geofence.max_m, [2.0, 2.0, 2.5]);
+    assert_eq!(c.safety.mocap_stale_ms, 200);
+    assert_eq!(c.safety.on_stale, OnStale::Land);
+    assert_eq!(c.network_edges(), Some(vec![]));
+}
+
+#[test]
+fn a_minimal_crazyflie_gets_thesis_defaults() {
+    let c = load(&one_cf("")).unwrap();
+    let cf = &c.crazyflies[0];
+    assert_eq!(cf.radio, None, "left out: the only sim radio is used");
+    assert_eq!(cf.rigid_body(), "cf1");
+    assert_eq!(cf.firmware, Firmware::Thesis);
+    assert_eq!(cf.controller.kind, ControllerKind::Pid);
+    assert_eq!(cf.controller.pid_gains(), defaults::pid_table_7_1());
+    assert_eq!(cf.controller.sgsf_gains().k_s[3][11], 40000.0);
+    assert_eq!(cf.computation.kind, ComputationKind::None);
+    assert_eq!(cf.computation.rate_hz, 100);
+    assert!(cf.computation.enabled);
+    assert_eq!(cf.takeoff_name(), Some(DEFAULT_TAKEOFF));
+    assert_eq!(c.takeoff_for(cf), Some(defaults::takeoff_table_4_1()));
+}
+
+#[test]
+fn table_7_1_and_4_1_defaults() {
+    let t = defaults::pid_table_7_1();
+    use crtp::thesis::PidIndex;
+    // Figure 4.1's startup log order and values (index 5 yaw k_i is table 7.1's 0.0).
+    let expect = [
+        (-20.0, -1.0, -22.0, 40.0),
+        (20.0, 1.0, 22.0, 40.0),
+        (-10000.0, -2000.0, -15000.0, 10000.0),
+        (6.0, 1.0, 0.0, 20.0),
+        (6.0, 1.0, 0.0, 20.0),
+        (6.0, 0.0, 0.35, 360.0),
+        (250.0, 500.0, 2.5, 33.3),
+        (250.0, 500.0, 2.5, 33.3),
+        (70.0, 16.7, 0.0, 166.7),
+    ];
+    for (idx, (kp, ki, kd, il)) in PidIndex::ALL.into_iter().zip(expect) {
+        let g = t.get(idx);
+        assert_eq!((g.kp, g.ki, g.kd, g.i_limit), (kp, ki, kd, il), "{idx:?}");
+    }
+    let steps = defaults::takeoff_table_4_1().steps;
+    assert_eq!(steps.len(), 3);
+    assert_eq!(steps[0].base_thrust, 19000);
+    assert_eq!(steps[0].until, Some(Until::ElapsedS(1.0)));
+    assert_eq!(steps[1].until.unwrap().ned_z_threshold_m(), Some(-0.3));
+    assert_eq!(steps[2].until, None);
+}
+
+#[test]
+fn geofence_is_checked_in_world_frame_from_ned() {
+    let g = Geofence::default();
+    // 1 m above the floor is NED z = -1.
+    assert!(g.contains_ned([0.0, 0.0, -1.0]));
+    assert!(!g.contains_ned([0.0, 0.0, 1.0]), "below the floor");
+    assert!(!g.contains_ned([0.0, 0.0, -2.6]), "above the ceiling");
+}
+
+#[test]
+fn frame_presets_are_orthonormal_and_zup_flips_y_and_z() {
+    for p in [
+        FramePreset::ZupToNed,
+        FramePreset::YupToNed,
+        FramePreset::Identity,
+        FramePreset::Thesis,
+    ] {
+        let m = p.explicit().matrix;
+        let cfg = format!("[[mocap]]\nkind = \"sim\"\nframe = {{ matrix = {m:?} }}\n");
+        load(&cfg).unwrap_or_else(|e| panic!("{p:?}: {e}"));
+    }
+    assert_eq!(
+        FramePreset::ZupToNed.explicit().matrix,
+        vec![
+            vec![1.0, 0.0, 0.0],
+            vec![0.0, -1.0, 0.0],
+            vec![0.0, 0.0, -1.0]
+        ]
+    );
+}
+
+// ---------------------------------------------------------------- sim(n)
+
+#[test]
+fn sim_n_for_1_4_24() {
+    for n in [1usize, 4, 24] {
+        let c = Config::sim(n);
+        c.validate().unwrap_or_else(|e| panic!("sim({n}): {e}"));
+        assert_eq!(c.crazyflies.len(), n);
+        assert_eq!(c.radios.len(), n.div_ceil(SIM_CRAZYFLIES_PER_RADIO));
+        for (i, cf) in c.crazyflies.iter().enumerate() {
+            assert_eq!(cf.name, format!("cf{}", i + 1));
+            assert_eq!(cf.uri, Uri::Sim(u32::try_from(i + 1).unwrap()));
+            assert_eq!(cf.radio.as_deref(), Some(&*format!("sim{}", i / 4)));
+            assert_eq!(cf.controller.pid_gains(), defaults::pid_table_7_1());
+            let localizes = cf.computation.kind == ComputationKind::Localization;
+            assert_eq!(localizes, i < 8, "cf{}", i + 1);
+            assert_eq!(cf.agent, u8::try_from(i).ok().filter(|a| *a < 8));
+        }
+        assert_eq!(c.mocap[0].kind, MocapKind::Sim);
+        assert_eq!(c.daemon.listen.to_string(), "127.0.0.1:50051");
+        // Ring over the agents, both ways.
+        let agents = n.min(8);
+        let edges = c.network_edges().unwrap();
+        let want = match agents {
+            1 => 0,
+            2 => 2,
+            a => 2 * a,
+        };
+        assert_eq!(edges.len(), want, "sim({n})");
+        let text = c.to_toml().unwrap();
+        assert_eq!(load(&text).unwrap(), c, "sim({n}) round trip");
+    }
+}
+
+#[test]
+fn ring_of_four_is_figure_4_1() {
     let c = Config::sim(4);
-    let text = c.to_toml().unwrap();
-    let back = Config::from_str_with_origin(&text, "<sim>").unwrap();
-    assert_eq!(back, c);
+    let mut adj = [[0u8; 4]; 4];
+    for [a, b] in c.network_edges().unwrap() {
+        adj[usize::from(a)][usize::from(b)] = 1;
+    }
+    assert_eq!(
+        adj,
+        [[0, 1, 0, 1], [1, 0, 1, 0], [0, 1, 0, 1], [1, 0, 1, 0]]
+    );
+}
+
+#[test]
+fn generated_topologies() {
+    let net = |t: &str| -> NetworkConfig { toml::from_str(t).unwrap() };
+    let agents = [0u8, 1, 2, 3, 4, 5];
+    let count = |t: &str| net(t).edges_for(&agents).unwrap().len();
+    assert_eq!(count("topology = \"line\""), 10);
+    assert_eq!(count("topology = \"complete\""), 30);
+    assert_eq!(count("topology = \"star\"\nhub = 2"), 10);
+    // 2 rows of 3: 4 horizontal + 3 vertical undirected edges.
+    assert_eq!(count("topology = \"grid\"\ncolumns = 3"), 14);
+    assert_eq!(net("topology = \"knn\"\nk = 2").edges_for(&agents), None);
+    let pos = BTreeMap::from([
+        (0, [0.0, 0.0, 0.0]),
+        (1, [1.0, 0.0, 0.0]),
+        (2, [5.0, 0.0, 0.0]),
+    ]);
+    assert_eq!(
+        NetworkConfig::knn_edges(1, &pos),
+        vec![[0, 1], [1, 0], [1, 2], [2, 1]]
+    );
+    let adj = net("adjacency = [[0, 1], [0, 0]]");
+    assert_eq!(adj.edges_for(&[3, 7]), Some(vec![[3, 7]]));
+}
+
+// ---------------------------------------------------------------- errors
+
+#[test]
+fn unknown_key_at_top_level() {
+    assert_eq!(
+        err("[daemon]\nlisten = \"127.0.0.1:1\"\n\n[deamon]\n"),
+        "t.toml:4:2: unknown key \"deamon\" in the top level (expected one of: daemon, radio, \
+         crazyflie, takeoff, mocap, network, geofence, safety)"
+    );
+}
+
+#[test]
+fn unknown_key_in_second_crazyflie() {
+    let text = format!(
+        "{}\n[[crazyflie]]\nname = \"cf2\"\nuri = \"sim://2\"\nrigidbody = \"CF_02\"\n",
+        one_cf("")
+    );
+    let e = err(&text);
+    assert!(
+        e.starts_with(
+            "t.toml:12:1: unknown key \"rigidbody\" in [[crazyflie]] #2 (expected one of: \
+             name, uri, radio, agent, rigid_body,"
+        ),
+        "{e}"
+    );
+}
+
+#[test]
+fn unknown_key_nested_deep() {
+    let e = err(&one_cf(
+        "[crazyflie.controller]\ntype = \"pid\"\npid = { z = { kp = 1.0, ki = 0.0, kd = 0.0, ilimit = 1.0 } }\n",
+    ));
+    assert_eq!(
+        e,
+        "t.toml:10:45: unknown key \"ilimit\" in [[crazyflie]] #1 controller.pid.z \
+         (expected one of: kp, ki, kd, i_limit)"
+    );
+    // Inside an inline takeoff routine, where serde says "expected `a` or `b`".
+    let e = err(&one_cf(
+        "takeoff = { steps = [{ base_thrust = 1, untl = 2 }] }\n",
+    ));
+    assert_eq!(
+        e,
+        "t.toml:8:41: unknown key \"untl\" in [[crazyflie]] #1 takeoff.steps[0] \
+         (expected one of: base_thrust, until)"
+    );
+}
+
+#[test]
+fn wrong_type() {
+    let e = err(&one_cf("agent = \"one\"\n"));
+    assert_eq!(
+        e,
+        "t.toml:8:9: [[crazyflie]] #1 agent: invalid type: string \"one\", expected u8"
+    );
+    let e = err("[geofence]\nmin_m = [0.0, 0.0]\n");
+    assert!(
+        e.starts_with("t.toml:2:9: [geofence] min_m: invalid length 2"),
+        "{e}"
+    );
+}
+
+#[test]
+fn bad_uri_and_bad_enum_value() {
+    let e = err(&one_cf("").replace("sim://1", "simm://1"));
+    assert_eq!(
+        e,
+        "t.toml:7:7: [[crazyflie]] #1 uri: unknown scheme \"simm\": expected radio, \
+         radiobroadcast, udp or sim"
+    );
+    let e = err(&one_cf("firmware = \"bitcraze\"\n"));
+    assert!(
+        e.starts_with("t.toml:8:12: [[crazyflie]] #1 firmware: unknown variant `bitcraze`"),
+        "{e}"
+    );
+}
+
+#[test]
+fn missing_required_key() {
+    let e = err("[[radio]]\nname = \"s\"\nkind = \"sim\"\n\n[[crazyflie]]\nname = \"cf1\"\n");
+    assert_eq!(
+        e,
+        "t.toml:5:1: missing required key \"uri\" in [[crazyflie]] #1"
+    );
+    let e = err(&one_cf(
+        "[crazyflie.controller]\ntype = \"pid\"\n[crazyflie.controller.pid]\nx = { kp = 1.0, ki = 1.0, kd = 0.0 }\n",
+    ));
+    assert_eq!(
+        e,
+        "t.toml:11:5: missing required key \"i_limit\" in [[crazyflie]] #1 controller.pid.x"
+    );
+}
+
+#[test]
+fn nan_and_inf_are_rejected() {
+    let e = err(&one_cf(
+        "[crazyflie.controller]\ntype = \"pid\"\n[crazyflie.controller.pid]\nroll = { kp = nan, ki = 1.0, kd = 0.0, i_limit = 1.0 }\n",
+    ));
+    assert_eq!(
+        e,
+        "t.toml:11:10: [[crazyflie]] #1 controller.pid.roll.kp: must be finite, got NaN"
+    );
+    let e = err("[geofence]\nmin_m = [-2.0, -2.0, 0.0]\nmax_m = [2.0, inf, 2.5]\n");
+    assert_eq!(
+        e,
+        "t.toml:3:15: [geofence] max_m[1]: must be finite, got inf"
+    );
+    let e = err(&one_cf(
+        "agent = 0\n[crazyflie.computation]\ntype = \"localization\"\nlocalization = { step_h = -inf }\n",
+    ));
+    assert!(
+        e.contains("computation.localization.step_h: must be finite, got -inf"),
+        "{e}"
+    );
+    assert!(e.starts_with("t.toml:11:"), "{e}");
+}
+
+#[test]
+fn duplicate_names_and_agents() {
+    let text = format!(
+        "{}agent = 1\n\n[[crazyflie]]\nname = \"cf1\"\nuri = \"sim://2\"\n",
+        one_cf("")
+    );
+    assert_eq!(
+        err(&text),
+        "t.toml:11:1: [[crazyflie]] #2 name: crazyflie name \"cf1\" is used twice (first at \
+         [[crazyflie]] #1 name)"
+    );
+    let text = format!(
+        "{}agent = 1\n\n[[crazyflie]]\nname = \"cf2\"\nuri = \"sim://2\"\nagent = 1\n",
+        one_cf("")
+    );
+    assert_eq!(
+        err(&text),
+        "t.toml:13:1: [[crazyflie]] #2 agent: agent number \"1\" is used twice (first at \
+         [[crazyflie]] #1 agent)"
+    );
+}
+
+#[test]
+fn bad_references() {
+    assert_eq!(
+        err(&one_cf("radio = \"pa0\"\n")),
+        "t.toml:8:1: [[crazyflie]] #1 radio: refers to radio \"pa0\", which is not defined \
+         (known radios: s)"
+    );
+    assert_eq!(
+        err(&one_cf("takeoff = \"gentle\"\n")),
+        "t.toml:8:1: [[crazyflie]] #1 takeoff: refers to takeoff routine \"gentle\", which is \
+         not defined (known: default)"
+    );
+    let e = err(&format!(
+        "{}agent = 0\n[network]\nedges = [[0, 5]]\n",
+        one_cf("")
+    ));
+    assert_eq!(
+        e,
+        "t.toml:10:14: [network] edges[0][1]: refers to agent \"5\", which is not defined \
+         (agents: 0)"
+    );
+    let e = err(&format!(
+        "{}agent = 0\n[network]\nedges = [[0, 0]]\n",
+        one_cf("")
+    ));
+    assert!(
+        e.starts_with("t.toml:10:10: [network] edges[0]: self-loop 0 → 0"),
+        "{e}"
+    );
+    // A radio:// Crazyflie on a simulated radio.
+    let e = err(&one_cf("radio = \"s\"\n").replace("sim://1", "radio://0/80/2M"));
+    assert!(e.contains("needs a Crazyradio radio"), "{e}");
+}
+
+#[test]
+fn out_of_range_rate() {
+    let e = err(&one_cf(
+        "agent = 0\n\n[crazyflie.computation]\ntype = \"localization\"\nrate_hz = 5000\n",
+    ));
+    assert_eq!(
+        e,
+        "t.toml:12:1: [[crazyflie]] #1 computation.rate_hz: 5000 is out of range: 1-1000 Hz"
+    );
+    let e = err(&one_cf("agent = 16\n"));
+    assert_eq!(
+        e,
+        "t.toml:8:1: [[crazyflie]] #1 agent: 16 is out of range: 0-15"
+    );
+    let e = err(&one_cf(
+        "[[crazyflie.log]]\nname = \"b\"\nperiod_ms = 0\nvariables = [\"pm.vbat\"]\n",
+    ));
+    assert!(
+        e.starts_with(
+            "t.toml:10:1: [[crazyflie]] #1 log[0].period_ms: 0 is out of range: 1-65535 ms"
+        ),
+        "{e}"
+    );
+}
+
+#[test]
+fn bad_matrix_shape() {
+    let e = err(&one_cf(
+        "[crazyflie.controller]\ntype = \"sgsf\"\n[crazyflie.controller.sgsf]\n\
+         k_s = [\n  [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],\n  [0.0, 0.0],\n  [],\n  []\n]\n",
+    ));
+    assert_eq!(
+        e,
+        "t.toml:13:3: [[crazyflie]] #1 controller.sgsf.k_s[1]: wrong shape: expected 4×12 \
+         (12 columns in every row), got 2 columns in row 2"
+    );
+    let e = err(&one_cf(
+        "controller = { type = \"sgsf\", sgsf = { k_i = [[1.0]] } }\n",
+    ));
+    assert_eq!(
+        e,
+        "t.toml:8:40: [[crazyflie]] #1 controller.sgsf.k_i: wrong shape: expected 4×12 \
+         (4 rows), got 1 rows"
+    );
+}
+
+#[test]
+fn broken_toml_syntax() {
+    let e = err("[daemon]\nlisten = \"127.0.0.1:50051\"\n\n[[crazyflie]\nname = \"x\"\n");
+    assert!(e.starts_with("t.toml:4:"), "{e}");
+    assert!(e.contains("TOML syntax error"), "{e}");
+    let e = err("[daemon]\nlisten = 127.0.0.1\n");
+    assert!(e.starts_with("t.toml:2:"), "{e}");
+}
+
+#[test]
+fn cross_field_checks() {
+    // Localization without an agent number.
+    let e = err(&one_cf(
+        "[crazyflie.computation]\ntype = \"localization\"\n",
+    ));
+    assert!(
+        e.contains("computation.type: a computation needs the Crazyflie's `agent`"),
+        "{e}"
+    );
+    // Stock firmware cannot select SGSF.
+    let e = err(&one_cf(
+        "firmware = \"stock\"\ncontroller = { type = \"sgsf\" }\n",
+    ));
+    assert!(e.contains("needs firmware = \"thesis\""), "{e}");
+    // The takeoff's last step holds; the others need a condition.
+    let e = err("[takeoff.t]\nsteps = [{ base_thrust = 1 }, { base_thrust = 2 }]\n");
+    assert!(
+        e.starts_with("t.toml:2:") && e.contains("steps[0]: every step but the last"),
+        "{e}"
+    );
+    // Geofence min < max.
+    let e = err("[geofence]\nmin_m = [0.0, 0.0, 0.0]\nmax_m = [1.0, 0.0, 1.0]\n");
+    assert!(
+        e.contains("[geofence] max_m[1]: 0 is out of range: max y must be > min y (0)"),
+        "{e}"
+    );
+    // A non-loopback listen address needs a token.
+    let e = err("[daemon]\nlisten = \"0.0.0.0:50051\"\n");
+    assert!(
+        e.starts_with("t.toml:2:1: [daemon] listen: listening on 0.0.0.0:50051"),
+        "{e}"
+    );
+    // Two radios with the same dongle.
+    let e = err("[[radio]]\nname = \"a\"\ndongle = 0\n[[radio]]\nname = \"b\"\ndongle = 0\n");
+    assert!(
+        e.starts_with("t.toml:6:1: [[radio]] #2 dongle: dongle \"0\" is used twice"),
+        "{e}"
+    );
+    // A URI dongle that contradicts the named radio.
+    let e = err("[[radio]]\nname = \"a\"\ndongle = 0\n[[crazyflie]]\nname = \"c\"\nuri = \"radio://1/80/2M\"\nradio = \"a\"\n");
+    assert!(e.contains("contradicts radio \"a\""), "{e}");
+    // Shared TDMA slot.
+    let text = format!(
+        "{}agent = 0\ncomputation = {{ type = \"localization\" }}\n[[crazyflie]]\nname = \"c2\"\nuri = \"sim://2\"\nagent = 1\ncomputation = {{ type = \"localization\", localization = {{ tdma_slot = 0 }} }}\n",
+        one_cf("")
+    );
+    let e = err(&text);
+    assert!(e.contains("TDMA slot \"0\" is used twice"), "{e}");
+}
+
+#[test]
+fn defaulted_key_points_to_its_table() {
+    // tdma_slot is not written (it defaults to agent 9, out of range): the error points to
+    // the computation table's key.
+    let e = load(&one_cf(
+        "agent = 9\n[crazyflie.computation]\ntype = \"localization\"\n",
+    ))
+    .unwrap_err();
+    assert_eq!(e.line(), Some(9), "{e}");
+    assert!(e.to_string().contains("tdma_slot"), "{e}");
+}
+
+#[test]
+fn io_error_names_the_file() {
+    let e = Config::load("/nonexistent/radiod.toml").unwrap_err();
+    assert!(
+        e.to_string()
+            .starts_with("/nonexistent/radiod.toml: cannot read the file"),
+        "{e}"
+    );
+}
+
+#[test]
+fn no_prefix_of_the_lab_config_panics() {
+    // Truncated files hit every parser and validator path on the way; each must be a
+    // located error or a valid config, never a panic.
+    let text = std::fs::read_to_string(examples_dir().join("lab.toml")).unwrap();
+    for (i, _) in text.char_indices().step_by(7) {
+        if let Err(e) = load(&text[..i]) {
+            let _ = e.to_string();
+        }
+    }
 }

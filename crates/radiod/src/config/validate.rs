@@ -299,6 +299,21 @@ impl Validator {
                         )),
                     );
                 }
+                if let (Some(uri_dongle), Some(d)) = (uri_dongle(&cf.uri), &r.dongle) {
+                    if !same_dongle(uri_dongle, d) {
+                        self.push(
+                            p.key("uri"),
+                            other(format!(
+                                "the URI's dongle {uri_dongle} contradicts radio {name:?} (dongle {}); \
+                                 write `*` in the URI to let `radio` decide",
+                                match d {
+                                    DongleSpec::Index(n) => n.to_string(),
+                                    DongleSpec::Serial(s) => s.clone(),
+                                }
+                            )),
+                        );
+                    }
+                }
                 Some(&r.name)
             }
             None if wanted.is_empty() => None,
@@ -917,6 +932,24 @@ impl Validator {
                 ),
             );
         }
+    }
+}
+
+/// The dongle a radio URI names, unless it says `*`.
+fn uri_dongle(u: &Uri) -> Option<&crtp::uri::Dongle> {
+    let d = match u {
+        Uri::Radio(r) => r.dongle(),
+        Uri::RadioBroadcast(b) => b.dongle(),
+        Uri::Udp(_) | Uri::Sim(_) => return None,
+    };
+    (!matches!(d, crtp::uri::Dongle::Any)).then_some(d)
+}
+
+fn same_dongle(u: &crtp::uri::Dongle, d: &DongleSpec) -> bool {
+    match (u, d) {
+        (crtp::uri::Dongle::Index(a), DongleSpec::Index(b)) => a == b,
+        (crtp::uri::Dongle::Serial(a), DongleSpec::Serial(b)) => a.matches(b),
+        _ => false,
     }
 }
 
