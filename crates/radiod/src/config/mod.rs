@@ -74,15 +74,44 @@ impl Config {
     }
 
     /// Parses and validates `text`; `origin` names it in errors (a path, `<stdin>`).
+    /// The first problem in the file (by line) is the error.
     pub fn from_str_with_origin(text: &str, origin: &str) -> Result<Config, ConfigError> {
-        let config: Config =
-            toml::from_str(text).map_err(|e| ConfigError::from_toml(origin, text, &e))?;
+        let (config, problems) = Config::check(text, origin);
+        match (config, problems.into_iter().next()) {
+            (Some(c), None) => Ok(c),
+            (_, Some(e)) => Err(e),
+            // `check` returns a config or at least one error; keep the type honest anyway.
+            (None, None) => Err(ConfigError {
+                origin: origin.to_owned(),
+                location: None,
+                kind: Box::new(ErrorKind::Syntax {
+                    message: "no config".to_owned(),
+                }),
+            }),
+        }
+    }
+
+    /// Every problem in `text`, ordered by line (what a `--check-config` would list), and
+    /// the config if there are none. A parse error stops at the first problem, since serde
+    /// cannot go on; validation reports them all.
+    pub fn check(text: &str, origin: &str) -> (Option<Config>, Vec<ConfigError>) {
+        let config: Config = match toml::from_str(text) {
+            Ok(c) => c,
+            Err(e) => return (None, vec![ConfigError::from_toml(origin, text, &e)]),
+        };
         // The text parsed, so it parses again into the tree that locates keys.
         let tree = DeTable::parse(text).ok();
         let tree = tree.as_ref().map(|t| t.get_ref());
-        match validate::validate(&config).into_iter().next() {
-            None => Ok(config),
-            Some((path, problem)) => Err(ConfigError::invalid(origin, tree, text, path, problem)),
+        let mut errors: Vec<ConfigError> = validate::validate(&config)
+            .into_iter()
+            .map(|(path, problem)| ConfigError::invalid(origin, tree, text, path, problem))
+            .collect();
+        // Stable: problems on one line keep the validator's order.
+        errors.sort_by_key(|e| e.location.map(|l| (l.line, l.column)));
+        if errors.is_empty() {
+            (Some(config), errors)
+        } else {
+            (None, errors)
         }
     }
 

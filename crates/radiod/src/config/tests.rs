@@ -191,7 +191,7 @@ fn frame_presets_are_orthonormal_and_zup_flips_y_and_z() {
 
 #[test]
 fn sim_n_for_1_4_24() {
-    for n in [1usize, 4, 24] {
+    for n in [0usize, 1, 4, 24] {
         let c = Config::sim(n);
         c.validate().unwrap_or_else(|e| panic!("sim({n}): {e}"));
         assert_eq!(c.crazyflies.len(), n);
@@ -206,12 +206,16 @@ fn sim_n_for_1_4_24() {
             assert_eq!(cf.agent, u8::try_from(i).ok().filter(|a| *a < 8));
         }
         assert_eq!(c.mocap[0].kind, MocapKind::Sim);
+        assert_eq!(
+            c.takeoff_for(&Config::sim(1).crazyflies[0]),
+            Some(defaults::takeoff_table_4_1())
+        );
         assert_eq!(c.daemon.listen.to_string(), "127.0.0.1:50051");
         // Ring over the agents, both ways.
         let agents = n.min(8);
         let edges = c.network_edges().unwrap();
         let want = match agents {
-            1 => 0,
+            0 | 1 => 0,
             2 => 2,
             a => 2 * a,
         };
@@ -528,6 +532,34 @@ fn cross_field_checks() {
     // A URI dongle that contradicts the named radio.
     let e = err("[[radio]]\nname = \"a\"\ndongle = 0\n[[crazyflie]]\nname = \"c\"\nuri = \"radio://1/80/2M\"\nradio = \"a\"\n");
     assert!(e.contains("contradicts radio \"a\""), "{e}");
+    // Two Crazyflies at one sim index, and on one radio address.
+    let text = format!(
+        "{}[[crazyflie]]\nname = \"c2\"\nuri = \"sim://1\"\n",
+        one_cf("")
+    );
+    let e = err(&text);
+    assert!(
+        e.starts_with("t.toml:10:1: [[crazyflie]] #2 uri: link \"sim://1\" is used twice"),
+        "{e}"
+    );
+    let text = "[[radio]]\nname = \"a\"\ndongle = 0\n[[crazyflie]]\nname = \"c1\"\nuri = \"radio://0/80/2M/E7E7E7E701\"\n[[crazyflie]]\nname = \"c2\"\nuri = \"radio://*/80/1M/E7E7E7E701\"\n";
+    let e = err(text);
+    assert!(e.contains("link \"a/80/E7E7E7E701\" is used twice"), "{e}");
+    // A broadcast URI is not a Crazyflie.
+    let e = err("[[radio]]\nname = \"a\"\ndongle = 0\n[[crazyflie]]\nname = \"c1\"\nuri = \"radiobroadcast://0/80/2M\"\n");
+    assert!(e.contains("needs a unicast radio:// URI"), "{e}");
+    // ARC is 0-15 (checked by crtp's type while parsing).
+    let e = err("[[radio]]\nname = \"a\"\ndongle = 0\narc = 16\n");
+    assert!(
+        e.starts_with("t.toml:4:7: [[radio]] #1 arc: ARC must be 0-15"),
+        "{e}"
+    );
+    // Duplicate edge.
+    let e = err(&format!("{}agent = 0\n[[crazyflie]]\nname = \"c2\"\nuri = \"sim://2\"\nagent = 1\n[network]\nedges = [[0, 1], [0, 1]]\n", one_cf("")));
+    assert!(
+        e.contains("[network] edges[1]: edge \"0 → 1\" is used twice"),
+        "{e}"
+    );
     // Shared TDMA slot.
     let text = format!(
         "{}agent = 0\ncomputation = {{ type = \"localization\" }}\n[[crazyflie]]\nname = \"c2\"\nuri = \"sim://2\"\nagent = 1\ncomputation = {{ type = \"localization\", localization = {{ tdma_slot = 0 }} }}\n",
@@ -535,6 +567,20 @@ fn cross_field_checks() {
     );
     let e = err(&text);
     assert!(e.contains("TDMA slot \"0\" is used twice"), "{e}");
+}
+
+#[test]
+fn check_lists_every_problem_by_line() {
+    let text = format!(
+        "[safety]\nestop_repeats = 0\n\n{}agent = 99\nradio = \"nope\"\n",
+        one_cf("")
+    );
+    let (config, errors) = Config::check(&text, "t.toml");
+    assert!(config.is_none());
+    let lines: Vec<_> = errors.iter().map(|e| e.line().unwrap()).collect();
+    assert_eq!(lines, [2, 11, 12], "{errors:?}");
+    // And the single-error form reports the first of them.
+    assert!(err(&text).starts_with("t.toml:2:1: [safety] estop_repeats"));
 }
 
 #[test]

@@ -2,7 +2,7 @@
 //! physical limits.
 //!
 //! Every finding carries the [`KeyPath`] of the value it is about, so that the caller can
-//! point to its line. Findings come in document order (sections in file order, then keys).
+//! point to its line. Findings come in a fixed section order; the caller sorts them by line.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -23,7 +23,7 @@ pub const MAX_CRAZYFLIES_PER_RADIO: usize = 8;
 /// One finding.
 pub type Finding = (KeyPath, Problem);
 
-/// All findings, in document order.
+/// All findings.
 pub fn validate(c: &Config) -> Vec<Finding> {
     let mut v = Validator::default();
     v.daemon(&c.daemon);
@@ -198,6 +198,7 @@ impl Validator {
         let mut agents = BTreeMap::new();
         let mut slots = BTreeMap::new();
         let mut per_radio: BTreeMap<&str, usize> = BTreeMap::new();
+        let mut links = BTreeMap::new();
         for (i, cf) in c.crazyflies.iter().enumerate() {
             let p = KeyPath::root().key("crazyflie").index(i);
             self.name(p.key("name"), &cf.name);
@@ -208,7 +209,25 @@ impl Validator {
                 }
                 self.unique(&mut agents, "agent number", a.to_string(), p.key("agent"));
             }
-            if let Some(radio) = self.radio_of(c, cf, &p) {
+            if let Uri::RadioBroadcast(_) = cf.uri {
+                self.push(
+                    p.key("uri"),
+                    other("a Crazyflie needs a unicast radio:// URI; radiobroadcast:// reaches every Crazyflie on a channel"),
+                );
+            }
+            let radio = self.radio_of(c, cf, &p);
+            // Two Crazyflies at one address would answer each other's packets.
+            let link = match (&cf.uri, radio) {
+                (Uri::Radio(r), Some(radio)) => {
+                    Some(format!("{radio}/{}/{}", r.channel(), r.address()))
+                }
+                (Uri::Radio(_) | Uri::RadioBroadcast(_), _) => None,
+                (u, _) => Some(u.to_string()),
+            };
+            if let Some(link) = link {
+                self.unique(&mut links, "link", link, p.key("uri"));
+            }
+            if let Some(radio) = radio {
                 let n = per_radio.entry(radio).or_default();
                 *n += 1;
                 if *n == MAX_CRAZYFLIES_PER_RADIO + 1 {
@@ -728,9 +747,11 @@ impl Validator {
             _ => {}
         }
         if let Some(edges) = &n.edges {
+            let mut seen = BTreeMap::new();
             for (i, [a, b]) in edges.iter().enumerate() {
                 let ep = p.key("edges").index(i);
-                self.edge(ep, *a, *b, &agents);
+                self.edge(ep.clone(), *a, *b, &agents);
+                self.unique(&mut seen, "edge", format!("{a} → {b}"), ep);
             }
         }
         if let Some(m) = &n.adjacency {
