@@ -94,6 +94,103 @@ impl Config {
     }
 }
 
+/// Every variant the schema has, for the round trip.
+const KITCHEN_SINK: &str = r#"
+[daemon]
+listen = "[::1]:6000"
+tls_cert = "c.pem"
+tls_key = "k.pem"
+
+[[radio]]
+name = "pa"
+dongle = 1
+kind = "2.0"
+power_dbm = -6
+arc = 10
+
+[[radio]]
+name = "sim"
+kind = "sim"
+
+[[crazyflie]]
+name = "a"
+uri = "radio://1/80/250K/E7E7E7E701?safelink=0"
+agent = 3
+firmware = "thesis"
+controller = { type = "bypass", sgsf = {} }
+takeoff = { steps = [{ base_thrust = 30000, until = { height_m = 0.5 } }, { base_thrust = 40000 }] }
+groups = ["g"]
+computation = { type = "localization", rate_hz = 1000, enabled = false, localization = { tdma_slot = 7, k1 = 0.5 } }
+
+[[crazyflie]]
+name = "b"
+uri = "sim://9"
+radio = "sim"
+agent = 4
+
+[[crazyflie]]
+name = "c"
+uri = "udp://127.0.0.1:19850"
+firmware = "stock"
+takeoff = "slow"
+
+[takeoff.slow]
+steps = [{ base_thrust = 20000, until = { elapsed_s = 2.5 } }, { base_thrust = 45000 }]
+
+[[mocap]]
+kind = "vrpn"
+address = "mocap.lab:3883"
+frame = { matrix = [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], offset_m = [0.1, 0.0, 0.0] }
+
+[[mocap]]
+kind = "natnet"
+address = "10.0.0.2"
+frame = "yup_to_ned"
+
+[network]
+edges = [[3, 4], [4, 3]]
+default_link = { delay_ms = 3.0, jitter_ms = 1.0, loss = 0.01, duplicate = 0.001, bandwidth_bps = 250000 }
+
+[[network.edge_link]]
+from = 3
+to = 4
+both_ways = true
+link = { burst = { p_good_to_bad = 0.01, p_bad_to_good = 0.3 } }
+
+[[network.partitions]]
+agents = [3]
+start_s = 10.0
+end_s = 12.5
+
+[safety]
+on_stale = "hold"
+"#;
+
+#[test]
+fn every_variant_round_trips() {
+    let c = load(KITCHEN_SINK).unwrap_or_else(|e| panic!("{e}"));
+    assert!(matches!(
+        c.crazyflies[0].takeoff,
+        Some(TakeoffRef::Inline(_))
+    ));
+    assert!(matches!(c.mocap[0].frame, FrameTransform::Explicit(_)));
+    assert_eq!(c.radios[0].dongle, Some(DongleSpec::Index(1)));
+    assert_eq!(c.crazyflies[0].computation.localization.unwrap().k2, 1.0);
+    assert_eq!(
+        c.takeoff_for(&c.crazyflies[2]).unwrap().steps[0].base_thrust,
+        20000
+    );
+    let burst = c.network.edge_link[0].link.burst.unwrap();
+    assert_eq!(
+        burst.loss_bad, 1.0,
+        "default: the bad state loses everything"
+    );
+    let text = c.to_toml().unwrap();
+    assert_eq!(load(&text).unwrap_or_else(|e| panic!("{e}\n{text}")), c);
+    let lab = Config::load(examples_dir().join("lab.toml")).unwrap();
+    assert_eq!(load(&lab.to_toml().unwrap()).unwrap(), lab);
+}
+
 // ---------------------------------------------------------------- defaults
 
 #[test]

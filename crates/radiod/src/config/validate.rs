@@ -372,19 +372,15 @@ impl Validator {
     fn controller(&mut self, p: &KeyPath, cf: &CrazyflieConfig) {
         let ctl = &cf.controller;
         if cf.firmware == Firmware::Stock {
+            // (key, what): the first thing here that only port 10 can do.
             let thesis_only = match ctl.kind {
-                ControllerKind::Sgsf => Some("controller type \"sgsf\""),
-                ControllerKind::Bypass => Some("controller type \"bypass\""),
-                ControllerKind::Pid if ctl.pid.is_some() => Some("uploading PID gains"),
-                ControllerKind::Pid if ctl.sgsf.is_some() => Some("uploading SGSF gains"),
+                ControllerKind::Sgsf => Some(("type", "controller type \"sgsf\"")),
+                ControllerKind::Bypass => Some(("type", "controller type \"bypass\"")),
+                ControllerKind::Pid if ctl.pid.is_some() => Some(("pid", "uploading PID gains")),
+                ControllerKind::Pid if ctl.sgsf.is_some() => Some(("sgsf", "uploading SGSF gains")),
                 ControllerKind::Pid => None,
             };
-            if let Some(what) = thesis_only {
-                let key = match ctl.kind {
-                    ControllerKind::Pid if ctl.pid.is_some() => "pid",
-                    ControllerKind::Pid => "sgsf",
-                    _ => "type",
-                };
+            if let Some((key, what)) = thesis_only {
                 self.push(
                     p.key(key),
                     other(format!(
