@@ -437,6 +437,27 @@ fn bad_uri_and_bad_enum_value() {
 }
 
 #[test]
+fn custom_deserializers_keep_the_location() {
+    let e = err("[[mocap]]\nkind = \"sim\"\nframe = \"zup\"\n");
+    assert!(
+        e.starts_with("t.toml:3:9: [[mocap]] #1 frame: unknown variant `zup`, expected one of"),
+        "{e}"
+    );
+    let e = err("[[radio]]\nname = \"a\"\ndongle = \"bad serial\"\n");
+    assert!(
+        e.starts_with("t.toml:3:10: [[radio]] #1 dongle: invalid dongle"),
+        "{e}"
+    );
+    let e = err("[[radio]]\nname = \"a\"\ndongle = -1\n");
+    assert!(
+        e.starts_with("t.toml:3:10: [[radio]] #1 dongle: dongle index -1 is out of range"),
+        "{e}"
+    );
+    let e = err(&one_cf("takeoff = 3\n"));
+    assert!(e.starts_with("t.toml:8:11: [[crazyflie]] #1 takeoff: invalid type: integer `3`, expected a takeoff routine name"), "{e}");
+}
+
+#[test]
 fn missing_required_key() {
     let e = err("[[radio]]\nname = \"s\"\nkind = \"sim\"\n\n[[crazyflie]]\nname = \"cf1\"\n");
     assert_eq!(
