@@ -600,18 +600,18 @@ pub enum FramePreset {
     YupToNed,
     /// Source already reports NED.
     Identity,
-    /// The thesis lab's convention: the camera system's z-up frame taken straight into the
-    /// vehicles' NED axes by flipping y and z, i.e. the same as `zup_to_ned`. Kept as a name
-    /// so a config can say where it comes from.
+    /// The thesis's ground station, as appendix A implies: a z-up camera frame whose yaw
+    /// it negated (inconsistency 6: z flips) and whose x and y it exchanged (inconsistency 7:
+    /// 0° yaw lay along the camera's y axis), so NED is `(y, x, −z)`. A proper rotation (180°
+    /// about the x = y diagonal), unlike a bare swap.
     Thesis,
 }
 
 impl FramePreset {
     pub fn explicit(self) -> ExplicitTransform {
         let matrix = match self {
-            FramePreset::ZupToNed | FramePreset::Thesis => {
-                [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]]
-            }
+            FramePreset::ZupToNed => [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+            FramePreset::Thesis => [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]],
             FramePreset::YupToNed => [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]],
             FramePreset::Identity => [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
         };
@@ -626,7 +626,7 @@ impl FramePreset {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExplicitTransform {
-    /// 3×3, orthonormal (a rotation, or a rotation with a reflection).
+    /// 3×3, a proper rotation (orthonormal, determinant +1).
     pub matrix: Vec<Vec<f64>>,
     /// Added after the rotation, metres, NED.
     #[serde(default = "defaults::zero3")]

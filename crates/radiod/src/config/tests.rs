@@ -271,9 +271,27 @@ fn frame_presets_are_orthonormal_and_zup_flips_y_and_z() {
         FramePreset::Thesis,
     ] {
         let m = p.explicit().matrix;
+        // Proper rotations: a right-handed source stays right-handed in NED.
+        let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+        assert_eq!(det, 1.0, "{p:?}");
         let cfg = format!("[[mocap]]\nkind = \"sim\"\nframe = {{ matrix = {m:?} }}\n");
         load(&cfg).unwrap_or_else(|e| panic!("{p:?}: {e}"));
     }
+    // A reflection and a scale are refused.
+    let e = err("[[mocap]]\nkind = \"sim\"\nframe = { matrix = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]] }\n");
+    assert!(
+        e.starts_with("t.toml:3:11: [[mocap]] #1 frame.matrix: the matrix must be a rotation"),
+        "{e}"
+    );
+    let e = err("[[mocap]]\nkind = \"sim\"\nframe = { matrix = [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]] }\n");
+    assert!(e.contains("must be a rotation"), "{e}");
+    let e = err("[[mocap]]\nkind = \"sim\"\nframe = { matrix = [[1.0, 0.0], [0.0, 1.0]] }\n");
+    assert!(
+        e.contains("frame.matrix: wrong shape: expected 3×3 (3 rows), got 2 rows"),
+        "{e}"
+    );
     assert_eq!(
         FramePreset::ZupToNed.explicit().matrix,
         vec![

@@ -665,10 +665,13 @@ impl Validator {
                         self.finite(fp.key("offset_m").index(k), x);
                     }
                 }
-                if self.out.len() == before && !orthonormal(&e.matrix) {
+                if self.out.len() == before && !proper_rotation(&e.matrix) {
                     self.push(
                         fp.key("matrix"),
-                        other("the matrix must be orthonormal (a rotation, possibly with a reflection): mocap poses are rigid"),
+                        other(
+                            "the matrix must be a rotation (orthonormal, determinant +1): a scale \
+                             would distort poses and a reflection would make NED left-handed",
+                        ),
                     );
                 }
             }
@@ -970,19 +973,23 @@ fn same_dongle(u: &crtp::uri::Dongle, d: &DongleSpec) -> bool {
     }
 }
 
-/// `MᵀM ≈ I` for a 3×3 matrix.
-fn orthonormal(m: &[Vec<f64>]) -> bool {
+/// `MᵀM ≈ I` and `det M ≈ +1` for a 3×3 matrix.
+fn proper_rotation(m: &[Vec<f64>]) -> bool {
     let at = |r: usize, c: usize| {
         m.get(r)
             .and_then(|row| row.get(c))
             .copied()
             .unwrap_or(f64::NAN)
     };
-    (0..3).all(|i| {
+    let orthonormal = (0..3).all(|i| {
         (0..3).all(|j| {
             let dot: f64 = (0..3).map(|k| at(k, i) * at(k, j)).sum();
             let want = if i == j { 1.0 } else { 0.0 };
             (dot - want).abs() < 1e-6
         })
-    })
+    });
+    let det = at(0, 0) * (at(1, 1) * at(2, 2) - at(1, 2) * at(2, 1))
+        - at(0, 1) * (at(1, 0) * at(2, 2) - at(1, 2) * at(2, 0))
+        + at(0, 2) * (at(1, 0) * at(2, 1) - at(1, 1) * at(2, 0));
+    orthonormal && (det - 1.0).abs() < 1e-6
 }
