@@ -22,8 +22,23 @@
 //! - **NED** (what goes on the air on port 12, thesis-errata): `(x, −y, −z)` of the world
 //!   frame. So the takeoff condition `height_m = 0.3` is the thesis's `z < −0.3 m`
 //!   ([`schema::Until::ned_z_threshold_m`]).
-//! - Each `[[mocap]]` source's `frame` maps its own coordinates to NED; `"zup_to_ned"` (the
-//!   default) is right for a source that already reports the world frame.
+//! - Each `[[mocap]]` source's `frame` maps its own coordinates to NED: `"zup_to_ned"` (the
+//!   default; a source that reports the world frame), `"yup_to_ned"` (Motive's default
+//!   axes), `"identity"`, `"thesis"` (the thesis ground station's mapping, from appendix A),
+//!   or an explicit proper rotation plus offset.
+//!
+//! # What validation checks
+//! Names (radios, Crazyflies, log blocks, takeoff routines, groups) are identifiers and
+//! unique; agent numbers are unique and < 16; a Crazyflie's radio exists, fits its URI's
+//! scheme and does not contradict the URI's dongle; no two Crazyflies share a link or a
+//! rigid body; at most 8 per radio; takeoff routines exist, end in one final step and have
+//! positive conditions below the geofence top; rates are 1–1000 Hz; every float is finite
+//! and fits an f32; `i_limit ≥ 0`; SGSF K_s and K_i are 4×12; thesis-only features are not
+//! asked of stock firmware; localization has an agent and a free TDMA slot (0–7); log periods
+//! are 1–65535 ms (START_BLOCK_V2, so no 10 ms restriction) with `group.name` variables;
+//! mocap addresses and multicast groups fit the kind; the network names only existing
+//! agents, has no self-loops or duplicate edges, and probabilities are 0–1; geofence
+//! min < max; a non-loopback listen address has a token; TLS has both halves.
 //!
 //! # Invariants
 //! - Loading is two passes. serde rejects unknown keys, wrong types and missing keys; then

@@ -696,6 +696,16 @@ fn cross_field_checks() {
         e.contains("[network] edges[1]: edge \"0 → 1\" is used twice"),
         "{e}"
     );
+    // Two vehicles on one rigid body (the second by its default, its name).
+    let text = format!(
+        "{}rigid_body = \"cf2\"\n[[crazyflie]]\nname = \"cf2\"\nuri = \"sim://2\"\n",
+        one_cf("")
+    );
+    let e = err(&text);
+    assert!(
+        e.starts_with("t.toml:10:1: [[crazyflie]] #2 name: rigid body \"cf2\" is used twice"),
+        "{e}"
+    );
     // Shared TDMA slot.
     let text = format!(
         "{}agent = 0\ncomputation = {{ type = \"localization\" }}\n[[crazyflie]]\nname = \"c2\"\nuri = \"sim://2\"\nagent = 1\ncomputation = {{ type = \"localization\", localization = {{ tdma_slot = 0 }} }}\n",

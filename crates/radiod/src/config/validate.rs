@@ -199,6 +199,7 @@ impl Validator {
         let mut slots = BTreeMap::new();
         let mut per_radio: BTreeMap<&str, usize> = BTreeMap::new();
         let mut links = BTreeMap::new();
+        let mut bodies = BTreeMap::new();
         for (i, cf) in c.crazyflies.iter().enumerate() {
             let p = KeyPath::root().key("crazyflie").index(i);
             self.name(p.key("name"), &cf.name);
@@ -243,6 +244,18 @@ impl Validator {
             if matches!(&cf.rigid_body, Some(b) if b.trim().is_empty()) {
                 self.push(p.key("rigid_body"), other("must not be empty"));
             }
+            // One body feeding two vehicles would fly both on one pose.
+            let body_key = if cf.rigid_body.is_some() {
+                "rigid_body"
+            } else {
+                "name"
+            };
+            self.unique(
+                &mut bodies,
+                "rigid body",
+                cf.rigid_body().to_owned(),
+                p.key(body_key),
+            );
             self.controller(&p.key("controller"), cf);
             self.computation(&p.key("computation"), cf, &mut slots);
             if let Some(TakeoffRef::Inline(r)) = &cf.takeoff {
