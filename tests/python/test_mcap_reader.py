@@ -1,0 +1,141 @@
+"""Recordings written by radiod's recorder, read back with the Python `mcap` package.
+
+`mcap` and `mcap-protobuf-support` (Foxglove's own readers, from PyPI) are peers nobody here
+wrote. The Rust example `record_demo` writes a synthetic three-CF run and prints the message
+count per topic; these tests check the file's summary, schemas and messages against it and
+decode messages through the schemas embedded in the file (nothing generated from our .proto).
+
+Run alone: `.venv/bin/python -m pytest -q tests/python/test_mcap_reader.py`.
+"""
+
+import math
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+from google.protobuf import descriptor_pb2
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+ROOT = Path(__file__).resolve().parents[2]
+CFS = ["cf1", "cf2", "cf3"]
+CF_CHANNELS = {
+    "pose": "foxglove.PoseInFrame",
+    "setpoint": "radiod.record.v1.Setpoint",
+    "log": "radiod.record.v1.LogSample",
+    "console": "foxglove.Log",
+    "controller": "radiod.record.v1.ControllerChange",
+    "state": "radiod.record.v1.StateTransition",
+    "radio": "radiod.record.v1.RadioHealth",
+}
+GLOBAL_CHANNELS = {
+    "/tf": "foxglove.FrameTransforms",
+    "/computation": "radiod.record.v1.ComputationPacket",
+    "/marks": "radiod.record.v1.Mark",
+}
+
+
+def _expected_schemas():
+    out = dict(GLOBAL_CHANNELS)
+    for cf in CFS:
+        for leaf, schema in CF_CHANNELS.items():
+            out[f"/cf/{cf}/{leaf}"] = schema
+    return out
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """Writes the demo recording; returns (path, {topic: count printed by the writer})."""
+    out = tmp_path_factory.mktemp("record") / "demo.mcap"
+    exe = os.environ.get("RECORD_DEMO")
+    cmd = [exe] if exe else ["cargo", "run", "-q", "-p", "radiod", "--example", "record_demo", "--"]
+    done = subprocess.run(
+        cmd + [str(out)], cwd=ROOT, check=True, capture_output=True, text=True
+    )
+    counts = {}
+    for line in done.stdout.splitlines():
+        topic, n = line.split("\t")
+        counts[topic] = int(n)
+    return out, counts
+
+
+def test_summary_has_every_channel_with_its_schema(demo):
+    path, counts = demo
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    topics = {c.topic: c for c in summary.channels.values()}
+    expected = _expected_schemas()
+    assert set(topics) == set(expected)
+    for topic, channel in topics.items():
+        schema = summary.schemas[channel.schema_id]
+        assert schema.name == expected[topic]
+        assert schema.encoding == "protobuf"
+        assert channel.message_encoding == "protobuf"
+        # Self-describing: the schema data is a FileDescriptorSet that defines the message.
+        fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+        package, _, message = schema.name.rpartition(".")
+        last = fds.file[-1]
+        assert last.package == package
+        assert message in [m.name for m in last.message_type]
+
+    stats = summary.statistics
+    by_topic = {topics[t].id: n for t, n in counts.items()}
+    assert dict(stats.channel_message_counts) == by_topic
+    assert stats.message_count == sum(counts.values())
+    assert len(summary.chunk_indexes) > 1
+
+
+def test_streamed_messages_match_the_writer_counts(demo):
+    path, counts = demo
+    seen = {}
+    with open(path, "rb") as f:
+        for _schema, channel, _message in make_reader(f).iter_messages():
+            seen[channel.topic] = seen.get(channel.topic, 0) + 1
+    assert seen == counts
+    assert counts["/tf"] == sum(counts[f"/cf/{cf}/pose"] for cf in CFS)
+
+
+def test_poses_and_transforms_decode_with_the_embedded_schemas(demo):
+    path, _ = demo
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        decoded = list(reader.iter_decoded_messages(topics=["/cf/cf2/pose", "/tf"]))
+    poses = [m for _, c, _, m in decoded if c.topic == "/cf/cf2/pose"]
+    tfs = [m for _, c, _, m in decoded if c.topic == "/tf"]
+
+    first = poses[0]
+    assert first.frame_id == "world"
+    # cf2 starts a third of the circle round: (cos 2π/3, sin 2π/3, 1).
+    p = first.pose.position
+    assert math.isclose(p.x, math.cos(2 * math.pi / 3))
+    assert math.isclose(p.y, math.sin(2 * math.pi / 3))
+    assert p.z == 1.0
+    q = first.pose.orientation
+    assert math.isclose(q.x**2 + q.y**2 + q.z**2 + q.w**2, 1.0)
+    assert first.timestamp.seconds == 1_704_067_200
+
+    children = {t.child_frame_id for m in tfs for t in m.transforms}
+    assert children == set(CFS)
+    assert {t.parent_frame_id for m in tfs for t in m.transforms} == {"world"}
+
+
+def test_radiod_schemas_decode_too(demo):
+    path, _ = demo
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        by_topic = {}
+        for _, channel, _, msg in reader.iter_decoded_messages(
+            topics=["/cf/cf1/log", "/cf/cf1/console", "/computation", "/marks"]
+        ):
+            by_topic.setdefault(channel.topic, []).append(msg)
+    log = by_topic["/cf/cf1/log"][1]
+    assert list(log.names) == ["stateEstimate.x", "pm.vbat"]
+    assert log.firmware_timestamp_ms == 20
+    console = by_topic["/cf/cf1/console"][0]
+    assert (console.name, console.message) == ("cf1", "tick 0")
+    comp = by_topic["/computation"][1]
+    assert comp.source_agent == 1
+    assert list(comp.destination_agents) == [0, 2]
+    assert [m.label for m in by_topic["/marks"]] == ["takeoff", "land"]
