@@ -464,3 +464,111 @@ fn a_killed_recorder_leaves_a_file_readable_up_to_its_last_flush() {
         .unwrap();
     fg::PoseInFrame::decode(&pose.data[..]).unwrap();
 }
+
+const SIGNAL_ENV: &str = "RADIOD_RECORD_SIGNAL_DIR";
+
+/// The child's half of the signal test; does nothing in a normal test run. Wires SIGTERM and
+/// SIGINT to `finish` the way the daemon's `main` does, records until one arrives, then
+/// prints `@finished N` with the number of messages written.
+#[test]
+fn signal_child() {
+    let Some(dir) = std::env::var_os(SIGNAL_ENV) else {
+        return;
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async move {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut term = signal(SignalKind::terminate()).unwrap();
+        let mut int = signal(SignalKind::interrupt()).unwrap();
+        let cfg = RecorderConfig {
+            dir: PathBuf::from(dir),
+            flush_interval: Duration::from_millis(50),
+            ..RecorderConfig::default()
+        };
+        let (rec, task) = Recorder::start(cfg, T0);
+        let producer = {
+            let rec = rec.clone();
+            tokio::spawn(async move {
+                for i in 0.. {
+                    rec.record(at(i), computation(i));
+                    if i == 100 {
+                        println!("@file {}", rec.current_file().display());
+                    }
+                    tokio::time::sleep(Duration::from_millis(1)).await;
+                }
+            })
+        };
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = int.recv() => {}
+            _ = tokio::time::sleep(Duration::from_secs(30)) => {}
+        }
+        let stats = rec.finish().await.unwrap();
+        producer.abort();
+        task.await.unwrap();
+        println!("@finished {}", stats.messages_written);
+    });
+}
+
+#[test]
+fn sigterm_and_sigint_finish_the_file_cleanly() {
+    for sig in ["-TERM", "-INT"] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut child = Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "signal_child", "--nocapture", "--test-threads=1"])
+            .env(SIGNAL_ENV, dir.path())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+        let path = lines
+            .by_ref()
+            .map_while(Result::ok)
+            .find_map(|l| l.split_once("@file ").map(|(_, p)| PathBuf::from(p)))
+            .expect("the child's file");
+        let status = Command::new("kill")
+            .args([sig, &child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(status.success());
+        let written: u64 = lines
+            .by_ref()
+            .map_while(Result::ok)
+            .find_map(|l| l.split_once("@finished ").map(|(_, n)| n.parse().unwrap()))
+            .expect("the child reports finishing");
+        // Read to the end: a closed pipe would fail the child's last prints.
+        lines.for_each(drop);
+        assert!(child.wait().unwrap().success(), "{sig}");
+
+        let bytes = std::fs::read(path).unwrap();
+        let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+        assert_eq!(summary.stats.unwrap().message_count, written, "{sig}");
+        assert!(written > 100);
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn flushes_run_on_tokio_virtual_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = RecorderConfig {
+        chunk_size: 1 << 30,
+        ..config(dir.path())
+    };
+    let (rec, task) = Recorder::start(cfg, T0);
+    for i in 0..30 {
+        rec.record(at(i), computation(i));
+    }
+    // The default 1 s interval passes in virtual time, instantly.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let stats = rec.stats();
+    assert_eq!((stats.messages_written, stats.messages_flushed), (30, 30));
+    let bytes = std::fs::read(rec.current_file()).unwrap();
+    assert_eq!(readable_prefix(&bytes).len(), 30);
+    rec.finish().await.unwrap();
+    task.await.unwrap();
+}
