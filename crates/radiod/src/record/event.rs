@@ -1,7 +1,7 @@
 //! What the recorder records: one plain struct per kind of event, gathered in [`Event`].
 //!
 //! These are radiod's view of what happened, not wire formats: the recorder maps each to an
-//! MCAP channel and a protobuf message (see [`Event::topic`] and `record::encode`). Values are
+//! MCAP channel and a protobuf message (see [`encode`](super::encode::encode)). Values are
 //! kept exactly as radiod saw them; nothing here validates or clamps, because a recording that
 //! hides a NaN setpoint is a recording that cannot explain a crash.
 

@@ -2,7 +2,7 @@
 //!
 //! A [`Recorder`] actor owns the file. Anything in the daemon holds a cheap, cloneable
 //! [`RecorderHandle`] and calls [`RecorderHandle::record`] with a timestamped
-//! [`Event`](event::Event); the actor maps each event to a channel and a protobuf message (see
+//! [`Event`]; the actor maps each event to a channel and a protobuf message (see
 //! [`encode`]) and writes it with the `mcap` crate, chunked and optionally compressed.
 //!
 //! # Channels
@@ -42,7 +42,7 @@
 //!   SIGTERM/SIGINT path) writes the summary and footer; later calls return the same outcome.
 //!   If every handle is dropped first, the actor finishes the file itself, and if the runtime
 //!   drops the actor mid-run, the `mcap` writer's own `Drop` writes the summary (best effort).
-//! - **No clock inside.** Events carry their [`WallTime`](event::WallTime), and the file name's
+//! - **No clock inside.** Events carry their [`WallTime`], and the file name's
 //!   timestamp is an argument to [`Recorder::start`].
 
 pub mod encode;
@@ -148,13 +148,16 @@ impl RecordError {
     }
 
     fn write(e: mcap::McapError) -> Self {
-        let kind = match &e {
-            mcap::McapError::Io(io) => Some(io.kind()),
-            _ => None,
-        };
-        RecordError::Write {
-            kind,
-            message: e.to_string(),
+        match &e {
+            // The mcap error's text is generic; the OS error's says what happened.
+            mcap::McapError::Io(io) => RecordError::Write {
+                kind: Some(io.kind()),
+                message: format!("{e}: {io}"),
+            },
+            _ => RecordError::Write {
+                kind: None,
+                message: e.to_string(),
+            },
         }
     }
 }
@@ -246,6 +249,21 @@ impl Recorder {
         let path = config
             .dir
             .join(file_name(&config.file_name_template, started_at));
+        let opts = SinkOptions {
+            chunk_size: config.chunk_size,
+            compression: config.compression,
+        };
+        let open_path = path.clone();
+        Self::start_with(config, path, move || Sink::create(&open_path, opts))
+    }
+
+    /// [`Self::start`] with the file opened by `open` (on the blocking pool): tests use it to
+    /// write to outputs that fail.
+    fn start_with(
+        config: RecorderConfig,
+        path: PathBuf,
+        open: impl FnOnce() -> Result<Sink, RecordError> + Send + 'static,
+    ) -> (RecorderHandle, JoinHandle<()>) {
         // A zero capacity would make tokio panic; one slot is the least that can work.
         let (tx, rx) = mpsc::channel(config.queue_capacity.max(1));
         let (status_tx, status_rx) = watch::channel(WriterStatus::default());
@@ -256,17 +274,12 @@ impl Recorder {
         });
         let actor = Actor {
             rx,
-            path,
-            opts: SinkOptions {
-                chunk_size: config.chunk_size,
-                compression: config.compression,
-            },
             // A zero interval would spin; a millisecond is already far below any use.
             flush_interval: config.flush_interval.max(Duration::from_millis(1)),
             status: status_tx,
             shared: Arc::clone(&shared),
         };
-        let task = tokio::spawn(actor.run());
+        let task = tokio::spawn(actor.run(open));
         (RecorderHandle { tx, shared }, task)
     }
 }
@@ -343,8 +356,6 @@ const BATCH: usize = 256;
 
 struct Actor {
     rx: mpsc::Receiver<Command>,
-    path: PathBuf,
-    opts: SinkOptions,
     flush_interval: Duration,
     status: watch::Sender<WriterStatus>,
     shared: Arc<Shared>,
@@ -359,10 +370,8 @@ struct Trip {
 }
 
 impl Actor {
-    async fn run(mut self) {
-        let path = self.path.clone();
-        let opts = self.opts;
-        let created = tokio::task::spawn_blocking(move || Sink::create(&path, opts)).await;
+    async fn run(mut self, open: impl FnOnce() -> Result<Sink, RecordError> + Send + 'static) {
+        let created = tokio::task::spawn_blocking(open).await;
         let mut sink = match created {
             Ok(Ok(s)) => Some(Box::new(s)),
             Ok(Err(e)) => {
@@ -564,6 +573,87 @@ impl Actor {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::io::{Cursor, Seek, SeekFrom, Write};
+
+    /// A disk that fills up after `room` bytes.
+    struct FullDisk {
+        inner: Cursor<Vec<u8>>,
+        room: u64,
+    }
+
+    impl Write for FullDisk {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            if self.inner.position() + buf.len() as u64 > self.room {
+                return Err(io::ErrorKind::StorageFull.into());
+            }
+            self.inner.write(buf)
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    impl Seek for FullDisk {
+        fn seek(&mut self, to: SeekFrom) -> io::Result<u64> {
+            self.inner.seek(to)
+        }
+    }
+
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_full_disk_is_reported_once_and_later_events_are_counted_dropped() {
+        let config = RecorderConfig {
+            chunk_size: 512,
+            compression: Compression::None,
+            ..RecorderConfig::default()
+        };
+        let opts = SinkOptions {
+            chunk_size: config.chunk_size,
+            compression: config.compression,
+        };
+        let open = move || {
+            let disk = FullDisk {
+                inner: Cursor::new(Vec::new()),
+                room: 4096,
+            };
+            Sink::new(Box::new(disk), opts)
+        };
+        let (rec, task) = Recorder::start_with(config, PathBuf::from("full.mcap"), open);
+        let payload = vec![0u8; 100];
+        let packet = |i: u64| event::ComputationPacket {
+            source_agent: (i % 7) as u8,
+            destination_agents: vec![1],
+            payload: payload.clone(),
+            localization: None,
+        };
+        let mut accepted = 0u64;
+        for i in 0..200 {
+            if rec.record(WallTime::from_unix_ns(i), packet(i)) {
+                accepted += 1;
+            }
+            // Let the actor drain, so every event reaches the (failing) writer.
+            tokio::task::yield_now().await;
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        assert_eq!(accepted, 200);
+        let err = rec.finish().await.unwrap_err();
+        assert!(
+            matches!(
+                &err,
+                RecordError::Write {
+                    kind: Some(io::ErrorKind::StorageFull),
+                    ..
+                }
+            ),
+            "{err:?}"
+        );
+        task.await.unwrap();
+        let stats = rec.stats();
+        assert_eq!(stats.error, Some(err));
+        assert!(stats.messages_written > 0 && stats.messages_written < 200);
+        // Every event is either written or counted as dropped: nothing vanishes.
+        assert_eq!(stats.messages_written + stats.dropped, 200);
+        assert!(!stats.finished);
+    }
 
     #[test]
     fn file_name_renders_utc_date_and_time() {

@@ -128,7 +128,11 @@ fn push_with_imports(
             .ok_or(SchemaError::Missing("an imported file"))?;
         push_with_imports(all, dep_file, seen, out)?;
     }
-    out.push(file.clone());
+    let mut file = file.clone();
+    // prost-build asks protoc for source info (comments and spans); readers need none of it,
+    // and it would triple every schema record.
+    file.source_code_info = None;
+    out.push(file);
     Ok(())
 }
 

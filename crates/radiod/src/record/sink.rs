@@ -45,7 +45,12 @@ impl<W: Seek> Seek for Counted<W> {
     }
 }
 
-type McapWriter = mcap::Writer<Counted<BufWriter<File>>>;
+/// Where the bytes go: a buffered file, or in tests a writer that fails on cue. One virtual
+/// call per buffered write is nothing next to the encoding.
+pub(super) trait Output: Write + Seek + Send {}
+impl<T: Write + Seek + Send> Output for T {}
+
+type McapWriter = mcap::Writer<Counted<Box<dyn Output>>>;
 
 /// One open recording.
 pub(super) struct Sink {
@@ -85,9 +90,14 @@ impl Sink {
             .create_new(true)
             .open(path)
             .map_err(|e| RecordError::create(path, &e))?;
+        Self::new(Box::new(BufWriter::new(file)), opts)
+    }
+
+    /// Starts a recording on `out`.
+    pub(super) fn new(out: Box<dyn Output>, opts: SinkOptions) -> Result<Self, RecordError> {
         let bytes = Arc::new(AtomicU64::new(0));
         let counted = Counted {
-            inner: BufWriter::new(file),
+            inner: out,
             pos: 0,
             len: Arc::clone(&bytes),
         };
