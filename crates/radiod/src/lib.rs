@@ -3,7 +3,9 @@
 //! This library is the daemon; a thin `main.rs` (later) only parses flags, sets up tracing and
 //! signals, and calls into it. Today it holds the radio layer: [`radio::Radio`], the trait a
 //! per-radio scheduler drives, with the real Crazyradio backend ([`radio::Crazyradio`] over
-//! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests.
+//! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests;
+//! and the run recorder ([`record`]: one self-describing MCAP file per run, written by an
+//! actor behind a bounded, drop-counting queue).
 //!
 //! # Invariants
 //! - Only radiod links tokio and rusb; `crtp` stays sans-IO, and all Crazyradio framing comes
