@@ -4,7 +4,9 @@
 //! signals, and calls into it. Today it holds the configuration ([`config::Config`]: the TOML
 //! file, its validation, and the embedded `--sim N` fleet) and the radio layer: [`radio::Radio`], the trait a
 //! per-radio scheduler drives, with the real Crazyradio backend ([`radio::Crazyradio`] over
-//! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests.
+//! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests;
+//! and the run recorder ([`record`]: one self-describing MCAP file per run, written by an
+//! actor behind a bounded, drop-counting queue).
 //!
 //! # Invariants
 //! - Only radiod links tokio and rusb; `crtp` stays sans-IO, and all Crazyradio framing comes
@@ -27,3 +29,4 @@
 
 pub mod config;
 pub mod radio;
+pub mod record;
