@@ -827,7 +827,7 @@ impl Service for ThesisCommander {
                 }
             }
             2 => {
-                if payload.is_empty() || payload.len() % 9 != 0 {
+                if payload.is_empty() || !payload.len().is_multiple_of(9) {
                     return Err(DecodeError::Invalid {
                         field: "packed positions",
                         reason: "not a whole number of 9-byte items",
