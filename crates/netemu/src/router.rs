@@ -861,3 +861,7 @@ impl<P: Clone> Router<P> {
         t
     }
 }
+
+#[cfg(test)]
+#[path = "router_tests.rs"]
+mod tests;
