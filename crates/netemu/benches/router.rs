@@ -1,1 +1,66 @@
-fn main() {}
+//! Fan-out throughput of the ideal path on one core: every agent sends one packet, then every
+//! agent drains its FIFO. Throughput is in deliveries (copies handed out by `poll_delivery`).
+//!
+//!     cargo bench -p netemu --bench router -- --warm-up-time 1 --measurement-time 3
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use netemu::{AgentId, Graph, Router, RouterConfig};
+use std::hint::black_box;
+use std::time::Duration;
+
+/// What radiod routes: a computation packet's payload in a 30-byte inline buffer.
+#[derive(Clone, Copy, Debug)]
+struct Payload {
+    len: u8,
+    bytes: [u8; 30],
+}
+
+fn round(r: &mut Router<Payload>, ids: &[AgentId], now: Duration) -> u64 {
+    let mut delivered = 0;
+    for (i, id) in ids.iter().enumerate() {
+        let p = Payload {
+            len: 30,
+            bytes: [i as u8; 30],
+        };
+        r.handle_packet(now, *id, p).expect("known agent");
+    }
+    for id in ids {
+        while let Some(d) = r.poll_delivery(now, *id).expect("known agent") {
+            black_box(&d.payload);
+            delivered += 1;
+        }
+    }
+    delivered
+}
+
+fn fan_out(c: &mut Criterion) {
+    let mut group = c.benchmark_group("ideal_fan_out");
+    let cases: Vec<(&str, Graph, Vec<AgentId>)> = {
+        let r64 = AgentId::range(1, 64);
+        let k16 = AgentId::range(1, 16);
+        vec![
+            ("ring_64", Graph::ring(&r64).expect("ring"), r64.clone()),
+            ("complete_16", Graph::complete(&k16).expect("k16"), k16),
+            ("complete_64", Graph::complete(&r64).expect("k64"), r64),
+        ]
+    };
+    for (name, graph, ids) in cases {
+        let mut r: Router<Payload> =
+            Router::with_graph(RouterConfig::default(), &graph).expect("router");
+        let per_round = round(&mut r, &ids, Duration::ZERO);
+        assert_eq!(per_round, graph.edge_count() as u64);
+        group.throughput(Throughput::Elements(per_round));
+        let mut t = 0u64;
+        group.bench_function(BenchmarkId::from_parameter(name), |b| {
+            b.iter(|| {
+                t += 1_000;
+                round(&mut r, &ids, Duration::from_nanos(t))
+            })
+        });
+        let _ = black_box(r.stats().unaccounted());
+    }
+    group.finish();
+}
+
+criterion_group!(benches, fan_out);
+criterion_main!(benches);
