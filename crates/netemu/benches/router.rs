@@ -26,7 +26,8 @@ fn round(r: &mut Router<Payload>, ids: &[AgentId], now: Duration) -> u64 {
     }
     for id in ids {
         while let Some(d) = r.poll_delivery(now, *id).expect("known agent") {
-            black_box(&d.payload);
+            // Touch the payload so the copy cannot be optimised away.
+            black_box(d.payload.bytes[usize::from(d.payload.len) - 1]);
             delivered += 1;
         }
     }
