@@ -49,8 +49,10 @@
 //!
 //! # Tracing
 //! [`Router::set_trace`] installs a hook that sees every send (with its destinations), duplicate,
-//! drop and delivery, borrowing the payload. A recorder copies what it keeps, and bounds its own
-//! buffer; the router holds no trace buffer, so there is nothing here that can fill up.
+//! drop and delivery, borrowing the payload: free when unset, no allocation when set. For a
+//! sans-IO recorder, [`Router::set_trace_buffer`] keeps owned [`TraceRecord`]s drained with
+//! [`Router::poll_trace`]; when full it drops the oldest and counts it
+//! ([`RouterStats::trace_dropped`]).
 #![cfg_attr(
     not(test),
     deny(
@@ -76,4 +78,4 @@ pub use id::{AgentId, Edge};
 pub use model::{Bandwidth, GilbertElliott, LinkModel, Loss, RateUnit};
 pub use router::{Delivery, OverflowPolicy, Partition, PartitionId, Router, RouterConfig};
 pub use stats::{AgentStats, EdgeStats, Latency, LatencyHistogram, RouterStats};
-pub use trace::{DropReason, TraceEvent, TraceHook};
+pub use trace::{DropReason, TraceEvent, TraceHook, TraceRecord};

@@ -6,7 +6,7 @@ use crate::id::{AgentId, Edge};
 use crate::model::{nanos, Fate, LinkModel, LinkState};
 use crate::rng::Rng;
 use crate::stats::{AgentStats, EdgeStats, RouterStats};
-use crate::trace::{DropReason, TraceEvent, TraceHook};
+use crate::trace::{DropReason, TraceEvent, TraceHook, TraceRecord, Tracer};
 use core::cmp::Ordering;
 use core::fmt;
 use core::time::Duration;
@@ -170,7 +170,7 @@ pub struct Router<P> {
     partitions: BTreeMap<PartitionId, PartitionState>,
     next_partition: u64,
     packet_len: fn(&P) -> usize,
-    trace: Option<TraceHook<P>>,
+    tracer: Tracer<P>,
     totals: RouterStats,
 }
 
@@ -183,7 +183,7 @@ impl<P> fmt::Debug for Router<P> {
             .field("edges", &self.edge_index.len())
             .field("in_flight", &self.air.len())
             .field("partitions", &self.partitions.len())
-            .field("trace", &self.trace.is_some())
+            .field("trace_hook", &self.tracer.has_hook())
             .finish_non_exhaustive()
     }
 }
@@ -213,7 +213,7 @@ impl<P: Clone> Router<P> {
             partitions: BTreeMap::new(),
             next_partition: 0,
             packet_len: |_| core::mem::size_of::<P>(),
-            trace: None,
+            tracer: Tracer::default(),
             totals: RouterStats::default(),
         })
     }
@@ -238,7 +238,20 @@ impl<P: Clone> Router<P> {
     /// Installs (or, with `None`, removes) the hook that sees every send, duplicate, drop and
     /// delivery, in the order they happen.
     pub fn set_trace(&mut self, hook: Option<TraceHook<P>>) {
-        self.trace = hook;
+        self.tracer.set_hook(hook);
+    }
+
+    /// Keeps the last `capacity` trace events (owned copies) for [`Router::poll_trace`], as an
+    /// alternative or complement to the hook; `0` turns it off. When full, the oldest event is
+    /// dropped and counted in [`RouterStats::trace_dropped`]. Costs a payload clone per event
+    /// (and an allocation per send), so it is off by default.
+    pub fn set_trace_buffer(&mut self, capacity: usize) {
+        self.tracer.set_buffer(capacity);
+    }
+
+    /// The oldest buffered trace event, if any.
+    pub fn poll_trace(&mut self) -> Option<TraceRecord<P>> {
+        self.tracer.poll()
     }
 
     // ----- agents and edges -----
@@ -556,8 +569,8 @@ impl<P: Clone> Router<P> {
             return Err(Error::UnknownAgent(from));
         };
         agent.stats.sent += 1;
-        if let Some(t) = self.trace.as_mut() {
-            t(&TraceEvent::Sent {
+        if self.tracer.active() {
+            self.tracer.emit(&TraceEvent::Sent {
                 at: dur(now_ns),
                 from,
                 to: &agent.out_ids,
@@ -704,8 +717,8 @@ impl<P: Clone> Router<P> {
         if let Some(es) = self.edge_of(q) {
             bump!(es.stats);
         }
-        if let Some(t) = self.trace.as_mut() {
-            t(&TraceEvent::Dropped {
+        if self.tracer.active() {
+            self.tracer.emit(&TraceEvent::Dropped {
                 at: dur(at_ns),
                 edge: Edge {
                     src: q.src,
@@ -727,8 +740,8 @@ impl<P: Clone> Router<P> {
         if let Some(es) = self.edge_of(q) {
             es.stats.duplicated += 1;
         }
-        if let Some(t) = self.trace.as_mut() {
-            t(&TraceEvent::Duplicated {
+        if self.tracer.active() {
+            self.tracer.emit(&TraceEvent::Duplicated {
                 at: dur(now_ns),
                 edge: Edge {
                     src: q.src,
@@ -795,8 +808,8 @@ impl<P: Clone> Router<P> {
             es.stats.delivered += 1;
             es.stats.latency.record(latency);
         }
-        if let Some(t) = self.trace.as_mut() {
-            t(&TraceEvent::Delivered {
+        if self.tracer.active() {
+            self.tracer.emit(&TraceEvent::Delivered {
                 at: dur(now_ns),
                 edge: Edge {
                     src: q.src,
@@ -856,6 +869,7 @@ impl<P: Clone> Router<P> {
 
     pub fn stats(&self) -> RouterStats {
         let mut t = self.totals.clone();
+        t.trace_dropped = self.tracer.dropped;
         t.in_flight = self.air.len();
         t.queued = self.agents.iter().map(|a| a.fifo.len()).sum();
         t

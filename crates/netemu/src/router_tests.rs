@@ -551,3 +551,43 @@ fn histogram_quantiles_through_router() {
     assert_eq!(l.p99(), Some(Duration::from_micros(1)));
     assert_eq!(l.quantile(1.0), Some(ms(5)));
 }
+
+#[test]
+fn trace_buffer_drops_oldest_and_counts() {
+    let mut r = router(RouterConfig::default(), "1 2");
+    r.set_trace_buffer(3);
+    r.handle_packet(ms(1), a(1), 10).unwrap();
+    r.handle_packet(ms(2), a(1), 11).unwrap();
+    assert!(r.poll_delivery(ms(3), a(2)).unwrap().is_some());
+    assert!(r.poll_delivery(ms(3), a(2)).unwrap().is_some());
+    // Four events into a buffer of three: the first send is gone, and counted.
+    assert_eq!(r.stats().trace_dropped, 1);
+    let recs: Vec<_> = std::iter::from_fn(|| r.poll_trace()).collect();
+    let e = Edge::new(1, 2);
+    assert_eq!(
+        recs,
+        vec![
+            TraceRecord::Sent {
+                at: ms(2),
+                from: a(1),
+                to: vec![a(2)],
+                payload: 11
+            },
+            TraceRecord::Delivered {
+                at: ms(3),
+                edge: e,
+                sent_at: ms(1),
+                payload: 10
+            },
+            TraceRecord::Delivered {
+                at: ms(3),
+                edge: e,
+                sent_at: ms(2),
+                payload: 11
+            },
+        ]
+    );
+    r.set_trace_buffer(0);
+    r.handle_packet(ms(4), a(1), 12).unwrap();
+    assert_eq!(r.poll_trace(), None);
+}

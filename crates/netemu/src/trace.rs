@@ -51,3 +51,137 @@ pub enum TraceEvent<'a, P> {
 
 /// The hook type for [`Router::set_trace`](crate::Router::set_trace).
 pub type TraceHook<P> = Box<dyn FnMut(&TraceEvent<'_, P>)>;
+
+/// An owned copy of a [`TraceEvent`], as kept by the router's trace buffer.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum TraceRecord<P> {
+    Sent {
+        at: Duration,
+        from: AgentId,
+        to: Vec<AgentId>,
+        payload: P,
+    },
+    Duplicated {
+        at: Duration,
+        edge: Edge,
+    },
+    Dropped {
+        at: Duration,
+        edge: Edge,
+        reason: DropReason,
+        payload: P,
+    },
+    Delivered {
+        at: Duration,
+        edge: Edge,
+        sent_at: Duration,
+        payload: P,
+    },
+}
+
+impl<P: Clone> TraceEvent<'_, P> {
+    /// Copies the event out of the router (allocates for `Sent`'s destination list).
+    pub fn to_record(&self) -> TraceRecord<P> {
+        match *self {
+            TraceEvent::Sent {
+                at,
+                from,
+                to,
+                payload,
+            } => TraceRecord::Sent {
+                at,
+                from,
+                to: to.to_vec(),
+                payload: payload.clone(),
+            },
+            TraceEvent::Duplicated { at, edge } => TraceRecord::Duplicated { at, edge },
+            TraceEvent::Dropped {
+                at,
+                edge,
+                reason,
+                payload,
+            } => TraceRecord::Dropped {
+                at,
+                edge,
+                reason,
+                payload: payload.clone(),
+            },
+            TraceEvent::Delivered {
+                at,
+                edge,
+                sent_at,
+                payload,
+            } => TraceRecord::Delivered {
+                at,
+                edge,
+                sent_at,
+                payload: payload.clone(),
+            },
+        }
+    }
+}
+
+/// Where trace events go: an optional hook and an optional bounded buffer, both fed in event
+/// order. Kept apart from the rest of the router so an event can borrow router state while
+/// being emitted.
+pub(crate) struct Tracer<P> {
+    hook: Option<TraceHook<P>>,
+    buf: Option<(std::collections::VecDeque<TraceRecord<P>>, usize)>,
+    pub(crate) dropped: u64,
+}
+
+impl<P> Default for Tracer<P> {
+    fn default() -> Self {
+        Tracer {
+            hook: None,
+            buf: None,
+            dropped: 0,
+        }
+    }
+}
+
+impl<P> Tracer<P> {
+    pub(crate) fn has_hook(&self) -> bool {
+        self.hook.is_some()
+    }
+}
+
+impl<P: Clone> Tracer<P> {
+    pub(crate) fn set_hook(&mut self, hook: Option<TraceHook<P>>) {
+        self.hook = hook;
+    }
+
+    /// `0` turns the buffer off (and discards what it held).
+    pub(crate) fn set_buffer(&mut self, capacity: usize) {
+        self.buf = (capacity > 0).then(|| {
+            (
+                std::collections::VecDeque::with_capacity(capacity),
+                capacity,
+            )
+        });
+    }
+
+    #[inline]
+    pub(crate) fn active(&self) -> bool {
+        self.hook.is_some() || self.buf.is_some()
+    }
+
+    pub(crate) fn emit(&mut self, ev: &TraceEvent<'_, P>) {
+        if let Some(h) = self.hook.as_mut() {
+            h(ev);
+        }
+        if let Some((buf, cap)) = self.buf.as_mut() {
+            // Drop-oldest with a counter, like every other full queue here: a recorder that
+            // falls behind loses the start of the gap, and knows how much it lost.
+            if buf.len() >= *cap {
+                buf.pop_front();
+                self.dropped += 1;
+            }
+            buf.push_back(ev.to_record());
+        }
+    }
+
+    pub(crate) fn poll(&mut self) -> Option<TraceRecord<P>> {
+        self.buf.as_mut().and_then(|(b, _)| b.pop_front())
+    }
+}
