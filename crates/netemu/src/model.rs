@@ -159,9 +159,17 @@ struct Bucket {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Fate {
     Lost,
-    /// Delivery times of the copies: one, or two if duplicated. `None` for the second copy is
-    /// "not duplicated"; a copy shaped past its backlog is reported as `Some(Err(()))`.
-    Deliver([Option<Result<u64, ()>>; 2]),
+    /// The packet, and a duplicate if the model made one.
+    Deliver(Departure, Option<Departure>),
+}
+
+/// When one copy reaches the far end of the edge.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Departure {
+    /// Arrival time, ns since the epoch.
+    At(u64),
+    /// The bandwidth cap would hold it longer than `max_backlog`.
+    Backlogged,
 }
 
 fn chance(p: f64, what: &'static str) -> Result<Chance, Error> {
@@ -243,16 +251,13 @@ impl LinkState {
         if lost {
             return Fate::Lost;
         }
-        let first = Some(self.one_copy(now_ns, len));
-        let second = if !self.duplicate.is_never() && self.rng.chance(self.duplicate) {
-            Some(self.one_copy(now_ns, len))
-        } else {
-            None
-        };
-        Fate::Deliver([first, second])
+        let first = self.one_copy(now_ns, len);
+        let second = (!self.duplicate.is_never() && self.rng.chance(self.duplicate))
+            .then(|| self.one_copy(now_ns, len));
+        Fate::Deliver(first, second)
     }
 
-    fn one_copy(&mut self, now_ns: u64, len: usize) -> Result<u64, ()> {
+    fn one_copy(&mut self, now_ns: u64, len: usize) -> Departure {
         let depart = match &mut self.bucket {
             None => now_ns,
             Some(b) => {
@@ -268,7 +273,7 @@ impl LinkState {
                     .saturating_add(cost_ns(units, b.rate));
                 let depart = now_ns.max(finish.saturating_sub(b.depth_ns));
                 if depart - now_ns > b.max_backlog_ns {
-                    return Err(());
+                    return Departure::Backlogged;
                 }
                 b.finish_ns = finish;
                 depart
@@ -284,7 +289,7 @@ impl LinkState {
             at = at.max(self.last_deliver_ns);
             self.last_deliver_ns = at;
         }
-        Ok(at)
+        Departure::At(at)
     }
 }
 
@@ -336,18 +341,12 @@ mod tests {
             ..LinkModel::default()
         });
         let at: Vec<_> = (0..6).map(|_| s.decide(0, 30)).collect();
-        let ms = |v: u64| Fate::Deliver([Some(Ok(v * 1_000_000)), None]);
+        let ms = |v: u64| Fate::Deliver(Departure::At(v * 1_000_000), None);
+        let backlogged = Fate::Deliver(Departure::Backlogged, None);
         // Two pass at once (burst 2), then one per 10 ms, until the 25 ms backlog is exceeded.
         assert_eq!(
             at,
-            vec![
-                ms(0),
-                ms(0),
-                ms(10),
-                ms(20),
-                Fate::Deliver([Some(Err(())), None]),
-                Fate::Deliver([Some(Err(())), None])
-            ]
+            vec![ms(0), ms(0), ms(10), ms(20), backlogged, backlogged]
         );
     }
 

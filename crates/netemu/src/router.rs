@@ -3,7 +3,7 @@
 use crate::error::Error;
 use crate::graph::Graph;
 use crate::id::{AgentId, Edge};
-use crate::model::{nanos, Fate, LinkModel, LinkState};
+use crate::model::{nanos, Departure, Fate, LinkModel, LinkState};
 use crate::rng::Rng;
 use crate::stats::{AgentStats, EdgeStats, RouterStats};
 use crate::trace::{DropReason, TraceEvent, TraceHook, TraceRecord, Tracer};
@@ -374,7 +374,8 @@ impl<P: Clone> Router<P> {
     }
 
     /// Sets or clears (`None`: ideal) the link model of an existing edge, keeping its counters
-    /// and its PRNG stream.
+    /// and its PRNG stream. Packets sent afterwards get the new model; ones already in the air
+    /// keep their arrival time, so a shorter new delay can let newer packets overtake them.
     pub fn set_link(&mut self, e: Edge, model: Option<LinkModel>) -> Result<(), Error> {
         let slot = *self.edge_index.get(&e).ok_or(Error::UnknownEdge(e))?;
         let es = self
@@ -506,6 +507,9 @@ impl<P: Clone> Router<P> {
         if let Some(a) = p.agents.iter().find(|a| !self.has_agent(**a)) {
             return Err(Error::UnknownAgent(*a));
         }
+        if p.end <= p.start {
+            return Err(Error::InvalidConfig("a partition must end after it starts"));
+        }
         let id = PartitionId(self.next_partition);
         self.next_partition += 1;
         self.partitions.insert(
@@ -623,15 +627,13 @@ impl<P: Clone> Router<P> {
             .and_then(|es| es.link.as_mut())
         {
             Some(ls) => ls.decide(now_ns, len),
-            None => Fate::Deliver([Some(Ok(now_ns)), None]),
+            None => Fate::Deliver(Departure::At(now_ns), None),
         };
         match fate {
             Fate::Lost => self.count_drop(link.dst, &q, DropReason::Loss, now_ns),
-            Fate::Deliver([first, second]) => {
+            Fate::Deliver(first, second) => {
                 let copy = second.map(|at| (at, q.clone()));
-                if let Some(at) = first {
-                    self.place(now_ns, link.dst, q, at);
-                }
+                self.place(now_ns, link.dst, q, first);
                 if let Some((at, c)) = copy {
                     self.count_duplicate(link.dst, &c, now_ns);
                     self.place(now_ns, link.dst, c, at);
@@ -640,11 +642,11 @@ impl<P: Clone> Router<P> {
         }
     }
 
-    fn place(&mut self, now_ns: u64, dst: u32, q: Queued<P>, at: Result<u64, ()>) {
+    fn place(&mut self, now_ns: u64, dst: u32, q: Queued<P>, at: Departure) {
         match at {
-            Err(()) => self.count_drop(dst, &q, DropReason::Backlog, now_ns),
-            Ok(at_ns) if at_ns <= now_ns => self.push_fifo(dst, q, now_ns),
-            Ok(at_ns) => {
+            Departure::Backlogged => self.count_drop(dst, &q, DropReason::Backlog, now_ns),
+            Departure::At(at_ns) if at_ns <= now_ns => self.push_fifo(dst, q, now_ns),
+            Departure::At(at_ns) => {
                 if self.air.len() >= self.cfg.max_in_flight {
                     self.count_drop(dst, &q, DropReason::InFlightLimit, now_ns);
                     return;

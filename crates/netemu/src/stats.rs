@@ -1,9 +1,11 @@
 //! Counters kept per edge, per agent and for the whole router.
 //!
-//! Accounting invariant (checked by the property tests): for every edge and in total,
+//! Accounting invariant (checked by the property tests): in total, and for every edge that has
+//! not been removed and re-added,
 //! `sent + duplicated = delivered + dropped_queue + dropped_model + dropped_in_flight + queued`,
 //! where `queued` is what is still in the air or in a FIFO. A packet fanned out to `n`
-//! out-neighbours counts as `n` edge sends.
+//! out-neighbours counts as `n` sends. Per agent, the same holds with `sent` read as the copies
+//! addressed to the agent (the agent's own `sent` counts what it handed in).
 
 use core::time::Duration;
 
