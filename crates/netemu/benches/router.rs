@@ -4,7 +4,7 @@
 //!     cargo bench -p netemu --bench router -- --warm-up-time 1 --measurement-time 3
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use netemu::{AgentId, Graph, Router, RouterConfig};
+use netemu::{AgentId, Graph, LinkModel, Router, RouterConfig};
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -63,5 +63,47 @@ fn fan_out(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, fan_out);
+/// For scale: the modelled path (delay, jitter, loss, so every copy goes through the PRNG and
+/// the air heap). Throughput is in copies sent; about 10% of them are lost.
+fn modelled(c: &mut Criterion) {
+    let mut group = c.benchmark_group("modelled_fan_out");
+    let ids = AgentId::range(1, 16);
+    let graph = Graph::complete(&ids).expect("k16");
+    let mut r: Router<Payload> =
+        Router::with_graph(RouterConfig::default(), &graph).expect("router");
+    for e in graph.edges() {
+        let m = LinkModel {
+            delay: Duration::from_millis(1),
+            jitter: Duration::from_micros(500),
+            ..LinkModel::lossy(0.1)
+        };
+        r.set_link(e, Some(m)).expect("valid model");
+    }
+    group.throughput(Throughput::Elements(graph.edge_count() as u64));
+    let mut t = Duration::ZERO;
+    group.bench_function(
+        BenchmarkId::from_parameter("complete_16_delay_jitter_loss"),
+        |b| {
+            b.iter(|| {
+                for (i, id) in ids.iter().enumerate() {
+                    let p = Payload {
+                        len: 30,
+                        bytes: [i as u8; 30],
+                    };
+                    r.handle_packet(t, *id, p).expect("known agent");
+                }
+                t += Duration::from_millis(2);
+                let mut n = 0u64;
+                while let Some(d) = r.poll_any(t) {
+                    black_box(d.payload.bytes[usize::from(d.payload.len) - 1]);
+                    n += 1;
+                }
+                n
+            })
+        },
+    );
+    group.finish();
+}
+
+criterion_group!(benches, fan_out, modelled);
 criterion_main!(benches);
