@@ -599,6 +599,9 @@ impl<P: Clone> Router<P> {
             };
             es.stats.sent += 1;
             self.totals.sent += 1;
+            if let Some(d) = self.agents.get_mut(link.dst as usize) {
+                d.stats.addressed += 1;
+            }
             let q = Queued {
                 payload,
                 sent_ns: now_ns,

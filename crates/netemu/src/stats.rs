@@ -4,8 +4,8 @@
 //! not been removed and re-added,
 //! `sent + duplicated = delivered + dropped_queue + dropped_model + dropped_in_flight + queued`,
 //! where `queued` is what is still in the air or in a FIFO. A packet fanned out to `n`
-//! out-neighbours counts as `n` sends. Per agent, the same holds with `sent` read as the copies
-//! addressed to the agent (the agent's own `sent` counts what it handed in).
+//! out-neighbours counts as `n` sends. Per agent, the same holds with `addressed` (copies sent
+//! to the agent) in place of `sent` (which counts what the agent itself handed in).
 
 use core::time::Duration;
 
@@ -162,10 +162,13 @@ pub struct EdgeStats {
 }
 
 /// Counters for one agent. `sent` counts packets the agent handed in (before fan-out); the rest
-/// count copies addressed *to* the agent.
+/// count copies addressed *to* the agent, and balance:
+/// `addressed + duplicated = delivered + dropped_* + queue_depth + in_flight`.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct AgentStats {
     pub sent: u64,
+    /// Copies fanned out to this agent by its in-neighbours (before the link model).
+    pub addressed: u64,
     pub delivered: u64,
     pub dropped_queue: u64,
     pub dropped_model: u64,

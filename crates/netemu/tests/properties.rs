@@ -342,6 +342,15 @@ proptest! {
             prop_assert_eq!(s.delivered, delivered);
             let per_agent: u64 = r.agents().map(|a| r.agent_stats(a).unwrap().delivered).sum();
             prop_assert_eq!(per_agent, delivered);
+            for a in r.agents() {
+                let st = r.agent_stats(a).unwrap();
+                prop_assert_eq!(
+                    st.addressed + st.duplicated,
+                    st.delivered + st.dropped_queue + st.dropped_model + st.dropped_in_flight
+                        + st.queue_depth as u64 + st.in_flight as u64,
+                    "agent {}", a
+                );
+            }
         }
         let mut rest = Vec::new();
         drain_all(&mut r, &mut rest);
