@@ -28,7 +28,7 @@ pub enum OverflowPolicy {
 pub struct RouterConfig {
     /// Master seed; each edge's stream is derived from it and the edge's two ids.
     pub seed: u64,
-    /// Packets each agent's FIFO holds (at least 1).
+    /// Packets each agent's FIFO holds (at least 1); see also [`Router::set_fifo_capacity`].
     pub fifo_capacity: usize,
     pub overflow: OverflowPolicy,
     /// Delayed packets in the air, all edges together; one more is dropped and counted.
@@ -135,6 +135,7 @@ struct OutLink {
 struct AgentSlot<P> {
     id: AgentId,
     fifo: VecDeque<Queued<P>>,
+    fifo_capacity: usize,
     out: Vec<OutLink>,
     out_ids: Vec<AgentId>,
     stats: AgentStats,
@@ -277,12 +278,40 @@ impl<P: Clone> Router<P> {
         self.agents.push(AgentSlot {
             id,
             fifo: VecDeque::with_capacity(self.cfg.fifo_capacity),
+            fifo_capacity: self.cfg.fifo_capacity,
             out: Vec::new(),
             out_ids: Vec::new(),
             stats: AgentStats::default(),
         });
         self.order = self.agent_index.values().copied().collect();
         self.poll_cursor = 0;
+        Ok(())
+    }
+
+    /// Changes one agent's FIFO capacity (at least 1). Shrinking below what is queued evicts
+    /// the excess as the overflow policy would (oldest first, or newest first), counted as queue
+    /// drops.
+    pub fn set_fifo_capacity(&mut self, agent: AgentId, capacity: usize) -> Result<(), Error> {
+        if capacity == 0 {
+            return Err(Error::InvalidConfig("fifo capacity must be at least 1"));
+        }
+        let slot = self.slot(agent)?;
+        let at_ns = self.now_ns;
+        while let Some(a) = self.agents.get_mut(slot as usize) {
+            a.fifo_capacity = capacity;
+            if a.fifo.len() <= capacity {
+                a.fifo.reserve(capacity - a.fifo.len());
+                break;
+            }
+            let evicted = match self.cfg.overflow {
+                OverflowPolicy::DropOldest => a.fifo.pop_front(),
+                OverflowPolicy::DropNewest => a.fifo.pop_back(),
+            };
+            match evicted {
+                Some(q) => self.count_drop(slot, &q, DropReason::QueueFull, at_ns),
+                None => break,
+            }
+        }
         Ok(())
     }
 
@@ -679,11 +708,10 @@ impl<P: Clone> Router<P> {
 
     #[inline]
     fn push_fifo(&mut self, dst: u32, q: Queued<P>, at_ns: u64) {
-        let cap = self.cfg.fifo_capacity;
         let Some(a) = self.agents.get_mut(dst as usize) else {
             return;
         };
-        if a.fifo.len() < cap {
+        if a.fifo.len() < a.fifo_capacity {
             a.fifo.push_back(q);
             a.stats.queue_depth_max = a.stats.queue_depth_max.max(a.fifo.len());
             return;

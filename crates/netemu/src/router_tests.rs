@@ -591,3 +591,31 @@ fn trace_buffer_drops_oldest_and_counts() {
     r.handle_packet(ms(4), a(1), 12).unwrap();
     assert_eq!(r.poll_trace(), None);
 }
+
+#[test]
+fn per_agent_fifo_capacity_shrinks_by_policy() {
+    for (policy, kept) in [
+        (OverflowPolicy::DropOldest, vec![3, 4]),
+        (OverflowPolicy::DropNewest, vec![0, 1]),
+    ] {
+        let cfg = RouterConfig {
+            overflow: policy,
+            ..RouterConfig::default()
+        };
+        let mut r = router(cfg, "1 2\n1 3");
+        for p in 0..5 {
+            r.handle_packet(T0, a(1), p).unwrap();
+        }
+        r.set_fifo_capacity(a(2), 2).unwrap();
+        assert_eq!(r.agent_stats(a(2)).unwrap().dropped_queue, 3);
+        assert_eq!(drain(&mut r, T0, a(2)), kept);
+        assert_eq!(drain(&mut r, T0, a(3)).len(), 5);
+        for p in 0..5 {
+            r.handle_packet(T0, a(1), p).unwrap();
+        }
+        assert_eq!(r.queued(a(2)).unwrap(), 2);
+        assert_eq!(r.stats().unaccounted(), 0);
+        assert!(r.set_fifo_capacity(a(2), 0).is_err());
+        assert_eq!(r.set_fifo_capacity(a(9), 1), Err(Error::UnknownAgent(a(9))));
+    }
+}
