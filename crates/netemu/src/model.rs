@@ -113,8 +113,13 @@ impl Bandwidth {
 
 const NS_PER_SEC: u128 = 1_000_000_000;
 
+/// Nanoseconds, saturating at `u64::MAX` (about 584 years after the epoch).
+#[inline]
 pub(crate) fn nanos(d: Duration) -> u64 {
-    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+    d.as_secs()
+        .checked_mul(1_000_000_000)
+        .and_then(|s| s.checked_add(u64::from(d.subsec_nanos())))
+        .unwrap_or(u64::MAX)
 }
 
 /// A validated model plus the edge's mutable state (PRNG stream, Markov state, bucket).

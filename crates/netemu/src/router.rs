@@ -610,12 +610,12 @@ impl<P: Clone> Router<P> {
                 payload: &packet,
             });
         }
-        let n = agent.out.len();
+        // Borrow the out-list out of the agent for the loop (a move, not a copy): the loop
+        // mutates other agents and edges but never the sender's list (no self-loops).
+        let out = core::mem::take(&mut agent.out);
+        let n = out.len();
         let mut packet = Some(packet);
-        for i in 0..n {
-            let Some(link) = self.agents.get(src).and_then(|a| a.out.get(i)).copied() else {
-                break;
-            };
+        for (i, link) in out.iter().enumerate() {
             // The last neighbour takes the original: one clone fewer per packet.
             let payload = if i + 1 == n {
                 packet.take()
@@ -628,6 +628,7 @@ impl<P: Clone> Router<P> {
             };
             es.stats.sent += 1;
             self.totals.sent += 1;
+            let gen = es.gen;
             if let Some(d) = self.agents.get_mut(link.dst as usize) {
                 d.stats.addressed += 1;
             }
@@ -636,13 +637,16 @@ impl<P: Clone> Router<P> {
                 sent_ns: now_ns,
                 src: from,
                 edge: link.edge,
-                gen: es.gen,
+                gen,
             };
             if link.ideal && !cut_possible {
                 self.push_fifo(link.dst, q, now_ns);
             } else {
-                self.send_modelled(now_ns, link, q);
+                self.send_modelled(now_ns, *link, q);
             }
+        }
+        if let Some(agent) = self.agents.get_mut(src) {
+            agent.out = out;
         }
         Ok(())
     }

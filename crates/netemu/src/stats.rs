@@ -31,6 +31,7 @@ impl Default for LatencyHistogram {
 }
 
 impl LatencyHistogram {
+    #[inline]
     fn bucket(ns: u64) -> usize {
         let us = ns / 1000;
         if us == 0 {
@@ -50,6 +51,7 @@ impl LatencyHistogram {
         }
     }
 
+    #[inline]
     pub(crate) fn record(&mut self, ns: u64) {
         if let Some(c) = self.counts.get_mut(Self::bucket(ns)) {
             *c += 1;
