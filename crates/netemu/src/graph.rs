@@ -116,7 +116,7 @@ impl Graph {
 
     // ----- loaders -----
 
-    /// Parses an edge list: one edge per line, `SRC DST` or `SRC->DST` (spaces around `->`
+    /// Parses an edge list: one edge per line, `SRC DST`, `SRC,DST` or `SRC->DST` (spaces around `->`
     /// allowed). Blank lines and anything after `#` are ignored. The graph's agents are the ids
     /// named. A repeated edge or a self-loop is an error with its line and column.
     pub fn parse_edge_list(text: &str) -> Result<Graph, Error> {
@@ -124,41 +124,22 @@ impl Graph {
         for (ln, raw) in text.lines().enumerate() {
             let line = ln + 1;
             let content = raw.split('#').next().unwrap_or("");
-            if content.trim().is_empty() {
-                continue;
-            }
-            let col0 = content.len() - content.trim_start().len();
-            let body = content.trim();
-            let (a, b, col_b) = match body.find("->") {
-                Some(pos) => {
-                    let a = body.get(..pos).unwrap_or("").trim();
-                    let rest = body.get(pos + 2..).unwrap_or("");
-                    let skip = rest.len() - rest.trim_start().len();
-                    (a, rest.trim(), pos + 2 + skip)
-                }
-                None => {
-                    let mut parts = body.split_whitespace();
-                    let (Some(a), Some(b), None) = (parts.next(), parts.next(), parts.next())
-                    else {
-                        return Err(parse_err(line, col0 + 1, ParseReason::BadEdge));
-                    };
-                    let col_b = body.rfind(b).unwrap_or(0);
-                    (a, b, col_b)
-                }
+            let toks = tokens(content, true);
+            let (src_tok, dst_tok) = match toks.as_slice() {
+                [] => continue,
+                [a, b] => (*a, *b),
+                [(col, _), ..] => return Err(parse_err(line, *col, ParseReason::BadEdge)),
             };
-            if a.is_empty() || b.is_empty() || b.contains(char::is_whitespace) {
-                return Err(parse_err(line, col0 + 1, ParseReason::BadEdge));
-            }
-            let src = parse_id(a, line, col0 + 1)?;
-            let dst = parse_id(b, line, col0 + col_b + 1)?;
+            let src = parse_id(src_tok.1, line, src_tok.0)?;
+            let dst = parse_id(dst_tok.1, line, dst_tok.0)?;
             let e = Edge { src, dst };
             if src == dst {
-                return Err(parse_err(line, col0 + 1, ParseReason::SelfLoop(src)));
+                return Err(parse_err(line, src_tok.0, ParseReason::SelfLoop(src)));
             }
             g.agents.insert(src);
             g.agents.insert(dst);
             if !g.edges.insert(e) {
-                return Err(parse_err(line, col0 + 1, ParseReason::DuplicateEdge(e)));
+                return Err(parse_err(line, src_tok.0, ParseReason::DuplicateEdge(e)));
             }
         }
         Ok(g)
@@ -186,7 +167,7 @@ impl Graph {
                 ));
             }
             let mut row = Vec::new();
-            for (col, tok) in tokens(content) {
+            for (col, tok) in tokens(content, false) {
                 let v = match tok {
                     "0" => false,
                     "1" => true,
@@ -507,14 +488,17 @@ fn parse_id(tok: &str, line: usize, column: usize) -> Result<AgentId, Error> {
         .map_err(|_| parse_err(line, column, ParseReason::BadId(tok.into())))
 }
 
-/// Tokens separated by whitespace or commas, each with its 1-based character column.
-fn tokens(line: &str) -> impl Iterator<Item = (usize, &str)> {
+/// Tokens separated by whitespace or commas (and, for edge lists, `->`), each with its 1-based
+/// column counted in characters, so error positions match what an editor shows.
+fn tokens(line: &str, arrow: bool) -> Vec<(usize, &str)> {
     let mut out = Vec::new();
-    let mut start: Option<(usize, usize)> = None; // (byte, column)
-    let mut col = 0;
-    for (byte, ch) in line.char_indices() {
-        col += 1;
-        let sep = ch.is_whitespace() || ch == ',';
+    let mut start: Option<(usize, usize)> = None; // (byte, column) of the current token
+    let mut chars = line.char_indices().enumerate().peekable();
+    while let Some((i, (byte, ch))) = chars.next() {
+        let col = i + 1;
+        let is_arrow =
+            arrow && ch == '-' && line.get(byte + 1..).is_some_and(|r| r.starts_with('>'));
+        let sep = ch.is_whitespace() || ch == ',' || is_arrow;
         match (sep, start) {
             (false, None) => start = Some((byte, col)),
             (true, Some((b, c))) => {
@@ -523,11 +507,14 @@ fn tokens(line: &str) -> impl Iterator<Item = (usize, &str)> {
             }
             _ => {}
         }
+        if is_arrow {
+            chars.next(); // the '>'
+        }
     }
     if let Some((b, c)) = start {
         out.push((c, line.get(b..).unwrap_or("")));
     }
-    out.into_iter()
+    out
 }
 
 #[cfg(test)]
@@ -604,6 +591,35 @@ Edge from 4 to 3 added\nNetwork adjacency matrix\n 0 1 0 1\n 1 0 1 0\n 0 1 0 1\n
             })
         ));
         assert!(Graph::parse_edge_list("70000 1").is_err());
+        assert!(Graph::parse_edge_list("1->2->3").is_err());
+        assert!(Graph::parse_edge_list("1 - 2").is_err());
+        // Columns count characters, not bytes.
+        assert_eq!(
+            Graph::parse_edge_list("1 2\n\u{e9}1 2").unwrap_err(),
+            Error::Parse {
+                line: 2,
+                column: 1,
+                reason: ParseReason::BadId("\u{e9}1".into())
+            }
+        );
+        assert_eq!(
+            Graph::parse_edge_list("\u{e9}\u{e9} 1 -> x").unwrap_err(),
+            Error::Parse {
+                line: 1,
+                column: 1,
+                reason: ParseReason::BadEdge
+            }
+        );
+        assert_eq!(
+            Graph::parse_edge_list("1 -> x").unwrap_err(),
+            Error::Parse {
+                line: 1,
+                column: 6,
+                reason: ParseReason::BadId("x".into())
+            }
+        );
+        let g = Graph::parse_edge_list("1,2\n2->3\n3-> 1").unwrap();
+        assert_eq!(g.edge_count(), 3);
         assert!(Graph::parse_edge_list("1->").is_err());
         assert!(Graph::parse_edge_list("->2").is_err());
     }

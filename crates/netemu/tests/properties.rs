@@ -400,3 +400,38 @@ proptest! {
         prop_assert_eq!(s.dropped_queue + s.dropped_model + s.dropped_in_flight, 0);
     }
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 512, ..ProptestConfig::default() })]
+
+    /// Loaders never panic, whatever the text: they return a graph or a positioned error.
+    #[test]
+    fn loaders_never_panic(text in "[0-9 ,\\->#\\n\u{e9}x]{0,80}", first in any::<u16>()) {
+        let _ = Graph::parse_edge_list(&text);
+        let _ = Graph::parse_adjacency(&text, first);
+    }
+
+    #[test]
+    fn loaders_never_panic_on_any_string(text in any::<String>()) {
+        let _ = Graph::parse_edge_list(&text);
+        let _ = Graph::parse_adjacency(&text, 1);
+    }
+
+    /// Whatever is printed parses back to the same graph.
+    #[test]
+    fn adjacency_print_parse_round_trip(edges in edges_strategy()) {
+        let mut g = Graph::with_agents(AgentId::range(1, usize::from(N)));
+        for (s, d, _) in edges {
+            let _ = g.add_edge(Edge::new(s, d));
+        }
+        let text = g.display_matrix().to_string();
+        prop_assert_eq!(Graph::parse_adjacency(&text, 1).unwrap(), g.clone());
+        let list: String = g.edges().map(|e| format!("{e}\n")).collect();
+        let back = Graph::parse_edge_list(&list).unwrap();
+        prop_assert_eq!(back.edges().collect::<Vec<_>>(), g.edges().collect::<Vec<_>>());
+        // Rows of L sum to zero.
+        for row in g.laplacian() {
+            prop_assert_eq!(row.iter().sum::<i64>(), 0);
+        }
+    }
+}
