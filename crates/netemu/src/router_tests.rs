@@ -1,7 +1,6 @@
 use super::*;
 use crate::model::{Bandwidth, GilbertElliott, Loss, RateUnit};
-use std::cell::RefCell;
-use std::rc::Rc;
+use std::sync::{Arc, Mutex};
 
 const T0: Duration = Duration::ZERO;
 
@@ -481,7 +480,7 @@ fn trace_sees_sends_drops_duplicates_and_deliveries() {
         Drop(Edge, DropReason, u32),
         Del(Edge, u32),
     }
-    let log = Rc::new(RefCell::new(Vec::new()));
+    let log = Arc::new(Mutex::new(Vec::new()));
     let sink = log.clone();
     let mut r = router(
         RouterConfig {
@@ -499,7 +498,7 @@ fn trace_sees_sends_drops_duplicates_and_deliveries() {
     )
     .unwrap();
     r.set_trace(Some(Box::new(move |e: &TraceEvent<'_, u32>| {
-        sink.borrow_mut().push(match *e {
+        sink.lock().unwrap().push(match *e {
             TraceEvent::Sent {
                 from, to, payload, ..
             } => Ev::Sent(from.0, to.iter().map(|a| a.0).collect(), *payload),
@@ -521,7 +520,7 @@ fn trace_sees_sends_drops_duplicates_and_deliveries() {
     let e12 = Edge::new(1, 2);
     let e13 = Edge::new(1, 3);
     assert_eq!(
-        *log.borrow(),
+        *log.lock().unwrap(),
         vec![
             Ev::Sent(1, vec![2, 3], 5),
             Ev::Dup(e13),
@@ -532,7 +531,7 @@ fn trace_sees_sends_drops_duplicates_and_deliveries() {
     );
     r.set_trace(None);
     r.handle_packet(T0, a(1), 6).unwrap();
-    assert_eq!(log.borrow().len(), 4);
+    assert_eq!(log.lock().unwrap().len(), 4);
 }
 
 #[test]
@@ -618,4 +617,10 @@ fn per_agent_fifo_capacity_shrinks_by_policy() {
         assert!(r.set_fifo_capacity(a(2), 0).is_err());
         assert_eq!(r.set_fifo_capacity(a(9), 1), Err(Error::UnknownAgent(a(9))));
     }
+}
+
+#[test]
+fn router_is_send() {
+    fn send<T: Send>() {}
+    send::<Router<[u8; 30]>>();
 }

@@ -49,8 +49,9 @@ pub enum TraceEvent<'a, P> {
     },
 }
 
-/// The hook type for [`Router::set_trace`](crate::Router::set_trace).
-pub type TraceHook<P> = Box<dyn FnMut(&TraceEvent<'_, P>)>;
+/// The hook type for [`Router::set_trace`](crate::Router::set_trace). `Send`, so a router can
+/// live in a tokio task.
+pub type TraceHook<P> = Box<dyn FnMut(&TraceEvent<'_, P>) + Send>;
 
 /// An owned copy of a [`TraceEvent`], as kept by the router's trace buffer.
 #[derive(Debug, Clone, PartialEq, Eq)]

@@ -6,8 +6,8 @@ use netemu::{
     AgentId, Bandwidth, DropReason, GilbertElliott, Graph, LinkModel, Loss, Partition, Router,
     RouterConfig, TraceEvent,
 };
-use std::cell::Cell;
-use std::rc::Rc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 struct Fnv(u64);
@@ -82,10 +82,10 @@ fn scenario(seed: u64) -> (u64, u64) {
         end: Duration::from_millis(450),
     })
     .unwrap();
-    let hash = Rc::new(Cell::new(0xCBF2_9CE4_8422_2325u64));
+    let hash = Arc::new(AtomicU64::new(0xCBF2_9CE4_8422_2325u64));
     let sink = hash.clone();
     r.set_trace(Some(Box::new(move |e: &TraceEvent<'_, u32>| {
-        let mut h = Fnv(sink.get());
+        let mut h = Fnv(sink.load(Ordering::Relaxed));
         let ns = |d: Duration| d.as_nanos() as u64;
         match *e {
             TraceEvent::Sent {
@@ -132,7 +132,7 @@ fn scenario(seed: u64) -> (u64, u64) {
                 h.eat(u64::from(*payload));
             }
         }
-        sink.set(h.0);
+        sink.store(h.0, Ordering::Relaxed);
     })));
     let mut payload = 0u32;
     for step in 0..1000u64 {
@@ -151,7 +151,7 @@ fn scenario(seed: u64) -> (u64, u64) {
         while r.poll_any(t).is_some() {}
     }
     while r.poll_any(Duration::MAX).is_some() {}
-    (hash.get(), r.stats().delivered)
+    (hash.load(Ordering::Relaxed), r.stats().delivered)
 }
 
 #[test]

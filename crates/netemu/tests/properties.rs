@@ -6,9 +6,8 @@ use netemu::{
     Partition, Router, RouterConfig, TraceEvent,
 };
 use proptest::prelude::*;
-use std::cell::RefCell;
 use std::collections::{BTreeMap, BTreeSet};
-use std::rc::Rc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 const N: u16 = 6;
@@ -142,10 +141,10 @@ enum Rec {
     Del(Duration, Edge, Duration, u64),
 }
 
-fn record(log: &Rc<RefCell<Vec<Rec>>>) -> netemu::TraceHook<u64> {
+fn record(log: &Arc<Mutex<Vec<Rec>>>) -> netemu::TraceHook<u64> {
     let log = log.clone();
     Box::new(move |e: &TraceEvent<'_, u64>| {
-        log.borrow_mut().push(match *e {
+        log.lock().unwrap().push(match *e {
             TraceEvent::Sent {
                 at,
                 from,
@@ -266,7 +265,7 @@ proptest! {
         };
         let mut results = Vec::new();
         for _ in 0..2 {
-            let log = Rc::new(RefCell::new(Vec::new()));
+            let log = Arc::new(Mutex::new(Vec::new()));
             let mut r = build(cfg.clone(), &edges, any_model_opt);
             r.set_trace(Some(record(&log)));
             r.schedule_partition(Partition {
@@ -276,7 +275,7 @@ proptest! {
             }).unwrap();
             let mut out = run(&mut r, &ops, any_model_opt);
             drain_all(&mut r, &mut out);
-            let trace = log.borrow().clone();
+            let trace = log.lock().unwrap().clone();
             results.push((out, trace, r.stats()));
         }
         prop_assert_eq!(&results[0], &results[1]);
