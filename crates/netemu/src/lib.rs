@@ -53,6 +53,20 @@
 //! sans-IO recorder, [`Router::set_trace_buffer`] keeps owned [`TraceRecord`]s drained with
 //! [`Router::poll_trace`]; when full it drops the oldest and counts it
 //! ([`RouterStats::trace_dropped`]).
+//!
+//! # Layout
+//! [`graph`] is plain data: loaders (edge lists, adjacency matrices, ring, line, star, complete,
+//! grid, k-nearest) and exports (adjacency matrix, `L = D_out − A` with out-degrees as in
+//! eq. 8.9/8.11, the startup printout of figure 4.1). [`model`] holds the per-edge link models,
+//! [`stats`] the counters, [`trace`] the events; the router ties them together.
+//!
+//! # Deliberately absent
+//! - Removing an agent: agents are permanent once added (their slot indices are baked into
+//!   out-lists and queued packets); take its edges away instead.
+//! - Partitions reaching into the air: a partition drops what is *sent* across it during its
+//!   window; packets already in the air when it opens still arrive.
+//! - Any notion of radio addresses: an [`AgentId`] is the computation's name for an agent, and
+//!   mapping it to a Crazyflie is the caller's business.
 #![cfg_attr(
     not(test),
     deny(
