@@ -552,6 +552,8 @@ impl<P: Clone> Router<P> {
         Ok(id)
     }
 
+    /// Cancels a partition. One whose window has closed may already have been forgotten, in
+    /// which case this says [`Error::UnknownPartition`].
     pub fn cancel_partition(&mut self, id: PartitionId) -> Result<(), Error> {
         self.partitions
             .remove(&id)
