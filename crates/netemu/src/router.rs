@@ -714,14 +714,23 @@ impl<P: Clone> Router<P> {
 
     #[inline]
     fn push_fifo(&mut self, dst: u32, q: Queued<P>, at_ns: u64) {
+        if let Some(a) = self.agents.get_mut(dst as usize) {
+            if a.fifo.len() < a.fifo_capacity {
+                a.fifo.push_back(q);
+                a.stats.queue_depth_max = a.stats.queue_depth_max.max(a.fifo.len());
+                return;
+            }
+        }
+        self.push_full_fifo(dst, q, at_ns);
+    }
+
+    /// The overflow half of `push_fifo`, kept out of line so the common case inlines small.
+    #[cold]
+    #[inline(never)]
+    fn push_full_fifo(&mut self, dst: u32, q: Queued<P>, at_ns: u64) {
         let Some(a) = self.agents.get_mut(dst as usize) else {
             return;
         };
-        if a.fifo.len() < a.fifo_capacity {
-            a.fifo.push_back(q);
-            a.stats.queue_depth_max = a.stats.queue_depth_max.max(a.fifo.len());
-            return;
-        }
         match self.cfg.overflow {
             OverflowPolicy::DropOldest => {
                 let old = a.fifo.pop_front();
