@@ -90,6 +90,8 @@ pub use error::{Error, ParseReason};
 pub use graph::Graph;
 pub use id::{AgentId, Edge};
 pub use model::{Bandwidth, GilbertElliott, LinkModel, Loss, RateUnit};
-pub use router::{Delivery, OverflowPolicy, Partition, PartitionId, Router, RouterConfig};
+pub use router::{
+    Delivery, OverflowPolicy, Partition, PartitionId, Router, RouterConfig, MAX_FIFO_CAPACITY,
+};
 pub use stats::{AgentStats, EdgeStats, Latency, LatencyHistogram, RouterStats};
 pub use trace::{DropReason, TraceEvent, TraceHook, TraceRecord};

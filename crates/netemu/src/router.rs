@@ -28,7 +28,8 @@ pub enum OverflowPolicy {
 pub struct RouterConfig {
     /// Master seed; each edge's stream is derived from it and the edge's two ids.
     pub seed: u64,
-    /// Packets each agent's FIFO holds (at least 1); see also [`Router::set_fifo_capacity`].
+    /// Packets each agent's FIFO holds, `1..=`[`MAX_FIFO_CAPACITY`]; see also
+    /// [`Router::set_fifo_capacity`].
     pub fifo_capacity: usize,
     pub overflow: OverflowPolicy,
     /// Delayed packets in the air, all edges together; one more is dropped and counted.
@@ -150,6 +151,10 @@ struct PartitionState {
 
 const NO_SLOT: u32 = u32::MAX;
 
+/// Largest FIFO the router will allocate for one agent (FIFOs are allocated up front, so an
+/// absurd capacity in a config file must be refused rather than attempted).
+pub const MAX_FIFO_CAPACITY: usize = 1 << 20;
+
 /// The sans-IO router. See the crate docs for the rules it keeps.
 pub struct Router<P> {
     cfg: RouterConfig,
@@ -195,8 +200,10 @@ fn dur(ns: u64) -> Duration {
 
 impl<P: Clone> Router<P> {
     pub fn new(cfg: RouterConfig) -> Result<Self, Error> {
-        if cfg.fifo_capacity == 0 {
-            return Err(Error::InvalidConfig("fifo_capacity must be at least 1"));
+        if cfg.fifo_capacity == 0 || cfg.fifo_capacity > MAX_FIFO_CAPACITY {
+            return Err(Error::InvalidConfig(
+                "fifo_capacity must be in 1..=MAX_FIFO_CAPACITY",
+            ));
         }
         Ok(Router {
             cfg,
@@ -292,8 +299,10 @@ impl<P: Clone> Router<P> {
     /// the excess as the overflow policy would (oldest first, or newest first), counted as queue
     /// drops.
     pub fn set_fifo_capacity(&mut self, agent: AgentId, capacity: usize) -> Result<(), Error> {
-        if capacity == 0 {
-            return Err(Error::InvalidConfig("fifo capacity must be at least 1"));
+        if capacity == 0 || capacity > MAX_FIFO_CAPACITY {
+            return Err(Error::InvalidConfig(
+                "fifo capacity must be in 1..=MAX_FIFO_CAPACITY",
+            ));
         }
         let slot = self.slot(agent)?;
         let at_ns = self.now_ns;

@@ -118,11 +118,17 @@ fn errors_are_typed_and_change_nothing() {
         Err(Error::InvalidModel(_))
     ));
     assert_eq!(r.link_model(Edge::new(1, 2)), None);
-    assert!(Router::<u8>::new(RouterConfig {
-        fifo_capacity: 0,
-        ..RouterConfig::default()
-    })
-    .is_err());
+    for bad in [0, MAX_FIFO_CAPACITY + 1, usize::MAX] {
+        assert!(Router::<u8>::new(RouterConfig {
+            fifo_capacity: bad,
+            ..RouterConfig::default()
+        })
+        .is_err());
+        assert!(r.set_fifo_capacity(a(1), bad).is_err());
+    }
+    r.set_trace_buffer(usize::MAX); // grows on demand, never preallocates
+    r.handle_packet(T0, a(1), 0).unwrap();
+    assert!(r.poll_trace().is_some());
     let mut small = Router::<u8>::new(RouterConfig {
         max_agents: 2,
         max_edges: 1,

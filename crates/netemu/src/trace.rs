@@ -154,9 +154,10 @@ impl<P: Clone> Tracer<P> {
 
     /// `0` turns the buffer off (and discards what it held).
     pub(crate) fn set_buffer(&mut self, capacity: usize) {
+        // Grow on demand up to `capacity`: preallocating a huge capacity could abort.
         self.buf = (capacity > 0).then(|| {
             (
-                std::collections::VecDeque::with_capacity(capacity),
+                std::collections::VecDeque::with_capacity(capacity.min(1024)),
                 capacity,
             )
         });
