@@ -640,6 +640,11 @@ impl<P: Clone> Router<P> {
             es.stats.sent += 1;
             self.totals.sent += 1;
             let gen = es.gen;
+            let fast = link.ideal && !cut_possible;
+            if fast {
+                // Counted into the edge's custody here; the modelled path counts in `place`.
+                es.stats.enter();
+            }
             if let Some(d) = self.agents.get_mut(link.dst as usize) {
                 d.stats.addressed += 1;
             }
@@ -650,7 +655,7 @@ impl<P: Clone> Router<P> {
                 edge: link.edge,
                 gen,
             };
-            if link.ideal && !cut_possible {
+            if fast {
                 self.push_fifo(link.dst, q, now_ns);
             } else {
                 self.send_modelled(now_ns, *link, q);
@@ -692,11 +697,19 @@ impl<P: Clone> Router<P> {
     fn place(&mut self, now_ns: u64, dst: u32, q: Queued<P>, at: Departure) {
         match at {
             Departure::Backlogged => self.count_drop(dst, &q, DropReason::Backlog, now_ns),
-            Departure::At(at_ns) if at_ns <= now_ns => self.push_fifo(dst, q, now_ns),
+            Departure::At(at_ns) if at_ns <= now_ns => {
+                if let Some(es) = self.edge_of(&q) {
+                    es.stats.enter();
+                }
+                self.push_fifo(dst, q, now_ns)
+            }
             Departure::At(at_ns) => {
                 if self.air.len() >= self.cfg.max_in_flight {
                     self.count_drop(dst, &q, DropReason::InFlightLimit, now_ns);
                     return;
+                }
+                if let Some(es) = self.edge_of(&q) {
+                    es.stats.enter();
                 }
                 if let Some(a) = self.agents.get_mut(dst as usize) {
                     a.stats.in_flight += 1;
@@ -773,6 +786,10 @@ impl<P: Clone> Router<P> {
         bump!(self.totals);
         if let Some(es) = self.edge_of(q) {
             bump!(es.stats);
+            if reason == DropReason::QueueFull {
+                // Only a FIFO overflow drops a copy the edge already had in custody.
+                es.stats.queued = es.stats.queued.saturating_sub(1);
+            }
         }
         if self.tracer.active() {
             self.tracer.emit(&TraceEvent::Dropped {
@@ -863,6 +880,7 @@ impl<P: Clone> Router<P> {
         self.totals.delivered += 1;
         if let Some(es) = self.edge_of(&q) {
             es.stats.delivered += 1;
+            es.stats.queued = es.stats.queued.saturating_sub(1);
             es.stats.latency.record(latency);
         }
         if self.tracer.active() {

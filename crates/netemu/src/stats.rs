@@ -160,7 +160,19 @@ pub struct EdgeStats {
     pub dropped_in_flight: u64,
     /// Extra copies the model made.
     pub duplicated: u64,
+    /// Copies of this edge waiting now, in the air or in the destination FIFO.
+    pub queued: usize,
+    /// The most that were ever waiting at once.
+    pub queued_max: usize,
     pub latency: Latency,
+}
+
+impl EdgeStats {
+    #[inline]
+    pub(crate) fn enter(&mut self) {
+        self.queued += 1;
+        self.queued_max = self.queued_max.max(self.queued);
+    }
 }
 
 /// Counters for one agent. `sent` counts packets the agent handed in (before fan-out); the rest

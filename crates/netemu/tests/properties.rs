@@ -297,7 +297,22 @@ proptest! {
         };
         let mut r = build(cfg, &edges, ordered_model);
         let mut out = run(&mut r, &ops, ordered_model);
+        // No edge was removed, so every edge balances on its own, with its queue depth.
+        let s = r.stats();
+        let mut waiting = 0;
+        for (e, st) in r.all_edge_stats() {
+            prop_assert_eq!(
+                st.sent + st.duplicated,
+                st.delivered + st.dropped_queue + st.dropped_model + st.dropped_in_flight
+                    + st.queued as u64,
+                "edge {}", e
+            );
+            prop_assert!(st.queued <= st.queued_max);
+            waiting += st.queued;
+        }
+        prop_assert_eq!(waiting, s.in_flight + s.queued);
         drain_all(&mut r, &mut out);
+        prop_assert!(r.all_edge_stats().all(|(_, st)| st.queued == 0));
         // Payloads grow with send order, so per (src, dst) they must arrive increasing.
         let mut last: BTreeMap<(u16, u16), u64> = BTreeMap::new();
         for (to, from, p, _) in out {
@@ -432,5 +447,36 @@ proptest! {
         for row in g.laplacian() {
             prop_assert_eq!(row.iter().sum::<i64>(), 0);
         }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 128, ..ProptestConfig::default() })]
+
+    /// With every kind of model but no graph change, each edge balances on its own, including
+    /// copies in its custody (air or FIFO).
+    #[test]
+    fn per_edge_accounting_under_any_model(
+        seed in any::<u64>(),
+        edges in edges_strategy(),
+        ops in proptest::collection::vec(op(false), 0..300),
+        cap in 1usize..6,
+        in_flight in 1usize..32,
+    ) {
+        let cfg = RouterConfig { seed, fifo_capacity: cap, max_in_flight: in_flight, ..RouterConfig::default() };
+        let mut r = build(cfg, &edges, any_model_opt);
+        let _ = run(&mut r, &ops, any_model_opt);
+        let s = r.stats();
+        let mut waiting = 0;
+        for (e, st) in r.all_edge_stats() {
+            prop_assert_eq!(
+                st.sent + st.duplicated,
+                st.delivered + st.dropped_queue + st.dropped_model + st.dropped_in_flight
+                    + st.queued as u64,
+                "edge {}", e
+            );
+            waiting += st.queued;
+        }
+        prop_assert_eq!(waiting, s.in_flight + s.queued);
     }
 }
