@@ -26,6 +26,7 @@
 
 pub mod crazyradio;
 pub mod fake;
+pub mod sim;
 pub mod thread;
 pub mod usb_backend;
 
