@@ -25,3 +25,4 @@
 )]
 
 pub mod radio;
+pub mod scheduler;

@@ -1,0 +1,1811 @@
+//! The sans-IO scheduler core for one radio.
+//!
+//! [`Core`] owns every per-Crazyflie slot, queue, Safelink state machine and request tracker,
+//! and decides what goes on the air next. It never touches a radio, a clock or a channel:
+//! [`Core::poll_action`] returns the next [`Action`] for `now`, the caller performs it and reports
+//! with [`Core::handle_result`]; what came down (downlink packets, finished requests, link
+//! events) is collected with [`Core::poll_event`]. Time is a `Duration` since an epoch of the
+//! caller's choosing. One action is outstanding at a time (the radio is half-duplex).
+//!
+//! # Priority order (checked every action)
+//! 1. **Emergency stops**: the broadcast and unicast steps of every pending stop, repeated
+//!    [`CoreConfig::estop_repeats`] times. Nothing else goes out while a step is left. The only
+//!    thing that can precede an estop unicast to a CF is the Safelink resend of that CF's
+//!    previous, un-acked packet (a single exchange the link requires); the broadcast copy goes
+//!    out before it.
+//! 2. **Broadcast positions**: packed-position packets for channel groups (see below).
+//! 3. **Unicast positions**, earliest arrival first.
+//! 4. **Setpoints** (fresh ones, and keepalives of the latest one) and **emergency-stop watchdog
+//!    keepalives**, earliest due first.
+//! 5. **Traffic and polls**: requests, send-only packets and null polls, round robin over the
+//!    CFs that have any (one exchange per CF per round: deficit round robin with a quantum of
+//!    one exchange, since an exchange costs the same whatever its size). Within a CF's turn:
+//!    a request whose port is free, else a send-only packet, else a poll.
+//!
+//! Classes 3–5 pick, among the candidates that are due, one on the channel and rate the dongle
+//! is already on (within [`CoreConfig::affinity_slack`] for 3–4; within the round for 5), which
+//! groups CFs by channel and saves settings control transfers, without letting anyone wait more
+//! than one slack or one round for it.
+//!
+//! A CF whose exchanges keep failing is backed off (exponentially, capped), so a dead vehicle
+//! cannot take the air from the others; its link is declared lost by Safelink's own rules and
+//! reconnected after [`CoreConfig::reconnect_after`].
+//!
+//! # Positions
+//! A CF's [`PositionFormat`] decides the bytes. Packed formats (`StockPacked`: 4 per packet;
+//! `StockPosePacked`: 2) are broadcast when the radio can broadcast and at least two CFs share
+//! channel, rate and format (and their address low bytes, which key the items, are distinct);
+//! otherwise (also for every CF whose low byte another CF in the group shares: it would take
+//! that CF's item as its own) the CF gets unicast (ext position / ext pose / thesis port 12). A group is sent
+//! when every member that has a position has a fresh one, or [`CoreConfig::coalesce_window`]
+//! after the oldest fresh one arrived. Packets of equal length (≥ 17 bytes) go in pairs, one
+//! USB transfer per two packets; items are spread evenly over ⌈n/k⌉ packets so that pairs are
+//! possible. Only fresh positions are sent: a CF's estimator never fuses one measurement twice.
+//!
+//! # Polling (adaptive)
+//! Every unicast exchange is a poll (the ack carries downlink). A CF's poll interval halves when
+//! an ack carries data and grows by a quarter when it comes back empty, between
+//! [`PollConfig::min_interval`] and a cap: [`PollConfig::awaiting_reply_interval`] while a request
+//! waits for its reply, [`PollConfig::busy_interval`] while the CF has log or computation
+//! traffic (configured, or seen in the last second), [`PollConfig::idle_interval`] otherwise
+//! (the floor rate: 10 Hz by default). Polls are class 5, so round robin keeps a chatty CF from
+//! starving the others.
+//!
+//! # Invariants
+//! - Latest wins for positions and setpoints: a slot holds one value; a stale value is never
+//!   sent after a fresh one (older mocap times are refused, a slot is consumed when sent, and a
+//!   Safelink resend repeats the in-flight bytes before anything newer goes).
+//! - Every queue is bounded and says where it is built what happens when full.
+//! - At most one request in flight per (CF, port). A lost ack makes Safelink resend the same
+//!   bytes; that is not a request retry. Only a reply timeout is.
+//! - Ack payloads are untrusted: decoded with `crtp::Message::decode`, errors counted, never a
+//!   panic.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::sync::Arc;
+use std::time::Duration;
+
+use arrayvec::ArrayVec;
+use crtp::localization::{Localization, PackedPose, PackedPosition};
+use crtp::safelink::{Ack, Frame, LinkConfig, LinkEvent, LinkState, Safelink, Timestamp};
+use crtp::supervisor::Supervisor;
+use crtp::thesis::ThesisCommander;
+use crtp::uri::{Address, DataRate, RadioChannel};
+use crtp::{Channel, Direction, Message, Port, MAX_PACKET};
+
+use super::stats::{CfStats, RadioSchedStats, SchedulerStats};
+use crate::radio::{AckReply, BroadcastTarget, RadioError, Target};
+
+/// Core events kept for the caller to drain. The task drains after every action, so this only
+/// fills if the caller forgets; when full the oldest event is dropped and counted.
+const EVENT_CAPACITY: usize = 1024;
+/// Estop steps pending at once. A stop for all CFs at most (2 packets × CFs + 2 × groups) ×
+/// repeats; beyond this the newest steps are not added (an earlier stop already covers them).
+const ESTOP_STEP_CAPACITY: usize = 4096;
+/// Shortest packed broadcast packet the dongle can pair (two halves of 17–32 bytes).
+const MIN_PAIR_LEN: usize = 17;
+/// How long downlink log or computation traffic keeps a CF "busy" for polling.
+const BUSY_HOLD: Duration = Duration::from_secs(1);
+/// Longest `Idle` the core asks for, so housekeeping runs at least this often.
+const MAX_IDLE: Duration = Duration::from_secs(1);
+
+/// A Crazyflie's stable id within one scheduler.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct CfId(pub u32);
+
+/// Identifies one request across [`Core::request`] and [`Event::RequestDone`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RequestId(pub u64);
+
+/// A position in the firmware's frame (the caller converts), metres and radians, with the mocap
+/// time it was measured at (same epoch as the scheduler's `now`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Position {
+    pub x: f32,
+    pub y: f32,
+    pub z: f32,
+    pub yaw: f32,
+    pub t_mocap: Duration,
+}
+
+/// How a CF wants its positions. Adding a packed format means a new [`PackedFormat`] variant.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Default)]
+pub enum PositionFormat {
+    /// Localization ch 2, 4 positions per packet (broadcast), ch 0 ext position for unicast.
+    #[default]
+    StockPacked,
+    /// Localization type 9, 2 poses per packet (broadcast), type 8 ext pose for unicast.
+    StockPosePacked,
+    /// Thesis port 12 ch 0, always unicast.
+    ThesisUnicast,
+}
+
+impl PositionFormat {
+    pub fn packed(self) -> Option<PackedFormat> {
+        match self {
+            PositionFormat::StockPacked => Some(PackedFormat::ExtPosition),
+            PositionFormat::StockPosePacked => Some(PackedFormat::ExtPose),
+            PositionFormat::ThesisUnicast => None,
+        }
+    }
+}
+
+/// A broadcastable packed format: items keyed by address low byte.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum PackedFormat {
+    ExtPosition,
+    ExtPose,
+}
+
+impl PackedFormat {
+    pub fn per_packet(self) -> usize {
+        match self {
+            PackedFormat::ExtPosition => crtp::localization::MAX_PACKED_POSITIONS,
+            PackedFormat::ExtPose => crtp::localization::MAX_PACKED_POSES,
+        }
+    }
+
+    /// Bytes on the air for `n` items (header included).
+    pub fn packet_len(self, n: usize) -> usize {
+        match self {
+            PackedFormat::ExtPosition => 1 + 7 * n,
+            PackedFormat::ExtPose => 2 + 11 * n,
+        }
+    }
+
+    /// Encode the items that can be encoded; the ids of those that cannot are returned too.
+    fn encode(self, items: &[(u8, Position)]) -> (Option<Frame>, usize) {
+        let mut bad = 0;
+        let msg = match self {
+            PackedFormat::ExtPosition => {
+                let positions = items
+                    .iter()
+                    .filter_map(|(id, p)| {
+                        let r = PackedPosition::from_m(*id, [p.x, p.y, p.z]).ok();
+                        bad += usize::from(r.is_none());
+                        r
+                    })
+                    .take(crtp::localization::MAX_PACKED_POSITIONS)
+                    .collect::<ArrayVec<_, 4>>();
+                if positions.is_empty() {
+                    return (None, bad);
+                }
+                Localization::ExtPositionPacked { positions }
+            }
+            PackedFormat::ExtPose => {
+                let poses = items
+                    .iter()
+                    .filter_map(|(id, p)| {
+                        let r = PackedPose::from_m(*id, [p.x, p.y, p.z], yaw_quat(p.yaw)).ok();
+                        bad += usize::from(r.is_none());
+                        r
+                    })
+                    .take(crtp::localization::MAX_PACKED_POSES)
+                    .collect::<ArrayVec<_, 2>>();
+                if poses.is_empty() {
+                    return (None, bad);
+                }
+                Localization::ExtPosePacked { poses }
+            }
+        };
+        (Message::Localization(msg).to_bytes().ok(), bad)
+    }
+}
+
+/// `[x, y, z, w]` for a rotation of `yaw` about z.
+fn yaw_quat(yaw: f32) -> [f32; 4] {
+    let h = yaw * 0.5;
+    [0.0, 0.0, h.sin(), h.cos()]
+}
+
+/// Which packets an emergency stop (and its watchdog keepalive) uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum EstopPacket {
+    /// Supervisor port 9 (protocol ≥ 12).
+    #[default]
+    Supervisor,
+    /// Localization generic types 3/4 (protocol < 12; deprecated on 12).
+    Localization,
+    /// Both, for a mixed fleet.
+    Both,
+}
+
+/// Which CFs an emergency stop is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum EstopTarget {
+    One(CfId),
+    All,
+}
+
+/// Adaptive polling bounds (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PollConfig {
+    pub min_interval: Duration,
+    pub awaiting_reply_interval: Duration,
+    pub busy_interval: Duration,
+    pub idle_interval: Duration,
+}
+
+impl Default for PollConfig {
+    fn default() -> Self {
+        PollConfig {
+            min_interval: Duration::from_millis(1),
+            awaiting_reply_interval: Duration::from_millis(2),
+            busy_interval: Duration::from_millis(10),
+            idle_interval: Duration::from_millis(100),
+        }
+    }
+}
+
+/// Per-radio scheduling policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CoreConfig {
+    /// The dongle can broadcast (from `RadioInfo::capabilities`); turned off by the core if a
+    /// broadcast is refused as unsupported.
+    pub broadcast: bool,
+    /// The dongle is in inline mode: settings changes cost no control transfer.
+    pub inline_mode: bool,
+    pub coalesce_window: Duration,
+    pub estop_repeats: u8,
+    pub estop_packet: EstopPacket,
+    pub poll: PollConfig,
+    pub affinity_slack: Duration,
+    /// Back a CF off after this many consecutive failed exchanges…
+    pub backoff_after_failures: u32,
+    /// …by 1 ms, doubling per further failure, up to this.
+    pub max_backoff: Duration,
+    /// Wait this long after a lost link (or failed handshake) before reconnecting.
+    pub reconnect_after: Duration,
+    pub max_cfs: usize,
+}
+
+impl Default for CoreConfig {
+    fn default() -> Self {
+        CoreConfig {
+            broadcast: true,
+            inline_mode: false,
+            coalesce_window: Duration::from_millis(2),
+            estop_repeats: 5,
+            estop_packet: EstopPacket::Supervisor,
+            poll: PollConfig::default(),
+            affinity_slack: Duration::from_millis(3),
+            backoff_after_failures: 3,
+            max_backoff: Duration::from_millis(50),
+            reconnect_after: Duration::from_millis(500),
+            max_cfs: 64,
+        }
+    }
+}
+
+/// One Crazyflie's configuration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CfConfig {
+    pub target: Target,
+    pub link: LinkConfig,
+    pub position_format: PositionFormat,
+    /// Re-send the latest setpoint at least this often (the firmware's commander watchdog
+    /// levels out after 500 ms without one).
+    pub setpoint_keepalive: Duration,
+    /// Send the emergency-stop watchdog keepalive this often (the firmware stops after 1 s
+    /// without one once armed by the first); `None`: never arm it.
+    pub estop_watchdog: Option<Duration>,
+    /// Log blocks or computation are active: poll at least at the busy rate.
+    pub downlink_busy: bool,
+    /// Send-only FIFO capacity (drop-oldest when full).
+    pub send_only_capacity: usize,
+    /// Request queue capacity (a request beyond it fails with `Busy`).
+    pub request_capacity: usize,
+}
+
+impl CfConfig {
+    pub fn new(target: Target) -> CfConfig {
+        CfConfig {
+            target,
+            link: LinkConfig::default(),
+            position_format: PositionFormat::default(),
+            setpoint_keepalive: Duration::from_millis(100),
+            estop_watchdog: None,
+            downlink_busy: false,
+            send_only_capacity: 32,
+            request_capacity: 16,
+        }
+    }
+}
+
+/// A predicate over a reply's payload.
+pub type PayloadPredicate = Arc<dyn Fn(&[u8]) -> bool + Send + Sync>;
+
+/// How to recognise a request's reply: port and channel, plus a payload prefix or a predicate
+/// over the payload.
+#[derive(Clone)]
+pub enum ReplyMatcher {
+    Prefix {
+        port: Port,
+        channel: Channel,
+        prefix: ArrayVec<u8, { crtp::MAX_PAYLOAD }>,
+    },
+    Custom {
+        port: Port,
+        channel: Channel,
+        matches: PayloadPredicate,
+    },
+}
+
+impl core::fmt::Debug for ReplyMatcher {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            ReplyMatcher::Prefix {
+                port,
+                channel,
+                prefix,
+            } => write!(f, "Prefix({port:?}, {channel:?}, {prefix:02x?})"),
+            ReplyMatcher::Custom { port, channel, .. } => {
+                write!(f, "Custom({port:?}, {channel:?})")
+            }
+        }
+    }
+}
+
+impl ReplyMatcher {
+    /// A reply on the request's own port and channel whose payload starts with the request's
+    /// first `n` payload bytes (the common CRTP shape: replies echo the command byte).
+    pub fn echo_prefix(request: &[u8], n: usize) -> Option<ReplyMatcher> {
+        let (&h, payload) = request.split_first()?;
+        let header = crtp::Header::from_byte(h);
+        Some(ReplyMatcher::Prefix {
+            port: header.port,
+            channel: header.channel,
+            prefix: payload
+                .iter()
+                .copied()
+                .take(n.min(crtp::MAX_PAYLOAD))
+                .collect(),
+        })
+    }
+
+    /// `frame`: header (link bits ignored) and payload.
+    pub fn matches(&self, frame: &[u8]) -> bool {
+        let Some((&h, payload)) = frame.split_first() else {
+            return false;
+        };
+        let header = crtp::Header::from_byte(h);
+        match self {
+            ReplyMatcher::Prefix {
+                port,
+                channel,
+                prefix,
+            } => header.port == *port && header.channel == *channel && payload.starts_with(prefix),
+            ReplyMatcher::Custom {
+                port,
+                channel,
+                matches,
+            } => header.port == *port && header.channel == *channel && matches(payload),
+        }
+    }
+}
+
+/// Reply timeout and retries for one request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RequestOptions {
+    /// From the uplink ack to the reply.
+    pub timeout: Duration,
+    /// Sends after the first one, on timeout.
+    pub retries: u8,
+}
+
+impl Default for RequestOptions {
+    fn default() -> Self {
+        RequestOptions {
+            timeout: Duration::from_millis(100),
+            retries: 3,
+        }
+    }
+}
+
+/// Why a request failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RequestError {
+    #[error("no reply after {attempts} attempt(s)")]
+    Timeout { attempts: u8 },
+    #[error("the request queue of this Crazyflie is full")]
+    Busy,
+    #[error("no such Crazyflie on this radio")]
+    UnknownCf,
+    #[error("the radio link to the Crazyflie was lost")]
+    LinkLost,
+    #[error("the Crazyflie was removed")]
+    Removed,
+    #[error("the scheduler stopped")]
+    Shutdown,
+    #[error("invalid request packet: {0}")]
+    Invalid(&'static str),
+}
+
+/// Why the core refused a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum CoreError {
+    #[error("Crazyflie {0:?} is already on this radio")]
+    Duplicate(CfId),
+    #[error("this radio already schedules {0} Crazyflies")]
+    Full(usize),
+    #[error("no Crazyflie {0:?} on this radio")]
+    UnknownCf(CfId),
+    #[error("invalid packet: {0}")]
+    InvalidPacket(&'static str),
+}
+
+/// What the caller should do next.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Action {
+    /// A unicast exchange (acks on); report the [`AckReply`].
+    Exchange {
+        cf: CfId,
+        target: Target,
+        bytes: Frame,
+    },
+    /// One no-ack packet.
+    Broadcast {
+        target: BroadcastTarget,
+        bytes: Frame,
+    },
+    /// Two equal-length no-ack packets (one USB transfer in legacy mode).
+    BroadcastPair {
+        target: BroadcastTarget,
+        a: Frame,
+        b: Frame,
+    },
+    /// Nothing to send before `until` (unless an input arrives first).
+    Idle { until: Duration },
+}
+
+/// The outcome of the last [`Action`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum ActionResult {
+    Exchange(Result<AckReply, RadioError>),
+    Broadcast(Result<(), RadioError>),
+}
+
+/// Output for the caller.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Event {
+    /// A downlink packet not consumed by a request (header link bits cleared by Safelink).
+    Downlink {
+        cf: CfId,
+        packet: Frame,
+    },
+    RequestDone {
+        cf: CfId,
+        id: RequestId,
+        result: Result<Frame, RequestError>,
+    },
+    Link {
+        cf: CfId,
+        event: LinkEvent,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Work {
+    Handshake,
+    Position { t_mocap: Duration },
+    Setpoint { keepalive: bool },
+    Watchdog,
+    Estop,
+    Request(RequestId),
+    SendOnly,
+    Poll,
+}
+
+impl Work {
+    /// The priority class (module docs); lower goes first.
+    fn class(self) -> u8 {
+        match self {
+            Work::Estop | Work::Position { .. } => 3,
+            Work::Setpoint { .. } | Work::Watchdog => 4,
+            Work::Handshake | Work::Request(_) | Work::SendOnly | Work::Poll => 5,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct PendingRequest {
+    id: RequestId,
+    packet: Frame,
+    matcher: ReplyMatcher,
+    options: RequestOptions,
+    attempts: u8,
+}
+
+#[derive(Debug, Clone)]
+struct AwaitingReply {
+    req: PendingRequest,
+    /// Set when the uplink was acked.
+    deadline: Option<Duration>,
+}
+
+#[derive(Debug)]
+struct CfState {
+    config: CfConfig,
+    link: Safelink,
+    link_down_at: Option<Duration>,
+    /// The last exchange was not acked: the link will resend these bytes, for this work.
+    resend: Option<Work>,
+    position: Option<Position>,
+    position_fresh: bool,
+    position_arrived: Duration,
+    setpoint: Option<Frame>,
+    setpoint_fresh: bool,
+    setpoint_arrived: Duration,
+    setpoint_last_sent: Option<Duration>,
+    watchdog_last_sent: Option<Duration>,
+    estopped: bool,
+    /// Bounded by `config.send_only_capacity`; when full the oldest packet is dropped.
+    send_only: VecDeque<Frame>,
+    /// Bounded by `config.request_capacity`; when full a new request fails with `Busy`.
+    requests: VecDeque<PendingRequest>,
+    /// At most one per port, so at most 16.
+    awaiting: Vec<AwaitingReply>,
+    last_exchange: Option<Duration>,
+    poll_interval: Duration,
+    busy_until: Duration,
+    consecutive_failures: u32,
+    not_before: Duration,
+    stats: CfStats,
+}
+
+impl CfState {
+    fn poll_cap(&self, now: Duration, p: &PollConfig) -> Duration {
+        if !self.awaiting.is_empty() {
+            p.awaiting_reply_interval
+        } else if self.config.downlink_busy || now < self.busy_until {
+            p.busy_interval
+        } else {
+            p.idle_interval
+        }
+    }
+
+    fn poll_due(&self, now: Duration, p: &PollConfig) -> Duration {
+        let iv = self.poll_interval.min(self.poll_cap(now, p));
+        self.last_exchange.map_or(Duration::ZERO, |t| t + iv)
+    }
+
+    fn setpoint_due(&self) -> Option<(Duration, bool)> {
+        self.setpoint.as_ref()?;
+        if self.setpoint_fresh {
+            return Some((self.setpoint_arrived, false));
+        }
+        let last = self.setpoint_last_sent?;
+        Some((last + self.config.setpoint_keepalive, true))
+    }
+
+    fn watchdog_due(&self) -> Option<Duration> {
+        let period = self.config.estop_watchdog?;
+        if self.estopped {
+            return None;
+        }
+        Some(
+            self.watchdog_last_sent
+                .map_or(Duration::ZERO, |t| t + period),
+        )
+    }
+
+    fn sendable_request(&self) -> Option<usize> {
+        self.requests.iter().position(|r| {
+            let port = crtp::Header::from_byte(r.packet.first().copied().unwrap_or(0)).port;
+            !self.awaiting.iter().any(|a| {
+                crtp::Header::from_byte(a.req.packet.first().copied().unwrap_or(0)).port == port
+            })
+        })
+    }
+
+    fn connected(&self) -> bool {
+        self.link.state() == LinkState::Connected
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+struct GroupKey {
+    channel: RadioChannel,
+    rate: DataRate,
+    format: PackedFormat,
+}
+
+/// One planned broadcast action: one or two packets' worth of CF ids.
+#[derive(Debug, Clone)]
+struct Planned {
+    key: GroupKey,
+    chunks: ArrayVec<Vec<CfId>, 2>,
+}
+
+#[derive(Debug, Clone)]
+enum EstopStep {
+    Broadcast(BroadcastTarget, Frame),
+    /// Through the CF's link; the index picks one of `estop_packets`.
+    Unicast(CfId, usize),
+    /// Outside the link (not connected): the packet with the up bit set or clear, so that one
+    /// of the two is new to the Crazyflie whatever its Safelink counter.
+    Raw(CfId, bool, usize),
+}
+
+#[derive(Debug)]
+enum InFlight {
+    Unicast {
+        cf: CfId,
+        work: Work,
+        raw: bool,
+    },
+    Broadcast {
+        positions: Vec<(CfId, Duration)>,
+        packets: u8,
+        estop: bool,
+    },
+}
+
+/// The dongle settings the schedule implies, for the control-transfer estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Tuned {
+    channel: RadioChannel,
+    rate: DataRate,
+    address: Address,
+    ack: bool,
+}
+
+/// See the module docs.
+#[derive(Debug)]
+pub struct Core {
+    config: CoreConfig,
+    cfs: BTreeMap<CfId, CfState>,
+    in_flight: Option<InFlight>,
+    /// Bounded by `ESTOP_STEP_CAPACITY`.
+    estop_steps: VecDeque<EstopStep>,
+    /// At most one entry per group per plan; refilled only when empty.
+    planned: VecDeque<Planned>,
+    /// Class-5 round: CFs served in the current round.
+    served: BTreeSet<CfId>,
+    tuned: Option<Tuned>,
+    /// Bounded by `EVENT_CAPACITY`, drop-oldest.
+    events: VecDeque<Event>,
+    next_request: u64,
+    stats: RadioSchedStats,
+}
+
+fn ts(now: Duration) -> Timestamp {
+    Timestamp::from_micros(u64::try_from(now.as_micros()).unwrap_or(u64::MAX))
+}
+
+fn to_bytes(m: Message) -> Option<Frame> {
+    m.to_bytes().ok()
+}
+
+impl Core {
+    pub fn new(config: CoreConfig) -> Core {
+        Core {
+            config,
+            cfs: BTreeMap::new(),
+            in_flight: None,
+            estop_steps: VecDeque::new(),
+            planned: VecDeque::new(),
+            served: BTreeSet::new(),
+            tuned: None,
+            events: VecDeque::new(),
+            next_request: 0,
+            stats: RadioSchedStats::default(),
+        }
+    }
+
+    pub fn config(&self) -> &CoreConfig {
+        &self.config
+    }
+
+    pub fn cf_ids(&self) -> impl Iterator<Item = CfId> + '_ {
+        self.cfs.keys().copied()
+    }
+
+    pub fn add_cf(&mut self, now: Duration, id: CfId, config: CfConfig) -> Result<(), CoreError> {
+        if self.cfs.contains_key(&id) {
+            return Err(CoreError::Duplicate(id));
+        }
+        if self.cfs.len() >= self.config.max_cfs {
+            return Err(CoreError::Full(self.config.max_cfs));
+        }
+        let p = self.config.poll;
+        self.cfs.insert(
+            id,
+            CfState {
+                config,
+                link: Safelink::new(config.link, ts(now)),
+                link_down_at: None,
+                resend: None,
+                position: None,
+                position_fresh: false,
+                position_arrived: now,
+                setpoint: None,
+                setpoint_fresh: false,
+                setpoint_arrived: now,
+                setpoint_last_sent: None,
+                watchdog_last_sent: None,
+                estopped: false,
+                send_only: VecDeque::new(),
+                requests: VecDeque::new(),
+                awaiting: Vec::new(),
+                last_exchange: None,
+                poll_interval: p.min_interval,
+                busy_until: Duration::ZERO,
+                consecutive_failures: 0,
+                not_before: Duration::ZERO,
+                stats: CfStats::default(),
+            },
+        );
+        Ok(())
+    }
+
+    /// Forget a CF; its pending requests fail with `Removed`.
+    pub fn remove_cf(&mut self, id: CfId) -> Result<(), CoreError> {
+        let cf = self.cfs.remove(&id).ok_or(CoreError::UnknownCf(id))?;
+        for r in cf
+            .requests
+            .into_iter()
+            .chain(cf.awaiting.into_iter().map(|a| a.req))
+        {
+            self.push_event(Event::RequestDone {
+                cf: id,
+                id: r.id,
+                result: Err(RequestError::Removed),
+            });
+        }
+        self.served.remove(&id);
+        Ok(())
+    }
+
+    /// Latest wins. A position older (by mocap time) than the last accepted one is refused.
+    pub fn set_position(&mut self, now: Duration, id: CfId, p: Position) -> Result<(), CoreError> {
+        let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
+        if cf.position.is_some_and(|old| p.t_mocap < old.t_mocap) {
+            cf.stats.positions_stale += 1;
+            return Ok(());
+        }
+        if cf.position_fresh {
+            cf.stats.positions_superseded += 1;
+        } else {
+            cf.position_arrived = now;
+        }
+        cf.position = Some(p);
+        cf.position_fresh = true;
+        Ok(())
+    }
+
+    /// Latest wins: the setpoint slot holds one packet (already encoded by the session).
+    pub fn set_setpoint(
+        &mut self,
+        now: Duration,
+        id: CfId,
+        packet: &[u8],
+    ) -> Result<(), CoreError> {
+        let frame = checked_frame(packet)?;
+        let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
+        if cf.estopped {
+            return Ok(());
+        }
+        if cf.setpoint_fresh {
+            cf.stats.setpoints_superseded += 1;
+        } else {
+            cf.setpoint_arrived = now;
+        }
+        cf.setpoint = Some(frame);
+        cf.setpoint_fresh = true;
+        Ok(())
+    }
+
+    /// Stop streaming setpoints (after landing, or to hand over to the high-level commander).
+    pub fn clear_setpoint(&mut self, id: CfId) -> Result<(), CoreError> {
+        let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
+        cf.setpoint = None;
+        cf.setpoint_fresh = false;
+        Ok(())
+    }
+
+    /// Queue a packet to be sent once (UDP-like). FIFO, drop-oldest when full (counted).
+    pub fn send_only(&mut self, id: CfId, packet: &[u8]) -> Result<(), CoreError> {
+        let frame = checked_frame(packet)?;
+        let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
+        if cf.send_only.len() >= cf.config.send_only_capacity.max(1) {
+            cf.send_only.pop_front();
+            cf.stats.send_only_dropped += 1;
+        }
+        cf.send_only.push_back(frame);
+        Ok(())
+    }
+
+    /// Queue a reliable request. Fails at once (as an [`Event::RequestDone`] too, so callers
+    /// have one path) with `Busy` when the CF's request queue is full.
+    pub fn request(
+        &mut self,
+        id: CfId,
+        packet: &[u8],
+        matcher: ReplyMatcher,
+        options: RequestOptions,
+    ) -> RequestId {
+        let rid = RequestId(self.next_request);
+        self.next_request += 1;
+        let result = match (checked_frame(packet), self.cfs.get_mut(&id)) {
+            (Err(_), _) => Err(RequestError::Invalid("empty or longer than 32 bytes")),
+            (_, None) => Err(RequestError::UnknownCf),
+            (Ok(_), Some(cf)) if cf.requests.len() >= cf.config.request_capacity.max(1) => {
+                cf.stats.requests_busy += 1;
+                Err(RequestError::Busy)
+            }
+            (Ok(frame), Some(cf)) => {
+                cf.requests.push_back(PendingRequest {
+                    id: rid,
+                    packet: frame,
+                    matcher,
+                    options,
+                    attempts: 0,
+                });
+                Ok(())
+            }
+        };
+        if let Err(e) = result {
+            self.push_event(Event::RequestDone {
+                cf: id,
+                id: rid,
+                result: Err(e),
+            });
+        }
+        rid
+    }
+
+    /// Top priority: the steps go out before anything else, repeated. A stopped CF gets no more
+    /// setpoints or watchdog keepalives (the stop latches until reboot).
+    pub fn emergency_stop(&mut self, target: EstopTarget) {
+        let ids: Vec<CfId> = match target {
+            EstopTarget::All => self.cfs.keys().copied().collect(),
+            EstopTarget::One(id) if self.cfs.contains_key(&id) => vec![id],
+            EstopTarget::One(_) => Vec::new(),
+        };
+        let mut groups: BTreeSet<(RadioChannel, DataRate)> = BTreeSet::new();
+        for id in &ids {
+            if let Some(cf) = self.cfs.get_mut(id) {
+                cf.estopped = true;
+                cf.setpoint = None;
+                cf.setpoint_fresh = false;
+                groups.insert((cf.config.target.channel, cf.config.target.rate));
+            }
+        }
+        let packets = self.estop_packets(false);
+        let mut steps = Vec::new();
+        for _ in 0..self.config.estop_repeats.max(1) {
+            if self.config.broadcast {
+                for &(channel, rate) in &groups {
+                    for p in &packets {
+                        steps.push(EstopStep::Broadcast(
+                            BroadcastTarget { channel, rate },
+                            p.clone(),
+                        ));
+                    }
+                }
+            }
+            for &id in &ids {
+                steps.extend((0..packets.len()).map(|i| EstopStep::Unicast(id, i)));
+            }
+        }
+        // A new stop goes before older, repeating steps: the newest target is the one not yet
+        // covered.
+        for s in steps.into_iter().rev() {
+            if self.estop_steps.len() >= ESTOP_STEP_CAPACITY {
+                self.estop_steps.pop_back();
+            }
+            self.estop_steps.push_front(s);
+        }
+    }
+
+    /// The stop (or watchdog keepalive) packets per `estop_packet`.
+    fn estop_packets(&self, watchdog: bool) -> ArrayVec<Frame, 2> {
+        let sup = if watchdog {
+            Supervisor::EmergencyStopWatchdog {}
+        } else {
+            Supervisor::EmergencyStop {}
+        };
+        let loc = if watchdog {
+            Localization::EmergencyStopWatchdog {}
+        } else {
+            Localization::EmergencyStop {}
+        };
+        let mut out = ArrayVec::new();
+        let (s, l) = match self.config.estop_packet {
+            EstopPacket::Supervisor => (true, false),
+            EstopPacket::Localization => (false, true),
+            EstopPacket::Both => (true, true),
+        };
+        if s {
+            out.extend(to_bytes(Message::Supervisor(sup)));
+        }
+        if l {
+            out.extend(to_bytes(Message::Localization(loc)));
+        }
+        out
+    }
+
+    /// The next event, oldest first.
+    pub fn poll_event(&mut self) -> Option<Event> {
+        self.events.pop_front()
+    }
+
+    fn push_event(&mut self, e: Event) {
+        if self.events.len() >= EVENT_CAPACITY {
+            self.events.pop_front();
+            self.stats.events_dropped += 1;
+        }
+        self.events.push_back(e);
+    }
+
+    pub fn stats(&self, now: Duration) -> SchedulerStats {
+        SchedulerStats {
+            at: now,
+            radio: self.stats.clone(),
+            cfs: self
+                .cfs
+                .iter()
+                .map(|(&id, cf)| {
+                    let mut s = cf.stats.clone();
+                    s.send_only_depth = cf.send_only.len();
+                    s.request_depth = cf.requests.len() + cf.awaiting.len();
+                    s.poll_interval = cf.poll_interval.min(cf.poll_cap(now, &self.config.poll));
+                    s.link_state = Some(cf.link.state());
+                    s.link = cf.link.stats();
+                    (id, s)
+                })
+                .collect(),
+        }
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Deciding.
+
+    /// What to do now. Call [`Core::handle_result`] after performing an `Exchange`,
+    /// `Broadcast` or `BroadcastPair`; while one is outstanding this returns `Idle`.
+    pub fn poll_action(&mut self, now: Duration) -> Action {
+        if self.in_flight.is_some() {
+            return Action::Idle { until: now };
+        }
+        self.housekeeping(now);
+        if let Some(a) = self.next_estop(now) {
+            return a;
+        }
+        if let Some(a) = self.next_broadcast(now) {
+            return a;
+        }
+        if let Some(a) = self.next_unicast(now) {
+            return a;
+        }
+        Action::Idle {
+            until: self.next_wakeup(now),
+        }
+    }
+
+    fn housekeeping(&mut self, now: Duration) {
+        let mut done = Vec::new();
+        let mut events = Vec::new();
+        for (&id, cf) in self.cfs.iter_mut() {
+            // Reconnect a lost link after a pause.
+            if cf.link.state().is_terminal() {
+                let down = *cf.link_down_at.get_or_insert(now);
+                if now >= down + self.config.reconnect_after {
+                    cf.link = Safelink::new(cf.config.link, ts(now));
+                    cf.link_down_at = None;
+                    cf.resend = None;
+                    cf.consecutive_failures = 0;
+                }
+                continue;
+            }
+            cf.link.handle_timeout(ts(now));
+            while let Some(ev) = cf.link.poll_event() {
+                events.push((id, ev));
+            }
+            if cf.link.state().is_terminal() {
+                cf.link_down_at = Some(now);
+                cf.resend = None;
+                fail_all(cf, id, RequestError::LinkLost, &mut done);
+                continue;
+            }
+            // Reply timeouts: retry (same packet, to the front) or fail.
+            let mut i = 0;
+            while i < cf.awaiting.len() {
+                let expired = cf
+                    .awaiting
+                    .get(i)
+                    .and_then(|a| a.deadline)
+                    .is_some_and(|d| now >= d);
+                if !expired {
+                    i += 1;
+                    continue;
+                }
+                let a = cf.awaiting.swap_remove(i);
+                let mut req = a.req;
+                if req.attempts <= req.options.retries {
+                    cf.stats.request_retries += 1;
+                    cf.requests.push_front(req);
+                } else {
+                    cf.stats.request_timeouts += 1;
+                    let attempts = req.attempts;
+                    req.attempts = 0;
+                    done.push((id, req.id, Err(RequestError::Timeout { attempts })));
+                }
+            }
+        }
+        for (cf, event) in events {
+            self.push_event(Event::Link { cf, event });
+        }
+        for (cf, id, result) in done {
+            self.push_event(Event::RequestDone { cf, id, result });
+        }
+    }
+
+    fn next_estop(&mut self, now: Duration) -> Option<Action> {
+        while let Some(step) = self.estop_steps.pop_front() {
+            match step {
+                EstopStep::Broadcast(target, bytes) => {
+                    if !self.config.broadcast {
+                        continue;
+                    }
+                    self.stats.estop_broadcasts += 1;
+                    self.in_flight = Some(InFlight::Broadcast {
+                        positions: Vec::new(),
+                        packets: 1,
+                        estop: true,
+                    });
+                    self.tune_broadcast(target);
+                    return Some(Action::Broadcast { target, bytes });
+                }
+                EstopStep::Unicast(id, i) => {
+                    let Some(cf) = self.cfs.get_mut(&id) else {
+                        continue;
+                    };
+                    if !cf.connected() {
+                        for up in [true, false] {
+                            self.estop_steps.push_front(EstopStep::Raw(id, up, i));
+                        }
+                        continue;
+                    }
+                    if let Some(work) = cf.resend {
+                        // The link must repeat its un-acked bytes first; then the stop.
+                        self.estop_steps.push_front(EstopStep::Unicast(id, i));
+                        return self.emit_link(now, id, work, None);
+                    }
+                    let packet = self.estop_packets(false).into_iter().nth(i)?;
+                    return self.emit_link(now, id, Work::Estop, Some(packet));
+                }
+                EstopStep::Raw(id, up, i) => {
+                    let Some(cf) = self.cfs.get(&id) else {
+                        continue;
+                    };
+                    let target = cf.config.target;
+                    let Some(mut bytes) = self.estop_packets(false).into_iter().nth(i) else {
+                        continue;
+                    };
+                    if let Some(h) = bytes.first_mut() {
+                        *h = (*h & 0xF3) | if up { 0x08 } else { 0 };
+                    }
+                    self.in_flight = Some(InFlight::Unicast {
+                        cf: id,
+                        work: Work::Estop,
+                        raw: true,
+                    });
+                    self.tune_unicast(target);
+                    return Some(Action::Exchange {
+                        cf: id,
+                        target,
+                        bytes,
+                    });
+                }
+            }
+        }
+        None
+    }
+
+    /// Broadcast groups: key → members (ids), for CFs that can be broadcast to.
+    fn groups(&self) -> BTreeMap<GroupKey, Vec<CfId>> {
+        let mut groups: BTreeMap<GroupKey, Vec<CfId>> = BTreeMap::new();
+        if !self.config.broadcast {
+            return groups;
+        }
+        for (&id, cf) in &self.cfs {
+            if let Some(format) = cf.config.position_format.packed() {
+                let key = GroupKey {
+                    channel: cf.config.target.channel,
+                    rate: cf.config.target.rate,
+                    format,
+                };
+                groups.entry(key).or_default().push(id);
+            }
+        }
+        // Items are keyed by address low byte: a CF whose low byte another member shares would
+        // take that member's item as its own, so neither can be broadcast to; both go unicast.
+        for members in groups.values_mut() {
+            let mut count: BTreeMap<u8, usize> = BTreeMap::new();
+            for id in members.iter() {
+                if let Some(cf) = self.cfs.get(id) {
+                    *count
+                        .entry(cf.config.target.address.low_byte())
+                        .or_default() += 1;
+                }
+            }
+            members.retain(|id| {
+                self.cfs
+                    .get(id)
+                    .is_some_and(|cf| count.get(&cf.config.target.address.low_byte()) == Some(&1))
+            });
+        }
+        groups.retain(|_, m| m.len() >= 2);
+        groups
+    }
+
+    fn broadcast_member(&self, id: CfId, groups: &BTreeMap<GroupKey, Vec<CfId>>) -> bool {
+        groups.values().any(|m| m.contains(&id))
+    }
+
+    fn next_broadcast(&mut self, now: Duration) -> Option<Action> {
+        if self.planned.is_empty() {
+            self.plan_broadcasts(now);
+        }
+        while let Some(plan) = self.planned.pop_front() {
+            let target = BroadcastTarget {
+                channel: plan.key.channel,
+                rate: plan.key.rate,
+            };
+            let mut frames: ArrayVec<(Frame, Vec<(CfId, Duration)>), 2> = ArrayVec::new();
+            for chunk in &plan.chunks {
+                let mut items = Vec::new();
+                let mut carried = Vec::new();
+                for id in chunk {
+                    let Some(cf) = self.cfs.get_mut(id) else {
+                        continue;
+                    };
+                    let Some(p) = cf.position.filter(|_| cf.position_fresh) else {
+                        continue;
+                    };
+                    cf.position_fresh = false;
+                    items.push((cf.config.target.address.low_byte(), p));
+                    carried.push((*id, p.t_mocap));
+                }
+                let (frame, bad) = plan.key.format.encode(&items);
+                if bad > 0 {
+                    // Which ones failed is not worth tracking exactly: count them on the CFs
+                    // whose positions were not finite or out of range.
+                    carried.retain(|(id, _)| {
+                        let ok =
+                            self.cfs.get(id).and_then(|c| c.position).is_some_and(|p| {
+                                PackedPosition::from_m(0, [p.x, p.y, p.z]).is_ok()
+                            });
+                        if !ok {
+                            if let Some(c) = self.cfs.get_mut(id) {
+                                c.stats.positions_dropped += 1;
+                            }
+                        }
+                        ok
+                    });
+                }
+                if let Some(f) = frame {
+                    frames.push((f, carried));
+                }
+            }
+            let mut it = frames.into_iter();
+            let Some((a, mut carried)) = it.next() else {
+                continue;
+            };
+            let action = match it.next() {
+                Some((b, more)) if a.len() == b.len() && a.len() >= MIN_PAIR_LEN => {
+                    carried.extend(more);
+                    self.stats.broadcast_pairs += 1;
+                    Action::BroadcastPair { target, a, b }
+                }
+                Some((b, more)) => {
+                    // Unequal after encoding (an item was dropped): the second goes alone next.
+                    let ids: Vec<CfId> = more.iter().map(|(id, _)| *id).collect();
+                    for (id, _) in &more {
+                        if let Some(cf) = self.cfs.get_mut(id) {
+                            cf.position_fresh = true;
+                        }
+                    }
+                    let _ = b;
+                    let mut chunks = ArrayVec::new();
+                    chunks.push(ids);
+                    self.planned.push_front(Planned {
+                        key: plan.key,
+                        chunks,
+                    });
+                    Action::Broadcast { target, bytes: a }
+                }
+                None => Action::Broadcast { target, bytes: a },
+            };
+            let packets = if matches!(action, Action::BroadcastPair { .. }) {
+                2
+            } else {
+                1
+            };
+            self.in_flight = Some(InFlight::Broadcast {
+                positions: carried,
+                packets,
+                estop: false,
+            });
+            self.tune_broadcast(target);
+            return Some(action);
+        }
+        None
+    }
+
+    /// Plan every group that is ready: all members with a position have a fresh one, or the
+    /// oldest fresh one has waited the coalescing window.
+    fn plan_broadcasts(&mut self, now: Duration) {
+        let groups = self.groups();
+        for (key, members) in groups {
+            let mut fresh = Vec::new();
+            let mut stale_holders = 0;
+            let mut oldest = None::<Duration>;
+            for id in &members {
+                if let Some(cf) = self.cfs.get(id) {
+                    if cf.position.is_none() {
+                        continue;
+                    }
+                    if cf.position_fresh {
+                        fresh.push(*id);
+                        oldest = Some(
+                            oldest.map_or(cf.position_arrived, |o| o.min(cf.position_arrived)),
+                        );
+                    } else {
+                        stale_holders += 1;
+                    }
+                }
+            }
+            let Some(oldest) = oldest else {
+                continue;
+            };
+            if stale_holders > 0 && now < oldest + self.config.coalesce_window {
+                continue;
+            }
+            // Spread n items evenly over k = ceil(n / per) packets, then pair equal ones.
+            let per = key.format.per_packet();
+            let n = fresh.len();
+            let k = n.div_ceil(per);
+            let (base, extra) = (n / k, n % k);
+            let mut chunks: Vec<Vec<CfId>> = Vec::new();
+            let mut it = fresh.into_iter();
+            for i in 0..k {
+                let size = base + usize::from(i < extra);
+                chunks.push(it.by_ref().take(size).collect());
+            }
+            let mut i = 0;
+            while i < chunks.len() {
+                let mut pair = ArrayVec::new();
+                let len = |c: &Vec<CfId>| key.format.packet_len(c.len());
+                let this = chunks.get(i).cloned().unwrap_or_default();
+                let next_pairs = chunks
+                    .get(i + 1)
+                    .is_some_and(|n| len(n) == len(&this) && len(&this) >= MIN_PAIR_LEN);
+                pair.push(this);
+                if next_pairs {
+                    pair.push(chunks.get(i + 1).cloned().unwrap_or_default());
+                    i += 2;
+                } else {
+                    i += 1;
+                }
+                self.planned.push_back(Planned { key, chunks: pair });
+            }
+        }
+    }
+
+    fn next_unicast(&mut self, now: Duration) -> Option<Action> {
+        let groups = self.groups();
+        let here = self.tuned.map(|t| (t.channel, t.rate));
+        let slack = self.config.affinity_slack;
+        let poll = self.config.poll;
+        // Classes 3-4: EDF with channel affinity; class 5 collected for the round robin.
+        let mut urgent: Vec<(u8, Duration, bool, CfId, Work)> = Vec::new();
+        let mut class5: Vec<(CfId, bool, Work)> = Vec::new();
+        for (&id, cf) in &self.cfs {
+            if cf.link.state().is_terminal() || now < cf.not_before {
+                continue;
+            }
+            let same = here == Some((cf.config.target.channel, cf.config.target.rate));
+            if matches!(cf.link.state(), LinkState::Handshaking { .. }) {
+                class5.push((id, same, Work::Handshake));
+                continue;
+            }
+            let mut cands: ArrayVec<(Duration, Work), 4> = ArrayVec::new();
+            if let Some(w) = cf.resend {
+                if w.class() <= 4 {
+                    cands.push((Duration::ZERO, w));
+                } else {
+                    class5.push((id, same, w));
+                    continue;
+                }
+            } else {
+                if cf.position_fresh && !self.broadcast_member(id, &groups) {
+                    if let Some(p) = cf.position {
+                        cands.push((cf.position_arrived, Work::Position { t_mocap: p.t_mocap }));
+                    }
+                }
+                if let Some((due, keepalive)) = cf.setpoint_due() {
+                    cands.push((due, Work::Setpoint { keepalive }));
+                }
+                if let Some(due) = cf.watchdog_due() {
+                    cands.push((due, Work::Watchdog));
+                }
+            }
+            // Within a CF: class first, then due time.
+            if let Some(&(due, w)) = cands
+                .iter()
+                .filter(|(d, _)| *d <= now)
+                .min_by_key(|(d, w)| (w.class(), *d))
+            {
+                urgent.push((w.class(), due, same, id, w));
+                continue;
+            }
+            // Class 5: traffic, or a poll that is due.
+            if let Some(idx) = cf.sendable_request() {
+                if let Some(r) = cf.requests.get(idx) {
+                    class5.push((id, same, Work::Request(r.id)));
+                }
+            } else if !cf.send_only.is_empty() {
+                class5.push((id, same, Work::SendOnly));
+            } else if cf.poll_due(now, &poll) <= now {
+                class5.push((id, same, Work::Poll));
+            }
+        }
+        if let Some(class) = urgent.iter().map(|u| u.0).min() {
+            let in_class = urgent.iter().filter(|u| u.0 == class);
+            let earliest = in_class.clone().min_by_key(|u| (u.1, u.3));
+            let pick = match earliest {
+                // Nobody has waited past the slack: stay on the dongle's channel if we can.
+                Some(e) if now.saturating_sub(e.1) <= slack => in_class
+                    .filter(|u| u.2)
+                    .min_by_key(|u| (u.1, u.3))
+                    .or(Some(e)),
+                other => other,
+            };
+            if let Some(&(_, _, _, id, work)) = pick {
+                return self.emit(now, id, work);
+            }
+        }
+        if class5.is_empty() {
+            return None;
+        }
+        // Round robin: everyone with work once per round; the dongle's channel first.
+        let mut unserved: Vec<&(CfId, bool, Work)> = class5
+            .iter()
+            .filter(|(id, _, _)| !self.served.contains(id))
+            .collect();
+        if unserved.is_empty() {
+            self.served.clear();
+            unserved = class5.iter().collect();
+        }
+        let pick = unserved
+            .iter()
+            .find(|(_, same, _)| *same)
+            .or_else(|| unserved.first())
+            .map(|&&(id, _, w)| (id, w))?;
+        self.served.insert(pick.0);
+        self.emit(now, pick.0, pick.1)
+    }
+
+    /// Build the exchange for `work` on `id`: hand the packet to the link (unless this is a
+    /// resend or a poll) and take what the link says to transmit.
+    fn emit(&mut self, now: Duration, id: CfId, work: Work) -> Option<Action> {
+        let cf = self.cfs.get_mut(&id)?;
+        if cf.resend.is_some() {
+            return self.emit_link(now, id, work, None);
+        }
+        let packet: Option<Frame> = match work {
+            Work::Handshake | Work::Poll | Work::Estop => None,
+            Work::Position { .. } => {
+                let p = cf.position?;
+                cf.position_fresh = false;
+                match encode_unicast_position(cf.config.position_format, &p) {
+                    Some(f) => Some(f),
+                    None => {
+                        cf.stats.positions_dropped += 1;
+                        return self.emit_link(now, id, Work::Poll, None);
+                    }
+                }
+            }
+            Work::Setpoint { .. } => {
+                cf.setpoint_fresh = false;
+                cf.setpoint.clone()
+            }
+            Work::Watchdog => {
+                let f = match self.config.estop_packet {
+                    EstopPacket::Localization => to_bytes(Message::Localization(
+                        Localization::EmergencyStopWatchdog {},
+                    )),
+                    _ => to_bytes(Message::Supervisor(Supervisor::EmergencyStopWatchdog {})),
+                };
+                // Mark it sent now, so a lost ack (resent by the link) does not queue another.
+                cf.watchdog_last_sent = Some(now);
+                f
+            }
+            Work::Request(rid) => {
+                let idx = cf.requests.iter().position(|r| r.id == rid)?;
+                let mut req = cf.requests.remove(idx)?;
+                req.attempts = req.attempts.saturating_add(1);
+                let f = req.packet.clone();
+                cf.awaiting.push(AwaitingReply {
+                    req,
+                    deadline: None,
+                });
+                Some(f)
+            }
+            Work::SendOnly => cf.send_only.pop_front(),
+        };
+        if let Work::Setpoint { .. } = work {
+            cf.setpoint_last_sent = Some(now);
+        }
+        self.emit_link(now, id, work, packet)
+    }
+
+    fn emit_link(
+        &mut self,
+        _now: Duration,
+        id: CfId,
+        work: Work,
+        packet: Option<Frame>,
+    ) -> Option<Action> {
+        let cf = self.cfs.get_mut(&id)?;
+        if let Some(p) = &packet {
+            if cf.link.send(p).is_err() {
+                // Busy cannot happen (one exchange at a time, resends first); a closed link
+                // drops the packet with the link.
+                tracing::debug!(cf = id.0, "link refused a packet");
+            }
+        }
+        let tx = cf.link.poll_transmit()?;
+        let target = cf.config.target;
+        self.in_flight = Some(InFlight::Unicast {
+            cf: id,
+            work,
+            raw: false,
+        });
+        self.tune_unicast(target);
+        Some(Action::Exchange {
+            cf: id,
+            target,
+            bytes: tx.bytes,
+        })
+    }
+
+    fn next_wakeup(&self, now: Duration) -> Duration {
+        let mut until = now + MAX_IDLE;
+        let mut at = |t: Duration| {
+            // Something due in the past but not eligible yet is covered by `not_before`.
+            if t > now && t < until {
+                until = t;
+            }
+        };
+        let poll = &self.config.poll;
+        for cf in self.cfs.values() {
+            if cf.link.state().is_terminal() {
+                at(cf.link_down_at.unwrap_or(now) + self.config.reconnect_after);
+                continue;
+            }
+            at(cf.not_before);
+            if cf.position_fresh {
+                at(cf.position_arrived + self.config.coalesce_window);
+            }
+            if let Some((due, _)) = cf.setpoint_due() {
+                at(due);
+            }
+            if let Some(due) = cf.watchdog_due() {
+                at(due);
+            }
+            at(cf.poll_due(now, poll));
+            for a in &cf.awaiting {
+                if let Some(d) = a.deadline {
+                    at(d);
+                }
+            }
+            if let Some(t) = cf.link.poll_timeout() {
+                at(Duration::from_micros(t.as_micros()));
+            }
+        }
+        until
+            .max(now + Duration::from_micros(1))
+            .min(now + MAX_IDLE)
+    }
+
+    fn tune_unicast(&mut self, t: Target) {
+        self.tune(Tuned {
+            channel: t.channel,
+            rate: t.rate,
+            address: t.address,
+            ack: true,
+        });
+    }
+
+    fn tune_broadcast(&mut self, t: BroadcastTarget) {
+        self.tune(Tuned {
+            channel: t.channel,
+            rate: t.rate,
+            address: Address::BROADCAST,
+            ack: false,
+        });
+    }
+
+    /// Count the settings transfers this action implies, and what the naive loop would spend.
+    fn tune(&mut self, new: Tuned) {
+        let prev = self.tuned;
+        let (ch, rate, addr, ack) = match prev {
+            None => (1, 1, 1, 1),
+            Some(p) => (
+                u64::from(p.channel != new.channel),
+                u64::from(p.rate != new.rate),
+                u64::from(p.address != new.address),
+                u64::from(p.ack != new.ack),
+            ),
+        };
+        let actual = if self.config.inline_mode {
+            0
+        } else {
+            ch + rate + addr + ack
+        };
+        // The thesis's loop sets channel and rate before every Crazyflie.
+        let naive = 2 + addr + ack;
+        self.stats.control_transfers += actual;
+        self.stats.control_transfers_naive += naive;
+        self.stats.control_transfers_saved = self
+            .stats
+            .control_transfers_naive
+            .saturating_sub(self.stats.control_transfers);
+        self.tuned = Some(new);
+    }
+
+    // -----------------------------------------------------------------------------------------
+    // Results.
+
+    /// Report the outcome of the last action.
+    pub fn handle_result(&mut self, now: Duration, result: ActionResult) {
+        let Some(flight) = self.in_flight.take() else {
+            return;
+        };
+        match (flight, result) {
+            (
+                InFlight::Broadcast {
+                    positions,
+                    packets,
+                    estop,
+                },
+                result,
+            ) => {
+                let ok = match result {
+                    ActionResult::Broadcast(r) => r,
+                    ActionResult::Exchange(r) => r.map(|_| ()),
+                };
+                match ok {
+                    Ok(()) => {
+                        self.stats.broadcasts += 1;
+                        self.stats.broadcast_packets += u64::from(packets);
+                        for (id, t) in positions {
+                            self.stats.mocap_to_air.record(now.saturating_sub(t));
+                            if let Some(cf) = self.cfs.get_mut(&id) {
+                                cf.stats.positions_sent += 1;
+                                cf.stats.positions_broadcast += 1;
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        self.stats.radio_errors += 1;
+                        tracing::warn!(error = %e, "broadcast failed");
+                        if matches!(e, RadioError::Unsupported { .. }) {
+                            // Fall back to unicast for good; the positions go again that way.
+                            self.config.broadcast = false;
+                            self.planned.clear();
+                        }
+                        for (id, t) in positions {
+                            if let Some(cf) = self.cfs.get_mut(&id) {
+                                if cf.position.is_some_and(|p| p.t_mocap == t) && !estop {
+                                    cf.position_fresh = true;
+                                } else {
+                                    cf.stats.positions_dropped += 1;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            (InFlight::Unicast { cf: id, work, raw }, result) => {
+                let reply = match result {
+                    ActionResult::Exchange(Ok(r)) => Some(r),
+                    ActionResult::Exchange(Err(e)) | ActionResult::Broadcast(Err(e)) => {
+                        self.stats.radio_errors += 1;
+                        tracing::debug!(cf = id.0, error = %e, "exchange failed");
+                        None
+                    }
+                    ActionResult::Broadcast(Ok(())) => None,
+                };
+                self.stats.exchanges += 1;
+                let ack = reply.as_ref().map_or_else(Ack::lost, AckReply::to_link_ack);
+                self.handle_ack(now, id, work, raw, &ack);
+            }
+        }
+    }
+
+    fn handle_ack(&mut self, now: Duration, id: CfId, work: Work, raw: bool, ack: &Ack) {
+        let poll = self.config.poll;
+        let backoff_after = self.config.backoff_after_failures;
+        let max_backoff = self.config.max_backoff;
+        let mut events = Vec::new();
+        let mut done = Vec::new();
+        let mut latency = None;
+        {
+            let Some(cf) = self.cfs.get_mut(&id) else {
+                return;
+            };
+            cf.stats.exchanges += 1;
+            cf.last_exchange = Some(now);
+            if ack.acked {
+                cf.stats.acks += 1;
+                cf.consecutive_failures = 0;
+                cf.not_before = Duration::ZERO;
+            } else {
+                cf.stats.not_acked += 1;
+                cf.consecutive_failures = cf.consecutive_failures.saturating_add(1);
+                if cf.consecutive_failures >= backoff_after {
+                    let n = (cf.consecutive_failures - backoff_after).min(16);
+                    let b = Duration::from_millis(1u64 << n).min(max_backoff);
+                    cf.not_before = now + b;
+                }
+            }
+            if raw {
+                if ack.acked && work == Work::Estop {
+                    cf.stats.estops_sent += 1;
+                }
+                return;
+            }
+            let handshaking = matches!(cf.link.state(), LinkState::Handshaking { .. });
+            let downlink = cf.link.handle_ack(ts(now), ack);
+            if ack.acked && !handshaking {
+                cf.resend = None;
+                match work {
+                    Work::Position { t_mocap } => {
+                        cf.stats.positions_sent += 1;
+                        cf.stats.positions_unicast += 1;
+                        latency = Some(now.saturating_sub(t_mocap));
+                    }
+                    Work::Setpoint { keepalive } => {
+                        cf.stats.setpoints_sent += 1;
+                        if keepalive {
+                            cf.stats.setpoint_keepalives += 1;
+                        }
+                    }
+                    Work::Watchdog => cf.stats.watchdog_keepalives += 1,
+                    Work::Estop => cf.stats.estops_sent += 1,
+                    Work::Request(rid) => {
+                        if let Some(a) = cf.awaiting.iter_mut().find(|a| a.req.id == rid) {
+                            a.deadline = Some(now + a.req.options.timeout);
+                        }
+                    }
+                    Work::SendOnly => cf.stats.send_only_sent += 1,
+                    Work::Poll | Work::Handshake => cf.stats.polls += 1,
+                }
+            } else if ack.acked {
+                cf.stats.polls += 1;
+            } else if cf.connected() && !handshaking {
+                // Same bytes next time (Safelink); remember what they carry.
+                cf.resend = Some(work);
+            }
+            if ack.acked {
+                match &downlink {
+                    Some(_) => cf.poll_interval = (cf.poll_interval / 2).max(poll.min_interval),
+                    None => {
+                        cf.poll_interval = (cf.poll_interval * 5 / 4)
+                            .max(cf.poll_interval + Duration::from_micros(100))
+                            .min(poll.idle_interval)
+                    }
+                }
+            }
+            if let Some(frame) = downlink {
+                cf.stats.downlink_packets += 1;
+                match Message::decode(Direction::Downlink, &frame) {
+                    Ok(Message::Log(_)) | Ok(Message::Computation(_)) => {
+                        cf.busy_until = now + BUSY_HOLD;
+                    }
+                    Ok(_) => {}
+                    Err(e) => {
+                        cf.stats.downlink_decode_errors += 1;
+                        tracing::debug!(cf = id.0, error = %e, "undecodable downlink packet");
+                    }
+                }
+                if let Some(i) = cf
+                    .awaiting
+                    .iter()
+                    .position(|a| a.req.matcher.matches(&frame))
+                {
+                    let a = cf.awaiting.swap_remove(i);
+                    cf.stats.requests_completed += 1;
+                    done.push((id, a.req.id, Ok(frame)));
+                } else {
+                    events.push(Event::Downlink {
+                        cf: id,
+                        packet: frame,
+                    });
+                }
+            }
+            while let Some(ev) = cf.link.poll_event() {
+                events.push(Event::Link { cf: id, event: ev });
+            }
+            if cf.link.state().is_terminal() {
+                cf.link_down_at = Some(now);
+                cf.resend = None;
+                fail_all(cf, id, RequestError::LinkLost, &mut done);
+            }
+        }
+        if let Some(l) = latency {
+            self.stats.mocap_to_air.record(l);
+        }
+        for e in events {
+            self.push_event(e);
+        }
+        for (cf, id, result) in done {
+            self.push_event(Event::RequestDone { cf, id, result });
+        }
+    }
+}
+
+fn fail_all(
+    cf: &mut CfState,
+    id: CfId,
+    err: RequestError,
+    done: &mut Vec<(CfId, RequestId, Result<Frame, RequestError>)>,
+) {
+    for r in cf
+        .requests
+        .drain(..)
+        .chain(cf.awaiting.drain(..).map(|a| a.req))
+    {
+        cf.stats.requests_failed += 1;
+        done.push((id, r.id, Err(err.clone())));
+    }
+}
+
+fn checked_frame(packet: &[u8]) -> Result<Frame, CoreError> {
+    if packet.is_empty() {
+        return Err(CoreError::InvalidPacket("empty packet"));
+    }
+    if packet.len() > MAX_PACKET {
+        return Err(CoreError::InvalidPacket("longer than 32 bytes"));
+    }
+    Ok(packet.iter().copied().collect())
+}
+
+fn encode_unicast_position(format: PositionFormat, p: &Position) -> Option<Frame> {
+    let m = match format {
+        PositionFormat::ThesisUnicast => Message::ThesisCommander(ThesisCommander::PositionData {
+            x_m: p.x,
+            y_m: p.y,
+            z_m: p.z,
+            yaw_rad: p.yaw,
+        }),
+        PositionFormat::StockPacked => Message::Localization(Localization::ExtPosition {
+            x_m: p.x,
+            y_m: p.y,
+            z_m: p.z,
+        }),
+        PositionFormat::StockPosePacked => {
+            let [qx, qy, qz, qw] = yaw_quat(p.yaw);
+            Message::Localization(Localization::ExtPose {
+                x_m: p.x,
+                y_m: p.y,
+                z_m: p.z,
+                qx,
+                qy,
+                qz,
+                qw,
+            })
+        }
+    };
+    if ![p.x, p.y, p.z, p.yaw].iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    to_bytes(m)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,821 @@
+//! Deterministic tests of the core against the fake fleet, without tokio: a plain loop that
+//! charges each action a fixed cost and jumps over idle time.
+
+use super::*;
+use crate::radio::sim::{FakeCf, FakeFleetAir, PositionVia, SimAir};
+use crtp::usb::{AckResponse, AckStatus};
+
+const EXCHANGE: Duration = Duration::from_micros(700);
+const BROADCAST: Duration = Duration::from_micros(350);
+const PAIR: Duration = Duration::from_micros(450);
+
+fn ms(n: u64) -> Duration {
+    Duration::from_millis(n)
+}
+
+fn target(ch: u8, low: u8) -> Target {
+    Target {
+        channel: RadioChannel::new(ch).unwrap(),
+        rate: DataRate::Rate2M,
+        address: Address::new(0xE7E7E7E700 | u64::from(low)).unwrap(),
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Kind {
+    Exchange(CfId, Frame),
+    Broadcast(Frame),
+    Pair(Frame, Frame),
+}
+
+struct Harness {
+    core: Core,
+    air: FakeFleetAir,
+    now: Duration,
+    log: Vec<(Duration, Kind)>,
+    events: Vec<Event>,
+    /// Loss per exchange by CF, from a fixed pattern (deterministic).
+    drop_every: BTreeMap<CfId, u64>,
+    counter: u64,
+    /// Make the radio refuse broadcasts as unsupported.
+    refuse_broadcast: bool,
+}
+
+impl Harness {
+    fn new(config: CoreConfig) -> Harness {
+        Harness {
+            core: Core::new(config),
+            air: FakeFleetAir::new(),
+            now: Duration::ZERO,
+            log: Vec::new(),
+            events: Vec::new(),
+            drop_every: BTreeMap::new(),
+            counter: 0,
+            refuse_broadcast: false,
+        }
+    }
+
+    fn add(&mut self, id: u32, t: Target, f: impl FnOnce(&mut CfConfig)) {
+        let mut c = CfConfig::new(t);
+        f(&mut c);
+        self.core.add_cf(self.now, CfId(id), c).unwrap();
+        self.air.add(FakeCf::new(t.address, t.channel, t.rate));
+    }
+
+    fn fake(&self, t: Target) -> &FakeCf {
+        self.air.cf(t.address).unwrap()
+    }
+
+    fn fake_mut(&mut self, t: Target) -> &mut FakeCf {
+        self.air.cf_mut(t.address).unwrap()
+    }
+
+    /// One step: returns false when the core is idle (time jumps to its wake-up, or `limit`).
+    fn step(&mut self, limit: Duration) -> bool {
+        let action = self.core.poll_action(self.now);
+        let busy = !matches!(action, Action::Idle { .. });
+        match action {
+            Action::Exchange { cf, target, bytes } => {
+                self.log.push((self.now, Kind::Exchange(cf, bytes.clone())));
+                self.now += EXCHANGE;
+                self.counter += 1;
+                let lost = self
+                    .drop_every
+                    .get(&cf)
+                    .is_some_and(|&n| self.counter % n == 0);
+                let payload = if lost {
+                    None
+                } else {
+                    self.air.uplink(
+                        self.now,
+                        target.address,
+                        target.channel,
+                        target.rate,
+                        &bytes,
+                    )
+                };
+                let ack = match payload {
+                    Some(p) => AckResponse {
+                        status: AckStatus {
+                            acked: true,
+                            power_detector: true,
+                            retries: 0,
+                        },
+                        payload: p,
+                    },
+                    None => AckResponse {
+                        status: AckStatus {
+                            acked: false,
+                            power_detector: false,
+                            retries: 3,
+                        },
+                        payload: Frame::new(),
+                    },
+                };
+                self.core.handle_result(
+                    self.now,
+                    ActionResult::Exchange(Ok(AckReply {
+                        ack,
+                        rssi_dbm: None,
+                    })),
+                );
+            }
+            Action::Broadcast { target, bytes } => {
+                self.log.push((self.now, Kind::Broadcast(bytes.clone())));
+                self.now += BROADCAST;
+                let r = if self.refuse_broadcast {
+                    Err(RadioError::Unsupported {
+                        what: "no-ack broadcast",
+                        version: crtp::usb::FirmwareVersion::from_bcd_device(0x0054),
+                    })
+                } else {
+                    self.air
+                        .broadcast(self.now, target.channel, target.rate, &bytes, &mut |_| true);
+                    Ok(())
+                };
+                self.core
+                    .handle_result(self.now, ActionResult::Broadcast(r));
+            }
+            Action::BroadcastPair { target, a, b } => {
+                self.log.push((self.now, Kind::Pair(a.clone(), b.clone())));
+                self.now += PAIR;
+                self.air
+                    .broadcast(self.now, target.channel, target.rate, &a, &mut |_| true);
+                self.air
+                    .broadcast(self.now, target.channel, target.rate, &b, &mut |_| true);
+                self.core
+                    .handle_result(self.now, ActionResult::Broadcast(Ok(())));
+            }
+            Action::Idle { until } => {
+                assert!(until > self.now, "idle must move time forward");
+                self.now = until.min(limit).max(self.now);
+            }
+        }
+        while let Some(e) = self.core.poll_event() {
+            self.events.push(e);
+        }
+        busy
+    }
+
+    fn run_until(&mut self, t: Duration) {
+        let mut n = 0;
+        while self.now < t {
+            self.step(t);
+            n += 1;
+            assert!(n < 10_000_000, "runaway");
+        }
+    }
+
+    /// Run with a callback every `period` (mocap frames and the like).
+    fn run_with(&mut self, t: Duration, period: Duration, mut tick: impl FnMut(&mut Harness, u64)) {
+        let mut next = self.now;
+        let mut k = 0;
+        while self.now < t {
+            if self.now >= next {
+                tick(self, k);
+                k += 1;
+                next += period;
+            }
+            self.step(next.min(t));
+        }
+    }
+
+    fn exchanges_to(&self, id: CfId) -> usize {
+        self.log
+            .iter()
+            .filter(|(_, k)| matches!(k, Kind::Exchange(c, _) if *c == id))
+            .count()
+    }
+}
+
+fn pos(x: f32, t: Duration) -> Position {
+    Position {
+        x,
+        y: 0.5,
+        z: 1.0,
+        yaw: 0.0,
+        t_mocap: t,
+    }
+}
+
+/// Connect everyone (Safelink handshakes) before the test proper.
+fn settle(h: &mut Harness) {
+    let t = h.now + ms(20);
+    h.run_until(t);
+    for id in h.core.cf_ids().collect::<Vec<_>>() {
+        assert_eq!(
+            h.core.cfs.get(&id).map(|c| c.link.state()),
+            Some(LinkState::Connected)
+        );
+    }
+    h.log.clear();
+}
+
+#[test]
+fn estop_preempts_everything_and_repeats_by_broadcast_and_unicast() {
+    let mut h = Harness::new(CoreConfig {
+        estop_repeats: 3,
+        ..CoreConfig::default()
+    });
+    let (a, b) = (target(80, 1), target(80, 2));
+    h.add(1, a, |c| c.position_format = PositionFormat::ThesisUnicast);
+    h.add(2, b, |c| c.position_format = PositionFormat::ThesisUnicast);
+    settle(&mut h);
+    // Lots of everything queued.
+    for id in [1, 2] {
+        h.core
+            .set_position(h.now, CfId(id), pos(1.0, h.now))
+            .unwrap();
+        h.core
+            .set_setpoint(h.now, CfId(id), &[0xC1, 1, 2, 3])
+            .unwrap();
+        for _ in 0..20 {
+            h.core.send_only(CfId(id), &[0xB1, 2, 0]).unwrap();
+        }
+    }
+    h.core.emergency_stop(EstopTarget::All);
+    let start = h.log.len();
+    // Every step until the stops are done is a stop.
+    for _ in 0..(3 * (1 + 2)) {
+        h.step(h.now + ms(10));
+    }
+    let stops = &h.log[start..];
+    let n_bc = stops
+        .iter()
+        .filter(|(_, k)| matches!(k, Kind::Broadcast(f) if f.as_slice() == [0x9D, 0x03]))
+        .count();
+    let n_uc = stops
+        .iter()
+        .filter(|(_, k)| matches!(k, Kind::Exchange(_, f) if f[0] & 0xF3 == 0x91 && f[1] == 0x03))
+        .count();
+    assert_eq!((n_bc, n_uc), (3, 6), "{stops:?}");
+    for t in [a, b] {
+        let f = h.fake(t);
+        // 3 broadcast + 3 unicast copies arrived.
+        assert_eq!(f.estops.len(), 6, "{:?}", f.estops);
+        assert!(f.estops.iter().any(|e| e.1 == PositionVia::Broadcast));
+        assert!(f.estops.iter().any(|e| e.1 == PositionVia::Unicast));
+        assert!(f.setpoints.is_empty(), "no setpoint after the stop");
+    }
+    // Setpoints are cleared for stopped CFs; the rest goes on afterwards.
+    h.run_until(h.now + ms(50));
+    assert!(h.fake(a).setpoints.is_empty());
+    assert!(!h.fake(a).positions.is_empty());
+}
+
+#[test]
+fn estop_for_an_unconnected_cf_goes_raw_with_both_sequence_bits() {
+    let mut h = Harness::new(CoreConfig {
+        estop_repeats: 1,
+        broadcast: false,
+        ..CoreConfig::default()
+    });
+    let a = target(80, 1);
+    h.add(1, a, |_| {});
+    // No settle: still handshaking.
+    h.core.emergency_stop(EstopTarget::One(CfId(1)));
+    h.step(ms(10));
+    h.step(ms(10));
+    let bits: Vec<u8> = h
+        .log
+        .iter()
+        .filter_map(|(_, k)| match k {
+            Kind::Exchange(_, f) if f.len() == 2 && f[1] == 0x03 => Some(f[0] & 0x0C),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(bits.len(), 2);
+    assert!(bits.contains(&0x08) && bits.contains(&0x00), "{bits:?}");
+}
+
+#[test]
+fn latest_position_wins_and_stale_is_never_sent_after_fresh() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |c| c.position_format = PositionFormat::ThesisUnicast);
+    settle(&mut h);
+    // Three before the scheduler gets a chance: only the last goes.
+    for i in 0..3 {
+        h.core
+            .set_position(
+                h.now,
+                CfId(1),
+                pos(i as f32, h.now + Duration::from_micros(i)),
+            )
+            .unwrap();
+    }
+    // An older one after the fresh ones is refused.
+    h.core
+        .set_position(h.now, CfId(1), pos(-1.0, Duration::ZERO))
+        .unwrap();
+    h.run_until(h.now + ms(5));
+    let got: Vec<f32> = h.fake(a).positions.iter().map(|p| p.xyz[0]).collect();
+    assert_eq!(got, vec![2.0]);
+    let s = h.core.stats(h.now);
+    let cs = &s.cfs[&CfId(1)];
+    assert_eq!(cs.positions_superseded, 2);
+    assert_eq!(cs.positions_stale, 1);
+    // Under loss, with fresh positions arriving every 2 ms, what arrives is in order.
+    h.drop_every.insert(CfId(1), 3);
+    h.run_with(h.now + ms(500), ms(2), |h, k| {
+        let t = h.now;
+        h.core
+            .set_position(t, CfId(1), pos(10.0 + k as f32, t))
+            .unwrap();
+    });
+    let got: Vec<f32> = h.fake(a).positions.iter().map(|p| p.xyz[0]).collect();
+    assert!(got.windows(2).all(|w| w[0] < w[1]), "out of order: {got:?}");
+    assert!(got.len() > 100);
+}
+
+#[test]
+fn broadcast_packs_four_per_packet_and_pairs_transfers() {
+    let mut h = Harness::new(CoreConfig::default());
+    let ts: Vec<Target> = (1..=8).map(|i| target(80, i)).collect();
+    for (i, t) in ts.iter().enumerate() {
+        h.add(i as u32 + 1, *t, |_| {});
+    }
+    settle(&mut h);
+    for i in 1..=8 {
+        h.core
+            .set_position(h.now, CfId(i), pos(i as f32 / 10.0, h.now))
+            .unwrap();
+    }
+    h.step(ms(100));
+    match &h.log[0].1 {
+        Kind::Pair(a, b) => {
+            assert_eq!((a.len(), b.len()), (29, 29));
+            assert_eq!(a[0] & 0xF3, 0x62, "localization ch 2");
+        }
+        other => panic!("expected a pair, got {other:?}"),
+    }
+    for (i, t) in ts.iter().enumerate() {
+        let p = &h.fake(*t).positions;
+        assert_eq!(p.len(), 1, "cf {i}");
+        assert_eq!(p[0].via, PositionVia::Broadcast);
+        assert!((p[0].xyz[0] - (i + 1) as f32 / 10.0).abs() < 1e-3);
+    }
+    let s = h.core.stats(h.now);
+    assert_eq!((s.radio.broadcast_pairs, s.radio.broadcast_packets), (1, 2));
+    // Five: 3 + 2 items, 22 and 15 bytes: no pair, two single broadcasts.
+    h.log.clear();
+    for i in 1..=5 {
+        h.core
+            .set_position(h.now, CfId(i), pos(0.1, h.now))
+            .unwrap();
+    }
+    h.run_until(h.now + ms(5));
+    let bcs: Vec<usize> = h
+        .log
+        .iter()
+        .filter_map(|(_, k)| match k {
+            Kind::Broadcast(f) => Some(f.len()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(bcs, vec![22, 15]);
+    // Six: 3 + 3, paired.
+    h.log.clear();
+    for i in 1..=6 {
+        h.core
+            .set_position(h.now, CfId(i), pos(0.1, h.now))
+            .unwrap();
+    }
+    h.run_until(h.now + ms(10));
+    assert!(h
+        .log
+        .iter()
+        .any(|(_, k)| matches!(k, Kind::Pair(a, b) if a.len() == 22 && b.len() == 22)));
+}
+
+#[test]
+fn poses_pack_two_per_packet() {
+    let mut h = Harness::new(CoreConfig::default());
+    for i in 1..=4 {
+        h.add(i, target(80, i as u8), |c| {
+            c.position_format = PositionFormat::StockPosePacked
+        });
+    }
+    settle(&mut h);
+    for i in 1..=4 {
+        h.core
+            .set_position(h.now, CfId(i), pos(0.2, h.now))
+            .unwrap();
+    }
+    h.step(ms(100));
+    assert!(matches!(&h.log[0].1, Kind::Pair(a, b) if a.len() == 24 && b.len() == 24 && a[1] == 9));
+}
+
+#[test]
+fn unicast_fallback_when_alone_or_broadcast_unsupported() {
+    // Alone on its channel: unicast ext position (ch 0) even though the format is packed.
+    let mut h = Harness::new(CoreConfig::default());
+    let (a, b) = (target(80, 1), target(81, 2));
+    h.add(1, a, |_| {});
+    h.add(2, b, |_| {});
+    settle(&mut h);
+    h.core
+        .set_position(h.now, CfId(1), pos(0.3, h.now))
+        .unwrap();
+    h.run_until(h.now + ms(5));
+    assert!(h.log.iter().all(|(_, k)| matches!(k, Kind::Exchange(..))));
+    assert_eq!(h.fake(a).positions.len(), 1);
+    assert_eq!(h.fake(a).positions[0].via, PositionVia::Unicast);
+
+    // Same channel, but the dongle refuses broadcasts: the core falls back for good, and the
+    // refused positions still arrive.
+    let mut h = Harness::new(CoreConfig::default());
+    let (a, b) = (target(80, 1), target(80, 2));
+    h.add(1, a, |_| {});
+    h.add(2, b, |_| {});
+    settle(&mut h);
+    h.refuse_broadcast = true;
+    for i in [1, 2] {
+        h.core
+            .set_position(h.now, CfId(i), pos(0.3, h.now))
+            .unwrap();
+    }
+    h.run_until(h.now + ms(10));
+    assert!(!h.core.config().broadcast);
+    for t in [a, b] {
+        assert_eq!(h.fake(t).positions.len(), 1);
+        assert_eq!(h.fake(t).positions[0].via, PositionVia::Unicast);
+    }
+}
+
+#[test]
+fn duplicate_low_bytes_cannot_share_a_packet() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    let b = Target {
+        address: Address::new(0xE7E7E7E601).unwrap(),
+        ..a
+    };
+    let (c, d) = (target(80, 3), target(80, 4));
+    h.add(1, a, |_| {});
+    h.add(2, b, |_| {});
+    h.add(3, c, |_| {});
+    h.add(4, d, |_| {});
+    settle(&mut h);
+    for i in 1..=4 {
+        h.core
+            .set_position(h.now, CfId(i), pos(0.3, h.now))
+            .unwrap();
+    }
+    h.run_until(h.now + ms(10));
+    // Both of the clashing pair go unicast; neither sees the other's position as its own.
+    for t in [a, b] {
+        assert_eq!(h.fake(t).positions.len(), 1);
+        assert_eq!(h.fake(t).positions[0].via, PositionVia::Unicast);
+    }
+    assert_eq!(h.fake(c).positions[0].via, PositionVia::Broadcast);
+}
+
+#[test]
+fn grouping_by_channel_saves_control_transfers() {
+    // Interleaved ids on two channels, unicast positions at 100 Hz.
+    let mut h = Harness::new(CoreConfig::default());
+    for i in 1..=6u32 {
+        let ch = if i % 2 == 0 { 80 } else { 90 };
+        h.add(i, target(ch, i as u8), |c| {
+            c.position_format = PositionFormat::ThesisUnicast
+        });
+    }
+    settle(&mut h);
+    let before = h.core.stats(h.now).radio;
+    h.run_with(h.now + ms(1000), ms(10), |h, _| {
+        let t = h.now;
+        for i in 1..=6 {
+            h.core.set_position(t, CfId(i), pos(0.1, t)).unwrap();
+        }
+    });
+    let s = h.core.stats(h.now).radio;
+    let actual = s.control_transfers - before.control_transfers;
+    let naive = s.control_transfers_naive - before.control_transfers_naive;
+    // The thesis loop: channel + rate + address per CF. Grouped: address per CF, channel
+    // about twice per cycle (plus the idle polls in between).
+    assert!(actual * 10 < naive * 6, "actual {actual} naive {naive}");
+    // Count channel switches in the log: far fewer than exchanges.
+    let mut switches = 0;
+    let mut last = None;
+    for (_, k) in &h.log {
+        if let Kind::Exchange(cf, _) = k {
+            let ch = cf.0 % 2;
+            if last.is_some_and(|l| l != ch) {
+                switches += 1;
+            }
+            last = Some(ch);
+        }
+    }
+    let exchanges = h.log.len();
+    assert!(
+        switches * 4 < exchanges,
+        "{switches} switches in {exchanges}"
+    );
+    for i in 1..=6u32 {
+        let ch = if i % 2 == 0 { 80 } else { 90 };
+        let n = h.fake(target(ch, i as u8)).positions.len();
+        assert!(n >= 99, "cf {i}: {n}");
+    }
+}
+
+#[test]
+fn adaptive_polling_is_fair_with_one_chatty_cf() {
+    let mut h = Harness::new(CoreConfig::default());
+    let chatty = target(80, 1);
+    h.add(1, chatty, |c| c.downlink_busy = true);
+    h.fake_mut(chatty).computation_rate_hz = 400.0;
+    h.fake_mut(chatty).log_rate_hz = 100.0;
+    for i in 2..=8 {
+        h.add(i, target(80, i as u8), |_| {});
+    }
+    settle(&mut h);
+    h.log.clear();
+    h.run_until(h.now + ms(2000));
+    // The idle ones still get the 10 Hz floor.
+    for i in 2..=8 {
+        let n = h.exchanges_to(CfId(i));
+        assert!((18..=40).contains(&n), "cf {i} polled {n} times in 2 s");
+    }
+    // The chatty one gets as much as it needs: its queue does not grow.
+    let n = h.exchanges_to(CfId(1));
+    assert!(n > 900, "chatty cf polled {n} times");
+    assert!(
+        h.fake(chatty).tx_queue_len() < 20,
+        "{}",
+        h.fake(chatty).tx_queue_len()
+    );
+    assert_eq!(h.fake(chatty).tx_dropped, 0);
+}
+
+#[test]
+fn setpoints_are_sent_once_per_change_plus_keepalive() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |c| c.setpoint_keepalive = ms(100));
+    settle(&mut h);
+    h.core.set_setpoint(h.now, CfId(1), &[0xC1, 1]).unwrap();
+    h.run_until(h.now + ms(1000));
+    let sp = &h.fake(a).setpoints;
+    // One, then a keepalive every 100 ms: about 10.
+    assert!((10..=12).contains(&sp.len()), "{}", sp.len());
+    let gaps: Vec<Duration> = sp.windows(2).map(|w| w[1].0 - w[0].0).collect();
+    assert!(gaps.iter().all(|g| *g <= ms(102)), "{gaps:?}");
+    // A burst of changes: the latest is sent, the rest superseded.
+    for i in 0..5 {
+        h.core
+            .set_setpoint(h.now, CfId(1), &[0xC1, 10 + i])
+            .unwrap();
+    }
+    let n = h.fake(a).setpoints.len();
+    h.run_until(h.now + ms(5));
+    assert_eq!(h.fake(a).setpoints.len(), n + 1);
+    assert_eq!(
+        h.fake(a).setpoints.last().unwrap().1.as_slice(),
+        &[0xC0 | 1, 14]
+    );
+    assert_eq!(h.core.stats(h.now).cfs[&CfId(1)].setpoints_superseded, 4);
+    // Cleared: no more keepalives.
+    h.core.clear_setpoint(CfId(1)).unwrap();
+    let n = h.fake(a).setpoints.len();
+    h.run_until(h.now + ms(500));
+    assert_eq!(h.fake(a).setpoints.len(), n);
+}
+
+#[test]
+fn estop_watchdog_keepalive_at_least_1_hz_even_under_load() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |c| c.estop_watchdog = Some(ms(250)));
+    for i in 2..=6 {
+        h.add(i, target(80, i as u8), |c| {
+            c.position_format = PositionFormat::ThesisUnicast
+        });
+    }
+    settle(&mut h);
+    h.drop_every.insert(CfId(1), 4);
+    h.run_with(h.now + ms(3000), ms(10), |h, _| {
+        let t = h.now;
+        for i in 2..=6 {
+            h.core.set_position(t, CfId(i), pos(0.1, t)).unwrap();
+            for _ in 0..3 {
+                let _ = h.core.send_only(CfId(i), &[0xB1, 2, 1]);
+            }
+        }
+    });
+    let w = &h.fake(a).watchdog_keepalives;
+    assert!(w.len() >= 11, "{}", w.len());
+    let max_gap = w.windows(2).map(|x| x[1] - x[0]).max().unwrap();
+    assert!(max_gap < ms(400), "{max_gap:?}");
+}
+
+#[test]
+fn send_only_flood_does_not_slow_positions_and_drops_are_counted() {
+    let run = |flood: bool| {
+        let mut h = Harness::new(CoreConfig::default());
+        for i in 1..=4 {
+            h.add(i, target(80, i as u8), |c| {
+                c.position_format = PositionFormat::ThesisUnicast;
+                c.send_only_capacity = 16;
+            });
+        }
+        settle(&mut h);
+        h.run_with(h.now + ms(1000), ms(10), |h, _| {
+            let t = h.now;
+            for i in 1..=4 {
+                h.core.set_position(t, CfId(i), pos(0.1, t)).unwrap();
+                if flood {
+                    for _ in 0..50 {
+                        h.core.send_only(CfId(i), &[0xB1, 2, 7]).unwrap();
+                    }
+                }
+            }
+        });
+        let s = h.core.stats(h.now);
+        let got: Vec<usize> = (1..=4)
+            .map(|i| h.fake(target(80, i)).positions.len())
+            .collect();
+        (
+            got,
+            s,
+            h.core.stats(h.now).radio.mocap_to_air.quantile(0.99),
+        )
+    };
+    let (quiet, _, p99_quiet) = run(false);
+    let (flooded, s, p99_flood) = run(true);
+    assert_eq!(
+        quiet, flooded,
+        "position rate changed under a send-only flood"
+    );
+    assert!(flooded.iter().all(|&n| n >= 100));
+    // Latency may grow by at most the exchange already on the air.
+    assert!(
+        p99_flood.unwrap() <= p99_quiet.unwrap() + ms(1),
+        "{p99_quiet:?} {p99_flood:?}"
+    );
+    let dropped: u64 = s.cfs.values().map(|c| c.send_only_dropped).sum();
+    let sent: u64 = s.cfs.values().map(|c| c.send_only_sent).sum();
+    assert!(dropped > 0 && sent > 0, "dropped {dropped}, sent {sent}");
+    assert!(s.cfs.values().all(|c| c.send_only_depth <= 16));
+}
+
+#[test]
+fn requests_complete_under_loss_one_in_flight_per_port_without_counting_safelink_resends() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |_| {});
+    settle(&mut h);
+    // Lose every 3rd exchange: Safelink resends, the fake's answers come late.
+    h.drop_every.insert(CfId(1), 3);
+    let mut ids = Vec::new();
+    for i in 0..10u8 {
+        // Port 10 ch 2 and port 11 ch 2 alternate.
+        let port = if i % 2 == 0 { 0xA2 } else { 0xB2 };
+        let pkt = [port, i];
+        let m = ReplyMatcher::echo_prefix(&pkt, 1).unwrap();
+        ids.push(h.core.request(CfId(1), &pkt, m, RequestOptions::default()));
+    }
+    // Check "one in flight per port" at every step.
+    let mut steps = 0;
+    while h.now < ms(2000) && steps < 100_000 {
+        h.step(ms(2000));
+        steps += 1;
+        let cf = &h.core.cfs[&CfId(1)];
+        let mut ports: Vec<u8> = cf.awaiting.iter().map(|a| a.req.packet[0] >> 4).collect();
+        let n = ports.len();
+        ports.dedup();
+        assert_eq!(ports.len(), n);
+        assert!(n <= 2);
+    }
+    let done: Vec<_> = h
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::RequestDone { id, result, .. } => Some((*id, result.clone())),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(done.len(), 10, "{done:?}");
+    for (id, r) in &done {
+        let i = ids.iter().position(|x| x == id).unwrap() as u8;
+        let f = r.as_ref().unwrap();
+        assert_eq!(f[1], i, "reply matched to the right request");
+    }
+    let s = &h.core.stats(h.now).cfs[&CfId(1)];
+    assert!(s.link.resends > 0);
+    // The fake saw each request once (Safelink dedups resends).
+    let delivered = h
+        .fake(a)
+        .delivered
+        .iter()
+        .filter(|(_, f)| f[0] >> 4 >= 10)
+        .count();
+    assert_eq!(delivered as u64, 10 + s.request_retries);
+}
+
+#[test]
+fn request_times_out_with_bounded_retries() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |_| {});
+    h.fake_mut(a).answer_requests = false;
+    settle(&mut h);
+    let pkt = [0xA2, 1];
+    let opts = RequestOptions {
+        timeout: ms(20),
+        retries: 2,
+    };
+    h.core.request(
+        CfId(1),
+        &pkt,
+        ReplyMatcher::echo_prefix(&pkt, 1).unwrap(),
+        opts,
+    );
+    h.run_until(h.now + ms(500));
+    assert!(h.events.iter().any(|e| matches!(
+        e,
+        Event::RequestDone {
+            result: Err(RequestError::Timeout { attempts: 3 }),
+            ..
+        }
+    )));
+    let s = &h.core.stats(h.now).cfs[&CfId(1)];
+    assert_eq!((s.request_retries, s.request_timeouts), (2, 1));
+    assert_eq!(h.fake(a).delivered.len(), 3);
+}
+
+#[test]
+fn request_queue_full_is_busy() {
+    let mut h = Harness::new(CoreConfig::default());
+    h.add(1, target(80, 1), |c| c.request_capacity = 2);
+    for _ in 0..3 {
+        let pkt = [0xA2, 1];
+        h.core.request(
+            CfId(1),
+            &pkt,
+            ReplyMatcher::echo_prefix(&pkt, 1).unwrap(),
+            RequestOptions::default(),
+        );
+    }
+    assert!(matches!(
+        h.core.poll_event(),
+        Some(Event::RequestDone {
+            result: Err(RequestError::Busy),
+            ..
+        })
+    ));
+}
+
+#[test]
+fn safelink_keeps_uplink_exactly_once_under_ack_loss() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |c| c.send_only_capacity = 1000);
+    settle(&mut h);
+    for i in 0..200u8 {
+        h.core.send_only(CfId(1), &[0xB1, 2, i]).unwrap();
+    }
+    h.drop_every.insert(CfId(1), 4);
+    h.run_until(h.now + ms(1000));
+    // Packet loss in this harness drops before the air, so nothing is duplicated; the link's
+    // resends deliver everything, in order.
+    let got: Vec<u8> = h.fake(a).computation_received.iter().map(|c| c.1).collect();
+    assert_eq!(got.len(), 200);
+    assert_eq!(h.fake(a).duplicates, 0);
+    assert!(h.core.stats(h.now).cfs[&CfId(1)].link.resends > 0);
+}
+
+#[test]
+fn garbage_acks_are_counted_not_fatal() {
+    let mut core = Core::new(CoreConfig::default());
+    let t = target(80, 1);
+    let mut cfg = CfConfig::new(t);
+    cfg.link.safelink = false;
+    core.add_cf(Duration::ZERO, CfId(1), cfg).unwrap();
+    let mut now = Duration::ZERO;
+    let mut seed = 1u64;
+    for _ in 0..2000 {
+        now += ms(1);
+        core.set_position(now, CfId(1), pos(0.0, now)).unwrap();
+        if let Action::Exchange { .. } = core.poll_action(now) {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let len = (seed >> 59) as usize;
+            let payload: Frame = (0..len).map(|i| (seed >> (i % 8 * 8)) as u8).collect();
+            core.handle_result(
+                now,
+                ActionResult::Exchange(Ok(AckReply {
+                    ack: AckResponse {
+                        status: AckStatus::from_byte(1),
+                        payload,
+                    },
+                    rssi_dbm: None,
+                })),
+            );
+        }
+        while core.poll_event().is_some() {}
+    }
+    let s = &core.stats(now).cfs[&CfId(1)];
+    assert!(s.downlink_packets > 100);
+}

@@ -1,0 +1,708 @@
+//! The scheduler's tokio task and the handle the rest of radiod uses.
+//!
+//! ```text
+//!  SchedulerHandle ──set_position / set_setpoint / send_only──▶ Inbox (latest-wins slots,
+//!        │                                                     bounded FIFO), then Notify
+//!        ├──emergency_stop──▶ estop flag (checked first, every cycle)
+//!        └──add/remove/request/stats──▶ bounded mpsc ──▶ task: run(radio, core, ...)
+//!                                                           │ poll_action → Radio → handle_result
+//!  DownlinkReceiver ◀── per-CF drop-oldest ring ◀──────────┘ events
+//! ```
+//!
+//! # Backpressure, flow by flow
+//! - **Positions, setpoints**: latest-wins slots in the inbox; `set_*` never blocks (a mutex
+//!   held for a copy) and a value overwritten before the task took it counts as superseded.
+//! - **Send-only**: a bounded FIFO per CF in the inbox ([`SchedulerConfig::inbox_capacity`])
+//!   and another in the core ([`super::CfConfig::send_only_capacity`]); both drop the oldest
+//!   packet when full and count it. `send_only` never blocks.
+//! - **Emergency stop**: no queue. A flag and a short list of targets (collapsed to "all" if it
+//!   would grow past [`ESTOP_LIST_CAPACITY`]), read before anything else every cycle, and a
+//!   wake-up for an idle task.
+//! - **Commands** (add/remove CF, requests, stats): a bounded mpsc
+//!   ([`SchedulerConfig::command_capacity`]); the caller **waits** when it is full. A request
+//!   whose CF's request queue is full fails at once with [`RequestError::Busy`] (the caller
+//!   decides whether to retry): the scheduler never holds a caller for the air's sake.
+//! - **Downlink**: a ring per CF ([`SchedulerConfig::downlink_capacity`]); when the subscriber
+//!   is slow the oldest packet is dropped and counted. The scheduler never waits on a consumer.
+//! - **Stats**: a `watch`, overwritten every [`SchedulerConfig::stats_interval`].
+//!
+//! Shutdown: cancel the token; the task stops between two radio operations (each a few ms at
+//! most), fails pending requests with `Shutdown`, closes the downlink rings and publishes final
+//! stats.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::Duration;
+
+use crtp::safelink::Frame;
+use tokio::sync::{mpsc, oneshot, watch, Notify};
+use tokio_util::sync::CancellationToken;
+
+use super::core::{
+    ActionResult, CfConfig, CfId, Core, CoreConfig, CoreError, EstopTarget, Event, Position,
+    ReplyMatcher, RequestError, RequestId, RequestOptions,
+};
+use super::stats::SchedulerStats;
+use super::Action;
+use crate::radio::{Radio, RadioError};
+
+/// Estop targets waiting to be read by the task; past this many, the list becomes "all" (a
+/// stop for more CFs than asked is the safe side).
+pub const ESTOP_LIST_CAPACITY: usize = 64;
+
+/// Task-level settings.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SchedulerConfig {
+    /// `broadcast` and `inline_mode` are overridden from the radio's `RadioInfo` (broadcast is
+    /// used only if both this and the dongle allow it).
+    pub core: CoreConfig,
+    pub command_capacity: usize,
+    pub inbox_capacity: usize,
+    pub downlink_capacity: usize,
+    pub stats_interval: Duration,
+    /// Commands handled per cycle at most, so a command flood cannot delay the air.
+    pub max_commands_per_cycle: usize,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        SchedulerConfig {
+            core: CoreConfig::default(),
+            command_capacity: 256,
+            inbox_capacity: 64,
+            downlink_capacity: 64,
+            stats_interval: Duration::from_millis(100),
+            max_commands_per_cycle: 64,
+        }
+    }
+}
+
+/// Why the task stopped.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum SchedulerExit {
+    Shutdown,
+    /// Every handle was dropped: nobody can talk to the scheduler any more.
+    HandlesDropped,
+    /// The radio reported a fatal error (unplugged).
+    Radio(RadioError),
+}
+
+/// Errors from the handle.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum HandleError {
+    #[error("no Crazyflie {0:?} on this scheduler")]
+    UnknownCf(CfId),
+    #[error("the scheduler has stopped")]
+    Closed,
+    #[error(transparent)]
+    Core(#[from] CoreError),
+}
+
+#[derive(Debug, Default)]
+enum SetpointSlot {
+    #[default]
+    Empty,
+    Set(Frame),
+    Clear,
+}
+
+#[derive(Debug, Default)]
+struct Inbox {
+    position: Option<Position>,
+    setpoint: SetpointSlot,
+    /// Bounded by `SchedulerConfig::inbox_capacity`, drop-oldest.
+    send_only: VecDeque<Frame>,
+    positions_superseded: u64,
+    setpoints_superseded: u64,
+    send_only_dropped: u64,
+}
+
+#[derive(Debug, Default)]
+struct Estops {
+    list: Vec<EstopTarget>,
+}
+
+#[derive(Debug)]
+struct Shared {
+    epoch: tokio::time::Instant,
+    inbox: Mutex<BTreeMap<CfId, Inbox>>,
+    inbox_capacity: usize,
+    estop_pending: AtomicBool,
+    estops: Mutex<Estops>,
+    wake: Notify,
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    // A panic while holding one of these short locks leaves plain data behind; carry on.
+    m.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+impl Shared {
+    fn now(&self) -> Duration {
+        tokio::time::Instant::now().saturating_duration_since(self.epoch)
+    }
+}
+
+#[derive(Debug)]
+struct DownlinkRing {
+    buf: VecDeque<Frame>,
+    capacity: usize,
+    dropped: u64,
+    closed: bool,
+}
+
+#[derive(Debug)]
+struct DownlinkQueue {
+    ring: Mutex<DownlinkRing>,
+    notify: Notify,
+}
+
+impl DownlinkQueue {
+    fn new(capacity: usize) -> DownlinkQueue {
+        DownlinkQueue {
+            ring: Mutex::new(DownlinkRing {
+                buf: VecDeque::new(),
+                capacity: capacity.max(1),
+                dropped: 0,
+                closed: false,
+            }),
+            notify: Notify::new(),
+        }
+    }
+
+    /// Never waits: when full, the oldest packet goes.
+    fn push(&self, f: Frame) {
+        let mut r = lock(&self.ring);
+        if r.buf.len() >= r.capacity {
+            r.buf.pop_front();
+            r.dropped += 1;
+        }
+        r.buf.push_back(f);
+        drop(r);
+        self.notify.notify_one();
+    }
+
+    fn close(&self) {
+        lock(&self.ring).closed = true;
+        self.notify.notify_one();
+    }
+
+    fn dropped(&self) -> u64 {
+        lock(&self.ring).dropped
+    }
+}
+
+/// One CF's downlink packets not consumed by a request (log data, console, computation, …),
+/// header first, link bits cleared. Bounded; a slow reader loses the oldest (counted).
+#[derive(Debug)]
+pub struct DownlinkReceiver {
+    queue: Arc<DownlinkQueue>,
+}
+
+impl DownlinkReceiver {
+    /// The next packet; `None` once the CF is removed or the scheduler stopped and the ring
+    /// is empty.
+    pub async fn recv(&mut self) -> Option<Frame> {
+        loop {
+            {
+                let mut r = lock(&self.queue.ring);
+                if let Some(f) = r.buf.pop_front() {
+                    return Some(f);
+                }
+                if r.closed {
+                    return None;
+                }
+            }
+            self.queue.notify.notified().await;
+        }
+    }
+
+    pub fn try_recv(&mut self) -> Option<Frame> {
+        lock(&self.queue.ring).buf.pop_front()
+    }
+
+    /// Packets this receiver lost to drop-oldest.
+    pub fn dropped(&self) -> u64 {
+        self.queue.dropped()
+    }
+}
+
+enum Command {
+    AddCf {
+        id: CfId,
+        config: CfConfig,
+        reply: oneshot::Sender<Result<DownlinkReceiver, CoreError>>,
+    },
+    RemoveCf {
+        id: CfId,
+        reply: oneshot::Sender<Result<(), CoreError>>,
+    },
+    Request {
+        cf: CfId,
+        packet: Frame,
+        matcher: ReplyMatcher,
+        options: RequestOptions,
+        reply: oneshot::Sender<Result<Frame, RequestError>>,
+    },
+    Stats {
+        reply: oneshot::Sender<SchedulerStats>,
+    },
+}
+
+/// The rest of radiod's way into one radio's scheduler. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct SchedulerHandle {
+    commands: mpsc::Sender<Command>,
+    shared: Arc<Shared>,
+    stats: watch::Receiver<SchedulerStats>,
+}
+
+impl core::fmt::Debug for Command {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str(match self {
+            Command::AddCf { .. } => "AddCf",
+            Command::RemoveCf { .. } => "RemoveCf",
+            Command::Request { .. } => "Request",
+            Command::Stats { .. } => "Stats",
+        })
+    }
+}
+
+impl SchedulerHandle {
+    /// The scheduler's clock: stamp `Position::t_mocap` with this (or convert to it).
+    pub fn now(&self) -> Duration {
+        self.shared.now()
+    }
+
+    /// Add a CF; its downlink comes out of the returned receiver.
+    pub async fn add_cf(
+        &self,
+        id: CfId,
+        config: CfConfig,
+    ) -> Result<DownlinkReceiver, HandleError> {
+        let (reply, rx) = oneshot::channel();
+        lock(&self.shared.inbox).entry(id).or_default();
+        self.commands
+            .send(Command::AddCf { id, config, reply })
+            .await
+            .map_err(|_| HandleError::Closed)?;
+        match rx.await.map_err(|_| HandleError::Closed)? {
+            Ok(r) => Ok(r),
+            Err(e) => {
+                if !matches!(e, CoreError::Duplicate(_)) {
+                    lock(&self.shared.inbox).remove(&id);
+                }
+                Err(e.into())
+            }
+        }
+    }
+
+    pub async fn remove_cf(&self, id: CfId) -> Result<(), HandleError> {
+        lock(&self.shared.inbox).remove(&id);
+        let (reply, rx) = oneshot::channel();
+        self.commands
+            .send(Command::RemoveCf { id, reply })
+            .await
+            .map_err(|_| HandleError::Closed)?;
+        Ok(rx.await.map_err(|_| HandleError::Closed)??)
+    }
+
+    fn with_inbox<T>(&self, id: CfId, f: impl FnOnce(&mut Inbox) -> T) -> Result<T, HandleError> {
+        let r = {
+            let mut map = lock(&self.shared.inbox);
+            let inbox = map.get_mut(&id).ok_or(HandleError::UnknownCf(id))?;
+            f(inbox)
+        };
+        self.shared.wake.notify_one();
+        Ok(r)
+    }
+
+    /// Latest wins; never blocks.
+    pub fn set_position(&self, id: CfId, p: Position) -> Result<(), HandleError> {
+        self.with_inbox(id, |i| {
+            if i.position.replace(p).is_some() {
+                i.positions_superseded += 1;
+            }
+        })
+    }
+
+    /// A whole mocap frame at once, so the task sees every CF's fresh position together and
+    /// packs them without waiting for the coalescing window. Unknown CFs are skipped.
+    pub fn set_positions(&self, positions: &[(CfId, Position)]) {
+        {
+            let mut map = lock(&self.shared.inbox);
+            for (id, p) in positions {
+                if let Some(i) = map.get_mut(id) {
+                    if i.position.replace(*p).is_some() {
+                        i.positions_superseded += 1;
+                    }
+                }
+            }
+        }
+        self.shared.wake.notify_one();
+    }
+
+    /// Latest wins; never blocks. `packet` is the encoded setpoint (header first).
+    pub fn set_setpoint(&self, id: CfId, packet: &[u8]) -> Result<(), HandleError> {
+        let frame = frame(packet)?;
+        self.with_inbox(id, |i| {
+            if matches!(i.setpoint, SetpointSlot::Set(_)) {
+                i.setpoints_superseded += 1;
+            }
+            i.setpoint = SetpointSlot::Set(frame);
+        })
+    }
+
+    /// Stop streaming (and keeping alive) setpoints for this CF.
+    pub fn clear_setpoint(&self, id: CfId) -> Result<(), HandleError> {
+        self.with_inbox(id, |i| i.setpoint = SetpointSlot::Clear)
+    }
+
+    /// Send once, no reply expected. Never blocks; drop-oldest (counted) when full.
+    pub fn send_only(&self, id: CfId, packet: &[u8]) -> Result<(), HandleError> {
+        let frame = frame(packet)?;
+        let cap = self.shared.inbox_capacity.max(1);
+        self.with_inbox(id, |i| {
+            if i.send_only.len() >= cap {
+                i.send_only.pop_front();
+                i.send_only_dropped += 1;
+            }
+            i.send_only.push_back(frame);
+        })
+    }
+
+    /// Send `packet` reliably and wait for the reply `matcher` recognises, retrying on
+    /// timeout. Waits while the command queue is full; fails with `Busy` at once when the CF's
+    /// request queue is.
+    pub async fn request(
+        &self,
+        cf: CfId,
+        packet: &[u8],
+        matcher: ReplyMatcher,
+        options: RequestOptions,
+    ) -> Result<Frame, RequestError> {
+        let packet =
+            frame(packet).map_err(|_| RequestError::Invalid("empty or longer than 32 bytes"))?;
+        let (reply, rx) = oneshot::channel();
+        self.commands
+            .send(Command::Request {
+                cf,
+                packet,
+                matcher,
+                options,
+                reply,
+            })
+            .await
+            .map_err(|_| RequestError::Shutdown)?;
+        rx.await.map_err(|_| RequestError::Shutdown)?
+    }
+
+    /// Emergency stop, at top priority: bypasses every queue. Never blocks.
+    pub fn emergency_stop(&self, target: EstopTarget) {
+        {
+            let mut e = lock(&self.shared.estops);
+            if e.list.len() >= ESTOP_LIST_CAPACITY {
+                e.list.clear();
+                e.list.push(EstopTarget::All);
+            } else {
+                e.list.push(target);
+            }
+        }
+        self.shared.estop_pending.store(true, Ordering::Release);
+        self.shared.wake.notify_one();
+    }
+
+    /// The latest published statistics.
+    pub fn stats(&self) -> watch::Receiver<SchedulerStats> {
+        self.stats.clone()
+    }
+
+    /// A fresh snapshot from the task.
+    pub async fn stats_now(&self) -> Result<SchedulerStats, HandleError> {
+        let (reply, rx) = oneshot::channel();
+        self.commands
+            .send(Command::Stats { reply })
+            .await
+            .map_err(|_| HandleError::Closed)?;
+        rx.await.map_err(|_| HandleError::Closed)
+    }
+}
+
+fn frame(packet: &[u8]) -> Result<Frame, HandleError> {
+    if packet.is_empty() || packet.len() > crtp::MAX_PACKET {
+        return Err(HandleError::Core(CoreError::InvalidPacket(
+            "empty or longer than 32 bytes",
+        )));
+    }
+    Ok(packet.iter().copied().collect())
+}
+
+/// Start the scheduler for `radio` on the current tokio runtime. The task stops when
+/// `shutdown` is cancelled, when every handle is dropped, or when the radio is gone.
+pub fn spawn<R: Radio + 'static>(
+    radio: R,
+    config: SchedulerConfig,
+    shutdown: CancellationToken,
+) -> (SchedulerHandle, tokio::task::JoinHandle<SchedulerExit>) {
+    let mut core_config = config.core;
+    let info = radio.info();
+    core_config.broadcast &= info.capabilities.broadcast;
+    core_config.inline_mode = info.inline_mode != crtp::usb::InlineMode::Off;
+    let shared = Arc::new(Shared {
+        epoch: tokio::time::Instant::now(),
+        inbox: Mutex::new(BTreeMap::new()),
+        inbox_capacity: config.inbox_capacity,
+        estop_pending: AtomicBool::new(false),
+        estops: Mutex::new(Estops::default()),
+        wake: Notify::new(),
+    });
+    let (tx, rx) = mpsc::channel(config.command_capacity.max(1));
+    let (stats_tx, stats_rx) = watch::channel(SchedulerStats::default());
+    let task = Task {
+        core: Core::new(core_config),
+        shared: shared.clone(),
+        commands: rx,
+        stats: stats_tx,
+        downlinks: BTreeMap::new(),
+        requests: BTreeMap::new(),
+        config,
+        inbox_counters: BTreeMap::new(),
+    };
+    let join = tokio::spawn(task.run(radio, shutdown));
+    (
+        SchedulerHandle {
+            commands: tx,
+            shared,
+            stats: stats_rx,
+        },
+        join,
+    )
+}
+
+#[derive(Debug, Default, Clone, Copy)]
+struct InboxCounters {
+    positions_superseded: u64,
+    setpoints_superseded: u64,
+    send_only_dropped: u64,
+}
+
+struct Task {
+    core: Core,
+    shared: Arc<Shared>,
+    commands: mpsc::Receiver<Command>,
+    stats: watch::Sender<SchedulerStats>,
+    downlinks: BTreeMap<CfId, Arc<DownlinkQueue>>,
+    /// Bounded by the CFs' request queues plus one in flight per port.
+    requests: BTreeMap<RequestId, oneshot::Sender<Result<Frame, RequestError>>>,
+    config: SchedulerConfig,
+    inbox_counters: BTreeMap<CfId, InboxCounters>,
+}
+
+impl Task {
+    async fn run<R: Radio>(mut self, mut radio: R, shutdown: CancellationToken) -> SchedulerExit {
+        let mut next_stats = Duration::ZERO;
+        let exit = loop {
+            if shutdown.is_cancelled() {
+                break SchedulerExit::Shutdown;
+            }
+            let now = self.shared.now();
+            self.take_estops();
+            for _ in 0..self.config.max_commands_per_cycle {
+                match self.commands.try_recv() {
+                    Ok(c) => self.command(now, c),
+                    Err(mpsc::error::TryRecvError::Empty) => break,
+                    Err(mpsc::error::TryRecvError::Disconnected) => {
+                        self.dispatch();
+                        return self.finish(SchedulerExit::HandlesDropped);
+                    }
+                }
+            }
+            self.drain_inbox(now);
+            // An estop that arrived while commands were handled still goes first.
+            self.take_estops();
+            let action = self.core.poll_action(now);
+            let fatal = match action {
+                Action::Exchange { target, bytes, .. } => {
+                    let r = radio.exchange(target, &bytes).await;
+                    let fatal = fatal_error(&r);
+                    self.core
+                        .handle_result(self.shared.now(), ActionResult::Exchange(r));
+                    fatal
+                }
+                Action::Broadcast { target, bytes } => {
+                    let r = radio.broadcast(target, &bytes).await;
+                    let fatal = fatal_error(&r);
+                    self.core
+                        .handle_result(self.shared.now(), ActionResult::Broadcast(r));
+                    fatal
+                }
+                Action::BroadcastPair { target, a, b } => {
+                    let r = radio.broadcast_pair(target, &a, &b).await;
+                    let fatal = fatal_error(&r);
+                    self.core
+                        .handle_result(self.shared.now(), ActionResult::Broadcast(r));
+                    fatal
+                }
+                Action::Idle { until } => {
+                    let deadline = self.shared.epoch + until;
+                    tokio::select! {
+                        biased;
+                        _ = shutdown.cancelled() => {}
+                        _ = self.shared.wake.notified() => {}
+                        c = self.commands.recv() => match c {
+                            Some(c) => self.command(self.shared.now(), c),
+                            None => {
+                                self.dispatch();
+                                return self.finish(SchedulerExit::HandlesDropped);
+                            }
+                        },
+                        _ = tokio::time::sleep_until(deadline) => {}
+                    }
+                    None
+                }
+            };
+            self.dispatch();
+            if let Some(e) = fatal {
+                break SchedulerExit::Radio(e);
+            }
+            let now = self.shared.now();
+            if now >= next_stats {
+                self.publish(now);
+                next_stats = now + self.config.stats_interval;
+            }
+        };
+        self.finish(exit)
+    }
+
+    fn finish(mut self, exit: SchedulerExit) -> SchedulerExit {
+        let now = self.shared.now();
+        self.publish(now);
+        for (_, tx) in std::mem::take(&mut self.requests) {
+            let _ = tx.send(Err(RequestError::Shutdown));
+        }
+        for q in self.downlinks.values() {
+            q.close();
+        }
+        exit
+    }
+
+    fn take_estops(&mut self) {
+        if !self.shared.estop_pending.swap(false, Ordering::AcqRel) {
+            return;
+        }
+        let list = std::mem::take(&mut lock(&self.shared.estops).list);
+        for t in list {
+            self.core.emergency_stop(t);
+        }
+    }
+
+    fn command(&mut self, now: Duration, c: Command) {
+        match c {
+            Command::AddCf { id, config, reply } => {
+                let r = self.core.add_cf(now, id, config).map(|()| {
+                    let q = Arc::new(DownlinkQueue::new(self.config.downlink_capacity));
+                    self.downlinks.insert(id, q.clone());
+                    DownlinkReceiver { queue: q }
+                });
+                let _ = reply.send(r);
+            }
+            Command::RemoveCf { id, reply } => {
+                let r = self.core.remove_cf(id);
+                if let Some(q) = self.downlinks.remove(&id) {
+                    q.close();
+                }
+                self.inbox_counters.remove(&id);
+                let _ = reply.send(r);
+            }
+            Command::Request {
+                cf,
+                packet,
+                matcher,
+                options,
+                reply,
+            } => {
+                let id = self.core.request(cf, &packet, matcher, options);
+                self.requests.insert(id, reply);
+            }
+            Command::Stats { reply } => {
+                let _ = reply.send(self.snapshot(now));
+            }
+        }
+    }
+
+    fn drain_inbox(&mut self, now: Duration) {
+        let mut map = lock(&self.shared.inbox);
+        for (&id, inbox) in map.iter_mut() {
+            let c = self.inbox_counters.entry(id).or_default();
+            c.positions_superseded += std::mem::take(&mut inbox.positions_superseded);
+            c.setpoints_superseded += std::mem::take(&mut inbox.setpoints_superseded);
+            c.send_only_dropped += std::mem::take(&mut inbox.send_only_dropped);
+            // An entry may exist before the core knows the CF (add in flight): its values wait
+            // in the inbox, except those the core refuses as unknown, which are dropped.
+            if let Some(p) = inbox.position.take() {
+                let _ = self.core.set_position(now, id, p);
+            }
+            match std::mem::take(&mut inbox.setpoint) {
+                SetpointSlot::Empty => {}
+                SetpointSlot::Set(f) => {
+                    let _ = self.core.set_setpoint(now, id, &f);
+                }
+                SetpointSlot::Clear => {
+                    let _ = self.core.clear_setpoint(id);
+                }
+            }
+            for f in inbox.send_only.drain(..) {
+                let _ = self.core.send_only(id, &f);
+            }
+        }
+    }
+
+    fn dispatch(&mut self) {
+        while let Some(e) = self.core.poll_event() {
+            match e {
+                Event::Downlink { cf, packet } => {
+                    if let Some(q) = self.downlinks.get(&cf) {
+                        q.push(packet);
+                    }
+                }
+                Event::RequestDone { id, result, .. } => {
+                    if let Some(tx) = self.requests.remove(&id) {
+                        // The caller may have given up; nothing to do then.
+                        let _ = tx.send(result);
+                    }
+                }
+                Event::Link { cf, event } => {
+                    tracing::info!(cf = cf.0, ?event, "link event");
+                }
+            }
+        }
+    }
+
+    fn snapshot(&self, now: Duration) -> SchedulerStats {
+        let mut s = self.core.stats(now);
+        for (id, cf) in s.cfs.iter_mut() {
+            if let Some(q) = self.downlinks.get(id) {
+                cf.downlink_dropped = q.dropped();
+            }
+            if let Some(c) = self.inbox_counters.get(id) {
+                cf.positions_superseded += c.positions_superseded;
+                cf.setpoints_superseded += c.setpoints_superseded;
+                cf.send_only_dropped += c.send_only_dropped;
+            }
+        }
+        s
+    }
+
+    fn publish(&self, now: Duration) {
+        let s = self.snapshot(now);
+        self.stats.send_replace(s);
+    }
+}
+
+fn fatal_error<T>(r: &Result<T, RadioError>) -> Option<RadioError> {
+    match r {
+        Err(e) if e.is_fatal() => Some(e.clone()),
+        _ => None,
+    }
+}
