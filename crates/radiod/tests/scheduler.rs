@@ -133,11 +133,12 @@ async fn reliable_requests_complete_under_30_percent_loss() {
     assert_eq!(c.request_timeouts, 0);
     assert!(c.link.resends > 0, "the loss did bite");
     // Every request reached the fake once per attempt, never duplicated by a Safelink resend.
-    let air = s.air.lock().unwrap();
-    let f = air.cf(s.targets[0].address).unwrap();
-    let reqs = f.delivered.iter().filter(|(_, p)| p[0] >> 4 >= 10).count() as u64;
-    assert_eq!(reqs, 20 + c.request_retries);
-    drop(air);
+    {
+        let air = s.air.lock().unwrap();
+        let f = air.cf(s.targets[0].address).unwrap();
+        let reqs = f.delivered.iter().filter(|(_, p)| p[0] >> 4 >= 10).count() as u64;
+        assert_eq!(reqs, 20 + c.request_retries);
+    }
     s.shutdown.cancel();
     assert_eq!(s.join.await.unwrap(), SchedulerExit::Shutdown);
 }

@@ -20,7 +20,9 @@
 //! 5. **Traffic and polls**: requests, send-only packets and null polls, round robin over the
 //!    CFs that have any (one exchange per CF per round: deficit round robin with a quantum of
 //!    one exchange, since an exchange costs the same whatever its size). Within a CF's turn:
-//!    a request whose port is free, else a send-only packet, else a poll.
+//!    a request whose port is free, else a send-only packet, else a poll. A turn may run
+//!    [`CoreConfig::burst`] exchanges back to back while the CF has traffic (the dongle is on
+//!    its address already, so they cost no settings transfer).
 //!
 //! Classes 3–5 pick, among the candidates that are due, one on the channel and rate the dongle
 //! is already on (within [`CoreConfig::affinity_slack`] for 3–4; within the round for 5), which
@@ -257,6 +259,10 @@ pub struct CoreConfig {
     /// Wait this long after a lost link (or failed handshake) before reconnecting.
     pub reconnect_after: Duration,
     pub max_cfs: usize,
+    /// Class-5 turns may run up to this many exchanges back to back while the CF still has
+    /// traffic: the dongle is already on its address, so each costs no settings transfer
+    /// (about 1 ms saved per exchange on a PA). A poll never extends a turn.
+    pub burst: u8,
 }
 
 impl Default for CoreConfig {
@@ -273,6 +279,7 @@ impl Default for CoreConfig {
             max_backoff: Duration::from_millis(50),
             reconnect_after: Duration::from_millis(500),
             max_cfs: 64,
+            burst: 4,
         }
     }
 }
@@ -662,6 +669,8 @@ pub struct Core {
     planned: VecDeque<Planned>,
     /// Class-5 round: CFs served in the current round.
     served: BTreeSet<CfId>,
+    /// The class-5 turn in progress: whose, and how many exchanges so far.
+    turn: Option<(CfId, u8)>,
     tuned: Option<Tuned>,
     /// Bounded by `EVENT_CAPACITY`, drop-oldest.
     events: VecDeque<Event>,
@@ -686,6 +695,7 @@ impl Core {
             estop_steps: VecDeque::new(),
             planned: VecDeque::new(),
             served: BTreeSet::new(),
+            turn: None,
             tuned: None,
             events: VecDeque::new(),
             next_request: 0,
@@ -969,10 +979,9 @@ impl Core {
             return Action::Idle { until: now };
         }
         self.housekeeping(now);
-        if let Some(a) = self.next_estop(now) {
-            return a;
-        }
-        if let Some(a) = self.next_broadcast(now) {
+        if let Some(a) = self.next_estop(now).or_else(|| self.next_broadcast(now)) {
+            // The dongle leaves the CF's address: a burst would save nothing any more.
+            self.turn = None;
             return a;
         }
         if let Some(a) = self.next_unicast(now) {
@@ -1364,11 +1373,22 @@ impl Core {
                 other => other,
             };
             if let Some(&(_, _, _, id, work)) = pick {
+                self.turn = None;
                 return self.emit(now, id, work);
             }
         }
         if class5.is_empty() {
             return None;
+        }
+        // A turn goes on while the CF has traffic and the burst allows.
+        if let Some((last, n)) = self.turn {
+            let again = class5
+                .iter()
+                .find(|(id, _, w)| *id == last && !matches!(w, Work::Poll | Work::Handshake));
+            if let Some(&(id, _, w)) = again.filter(|_| n < self.config.burst) {
+                self.turn = Some((id, n + 1));
+                return self.emit(now, id, w);
+            }
         }
         // Round robin: everyone with work once per round; the dongle's channel first.
         let mut unserved: Vec<&(CfId, bool, Work)> = class5
@@ -1385,6 +1405,7 @@ impl Core {
             .or_else(|| unserved.first())
             .map(|&&(id, _, w)| (id, w))?;
         self.served.insert(pick.0);
+        self.turn = Some((pick.0, 1));
         self.emit(now, pick.0, pick.1)
     }
 
