@@ -279,7 +279,7 @@ impl Default for CoreConfig {
             max_backoff: Duration::from_millis(50),
             reconnect_after: Duration::from_millis(500),
             max_cfs: 64,
-            burst: 4,
+            burst: 8,
         }
     }
 }
