@@ -3,7 +3,10 @@
 //! This library is the daemon; a thin `main.rs` (later) only parses flags, sets up tracing and
 //! signals, and calls into it. Today it holds the radio layer: [`radio::Radio`], the trait a
 //! per-radio scheduler drives, with the real Crazyradio backend ([`radio::Crazyradio`] over
-//! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests.
+//! rusb, owned by a [`radio::RadioThread`]), a fake dongle ([`radio::fake`]) for tests, and a
+//! simulated radio in virtual time ([`radio::sim`]); and the per-radio scheduler
+//! ([`scheduler`]): a sans-IO core that decides every radio's air time, and the tokio task and
+//! handle around it.
 //!
 //! # Invariants
 //! - Only radiod links tokio and rusb; `crtp` stays sans-IO, and all Crazyradio framing comes

@@ -17,7 +17,8 @@
 //!   packet when full and count it. `send_only` never blocks.
 //! - **Emergency stop**: no queue. A flag and a short list of targets (collapsed to "all" if it
 //!   would grow past [`ESTOP_LIST_CAPACITY`]), read before anything else every cycle, and a
-//!   wake-up for an idle task.
+//!   wake-up for an idle task. The only wait is for the radio operation already on the air
+//!   (the radio is half-duplex; one operation is a few milliseconds at most).
 //! - **Commands** (add/remove CF, requests, stats): a bounded mpsc
 //!   ([`SchedulerConfig::command_capacity`]); the caller **waits** when it is full. A request
 //!   whose CF's request queue is full fails at once with [`RequestError::Busy`] (the caller
