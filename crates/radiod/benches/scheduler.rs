@@ -15,7 +15,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use crtp::uri::{Address, DataRate, RadioChannel};
-use radiod::radio::sim::{FakeCf, FakeFleetAir, SimAir, SimDongle, SimRadio, SimRadioConfig};
+use radiod::radio::sim::{
+    FakeCf, FakeFleetAir, LinkModel, SimAir, SimDongle, SimRadio, SimRadioConfig,
+};
 use radiod::radio::{AckReply, Target};
 use radiod::scheduler::{
     spawn, Action, ActionResult, CfConfig, CfId, Core, CoreConfig, Position, SchedulerConfig,
@@ -71,7 +73,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
     v[i]
 }
 
-async fn scenario(n: u32, load: Load, dongle: SimDongle) -> Row {
+async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row {
     let mut air = FakeFleetAir::new();
     for i in 1..=n {
         let t = target(i);
@@ -88,6 +90,8 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle) -> Row {
     let sim = SimRadio::new(
         SimRadioConfig {
             dongle,
+            default_link: loss,
+            seed: u64::from(n),
             ..SimRadioConfig::default()
         },
         Box::new(air.clone()),
@@ -303,10 +307,27 @@ fn main() {
         "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped |"
     );
     println!("|---|---|---|---|---|---|---|---|");
+    let lossy = LinkModel {
+        packet_loss: 0.10,
+        ack_loss: 0.05,
+    };
+    let mut runs = Vec::new();
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for load in [Load::Positions, Load::Telemetry, Load::Ring] {
             for n in [1u32, 4, 8, 16, 24] {
-                let r = rt.block_on(scenario(n, load, dongle));
+                runs.push((dongle, load, n, LinkModel::default()));
+            }
+        }
+    }
+    for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
+        for (load, n) in [(Load::Telemetry, 24), (Load::Ring, 4)] {
+            runs.push((dongle, load, n, lossy));
+        }
+    }
+    {
+        for (dongle, load, n, loss) in runs {
+            {
+                let r = rt.block_on(scenario(n, load, dongle, loss));
                 let comp = if load == Load::Ring && n > 1 {
                     format!("{:.0}", r.comp_hz)
                 } else {
@@ -317,8 +338,13 @@ fn main() {
                 } else {
                     format!("{:.1}", r.log_hz)
                 };
+                let lossy = if loss.packet_loss > 0.0 {
+                    ", 10 % loss + 5 % ack loss"
+                } else {
+                    ""
+                };
                 println!(
-                    "| {} | {} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {log} | {comp} | {} |",
+                    "| {} | {}{lossy} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {log} | {comp} | {} |",
                     match dongle {
                         SimDongle::Pa => "PA",
                         _ => "2.0 inline",

@@ -328,3 +328,51 @@ async fn shutdown_fails_pending_requests() {
     assert_eq!(req.await.unwrap(), Err(RequestError::Shutdown));
     assert_eq!(s.join.await.unwrap(), SchedulerExit::Shutdown);
 }
+
+#[tokio::test(start_paused = true)]
+async fn grouping_by_channel_spends_fewer_control_transfers_than_the_naive_loop() {
+    // Four CFs, ids interleaved over two channels, unicast positions at 100 Hz, on a PA (one
+    // unicast to a new address costs 0.7 ms + 1 ms, so four is what fits in 10 ms).
+    let mut air = FakeFleetAir::new();
+    let targets: Vec<Target> = (1..=4u8)
+        .map(|i| target(if i % 2 == 0 { 80 } else { 90 }, i))
+        .collect();
+    for t in &targets {
+        air.add(FakeCf::new(t.address, t.channel, t.rate));
+    }
+    let air = air.shared();
+    let sim = SimRadio::new(SimRadioConfig::default(), Box::new(air.clone()));
+    let shutdown = CancellationToken::new();
+    let (h, join) = spawn(sim, SchedulerConfig::default(), shutdown.clone());
+    for (i, t) in targets.iter().enumerate() {
+        let mut c = CfConfig::new(*t);
+        c.position_format = PositionFormat::ThesisUnicast;
+        h.add_cf(CfId(i as u32 + 1), c).await.unwrap();
+    }
+    mocap(h.clone(), 4, ms(2000)).await.unwrap();
+    tokio::time::sleep(ms(200)).await;
+    let st = h.stats_now().await.unwrap();
+    let dongle = st.dongle.expect("dongle stats");
+    // What the dongle really spent matches the core's estimate, and is well under the thesis
+    // loop's channel + rate (+ address) per Crazyflie.
+    let est = st.radio.control_transfers;
+    assert!(
+        dongle.control_transfers.abs_diff(est) <= est / 20 + 4,
+        "{dongle:?} vs {est}"
+    );
+    assert!(
+        dongle.control_transfers * 10 < st.radio.control_transfers_naive * 6,
+        "{} vs naive {}",
+        dongle.control_transfers,
+        st.radio.control_transfers_naive
+    );
+    {
+        let air = air.lock().unwrap();
+        for t in &targets {
+            let n = air.cf(t.address).unwrap().positions.len();
+            assert!(n >= 195, "{n}");
+        }
+    }
+    shutdown.cancel();
+    join.await.unwrap();
+}

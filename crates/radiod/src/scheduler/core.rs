@@ -953,6 +953,7 @@ impl Core {
         SchedulerStats {
             at: now,
             radio: self.stats.clone(),
+            dongle: None,
             cfs: self
                 .cfs
                 .iter()

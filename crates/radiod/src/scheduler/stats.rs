@@ -158,6 +158,8 @@ pub struct SchedulerStats {
     pub at: Duration,
     pub radio: RadioSchedStats,
     pub cfs: BTreeMap<CfId, CfStats>,
+    /// The dongle's own counters (`Radio::stats`), as of the last publication.
+    pub dongle: Option<crate::radio::RadioStats>,
 }
 
 #[cfg(test)]

@@ -469,6 +469,7 @@ pub fn spawn<R: Radio + 'static>(
         requests: BTreeMap::new(),
         config,
         inbox_counters: BTreeMap::new(),
+        dongle: None,
     };
     let join = tokio::spawn(task.run(radio, shutdown));
     (
@@ -498,6 +499,7 @@ struct Task {
     requests: BTreeMap<RequestId, oneshot::Sender<Result<Frame, RequestError>>>,
     config: SchedulerConfig,
     inbox_counters: BTreeMap<CfId, InboxCounters>,
+    dongle: Option<crate::radio::RadioStats>,
 }
 
 impl Task {
@@ -569,6 +571,7 @@ impl Task {
             }
             let now = self.shared.now();
             if now >= next_stats {
+                self.dongle = radio.stats().await.ok().or(self.dongle);
                 self.publish(now);
                 next_stats = now + self.config.stats_interval;
             }
@@ -627,6 +630,7 @@ impl Task {
                 self.requests.insert(id, reply);
             }
             Command::Stats { reply } => {
+                // Dongle counters as of the last publication (at most `stats_interval` old).
                 let _ = reply.send(self.snapshot(now));
             }
         }
@@ -682,6 +686,7 @@ impl Task {
 
     fn snapshot(&self, now: Duration) -> SchedulerStats {
         let mut s = self.core.stats(now);
+        s.dongle = self.dongle;
         for (id, cf) in s.cfs.iter_mut() {
             if let Some(q) = self.downlinks.get(id) {
                 cf.downlink_dropped = q.dropped();
