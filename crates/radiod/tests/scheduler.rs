@@ -376,3 +376,51 @@ async fn grouping_by_channel_spends_fewer_control_transfers_than_the_naive_loop(
     shutdown.cancel();
     join.await.unwrap();
 }
+
+#[tokio::test(start_paused = true)]
+async fn send_and_receive_traffic_does_not_stall_positions() {
+    // The thesis's controller updates blocked the radio until their reply came; here requests
+    // are one exchange at a time below positions, with one in flight per port.
+    let s = setup(
+        4,
+        SimRadioConfig {
+            dongle: SimDongle::Cr2Inline,
+            ..SimRadioConfig::default()
+        },
+        |c| c.position_format = PositionFormat::ThesisUnicast,
+        |_| {},
+    )
+    .await;
+    tokio::time::sleep(ms(50)).await;
+    let m = mocap(s.handle.clone(), 4, ms(2000));
+    let mut workers = Vec::new();
+    for i in 1..=4u32 {
+        let h = s.handle.clone();
+        workers.push(tokio::spawn(async move {
+            let mut ok = 0;
+            let end = h.now() + ms(1900);
+            while h.now() < end {
+                // PID gains upload shape: port 10 ch 1, reply echoes controller and index.
+                let pkt = [0xA1, 1, (ok % 9) as u8, 0, 0, 0, 0];
+                let m = ReplyMatcher::echo_prefix(&pkt, 2).unwrap();
+                if h.request(CfId(i), &pkt, m, RequestOptions::default())
+                    .await
+                    .is_ok()
+                {
+                    ok += 1;
+                }
+            }
+            ok
+        }));
+    }
+    m.await.unwrap();
+    for w in workers {
+        let ok = w.await.unwrap();
+        assert!(ok > 100, "{ok} requests completed");
+    }
+    let air = s.air.lock().unwrap();
+    for t in &s.targets {
+        let n = air.cf(t.address).unwrap().positions.len();
+        assert!(n >= 195, "{n} positions");
+    }
+}
