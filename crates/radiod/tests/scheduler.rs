@@ -424,3 +424,33 @@ async fn send_and_receive_traffic_does_not_stall_positions() {
         assert!(n >= 195, "{n} positions");
     }
 }
+
+#[tokio::test(start_paused = true)]
+async fn an_unreachable_cf_costs_the_others_nothing() {
+    // A 2.0 cannot transmit above channel 100: every exchange to that CF fails at once. The
+    // core backs it off; the others keep their full rate, and virtual time keeps moving.
+    let s = setup(
+        3,
+        SimRadioConfig {
+            dongle: SimDongle::Cr2Inline,
+            ..SimRadioConfig::default()
+        },
+        |_| {},
+        |_| {},
+    )
+    .await;
+    let bad = target(110, 9);
+    s.handle.add_cf(CfId(9), CfConfig::new(bad)).await.unwrap();
+    let m = mocap(s.handle.clone(), 3, ms(2000));
+    s.handle
+        .set_position(CfId(9), pos(0.0, s.handle.now()))
+        .unwrap();
+    m.await.unwrap();
+    let st = s.handle.stats_now().await.unwrap();
+    assert!(st.radio.radio_errors > 0);
+    let air = s.air.lock().unwrap();
+    for t in &s.targets {
+        let n = air.cf(t.address).unwrap().positions.len();
+        assert!(n >= 195, "{n}");
+    }
+}

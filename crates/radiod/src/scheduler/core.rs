@@ -1620,9 +1620,14 @@ impl Core {
                             self.config.broadcast = false;
                             self.planned.clear();
                         }
+                        // Only a refusal as unsupported re-arms the positions (they go by
+                        // unicast now); any other error drops them, so that a radio failing
+                        // at once can never make this a loop that spends no time.
+                        let refused = matches!(e, RadioError::Unsupported { .. });
                         for (id, t) in positions {
                             if let Some(cf) = self.cfs.get_mut(&id) {
-                                if cf.position.is_some_and(|p| p.t_mocap == t) && !estop {
+                                if refused && !estop && cf.position.is_some_and(|p| p.t_mocap == t)
+                                {
                                     cf.position_fresh = true;
                                 } else {
                                     cf.stats.positions_dropped += 1;
