@@ -454,3 +454,52 @@ async fn an_unreachable_cf_costs_the_others_nothing() {
         assert!(n >= 195, "{n}");
     }
 }
+
+/// The same seed gives the same run: every counter and every reception time equal.
+#[test]
+fn a_seed_replays_the_same_run() {
+    fn run() -> (Vec<(Duration, [f32; 3])>, Vec<u64>) {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_time()
+            .start_paused(true)
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let radio = SimRadioConfig {
+                seed: 7,
+                default_link: LinkModel {
+                    packet_loss: 0.2,
+                    ack_loss: 0.1,
+                },
+                ..SimRadioConfig::default()
+            };
+            let s = setup(5, radio, |_| {}, |f| f.log_rate_hz = 10.0).await;
+            mocap(s.handle.clone(), 5, ms(1000)).await.unwrap();
+            let st = s.handle.stats_now().await.unwrap();
+            let counters = st
+                .cfs
+                .values()
+                .flat_map(|c| {
+                    [
+                        c.exchanges,
+                        c.acks,
+                        c.link.resends,
+                        c.positions_sent,
+                        c.polls,
+                    ]
+                })
+                .collect();
+            let air = s.air.lock().unwrap();
+            let got = s
+                .targets
+                .iter()
+                .flat_map(|t| air.cf(t.address).unwrap().positions.clone())
+                .map(|p| (p.at, p.xyz))
+                .collect();
+            (got, counters)
+        })
+    }
+    let a = run();
+    assert!(a.0.len() > 300);
+    assert_eq!(a, run());
+}
