@@ -293,6 +293,9 @@ fn core_cpu(n: u32, load: Load) -> (u64, f64, f64) {
 }
 
 fn main() {
+    // `cargo bench` passes `--bench`; `cargo test --all-targets` runs this binary without it,
+    // and then a short smoke run checks that it works without spending CI time.
+    let full = std::env::args().any(|a| a == "--bench");
     let Ok(rt) = tokio::runtime::Builder::new_current_thread()
         .enable_time()
         .start_paused(true)
@@ -301,16 +304,22 @@ fn main() {
         eprintln!("could not build a tokio runtime");
         return;
     };
+    let lossy = LinkModel {
+        packet_loss: 0.10,
+        ack_loss: 0.05,
+    };
+    if !full {
+        let r = rt.block_on(scenario(4, Load::Ring, SimDongle::Cr2Inline, lossy));
+        println!("smoke run (use `cargo bench` for the tables): 4 CFs, ring, lossy: {r:?}");
+        assert!(r.rate_min > 50.0, "position rate collapsed");
+        return;
+    }
     println!("radiod scheduler bench: 100 Hz mocap, {RUN:?} virtual per run ({WARMUP:?} warm-up), all CFs on one channel, StockPacked positions, no loss");
     println!();
     println!(
         "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped |"
     );
     println!("|---|---|---|---|---|---|---|---|");
-    let lossy = LinkModel {
-        packet_loss: 0.10,
-        ack_loss: 0.05,
-    };
     let mut runs = Vec::new();
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for load in [Load::Positions, Load::Telemetry, Load::Ring] {
