@@ -21,4 +21,6 @@ pub use self::core::{
     RequestId, RequestOptions,
 };
 pub use self::stats::{CfStats, LatencyHistogram, RadioSchedStats, SchedulerStats};
-pub use self::task::{spawn, DownlinkReceiver, SchedulerConfig, SchedulerExit, SchedulerHandle};
+pub use self::task::{
+    spawn, DownlinkReceiver, HandleError, SchedulerConfig, SchedulerExit, SchedulerHandle,
+};
