@@ -4,8 +4,10 @@
 //! signals, and calls into it. Today it holds the configuration ([`config::Config`]: the TOML
 //! file, its validation, and the embedded `--sim N` fleet) and the radio layer: [`radio::Radio`], the trait a
 //! per-radio scheduler drives, with the real Crazyradio backend ([`radio::Crazyradio`] over
-//! rusb, owned by a [`radio::RadioThread`]) and a fake dongle ([`radio::fake`]) for tests;
-//! and the run recorder ([`record`]: one self-describing MCAP file per run, written by an
+//! rusb, owned by a [`radio::RadioThread`]), a fake dongle ([`radio::fake`]) for tests, and a
+//! simulated radio in virtual time ([`radio::sim`]); the per-radio scheduler ([`scheduler`]):
+//! a sans-IO core that decides every radio's air time, and the tokio task and handle around
+//! it; and the run recorder ([`record`]: one self-describing MCAP file per run, written by an
 //! actor behind a bounded, drop-counting queue).
 //!
 //! # Invariants
@@ -30,3 +32,4 @@
 pub mod config;
 pub mod radio;
 pub mod record;
+pub mod scheduler;
