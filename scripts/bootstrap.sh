@@ -3,7 +3,7 @@
 # skipped when its tool is already there, so a second run costs seconds.
 #   - Debian: gcc-arm-none-eabi (firmware Cortex-M4F build check), python3-venv.
 #   - Python: a venv in .venv with pytest, and the real peers we check byte-compatibility
-#     against (cflib from PyPI).
+#     against (cflib from PyPI), and clients/python (radiod-client) installed editable.
 #   - Rust: the toolchain pinned in rust-toolchain.toml (rustup installs it on first use).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -29,6 +29,11 @@ fi
 if ! .venv/bin/python -c 'import pytest, cflib' >/dev/null 2>&1; then
   echo "bootstrap: pip install -r tests/requirements.txt"
   .venv/bin/pip install -q --disable-pip-version-check -r tests/requirements.txt
+fi
+# The Python client, editable, so its tests run against the committed stubs in the tree.
+if ! .venv/bin/python -c 'import radiod_client, grpc' >/dev/null 2>&1; then
+  echo "bootstrap: pip install -e clients/python"
+  .venv/bin/pip install -q --disable-pip-version-check -e 'clients/python[test]'
 fi
 
 command -v cargo >/dev/null 2>&1 || { echo "bootstrap: cargo (rustup) is required" >&2; exit 1; }

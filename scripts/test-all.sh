@@ -21,3 +21,6 @@ fi
 echo "== conformance against real peers (pytest)"
 cargo build -q --locked -p crazyctl
 CRAZYCTL="$PWD/target/debug/crazyctl" .venv/bin/python -m pytest -q tests/python
+
+echo "== Python client (generated stubs, connect helper)"
+.venv/bin/python -m pytest -q clients/python/tests
