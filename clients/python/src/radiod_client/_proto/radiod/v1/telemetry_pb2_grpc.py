@@ -51,8 +51,7 @@ class TelemetryServicer:
         Crazyflie added to a group or to the fleet while the stream runs appears in the next
         batch, if the Target selects it. Runs until the client cancels it.
 
-        Errors (as the stream's status): INVALID_ARGUMENT (rate_hz outside 1-100, an empty
-        Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
+        Errors (as the stream's status): INVALID_ARGUMENT (rate_hz above 100, an empty Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

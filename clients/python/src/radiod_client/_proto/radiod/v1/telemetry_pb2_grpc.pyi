@@ -43,8 +43,7 @@ class TelemetryStub:
     Crazyflie added to a group or to the fleet while the stream runs appears in the next
     batch, if the Target selects it. Runs until the client cancels it.
 
-    Errors (as the stream's status): INVALID_ARGUMENT (rate_hz outside 1-100, an empty
-    Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
+    Errors (as the stream's status): INVALID_ARGUMENT (rate_hz above 100, an empty Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
     """
 
 @_typing.type_check_only
@@ -57,8 +56,7 @@ class TelemetryAsyncStub(TelemetryStub):
     Crazyflie added to a group or to the fleet while the stream runs appears in the next
     batch, if the Target selects it. Runs until the client cancels it.
 
-    Errors (as the stream's status): INVALID_ARGUMENT (rate_hz outside 1-100, an empty
-    Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
+    Errors (as the stream's status): INVALID_ARGUMENT (rate_hz above 100, an empty Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
     """
 
 class TelemetryServicer(metaclass=_abc_1.ABCMeta):
@@ -74,8 +72,7 @@ class TelemetryServicer(metaclass=_abc_1.ABCMeta):
         Crazyflie added to a group or to the fleet while the stream runs appears in the next
         batch, if the Target selects it. Runs until the client cancels it.
 
-        Errors (as the stream's status): INVALID_ARGUMENT (rate_hz outside 1-100, an empty
-        Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
+        Errors (as the stream's status): INVALID_ARGUMENT (rate_hz above 100, an empty Target), NOT_FOUND (unknown Crazyflie or group), UNAUTHENTICATED.
         """
 
 def add_TelemetryServicer_to_server(servicer: TelemetryServicer, server: _typing.Union[_grpc.Server, _aio.Server]) -> None: ...
