@@ -128,6 +128,46 @@ mod tests {
     }
 
     #[test]
+    fn every_streamed_response_counts_what_it_dropped() {
+        // The API promises that each streamed message carries `uint64 dropped`.
+        use prost_types::field_descriptor_proto::{Label, Type};
+        let fds = descriptor_set();
+        let files: Vec<_> = fds
+            .file
+            .iter()
+            .filter(|f| f.package() == "radiod.v1")
+            .collect();
+        let message = |full: &str| {
+            let short = full.trim_start_matches(".radiod.v1.");
+            files
+                .iter()
+                .flat_map(|f| f.message_type.iter())
+                .find(|m| m.name() == short)
+                .unwrap_or_else(|| panic!("{full} not found"))
+        };
+        let mut streams = 0;
+        for m in files
+            .iter()
+            .flat_map(|f| f.service.iter())
+            .flat_map(|s| &s.method)
+        {
+            if !m.server_streaming() {
+                continue;
+            }
+            streams += 1;
+            let out = message(m.output_type());
+            let dropped = out
+                .field
+                .iter()
+                .find(|f| f.name() == "dropped")
+                .unwrap_or_else(|| panic!("{} has no `dropped`", out.name()));
+            assert_eq!(dropped.r#type(), Type::Uint64, "{}", out.name());
+            assert_eq!(dropped.label(), Label::Optional, "{}", out.name());
+        }
+        assert_eq!(streams, 6, "server-streaming RPCs");
+    }
+
+    #[test]
     fn takeoff_request_round_trips() {
         let req = v1::TakeoffRequest {
             target: Some(v1::Target {

@@ -330,8 +330,13 @@ class KeepAliveResponse(_message.Message):
 
     LEASE_FIELD_NUMBER: _builtins.int
     ENDED_FIELD_NUMBER: _builtins.int
+    DROPPED_FIELD_NUMBER: _builtins.int
     ended: _builtins.bool
     """True in the last message, when the lease has ended (see lease.end_reason)."""
+    dropped: _builtins.int
+    """Responses discarded for this stream since it started, because the client did not read
+    them. Harmless here (each response supersedes the previous), counted like every stream.
+    """
     @_builtins.property
     def lease(self) -> Global___LeaseInfo:
         """The lease after this heartbeat."""
@@ -341,10 +346,11 @@ class KeepAliveResponse(_message.Message):
         *,
         lease: Global___LeaseInfo | None = ...,
         ended: _builtins.bool = ...,
+        dropped: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["lease", b"lease"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["ended", b"ended", "lease", b"lease"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["dropped", b"dropped", "ended", b"ended", "lease", b"lease"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
