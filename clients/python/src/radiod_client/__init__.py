@@ -16,28 +16,29 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Generic, TypeVar
+from typing import Any
 
 import grpc
 import grpc.aio
 
 from radiod_client import v1
 
-__all__ = ["Stubs", "connect", "connect_aio", "v1"]
+__all__ = ["AioStubs", "Stubs", "connect", "connect_aio", "v1"]
 
-_Channel = TypeVar("_Channel", grpc.Channel, grpc.aio.Channel)
+# The annotations name the `*AsyncStub` classes, which exist only in the generated .pyi files
+# (at run time one stub class serves both channel kinds). `from __future__ import annotations`
+# keeps them unevaluated, so they are for type checkers only.
 
 
 @dataclass(frozen=True)
-class Stubs(Generic[_Channel]):
-    """The stub of every radiod.v1 service, sharing one channel.
+class Stubs:
+    """The stub of every radiod.v1 service, sharing one synchronous channel.
 
-    Closing it (or leaving its ``with`` block) closes the channel, which cancels every call
-    and stream still running on it. For an ``aio`` channel use ``await stubs.aclose()`` or
-    ``async with``.
+    Closing it (or leaving its ``with`` block) closes the channel, which cancels every call and
+    stream still running on it.
     """
 
-    channel: _Channel
+    channel: grpc.Channel
     """The channel the stubs share."""
     fleet: v1.fleet_pb2_grpc.FleetStub
     """radiod.v1.Fleet: list, watch, add, remove, reconnect Crazyflies."""
@@ -63,18 +64,10 @@ class Stubs(Generic[_Channel]):
     """radiod.v1.Recording: MCAP recordings and marks."""
 
     def close(self) -> None:
-        """Close a synchronous channel."""
-        if isinstance(self.channel, grpc.aio.Channel):
-            raise TypeError("an aio channel is closed with `await stubs.aclose()`")
+        """Close the channel."""
         self.channel.close()
 
-    async def aclose(self) -> None:
-        """Close an ``aio`` channel."""
-        if not isinstance(self.channel, grpc.aio.Channel):
-            raise TypeError("a synchronous channel is closed with `stubs.close()`")
-        await self.channel.close()
-
-    def __enter__(self) -> Stubs[_Channel]:
+    def __enter__(self) -> Stubs:
         return self
 
     def __exit__(
@@ -85,7 +78,45 @@ class Stubs(Generic[_Channel]):
     ) -> None:
         self.close()
 
-    async def __aenter__(self) -> Stubs[_Channel]:
+
+@dataclass(frozen=True)
+class AioStubs:
+    """The stub of every radiod.v1 service, sharing one ``grpc.aio`` channel: unary methods
+    return awaitables, server streams async iterators.
+
+    Use with ``async with``, or ``await stubs.close()``.
+    """
+
+    channel: grpc.aio.Channel
+    """The channel the stubs share."""
+    fleet: v1.fleet_pb2_grpc.FleetAsyncStub
+    """radiod.v1.Fleet: list, watch, add, remove, reconnect Crazyflies."""
+    flight: v1.flight_pb2_grpc.FlightAsyncStub
+    """radiod.v1.Flight: arm, takeoff, land, go-to, setpoints, local frame, emergency stop."""
+    lease: v1.lease_pb2_grpc.LeaseAsyncStub
+    """radiod.v1.Lease: acquire, renew, keep alive, release control leases."""
+    controller: v1.controller_pb2_grpc.ControllerAsyncStub
+    """radiod.v1.Controller: the on-board controller (CRTP port 10)."""
+    computation: v1.computation_pb2_grpc.ComputationAsyncStub
+    """radiod.v1.Computation: the on-board computation (CRTP port 11) and its traffic."""
+    network: v1.network_pb2_grpc.NetworkAsyncStub
+    """radiod.v1.Network: the emulated agent-to-agent network."""
+    params: v1.params_pb2_grpc.ParamsAsyncStub
+    """radiod.v1.Params: the parameter TOC, get and set."""
+    log: v1.log_pb2_grpc.LogAsyncStub
+    """radiod.v1.Log: the log TOC and variable subscriptions."""
+    telemetry: v1.telemetry_pb2_grpc.TelemetryAsyncStub
+    """radiod.v1.Telemetry: vehicle state streams."""
+    console: v1.console_pb2_grpc.ConsoleAsyncStub
+    """radiod.v1.Console: the Crazyflies' console lines."""
+    recording: v1.recording_pb2_grpc.RecordingAsyncStub
+    """radiod.v1.Recording: MCAP recordings and marks."""
+
+    async def close(self) -> None:
+        """Close the channel."""
+        await self.channel.close()
+
+    async def __aenter__(self) -> AioStubs:
         return self
 
     async def __aexit__(
@@ -94,12 +125,11 @@ class Stubs(Generic[_Channel]):
         exc: BaseException | None,
         tb: TracebackType | None,
     ) -> None:
-        await self.aclose()
+        await self.close()
 
 
-def _stubs(channel: Any) -> Stubs[Any]:
-    return Stubs(
-        channel=channel,
+def _stub_kwargs(channel: Any) -> dict[str, Any]:
+    return dict(
         fleet=v1.fleet_pb2_grpc.FleetStub(channel),
         flight=v1.flight_pb2_grpc.FlightStub(channel),
         lease=v1.lease_pb2_grpc.LeaseStub(channel),
@@ -119,7 +149,7 @@ def connect(
     *,
     credentials: grpc.ChannelCredentials | None = None,
     options: Sequence[tuple[str, Any]] = (),
-) -> Stubs[grpc.Channel]:
+) -> Stubs:
     """Open a channel to radiod and return the stub of every service on it.
 
     The channel connects lazily: this never blocks and never fails for an unreachable
@@ -139,7 +169,7 @@ def connect(
         channel = grpc.insecure_channel(addr, options=list(options))
     else:
         channel = grpc.secure_channel(addr, credentials, options=list(options))
-    return _stubs(channel)
+    return Stubs(channel=channel, **_stub_kwargs(channel))
 
 
 def connect_aio(
@@ -147,7 +177,7 @@ def connect_aio(
     *,
     credentials: grpc.ChannelCredentials | None = None,
     options: Sequence[tuple[str, Any]] = (),
-) -> Stubs[grpc.aio.Channel]:
+) -> AioStubs:
     """Like :func:`connect`, over a ``grpc.aio`` channel: every stub method returns an
     awaitable (unary) or an async iterator (server stream).
 
@@ -158,4 +188,4 @@ def connect_aio(
         channel = grpc.aio.insecure_channel(addr, options=list(options))
     else:
         channel = grpc.aio.secure_channel(addr, credentials, options=list(options))
-    return _stubs(channel)
+    return AioStubs(channel=channel, **_stub_kwargs(channel))
