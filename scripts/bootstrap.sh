@@ -31,9 +31,9 @@ if ! .venv/bin/python -c 'import pytest, cflib' >/dev/null 2>&1; then
   .venv/bin/pip install -q --disable-pip-version-check -r tests/requirements.txt
 fi
 # The Python client, editable, so its tests run against the committed stubs in the tree.
-if ! .venv/bin/python -c 'import radiod_client, grpc' >/dev/null 2>&1; then
+if ! .venv/bin/python -c 'import radiod_client, grpc, mypy' >/dev/null 2>&1; then
   echo "bootstrap: pip install -e clients/python"
-  .venv/bin/pip install -q --disable-pip-version-check -e 'clients/python[test]'
+  .venv/bin/pip install -q --disable-pip-version-check -e 'clients/python[test,typing]'
 fi
 
 command -v cargo >/dev/null 2>&1 || { echo "bootstrap: cargo (rustup) is required" >&2; exit 1; }

@@ -22,5 +22,6 @@ echo "== conformance against real peers (pytest)"
 cargo build -q --locked -p crazyctl
 CRAZYCTL="$PWD/target/debug/crazyctl" .venv/bin/python -m pytest -q tests/python
 
-echo "== Python client (generated stubs, connect helper)"
+echo "== Python client (generated stubs, connect helper): mypy --strict, pytest"
+(cd clients/python && ../../.venv/bin/python -m mypy)
 .venv/bin/python -m pytest -q clients/python/tests
