@@ -478,7 +478,7 @@ fn parse_hex(text: &str) -> anyhow::Result<Vec<u8>> {
     if digits.is_empty() {
         return Err(anyhow!("invalid hex `{text}`: no digits"));
     }
-    if digits.len() % 2 != 0 {
+    if !digits.len().is_multiple_of(2) {
         return Err(anyhow!(
             "invalid hex `{text}`: odd number of digits ({})",
             digits.len()

@@ -249,7 +249,7 @@ fn items<T, const N: usize>(
 ) -> Result<ArrayVec<T, N>, DecodeError> {
     let start = r.position();
     let rem = r.remaining();
-    if rem % size != 0 {
+    if !rem.is_multiple_of(size) {
         return Err(DecodeError::Truncated {
             what,
             needed: start + (rem / size + 1) * size,

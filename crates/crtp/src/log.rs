@@ -249,7 +249,8 @@ impl Log {
             field: "period_ms",
             reason: "START_BLOCK needs a multiple of 10 ms, at most 2550 ms",
         };
-        if period.subsec_nanos() % 10_000_000 != 0 || period > Duration::from_millis(2550) {
+        if !period.subsec_nanos().is_multiple_of(10_000_000) || period > Duration::from_millis(2550)
+        {
             return Err(bad);
         }
         let period_ms = u16::try_from(period.as_millis()).map_err(|_| bad)?;
@@ -265,7 +266,7 @@ impl Log {
             field: "period_ms",
             reason: "START_BLOCK_V2 needs whole milliseconds, at most 65535 ms",
         };
-        if period.subsec_nanos() % 1_000_000 != 0 {
+        if !period.subsec_nanos().is_multiple_of(1_000_000) {
             return Err(bad);
         }
         let period_ms = u16::try_from(period.as_millis()).map_err(|_| bad)?;

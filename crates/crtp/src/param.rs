@@ -358,7 +358,7 @@ impl Param {
                 let state = r.u8("param persistent state")?;
                 let rest = r.rest();
                 let (default_value, stored_value) = if state == PERSISTENT_STORED {
-                    if rest.len() % 2 != 0 {
+                    if !rest.len().is_multiple_of(2) {
                         return Err(DecodeError::Invalid {
                             field: "param persistent values",
                             reason: "default and stored values differ in size",

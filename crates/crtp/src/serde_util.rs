@@ -21,7 +21,7 @@ pub mod hex_bytes {
     ) -> Result<ArrayVec<u8, N>, D::Error> {
         let s = String::deserialize(d)?;
         let s: String = s.chars().filter(|c| !c.is_whitespace()).collect();
-        if s.len() % 2 != 0 {
+        if !s.len().is_multiple_of(2) {
             return Err(D::Error::custom("hex string has an odd number of digits"));
         }
         let mut out = ArrayVec::new();

@@ -827,7 +827,7 @@ impl Service for ThesisCommander {
                 }
             }
             2 => {
-                if payload.is_empty() || payload.len() % 9 != 0 {
+                if payload.is_empty() || !payload.len().is_multiple_of(9) {
                     return Err(DecodeError::Invalid {
                         field: "packed positions",
                         reason: "not a whole number of 9-byte items",
@@ -1544,7 +1544,13 @@ mod tests {
                 }
             ),
             prop::collection::vec(
-                (any::<u8>(), any::<i16>(), any::<i16>(), any::<i16>(), any::<i16>()),
+                (
+                    any::<u8>(),
+                    any::<i16>(),
+                    any::<i16>(),
+                    any::<i16>(),
+                    any::<i16>()
+                ),
                 1..=MAX_PACKED_POSITIONS
             )
             .prop_map(|v| ThesisCommander::PositionPacked {

@@ -1131,7 +1131,7 @@ pub fn split_broadcast_transfer(bytes: &[u8]) -> Result<ArrayVec<Frame, 2>, UsbE
     if bytes.len() <= MAX_PACKET {
         out.push(bytes.iter().copied().collect());
     } else {
-        if bytes.len() % 2 != 0 {
+        if !bytes.len().is_multiple_of(2) {
             return Err(UsbError::Invalid {
                 what: "broadcast transfer length (odd, cannot split in halves)",
                 value: bytes.len() as u32,

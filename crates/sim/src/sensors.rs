@@ -163,7 +163,7 @@ impl ImuModel {
     ) -> ImuSample {
         // The number and order of draws depend only on the sample count.
         self.samples += 1;
-        if self.samples % BIAS_WALK_EVERY_SAMPLES == 0 {
+        if self.samples.is_multiple_of(BIAS_WALK_EVERY_SAMPLES) {
             self.gyro_bias += normal3(&mut self.rng) * self.gyro_walk;
             self.accel_bias += normal3(&mut self.rng) * self.accel_walk;
         }
