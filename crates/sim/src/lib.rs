@@ -16,6 +16,9 @@
 //! - [`rng`]: xoshiro256** with per-vehicle, per-sensor derived streams.
 //! - [`world`]: [`World`], the fixed-step stepper, and [`FlightController`], the seam where the
 //!   firmware's control loop is attached.
+//! - [`firmware`]: the real C firmware core (`firmware/core`, built by `build.rs`) in the loop:
+//!   [`firmware::Firmware`] (safe FFI wrapper), [`firmware::FirmwareController`] (the seam) and
+//!   [`firmware::Scenario`] (a world flown by the firmware, fed like radiod feeds it).
 //!
 //! ```
 //! use sim::{World, WorldConfig, SimTime};
@@ -53,7 +56,8 @@
 //! # Deliberately absent
 //! Aerodynamic drag and blade flapping (K_H = δT = 0, as the thesis sets them, §6.5), rotor
 //! gyroscopic and acceleration-reaction torques (eq 3.6 has none), ground effect, wind,
-//! tip-overs and crashes (landings are legs-down, see [`ground`]), CRTP and the firmware itself.
+//! tip-overs and crashes (landings are legs-down, see [`ground`]), and a CRTP link model (packets
+//! reach the firmware instantly and losslessly).
 #![cfg_attr(
     not(test),
     deny(
@@ -65,6 +69,7 @@
 )]
 
 pub mod battery;
+pub mod firmware;
 pub mod ground;
 pub mod math;
 pub mod params;

@@ -8,15 +8,17 @@
 //! Order within [`World::step`], per vehicle: physics over `dt` (commands and battery voltage
 //! held) → invariants → sensors due at the new time → the controller, if any, on a new IMU
 //! sample, whose commands apply from the next step (one step of actuation delay, as on the real
-//! vehicle where the motors are written after the stabilizer runs).
+//! vehicle where the motors are written after the stabilizer runs) → the controller's UWB range,
+//! if one is new → the controller's [`FlightController::tick`].
 //!
 //! # Where the firmware plugs in
 //! The firmware core (C, called at 500 Hz with an IMU sample, returning four motor commands) is
 //! wrapped by whoever builds the firmware-in-the-loop as an implementation of
-//! [`FlightController`] and attached per vehicle with [`World::attach_controller`]. Position data
-//! reaches the firmware over CRTP, which the world does not model: the CRTP emulation polls
-//! [`World::poll_mocap`], encodes frames as the ground station would, and delivers them to the
-//! controller through [`World::controller_mut`] (extend the trait with the handler it needs).
+//! [`FlightController`] and attached per vehicle with [`World::attach_controller`]; that is
+//! [`crate::firmware::FirmwareController`]. Position data reaches the firmware over CRTP, which
+//! the world does not model: a ground station (e.g. [`crate::firmware::Scenario`]) polls
+//! [`World::poll_mocap`], encodes frames as radiod would, and delivers them with
+//! [`World::handle_packet`].
 
 use crate::battery::{Battery, BatteryConfig};
 use crate::math::Vec3;
@@ -60,6 +62,26 @@ pub trait FlightController: Send {
     /// any; the radio emulation decides when it is carried. The default has none.
     fn poll_packet(&mut self, now: SimTime) -> Option<crtp::RawPacket> {
         let _ = now;
+        None
+    }
+
+    /// Called at the end of every world step, after any IMU sample and UWB range of that step,
+    /// for work on the firmware's own schedule (the computation task of thesis 4.2.3 runs at
+    /// 1–1000 Hz, independent of the 500 Hz stabilizer). The default does nothing.
+    fn tick(&mut self, now: SimTime) {
+        let _ = now;
+    }
+
+    /// A new UWB range from this vehicle's ranging node (what the firmware's localization reads
+    /// through `rfw_set_range`). It also stays available to [`World::poll_uwb`]. The default
+    /// ignores it.
+    fn handle_uwb(&mut self, now: SimTime, range: &UwbRange) {
+        let _ = (now, range);
+    }
+
+    /// The controller as [`Any`](core::any::Any), so that [`World::controller_as`] can hand a
+    /// test or scenario its concrete type (its logs, counters). The default opts out.
+    fn as_any_mut(&mut self) -> Option<&mut dyn core::any::Any> {
         None
     }
 }
@@ -428,9 +450,15 @@ impl World {
                 }
             }
             if let Some(r) = samples.uwb {
+                if let Some(c) = ctrl.0.as_mut() {
+                    c.handle_uwb(now, &r);
+                }
                 if out.uwb.replace(r).is_some() {
                     out.uwb_overwritten += 1;
                 }
+            }
+            if let Some(c) = ctrl.0.as_mut() {
+                c.tick(now);
             }
         }
         self.time = now;
@@ -680,6 +708,17 @@ impl World {
             .0
             .as_deref_mut()
             .ok_or(WorldError::NoController { index })
+    }
+
+    /// The attached controller as its concrete type, if it is a `T` (and opted in through
+    /// [`FlightController::as_any_mut`]).
+    pub fn controller_as<T: FlightController + 'static>(&mut self, index: usize) -> Option<&mut T> {
+        self.controllers
+            .get_mut(index)?
+            .0
+            .as_deref_mut()?
+            .as_any_mut()?
+            .downcast_mut::<T>()
     }
 
     /// The attached controller, if any.

@@ -1,0 +1,651 @@
+//! Firmware-in-the-loop: the real C firmware core (`firmware/core`, compiled by `build.rs`)
+//! behind a safe API.
+//!
+//! - [`Firmware`]: one `rfw_vehicle`, driven by the core's three entry points
+//!   ([`Firmware::handle_packet`], [`Firmware::step_500hz`], [`Firmware::computation_step`]) plus
+//!   the UWB range and a log snapshot. It knows nothing about the simulator, so other layers (the
+//!   CRTP service emulation, `sim::crazyflie`) can wrap it too.
+//! - [`FirmwareController`]: a [`Firmware`] as the world's [`FlightController`]: IMU samples in
+//!   (sensor axes, converted to the core's °/s and g), motor commands out, CRTP ports 10–12 in,
+//!   replies and computation packets out through a bounded queue.
+//! - [`Scenario`]: a world whose vehicles fly the firmware, fed by a ground station that does
+//!   what radiod does: every mocap frame becomes a port 12 ch 0 position packet (NED, yaw), and
+//!   setpoints go up on port 12 ch 1 once, when they change (thesis 4.1.4.1).
+//! - [`metrics`]: rise time, overshoot and settling time of a recorded step response.
+//!
+//! # Units and axes at the boundary
+//! The sim's [`ImuSample`] is in the MPU-9250's own axes (x left, y back, z up) in rad/s and
+//! m/s²; `rfw_step_500hz` wants the same axes in °/s and g (it applies appendix A's conversion
+//! itself). Motor commands are `[m1, m2, m3, m4]` on both sides: front-right, rear-right,
+//! rear-left, front-left, m1 and m3 counter-clockwise seen from above (`docs/firmware.md`,
+//! [`crate::powertrain`]); `tests/firmware.rs` checks it by stepping roll, pitch and yaw through
+//! the whole loop. Time is [`SimTime`] truncated to whole microseconds.
+//!
+//! # Invariants
+//! - The core is called only from `&mut self` methods: it is not reentrant and holds no global
+//!   state, so one [`Firmware`] per vehicle is all the isolation needed.
+//! - No allocation after [`Firmware::new`]; packet payloads are `ArrayVec<u8, 30>`.
+//! - Bad input (oversized payloads, unknown ports, non-finite values) is a status, never a panic.
+
+mod ffi;
+pub mod metrics;
+mod scenario;
+
+pub use scenario::{encode_position, Scenario, ScenarioError, Setpoint};
+
+use crate::sensors::{ImuSample, UwbRange};
+use crate::time::SimTime;
+use crate::world::FlightController;
+use arrayvec::ArrayVec;
+use std::collections::VecDeque;
+use thiserror::Error;
+
+/// Largest CRTP payload (bytes).
+pub const MAX_PAYLOAD: usize = ffi::MAX_PAYLOAD;
+/// A CRTP payload to or from the firmware.
+pub type Payload = ArrayVec<u8, MAX_PAYLOAD>;
+
+/// The controller selected at start (port 10 ch 0's type byte).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ControllerType {
+    /// Motors follow the base thrust only.
+    Bypass,
+    /// Nine nested PIDs (thesis 7.1, table 7.1).
+    #[default]
+    Pid,
+    /// 4×24 static-gain state feedback (thesis 7.2).
+    Sgsf,
+}
+
+impl ControllerType {
+    /// The wire value.
+    pub fn wire(self) -> u8 {
+        match self {
+            ControllerType::Bypass => 0,
+            ControllerType::Pid => 1,
+            ControllerType::Sgsf => 2,
+        }
+    }
+
+    fn from_c(v: u32) -> Option<ControllerType> {
+        match v {
+            0 => Some(ControllerType::Bypass),
+            1 => Some(ControllerType::Pid),
+            2 => Some(ControllerType::Sgsf),
+            _ => None,
+        }
+    }
+}
+
+/// Battery-sag compensation (thesis 5.3.1).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum ThrustCompensation {
+    /// None: the mixer output goes to the motors as is.
+    None,
+    /// Eq 5.2: `u_T · (1 + (3.7 − V_b)/3.7)` before the mixer (the thesis's method).
+    #[default]
+    Scale,
+    /// The stock firmware's per-motor remap (figure 5.3a).
+    Stock,
+}
+
+impl ThrustCompensation {
+    fn to_c(self) -> u32 {
+        match self {
+            ThrustCompensation::None => 0,
+            ThrustCompensation::Scale => 1,
+            ThrustCompensation::Stock => 2,
+        }
+    }
+}
+
+/// One PID's gains in the loop's own units (`docs/firmware.md`, "Units").
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct PidGains {
+    pub kp: f32,
+    pub ki: f32,
+    pub kd: f32,
+    /// Bound on the integral state (error·s), ≥ 0.
+    pub i_limit: f32,
+}
+
+/// PID indices (port 10 ch 1, figure 4.1's order).
+pub mod pid_index {
+    pub const X: usize = 0;
+    pub const Y: usize = 1;
+    pub const Z: usize = 2;
+    pub const ROLL: usize = 3;
+    pub const PITCH: usize = 4;
+    pub const YAW: usize = 5;
+    pub const ROLL_RATE: usize = 6;
+    pub const PITCH_RATE: usize = 7;
+    pub const YAW_RATE: usize = 8;
+}
+
+/// SGSF state columns `[u v w p q r x y z φ θ ψ]` (errata item 3); integrals at `+ 12`.
+pub mod sgsf_col {
+    pub const U: usize = 0;
+    pub const V: usize = 1;
+    pub const W: usize = 2;
+    pub const X: usize = 6;
+    pub const Y: usize = 7;
+    pub const Z: usize = 8;
+    pub const INTEGRAL: usize = 12;
+}
+
+/// What a [`Firmware`] starts with. [`FirmwareConfig::default`] is the core's own
+/// `rfw_config_default` (table 7.1 PID, the thesis's K_s/K_i, eq 5.2, address byte 0xE7).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FirmwareConfig {
+    pub controller: ControllerType,
+    /// Low byte of the radio address: picks this vehicle's item out of port 12 ch 2 packets.
+    pub address_id: u8,
+    pub thrust_compensation: ThrustCompensation,
+    /// `u_T = base + controller thrust` (port 10 ch 2); off, `u_T` is the base thrust.
+    pub thrust_controller: bool,
+    /// Start of the watchdog fallback (ms without position data).
+    pub position_timeout_ms: u32,
+    /// Motors cut (ms without position data).
+    pub position_cutoff_ms: u32,
+    /// Table 7.1, indexed by [`pid_index`].
+    pub pid: [PidGains; 9],
+    /// `K = [K_s | K_i]`, rows `u_T u_A u_E u_R`, columns as [`sgsf_col`].
+    pub sgsf_k: [[f32; 24]; 4],
+    /// Localization agent number (< 16) and UWB TDMA slot (< 8).
+    pub agent: u8,
+    pub tdma_slot: u8,
+    /// Computation rate (Hz, 1..=1000).
+    pub computation_rate_hz: u16,
+}
+
+impl Default for FirmwareConfig {
+    fn default() -> Self {
+        Self::from_c(&ffi::RfwConfig::default_from_c())
+    }
+}
+
+impl FirmwareConfig {
+    fn from_c(c: &ffi::RfwConfig) -> Self {
+        let tc = match c.thrust_comp {
+            0 => ThrustCompensation::None,
+            2 => ThrustCompensation::Stock,
+            _ => ThrustCompensation::Scale,
+        };
+        Self {
+            controller: ControllerType::from_c(c.controller).unwrap_or_default(),
+            address_id: c.address_id,
+            thrust_compensation: tc,
+            thrust_controller: c.thrust_ctrl_enabled != 0,
+            position_timeout_ms: c.position_timeout_ms,
+            position_cutoff_ms: c.position_cutoff_ms,
+            pid: c.pid.map(|g| PidGains {
+                kp: g.kp,
+                ki: g.ki,
+                kd: g.kd,
+                i_limit: g.i_limit,
+            }),
+            sgsf_k: c.sgsf_k,
+            agent: c.loc.agent,
+            tdma_slot: c.loc.tdma_slot,
+            computation_rate_hz: c.computation_rate_hz,
+        }
+    }
+
+    fn to_c(self) -> ffi::RfwConfig {
+        let mut c = ffi::RfwConfig::default_from_c();
+        c.controller = u32::from(self.controller.wire());
+        c.address_id = self.address_id;
+        c.thrust_comp = self.thrust_compensation.to_c();
+        c.thrust_ctrl_enabled = u8::from(self.thrust_controller);
+        c.position_timeout_ms = self.position_timeout_ms;
+        c.position_cutoff_ms = self.position_cutoff_ms;
+        c.pid = self.pid.map(|g| ffi::RfwPidGains {
+            kp: g.kp,
+            ki: g.ki,
+            kd: g.kd,
+            i_limit: g.i_limit,
+        });
+        c.sgsf_k = self.sgsf_k;
+        c.loc.agent = self.agent;
+        c.loc.tdma_slot = self.tdma_slot;
+        c.computation_rate_hz = self.computation_rate_hz;
+        c
+    }
+
+    /// The SGSF variant the firmware's own closed-loop test flies: K_s's x and y position gains
+    /// halved (K(u_E, x) −5000 → −2500, K(u_A, y) 5119 → 2559.5), which satisfies the Routh
+    /// condition `K_θ K_u > K_q K_x` that the printed gains miss on a drag-free model
+    /// (`docs/firmware.md`, "SGSF"). Everything else stays as printed.
+    pub fn with_sgsf_xy_halved(mut self) -> Self {
+        for (row, col) in [(2, sgsf_col::X), (1, sgsf_col::Y)] {
+            if let Some(k) = self.sgsf_k.get_mut(row).and_then(|r| r.get_mut(col)) {
+                *k *= 0.5;
+            }
+        }
+        self
+    }
+}
+
+/// Why a [`Firmware`] could not be made.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum FirmwareError {
+    /// The Rust mirror of `rfw_config` does not match the compiled C (a header changed).
+    #[error("rfw_config is {c} bytes in C but {rust} in the Rust mirror")]
+    Layout { c: usize, rust: usize },
+    /// `rfw_init` rejected a value (errno in `status`).
+    #[error("rfw_init rejected the configuration (status {status})")]
+    InvalidConfig { status: i32 },
+}
+
+/// A packet's outcome, as the core's errno (`docs/protocol.md`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PacketStatus {
+    Ok,
+    /// Not a port/channel the core owns (`ENOENT`); no reply.
+    NoEntry,
+    /// Payload longer than 30 bytes (`E2BIG`); no reply.
+    TooBig,
+    /// Unknown opcode (`ENOEXEC`).
+    NoExec,
+    /// Bad length or value (`EINVAL`).
+    Invalid,
+    /// Index out of range (`ERANGE`).
+    Range,
+    /// Any other code (none today).
+    Other(i32),
+}
+
+impl PacketStatus {
+    fn from_errno(e: i32) -> Self {
+        match e {
+            0 => PacketStatus::Ok,
+            2 => PacketStatus::NoEntry,
+            7 => PacketStatus::TooBig,
+            8 => PacketStatus::NoExec,
+            22 => PacketStatus::Invalid,
+            34 => PacketStatus::Range,
+            e => PacketStatus::Other(e),
+        }
+    }
+
+    pub fn is_ok(self) -> bool {
+        self == PacketStatus::Ok
+    }
+}
+
+/// What [`Firmware::handle_packet`] returns: the status and the reply to send down, if any
+/// (ports 10 and 11 ch 0/2 reply; port 12 and 11 ch 1 never do).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PacketResult {
+    pub status: PacketStatus,
+    pub reply: Option<Payload>,
+}
+
+/// Flight mode (the position watchdog's state).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum FlightMode {
+    #[default]
+    Idle,
+    Fly,
+    Fallback,
+    Cut,
+}
+
+impl FlightMode {
+    fn from_c(v: u32) -> Self {
+        match v {
+            1 => FlightMode::Fly,
+            2 => FlightMode::Fallback,
+            3 => FlightMode::Cut,
+            _ => FlightMode::Idle,
+        }
+    }
+}
+
+/// Mixer inputs in motor-command units.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct MixerInput {
+    pub u_t: f32,
+    pub u_a: f32,
+    pub u_e: f32,
+    pub u_r: f32,
+}
+
+/// The firmware's view of the setpoint (port 12 ch 1).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct FirmwareSetpoint {
+    pub position_ned_m: [f32; 3],
+    pub yaw_rad: f32,
+    pub base_thrust: u16,
+    pub flags: u8,
+}
+
+/// The localization computation's estimate (thesis 8.4.2's shared variables plus a, μ).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct LocalizationEstimate {
+    pub target_ned_m: [f32; 3],
+    pub duals: [f32; 3],
+    pub a: f32,
+    pub mu: f32,
+    pub range_m: f32,
+    pub neighbours: u8,
+}
+
+/// A copy of the core's internals after the last call (`rfw_get_log` + `rfw_get_state`).
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct FirmwareLog {
+    pub mode: FlightMode,
+    pub controller: ControllerType,
+    pub setpoint: FirmwareSetpoint,
+    /// Outer-loop outputs: attitude references (°) and the yaw-rate reference (°/s).
+    pub roll_ref_deg: f32,
+    pub pitch_ref_deg: f32,
+    pub yaw_rate_ref_dps: f32,
+    pub roll_rate_ref_dps: f32,
+    pub pitch_rate_ref_dps: f32,
+    /// The z loop's output (thrust units added to the base thrust).
+    pub z_thrust: f32,
+    /// Per PID ([`pid_index`]): output and its P, I, D terms.
+    pub pid_out: [f32; 9],
+    pub pid_p: [f32; 9],
+    pub pid_i: [f32; 9],
+    pub pid_d: [f32; 9],
+    pub sgsf_u: [f32; 4],
+    pub sgsf_xi: [f32; 24],
+    /// Mixer input applied (before thrust compensation).
+    pub mixer_input: MixerInput,
+    pub thrust_scale: f32,
+    pub motors: [u16; 4],
+    pub localization: LocalizationEstimate,
+    /// What the core believes: mocap position and its derivative (NED), Mahony roll/pitch/yaw
+    /// (rad), body rates (rad/s).
+    pub have_position: bool,
+    pub position_ned_m: [f32; 3],
+    pub velocity_ned_m_s: [f32; 3],
+    pub attitude_rad: [f32; 3],
+    pub rate_rad_s: [f32; 3],
+}
+
+/// One vehicle's firmware core. See the module docs.
+#[derive(Debug, Clone)]
+pub struct Firmware {
+    v: ffi::VehicleBuf,
+    /// Hint for [`Firmware::computation_due`]: the core keeps the real schedule.
+    next_computation_us: u64,
+}
+
+fn micros(t: SimTime) -> u64 {
+    t.as_nanos() / 1000
+}
+
+impl Firmware {
+    pub fn new(config: FirmwareConfig) -> Result<Firmware, FirmwareError> {
+        let (_, c_size) = ffi::VehicleBuf::c_sizes();
+        let rust = core::mem::size_of::<ffi::RfwConfig>();
+        if c_size != rust {
+            return Err(FirmwareError::Layout { c: c_size, rust });
+        }
+        let v = ffi::VehicleBuf::init(&config.to_c())
+            .map_err(|e| FirmwareError::InvalidConfig { status: e.0 })?;
+        Ok(Firmware {
+            v,
+            next_computation_us: 0,
+        })
+    }
+
+    /// One CRTP payload for `port`/`channel` (ports 10–12 are the core's; others are
+    /// [`PacketStatus::NoEntry`]).
+    pub fn handle_packet(
+        &mut self,
+        now: SimTime,
+        port: u8,
+        channel: u8,
+        payload: &[u8],
+    ) -> PacketResult {
+        if payload.len() > MAX_PAYLOAD {
+            // The core would say the same without reading; deciding here keeps the pointer
+            // handed to C within a 30-byte promise.
+            return PacketResult {
+                status: PacketStatus::TooBig,
+                reply: None,
+            };
+        }
+        let mut buf = [0u8; MAX_PAYLOAD];
+        let (st, len) = self
+            .v
+            .handle_packet(micros(now), port, channel, payload, &mut buf);
+        if port == 11 {
+            // A rate or enable change: let the next computation_due() ask the core.
+            self.next_computation_us = 0;
+        }
+        let reply = (len > 0).then(|| buf.iter().take(len).copied().collect());
+        PacketResult {
+            status: PacketStatus::from_errno(st),
+            reply,
+        }
+    }
+
+    /// One 500 Hz stabilizer step: sensor-axes IMU sample (converted to °/s and g) and the
+    /// battery's terminal voltage in, motor commands `[m1..m4]` out.
+    pub fn step_500hz(&mut self, now: SimTime, imu: &ImuSample, battery_v: f32) -> [u16; 4] {
+        let (gyro_dps, acc_g) = imu.firmware_units();
+        let s = ffi::RfwImuSample {
+            gyro_dps,
+            acc_g,
+            vbat_v: battery_v,
+        };
+        self.v.step_500hz(micros(now), &s).m
+    }
+
+    /// Whether [`Firmware::computation_step`] may have work at `now`: at most one call per
+    /// computation period is useful. Calling more often is harmless (the core keeps its own
+    /// schedule).
+    pub fn computation_due(&self, now: SimTime) -> bool {
+        micros(now) >= self.next_computation_us
+    }
+
+    /// Runs the installed computation if enabled and due; returns the port 11 ch 1 payload
+    /// to send to the neighbours.
+    pub fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
+        let now_us = micros(now);
+        self.next_computation_us = now_us.saturating_add(u64::from(self.v.computation_period_us()));
+        let mut buf = [0u8; MAX_PAYLOAD];
+        let len = self.v.computation_step(now_us, &mut buf)?;
+        Some(buf.iter().take(len).copied().collect())
+    }
+
+    /// Microseconds between computation steps at the present rate.
+    pub fn computation_period_us(&self) -> u32 {
+        self.v.computation_period_us()
+    }
+
+    /// This agent's measured UWB range to the localization target (m). Non-finite or negative
+    /// values are ignored by the core.
+    pub fn set_range(&mut self, now: SimTime, range_m: f32) {
+        self.v.set_range(micros(now), range_m);
+    }
+
+    /// A copy of the internals (setpoints, PID terms, mixer inputs, motors, mode, estimates).
+    pub fn log(&self) -> FirmwareLog {
+        let l = self.v.log();
+        let s = self.v.state();
+        let sp = self.v.setpoint();
+        FirmwareLog {
+            mode: FlightMode::from_c(l.mode),
+            controller: ControllerType::from_c(l.controller).unwrap_or_default(),
+            setpoint: FirmwareSetpoint {
+                position_ned_m: [sp.x, sp.y, sp.z],
+                yaw_rad: sp.yaw,
+                base_thrust: sp.base_thrust,
+                flags: sp.flags,
+            },
+            roll_ref_deg: l.roll_ref_deg,
+            pitch_ref_deg: l.pitch_ref_deg,
+            yaw_rate_ref_dps: l.yaw_rate_ref_dps,
+            roll_rate_ref_dps: l.roll_rate_ref_dps,
+            pitch_rate_ref_dps: l.pitch_rate_ref_dps,
+            z_thrust: l.z_thrust,
+            pid_out: l.pid_out,
+            pid_p: l.pid_p,
+            pid_i: l.pid_i,
+            pid_d: l.pid_d,
+            sgsf_u: l.sgsf_u,
+            sgsf_xi: l.sgsf_xi,
+            mixer_input: MixerInput {
+                u_t: l.u.u_t,
+                u_a: l.u.u_a,
+                u_e: l.u.u_e,
+                u_r: l.u.u_r,
+            },
+            thrust_scale: l.thrust_scale,
+            motors: l.motors,
+            localization: LocalizationEstimate {
+                target_ned_m: [l.loc.x_hat, l.loc.y_hat, l.loc.z_hat],
+                duals: [l.loc.alpha, l.loc.beta, l.loc.gamma],
+                a: l.loc_a,
+                mu: l.loc_mu,
+                range_m: l.loc_range_m,
+                neighbours: l.loc_neighbours,
+            },
+            have_position: s.have_position != 0,
+            position_ned_m: [s.pos_m.x, s.pos_m.y, s.pos_m.z],
+            velocity_ned_m_s: [s.vel_m_s.x, s.vel_m_s.y, s.vel_m_s.z],
+            attitude_rad: [s.attitude.roll, s.attitude.pitch, s.attitude.yaw],
+            rate_rad_s: [s.rate_rad_s.x, s.rate_rad_s.y, s.rate_rad_s.z],
+        }
+    }
+}
+
+/// Most packets the controller holds for the ground; beyond it the oldest is dropped (and
+/// counted): telemetry and computation data are only useful fresh.
+pub const TX_QUEUE_CAPACITY: usize = 32;
+
+/// Counters of a [`FirmwareController`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ControllerCounters {
+    /// Packets for ports the core does not own (dropped; the CRTP services layer handles those).
+    pub unhandled: u64,
+    /// Packets the core rejected (status other than OK).
+    pub rejected: u64,
+    /// Outgoing packets dropped because the queue was full (oldest first).
+    pub tx_dropped: u64,
+    /// Computation packets produced (port 11 ch 1).
+    pub computation_packets: u64,
+}
+
+/// A [`Firmware`] attached to a simulated vehicle through the [`FlightController`] seam.
+#[derive(Debug)]
+pub struct FirmwareController {
+    fw: Firmware,
+    config: FirmwareConfig,
+    tx: VecDeque<crtp::RawPacket>,
+    counters: ControllerCounters,
+    last_status: Option<PacketStatus>,
+}
+
+impl FirmwareController {
+    pub fn new(config: FirmwareConfig) -> Result<Self, FirmwareError> {
+        Ok(Self {
+            fw: Firmware::new(config)?,
+            config,
+            tx: VecDeque::with_capacity(TX_QUEUE_CAPACITY),
+            counters: ControllerCounters::default(),
+            last_status: None,
+        })
+    }
+
+    /// The configuration it started with (port 10 traffic may have changed the core since).
+    pub fn config(&self) -> &FirmwareConfig {
+        &self.config
+    }
+
+    pub fn firmware(&self) -> &Firmware {
+        &self.fw
+    }
+
+    pub fn firmware_mut(&mut self) -> &mut Firmware {
+        &mut self.fw
+    }
+
+    pub fn log(&self) -> FirmwareLog {
+        self.fw.log()
+    }
+
+    pub fn counters(&self) -> ControllerCounters {
+        self.counters
+    }
+
+    /// The status of the last packet the core handled.
+    pub fn last_status(&self) -> Option<PacketStatus> {
+        self.last_status
+    }
+
+    fn push(&mut self, port: u8, channel: u8, payload: &Payload) {
+        let (Some(port), Some(channel)) = (crtp::Port::new(port), crtp::Channel::new(channel))
+        else {
+            return;
+        };
+        // Firmware sends link bits 0b00 (see crtp::Header).
+        let header = crtp::Header {
+            port,
+            channel,
+            link_bits: 0,
+        };
+        let mut p = crtp::RawPacket {
+            header,
+            payload: ArrayVec::new(),
+        };
+        if p.payload.try_extend_from_slice(payload).is_err() {
+            return;
+        }
+        if self.tx.len() >= TX_QUEUE_CAPACITY {
+            self.tx.pop_front();
+            self.counters.tx_dropped += 1;
+        }
+        self.tx.push_back(p);
+    }
+}
+
+impl FlightController for FirmwareController {
+    fn handle_imu(&mut self, now: SimTime, imu: &ImuSample, battery_voltage_v: f32) -> [u16; 4] {
+        self.fw.step_500hz(now, imu, battery_voltage_v)
+    }
+
+    fn handle_packet(&mut self, now: SimTime, packet: &crtp::RawPacket) {
+        let port = packet.header.port.get();
+        let channel = packet.header.channel.get();
+        if !(10..=12).contains(&port) {
+            self.counters.unhandled += 1;
+            return;
+        }
+        let r = self.fw.handle_packet(now, port, channel, &packet.payload);
+        if !r.status.is_ok() {
+            self.counters.rejected += 1;
+        }
+        self.last_status = Some(r.status);
+        if let Some(reply) = r.reply {
+            self.push(port, channel, &reply);
+        }
+    }
+
+    fn poll_packet(&mut self, _now: SimTime) -> Option<crtp::RawPacket> {
+        self.tx.pop_front()
+    }
+
+    fn tick(&mut self, now: SimTime) {
+        if self.fw.computation_due(now) {
+            if let Some(p) = self.fw.computation_step(now) {
+                self.counters.computation_packets += 1;
+                self.push(11, 1, &p);
+            }
+        }
+    }
+
+    fn handle_uwb(&mut self, now: SimTime, range: &UwbRange) {
+        self.fw.set_range(now, range.range_m as f32);
+    }
+
+    fn as_any_mut(&mut self) -> Option<&mut dyn core::any::Any> {
+        Some(self)
+    }
+}
