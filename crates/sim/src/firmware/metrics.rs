@@ -12,6 +12,9 @@ pub struct StepMetrics {
     pub overshoot: f64,
     /// From the step's start until the response stays within ±2 % of the step size (s).
     pub settling_time_s: Option<f64>,
+    /// The same with a ±5 % band (±2.5 cm on a 0.5 m step: above the hover wander that mocap
+    /// noise and IMU bias leave, which a 1 cm band does not clear).
+    pub settling_time_5pct_s: Option<f64>,
     /// |final value − target| / step size, at the last sample.
     pub final_error: f64,
 }
@@ -34,6 +37,7 @@ pub fn step_metrics(
     let (mut t10, mut t90) = (None, None);
     let mut overshoot: f64 = 0.0;
     let mut last_outside = None;
+    let mut last_outside_5 = None;
     let mut last = None;
     for &(t, v) in after {
         let f = frac(v);
@@ -47,19 +51,25 @@ pub fn step_metrics(
         if (f - 1.0).abs() > 0.02 {
             last_outside = Some(t);
         }
+        if (f - 1.0).abs() > 0.05 {
+            last_outside_5 = Some(t);
+        }
         last = Some((t, f));
     }
-    let settling_time_s = match (last, last_outside) {
+    let settled = |outside: Option<f64>| match (last, outside) {
         (None, _) => None,
         (Some(_), None) => Some(0.0),
         // Still outside at the end of the record: never settled.
         (Some((tl, _)), Some(to)) if to >= tl => None,
         (Some(_), Some(to)) => Some(to - t_step_s),
     };
+    let settling_time_s = settled(last_outside);
+    let settling_time_5pct_s = settled(last_outside_5);
     StepMetrics {
         rise_time_s: t10.zip(t90).map(|(a, b)| b - a),
         overshoot,
         settling_time_s,
+        settling_time_5pct_s,
         final_error: last.map_or(f64::NAN, |(_, f)| (f - 1.0).abs()),
     }
 }

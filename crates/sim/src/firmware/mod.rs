@@ -12,6 +12,7 @@
 //!   what radiod does: every mocap frame becomes a port 12 ch 0 position packet (NED, yaw), and
 //!   setpoints go up on port 12 ch 1 once, when they change (thesis 4.1.4.1).
 //! - [`metrics`]: rise time, overshoot and settling time of a recorded step response.
+//! - [`thesis`]: the chapter 7 experiments (step responses, battery discharge) as functions.
 //!
 //! # Units and axes at the boundary
 //! The sim's [`ImuSample`] is in the MPU-9250's own axes (x left, y back, z up) in rad/s and
@@ -30,6 +31,7 @@
 mod ffi;
 pub mod metrics;
 mod scenario;
+pub mod thesis;
 
 pub use scenario::{encode_position, Scenario, ScenarioError, Setpoint};
 
@@ -156,6 +158,10 @@ pub struct FirmwareConfig {
     pub tdma_slot: u8,
     /// Computation rate (Hz, 1..=1000).
     pub computation_rate_hz: u16,
+    /// Mahony filter gains (eq 5.1): proportional (1/s) and integral (1/s²) on the gravity
+    /// error. 0.8 and 0.002 by default.
+    pub mahony_kp: f32,
+    pub mahony_ki: f32,
 }
 
 impl Default for FirmwareConfig {
@@ -188,6 +194,8 @@ impl FirmwareConfig {
             agent: c.loc.agent,
             tdma_slot: c.loc.tdma_slot,
             computation_rate_hz: c.computation_rate_hz,
+            mahony_kp: c.mahony_kp,
+            mahony_ki: c.mahony_ki,
         }
     }
 
@@ -209,6 +217,8 @@ impl FirmwareConfig {
         c.loc.agent = self.agent;
         c.loc.tdma_slot = self.tdma_slot;
         c.computation_rate_hz = self.computation_rate_hz;
+        c.mahony_kp = self.mahony_kp;
+        c.mahony_ki = self.mahony_ki;
         c
     }
 

@@ -268,6 +268,20 @@ impl Scenario {
             Some(ThrustCompensation::Scale) => {
                 (f64::from(cmd) / (1.0 + (3.7 - v) / 3.7)).round() as u16
             }
+            // The stock remap is monotonic: bisect for the command it maps onto `cmd`.
+            Some(ThrustCompensation::Stock) => {
+                let (mut lo, mut hi) = (0u32, u32::from(u16::MAX));
+                while lo < hi {
+                    let mid = (lo + hi) / 2;
+                    let m = crate::powertrain::stock_thrust_remap(mid as u16, v);
+                    if m < cmd {
+                        lo = mid + 1;
+                    } else {
+                        hi = mid;
+                    }
+                }
+                lo as u16
+            }
             _ => cmd,
         })
     }
