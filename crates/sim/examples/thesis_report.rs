@@ -28,21 +28,35 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         controller: ControllerType::Sgsf,
         ..FirmwareConfig::default()
     };
+    // The `_gyro` variants are diagnostics, not the thesis's set-up: an ideal IMU and a Mahony
+    // filter without its accelerometer correction (kp = ki = 0), i.e. attitude from the
+    // integrated gyro alone. They isolate the one effect of the drag-free model that the
+    // default variants suffer (docs/sim.md, "Disagreements").
+    let gyro = |c: FirmwareConfig| FirmwareConfig {
+        mahony_kp: 0.0,
+        mahony_ki: 0.0,
+        ..c
+    };
     let variants = [
-        ("pid", pid),
-        ("sgsf", sgsf),
-        ("sgsf_half", sgsf.with_sgsf_xy_halved()),
+        ("pid", pid, false),
+        ("sgsf", sgsf, false),
+        ("sgsf_half", sgsf.with_sgsf_xy_halved(), false),
+        ("pid_gyro", gyro(pid), true),
+        ("sgsf_half_gyro", gyro(sgsf.with_sgsf_xy_halved()), true),
     ];
     let mut table = String::from(
-        "controller,axis,step_m,rise_s,overshoot_pct,settling_s,final_error_pct,diverged_at_s\n",
+        "controller,axis,step_m,rise_s,overshoot_pct,settling2_s,settling5_s,final_error_pct,diverged_at_s\n",
     );
     println!(
-        "{:<10} {:>4} {:>7} {:>8} {:>10} {:>11} {:>9}",
-        "controller", "axis", "step", "rise", "overshoot", "settling", "diverged"
+        "{:<15} {:>4} {:>6} {:>7} {:>10} {:>9} {:>9} {:>9}",
+        "controller", "axis", "step", "rise", "overshoot", "settle2%", "settle5%", "diverged"
     );
-    for (name, cfg) in variants {
+    for (name, cfg, ideal_imu) in variants {
         for axis in [Axis::X, Axis::Y, Axis::Z] {
-            let e = StepExperiment::new(cfg, axis);
+            let mut e = StepExperiment::new(cfg, axis);
+            if ideal_imu {
+                e.world.imu = sim::ImuConfig::ideal();
+            }
             let r = step_response(&e)?;
             let mut csv = String::from("t_s,x_m,y_m,z_m,roll_deg,pitch_deg,yaw_deg,target_m\n");
             for s in &r.run.samples {
@@ -64,22 +78,24 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let f = |v: Option<f64>| v.map_or("".to_owned(), |v| format!("{v:.3}"));
             writeln!(
                 table,
-                "{name},{},{},{},{:.1},{},{:.1},{}",
+                "{name},{},{},{},{:.1},{},{},{:.1},{}",
                 axis.name(),
                 e.step_m,
                 f(m.rise_time_s),
                 m.overshoot * 100.0,
                 f(m.settling_time_s),
+                f(m.settling_time_5pct_s),
                 m.final_error * 100.0,
                 f(r.run.diverged_at_s)
             )?;
             println!(
-                "{name:<10} {:>4} {:>7.2} {:>8} {:>9.1}% {:>11} {:>9}",
+                "{name:<15} {:>4} {:>6.2} {:>7} {:>9.1}% {:>9} {:>9} {:>9}",
                 axis.name(),
                 e.step_m,
                 f(m.rise_time_s),
                 m.overshoot * 100.0,
                 f(m.settling_time_s),
+                f(m.settling_time_5pct_s),
                 f(r.run.diverged_at_s)
             );
         }
@@ -101,7 +117,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let mut worst: f64 = 0.0;
         for s in &run.samples {
             let m = s.motors.iter().map(|&m| f64::from(m)).sum::<f64>() / 4.0;
-            if s.t_s > 2.0 {
+            // After the first 5 s, so the figure is the discharge's, not the start's.
+            if s.t_s > 5.0 {
                 worst = worst.max((s.position_ned_m[2] + 1.0).abs());
             }
             writeln!(
