@@ -23,6 +23,7 @@ STYLES = {
     "sgsf_half": ("SGSF, x/y gains halved", "tab:orange", "-"),
     "pid_gyro": ("PID, gyro-only attitude (diagnostic)", "tab:blue", ":"),
     "sgsf_half_gyro": ("SGSF halved, gyro-only attitude (diagnostic)", "tab:orange", ":"),
+    "pid_380mah": ("PID, thesis-380mah (+3.3 g)", "tab:cyan", "--"),
 }
 
 

@@ -9,6 +9,7 @@
 
 use sim::firmware::thesis::{discharge, step_response, Axis, DischargeExperiment, StepExperiment};
 use sim::firmware::{ControllerType, FirmwareConfig, ThrustCompensation};
+use sim::params::{THESIS_240MAH, THESIS_380MAH};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -37,12 +38,45 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         mahony_ki: 0.0,
         ..c
     };
+    // `pid_380mah`: 7.1.4 blames the z discrepancy on extra mass (the trackable frame); the
+    // 380 mAh profile is 3.3 g heavier with the same gains, flown in z only.
     let variants = [
-        ("pid", pid, false),
-        ("sgsf", sgsf, false),
-        ("sgsf_half", sgsf.with_sgsf_xy_halved(), false),
-        ("pid_gyro", gyro(pid), true),
-        ("sgsf_half_gyro", gyro(sgsf.with_sgsf_xy_halved()), true),
+        (
+            "pid",
+            pid,
+            false,
+            &[Axis::X, Axis::Y, Axis::Z][..],
+            THESIS_240MAH,
+        ),
+        (
+            "sgsf",
+            sgsf,
+            false,
+            &[Axis::X, Axis::Y, Axis::Z][..],
+            THESIS_240MAH,
+        ),
+        (
+            "sgsf_half",
+            sgsf.with_sgsf_xy_halved(),
+            false,
+            &[Axis::X, Axis::Y, Axis::Z][..],
+            THESIS_240MAH,
+        ),
+        (
+            "pid_gyro",
+            gyro(pid),
+            true,
+            &[Axis::X, Axis::Y, Axis::Z][..],
+            THESIS_240MAH,
+        ),
+        (
+            "sgsf_half_gyro",
+            gyro(sgsf.with_sgsf_xy_halved()),
+            true,
+            &[Axis::X, Axis::Y, Axis::Z][..],
+            THESIS_240MAH,
+        ),
+        ("pid_380mah", pid, false, &[Axis::Z][..], THESIS_380MAH),
     ];
     let mut table = String::from(
         "controller,axis,step_m,rise_s,overshoot_pct,settling2_s,settling5_s,final_error_pct,diverged_at_s\n",
@@ -51,9 +85,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "{:<15} {:>4} {:>6} {:>7} {:>10} {:>9} {:>9} {:>9}",
         "controller", "axis", "step", "rise", "overshoot", "settle2%", "settle5%", "diverged"
     );
-    for (name, cfg, ideal_imu) in variants {
-        for axis in [Axis::X, Axis::Y, Axis::Z] {
+    for (name, cfg, ideal_imu, axes, profile) in variants {
+        for &axis in axes {
             let mut e = StepExperiment::new(cfg, axis);
+            e.world.profile = profile;
             if ideal_imu {
                 e.world.imu = sim::ImuConfig::ideal();
             }
