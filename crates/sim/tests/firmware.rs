@@ -326,3 +326,33 @@ fn reply_queue_is_bounded_and_drops_the_oldest() {
     }
     assert_eq!(n, TX_QUEUE_CAPACITY);
 }
+
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(512))]
+    /// Whatever arrives on whatever port, the core answers with a status and at most a 30-byte
+    /// reply, and the next stabilizer step still produces commands.
+    #[test]
+    fn arbitrary_packets_never_panic(
+        port in 0u8..16,
+        channel in 0u8..4,
+        payload in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..40),
+        gyro in proptest::prelude::any::<[f32; 3]>(),
+        vbat in proptest::prelude::any::<f32>(),
+    ) {
+        let mut fw = Firmware::new(FirmwareConfig::default()).unwrap();
+        let r = fw.handle_packet(SimTime::from_millis(1), port, channel, &payload);
+        proptest::prop_assert!(r.reply.as_ref().is_none_or(|p| p.len() <= 30));
+        if payload.len() > 30 {
+            proptest::prop_assert_eq!(r.status, PacketStatus::TooBig);
+        }
+        let imu = sim::ImuSample {
+            time: SimTime::from_millis(2),
+            gyro_sensor_rad_s: gyro,
+            accel_sensor_m_s2: [0.0, 0.0, 9.81],
+        };
+        let _ = fw.step_500hz(SimTime::from_millis(2), &imu, vbat);
+        fw.set_range(vbat);
+        let _ = fw.computation_step(SimTime::from_millis(3));
+        let _ = fw.log();
+    }
+}

@@ -382,6 +382,8 @@ pub struct Firmware {
     v: ffi::VehicleBuf,
     /// Hint for [`Firmware::computation_due`]: the core keeps the real schedule.
     next_computation_us: u64,
+    /// The latest time any entry point was called with, for [`Firmware::set_range`].
+    last_now_us: u64,
 }
 
 fn micros(t: SimTime) -> u64 {
@@ -400,6 +402,7 @@ impl Firmware {
         Ok(Firmware {
             v,
             next_computation_us: 0,
+            last_now_us: 0,
         })
     }
 
@@ -421,6 +424,7 @@ impl Firmware {
             };
         }
         let mut buf = [0u8; MAX_PAYLOAD];
+        self.last_now_us = micros(now);
         let (st, len) = self
             .v
             .handle_packet(micros(now), port, channel, payload, &mut buf);
@@ -444,6 +448,7 @@ impl Firmware {
             acc_g,
             vbat_v: battery_v,
         };
+        self.last_now_us = micros(now);
         self.v.step_500hz(micros(now), &s).m
     }
 
@@ -458,6 +463,7 @@ impl Firmware {
     /// to send to the neighbours.
     pub fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
         let now_us = micros(now);
+        self.last_now_us = now_us;
         self.next_computation_us = now_us.saturating_add(u64::from(self.v.computation_period_us()));
         let mut buf = [0u8; MAX_PAYLOAD];
         let len = self.v.computation_step(now_us, &mut buf)?;
@@ -469,10 +475,11 @@ impl Firmware {
         self.v.computation_period_us()
     }
 
-    /// This agent's measured UWB range to the localization target (m). Non-finite or negative
-    /// values are ignored by the core.
-    pub fn set_range(&mut self, now: SimTime, range_m: f32) {
-        self.v.set_range(micros(now), range_m);
+    /// This agent's measured UWB range to the localization target (m), used by the next
+    /// computation step. Non-finite or negative values are ignored by the core. (`rfw_set_range`
+    /// takes a time it does not use today; it is given the latest time any other entry point saw.)
+    pub fn set_range(&mut self, range_m: f32) {
+        self.v.set_range(self.last_now_us, range_m);
     }
 
     /// A copy of the internals (setpoints, PID terms, mixer inputs, motors, mode, estimates).
@@ -651,8 +658,8 @@ impl FlightController for FirmwareController {
         }
     }
 
-    fn handle_uwb(&mut self, now: SimTime, range: &UwbRange) {
-        self.fw.set_range(now, range.range_m as f32);
+    fn handle_uwb(&mut self, _now: SimTime, range: &UwbRange) {
+        self.fw.set_range(range.range_m as f32);
     }
 
     fn as_any_mut(&mut self) -> Option<&mut dyn core::any::Any> {
