@@ -1,14 +1,34 @@
 /*
  * rfw_layout.c - sizeof/offsetof probes for the structs that sim's FFI module
  * mirrors with #[repr(C)], so a Rust test can prove the two layouts agree
- * (an edit to a header that is not mirrored fails `cargo test`, not a flight).
- * Not part of the firmware: it is compiled only into the simulator.
+ * (an edit to a header that is not mirrored fails `cargo test`, not a flight),
+ * and read-only accessors for the few rfw_vehicle fields that rfw_log lacks
+ * (rfw_vehicle stays opaque to Rust). Not part of the firmware: it is
+ * compiled only into the simulator.
  */
 #include "rfw/rfw.h"
 
 #include <stddef.h>
 
 size_t rfw_sim_layout(unsigned what);
+uint8_t rfw_sim_thrust_ctrl_enabled(const rfw_vehicle *v);
+uint32_t rfw_sim_computation_steps(const rfw_vehicle *v);
+void rfw_sim_counters(const rfw_vehicle *v, rfw_counters *out);
+
+uint8_t rfw_sim_thrust_ctrl_enabled(const rfw_vehicle *v)
+{
+    return v->thrust_ctrl_enabled;
+}
+
+uint32_t rfw_sim_computation_steps(const rfw_vehicle *v)
+{
+    return v->comp_steps;
+}
+
+void rfw_sim_counters(const rfw_vehicle *v, rfw_counters *out)
+{
+    *out = v->count;
+}
 
 size_t rfw_sim_layout(unsigned what)
 {
@@ -28,6 +48,7 @@ size_t rfw_sim_layout(unsigned what)
     case 12: return sizeof(rfw_setpoint);
     case 13: return offsetof(rfw_log, u);
     case 14: { struct probe { char c; rfw_vehicle v; }; return offsetof(struct probe, v); }
+    case 15: return sizeof(rfw_counters);
     default: return 0;
     }
 }

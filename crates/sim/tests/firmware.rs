@@ -125,6 +125,7 @@ fn takes_off_from_the_floor_with_the_table_4_1_routine() {
     // The routine flies with the thrust controller off (thesis 4.1.4.2).
     let r = send(&mut s, 10, 2, &[0]).unwrap();
     assert_eq!(r.payload.as_slice(), &[0, 0]);
+    assert!(!s.log(0).unwrap().thrust_controller);
     s.set_setpoint(0, setpoint(target, 0.0, 19_000)).unwrap();
     s.run_until(SimTime::from_millis(1000)).unwrap();
     // 19000 spins the rotors up but does not lift the vehicle.
@@ -192,6 +193,8 @@ fn watchdog_descends_after_300_ms_and_cuts_after_2_s() {
     let l = s.log(0).unwrap();
     assert_eq!(l.mode, FlightMode::Cut);
     assert_eq!(l.motors, [0; 4]);
+    assert_eq!(l.counters.watchdog_fallbacks, 1);
+    assert_eq!(l.counters.watchdog_cuts, 1);
     assert_eq!(s.positions_sent(0), last);
     // Positions coming back do not restart the motors without a new setpoint.
     s.set_position_feed(0, true).unwrap();
@@ -271,6 +274,7 @@ fn port_11_computation_runs_on_its_own_schedule_with_uwb_ranges() {
     let n = c.counters().computation_packets;
     assert!((95..=101).contains(&n), "{n} computation packets");
     let l = c.log();
+    assert_eq!(u64::from(l.computation_steps), n);
     let last = s.world_mut().poll_uwb(0).unwrap().unwrap();
     assert_eq!(l.localization.range_m, last.range_m as f32);
     assert!(
@@ -290,6 +294,7 @@ fn bad_packets_are_statuses_not_panics() {
     let c = s.controller(0).unwrap();
     assert_eq!(c.counters().unhandled, 1);
     assert_eq!(c.counters().rejected, 2);
+    assert_eq!(c.log().counters.rejected, 2);
     let fw = c.firmware_mut();
     let r = fw.handle_packet(SimTime::ZERO, 12, 0, &[0; 31]);
     assert_eq!(r.status, PacketStatus::TooBig);
@@ -351,7 +356,7 @@ proptest::proptest! {
             accel_sensor_m_s2: [0.0, 0.0, 9.81],
         };
         let _ = fw.step_500hz(SimTime::from_millis(2), &imu, vbat);
-        fw.set_range(vbat);
+        fw.set_range(SimTime::from_millis(2), vbat);
         let _ = fw.computation_step(SimTime::from_millis(3));
         let _ = fw.log();
     }

@@ -203,6 +203,19 @@ pub(crate) struct RfwLog {
     pub(crate) loc_neighbours: u8,
 }
 
+/// `rfw_counters` (vehicle.h).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub(crate) struct RfwCounters {
+    pub(crate) rejected: u32,
+    pub(crate) nonfinite: u32,
+    pub(crate) position_rx: u32,
+    pub(crate) setpoint_rx: u32,
+    pub(crate) neighbour_rx: u32,
+    pub(crate) watchdog_fallbacks: u32,
+    pub(crate) watchdog_cuts: u32,
+}
+
 /// Opaque `rfw_vehicle`: only ever behind a pointer into [`VehicleBuf`].
 #[repr(C)]
 pub(crate) struct RfwVehicle {
@@ -243,6 +256,9 @@ extern "C" {
     fn rfw_get_setpoint(v: *const RfwVehicle, sp: *mut RfwSetpoint);
     fn rfw_get_log(v: *const RfwVehicle, log: *mut RfwLog);
     fn rfw_sim_layout(what: u32) -> usize;
+    fn rfw_sim_thrust_ctrl_enabled(v: *const RfwVehicle) -> u8;
+    fn rfw_sim_computation_steps(v: *const RfwVehicle) -> u32;
+    fn rfw_sim_counters(v: *const RfwVehicle, out: *mut RfwCounters);
 }
 
 /// What [`layout`] can ask the C compiler (the `case`s of `csrc/rfw_layout.c`).
@@ -265,6 +281,7 @@ pub(crate) enum Layout {
     SetpointSize = 12,
     LogU = 13,
     VehicleAlign = 14,
+    CountersSize = 15,
 }
 
 /// `sizeof`/`offsetof` as the C compiler laid the structs out.
@@ -397,6 +414,27 @@ impl VehicleBuf {
         s
     }
 
+    /// `v->thrust_ctrl_enabled` (not in `rfw_log`; read by the sim-only accessor in csrc/).
+    pub(crate) fn thrust_ctrl_enabled(&self) -> bool {
+        // SAFETY: initialised vehicle, only read.
+        unsafe { rfw_sim_thrust_ctrl_enabled(self.ptr()) != 0 }
+    }
+
+    /// `v->comp_steps`.
+    pub(crate) fn computation_steps(&self) -> u32 {
+        // SAFETY: initialised vehicle, only read.
+        unsafe { rfw_sim_computation_steps(self.ptr()) }
+    }
+
+    /// `v->count`.
+    pub(crate) fn counters(&self) -> RfwCounters {
+        let mut c = RfwCounters::default();
+        // SAFETY: initialised vehicle, only read; c is a live RfwCounters with the C layout
+        // (size checked by the layout test).
+        unsafe { rfw_sim_counters(self.ptr(), &mut c) };
+        c
+    }
+
     pub(crate) fn log(&self) -> RfwLog {
         let mut l = RfwLog::default();
         // SAFETY: initialised vehicle, only read; l is a live RfwLog with the C layout (the
@@ -435,6 +473,7 @@ mod tests {
         );
         assert_eq!(layout(Layout::StateMode), offset_of!(RfwState, mode));
         assert!(layout(Layout::VehicleAlign) <= 8);
+        assert_eq!(layout(Layout::CountersSize), size_of::<RfwCounters>());
     }
 
     #[test]

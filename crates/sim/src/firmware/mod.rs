@@ -374,6 +374,26 @@ pub struct FirmwareLog {
     pub velocity_ned_m_s: [f32; 3],
     pub attitude_rad: [f32; 3],
     pub rate_rad_s: [f32; 3],
+    /// Whether the thrust controller is on (port 10 ch 2): `u_T = base + controller thrust`.
+    pub thrust_controller: bool,
+    /// Computation steps run (port 11) since start.
+    pub computation_steps: u32,
+    /// The core's input counters.
+    pub counters: FirmwareCounters,
+}
+
+/// The core's counters of received and rejected input (`rfw_counters`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct FirmwareCounters {
+    /// Packets answered with an error or dropped.
+    pub rejected: u32,
+    /// Dropped for a NaN/inf field.
+    pub nonfinite: u32,
+    pub position_rx: u32,
+    pub setpoint_rx: u32,
+    pub neighbour_rx: u32,
+    pub watchdog_fallbacks: u32,
+    pub watchdog_cuts: u32,
 }
 
 /// One vehicle's firmware core. See the module docs.
@@ -382,8 +402,6 @@ pub struct Firmware {
     v: ffi::VehicleBuf,
     /// Hint for [`Firmware::computation_due`]: the core keeps the real schedule.
     next_computation_us: u64,
-    /// The latest time any entry point was called with, for [`Firmware::set_range`].
-    last_now_us: u64,
 }
 
 fn micros(t: SimTime) -> u64 {
@@ -402,7 +420,6 @@ impl Firmware {
         Ok(Firmware {
             v,
             next_computation_us: 0,
-            last_now_us: 0,
         })
     }
 
@@ -424,7 +441,6 @@ impl Firmware {
             };
         }
         let mut buf = [0u8; MAX_PAYLOAD];
-        self.last_now_us = micros(now);
         let (st, len) = self
             .v
             .handle_packet(micros(now), port, channel, payload, &mut buf);
@@ -448,7 +464,6 @@ impl Firmware {
             acc_g,
             vbat_v: battery_v,
         };
-        self.last_now_us = micros(now);
         self.v.step_500hz(micros(now), &s).m
     }
 
@@ -463,7 +478,6 @@ impl Firmware {
     /// to send to the neighbours.
     pub fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
         let now_us = micros(now);
-        self.last_now_us = now_us;
         self.next_computation_us = now_us.saturating_add(u64::from(self.v.computation_period_us()));
         let mut buf = [0u8; MAX_PAYLOAD];
         let len = self.v.computation_step(now_us, &mut buf)?;
@@ -476,10 +490,9 @@ impl Firmware {
     }
 
     /// This agent's measured UWB range to the localization target (m), used by the next
-    /// computation step. Non-finite or negative values are ignored by the core. (`rfw_set_range`
-    /// takes a time it does not use today; it is given the latest time any other entry point saw.)
-    pub fn set_range(&mut self, range_m: f32) {
-        self.v.set_range(self.last_now_us, range_m);
+    /// computation step. Non-finite or negative values are ignored by the core.
+    pub fn set_range(&mut self, now: SimTime, range_m: f32) {
+        self.v.set_range(micros(now), range_m);
     }
 
     /// A copy of the internals (setpoints, PID terms, mixer inputs, motors, mode, estimates).
@@ -529,6 +542,20 @@ impl Firmware {
             velocity_ned_m_s: [s.vel_m_s.x, s.vel_m_s.y, s.vel_m_s.z],
             attitude_rad: [s.attitude.roll, s.attitude.pitch, s.attitude.yaw],
             rate_rad_s: [s.rate_rad_s.x, s.rate_rad_s.y, s.rate_rad_s.z],
+            thrust_controller: self.v.thrust_ctrl_enabled(),
+            computation_steps: self.v.computation_steps(),
+            counters: {
+                let c = self.v.counters();
+                FirmwareCounters {
+                    rejected: c.rejected,
+                    nonfinite: c.nonfinite,
+                    position_rx: c.position_rx,
+                    setpoint_rx: c.setpoint_rx,
+                    neighbour_rx: c.neighbour_rx,
+                    watchdog_fallbacks: c.watchdog_fallbacks,
+                    watchdog_cuts: c.watchdog_cuts,
+                }
+            },
         }
     }
 }
@@ -658,8 +685,8 @@ impl FlightController for FirmwareController {
         }
     }
 
-    fn handle_uwb(&mut self, _now: SimTime, range: &UwbRange) {
-        self.fw.set_range(range.range_m as f32);
+    fn handle_uwb(&mut self, now: SimTime, range: &UwbRange) {
+        self.fw.set_range(now, range.range_m as f32);
     }
 
     fn as_any_mut(&mut self) -> Option<&mut dyn core::any::Any> {
