@@ -111,12 +111,40 @@ def discharge_figure(d):
     plt.close(fig)
 
 
+def fig_5_3(d):
+    p = d / "fig_5_3.csv"
+    if not p.exists():
+        return
+    with open(p, newline="") as f:
+        rows = list(csv.DictReader(f))
+    fig, axs = plt.subplots(1, 2, figsize=(9, 4), sharey=True)
+    titles = {"stock": "(a) stock remap", "scale": "(b) eq 5.2 scale"}
+    colors = {"3.2": "tab:red", "3.7": "tab:green", "4.1": "tab:blue"}
+    for ax, method in zip(axs, ("stock", "scale")):
+        for v, c in colors.items():
+            pts = [r for r in rows if r["method"] == method and r["battery_v"] == v]
+            x = [int(r["command"]) / 65535 for r in pts]
+            y = [int(r["motor_command"]) / 65535 for r in pts]
+            ax.plot(x, y, color=c, label=f"{v} V")
+        ax.plot([0, 1], [0, 1], color="0.6", lw=0.8, ls=":")
+        ax.set_title(titles[method])
+        ax.set_xlabel("commanded thrust (fraction)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    axs[0].set_ylabel("motor command (fraction)")
+    fig.suptitle("Figure 5.3 through the C core: thrust compensation against battery voltage")
+    fig.tight_layout()
+    fig.savefig(d / "fig_5_3.png", dpi=110)
+    plt.close(fig)
+
+
 def main():
     d = Path(sys.argv[1] if len(sys.argv) > 1 else "docs/img")
     for axis in AXES:
         step_figure(d, axis)
     hover_figure(d)
     discharge_figure(d)
+    fig_5_3(d)
     print("wrote", ", ".join(sorted(p.name for p in d.glob("*.png"))))
 
 

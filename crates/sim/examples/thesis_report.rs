@@ -5,13 +5,45 @@
 //!
 //! Files: `step_{pid,sgsf,sgsf_half}_{x,y,z}.csv` (t, x, y, z, roll, pitch, yaw, target),
 //! `discharge_{scale,stock,none}.csv` (t, z, battery, u_t, z_thrust, motor mean, rotor speed),
-//! `steps.csv` (the metrics table).
+//! `steps.csv` (the metrics table), `fig_5_3.csv` (motor command against commanded thrust for
+//! both compensation methods at 3.2, 3.7 and 4.1 V).
 
 use sim::firmware::thesis::{discharge, step_response, Axis, DischargeExperiment, StepExperiment};
-use sim::firmware::{ControllerType, FirmwareConfig, ThrustCompensation};
+use sim::firmware::{
+    encode_position, ControllerType, Firmware, FirmwareConfig, Setpoint, ThrustCompensation,
+};
 use sim::params::{THESIS_240MAH, THESIS_380MAH};
+use sim::{ImuSample, SimTime};
 use std::fmt::Write as _;
 use std::path::PathBuf;
+
+/// The motor command the core writes for base thrust `cmd` at `vbat_v`, level and in hover.
+fn bypass_motor_command(
+    comp: ThrustCompensation,
+    cmd: u16,
+    vbat_v: f32,
+) -> Result<u16, Box<dyn std::error::Error>> {
+    let mut fw = Firmware::new(FirmwareConfig {
+        controller: ControllerType::Bypass,
+        thrust_compensation: comp,
+        ..FirmwareConfig::default()
+    })?;
+    let now = SimTime::from_millis(10);
+    fw.handle_packet(now, 12, 0, &encode_position([0.0, 0.0, -1.0], 0.0));
+    let sp = Setpoint {
+        position_ned_m: [0.0, 0.0, -1.0],
+        base_thrust: cmd.max(1),
+        ..Setpoint::default()
+    };
+    fw.handle_packet(now, 12, 1, &sp.encode());
+    let level = ImuSample {
+        time: now,
+        gyro_sensor_rad_s: [0.0; 3],
+        accel_sensor_m_s2: [0.0, 0.0, 9.81],
+    };
+    let m = fw.step_500hz(now, &level, vbat_v);
+    Ok(if cmd == 0 { 0 } else { m[0] })
+}
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut out = PathBuf::from("docs/img");
@@ -136,6 +168,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     std::fs::write(out.join("steps.csv"), table)?;
+
+    // Figure 5.3: the motor command each method writes for a commanded thrust at three battery
+    // voltages, through the C core (bypass controller, so the motors get the base thrust).
+    let mut csv = String::from("method,battery_v,command,motor_command\n");
+    for (name, comp) in [
+        ("stock", ThrustCompensation::Stock),
+        ("scale", ThrustCompensation::Scale),
+    ] {
+        for v in [3.2f32, 3.7, 4.1] {
+            for k in 0..=64u32 {
+                let cmd = (k * 1024).min(65535) as u16;
+                writeln!(
+                    csv,
+                    "{name},{v},{cmd},{}",
+                    bypass_motor_command(comp, cmd, v)?
+                )?;
+            }
+        }
+    }
+    std::fs::write(out.join("fig_5_3.csv"), csv)?;
 
     for (name, comp) in [
         ("scale", ThrustCompensation::Scale),
