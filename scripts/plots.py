@@ -24,6 +24,7 @@ STYLES = {
     "pid_gyro": ("PID, gyro-only attitude (diagnostic)", "tab:blue", ":"),
     "sgsf_half_gyro": ("SGSF halved, gyro-only attitude (diagnostic)", "tab:orange", ":"),
     "pid_380mah": ("PID, thesis-380mah (+3.3 g)", "tab:cyan", "--"),
+    "pid_380mah_trim240": ("PID, thesis-380mah with the 240 mAh trim", "tab:gray", "--"),
 }
 
 
@@ -43,7 +44,9 @@ def step_figure(d, axis):
         if not p.exists():
             continue
         r = read(p)
-        t = [v - 3.0 for v in r["t_s"]]
+        # The step is where the target first changes (3 s, or 10 s for the long-hover runs).
+        t0 = next(t for t, g in zip(r["t_s"], r["target_m"]) if g != r["target_m"][0])
+        t = [v - t0 for v in r["t_s"]]
         ax.plot(t, [sign * v for v in r[col]], color=color, ls=ls, lw=1.3, label=label)
         target = (t, [sign * v for v in r["target_m"]])
     if target:

@@ -10,12 +10,38 @@
 
 use sim::firmware::thesis::{discharge, step_response, Axis, DischargeExperiment, StepExperiment};
 use sim::firmware::{
-    encode_position, ControllerType, Firmware, FirmwareConfig, Setpoint, ThrustCompensation,
+    encode_position, ControllerType, Firmware, FirmwareConfig, Scenario, Setpoint,
+    ThrustCompensation,
 };
 use sim::params::{THESIS_240MAH, THESIS_380MAH};
-use sim::{ImuSample, SimTime};
+use sim::{ImuSample, Profile, SimTime, WorldConfig};
 use std::fmt::Write as _;
 use std::path::PathBuf;
+
+/// One controller set-up of the step table.
+struct Variant {
+    name: &'static str,
+    firmware: FirmwareConfig,
+    axes: &'static [Axis],
+    ideal_imu: bool,
+    profile: Profile,
+    base_thrust: Option<u16>,
+    settle_s: f64,
+}
+
+impl Variant {
+    fn new(name: &'static str, firmware: FirmwareConfig, axes: &'static [Axis]) -> Self {
+        Self {
+            name,
+            firmware,
+            axes,
+            ideal_imu: false,
+            profile: THESIS_240MAH,
+            base_thrust: None,
+            settle_s: 3.0,
+        }
+    }
+}
 
 /// The motor command the core writes for base thrust `cmd` at `vbat_v`, level and in hover.
 fn bypass_motor_command(
@@ -70,45 +96,35 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         mahony_ki: 0.0,
         ..c
     };
-    // `pid_380mah`: 7.1.4 blames the z discrepancy on extra mass (the trackable frame); the
-    // 380 mAh profile is 3.3 g heavier with the same gains, flown in z only.
+    // `pid_380mah*`: 7.1.4 blames the z discrepancy on extra mass (the trackable frame). The
+    // 380 mAh profile is 3.3 g heavier; flown in z with its own trim, and with the 240 mAh
+    // vehicle's trim (what a ground station tuned on the model would send), hovering 10 s
+    // first so the z integral has taken up most of the difference.
+    let trim_240 = Scenario::new(WorldConfig::default(), |_| pid)?.hover_base_thrust(0)?;
+    let xyz = &[Axis::X, Axis::Y, Axis::Z][..];
+    let z = &[Axis::Z][..];
     let variants = [
-        (
-            "pid",
-            pid,
-            false,
-            &[Axis::X, Axis::Y, Axis::Z][..],
-            THESIS_240MAH,
-        ),
-        (
-            "sgsf",
-            sgsf,
-            false,
-            &[Axis::X, Axis::Y, Axis::Z][..],
-            THESIS_240MAH,
-        ),
-        (
-            "sgsf_half",
-            sgsf.with_sgsf_xy_halved(),
-            false,
-            &[Axis::X, Axis::Y, Axis::Z][..],
-            THESIS_240MAH,
-        ),
-        (
-            "pid_gyro",
-            gyro(pid),
-            true,
-            &[Axis::X, Axis::Y, Axis::Z][..],
-            THESIS_240MAH,
-        ),
-        (
-            "sgsf_half_gyro",
-            gyro(sgsf.with_sgsf_xy_halved()),
-            true,
-            &[Axis::X, Axis::Y, Axis::Z][..],
-            THESIS_240MAH,
-        ),
-        ("pid_380mah", pid, false, &[Axis::Z][..], THESIS_380MAH),
+        Variant::new("pid", pid, xyz),
+        Variant::new("sgsf", sgsf, xyz),
+        Variant::new("sgsf_half", sgsf.with_sgsf_xy_halved(), xyz),
+        Variant {
+            ideal_imu: true,
+            ..Variant::new("pid_gyro", gyro(pid), xyz)
+        },
+        Variant {
+            ideal_imu: true,
+            ..Variant::new("sgsf_half_gyro", gyro(sgsf.with_sgsf_xy_halved()), xyz)
+        },
+        Variant {
+            profile: THESIS_380MAH,
+            ..Variant::new("pid_380mah", pid, z)
+        },
+        Variant {
+            profile: THESIS_380MAH,
+            base_thrust: Some(trim_240),
+            settle_s: 10.0,
+            ..Variant::new("pid_380mah_trim240", pid, z)
+        },
     ];
     let mut table = String::from(
         "controller,axis,step_m,rise_s,overshoot_pct,settling2_s,settling5_s,final_error_pct,diverged_at_s\n",
@@ -117,11 +133,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "{:<15} {:>4} {:>6} {:>7} {:>10} {:>9} {:>9} {:>9}",
         "controller", "axis", "step", "rise", "overshoot", "settle2%", "settle5%", "diverged"
     );
-    for (name, cfg, ideal_imu, axes, profile) in variants {
-        for &axis in axes {
-            let mut e = StepExperiment::new(cfg, axis);
-            e.world.profile = profile;
-            if ideal_imu {
+    for v in variants {
+        let name = v.name;
+        for &axis in v.axes {
+            let mut e = StepExperiment::new(v.firmware, axis);
+            e.world.profile = v.profile;
+            e.base_thrust = v.base_thrust;
+            e.settle_s = v.settle_s;
+            if v.ideal_imu {
                 e.world.imu = sim::ImuConfig::ideal();
             }
             let r = step_response(&e)?;

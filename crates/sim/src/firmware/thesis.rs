@@ -86,6 +86,9 @@ pub struct StepExperiment {
     pub step_m: f64,
     pub settle_s: f64,
     pub record_s: f64,
+    /// Fly with this base thrust instead of the vehicle's own hover trim (e.g. the trim of a
+    /// lighter vehicle: 7.1.4's heavier-than-modelled flight); the z integral makes up the rest.
+    pub base_thrust: Option<u16>,
 }
 
 impl StepExperiment {
@@ -102,6 +105,7 @@ impl StepExperiment {
             step_m: if axis == Axis::Z { -0.5 } else { 0.5 },
             settle_s: 3.0,
             record_s: 10.0,
+            base_thrust: None,
         }
     }
 }
@@ -165,7 +169,20 @@ fn fly(
 /// Flies a step experiment.
 pub fn step_response(e: &StepExperiment) -> Result<StepRun, ScenarioError> {
     let mut s = Scenario::new(e.world, |_| e.firmware)?;
-    let base = s.start_hovering(0, HOVER_NED_M)?;
+    let mut base = s.start_hovering(0, HOVER_NED_M)?;
+    if let Some(b) = e.base_thrust {
+        base = b;
+        let h = HOVER_NED_M;
+        s.set_setpoint(
+            0,
+            Setpoint {
+                position_ned_m: [h.x as f32, h.y as f32, h.z as f32],
+                yaw_rad: 0.0,
+                base_thrust: b,
+                flags: 1,
+            },
+        )?;
+    }
     let mut run = Run::default();
     let t_step = SimTime::from_millis((e.settle_s * 1000.0).round() as u64);
     let mut alive = fly(&mut s, t_step, HOVER_NED_M, &mut run)?;
