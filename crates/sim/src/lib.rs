@@ -65,6 +65,7 @@
 )]
 
 pub mod battery;
+pub mod crazyflie;
 pub mod ground;
 pub mod math;
 pub mod params;

@@ -1,0 +1,167 @@
+//! [`Fleet`]: a [`World`] whose vehicles each carry a [`Crazyflie`], stepped together.
+//!
+//! The world runs without attached [`crate::FlightController`]s: each step the fleet takes
+//! every vehicle's IMU sample, mocap frames and UWB range from the world, runs the vehicle's
+//! CRTP side and core, and writes the motor commands back, which apply from the next step (the
+//! same one-step actuation delay as an attached controller). Still sans-IO: time is the
+//! world's, packets come in through [`Fleet::exchange`] / [`Fleet::broadcast`] /
+//! [`Fleet::handle_uplink`] and go out through acks or [`Fleet::poll_downlink`].
+
+use super::{Ack, Crazyflie, CrazyflieConfig, OnboardCore};
+use crate::time::SimTime;
+use crate::world::{ConfigError, World, WorldConfig, WorldError};
+use crtp::RawPacket;
+
+/// How to build a fleet.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FleetConfig {
+    pub world: WorldConfig,
+    /// Feed each vehicle's position data from the sim's mocap model (as a ground station
+    /// forwarding mocap would). Off: positions must come in over port 6 (or 12).
+    pub mocap_feed: bool,
+    /// CF 2.x auto-arm.
+    pub auto_arm: bool,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        Self {
+            world: WorldConfig::default(),
+            mocap_feed: true,
+            auto_arm: true,
+        }
+    }
+}
+
+/// Radio address of vehicle `index`: the factory base with the low byte `index + 1`.
+pub fn address_of(index: usize) -> u64 {
+    0x00E7_E7E7_E700 | ((index as u64 + 1) & 0xFF)
+}
+
+/// The simulated fleet with its CRTP sides. See the module docs.
+#[derive(Debug)]
+pub struct Fleet {
+    world: World,
+    cfs: Vec<Crazyflie>,
+    mocap_feed: bool,
+}
+
+impl Fleet {
+    /// A fleet whose vehicle `i` runs `make_core(i)`.
+    pub fn new(
+        cfg: FleetConfig,
+        mut make_core: impl FnMut(usize) -> Box<dyn OnboardCore>,
+    ) -> Result<Fleet, ConfigError> {
+        let world = World::new(cfg.world)?;
+        let cfs = (0..world.vehicle_count())
+            .map(|i| {
+                let hover = world.hover_command(i).ok().flatten().unwrap_or(40_000);
+                Crazyflie::new(
+                    CrazyflieConfig {
+                        address: address_of(i),
+                        hover_thrust: hover,
+                        auto_arm: cfg.auto_arm,
+                        name: world.vehicle_name(i).unwrap_or("cf").to_string(),
+                        ..CrazyflieConfig::default()
+                    },
+                    make_core(i),
+                )
+            })
+            .collect();
+        Ok(Fleet {
+            world,
+            cfs,
+            mocap_feed: cfg.mocap_feed,
+        })
+    }
+
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// The world, e.g. to place vehicles; not for stepping (use [`Fleet::step`]).
+    pub fn world_mut(&mut self) -> &mut World {
+        &mut self.world
+    }
+
+    pub fn now(&self) -> SimTime {
+        self.world.now()
+    }
+
+    pub fn len(&self) -> usize {
+        self.cfs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.cfs.is_empty()
+    }
+
+    fn no_such(&self, index: usize) -> WorldError {
+        WorldError::NoSuchVehicle {
+            index,
+            count: self.cfs.len(),
+        }
+    }
+
+    pub fn crazyflie(&self, index: usize) -> Result<&Crazyflie, WorldError> {
+        self.cfs.get(index).ok_or_else(|| self.no_such(index))
+    }
+
+    pub fn crazyflie_mut(&mut self, index: usize) -> Result<&mut Crazyflie, WorldError> {
+        let e = self.no_such(index);
+        self.cfs.get_mut(index).ok_or(e)
+    }
+
+    /// One world step, then every vehicle's CRTP side and core.
+    pub fn step(&mut self) -> Result<SimTime, WorldError> {
+        let stepped = self.world.step();
+        let now = self.world.now();
+        for (i, cf) in self.cfs.iter_mut().enumerate() {
+            let imu = self.world.poll_imu(i)?;
+            while let Some(frame) = self.world.poll_mocap(i)? {
+                cf.handle_mocap(now, &frame, self.mocap_feed);
+            }
+            if let Some(r) = self.world.poll_uwb(i)? {
+                cf.set_range(now, r.range_m as f32);
+            }
+            let vbat = self.world.truth(i)?.battery_voltage_v as f32;
+            if let Some(m) = cf.step(now, imu.as_ref(), vbat) {
+                self.world.set_motor_commands(i, m)?;
+            }
+        }
+        stepped
+    }
+
+    pub fn run_until(&mut self, until: SimTime) -> Result<SimTime, WorldError> {
+        while self.world.now() < until {
+            self.step()?;
+        }
+        Ok(self.world.now())
+    }
+
+    /// One radio transaction with vehicle `index` (half duplex, see [`Crazyflie::exchange`]).
+    pub fn exchange(&mut self, index: usize, uplink: &[u8]) -> Result<Ack, WorldError> {
+        let now = self.world.now();
+        Ok(self.crazyflie_mut(index)?.exchange(now, uplink))
+    }
+
+    /// A no-ack packet heard by every vehicle.
+    pub fn broadcast(&mut self, bytes: &[u8]) {
+        let now = self.world.now();
+        for cf in &mut self.cfs {
+            cf.broadcast(now, bytes);
+        }
+    }
+
+    /// Full duplex uplink (cfsim's UDP).
+    pub fn handle_uplink(&mut self, index: usize, bytes: &[u8]) -> Result<(), WorldError> {
+        let now = self.world.now();
+        self.crazyflie_mut(index)?.handle_uplink(now, bytes);
+        Ok(())
+    }
+
+    /// Full duplex downlink (cfsim's UDP).
+    pub fn poll_downlink(&mut self, index: usize) -> Result<Option<RawPacket>, WorldError> {
+        Ok(self.crazyflie_mut(index)?.poll_downlink())
+    }
+}

@@ -1,0 +1,1255 @@
+//! Everything a Crazyflie's firmware answers over CRTP, emulated around the thesis core.
+//!
+//! A [`Crazyflie`] is one vehicle's packet interface: CRTP packets in, CRTP packets out, in
+//! virtual time. The stock services (console 0, param 2, commander 3, log 5, localization 6,
+//! generic setpoint 7, high-level commander 8, supervisor 9, platform 13, link 15) are answered
+//! here in Rust; ports 10–12 go to the [`OnboardCore`].
+//!
+//! # The radio's half duplex
+//! [`Crazyflie::exchange`] is one radio transaction: an uplink packet and the ack that answers
+//! it. A downlink packet only ever leaves in such an ack, one per ack, from a bounded TX queue
+//! ([`TX_QUEUE_CAPACITY`] packets shared by every port, like the firmware's; log data is
+//! dropped and counted when it is full, replies too). With Safelink on (`FF 05 01`), the
+//! nRF51's sequence bits are honoured: a repeated uplink packet is not delivered twice and a
+//! repeated poll gets the previous ack payload again. [`Crazyflie::broadcast`] is a no-ack
+//! packet: delivered, never answered. A full-duplex transport (cfsim's UDP) uses
+//! [`Crazyflie::handle_uplink`] and [`Crazyflie::poll_downlink`] instead.
+//!
+//! # How stock inputs fly the thesis core
+//! The core knows only port 12: position data and a position setpoint, NED (x forward, y
+//! right, z down). cflib's frame is ENU with z up (x forward, y left, z up), so every position
+//! is converted with `NED = (x, −y, −z)` and yaw negated. External positions (port 6) become
+//! port-12 position data; the yaw comes from the pose's quaternion when there is one, else
+//! from the sim's own motion-capture yaw ([`Crazyflie::handle_mocap`]). The high-level
+//! commander ([`planner`]) and the generic setpoints produce a position target that is sent
+//! as a port-12 setpoint at 100 Hz with the profile's hover command as base thrust (the core's
+//! thrust controller on). Velocity and hover setpoints are integrated into a moving position
+//! target. Stop (type 0), the HLC stop, landings, an emergency stop and the watchdogs send
+//! base thrust 0, which puts the core in its idle mode (motors off).
+//!
+//! Not flown in the sim (decoded, counted in [`Counters::rx_unsupported`], ignored): legacy
+//! RPYT (port 3), manual, CPPM, altitude-hold and z-distance setpoints (they command
+//! attitudes or raw thrust, which the core's position controller has no input for), uploaded
+//! trajectories and spirals (no memory service), and the LPS/lighthouse localization types.
+//!
+//! # Watchdogs (virtual time)
+//! Streamed setpoints (ports 3/7): none for [`WDT_LEVEL_OUT`] → hold the last position target
+//! with zero velocity ("level out"); none for [`WDT_SHUTDOWN`] → motors off and Locked (only a
+//! new `Crazyflie` clears it, as only a reboot does on the real one). The emergency-stop
+//! watchdog: after the first keep-alive, [`ESTOP_WDT`] without one is an emergency stop, which
+//! latches the motors off.
+
+pub mod fleet;
+pub mod logging;
+pub mod onboard;
+pub mod params;
+pub mod planner;
+
+pub use self::onboard::{CoreLog, CoreMode, CoreReply, NullCore, OnboardCore, Payload};
+pub use fleet::{Fleet, FleetConfig};
+pub use logging::{LogService, Telemetry};
+pub use params::ParamService;
+
+use self::params::Effect;
+use self::planner::{Finish, Segment};
+use crate::sensors::{ImuSample, MocapFrame};
+use crate::time::SimTime;
+use arrayvec::ArrayVec;
+use crtp::generic::GenericSetpoint;
+use crtp::hlc::HighLevel;
+use crtp::link::Link;
+use crtp::localization::Localization;
+use crtp::platform::Platform;
+use crtp::supervisor::{Supervisor, SupervisorInfo};
+use crtp::value::Errno;
+use crtp::{Direction, Header, Message, RawPacket, MAX_PACKET};
+use std::collections::VecDeque;
+
+/// The firmware's shared CRTP TX queue length.
+pub const TX_QUEUE_CAPACITY: usize = 200;
+/// No streamed setpoint for this long: level out and hold.
+pub const WDT_LEVEL_OUT: u64 = 500_000_000;
+/// No streamed setpoint for this long: motors off, Locked.
+pub const WDT_SHUTDOWN: u64 = 2_000_000_000;
+/// Emergency-stop watchdog timeout, once armed.
+pub const ESTOP_WDT: u64 = 1_000_000_000;
+/// "Connected" means a packet within this long (the firmware's radio activity timeout).
+pub const LINK_TIMEOUT: u64 = 1_000_000_000;
+/// The CRTP protocol version reported on platform channel 1.
+pub const PROTOCOL_VERSION: i32 = 12;
+/// Setpoints go to the core every this many stabilizer ticks (100 Hz at 500 Hz).
+const SETPOINT_DIVIDER: u32 = 5;
+
+/// Bytes of one radio frame.
+pub type Frame = ArrayVec<u8, MAX_PACKET>;
+
+/// The ack to one uplink packet.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Ack {
+    /// The downlink packet carried in the ack, if any. `None` is an empty ack (the nRF51 puts
+    /// a bare null header there without Safelink); with Safelink an empty ack is a stamped
+    /// null header, because its sequence bit matters to the host.
+    pub payload: Option<Frame>,
+}
+
+/// One vehicle's settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CrazyflieConfig {
+    /// 40-bit radio address; its low byte picks this vehicle's items out of packed positions.
+    pub address: u64,
+    /// Base thrust of every flying setpoint (the profile's hover command).
+    pub hover_thrust: u16,
+    pub tx_queue_capacity: usize,
+    /// CF 2.x auto-arms (the firmware's default); `false` needs a supervisor arm first.
+    pub auto_arm: bool,
+    pub name: String,
+}
+
+impl Default for CrazyflieConfig {
+    fn default() -> Self {
+        Self {
+            address: 0x00E7_E7E7_E7E7,
+            hover_thrust: 40_000,
+            tx_queue_capacity: TX_QUEUE_CAPACITY,
+            auto_arm: true,
+            name: "cf1".into(),
+        }
+    }
+}
+
+/// What the vehicle counted, for tests and for `crtp.*` logs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counters {
+    pub rx_packets: u64,
+    pub rx_broadcasts: u64,
+    /// Packets that failed to decode.
+    pub rx_decode_errors: u64,
+    /// Decoded but not flown in the sim (see the module docs).
+    pub rx_unsupported: u64,
+    /// Uplink packets Safelink recognised as repeats (not delivered again).
+    pub rx_duplicates: u64,
+    pub tx_packets: u64,
+    /// Log data dropped because the TX queue was full.
+    pub tx_log_dropped: u64,
+    /// Other downlink packets dropped because the TX queue was full.
+    pub tx_other_dropped: u64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Stream {
+    Position {
+        pos: [f64; 3],
+        yaw: f64,
+    },
+    Velocity {
+        vel: [f64; 3],
+        yaw_rate: f64,
+    },
+    Hover {
+        v_body: [f64; 2],
+        yaw_rate: f64,
+        z: f64,
+    },
+    Stop,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Source {
+    None,
+    Stream { sp: Stream, at: SimTime },
+    High(Segment),
+}
+
+#[derive(Clone, Debug)]
+struct Safelink {
+    up: u8,
+    down: u8,
+    last: Option<Frame>,
+}
+
+/// One simulated Crazyflie's CRTP side. See the module docs.
+pub struct Crazyflie {
+    cfg: CrazyflieConfig,
+    core: Box<dyn OnboardCore>,
+    log: LogService,
+    params: ParamService,
+    tx: VecDeque<RawPacket>,
+    safelink: Option<Safelink>,
+    counters: Counters,
+    source: Source,
+    /// The position target (ENU m, yaw rad) the core was last given, when motors are on.
+    target: Option<[f64; 4]>,
+    motors_on: bool,
+    armed: bool,
+    locked: bool,
+    estop: bool,
+    estop_wdt: Option<SimTime>,
+    last_rx: Option<SimTime>,
+    last_position_enu: Option<[f64; 3]>,
+    mocap_yaw_ned: f64,
+    ticks: u32,
+    last_tick: Option<SimTime>,
+    telemetry: Telemetry,
+    hl_finished: bool,
+}
+
+impl core::fmt::Debug for Crazyflie {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Crazyflie")
+            .field("name", &self.cfg.name)
+            .field("counters", &self.counters)
+            .field("tx_len", &self.tx.len())
+            .finish_non_exhaustive()
+    }
+}
+
+fn enu_to_ned(p: [f64; 3]) -> [f64; 3] {
+    [p[0], -p[1], -p[2]]
+}
+
+fn finite(v: &[f32]) -> bool {
+    v.iter().all(|x| x.is_finite())
+}
+
+/// Yaw (rad, about z) of a quaternion `[x, y, z, w]`.
+fn quat_yaw(q: [f32; 4]) -> f64 {
+    let [x, y, z, w] = q.map(f64::from);
+    (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
+}
+
+impl Crazyflie {
+    pub fn new(cfg: CrazyflieConfig, core: Box<dyn OnboardCore>) -> Self {
+        let mut params = ParamService::new();
+        params.set_internal("rfw.hoverThrust", f64::from(cfg.hover_thrust));
+        let mut cf = Self {
+            armed: cfg.auto_arm,
+            tx: VecDeque::with_capacity(cfg.tx_queue_capacity.min(TX_QUEUE_CAPACITY)),
+            cfg,
+            core,
+            log: LogService::new(),
+            params,
+            safelink: None,
+            counters: Counters::default(),
+            source: Source::None,
+            target: None,
+            motors_on: false,
+            locked: false,
+            estop: false,
+            estop_wdt: None,
+            last_rx: None,
+            last_position_enu: None,
+            mocap_yaw_ned: 0.0,
+            ticks: 0,
+            last_tick: None,
+            telemetry: Telemetry::default(),
+            hl_finished: true,
+        };
+        // The thrust controller on, as the HLC flights need (the core's default too).
+        cf.send_core(SimTime::ZERO, 10, 2, &[1], false);
+        let banner = format!("SYS: Crazyflie sim {} (thesis core)\n", cf.cfg.name);
+        cf.console(&banner);
+        cf
+    }
+
+    pub fn config(&self) -> &CrazyflieConfig {
+        &self.cfg
+    }
+
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    pub fn params(&self) -> &ParamService {
+        &self.params
+    }
+
+    pub fn log_service(&self) -> &LogService {
+        &self.log
+    }
+
+    pub fn telemetry(&self) -> &Telemetry {
+        &self.telemetry
+    }
+
+    pub fn core(&self) -> &dyn OnboardCore {
+        self.core.as_ref()
+    }
+
+    pub fn tx_len(&self) -> usize {
+        self.tx.len()
+    }
+
+    pub fn is_locked(&self) -> bool {
+        self.locked
+    }
+
+    pub fn is_emergency_stopped(&self) -> bool {
+        self.estop
+    }
+
+    pub fn motors_enabled(&self) -> bool {
+        self.motors_on
+    }
+
+    /// The position target (ENU m, yaw rad) while the motors are on.
+    pub fn target_enu(&self) -> Option<[f64; 4]> {
+        self.target
+    }
+
+    /// Writes console text (split into CRTP-sized pieces).
+    pub fn console(&mut self, text: &str) {
+        for chunk in text.as_bytes().chunks(crtp::MAX_PAYLOAD) {
+            let mut t = ArrayVec::new();
+            let _ = t.try_extend_from_slice(chunk);
+            self.push(
+                &Message::Console(crtp::console::Console::Text { text: t }),
+                false,
+            );
+        }
+    }
+
+    fn push(&mut self, msg: &Message, is_log_data: bool) {
+        let Ok(mut raw) = msg.encode() else {
+            self.counters.tx_other_dropped += 1;
+            return;
+        };
+        // The firmware's own headers carry link bits 0.
+        raw.header.link_bits = 0;
+        self.push_raw(raw, is_log_data);
+    }
+
+    fn push_raw(&mut self, raw: RawPacket, is_log_data: bool) {
+        if self.tx.len() >= self.cfg.tx_queue_capacity {
+            if is_log_data {
+                self.counters.tx_log_dropped += 1;
+            } else {
+                self.counters.tx_other_dropped += 1;
+            }
+            return;
+        }
+        self.tx.push_back(raw);
+    }
+
+    /// Full duplex: the next downlink packet, if any (cfsim's UDP sends them as produced).
+    pub fn poll_downlink(&mut self) -> Option<RawPacket> {
+        let p = self.tx.pop_front()?;
+        self.counters.tx_packets += 1;
+        Some(p)
+    }
+
+    /// One radio transaction: `uplink` arrives, and the ack carries at most one queued
+    /// downlink packet. Safelink's sequence bits are handled like the nRF51 does.
+    pub fn exchange(&mut self, now: SimTime, uplink: &[u8]) -> Ack {
+        let Some(&first) = uplink.first() else {
+            self.counters.rx_decode_errors += 1;
+            return Ack::default();
+        };
+        self.last_rx = Some(now);
+        let header = Header::from_byte(first);
+        if header.is_null() {
+            if let Ok(Message::Link(Link::Safelink { enable })) =
+                Message::decode(Direction::Uplink, uplink)
+            {
+                // The nRF51 answers with the same three bytes and restarts its counters.
+                self.safelink = enable.then_some(Safelink {
+                    up: 1,
+                    down: 1,
+                    last: None,
+                });
+                let mut f = Frame::new();
+                let _ = f.try_extend_from_slice(uplink);
+                return Ack { payload: Some(f) };
+            }
+        }
+        let Some(mut sl) = self.safelink.take() else {
+            self.deliver(now, uplink);
+            return Ack {
+                payload: self.poll_downlink().map(|p| p.to_bytes()),
+            };
+        };
+        let up = (first >> 3) & 1;
+        let down = (first >> 2) & 1;
+        if up != sl.up {
+            sl.up = up;
+            // Delivering may not touch Safelink state; put it back first all the same.
+            self.safelink = Some(sl.clone());
+            self.deliver(now, uplink);
+        } else {
+            self.counters.rx_duplicates += 1;
+        }
+        if down != sl.down || sl.last.is_none() {
+            sl.down = down;
+            let mut frame = match self.poll_downlink() {
+                Some(p) => p.to_bytes(),
+                None => {
+                    let mut f = Frame::new();
+                    f.push(0xF3);
+                    f
+                }
+            };
+            if let Some(b) = frame.first_mut() {
+                *b = (*b & 0xF3) | (sl.down << 2);
+            }
+            sl.last = Some(frame);
+        }
+        let payload = sl.last.clone();
+        self.safelink = Some(sl);
+        Ack { payload }
+    }
+
+    /// A no-ack packet (the broadcast address): delivered, never answered, outside Safelink.
+    pub fn broadcast(&mut self, now: SimTime, bytes: &[u8]) {
+        self.counters.rx_broadcasts += 1;
+        self.last_rx = Some(now);
+        self.deliver(now, bytes);
+    }
+
+    /// Full duplex: one uplink packet (no ack, no Safelink); replies queue for
+    /// [`Crazyflie::poll_downlink`].
+    pub fn handle_uplink(&mut self, now: SimTime, bytes: &[u8]) {
+        self.last_rx = Some(now);
+        self.deliver(now, bytes);
+    }
+
+    fn deliver(&mut self, now: SimTime, bytes: &[u8]) {
+        let Some(&first) = bytes.first() else {
+            self.counters.rx_decode_errors += 1;
+            return;
+        };
+        let header = Header::from_byte(first);
+        if header.is_null() {
+            return; // link-level only; no CRTP data
+        }
+        self.counters.rx_packets += 1;
+        let port = header.port.get();
+        if (10..=12).contains(&port) {
+            // The core owns these layouts, including their error replies.
+            let payload = bytes.get(1..).unwrap_or_default();
+            if Message::decode(Direction::Uplink, bytes).is_err() {
+                self.counters.rx_decode_errors += 1;
+            }
+            self.send_core(now, port, header.channel.get(), payload, true);
+            return;
+        }
+        let msg = match Message::decode(Direction::Uplink, bytes) {
+            Ok(m) => m,
+            Err(_) => {
+                self.counters.rx_decode_errors += 1;
+                // An unknown log control command is answered ENOEXEC, as the firmware does.
+                if port == 5 && header.channel.get() == 1 {
+                    if let Some(&cmd) = bytes.get(1) {
+                        let block_id = bytes.get(2).copied().unwrap_or(0);
+                        self.push(
+                            &Message::Log(crtp::log::Log::ControlReply {
+                                command: cmd,
+                                block_id,
+                                result: Errno::Enoexec,
+                            }),
+                            false,
+                        );
+                    }
+                }
+                return;
+            }
+        };
+        self.dispatch(now, msg);
+    }
+
+    fn send_core(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8], reply: bool) {
+        let r = self.core.handle_packet(now, port, channel, payload);
+        if !reply {
+            return;
+        }
+        if let (Some(body), Some(p), Some(c)) =
+            (r.reply, crtp::Port::new(port), crtp::Channel::new(channel))
+        {
+            let mut pl = ArrayVec::new();
+            let _ = pl.try_extend_from_slice(&body);
+            self.push_raw(
+                RawPacket {
+                    header: Header {
+                        port: p,
+                        channel: c,
+                        link_bits: 0,
+                    },
+                    payload: pl,
+                },
+                false,
+            );
+        }
+    }
+
+    fn dispatch(&mut self, now: SimTime, msg: Message) {
+        match msg {
+            Message::Log(m) => {
+                if let Some(r) = self.log.handle(now, &m) {
+                    self.push(&Message::Log(r), false);
+                }
+            }
+            Message::Param(m) => {
+                let (reply, changed) = self.params.handle(&m);
+                if let Some(c) = changed {
+                    self.apply_param(now, c.effect);
+                }
+                if let Some(r) = reply {
+                    self.push(&Message::Param(r), false);
+                }
+            }
+            Message::Link(l) => self.link(l),
+            Message::Platform(p) => self.platform(now, p),
+            Message::Supervisor(s) => self.supervisor(now, s),
+            Message::Localization(l) => self.localization(now, l),
+            Message::GenericSetpoint(g) => self.generic(now, g),
+            Message::HighLevel(h) => self.high_level(now, h),
+            Message::Commander(_) => self.counters.rx_unsupported += 1,
+            // Console, mem and unknown ports: nothing on board answers them here.
+            _ => self.counters.rx_unsupported += 1,
+        }
+    }
+
+    fn apply_param(&mut self, now: SimTime, effect: Effect) {
+        let p = &self.params;
+        let mut buf: ArrayVec<u8, 30> = ArrayVec::new();
+        let (port, ch) = match effect {
+            Effect::None => return,
+            Effect::Pid(i) => {
+                buf.push(0x01);
+                buf.push(i);
+                for g in p.pid_gains(i) {
+                    let _ = buf.try_extend_from_slice(&g.to_le_bytes());
+                }
+                (10, 1)
+            }
+            Effect::ControllerType => {
+                buf.push(0x01);
+                buf.push(p.get("rfw.ctrlType") as u8);
+                (10, 0)
+            }
+            Effect::ThrustControl => {
+                buf.push(p.get("rfw.thrustCtrl") as u8);
+                (10, 2)
+            }
+            Effect::ComputationEnable => {
+                buf.push(0x00);
+                buf.push(p.get("comp.enable") as u8);
+                (11, 2)
+            }
+            Effect::ComputationRate => {
+                buf.push(0x02);
+                let _ = buf.try_extend_from_slice(&(p.get("comp.rate") as u16).to_le_bytes());
+                (11, 2)
+            }
+            Effect::Localization => {
+                buf.push(0x01);
+                buf.push(0x01);
+                for n in ["comp.stepH", "comp.k1", "comp.k2", "comp.k3"] {
+                    let _ = buf.try_extend_from_slice(&(p.get(n) as f32).to_le_bytes());
+                }
+                buf.push(p.get("comp.agent") as u8);
+                buf.push(p.get("comp.tdmaSlot") as u8);
+                (11, 2)
+            }
+        };
+        // The param write has its own reply (the echo); the core's reply would be a second
+        // answer nobody asked for, so only its status is kept (in the core's counters).
+        self.send_core(now, port, ch, &buf, false);
+    }
+
+    fn link(&mut self, l: Link) {
+        match l {
+            Link::Echo { data } => self.push(&Message::Link(Link::Echo { data }), false),
+            Link::SourceRequest { .. } => {
+                self.push(&Message::Link(Link::firmware_source_reply()), false);
+            }
+            Link::Sink { .. } => {}
+            _ => self.counters.rx_unsupported += 1,
+        }
+    }
+
+    fn platform(&mut self, now: SimTime, p: Platform) {
+        let text = |s: &str| {
+            let mut t = ArrayVec::new();
+            let _ = t.try_extend_from_slice(s.as_bytes());
+            t
+        };
+        let reply = match p {
+            Platform::ProtocolVersionQuery {} => Platform::ProtocolVersion {
+                protocol_version: PROTOCOL_VERSION,
+                short_form: false,
+            },
+            Platform::FirmwareVersionQuery {} => Platform::FirmwareVersion {
+                text: text("2025.02 +0 sim"),
+            },
+            Platform::DeviceTypeQuery {} => Platform::DeviceType { text: text("CF21") },
+            Platform::Arm { arm } => {
+                let (success, is_armed) = self.arm(now, arm);
+                Platform::ArmReply { success, is_armed }
+            }
+            Platform::CrashRecovery {} => Platform::CrashRecoveryReply {
+                success: !self.locked,
+                recovered: !self.locked,
+            },
+            Platform::UserNotification { .. } => Platform::UserNotificationReply {},
+            Platform::ContinuousWave { enable } => Platform::ContinuousWave { enable },
+            _ => {
+                self.counters.rx_unsupported += 1;
+                return;
+            }
+        };
+        self.push(&Message::Platform(reply), false);
+    }
+
+    fn arm(&mut self, now: SimTime, arm: bool) -> (bool, bool) {
+        if self.locked || self.estop {
+            return (false, self.armed);
+        }
+        self.armed = arm;
+        if !arm {
+            self.cut(now);
+        }
+        (true, self.armed)
+    }
+
+    /// Motors off now (a setpoint with base thrust 0), and no source.
+    fn cut(&mut self, now: SimTime) {
+        self.source = Source::None;
+        self.hl_finished = true;
+        self.send_setpoint(now, false);
+    }
+
+    fn emergency_stop(&mut self, now: SimTime) {
+        self.estop = true;
+        self.locked = true;
+        self.armed = false;
+        self.cut(now);
+    }
+
+    /// Supervisor state bits: bit n − 1 is info command n.
+    pub fn supervisor_bits(&self) -> u16 {
+        let hl_active = matches!(self.source, Source::High(_));
+        let flags = [
+            !self.locked && !self.estop, // can be armed
+            self.armed,
+            self.cfg.auto_arm,
+            self.armed && !self.locked, // can fly
+            self.motors_on,
+            false, // tumbled
+            self.locked,
+            false, // crashed
+            hl_active,
+            self.hl_finished,
+            !hl_active,
+        ];
+        flags
+            .iter()
+            .enumerate()
+            .fold(0u16, |acc, (i, &b)| acc | (u16::from(b) << i))
+    }
+
+    fn supervisor(&mut self, now: SimTime, s: Supervisor) {
+        let reply = match s {
+            Supervisor::Arm { arm } => {
+                let (success, is_armed) = self.arm(now, arm);
+                Supervisor::ArmReply { success, is_armed }
+            }
+            Supervisor::Recover {} => Supervisor::RecoverReply {
+                success: !self.locked,
+                recovered: !self.locked,
+            },
+            Supervisor::EmergencyStop {} => return self.emergency_stop(now),
+            Supervisor::EmergencyStopWatchdog {} => {
+                self.estop_wdt = Some(now);
+                return;
+            }
+            Supervisor::InfoQuery { info } => {
+                let bits = self.supervisor_bits();
+                match info {
+                    SupervisorInfo::StateBitfield => Supervisor::StateBitfield { bitfield: bits },
+                    other => {
+                        let n = info_number(other);
+                        Supervisor::InfoReply {
+                            info: other,
+                            value: n > 0 && bits & (1 << (n - 1)) != 0,
+                        }
+                    }
+                }
+            }
+            _ => {
+                self.counters.rx_unsupported += 1;
+                return;
+            }
+        };
+        self.push(&Message::Supervisor(reply), false);
+    }
+
+    /// The latest motion-capture frame of this vehicle: its yaw is kept for external positions
+    /// that carry none, and with `feed` the frame is also the position data (as a ground
+    /// station forwarding mocap would send it).
+    pub fn handle_mocap(&mut self, now: SimTime, frame: &MocapFrame, feed: bool) {
+        self.mocap_yaw_ned = frame.yaw_rad;
+        if feed {
+            let p = frame.position_ned_m;
+            self.position_ned(now, [p.x, p.y, p.z], frame.yaw_rad);
+        }
+    }
+
+    /// Position data for the core, NED.
+    fn position_ned(&mut self, now: SimTime, p: [f64; 3], yaw_ned: f64) {
+        self.last_position_enu = Some([p[0], -p[1], -p[2]]);
+        let mut buf: ArrayVec<u8, 16> = ArrayVec::new();
+        for v in [p[0], p[1], p[2], yaw_ned] {
+            let _ = buf.try_extend_from_slice(&(v as f32).to_le_bytes());
+        }
+        self.send_core(now, 12, 0, &buf, false);
+    }
+
+    fn position_enu(&mut self, now: SimTime, p: [f32; 3], yaw_enu: Option<f64>) {
+        if !finite(&p) {
+            self.counters.rx_decode_errors += 1;
+            return;
+        }
+        let yaw_ned = yaw_enu.map_or(self.mocap_yaw_ned, |y| -y);
+        self.position_ned(now, enu_to_ned(p.map(f64::from)), yaw_ned);
+    }
+
+    fn own_id(&self) -> u8 {
+        (self.cfg.address & 0xFF) as u8
+    }
+
+    fn localization(&mut self, now: SimTime, l: Localization) {
+        match l {
+            Localization::ExtPosition { x_m, y_m, z_m } => {
+                self.position_enu(now, [x_m, y_m, z_m], None);
+            }
+            Localization::ExtPose {
+                x_m,
+                y_m,
+                z_m,
+                qx,
+                qy,
+                qz,
+                qw,
+            } => {
+                if finite(&[qx, qy, qz, qw]) {
+                    self.position_enu(now, [x_m, y_m, z_m], Some(quat_yaw([qx, qy, qz, qw])));
+                } else {
+                    self.counters.rx_decode_errors += 1;
+                }
+            }
+            Localization::ExtPositionPacked { positions } => {
+                let id = self.own_id();
+                if let Some(p) = positions.iter().find(|p| p.id == id) {
+                    self.position_enu(now, p.to_m(), None);
+                }
+            }
+            Localization::ExtPosePacked { poses } => {
+                let id = self.own_id();
+                if let Some(p) = poses.iter().find(|p| p.id == id) {
+                    let pos = [p.x_mm, p.y_mm, p.z_mm].map(|v| f32::from(v) / 1000.0);
+                    let q = crtp::quat::decompress(p.quat_compressed);
+                    self.position_enu(now, pos, Some(quat_yaw(q)));
+                }
+            }
+            Localization::EmergencyStop {} => self.emergency_stop(now),
+            Localization::EmergencyStopWatchdog {} => self.estop_wdt = Some(now),
+            _ => self.counters.rx_unsupported += 1,
+        }
+    }
+
+    fn stream(&mut self, now: SimTime, sp: Stream) {
+        self.source = Source::Stream { sp, at: now };
+        self.hl_finished = true;
+    }
+
+    fn generic(&mut self, now: SimTime, g: GenericSetpoint) {
+        use GenericSetpoint as G;
+        let sp = match g {
+            G::Stop {} => Stream::Stop,
+            G::Position {
+                x_m,
+                y_m,
+                z_m,
+                yaw_deg,
+            } if finite(&[x_m, y_m, z_m, yaw_deg]) => Stream::Position {
+                pos: [x_m, y_m, z_m].map(f64::from),
+                yaw: f64::from(yaw_deg).to_radians(),
+            },
+            G::VelocityWorld {
+                vx_mps,
+                vy_mps,
+                vz_mps,
+                yawrate_dps,
+            } if finite(&[vx_mps, vy_mps, vz_mps, yawrate_dps]) => Stream::Velocity {
+                vel: [vx_mps, vy_mps, vz_mps].map(f64::from),
+                yaw_rate: f64::from(yawrate_dps).to_radians(),
+            },
+            // Protocol ≤ 8 clients send the yaw rate negated; the firmware inverts it back.
+            G::VelocityWorldLegacy {
+                vx_mps,
+                vy_mps,
+                vz_mps,
+                yawrate_dps,
+            } if finite(&[vx_mps, vy_mps, vz_mps, yawrate_dps]) => Stream::Velocity {
+                vel: [vx_mps, vy_mps, vz_mps].map(f64::from),
+                yaw_rate: -f64::from(yawrate_dps).to_radians(),
+            },
+            G::Hover {
+                vx_mps,
+                vy_mps,
+                yawrate_dps,
+                z_m,
+            } if finite(&[vx_mps, vy_mps, yawrate_dps, z_m]) => Stream::Hover {
+                v_body: [f64::from(vx_mps), f64::from(vy_mps)],
+                yaw_rate: f64::from(yawrate_dps).to_radians(),
+                z: f64::from(z_m),
+            },
+            G::HoverLegacy {
+                vx_mps,
+                vy_mps,
+                yawrate_dps,
+                z_m,
+            } if finite(&[vx_mps, vy_mps, yawrate_dps, z_m]) => Stream::Hover {
+                v_body: [f64::from(vx_mps), f64::from(vy_mps)],
+                yaw_rate: -f64::from(yawrate_dps).to_radians(),
+                z: f64::from(z_m),
+            },
+            G::FullState {
+                x_mm,
+                y_mm,
+                z_mm,
+                quat_compressed,
+                ..
+            } => Stream::Position {
+                pos: [x_mm, y_mm, z_mm].map(|v| f64::from(v) / 1000.0),
+                yaw: quat_yaw(crtp::quat::decompress(quat_compressed)),
+            },
+            G::NotifySetpointsStop { .. } => {
+                // Back to the lowest priority: the high-level commander takes over, holding
+                // where the stream left the vehicle until it is given a new command.
+                if let (Source::Stream { .. }, Some(t)) = (self.source, self.target) {
+                    self.source = Source::High(Segment::new(now, 0.0, t, t, Finish::Hold));
+                }
+                return;
+            }
+            _ => {
+                self.counters.rx_unsupported += 1;
+                return;
+            }
+        };
+        self.stream(now, sp);
+    }
+
+    fn current_pose(&self) -> [f64; 4] {
+        if let Some(t) = self.target {
+            return t;
+        }
+        let p = self.last_position_enu.unwrap_or([0.0; 3]);
+        [p[0], p[1], p[2], -self.mocap_yaw_ned]
+    }
+
+    fn high_level(&mut self, now: SimTime, h: HighLevel) {
+        use HighLevel as H;
+        let command = h.command();
+        let own = crtp::hlc::GroupMask(self.params.get("hlCommander.groupmask") as u8);
+        let result = self.high_level_inner(now, h, own);
+        self.push(
+            &Message::HighLevel(H::Reply {
+                command,
+                request_byte1: 0,
+                request_byte2: 0,
+                result: result.into(),
+            }),
+            false,
+        );
+    }
+
+    fn high_level_inner(&mut self, now: SimTime, h: HighLevel, own: crtp::hlc::GroupMask) -> u8 {
+        use HighLevel as H;
+        let group = match &h {
+            H::Takeoff { group_mask, .. }
+            | H::Land { group_mask, .. }
+            | H::Stop { group_mask }
+            | H::GoTo { group_mask, .. }
+            | H::Takeoff2 { group_mask, .. }
+            | H::Land2 { group_mask, .. }
+            | H::TakeoffWithVelocity { group_mask, .. }
+            | H::LandWithVelocity { group_mask, .. }
+            | H::GoTo2 { group_mask, .. }
+            | H::Spiral { group_mask, .. }
+            | H::StartTrajectory { group_mask, .. }
+            | H::StartTrajectory2 { group_mask, .. } => Some(*group_mask),
+            _ => None,
+        };
+        if let Some(g) = group {
+            if !g.selects(own) {
+                return 0;
+            }
+        }
+        if self.params.get("commander.enHighLevel") == 0.0 {
+            return Errno::Enoexec.code();
+        }
+        let blocked = self.locked || self.estop || !self.armed;
+        let cur = self.current_pose();
+        let yaw_or = |yaw: f32, use_current: bool| {
+            if use_current {
+                cur[3]
+            } else {
+                f64::from(yaw)
+            }
+        };
+        let seg = match h {
+            H::Stop { .. } => {
+                self.cut(now);
+                return 0;
+            }
+            H::SetGroupMask { .. } => return 0,
+            _ if blocked => return Errno::Ebusy.code(),
+            H::Takeoff {
+                height_m,
+                duration_s,
+                ..
+            } => self.vertical(
+                now,
+                cur,
+                f64::from(height_m),
+                cur[3],
+                f64::from(duration_s),
+                false,
+            ),
+            H::Takeoff2 {
+                height_m,
+                yaw_rad,
+                use_current_yaw,
+                duration_s,
+                ..
+            } => self.vertical(
+                now,
+                cur,
+                f64::from(height_m),
+                yaw_or(yaw_rad, use_current_yaw),
+                f64::from(duration_s),
+                false,
+            ),
+            H::Land {
+                height_m,
+                duration_s,
+                ..
+            } => self.vertical(
+                now,
+                cur,
+                f64::from(height_m),
+                cur[3],
+                f64::from(duration_s),
+                true,
+            ),
+            H::Land2 {
+                height_m,
+                yaw_rad,
+                use_current_yaw,
+                duration_s,
+                ..
+            } => self.vertical(
+                now,
+                cur,
+                f64::from(height_m),
+                yaw_or(yaw_rad, use_current_yaw),
+                f64::from(duration_s),
+                true,
+            ),
+            H::TakeoffWithVelocity {
+                height_m,
+                height_is_relative,
+                yaw_rad,
+                use_current_yaw,
+                velocity_mps,
+                ..
+            }
+            | H::LandWithVelocity {
+                height_m,
+                height_is_relative,
+                yaw_rad,
+                use_current_yaw,
+                velocity_mps,
+                ..
+            } => {
+                let landing = matches!(h, H::LandWithVelocity { .. });
+                let dz = f64::from(height_m);
+                let z = match (height_is_relative, landing) {
+                    (false, _) => dz,
+                    (true, false) => cur[2] + dz,
+                    (true, true) => cur[2] - dz,
+                };
+                let v = if velocity_mps > 0.0 {
+                    f64::from(velocity_mps)
+                } else if landing {
+                    self.params.get("hlCommander.vland")
+                } else {
+                    self.params.get("hlCommander.vtoff")
+                };
+                let d = (z - cur[2]).abs() / v.max(0.01);
+                self.vertical(now, cur, z, yaw_or(yaw_rad, use_current_yaw), d, landing)
+            }
+            H::GoTo {
+                relative,
+                x_m,
+                y_m,
+                z_m,
+                yaw_rad,
+                duration_s,
+                ..
+            }
+            | H::GoTo2 {
+                relative,
+                x_m,
+                y_m,
+                z_m,
+                yaw_rad,
+                duration_s,
+                ..
+            } => {
+                if !self.motors_on {
+                    // Not flying: a go-to would start from the floor; the firmware refuses too.
+                    return Errno::Ebusy.code();
+                }
+                let mut end = [x_m, y_m, z_m, yaw_rad].map(f64::from);
+                if relative {
+                    for (e, c) in end.iter_mut().zip(cur) {
+                        *e += c;
+                    }
+                }
+                if !end.iter().all(|v| v.is_finite()) {
+                    return Errno::Einval.code();
+                }
+                Segment::new(now, f64::from(duration_s), cur, end, Finish::Hold)
+            }
+            _ => {
+                self.counters.rx_unsupported += 1;
+                return Errno::Enoexec.code();
+            }
+        };
+        self.hl_finished = false;
+        self.source = Source::High(seg);
+        0
+    }
+
+    fn vertical(
+        &self,
+        now: SimTime,
+        cur: [f64; 4],
+        z: f64,
+        yaw: f64,
+        duration_s: f64,
+        landing: bool,
+    ) -> Segment {
+        let finish = if landing && z < 0.1 {
+            Finish::MotorsOff
+        } else {
+            Finish::Hold
+        };
+        Segment::new(now, duration_s, cur, [cur[0], cur[1], z, yaw], finish)
+    }
+
+    fn send_setpoint(&mut self, now: SimTime, on: bool) {
+        let reset = on && !self.motors_on;
+        self.motors_on = on;
+        if !on {
+            self.target = None;
+        }
+        let t = self.target.unwrap_or_else(|| self.current_pose());
+        let ned = enu_to_ned([t[0], t[1], t[2]]);
+        let mut buf: ArrayVec<u8, 19> = ArrayVec::new();
+        for v in [ned[0], ned[1], ned[2], -t[3]] {
+            let _ = buf.try_extend_from_slice(&(v as f32).to_le_bytes());
+        }
+        let thrust = if on { self.cfg.hover_thrust } else { 0 };
+        let _ = buf.try_extend_from_slice(&thrust.to_le_bytes());
+        buf.push(u8::from(reset));
+        self.send_core(now, 12, 1, &buf, false);
+    }
+
+    /// The commander's decision for this tick: the position target, or `None` for motors off.
+    fn command(&mut self, now: SimTime, dt_s: f64) -> Option<[f64; 4]> {
+        if let Some(t) = self.estop_wdt {
+            if now.as_nanos().saturating_sub(t.as_nanos()) > ESTOP_WDT {
+                self.estop_wdt = None;
+                self.emergency_stop(now);
+            }
+        }
+        if self.locked || self.estop || !self.armed {
+            return None;
+        }
+        let cur = self.current_pose();
+        match self.source {
+            Source::None => None,
+            Source::High(seg) => {
+                let s = seg.sample(now);
+                if s.finished {
+                    self.hl_finished = true;
+                    if seg.finish == Finish::MotorsOff {
+                        self.source = Source::None;
+                        return None;
+                    }
+                }
+                Some(s.pos)
+            }
+            Source::Stream { sp, at } => {
+                let age = now.as_nanos().saturating_sub(at.as_nanos());
+                if age > WDT_SHUTDOWN {
+                    if self.motors_on {
+                        self.locked = true;
+                        self.console("SYS: commander watchdog: Locked\n");
+                    }
+                    self.source = Source::None;
+                    return None;
+                }
+                if age > WDT_LEVEL_OUT {
+                    return self.motors_on.then_some(cur);
+                }
+                match sp {
+                    Stream::Stop => None,
+                    Stream::Position { pos, yaw } => Some([pos[0], pos[1], pos[2], yaw]),
+                    Stream::Velocity { vel, yaw_rate } => Some([
+                        cur[0] + vel[0] * dt_s,
+                        cur[1] + vel[1] * dt_s,
+                        cur[2] + vel[2] * dt_s,
+                        cur[3] + yaw_rate * dt_s,
+                    ]),
+                    Stream::Hover {
+                        v_body,
+                        yaw_rate,
+                        z,
+                    } => {
+                        let (s, c) = cur[3].sin_cos();
+                        Some([
+                            cur[0] + (c * v_body[0] - s * v_body[1]) * dt_s,
+                            cur[1] + (s * v_body[0] + c * v_body[1]) * dt_s,
+                            z,
+                            cur[3] + yaw_rate * dt_s,
+                        ])
+                    }
+                }
+            }
+        }
+    }
+
+    /// One world step. On an IMU sample (the 500 Hz stabilizer tick) the commander runs, the
+    /// core steps and returns the motor commands; log blocks and the computation are polled
+    /// every step.
+    pub fn step(
+        &mut self,
+        now: SimTime,
+        imu: Option<&ImuSample>,
+        battery_v: f32,
+    ) -> Option<[u16; 4]> {
+        let mut motors = None;
+        if let Some(imu) = imu {
+            let dt_s = self.last_tick.map_or(0.002, |t| {
+                now.as_nanos().saturating_sub(t.as_nanos()) as f64 * 1e-9
+            });
+            self.last_tick = Some(now);
+            let target = self.command(now, dt_s);
+            let on = target.is_some();
+            let changed = on != self.motors_on;
+            self.target = target;
+            self.ticks = self.ticks.wrapping_add(1);
+            if changed || self.ticks.is_multiple_of(SETPOINT_DIVIDER) {
+                self.send_setpoint(now, on);
+            }
+            motors = Some(self.core.step_500hz(now, imu, battery_v));
+            if let Some(out) = self.core.computation_step(now) {
+                let mut pl = ArrayVec::new();
+                let _ = pl.try_extend_from_slice(&out);
+                self.push_raw(
+                    RawPacket {
+                        header: Header {
+                            port: crtp::Port::COMPUTATION,
+                            channel: crtp::Channel::C1,
+                            link_bits: 0,
+                        },
+                        payload: pl,
+                    },
+                    true,
+                );
+            }
+            self.refresh_telemetry(now, battery_v);
+        }
+        // The firmware drops its log blocks when the link has been silent for a second.
+        if let Some(t) = self.last_rx {
+            if now.as_nanos().saturating_sub(t.as_nanos()) > LINK_TIMEOUT
+                && self.log.block_count() > 0
+            {
+                self.log.reset();
+                self.tx.clear();
+            }
+        }
+        let telemetry = self.telemetry;
+        let mut out = Vec::new();
+        self.log.poll(now, &telemetry, &mut |m| out.push(m));
+        for m in out {
+            self.push(&Message::Log(m), true);
+        }
+        motors
+    }
+
+    /// This agent's measured range to the localization target (m).
+    pub fn set_range(&mut self, now: SimTime, range_m: f32) {
+        self.core.set_range(now, range_m);
+    }
+
+    fn refresh_telemetry(&mut self, now: SimTime, battery_v: f32) {
+        let c = self.core.log();
+        let bits = self.supervisor_bits();
+        let t = &mut self.telemetry;
+        let (p, v, a) = (c.position_ned_m, c.velocity_ned_m_s, c.attitude_rad);
+        t.position_enu_m = if c.have_position {
+            [p[0], -p[1], -p[2]]
+        } else {
+            self.last_position_enu
+                .map_or([0.0; 3], |q| q.map(|x| x as f32))
+        };
+        t.velocity_enu_m_s = [v[0], -v[1], -v[2]];
+        t.attitude_enu_deg = [a[0].to_degrees(), -a[1].to_degrees(), -a[2].to_degrees()];
+        let tg = self.target.unwrap_or([0.0; 4]);
+        t.target_enu = [
+            tg[0] as f32,
+            tg[1] as f32,
+            tg[2] as f32,
+            tg[3].to_degrees() as f32,
+        ];
+        t.battery_v = battery_v;
+        // A 1S LiPo from 3.0 V (empty) to 4.2 V (full), as the stock level estimate reads it.
+        t.battery_level_pct = (((battery_v - 3.0) / 1.2).clamp(0.0, 1.0) * 100.0) as u8;
+        t.pm_state = if battery_v < 3.1 { 3 } else { 0 };
+        t.connected = self
+            .last_rx
+            .is_some_and(|r| now.as_nanos().saturating_sub(r.as_nanos()) <= LINK_TIMEOUT);
+        // No radio channel model here: a strong, steady link (radiod's model can override).
+        t.rssi_dbm_abs = if t.connected { 40 } else { 0 };
+        t.armed = self.armed;
+        t.core = c;
+        t.tx_dropped = (self.counters.tx_log_dropped + self.counters.tx_other_dropped) as u32;
+        t.rx_errors = self.counters.rx_decode_errors as u32;
+        t.supervisor_bits = bits;
+    }
+}
+
+fn info_number(i: SupervisorInfo) -> u16 {
+    use SupervisorInfo as S;
+    match i {
+        S::CanBeArmed => 1,
+        S::IsArmed => 2,
+        S::IsAutoArmed => 3,
+        S::CanFly => 4,
+        S::IsFlying => 5,
+        S::IsTumbled => 6,
+        S::IsLocked => 7,
+        S::IsCrashed => 8,
+        S::HlControlActive => 9,
+        S::HlTrajFinished => 10,
+        S::HlControlDisabled => 11,
+        S::StateBitfield => 12,
+    }
+}
+
+#[cfg(test)]
+mod tests;

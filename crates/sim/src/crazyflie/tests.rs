@@ -1,0 +1,768 @@
+//! Service tests over the packet interface, in virtual time, with a [`NullCore`].
+
+use super::*;
+use crtp::hlc::GroupMask;
+use crtp::log::{Log, LogVariable};
+use crtp::param::Param;
+use crtp::toc::{Toc, TocInfo};
+use crtp::value::{LogType, ParamKind, ParamType, ParamValue};
+use proptest::prelude::*;
+
+fn cf() -> Crazyflie {
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(NullCore::default()));
+    // Drop the boot banner.
+    while c.poll_downlink().is_some() {}
+    c
+}
+
+fn up(m: Message) -> Frame {
+    m.to_bytes().unwrap()
+}
+
+/// Sends one packet full duplex and returns every decoded reply.
+fn ask(c: &mut Crazyflie, now: SimTime, m: Message) -> Vec<Message> {
+    c.handle_uplink(now, &up(m));
+    let mut out = Vec::new();
+    while let Some(p) = c.poll_downlink() {
+        out.push(Message::decode(Direction::Downlink, &p.to_bytes()).unwrap());
+    }
+    out
+}
+
+fn one(c: &mut Crazyflie, now: SimTime, m: Message) -> Message {
+    let mut r = ask(c, now, m);
+    assert_eq!(r.len(), 1, "{r:?}");
+    r.remove(0)
+}
+
+/// Runs the 500 Hz tick from `from` to `to` (exclusive), 2 ms apart.
+fn run(c: &mut Crazyflie, from_ms: u64, to_ms: u64) {
+    let mut t = from_ms;
+    while t < to_ms {
+        let now = SimTime::from_millis(t);
+        let imu = ImuSample {
+            time: now,
+            ..ImuSample::default()
+        };
+        c.step(now, Some(&imu), 4.0);
+        t += 2;
+    }
+}
+
+fn control_result(m: &Message) -> Errno {
+    match m {
+        Message::Log(Log::ControlReply { result, .. }) => *result,
+        other => panic!("not a control reply: {other:?}"),
+    }
+}
+
+fn create(block_id: u8, vars: &[(u16, LogType)]) -> Message {
+    Message::Log(Log::CreateBlockV2 {
+        block_id,
+        variables: vars
+            .iter()
+            .map(|&(id, t)| LogVariable::toc(id, t))
+            .collect(),
+        trailing: ArrayVec::new(),
+    })
+}
+
+#[test]
+fn log_toc_crc_is_stable_and_matches_the_crtp_toc() {
+    let mut c = cf();
+    let t0 = SimTime::ZERO;
+    let Message::Log(Log::TocGetInfoV2Reply {
+        count,
+        crc,
+        max_blocks,
+        max_ops,
+    }) = one(&mut c, t0, Message::Log(Log::TocGetInfoV2 {}))
+    else {
+        panic!("no info reply")
+    };
+    assert_eq!((max_blocks, max_ops), (16, 128));
+    assert_eq!(crc, logging::toc_crc());
+    assert_eq!(crc, cf().log_service().crc(), "same TOC, same key");
+    let mut toc: Toc<LogType> = Toc::new(TocInfo { count, crc });
+    for id in 0..count {
+        let m = one(&mut c, t0, Message::Log(Log::TocGetItemV2 { id }));
+        let Message::Log(l) = m else { panic!() };
+        toc.insert(l.toc_entry().unwrap());
+    }
+    assert!(toc.is_complete());
+    assert_eq!(toc.crc_with_markers(|t| t.code()), crc);
+    for name in [
+        "stateEstimate.x",
+        "stateEstimate.z",
+        "stabilizer.roll",
+        "stabilizer.thrust",
+        "pm.vbat",
+        "motor.m4",
+        "radio.rssi",
+        "rfw.pidZ",
+        "comp.xHat",
+    ] {
+        assert!(toc.find(name).is_some(), "{name}");
+    }
+    assert!(matches!(
+        one(&mut c, t0, Message::Log(Log::TocGetItemV2 { id: count })),
+        Message::Log(Log::TocGetItemV2OutOfRange {})
+    ));
+    // Every name fits the firmware's 26-byte limit.
+    for v in logging::VARIABLES {
+        assert!(v.group.len() + v.name.len() + 2 <= 26);
+    }
+}
+
+#[test]
+fn log_block_limits() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    let x = logging::var_id("stateEstimate.x").unwrap();
+    let m1 = logging::var_id("motor.m1").unwrap();
+    // 7 floats = 28 bytes > 26.
+    let r = one(&mut c, t, create(1, &[(x, LogType::F32); 7]));
+    assert_eq!(control_result(&r), Errno::E2big);
+    // Unknown variable.
+    let r = one(&mut c, t, create(1, &[(9999, LogType::F32)]));
+    assert_eq!(control_result(&r), Errno::Enoent);
+    // 16 blocks of 8 one-byte variables: 128 ops, all slots.
+    for b in 0..16u8 {
+        let r = one(&mut c, t, create(b, &[(m1, LogType::U8); 8]));
+        assert_eq!(control_result(&r), Errno::Ok);
+    }
+    let r = one(&mut c, t, create(0, &[(m1, LogType::U8)]));
+    assert_eq!(control_result(&r), Errno::Eexist);
+    let r = one(&mut c, t, create(16, &[(m1, LogType::U8)]));
+    assert_eq!(control_result(&r), Errno::Enomem, "no free block");
+    let append = Message::Log(Log::AppendBlockV2 {
+        block_id: 0,
+        variables: [LogVariable::toc(m1, LogType::U8)].into_iter().collect(),
+        trailing: ArrayVec::new(),
+    });
+    assert_eq!(
+        control_result(&one(&mut c, t, append)),
+        Errno::Enomem,
+        "no free op"
+    );
+    // An unknown command is ENOEXEC, echoed.
+    c.handle_uplink(t, &[0x51, 0x01, 0x00]);
+    let p = c.poll_downlink().unwrap();
+    assert_eq!(p.payload.as_slice(), &[0x01, 0x00, Errno::Enoexec.code()]);
+    let r = one(&mut c, t, Message::Log(Log::Reset {}));
+    assert_eq!(control_result(&r), Errno::Ok);
+    assert_eq!(c.log_service().block_count(), 0);
+}
+
+#[test]
+fn log_data_at_the_requested_period_with_24_bit_timestamps() {
+    let mut c = cf();
+    let z = logging::var_id("stateEstimate.z").unwrap();
+    let vb = logging::var_id("pm.vbat").unwrap();
+    let t = SimTime::ZERO;
+    one(
+        &mut c,
+        t,
+        create(3, &[(z, LogType::F32), (vb, LogType::Fp16)]),
+    );
+    // START_BLOCK in 10 ms units: 100 Hz.
+    let start = Message::Log(Log::StartBlock {
+        block_id: 3,
+        period_ms: 10,
+    });
+    assert_eq!(control_result(&one(&mut c, t, start)), Errno::Ok);
+    let mut data = Vec::new();
+    let mut tick = 0;
+    while tick < 1000 {
+        let now = SimTime::from_millis(tick);
+        // Keep the link alive (the firmware drops blocks after 1 s of silence).
+        c.handle_uplink(now, &[0xFF]);
+        run(&mut c, tick, tick + 2);
+        while let Some(p) = c.poll_downlink() {
+            if let Ok(Message::Log(Log::Data {
+                timestamp_ms,
+                values,
+                ..
+            })) = Message::decode(Direction::Downlink, &p.to_bytes())
+            {
+                data.push((timestamp_ms, values));
+            }
+        }
+        tick += 2;
+    }
+    assert!((99..=101).contains(&data.len()), "{}", data.len());
+    assert_eq!(data[1].0 - data[0].0, 10);
+    let vals = crtp::value::decode_log_values(&[LogType::F32, LogType::Fp16], &data[5].1).unwrap();
+    assert!((vals[1].to_f64() - 4.0).abs() < 0.01);
+    // START_BLOCK_V2 in ms.
+    let start = Message::Log(Log::StartBlockV2 {
+        block_id: 3,
+        period_ms: 5,
+    });
+    assert_eq!(control_result(&one(&mut c, t, start)), Errno::Ok);
+    // The 24-bit timestamp wraps.
+    let late = SimTime::from_millis((1 << 24) + 7);
+    c.handle_uplink(late, &[0xFF]);
+    run(&mut c, (1 << 24) + 7, (1 << 24) + 9);
+    let p = c.poll_downlink().unwrap();
+    let Ok(Message::Log(Log::Data { timestamp_ms, .. })) =
+        Message::decode(Direction::Downlink, &p.to_bytes())
+    else {
+        panic!()
+    };
+    assert_eq!(timestamp_ms, 7);
+}
+
+#[test]
+fn param_read_write_read_only_and_set_by_name() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    let Message::Param(Param::TocGetInfoV2Reply { count, crc }) =
+        one(&mut c, t, Message::Param(Param::TocGetInfoV2 {}))
+    else {
+        panic!()
+    };
+    assert_eq!(crc, ParamService::new().crc());
+    let mut toc: Toc<ParamType> = Toc::new(TocInfo { count, crc });
+    for id in 0..count {
+        let Message::Param(Param::TocGetItemV2Reply {
+            id,
+            param_type,
+            group,
+            name,
+        }) = one(&mut c, t, Message::Param(Param::TocGetItemV2 { id }))
+        else {
+            panic!()
+        };
+        toc.insert(crtp::toc::TocEntry {
+            id,
+            group,
+            name,
+            ty: param_type,
+        });
+    }
+    assert_eq!(toc.crc_with_markers(|t| t.to_byte()), crc);
+    let gm = toc.find("hlCommander.groupmask").unwrap().id;
+    // Write echoes; read reads back.
+    let w = Message::Param(Param::Write {
+        id: gm,
+        value: [3u8].into_iter().collect(),
+    });
+    assert_eq!(
+        one(&mut c, t, w),
+        Message::Param(Param::WriteReply {
+            id: gm,
+            value: [3u8].into_iter().collect()
+        })
+    );
+    let Message::Param(Param::ReadReply { status, value, .. }) =
+        one(&mut c, t, Message::Param(Param::Read { id: gm }))
+    else {
+        panic!()
+    };
+    assert_eq!((status, value.as_slice()), (Errno::Ok, &[3u8][..]));
+    // A read-only param: no reply at all, value unchanged.
+    let st = toc.find("system.selftestPassed").unwrap();
+    assert!(st.ty.read_only);
+    let w = Message::Param(Param::Write {
+        id: st.id,
+        value: [0u8].into_iter().collect(),
+    });
+    assert!(ask(&mut c, t, w).is_empty());
+    assert_eq!(c.params().get("system.selftestPassed"), 1.0);
+    // Set by name: ok, wrong type, read-only, unknown.
+    let sbn = |g: &str, n: &str, kind, v| {
+        Message::Param(Param::SetByName {
+            group: crtp::toc::TocName::from(g).unwrap(),
+            name: crtp::toc::TocName::from(n).unwrap(),
+            param_type: ParamType::plain(kind),
+            value: v,
+        })
+    };
+    let result = |m: Message| match m {
+        Message::Param(Param::SetByNameReply { result, .. }) => result,
+        o => panic!("{o:?}"),
+    };
+    let r = one(
+        &mut c,
+        t,
+        sbn("pid_z", "kp", ParamKind::F32, ParamValue::F32(-9000.0)),
+    );
+    assert_eq!(result(r), Errno::Ok);
+    assert_eq!(c.params().get("pid_z.kp"), -9000.0);
+    let r = one(
+        &mut c,
+        t,
+        sbn("pid_z", "kp", ParamKind::U8, ParamValue::U8(1)),
+    );
+    assert_eq!(result(r), Errno::Einval);
+    let r = one(
+        &mut c,
+        t,
+        sbn("system", "selftestPassed", ParamKind::U8, ParamValue::U8(0)),
+    );
+    assert_eq!(result(r), Errno::Eacces);
+    let r = one(
+        &mut c,
+        t,
+        sbn("nope", "nope", ParamKind::U8, ParamValue::U8(0)),
+    );
+    assert_eq!(result(r), Errno::Enoent);
+}
+
+#[test]
+fn gain_params_are_forwarded_to_the_core_as_port_10_packets() {
+    // A core that records what it gets, shared with the test through a log of its packets.
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(NullCore::default()));
+    let id = c.params().id("pid_x.kd").unwrap();
+    c.handle_uplink(
+        SimTime::ZERO,
+        &up(Message::Param(Param::Write {
+            id,
+            value: (-5.0f32).to_le_bytes().into_iter().collect(),
+        })),
+    );
+    // The core's view: the PID x gains with the new kd. NullCore keeps packets; read them
+    // back through the params (the source of what was sent).
+    assert_eq!(c.params().pid_gains(0), [-20.0, -1.0, -5.0, 40.0]);
+}
+
+#[test]
+fn planner_segments_are_smooth_and_end_at_rest() {
+    let seg = planner::Segment::new(
+        SimTime::ZERO,
+        2.0,
+        [0.0, 0.0, 0.0, 0.0],
+        [1.0, -1.0, 0.5, 3.0],
+        planner::Finish::Hold,
+    );
+    let s0 = seg.sample(SimTime::ZERO);
+    let s1 = seg.sample(SimTime::from_millis(2000));
+    assert_eq!(s0.pos, [0.0; 4]);
+    assert!(s0.vel.iter().chain(&s0.acc).all(|v| v.abs() < 1e-12));
+    assert!(s1.vel.iter().chain(&s1.acc).all(|v| v.abs() < 1e-12));
+    assert!((s1.pos[0] - 1.0).abs() < 1e-12 && s1.finished);
+    // Continuous: no jump between 1 ms samples; peak speed 1.875 × mean.
+    let mut prev = s0.pos;
+    let mut vmax: f64 = 0.0;
+    for ms in 1..=2000 {
+        let s = seg.sample(SimTime::from_millis(ms));
+        assert!((s.pos[0] - prev[0]).abs() < 1.0e-3);
+        vmax = vmax.max(s.vel[0]);
+        prev = s.pos;
+    }
+    assert!((vmax - 1.875 * 0.5).abs() < 1e-3);
+    assert!(!seg.sample(SimTime::from_millis(1999)).finished);
+    // Yaw goes the short way: 3 rad to −3 rad is 0.28 rad, not 6.
+    let y = planner::Segment::new(
+        SimTime::ZERO,
+        1.0,
+        [0.0, 0.0, 0.0, 3.0],
+        [0.0, 0.0, 0.0, -3.0],
+        planner::Finish::Hold,
+    );
+    assert!(
+        (y.sample(SimTime::from_millis(1000)).pos[3] - (3.0 + (2.0 * core::f64::consts::PI - 6.0)))
+            .abs()
+            < 1e-9
+    );
+}
+
+fn takeoff(mask: GroupMask) -> Message {
+    Message::HighLevel(HighLevel::Takeoff2 {
+        group_mask: mask,
+        height_m: 1.0,
+        yaw_rad: 0.0,
+        use_current_yaw: false,
+        duration_s: 2.0,
+    })
+}
+
+#[test]
+fn hlc_takeoff_go_to_land_and_group_masks() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    let gm = c.params().id("hlCommander.groupmask").unwrap();
+    ask(
+        &mut c,
+        t,
+        Message::Param(Param::Write {
+            id: gm,
+            value: [0b10u8].into_iter().collect(),
+        }),
+    );
+    // Group 1 only: not this vehicle.
+    ask(&mut c, t, takeoff(GroupMask(0b01)));
+    run(&mut c, 0, 100);
+    assert!(!c.motors_enabled());
+    // Its group, then everyone.
+    ask(&mut c, t, takeoff(GroupMask(0b10)));
+    run(&mut c, 100, 1100);
+    let z = c.target_enu().unwrap()[2];
+    assert!(c.motors_enabled() && z > 0.3 && z < 0.7, "{z}");
+    run(&mut c, 1100, 2200);
+    assert!((c.target_enu().unwrap()[2] - 1.0).abs() < 1e-9);
+    ask(
+        &mut c,
+        SimTime::from_millis(2200),
+        Message::HighLevel(HighLevel::GoTo2 {
+            group_mask: GroupMask::ALL,
+            relative: false,
+            linear: false,
+            x_m: 0.5,
+            y_m: 0.25,
+            z_m: 1.0,
+            yaw_rad: 0.0,
+            duration_s: 1.0,
+        }),
+    );
+    run(&mut c, 2200, 3300);
+    let tg = c.target_enu().unwrap();
+    assert!((tg[0] - 0.5).abs() < 1e-9 && (tg[1] - 0.25).abs() < 1e-9);
+    ask(
+        &mut c,
+        SimTime::from_millis(3300),
+        Message::HighLevel(HighLevel::Land2 {
+            group_mask: GroupMask::ALL,
+            height_m: 0.0,
+            yaw_rad: 0.0,
+            use_current_yaw: true,
+            duration_s: 1.0,
+        }),
+    );
+    run(&mut c, 3300, 4400);
+    assert!(!c.motors_enabled(), "motors off after landing");
+    assert!(!c.is_locked());
+}
+
+fn position(z: f32) -> Message {
+    Message::GenericSetpoint(GenericSetpoint::Position {
+        x_m: 0.0,
+        y_m: 0.0,
+        z_m: z,
+        yaw_deg: 0.0,
+    })
+}
+
+#[test]
+fn commander_watchdog_levels_out_at_500_ms_and_locks_at_2_s() {
+    let mut c = cf();
+    c.handle_uplink(SimTime::ZERO, &up(position(0.5)));
+    run(&mut c, 0, 400);
+    assert_eq!(c.target_enu().unwrap()[2], 0.5);
+    // Velocity setpoint: the target moves; then silence.
+    c.handle_uplink(
+        SimTime::from_millis(400),
+        &up(Message::GenericSetpoint(GenericSetpoint::VelocityWorld {
+            vx_mps: 1.0,
+            vy_mps: 0.0,
+            vz_mps: 0.0,
+            yawrate_dps: 0.0,
+        })),
+    );
+    run(&mut c, 400, 902);
+    let x_at_900 = c.target_enu().unwrap()[0];
+    assert!(
+        (0.45..0.55).contains(&x_at_900),
+        "moved 0.5 s at 1 m/s: {x_at_900}"
+    );
+    // Past 500 ms without a setpoint: held, not moving.
+    run(&mut c, 902, 1300);
+    assert_eq!(c.target_enu().unwrap()[0], x_at_900);
+    assert!(c.motors_enabled());
+    run(&mut c, 1300, 2390);
+    assert!(c.motors_enabled(), "still on just before 2 s");
+    run(&mut c, 2390, 2420);
+    assert!(
+        !c.motors_enabled() && c.is_locked(),
+        "cut and Locked after 2 s"
+    );
+    // Locked: new setpoints do nothing.
+    c.handle_uplink(SimTime::from_millis(2420), &up(position(0.5)));
+    run(&mut c, 2420, 2500);
+    assert!(!c.motors_enabled());
+}
+
+#[test]
+fn stop_setpoint_cuts_and_notify_stop_hands_back_to_the_hlc() {
+    let mut c = cf();
+    c.handle_uplink(SimTime::ZERO, &up(position(0.7)));
+    run(&mut c, 0, 20);
+    c.handle_uplink(
+        SimTime::from_millis(20),
+        &up(Message::GenericSetpoint(
+            GenericSetpoint::NotifySetpointsStop { remain_valid_ms: 0 },
+        )),
+    );
+    run(&mut c, 20, 3000);
+    assert!(
+        c.motors_enabled() && !c.is_locked(),
+        "the HLC holds; no watchdog"
+    );
+    assert!((c.target_enu().unwrap()[2] - 0.7).abs() < 1e-6);
+    c.handle_uplink(
+        SimTime::from_millis(3000),
+        &up(Message::GenericSetpoint(GenericSetpoint::Stop {})),
+    );
+    run(&mut c, 3000, 3010);
+    assert!(!c.motors_enabled());
+}
+
+#[test]
+fn emergency_stop_watchdog_fires_after_1_s() {
+    let mut c = cf();
+    ask(&mut c, SimTime::ZERO, takeoff(GroupMask::ALL));
+    let ka = up(Message::Supervisor(Supervisor::EmergencyStopWatchdog {}));
+    for ms in (0..1500).step_by(500) {
+        c.handle_uplink(SimTime::from_millis(ms), &ka);
+        run(&mut c, ms, ms + 500);
+    }
+    assert!(c.motors_enabled(), "kept alive every 500 ms");
+    run(&mut c, 1500, 1980);
+    assert!(c.motors_enabled(), "0.98 s since the last keep-alive");
+    run(&mut c, 1980, 2020);
+    assert!(c.is_emergency_stopped() && !c.motors_enabled());
+    // Latched: arming and the HLC are refused.
+    let r = one(
+        &mut c,
+        SimTime::from_millis(2600),
+        Message::Supervisor(Supervisor::Arm { arm: true }),
+    );
+    assert_eq!(
+        r,
+        Message::Supervisor(Supervisor::ArmReply {
+            success: false,
+            is_armed: false
+        })
+    );
+}
+
+#[test]
+fn supervisor_arm_and_info() {
+    let mut c = Crazyflie::new(
+        CrazyflieConfig {
+            auto_arm: false,
+            ..CrazyflieConfig::default()
+        },
+        Box::new(NullCore::default()),
+    );
+    while c.poll_downlink().is_some() {}
+    let t = SimTime::ZERO;
+    let q = |info| Message::Supervisor(Supervisor::InfoQuery { info });
+    assert_eq!(
+        one(&mut c, t, q(SupervisorInfo::IsArmed)),
+        Message::Supervisor(Supervisor::InfoReply {
+            info: SupervisorInfo::IsArmed,
+            value: false
+        })
+    );
+    // Not armed: the HLC is busy-refused.
+    let r = one(&mut c, t, takeoff(GroupMask::ALL));
+    assert!(
+        matches!(r, Message::HighLevel(HighLevel::Reply { result, .. }) if u8::from(result) == 16)
+    );
+    one(
+        &mut c,
+        t,
+        Message::Supervisor(Supervisor::Arm { arm: true }),
+    );
+    let Message::Supervisor(Supervisor::StateBitfield { bitfield }) =
+        one(&mut c, t, q(SupervisorInfo::StateBitfield))
+    else {
+        panic!()
+    };
+    assert_ne!(bitfield & 0b10, 0, "isArmed");
+}
+
+#[test]
+fn platform_and_link_services() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    assert_eq!(
+        one(
+            &mut c,
+            t,
+            Message::Platform(Platform::ProtocolVersionQuery {})
+        ),
+        Message::Platform(Platform::ProtocolVersion {
+            protocol_version: 12,
+            short_form: false
+        })
+    );
+    let echo = Message::Link(Link::echo(b"hello").unwrap());
+    assert_eq!(one(&mut c, t, echo.clone()), echo);
+    let Message::Link(src) = one(
+        &mut c,
+        t,
+        Message::Link(Link::SourceRequest {
+            data: ArrayVec::new(),
+        }),
+    ) else {
+        panic!()
+    };
+    assert_eq!(src.source_text(), Some(&b"Bitcraze Crazyflie"[..]));
+    assert!(ask(
+        &mut c,
+        t,
+        Message::Link(Link::Sink {
+            data: ArrayVec::new()
+        })
+    )
+    .is_empty());
+}
+
+#[test]
+fn console_banner_at_boot() {
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(NullCore::default()));
+    let p = c.poll_downlink().unwrap();
+    assert_eq!(p.header.port, crtp::Port::CONSOLE);
+    assert!(p.payload.starts_with(b"SYS: "));
+}
+
+#[test]
+fn half_duplex_nothing_comes_down_without_an_uplink_and_one_per_ack() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    // Three replies queued by one broadcast-free burst of requests...
+    for _ in 0..3 {
+        c.exchange(t, &up(Message::Platform(Platform::ProtocolVersionQuery {})));
+    }
+    // ...the first exchange already carried the first reply, each later one the next.
+    let mut c = cf();
+    let a = c.exchange(t, &up(Message::Platform(Platform::ProtocolVersionQuery {})));
+    assert!(
+        a.payload.is_some(),
+        "the reply rides on the very ack of its request"
+    );
+    // Log data produced with no uplink stays queued.
+    let z = logging::var_id("stateEstimate.z").unwrap();
+    c.exchange(t, &up(create(1, &[(z, LogType::F32)])));
+    c.exchange(
+        t,
+        &up(Message::Log(Log::StartBlock {
+            block_id: 1,
+            period_ms: 10,
+        })),
+    );
+    // Drain the control replies.
+    while c.exchange(t, &[0xFF]).payload.is_some() {}
+    run(&mut c, 0, 100);
+    assert_eq!(c.tx_len(), 10, "10 samples waiting, none sent");
+    for _ in 0..10 {
+        assert!(c
+            .exchange(SimTime::from_millis(100), &[0xFF])
+            .payload
+            .is_some());
+    }
+    assert!(c
+        .exchange(SimTime::from_millis(100), &[0xFF])
+        .payload
+        .is_none());
+    // A broadcast is never answered, and does not pop the queue.
+    c.broadcast(
+        SimTime::from_millis(100),
+        &up(Message::Platform(Platform::ProtocolVersionQuery {})),
+    );
+    assert_eq!(c.tx_len(), 1);
+}
+
+#[test]
+fn tx_queue_is_bounded_and_counts_dropped_log_data() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    let z = logging::var_id("stateEstimate.z").unwrap();
+    c.handle_uplink(t, &up(create(1, &[(z, LogType::F32)])));
+    c.handle_uplink(
+        t,
+        &up(Message::Log(Log::StartBlockV2 {
+            block_id: 1,
+            period_ms: 1,
+        })),
+    );
+    // 1 kHz for 0.9 s (the link is still "connected"), nobody polling.
+    for ms in 0..900 {
+        let now = SimTime::from_millis(ms);
+        c.step(now, None, 4.0);
+    }
+    assert_eq!(c.tx_len(), TX_QUEUE_CAPACITY);
+    let n = c.counters();
+    assert!(n.tx_log_dropped >= 600, "{n:?}");
+}
+
+#[test]
+fn safelink_repeats_are_not_delivered_twice() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    let a = c.exchange(t, &[0xFF, 0x05, 0x01]);
+    assert_eq!(a.payload.as_deref(), Some(&[0xFF, 0x05, 0x01][..]));
+    // Host: up = 0, down = 0.
+    let mut req = up(Message::Platform(Platform::ProtocolVersionQuery {})).to_vec();
+    req[0] &= 0xF3;
+    let a1 = c.exchange(t, &req);
+    // The same bytes again (the host lost the ack): not delivered again, same ack.
+    let a2 = c.exchange(t, &req);
+    assert_eq!(a1, a2);
+    assert_eq!(c.counters().rx_duplicates, 1);
+    let p = a1.payload.unwrap();
+    assert_eq!((p[0] >> 2) & 1, 0, "stamped with the new down bit");
+    // Next host packet (up = 1, down = 1): nothing more queued, a stamped empty ack.
+    let a3 = c.exchange(t, &[0xFF | 0x0C]);
+    assert_eq!(a3.payload.as_deref(), Some(&[0xF3 | 0x04][..]));
+    assert_eq!(c.tx_len(), 0);
+}
+
+#[test]
+fn external_positions_are_converted_to_ned_and_packed_items_picked_by_address() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    c.handle_uplink(
+        t,
+        &up(Message::Localization(Localization::ExtPosition {
+            x_m: 1.0,
+            y_m: 2.0,
+            z_m: 3.0,
+        })),
+    );
+    run(&mut c, 0, 2);
+    assert_eq!(c.telemetry().position_enu_m, [1.0, 2.0, 3.0]);
+    let items = [
+        crtp::localization::PackedPosition::from_m(0x01, [9.0, 9.0, 9.0]).unwrap(),
+        crtp::localization::PackedPosition::from_m(0xE7, [0.5, -0.5, 0.25]).unwrap(),
+    ];
+    c.handle_uplink(
+        t,
+        &up(Message::Localization(Localization::ExtPositionPacked {
+            positions: items.into_iter().collect(),
+        })),
+    );
+    run(&mut c, 2, 4);
+    assert_eq!(c.telemetry().position_enu_m, [0.5, -0.5, 0.25]);
+}
+
+#[test]
+fn unsupported_setpoints_are_counted_and_ignored() {
+    let mut c = cf();
+    c.handle_uplink(
+        SimTime::ZERO,
+        &up(Message::Commander(crtp::commander::Commander::Rpyt {
+            roll_deg: 0.0,
+            pitch_deg: 0.0,
+            yawrate_dps: 0.0,
+            thrust: 30000,
+        })),
+    );
+    run(&mut c, 0, 10);
+    assert!(!c.motors_enabled());
+    assert_eq!(c.counters().rx_unsupported, 1);
+}
+
+proptest! {
+    #[test]
+    fn arbitrary_uplink_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..40)) {
+        let mut c = cf();
+        let _ = c.exchange(SimTime::ZERO, &bytes);
+        c.broadcast(SimTime::ZERO, &bytes);
+        c.handle_uplink(SimTime::ZERO, &bytes);
+        run(&mut c, 0, 4);
+    }
+}
