@@ -8,6 +8,8 @@
 //! [`Fleet::handle_uplink`] and go out through acks or [`Fleet::poll_downlink`].
 
 use super::{Ack, Crazyflie, CrazyflieConfig, OnboardCore};
+use crate::params::{PowerSource, Profile};
+use crate::powertrain::Powertrain;
 use crate::time::SimTime;
 use crate::world::{ConfigError, World, WorldConfig, WorldError};
 use crtp::RawPacket;
@@ -38,6 +40,32 @@ pub fn address_of(index: usize) -> u64 {
     0x00E7_E7E7_E700 | ((index as u64 + 1) & 0xFF)
 }
 
+/// The base thrust that hovers a `profile` vehicle whose battery rests at `ocv_v`, as a ground
+/// station trims it for the thesis core: the equal-speed hover command at the voltage the
+/// battery sags to under the hover current, divided by eq 5.2's scale (the core's default
+/// thrust compensation multiplies it back). The core's z integrator absorbs what is left
+/// (the battery draining over a flight).
+pub fn hover_base_thrust(profile: &Profile, ocv_v: f64) -> u16 {
+    let pt = Powertrain::new(profile);
+    let r = match profile.power {
+        PowerSource::Lipo(l) => l.internal_resistance_ohm,
+        PowerSource::Bench { .. } => 0.0,
+    };
+    // A fixed point: the current changes little with the voltage, so a few rounds converge.
+    let mut v = ocv_v;
+    for _ in 0..4 {
+        let Some(cmd) = pt.hover_command(profile.mass_kg, v) else {
+            break;
+        };
+        let w = pt.steady_state_speed_rad_s(cmd, v);
+        v = ocv_v - r * pt.battery_current_a(&[w; 4], &[cmd; 4], v);
+    }
+    let cmd = pt.hover_command(profile.mass_kg, v).unwrap_or(u16::MAX);
+    (f64::from(cmd) / (1.0 + (3.7 - v) / 3.7))
+        .round()
+        .min(65_535.0) as u16
+}
+
 /// The simulated fleet with its CRTP sides. See the module docs.
 #[derive(Debug)]
 pub struct Fleet {
@@ -55,7 +83,10 @@ impl Fleet {
         let world = World::new(cfg.world)?;
         let cfs = (0..world.vehicle_count())
             .map(|i| {
-                let hover = world.hover_command(i).ok().flatten().unwrap_or(40_000);
+                let hover = world
+                    .truth(i)
+                    .map(|t| hover_base_thrust(&cfg.world.profile, t.battery_open_circuit_v))
+                    .unwrap_or(40_000);
                 Crazyflie::new(
                     CrazyflieConfig {
                         address: address_of(i),

@@ -139,3 +139,83 @@ impl OnboardCore for NullCore {
         CoreLog::default()
     }
 }
+
+/// The thesis's C core (firmware-in-the-loop) is the core the sim flies.
+impl OnboardCore for crate::firmware::Firmware {
+    fn handle_packet(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply {
+        use crate::firmware::PacketStatus as S;
+        let r = crate::firmware::Firmware::handle_packet(self, now, port, channel, payload);
+        let status = match r.status {
+            S::Ok => 0,
+            S::NoEntry => 2,
+            S::TooBig => 7,
+            S::NoExec => 8,
+            S::Invalid => 22,
+            S::Range => 34,
+            S::Other(e) => u8::try_from(e).unwrap_or(u8::MAX),
+        };
+        CoreReply {
+            status,
+            reply: r.reply.map(|p| p.iter().copied().collect()),
+        }
+    }
+
+    fn step_500hz(&mut self, now: SimTime, imu: &ImuSample, battery_v: f32) -> [u16; 4] {
+        crate::firmware::Firmware::step_500hz(self, now, imu, battery_v)
+    }
+
+    fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
+        if !self.computation_due(now) {
+            return None;
+        }
+        crate::firmware::Firmware::computation_step(self, now).map(|p| p.iter().copied().collect())
+    }
+
+    fn set_range(&mut self, now: SimTime, range_m: f32) {
+        crate::firmware::Firmware::set_range(self, now, range_m);
+    }
+
+    fn log(&self) -> CoreLog {
+        use crate::firmware::FlightMode as M;
+        let l = crate::firmware::Firmware::log(self);
+        let u = l.mixer_input;
+        CoreLog {
+            mode: match l.mode {
+                M::Idle => CoreMode::Idle,
+                M::Fly => CoreMode::Fly,
+                M::Fallback => CoreMode::Fallback,
+                M::Cut => CoreMode::Cut,
+            },
+            controller: l.controller.wire(),
+            // The core's log has no flag for it; the vehicle turns it on at boot.
+            thrust_ctrl_enabled: true,
+            have_position: l.have_position,
+            position_ned_m: l.position_ned_m,
+            velocity_ned_m_s: l.velocity_ned_m_s,
+            attitude_rad: l.attitude_rad,
+            rate_rad_s: l.rate_rad_s,
+            setpoint: [
+                l.setpoint.position_ned_m[0],
+                l.setpoint.position_ned_m[1],
+                l.setpoint.position_ned_m[2],
+                l.setpoint.yaw_rad,
+            ],
+            base_thrust: l.setpoint.base_thrust,
+            roll_ref_deg: l.roll_ref_deg,
+            pitch_ref_deg: l.pitch_ref_deg,
+            yaw_rate_ref_dps: l.yaw_rate_ref_dps,
+            roll_rate_ref_dps: l.roll_rate_ref_dps,
+            pitch_rate_ref_dps: l.pitch_rate_ref_dps,
+            z_thrust: l.z_thrust,
+            pid_out: l.pid_out,
+            mixer_in: [u.u_t, u.u_a, u.u_e, u.u_r],
+            thrust_scale: l.thrust_scale,
+            motors: l.motors,
+            loc_estimate_ned_m: l.localization.target_ned_m,
+            loc_range_m: l.localization.range_m,
+            loc_neighbours: l.localization.neighbours,
+            computation_steps: 0,
+            rejected: 0,
+        }
+    }
+}

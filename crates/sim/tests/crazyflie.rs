@@ -1,0 +1,146 @@
+//! The CRTP side flying the C core: HLC and streamed setpoints in, the logged state out, all
+//! through the packet interface in virtual time.
+
+use crtp::generic::GenericSetpoint;
+use crtp::hlc::{GroupMask, HighLevel};
+use crtp::localization::Localization;
+use crtp::Message;
+use sim::crazyflie::{fleet::address_of, Fleet, FleetConfig};
+use sim::firmware::{Firmware, FirmwareConfig};
+use sim::{SimTime, WorldConfig};
+
+fn fleet(n: usize, mocap_feed: bool) -> Fleet {
+    Fleet::new(
+        FleetConfig {
+            world: WorldConfig {
+                vehicle_count: n,
+                seed: 3,
+                ..WorldConfig::default()
+            },
+            mocap_feed,
+            ..FleetConfig::default()
+        },
+        |i| {
+            Box::new(
+                Firmware::new(FirmwareConfig {
+                    address_id: (address_of(i) & 0xFF) as u8,
+                    ..FirmwareConfig::default()
+                })
+                .unwrap(),
+            )
+        },
+    )
+    .unwrap()
+}
+
+fn send(f: &mut Fleet, i: usize, m: Message) {
+    f.handle_uplink(i, &m.to_bytes().unwrap()).unwrap();
+}
+
+/// ENU position of vehicle `i` from the world's truth.
+fn enu(f: &Fleet, i: usize) -> [f64; 3] {
+    let p = f.world().truth(i).unwrap().body.position_ned_m;
+    [p.x, -p.y, -p.z]
+}
+
+fn run(f: &mut Fleet, until_ms: u64) {
+    while f.now() < SimTime::from_millis(until_ms) {
+        f.step().unwrap();
+        for i in 0..f.len() {
+            while f.poll_downlink(i).unwrap().is_some() {}
+        }
+    }
+}
+
+#[test]
+fn hlc_takeoff_go_to_land_with_the_c_core() {
+    let mut f = fleet(1, true);
+    let start = enu(&f, 0);
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::Takeoff2 {
+            group_mask: GroupMask::ALL,
+            height_m: 1.0,
+            yaw_rad: 0.0,
+            use_current_yaw: false,
+            duration_s: 2.0,
+        }),
+    );
+    run(&mut f, 4000);
+    let p = enu(&f, 0);
+    assert!((p[2] - 1.0).abs() < 0.1, "hover height {p:?}");
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::GoTo2 {
+            group_mask: GroupMask::ALL,
+            relative: false,
+            linear: false,
+            x_m: start[0] as f32 + 0.5,
+            y_m: start[1] as f32 + 0.5,
+            z_m: 0.8,
+            yaw_rad: 0.0,
+            duration_s: 2.0,
+        }),
+    );
+    run(&mut f, 7000);
+    let p = enu(&f, 0);
+    let goal = [start[0] + 0.5, start[1] + 0.5, 0.8];
+    let err =
+        ((p[0] - goal[0]).powi(2) + (p[1] - goal[1]).powi(2) + (p[2] - goal[2]).powi(2)).sqrt();
+    assert!(err < 0.1, "go-to error {err} at {p:?}");
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::Land2 {
+            group_mask: GroupMask::ALL,
+            height_m: 0.0,
+            yaw_rad: 0.0,
+            use_current_yaw: true,
+            duration_s: 2.0,
+        }),
+    );
+    run(&mut f, 11000);
+    assert!(f.world().truth(0).unwrap().grounded, "landed");
+    assert!(!f.crazyflie(0).unwrap().motors_enabled());
+}
+
+#[test]
+fn streamed_position_setpoints_with_external_positions_only() {
+    let mut f = fleet(1, false);
+    let start = enu(&f, 0);
+    let mut t = 0;
+    while t < 8000 {
+        // What a lab script does at 50 Hz: extpos from its own mocap, and a setpoint.
+        let p = enu(&f, 0);
+        send(
+            &mut f,
+            0,
+            Message::Localization(Localization::ExtPosition {
+                x_m: p[0] as f32,
+                y_m: p[1] as f32,
+                z_m: p[2] as f32,
+            }),
+        );
+        send(
+            &mut f,
+            0,
+            Message::GenericSetpoint(GenericSetpoint::Position {
+                x_m: start[0] as f32,
+                y_m: start[1] as f32,
+                z_m: 0.6,
+                yaw_deg: 0.0,
+            }),
+        );
+        t += 20;
+        run(&mut f, t);
+    }
+    let p = enu(&f, 0);
+    assert!((p[2] - 0.6).abs() < 0.1, "{p:?}");
+    let logged = f.crazyflie(0).unwrap().telemetry().position_enu_m;
+    assert!(
+        (f64::from(logged[2]) - p[2]).abs() < 0.05,
+        "stateEstimate follows extpos"
+    );
+}
