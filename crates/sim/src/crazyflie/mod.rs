@@ -2,7 +2,7 @@
 //!
 //! A [`Crazyflie`] is one vehicle's packet interface: CRTP packets in, CRTP packets out, in
 //! virtual time. The stock services (console 0, param 2, commander 3, log 5, localization 6,
-//! generic setpoint 7, high-level commander 8, supervisor 9, platform 13, link 15) are answered
+//! memory 4 (with no memories), generic setpoint 7, high-level commander 8, supervisor 9, platform 13, link 15) are answered
 //! here in Rust; ports 10–12 go to the [`OnboardCore`].
 //!
 //! # The radio's half duplex
@@ -502,6 +502,7 @@ impl Crazyflie {
             Message::GenericSetpoint(g) => self.generic(now, g),
             Message::HighLevel(h) => self.high_level(now, h),
             Message::Commander(_) => self.counters.rx_unsupported += 1,
+            Message::Mem(m) => self.mem(m),
             // Console, mem and unknown ports: nothing on board answers them here.
             _ => self.counters.rx_unsupported += 1,
         }
@@ -553,6 +554,35 @@ impl Crazyflie {
         // The param write has its own reply (the echo); the core's reply would be a second
         // answer nobody asked for, so only its status is kept (in the core's counters).
         self.send_core(now, port, ch, &buf, false);
+    }
+
+    /// The memory service with no memories: cflib asks for the count on connect, and the sim
+    /// has no EEPROM, decks or trajectory memory to list.
+    fn mem(&mut self, m: crtp::mem::Mem) {
+        use crtp::mem::Mem;
+        let reply = match m {
+            Mem::GetNbr {} => Mem::GetNbrReply { count: 0 },
+            Mem::Read {
+                mem_id, address, ..
+            } => Mem::ReadReply {
+                mem_id,
+                address,
+                status: Errno::Eio,
+                data: ArrayVec::new(),
+            },
+            Mem::Write {
+                mem_id, address, ..
+            } => Mem::WriteReply {
+                mem_id,
+                address,
+                status: Errno::Eio,
+            },
+            _ => {
+                self.counters.rx_unsupported += 1;
+                return;
+            }
+        };
+        self.push(&Message::Mem(reply), false);
     }
 
     fn link(&mut self, l: Link) {

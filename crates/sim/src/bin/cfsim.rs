@@ -1,0 +1,229 @@
+//! `cfsim`: N simulated Crazyflies in real time, each served to cflib over UDP.
+//!
+//! Vehicle `i` (`cf1`..`cfN`) listens on `--bind`:`19850 + i` and speaks cflib's `udp://` wire
+//! protocol: one CRTP packet per datagram, header byte first, no framing (cflib 0.1.34's
+//! `cflib/crtp/udpdriver.py`; its scan probes with a bare `0xFF` null packet and only needs an
+//! answer). Replies go to the address the last datagram came from.
+//!
+//! UDP mode is full duplex, unlike the radio: there is no ack to carry downlink packets, so
+//! they are sent as soon as the vehicle produces them (the library's half-duplex
+//! `Crazyflie::exchange` is for radiod's radio model).
+//!
+//! The loop paces the sans-IO [`sim::crazyflie::Fleet`] against the wall clock (`--speed` ×
+//! real time); this binary is the only place with a clock, sockets or signals. Each vehicle's
+//! position data comes from the sim's motion-capture model unless `--no-mocap-feed`.
+#![allow(unsafe_code)] // only for the POSIX signal mask and sigwait in `shutdown_signal`
+
+use anyhow::{bail, Context, Result};
+use clap::Parser;
+use sim::crazyflie::fleet::address_of;
+use sim::crazyflie::{Fleet, FleetConfig};
+use sim::firmware::{Firmware, FirmwareConfig};
+use sim::{Profile, SimTime, UwbConfig, Vec3, WorldConfig};
+use std::net::{SocketAddr, UdpSocket};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+/// Simulated Crazyflies for cflib (`udp://HOST:19850`, `udp://HOST:19851`, …).
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// Number of vehicles (cf1..cfN).
+    #[arg(long, default_value_t = 1)]
+    count: usize,
+    /// World seed (noise, biases); the same seed and inputs replay the same flight.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x.
+    #[arg(long, default_value = "thesis-240mah")]
+    profile: String,
+    /// Localization target for UWB ranging, `x,y,z` in metres, cflib's frame (z up).
+    #[arg(long, value_parser = parse_xyz)]
+    target: Option<[f64; 3]>,
+    /// Do not feed positions from the sim's mocap: wait for external positions (port 6).
+    #[arg(long)]
+    no_mocap_feed: bool,
+    /// Address to bind the vehicles' UDP sockets to.
+    #[arg(long, default_value = "127.0.0.1")]
+    bind: String,
+    /// UDP port of cf1; cfN listens on `base_port + N - 1`.
+    #[arg(long, default_value_t = 19850)]
+    base_port: u16,
+    /// Simulated seconds per wall-clock second.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Vehicles start on the floor on a grid with this spacing (m).
+    #[arg(long, default_value_t = 0.5)]
+    spacing: f64,
+}
+
+fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>().map_err(|e| e.to_string()))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+        _ => Err("expected three finite numbers x,y,z".into()),
+    }
+}
+
+/// Most datagrams taken from one socket per loop turn, so one flooding client cannot starve
+/// the simulation (the rest wait in the OS buffer).
+const MAX_RX_PER_TURN: usize = 64;
+/// Most steps run per loop turn when the sim has fallen behind the wall clock; past that it
+/// runs slower than asked instead of freezing the sockets.
+const MAX_STEPS_PER_TURN: usize = 50;
+
+fn main() -> Result<()> {
+    let args = Args::parse();
+    if !(args.speed.is_finite() && args.speed > 0.0) {
+        bail!("--speed must be a positive number");
+    }
+    let profile = Profile::by_name(&args.profile)?;
+    let world = WorldConfig {
+        profile,
+        vehicle_count: args.count,
+        seed: args.seed,
+        grid_spacing_m: args.spacing,
+        uwb: args.target.map(|[x, y, z]| UwbConfig {
+            target_position_ned_m: Vec3::new(x, -y, -z),
+            ..UwbConfig::default()
+        }),
+        ..WorldConfig::default()
+    };
+    let mut build_error = None;
+    let mut fleet = Fleet::new(
+        FleetConfig {
+            world,
+            mocap_feed: !args.no_mocap_feed,
+            ..FleetConfig::default()
+        },
+        |i| match Firmware::new(FirmwareConfig {
+            address_id: (address_of(i) & 0xFF) as u8,
+            agent: (i % 16) as u8,
+            tdma_slot: (i % 8) as u8,
+            ..FirmwareConfig::default()
+        }) {
+            Ok(fw) => Box::new(fw),
+            Err(e) => {
+                build_error.get_or_insert(e);
+                Box::new(sim::crazyflie::NullCore::default())
+            }
+        },
+    )
+    .context("building the world")?;
+    if let Some(e) = build_error {
+        bail!("the firmware core would not start: {e}");
+    }
+
+    let mut sockets = Vec::with_capacity(fleet.len());
+    for i in 0..fleet.len() {
+        let port = u16::try_from(usize::from(args.base_port) + i).context("port out of range")?;
+        let s = UdpSocket::bind((args.bind.as_str(), port))
+            .with_context(|| format!("binding {}:{port}", args.bind))?;
+        s.set_nonblocking(true)?;
+        eprintln!(
+            "cfsim: {} on udp://{}:{port}",
+            fleet.world().vehicle_name(i)?,
+            args.bind
+        );
+        sockets.push(s);
+    }
+    let mut peers: Vec<Option<SocketAddr>> = vec![None; fleet.len()];
+    let (stop_tx, stop_rx) = mpsc::sync_channel::<()>(1);
+    shutdown_signal(stop_tx);
+    eprintln!("cfsim: running at {}x real time; Ctrl-C stops", args.speed);
+
+    let start = Instant::now();
+    let dt_ns = fleet.world().dt_ns();
+    let mut buf = [0u8; 64];
+    let mut send_errors = 0u64;
+    loop {
+        if stop_rx.try_recv().is_ok() {
+            break;
+        }
+        for (i, s) in sockets.iter().enumerate() {
+            for _ in 0..MAX_RX_PER_TURN {
+                match s.recv_from(&mut buf) {
+                    Ok((n, from)) => {
+                        let Some(bytes) = buf.get(..n) else { break };
+                        if let (Some(p), Some(peer)) = (peers.get_mut(i), Some(from)) {
+                            *p = Some(peer);
+                        }
+                        // cflib's scan probe: a bare null packet wants any answer.
+                        if bytes.first().is_some_and(|b| b & 0xF3 == 0xF3) {
+                            let _ = s.send_to(&[0xF3], from);
+                            continue;
+                        }
+                        fleet.handle_uplink(i, bytes)?;
+                    }
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                    // ICMP port unreachable from a client that went away, and the like.
+                    Err(_) => break,
+                }
+            }
+        }
+        let wall_ns = (start.elapsed().as_secs_f64() * args.speed * 1e9) as u64;
+        let mut steps = 0;
+        while fleet.now() < SimTime(wall_ns) && steps < MAX_STEPS_PER_TURN {
+            fleet.step().context("simulation diverged")?;
+            steps += 1;
+        }
+        for (i, s) in sockets.iter().enumerate() {
+            let Some(peer) = peers.get(i).copied().flatten() else {
+                continue; // nobody to send to: packets wait in the vehicle's bounded queue
+            };
+            while let Some(p) = fleet.poll_downlink(i)? {
+                if s.send_to(&p.to_bytes(), peer).is_err() {
+                    send_errors += 1;
+                }
+            }
+        }
+        if steps == 0 {
+            // Ahead of the wall clock: wait about one step.
+            let ns = (dt_ns as f64 / args.speed) as u64;
+            std::thread::sleep(Duration::from_nanos(ns.clamp(100_000, 2_000_000)));
+        }
+    }
+    eprintln!("cfsim: stopped at {}", fleet.now());
+    for i in 0..fleet.len() {
+        let c = fleet.crazyflie(i)?.counters();
+        eprintln!(
+            "cfsim: {}: rx {} (decode errors {}, unsupported {}), tx {} (log dropped {}, other dropped {})",
+            fleet.world().vehicle_name(i)?,
+            c.rx_packets,
+            c.rx_decode_errors,
+            c.rx_unsupported,
+            c.tx_packets,
+            c.tx_log_dropped,
+            c.tx_other_dropped
+        );
+    }
+    if send_errors > 0 {
+        eprintln!("cfsim: {send_errors} datagrams could not be sent");
+    }
+    Ok(())
+}
+
+/// Blocks SIGINT and SIGTERM in every thread and waits for them on a dedicated one, which
+/// tells the loop through `stop`. (Called before any other thread starts, so the mask is
+/// inherited by all of them.)
+fn shutdown_signal(stop: mpsc::SyncSender<()>) {
+    // SAFETY: sigset_t is plain data initialised by sigemptyset before use; the calls only
+    // read and write that local set and this thread's signal mask.
+    let set = unsafe {
+        let mut set: libc::sigset_t = core::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        libc::sigaddset(&mut set, libc::SIGINT);
+        libc::sigaddset(&mut set, libc::SIGTERM);
+        libc::pthread_sigmask(libc::SIG_BLOCK, &set, core::ptr::null_mut());
+        set
+    };
+    std::thread::spawn(move || {
+        let mut sig: libc::c_int = 0;
+        // SAFETY: `set` is a valid, initialised signal set owned by this closure.
+        unsafe { libc::sigwait(&set, &mut sig) };
+        let _ = stop.try_send(());
+    });
+}
