@@ -155,7 +155,10 @@ impl Fleet {
             if let Some(r) = self.world.poll_uwb(i)? {
                 cf.set_range(now, r.range_m as f32);
             }
-            let vbat = self.world.truth(i)?.battery_voltage_v as f32;
+            let truth = self.world.truth(i)?;
+            let p = truth.body.position_ned_m;
+            cf.set_truth_ned([p.x, p.y, p.z]);
+            let vbat = truth.battery_voltage_v as f32;
             if let Some(m) = cf.step(now, imu.as_ref(), vbat) {
                 self.world.set_motor_commands(i, m)?;
             }

@@ -40,6 +40,9 @@ pub struct Telemetry {
     pub core: CoreLog,
     pub tx_dropped: u32,
     pub rx_errors: u32,
+    /// Ground truth (ENU m), sim only: what a lab's motion-capture system would measure, for
+    /// scripts that must forward positions themselves (`--no-mocap-feed`).
+    pub truth_enu_m: [f32; 3],
 }
 
 type Getter = fn(&Telemetry) -> f64;
@@ -148,6 +151,10 @@ pub static VARIABLES: &[LogVarDef] = &[
     v!("comp", "range", F32, |t| t.core.loc_range_m),
     v!("comp", "neighbours", U8, |t| t.core.loc_neighbours),
     v!("comp", "steps", U32, |t| t.core.computation_steps),
+    // Sim only: ground truth (not on a real Crazyflie).
+    v!("sim", "x", F32, |t| t.truth_enu_m[0]),
+    v!("sim", "y", F32, |t| t.truth_enu_m[1]),
+    v!("sim", "z", F32, |t| t.truth_enu_m[2]),
 ];
 
 /// The TOC's CRC key, over the table with its group markers (reference §6.4).
@@ -408,10 +415,10 @@ impl LogService {
             if period == 0 {
                 b.period_ns = None;
             } else {
-                b.next_ns = b.next_ns.saturating_add(period);
-                if b.next_ns <= now.as_nanos() {
-                    b.next_ns = now.as_nanos().saturating_add(period);
-                }
+                // From this sample, not from the due time: a block started between steps
+                // then keeps exact periods (a due time that fell between steps would make
+                // the first interval one step short).
+                b.next_ns = now.as_nanos().saturating_add(period);
             }
             let mut w = Writer::new(MAX_DATA_BYTES);
             for (i, ty) in &b.vars {

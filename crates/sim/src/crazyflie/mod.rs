@@ -856,8 +856,17 @@ impl Crazyflie {
             G::NotifySetpointsStop { .. } => {
                 // Back to the lowest priority: the high-level commander takes over, holding
                 // where the stream left the vehicle until it is given a new command.
-                if let (Source::Stream { .. }, Some(t)) = (self.source, self.target) {
-                    self.source = Source::High(Segment::new(now, 0.0, t, t, Finish::Hold));
+                match (self.source, self.target) {
+                    (
+                        Source::Stream {
+                            sp: Stream::Stop, ..
+                        },
+                        _,
+                    ) => self.source = Source::None,
+                    (Source::Stream { .. }, Some(t)) if self.motors_on => {
+                        self.source = Source::High(Segment::new(now, 0.0, t, t, Finish::Hold));
+                    }
+                    _ => {}
                 }
                 return;
             }
@@ -1219,6 +1228,11 @@ impl Crazyflie {
             self.push(&Message::Log(m), true);
         }
         motors
+    }
+
+    /// The vehicle's true position (NED m), for the sim-only `sim.*` log variables.
+    pub fn set_truth_ned(&mut self, p: [f64; 3]) {
+        self.telemetry.truth_enu_m = [p[0] as f32, -p[1] as f32, -p[2] as f32];
     }
 
     /// This agent's measured range to the localization target (m).

@@ -506,6 +506,22 @@ fn stop_setpoint_cuts_and_notify_stop_hands_back_to_the_hlc() {
     );
     run(&mut c, 3000, 3010);
     assert!(!c.motors_enabled());
+    // Stop then notify in one burst (what lab scripts send before handing back): still off.
+    c.handle_uplink(SimTime::from_millis(3010), &up(position(0.7)));
+    run(&mut c, 3010, 3020);
+    assert!(c.motors_enabled());
+    c.handle_uplink(
+        SimTime::from_millis(3020),
+        &up(Message::GenericSetpoint(GenericSetpoint::Stop {})),
+    );
+    c.handle_uplink(
+        SimTime::from_millis(3020),
+        &up(Message::GenericSetpoint(
+            GenericSetpoint::NotifySetpointsStop { remain_valid_ms: 0 },
+        )),
+    );
+    run(&mut c, 3020, 3100);
+    assert!(!c.motors_enabled());
 }
 
 #[test]
