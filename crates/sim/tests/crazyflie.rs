@@ -144,3 +144,81 @@ fn streamed_position_setpoints_with_external_positions_only() {
         "stateEstimate follows extpos"
     );
 }
+
+#[test]
+fn same_seed_same_packets_same_flight() {
+    let fly = || {
+        let mut f = fleet(2, true);
+        send(
+            &mut f,
+            1,
+            Message::HighLevel(HighLevel::Takeoff2 {
+                group_mask: GroupMask::ALL,
+                height_m: 0.5,
+                yaw_rad: 0.0,
+                use_current_yaw: false,
+                duration_s: 1.0,
+            }),
+        );
+        run(&mut f, 1500);
+        f.world().state_hash()
+    };
+    assert_eq!(fly(), fly());
+}
+
+#[test]
+fn one_broadcast_of_packed_positions_feeds_each_vehicle_its_own_item() {
+    use crtp::localization::PackedPosition;
+    let mut f = fleet(3, false);
+    let items = [
+        PackedPosition::from_m(0x01, [0.1, 0.2, 0.0]).unwrap(),
+        PackedPosition::from_m(0x03, [0.3, -0.4, 0.0]).unwrap(),
+    ];
+    let m = Message::Localization(Localization::ExtPositionPacked {
+        positions: items.into_iter().collect(),
+    });
+    f.broadcast(&m.to_bytes().unwrap());
+    run(&mut f, 10);
+    let est = |f: &Fleet, i| f.crazyflie(i).unwrap().telemetry().position_enu_m;
+    assert_eq!(est(&f, 0), [0.1, 0.2, 0.0]);
+    assert_eq!(est(&f, 2), [0.3, -0.4, 0.0]);
+    assert_eq!(est(&f, 1), [0.0; 3], "cf2 has no item");
+    // A broadcast is never answered.
+    assert!(f
+        .poll_downlink(0)
+        .unwrap()
+        .iter()
+        .all(|p| p.header.port != crtp::Port::LOCALIZATION));
+}
+
+#[test]
+fn controller_params_reach_the_c_core() {
+    use crtp::param::Param;
+    let mut f = fleet(1, true);
+    let id = f.crazyflie(0).unwrap().params().id("rfw.ctrlType").unwrap();
+    send(
+        &mut f,
+        0,
+        Message::Param(Param::Write {
+            id,
+            value: [2u8].into_iter().collect(),
+        }),
+    );
+    run(&mut f, 10);
+    assert_eq!(
+        f.crazyflie(0).unwrap().core().log().controller,
+        2,
+        "SGSF selected"
+    );
+    // Port 10 itself still goes straight to the core, which answers.
+    f.handle_uplink(0, &[0xA0, 0x00]).unwrap();
+    let mut replies = Vec::new();
+    while let Some(p) = f.poll_downlink(0).unwrap() {
+        replies.push(p);
+    }
+    let r = replies
+        .iter()
+        .find(|p| p.header.port == crtp::Port::CONTROLLER)
+        .expect("a port 10 reply");
+    assert_eq!(r.payload.as_slice(), &[0x00, 0x02]);
+}
