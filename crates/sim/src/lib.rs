@@ -19,6 +19,10 @@
 //! - [`firmware`]: the real C firmware core (`firmware/core`, built by `build.rs`) in the loop:
 //!   [`firmware::Firmware`] (safe FFI wrapper), [`firmware::FirmwareController`] (the seam) and
 //!   [`firmware::Scenario`] (a world flown by the firmware, fed like radiod feeds it).
+//! - [`crazyflie`]: every stock CRTP service a Crazyflie's firmware answers, emulated around the
+//!   C core: [`crazyflie::Crazyflie`] (one vehicle's packet interface, half duplex like the
+//!   radio) and [`crazyflie::Fleet`] (a world whose vehicles each carry one). The `cfsim` binary
+//!   serves a fleet to cflib over UDP; it is the crate's only code with a clock or sockets.
 //!
 //! ```
 //! use sim::{World, WorldConfig, SimTime};
