@@ -308,3 +308,27 @@ def test_streamed_position_setpoints_with_external_positions(sim_no_mocap):
         time.sleep(1.0)
         assert truth["sim.z"] < 0.05, "fell to the floor after stop"
         lc.stop()
+
+
+def test_two_vehicles_group_masks_and_sigint(cfsim_exe):
+    """Two vehicles on consecutive ports; a takeoff for group 1 sent to both only lifts the
+    one whose `hlCommander.groupmask` has bit 0. SIGINT stops cfsim cleanly."""
+    s = Sim(cfsim_exe, count=2)
+    try:
+        with connect(s.uri(0)) as a, connect(s.uri(1)) as b:
+            for scf, mask in ((a, 1), (b, 2)):
+                scf.cf.param.set_value("hlCommander.groupmask", mask)
+            time.sleep(0.3)
+            for scf in (a, b):
+                scf.cf.high_level_commander.takeoff(0.5, 1.0, group_mask=1)
+            time.sleep(2.0)
+            za = read_one(a, POS)["stateEstimate.z"]
+            zb = read_one(b, POS)["stateEstimate.z"]
+            assert za > 0.4 and abs(zb) < 0.05, (za, zb)
+            a.cf.high_level_commander.land(0.0, 1.0)
+            time.sleep(0.2)
+    finally:
+        s.proc.send_signal(2)
+        _, err = s.proc.communicate(timeout=5)
+    assert s.proc.returncode == 0, err
+    assert "cf2: rx" in err, err
