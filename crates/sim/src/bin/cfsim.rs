@@ -16,7 +16,7 @@
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use sim::crazyflie::fleet::address_of;
+use sim::crazyflie::fleet::{address_of, agent_of, tdma_slot_of};
 use sim::crazyflie::{Fleet, FleetConfig};
 use sim::firmware::{Firmware, FirmwareConfig};
 use sim::{Profile, SimTime, UwbConfig, Vec3, WorldConfig};
@@ -101,8 +101,8 @@ fn main() -> Result<()> {
         },
         |i| match Firmware::new(FirmwareConfig {
             address_id: (address_of(i) & 0xFF) as u8,
-            agent: (i % 16) as u8,
-            tdma_slot: (i % 8) as u8,
+            agent: agent_of(i),
+            tdma_slot: tdma_slot_of(i),
             ..FirmwareConfig::default()
         }) {
             Ok(fw) => Box::new(fw),

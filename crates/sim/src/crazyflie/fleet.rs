@@ -40,6 +40,16 @@ pub fn address_of(index: usize) -> u64 {
     0x00E7_E7E7_E700 | ((index as u64 + 1) & 0xFF)
 }
 
+/// Localization agent number of vehicle `index` (the core allows 16).
+pub fn agent_of(index: usize) -> u8 {
+    (index % 16) as u8
+}
+
+/// TDMA slot of vehicle `index` (the core allows 8).
+pub fn tdma_slot_of(index: usize) -> u8 {
+    (index % 8) as u8
+}
+
 /// The base thrust that hovers a `profile` vehicle whose battery rests at `ocv_v`, as a ground
 /// station trims it for the thesis core: the equal-speed hover command at the voltage the
 /// battery sags to under the hover current, divided by eq 5.2's scale (the core's default
@@ -75,7 +85,9 @@ pub struct Fleet {
 }
 
 impl Fleet {
-    /// A fleet whose vehicle `i` runs `make_core(i)`.
+    /// A fleet whose vehicle `i` runs `make_core(i)`, which should configure the core with
+    /// address byte `address_of(i) & 0xFF`, agent [`agent_of`]`(i)` and slot
+    /// [`tdma_slot_of`]`(i)` (the vehicle's params report those).
     pub fn new(
         cfg: FleetConfig,
         mut make_core: impl FnMut(usize) -> Box<dyn OnboardCore>,
@@ -93,6 +105,8 @@ impl Fleet {
                         hover_thrust: hover,
                         auto_arm: cfg.auto_arm,
                         name: world.vehicle_name(i).unwrap_or("cf").to_string(),
+                        agent: agent_of(i),
+                        tdma_slot: tdma_slot_of(i),
                         ..CrazyflieConfig::default()
                     },
                     make_core(i),

@@ -103,6 +103,10 @@ pub struct CrazyflieConfig {
     /// CF 2.x auto-arms (the firmware's default); `false` needs a supervisor arm first.
     pub auto_arm: bool,
     pub name: String,
+    /// The localization agent number and TDMA slot the core was configured with, so that the
+    /// `comp.agent` / `comp.tdmaSlot` params start out telling the truth.
+    pub agent: u8,
+    pub tdma_slot: u8,
 }
 
 impl Default for CrazyflieConfig {
@@ -113,6 +117,8 @@ impl Default for CrazyflieConfig {
             tx_queue_capacity: TX_QUEUE_CAPACITY,
             auto_arm: true,
             name: "cf1".into(),
+            agent: 0,
+            tdma_slot: 0,
         }
     }
 }
@@ -221,6 +227,8 @@ impl Crazyflie {
     pub fn new(cfg: CrazyflieConfig, core: Box<dyn OnboardCore>) -> Self {
         let mut params = ParamService::new();
         params.set_internal("rfw.hoverThrust", f64::from(cfg.hover_thrust));
+        params.set_internal("comp.agent", f64::from(cfg.agent));
+        params.set_internal("comp.tdmaSlot", f64::from(cfg.tdma_slot));
         let mut cf = Self {
             armed: cfg.auto_arm,
             tx: VecDeque::with_capacity(cfg.tx_queue_capacity.min(TX_QUEUE_CAPACITY)),
