@@ -332,3 +332,23 @@ def test_two_vehicles_group_masks_and_sigint(cfsim_exe):
         _, err = s.proc.communicate(timeout=5)
     assert s.proc.returncode == 0, err
     assert "cf2: rx" in err, err
+
+
+def test_motion_commander_velocity_setpoints(sim):
+    """cflib's MotionCommander (hover setpoints, velocity integrated on board), the way most
+    lab scripts start."""
+    from cflib.positioning.motion_commander import MotionCommander
+
+    with connect(sim.uri()) as scf:
+        start = read_one(scf, POS)
+        with MotionCommander(scf, default_height=0.5) as mc:
+            time.sleep(0.5)
+            mc.forward(0.5)
+            time.sleep(1.0)
+            at = read_one(scf, POS)
+            dx = at["stateEstimate.x"] - start["stateEstimate.x"]
+            dy = at["stateEstimate.y"] - start["stateEstimate.y"]
+            assert abs(dx - 0.5) < 0.1 and abs(dy) < 0.1, at
+            assert abs(at["stateEstimate.z"] - 0.5) < 0.1, at
+        time.sleep(0.5)
+        assert read_one(scf, POS)["stateEstimate.z"] < 0.05, "landed"

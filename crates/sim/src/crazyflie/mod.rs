@@ -1122,7 +1122,8 @@ impl Crazyflie {
                 self.emergency_stop(now);
             }
         }
-        if self.locked || self.estop || !self.armed {
+        // `stabilizer.stop` is the stock firmware's "motors off while set".
+        if self.locked || self.estop || !self.armed || self.params.get("stabilizer.stop") != 0.0 {
             return None;
         }
         let cur = self.current_pose();

@@ -93,18 +93,29 @@ const PID: [[ParamDef; 4]; 9] = [
     pid!("pid_yawRate", 8, 70.0, 16.7, 0.0, 166.7),
 ];
 
-const OTHER: [ParamDef; 22] = [
+/// Stock names lab scripts set. Those without an [`Effect`] are accepted and stored only:
+/// the estimator and controller are the thesis core's, whatever these say.
+const STOCK: [ParamDef; 15] = [
     p("commander", "enHighLevel", K::U8, 1.0, E::None),
     p("crtpsrv", "echoDelay", K::U16, 0.0, E::None),
     p("hlCommander", "groupmask", K::U8, 0.0, E::None),
     p("hlCommander", "vtoff", K::F32, 0.5, E::None),
     p("hlCommander", "vland", K::F32, 0.5, E::None),
+    p("kalman", "resetEstimation", K::U8, 0.0, E::None),
     p("locSrv", "extPosStdDev", K::F32, 0.01, E::None),
     p("locSrv", "extQuatStdDev", K::F32, 0.01, E::None),
+    p("stabilizer", "estimator", K::U8, 2.0, E::None),
+    p("stabilizer", "controller", K::U8, 1.0, E::None),
+    // Read each tick by the commander: non-zero keeps the motors off.
+    p("stabilizer", "stop", K::U8, 0.0, E::None),
     ro("firmware", "revision0", K::U32, 0.0),
     ro("firmware", "modified", K::U8, 0.0),
     ro("system", "selftestPassed", K::U8, 1.0),
     ro("cpu", "flash", K::U16, 1024.0),
+];
+
+/// The thesis core's own settings, forwarded to it on ports 10 and 11.
+const THESIS: [ParamDef; 11] = [
     p("rfw", "ctrlType", K::U8, 1.0, E::ControllerType),
     p("rfw", "thrustCtrl", K::U8, 1.0, E::ThrustControl),
     ro("rfw", "hoverThrust", K::U16, 0.0),
@@ -120,9 +131,9 @@ const OTHER: [ParamDef; 22] = [
 
 /// The whole table in TOC order (ids are indices); groups are contiguous.
 pub fn table() -> Vec<ParamDef> {
-    let mut t: Vec<ParamDef> = OTHER.iter().take(11).copied().collect();
+    let mut t: Vec<ParamDef> = STOCK.to_vec();
     t.extend(PID.iter().flatten().copied());
-    t.extend(OTHER.iter().skip(11).copied());
+    t.extend(THESIS);
     t
 }
 
