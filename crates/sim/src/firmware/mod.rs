@@ -374,6 +374,26 @@ pub struct FirmwareLog {
     pub velocity_ned_m_s: [f32; 3],
     pub attitude_rad: [f32; 3],
     pub rate_rad_s: [f32; 3],
+    /// Whether the thrust controller is on (port 10 ch 2): `u_T = base + controller thrust`.
+    pub thrust_controller: bool,
+    /// Computation steps run (port 11) since start.
+    pub computation_steps: u32,
+    /// The core's input counters.
+    pub counters: FirmwareCounters,
+}
+
+/// The core's counters of received and rejected input (`rfw_counters`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub struct FirmwareCounters {
+    /// Packets answered with an error or dropped.
+    pub rejected: u32,
+    /// Dropped for a NaN/inf field.
+    pub nonfinite: u32,
+    pub position_rx: u32,
+    pub setpoint_rx: u32,
+    pub neighbour_rx: u32,
+    pub watchdog_fallbacks: u32,
+    pub watchdog_cuts: u32,
 }
 
 /// One vehicle's firmware core. See the module docs.
@@ -469,8 +489,8 @@ impl Firmware {
         self.v.computation_period_us()
     }
 
-    /// This agent's measured UWB range to the localization target (m). Non-finite or negative
-    /// values are ignored by the core.
+    /// This agent's measured UWB range to the localization target (m), used by the next
+    /// computation step. Non-finite or negative values are ignored by the core.
     pub fn set_range(&mut self, now: SimTime, range_m: f32) {
         self.v.set_range(micros(now), range_m);
     }
@@ -522,6 +542,20 @@ impl Firmware {
             velocity_ned_m_s: [s.vel_m_s.x, s.vel_m_s.y, s.vel_m_s.z],
             attitude_rad: [s.attitude.roll, s.attitude.pitch, s.attitude.yaw],
             rate_rad_s: [s.rate_rad_s.x, s.rate_rad_s.y, s.rate_rad_s.z],
+            thrust_controller: self.v.thrust_ctrl_enabled(),
+            computation_steps: self.v.computation_steps(),
+            counters: {
+                let c = self.v.counters();
+                FirmwareCounters {
+                    rejected: c.rejected,
+                    nonfinite: c.nonfinite,
+                    position_rx: c.position_rx,
+                    setpoint_rx: c.setpoint_rx,
+                    neighbour_rx: c.neighbour_rx,
+                    watchdog_fallbacks: c.watchdog_fallbacks,
+                    watchdog_cuts: c.watchdog_cuts,
+                }
+            },
         }
     }
 }
