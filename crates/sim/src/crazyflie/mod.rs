@@ -460,7 +460,8 @@ impl Crazyflie {
                 return;
             }
         };
-        self.dispatch(now, msg);
+        let b = |i: usize| bytes.get(i).copied().unwrap_or(0);
+        self.dispatch(now, msg, (b(2), b(3)));
     }
 
     fn send_core(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8], reply: bool) {
@@ -487,7 +488,8 @@ impl Crazyflie {
         }
     }
 
-    fn dispatch(&mut self, now: SimTime, msg: Message) {
+    /// `request_bytes`: payload bytes 1 and 2 of the request, which the HLC reply echoes.
+    fn dispatch(&mut self, now: SimTime, msg: Message, request_bytes: (u8, u8)) {
         match msg {
             Message::Log(m) => {
                 if let Some(r) = self.log.handle(now, &m) {
@@ -508,7 +510,7 @@ impl Crazyflie {
             Message::Supervisor(s) => self.supervisor(now, s),
             Message::Localization(l) => self.localization(now, l),
             Message::GenericSetpoint(g) => self.generic(now, g),
-            Message::HighLevel(h) => self.high_level(now, h),
+            Message::HighLevel(h) => self.high_level(now, h, request_bytes),
             Message::Commander(_) => self.counters.rx_unsupported += 1,
             Message::Mem(m) => self.mem(m),
             // Console, mem and unknown ports: nothing on board answers them here.
@@ -894,7 +896,7 @@ impl Crazyflie {
         [p[0], p[1], p[2], -self.mocap_yaw_ned]
     }
 
-    fn high_level(&mut self, now: SimTime, h: HighLevel) {
+    fn high_level(&mut self, now: SimTime, h: HighLevel, (b1, b2): (u8, u8)) {
         use HighLevel as H;
         let command = h.command();
         let own = crtp::hlc::GroupMask(self.params.get("hlCommander.groupmask") as u8);
@@ -902,8 +904,8 @@ impl Crazyflie {
         self.push(
             &Message::HighLevel(H::Reply {
                 command,
-                request_byte1: 0,
-                request_byte2: 0,
+                request_byte1: b1,
+                request_byte2: b2,
                 result: result.into(),
             }),
             false,

@@ -391,8 +391,21 @@ fn hlc_takeoff_go_to_land_and_group_masks() {
             value: [0b10u8].into_iter().collect(),
         }),
     );
-    // Group 1 only: not this vehicle.
-    ask(&mut c, t, takeoff(GroupMask(0b01)));
+    // Group 1 only: not this vehicle (answered all the same, echoing request bytes 1–2).
+    let r = one(&mut c, t, takeoff(GroupMask(0b01)));
+    let Message::HighLevel(HighLevel::Reply {
+        command,
+        request_byte1,
+        request_byte2,
+        result,
+    }) = r
+    else {
+        panic!("{r:?}")
+    };
+    assert_eq!(
+        (command, request_byte1, request_byte2, u8::from(result)),
+        (7, 0b01, 0, 0)
+    );
     run(&mut c, 0, 100);
     assert!(!c.motors_enabled());
     // Its group, then everyone.
