@@ -795,3 +795,157 @@ proptest! {
         run(&mut c, 0, 4);
     }
 }
+
+/// A core that records every packet, shared with the test.
+#[derive(Clone, Default)]
+struct Recorder(std::sync::Arc<std::sync::Mutex<Vec<(u8, u8, Vec<u8>)>>>);
+
+impl OnboardCore for Recorder {
+    fn handle_packet(&mut self, _now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply {
+        self.0
+            .lock()
+            .unwrap()
+            .push((port, channel, payload.to_vec()));
+        CoreReply::default()
+    }
+    fn step_500hz(&mut self, _now: SimTime, _imu: &ImuSample, _battery_v: f32) -> [u16; 4] {
+        [0; 4]
+    }
+    fn computation_step(&mut self, _now: SimTime) -> Option<Payload> {
+        None
+    }
+    fn set_range(&mut self, _now: SimTime, _range_m: f32) {}
+    fn log(&self) -> CoreLog {
+        CoreLog::default()
+    }
+}
+
+impl Recorder {
+    fn last(&self, port: u8, channel: u8) -> Vec<f32> {
+        let v = self.0.lock().unwrap();
+        let (_, _, p) = v
+            .iter()
+            .rev()
+            .find(|(po, ch, _)| *po == port && *ch == channel)
+            .unwrap();
+        p.chunks_exact(4)
+            .take(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect()
+    }
+    fn last_raw(&self, port: u8, channel: u8) -> Vec<u8> {
+        let v = self.0.lock().unwrap();
+        v.iter()
+            .rev()
+            .find(|(po, ch, _)| *po == port && *ch == channel)
+            .unwrap()
+            .2
+            .clone()
+    }
+}
+
+#[test]
+fn enu_inputs_reach_the_core_in_ned_with_yaw_negated() {
+    let rec = Recorder::default();
+    let mut c = Crazyflie::new(
+        CrazyflieConfig {
+            hover_thrust: 41_000,
+            ..CrazyflieConfig::default()
+        },
+        Box::new(rec.clone()),
+    );
+    let t = SimTime::ZERO;
+    // Pose with yaw +0.5 rad (counter-clockwise seen from above, z up).
+    let (s, w) = (0.25f32.sin(), 0.25f32.cos());
+    c.handle_uplink(
+        t,
+        &up(Message::Localization(Localization::ExtPose {
+            x_m: 1.0,
+            y_m: 2.0,
+            z_m: 0.5,
+            qx: 0.0,
+            qy: 0.0,
+            qz: s,
+            qw: w,
+        })),
+    );
+    let p = rec.last(12, 0);
+    assert_eq!(&p[..3], &[1.0, -2.0, -0.5]);
+    assert!((p[3] + 0.5).abs() < 1e-6, "yaw negated: {}", p[3]);
+    // A position without a yaw takes the sim's own mocap yaw (already NED).
+    c.handle_mocap(
+        t,
+        &MocapFrame {
+            captured_at: t,
+            position_ned_m: crate::Vec3::new(9.0, 9.0, -9.0),
+            attitude: crate::Quat::IDENTITY,
+            yaw_rad: 0.3,
+        },
+        false,
+    );
+    c.handle_uplink(
+        t,
+        &up(Message::Localization(Localization::ExtPosition {
+            x_m: 1.0,
+            y_m: 2.0,
+            z_m: 0.5,
+        })),
+    );
+    let p = rec.last(12, 0);
+    assert_eq!(p, vec![1.0, -2.0, -0.5, 0.3]);
+    // Packed poses: this vehicle's item only (address byte 0xE7).
+    let q = crtp::quat::compress([0.0, 0.0, s, w]).unwrap();
+    let poses = [
+        crtp::localization::PackedPose {
+            id: 0x02,
+            x_mm: 5000,
+            y_mm: 0,
+            z_mm: 0,
+            quat_compressed: q,
+        },
+        crtp::localization::PackedPose {
+            id: 0xE7,
+            x_mm: -250,
+            y_mm: 750,
+            z_mm: 1000,
+            quat_compressed: q,
+        },
+    ];
+    c.handle_uplink(
+        t,
+        &up(Message::Localization(Localization::ExtPosePacked {
+            poses: poses.into_iter().collect(),
+        })),
+    );
+    let p = rec.last(12, 0);
+    assert_eq!(&p[..3], &[-0.25, -0.75, -1.0]);
+    assert!((p[3] + 0.5).abs() < 0.01);
+    // A position setpoint: NED, yaw negated, hover base thrust, reset on the first one.
+    c.handle_uplink(
+        t,
+        &up(Message::GenericSetpoint(GenericSetpoint::Position {
+            x_m: 0.5,
+            y_m: 0.25,
+            z_m: 1.0,
+            yaw_deg: 90.0,
+        })),
+    );
+    run(&mut c, 0, 2);
+    let sp = rec.last(12, 1);
+    assert_eq!(&sp[..3], &[0.5, -0.25, -1.0]);
+    assert!((sp[3] + core::f32::consts::FRAC_PI_2).abs() < 1e-6);
+    let raw = rec.last_raw(12, 1);
+    assert_eq!(raw.len(), 19);
+    assert_eq!(u16::from_le_bytes([raw[16], raw[17]]), 41_000);
+    assert_eq!(raw[18], 1, "reset flag as the motors start");
+    run(&mut c, 2, 20);
+    assert_eq!(rec.last_raw(12, 1)[18], 0);
+    // Stop: base thrust 0.
+    c.handle_uplink(
+        SimTime::from_millis(20),
+        &up(Message::GenericSetpoint(GenericSetpoint::Stop {})),
+    );
+    run(&mut c, 20, 22);
+    let raw = rec.last_raw(12, 1);
+    assert_eq!(u16::from_le_bytes([raw[16], raw[17]]), 0);
+}
