@@ -798,7 +798,10 @@ proptest! {
 
 /// A core that records every packet, shared with the test.
 #[derive(Clone, Default)]
-struct Recorder(std::sync::Arc<std::sync::Mutex<Vec<(u8, u8, Vec<u8>)>>>);
+struct Recorder(std::sync::Arc<std::sync::Mutex<Vec<Recorded>>>);
+
+/// `(port, channel, payload)`.
+type Recorded = (u8, u8, Vec<u8>);
 
 impl OnboardCore for Recorder {
     fn handle_packet(&mut self, _now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply {
