@@ -1,0 +1,45 @@
+//! Arbitrary uplink traffic into a simulated Crazyflie flying the C core: nothing may panic,
+//! the TX queue stays bounded, and time keeps moving. Each input is a list of
+//! `[kind, len, bytes...]` records: kind 0 is a radio exchange (Safelink included), 1 a
+//! broadcast, 2 a full-duplex packet, 3 advances the clock by `len` ms.
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use sim::crazyflie::{Crazyflie, CrazyflieConfig, TX_QUEUE_CAPACITY};
+use sim::firmware::{Firmware, FirmwareConfig};
+use sim::{ImuSample, SimTime};
+
+fuzz_target!(|data: &[u8]| {
+    let Ok(fw) = Firmware::new(FirmwareConfig::default()) else {
+        return;
+    };
+    let mut cf = Crazyflie::new(CrazyflieConfig::default(), Box::new(fw));
+    let mut now_ms = 0u64;
+    let mut rest = data;
+    while let [kind, len, tail @ ..] = rest {
+        let n = usize::from(*len).min(tail.len()).min(40);
+        let (pkt, next) = tail.split_at(n);
+        rest = next;
+        let now = SimTime::from_millis(now_ms);
+        match kind % 4 {
+            0 => {
+                let _ = cf.exchange(now, pkt);
+            }
+            1 => cf.broadcast(now, pkt),
+            2 => cf.handle_uplink(now, pkt),
+            _ => {
+                for _ in 0..usize::from(*len).min(50) {
+                    now_ms += 2;
+                    let t = SimTime::from_millis(now_ms);
+                    let imu = ImuSample {
+                        time: t,
+                        accel_sensor_m_s2: [0.0, 0.0, 9.81],
+                        ..ImuSample::default()
+                    };
+                    let _ = cf.step(t, Some(&imu), 4.0);
+                }
+            }
+        }
+        assert!(cf.tx_len() <= TX_QUEUE_CAPACITY);
+    }
+});
