@@ -222,3 +222,66 @@ fn controller_params_reach_the_c_core() {
         .expect("a port 10 reply");
     assert_eq!(r.payload.as_slice(), &[0x00, 0x02]);
 }
+
+#[test]
+fn computation_params_start_the_cores_localization_and_its_packets_come_down() {
+    use crtp::param::Param;
+    let mut f = Fleet::new(
+        FleetConfig {
+            world: WorldConfig {
+                vehicle_count: 2,
+                seed: 5,
+                uwb: Some(sim::UwbConfig {
+                    target_position_ned_m: sim::Vec3::new(1.0, 1.0, -0.5),
+                    ..sim::UwbConfig::default()
+                }),
+                ..WorldConfig::default()
+            },
+            ..FleetConfig::default()
+        },
+        |i| {
+            Box::new(
+                Firmware::new(FirmwareConfig {
+                    address_id: (address_of(i) & 0xFF) as u8,
+                    agent: sim::crazyflie::fleet::agent_of(i),
+                    tdma_slot: sim::crazyflie::fleet::tdma_slot_of(i),
+                    ..FirmwareConfig::default()
+                })
+                .unwrap(),
+            )
+        },
+    )
+    .unwrap();
+    assert_eq!(f.crazyflie(1).unwrap().params().get("comp.agent"), 1.0);
+    let id = f.crazyflie(0).unwrap().params().id("comp.enable").unwrap();
+    send(
+        &mut f,
+        0,
+        Message::Param(Param::Write {
+            id,
+            value: [1u8].into_iter().collect(),
+        }),
+    );
+    let mut computation = 0;
+    while f.now() < SimTime::from_millis(1000) {
+        f.step().unwrap();
+        // Keep the link alive, as cflib's pings do.
+        f.handle_uplink(0, &[0xFF]).unwrap();
+        while let Some(p) = f.poll_downlink(0).unwrap() {
+            if p.header.port == crtp::Port::COMPUTATION && p.header.channel == crtp::Channel::C1 {
+                computation += 1;
+            }
+        }
+        while f.poll_downlink(1).unwrap().is_some() {}
+    }
+    assert!(
+        (90..=110).contains(&computation),
+        "100 Hz computation packets: {computation}"
+    );
+    let t = f.crazyflie(0).unwrap().telemetry();
+    assert!(
+        t.core.loc_range_m > 1.0,
+        "the UWB range reaches the core: {}",
+        t.core.loc_range_m
+    );
+}

@@ -270,6 +270,7 @@ impl Crazyflie {
                 duration_s,
                 ..
             } => {
+                let linear = matches!(h, H::GoTo2 { linear: true, .. });
                 if !self.motors_on {
                     // Not flying: a go-to would start from the floor; the firmware refuses too.
                     return Errno::Ebusy.code();
@@ -283,7 +284,12 @@ impl Crazyflie {
                 if !end.iter().all(|v| v.is_finite()) {
                     return Errno::Einval.code();
                 }
-                Segment::new(now, f64::from(duration_s), cur, end, Finish::Hold)
+                let seg = Segment::new(now, f64::from(duration_s), cur, end, Finish::Hold);
+                if linear {
+                    seg.linear()
+                } else {
+                    seg
+                }
             }
             _ => {
                 self.counters.rx_unsupported += 1;

@@ -24,6 +24,9 @@ pub struct Segment {
     pub start: [f64; 4],
     pub end: [f64; 4],
     pub finish: Finish,
+    /// Constant speed instead of the quintic (the HLC go-to's `linear` flag): the position is
+    /// continuous, the velocity steps at both ends.
+    pub linear: bool,
 }
 
 /// Position and its first two derivatives along one segment at one time.
@@ -70,6 +73,15 @@ impl Segment {
             start,
             end,
             finish,
+            linear: false,
+        }
+    }
+
+    /// The same segment at constant speed.
+    pub fn linear(self) -> Self {
+        Self {
+            linear: true,
+            ..self
         }
     }
 
@@ -80,9 +92,16 @@ impl Segment {
         // p(s) = 10 s³ − 15 s⁴ + 6 s⁵, and its derivatives with respect to time.
         let s2 = s * s;
         let s3 = s2 * s;
-        let p = s3 * (10.0 - 15.0 * s + 6.0 * s2);
-        let dp = 30.0 * s2 * (1.0 - s) * (1.0 - s) / big_t;
-        let ddp = 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (big_t * big_t);
+        let (p, dp, ddp) = if self.linear {
+            let moving = if s < 1.0 { 1.0 / big_t } else { 0.0 };
+            (s, moving, 0.0)
+        } else {
+            (
+                s3 * (10.0 - 15.0 * s + 6.0 * s2),
+                30.0 * s2 * (1.0 - s) * (1.0 - s) / big_t,
+                60.0 * s * (1.0 - s) * (1.0 - 2.0 * s) / (big_t * big_t),
+            )
+        };
         let mut out = Sample {
             finished: dt_ns >= self.duration_ns,
             ..Sample::default()

@@ -353,6 +353,12 @@ fn planner_segments_are_smooth_and_end_at_rest() {
     }
     assert!((vmax - 1.875 * 0.5).abs() < 1e-3);
     assert!(!seg.sample(SimTime::from_millis(1999)).finished);
+    // Linear: constant speed, the same end points.
+    let lin = seg.linear();
+    let mid = lin.sample(SimTime::from_millis(500));
+    assert!((mid.pos[0] - 0.25).abs() < 1e-12 && (mid.vel[0] - 0.5).abs() < 1e-12);
+    assert_eq!(lin.sample(SimTime::from_millis(2000)).pos, s1.pos);
+    assert_eq!(lin.sample(SimTime::from_millis(2500)).vel[0], 0.0);
     // Yaw goes the short way: 3 rad to −3 rad is 0.28 rad, not 6.
     let y = planner::Segment::new(
         SimTime::ZERO,
