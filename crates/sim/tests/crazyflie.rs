@@ -285,3 +285,62 @@ fn computation_params_start_the_cores_localization_and_its_packets_come_down() {
         t.core.loc_range_m
     );
 }
+
+#[test]
+fn radio_mode_log_data_rides_on_acks_with_safelink() {
+    use crtp::log::{Log, LogVariable};
+    use crtp::value::LogType;
+    use crtp::Direction;
+    let mut f = fleet(1, true);
+    assert_eq!(
+        f.exchange(0, &[0xFF, 0x05, 0x01])
+            .unwrap()
+            .payload
+            .as_deref(),
+        Some(&[0xFF, 0x05, 0x01][..])
+    );
+    // A host with Safelink: bit 3 = up, bit 2 = down, toggled per acked / accepted packet.
+    let (mut up, mut down) = (0u8, 0u8);
+    let mut rx = Vec::new();
+    let mut send_radio = |f: &mut Fleet, bytes: &[u8], rx: &mut Vec<Message>| {
+        let mut b = bytes.to_vec();
+        b[0] = (b[0] & 0xF3) | (up << 3) | (down << 2);
+        let ack = f.exchange(0, &b).unwrap();
+        up ^= 1;
+        if let Some(p) = ack.payload {
+            if (p[0] >> 2) & 1 == down {
+                down ^= 1;
+                if p[0] & 0xF3 != 0xF3 {
+                    let mut q = p.to_vec();
+                    q[0] &= 0xF3;
+                    rx.push(Message::decode(Direction::Downlink, &q).unwrap());
+                }
+            }
+        }
+    };
+    let z = sim::crazyflie::logging::var_id("stateEstimate.z").unwrap();
+    let create = Message::Log(Log::CreateBlockV2 {
+        block_id: 1,
+        variables: [LogVariable::toc(z, LogType::F32)].into_iter().collect(),
+        trailing: Default::default(),
+    });
+    send_radio(&mut f, &create.to_bytes().unwrap(), &mut rx);
+    let start = Message::Log(Log::StartBlock {
+        block_id: 1,
+        period_ms: 10,
+    });
+    send_radio(&mut f, &start.to_bytes().unwrap(), &mut rx);
+    // Poll with null packets every 2 ms for one second.
+    while f.now() < SimTime::from_millis(1000) {
+        f.step().unwrap();
+        f.step().unwrap();
+        send_radio(&mut f, &[0xFF], &mut rx);
+    }
+    let data = rx
+        .iter()
+        .filter(|m| matches!(m, Message::Log(Log::Data { .. })))
+        .count();
+    assert!((95..=100).contains(&data), "{data} log packets in 1 s");
+    let c = f.crazyflie(0).unwrap().counters();
+    assert_eq!((c.tx_log_dropped, c.rx_duplicates), (0, 0));
+}
