@@ -344,3 +344,16 @@ fn radio_mode_log_data_rides_on_acks_with_safelink() {
     let c = f.crazyflie(0).unwrap().counters();
     assert_eq!((c.tx_log_dropped, c.rx_duplicates), (0, 0));
 }
+
+#[test]
+fn a_direct_port_10_select_keeps_the_mirroring_params_true() {
+    let mut f = fleet(1, true);
+    // Port 10 ch 0 select SGSF, ch 2 thrust controller off.
+    f.handle_uplink(0, &[0xA0, 0x01, 0x02]).unwrap();
+    f.handle_uplink(0, &[0xA2, 0x00]).unwrap();
+    run(&mut f, 10);
+    let cf = f.crazyflie(0).unwrap();
+    assert_eq!(cf.params().get("rfw.ctrlType"), 2.0);
+    assert_eq!(cf.params().get("rfw.thrustCtrl"), 0.0);
+    assert!(!cf.telemetry().core.thrust_ctrl_enabled);
+}

@@ -187,7 +187,7 @@ impl OnboardCore for crate::firmware::Firmware {
                 M::Cut => CoreMode::Cut,
             },
             controller: l.controller.wire(),
-            // The core's log has no flag for it; the vehicle turns it on at boot.
+            // The core's log has no flag for it; the vehicle tracks what it sent on port 10.
             thrust_ctrl_enabled: true,
             have_position: l.have_position,
             position_ned_m: l.position_ned_m,
