@@ -1,9 +1,10 @@
 //! Everything a Crazyflie's firmware answers over CRTP, emulated around the thesis core.
 //!
 //! A [`Crazyflie`] is one vehicle's packet interface: CRTP packets in, CRTP packets out, in
-//! virtual time. The stock services (console 0, param 2, commander 3, log 5, localization 6,
-//! memory 4 (with no memories), generic setpoint 7, high-level commander 8, supervisor 9, platform 13, link 15) are answered
-//! here in Rust; ports 10–12 go to the [`OnboardCore`].
+//! virtual time. The stock services (console 0, param 2, commander 3, memory 4 (with no
+//! memories), log 5, localization 6, generic setpoint 7, high-level commander 8, supervisor 9,
+//! platform 13, link 15) are answered here in Rust; ports 10–12 go to the [`OnboardCore`]
+//! (the thesis's C core, [`crate::firmware::Firmware`], in the sim and in cfsim).
 //!
 //! # The radio's half duplex
 //! [`Crazyflie::exchange`] is one radio transaction: an uplink packet and the ack that answers
@@ -23,7 +24,7 @@
 //! from the sim's own motion-capture yaw ([`Crazyflie::handle_mocap`]). The high-level
 //! commander ([`planner`]) and the generic setpoints produce a position target that is sent
 //! as a port-12 setpoint at 100 Hz with the profile's hover command as base thrust (the core's
-//! thrust controller on). Velocity and hover setpoints are integrated into a moving position
+//! thrust controller on; [`fleet::hover_base_thrust`] trims it). Velocity and hover setpoints are integrated into a moving position
 //! target. Stop (type 0), the HLC stop, landings, an emergency stop and the watchdogs send
 //! base thrust 0, which puts the core in its idle mode (motors off).
 //!
@@ -31,6 +32,13 @@
 //! RPYT (port 3), manual, CPPM, altitude-hold and z-distance setpoints (they command
 //! attitudes or raw thrust, which the core's position controller has no input for), uploaded
 //! trajectories and spirals (no memory service), and the LPS/lighthouse localization types.
+//!
+//! # Invariants
+//! - Sans-IO and deterministic: time is passed in, nothing reads a clock or spawns a thread.
+//! - Every uplink byte string is untrusted: it is decoded with [`crtp::Message::decode`], and
+//!   whatever fails is counted ([`Counters::rx_decode_errors`]), never a panic.
+//! - Every queue is bounded: the TX queue at [`TX_QUEUE_CAPACITY`], log blocks at
+//!   [`logging::MAX_BLOCKS`] / [`logging::MAX_OPS`].
 //!
 //! # Watchdogs (virtual time)
 //! Streamed setpoints (ports 3/7): none for [`WDT_LEVEL_OUT`] → hold the last position target

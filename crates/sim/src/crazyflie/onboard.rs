@@ -1,4 +1,4 @@
-//! The seam to the on-board controller: the thesis's C core (ports 10–12) or a stand-in.
+//! The seam to the on-board controller: the thesis's C core (ports 10–12) or a test double.
 //!
 //! [`OnboardCore`] is the shape of the core's three entry points (`rfw_handle_packet`,
 //! `rfw_step_500hz`, `rfw_computation_step`) plus its logging accessor. The CRTP emulation in
