@@ -341,14 +341,16 @@ def test_motion_commander_velocity_setpoints(sim):
 
     with connect(sim.uri()) as scf:
         start = read_one(scf, POS)
-        with MotionCommander(scf, default_height=0.5) as mc:
-            time.sleep(0.5)
-            mc.forward(0.5)
-            time.sleep(1.0)
-            at = read_one(scf, POS)
-            dx = at["stateEstimate.x"] - start["stateEstimate.x"]
-            dy = at["stateEstimate.y"] - start["stateEstimate.y"]
-            assert abs(dx - 0.5) < 0.1 and abs(dy) < 0.1, at
-            assert abs(at["stateEstimate.z"] - 0.5) < 0.1, at
+        mc = MotionCommander(scf)
+        mc.take_off(0.5, velocity=0.5)
+        time.sleep(0.5)
+        mc.forward(0.5, velocity=0.5)
+        time.sleep(1.0)
+        at = read_one(scf, POS)
+        dx = at["stateEstimate.x"] - start["stateEstimate.x"]
+        dy = at["stateEstimate.y"] - start["stateEstimate.y"]
+        assert abs(dx - 0.5) < 0.1 and abs(dy) < 0.1, at
+        assert abs(at["stateEstimate.z"] - 0.5) < 0.1, at
+        mc.land(velocity=0.5)
         time.sleep(0.5)
         assert read_one(scf, POS)["stateEstimate.z"] < 0.05, "landed"
