@@ -357,3 +357,17 @@ fn a_direct_port_10_select_keeps_the_mirroring_params_true() {
     assert_eq!(cf.params().get("rfw.thrustCtrl"), 0.0);
     assert!(!cf.telemetry().core.thrust_ctrl_enabled);
 }
+
+#[test]
+fn acc_and_gyro_logs_in_the_stock_axes() {
+    let mut f = fleet(1, true);
+    run(&mut f, 200);
+    let t = *f.crazyflie(0).unwrap().telemetry();
+    assert!(
+        (t.acc_g[2] - 1.0).abs() < 0.05,
+        "+1 g up at rest: {:?}",
+        t.acc_g
+    );
+    assert!(t.acc_g[0].abs() < 0.05 && t.acc_g[1].abs() < 0.05);
+    assert!(t.gyro_dps.iter().all(|w| w.abs() < 2.0), "{:?}", t.gyro_dps);
+}

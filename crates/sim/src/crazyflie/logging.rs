@@ -43,6 +43,10 @@ pub struct Telemetry {
     /// Ground truth (ENU m), sim only: what a lab's motion-capture system would measure, for
     /// scripts that must forward positions themselves (`--no-mocap-feed`).
     pub truth_enu_m: [f32; 3],
+    /// The last IMU sample in the stock firmware's body axes (x forward, y left, z up):
+    /// specific force in g (+1 on z at rest) and rate in °/s.
+    pub acc_g: [f32; 3],
+    pub gyro_dps: [f32; 3],
 }
 
 type Getter = fn(&Telemetry) -> f64;
@@ -83,6 +87,12 @@ pub static VARIABLES: &[LogVarDef] = &[
     v!("stabilizer", "pitch", F32, |t| t.attitude_enu_deg[1]),
     v!("stabilizer", "yaw", F32, |t| t.attitude_enu_deg[2]),
     v!("stabilizer", "thrust", F32, |t| t.core.mixer_in[0]),
+    v!("acc", "x", F32, |t| t.acc_g[0]),
+    v!("acc", "y", F32, |t| t.acc_g[1]),
+    v!("acc", "z", F32, |t| t.acc_g[2]),
+    v!("gyro", "x", F32, |t| t.gyro_dps[0]),
+    v!("gyro", "y", F32, |t| t.gyro_dps[1]),
+    v!("gyro", "z", F32, |t| t.gyro_dps[2]),
     v!("ctrltarget", "x", F32, |t| t.target_enu[0]),
     v!("ctrltarget", "y", F32, |t| t.target_enu[1]),
     v!("ctrltarget", "z", F32, |t| t.target_enu[2]),

@@ -629,6 +629,10 @@ impl Crazyflie {
                     true,
                 );
             }
+            // Body FRD (NED) to the stock firmware's FLU: y and z flip.
+            let (g, a) = (imu.gyro_body_rad_s(), imu.accel_body_m_s2());
+            self.telemetry.gyro_dps = [g.x, -g.y, -g.z].map(|v| v.to_degrees() as f32);
+            self.telemetry.acc_g = [a.x, -a.y, -a.z].map(|v| (v / 9.80665) as f32);
             self.refresh_telemetry(now, battery_v);
         }
         // The firmware drops its log blocks when the link has been silent for a second.
