@@ -207,7 +207,6 @@ pub struct Crazyflie {
     last_tick: Option<SimTime>,
     telemetry: Telemetry,
     hl_finished: bool,
-    thrust_ctrl: bool,
 }
 
 impl core::fmt::Debug for Crazyflie {
@@ -262,7 +261,6 @@ impl Crazyflie {
             last_tick: None,
             telemetry: Telemetry::default(),
             hl_finished: true,
-            thrust_ctrl: true,
         };
         // The thrust controller on, as the HLC flights need (the core's default too).
         cf.send_core(SimTime::ZERO, 10, 2, &[1], false);
@@ -480,13 +478,10 @@ impl Crazyflie {
         let r = self.core.handle_packet(now, port, channel, payload);
         if r.status == 0 {
             // Keep the params that mirror core state true when the ground writes port 10
-            // directly (the core's log has no thrust-controller flag of its own).
+            // directly.
             match (port, channel, payload) {
                 (10, 0, [0x01, ty]) => self.params.set_internal("rfw.ctrlType", f64::from(*ty)),
-                (10, 2, [en]) => {
-                    self.thrust_ctrl = *en != 0;
-                    self.params.set_internal("rfw.thrustCtrl", f64::from(*en));
-                }
+                (10, 2, [en]) => self.params.set_internal("rfw.thrustCtrl", f64::from(*en)),
                 _ => {}
             }
         }
@@ -694,7 +689,6 @@ impl Crazyflie {
         t.rssi_dbm_abs = if t.connected { 40 } else { 0 };
         t.armed = self.armed;
         t.core = c;
-        t.core.thrust_ctrl_enabled = self.thrust_ctrl;
         t.tx_dropped = (self.counters.tx_log_dropped + self.counters.tx_other_dropped) as u32;
         t.rx_errors = self.counters.rx_decode_errors as u32;
         t.supervisor_bits = bits;

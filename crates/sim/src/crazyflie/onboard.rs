@@ -187,8 +187,7 @@ impl OnboardCore for crate::firmware::Firmware {
                 M::Cut => CoreMode::Cut,
             },
             controller: l.controller.wire(),
-            // The core's log has no flag for it; the vehicle tracks what it sent on port 10.
-            thrust_ctrl_enabled: true,
+            thrust_ctrl_enabled: l.thrust_controller,
             have_position: l.have_position,
             position_ned_m: l.position_ned_m,
             velocity_ned_m_s: l.velocity_ned_m_s,
@@ -214,8 +213,8 @@ impl OnboardCore for crate::firmware::Firmware {
             loc_estimate_ned_m: l.localization.target_ned_m,
             loc_range_m: l.localization.range_m,
             loc_neighbours: l.localization.neighbours,
-            computation_steps: 0,
-            rejected: 0,
+            computation_steps: l.computation_steps,
+            rejected: l.counters.rejected,
         }
     }
 }
