@@ -284,6 +284,11 @@ fn computation_params_start_the_cores_localization_and_its_packets_come_down() {
         "the UWB range reaches the core: {}",
         t.core.loc_range_m
     );
+    assert!(
+        t.core.computation_steps >= 90,
+        "{}",
+        t.core.computation_steps
+    );
 }
 
 #[test]
