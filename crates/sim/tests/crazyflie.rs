@@ -376,3 +376,29 @@ fn acc_and_gyro_logs_in_the_stock_axes() {
     assert!(t.acc_g[0].abs() < 0.05 && t.acc_g[1].abs() < 0.05);
     assert!(t.gyro_dps.iter().all(|w| w.abs() < 2.0), "{:?}", t.gyro_dps);
 }
+
+#[test]
+fn state_estimate_quaternion_matches_the_logged_yaw() {
+    let mut f = fleet(1, true);
+    // Turn in place to +0.6 rad (counter-clockwise seen from above) with the HLC.
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::Takeoff2 {
+            group_mask: GroupMask::ALL,
+            height_m: 0.5,
+            yaw_rad: 0.6,
+            use_current_yaw: false,
+            duration_s: 1.5,
+        }),
+    );
+    run(&mut f, 4000);
+    let t = *f.crazyflie(0).unwrap().telemetry();
+    let [x, y, z, w] = t.attitude_enu_quat.map(f64::from);
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    assert!((yaw - 0.6).abs() < 0.05, "quaternion yaw {yaw}");
+    assert!((f64::from(t.attitude_enu_deg[2]).to_radians() - 0.6).abs() < 0.05);
+    // And the truth agrees: NED yaw −0.6.
+    let truth_yaw = f.world().truth(0).unwrap().body.attitude.yaw();
+    assert!((truth_yaw + 0.6).abs() < 0.05, "{truth_yaw}");
+}

@@ -27,6 +27,8 @@ pub struct Telemetry {
     /// Roll, pitch, yaw (deg) with z up: roll right side down positive, pitch nose up
     /// positive, yaw counter-clockwise seen from above positive.
     pub attitude_enu_deg: [f32; 3],
+    /// The same attitude as a quaternion `[x, y, z, w]`, body FLU to world ENU.
+    pub attitude_enu_quat: [f32; 4],
     /// Setpoint the commander gives the core, ENU (m, deg).
     pub target_enu: [f32; 4],
     pub battery_v: f32,
@@ -83,6 +85,10 @@ pub static VARIABLES: &[LogVarDef] = &[
     v!("stateEstimate", "roll", F32, |t| t.attitude_enu_deg[0]),
     v!("stateEstimate", "pitch", F32, |t| t.attitude_enu_deg[1]),
     v!("stateEstimate", "yaw", F32, |t| t.attitude_enu_deg[2]),
+    v!("stateEstimate", "qx", F32, |t| t.attitude_enu_quat[0]),
+    v!("stateEstimate", "qy", F32, |t| t.attitude_enu_quat[1]),
+    v!("stateEstimate", "qz", F32, |t| t.attitude_enu_quat[2]),
+    v!("stateEstimate", "qw", F32, |t| t.attitude_enu_quat[3]),
     v!("stabilizer", "roll", F32, |t| t.attitude_enu_deg[0]),
     v!("stabilizer", "pitch", F32, |t| t.attitude_enu_deg[1]),
     v!("stabilizer", "yaw", F32, |t| t.attitude_enu_deg[2]),

@@ -671,6 +671,10 @@ impl Crazyflie {
         };
         t.velocity_enu_m_s = [v[0], -v[1], -v[2]];
         t.attitude_enu_deg = [a[0].to_degrees(), -a[1].to_degrees(), -a[2].to_degrees()];
+        // ENU/FLU is NED/FRD turned half a turn about x, on both sides of the rotation, which
+        // conjugates the quaternion by that turn: its y and z components flip.
+        let q = crate::Quat::from_euler(f64::from(a[0]), f64::from(a[1]), f64::from(a[2]));
+        t.attitude_enu_quat = [q.x as f32, -q.y as f32, -q.z as f32, q.w as f32];
         let tg = self.target.unwrap_or([0.0; 4]);
         t.target_enu = [
             tg[0] as f32,
