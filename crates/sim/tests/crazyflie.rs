@@ -1,0 +1,404 @@
+//! The CRTP side flying the C core: HLC and streamed setpoints in, the logged state out, all
+//! through the packet interface in virtual time.
+
+use crtp::generic::GenericSetpoint;
+use crtp::hlc::{GroupMask, HighLevel};
+use crtp::localization::Localization;
+use crtp::Message;
+use sim::crazyflie::{fleet::address_of, Fleet, FleetConfig};
+use sim::firmware::{Firmware, FirmwareConfig};
+use sim::{SimTime, WorldConfig};
+
+fn fleet(n: usize, mocap_feed: bool) -> Fleet {
+    Fleet::new(
+        FleetConfig {
+            world: WorldConfig {
+                vehicle_count: n,
+                seed: 3,
+                ..WorldConfig::default()
+            },
+            mocap_feed,
+            ..FleetConfig::default()
+        },
+        |i| {
+            Box::new(
+                Firmware::new(FirmwareConfig {
+                    address_id: (address_of(i) & 0xFF) as u8,
+                    ..FirmwareConfig::default()
+                })
+                .unwrap(),
+            )
+        },
+    )
+    .unwrap()
+}
+
+fn send(f: &mut Fleet, i: usize, m: Message) {
+    f.handle_uplink(i, &m.to_bytes().unwrap()).unwrap();
+}
+
+/// ENU position of vehicle `i` from the world's truth.
+fn enu(f: &Fleet, i: usize) -> [f64; 3] {
+    let p = f.world().truth(i).unwrap().body.position_ned_m;
+    [p.x, -p.y, -p.z]
+}
+
+fn run(f: &mut Fleet, until_ms: u64) {
+    while f.now() < SimTime::from_millis(until_ms) {
+        f.step().unwrap();
+        for i in 0..f.len() {
+            while f.poll_downlink(i).unwrap().is_some() {}
+        }
+    }
+}
+
+#[test]
+fn hlc_takeoff_go_to_land_with_the_c_core() {
+    let mut f = fleet(1, true);
+    let start = enu(&f, 0);
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::Takeoff2 {
+            group_mask: GroupMask::ALL,
+            height_m: 1.0,
+            yaw_rad: 0.0,
+            use_current_yaw: false,
+            duration_s: 2.0,
+        }),
+    );
+    run(&mut f, 4000);
+    let p = enu(&f, 0);
+    assert!((p[2] - 1.0).abs() < 0.1, "hover height {p:?}");
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::GoTo2 {
+            group_mask: GroupMask::ALL,
+            relative: false,
+            linear: false,
+            x_m: start[0] as f32 + 0.5,
+            y_m: start[1] as f32 + 0.5,
+            z_m: 0.8,
+            yaw_rad: 0.0,
+            duration_s: 2.0,
+        }),
+    );
+    run(&mut f, 7000);
+    let p = enu(&f, 0);
+    let goal = [start[0] + 0.5, start[1] + 0.5, 0.8];
+    let err =
+        ((p[0] - goal[0]).powi(2) + (p[1] - goal[1]).powi(2) + (p[2] - goal[2]).powi(2)).sqrt();
+    assert!(err < 0.1, "go-to error {err} at {p:?}");
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::Land2 {
+            group_mask: GroupMask::ALL,
+            height_m: 0.0,
+            yaw_rad: 0.0,
+            use_current_yaw: true,
+            duration_s: 2.0,
+        }),
+    );
+    run(&mut f, 11000);
+    assert!(f.world().truth(0).unwrap().grounded, "landed");
+    assert!(!f.crazyflie(0).unwrap().motors_enabled());
+}
+
+#[test]
+fn streamed_position_setpoints_with_external_positions_only() {
+    let mut f = fleet(1, false);
+    let start = enu(&f, 0);
+    let mut t = 0;
+    while t < 8000 {
+        // What a lab script does at 50 Hz: extpos from its own mocap, and a setpoint.
+        let p = enu(&f, 0);
+        send(
+            &mut f,
+            0,
+            Message::Localization(Localization::ExtPosition {
+                x_m: p[0] as f32,
+                y_m: p[1] as f32,
+                z_m: p[2] as f32,
+            }),
+        );
+        send(
+            &mut f,
+            0,
+            Message::GenericSetpoint(GenericSetpoint::Position {
+                x_m: start[0] as f32,
+                y_m: start[1] as f32,
+                z_m: 0.6,
+                yaw_deg: 0.0,
+            }),
+        );
+        t += 20;
+        run(&mut f, t);
+    }
+    let p = enu(&f, 0);
+    assert!((p[2] - 0.6).abs() < 0.1, "{p:?}");
+    let logged = f.crazyflie(0).unwrap().telemetry().position_enu_m;
+    assert!(
+        (f64::from(logged[2]) - p[2]).abs() < 0.05,
+        "stateEstimate follows extpos"
+    );
+}
+
+#[test]
+fn same_seed_same_packets_same_flight() {
+    let fly = || {
+        let mut f = fleet(2, true);
+        send(
+            &mut f,
+            1,
+            Message::HighLevel(HighLevel::Takeoff2 {
+                group_mask: GroupMask::ALL,
+                height_m: 0.5,
+                yaw_rad: 0.0,
+                use_current_yaw: false,
+                duration_s: 1.0,
+            }),
+        );
+        run(&mut f, 1500);
+        f.world().state_hash()
+    };
+    assert_eq!(fly(), fly());
+}
+
+#[test]
+fn one_broadcast_of_packed_positions_feeds_each_vehicle_its_own_item() {
+    use crtp::localization::PackedPosition;
+    let mut f = fleet(3, false);
+    let items = [
+        PackedPosition::from_m(0x01, [0.1, 0.2, 0.0]).unwrap(),
+        PackedPosition::from_m(0x03, [0.3, -0.4, 0.0]).unwrap(),
+    ];
+    let m = Message::Localization(Localization::ExtPositionPacked {
+        positions: items.into_iter().collect(),
+    });
+    f.broadcast(&m.to_bytes().unwrap());
+    run(&mut f, 10);
+    let est = |f: &Fleet, i| f.crazyflie(i).unwrap().telemetry().position_enu_m;
+    assert_eq!(est(&f, 0), [0.1, 0.2, 0.0]);
+    assert_eq!(est(&f, 2), [0.3, -0.4, 0.0]);
+    assert_eq!(est(&f, 1), [0.0; 3], "cf2 has no item");
+    // A broadcast is never answered.
+    assert!(f
+        .poll_downlink(0)
+        .unwrap()
+        .iter()
+        .all(|p| p.header.port != crtp::Port::LOCALIZATION));
+}
+
+#[test]
+fn controller_params_reach_the_c_core() {
+    use crtp::param::Param;
+    let mut f = fleet(1, true);
+    let id = f.crazyflie(0).unwrap().params().id("rfw.ctrlType").unwrap();
+    send(
+        &mut f,
+        0,
+        Message::Param(Param::Write {
+            id,
+            value: [2u8].into_iter().collect(),
+        }),
+    );
+    run(&mut f, 10);
+    assert_eq!(
+        f.crazyflie(0).unwrap().core().log().controller,
+        2,
+        "SGSF selected"
+    );
+    // Port 10 itself still goes straight to the core, which answers.
+    f.handle_uplink(0, &[0xA0, 0x00]).unwrap();
+    let mut replies = Vec::new();
+    while let Some(p) = f.poll_downlink(0).unwrap() {
+        replies.push(p);
+    }
+    let r = replies
+        .iter()
+        .find(|p| p.header.port == crtp::Port::CONTROLLER)
+        .expect("a port 10 reply");
+    assert_eq!(r.payload.as_slice(), &[0x00, 0x02]);
+}
+
+#[test]
+fn computation_params_start_the_cores_localization_and_its_packets_come_down() {
+    use crtp::param::Param;
+    let mut f = Fleet::new(
+        FleetConfig {
+            world: WorldConfig {
+                vehicle_count: 2,
+                seed: 5,
+                uwb: Some(sim::UwbConfig {
+                    target_position_ned_m: sim::Vec3::new(1.0, 1.0, -0.5),
+                    ..sim::UwbConfig::default()
+                }),
+                ..WorldConfig::default()
+            },
+            ..FleetConfig::default()
+        },
+        |i| {
+            Box::new(
+                Firmware::new(FirmwareConfig {
+                    address_id: (address_of(i) & 0xFF) as u8,
+                    agent: sim::crazyflie::fleet::agent_of(i),
+                    tdma_slot: sim::crazyflie::fleet::tdma_slot_of(i),
+                    ..FirmwareConfig::default()
+                })
+                .unwrap(),
+            )
+        },
+    )
+    .unwrap();
+    assert_eq!(f.crazyflie(1).unwrap().params().get("comp.agent"), 1.0);
+    let id = f.crazyflie(0).unwrap().params().id("comp.enable").unwrap();
+    send(
+        &mut f,
+        0,
+        Message::Param(Param::Write {
+            id,
+            value: [1u8].into_iter().collect(),
+        }),
+    );
+    let mut computation = 0;
+    while f.now() < SimTime::from_millis(1000) {
+        f.step().unwrap();
+        // Keep the link alive, as cflib's pings do.
+        f.handle_uplink(0, &[0xFF]).unwrap();
+        while let Some(p) = f.poll_downlink(0).unwrap() {
+            if p.header.port == crtp::Port::COMPUTATION && p.header.channel == crtp::Channel::C1 {
+                computation += 1;
+            }
+        }
+        while f.poll_downlink(1).unwrap().is_some() {}
+    }
+    assert!(
+        (90..=110).contains(&computation),
+        "100 Hz computation packets: {computation}"
+    );
+    let t = f.crazyflie(0).unwrap().telemetry();
+    assert!(
+        t.core.loc_range_m > 1.0,
+        "the UWB range reaches the core: {}",
+        t.core.loc_range_m
+    );
+    assert!(
+        t.core.computation_steps >= 90,
+        "{}",
+        t.core.computation_steps
+    );
+}
+
+#[test]
+fn radio_mode_log_data_rides_on_acks_with_safelink() {
+    use crtp::log::{Log, LogVariable};
+    use crtp::value::LogType;
+    use crtp::Direction;
+    let mut f = fleet(1, true);
+    assert_eq!(
+        f.exchange(0, &[0xFF, 0x05, 0x01])
+            .unwrap()
+            .payload
+            .as_deref(),
+        Some(&[0xFF, 0x05, 0x01][..])
+    );
+    // A host with Safelink: bit 3 = up, bit 2 = down, toggled per acked / accepted packet.
+    let (mut up, mut down) = (0u8, 0u8);
+    let mut rx = Vec::new();
+    let mut send_radio = |f: &mut Fleet, bytes: &[u8], rx: &mut Vec<Message>| {
+        let mut b = bytes.to_vec();
+        b[0] = (b[0] & 0xF3) | (up << 3) | (down << 2);
+        let ack = f.exchange(0, &b).unwrap();
+        up ^= 1;
+        if let Some(p) = ack.payload {
+            if (p[0] >> 2) & 1 == down {
+                down ^= 1;
+                if p[0] & 0xF3 != 0xF3 {
+                    let mut q = p.to_vec();
+                    q[0] &= 0xF3;
+                    rx.push(Message::decode(Direction::Downlink, &q).unwrap());
+                }
+            }
+        }
+    };
+    let z = sim::crazyflie::logging::var_id("stateEstimate.z").unwrap();
+    let create = Message::Log(Log::CreateBlockV2 {
+        block_id: 1,
+        variables: [LogVariable::toc(z, LogType::F32)].into_iter().collect(),
+        trailing: Default::default(),
+    });
+    send_radio(&mut f, &create.to_bytes().unwrap(), &mut rx);
+    let start = Message::Log(Log::StartBlock {
+        block_id: 1,
+        period_ms: 10,
+    });
+    send_radio(&mut f, &start.to_bytes().unwrap(), &mut rx);
+    // Poll with null packets every 2 ms for one second.
+    while f.now() < SimTime::from_millis(1000) {
+        f.step().unwrap();
+        f.step().unwrap();
+        send_radio(&mut f, &[0xFF], &mut rx);
+    }
+    let data = rx
+        .iter()
+        .filter(|m| matches!(m, Message::Log(Log::Data { .. })))
+        .count();
+    assert!((95..=100).contains(&data), "{data} log packets in 1 s");
+    let c = f.crazyflie(0).unwrap().counters();
+    assert_eq!((c.tx_log_dropped, c.rx_duplicates), (0, 0));
+}
+
+#[test]
+fn a_direct_port_10_select_keeps_the_mirroring_params_true() {
+    let mut f = fleet(1, true);
+    // Port 10 ch 0 select SGSF, ch 2 thrust controller off.
+    f.handle_uplink(0, &[0xA0, 0x01, 0x02]).unwrap();
+    f.handle_uplink(0, &[0xA2, 0x00]).unwrap();
+    run(&mut f, 10);
+    let cf = f.crazyflie(0).unwrap();
+    assert_eq!(cf.params().get("rfw.ctrlType"), 2.0);
+    assert_eq!(cf.params().get("rfw.thrustCtrl"), 0.0);
+    assert!(!cf.telemetry().core.thrust_ctrl_enabled);
+}
+
+#[test]
+fn acc_and_gyro_logs_in_the_stock_axes() {
+    let mut f = fleet(1, true);
+    run(&mut f, 200);
+    let t = *f.crazyflie(0).unwrap().telemetry();
+    assert!(
+        (t.acc_g[2] - 1.0).abs() < 0.05,
+        "+1 g up at rest: {:?}",
+        t.acc_g
+    );
+    assert!(t.acc_g[0].abs() < 0.05 && t.acc_g[1].abs() < 0.05);
+    assert!(t.gyro_dps.iter().all(|w| w.abs() < 2.0), "{:?}", t.gyro_dps);
+}
+
+#[test]
+fn state_estimate_quaternion_matches_the_logged_yaw() {
+    let mut f = fleet(1, true);
+    // Turn in place to +0.6 rad (counter-clockwise seen from above) with the HLC.
+    send(
+        &mut f,
+        0,
+        Message::HighLevel(HighLevel::Takeoff2 {
+            group_mask: GroupMask::ALL,
+            height_m: 0.5,
+            yaw_rad: 0.6,
+            use_current_yaw: false,
+            duration_s: 1.5,
+        }),
+    );
+    run(&mut f, 4000);
+    let t = *f.crazyflie(0).unwrap().telemetry();
+    let [x, y, z, w] = t.attitude_enu_quat.map(f64::from);
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    assert!((yaw - 0.6).abs() < 0.05, "quaternion yaw {yaw}");
+    assert!((f64::from(t.attitude_enu_deg[2]).to_radians() - 0.6).abs() < 0.05);
+    // And the truth agrees: NED yaw −0.6.
+    let truth_yaw = f.world().truth(0).unwrap().body.attitude.yaw();
+    assert!((truth_yaw + 0.6).abs() < 0.05, "{truth_yaw}");
+}
