@@ -12,7 +12,6 @@
 //! The loop paces the sans-IO [`sim::crazyflie::Fleet`] against the wall clock (`--speed` ×
 //! real time); this binary is the only place with a clock, sockets or signals. Each vehicle's
 //! position data comes from the sim's motion-capture model unless `--no-mocap-feed`.
-#![allow(unsafe_code)] // only for the POSIX signal mask and sigwait in `shutdown_signal`
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
@@ -132,7 +131,7 @@ fn main() -> Result<()> {
     }
     let mut peers: Vec<Option<SocketAddr>> = vec![None; fleet.len()];
     let (stop_tx, stop_rx) = mpsc::sync_channel::<()>(1);
-    shutdown_signal(stop_tx);
+    shutdown_signal(stop_tx)?;
     eprintln!("cfsim: running at {}x real time; Ctrl-C stops", args.speed);
 
     let start = Instant::now();
@@ -206,24 +205,12 @@ fn main() -> Result<()> {
     Ok(())
 }
 
-/// Blocks SIGINT and SIGTERM in every thread and waits for them on a dedicated one, which
-/// tells the loop through `stop`. (Called before any other thread starts, so the mask is
-/// inherited by all of them.)
-fn shutdown_signal(stop: mpsc::SyncSender<()>) {
-    // SAFETY: sigset_t is plain data initialised by sigemptyset before use; the calls only
-    // read and write that local set and this thread's signal mask.
-    let set = unsafe {
-        let mut set: libc::sigset_t = core::mem::zeroed();
-        libc::sigemptyset(&mut set);
-        libc::sigaddset(&mut set, libc::SIGINT);
-        libc::sigaddset(&mut set, libc::SIGTERM);
-        libc::pthread_sigmask(libc::SIG_BLOCK, &set, core::ptr::null_mut());
-        set
-    };
-    std::thread::spawn(move || {
-        let mut sig: libc::c_int = 0;
-        // SAFETY: `set` is a valid, initialised signal set owned by this closure.
-        unsafe { libc::sigwait(&set, &mut sig) };
+/// SIGINT and SIGTERM tell the loop to stop through `stop` (the `ctrlc` crate's handler thread;
+/// its `termination` feature adds SIGTERM). A second signal while stopping is ignored.
+fn shutdown_signal(stop: mpsc::SyncSender<()>) -> anyhow::Result<()> {
+    ctrlc::set_handler(move || {
+        // Full means a stop is already pending: nothing more to say.
         let _ = stop.try_send(());
-    });
+    })?;
+    Ok(())
 }
