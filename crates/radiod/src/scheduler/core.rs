@@ -35,7 +35,7 @@
 //!
 //! # Positions
 //! A CF's [`PositionFormat`] decides the bytes. Packed formats (`StockPacked`: 4 per packet;
-//! `StockPosePacked`: 2) are broadcast when the radio can broadcast and at least two CFs share
+//! `StockPosePacked`: 2; `ThesisPacked`: 3, port 12 ch 2 with yaw) are broadcast when the radio can broadcast and at least two CFs share
 //! channel, rate and format (and their address low bytes, which key the items, are distinct);
 //! otherwise (also for every CF whose low byte another CF in the group shares: it would take
 //! that CF's item as its own) the CF gets unicast (ext position / ext pose / thesis port 12). A group is sent
@@ -120,6 +120,9 @@ pub enum PositionFormat {
     StockPosePacked,
     /// Thesis port 12 ch 0, always unicast.
     ThesisUnicast,
+    /// Thesis port 12 ch 2, 3 positions with yaw per packet (broadcast), port 12 ch 0 for
+    /// unicast (docs/protocol.md).
+    ThesisPacked,
 }
 
 impl PositionFormat {
@@ -128,6 +131,7 @@ impl PositionFormat {
             PositionFormat::StockPacked => Some(PackedFormat::ExtPosition),
             PositionFormat::StockPosePacked => Some(PackedFormat::ExtPose),
             PositionFormat::ThesisUnicast => None,
+            PositionFormat::ThesisPacked => Some(PackedFormat::ThesisPosition),
         }
     }
 }
@@ -137,6 +141,8 @@ impl PositionFormat {
 pub enum PackedFormat {
     ExtPosition,
     ExtPose,
+    /// Port 12 ch 2: `{id, x, y, z, yaw}` items of 9 bytes.
+    ThesisPosition,
 }
 
 impl PackedFormat {
@@ -144,6 +150,7 @@ impl PackedFormat {
         match self {
             PackedFormat::ExtPosition => crtp::localization::MAX_PACKED_POSITIONS,
             PackedFormat::ExtPose => crtp::localization::MAX_PACKED_POSES,
+            PackedFormat::ThesisPosition => crtp::thesis::MAX_PACKED_POSITIONS,
         }
     }
 
@@ -152,6 +159,7 @@ impl PackedFormat {
         match self {
             PackedFormat::ExtPosition => 1 + 7 * n,
             PackedFormat::ExtPose => 2 + 11 * n,
+            PackedFormat::ThesisPosition => 1 + 9 * n,
         }
     }
 
@@ -188,6 +196,27 @@ impl PackedFormat {
                     return (None, bad);
                 }
                 Localization::ExtPosePacked { poses }
+            }
+            PackedFormat::ThesisPosition => {
+                let items = items
+                    .iter()
+                    .filter_map(|(id, p)| {
+                        let r =
+                            crtp::thesis::PackedPosition::from_si(*id, [p.x, p.y, p.z], p.yaw).ok();
+                        bad += usize::from(r.is_none());
+                        r
+                    })
+                    .take(crtp::thesis::MAX_PACKED_POSITIONS)
+                    .collect::<ArrayVec<_, { crtp::thesis::MAX_PACKED_POSITIONS }>>();
+                if items.is_empty() {
+                    return (None, bad);
+                }
+                return (
+                    Message::ThesisCommander(ThesisCommander::PositionPacked { items })
+                        .to_bytes()
+                        .ok(),
+                    bad,
+                );
             }
         };
         (Message::Localization(msg).to_bytes().ok(), bad)
@@ -1804,12 +1833,14 @@ fn checked_frame(packet: &[u8]) -> Result<Frame, CoreError> {
 
 fn encode_unicast_position(format: PositionFormat, p: &Position) -> Option<Frame> {
     let m = match format {
-        PositionFormat::ThesisUnicast => Message::ThesisCommander(ThesisCommander::PositionData {
-            x_m: p.x,
-            y_m: p.y,
-            z_m: p.z,
-            yaw_rad: p.yaw,
-        }),
+        PositionFormat::ThesisUnicast | PositionFormat::ThesisPacked => {
+            Message::ThesisCommander(ThesisCommander::PositionData {
+                x_m: p.x,
+                y_m: p.y,
+                z_m: p.z,
+                yaw_rad: p.yaw,
+            })
+        }
         PositionFormat::StockPacked => Message::Localization(Localization::ExtPosition {
             x_m: p.x,
             y_m: p.y,

@@ -407,6 +407,49 @@ fn poses_pack_two_per_packet() {
 }
 
 #[test]
+fn thesis_positions_pack_three_per_packet() {
+    // Four CFs: items spread evenly over two packets (2 + 2, 19 bytes each, so they pair).
+    let mut h = Harness::new(CoreConfig::default());
+    for i in 1..=4 {
+        h.add(i, target(80, i as u8), |c| {
+            c.position_format = PositionFormat::ThesisPacked
+        });
+    }
+    settle(&mut h);
+    for i in 1..=4 {
+        h.core
+            .set_position(h.now, CfId(i), pos(0.2, h.now))
+            .unwrap();
+    }
+    h.step(ms(100));
+    // Port 12 ch 2 header, 1 + 9 × 2 bytes.
+    assert!(
+        matches!(&h.log[0].1, Kind::Pair(a, b) if a.len() == 19 && b.len() == 19 && a[0] & 0xF3 == 0xC2),
+        "{:?}",
+        h.log[0]
+    );
+    // Three CFs fit one packet of 1 + 27 bytes.
+    let mut h = Harness::new(CoreConfig::default());
+    for i in 1..=3 {
+        h.add(i, target(80, i as u8), |c| {
+            c.position_format = PositionFormat::ThesisPacked
+        });
+    }
+    settle(&mut h);
+    for i in 1..=3 {
+        h.core
+            .set_position(h.now, CfId(i), pos(0.2, h.now))
+            .unwrap();
+    }
+    h.step(ms(100));
+    assert!(
+        matches!(&h.log[0].1, Kind::Broadcast(a) if a.len() == 28),
+        "{:?}",
+        h.log[0]
+    );
+}
+
+#[test]
 fn unicast_fallback_when_alone_or_broadcast_unsupported() {
     // Alone on its channel: unicast ext position (ch 0) even though the format is packed.
     let mut h = Harness::new(CoreConfig::default());
