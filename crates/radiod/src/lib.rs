@@ -30,6 +30,9 @@
 )]
 
 pub mod config;
+pub mod mocap;
 pub mod radio;
 pub mod record;
 pub mod scheduler;
+#[cfg(feature = "sim")]
+pub mod sim_fleet;

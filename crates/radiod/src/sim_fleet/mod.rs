@@ -1,0 +1,316 @@
+//! The simulated fleet behind simulated radios: `radiod --sim N` and the virtual-time tests.
+//!
+//! ```text
+//!  SchedulerHandle ─▶ scheduler task ─▶ SimRadio (charges air time with tokio::time::sleep)
+//!                                          │ SimAir
+//!                                          ▼
+//!                                       FleetAir ──┐  (one per radio)
+//!  driver task (every 2 ms) ───────────────────────┼──▶ Arc<Mutex<SimWorld>>
+//!  mocap::sim task (every 10 ms) ──────────────────┘     sim::crazyflie::Fleet (C core)
+//!        └──▶ SchedulerHandle::set_positions
+//! ```
+//!
+//! - [`world`]: the shared [`SimWorld`], its virtual-time stepping (bounded catch-up, resync),
+//!   the driver that keeps it moving while the radios are idle, and the setpoint gate.
+//! - [`air`]: [`FleetAir`], the [`crate::radio::sim::SimAir`] that puts each radio's packets
+//!   on the simulated air (addresses, channels, rates).
+//! - [`SimFleet::start`]: everything wired together the way [`crate::config::Config::sim`]
+//!   lays the fleet out: `cf1..cfN` (`sim://k` is vehicle `k − 1`, address
+//!   `sim::crazyflie::fleet::address_of(k − 1)`), four per simulated radio, each radio on
+//!   its own channel.
+//!
+//! Everything runs on tokio's clock, so under `#[tokio::test(start_paused = true)]` a flight of
+//! seconds takes the CPU time of its physics and nothing else, and the same seed gives the same
+//! world, bit for bit (see the determinism test).
+
+pub mod air;
+pub mod world;
+
+#[cfg(test)]
+mod tests;
+
+use std::time::Duration;
+
+use crtp::uri::{Address, DataRate, RadioChannel, Uri};
+use sim::crazyflie::fleet::{address_of, agent_of, tdma_slot_of};
+use sim::crazyflie::{Fleet, FleetConfig, NullCore, OnboardCore};
+use sim::firmware::{Firmware, FirmwareConfig};
+use sim::{Profile, WorldConfig};
+use tokio_util::sync::CancellationToken;
+
+pub use self::air::FleetAir;
+pub use self::world::{
+    spawn_driver, AdvanceError, GatedCore, SetpointGate, SharedWorld, SimWorld, SimWorldStats,
+    VehicleAir, DRIVER_TICK, GROUND_SETPOINT_HOLD, MAX_CATCH_UP,
+};
+use crate::config::Config;
+use crate::mocap::sim::{MocapTarget, SimMocapConfig, SimMocapError, SimMocapStats};
+use crate::radio::sim::{LinkModel, SimDongle, SimRadio, SimRadioConfig};
+use crate::radio::Target;
+use crate::scheduler::{
+    CfConfig, CfId, DownlinkReceiver, HandleError, PositionFormat, SchedulerConfig, SchedulerExit,
+    SchedulerHandle,
+};
+
+/// Channel of simulated radio 0; radio `r` is on `SIM_BASE_CHANNEL + 2r` (wrapping below 126),
+/// so that one radio's broadcasts do not reach another radio's Crazyflies.
+pub const SIM_BASE_CHANNEL: u8 = 80;
+
+/// Why the simulated fleet would not start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SimFleetError {
+    #[error("building the simulated world: {0}")]
+    World(#[from] sim::ConfigError),
+    #[error("the firmware core would not start: {0}")]
+    Firmware(String),
+    #[error("Crazyflie {name}: {what}")]
+    Layout { name: String, what: &'static str },
+    #[error("adding a Crazyflie to its scheduler: {0}")]
+    Scheduler(#[from] HandleError),
+    #[error(transparent)]
+    Mocap(#[from] SimMocapError),
+}
+
+/// How to build the simulated fleet.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimFleetConfig {
+    pub count: usize,
+    pub seed: u64,
+    pub profile: Profile,
+    pub dongle: SimDongle,
+    /// Loss on every radio link (after the dongle's retries).
+    pub link: LinkModel,
+    /// How each CF wants its positions (thesis packed broadcast by default).
+    pub position_format: PositionFormat,
+    pub mocap: SimMocapConfig,
+    pub driver_tick: Duration,
+    pub scheduler: SchedulerConfig,
+    /// The world, but for `vehicle_count`, `seed` and `profile`, which come from above.
+    pub world: WorldConfig,
+}
+
+impl SimFleetConfig {
+    pub fn new(count: usize, seed: u64, profile: Profile, dongle: SimDongle) -> SimFleetConfig {
+        SimFleetConfig {
+            count,
+            seed,
+            profile,
+            dongle,
+            link: LinkModel::default(),
+            position_format: PositionFormat::ThesisPacked,
+            mocap: SimMocapConfig::default(),
+            driver_tick: DRIVER_TICK,
+            scheduler: SchedulerConfig::default(),
+            world: WorldConfig::default(),
+        }
+    }
+}
+
+/// One simulated Crazyflie as radiod sees it.
+#[derive(Debug)]
+pub struct SimCf {
+    /// `cf1`..`cfN`, also its mocap body and its vehicle name in the world.
+    pub name: String,
+    /// Index in the world (`SimWorld::fleet().crazyflie(vehicle)`).
+    pub vehicle: usize,
+    /// Index into [`SimFleet::handles`].
+    pub scheduler: usize,
+    pub id: CfId,
+    pub target: Target,
+    /// Its downlink (a bounded drop-oldest ring in the scheduler; see `scheduler::task`).
+    pub downlink: DownlinkReceiver,
+}
+
+/// The running simulated fleet.
+#[derive(Debug)]
+pub struct SimFleet {
+    /// One scheduler per simulated radio.
+    pub handles: Vec<SchedulerHandle>,
+    pub cfs: Vec<SimCf>,
+    pub world: SharedWorld,
+    pub schedulers: Vec<tokio::task::JoinHandle<SchedulerExit>>,
+    pub driver: tokio::task::JoinHandle<()>,
+    pub mocap: tokio::task::JoinHandle<SimMocapStats>,
+}
+
+impl SimFleet {
+    /// `count` Crazyflies with the C core, `profile` physics and `seed`, behind simulated
+    /// `dongle`s (four CFs per radio), with thesis packed positions from the simulated mocap
+    /// at 100 Hz. Everything stops when `shutdown` is cancelled.
+    pub async fn start(
+        count: usize,
+        seed: u64,
+        profile: Profile,
+        dongle: SimDongle,
+        shutdown: CancellationToken,
+    ) -> Result<SimFleet, SimFleetError> {
+        Self::start_with(SimFleetConfig::new(count, seed, profile, dongle), shutdown).await
+    }
+
+    pub async fn start_with(
+        cfg: SimFleetConfig,
+        shutdown: CancellationToken,
+    ) -> Result<SimFleet, SimFleetError> {
+        let layout = Config::sim(cfg.count);
+        let radio_names: Vec<&str> = layout.radios.iter().map(|r| r.name.as_str()).collect();
+
+        // Where each vehicle listens, from the layout: sim://k is vehicle k-1.
+        let mut cfs = Vec::with_capacity(layout.crazyflies.len());
+        for c in &layout.crazyflies {
+            let layout_err = |what| SimFleetError::Layout {
+                name: c.name.clone(),
+                what,
+            };
+            let Uri::Sim(k) = c.uri else {
+                return Err(layout_err("not a sim:// Crazyflie"));
+            };
+            let vehicle = usize::try_from(k)
+                .ok()
+                .and_then(|k| k.checked_sub(1))
+                .ok_or_else(|| layout_err("sim:// numbers start at 1"))?;
+            let radio = c
+                .radio
+                .as_deref()
+                .and_then(|r| radio_names.iter().position(|n| *n == r))
+                .ok_or_else(|| layout_err("no simulated radio"))?;
+            let step = u8::try_from(radio % 23).unwrap_or(0) * 2;
+            let channel = RadioChannel::new(SIM_BASE_CHANNEL.saturating_add(step))
+                .ok_or_else(|| layout_err("no radio channel"))?;
+            let address =
+                Address::new(address_of(vehicle)).ok_or_else(|| layout_err("no radio address"))?;
+            let target = Target {
+                channel,
+                rate: DataRate::Rate2M,
+                address,
+            };
+            cfs.push((c.name.clone(), vehicle, radio, target));
+        }
+
+        // The world, with the C core behind a setpoint gate in every vehicle.
+        let world_cfg = WorldConfig {
+            vehicle_count: cfg.count,
+            seed: cfg.seed,
+            profile: cfg.profile,
+            ..cfg.world
+        };
+        let gates: Vec<_> = (0..cfg.count)
+            .map(|_| std::sync::Arc::new(SetpointGate::default()))
+            .collect();
+        let mut build_error = None;
+        let fleet = Fleet::new(
+            FleetConfig {
+                world: world_cfg,
+                // radiod's mocap source feeds the positions, over the radio.
+                mocap_feed: false,
+                ..FleetConfig::default()
+            },
+            |i| {
+                let gate = gates.get(i).cloned().unwrap_or_default();
+                let core: Box<dyn OnboardCore> = match Firmware::new(FirmwareConfig {
+                    address_id: (address_of(i) & 0xFF) as u8,
+                    agent: agent_of(i),
+                    tdma_slot: tdma_slot_of(i),
+                    ..FirmwareConfig::default()
+                }) {
+                    Ok(fw) => Box::new(GatedCore::new(fw, gate)),
+                    Err(e) => {
+                        build_error.get_or_insert(e.to_string());
+                        Box::new(NullCore::default())
+                    }
+                };
+                core
+            },
+        )?;
+        if let Some(e) = build_error {
+            return Err(SimFleetError::Firmware(e));
+        }
+        let mut air = vec![
+            VehicleAir {
+                address: Address::DEFAULT,
+                channel: RadioChannel::CRAZYFLIE_FACTORY,
+                rate: DataRate::Rate2M,
+            };
+            fleet.len()
+        ];
+        for (_, v, _, t) in &cfs {
+            if let Some(a) = air.get_mut(*v) {
+                *a = VehicleAir {
+                    address: t.address,
+                    channel: t.channel,
+                    rate: t.rate,
+                };
+            }
+        }
+        let world = SimWorld::new(fleet, air, gates).into_shared();
+
+        let driver = spawn_driver(world.clone(), cfg.driver_tick, shutdown.child_token());
+        let mut handles = Vec::with_capacity(radio_names.len());
+        let mut schedulers = Vec::with_capacity(radio_names.len());
+        for r in 0..radio_names.len() {
+            let air = FleetAir::new(world.clone());
+            let radio = SimRadio::new(
+                SimRadioConfig {
+                    dongle: cfg.dongle,
+                    // A distinct loss stream per radio, all from the one seed.
+                    seed: cfg.seed ^ (0x5EED_0000 + r as u64),
+                    default_link: cfg.link,
+                    ..SimRadioConfig::default()
+                },
+                Box::new(air),
+            );
+            let (h, j) = crate::scheduler::spawn(radio, cfg.scheduler, shutdown.child_token());
+            handles.push(h);
+            schedulers.push(j);
+        }
+
+        let mut out = Vec::with_capacity(cfs.len());
+        let mut targets = Vec::with_capacity(cfs.len());
+        for (n, (name, vehicle, radio, target)) in cfs.into_iter().enumerate() {
+            let id = CfId(u32::try_from(n).unwrap_or(u32::MAX));
+            let Some(h) = handles.get(radio) else {
+                continue;
+            };
+            let mut c = CfConfig::new(target);
+            c.position_format = cfg.position_format;
+            let downlink = h.add_cf(id, c).await?;
+            targets.push(MocapTarget {
+                body: name.clone(),
+                scheduler: radio,
+                cf: id,
+            });
+            out.push(SimCf {
+                name,
+                vehicle,
+                scheduler: radio,
+                id,
+                target,
+                downlink,
+            });
+        }
+        let mocap = crate::mocap::sim::spawn(
+            world.clone(),
+            handles.clone(),
+            targets,
+            cfg.mocap,
+            shutdown.child_token(),
+        )?;
+        Ok(SimFleet {
+            handles,
+            cfs: out,
+            world,
+            schedulers,
+            driver,
+            mocap,
+        })
+    }
+
+    /// The CF named `name`.
+    pub fn cf(&self, name: &str) -> Option<&SimCf> {
+        self.cfs.iter().find(|c| c.name == name)
+    }
+
+    /// The scheduler that carries `cf`.
+    pub fn handle_of(&self, cf: &SimCf) -> Option<&SchedulerHandle> {
+        self.handles.get(cf.scheduler)
+    }
+}

@@ -1,0 +1,237 @@
+//! The simulated fleet end to end, in virtual time: radio, scheduler, the sim's CRTP side and
+//! the C core, with positions from the simulated mocap.
+
+use std::time::Duration;
+
+use crtp::thesis::{Controller, ControllerType, ThesisCommander};
+use crtp::{Direction, Message};
+use sim::params::THESIS_240MAH;
+use tokio_util::sync::CancellationToken;
+
+use super::world::lock;
+use super::*;
+use crate::scheduler::{ReplyMatcher, RequestOptions};
+
+fn ms(n: u64) -> Duration {
+    Duration::from_millis(n)
+}
+
+async fn start(n: usize, seed: u64) -> (SimFleet, CancellationToken) {
+    let shutdown = CancellationToken::new();
+    let f = SimFleet::start(n, seed, THESIS_240MAH, SimDongle::Pa, shutdown.clone())
+        .await
+        .unwrap();
+    (f, shutdown)
+}
+
+fn encode(m: Message) -> Vec<u8> {
+    m.to_bytes().unwrap().to_vec()
+}
+
+/// A port-10 request through the scheduler, its reply decoded.
+async fn request(f: &SimFleet, cf: &SimCf, m: Controller) -> Controller {
+    let bytes = encode(Message::Controller(m));
+    let matcher = ReplyMatcher::echo_prefix(&bytes, 1).unwrap();
+    let reply = f
+        .handle_of(cf)
+        .unwrap()
+        .request(cf.id, &bytes, matcher, RequestOptions::default())
+        .await
+        .unwrap();
+    match Message::decode(Direction::Downlink, &reply).unwrap() {
+        Message::Controller(c) => c,
+        other => panic!("not a controller reply: {other:?}"),
+    }
+}
+
+fn setpoint(xyz: [f32; 3], base_thrust: u16) -> Vec<u8> {
+    encode(Message::ThesisCommander(ThesisCommander::Setpoint {
+        x_m: xyz[0],
+        y_m: xyz[1],
+        z_m: xyz[2],
+        yaw_rad: 0.0,
+        base_thrust,
+        reset_controllers: false,
+        reserved_flags: 0,
+    }))
+}
+
+/// True position (NED) of vehicle `v`.
+fn truth(f: &SimFleet, v: usize) -> [f64; 3] {
+    let p = lock(&f.world)
+        .fleet()
+        .world()
+        .truth(v)
+        .unwrap()
+        .body
+        .position_ned_m;
+    [p.x, p.y, p.z]
+}
+
+/// Table 4.1 on every CF at once: thrust controller on (port 10 ch 2), then base thrust 19000
+/// for 1 s, 54000 until 0.3 m above the start, then 50000, setpoint `height` above the start.
+/// Returns the setpoints (NED).
+async fn takeoff(f: &SimFleet, height: f64) -> Vec<[f32; 3]> {
+    let mut sps = Vec::new();
+    for cf in &f.cfs {
+        let r = request(f, cf, Controller::ThrustControl { enable: true }).await;
+        assert!(
+            matches!(r, Controller::ThrustControlReply { enable: true, .. }),
+            "{r:?}"
+        );
+        let p = truth(f, cf.vehicle);
+        sps.push([p[0] as f32, p[1] as f32, (p[2] - height) as f32]);
+    }
+    let starts: Vec<f64> = f.cfs.iter().map(|c| truth(f, c.vehicle)[2]).collect();
+    let set_all = |thrusts: &[u16]| {
+        for ((cf, sp), t) in f.cfs.iter().zip(&sps).zip(thrusts) {
+            f.handle_of(cf)
+                .unwrap()
+                .set_setpoint(cf.id, &setpoint(*sp, *t))
+                .unwrap();
+        }
+    };
+    let n = f.cfs.len();
+    set_all(&vec![19000; n]);
+    tokio::time::sleep(ms(1000)).await;
+    let mut thrust = vec![54000; n];
+    set_all(&thrust);
+    // 0.3 m up or 3 s, whichever first; each CF switches on its own.
+    for _ in 0..300 {
+        tokio::time::sleep(ms(10)).await;
+        let mut changed = false;
+        for (k, cf) in f.cfs.iter().enumerate() {
+            if thrust[k] == 54000 && starts[k] - truth(f, cf.vehicle)[2] >= 0.3 {
+                thrust[k] = 50000;
+                changed = true;
+            }
+        }
+        if changed {
+            set_all(&thrust);
+        }
+        if thrust.iter().all(|t| *t == 50000) {
+            break;
+        }
+    }
+    assert!(thrust.iter().all(|t| *t == 50000), "did not climb 0.3 m");
+    sps
+}
+
+/// Largest distance from each CF to its setpoint, sampled every 50 ms over `over`.
+async fn worst_error(f: &SimFleet, sps: &[[f32; 3]], over: Duration) -> f64 {
+    let mut worst: f64 = 0.0;
+    let steps = over.as_millis() / 50;
+    for _ in 0..steps {
+        tokio::time::sleep(ms(50)).await;
+        for (cf, sp) in f.cfs.iter().zip(sps) {
+            let p = truth(f, cf.vehicle);
+            let d = ((p[0] - f64::from(sp[0])).powi(2)
+                + (p[1] - f64::from(sp[1])).powi(2)
+                + (p[2] - f64::from(sp[2])).powi(2))
+            .sqrt();
+            worst = worst.max(d);
+        }
+    }
+    worst
+}
+
+#[tokio::test(start_paused = true)]
+async fn positions_reach_the_core_at_100_hz() {
+    let (f, shutdown) = start(1, 7).await;
+    tokio::time::sleep(ms(2000)).await;
+    let cf = &f.cfs[0];
+    let stats = f.handles[0].stats_now().await.unwrap();
+    let s = &stats.cfs[&cf.id];
+    // 2 s at 100 Hz, less the model's 1 % dropouts and the first frame's latency.
+    assert!(
+        (185..=201).contains(&s.positions_sent),
+        "{}",
+        s.positions_sent
+    );
+    // Alone on its radio: unicast port 12 ch 0.
+    assert_eq!(s.positions_unicast, s.positions_sent);
+    let w = lock(&f.world);
+    let log = w.fleet().crazyflie(0).unwrap().core().log();
+    assert!(log.have_position);
+    let t = w.fleet().world().truth(0).unwrap().body.position_ned_m;
+    let p = log.position_ned_m;
+    let d = ((f64::from(p[0]) - t.x).powi(2)
+        + (f64::from(p[1]) - t.y).powi(2)
+        + (f64::from(p[2]) - t.z).powi(2))
+    .sqrt();
+    assert!(d < 0.01, "core position {p:?}, truth {t:?}");
+    assert!(w.fleet().crazyflie(0).unwrap().counters().rx_packets >= 185);
+    drop(w);
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn port_10_request_gets_the_c_core_reply() {
+    let (f, shutdown) = start(1, 7).await;
+    let r = request(&f, &f.cfs[0], Controller::TypeQuery {}).await;
+    assert_eq!(
+        r,
+        Controller::TypeReply {
+            controller: ControllerType::Pid
+        }
+    );
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn thesis_takeoff_climbs_and_hovers() {
+    let (f, shutdown) = start(1, 3).await;
+    let sps = takeoff(&f, 0.5).await;
+    // Table 4.1's final 50000 is above this profile's hover thrust: the vehicle overshoots
+    // (to about 1.1 m) and the core's z integrator brings it down to the setpoint in about
+    // 15 s (virtual: the whole test takes well under a second of CPU).
+    tokio::time::sleep(ms(16_000)).await;
+    let worst = worst_error(&f, &sps, ms(3000)).await;
+    assert!(worst < 0.05, "hover error {worst} m");
+    // The emulation's own (thrust 0) setpoints were kept away from the core while flying.
+    assert!(lock(&f.world).gate(0).unwrap().dropped() > 0);
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn four_on_one_radio_hover_on_packed_broadcast_positions() {
+    let (f, shutdown) = start(4, 11).await;
+    assert_eq!(f.handles.len(), 1);
+    let sps = takeoff(&f, 0.5).await;
+    // Table 4.1's final 50000 is above this profile's hover thrust: the vehicle overshoots
+    // (to about 1.1 m) and the core's z integrator brings it down to the setpoint in about
+    // 15 s (virtual: the whole test takes well under a second of CPU).
+    tokio::time::sleep(ms(16_000)).await;
+    let worst = worst_error(&f, &sps, ms(3000)).await;
+    assert!(worst < 0.05, "hover error {worst} m");
+    let stats = f.handles[0].stats_now().await.unwrap();
+    for cf in &f.cfs {
+        let s = &stats.cfs[&cf.id];
+        assert!(
+            s.positions_broadcast > 0 && s.positions_broadcast >= 10 * s.positions_unicast,
+            "{cf:?}: {s:?}"
+        );
+    }
+    shutdown.cancel();
+}
+
+async fn run_scenario(seed: u64) -> u64 {
+    let (f, shutdown) = start(2, seed).await;
+    let _ = takeoff(&f, 0.4).await;
+    tokio::time::sleep(ms(1000)).await;
+    let h = lock(&f.world).state_hash();
+    shutdown.cancel();
+    for j in f.schedulers {
+        let _ = j.await;
+    }
+    h
+}
+
+#[tokio::test(start_paused = true)]
+async fn same_seed_same_world() {
+    let a = run_scenario(5).await;
+    let b = run_scenario(5).await;
+    let c = run_scenario(6).await;
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+}

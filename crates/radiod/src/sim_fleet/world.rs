@@ -1,0 +1,375 @@
+//! [`SimWorld`]: the one simulated fleet every simulated radio of a run shares, on tokio's clock.
+//!
+//! # Virtual time
+//! The world's clock is tokio's, measured from the [`SimWorld`]'s creation (its `epoch`). Time
+//! only moves forward when something calls [`SimWorld::advance_to`] with a later time; then the
+//! world is stepped (1 ms steps by default) while `world_time + dt <= t`. Three callers do:
+//! - every simulated radio, before each exchange or broadcast ([`super::FleetAir`]), so the
+//!   packet meets the vehicle at the time the radio says it went out;
+//! - the [`driver`](spawn_driver), a small tokio task that ticks every few milliseconds, so
+//!   time-based behaviour on board (watchdogs, log blocks, the control loop itself) goes on
+//!   while every radio is idle;
+//! - the simulated mocap source, so the frames it reads are current.
+//!
+//! Under `#[tokio::test(start_paused = true)]` all three run in virtual time, and the run is a
+//! function of the seed and the order of the calls, which tokio's paused clock makes
+//! deterministic on a current-thread runtime.
+//!
+//! # Bounded catch-up
+//! One call steps at most [`MAX_CATCH_UP`] of simulated time, so a call's latency stays
+//! predictable (a radio exchange must not stall for seconds of physics). If `t` is further
+//! ahead than that (the runtime was starved, or a test jumped the clock by minutes), the world
+//! steps the maximum and then **resyncs**: the rest of the gap is added to a lag that is
+//! subtracted from every later target, the resync is counted and logged, and the caller gets
+//! [`AdvanceError::Resynced`]. Simulated time never jumps (physics can't skip), it just falls
+//! behind tokio's clock by the skipped amount.
+//!
+//! # Why the world is stepped here and not by `Fleet::step`
+//! `Fleet::step` drains each vehicle's mocap frames from the world and hands them to the
+//! vehicle. Here the ground station (radiod) is the mocap forwarder, as on the real system, so
+//! the frames must reach radiod's mocap source instead: [`SimWorld::step`] is `Fleet::step`
+//! with the frames also kept in a latest-wins slot per vehicle (the fleet is built with
+//! `mocap_feed = false`, so the vehicle only takes the yaw from them, as the sim's own docs say).
+//!
+//! # The setpoint gate
+//! The sim's stock-firmware emulation streams its own port-12 setpoints to the core at 100 Hz
+//! (base thrust 0 when no stock setpoint source is active). On the thesis firmware nothing but
+//! the ground feeds the core's port 12 ch 1, so while the ground streams thesis setpoints the
+//! emulation's must not reach the core, or they would cut the motors every 10 ms.
+//! [`GatedCore`] wraps each vehicle's core: a port-12 ch-1 packet that [`super::FleetAir`]
+//! delivers marks the ground as the setpoint source for [`GROUND_SETPOINT_HOLD`]; inside that
+//! window the emulation's own setpoints are dropped (and counted). After it, the emulation
+//! takes over again, which with no stock source means motors off: the same failsafe as a
+//! lost link.
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Duration;
+
+use crtp::uri::{Address, DataRate, RadioChannel};
+use sim::crazyflie::{CoreLog, CoreReply, Fleet, OnboardCore, Payload};
+use sim::{ImuSample, MocapFrame, SimTime, WorldError};
+use tokio_util::sync::CancellationToken;
+
+/// Most simulated time one [`SimWorld::advance_to`] call steps (see the module docs).
+pub const MAX_CATCH_UP: Duration = Duration::from_secs(10);
+
+/// How long one ground port-12 setpoint keeps the ground the vehicle's setpoint source: the
+/// stock commander's level-out watchdog (500 ms), five times the scheduler's default setpoint
+/// keepalive, so a streaming ground never loses the core to the emulation.
+pub const GROUND_SETPOINT_HOLD: Duration = Duration::from_millis(500);
+
+/// Where one vehicle listens on the air.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct VehicleAir {
+    pub address: Address,
+    pub channel: RadioChannel,
+    pub rate: DataRate,
+}
+
+/// Why [`SimWorld::advance_to`] did not reach its target.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum AdvanceError {
+    /// More than [`MAX_CATCH_UP`] behind: stepped the maximum, the rest became lag.
+    #[error("the simulated world was {behind:?} behind; stepped {MAX_CATCH_UP:?} and resynced")]
+    Resynced { behind: Duration },
+    /// The physics failed (a vehicle diverged); the world no longer steps.
+    #[error("the simulated world stopped: {0}")]
+    World(WorldError),
+}
+
+/// Counters of the shared world.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct SimWorldStats {
+    pub steps: u64,
+    pub resyncs: u64,
+    /// Simulated time skipped by resyncs in total.
+    pub lag: Duration,
+    /// Mocap frames overwritten in their slot before the mocap source read them.
+    pub mocap_superseded: u64,
+    /// Uplinks nobody acked: unknown address, or wrong channel or rate.
+    pub uplinks_unanswered: u64,
+    /// Broadcast deliveries (packet × vehicle that heard it).
+    pub broadcast_deliveries: u64,
+}
+
+/// Shared between one vehicle's [`GatedCore`] and the [`super::FleetAir`]s that feed it. Only
+/// touched under the [`SimWorld`] mutex; atomics only because the core must be `Send` and the
+/// gate is shared.
+#[derive(Debug, Default)]
+pub struct SetpointGate {
+    /// Set by the air around the delivery of a ground port-12 ch-1 packet.
+    from_ground: AtomicBool,
+    /// Simulated ns until which the ground owns the setpoint.
+    ground_until_ns: AtomicU64,
+    /// Emulation setpoints dropped because the ground owned the setpoint.
+    dropped: AtomicU64,
+}
+
+impl SetpointGate {
+    pub(super) fn set_from_ground(&self, on: bool) {
+        self.from_ground.store(on, Ordering::Relaxed);
+    }
+
+    /// Emulation setpoints dropped so far.
+    pub fn dropped(&self) -> u64 {
+        self.dropped.load(Ordering::Relaxed)
+    }
+}
+
+/// A vehicle's on-board core behind the [`SetpointGate`] (module docs).
+pub struct GatedCore<C> {
+    inner: C,
+    gate: Arc<SetpointGate>,
+}
+
+impl<C> core::fmt::Debug for GatedCore<C> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("GatedCore")
+            .field("gate", &self.gate)
+            .finish_non_exhaustive()
+    }
+}
+
+impl<C> GatedCore<C> {
+    pub fn new(inner: C, gate: Arc<SetpointGate>) -> GatedCore<C> {
+        GatedCore { inner, gate }
+    }
+}
+
+impl<C: OnboardCore> OnboardCore for GatedCore<C> {
+    fn handle_packet(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply {
+        if port == 12 && channel == 1 {
+            let hold = u64::try_from(GROUND_SETPOINT_HOLD.as_nanos()).unwrap_or(u64::MAX);
+            if self.gate.from_ground.load(Ordering::Relaxed) {
+                self.gate
+                    .ground_until_ns
+                    .store(now.as_nanos().saturating_add(hold), Ordering::Relaxed);
+            } else if now.as_nanos() < self.gate.ground_until_ns.load(Ordering::Relaxed) {
+                self.gate.dropped.fetch_add(1, Ordering::Relaxed);
+                return CoreReply::default();
+            }
+        }
+        self.inner.handle_packet(now, port, channel, payload)
+    }
+
+    fn step_500hz(&mut self, now: SimTime, imu: &ImuSample, battery_v: f32) -> [u16; 4] {
+        self.inner.step_500hz(now, imu, battery_v)
+    }
+
+    fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
+        self.inner.computation_step(now)
+    }
+
+    fn set_range(&mut self, now: SimTime, range_m: f32) {
+        self.inner.set_range(now, range_m);
+    }
+
+    fn log(&self) -> CoreLog {
+        self.inner.log()
+    }
+}
+
+/// The shared simulated fleet (module docs). Use through [`SharedWorld`].
+#[derive(Debug)]
+pub struct SimWorld {
+    fleet: Fleet,
+    air: Vec<VehicleAir>,
+    gates: Vec<Arc<SetpointGate>>,
+    /// Latest-wins: one frame per vehicle; an unread frame is overwritten (counted).
+    mocap: Vec<Option<MocapFrame>>,
+    epoch: tokio::time::Instant,
+    lag: Duration,
+    stats: SimWorldStats,
+    failed: Option<WorldError>,
+}
+
+/// What the radios, the driver and the mocap source hold. A `std` mutex: no lock is held
+/// across an `.await`, and every critical section is a bounded amount of stepping.
+pub type SharedWorld = Arc<Mutex<SimWorld>>;
+
+/// Lock, ignoring poison: a panic elsewhere must not take the world down with it (the state
+/// is consistent between steps, which is the only place a panic could not happen anyway).
+pub fn lock(world: &SharedWorld) -> std::sync::MutexGuard<'_, SimWorld> {
+    world.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+impl SimWorld {
+    /// `fleet` must have been built with `mocap_feed = false` and cores wrapped in
+    /// [`GatedCore`]s over `gates` (one per vehicle, same order); `air` says where each
+    /// vehicle listens. The epoch is now.
+    pub fn new(fleet: Fleet, air: Vec<VehicleAir>, gates: Vec<Arc<SetpointGate>>) -> SimWorld {
+        let n = fleet.len();
+        SimWorld {
+            fleet,
+            air,
+            gates,
+            mocap: vec![None; n],
+            epoch: tokio::time::Instant::now(),
+            lag: Duration::ZERO,
+            stats: SimWorldStats::default(),
+            failed: None,
+        }
+    }
+
+    pub fn into_shared(self) -> SharedWorld {
+        Arc::new(Mutex::new(self))
+    }
+
+    pub fn fleet(&self) -> &Fleet {
+        &self.fleet
+    }
+
+    /// For tests and scenarios (placing vehicles, reading counters); stepping only through
+    /// [`SimWorld::advance_to`].
+    pub fn fleet_mut(&mut self) -> &mut Fleet {
+        &mut self.fleet
+    }
+
+    pub fn air(&self) -> &[VehicleAir] {
+        &self.air
+    }
+
+    pub fn gate(&self, index: usize) -> Option<&SetpointGate> {
+        self.gates.get(index).map(|g| g.as_ref())
+    }
+
+    pub fn stats(&self) -> SimWorldStats {
+        self.stats
+    }
+
+    /// The tokio instant simulated time 0 corresponds to (plus the resync lag).
+    pub fn epoch(&self) -> tokio::time::Instant {
+        self.epoch
+    }
+
+    /// Tokio's clock since the epoch.
+    pub fn elapsed(&self) -> Duration {
+        tokio::time::Instant::now().saturating_duration_since(self.epoch)
+    }
+
+    /// The world's time on tokio's clock since the epoch (simulated time plus the lag).
+    pub fn now(&self) -> Duration {
+        Duration::from_nanos(self.fleet.now().as_nanos()) + self.lag
+    }
+
+    /// The vehicle at `address`, if any.
+    pub fn vehicle_at(&self, address: Address) -> Option<usize> {
+        self.air.iter().position(|a| a.address == address)
+    }
+
+    /// The world's bit-exact state hash (`sim::World::state_hash`).
+    pub fn state_hash(&self) -> u64 {
+        self.fleet.world().state_hash()
+    }
+
+    /// The latest mocap frame of `index` not yet taken.
+    pub fn take_mocap(&mut self, index: usize) -> Option<MocapFrame> {
+        self.mocap.get_mut(index).and_then(Option::take)
+    }
+
+    /// Step until the world's time reaches `t` (tokio's clock since the epoch), at most
+    /// [`MAX_CATCH_UP`] per call. Returns the number of steps.
+    pub fn advance_to(&mut self, t: Duration) -> Result<u64, AdvanceError> {
+        if let Some(e) = &self.failed {
+            return Err(AdvanceError::World(e.clone()));
+        }
+        let dt = self.fleet.world().dt_ns().max(1);
+        let target = u64::try_from(t.saturating_sub(self.lag).as_nanos()).unwrap_or(u64::MAX);
+        let budget = u64::try_from(MAX_CATCH_UP.as_nanos()).unwrap_or(u64::MAX) / dt;
+        let mut steps = 0;
+        while self.fleet.now().as_nanos().saturating_add(dt) <= target {
+            if steps >= budget {
+                let behind = Duration::from_nanos(target - self.fleet.now().as_nanos());
+                self.lag += behind;
+                self.stats.lag = self.lag;
+                self.stats.resyncs += 1;
+                tracing::warn!(?behind, "simulated world fell behind the clock; resynced");
+                return Err(AdvanceError::Resynced { behind });
+            }
+            if let Err(e) = self.step() {
+                tracing::error!(error = %e, "simulated world stopped");
+                self.failed = Some(e.clone());
+                return Err(AdvanceError::World(e));
+            }
+            steps += 1;
+        }
+        Ok(steps)
+    }
+
+    /// `Fleet::step`, with the mocap frames also kept for radiod's mocap source (module docs).
+    fn step(&mut self) -> Result<(), WorldError> {
+        let stepped = self.fleet.world_mut().step();
+        self.stats.steps += 1;
+        let now = self.fleet.now();
+        for i in 0..self.fleet.len() {
+            let imu = self.fleet.world_mut().poll_imu(i)?;
+            while let Some(frame) = self.fleet.world_mut().poll_mocap(i)? {
+                self.fleet
+                    .crazyflie_mut(i)?
+                    .handle_mocap(now, &frame, false);
+                if let Some(slot) = self.mocap.get_mut(i) {
+                    if slot.replace(frame).is_some() {
+                        self.stats.mocap_superseded += 1;
+                    }
+                }
+            }
+            if let Some(r) = self.fleet.world_mut().poll_uwb(i)? {
+                self.fleet
+                    .crazyflie_mut(i)?
+                    .set_range(now, r.range_m as f32);
+            }
+            let truth = self.fleet.world().truth(i)?;
+            let p = truth.body.position_ned_m;
+            let cf = self.fleet.crazyflie_mut(i)?;
+            cf.set_truth_ned([p.x, p.y, p.z]);
+            if let Some(m) = cf.step(now, imu.as_ref(), truth.battery_voltage_v as f32) {
+                self.fleet.world_mut().set_motor_commands(i, m)?;
+            }
+        }
+        stepped.map(|_| ())
+    }
+
+    pub(super) fn note_unanswered(&mut self) {
+        self.stats.uplinks_unanswered += 1;
+    }
+
+    pub(super) fn note_broadcast_delivery(&mut self) {
+        self.stats.broadcast_deliveries += 1;
+    }
+
+    pub(super) fn gate_arc(&self, index: usize) -> Option<&Arc<SetpointGate>> {
+        self.gates.get(index)
+    }
+}
+
+/// The default driver tick: 2 ms of (virtual) time, two world steps, well under the 10 ms
+/// of a mocap frame or a setpoint.
+pub const DRIVER_TICK: Duration = Duration::from_millis(2);
+
+/// Keep the world moving while the radios are idle (module docs): every `tick` of tokio's
+/// clock, advance the world to now. Stops when `shutdown` is cancelled. A tick missed because
+/// the runtime was busy is not replayed (`Delay`): the next one catches the world up anyway.
+pub fn spawn_driver(
+    world: SharedWorld,
+    tick: Duration,
+    shutdown: CancellationToken,
+) -> tokio::task::JoinHandle<()> {
+    let tick = tick.max(Duration::from_millis(1));
+    tokio::spawn(async move {
+        let mut interval = tokio::time::interval(tick);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                () = shutdown.cancelled() => break,
+                _ = interval.tick() => {
+                    let mut w = lock(&world);
+                    let t = w.elapsed();
+                    // Errors are logged and counted where they happen; a stopped world stays
+                    // stopped, and the driver keeps running so shutdown stays orderly.
+                    let _ = w.advance_to(t);
+                }
+            }
+        }
+    })
+}
