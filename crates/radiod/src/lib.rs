@@ -7,8 +7,11 @@
 //! rusb, owned by a [`radio::RadioThread`]), a fake dongle ([`radio::fake`]) for tests, and a
 //! simulated radio in virtual time ([`radio::sim`]); the per-radio scheduler ([`scheduler`]):
 //! a sans-IO core that decides every radio's air time, and the tokio task and handle around
-//! it; and the run recorder ([`record`]: one self-describing MCAP file per run, written by an
-//! actor behind a bounded, drop-counting queue).
+//! it; the run recorder ([`record`]: one self-describing MCAP file per run, written by an
+//! actor behind a bounded, drop-counting queue); mocap sources ([`mocap`]: today the simulated
+//! one); and, behind the default-on `sim` cargo feature, the simulated fleet ([`sim_fleet`]:
+//! `sim::crazyflie::Fleet` with the C core behind the simulated radio, all in tokio's virtual
+//! time).
 //!
 //! # Invariants
 //! - Only radiod links tokio and rusb; `crtp` stays sans-IO, and all Crazyradio framing comes

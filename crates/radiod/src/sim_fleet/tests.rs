@@ -235,3 +235,171 @@ async fn same_seed_same_world() {
     assert_eq!(a, b);
     assert_ne!(a, c);
 }
+
+// ---------------------------------------------------------------------------------------------
+// The pieces on their own.
+
+mod unit {
+    use std::sync::Arc;
+    use std::time::Duration;
+
+    use crtp::uri::{Address, DataRate, RadioChannel};
+    use sim::crazyflie::fleet::address_of;
+    use sim::crazyflie::{Fleet, FleetConfig, NullCore, OnboardCore};
+    use sim::firmware::{Firmware, FirmwareConfig};
+    use sim::{SimTime, WorldConfig};
+
+    use super::super::world::lock;
+    use super::super::*;
+    use crate::radio::sim::SimAir;
+
+    fn fleet(n: usize, seed: u64) -> Fleet {
+        Fleet::new(
+            FleetConfig {
+                world: WorldConfig {
+                    vehicle_count: n,
+                    seed,
+                    ..WorldConfig::default()
+                },
+                mocap_feed: false,
+                ..FleetConfig::default()
+            },
+            |i| -> Box<dyn OnboardCore> {
+                Box::new(
+                    Firmware::new(FirmwareConfig {
+                        address_id: (address_of(i) & 0xFF) as u8,
+                        ..FirmwareConfig::default()
+                    })
+                    .unwrap(),
+                )
+            },
+        )
+        .unwrap()
+    }
+
+    fn ch(n: u8) -> RadioChannel {
+        RadioChannel::new(n).unwrap()
+    }
+
+    /// Vehicle 0 on channel 80, vehicle 1 on 82, both 2M.
+    fn world(n: usize) -> SharedWorld {
+        let f = fleet(n, 1);
+        let air = (0..n)
+            .map(|i| VehicleAir {
+                address: Address::new(address_of(i)).unwrap(),
+                channel: ch(80 + 2 * (i as u8 % 2)),
+                rate: DataRate::Rate2M,
+            })
+            .collect();
+        let gates = (0..n).map(|_| Arc::new(SetpointGate::default())).collect();
+        SimWorld::new(f, air, gates).into_shared()
+    }
+
+    fn addr(i: usize) -> Address {
+        Address::new(address_of(i)).unwrap()
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn uplinks_honour_address_channel_and_rate() {
+        let w = world(2);
+        let mut air = FleetAir::new(w.clone());
+        let t = Duration::from_millis(5);
+        let null = [0xFFu8];
+        assert!(air
+            .uplink(t, addr(0), ch(80), DataRate::Rate2M, &null)
+            .is_some());
+        assert!(air
+            .uplink(t, addr(1), ch(82), DataRate::Rate2M, &null)
+            .is_some());
+        // Wrong channel, wrong rate, nobody at the address.
+        assert!(air
+            .uplink(t, addr(0), ch(82), DataRate::Rate2M, &null)
+            .is_none());
+        assert!(air
+            .uplink(t, addr(0), ch(80), DataRate::Rate1M, &null)
+            .is_none());
+        assert!(air
+            .uplink(t, Address::DEFAULT, ch(80), DataRate::Rate2M, &null)
+            .is_none());
+        let g = lock(&w);
+        assert_eq!(g.stats().uplinks_unanswered, 3);
+        // The world was stepped to the radio's time before the packet met the vehicle.
+        assert_eq!(g.fleet().now(), SimTime::from_millis(5));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn broadcasts_reach_the_channel_and_the_loss_model_decides() {
+        let w = world(4);
+        let mut air = FleetAir::new(w.clone());
+        // Vehicles 0 and 2 are on channel 80; the loss model drops vehicle 2's copy.
+        let packet = [0xF3u8, 0x00];
+        air.broadcast(
+            Duration::from_millis(1),
+            ch(80),
+            DataRate::Rate2M,
+            &packet,
+            &mut |a| a != addr(2),
+        );
+        let g = lock(&w);
+        let heard: Vec<u64> = (0..4)
+            .map(|i| g.fleet().crazyflie(i).unwrap().counters().rx_broadcasts)
+            .collect();
+        assert_eq!(heard, [1, 0, 0, 0]);
+        assert_eq!(g.stats().broadcast_deliveries, 1);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn catch_up_is_bounded_and_resyncs() {
+        let w = world(1);
+        let mut g = lock(&w);
+        assert_eq!(g.advance_to(Duration::from_millis(20)), Ok(20));
+        // 25 s: 10 s are stepped, the rest (14.98 s) becomes lag.
+        let r = g.advance_to(Duration::from_secs(25));
+        assert_eq!(
+            r,
+            Err(AdvanceError::Resynced {
+                behind: Duration::from_millis(14_980)
+            })
+        );
+        assert_eq!(g.fleet().now(), SimTime::from_millis(10_020));
+        assert_eq!(g.now(), Duration::from_secs(25));
+        assert_eq!(g.stats().resyncs, 1);
+        // From there on the world follows the clock again, offset by the lag.
+        assert_eq!(g.advance_to(Duration::from_millis(25_005)), Ok(5));
+        // Going backwards steps nothing.
+        assert_eq!(g.advance_to(Duration::from_secs(1)), Ok(0));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn stepping_matches_fleet_step_bit_for_bit() {
+        let w = world(2);
+        let mut reference = fleet(2, 1);
+        lock(&w).advance_to(Duration::from_millis(700)).unwrap();
+        reference.run_until(SimTime::from_millis(700)).unwrap();
+        assert_eq!(lock(&w).state_hash(), reference.world().state_hash());
+        // And the mocap frames were kept for radiod instead of being lost.
+        assert!(lock(&w).take_mocap(0).is_some());
+        assert!(lock(&w).take_mocap(0).is_none());
+    }
+
+    #[test]
+    fn the_gate_keeps_the_emulations_setpoints_from_a_ground_driven_core() {
+        let gate = Arc::new(SetpointGate::default());
+        let mut core = GatedCore::new(NullCore::default(), gate.clone());
+        let sp = [0u8; 19];
+        let t = |ms| SimTime::from_millis(ms);
+        // Nobody on the ground: the emulation's setpoints pass.
+        core.handle_packet(t(0), 12, 1, &sp);
+        // The ground's setpoint takes the core for GROUND_SETPOINT_HOLD.
+        gate.set_from_ground(true);
+        core.handle_packet(t(10), 12, 1, &sp);
+        gate.set_from_ground(false);
+        core.handle_packet(t(20), 12, 1, &sp);
+        core.handle_packet(t(20), 12, 0, &sp[..16]);
+        assert_eq!(gate.dropped(), 1);
+        // After the hold the emulation has the core again.
+        core.handle_packet(t(10 + 500), 12, 1, &sp);
+        assert_eq!(gate.dropped(), 1);
+        assert_eq!(core.log(), Default::default());
+    }
+}

@@ -27,7 +27,7 @@
 //! # Why the world is stepped here and not by `Fleet::step`
 //! `Fleet::step` drains each vehicle's mocap frames from the world and hands them to the
 //! vehicle. Here the ground station (radiod) is the mocap forwarder, as on the real system, so
-//! the frames must reach radiod's mocap source instead: [`SimWorld::step`] is `Fleet::step`
+//! the frames must reach radiod's mocap source instead: the world's own step is `Fleet::step`
 //! with the frames also kept in a latest-wins slot per vehicle (the fleet is built with
 //! `mocap_feed = false`, so the vehicle only takes the yaw from them, as the sim's own docs say).
 //!
