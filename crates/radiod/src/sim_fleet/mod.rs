@@ -44,7 +44,7 @@ pub use self::world::{
     VehicleAir, DRIVER_TICK, GROUND_SETPOINT_HOLD, MAX_CATCH_UP,
 };
 use crate::config::Config;
-use crate::mocap::sim::{MocapTarget, SimMocapConfig, SimMocapError, SimMocapStats};
+use crate::mocap::sim::{FrameMap, MocapTarget, SimMocapConfig, SimMocapError, SimMocapStats};
 use crate::radio::sim::{LinkModel, SimDongle, SimRadio, SimRadioConfig};
 use crate::radio::Target;
 use crate::scheduler::{
@@ -82,6 +82,8 @@ pub struct SimFleetConfig {
     pub link: LinkModel,
     /// How each CF wants its positions (thesis packed broadcast by default).
     pub position_format: PositionFormat,
+    /// The mocap source's rate. Its `frame` is overridden from `position_format` (NED for the
+    /// thesis formats, ENU for the stock ones), so the two cannot disagree.
     pub mocap: SimMocapConfig,
     pub driver_tick: Duration,
     pub scheduler: SchedulerConfig,
@@ -291,7 +293,10 @@ impl SimFleet {
             world.clone(),
             handles.clone(),
             targets,
-            cfg.mocap,
+            SimMocapConfig {
+                frame: frame_for(cfg.position_format),
+                ..cfg.mocap
+            },
             shutdown.child_token(),
         )?;
         Ok(SimFleet {
@@ -312,5 +317,27 @@ impl SimFleet {
     /// The scheduler that carries `cf`.
     pub fn handle_of(&self, cf: &SimCf) -> Option<&SchedulerHandle> {
         self.handles.get(cf.scheduler)
+    }
+
+    /// Cancel `shutdown` (the token given to `start`) and wait for every task; returns how
+    /// each scheduler stopped.
+    pub async fn stop(self, shutdown: &CancellationToken) -> Vec<Option<SchedulerExit>> {
+        shutdown.cancel();
+        let mut exits = Vec::with_capacity(self.schedulers.len());
+        for j in self.schedulers {
+            exits.push(j.await.ok());
+        }
+        // A task that panicked has nothing more to report; its panic was already printed.
+        let _ = self.driver.await;
+        let _ = self.mocap.await;
+        exits
+    }
+}
+
+/// The frame the firmware behind `format` wants its positions in (the sim world is NED).
+pub fn frame_for(format: PositionFormat) -> FrameMap {
+    match format {
+        PositionFormat::ThesisUnicast | PositionFormat::ThesisPacked => FrameMap::Identity,
+        PositionFormat::StockPacked | PositionFormat::StockPosePacked => FrameMap::NedToEnu,
     }
 }

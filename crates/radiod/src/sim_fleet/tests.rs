@@ -215,6 +215,49 @@ async fn four_on_one_radio_hover_on_packed_broadcast_positions() {
     shutdown.cancel();
 }
 
+fn core_error(f: &SimFleet, v: usize) -> f64 {
+    let w = lock(&f.world);
+    let log = w.fleet().crazyflie(v).unwrap().core().log();
+    assert!(log.have_position);
+    let t = w.fleet().world().truth(v).unwrap().body.position_ned_m;
+    let p = log.position_ned_m.map(f64::from);
+    ((p[0] - t.x).powi(2) + (p[1] - t.y).powi(2) + (p[2] - t.z).powi(2)).sqrt()
+}
+
+#[tokio::test(start_paused = true)]
+async fn six_on_two_radios_each_on_its_own_channel() {
+    let (f, shutdown) = start(6, 2).await;
+    assert_eq!(f.handles.len(), 2);
+    let channels: Vec<u8> = f.cfs.iter().map(|c| c.target.channel.get()).collect();
+    assert_eq!(channels, [80, 80, 80, 80, 82, 82]);
+    tokio::time::sleep(ms(500)).await;
+    for cf in &f.cfs {
+        assert!(core_error(&f, cf.vehicle) < 0.01, "{}", cf.name);
+    }
+    let exits = f.stop(&shutdown).await;
+    assert_eq!(exits, vec![Some(SchedulerExit::Shutdown); 2]);
+}
+
+#[tokio::test(start_paused = true)]
+async fn stock_positions_are_sent_in_enu() {
+    // Stock packed positions (localization port, ENU): the sim's stock side turns them back
+    // into NED for the core, so the core's position matches the truth only if radiod's frame
+    // map was right.
+    let shutdown = CancellationToken::new();
+    let mut cfg = SimFleetConfig::new(4, 4, THESIS_240MAH, SimDongle::Cr2Inline);
+    cfg.position_format = PositionFormat::StockPacked;
+    let f = SimFleet::start_with(cfg, shutdown.clone()).await.unwrap();
+    tokio::time::sleep(ms(500)).await;
+    // Some vehicle of the 2 × 2 grid is off the x axis, so that a sign error in y shows.
+    assert!(f.cfs.iter().any(|c| truth(&f, c.vehicle)[1].abs() > 0.1));
+    for cf in &f.cfs {
+        assert!(core_error(&f, cf.vehicle) < 0.01, "{}", cf.name);
+    }
+    let stats = f.handles[0].stats_now().await.unwrap();
+    assert!(stats.cfs.values().all(|s| s.positions_broadcast > 0));
+    f.stop(&shutdown).await;
+}
+
 async fn run_scenario(seed: u64) -> u64 {
     let (f, shutdown) = start(2, seed).await;
     let _ = takeoff(&f, 0.4).await;
