@@ -40,7 +40,7 @@ use tokio_util::sync::CancellationToken;
 
 pub use self::air::FleetAir;
 pub use self::world::{
-    spawn_driver, AdvanceError, GatedCore, SetpointGate, SharedWorld, SimWorld, SimWorldStats,
+    AdvanceError, GatedCore, SetpointGate, SharedWorld, SimFleetDriver, SimWorld, SimWorldStats,
     VehicleAir, DRIVER_TICK, GROUND_SETPOINT_HOLD, MAX_CATCH_UP,
 };
 use crate::config::Config;
@@ -245,7 +245,10 @@ impl SimFleet {
         }
         let world = SimWorld::new(fleet, air, gates).into_shared();
 
-        let driver = spawn_driver(world.clone(), cfg.driver_tick, shutdown.child_token());
+        let driver = SimFleetDriver {
+            tick: cfg.driver_tick,
+        }
+        .spawn(world.clone(), shutdown.child_token());
         let mut handles = Vec::with_capacity(radio_names.len());
         let mut schedulers = Vec::with_capacity(radio_names.len());
         for r in 0..radio_names.len() {

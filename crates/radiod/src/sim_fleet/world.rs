@@ -6,7 +6,7 @@
 //! world is stepped (1 ms steps by default) while `world_time + dt <= t`. Three callers do:
 //! - every simulated radio, before each exchange or broadcast ([`super::FleetAir`]), so the
 //!   packet meets the vehicle at the time the radio says it went out;
-//! - the [`driver`](spawn_driver), a small tokio task that ticks every few milliseconds, so
+//! - the [`SimFleetDriver`], a small tokio task that ticks every few milliseconds, so
 //!   time-based behaviour on board (watchdogs, log blocks, the control loop itself) goes on
 //!   while every radio is idle;
 //! - the simulated mocap source, so the frames it reads are current.
@@ -30,6 +30,11 @@
 //! the frames must reach radiod's mocap source instead: the world's own step is `Fleet::step`
 //! with the frames also kept in a latest-wins slot per vehicle (the fleet is built with
 //! `mocap_feed = false`, so the vehicle only takes the yaw from them, as the sim's own docs say).
+//!
+//! # Queues
+//! One latest-wins mocap slot per vehicle (an unread frame is overwritten and counted in
+//! [`SimWorldStats::mocap_superseded`]). The vehicles' own TX queues are the sim's, bounded at
+//! `sim::crazyflie::TX_QUEUE_CAPACITY`. Nothing else here queues.
 //!
 //! # The setpoint gate
 //! The sim's stock-firmware emulation streams its own port-12 setpoints to the core at 100 Hz
@@ -347,17 +352,33 @@ impl SimWorld {
 /// of a mocap frame or a setpoint.
 pub const DRIVER_TICK: Duration = Duration::from_millis(2);
 
-/// Keep the world moving while the radios are idle (module docs): every `tick` of tokio's
-/// clock, advance the world to now. Stops when `shutdown` is cancelled. A tick missed because
-/// the runtime was busy is not replayed (`Delay`): the next one catches the world up anyway.
-pub fn spawn_driver(
-    world: SharedWorld,
-    tick: Duration,
-    shutdown: CancellationToken,
-) -> tokio::task::JoinHandle<()> {
-    let tick = tick.max(Duration::from_millis(1));
-    tokio::spawn(async move {
-        let mut interval = tokio::time::interval(tick);
+/// Keeps the world moving while the radios are idle (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SimFleetDriver {
+    /// How often the world is advanced to tokio's now (at least 1 ms, the world's step).
+    pub tick: Duration,
+}
+
+impl Default for SimFleetDriver {
+    fn default() -> Self {
+        SimFleetDriver { tick: DRIVER_TICK }
+    }
+}
+
+impl SimFleetDriver {
+    /// Every `tick` of tokio's clock, advance the world to now, until `shutdown` is
+    /// cancelled. A tick missed because the runtime was busy is not replayed (`Delay`): the
+    /// next one catches the world up anyway.
+    pub fn spawn(
+        self,
+        world: SharedWorld,
+        shutdown: CancellationToken,
+    ) -> tokio::task::JoinHandle<()> {
+        tokio::spawn(self.run(world, shutdown))
+    }
+
+    pub async fn run(self, world: SharedWorld, shutdown: CancellationToken) {
+        let mut interval = tokio::time::interval(self.tick.max(Duration::from_millis(1)));
         interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         loop {
             tokio::select! {
@@ -371,5 +392,5 @@ pub fn spawn_driver(
                 }
             }
         }
-    })
+    }
 }
