@@ -258,6 +258,37 @@ async fn stock_positions_are_sent_in_enu() {
     f.stop(&shutdown).await;
 }
 
+#[tokio::test(start_paused = true)]
+async fn hovers_through_a_lossy_link() {
+    // 10 % of packets lost on every link (broadcast copies per receiver too): positions and
+    // setpoints are latest-wins, so losing some costs freshness, not correctness.
+    let shutdown = CancellationToken::new();
+    let mut cfg = SimFleetConfig::new(4, 9, THESIS_240MAH, SimDongle::Pa);
+    cfg.link = LinkModel {
+        packet_loss: 0.1,
+        ack_loss: 0.05,
+    };
+    let f = SimFleet::start_with(cfg, shutdown.clone()).await.unwrap();
+    let sps = takeoff(&f, 0.5).await;
+    tokio::time::sleep(ms(16_000)).await;
+    let worst = worst_error(&f, &sps, ms(3000)).await;
+    assert!(worst < 0.05, "hover error {worst} m");
+    f.stop(&shutdown).await;
+}
+
+/// `radiod --sim N` runs the same code on the real clock.
+#[tokio::test]
+async fn runs_in_real_time_too() {
+    let (f, shutdown) = start(1, 1).await;
+    tokio::time::sleep(ms(300)).await;
+    let stats = f.handles[0].stats_now().await.unwrap();
+    let sent = stats.cfs[&f.cfs[0].id].positions_sent;
+    assert!(sent >= 10, "{sent}");
+    let now = lock(&f.world).fleet().now();
+    assert!(now >= sim::SimTime::from_millis(250), "{now}");
+    f.stop(&shutdown).await;
+}
+
 async fn run_scenario(seed: u64) -> u64 {
     let (f, shutdown) = start(2, seed).await;
     let _ = takeoff(&f, 0.4).await;
