@@ -40,13 +40,6 @@ impl FleetAir {
     }
 }
 
-/// Port 12 ch 1: the thesis setpoint, which the setpoint gate must see as the ground's.
-fn is_thesis_setpoint(bytes: &[u8]) -> bool {
-    bytes
-        .first()
-        .is_some_and(|&h| h >> 4 == 12 && h & 0x03 == 1)
-}
-
 impl SimAir for FleetAir {
     fn uplink(
         &mut self,
@@ -72,17 +65,7 @@ impl SimAir for FleetAir {
             w.note_unanswered();
             return None;
         }
-        let gate = is_thesis_setpoint(bytes)
-            .then(|| w.gate_arc(i).cloned())
-            .flatten();
-        if let Some(g) = &gate {
-            g.set_from_ground(true);
-        }
-        let ack = w.fleet_mut().exchange(i, bytes);
-        if let Some(g) = &gate {
-            g.set_from_ground(false);
-        }
-        match ack {
+        match w.fleet_mut().exchange(i, bytes) {
             // `None` is an empty ack: acked, nothing carried.
             Ok(a) => Some(a.payload.unwrap_or_default()),
             Err(_) => None,
@@ -100,7 +83,6 @@ impl SimAir for FleetAir {
         let mut w = lock(&self.world);
         let _ = w.advance_to(self.offset + now);
         let t = w.fleet().now();
-        let setpoint = is_thesis_setpoint(bytes);
         for i in 0..w.air().len() {
             let Some(a) = w.air().get(i).copied() else {
                 continue;
@@ -108,15 +90,8 @@ impl SimAir for FleetAir {
             if a.channel != channel || a.rate != rate || !reaches(a.address) {
                 continue;
             }
-            let gate = setpoint.then(|| w.gate_arc(i).cloned()).flatten();
-            if let Some(g) = &gate {
-                g.set_from_ground(true);
-            }
             if let Ok(cf) = w.fleet_mut().crazyflie_mut(i) {
                 cf.broadcast(t, bytes);
-            }
-            if let Some(g) = &gate {
-                g.set_from_ground(false);
             }
             w.note_broadcast_delivery();
         }

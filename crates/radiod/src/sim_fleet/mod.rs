@@ -11,7 +11,7 @@
 //! ```
 //!
 //! - [`world`]: the shared [`SimWorld`], its virtual-time stepping (bounded catch-up, resync),
-//!   the driver that keeps it moving while the radios are idle, and the setpoint gate.
+//!   and the driver that keeps it moving while the radios are idle.
 //! - [`air`]: [`FleetAir`], the [`crate::radio::sim::SimAir`] that puts each radio's packets
 //!   on the simulated air (addresses, channels, rates).
 //! - [`SimFleet::start`]: everything wired together the way [`crate::config::Config::sim`]
@@ -40,8 +40,8 @@ use tokio_util::sync::CancellationToken;
 
 pub use self::air::FleetAir;
 pub use self::world::{
-    AdvanceError, GatedCore, SetpointGate, SharedWorld, SimFleetDriver, SimWorld, SimWorldStats,
-    VehicleAir, DRIVER_TICK, GROUND_SETPOINT_HOLD, MAX_CATCH_UP,
+    AdvanceError, SharedWorld, SimFleetDriver, SimWorld, SimWorldStats, VehicleAir, DRIVER_TICK,
+    MAX_CATCH_UP,
 };
 use crate::config::Config;
 use crate::mocap::sim::{FrameMap, MocapTarget, SimMocapConfig, SimMocapError, SimMocapStats};
@@ -188,16 +188,13 @@ impl SimFleet {
             cfs.push((c.name.clone(), vehicle, radio, target));
         }
 
-        // The world, with the C core behind a setpoint gate in every vehicle.
+        // The world, with the C core in every vehicle.
         let world_cfg = WorldConfig {
             vehicle_count: cfg.count,
             seed: cfg.seed,
             profile: cfg.profile,
             ..cfg.world
         };
-        let gates: Vec<_> = (0..cfg.count)
-            .map(|_| std::sync::Arc::new(SetpointGate::default()))
-            .collect();
         let mut build_error = None;
         let fleet = Fleet::new(
             FleetConfig {
@@ -207,14 +204,13 @@ impl SimFleet {
                 ..FleetConfig::default()
             },
             |i| {
-                let gate = gates.get(i).cloned().unwrap_or_default();
                 let core: Box<dyn OnboardCore> = match Firmware::new(FirmwareConfig {
                     address_id: (address_of(i) & 0xFF) as u8,
                     agent: agent_of(i),
                     tdma_slot: tdma_slot_of(i),
                     ..FirmwareConfig::default()
                 }) {
-                    Ok(fw) => Box::new(GatedCore::new(fw, gate)),
+                    Ok(fw) => Box::new(fw),
                     Err(e) => {
                         build_error.get_or_insert(e.to_string());
                         Box::new(NullCore::default())
@@ -243,7 +239,7 @@ impl SimFleet {
                 };
             }
         }
-        let world = SimWorld::new(fleet, air, gates).into_shared();
+        let world = SimWorld::new(fleet, air).into_shared();
 
         let driver = SimFleetDriver {
             tick: cfg.driver_tick,

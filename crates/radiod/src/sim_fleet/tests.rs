@@ -188,8 +188,16 @@ async fn thesis_takeoff_climbs_and_hovers() {
     tokio::time::sleep(ms(16_000)).await;
     let worst = worst_error(&f, &sps, ms(3000)).await;
     assert!(worst < 0.05, "hover error {worst} m");
-    // The emulation's own (thrust 0) setpoints were kept away from the core while flying.
-    assert!(lock(&f.world).gate(0).unwrap().dropped() > 0);
+    // The emulation yielded the core's setpoint to the ground while it flew.
+    assert!(
+        lock(&f.world)
+            .fleet_mut()
+            .crazyflie_mut(0)
+            .unwrap()
+            .counters()
+            .setpoints_yielded
+            > 0
+    );
     shutdown.cancel();
 }
 
@@ -314,12 +322,11 @@ async fn same_seed_same_world() {
 // The pieces on their own.
 
 mod unit {
-    use std::sync::Arc;
     use std::time::Duration;
 
     use crtp::uri::{Address, DataRate, RadioChannel};
     use sim::crazyflie::fleet::address_of;
-    use sim::crazyflie::{Fleet, FleetConfig, NullCore, OnboardCore};
+    use sim::crazyflie::{Fleet, FleetConfig, OnboardCore};
     use sim::firmware::{Firmware, FirmwareConfig};
     use sim::{SimTime, WorldConfig};
 
@@ -365,8 +372,7 @@ mod unit {
                 rate: DataRate::Rate2M,
             })
             .collect();
-        let gates = (0..n).map(|_| Arc::new(SetpointGate::default())).collect();
-        SimWorld::new(f, air, gates).into_shared()
+        SimWorld::new(f, air).into_shared()
     }
 
     fn addr(i: usize) -> Address {
@@ -454,26 +460,5 @@ mod unit {
         // And the mocap frames were kept for radiod instead of being lost.
         assert!(lock(&w).take_mocap(0).is_some());
         assert!(lock(&w).take_mocap(0).is_none());
-    }
-
-    #[test]
-    fn the_gate_keeps_the_emulations_setpoints_from_a_ground_driven_core() {
-        let gate = Arc::new(SetpointGate::default());
-        let mut core = GatedCore::new(NullCore::default(), gate.clone());
-        let sp = [0u8; 19];
-        let t = |ms| SimTime::from_millis(ms);
-        // Nobody on the ground: the emulation's setpoints pass.
-        core.handle_packet(t(0), 12, 1, &sp);
-        // The ground's setpoint takes the core for GROUND_SETPOINT_HOLD.
-        gate.set_from_ground(true);
-        core.handle_packet(t(10), 12, 1, &sp);
-        gate.set_from_ground(false);
-        core.handle_packet(t(20), 12, 1, &sp);
-        core.handle_packet(t(20), 12, 0, &sp[..16]);
-        assert_eq!(gate.dropped(), 1);
-        // After the hold the emulation has the core again.
-        core.handle_packet(t(10 + 500), 12, 1, &sp);
-        assert_eq!(gate.dropped(), 1);
-        assert_eq!(core.log(), Default::default());
     }
 }

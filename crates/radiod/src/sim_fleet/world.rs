@@ -36,33 +36,21 @@
 //! [`SimWorldStats::mocap_superseded`]). The vehicles' own TX queues are the sim's, bounded at
 //! `sim::crazyflie::TX_QUEUE_CAPACITY`. Nothing else here queues.
 //!
-//! # The setpoint gate
-//! The sim's stock-firmware emulation streams its own port-12 setpoints to the core at 100 Hz
-//! (base thrust 0 when no stock setpoint source is active). On the thesis firmware nothing but
-//! the ground feeds the core's port 12 ch 1, so while the ground streams thesis setpoints the
-//! emulation's must not reach the core, or they would cut the motors every 10 ms.
-//! [`GatedCore`] wraps each vehicle's core: a port-12 ch-1 packet that [`super::FleetAir`]
-//! delivers marks the ground as the setpoint source for [`GROUND_SETPOINT_HOLD`]; inside that
-//! window the emulation's own setpoints are dropped (and counted). After it, the emulation
-//! takes over again, which with no stock source means motors off: the same failsafe as a
-//! lost link.
-
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+//! # Who sets the core's setpoint
+//! With thesis firmware the ground station drives port 12 channel 1 itself. The sim's
+//! stock-input emulation yields to it (`sim::crazyflie::GROUND_SETPOINT_HOLD` after each ground
+//! setpoint), so nothing here needs to filter setpoints.
+//!
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use crtp::uri::{Address, DataRate, RadioChannel};
-use sim::crazyflie::{CoreLog, CoreReply, Fleet, OnboardCore, Payload};
-use sim::{ImuSample, MocapFrame, SimTime, WorldError};
+use sim::crazyflie::Fleet;
+use sim::{MocapFrame, WorldError};
 use tokio_util::sync::CancellationToken;
 
 /// Most simulated time one [`SimWorld::advance_to`] call steps (see the module docs).
 pub const MAX_CATCH_UP: Duration = Duration::from_secs(10);
-
-/// How long one ground port-12 setpoint keeps the ground the vehicle's setpoint source: the
-/// stock commander's level-out watchdog (500 ms), five times the scheduler's default setpoint
-/// keepalive, so a streaming ground never loses the core to the emulation.
-pub const GROUND_SETPOINT_HOLD: Duration = Duration::from_millis(500);
 
 /// Where one vehicle listens on the air.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -98,89 +86,11 @@ pub struct SimWorldStats {
     pub broadcast_deliveries: u64,
 }
 
-/// Shared between one vehicle's [`GatedCore`] and the [`super::FleetAir`]s that feed it. Only
-/// touched under the [`SimWorld`] mutex; atomics only because the core must be `Send` and the
-/// gate is shared.
-#[derive(Debug, Default)]
-pub struct SetpointGate {
-    /// Set by the air around the delivery of a ground port-12 ch-1 packet.
-    from_ground: AtomicBool,
-    /// Simulated ns until which the ground owns the setpoint.
-    ground_until_ns: AtomicU64,
-    /// Emulation setpoints dropped because the ground owned the setpoint.
-    dropped: AtomicU64,
-}
-
-impl SetpointGate {
-    pub(super) fn set_from_ground(&self, on: bool) {
-        self.from_ground.store(on, Ordering::Relaxed);
-    }
-
-    /// Emulation setpoints dropped so far.
-    pub fn dropped(&self) -> u64 {
-        self.dropped.load(Ordering::Relaxed)
-    }
-}
-
-/// A vehicle's on-board core behind the [`SetpointGate`] (module docs).
-pub struct GatedCore<C> {
-    inner: C,
-    gate: Arc<SetpointGate>,
-}
-
-impl<C> core::fmt::Debug for GatedCore<C> {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        f.debug_struct("GatedCore")
-            .field("gate", &self.gate)
-            .finish_non_exhaustive()
-    }
-}
-
-impl<C> GatedCore<C> {
-    pub fn new(inner: C, gate: Arc<SetpointGate>) -> GatedCore<C> {
-        GatedCore { inner, gate }
-    }
-}
-
-impl<C: OnboardCore> OnboardCore for GatedCore<C> {
-    fn handle_packet(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply {
-        if port == 12 && channel == 1 {
-            let hold = u64::try_from(GROUND_SETPOINT_HOLD.as_nanos()).unwrap_or(u64::MAX);
-            if self.gate.from_ground.load(Ordering::Relaxed) {
-                self.gate
-                    .ground_until_ns
-                    .store(now.as_nanos().saturating_add(hold), Ordering::Relaxed);
-            } else if now.as_nanos() < self.gate.ground_until_ns.load(Ordering::Relaxed) {
-                self.gate.dropped.fetch_add(1, Ordering::Relaxed);
-                return CoreReply::default();
-            }
-        }
-        self.inner.handle_packet(now, port, channel, payload)
-    }
-
-    fn step_500hz(&mut self, now: SimTime, imu: &ImuSample, battery_v: f32) -> [u16; 4] {
-        self.inner.step_500hz(now, imu, battery_v)
-    }
-
-    fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
-        self.inner.computation_step(now)
-    }
-
-    fn set_range(&mut self, now: SimTime, range_m: f32) {
-        self.inner.set_range(now, range_m);
-    }
-
-    fn log(&self) -> CoreLog {
-        self.inner.log()
-    }
-}
-
 /// The shared simulated fleet (module docs). Use through [`SharedWorld`].
 #[derive(Debug)]
 pub struct SimWorld {
     fleet: Fleet,
     air: Vec<VehicleAir>,
-    gates: Vec<Arc<SetpointGate>>,
     /// Latest-wins: one frame per vehicle; an unread frame is overwritten (counted).
     mocap: Vec<Option<MocapFrame>>,
     epoch: tokio::time::Instant,
@@ -200,15 +110,13 @@ pub fn lock(world: &SharedWorld) -> std::sync::MutexGuard<'_, SimWorld> {
 }
 
 impl SimWorld {
-    /// `fleet` must have been built with `mocap_feed = false` and cores wrapped in
-    /// [`GatedCore`]s over `gates` (one per vehicle, same order); `air` says where each
-    /// vehicle listens. The epoch is now.
-    pub fn new(fleet: Fleet, air: Vec<VehicleAir>, gates: Vec<Arc<SetpointGate>>) -> SimWorld {
+    /// `fleet` must have been built with `mocap_feed = false`; `air` says where each vehicle
+    /// listens. The epoch is now.
+    pub fn new(fleet: Fleet, air: Vec<VehicleAir>) -> SimWorld {
         let n = fleet.len();
         SimWorld {
             fleet,
             air,
-            gates,
             mocap: vec![None; n],
             epoch: tokio::time::Instant::now(),
             lag: Duration::ZERO,
@@ -233,10 +141,6 @@ impl SimWorld {
 
     pub fn air(&self) -> &[VehicleAir] {
         &self.air
-    }
-
-    pub fn gate(&self, index: usize) -> Option<&SetpointGate> {
-        self.gates.get(index).map(|g| g.as_ref())
     }
 
     pub fn stats(&self) -> SimWorldStats {
@@ -341,10 +245,6 @@ impl SimWorld {
 
     pub(super) fn note_broadcast_delivery(&mut self) {
         self.stats.broadcast_deliveries += 1;
-    }
-
-    pub(super) fn gate_arc(&self, index: usize) -> Option<&Arc<SetpointGate>> {
-        self.gates.get(index)
     }
 }
 

@@ -28,6 +28,11 @@
 //! target. Stop (type 0), the HLC stop, landings, an emergency stop and the watchdogs send
 //! base thrust 0, which puts the core in its idle mode (motors off).
 //!
+//! A ground station that speaks port 12 channel 1 itself (radiod with thesis firmware) owns the
+//! core's setpoint: for [`GROUND_SETPOINT_HOLD`] after each of its setpoints the emulation sends
+//! none of its own (counted in `setpoints_yielded`), and after an emergency stop its setpoints are
+//! refused, so the motors stay off as on the real firmware.
+//!
 //! Not flown in the sim (decoded, counted in [`Counters::rx_unsupported`], ignored): legacy
 //! RPYT (port 3), manual, CPPM, altitude-hold and z-distance setpoints (they command
 //! attitudes or raw thrust, which the core's position controller has no input for), uploaded
@@ -89,6 +94,10 @@ pub const LINK_TIMEOUT: u64 = 1_000_000_000;
 pub const PROTOCOL_VERSION: i32 = 12;
 /// Setpoints go to the core every this many stabilizer ticks (100 Hz at 500 Hz).
 const SETPOINT_DIVIDER: u32 = 5;
+/// A ground station speaking port 12 channel 1 directly (radiod with thesis firmware) owns the
+/// core's setpoint for this long after each of its setpoints: the stock-input emulation sends
+/// none of its own meanwhile, so the two never fight over the core (ns).
+pub const GROUND_SETPOINT_HOLD: u64 = 500_000_000;
 
 /// Bytes of one radio frame.
 pub type Frame = ArrayVec<u8, MAX_PACKET>;
@@ -144,6 +153,11 @@ pub struct Counters {
     pub rx_unsupported: u64,
     /// Uplink packets Safelink recognised as repeats (not delivered again).
     pub rx_duplicates: u64,
+    /// The emulation's own port-12 setpoints withheld because the ground station was driving
+    /// port 12 itself ([`GROUND_SETPOINT_HOLD`]).
+    pub setpoints_yielded: u64,
+    /// Ground port-12 setpoints dropped after an emergency stop (it latches until reboot).
+    pub setpoints_refused_estop: u64,
     pub tx_packets: u64,
     /// Log data dropped because the TX queue was full.
     pub tx_log_dropped: u64,
@@ -200,6 +214,8 @@ pub struct Crazyflie {
     locked: bool,
     estop: bool,
     estop_wdt: Option<SimTime>,
+    /// Until when the ground station owns the core's setpoint (see [`GROUND_SETPOINT_HOLD`]).
+    ground_setpoint_until: Option<SimTime>,
     last_rx: Option<SimTime>,
     last_position_enu: Option<[f64; 3]>,
     mocap_yaw_ned: f64,
@@ -254,6 +270,7 @@ impl Crazyflie {
             locked: false,
             estop: false,
             estop_wdt: None,
+            ground_setpoint_until: None,
             last_rx: None,
             last_position_enu: None,
             mocap_yaw_ned: 0.0,
@@ -446,6 +463,14 @@ impl Crazyflie {
             if Message::decode(Direction::Uplink, bytes).is_err() {
                 self.counters.rx_decode_errors += 1;
             }
+            if port == 12 && header.channel.get() == 1 {
+                if self.estop || self.locked {
+                    // Motors stay off after an emergency stop, whoever asks.
+                    self.counters.setpoints_refused_estop += 1;
+                    return;
+                }
+                self.ground_setpoint_until = Some(now.saturating_add_nanos(GROUND_SETPOINT_HOLD));
+            }
             self.send_core(now, port, header.channel.get(), payload, true);
             return;
         }
@@ -605,7 +630,12 @@ impl Crazyflie {
             let changed = on != self.motors_on;
             self.target = target;
             self.ticks = self.ticks.wrapping_add(1);
-            if changed || self.ticks.is_multiple_of(SETPOINT_DIVIDER) {
+            let ground_owns = self.ground_setpoint_until.is_some_and(|t| now < t);
+            if ground_owns {
+                if changed || self.ticks.is_multiple_of(SETPOINT_DIVIDER) {
+                    self.counters.setpoints_yielded += 1;
+                }
+            } else if changed || self.ticks.is_multiple_of(SETPOINT_DIVIDER) {
                 self.send_setpoint(now, on);
             }
             motors = Some(self.core.step_500hz(now, imu, battery_v));

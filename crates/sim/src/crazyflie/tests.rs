@@ -958,3 +958,38 @@ fn enu_inputs_reach_the_core_in_ned_with_yaw_negated() {
     let raw = rec.last_raw(12, 1);
     assert_eq!(u16::from_le_bytes([raw[16], raw[17]]), 0);
 }
+
+#[test]
+fn a_ground_station_on_port_12_owns_the_core_setpoint_and_an_estop_refuses_it() {
+    use crtp::thesis::ThesisCommander;
+    let mut c = cf();
+    let sp = Message::ThesisCommander(ThesisCommander::Setpoint {
+        x_m: 0.0,
+        y_m: 0.0,
+        z_m: -0.5,
+        yaw_rad: 0.0,
+        base_thrust: 40000,
+        reset_controllers: false,
+        reserved_flags: 0,
+    });
+    // Without ground setpoints the emulation streams its own (motors off) setpoints.
+    run(&mut c, 0, 100);
+    assert_eq!(c.counters().setpoints_yielded, 0);
+    // One ground setpoint: for the next 500 ms the emulation withholds its own.
+    c.handle_uplink(SimTime::from_millis(100), &up(sp.clone()));
+    run(&mut c, 100, 590);
+    let yielded = c.counters().setpoints_yielded;
+    assert!(yielded >= 40, "{yielded}");
+    // After the hold it streams again.
+    run(&mut c, 700, 900);
+    assert_eq!(c.counters().setpoints_yielded, yielded);
+    // An emergency stop latches: ground setpoints are refused from then on.
+    c.handle_uplink(
+        SimTime::from_millis(900),
+        &up(Message::Supervisor(
+            crtp::supervisor::Supervisor::EmergencyStop {},
+        )),
+    );
+    c.handle_uplink(SimTime::from_millis(910), &up(sp));
+    assert_eq!(c.counters().setpoints_refused_estop, 1);
+}
