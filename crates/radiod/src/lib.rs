@@ -30,6 +30,7 @@
 )]
 
 pub mod config;
+pub mod fleet;
 pub mod radio;
 pub mod record;
 pub mod scheduler;

@@ -1,0 +1,707 @@
+//! [`SessionCore`]: one Crazyflie's flight state machine, sans-IO.
+//!
+//! Inputs are [`SessionCore::handle_event`] (link up/down, startup finished, a pose, a request
+//! reply, a tick) and the operator calls ([`SessionCore::takeoff`], [`SessionCore::land`],
+//! [`SessionCore::go_to`], …), each with `now` passed in; outputs are [`Command`]s taken with
+//! [`SessionCore::poll_command`]. Nothing here reads a clock or touches a radio, so every
+//! transition is unit-tested without tokio.
+//!
+//! # Frames
+//! Everything is in the firmware's NED frame (x forward, y right, z **down**; thesis-errata):
+//! "up" is negative z, the floor is z = 0, and the takeoff condition `height_m = 0.3` means
+//! `z < −0.3`. The geofence is configured in the world frame (z up) and checked through
+//! [`Geofence::contains_ned`].
+//!
+//! The local frame (thesis 4.1.4.3) is an offset `origin` subtracted from both the pose and
+//! the setpoint before they go on the air. Switching it on or off re-sends both at once, so
+//! the error the firmware's controllers see (setpoint − position) does not change and the
+//! vehicle does not move. Setpoints the operator gives while it is on are local coordinates.
+//!
+//! # Invariants
+//! - Every setpoint that leaves the core is finite and inside the geofence (the operator's are
+//!   checked and refused with [`SessionError::InvalidArgument`]; derived ones, such as the
+//!   landing ramp, only move towards the floor below an already-checked point).
+//! - `Emergency` is terminal: nothing but another emergency stop is accepted after it.
+//! - The command queue is bounded ([`MAX_PENDING_COMMANDS`]): setpoints and positions are
+//!   latest-wins, so when it is full the oldest superseded setpoint/position is dropped first.
+
+use std::collections::VecDeque;
+use std::time::Duration;
+
+use crtp::message::Service;
+use crtp::thesis::ThesisCommander;
+
+use crate::config::{Geofence, OnStale, TakeoffRoutine, Until};
+use crate::scheduler::Position;
+
+/// Commands waiting for [`SessionCore::poll_command`]. The driver drains the queue after every
+/// input, so this is only reached by a driver bug; then superseded setpoints/positions go
+/// first, and a request or an estop is never dropped.
+pub const MAX_PENDING_COMMANDS: usize = 32;
+
+/// How long a zero-thrust setpoint keeps streaming after touchdown before the slot is cleared
+/// (so the vehicle sees a few of them even if some are lost).
+const LANDED_HOLD: Duration = Duration::from_millis(500);
+/// Landing gives up waiting for the pose to confirm touchdown after the ramp has sat at the
+/// floor this long (no mocap, or a floor that is not at z = 0).
+const LANDING_FLOOR_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// A session's state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum SessionState {
+    /// Waiting for the radio link.
+    #[default]
+    Connecting,
+    /// Link up; the startup sequence (version, TOCs, gains, log blocks) is running.
+    Initializing,
+    /// On the ground, configured, ready for takeoff.
+    Ready,
+    /// Running the takeoff table (thrust controller off until the final step).
+    TakingOff,
+    /// Airborne under position control.
+    Flying,
+    /// Descending to the floor.
+    Landing,
+    /// Down, motors at base thrust 0; may take off again.
+    Landed,
+    /// The link was lost (or never came up in time); reconnecting.
+    Lost,
+    /// Emergency-stopped. Terminal.
+    Emergency,
+}
+
+impl SessionState {
+    /// In the air, or possibly (takeoff, landing).
+    pub fn is_airborne(self) -> bool {
+        matches!(
+            self,
+            SessionState::TakingOff | SessionState::Flying | SessionState::Landing
+        )
+    }
+}
+
+/// Typed errors the gRPC layer maps onto status codes.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SessionError {
+    #[error("no such Crazyflie: {0}")]
+    NotFound(String),
+    #[error("invalid argument: {0}")]
+    InvalidArgument(String),
+    #[error("failed precondition: {0}")]
+    FailedPrecondition(String),
+    #[error("unavailable: {0}")]
+    Unavailable(String),
+}
+
+/// A position setpoint (global NED, metres and radians) with its base thrust.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Setpoint {
+    pub pos_m: [f32; 3],
+    pub yaw_rad: f32,
+    pub base_thrust: u16,
+}
+
+/// What the core wants done.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    /// Put this (already frame-translated) position in the scheduler's position slot.
+    SetPosition(Position),
+    /// Put these bytes (a port-12 ch-1 setpoint) in the scheduler's setpoint slot.
+    SetSetpoint(crtp::safelink::Frame),
+    /// Stop streaming setpoints.
+    ClearSetpoint,
+    /// Port 10 ch 2 request: thrust controller on or off. Report the outcome with
+    /// [`Event::ThrustControlDone`].
+    ThrustControl { enable: bool },
+    /// Emergency stop this Crazyflie, at top priority.
+    EmergencyStop,
+}
+
+/// Inputs besides the operator's calls.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    /// The radio link is up (handshake done).
+    Connected,
+    /// The startup sequence finished.
+    Initialized,
+    /// The startup sequence failed; back to waiting for the link.
+    InitFailed,
+    /// The radio link is gone.
+    LinkLost,
+    /// A mocap pose, global NED, stamped on the scheduler's clock.
+    Pose(Position),
+    /// A thrust-control request finished.
+    ThrustControlDone { enable: bool, ok: bool },
+    /// Time passed: advance takeoff and landing, check mocap age.
+    Tick,
+}
+
+/// Flight parameters of one session.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionCoreConfig {
+    pub takeoff: TakeoffRoutine,
+    pub geofence: Geofence,
+    /// Height above the floor (world, positive up) the takeoff setpoint asks for.
+    pub hover_height_m: f32,
+    /// How fast the landing setpoint descends.
+    pub landing_speed_mps: f32,
+    /// A pose below this height (world, up) counts as touched down.
+    pub landed_height_m: f32,
+    /// A pose older than this, in flight, triggers `on_stale`.
+    pub mocap_stale: Duration,
+    pub on_stale: OnStale,
+}
+
+impl Default for SessionCoreConfig {
+    fn default() -> Self {
+        SessionCoreConfig {
+            takeoff: TakeoffRoutine::default(),
+            geofence: Geofence::default(),
+            hover_height_m: 0.5,
+            landing_speed_mps: 0.3,
+            landed_height_m: 0.05,
+            mocap_stale: Duration::from_millis(200),
+            on_stale: OnStale::Land,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct TakeoffProgress {
+    step: usize,
+    step_started: Duration,
+}
+
+/// What the core knows, for the session's status `watch`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CoreStatus {
+    pub state: SessionState,
+    /// Latest pose, global NED.
+    pub pose: Option<Position>,
+    /// Current setpoint, global NED.
+    pub setpoint: Option<Setpoint>,
+    /// The local frame's origin (global NED) while it is on.
+    pub local_origin: Option<[f32; 3]>,
+    /// The takeoff table step being run.
+    pub takeoff_step: Option<usize>,
+    /// Mocap went stale in flight and `on_stale` was applied.
+    pub mocap_stale: bool,
+}
+
+/// The sans-IO state machine (module docs).
+#[derive(Debug, Clone)]
+pub struct SessionCore {
+    config: SessionCoreConfig,
+    state: SessionState,
+    pose: Option<Position>,
+    setpoint: Option<Setpoint>,
+    origin: Option<[f32; 3]>,
+    takeoff: Option<TakeoffProgress>,
+    /// When the landing ramp reached the floor.
+    at_floor_since: Option<Duration>,
+    landed_at: Option<Duration>,
+    /// Last time the landing ramp moved.
+    ramp_at: Duration,
+    cleared: bool,
+    stale_handled: bool,
+    commands: VecDeque<Command>,
+}
+
+fn finite3(p: [f32; 3]) -> bool {
+    p.iter().all(|v| v.is_finite())
+}
+
+impl SessionCore {
+    pub fn new(config: SessionCoreConfig) -> SessionCore {
+        SessionCore {
+            config,
+            state: SessionState::Connecting,
+            pose: None,
+            setpoint: None,
+            origin: None,
+            takeoff: None,
+            at_floor_since: None,
+            landed_at: None,
+            ramp_at: Duration::ZERO,
+            cleared: true,
+            stale_handled: false,
+            commands: VecDeque::new(),
+        }
+    }
+
+    pub fn state(&self) -> SessionState {
+        self.state
+    }
+
+    pub fn config(&self) -> &SessionCoreConfig {
+        &self.config
+    }
+
+    pub fn status(&self) -> CoreStatus {
+        CoreStatus {
+            state: self.state,
+            pose: self.pose,
+            setpoint: self.setpoint,
+            local_origin: self.origin,
+            takeoff_step: self.takeoff.map(|t| t.step),
+            mocap_stale: self.stale_handled,
+        }
+    }
+
+    /// The age of the latest pose at `now`.
+    pub fn mocap_age(&self, now: Duration) -> Option<Duration> {
+        self.pose.map(|p| now.saturating_sub(p.t_mocap))
+    }
+
+    /// The next command, if any.
+    pub fn poll_command(&mut self) -> Option<Command> {
+        self.commands.pop_front()
+    }
+
+    fn push(&mut self, c: Command) {
+        if self.commands.len() >= MAX_PENDING_COMMANDS {
+            // Latest-wins kinds are safe to lose: a newer one is behind them or the slot
+            // already holds one.
+            if let Some(i) = self
+                .commands
+                .iter()
+                .position(|c| matches!(c, Command::SetPosition(_) | Command::SetSetpoint(_)))
+            {
+                self.commands.remove(i);
+            }
+        }
+        self.commands.push_back(c);
+    }
+
+    fn origin_or_zero(&self) -> [f32; 3] {
+        self.origin.unwrap_or([0.0; 3])
+    }
+
+    /// Encode and queue the current setpoint, translated into the local frame if it is on.
+    fn emit_setpoint(&mut self, reset: bool) {
+        let Some(sp) = self.setpoint else { return };
+        let o = self.origin_or_zero();
+        let msg = ThesisCommander::Setpoint {
+            x_m: sp.pos_m[0] - o[0],
+            y_m: sp.pos_m[1] - o[1],
+            z_m: sp.pos_m[2] - o[2],
+            yaw_rad: sp.yaw_rad,
+            base_thrust: sp.base_thrust,
+            reset_controllers: reset,
+            reserved_flags: 0,
+        };
+        match msg.to_raw() {
+            Ok(raw) => {
+                self.cleared = false;
+                self.push(Command::SetSetpoint(
+                    raw.to_bytes().iter().copied().collect(),
+                ));
+            }
+            // Unreachable for finite values; refusing to send is the safe side anyway.
+            Err(e) => tracing::warn!(?e, "setpoint did not encode"),
+        }
+    }
+
+    fn emit_position(&mut self) {
+        let Some(p) = self.pose else { return };
+        let o = self.origin_or_zero();
+        self.push(Command::SetPosition(Position {
+            x: p.x - o[0],
+            y: p.y - o[1],
+            z: p.z - o[2],
+            ..p
+        }));
+    }
+
+    fn set_state(&mut self, s: SessionState) {
+        if s != self.state {
+            tracing::debug!(from = ?self.state, to = ?s, "session state");
+            self.state = s;
+        }
+    }
+
+    /// Check an operator position (in the current frame) and return it in the global frame.
+    fn check_target(&self, pos_m: [f32; 3], yaw_rad: f32) -> Result<[f32; 3], SessionError> {
+        if !finite3(pos_m) || !yaw_rad.is_finite() {
+            return Err(SessionError::InvalidArgument(
+                "position and yaw must be finite".into(),
+            ));
+        }
+        let o = self.origin_or_zero();
+        let g = [pos_m[0] + o[0], pos_m[1] + o[1], pos_m[2] + o[2]];
+        if !finite3(g) {
+            return Err(SessionError::InvalidArgument(
+                "position overflows the frame".into(),
+            ));
+        }
+        if !self.config.geofence.contains_ned(g.map(f64::from)) {
+            return Err(SessionError::InvalidArgument(format!(
+                "{g:?} (NED) is outside the geofence"
+            )));
+        }
+        Ok(g)
+    }
+
+    fn fresh_pose(&self, now: Duration) -> Option<Position> {
+        self.pose
+            .filter(|p| now.saturating_sub(p.t_mocap) <= self.config.mocap_stale)
+    }
+
+    /// Start the takeoff table from the current pose.
+    pub fn takeoff(&mut self, now: Duration) -> Result<(), SessionError> {
+        match self.state {
+            SessionState::Ready | SessionState::Landed => {}
+            SessionState::Lost | SessionState::Connecting | SessionState::Initializing => {
+                return Err(SessionError::Unavailable(format!(
+                    "cannot take off while {:?}",
+                    self.state
+                )))
+            }
+            s => {
+                return Err(SessionError::FailedPrecondition(format!(
+                    "cannot take off while {s:?}"
+                )))
+            }
+        }
+        let Some(p) = self.fresh_pose(now) else {
+            return Err(SessionError::FailedPrecondition(
+                "no fresh mocap pose to take off from".into(),
+            ));
+        };
+        let Some(first) = self.config.takeoff.steps.first().copied() else {
+            return Err(SessionError::FailedPrecondition(
+                "the takeoff routine has no steps".into(),
+            ));
+        };
+        let target = [p.x, p.y, -self.config.hover_height_m];
+        // Checked in the global frame: the takeoff target is not an operator input in the
+        // local one.
+        if !finite3(target) || !self.config.geofence.contains_ned(target.map(f64::from)) {
+            return Err(SessionError::InvalidArgument(format!(
+                "takeoff target {target:?} (NED) is outside the geofence"
+            )));
+        }
+        self.setpoint = Some(Setpoint {
+            pos_m: target,
+            yaw_rad: p.yaw,
+            base_thrust: first.base_thrust,
+        });
+        self.takeoff = Some(TakeoffProgress {
+            step: 0,
+            step_started: now,
+        });
+        self.stale_handled = false;
+        self.landed_at = None;
+        self.set_state(SessionState::TakingOff);
+        // The table runs open loop in z: the thrust controller must be off first.
+        self.push(Command::ThrustControl { enable: false });
+        // Reset clears integrators left over from the last flight.
+        self.emit_setpoint(true);
+        // A table whose only step is final goes straight to closed loop.
+        self.advance_takeoff(now);
+        Ok(())
+    }
+
+    /// Land where it is.
+    pub fn land(&mut self, now: Duration) -> Result<(), SessionError> {
+        match self.state {
+            SessionState::TakingOff | SessionState::Flying => {
+                self.start_landing(now);
+                Ok(())
+            }
+            SessionState::Landing => Ok(()),
+            SessionState::Lost => Err(SessionError::Unavailable("link lost".into())),
+            s => Err(SessionError::FailedPrecondition(format!(
+                "cannot land while {s:?}"
+            ))),
+        }
+    }
+
+    fn start_landing(&mut self, now: Duration) {
+        if self.state == SessionState::TakingOff {
+            // Mid-table the z loop is open; the descent needs it closed.
+            self.push(Command::ThrustControl { enable: true });
+        }
+        self.takeoff = None;
+        let base = self.setpoint.map(|s| s.base_thrust).unwrap_or(0);
+        // Start the ramp where the vehicle is (if known) so it does not first climb back to
+        // an old setpoint.
+        let (pos, yaw) = match (self.fresh_pose(now), self.setpoint) {
+            (Some(p), _) => ([p.x, p.y, p.z.min(0.0)], p.yaw),
+            (None, Some(s)) => (s.pos_m, s.yaw_rad),
+            (None, None) => ([0.0; 3], 0.0),
+        };
+        self.setpoint = Some(Setpoint {
+            pos_m: pos,
+            yaw_rad: yaw,
+            base_thrust: base,
+        });
+        self.at_floor_since = None;
+        self.ramp_at = now;
+        self.set_state(SessionState::Landing);
+        self.emit_setpoint(false);
+    }
+
+    /// Fly to `pos_m` (NED; local coordinates while the local frame is on) facing `yaw_rad`.
+    pub fn go_to(
+        &mut self,
+        _now: Duration,
+        pos_m: [f32; 3],
+        yaw_rad: f32,
+    ) -> Result<(), SessionError> {
+        let g = self.check_target(pos_m, yaw_rad)?;
+        self.require_flying()?;
+        let base = self.setpoint.map(|s| s.base_thrust).unwrap_or(0);
+        self.setpoint = Some(Setpoint {
+            pos_m: g,
+            yaw_rad,
+            base_thrust: base,
+        });
+        self.emit_setpoint(false);
+        Ok(())
+    }
+
+    /// Hold the current position (the latest pose, or the current setpoint without one).
+    pub fn hover(&mut self, now: Duration) -> Result<(), SessionError> {
+        self.require_flying()?;
+        if let (Some(p), Some(sp)) = (self.fresh_pose(now), self.setpoint) {
+            let pos = [p.x, p.y, p.z];
+            if finite3(pos) && self.config.geofence.contains_ned(pos.map(f64::from)) {
+                self.setpoint = Some(Setpoint {
+                    pos_m: pos,
+                    yaw_rad: p.yaw,
+                    ..sp
+                });
+            }
+        }
+        self.emit_setpoint(false);
+        Ok(())
+    }
+
+    fn require_flying(&self) -> Result<(), SessionError> {
+        match self.state {
+            SessionState::Flying => Ok(()),
+            SessionState::Lost => Err(SessionError::Unavailable("link lost".into())),
+            s => Err(SessionError::FailedPrecondition(format!(
+                "not flying ({s:?})"
+            ))),
+        }
+    }
+
+    /// Switch the local frame on (origin = where the vehicle is now) or off.
+    pub fn set_local_frame(&mut self, now: Duration, on: bool) -> Result<(), SessionError> {
+        if self.state == SessionState::Emergency {
+            return Err(SessionError::FailedPrecondition("emergency-stopped".into()));
+        }
+        if on == self.origin.is_some() {
+            return Ok(());
+        }
+        self.origin = if on {
+            let o = match (self.fresh_pose(now), self.setpoint) {
+                (Some(p), _) => [p.x, p.y, p.z],
+                (None, Some(s)) => s.pos_m,
+                (None, None) => {
+                    return Err(SessionError::FailedPrecondition(
+                        "no pose or setpoint to put the local origin at".into(),
+                    ))
+                }
+            };
+            if !finite3(o) {
+                return Err(SessionError::InvalidArgument("non-finite origin".into()));
+            }
+            Some(o)
+        } else {
+            None
+        };
+        // Both together, so the firmware's error (setpoint − position) is unchanged.
+        self.emit_position();
+        if !self.cleared {
+            self.emit_setpoint(false);
+        }
+        Ok(())
+    }
+
+    /// Stop the motors now.
+    pub fn emergency_stop(&mut self, _now: Duration) {
+        self.takeoff = None;
+        self.set_state(SessionState::Emergency);
+        self.push(Command::EmergencyStop);
+        self.push(Command::ClearSetpoint);
+        self.cleared = true;
+    }
+
+    pub fn handle_event(&mut self, now: Duration, event: Event) {
+        if self.state == SessionState::Emergency {
+            // Keep the pose for the status, nothing else.
+            if let Event::Pose(p) = event {
+                self.pose = Some(p);
+            }
+            return;
+        }
+        match event {
+            Event::Connected => {
+                if matches!(self.state, SessionState::Connecting | SessionState::Lost) {
+                    self.set_state(SessionState::Initializing);
+                }
+            }
+            Event::Initialized => {
+                if self.state == SessionState::Initializing {
+                    self.set_state(SessionState::Ready);
+                }
+            }
+            Event::InitFailed => {
+                if self.state == SessionState::Initializing {
+                    self.set_state(SessionState::Connecting);
+                }
+            }
+            Event::LinkLost => {
+                // The firmware's own watchdogs take over in the air; our setpoints would only
+                // be stale on reconnect.
+                self.takeoff = None;
+                self.setpoint = None;
+                self.push(Command::ClearSetpoint);
+                self.cleared = true;
+                self.set_state(SessionState::Lost);
+            }
+            Event::Pose(p) => {
+                if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.yaw.is_finite()) {
+                    return;
+                }
+                self.pose = Some(p);
+                if !self.state.is_airborne() {
+                    self.stale_handled = false;
+                }
+                self.emit_position();
+                self.step(now);
+            }
+            Event::ThrustControlDone { enable, ok } => {
+                if !ok {
+                    tracing::warn!(enable, "thrust control request failed");
+                    if enable && self.state == SessionState::Flying {
+                        // Base thrust alone cannot hold height: come down.
+                        self.start_landing(now);
+                    }
+                }
+            }
+            Event::Tick => self.step(now),
+        }
+    }
+
+    fn step(&mut self, now: Duration) {
+        self.check_stale(now);
+        match self.state {
+            SessionState::TakingOff => self.advance_takeoff(now),
+            SessionState::Landing => self.advance_landing(now),
+            SessionState::Landed
+                if !self.cleared
+                    && self
+                        .landed_at
+                        .is_some_and(|t| now.saturating_sub(t) >= LANDED_HOLD) =>
+            {
+                self.push(Command::ClearSetpoint);
+                self.cleared = true;
+            }
+            _ => {}
+        }
+    }
+
+    fn check_stale(&mut self, now: Duration) {
+        if !matches!(self.state, SessionState::TakingOff | SessionState::Flying)
+            || self.stale_handled
+        {
+            return;
+        }
+        let stale = match self.pose {
+            Some(p) => now.saturating_sub(p.t_mocap) > self.config.mocap_stale,
+            None => true,
+        };
+        if !stale {
+            return;
+        }
+        self.stale_handled = true;
+        tracing::warn!(state = ?self.state, on_stale = ?self.config.on_stale, "mocap stale in flight");
+        match (self.config.on_stale, self.state) {
+            // Holding means keeping the last setpoint; the firmware's position timeout takes
+            // over if mocap does not come back.
+            (OnStale::Hold, SessionState::Flying) => {}
+            // Mid-takeoff the z loop is open: holding is not possible, land.
+            _ => self.start_landing(now),
+        }
+    }
+
+    fn advance_takeoff(&mut self, now: Duration) {
+        let Some(mut t) = self.takeoff else { return };
+        loop {
+            let Some(step) = self.config.takeoff.steps.get(t.step).copied() else {
+                self.takeoff = None;
+                return;
+            };
+            let done = match step.until {
+                None => {
+                    // The final step: hand z to the thrust controller.
+                    self.takeoff = None;
+                    self.set_state(SessionState::Flying);
+                    self.push(Command::ThrustControl { enable: true });
+                    return;
+                }
+                Some(Until::ElapsedS(s)) => now.saturating_sub(t.step_started).as_secs_f64() >= s,
+                Some(until @ Until::HeightM(_)) => {
+                    match (until.ned_z_threshold_m(), self.fresh_pose(now)) {
+                        (Some(z), Some(p)) => f64::from(p.z) < z,
+                        _ => false,
+                    }
+                }
+            };
+            if !done {
+                self.takeoff = Some(t);
+                return;
+            }
+            t = TakeoffProgress {
+                step: t.step + 1,
+                step_started: now,
+            };
+            self.takeoff = Some(t);
+            if let (Some(next), Some(sp)) = (
+                self.config.takeoff.steps.get(t.step).copied(),
+                self.setpoint,
+            ) {
+                self.setpoint = Some(Setpoint {
+                    base_thrust: next.base_thrust,
+                    ..sp
+                });
+                self.emit_setpoint(false);
+            }
+        }
+    }
+
+    fn advance_landing(&mut self, now: Duration) {
+        let Some(mut sp) = self.setpoint else { return };
+        // The ramp moves by speed × time since the last step, so it does not depend on how
+        // often ticks and poses arrive.
+        let dt = now.saturating_sub(self.ramp_at).as_secs_f32();
+        self.ramp_at = now;
+        if sp.pos_m[2] < 0.0 {
+            let dz = self.config.landing_speed_mps * dt;
+            sp.pos_m[2] = (sp.pos_m[2] + dz).min(0.0);
+            self.setpoint = Some(sp);
+            self.emit_setpoint(false);
+            return;
+        }
+        let since = *self.at_floor_since.get_or_insert(now);
+        let down = self
+            .fresh_pose(now)
+            .is_some_and(|p| p.z > -self.config.landed_height_m);
+        if down || now.saturating_sub(since) >= LANDING_FLOOR_TIMEOUT {
+            sp.base_thrust = 0;
+            self.setpoint = Some(sp);
+            self.emit_setpoint(false);
+            self.push(Command::ThrustControl { enable: false });
+            self.landed_at = Some(now);
+            self.at_floor_since = None;
+            self.set_state(SessionState::Landed);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,355 @@
+//! Unit tests of [`SessionCore`]: every transition without tokio.
+
+use super::*;
+use crtp::header::Direction;
+use crtp::message::Service;
+
+fn ms(v: u64) -> Duration {
+    Duration::from_millis(v)
+}
+
+fn pose(t: Duration, z: f32) -> Position {
+    Position {
+        x: 0.1,
+        y: -0.2,
+        z,
+        yaw: 0.0,
+        t_mocap: t,
+    }
+}
+
+fn drain(c: &mut SessionCore) -> Vec<Command> {
+    std::iter::from_fn(|| c.poll_command()).collect()
+}
+
+fn decode_sp(bytes: &[u8]) -> ([f32; 3], u16, bool) {
+    match ThesisCommander::decode(
+        Direction::Uplink,
+        crtp::header::Channel::C1,
+        bytes.get(1..).unwrap(),
+    )
+    .unwrap()
+    {
+        ThesisCommander::Setpoint {
+            x_m,
+            y_m,
+            z_m,
+            base_thrust,
+            reset_controllers,
+            ..
+        } => ([x_m, y_m, z_m], base_thrust, reset_controllers),
+        m => panic!("{m:?}"),
+    }
+}
+
+fn last_setpoint(cmds: &[Command]) -> Option<([f32; 3], u16, bool)> {
+    cmds.iter().rev().find_map(|c| match c {
+        Command::SetSetpoint(b) => Some(decode_sp(b)),
+        _ => None,
+    })
+}
+
+fn ready() -> SessionCore {
+    let mut c = SessionCore::new(SessionCoreConfig::default());
+    assert_eq!(c.state(), SessionState::Connecting);
+    c.handle_event(ms(0), Event::Connected);
+    assert_eq!(c.state(), SessionState::Initializing);
+    c.handle_event(ms(0), Event::Initialized);
+    assert_eq!(c.state(), SessionState::Ready);
+    c
+}
+
+/// Runs the takeoff to `Flying`, feeding poses that climb after 1.5 s.
+fn fly(c: &mut SessionCore) -> Duration {
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.takeoff(ms(0)).unwrap();
+    let mut t = ms(0);
+    while c.state() == SessionState::TakingOff {
+        t += ms(10);
+        let z = if t > ms(1500) { -0.35 } else { 0.0 };
+        c.handle_event(t, Event::Pose(pose(t, z)));
+        assert!(t < ms(5000));
+    }
+    drain(c);
+    t
+}
+
+#[test]
+fn full_cycle_takeoff_table_advances_on_time_then_height() {
+    let mut c = ready();
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    drain(&mut c);
+    c.takeoff(ms(0)).unwrap();
+    assert_eq!(c.state(), SessionState::TakingOff);
+    let cmds = drain(&mut c);
+    assert_eq!(
+        cmds.first(),
+        Some(&Command::ThrustControl { enable: false })
+    );
+    let (pos, thrust, reset) = last_setpoint(&cmds).unwrap();
+    assert_eq!(thrust, 19000);
+    assert!(reset, "first takeoff setpoint resets the controllers");
+    assert!(
+        (pos[2] + 0.5).abs() < 1e-6,
+        "hover target is 0.5 m up (NED z −0.5)"
+    );
+
+    // Step 0 lasts 1 s (elapsed).
+    for t in (10..1000).step_by(10) {
+        c.handle_event(ms(t), Event::Pose(pose(ms(t), 0.0)));
+    }
+    assert_eq!(c.status().takeoff_step, Some(0));
+    c.handle_event(ms(1000), Event::Pose(pose(ms(1000), 0.0)));
+    assert_eq!(c.status().takeoff_step, Some(1));
+    assert_eq!(last_setpoint(&drain(&mut c)).unwrap().1, 54000);
+
+    // Step 1 waits for height: −0.29 is not enough, −0.31 is (z < −0.3).
+    c.handle_event(ms(3000), Event::Pose(pose(ms(3000), -0.29)));
+    assert_eq!(c.state(), SessionState::TakingOff);
+    c.handle_event(ms(3010), Event::Pose(pose(ms(3010), -0.31)));
+    assert_eq!(c.state(), SessionState::Flying);
+    let cmds = drain(&mut c);
+    assert_eq!(last_setpoint(&cmds).unwrap().1, 50000);
+    assert!(cmds.contains(&Command::ThrustControl { enable: true }));
+
+    // Land: the setpoint ramps to the floor, then base thrust 0.
+    c.land(ms(3020)).unwrap();
+    assert_eq!(c.state(), SessionState::Landing);
+    let mut t = 3020;
+    let mut last_z: f32 = -1.0;
+    while c.state() == SessionState::Landing {
+        t += 10;
+        let z = last_z.min(0.0);
+        c.handle_event(ms(t), Event::Pose(pose(ms(t), z)));
+        if let Some((p, thr, _)) = last_setpoint(&drain(&mut c)) {
+            assert!(p[2] >= last_z - 1e-6, "the landing setpoint only descends");
+            last_z = p[2];
+            if c.state() == SessionState::Landed {
+                assert_eq!(thr, 0);
+            }
+        }
+        assert!(t < 10_000, "landing never finished");
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    // 0.31 m at 0.3 m/s: about a second.
+    assert!((3900..=4500).contains(&t), "{t}");
+    // The zero-thrust setpoint keeps streaming briefly, then the slot is cleared.
+    c.handle_event(ms(t + 600), Event::Tick);
+    assert!(drain(&mut c).contains(&Command::ClearSetpoint));
+    // Landing a landed CF is a failed precondition; it may take off again.
+    assert!(matches!(
+        c.land(ms(t + 700)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    c.handle_event(ms(t + 700), Event::Pose(pose(ms(t + 700), 0.0)));
+    c.takeoff(ms(t + 700)).unwrap();
+}
+
+#[test]
+fn takeoff_needs_ready_and_a_fresh_pose() {
+    let mut c = SessionCore::new(SessionCoreConfig::default());
+    assert!(matches!(
+        c.takeoff(ms(0)),
+        Err(SessionError::Unavailable(_))
+    ));
+    let mut c = ready();
+    assert!(matches!(
+        c.takeoff(ms(0)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    assert!(matches!(
+        c.takeoff(ms(500)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    assert!(matches!(
+        c.land(ms(0)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    assert!(matches!(
+        c.go_to(ms(0), [0.0, 0.0, -1.0], 0.0),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+}
+
+#[test]
+fn geofence_and_nan_are_rejected_and_nothing_is_sent() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    for bad in [
+        [f32::NAN, 0.0, -1.0],
+        [0.0, f32::INFINITY, -1.0],
+        [3.0, 0.0, -1.0], // x beyond 2 m
+        [0.0, 0.0, -3.0], // 3 m up, above 2.5 m
+        [0.0, 0.0, 0.5],  // below the floor
+    ] {
+        assert!(
+            matches!(c.go_to(t, bad, 0.0), Err(SessionError::InvalidArgument(_))),
+            "{bad:?}"
+        );
+    }
+    assert!(matches!(
+        c.go_to(t, [0.0, 0.0, -1.0], f32::NAN),
+        Err(SessionError::InvalidArgument(_))
+    ));
+    assert!(drain(&mut c).is_empty());
+    c.go_to(t, [1.0, 1.0, -1.0], 0.5).unwrap();
+    let (p, thr, _) = last_setpoint(&drain(&mut c)).unwrap();
+    assert_eq!(p, [1.0, 1.0, -1.0]);
+    assert_eq!(thr, 50000);
+}
+
+#[test]
+fn mocap_stale_in_flight_lands_or_holds() {
+    // Land (the default).
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.handle_event(t + ms(150), Event::Tick);
+    assert_eq!(c.state(), SessionState::Flying);
+    c.handle_event(t + ms(250), Event::Tick);
+    assert_eq!(c.state(), SessionState::Landing);
+    assert!(c.status().mocap_stale);
+
+    // Hold: the setpoint stays, the state stays.
+    let mut c = SessionCore::new(SessionCoreConfig {
+        on_stale: OnStale::Hold,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    let t = fly(&mut c);
+    let sp = c.status().setpoint;
+    c.handle_event(t + ms(250), Event::Tick);
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!(c.status().mocap_stale);
+    assert_eq!(c.status().setpoint, sp);
+    assert!(last_setpoint(&drain(&mut c)).is_none());
+
+    // Mid-takeoff, holding is impossible (z loop open): it lands even when told to hold.
+    let mut c = SessionCore::new(SessionCoreConfig {
+        on_stale: OnStale::Hold,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.takeoff(ms(0)).unwrap();
+    c.handle_event(ms(300), Event::Tick);
+    assert_eq!(c.state(), SessionState::Landing);
+    assert!(drain(&mut c).contains(&Command::ThrustControl { enable: true }));
+}
+
+#[test]
+fn local_frame_switch_keeps_the_commanded_position() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.go_to(t, [0.5, 0.5, -1.0], 0.0).unwrap();
+    let p = Position {
+        x: 0.45,
+        y: 0.52,
+        z: -0.98,
+        yaw: 0.0,
+        t_mocap: t,
+    };
+    c.handle_event(t, Event::Pose(p));
+    drain(&mut c);
+    let before = c.status().setpoint.unwrap();
+
+    c.set_local_frame(t, true).unwrap();
+    let cmds = drain(&mut c);
+    let air_pos = cmds
+        .iter()
+        .find_map(|c| match c {
+            Command::SetPosition(p) => Some(*p),
+            _ => None,
+        })
+        .unwrap();
+    let (air_sp, _, reset) = last_setpoint(&cmds).unwrap();
+    assert!(!reset);
+    // On the air: the position is the local origin (0), the setpoint moved by the same
+    // offset, so the firmware's error is unchanged.
+    assert!(air_pos.x.abs() < 1e-6 && air_pos.z.abs() < 1e-6);
+    let err_before = [
+        before.pos_m[0] - p.x,
+        before.pos_m[1] - p.y,
+        before.pos_m[2] - p.z,
+    ];
+    let err_after = [
+        air_sp[0] - air_pos.x,
+        air_sp[1] - air_pos.y,
+        air_sp[2] - air_pos.z,
+    ];
+    for (a, b) in err_before.iter().zip(&err_after) {
+        assert!((a - b).abs() < 1e-5, "{err_before:?} {err_after:?}");
+    }
+    // The commanded position, globally, did not move.
+    assert_eq!(c.status().setpoint.unwrap().pos_m, before.pos_m);
+    assert_eq!(c.status().local_origin, Some([p.x, p.y, p.z]));
+
+    // Local coordinates: (0.1, 0, 0) local is 0.1 m ahead of the origin.
+    c.go_to(t, [0.1, 0.0, 0.0], 0.0).unwrap();
+    let g = c.status().setpoint.unwrap().pos_m;
+    assert!((g[0] - (p.x + 0.1)).abs() < 1e-6 && (g[2] - p.z).abs() < 1e-6);
+    drain(&mut c);
+
+    // Out again: global setpoint continuous, air setpoint back in global coordinates.
+    c.set_local_frame(t, false).unwrap();
+    let cmds = drain(&mut c);
+    let (air_sp, _, _) = last_setpoint(&cmds).unwrap();
+    assert_eq!(air_sp, g);
+    assert_eq!(c.status().local_origin, None);
+}
+
+#[test]
+fn link_lost_and_reconnect() {
+    let mut c = ready();
+    let _ = fly(&mut c);
+    c.handle_event(ms(9000), Event::LinkLost);
+    assert_eq!(c.state(), SessionState::Lost);
+    assert!(drain(&mut c).contains(&Command::ClearSetpoint));
+    assert!(matches!(
+        c.land(ms(9000)),
+        Err(SessionError::Unavailable(_))
+    ));
+    c.handle_event(ms(9500), Event::Connected);
+    assert_eq!(c.state(), SessionState::Initializing);
+    c.handle_event(ms(9600), Event::InitFailed);
+    assert_eq!(c.state(), SessionState::Connecting);
+    c.handle_event(ms(9700), Event::Connected);
+    c.handle_event(ms(9800), Event::Initialized);
+    assert_eq!(c.state(), SessionState::Ready);
+}
+
+#[test]
+fn emergency_stop_is_terminal() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.emergency_stop(t);
+    assert_eq!(c.state(), SessionState::Emergency);
+    assert_eq!(
+        drain(&mut c),
+        vec![Command::EmergencyStop, Command::ClearSetpoint]
+    );
+    c.handle_event(t, Event::Connected);
+    c.handle_event(t, Event::LinkLost);
+    assert_eq!(c.state(), SessionState::Emergency);
+    assert!(c.takeoff(t).is_err());
+    assert!(c.land(t).is_err());
+}
+
+#[test]
+fn non_finite_poses_are_ignored() {
+    let mut c = ready();
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), f32::NAN)));
+    assert_eq!(c.status().pose, None);
+    assert!(drain(&mut c).is_empty());
+}
+
+#[test]
+fn command_queue_is_bounded() {
+    let mut c = ready();
+    for t in 0..1000 {
+        c.handle_event(ms(t), Event::Pose(pose(ms(t), 0.0)));
+    }
+    assert!(drain(&mut c).len() <= MAX_PENDING_COMMANDS);
+}
