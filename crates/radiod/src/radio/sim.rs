@@ -12,7 +12,8 @@
 //! Behind the dongle sits a [`SimAir`]: whatever answers on the air. The simulator crate will
 //! provide one with physical vehicles; [`FakeFleetAir`] here is a fleet of fake Crazyflies (ack,
 //! the nRF side of Safelink, request echoes, log and computation downlink at configurable
-//! rates) for tests and the bench.
+//! rates, log/param TOCs, the protocol-version query, log block control) for tests and the
+//! bench.
 //!
 //! # Invariants
 //! - No OS randomness and no wall clock: loss comes from a seeded [`SimRng`], time from tokio's
@@ -609,6 +610,19 @@ pub struct FakeCf {
     pub answer_requests: bool,
     /// Agent number written into computation packets.
     pub agent: u8,
+    /// What the platform protocol-version query (port 13 ch 1) answers.
+    pub protocol_version: i32,
+    /// The log TOC served on port 5 ch 0: `(type byte, group, name)` in id order.
+    pub log_toc: Vec<(u8, String, String)>,
+    /// The CRC the log TOC info reports (any value: a cache key).
+    pub log_toc_crc: u32,
+    /// The param TOC served on port 2 ch 0.
+    pub param_toc: Vec<(u8, String, String)>,
+    pub param_toc_crc: u32,
+    /// TOC GET_ITEM requests (log and param) answered: a cache hit should leave this at 0.
+    pub toc_item_requests: u64,
+    /// Log blocks created (CREATE_BLOCK_V2) since the last RESET.
+    pub log_blocks: Vec<u8>,
     // --- nRF side of Safelink.
     safelink: bool,
     up: bool,
@@ -650,6 +664,27 @@ impl FakeCf {
             computation_rate_hz: 0.0,
             answer_requests: true,
             agent: address.low_byte(),
+            protocol_version: 12,
+            log_toc: [
+                (7, "pm", "vbat"),
+                (7, "stateEstimate", "x"),
+                (7, "stateEstimate", "y"),
+                (7, "stateEstimate", "z"),
+                (7, "stateEstimate", "roll"),
+                (7, "stateEstimate", "pitch"),
+                (7, "stateEstimate", "yaw"),
+            ]
+            .iter()
+            .map(|(t, g, n)| (*t, (*g).to_owned(), (*n).to_owned()))
+            .collect(),
+            log_toc_crc: 0x4C0C_0001,
+            param_toc: [(0x08, "rfw", "ctrlType"), (0x08, "rfw", "thrustCtrl")]
+                .iter()
+                .map(|(t, g, n)| (*t, (*g).to_owned(), (*n).to_owned()))
+                .collect(),
+            param_toc_crc: 0x9A7A_0001,
+            toc_item_requests: 0,
+            log_blocks: Vec::new(),
             safelink: false,
             up: true,
             down: true,
@@ -870,6 +905,58 @@ impl FakeCf {
                 self.push_downlink(&[h & NOT_LINK_BITS, op, idx, 0]);
             }
             (15, 0) => self.push_downlink(f),
+            (13, 1) if payload.first() == Some(&0) => {
+                let v = self.protocol_version.to_le_bytes();
+                self.push_downlink(&[h & NOT_LINK_BITS, 0, v[0], v[1], v[2], v[3]]);
+            }
+            (5, 0) | (2, 0) => self.answer_toc(h & NOT_LINK_BITS, port == 5, payload),
+            (5, 1) => {
+                let cmd = payload.first().copied().unwrap_or(0);
+                let block = payload.get(1).copied().unwrap_or(0);
+                match cmd {
+                    5 => self.log_blocks.clear(),
+                    6 => self.log_blocks.push(block),
+                    _ => {}
+                }
+                self.push_downlink(&[h & NOT_LINK_BITS, cmd, block, 0]);
+            }
+            _ => {}
+        }
+    }
+
+    /// TOC GET_INFO_V2 and GET_ITEM_V2 (reference §5.1, §6.1).
+    fn answer_toc(&mut self, h: u8, log: bool, payload: &[u8]) {
+        let (toc, crc) = if log {
+            (&self.log_toc, self.log_toc_crc)
+        } else {
+            (&self.param_toc, self.param_toc_crc)
+        };
+        match payload {
+            [3] => {
+                let n = u16::try_from(toc.len()).unwrap_or(u16::MAX).to_le_bytes();
+                let c = crc.to_le_bytes();
+                let mut p = vec![h, 3, n[0], n[1], c[0], c[1], c[2], c[3]];
+                if log {
+                    p.extend([16, 128]);
+                }
+                self.push_downlink(&p);
+            }
+            [2, lo, hi] => {
+                let id = u16::from_le_bytes([*lo, *hi]);
+                let p = match toc.get(usize::from(id)) {
+                    Some((ty, g, n)) => {
+                        let mut p = vec![h, 2, *lo, *hi, *ty];
+                        p.extend(g.as_bytes());
+                        p.push(0);
+                        p.extend(n.as_bytes());
+                        p.push(0);
+                        p
+                    }
+                    None => vec![h, 2],
+                };
+                self.toc_item_requests += 1;
+                self.push_downlink(&p);
+            }
             _ => {}
         }
     }
