@@ -62,6 +62,10 @@ pub struct DaemonConfig {
     pub token: Option<String>,
     /// Where recordings (MCAP) go.
     pub recording_dir: PathBuf,
+    /// Where downloaded log/param TOCs are cached, one `%08X.json` per CRC. Absent:
+    /// `$XDG_CACHE_HOME/radiod/toc` when that is set, else `<recording_dir>/toc-cache`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub toc_cache_dir: Option<PathBuf>,
     /// A tracing filter: `info`, or directives like `info,radiod::radio=debug`.
     pub log_level: String,
 }
@@ -74,6 +78,7 @@ impl Default for DaemonConfig {
             tls_key: None,
             token: None,
             recording_dir: PathBuf::from("recordings"),
+            toc_cache_dir: None,
             log_level: "info".to_owned(),
         }
     }
