@@ -1,0 +1,804 @@
+//! The tokio side of one Crazyflie: a [`Session`] task drives a [`SessionCore`] against a
+//! [`SchedulerHandle`], and a [`SessionHandle`] is everyone else's way in.
+//!
+//! ```text
+//!  SessionHandle ─ops (takeoff, land, go_to, gains, …)─▶ bounded mpsc + oneshot ─▶ task
+//!        ├─set_pose─▶ watch (latest wins) ─────────────────────────────────────▶ task
+//!        ├─emergency_stop─▶ SchedulerHandle::emergency_stop (no queue) + watch ─▶ task
+//!        └─status()◀─ watch<SessionStatus> ◀──────────────────────────────────── task
+//!  task ─ SessionCore commands ─▶ scheduler slots (set_position / set_setpoint / request)
+//!       ◀─ scheduler stats watch (link state, acks, RSSI) and the CF's downlink ring
+//! ```
+//!
+//! # Backpressure, flow by flow
+//! - **Operations**: a bounded mpsc ([`SessionConfig::command_capacity`]); callers **wait**
+//!   when it is full. An operation that talks to the Crazyflie (gains, controller, computation)
+//!   runs in its own small task so it never stalls the loop that runs the takeoff table.
+//! - **Poses**: a `watch`; the freshest pose wins, older ones are superseded, never queued.
+//! - **Emergency stop**: straight to the scheduler's estop flag (top priority, no queue);
+//!   the session's state follows through a `watch`.
+//! - **Status**: a `watch`, overwritten at every change and every tick.
+//! - **Internal replies** (thrust-control results, startup outcome, echo latency): a bounded
+//!   mpsc of [`INTERNAL_CAPACITY`]; at most a handful are ever in flight, and a reply that does
+//!   not fit is dropped with a warning (the next one supersedes it).
+//!
+//! # Reconnecting
+//! The scheduler re-handshakes a lost link on its own; the session watches the link state in
+//! the scheduler's stats. A loss makes the session `Lost`; when the link is back, startup runs
+//! again after a backoff that doubles from `backoff_min` to `backoff_max` with every loss or
+//! failed startup and resets after a successful one. A Crazyflie that never answers becomes
+//! `Lost` after `connect_timeout` and keeps being retried, without holding anyone else up.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use crtp::safelink::LinkState;
+use crtp::thesis::PidIndex;
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+use super::core::{
+    Command, Event, SessionCore, SessionCoreConfig, SessionError, SessionState, Setpoint,
+};
+use super::startup::{self, BlockLayout, InitError, InitReport, InitStage, Startup};
+use super::toc_cache::TocCache;
+use crate::config::{
+    Config, ControllerKind, CrazyflieConfig, Firmware, LocalizationParams, PidGains,
+};
+use crate::radio::Target;
+use crate::scheduler::{
+    CfConfig, CfId, DownlinkReceiver, EstopTarget, Position, ReplyMatcher, RequestOptions,
+    SchedulerHandle,
+};
+
+/// Internal replies in flight at most (module docs).
+pub const INTERNAL_CAPACITY: usize = 16;
+
+/// One session's settings.
+#[derive(Debug, Clone)]
+pub struct SessionConfig {
+    pub name: String,
+    pub id: CfId,
+    /// How the scheduler reaches the Crazyflie.
+    pub cf: CfConfig,
+    pub crazyflie: CrazyflieConfig,
+    pub core: SessionCoreConfig,
+    pub toc_cache: Option<TocCache>,
+    pub request: RequestOptions,
+    /// `Connecting` this long without a link: `Lost` (and still retried).
+    pub connect_timeout: Duration,
+    pub backoff_min: Duration,
+    pub backoff_max: Duration,
+    /// The takeoff/landing/staleness clock.
+    pub tick: Duration,
+    /// How often a link echo measures the round trip; `None`: never.
+    pub echo_interval: Option<Duration>,
+    pub command_capacity: usize,
+}
+
+impl SessionConfig {
+    /// The session of `cf` in `config`, reached at `target`.
+    pub fn new(config: &Config, cf: &CrazyflieConfig, id: CfId, target: Target) -> SessionConfig {
+        let mut core = SessionCoreConfig {
+            geofence: config.geofence.clone(),
+            mocap_stale: Duration::from_millis(u64::from(config.safety.mocap_stale_ms)),
+            on_stale: config.safety.on_stale,
+            ..SessionCoreConfig::default()
+        };
+        if let Some(t) = config.takeoff_for(cf) {
+            core.takeoff = t;
+        }
+        let mut cfc = CfConfig::new(target);
+        cfc.downlink_busy =
+            !cf.log.is_empty() || cf.computation.kind != crate::config::ComputationKind::None;
+        if cf.firmware == Firmware::Thesis {
+            cfc.position_format = crate::scheduler::PositionFormat::ThesisUnicast;
+        }
+        SessionConfig {
+            name: cf.name.clone(),
+            id,
+            cf: cfc,
+            crazyflie: cf.clone(),
+            core,
+            toc_cache: Some(TocCache::for_daemon(&config.daemon)),
+            request: RequestOptions::default(),
+            connect_timeout: Duration::from_secs(3),
+            backoff_min: Duration::from_millis(u64::from(config.safety.reconnect_backoff_min_ms)),
+            backoff_max: Duration::from_millis(u64::from(config.safety.reconnect_backoff_max_ms)),
+            tick: Duration::from_millis(10),
+            echo_interval: Some(Duration::from_secs(1)),
+            command_capacity: 32,
+        }
+    }
+}
+
+/// Link and traffic health, from the scheduler's stats and the session's own counters.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Health {
+    pub link_up: bool,
+    /// Acked / attempted exchanges, 0–1, since the CF was added.
+    pub ack_rate: Option<f32>,
+    /// The radio's retransmissions over acked transfers.
+    pub retries: u64,
+    pub link_quality: Option<f32>,
+    pub rssi_dbm: Option<u8>,
+    /// Downlink packets per second over the last second.
+    pub downlink_hz: f32,
+    /// The latest link-echo round trip.
+    pub latency: Option<Duration>,
+    pub request_timeouts: u64,
+    /// Packets the downlink ring dropped because the session read too slowly.
+    pub downlink_dropped: u64,
+}
+
+/// What a session publishes.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SessionStatus {
+    pub state: SessionState,
+    pub init_stage: Option<InitStage>,
+    /// The last startup error, kept until the next success.
+    pub last_error: Option<String>,
+    /// Latest pose, global NED.
+    pub pose: Option<Position>,
+    /// Current setpoint, global NED.
+    pub setpoint: Option<Setpoint>,
+    pub local_origin: Option<[f32; 3]>,
+    pub takeoff_step: Option<usize>,
+    pub health: Health,
+    /// `pm.vbat`, volts, if a log block carries it.
+    pub battery_v: Option<f32>,
+    pub mocap_age: Option<Duration>,
+    /// Startup results: protocol version and whether the TOCs came from the cache.
+    pub protocol_version: Option<i32>,
+    pub toc_cached: Option<(bool, bool)>,
+    /// Startups begun (the first and every reconnect).
+    pub init_attempts: u32,
+}
+
+type Reply = oneshot::Sender<Result<(), SessionError>>;
+
+enum Op {
+    Takeoff,
+    Land,
+    GoTo { pos_m: [f32; 3], yaw_rad: f32 },
+    Hover,
+    LocalFrame(bool),
+    PidGains(PidIndex, PidGains),
+    SelectController(ControllerKind),
+    ThrustController(bool),
+    ComputationEnabled(bool),
+    ComputationRate(u16),
+    ComputationParams(LocalizationParams),
+}
+
+enum Internal {
+    Init(Result<InitReport, InitError>),
+    ThrustControl { enable: bool, ok: bool },
+    Echo(Duration),
+}
+
+/// Everyone else's way into one session. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct SessionHandle {
+    name: Arc<str>,
+    id: CfId,
+    ops: mpsc::Sender<(Op, Reply)>,
+    pose: Arc<watch::Sender<Option<Position>>>,
+    estop: Arc<watch::Sender<bool>>,
+    scheduler: SchedulerHandle,
+    status: watch::Receiver<SessionStatus>,
+}
+
+impl std::fmt::Debug for Op {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Op::Takeoff => "Takeoff",
+            Op::Land => "Land",
+            Op::GoTo { .. } => "GoTo",
+            Op::Hover => "Hover",
+            Op::LocalFrame(_) => "LocalFrame",
+            Op::PidGains(..) => "PidGains",
+            Op::SelectController(_) => "SelectController",
+            Op::ThrustController(_) => "ThrustController",
+            Op::ComputationEnabled(_) => "ComputationEnabled",
+            Op::ComputationRate(_) => "ComputationRate",
+            Op::ComputationParams(_) => "ComputationParams",
+        })
+    }
+}
+
+impl SessionHandle {
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub fn id(&self) -> CfId {
+        self.id
+    }
+
+    async fn op(&self, op: Op) -> Result<(), SessionError> {
+        let (tx, rx) = oneshot::channel();
+        let gone = || SessionError::Unavailable(format!("session {} has stopped", self.name));
+        self.ops.send((op, tx)).await.map_err(|_| gone())?;
+        rx.await.map_err(|_| gone())?
+    }
+
+    /// Run the takeoff table (Ready or Landed, with a fresh pose).
+    pub async fn takeoff(&self) -> Result<(), SessionError> {
+        self.op(Op::Takeoff).await
+    }
+
+    pub async fn land(&self) -> Result<(), SessionError> {
+        self.op(Op::Land).await
+    }
+
+    /// NED metres (local coordinates while the local frame is on) and radians.
+    pub async fn go_to(&self, pos_m: [f32; 3], yaw_rad: f32) -> Result<(), SessionError> {
+        self.op(Op::GoTo { pos_m, yaw_rad }).await
+    }
+
+    pub async fn hover(&self) -> Result<(), SessionError> {
+        self.op(Op::Hover).await
+    }
+
+    pub async fn set_local_frame(&self, on: bool) -> Result<(), SessionError> {
+        self.op(Op::LocalFrame(on)).await
+    }
+
+    pub async fn set_pid_gains(&self, index: PidIndex, g: PidGains) -> Result<(), SessionError> {
+        let finite = [g.kp, g.ki, g.kd, g.i_limit].iter().all(|v| v.is_finite());
+        if !finite || g.i_limit < 0.0 {
+            return Err(SessionError::InvalidArgument(
+                "gains must be finite and i_limit ≥ 0".into(),
+            ));
+        }
+        self.op(Op::PidGains(index, g)).await
+    }
+
+    pub async fn select_controller(&self, kind: ControllerKind) -> Result<(), SessionError> {
+        self.op(Op::SelectController(kind)).await
+    }
+
+    pub async fn set_thrust_controller(&self, enable: bool) -> Result<(), SessionError> {
+        self.op(Op::ThrustController(enable)).await
+    }
+
+    pub async fn set_computation_enabled(&self, enable: bool) -> Result<(), SessionError> {
+        self.op(Op::ComputationEnabled(enable)).await
+    }
+
+    pub async fn set_computation_rate(&self, rate_hz: u16) -> Result<(), SessionError> {
+        if !crtp::thesis::RATE_HZ.contains(&rate_hz) {
+            return Err(SessionError::InvalidArgument(format!(
+                "rate {rate_hz} Hz is outside 1–1000"
+            )));
+        }
+        self.op(Op::ComputationRate(rate_hz)).await
+    }
+
+    pub async fn set_computation_params(&self, p: LocalizationParams) -> Result<(), SessionError> {
+        let ok = p.step_h.is_finite()
+            && p.step_h > 0.0
+            && [p.k1, p.k2, p.k3]
+                .iter()
+                .all(|k| k.is_finite() && *k >= 0.0);
+        if !ok {
+            return Err(SessionError::InvalidArgument(
+                "step_h > 0 and finite gains ≥ 0".into(),
+            ));
+        }
+        self.op(Op::ComputationParams(p)).await
+    }
+
+    /// Emergency stop: goes to the scheduler's estop flag first (never queued), then the
+    /// session moves to `Emergency`. Never blocks.
+    pub fn emergency_stop(&self) {
+        self.scheduler.emergency_stop(EstopTarget::One(self.id));
+        self.estop.send_replace(true);
+    }
+
+    /// The latest mocap pose (global NED, stamped on the scheduler's clock). Latest wins.
+    pub fn set_pose(&self, p: Position) {
+        self.pose.send_replace(Some(p));
+    }
+
+    pub fn status(&self) -> watch::Receiver<SessionStatus> {
+        self.status.clone()
+    }
+
+    pub fn state(&self) -> SessionState {
+        self.status.borrow().state
+    }
+
+    /// Wait until the state satisfies `f`.
+    pub async fn wait_for(&self, f: impl Fn(SessionState) -> bool) -> SessionState {
+        let mut rx = self.status.clone();
+        loop {
+            let s = rx.borrow_and_update().state;
+            if f(s) {
+                return s;
+            }
+            if rx.changed().await.is_err() {
+                return rx.borrow().state;
+            }
+        }
+    }
+}
+
+/// The session task.
+#[derive(Debug)]
+pub struct Session {
+    config: SessionConfig,
+    core: SessionCore,
+    scheduler: SchedulerHandle,
+    downlink: DownlinkReceiver,
+    ops: mpsc::Receiver<(Op, Reply)>,
+    pose: watch::Receiver<Option<Position>>,
+    estop: watch::Receiver<bool>,
+    status: watch::Sender<SessionStatus>,
+    internal_tx: mpsc::Sender<Internal>,
+    internal_rx: mpsc::Receiver<Internal>,
+    progress: watch::Sender<InitStage>,
+    progress_rx: watch::Receiver<InitStage>,
+    init: Option<JoinHandle<()>>,
+    init_running: bool,
+    published: SessionStatus,
+    link_up: bool,
+    backoff: Duration,
+    /// Do not start the next startup before this (scheduler clock).
+    init_not_before: Duration,
+    connecting_since: Duration,
+    blocks: BTreeMap<u8, BlockLayout>,
+    downlink_window: (Duration, u32),
+    next_echo: Duration,
+    echo_in_flight: bool,
+}
+
+impl Session {
+    /// Add the Crazyflie to its scheduler and start its task.
+    pub async fn spawn(
+        config: SessionConfig,
+        scheduler: SchedulerHandle,
+        shutdown: CancellationToken,
+    ) -> Result<SessionHandle, SessionError> {
+        let downlink = scheduler
+            .add_cf(config.id, config.cf)
+            .await
+            .map_err(|e| SessionError::Unavailable(e.to_string()))?;
+        let (ops_tx, ops) = mpsc::channel(config.command_capacity.max(1));
+        let (pose_tx, pose) = watch::channel(None);
+        let (estop_tx, estop) = watch::channel(false);
+        let (status, status_rx) = watch::channel(SessionStatus::default());
+        let (internal_tx, internal_rx) = mpsc::channel(INTERNAL_CAPACITY);
+        let (progress, progress_rx) = watch::channel(InitStage::default());
+        let now = scheduler.now();
+        let handle = SessionHandle {
+            name: config.name.as_str().into(),
+            id: config.id,
+            ops: ops_tx,
+            pose: Arc::new(pose_tx),
+            estop: Arc::new(estop_tx),
+            scheduler: scheduler.clone(),
+            status: status_rx,
+        };
+        let session = Session {
+            core: SessionCore::new(config.core.clone()),
+            backoff: config.backoff_min,
+            config,
+            scheduler,
+            downlink,
+            ops,
+            pose,
+            estop,
+            status,
+            internal_tx,
+            internal_rx,
+            progress,
+            progress_rx,
+            init: None,
+            init_running: false,
+            published: SessionStatus::default(),
+            link_up: false,
+            init_not_before: now,
+            connecting_since: now,
+            blocks: BTreeMap::new(),
+            downlink_window: (now, 0),
+            next_echo: now,
+            echo_in_flight: false,
+        };
+        tokio::spawn(session.run(shutdown));
+        Ok(handle)
+    }
+
+    async fn run(mut self, shutdown: CancellationToken) {
+        let mut tick = tokio::time::interval(self.config.tick);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut stats = self.scheduler.stats();
+        loop {
+            tokio::select! {
+                biased;
+                _ = shutdown.cancelled() => break,
+                r = self.estop.changed() => {
+                    if r.is_ok() && *self.estop.borrow_and_update() {
+                        let now = self.scheduler.now();
+                        self.core.emergency_stop(now);
+                    }
+                }
+                Some(msg) = self.internal_rx.recv() => self.handle_internal(msg),
+                r = self.pose.changed() => {
+                    if r.is_err() {
+                        // Every handle is gone: nobody can command this CF any more.
+                        break;
+                    }
+                    let p = *self.pose.borrow_and_update();
+                    if let Some(p) = p {
+                        let now = self.scheduler.now();
+                        self.core.handle_event(now, Event::Pose(p));
+                    }
+                }
+                op = self.ops.recv() => match op {
+                    Some((op, reply)) => self.handle_op(op, reply),
+                    None => break,
+                },
+                r = stats.changed() => {
+                    if r.is_err() {
+                        // The scheduler stopped: the link is gone for good.
+                        self.link_changed(false);
+                    } else {
+                        let up = stats
+                            .borrow_and_update()
+                            .cfs
+                            .get(&self.config.id)
+                            .and_then(|c| c.link_state)
+                            .is_some_and(|s| matches!(s, LinkState::Connected));
+                        self.link_changed(up);
+                        self.update_health(&stats);
+                    }
+                }
+                Some(packet) = self.downlink.recv() => self.handle_downlink(&packet),
+                _ = tick.tick() => self.on_tick(),
+            }
+            self.execute();
+            self.publish();
+        }
+        if let Some(h) = self.init.take() {
+            h.abort();
+        }
+        let _ = self.scheduler.clear_setpoint(self.config.id);
+    }
+
+    fn startup(&self) -> Startup {
+        Startup {
+            scheduler: self.scheduler.clone(),
+            id: self.config.id,
+            crazyflie: self.config.crazyflie.clone(),
+            cache: self.config.toc_cache.clone(),
+            options: self.config.request,
+            progress: self.progress.clone(),
+        }
+    }
+
+    fn grow_backoff(&mut self, now: Duration) {
+        self.init_not_before = now + self.backoff;
+        self.backoff = (self.backoff * 2).min(self.config.backoff_max);
+    }
+
+    fn link_changed(&mut self, up: bool) {
+        if up == self.link_up {
+            return;
+        }
+        self.link_up = up;
+        let now = self.scheduler.now();
+        if up {
+            tracing::info!(cf = %self.config.name, "link up");
+            return;
+        }
+        tracing::info!(cf = %self.config.name, state = ?self.core.state(), "link down");
+        if let Some(h) = self.init.take() {
+            h.abort();
+        }
+        self.init_running = false;
+        if !matches!(
+            self.core.state(),
+            SessionState::Connecting | SessionState::Lost | SessionState::Emergency
+        ) {
+            self.core.handle_event(now, Event::LinkLost);
+            self.grow_backoff(now);
+        }
+    }
+
+    fn on_tick(&mut self) {
+        let now = self.scheduler.now();
+        // Downlink also arrives here in case a wake-up was missed; the ring is bounded.
+        while let Some(p) = self.downlink.try_recv() {
+            self.handle_downlink(&p);
+        }
+        self.core.handle_event(now, Event::Tick);
+        let state = self.core.state();
+        if state == SessionState::Connecting
+            && now.saturating_sub(self.connecting_since) >= self.config.connect_timeout
+        {
+            tracing::warn!(cf = %self.config.name, "no link: lost");
+            self.core.handle_event(now, Event::LinkLost);
+            self.grow_backoff(now);
+        }
+        if self.link_up
+            && !self.init_running
+            && matches!(state, SessionState::Connecting | SessionState::Lost)
+            && now >= self.init_not_before
+        {
+            self.start_init();
+        }
+        self.maybe_echo(now);
+    }
+
+    fn start_init(&mut self) {
+        let now = self.scheduler.now();
+        self.core.handle_event(now, Event::Connected);
+        self.init_running = true;
+        self.published.init_attempts += 1;
+        let s = self.startup();
+        let tx = self.internal_tx.clone();
+        self.init = Some(tokio::spawn(async move {
+            let r = s.run().await;
+            // The loop always has room for this one: one startup at a time.
+            let _ = tx.send(Internal::Init(r)).await;
+        }));
+    }
+
+    fn handle_internal(&mut self, msg: Internal) {
+        let now = self.scheduler.now();
+        match msg {
+            Internal::Init(r) => {
+                self.init = None;
+                self.init_running = false;
+                match r {
+                    Ok(report) => {
+                        tracing::info!(cf = %self.config.name, version = report.protocol_version,
+                            log_cached = report.log_toc_cached, param_cached = report.param_toc_cached, "ready");
+                        self.published.protocol_version = Some(report.protocol_version);
+                        self.published.toc_cached =
+                            Some((report.log_toc_cached, report.param_toc_cached));
+                        self.published.last_error = None;
+                        self.blocks = report.blocks.into_iter().map(|b| (b.block_id, b)).collect();
+                        self.backoff = self.config.backoff_min;
+                        self.core.handle_event(now, Event::Initialized);
+                    }
+                    Err(e) => {
+                        tracing::warn!(cf = %self.config.name, %e, "startup failed");
+                        self.published.last_error = Some(e.to_string());
+                        self.core.handle_event(now, Event::InitFailed);
+                        self.connecting_since = now;
+                        self.grow_backoff(now);
+                    }
+                }
+            }
+            Internal::ThrustControl { enable, ok } => {
+                self.core
+                    .handle_event(now, Event::ThrustControlDone { enable, ok });
+            }
+            Internal::Echo(rtt) => {
+                self.echo_in_flight = false;
+                self.published.health.latency = Some(rtt);
+            }
+        }
+    }
+
+    fn connected(&self) -> Result<(), SessionError> {
+        match self.core.state() {
+            SessionState::Connecting | SessionState::Initializing | SessionState::Lost => {
+                Err(SessionError::Unavailable(format!(
+                    "{} is {:?}",
+                    self.config.name,
+                    self.core.state()
+                )))
+            }
+            SessionState::Emergency => {
+                Err(SessionError::FailedPrecondition("emergency-stopped".into()))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    fn handle_op(&mut self, op: Op, reply: Reply) {
+        let now = self.scheduler.now();
+        let r = match op {
+            Op::Takeoff => self.core.takeoff(now),
+            Op::Land => self.core.land(now),
+            Op::GoTo { pos_m, yaw_rad } => self.core.go_to(now, pos_m, yaw_rad),
+            Op::Hover => self.core.hover(now),
+            Op::LocalFrame(on) => self.core.set_local_frame(now, on),
+            op => {
+                if let Err(e) = self.connected() {
+                    let _ = reply.send(Err(e));
+                    return;
+                }
+                if self.config.crazyflie.firmware != Firmware::Thesis {
+                    let _ = reply.send(Err(SessionError::FailedPrecondition(
+                        "ports 10 and 11 need the thesis firmware".into(),
+                    )));
+                    return;
+                }
+                let s = self.startup();
+                let agent = self.config.crazyflie.agent;
+                tokio::spawn(async move {
+                    let r = match op {
+                        Op::PidGains(i, g) => startup::set_pid_gains(&s, i, g).await,
+                        Op::SelectController(k) => startup::select_controller(&s, k).await,
+                        Op::ThrustController(on) => startup::set_thrust_controller(&s, on).await,
+                        Op::ComputationEnabled(on) => {
+                            startup::set_computation_enabled(&s, on).await
+                        }
+                        Op::ComputationRate(hz) => startup::set_computation_rate(&s, hz).await,
+                        Op::ComputationParams(p) => match agent {
+                            Some(a) => startup::send_localization_params(&s, a, p).await,
+                            None => Err(InitError::Config {
+                                step: "computation params",
+                                reason: "this Crazyflie has no agent number".into(),
+                            }),
+                        },
+                        _ => Ok(()),
+                    };
+                    let _ = reply.send(r.map_err(init_to_session));
+                });
+                return;
+            }
+        };
+        // The caller may have given up waiting; the operation happened anyway.
+        let _ = reply.send(r);
+    }
+
+    /// Carry out what the core asked for.
+    fn execute(&mut self) {
+        let id = self.config.id;
+        while let Some(c) = self.core.poll_command() {
+            let r = match c {
+                Command::SetPosition(p) => self.scheduler.set_position(id, p),
+                Command::SetSetpoint(bytes) => self.scheduler.set_setpoint(id, &bytes),
+                Command::ClearSetpoint => self.scheduler.clear_setpoint(id),
+                Command::EmergencyStop => {
+                    // Possibly a second time (the handle already sent one): harmless.
+                    self.scheduler.emergency_stop(EstopTarget::One(id));
+                    Ok(())
+                }
+                Command::ThrustControl { enable } => {
+                    if self.config.crazyflie.firmware == Firmware::Thesis {
+                        let s = self.startup();
+                        let tx = self.internal_tx.clone();
+                        tokio::spawn(async move {
+                            let ok = startup::set_thrust_controller(&s, enable).await.is_ok();
+                            if tx.try_send(Internal::ThrustControl { enable, ok }).is_err() {
+                                tracing::warn!(enable, "thrust-control result dropped");
+                            }
+                        });
+                    }
+                    Ok(())
+                }
+            };
+            if let Err(e) = r {
+                tracing::warn!(cf = %self.config.name, %e, "scheduler refused a command");
+            }
+        }
+    }
+
+    fn handle_downlink(&mut self, packet: &[u8]) {
+        self.downlink_window.1 = self.downlink_window.1.saturating_add(1);
+        if let Some(values) = startup::decode_block(&self.blocks, packet) {
+            for (name, v) in values {
+                if name == "pm.vbat" {
+                    self.published.battery_v = Some(v as f32);
+                }
+            }
+        }
+    }
+
+    fn update_health(&mut self, stats: &watch::Receiver<crate::scheduler::SchedulerStats>) {
+        let now = self.scheduler.now();
+        let s = stats.borrow();
+        let h = &mut self.published.health;
+        h.link_up = self.link_up;
+        if let Some(c) = s.cfs.get(&self.config.id) {
+            let l = &c.link;
+            h.ack_rate = (l.transfers > 0).then(|| l.acks as f32 / l.transfers as f32);
+            h.retries = l.retries;
+            h.link_quality = l.link_quality;
+            h.rssi_dbm = l.rssi_dbm;
+            h.request_timeouts = c.request_timeouts;
+            h.downlink_dropped = c.downlink_dropped;
+        }
+        let (since, n) = self.downlink_window;
+        let dt = now.saturating_sub(since);
+        if dt >= Duration::from_secs(1) {
+            h.downlink_hz = n as f32 / dt.as_secs_f32();
+            self.downlink_window = (now, 0);
+        }
+    }
+
+    fn maybe_echo(&mut self, now: Duration) {
+        let Some(every) = self.config.echo_interval else {
+            return;
+        };
+        if self.echo_in_flight
+            || now < self.next_echo
+            || !matches!(
+                self.core.state(),
+                SessionState::Ready
+                    | SessionState::TakingOff
+                    | SessionState::Flying
+                    | SessionState::Landing
+                    | SessionState::Landed
+            )
+        {
+            return;
+        }
+        self.next_echo = now + every;
+        self.echo_in_flight = true;
+        let sched = self.scheduler.clone();
+        let id = self.config.id;
+        let tx = self.internal_tx.clone();
+        let stamp = (now.as_micros() as u64).to_le_bytes();
+        tokio::spawn(async move {
+            let mut packet = vec![0xF0];
+            packet.extend(stamp);
+            let start = sched.now();
+            let opts = RequestOptions {
+                timeout: Duration::from_millis(200),
+                retries: 0,
+            };
+            let Some(m) = ReplyMatcher::echo_prefix(&packet, 8) else {
+                return;
+            };
+            let rtt = match sched.request(id, &packet, m, opts).await {
+                Ok(_) => sched.now().saturating_sub(start),
+                // A lost echo still ends the probe; report the timeout as the latency bound.
+                Err(_) => opts.timeout,
+            };
+            let _ = tx.try_send(Internal::Echo(rtt));
+        });
+    }
+
+    fn publish(&mut self) {
+        let now = self.scheduler.now();
+        let c = self.core.status();
+        let p = &mut self.published;
+        p.state = c.state;
+        p.pose = c.pose;
+        p.setpoint = c.setpoint;
+        p.local_origin = c.local_origin;
+        p.takeoff_step = c.takeoff_step;
+        p.mocap_age = self.core.mocap_age(now);
+        p.init_stage = if c.state == SessionState::Initializing {
+            Some(*self.progress_rx.borrow())
+        } else {
+            None
+        };
+        p.health.link_up = self.link_up;
+        let next = p.clone();
+        self.status.send_if_modified(|s| {
+            if *s == next {
+                false
+            } else {
+                *s = next;
+                true
+            }
+        });
+    }
+}
+
+fn init_to_session(e: InitError) -> SessionError {
+    use crate::scheduler::RequestError as R;
+    match e {
+        InitError::Request {
+            source: R::LinkLost | R::Timeout { .. } | R::Shutdown | R::Removed,
+            ..
+        } => SessionError::Unavailable(e.to_string()),
+        InitError::Request { .. } | InitError::Config { .. } => {
+            SessionError::InvalidArgument(e.to_string())
+        }
+        InitError::Status { .. } | InitError::BadReply { .. } | InitError::ProtocolTooOld(_) => {
+            SessionError::FailedPrecondition(e.to_string())
+        }
+    }
+}

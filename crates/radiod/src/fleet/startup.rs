@@ -1,0 +1,549 @@
+//! The startup sequence of one Crazyflie (thesis 4.1.2; reference §12):
+//!
+//! 1. platform protocol version (port 13 ch 1), refused below [`MIN_PROTOCOL_VERSION`];
+//! 2. log RESET (blocks outlive a lost link);
+//! 3. log TOC and param TOC: info first, then the items unless the [`TocCache`] has the CRC;
+//! 4. thesis firmware: controller gains (port 10 ch 1), controller select (ch 0), thrust
+//!    controller off (ch 2), then the computation's parameters, rate and enable (port 11 ch 2);
+//! 5. log blocks: CREATE (+ APPEND past 9 variables), START_BLOCK_V2.
+//!
+//! Every step is a scheduler request (reliable, with retries); the first failure ends the
+//! sequence with a typed [`InitError`], and the session retries after its backoff. Progress
+//! goes to a `watch` (latest wins; nobody is ever blocked by a slow reader).
+
+use std::collections::BTreeMap;
+
+use crtp::header::Direction;
+use crtp::log::{Log, LogVariable, MAX_BLOCK_VARIABLES};
+use crtp::message::{Message, Service};
+use crtp::param::Param;
+use crtp::platform::Platform;
+use crtp::safelink::Frame;
+use crtp::thesis::{Computation, Controller, ControllerType, PidIndex};
+use crtp::toc::{Toc, TocEntry, TocInfo};
+use crtp::value::{LogType, ParamType};
+use tokio::sync::watch;
+
+use super::toc_cache::{CachedToc, TocCache};
+use crate::config::{
+    ComputationKind, ControllerConfig, ControllerKind, CrazyflieConfig, Firmware,
+    LocalizationParams, LogBlock, PidGains,
+};
+use crate::scheduler::{CfId, ReplyMatcher, RequestError, RequestOptions, SchedulerHandle};
+
+/// TOC V2 (16-bit ids) needs protocol 4.
+pub const MIN_PROTOCOL_VERSION: i32 = 4;
+/// `EEXIST` from a log CREATE: the block is already there (cflib treats it as success).
+const EEXIST: u8 = 17;
+
+/// Where startup is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum InitStage {
+    #[default]
+    ProtocolVersion,
+    LogReset,
+    LogToc {
+        done: u16,
+        total: u16,
+    },
+    ParamToc {
+        done: u16,
+        total: u16,
+    },
+    Controller,
+    Computation,
+    LogBlocks,
+    Done,
+}
+
+/// Why startup failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum InitError {
+    #[error("{step}: {source}")]
+    Request {
+        step: &'static str,
+        source: RequestError,
+    },
+    #[error("{step}: unexpected reply {reply:02x?}")]
+    BadReply { step: &'static str, reply: Vec<u8> },
+    #[error("{step}: the firmware answered status {status}")]
+    Status { step: &'static str, status: u8 },
+    #[error("protocol version {0} is too old (need {MIN_PROTOCOL_VERSION})")]
+    ProtocolTooOld(i32),
+    #[error("{step}: {reason}")]
+    Config { step: &'static str, reason: String },
+}
+
+/// A log block as created: its id and the types of its variables (to decode data).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BlockLayout {
+    pub block_id: u8,
+    pub name: String,
+    pub variables: Vec<(String, LogType)>,
+}
+
+/// What startup learnt.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InitReport {
+    pub protocol_version: i32,
+    pub log_toc: Toc<LogType>,
+    pub param_toc: Toc<ParamType>,
+    pub log_toc_cached: bool,
+    pub param_toc_cached: bool,
+    pub blocks: Vec<BlockLayout>,
+}
+
+/// Everything the sequence needs.
+#[derive(Debug, Clone)]
+pub struct Startup {
+    pub scheduler: SchedulerHandle,
+    pub id: CfId,
+    pub crazyflie: CrazyflieConfig,
+    pub cache: Option<TocCache>,
+    pub options: RequestOptions,
+    pub progress: watch::Sender<InitStage>,
+}
+
+fn bytes<S: Service>(m: &S, step: &'static str) -> Result<Frame, InitError> {
+    m.to_raw()
+        .map(|r| r.to_bytes().iter().copied().collect())
+        .map_err(|e| InitError::Config {
+            step,
+            reason: e.to_string(),
+        })
+}
+
+fn payload(f: &Frame) -> &[u8] {
+    f.get(1..).unwrap_or(&[])
+}
+
+impl Startup {
+    /// Send `packet` and wait for the reply whose payload starts with the request's first `n`
+    /// payload bytes.
+    pub async fn request(
+        &self,
+        step: &'static str,
+        packet: &[u8],
+        n: usize,
+    ) -> Result<Frame, InitError> {
+        let matcher = ReplyMatcher::echo_prefix(packet, n).ok_or(InitError::Config {
+            step,
+            reason: "empty packet".into(),
+        })?;
+        self.scheduler
+            .request(self.id, packet, matcher, self.options)
+            .await
+            .map_err(|source| InitError::Request { step, source })
+    }
+
+    /// A port 10/11 configure request: the reply's last byte is the errno status.
+    async fn configure<S: Service>(
+        &self,
+        step: &'static str,
+        m: &S,
+        n: usize,
+    ) -> Result<(), InitError> {
+        let f = self.request(step, &bytes(m, step)?, n).await?;
+        match payload(&f).last() {
+            Some(0) => Ok(()),
+            Some(&status) => Err(InitError::Status { step, status }),
+            None => Err(InitError::BadReply {
+                step,
+                reply: f.to_vec(),
+            }),
+        }
+    }
+
+    pub async fn run(&self) -> Result<InitReport, InitError> {
+        self.progress.send_replace(InitStage::ProtocolVersion);
+        let protocol_version = self.protocol_version().await?;
+        if protocol_version < MIN_PROTOCOL_VERSION {
+            return Err(InitError::ProtocolTooOld(protocol_version));
+        }
+        self.progress.send_replace(InitStage::LogReset);
+        let f = self
+            .request("log reset", &bytes(&Log::Reset {}, "log reset")?, 1)
+            .await?;
+        let _ = f;
+        let (log_toc, log_toc_cached) = self.log_toc().await?;
+        let (param_toc, param_toc_cached) = self.param_toc().await?;
+        if self.crazyflie.firmware == Firmware::Thesis {
+            self.progress.send_replace(InitStage::Controller);
+            send_controller(self, &self.crazyflie.controller).await?;
+            set_thrust_controller(self, false).await?;
+            self.progress.send_replace(InitStage::Computation);
+            self.computation().await?;
+        }
+        self.progress.send_replace(InitStage::LogBlocks);
+        let mut blocks = Vec::new();
+        for (i, b) in self.crazyflie.log.iter().enumerate() {
+            let block_id = u8::try_from(i + 1).map_err(|_| InitError::Config {
+                step: "log blocks",
+                reason: "too many log blocks".into(),
+            })?;
+            blocks.push(self.log_block(block_id, b, &log_toc).await?);
+        }
+        self.progress.send_replace(InitStage::Done);
+        Ok(InitReport {
+            protocol_version,
+            log_toc,
+            param_toc,
+            log_toc_cached,
+            param_toc_cached,
+            blocks,
+        })
+    }
+
+    async fn protocol_version(&self) -> Result<i32, InitError> {
+        let step = "protocol version";
+        let f = self
+            .request(step, &bytes(&Platform::ProtocolVersionQuery {}, step)?, 1)
+            .await?;
+        match Message::decode(Direction::Downlink, &f) {
+            Ok(Message::Platform(Platform::ProtocolVersion {
+                protocol_version, ..
+            })) => Ok(protocol_version),
+            _ => Err(InitError::BadReply {
+                step,
+                reply: f.to_vec(),
+            }),
+        }
+    }
+
+    async fn cached<T>(
+        &self,
+        info: TocInfo,
+        read: fn(&TocCache, TocInfo) -> Option<Toc<T>>,
+    ) -> Option<Toc<T>>
+    where
+        T: Send + 'static,
+    {
+        let cache = self.cache.clone()?;
+        tokio::task::spawn_blocking(move || read(&cache, info))
+            .await
+            .ok()
+            .flatten()
+    }
+
+    async fn store(&self, toc: CachedToc) {
+        let Some(cache) = self.cache.clone() else {
+            return;
+        };
+        // A cache that cannot be written only costs the next start its speed.
+        match tokio::task::spawn_blocking(move || cache.store(&toc)).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::warn!(%e, "TOC cache write failed"),
+            Err(e) => tracing::warn!(%e, "TOC cache task failed"),
+        }
+    }
+
+    async fn log_toc(&self) -> Result<(Toc<LogType>, bool), InitError> {
+        let step = "log TOC";
+        let f = self
+            .request(step, &bytes(&Log::TocGetInfoV2 {}, step)?, 1)
+            .await?;
+        let info = match Message::decode(Direction::Downlink, &f) {
+            Ok(Message::Log(Log::TocGetInfoV2Reply { count, crc, .. })) => TocInfo { count, crc },
+            _ => {
+                return Err(InitError::BadReply {
+                    step,
+                    reply: f.to_vec(),
+                })
+            }
+        };
+        if let Some(t) = self.cached(info, TocCache::log).await {
+            return Ok((t, true));
+        }
+        let mut toc = Toc::new(info);
+        for id in 0..info.count {
+            self.progress.send_replace(InitStage::LogToc {
+                done: id,
+                total: info.count,
+            });
+            let f = self
+                .request(step, &bytes(&Log::TocGetItemV2 { id }, step)?, 3)
+                .await?;
+            match Message::decode(Direction::Downlink, &f) {
+                Ok(Message::Log(Log::TocGetItemV2Reply {
+                    id,
+                    log_type,
+                    group,
+                    name,
+                })) => toc.insert(TocEntry {
+                    id,
+                    group,
+                    name,
+                    ty: log_type,
+                }),
+                _ => {
+                    return Err(InitError::BadReply {
+                        step,
+                        reply: f.to_vec(),
+                    })
+                }
+            }
+        }
+        self.store(CachedToc::Log(toc.clone())).await;
+        Ok((toc, false))
+    }
+
+    async fn param_toc(&self) -> Result<(Toc<ParamType>, bool), InitError> {
+        let step = "param TOC";
+        let f = self
+            .request(step, &bytes(&Param::TocGetInfoV2 {}, step)?, 1)
+            .await?;
+        let info = match Message::decode(Direction::Downlink, &f) {
+            Ok(Message::Param(Param::TocGetInfoV2Reply { count, crc })) => TocInfo { count, crc },
+            _ => {
+                return Err(InitError::BadReply {
+                    step,
+                    reply: f.to_vec(),
+                })
+            }
+        };
+        if let Some(t) = self.cached(info, TocCache::param).await {
+            return Ok((t, true));
+        }
+        let mut toc = Toc::new(info);
+        for id in 0..info.count {
+            self.progress.send_replace(InitStage::ParamToc {
+                done: id,
+                total: info.count,
+            });
+            let f = self
+                .request(step, &bytes(&Param::TocGetItemV2 { id }, step)?, 3)
+                .await?;
+            match Message::decode(Direction::Downlink, &f) {
+                Ok(Message::Param(Param::TocGetItemV2Reply {
+                    id,
+                    param_type,
+                    group,
+                    name,
+                })) => toc.insert(TocEntry {
+                    id,
+                    group,
+                    name,
+                    ty: param_type,
+                }),
+                _ => {
+                    return Err(InitError::BadReply {
+                        step,
+                        reply: f.to_vec(),
+                    })
+                }
+            }
+        }
+        self.store(CachedToc::Param(toc.clone())).await;
+        Ok((toc, false))
+    }
+
+    async fn computation(&self) -> Result<(), InitError> {
+        let c = &self.crazyflie.computation;
+        if c.kind == ComputationKind::Localization {
+            let params = c.localization.unwrap_or_default();
+            let agent = self.crazyflie.agent.ok_or(InitError::Config {
+                step: "computation",
+                reason: "localization needs an agent number".into(),
+            })?;
+            send_localization_params(self, agent, params).await?;
+        }
+        if c.kind != ComputationKind::None {
+            set_computation_rate(self, c.rate_hz).await?;
+            set_computation_enabled(self, c.enabled).await?;
+        }
+        Ok(())
+    }
+
+    async fn log_block(
+        &self,
+        block_id: u8,
+        b: &LogBlock,
+        toc: &Toc<LogType>,
+    ) -> Result<BlockLayout, InitError> {
+        let step = "log blocks";
+        let mut vars = Vec::new();
+        let mut layout = Vec::new();
+        for name in &b.variables {
+            let e = toc.find(name).ok_or_else(|| InitError::Config {
+                step,
+                reason: format!("{name} is not in the log TOC"),
+            })?;
+            vars.push(LogVariable::toc(e.id, e.ty));
+            layout.push((name.clone(), e.ty));
+        }
+        for (i, chunk) in vars.chunks(MAX_BLOCK_VARIABLES).enumerate() {
+            let variables = chunk.iter().copied().collect();
+            let m = if i == 0 {
+                Log::CreateBlockV2 {
+                    block_id,
+                    variables,
+                    trailing: Default::default(),
+                }
+            } else {
+                Log::AppendBlockV2 {
+                    block_id,
+                    variables,
+                    trailing: Default::default(),
+                }
+            };
+            self.log_control(&m, i == 0).await?;
+        }
+        self.log_control(
+            &Log::StartBlockV2 {
+                block_id,
+                period_ms: b.period_ms,
+            },
+            false,
+        )
+        .await?;
+        Ok(BlockLayout {
+            block_id,
+            name: b.name.clone(),
+            variables: layout,
+        })
+    }
+
+    async fn log_control(&self, m: &Log, create: bool) -> Result<(), InitError> {
+        let step = "log blocks";
+        let f = self.request(step, &bytes(m, step)?, 2).await?;
+        match payload(&f) {
+            [_, _, 0] => Ok(()),
+            [_, _, EEXIST] if create => Ok(()),
+            [_, _, status] => Err(InitError::Status {
+                step,
+                status: *status,
+            }),
+            _ => Err(InitError::BadReply {
+                step,
+                reply: f.to_vec(),
+            }),
+        }
+    }
+}
+
+fn pid_message(index: PidIndex, g: PidGains) -> Controller {
+    // Config validation keeps gains finite and within f32; the codec refuses anything else.
+    Controller::PidGains {
+        index,
+        kp: g.kp as f32,
+        ki: g.ki as f32,
+        kd: g.kd as f32,
+        i_limit: g.i_limit as f32,
+    }
+}
+
+pub(crate) fn controller_type(kind: ControllerKind) -> ControllerType {
+    match kind {
+        ControllerKind::Pid => ControllerType::Pid,
+        ControllerKind::Sgsf => ControllerType::Sgsf,
+        ControllerKind::Bypass => ControllerType::Bypass,
+    }
+}
+
+/// One PID loop's gains (port 10 ch 1).
+pub(crate) async fn set_pid_gains(
+    s: &Startup,
+    index: PidIndex,
+    g: PidGains,
+) -> Result<(), InitError> {
+    s.configure("PID gains", &pid_message(index, g), 2).await
+}
+
+/// Every gain the controller config names, then the select.
+pub(crate) async fn send_controller(s: &Startup, c: &ControllerConfig) -> Result<(), InitError> {
+    match c.kind {
+        ControllerKind::Pid => {
+            let t = c.pid_gains();
+            for index in PidIndex::ALL {
+                set_pid_gains(s, index, t.get(index)).await?;
+            }
+        }
+        ControllerKind::Sgsf => {
+            let k = c.sgsf_gains();
+            // K = [K_s | K_i]: 4 rows of 24, six values a packet.
+            for (row, (ks, ki)) in k.k_s.iter().zip(&k.k_i).enumerate() {
+                let full: Vec<f32> = ks.iter().chain(ki).map(|v| *v as f32).collect();
+                for (j, chunk) in full.chunks(crtp::thesis::SGSF_MAX_PER_PACKET).enumerate() {
+                    let m = Controller::SgsfGains {
+                        row: u8::try_from(row).unwrap_or(u8::MAX),
+                        col: u8::try_from(j * crtp::thesis::SGSF_MAX_PER_PACKET).unwrap_or(u8::MAX),
+                        k: chunk.iter().copied().collect(),
+                    };
+                    s.configure("SGSF gains", &m, 2).await?;
+                }
+            }
+        }
+        ControllerKind::Bypass => {}
+    }
+    select_controller(s, c.kind).await
+}
+
+/// Port 10 ch 0 select (bumpless in the firmware).
+pub(crate) async fn select_controller(s: &Startup, kind: ControllerKind) -> Result<(), InitError> {
+    let m = Controller::Select {
+        controller: controller_type(kind),
+    };
+    s.configure("controller select", &m, 1).await
+}
+
+/// Port 10 ch 2.
+pub(crate) async fn set_thrust_controller(s: &Startup, enable: bool) -> Result<(), InitError> {
+    s.configure(
+        "thrust controller",
+        &Controller::ThrustControl { enable },
+        1,
+    )
+    .await
+}
+
+/// Port 11 ch 2 opcode 0.
+pub(crate) async fn set_computation_enabled(s: &Startup, enable: bool) -> Result<(), InitError> {
+    s.configure("computation enable", &Computation::Enable { enable }, 1)
+        .await
+}
+
+/// Port 11 ch 2 opcode 2.
+pub(crate) async fn set_computation_rate(s: &Startup, rate_hz: u16) -> Result<(), InitError> {
+    s.configure("computation rate", &Computation::SetRate { rate_hz }, 1)
+        .await
+}
+
+/// Port 11 ch 2 opcode 1, localization.
+pub(crate) async fn send_localization_params(
+    s: &Startup,
+    agent: u8,
+    p: LocalizationParams,
+) -> Result<(), InitError> {
+    let m = Computation::UpdateLocalization {
+        step_h: p.step_h as f32,
+        k1: p.k1 as f32,
+        k2: p.k2 as f32,
+        k3: p.k3 as f32,
+        agent,
+        tdma_slot: p.tdma_slot.unwrap_or(agent),
+    };
+    s.configure("computation params", &m, 1).await
+}
+
+/// Decode one log data packet of a known block into `(name, value)` pairs.
+pub fn decode_block(
+    blocks: &BTreeMap<u8, BlockLayout>,
+    packet: &[u8],
+) -> Option<Vec<(String, f64)>> {
+    let Ok(Message::Log(Log::Data {
+        block_id, values, ..
+    })) = Message::decode(Direction::Downlink, packet)
+    else {
+        return None;
+    };
+    let b = blocks.get(&block_id)?;
+    let types: Vec<LogType> = b.variables.iter().map(|(_, t)| *t).collect();
+    let vals = crtp::value::decode_log_values(&types, &values).ok()?;
+    Some(
+        b.variables
+            .iter()
+            .zip(vals.iter())
+            .map(|((n, _), v)| (n.clone(), v.to_f64()))
+            .collect(),
+    )
+}

@@ -1,0 +1,469 @@
+//! Sessions end to end in virtual time: the scheduler over a `SimRadio` and `FakeFleetAir`.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use crtp::header::{Channel, Direction};
+use crtp::message::Service;
+use crtp::thesis::ThesisCommander;
+use tokio::time::Instant;
+
+use super::*;
+use crate::config::{Config, OnStale};
+use crate::radio::sim::{FakeCf, FakeFleetAir, SimRadio, SimRadioConfig};
+use crate::scheduler::{self, Position, SchedulerConfig};
+
+struct Rig {
+    air: Arc<Mutex<FakeFleetAir>>,
+    sched: SchedulerHandle,
+    fleet: Fleet,
+    shutdown: CancellationToken,
+}
+
+fn target(k: u32) -> Target {
+    default_target(&crtp::uri::Uri::Sim(k)).unwrap()
+}
+
+fn air_with(present: &[u32]) -> Arc<Mutex<FakeFleetAir>> {
+    let mut air = FakeFleetAir::new();
+    for k in present {
+        let t = target(*k);
+        air.add(FakeCf::new(t.address, t.channel, t.rate));
+    }
+    air.shared()
+}
+
+async fn rig_with(
+    n: usize,
+    air: Arc<Mutex<FakeFleetAir>>,
+    cache: &std::path::Path,
+    tune: impl Fn(&mut SessionConfig),
+) -> Rig {
+    let config = Config::sim(n);
+    let shutdown = CancellationToken::new();
+    let radio = SimRadio::new(SimRadioConfig::default(), Box::new(air.clone()));
+    let (sched, _join) =
+        scheduler::spawn(radio, SchedulerConfig::default(), shutdown.child_token());
+    let schedulers = BTreeMap::from([("sim0".to_owned(), sched.clone())]);
+    let cache = cache.to_owned();
+    let fleet = Fleet::start_with(
+        &config,
+        &schedulers,
+        shutdown.clone(),
+        |cf| default_target(&cf.uri),
+        |sc| {
+            sc.toc_cache = Some(TocCache::new(&cache));
+            sc.connect_timeout = Duration::from_secs(2);
+            tune(sc);
+        },
+    )
+    .await;
+    Rig {
+        air,
+        sched,
+        fleet,
+        shutdown,
+    }
+}
+
+async fn rig(n: usize, cache: &std::path::Path) -> Rig {
+    let present: Vec<u32> = (1..=u32::try_from(n).unwrap()).collect();
+    rig_with(n, air_with(&present), cache, |_| {}).await
+}
+
+/// Feeds poses at 100 Hz from a shared "true" height (NED z); `None` stops the feed.
+fn pose_feeder(h: SessionHandle, sched: SchedulerHandle) -> Arc<Mutex<Option<f32>>> {
+    let z = Arc::new(Mutex::new(Some(0.0f32)));
+    let zz = z.clone();
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(Duration::from_millis(10)).await;
+            let v = *zz.lock().unwrap();
+            if let Some(z) = v {
+                h.set_pose(Position {
+                    x: 0.2,
+                    y: 0.1,
+                    z,
+                    yaw: 0.0,
+                    t_mocap: sched.now(),
+                });
+            }
+        }
+    });
+    z
+}
+
+async fn wait_state(h: &SessionHandle, want: SessionState, within: Duration) {
+    let r = tokio::time::timeout(within, h.wait_for(|s| s == want)).await;
+    assert!(
+        r.is_ok(),
+        "{} never reached {want:?}: {:?}",
+        h.name(),
+        h.state()
+    );
+}
+
+fn decode_setpoint(f: &[u8]) -> Option<([f32; 3], u16)> {
+    match ThesisCommander::decode(Direction::Uplink, Channel::C1, f.get(1..)?) {
+        Ok(ThesisCommander::Setpoint {
+            x_m,
+            y_m,
+            z_m,
+            base_thrust,
+            ..
+        }) => Some(([x_m, y_m, z_m], base_thrust)),
+        _ => None,
+    }
+}
+
+fn fake_last_setpoint(air: &Arc<Mutex<FakeFleetAir>>, k: u32) -> Option<([f32; 3], u16)> {
+    let a = air.lock().unwrap();
+    let cf = a.cf(target(k).address)?;
+    cf.setpoints.last().and_then(|(_, f)| decode_setpoint(f))
+}
+
+fn thrust_control_packets(air: &Arc<Mutex<FakeFleetAir>>, k: u32) -> Vec<u8> {
+    let a = air.lock().unwrap();
+    a.cf(target(k).address)
+        .unwrap()
+        .delivered
+        .iter()
+        .filter(|(_, f)| f.first() == Some(&0xA2))
+        .filter_map(|(_, f)| f.get(1).copied())
+        .collect()
+}
+
+#[tokio::test(start_paused = true)]
+async fn full_cycle_with_takeoff_table_on_time_and_height() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig(1, dir.path()).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    let states = r.fleet.wait_started(Duration::from_secs(5)).await;
+    assert_eq!(states.get("cf1"), Some(&SessionState::Ready), "{states:?}");
+    {
+        let s = h.status().borrow().clone();
+        assert_eq!(s.protocol_version, Some(12));
+        assert_eq!(s.toc_cached, Some((false, false)));
+        let a = r.air.lock().unwrap();
+        let cf = a.cf(target(1).address).unwrap();
+        // Both configured log blocks were created; the 9 PID loops were written.
+        assert_eq!(cf.log_blocks, vec![1, 2]);
+        let pid = cf
+            .delivered
+            .iter()
+            .filter(|(_, f)| f.first() == Some(&0xA1))
+            .count();
+        assert_eq!(pid, 9);
+    }
+    let z = pose_feeder(h.clone(), r.sched.clone());
+    tokio::time::sleep(Duration::from_millis(50)).await;
+
+    let t0 = Instant::now();
+    h.takeoff().await.unwrap();
+    assert_eq!(h.state(), SessionState::TakingOff);
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    assert_eq!(h.status().borrow().takeoff_step, Some(0));
+    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().1, 19000);
+    // Table 4.1 step 0 ends after 1 s.
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    assert_eq!(h.status().borrow().takeoff_step, Some(1));
+    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().1, 54000);
+    // Step 1 ends on height: z < −0.3.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert_eq!(
+        h.state(),
+        SessionState::TakingOff,
+        "no climb yet, no advance"
+    );
+    *z.lock().unwrap() = Some(-0.35);
+    wait_state(&h, SessionState::Flying, Duration::from_millis(100)).await;
+    assert!(t0.elapsed() >= Duration::from_secs(3));
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().1, 50000);
+    // Thrust controller: off at startup and at takeoff, on at the final step.
+    assert_eq!(thrust_control_packets(&r.air, 1), vec![0, 0, 1]);
+
+    // Land: the vehicle follows the descending setpoint.
+    h.land().await.unwrap();
+    assert_eq!(h.state(), SessionState::Landing);
+    let follow = {
+        let h = h.clone();
+        let z = z.clone();
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(Duration::from_millis(10)).await;
+                if let Some(sp) = h.status().borrow().setpoint {
+                    *z.lock().unwrap() = Some(sp.pos_m[2]);
+                }
+            }
+        })
+    };
+    wait_state(&h, SessionState::Landed, Duration::from_secs(5)).await;
+    follow.abort();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().1, 0);
+    assert!(matches!(
+        h.land().await,
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn geofence_nan_and_not_found() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig(1, dir.path()).await;
+    assert!(matches!(
+        r.fleet.session("nope"),
+        Err(SessionError::NotFound(_))
+    ));
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    let z = pose_feeder(h.clone(), r.sched.clone());
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    // Not flying yet.
+    assert!(matches!(
+        h.go_to([0.0, 0.0, -1.0], 0.0).await,
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    h.takeoff().await.unwrap();
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    *z.lock().unwrap() = Some(-0.4);
+    wait_state(&h, SessionState::Flying, Duration::from_millis(100)).await;
+    for p in [[f32::NAN, 0.0, -1.0], [5.0, 0.0, -1.0], [0.0, 0.0, 1.0]] {
+        assert!(matches!(
+            h.go_to(p, 0.0).await,
+            Err(SessionError::InvalidArgument(_))
+        ));
+    }
+    let bad = crate::config::PidGains {
+        kp: f64::NAN,
+        ki: 0.0,
+        kd: 0.0,
+        i_limit: 1.0,
+    };
+    assert!(matches!(
+        h.set_pid_gains(crtp::thesis::PidIndex::X, bad).await,
+        Err(SessionError::InvalidArgument(_))
+    ));
+    h.go_to([1.0, -1.0, -1.2], 0.3).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().0, [1.0, -1.0, -1.2]);
+    // Runtime configuration reaches the firmware.
+    h.set_computation_rate(50).await.unwrap();
+    h.select_controller(crate::config::ControllerKind::Pid)
+        .await
+        .unwrap();
+    r.shutdown.cancel();
+}
+
+async fn fly_one(
+    on_stale: OnStale,
+) -> (
+    Rig,
+    SessionHandle,
+    Arc<Mutex<Option<f32>>>,
+    tempfile::TempDir,
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig_with(1, air_with(&[1]), dir.path(), |sc| {
+        sc.core.on_stale = on_stale
+    })
+    .await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    let z = pose_feeder(h.clone(), r.sched.clone());
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    h.takeoff().await.unwrap();
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    *z.lock().unwrap() = Some(-0.4);
+    wait_state(&h, SessionState::Flying, Duration::from_millis(100)).await;
+    (r, h, z, dir)
+}
+
+#[tokio::test(start_paused = true)]
+async fn mocap_stale_in_flight_lands() {
+    let (r, h, z, _dir) = fly_one(OnStale::Land).await;
+    *z.lock().unwrap() = None;
+    tokio::time::sleep(Duration::from_millis(150)).await;
+    assert_eq!(h.state(), SessionState::Flying, "not stale yet");
+    wait_state(&h, SessionState::Landing, Duration::from_millis(100)).await;
+    let age = h.status().borrow().mocap_age.unwrap();
+    assert!(age > Duration::from_millis(200), "{age:?}");
+    // Without mocap the landing still finishes on its floor timeout.
+    wait_state(&h, SessionState::Landed, Duration::from_secs(6)).await;
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn mocap_stale_in_flight_holds_when_configured() {
+    let (r, h, z, _dir) = fly_one(OnStale::Hold).await;
+    let sp = h.status().borrow().setpoint;
+    *z.lock().unwrap() = None;
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    assert_eq!(h.state(), SessionState::Flying);
+    assert_eq!(h.status().borrow().setpoint, sp);
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn local_frame_switch_keeps_the_commanded_position() {
+    let (r, h, _z, _dir) = fly_one(OnStale::Land).await;
+    h.go_to([0.5, 0.5, -1.0], 0.0).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let before = h.status().borrow().setpoint.unwrap();
+    h.set_local_frame(true).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let s = h.status().borrow().clone();
+    assert_eq!(
+        s.setpoint.unwrap().pos_m,
+        before.pos_m,
+        "commanded position continuous"
+    );
+    let o = s.local_origin.unwrap();
+    assert_eq!(o, [0.2, 0.1, -0.4], "origin at the pose");
+    // On the air both moved by the origin.
+    let (air_sp, _) = fake_last_setpoint(&r.air, 1).unwrap();
+    for i in 0..3 {
+        assert!((air_sp[i] - (before.pos_m[i] - o[i])).abs() < 1e-6);
+    }
+    let last_pos = {
+        let a = r.air.lock().unwrap();
+        a.cf(target(1).address)
+            .unwrap()
+            .positions
+            .last()
+            .unwrap()
+            .xyz
+    };
+    assert!(last_pos.iter().all(|v| v.abs() < 1e-6), "{last_pos:?}");
+    h.set_local_frame(false).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().0, before.pos_m);
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn emergency_stop_goes_out_and_is_terminal() {
+    let (r, h, _z, _dir) = fly_one(OnStale::Land).await;
+    h.emergency_stop();
+    wait_state(&h, SessionState::Emergency, Duration::from_millis(20)).await;
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    assert!(!r
+        .air
+        .lock()
+        .unwrap()
+        .cf(target(1).address)
+        .unwrap()
+        .estops
+        .is_empty());
+    assert!(h.takeoff().await.is_err());
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn link_lost_then_reconnect_with_backoff() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig_with(1, air_with(&[1]), dir.path(), |sc| {
+        sc.backoff_min = Duration::from_millis(400);
+    })
+    .await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    assert_eq!(h.state(), SessionState::Ready);
+    let cf = r
+        .air
+        .lock()
+        .unwrap()
+        .cfs
+        .remove(&target(1).address)
+        .unwrap();
+    wait_state(&h, SessionState::Lost, Duration::from_secs(3)).await;
+    assert!(matches!(
+        h.takeoff().await,
+        Err(SessionError::Unavailable(_))
+    ));
+    let back = Instant::now();
+    r.air
+        .lock()
+        .unwrap()
+        .add(FakeCf::new(cf.address, cf.channel, cf.rate));
+    wait_state(&h, SessionState::Ready, Duration::from_secs(5)).await;
+    let took = back.elapsed();
+    assert!(
+        took >= Duration::from_millis(400),
+        "startup waited for the backoff: {took:?}"
+    );
+    let s = h.status().borrow().clone();
+    assert_eq!(s.init_attempts, 2);
+    // The second start found both TOCs in the cache.
+    assert_eq!(s.toc_cached, Some((true, true)));
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn toc_cache_hit_on_second_start_sends_no_item_requests() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig(1, dir.path()).await;
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    let first = r
+        .air
+        .lock()
+        .unwrap()
+        .cf(target(1).address)
+        .unwrap()
+        .toc_item_requests;
+    assert_eq!(first, 7 + 2, "every log and param item downloaded once");
+    assert!(dir.path().join("4C0C0001.json").exists());
+    assert!(dir.path().join("9A7A0001.json").exists());
+    r.shutdown.cancel();
+
+    let t0 = Instant::now();
+    let r = rig(1, dir.path()).await;
+    let states = r.fleet.wait_started(Duration::from_secs(5)).await;
+    assert_eq!(states.get("cf1"), Some(&SessionState::Ready));
+    let h = r.fleet.session("cf1").unwrap();
+    assert_eq!(h.status().borrow().toc_cached, Some((true, true)));
+    let second = r
+        .air
+        .lock()
+        .unwrap()
+        .cf(target(1).address)
+        .unwrap()
+        .toc_item_requests;
+    assert_eq!(second, 0);
+    assert!(t0.elapsed() < Duration::from_secs(2));
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn parallel_startup_with_one_missing_cf() {
+    let dir = tempfile::tempdir().unwrap();
+    let t0 = Instant::now();
+    let r = rig_with(3, air_with(&[1, 3]), dir.path(), |_| {}).await;
+    let progress = r.fleet.progress();
+    let (a, c) = (
+        r.fleet.session("cf1").unwrap().clone(),
+        r.fleet.session("cf3").unwrap().clone(),
+    );
+    // The present ones are ready well before the missing one times out (2 s).
+    wait_state(&a, SessionState::Ready, Duration::from_millis(1500)).await;
+    wait_state(&c, SessionState::Ready, Duration::from_millis(1500)).await;
+    assert!(t0.elapsed() < Duration::from_secs(2));
+    assert_eq!(
+        r.fleet.session("cf2").unwrap().state(),
+        SessionState::Connecting
+    );
+    let states = r.fleet.wait_started(Duration::from_secs(5)).await;
+    assert_eq!(states.get("cf2"), Some(&SessionState::Lost), "{states:?}");
+    assert_eq!(states.get("cf1"), Some(&SessionState::Ready));
+    assert_eq!(
+        progress.borrow().get("cf3").map(|p| p.state),
+        Some(SessionState::Ready)
+    );
+    assert_eq!(
+        progress.borrow().get("cf2").map(|p| p.state),
+        Some(SessionState::Lost)
+    );
+    r.shutdown.cancel();
+}
