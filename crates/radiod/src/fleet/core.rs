@@ -17,6 +17,14 @@
 //! the error the firmware's controllers see (setpoint − position) does not change and the
 //! vehicle does not move. Setpoints the operator gives while it is on are local coordinates.
 //!
+//! # Commanders
+//! With the thesis firmware ([`FlightCommander::Thesis`]) the core streams port-12 setpoints and
+//! runs the takeoff table itself (thrust controller off, port 10 ch 2, until the final step).
+//! With stock firmware ([`FlightCommander::HighLevel`]) it sends high-level-commander packets
+//! (port 8: takeoff2, land2, go_to2) and times the manoeuvres; the stock frame is z up, so
+//! positions are converted `(x, −y, −z)` and yaw negated on the way out. The local frame needs
+//! streamed setpoints, so it is refused there.
+//!
 //! # Invariants
 //! - Every setpoint that leaves the core is finite and inside the geofence (the operator's are
 //!   checked and refused with [`SessionError::InvalidArgument`]; derived ones, such as the
@@ -28,6 +36,7 @@
 use std::collections::VecDeque;
 use std::time::Duration;
 
+use crtp::hlc::{GroupMask, HighLevel};
 use crtp::message::Service;
 use crtp::thesis::ThesisCommander;
 
@@ -115,6 +124,18 @@ pub enum Command {
     ThrustControl { enable: bool },
     /// Emergency stop this Crazyflie, at top priority.
     EmergencyStop,
+    /// Send once (reliably, no reply awaited): high-level commander packets.
+    SendOnly(crtp::safelink::Frame),
+}
+
+/// Which commander flies the vehicle (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub enum FlightCommander {
+    /// Port 12 setpoints and the takeoff table (thesis firmware).
+    #[default]
+    Thesis,
+    /// The stock high-level commander (port 8).
+    HighLevel,
 }
 
 /// Inputs besides the operator's calls.
@@ -150,6 +171,9 @@ pub struct SessionCoreConfig {
     /// A pose older than this, in flight, triggers `on_stale`.
     pub mocap_stale: Duration,
     pub on_stale: OnStale,
+    pub commander: FlightCommander,
+    /// High-level commander: go-to speed, which sets each manoeuvre's duration.
+    pub hlc_speed_mps: f32,
 }
 
 impl Default for SessionCoreConfig {
@@ -162,6 +186,8 @@ impl Default for SessionCoreConfig {
             landed_height_m: 0.05,
             mocap_stale: Duration::from_millis(200),
             on_stale: OnStale::Land,
+            commander: FlightCommander::Thesis,
+            hlc_speed_mps: 0.5,
         }
     }
 }
@@ -203,6 +229,8 @@ pub struct SessionCore {
     /// Last time the landing ramp moved.
     ramp_at: Duration,
     cleared: bool,
+    /// High-level commander: when the running takeoff or landing is done.
+    hlc_until: Option<Duration>,
     stale_handled: bool,
     commands: VecDeque<Command>,
 }
@@ -224,6 +252,7 @@ impl SessionCore {
             landed_at: None,
             ramp_at: Duration::ZERO,
             cleared: true,
+            hlc_until: None,
             stale_handled: false,
             commands: VecDeque::new(),
         }
@@ -302,15 +331,59 @@ impl SessionCore {
         }
     }
 
+    fn hlc(&self) -> bool {
+        self.config.commander == FlightCommander::HighLevel
+    }
+
+    fn emit_hlc(&mut self, m: HighLevel) {
+        match m.to_raw() {
+            Ok(raw) => self.push(Command::SendOnly(raw.to_bytes().iter().copied().collect())),
+            Err(e) => tracing::warn!(?e, "high-level command did not encode"),
+        }
+    }
+
+    /// A high-level go-to (stock frame: z up) lasting long enough for `hlc_speed_mps`.
+    fn emit_hlc_go_to(&mut self, from: [f32; 3], to: [f32; 3], yaw_ned: f32) {
+        let d = from
+            .iter()
+            .zip(&to)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f32>()
+            .sqrt();
+        let duration_s = (d / self.config.hlc_speed_mps.max(0.05)).max(0.5);
+        self.emit_hlc(HighLevel::GoTo2 {
+            group_mask: GroupMask(0),
+            relative: false,
+            linear: false,
+            x_m: to[0],
+            y_m: -to[1],
+            z_m: -to[2],
+            yaw_rad: -yaw_ned,
+            duration_s,
+        });
+    }
+
     fn emit_position(&mut self) {
         let Some(p) = self.pose else { return };
         let o = self.origin_or_zero();
-        self.push(Command::SetPosition(Position {
+        let p = Position {
             x: p.x - o[0],
             y: p.y - o[1],
             z: p.z - o[2],
             ..p
-        }));
+        };
+        // The scheduler sends positions in the firmware's own frame: z up for stock.
+        let p = if self.hlc() {
+            Position {
+                y: -p.y,
+                z: -p.z,
+                yaw: -p.yaw,
+                ..p
+            }
+        } else {
+            p
+        };
+        self.push(Command::SetPosition(p));
     }
 
     fn set_state(&mut self, s: SessionState) {
@@ -393,6 +466,23 @@ impl SessionCore {
         self.stale_handled = false;
         self.landed_at = None;
         self.set_state(SessionState::TakingOff);
+        if self.hlc() {
+            self.takeoff = None;
+            let duration_s =
+                (self.config.hover_height_m / self.config.hlc_speed_mps.max(0.05)).max(1.0);
+            self.hlc_until = Some(now + Duration::from_secs_f32(duration_s));
+            // Streamed setpoints would override the high-level commander.
+            self.push(Command::ClearSetpoint);
+            self.cleared = true;
+            self.emit_hlc(HighLevel::Takeoff2 {
+                group_mask: GroupMask(0),
+                height_m: self.config.hover_height_m,
+                yaw_rad: 0.0,
+                use_current_yaw: true,
+                duration_s,
+            });
+            return Ok(());
+        }
         // The table runs open loop in z: the thrust controller must be off first.
         self.push(Command::ThrustControl { enable: false });
         // Reset clears integrators left over from the last flight.
@@ -418,6 +508,27 @@ impl SessionCore {
     }
 
     fn start_landing(&mut self, now: Duration) {
+        if self.hlc() {
+            let z = self
+                .fresh_pose(now)
+                .map(|p| p.z)
+                .or(self.setpoint.map(|s| s.pos_m[2]))
+                .unwrap_or(0.0);
+            let duration_s = (-z / self.config.landing_speed_mps.max(0.05)).max(1.0);
+            self.hlc_until = Some(now + Duration::from_secs_f32(duration_s));
+            if let Some(sp) = &mut self.setpoint {
+                sp.pos_m[2] = 0.0;
+            }
+            self.set_state(SessionState::Landing);
+            self.emit_hlc(HighLevel::Land2 {
+                group_mask: GroupMask(0),
+                height_m: 0.0,
+                yaw_rad: 0.0,
+                use_current_yaw: true,
+                duration_s,
+            });
+            return;
+        }
         if self.state == SessionState::TakingOff {
             // Mid-table the z loop is open; the descent needs it closed.
             self.push(Command::ThrustControl { enable: true });
@@ -452,12 +563,17 @@ impl SessionCore {
         let g = self.check_target(pos_m, yaw_rad)?;
         self.require_flying()?;
         let base = self.setpoint.map(|s| s.base_thrust).unwrap_or(0);
+        let from = self.setpoint.map(|s| s.pos_m).unwrap_or(g);
         self.setpoint = Some(Setpoint {
             pos_m: g,
             yaw_rad,
             base_thrust: base,
         });
-        self.emit_setpoint(false);
+        if self.hlc() {
+            self.emit_hlc_go_to(from, g, yaw_rad);
+        } else {
+            self.emit_setpoint(false);
+        }
         Ok(())
     }
 
@@ -472,9 +588,14 @@ impl SessionCore {
                     yaw_rad: p.yaw,
                     ..sp
                 });
+                if self.hlc() {
+                    self.emit_hlc_go_to(pos, pos, p.yaw);
+                }
             }
         }
-        self.emit_setpoint(false);
+        if !self.hlc() {
+            self.emit_setpoint(false);
+        }
         Ok(())
     }
 
@@ -495,6 +616,13 @@ impl SessionCore {
         }
         if on == self.origin.is_some() {
             return Ok(());
+        }
+        if self.hlc() {
+            // The high-level commander keeps its own hold point in the firmware's frame;
+            // moving the frame under it would move the vehicle.
+            return Err(SessionError::FailedPrecondition(
+                "the local frame needs the thesis commander".into(),
+            ));
         }
         self.origin = if on {
             let o = match (self.fresh_pose(now), self.setpoint) {
@@ -524,6 +652,7 @@ impl SessionCore {
     /// Stop the motors now.
     pub fn emergency_stop(&mut self, _now: Duration) {
         self.takeoff = None;
+        self.hlc_until = None;
         self.set_state(SessionState::Emergency);
         self.push(Command::EmergencyStop);
         self.push(Command::ClearSetpoint);
@@ -558,6 +687,7 @@ impl SessionCore {
                 // The firmware's own watchdogs take over in the air; our setpoints would only
                 // be stale on reconnect.
                 self.takeoff = None;
+                self.hlc_until = None;
                 self.setpoint = None;
                 self.push(Command::ClearSetpoint);
                 self.cleared = true;
@@ -589,6 +719,20 @@ impl SessionCore {
 
     fn step(&mut self, now: Duration) {
         self.check_stale(now);
+        if self.hlc() {
+            if self.hlc_until.is_some_and(|t| now >= t) {
+                self.hlc_until = None;
+                match self.state {
+                    SessionState::TakingOff => self.set_state(SessionState::Flying),
+                    SessionState::Landing => {
+                        self.landed_at = Some(now);
+                        self.set_state(SessionState::Landed);
+                    }
+                    _ => {}
+                }
+            }
+            return;
+        }
         match self.state {
             SessionState::TakingOff => self.advance_takeoff(now),
             SessionState::Landing => self.advance_landing(now),

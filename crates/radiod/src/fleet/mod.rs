@@ -42,8 +42,8 @@ use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
 pub use self::core::{
-    Command, CoreStatus, Event, SessionCore, SessionCoreConfig, SessionError, SessionState,
-    Setpoint,
+    Command, CoreStatus, Event, FlightCommander, SessionCore, SessionCoreConfig, SessionError,
+    SessionState, Setpoint,
 };
 pub use self::session::{Health, Session, SessionConfig, SessionHandle, SessionStatus};
 pub use self::startup::{InitError, InitReport, InitStage};

@@ -40,7 +40,8 @@ use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 use super::core::{
-    Command, Event, SessionCore, SessionCoreConfig, SessionError, SessionState, Setpoint,
+    Command, Event, FlightCommander, SessionCore, SessionCoreConfig, SessionError, SessionState,
+    Setpoint,
 };
 use super::startup::{self, BlockLayout, InitError, InitReport, InitStage, Startup};
 use super::toc_cache::TocCache;
@@ -93,8 +94,11 @@ impl SessionConfig {
         let mut cfc = CfConfig::new(target);
         cfc.downlink_busy =
             !cf.log.is_empty() || cf.computation.kind != crate::config::ComputationKind::None;
-        if cf.firmware == Firmware::Thesis {
-            cfc.position_format = crate::scheduler::PositionFormat::ThesisUnicast;
+        match cf.firmware {
+            Firmware::Thesis => {
+                cfc.position_format = crate::scheduler::PositionFormat::ThesisUnicast;
+            }
+            Firmware::Stock => core.commander = FlightCommander::HighLevel,
         }
         SessionConfig {
             name: cf.name.clone(),
@@ -657,6 +661,7 @@ impl Session {
             let r = match c {
                 Command::SetPosition(p) => self.scheduler.set_position(id, p),
                 Command::SetSetpoint(bytes) => self.scheduler.set_setpoint(id, &bytes),
+                Command::SendOnly(bytes) => self.scheduler.send_only(id, &bytes),
                 Command::ClearSetpoint => self.scheduler.clear_setpoint(id),
                 Command::EmergencyStop => {
                     // Possibly a second time (the handle already sent one): harmless.

@@ -353,3 +353,65 @@ fn command_queue_is_bounded() {
     }
     assert!(drain(&mut c).len() <= MAX_PENDING_COMMANDS);
 }
+
+#[test]
+fn high_level_commander_for_stock_firmware() {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        commander: FlightCommander::HighLevel,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    // Positions go out in the stock frame (z up): NED (0.1, −0.2, 0) → (0.1, 0.2, 0).
+    let cmds = drain(&mut c);
+    assert!(cmds
+        .iter()
+        .any(|c| matches!(c, Command::SetPosition(p) if p.y == 0.2)));
+    c.takeoff(ms(0)).unwrap();
+    let cmds = drain(&mut c);
+    let hlc: Vec<HighLevel> = cmds
+        .iter()
+        .filter_map(|c| match c {
+            Command::SendOnly(b) => {
+                HighLevel::decode(Direction::Uplink, crtp::header::Channel::C0, b.get(1..)?).ok()
+            }
+            _ => None,
+        })
+        .collect();
+    assert!(matches!(
+        hlc.as_slice(),
+        [HighLevel::Takeoff2 { height_m, .. }] if (*height_m - 0.5).abs() < 1e-6
+    ));
+    assert!(cmds.contains(&Command::ClearSetpoint));
+    assert!(!cmds
+        .iter()
+        .any(|c| matches!(c, Command::ThrustControl { .. })));
+    for t in (10..=1000).step_by(10) {
+        c.handle_event(ms(t), Event::Pose(pose(ms(t), -0.5)));
+    }
+    assert_eq!(c.state(), SessionState::Flying);
+    drain(&mut c);
+    c.go_to(ms(1000), [1.0, 1.0, -1.0], 0.0).unwrap();
+    let cmds = drain(&mut c);
+    let go = cmds.iter().find_map(|c| match c {
+        Command::SendOnly(b) => {
+            HighLevel::decode(Direction::Uplink, crtp::header::Channel::C0, b.get(1..)?).ok()
+        }
+        _ => None,
+    });
+    assert!(
+        matches!(go, Some(HighLevel::GoTo2 { x_m, y_m, z_m, .. }) if x_m == 1.0 && y_m == -1.0 && z_m == 1.0),
+        "{go:?}"
+    );
+    assert!(matches!(
+        c.set_local_frame(ms(1000), true),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    c.land(ms(1000)).unwrap();
+    assert_eq!(c.state(), SessionState::Landing);
+    for t in (1010..=5000).step_by(10) {
+        c.handle_event(ms(t), Event::Pose(pose(ms(t), 0.0)));
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+}
