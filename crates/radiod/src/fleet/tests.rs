@@ -467,3 +467,47 @@ async fn parallel_startup_with_one_missing_cf() {
     );
     r.shutdown.cancel();
 }
+
+#[tokio::test(start_paused = true)]
+async fn health_battery_and_latency() {
+    let dir = tempfile::tempdir().unwrap();
+    let air = air_with(&[1]);
+    {
+        let mut a = air.lock().unwrap();
+        let cf = a.cf_mut(target(1).address).unwrap();
+        // Block 1 is the sim config's "battery" block: pm.vbat, f32.
+        cf.log_data = (1, 3.7f32.to_le_bytes().to_vec());
+        cf.log_rate_hz = 20.0;
+    }
+    let r = rig_with(1, air, dir.path(), |_| {}).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let s = h.status().borrow().clone();
+    assert_eq!(s.battery_v, Some(3.7));
+    let hl = s.health;
+    assert!(hl.link_up);
+    assert!(hl.ack_rate.unwrap() > 0.99, "{hl:?}");
+    assert!(hl.latency.unwrap() < Duration::from_millis(50), "{hl:?}");
+    assert!((15.0..=25.0).contains(&hl.downlink_hz), "{hl:?}");
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn emergency_stop_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig(2, dir.path()).await;
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    r.fleet.emergency_stop_all();
+    for name in ["cf1", "cf2"] {
+        let h = r.fleet.session(name).unwrap();
+        wait_state(h, SessionState::Emergency, Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    let a = r.air.lock().unwrap();
+    for k in [1, 2] {
+        assert!(!a.cf(target(k).address).unwrap().estops.is_empty());
+    }
+    drop(a);
+    r.shutdown.cancel();
+}

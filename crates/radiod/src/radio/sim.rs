@@ -623,6 +623,9 @@ pub struct FakeCf {
     pub toc_item_requests: u64,
     /// Log blocks created (CREATE_BLOCK_V2) since the last RESET.
     pub log_blocks: Vec<u8>,
+    /// The block id and value bytes of the generated log data packets (default: block 1,
+    /// six zero bytes).
+    pub log_data: (u8, Vec<u8>),
     // --- nRF side of Safelink.
     safelink: bool,
     up: bool,
@@ -685,6 +688,7 @@ impl FakeCf {
             param_toc_crc: 0x9A7A_0001,
             toc_item_requests: 0,
             log_blocks: Vec::new(),
+            log_data: (1, vec![0; 6]),
             safelink: false,
             up: true,
             down: true,
@@ -727,8 +731,10 @@ impl FakeCf {
             while self.next_log_at <= now && n < MAX_CATCH_UP {
                 let ms = self.next_log_at.as_millis() as u32;
                 let t = ms.to_le_bytes();
-                // Block 1, timestamp u24, 6 bytes of values.
-                self.push_downlink(&[0x52, 1, t[0], t[1], t[2], 0, 0, 0, 0, 0, 0]);
+                // Block id, timestamp u24, the values.
+                let mut p = vec![0x52, self.log_data.0, t[0], t[1], t[2]];
+                p.extend(self.log_data.1.iter().take(crtp::log::MAX_DATA_BYTES));
+                self.push_downlink(&p);
                 self.next_log_at += period;
                 n += 1;
             }
