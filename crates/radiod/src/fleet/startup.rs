@@ -161,10 +161,10 @@ impl Startup {
             return Err(InitError::ProtocolTooOld(protocol_version));
         }
         self.progress.send_replace(InitStage::LogReset);
-        let f = self
-            .request("log reset", &bytes(&Log::Reset {}, "log reset")?, 1)
+        // Blocks from before a lost link are still running; the reply carries no status
+        // worth checking (the firmware always succeeds).
+        self.request("log reset", &bytes(&Log::Reset {}, "log reset")?, 1)
             .await?;
-        let _ = f;
         let (log_toc, log_toc_cached) = self.log_toc().await?;
         let (param_toc, param_toc_cached) = self.param_toc().await?;
         if self.crazyflie.firmware == Firmware::Thesis {

@@ -511,3 +511,38 @@ async fn emergency_stop_all() {
     drop(a);
     r.shutdown.cancel();
 }
+
+#[tokio::test(start_paused = true)]
+async fn failed_startup_retries_with_backoff_and_reports_the_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let air = air_with(&[1]);
+    air.lock()
+        .unwrap()
+        .cf_mut(target(1).address)
+        .unwrap()
+        .protocol_version = 3;
+    let r = rig_with(1, air, dir.path(), |sc| {
+        sc.backoff_min = Duration::from_millis(100);
+        sc.backoff_max = Duration::from_millis(800);
+    })
+    .await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let s = h.status().borrow().clone();
+    assert_ne!(s.state, SessionState::Ready);
+    assert!(
+        s.last_error.as_deref().unwrap_or("").contains("too old"),
+        "{s:?}"
+    );
+    // 100, 200, 400, 800, 800 ms apart: a handful of attempts in 4 s, not hundreds.
+    assert!((3..=8).contains(&s.init_attempts), "{}", s.init_attempts);
+    // Fixed firmware: the next attempt succeeds.
+    r.air
+        .lock()
+        .unwrap()
+        .cf_mut(target(1).address)
+        .unwrap()
+        .protocol_version = 12;
+    wait_state(&h, SessionState::Ready, Duration::from_secs(2)).await;
+    r.shutdown.cancel();
+}

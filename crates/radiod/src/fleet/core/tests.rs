@@ -415,3 +415,32 @@ fn high_level_commander_for_stock_firmware() {
     }
     assert_eq!(c.state(), SessionState::Landed);
 }
+
+#[test]
+fn a_table_with_only_a_final_step_goes_straight_to_flying() {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        takeoff: TakeoffRoutine {
+            steps: vec![crate::config::TakeoffStep {
+                base_thrust: 42000,
+                until: None,
+            }],
+        },
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.takeoff(ms(0)).unwrap();
+    assert_eq!(c.state(), SessionState::Flying);
+    let cmds = drain(&mut c);
+    assert_eq!(last_setpoint(&cmds).unwrap().1, 42000);
+    assert_eq!(
+        cmds.iter()
+            .filter(|c| matches!(c, Command::ThrustControl { .. }))
+            .collect::<Vec<_>>(),
+        vec![
+            &Command::ThrustControl { enable: false },
+            &Command::ThrustControl { enable: true }
+        ]
+    );
+}
