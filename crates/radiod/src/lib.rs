@@ -7,7 +7,8 @@
 //! rusb, owned by a [`radio::RadioThread`]), a fake dongle ([`radio::fake`]) for tests, and a
 //! simulated radio in virtual time ([`radio::sim`]); the per-radio scheduler ([`scheduler`]):
 //! a sans-IO core that decides every radio's air time, and the tokio task and handle around
-//! it; and the run recorder ([`record`]: one self-describing MCAP file per run, written by an
+//! it; the fleet ([`fleet`]): one session per Crazyflie, a sans-IO state machine (startup,
+//! takeoff table, landing, local frame, safety) driven by a tokio task; and the run recorder ([`record`]: one self-describing MCAP file per run, written by an
 //! actor behind a bounded, drop-counting queue).
 //!
 //! # Invariants

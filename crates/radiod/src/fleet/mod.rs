@@ -9,15 +9,19 @@
 //!   [`crate::scheduler::SchedulerHandle`], and the [`SessionHandle`].
 //!
 //! # State machine
-//! ```text
-//!  Connecting ──link up──▶ Initializing ──startup ok──▶ Ready ──takeoff──▶ TakingOff
-//!     ▲   │                    │ startup failed (backoff)                    │ final step
-//!     │   └─connect timeout─┐  ▼                                             ▼
-//!     └──────────────── Connecting            Landed ◀──touchdown── Landing ◀──land / stale── Flying
-//!                           │                   └──takeoff──▶ TakingOff
-//!  any but Emergency ──link lost──▶ Lost ──link up + backoff──▶ Initializing
-//!  any ──emergency stop──▶ Emergency (terminal)
-//! ```
+//! | from | on | to |
+//! |---|---|---|
+//! | Connecting | link up (scheduler handshake done), backoff elapsed | Initializing |
+//! | Connecting | no link for `connect_timeout` | Lost |
+//! | Initializing | startup succeeded | Ready |
+//! | Initializing | startup failed (backoff doubles) | Connecting |
+//! | Ready, Landed | `takeoff` (needs a fresh pose) | TakingOff |
+//! | TakingOff | the table reaches its final step (time or NED z < −height) | Flying |
+//! | TakingOff, Flying | `land`, or stale mocap with `on_stale = land` (or mid-takeoff) | Landing |
+//! | Landing | setpoint at the floor and the pose down (or 2 s at the floor) | Landed |
+//! | any but Emergency, Connecting, Lost | link lost | Lost |
+//! | Lost | link up, backoff elapsed | Initializing |
+//! | any | emergency stop | Emergency (terminal) |
 //!
 //! # Invariants
 //! - Every position handed to the air is NED; the geofence (world, z up) is checked through
