@@ -424,12 +424,8 @@ impl SessionCore {
     pub fn takeoff(&mut self, now: Duration) -> Result<(), SessionError> {
         match self.state {
             SessionState::Ready | SessionState::Landed => {}
-            SessionState::Lost | SessionState::Connecting | SessionState::Initializing => {
-                return Err(SessionError::Unavailable(format!(
-                    "cannot take off while {:?}",
-                    self.state
-                )))
-            }
+            // No link: the gRPC layer says "try again later".
+            SessionState::Lost => return Err(SessionError::Unavailable("link lost".into())),
             s => {
                 return Err(SessionError::FailedPrecondition(format!(
                     "cannot take off while {s:?}"

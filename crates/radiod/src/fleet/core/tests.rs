@@ -150,6 +150,11 @@ fn takeoff_needs_ready_and_a_fresh_pose() {
     let mut c = SessionCore::new(SessionCoreConfig::default());
     assert!(matches!(
         c.takeoff(ms(0)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    c.handle_event(ms(0), Event::LinkLost);
+    assert!(matches!(
+        c.takeoff(ms(0)),
         Err(SessionError::Unavailable(_))
     ));
     let mut c = ready();
