@@ -592,13 +592,12 @@ impl Session {
 
     fn connected(&self) -> Result<(), SessionError> {
         match self.core.state() {
-            SessionState::Connecting | SessionState::Initializing | SessionState::Lost => {
-                Err(SessionError::Unavailable(format!(
-                    "{} is {:?}",
-                    self.config.name,
-                    self.core.state()
-                )))
-            }
+            SessionState::Initializing => Err(SessionError::FailedPrecondition(
+                "startup is still running".into(),
+            )),
+            SessionState::Connecting | SessionState::Lost => Err(SessionError::Unavailable(
+                format!("{} is {:?}", self.config.name, self.core.state()),
+            )),
             SessionState::Emergency => {
                 Err(SessionError::FailedPrecondition("emergency-stopped".into()))
             }
