@@ -7,11 +7,12 @@
 //! rusb, owned by a [`radio::RadioThread`]), a fake dongle ([`radio::fake`]) for tests, and a
 //! simulated radio in virtual time ([`radio::sim`]); the per-radio scheduler ([`scheduler`]):
 //! a sans-IO core that decides every radio's air time, and the tokio task and handle around
-//! it; the run recorder ([`record`]: one self-describing MCAP file per run, written by an
-//! actor behind a bounded, drop-counting queue); mocap sources ([`mocap`]: today the simulated
-//! one); and, behind the default-on `sim` cargo feature, the simulated fleet ([`sim_fleet`]:
-//! `sim::crazyflie::Fleet` with the C core behind the simulated radio, all in tokio's virtual
-//! time).
+//! it; the fleet ([`fleet`]): one session per Crazyflie, a sans-IO state machine (startup,
+//! takeoff table, landing, local frame, safety) driven by a tokio task; the run recorder
+//! ([`record`]: one self-describing MCAP file per run, written by an actor behind a bounded,
+//! drop-counting queue); mocap sources ([`mocap`]: today the simulated one); and, behind the
+//! default-on `sim` cargo feature, the simulated fleet ([`sim_fleet`]: `sim::crazyflie::Fleet`
+//! with the C core behind the simulated radio, all in tokio's virtual time).
 //!
 //! # Invariants
 //! - Only radiod links tokio and rusb; `crtp` stays sans-IO, and all Crazyradio framing comes
@@ -33,6 +34,7 @@
 )]
 
 pub mod config;
+pub mod fleet;
 pub mod mocap;
 pub mod radio;
 pub mod record;
