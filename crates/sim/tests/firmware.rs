@@ -3,8 +3,8 @@
 //! port 12 ch 1), as radiod would fly the real one.
 
 use sim::firmware::{
-    encode_position, ControllerType, Firmware, FirmwareConfig, FirmwareController, FirmwareError,
-    FlightMode, PacketStatus, Scenario, Setpoint, TX_QUEUE_CAPACITY,
+    encode_position, ControllerType, Errno, Firmware, FirmwareConfig, FirmwareController,
+    FirmwareError, FlightMode, Scenario, Setpoint, TX_QUEUE_CAPACITY,
 };
 use sim::{FlightController, ImuConfig, MocapConfig, SimTime, UwbConfig, Vec3, WorldConfig};
 
@@ -297,14 +297,14 @@ fn bad_packets_are_statuses_not_panics() {
     assert_eq!(c.log().counters.rejected, 2);
     let fw = c.firmware_mut();
     let r = fw.handle_packet(SimTime::ZERO, 12, 0, &[0; 31]);
-    assert_eq!(r.status, PacketStatus::TooBig);
+    assert_eq!(r.status, Errno::E2big);
     let r = fw.handle_packet(
         SimTime::ZERO,
         12,
         0,
         &encode_position([f32::NAN, 0.0, 0.0], 0.0),
     );
-    assert_eq!(r.status, PacketStatus::Invalid);
+    assert_eq!(r.status, Errno::Einval);
     assert!(matches!(
         Firmware::new(FirmwareConfig {
             position_timeout_ms: 0,
@@ -348,7 +348,7 @@ proptest::proptest! {
         let r = fw.handle_packet(SimTime::from_millis(1), port, channel, &payload);
         proptest::prop_assert!(r.reply.as_ref().is_none_or(|p| p.len() <= 30));
         if payload.len() > 30 {
-            proptest::prop_assert_eq!(r.status, PacketStatus::TooBig);
+            proptest::prop_assert_eq!(r.status, Errno::E2big);
         }
         let imu = sim::ImuSample {
             time: SimTime::from_millis(2),

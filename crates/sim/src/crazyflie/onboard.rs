@@ -143,17 +143,8 @@ impl OnboardCore for NullCore {
 /// The thesis's C core (firmware-in-the-loop) is the core the sim flies.
 impl OnboardCore for crate::firmware::Firmware {
     fn handle_packet(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply {
-        use crate::firmware::PacketStatus as S;
         let r = crate::firmware::Firmware::handle_packet(self, now, port, channel, payload);
-        let status = match r.status {
-            S::Ok => 0,
-            S::NoEntry => 2,
-            S::TooBig => 7,
-            S::NoExec => 8,
-            S::Invalid => 22,
-            S::Range => 34,
-            S::Other(e) => u8::try_from(e).unwrap_or(u8::MAX),
-        };
+        let status = r.status.code();
         CoreReply {
             status,
             reply: r.reply.map(|p| p.iter().copied().collect()),

@@ -39,6 +39,7 @@ use crate::sensors::{ImuSample, UwbRange};
 use crate::time::SimTime;
 use crate::world::FlightController;
 use arrayvec::ArrayVec;
+pub use crtp::value::Errno;
 use std::collections::VecDeque;
 use thiserror::Error;
 
@@ -247,47 +248,12 @@ pub enum FirmwareError {
     InvalidConfig { status: i32 },
 }
 
-/// A packet's outcome, as the core's errno (`docs/protocol.md`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PacketStatus {
-    Ok,
-    /// Not a port/channel the core owns (`ENOENT`); no reply.
-    NoEntry,
-    /// Payload longer than 30 bytes (`E2BIG`); no reply.
-    TooBig,
-    /// Unknown opcode (`ENOEXEC`).
-    NoExec,
-    /// Bad length or value (`EINVAL`).
-    Invalid,
-    /// Index out of range (`ERANGE`).
-    Range,
-    /// Any other code (none today).
-    Other(i32),
-}
-
-impl PacketStatus {
-    fn from_errno(e: i32) -> Self {
-        match e {
-            0 => PacketStatus::Ok,
-            2 => PacketStatus::NoEntry,
-            7 => PacketStatus::TooBig,
-            8 => PacketStatus::NoExec,
-            22 => PacketStatus::Invalid,
-            34 => PacketStatus::Range,
-            e => PacketStatus::Other(e),
-        }
-    }
-
-    pub fn is_ok(self) -> bool {
-        self == PacketStatus::Ok
-    }
-}
-
 /// What [`Firmware::handle_packet`] returns: the status and the reply to send down, if any
 /// (ports 10 and 11 ch 0/2 reply; port 12 and 11 ch 1 never do).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct PacketResult {
-    pub status: PacketStatus,
+    /// The core's errno (`docs/protocol.md`), in the codec's one errno type.
+    pub status: Errno,
     pub reply: Option<Payload>,
 }
 
@@ -424,7 +390,7 @@ impl Firmware {
     }
 
     /// One CRTP payload for `port`/`channel` (ports 10–12 are the core's; others are
-    /// [`PacketStatus::NoEntry`]).
+    /// [`Errno::Enoent`]).
     pub fn handle_packet(
         &mut self,
         now: SimTime,
@@ -436,7 +402,7 @@ impl Firmware {
             // The core would say the same without reading; deciding here keeps the pointer
             // handed to C within a 30-byte promise.
             return PacketResult {
-                status: PacketStatus::TooBig,
+                status: Errno::E2big,
                 reply: None,
             };
         }
@@ -450,7 +416,8 @@ impl Firmware {
         }
         let reply = (len > 0).then(|| buf.iter().take(len).copied().collect());
         PacketResult {
-            status: PacketStatus::from_errno(st),
+            // The core's codes are small positive errnos; anything else is reported as 255.
+            status: u8::try_from(st).map_or(Errno::Other(u8::MAX), Errno::from_code),
             reply,
         }
     }
@@ -584,7 +551,7 @@ pub struct FirmwareController {
     config: FirmwareConfig,
     tx: VecDeque<crtp::RawPacket>,
     counters: ControllerCounters,
-    last_status: Option<PacketStatus>,
+    last_status: Option<Errno>,
 }
 
 impl FirmwareController {
@@ -620,7 +587,7 @@ impl FirmwareController {
     }
 
     /// The status of the last packet the core handled.
-    pub fn last_status(&self) -> Option<PacketStatus> {
+    pub fn last_status(&self) -> Option<Errno> {
         self.last_status
     }
 
