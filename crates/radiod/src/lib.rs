@@ -34,10 +34,14 @@
 )]
 
 pub mod config;
+#[cfg(feature = "sim")]
+pub mod daemon;
 pub mod fleet;
 pub mod mocap;
 pub mod radio;
 pub mod record;
 pub mod scheduler;
+#[cfg(feature = "sim")]
+pub mod server;
 #[cfg(feature = "sim")]
 pub mod sim_fleet;

@@ -39,6 +39,7 @@ mod tests;
 pub mod toc_cache;
 
 use std::collections::BTreeMap;
+use std::sync::{PoisonError, RwLock};
 use std::time::Duration;
 
 use crtp::uri::{Address, DataRate, RadioChannel, Uri};
@@ -49,7 +50,7 @@ pub use self::core::{
     Command, CoreStatus, Event, FlightCommander, SessionCore, SessionCoreConfig, SessionError,
     SessionState, Setpoint,
 };
-pub use self::session::{Health, Session, SessionConfig, SessionHandle, SessionStatus};
+pub use self::session::{CfEvent, Health, Session, SessionConfig, SessionHandle, SessionStatus};
 pub use self::startup::{InitError, InitReport, InitStage};
 pub use self::toc_cache::{CachedToc, TocCache};
 
@@ -82,14 +83,30 @@ pub fn default_target(uri: &Uri) -> Option<Target> {
     }
 }
 
-/// All sessions.
+/// One member of the fleet.
+#[derive(Debug, Clone)]
+struct Member {
+    handle: SessionHandle,
+    config: CrazyflieConfig,
+    /// The session's own token (a child of the fleet's): cancelling it stops this session.
+    token: CancellationToken,
+    scheduler: SchedulerHandle,
+}
+
+/// All sessions. Crazyflies can be added and removed while it runs; every accessor returns a
+/// snapshot (handles are cheap clones).
 #[derive(Debug)]
 pub struct Fleet {
-    sessions: BTreeMap<String, SessionHandle>,
+    members: RwLock<BTreeMap<String, Member>>,
     /// Crazyflies that could not even be added to a scheduler, and why.
-    failed: BTreeMap<String, SessionError>,
+    failed: RwLock<BTreeMap<String, SessionError>>,
     schedulers: Vec<SchedulerHandle>,
+    progress_tx: watch::Sender<FleetProgress>,
     progress: watch::Receiver<FleetProgress>,
+    /// Bumped at every add and remove.
+    generation: watch::Sender<u64>,
+    /// The next free [`CfId`].
+    next_id: std::sync::atomic::AtomicU32,
     shutdown: CancellationToken,
 }
 
@@ -122,19 +139,10 @@ impl Fleet {
         let mut set = tokio::task::JoinSet::new();
         let mut failed = BTreeMap::new();
         let mut used = Vec::new();
+        let n = config.crazyflies.len();
         for (i, cf) in config.crazyflies.iter().enumerate() {
             let name = cf.name.clone();
-            let sched = cf
-                .radio
-                .as_ref()
-                .and_then(|r| schedulers.get(r))
-                .or_else(|| {
-                    // One radio: the CF's `radio` may be left out.
-                    (schedulers.len() == 1)
-                        .then(|| schedulers.values().next())
-                        .flatten()
-                });
-            let (Some(sched), Some(t)) = (sched, target(cf)) else {
+            let (Some(sched), Some(t)) = (scheduler_for(cf, schedulers), target(cf)) else {
                 failed.insert(
                     name,
                     SessionError::NotFound("no scheduler or target for this Crazyflie".into()),
@@ -145,44 +153,181 @@ impl Fleet {
             let mut sc = SessionConfig::new(config, cf, id, t);
             tune(&mut sc);
             let sched = sched.clone();
-            used.push(sched.clone());
+            if !used
+                .iter()
+                .any(|s: &SchedulerHandle| s.same_scheduler(&sched))
+            {
+                used.push(sched.clone());
+            }
             let token = shutdown.child_token();
-            set.spawn(async move { (name, Session::spawn(sc, sched, token).await) });
+            let cfc = cf.clone();
+            set.spawn(async move {
+                let r = Session::spawn(sc, sched.clone(), token.clone()).await;
+                (name, cfc, sched, token, r)
+            });
         }
-        let mut sessions = BTreeMap::new();
+        let mut members = BTreeMap::new();
         while let Some(r) = set.join_next().await {
             match r {
-                Ok((name, Ok(h))) => {
-                    sessions.insert(name, h);
+                Ok((name, config, scheduler, token, Ok(handle))) => {
+                    members.insert(
+                        name,
+                        Member {
+                            handle,
+                            config,
+                            token,
+                            scheduler,
+                        },
+                    );
                 }
-                Ok((name, Err(e))) => {
+                Ok((name, _, _, _, Err(e))) => {
                     failed.insert(name, e);
                 }
                 Err(e) => tracing::error!(%e, "session start task failed"),
             }
         }
-        let progress = spawn_progress(&sessions, &shutdown);
+        let initial: FleetProgress = members
+            .keys()
+            .map(|n| (n.clone(), Progress::default()))
+            .collect();
+        let (progress_tx, progress) = watch::channel(initial);
+        for (name, m) in &members {
+            spawn_progress(name, &m.handle, &progress_tx, &m.token);
+        }
         Fleet {
-            sessions,
-            failed,
+            members: RwLock::new(members),
+            failed: RwLock::new(failed),
             schedulers: used,
+            progress_tx,
             progress,
+            generation: watch::channel(0).0,
+            next_id: std::sync::atomic::AtomicU32::new(u32::try_from(n).unwrap_or(u32::MAX)),
             shutdown,
         }
     }
 
-    pub fn session(&self, name: &str) -> Result<&SessionHandle, SessionError> {
-        self.sessions
+    fn read(&self) -> std::sync::RwLockReadGuard<'_, BTreeMap<String, Member>> {
+        self.members.read().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn write(&self) -> std::sync::RwLockWriteGuard<'_, BTreeMap<String, Member>> {
+        self.members.write().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    pub fn session(&self, name: &str) -> Result<SessionHandle, SessionError> {
+        self.read()
             .get(name)
+            .map(|m| m.handle.clone())
             .ok_or_else(|| SessionError::NotFound(name.to_owned()))
     }
 
-    pub fn sessions(&self) -> impl Iterator<Item = (&str, &SessionHandle)> {
-        self.sessions.iter().map(|(n, h)| (n.as_str(), h))
+    /// Every session, by name.
+    pub fn sessions(&self) -> Vec<(String, SessionHandle)> {
+        self.read()
+            .iter()
+            .map(|(n, m)| (n.clone(), m.handle.clone()))
+            .collect()
     }
 
-    pub fn failed(&self) -> &BTreeMap<String, SessionError> {
-        &self.failed
+    /// The names, sorted.
+    pub fn names(&self) -> Vec<String> {
+        self.read().keys().cloned().collect()
+    }
+
+    /// How a Crazyflie was configured (its URI, groups, rigid body, agent…).
+    pub fn crazyflie_config(&self, name: &str) -> Result<CrazyflieConfig, SessionError> {
+        self.read()
+            .get(name)
+            .map(|m| m.config.clone())
+            .ok_or_else(|| SessionError::NotFound(name.to_owned()))
+    }
+
+    /// The session whose mocap body is `body` (its `rigid_body`, else its name).
+    pub fn by_body(&self, body: &str) -> Option<SessionHandle> {
+        let members = self.read();
+        members
+            .values()
+            .find(|m| m.config.rigid_body.as_deref().unwrap_or(&m.config.name) == body)
+            .map(|m| m.handle.clone())
+    }
+
+    pub fn failed(&self) -> BTreeMap<String, SessionError> {
+        self.failed
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone()
+    }
+
+    /// Bumped at every add and remove: watchers resynchronise on a change.
+    pub fn generation(&self) -> watch::Receiver<u64> {
+        self.generation.subscribe()
+    }
+
+    /// Add one Crazyflie at run time on `scheduler` at `target`, and start its session.
+    /// ALREADY_EXISTS-like errors are `FailedPrecondition` (the name is taken).
+    pub async fn add(
+        &self,
+        config: &Config,
+        cf: CrazyflieConfig,
+        scheduler: &SchedulerHandle,
+        target: Target,
+        tune: impl Fn(&mut SessionConfig),
+    ) -> Result<SessionHandle, SessionError> {
+        if self.read().contains_key(&cf.name) {
+            return Err(SessionError::FailedPrecondition(format!(
+                "a Crazyflie named {:?} is already in the fleet",
+                cf.name
+            )));
+        }
+        let id = CfId(
+            self.next_id
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+        );
+        let mut sc = SessionConfig::new(config, &cf, id, target);
+        tune(&mut sc);
+        let token = self.shutdown.child_token();
+        let handle = Session::spawn(sc, scheduler.clone(), token.clone()).await?;
+        spawn_progress(&cf.name, &handle, &self.progress_tx, &token);
+        let name = cf.name.clone();
+        let member = Member {
+            handle: handle.clone(),
+            config: cf,
+            token,
+            scheduler: scheduler.clone(),
+        };
+        {
+            let mut w = self.write();
+            if w.contains_key(&name) {
+                // Lost a race with another add of the same name: undo this one.
+                member.token.cancel();
+                let sched = member.scheduler.clone();
+                tokio::spawn(async move {
+                    let _ = sched.remove_cf(id).await;
+                });
+                return Err(SessionError::FailedPrecondition(format!(
+                    "a Crazyflie named {name:?} is already in the fleet"
+                )));
+            }
+            w.insert(name, member);
+        }
+        self.generation.send_modify(|g| *g += 1);
+        Ok(handle)
+    }
+
+    /// Stop a Crazyflie's session and take it off its radio. Its last setpoint is cleared;
+    /// the caller decides beforehand whether it should land.
+    pub async fn remove(&self, name: &str) -> Result<(), SessionError> {
+        let m = self
+            .write()
+            .remove(name)
+            .ok_or_else(|| SessionError::NotFound(name.to_owned()))?;
+        m.token.cancel();
+        let _ = m.scheduler.remove_cf(m.handle.id()).await;
+        self.progress_tx.send_modify(|p| {
+            p.remove(name);
+        });
+        self.generation.send_modify(|g| *g += 1);
+        Ok(())
     }
 
     /// Every session's state and startup stage, updated as they change.
@@ -213,9 +358,9 @@ impl Fleet {
             }
         })
         .await;
-        self.sessions
-            .iter()
-            .map(|(n, h)| (n.clone(), h.state()))
+        self.sessions()
+            .into_iter()
+            .map(|(n, h)| (n, h.state()))
             .collect()
     }
 
@@ -224,7 +369,7 @@ impl Fleet {
         for s in &self.schedulers {
             s.emergency_stop(EstopTarget::All);
         }
-        for h in self.sessions.values() {
+        for (_, h) in self.sessions() {
             h.emergency_stop();
         }
     }
@@ -234,45 +379,54 @@ impl Fleet {
     }
 }
 
+/// The scheduler of `cf`'s `radio` (by name); with one radio, `radio` may be left out.
+pub fn scheduler_for<'a>(
+    cf: &CrazyflieConfig,
+    schedulers: &'a BTreeMap<String, SchedulerHandle>,
+) -> Option<&'a SchedulerHandle> {
+    cf.radio
+        .as_ref()
+        .and_then(|r| schedulers.get(r))
+        .or_else(|| {
+            (schedulers.len() == 1)
+                .then(|| schedulers.values().next())
+                .flatten()
+        })
+}
+
 /// One small forwarder per session copies its state into the fleet's progress `watch`
-/// (latest wins, so a slow reader costs nothing).
+/// (latest wins, so a slow reader costs nothing). It ends with the session.
 fn spawn_progress(
-    sessions: &BTreeMap<String, SessionHandle>,
-    shutdown: &CancellationToken,
-) -> watch::Receiver<FleetProgress> {
-    let initial: FleetProgress = sessions
-        .keys()
-        .map(|n| (n.clone(), Progress::default()))
-        .collect();
-    let (tx, rx) = watch::channel(initial);
-    for (name, h) in sessions {
-        let mut status = h.status();
-        let tx = tx.clone();
-        let name = name.clone();
-        let token = shutdown.clone();
-        tokio::spawn(async move {
-            loop {
-                let p = {
-                    let s = status.borrow_and_update();
-                    Progress {
-                        state: s.state,
-                        stage: s.init_stage,
-                    }
-                };
-                tx.send_if_modified(|m| {
-                    if m.get(&name) == Some(&p) {
-                        false
-                    } else {
-                        m.insert(name.clone(), p);
-                        true
-                    }
-                });
-                tokio::select! {
-                    _ = token.cancelled() => return,
-                    r = status.changed() => if r.is_err() { return },
+    name: &str,
+    h: &SessionHandle,
+    tx: &watch::Sender<FleetProgress>,
+    token: &CancellationToken,
+) {
+    let mut status = h.status();
+    let tx = tx.clone();
+    let name = name.to_owned();
+    let token = token.clone();
+    tokio::spawn(async move {
+        loop {
+            let p = {
+                let s = status.borrow_and_update();
+                Progress {
+                    state: s.state,
+                    stage: s.init_stage,
                 }
+            };
+            tx.send_if_modified(|m| {
+                if m.get(&name) == Some(&p) {
+                    false
+                } else {
+                    m.insert(name.clone(), p);
+                    true
+                }
+            });
+            tokio::select! {
+                _ = token.cancelled() => return,
+                r = status.changed() => if r.is_err() { return },
             }
-        });
-    }
-    rx
+        }
+    });
 }

@@ -18,6 +18,10 @@
 //! - **Emergency stop**: straight to the scheduler's estop flag (top priority, no queue);
 //!   the session's state follows through a `watch`.
 //! - **Status**: a `watch`, overwritten at every change and every tick.
+//! - **Events** (log samples, console lines, computation packets from the Crazyflie): a
+//!   `broadcast` of [`EVENT_CAPACITY`] ([`SessionHandle::subscribe`]). A subscriber that falls
+//!   behind loses the oldest events and is told how many (`RecvError::Lagged`); the session
+//!   never waits for a subscriber.
 //! - **Internal replies** (thrust-control results, startup outcome, echo latency): a bounded
 //!   mpsc of [`INTERNAL_CAPACITY`]; at most a handful are ever in flight, and a reply that does
 //!   not fit is dropped with a warning (the next one supersedes it).
@@ -35,7 +39,7 @@ use std::time::Duration;
 
 use crtp::safelink::LinkState;
 use crtp::thesis::PidIndex;
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{broadcast, mpsc, oneshot, watch};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
@@ -53,9 +57,39 @@ use crate::scheduler::{
     CfConfig, CfId, DownlinkReceiver, EstopTarget, Position, ReplyMatcher, RequestOptions,
     SchedulerHandle,
 };
+use crtp::header::{Channel, Port};
+use crtp::log::Log;
+use crtp::message::Message;
+use crtp::Direction;
 
 /// Internal replies in flight at most (module docs).
 pub const INTERNAL_CAPACITY: usize = 16;
+
+/// Events buffered per session for its subscribers (module docs): 2 s of a 20 ms log block,
+/// a 100 Hz computation stream and console traffic together.
+pub const EVENT_CAPACITY: usize = 512;
+
+/// The longest console line kept; a longer one is split.
+pub const CONSOLE_LINE_MAX: usize = 256;
+
+/// Something a Crazyflie sent that others may want: the recorder, telemetry and log
+/// streams, the computation network.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CfEvent {
+    /// One decoded log data packet of a block set up at startup.
+    Log {
+        block: String,
+        /// The firmware's timestamp (ms since boot).
+        timestamp_ms: u32,
+        /// Arrival on the scheduler's clock.
+        at: Duration,
+        values: Vec<(String, f64)>,
+    },
+    /// One complete console line, without its newline.
+    Console { at: Duration, line: String },
+    /// A computation packet (port 11, channel 1), the whole CRTP packet, header first.
+    Computation { at: Duration, packet: Vec<u8> },
+}
 
 /// One session's settings.
 #[derive(Debug, Clone)]
@@ -193,6 +227,8 @@ pub struct SessionHandle {
     estop: Arc<watch::Sender<bool>>,
     scheduler: SchedulerHandle,
     status: watch::Receiver<SessionStatus>,
+    events: broadcast::Sender<CfEvent>,
+    report: watch::Receiver<Option<Arc<InitReport>>>,
 }
 
 impl std::fmt::Debug for Op {
@@ -312,6 +348,24 @@ impl SessionHandle {
         self.status.clone()
     }
 
+    /// Log samples, console lines and computation packets from now on (module docs: a
+    /// lagging subscriber loses the oldest).
+    pub fn subscribe(&self) -> broadcast::Receiver<CfEvent> {
+        self.events.subscribe()
+    }
+
+    /// The scheduler that carries this Crazyflie, for request/response work of its own
+    /// (parameters, log TOC) that the session does not need to know about.
+    pub fn scheduler(&self) -> &SchedulerHandle {
+        &self.scheduler
+    }
+
+    /// What the last successful startup learnt: protocol version, log and param TOCs, the
+    /// log blocks it created. `None` before the first one.
+    pub fn init_report(&self) -> Option<Arc<InitReport>> {
+        self.report.borrow().clone()
+    }
+
     pub fn state(&self) -> SessionState {
         self.status.borrow().state
     }
@@ -355,6 +409,10 @@ pub struct Session {
     init_not_before: Duration,
     connecting_since: Duration,
     blocks: BTreeMap<u8, BlockLayout>,
+    events: broadcast::Sender<CfEvent>,
+    report: watch::Sender<Option<Arc<InitReport>>>,
+    /// A console line being assembled.
+    console: String,
     downlink_window: (Duration, u32),
     next_echo: Duration,
     echo_in_flight: bool,
@@ -377,6 +435,8 @@ impl Session {
         let (status, status_rx) = watch::channel(SessionStatus::default());
         let (internal_tx, internal_rx) = mpsc::channel(INTERNAL_CAPACITY);
         let (progress, progress_rx) = watch::channel(InitStage::default());
+        let (events, _) = broadcast::channel(EVENT_CAPACITY);
+        let (report, report_rx) = watch::channel(None);
         let now = scheduler.now();
         let handle = SessionHandle {
             name: config.name.as_str().into(),
@@ -386,6 +446,8 @@ impl Session {
             estop: Arc::new(estop_tx),
             scheduler: scheduler.clone(),
             status: status_rx,
+            events: events.clone(),
+            report: report_rx,
         };
         let session = Session {
             core: SessionCore::new(config.core.clone()),
@@ -408,6 +470,9 @@ impl Session {
             init_not_before: now,
             connecting_since: now,
             blocks: BTreeMap::new(),
+            events,
+            report,
+            console: String::new(),
             downlink_window: (now, 0),
             next_echo: now,
             echo_in_flight: false,
@@ -566,7 +631,12 @@ impl Session {
                         self.published.toc_cached =
                             Some((report.log_toc_cached, report.param_toc_cached));
                         self.published.last_error = None;
-                        self.blocks = report.blocks.into_iter().map(|b| (b.block_id, b)).collect();
+                        self.blocks = report
+                            .blocks
+                            .iter()
+                            .map(|b| (b.block_id, b.clone()))
+                            .collect();
+                        self.report.send_replace(Some(Arc::new(report)));
                         self.backoff = self.config.backoff_min;
                         self.core.handle_event(now, Event::Initialized);
                     }
@@ -689,11 +759,65 @@ impl Session {
 
     fn handle_downlink(&mut self, packet: &[u8]) {
         self.downlink_window.1 = self.downlink_window.1.saturating_add(1);
-        if let Some(values) = startup::decode_block(&self.blocks, packet) {
-            for (name, v) in values {
-                if name == "pm.vbat" {
-                    self.published.battery_v = Some(v as f32);
+        let at = self.scheduler.now();
+        let Some((&header, payload)) = packet.split_first() else {
+            return;
+        };
+        let header = crtp::Header::from_byte(header);
+        match (header.port, header.channel) {
+            (Port::LOG, Channel::C2) => {
+                let Some(values) = startup::decode_block(&self.blocks, packet) else {
+                    return;
+                };
+                for (name, v) in &values {
+                    if name == "pm.vbat" {
+                        self.published.battery_v = Some(*v as f32);
+                    }
                 }
+                let (block, timestamp_ms) = match Message::decode(Direction::Downlink, packet) {
+                    Ok(Message::Log(Log::Data {
+                        block_id,
+                        timestamp_ms,
+                        ..
+                    })) => (
+                        self.blocks
+                            .get(&block_id)
+                            .map(|b| b.name.clone())
+                            .unwrap_or_default(),
+                        timestamp_ms,
+                    ),
+                    _ => return,
+                };
+                let _ = self.events.send(CfEvent::Log {
+                    block,
+                    timestamp_ms,
+                    at,
+                    values,
+                });
+            }
+            (Port::CONSOLE, _) => self.console_text(at, payload),
+            (Port::COMPUTATION, Channel::C1) => {
+                let _ = self.events.send(CfEvent::Computation {
+                    at,
+                    packet: packet.to_vec(),
+                });
+            }
+            _ => {}
+        }
+    }
+
+    /// Console text arrives in fragments; complete lines go out one by one.
+    fn console_text(&mut self, at: Duration, text: &[u8]) {
+        for ch in String::from_utf8_lossy(text).chars() {
+            if ch == '\n' || self.console.len() >= CONSOLE_LINE_MAX {
+                let line = std::mem::take(&mut self.console);
+                let _ = self.events.send(CfEvent::Console { at, line });
+                if ch == '\n' {
+                    continue;
+                }
+            }
+            if ch != '\r' {
+                self.console.push(ch);
             }
         }
     }

@@ -501,7 +501,7 @@ async fn emergency_stop_all() {
     r.fleet.emergency_stop_all();
     for name in ["cf1", "cf2"] {
         let h = r.fleet.session(name).unwrap();
-        wait_state(h, SessionState::Emergency, Duration::from_millis(20)).await;
+        wait_state(&h, SessionState::Emergency, Duration::from_millis(20)).await;
     }
     tokio::time::sleep(Duration::from_millis(20)).await;
     let a = r.air.lock().unwrap();

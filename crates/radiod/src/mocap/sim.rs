@@ -179,3 +179,77 @@ async fn run(
     }
     stats
 }
+
+/// One vehicle's frame for a [`spawn_frames`] consumer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SimBodyFrame {
+    /// Index into the `bodies` given to [`spawn_frames`].
+    pub body: usize,
+    pub frame: sim::MocapFrame,
+    /// The frame's age on the simulated clock when it was taken (camera latency plus up to
+    /// one period of waiting).
+    pub age: Duration,
+}
+
+/// The source without a scheduler behind it: every `period`, the latest frame of each of
+/// `bodies` (world vehicle names) goes to `sink`, in one call per round (bodies with no new
+/// frame are left out). The daemon routes these through its sessions, which translate for
+/// the local frame before the scheduler sees them.
+pub fn spawn_frames(
+    world: SharedWorld,
+    bodies: &[String],
+    period: Duration,
+    mut sink: impl FnMut(&[SimBodyFrame]) + Send + 'static,
+    shutdown: CancellationToken,
+) -> Result<tokio::task::JoinHandle<SimMocapStats>, SimMocapError> {
+    if period < Duration::from_millis(1) {
+        return Err(SimMocapError::Period);
+    }
+    let vehicles = {
+        let w = lock(&world);
+        bodies
+            .iter()
+            .map(|b| {
+                w.fleet()
+                    .world()
+                    .vehicle_index(b)
+                    .ok_or_else(|| SimMocapError::UnknownBody(b.clone()))
+            })
+            .collect::<Result<Vec<_>, _>>()?
+    };
+    Ok(tokio::spawn(async move {
+        let mut stats = SimMocapStats::default();
+        let mut interval = tokio::time::interval(period);
+        interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut batch = Vec::with_capacity(vehicles.len());
+        loop {
+            tokio::select! {
+                () = shutdown.cancelled() => break,
+                _ = interval.tick() => {}
+            }
+            stats.rounds += 1;
+            {
+                let mut w = lock(&world);
+                let t = w.elapsed();
+                let _ = w.advance_to(t);
+                let sim_now = Duration::from_nanos(w.fleet().now().as_nanos());
+                for (body, &v) in vehicles.iter().enumerate() {
+                    if let Some(frame) = w.take_mocap(v) {
+                        let captured = Duration::from_nanos(frame.captured_at.as_nanos());
+                        batch.push(SimBodyFrame {
+                            body,
+                            frame,
+                            age: sim_now.saturating_sub(captured),
+                        });
+                    }
+                }
+            }
+            if !batch.is_empty() {
+                stats.positions += batch.len() as u64;
+                sink(&batch);
+                batch.clear();
+            }
+        }
+        stats
+    }))
+}

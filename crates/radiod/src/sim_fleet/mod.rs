@@ -153,6 +153,126 @@ impl SimFleet {
         cfg: SimFleetConfig,
         shutdown: CancellationToken,
     ) -> Result<SimFleet, SimFleetError> {
+        let position_format = cfg.position_format;
+        let mocap_cfg = cfg.mocap;
+        let air = SimAir::start(cfg, shutdown.clone())?;
+        let SimAir {
+            handles,
+            cfs,
+            world,
+            schedulers,
+            driver,
+            ..
+        } = air;
+        let mut out = Vec::with_capacity(cfs.len());
+        let mut targets = Vec::with_capacity(cfs.len());
+        for (
+            n,
+            SimAirCf {
+                name,
+                vehicle,
+                radio,
+                target,
+            },
+        ) in cfs.into_iter().enumerate()
+        {
+            let id = CfId(u32::try_from(n).unwrap_or(u32::MAX));
+            let Some(h) = handles.get(radio) else {
+                continue;
+            };
+            let mut c = CfConfig::new(target);
+            c.position_format = position_format;
+            let downlink = h.add_cf(id, c).await?;
+            targets.push(MocapTarget {
+                body: name.clone(),
+                scheduler: radio,
+                cf: id,
+            });
+            out.push(SimCf {
+                name,
+                vehicle,
+                scheduler: radio,
+                id,
+                target,
+                downlink,
+            });
+        }
+        let mocap = crate::mocap::sim::spawn(
+            world.clone(),
+            handles.clone(),
+            targets,
+            SimMocapConfig {
+                frame: frame_for(position_format),
+                ..mocap_cfg
+            },
+            shutdown.child_token(),
+        )?;
+        Ok(SimFleet {
+            handles,
+            cfs: out,
+            world,
+            schedulers,
+            driver,
+            mocap,
+        })
+    }
+
+    /// The CF named `name`.
+    pub fn cf(&self, name: &str) -> Option<&SimCf> {
+        self.cfs.iter().find(|c| c.name == name)
+    }
+
+    /// The scheduler that carries `cf`.
+    pub fn handle_of(&self, cf: &SimCf) -> Option<&SchedulerHandle> {
+        self.handles.get(cf.scheduler)
+    }
+
+    /// Cancel `shutdown` (the token given to `start`) and wait for every task; returns how
+    /// each scheduler stopped.
+    pub async fn stop(self, shutdown: &CancellationToken) -> Vec<Option<SchedulerExit>> {
+        shutdown.cancel();
+        let mut exits = Vec::with_capacity(self.schedulers.len());
+        for j in self.schedulers {
+            exits.push(j.await.ok());
+        }
+        // A task that panicked has nothing more to report; its panic was already printed.
+        let _ = self.driver.await;
+        let _ = self.mocap.await;
+        exits
+    }
+}
+
+/// Where one simulated Crazyflie is: its vehicle in the world, its radio, its target.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SimAirCf {
+    pub name: String,
+    pub vehicle: usize,
+    /// Index into [`SimAir::handles`] and [`SimAir::radio_names`].
+    pub radio: usize,
+    pub target: Target,
+}
+
+/// The simulated air without any Crazyflie on a scheduler: the world and its driver, and one
+/// scheduler per simulated radio ([`SimAir::start`]).
+#[derive(Debug)]
+pub struct SimAir {
+    /// `sim0`, `sim1`, …: the radio names of [`Config::sim`].
+    pub radio_names: Vec<String>,
+    pub handles: Vec<SchedulerHandle>,
+    pub cfs: Vec<SimAirCf>,
+    pub world: SharedWorld,
+    pub schedulers: Vec<tokio::task::JoinHandle<SchedulerExit>>,
+    pub driver: tokio::task::JoinHandle<()>,
+}
+
+impl SimAir {
+    /// The world, its driver and one scheduler per simulated radio, laid out as
+    /// [`Config::sim`] does, with no Crazyflie added to any scheduler yet and no mocap:
+    /// what the daemon runs its sessions over.
+    pub fn start(
+        cfg: SimFleetConfig,
+        shutdown: CancellationToken,
+    ) -> Result<SimAir, SimFleetError> {
         let layout = Config::sim(cfg.count);
         let radio_names: Vec<&str> = layout.radios.iter().map(|r| r.name.as_str()).collect();
 
@@ -185,7 +305,12 @@ impl SimFleet {
                 rate: DataRate::Rate2M,
                 address,
             };
-            cfs.push((c.name.clone(), vehicle, radio, target));
+            cfs.push(SimAirCf {
+                name: c.name.clone(),
+                vehicle,
+                radio,
+                target,
+            });
         }
 
         // The world, with the C core in every vehicle.
@@ -230,8 +355,9 @@ impl SimFleet {
             };
             fleet.len()
         ];
-        for (_, v, _, t) in &cfs {
-            if let Some(a) = air.get_mut(*v) {
+        for c in &cfs {
+            let t = &c.target;
+            if let Some(a) = air.get_mut(c.vehicle) {
                 *a = VehicleAir {
                     address: t.address,
                     channel: t.channel,
@@ -264,72 +390,14 @@ impl SimFleet {
             schedulers.push(j);
         }
 
-        let mut out = Vec::with_capacity(cfs.len());
-        let mut targets = Vec::with_capacity(cfs.len());
-        for (n, (name, vehicle, radio, target)) in cfs.into_iter().enumerate() {
-            let id = CfId(u32::try_from(n).unwrap_or(u32::MAX));
-            let Some(h) = handles.get(radio) else {
-                continue;
-            };
-            let mut c = CfConfig::new(target);
-            c.position_format = cfg.position_format;
-            let downlink = h.add_cf(id, c).await?;
-            targets.push(MocapTarget {
-                body: name.clone(),
-                scheduler: radio,
-                cf: id,
-            });
-            out.push(SimCf {
-                name,
-                vehicle,
-                scheduler: radio,
-                id,
-                target,
-                downlink,
-            });
-        }
-        let mocap = crate::mocap::sim::spawn(
-            world.clone(),
-            handles.clone(),
-            targets,
-            SimMocapConfig {
-                frame: frame_for(cfg.position_format),
-                ..cfg.mocap
-            },
-            shutdown.child_token(),
-        )?;
-        Ok(SimFleet {
+        Ok(SimAir {
+            radio_names: radio_names.iter().map(|n| (*n).to_owned()).collect(),
             handles,
-            cfs: out,
+            cfs,
             world,
             schedulers,
             driver,
-            mocap,
         })
-    }
-
-    /// The CF named `name`.
-    pub fn cf(&self, name: &str) -> Option<&SimCf> {
-        self.cfs.iter().find(|c| c.name == name)
-    }
-
-    /// The scheduler that carries `cf`.
-    pub fn handle_of(&self, cf: &SimCf) -> Option<&SchedulerHandle> {
-        self.handles.get(cf.scheduler)
-    }
-
-    /// Cancel `shutdown` (the token given to `start`) and wait for every task; returns how
-    /// each scheduler stopped.
-    pub async fn stop(self, shutdown: &CancellationToken) -> Vec<Option<SchedulerExit>> {
-        shutdown.cancel();
-        let mut exits = Vec::with_capacity(self.schedulers.len());
-        for j in self.schedulers {
-            exits.push(j.await.ok());
-        }
-        // A task that panicked has nothing more to report; its panic was already printed.
-        let _ = self.driver.await;
-        let _ = self.mocap.await;
-        exits
     }
 }
 

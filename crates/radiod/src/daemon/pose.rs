@@ -1,0 +1,104 @@
+//! From mocap rigid bodies to sessions: the one place every pose source hands its frames to.
+//!
+//! A source (the simulated one, NatNet, VRPN) calls [`PoseRouter::route`] once per frame with
+//! every body it saw, already in radiod's NED world frame. Each body is matched to a Crazyflie
+//! by its `rigid_body` name (default: the Crazyflie's name); unknown bodies are counted and
+//! ignored. The pose goes to the session (latest wins: [`crate::fleet::SessionHandle::set_pose`])
+//! and to the recording.
+//!
+//! # Queues
+//! None of its own: the session's pose slot is a `watch`, the recorder's queue drops (and
+//! counts) when full. `route` never waits.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+use super::recording::Recording;
+use crate::fleet::Fleet;
+use crate::record::event::Pose;
+use crate::scheduler::Position;
+
+/// One rigid body's pose in radiod's NED world frame (x forward, y right, z down).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BodyPose {
+    pub body: String,
+    pub position_ned_m: [f32; 3],
+    /// Orientation as `[x, y, z, w]`, NED.
+    pub quaternion: [f32; 4],
+    pub yaw_rad: f32,
+    /// How old the pose is now (camera latency and transport).
+    pub age: Duration,
+}
+
+/// Counters of [`PoseRouter`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct PoseStats {
+    pub routed: u64,
+    pub unknown_body: u64,
+    pub not_finite: u64,
+}
+
+#[derive(Debug, Default)]
+struct Counters {
+    routed: AtomicU64,
+    unknown_body: AtomicU64,
+    not_finite: AtomicU64,
+}
+
+/// Cheap to clone; see the module docs.
+#[derive(Debug, Clone)]
+pub struct PoseRouter {
+    fleet: Arc<Fleet>,
+    recording: Recording,
+    counters: Arc<Counters>,
+}
+
+impl PoseRouter {
+    pub fn new(fleet: Arc<Fleet>, recording: Recording) -> PoseRouter {
+        PoseRouter {
+            fleet,
+            recording,
+            counters: Arc::default(),
+        }
+    }
+
+    /// Hand one frame's bodies to their sessions and to the recording. Never waits.
+    pub fn route(&self, frame: &[BodyPose]) {
+        for b in frame {
+            let Some(h) = self.fleet.by_body(&b.body) else {
+                self.counters.unknown_body.fetch_add(1, Ordering::Relaxed);
+                continue;
+            };
+            let finite = b.position_ned_m.iter().all(|v| v.is_finite()) && b.yaw_rad.is_finite();
+            if !finite {
+                // A tracking glitch: flying on it would be worse than a stale pose.
+                self.counters.not_finite.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            let [x, y, z] = b.position_ned_m;
+            h.set_pose(Position {
+                x,
+                y,
+                z,
+                yaw: b.yaw_rad,
+                t_mocap: h.scheduler().now().saturating_sub(b.age),
+            });
+            self.counters.routed.fetch_add(1, Ordering::Relaxed);
+            let [qx, qy, qz, qw] = b.quaternion;
+            self.recording.record(Pose {
+                cf: h.name().to_owned(),
+                position_m: [f64::from(x), f64::from(y), f64::from(z)],
+                orientation: [f64::from(qx), f64::from(qy), f64::from(qz), f64::from(qw)],
+            });
+        }
+    }
+
+    pub fn stats(&self) -> PoseStats {
+        PoseStats {
+            routed: self.counters.routed.load(Ordering::Relaxed),
+            unknown_body: self.counters.unknown_body.load(Ordering::Relaxed),
+            not_finite: self.counters.not_finite.load(Ordering::Relaxed),
+        }
+    }
+}

@@ -1,0 +1,312 @@
+//! The run's recording: started and stopped at run time, fed by every part of the daemon.
+//!
+//! [`Recording`] is a cheap handle over at most one [`RecorderHandle`] at a time. Events are
+//! stamped with the wall clock as tokio sees it (the start's `SystemTime` plus tokio's elapsed
+//! time since then), so a virtual-time test records a consistent timeline too.
+//!
+//! [`spawn_pump`] starts one small task per session that turns what the session publishes
+//! into recorder events: state transitions, setpoints, log samples, console lines, and radio
+//! health once a second.
+//!
+//! # Queues
+//! The recorder's own bounded queue (drop and count when full, [`RecorderStats::dropped`]);
+//! a session's event `broadcast` (a lagging pump loses the oldest, logged). Nothing here waits
+//! on the recorder, so a slow disk never slows a radio.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, SystemTime};
+
+use tokio::sync::broadcast::error::RecvError;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+use crate::fleet::{CfEvent, Fleet, SessionHandle, SessionState};
+use crate::record::event::{
+    ConsoleLine, Event, LogLevel, LogSample, RadioHealth, Setpoint, StateTransition, WallTime,
+};
+use crate::record::{RecordError, Recorder, RecorderConfig, RecorderHandle, RecorderStats};
+
+/// Why a recording call failed.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum RecordingError {
+    #[error("a recording is already running: {}", .0.display())]
+    AlreadyRunning(PathBuf),
+    #[error("no recording is running")]
+    NotRunning,
+    #[error("cannot create the recording directory {}: {message}", path.display())]
+    Directory { path: PathBuf, message: String },
+    #[error(transparent)]
+    Record(#[from] RecordError),
+}
+
+/// A recording's file and what has gone into it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordingInfo {
+    pub path: PathBuf,
+    pub started: WallTime,
+    pub stats: RecorderStats,
+}
+
+#[derive(Debug)]
+struct Running {
+    handle: RecorderHandle,
+    task: JoinHandle<()>,
+    started: WallTime,
+}
+
+#[derive(Debug)]
+struct Inner {
+    dir: PathBuf,
+    anchor_wall: SystemTime,
+    anchor: tokio::time::Instant,
+    running: Mutex<Option<Running>>,
+}
+
+/// See the module docs. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    inner: Arc<Inner>,
+}
+
+impl Recording {
+    /// Recordings go to `dir` unless a start names another.
+    pub fn new(dir: &Path) -> Recording {
+        Recording {
+            inner: Arc::new(Inner {
+                dir: dir.to_owned(),
+                anchor_wall: SystemTime::now(),
+                anchor: tokio::time::Instant::now(),
+                running: Mutex::new(None),
+            }),
+        }
+    }
+
+    /// Now, on the recording's clock.
+    pub fn now(&self) -> WallTime {
+        let elapsed = tokio::time::Instant::now().saturating_duration_since(self.inner.anchor);
+        WallTime::from_system_time(self.inner.anchor_wall + elapsed)
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Option<Running>> {
+        self.inner
+            .running
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// Start a new file in `dir` (default: the configured directory, created if missing).
+    pub async fn start(&self, dir: Option<&Path>) -> Result<RecordingInfo, RecordingError> {
+        let dir = dir.unwrap_or(&self.inner.dir).to_owned();
+        if let Some(r) = self.lock().as_ref() {
+            return Err(RecordingError::AlreadyRunning(
+                r.handle.current_file().to_owned(),
+            ));
+        }
+        std::fs::create_dir_all(&dir).map_err(|e| RecordingError::Directory {
+            path: dir.clone(),
+            message: e.to_string(),
+        })?;
+        let started = self.now();
+        let (handle, task) = Recorder::start(
+            RecorderConfig {
+                dir,
+                ..RecorderConfig::default()
+            },
+            started,
+        );
+        let mut slot = self.lock();
+        if let Some(r) = slot.as_ref() {
+            // Another start won the race; this one's file is abandoned empty.
+            task.abort();
+            return Err(RecordingError::AlreadyRunning(
+                r.handle.current_file().to_owned(),
+            ));
+        }
+        let info = RecordingInfo {
+            path: handle.current_file().to_owned(),
+            started,
+            stats: handle.stats(),
+        };
+        tracing::info!(file = %info.path.display(), "recording");
+        *slot = Some(Running {
+            handle,
+            task,
+            started,
+        });
+        Ok(info)
+    }
+
+    /// Finish the file (summary and footer). `Ok(None)` when nothing was running.
+    pub async fn stop(&self) -> Result<Option<RecordingInfo>, RecordingError> {
+        let Some(r) = self.lock().take() else {
+            return Ok(None);
+        };
+        let stats = r.handle.finish().await?;
+        let _ = r.task.await;
+        tracing::info!(file = %r.handle.current_file().display(), messages = stats.messages_written, "recording finished");
+        Ok(Some(RecordingInfo {
+            path: r.handle.current_file().to_owned(),
+            started: r.started,
+            stats,
+        }))
+    }
+
+    /// The file being written, if any.
+    pub fn current(&self) -> Option<RecordingInfo> {
+        self.lock().as_ref().map(|r| RecordingInfo {
+            path: r.handle.current_file().to_owned(),
+            started: r.started,
+            stats: r.handle.stats(),
+        })
+    }
+
+    /// Record `event` now. `false` if nothing is recording or the queue was full (counted).
+    pub fn record(&self, event: impl Into<Event>) -> bool {
+        let at = self.now();
+        match self.lock().as_ref() {
+            Some(r) => r.handle.record(at, event),
+            None => false,
+        }
+    }
+
+    /// A labelled mark on `/marks`.
+    pub fn mark(&self, label: impl Into<String>) -> Result<(), RecordingError> {
+        let at = self.now();
+        match self.lock().as_ref() {
+            Some(r) => {
+                r.handle.mark(at, label);
+                Ok(())
+            }
+            None => Err(RecordingError::NotRunning),
+        }
+    }
+}
+
+/// How often each session's radio health is recorded.
+pub const HEALTH_PERIOD: Duration = Duration::from_secs(1);
+
+/// One pump task per session (module docs).
+pub fn spawn_pump(
+    fleet: &Fleet,
+    recording: &Recording,
+    shutdown: &CancellationToken,
+) -> Vec<JoinHandle<()>> {
+    fleet
+        .sessions()
+        .into_iter()
+        .map(|(name, h)| spawn_pump_for(name, &h, recording.clone(), shutdown.clone()))
+        .collect()
+}
+
+/// The pump of one session; it ends with the session (its status `watch` closes) or
+/// `shutdown`.
+pub fn spawn_pump_for(
+    name: String,
+    h: &SessionHandle,
+    recording: Recording,
+    shutdown: CancellationToken,
+) -> JoinHandle<()> {
+    let mut status = h.status();
+    let mut events = h.subscribe();
+    let rec = recording;
+    let token = shutdown;
+    tokio::spawn(async move {
+        let mut state = status.borrow().state;
+        let mut setpoint = None;
+        let mut health = tokio::time::interval(HEALTH_PERIOD);
+        health.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        rec.record(StateTransition {
+            cf: name.clone(),
+            from: String::new(),
+            to: state_name(state).to_owned(),
+            reason: "session started".to_owned(),
+        });
+        loop {
+            tokio::select! {
+                () = token.cancelled() => return,
+                r = status.changed() => {
+                    if r.is_err() {
+                        return;
+                    }
+                    let s = status.borrow_and_update().clone();
+                    if s.state != state {
+                        rec.record(StateTransition {
+                            cf: name.clone(),
+                            from: state_name(state).to_owned(),
+                            to: state_name(s.state).to_owned(),
+                            reason: s.last_error.clone().unwrap_or_default(),
+                        });
+                        state = s.state;
+                    }
+                    if s.setpoint != setpoint {
+                        setpoint = s.setpoint;
+                        if let Some(sp) = s.setpoint {
+                            rec.record(Setpoint {
+                                cf: name.clone(),
+                                x_m: f64::from(sp.pos_m[0]),
+                                y_m: f64::from(sp.pos_m[1]),
+                                z_m: f64::from(sp.pos_m[2]),
+                                yaw_rad: f64::from(sp.yaw_rad),
+                                base_thrust: sp.base_thrust,
+                                flags: 0,
+                                controller: crtp::thesis::ControllerType::Pid,
+                                raw_packet: Vec::new(),
+                            });
+                        }
+                    }
+                }
+                e = events.recv() => match e {
+                    Ok(CfEvent::Log { block, timestamp_ms, values, .. }) => {
+                        rec.record(LogSample {
+                            cf: name.clone(),
+                            block,
+                            firmware_timestamp_ms: timestamp_ms,
+                            variables: values,
+                        });
+                    }
+                    Ok(CfEvent::Console { line, .. }) => {
+                        rec.record(ConsoleLine {
+                            cf: name.clone(),
+                            level: LogLevel::Unknown,
+                            text: line,
+                        });
+                    }
+                    // The network records computation traffic with its destinations.
+                    Ok(CfEvent::Computation { .. }) => {}
+                    Err(RecvError::Lagged(n)) => {
+                        tracing::warn!(cf = %name, lost = n, "recording fell behind a session's events");
+                    }
+                    Err(RecvError::Closed) => return,
+                },
+                _ = health.tick() => {
+                    let s = status.borrow().clone();
+                    rec.record(RadioHealth {
+                        cf: name.clone(),
+                        ack_rate: f64::from(s.health.ack_rate.unwrap_or(0.0)),
+                        retries: u32::try_from(s.health.retries).unwrap_or(u32::MAX),
+                        rssi_dbm: s.health.rssi_dbm.map(|r| -f64::from(r)),
+                        downlink_rate_hz: f64::from(s.health.downlink_hz),
+                        latency_ms: s.health.latency.map_or(0.0, |l| l.as_secs_f64() * 1e3),
+                        mocap_age_ms: s.mocap_age.map(|a| a.as_secs_f64() * 1e3),
+                    });
+                }
+            }
+        }
+    })
+}
+
+/// A state's name as recorded and as the API shows it.
+pub fn state_name(s: SessionState) -> &'static str {
+    match s {
+        SessionState::Connecting => "connecting",
+        SessionState::Initializing => "initializing",
+        SessionState::Ready => "ready",
+        SessionState::TakingOff => "taking_off",
+        SessionState::Flying => "flying",
+        SessionState::Landing => "landing",
+        SessionState::Landed => "landed",
+        SessionState::Lost => "lost",
+        SessionState::Emergency => "emergency",
+    }
+}

@@ -1,0 +1,125 @@
+//! The whole daemon over the simulated fleet, in virtual time.
+
+use std::time::Duration;
+
+use super::*;
+use crate::fleet::SessionState;
+use crate::sim_fleet::world::lock;
+
+fn config(n: usize, dir: &std::path::Path) -> Config {
+    let mut c = Config::sim(n);
+    c.daemon.recording_dir = dir.join("rec");
+    c.daemon.toc_cache_dir = Some(dir.join("toc"));
+    c
+}
+
+fn truth(d: &Daemon, v: usize) -> [f64; 3] {
+    let w = lock(d.sim_world().unwrap());
+    let p = w.fleet().world().truth(v).unwrap().body.position_ned_m;
+    [p.x, p.y, p.z]
+}
+
+async fn all_reach(d: &Daemon, want: SessionState, within: Duration) {
+    let r = tokio::time::timeout(within, async {
+        for (_, h) in d.fleet().sessions() {
+            h.wait_for(|s| s == want || s == SessionState::Emergency)
+                .await;
+        }
+    })
+    .await;
+    let states: Vec<_> = d
+        .fleet()
+        .sessions()
+        .into_iter()
+        .map(|(n, h)| (n.to_owned(), h.state()))
+        .collect();
+    assert!(r.is_ok(), "not all {want:?} within {within:?}: {states:?}");
+    assert!(states.iter().all(|(_, s)| *s == want), "{states:?}");
+}
+
+#[tokio::test(start_paused = true)]
+async fn four_simulated_crazyflies_fly_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let shutdown = CancellationToken::new();
+    let d = Daemon::start(
+        config(4, dir.path()),
+        DaemonOptions {
+            record: true,
+            ..DaemonOptions::default()
+        },
+        shutdown.clone(),
+    )
+    .await
+    .unwrap();
+    let states = d.wait_started(Duration::from_secs(30)).await;
+    assert!(
+        states.values().all(|s| *s == SessionState::Ready),
+        "{states:?}"
+    );
+    // Wait for poses to arrive, then take all four off with the table-driven routine.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let starts: Vec<[f64; 3]> = (0..4).map(|v| truth(&d, v)).collect();
+    for (_, h) in d.fleet().sessions() {
+        h.takeoff().await.unwrap();
+    }
+    all_reach(&d, SessionState::Flying, Duration::from_secs(20)).await;
+    // Table 4.1's final 50000 is above this profile's hover thrust: the vehicles overshoot and
+    // the core's z integrator settles them in about 15 s (see sim_fleet's tests).
+    tokio::time::sleep(Duration::from_secs(16)).await;
+    for (v, s) in starts.iter().enumerate() {
+        let p = truth(&d, v);
+        let climbed = s[2] - p[2];
+        assert!(climbed > 0.3, "cf{} climbed only {climbed:.2} m", v + 1);
+    }
+    // Go-to: each 0.5 m forward of where it hovers.
+    let mut goals = Vec::new();
+    for (v, (_, h)) in d.fleet().sessions().into_iter().enumerate() {
+        let sp = h.status().borrow().setpoint.unwrap();
+        let goal = [sp.pos_m[0] + 0.5, sp.pos_m[1], sp.pos_m[2]];
+        h.go_to(goal, 0.0).await.unwrap();
+        goals.push((v, goal));
+    }
+    tokio::time::sleep(Duration::from_secs(8)).await;
+    for (v, g) in &goals {
+        let p = truth(&d, *v);
+        let err = ((p[0] - f64::from(g[0])).powi(2)
+            + (p[1] - f64::from(g[1])).powi(2)
+            + (p[2] - f64::from(g[2])).powi(2))
+        .sqrt();
+        eprintln!("cf{} go-to error {err:.3} m at {p:?} goal {g:?}", v + 1);
+        assert!(err < 0.08, "cf{} is {err:.3} m from its go-to goal", v + 1);
+    }
+    for (_, h) in d.fleet().sessions() {
+        h.land().await.unwrap();
+    }
+    all_reach(&d, SessionState::Landed, Duration::from_secs(20)).await;
+    for v in 0..4 {
+        assert!(truth(&d, v)[2] > -0.1, "cf{} not down", v + 1);
+    }
+    let info = d.stop().await.unwrap();
+    assert!(info.stats.finished, "{:?}", info.stats);
+    let topics = &info.stats.messages;
+    for t in [
+        "/cf/cf1/pose",
+        "/cf/cf4/state",
+        "/cf/cf2/log",
+        "/cf/cf3/setpoint",
+    ] {
+        assert!(
+            topics.get(t).copied().unwrap_or(0) > 0,
+            "no {t} in {topics:?}"
+        );
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_sim_crazyflie_on_the_wrong_radio_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = config(5, dir.path());
+    c.crazyflies[4].radio = Some("sim0".to_owned());
+    let e = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .unwrap_err();
+    assert!(matches!(e, StartError::SimLayout { .. }), "{e}");
+    assert!(e.to_string().contains("sim1"), "{e}");
+}

@@ -1,0 +1,185 @@
+//! `radiod`: parse flags, set up tracing and signals, run the daemon.
+//!
+//! Everything else lives in the library ([`radiod::daemon`] and [`radiod::server`]); this file
+//! only turns flags into a [`radiod::config::Config`] and waits for SIGINT/SIGTERM.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use radiod::config::Config;
+use radiod::daemon::{DaemonOptions, SimOptions};
+use radiod::server::{self, ServeOptions};
+use tokio_util::sync::CancellationToken;
+
+/// The ground-station daemon for a Crazyflie swarm.
+///
+/// `radiod --sim 4` flies four simulated Crazyflies (no hardware, no file);
+/// `radiod --config lab.toml` runs a lab.
+#[derive(Parser, Debug)]
+#[command(version, about, long_about = None)]
+struct Args {
+    /// Simulate N Crazyflies (cf1..cfN) with simulated radios and mocap; needs no file.
+    #[arg(long, value_name = "N", conflicts_with = "config")]
+    sim: Option<usize>,
+    /// The lab's TOML configuration (see examples/lab.toml).
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// gRPC listen address (overrides `daemon.listen`; default 127.0.0.1:50051). A
+    /// non-loopback address needs TLS and a token.
+    #[arg(long, value_name = "ADDR", env = "RADIOD_LISTEN")]
+    listen: Option<SocketAddr>,
+    /// Bearer token clients must present (overrides `daemon.token`).
+    #[arg(long, env = "RADIOD_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// PEM certificate chain for TLS (overrides `daemon.tls_cert`).
+    #[arg(long, value_name = "FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// PEM private key for TLS (overrides `daemon.tls_key`).
+    #[arg(long, value_name = "FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// Where recordings go (overrides `daemon.recording_dir`).
+    #[arg(long, value_name = "DIR")]
+    recording_dir: Option<PathBuf>,
+    /// Do not start recording at startup (a client can still start one).
+    #[arg(long)]
+    no_record: bool,
+    /// Seed of the simulated world (noise, biases, loss): the same seed replays the same run.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x.
+    #[arg(long, default_value = "thesis-240mah")]
+    profile: String,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+    /// Check the configuration (every error, with line and key) and exit.
+    #[arg(long)]
+    check_config: bool,
+    /// Tracing filter (overrides `daemon.log_level`), e.g. `info,radiod::scheduler=debug`.
+    #[arg(long, env = "RADIOD_LOG")]
+    log: Option<String>,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("radiod: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn load(args: &Args) -> anyhow::Result<Config> {
+    let mut config = match (&args.sim, &args.config) {
+        (Some(n), _) => {
+            if *n == 0 {
+                anyhow::bail!("--sim needs at least one Crazyflie");
+            }
+            Config::sim(*n)
+        }
+        (None, Some(path)) => {
+            if args.check_config {
+                let text = std::fs::read_to_string(path)
+                    .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+                let (_, errors) = Config::check(&text, &path.display().to_string());
+                if errors.is_empty() {
+                    println!("{}: ok", path.display());
+                    std::process::exit(0);
+                }
+                for e in &errors {
+                    eprintln!("{e}");
+                }
+                anyhow::bail!("{} error(s) in {}", errors.len(), path.display());
+            }
+            Config::load(path)?
+        }
+        (None, None) => anyhow::bail!(
+            "nothing to run: give --sim N (a simulated fleet) or --config FILE (a lab)"
+        ),
+    };
+    if let Some(l) = args.listen {
+        config.daemon.listen = l;
+    }
+    if let Some(t) = &args.token {
+        config.daemon.token = Some(t.clone());
+    }
+    if let (Some(c), Some(k)) = (&args.tls_cert, &args.tls_key) {
+        config.daemon.tls_cert = Some(c.clone());
+        config.daemon.tls_key = Some(k.clone());
+    }
+    if let Some(d) = &args.recording_dir {
+        config.daemon.recording_dir = d.clone();
+    }
+    if let Some(l) = &args.log {
+        config.daemon.log_level = l.clone();
+    }
+    config.validate()?;
+    Ok(config)
+}
+
+fn run(args: Args) -> anyhow::Result<()> {
+    let config = load(&args)?;
+    if args.print_config || args.check_config {
+        print!("{}", config.to_toml()?);
+        return Ok(());
+    }
+    let filter = tracing_subscriber::EnvFilter::try_new(&config.daemon.log_level)
+        .map_err(|e| anyhow::anyhow!("bad log filter {:?}: {e}", config.daemon.log_level))?;
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+    // Refuse an unsafe listen address before touching any radio.
+    let serve = ServeOptions::from_config(&config.daemon)?;
+    let profile = sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let options = DaemonOptions {
+        sim: SimOptions {
+            seed: args.seed,
+            profile,
+            ..SimOptions::default()
+        },
+        record: !args.no_record,
+        ..DaemonOptions::default()
+    };
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let shutdown = CancellationToken::new();
+        let listener = tokio::net::TcpListener::bind(config.daemon.listen)
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.daemon.listen))?;
+        let signals = tokio::spawn(wait_for_signal(shutdown.clone()));
+        let r = server::run(config, options, serve, listener, shutdown.clone()).await;
+        shutdown.cancel();
+        signals.abort();
+        r.map_err(anyhow::Error::from)
+    })
+}
+
+/// Cancel `shutdown` on SIGINT or SIGTERM (the recording is finished on the way out).
+async fn wait_for_signal(shutdown: CancellationToken) {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let Ok(mut term) = signal(SignalKind::terminate()) else {
+            let _ = tokio::signal::ctrl_c().await;
+            shutdown.cancel();
+            return;
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+    tracing::info!("shutting down");
+    shutdown.cancel();
+}

@@ -1,0 +1,408 @@
+//! `radiod.v1.Fleet`: list, watch, add, remove and reconnect Crazyflies.
+
+use std::time::{Duration, SystemTime};
+
+use radiod_api::v1 as pb;
+use radiod_api::v1::fleet_server::Fleet;
+use tonic::{Request, Response, Status};
+
+use super::convert::{resolve, session_status, state_to_pb, Roster};
+use super::stream::{self, DropOldestStream};
+use super::Api;
+use crate::config::{CrazyflieConfig, Firmware};
+use crate::fleet::{SessionHandle, SessionState, SessionStatus};
+
+/// Below this the battery counts as low (a 1S LiPo under load; the thesis lands at 3.2 V).
+pub const BATTERY_LOW_V: f32 = 3.3;
+
+#[derive(Debug, Clone)]
+pub struct FleetService {
+    api: Api,
+}
+
+impl FleetService {
+    pub fn new(api: Api) -> FleetService {
+        FleetService { api }
+    }
+}
+
+impl Roster for Api {
+    fn names(&self) -> Vec<String> {
+        self.daemon.fleet().names()
+    }
+    fn groups_of(&self, name: &str) -> Vec<String> {
+        self.daemon
+            .fleet()
+            .crazyflie_config(name)
+            .map(|c| c.groups)
+            .unwrap_or_default()
+    }
+}
+
+pub fn timestamp(t: SystemTime) -> prost_types::Timestamp {
+    prost_types::Timestamp::from(t)
+}
+
+pub fn duration(d: Duration) -> prost_types::Duration {
+    prost_types::Duration {
+        seconds: i64::try_from(d.as_secs()).unwrap_or(i64::MAX),
+        nanos: i32::try_from(d.subsec_nanos()).unwrap_or(0),
+    }
+}
+
+/// The remaining charge of a 1S LiPo at rest from its voltage (linear 3.0–4.2 V).
+pub fn battery_level(v: f32) -> f64 {
+    f64::from(((v - 3.0) / 1.2).clamp(0.0, 1.0))
+}
+
+/// A session's health as the API shows it.
+pub fn health(s: &SessionStatus) -> pb::Health {
+    let h = &s.health;
+    let mut issues = Vec::new();
+    if !h.link_up && !matches!(s.state, SessionState::Connecting) {
+        issues.push("link down".to_owned());
+    }
+    if h.ack_rate.is_some_and(|a| a < 0.8) {
+        issues.push(format!(
+            "ack rate {:.0}%",
+            h.ack_rate.unwrap_or(0.0) * 100.0
+        ));
+    }
+    if s.mocap_age.is_some_and(|a| a > Duration::from_millis(200)) {
+        issues.push("mocap stale".to_owned());
+    }
+    let low = s.battery_v.is_some_and(|v| v < BATTERY_LOW_V);
+    if low {
+        issues.push("battery low".to_owned());
+    }
+    if let Some(e) = &s.last_error {
+        issues.push(e.clone());
+    }
+    let status = match s.state {
+        SessionState::Lost | SessionState::Emergency => pb::HealthStatus::Failed,
+        _ if issues.is_empty() => pb::HealthStatus::Ok,
+        _ => pb::HealthStatus::Degraded,
+    };
+    pb::Health {
+        status: status as i32,
+        issues,
+        link: Some(pb::LinkHealth {
+            ack_rate: f64::from(h.ack_rate.unwrap_or(0.0)),
+            retries_per_packet: 0.0,
+            rssi_dbm: h.rssi_dbm.map_or(0, |r| -i32::from(r)),
+            downlink_rate_hz: f64::from(h.downlink_hz),
+            latency: h.latency.map(duration),
+            mocap_age: s.mocap_age.map(duration),
+        }),
+        battery: s.battery_v.map(|v| pb::Battery {
+            voltage: f64::from(v),
+            level: battery_level(v),
+            charging: false,
+            low,
+        }),
+    }
+}
+
+/// One Crazyflie as the API shows it.
+pub fn cf_message(
+    config: &CrazyflieConfig,
+    h: &SessionHandle,
+    lease_holder: String,
+    state_time: SystemTime,
+) -> pb::Cf {
+    let s = h.status().borrow().clone();
+    pb::Cf {
+        name: config.name.clone(),
+        uri: config.uri.to_string(),
+        rigid_body: config
+            .rigid_body
+            .clone()
+            .unwrap_or_else(|| config.name.clone()),
+        groups: config.groups.clone(),
+        state: state_to_pb(s.state) as i32,
+        state_time: Some(timestamp(state_time)),
+        health: Some(health(&s)),
+        lease_holder,
+        agent: config.agent.map(u32::from),
+    }
+}
+
+impl Api {
+    /// `name` as the API shows it, or NOT_FOUND.
+    pub fn cf(&self, name: &str) -> Result<pb::Cf, Status> {
+        let fleet = self.daemon.fleet();
+        let h = fleet.session(name).map_err(session_status)?;
+        let c = fleet.crazyflie_config(name).map_err(session_status)?;
+        Ok(cf_message(
+            &c,
+            &h,
+            self.lease_holder(name),
+            SystemTime::now(),
+        ))
+    }
+}
+
+fn stamp_watch(m: &mut pb::WatchFleetResponse, d: u64) {
+    m.dropped = d;
+}
+
+/// Events buffered per WatchFleet stream.
+pub const WATCH_CAPACITY: usize = 256;
+
+#[tonic::async_trait]
+impl Fleet for FleetService {
+    async fn list_cfs(
+        &self,
+        request: Request<pb::ListCfsRequest>,
+    ) -> Result<Response<pb::ListCfsResponse>, Status> {
+        let names = resolve(&self.api, request.get_ref().target.as_ref(), true)?;
+        let cfs = names.iter().filter_map(|n| self.api.cf(n).ok()).collect();
+        Ok(Response::new(pb::ListCfsResponse { cfs }))
+    }
+
+    async fn get_cf(
+        &self,
+        request: Request<pb::GetCfRequest>,
+    ) -> Result<Response<pb::GetCfResponse>, Status> {
+        let name = &request.get_ref().cf;
+        if name.is_empty() {
+            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
+        }
+        Ok(Response::new(pb::GetCfResponse {
+            cf: Some(self.api.cf(name)?),
+        }))
+    }
+
+    type WatchFleetStream = DropOldestStream<pb::WatchFleetResponse>;
+
+    async fn watch_fleet(
+        &self,
+        request: Request<pb::WatchFleetRequest>,
+    ) -> Result<Response<Self::WatchFleetStream>, Status> {
+        let target = request.into_inner().target;
+        // Resolved once for the names and groups it names; `all` (or no target) also follows
+        // Crazyflies added later.
+        let follow_all = target
+            .as_ref()
+            .and_then(|t| t.selector.as_ref())
+            .is_none_or(|s| matches!(s, pb::target::Selector::All(true)));
+        let names = resolve(&self.api, target.as_ref(), true)?;
+        let (tx, rx) = stream::channel(WATCH_CAPACITY, stamp_watch);
+        let api = self.api.clone();
+        tokio::spawn(watch_task(api, names, follow_all, tx));
+        Ok(Response::new(rx))
+    }
+
+    async fn add_cf(
+        &self,
+        request: Request<pb::AddCfRequest>,
+    ) -> Result<Response<pb::AddCfResponse>, Status> {
+        let r = request.into_inner();
+        let cf = crazyflie_from_request(&self.api, &r)?;
+        let name = cf.name.clone();
+        self.api.daemon.add_cf(cf).await.map_err(|e| match e {
+            crate::fleet::SessionError::FailedPrecondition(m) if m.contains("already") => {
+                Status::already_exists(m)
+            }
+            e => session_status(e),
+        })?;
+        Ok(Response::new(pb::AddCfResponse {
+            cf: Some(self.api.cf(&name)?),
+        }))
+    }
+
+    async fn remove_cf(
+        &self,
+        request: Request<pb::RemoveCfRequest>,
+    ) -> Result<Response<pb::RemoveCfResponse>, Status> {
+        let r = request.into_inner();
+        let h = self.api.daemon.session(&r.cf).map_err(session_status)?;
+        self.api
+            .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;
+        if matches!(
+            h.state(),
+            SessionState::TakingOff | SessionState::Flying | SessionState::Landing
+        ) {
+            return Err(Status::failed_precondition(format!(
+                "{} is airborne: land it before removing it",
+                r.cf
+            )));
+        }
+        self.api
+            .daemon
+            .remove_cf(&r.cf)
+            .await
+            .map_err(session_status)?;
+        self.api.forget_cf(&r.cf);
+        Ok(Response::new(pb::RemoveCfResponse {}))
+    }
+
+    async fn reconnect_cf(
+        &self,
+        request: Request<pb::ReconnectCfRequest>,
+    ) -> Result<Response<pb::ReconnectCfResponse>, Status> {
+        let r = request.into_inner();
+        let h = self.api.daemon.session(&r.cf).map_err(session_status)?;
+        self.api
+            .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;
+        if matches!(
+            h.state(),
+            SessionState::TakingOff | SessionState::Flying | SessionState::Landing
+        ) {
+            return Err(Status::failed_precondition(format!(
+                "{} is airborne: a reconnect would drop its setpoints",
+                r.cf
+            )));
+        }
+        // Re-add the same configuration: a fresh session runs the whole startup again.
+        let config = self
+            .api
+            .daemon
+            .fleet()
+            .crazyflie_config(&r.cf)
+            .map_err(session_status)?;
+        self.api
+            .daemon
+            .remove_cf(&r.cf)
+            .await
+            .map_err(session_status)?;
+        self.api
+            .daemon
+            .add_cf(config)
+            .await
+            .map_err(session_status)?;
+        Ok(Response::new(pb::ReconnectCfResponse {
+            cf: Some(self.api.cf(&r.cf)?),
+        }))
+    }
+}
+
+/// A Crazyflie from an AddCf request, validated.
+fn crazyflie_from_request(api: &Api, r: &pb::AddCfRequest) -> Result<CrazyflieConfig, Status> {
+    let name_ok = !r.name.is_empty()
+        && r.name.len() <= 64
+        && r.name
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+    if !name_ok {
+        return Err(Status::invalid_argument(format!(
+            "name {:?}: 1-64 characters of letters, digits, '_' and '-'",
+            r.name
+        )));
+    }
+    let uri: crtp::uri::Uri = r
+        .uri
+        .parse()
+        .map_err(|e| Status::invalid_argument(format!("uri {:?}: {e}", r.uri)))?;
+    let config = api.daemon.config();
+    // Start from the first Crazyflie with the same kind of URI (its controller, computation,
+    // takeoff and log blocks), else from the embedded simulated default.
+    let template = api
+        .daemon
+        .fleet()
+        .names()
+        .iter()
+        .filter_map(|n| api.daemon.fleet().crazyflie_config(n).ok())
+        .find(|c| std::mem::discriminant(&c.uri) == std::mem::discriminant(&uri))
+        .or_else(|| config.crazyflies.first().cloned())
+        .unwrap_or_else(|| {
+            let mut c = crate::config::Config::sim(1).crazyflies.remove(0);
+            c.firmware = Firmware::Thesis;
+            c
+        });
+    Ok(CrazyflieConfig {
+        name: r.name.clone(),
+        uri,
+        radio: None,
+        agent: None,
+        rigid_body: (!r.rigid_body.is_empty()).then(|| r.rigid_body.clone()),
+        groups: r.groups.clone(),
+        computation: crate::config::ComputationConfig::default(),
+        ..template
+    })
+}
+
+async fn watch_task(
+    api: Api,
+    names: Vec<String>,
+    follow_all: bool,
+    tx: stream::DropOldest<pb::WatchFleetResponse>,
+) {
+    use std::collections::BTreeMap;
+    let now = || Some(timestamp(SystemTime::now()));
+    let send = |kind: pb::FleetEventKind, cf: pb::Cf| {
+        tx.send(pb::WatchFleetResponse {
+            kind: kind as i32,
+            cf: Some(cf),
+            time: now(),
+            dropped: 0,
+        })
+    };
+    // What each watched Crazyflie looked like when last sent: (state, health status, holder).
+    let mut last: BTreeMap<String, (i32, i32, String)> = BTreeMap::new();
+    let key = |c: &pb::Cf| {
+        (
+            c.state,
+            c.health.as_ref().map_or(0, |h| h.status),
+            c.lease_holder.clone(),
+        )
+    };
+    for n in &names {
+        if let Ok(c) = api.cf(n) {
+            last.insert(n.clone(), key(&c));
+            if !send(pb::FleetEventKind::Snapshot, c) {
+                return;
+            }
+        }
+    }
+    let mut tick = tokio::time::interval(Duration::from_millis(50));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let shutdown = api.daemon.shutdown_token().clone();
+    loop {
+        tokio::select! {
+            () = shutdown.cancelled() => {
+                tx.fail(Status::unavailable("radiod is shutting down"));
+                return;
+            }
+            _ = tick.tick() => {}
+        }
+        if tx.is_cancelled() {
+            return;
+        }
+        let current = if follow_all {
+            api.daemon.fleet().names()
+        } else {
+            names.clone()
+        };
+        for n in &current {
+            let Ok(c) = api.cf(n) else { continue };
+            let k = key(&c);
+            match last.get(n) {
+                None => {
+                    last.insert(n.clone(), k);
+                    send(pb::FleetEventKind::Added, c);
+                }
+                Some(prev) if *prev != k => {
+                    last.insert(n.clone(), k);
+                    send(pb::FleetEventKind::Updated, c);
+                }
+                Some(_) => {}
+            }
+        }
+        let gone: Vec<String> = last
+            .keys()
+            .filter(|n| !current.contains(n) || api.daemon.session(n).is_err())
+            .cloned()
+            .collect();
+        for n in gone {
+            last.remove(&n);
+            send(
+                pb::FleetEventKind::Removed,
+                pb::Cf {
+                    name: n,
+                    ..pb::Cf::default()
+                },
+            );
+        }
+    }
+}

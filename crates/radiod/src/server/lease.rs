@@ -1,0 +1,618 @@
+//! Control leases (lease.proto): at most one client commands a given Crazyflie.
+//!
+//! [`Leases`] is the table: acquire (all-or-nothing, or preempt), renew, release, expiry, and
+//! the check every commanding call makes ([`Leases::check`]). When a lease ends for any reason
+//! but a preemption, its end action (hold or land) is applied to every airborne Crazyflie it
+//! covered. [`LeaseService`] is the gRPC face, with the KeepAlive stream that ends the lease as
+//! soon as the client goes away.
+//!
+//! # Bounds
+//! At most [`MAX_LEASES`] leases in force (RESOURCE_EXHAUSTED beyond); ended leases are kept
+//! for [`ENDED_KEPT`] so that a late Release or KeepAlive learns why, then forgotten. Expiry is
+//! checked every [`EXPIRY_TICK`].
+
+use std::collections::{BTreeMap, VecDeque};
+use std::hash::{BuildHasher, Hasher};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, SystemTime};
+
+use radiod_api::v1 as pb;
+use radiod_api::v1::lease_server::Lease;
+use tokio::time::Instant;
+use tokio_stream::StreamExt;
+use tonic::{Request, Response, Status, Streaming};
+
+use super::convert::resolve;
+use super::fleet::{duration, timestamp};
+use super::stream::{self, DropOldestStream};
+use super::Api;
+use crate::fleet::SessionState;
+
+pub const MAX_LEASES: usize = 256;
+pub const ENDED_KEPT: usize = 64;
+pub const EXPIRY_TICK: Duration = Duration::from_millis(100);
+pub const DEFAULT_TTL: Duration = Duration::from_secs(5);
+pub const TTL_RANGE: (Duration, Duration) = (Duration::from_secs(1), Duration::from_secs(60));
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EndAction {
+    Hold,
+    Land,
+}
+
+#[derive(Debug, Clone)]
+struct Entry {
+    id: String,
+    holder: String,
+    names: Vec<String>,
+    ttl: Duration,
+    expires: Instant,
+    acquired: SystemTime,
+    end_action: EndAction,
+    end_reason: Option<pb::LeaseEndReason>,
+}
+
+#[derive(Debug, Default)]
+struct Table {
+    active: BTreeMap<String, Entry>,
+    /// Crazyflie → lease id.
+    owner: BTreeMap<String, String>,
+    ended: VecDeque<Entry>,
+    counter: u64,
+}
+
+/// The lease table (module docs). Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Leases {
+    table: Arc<Mutex<Table>>,
+    default_end: EndAction,
+    keys: std::collections::hash_map::RandomState,
+}
+
+impl Default for Leases {
+    fn default() -> Self {
+        Leases::new(EndAction::Land)
+    }
+}
+
+fn wall_of(i: Instant) -> SystemTime {
+    let now = Instant::now();
+    if i >= now {
+        SystemTime::now() + (i - now)
+    } else {
+        SystemTime::now() - (now - i)
+    }
+}
+
+impl Entry {
+    fn info(&self, with_id: bool) -> pb::LeaseInfo {
+        pb::LeaseInfo {
+            lease_id: if with_id {
+                self.id.clone()
+            } else {
+                String::new()
+            },
+            holder: self.holder.clone(),
+            names: self.names.clone(),
+            ttl: Some(duration(self.ttl)),
+            expire_time: Some(timestamp(wall_of(self.expires))),
+            end_action: match self.end_action {
+                EndAction::Hold => pb::LeaseEndAction::Hold,
+                EndAction::Land => pb::LeaseEndAction::Land,
+            } as i32,
+            acquire_time: Some(timestamp(self.acquired)),
+            end_reason: self.end_reason.map_or(0, |r| r as i32),
+        }
+    }
+}
+
+/// A lease that ended and what must be done about it.
+#[derive(Debug, Clone)]
+pub struct Ended {
+    pub names: Vec<String>,
+    pub action: Option<EndAction>,
+    pub info: pb::LeaseInfo,
+}
+
+impl Leases {
+    pub fn new(default_end: EndAction) -> Leases {
+        Leases {
+            table: Arc::default(),
+            default_end,
+            keys: std::collections::hash_map::RandomState::new(),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Table> {
+        self.table.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn new_id(&self, t: &mut Table) -> String {
+        t.counter += 1;
+        // Two keyed SipHashes of a counter: 128 unguessable bits (the keys come from the OS).
+        let mut a = self.keys.build_hasher();
+        a.write_u64(t.counter);
+        let mut b = self.keys.build_hasher();
+        b.write_u64(!t.counter);
+        b.write_u64(a.finish());
+        format!("lease-{:016x}{:016x}", a.finish(), b.finish())
+    }
+
+    /// Who holds `name`, or "".
+    pub fn holder(&self, name: &str) -> String {
+        let t = self.lock();
+        t.owner
+            .get(name)
+            .and_then(|id| t.active.get(id))
+            .map(|e| e.holder.clone())
+            .unwrap_or_default()
+    }
+
+    /// The check of every commanding call: `lease_id` must be in force and cover `names`.
+    pub fn check(&self, lease_id: &str, names: &[String]) -> Result<(), Status> {
+        if lease_id.is_empty() {
+            return Err(Status::permission_denied(
+                "this call needs a lease_id: acquire a lease on the Crazyflies first \
+                 (Lease.AcquireLease)",
+            ));
+        }
+        let t = self.lock();
+        let Some(e) = t.active.get(lease_id) else {
+            let why = t
+                .ended
+                .iter()
+                .find(|e| e.id == lease_id)
+                .map_or("unknown", |_| "ended");
+            return Err(Status::permission_denied(format!(
+                "lease {lease_id} is {why}"
+            )));
+        };
+        if e.expires <= Instant::now() {
+            return Err(Status::permission_denied(format!(
+                "lease {lease_id} has expired"
+            )));
+        }
+        let missing: Vec<&String> = names.iter().filter(|n| !e.names.contains(n)).collect();
+        if missing.is_empty() {
+            Ok(())
+        } else {
+            Err(Status::permission_denied(format!(
+                "lease {lease_id} does not cover {missing:?}"
+            )))
+        }
+    }
+
+    /// Take `names` for `holder`. All or nothing; with `preempt`, other leases on them end.
+    pub fn acquire(
+        &self,
+        names: Vec<String>,
+        holder: String,
+        ttl: Duration,
+        end_action: Option<EndAction>,
+        preempt: bool,
+    ) -> Result<(pb::LeaseInfo, Vec<Ended>), Status> {
+        let mut t = self.lock();
+        if t.active.len() >= MAX_LEASES {
+            return Err(Status::resource_exhausted(format!(
+                "{MAX_LEASES} leases are in force already"
+            )));
+        }
+        let mut others: Vec<String> = names
+            .iter()
+            .filter_map(|n| t.owner.get(n).cloned())
+            .collect();
+        others.sort();
+        others.dedup();
+        let mut ended = Vec::new();
+        if !others.is_empty() {
+            if !preempt {
+                let who: Vec<String> = others
+                    .iter()
+                    .filter_map(|id| t.active.get(id))
+                    .map(|e| format!("{:?} holds {}", e.holder, e.names.join(",")))
+                    .collect();
+                return Err(Status::failed_precondition(format!(
+                    "already leased: {} (wait for it to end, or preempt)",
+                    who.join("; ")
+                )));
+            }
+            for id in others {
+                if let Some(e) = Self::end_locked(&mut t, &id, pb::LeaseEndReason::Preempted) {
+                    ended.push(Ended {
+                        names: e.names.clone(),
+                        action: None,
+                        info: e.info(false),
+                    });
+                }
+            }
+        }
+        let id = self.new_id(&mut t);
+        let e = Entry {
+            id: id.clone(),
+            holder,
+            names: names.clone(),
+            ttl,
+            expires: Instant::now() + ttl,
+            acquired: SystemTime::now(),
+            end_action: end_action.unwrap_or(self.default_end),
+            end_reason: None,
+        };
+        for n in &names {
+            t.owner.insert(n.clone(), id.clone());
+        }
+        let info = e.info(true);
+        t.active.insert(id, e);
+        Ok((info, ended))
+    }
+
+    pub fn renew(&self, lease_id: &str) -> Result<pb::LeaseInfo, Status> {
+        let mut t = self.lock();
+        let now = Instant::now();
+        match t.active.get_mut(lease_id) {
+            Some(e) if e.expires > now => {
+                e.expires = now + e.ttl;
+                Ok(e.info(true))
+            }
+            Some(_) => Err(Status::permission_denied(format!(
+                "lease {lease_id} has expired"
+            ))),
+            None => Err(Status::permission_denied(format!(
+                "lease {lease_id} is unknown or has ended"
+            ))),
+        }
+    }
+
+    fn end_locked(t: &mut Table, id: &str, reason: pb::LeaseEndReason) -> Option<Entry> {
+        let mut e = t.active.remove(id)?;
+        e.end_reason = Some(reason);
+        for n in &e.names {
+            if t.owner.get(n).is_some_and(|o| o == id) {
+                t.owner.remove(n);
+            }
+        }
+        t.ended.push_back(e.clone());
+        while t.ended.len() > ENDED_KEPT {
+            t.ended.pop_front();
+        }
+        Some(e)
+    }
+
+    /// End `lease_id` (idempotent for an ended lease; NOT_FOUND for one never issued).
+    pub fn end(
+        &self,
+        lease_id: &str,
+        reason: pb::LeaseEndReason,
+        action: Option<EndAction>,
+    ) -> Result<Ended, Status> {
+        let mut t = self.lock();
+        if let Some(e) = Self::end_locked(&mut t, lease_id, reason) {
+            let action =
+                (reason != pb::LeaseEndReason::Preempted).then_some(action.unwrap_or(e.end_action));
+            return Ok(Ended {
+                names: e.names.clone(),
+                action,
+                info: e.info(false),
+            });
+        }
+        match t.ended.iter().find(|e| e.id == lease_id) {
+            Some(e) => Ok(Ended {
+                names: e.names.clone(),
+                action: None,
+                info: e.info(false),
+            }),
+            None => Err(Status::not_found(format!(
+                "no lease {lease_id} was ever issued"
+            ))),
+        }
+    }
+
+    /// The lease's current info, and whether it has ended.
+    pub fn info(&self, lease_id: &str) -> Option<(pb::LeaseInfo, bool)> {
+        let t = self.lock();
+        if let Some(e) = t.active.get(lease_id) {
+            return Some((e.info(true), false));
+        }
+        t.ended
+            .iter()
+            .find(|e| e.id == lease_id)
+            .map(|e| (e.info(false), true))
+    }
+
+    /// Leases past their expiry end now (reason EXPIRED).
+    pub fn expire(&self) -> Vec<Ended> {
+        let now = Instant::now();
+        let mut t = self.lock();
+        let due: Vec<String> = t
+            .active
+            .values()
+            .filter(|e| e.expires <= now)
+            .map(|e| e.id.clone())
+            .collect();
+        due.iter()
+            .filter_map(|id| Self::end_locked(&mut t, id, pb::LeaseEndReason::Expired))
+            .map(|e| Ended {
+                names: e.names.clone(),
+                action: Some(e.end_action),
+                info: e.info(false),
+            })
+            .collect()
+    }
+
+    /// A Crazyflie left the fleet: drop it from its lease; a lease left empty ends.
+    pub fn forget(&self, name: &str) {
+        let mut t = self.lock();
+        let Some(id) = t.owner.remove(name) else {
+            return;
+        };
+        let empty = t.active.get_mut(&id).is_some_and(|e| {
+            e.names.retain(|n| n != name);
+            e.names.is_empty()
+        });
+        if empty {
+            Self::end_locked(&mut t, &id, pb::LeaseEndReason::CfRemoved);
+        }
+    }
+
+    pub fn list(&self) -> Vec<pb::LeaseInfo> {
+        let t = self.lock();
+        let mut v: Vec<&Entry> = t.active.values().collect();
+        v.sort_by_key(|e| e.acquired);
+        v.into_iter().map(|e| e.info(false)).collect()
+    }
+}
+
+impl Api {
+    /// Who holds `name`'s lease, or "".
+    pub fn lease_holder(&self, name: &str) -> String {
+        self.leases.holder(name)
+    }
+
+    /// The lease check of every commanding call.
+    pub fn check_lease(&self, lease_id: &str, names: &[String]) -> Result<(), Status> {
+        self.leases.check(lease_id, names)
+    }
+
+    /// A Crazyflie was removed.
+    pub fn forget_cf(&self, name: &str) {
+        self.leases.forget(name);
+    }
+
+    /// Apply an ended lease's action to its airborne Crazyflies (module docs).
+    pub fn apply_end(&self, ended: &Ended) {
+        let Some(action) = ended.action else {
+            return;
+        };
+        for n in &ended.names {
+            let Ok(h) = self.daemon.session(n) else {
+                continue;
+            };
+            if !matches!(h.state(), SessionState::TakingOff | SessionState::Flying) {
+                continue;
+            }
+            let name = n.clone();
+            tokio::spawn(async move {
+                let r = match action {
+                    EndAction::Hold => h.hover().await,
+                    EndAction::Land => h.land().await,
+                };
+                if let Err(e) = r {
+                    tracing::warn!(cf = %name, %e, ?action, "lease end action failed");
+                } else {
+                    tracing::info!(cf = %name, ?action, "lease ended");
+                }
+            });
+        }
+    }
+
+    /// The expiry task: ends overdue leases and applies their end actions.
+    pub fn spawn_expiry(&self) -> tokio::task::JoinHandle<()> {
+        let api = self.clone();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(EXPIRY_TICK);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            let token = api.daemon.shutdown_token().clone();
+            loop {
+                tokio::select! {
+                    () = token.cancelled() => return,
+                    _ = tick.tick() => {}
+                }
+                for e in api.leases.expire() {
+                    tracing::warn!(names = ?e.names, holder = %e.info.holder, "lease expired");
+                    api.apply_end(&e);
+                }
+            }
+        })
+    }
+}
+
+fn end_action(v: i32) -> Result<Option<EndAction>, Status> {
+    match pb::LeaseEndAction::try_from(v) {
+        Ok(pb::LeaseEndAction::Unspecified) => Ok(None),
+        Ok(pb::LeaseEndAction::Hold) => Ok(Some(EndAction::Hold)),
+        Ok(pb::LeaseEndAction::Land) => Ok(Some(EndAction::Land)),
+        Err(_) => Err(Status::invalid_argument(format!(
+            "end_action {v} is unknown"
+        ))),
+    }
+}
+
+/// `radiod.v1.Lease`.
+#[derive(Debug, Clone)]
+pub struct LeaseService {
+    api: Api,
+}
+
+impl LeaseService {
+    pub fn new(api: Api) -> LeaseService {
+        LeaseService { api }
+    }
+}
+
+fn stamp_keepalive(m: &mut pb::KeepAliveResponse, d: u64) {
+    m.dropped = d;
+}
+
+#[tonic::async_trait]
+impl Lease for LeaseService {
+    async fn acquire_lease(
+        &self,
+        request: Request<pb::AcquireLeaseRequest>,
+    ) -> Result<Response<pb::AcquireLeaseResponse>, Status> {
+        let r = request.into_inner();
+        let names = resolve(&self.api, r.target.as_ref(), false)?;
+        let ttl = match r.ttl {
+            None => DEFAULT_TTL,
+            Some(d) => {
+                let d = Duration::try_from(d)
+                    .map_err(|_| Status::invalid_argument("ttl must be positive"))?;
+                if d < TTL_RANGE.0 || d > TTL_RANGE.1 {
+                    return Err(Status::invalid_argument(format!(
+                        "ttl {d:?} is outside 1-60 s"
+                    )));
+                }
+                d
+            }
+        };
+        if r.holder.is_empty() || r.holder.chars().count() > 128 {
+            return Err(Status::invalid_argument(
+                "holder: describe the client in 1 to 128 characters",
+            ));
+        }
+        let action = end_action(r.end_action)?;
+        let (info, preempted) = self
+            .api
+            .leases
+            .acquire(names, r.holder, ttl, action, r.preempt)?;
+        for p in preempted {
+            tracing::warn!(names = ?p.names, holder = %p.info.holder, "lease preempted");
+        }
+        Ok(Response::new(pb::AcquireLeaseResponse {
+            lease: Some(info),
+        }))
+    }
+
+    async fn renew_lease(
+        &self,
+        request: Request<pb::RenewLeaseRequest>,
+    ) -> Result<Response<pb::RenewLeaseResponse>, Status> {
+        let info = self.api.leases.renew(&request.get_ref().lease_id)?;
+        Ok(Response::new(pb::RenewLeaseResponse { lease: Some(info) }))
+    }
+
+    type KeepAliveStream = DropOldestStream<pb::KeepAliveResponse>;
+
+    async fn keep_alive(
+        &self,
+        request: Request<Streaming<pb::KeepAliveRequest>>,
+    ) -> Result<Response<Self::KeepAliveStream>, Status> {
+        let mut input = request.into_inner();
+        let first = input
+            .next()
+            .await
+            .ok_or_else(|| Status::invalid_argument("the stream closed before a heartbeat"))??;
+        if first.lease_id.is_empty() {
+            return Err(Status::invalid_argument(
+                "the first heartbeat must carry lease_id",
+            ));
+        }
+        let id = first.lease_id;
+        let info = self.api.leases.renew(&id)?;
+        let (tx, rx) = stream::channel(16, stamp_keepalive);
+        tx.send(pb::KeepAliveResponse {
+            lease: Some(info),
+            ended: false,
+            dropped: 0,
+        });
+        let api = self.api.clone();
+        tokio::spawn(async move {
+            let mut poll = tokio::time::interval(EXPIRY_TICK);
+            loop {
+                tokio::select! {
+                    m = input.next() => {
+                        let reason = match m {
+                            Some(Ok(hb)) => {
+                                if !hb.lease_id.is_empty() && hb.lease_id != id {
+                                    tx.fail(Status::invalid_argument(
+                                        "a heartbeat named another lease",
+                                    ));
+                                    return;
+                                }
+                                match api.leases.renew(&id) {
+                                    Ok(info) => {
+                                        tx.send(pb::KeepAliveResponse {
+                                            lease: Some(info),
+                                            ended: false,
+                                            dropped: 0,
+                                        });
+                                        continue;
+                                    }
+                                    Err(e) => {
+                                        tx.fail(e);
+                                        return;
+                                    }
+                                }
+                            }
+                            None => pb::LeaseEndReason::Released,
+                            Some(Err(_)) => pb::LeaseEndReason::StreamBroken,
+                        };
+                        if let Ok(e) = api.leases.end(&id, reason, None) {
+                            api.apply_end(&e);
+                            tx.send(pb::KeepAliveResponse {
+                                lease: Some(e.info),
+                                ended: true,
+                                dropped: 0,
+                            });
+                        }
+                        tx.close();
+                        return;
+                    }
+                    _ = poll.tick() => {
+                        if tx.is_cancelled() {
+                            // The client dropped the response stream: it is gone.
+                            if let Ok(e) = api.leases.end(&id, pb::LeaseEndReason::StreamBroken, None) {
+                                api.apply_end(&e);
+                            }
+                            return;
+                        }
+                        if let Some((info, true)) = api.leases.info(&id) {
+                            // Ended elsewhere (expired, preempted, released).
+                            tx.send(pb::KeepAliveResponse {
+                                lease: Some(info),
+                                ended: true,
+                                dropped: 0,
+                            });
+                            tx.close();
+                            return;
+                        }
+                    }
+                }
+            }
+        });
+        Ok(Response::new(rx))
+    }
+
+    async fn release_lease(
+        &self,
+        request: Request<pb::ReleaseLeaseRequest>,
+    ) -> Result<Response<pb::ReleaseLeaseResponse>, Status> {
+        let r = request.into_inner();
+        let action = end_action(r.end_action)?;
+        let e = self
+            .api
+            .leases
+            .end(&r.lease_id, pb::LeaseEndReason::Released, action)?;
+        self.api.apply_end(&e);
+        Ok(Response::new(pb::ReleaseLeaseResponse {
+            lease: Some(e.info),
+        }))
+    }
+
+    async fn list_leases(
+        &self,
+        _request: Request<pb::ListLeasesRequest>,
+    ) -> Result<Response<pb::ListLeasesResponse>, Status> {
+        Ok(Response::new(pb::ListLeasesResponse {
+            leases: self.api.leases.list(),
+        }))
+    }
+}

@@ -1,0 +1,204 @@
+//! The gRPC server: every `radiod.v1` service over one [`Daemon`], plus the standard health
+//! service and server reflection (so `grpcurl` works without the proto).
+//!
+//! - [`ServeOptions::from_config`] decides whether radiod may listen where it was asked:
+//!   loopback is always allowed; any other address needs TLS and a token, else radiod refuses
+//!   to start and says why.
+//! - [`run`] starts the daemon, serves until `shutdown`, then stops the daemon (finishing the
+//!   recording).
+//! - Each service lives in its own module and holds an [`Api`], the shared state.
+//!
+//! # Invariants
+//! - Requests are validated here, at the boundary: a NaN, an unknown name, a missing field is
+//!   a status with a message, never a panic and never a value passed on.
+//! - Streams are bounded drop-oldest buffers ([`stream`]); a slow client never slows a radio.
+//! - The auth interceptor wraps every radiod service; health and reflection stay open.
+
+// tonic's own API returns `Status` by value everywhere; boxing it here would only add a
+// conversion at every `?`.
+#![allow(clippy::result_large_err)]
+
+pub mod auth;
+pub mod convert;
+pub mod fleet;
+pub mod lease;
+pub mod stream;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use radiod_api::v1 as pb;
+use tokio_util::sync::CancellationToken;
+
+use crate::config::{Config, DaemonConfig};
+use crate::daemon::{Daemon, DaemonOptions, StartError};
+
+pub use self::auth::Auth;
+
+/// Why radiod will not serve.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    #[error(
+        "refusing to listen on {0} without TLS: a non-loopback address exposes control of the \
+         fleet to the network; give --tls-cert and --tls-key (or daemon.tls_cert/tls_key), or \
+         listen on 127.0.0.1"
+    )]
+    RemoteWithoutTls(SocketAddr),
+    #[error(
+        "refusing to listen on {0} without a token: on a non-loopback address every client \
+         must authenticate; give --token (or daemon.token, or RADIOD_TOKEN)"
+    )]
+    RemoteWithoutToken(SocketAddr),
+    #[error("cannot read {}: {message}", path.display())]
+    Tls { path: PathBuf, message: String },
+    #[error(transparent)]
+    Start(#[from] StartError),
+    #[error("the gRPC server failed: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Where and how to serve.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    pub listen: SocketAddr,
+    pub tls: Option<tonic::transport::ServerTlsConfig>,
+    pub token: Option<String>,
+}
+
+impl ServeOptions {
+    /// The options `daemon` asks for, if they are safe (module docs).
+    pub fn from_config(daemon: &DaemonConfig) -> Result<ServeOptions, ServeError> {
+        let tls = match (&daemon.tls_cert, &daemon.tls_key) {
+            (Some(c), Some(k)) => {
+                let read = |p: &PathBuf| {
+                    std::fs::read(p).map_err(|e| ServeError::Tls {
+                        path: p.clone(),
+                        message: e.to_string(),
+                    })
+                };
+                let id = tonic::transport::Identity::from_pem(read(c)?, read(k)?);
+                Some(tonic::transport::ServerTlsConfig::new().identity(id))
+            }
+            _ => None,
+        };
+        let token = daemon.token.clone().filter(|t| !t.is_empty());
+        if !daemon.listen.ip().is_loopback() {
+            if tls.is_none() {
+                return Err(ServeError::RemoteWithoutTls(daemon.listen));
+            }
+            if token.is_none() {
+                return Err(ServeError::RemoteWithoutToken(daemon.listen));
+            }
+        }
+        Ok(ServeOptions {
+            listen: daemon.listen,
+            tls,
+            token,
+        })
+    }
+}
+
+/// What every service holds. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Api {
+    pub daemon: Arc<Daemon>,
+    pub leases: lease::Leases,
+}
+
+impl Api {
+    pub fn new(daemon: Arc<Daemon>) -> Api {
+        Api {
+            daemon,
+            leases: lease::Leases::default(),
+        }
+    }
+}
+
+/// Start the daemon from `config`, serve the API on `listener` until `shutdown`, then stop the
+/// daemon (the recording is finished on the way out).
+pub async fn run(
+    config: Config,
+    options: DaemonOptions,
+    serve_options: ServeOptions,
+    listener: tokio::net::TcpListener,
+    shutdown: CancellationToken,
+) -> Result<(), ServeError> {
+    let daemon = Arc::new(Daemon::start(config, options, shutdown.clone()).await?);
+    let local = listener.local_addr().ok();
+    tracing::info!(addr = ?local, tls = serve_options.tls.is_some(),
+        token = serve_options.token.is_some(), "serving radiod.v1");
+    let served = serve(
+        Api::new(Arc::clone(&daemon)),
+        serve_options,
+        listener,
+        shutdown.clone(),
+    )
+    .await;
+    shutdown.cancel();
+    // Every service's clone of the daemon is gone once the server has stopped.
+    match Arc::try_unwrap(daemon) {
+        Ok(d) => {
+            if let Some(info) = d.stop().await {
+                tracing::info!(file = %info.path.display(), "recording saved");
+            }
+        }
+        Err(d) => {
+            // A stream task still holds it: finish the recording without waiting for them.
+            let _ = d.recording().stop().await;
+        }
+    }
+    served
+}
+
+/// Serve `api` on `listener` until `shutdown`.
+pub async fn serve(
+    api: Api,
+    options: ServeOptions,
+    listener: tokio::net::TcpListener,
+    shutdown: CancellationToken,
+) -> Result<(), ServeError> {
+    let auth = Auth::new(options.token.as_deref());
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    for name in radiod_api::SERVICE_NAMES {
+        health_reporter
+            .set_service_status(*name, tonic_health::ServingStatus::Serving)
+            .await;
+    }
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(radiod_api::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| {
+            tracing::error!(%e, "reflection");
+            e
+        });
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = options.tls {
+        builder = builder.tls_config(tls)?;
+    }
+    let mut router = builder.add_service(health);
+    if let Ok(r) = reflection {
+        router = router.add_service(r);
+    }
+    let expiry = api.spawn_expiry();
+    let router = router
+        .add_service(pb::fleet_server::FleetServer::with_interceptor(
+            fleet::FleetService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::lease_server::LeaseServer::with_interceptor(
+            lease::LeaseService::new(api.clone()),
+            auth.clone(),
+        ));
+    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let token = shutdown.clone();
+    router
+        .serve_with_incoming_shutdown(incoming, async move { token.cancelled().await })
+        .await?;
+    expiry.abort();
+    health_reporter
+        .set_service_status("", tonic_health::ServingStatus::NotServing)
+        .await;
+    Ok(())
+}
