@@ -194,6 +194,9 @@ impl Daemon {
             }
         }
         tasks.extend(recording::spawn_pump(&fleet, &recording, &shutdown));
+        // NETWORK HOOK (netemu, issue 6): computation packets arrive on each session's event
+        // bus as `CfEvent::Computation` (`SessionHandle::subscribe`); the network task goes
+        // here, and Crazyflies added at run time (`add_cf`) must be given to it as well.
 
         Ok(Daemon {
             config,
