@@ -121,7 +121,7 @@ pub struct Daemon {
     world: Option<crate::sim_fleet::SharedWorld>,
     /// `sim://k` → (radio name, target), for Crazyflies added at run time.
     sim_slots: BTreeMap<u32, (String, Target)>,
-    tasks: Vec<JoinHandle<()>>,
+    tasks: std::sync::Mutex<Vec<JoinHandle<()>>>,
     shutdown: CancellationToken,
 }
 
@@ -206,7 +206,7 @@ impl Daemon {
             poses,
             world,
             sim_slots,
-            tasks,
+            tasks: std::sync::Mutex::new(tasks),
             shutdown,
         })
     }
@@ -346,9 +346,16 @@ impl Daemon {
     }
 
     /// Stop every task and finish the recording (if one is running). Returns the file, if any.
-    pub async fn stop(self) -> Option<RecordingInfo> {
+    /// A second call finds nothing left to stop.
+    pub async fn stop(&self) -> Option<RecordingInfo> {
         self.shutdown.cancel();
-        for t in self.tasks {
+        let tasks = std::mem::take(
+            &mut *self
+                .tasks
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner),
+        );
+        for t in tasks {
             let _ = t.await;
         }
         self.recording.stop().await.ok().flatten()

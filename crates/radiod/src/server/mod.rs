@@ -136,17 +136,8 @@ pub async fn run(
     )
     .await;
     shutdown.cancel();
-    // Every service's clone of the daemon is gone once the server has stopped.
-    match Arc::try_unwrap(daemon) {
-        Ok(d) => {
-            if let Some(info) = d.stop().await {
-                tracing::info!(file = %info.path.display(), "recording saved");
-            }
-        }
-        Err(d) => {
-            // A stream task still holds it: finish the recording without waiting for them.
-            let _ = d.recording().stop().await;
-        }
+    if let Some(info) = daemon.stop().await {
+        tracing::info!(file = %info.path.display(), "recording saved");
     }
     served
 }
