@@ -29,6 +29,18 @@
 //! groups CFs by channel and saves settings control transfers, without letting anyone wait more
 //! than one slack or one round for it.
 //!
+//! # Address changes
+//! Outside inline mode every settings change is a USB control transfer (about 1 ms on a PA),
+//! and a position broadcast costs two of them each way (address and ack), so the dongle is on
+//! the broadcast address once per mocap frame and must change address after it anyway. While
+//! positions are being broadcast, class-5 work for a CF other than the one the dongle is
+//! addressed to therefore waits for the next broadcast (the round robin picks the next CF
+//! then, at no extra cost) instead of paying an address change now; the CF the dongle is on
+//! keeps its turn past the burst in the meantime, or the core idles. A CF whose last exchange
+//! is older than [`CoreConfig::defer_switch_max`] is not deferred, and neither is anything in
+//! classes 1–4. On a PA with a 4-CF ring at 100 Hz this is what makes the computation fit:
+//! one CF per 10 ms window, 8 exchanges, no address change (`docs/BENCHMARKS.md`).
+//!
 //! A CF whose exchanges keep failing is backed off (exponentially, capped), so a dead vehicle
 //! cannot take the air from the others; its link is declared lost by Safelink's own rules and
 //! reconnected after [`CoreConfig::reconnect_after`].
@@ -90,6 +102,10 @@ const MIN_PAIR_LEN: usize = 17;
 const BUSY_HOLD: Duration = Duration::from_secs(1);
 /// Longest `Idle` the core asks for, so housekeeping runs at least this often.
 const MAX_IDLE: Duration = Duration::from_secs(1);
+/// Positions count as "being broadcast" (another broadcast is expected soon, see
+/// [`CoreConfig::defer_switch_max`]) for this long after the last position broadcast: two
+/// periods of 100 Hz mocap.
+const BROADCAST_EXPECTED_FOR: Duration = Duration::from_millis(20);
 
 /// A Crazyflie's stable id within one scheduler.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -292,6 +308,12 @@ pub struct CoreConfig {
     /// traffic: the dongle is already on its address, so each costs no settings transfer
     /// (about 1 ms saved per exchange on a PA). A poll never extends a turn.
     pub burst: u8,
+    /// Outside inline mode, while positions are being broadcast on this radio, class-5 work
+    /// for a CF other than the one the dongle is addressed to waits for the next broadcast
+    /// (after which the dongle must change address anyway), unless that CF's last exchange
+    /// is older than this. `Duration::ZERO` turns the deferral off. See the module docs,
+    /// "Address changes".
+    pub defer_switch_max: Duration,
 }
 
 impl Default for CoreConfig {
@@ -309,6 +331,7 @@ impl Default for CoreConfig {
             reconnect_after: Duration::from_millis(500),
             max_cfs: 64,
             burst: 8,
+            defer_switch_max: Duration::from_millis(50),
         }
     }
 }
@@ -701,6 +724,8 @@ pub struct Core {
     /// The class-5 turn in progress: whose, and how many exchanges so far.
     turn: Option<(CfId, u8)>,
     tuned: Option<Tuned>,
+    /// When positions were last broadcast (not estops).
+    last_position_broadcast: Option<Duration>,
     /// Bounded by `EVENT_CAPACITY`, drop-oldest.
     events: VecDeque<Event>,
     next_request: u64,
@@ -726,6 +751,7 @@ impl Core {
             served: BTreeSet::new(),
             turn: None,
             tuned: None,
+            last_position_broadcast: None,
             events: VecDeque::new(),
             next_request: 0,
             stats: RadioSchedStats::default(),
@@ -1267,6 +1293,7 @@ impl Core {
                 packets,
                 estop: false,
             });
+            self.last_position_broadcast = Some(now);
             self.tune_broadcast(target);
             return Some(action);
         }
@@ -1410,6 +1437,36 @@ impl Core {
         if class5.is_empty() {
             return None;
         }
+        // Address changes cost a control transfer and a broadcast is coming: stay on the CF the
+        // dongle is addressed to, or wait for the broadcast, rather than pay for a switch now.
+        if let Some(addressed) = self.switch_deferral(now) {
+            let deferrable = |id: &CfId| {
+                self.cfs.get(id).is_some_and(|cf| {
+                    cf.config.target.address != addressed
+                        && cf
+                            .last_exchange
+                            .is_some_and(|t| now < t + self.config.defer_switch_max)
+                })
+            };
+            if class5.iter().all(|(id, _, _)| {
+                deferrable(id)
+                    || self
+                        .cfs
+                        .get(id)
+                        .is_some_and(|cf| cf.config.target.address == addressed)
+            }) {
+                let own = class5.iter().find(|(id, _, _)| !deferrable(id)).copied();
+                let Some((id, _, w)) = own else {
+                    self.stats.switches_deferred += 1;
+                    return None;
+                };
+                // The same CF's turn goes on, past the burst: nobody else is served any sooner
+                // by ending it, and the round robin resumes after the broadcast.
+                let n = self.turn.filter(|t| t.0 == id).map_or(0, |t| t.1);
+                self.turn = Some((id, n.saturating_add(1)));
+                return self.emit(now, id, w);
+            }
+        }
         // A turn goes on while the CF has traffic and the burst allows.
         if let Some((last, n)) = self.turn {
             let again = class5
@@ -1437,6 +1494,22 @@ impl Core {
         self.served.insert(pick.0);
         self.turn = Some((pick.0, 1));
         self.emit(now, pick.0, pick.1)
+    }
+
+    /// The address the dongle is on, if class-5 switches away from it should wait for the next
+    /// broadcast: settings changes cost a control transfer (not inline mode), the dongle is
+    /// on a CF's address, and positions were broadcast recently (another broadcast, and with
+    /// it an address change, is coming anyway).
+    fn switch_deferral(&self, now: Duration) -> Option<Address> {
+        if self.config.inline_mode || self.config.defer_switch_max.is_zero() {
+            return None;
+        }
+        let recent = self
+            .last_position_broadcast
+            .is_some_and(|t| now < t + BROADCAST_EXPECTED_FOR);
+        self.tuned
+            .filter(|t| recent && t.ack && t.address != Address::BROADCAST)
+            .map(|t| t.address)
     }
 
     /// Build the exchange for `work` on `id`: hand the packet to the link (unless this is a
@@ -1548,6 +1621,15 @@ impl Core {
                 at(due);
             }
             at(cf.poll_due(now, poll));
+            if !cf.send_only.is_empty() || cf.sendable_request().is_some() {
+                // Deferred class-5 work (see `switch_deferral`) goes when the deferral ends.
+                if let Some(t) = cf.last_exchange {
+                    at(t + self.config.defer_switch_max);
+                }
+                if let Some(t) = self.last_position_broadcast {
+                    at(t + BROADCAST_EXPECTED_FOR);
+                }
+            }
             for a in &cf.awaiting {
                 if let Some(d) = a.deadline {
                     at(d);

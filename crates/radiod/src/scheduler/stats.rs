@@ -143,6 +143,10 @@ pub struct RadioSchedStats {
     /// would have spent for the same actions.
     pub control_transfers_naive: u64,
     pub control_transfers_saved: u64,
+    /// Times the core waited for the next position broadcast rather than change address for
+    /// class-5 work (`CoreConfig::defer_switch_max`); one wait can be counted more than once
+    /// if the core is asked again before the broadcast.
+    pub switches_deferred: u64,
     /// Radio operations that returned an error.
     pub radio_errors: u64,
     /// Core events lost because nobody drained them (a task bug; should stay 0).

@@ -39,6 +39,8 @@ struct Harness {
     counter: u64,
     /// Make the radio refuse broadcasts as unsupported.
     refuse_broadcast: bool,
+    /// Charged per settings control transfer the core counts (a PA: 1 ms; zero: inline mode).
+    control_cost: Duration,
 }
 
 impl Harness {
@@ -52,6 +54,7 @@ impl Harness {
             drop_every: BTreeMap::new(),
             counter: 0,
             refuse_broadcast: false,
+            control_cost: Duration::ZERO,
         }
     }
 
@@ -72,7 +75,10 @@ impl Harness {
 
     /// One step: returns false when the core is idle (time jumps to its wake-up, or `limit`).
     fn step(&mut self, limit: Duration) -> bool {
+        let transfers = self.core.stats.control_transfers;
         let action = self.core.poll_action(self.now);
+        let n = self.core.stats.control_transfers - transfers;
+        self.now += self.control_cost * n as u32;
         let busy = !matches!(action, Action::Idle { .. });
         match action {
             Action::Exchange { cf, target, bytes } => {
@@ -861,4 +867,172 @@ fn garbage_acks_are_counted_not_fatal() {
     }
     let s = &core.stats(now).cfs[&CfId(1)];
     assert!(s.downlink_packets > 100);
+}
+
+/// `n` CFs in one broadcast group, each streaming 100 Hz computation (and 10 Hz log) that a
+/// trivial router forwards to its two ring neighbours, with 100 Hz mocap; `control_cost` per
+/// settings transfer (1 ms: a PA). Returns per CF: computation packets received per second
+/// (want 200) and positions received per second over the last `measure` of the run, and the
+/// send-only drops.
+fn ring_run(
+    config: CoreConfig,
+    n: u32,
+    control_cost: Duration,
+    measure: Duration,
+) -> (Vec<f64>, Vec<f64>, u64) {
+    let mut h = Harness::new(config);
+    h.control_cost = control_cost;
+    for i in 1..=n {
+        let t = target(80, i as u8);
+        h.add(i, t, |c| {
+            c.downlink_busy = true;
+            c.send_only_capacity = 16;
+        });
+        let f = h.fake_mut(t);
+        f.computation_rate_hz = 100.0;
+        f.log_rate_hz = 10.0;
+    }
+    settle(&mut h);
+    let start = h.now + ms(500);
+    let end = start + measure;
+    let mut next = h.now;
+    while h.now < end {
+        if h.now >= next {
+            let t = h.now;
+            for i in 1..=n {
+                h.core.set_position(t, CfId(i), pos(0.1, t)).unwrap();
+            }
+            next += ms(10);
+        }
+        h.step(next.min(end));
+        for e in std::mem::take(&mut h.events) {
+            if let Event::Downlink { cf, packet } = e {
+                if packet.first() == Some(&0xB1) {
+                    let left = if cf.0 == 1 { n } else { cf.0 - 1 };
+                    let right = if cf.0 == n { 1 } else { cf.0 + 1 };
+                    for nb in [left, right] {
+                        h.core.send_only(CfId(nb), &packet).unwrap();
+                    }
+                }
+            }
+        }
+    }
+    let secs = measure.as_secs_f64();
+    let in_window = |t: Duration| t >= start && t < end;
+    let comp = (1..=n)
+        .map(|i| {
+            let f = h.fake(target(80, i as u8));
+            let c = f.computation_received.iter();
+            c.filter(|(t, _)| in_window(*t)).count() as f64 / secs
+        })
+        .collect();
+    let positions = (1..=n)
+        .map(|i| {
+            let f = h.fake(target(80, i as u8));
+            let c = f.positions.iter();
+            c.filter(|p| in_window(p.at)).count() as f64 / secs
+        })
+        .collect();
+    let dropped = h
+        .core
+        .stats(h.now)
+        .cfs
+        .values()
+        .map(|c| c.send_only_dropped)
+        .sum();
+    (comp, positions, dropped)
+}
+
+#[test]
+fn ring_computation_on_a_pa_is_fully_delivered_for_four_cfs() {
+    // The air is exactly full (module docs, "Address changes"): a window between two position
+    // broadcasts has room for 8 exchanges, and serving one CF per window leaves no address
+    // change to pay for. Before the deferral, two CFs shared each window and the ring got
+    // 166 of 200 packets/s per CF.
+    let (comp, positions, dropped) = ring_run(CoreConfig::default(), 4, ms(1), ms(2000));
+    assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
+    assert!(comp.iter().all(|&r| r >= 195.0), "{comp:?}");
+    assert_eq!(dropped, 0);
+    // Without it: address changes in every window, and the ring does not fit.
+    let off = CoreConfig {
+        defer_switch_max: Duration::ZERO,
+        ..CoreConfig::default()
+    };
+    let (comp, positions, dropped) = ring_run(off, 4, ms(1), ms(2000));
+    assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
+    let mean = comp.iter().sum::<f64>() / comp.len() as f64;
+    assert!(mean < 190.0 && dropped > 0, "{comp:?} {dropped}");
+}
+
+#[test]
+fn a_deferred_address_change_waits_at_most_defer_switch_max() {
+    // CF 1 has more send-only traffic than the air can carry; CF 2 sits in the same broadcast
+    // group with a request. On a PA the core stays on CF 1 between broadcasts and switches to
+    // CF 2 right after a broadcast (its round-robin turn) or, at the latest, once CF 2's last
+    // exchange is `defer_switch_max` old.
+    let mut h = Harness::new(CoreConfig::default());
+    h.control_cost = ms(1);
+    let (a, b) = (target(80, 1), target(80, 2));
+    h.add(1, a, |c| c.send_only_capacity = 64);
+    h.add(2, b, |_| {});
+    settle(&mut h);
+    let end = h.now + ms(1000);
+    let mut asked = None;
+    let mut k = 0u64;
+    h.run_with(end, ms(10), |h, _| {
+        let t = h.now;
+        for i in 1..=2 {
+            h.core.set_position(t, CfId(i), pos(0.1, t)).unwrap();
+        }
+        for _ in 0..20 {
+            h.core.send_only(CfId(1), &[0xB1, 2, 7]).unwrap();
+        }
+        k += 1;
+        if k % 10 == 5 {
+            let pkt = [0xA2, k as u8];
+            let m = ReplyMatcher::echo_prefix(&pkt, 1).unwrap();
+            h.core.request(CfId(2), &pkt, m, RequestOptions::default());
+            asked.get_or_insert(t);
+        }
+    });
+    let done = h
+        .events
+        .iter()
+        .filter(|e| {
+            matches!(
+                e,
+                Event::RequestDone {
+                    cf: CfId(2),
+                    result: Ok(_),
+                    ..
+                }
+            )
+        })
+        .count();
+    assert_eq!(done, 10, "every request to the quiet CF completes");
+    // CF 2 is never left alone longer than the bound (plus the exchange on the air and a
+    // broadcast with its switches).
+    let t2: Vec<Duration> = h
+        .log
+        .iter()
+        .filter(|(t, k)| *t >= asked.unwrap() && matches!(k, Kind::Exchange(CfId(2), _)))
+        .map(|(t, _)| *t)
+        .collect();
+    let max_gap = t2.windows(2).map(|w| w[1] - w[0]).max().unwrap();
+    assert!(max_gap <= ms(50 + 6), "{max_gap:?}");
+    // The deferral happened: CF 1's exchanges come in runs between broadcasts, so address
+    // changes between the two CFs are rare next to the exchanges.
+    let s = h.core.stats(h.now).radio;
+    assert!(s.switches_deferred > 0);
+    let switches = h
+        .log
+        .windows(2)
+        .filter(|w| matches!((&w[0].1, &w[1].1), (Kind::Exchange(x, _), Kind::Exchange(y, _)) if x != y))
+        .count();
+    assert!(
+        switches * 20 < s.exchanges as usize,
+        "{switches} of {}",
+        s.exchanges
+    );
+    assert!(h.fake(a).positions.len() >= 99 && h.fake(b).positions.len() >= 99);
 }
