@@ -17,12 +17,16 @@
 //! 3. **Unicast positions**, earliest arrival first.
 //! 4. **Setpoints** (fresh ones, and keepalives of the latest one) and **emergency-stop watchdog
 //!    keepalives**, earliest due first.
-//! 5. **Traffic and polls**: requests, send-only packets and null polls, round robin over the
-//!    CFs that have any (one exchange per CF per round: deficit round robin with a quantum of
-//!    one exchange, since an exchange costs the same whatever its size). Within a CF's turn:
-//!    a request whose port is free, else a send-only packet, else a poll. A turn may run
-//!    [`CoreConfig::burst`] exchanges back to back while the CF has traffic (the dongle is on
-//!    its address already, so they cost no settings transfer).
+//! 5. **Traffic and polls**: send-only packets (computation), requests and null polls, in that
+//!    order, round robin over the CFs that have any (one exchange per CF per round: deficit
+//!    round robin with a quantum of one exchange, since an exchange costs the same whatever
+//!    its size). Within a round, CFs with send-only traffic go before CFs with only requests,
+//!    and those before CFs with only a poll due. Within a CF's turn: a send-only packet, else
+//!    a request whose port is free, else a poll; but after [`CoreConfig::burst`] send-only
+//!    packets in a row a waiting request goes next, so a saturated computation stream delays
+//!    a CF's requests by a bounded number of exchanges instead of starving them. A turn may
+//!    run [`CoreConfig::burst`] exchanges back to back while the CF has traffic (the dongle is
+//!    on its address already, so they cost no settings transfer).
 //!
 //! Classes 3–5 pick, among the candidates that are due, one on the channel and rate the dongle
 //! is already on (within [`CoreConfig::affinity_slack`] for 3–4; within the round for 5), which
@@ -609,6 +613,8 @@ struct CfState {
     busy_until: Duration,
     consecutive_failures: u32,
     not_before: Duration,
+    /// Send-only packets emitted in a row while a request waited (see class 5).
+    send_only_streak: u8,
     stats: CfStats,
 }
 
@@ -798,6 +804,7 @@ impl Core {
                 busy_until: Duration::ZERO,
                 consecutive_failures: 0,
                 not_before: Duration::ZERO,
+                send_only_streak: 0,
                 stats: CfStats::default(),
             },
         );
@@ -1407,15 +1414,22 @@ impl Core {
                 urgent.push((w.class(), due, same, id, w));
                 continue;
             }
-            // Class 5: traffic, or a poll that is due.
-            if let Some(idx) = cf.sendable_request() {
-                if let Some(r) = cf.requests.get(idx) {
-                    class5.push((id, same, Work::Request(r.id)));
-                }
-            } else if !cf.send_only.is_empty() {
-                class5.push((id, same, Work::SendOnly));
-            } else if cf.poll_due(now, &poll) <= now {
-                class5.push((id, same, Work::Poll));
+            // Class 5: send-only, then requests (unless send-only has had its run), then a
+            // poll that is due.
+            let request = cf
+                .sendable_request()
+                .and_then(|idx| cf.requests.get(idx))
+                .map(|r| Work::Request(r.id));
+            let send_only = (!cf.send_only.is_empty()).then_some(Work::SendOnly);
+            let yield_to_request = cf.send_only_streak >= self.config.burst.max(1);
+            let work = match (send_only, request) {
+                (Some(_), Some(r)) if yield_to_request => Some(r),
+                (Some(s), _) => Some(s),
+                (None, Some(r)) => Some(r),
+                (None, None) => (cf.poll_due(now, &poll) <= now).then_some(Work::Poll),
+            };
+            if let Some(w) = work {
+                class5.push((id, same, w));
             }
         }
         if let Some(class) = urgent.iter().map(|u| u.0).min() {
@@ -1486,10 +1500,15 @@ impl Core {
             self.served.clear();
             unserved = class5.iter().collect();
         }
+        // Send-only before requests before polls; then the dongle's channel; then by id.
+        let rank = |w: &Work| match w {
+            Work::SendOnly => 0u8,
+            Work::Poll => 2,
+            _ => 1,
+        };
         let pick = unserved
             .iter()
-            .find(|(_, same, _)| *same)
-            .or_else(|| unserved.first())
+            .min_by_key(|(id, same, w)| (rank(w), !*same, *id))
             .map(|&&(id, _, w)| (id, w))?;
         self.served.insert(pick.0);
         self.turn = Some((pick.0, 1));
@@ -1558,8 +1577,16 @@ impl Core {
                 });
                 Some(f)
             }
-            Work::SendOnly => cf.send_only.pop_front(),
+            Work::SendOnly => {
+                if cf.sendable_request().is_some() {
+                    cf.send_only_streak = cf.send_only_streak.saturating_add(1);
+                }
+                cf.send_only.pop_front()
+            }
         };
+        if let Work::Request(_) = work {
+            cf.send_only_streak = 0;
+        }
         if let Work::Setpoint { .. } = work {
             cf.setpoint_last_sent = Some(now);
         }

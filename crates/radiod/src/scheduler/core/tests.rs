@@ -1036,3 +1036,47 @@ fn a_deferred_address_change_waits_at_most_defer_switch_max() {
     );
     assert!(h.fake(a).positions.len() >= 99 && h.fake(b).positions.len() >= 99);
 }
+
+#[test]
+fn computation_goes_before_requests_before_polls_and_requests_are_not_starved() {
+    let mut h = Harness::new(CoreConfig::default());
+    let (a, b) = (target(80, 1), target(80, 2));
+    h.add(1, a, |c| c.send_only_capacity = 64);
+    h.add(2, b, |_| {});
+    settle(&mut h);
+    // CF 2 has a request, CF 1 computation: CF 1's send-only goes first.
+    let pkt = [0xA2, 9];
+    let m = ReplyMatcher::echo_prefix(&pkt, 1).unwrap();
+    h.core.request(CfId(2), &pkt, m, RequestOptions::default());
+    for i in 0..40u8 {
+        h.core.send_only(CfId(1), &[0xB1, 2, i]).unwrap();
+    }
+    let pkt = [0xA2, 7];
+    let m = ReplyMatcher::echo_prefix(&pkt, 1).unwrap();
+    h.core.request(CfId(1), &pkt, m, RequestOptions::default());
+    // A fresh round (settling left a turn in progress, which would go on).
+    h.core.turn = None;
+    h.core.served.clear();
+    h.step(ms(100));
+    assert!(matches!(&h.log[0].1, Kind::Exchange(CfId(1), f) if f[0] & 0xF3 == 0xB1));
+    h.run_until(h.now + ms(40));
+    // CF 1's own request waited behind `burst` send-only packets, not behind all 40.
+    let ex1: Vec<u8> = h
+        .log
+        .iter()
+        .filter_map(|(_, k)| match k {
+            Kind::Exchange(CfId(1), f) if f.len() > 1 => Some(f[0] & 0xF3),
+            _ => None,
+        })
+        .collect();
+    let first_request = ex1.iter().position(|&p| p == 0xA2).unwrap();
+    assert_eq!(first_request, usize::from(CoreConfig::default().burst));
+    assert!(ex1[..first_request].iter().all(|&p| p == 0xB1));
+    // Both requests completed.
+    let done = h
+        .events
+        .iter()
+        .filter(|e| matches!(e, Event::RequestDone { result: Ok(_), .. }))
+        .count();
+    assert_eq!(done, 2);
+}
