@@ -1,32 +1,45 @@
 //! Scheduler bench on the simulated radio's timing model, in virtual time.
 //!
-//! `cargo bench -p radiod --bench scheduler` prints two tables:
+//! `cargo bench -p radiod --bench scheduler` prints three tables (`-- FILTER` runs only the
+//! rows whose label, e.g. `PA ring 4`, contains FILTER):
 //! 1. For 1, 4, 8, 16 and 24 CFs per radio with 100 Hz mocap: the delivered position rate per
 //!    CF (at the fake Crazyflies, minimum and mean), mocap-to-air latency p50/p99 (exact radio
 //!    clock), telemetry and computation delivery, for three loads: positions only; plus 10 Hz
-//!    log downlink per CF; plus 100 Hz computation on a ring (each CF's 30-byte packets
-//!    forwarded by a trivial router here to its two neighbours with `send_only`). On a PA
-//!    (legacy USB, about 1 ms per settings transfer) and on a Crazyradio 2.0 in inline mode.
-//! 2. The daemon's own CPU cost: wall time spent in the scheduler core per action (the core
-//!    driven directly against the fake fleet, `std::time::Instant` around `poll_action` and
-//!    `handle_result`).
+//!    log downlink per CF; plus 100 Hz computation on a ring, routed by the real
+//!    `netemu::Router` (ideal edges, as in the thesis) to each CF's two neighbours with
+//!    `send_only`. With the router's added latency (wall clock, from the computation packet
+//!    leaving the CF's downlink receiver to `send_only` having put it in the destination's
+//!    slot), where the air time went per 10 ms, and the whole process's CPU time per radio
+//!    operation (thread CPU time minus the time spent inside the fake fleet). On a PA (legacy
+//!    USB, 1 ms per settings transfer) and on a Crazyradio 2.0 in inline mode.
+//! 2. The scheduler core alone: wall time per action in `poll_action` + `handle_result` (+
+//!    draining events), driven directly against the fake fleet with the same timing model,
+//!    and the ring's routing cost per delivered packet (`Router::handle_packet`, `poll_any`,
+//!    `Core::send_only`).
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use crtp::safelink::Frame;
 use crtp::uri::{Address, DataRate, RadioChannel};
+use netemu::{AgentId, Graph, Router, RouterConfig};
 use radiod::radio::sim::{
-    FakeCf, FakeFleetAir, LinkModel, SimAir, SimDongle, SimRadio, SimRadioConfig,
+    FakeCf, FakeFleetAir, LinkModel, SimAir, SimDongle, SimRadio, SimRadioConfig, SimTiming,
 };
 use radiod::radio::{AckReply, Target};
 use radiod::scheduler::{
-    spawn, Action, ActionResult, CfConfig, CfId, Core, CoreConfig, Position, SchedulerConfig,
+    spawn, Action, ActionResult, CfConfig, CfId, Core, CoreConfig, Event, Position,
+    SchedulerConfig, SchedulerStats,
 };
+use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 const RUN: Duration = Duration::from_secs(5);
 const WARMUP: Duration = Duration::from_millis(500);
 const MOCAP: Duration = Duration::from_millis(10);
+/// Computation packets on their way from the CFs' downlink receivers to the router task; when
+/// full a packet is dropped and counted (the scheduler never waits on the router).
+const ROUTER_INBOX: usize = 1024;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Load {
@@ -43,6 +56,21 @@ impl Load {
             Load::Ring => "+100 Hz ring comp",
         }
     }
+
+    fn short(self) -> &'static str {
+        match self {
+            Load::Positions => "positions",
+            Load::Telemetry => "log",
+            Load::Ring => "ring",
+        }
+    }
+}
+
+fn dongle_name(d: SimDongle) -> &'static str {
+    match d {
+        SimDongle::Pa => "PA",
+        _ => "2.0 inline",
+    }
 }
 
 fn target(i: u32) -> Target {
@@ -50,6 +78,54 @@ fn target(i: u32) -> Target {
         channel: RadioChannel::new(80).unwrap_or(RadioChannel::DEFAULT),
         rate: DataRate::Rate2M,
         address: Address::new(0xE7E7E7E700 | u64::from(i)).unwrap_or(Address::DEFAULT),
+    }
+}
+
+fn ring_router(n: u32) -> Option<Router<Frame>> {
+    let ids = AgentId::range(1, n as usize);
+    let graph = Graph::ring(&ids).ok()?;
+    Router::with_graph(RouterConfig::default(), &graph).ok()
+}
+
+/// Where the air time went, in ms per 10 ms, from the timing model and the scheduler's
+/// counters over the measured window.
+#[derive(Debug, Default, Clone, Copy)]
+struct Air {
+    control_ms: f64,
+    exchange_ms: f64,
+    broadcast_ms: f64,
+}
+
+impl Air {
+    fn from(a: &SchedulerStats, b: &SchedulerStats, dongle: SimDongle, window: Duration) -> Air {
+        let t = SimTiming::default();
+        let per10 = 0.01 / window.as_secs_f64() * 1000.0;
+        let (ra, rb) = (&a.radio, &b.radio);
+        let ct = rb.control_transfers.saturating_sub(ra.control_transfers) as f64;
+        let ex = rb.exchanges.saturating_sub(ra.exchanges) as f64;
+        let not_acked = |s: &SchedulerStats| s.cfs.values().map(|c| c.not_acked).sum::<u64>();
+        let lost = not_acked(b).saturating_sub(not_acked(a)) as f64;
+        let pairs = rb.broadcast_pairs.saturating_sub(ra.broadcast_pairs) as f64;
+        let transfers = rb.broadcasts.saturating_sub(ra.broadcasts) as f64;
+        let (ct_cost, pair_cost) = match dongle {
+            SimDongle::Cr2Inline => (0.0, 2.0 * t.broadcast.as_secs_f64()),
+            _ => (
+                t.control_transfer_pa.as_secs_f64(),
+                t.broadcast_pair.as_secs_f64(),
+            ),
+        };
+        Air {
+            control_ms: ct * ct_cost * per10,
+            exchange_ms: (ex * t.exchange.as_secs_f64()
+                + lost * t.exchange_lost_extra.as_secs_f64())
+                * per10,
+            broadcast_ms: ((transfers - pairs) * t.broadcast.as_secs_f64() + pairs * pair_cost)
+                * per10,
+        }
+    }
+
+    fn idle_ms(&self) -> f64 {
+        (10.0 - self.control_ms - self.exchange_ms - self.broadcast_ms).max(0.0)
     }
 }
 
@@ -62,6 +138,10 @@ struct Row {
     log_hz: f64,
     comp_hz: f64,
     comp_dropped: u64,
+    router_p50_us: f64,
+    router_p99_us: f64,
+    air: Air,
+    cpu_per_op_us: f64,
 }
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
@@ -70,7 +150,49 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
     }
     v.sort_by(|a, b| a.total_cmp(b));
     let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-    v[i]
+    v.get(i).copied().unwrap_or(f64::NAN)
+}
+
+/// CPU time this thread has run, from `/proc/thread-self/schedstat` (Linux); `None` elsewhere.
+fn thread_cpu() -> Option<Duration> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns = s.split_whitespace().next()?.parse::<u64>().ok()?;
+    Some(Duration::from_nanos(ns))
+}
+
+/// The shared fake fleet, timing its own CPU use so that it can be subtracted.
+struct TimedAir {
+    air: Arc<Mutex<FakeFleetAir>>,
+    spent: Arc<Mutex<Duration>>,
+}
+
+impl SimAir for TimedAir {
+    fn uplink(
+        &mut self,
+        now: Duration,
+        address: Address,
+        channel: RadioChannel,
+        rate: DataRate,
+        bytes: &[u8],
+    ) -> Option<Frame> {
+        let t0 = Instant::now();
+        let r = self.air.uplink(now, address, channel, rate, bytes);
+        *self.spent.lock().unwrap_or_else(|e| e.into_inner()) += t0.elapsed();
+        r
+    }
+
+    fn broadcast(
+        &mut self,
+        now: Duration,
+        channel: RadioChannel,
+        rate: DataRate,
+        bytes: &[u8],
+        reaches: &mut dyn FnMut(Address) -> bool,
+    ) {
+        let t0 = Instant::now();
+        self.air.broadcast(now, channel, rate, bytes, reaches);
+        *self.spent.lock().unwrap_or_else(|e| e.into_inner()) += t0.elapsed();
+    }
 }
 
 async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row {
@@ -87,6 +209,7 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
         air.add(f);
     }
     let air = air.shared();
+    let air_spent = Arc::new(Mutex::new(Duration::ZERO));
     let sim = SimRadio::new(
         SimRadioConfig {
             dongle,
@@ -94,11 +217,17 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
             seed: u64::from(n),
             ..SimRadioConfig::default()
         },
-        Box::new(air.clone()),
+        Box::new(TimedAir {
+            air: air.clone(),
+            spent: air_spent.clone(),
+        }),
     );
     let shutdown = CancellationToken::new();
     let (h, join) = spawn(sim, SchedulerConfig::default(), shutdown.clone());
     let log_count = Arc::new(Mutex::new(0u64));
+    let router_lat = Arc::new(Mutex::new(Vec::<f64>::new()));
+    let (to_router, mut router_rx) = mpsc::channel::<(u32, Instant, Frame)>(ROUTER_INBOX);
+    let router_inbox_dropped = Arc::new(Mutex::new(0u64));
     for i in 1..=n {
         let mut c = CfConfig::new(target(i));
         c.downlink_busy = load != Load::Positions;
@@ -106,29 +235,43 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
         let Ok(mut rx) = h.add_cf(CfId(i), c).await else {
             continue;
         };
-        // Telemetry sink and the ring router: computation goes to both neighbours.
-        let h2 = h.clone();
+        // Telemetry sink; computation goes to the router.
         let logs = log_count.clone();
+        let to_router = to_router.clone();
+        let dropped = router_inbox_dropped.clone();
         tokio::spawn(async move {
-            let left = if i == 1 { n } else { i - 1 };
-            let right = if i == n { 1 } else { i + 1 };
             while let Some(p) = rx.recv().await {
                 match p.first().map(|b| b & 0xF3) {
                     Some(0x52) => *logs.lock().unwrap_or_else(|e| e.into_inner()) += 1,
-                    Some(0xB1) => {
-                        let mut nbs = vec![left];
-                        if right != left {
-                            nbs.push(right);
-                        }
-                        for nb in nbs.into_iter().filter(|&nb| nb != i) {
-                            let _ = h2.send_only(CfId(nb), &p);
-                        }
+                    Some(0xB1) if to_router.try_send((i, Instant::now(), p)).is_err() => {
+                        *dropped.lock().unwrap_or_else(|e| e.into_inner()) += 1;
                     }
                     _ => {}
                 }
             }
         });
     }
+    drop(to_router);
+    // The router task: one netemu router for the radio's CFs, ideal edges.
+    let h2 = h.clone();
+    let lat = router_lat.clone();
+    let router = tokio::spawn(async move {
+        let Some(mut r) = ring_router(n) else {
+            return;
+        };
+        while let Some((from, t0, p)) = router_rx.recv().await {
+            let now = h2.now();
+            if r.handle_packet(now, AgentId(from as u16), p).is_err() {
+                continue;
+            }
+            while let Some(d) = r.poll_any(now) {
+                let _ = h2.send_only(CfId(u32::from(d.to.0)), &d.payload);
+                lat.lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push(t0.elapsed().as_secs_f64() * 1e6);
+            }
+        }
+    });
     // Mocap: frame k at k * 10 ms; x encodes k in mm so the fakes' receptions identify it.
     let h2 = h.clone();
     let start = h.now();
@@ -155,72 +298,126 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
             h2.set_positions(&frame);
             k += 1;
         }
-        start
     });
-    let start = mocap.await.unwrap_or(Duration::ZERO);
+    tokio::time::sleep_until(tokio::time::Instant::now() + WARMUP).await;
+    let st0 = h.stats_now().await.ok();
+    let cpu0 = thread_cpu();
+    let air0 = *air_spent.lock().unwrap_or_else(|e| e.into_inner());
+    let _ = mocap.await;
     let st = h.stats_now().await.ok();
+    let cpu1 = thread_cpu();
+    let air1 = *air_spent.lock().unwrap_or_else(|e| e.into_inner());
     shutdown.cancel();
     let _ = join.await;
-    let window = (RUN - WARMUP).as_secs_f64();
+    let _ = router.await;
+    let window = RUN - WARMUP;
+    let (air_use, radio_ops) = match (&st0, &st) {
+        (Some(a), Some(b)) => {
+            let ops = |s: &SchedulerStats| s.radio.exchanges + s.radio.broadcasts;
+            (
+                Air::from(a, b, dongle, window),
+                ops(b).saturating_sub(ops(a)),
+            )
+        }
+        _ => (Air::default(), 0),
+    };
+    let cpu_per_op_us = match (cpu0, cpu1) {
+        (Some(c0), Some(c1)) => {
+            let own = (c1.saturating_sub(c0)).saturating_sub(air1.saturating_sub(air0));
+            own.as_secs_f64() * 1e6 / radio_ops.max(1) as f64
+        }
+        _ => f64::NAN,
+    };
     let air = air.lock().unwrap_or_else(|e| e.into_inner());
     let mut rates = Vec::new();
     let mut lat = Vec::new();
     let mut comp = 0u64;
+    let in_window = |t: Duration| t >= start + WARMUP && t <= start + RUN;
     for i in 1..=n {
         let Some(f) = air.cf(target(i).address) else {
             continue;
         };
         let mut count = 0;
-        for p in &f.positions {
-            if p.at < start + WARMUP || p.at > start + RUN {
-                continue;
-            }
+        for p in f.positions.iter().filter(|p| in_window(p.at)) {
             count += 1;
             let k = (p.xyz[0] * 1000.0).round() as u64;
             let t_frame = start + MOCAP * k as u32;
             lat.push((p.at.saturating_sub(t_frame)).as_secs_f64() * 1000.0);
         }
-        rates.push(count as f64 / window);
+        rates.push(count as f64 / window.as_secs_f64());
         comp += f
             .computation_received
             .iter()
-            .filter(|c| c.0 >= start + WARMUP && c.0 <= start + RUN)
+            .filter(|c| in_window(c.0))
             .count() as u64;
     }
     let logs = *log_count.lock().unwrap_or_else(|e| e.into_inner());
+    let mut rl = router_lat.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    let inbox_dropped = *router_inbox_dropped
+        .lock()
+        .unwrap_or_else(|e| e.into_inner());
     Row {
         rate_min: rates.iter().copied().fold(f64::INFINITY, f64::min),
         rate_mean: rates.iter().sum::<f64>() / rates.len().max(1) as f64,
         p50_ms: quantile(&mut lat, 0.5),
         p99_ms: quantile(&mut lat, 0.99),
         log_hz: logs as f64 / RUN.as_secs_f64() / f64::from(n),
-        comp_hz: comp as f64 / window / f64::from(n),
-        comp_dropped: st
-            .map(|s| s.cfs.values().map(|c| c.send_only_dropped).sum())
-            .unwrap_or(0),
+        comp_hz: comp as f64 / window.as_secs_f64() / f64::from(n),
+        comp_dropped: inbox_dropped
+            + st.map(|s| s.cfs.values().map(|c| c.send_only_dropped).sum())
+                .unwrap_or(0),
+        router_p50_us: quantile(&mut rl, 0.5),
+        router_p99_us: quantile(&mut rl, 0.99),
+        air: air_use,
+        cpu_per_op_us,
     }
 }
 
-/// The core alone, against the fake fleet, with time advanced by the timing model's costs:
-/// wall time per action.
-fn core_cpu(n: u32, load: Load) -> (u64, f64, f64) {
-    let mut core = Core::new(CoreConfig::default());
+#[derive(Debug, Default)]
+struct CoreCpu {
+    actions: u64,
+    mean_us: f64,
+    p50_us: f64,
+    p99_us: f64,
+    route_p99_us: f64,
+    routed: u64,
+}
+
+/// The core alone, against the fake fleet, with time advanced by the timing model's costs
+/// (control transfers included, as the core counts them): wall time per action, and per
+/// computation packet routed through a netemu ring into `Core::send_only`.
+fn core_cpu(n: u32, load: Load, dongle: SimDongle) -> CoreCpu {
+    let t = SimTiming::default();
+    let inline = dongle == SimDongle::Cr2Inline;
+    let ct_cost = if inline {
+        Duration::ZERO
+    } else {
+        t.control_transfer_pa
+    };
+    let mut core = Core::new(CoreConfig {
+        inline_mode: inline,
+        ..CoreConfig::default()
+    });
     let mut air = FakeFleetAir::new();
     for i in 1..=n {
-        let t = target(i);
-        let mut f = FakeCf::new(t.address, t.channel, t.rate);
+        let tg = target(i);
+        let mut f = FakeCf::new(tg.address, tg.channel, tg.rate);
         f.log_rate_hz = if load == Load::Positions { 0.0 } else { 10.0 };
         f.computation_rate_hz = if load == Load::Ring { 100.0 } else { 0.0 };
         air.add(f);
-        let mut c = CfConfig::new(t);
+        let mut c = CfConfig::new(tg);
         c.downlink_busy = load != Load::Positions;
+        c.send_only_capacity = 16;
         let _ = core.add_cf(Duration::ZERO, CfId(i), c);
     }
+    let mut router = ring_router(n);
     let mut now = Duration::ZERO;
     let mut next_frame = Duration::ZERO;
-    let mut spent = Duration::ZERO;
     let mut samples: Vec<f64> = Vec::new();
-    let mut actions = 0u64;
+    let mut route: Vec<f64> = Vec::new();
+    let mut spent = Duration::ZERO;
+    let mut routed = 0u64;
+    let mut transfers = 0u64;
     while now < RUN {
         if now >= next_frame {
             for i in 1..=n {
@@ -238,10 +435,15 @@ fn core_cpu(n: u32, load: Load) -> (u64, f64, f64) {
         let t0 = Instant::now();
         let action = core.poll_action(now);
         let mut d = t0.elapsed();
-        let idle = matches!(action, Action::Idle { .. });
+        // The settings transfers this action needed (the core's own count).
+        let ct = core.stats(now).radio.control_transfers;
+        now += ct_cost * ct.saturating_sub(transfers) as u32;
+        transfers = ct;
+        let mut events = Vec::new();
+        let busy = !matches!(action, Action::Idle { .. });
         match action {
             Action::Exchange { target, bytes, .. } => {
-                now += Duration::from_micros(700);
+                now += t.exchange;
                 let ack = air
                     .uplink(now, target.address, target.channel, target.rate, &bytes)
                     .map(|p| crtp::usb::AckResponse {
@@ -260,42 +462,85 @@ fn core_cpu(n: u32, load: Load) -> (u64, f64, f64) {
                         rssi_dbm: None,
                     })),
                 );
-                while core.poll_event().is_some() {}
+                while let Some(e) = core.poll_event() {
+                    events.push(e);
+                }
                 d += t1.elapsed();
-                actions += 1;
             }
             Action::Broadcast { target, bytes } => {
-                now += Duration::from_micros(350);
+                now += t.broadcast;
                 air.broadcast(now, target.channel, target.rate, &bytes, &mut |_| true);
                 let t1 = Instant::now();
                 core.handle_result(now, ActionResult::Broadcast(Ok(())));
                 d += t1.elapsed();
-                actions += 1;
             }
             Action::BroadcastPair { target, a, b } => {
-                now += Duration::from_micros(450);
+                now += if inline {
+                    t.broadcast * 2
+                } else {
+                    t.broadcast_pair
+                };
                 air.broadcast(now, target.channel, target.rate, &a, &mut |_| true);
                 air.broadcast(now, target.channel, target.rate, &b, &mut |_| true);
                 let t1 = Instant::now();
                 core.handle_result(now, ActionResult::Broadcast(Ok(())));
                 d += t1.elapsed();
-                actions += 1;
             }
             Action::Idle { until } => now = until.min(next_frame).max(now),
         }
-        if !idle {
+        if busy {
             spent += d;
             samples.push(d.as_secs_f64() * 1e6);
         }
+        for e in events {
+            let (Event::Downlink { cf, packet }, Some(r)) = (e, router.as_mut()) else {
+                continue;
+            };
+            if packet.first() != Some(&0xB1) {
+                continue;
+            }
+            let t2 = Instant::now();
+            let mut k = 0u32;
+            if r.handle_packet(now, AgentId(cf.0 as u16), packet).is_ok() {
+                while let Some(dl) = r.poll_any(now) {
+                    let _ = core.send_only(CfId(u32::from(dl.to.0)), &dl.payload);
+                    k += 1;
+                }
+            }
+            if k > 0 {
+                let per = t2.elapsed().as_secs_f64() * 1e6 / f64::from(k);
+                route.extend(std::iter::repeat_n(per, k as usize));
+                routed += u64::from(k);
+            }
+        }
     }
-    let per = spent.as_secs_f64() * 1e6 / actions.max(1) as f64;
-    (actions, per, quantile(&mut samples, 0.99))
+    let actions = samples.len() as u64;
+    CoreCpu {
+        actions,
+        mean_us: spent.as_secs_f64() * 1e6 / actions.max(1) as f64,
+        p50_us: quantile(&mut samples, 0.5),
+        p99_us: quantile(&mut samples, 0.99),
+        route_p99_us: quantile(&mut route, 0.99),
+        routed,
+    }
+}
+
+fn fmt_opt(show: bool, v: f64, prec: usize) -> String {
+    if show {
+        format!("{v:.prec$}")
+    } else {
+        "-".to_owned()
+    }
 }
 
 fn main() {
     // `cargo bench` passes `--bench`; `cargo test --all-targets` runs this binary without it,
     // and then a short smoke run checks that it works without spending CI time.
-    let full = std::env::args().any(|a| a == "--bench");
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let full = args.iter().any(|a| a == "--bench");
+    let filter: Vec<&String> = args.iter().filter(|a| !a.starts_with("--")).collect();
+    let wanted =
+        |label: &str| filter.is_empty() || filter.iter().any(|f| label.contains(f.as_str()));
     let Ok(rt) = tokio::runtime::Builder::new_current_thread()
         .enable_time()
         .start_paused(true)
@@ -312,14 +557,15 @@ fn main() {
         let r = rt.block_on(scenario(4, Load::Ring, SimDongle::Cr2Inline, lossy));
         println!("smoke run (use `cargo bench` for the tables): 4 CFs, ring, lossy: {r:?}");
         assert!(r.rate_min > 50.0, "position rate collapsed");
+        assert!(r.comp_hz > 100.0, "the ring did not route");
         return;
     }
-    println!("radiod scheduler bench: 100 Hz mocap, {RUN:?} virtual per run ({WARMUP:?} warm-up), all CFs on one channel, StockPacked positions, no loss");
+    println!("radiod scheduler bench: 100 Hz mocap, {RUN:?} virtual per run ({WARMUP:?} warm-up), all CFs on one channel, StockPacked positions");
     println!();
     println!(
-        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped |"
+        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped | router p50 / p99 (µs) | air per 10 ms: control / exchanges / broadcast / idle (ms) | CPU per radio op (µs) |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut runs = Vec::new();
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for load in [Load::Positions, Load::Telemetry, Load::Ring] {
@@ -333,50 +579,68 @@ fn main() {
             runs.push((dongle, load, n, lossy));
         }
     }
-    {
-        for (dongle, load, n, loss) in runs {
-            {
-                let r = rt.block_on(scenario(n, load, dongle, loss));
-                let comp = if load == Load::Ring && n > 1 {
-                    format!("{:.0}", r.comp_hz)
-                } else {
-                    "-".to_owned()
-                };
-                let log = if load == Load::Positions {
-                    "-".to_owned()
-                } else {
-                    format!("{:.1}", r.log_hz)
-                };
-                let lossy = if loss.packet_loss > 0.0 {
-                    ", 10 % loss + 5 % ack loss"
-                } else {
-                    ""
-                };
-                println!(
-                    "| {} | {}{lossy} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {log} | {comp} | {} |",
-                    match dongle {
-                        SimDongle::Pa => "PA",
-                        _ => "2.0 inline",
-                    },
-                    load.name(),
-                    r.rate_min,
-                    r.rate_mean,
-                    r.p50_ms,
-                    r.p99_ms,
-                    r.comp_dropped,
-                );
-            }
+    for (dongle, load, n, loss) in runs {
+        let lossy = loss.packet_loss > 0.0;
+        let label = format!(
+            "{} {} {n}{}",
+            dongle_name(dongle),
+            load.short(),
+            if lossy { " lossy" } else { "" }
+        );
+        if !wanted(&label) {
+            continue;
         }
+        let r = rt.block_on(scenario(n, load, dongle, loss));
+        let ring = load == Load::Ring && n > 1;
+        println!(
+            "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.1} |",
+            dongle_name(dongle),
+            load.name(),
+            if lossy { ", 10 % loss + 5 % ack loss" } else { "" },
+            r.rate_min,
+            r.rate_mean,
+            r.p50_ms,
+            r.p99_ms,
+            fmt_opt(load != Load::Positions, r.log_hz, 1),
+            fmt_opt(ring, r.comp_hz, 0),
+            r.comp_dropped,
+            if ring {
+                format!("{:.1} / {:.1}", r.router_p50_us, r.router_p99_us)
+            } else {
+                "-".to_owned()
+            },
+            r.air.control_ms,
+            r.air.exchange_ms,
+            r.air.broadcast_ms,
+            r.air.idle_ms(),
+            r.cpu_per_op_us,
+        );
     }
     println!();
-    println!("core CPU per action (wall clock, this machine):");
+    println!("core CPU per action (wall clock, this machine), and routing per delivered computation packet:");
     println!();
-    println!("| load | CFs | actions | mean (µs) | p99 (µs) |");
-    println!("|---|---|---|---|---|");
-    for load in [Load::Positions, Load::Telemetry, Load::Ring] {
-        for n in [4u32, 24] {
-            let (a, mean, p99) = core_cpu(n, load);
-            println!("| {} | {n} | {a} | {mean:.2} | {p99:.1} |", load.name());
+    println!("| dongle | load | CFs | actions | mean (µs) | p50 (µs) | p99 (µs) | routed | route p99 (µs/packet) |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
+        for load in [Load::Positions, Load::Telemetry, Load::Ring] {
+            for n in [4u32, 24] {
+                let label = format!("core {} {} {n}", dongle_name(dongle), load.short());
+                if !wanted(&label) {
+                    continue;
+                }
+                let c = core_cpu(n, load, dongle);
+                println!(
+                    "| {} | {} | {n} | {} | {:.2} | {:.2} | {:.2} | {} | {} |",
+                    dongle_name(dongle),
+                    load.name(),
+                    c.actions,
+                    c.mean_us,
+                    c.p50_us,
+                    c.p99_us,
+                    c.routed,
+                    fmt_opt(load == Load::Ring, c.route_p99_us, 2),
+                );
+            }
         }
     }
 }
