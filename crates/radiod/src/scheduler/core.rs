@@ -1632,6 +1632,12 @@ impl Core {
             }
         };
         let poll = &self.config.poll;
+        let deferring = self.switch_deferral(now).is_some();
+        if deferring {
+            if let Some(t) = self.last_position_broadcast {
+                at(t + BROADCAST_EXPECTED_FOR);
+            }
+        }
         for cf in self.cfs.values() {
             if cf.link.state().is_terminal() {
                 at(cf.link_down_at.unwrap_or(now) + self.config.reconnect_after);
@@ -1648,13 +1654,10 @@ impl Core {
                 at(due);
             }
             at(cf.poll_due(now, poll));
-            if !cf.send_only.is_empty() || cf.sendable_request().is_some() {
-                // Deferred class-5 work (see `switch_deferral`) goes when the deferral ends.
+            if deferring {
+                // Deferred class-5 work (see `switch_deferral`) goes when its deferral ends.
                 if let Some(t) = cf.last_exchange {
                     at(t + self.config.defer_switch_max);
-                }
-                if let Some(t) = self.last_position_broadcast {
-                    at(t + BROADCAST_EXPECTED_FOR);
                 }
             }
             for a in &cf.awaiting {
