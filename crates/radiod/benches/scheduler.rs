@@ -9,9 +9,11 @@
 //!    `netemu::Router` (ideal edges, as in the thesis) to each CF's two neighbours with
 //!    `send_only`. With the router's added latency (wall clock, from the computation packet
 //!    leaving the CF's downlink receiver to `send_only` having put it in the destination's
-//!    slot), where the air time went per 10 ms, and the whole process's CPU time per radio
-//!    operation (thread CPU time minus the time spent inside the fake fleet). On a PA (legacy
-//!    USB, 1 ms per settings transfer) and on a Crazyradio 2.0 in inline mode.
+//!    slot), where the air time went per 10 ms, and the process's CPU time per radio operation
+//!    (the runtime is single-threaded, so thread CPU time covers the scheduler task and core,
+//!    the simulated radio, the router, the downlink sinks, the mocap feeder and the fake fleet;
+//!    the time inside the fake fleet is shown next to it). On a PA (legacy USB, 1 ms per
+//!    settings transfer) and on a Crazyradio 2.0 in inline mode.
 //! 2. The scheduler core alone: wall time per action in `poll_action` + `handle_result` (+
 //!    draining events), driven directly against the fake fleet with the same timing model,
 //!    and the ring's routing cost per delivered packet (`Router::handle_packet`, `poll_any`,
@@ -141,7 +143,10 @@ struct Row {
     router_p50_us: f64,
     router_p99_us: f64,
     air: Air,
+    /// Thread CPU time per radio operation, everything in the process included.
     cpu_per_op_us: f64,
+    /// Of which wall time inside the fake fleet (inflated when the thread is preempted there).
+    fleet_per_op_us: f64,
 }
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
@@ -154,7 +159,10 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 }
 
 /// CPU time this thread has run, from `/proc/thread-self/schedstat` (Linux); `None` elsewhere.
+/// The kernel brings that figure up to date only at a tick or a context switch, so yield
+/// first: otherwise it can lag by a whole tick, which is most of a short run.
 fn thread_cpu() -> Option<Duration> {
+    std::thread::yield_now();
     let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
     let ns = s.split_whitespace().next()?.parse::<u64>().ok()?;
     Some(Duration::from_nanos(ns))
@@ -321,13 +329,12 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
         }
         _ => (Air::default(), 0),
     };
+    let per_op = |d: Duration| d.as_secs_f64() * 1e6 / radio_ops.max(1) as f64;
     let cpu_per_op_us = match (cpu0, cpu1) {
-        (Some(c0), Some(c1)) => {
-            let own = (c1.saturating_sub(c0)).saturating_sub(air1.saturating_sub(air0));
-            own.as_secs_f64() * 1e6 / radio_ops.max(1) as f64
-        }
+        (Some(c0), Some(c1)) => per_op(c1.saturating_sub(c0)),
         _ => f64::NAN,
     };
+    let fleet_per_op_us = per_op(air1.saturating_sub(air0));
     let air = air.lock().unwrap_or_else(|e| e.into_inner());
     let mut rates = Vec::new();
     let mut lat = Vec::new();
@@ -370,6 +377,7 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
         router_p99_us: quantile(&mut rl, 0.99),
         air: air_use,
         cpu_per_op_us,
+        fleet_per_op_us,
     }
 }
 
@@ -563,7 +571,7 @@ fn main() {
     println!("radiod scheduler bench: 100 Hz mocap, {RUN:?} virtual per run ({WARMUP:?} warm-up), all CFs on one channel, StockPacked positions");
     println!();
     println!(
-        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped | router p50 / p99 (µs) | air per 10 ms: control / exchanges / broadcast / idle (ms) | CPU per radio op (µs) |"
+        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped | router p50 / p99 (µs) | air per 10 ms: control / exchanges / broadcast / idle (ms) | CPU per radio op: process / in the fake fleet (µs) |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut runs = Vec::new();
@@ -593,7 +601,7 @@ fn main() {
         let r = rt.block_on(scenario(n, load, dongle, loss));
         let ring = load == Load::Ring && n > 1;
         println!(
-            "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.1} |",
+            "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.1} / {:.1} |",
             dongle_name(dongle),
             load.name(),
             if lossy { ", 10 % loss + 5 % ack loss" } else { "" },
@@ -614,6 +622,7 @@ fn main() {
             r.air.broadcast_ms,
             r.air.idle_ms(),
             r.cpu_per_op_us,
+            r.fleet_per_op_us,
         );
     }
     println!();
