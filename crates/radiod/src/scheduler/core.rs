@@ -310,7 +310,9 @@ pub struct CoreConfig {
     pub max_cfs: usize,
     /// Class-5 turns may run up to this many exchanges back to back while the CF still has
     /// traffic: the dongle is already on its address, so each costs no settings transfer
-    /// (about 1 ms saved per exchange on a PA). A poll never extends a turn.
+    /// (about 1 ms saved per exchange on a PA). A poll never extends a turn, except while an
+    /// address change is deferred (`defer_switch_max`). Also the longest run of send-only
+    /// packets a CF's waiting request sits behind.
     pub burst: u8,
     /// Outside inline mode, while positions are being broadcast on this radio, class-5 work
     /// for a CF other than the one the dongle is addressed to waits for the next broadcast
