@@ -19,6 +19,7 @@
 //!    and the ring's routing cost per delivered packet (`Router::handle_packet`, `poll_any`,
 //!    `Core::send_only`).
 
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -142,6 +143,9 @@ struct Row {
     comp_dropped: u64,
     router_p50_us: f64,
     router_p99_us: f64,
+    /// Virtual time from the router handing a copy to `send_only` to the destination CF
+    /// receiving it; `None` when packets were dropped (the copies cannot be matched then).
+    comp_wait_ms: Option<(f64, f64)>,
     air: Air,
     /// Thread CPU time per radio operation, everything in the process included.
     cpu_per_op_us: f64,
@@ -234,6 +238,9 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
     let (h, join) = spawn(sim, SchedulerConfig::default(), shutdown.clone());
     let log_count = Arc::new(Mutex::new(0u64));
     let router_lat = Arc::new(Mutex::new(Vec::<f64>::new()));
+    // When each copy was handed to the scheduler, by (destination, source), in order.
+    type Routed = BTreeMap<(u32, u8), VecDeque<Duration>>;
+    let routed = Arc::new(Mutex::new(Routed::new()));
     let (to_router, mut router_rx) = mpsc::channel::<(u32, Instant, Frame)>(ROUTER_INBOX);
     let router_inbox_dropped = Arc::new(Mutex::new(0u64));
     for i in 1..=n {
@@ -263,6 +270,7 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
     // The router task: one netemu router for the radio's CFs, ideal edges.
     let h2 = h.clone();
     let lat = router_lat.clone();
+    let routed2 = routed.clone();
     let router = tokio::spawn(async move {
         let Some(mut r) = ring_router(n) else {
             return;
@@ -274,6 +282,12 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
             }
             while let Some(d) = r.poll_any(now) {
                 let _ = h2.send_only(CfId(u32::from(d.to.0)), &d.payload);
+                routed2
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .entry((u32::from(d.to.0), d.from.0 as u8))
+                    .or_default()
+                    .push_back(now);
                 lat.lock()
                     .unwrap_or_else(|e| e.into_inner())
                     .push(t0.elapsed().as_secs_f64() * 1e6);
@@ -358,11 +372,32 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
             .filter(|c| in_window(c.0))
             .count() as u64;
     }
+    // Match each CF's receptions, per source in order, with the copies routed to it.
+    let mut routed = routed.lock().unwrap_or_else(|e| e.into_inner());
+    let mut waits = Vec::new();
+    for i in 1..=n {
+        let Some(f) = air.cf(target(i).address) else {
+            continue;
+        };
+        for &(at, src) in &f.computation_received {
+            let Some(t) = routed.get_mut(&(i, src)).and_then(|q| q.pop_front()) else {
+                continue;
+            };
+            if in_window(at) {
+                waits.push(at.saturating_sub(t).as_secs_f64() * 1000.0);
+            }
+        }
+    }
     let logs = *log_count.lock().unwrap_or_else(|e| e.into_inner());
     let mut rl = router_lat.lock().unwrap_or_else(|e| e.into_inner()).clone();
     let inbox_dropped = *router_inbox_dropped
         .lock()
         .unwrap_or_else(|e| e.into_inner());
+    let comp_dropped = inbox_dropped
+        + st.map(|s| s.cfs.values().map(|c| c.send_only_dropped).sum())
+            .unwrap_or(0);
+    let comp_wait_ms = (comp_dropped == 0 && !waits.is_empty())
+        .then(|| (quantile(&mut waits, 0.5), quantile(&mut waits, 0.99)));
     Row {
         rate_min: rates.iter().copied().fold(f64::INFINITY, f64::min),
         rate_mean: rates.iter().sum::<f64>() / rates.len().max(1) as f64,
@@ -370,9 +405,8 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: LinkModel) -> Row
         p99_ms: quantile(&mut lat, 0.99),
         log_hz: logs as f64 / RUN.as_secs_f64() / f64::from(n),
         comp_hz: comp as f64 / window.as_secs_f64() / f64::from(n),
-        comp_dropped: inbox_dropped
-            + st.map(|s| s.cfs.values().map(|c| c.send_only_dropped).sum())
-                .unwrap_or(0),
+        comp_dropped,
+        comp_wait_ms,
         router_p50_us: quantile(&mut rl, 0.5),
         router_p99_us: quantile(&mut rl, 0.99),
         air: air_use,
@@ -571,9 +605,9 @@ fn main() {
     println!("radiod scheduler bench: 100 Hz mocap, {RUN:?} virtual per run ({WARMUP:?} warm-up), all CFs on one channel, StockPacked positions");
     println!();
     println!(
-        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped | router p50 / p99 (µs) | air per 10 ms: control / exchanges / broadcast / idle (ms) | CPU per radio op: process / in the fake fleet (µs) |"
+        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped | router p50 / p99 (µs) | comp wait p50 / p99 (ms) | air per 10 ms: control / exchanges / broadcast / idle (ms) | CPU per radio op: process / in the fake fleet (µs) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut runs = Vec::new();
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for load in [Load::Positions, Load::Telemetry, Load::Ring] {
@@ -601,7 +635,7 @@ fn main() {
         let r = rt.block_on(scenario(n, load, dongle, loss));
         let ring = load == Load::Ring && n > 1;
         println!(
-            "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.1} / {:.1} |",
+            "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.1} / {:.1} |",
             dongle_name(dongle),
             load.name(),
             if lossy { ", 10 % loss + 5 % ack loss" } else { "" },
@@ -616,6 +650,10 @@ fn main() {
                 format!("{:.1} / {:.1}", r.router_p50_us, r.router_p99_us)
             } else {
                 "-".to_owned()
+            },
+            match r.comp_wait_ms {
+                Some((p50, p99)) if ring => format!("{p50:.1} / {p99:.1}"),
+                _ => "-".to_owned(),
             },
             r.air.control_ms,
             r.air.exchange_ms,
