@@ -503,3 +503,70 @@ fn a_seed_replays_the_same_run() {
     assert!(a.0.len() > 300);
     assert_eq!(a, run());
 }
+
+#[tokio::test(start_paused = true)]
+async fn a_four_cf_ring_gets_its_full_computation_rate_on_a_pa() {
+    // The PA pays 1 ms per settings transfer: the 4-CF ring at 100 Hz fills the air exactly
+    // (docs/BENCHMARKS.md, "The air-time budget per 10 ms"), and fits only because the core
+    // defers address changes to the next position broadcast.
+    let n = 4u32;
+    let mut air = FakeFleetAir::new();
+    for i in 1..=n {
+        let t = target(80, i as u8);
+        let mut f = FakeCf::new(t.address, t.channel, t.rate);
+        f.computation_rate_hz = 100.0;
+        f.log_rate_hz = 10.0;
+        air.add(f);
+    }
+    let air = air.shared();
+    let radio = SimRadioConfig {
+        dongle: SimDongle::Pa,
+        ..SimRadioConfig::default()
+    };
+    let sim = SimRadio::new(radio, Box::new(air.clone()));
+    let shutdown = CancellationToken::new();
+    let (h, join) = spawn(sim, SchedulerConfig::default(), shutdown.clone());
+    for i in 1..=n {
+        let mut c = CfConfig::new(target(80, i as u8));
+        c.downlink_busy = true;
+        c.send_only_capacity = 16;
+        let mut rx = h.add_cf(CfId(i), c).await.unwrap();
+        let h2 = h.clone();
+        tokio::spawn(async move {
+            while let Some(p) = rx.recv().await {
+                if p.first() == Some(&0xB1) {
+                    for nb in [
+                        if i == 1 { n } else { i - 1 },
+                        if i == n { 1 } else { i + 1 },
+                    ] {
+                        h2.send_only(CfId(nb), &p).unwrap();
+                    }
+                }
+            }
+        });
+    }
+    mocap(h.clone(), n, ms(3000)).await.unwrap();
+    let stats = h.stats_now().await.unwrap();
+    shutdown.cancel();
+    join.await.unwrap();
+    let air = air.lock().unwrap();
+    let (from, to) = (ms(1000), ms(3000));
+    for i in 1..=n {
+        let f = air.cf(target(80, i as u8).address).unwrap();
+        let comp = f
+            .computation_received
+            .iter()
+            .filter(|(t, _)| *t >= from && *t < to)
+            .count();
+        let positions = f
+            .positions
+            .iter()
+            .filter(|p| p.at >= from && p.at < to)
+            .count();
+        assert!(comp >= 390, "cf {i}: {comp} computation packets in 2 s");
+        assert!(positions >= 198, "cf {i}: {positions} positions in 2 s");
+    }
+    let dropped: u64 = stats.cfs.values().map(|c| c.send_only_dropped).sum();
+    assert_eq!(dropped, 0);
+    assert!(stats.radio.switches_deferred > 0);
+}
