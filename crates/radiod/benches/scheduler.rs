@@ -1,7 +1,7 @@
 //! Scheduler bench on the simulated radio's timing model, in virtual time.
 //!
-//! `cargo bench -p radiod --bench scheduler` prints three tables (`-- FILTER` runs only the
-//! rows whose label, e.g. `PA ring 4`, contains FILTER):
+//! `cargo bench -p radiod --bench scheduler` prints two tables (`-- FILTER` runs only the
+//! rows whose label, e.g. `PA ring 4`, contains FILTER; several filters are or-ed):
 //! 1. For 1, 4, 8, 16 and 24 CFs per radio with 100 Hz mocap: the delivered position rate per
 //!    CF (at the fake Crazyflies, minimum and mean), mocap-to-air latency p50/p99 (exact radio
 //!    clock), telemetry and computation delivery, for three loads: positions only; plus 10 Hz
@@ -9,7 +9,8 @@
 //!    `netemu::Router` (ideal edges, as in the thesis) to each CF's two neighbours with
 //!    `send_only`. With the router's added latency (wall clock, from the computation packet
 //!    leaving the CF's downlink receiver to `send_only` having put it in the destination's
-//!    slot), where the air time went per 10 ms, and the process's CPU time per radio operation
+//!    slot), how long a routed copy then waits for its destination's exchange (virtual time),
+//!    where the air time went per 10 ms, and the process's CPU time per radio operation
 //!    (the runtime is single-threaded, so thread CPU time covers the scheduler task and core,
 //!    the simulated radio, the router, the downlink sinks, the mocap feeder and the fake fleet;
 //!    the time inside the fake fleet is shown next to it). On a PA (legacy USB, 1 ms per
