@@ -271,12 +271,12 @@ impl core::fmt::Debug for Command {
 }
 
 impl SchedulerHandle {
-    /// The scheduler's clock: stamp `Position::t_mocap` with this (or convert to it).
     /// Whether two handles reach the same scheduler task.
     pub fn same_scheduler(&self, other: &SchedulerHandle) -> bool {
         Arc::ptr_eq(&self.shared, &other.shared)
     }
 
+    /// The scheduler's clock: stamp `Position::t_mocap` with this (or convert to it).
     pub fn now(&self) -> Duration {
         self.shared.now()
     }
