@@ -1,0 +1,256 @@
+//! The VRPN source: a tokio task around the `mocap` crate's sans-IO [`VrpnSession`], in the
+//! TCP-only connection style.
+//!
+//! # A session
+//! The task connects to `address` (`host[:port]`, default [`vrpn::DEFAULT_PORT`]; a `tcp://`
+//! prefix is accepted, as VRPN spells this style), both sides write their cookie, and the
+//! server describes its senders (one per rigid body, e.g. `cf1`) and message types. Every
+//! `vrpn_Tracker Pos_Quat` report of sensor 0 (the rigid body itself) is transformed to NED
+//! and handed on; velocity and acceleration reports are skipped by the session.
+//!
+//! VRPN has no frames: each tracker reports on its own. The task hands the sink one batch per
+//! read from the socket — every report that read completed, the newest per body — which is
+//! one batch per server frame when the server writes a frame's reports together (Motive and
+//! our emitters do).
+//!
+//! VRPN's default style (the client lobs a UDP "call me back" datagram and the server
+//! connects to the client) needs a listening socket on radiod's side; this task does not
+//! offer it. Every VRPN server accepts the TCP-only style too.
+//!
+//! # Failures
+//! A message with bad contents (a NaN pose, a malformed name) is counted and the session
+//! goes on. Lost framing (a bad cookie, an impossible length, the reassembly cap reached)
+//! cannot be resynchronised in a byte stream: it is counted as a decode error and the task
+//! reconnects, like it does when the server closes the stream, after
+//! [`NetTuning::silence_timeout`] without a byte, or on a socket error, all with the bounded
+//! backoff.
+//!
+//! # Queues
+//! One 16 KiB read buffer; the session's reassembly buffer (capped by [`VrpnLimits`]), its
+//! event queue (oldest dropped and counted) and its outbox (the client only writes its
+//! cookie; a server's pings are not answered, so the outbox stays empty after setup).
+//!
+//! # Time
+//! [`BodyPose::captured`] is the receive time: the report's timestamp is the server's wall
+//! clock, which radiod has no offset for.
+//!
+//! [`VrpnLimits`]: mocap::vrpn::VrpnLimits
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use mocap::vrpn::{self, Channel, SessionConfig, VrpnEvent, VrpnSession};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpStream;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+use super::net::{resolve, split_host_port, Backoff, NedTransform, NetTuning, StatsKeeper};
+use super::{BodyPose, MocapError, MocapSource, PoseSink};
+use crate::config::{MocapConfig, MocapKind};
+
+const READ_BUF: usize = 16 * 1024;
+
+/// Starts a VRPN source with [`NetTuning::default`].
+pub fn spawn(
+    config: &MocapConfig,
+    sink: Arc<dyn PoseSink>,
+    shutdown: CancellationToken,
+) -> Result<MocapSource, MocapError> {
+    spawn_with(config, NetTuning::default(), sink, shutdown)
+}
+
+/// Starts a VRPN source with explicit timing.
+pub fn spawn_with(
+    config: &MocapConfig,
+    tuning: NetTuning,
+    sink: Arc<dyn PoseSink>,
+    shutdown: CancellationToken,
+) -> Result<MocapSource, MocapError> {
+    if config.kind != MocapKind::Vrpn {
+        return Err(MocapError::WrongKind {
+            expected: MocapKind::Vrpn,
+            found: config.kind,
+        });
+    }
+    let address = config
+        .address
+        .as_deref()
+        .ok_or(MocapError::MissingAddress { kind: config.kind })?;
+    let (host, port) = split_host_port(address, vrpn::DEFAULT_PORT)?;
+    let transform = NedTransform::from_config(&config.frame)?;
+    let rt = tokio::runtime::Handle::try_current().map_err(|_| MocapError::NoRuntime)?;
+    let stale = Duration::from_millis(u64::from(config.stale_after_ms));
+    let (keeper, stats) = StatsKeeper::new("vrpn", &tuning, stale);
+    let task = Task {
+        host,
+        port,
+        transform,
+        tuning,
+        sink,
+        keeper,
+    };
+    Ok(MocapSource {
+        task: rt.spawn(task.run(shutdown)),
+        stats,
+    })
+}
+
+struct Task {
+    host: String,
+    port: u16,
+    transform: NedTransform,
+    tuning: NetTuning,
+    sink: Arc<dyn PoseSink>,
+    keeper: StatsKeeper,
+}
+
+#[derive(Debug)]
+enum End {
+    Shutdown,
+    Closed,
+    Silent,
+    /// The stream's framing is lost (already counted as a decode error).
+    Framing,
+    Io(std::io::Error),
+}
+
+impl Task {
+    async fn run(mut self, shutdown: CancellationToken) {
+        let mut backoff = Backoff::new(&self.tuning);
+        loop {
+            let mut got_poses = false;
+            let end = self.session(&shutdown, &mut got_poses).await;
+            let why = match end {
+                End::Shutdown => return,
+                End::Closed => "server closed the connection".to_owned(),
+                End::Silent => "server silent".to_owned(),
+                End::Framing => "stream framing lost".to_owned(),
+                End::Io(e) => {
+                    self.keeper.io_error(&e);
+                    e.to_string()
+                }
+            };
+            self.keeper.disconnected(&why);
+            if got_poses {
+                backoff.reset();
+            }
+            tokio::select! {
+                () = shutdown.cancelled() => return,
+                () = tokio::time::sleep(backoff.next_wait()) => {}
+            }
+        }
+    }
+
+    async fn session(&mut self, shutdown: &CancellationToken, got_poses: &mut bool) -> End {
+        let addr = match resolve(&self.host, self.port).await {
+            Ok(a) => a,
+            Err(e) => return End::Io(e),
+        };
+        let stream = tokio::select! {
+            () = shutdown.cancelled() => return End::Shutdown,
+            r = tokio::time::timeout(self.tuning.connect_timeout, TcpStream::connect(addr)) => match r {
+                Ok(Ok(s)) => s,
+                Ok(Err(e)) => return End::Io(e),
+                Err(_) => return End::Io(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    format!("VRPN connect to {addr} timed out"),
+                )),
+            },
+        };
+        // Latency over throughput: reports are small and each is wanted at once.
+        let _ = stream.set_nodelay(true);
+        let (mut rd, mut wr) = stream.into_split();
+        let mut session = VrpnSession::new(SessionConfig::client());
+        let mut buf = vec![0u8; READ_BUF];
+        let mut batch: Vec<BodyPose> = Vec::new();
+        let mut last_rx = Instant::now();
+        loop {
+            while let Some(t) = session.poll_transmit() {
+                // The client announces no UDP port, so everything it sends is TCP.
+                if t.channel == Channel::Tcp {
+                    if let Err(e) = wr.write_all(&t.bytes).await {
+                        return End::Io(e);
+                    }
+                }
+            }
+            let now = Instant::now();
+            if now.saturating_duration_since(last_rx) > self.tuning.silence_timeout {
+                return End::Silent;
+            }
+            let wake = self
+                .keeper
+                .next_publish()
+                .min(now + self.tuning.stats_interval)
+                .max(now + Duration::from_millis(1));
+            let n = tokio::select! {
+                () = shutdown.cancelled() => {
+                    session.close();
+                    while let Some(t) = session.poll_transmit() {
+                        if t.channel == Channel::Tcp {
+                            let _ = wr.write_all(&t.bytes).await;
+                        }
+                    }
+                    return End::Shutdown;
+                }
+                r = rd.read(&mut buf) => match r {
+                    Ok(0) => return End::Closed,
+                    Ok(n) => Some(n),
+                    Err(e) => return End::Io(e),
+                },
+                () = tokio::time::sleep_until(wake) => None,
+            };
+            let now = Instant::now();
+            let mut framing_lost = false;
+            if let Some(bytes) = n.and_then(|n| buf.get(..n)) {
+                last_rx = now;
+                if let Err(e) = session.handle_bytes(bytes) {
+                    self.keeper.decode_error(&e);
+                    framing_lost = true;
+                }
+            }
+            batch.clear();
+            let mut closed = false;
+            while let Some(ev) = session.poll_event() {
+                match ev {
+                    VrpnEvent::Connected { minor_mismatch, .. } => {
+                        if minor_mismatch {
+                            tracing::info!("vrpn server speaks another minor version");
+                        }
+                        self.keeper.connected();
+                    }
+                    VrpnEvent::Update(u) if u.sensor == 0 => {
+                        let Some(p) = self.transform.to_ned(&u.sender_name, u.pos, u.quat, now)
+                        else {
+                            continue;
+                        };
+                        match batch.iter_mut().find(|b| b.body == p.body) {
+                            Some(b) => *b = p,
+                            None => batch.push(p),
+                        }
+                    }
+                    VrpnEvent::Update(_) => {}
+                    VrpnEvent::Rejected(e) => self.keeper.decode_error(&e),
+                    VrpnEvent::Disconnected => closed = true,
+                    VrpnEvent::RemoteSender(name) => tracing::debug!(%name, "vrpn sender"),
+                    VrpnEvent::PeerUdp { .. } => {}
+                }
+            }
+            if !batch.is_empty() {
+                *got_poses = true;
+                self.sink.poses(&batch);
+                self.keeper.frame(now, &batch);
+            }
+            if framing_lost {
+                return End::Framing;
+            }
+            if closed {
+                return End::Closed;
+            }
+            self.keeper.maybe_publish(now);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;
