@@ -23,6 +23,8 @@
 //!   C core: [`crazyflie::Crazyflie`] (one vehicle's packet interface, half duplex like the
 //!   radio) and [`crazyflie::Fleet`] (a world whose vehicles each carry one). The `cfsim` binary
 //!   serves a fleet to cflib over UDP; it is the crate's only code with a clock or sockets.
+//! - [`mocap_stream`]: the world's mocap output as a NatNet/VRPN server streams it (bodies
+//!   `cf1`..`cfN`, z up), which `cfsim --natnet/--vrpn` sends.
 //!
 //! ```
 //! use sim::{World, WorldConfig, SimTime};
@@ -77,6 +79,7 @@ pub mod crazyflie;
 pub mod firmware;
 pub mod ground;
 pub mod math;
+pub mod mocap_stream;
 pub mod params;
 pub mod powertrain;
 pub mod rigid_body;

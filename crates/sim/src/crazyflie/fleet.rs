@@ -10,6 +10,7 @@
 use super::{Ack, Crazyflie, CrazyflieConfig, OnboardCore};
 use crate::params::{PowerSource, Profile};
 use crate::powertrain::Powertrain;
+use crate::sensors::MocapFrame;
 use crate::time::SimTime;
 use crate::world::{ConfigError, World, WorldConfig, WorldError};
 use crtp::RawPacket;
@@ -159,11 +160,22 @@ impl Fleet {
 
     /// One world step, then every vehicle's CRTP side and core.
     pub fn step(&mut self) -> Result<SimTime, WorldError> {
+        self.step_with_mocap(|_, _| {})
+    }
+
+    /// [`Fleet::step`], also showing `tap` every mocap frame delivered this step (vehicle
+    /// index, frame), as the vehicles receive it: what a mocap server would stream (`cfsim
+    /// --natnet/--vrpn`).
+    pub fn step_with_mocap(
+        &mut self,
+        mut tap: impl FnMut(usize, &MocapFrame),
+    ) -> Result<SimTime, WorldError> {
         let stepped = self.world.step();
         let now = self.world.now();
         for (i, cf) in self.cfs.iter_mut().enumerate() {
             let imu = self.world.poll_imu(i)?;
             while let Some(frame) = self.world.poll_mocap(i)? {
+                tap(i, &frame);
                 cf.handle_mocap(now, &frame, self.mocap_feed);
             }
             if let Some(r) = self.world.poll_uwb(i)? {

@@ -12,12 +12,19 @@
 //! The loop paces the sans-IO [`sim::crazyflie::Fleet`] against the wall clock (`--speed` ×
 //! real time); this binary is the only place with a clock, sockets or signals. Each vehicle's
 //! position data comes from the sim's motion-capture model unless `--no-mocap-feed`.
+//!
+//! With `--natnet ADDR` and/or `--vrpn ADDR` the same mocap frames (true pose plus the
+//! world's mocap noise, latency and dropouts) are also streamed as rigid bodies `cf1`..`cfN`,
+//! z up, by a NatNet and a VRPN server ([`mocap_net`], [`sim::mocap_stream`]).
+
+mod mocap_net;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use sim::crazyflie::fleet::{address_of, agent_of, tdma_slot_of};
 use sim::crazyflie::{Fleet, FleetConfig};
 use sim::firmware::{Firmware, FirmwareConfig};
+use sim::mocap_stream::MocapStream;
 use sim::{Profile, SimTime, UwbConfig, Vec3, WorldConfig};
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::mpsc;
@@ -54,6 +61,17 @@ struct Args {
     /// Vehicles start on the floor on a grid with this spacing (m).
     #[arg(long, default_value_t = 0.5)]
     spacing: f64,
+    /// Serve the vehicles' mocap poses over NatNet: the command socket's address
+    /// (e.g. `127.0.0.1:1510`); frames go unicast to each client's `--natnet-data-port`.
+    #[arg(long, value_name = "ADDR")]
+    natnet: Option<SocketAddr>,
+    /// The data port announced in SERVERINFO, where clients receive frames.
+    #[arg(long, default_value_t = 1511)]
+    natnet_data_port: u16,
+    /// Serve the vehicles' mocap poses over VRPN (TCP and UDP callback on this address,
+    /// e.g. `127.0.0.1:3883`): trackers `cf1`..`cfN`.
+    #[arg(long, value_name = "ADDR")]
+    vrpn: Option<SocketAddr>,
 }
 
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
@@ -130,9 +148,33 @@ fn main() -> Result<()> {
         sockets.push(s);
     }
     let mut peers: Vec<Option<SocketAddr>> = vec![None; fleet.len()];
+    let names = (0..fleet.len())
+        .map(|i| fleet.world().vehicle_name(i).map(str::to_owned))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut stream = MocapStream::new(names.clone());
+    let mut natnet = match args.natnet {
+        Some(addr) => {
+            let n = mocap_net::NatNetOut::bind(addr, args.natnet_data_port, stream.model_def())?;
+            eprintln!(
+                "cfsim: natnet commands on {addr}, frames to <client ip>:{} (NatNet 4.1, unicast, z up)",
+                args.natnet_data_port
+            );
+            Some(n)
+        }
+        None => None,
+    };
+    let mut vrpn = match args.vrpn {
+        Some(addr) => {
+            let v = mocap_net::VrpnOut::bind(addr, names)?;
+            eprintln!("cfsim: vrpn trackers cf1.. on {addr} (TCP or UDP callback, z up)");
+            Some(v)
+        }
+        None => None,
+    };
     let (stop_tx, stop_rx) = mpsc::sync_channel::<()>(1);
     shutdown_signal(stop_tx)?;
     eprintln!("cfsim: running at {}x real time; Ctrl-C stops", args.speed);
+    eprintln!("cfsim: ready");
 
     let start = Instant::now();
     let dt_ns = fleet.world().dt_ns();
@@ -163,11 +205,29 @@ fn main() -> Result<()> {
                 }
             }
         }
-        let wall_ns = (start.elapsed().as_secs_f64() * args.speed * 1e9) as u64;
+        let wall = start.elapsed();
+        if let Some(n) = natnet.as_mut() {
+            n.poll(wall);
+        }
+        if let Some(v) = vrpn.as_mut() {
+            v.poll();
+        }
+        let wall_ns = (wall.as_secs_f64() * args.speed * 1e9) as u64;
         let mut steps = 0;
         while fleet.now() < SimTime(wall_ns) && steps < MAX_STEPS_PER_TURN {
-            fleet.step().context("simulation diverged")?;
+            fleet
+                .step_with_mocap(|i, f| stream.handle_frame(i, f))
+                .context("simulation diverged")?;
             steps += 1;
+            // One stream frame per capture, sent when the world delivers it.
+            if let Some(frame) = stream.poll_frame(fleet.now()) {
+                if let Some(n) = natnet.as_mut() {
+                    n.emit(&frame, wall)?;
+                }
+                if let Some(v) = vrpn.as_mut() {
+                    v.emit(&frame);
+                }
+            }
         }
         for (i, s) in sockets.iter().enumerate() {
             let Some(peer) = peers.get(i).copied().flatten() else {
@@ -198,6 +258,14 @@ fn main() -> Result<()> {
             c.tx_log_dropped,
             c.tx_other_dropped
         );
+    }
+    if let Some(n) = &natnet {
+        if n.bad_commands() > 0 {
+            eprintln!(
+                "cfsim: natnet: {} commands did not decode",
+                n.bad_commands()
+            );
+        }
     }
     if send_errors > 0 {
         eprintln!("cfsim: {send_errors} datagrams could not be sent");
