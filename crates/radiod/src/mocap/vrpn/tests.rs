@@ -5,7 +5,7 @@ use std::net::{Ipv4Addr, SocketAddr};
 use std::sync::Arc;
 use std::time::Duration;
 
-use mocap::vrpn::{Channel, PosQuat, SessionConfig, VrpnSession, VrpnTime};
+use mocap::vrpn::{encode_message, Channel, PosQuat, SessionConfig, VrpnSession, VrpnTime};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio_util::sync::CancellationToken;
@@ -29,6 +29,8 @@ enum Behaviour {
     BadCookie,
     /// A normal stream, then after a few reports an impossible message length.
     GarbageAfterReports,
+    /// A normal stream with a well-framed NaN report for cf1 every 10th frame.
+    NanReports,
 }
 
 struct Server {
@@ -114,6 +116,15 @@ async fn serve(mut stream: TcpStream, b: Behaviour, stop: CancellationToken) {
             if t.channel == Channel::Tcp {
                 out.extend_from_slice(&t.bytes);
             }
+        }
+        if b == Behaviour::NanReports && reports > 0 && reports.is_multiple_of(10) {
+            let bad = PosQuat {
+                sensor: 0,
+                pos: [f64::NAN, 0.0, 0.0],
+                quat: [0.0, 0.0, 0.0, 1.0],
+            };
+            // Sender 0 is cf1, type 0 Pos_Quat: the server's first registrations.
+            out.extend_from_slice(&encode_message(VrpnTime::default(), 0, 0, &bad.encode()));
         }
         if b == Behaviour::GarbageAfterReports && reports >= 10 {
             // A header whose length is smaller than the header itself.
@@ -219,6 +230,25 @@ async fn reconnects_after_a_server_restart() {
     .await;
     let frames = s.frames;
     wait_stats(&mut src.stats, "frames again", |s| s.frames >= frames + 10).await;
+    check_ned(&sink.latest.lock().unwrap());
+    stop.cancel();
+    src.task.await.unwrap();
+    server.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_reports_are_counted_and_the_session_goes_on() {
+    let server = Server::start(0, vec![Behaviour::NanReports]).await;
+    let sink = Arc::new(Collect::default());
+    let stop = CancellationToken::new();
+    let mut src = spawn_with(&config(server.addr), tuning(), sink.clone(), stop.clone()).unwrap();
+    let s = wait_stats(&mut src.stats, "three NaN reports refused", |s| {
+        s.decode_errors >= 3 && s.bodies.len() == 2
+    })
+    .await;
+    // Refused by the session, not fatal: still the first connection.
+    assert_eq!((s.connects, s.disconnects), (1, 0), "{s:?}");
+    assert!(s.connected);
     check_ned(&sink.latest.lock().unwrap());
     stop.cancel();
     src.task.await.unwrap();
