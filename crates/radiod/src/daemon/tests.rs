@@ -123,3 +123,38 @@ async fn a_sim_crazyflie_on_the_wrong_radio_is_refused() {
     assert!(matches!(e, StartError::SimLayout { .. }), "{e}");
     assert!(e.to_string().contains("sim1"), "{e}");
 }
+
+#[tokio::test(start_paused = true)]
+async fn network_mocap_poses_reach_their_session_by_rigid_body() {
+    use crate::mocap::{BodyPose, PoseSink};
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = config(2, dir.path());
+    // No simulated mocap: only what this test hands the router arrives.
+    c.mocap.clear();
+    c.crazyflies[1].rigid_body = Some("body_b".to_owned());
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .unwrap();
+    let pose = |body: &str, x: f32| BodyPose {
+        body: body.to_owned(),
+        position_ned_m: [x, 0.5, -0.1],
+        quaternion: [0.0, 0.0, 0.0, 1.0],
+        yaw_rad: 0.0,
+        captured: tokio::time::Instant::now(),
+    };
+    let sink: &dyn PoseSink = d.poses();
+    sink.poses(&[
+        pose("cf1", 1.0),
+        pose("body_b", 2.0),
+        pose("cf2", 3.0), // cf2 is tracked as body_b, not by its name
+        pose("ghost", 4.0),
+        pose("cf1", f32::NAN),
+    ]);
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let x = |n: &str| d.session(n).unwrap().status().borrow().pose.map(|p| p.x);
+    assert_eq!(x("cf1"), Some(1.0));
+    assert_eq!(x("cf2"), Some(2.0));
+    let s = d.poses().stats();
+    assert_eq!((s.routed, s.unknown_body, s.not_finite), (2, 2, 1), "{s:?}");
+    d.stop().await;
+}
