@@ -605,10 +605,11 @@ pub enum FramePreset {
     YupToNed,
     /// Source already reports NED.
     Identity,
-    /// The thesis's ground station, as appendix A implies: a z-up camera frame whose yaw
-    /// it negated (inconsistency 6: z flips) and whose x and y it exchanged (inconsistency 7:
-    /// 0° yaw lay along the camera's y axis), so NED is `(y, x, −z)`. A proper rotation (180°
-    /// about the x = y diagonal), unlike a bare swap.
+    /// The thesis's lab, appendix A inconsistency 7: the vehicles' fronts faced the z-up
+    /// camera frame's −y axis, so in the vehicles' NED frame x (front) is camera −y, y (right)
+    /// is camera −x and z (down) is camera −z: NED is `(−y, −x, −z)`. A proper rotation (180°
+    /// about the x = −y diagonal), unlike a bare swap; the same matrix as
+    /// `mocap::mapping::FrameTransform::thesis_appendix_a`.
     Thesis,
 }
 
@@ -616,7 +617,7 @@ impl FramePreset {
     pub fn explicit(self) -> ExplicitTransform {
         let matrix = match self {
             FramePreset::ZupToNed => [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
-            FramePreset::Thesis => [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]],
+            FramePreset::Thesis => [[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]],
             FramePreset::YupToNed => [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]],
             FramePreset::Identity => [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
         };

@@ -762,3 +762,24 @@ fn no_prefix_of_the_lab_config_panics() {
         }
     }
 }
+
+#[test]
+fn frame_presets_agree_with_the_mocap_crate() {
+    use mocap::mapping::FrameTransform;
+    for (p, m) in [
+        (FramePreset::ZupToNed, FrameTransform::zup_to_ned()),
+        (FramePreset::Identity, FrameTransform::identity()),
+        (FramePreset::Thesis, FrameTransform::thesis_appendix_a()),
+    ] {
+        assert_eq!(p.explicit().matrix, m.matrix(), "{p:?}");
+    }
+    // Appendix A: a vehicle whose front faces the camera's −y flies 1 m forward (NED +x)
+    // when it moves 1 m along camera −y.
+    let m = FramePreset::Thesis.explicit().matrix;
+    let v = [0.0, -1.0, 0.0];
+    let ned: Vec<f64> = m
+        .iter()
+        .map(|r| r.iter().zip(v).map(|(a, b)| a * b).sum())
+        .collect();
+    assert_eq!(ned, vec![1.0, 0.0, 0.0]);
+}
