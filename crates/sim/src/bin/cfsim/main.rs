@@ -192,12 +192,9 @@ fn main() -> Result<()> {
                         if let (Some(p), Some(peer)) = (peers.get_mut(i), Some(from)) {
                             *p = Some(peer);
                         }
-                        // cflib's scan probe: a bare null packet wants any answer.
-                        if bytes.first().is_some_and(|b| b & 0xF3 == 0xF3) {
-                            let _ = s.send_to(&[0xF3], from);
-                            continue;
+                        if let Some(reply) = handle_datagram(&mut fleet, i, bytes)? {
+                            let _ = s.send_to(&reply, from);
                         }
-                        fleet.handle_uplink(i, bytes)?;
                     }
                     Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                     // ICMP port unreachable from a client that went away, and the like.
@@ -273,6 +270,18 @@ fn main() -> Result<()> {
     Ok(())
 }
 
+/// One datagram for vehicle `i`. Every packet goes to the vehicle, nulls included: over the
+/// radio any packet is link activity, and the vehicle drops its log blocks after 1 s without
+/// any (radiod's poll-only periods, a cflib client between requests). A bare null packet
+/// (cflib's scan probe, radiod's liveness probe) also wants an answer at once: `0xF3`.
+fn handle_datagram(fleet: &mut Fleet, i: usize, bytes: &[u8]) -> Result<Option<[u8; 1]>> {
+    fleet.handle_uplink(i, bytes)?;
+    Ok(bytes
+        .first()
+        .is_some_and(|b| b & 0xF3 == 0xF3)
+        .then_some([0xF3]))
+}
+
 /// SIGINT and SIGTERM tell the loop to stop through `stop` (the `ctrlc` crate's handler thread;
 /// its `termination` feature adds SIGTERM). A second signal while stopping is ignored.
 fn shutdown_signal(stop: mpsc::SyncSender<()>) -> anyhow::Result<()> {
@@ -281,4 +290,57 @@ fn shutdown_signal(stop: mpsc::SyncSender<()>) -> anyhow::Result<()> {
         let _ = stop.try_send(());
     })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crtp::log::{Log, LogVariable};
+    use crtp::value::LogType;
+    use crtp::Message;
+
+    fn fleet() -> Fleet {
+        let world = WorldConfig {
+            vehicle_count: 1,
+            ..WorldConfig::default()
+        };
+        Fleet::new(
+            FleetConfig {
+                world,
+                ..FleetConfig::default()
+            },
+            |_| Box::new(sim::crazyflie::NullCore::default()),
+        )
+        .unwrap()
+    }
+
+    /// Null datagrams alone keep the vehicle's log blocks, as nulls over the radio do; with
+    /// no datagram at all they go after a second.
+    #[test]
+    fn null_probes_are_answered_and_keep_the_link_active() {
+        for nulls in [true, false] {
+            let mut f = fleet();
+            let x = sim::crazyflie::logging::var_id("stateEstimate.x").unwrap();
+            let create = Message::Log(Log::CreateBlockV2 {
+                block_id: 1,
+                variables: [LogVariable::toc(x, LogType::F32)].into_iter().collect(),
+                trailing: Default::default(),
+            });
+            assert_eq!(
+                handle_datagram(&mut f, 0, &create.to_bytes().unwrap()).unwrap(),
+                None
+            );
+            assert_eq!(f.crazyflie(0).unwrap().log_service().block_count(), 1);
+            for k in 0..15u64 {
+                f.run_until(SimTime::from_millis(100 * (k + 1))).unwrap();
+                if nulls {
+                    // Safelink bits set or not, a null is a null.
+                    let b = if k % 2 == 0 { 0xFF } else { 0xF3 };
+                    assert_eq!(handle_datagram(&mut f, 0, &[b]).unwrap(), Some([0xF3]));
+                }
+            }
+            let blocks = f.crazyflie(0).unwrap().log_service().block_count();
+            assert_eq!(blocks, usize::from(nulls), "nulls sent: {nulls}");
+        }
+    }
 }
