@@ -28,6 +28,7 @@ pub mod crazyradio;
 pub mod fake;
 pub mod sim;
 pub mod thread;
+pub mod udp;
 pub mod usb_backend;
 
 use core::future::Future;

@@ -1,0 +1,630 @@
+//! [`UdpAir`]: a [`SimAir`] whose Crazyflies are `cfsim` vehicles (or anything else speaking
+//! cflib's `udp://` transport), reached over UDP in real time.
+//!
+//! A [`SimRadio`](super::sim::SimRadio) over this air is what radiod's scheduler drives for
+//! `udp://` Crazyflies: the scheduler, Safelink and the sessions run unchanged, as over a
+//! Crazyradio. Each Crazyflie gets one non-blocking [`UdpSocket`] connected to its `host:port`
+//! and a synthetic radio [`Target`] ([`UdpAir::target_for`]) by which the scheduler addresses
+//! it. The wire is cflib's: one CRTP packet per datagram, header byte first (docs/cfsim.md).
+//!
+//! # The half-duplex radio over a full-duplex wire
+//! cfsim sends every downlink packet as soon as its vehicle produces it; the scheduler takes
+//! downlink only in acks. So this air plays the Crazyflie's nRF51:
+//! - **Downlink**: datagrams from the vehicle wait in a per-Crazyflie FIFO of
+//!   [`UdpAirConfig::queue_capacity`] packets (200, the firmware's TX queue). When it is full
+//!   the **oldest** packet is dropped and counted ([`UdpLinkStats::downlink_dropped`]). Each
+//!   ack carries the oldest waiting packet, or a null packet (`0xF3`) when none waits.
+//! - **Safelink** (`FF 05 01`) is answered here, as the nRF51 answers it without the STM32: the
+//!   request is echoed and both sequence bits restart. Afterwards the up bit drops repeated
+//!   uplink packets (a resend after an ack the scheduler did not get) and the down bit repeats
+//!   the previous ack payload, exactly as over the air. The link bits are cleared before a
+//!   packet goes out as a datagram, so the vehicle sees plain CRTP.
+//! - **Null polls** are answered from the FIFO and not forwarded, except one every
+//!   [`UdpAirConfig::probe_interval`] when nothing else went to the vehicle: cfsim answers a
+//!   bare null packet with `0xF3`, which proves it is there, and counts it as link activity
+//!   (its log blocks stop after 1 s without uplink, like the firmware's). The `0xF3` answers
+//!   are not queued.
+//!
+//! # "No ack"
+//! UDP has no acknowledgement, so liveness stands in for it: an exchange is acked when a
+//! datagram came from that vehicle within [`UdpAirConfig::silence_timeout`] (500 ms); otherwise
+//! the packet is not delivered, a null probe goes out instead (at most every
+//! [`SILENT_PROBE_INTERVAL`]), and [`SimAir::uplink`] returns
+//! `None`. When cfsim is not running (or stops), the scheduler sees unacked exchanges and then
+//! a lost link, reconnects with a new handshake, and the session goes `Lost` and back.
+//!
+//! # Timing
+//! [`UdpAir::timing`] is the [`SimTiming`] to give the radio: about 50 µs per exchange (a
+//! loopback datagram each way), no settings control transfers, and no broadcast.
+//! [`UdpAir::dongle`] is a dongle without broadcast, so the scheduler sends every position
+//! and emergency stop unicast: a datagram goes to one vehicle only, and cfsim's vehicles would
+//! pick packed items by address bytes that this air's synthetic addresses do not match.
+//! ([`SimAir::broadcast`] is implemented all the same: one datagram per vehicle on the channel.)
+//!
+//! # Invariants
+//! - Nothing here blocks: the sockets are non-blocking and each call reads at most
+//!   [`UdpAirConfig::queue_capacity`] + [`MAX_DRAIN_EXTRA`] datagrams per socket.
+//! - No panics on any datagram: oversize or empty ones are counted and dropped.
+//! - Only this module's sockets: the scheduler and sessions stay transport-agnostic.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::io::ErrorKind;
+use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::time::Duration;
+
+use crtp::safelink::Frame;
+use crtp::uri::{Address, DataRate, RadioChannel, UdpUri};
+
+use super::sim::{SimAir, SimDongle, SimTiming};
+use super::Target;
+
+/// Header bits of Safelink (reference §3.2).
+const UP_BIT: u8 = 0x08;
+const DOWN_BIT: u8 = 0x04;
+const NOT_LINK_BITS: u8 = 0xF3;
+/// The null packet the "nRF" answers with when nothing waits.
+const NULL_ACK: u8 = 0xF3;
+/// Datagrams read per socket and call beyond the queue's capacity, so that a flooding peer
+/// cannot hold the scheduler (the rest wait in the OS buffer for the next call).
+pub const MAX_DRAIN_EXTRA: usize = 64;
+/// Most Crazyflies one air carries: the synthetic addresses use the low byte, 1–255.
+pub const MAX_UDP_CRAZYFLIES: usize = 255;
+/// While a vehicle is silent, probes go out at most this often (its exchanges keep failing
+/// meanwhile, and the scheduler backs them off).
+pub const SILENT_PROBE_INTERVAL: Duration = Duration::from_millis(10);
+/// The channel and rate of every synthetic target (any valid pair would do).
+const CHANNEL: u8 = 80;
+
+fn is_null(header: u8) -> bool {
+    header & NOT_LINK_BITS == NOT_LINK_BITS
+}
+
+/// How a [`UdpAir`] behaves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct UdpAirConfig {
+    /// Downlink packets waiting per Crazyflie; drop-oldest beyond.
+    pub queue_capacity: usize,
+    /// No datagram from a vehicle for longer than this: its exchanges are not acked.
+    pub silence_timeout: Duration,
+    /// Forward a null poll (a liveness probe) when nothing went to the vehicle for this long.
+    pub probe_interval: Duration,
+}
+
+impl Default for UdpAirConfig {
+    fn default() -> Self {
+        UdpAirConfig {
+            queue_capacity: 200,
+            silence_timeout: Duration::from_millis(500),
+            probe_interval: Duration::from_millis(100),
+        }
+    }
+}
+
+/// Why a link could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum UdpAirError {
+    #[error("{uri}: cannot resolve the host: {source}")]
+    Resolve {
+        uri: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{uri}: the host resolves to no address")]
+    NoAddress { uri: String },
+    #[error("{uri}: socket: {source}")]
+    Socket {
+        uri: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{uri} is already on this air")]
+    Duplicate { uri: String },
+    #[error("at most {MAX_UDP_CRAZYFLIES} udp:// Crazyflies")]
+    Full,
+}
+
+/// Counters of one link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct UdpLinkStats {
+    /// Datagrams sent to the vehicle (packets and probes).
+    pub sent: u64,
+    /// Of those, null probes.
+    pub probes: u64,
+    /// Datagrams received from the vehicle.
+    pub received: u64,
+    /// Received null packets (probe answers): liveness only, not queued.
+    pub nulls_received: u64,
+    /// Downlink packets dropped because the queue was full (the oldest goes).
+    pub downlink_dropped: u64,
+    /// Datagrams that were empty or longer than 32 bytes.
+    pub malformed: u64,
+    /// Uplink packets Safelink recognised as repeats (not sent again).
+    pub duplicates: u64,
+    /// Exchanges answered "no ack" because the vehicle was silent.
+    pub not_acked: u64,
+    /// `send` failures (an ICMP port unreachable from a vehicle that is not there, …).
+    pub send_errors: u64,
+}
+
+#[derive(Debug)]
+struct UdpLink {
+    uri: UdpUri,
+    peer: SocketAddr,
+    socket: UdpSocket,
+    target: Target,
+    queue: VecDeque<Frame>,
+    last_heard: Option<Duration>,
+    last_sent: Option<Duration>,
+    // The nRF side of Safelink.
+    safelink: bool,
+    up: bool,
+    down: bool,
+    last_ack: Frame,
+    stats: UdpLinkStats,
+}
+
+impl UdpLink {
+    fn send(&mut self, now: Duration, bytes: &[u8]) {
+        match self.socket.send(bytes) {
+            Ok(_) => self.stats.sent += 1,
+            Err(_) => self.stats.send_errors += 1,
+        }
+        self.last_sent = Some(now);
+    }
+
+    fn probe(&mut self, now: Duration) {
+        self.stats.probes += 1;
+        self.send(now, &[crtp::safelink::NULL_POLL]);
+    }
+
+    /// Read what the vehicle sent since the last call (bounded; see the module invariants).
+    fn drain(&mut self, now: Duration, capacity: usize) {
+        let mut buf = [0u8; 64];
+        for _ in 0..capacity.saturating_add(MAX_DRAIN_EXTRA) {
+            let n = match self.socket.recv(&mut buf) {
+                Ok(n) => n,
+                Err(e) if e.kind() == ErrorKind::WouldBlock => break,
+                // ConnectionRefused (the ICMP answer to a datagram nobody took) and the like:
+                // nothing was heard; try again next call.
+                Err(_) => break,
+            };
+            let Some(bytes) = buf.get(..n) else { break };
+            let Ok(frame) = Frame::try_from(bytes) else {
+                self.stats.malformed += 1;
+                continue;
+            };
+            let Some(&h) = frame.first() else {
+                self.stats.malformed += 1;
+                continue;
+            };
+            self.stats.received += 1;
+            self.last_heard = Some(now);
+            if is_null(h) {
+                self.stats.nulls_received += 1;
+                continue;
+            }
+            if self.queue.len() >= capacity.max(1) {
+                self.queue.pop_front();
+                self.stats.downlink_dropped += 1;
+            }
+            self.queue.push_back(frame);
+        }
+    }
+
+    fn alive(&self, now: Duration, timeout: Duration) -> bool {
+        self.last_heard
+            .is_some_and(|t| now.saturating_sub(t) <= timeout)
+    }
+
+    /// The next ack payload: the oldest waiting packet or a null, stamped with the down bit.
+    fn next_ack(&mut self) -> Frame {
+        let mut f = self.queue.pop_front().unwrap_or_else(|| {
+            let mut f = Frame::new();
+            f.push(NULL_ACK);
+            f
+        });
+        if self.safelink {
+            if let Some(b) = f.first_mut() {
+                *b = (*b & NOT_LINK_BITS) | if self.down { DOWN_BIT } else { 0 };
+            }
+        }
+        f
+    }
+
+    /// A packet that reached the "nRF": forward it (unless it is a repeat or a poll) and
+    /// return the ack payload.
+    fn receive(&mut self, now: Duration, bytes: &[u8], probe_interval: Duration) -> Frame {
+        let Some(&h) = bytes.first() else {
+            return self.last_ack.clone();
+        };
+        if bytes.len() == 3 && is_null(h) && bytes.get(1) == Some(&0x05) {
+            // Safelink enable/disable: the nRF echoes it and restarts its bits at 1/1.
+            self.safelink = bytes.get(2) != Some(&0);
+            self.up = true;
+            self.down = true;
+            self.last_ack = bytes.iter().copied().collect();
+            return self.last_ack.clone();
+        }
+        let new_up = !self.safelink || ((h & UP_BIT != 0) != self.up);
+        if new_up {
+            self.up = h & UP_BIT != 0;
+            if is_null(h) {
+                let quiet = self
+                    .last_sent
+                    .is_none_or(|t| now.saturating_sub(t) >= probe_interval);
+                if quiet {
+                    self.probe(now);
+                }
+            } else {
+                let mut f: Frame = bytes.iter().copied().collect();
+                if let Some(b) = f.first_mut() {
+                    *b &= NOT_LINK_BITS;
+                }
+                self.send(now, &f);
+            }
+        } else if !is_null(h) {
+            self.stats.duplicates += 1;
+        }
+        let bit_down = h & DOWN_BIT != 0;
+        if !self.safelink || bit_down != self.down {
+            self.down = bit_down;
+            self.last_ack = self.next_ack();
+        }
+        self.last_ack.clone()
+    }
+}
+
+/// Crazyflies over UDP, as a simulated radio's air. See the module docs.
+#[derive(Debug)]
+pub struct UdpAir {
+    config: UdpAirConfig,
+    links: BTreeMap<Address, UdpLink>,
+}
+
+impl UdpAir {
+    pub fn new(config: UdpAirConfig) -> UdpAir {
+        UdpAir {
+            config,
+            links: BTreeMap::new(),
+        }
+    }
+
+    /// The radio timing that fits UDP on one machine (module docs).
+    pub fn timing() -> SimTiming {
+        SimTiming {
+            exchange: Duration::from_micros(50),
+            exchange_lost_extra: Duration::from_micros(500),
+            broadcast: Duration::from_micros(50),
+            broadcast_pair: Duration::from_micros(100),
+            control_transfer_pa: Duration::ZERO,
+            control_transfer_cr2: Duration::ZERO,
+        }
+    }
+
+    /// The dongle to imitate: no broadcast, so everything goes unicast (module docs).
+    pub fn dongle() -> SimDongle {
+        SimDongle::PaNoBroadcast
+    }
+
+    /// The synthetic target of the `index`-th link (0-based): channel 80, 2M, address
+    /// `E7E7E7E7xx` with `xx = index + 1`.
+    pub fn target_for(index: usize) -> Option<Target> {
+        let low = u64::try_from(index.checked_add(1)?)
+            .ok()
+            .filter(|l| *l <= 0xFF)?;
+        Some(Target {
+            channel: RadioChannel::new(CHANNEL)?,
+            rate: DataRate::Rate2M,
+            address: Address::new(0x00E7_E7E7_E700 | low)?,
+        })
+    }
+
+    /// Open a socket to `uri` and give it the next synthetic target, which is returned.
+    /// Resolves the host once, here (a name lookup may block briefly).
+    pub fn add(&mut self, uri: &UdpUri) -> Result<Target, UdpAirError> {
+        let name = format!("udp://{}:{}", uri.host(), uri.port());
+        if self.links.values().any(|l| &l.uri == uri) {
+            return Err(UdpAirError::Duplicate { uri: name });
+        }
+        let target = UdpAir::target_for(self.links.len()).ok_or(UdpAirError::Full)?;
+        let peer = (uri.host(), uri.port())
+            .to_socket_addrs()
+            .map_err(|source| UdpAirError::Resolve {
+                uri: name.clone(),
+                source,
+            })?
+            .next()
+            .ok_or_else(|| UdpAirError::NoAddress { uri: name.clone() })?;
+        let local: SocketAddr = if peer.is_ipv4() {
+            (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
+        } else {
+            (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
+        };
+        let sock_err = |source| UdpAirError::Socket {
+            uri: name.clone(),
+            source,
+        };
+        let socket = UdpSocket::bind(local).map_err(sock_err)?;
+        socket.connect(peer).map_err(sock_err)?;
+        socket.set_nonblocking(true).map_err(sock_err)?;
+        self.links.insert(
+            target.address,
+            UdpLink {
+                uri: uri.clone(),
+                peer,
+                socket,
+                target,
+                queue: VecDeque::new(),
+                last_heard: None,
+                last_sent: None,
+                safelink: false,
+                up: true,
+                down: true,
+                last_ack: Frame::new(),
+                stats: UdpLinkStats::default(),
+            },
+        );
+        Ok(target)
+    }
+
+    /// Counters of the link at `address`.
+    pub fn stats(&self, address: Address) -> Option<UdpLinkStats> {
+        self.links.get(&address).map(|l| l.stats)
+    }
+
+    /// Where the link at `address` sends its datagrams.
+    pub fn peer(&self, address: Address) -> Option<SocketAddr> {
+        self.links.get(&address).map(|l| l.peer)
+    }
+
+    pub fn len(&self) -> usize {
+        self.links.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.links.is_empty()
+    }
+}
+
+impl SimAir for UdpAir {
+    fn uplink(
+        &mut self,
+        now: Duration,
+        address: Address,
+        channel: RadioChannel,
+        rate: DataRate,
+        bytes: &[u8],
+    ) -> Option<Frame> {
+        let cfg = self.config;
+        let link = self.links.get_mut(&address)?;
+        if link.target.channel != channel || link.target.rate != rate {
+            return None;
+        }
+        link.drain(now, cfg.queue_capacity);
+        if !link.alive(now, cfg.silence_timeout) {
+            // Nobody has answered lately: the packet is not delivered (no ack), and a probe
+            // asks whether the vehicle is back.
+            let quiet = link
+                .last_sent
+                .is_none_or(|t| now.saturating_sub(t) >= SILENT_PROBE_INTERVAL);
+            if quiet {
+                link.probe(now);
+            }
+            link.stats.not_acked += 1;
+            return None;
+        }
+        Some(link.receive(now, bytes, cfg.probe_interval))
+    }
+
+    fn broadcast(
+        &mut self,
+        now: Duration,
+        channel: RadioChannel,
+        rate: DataRate,
+        bytes: &[u8],
+        reaches: &mut dyn FnMut(Address) -> bool,
+    ) {
+        let mut f: Frame = bytes.iter().copied().collect();
+        if let Some(b) = f.first_mut() {
+            *b &= NOT_LINK_BITS;
+        }
+        for (a, link) in self.links.iter_mut() {
+            if link.target.channel == channel && link.target.rate == rate && reaches(*a) {
+                link.send(now, &f);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::radio::sim::{SimRadio, SimRadioConfig};
+    use crate::radio::Radio;
+
+    fn ms(n: u64) -> Duration {
+        Duration::from_millis(n)
+    }
+
+    /// A fake vehicle: a bound socket on loopback, and the air linked to it.
+    fn pair() -> (UdpSocket, UdpAir, Target) {
+        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        peer.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+        let port = peer.local_addr().unwrap().port();
+        let mut air = UdpAir::new(UdpAirConfig::default());
+        let t = air.add(&UdpUri::new("127.0.0.1", port).unwrap()).unwrap();
+        (peer, air, t)
+    }
+
+    fn recv(peer: &UdpSocket) -> (Vec<u8>, SocketAddr) {
+        let mut buf = [0u8; 64];
+        let (n, from) = peer.recv_from(&mut buf).unwrap();
+        (buf[..n].to_vec(), from)
+    }
+
+    /// Send `bytes` to the air and wait until a call sees them (loopback is fast, but not
+    /// synchronous).
+    fn deliver(peer: &UdpSocket, to: SocketAddr, bytes: &[u8], air: &mut UdpAir, t: Target) {
+        peer.send_to(bytes, to).unwrap();
+        for _ in 0..200 {
+            let before = air.stats(t.address).unwrap().received;
+            let cap = air.config.queue_capacity;
+            air.links.get_mut(&t.address).unwrap().drain(ms(0), cap);
+            if air.stats(t.address).unwrap().received > before {
+                return;
+            }
+            std::thread::sleep(ms(5));
+        }
+        panic!("datagram never arrived");
+    }
+
+    fn up(air: &mut UdpAir, t: Target, now: Duration, bytes: &[u8]) -> Option<Frame> {
+        air.uplink(now, t.address, t.channel, t.rate, bytes)
+    }
+
+    #[test]
+    fn silent_vehicle_is_not_acked_and_gets_a_probe() {
+        let (peer, mut air, t) = pair();
+        assert_eq!(up(&mut air, t, ms(0), &[0xFF, 0x05, 0x01]), None);
+        let (probe, _) = recv(&peer);
+        assert_eq!(probe, vec![0xFF]);
+        let s = air.stats(t.address).unwrap();
+        assert_eq!((s.not_acked, s.probes), (1, 1));
+        // An unknown address or the wrong channel is nobody.
+        let other = UdpAir::target_for(7).unwrap();
+        assert_eq!(up(&mut air, other, ms(0), &[0xFF]), None);
+        let wrong = RadioChannel::new(81).unwrap();
+        assert_eq!(air.uplink(ms(0), t.address, wrong, t.rate, &[0xFF]), None);
+    }
+
+    #[test]
+    fn safelink_handshake_downlink_queue_and_dedup() {
+        let (peer, mut air, t) = pair();
+        up(&mut air, t, ms(0), &[0xFF, 0x05, 0x01]);
+        let (_, from) = recv(&peer);
+        // The vehicle answers the probe: alive.
+        deliver(&peer, from, &[0xF3], &mut air, t);
+        let ack = up(&mut air, t, ms(1), &[0xFF, 0x05, 0x01]).unwrap();
+        assert_eq!(ack.as_slice(), &[0xFF, 0x05, 0x01]);
+        // Two downlink packets arrive; the host's first packet (up=0, down=0) is new data.
+        deliver(&peer, from, &[0x52, 1, 2, 3], &mut air, t);
+        deliver(&peer, from, &[0x52, 4, 5, 6], &mut air, t);
+        let ack = up(&mut air, t, ms(2), &[0xC1, 9, 9]).unwrap();
+        assert_eq!(ack.as_slice(), &[0x52, 1, 2, 3]);
+        let (got, _) = recv(&peer);
+        assert_eq!(got, vec![0xC1, 9, 9], "link bits cleared, forwarded");
+        // The host missed that ack and resends the same bytes: not forwarded again, same ack.
+        let ack = up(&mut air, t, ms(3), &[0xC1, 9, 9]).unwrap();
+        assert_eq!(ack.as_slice(), &[0x52, 1, 2, 3]);
+        assert_eq!(air.stats(t.address).unwrap().duplicates, 1);
+        // Next packet (up=1, down=1): the second downlink packet, stamped down=1.
+        let ack = up(&mut air, t, ms(4), &[0xF3 | UP_BIT | DOWN_BIT]).unwrap();
+        assert_eq!(ack.as_slice(), &[0x52 | DOWN_BIT, 4, 5, 6]);
+        // Nothing left: a null, stamped down=0.
+        let ack = up(&mut air, t, ms(5), &[0xF3]).unwrap();
+        assert_eq!(ack.as_slice(), &[0xF3]);
+    }
+
+    #[test]
+    fn full_queue_drops_the_oldest_and_silence_ends_the_acks() {
+        let (peer, _, _) = pair();
+        let port = peer.local_addr().unwrap().port();
+        let mut air = UdpAir::new(UdpAirConfig {
+            queue_capacity: 2,
+            ..UdpAirConfig::default()
+        });
+        let t = air.add(&UdpUri::new("127.0.0.1", port).unwrap()).unwrap();
+        up(&mut air, t, ms(0), &[0xFF]);
+        let (_, from) = recv(&peer);
+        for k in 1..=3u8 {
+            deliver(&peer, from, &[0x52, k], &mut air, t);
+        }
+        assert_eq!(air.stats(t.address).unwrap().downlink_dropped, 1);
+        // Without Safelink every exchange takes the next packet: 2 and 3 (1 was dropped).
+        assert_eq!(
+            up(&mut air, t, ms(1), &[0xFF]).unwrap().as_slice(),
+            &[0x52, 2]
+        );
+        assert_eq!(
+            up(&mut air, t, ms(2), &[0xFF]).unwrap().as_slice(),
+            &[0x52, 3]
+        );
+        // Last heard at 0 ms: still acked at 500 ms, not after.
+        assert!(up(&mut air, t, ms(500), &[0xFF]).is_some());
+        assert_eq!(up(&mut air, t, ms(501), &[0xFF]), None);
+        // Duplicate URIs are refused.
+        let e = air.add(&UdpUri::new("127.0.0.1", port).unwrap());
+        assert!(matches!(e, Err(UdpAirError::Duplicate { .. })), "{e:?}");
+    }
+
+    #[test]
+    fn polls_are_forwarded_only_as_probes() {
+        let (peer, mut air, t) = pair();
+        up(&mut air, t, ms(0), &[0xFF]);
+        let (_, from) = recv(&peer);
+        deliver(&peer, from, &[0xF3], &mut air, t);
+        for k in 1..50 {
+            up(&mut air, t, ms(k), &[0xFF]);
+        }
+        // First probe at 0; the next poll forwarded is the one 100 ms after it, none here.
+        assert_eq!(air.stats(t.address).unwrap().probes, 1);
+        up(&mut air, t, ms(100), &[0xFF]);
+        assert_eq!(air.stats(t.address).unwrap().probes, 2);
+        assert_eq!(recv(&peer).0, vec![0xFF]);
+    }
+
+    #[tokio::test]
+    async fn a_sim_radio_over_the_air_connects_a_safelink() {
+        // The scheduler's view: the radio's exchange and crtp's Safelink against a vehicle
+        // thread that answers every datagram the way cfsim does.
+        let peer = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let port = peer.local_addr().unwrap().port();
+        peer.set_read_timeout(Some(ms(3000))).unwrap();
+        let vehicle = std::thread::spawn(move || {
+            let mut buf = [0u8; 64];
+            let mut echoed = 0;
+            while let Ok((n, from)) = peer.recv_from(&mut buf) {
+                if buf[0] & 0xF3 == 0xF3 {
+                    peer.send_to(&[0xF3], from).unwrap();
+                } else {
+                    // Link echo (port 15 ch 0): answer with the same bytes.
+                    assert_eq!(buf[0], 0xF0, "link bits must be cleared");
+                    peer.send_to(&buf[..n], from).unwrap();
+                    echoed += 1;
+                    if echoed == 1 {
+                        return echoed;
+                    }
+                }
+            }
+            echoed
+        });
+        let mut air = UdpAir::new(UdpAirConfig::default());
+        let t = air.add(&UdpUri::new("127.0.0.1", port).unwrap()).unwrap();
+        let mut radio = SimRadio::new(
+            SimRadioConfig {
+                dongle: UdpAir::dongle(),
+                timing: UdpAir::timing(),
+                ..SimRadioConfig::default()
+            },
+            Box::new(air),
+        );
+        assert!(!radio.info().capabilities.broadcast);
+        let t0 = tokio::time::Instant::now();
+        let now = || crtp::safelink::Timestamp::from_micros(t0.elapsed().as_micros() as u64);
+        let mut link = crtp::safelink::Safelink::new(Default::default(), now());
+        link.send(&[0xF0, 1, 2, 3]).unwrap();
+        let mut echo = None;
+        for _ in 0..2000 {
+            let tx = link.poll_transmit().unwrap();
+            let reply = radio.exchange(t, &tx.bytes).await.unwrap();
+            if let Some(p) = link.handle_ack(now(), &reply.to_link_ack()) {
+                echo = Some(p);
+                break;
+            }
+            tokio::time::sleep(ms(1)).await;
+        }
+        assert_eq!(link.state(), crtp::safelink::LinkState::Connected);
+        assert_eq!(echo.unwrap().as_slice(), &[0xF0, 1, 2, 3]);
+        assert_eq!(vehicle.join().unwrap(), 1);
+    }
+}
