@@ -12,6 +12,11 @@
 //! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame) |
 //! | `[safety]` | `mocap_stale_ms`, `on_stale`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms` |
 //!
+//! A `udp://host:port` Crazyflie (a `cfsim` vehicle) needs no `[[radio]]` and may not name
+//! one: all of them run on the daemon's own `udp` scheduler, next to any radios. With a
+//! `[[mocap]] kind = "sim"` source its poses are cfsim's ground truth, so it needs a log block
+//! with `sim.x`, `sim.y` and `sim.z` (`examples/cfsim.toml`; docs/cfsim.md, "radiod over UDP").
+//!
 //! The structs are in [`schema`]; `examples/sim.toml` and `examples/lab.toml` are annotated
 //! examples, and `radiod --sim 4 --print-config` prints [`Config::sim`] through
 //! [`Config::to_toml`].
@@ -32,7 +37,8 @@
 //! unique; agent numbers are unique and < 16; a Crazyflie's radio exists, fits its URI's
 //! scheme and does not contradict the URI's dongle; no two Crazyflies share a link or a
 //! rigid body; at most 8 per radio; takeoff routines exist, end in one final step and have
-//! positive conditions below the geofence top; rates are 1–1000 Hz; every float is finite
+//! positive conditions below the geofence top; a udp:// Crazyflie names no radio and, under a
+//! sim mocap source, logs `sim.x/y/z`; rates are 1–1000 Hz; every float is finite
 //! and fits an f32; `i_limit ≥ 0`; SGSF K_s and K_i are 4×12; thesis-only features are not
 //! asked of stock firmware; localization has an agent and a free TDMA slot (0–7); log periods
 //! are 1–65535 ms (START_BLOCK_V2, so no 10 ms restriction) with `group.name` variables;

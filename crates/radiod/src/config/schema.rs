@@ -165,7 +165,8 @@ pub struct CrazyflieConfig {
     /// `radio://…`, `sim://n` or `udp://host:port`.
     pub uri: Uri,
     /// The `[[radio]]` that carries it. May be left out when exactly one radio of the right
-    /// kind exists, and for `udp://`.
+    /// kind exists; must be left out for `udp://` (those run on the daemon's `udp`
+    /// scheduler).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub radio: Option<String>,
     /// Agent number in the computation network, 0–15, unique. Required when the computation

@@ -783,3 +783,42 @@ fn frame_presets_agree_with_the_mocap_crate() {
         .collect();
     assert_eq!(ned, vec![1.0, 0.0, 0.0]);
 }
+
+// ---------------------------------------------------------------- udp://
+
+#[test]
+fn cfsim_example_is_four_udp_crazyflies_without_radios() {
+    let c = Config::load(examples_dir().join("cfsim.toml")).unwrap();
+    assert!(c.radios.is_empty());
+    let uris: Vec<String> = c.crazyflies.iter().map(|cf| cf.uri.to_string()).collect();
+    assert_eq!(
+        uris,
+        (0..4)
+            .map(|k| format!("udp://127.0.0.1:{}", 19850 + k))
+            .collect::<Vec<_>>()
+    );
+    assert!(c.crazyflies.iter().all(|cf| cf.radio.is_none()));
+}
+
+#[test]
+fn udp_crazyflies_under_sim_mocap_need_the_truth_log_and_no_radio() {
+    let cf = "[[crazyflie]]\nname = \"u\"\nuri = \"udp://127.0.0.1:19850\"\n";
+    let mocap = "\n[[mocap]]\nkind = \"sim\"\n";
+    // Without a sim mocap source nothing is asked of its log.
+    load(cf).unwrap();
+    let e = err(&format!("{cf}{mocap}"));
+    assert!(
+        e.starts_with("t.toml:1:1: [[crazyflie]] #1 log:") && e.contains("sim.x, sim.y and sim.z"),
+        "{e}"
+    );
+    let partial =
+        "[[crazyflie.log]]\nname = \"t\"\nperiod_ms = 10\nvariables = [\"sim.x\", \"sim.y\"]\n";
+    assert!(err(&format!("{cf}{partial}{mocap}")).contains("sim.z"));
+    let truth = "[[crazyflie.log]]\nname = \"t\"\nperiod_ms = 10\n\
+                 variables = [\"sim.x\", \"sim.y\", \"sim.z\"]\n";
+    load(&format!("{cf}{truth}{mocap}")).unwrap();
+    let e = err(&format!(
+        "[[radio]]\nname = \"r\"\nkind = \"sim\"\n\n{cf}radio = \"r\"\n"
+    ));
+    assert!(e.contains("not reached through a radio"), "{e}");
+}

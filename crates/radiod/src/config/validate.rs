@@ -20,6 +20,10 @@ pub const MAX_TDMA_SLOTS: u8 = 8;
 /// flew with.
 pub const MAX_CRAZYFLIES_PER_RADIO: usize = 8;
 
+/// The log variables a udp:// Crazyflie's poses come from under a sim mocap source
+/// (cfsim's ground truth, ENU).
+pub const UDP_TRUTH_VARIABLES: [&str; 3] = ["sim.x", "sim.y", "sim.z"];
+
 /// One finding.
 pub type Finding = (KeyPath, Problem);
 
@@ -276,6 +280,30 @@ impl Validator {
             for (j, g) in cf.groups.iter().enumerate() {
                 self.name(p.key("groups").index(j), g);
             }
+            self.udp_truth(c, cf, &p);
+        }
+    }
+
+    /// The sim mocap source positions a udp:// Crazyflie from cfsim's ground truth, which
+    /// reaches radiod only as log variables.
+    fn udp_truth(&mut self, c: &Config, cf: &CrazyflieConfig, p: &KeyPath) {
+        if !matches!(cf.uri, Uri::Udp(_)) || !c.mocap.iter().any(|m| m.kind == MocapKind::Sim) {
+            return;
+        }
+        let has_truth = cf.log.iter().any(|b| {
+            UDP_TRUTH_VARIABLES
+                .iter()
+                .all(|v| b.variables.iter().any(|x| x == v))
+        });
+        if !has_truth {
+            self.push(
+                p.key("log"),
+                other(
+                    "with a `kind = \"sim\"` mocap source, a udp:// Crazyflie is positioned from \
+                     cfsim's ground truth: add a log block with sim.x, sim.y and sim.z \
+                     (e.g. period_ms = 10)",
+                ),
+            );
         }
     }
 
