@@ -20,6 +20,18 @@
 //! Crazyflie elsewhere is refused with [`StartError::SimLayout`]. The simulated mocap source
 //! (`kind = "sim"`) reads the world's motion-capture model.
 //!
+//! # Crazyflies over UDP
+//! `udp://host:port` Crazyflies (`cfsim`'s vehicles) need no `[[radio]]`: they all run on one
+//! extra scheduler named [`UDP_RADIO`], over a [`crate::radio::sim::SimRadio`] whose air is a
+//! [`crate::radio::udp::UdpAir`] (one socket per Crazyflie, real time; see that module for how
+//! acks, Safelink and timing are modelled). They mix with simulated or real radios. Positions
+//! go to them unicast, like any other Crazyflie's, so run cfsim with `--no-mocap-feed`: the
+//! vehicles are then positioned only through radiod, as in a lab. Their poses come from a
+//! `[[mocap]] kind = "sim"` source: for a udp:// Crazyflie that is cfsim's ground truth, the
+//! `sim.x`, `sim.y`, `sim.z` log variables (validation asks for a log block with them), with
+//! the yaw from `stateEstimate.yaw` if the block has it (else 0). Without such a source they
+//! have no pose and cannot take off. Crazyflies added at run time cannot be udp:// yet.
+//!
 //! # Invariants
 //! - Every task hangs off one [`CancellationToken`]; [`Daemon::stop`] (or cancelling the token
 //!   given to [`Daemon::start`]) stops them all.
@@ -105,6 +117,8 @@ pub enum StartError {
     },
     #[error("radios of kind sim and real Crazyradios cannot be mixed in one daemon")]
     MixedRadios,
+    #[error("udp:// Crazyflies: {0}")]
+    Udp(String),
     #[error("mocap source {index}: {what}")]
     Mocap { index: usize, what: String },
     #[error(transparent)]
@@ -137,6 +151,7 @@ impl Daemon {
         shutdown: CancellationToken,
     ) -> Result<Daemon, StartError> {
         config.validate()?;
+        check_udp_radio_name(&config)?;
         let config = Arc::new(config);
         let sim_radios = config
             .radios
@@ -152,15 +167,24 @@ impl Daemon {
         }
 
         let mut tasks = Vec::new();
-        let (schedulers, targets, world, sim_slots) = if sim_radios > 0 {
+        let (mut schedulers, mut targets, world, sim_slots) = if sim_radios > 0 {
             start_sim_air(&config, &options, &shutdown, &mut tasks)?
         } else {
             start_real_radios(&config, &options, &shutdown).await?
         };
+        // udp:// Crazyflies: their own scheduler (see `start_udp_air`).
+        let fleet_config = start_udp_air(
+            &config,
+            &options,
+            &shutdown,
+            &mut tasks,
+            &mut schedulers,
+            &mut targets,
+        )?;
 
         let sim_packed = world.is_some();
         let fleet = Fleet::start_with(
-            &config,
+            fleet_config.as_ref().unwrap_or(config.as_ref()),
             &schedulers,
             shutdown.clone(),
             |cf| {
@@ -172,7 +196,10 @@ impl Daemon {
             |sc: &mut SessionConfig| {
                 // One broadcast packet carries three thesis positions: the simulated radios
                 // carry only thesis-firmware vehicles, all on their radio's channel.
-                if sim_packed && sc.cf.position_format == PositionFormat::ThesisUnicast {
+                if sim_packed
+                    && sc.cf.position_format == PositionFormat::ThesisUnicast
+                    && !is_udp(&sc.crazyflie.uri)
+                {
                     sc.cf.position_format = PositionFormat::ThesisPacked;
                 }
             },
@@ -187,6 +214,7 @@ impl Daemon {
         if let Some(w) = &world {
             start_sim_mocap(&config, w, &poses, &shutdown, &mut tasks)?;
         }
+        start_udp_truth_poses(&config, &fleet, &poses, &shutdown, &mut tasks);
         let mut mocap_stats = Vec::new();
         for (index, m) in config.mocap.iter().enumerate() {
             if m.kind == MocapKind::Sim {
@@ -574,4 +602,207 @@ fn start_sim_mocap(
         let _ = task.await;
     }));
     Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Crazyflies over UDP (module docs, "Crazyflies over UDP").
+
+/// The name of the scheduler that carries every `udp://` Crazyflie.
+pub const UDP_RADIO: &str = "udp";
+
+fn is_udp(uri: &crtp::uri::Uri) -> bool {
+    matches!(uri, crtp::uri::Uri::Udp(_))
+}
+
+/// udp:// Crazyflies run on the scheduler [`UDP_RADIO`]: no `[[radio]]` may have its name.
+fn check_udp_radio_name(config: &Config) -> Result<(), StartError> {
+    let udp = config.crazyflies.iter().any(|c| is_udp(&c.uri));
+    if udp && config.radios.iter().any(|r| r.name == UDP_RADIO) {
+        return Err(StartError::Udp(format!(
+            "they run on a scheduler named {UDP_RADIO:?}: rename the [[radio]] of that name"
+        )));
+    }
+    Ok(())
+}
+
+/// Start the UDP scheduler if the config has `udp://` Crazyflies: add it to `schedulers` and
+/// their synthetic targets to `targets`, and return the config the fleet should start from
+/// (the same, with `radio = "udp"` on those Crazyflies so that the fleet finds their scheduler
+/// among several). `None`: no udp:// Crazyflie.
+fn start_udp_air(
+    config: &Config,
+    options: &DaemonOptions,
+    shutdown: &CancellationToken,
+    tasks: &mut Vec<JoinHandle<()>>,
+    schedulers: &mut BTreeMap<String, SchedulerHandle>,
+    targets: &mut BTreeMap<String, Target>,
+) -> Result<Option<Config>, StartError> {
+    use crate::radio::sim::{SimRadio, SimRadioConfig};
+    use crate::radio::udp::{UdpAir, UdpAirConfig};
+    if !config.crazyflies.iter().any(|c| is_udp(&c.uri)) {
+        return Ok(None);
+    }
+    check_udp_radio_name(config)?;
+    if schedulers.contains_key(UDP_RADIO) {
+        return Err(StartError::Udp(format!(
+            "a scheduler named {UDP_RADIO:?} already runs"
+        )));
+    }
+    let mut air = UdpAir::new(UdpAirConfig::default());
+    let mut fleet_config = config.clone();
+    for c in &mut fleet_config.crazyflies {
+        let crtp::uri::Uri::Udp(u) = &c.uri else {
+            continue;
+        };
+        let target = air
+            .add(u)
+            .map_err(|e| StartError::Udp(format!("{}: {e}", c.name)))?;
+        targets.insert(c.name.clone(), target);
+        c.radio = Some(UDP_RADIO.to_owned());
+    }
+    let radio = SimRadio::new(
+        SimRadioConfig {
+            dongle: UdpAir::dongle(),
+            timing: UdpAir::timing(),
+            seed: options.sim.seed,
+            ..SimRadioConfig::default()
+        },
+        Box::new(air),
+    );
+    let (h, join) = crate::scheduler::spawn(radio, options.scheduler, shutdown.child_token());
+    tasks.push(tokio::spawn(async move {
+        let _ = join.await;
+    }));
+    schedulers.insert(UDP_RADIO.to_owned(), h);
+    Ok(Some(fleet_config))
+}
+
+/// With a `kind = "sim"` mocap source, each udp:// Crazyflie's poses are its ground-truth log
+/// block (`sim.x/y/z`, cfsim's ENU, converted to NED; yaw from `stateEstimate.yaw`), one
+/// small task per Crazyflie reading the session's events. A lagging reader loses the oldest
+/// samples (the session's broadcast), which only makes the next pose the freshest.
+fn start_udp_truth_poses(
+    config: &Config,
+    fleet: &Arc<Fleet>,
+    poses: &PoseRouter,
+    shutdown: &CancellationToken,
+    tasks: &mut Vec<JoinHandle<()>>,
+) {
+    use tokio::sync::broadcast::error::RecvError;
+    if !config.mocap.iter().any(|m| m.kind == MocapKind::Sim) {
+        return;
+    }
+    for c in config.crazyflies.iter().filter(|c| is_udp(&c.uri)) {
+        let Ok(h) = fleet.session(&c.name) else {
+            continue;
+        };
+        let mut events = h.subscribe();
+        let body = c.rigid_body().to_owned();
+        let router = poses.clone();
+        let token = shutdown.child_token();
+        tasks.push(tokio::spawn(async move {
+            loop {
+                let e = tokio::select! {
+                    _ = token.cancelled() => break,
+                    e = events.recv() => e,
+                };
+                match e {
+                    Ok(crate::fleet::CfEvent::Log { at, values, .. }) => {
+                        let age = h.scheduler().now().saturating_sub(at);
+                        if let Some(p) = truth_pose(&body, &values, age) {
+                            router.route(std::slice::from_ref(&p));
+                        }
+                    }
+                    Ok(_) | Err(RecvError::Lagged(_)) => {}
+                    Err(RecvError::Closed) => break,
+                }
+            }
+        }));
+    }
+}
+
+/// A pose from one log sample with `sim.x`, `sim.y`, `sim.z` (ENU metres), if it has them.
+fn truth_pose(body: &str, values: &[(String, f64)], age: Duration) -> Option<BodyPose> {
+    let get = |n: &str| values.iter().find(|(k, _)| k == n).map(|(_, v)| *v);
+    let (x, y, z) = (get("sim.x")?, get("sim.y")?, get("sim.z")?);
+    // ENU degrees to NED radians: yaw negated.
+    let yaw = get("stateEstimate.yaw").map_or(0.0, |d| -d.to_radians());
+    let half = yaw / 2.0;
+    Some(BodyPose {
+        body: body.to_owned(),
+        position_ned_m: [x as f32, -y as f32, -z as f32],
+        quaternion: [0.0, 0.0, half.sin() as f32, half.cos() as f32],
+        yaw_rad: yaw as f32,
+        age,
+    })
+}
+
+#[cfg(test)]
+mod udp_tests {
+    use super::*;
+
+    fn sample(vals: &[(&str, f64)]) -> Vec<(String, f64)> {
+        vals.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
+    }
+
+    #[test]
+    fn truth_pose_is_enu_to_ned_with_the_estimated_yaw() {
+        let v = sample(&[
+            ("sim.x", 1.0),
+            ("sim.y", 2.0),
+            ("sim.z", 0.5),
+            ("stateEstimate.yaw", 90.0),
+        ]);
+        let p = truth_pose("cf1", &v, Duration::from_millis(3)).unwrap();
+        assert_eq!(p.body, "cf1");
+        assert_eq!(p.position_ned_m, [1.0, -2.0, -0.5]);
+        assert!((p.yaw_rad + std::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        let [_, _, qz, qw] = p.quaternion;
+        assert!((qz + 0.5f32.sqrt()).abs() < 1e-6 && (qw - 0.5f32.sqrt()).abs() < 1e-6);
+        assert_eq!(p.age, Duration::from_millis(3));
+        // No yaw in the block: 0. A block without the truth: no pose.
+        let v = sample(&[("sim.x", 0.0), ("sim.y", 0.0), ("sim.z", 0.0)]);
+        assert_eq!(truth_pose("cf1", &v, Duration::ZERO).unwrap().yaw_rad, 0.0);
+        assert!(truth_pose("cf1", &sample(&[("pm.vbat", 4.0)]), Duration::ZERO).is_none());
+    }
+
+    #[tokio::test]
+    async fn udp_crazyflies_get_their_own_scheduler_and_a_udp_radio_name_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Config::sim(1);
+        c.daemon.recording_dir = dir.path().join("rec");
+        c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+        let mut u = c.crazyflies[0].clone();
+        u.name = "u1".to_owned();
+        u.uri = "udp://127.0.0.1:9".parse().unwrap();
+        u.radio = None;
+        u.agent = None;
+        u.rigid_body = None;
+        u.computation = Default::default();
+        u.log.push(crate::config::LogBlock {
+            name: "truth".to_owned(),
+            period_ms: 10,
+            variables: vec!["sim.x".into(), "sim.y".into(), "sim.z".into()],
+        });
+        c.crazyflies.push(u);
+        c.network = Default::default();
+        c.validate().unwrap();
+        let shutdown = CancellationToken::new();
+        let d = Daemon::start(c.clone(), DaemonOptions::default(), shutdown.clone())
+            .await
+            .unwrap();
+        let names: Vec<_> = d.schedulers().keys().cloned().collect();
+        assert_eq!(names, vec!["sim0".to_owned(), UDP_RADIO.to_owned()]);
+        assert!(d.fleet().failed().is_empty(), "{:?}", d.fleet().failed());
+        assert_eq!(d.fleet().sessions().len(), 2);
+        // The config the daemon reports is the one it was given.
+        assert_eq!(d.config().crazyflies[1].radio, None);
+        d.stop().await;
+        c.radios[0].name = UDP_RADIO.to_owned();
+        c.crazyflies[0].radio = Some(UDP_RADIO.to_owned());
+        let e = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+            .await
+            .unwrap_err();
+        assert!(matches!(e, StartError::Udp(_)), "{e}");
+    }
 }
