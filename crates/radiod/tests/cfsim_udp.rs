@@ -1,0 +1,278 @@
+//! radiod's fleet through the real `cfsim` binary over UDP, in real time: startup, takeoff by
+//! the table-driven routine (table 4.1), hover, go-to and landing, for four Crazyflies on
+//! `examples/cfsim.toml`.
+//!
+//! cfsim is a binary of crate `sim`, so Cargo gives this test no `CARGO_BIN_EXE_cfsim`: the
+//! test builds it with the Cargo that builds the test, into the same target directory and
+//! profile, and runs it from there. A guard kills it however the test ends.
+//!
+//! What the test can see of the vehicles is what radiod sees: each session's pose, which for
+//! a udp:// Crazyflie is cfsim's ground truth from the `sim.*` log variables.
+
+#![cfg(feature = "sim")]
+
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use radiod::config::Config;
+use radiod::daemon::{Daemon, DaemonOptions, UDP_RADIO};
+use radiod::fleet::{SessionHandle, SessionState};
+use tokio_util::sync::CancellationToken;
+
+/// Kills cfsim when dropped, whether the test passed, failed or panicked.
+struct KillOnDrop(Child);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// `target/<profile>` of this test binary (`target/<profile>/deps/cfsim_udp-…`).
+fn profile_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps")
+        .to_path_buf()
+}
+
+/// Build cfsim with the same Cargo, target directory and profile as this test.
+fn build_cfsim() -> PathBuf {
+    let dir = profile_dir();
+    let profile = match dir.file_name().and_then(|n| n.to_str()) {
+        Some("debug") => "dev".to_owned(),
+        Some(p) => p.to_owned(),
+        None => panic!("no profile directory in {}", dir.display()),
+    };
+    let target_dir = dir.parent().expect("target directory");
+    let status = Command::new(env!("CARGO"))
+        .args([
+            "build",
+            "--quiet",
+            "-p",
+            "sim",
+            "--bin",
+            "cfsim",
+            "--profile",
+        ])
+        .arg(&profile)
+        .arg("--target-dir")
+        .arg(target_dir)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .status()
+        .expect("running cargo build for cfsim");
+    assert!(status.success(), "cargo build -p sim --bin cfsim failed");
+    let exe = dir.join(format!("cfsim{}", std::env::consts::EXE_SUFFIX));
+    assert!(exe.exists(), "cfsim was not built at {}", exe.display());
+    exe
+}
+
+/// A base port with `n` free UDP ports from it on 127.0.0.1 (free when checked: another
+/// process could still take one, which would show as a bind error from cfsim).
+fn free_base_port(n: u16) -> u16 {
+    for _ in 0..100 {
+        let probe = UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let base = probe.local_addr().expect("addr").port();
+        drop(probe);
+        if base.checked_add(n).is_none() {
+            continue;
+        }
+        let all: Vec<_> = (0..n)
+            .map(|k| UdpSocket::bind(("127.0.0.1", base + k)))
+            .collect();
+        if all.iter().all(Result::is_ok) {
+            return base;
+        }
+    }
+    panic!("no {n} consecutive free UDP ports");
+}
+
+/// `examples/cfsim.toml` with the vehicles on `base..base+3` and the files in `dir`.
+fn config(base: u16, dir: &Path) -> Config {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples/cfsim.toml");
+    let mut text = std::fs::read_to_string(&path).expect("examples/cfsim.toml");
+    for k in 0..4u16 {
+        text = text.replace(
+            &format!("udp://127.0.0.1:{}", 19850 + k),
+            &format!("udp://127.0.0.1:{}", base + k),
+        );
+    }
+    let mut c = Config::from_str_with_origin(&text, "examples/cfsim.toml").expect("valid config");
+    c.daemon.recording_dir = dir.join("rec");
+    c.daemon.toc_cache_dir = Some(dir.join("toc"));
+    c
+}
+
+/// The session's latest pose (NED, metres): cfsim's ground truth.
+fn pose(h: &SessionHandle) -> [f32; 3] {
+    let p = h.status().borrow().pose.expect("a pose");
+    [p.x, p.y, p.z]
+}
+
+fn dist(a: [f32; 3], b: [f32; 3]) -> f32 {
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f32>()
+        .sqrt()
+}
+
+async fn all_reach(d: &Daemon, want: SessionState, within: Duration) {
+    let r = tokio::time::timeout(within, async {
+        for (_, h) in d.fleet().sessions() {
+            h.wait_for(|s| s == want || s == SessionState::Emergency)
+                .await;
+        }
+    })
+    .await;
+    let states: Vec<_> = d
+        .fleet()
+        .sessions()
+        .into_iter()
+        .map(|(n, h)| (n, h.state()))
+        .collect();
+    assert!(r.is_ok(), "not all {want:?} within {within:?}: {states:?}");
+    assert!(states.iter().all(|(_, s)| *s == want), "{states:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
+    let exe = build_cfsim();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let base = free_base_port(4);
+    let _cfsim = KillOnDrop(
+        Command::new(&exe)
+            .args([
+                "--count",
+                "4",
+                "--seed",
+                "3",
+                "--no-mocap-feed",
+                "--base-port",
+            ])
+            .arg(base.to_string())
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("starting cfsim"),
+    );
+
+    let shutdown = CancellationToken::new();
+    let d = Daemon::start(
+        config(base, dir.path()),
+        DaemonOptions {
+            record: true,
+            ..DaemonOptions::default()
+        },
+        shutdown.clone(),
+    )
+    .await
+    .expect("daemon starts");
+    assert_eq!(
+        d.schedulers().keys().collect::<Vec<_>>(),
+        vec![UDP_RADIO],
+        "udp:// Crazyflies need no [[radio]]"
+    );
+    let states = d.wait_started(Duration::from_secs(20)).await;
+    assert!(
+        states.values().all(|s| *s == SessionState::Ready),
+        "{states:?}"
+    );
+    let sessions = d.fleet().sessions();
+    assert_eq!(sessions.len(), 4);
+
+    // Poses arrive from cfsim's truth log: on the floor, on cfsim's 0.5 m grid.
+    let fresh = tokio::time::timeout(Duration::from_secs(5), async {
+        loop {
+            if sessions
+                .iter()
+                .all(|(_, h)| h.status().borrow().pose.is_some())
+            {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    assert!(fresh.is_ok(), "no poses from the truth log block");
+    let starts: Vec<[f32; 3]> = sessions.iter().map(|(_, h)| pose(h)).collect();
+    for (k, s) in starts.iter().enumerate() {
+        assert!(s[2].abs() < 0.05, "cf{} starts at {s:?}", k + 1);
+    }
+    for (a, sa) in starts.iter().enumerate() {
+        for sb in starts.iter().skip(a + 1) {
+            assert!(
+                dist(*sa, *sb) > 0.3,
+                "{sa:?} and {sb:?}: not distinct vehicles"
+            );
+        }
+    }
+
+    // Takeoff by table 4.1: the sessions step through it on the poses.
+    for (_, h) in &sessions {
+        h.takeoff().await.expect("takeoff");
+    }
+    all_reach(&d, SessionState::Flying, Duration::from_secs(10)).await;
+    // Hover: table 4.1's final 50000 is above this profile's hover thrust, so the vehicles
+    // overshoot before the z integrator settles them.
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    for ((name, h), s) in sessions.iter().zip(&starts) {
+        let p = pose(h);
+        let climbed = s[2] - p[2];
+        assert!(climbed > 0.3, "{name} climbed only {climbed:.2} m: {p:?}");
+        assert!(
+            dist([p[0], p[1], 0.0], [s[0], s[1], 0.0]) < 0.2,
+            "{name} drifted: {p:?} from {s:?}"
+        );
+        assert_eq!(h.state(), SessionState::Flying, "{name}");
+    }
+
+    // Go-to: each 0.5 m forward of its setpoint.
+    let mut goals = Vec::new();
+    for (name, h) in &sessions {
+        let sp = h.status().borrow().setpoint.expect("a setpoint").pos_m;
+        let goal = [sp[0] + 0.5, sp[1], sp[2]];
+        h.go_to(goal, 0.0).await.expect("go-to");
+        goals.push((name.clone(), h.clone(), goal));
+    }
+    tokio::time::sleep(Duration::from_secs(8)).await;
+    for (name, h, g) in &goals {
+        let p = pose(h);
+        let err = dist(p, *g);
+        eprintln!("{name}: go-to error {err:.3} m at {p:?}, goal {g:?}");
+        assert!(err < 0.12, "{name} is {err:.3} m from its go-to goal");
+    }
+
+    for (_, h) in &sessions {
+        h.land().await.expect("land");
+    }
+    all_reach(&d, SessionState::Landed, Duration::from_secs(20)).await;
+    for (name, h) in &sessions {
+        let p = pose(h);
+        assert!(p[2] > -0.1, "{name} not down: {p:?}");
+        let health = h.status().borrow().health;
+        assert!(health.link_up, "{name}: {health:?}");
+    }
+
+    let stats = d.schedulers()[UDP_RADIO].stats_now().await.expect("stats");
+    for (id, cf) in &stats.cfs {
+        assert!(cf.positions_sent > 500, "{id:?}: {cf:?}");
+    }
+    let info = d.stop().await.expect("a recording");
+    assert!(info.stats.finished, "{:?}", info.stats);
+    for t in [
+        "/cf/cf1/pose",
+        "/cf/cf4/state",
+        "/cf/cf2/log",
+        "/cf/cf3/setpoint",
+    ] {
+        assert!(
+            info.stats.messages.get(t).copied().unwrap_or(0) > 0,
+            "no {t} in {:?}",
+            info.stats.messages
+        );
+    }
+}
