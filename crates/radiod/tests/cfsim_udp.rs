@@ -276,3 +276,47 @@ async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
         );
     }
 }
+
+/// No cfsim on the port: the Crazyflie never connects (Lost after the connect timeout); cfsim
+/// starts: it connects and starts up; cfsim dies: the link is lost again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cfsim_that_is_not_running_or_stops_is_a_lost_link() {
+    let exe = build_cfsim();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let base = free_base_port(1);
+    let mut c = config(base, dir.path());
+    c.crazyflies.truncate(1);
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .expect("daemon starts");
+    let h = d.session("cf1").expect("cf1");
+    let within = |s: Duration, want: SessionState| {
+        let h = h.clone();
+        async move {
+            let r = tokio::time::timeout(s, h.wait_for(|x| x == want)).await;
+            assert!(r.is_ok(), "not {want:?} within {s:?}: {:?}", h.state());
+        }
+    };
+    within(Duration::from_secs(10), SessionState::Lost).await;
+    assert_eq!(
+        h.status().borrow().init_attempts,
+        0,
+        "nobody there to start up"
+    );
+
+    let cfsim = KillOnDrop(
+        Command::new(&exe)
+            .args(["--count", "1", "--no-mocap-feed", "--base-port"])
+            .arg(base.to_string())
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("starting cfsim"),
+    );
+    within(Duration::from_secs(20), SessionState::Ready).await;
+    assert!(h.status().borrow().health.link_up);
+
+    drop(cfsim);
+    within(Duration::from_secs(10), SessionState::Lost).await;
+    assert!(!h.status().borrow().health.link_up);
+    d.stop().await;
+}
