@@ -29,8 +29,10 @@
 //! vehicles are then positioned only through radiod, as in a lab. Their poses come from a
 //! `[[mocap]] kind = "sim"` source: for a udp:// Crazyflie that is cfsim's ground truth, the
 //! `sim.x`, `sim.y`, `sim.z` log variables (validation asks for a log block with them), with
-//! the yaw from `stateEstimate.yaw` if the block has it (else 0). Without such a source they
-//! have no pose and cannot take off. Crazyflies added at run time cannot be udp:// yet.
+//! the yaw from `stateEstimate.yaw` if the block has it (else 0). A `natnet` or `vrpn` source
+//! reading cfsim's `--natnet`/`--vrpn` streams works too (bodies `cf1`..`cfN`, matched by
+//! `rigid_body`), with the sim's mocap noise and latency. Without any source they have no
+//! pose and cannot take off. Crazyflies added at run time cannot be udp:// yet.
 //!
 //! # Invariants
 //! - Every task hangs off one [`CancellationToken`]; [`Daemon::stop`] (or cancelling the token
@@ -709,7 +711,9 @@ fn start_udp_truth_poses(
                 match e {
                     Ok(crate::fleet::CfEvent::Log { at, values, .. }) => {
                         let age = h.scheduler().now().saturating_sub(at);
-                        if let Some(p) = truth_pose(&body, &values, age) {
+                        let now = tokio::time::Instant::now();
+                        let captured = now.checked_sub(age).unwrap_or(now);
+                        if let Some(p) = truth_pose(&body, &values, captured) {
                             router.route(std::slice::from_ref(&p));
                         }
                     }
@@ -722,7 +726,12 @@ fn start_udp_truth_poses(
 }
 
 /// A pose from one log sample with `sim.x`, `sim.y`, `sim.z` (ENU metres), if it has them.
-fn truth_pose(body: &str, values: &[(String, f64)], age: Duration) -> Option<BodyPose> {
+/// `captured`: when the sample arrived (the transport from cfsim is the only latency).
+fn truth_pose(
+    body: &str,
+    values: &[(String, f64)],
+    captured: tokio::time::Instant,
+) -> Option<BodyPose> {
     let get = |n: &str| values.iter().find(|(k, _)| k == n).map(|(_, v)| *v);
     let (x, y, z) = (get("sim.x")?, get("sim.y")?, get("sim.z")?);
     // ENU degrees to NED radians: yaw negated.
@@ -733,7 +742,7 @@ fn truth_pose(body: &str, values: &[(String, f64)], age: Duration) -> Option<Bod
         position_ned_m: [x as f32, -y as f32, -z as f32],
         quaternion: [0.0, 0.0, half.sin() as f32, half.cos() as f32],
         yaw_rad: yaw as f32,
-        age,
+        captured,
     })
 }
 
@@ -753,17 +762,18 @@ mod udp_tests {
             ("sim.z", 0.5),
             ("stateEstimate.yaw", 90.0),
         ]);
-        let p = truth_pose("cf1", &v, Duration::from_millis(3)).unwrap();
+        let t = tokio::time::Instant::now();
+        let p = truth_pose("cf1", &v, t).unwrap();
         assert_eq!(p.body, "cf1");
         assert_eq!(p.position_ned_m, [1.0, -2.0, -0.5]);
         assert!((p.yaw_rad + std::f32::consts::FRAC_PI_2).abs() < 1e-6);
         let [_, _, qz, qw] = p.quaternion;
         assert!((qz + 0.5f32.sqrt()).abs() < 1e-6 && (qw - 0.5f32.sqrt()).abs() < 1e-6);
-        assert_eq!(p.age, Duration::from_millis(3));
+        assert_eq!(p.captured, t);
         // No yaw in the block: 0. A block without the truth: no pose.
         let v = sample(&[("sim.x", 0.0), ("sim.y", 0.0), ("sim.z", 0.0)]);
-        assert_eq!(truth_pose("cf1", &v, Duration::ZERO).unwrap().yaw_rad, 0.0);
-        assert!(truth_pose("cf1", &sample(&[("pm.vbat", 4.0)]), Duration::ZERO).is_none());
+        assert_eq!(truth_pose("cf1", &v, t).unwrap().yaw_rad, 0.0);
+        assert!(truth_pose("cf1", &sample(&[("pm.vbat", 4.0)]), t).is_none());
     }
 
     #[tokio::test]
