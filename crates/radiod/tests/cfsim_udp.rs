@@ -121,6 +121,22 @@ fn dist(a: [f32; 3], b: [f32; 3]) -> f32 {
         .sqrt()
 }
 
+/// Poll `ok` every 20 ms until it holds; fail after `within` (cfsim under load runs slower
+/// than real time, so the test waits for what it wants to see instead of a fixed time).
+async fn wait_until(within: Duration, what: &str, mut ok: impl FnMut() -> bool) {
+    let r = tokio::time::timeout(within, async {
+        while !ok() {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    })
+    .await;
+    assert!(r.is_ok(), "{what}: not within {within:?}");
+}
+
+/// The two tests run one at a time: each is a real-time flight against its own cfsim, and
+/// two at once on a small machine slow both simulations down.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 async fn all_reach(d: &Daemon, want: SessionState, within: Duration) {
     let r = tokio::time::timeout(within, async {
         for (_, h) in d.fleet().sessions() {
@@ -141,6 +157,7 @@ async fn all_reach(d: &Daemon, want: SessionState, within: Duration) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
+    let _serial = SERIAL.lock().await;
     let exe = build_cfsim();
     let dir = tempfile::tempdir().expect("tempdir");
     let base = free_base_port(4);
@@ -216,13 +233,21 @@ async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
         h.takeoff().await.expect("takeoff");
     }
     all_reach(&d, SessionState::Flying, Duration::from_secs(10)).await;
+    let climbed = |h: &SessionHandle, s: &[f32; 3]| s[2] - pose(h)[2];
+    wait_until(Duration::from_secs(15), "all 0.3 m up", || {
+        sessions
+            .iter()
+            .zip(&starts)
+            .all(|((_, h), s)| climbed(h, s) > 0.3)
+    })
+    .await;
     // Hover: table 4.1's final 50000 is above this profile's hover thrust, so the vehicles
-    // overshoot before the z integrator settles them.
-    tokio::time::sleep(Duration::from_secs(6)).await;
+    // overshoot before the z integrator settles them; they stay up and over their start.
+    tokio::time::sleep(Duration::from_secs(3)).await;
     for ((name, h), s) in sessions.iter().zip(&starts) {
         let p = pose(h);
-        let climbed = s[2] - p[2];
-        assert!(climbed > 0.3, "{name} climbed only {climbed:.2} m: {p:?}");
+        let up = climbed(h, s);
+        assert!(up > 0.3, "{name} is only {up:.2} m up: {p:?}");
         assert!(
             dist([p[0], p[1], 0.0], [s[0], s[1], 0.0]) < 0.2,
             "{name} drifted: {p:?} from {s:?}"
@@ -238,7 +263,13 @@ async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
         h.go_to(goal, 0.0).await.expect("go-to");
         goals.push((name.clone(), h.clone(), goal));
     }
-    tokio::time::sleep(Duration::from_secs(8)).await;
+    let err = |h: &SessionHandle, g: &[f32; 3]| dist(pose(h), *g);
+    wait_until(Duration::from_secs(20), "all at their go-to goals", || {
+        goals.iter().all(|(_, h, g)| err(h, g) < 0.1)
+    })
+    .await;
+    // And they stay there.
+    tokio::time::sleep(Duration::from_secs(1)).await;
     for (name, h, g) in &goals {
         let p = pose(h);
         let err = dist(p, *g);
@@ -281,6 +312,7 @@ async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
 /// starts: it connects and starts up; cfsim dies: the link is lost again.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cfsim_that_is_not_running_or_stops_is_a_lost_link() {
+    let _serial = SERIAL.lock().await;
     let exe = build_cfsim();
     let dir = tempfile::tempdir().expect("tempdir");
     let base = free_base_port(1);
