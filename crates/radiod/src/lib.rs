@@ -36,6 +36,7 @@
 pub mod config;
 pub mod fleet;
 pub mod mocap;
+pub mod network;
 pub mod radio;
 pub mod record;
 pub mod scheduler;
