@@ -80,6 +80,8 @@
 //! - Names: agents are the config's agent numbers (`u8`, `0..16` for localization);
 //!   mapping Crazyflie names to them is the gRPC layer's business.
 
+#[cfg(feature = "sim")]
+pub mod localization;
 mod stats;
 mod task;
 

@@ -1,0 +1,160 @@
+//! The thesis's localization experiment (chapter 8.5) in virtual time, written out as CSVs for
+//! `scripts/plot-localization.py` and the tables of `docs/localization.md`.
+//!
+//! ```text
+//! cargo run -p radiod --example localization -- target/localization
+//! python3 scripts/plot-localization.py target/localization docs/img
+//! ```
+//!
+//! Each scenario writes `<dir>/<name>.csv` (one row per agent per 10 ms: `t_s, agent, x_hat,
+//! y_hat, z_hat, range, x, y, z, error`, NED metres) and one line of `<dir>/summary.csv`.
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use radiod::network::localization::{run, ExperimentConfig, ExperimentResult, Flight};
+use radiod::network::{PartitionSpec, Topology};
+
+fn secs(s: u64) -> Duration {
+    Duration::from_secs(s)
+}
+
+fn scenarios() -> Vec<(&'static str, ExperimentConfig)> {
+    let exact = ExperimentConfig::static_exact(secs(20));
+    let biased = {
+        let mut c = exact.clone();
+        c.uwb.bias_m = 0.3;
+        c.uwb.noise_std_m = 0.1;
+        c
+    };
+    let unbiased_noisy = {
+        let mut c = biased.clone();
+        c.uwb.bias_m = 0.0;
+        c
+    };
+    let flight = |mut c: ExperimentConfig| {
+        c.duration = secs(30);
+        c.flight = Some(Flight {
+            height_m: 1.0,
+            settle: secs(5),
+            climber: 0,
+            climb_at: secs(10),
+            climb_m: 0.5,
+        });
+        c
+    };
+    let topo = |t: Topology| {
+        let mut c = exact.clone();
+        c.topology = t;
+        c
+    };
+    let lossy = {
+        let mut c = exact.clone();
+        c.link = Some(netemu::LinkModel {
+            delay: Duration::from_millis(50),
+            loss: netemu::Loss::Bernoulli(0.1),
+            ..netemu::LinkModel::default()
+        });
+        c
+    };
+    let partition = {
+        let mut c = exact.clone();
+        c.partition = Some(PartitionSpec {
+            agents: [0, 1].into(),
+            start_after: secs(2),
+            duration: secs(4),
+        });
+        c
+    };
+    vec![
+        ("static-exact", exact.clone()),
+        ("static-bias", biased.clone()),
+        ("static-nobias", unbiased_noisy.clone()),
+        ("flight-exact", flight(exact.clone())),
+        ("flight-bias", flight(biased)),
+        ("flight-nobias", flight(unbiased_noisy)),
+        ("topology-ring", topo(Topology::Ring)),
+        ("topology-line", topo(Topology::Line)),
+        ("topology-star", topo(Topology::Star { hub: None })),
+        ("topology-complete", topo(Topology::Complete)),
+        ("link-50ms-10pct", lossy),
+        ("partition-heals", partition),
+    ]
+}
+
+fn opt_s(d: Option<Duration>) -> String {
+    d.map_or_else(|| "never".to_owned(), |d| format!("{:.2}", d.as_secs_f64()))
+}
+
+fn write_run(dir: &std::path::Path, name: &str, r: &ExperimentResult) -> std::io::Result<()> {
+    let mut out = String::from("t_s,agent,x_hat,y_hat,z_hat,range,x,y,z,error\n");
+    for s in &r.samples {
+        let e = s
+            .estimate_ned_m
+            .iter()
+            .zip(r.target_ned_m)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f64>()
+            .sqrt();
+        let [xh, yh, zh] = s.estimate_ned_m;
+        let [x, y, z] = s.position_ned_m;
+        let _ = writeln!(
+            out,
+            "{:.3},{},{xh:.5},{yh:.5},{zh:.5},{:.5},{x:.5},{y:.5},{z:.5},{e:.5}",
+            s.t.as_secs_f64(),
+            s.agent,
+            s.range_m
+        );
+    }
+    std::fs::write(dir.join(format!("{name}.csv")), out)
+}
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let dir = PathBuf::from(
+        std::env::args()
+            .nth(1)
+            .unwrap_or_else(|| "target/localization".to_owned()),
+    );
+    std::fs::create_dir_all(&dir)?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .start_paused(true)
+        .build()?;
+    let mut summary = std::fs::File::create(dir.join("summary.csv"))?;
+    writeln!(
+        summary,
+        "scenario,range_bias_m,range_noise_m,time_to_2cm_s,time_to_10cm_s,consensus_2cm_s,consensus_10cm_s,final_error_worst_m,final_error_mean_m,delivered,dropped_loss,dropped_partition,p99_added_latency_ms"
+    )?;
+    for (name, cfg) in scenarios() {
+        let r = rt.block_on(run(&cfg))?;
+        write_run(&dir, name, &r)?;
+        let mean = r.final_error_m.values().sum::<f64>() / r.final_error_m.len().max(1) as f64;
+        let sum = |f: fn(&radiod::network::EdgeReport) -> u64| -> u64 {
+            r.network.edges.iter().map(f).sum()
+        };
+        let p99 = r
+            .network
+            .added_latency
+            .p99()
+            .map_or(0.0, |d| d.as_secs_f64() * 1e3);
+        let line = format!(
+            "{name},{:.2},{:.2},{},{},{},{},{:.4},{:.4},{},{},{},{p99:.2}",
+            cfg.uwb.bias_m,
+            cfg.uwb.noise_std_m,
+            opt_s(r.time_to_target_within(cfg.agents, 0.02)),
+            opt_s(r.time_to_target_within(cfg.agents, 0.10)),
+            opt_s(r.time_to_consensus_within(cfg.agents, 0.02)),
+            opt_s(r.time_to_consensus_within(cfg.agents, 0.10)),
+            r.worst_final_error_m(),
+            mean,
+            sum(|e| e.delivered),
+            sum(|e| e.dropped_loss),
+            sum(|e| e.dropped_partition),
+        );
+        println!("{line}");
+        writeln!(summary, "{line}")?;
+    }
+    Ok(())
+}
