@@ -108,6 +108,8 @@ pub enum StartError {
     Mocap { index: usize, what: String },
     #[error(transparent)]
     Recording(#[from] RecordingError),
+    #[error("the computation network: {0}")]
+    Network(#[from] crate::network::NetworkError),
 }
 
 /// The running daemon.
@@ -118,6 +120,7 @@ pub struct Daemon {
     schedulers: BTreeMap<String, SchedulerHandle>,
     recording: Recording,
     poses: PoseRouter,
+    network: crate::network::NetworkHandle,
     world: Option<crate::sim_fleet::SharedWorld>,
     /// `sim://k` → (radio name, target), for Crazyflies added at run time.
     sim_slots: BTreeMap<u32, (String, Target)>,
@@ -194,9 +197,11 @@ impl Daemon {
             }
         }
         tasks.extend(recording::spawn_pump(&fleet, &recording, &shutdown));
-        // NETWORK HOOK (netemu, issue 6): computation packets arrive on each session's event
-        // bus as `CfEvent::Computation` (`SessionHandle::subscribe`); the network task goes
-        // here, and Crazyflies added at run time (`add_cf`) must be given to it as well.
+        // The computation network (netemu, issue 6): each session's `CfEvent::Computation`
+        // goes to the router, deliveries to the receivers' schedulers (crate::network).
+        let (network, net_tasks) =
+            crate::network::daemon::start(&config, &fleet, &recording, None, &shutdown)?;
+        tasks.extend(net_tasks);
 
         Ok(Daemon {
             config,
@@ -204,6 +209,7 @@ impl Daemon {
             schedulers,
             recording,
             poses,
+            network,
             world,
             sim_slots,
             tasks: std::sync::Mutex::new(tasks),
@@ -277,6 +283,7 @@ impl Daemon {
         let mut cf = cf;
         cf.radio = Some(radio);
         let name = cf.name.clone();
+        let agent = cf.agent;
         let h = self
             .fleet
             .add(&self.config, cf, scheduler, target, |sc| {
@@ -288,13 +295,26 @@ impl Daemon {
         // Runs until the session ends.
         let _pump =
             recording::spawn_pump_for(name, &h, self.recording.clone(), self.shutdown.clone());
+        if let Some(agent) = agent {
+            let route = crate::network::daemon::route(&h);
+            if let Err(e) = self.network.set_agent(agent, route).await {
+                tracing::error!(cf = %h.name(), %e, "not added to the computation network");
+            }
+            let _pump = crate::network::daemon::attach(&self.network, agent, &h, &self.shutdown);
+        }
         Ok(h)
     }
 
     /// Remove a Crazyflie: emergency-stops nothing; an airborne one should be landed first
     /// (the API refuses to remove an airborne Crazyflie).
     pub async fn remove_cf(&self, name: &str) -> Result<(), SessionError> {
-        self.fleet.remove(name).await
+        let agent = self.fleet.crazyflie_config(name).ok().and_then(|c| c.agent);
+        self.fleet.remove(name).await?;
+        if let Some(agent) = agent {
+            // Its copies are counted as unreachable from now on; its edges stay.
+            let _ = self.network.remove_agent(agent).await;
+        }
+        Ok(())
     }
 
     /// The radio that already carries a Crazyflie on `target`'s channel and rate, else the only
@@ -329,6 +349,11 @@ impl Daemon {
 
     pub fn poses(&self) -> &PoseRouter {
         &self.poses
+    }
+
+    /// The computation network (graph, link models, statistics, live trace).
+    pub fn network(&self) -> &crate::network::NetworkHandle {
+        &self.network
     }
 
     /// The simulated world, when the radios are simulated (tests inspect the truth here).

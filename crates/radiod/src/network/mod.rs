@@ -80,6 +80,7 @@
 //! - Names: agents are the config's agent numbers (`u8`, `0..16` for localization);
 //!   mapping Crazyflie names to them is the gRPC layer's business.
 
+pub mod daemon;
 #[cfg(feature = "sim")]
 pub mod localization;
 mod stats;
