@@ -39,10 +39,11 @@ use std::time::Duration;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
-pub use self::pose::{BodyPose, PoseRouter};
+pub use self::pose::{PoseRouter, PoseStats};
 pub use self::recording::{Recording, RecordingError, RecordingInfo};
 use crate::config::{Config, CrazyflieConfig, MocapKind, RadioKind};
 use crate::fleet::{Fleet, SessionConfig, SessionError, SessionState};
+use crate::mocap::BodyPose;
 use crate::radio::Target;
 use crate::scheduler::{PositionFormat, SchedulerConfig, SchedulerHandle};
 
@@ -122,6 +123,8 @@ pub struct Daemon {
     poses: PoseRouter,
     network: crate::network::NetworkHandle,
     world: Option<crate::sim_fleet::SharedWorld>,
+    /// One per network mocap source (NatNet, VRPN), in config order.
+    mocap_stats: Vec<tokio::sync::watch::Receiver<crate::mocap::MocapStats>>,
     /// `sim://k` → (radio name, target), for Crazyflies added at run time.
     sim_slots: BTreeMap<u32, (String, Target)>,
     tasks: std::sync::Mutex<Vec<JoinHandle<()>>>,
@@ -187,14 +190,24 @@ impl Daemon {
         if let Some(w) = &world {
             start_sim_mocap(&config, w, &poses, &shutdown, &mut tasks)?;
         }
+        let mut mocap_stats = Vec::new();
         for (index, m) in config.mocap.iter().enumerate() {
-            if m.kind != MocapKind::Sim {
-                tracing::warn!(
-                    index,
-                    kind = ?m.kind,
-                    "this build has no client for this mocap kind yet; its poses will not arrive"
-                );
+            if m.kind == MocapKind::Sim {
+                continue;
             }
+            let sink: Arc<dyn crate::mocap::PoseSink> = Arc::new(poses.clone());
+            let source =
+                crate::mocap::spawn_source(m, sink, shutdown.child_token()).map_err(|e| {
+                    StartError::Mocap {
+                        index,
+                        what: e.to_string(),
+                    }
+                })?;
+            mocap_stats.push(source.stats.clone());
+            let task = source.task;
+            tasks.push(tokio::spawn(async move {
+                let _ = task.await;
+            }));
         }
         tasks.extend(recording::spawn_pump(&fleet, &recording, &shutdown));
         // The computation network (netemu, issue 6): each session's `CfEvent::Computation`
@@ -211,6 +224,7 @@ impl Daemon {
             poses,
             network,
             world,
+            mocap_stats,
             sim_slots,
             tasks: std::sync::Mutex::new(tasks),
             shutdown,
@@ -354,6 +368,11 @@ impl Daemon {
     /// The computation network (graph, link models, statistics, live trace).
     pub fn network(&self) -> &crate::network::NetworkHandle {
         &self.network
+    }
+
+    /// Each network mocap source's rate, age and error counters (config order, sim left out).
+    pub fn mocap_stats(&self) -> &[tokio::sync::watch::Receiver<crate::mocap::MocapStats>] {
+        &self.mocap_stats
     }
 
     /// The simulated world, when the radios are simulated (tests inspect the truth here).
@@ -562,7 +581,9 @@ fn start_sim_mocap(
                         ],
                         quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
                         yaw_rad: f.frame.yaw_rad as f32,
-                        age: f.age,
+                        captured: tokio::time::Instant::now()
+                            .checked_sub(f.age)
+                            .unwrap_or_else(tokio::time::Instant::now),
                     })
                 })
                 .collect();
