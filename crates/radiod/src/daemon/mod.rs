@@ -125,6 +125,8 @@ pub enum StartError {
     Mocap { index: usize, what: String },
     #[error(transparent)]
     Recording(#[from] RecordingError),
+    #[error("the computation network: {0}")]
+    Network(#[from] crate::network::NetworkError),
 }
 
 /// The running daemon.
@@ -135,6 +137,7 @@ pub struct Daemon {
     schedulers: BTreeMap<String, SchedulerHandle>,
     recording: Recording,
     poses: PoseRouter,
+    network: crate::network::NetworkHandle,
     world: Option<crate::sim_fleet::SharedWorld>,
     /// One per network mocap source (NatNet, VRPN), in config order.
     mocap_stats: Vec<tokio::sync::watch::Receiver<crate::mocap::MocapStats>>,
@@ -237,9 +240,11 @@ impl Daemon {
             }));
         }
         tasks.extend(recording::spawn_pump(&fleet, &recording, &shutdown));
-        // NETWORK HOOK (netemu, issue 6): computation packets arrive on each session's event
-        // bus as `CfEvent::Computation` (`SessionHandle::subscribe`); the network task goes
-        // here, and Crazyflies added at run time (`add_cf`) must be given to it as well.
+        // The computation network (netemu, issue 6): each session's `CfEvent::Computation`
+        // goes to the router, deliveries to the receivers' schedulers (crate::network).
+        let (network, net_tasks) =
+            crate::network::daemon::start(&config, &fleet, &recording, None, &shutdown)?;
+        tasks.extend(net_tasks);
 
         Ok(Daemon {
             config,
@@ -247,6 +252,7 @@ impl Daemon {
             schedulers,
             recording,
             poses,
+            network,
             world,
             mocap_stats,
             sim_slots,
@@ -321,6 +327,7 @@ impl Daemon {
         let mut cf = cf;
         cf.radio = Some(radio);
         let name = cf.name.clone();
+        let agent = cf.agent;
         let h = self
             .fleet
             .add(&self.config, cf, scheduler, target, |sc| {
@@ -332,13 +339,26 @@ impl Daemon {
         // Runs until the session ends.
         let _pump =
             recording::spawn_pump_for(name, &h, self.recording.clone(), self.shutdown.clone());
+        if let Some(agent) = agent {
+            let route = crate::network::daemon::route(&h);
+            if let Err(e) = self.network.set_agent(agent, route).await {
+                tracing::error!(cf = %h.name(), %e, "not added to the computation network");
+            }
+            let _pump = crate::network::daemon::attach(&self.network, agent, &h, &self.shutdown);
+        }
         Ok(h)
     }
 
     /// Remove a Crazyflie: emergency-stops nothing; an airborne one should be landed first
     /// (the API refuses to remove an airborne Crazyflie).
     pub async fn remove_cf(&self, name: &str) -> Result<(), SessionError> {
-        self.fleet.remove(name).await
+        let agent = self.fleet.crazyflie_config(name).ok().and_then(|c| c.agent);
+        self.fleet.remove(name).await?;
+        if let Some(agent) = agent {
+            // Its copies are counted as unreachable from now on; its edges stay.
+            let _ = self.network.remove_agent(agent).await;
+        }
+        Ok(())
     }
 
     /// The radio that already carries a Crazyflie on `target`'s channel and rate, else the only
@@ -373,6 +393,11 @@ impl Daemon {
 
     pub fn poses(&self) -> &PoseRouter {
         &self.poses
+    }
+
+    /// The computation network (graph, link models, statistics, live trace).
+    pub fn network(&self) -> &crate::network::NetworkHandle {
+        &self.network
     }
 
     /// Each network mocap source's rate, age and error counters (config order, sim left out).
