@@ -22,6 +22,7 @@ pub mod auth;
 pub mod convert;
 pub mod fleet;
 pub mod lease;
+pub mod network;
 pub mod stream;
 
 use std::net::SocketAddr;
@@ -180,6 +181,10 @@ pub async fn serve(
         ))
         .add_service(pb::lease_server::LeaseServer::with_interceptor(
             lease::LeaseService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::network_server::NetworkServer::with_interceptor(
+            network::NetworkService::new(api.clone()),
             auth.clone(),
         ));
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
