@@ -228,7 +228,15 @@ pub struct SimRadio {
     /// 1 ms granularity, so the radio sleeps only whole milliseconds and carries the remainder:
     /// tokio's clock trails this one by less than 1 ms, and no air time is lost to rounding.
     clock: Duration,
+    /// How late tokio's timer woke the last sleep (at most [`TIMER_OVERSHOOT`]): the radio
+    /// may run that far behind tokio's clock and catch up, instead of losing the lateness as
+    /// idle air. Always zero in virtual time, where timers are exact.
+    late: Duration,
 }
+
+/// How late a real-time tokio timer may wake before the radio counts the gap as idle air.
+/// In virtual time timers are exact and this never applies.
+pub const TIMER_OVERSHOOT: Duration = Duration::from_millis(3);
 
 impl core::fmt::Debug for SimRadio {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
@@ -258,6 +266,7 @@ impl SimRadio {
             stats: RadioStats::default(),
             epoch: tokio::time::Instant::now(),
             clock: Duration::ZERO,
+            late: Duration::ZERO,
         }
     }
 
@@ -267,13 +276,20 @@ impl SimRadio {
 
     /// Spend `cost` of air or USB time: advance the exact clock, and sleep the whole
     /// milliseconds by which it now leads tokio's.
+    ///
+    /// A real-time timer wakes up to a millisecond or two late; that lateness (measured when
+    /// the sleep returns, capped at [`TIMER_OVERSHOOT`]) is made up by the next operations,
+    /// which go out without sleeping until the radio's clock leads again, so the air rate
+    /// matches the model on average instead of running at about half of it.
     async fn charge(&mut self, cost: Duration) {
         let t = self.tokio_elapsed();
-        self.clock = self.clock.max(t) + cost;
+        self.clock = self.clock.max(t.saturating_sub(self.late)) + cost;
         let ahead = self.clock.saturating_sub(t);
         let whole = Duration::from_millis(u64::try_from(ahead.as_millis()).unwrap_or(u64::MAX));
         if !whole.is_zero() {
             tokio::time::sleep(whole).await;
+            let woke = self.tokio_elapsed();
+            self.late = woke.saturating_sub(t + whole).min(TIMER_OVERSHOOT);
         }
     }
 
