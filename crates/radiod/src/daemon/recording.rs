@@ -97,6 +97,20 @@ impl Recording {
 
     /// Start a new file in `dir` (default: the configured directory, created if missing).
     pub async fn start(&self, dir: Option<&Path>) -> Result<RecordingInfo, RecordingError> {
+        self.start_named(dir, None).await
+    }
+
+    /// The configured directory.
+    pub fn dir(&self) -> &Path {
+        &self.inner.dir
+    }
+
+    /// [`Recording::start`] with the file's name (default: `radiod-{date}-{time}.mcap`).
+    pub async fn start_named(
+        &self,
+        dir: Option<&Path>,
+        file_name: Option<&str>,
+    ) -> Result<RecordingInfo, RecordingError> {
         let dir = dir.unwrap_or(&self.inner.dir).to_owned();
         if let Some(r) = self.lock().as_ref() {
             return Err(RecordingError::AlreadyRunning(
@@ -111,6 +125,11 @@ impl Recording {
         let (handle, task) = Recorder::start(
             RecorderConfig {
                 dir,
+                file_name_template: file_name.map_or_else(
+                    || RecorderConfig::default().file_name_template,
+                    // Braces are the template's; a literal name must not be rewritten.
+                    |n| n.replace(['{', '}'], "_"),
+                ),
                 ..RecorderConfig::default()
             },
             started,
@@ -274,6 +293,8 @@ pub fn spawn_pump_for(
                     }
                     // The network records computation traffic with its destinations.
                     Ok(CfEvent::Computation { .. }) => {}
+                    // The API's own log blocks: their subscribers decode them.
+                    Ok(CfEvent::LogRaw { .. }) => {}
                     Err(RecvError::Lagged(n)) => {
                         tracing::warn!(cf = %name, lost = n, "recording fell behind a session's events");
                     }

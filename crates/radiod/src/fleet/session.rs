@@ -89,6 +89,17 @@ pub enum CfEvent {
     Console { at: Duration, line: String },
     /// A computation packet (port 11, channel 1), the whole CRTP packet, header first.
     Computation { at: Duration, packet: Vec<u8> },
+    /// One log data packet of a block startup did not create (the API's log subscriptions
+    /// create their own), undecoded: only its creator knows the layout.
+    LogRaw {
+        block_id: u8,
+        /// The firmware's timestamp (ms since boot).
+        timestamp_ms: u32,
+        /// Arrival on the scheduler's clock.
+        at: Duration,
+        /// The packed values, at most 26 bytes.
+        data: Vec<u8>,
+    },
 }
 
 /// One session's settings.
@@ -767,6 +778,21 @@ impl Session {
         match (header.port, header.channel) {
             (Port::LOG, Channel::C2) => {
                 let Some(values) = startup::decode_block(&self.blocks, packet) else {
+                    if let Ok(Message::Log(Log::Data {
+                        block_id,
+                        timestamp_ms,
+                        values,
+                    })) = Message::decode(Direction::Downlink, packet)
+                    {
+                        if !self.blocks.contains_key(&block_id) {
+                            let _ = self.events.send(CfEvent::LogRaw {
+                                block_id,
+                                timestamp_ms,
+                                at,
+                                data: values.to_vec(),
+                            });
+                        }
+                    }
                     return;
                 };
                 for (name, v) in &values {
