@@ -19,10 +19,15 @@
 #![allow(clippy::result_large_err)]
 
 pub mod auth;
+pub mod console;
 pub mod convert;
 pub mod fleet;
 pub mod lease;
+pub mod log;
+pub mod params;
+pub mod recording;
 pub mod stream;
+pub mod telemetry;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -189,6 +194,26 @@ pub async fn serve(
         ))
         .add_service(pb::lease_server::LeaseServer::with_interceptor(
             lease::LeaseService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::params_server::ParamsServer::with_interceptor(
+            params::ParamsService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::log_server::LogServer::with_interceptor(
+            log::LogService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::telemetry_server::TelemetryServer::with_interceptor(
+            telemetry::TelemetryService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::console_server::ConsoleServer::with_interceptor(
+            console::ConsoleService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::recording_server::RecordingServer::with_interceptor(
+            recording::RecordingService::new(api.clone()),
             auth.clone(),
         ));
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);

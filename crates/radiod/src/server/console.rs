@@ -1,0 +1,240 @@
+//! `radiod.v1.Console`: each Crazyflie's console text, one message per line.
+//!
+//! A collector task (started with the service) follows every session, including ones added at
+//! run time, keeps each Crazyflie's last [`BACKLOG_LINES`] lines and republishes every line on
+//! one service-wide `broadcast` of [`LINES_CAPACITY`]. Each StreamConsole stream reads that
+//! broadcast through its own task into a drop-oldest [`stream`] buffer.
+//!
+//! # Queues
+//! - A session's event `broadcast` → collector: a lagging collector loses the oldest events
+//!   (logged); the session never waits.
+//! - Collector → the service-wide `broadcast`: a stream task that lags loses the oldest lines
+//!   and adds them to its stream's `dropped`.
+//! - Stream task → client: [`CONSOLE_CAPACITY`] lines, drop-oldest, counted in `dropped`.
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::SystemTime;
+
+use radiod_api::v1 as pb;
+use radiod_api::v1::console_server::Console;
+use tokio::sync::broadcast::{self, error::RecvError};
+use tonic::{Request, Response, Status};
+
+use super::convert::resolve;
+use super::fleet::timestamp;
+use super::stream::{self, DropOldestStream};
+use super::Api;
+use crate::fleet::CfEvent;
+
+/// Lines kept per Crazyflie for late joiners (the proto's 1000).
+pub const BACKLOG_LINES: usize = 1000;
+/// Lines in flight between the collector and the stream tasks.
+pub const LINES_CAPACITY: usize = 1024;
+/// Lines buffered per stream.
+pub const CONSOLE_CAPACITY: usize = 1024;
+
+/// One console line.
+#[derive(Debug, Clone)]
+pub struct Line {
+    pub cf: Arc<str>,
+    pub at: SystemTime,
+    pub text: Arc<str>,
+}
+
+type Backlog = Arc<Mutex<BTreeMap<String, VecDeque<Line>>>>;
+
+#[derive(Debug, Clone)]
+pub struct ConsoleService {
+    api: Api,
+    backlog: Backlog,
+    lines: broadcast::Sender<Line>,
+}
+
+impl ConsoleService {
+    /// The service and its collector task (needs a tokio runtime; the task ends with the
+    /// daemon).
+    pub fn new(api: Api) -> ConsoleService {
+        let (lines, _) = broadcast::channel(LINES_CAPACITY);
+        let s = ConsoleService {
+            api,
+            backlog: Arc::default(),
+            lines,
+        };
+        tokio::spawn(collect(s.clone()));
+        s
+    }
+
+    fn backlog_of(&self, names: &[String], n: usize) -> Vec<Line> {
+        let b = self.backlog.lock().unwrap_or_else(PoisonError::into_inner);
+        let mut out = Vec::new();
+        for name in names {
+            if let Some(q) = b.get(name) {
+                out.extend(q.iter().skip(q.len().saturating_sub(n)).cloned());
+            }
+        }
+        out.sort_by_key(|l| l.at);
+        out
+    }
+}
+
+/// Follow every session: one small task per session, started as sessions appear.
+async fn collect(s: ConsoleService) {
+    let fleet = Arc::clone(s.api.daemon.fleet());
+    let mut generation = fleet.generation();
+    let shutdown = s.api.daemon.shutdown_token().clone();
+    let mut followed: BTreeSet<String> = BTreeSet::new();
+    loop {
+        let live: BTreeSet<String> = fleet.names().into_iter().collect();
+        followed.retain(|n| live.contains(n));
+        for (name, h) in fleet.sessions() {
+            if followed.insert(name.clone()) {
+                tokio::spawn(follow(s.clone(), name, h.subscribe()));
+            }
+        }
+        tokio::select! {
+            () = shutdown.cancelled() => return,
+            r = generation.changed() => if r.is_err() { return },
+        }
+    }
+}
+
+async fn follow(s: ConsoleService, name: String, mut events: broadcast::Receiver<CfEvent>) {
+    let cf: Arc<str> = name.as_str().into();
+    loop {
+        match events.recv().await {
+            Ok(CfEvent::Console { line, .. }) => {
+                let l = Line {
+                    cf: Arc::clone(&cf),
+                    at: SystemTime::now(),
+                    text: line.into(),
+                };
+                {
+                    let mut b = s.backlog.lock().unwrap_or_else(PoisonError::into_inner);
+                    let q = b.entry(name.clone()).or_default();
+                    if q.len() >= BACKLOG_LINES {
+                        q.pop_front();
+                    }
+                    q.push_back(l.clone());
+                }
+                // No stream listening is fine.
+                let _ = s.lines.send(l);
+            }
+            Ok(_) => {}
+            Err(RecvError::Lagged(n)) => {
+                tracing::warn!(cf = %name, lost = n, "console collector fell behind");
+            }
+            // The session is gone (removed, or a new one under the same name follows).
+            Err(RecvError::Closed) => return,
+        }
+    }
+}
+
+fn stamp(m: &mut pb::StreamConsoleResponse, d: u64) {
+    m.dropped = d;
+}
+
+fn message(l: &Line, backlog: bool) -> pb::StreamConsoleResponse {
+    pb::StreamConsoleResponse {
+        cf: l.cf.to_string(),
+        line: l.text.to_string(),
+        receive_time: Some(timestamp(l.at)),
+        backlog,
+        dropped: 0,
+    }
+}
+
+/// A stream's selection: fixed names, or re-resolved as the fleet changes (`all`, groups).
+#[derive(Debug, Clone)]
+pub struct Selection {
+    target: Option<pb::Target>,
+    follow: bool,
+    names: Vec<String>,
+}
+
+impl Selection {
+    /// Resolve `target` (unset: all) with the stream rules of common.proto.
+    pub fn new(api: &Api, target: Option<pb::Target>) -> Result<Selection, Status> {
+        use pb::target::Selector;
+        if target.as_ref().is_some_and(|t| t.selector.is_none()) {
+            return Err(Status::invalid_argument(
+                "target: set one of names, group or all (or leave target unset for all)",
+            ));
+        }
+        let names = resolve(api, target.as_ref(), true)?;
+        let follow = !matches!(
+            target.as_ref().and_then(|t| t.selector.as_ref()),
+            Some(Selector::Names(_))
+        );
+        Ok(Selection {
+            target,
+            follow,
+            names,
+        })
+    }
+
+    /// The names selected now (a group that became empty selects nothing).
+    pub fn current(&mut self, api: &Api) -> &[String] {
+        if self.follow {
+            self.names = resolve(api, self.target.as_ref(), true).unwrap_or_default();
+        }
+        &self.names
+    }
+}
+
+#[tonic::async_trait]
+impl Console for ConsoleService {
+    type StreamConsoleStream = DropOldestStream<pb::StreamConsoleResponse>;
+
+    async fn stream_console(
+        &self,
+        request: Request<pb::StreamConsoleRequest>,
+    ) -> Result<Response<Self::StreamConsoleStream>, Status> {
+        let r = request.into_inner();
+        let backlog = usize::try_from(r.backlog_lines).unwrap_or(usize::MAX);
+        if backlog > BACKLOG_LINES {
+            return Err(Status::invalid_argument(format!(
+                "backlog_lines: at most {BACKLOG_LINES}, got {}",
+                r.backlog_lines
+            )));
+        }
+        let mut selection = Selection::new(&self.api, r.target)?;
+        let mut lines = self.lines.subscribe();
+        let (tx, rx) = stream::channel(CONSOLE_CAPACITY, stamp);
+        if backlog > 0 {
+            for l in self.backlog_of(selection.current(&self.api), backlog) {
+                tx.send(message(&l, true));
+            }
+        }
+        let api = self.api.clone();
+        tokio::spawn(async move {
+            let shutdown = api.daemon.shutdown_token().clone();
+            let mut generation = api.daemon.fleet().generation();
+            let mut names: BTreeSet<String> = selection.current(&api).iter().cloned().collect();
+            loop {
+                tokio::select! {
+                    () = shutdown.cancelled() => {
+                        tx.fail(Status::unavailable("radiod is shutting down"));
+                        return;
+                    }
+                    () = tx.cancelled() => return,
+                    r = generation.changed() => {
+                        if r.is_ok() {
+                            names = selection.current(&api).iter().cloned().collect();
+                        }
+                    }
+                    l = lines.recv() => match l {
+                        Ok(l) => {
+                            if names.contains(&*l.cf) && !tx.send(message(&l, false)) {
+                                return;
+                            }
+                        }
+                        Err(RecvError::Lagged(n)) => tx.count_dropped(n),
+                        Err(RecvError::Closed) => return,
+                    },
+                }
+            }
+        });
+        Ok(Response::new(rx))
+    }
+}

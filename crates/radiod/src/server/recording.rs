@@ -1,0 +1,260 @@
+//! `radiod.v1.Recording`: start, stop and mark the MCAP recording, and say which file it is.
+//!
+//! A thin layer over [`crate::daemon::Recording`], which owns the file. This service adds
+//! what the API promises on top: validated relative paths, ALREADY_EXISTS for a file that is
+//! there, a mark count, and the last finished recording for GetRecording.
+
+use std::path::{Component, Path, PathBuf};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, SystemTime};
+
+use radiod_api::v1 as pb;
+use radiod_api::v1::recording_server;
+use tonic::{Request, Response, Status};
+
+use super::fleet::{duration, timestamp};
+use super::Api;
+use crate::daemon::{RecordingError, RecordingInfo};
+use crate::record::event::WallTime;
+
+/// The longest mark label, bytes.
+pub const MARK_LABEL_MAX: usize = 256;
+
+/// What the service remembers between calls.
+#[derive(Debug, Default)]
+struct Memory {
+    /// Marks added to the running recording.
+    marks: u32,
+    /// The last finished recording, as GetRecording shows it.
+    last: Option<pb::RecordingInfo>,
+}
+
+#[derive(Debug, Clone)]
+pub struct RecordingService {
+    api: Api,
+    memory: Arc<Mutex<Memory>>,
+}
+
+impl RecordingService {
+    pub fn new(api: Api) -> RecordingService {
+        RecordingService {
+            api,
+            memory: Arc::default(),
+        }
+    }
+
+    fn memory(&self) -> std::sync::MutexGuard<'_, Memory> {
+        self.memory.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// A recording as the API shows it; `path` relative to the recording directory.
+    fn info(&self, r: &RecordingInfo, active: bool, marks: u32) -> pb::RecordingInfo {
+        let started = system_time(r.started);
+        let end = if active {
+            system_time(self.api.daemon.recording().now())
+        } else {
+            SystemTime::now()
+        };
+        let dir = self.api.daemon.recording().dir();
+        let path = r.path.strip_prefix(dir).unwrap_or(&r.path);
+        let error = r.stats.error.as_ref().map(ToString::to_string);
+        let stop_reason = match (active, &error) {
+            (true, _) => pb::RecordingStopReason::Unspecified,
+            (false, Some(_)) => pb::RecordingStopReason::WriteFailed,
+            (false, None) if self.api.daemon.shutdown_token().is_cancelled() => {
+                pb::RecordingStopReason::Shutdown
+            }
+            (false, None) => pb::RecordingStopReason::Requested,
+        };
+        pb::RecordingInfo {
+            active,
+            path: path.display().to_string(),
+            start_time: Some(timestamp(started)),
+            duration: Some(duration(
+                end.duration_since(started).unwrap_or(Duration::ZERO),
+            )),
+            size_bytes: r.stats.bytes_written,
+            messages: r.stats.messages_written,
+            marks,
+            stop_reason: stop_reason as i32,
+            error: error.unwrap_or_default(),
+        }
+    }
+}
+
+fn system_time(t: WallTime) -> SystemTime {
+    SystemTime::UNIX_EPOCH + Duration::from_nanos(t.unix_ns)
+}
+
+fn recording_status(e: RecordingError) -> Status {
+    match e {
+        RecordingError::AlreadyRunning(_) | RecordingError::NotRunning => {
+            Status::failed_precondition(e.to_string())
+        }
+        RecordingError::Directory { .. } | RecordingError::Record(_) => {
+            Status::internal(e.to_string())
+        }
+    }
+}
+
+/// A StartRecording path: relative, no `..`, ending in `.mcap`. Returns the directory under
+/// the recording directory and the file name.
+pub fn check_path(path: &str) -> Result<(PathBuf, String), Status> {
+    let bad = |why: &str| Status::invalid_argument(format!("path {path:?}: {why}"));
+    let p = Path::new(path);
+    if p.is_absolute() || path.starts_with('/') || path.starts_with('\\') {
+        return Err(bad("must be relative to radiod's recording directory"));
+    }
+    let mut parts = Vec::new();
+    for c in p.components() {
+        match c {
+            Component::Normal(s) => parts.push(s.to_string_lossy().into_owned()),
+            Component::CurDir => {}
+            Component::ParentDir => return Err(bad("must not contain \"..\"")),
+            Component::RootDir | Component::Prefix(_) => {
+                return Err(bad("must be relative to radiod's recording directory"))
+            }
+        }
+    }
+    let Some(name) = parts.pop() else {
+        return Err(bad("names no file"));
+    };
+    if !name.ends_with(".mcap") || name.len() <= ".mcap".len() {
+        return Err(bad("must end in \".mcap\""));
+    }
+    Ok((parts.iter().collect(), name))
+}
+
+#[tonic::async_trait]
+impl recording_server::Recording for RecordingService {
+    async fn start_recording(
+        &self,
+        request: Request<pb::StartRecordingRequest>,
+    ) -> Result<Response<pb::StartRecordingResponse>, Status> {
+        let r = request.into_inner();
+        if !r.metadata.is_empty() {
+            // The recorder writes no metadata records yet; silently dropping the experiment's
+            // description would be worse than saying so.
+            return Err(Status::unimplemented(
+                "metadata: this radiod's recorder does not store metadata records yet",
+            ));
+        }
+        let rec = self.api.daemon.recording();
+        if let Some(cur) = rec.current() {
+            return Err(Status::failed_precondition(format!(
+                "a recording is already running: {}",
+                cur.path.display()
+            )));
+        }
+        let info = if r.path.is_empty() {
+            rec.start(None).await
+        } else {
+            let (sub, name) = check_path(&r.path)?;
+            let dir = rec.dir().join(sub);
+            let file = dir.join(name.replace(['{', '}'], "_"));
+            if file.exists() {
+                return Err(Status::already_exists(format!(
+                    "{} exists: recordings are never overwritten",
+                    r.path
+                )));
+            }
+            rec.start_named(Some(&dir), Some(&name)).await
+        }
+        .map_err(recording_status)?;
+        self.memory().marks = 0;
+        Ok(Response::new(pb::StartRecordingResponse {
+            recording: Some(self.info(&info, true, 0)),
+        }))
+    }
+
+    async fn stop_recording(
+        &self,
+        _request: Request<pb::StopRecordingRequest>,
+    ) -> Result<Response<pb::StopRecordingResponse>, Status> {
+        let stopped = self
+            .api
+            .daemon
+            .recording()
+            .stop()
+            .await
+            .map_err(recording_status)?
+            .ok_or_else(|| Status::failed_precondition("no recording is running"))?;
+        let marks = self.memory().marks;
+        let info = self.info(&stopped, false, marks);
+        self.memory().last = Some(info.clone());
+        Ok(Response::new(pb::StopRecordingResponse {
+            recording: Some(info),
+        }))
+    }
+
+    async fn add_mark(
+        &self,
+        request: Request<pb::AddMarkRequest>,
+    ) -> Result<Response<pb::AddMarkResponse>, Status> {
+        let r = request.into_inner();
+        if r.label.is_empty() || r.label.len() > MARK_LABEL_MAX {
+            return Err(Status::invalid_argument(format!(
+                "label: 1 to {MARK_LABEL_MAX} bytes, got {}",
+                r.label.len()
+            )));
+        }
+        let rec = self.api.daemon.recording();
+        let at = rec.now();
+        // The recorder's mark is one string: the note follows the label.
+        let text = if r.note.is_empty() {
+            r.label
+        } else {
+            format!("{}: {}", r.label, r.note)
+        };
+        rec.mark(text).map_err(recording_status)?;
+        self.memory().marks += 1;
+        Ok(Response::new(pb::AddMarkResponse {
+            time: Some(timestamp(system_time(at))),
+        }))
+    }
+
+    async fn get_recording(
+        &self,
+        _request: Request<pb::GetRecordingRequest>,
+    ) -> Result<Response<pb::GetRecordingResponse>, Status> {
+        let recording = match self.api.daemon.recording().current() {
+            Some(cur) => {
+                let marks = self.memory().marks;
+                Some(self.info(&cur, true, marks))
+            }
+            None => self.memory().last.clone(),
+        };
+        Ok(Response::new(pb::GetRecordingResponse { recording }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paths_are_checked_as_the_proto_says() {
+        assert_eq!(
+            check_path("a/b/run.mcap").unwrap(),
+            (PathBuf::from("a/b"), "run.mcap".to_owned())
+        );
+        assert_eq!(
+            check_path("run.mcap").unwrap(),
+            (PathBuf::new(), "run.mcap".to_owned())
+        );
+        for bad in [
+            "/tmp/x.mcap",
+            "../x.mcap",
+            "a/../x.mcap",
+            "x.txt",
+            ".mcap",
+            "dir/",
+        ] {
+            assert_eq!(
+                check_path(bad).unwrap_err().code(),
+                tonic::Code::InvalidArgument,
+                "{bad}"
+            );
+        }
+    }
+}
