@@ -54,12 +54,9 @@ pub const MAX_VARIABLES: usize = 128;
 /// The first block id the API uses; startup numbers its blocks from 1.
 pub const FIRST_API_BLOCK: u8 = 0x40;
 /// Samples buffered per stream.
-pub const LOG_CAPACITY: usize = 512;
-/// Timeout and retries of each block command.
-pub const LOG_REQUEST: RequestOptions = RequestOptions {
-    timeout: Duration::from_millis(100),
-    retries: 3,
-};
+pub const LOG_CAPACITY: usize = 256;
+/// Timeout and retries of each block command (as patient as a parameter request).
+pub const LOG_REQUEST: RequestOptions = super::params::PARAM_REQUEST;
 /// `EEXIST` from CREATE: the block is already there (a re-creation that raced another).
 const EEXIST: u8 = 17;
 

@@ -24,10 +24,12 @@ use super::Api;
 use crate::fleet::{InitReport, SessionHandle, SessionState};
 use crate::scheduler::{ReplyMatcher, RequestError, RequestOptions};
 
-/// Timeout and retries of one parameter read or write.
+/// Timeout and retries of one parameter read or write: a reply can wait behind a full
+/// downlink queue of log data, so more patient than startup's; a dead link still ends the
+/// call within about 1.3 s.
 pub const PARAM_REQUEST: RequestOptions = RequestOptions {
-    timeout: Duration::from_millis(100),
-    retries: 3,
+    timeout: Duration::from_millis(250),
+    retries: 4,
 };
 
 /// The most writes one SetParams may carry.
@@ -255,7 +257,7 @@ async fn read(h: &SessionHandle, name: &str, id: u16, ty: ParamType) -> Result<P
         _ => Err(Status::internal(format!(
             "{}: reading {name}: unexpected reply {:02x?}",
             h.name(),
-            &reply[..]
+            reply.to_vec()
         ))),
     }
 }
@@ -284,7 +286,7 @@ async fn write(h: &SessionHandle, w: &Write, ty: ParamType) -> Result<ParamValue
             "{}: writing {}: unexpected reply {:02x?}",
             h.name(),
             w.name,
-            &reply[..]
+            reply.to_vec()
         ))),
     }
 }

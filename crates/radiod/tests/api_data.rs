@@ -1,0 +1,1031 @@
+//! The data services over real gRPC: Params, Log, Telemetry, Console and Recording, served
+//! by a real-time daemon over `Config::sim(4)` on 127.0.0.1:0, called with tonic clients.
+//!
+//! Most tests share one server (started once, on its own runtime thread, so that a test's
+//! runtime ending never stops it); each test keeps to its own Crazyflies or its own state
+//! (cf3 for parameter writes, cf4 for the log budget, the recording for the recording test).
+//! A second server whose radio loses every packet shows the CONNECTING and link-lost codes.
+
+use std::collections::BTreeSet;
+use std::time::Duration;
+
+use radiod_api::v1 as pb;
+use tonic::Code;
+
+use plumbing::{names, Server};
+
+mod plumbing {
+    //! Server and client plumbing: a daemon plus gRPC server on its own thread and runtime,
+    //! and channels that carry the bearer token.
+
+    use std::net::SocketAddr;
+    use std::sync::{Arc, OnceLock};
+    use std::time::Duration;
+
+    use radiod::config::Config;
+    use radiod::daemon::{Daemon, DaemonOptions};
+    use radiod::fleet::SessionState;
+    use radiod::server::{serve, Api, ServeOptions};
+    use radiod_api::v1 as pb;
+    use tokio_util::sync::CancellationToken;
+    use tonic::service::interceptor::InterceptedService;
+    use tonic::transport::{Channel, Endpoint};
+
+    /// The token every test server requires.
+    pub(crate) const TOKEN: &str = "test-token";
+
+    /// Adds `authorization: Bearer <token>` to every call.
+    #[derive(Debug, Clone)]
+    pub(crate) struct Bearer(pub(crate) String);
+
+    impl tonic::service::Interceptor for Bearer {
+        fn call(
+            &mut self,
+            mut req: tonic::Request<()>,
+        ) -> Result<tonic::Request<()>, tonic::Status> {
+            let v = format!("Bearer {}", self.0)
+                .parse()
+                .map_err(|_| tonic::Status::internal("bad token"))?;
+            req.metadata_mut().insert("authorization", v);
+            Ok(req)
+        }
+    }
+
+    pub(crate) type Authed = InterceptedService<Channel, Bearer>;
+
+    /// A running server. Dropping it leaves it running (the shared one lives as long as the
+    /// test binary); [`Server::stop`] ends it.
+    #[derive(Debug)]
+    pub(crate) struct Server {
+        pub(crate) addr: SocketAddr,
+        pub(crate) daemon: Arc<Daemon>,
+        pub(crate) dir: std::path::PathBuf,
+        shutdown: CancellationToken,
+        thread: Option<std::thread::JoinHandle<()>>,
+        _tmp: tempfile::TempDir,
+    }
+
+    impl Server {
+        /// Start `config` (its recording and TOC cache directories moved into a temporary
+        /// directory) and serve it with [`TOKEN`].
+        pub(crate) fn start(mut config: Config, options: DaemonOptions) -> Server {
+            let tmp = tempfile::tempdir().expect("tempdir");
+            let dir = tmp.path().to_owned();
+            config.daemon.recording_dir = dir.join("rec");
+            config.daemon.toc_cache_dir = Some(dir.join("toc"));
+            let shutdown = CancellationToken::new();
+            let token = shutdown.clone();
+            let (tx, rx) = std::sync::mpsc::channel();
+            let thread = std::thread::Builder::new()
+                .name("radiod-test-server".into())
+                .spawn(move || {
+                    let rt = tokio::runtime::Builder::new_multi_thread()
+                        .worker_threads(2)
+                        .enable_all()
+                        .build()
+                        .expect("runtime");
+                    rt.block_on(async move {
+                        let daemon = Arc::new(
+                            Daemon::start(config, options, token.clone())
+                                .await
+                                .expect("daemon"),
+                        );
+                        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+                            .await
+                            .expect("bind");
+                        let addr = listener.local_addr().expect("addr");
+                        let opts = ServeOptions {
+                            listen: addr,
+                            tls: None,
+                            token: Some(TOKEN.to_owned()),
+                        };
+                        tx.send((addr, Arc::clone(&daemon))).expect("send");
+                        serve(Api::new(daemon), opts, listener, token)
+                            .await
+                            .expect("serve");
+                    });
+                })
+                .expect("thread");
+            let (addr, daemon) = rx.recv().expect("the server did not start");
+            Server {
+                addr,
+                daemon,
+                dir,
+                shutdown,
+                thread: Some(thread),
+                _tmp: tmp,
+            }
+        }
+
+        /// `Config::sim(4)` with its 50 Hz `state` log block at 10 Hz. In real time, a debug
+        /// build on a busy machine polls each simulated Crazyflie only about 35 times a
+        /// second (the simulated radio's timing rounds up to tokio's millisecond timer), so
+        /// 52 Hz of startup log data would fill the vehicles' 200-packet TX queues within
+        /// seconds, after which they drop request replies and every request times out.
+        pub(crate) fn sim4() -> Config {
+            let mut c = Config::sim(4);
+            for cf in &mut c.crazyflies {
+                for b in &mut cf.log {
+                    b.period_ms = b.period_ms.max(100);
+                }
+            }
+            c
+        }
+
+        /// The server every test shares: [`Server::sim4`], all four Ready.
+        pub(crate) fn shared() -> &'static Server {
+            static SERVER: OnceLock<Server> = OnceLock::new();
+            let s = SERVER.get_or_init(|| Server::start(Server::sim4(), DaemonOptions::default()));
+            s.wait_ready(Duration::from_secs(60));
+            s
+        }
+
+        /// Block until every Crazyflie is Ready (or panic after `timeout`).
+        pub(crate) fn wait_ready(&self, timeout: Duration) {
+            let deadline = std::time::Instant::now() + timeout;
+            loop {
+                let states: Vec<_> = self
+                    .daemon
+                    .fleet()
+                    .sessions()
+                    .into_iter()
+                    .map(|(n, h)| (n, h.state()))
+                    .collect();
+                if states.iter().all(|(_, s)| *s == SessionState::Ready) {
+                    return;
+                }
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "not all ready: {states:?}"
+                );
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
+
+        fn endpoint(&self) -> Endpoint {
+            Endpoint::from_shared(format!("http://{}", self.addr)).expect("endpoint")
+        }
+
+        /// A new connection, without the token.
+        pub(crate) async fn channel(&self) -> Channel {
+            self.endpoint().connect().await.expect("connect")
+        }
+
+        /// A new connection that carries the token.
+        pub(crate) async fn authed(&self) -> Authed {
+            InterceptedService::new(self.channel().await, Bearer(TOKEN.to_owned()))
+        }
+
+        /// A connection whose HTTP/2 windows are small, so that a client that does not read
+        /// holds back the server quickly (a slow consumer without waiting for 64 KiB).
+        pub(crate) async fn authed_small_window(&self) -> Authed {
+            let c = self
+                .endpoint()
+                .initial_stream_window_size(Some(2048))
+                .initial_connection_window_size(Some(2048))
+                .connect()
+                .await
+                .expect("connect");
+            InterceptedService::new(c, Bearer(TOKEN.to_owned()))
+        }
+
+        /// Stop the daemon and the server and wait for them.
+        pub(crate) fn stop(mut self) {
+            self.shutdown.cancel();
+            if let Some(t) = self.thread.take() {
+                let _ = t.join();
+            }
+        }
+    }
+
+    pub(crate) fn names(n: &[&str]) -> Option<pb::Target> {
+        Some(pb::Target {
+            selector: Some(pb::target::Selector::Names(pb::CfNames {
+                names: n.iter().map(|s| (*s).to_owned()).collect(),
+            })),
+        })
+    }
+
+    /// A lease on `n` for this test, from the Lease service.
+    pub(crate) async fn lease(s: &Server, n: &[&str]) -> String {
+        let mut c = pb::lease_client::LeaseClient::new(s.authed().await);
+        c.acquire_lease(pb::AcquireLeaseRequest {
+            target: names(n),
+            ttl: Some(prost_types::Duration {
+                seconds: 60,
+                nanos: 0,
+            }),
+            end_action: 0,
+            holder: "api_data test".into(),
+            preempt: false,
+        })
+        .await
+        .expect("lease")
+        .into_inner()
+        .lease
+        .expect("lease info")
+        .lease_id
+    }
+}
+
+/// Held by every test for its whole run: the tests run one at a time. A debug build of the
+/// simulated world on a busy machine falls behind real time when several tests load it at
+/// once; then the vehicles' 200-packet TX queues fill with log data and drop request replies
+/// (as a real Crazyflie's would), and requests time out.
+static AIR: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+fn code<T: std::fmt::Debug>(r: Result<T, tonic::Status>) -> Code {
+    match r {
+        Ok(v) => panic!("expected an error, got {v:?}"),
+        Err(s) => s.code(),
+    }
+}
+
+/// The first message (or status) of a server stream.
+async fn first<T>(
+    r: Result<tonic::Response<tonic::Streaming<T>>, tonic::Status>,
+) -> Result<T, tonic::Status> {
+    let mut s = r?.into_inner();
+    match tokio::time::timeout(Duration::from_secs(10), s.message()).await {
+        Ok(Ok(Some(m))) => Ok(m),
+        Ok(Ok(None)) => Err(tonic::Status::internal("the stream ended empty")),
+        Ok(Err(e)) => Err(e),
+        Err(_) => Err(tonic::Status::deadline_exceeded("no message within 10 s")),
+    }
+}
+
+fn int(v: i64) -> Option<pb::ParamValue> {
+    Some(pb::ParamValue {
+        kind: Some(pb::param_value::Kind::Integer(v)),
+    })
+}
+
+fn real(v: f64) -> Option<pb::ParamValue> {
+    Some(pb::ParamValue {
+        kind: Some(pb::param_value::Kind::Real(v)),
+    })
+}
+
+fn assign(name: &str, value: Option<pb::ParamValue>) -> pb::ParamAssignment {
+    pb::ParamAssignment {
+        name: name.into(),
+        value,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn params_read_write_and_every_error() {
+    let s = Server::shared();
+    let _air = AIR.lock().await;
+    let mut c = pb::params_client::ParamsClient::new(s.authed().await);
+
+    let toc = c
+        .get_param_toc(pb::GetParamTocRequest { cf: "cf1".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    let flash = toc.params.iter().find(|p| p.name == "cpu.flash").unwrap();
+    assert!(flash.read_only);
+    assert_eq!(flash.r#type, pb::ParamType::Uint16 as i32);
+    assert_ne!(toc.crc, 0);
+
+    let got = c
+        .get_param(pb::GetParamRequest {
+            cf: "cf1".into(),
+            name: "hlCommander.vtoff".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(got.r#type, pb::ParamType::Float as i32);
+    assert_eq!(got.value, real(0.5));
+
+    // Writes need a lease covering the Crazyflie.
+    let set = |cf: &str, lease: &str, a: pb::ParamAssignment| pb::SetParamRequest {
+        cf: cf.into(),
+        lease_id: lease.into(),
+        assignment: Some(a),
+    };
+    assert_eq!(
+        code(
+            c.set_param(set("cf3", "", assign("hlCommander.vtoff", real(0.7))))
+                .await
+        ),
+        Code::PermissionDenied
+    );
+    let lease = plumbing::lease(s, &["cf3"]).await;
+    let echoed = c
+        .set_param(set("cf3", &lease, assign("hlCommander.vtoff", real(0.7))))
+        .await
+        .unwrap()
+        .into_inner();
+    // Rounded to f32 on the way.
+    assert_eq!(echoed.value, real(f64::from(0.7f32)));
+    let read_back = c
+        .get_param(pb::GetParamRequest {
+            cf: "cf3".into(),
+            name: "hlCommander.vtoff".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(read_back.value, real(f64::from(0.7f32)));
+
+    for (a, why) in [
+        (assign("no.such", int(1)), "unknown name"),
+        (assign("commander.enHighLevel", int(300)), "300 for a uint8"),
+        (
+            assign("commander.enHighLevel", real(1.5)),
+            "a float for an integer",
+        ),
+        (assign("hlCommander.vtoff", real(f64::NAN)), "NaN"),
+        (assign("cpu.flash", int(1)), "read-only"),
+        (assign("commander.enHighLevel", None), "no value"),
+    ] {
+        let r = c.set_param(set("cf3", &lease, a)).await;
+        assert_eq!(code(r), Code::InvalidArgument, "{why}");
+    }
+    assert_eq!(
+        code(
+            c.get_param(pb::GetParamRequest {
+                cf: "cf1".into(),
+                name: "no.such".into(),
+            })
+            .await
+        ),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(
+            c.get_param(pb::GetParamRequest {
+                cf: "cf9".into(),
+                name: "hlCommander.vtoff".into(),
+            })
+            .await
+        ),
+        Code::NotFound
+    );
+
+    // SetParams: everything is checked before anything is written.
+    let many = |target, a: Vec<pb::ParamAssignment>| pb::SetParamsRequest {
+        target,
+        lease_id: lease.clone(),
+        assignments: a,
+    };
+    let r = c
+        .set_params(many(
+            names(&["cf3"]),
+            vec![
+                assign("hlCommander.vland", real(0.3)),
+                assign("commander.enHighLevel", int(256)),
+            ],
+        ))
+        .await;
+    assert_eq!(code(r), Code::InvalidArgument);
+    let vland = c
+        .get_param(pb::GetParamRequest {
+            cf: "cf3".into(),
+            name: "hlCommander.vland".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(vland.value, real(0.5), "nothing may be written");
+    let done = c
+        .set_params(many(
+            names(&["cf3"]),
+            vec![
+                assign("hlCommander.vland", real(0.25)),
+                assign("commander.enHighLevel", int(0)),
+            ],
+        ))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(done.names, vec!["cf3"]);
+    let hl = c
+        .get_param(pb::GetParamRequest {
+            cf: "cf3".into(),
+            name: "commander.enHighLevel".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(hl.value, int(0));
+    // The lease covers cf3 only.
+    assert_eq!(
+        code(
+            c.set_params(many(
+                names(&["cf2", "cf3"]),
+                vec![assign("hlCommander.vland", real(0.25))]
+            ))
+            .await
+        ),
+        Code::PermissionDenied
+    );
+    assert_eq!(
+        code(c.set_params(many(None, vec![assign("a.b", int(1))])).await),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(c.set_params(many(names(&["cf3"]), vec![])).await),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(
+            c.set_params(many(names(&["nope"]), vec![assign("a.b", int(1))]))
+                .await
+        ),
+        Code::NotFound
+    );
+
+    // Without the token.
+    let mut anon = pb::params_client::ParamsClient::new(s.channel().await);
+    assert_eq!(
+        code(
+            anon.get_param_toc(pb::GetParamTocRequest { cf: "cf1".into() })
+                .await
+        ),
+        Code::Unauthenticated
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connecting_and_lost_crazyflies_are_refused_with_their_codes() {
+    let _air = AIR.lock().await;
+    // A radio that loses every packet: the Crazyflies stay CONNECTING, then become LOST.
+    let mut options = radiod::daemon::DaemonOptions::default();
+    options.sim.link.packet_loss = 1.0;
+    let s = Server::start(radiod::config::Config::sim(4), options);
+    let mut params = pb::params_client::ParamsClient::new(s.authed().await);
+    let mut log = pb::log_client::LogClient::new(s.authed().await);
+    let toc = pb::GetParamTocRequest { cf: "cf1".into() };
+    assert_eq!(
+        code(params.get_param_toc(toc.clone()).await),
+        Code::FailedPrecondition
+    );
+    assert_eq!(
+        code(
+            log.get_log_toc(pb::GetLogTocRequest { cf: "cf1".into() })
+                .await
+        ),
+        Code::FailedPrecondition
+    );
+    let sub = pb::SubscribeLogRequest {
+        target: names(&["cf1"]),
+        variables: vec!["pm.vbat".into()],
+        rate_hz: 10,
+    };
+    assert_eq!(
+        code(first(log.subscribe_log(sub.clone()).await).await),
+        Code::FailedPrecondition
+    );
+    let h = s.daemon.session("cf1").unwrap();
+    tokio::time::timeout(
+        Duration::from_secs(20),
+        h.wait_for(|st| st == radiod::fleet::SessionState::Lost),
+    )
+    .await
+    .expect("cf1 never became Lost");
+    assert_eq!(code(params.get_param_toc(toc).await), Code::Unavailable);
+    assert_eq!(
+        code(
+            params
+                .get_param(pb::GetParamRequest {
+                    cf: "cf1".into(),
+                    name: "cpu.flash".into(),
+                })
+                .await
+        ),
+        Code::Unavailable
+    );
+    assert_eq!(
+        code(first(log.subscribe_log(sub).await).await),
+        Code::Unavailable
+    );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn log_toc_subscriptions_and_their_errors() {
+    let s = Server::shared();
+    let _air = AIR.lock().await;
+    let mut c = pb::log_client::LogClient::new(s.authed().await);
+    let toc = c
+        .get_log_toc(pb::GetLogTocRequest { cf: "cf2".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    let vbat = toc.variables.iter().find(|v| v.name == "pm.vbat").unwrap();
+    assert_eq!(vbat.r#type, pb::LogType::Float as i32);
+    assert_eq!(
+        code(c.get_log_toc(pb::GetLogTocRequest { cf: "x".into() }).await),
+        Code::NotFound
+    );
+
+    let req = |target, vars: &[&str], rate_hz| pb::SubscribeLogRequest {
+        target,
+        variables: vars.iter().map(|v| (*v).to_owned()).collect(),
+        rate_hz,
+    };
+    let sample = first(
+        c.subscribe_log(req(names(&["cf2"]), &["pm.vbat", "stateEstimate.z"], 33))
+            .await,
+    )
+    .await
+    .unwrap();
+    assert_eq!(sample.cf, "cf2");
+    assert!((sample.rate_hz - 1000.0 / 30.0).abs() < 1e-9);
+    let v = sample.values.get("pm.vbat").copied().unwrap();
+    assert!(v > 3.0 && v < 4.3, "pm.vbat {v}");
+    assert!(sample.values.contains_key("stateEstimate.z"));
+    assert!(sample.receive_time.is_some());
+
+    let seven_floats = [
+        "stateEstimate.x",
+        "stateEstimate.y",
+        "stateEstimate.z",
+        "stateEstimate.vx",
+        "stateEstimate.vy",
+        "stateEstimate.vz",
+        "stateEstimate.qx",
+    ];
+    for (r, why) in [
+        (req(names(&["cf2"]), &[], 10), "no variables"),
+        (req(names(&["cf2"]), &["pm.vbat", "pm.vbat"], 10), "twice"),
+        (req(names(&["cf2"]), &["pm.vbat"], 0), "rate 0"),
+        (req(names(&["cf2"]), &["pm.vbat"], 101), "rate 101"),
+        (req(names(&["cf2"]), &["no.such"], 10), "unknown variable"),
+        (req(names(&["cf2"]), &seven_floats, 10), "28 bytes"),
+        (req(None, &["pm.vbat"], 10), "no target"),
+    ] {
+        assert_eq!(
+            code(first(c.subscribe_log(r).await).await),
+            Code::InvalidArgument,
+            "{why}"
+        );
+    }
+    assert_eq!(
+        code(
+            first(
+                c.subscribe_log(req(names(&["cf9"]), &["pm.vbat"], 10))
+                    .await
+            )
+            .await
+        ),
+        Code::NotFound
+    );
+    let group = pb::Target {
+        selector: Some(pb::target::Selector::Group("nobody".into())),
+    };
+    assert_eq!(
+        code(first(c.subscribe_log(req(Some(group), &["pm.vbat"], 10)).await).await),
+        Code::NotFound
+    );
+    let mut anon = pb::log_client::LogClient::new(s.channel().await);
+    assert_eq!(
+        code(
+            first(
+                anon.subscribe_log(req(names(&["cf2"]), &["pm.vbat"], 10))
+                    .await
+            )
+            .await
+        ),
+        Code::Unauthenticated
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_log_budget_runs_out_cleanly_and_comes_back() {
+    let s = Server::shared();
+    let _air = AIR.lock().await;
+    let mut c = pb::log_client::LogClient::new(s.authed().await);
+    // Startup holds two of cf4's sixteen blocks; fourteen streams of one different variable
+    // each (so no two share a block), at 1 Hz to keep the air quiet, take the rest.
+    let vars = [
+        "pm.vbat",
+        "stateEstimate.x",
+        "stateEstimate.y",
+        "stateEstimate.z",
+        "stateEstimate.vx",
+        "stateEstimate.vy",
+        "stateEstimate.vz",
+        "stateEstimate.roll",
+        "stateEstimate.pitch",
+        "stateEstimate.yaw",
+        "stateEstimate.qx",
+        "stateEstimate.qy",
+        "stateEstimate.qz",
+        "stateEstimate.qw",
+    ];
+    let req = |v: &str| pb::SubscribeLogRequest {
+        target: names(&["cf4"]),
+        variables: vec![v.to_owned()],
+        rate_hz: 1,
+    };
+    let mut open = Vec::new();
+    for v in vars {
+        // The response (headers) comes once the block runs on the Crazyflie.
+        open.push(c.subscribe_log(req(v)).await.unwrap().into_inner());
+    }
+    let e = c.subscribe_log(req("motor.m1")).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("0 of 16 blocks"), "{}", e.message());
+    // The same variable at the same rate shares the running block: no new block needed.
+    let shared = first(c.subscribe_log(req("pm.vbat")).await).await.unwrap();
+    assert_eq!(shared.cf, "cf4");
+    assert!(shared.values.contains_key("pm.vbat"));
+    // Other Crazyflies have their own budget.
+    let other = pb::SubscribeLogRequest {
+        target: names(&["cf1"]),
+        ..req("motor.m1")
+    };
+    drop(c.subscribe_log(other).await.unwrap());
+    // Ending a stream frees its block (asynchronously: the delete goes over the air).
+    drop(open.pop());
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        match c.subscribe_log(req("motor.m1")).await {
+            Ok(_) => break,
+            Err(e) => {
+                assert_eq!(e.code(), Code::ResourceExhausted);
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "the block never came back"
+                );
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
+    }
+}
+
+/// Read a stream of `dropped`-stamped messages for `window`, or until it has seen drops.
+async fn read_for<T>(
+    s: &mut tonic::Streaming<T>,
+    window: Duration,
+    dropped: impl Fn(&T) -> u64,
+) -> (usize, u64) {
+    let end = tokio::time::Instant::now() + window;
+    let (mut n, mut d) = (0, 0);
+    while let Ok(Ok(Some(m))) = tokio::time::timeout_at(end, s.message()).await {
+        n += 1;
+        d = d.max(dropped(&m));
+    }
+    (n, d)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_slow_log_consumer_loses_the_oldest_while_a_fast_one_keeps_up() {
+    let _air = AIR.lock().await;
+    // A server of its own: 100 Hz on four Crazyflies is more than this simulated air
+    // carries in real time (see `Server::sim4`), and the backlog it leaves in the vehicles' TX
+    // queues must not reach the other tests.
+    let s = Server::start(Server::sim4(), radiod::daemon::DaemonOptions::default());
+    s.wait_ready(Duration::from_secs(60));
+    let req = pb::SubscribeLogRequest {
+        target: Some(pb::Target {
+            selector: Some(pb::target::Selector::All(true)),
+        }),
+        variables: vec!["stateEstimate.x".into(), "stateEstimate.y".into()],
+        rate_hz: 100,
+    };
+    // All four Crazyflies, so that the slow client's buffer fills quickly.
+    // Separate connections: HTTP/2 flow control is per connection too.
+    let mut fast = pb::log_client::LogClient::new(s.authed().await)
+        .subscribe_log(req.clone())
+        .await
+        .unwrap()
+        .into_inner();
+    let mut slow = pb::log_client::LogClient::new(s.authed_small_window().await)
+        .subscribe_log(req)
+        .await
+        .unwrap()
+        .into_inner();
+    // The slow client reads nothing for a while; the fast one reads everything meanwhile.
+    let (fast_n, fast_dropped) = read_for(&mut fast, Duration::from_secs(6), |m| m.dropped).await;
+    let (slow_n, slow_dropped) = read_for(&mut slow, Duration::from_secs(3), |m| m.dropped).await;
+    let world = radiod::sim_fleet::world::lock(s.daemon.sim_world().unwrap()).stats();
+    eprintln!(
+        "fast {fast_n} (dropped {fast_dropped}), slow {slow_n} (dropped {slow_dropped}); {world:?}"
+    );
+    assert!(slow_dropped > 0, "the slow stream never dropped");
+    assert_eq!(fast_dropped, 0, "the fast stream lost samples");
+    assert!(fast_n > slow_n, "fast {fast_n} vs slow {slow_n}");
+    drop((fast, slow));
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
+    let s = Server::shared();
+    let _air = AIR.lock().await;
+    let mut c = pb::telemetry_client::TelemetryClient::new(s.authed().await);
+    let batch = first(
+        c.stream_state(pb::StreamStateRequest {
+            target: None,
+            rate_hz: 0,
+        })
+        .await,
+    )
+    .await
+    .unwrap();
+    let cfs: Vec<&str> = batch.states.iter().map(|st| st.cf.as_str()).collect();
+    assert_eq!(cfs, ["cf1", "cf2", "cf3", "cf4"]);
+    // Poses and estimates arrive shortly after startup; wait for a complete batch.
+    let mut st = c
+        .stream_state(pb::StreamStateRequest {
+            target: names(&["cf2"]),
+            rate_hz: 20,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let full = loop {
+        let b = tokio::time::timeout(Duration::from_secs(10), st.message())
+            .await
+            .expect("no batch")
+            .unwrap()
+            .unwrap();
+        let x = b.states.first().cloned().unwrap();
+        if x.pose.is_some() && x.attitude.is_some() && x.battery.is_some() && x.velocity.is_some() {
+            break x;
+        }
+    };
+    assert_eq!(full.cf, "cf2");
+    assert_eq!(full.state, pb::FlightState::Ready as i32);
+    let z = full.pose.unwrap().position.unwrap().z;
+    assert!(z.abs() < 0.2, "on the ground, z up: {z}");
+    assert!(full.pose_time.is_some() && full.link.is_some());
+    assert!(full.setpoint.is_none(), "no setpoint on the ground");
+    drop(st);
+
+    for (r, want) in [
+        (
+            pb::StreamStateRequest {
+                target: None,
+                rate_hz: 101,
+            },
+            Code::InvalidArgument,
+        ),
+        (
+            pb::StreamStateRequest {
+                target: Some(pb::Target { selector: None }),
+                rate_hz: 10,
+            },
+            Code::InvalidArgument,
+        ),
+        (
+            pb::StreamStateRequest {
+                target: names(&["cf7"]),
+                rate_hz: 10,
+            },
+            Code::NotFound,
+        ),
+    ] {
+        assert_eq!(code(first(c.stream_state(r).await).await), want);
+    }
+    let mut anon = pb::telemetry_client::TelemetryClient::new(s.channel().await);
+    assert_eq!(
+        code(
+            first(
+                anon.stream_state(pb::StreamStateRequest {
+                    target: None,
+                    rate_hz: 10
+                })
+                .await
+            )
+            .await
+        ),
+        Code::Unauthenticated
+    );
+
+    // Slow and fast consumers at 100 Hz on their own connections.
+    let req = pb::StreamStateRequest {
+        target: None,
+        rate_hz: 100,
+    };
+    let mut fast = pb::telemetry_client::TelemetryClient::new(s.authed().await)
+        .stream_state(req.clone())
+        .await
+        .unwrap()
+        .into_inner();
+    let mut slow = pb::telemetry_client::TelemetryClient::new(s.authed_small_window().await)
+        .stream_state(req)
+        .await
+        .unwrap()
+        .into_inner();
+    let (fast_n, fast_dropped) = read_for(&mut fast, Duration::from_secs(4), |m| m.dropped).await;
+    let (slow_n, slow_dropped) = read_for(&mut slow, Duration::from_secs(2), |m| m.dropped).await;
+    eprintln!("fast {fast_n} (dropped {fast_dropped}), slow {slow_n} (dropped {slow_dropped})");
+    assert!(slow_dropped > 0, "the slow stream never dropped");
+    assert_eq!(fast_dropped, 0, "the fast stream lost batches");
+    assert!(fast_n > slow_n, "fast {fast_n} vs slow {slow_n}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn console_lines_with_backlog_and_errors() {
+    let s = Server::shared();
+    let _air = AIR.lock().await;
+    let mut c = pb::console_client::ConsoleClient::new(s.authed().await);
+    // The simulated firmware prints a banner when it boots; the backlog has kept it.
+    let mut st = c
+        .stream_console(pb::StreamConsoleRequest {
+            target: names(&["cf1"]),
+            backlog_lines: 1000,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let line = tokio::time::timeout(Duration::from_secs(10), st.message())
+        .await
+        .expect("no console line")
+        .unwrap()
+        .unwrap();
+    assert_eq!(line.cf, "cf1");
+    assert!(line.line.contains("Crazyflie sim"), "{line:?}");
+    assert!(line.backlog);
+    for (r, want) in [
+        (
+            pb::StreamConsoleRequest {
+                target: None,
+                backlog_lines: 1001,
+            },
+            Code::InvalidArgument,
+        ),
+        (
+            pb::StreamConsoleRequest {
+                target: Some(pb::Target { selector: None }),
+                backlog_lines: 0,
+            },
+            Code::InvalidArgument,
+        ),
+        (
+            pb::StreamConsoleRequest {
+                target: names(&["cf5"]),
+                backlog_lines: 0,
+            },
+            Code::NotFound,
+        ),
+    ] {
+        assert_eq!(code(first(c.stream_console(r).await).await), want);
+    }
+    let mut anon = pb::console_client::ConsoleClient::new(s.channel().await);
+    assert_eq!(
+        code(
+            first(
+                anon.stream_console(pb::StreamConsoleRequest {
+                    target: None,
+                    backlog_lines: 0
+                })
+                .await
+            )
+            .await
+        ),
+        Code::Unauthenticated
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn recording_start_mark_stop_and_the_file_reads_back() {
+    let s = Server::shared();
+    let _air = AIR.lock().await;
+    let mut c = pb::recording_client::RecordingClient::new(s.authed().await);
+    assert_eq!(
+        code(c.stop_recording(pb::StopRecordingRequest {}).await),
+        Code::FailedPrecondition
+    );
+    let mark = |label: &str| pb::AddMarkRequest {
+        label: label.into(),
+        note: String::new(),
+    };
+    assert_eq!(
+        code(c.add_mark(mark("early")).await),
+        Code::FailedPrecondition
+    );
+    let none = c
+        .get_recording(pb::GetRecordingRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(none.recording.is_none());
+    for bad in ["/abs.mcap", "../up.mcap", "x.txt"] {
+        let r = c
+            .start_recording(pb::StartRecordingRequest {
+                path: bad.into(),
+                metadata: Default::default(),
+            })
+            .await;
+        assert_eq!(code(r), Code::InvalidArgument, "{bad}");
+    }
+    let started = c
+        .start_recording(pb::StartRecordingRequest {
+            path: "runs/first.mcap".into(),
+            metadata: Default::default(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .recording
+        .unwrap();
+    assert!(started.active);
+    assert_eq!(started.path, "runs/first.mcap");
+    assert_eq!(
+        code(
+            c.start_recording(pb::StartRecordingRequest {
+                path: String::new(),
+                metadata: Default::default(),
+            })
+            .await
+        ),
+        Code::FailedPrecondition
+    );
+    assert_eq!(code(c.add_mark(mark("")).await), Code::InvalidArgument);
+    assert_eq!(
+        code(c.add_mark(mark(&"x".repeat(257))).await),
+        Code::InvalidArgument
+    );
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let at = c
+        .add_mark(pb::AddMarkRequest {
+            label: "wind on".into(),
+            note: "fan at 3".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(at.time.is_some());
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let running = c
+        .get_recording(pb::GetRecordingRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .recording
+        .unwrap();
+    assert!(running.active);
+    assert_eq!(running.marks, 1);
+    let stopped = c
+        .stop_recording(pb::StopRecordingRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .recording
+        .unwrap();
+    assert!(!stopped.active);
+    assert_eq!(
+        stopped.stop_reason,
+        pb::RecordingStopReason::Requested as i32
+    );
+    assert!(stopped.messages > 0);
+    let last = c
+        .get_recording(pb::GetRecordingRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .recording
+        .unwrap();
+    assert_eq!(last.path, "runs/first.mcap");
+    assert!(!last.active);
+    // The same file again is refused; the file is never overwritten.
+    assert_eq!(
+        code(
+            c.start_recording(pb::StartRecordingRequest {
+                path: "runs/first.mcap".into(),
+                metadata: Default::default(),
+            })
+            .await
+        ),
+        Code::AlreadyExists
+    );
+
+    let bytes = std::fs::read(s.dir.join("rec/runs/first.mcap")).unwrap();
+    let mut topics = BTreeSet::new();
+    let mut marks = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic == "/marks" {
+            marks.push(m.data.to_vec());
+        }
+        topics.insert(m.channel.topic.clone());
+    }
+    for t in [
+        "/cf/cf1/pose",
+        "/cf/cf2/log",
+        "/cf/cf3/radio",
+        "/marks",
+        "/tf",
+    ] {
+        assert!(topics.contains(t), "no {t} in {topics:?}");
+    }
+    assert_eq!(marks.len(), 1);
+    assert!(
+        String::from_utf8_lossy(&marks[0]).contains("wind on: fan at 3"),
+        "{marks:?}"
+    );
+
+    let mut anon = pb::recording_client::RecordingClient::new(s.channel().await);
+    assert_eq!(
+        code(anon.get_recording(pb::GetRecordingRequest {}).await),
+        Code::Unauthenticated
+    );
+}
