@@ -28,7 +28,7 @@
 //! its blocks are created again by the first stream task that notices, and samples resume.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::{Arc, Mutex, PoisonError, Weak};
 use std::time::{Duration, SystemTime};
 
 use crtp::log::{Log as LogMsg, LogVariable, MAX_BLOCK_VARIABLES, MAX_DATA_BYTES};
@@ -82,12 +82,13 @@ pub fn type_to_pb(t: LogType) -> pb::LogType {
 }
 
 /// Where an API block is.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone)]
 enum BlockState {
     /// Being created (first time or again) by one task.
     Creating,
-    /// Running under this startup report.
-    Running(usize),
+    /// Running under this startup report (held weakly: the allocation, hence its address,
+    /// stays while the block remembers it, so a later report can never compare equal).
+    Running(Weak<InitReport>),
     /// Created under an older report (a RESET has deleted it): create it again.
     Stale,
 }
@@ -120,9 +121,11 @@ pub struct Budgets {
     inner: Arc<Mutex<BTreeMap<String, CfBlocks>>>,
 }
 
-/// A report's identity (it is replaced, never changed, by each startup).
-fn report_key(r: &Arc<InitReport>) -> usize {
-    Arc::as_ptr(r) as usize
+impl BlockState {
+    /// Running under `r` (a report is replaced, never changed, by each startup).
+    fn running_under(&self, r: &Arc<InitReport>) -> bool {
+        matches!(self, BlockState::Running(w) if std::ptr::eq(w.as_ptr(), Arc::as_ptr(r)))
+    }
 }
 
 /// What one subscription holds on one Crazyflie.
@@ -170,10 +173,9 @@ impl Budgets {
         let mut plan = Vec::with_capacity(wants.len());
         for (name, report, vars) in wants {
             let cf = all.entry(name.clone()).or_default();
-            let key = report_key(report);
             let shared = cf.blocks.iter().find(|(_, b)| {
                 b.period_ms == period_ms
-                    && b.state == BlockState::Running(key)
+                    && b.state.running_under(report)
                     && vars
                         .iter()
                         .all(|(n, _, _)| b.variables.iter().any(|(m, _, _)| m == n))
@@ -240,7 +242,7 @@ impl Budgets {
             .and_then(|c| c.blocks.get_mut(&block_id))
         {
             b.state = match report {
-                Some(r) => BlockState::Running(report_key(r)),
+                Some(r) => BlockState::Running(Arc::downgrade(r)),
                 None => BlockState::Stale,
             };
         }
@@ -250,10 +252,9 @@ impl Budgets {
     fn claim_stale(&self, cf: &str, block_id: u8, report: &Arc<InitReport>) -> Option<ApiBlock> {
         let mut all = self.lock();
         let b = all.get_mut(cf)?.blocks.get_mut(&block_id)?;
-        let key = report_key(report);
         match b.state {
-            BlockState::Running(k) if k == key => None,
             BlockState::Creating => None,
+            ref st if st.running_under(report) => None,
             _ => {
                 b.state = BlockState::Creating;
                 Some(b.clone())
