@@ -1,0 +1,361 @@
+//! Test plumbing shared by the gRPC API tests: start radiod's server over a simulated fleet on
+//! `127.0.0.1:0` in a real-time runtime, connect tonic clients (optionally with a token and
+//! TLS), take leases, wait for states.
+//!
+//! Why a runtime of its own: tonic and a paused clock do not mix, and a test file shares one
+//! server between its tests (starting four simulated Crazyflies takes a few seconds), while
+//! each `#[tokio::test]` has its own runtime that ends with the test. So [`shared`] starts the
+//! server once, on a background multi-thread runtime that lives as long as the test binary;
+//! each test connects its own channel from its own runtime.
+//!
+//! Tests that share a server must not step on each other: give each test its own Crazyflie
+//! (by name) and never target `all` with a state-changing call there.
+#![allow(dead_code, unreachable_pub)]
+
+use std::net::SocketAddr;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use radiod::config::Config;
+use radiod::daemon::{Daemon, DaemonOptions};
+use radiod::fleet::SessionState;
+use radiod::server::{serve, Api, ServeOptions};
+use radiod_api::v1 as pb;
+use tokio_util::sync::CancellationToken;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, ServerTlsConfig};
+
+/// How to start a test server.
+#[derive(Debug, Clone)]
+pub struct ServerOptions {
+    /// Simulated Crazyflies (`cf1..cfN`, `Config::sim(n)`).
+    pub cfs: usize,
+    /// A bearer token every call must carry.
+    pub token: Option<String>,
+    /// Serve TLS with a certificate for `localhost` signed by a fresh [`TestCa`]; clients
+    /// from [`TestServer::channel`] trust that CA.
+    pub tls: bool,
+    /// Start recording at startup.
+    pub record: bool,
+    /// Edit the config before the daemon starts (groups, geofence, …).
+    pub configure: fn(&mut Config),
+}
+
+impl Default for ServerOptions {
+    fn default() -> Self {
+        ServerOptions {
+            cfs: 4,
+            token: None,
+            tls: false,
+            record: false,
+            configure: |_| {},
+        }
+    }
+}
+
+/// A running server. Dropping it does not stop it (a shared one lives as long as the binary);
+/// call [`TestServer::stop`] for one of your own.
+#[derive(Debug)]
+pub struct TestServer {
+    pub addr: SocketAddr,
+    pub api: Api,
+    pub token: Option<String>,
+    /// PEM of the CA that signed the server's certificate, when serving TLS.
+    pub ca_pem: Option<String>,
+    pub shutdown: CancellationToken,
+    /// Holds the recording and TOC-cache directories.
+    pub dir: Arc<tempfile::TempDir>,
+}
+
+/// Start a server on the current runtime (which must be a real-time multi-thread one).
+pub async fn start(options: ServerOptions) -> TestServer {
+    let ca = options.tls.then(TestCa::new);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut config = Config::sim(options.cfs);
+    config.daemon.recording_dir = dir.path().join("rec");
+    config.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+    (options.configure)(&mut config);
+    let shutdown = CancellationToken::new();
+    let daemon = Daemon::start(
+        config,
+        DaemonOptions {
+            record: options.record,
+            ..DaemonOptions::default()
+        },
+        shutdown.clone(),
+    )
+    .await
+    .expect("daemon starts");
+    let states = daemon.wait_started(Duration::from_secs(30)).await;
+    assert!(
+        states.values().all(|s| *s == SessionState::Ready),
+        "every simulated Crazyflie is ready: {states:?}"
+    );
+    let api = Api::new(Arc::new(daemon));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .expect("bind");
+    let addr = listener.local_addr().expect("local addr");
+    let serve_options = ServeOptions {
+        listen: addr,
+        tls: ca.as_ref().map(TestCa::server_tls),
+        token: options.token.clone(),
+    };
+    let served = api.clone();
+    let token = shutdown.clone();
+    tokio::spawn(async move {
+        if let Err(e) = serve(served, serve_options, listener, token).await {
+            eprintln!("test server stopped: {e}");
+        }
+    });
+    let server = TestServer {
+        addr,
+        api,
+        token: options.token,
+        ca_pem: ca.map(|c| c.ca_pem),
+        shutdown,
+        dir: Arc::new(dir),
+    };
+    // Poses arrive at 100 Hz; give every session a fresh one before the first takeoff.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    server
+}
+
+/// One server per test binary, started on first use with `options` (later calls' options
+/// are ignored) on a runtime that outlives every test.
+pub fn shared(options: fn() -> ServerOptions) -> &'static TestServer {
+    static SERVER: OnceLock<(tokio::runtime::Runtime, TestServer)> = OnceLock::new();
+    let (_, s) = SERVER.get_or_init(|| {
+        // Built on a thread of its own: a test's runtime cannot block on another runtime.
+        std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .expect("runtime");
+            let opts = options();
+            let server = rt.block_on(start(opts));
+            (rt, server)
+        })
+        .join()
+        .expect("server thread")
+    });
+    s
+}
+
+/// Sends `authorization: Bearer <token>` when it has one.
+#[derive(Debug, Clone, Default)]
+pub struct Bearer(pub Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl Bearer {
+    pub fn new(token: Option<&str>) -> Bearer {
+        Bearer(token.map(|t| format!("Bearer {t}").parse().expect("ascii token")))
+    }
+}
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// A channel with the token interceptor: `FlightClient::new(server.authed().await)`.
+pub type Authed = InterceptedService<Channel, Bearer>;
+
+impl TestServer {
+    /// A fresh connection (TLS when the server serves it, trusting its CA).
+    pub async fn channel(&self) -> Channel {
+        self.channel_tuned(|e| e).await
+    }
+
+    /// A fresh connection whose endpoint `tune` adjusts first (e.g. small HTTP/2 windows, so
+    /// a slow reader's backlog stays in radiod's bounded stream instead of the transport).
+    pub async fn channel_tuned(&self, tune: impl FnOnce(Endpoint) -> Endpoint) -> Channel {
+        let endpoint = match &self.ca_pem {
+            Some(ca) => Endpoint::from_shared(format!("https://localhost:{}", self.addr.port()))
+                .expect("endpoint")
+                .tls_config(
+                    ClientTlsConfig::new()
+                        .ca_certificate(Certificate::from_pem(ca))
+                        .domain_name("localhost"),
+                )
+                .expect("tls config"),
+            None => Endpoint::from_shared(format!("http://{}", self.addr)).expect("endpoint"),
+        };
+        tune(endpoint)
+            .connect_timeout(Duration::from_secs(5))
+            .connect()
+            .await
+            .expect("connect")
+    }
+
+    /// A connection that carries the server's token (if any).
+    pub async fn authed(&self) -> Authed {
+        InterceptedService::new(self.channel().await, Bearer::new(self.token.as_deref()))
+    }
+
+    /// [`TestServer::channel_tuned`] with the server's token.
+    pub async fn authed_tuned(&self, tune: impl FnOnce(Endpoint) -> Endpoint) -> Authed {
+        InterceptedService::new(
+            self.channel_tuned(tune).await,
+            Bearer::new(self.token.as_deref()),
+        )
+    }
+
+    /// A connection that carries no token, or `token`.
+    pub async fn with_token(&self, token: Option<&str>) -> Authed {
+        InterceptedService::new(self.channel().await, Bearer::new(token))
+    }
+
+    pub fn daemon(&self) -> &Daemon {
+        &self.api.daemon
+    }
+
+    /// A lease on `names` for `holder`, living 60 s (the longest allowed) so a slow test does
+    /// not lose it.
+    pub async fn lease(&self, names: &[&str], holder: &str) -> String {
+        let mut c = pb::lease_client::LeaseClient::new(self.authed().await);
+        let r = c
+            .acquire_lease(pb::AcquireLeaseRequest {
+                target: Some(target(names)),
+                holder: holder.to_owned(),
+                ttl: Some(prost_types::Duration {
+                    seconds: 60,
+                    nanos: 0,
+                }),
+                ..Default::default()
+            })
+            .await
+            .expect("lease acquired");
+        r.into_inner().lease.expect("lease info").lease_id
+    }
+
+    /// Wait until `name`'s session is in a state `f` accepts; panics after `within`.
+    pub async fn wait_state(
+        &self,
+        name: &str,
+        within: Duration,
+        f: impl Fn(SessionState) -> bool,
+    ) -> SessionState {
+        let h = self.api.daemon.session(name).expect("known Crazyflie");
+        match tokio::time::timeout(within, h.wait_for(f)).await {
+            Ok(s) => s,
+            Err(_) => panic!("{name}: still {:?} after {within:?}", h.state()),
+        }
+    }
+
+    /// `name`'s true position in the simulated world, z up (world frame), metres.
+    pub fn truth_world(&self, name: &str) -> [f64; 3] {
+        let k: usize = name
+            .trim_start_matches("cf")
+            .parse()
+            .expect("a cfN name for a simulated vehicle");
+        let w = radiod::sim_fleet::world::lock(self.api.daemon.sim_world().expect("sim world"));
+        let p = w
+            .fleet()
+            .world()
+            .truth(k - 1)
+            .expect("vehicle")
+            .body
+            .position_ned_m;
+        [p.x, -p.y, -p.z]
+    }
+
+    /// Stop a server of your own (not a shared one).
+    pub fn stop(&self) {
+        self.shutdown.cancel();
+    }
+}
+
+/// A Target naming `names`.
+pub fn target(names: &[&str]) -> pb::Target {
+    pb::Target {
+        selector: Some(pb::target::Selector::Names(pb::CfNames {
+            names: names.iter().map(|s| (*s).to_owned()).collect(),
+        })),
+    }
+}
+
+/// A Target for a group.
+pub fn group(g: &str) -> pb::Target {
+    pb::Target {
+        selector: Some(pb::target::Selector::Group(g.to_owned())),
+    }
+}
+
+/// The Target `all`.
+pub fn all() -> pb::Target {
+    pb::Target {
+        selector: Some(pb::target::Selector::All(true)),
+    }
+}
+
+pub fn vec3(x: f64, y: f64, z: f64) -> pb::Vector3 {
+    pb::Vector3 { x, y, z }
+}
+
+/// The status code of a failed call (panics on success, naming `what`).
+pub fn code<T: std::fmt::Debug>(r: Result<T, tonic::Status>, what: &str) -> tonic::Code {
+    match r {
+        Ok(v) => panic!("{what}: expected an error, got {v:?}"),
+        Err(s) => s.code(),
+    }
+}
+
+/// The status of a failed call (panics on success).
+pub fn status<T: std::fmt::Debug>(r: Result<T, tonic::Status>, what: &str) -> tonic::Status {
+    match r {
+        Ok(v) => panic!("{what}: expected an error, got {v:?}"),
+        Err(s) => s,
+    }
+}
+
+/// A test certificate authority and a server certificate it signed for `localhost` and
+/// `127.0.0.1`.
+#[derive(Debug)]
+pub struct TestCa {
+    pub ca_pem: String,
+    pub cert_pem: String,
+    pub key_pem: String,
+}
+
+impl TestCa {
+    pub fn new() -> TestCa {
+        use rcgen::{BasicConstraints, CertificateParams, IsCa, KeyPair};
+        let ca_key = KeyPair::generate().expect("ca key");
+        let mut ca_params = CertificateParams::new(Vec::<String>::new()).expect("ca params");
+        ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+        ca_params
+            .distinguished_name
+            .push(rcgen::DnType::CommonName, "radiod test CA");
+        let ca = ca_params.self_signed(&ca_key).expect("ca cert");
+        let key = KeyPair::generate().expect("server key");
+        let params = CertificateParams::new(vec!["localhost".to_owned(), "127.0.0.1".to_owned()])
+            .expect("server params");
+        let cert = params.signed_by(&key, &ca, &ca_key).expect("server cert");
+        TestCa {
+            ca_pem: ca.pem(),
+            cert_pem: cert.pem(),
+            key_pem: key.serialize_pem(),
+        }
+    }
+
+    pub fn server_tls(&self) -> ServerTlsConfig {
+        ServerTlsConfig::new().identity(tonic::transport::Identity::from_pem(
+            &self.cert_pem,
+            &self.key_pem,
+        ))
+    }
+
+    /// Write the certificate and key as PEM files in `dir` (for the binary's flags).
+    pub fn write(&self, dir: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf) {
+        let c = dir.join("server.pem");
+        let k = dir.join("server.key");
+        std::fs::write(&c, &self.cert_pem).expect("write cert");
+        std::fs::write(&k, &self.key_pem).expect("write key");
+        (c, k)
+    }
+}
