@@ -106,13 +106,15 @@ class FlightStub:
     """
     EmergencyStop: _grpc.UnaryUnaryMultiCallable[_flight_pb2.EmergencyStopRequest, _flight_pb2.EmergencyStopResponse]
     """Stop the motors of one Crazyflie, a group, or all, now. The vehicles fall. Never needs a
-    lease or a token, is never refused for the vehicles' state, and is idempotent: stopping a
+    lease (but needs the token, like every call, when tokens are configured), is never refused
+    for the vehicles' state, and is idempotent: stopping a
     stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
     until acknowledged and puts the session in FLIGHT_STATE_EMERGENCY; the way out is
     Fleet.ReconnectCf. For a Crazyflie whose link is lost, the call still returns OK and the
     stop is sent the moment the link comes back; `unreachable` lists those.
 
-    Errors: INVALID_ARGUMENT (empty Target), NOT_FOUND (unknown name or group).
+    Errors: INVALID_ARGUMENT (empty Target), NOT_FOUND (unknown name or group),
+    UNAUTHENTICATED.
     """
     GetGeofence: _grpc.UnaryUnaryMultiCallable[_flight_pb2.GetGeofenceRequest, _flight_pb2.GetGeofenceResponse]
     """The geofence every position is checked against.
@@ -178,13 +180,15 @@ class FlightAsyncStub(FlightStub):
     """
     EmergencyStop: _aio.UnaryUnaryMultiCallable[_flight_pb2.EmergencyStopRequest, _flight_pb2.EmergencyStopResponse]  # type: ignore[assignment]
     """Stop the motors of one Crazyflie, a group, or all, now. The vehicles fall. Never needs a
-    lease or a token, is never refused for the vehicles' state, and is idempotent: stopping a
+    lease (but needs the token, like every call, when tokens are configured), is never refused
+    for the vehicles' state, and is idempotent: stopping a
     stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
     until acknowledged and puts the session in FLIGHT_STATE_EMERGENCY; the way out is
     Fleet.ReconnectCf. For a Crazyflie whose link is lost, the call still returns OK and the
     stop is sent the moment the link comes back; `unreachable` lists those.
 
-    Errors: INVALID_ARGUMENT (empty Target), NOT_FOUND (unknown name or group).
+    Errors: INVALID_ARGUMENT (empty Target), NOT_FOUND (unknown name or group),
+    UNAUTHENTICATED.
     """
     GetGeofence: _aio.UnaryUnaryMultiCallable[_flight_pb2.GetGeofenceRequest, _flight_pb2.GetGeofenceResponse]  # type: ignore[assignment]
     """The geofence every position is checked against.
@@ -289,13 +293,15 @@ class FlightServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_flight_pb2.EmergencyStopResponse, _abc.Awaitable[_flight_pb2.EmergencyStopResponse]]:
         """Stop the motors of one Crazyflie, a group, or all, now. The vehicles fall. Never needs a
-        lease or a token, is never refused for the vehicles' state, and is idempotent: stopping a
+        lease (but needs the token, like every call, when tokens are configured), is never refused
+        for the vehicles' state, and is idempotent: stopping a
         stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
         until acknowledged and puts the session in FLIGHT_STATE_EMERGENCY; the way out is
         Fleet.ReconnectCf. For a Crazyflie whose link is lost, the call still returns OK and the
         stop is sent the moment the link comes back; `unreachable` lists those.
 
-        Errors: INVALID_ARGUMENT (empty Target), NOT_FOUND (unknown name or group).
+        Errors: INVALID_ARGUMENT (empty Target), NOT_FOUND (unknown name or group),
+        UNAUTHENTICATED.
         """
 
     @_abc_1.abstractmethod

@@ -26,8 +26,10 @@ The model:
   they are.
 
 Authentication is separate from leases: when radiod is configured with client tokens, every
-call except Flight.EmergencyStop and the health service must carry `authorization: Bearer
-<token>` metadata, else UNAUTHENTICATED. Without configured tokens, no call needs one.
+call to a radiod.v1 service, Flight.EmergencyStop included, must carry `authorization: Bearer
+<token>` metadata, else UNAUTHENTICATED (an unauthenticated stop would let anyone on the
+network ground the fleet). Only the health service and server reflection are open. Without
+configured tokens, no call needs one.
 """
 
 from collections import abc as _abc
