@@ -488,6 +488,21 @@ impl SessionCore {
         Ok(())
     }
 
+    /// Start the takeoff table with `height_m` (above the floor, world up) as the hover height
+    /// instead of the configured one.
+    pub fn takeoff_to(&mut self, now: Duration, height_m: f32) -> Result<(), SessionError> {
+        if !(height_m.is_finite() && height_m > 0.0) {
+            return Err(SessionError::InvalidArgument(format!(
+                "takeoff height {height_m} m must be finite and above 0"
+            )));
+        }
+        let configured = self.config.hover_height_m;
+        self.config.hover_height_m = height_m;
+        let r = self.takeoff(now);
+        self.config.hover_height_m = configured;
+        r
+    }
+
     /// Land where it is.
     pub fn land(&mut self, now: Duration) -> Result<(), SessionError> {
         match self.state {
@@ -638,6 +653,37 @@ impl SessionCore {
             None
         };
         // Both together, so the firmware's error (setpoint − position) is unchanged.
+        self.emit_position();
+        if !self.cleared {
+            self.emit_setpoint(false);
+        }
+        Ok(())
+    }
+
+    /// Put the local frame's origin at `origin` (global NED), move it, or switch the frame off
+    /// (`None`). Like [`SessionCore::set_local_frame`], pose and setpoint are re-sent together.
+    pub fn set_local_origin(
+        &mut self,
+        _now: Duration,
+        origin: Option<[f32; 3]>,
+    ) -> Result<(), SessionError> {
+        if self.state == SessionState::Emergency {
+            return Err(SessionError::FailedPrecondition("emergency-stopped".into()));
+        }
+        if origin.is_some_and(|o| !finite3(o)) {
+            return Err(SessionError::InvalidArgument(
+                "the local origin must be finite".into(),
+            ));
+        }
+        if origin == self.origin {
+            return Ok(());
+        }
+        if self.hlc() {
+            return Err(SessionError::FailedPrecondition(
+                "the local frame needs the thesis commander".into(),
+            ));
+        }
+        self.origin = origin;
         self.emit_position();
         if !self.cleared {
             self.emit_setpoint(false);

@@ -193,14 +193,80 @@ pub struct SessionStatus {
     pub toc_cached: Option<(bool, bool)>,
     /// Startups begun (the first and every reconnect).
     pub init_attempts: u32,
+    /// What radiod last wrote to ports 10 and 11 since the last startup.
+    pub configured: Configured,
 }
+
+/// The controller and computation settings radiod last wrote (and the Crazyflie accepted)
+/// since the last successful startup, which writes the config's. The firmware cannot be asked
+/// for the thrust controller's state, gains or localization parameters, so this record is the
+/// only way to know them; a reconnect runs the startup again and resets it to the config's.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Configured {
+    pub controller: Option<ControllerKind>,
+    pub thrust_controller: Option<bool>,
+    pub computation_enabled: Option<bool>,
+    pub computation_rate_hz: Option<u16>,
+    /// The agent number and parameters of the last localization update.
+    pub localization: Option<(u8, LocalizationParams)>,
+}
+
+/// One accepted change to [`Configured`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum ConfigChange {
+    Controller(ControllerKind),
+    Thrust(bool),
+    ComputationEnabled(bool),
+    ComputationRate(u16),
+    Localization(u8, LocalizationParams),
+}
+
+impl Configured {
+    fn apply(&mut self, c: ConfigChange) {
+        match c {
+            ConfigChange::Controller(k) => self.controller = Some(k),
+            ConfigChange::Thrust(on) => self.thrust_controller = Some(on),
+            ConfigChange::ComputationEnabled(on) => self.computation_enabled = Some(on),
+            ConfigChange::ComputationRate(hz) => self.computation_rate_hz = Some(hz),
+            ConfigChange::Localization(a, p) => self.localization = Some((a, p)),
+        }
+    }
+
+    /// What a successful startup wrote.
+    fn from_startup(cf: &CrazyflieConfig) -> Configured {
+        if cf.firmware != Firmware::Thesis {
+            return Configured::default();
+        }
+        let c = &cf.computation;
+        let running = c.kind != crate::config::ComputationKind::None;
+        Configured {
+            controller: Some(cf.controller.kind),
+            thrust_controller: Some(false),
+            computation_enabled: running.then_some(c.enabled),
+            computation_rate_hz: running.then_some(c.rate_hz),
+            localization: match (c.kind, cf.agent) {
+                (crate::config::ComputationKind::Localization, Some(a)) => {
+                    Some((a, c.localization.unwrap_or_default()))
+                }
+                _ => None,
+            },
+        }
+    }
+}
+
+/// The SGSF matrix `K = [K_s | K_i]` as the firmware takes it: 4 rows of 24, row-major.
+pub type SgsfMatrix = [[f32; crtp::thesis::SGSF_COLS as usize]; crtp::thesis::SGSF_ROWS as usize];
 
 type Reply = oneshot::Sender<Result<(), SessionError>>;
 
 enum Op {
     Takeoff,
+    TakeoffTo(f32),
     Land,
     GoTo { pos_m: [f32; 3], yaw_rad: f32 },
+    LocalOrigin(Option<[f32; 3]>),
+    SgsfGains(Box<SgsfMatrix>),
+    Localization(u8, LocalizationParams),
     Hover,
     LocalFrame(bool),
     PidGains(PidIndex, PidGains),
@@ -213,8 +279,17 @@ enum Op {
 
 enum Internal {
     Init(Result<InitReport, InitError>),
-    ThrustControl { enable: bool, ok: bool },
+    ThrustControl {
+        enable: bool,
+        ok: bool,
+    },
     Echo(Duration),
+    /// A port-10/11 write finished: record what it changed, then answer the caller.
+    Configured {
+        change: Option<ConfigChange>,
+        result: Result<(), SessionError>,
+        reply: Reply,
+    },
 }
 
 /// Everyone else's way into one session. Cheap to clone.
@@ -235,8 +310,12 @@ impl std::fmt::Debug for Op {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
             Op::Takeoff => "Takeoff",
+            Op::TakeoffTo(_) => "TakeoffTo",
             Op::Land => "Land",
             Op::GoTo { .. } => "GoTo",
+            Op::LocalOrigin(_) => "LocalOrigin",
+            Op::SgsfGains(_) => "SgsfGains",
+            Op::Localization(..) => "Localization",
             Op::Hover => "Hover",
             Op::LocalFrame(_) => "LocalFrame",
             Op::PidGains(..) => "PidGains",
@@ -268,6 +347,99 @@ impl SessionHandle {
     /// Run the takeoff table (Ready or Landed, with a fresh pose).
     pub async fn takeoff(&self) -> Result<(), SessionError> {
         self.op(Op::Takeoff).await
+    }
+
+    /// Run the takeoff table to `height_m` above the floor (instead of the configured hover
+    /// height).
+    pub async fn takeoff_to(&self, height_m: f32) -> Result<(), SessionError> {
+        self.op(Op::TakeoffTo(height_m)).await
+    }
+
+    /// Put the local frame's origin at `origin` (global NED), or switch it off with `None`.
+    /// Pose and setpoint are re-sent together, so the vehicle does not move.
+    pub async fn set_local_origin(&self, origin: Option<[f32; 3]>) -> Result<(), SessionError> {
+        self.op(Op::LocalOrigin(origin)).await
+    }
+
+    /// Write the whole SGSF matrix (16 port-10 packets).
+    pub async fn set_sgsf_gains(&self, k: SgsfMatrix) -> Result<(), SessionError> {
+        if !k.iter().flatten().all(|v| v.is_finite()) {
+            return Err(SessionError::InvalidArgument(
+                "SGSF gains must be finite".into(),
+            ));
+        }
+        self.op(Op::SgsfGains(Box::new(k))).await
+    }
+
+    /// The localization update with an explicit agent number (port 11 opcode 1).
+    pub async fn set_localization(
+        &self,
+        agent: u8,
+        p: LocalizationParams,
+    ) -> Result<(), SessionError> {
+        let slot_ok = p.tdma_slot.unwrap_or(agent) < crtp::thesis::MAX_TDMA_SLOTS;
+        if agent >= crtp::thesis::MAX_AGENTS || !slot_ok {
+            return Err(SessionError::InvalidArgument(
+                "agent must be 0-15 and the TDMA slot 0-7".into(),
+            ));
+        }
+        let ok = p.step_h.is_finite()
+            && p.step_h > 0.0
+            && [p.k1, p.k2, p.k3]
+                .iter()
+                .all(|k| k.is_finite() && *k >= 0.0);
+        if !ok {
+            return Err(SessionError::InvalidArgument(
+                "step_h > 0 and finite gains ≥ 0".into(),
+            ));
+        }
+        self.op(Op::Localization(agent, p)).await
+    }
+
+    /// Ask the firmware which controller is active (port 10 ch 0 type query).
+    pub async fn query_controller(&self) -> Result<crtp::thesis::ControllerType, SessionError> {
+        use crtp::thesis::Controller;
+        match self.query(&Controller::TypeQuery {}).await? {
+            Message::Controller(Controller::TypeReply { controller }) => Ok(controller),
+            m => Err(SessionError::FailedPrecondition(format!(
+                "unexpected reply to the controller type query: {m:?}"
+            ))),
+        }
+    }
+
+    /// Ask the firmware for its computation: type, whether it runs, its rate (port 11 ch 0).
+    pub async fn query_computation(
+        &self,
+    ) -> Result<(crtp::thesis::ComputationType, bool, u16), SessionError> {
+        use crtp::thesis::Computation;
+        match self.query(&Computation::TypeQuery {}).await? {
+            Message::Computation(Computation::TypeReply {
+                computation,
+                enabled,
+                rate_hz,
+            }) => Ok((computation, enabled, rate_hz)),
+            m => Err(SessionError::FailedPrecondition(format!(
+                "unexpected reply to the computation type query: {m:?}"
+            ))),
+        }
+    }
+
+    /// A request whose reply echoes its first payload byte, decoded.
+    async fn query<S: crtp::message::Service>(&self, m: &S) -> Result<Message, SessionError> {
+        let raw = m
+            .to_raw()
+            .map_err(|e| SessionError::InvalidArgument(e.to_string()))?;
+        let packet: Vec<u8> = raw.to_bytes().iter().copied().collect();
+        let matcher = ReplyMatcher::echo_prefix(&packet, 1)
+            .ok_or_else(|| SessionError::InvalidArgument("empty request".into()))?;
+        let reply = self
+            .scheduler
+            .request(self.id, &packet, matcher, RequestOptions::default())
+            .await
+            .map_err(|e| SessionError::Unavailable(format!("{}: {e}", self.name)))?;
+        Message::decode(Direction::Downlink, &reply).map_err(|e| {
+            SessionError::FailedPrecondition(format!("{}: undecodable reply: {e}", self.name))
+        })
     }
 
     pub async fn land(&self) -> Result<(), SessionError> {
@@ -637,6 +809,8 @@ impl Session {
                             .map(|b| (b.block_id, b.clone()))
                             .collect();
                         self.report.send_replace(Some(Arc::new(report)));
+                        self.published.configured =
+                            Configured::from_startup(&self.config.crazyflie);
                         self.backoff = self.config.backoff_min;
                         self.core.handle_event(now, Event::Initialized);
                     }
@@ -650,12 +824,29 @@ impl Session {
                 }
             }
             Internal::ThrustControl { enable, ok } => {
+                if ok {
+                    self.published
+                        .configured
+                        .apply(ConfigChange::Thrust(enable));
+                }
                 self.core
                     .handle_event(now, Event::ThrustControlDone { enable, ok });
             }
             Internal::Echo(rtt) => {
                 self.echo_in_flight = false;
                 self.published.health.latency = Some(rtt);
+            }
+            Internal::Configured {
+                change,
+                result,
+                reply,
+            } => {
+                if let (Some(c), Ok(())) = (change, &result) {
+                    self.published.configured.apply(c);
+                    // Published before the caller hears back, so its next status read sees it.
+                    self.publish();
+                }
+                let _ = reply.send(result);
             }
         }
     }
@@ -679,8 +870,10 @@ impl Session {
         let now = self.scheduler.now();
         let r = match op {
             Op::Takeoff => self.core.takeoff(now),
+            Op::TakeoffTo(h) => self.core.takeoff_to(now, h),
             Op::Land => self.core.land(now),
             Op::GoTo { pos_m, yaw_rad } => self.core.go_to(now, pos_m, yaw_rad),
+            Op::LocalOrigin(o) => self.core.set_local_origin(now, o),
             Op::Hover => self.core.hover(now),
             Op::LocalFrame(on) => self.core.set_local_frame(now, on),
             op => {
@@ -696,6 +889,16 @@ impl Session {
                 }
                 let s = self.startup();
                 let agent = self.config.crazyflie.agent;
+                let change = match &op {
+                    Op::SelectController(k) => Some(ConfigChange::Controller(*k)),
+                    Op::ThrustController(on) => Some(ConfigChange::Thrust(*on)),
+                    Op::ComputationEnabled(on) => Some(ConfigChange::ComputationEnabled(*on)),
+                    Op::ComputationRate(hz) => Some(ConfigChange::ComputationRate(*hz)),
+                    Op::ComputationParams(p) => agent.map(|a| ConfigChange::Localization(a, *p)),
+                    Op::Localization(a, p) => Some(ConfigChange::Localization(*a, *p)),
+                    _ => None,
+                };
+                let internal = self.internal_tx.clone();
                 tokio::spawn(async move {
                     let r = match op {
                         Op::PidGains(i, g) => startup::set_pid_gains(&s, i, g).await,
@@ -712,9 +915,24 @@ impl Session {
                                 reason: "this Crazyflie has no agent number".into(),
                             }),
                         },
+                        Op::SgsfGains(k) => startup::set_sgsf_gains(&s, &k).await,
+                        Op::Localization(a, p) => startup::send_localization_params(&s, a, p).await,
                         _ => Ok(()),
                     };
-                    let _ = reply.send(r.map_err(init_to_session));
+                    let result = r.map_err(init_to_session);
+                    // The loop records the change and answers; it always drains this queue.
+                    if let Err(mpsc::error::SendError(Internal::Configured {
+                        result, reply, ..
+                    })) = internal
+                        .send(Internal::Configured {
+                            change,
+                            result,
+                            reply,
+                        })
+                        .await
+                    {
+                        let _ = reply.send(result);
+                    }
                 });
                 return;
             }

@@ -460,22 +460,39 @@ pub(crate) async fn send_controller(s: &Startup, c: &ControllerConfig) -> Result
         }
         ControllerKind::Sgsf => {
             let k = c.sgsf_gains();
-            // K = [K_s | K_i]: 4 rows of 24, six values a packet.
+            // K = [K_s | K_i]: 4 rows of 24.
             for (row, (ks, ki)) in k.k_s.iter().zip(&k.k_i).enumerate() {
                 let full: Vec<f32> = ks.iter().chain(ki).map(|v| *v as f32).collect();
-                for (j, chunk) in full.chunks(crtp::thesis::SGSF_MAX_PER_PACKET).enumerate() {
-                    let m = Controller::SgsfGains {
-                        row: u8::try_from(row).unwrap_or(u8::MAX),
-                        col: u8::try_from(j * crtp::thesis::SGSF_MAX_PER_PACKET).unwrap_or(u8::MAX),
-                        k: chunk.iter().copied().collect(),
-                    };
-                    s.configure("SGSF gains", &m, 2).await?;
-                }
+                set_sgsf_row(s, row, &full).await?;
             }
         }
         ControllerKind::Bypass => {}
     }
     select_controller(s, c.kind).await
+}
+
+/// One row of the SGSF matrix, six values a packet (port 10 ch 1).
+async fn set_sgsf_row(s: &Startup, row: usize, values: &[f32]) -> Result<(), InitError> {
+    for (j, chunk) in values.chunks(crtp::thesis::SGSF_MAX_PER_PACKET).enumerate() {
+        let m = Controller::SgsfGains {
+            row: u8::try_from(row).unwrap_or(u8::MAX),
+            col: u8::try_from(j * crtp::thesis::SGSF_MAX_PER_PACKET).unwrap_or(u8::MAX),
+            k: chunk.iter().copied().collect(),
+        };
+        s.configure("SGSF gains", &m, 2).await?;
+    }
+    Ok(())
+}
+
+/// The whole SGSF matrix, row by row (16 packets).
+pub(crate) async fn set_sgsf_gains(
+    s: &Startup,
+    k: &crate::fleet::session::SgsfMatrix,
+) -> Result<(), InitError> {
+    for (row, values) in k.iter().enumerate() {
+        set_sgsf_row(s, row, values).await?;
+    }
+    Ok(())
 }
 
 /// Port 10 ch 0 select (bumpless in the firmware).
