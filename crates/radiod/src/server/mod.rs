@@ -19,8 +19,11 @@
 #![allow(clippy::result_large_err)]
 
 pub mod auth;
+pub mod computation;
+pub mod controller;
 pub mod convert;
 pub mod fleet;
+pub mod flight;
 pub mod lease;
 pub mod stream;
 
@@ -189,6 +192,18 @@ pub async fn serve(
         ))
         .add_service(pb::lease_server::LeaseServer::with_interceptor(
             lease::LeaseService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::flight_server::FlightServer::with_interceptor(
+            flight::FlightService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::controller_server::ControllerServer::with_interceptor(
+            controller::ControllerService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::computation_server::ComputationServer::with_interceptor(
+            computation::ComputationService::new(api.clone()),
             auth.clone(),
         ));
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);

@@ -1,0 +1,481 @@
+//! `radiod.v1.Computation`: the on-board computation framework over port 11, and a stream of
+//! the computation packets the agents send.
+//!
+//! Setters are all-or-nothing over their Target, like the Controller calls: values, then every
+//! Crazyflie (lease, firmware, state, and the installed computation, asked fresh), then the
+//! writes.
+//!
+//! # StreamComputation
+//! One task per stream subscribes to the event bus of every Crazyflie it watches (a Target of
+//! names is resolved once; a group or `all` again every [`FOLLOW_EVERY`], so a Crazyflie added
+//! at run time joins) and forwards each computation packet (port 11 channel 1), decoded with
+//! `crtp::thesis` where it can be, into one bounded drop-oldest buffer of
+//! [`STREAM_CAPACITY`]. A slow client loses the oldest and sees `dropped` grow; so does one
+//! that falls behind a session's event bus (its lag is counted too). Neither slows a radio.
+//! Only SENT events exist until the emulated network is wired into the daemon: then
+//! `include_network` adds its DELIVERED and DROPPED events.
+
+use std::collections::BTreeSet;
+use std::time::{Duration, SystemTime};
+
+use radiod_api::v1 as pb;
+use radiod_api::v1::computation_server::Computation;
+use tokio::sync::broadcast::error::RecvError;
+use tonic::{Request, Response, Status};
+
+use super::controller::thesis_session;
+use super::convert::{resolve, session_status};
+use super::fleet::timestamp;
+use super::stream::{self, DropOldest, DropOldestStream};
+use super::Api;
+use crate::config::LocalizationParams;
+use crate::fleet::{CfEvent, SessionError, SessionHandle};
+use crtp::message::Message;
+use crtp::thesis::ComputationType;
+
+/// Messages buffered per StreamComputation stream: about half a second of four agents at
+/// the thesis's 100 Hz, plus what HTTP/2 itself buffers.
+pub const STREAM_CAPACITY: usize = 256;
+/// How often a group or `all` stream looks for Crazyflies that joined.
+pub const FOLLOW_EVERY: Duration = Duration::from_millis(500);
+
+/// `radiod.v1.Computation`.
+#[derive(Debug, Clone)]
+pub struct ComputationService {
+    api: Api,
+}
+
+impl ComputationService {
+    pub fn new(api: Api) -> ComputationService {
+        ComputationService { api }
+    }
+}
+
+pub fn type_to_pb(t: ComputationType) -> pb::ComputationType {
+    match t {
+        ComputationType::None => pb::ComputationType::None,
+        ComputationType::Localization => pb::ComputationType::Localization,
+        ComputationType::Other(_) => pb::ComputationType::Unspecified,
+    }
+}
+
+fn partial(e: SessionError, name: &str, done: &[String]) -> Status {
+    let s = session_status(e);
+    let already = if done.is_empty() {
+        String::new()
+    } else {
+        format!(" (already written: {})", done.join(", "))
+    };
+    Status::new(s.code(), format!("{name}: {}{already}", s.message()))
+}
+
+fn localization_to_pb(agent: u8, p: &LocalizationParams) -> pb::LocalizationParams {
+    pb::LocalizationParams {
+        step_h: p.step_h,
+        k1: p.k1,
+        k2: p.k2,
+        k3: p.k3,
+        agent: u32::from(agent),
+        tdma_slot: u32::from(p.tdma_slot.unwrap_or(agent)),
+    }
+}
+
+/// The parameters of a request, validated: (agent, parameters with their slot).
+fn localization_from_pb(p: &pb::LocalizationParams) -> Result<(u8, LocalizationParams), Status> {
+    if !(p.step_h.is_finite() && p.step_h > 0.0) {
+        return Err(Status::invalid_argument(format!(
+            "localization.step_h must be finite and above 0, got {}",
+            p.step_h
+        )));
+    }
+    for (v, f) in [(p.k1, "k1"), (p.k2, "k2"), (p.k3, "k3")] {
+        if !(v.is_finite() && v >= 0.0) {
+            return Err(Status::invalid_argument(format!(
+                "localization.{f} must be finite and at least 0, got {v}"
+            )));
+        }
+    }
+    let agent = u8::try_from(p.agent)
+        .ok()
+        .filter(|a| *a < crtp::thesis::MAX_AGENTS)
+        .ok_or_else(|| {
+            Status::invalid_argument(format!("localization.agent {} is outside 0-15", p.agent))
+        })?;
+    let slot = u8::try_from(p.tdma_slot)
+        .ok()
+        .filter(|s| *s < crtp::thesis::MAX_TDMA_SLOTS)
+        .ok_or_else(|| {
+            Status::invalid_argument(format!(
+                "localization.tdma_slot {} is outside 0-7",
+                p.tdma_slot
+            ))
+        })?;
+    Ok((
+        agent,
+        LocalizationParams {
+            step_h: p.step_h,
+            k1: p.k1,
+            k2: p.k2,
+            k3: p.k3,
+            tdma_slot: Some(slot),
+        },
+    ))
+}
+
+impl ComputationService {
+    fn ready(&self, name: &str) -> Result<SessionHandle, Status> {
+        thesis_session(&self.api, name, 11)
+    }
+
+    fn targets(
+        &self,
+        target: Option<&pb::Target>,
+        lease_id: &str,
+    ) -> Result<Vec<SessionHandle>, Status> {
+        let names = resolve(&self.api, target, false)?;
+        self.api.check_lease(lease_id, &names)?;
+        names.iter().map(|n| self.ready(n)).collect()
+    }
+
+    async fn installed(&self, h: &SessionHandle) -> Result<(ComputationType, bool, u16), Status> {
+        h.query_computation()
+            .await
+            .map_err(|e| partial(e, h.name(), &[]))
+    }
+
+    /// The agent number `name` runs as: the one radiod last wrote, else its config's.
+    fn agent_of(&self, name: &str) -> Option<u8> {
+        let written = self
+            .api
+            .daemon
+            .session(name)
+            .ok()
+            .and_then(|h| h.status().borrow().configured.localization.map(|(a, _)| a));
+        written.or_else(|| {
+            self.api
+                .daemon
+                .fleet()
+                .crazyflie_config(name)
+                .ok()
+                .and_then(|c| c.agent)
+        })
+    }
+}
+
+#[tonic::async_trait]
+impl Computation for ComputationService {
+    async fn get_computation(
+        &self,
+        request: Request<pb::GetComputationRequest>,
+    ) -> Result<Response<pb::GetComputationResponse>, Status> {
+        let name = &request.get_ref().cf;
+        if name.is_empty() {
+            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
+        }
+        let h = self.ready(name)?;
+        let (kind, enabled, rate_hz) = self.installed(&h).await?;
+        let localization = h
+            .status()
+            .borrow()
+            .configured
+            .localization
+            .map(|(a, p)| localization_to_pb(a, &p));
+        Ok(Response::new(pb::GetComputationResponse {
+            r#type: type_to_pb(kind) as i32,
+            enabled,
+            rate_hz: u32::from(rate_hz),
+            localization,
+        }))
+    }
+
+    async fn set_computation_enabled(
+        &self,
+        request: Request<pb::SetComputationEnabledRequest>,
+    ) -> Result<Response<pb::SetComputationEnabledResponse>, Status> {
+        let r = request.into_inner();
+        let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
+        if r.enabled {
+            for h in &hs {
+                if self.installed(h).await?.0 == ComputationType::None {
+                    return Err(Status::failed_precondition(format!(
+                        "{}: no computation is installed (COMPUTATION_TYPE_NONE)",
+                        h.name()
+                    )));
+                }
+            }
+        }
+        let mut done = Vec::new();
+        for h in &hs {
+            h.set_computation_enabled(r.enabled)
+                .await
+                .map_err(|e| partial(e, h.name(), &done))?;
+            done.push(h.name().to_owned());
+        }
+        Ok(Response::new(pb::SetComputationEnabledResponse {
+            names: done,
+        }))
+    }
+
+    async fn set_computation_rate(
+        &self,
+        request: Request<pb::SetComputationRateRequest>,
+    ) -> Result<Response<pb::SetComputationRateResponse>, Status> {
+        let r = request.into_inner();
+        let rate = u16::try_from(r.rate_hz)
+            .ok()
+            .filter(|hz| crtp::thesis::RATE_HZ.contains(hz))
+            .ok_or_else(|| {
+                Status::invalid_argument(format!("rate_hz {} is outside 1-1000", r.rate_hz))
+            })?;
+        let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
+        let mut done = Vec::new();
+        for h in &hs {
+            h.set_computation_rate(rate)
+                .await
+                .map_err(|e| partial(e, h.name(), &done))?;
+            done.push(h.name().to_owned());
+        }
+        Ok(Response::new(pb::SetComputationRateResponse {
+            names: done,
+        }))
+    }
+
+    async fn set_computation_params(
+        &self,
+        request: Request<pb::SetComputationParamsRequest>,
+    ) -> Result<Response<pb::SetComputationParamsResponse>, Status> {
+        use pb::set_computation_params_request::Params;
+        let r = request.into_inner();
+        let Some(Params::Localization(p)) = r.params.as_ref() else {
+            return Err(Status::invalid_argument(
+                "params: set one kind of parameters (localization)",
+            ));
+        };
+        let (agent, params) = localization_from_pb(p)?;
+        if r.cf.is_empty() {
+            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
+        }
+        self.api.daemon.session(&r.cf).map_err(session_status)?;
+        self.api
+            .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;
+        let h = self.ready(&r.cf)?;
+        if let Some(other) = self
+            .api
+            .daemon
+            .fleet()
+            .names()
+            .into_iter()
+            .filter(|n| *n != r.cf)
+            .find(|n| self.agent_of(n) == Some(agent))
+        {
+            return Err(Status::invalid_argument(format!(
+                "localization.agent {agent} is already {other}'s: agent numbers are unique"
+            )));
+        }
+        let (kind, _, _) = self.installed(&h).await?;
+        if kind != ComputationType::Localization {
+            return Err(Status::failed_precondition(format!(
+                "{}: the installed computation is {kind:?}, not localization",
+                r.cf
+            )));
+        }
+        h.set_localization(agent, params)
+            .await
+            .map_err(|e| partial(e, &r.cf, &[]))?;
+        Ok(Response::new(pb::SetComputationParamsResponse {}))
+    }
+
+    type StreamComputationStream = DropOldestStream<pb::StreamComputationResponse>;
+
+    async fn stream_computation(
+        &self,
+        request: Request<pb::StreamComputationRequest>,
+    ) -> Result<Response<Self::StreamComputationStream>, Status> {
+        let r = request.into_inner();
+        let follow = !matches!(
+            r.target.as_ref().and_then(|t| t.selector.as_ref()),
+            Some(pb::target::Selector::Names(_))
+        );
+        let names = resolve(&self.api, r.target.as_ref(), true)?;
+        let (tx, rx) = stream::channel(STREAM_CAPACITY, stamp);
+        tokio::spawn(stream_task(self.api.clone(), r.target, follow, names, tx));
+        Ok(Response::new(rx))
+    }
+}
+
+fn stamp(m: &mut pb::StreamComputationResponse, d: u64) {
+    m.dropped = d;
+}
+
+/// A computation packet (header byte first) as the API shows it, if it is one.
+pub fn computation_message(src: &str, packet: &[u8]) -> Option<pb::StreamComputationResponse> {
+    use crtp::thesis::Computation as C;
+    use pb::stream_computation_response::Data;
+    let data = match Message::decode(crtp::Direction::Downlink, packet).ok()? {
+        Message::Computation(C::LocalizationData {
+            src_agent,
+            x_hat_m,
+            y_hat_m,
+            z_hat_m,
+            alpha,
+            beta,
+            gamma,
+            range_m,
+        }) => Data::Localization(pb::LocalizationData {
+            src_agent: u32::from(src_agent),
+            // NED to the world frame (z up): (x, −y, −z), for the estimate and the duals alike.
+            estimate: Some(pb::Vector3 {
+                x: f64::from(x_hat_m),
+                y: -f64::from(y_hat_m),
+                z: -f64::from(z_hat_m),
+            }),
+            dual: Some(pb::Vector3 {
+                x: f64::from(alpha),
+                y: -f64::from(beta),
+                z: -f64::from(gamma),
+            }),
+            range: f64::from(range_m),
+        }),
+        Message::Computation(C::Data {
+            computation,
+            src_agent,
+            data,
+        }) => Data::Raw(pb::RawComputationData {
+            r#type: u32::from(u8::from(computation)),
+            src_agent: u32::from(src_agent),
+            data: data.to_vec(),
+        }),
+        _ => return None,
+    };
+    Some(pb::StreamComputationResponse {
+        kind: pb::ComputationEventKind::Sent as i32,
+        time: Some(timestamp(SystemTime::now())),
+        src: src.to_owned(),
+        dst: String::new(),
+        data: Some(data),
+        drop_reason: 0,
+        dropped: 0,
+    })
+}
+
+/// Forward one Crazyflie's computation packets until the client goes or the session ends.
+async fn forward(
+    name: String,
+    mut events: tokio::sync::broadcast::Receiver<CfEvent>,
+    tx: DropOldest<pb::StreamComputationResponse>,
+) {
+    loop {
+        match events.recv().await {
+            Ok(CfEvent::Computation { packet, .. }) => {
+                if let Some(m) = computation_message(&name, &packet) {
+                    if !tx.send(m) {
+                        return;
+                    }
+                }
+            }
+            Ok(_) => {}
+            Err(RecvError::Lagged(n)) => tx.count_dropped(n),
+            Err(RecvError::Closed) => return,
+        }
+    }
+}
+
+async fn stream_task(
+    api: Api,
+    target: Option<pb::Target>,
+    follow: bool,
+    names: Vec<String>,
+    tx: DropOldest<pb::StreamComputationResponse>,
+) {
+    let mut watched = BTreeSet::new();
+    let mut forwards = Vec::new();
+    let mut tick = tokio::time::interval(FOLLOW_EVERY);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let shutdown = api.daemon.shutdown_token().clone();
+    let mut current = names;
+    loop {
+        for n in &current {
+            if watched.contains(n) {
+                continue;
+            }
+            if let Ok(h) = api.daemon.session(n) {
+                watched.insert(n.clone());
+                forwards.push(tokio::spawn(forward(n.clone(), h.subscribe(), tx.clone())));
+            }
+        }
+        tokio::select! {
+            () = shutdown.cancelled() => {
+                tx.fail(Status::unavailable("radiod is shutting down"));
+                break;
+            }
+            _ = tick.tick() => {}
+        }
+        if tx.is_cancelled() {
+            break;
+        }
+        if follow {
+            current = resolve(&api, target.as_ref(), true).unwrap_or_default();
+        }
+    }
+    for f in forwards {
+        f.abort();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crtp::message::Service;
+
+    #[test]
+    fn localization_packets_come_out_in_the_world_frame() {
+        let m = crtp::thesis::Computation::LocalizationData {
+            src_agent: 2,
+            x_hat_m: 1.0,
+            y_hat_m: 2.0,
+            z_hat_m: -0.5,
+            alpha: 0.1,
+            beta: 0.2,
+            gamma: 0.3,
+            range_m: 1.5,
+        };
+        let bytes: Vec<u8> = m.to_raw().unwrap().to_bytes().iter().copied().collect();
+        let out = computation_message("cf3", &bytes).unwrap();
+        assert_eq!(out.src, "cf3");
+        assert_eq!(out.kind, pb::ComputationEventKind::Sent as i32);
+        let Some(pb::stream_computation_response::Data::Localization(l)) = out.data else {
+            panic!("not localization: {:?}", out.data);
+        };
+        assert_eq!(l.src_agent, 2);
+        let e = l.estimate.unwrap();
+        assert_eq!((e.x, e.y, e.z), (1.0, -2.0, 0.5));
+        assert_eq!(l.range, 1.5);
+        assert!(computation_message("cf3", &[0x00]).is_none());
+    }
+
+    #[test]
+    fn localization_params_are_validated() {
+        let ok = pb::LocalizationParams {
+            step_h: 0.01,
+            k1: 1.0,
+            k2: 1.0,
+            k3: 1.0,
+            agent: 3,
+            tdma_slot: 3,
+        };
+        assert_eq!(localization_from_pb(&ok).unwrap().0, 3);
+        for bad in [
+            pb::LocalizationParams { step_h: 0.0, ..ok },
+            pb::LocalizationParams { k2: -1.0, ..ok },
+            pb::LocalizationParams { k1: f64::NAN, ..ok },
+            pb::LocalizationParams { agent: 16, ..ok },
+            pb::LocalizationParams { tdma_slot: 8, ..ok },
+        ] {
+            assert_eq!(
+                localization_from_pb(&bad).unwrap_err().code(),
+                tonic::Code::InvalidArgument,
+                "{bad:?}"
+            );
+        }
+    }
+}
