@@ -39,6 +39,8 @@ pub struct ServerOptions {
     pub record: bool,
     /// Edit the config before the daemon starts (groups, geofence, …).
     pub configure: fn(&mut Config),
+    /// Edit the daemon's options (the simulated world: UWB, seed, …).
+    pub daemon: fn(&mut DaemonOptions),
 }
 
 impl Default for ServerOptions {
@@ -49,6 +51,7 @@ impl Default for ServerOptions {
             tls: false,
             record: false,
             configure: |_| {},
+            daemon: |_| {},
         }
     }
 }
@@ -76,16 +79,14 @@ pub async fn start(options: ServerOptions) -> TestServer {
     config.daemon.toc_cache_dir = Some(dir.path().join("toc"));
     (options.configure)(&mut config);
     let shutdown = CancellationToken::new();
-    let daemon = Daemon::start(
-        config,
-        DaemonOptions {
-            record: options.record,
-            ..DaemonOptions::default()
-        },
-        shutdown.clone(),
-    )
-    .await
-    .expect("daemon starts");
+    let mut daemon_options = DaemonOptions {
+        record: options.record,
+        ..DaemonOptions::default()
+    };
+    (options.daemon)(&mut daemon_options);
+    let daemon = Daemon::start(config, daemon_options, shutdown.clone())
+        .await
+        .expect("daemon starts");
     let states = daemon.wait_started(Duration::from_secs(30)).await;
     assert!(
         states.values().all(|s| *s == SessionState::Ready),
@@ -141,6 +142,14 @@ pub fn shared(options: fn() -> ServerOptions) -> &'static TestServer {
         .expect("server thread")
     });
     s
+}
+
+/// Held by a test that must not share the machine's radios and CPU with the other tests of its
+/// binary (a real-time simulated fleet misses request deadlines when several tests fly, stream
+/// and configure at once on a loaded machine).
+pub async fn serial() -> tokio::sync::MutexGuard<'static, ()> {
+    static LOCK: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+    LOCK.lock().await
 }
 
 /// Sends `authorization: Bearer <token>` when it has one.

@@ -1,0 +1,270 @@
+//! The security model of issue 7, end to end: a remote bind without TLS is refused at startup
+//! (by `ServeOptions::from_config` and by the binary, with its exit code and message); a call
+//! without the token is UNAUTHENTICATED (the emergency stop too); a second client cannot take
+//! a leased Crazyflie but can emergency-stop it; and TLS really is TLS (a client that does not
+//! trust the test CA, or speaks plain HTTP/2, gets nowhere).
+//!
+//! One server (five simulated Crazyflies, TLS with a test CA, a token) is shared by the tests
+//! here; cf1 is the leased one, cf5 the one that gets stopped.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use radiod::fleet::SessionState;
+use radiod::server::{ServeError, ServeOptions};
+use radiod_api::v1 as pb;
+use tonic::Code;
+
+const TOKEN: &str = "s3cret-test-token";
+
+fn options() -> ServerOptions {
+    ServerOptions {
+        // Five, so that cf5 is alone on the second radio's channel: the scheduler also
+        // broadcasts an emergency stop on the stopped Crazyflie's channel.
+        cfs: 5,
+        token: Some(TOKEN.to_owned()),
+        tls: true,
+        ..ServerOptions::default()
+    }
+}
+
+fn server() -> &'static TestServer {
+    shared(options)
+}
+
+#[test]
+fn a_remote_bind_without_tls_is_refused_by_the_options() {
+    let mut d = radiod::config::DaemonConfig {
+        listen: "0.0.0.0:50051".parse().unwrap(),
+        token: Some(TOKEN.to_owned()),
+        ..Default::default()
+    };
+    let e = ServeOptions::from_config(&d).unwrap_err();
+    assert!(matches!(e, ServeError::RemoteWithoutTls(_)), "{e}");
+    assert!(e.to_string().contains("without TLS"), "{e}");
+
+    // With TLS but without a token it is refused too.
+    let dir = tempfile::tempdir().unwrap();
+    let (cert, key) = TestCa::new().write(dir.path());
+    d.tls_cert = Some(cert);
+    d.tls_key = Some(key);
+    d.token = None;
+    let e = ServeOptions::from_config(&d).unwrap_err();
+    assert!(matches!(e, ServeError::RemoteWithoutToken(_)), "{e}");
+    d.token = Some(TOKEN.to_owned());
+    let ok = ServeOptions::from_config(&d).unwrap();
+    assert!(ok.tls.is_some());
+
+    // Loopback needs neither.
+    let d = radiod::config::DaemonConfig {
+        listen: "127.0.0.1:50051".parse().unwrap(),
+        ..Default::default()
+    };
+    assert!(ServeOptions::from_config(&d).is_ok());
+}
+
+#[test]
+fn the_binary_refuses_a_remote_bind_without_tls_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_radiod"))
+        .args(["--sim", "1", "--listen", "0.0.0.0:0", "--no-record"])
+        // With a token, the missing TLS is what is left to refuse.
+        .args(["--token", TOKEN])
+        .arg("--recording-dir")
+        .arg(dir.path())
+        .env_remove("RADIOD_TOKEN")
+        .env_remove("RADIOD_LISTEN")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("refusing to listen on 0.0.0.0:0 without TLS"),
+        "{stderr}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calls_without_the_token_are_unauthenticated() {
+    let _serial = serial().await;
+    let s = server();
+    for token in [None, Some("wrong")] {
+        let mut f = pb::flight_client::FlightClient::new(s.with_token(token).await);
+        let r = f.get_geofence(pb::GetGeofenceRequest {}).await;
+        assert_eq!(code(r, "geofence without a token"), Code::Unauthenticated);
+        // The emergency stop needs the token like everything else.
+        let r = f
+            .emergency_stop(pb::EmergencyStopRequest {
+                target: Some(target(&["cf1"])),
+                reason: "no token".to_owned(),
+            })
+            .await;
+        assert_eq!(code(r, "estop without a token"), Code::Unauthenticated);
+        let mut l = pb::lease_client::LeaseClient::new(s.with_token(token).await);
+        let r = l
+            .acquire_lease(pb::AcquireLeaseRequest {
+                target: Some(target(&["cf1"])),
+                holder: "intruder".to_owned(),
+                ..Default::default()
+            })
+            .await;
+        assert_eq!(code(r, "lease without a token"), Code::Unauthenticated);
+        let mut c = pb::controller_client::ControllerClient::new(s.with_token(token).await);
+        let r = c
+            .get_controller(pb::GetControllerRequest {
+                cf: "cf1".to_owned(),
+            })
+            .await;
+        assert_eq!(code(r, "controller without a token"), Code::Unauthenticated);
+    }
+    assert_ne!(
+        s.daemon().session("cf1").unwrap().state(),
+        SessionState::Emergency
+    );
+    // The health service stays open, so probes need no token.
+    let mut h = tonic_health::pb::health_client::HealthClient::new(s.channel().await);
+    let r = h
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "radiod.v1.Flight".to_owned(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        r.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    // With the token it works.
+    let mut f = pb::flight_client::FlightClient::new(s.authed().await);
+    f.get_geofence(pb::GetGeofenceRequest {}).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_client_cannot_take_a_leased_crazyflie() {
+    let _serial = serial().await;
+    let s = server();
+    let lease = s.lease(&["cf1"], "first client").await;
+    let mut second = pb::lease_client::LeaseClient::new(s.authed().await);
+    let e = status(
+        second
+            .acquire_lease(pb::AcquireLeaseRequest {
+                target: Some(target(&["cf1", "cf2"])),
+                holder: "second client".to_owned(),
+                ..Default::default()
+            })
+            .await,
+        "a leased CF",
+    );
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().contains("first client"), "{}", e.message());
+    // All or nothing: cf2 was not taken either.
+    assert_eq!(s.api.lease_holder("cf2"), "");
+    // Without the lease, the second client cannot command cf1.
+    let mut f = pb::flight_client::FlightClient::new(s.authed().await);
+    for id in ["", "lease-not-mine"] {
+        let r = f
+            .takeoff(pb::TakeoffRequest {
+                target: Some(target(&["cf1"])),
+                lease_id: id.to_owned(),
+                height: 0.5,
+                ..Default::default()
+            })
+            .await;
+        assert_eq!(code(r, "takeoff without the lease"), Code::PermissionDenied);
+    }
+    assert_eq!(
+        s.daemon().session("cf1").unwrap().state(),
+        SessionState::Ready
+    );
+    let mut first = pb::lease_client::LeaseClient::new(s.authed().await);
+    first
+        .release_lease(pb::ReleaseLeaseRequest {
+            lease_id: lease,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn emergency_stop_works_from_a_second_client() {
+    let _serial = serial().await;
+    let s = server();
+    let lease = s.lease(&["cf5"], "pilot").await;
+    let mut pilot = pb::flight_client::FlightClient::new(s.authed().await);
+    pilot
+        .takeoff(pb::TakeoffRequest {
+            target: Some(target(&["cf5"])),
+            lease_id: lease,
+            height: 0.5,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    s.wait_state("cf5", Duration::from_secs(20), |s| {
+        s == SessionState::Flying
+    })
+    .await;
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    assert!(s.truth_world("cf5")[2] > 0.3);
+
+    // Another client, with the token but no lease, stops it.
+    let mut bystander = pb::flight_client::FlightClient::new(s.authed().await);
+    let r = bystander
+        .emergency_stop(pb::EmergencyStopRequest {
+            target: Some(target(&["cf5"])),
+            reason: "bystander saw something".to_owned(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.names, vec!["cf5".to_owned()]);
+    s.wait_state("cf5", Duration::from_secs(2), |s| {
+        s == SessionState::Emergency
+    })
+    .await;
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    assert!(s.truth_world("cf5")[2] < 0.1, "cf5 is down");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tls_is_really_tls() {
+    let _serial = serial().await;
+    let s = server();
+    assert!(s.ca_pem.is_some());
+    // The test CA's client works (every other test here goes over it too).
+    let mut f = pb::flight_client::FlightClient::new(s.authed().await);
+    f.get_geofence(pb::GetGeofenceRequest {}).await.unwrap();
+
+    // Plain HTTP/2 to the TLS port gets no answer.
+    let plain = tonic::transport::Endpoint::from_shared(format!("http://{}", s.addr))
+        .unwrap()
+        .connect_timeout(Duration::from_secs(2))
+        .timeout(Duration::from_secs(2));
+    if let Ok(ch) = plain.connect().await {
+        let mut f = pb::flight_client::FlightClient::with_interceptor(ch, Bearer::new(Some(TOKEN)));
+        assert!(f.get_geofence(pb::GetGeofenceRequest {}).await.is_err());
+    }
+
+    // A client that trusts another CA does not get through the handshake.
+    let stranger = TestCa::new();
+    let tls = tonic::transport::ClientTlsConfig::new()
+        .ca_certificate(tonic::transport::Certificate::from_pem(&stranger.ca_pem))
+        .domain_name("localhost");
+    let ep =
+        tonic::transport::Endpoint::from_shared(format!("https://localhost:{}", s.addr.port()))
+            .unwrap()
+            .tls_config(tls)
+            .unwrap()
+            .connect_timeout(Duration::from_secs(2));
+    match ep.connect().await {
+        Err(_) => {}
+        Ok(ch) => {
+            let mut f =
+                pb::flight_client::FlightClient::with_interceptor(ch, Bearer::new(Some(TOKEN)));
+            assert!(f.get_geofence(pb::GetGeofenceRequest {}).await.is_err());
+        }
+    }
+}
