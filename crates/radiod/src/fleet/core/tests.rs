@@ -449,3 +449,50 @@ fn a_table_with_only_a_final_step_goes_straight_to_flying() {
         ]
     );
 }
+
+#[test]
+fn takeoff_to_a_height_targets_it_and_keeps_the_configured_one() {
+    let mut c = ready();
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    assert!(matches!(
+        c.takeoff_to(ms(0), f32::NAN),
+        Err(SessionError::InvalidArgument(_))
+    ));
+    assert!(matches!(
+        c.takeoff_to(ms(0), 5.0),
+        Err(SessionError::InvalidArgument(_))
+    ));
+    assert_eq!(c.state(), SessionState::Ready);
+    c.takeoff_to(ms(0), 1.2).unwrap();
+    let (p, _, _) = last_setpoint(&drain(&mut c)).unwrap();
+    assert_eq!(p[2], -1.2);
+    assert_eq!(c.config().hover_height_m, 0.5);
+}
+
+#[test]
+fn a_local_origin_is_set_moved_and_cleared_without_moving_the_vehicle() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    let global = c.status().setpoint.unwrap().pos_m;
+    for origin in [Some([1.0, -1.0, 0.0]), Some([0.5, 0.5, 0.0]), None] {
+        c.set_local_origin(t, origin).unwrap();
+        let cmds = drain(&mut c);
+        let o = origin.unwrap_or([0.0; 3]);
+        let (sp, _, _) = last_setpoint(&cmds).unwrap();
+        assert_eq!(sp, [global[0] - o[0], global[1] - o[1], global[2] - o[2]]);
+        assert!(cmds.iter().any(|c| matches!(c, Command::SetPosition(_))));
+        assert_eq!(c.status().local_origin, origin);
+    }
+    // Unchanged: nothing to send.
+    c.set_local_origin(t, None).unwrap();
+    assert!(drain(&mut c).is_empty());
+    assert!(matches!(
+        c.set_local_origin(t, Some([f32::NAN, 0.0, 0.0])),
+        Err(SessionError::InvalidArgument(_))
+    ));
+    c.emergency_stop(t);
+    assert!(matches!(
+        c.set_local_origin(t, Some([0.0; 3])),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+}
