@@ -397,6 +397,8 @@ async fn controller_gains_and_switching() {
     let s = server();
     let mut c: Controller = pb::controller_client::ControllerClient::new(s.authed().await);
     let lease = s.lease(&["cf2"], "controller test").await;
+    // Every accepted change goes on the recording.
+    s.daemon().recording().start(None).await.unwrap();
     let get = |c: &mut Controller| {
         let mut c = c.clone();
         async move {
@@ -527,6 +529,22 @@ async fn controller_gains_and_switching() {
         code(c.get_controller(unknown).await, "unknown"),
         Code::NotFound
     );
+
+    // Two PID writes, two SGSF writes, two switches and two thrust-controller changes.
+    let info = s
+        .daemon()
+        .recording()
+        .stop()
+        .await
+        .unwrap()
+        .expect("a file");
+    let bytes = std::fs::read(&info.path).unwrap();
+    let changes = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .filter_map(Result::ok)
+        .filter(|m| m.channel.topic == "/cf/cf2/controller")
+        .count();
+    assert_eq!(changes, 8, "controller changes recorded");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
