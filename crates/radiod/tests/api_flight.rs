@@ -110,6 +110,22 @@ async fn next<T>(s: &mut tonic::Streaming<T>) -> T {
         .expect("the stream goes on")
 }
 
+/// Wait until `name` is within `tol` metres of `goal` (world frame); panics after `within`.
+async fn wait_near(name: &str, goal: [f64; 3], tol: f64, within: Duration) {
+    let until = tokio::time::Instant::now() + within;
+    loop {
+        let at = server().truth_world(name);
+        if dist(at, goal) < tol {
+            return;
+        }
+        assert!(
+            tokio::time::Instant::now() < until,
+            "{name} at {at:?}, not within {tol} m of {goal:?} after {within:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
 /// Take `name` off to `height` and wait until it flies.
 async fn fly(f: &mut Flight, name: &str, lease: &str, height: f64) {
     let r = f.takeoff(takeoff(name, lease, height)).await.unwrap();
@@ -132,6 +148,30 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     assert!(
         (0.3..1.3).contains(&start[2]),
         "hovers (the table overshoots 0.6 m a little): {start:?}"
+    );
+
+    // What would drop a flying vehicle is refused before anything is written.
+    let mut ctl: Controller = pb::controller_client::ControllerClient::new(s.authed().await);
+    let bypass = pb::SelectControllerRequest {
+        target: Some(target(&["cf1"])),
+        lease_id: lease.clone(),
+        r#type: pb::ControllerType::Bypass as i32,
+    };
+    assert_eq!(
+        code(ctl.select_controller(bypass).await, "BYPASS in flight"),
+        Code::FailedPrecondition
+    );
+    let thrust_off = pb::SetThrustControllerRequest {
+        target: Some(target(&["cf1"])),
+        lease_id: lease.clone(),
+        enabled: false,
+    };
+    assert_eq!(
+        code(
+            ctl.set_thrust_controller(thrust_off).await,
+            "thrust controller off in flight"
+        ),
+        Code::FailedPrecondition
     );
 
     // Requests that fail validation change nothing.
@@ -163,9 +203,7 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     f.go_to(go_to("cf1", &lease, vec3(goal[0], goal[1], goal[2]), 2.0))
         .await
         .unwrap();
-    tokio::time::sleep(Duration::from_secs(4)).await;
-    let at = s.truth_world("cf1");
-    assert!(dist(at, goal) < 0.2, "at {at:?}, goal {goal:?}");
+    wait_near("cf1", goal, 0.2, Duration::from_secs(10)).await;
     assert_eq!(
         s.daemon().session("cf1").unwrap().state(),
         SessionState::Flying
@@ -196,9 +234,7 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     drop(tx);
     let done = call.await.unwrap().unwrap().into_inner();
     assert_eq!(done.received, 70);
-    tokio::time::sleep(Duration::from_secs(2)).await;
-    let at = s.truth_world("cf1");
-    assert!(dist(at, back) < 0.2, "at {at:?}, streamed to {back:?}");
+    wait_near("cf1", back, 0.2, Duration::from_secs(6)).await;
 
     // What the thesis commander cannot take ends the stream with a clear status.
     let velocity = pb::StreamSetpointsRequest {
