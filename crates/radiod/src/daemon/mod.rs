@@ -20,6 +20,20 @@
 //! Crazyflie elsewhere is refused with [`StartError::SimLayout`]. The simulated mocap source
 //! (`kind = "sim"`) reads the world's motion-capture model.
 //!
+//! # Crazyflies over UDP
+//! `udp://host:port` Crazyflies (`cfsim`'s vehicles) need no `[[radio]]`: they all run on one
+//! extra scheduler named [`UDP_RADIO`], over a [`crate::radio::sim::SimRadio`] whose air is a
+//! [`crate::radio::udp::UdpAir`] (one socket per Crazyflie, real time; see that module for how
+//! acks, Safelink and timing are modelled). They mix with simulated or real radios. Positions
+//! go to them unicast, like any other Crazyflie's, so run cfsim with `--no-mocap-feed`: the
+//! vehicles are then positioned only through radiod, as in a lab. Their poses come from a
+//! `[[mocap]] kind = "sim"` source: for a udp:// Crazyflie that is cfsim's ground truth, the
+//! `sim.x`, `sim.y`, `sim.z` log variables (validation asks for a log block with them), with
+//! the yaw from `stateEstimate.yaw` if the block has it (else 0). A `natnet` or `vrpn` source
+//! reading cfsim's `--natnet`/`--vrpn` streams works too (bodies `cf1`..`cfN`, matched by
+//! `rigid_body`), with the sim's mocap noise and latency. Without any source they have no
+//! pose and cannot take off. Crazyflies added at run time cannot be udp:// yet.
+//!
 //! # Invariants
 //! - Every task hangs off one [`CancellationToken`]; [`Daemon::stop`] (or cancelling the token
 //!   given to [`Daemon::start`]) stops them all.
@@ -39,10 +53,11 @@ use std::time::Duration;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
-pub use self::pose::{BodyPose, PoseRouter};
+pub use self::pose::{PoseRouter, PoseStats};
 pub use self::recording::{Recording, RecordingError, RecordingInfo};
 use crate::config::{Config, CrazyflieConfig, MocapKind, RadioKind};
 use crate::fleet::{Fleet, SessionConfig, SessionError, SessionState};
+use crate::mocap::BodyPose;
 use crate::radio::Target;
 use crate::scheduler::{PositionFormat, SchedulerConfig, SchedulerHandle};
 
@@ -104,10 +119,14 @@ pub enum StartError {
     },
     #[error("radios of kind sim and real Crazyradios cannot be mixed in one daemon")]
     MixedRadios,
+    #[error("udp:// Crazyflies: {0}")]
+    Udp(String),
     #[error("mocap source {index}: {what}")]
     Mocap { index: usize, what: String },
     #[error(transparent)]
     Recording(#[from] RecordingError),
+    #[error("the computation network: {0}")]
+    Network(#[from] crate::network::NetworkError),
 }
 
 /// The running daemon.
@@ -118,10 +137,13 @@ pub struct Daemon {
     schedulers: BTreeMap<String, SchedulerHandle>,
     recording: Recording,
     poses: PoseRouter,
+    network: crate::network::NetworkHandle,
     world: Option<crate::sim_fleet::SharedWorld>,
+    /// One per network mocap source (NatNet, VRPN), in config order.
+    mocap_stats: Vec<tokio::sync::watch::Receiver<crate::mocap::MocapStats>>,
     /// `sim://k` → (radio name, target), for Crazyflies added at run time.
     sim_slots: BTreeMap<u32, (String, Target)>,
-    tasks: Vec<JoinHandle<()>>,
+    tasks: std::sync::Mutex<Vec<JoinHandle<()>>>,
     shutdown: CancellationToken,
 }
 
@@ -134,6 +156,7 @@ impl Daemon {
         shutdown: CancellationToken,
     ) -> Result<Daemon, StartError> {
         config.validate()?;
+        check_udp_radio_name(&config)?;
         let config = Arc::new(config);
         let sim_radios = config
             .radios
@@ -149,15 +172,24 @@ impl Daemon {
         }
 
         let mut tasks = Vec::new();
-        let (schedulers, targets, world, sim_slots) = if sim_radios > 0 {
+        let (mut schedulers, mut targets, world, sim_slots) = if sim_radios > 0 {
             start_sim_air(&config, &options, &shutdown, &mut tasks)?
         } else {
             start_real_radios(&config, &options, &shutdown).await?
         };
+        // udp:// Crazyflies: their own scheduler (see `start_udp_air`).
+        let fleet_config = start_udp_air(
+            &config,
+            &options,
+            &shutdown,
+            &mut tasks,
+            &mut schedulers,
+            &mut targets,
+        )?;
 
         let sim_packed = world.is_some();
         let fleet = Fleet::start_with(
-            &config,
+            fleet_config.as_ref().unwrap_or(config.as_ref()),
             &schedulers,
             shutdown.clone(),
             |cf| {
@@ -169,7 +201,10 @@ impl Daemon {
             |sc: &mut SessionConfig| {
                 // One broadcast packet carries three thesis positions: the simulated radios
                 // carry only thesis-firmware vehicles, all on their radio's channel.
-                if sim_packed && sc.cf.position_format == PositionFormat::ThesisUnicast {
+                if sim_packed
+                    && sc.cf.position_format == PositionFormat::ThesisUnicast
+                    && !is_udp(&sc.crazyflie.uri)
+                {
                     sc.cf.position_format = PositionFormat::ThesisPacked;
                 }
             },
@@ -184,19 +219,32 @@ impl Daemon {
         if let Some(w) = &world {
             start_sim_mocap(&config, w, &poses, &shutdown, &mut tasks)?;
         }
+        start_udp_truth_poses(&config, &fleet, &poses, &shutdown, &mut tasks);
+        let mut mocap_stats = Vec::new();
         for (index, m) in config.mocap.iter().enumerate() {
-            if m.kind != MocapKind::Sim {
-                tracing::warn!(
-                    index,
-                    kind = ?m.kind,
-                    "this build has no client for this mocap kind yet; its poses will not arrive"
-                );
+            if m.kind == MocapKind::Sim {
+                continue;
             }
+            let sink: Arc<dyn crate::mocap::PoseSink> = Arc::new(poses.clone());
+            let source =
+                crate::mocap::spawn_source(m, sink, shutdown.child_token()).map_err(|e| {
+                    StartError::Mocap {
+                        index,
+                        what: e.to_string(),
+                    }
+                })?;
+            mocap_stats.push(source.stats.clone());
+            let task = source.task;
+            tasks.push(tokio::spawn(async move {
+                let _ = task.await;
+            }));
         }
         tasks.extend(recording::spawn_pump(&fleet, &recording, &shutdown));
-        // NETWORK HOOK (netemu, issue 6): computation packets arrive on each session's event
-        // bus as `CfEvent::Computation` (`SessionHandle::subscribe`); the network task goes
-        // here, and Crazyflies added at run time (`add_cf`) must be given to it as well.
+        // The computation network (netemu, issue 6): each session's `CfEvent::Computation`
+        // goes to the router, deliveries to the receivers' schedulers (crate::network).
+        let (network, net_tasks) =
+            crate::network::daemon::start(&config, &fleet, &recording, None, &shutdown)?;
+        tasks.extend(net_tasks);
 
         Ok(Daemon {
             config,
@@ -204,9 +252,11 @@ impl Daemon {
             schedulers,
             recording,
             poses,
+            network,
             world,
+            mocap_stats,
             sim_slots,
-            tasks,
+            tasks: std::sync::Mutex::new(tasks),
             shutdown,
         })
     }
@@ -277,6 +327,7 @@ impl Daemon {
         let mut cf = cf;
         cf.radio = Some(radio);
         let name = cf.name.clone();
+        let agent = cf.agent;
         let h = self
             .fleet
             .add(&self.config, cf, scheduler, target, |sc| {
@@ -288,13 +339,26 @@ impl Daemon {
         // Runs until the session ends.
         let _pump =
             recording::spawn_pump_for(name, &h, self.recording.clone(), self.shutdown.clone());
+        if let Some(agent) = agent {
+            let route = crate::network::daemon::route(&h);
+            if let Err(e) = self.network.set_agent(agent, route).await {
+                tracing::error!(cf = %h.name(), %e, "not added to the computation network");
+            }
+            let _pump = crate::network::daemon::attach(&self.network, agent, &h, &self.shutdown);
+        }
         Ok(h)
     }
 
     /// Remove a Crazyflie: emergency-stops nothing; an airborne one should be landed first
     /// (the API refuses to remove an airborne Crazyflie).
     pub async fn remove_cf(&self, name: &str) -> Result<(), SessionError> {
-        self.fleet.remove(name).await
+        let agent = self.fleet.crazyflie_config(name).ok().and_then(|c| c.agent);
+        self.fleet.remove(name).await?;
+        if let Some(agent) = agent {
+            // Its copies are counted as unreachable from now on; its edges stay.
+            let _ = self.network.remove_agent(agent).await;
+        }
+        Ok(())
     }
 
     /// The radio that already carries a Crazyflie on `target`'s channel and rate, else the only
@@ -331,6 +395,16 @@ impl Daemon {
         &self.poses
     }
 
+    /// The computation network (graph, link models, statistics, live trace).
+    pub fn network(&self) -> &crate::network::NetworkHandle {
+        &self.network
+    }
+
+    /// Each network mocap source's rate, age and error counters (config order, sim left out).
+    pub fn mocap_stats(&self) -> &[tokio::sync::watch::Receiver<crate::mocap::MocapStats>] {
+        &self.mocap_stats
+    }
+
     /// The simulated world, when the radios are simulated (tests inspect the truth here).
     pub fn sim_world(&self) -> Option<&crate::sim_fleet::SharedWorld> {
         self.world.as_ref()
@@ -346,9 +420,16 @@ impl Daemon {
     }
 
     /// Stop every task and finish the recording (if one is running). Returns the file, if any.
-    pub async fn stop(self) -> Option<RecordingInfo> {
+    /// A second call finds nothing left to stop.
+    pub async fn stop(&self) -> Option<RecordingInfo> {
         self.shutdown.cancel();
-        for t in self.tasks {
+        let tasks = std::mem::take(
+            &mut *self
+                .tasks
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner),
+        );
+        for t in tasks {
             let _ = t.await;
         }
         self.recording.stop().await.ok().flatten()
@@ -530,7 +611,9 @@ fn start_sim_mocap(
                         ],
                         quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
                         yaw_rad: f.frame.yaw_rad as f32,
-                        age: f.age,
+                        captured: tokio::time::Instant::now()
+                            .checked_sub(f.age)
+                            .unwrap_or_else(tokio::time::Instant::now),
                     })
                 })
                 .collect();
@@ -546,4 +629,215 @@ fn start_sim_mocap(
         let _ = task.await;
     }));
     Ok(())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Crazyflies over UDP (module docs, "Crazyflies over UDP").
+
+/// The name of the scheduler that carries every `udp://` Crazyflie.
+pub const UDP_RADIO: &str = "udp";
+
+fn is_udp(uri: &crtp::uri::Uri) -> bool {
+    matches!(uri, crtp::uri::Uri::Udp(_))
+}
+
+/// udp:// Crazyflies run on the scheduler [`UDP_RADIO`]: no `[[radio]]` may have its name.
+fn check_udp_radio_name(config: &Config) -> Result<(), StartError> {
+    let udp = config.crazyflies.iter().any(|c| is_udp(&c.uri));
+    if udp && config.radios.iter().any(|r| r.name == UDP_RADIO) {
+        return Err(StartError::Udp(format!(
+            "they run on a scheduler named {UDP_RADIO:?}: rename the [[radio]] of that name"
+        )));
+    }
+    Ok(())
+}
+
+/// Start the UDP scheduler if the config has `udp://` Crazyflies: add it to `schedulers` and
+/// their synthetic targets to `targets`, and return the config the fleet should start from
+/// (the same, with `radio = "udp"` on those Crazyflies so that the fleet finds their scheduler
+/// among several). `None`: no udp:// Crazyflie.
+fn start_udp_air(
+    config: &Config,
+    options: &DaemonOptions,
+    shutdown: &CancellationToken,
+    tasks: &mut Vec<JoinHandle<()>>,
+    schedulers: &mut BTreeMap<String, SchedulerHandle>,
+    targets: &mut BTreeMap<String, Target>,
+) -> Result<Option<Config>, StartError> {
+    use crate::radio::sim::{SimRadio, SimRadioConfig};
+    use crate::radio::udp::{UdpAir, UdpAirConfig};
+    if !config.crazyflies.iter().any(|c| is_udp(&c.uri)) {
+        return Ok(None);
+    }
+    check_udp_radio_name(config)?;
+    if schedulers.contains_key(UDP_RADIO) {
+        return Err(StartError::Udp(format!(
+            "a scheduler named {UDP_RADIO:?} already runs"
+        )));
+    }
+    let mut air = UdpAir::new(UdpAirConfig::default());
+    let mut fleet_config = config.clone();
+    for c in &mut fleet_config.crazyflies {
+        let crtp::uri::Uri::Udp(u) = &c.uri else {
+            continue;
+        };
+        let target = air
+            .add(u)
+            .map_err(|e| StartError::Udp(format!("{}: {e}", c.name)))?;
+        targets.insert(c.name.clone(), target);
+        c.radio = Some(UDP_RADIO.to_owned());
+    }
+    let radio = SimRadio::new(
+        SimRadioConfig {
+            dongle: UdpAir::dongle(),
+            timing: UdpAir::timing(),
+            seed: options.sim.seed,
+            ..SimRadioConfig::default()
+        },
+        Box::new(air),
+    );
+    let (h, join) = crate::scheduler::spawn(radio, options.scheduler, shutdown.child_token());
+    tasks.push(tokio::spawn(async move {
+        let _ = join.await;
+    }));
+    schedulers.insert(UDP_RADIO.to_owned(), h);
+    Ok(Some(fleet_config))
+}
+
+/// With a `kind = "sim"` mocap source, each udp:// Crazyflie's poses are its ground-truth log
+/// block (`sim.x/y/z`, cfsim's ENU, converted to NED; yaw from `stateEstimate.yaw`), one
+/// small task per Crazyflie reading the session's events. A lagging reader loses the oldest
+/// samples (the session's broadcast), which only makes the next pose the freshest.
+fn start_udp_truth_poses(
+    config: &Config,
+    fleet: &Arc<Fleet>,
+    poses: &PoseRouter,
+    shutdown: &CancellationToken,
+    tasks: &mut Vec<JoinHandle<()>>,
+) {
+    use tokio::sync::broadcast::error::RecvError;
+    if !config.mocap.iter().any(|m| m.kind == MocapKind::Sim) {
+        return;
+    }
+    for c in config.crazyflies.iter().filter(|c| is_udp(&c.uri)) {
+        let Ok(h) = fleet.session(&c.name) else {
+            continue;
+        };
+        let mut events = h.subscribe();
+        let body = c.rigid_body().to_owned();
+        let router = poses.clone();
+        let token = shutdown.child_token();
+        tasks.push(tokio::spawn(async move {
+            loop {
+                let e = tokio::select! {
+                    _ = token.cancelled() => break,
+                    e = events.recv() => e,
+                };
+                match e {
+                    Ok(crate::fleet::CfEvent::Log { at, values, .. }) => {
+                        let age = h.scheduler().now().saturating_sub(at);
+                        let now = tokio::time::Instant::now();
+                        let captured = now.checked_sub(age).unwrap_or(now);
+                        if let Some(p) = truth_pose(&body, &values, captured) {
+                            router.route(std::slice::from_ref(&p));
+                        }
+                    }
+                    Ok(_) | Err(RecvError::Lagged(_)) => {}
+                    Err(RecvError::Closed) => break,
+                }
+            }
+        }));
+    }
+}
+
+/// A pose from one log sample with `sim.x`, `sim.y`, `sim.z` (ENU metres), if it has them.
+/// `captured`: when the sample arrived (the transport from cfsim is the only latency).
+fn truth_pose(
+    body: &str,
+    values: &[(String, f64)],
+    captured: tokio::time::Instant,
+) -> Option<BodyPose> {
+    let get = |n: &str| values.iter().find(|(k, _)| k == n).map(|(_, v)| *v);
+    let (x, y, z) = (get("sim.x")?, get("sim.y")?, get("sim.z")?);
+    // ENU degrees to NED radians: yaw negated.
+    let yaw = get("stateEstimate.yaw").map_or(0.0, |d| -d.to_radians());
+    let half = yaw / 2.0;
+    Some(BodyPose {
+        body: body.to_owned(),
+        position_ned_m: [x as f32, -y as f32, -z as f32],
+        quaternion: [0.0, 0.0, half.sin() as f32, half.cos() as f32],
+        yaw_rad: yaw as f32,
+        captured,
+    })
+}
+
+#[cfg(test)]
+mod udp_tests {
+    use super::*;
+
+    fn sample(vals: &[(&str, f64)]) -> Vec<(String, f64)> {
+        vals.iter().map(|(k, v)| ((*k).to_owned(), *v)).collect()
+    }
+
+    #[test]
+    fn truth_pose_is_enu_to_ned_with_the_estimated_yaw() {
+        let v = sample(&[
+            ("sim.x", 1.0),
+            ("sim.y", 2.0),
+            ("sim.z", 0.5),
+            ("stateEstimate.yaw", 90.0),
+        ]);
+        let t = tokio::time::Instant::now();
+        let p = truth_pose("cf1", &v, t).unwrap();
+        assert_eq!(p.body, "cf1");
+        assert_eq!(p.position_ned_m, [1.0, -2.0, -0.5]);
+        assert!((p.yaw_rad + std::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        let [_, _, qz, qw] = p.quaternion;
+        assert!((qz + 0.5f32.sqrt()).abs() < 1e-6 && (qw - 0.5f32.sqrt()).abs() < 1e-6);
+        assert_eq!(p.captured, t);
+        // No yaw in the block: 0. A block without the truth: no pose.
+        let v = sample(&[("sim.x", 0.0), ("sim.y", 0.0), ("sim.z", 0.0)]);
+        assert_eq!(truth_pose("cf1", &v, t).unwrap().yaw_rad, 0.0);
+        assert!(truth_pose("cf1", &sample(&[("pm.vbat", 4.0)]), t).is_none());
+    }
+
+    #[tokio::test]
+    async fn udp_crazyflies_get_their_own_scheduler_and_a_udp_radio_name_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Config::sim(1);
+        c.daemon.recording_dir = dir.path().join("rec");
+        c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+        let mut u = c.crazyflies[0].clone();
+        u.name = "u1".to_owned();
+        u.uri = "udp://127.0.0.1:9".parse().unwrap();
+        u.radio = None;
+        u.agent = None;
+        u.rigid_body = None;
+        u.computation = Default::default();
+        u.log.push(crate::config::LogBlock {
+            name: "truth".to_owned(),
+            period_ms: 10,
+            variables: vec!["sim.x".into(), "sim.y".into(), "sim.z".into()],
+        });
+        c.crazyflies.push(u);
+        c.network = Default::default();
+        c.validate().unwrap();
+        let shutdown = CancellationToken::new();
+        let d = Daemon::start(c.clone(), DaemonOptions::default(), shutdown.clone())
+            .await
+            .unwrap();
+        let names: Vec<_> = d.schedulers().keys().cloned().collect();
+        assert_eq!(names, vec!["sim0".to_owned(), UDP_RADIO.to_owned()]);
+        assert!(d.fleet().failed().is_empty(), "{:?}", d.fleet().failed());
+        assert_eq!(d.fleet().sessions().len(), 2);
+        // The config the daemon reports is the one it was given.
+        assert_eq!(d.config().crazyflies[1].radio, None);
+        d.stop().await;
+        c.radios[0].name = UDP_RADIO.to_owned();
+        c.crazyflies[0].radio = Some(UDP_RADIO.to_owned());
+        let e = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+            .await
+            .unwrap_err();
+        assert!(matches!(e, StartError::Udp(_)), "{e}");
+    }
 }

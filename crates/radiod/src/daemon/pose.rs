@@ -12,24 +12,12 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
 
 use super::recording::Recording;
 use crate::fleet::Fleet;
+use crate::mocap::{BodyPose, PoseSink};
 use crate::record::event::Pose;
 use crate::scheduler::Position;
-
-/// One rigid body's pose in radiod's NED world frame (x forward, y right, z down).
-#[derive(Debug, Clone, PartialEq)]
-pub struct BodyPose {
-    pub body: String,
-    pub position_ned_m: [f32; 3],
-    /// Orientation as `[x, y, z, w]`, NED.
-    pub quaternion: [f32; 4],
-    pub yaw_rad: f32,
-    /// How old the pose is now (camera latency and transport).
-    pub age: Duration,
-}
 
 /// Counters of [`PoseRouter`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -77,12 +65,13 @@ impl PoseRouter {
                 continue;
             }
             let [x, y, z] = b.position_ned_m;
+            let age = tokio::time::Instant::now().saturating_duration_since(b.captured);
             h.set_pose(Position {
                 x,
                 y,
                 z,
                 yaw: b.yaw_rad,
-                t_mocap: h.scheduler().now().saturating_sub(b.age),
+                t_mocap: h.scheduler().now().saturating_sub(age),
             });
             self.counters.routed.fetch_add(1, Ordering::Relaxed);
             let [qx, qy, qz, qw] = b.quaternion;
@@ -100,5 +89,11 @@ impl PoseRouter {
             unknown_body: self.counters.unknown_body.load(Ordering::Relaxed),
             not_finite: self.counters.not_finite.load(Ordering::Relaxed),
         }
+    }
+}
+
+impl PoseSink for PoseRouter {
+    fn poses(&self, frame: &[BodyPose]) {
+        self.route(frame);
     }
 }

@@ -17,17 +17,33 @@
 //! 3. **Unicast positions**, earliest arrival first.
 //! 4. **Setpoints** (fresh ones, and keepalives of the latest one) and **emergency-stop watchdog
 //!    keepalives**, earliest due first.
-//! 5. **Traffic and polls**: requests, send-only packets and null polls, round robin over the
-//!    CFs that have any (one exchange per CF per round: deficit round robin with a quantum of
-//!    one exchange, since an exchange costs the same whatever its size). Within a CF's turn:
-//!    a request whose port is free, else a send-only packet, else a poll. A turn may run
-//!    [`CoreConfig::burst`] exchanges back to back while the CF has traffic (the dongle is on
-//!    its address already, so they cost no settings transfer).
+//! 5. **Traffic and polls**: send-only packets (computation), requests and null polls, in that
+//!    order, round robin over the CFs that have any (one exchange per CF per round: deficit
+//!    round robin with a quantum of one exchange, since an exchange costs the same whatever
+//!    its size). Within a round, CFs with send-only traffic go before CFs with only requests,
+//!    and those before CFs with only a poll due. Within a CF's turn: a send-only packet, else
+//!    a request whose port is free, else a poll; but after [`CoreConfig::burst`] send-only
+//!    packets in a row a waiting request goes next, so a saturated computation stream delays
+//!    a CF's requests by a bounded number of exchanges instead of starving them. A turn may
+//!    run [`CoreConfig::burst`] exchanges back to back while the CF has traffic (the dongle is
+//!    on its address already, so they cost no settings transfer).
 //!
 //! Classes 3–5 pick, among the candidates that are due, one on the channel and rate the dongle
 //! is already on (within [`CoreConfig::affinity_slack`] for 3–4; within the round for 5), which
 //! groups CFs by channel and saves settings control transfers, without letting anyone wait more
 //! than one slack or one round for it.
+//!
+//! # Address changes
+//! Outside inline mode every settings change is a USB control transfer (about 1 ms on a PA),
+//! and a position broadcast costs two of them each way (address and ack), so the dongle is on
+//! the broadcast address once per mocap frame and must change address after it anyway. While
+//! positions are being broadcast, class-5 work for a CF other than the one the dongle is
+//! addressed to therefore waits for the next broadcast (the round robin picks the next CF
+//! then, at no extra cost) instead of paying an address change now; the CF the dongle is on
+//! keeps its turn past the burst in the meantime, or the core idles. A CF whose last exchange
+//! is older than [`CoreConfig::defer_switch_max`] is not deferred, and neither is anything in
+//! classes 1–4. On a PA with a 4-CF ring at 100 Hz this is what makes the computation fit:
+//! one CF per 10 ms window, 8 exchanges, no address change (`docs/BENCHMARKS.md`).
 //!
 //! A CF whose exchanges keep failing is backed off (exponentially, capped), so a dead vehicle
 //! cannot take the air from the others; its link is declared lost by Safelink's own rules and
@@ -90,6 +106,10 @@ const MIN_PAIR_LEN: usize = 17;
 const BUSY_HOLD: Duration = Duration::from_secs(1);
 /// Longest `Idle` the core asks for, so housekeeping runs at least this often.
 const MAX_IDLE: Duration = Duration::from_secs(1);
+/// Positions count as "being broadcast" (another broadcast is expected soon, see
+/// [`CoreConfig::defer_switch_max`]) for this long after the last position broadcast: two
+/// periods of 100 Hz mocap.
+const BROADCAST_EXPECTED_FOR: Duration = Duration::from_millis(20);
 
 /// A Crazyflie's stable id within one scheduler.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -290,8 +310,16 @@ pub struct CoreConfig {
     pub max_cfs: usize,
     /// Class-5 turns may run up to this many exchanges back to back while the CF still has
     /// traffic: the dongle is already on its address, so each costs no settings transfer
-    /// (about 1 ms saved per exchange on a PA). A poll never extends a turn.
+    /// (about 1 ms saved per exchange on a PA). A poll never extends a turn, except while an
+    /// address change is deferred (`defer_switch_max`). Also the longest run of send-only
+    /// packets a CF's waiting request sits behind.
     pub burst: u8,
+    /// Outside inline mode, while positions are being broadcast on this radio, class-5 work
+    /// for a CF other than the one the dongle is addressed to waits for the next broadcast
+    /// (after which the dongle must change address anyway), unless that CF's last exchange
+    /// is older than this. `Duration::ZERO` turns the deferral off. See the module docs,
+    /// "Address changes".
+    pub defer_switch_max: Duration,
 }
 
 impl Default for CoreConfig {
@@ -309,6 +337,7 @@ impl Default for CoreConfig {
             reconnect_after: Duration::from_millis(500),
             max_cfs: 64,
             burst: 8,
+            defer_switch_max: Duration::from_millis(50),
         }
     }
 }
@@ -586,6 +615,8 @@ struct CfState {
     busy_until: Duration,
     consecutive_failures: u32,
     not_before: Duration,
+    /// Send-only packets emitted in a row while a request waited (see class 5).
+    send_only_streak: u8,
     stats: CfStats,
 }
 
@@ -701,6 +732,8 @@ pub struct Core {
     /// The class-5 turn in progress: whose, and how many exchanges so far.
     turn: Option<(CfId, u8)>,
     tuned: Option<Tuned>,
+    /// When positions were last broadcast (not estops).
+    last_position_broadcast: Option<Duration>,
     /// Bounded by `EVENT_CAPACITY`, drop-oldest.
     events: VecDeque<Event>,
     next_request: u64,
@@ -726,6 +759,7 @@ impl Core {
             served: BTreeSet::new(),
             turn: None,
             tuned: None,
+            last_position_broadcast: None,
             events: VecDeque::new(),
             next_request: 0,
             stats: RadioSchedStats::default(),
@@ -772,6 +806,7 @@ impl Core {
                 busy_until: Duration::ZERO,
                 consecutive_failures: 0,
                 not_before: Duration::ZERO,
+                send_only_streak: 0,
                 stats: CfStats::default(),
             },
         );
@@ -1267,6 +1302,7 @@ impl Core {
                 packets,
                 estop: false,
             });
+            self.last_position_broadcast = Some(now);
             self.tune_broadcast(target);
             return Some(action);
         }
@@ -1380,15 +1416,22 @@ impl Core {
                 urgent.push((w.class(), due, same, id, w));
                 continue;
             }
-            // Class 5: traffic, or a poll that is due.
-            if let Some(idx) = cf.sendable_request() {
-                if let Some(r) = cf.requests.get(idx) {
-                    class5.push((id, same, Work::Request(r.id)));
-                }
-            } else if !cf.send_only.is_empty() {
-                class5.push((id, same, Work::SendOnly));
-            } else if cf.poll_due(now, &poll) <= now {
-                class5.push((id, same, Work::Poll));
+            // Class 5: send-only, then requests (unless send-only has had its run), then a
+            // poll that is due.
+            let request = cf
+                .sendable_request()
+                .and_then(|idx| cf.requests.get(idx))
+                .map(|r| Work::Request(r.id));
+            let send_only = (!cf.send_only.is_empty()).then_some(Work::SendOnly);
+            let yield_to_request = cf.send_only_streak >= self.config.burst.max(1);
+            let work = match (send_only, request) {
+                (Some(_), Some(r)) if yield_to_request => Some(r),
+                (Some(s), _) => Some(s),
+                (None, Some(r)) => Some(r),
+                (None, None) => (cf.poll_due(now, &poll) <= now).then_some(Work::Poll),
+            };
+            if let Some(w) = work {
+                class5.push((id, same, w));
             }
         }
         if let Some(class) = urgent.iter().map(|u| u.0).min() {
@@ -1410,6 +1453,36 @@ impl Core {
         if class5.is_empty() {
             return None;
         }
+        // Address changes cost a control transfer and a broadcast is coming: stay on the CF the
+        // dongle is addressed to, or wait for the broadcast, rather than pay for a switch now.
+        if let Some(addressed) = self.switch_deferral(now) {
+            let deferrable = |id: &CfId| {
+                self.cfs.get(id).is_some_and(|cf| {
+                    cf.config.target.address != addressed
+                        && cf
+                            .last_exchange
+                            .is_some_and(|t| now < t + self.config.defer_switch_max)
+                })
+            };
+            if class5.iter().all(|(id, _, _)| {
+                deferrable(id)
+                    || self
+                        .cfs
+                        .get(id)
+                        .is_some_and(|cf| cf.config.target.address == addressed)
+            }) {
+                let own = class5.iter().find(|(id, _, _)| !deferrable(id)).copied();
+                let Some((id, _, w)) = own else {
+                    self.stats.switches_deferred += 1;
+                    return None;
+                };
+                // The same CF's turn goes on, past the burst: nobody else is served any sooner
+                // by ending it, and the round robin resumes after the broadcast.
+                let n = self.turn.filter(|t| t.0 == id).map_or(0, |t| t.1);
+                self.turn = Some((id, n.saturating_add(1)));
+                return self.emit(now, id, w);
+            }
+        }
         // A turn goes on while the CF has traffic and the burst allows.
         if let Some((last, n)) = self.turn {
             let again = class5
@@ -1429,14 +1502,35 @@ impl Core {
             self.served.clear();
             unserved = class5.iter().collect();
         }
+        // Send-only before requests before polls; then the dongle's channel; then by id.
+        let rank = |w: &Work| match w {
+            Work::SendOnly => 0u8,
+            Work::Poll => 2,
+            _ => 1,
+        };
         let pick = unserved
             .iter()
-            .find(|(_, same, _)| *same)
-            .or_else(|| unserved.first())
+            .min_by_key(|(id, same, w)| (rank(w), !*same, *id))
             .map(|&&(id, _, w)| (id, w))?;
         self.served.insert(pick.0);
         self.turn = Some((pick.0, 1));
         self.emit(now, pick.0, pick.1)
+    }
+
+    /// The address the dongle is on, if class-5 switches away from it should wait for the next
+    /// broadcast: settings changes cost a control transfer (not inline mode), the dongle is
+    /// on a CF's address, and positions were broadcast recently (another broadcast, and with
+    /// it an address change, is coming anyway).
+    fn switch_deferral(&self, now: Duration) -> Option<Address> {
+        if self.config.inline_mode || self.config.defer_switch_max.is_zero() {
+            return None;
+        }
+        let recent = self
+            .last_position_broadcast
+            .is_some_and(|t| now < t + BROADCAST_EXPECTED_FOR);
+        self.tuned
+            .filter(|t| recent && t.ack && t.address != Address::BROADCAST)
+            .map(|t| t.address)
     }
 
     /// Build the exchange for `work` on `id`: hand the packet to the link (unless this is a
@@ -1485,8 +1579,16 @@ impl Core {
                 });
                 Some(f)
             }
-            Work::SendOnly => cf.send_only.pop_front(),
+            Work::SendOnly => {
+                if cf.sendable_request().is_some() {
+                    cf.send_only_streak = cf.send_only_streak.saturating_add(1);
+                }
+                cf.send_only.pop_front()
+            }
         };
+        if let Work::Request(_) = work {
+            cf.send_only_streak = 0;
+        }
         if let Work::Setpoint { .. } = work {
             cf.setpoint_last_sent = Some(now);
         }
@@ -1532,6 +1634,12 @@ impl Core {
             }
         };
         let poll = &self.config.poll;
+        let deferring = self.switch_deferral(now).is_some();
+        if deferring {
+            if let Some(t) = self.last_position_broadcast {
+                at(t + BROADCAST_EXPECTED_FOR);
+            }
+        }
         for cf in self.cfs.values() {
             if cf.link.state().is_terminal() {
                 at(cf.link_down_at.unwrap_or(now) + self.config.reconnect_after);
@@ -1548,6 +1656,12 @@ impl Core {
                 at(due);
             }
             at(cf.poll_due(now, poll));
+            if deferring {
+                // Deferred class-5 work (see `switch_deferral`) goes when its deferral ends.
+                if let Some(t) = cf.last_exchange {
+                    at(t + self.config.defer_switch_max);
+                }
+            }
             for a in &cf.awaiting {
                 if let Some(d) = a.deadline {
                     at(d);

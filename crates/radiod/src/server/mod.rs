@@ -25,6 +25,7 @@ pub mod convert;
 pub mod fleet;
 pub mod flight;
 pub mod lease;
+pub mod network;
 pub mod stream;
 
 use std::net::SocketAddr;
@@ -139,17 +140,8 @@ pub async fn run(
     )
     .await;
     shutdown.cancel();
-    // Every service's clone of the daemon is gone once the server has stopped.
-    match Arc::try_unwrap(daemon) {
-        Ok(d) => {
-            if let Some(info) = d.stop().await {
-                tracing::info!(file = %info.path.display(), "recording saved");
-            }
-        }
-        Err(d) => {
-            // A stream task still holds it: finish the recording without waiting for them.
-            let _ = d.recording().stop().await;
-        }
+    if let Some(info) = daemon.stop().await {
+        tracing::info!(file = %info.path.display(), "recording saved");
     }
     served
 }
@@ -204,6 +196,10 @@ pub async fn serve(
         ))
         .add_service(pb::computation_server::ComputationServer::with_interceptor(
             computation::ComputationService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::network_server::NetworkServer::with_interceptor(
+            network::NetworkService::new(api.clone()),
             auth.clone(),
         ));
     let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);

@@ -12,12 +12,19 @@
 //! The loop paces the sans-IO [`sim::crazyflie::Fleet`] against the wall clock (`--speed` ×
 //! real time); this binary is the only place with a clock, sockets or signals. Each vehicle's
 //! position data comes from the sim's motion-capture model unless `--no-mocap-feed`.
+//!
+//! With `--natnet ADDR` and/or `--vrpn ADDR` the same mocap frames (true pose plus the
+//! world's mocap noise, latency and dropouts) are also streamed as rigid bodies `cf1`..`cfN`,
+//! z up, by a NatNet and a VRPN server ([`mocap_net`], [`sim::mocap_stream`]).
+
+mod mocap_net;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
 use sim::crazyflie::fleet::{address_of, agent_of, tdma_slot_of};
 use sim::crazyflie::{Fleet, FleetConfig};
 use sim::firmware::{Firmware, FirmwareConfig};
+use sim::mocap_stream::MocapStream;
 use sim::{Profile, SimTime, UwbConfig, Vec3, WorldConfig};
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::mpsc;
@@ -54,6 +61,17 @@ struct Args {
     /// Vehicles start on the floor on a grid with this spacing (m).
     #[arg(long, default_value_t = 0.5)]
     spacing: f64,
+    /// Serve the vehicles' mocap poses over NatNet: the command socket's address
+    /// (e.g. `127.0.0.1:1510`); frames go unicast to each client's `--natnet-data-port`.
+    #[arg(long, value_name = "ADDR")]
+    natnet: Option<SocketAddr>,
+    /// The data port announced in SERVERINFO, where clients receive frames.
+    #[arg(long, default_value_t = 1511)]
+    natnet_data_port: u16,
+    /// Serve the vehicles' mocap poses over VRPN (TCP and UDP callback on this address,
+    /// e.g. `127.0.0.1:3883`): trackers `cf1`..`cfN`.
+    #[arg(long, value_name = "ADDR")]
+    vrpn: Option<SocketAddr>,
 }
 
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
@@ -130,9 +148,33 @@ fn main() -> Result<()> {
         sockets.push(s);
     }
     let mut peers: Vec<Option<SocketAddr>> = vec![None; fleet.len()];
+    let names = (0..fleet.len())
+        .map(|i| fleet.world().vehicle_name(i).map(str::to_owned))
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut stream = MocapStream::new(names.clone());
+    let mut natnet = match args.natnet {
+        Some(addr) => {
+            let n = mocap_net::NatNetOut::bind(addr, args.natnet_data_port, stream.model_def())?;
+            eprintln!(
+                "cfsim: natnet commands on {addr}, frames to <client ip>:{} (NatNet 4.1, unicast, z up)",
+                args.natnet_data_port
+            );
+            Some(n)
+        }
+        None => None,
+    };
+    let mut vrpn = match args.vrpn {
+        Some(addr) => {
+            let v = mocap_net::VrpnOut::bind(addr, names)?;
+            eprintln!("cfsim: vrpn trackers cf1.. on {addr} (TCP or UDP callback, z up)");
+            Some(v)
+        }
+        None => None,
+    };
     let (stop_tx, stop_rx) = mpsc::sync_channel::<()>(1);
     shutdown_signal(stop_tx)?;
     eprintln!("cfsim: running at {}x real time; Ctrl-C stops", args.speed);
+    eprintln!("cfsim: ready");
 
     let start = Instant::now();
     let dt_ns = fleet.world().dt_ns();
@@ -150,12 +192,9 @@ fn main() -> Result<()> {
                         if let (Some(p), Some(peer)) = (peers.get_mut(i), Some(from)) {
                             *p = Some(peer);
                         }
-                        // cflib's scan probe: a bare null packet wants any answer.
-                        if bytes.first().is_some_and(|b| b & 0xF3 == 0xF3) {
-                            let _ = s.send_to(&[0xF3], from);
-                            continue;
+                        if let Some(reply) = handle_datagram(&mut fleet, i, bytes)? {
+                            let _ = s.send_to(&reply, from);
                         }
-                        fleet.handle_uplink(i, bytes)?;
                     }
                     Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                     // ICMP port unreachable from a client that went away, and the like.
@@ -163,11 +202,29 @@ fn main() -> Result<()> {
                 }
             }
         }
-        let wall_ns = (start.elapsed().as_secs_f64() * args.speed * 1e9) as u64;
+        let wall = start.elapsed();
+        if let Some(n) = natnet.as_mut() {
+            n.poll(wall);
+        }
+        if let Some(v) = vrpn.as_mut() {
+            v.poll();
+        }
+        let wall_ns = (wall.as_secs_f64() * args.speed * 1e9) as u64;
         let mut steps = 0;
         while fleet.now() < SimTime(wall_ns) && steps < MAX_STEPS_PER_TURN {
-            fleet.step().context("simulation diverged")?;
+            fleet
+                .step_with_mocap(|i, f| stream.handle_frame(i, f))
+                .context("simulation diverged")?;
             steps += 1;
+            // One stream frame per capture, sent when the world delivers it.
+            if let Some(frame) = stream.poll_frame(fleet.now()) {
+                if let Some(n) = natnet.as_mut() {
+                    n.emit(&frame, wall)?;
+                }
+                if let Some(v) = vrpn.as_mut() {
+                    v.emit(&frame);
+                }
+            }
         }
         for (i, s) in sockets.iter().enumerate() {
             let Some(peer) = peers.get(i).copied().flatten() else {
@@ -199,10 +256,30 @@ fn main() -> Result<()> {
             c.tx_other_dropped
         );
     }
+    if let Some(n) = &natnet {
+        if n.bad_commands() > 0 {
+            eprintln!(
+                "cfsim: natnet: {} commands did not decode",
+                n.bad_commands()
+            );
+        }
+    }
     if send_errors > 0 {
         eprintln!("cfsim: {send_errors} datagrams could not be sent");
     }
     Ok(())
+}
+
+/// One datagram for vehicle `i`. Every packet goes to the vehicle, nulls included: over the
+/// radio any packet is link activity, and the vehicle drops its log blocks after 1 s without
+/// any (radiod's poll-only periods, a cflib client between requests). A bare null packet
+/// (cflib's scan probe, radiod's liveness probe) also wants an answer at once: `0xF3`.
+fn handle_datagram(fleet: &mut Fleet, i: usize, bytes: &[u8]) -> Result<Option<[u8; 1]>> {
+    fleet.handle_uplink(i, bytes)?;
+    Ok(bytes
+        .first()
+        .is_some_and(|b| b & 0xF3 == 0xF3)
+        .then_some([0xF3]))
 }
 
 /// SIGINT and SIGTERM tell the loop to stop through `stop` (the `ctrlc` crate's handler thread;
@@ -213,4 +290,57 @@ fn shutdown_signal(stop: mpsc::SyncSender<()>) -> anyhow::Result<()> {
         let _ = stop.try_send(());
     })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crtp::log::{Log, LogVariable};
+    use crtp::value::LogType;
+    use crtp::Message;
+
+    fn fleet() -> Fleet {
+        let world = WorldConfig {
+            vehicle_count: 1,
+            ..WorldConfig::default()
+        };
+        Fleet::new(
+            FleetConfig {
+                world,
+                ..FleetConfig::default()
+            },
+            |_| Box::new(sim::crazyflie::NullCore::default()),
+        )
+        .unwrap()
+    }
+
+    /// Null datagrams alone keep the vehicle's log blocks, as nulls over the radio do; with
+    /// no datagram at all they go after a second.
+    #[test]
+    fn null_probes_are_answered_and_keep_the_link_active() {
+        for nulls in [true, false] {
+            let mut f = fleet();
+            let x = sim::crazyflie::logging::var_id("stateEstimate.x").unwrap();
+            let create = Message::Log(Log::CreateBlockV2 {
+                block_id: 1,
+                variables: [LogVariable::toc(x, LogType::F32)].into_iter().collect(),
+                trailing: Default::default(),
+            });
+            assert_eq!(
+                handle_datagram(&mut f, 0, &create.to_bytes().unwrap()).unwrap(),
+                None
+            );
+            assert_eq!(f.crazyflie(0).unwrap().log_service().block_count(), 1);
+            for k in 0..15u64 {
+                f.run_until(SimTime::from_millis(100 * (k + 1))).unwrap();
+                if nulls {
+                    // Safelink bits set or not, a null is a null.
+                    let b = if k % 2 == 0 { 0xFF } else { 0xF3 };
+                    assert_eq!(handle_datagram(&mut f, 0, &[b]).unwrap(), Some([0xF3]));
+                }
+            }
+            let blocks = f.crazyflie(0).unwrap().log_service().block_count();
+            assert_eq!(blocks, usize::from(nulls), "nulls sent: {nulls}");
+        }
+    }
 }
