@@ -19,9 +19,12 @@
 #![allow(clippy::result_large_err)]
 
 pub mod auth;
+pub mod computation;
 pub mod console;
+pub mod controller;
 pub mod convert;
 pub mod fleet;
+pub mod flight;
 pub mod lease;
 pub mod log;
 pub mod network;
@@ -186,6 +189,18 @@ pub async fn serve(
         ))
         .add_service(pb::lease_server::LeaseServer::with_interceptor(
             lease::LeaseService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::flight_server::FlightServer::with_interceptor(
+            flight::FlightService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::controller_server::ControllerServer::with_interceptor(
+            controller::ControllerService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::computation_server::ComputationServer::with_interceptor(
+            computation::ComputationService::new(api.clone()),
             auth.clone(),
         ))
         .add_service(pb::network_server::NetworkServer::with_interceptor(
