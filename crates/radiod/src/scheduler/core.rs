@@ -946,6 +946,14 @@ impl Core {
                 groups.insert((cf.config.target.channel, cf.config.target.rate));
             }
         }
+        // A broadcast stops every vehicle on its channel, so it is used only for a channel
+        // whose Crazyflies are all stopped (now or before); one CF among others gets unicasts
+        // alone.
+        groups.retain(|&(channel, rate)| {
+            self.cfs.values().all(|cf| {
+                cf.config.target.channel != channel || cf.config.target.rate != rate || cf.estopped
+            })
+        });
         let packets = self.estop_packets(false);
         let mut steps = Vec::new();
         for _ in 0..self.config.estop_repeats.max(1) {

@@ -270,6 +270,31 @@ fn estop_preempts_everything_and_repeats_by_broadcast_and_unicast() {
 }
 
 #[test]
+fn stopping_one_cf_never_broadcasts_to_its_channel_neighbours() {
+    let mut h = Harness::new(CoreConfig {
+        estop_repeats: 3,
+        ..CoreConfig::default()
+    });
+    let (a, b) = (target(80, 1), target(80, 2));
+    h.add(1, a, |c| c.position_format = PositionFormat::ThesisUnicast);
+    h.add(2, b, |c| c.position_format = PositionFormat::ThesisUnicast);
+    settle(&mut h);
+    h.core.emergency_stop(EstopTarget::One(CfId(1)));
+    h.run_until(h.now + ms(100));
+    assert_eq!(h.fake(a).estops.len(), 3, "{:?}", h.fake(a).estops);
+    assert!(h.fake(a).estops.iter().all(|e| e.1 == PositionVia::Unicast));
+    assert!(h.fake(b).estops.is_empty(), "{:?}", h.fake(b).estops);
+    // Once every CF of the channel is stopped, a stop may go by broadcast again.
+    h.core.emergency_stop(EstopTarget::One(CfId(2)));
+    h.run_until(h.now + ms(100));
+    assert!(h
+        .fake(b)
+        .estops
+        .iter()
+        .any(|e| e.1 == PositionVia::Broadcast));
+}
+
+#[test]
 fn estop_for_an_unconnected_cf_goes_raw_with_both_sequence_bits() {
     let mut h = Harness::new(CoreConfig {
         estop_repeats: 1,
