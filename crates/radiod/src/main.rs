@@ -51,6 +51,14 @@ struct Args {
     /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x.
     #[arg(long, default_value = "thesis-240mah")]
     profile: String,
+    /// Simulated UWB target node, `x,y,z` in metres in the mocap world frame (z up). The
+    /// simulated Crazyflies range to it (with the sim's +0.3 m bias and 0.1 m noise) for the
+    /// localization computation.
+    #[arg(long, value_parser = parse_xyz, default_value = "1,-1,0")]
+    uwb_target: [f64; 3],
+    /// No simulated UWB ranging (the localization computation then has nothing to do).
+    #[arg(long)]
+    no_uwb: bool,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -60,6 +68,17 @@ struct Args {
     /// Tracing filter (overrides `daemon.log_level`), e.g. `info,radiod::scheduler=debug`.
     #[arg(long, env = "RADIOD_LOG")]
     log: Option<String>,
+}
+
+fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>().map_err(|e| format!("{p:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    match v.as_slice() {
+        [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok([*x, *y, *z]),
+        _ => Err(format!("want x,y,z (three finite numbers), got {s:?}")),
+    }
 }
 
 fn main() -> ExitCode {
@@ -136,10 +155,20 @@ fn run(args: Args) -> anyhow::Result<()> {
     // Refuse an unsafe listen address before touching any radio.
     let serve = ServeOptions::from_config(&config.daemon)?;
     let profile = sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut world = sim::WorldConfig::default();
+    if !args.no_uwb {
+        let [x, y, z] = args.uwb_target;
+        world.uwb = Some(sim::UwbConfig {
+            // The world is NED; the flag is z up like the API.
+            target_position_ned_m: sim::Vec3::new(x, -y, -z),
+            ..sim::UwbConfig::default()
+        });
+    }
     let options = DaemonOptions {
         sim: SimOptions {
             seed: args.seed,
             profile,
+            world,
             ..SimOptions::default()
         },
         record: !args.no_record,
