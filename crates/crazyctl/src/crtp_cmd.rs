@@ -57,8 +57,8 @@ pub(crate) struct DecodeArgs {
     /// Which way the packets travel: requests and replies share channels.
     #[arg(long, short = 'd', value_enum, default_value = "up")]
     direction: Dir,
-    /// Print one JSON object per packet instead of text.
-    #[arg(long)]
+    /// Print one JSON object per packet instead of text: crazyctl's global `--json`.
+    #[arg(skip)]
     json: bool,
     /// Variable types of a log block (comma-separated: u8,u16,u32,i8,i16,i32,f32,fp16), to
     /// decode log data packets into typed values.
@@ -79,9 +79,12 @@ pub(crate) struct EncodeArgs {
     fields: Vec<String>,
 }
 
-pub(crate) fn run(cmd: CrtpCommand) -> Result<(), CliError> {
+pub(crate) fn run(cmd: CrtpCommand, json: bool) -> Result<(), CliError> {
     match cmd {
-        CrtpCommand::Decode(args) => decode(args),
+        CrtpCommand::Decode(mut args) => {
+            args.json = json;
+            decode(args)
+        }
         CrtpCommand::Encode(args) => encode(args),
     }
 }

@@ -1,32 +1,88 @@
 //! `crazyctl`: the command-line client for radiod.
 //!
-//! For now it holds the offline CRTP packet inspector (`crazyctl crtp decode|encode`); the
-//! subcommands that talk to a running radiod arrive with the gRPC API.
+//! The online subcommands mirror radiod's gRPC services (`status`, `watch`, `takeoff`, `land`,
+//! `goto`, `estop`, `param`, `log`, `controller`, `compute`, `net`, `record`, `scan`; see
+//! [`online`] for leases and exit codes); `crtp decode|encode` is the offline CRTP packet
+//! inspector; `completions` prints a shell completion script.
 
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 
 mod crtp_cmd;
+mod online;
 
 #[derive(Debug, Parser)]
-#[command(name = "crazyctl", version, about = "Command-line client for radiod")]
+#[command(
+    name = "crazyctl",
+    version,
+    about = "Command-line client for radiod",
+    after_help = "Targets: Crazyflie names (cf1 cf2), @GROUP, or all.\n\
+        Exit codes: 0 ok, 1 I/O, 2 usage, 3 invalid argument, 4 not found, 5 failed \
+        precondition, 6 permission denied (lease), 7 unauthenticated, 8 resource exhausted, \
+        9 unavailable or timed out, 10 unimplemented, 11 other."
+)]
 struct Cli {
+    #[command(flatten)]
+    conn: online::ConnArgs,
     #[command(subcommand)]
     command: Command,
 }
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The fleet: each Crazyflie's state, health, battery, link and lease.
+    Status(online::fleet::StatusArgs),
+    /// A live table of the fleet that refreshes as it changes.
+    Watch(online::fleet::WatchArgs),
+    /// Take off and hover (waits until FLYING; see `--lease-id`).
+    Takeoff(online::flight::TakeoffArgs),
+    /// Land where they are (waits until on the ground).
+    Land(online::flight::LandArgs),
+    /// Fly one Crazyflie to a position (waits for the flight time).
+    Goto(online::flight::GotoArgs),
+    /// Emergency stop: motors off now (no lease needed; no target means all).
+    Estop(online::flight::EstopArgs),
+    /// Read and write parameters.
+    #[command(subcommand)]
+    Param(online::params::ParamCommand),
+    /// Stream log variables to the terminal or to CSV.
+    Log(online::log::LogArgs),
+    /// The thesis controllers (port 10): show, PID gains, SGSF matrix, select, thrust.
+    #[command(subcommand)]
+    Controller(online::controller::ControllerCommand),
+    /// The on-board computation (port 11): show, enable, rate, params, stream.
+    #[command(subcommand)]
+    Compute(online::compute::ComputeCommand),
+    /// The emulated agent-to-agent network: show, set an edge, delete, complete graph.
+    #[command(subcommand)]
+    Net(online::net::NetCommand),
+    /// MCAP recordings: start, stop, mark, status.
+    #[command(subcommand)]
+    Record(online::record::RecordCommand),
+    /// The radios and Crazyflies radiod serves (radiod.v1 has no scan RPC).
+    Scan(online::fleet::ScanArgs),
     /// Inspect and build CRTP packets offline.
     #[command(subcommand)]
     Crtp(crtp_cmd::CrtpCommand),
+    /// Print a shell completion script: `crazyctl completions bash > ~/.local/share/bash-completion/completions/crazyctl`.
+    Completions {
+        /// The shell.
+        #[arg(value_enum)]
+        shell: clap_complete::Shell,
+    },
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Crtp(cmd) => crtp_cmd::run(cmd),
+        Command::Crtp(cmd) => crtp_cmd::run(cmd, cli.conn.json),
+        Command::Completions { shell } => {
+            let mut cmd = Cli::command();
+            clap_complete::generate(shell, &mut cmd, "crazyctl", &mut std::io::stdout());
+            Ok(())
+        }
+        online_cmd => run_online(&cli.conn, online_cmd),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -37,6 +93,32 @@ fn main() -> ExitCode {
             ExitCode::from(e.exit_code())
         }
     }
+}
+
+fn run_online(conn_args: &online::ConnArgs, command: Command) -> Result<(), CliError> {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(CliError::io)?;
+    rt.block_on(async move {
+        let conn = online::Conn::open(conn_args).await?;
+        match command {
+            Command::Status(a) => online::fleet::status(&conn, a).await,
+            Command::Watch(a) => online::fleet::watch(&conn, a).await,
+            Command::Scan(a) => online::fleet::scan(&conn, a).await,
+            Command::Takeoff(a) => online::flight::takeoff(&conn, a).await,
+            Command::Land(a) => online::flight::land(&conn, a).await,
+            Command::Goto(a) => online::flight::goto(&conn, a).await,
+            Command::Estop(a) => online::flight::estop(&conn, a).await,
+            Command::Param(c) => online::params::run(&conn, c).await,
+            Command::Log(a) => online::log::run(&conn, a).await,
+            Command::Controller(c) => online::controller::run(&conn, c).await,
+            Command::Compute(c) => online::compute::run(&conn, c).await,
+            Command::Net(c) => online::net::run(&conn, c).await,
+            Command::Record(c) => online::record::run(&conn, c).await,
+            Command::Crtp(_) | Command::Completions { .. } => Ok(()),
+        }
+    })
 }
 
 /// An error with the exit status it maps to. Usage errors (bad hex, an invalid packet, an

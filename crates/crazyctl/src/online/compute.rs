@@ -1,0 +1,274 @@
+//! `compute show|enable|disable|rate|params|stream`: the on-board computation on port 11.
+
+use std::time::Duration;
+
+use clap::{Args, Subcommand};
+use radiod_api::v1 as pb;
+use serde_json::json;
+use tokio_stream::StreamExt;
+
+use super::{print_json, print_text, render, rpc, status_error, target, CmdLease, Conn, LeaseArgs};
+use crate::CliError;
+
+#[derive(Debug, Subcommand)]
+pub(crate) enum ComputeCommand {
+    /// The installed computation, whether it runs, its rate and parameters.
+    Show {
+        /// The Crazyflie.
+        cf: String,
+    },
+    /// Start the computation.
+    Enable {
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(required = true, num_args = 1..)]
+        target: Vec<String>,
+        #[command(flatten)]
+        lease: LeaseArgs,
+    },
+    /// Stop the computation.
+    Disable {
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(required = true, num_args = 1..)]
+        target: Vec<String>,
+        #[command(flatten)]
+        lease: LeaseArgs,
+    },
+    /// Set the step rate, Hz (1 to 1000).
+    Rate {
+        hz: u32,
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(required = true, num_args = 1..)]
+        target: Vec<String>,
+        #[command(flatten)]
+        lease: LeaseArgs,
+    },
+    /// Set one Crazyflie's localization parameters (thesis chapter 8).
+    Params(ParamsArgs),
+    /// Print computation traffic as it happens.
+    Stream {
+        /// Crazyflies: names, `@GROUP` or `all` (the default).
+        target: Vec<String>,
+        /// Also show what the emulated network delivers and drops.
+        #[arg(long)]
+        network: bool,
+        /// Stop after this many events.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration: Option<f64>,
+    },
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct ParamsArgs {
+    /// The Crazyflie.
+    cf: String,
+    /// Integration step h, seconds.
+    #[arg(long)]
+    step_h: f64,
+    #[arg(long)]
+    k1: f64,
+    #[arg(long)]
+    k2: f64,
+    #[arg(long)]
+    k3: f64,
+    /// Agent number, 0-15, unique in the fleet.
+    #[arg(long)]
+    agent: u32,
+    /// TDMA slot, 0-7.
+    #[arg(long, default_value_t = 0)]
+    slot: u32,
+    #[command(flatten)]
+    lease: LeaseArgs,
+}
+
+fn changed(conn: &Conn, what: &str, names: &[String]) -> Result<(), CliError> {
+    if conn.json {
+        print_json(&json!({ "names": names }))
+    } else {
+        print_text(&format!("{what}: {}\n", render::names(names)))
+    }
+}
+
+async fn enable(
+    conn: &Conn,
+    words: &[String],
+    lease: &LeaseArgs,
+    on: bool,
+) -> Result<(), CliError> {
+    let t = target(words)?;
+    let l = CmdLease::take(conn, lease, &t).await?;
+    let r = conn
+        .computation()
+        .set_computation_enabled(pb::SetComputationEnabledRequest {
+            target: Some(t),
+            lease_id: l.id.clone(),
+            enabled: on,
+        })
+        .await
+        .map_err(rpc("SetComputationEnabled"));
+    l.finish().await?;
+    changed(
+        conn,
+        if on { "enabled" } else { "disabled" },
+        &r?.into_inner().names,
+    )
+}
+
+pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError> {
+    match cmd {
+        ComputeCommand::Show { cf } => {
+            let r = conn
+                .computation()
+                .get_computation(pb::GetComputationRequest { cf: cf.clone() })
+                .await
+                .map_err(rpc("GetComputation"))?
+                .into_inner();
+            let loc = r.localization.as_ref().map(|p| {
+                json!({"step_h": p.step_h, "k1": p.k1, "k2": p.k2, "k3": p.k3,
+                    "agent": p.agent, "tdma_slot": p.tdma_slot})
+            });
+            if conn.json {
+                return print_json(&json!({
+                    "cf": cf, "type": r.r#type().as_str_name(), "enabled": r.enabled,
+                    "rate_hz": r.rate_hz, "localization": loc,
+                }));
+            }
+            let mut text = format!(
+                "{cf}: {} {}, {} Hz\n",
+                render::short(r.r#type().as_str_name(), "COMPUTATION_TYPE_"),
+                if r.enabled { "running" } else { "stopped" },
+                r.rate_hz
+            );
+            if let Some(p) = &r.localization {
+                text.push_str(&format!(
+                    "  h={} k1={} k2={} k3={} agent={} slot={}\n",
+                    p.step_h, p.k1, p.k2, p.k3, p.agent, p.tdma_slot
+                ));
+            }
+            print_text(&text)
+        }
+        ComputeCommand::Enable { target, lease } => enable(conn, &target, &lease, true).await,
+        ComputeCommand::Disable { target, lease } => enable(conn, &target, &lease, false).await,
+        ComputeCommand::Rate {
+            hz,
+            target: words,
+            lease,
+        } => {
+            let t = target(&words)?;
+            let l = CmdLease::take(conn, &lease, &t).await?;
+            let r = conn
+                .computation()
+                .set_computation_rate(pb::SetComputationRateRequest {
+                    target: Some(t),
+                    lease_id: l.id.clone(),
+                    rate_hz: hz,
+                })
+                .await
+                .map_err(rpc("SetComputationRate"));
+            l.finish().await?;
+            changed(conn, &format!("rate {hz} Hz"), &r?.into_inner().names)
+        }
+        ComputeCommand::Params(a) => {
+            let t = target(std::slice::from_ref(&a.cf))?;
+            let l = CmdLease::take(conn, &a.lease, &t).await?;
+            let r = conn
+                .computation()
+                .set_computation_params(pb::SetComputationParamsRequest {
+                    cf: a.cf.clone(),
+                    lease_id: l.id.clone(),
+                    params: Some(pb::set_computation_params_request::Params::Localization(
+                        pb::LocalizationParams {
+                            step_h: a.step_h,
+                            k1: a.k1,
+                            k2: a.k2,
+                            k3: a.k3,
+                            agent: a.agent,
+                            tdma_slot: a.slot,
+                        },
+                    )),
+                })
+                .await
+                .map_err(rpc("SetComputationParams"));
+            l.finish().await?;
+            r?;
+            changed(conn, "parameters written", std::slice::from_ref(&a.cf))
+        }
+        ComputeCommand::Stream {
+            target: words,
+            network,
+            count,
+            duration,
+        } => {
+            let t = target(&words)?;
+            let mut s = conn
+                .computation()
+                .stream_computation(pb::StreamComputationRequest {
+                    target: Some(t),
+                    include_network: network,
+                })
+                .await
+                .map_err(rpc("StreamComputation"))?
+                .into_inner();
+            let end =
+                duration.map(|d| tokio::time::Instant::now() + Duration::from_secs_f64(d.max(0.0)));
+            let mut n = 0u64;
+            while count.is_none_or(|c| n < c) {
+                let next = match end {
+                    Some(e) => match tokio::time::timeout_at(e, s.next()).await {
+                        Ok(x) => x,
+                        Err(_) => break,
+                    },
+                    None => s.next().await,
+                };
+                let ev = match next {
+                    None => break,
+                    Some(Err(st)) => return Err(status_error("StreamComputation", &st)),
+                    Some(Ok(ev)) => ev,
+                };
+                n += 1;
+                print_event(conn, &ev)?;
+            }
+            Ok(())
+        }
+    }
+}
+
+fn print_event(conn: &Conn, ev: &pb::StreamComputationResponse) -> Result<(), CliError> {
+    use pb::stream_computation_response::Data;
+    let data = match &ev.data {
+        Some(Data::Localization(l)) => json!({"localization": {
+            "src_agent": l.src_agent, "estimate": render::vec3(l.estimate.as_ref()),
+            "dual": render::vec3(l.dual.as_ref()), "range": l.range,
+        }}),
+        Some(Data::Raw(r)) => json!({"raw": {"type": r.r#type, "src_agent": r.src_agent,
+            "data_hex": r.data.iter().map(|b| format!("{b:02x}")).collect::<String>()}}),
+        None => serde_json::Value::Null,
+    };
+    if conn.json {
+        return print_json(&json!({
+            "kind": ev.kind().as_str_name(), "time": render::time(ev.time.as_ref()),
+            "src": ev.src, "dst": ev.dst, "data": data,
+            "drop_reason": ev.drop_reason().as_str_name(), "dropped": ev.dropped,
+        }));
+    }
+    let kind = render::short(ev.kind().as_str_name(), "COMPUTATION_EVENT_KIND_");
+    let what = match &ev.data {
+        Some(Data::Localization(l)) => {
+            let e = l.estimate.unwrap_or_default();
+            format!(
+                "estimate ({:.3}, {:.3}, {:.3}) range {:.3}",
+                e.x, e.y, e.z, l.range
+            )
+        }
+        Some(Data::Raw(r)) => format!("type {} {} bytes", r.r#type, r.data.len()),
+        None => String::new(),
+    };
+    let dst = if ev.dst.is_empty() {
+        String::new()
+    } else {
+        format!(" -> {}", ev.dst)
+    };
+    print_text(&format!("{kind:<9} {}{dst}  {what}\n", ev.src))
+}

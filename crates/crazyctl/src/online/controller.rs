@@ -1,0 +1,286 @@
+//! `controller show|pid|sgsf|select|thrust`: the thesis controllers on port 10.
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand, ValueEnum};
+use radiod_api::v1 as pb;
+use serde_json::json;
+
+use super::{print_json, print_text, render, rpc, target, CmdLease, Conn, LeaseArgs};
+use crate::CliError;
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum Kind {
+    Bypass,
+    Pid,
+    Sgsf,
+}
+
+impl From<Kind> for pb::ControllerType {
+    fn from(k: Kind) -> Self {
+        match k {
+            Kind::Bypass => pb::ControllerType::Bypass,
+            Kind::Pid => pb::ControllerType::Pid,
+            Kind::Sgsf => pb::ControllerType::Sgsf,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum Loop {
+    X,
+    Y,
+    Z,
+    Roll,
+    Pitch,
+    Yaw,
+    RollRate,
+    PitchRate,
+    YawRate,
+}
+
+impl From<Loop> for pb::PidLoop {
+    fn from(l: Loop) -> Self {
+        match l {
+            Loop::X => pb::PidLoop::X,
+            Loop::Y => pb::PidLoop::Y,
+            Loop::Z => pb::PidLoop::Z,
+            Loop::Roll => pb::PidLoop::Roll,
+            Loop::Pitch => pb::PidLoop::Pitch,
+            Loop::Yaw => pb::PidLoop::Yaw,
+            Loop::RollRate => pb::PidLoop::RollRate,
+            Loop::PitchRate => pb::PidLoop::PitchRate,
+            Loop::YawRate => pb::PidLoop::YawRate,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum OnOff {
+    On,
+    Off,
+}
+
+#[derive(Debug, Subcommand)]
+pub(crate) enum ControllerCommand {
+    /// Which controller a Crazyflie runs (a fresh port-10 query).
+    Show {
+        /// The Crazyflie.
+        cf: String,
+    },
+    /// Write one PID loop's gains (firmware units, see controller.proto).
+    Pid(PidArgs),
+    /// Write the 4x24 SGSF matrix from a file of 96 numbers (row-major; spaces, commas or
+    /// newlines between them).
+    Sgsf(SgsfArgs),
+    /// Switch the active controller (bumpless).
+    Select {
+        /// The controller.
+        #[arg(value_enum)]
+        kind: Kind,
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(required = true, num_args = 1..)]
+        target: Vec<String>,
+        #[command(flatten)]
+        lease: LeaseArgs,
+    },
+    /// Turn the thrust controller on or off.
+    Thrust {
+        #[arg(value_enum)]
+        state: OnOff,
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(required = true, num_args = 1..)]
+        target: Vec<String>,
+        #[command(flatten)]
+        lease: LeaseArgs,
+    },
+}
+
+#[derive(Debug, Args)]
+#[command(allow_negative_numbers = true)]
+pub(crate) struct PidArgs {
+    /// Crazyflies: names, `@GROUP` or `all`.
+    #[arg(required = true, num_args = 1..)]
+    target: Vec<String>,
+    /// Which loop.
+    #[arg(long = "loop", value_enum)]
+    pid_loop: Loop,
+    #[arg(long)]
+    kp: f64,
+    #[arg(long)]
+    ki: f64,
+    #[arg(long)]
+    kd: f64,
+    /// Bound on the integral term (≥ 0).
+    #[arg(long, default_value_t = 0.0)]
+    i_limit: f64,
+    /// Write even though PID is not the active controller (to load gains before a switch).
+    #[arg(long)]
+    preload: bool,
+    #[command(flatten)]
+    lease: LeaseArgs,
+}
+
+#[derive(Debug, Args)]
+pub(crate) struct SgsfArgs {
+    /// Crazyflies: names, `@GROUP` or `all`.
+    #[arg(required = true, num_args = 1..)]
+    target: Vec<String>,
+    /// The matrix file.
+    #[arg(long)]
+    file: PathBuf,
+    /// Write even though SGSF is not the active controller.
+    #[arg(long)]
+    preload: bool,
+    #[command(flatten)]
+    lease: LeaseArgs,
+}
+
+/// Read 96 numbers separated by whitespace or commas.
+fn read_matrix(text: &str) -> Result<Vec<f64>, CliError> {
+    let k = text
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<f64>()
+                .map_err(|_| CliError::usage(anyhow::anyhow!("{s:?} is not a number")))
+        })
+        .collect::<Result<Vec<f64>, CliError>>()?;
+    if k.len() != 96 {
+        return Err(CliError::usage(anyhow::anyhow!(
+            "the SGSF matrix has 4x24 = 96 values; the file has {}",
+            k.len()
+        )));
+    }
+    Ok(k)
+}
+
+fn changed(conn: &Conn, what: &str, names: &[String]) -> Result<(), CliError> {
+    if conn.json {
+        print_json(&json!({ "names": names }))
+    } else {
+        print_text(&format!("{what}: {}\n", render::names(names)))
+    }
+}
+
+pub(crate) async fn run(conn: &Conn, cmd: ControllerCommand) -> Result<(), CliError> {
+    match cmd {
+        ControllerCommand::Show { cf } => {
+            let r = conn
+                .controller()
+                .get_controller(pb::GetControllerRequest { cf: cf.clone() })
+                .await
+                .map_err(rpc("GetController"))?
+                .into_inner();
+            if conn.json {
+                return print_json(&json!({
+                    "cf": cf,
+                    "active": r.active().as_str_name(),
+                    "thrust_controller_enabled": r.thrust_controller_enabled,
+                }));
+            }
+            let thrust = match r.thrust_controller_enabled {
+                Some(true) => "on",
+                Some(false) => "off",
+                None => "not set since connecting",
+            };
+            print_text(&format!(
+                "{cf}: controller {}, thrust controller {thrust}\n",
+                render::short(r.active().as_str_name(), "CONTROLLER_TYPE_")
+            ))
+        }
+        ControllerCommand::Pid(a) => {
+            let t = target(&a.target)?;
+            let lease = CmdLease::take(conn, &a.lease, &t).await?;
+            let r = conn
+                .controller()
+                .set_pid_gains(pb::SetPidGainsRequest {
+                    target: Some(t),
+                    lease_id: lease.id.clone(),
+                    gains: vec![pb::PidGains {
+                        r#loop: pb::PidLoop::from(a.pid_loop) as i32,
+                        kp: a.kp,
+                        ki: a.ki,
+                        kd: a.kd,
+                        i_limit: a.i_limit,
+                    }],
+                    preload: a.preload,
+                })
+                .await
+                .map_err(rpc("SetPidGains"));
+            lease.finish().await?;
+            changed(conn, "gains written", &r?.into_inner().names)
+        }
+        ControllerCommand::Sgsf(a) => {
+            let text = std::fs::read_to_string(&a.file).map_err(|e| {
+                CliError::io(anyhow::anyhow!("cannot read {}: {e}", a.file.display()))
+            })?;
+            let k = read_matrix(&text)?;
+            let t = target(&a.target)?;
+            let lease = CmdLease::take(conn, &a.lease, &t).await?;
+            let r = conn
+                .controller()
+                .set_sgsf_gains(pb::SetSgsfGainsRequest {
+                    target: Some(t),
+                    lease_id: lease.id.clone(),
+                    matrix: Some(pb::SgsfMatrix { k }),
+                    preload: a.preload,
+                })
+                .await
+                .map_err(rpc("SetSgsfGains"));
+            lease.finish().await?;
+            changed(conn, "matrix written", &r?.into_inner().names)
+        }
+        ControllerCommand::Select {
+            kind,
+            target: words,
+            lease,
+        } => {
+            let t = target(&words)?;
+            let l = CmdLease::take(conn, &lease, &t).await?;
+            let r = conn
+                .controller()
+                .select_controller(pb::SelectControllerRequest {
+                    target: Some(t),
+                    lease_id: l.id.clone(),
+                    r#type: pb::ControllerType::from(kind) as i32,
+                })
+                .await
+                .map_err(rpc("SelectController"));
+            l.finish().await?;
+            changed(conn, "switched", &r?.into_inner().names)
+        }
+        ControllerCommand::Thrust {
+            state,
+            target: words,
+            lease,
+        } => {
+            let t = target(&words)?;
+            let l = CmdLease::take(conn, &lease, &t).await?;
+            let r = conn
+                .controller()
+                .set_thrust_controller(pb::SetThrustControllerRequest {
+                    target: Some(t),
+                    lease_id: l.id.clone(),
+                    enabled: matches!(state, OnOff::On),
+                })
+                .await
+                .map_err(rpc("SetThrustController"));
+            l.finish().await?;
+            changed(conn, "thrust controller changed", &r?.into_inner().names)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matrix_needs_96_numbers() {
+        let ok: String = (0..96).map(|i| format!("{i}, ")).collect();
+        assert_eq!(read_matrix(&ok).unwrap().len(), 96);
+        assert!(read_matrix("1 2 3").is_err());
+        assert!(read_matrix(&format!("{ok} x")).is_err());
+    }
+}

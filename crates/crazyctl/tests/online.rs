@@ -1,0 +1,273 @@
+//! crazyctl against a real `radiod --sim 4`: the binary next to crazyctl's (built here with
+//! `cargo build -p radiod --bin radiod` if it is missing), on a free loopback port, recording
+//! into a temporary directory.
+
+use std::io::Read;
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn crazyctl_exe() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_crazyctl"))
+}
+
+/// `<target>/debug/radiod`, built once per test binary if it is not there.
+fn radiod_exe() -> PathBuf {
+    static BUILT: OnceLock<PathBuf> = OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let exe = crazyctl_exe();
+            let dir = exe.parent().expect("crazyctl is in a directory");
+            let radiod = dir.join(format!("radiod{}", std::env::consts::EXE_SUFFIX));
+            if !radiod.is_file() {
+                let target_dir = dir.parent().expect("the profile directory has a parent");
+                let status = Command::new(env!("CARGO"))
+                    .args(["build", "-p", "radiod", "--bin", "radiod", "--target-dir"])
+                    .arg(target_dir)
+                    .current_dir(env!("CARGO_MANIFEST_DIR"))
+                    .status()
+                    .expect("cargo runs");
+                assert!(status.success(), "building radiod failed");
+            }
+            radiod
+        })
+        .clone()
+}
+
+struct Daemon {
+    child: Child,
+    addr: String,
+    _dir: tempfile::TempDir,
+    log: PathBuf,
+}
+
+impl Daemon {
+    fn start() -> Daemon {
+        let port = TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .expect("a free port")
+            .port();
+        let addr = format!("127.0.0.1:{port}");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let log = dir.path().join("radiod.log");
+        let out = std::fs::File::create(&log).expect("log file");
+        let child = Command::new(radiod_exe())
+            .args(["--sim", "4", "--listen", &addr, "--recording-dir"])
+            .arg(dir.path())
+            .env_remove("RADIOD_TOKEN")
+            .env_remove("RADIOD_LISTEN")
+            .stdout(Stdio::null())
+            .stderr(out)
+            .spawn()
+            .expect("radiod starts");
+        let d = Daemon {
+            child,
+            addr: format!("http://{addr}"),
+            _dir: dir,
+            log,
+        };
+        // Wait for the port (not for the fleet: `status --wait` does that).
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while std::net::TcpStream::connect(&addr).is_err() {
+            assert!(
+                Instant::now() < deadline,
+                "radiod never listened:\n{}",
+                d.log()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        d
+    }
+
+    fn log(&self) -> String {
+        let mut s = String::new();
+        if let Ok(mut f) = std::fs::File::open(&self.log) {
+            let _ = f.read_to_string(&mut s);
+        }
+        s
+    }
+
+    fn run(&self, args: &[&str]) -> Output {
+        crazyctl(&self.addr, args)
+    }
+
+    /// Run, expect success, return stdout.
+    fn ok(&self, args: &[&str]) -> String {
+        let out = self.run(args);
+        assert!(
+            out.status.success(),
+            "crazyctl {args:?} failed with {:?}\nstdout: {}\nstderr: {}\nradiod:\n{}",
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr),
+            self.log()
+        );
+        String::from_utf8(out.stdout).expect("utf-8")
+    }
+
+    fn json(&self, args: &[&str]) -> Value {
+        let mut all = vec!["--json"];
+        all.extend_from_slice(args);
+        let text = self.ok(&all);
+        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}: {text}"))
+    }
+
+    fn states(&self) -> Vec<(String, String)> {
+        let v = self.json(&["status"]);
+        v["cfs"]
+            .as_array()
+            .expect("cfs")
+            .iter()
+            .map(|c| {
+                (
+                    c["name"].as_str().unwrap_or("").to_owned(),
+                    c["state"].as_str().unwrap_or("").to_owned(),
+                )
+            })
+            .collect()
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn crazyctl(addr: &str, args: &[&str]) -> Output {
+    Command::new(crazyctl_exe())
+        .arg("--addr")
+        .arg(addr)
+        .args(args)
+        .env_remove("RADIOD_TOKEN")
+        .env_remove("RADIOD_ADDR")
+        .env_remove("RADIOD_TLS_CA")
+        .output()
+        .expect("crazyctl runs")
+}
+
+fn code(out: &Output) -> Option<i32> {
+    out.status.code()
+}
+
+#[test]
+fn fleet_status_flight_and_errors_against_sim_4() {
+    let d = Daemon::start();
+
+    // The fleet comes up; the table names every Crazyflie.
+    let table = d.ok(&["status", "--wait", "--timeout", "120"]);
+    for n in ["cf1", "cf2", "cf3", "cf4"] {
+        assert!(table.contains(n), "{table}");
+    }
+    assert!(table.starts_with("NAME"), "{table}");
+    let states = d.states();
+    assert_eq!(states.len(), 4);
+    assert!(
+        states.iter().all(|(_, s)| s == "FLIGHT_STATE_READY"),
+        "{states:?}"
+    );
+
+    // scan says where the list comes from.
+    let scan = d.run(&["scan"]);
+    assert_eq!(code(&scan), Some(0));
+    assert!(String::from_utf8_lossy(&scan.stderr).contains("no scan RPC"));
+    assert!(String::from_utf8_lossy(&scan.stdout).contains("cf4"));
+
+    // Errors: an unknown Crazyflie is NOT_FOUND (exit 4) and the message names it.
+    let bad = d.run(&["goto", "nope", "0", "0", "1"]);
+    assert_eq!(code(&bad), Some(4), "{bad:?}");
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("NotFound") && err.contains("nope"), "{err}");
+    let bad = d.run(&["status", "cf9"]);
+    assert_eq!(code(&bad), Some(4), "{bad:?}");
+
+    // Take off all four: crazyctl waits until they fly, then releases its lease with HOLD.
+    d.ok(&["takeoff", "all", "--height", "0.5"]);
+    let states = d.states();
+    assert!(
+        states.iter().all(|(_, s)| s == "FLIGHT_STATE_FLYING"),
+        "{states:?}"
+    );
+    let v = d.json(&["status"]);
+    for c in v["cfs"].as_array().expect("cfs") {
+        assert_eq!(c["lease_holder"], "", "the lease was released: {c}");
+    }
+
+    // Go to, relative to where cf1 hovers.
+    d.ok(&[
+        "goto",
+        "cf1",
+        "0.2",
+        "-0.1",
+        "0",
+        "--relative",
+        "--duration",
+        "1",
+    ]);
+    assert!(d
+        .states()
+        .iter()
+        .any(|(n, s)| n == "cf1" && s == "FLIGHT_STATE_FLYING"));
+
+    // A NaN is refused before anything moves (INVALID_ARGUMENT, exit 3).
+    let nan = d.run(&["goto", "cf1", "NaN", "0", "0.5"]);
+    assert_eq!(code(&nan), Some(3), "{nan:?}");
+
+    // Land all, and they are on the ground.
+    d.ok(&["land", "all"]);
+    let states = d.states();
+    assert!(
+        states
+            .iter()
+            .all(|(_, s)| s == "FLIGHT_STATE_LANDED" || s == "FLIGHT_STATE_READY"),
+        "{states:?}"
+    );
+
+    // Landing a landed Crazyflie is FAILED_PRECONDITION (exit 5).
+    let again = d.run(&["land", "cf1"]);
+    assert_eq!(code(&again), Some(5), "{again:?}");
+
+    // Emergency stop needs no lease; the session ends in EMERGENCY.
+    let stop = d.json(&["estop", "cf2", "--reason", "test"]);
+    assert_eq!(stop["names"][0], "cf2", "{stop}");
+    let states = d.states();
+    assert!(
+        states
+            .iter()
+            .any(|(n, s)| n == "cf2" && s == "FLIGHT_STATE_EMERGENCY"),
+        "{states:?}"
+    );
+}
+
+#[test]
+fn an_unreachable_radiod_is_exit_code_9() {
+    let port = TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    // Nothing listens there once the listener is dropped.
+    let out = crazyctl(&format!("http://127.0.0.1:{port}"), &["status"]);
+    assert_eq!(code(&out), Some(9), "{out:?}");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("cannot connect"));
+}
+
+#[test]
+fn completions_for_every_shell() {
+    for shell in ["bash", "zsh", "fish"] {
+        let out = Command::new(crazyctl_exe())
+            .args(["completions", shell])
+            .output()
+            .expect("runs");
+        assert!(out.status.success(), "{shell}");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            text.contains("takeoff") && text.contains("crazyctl"),
+            "{shell}"
+        );
+    }
+}
