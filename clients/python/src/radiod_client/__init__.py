@@ -1,8 +1,14 @@
 """Python client for radiod's gRPC API (package ``radiod.v1``).
 
-Today this is the generated layer plus one helper: :func:`connect` (and :func:`connect_aio`)
-open a channel and return the stub of every radiod service on it. The messages and stubs are in
-:mod:`radiod_client.v1`. Units, frames, validation and error codes are documented on every
+Two layers:
+
+- The ergonomic API: :class:`Fleet` (``Fleet.connect(addr, token=None, tls_ca=None)``),
+  :class:`Crazyflie`, :class:`Lease` (a context manager that keeps a KeepAlive stream alive in a
+  background thread and releases on exit) and :class:`Stream` (server streams as iterators);
+  the same in asyncio as :class:`AsyncFleet`, :class:`AsyncCrazyflie`, :class:`AsyncLease`,
+  :class:`AsyncStream`. Failed calls raise :class:`RadiodError`.
+- The generated layer: :func:`connect` (and :func:`connect_aio`) open a channel and return the
+  stub of every radiod service on it. The messages and stubs are in :mod:`radiod_client.v1`. Units, frames, validation and error codes are documented on every
 message and RPC (they are copied from the ``.proto`` comments into the stubs' docstrings) and
 in ``docs/api.md``.
 
@@ -23,7 +29,23 @@ import grpc.aio
 
 from radiod_client import v1
 
-__all__ = ["AioStubs", "Stubs", "connect", "connect_aio", "v1"]
+__all__ = [
+    "AioStubs",
+    "AsyncCrazyflie",
+    "AsyncFleet",
+    "AsyncLease",
+    "AsyncStream",
+    "Crazyflie",
+    "Fleet",
+    "Lease",
+    "LeaseRequired",
+    "RadiodError",
+    "Stream",
+    "Stubs",
+    "connect",
+    "connect_aio",
+    "v1",
+]
 
 # The annotations name the `*AsyncStub` classes, which exist only in the generated .pyi files
 # (at run time one stub class serves both channel kinds). `from __future__ import annotations`
@@ -189,3 +211,9 @@ def connect_aio(
     else:
         channel = grpc.aio.secure_channel(addr, credentials, options=list(options))
     return AioStubs(channel=channel, **_stub_kwargs(channel))
+
+
+# The ergonomic layer is built on the stubs above, so it is imported last.
+from radiod_client._util import LeaseRequired, RadiodError  # noqa: E402
+from radiod_client.aio import AsyncCrazyflie, AsyncFleet, AsyncLease, AsyncStream  # noqa: E402
+from radiod_client.client import Crazyflie, Fleet, Lease, Stream  # noqa: E402

@@ -1,0 +1,106 @@
+"""The ergonomic client against a real ``radiod --sim 4`` (see conftest.py)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import grpc
+import pytest
+
+from conftest import skip_if_unimplemented
+from radiod_client import AsyncFleet, Fleet, LeaseRequired, RadiodError
+from radiod_client.testing import RadiodProcess
+from radiod_client.v1 import common_pb2
+
+
+def test_cfs_lists_the_sim_fleet(fleet: Fleet) -> None:
+    cfs = fleet.cfs()
+    assert [c.name for c in cfs] == ["cf1", "cf2", "cf3", "cf4"]
+    assert all(c.state == common_pb2.FLIGHT_STATE_READY for c in cfs)
+    assert [c.name for c in fleet.cfs(["cf3", "cf1"])] == ["cf1", "cf3"]
+    assert fleet["cf2"].info().name == "cf2"
+
+
+def test_unknown_crazyflie_is_not_found(fleet: Fleet) -> None:
+    with pytest.raises(RadiodError) as e:
+        fleet["nope"].info()
+    assert e.value.code == grpc.StatusCode.NOT_FOUND
+    assert "nope" in e.value.details
+
+
+def test_commanding_without_a_lease_is_refused_locally(fleet: Fleet) -> None:
+    with pytest.raises(LeaseRequired):
+        fleet["cf1"].goto(0.0, 0.0, 1.0)
+
+
+def test_lease_keepalive_outlives_its_ttl_and_releases_on_exit(fleet: Fleet) -> None:
+    with fleet.lease(["cf4"], ttl=1.0, end="hold") as lease:
+        assert lease.names == ("cf4",)
+        # Three TTLs with no call of ours: only the KeepAlive thread keeps it alive.
+        time.sleep(3.0)
+        assert not lease.ended
+        assert lease.renew().lease_id == lease.id
+        holders = [(tuple(i.names), i.holder) for i in fleet.leases()]
+        assert any(names == ("cf4",) for names, _ in holders), holders
+        assert fleet["cf4"].info().lease_holder == lease.info.holder
+    assert lease.ended
+    assert all("cf4" not in i.names for i in fleet.leases())
+    assert fleet["cf4"].info().lease_holder == ""
+
+
+def test_a_second_client_cannot_take_a_leased_crazyflie(
+    fleet: Fleet, radiod: RadiodProcess
+) -> None:
+    with fleet.lease(["cf3"]):
+        with Fleet.connect(radiod.addr) as other:
+            with pytest.raises(RadiodError) as e:
+                other.lease(["cf3"])
+            assert e.value.code == grpc.StatusCode.FAILED_PRECONDITION
+            # Watching needs no lease.
+            assert other["cf3"].info().name == "cf3"
+
+
+def test_fly_goto_telemetry_land(fleet: Fleet) -> None:
+    with fleet.lease(["cf1"], end="land") as lease:
+        try:
+            lease.takeoff(height=0.5)
+        except RadiodError as e:
+            skip_if_unimplemented(e)
+        fleet.wait_state("cf1", "flying", timeout=60)
+        start = _pose(fleet, "cf1")
+        lease["cf1"].goto(0.3, 0.0, 0.0, duration=1.5, relative=True)
+        time.sleep(3.0)
+        end = _pose(fleet, "cf1")
+        assert math.isclose(end[0] - start[0], 0.3, abs_tol=0.1), (start, end)
+        assert math.isclose(end[2], start[2], abs_tol=0.1), (start, end)
+        lease.land()
+        fleet.wait_state("cf1", ["landed", "ready"], timeout=60)
+
+
+def _pose(fleet: Fleet, name: str) -> tuple[float, float, float]:
+    try:
+        batch = fleet.telemetry(name, rate_hz=20).take(1, timeout=10)
+    except RadiodError as e:
+        skip_if_unimplemented(e)
+    assert batch, "no telemetry within 10 s"
+    p = batch[0].states[0].pose.position
+    return (p.x, p.y, p.z)
+
+
+def test_asyncio_api(radiod: RadiodProcess) -> None:
+    async def main() -> None:
+        async with await AsyncFleet.connect(radiod.addr) as fleet:
+            await fleet.wait_ready(timeout=120)
+            assert [c.name for c in await fleet.cfs()] == ["cf1", "cf2", "cf3", "cf4"]
+            async with await fleet.lease(["cf2"], ttl=1.0) as lease:
+                await asyncio.sleep(2.5)
+                assert not lease.ended
+                assert (await fleet["cf2"].info()).lease_holder == lease.info.holder
+            assert (await fleet["cf2"].info()).lease_holder == ""
+            with pytest.raises(RadiodError) as e:
+                await fleet["nope"].info()
+            assert e.value.code == grpc.StatusCode.NOT_FOUND
+
+    asyncio.run(main())
