@@ -18,10 +18,18 @@ if [ -f firmware/Makefile ]; then
   make -s -C firmware arm
 fi
 
-echo "== conformance against real peers (pytest)"
-cargo build -q --locked -p crazyctl
-CRAZYCTL="$PWD/target/debug/crazyctl" .venv/bin/python -m pytest -q tests/python
+# The Python tests run the real binaries: crazyctl (codec bridge, CLI) and radiod --sim 4.
+cargo build -q --locked -p crazyctl --bin crazyctl
+cargo build -q --locked -p radiod --bin radiod
+BIN="${CARGO_TARGET_DIR:-$PWD/target}/debug"
+export CRAZYCTL="$BIN/crazyctl" RADIOD_BIN="$BIN/radiod"
 
-echo "== Python client (generated stubs, connect helper): mypy --strict, pytest"
+echo "== conformance against real peers (pytest)"
+.venv/bin/python -m pytest -q tests/python
+
+echo "== Python client (stubs, Fleet/Crazyflie/Lease API, examples): mypy --strict, pytest"
 (cd clients/python && ../../.venv/bin/python -m mypy)
 .venv/bin/python -m pytest -q clients/python/tests
+
+echo "== end-to-end scenario: radiod --sim 4, crazyctl, the Python client, the MCAP file"
+.venv/bin/python -m pytest -q tests/e2e
