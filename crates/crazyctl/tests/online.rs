@@ -47,6 +47,10 @@ struct Daemon {
 
 impl Daemon {
     fn start() -> Daemon {
+        Daemon::start_with(&[])
+    }
+
+    fn start_with(extra: &[&str]) -> Daemon {
         let port = TcpListener::bind("127.0.0.1:0")
             .and_then(|l| l.local_addr())
             .expect("a free port")
@@ -58,6 +62,7 @@ impl Daemon {
         let child = Command::new(radiod_exe())
             .args(["--sim", "4", "--listen", &addr, "--recording-dir"])
             .arg(dir.path())
+            .args(extra)
             .env_remove("RADIOD_TOKEN")
             .env_remove("RADIOD_LISTEN")
             .stdout(Stdio::null())
@@ -72,7 +77,10 @@ impl Daemon {
         };
         // Wait for the port (not for the fleet: `status --wait` does that).
         let deadline = Instant::now() + Duration::from_secs(60);
+        let mut d = d;
         while std::net::TcpStream::connect(&addr).is_err() {
+            let exited = d.child.try_wait().ok().flatten();
+            assert!(exited.is_none(), "radiod exited ({exited:?}):\n{}", d.log());
             assert!(
                 Instant::now() < deadline,
                 "radiod never listened:\n{}",
@@ -172,6 +180,18 @@ fn fleet_status_flight_and_errors_against_sim_4() {
         "{states:?}"
     );
 
+    // watch --json: one SNAPSHOT event per Crazyflie to start with.
+    let watch = d.ok(&["--json", "watch", "--duration", "1"]);
+    let kinds: Vec<Value> = watch
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).expect("one JSON object per line"))
+        .collect();
+    let snapshots = kinds
+        .iter()
+        .filter(|e| e["kind"] == "FLEET_EVENT_KIND_SNAPSHOT")
+        .count();
+    assert_eq!(snapshots, 4, "{watch}");
+
     // scan says where the list comes from.
     let scan = d.run(&["scan"]);
     assert_eq!(code(&scan), Some(0));
@@ -270,4 +290,23 @@ fn completions_for_every_shell() {
             "{shell}"
         );
     }
+}
+
+#[test]
+fn a_token_is_sent_from_the_flag_or_the_environment() {
+    let d = Daemon::start_with(&["--token", "s3cret-token-for-tests"]);
+    let without = d.run(&["status"]);
+    assert_eq!(code(&without), Some(7), "{without:?}");
+    assert!(String::from_utf8_lossy(&without.stderr).contains("Unauthenticated"));
+    let wrong = d.run(&["--token", "nope", "status"]);
+    assert_eq!(code(&wrong), Some(7), "{wrong:?}");
+    assert!(d
+        .ok(&["--token", "s3cret-token-for-tests", "status"])
+        .contains("cf1"));
+    let env = Command::new(crazyctl_exe())
+        .args(["--addr", &d.addr, "status"])
+        .env("RADIOD_TOKEN", "s3cret-token-for-tests")
+        .output()
+        .expect("runs");
+    assert!(env.status.success(), "{env:?}");
 }
