@@ -87,8 +87,13 @@ pub(crate) async fn takeoff(conn: &Conn, args: TakeoffArgs) -> Result<(), CliErr
         )
         .await?;
     }
+    let what = if lease.owned() {
+        "flying"
+    } else {
+        "taking off"
+    };
     lease.finish().await?;
-    done(conn, "taking off", &names)
+    done(conn, what, &names)
 }
 
 #[derive(Debug, Args)]
@@ -142,8 +147,9 @@ pub(crate) async fn land(conn: &Conn, args: LandArgs) -> Result<(), CliError> {
         )
         .await?;
     }
+    let what = if lease.owned() { "landed" } else { "landing" };
     lease.finish().await?;
-    done(conn, "landing", &names)
+    done(conn, what, &names)
 }
 
 #[derive(Debug, Args)]
@@ -198,8 +204,9 @@ pub(crate) async fn goto(conn: &Conn, args: GotoArgs) -> Result<(), CliError> {
         // Releasing now would hold the vehicle where it is, mid-flight (module docs).
         tokio::time::sleep(Duration::from_secs_f64(args.duration.clamp(0.0, 60.0))).await;
     }
+    let what = if lease.owned() { "arrived" } else { "going" };
     lease.finish().await?;
-    done(conn, "going", std::slice::from_ref(&args.cf))
+    done(conn, what, std::slice::from_ref(&args.cf))
 }
 
 #[derive(Debug, Args)]
