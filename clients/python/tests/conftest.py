@@ -5,6 +5,7 @@ builds it first."""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import NoReturn
 
 import grpc
 import pytest
@@ -30,7 +31,7 @@ def fleet(radiod: RadiodProcess) -> Iterator[Fleet]:
         yield f
 
 
-def skip_if_unimplemented(e: RadiodError) -> None:
+def skip_if_unimplemented(e: RadiodError) -> NoReturn:
     """Skip (with the method's name) when radiod does not serve that service yet; any other
     error is re-raised."""
     if e.code == grpc.StatusCode.UNIMPLEMENTED:

@@ -104,3 +104,32 @@ def test_asyncio_api(radiod: RadiodProcess) -> None:
             assert e.value.code == grpc.StatusCode.NOT_FOUND
 
     asyncio.run(main())
+
+
+def test_streams_telemetry_log_and_recording(fleet: Fleet) -> None:
+    try:
+        batches = fleet.telemetry("all", rate_hz=20).take(3, timeout=10)
+        samples = fleet["cf2"].log(["stateEstimate.z", "pm.vbat"], rate_hz=20).take(3, timeout=10)
+        rec = fleet.recording()
+    except RadiodError as e:
+        skip_if_unimplemented(e)
+    assert len(batches) == 3
+    assert [s.cf for s in batches[0].states] == ["cf1", "cf2", "cf3", "cf4"]
+    assert len(samples) == 3
+    assert all(s.cf == "cf2" and set(s.values) == {"stateEstimate.z", "pm.vbat"} for s in samples)
+    assert all(3.0 < s.values["pm.vbat"] < 4.3 for s in samples)
+    # radiod --sim records from the start; a mark goes into that file.
+    assert rec is not None and rec.active and rec.path.endswith(".mcap")
+    fleet.mark("test mark", "from test_client.py")
+    after = fleet.recording()
+    assert after is not None and after.marks == rec.marks + 1
+
+
+def test_unknown_log_variable_is_invalid_argument(fleet: Fleet) -> None:
+    stream = fleet["cf3"].log(["nope.nope"], rate_hz=10)
+    with pytest.raises(RadiodError) as e:
+        next(stream)
+    if e.value.code == grpc.StatusCode.UNIMPLEMENTED:
+        skip_if_unimplemented(e.value)
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert "nope.nope" in e.value.details
