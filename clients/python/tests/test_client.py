@@ -133,3 +133,15 @@ def test_unknown_log_variable_is_invalid_argument(fleet: Fleet) -> None:
         skip_if_unimplemented(e.value)
     assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
     assert "nope.nope" in e.value.details
+
+
+# Keep last: it leaves cf4 in EMERGENCY for the rest of the module's radiod.
+def test_emergency_stop_from_a_second_client(fleet: Fleet, radiod: RadiodProcess) -> None:
+    with fleet.lease(["cf4"]):
+        with Fleet.connect(radiod.addr) as other:
+            try:
+                r = other["cf4"].estop("test: second client")
+            except RadiodError as e:
+                skip_if_unimplemented(e)
+            assert list(r.names) + list(r.unreachable) == ["cf4"]
+        fleet.wait_state("cf4", "emergency", timeout=10, fail=())
