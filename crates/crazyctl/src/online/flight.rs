@@ -81,7 +81,8 @@ pub(crate) async fn takeoff(conn: &Conn, args: TakeoffArgs) -> Result<(), CliErr
             conn,
             &t,
             &[S::Flying],
-            &[S::Emergency, S::Lost, S::Landed, S::Ready],
+            // Not READY: the first snapshot may predate the routine's start.
+            &[S::Emergency, S::Lost],
             Duration::from_secs_f64(args.timeout.max(0.0)),
             "taking off",
         )
