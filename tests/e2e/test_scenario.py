@@ -103,9 +103,9 @@ def test_scenario(tmp_path: Path) -> None:
             fleet.set_complete_graph()
             for agent, n in enumerate(CFS):
                 lease[n].set_localization_params(
-                    step_h=0.01, k1=1.0, k2=1.0, k3=0.5, agent=agent, tdma_slot=agent
+                    step_h=0.01, k1=1.0, k2=1.0, k3=1.0, agent=agent, tdma_slot=agent
                 )
-            fleet.set_computation_rate(CFS, 50)
+            fleet.set_computation_rate(CFS, 100)
             stream = fleet.computation(CFS)
             fleet.set_computation_enabled(CFS, True)
             events = stream.take(40, timeout=15)

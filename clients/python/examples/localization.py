@@ -26,7 +26,7 @@ from radiod_client.v1 import computation_pb2  # noqa: E402
 
 # Localization parameters (thesis chapter 8): integration step and gains.
 STEP_H = 0.01
-K1, K2, K3 = 1.0, 1.0, 0.5
+K1, K2, K3 = 1.0, 1.0, 1.0  # docs/localization.md: eq. 8.9 with h = 0.01 at 100 Hz
 
 
 def main() -> None:
