@@ -20,11 +20,12 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import grpc
 import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from radiod_client import Fleet
+from radiod_client import Fleet, RadiodError
 from radiod_client.testing import find_radiod, spawn_radiod
 from radiod_client.v1 import computation_pb2
 
@@ -99,8 +100,13 @@ def test_scenario(tmp_path: Path) -> None:
             time.sleep(2.0)
             assert all(c.state == 5 for c in fleet.cfs()), fleet.cfs()  # all still FLYING
 
-            # Run the distributed localization over a complete emulated network.
-            fleet.set_complete_graph()
+            # Run the distributed localization over a complete emulated network (or, on a
+            # radiod without the Network service, over its configured one: the ring).
+            try:
+                fleet.set_complete_graph()
+            except RadiodError as e:
+                if e.code != grpc.StatusCode.UNIMPLEMENTED:
+                    raise
             for agent, n in enumerate(CFS):
                 lease[n].set_localization_params(
                     step_h=0.01, k1=1.0, k2=1.0, k3=1.0, agent=agent, tdma_slot=agent

@@ -21,7 +21,10 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+import grpc  # noqa: E402
+
 from _common import fleet, parser  # noqa: E402
+from radiod_client import RadiodError  # noqa: E402
 from radiod_client.v1 import computation_pb2  # noqa: E402
 
 # Localization parameters (thesis chapter 8): integration step and gains.
@@ -38,7 +41,12 @@ def main() -> None:
     estimates: dict[str, list[tuple[float, float, float, float]]] = defaultdict(list)
     with fleet(args) as f:
         names = f.names()
-        f.set_complete_graph()
+        try:
+            f.set_complete_graph()
+        except RadiodError as e:
+            if e.code != grpc.StatusCode.UNIMPLEMENTED:
+                raise
+            print("this radiod has no Network service: using its configured network")
         with f.lease(names, end="land") as lease:
             lease.takeoff(height=0.8)
             f.wait_state(names, "flying", timeout=60)
