@@ -229,10 +229,14 @@ fn fleet_status_flight_and_errors_against_sim_4() {
         "--duration",
         "1",
     ]);
-    assert!(d
-        .states()
-        .iter()
-        .any(|(n, s)| n == "cf1" && s == "FLIGHT_STATE_FLYING"));
+    let states = d.states();
+    assert!(
+        states
+            .iter()
+            .any(|(n, s)| n == "cf1" && s == "FLIGHT_STATE_FLYING"),
+        "{states:?}\nradiod:\n{}",
+        d.log()
+    );
 
     // A NaN is refused before anything moves (INVALID_ARGUMENT, exit 3).
     let nan = d.run(&["goto", "cf1", "NaN", "0", "0.5"]);
