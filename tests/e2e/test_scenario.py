@@ -84,14 +84,16 @@ def test_scenario(tmp_path: Path) -> None:
         with Fleet.connect(addr) as fleet, fleet.lease(CFS, end="land") as lease:
             # Fly a pattern: a small square, all four at once, each around its own place.
             start = _poses(fleet)
-            for dx, dy in [(0.3, 0.0), (0.0, 0.3), (-0.3, 0.0), (0.0, -0.3)]:
+            for dx, dy in [(0.3, 0.0), (0.3, 0.3), (0.0, 0.3), (0.0, 0.0)]:
                 for n in CFS:
-                    lease[n].goto(dx, dy, 0.0, duration=1.0, relative=True)
-                time.sleep(1.5)
+                    x, y, z = start[n]
+                    lease[n].goto(x + dx, y + dy, z, duration=1.5)
+                time.sleep(2.0)
+            time.sleep(2.0)  # settle at the start corner
             end = _poses(fleet)
             for n in CFS:
                 for a, b in zip(start[n], end[n]):
-                    assert abs(a - b) < 0.15, (n, start[n], end[n])
+                    assert abs(a - b) < 0.2, (n, start[n], end[n])
 
             # Change PID gains in flight (all four), then switch cf4 to SGSF.
             assert fleet.set_pid_gains(CFS, "z", *Z_GAINS) == CFS

@@ -5,8 +5,8 @@ Run against a simulated fleet:
     cargo run -p radiod -- --sim 4 &
     python clients/python/examples/fly_square.py          # or: ... fly_square.py --spawn
 
-The four take off together to 0.8 m, fly the four sides of a 0.5 m square (relative go-tos,
-so each flies its own square), and land. Leaving the lease's ``with`` block early (Ctrl-C, an
+The four take off together to 0.8 m, fly the four sides of a 0.5 m square (go-tos to corners
+offset from where each hovers, so each flies its own square), and land. Leaving the lease's ``with`` block early (Ctrl-C, an
 error) releases the lease with LAND.
 """
 
@@ -30,9 +30,13 @@ def main() -> None:
             lease.takeoff(height=HEIGHT_M)
             f.wait_state(names, "flying", timeout=60)
             print("flying")
-            for dx, dy in [(SIDE_M, 0.0), (0.0, SIDE_M), (-SIDE_M, 0.0), (0.0, -SIDE_M)]:
+            first = f.telemetry(names, rate_hz=10).take(1, timeout=5)
+            start = {s.cf: s.pose.position for s in first[0].states} if first else {}
+            corners = [(SIDE_M, 0.0), (SIDE_M, SIDE_M), (0.0, SIDE_M), (0.0, 0.0)]
+            for dx, dy in corners:
                 for n in names:
-                    lease[n].goto(dx, dy, 0.0, duration=LEG_S, relative=True)
+                    p0 = start[n]
+                    lease[n].goto(p0.x + dx, p0.y + dy, p0.z, duration=LEG_S)
                 time.sleep(LEG_S + 0.5)
                 states = f.telemetry(names, rate_hz=10).take(1, timeout=5)
                 if states:

@@ -70,7 +70,7 @@ def test_fly_goto_telemetry_land(fleet: Fleet) -> None:
             skip_if_unimplemented(e)
         fleet.wait_state("cf1", "flying", timeout=60)
         start = _pose(fleet, "cf1")
-        lease["cf1"].goto(0.3, 0.0, 0.0, duration=1.5, relative=True)
+        lease["cf1"].goto(start[0] + 0.3, start[1], start[2], duration=1.5)
         time.sleep(3.0)
         end = _pose(fleet, "cf1")
         assert math.isclose(end[0] - start[0], 0.3, abs_tol=0.1), (start, end)
