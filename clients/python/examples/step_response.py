@@ -46,7 +46,9 @@ def main() -> None:
         reader.start()
         time.sleep(1.0)
         t_step = samples[-1][0] if samples else 0.0
-        lease[CF].goto(0.0, 0.0, STEP_M, duration=0.1, relative=True)
+        here = f.telemetry(CF, rate_hz=20).take(1, timeout=5)[0].states[0].pose.position
+        # A fast ramp rather than a true step: go-tos are bounded by the geofence's max_speed.
+        lease[CF].goto(here.x, here.y, here.z + STEP_M, duration=1.0)
         time.sleep(args.seconds)
         stream.cancel()
         reader.join(timeout=2.0)
