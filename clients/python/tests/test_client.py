@@ -1,0 +1,148 @@
+"""The ergonomic client against a real ``radiod --sim 4`` (see conftest.py)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import grpc
+import pytest
+
+from conftest import skip_if_unimplemented
+from radiod_client import AsyncFleet, Fleet, LeaseRequired, RadiodError
+from radiod_client.testing import RadiodProcess
+from radiod_client.v1 import common_pb2
+
+
+def test_cfs_lists_the_sim_fleet(fleet: Fleet) -> None:
+    cfs = fleet.cfs()
+    assert [c.name for c in cfs] == ["cf1", "cf2", "cf3", "cf4"]
+    assert all(c.state == common_pb2.FLIGHT_STATE_READY for c in cfs)
+    assert [c.name for c in fleet.cfs(["cf3", "cf1"])] == ["cf1", "cf3"]
+    assert fleet["cf2"].info().name == "cf2"
+
+
+def test_unknown_crazyflie_is_not_found(fleet: Fleet) -> None:
+    with pytest.raises(RadiodError) as e:
+        fleet["nope"].info()
+    assert e.value.code == grpc.StatusCode.NOT_FOUND
+    assert "nope" in e.value.details
+
+
+def test_commanding_without_a_lease_is_refused_locally(fleet: Fleet) -> None:
+    with pytest.raises(LeaseRequired):
+        fleet["cf1"].goto(0.0, 0.0, 1.0)
+
+
+def test_lease_keepalive_outlives_its_ttl_and_releases_on_exit(fleet: Fleet) -> None:
+    with fleet.lease(["cf4"], ttl=1.0, end="hold") as lease:
+        assert lease.names == ("cf4",)
+        # Three TTLs with no call of ours: only the KeepAlive thread keeps it alive.
+        time.sleep(3.0)
+        assert not lease.ended
+        assert lease.renew().lease_id == lease.id
+        holders = [(tuple(i.names), i.holder) for i in fleet.leases()]
+        assert any(names == ("cf4",) for names, _ in holders), holders
+        assert fleet["cf4"].info().lease_holder == lease.info.holder
+    assert lease.ended
+    assert all("cf4" not in i.names for i in fleet.leases())
+    assert fleet["cf4"].info().lease_holder == ""
+
+
+def test_a_second_client_cannot_take_a_leased_crazyflie(
+    fleet: Fleet, radiod: RadiodProcess
+) -> None:
+    with fleet.lease(["cf3"]):
+        with Fleet.connect(radiod.addr) as other:
+            with pytest.raises(RadiodError) as e:
+                other.lease(["cf3"])
+            assert e.value.code == grpc.StatusCode.FAILED_PRECONDITION
+            # Watching needs no lease.
+            assert other["cf3"].info().name == "cf3"
+
+
+def test_fly_goto_telemetry_land(fleet: Fleet) -> None:
+    with fleet.lease(["cf1"], end="land") as lease:
+        try:
+            lease.takeoff(height=0.5)
+        except RadiodError as e:
+            skip_if_unimplemented(e)
+        fleet.wait_state("cf1", "flying", timeout=60)
+        start = _pose(fleet, "cf1")
+        lease["cf1"].goto(start[0] + 0.3, start[1], start[2], duration=1.5)
+        time.sleep(3.0)
+        end = _pose(fleet, "cf1")
+        # The client's part: the go-to reached radiod and the vehicle moved along x. How
+        # precisely it holds height is the flight service's and the sim's business.
+        assert math.isclose(end[0] - start[0], 0.3, abs_tol=0.1), (start, end)
+        lease.land()
+        fleet.wait_state("cf1", ["landed", "ready"], timeout=60)
+
+
+def _pose(fleet: Fleet, name: str) -> tuple[float, float, float]:
+    try:
+        batch = fleet.telemetry(name, rate_hz=20).take(1, timeout=10)
+    except RadiodError as e:
+        skip_if_unimplemented(e)
+    assert batch, "no telemetry within 10 s"
+    p = batch[0].states[0].pose.position
+    return (p.x, p.y, p.z)
+
+
+def test_asyncio_api(radiod: RadiodProcess) -> None:
+    async def main() -> None:
+        async with await AsyncFleet.connect(radiod.addr) as fleet:
+            await fleet.wait_ready(timeout=120)
+            assert [c.name for c in await fleet.cfs()] == ["cf1", "cf2", "cf3", "cf4"]
+            async with await fleet.lease(["cf2"], ttl=1.0) as lease:
+                await asyncio.sleep(2.5)
+                assert not lease.ended
+                assert (await fleet["cf2"].info()).lease_holder == lease.info.holder
+            assert (await fleet["cf2"].info()).lease_holder == ""
+            with pytest.raises(RadiodError) as e:
+                await fleet["nope"].info()
+            assert e.value.code == grpc.StatusCode.NOT_FOUND
+
+    asyncio.run(main())
+
+
+def test_streams_telemetry_log_and_recording(fleet: Fleet) -> None:
+    try:
+        batches = fleet.telemetry("all", rate_hz=20).take(3, timeout=10)
+        samples = fleet["cf2"].log(["stateEstimate.z", "pm.vbat"], rate_hz=20).take(3, timeout=10)
+        rec = fleet.recording()
+    except RadiodError as e:
+        skip_if_unimplemented(e)
+    assert len(batches) == 3
+    assert [s.cf for s in batches[0].states] == ["cf1", "cf2", "cf3", "cf4"]
+    assert len(samples) == 3
+    assert all(s.cf == "cf2" and set(s.values) == {"stateEstimate.z", "pm.vbat"} for s in samples)
+    assert all(3.0 < s.values["pm.vbat"] < 4.3 for s in samples)
+    # radiod --sim records from the start; a mark goes into that file.
+    assert rec is not None and rec.active and rec.path.endswith(".mcap")
+    fleet.mark("test mark", "from test_client.py")
+    after = fleet.recording()
+    assert after is not None and after.marks == rec.marks + 1
+
+
+def test_unknown_log_variable_is_invalid_argument(fleet: Fleet) -> None:
+    stream = fleet["cf3"].log(["nope.nope"], rate_hz=10)
+    with pytest.raises(RadiodError) as e:
+        next(stream)
+    if e.value.code == grpc.StatusCode.UNIMPLEMENTED:
+        skip_if_unimplemented(e.value)
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert "nope.nope" in e.value.details
+
+
+# Keep last: it leaves cf4 in EMERGENCY for the rest of the module's radiod.
+def test_emergency_stop_from_a_second_client(fleet: Fleet, radiod: RadiodProcess) -> None:
+    with fleet.lease(["cf4"]):
+        with Fleet.connect(radiod.addr) as other:
+            try:
+                r = other["cf4"].estop("test: second client")
+            except RadiodError as e:
+                skip_if_unimplemented(e)
+            assert list(r.names) + list(r.unreachable) == ["cf4"]
+        fleet.wait_state("cf4", "emergency", timeout=10, fail=())
