@@ -51,6 +51,13 @@ struct Args {
     /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x.
     #[arg(long, default_value = "thesis-240mah")]
     profile: String,
+    /// The simulated dongles: cr2-inline (Crazyradio 2.0 in inline mode: settings travel in
+    /// every frame), cr2 (2.0 in legacy mode), pa (Crazyradio PA with broadcast), pa-old (PA
+    /// release firmware, no broadcast). On a PA every address change costs a 1 ms control
+    /// transfer, and four Crazyflies running the thesis's 100 Hz ring computation, a 50 Hz log
+    /// block and go-to setpoints saturate one radio (docs/BENCHMARKS.md).
+    #[arg(long, default_value = "cr2-inline", value_parser = parse_dongle)]
+    sim_dongle: radiod::radio::sim::SimDongle,
     /// Simulated UWB target node, `x,y,z` in metres in the mocap world frame (z up). The
     /// simulated Crazyflies range to it (with the sim's +0.3 m bias and 0.1 m noise) for the
     /// localization computation.
@@ -68,6 +75,17 @@ struct Args {
     /// Tracing filter (overrides `daemon.log_level`), e.g. `info,radiod::scheduler=debug`.
     #[arg(long, env = "RADIOD_LOG")]
     log: Option<String>,
+}
+
+fn parse_dongle(s: &str) -> Result<radiod::radio::sim::SimDongle, String> {
+    use radiod::radio::sim::SimDongle;
+    match s {
+        "cr2-inline" => Ok(SimDongle::Cr2Inline),
+        "cr2" => Ok(SimDongle::Cr2Legacy),
+        "pa" => Ok(SimDongle::Pa),
+        "pa-old" => Ok(SimDongle::PaNoBroadcast),
+        _ => Err(format!("{s:?}: want cr2-inline, cr2, pa or pa-old")),
+    }
 }
 
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
@@ -168,6 +186,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         sim: SimOptions {
             seed: args.seed,
             profile,
+            dongle: args.sim_dongle,
             world,
             ..SimOptions::default()
         },
