@@ -338,10 +338,13 @@ async fn watch_task(
             dropped: 0,
         })
     };
-    // What each watched Crazyflie looked like when last sent: (state, health status, holder).
-    let mut last: BTreeMap<String, (i32, i32, String)> = BTreeMap::new();
+    // What each watched Crazyflie looked like when last sent: its session (a Crazyflie removed
+    // and added back between two looks is a new session), state, health status and holder.
+    let mut last: BTreeMap<String, (u32, i32, i32, String)> = BTreeMap::new();
+    let session_of = |n: &str| api.daemon.session(n).map_or(u32::MAX, |h| h.id().0);
     let key = |c: &pb::Cf| {
         (
+            session_of(&c.name),
             c.state,
             c.health.as_ref().map_or(0, |h| h.status),
             c.lease_holder.clone(),
@@ -380,6 +383,17 @@ async fn watch_task(
             match last.get(n) {
                 None => {
                     last.insert(n.clone(), k);
+                    send(pb::FleetEventKind::Added, c);
+                }
+                Some(prev) if prev.0 != k.0 => {
+                    last.insert(n.clone(), k);
+                    send(
+                        pb::FleetEventKind::Removed,
+                        pb::Cf {
+                            name: n.clone(),
+                            ..pb::Cf::default()
+                        },
+                    );
                     send(pb::FleetEventKind::Added, c);
                 }
                 Some(prev) if *prev != k => {
