@@ -271,7 +271,7 @@ async fn the_network_shows_changes_and_counts_by_crazyflie_name() {
     };
     let created = n
         .set_edge(pb::SetEdgeRequest {
-            edge: Some(edge("cf1", "cf3", Some(model.clone()))),
+            edge: Some(edge("cf1", "cf3", Some(model))),
         })
         .await
         .unwrap()
