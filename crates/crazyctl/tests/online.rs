@@ -256,6 +256,36 @@ fn fleet_status_flight_and_errors_against_sim_4() {
     let again = d.run(&["land", "cf1"]);
     assert_eq!(code(&again), Some(5), "{again:?}");
 
+    // The emulated network: show it, change an edge, read the statistics, refuse a self-loop.
+    let g = d.json(&["net", "show"]);
+    assert_eq!(g["edges"].as_array().map(Vec::len), Some(8), "{g}");
+    d.ok(&[
+        "net",
+        "set",
+        "cf1",
+        "cf3",
+        "--delay-ms",
+        "50",
+        "--loss",
+        "0.1",
+    ]);
+    let g = d.json(&["net", "show", "--stats"]);
+    let e = g["edges"]
+        .as_array()
+        .and_then(|es| es.iter().find(|e| e["src"] == "cf1" && e["dst"] == "cf3"))
+        .cloned()
+        .unwrap_or_default();
+    assert_eq!(e["model"]["loss"], 0.1, "{g}");
+    assert!(
+        g["stats"]["agents"]
+            .as_array()
+            .is_some_and(|a| a.len() == 4),
+        "{g}"
+    );
+    let bad = d.run(&["net", "set", "cf1", "cf1"]);
+    assert_eq!(code(&bad), Some(3), "{bad:?}");
+    d.ok(&["net", "delete", "cf1", "cf3"]);
+
     // Emergency stop needs no lease; the session ends in EMERGENCY.
     let stop = d.json(&["estop", "cf2", "--reason", "test"]);
     assert_eq!(stop["names"][0], "cf2", "{stop}");
