@@ -72,6 +72,13 @@ pub const EVENT_CAPACITY: usize = 512;
 /// The longest console line kept; a longer one is split.
 pub const CONSOLE_LINE_MAX: usize = 256;
 
+/// Console lines a session keeps for late readers (the API's backlog), oldest dropped first.
+pub const CONSOLE_BACKLOG: usize = 1000;
+
+/// A session's recent console lines, with their arrival on the wall clock.
+type ConsoleBacklog =
+    Arc<std::sync::Mutex<std::collections::VecDeque<(std::time::SystemTime, String)>>>;
+
 /// Something a Crazyflie sent that others may want: the recorder, telemetry and log
 /// streams, the computation network.
 #[derive(Debug, Clone, PartialEq)]
@@ -315,6 +322,7 @@ pub struct SessionHandle {
     status: watch::Receiver<SessionStatus>,
     events: broadcast::Sender<CfEvent>,
     report: watch::Receiver<Option<Arc<InitReport>>>,
+    console_backlog: ConsoleBacklog,
 }
 
 impl std::fmt::Debug for Op {
@@ -543,6 +551,17 @@ impl SessionHandle {
         &self.scheduler
     }
 
+    /// The last [`CONSOLE_BACKLOG`] console lines, oldest first, with their arrival time: kept
+    /// from the session's start, so a reader that comes late still sees the boot banner.
+    pub fn console_backlog(&self) -> Vec<(std::time::SystemTime, String)> {
+        self.console_backlog
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .iter()
+            .cloned()
+            .collect()
+    }
+
     /// What the last successful startup learnt: protocol version, log and param TOCs, the
     /// log blocks it created. `None` before the first one.
     pub fn init_report(&self) -> Option<Arc<InitReport>> {
@@ -596,6 +615,7 @@ pub struct Session {
     report: watch::Sender<Option<Arc<InitReport>>>,
     /// A console line being assembled.
     console: String,
+    console_backlog: ConsoleBacklog,
     downlink_window: (Duration, u32),
     next_echo: Duration,
     echo_in_flight: bool,
@@ -620,6 +640,7 @@ impl Session {
         let (progress, progress_rx) = watch::channel(InitStage::default());
         let (events, _) = broadcast::channel(EVENT_CAPACITY);
         let (report, report_rx) = watch::channel(None);
+        let console_backlog = ConsoleBacklog::default();
         let now = scheduler.now();
         let handle = SessionHandle {
             name: config.name.as_str().into(),
@@ -631,6 +652,7 @@ impl Session {
             status: status_rx,
             events: events.clone(),
             report: report_rx,
+            console_backlog: Arc::clone(&console_backlog),
         };
         let session = Session {
             core: SessionCore::new(config.core.clone()),
@@ -656,6 +678,7 @@ impl Session {
             events,
             report,
             console: String::new(),
+            console_backlog,
             downlink_window: (now, 0),
             next_echo: now,
             echo_in_flight: false,
@@ -1055,6 +1078,16 @@ impl Session {
         for ch in String::from_utf8_lossy(text).chars() {
             if ch == '\n' || self.console.len() >= CONSOLE_LINE_MAX {
                 let line = std::mem::take(&mut self.console);
+                {
+                    let mut b = self
+                        .console_backlog
+                        .lock()
+                        .unwrap_or_else(std::sync::PoisonError::into_inner);
+                    if b.len() >= CONSOLE_BACKLOG {
+                        b.pop_front();
+                    }
+                    b.push_back((std::time::SystemTime::now(), line.clone()));
+                }
                 let _ = self.events.send(CfEvent::Console { at, line });
                 if ch == '\n' {
                     continue;

@@ -1,9 +1,11 @@
 //! `radiod.v1.Console`: each Crazyflie's console text, one message per line.
 //!
-//! A collector task (started with the service) follows every session, including ones added at
-//! run time, keeps each Crazyflie's last [`BACKLOG_LINES`] lines and republishes every line on
-//! one service-wide `broadcast` of [`LINES_CAPACITY`]. Each StreamConsole stream reads that
-//! broadcast through its own task into a drop-oldest [`stream`] buffer.
+//! The backlog is each session's own (`SessionHandle::console_backlog`, kept from the
+//! session's start, so lines printed before the server started are there too). A collector task
+//! (started with the service) follows every session, including ones added at run time, and
+//! republishes every new line on one service-wide `broadcast` of [`LINES_CAPACITY`]. Each
+//! StreamConsole stream reads that broadcast through its own task into a drop-oldest [`stream`]
+//! buffer.
 //!
 //! # Queues
 //! - A session's event `broadcast` → collector: a lagging collector loses the oldest events
@@ -12,8 +14,8 @@
 //!   and adds them to its stream's `dropped`.
 //! - Stream task → client: [`CONSOLE_CAPACITY`] lines, drop-oldest, counted in `dropped`.
 
-use std::collections::{BTreeMap, BTreeSet, VecDeque};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::collections::BTreeSet;
+use std::sync::Arc;
 use std::time::SystemTime;
 
 use radiod_api::v1 as pb;
@@ -28,7 +30,7 @@ use super::Api;
 use crate::fleet::CfEvent;
 
 /// Lines kept per Crazyflie for late joiners (the proto's 1000).
-pub const BACKLOG_LINES: usize = 1000;
+pub const BACKLOG_LINES: usize = crate::fleet::session::CONSOLE_BACKLOG;
 /// Lines in flight between the collector and the stream tasks.
 pub const LINES_CAPACITY: usize = 1024;
 /// Lines buffered per stream.
@@ -42,12 +44,9 @@ pub struct Line {
     pub text: Arc<str>,
 }
 
-type Backlog = Arc<Mutex<BTreeMap<String, VecDeque<Line>>>>;
-
 #[derive(Debug, Clone)]
 pub struct ConsoleService {
     api: Api,
-    backlog: Backlog,
     lines: broadcast::Sender<Line>,
 }
 
@@ -56,22 +55,28 @@ impl ConsoleService {
     /// daemon).
     pub fn new(api: Api) -> ConsoleService {
         let (lines, _) = broadcast::channel(LINES_CAPACITY);
-        let s = ConsoleService {
-            api,
-            backlog: Arc::default(),
-            lines,
-        };
+        let s = ConsoleService { api, lines };
         tokio::spawn(collect(s.clone()));
         s
     }
 
     fn backlog_of(&self, names: &[String], n: usize) -> Vec<Line> {
-        let b = self.backlog.lock().unwrap_or_else(PoisonError::into_inner);
         let mut out = Vec::new();
         for name in names {
-            if let Some(q) = b.get(name) {
-                out.extend(q.iter().skip(q.len().saturating_sub(n)).cloned());
-            }
+            let Ok(h) = self.api.daemon.session(name) else {
+                continue;
+            };
+            let q = h.console_backlog();
+            let cf: Arc<str> = name.as_str().into();
+            out.extend(
+                q.iter()
+                    .skip(q.len().saturating_sub(n))
+                    .map(|(at, text)| Line {
+                        cf: Arc::clone(&cf),
+                        at: *at,
+                        text: text.as_str().into(),
+                    }),
+            );
         }
         out.sort_by_key(|l| l.at);
         out
@@ -109,14 +114,6 @@ async fn follow(s: ConsoleService, name: String, mut events: broadcast::Receiver
                     at: SystemTime::now(),
                     text: line.into(),
                 };
-                {
-                    let mut b = s.backlog.lock().unwrap_or_else(PoisonError::into_inner);
-                    let q = b.entry(name.clone()).or_default();
-                    if q.len() >= BACKLOG_LINES {
-                        q.pop_front();
-                    }
-                    q.push_back(l.clone());
-                }
                 // No stream listening is fine.
                 let _ = s.lines.send(l);
             }
