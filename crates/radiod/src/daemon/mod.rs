@@ -572,15 +572,9 @@ fn start_sim_mocap(
     shutdown: &CancellationToken,
     tasks: &mut Vec<JoinHandle<()>>,
 ) -> Result<(), StartError> {
-    let Some((index, m)) = config
-        .mocap
-        .iter()
-        .enumerate()
-        .find(|(_, m)| m.kind == MocapKind::Sim)
-    else {
+    let Some(index) = config.mocap.iter().position(|m| m.kind == MocapKind::Sim) else {
         return Ok(());
     };
-    let _ = m;
     // The world's vehicles are named cf1..cfN after their sim:// number; the config's
     // Crazyflies track the vehicle of their URI, whatever their own name.
     let mut bodies = Vec::new();

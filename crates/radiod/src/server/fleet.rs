@@ -9,7 +9,7 @@ use tonic::{Request, Response, Status};
 use super::convert::{resolve, session_status, state_to_pb, Roster};
 use super::stream::{self, DropOldestStream};
 use super::Api;
-use crate::config::{CrazyflieConfig, Firmware};
+use crate::config::CrazyflieConfig;
 use crate::fleet::{SessionHandle, SessionState, SessionStatus};
 
 /// Below this the battery counts as low (a 1S LiPo under load; the thesis lands at 3.2 V).
@@ -305,11 +305,8 @@ fn crazyflie_from_request(api: &Api, r: &pb::AddCfRequest) -> Result<CrazyflieCo
         .filter_map(|n| api.daemon.fleet().crazyflie_config(n).ok())
         .find(|c| std::mem::discriminant(&c.uri) == std::mem::discriminant(&uri))
         .or_else(|| config.crazyflies.first().cloned())
-        .unwrap_or_else(|| {
-            let mut c = crate::config::Config::sim(1).crazyflies.remove(0);
-            c.firmware = Firmware::Thesis;
-            c
-        });
+        // `Config::sim`'s Crazyflie (thesis firmware).
+        .unwrap_or_else(|| crate::config::Config::sim(1).crazyflies.remove(0));
     Ok(CrazyflieConfig {
         name: r.name.clone(),
         uri,
