@@ -18,6 +18,11 @@
 //! Three runtimes on their own threads keep these apart: the daemon's, the server's (tonic
 //! spawns each stream's sampler on the runtime that serves it) and the clients'.
 //!
+//! It also prints how late a plain OS thread wakes from 1 ms sleeps over the same window (the
+//! "host stall" line). Virtual machines stall every thread now and then (tens of ms on the
+//! 2-core CI machine, even when idle); those stalls show up in the batch latency's tail and in
+//! the batch rate, and this line tells them apart from the daemon's own cost.
+//!
 //! Environment: `TELEMETRY_BENCH_SECS` (default 10) measured seconds after a 2 s warm-up.
 
 use std::collections::BTreeMap;
@@ -79,6 +84,8 @@ fn runtime(name: &str, workers: usize) -> tokio::runtime::Runtime {
 #[derive(Debug, Default)]
 struct Seen {
     latencies_ms: Vec<f64>,
+    /// (taken, received) of every measured batch.
+    spans: Vec<(SystemTime, SystemTime)>,
     batches: u64,
     dropped: u64,
     states_per_batch: usize,
@@ -168,12 +175,45 @@ fn main() {
                 let mut g = seen.lock().expect("lock");
                 if let Some(e) = g.get_mut(i) {
                     e.latencies_ms.push(lat.as_secs_f64() * 1e3);
+                    e.spans.push((taken, now));
                     e.batches += 1;
                     e.dropped = m.dropped;
                     e.states_per_batch = m.states.len();
                 }
             }
         });
+    }
+
+    // The host-stall canary: a thread that only sleeps 1 ms at a time.
+    let oversleep_ms: Arc<Mutex<Vec<f64>>> = Arc::default();
+    // Wall-clock windows in which the canary was held off the CPU for more than 2 ms.
+    let stalls: Arc<Mutex<Vec<(SystemTime, SystemTime)>>> = Arc::default();
+    {
+        let oversleep_ms = Arc::clone(&oversleep_ms);
+        let stalls = Arc::clone(&stalls);
+        let measuring = Arc::clone(&measuring);
+        let shutdown = shutdown.clone();
+        std::thread::Builder::new()
+            .name("bench-canary".into())
+            .spawn(move || {
+                while !shutdown.is_cancelled() {
+                    let t = Instant::now();
+                    let wall = SystemTime::now();
+                    std::thread::sleep(Duration::from_millis(1));
+                    let late = t.elapsed().saturating_sub(Duration::from_millis(1));
+                    if measuring.load(std::sync::atomic::Ordering::Relaxed) {
+                        oversleep_ms
+                            .lock()
+                            .expect("lock")
+                            .push(late.as_secs_f64() * 1e3);
+                        if late > Duration::from_millis(2) {
+                            let from = wall + Duration::from_millis(1);
+                            stalls.lock().expect("lock").push((from, from + late));
+                        }
+                    }
+                }
+            })
+            .expect("canary thread");
     }
 
     std::thread::sleep(WARMUP);
@@ -207,6 +247,25 @@ fn main() {
     println!(
         "added latency (batch taken -> client receipt) over {n} batches: p50 {p50:.3} ms, p99 {p99:.3} ms, max {max:.3} ms"
     );
+    // The same figure without the batches that were in flight while the canary saw the host
+    // stall: what radiod adds when the machine itself does not get in the way.
+    let stalled = stalls.lock().expect("lock").clone();
+    let mut clear: Vec<f64> = g
+        .iter()
+        .flat_map(|s| s.latencies_ms.iter().zip(&s.spans))
+        .filter(|(_, (taken, received))| {
+            !stalled
+                .iter()
+                .any(|(from, to)| taken <= to && from <= received)
+        })
+        .map(|(l, _)| *l)
+        .collect();
+    let excluded = n - clear.len();
+    let c99 = quantile(&mut clear, 0.99);
+    println!(
+        "  outside host stalls ({excluded} batches in flight during one left out): p99 {c99:.3} ms, max {:.3} ms",
+        clear.last().copied().unwrap_or(f64::NAN)
+    );
     for (i, s) in g.iter().enumerate() {
         println!(
             "  subscriber {i}: {:.1} batches/s, {} states per batch, dropped {} during the run",
@@ -216,6 +275,13 @@ fn main() {
                 .saturating_sub(dropped_before.get(i).copied().unwrap_or(0))
         );
     }
+    let mut o = oversleep_ms.lock().expect("lock").clone();
+    let stalls = o.iter().filter(|v| **v > 5.0).count();
+    let o99 = quantile(&mut o, 0.99);
+    println!(
+        "host stall (a bare thread's oversleep on 1 ms sleeps): p99 {o99:.3} ms, max {:.3} ms, {stalls} wakes > 5 ms late",
+        o.last().copied().unwrap_or(f64::NAN)
+    );
     for (p, b) in &before {
         let a = after.get(p).copied().unwrap_or(0);
         let share = (a.saturating_sub(*b)) as f64 / wall.as_nanos() as f64;

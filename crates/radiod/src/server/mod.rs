@@ -227,7 +227,7 @@ pub async fn serve(
             recording::RecordingService::new(api.clone()),
             auth.clone(),
         ));
-    let incoming = tokio_stream::wrappers::TcpListenerStream::new(listener);
+    let incoming = incoming(listener);
     let token = shutdown.clone();
     router
         .serve_with_incoming_shutdown(incoming, async move { token.cancelled().await })
@@ -237,4 +237,28 @@ pub async fn serve(
         .set_service_status("", tonic_health::ServingStatus::NotServing)
         .await;
     Ok(())
+}
+
+/// The accepted connections of `listener`, with `TCP_NODELAY`.
+///
+/// Streams are many small writes: without it, Nagle's algorithm holds each one back until the
+/// client's delayed ACK (up to 40 ms; this was the telemetry bench's p99). tonic sets it only
+/// on listeners it binds itself.
+fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
+    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
+}
+
+#[cfg(test)]
+mod tests {
+    use tokio_stream::StreamExt;
+
+    #[tokio::test]
+    async fn accepted_connections_do_not_wait_for_acks() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let mut incoming = super::incoming(listener);
+        let _client = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let accepted = incoming.next().await.unwrap().unwrap();
+        assert!(accepted.nodelay().unwrap());
+    }
 }
