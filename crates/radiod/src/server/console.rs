@@ -235,3 +235,53 @@ impl Console for ConsoleService {
         Ok(Response::new(rx))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+    use tokio_stream::StreamExt;
+
+    /// A console reader that falls behind loses the oldest lines, is told how many, and
+    /// nothing goes missing uncounted: what it reads plus what it is told it lost is what was
+    /// printed.
+    #[tokio::test(start_paused = true)]
+    async fn a_console_reader_that_falls_behind_loses_the_oldest_lines_counted() {
+        let dir = tempfile::tempdir().unwrap();
+        let api = super::super::sim_api(1, dir.path()).await;
+        let s = ConsoleService::new(api);
+        let rx = s
+            .stream_console(Request::new(pb::StreamConsoleRequest {
+                target: None,
+                backlog_lines: 0,
+            }))
+            .await
+            .unwrap()
+            .into_inner();
+        const PRINTED: usize = 3 * CONSOLE_CAPACITY;
+        let cf: Arc<str> = "cf1".into();
+        for i in 0..PRINTED {
+            let _ = s.lines.send(Line {
+                cf: Arc::clone(&cf),
+                at: SystemTime::now(),
+                text: format!("line {i}").into(),
+            });
+            // Let the stream's task keep up with the broadcast now and then, so both of its
+            // losses (the broadcast lagging, the stream's own buffer) are exercised.
+            if i % 512 == 0 {
+                tokio::task::yield_now().await;
+            }
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        let mut rx = rx;
+        let mut got = Vec::new();
+        while let Ok(Some(m)) = tokio::time::timeout(Duration::from_millis(10), rx.next()).await {
+            got.push(m.unwrap());
+        }
+        assert_eq!(got.len(), CONSOLE_CAPACITY);
+        let dropped = usize::try_from(got[0].dropped).unwrap();
+        assert_eq!(got.len() + dropped, PRINTED, "dropped {dropped}");
+        assert_eq!(got.last().unwrap().line, format!("line {}", PRINTED - 1));
+        assert!(got.iter().all(|m| !m.backlog && m.cf == "cf1"));
+    }
+}

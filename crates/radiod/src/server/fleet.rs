@@ -417,3 +417,52 @@ async fn watch_task(
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio_stream::StreamExt;
+
+    /// A watcher that never reads keeps only the newest events, and the first one it reads
+    /// says how many went.
+    #[tokio::test(start_paused = true)]
+    async fn a_watcher_that_does_not_read_keeps_the_newest_events() {
+        let dir = tempfile::tempdir().unwrap();
+        let api = super::super::sim_api(2, dir.path()).await;
+        let (tx, mut rx) = stream::channel(8, stamp_watch);
+        tokio::spawn(watch_task(
+            api.clone(),
+            vec!["cf1".into(), "cf2".into()],
+            false,
+            tx,
+        ));
+        // The snapshots first.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        // Then 40 holders in turn, each seen by at least one of the watcher's 50 ms looks.
+        for i in 0..40 {
+            api.leases
+                .acquire(
+                    vec!["cf1".into()],
+                    format!("holder{i}"),
+                    Duration::from_secs(60),
+                    None,
+                    true,
+                )
+                .unwrap();
+            tokio::time::sleep(Duration::from_millis(120)).await;
+        }
+        let mut got = Vec::new();
+        while let Ok(Some(m)) = tokio::time::timeout(Duration::from_millis(10), rx.next()).await {
+            got.push(m.unwrap());
+        }
+        assert_eq!(got.len(), 8, "{got:?}");
+        // 2 snapshots + 40 changes, of which the newest 8 are kept.
+        assert_eq!(got[0].dropped, 34);
+        assert!(got.windows(2).all(|w| w[0].dropped <= w[1].dropped));
+        let last = got.last().unwrap().cf.as_ref().unwrap();
+        assert_eq!(last.lease_holder, "holder39");
+        assert!(got
+            .iter()
+            .all(|m| m.kind == pb::FleetEventKind::Updated as i32));
+    }
+}

@@ -248,6 +248,26 @@ fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpI
     tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
+/// An [`Api`] over a simulated fleet of `n` Crazyflies that has finished starting (for the
+/// services' unit tests; run them with tokio's clock paused).
+#[cfg(test)]
+pub(crate) async fn sim_api(n: usize, dir: &std::path::Path) -> Api {
+    let mut c = Config::sim(n);
+    c.daemon.recording_dir = dir.join("rec");
+    c.daemon.toc_cache_dir = Some(dir.join("toc"));
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .expect("the simulated daemon starts");
+    let states = d.wait_started(std::time::Duration::from_secs(30)).await;
+    assert!(
+        states
+            .values()
+            .all(|s| *s == crate::fleet::SessionState::Ready),
+        "{states:?}"
+    );
+    Api::new(Arc::new(d))
+}
+
 #[cfg(test)]
 mod tests {
     use tokio_stream::StreamExt;
