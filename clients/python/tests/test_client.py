@@ -146,3 +146,29 @@ def test_emergency_stop_from_a_second_client(fleet: Fleet, radiod: RadiodProcess
                 skip_if_unimplemented(e)
             assert list(r.names) + list(r.unreachable) == ["cf4"]
         fleet.wait_state("cf4", "emergency", timeout=10, fail=())
+
+
+def test_a_named_recording_keeps_the_experiments_metadata(
+    fleet: Fleet, radiod: RadiodProcess
+) -> None:
+    from mcap.reader import make_reader
+
+    if (cur := fleet.recording()) is not None and cur.active:
+        fleet.stop_recording()
+    try:
+        with pytest.raises(RadiodError) as bad:
+            fleet.start_recording("meta-bad.mcap", {"": "no key"})
+        assert bad.value.code == grpc.StatusCode.INVALID_ARGUMENT
+        info = fleet.start_recording(
+            "meta/run.mcap", {"operator": "ada", "description": "square, 4 CFs"}
+        )
+        assert info.active and info.path == "meta/run.mcap"
+        fleet.mark("start")
+        time.sleep(0.5)
+        fleet.stop_recording()
+    finally:
+        fleet.start_recording()  # as radiod --sim left it: recording
+    with open(radiod.recording_dir / "meta" / "run.mcap", "rb") as f:
+        records = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    assert records["experiment"] == {"operator": "ada", "description": "square, 4 CFs"}
+    assert "version" in records["radiod"]

@@ -6,7 +6,7 @@
 //! (cf3 for parameter writes, cf4 for the log budget, the recording for the recording test).
 //! A second server whose radio loses every packet shows the CONNECTING and link-lost codes.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use radiod_api::v1 as pb;
@@ -917,10 +917,25 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
             .await;
         assert_eq!(code(r), Code::InvalidArgument, "{bad}");
     }
+    for bad in [
+        std::collections::HashMap::from([(String::new(), "v".to_owned())]),
+        std::collections::HashMap::from([("k".to_owned(), "v".repeat(65 * 1024))]),
+    ] {
+        let r = c
+            .start_recording(pb::StartRecordingRequest {
+                path: "runs/bad-metadata.mcap".into(),
+                metadata: bad,
+            })
+            .await;
+        assert_eq!(code(r), Code::InvalidArgument);
+    }
     let started = c
         .start_recording(pb::StartRecordingRequest {
             path: "runs/first.mcap".into(),
-            metadata: Default::default(),
+            metadata: std::collections::HashMap::from([
+                ("operator".to_owned(), "ada".to_owned()),
+                ("description".to_owned(), "z step, gains 2/0.5".to_owned()),
+            ]),
         })
         .await
         .unwrap()
@@ -1018,6 +1033,19 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
         assert!(topics.contains(t), "no {t} in {topics:?}");
     }
     assert_eq!(marks.len(), 1);
+    let summary = mcap::read::Summary::read(&bytes).unwrap().unwrap();
+    let metadata: BTreeMap<String, BTreeMap<String, String>> = summary
+        .metadata_indexes
+        .iter()
+        .map(|i| {
+            let m = mcap::read::metadata(&bytes, i).unwrap();
+            (m.name, m.metadata)
+        })
+        .collect();
+    assert_eq!(metadata["experiment"]["operator"], "ada");
+    assert_eq!(metadata["experiment"]["description"], "z step, gains 2/0.5");
+    assert_eq!(metadata["radiod"]["version"], env!("CARGO_PKG_VERSION"));
+    assert!(!s.dir.join("rec/runs/bad-metadata.mcap").exists());
     assert!(
         String::from_utf8_lossy(&marks[0]).contains("wind on: fan at 3"),
         "{marks:?}"

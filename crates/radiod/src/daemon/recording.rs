@@ -13,6 +13,7 @@
 //! a session's event `broadcast` (a lagging pump loses the oldest, logged). Nothing here waits
 //! on the recorder, so a slow disk never slows a radio.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, SystemTime};
@@ -97,7 +98,7 @@ impl Recording {
 
     /// Start a new file in `dir` (default: the configured directory, created if missing).
     pub async fn start(&self, dir: Option<&Path>) -> Result<RecordingInfo, RecordingError> {
-        self.start_named(dir, None).await
+        self.start_named(dir, None, BTreeMap::new()).await
     }
 
     /// The configured directory.
@@ -105,11 +106,14 @@ impl Recording {
         &self.inner.dir
     }
 
-    /// [`Recording::start`] with the file's name (default: `radiod-{date}-{time}.mcap`).
+    /// [`Recording::start`] with the file's name (default: `radiod-{date}-{time}.mcap`) and
+    /// the experiment's description, stored as the MCAP metadata record [`EXPERIMENT_METADATA`]
+    /// (none when empty). Every file also gets a [`RADIOD_METADATA`] record.
     pub async fn start_named(
         &self,
         dir: Option<&Path>,
         file_name: Option<&str>,
+        experiment: BTreeMap<String, String>,
     ) -> Result<RecordingInfo, RecordingError> {
         let dir = dir.unwrap_or(&self.inner.dir).to_owned();
         if let Some(r) = self.lock().as_ref() {
@@ -130,6 +134,7 @@ impl Recording {
                     // Braces are the template's; a literal name must not be rewritten.
                     |n| n.replace(['{', '}'], "_"),
                 ),
+                metadata: metadata(experiment),
                 ..RecorderConfig::default()
             },
             started,
@@ -203,6 +208,25 @@ impl Recording {
 }
 
 /// How often each session's radio health is recorded.
+/// The MCAP metadata record that holds StartRecording's `metadata` (the experiment's own
+/// description, free-form keys and values).
+pub const EXPERIMENT_METADATA: &str = "experiment";
+/// The MCAP metadata record radiod writes into every file: `version`.
+pub const RADIOD_METADATA: &str = "radiod";
+
+/// The metadata records of a new file.
+fn metadata(experiment: BTreeMap<String, String>) -> BTreeMap<String, BTreeMap<String, String>> {
+    let mut m = BTreeMap::new();
+    m.insert(
+        RADIOD_METADATA.to_owned(),
+        BTreeMap::from([("version".to_owned(), env!("CARGO_PKG_VERSION").to_owned())]),
+    );
+    if !experiment.is_empty() {
+        m.insert(EXPERIMENT_METADATA.to_owned(), experiment);
+    }
+    m
+}
+
 pub const HEALTH_PERIOD: Duration = Duration::from_secs(1);
 
 /// One pump task per session (module docs).

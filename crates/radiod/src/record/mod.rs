@@ -19,6 +19,10 @@
 //! | `/computation` | `radiod.record.v1.ComputationPacket` |
 //! | `/marks` | `radiod.record.v1.Mark` |
 //!
+//! Metadata records ([`RecorderConfig::metadata`]) open the file: the daemon writes `radiod`
+//! (its version) and, when StartRecording gives one, `experiment` (the client's free-form
+//! description).
+//!
 //! Every schema record embeds a FileDescriptorSet ([`schema`]), so a file is readable without
 //! this repository, and Foxglove recognises its well-known types and shows the swarm in 3D.
 //!
@@ -94,6 +98,9 @@ pub struct RecorderConfig {
     pub queue_capacity: usize,
     /// Chunk compression.
     pub compression: Compression,
+    /// MCAP metadata records written at the start of the file, by record name (e.g. the
+    /// experiment's description under `experiment`).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
 }
 
 impl Default for RecorderConfig {
@@ -105,6 +112,7 @@ impl Default for RecorderConfig {
             flush_interval: Duration::from_secs(1),
             queue_capacity: 4096,
             compression: Compression::Zstd,
+            metadata: BTreeMap::new(),
         }
     }
 }
@@ -254,7 +262,14 @@ impl Recorder {
             compression: config.compression,
         };
         let open_path = path.clone();
-        Self::start_with(config, path, move || Sink::create(&open_path, opts))
+        let metadata = config.metadata.clone();
+        Self::start_with(config, path, move || {
+            let mut sink = Sink::create(&open_path, opts)?;
+            for (name, entries) in metadata {
+                sink.write_metadata(name, entries)?;
+            }
+            Ok(sink)
+        })
     }
 
     /// [`Self::start`] with the file opened by `open` (on the blocking pool): tests use it to

@@ -123,6 +123,17 @@ impl Sink {
         })
     }
 
+    /// Writes one MCAP metadata record.
+    pub(super) fn write_metadata(
+        &mut self,
+        name: String,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<(), RecordError> {
+        self.writer
+            .write_metadata(&mcap::records::Metadata { name, metadata })
+            .map_err(RecordError::write)
+    }
+
     /// The file's length so far.
     pub(super) fn bytes(&self) -> u64 {
         self.bytes.load(Ordering::Relaxed)

@@ -4,6 +4,7 @@
 //! what the API promises on top: validated relative paths, ALREADY_EXISTS for a file that is
 //! there, a mark count, and the last finished recording for GetRecording.
 
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Component, Path, PathBuf};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, SystemTime};
@@ -97,6 +98,23 @@ fn recording_status(e: RecordingError) -> Status {
     }
 }
 
+/// The most StartRecording's `metadata` may hold, keys and values together.
+pub const METADATA_MAX_BYTES: usize = 64 * 1024;
+
+/// StartRecording's `metadata`: non-empty keys, and at most [`METADATA_MAX_BYTES`] in all.
+pub fn check_metadata(m: &HashMap<String, String>) -> Result<(), Status> {
+    if m.keys().any(String::is_empty) {
+        return Err(Status::invalid_argument("metadata: a key is empty"));
+    }
+    let size: usize = m.iter().map(|(k, v)| k.len() + v.len()).sum();
+    if size > METADATA_MAX_BYTES {
+        return Err(Status::invalid_argument(format!(
+            "metadata: at most {METADATA_MAX_BYTES} bytes of keys and values, got {size}"
+        )));
+    }
+    Ok(())
+}
+
 /// A StartRecording path: relative, no `..`, ending in `.mcap`. Returns the directory under
 /// the recording directory and the file name.
 pub fn check_path(path: &str) -> Result<(PathBuf, String), Status> {
@@ -132,13 +150,8 @@ impl recording_server::Recording for RecordingService {
         request: Request<pb::StartRecordingRequest>,
     ) -> Result<Response<pb::StartRecordingResponse>, Status> {
         let r = request.into_inner();
-        if !r.metadata.is_empty() {
-            // The recorder writes no metadata records yet; silently dropping the experiment's
-            // description would be worse than saying so.
-            return Err(Status::unimplemented(
-                "metadata: this radiod's recorder does not store metadata records yet",
-            ));
-        }
+        check_metadata(&r.metadata)?;
+        let metadata: BTreeMap<String, String> = r.metadata.into_iter().collect();
         let rec = self.api.daemon.recording();
         if let Some(cur) = rec.current() {
             return Err(Status::failed_precondition(format!(
@@ -147,7 +160,7 @@ impl recording_server::Recording for RecordingService {
             )));
         }
         let info = if r.path.is_empty() {
-            rec.start(None).await
+            rec.start_named(None, None, metadata).await
         } else {
             let (sub, name) = check_path(&r.path)?;
             let dir = rec.dir().join(sub);
@@ -158,7 +171,7 @@ impl recording_server::Recording for RecordingService {
                     r.path
                 )));
             }
-            rec.start_named(Some(&dir), Some(&name)).await
+            rec.start_named(Some(&dir), Some(&name), metadata).await
         }
         .map_err(recording_status)?;
         self.memory().marks = 0;

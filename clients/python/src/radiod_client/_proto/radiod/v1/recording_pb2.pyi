@@ -144,7 +144,10 @@ class StartRecordingRequest(_message.Message):
     """
     @_builtins.property
     def metadata(self) -> _containers.ScalarMap[_builtins.str, _builtins.str]:
-        """Free-form text stored in the file's metadata record (e.g. the experiment's description)."""
+        """Free-form text stored in the file as the MCAP metadata record named "experiment" (e.g. the
+        operator and the experiment's description). Keys must be non-empty; keys and values
+        together at most 64 KiB. Every file also has a "radiod" record (its version).
+        """
 
     def __init__(
         self,
