@@ -11,6 +11,7 @@
 //! | `[network]` | `topology` (+ `columns`, `k`, `hub`) or `edges` or `adjacency`; `default_link`, `[[network.edge_link]]`, `[[network.partitions]]` |
 //! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame) |
 //! | `[safety]` | `mocap_stale_ms`, `on_stale`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms` |
+//! | `[scheduler]` | `burst`, `defer_switch_max_ms`, `coalesce_window_ms`, `poll_idle_ms`, `poll_busy_ms` (all optional) |
 //!
 //! A `udp://host:port` Crazyflie (a `cfsim` vehicle) needs no `[[radio]]` and may not name
 //! one: all of them run on the daemon's own `udp` scheduler, next to any radios. With a
@@ -235,6 +236,7 @@ impl Config {
             },
             geofence: Geofence::default(),
             safety: SafetyConfig::default(),
+            scheduler: SchedulerSection::default(),
         }
     }
 

@@ -41,6 +41,10 @@ pub struct Config {
     pub geofence: Geofence,
     #[serde(default)]
     pub safety: SafetyConfig,
+    /// `[scheduler]`: the radio schedulers' policy, for every radio. Unset keys keep the
+    /// built-in values.
+    #[serde(default, skip_serializing_if = "SchedulerSection::is_empty")]
+    pub scheduler: SchedulerSection,
 }
 
 /// The routine a Crazyflie uses when it names none.
@@ -805,6 +809,37 @@ impl Default for SafetyConfig {
             reconnect_backoff_min_ms: 100,
             reconnect_backoff_max_ms: 5000,
         }
+    }
+}
+
+/// `[scheduler]`: tuning for every radio's scheduler (docs/daemon.md, "The scheduler"). Each key
+/// is optional; an unset one keeps the built-in value, shown in brackets.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SchedulerSection {
+    /// The most exchanges one Crazyflie's turn runs back to back while it has traffic, and
+    /// the longest run of computation packets a waiting request sits behind [8].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub burst: Option<u8>,
+    /// Outside inline mode, how long a Crazyflie's traffic may wait for the next position
+    /// broadcast instead of costing an address change now; 0 turns the wait off [50].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub defer_switch_max_ms: Option<u32>,
+    /// How long a position broadcast waits for the rest of its group's fresh poses [2].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub coalesce_window_ms: Option<u32>,
+    /// The longest a quiet Crazyflie goes unpolled: the floor of its downlink rate [100].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub poll_idle_ms: Option<u32>,
+    /// The longest a Crazyflie with log or computation traffic goes unpolled [10].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub poll_busy_ms: Option<u32>,
+}
+
+impl SchedulerSection {
+    /// Nothing set.
+    pub fn is_empty(&self) -> bool {
+        *self == SchedulerSection::default()
     }
 }
 

@@ -384,7 +384,7 @@ fn unknown_key_at_top_level() {
     assert_eq!(
         err("[daemon]\nlisten = \"127.0.0.1:1\"\n\n[deamon]\n"),
         "t.toml:4:2: unknown key \"deamon\" in the top level (expected one of: daemon, radio, \
-         crazyflie, takeoff, mocap, network, geofence, safety)"
+         crazyflie, takeoff, mocap, network, geofence, safety, scheduler)"
     );
 }
 
@@ -821,4 +821,35 @@ fn udp_crazyflies_under_sim_mocap_need_the_truth_log_and_no_radio() {
         "[[radio]]\nname = \"r\"\nkind = \"sim\"\n\n{cf}radio = \"r\"\n"
     ));
     assert!(e.contains("not reached through a radio"), "{e}");
+}
+
+#[test]
+fn scheduler_keys_are_optional_and_checked() {
+    let c = load(&format!(
+        "[scheduler]\nburst = 4\ndefer_switch_max_ms = 0\npoll_idle_ms = 50\n\n{}",
+        one_cf("")
+    ))
+    .unwrap();
+    assert_eq!(c.scheduler.burst, Some(4));
+    assert_eq!(c.scheduler.defer_switch_max_ms, Some(0));
+    assert_eq!(c.scheduler.coalesce_window_ms, None);
+    // Round trip: only what was set is written back.
+    let again = load(&c.to_toml().unwrap()).unwrap();
+    assert_eq!(again.scheduler, c.scheduler);
+    assert!(!c.to_toml().unwrap().contains("coalesce_window_ms"));
+    // An empty file writes no [scheduler] at all.
+    assert!(!Config::sim(2).to_toml().unwrap().contains("[scheduler]"));
+
+    let e = err(&format!("[scheduler]\nburst = 0\n\n{}", one_cf("")));
+    assert!(e.starts_with("t.toml:2:1: [scheduler] burst"), "{e}");
+    let e = err(&format!(
+        "[scheduler]\npoll_busy_ms = 200\npoll_idle_ms = 100\n\n{}",
+        one_cf("")
+    ));
+    assert!(
+        e.contains("poll_busy_ms") && e.contains("poll_idle_ms (100)"),
+        "{e}"
+    );
+    let e = err(&format!("[scheduler]\nburts = 4\n\n{}", one_cf("")));
+    assert!(e.contains("burts"), "{e}");
 }

@@ -38,6 +38,7 @@ pub fn validate(c: &Config) -> Vec<Finding> {
     v.network(c);
     v.geofence(&c.geofence);
     v.safety(&c.safety);
+    v.scheduler(&c.scheduler);
     v.out
 }
 
@@ -961,6 +962,44 @@ impl Validator {
                 p.key("max_m").index(2),
                 other("the top of the box must be above the floor (z up)"),
             );
+        }
+    }
+
+    fn scheduler(&mut self, s: &SchedulerSection) {
+        let p = KeyPath::root().key("scheduler");
+        let mut check =
+            |key: &str, v: Option<u32>, ok: std::ops::RangeInclusive<u32>, why: &str| {
+                if let Some(v) = v.filter(|v| !ok.contains(v)) {
+                    self.push(p.key(key), range(v, why));
+                }
+            };
+        check("burst", s.burst.map(u32::from), 1..=64, "1-64 exchanges");
+        check(
+            "defer_switch_max_ms",
+            s.defer_switch_max_ms,
+            0..=1000,
+            "0-1000 ms (0: off)",
+        );
+        check(
+            "coalesce_window_ms",
+            s.coalesce_window_ms,
+            0..=10,
+            "0-10 ms: a position must not wait longer than a 100 Hz mocap frame",
+        );
+        check(
+            "poll_idle_ms",
+            s.poll_idle_ms,
+            10..=1000,
+            "10-1000 ms: the link's only traffic when idle",
+        );
+        check("poll_busy_ms", s.poll_busy_ms, 1..=1000, "1-1000 ms");
+        if let (Some(busy), Some(idle)) = (s.poll_busy_ms, s.poll_idle_ms) {
+            if busy > idle {
+                self.push(
+                    p.key("poll_busy_ms"),
+                    range(busy, &format!("≤ poll_idle_ms ({idle})")),
+                );
+            }
         }
     }
 

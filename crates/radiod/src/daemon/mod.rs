@@ -468,7 +468,7 @@ fn start_sim_air(
     );
     cfg.link = options.sim.link;
     cfg.world = options.sim.world;
-    cfg.scheduler = options.scheduler;
+    cfg.scheduler = scheduler_config(config, options.scheduler);
     let air = SimAir::start(cfg, shutdown.child_token())?;
     let mut targets = BTreeMap::new();
     for c in &config.crazyflies {
@@ -559,7 +559,11 @@ async fn start_real_radios(
                 name: r.name.clone(),
                 source,
             })?;
-        let (h, _join) = crate::scheduler::spawn(radio, options.scheduler, shutdown.child_token());
+        let (h, _join) = crate::scheduler::spawn(
+            radio,
+            scheduler_config(config, options.scheduler),
+            shutdown.child_token(),
+        );
         schedulers.insert(r.name.clone(), h);
     }
     Ok((schedulers, BTreeMap::new(), None, BTreeMap::new()))
@@ -628,6 +632,32 @@ fn start_sim_mocap(
 // ---------------------------------------------------------------------------------------------
 // Crazyflies over UDP (module docs, "Crazyflies over UDP").
 
+/// Every scheduler's settings: `base` (the daemon's options) with the file's `[scheduler]`
+/// keys and `[safety] estop_repeats` applied.
+pub fn scheduler_config(config: &Config, base: SchedulerConfig) -> SchedulerConfig {
+    let ms = |v: u32| Duration::from_millis(u64::from(v));
+    let s = &config.scheduler;
+    let mut out = base;
+    let core = &mut out.core;
+    core.estop_repeats = config.safety.estop_repeats;
+    if let Some(b) = s.burst {
+        core.burst = b;
+    }
+    if let Some(v) = s.defer_switch_max_ms {
+        core.defer_switch_max = ms(v);
+    }
+    if let Some(v) = s.coalesce_window_ms {
+        core.coalesce_window = ms(v);
+    }
+    if let Some(v) = s.poll_idle_ms {
+        core.poll.idle_interval = ms(v);
+    }
+    if let Some(v) = s.poll_busy_ms {
+        core.poll.busy_interval = ms(v);
+    }
+    out
+}
+
 /// The name of the scheduler that carries every `udp://` Crazyflie.
 pub const UDP_RADIO: &str = "udp";
 
@@ -690,7 +720,11 @@ fn start_udp_air(
         },
         Box::new(air),
     );
-    let (h, join) = crate::scheduler::spawn(radio, options.scheduler, shutdown.child_token());
+    let (h, join) = crate::scheduler::spawn(
+        radio,
+        scheduler_config(config, options.scheduler),
+        shutdown.child_token(),
+    );
     tasks.push(tokio::spawn(async move {
         let _ = join.await;
     }));

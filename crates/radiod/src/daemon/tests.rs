@@ -158,3 +158,22 @@ async fn network_mocap_poses_reach_their_session_by_rigid_body() {
     assert_eq!((s.routed, s.unknown_body, s.not_finite), (2, 2, 1), "{s:?}");
     d.stop().await;
 }
+
+#[test]
+fn the_files_scheduler_keys_and_estop_repeats_reach_every_scheduler() {
+    let base = SchedulerConfig::default();
+    let mut c = Config::sim(1);
+    assert_eq!(scheduler_config(&c, base), base);
+    c.safety.estop_repeats = 9;
+    c.scheduler.burst = Some(3);
+    c.scheduler.defer_switch_max_ms = Some(0);
+    c.scheduler.poll_idle_ms = Some(40);
+    let s = scheduler_config(&c, base);
+    assert_eq!(s.core.estop_repeats, 9);
+    assert_eq!(s.core.burst, 3);
+    assert_eq!(s.core.defer_switch_max, Duration::ZERO);
+    assert_eq!(s.core.poll.idle_interval, Duration::from_millis(40));
+    // Unset keys keep the daemon's own.
+    assert_eq!(s.core.coalesce_window, base.core.coalesce_window);
+    assert_eq!(s.core.poll.busy_interval, base.core.poll.busy_interval);
+}
