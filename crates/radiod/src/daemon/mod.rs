@@ -553,7 +553,7 @@ async fn start_real_radios(
                 }
             })?;
         tracing::info!(radio = %r.name, dongle = %info.describe(), "opening");
-        let radio = crate::radio::RadioThread::open(handle, crate::radio::OpenConfig::default())
+        let radio = crate::radio::RadioThread::open(handle, open_config(r))
             .await
             .map_err(|source| StartError::Radio {
                 name: r.name.clone(),
@@ -631,6 +631,21 @@ fn start_sim_mocap(
 
 // ---------------------------------------------------------------------------------------------
 // Crazyflies over UDP (module docs, "Crazyflies over UDP").
+
+/// How to open the dongle of `[[radio]]` `r`: its `power_dbm` and `arc`, the rest default.
+pub fn open_config(r: &crate::config::RadioSection) -> crate::radio::OpenConfig {
+    use crtp::usb::Power;
+    let mut o = crate::radio::OpenConfig::default();
+    o.radio.arc = r.arc;
+    // Validation allows only these four.
+    o.radio.power = match r.power_dbm {
+        -18 => Power::Neg18Dbm,
+        -12 => Power::Neg12Dbm,
+        -6 => Power::Neg6Dbm,
+        _ => Power::Dbm0,
+    };
+    o
+}
 
 /// Every scheduler's settings: `base` (the daemon's options) with the file's `[scheduler]`
 /// keys and `[safety] estop_repeats` applied.

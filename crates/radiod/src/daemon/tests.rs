@@ -177,3 +177,19 @@ fn the_files_scheduler_keys_and_estop_repeats_reach_every_scheduler() {
     assert_eq!(s.core.coalesce_window, base.core.coalesce_window);
     assert_eq!(s.core.poll.busy_interval, base.core.poll.busy_interval);
 }
+
+#[test]
+fn a_radios_power_and_retries_reach_its_dongle() {
+    let mut c = Config::sim(1);
+    let r = &mut c.radios[0];
+    assert_eq!(open_config(r), crate::radio::OpenConfig::default());
+    r.power_dbm = -12;
+    r.arc = crtp::usb::AutoRetry::new(10).unwrap();
+    let o = open_config(r);
+    assert_eq!(o.radio.power, crtp::usb::Power::Neg12Dbm);
+    assert_eq!(o.radio.arc.get(), 10);
+    assert_eq!(
+        o.inline_mode,
+        crate::radio::OpenConfig::default().inline_mode
+    );
+}
