@@ -6,239 +6,37 @@
 //! (cf3 for parameter writes, cf4 for the log budget, the recording for the recording test).
 //! A second server whose radio loses every packet shows the CONNECTING and link-lost codes.
 
+mod common;
+
 use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use radiod_api::v1 as pb;
+use tonic::transport::Endpoint;
 use tonic::Code;
 
-use plumbing::{names, Server};
+use common::*;
 
-mod plumbing {
-    //! Server and client plumbing: a daemon plus gRPC server on its own thread and runtime,
-    //! and channels that carry the bearer token.
-
-    use std::net::SocketAddr;
-    use std::sync::{Arc, OnceLock};
-    use std::time::Duration;
-
-    use radiod::config::Config;
-    use radiod::daemon::{Daemon, DaemonOptions};
-    use radiod::fleet::SessionState;
-    use radiod::server::{serve, Api, ServeOptions};
-    use radiod_api::v1 as pb;
-    use tokio_util::sync::CancellationToken;
-    use tonic::service::interceptor::InterceptedService;
-    use tonic::transport::{Channel, Endpoint};
-
-    /// The token every test server requires.
-    pub(crate) const TOKEN: &str = "test-token";
-
-    /// Adds `authorization: Bearer <token>` to every call.
-    #[derive(Debug, Clone)]
-    pub(crate) struct Bearer(pub(crate) String);
-
-    impl tonic::service::Interceptor for Bearer {
-        fn call(
-            &mut self,
-            mut req: tonic::Request<()>,
-        ) -> Result<tonic::Request<()>, tonic::Status> {
-            let v = format!("Bearer {}", self.0)
-                .parse()
-                .map_err(|_| tonic::Status::internal("bad token"))?;
-            req.metadata_mut().insert("authorization", v);
-            Ok(req)
-        }
-    }
-
-    pub(crate) type Authed = InterceptedService<Channel, Bearer>;
-
-    /// A running server. Dropping it leaves it running (the shared one lives as long as the
-    /// test binary); [`Server::stop`] ends it.
-    #[derive(Debug)]
-    pub(crate) struct Server {
-        pub(crate) addr: SocketAddr,
-        pub(crate) daemon: Arc<Daemon>,
-        pub(crate) dir: std::path::PathBuf,
-        shutdown: CancellationToken,
-        thread: Option<std::thread::JoinHandle<()>>,
-        _tmp: tempfile::TempDir,
-    }
-
-    impl Server {
-        /// Start `config` (its recording and TOC cache directories moved into a temporary
-        /// directory) and serve it with [`TOKEN`].
-        pub(crate) fn start(mut config: Config, options: DaemonOptions) -> Server {
-            let tmp = tempfile::tempdir().expect("tempdir");
-            let dir = tmp.path().to_owned();
-            config.daemon.recording_dir = dir.join("rec");
-            config.daemon.toc_cache_dir = Some(dir.join("toc"));
-            let shutdown = CancellationToken::new();
-            let token = shutdown.clone();
-            let (tx, rx) = std::sync::mpsc::channel();
-            let thread = std::thread::Builder::new()
-                .name("radiod-test-server".into())
-                .spawn(move || {
-                    let rt = tokio::runtime::Builder::new_multi_thread()
-                        .worker_threads(2)
-                        .enable_all()
-                        .build()
-                        .expect("runtime");
-                    rt.block_on(async move {
-                        let daemon = Arc::new(
-                            Daemon::start(config, options, token.clone())
-                                .await
-                                .expect("daemon"),
-                        );
-                        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-                            .await
-                            .expect("bind");
-                        let addr = listener.local_addr().expect("addr");
-                        let opts = ServeOptions {
-                            listen: addr,
-                            tls: None,
-                            token: Some(TOKEN.to_owned()),
-                        };
-                        tx.send((addr, Arc::clone(&daemon))).expect("send");
-                        serve(Api::new(daemon), opts, listener, token)
-                            .await
-                            .expect("serve");
-                    });
-                })
-                .expect("thread");
-            let (addr, daemon) = rx.recv().expect("the server did not start");
-            Server {
-                addr,
-                daemon,
-                dir,
-                shutdown,
-                thread: Some(thread),
-                _tmp: tmp,
-            }
-        }
-
-        /// `Config::sim(4)` with its 50 Hz `state` log block at 10 Hz. In real time, a debug
-        /// build on a busy machine polls each simulated Crazyflie only about 35 times a
-        /// second (the simulated radio's timing rounds up to tokio's millisecond timer), so
-        /// 52 Hz of startup log data would fill the vehicles' 200-packet TX queues within
-        /// seconds, after which they drop request replies and every request times out.
-        pub(crate) fn sim4() -> Config {
-            let mut c = Config::sim(4);
-            for cf in &mut c.crazyflies {
-                for b in &mut cf.log {
-                    b.period_ms = b.period_ms.max(100);
-                }
-            }
-            c
-        }
-
-        /// The server every test shares: [`Server::sim4`], all four Ready.
-        pub(crate) fn shared() -> &'static Server {
-            static SERVER: OnceLock<Server> = OnceLock::new();
-            let s = SERVER.get_or_init(|| Server::start(Server::sim4(), DaemonOptions::default()));
-            s.wait_ready(Duration::from_secs(60));
-            s
-        }
-
-        /// Block until every Crazyflie is Ready (or panic after `timeout`).
-        pub(crate) fn wait_ready(&self, timeout: Duration) {
-            let deadline = std::time::Instant::now() + timeout;
-            loop {
-                let states: Vec<_> = self
-                    .daemon
-                    .fleet()
-                    .sessions()
-                    .into_iter()
-                    .map(|(n, h)| (n, h.state()))
-                    .collect();
-                if states.iter().all(|(_, s)| *s == SessionState::Ready) {
-                    return;
-                }
-                assert!(
-                    std::time::Instant::now() < deadline,
-                    "not all ready: {states:?}"
-                );
-                std::thread::sleep(Duration::from_millis(50));
-            }
-        }
-
-        fn endpoint(&self) -> Endpoint {
-            Endpoint::from_shared(format!("http://{}", self.addr)).expect("endpoint")
-        }
-
-        /// A new connection, without the token.
-        pub(crate) async fn channel(&self) -> Channel {
-            self.endpoint().connect().await.expect("connect")
-        }
-
-        /// A new connection that carries the token.
-        pub(crate) async fn authed(&self) -> Authed {
-            InterceptedService::new(self.channel().await, Bearer(TOKEN.to_owned()))
-        }
-
-        /// A connection whose HTTP/2 windows are small, so that a client that does not read
-        /// holds back the server quickly (a slow consumer without waiting for 64 KiB).
-        pub(crate) async fn authed_small_window(&self) -> Authed {
-            let c = self
-                .endpoint()
-                .initial_stream_window_size(Some(2048))
-                .initial_connection_window_size(Some(2048))
-                .connect()
-                .await
-                .expect("connect");
-            InterceptedService::new(c, Bearer(TOKEN.to_owned()))
-        }
-
-        /// Stop the daemon and the server and wait for them.
-        pub(crate) fn stop(mut self) {
-            self.shutdown.cancel();
-            if let Some(t) = self.thread.take() {
-                let _ = t.join();
-            }
-        }
-    }
-
-    pub(crate) fn names(n: &[&str]) -> Option<pb::Target> {
-        Some(pb::Target {
-            selector: Some(pb::target::Selector::Names(pb::CfNames {
-                names: n.iter().map(|s| (*s).to_owned()).collect(),
-            })),
-        })
-    }
-
-    /// A lease on `n` for this test, from the Lease service.
-    pub(crate) async fn lease(s: &Server, n: &[&str]) -> String {
-        let mut c = pb::lease_client::LeaseClient::new(s.authed().await);
-        c.acquire_lease(pb::AcquireLeaseRequest {
-            target: names(n),
-            ttl: Some(prost_types::Duration {
-                seconds: 60,
-                nanos: 0,
-            }),
-            end_action: 0,
-            holder: "api_data test".into(),
-            preempt: false,
-        })
-        .await
-        .expect("lease")
-        .into_inner()
-        .lease
-        .expect("lease info")
-        .lease_id
+/// The shared server's options: `Config::sim(4)` with quiet log blocks
+/// ([`slow_log_blocks`]), and a token (the tests check that calls without it are refused).
+fn options() -> ServerOptions {
+    ServerOptions {
+        token: Some("test-token".to_owned()),
+        configure: slow_log_blocks,
+        ..ServerOptions::default()
     }
 }
 
-/// Held by every test for its whole run: the tests run one at a time. A debug build of the
-/// simulated world on a busy machine falls behind real time when several tests load it at
-/// once; then the vehicles' 200-packet TX queues fill with log data and drop request replies
-/// (as a real Crazyflie's would), and requests time out.
-static AIR: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+/// The server most tests share (see [`options`]).
+fn server() -> &'static TestServer {
+    shared(options)
+}
 
-fn code<T: std::fmt::Debug>(r: Result<T, tonic::Status>) -> Code {
-    match r {
-        Ok(v) => panic!("expected an error, got {v:?}"),
-        Err(s) => s.code(),
-    }
+/// Small HTTP/2 windows, so that a client that does not read holds back the server quickly
+/// (a slow consumer without waiting for 64 KiB).
+fn small_windows(e: Endpoint) -> Endpoint {
+    e.initial_stream_window_size(Some(2048))
+        .initial_connection_window_size(Some(2048))
 }
 
 /// The first message (or status) of a server stream.
@@ -275,8 +73,8 @@ fn assign(name: &str, value: Option<pb::ParamValue>) -> pb::ParamAssignment {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn params_read_write_and_every_error() {
-    let s = Server::shared();
-    let _air = AIR.lock().await;
+    let s = server();
+    let _serial = serial().await;
     let mut c = pb::params_client::ParamsClient::new(s.authed().await);
 
     let toc = c
@@ -309,11 +107,12 @@ async fn params_read_write_and_every_error() {
     assert_eq!(
         code(
             c.set_param(set("cf3", "", assign("hlCommander.vtoff", real(0.7))))
-                .await
+                .await,
+            "a write without a lease"
         ),
         Code::PermissionDenied
     );
-    let lease = plumbing::lease(s, &["cf3"]).await;
+    let lease = s.lease(&["cf3"], "api_data test").await;
     let echoed = c
         .set_param(set("cf3", &lease, assign("hlCommander.vtoff", real(0.7))))
         .await
@@ -343,7 +142,7 @@ async fn params_read_write_and_every_error() {
         (assign("commander.enHighLevel", None), "no value"),
     ] {
         let r = c.set_param(set("cf3", &lease, a)).await;
-        assert_eq!(code(r), Code::InvalidArgument, "{why}");
+        assert_eq!(code(r, why), Code::InvalidArgument, "{why}");
     }
     assert_eq!(
         code(
@@ -351,7 +150,8 @@ async fn params_read_write_and_every_error() {
                 cf: "cf1".into(),
                 name: "no.such".into(),
             })
-            .await
+            .await,
+            "an unknown parameter"
         ),
         Code::InvalidArgument
     );
@@ -361,7 +161,8 @@ async fn params_read_write_and_every_error() {
                 cf: "cf9".into(),
                 name: "hlCommander.vtoff".into(),
             })
-            .await
+            .await,
+            "an unknown Crazyflie"
         ),
         Code::NotFound
     );
@@ -374,14 +175,17 @@ async fn params_read_write_and_every_error() {
     };
     let r = c
         .set_params(many(
-            names(&["cf3"]),
+            Some(target(&["cf3"])),
             vec![
                 assign("hlCommander.vland", real(0.3)),
                 assign("commander.enHighLevel", int(256)),
             ],
         ))
         .await;
-    assert_eq!(code(r), Code::InvalidArgument);
+    assert_eq!(
+        code(r, "a batch with an invalid value"),
+        Code::InvalidArgument
+    );
     let vland = c
         .get_param(pb::GetParamRequest {
             cf: "cf3".into(),
@@ -393,7 +197,7 @@ async fn params_read_write_and_every_error() {
     assert_eq!(vland.value, real(0.5), "nothing may be written");
     let done = c
         .set_params(many(
-            names(&["cf3"]),
+            Some(target(&["cf3"])),
             vec![
                 assign("hlCommander.vland", real(0.25)),
                 assign("commander.enHighLevel", int(0)),
@@ -416,25 +220,33 @@ async fn params_read_write_and_every_error() {
     assert_eq!(
         code(
             c.set_params(many(
-                names(&["cf2", "cf3"]),
+                Some(target(&["cf2", "cf3"])),
                 vec![assign("hlCommander.vland", real(0.25))]
             ))
-            .await
+            .await,
+            "a lease that does not cover cf2"
         ),
         Code::PermissionDenied
     );
     assert_eq!(
-        code(c.set_params(many(None, vec![assign("a.b", int(1))])).await),
-        Code::InvalidArgument
-    );
-    assert_eq!(
-        code(c.set_params(many(names(&["cf3"]), vec![])).await),
+        code(
+            c.set_params(many(None, vec![assign("a.b", int(1))])).await,
+            "no target"
+        ),
         Code::InvalidArgument
     );
     assert_eq!(
         code(
-            c.set_params(many(names(&["nope"]), vec![assign("a.b", int(1))]))
-                .await
+            c.set_params(many(Some(target(&["cf3"])), vec![])).await,
+            "no assignments"
+        ),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(
+            c.set_params(many(Some(target(&["nope"])), vec![assign("a.b", int(1))]))
+                .await,
+            "an unknown Crazyflie"
         ),
         Code::NotFound
     );
@@ -444,7 +256,8 @@ async fn params_read_write_and_every_error() {
     assert_eq!(
         code(
             anon.get_param_toc(pb::GetParamTocRequest { cf: "cf1".into() })
-                .await
+                .await,
+            "without the token"
         ),
         Code::Unauthenticated
     );
@@ -452,42 +265,59 @@ async fn params_read_write_and_every_error() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn connecting_and_lost_crazyflies_are_refused_with_their_codes() {
-    let _air = AIR.lock().await;
+    let _serial = serial().await;
     // A radio that loses every packet: the Crazyflies stay CONNECTING, then become LOST.
-    let mut options = radiod::daemon::DaemonOptions::default();
-    options.sim.link.packet_loss = 1.0;
-    let s = Server::start(radiod::config::Config::sim(4), options);
+    // A server of its own over plain `Config::sim(4)`, which does not wait for them to be Ready.
+    let s = start_own(ServerOptions {
+        ready: false,
+        configure: |_| {},
+        daemon: |d| d.sim.link.packet_loss = 1.0,
+        ..options()
+    });
     let mut params = pb::params_client::ParamsClient::new(s.authed().await);
     let mut log = pb::log_client::LogClient::new(s.authed().await);
     let toc = pb::GetParamTocRequest { cf: "cf1".into() };
     assert_eq!(
-        code(params.get_param_toc(toc.clone()).await),
+        code(
+            params.get_param_toc(toc.clone()).await,
+            "the param TOC of a connecting CF"
+        ),
         Code::FailedPrecondition
     );
     assert_eq!(
         code(
             log.get_log_toc(pb::GetLogTocRequest { cf: "cf1".into() })
-                .await
+                .await,
+            "the log TOC of a connecting CF"
         ),
         Code::FailedPrecondition
     );
     let sub = pb::SubscribeLogRequest {
-        target: names(&["cf1"]),
+        target: Some(target(&["cf1"])),
         variables: vec!["pm.vbat".into()],
         rate_hz: 10,
     };
     assert_eq!(
-        code(first(log.subscribe_log(sub.clone()).await).await),
+        code(
+            first(log.subscribe_log(sub.clone()).await).await,
+            "a log stream from a connecting CF"
+        ),
         Code::FailedPrecondition
     );
-    let h = s.daemon.session("cf1").unwrap();
+    let h = s.daemon().session("cf1").unwrap();
     tokio::time::timeout(
         Duration::from_secs(20),
         h.wait_for(|st| st == radiod::fleet::SessionState::Lost),
     )
     .await
     .expect("cf1 never became Lost");
-    assert_eq!(code(params.get_param_toc(toc).await), Code::Unavailable);
+    assert_eq!(
+        code(
+            params.get_param_toc(toc).await,
+            "the param TOC of a lost CF"
+        ),
+        Code::Unavailable
+    );
     assert_eq!(
         code(
             params
@@ -495,12 +325,16 @@ async fn connecting_and_lost_crazyflies_are_refused_with_their_codes() {
                     cf: "cf1".into(),
                     name: "cpu.flash".into(),
                 })
-                .await
+                .await,
+            "a parameter of a lost CF"
         ),
         Code::Unavailable
     );
     assert_eq!(
-        code(first(log.subscribe_log(sub).await).await),
+        code(
+            first(log.subscribe_log(sub).await).await,
+            "a log stream from a lost CF"
+        ),
         Code::Unavailable
     );
     s.stop();
@@ -508,8 +342,8 @@ async fn connecting_and_lost_crazyflies_are_refused_with_their_codes() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn log_toc_subscriptions_and_their_errors() {
-    let s = Server::shared();
-    let _air = AIR.lock().await;
+    let s = server();
+    let _serial = serial().await;
     let mut c = pb::log_client::LogClient::new(s.authed().await);
     let toc = c
         .get_log_toc(pb::GetLogTocRequest { cf: "cf2".into() })
@@ -519,7 +353,10 @@ async fn log_toc_subscriptions_and_their_errors() {
     let vbat = toc.variables.iter().find(|v| v.name == "pm.vbat").unwrap();
     assert_eq!(vbat.r#type, pb::LogType::Float as i32);
     assert_eq!(
-        code(c.get_log_toc(pb::GetLogTocRequest { cf: "x".into() }).await),
+        code(
+            c.get_log_toc(pb::GetLogTocRequest { cf: "x".into() }).await,
+            "an unknown Crazyflie"
+        ),
         Code::NotFound
     );
 
@@ -529,8 +366,12 @@ async fn log_toc_subscriptions_and_their_errors() {
         rate_hz,
     };
     let sample = first(
-        c.subscribe_log(req(names(&["cf2"]), &["pm.vbat", "stateEstimate.z"], 33))
-            .await,
+        c.subscribe_log(req(
+            Some(target(&["cf2"])),
+            &["pm.vbat", "stateEstimate.z"],
+            33,
+        ))
+        .await,
     )
     .await
     .unwrap();
@@ -551,16 +392,22 @@ async fn log_toc_subscriptions_and_their_errors() {
         "stateEstimate.qx",
     ];
     for (r, why) in [
-        (req(names(&["cf2"]), &[], 10), "no variables"),
-        (req(names(&["cf2"]), &["pm.vbat", "pm.vbat"], 10), "twice"),
-        (req(names(&["cf2"]), &["pm.vbat"], 0), "rate 0"),
-        (req(names(&["cf2"]), &["pm.vbat"], 101), "rate 101"),
-        (req(names(&["cf2"]), &["no.such"], 10), "unknown variable"),
-        (req(names(&["cf2"]), &seven_floats, 10), "28 bytes"),
+        (req(Some(target(&["cf2"])), &[], 10), "no variables"),
+        (
+            req(Some(target(&["cf2"])), &["pm.vbat", "pm.vbat"], 10),
+            "twice",
+        ),
+        (req(Some(target(&["cf2"])), &["pm.vbat"], 0), "rate 0"),
+        (req(Some(target(&["cf2"])), &["pm.vbat"], 101), "rate 101"),
+        (
+            req(Some(target(&["cf2"])), &["no.such"], 10),
+            "unknown variable",
+        ),
+        (req(Some(target(&["cf2"])), &seven_floats, 10), "28 bytes"),
         (req(None, &["pm.vbat"], 10), "no target"),
     ] {
         assert_eq!(
-            code(first(c.subscribe_log(r).await).await),
+            code(first(c.subscribe_log(r).await).await, why),
             Code::InvalidArgument,
             "{why}"
         );
@@ -568,28 +415,34 @@ async fn log_toc_subscriptions_and_their_errors() {
     assert_eq!(
         code(
             first(
-                c.subscribe_log(req(names(&["cf9"]), &["pm.vbat"], 10))
+                c.subscribe_log(req(Some(target(&["cf9"])), &["pm.vbat"], 10))
                     .await
             )
-            .await
+            .await,
+            "an unknown Crazyflie"
         ),
         Code::NotFound
     );
-    let group = pb::Target {
-        selector: Some(pb::target::Selector::Group("nobody".into())),
-    };
     assert_eq!(
-        code(first(c.subscribe_log(req(Some(group), &["pm.vbat"], 10)).await).await),
+        code(
+            first(
+                c.subscribe_log(req(Some(group("nobody")), &["pm.vbat"], 10))
+                    .await
+            )
+            .await,
+            "an unknown group"
+        ),
         Code::NotFound
     );
     let mut anon = pb::log_client::LogClient::new(s.channel().await);
     assert_eq!(
         code(
             first(
-                anon.subscribe_log(req(names(&["cf2"]), &["pm.vbat"], 10))
+                anon.subscribe_log(req(Some(target(&["cf2"])), &["pm.vbat"], 10))
                     .await
             )
-            .await
+            .await,
+            "without the token"
         ),
         Code::Unauthenticated
     );
@@ -597,8 +450,8 @@ async fn log_toc_subscriptions_and_their_errors() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_log_budget_runs_out_cleanly_and_comes_back() {
-    let s = Server::shared();
-    let _air = AIR.lock().await;
+    let s = server();
+    let _serial = serial().await;
     let mut c = pb::log_client::LogClient::new(s.authed().await);
     // Startup holds two of cf4's sixteen blocks; fourteen streams of one different variable
     // each (so no two share a block), at 1 Hz to keep the air quiet, take the rest.
@@ -619,7 +472,7 @@ async fn the_log_budget_runs_out_cleanly_and_comes_back() {
         "stateEstimate.qw",
     ];
     let req = |v: &str| pb::SubscribeLogRequest {
-        target: names(&["cf4"]),
+        target: Some(target(&["cf4"])),
         variables: vec![v.to_owned()],
         rate_hz: 1,
     };
@@ -637,7 +490,7 @@ async fn the_log_budget_runs_out_cleanly_and_comes_back() {
     assert!(shared.values.contains_key("pm.vbat"));
     // Other Crazyflies have their own budget.
     let other = pb::SubscribeLogRequest {
-        target: names(&["cf1"]),
+        target: Some(target(&["cf1"])),
         ..req("motor.m1")
     };
     drop(c.subscribe_log(other).await.unwrap());
@@ -676,16 +529,13 @@ async fn read_for<T>(
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_slow_log_consumer_loses_the_oldest_while_a_fast_one_keeps_up() {
-    let _air = AIR.lock().await;
+    let _serial = serial().await;
     // A server of its own: 100 Hz on four Crazyflies is more than this simulated air
-    // carries in real time (see `Server::sim4`), and the backlog it leaves in the vehicles' TX
-    // queues must not reach the other tests.
-    let s = Server::start(Server::sim4(), radiod::daemon::DaemonOptions::default());
-    s.wait_ready(Duration::from_secs(60));
+    // carries in real time (see `slow_log_blocks`), and the backlog it leaves in the vehicles'
+    // TX queues must not reach the other tests.
+    let s = start_own(options());
     let req = pb::SubscribeLogRequest {
-        target: Some(pb::Target {
-            selector: Some(pb::target::Selector::All(true)),
-        }),
+        target: Some(all()),
         variables: vec!["stateEstimate.x".into(), "stateEstimate.y".into()],
         rate_hz: 100,
     };
@@ -696,7 +546,7 @@ async fn a_slow_log_consumer_loses_the_oldest_while_a_fast_one_keeps_up() {
         .await
         .unwrap()
         .into_inner();
-    let mut slow = pb::log_client::LogClient::new(s.authed_small_window().await)
+    let mut slow = pb::log_client::LogClient::new(s.authed_tuned(small_windows).await)
         .subscribe_log(req)
         .await
         .unwrap()
@@ -704,7 +554,7 @@ async fn a_slow_log_consumer_loses_the_oldest_while_a_fast_one_keeps_up() {
     // The slow client reads nothing for a while; the fast one reads everything meanwhile.
     let (fast_n, fast_dropped) = read_for(&mut fast, Duration::from_secs(6), |m| m.dropped).await;
     let (slow_n, slow_dropped) = read_for(&mut slow, Duration::from_secs(3), |m| m.dropped).await;
-    let world = radiod::sim_fleet::world::lock(s.daemon.sim_world().unwrap()).stats();
+    let world = radiod::sim_fleet::world::lock(s.daemon().sim_world().unwrap()).stats();
     eprintln!(
         "fast {fast_n} (dropped {fast_dropped}), slow {slow_n} (dropped {slow_dropped}); {world:?}"
     );
@@ -717,8 +567,8 @@ async fn a_slow_log_consumer_loses_the_oldest_while_a_fast_one_keeps_up() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
-    let s = Server::shared();
-    let _air = AIR.lock().await;
+    let s = server();
+    let _serial = serial().await;
     let mut c = pb::telemetry_client::TelemetryClient::new(s.authed().await);
     let batch = first(
         c.stream_state(pb::StreamStateRequest {
@@ -734,7 +584,7 @@ async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
     // Poses and estimates arrive shortly after startup; wait for a complete batch.
     let mut st = c
         .stream_state(pb::StreamStateRequest {
-            target: names(&["cf2"]),
+            target: Some(target(&["cf2"])),
             rate_hz: 20,
         })
         .await
@@ -776,13 +626,19 @@ async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
         ),
         (
             pb::StreamStateRequest {
-                target: names(&["cf7"]),
+                target: Some(target(&["cf7"])),
                 rate_hz: 10,
             },
             Code::NotFound,
         ),
     ] {
-        assert_eq!(code(first(c.stream_state(r).await).await), want);
+        assert_eq!(
+            code(
+                first(c.stream_state(r).await).await,
+                "a bad state stream request"
+            ),
+            want
+        );
     }
     let mut anon = pb::telemetry_client::TelemetryClient::new(s.channel().await);
     assert_eq!(
@@ -794,7 +650,8 @@ async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
                 })
                 .await
             )
-            .await
+            .await,
+            "without the token"
         ),
         Code::Unauthenticated
     );
@@ -809,7 +666,7 @@ async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
         .await
         .unwrap()
         .into_inner();
-    let mut slow = pb::telemetry_client::TelemetryClient::new(s.authed_small_window().await)
+    let mut slow = pb::telemetry_client::TelemetryClient::new(s.authed_tuned(small_windows).await)
         .stream_state(req)
         .await
         .unwrap()
@@ -824,13 +681,13 @@ async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn console_lines_with_backlog_and_errors() {
-    let s = Server::shared();
-    let _air = AIR.lock().await;
+    let s = server();
+    let _serial = serial().await;
     let mut c = pb::console_client::ConsoleClient::new(s.authed().await);
     // The simulated firmware prints a banner when it boots; the backlog has kept it.
     let mut st = c
         .stream_console(pb::StreamConsoleRequest {
-            target: names(&["cf1"]),
+            target: Some(target(&["cf1"])),
             backlog_lines: 1000,
         })
         .await
@@ -861,13 +718,19 @@ async fn console_lines_with_backlog_and_errors() {
         ),
         (
             pb::StreamConsoleRequest {
-                target: names(&["cf5"]),
+                target: Some(target(&["cf5"])),
                 backlog_lines: 0,
             },
             Code::NotFound,
         ),
     ] {
-        assert_eq!(code(first(c.stream_console(r).await).await), want);
+        assert_eq!(
+            code(
+                first(c.stream_console(r).await).await,
+                "a bad console stream request"
+            ),
+            want
+        );
     }
     let mut anon = pb::console_client::ConsoleClient::new(s.channel().await);
     assert_eq!(
@@ -879,7 +742,8 @@ async fn console_lines_with_backlog_and_errors() {
                 })
                 .await
             )
-            .await
+            .await,
+            "without the token"
         ),
         Code::Unauthenticated
     );
@@ -887,11 +751,14 @@ async fn console_lines_with_backlog_and_errors() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn recording_start_mark_stop_and_the_file_reads_back() {
-    let s = Server::shared();
-    let _air = AIR.lock().await;
+    let s = server();
+    let _serial = serial().await;
     let mut c = pb::recording_client::RecordingClient::new(s.authed().await);
     assert_eq!(
-        code(c.stop_recording(pb::StopRecordingRequest {}).await),
+        code(
+            c.stop_recording(pb::StopRecordingRequest {}).await,
+            "a stop with no recording"
+        ),
         Code::FailedPrecondition
     );
     let mark = |label: &str| pb::AddMarkRequest {
@@ -899,7 +766,7 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
         note: String::new(),
     };
     assert_eq!(
-        code(c.add_mark(mark("early")).await),
+        code(c.add_mark(mark("early")).await, "a mark with no recording"),
         Code::FailedPrecondition
     );
     let none = c
@@ -915,7 +782,7 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
                 metadata: Default::default(),
             })
             .await;
-        assert_eq!(code(r), Code::InvalidArgument, "{bad}");
+        assert_eq!(code(r, bad), Code::InvalidArgument, "{bad}");
     }
     for bad in [
         std::collections::HashMap::from([(String::new(), "v".to_owned())]),
@@ -927,7 +794,7 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
                 metadata: bad,
             })
             .await;
-        assert_eq!(code(r), Code::InvalidArgument);
+        assert_eq!(code(r, "bad metadata"), Code::InvalidArgument);
     }
     let started = c
         .start_recording(pb::StartRecordingRequest {
@@ -950,13 +817,17 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
                 path: String::new(),
                 metadata: Default::default(),
             })
-            .await
+            .await,
+            "a second recording"
         ),
         Code::FailedPrecondition
     );
-    assert_eq!(code(c.add_mark(mark("")).await), Code::InvalidArgument);
     assert_eq!(
-        code(c.add_mark(mark(&"x".repeat(257))).await),
+        code(c.add_mark(mark("")).await, "an empty label"),
+        Code::InvalidArgument
+    );
+    assert_eq!(
+        code(c.add_mark(mark(&"x".repeat(257))).await, "a 257-byte label"),
         Code::InvalidArgument
     );
     tokio::time::sleep(Duration::from_millis(600)).await;
@@ -1008,12 +879,13 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
                 path: "runs/first.mcap".into(),
                 metadata: Default::default(),
             })
-            .await
+            .await,
+            "the same file again"
         ),
         Code::AlreadyExists
     );
 
-    let bytes = std::fs::read(s.dir.join("rec/runs/first.mcap")).unwrap();
+    let bytes = std::fs::read(s.dir.path().join("rec/runs/first.mcap")).unwrap();
     let mut topics = BTreeSet::new();
     let mut marks = Vec::new();
     for m in mcap::MessageStream::new(&bytes).unwrap() {
@@ -1045,7 +917,7 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
     assert_eq!(metadata["experiment"]["operator"], "ada");
     assert_eq!(metadata["experiment"]["description"], "z step, gains 2/0.5");
     assert_eq!(metadata["radiod"]["version"], env!("CARGO_PKG_VERSION"));
-    assert!(!s.dir.join("rec/runs/bad-metadata.mcap").exists());
+    assert!(!s.dir.path().join("rec/runs/bad-metadata.mcap").exists());
     assert!(
         String::from_utf8_lossy(&marks[0]).contains("wind on: fan at 3"),
         "{marks:?}"
@@ -1053,7 +925,10 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
 
     let mut anon = pb::recording_client::RecordingClient::new(s.channel().await);
     assert_eq!(
-        code(anon.get_recording(pb::GetRecordingRequest {}).await),
+        code(
+            anon.get_recording(pb::GetRecordingRequest {}).await,
+            "without the token"
+        ),
         Code::Unauthenticated
     );
 }

@@ -8,6 +8,10 @@
 //! server once, on a background multi-thread runtime that lives as long as the test binary;
 //! each test connects its own channel from its own runtime.
 //!
+//! A test that needs a server of its own (another simulated world, or load that must not reach
+//! the shared one) starts it with [`start`] on its own runtime, or with [`start_own`] on a
+//! runtime thread of its own, and stops it.
+//!
 //! Tests that share a server must not step on each other: give each test its own Crazyflie
 //! (by name) and never target `all` with a state-changing call there.
 #![allow(dead_code, unreachable_pub)]
@@ -37,6 +41,9 @@ pub struct ServerOptions {
     pub tls: bool,
     /// Start recording at startup.
     pub record: bool,
+    /// Wait (up to 30 s) until every Crazyflie is Ready, and for their first poses, before
+    /// returning; off for a fleet that is not meant to connect.
+    pub ready: bool,
     /// Edit the config before the daemon starts (groups, geofence, …).
     pub configure: fn(&mut Config),
     /// Edit the daemon's options (the simulated world: UWB, seed, …).
@@ -50,6 +57,7 @@ impl Default for ServerOptions {
             token: None,
             tls: false,
             record: false,
+            ready: true,
             configure: |_| {},
             daemon: |_| {},
         }
@@ -87,11 +95,13 @@ pub async fn start(options: ServerOptions) -> TestServer {
     let daemon = Daemon::start(config, daemon_options, shutdown.clone())
         .await
         .expect("daemon starts");
-    let states = daemon.wait_started(Duration::from_secs(30)).await;
-    assert!(
-        states.values().all(|s| *s == SessionState::Ready),
-        "every simulated Crazyflie is ready: {states:?}"
-    );
+    if options.ready {
+        let states = daemon.wait_started(Duration::from_secs(30)).await;
+        assert!(
+            states.values().all(|s| *s == SessionState::Ready),
+            "every simulated Crazyflie is ready: {states:?}"
+        );
+    }
     let api = Api::new(Arc::new(daemon));
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
@@ -117,9 +127,20 @@ pub async fn start(options: ServerOptions) -> TestServer {
         shutdown,
         dir: Arc::new(dir),
     };
-    // Poses arrive at 100 Hz; give every session a fresh one before the first takeoff.
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    if options.ready {
+        // Poses arrive at 100 Hz; give every session a fresh one before the first takeoff.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
     server
+}
+
+/// The runtime a server of [`shared`] or [`start_own`] runs on: real time, two workers.
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("runtime")
 }
 
 /// One server per test binary, started on first use with `options` (later calls' options
@@ -129,11 +150,7 @@ pub fn shared(options: fn() -> ServerOptions) -> &'static TestServer {
     let (_, s) = SERVER.get_or_init(|| {
         // Built on a thread of its own: a test's runtime cannot block on another runtime.
         std::thread::spawn(move || {
-            let rt = tokio::runtime::Builder::new_multi_thread()
-                .worker_threads(2)
-                .enable_all()
-                .build()
-                .expect("runtime");
+            let rt = runtime();
             let opts = options();
             let server = rt.block_on(start(opts));
             (rt, server)
@@ -142,6 +159,66 @@ pub fn shared(options: fn() -> ServerOptions) -> &'static TestServer {
         .expect("server thread")
     });
     s
+}
+
+/// A server of a test's own on a runtime thread of its own, as [`shared`] runs one: the
+/// test's runtime does none of its work, and [`OwnServer::stop`] ends that runtime, and with
+/// it every task of the daemon, before it returns. Derefs to its [`TestServer`].
+#[derive(Debug)]
+pub struct OwnServer {
+    server: TestServer,
+    thread: std::thread::JoinHandle<()>,
+}
+
+/// Start a server with `options` on a runtime thread of its own (see [`OwnServer`]); blocks
+/// until [`start`] has returned there.
+pub fn start_own(options: ServerOptions) -> OwnServer {
+    let (tx, rx) = std::sync::mpsc::channel();
+    let thread = std::thread::Builder::new()
+        .name("radiod-test-server".into())
+        .spawn(move || {
+            runtime().block_on(async move {
+                let server = start(options).await;
+                let shutdown = server.shutdown.clone();
+                tx.send(server).expect("send the server");
+                shutdown.cancelled().await;
+            });
+        })
+        .expect("server thread");
+    let server = rx
+        .recv()
+        .expect("the server did not start (see its panic above)");
+    OwnServer { server, thread }
+}
+
+impl std::ops::Deref for OwnServer {
+    type Target = TestServer;
+
+    fn deref(&self) -> &TestServer {
+        &self.server
+    }
+}
+
+impl OwnServer {
+    /// Stop the daemon and the server, and wait until their runtime has ended.
+    pub fn stop(self) {
+        self.server.stop();
+        self.thread.join().expect("server thread");
+    }
+}
+
+/// The config tweak for a real-time fleet whose air must stay quiet: every log block at
+/// 10 Hz at most (so `Config::sim(4)`'s 50 Hz `state` block runs at 10 Hz). In real time, a
+/// debug build on a busy machine polls each simulated Crazyflie only about 35 times a second
+/// (the simulated radio's timing rounds up to tokio's millisecond timer), so 52 Hz of startup
+/// log data would fill the vehicles' 200-packet TX queues within seconds, after which they
+/// drop request replies and every request times out.
+pub fn slow_log_blocks(config: &mut Config) {
+    for cf in &mut config.crazyflies {
+        for b in &mut cf.log {
+            b.period_ms = b.period_ms.max(100);
+        }
+    }
 }
 
 /// Held by a test that must not share the machine's radios and CPU with the other tests of its
