@@ -148,11 +148,19 @@ def test_emergency_stop_from_a_second_client(fleet: Fleet, radiod: RadiodProcess
         fleet.wait_state("cf4", "emergency", timeout=10, fail=())
 
 
-def test_a_named_recording_keeps_the_experiments_metadata(
-    fleet: Fleet, radiod: RadiodProcess
-) -> None:
+def test_a_named_recording_keeps_the_experiments_metadata(radiod: RadiodProcess) -> None:
     from mcap.reader import make_reader
 
+    # Not the `fleet` fixture: recording needs no Crazyflie ready (cf4 is stopped by now).
+    with Fleet.connect(radiod.addr) as fleet:
+        _record_with_metadata(fleet)
+    with open(radiod.recording_dir / "meta" / "run.mcap", "rb") as f:
+        records = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    assert records["experiment"] == {"operator": "ada", "description": "square, 4 CFs"}
+    assert "version" in records["radiod"]
+
+
+def _record_with_metadata(fleet: Fleet) -> None:
     if (cur := fleet.recording()) is not None and cur.active:
         fleet.stop_recording()
     try:
@@ -168,7 +176,3 @@ def test_a_named_recording_keeps_the_experiments_metadata(
         fleet.stop_recording()
     finally:
         fleet.start_recording()  # as radiod --sim left it: recording
-    with open(radiod.recording_dir / "meta" / "run.mcap", "rb") as f:
-        records = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-    assert records["experiment"] == {"operator": "ada", "description": "square, 4 CFs"}
-    assert "version" in records["radiod"]
