@@ -657,7 +657,8 @@ pub struct NetworkConfig {
     /// `topology = "grid"`: agents per row (row-major over ascending agents).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub columns: Option<usize>,
-    /// `topology = "knn"`: neighbours per agent, by distance at startup.
+    /// `topology = "knn"`: neighbours per agent, by the distance between the agents' first
+    /// poses (radiod waits up to 30 s for them; until then the network has no edges).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub k: Option<usize>,
     /// `topology = "star"`: the hub agent (default: the lowest agent number).

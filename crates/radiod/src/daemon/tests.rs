@@ -1,5 +1,6 @@
 //! The whole daemon over the simulated fleet, in virtual time.
 
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::Duration;
 
 use super::*;
@@ -192,4 +193,51 @@ fn a_radios_power_and_retries_reach_its_dongle() {
         o.inline_mode,
         crate::radio::OpenConfig::default().inline_mode
     );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_knn_network_is_built_from_the_agents_first_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = config(4, dir.path());
+    c.network.topology = Some(crate::config::Topology::Knn);
+    c.network.k = Some(1);
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .expect("knn needs no positions at startup");
+    d.wait_started(Duration::from_secs(30)).await;
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let g = d.network().graph().await.unwrap();
+    // The nearest neighbour of each agent by its true position, both ways.
+    let mut truths = BTreeMap::new();
+    for (name, _) in d.fleet().sessions() {
+        let cf = d.fleet().crazyflie_config(&name).unwrap();
+        let v = usize::try_from(match cf.uri {
+            crtp::uri::Uri::Sim(k) => k - 1,
+            _ => unreachable!(),
+        })
+        .unwrap();
+        truths.insert(cf.agent.unwrap(), truth(&d, v));
+    }
+    // Ties (the vehicles start on a grid) may fall either way with mocap noise: each agent
+    // has an edge to one of its nearest, within a centimetre, and every edge goes both ways.
+    let got: BTreeSet<[u8; 2]> = g.edges.iter().map(|e| [e.src, e.dst]).collect();
+    let dist = |a: u8, b: u8| {
+        let (p, q) = (truths[&a], truths[&b]);
+        ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+    };
+    for &a in truths.keys() {
+        let nearest = truths
+            .keys()
+            .filter(|&&b| b != a)
+            .map(|&b| dist(a, b))
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            got.iter()
+                .any(|&[s, t]| s == a && dist(a, t) < nearest + 0.01),
+            "agent {a} has no edge to a nearest neighbour: {got:?}"
+        );
+    }
+    assert!(got.iter().all(|&[s, t]| got.contains(&[t, s])), "{got:?}");
+    assert!(got.len() <= 2 * truths.len(), "{got:?}");
+    d.stop().await;
 }

@@ -11,18 +11,27 @@
 //! one estimate fewer. The recording pump likewise skips what it lagged behind.
 
 use std::collections::BTreeMap;
+use std::time::Duration;
 
 use tokio::sync::broadcast::error::RecvError;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 use super::{AgentRoute, Network, NetworkError, NetworkHandle, NetworkOptions};
-use crate::config::Config;
+use crate::config::{Config, Topology};
 use crate::daemon::Recording;
 use crate::fleet::{CfEvent, Fleet, SessionHandle};
 
+/// How long `topology = "knn"` waits at startup for every agent's first pose.
+pub const KNN_PLACEMENT_WAIT: Duration = Duration::from_secs(30);
+
 /// Starts the network over `fleet`'s sessions with `config`'s `[network]`, and the pumps.
-/// `positions_m` (by agent) is needed only for `topology = "knn"`.
+///
+/// `topology = "knn"` needs the agents' positions. Given `positions_m` (by agent), the graph
+/// is built from them at once. Without, the network starts with no edges and a task builds the
+/// graph from the sessions' first poses: once every agent has one, or after
+/// [`KNN_PLACEMENT_WAIT`] over the agents that have one (a warning names the others). Until
+/// then computation packets are counted as having no route.
 pub fn start(
     config: &Config,
     fleet: &Fleet,
@@ -38,21 +47,87 @@ pub fn start(
             sessions.push((agent, h));
         }
     }
+    let knn = config.network.topology == Some(Topology::Knn);
+    let unplaced = BTreeMap::new();
     let (net, join) = Network::spawn_from_config(
         config,
         NetworkOptions::default(),
         routes,
-        positions_m,
+        positions_m.or(knn.then_some(&unplaced)),
         None,
         shutdown.child_token(),
     )?;
     let mut tasks = vec![join];
+    if knn && positions_m.is_none() {
+        tasks.push(tokio::spawn(place_knn(
+            net.clone(),
+            config.clone(),
+            sessions.clone(),
+            KNN_PLACEMENT_WAIT,
+            shutdown.child_token(),
+        )));
+    }
     for (agent, h) in &sessions {
         tasks.push(attach(&net, *agent, h, shutdown));
     }
     tasks.push(record(&net, recording.clone(), shutdown.child_token()));
     tracing::info!(agents = sessions.len(), "computation network started");
     Ok((net, tasks))
+}
+
+/// The first pose of each agent, until all have one or `wait` has passed: then the `knn` graph
+/// over those placed (NED metres; distances do not depend on the frame).
+async fn place_knn(
+    net: NetworkHandle,
+    config: Config,
+    sessions: Vec<(u8, SessionHandle)>,
+    wait: Duration,
+    shutdown: CancellationToken,
+) {
+    let deadline = tokio::time::Instant::now() + wait;
+    let mut placed: BTreeMap<u8, [f64; 3]> = BTreeMap::new();
+    loop {
+        for (agent, h) in &sessions {
+            if let Some(p) = h.status().borrow().pose {
+                placed
+                    .entry(*agent)
+                    .or_insert([p.x, p.y, p.z].map(f64::from));
+            }
+        }
+        if placed.len() == sessions.len() || tokio::time::Instant::now() >= deadline {
+            break;
+        }
+        tokio::select! {
+            () = shutdown.cancelled() => return,
+            () = tokio::time::sleep(Duration::from_millis(50)) => {}
+        }
+    }
+    let missing: Vec<u8> = sessions
+        .iter()
+        .map(|(a, _)| *a)
+        .filter(|a| !placed.contains_key(a))
+        .collect();
+    if !missing.is_empty() {
+        tracing::warn!(
+            ?missing,
+            "knn topology: no pose for these agents after {wait:?}; they get no edges"
+        );
+    }
+    let spec = match super::graph_from_config(&config, Some(&placed)) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::warn!(%e, "knn topology: cannot build the graph");
+            return;
+        }
+    };
+    match net.set_graph(spec).await {
+        Ok(g) => tracing::info!(
+            edges = g.edges.len(),
+            placed = placed.len(),
+            "knn topology built from the agents' first poses"
+        ),
+        Err(e) => tracing::warn!(%e, "knn topology: the router refused the graph"),
+    }
 }
 
 /// Where a session's Crazyflie is reached.
