@@ -231,7 +231,9 @@ async fn a_slow_fleet_watcher_loses_the_oldest_events_and_is_told() {
         .unwrap();
     assert_eq!(r.into_inner().cfs.len(), 5);
     // The slow reader gets events stamped with a growing drop count, or (its buffer never
-    // filled) none dropped: what it must never see is a drop count that goes down.
+    // filled: the fleet emits few events) none dropped: what it must never see is a drop count
+    // that goes down. That the newest events are the ones kept, and the count exact, is
+    // `server::fleet::tests::a_watcher_that_does_not_read_keeps_the_newest_events`.
     let mut last = 0;
     for _ in 0..20 {
         match tokio::time::timeout(Duration::from_millis(500), slow.message()).await {
