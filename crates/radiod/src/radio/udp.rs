@@ -41,15 +41,26 @@
 //! pick packed items by address bytes that this air's synthetic addresses do not match.
 //! ([`SimAir::broadcast`] is implemented all the same: one datagram per vehicle on the channel.)
 //!
+//! # Adding and removing links while the radio runs
+//! The link table is shared: [`UdpAir::handle`] gives a cloneable [`UdpAirHandle`] that adds
+//! ([`UdpAirHandle::add`]) and removes ([`UdpAirHandle::remove`]) links while the air is
+//! inside a [`SimRadio`](super::sim::SimRadio) that a scheduler task drives. The table holds
+//! at most [`UdpAirConfig::max_links`] links (at most [`MAX_UDP_CRAZYFLIES`]); a new link takes
+//! the lowest free synthetic target, so a removed link's target is reused.
+//!
 //! # Invariants
 //! - Nothing here blocks: the sockets are non-blocking and each call reads at most
 //!   [`UdpAirConfig::queue_capacity`] + [`MAX_DRAIN_EXTRA`] datagrams per socket.
+//! - The link table's lock is held only for table updates and non-blocking socket calls;
+//!   name lookups and socket setup happen outside it ([`UdpAirHandle::add`] resolves the host
+//!   with tokio's resolver, off the runtime's worker threads).
 //! - No panics on any datagram: oversize or empty ones are counted and dropped.
 //! - Only this module's sockets: the scheduler and sessions stay transport-agnostic.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::io::ErrorKind;
 use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Duration;
 
 use crtp::safelink::Frame;
@@ -88,6 +99,8 @@ pub struct UdpAirConfig {
     pub silence_timeout: Duration,
     /// Forward a null poll (a liveness probe) when nothing went to the vehicle for this long.
     pub probe_interval: Duration,
+    /// Most links at once; more is [`UdpAirError::Full`]. Capped at [`MAX_UDP_CRAZYFLIES`].
+    pub max_links: usize,
 }
 
 impl Default for UdpAirConfig {
@@ -96,6 +109,7 @@ impl Default for UdpAirConfig {
             queue_capacity: 200,
             silence_timeout: Duration::from_millis(500),
             probe_interval: Duration::from_millis(100),
+            max_links: MAX_UDP_CRAZYFLIES,
         }
     }
 }
@@ -103,24 +117,29 @@ impl Default for UdpAirConfig {
 /// Why a link could not be set up.
 #[derive(Debug, thiserror::Error)]
 pub enum UdpAirError {
+    /// The host name could not be looked up.
     #[error("{uri}: cannot resolve the host: {source}")]
     Resolve {
         uri: String,
         #[source]
         source: std::io::Error,
     },
+    /// The lookup succeeded but gave no address.
     #[error("{uri}: the host resolves to no address")]
     NoAddress { uri: String },
+    /// The socket could not be bound or connected (an unreachable network, no IPv6, …).
     #[error("{uri}: socket: {source}")]
     Socket {
         uri: String,
         #[source]
         source: std::io::Error,
     },
+    /// A link to this URI exists already.
     #[error("{uri} is already on this air")]
     Duplicate { uri: String },
-    #[error("at most {MAX_UDP_CRAZYFLIES} udp:// Crazyflies")]
-    Full,
+    /// The table holds [`UdpAirConfig::max_links`] links already.
+    #[error("at most {max} udp:// Crazyflies")]
+    Full { max: usize },
 }
 
 /// Counters of one link.
@@ -274,18 +293,156 @@ impl UdpLink {
     }
 }
 
+/// The link table, by synthetic address.
+type Links = BTreeMap<Address, UdpLink>;
+
+/// The table, whoever held the lock last: a panic elsewhere leaves it consistent (every
+/// update is a single insert or remove).
+fn lock(links: &Mutex<Links>) -> MutexGuard<'_, Links> {
+    links.lock().unwrap_or_else(PoisonError::into_inner)
+}
+
+fn uri_name(uri: &UdpUri) -> String {
+    format!("udp://{}:{}", uri.host(), uri.port())
+}
+
+/// A socket to `peer`, non-blocking (no table involved).
+fn open_socket(name: &str, peer: SocketAddr) -> Result<UdpSocket, UdpAirError> {
+    let local: SocketAddr = if peer.is_ipv4() {
+        (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
+    } else {
+        (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
+    };
+    let sock_err = |source| UdpAirError::Socket {
+        uri: name.to_owned(),
+        source,
+    };
+    let socket = UdpSocket::bind(local).map_err(sock_err)?;
+    socket.connect(peer).map_err(sock_err)?;
+    socket.set_nonblocking(true).map_err(sock_err)?;
+    Ok(socket)
+}
+
+/// Open a socket to `peer` and put the link in the table under the lowest free target.
+fn insert_link(
+    links: &Mutex<Links>,
+    max_links: usize,
+    uri: &UdpUri,
+    peer: SocketAddr,
+) -> Result<Target, UdpAirError> {
+    let name = uri_name(uri);
+    let max = max_links.min(MAX_UDP_CRAZYFLIES);
+    // Cheap checks first, so a refused add opens no socket; repeated under the lock below.
+    let check = |table: &Links| -> Result<Target, UdpAirError> {
+        if table.values().any(|l| &l.uri == uri) {
+            return Err(UdpAirError::Duplicate { uri: name.clone() });
+        }
+        (0..max)
+            .filter_map(UdpAir::target_for)
+            .find(|t| !table.contains_key(&t.address))
+            .ok_or(UdpAirError::Full { max })
+    };
+    check(&lock(links))?;
+    let socket = open_socket(&name, peer)?;
+    let mut table = lock(links);
+    let target = check(&table)?;
+    table.insert(
+        target.address,
+        UdpLink {
+            uri: uri.clone(),
+            peer,
+            socket,
+            target,
+            queue: VecDeque::new(),
+            last_heard: None,
+            last_sent: None,
+            safelink: false,
+            up: true,
+            down: true,
+            last_ack: Frame::new(),
+            stats: UdpLinkStats::default(),
+        },
+    );
+    Ok(target)
+}
+
 /// Crazyflies over UDP, as a simulated radio's air. See the module docs.
 #[derive(Debug)]
 pub struct UdpAir {
     config: UdpAirConfig,
-    links: BTreeMap<Address, UdpLink>,
+    links: Arc<Mutex<Links>>,
+}
+
+/// Adds and removes the links of a [`UdpAir`] while it runs (module docs). Cheap to clone;
+/// every clone shares the one table.
+#[derive(Debug, Clone)]
+pub struct UdpAirHandle {
+    max_links: usize,
+    links: Arc<Mutex<Links>>,
+}
+
+impl UdpAirHandle {
+    /// Resolve `uri`'s host (with tokio's resolver: the runtime is not blocked), open a socket
+    /// to it and give it the lowest free synthetic target, which is returned. The scheduler
+    /// reaches the vehicle by that target from now on.
+    pub async fn add(&self, uri: &UdpUri) -> Result<Target, UdpAirError> {
+        let name = uri_name(uri);
+        if lock(&self.links).values().any(|l| &l.uri == uri) {
+            return Err(UdpAirError::Duplicate { uri: name });
+        }
+        let peer = tokio::net::lookup_host((uri.host(), uri.port()))
+            .await
+            .map_err(|source| UdpAirError::Resolve {
+                uri: name.clone(),
+                source,
+            })?
+            .next()
+            .ok_or(UdpAirError::NoAddress { uri: name })?;
+        insert_link(&self.links, self.max_links, uri, peer)
+    }
+
+    /// Take `uri`'s link off the air (its socket closes) and return the target it had, which
+    /// the next [`UdpAirHandle::add`] may reuse. `None`: no such link.
+    pub fn remove(&self, uri: &UdpUri) -> Option<Target> {
+        let mut table = lock(&self.links);
+        let address = table
+            .iter()
+            .find_map(|(a, l)| (&l.uri == uri).then_some(*a))?;
+        table.remove(&address).map(|l| l.target)
+    }
+
+    /// The target of `uri`'s link, if it has one.
+    pub fn target_of(&self, uri: &UdpUri) -> Option<Target> {
+        lock(&self.links)
+            .values()
+            .find_map(|l| (&l.uri == uri).then_some(l.target))
+    }
+
+    /// How many links the air has.
+    pub fn len(&self) -> usize {
+        lock(&self.links).len()
+    }
+
+    /// Whether the air has no link.
+    pub fn is_empty(&self) -> bool {
+        lock(&self.links).is_empty()
+    }
 }
 
 impl UdpAir {
+    /// An air without links; add them with [`UdpAir::add`] or through [`UdpAir::handle`].
     pub fn new(config: UdpAirConfig) -> UdpAir {
         UdpAir {
             config,
-            links: BTreeMap::new(),
+            links: Arc::new(Mutex::new(BTreeMap::new())),
+        }
+    }
+
+    /// A handle that adds and removes links of this air, also once it is inside a radio.
+    pub fn handle(&self) -> UdpAirHandle {
+        UdpAirHandle {
+            max_links: self.config.max_links,
+            links: Arc::clone(&self.links),
         }
     }
 
@@ -319,14 +476,14 @@ impl UdpAir {
         })
     }
 
-    /// Open a socket to `uri` and give it the next synthetic target, which is returned.
-    /// Resolves the host once, here (a name lookup may block briefly).
+    /// Open a socket to `uri` and give it the lowest free synthetic target, which is
+    /// returned. Resolves the host once, here, synchronously (a name lookup may block
+    /// briefly: use [`UdpAirHandle::add`] on a runtime).
     pub fn add(&mut self, uri: &UdpUri) -> Result<Target, UdpAirError> {
-        let name = format!("udp://{}:{}", uri.host(), uri.port());
-        if self.links.values().any(|l| &l.uri == uri) {
+        let name = uri_name(uri);
+        if lock(&self.links).values().any(|l| &l.uri == uri) {
             return Err(UdpAirError::Duplicate { uri: name });
         }
-        let target = UdpAir::target_for(self.links.len()).ok_or(UdpAirError::Full)?;
         let peer = (uri.host(), uri.port())
             .to_socket_addrs()
             .map_err(|source| UdpAirError::Resolve {
@@ -334,55 +491,28 @@ impl UdpAir {
                 source,
             })?
             .next()
-            .ok_or_else(|| UdpAirError::NoAddress { uri: name.clone() })?;
-        let local: SocketAddr = if peer.is_ipv4() {
-            (std::net::Ipv4Addr::UNSPECIFIED, 0).into()
-        } else {
-            (std::net::Ipv6Addr::UNSPECIFIED, 0).into()
-        };
-        let sock_err = |source| UdpAirError::Socket {
-            uri: name.clone(),
-            source,
-        };
-        let socket = UdpSocket::bind(local).map_err(sock_err)?;
-        socket.connect(peer).map_err(sock_err)?;
-        socket.set_nonblocking(true).map_err(sock_err)?;
-        self.links.insert(
-            target.address,
-            UdpLink {
-                uri: uri.clone(),
-                peer,
-                socket,
-                target,
-                queue: VecDeque::new(),
-                last_heard: None,
-                last_sent: None,
-                safelink: false,
-                up: true,
-                down: true,
-                last_ack: Frame::new(),
-                stats: UdpLinkStats::default(),
-            },
-        );
-        Ok(target)
+            .ok_or(UdpAirError::NoAddress { uri: name })?;
+        insert_link(&self.links, self.config.max_links, uri, peer)
     }
 
     /// Counters of the link at `address`.
     pub fn stats(&self, address: Address) -> Option<UdpLinkStats> {
-        self.links.get(&address).map(|l| l.stats)
+        lock(&self.links).get(&address).map(|l| l.stats)
     }
 
     /// Where the link at `address` sends its datagrams.
     pub fn peer(&self, address: Address) -> Option<SocketAddr> {
-        self.links.get(&address).map(|l| l.peer)
+        lock(&self.links).get(&address).map(|l| l.peer)
     }
 
+    /// How many links the air has.
     pub fn len(&self) -> usize {
-        self.links.len()
+        lock(&self.links).len()
     }
 
+    /// Whether the air has no link.
     pub fn is_empty(&self) -> bool {
-        self.links.is_empty()
+        lock(&self.links).is_empty()
     }
 }
 
@@ -396,7 +526,8 @@ impl SimAir for UdpAir {
         bytes: &[u8],
     ) -> Option<Frame> {
         let cfg = self.config;
-        let link = self.links.get_mut(&address)?;
+        let mut table = lock(&self.links);
+        let link = table.get_mut(&address)?;
         if link.target.channel != channel || link.target.rate != rate {
             return None;
         }
@@ -428,7 +559,7 @@ impl SimAir for UdpAir {
         if let Some(b) = f.first_mut() {
             *b &= NOT_LINK_BITS;
         }
-        for (a, link) in self.links.iter_mut() {
+        for (a, link) in lock(&self.links).iter_mut() {
             if link.target.channel == channel && link.target.rate == rate && reaches(*a) {
                 link.send(now, &f);
             }
@@ -469,7 +600,10 @@ mod tests {
         for _ in 0..200 {
             let before = air.stats(t.address).unwrap().received;
             let cap = air.config.queue_capacity;
-            air.links.get_mut(&t.address).unwrap().drain(ms(0), cap);
+            lock(&air.links)
+                .get_mut(&t.address)
+                .unwrap()
+                .drain(ms(0), cap);
             if air.stats(t.address).unwrap().received > before {
                 return;
             }
@@ -571,6 +705,109 @@ mod tests {
         up(&mut air, t, ms(100), &[0xFF]);
         assert_eq!(air.stats(t.address).unwrap().probes, 2);
         assert_eq!(recv(&peer).0, vec![0xFF]);
+    }
+
+    fn local(port: u16) -> UdpUri {
+        UdpUri::new("127.0.0.1", port).unwrap()
+    }
+
+    #[tokio::test]
+    async fn a_handle_adds_and_removes_links_of_the_running_air() {
+        let mut air = UdpAir::new(UdpAirConfig::default());
+        let h = air.handle();
+        let a = air.add(&local(40001)).unwrap();
+        assert_eq!(Some(a), UdpAir::target_for(0));
+        // The handle shares the table: its links are the air's.
+        let b = h.add(&local(40002)).await.unwrap();
+        assert_eq!(Some(b), UdpAir::target_for(1));
+        assert_eq!((air.len(), h.len()), (2, 2));
+        assert_eq!(h.target_of(&local(40002)), Some(b));
+        assert!(air.peer(b.address).is_some());
+        // Duplicates are refused, through either side.
+        let e = h.add(&local(40001)).await;
+        assert!(matches!(e, Err(UdpAirError::Duplicate { .. })), "{e:?}");
+        let e = air.add(&local(40002));
+        assert!(matches!(e, Err(UdpAirError::Duplicate { .. })), "{e:?}");
+        // Removing frees the URI and the target: the air no longer answers at it, and the next
+        // add takes the lowest free target again.
+        assert_eq!(h.remove(&local(40001)), Some(a));
+        assert_eq!(h.remove(&local(40001)), None);
+        assert_eq!(h.target_of(&local(40001)), None);
+        assert_eq!(up(&mut air, a, ms(0), &[0xFF]), None);
+        assert_eq!(air.stats(a.address), None);
+        assert_eq!(h.add(&local(40003)).await.unwrap(), a);
+        assert_eq!(
+            h.add(&local(40001)).await.unwrap(),
+            UdpAir::target_for(2).unwrap()
+        );
+        assert_eq!(air.len(), 3);
+        assert!(!h.is_empty());
+    }
+
+    #[tokio::test]
+    async fn the_table_is_capped_and_a_bad_host_is_a_typed_error() {
+        let mut air = UdpAir::new(UdpAirConfig {
+            max_links: 2,
+            ..UdpAirConfig::default()
+        });
+        let h = air.handle();
+        air.add(&local(40011)).unwrap();
+        h.add(&local(40012)).await.unwrap();
+        let e = h.add(&local(40013)).await;
+        assert!(matches!(e, Err(UdpAirError::Full { max: 2 })), "{e:?}");
+        let e = air.add(&local(40013)).unwrap_err();
+        assert_eq!(e.to_string(), "at most 2 udp:// Crazyflies");
+        h.remove(&local(40011)).unwrap();
+        h.add(&local(40013)).await.unwrap();
+        // The cap never exceeds what the synthetic addresses allow.
+        let big = UdpAir::new(UdpAirConfig {
+            max_links: 10_000,
+            ..UdpAirConfig::default()
+        });
+        let e = insert_link(
+            &big.links,
+            10_000,
+            &local(1),
+            "127.0.0.1:1".parse().unwrap(),
+        );
+        assert!(e.is_ok());
+        lock(&big.links).clear();
+        for k in 0..MAX_UDP_CRAZYFLIES {
+            let p = u16::try_from(k + 1).unwrap();
+            insert_link(
+                &big.links,
+                10_000,
+                &local(p),
+                "127.0.0.1:1".parse().unwrap(),
+            )
+            .unwrap();
+        }
+        let e = big.handle().add(&local(60000)).await;
+        assert!(
+            matches!(
+                e,
+                Err(UdpAirError::Full {
+                    max: MAX_UDP_CRAZYFLIES
+                })
+            ),
+            "{e:?}"
+        );
+        // A host that does not resolve: an error naming the URI, and no link.
+        let bad = UdpUri::new("no-such-host.invalid", 19850).unwrap();
+        let e = h.add(&bad).await.unwrap_err();
+        assert!(
+            matches!(
+                e,
+                UdpAirError::Resolve { .. } | UdpAirError::NoAddress { .. }
+            ),
+            "{e:?}"
+        );
+        assert!(
+            e.to_string()
+                .starts_with("udp://no-such-host.invalid:19850"),
+            "{e}"
+        );
+        assert_eq!(h.len(), 2);
     }
 
     #[tokio::test]
