@@ -1,6 +1,6 @@
 //! radiod's fleet through the real `cfsim` binary over UDP, in real time: startup, takeoff by
 //! the table-driven routine (table 4.1), hover, go-to and landing, for four Crazyflies on
-//! `examples/cfsim.toml`.
+//! `examples/cfsim.toml`; a lost link; and udp:// Crazyflies added and removed at run time.
 //!
 //! cfsim is a binary of crate `sim`, so Cargo gives this test no `CARGO_BIN_EXE_cfsim`: the
 //! test builds it with the Cargo that builds the test, into the same target directory and
@@ -133,8 +133,8 @@ async fn wait_until(within: Duration, what: &str, mut ok: impl FnMut() -> bool) 
     assert!(r.is_ok(), "{what}: not within {within:?}");
 }
 
-/// The two tests run one at a time: each is a real-time flight against its own cfsim, and
-/// two at once on a small machine slow both simulations down.
+/// The tests run one at a time: each runs in real time against its own cfsim, and two at
+/// once on a small machine slow both simulations down.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
 async fn all_reach(d: &Daemon, want: SessionState, within: Duration) {
@@ -350,5 +350,88 @@ async fn a_cfsim_that_is_not_running_or_stops_is_a_lost_link() {
     drop(cfsim);
     within(Duration::from_secs(10), SessionState::Lost).await;
     assert!(!h.status().borrow().health.link_up);
+    d.stop().await;
+}
+
+/// Until `h` is in state `want`, or fail after `s`.
+async fn reach(h: &SessionHandle, want: SessionState, s: Duration) {
+    let r = tokio::time::timeout(s, h.wait_for(|x| x == want)).await;
+    assert!(
+        r.is_ok(),
+        "{}: not {want:?} within {s:?}: {:?}",
+        h.name(),
+        h.state()
+    );
+}
+
+/// A daemon started without udp:// Crazyflies gets them at run time, as `Fleet.AddCf` adds
+/// them: the first add starts the "udp" scheduler, each added Crazyflie starts up over UDP
+/// and gets truth poses, and a removed one's URI can be added again.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn udp_crazyflies_added_at_run_time_start_up_and_can_be_removed_and_added_again() {
+    let _serial = SERIAL.lock().await;
+    let exe = build_cfsim();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let base = free_base_port(2);
+    let _cfsim = KillOnDrop(
+        Command::new(&exe)
+            .args(["--count", "2", "--no-mocap-feed", "--base-port"])
+            .arg(base.to_string())
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("starting cfsim"),
+    );
+    let mut c = config(base, dir.path());
+    let mut cfs = std::mem::take(&mut c.crazyflies);
+    cfs.truncate(2);
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .expect("daemon starts");
+    assert!(d.schedulers().is_empty(), "no udp:// Crazyflie yet");
+
+    let mut handles = Vec::new();
+    for cf in &cfs {
+        let h = d.add_cf(cf.clone()).await.expect("add_cf");
+        handles.push(h);
+    }
+    assert_eq!(d.schedulers().keys().collect::<Vec<_>>(), vec![UDP_RADIO]);
+    for h in &handles {
+        reach(h, SessionState::Ready, Duration::from_secs(20)).await;
+    }
+    wait_until(Duration::from_secs(5), "truth poses for both", || {
+        handles.iter().all(|h| h.status().borrow().pose.is_some())
+    })
+    .await;
+    let first = pose(&handles[0]);
+    assert!(first[2].abs() < 0.05, "cf1 on the floor: {first:?}");
+    assert!(
+        dist(first, pose(&handles[1])) > 0.3,
+        "two distinct vehicles"
+    );
+
+    // The same URI twice is refused while it is in the fleet.
+    let mut again = cfs[0].clone();
+    again.name = "cf1-again".to_owned();
+    let e = d.add_cf(again).await.expect_err("a duplicate URI");
+    assert!(e.to_string().contains("already in the fleet"), "{e}");
+
+    // Removed, cf1's link is freed: added again, it starts up again over UDP.
+    d.remove_cf("cf1").await.expect("remove_cf");
+    assert!(d.session("cf1").is_err());
+    let h = d.add_cf(cfs[0].clone()).await.expect("add_cf again");
+    reach(&h, SessionState::Ready, Duration::from_secs(20)).await;
+    wait_until(
+        Duration::from_secs(5),
+        "a truth pose after the re-add",
+        || h.status().borrow().pose.is_some(),
+    )
+    .await;
+    assert!(
+        dist(pose(&h), first) < 0.05,
+        "the same vehicle: {:?}",
+        pose(&h)
+    );
+    assert_eq!(handles[1].state(), SessionState::Ready, "cf2 is unaffected");
+    assert_eq!(d.fleet().sessions().len(), 2);
     d.stop().await;
 }

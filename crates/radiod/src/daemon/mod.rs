@@ -32,7 +32,14 @@
 //! the yaw from `stateEstimate.yaw` if the block has it (else 0). A `natnet` or `vrpn` source
 //! reading cfsim's `--natnet`/`--vrpn` streams works too (bodies `cf1`..`cfN`, matched by
 //! `rigid_body`), with the sim's mocap noise and latency. Without any source they have no
-//! pose and cannot take off. Crazyflies added at run time cannot be udp:// yet.
+//! pose and cannot take off.
+//!
+//! [`Daemon::add_cf`] adds udp:// Crazyflies at run time too: the link goes into the running
+//! air through a [`crate::radio::udp::UdpAirHandle`], and when no udp:// Crazyflie was
+//! configured the [`UDP_RADIO`] scheduler starts then, on the first such add (refused when a
+//! `[[radio]]` is named [`UDP_RADIO`]). A `kind = "sim"` source gives it truth poses like the
+//! configured ones. [`Daemon::remove_cf`] takes the link off the air, so the URI can be added
+//! again.
 //!
 //! # Invariants
 //! - Every task hangs off one [`CancellationToken`]; [`Daemon::stop`] (or cancelling the token
@@ -47,7 +54,7 @@ pub mod recording;
 mod tests;
 
 use std::collections::BTreeMap;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, PoisonError, RwLock};
 use std::time::Duration;
 
 use tokio::task::JoinHandle;
@@ -58,6 +65,7 @@ pub use self::recording::{Recording, RecordingError, RecordingInfo};
 use crate::config::{Config, CrazyflieConfig, MocapKind, RadioKind};
 use crate::fleet::{Fleet, SessionConfig, SessionError, SessionState};
 use crate::mocap::BodyPose;
+use crate::radio::udp::{UdpAirError, UdpAirHandle};
 use crate::radio::Target;
 use crate::scheduler::{PositionFormat, SchedulerConfig, SchedulerHandle};
 
@@ -133,8 +141,12 @@ pub enum StartError {
 #[derive(Debug)]
 pub struct Daemon {
     config: Arc<Config>,
+    options: DaemonOptions,
     fleet: Arc<Fleet>,
-    schedulers: BTreeMap<String, SchedulerHandle>,
+    /// Grows once at most: by [`UDP_RADIO`], started on the first udp:// add at run time.
+    schedulers: RwLock<BTreeMap<String, SchedulerHandle>>,
+    /// The links of the [`UDP_RADIO`] scheduler's air, once it runs.
+    udp: Mutex<Option<UdpAirHandle>>,
     recording: Recording,
     poses: PoseRouter,
     network: crate::network::NetworkHandle,
@@ -178,7 +190,7 @@ impl Daemon {
             start_real_radios(&config, &options, &shutdown).await?
         };
         // udp:// Crazyflies: their own scheduler (see `start_udp_air`).
-        let fleet_config = start_udp_air(
+        let udp = start_udp_air(
             &config,
             &options,
             &shutdown,
@@ -186,6 +198,7 @@ impl Daemon {
             &mut schedulers,
             &mut targets,
         )?;
+        let (fleet_config, udp) = udp.unzip();
 
         let sim_packed = world.is_some();
         let fleet = Fleet::start_with(
@@ -248,8 +261,10 @@ impl Daemon {
 
         Ok(Daemon {
             config,
+            options,
             fleet,
-            schedulers,
+            schedulers: RwLock::new(schedulers),
+            udp: Mutex::new(udp),
             recording,
             poses,
             network,
@@ -275,8 +290,9 @@ impl Daemon {
     }
 
     /// Add a Crazyflie at run time: the radio is the config's `radio`, else the radio that
-    /// already serves the URI's channel and rate, else the only radio. Its session starts at
-    /// once (watch its state for Ready).
+    /// already serves the URI's channel and rate, else the only radio. A udp:// Crazyflie goes
+    /// on the [`UDP_RADIO`] scheduler, which starts now if it does not run yet (module docs).
+    /// Its session starts at once (watch its state for Ready).
     pub async fn add_cf(
         &self,
         cf: CrazyflieConfig,
@@ -297,8 +313,21 @@ impl Daemon {
                 "{uri} is already in the fleet"
             )));
         }
-        let (radio, target) = match cf.uri {
-            crtp::uri::Uri::Sim(k) => self.sim_slots.get(&k).cloned().ok_or_else(|| {
+        let mut udp_link = None;
+        let (radio, target) = match &cf.uri {
+            crtp::uri::Uri::Udp(u) => {
+                if let Some(r) = cf.radio.as_deref().filter(|r| *r != UDP_RADIO) {
+                    return Err(SessionError::InvalidArgument(format!(
+                        "{uri}: udp:// Crazyflies run on the scheduler {UDP_RADIO:?}, not {r:?} \
+                         (leave `radio` out)"
+                    )));
+                }
+                let air = self.udp_air()?;
+                let target = air.add(u).await.map_err(|e| udp_add_error(&uri, e))?;
+                udp_link = Some((air, u.clone()));
+                (UDP_RADIO.to_owned(), target)
+            }
+            crtp::uri::Uri::Sim(k) => self.sim_slots.get(k).cloned().ok_or_else(|| {
                 SessionError::FailedPrecondition(format!(
                     "{uri}: the simulated world has vehicles sim://1..sim://{}",
                     self.sim_slots.len()
@@ -319,23 +348,42 @@ impl Daemon {
                 (radio, target)
             }
         };
-        let scheduler = self
-            .schedulers
-            .get(&radio)
-            .ok_or_else(|| SessionError::FailedPrecondition(format!("no radio named {radio:?}")))?;
-        let sim = self.world.is_some();
+        let scheduler = self.schedulers_read().get(&radio).cloned();
+        let Some(scheduler) = scheduler else {
+            if let Some((air, u)) = &udp_link {
+                air.remove(u);
+            }
+            return Err(SessionError::FailedPrecondition(format!(
+                "no radio named {radio:?}"
+            )));
+        };
+        let packed = self.world.is_some() && udp_link.is_none();
         let mut cf = cf;
         cf.radio = Some(radio);
         let name = cf.name.clone();
         let agent = cf.agent;
-        let h = self
+        let body = cf.rigid_body().to_owned();
+        let added = self
             .fleet
-            .add(&self.config, cf, scheduler, target, |sc| {
-                if sim && sc.cf.position_format == PositionFormat::ThesisUnicast {
+            .add(&self.config, cf, &scheduler, target, |sc| {
+                if packed && sc.cf.position_format == PositionFormat::ThesisUnicast {
                     sc.cf.position_format = PositionFormat::ThesisPacked;
                 }
             })
-            .await?;
+            .await;
+        let h = match added {
+            Ok(h) => h,
+            Err(e) => {
+                if let Some((air, u)) = &udp_link {
+                    air.remove(u);
+                }
+                return Err(e);
+            }
+        };
+        if udp_link.is_some() && has_sim_mocap(&self.config) {
+            // Ends with the session.
+            let _truth = spawn_udp_truth_pose(body, &h, &self.poses, &self.shutdown);
+        }
         // Runs until the session ends.
         let _pump =
             recording::spawn_pump_for(name, &h, self.recording.clone(), self.shutdown.clone());
@@ -351,9 +399,22 @@ impl Daemon {
 
     /// Remove a Crazyflie: emergency-stops nothing; an airborne one should be landed first
     /// (the API refuses to remove an airborne Crazyflie).
+    /// A udp:// Crazyflie's link leaves the air too, so that its URI can be added again.
     pub async fn remove_cf(&self, name: &str) -> Result<(), SessionError> {
-        let agent = self.fleet.crazyflie_config(name).ok().and_then(|c| c.agent);
+        let cf = self.fleet.crazyflie_config(name).ok();
+        let agent = cf.as_ref().and_then(|c| c.agent);
         self.fleet.remove(name).await?;
+        if let Some(crtp::uri::Uri::Udp(u)) = cf.map(|c| c.uri) {
+            // The session is off the scheduler: nothing addresses the link any more.
+            let air = self
+                .udp
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .clone();
+            if let Some(air) = air {
+                air.remove(&u);
+            }
+        }
         if let Some(agent) = agent {
             // Its copies are counted as unreachable from now on; its edges stay.
             let _ = self.network.remove_agent(agent).await;
@@ -361,8 +422,56 @@ impl Daemon {
         Ok(())
     }
 
+    fn schedulers_read(&self) -> std::sync::RwLockReadGuard<'_, BTreeMap<String, SchedulerHandle>> {
+        self.schedulers
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// The links of the [`UDP_RADIO`] scheduler's air; starts that scheduler (over an air
+    /// without links) if it does not run yet.
+    fn udp_air(&self) -> Result<UdpAirHandle, SessionError> {
+        use crate::radio::udp::{UdpAir, UdpAirConfig};
+        let mut udp = self.udp.lock().unwrap_or_else(PoisonError::into_inner);
+        if let Some(air) = &*udp {
+            return Ok(air.clone());
+        }
+        if self.config.radios.iter().any(|r| r.name == UDP_RADIO) {
+            return Err(SessionError::FailedPrecondition(format!(
+                "udp:// Crazyflies run on a scheduler named {UDP_RADIO:?}: rename the \
+                 [[radio]] of that name"
+            )));
+        }
+        if self.shutdown.is_cancelled() {
+            return Err(SessionError::Unavailable(
+                "the daemon is stopping".to_owned(),
+            ));
+        }
+        let mut schedulers = self
+            .schedulers
+            .write()
+            .unwrap_or_else(PoisonError::into_inner);
+        if schedulers.contains_key(UDP_RADIO) {
+            return Err(SessionError::FailedPrecondition(format!(
+                "a scheduler named {UDP_RADIO:?} already runs"
+            )));
+        }
+        let air = UdpAir::new(UdpAirConfig::default());
+        let handle = air.handle();
+        let (scheduler, task) =
+            spawn_udp_scheduler(&self.config, &self.options, &self.shutdown, air);
+        self.tasks
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .push(task);
+        schedulers.insert(UDP_RADIO.to_owned(), scheduler);
+        tracing::info!("started the {UDP_RADIO:?} scheduler for udp:// Crazyflies");
+        *udp = Some(handle.clone());
+        Ok(handle)
+    }
+
     /// The radio that already carries a Crazyflie on `target`'s channel and rate, else the only
-    /// radio.
+    /// radio ([`UDP_RADIO`] aside: it carries only udp:// Crazyflies).
     fn radio_serving(&self, target: Target) -> Option<String> {
         for (n, _) in self.fleet.sessions() {
             let Ok(c) = self.fleet.crazyflie_config(&n) else {
@@ -377,14 +486,19 @@ impl Daemon {
                 }
             }
         }
-        (self.schedulers.len() == 1)
-            .then(|| self.schedulers.keys().next().cloned())
-            .flatten()
+        let schedulers = self.schedulers_read();
+        let mut radios = schedulers.keys().filter(|n| n.as_str() != UDP_RADIO);
+        match (radios.next(), radios.next()) {
+            (Some(only), None) => Some(only.clone()),
+            _ => None,
+        }
     }
 
-    /// The scheduler of each radio, by the radio's name in the config.
-    pub fn schedulers(&self) -> &BTreeMap<String, SchedulerHandle> {
-        &self.schedulers
+    /// The scheduler of each radio, by the radio's name in the config, and [`UDP_RADIO`]'s
+    /// while it runs: a snapshot (handles are cheap clones), since the UDP scheduler may start
+    /// at run time.
+    pub fn schedulers(&self) -> BTreeMap<String, SchedulerHandle> {
+        self.schedulers_read().clone()
     }
 
     pub fn recording(&self) -> &Recording {
@@ -691,10 +805,54 @@ fn check_udp_radio_name(config: &Config) -> Result<(), StartError> {
     Ok(())
 }
 
+/// A runtime udp:// add's error as the API's: a duplicate is the fleet's "already in the
+/// fleet"; a bad host an invalid argument; a full table a failed precondition.
+fn udp_add_error(uri: &str, e: UdpAirError) -> SessionError {
+    match e {
+        UdpAirError::Duplicate { .. } => {
+            SessionError::FailedPrecondition(format!("{uri} is already in the fleet"))
+        }
+        UdpAirError::Full { .. } => SessionError::FailedPrecondition(e.to_string()),
+        UdpAirError::Resolve { .. } | UdpAirError::NoAddress { .. } => {
+            SessionError::InvalidArgument(e.to_string())
+        }
+        UdpAirError::Socket { .. } => SessionError::Unavailable(e.to_string()),
+    }
+}
+
+/// The [`UDP_RADIO`] scheduler over `air`, and the task that awaits it.
+fn spawn_udp_scheduler(
+    config: &Config,
+    options: &DaemonOptions,
+    shutdown: &CancellationToken,
+    air: crate::radio::udp::UdpAir,
+) -> (SchedulerHandle, JoinHandle<()>) {
+    use crate::radio::sim::{SimRadio, SimRadioConfig};
+    use crate::radio::udp::UdpAir;
+    let radio = SimRadio::new(
+        SimRadioConfig {
+            dongle: UdpAir::dongle(),
+            timing: UdpAir::timing(),
+            seed: options.sim.seed,
+            ..SimRadioConfig::default()
+        },
+        Box::new(air),
+    );
+    let (h, join) = crate::scheduler::spawn(
+        radio,
+        scheduler_config(config, options.scheduler),
+        shutdown.child_token(),
+    );
+    let task = tokio::spawn(async move {
+        let _ = join.await;
+    });
+    (h, task)
+}
+
 /// Start the UDP scheduler if the config has `udp://` Crazyflies: add it to `schedulers` and
 /// their synthetic targets to `targets`, and return the config the fleet should start from
 /// (the same, with `radio = "udp"` on those Crazyflies so that the fleet finds their scheduler
-/// among several). `None`: no udp:// Crazyflie.
+/// among several) and the handle to the air's links. `None`: no udp:// Crazyflie.
 fn start_udp_air(
     config: &Config,
     options: &DaemonOptions,
@@ -702,8 +860,7 @@ fn start_udp_air(
     tasks: &mut Vec<JoinHandle<()>>,
     schedulers: &mut BTreeMap<String, SchedulerHandle>,
     targets: &mut BTreeMap<String, Target>,
-) -> Result<Option<Config>, StartError> {
-    use crate::radio::sim::{SimRadio, SimRadioConfig};
+) -> Result<Option<(Config, UdpAirHandle)>, StartError> {
     use crate::radio::udp::{UdpAir, UdpAirConfig};
     if !config.crazyflies.iter().any(|c| is_udp(&c.uri)) {
         return Ok(None);
@@ -726,31 +883,21 @@ fn start_udp_air(
         targets.insert(c.name.clone(), target);
         c.radio = Some(UDP_RADIO.to_owned());
     }
-    let radio = SimRadio::new(
-        SimRadioConfig {
-            dongle: UdpAir::dongle(),
-            timing: UdpAir::timing(),
-            seed: options.sim.seed,
-            ..SimRadioConfig::default()
-        },
-        Box::new(air),
-    );
-    let (h, join) = crate::scheduler::spawn(
-        radio,
-        scheduler_config(config, options.scheduler),
-        shutdown.child_token(),
-    );
-    tasks.push(tokio::spawn(async move {
-        let _ = join.await;
-    }));
+    let handle = air.handle();
+    let (h, task) = spawn_udp_scheduler(config, options, shutdown, air);
+    tasks.push(task);
     schedulers.insert(UDP_RADIO.to_owned(), h);
-    Ok(Some(fleet_config))
+    Ok(Some((fleet_config, handle)))
 }
 
-/// With a `kind = "sim"` mocap source, each udp:// Crazyflie's poses are its ground-truth log
-/// block (`sim.x/y/z`, cfsim's ENU, converted to NED; yaw from `stateEstimate.yaw`), one
-/// small task per Crazyflie reading the session's events. A lagging reader loses the oldest
-/// samples (the session's broadcast), which only makes the next pose the freshest.
+/// Whether a `kind = "sim"` mocap source is configured (udp:// Crazyflies then take their
+/// poses from their truth log block).
+fn has_sim_mocap(config: &Config) -> bool {
+    config.mocap.iter().any(|m| m.kind == MocapKind::Sim)
+}
+
+/// With a `kind = "sim"` mocap source, each udp:// Crazyflie of the config gets its truth-pose
+/// task ([`spawn_udp_truth_pose`]).
 fn start_udp_truth_poses(
     config: &Config,
     fleet: &Arc<Fleet>,
@@ -758,39 +905,66 @@ fn start_udp_truth_poses(
     shutdown: &CancellationToken,
     tasks: &mut Vec<JoinHandle<()>>,
 ) {
-    use tokio::sync::broadcast::error::RecvError;
-    if !config.mocap.iter().any(|m| m.kind == MocapKind::Sim) {
+    if !has_sim_mocap(config) {
         return;
     }
     for c in config.crazyflies.iter().filter(|c| is_udp(&c.uri)) {
         let Ok(h) = fleet.session(&c.name) else {
             continue;
         };
-        let mut events = h.subscribe();
-        let body = c.rigid_body().to_owned();
-        let router = poses.clone();
-        let token = shutdown.child_token();
-        tasks.push(tokio::spawn(async move {
-            loop {
-                let e = tokio::select! {
-                    _ = token.cancelled() => break,
-                    e = events.recv() => e,
-                };
-                match e {
-                    Ok(crate::fleet::CfEvent::Log { at, values, .. }) => {
-                        let age = h.scheduler().now().saturating_sub(at);
-                        let now = tokio::time::Instant::now();
-                        let captured = now.checked_sub(age).unwrap_or(now);
-                        if let Some(p) = truth_pose(&body, &values, captured) {
-                            router.route(std::slice::from_ref(&p));
-                        }
-                    }
-                    Ok(_) | Err(RecvError::Lagged(_)) => {}
-                    Err(RecvError::Closed) => break,
-                }
-            }
-        }));
+        tasks.push(spawn_udp_truth_pose(
+            c.rigid_body().to_owned(),
+            &h,
+            poses,
+            shutdown,
+        ));
     }
+}
+
+/// One udp:// Crazyflie's poses from its ground-truth log block (`sim.x/y/z`, cfsim's ENU,
+/// converted to NED; yaw from `stateEstimate.yaw`) as rigid body `body`: a small task reading
+/// the session's events, which ends with the session or at shutdown. A lagging reader loses
+/// the oldest samples (the session's broadcast), which only makes the next pose the freshest.
+fn spawn_udp_truth_pose(
+    body: String,
+    h: &crate::fleet::SessionHandle,
+    poses: &PoseRouter,
+    shutdown: &CancellationToken,
+) -> JoinHandle<()> {
+    use tokio::sync::broadcast::error::RecvError;
+    let mut events = h.subscribe();
+    // The status watch closes when the session ends (the events channel would not: every
+    // handle holds its sender).
+    let mut status = h.status();
+    let scheduler = h.scheduler().clone();
+    let router = poses.clone();
+    let token = shutdown.child_token();
+    tokio::spawn(async move {
+        loop {
+            let e = tokio::select! {
+                _ = token.cancelled() => break,
+                r = status.changed() => {
+                    if r.is_err() {
+                        break;
+                    }
+                    continue;
+                }
+                e = events.recv() => e,
+            };
+            match e {
+                Ok(crate::fleet::CfEvent::Log { at, values, .. }) => {
+                    let age = scheduler.now().saturating_sub(at);
+                    let now = tokio::time::Instant::now();
+                    let captured = now.checked_sub(age).unwrap_or(now);
+                    if let Some(p) = truth_pose(&body, &values, captured) {
+                        router.route(std::slice::from_ref(&p));
+                    }
+                }
+                Ok(_) | Err(RecvError::Lagged(_)) => {}
+                Err(RecvError::Closed) => break,
+            }
+        }
+    })
 }
 
 /// A pose from one log sample with `sim.x`, `sim.y`, `sim.z` (ENU metres), if it has them.
@@ -842,6 +1016,89 @@ mod udp_tests {
         let v = sample(&[("sim.x", 0.0), ("sim.y", 0.0), ("sim.z", 0.0)]);
         assert_eq!(truth_pose("cf1", &v, t).unwrap().yaw_rad, 0.0);
         assert!(truth_pose("cf1", &sample(&[("pm.vbat", 4.0)]), t).is_none());
+    }
+
+    /// A udp:// Crazyflie like cfsim's: no radio, no agent, a truth log block.
+    fn udp_cf(name: &str, port: u16) -> CrazyflieConfig {
+        let mut u = Config::sim(1).crazyflies[0].clone();
+        u.name = name.to_owned();
+        u.uri = format!("udp://127.0.0.1:{port}").parse().unwrap();
+        u.radio = None;
+        u.agent = None;
+        u.rigid_body = None;
+        u.computation = Default::default();
+        u.log.push(crate::config::LogBlock {
+            name: "truth".to_owned(),
+            period_ms: 10,
+            variables: vec!["sim.x".into(), "sim.y".into(), "sim.z".into()],
+        });
+        u
+    }
+
+    #[tokio::test]
+    async fn a_runtime_udp_add_starts_the_udp_scheduler_and_remove_frees_the_uri() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Config::sim(1);
+        c.daemon.recording_dir = dir.path().join("rec");
+        c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+        c.network = Default::default();
+        let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+            .await
+            .unwrap();
+        assert_eq!(d.schedulers().keys().collect::<Vec<_>>(), vec!["sim0"]);
+        // Nobody listens on port 9: the session starts and keeps trying, which is enough here.
+        let h = d.add_cf(udp_cf("u1", 9)).await.unwrap();
+        assert_eq!(h.name(), "u1");
+        let names: Vec<_> = d.schedulers().keys().cloned().collect();
+        assert_eq!(names, vec!["sim0".to_owned(), UDP_RADIO.to_owned()]);
+        // A radio:// or sim:// add still finds the only real radio, not "udp".
+        assert_eq!(
+            d.radio_serving(
+                crate::fleet::default_target(&"radio://0/80/2M".parse().unwrap()).unwrap()
+            ),
+            Some("sim0".to_owned())
+        );
+        // The same URI under another name: the fleet's duplicate error.
+        let e = d.add_cf(udp_cf("u2", 9)).await.unwrap_err();
+        assert!(e.to_string().contains("already in the fleet"), "{e}");
+        // A host that does not resolve: an invalid argument, and nothing added.
+        let mut bad = udp_cf("u3", 19850);
+        bad.uri = "udp://no-such-host.invalid:19850".parse().unwrap();
+        let e = d.add_cf(bad).await.unwrap_err();
+        assert!(matches!(e, SessionError::InvalidArgument(_)), "{e}");
+        assert!(d.session("u3").is_err());
+        // Another radio for a udp:// Crazyflie is refused.
+        let mut other = udp_cf("u4", 10);
+        other.radio = Some("sim0".to_owned());
+        let e = d.add_cf(other).await.unwrap_err();
+        assert!(matches!(e, SessionError::InvalidArgument(_)), "{e}");
+        // Removed, the URI can come back (the second add reuses the scheduler).
+        d.remove_cf("u1").await.unwrap();
+        assert!(d.udp_air().unwrap().is_empty());
+        let h = d.add_cf(udp_cf("u2", 9)).await.unwrap();
+        assert_eq!(h.name(), "u2");
+        assert_eq!(d.udp_air().unwrap().len(), 1);
+        assert_eq!(d.schedulers().len(), 2);
+        d.stop().await;
+    }
+
+    #[tokio::test]
+    async fn a_runtime_udp_add_is_refused_when_a_radio_is_named_udp() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut c = Config::sim(1);
+        c.daemon.recording_dir = dir.path().join("rec");
+        c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+        c.network = Default::default();
+        c.radios[0].name = UDP_RADIO.to_owned();
+        c.crazyflies[0].radio = None;
+        let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+            .await
+            .unwrap();
+        let e = d.add_cf(udp_cf("u1", 9)).await.unwrap_err();
+        assert!(matches!(e, SessionError::FailedPrecondition(_)), "{e}");
+        assert!(e.to_string().contains("rename the [[radio]]"), "{e}");
+        assert_eq!(d.fleet().sessions().len(), 1);
+        d.stop().await;
     }
 
     #[tokio::test]
