@@ -100,7 +100,9 @@ pub struct Fleet {
     members: RwLock<BTreeMap<String, Member>>,
     /// Crazyflies that could not even be added to a scheduler, and why.
     failed: RwLock<BTreeMap<String, SessionError>>,
-    schedulers: Vec<SchedulerHandle>,
+    /// Every scheduler a session was started on (at startup or by [`Fleet::add`]), for
+    /// [`Fleet::emergency_stop_all`].
+    schedulers: RwLock<Vec<SchedulerHandle>>,
     progress_tx: watch::Sender<FleetProgress>,
     progress: watch::Receiver<FleetProgress>,
     /// Bumped at every add and remove.
@@ -197,7 +199,7 @@ impl Fleet {
         Fleet {
             members: RwLock::new(members),
             failed: RwLock::new(failed),
-            schedulers: used,
+            schedulers: RwLock::new(used),
             progress_tx,
             progress,
             generation: watch::channel(0).0,
@@ -310,6 +312,16 @@ impl Fleet {
             }
             w.insert(name, member);
         }
+        {
+            // A scheduler started after the fleet (the daemon's "udp") joins the estop list.
+            let mut used = self
+                .schedulers
+                .write()
+                .unwrap_or_else(PoisonError::into_inner);
+            if !used.iter().any(|s| s.same_scheduler(scheduler)) {
+                used.push(scheduler.clone());
+            }
+        }
         self.generation.send_modify(|g| *g += 1);
         Ok(handle)
     }
@@ -366,7 +378,12 @@ impl Fleet {
 
     /// Emergency stop every Crazyflie on every radio, at top priority.
     pub fn emergency_stop_all(&self) {
-        for s in &self.schedulers {
+        let schedulers = self
+            .schedulers
+            .read()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clone();
+        for s in &schedulers {
             s.emergency_stop(EstopTarget::All);
         }
         for (_, h) in self.sessions() {

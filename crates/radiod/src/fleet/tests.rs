@@ -513,6 +513,47 @@ async fn emergency_stop_all() {
 }
 
 #[tokio::test(start_paused = true)]
+async fn a_scheduler_first_used_by_add_is_emergency_stopped_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig(1, dir.path()).await;
+    // A second radio that no startup session uses (like the daemon's lazily started "udp").
+    let air2 = air_with(&[2]);
+    let radio = SimRadio::new(SimRadioConfig::default(), Box::new(air2.clone()));
+    let (sched2, _join) =
+        scheduler::spawn(radio, SchedulerConfig::default(), r.shutdown.child_token());
+    let config = Config::sim(2);
+    let cf2 = config.crazyflies[1].clone();
+    r.fleet
+        .add(&config, cf2, &sched2, target(2), |sc| {
+            sc.toc_cache = Some(TocCache::new(dir.path()));
+        })
+        .await
+        .unwrap();
+    let used = |f: &Fleet| f.schedulers.read().unwrap().len();
+    assert_eq!(used(&r.fleet), 2);
+    // Another session on a known scheduler adds nothing.
+    let mut cf3 = config.crazyflies[1].clone();
+    cf3.name = "cf3".to_owned();
+    cf3.uri = crtp::uri::Uri::Sim(3);
+    r.fleet
+        .add(&config, cf3, &r.sched, target(3), |_| {})
+        .await
+        .unwrap();
+    assert_eq!(used(&r.fleet), 2);
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    r.fleet.emergency_stop_all();
+    tokio::time::sleep(Duration::from_millis(20)).await;
+    assert!(!air2
+        .lock()
+        .unwrap()
+        .cf(target(2).address)
+        .unwrap()
+        .estops
+        .is_empty());
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
 async fn failed_startup_retries_with_backoff_and_reports_the_error() {
     let dir = tempfile::tempdir().unwrap();
     let air = air_with(&[1]);
