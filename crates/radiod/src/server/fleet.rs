@@ -307,7 +307,7 @@ fn crazyflie_from_request(api: &Api, r: &pb::AddCfRequest) -> Result<CrazyflieCo
         .or_else(|| config.crazyflies.first().cloned())
         // `Config::sim`'s Crazyflie (thesis firmware).
         .unwrap_or_else(|| crate::config::Config::sim(1).crazyflies.remove(0));
-    Ok(CrazyflieConfig {
+    let mut cf = CrazyflieConfig {
         name: r.name.clone(),
         uri,
         radio: None,
@@ -316,8 +316,36 @@ fn crazyflie_from_request(api: &Api, r: &pb::AddCfRequest) -> Result<CrazyflieCo
         groups: r.groups.clone(),
         computation: crate::config::ComputationConfig::default(),
         ..template
-    })
+    };
+    // A cfsim vehicle under a `kind = "sim"` mocap source takes its poses from its ground
+    // truth: a template of another kind has no block that logs it.
+    let sim_mocap = config
+        .mocap
+        .iter()
+        .any(|m| m.kind == crate::config::MocapKind::Sim);
+    let logs_truth = cf
+        .log
+        .iter()
+        .any(|b| b.variables.iter().any(|v| v == "sim.x"));
+    if matches!(cf.uri, crtp::uri::Uri::Udp(_)) && sim_mocap && !logs_truth {
+        let mut name = TRUTH_BLOCK.to_owned();
+        while cf.log.iter().any(|b| b.name == name) {
+            name.push('_');
+        }
+        cf.log.push(crate::config::LogBlock {
+            name,
+            period_ms: 10,
+            variables: ["sim.x", "sim.y", "sim.z", "stateEstimate.yaw"]
+                .map(String::from)
+                .to_vec(),
+        });
+    }
+    Ok(cf)
 }
+
+/// The log block a udp:// Crazyflie added over gRPC gets for its ground-truth poses (100 Hz,
+/// as `examples/cfsim.toml` has it).
+const TRUTH_BLOCK: &str = "truth";
 
 async fn watch_task(
     api: Api,
@@ -422,6 +450,35 @@ async fn watch_task(
 mod tests {
     use super::*;
     use tokio_stream::StreamExt;
+
+    #[tokio::test(start_paused = true)]
+    async fn a_udp_crazyflie_added_over_grpc_logs_its_ground_truth_under_sim_mocap() {
+        let dir = tempfile::tempdir().unwrap();
+        let api = super::super::sim_api(1, dir.path()).await;
+        let req = |uri: &str| pb::AddCfRequest {
+            name: "u1".into(),
+            uri: uri.into(),
+            ..pb::AddCfRequest::default()
+        };
+        let cf = crazyflie_from_request(&api, &req("udp://127.0.0.1:19850")).unwrap();
+        let truth: Vec<_> = cf
+            .log
+            .iter()
+            .filter(|b| b.variables.iter().any(|v| v == "sim.x"))
+            .collect();
+        assert_eq!(truth.len(), 1, "{:?}", cf.log);
+        assert_eq!(truth[0].name, TRUTH_BLOCK);
+        assert!(["sim.y", "sim.z"]
+            .iter()
+            .all(|v| truth[0].variables.iter().any(|x| x == v)));
+        // The template's own blocks stay; a sim:// Crazyflie gets no truth block.
+        assert!(cf.log.len() > 1);
+        let sim = crazyflie_from_request(&api, &req("sim://2")).unwrap();
+        assert!(!sim
+            .log
+            .iter()
+            .any(|b| b.variables.iter().any(|v| v == "sim.x")));
+    }
 
     /// A watcher that never reads keeps only the newest events, and the first one it reads
     /// says how many went.
