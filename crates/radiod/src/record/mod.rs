@@ -382,6 +382,26 @@ struct Trip {
     error: Option<RecordError>,
     /// Events taken but not written (because of `error`).
     unwritten: u64,
+    /// The counters of a sink lost to `error`, as they were when it failed: what the trip
+    /// wrote before the failure is written, not dropped.
+    last: Option<Tally>,
+}
+
+/// A sink's counters.
+struct Tally {
+    counts: BTreeMap<String, u64>,
+    written: u64,
+    bytes: u64,
+}
+
+impl Tally {
+    fn of(s: &Sink) -> Tally {
+        Tally {
+            counts: s.counts.clone(),
+            written: s.written,
+            bytes: s.bytes(),
+        }
+    }
 }
 
 impl Actor {
@@ -473,6 +493,7 @@ impl Actor {
                 for msg in encode::encode(*at, ev) {
                     if let Err(e) = s.write(*at, &msg) {
                         return Trip {
+                            last: Some(Tally::of(&s)),
                             sink: None,
                             error: Some(e),
                             unwritten: total - done as u64,
@@ -484,6 +505,7 @@ impl Actor {
                 sink: Some(s),
                 error: None,
                 unwritten: 0,
+                last: None,
             }
         })
         .await;
@@ -497,8 +519,10 @@ impl Actor {
                 sink: Some(s),
                 error: None,
                 unwritten: 0,
+                last: None,
             },
             Err(e) => Trip {
+                last: Some(Tally::of(&s)),
                 sink: None,
                 error: Some(e),
                 unwritten: 0,
@@ -519,6 +543,7 @@ impl Actor {
             sink: None,
             error: Some(RecordError::Stopped),
             unwritten: taken,
+            last: None,
         });
         self.shared
             .dropped
@@ -535,6 +560,12 @@ impl Actor {
                     st.messages_flushed = s.written;
                     st.last_flush = Some(Instant::now());
                 }
+            });
+        } else if let Some(t) = trip.last {
+            self.status.send_modify(|st| {
+                st.messages = t.counts;
+                st.messages_written = t.written;
+                st.bytes_written = t.bytes;
             });
         }
         trip.sink
@@ -668,6 +699,50 @@ mod tests {
         // Every event is either written or counted as dropped: nothing vanishes.
         assert_eq!(stats.messages_written + stats.dropped, 200);
         assert!(!stats.finished);
+    }
+
+    /// The disk fills in the middle of one batch: what that batch wrote before the failure
+    /// is counted written, the rest dropped (the counts used to lose the written part, and
+    /// the invariant above failed whenever a loaded machine batched events).
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_disk_that_fills_mid_batch_loses_nothing_from_the_counts() {
+        let config = RecorderConfig {
+            chunk_size: 512,
+            compression: Compression::None,
+            ..RecorderConfig::default()
+        };
+        let opts = SinkOptions {
+            chunk_size: config.chunk_size,
+            compression: config.compression,
+        };
+        let open = move || {
+            let disk = FullDisk {
+                inner: Cursor::new(Vec::new()),
+                room: 4096,
+            };
+            Sink::new(Box::new(disk), opts)
+        };
+        let (rec, task) = Recorder::start_with(config, PathBuf::from("full.mcap"), open);
+        // All queued before the actor runs once: they reach it as one batch.
+        const N: u64 = 60;
+        for i in 0..N {
+            let ev = event::ComputationPacket {
+                source_agent: 1,
+                destination_agents: vec![2],
+                payload: vec![0u8; 100],
+                localization: None,
+            };
+            assert!(rec.record(WallTime::from_unix_ns(i), ev));
+        }
+        let err = rec.finish().await.unwrap_err();
+        assert!(matches!(&err, RecordError::Write { .. }), "{err:?}");
+        task.await.unwrap();
+        let stats = rec.stats();
+        assert!(
+            stats.messages_written > 0 && stats.messages_written < N,
+            "{stats:?}"
+        );
+        assert_eq!(stats.messages_written + stats.dropped, N, "{stats:?}");
     }
 
     #[test]
