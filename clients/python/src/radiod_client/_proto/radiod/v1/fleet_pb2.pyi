@@ -142,7 +142,8 @@ class Cf(_message.Message):
     """
     uri: _builtins.str
     """Radio URI, e.g. "radio://0/80/2M/E7E7E7E701": dongle index, channel (0-125), data rate
-    (250K, 1M, 2M), 5-byte address in hex.
+    (250K, 1M, 2M), 5-byte address in hex. Also "sim://N" (radiod --sim's vehicle N) and
+    "udp://host:port" (a cfsim vehicle over UDP).
     """
     rigid_body: _builtins.str
     """Name of the motion-capture rigid body whose pose is this Crazyflie's. Empty when the

@@ -109,9 +109,10 @@ class FleetServicer:
         and starts connecting at once; the call returns without waiting for the link (watch for
         FLIGHT_STATE_READY).
 
-        Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax), ALREADY_EXISTS (the
-        name or the URI is already in the fleet), FAILED_PRECONDITION (no Crazyradio serves the
-        URI's channel and data rate), UNAUTHENTICATED.
+        Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
+        does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
+        FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
+        link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

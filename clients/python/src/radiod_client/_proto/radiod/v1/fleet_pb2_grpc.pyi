@@ -59,9 +59,10 @@ class FleetStub:
     and starts connecting at once; the call returns without waiting for the link (watch for
     FLIGHT_STATE_READY).
 
-    Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax), ALREADY_EXISTS (the
-    name or the URI is already in the fleet), FAILED_PRECONDITION (no Crazyradio serves the
-    URI's channel and data rate), UNAUTHENTICATED.
+    Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
+    does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
+    FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
+    link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
     """
     RemoveCf: _grpc.UnaryUnaryMultiCallable[_fleet_pb2.RemoveCfRequest, _fleet_pb2.RemoveCfResponse]
     """Remove a Crazyflie: close its session and free its radio slot, log blocks and leases.
@@ -111,9 +112,10 @@ class FleetAsyncStub(FleetStub):
     and starts connecting at once; the call returns without waiting for the link (watch for
     FLIGHT_STATE_READY).
 
-    Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax), ALREADY_EXISTS (the
-    name or the URI is already in the fleet), FAILED_PRECONDITION (no Crazyradio serves the
-    URI's channel and data rate), UNAUTHENTICATED.
+    Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
+    does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
+    FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
+    link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
     """
     RemoveCf: _aio.UnaryUnaryMultiCallable[_fleet_pb2.RemoveCfRequest, _fleet_pb2.RemoveCfResponse]  # type: ignore[assignment]
     """Remove a Crazyflie: close its session and free its radio slot, log blocks and leases.
@@ -184,9 +186,10 @@ class FleetServicer(metaclass=_abc_1.ABCMeta):
         and starts connecting at once; the call returns without waiting for the link (watch for
         FLIGHT_STATE_READY).
 
-        Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax), ALREADY_EXISTS (the
-        name or the URI is already in the fleet), FAILED_PRECONDITION (no Crazyradio serves the
-        URI's channel and data rate), UNAUTHENTICATED.
+        Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
+        does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
+        FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
+        link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
         """
 
     @_abc_1.abstractmethod
