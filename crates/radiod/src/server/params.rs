@@ -76,8 +76,13 @@ pub fn ready_session(api: &Api, name: &str) -> Result<(SessionHandle, Arc<InitRe
 /// A scheduler request's failure as a status.
 pub fn request_status(name: &str, what: &str, e: RequestError) -> Status {
     match e {
-        RequestError::Timeout { .. }
-        | RequestError::LinkLost
+        // A Crazyflie queues its replies behind its log and computation packets (one FIFO):
+        // on a saturated link, that backlog is the usual reason.
+        RequestError::Timeout { .. } => Status::unavailable(format!(
+            "{name}: {what}: {e} (replies wait behind the Crazyflie's log and computation \
+             data: if this repeats, lower their rates or use fewer Crazyflies per radio)"
+        )),
+        RequestError::LinkLost
         | RequestError::Removed
         | RequestError::Shutdown
         | RequestError::UnknownCf
@@ -400,6 +405,23 @@ impl Params for ParamsService {
 mod tests {
     use super::*;
     use pb::param_value::Kind;
+
+    #[test]
+    fn a_request_timeout_says_what_usually_causes_it() {
+        let s = request_status(
+            "cf1",
+            "set stabilizer.estimator",
+            RequestError::Timeout { attempts: 3 },
+        );
+        assert_eq!(s.code(), tonic::Code::Unavailable);
+        assert!(s
+            .message()
+            .starts_with("cf1: set stabilizer.estimator: no reply after 3"));
+        assert!(s.message().contains("lower their rates"), "{}", s.message());
+        let lost = request_status("cf1", "get", RequestError::LinkLost);
+        assert_eq!(lost.code(), tonic::Code::Unavailable);
+        assert!(!lost.message().contains("rates"));
+    }
 
     fn v(k: Kind) -> Option<pb::ParamValue> {
         Some(pb::ParamValue { kind: Some(k) })
