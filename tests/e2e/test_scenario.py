@@ -84,6 +84,10 @@ def test_scenario(tmp_path: Path) -> None:
         with Fleet.connect(addr) as fleet, fleet.lease(CFS, end="land") as lease:
             # Fly a pattern: a small square, all four at once, each around its own place.
             start = _poses(fleet)
+            # crazyctl returned at FLYING, which means at the height asked for, so the HOLD
+            # its lease ended with keeps them there.
+            for n in CFS:
+                assert abs(start[n][2] - 0.6) < 0.1, (n, start[n])
             for dx, dy in [(0.3, 0.0), (0.3, 0.3), (0.0, 0.3), (0.0, 0.0)]:
                 for n in CFS:
                     x, y, z = start[n]

@@ -142,6 +142,9 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     let mut f = flight().await;
     let lease = s.lease(&["cf1"], "flight test").await;
     fly(&mut f, "cf1", &lease, 0.6).await;
+    // FLYING means at the height (common.proto), not at the table's hand-over at 0.3 m.
+    let at = s.truth_world("cf1");
+    assert!((at[2] - 0.6).abs() < 0.1, "FLYING at {at:?}");
     // The table hands over to closed loop with some overshoot: let it settle.
     tokio::time::sleep(Duration::from_secs(4)).await;
     let start = s.truth_world("cf1");
@@ -283,6 +286,52 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     let e = status(f.land(land).await, "landing a landed CF");
     assert_eq!(e.code(), Code::FailedPrecondition);
     assert!(e.message().contains("Landed"), "{}", e.message());
+
+    // A HOLD lease that ends mid-takeoff (the client went away) leaves the vehicle to finish
+    // its takeoff and hover at its height, not wherever the climb had got to.
+    let mut leases = pb::lease_client::LeaseClient::new(s.authed().await);
+    let release = pb::ReleaseLeaseRequest {
+        lease_id: lease.clone(),
+        end_action: pb::LeaseEndAction::Hold as i32,
+    };
+    leases.release_lease(release).await.unwrap();
+    let hold = s.lease(&["cf1"], "hold test").await;
+    f.takeoff(takeoff("cf1", &hold, 0.7)).await.unwrap();
+    let release = pb::ReleaseLeaseRequest {
+        lease_id: hold,
+        end_action: pb::LeaseEndAction::Hold as i32,
+    };
+    leases.release_lease(release).await.unwrap();
+    assert_eq!(
+        s.daemon().session("cf1").unwrap().state(),
+        SessionState::TakingOff
+    );
+    server()
+        .wait_state("cf1", Duration::from_secs(20), |s| {
+            s == SessionState::Flying
+        })
+        .await;
+    // It arrived, and it holds the takeoff height (not a point of the climb): the table's
+    // final base thrust overshoots this vehicle, so the truth is still settling above it.
+    let at = s.truth_world("cf1");
+    assert!((at[2] - 0.7).abs() < 0.1, "FLYING at {at:?}");
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let h = s.daemon().session("cf1").unwrap();
+    assert_eq!(h.state(), SessionState::Flying);
+    let sp = h.status().borrow().setpoint.expect("a setpoint");
+    assert!((sp.pos_m[2] + 0.7).abs() < 1e-3, "holds {sp:?}");
+    let lease = s.lease(&["cf1"], "flight test").await;
+    f.land(pb::LandRequest {
+        target: Some(target(&["cf1"])),
+        lease_id: lease,
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    s.wait_state("cf1", Duration::from_secs(20), |s| {
+        s == SessionState::Landed
+    })
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -19,7 +19,8 @@
 //!
 //! # Commanders
 //! With the thesis firmware ([`FlightCommander::Thesis`]) the core streams port-12 setpoints and
-//! runs the takeoff table itself (thrust controller off, port 10 ch 2, until the final step).
+//! runs the takeoff table itself (thrust controller off, port 10 ch 2, until the final step;
+//! then the closed-loop climb, until the vehicle is at the hover height).
 //! With stock firmware ([`FlightCommander::HighLevel`]) it sends high-level-commander packets
 //! (port 8: takeoff2, land2, go_to2) and times the manoeuvres; the stock frame is z up, so
 //! positions are converted `(x, −y, −z)` and yaw negated on the way out. The local frame needs
@@ -54,6 +55,12 @@ const LANDED_HOLD: Duration = Duration::from_millis(500);
 /// Landing gives up waiting for the pose to confirm touchdown after the ramp has sat at the
 /// floor this long (no mocap, or a floor that is not at z = 0).
 const LANDING_FLOOR_TIMEOUT: Duration = Duration::from_secs(2);
+/// The takeoff has arrived (TakingOff → Flying) once the pose is this close to the hover
+/// height in z, in the table's final, closed-loop step.
+pub const TAKEOFF_ARRIVAL_M: f32 = 0.05;
+/// The final step's climb gives up waiting for arrival after this long and reports Flying
+/// anyway (with a warning): the vehicle is under closed-loop control by then.
+pub const TAKEOFF_CLIMB_TIMEOUT: Duration = Duration::from_secs(5);
 
 /// A session's state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -65,9 +72,10 @@ pub enum SessionState {
     Initializing,
     /// On the ground, configured, ready for takeoff.
     Ready,
-    /// Running the takeoff table (thrust controller off until the final step).
+    /// Running the takeoff table (thrust controller off until the final step), then climbing
+    /// under position control until within [`TAKEOFF_ARRIVAL_M`] of the hover height.
     TakingOff,
-    /// Airborne under position control.
+    /// Airborne under position control, at the hover height or wherever it was sent since.
     Flying,
     /// Descending to the floor.
     Landing,
@@ -196,6 +204,9 @@ impl Default for SessionCoreConfig {
 struct TakeoffProgress {
     step: usize,
     step_started: Duration,
+    /// In the final step: the thrust controller has z and the vehicle climbs to the hover
+    /// height under closed-loop control.
+    closed: bool,
 }
 
 /// What the core knows, for the session's status `watch`.
@@ -458,6 +469,7 @@ impl SessionCore {
         self.takeoff = Some(TakeoffProgress {
             step: 0,
             step_started: now,
+            closed: false,
         });
         self.stale_handled = false;
         self.landed_at = None;
@@ -540,7 +552,7 @@ impl SessionCore {
             });
             return;
         }
-        if self.state == SessionState::TakingOff {
+        if self.state == SessionState::TakingOff && !self.takeoff.is_some_and(|t| t.closed) {
             // Mid-table the z loop is open; the descent needs it closed.
             self.push(Command::ThrustControl { enable: true });
         }
@@ -810,7 +822,9 @@ impl SessionCore {
             // Holding means keeping the last setpoint; the firmware's position timeout takes
             // over if mocap does not come back.
             (OnStale::Hold, SessionState::Flying) => {}
-            // Mid-takeoff the z loop is open: holding is not possible, land.
+            // The final climb is closed loop: holding is the same as in flight.
+            (OnStale::Hold, SessionState::TakingOff) if self.takeoff.is_some_and(|t| t.closed) => {}
+            // Earlier in the takeoff the z loop is open: holding is not possible, land.
             _ => self.start_landing(now),
         }
     }
@@ -824,10 +838,33 @@ impl SessionCore {
             };
             let done = match step.until {
                 None => {
-                    // The final step: hand z to the thrust controller.
-                    self.takeoff = None;
-                    self.set_state(SessionState::Flying);
-                    self.push(Command::ThrustControl { enable: true });
+                    // The final step: hand z to the thrust controller, then climb to the
+                    // hover height under it. FLYING means "there" (common.proto), so the
+                    // state changes only on arrival.
+                    if !t.closed {
+                        t.closed = true;
+                        t.step_started = now;
+                        self.push(Command::ThrustControl { enable: true });
+                    }
+                    let target = self.setpoint.map(|s| s.pos_m[2]);
+                    let arrived = match (target, self.fresh_pose(now)) {
+                        (Some(z), Some(p)) => (p.z - z).abs() <= TAKEOFF_ARRIVAL_M,
+                        _ => false,
+                    };
+                    let timed_out = now.saturating_sub(t.step_started) >= TAKEOFF_CLIMB_TIMEOUT;
+                    if arrived || timed_out {
+                        if !arrived {
+                            tracing::warn!(
+                                target_z = ?target,
+                                "takeoff: not within {TAKEOFF_ARRIVAL_M} m of the hover height \
+                                 after {TAKEOFF_CLIMB_TIMEOUT:?}; flying anyway"
+                            );
+                        }
+                        self.takeoff = None;
+                        self.set_state(SessionState::Flying);
+                    } else {
+                        self.takeoff = Some(t);
+                    }
                     return;
                 }
                 Some(Until::ElapsedS(s)) => now.saturating_sub(t.step_started).as_secs_f64() >= s,
@@ -845,6 +882,7 @@ impl SessionCore {
             t = TakeoffProgress {
                 step: t.step + 1,
                 step_started: now,
+                closed: false,
             };
             self.takeoff = Some(t);
             if let (Some(next), Some(sp)) = (

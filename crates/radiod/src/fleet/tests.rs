@@ -176,11 +176,15 @@ async fn full_cycle_with_takeoff_table_on_time_and_height() {
         "no climb yet, no advance"
     );
     *z.lock().unwrap() = Some(-0.35);
-    wait_state(&h, SessionState::Flying, Duration::from_millis(100)).await;
-    assert!(t0.elapsed() >= Duration::from_secs(3));
     tokio::time::sleep(Duration::from_millis(100)).await;
     assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().1, 50000);
     // Thrust controller: off at startup and at takeoff, on at the final step.
+    assert_eq!(thrust_control_packets(&r.air, 1), vec![0, 0, 1]);
+    // The final step climbs under the thrust controller; FLYING once at 0.5 m (±5 cm).
+    assert_eq!(h.state(), SessionState::TakingOff);
+    *z.lock().unwrap() = Some(-0.47);
+    wait_state(&h, SessionState::Flying, Duration::from_millis(100)).await;
+    assert!(t0.elapsed() >= Duration::from_secs(3));
     assert_eq!(thrust_control_packets(&r.air, 1), vec![0, 0, 1]);
 
     // Land: the vehicle follows the descending setpoint.
@@ -228,7 +232,7 @@ async fn geofence_nan_and_not_found() {
     ));
     h.takeoff().await.unwrap();
     tokio::time::sleep(Duration::from_millis(1100)).await;
-    *z.lock().unwrap() = Some(-0.4);
+    *z.lock().unwrap() = Some(-0.5);
     wait_state(&h, SessionState::Flying, Duration::from_millis(100)).await;
     for p in [[f32::NAN, 0.0, -1.0], [5.0, 0.0, -1.0], [0.0, 0.0, 1.0]] {
         assert!(matches!(
@@ -276,7 +280,7 @@ async fn fly_one(
     tokio::time::sleep(Duration::from_millis(50)).await;
     h.takeoff().await.unwrap();
     tokio::time::sleep(Duration::from_millis(1100)).await;
-    *z.lock().unwrap() = Some(-0.4);
+    *z.lock().unwrap() = Some(-0.5);
     wait_state(&h, SessionState::Flying, Duration::from_millis(100)).await;
     (r, h, z, dir)
 }
@@ -321,7 +325,7 @@ async fn local_frame_switch_keeps_the_commanded_position() {
         "commanded position continuous"
     );
     let o = s.local_origin.unwrap();
-    assert_eq!(o, [0.2, 0.1, -0.4], "origin at the pose");
+    assert_eq!(o, [0.2, 0.1, -0.5], "origin at the pose");
     // On the air both moved by the origin.
     let (air_sp, _) = fake_last_setpoint(&r.air, 1).unwrap();
     for i in 0..3 {

@@ -66,7 +66,14 @@ fn fly(c: &mut SessionCore) -> Duration {
     let mut t = ms(0);
     while c.state() == SessionState::TakingOff {
         t += ms(10);
-        let z = if t > ms(1500) { -0.35 } else { 0.0 };
+        // Through the table's 0.3 m, then at the 0.5 m hover height.
+        let z = if t > ms(2000) {
+            -0.48
+        } else if t > ms(1500) {
+            -0.35
+        } else {
+            0.0
+        };
         c.handle_event(t, Event::Pose(pose(t, z)));
         assert!(t < ms(5000));
     }
@@ -107,15 +114,26 @@ fn full_cycle_takeoff_table_advances_on_time_then_height() {
     c.handle_event(ms(3000), Event::Pose(pose(ms(3000), -0.29)));
     assert_eq!(c.state(), SessionState::TakingOff);
     c.handle_event(ms(3010), Event::Pose(pose(ms(3010), -0.31)));
-    assert_eq!(c.state(), SessionState::Flying);
     let cmds = drain(&mut c);
     assert_eq!(last_setpoint(&cmds).unwrap().1, 50000);
     assert!(cmds.contains(&Command::ThrustControl { enable: true }));
+    // The final step climbs closed loop; FLYING means at the hover height (±5 cm).
+    assert_eq!(c.state(), SessionState::TakingOff);
+    assert_eq!(c.status().takeoff_step, Some(2));
+    c.handle_event(ms(3500), Event::Pose(pose(ms(3500), -0.44)));
+    assert_eq!(c.state(), SessionState::TakingOff);
+    c.handle_event(ms(3510), Event::Pose(pose(ms(3510), -0.46)));
+    assert_eq!(c.state(), SessionState::Flying);
+    assert_eq!(c.status().takeoff_step, None);
+    assert!(
+        !drain(&mut c).contains(&Command::ThrustControl { enable: true }),
+        "the thrust controller is turned on once"
+    );
 
     // Land: the setpoint ramps to the floor, then base thrust 0.
-    c.land(ms(3020)).unwrap();
+    c.land(ms(3520)).unwrap();
     assert_eq!(c.state(), SessionState::Landing);
-    let mut t = 3020;
+    let mut t = 3520;
     let mut last_z: f32 = -1.0;
     while c.state() == SessionState::Landing {
         t += 10;
@@ -131,8 +149,8 @@ fn full_cycle_takeoff_table_advances_on_time_then_height() {
         assert!(t < 10_000, "landing never finished");
     }
     assert_eq!(c.state(), SessionState::Landed);
-    // 0.31 m at 0.3 m/s: about a second.
-    assert!((3900..=4500).contains(&t), "{t}");
+    // 0.46 m at 0.3 m/s: about a second and a half.
+    assert!((4950..=5600).contains(&t), "{t}");
     // The zero-thrust setpoint keeps streaming briefly, then the slot is cleared.
     c.handle_event(ms(t + 600), Event::Tick);
     assert!(drain(&mut c).contains(&Command::ClearSetpoint));
@@ -422,7 +440,7 @@ fn high_level_commander_for_stock_firmware() {
 }
 
 #[test]
-fn a_table_with_only_a_final_step_goes_straight_to_flying() {
+fn a_table_with_only_a_final_step_goes_straight_to_closed_loop() {
     let mut c = SessionCore::new(SessionCoreConfig {
         takeoff: TakeoffRoutine {
             steps: vec![crate::config::TakeoffStep {
@@ -436,7 +454,7 @@ fn a_table_with_only_a_final_step_goes_straight_to_flying() {
     c.handle_event(ms(0), Event::Initialized);
     c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
     c.takeoff(ms(0)).unwrap();
-    assert_eq!(c.state(), SessionState::Flying);
+    assert_eq!(c.state(), SessionState::TakingOff);
     let cmds = drain(&mut c);
     assert_eq!(last_setpoint(&cmds).unwrap().1, 42000);
     assert_eq!(
@@ -448,6 +466,64 @@ fn a_table_with_only_a_final_step_goes_straight_to_flying() {
             &Command::ThrustControl { enable: true }
         ]
     );
+    // At the height: flying.
+    c.handle_event(ms(900), Event::Pose(pose(ms(900), -0.52)));
+    assert_eq!(c.state(), SessionState::Flying);
+}
+
+/// Takes off until the table's final (closed-loop) step and returns its start time.
+fn climb(c: &mut SessionCore) -> Duration {
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.takeoff(ms(0)).unwrap();
+    let mut t = ms(0);
+    while c.status().takeoff_step != Some(2) {
+        t += ms(10);
+        let z = if t > ms(1500) { -0.35 } else { 0.0 };
+        c.handle_event(t, Event::Pose(pose(t, z)));
+        assert!(t < ms(5000));
+    }
+    drain(c);
+    t
+}
+
+#[test]
+fn a_climb_that_never_arrives_is_flying_after_the_climb_timeout() {
+    use super::TAKEOFF_CLIMB_TIMEOUT;
+    let mut c = ready();
+    let start = climb(&mut c);
+    // Stuck 15 cm short (a sagging battery, a heavy payload): still climbing ...
+    let mut t = start;
+    while t + ms(10) < start + TAKEOFF_CLIMB_TIMEOUT {
+        t += ms(10);
+        c.handle_event(t, Event::Pose(pose(t, -0.35)));
+        assert_eq!(c.state(), SessionState::TakingOff, "{t:?}");
+    }
+    // ... until the timeout: under closed-loop control, so flying, with the target kept.
+    t = start + TAKEOFF_CLIMB_TIMEOUT;
+    c.handle_event(t, Event::Pose(pose(t, -0.35)));
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!((c.status().setpoint.unwrap().pos_m[2] + 0.5).abs() < 1e-6);
+}
+
+#[test]
+fn the_closed_loop_climb_can_hover_when_mocap_goes_stale_and_lands_when_told_to() {
+    // Hold: the climb is closed loop, so holding (keeping the setpoint) is safe.
+    let mut c = SessionCore::new(SessionCoreConfig {
+        on_stale: OnStale::Hold,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    let t = climb(&mut c);
+    c.handle_event(t + ms(300), Event::Tick);
+    assert!(c.status().mocap_stale);
+    assert_eq!(c.state(), SessionState::TakingOff);
+    // Land (the default): it descends, and the thrust controller is not asked twice.
+    let mut c = ready();
+    let t = climb(&mut c);
+    c.handle_event(t + ms(300), Event::Tick);
+    assert_eq!(c.state(), SessionState::Landing);
+    assert!(!drain(&mut c).contains(&Command::ThrustControl { enable: true }));
 }
 
 #[test]

@@ -52,9 +52,14 @@ class _FlightStateEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_FlightSta
     FLIGHT_STATE_READY: _FlightState.ValueType  # 3
     """On the ground, link up, configured; can be armed and take off."""
     FLIGHT_STATE_TAKING_OFF: _FlightState.ValueType  # 4
-    """Climbing to the takeoff height."""
+    """Climbing to the takeoff height: the takeoff table, then (thesis firmware) the closed-loop
+    climb, or (stock firmware) the high-level commander's takeoff time.
+    """
     FLIGHT_STATE_FLYING: _FlightState.ValueType  # 5
-    """Airborne and following setpoints."""
+    """Airborne and following setpoints. A takeoff arrives here at its height: within 5 cm of it
+    (thesis firmware; or after 5 s of closed-loop climb, with a warning in radiod's log), or
+    once the high-level commander's takeoff time is over (stock firmware).
+    """
     FLIGHT_STATE_LANDING: _FlightState.ValueType  # 6
     """Descending under a landing routine."""
     FLIGHT_STATE_LANDED: _FlightState.ValueType  # 7
@@ -82,9 +87,14 @@ FLIGHT_STATE_INITIALIZING: FlightState.ValueType  # 2
 FLIGHT_STATE_READY: FlightState.ValueType  # 3
 """On the ground, link up, configured; can be armed and take off."""
 FLIGHT_STATE_TAKING_OFF: FlightState.ValueType  # 4
-"""Climbing to the takeoff height."""
+"""Climbing to the takeoff height: the takeoff table, then (thesis firmware) the closed-loop
+climb, or (stock firmware) the high-level commander's takeoff time.
+"""
 FLIGHT_STATE_FLYING: FlightState.ValueType  # 5
-"""Airborne and following setpoints."""
+"""Airborne and following setpoints. A takeoff arrives here at its height: within 5 cm of it
+(thesis firmware; or after 5 s of closed-loop climb, with a warning in radiod's log), or
+once the high-level commander's takeoff time is over (stock firmware).
+"""
 FLIGHT_STATE_LANDING: FlightState.ValueType  # 6
 """Descending under a landing routine."""
 FLIGHT_STATE_LANDED: FlightState.ValueType  # 7

@@ -61,7 +61,8 @@ class _LeaseEndActionEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_LeaseE
     """The server's default, which is LAND (radiod's `lease.default_end_action` setting)."""
     LEASE_END_ACTION_HOLD: _LeaseEndAction.ValueType  # 1
     """Hover at the position each vehicle had when the lease ended, until a new lease holder
-    commands it or its battery runs low (then it lands).
+    commands it or its battery runs low (then it lands). A vehicle still TAKING_OFF finishes
+    its takeoff and hovers at the takeoff height.
     """
     LEASE_END_ACTION_LAND: _LeaseEndAction.ValueType  # 2
     """Land each vehicle where it is, with the table-driven landing routine."""
@@ -73,7 +74,8 @@ LEASE_END_ACTION_UNSPECIFIED: LeaseEndAction.ValueType  # 0
 """The server's default, which is LAND (radiod's `lease.default_end_action` setting)."""
 LEASE_END_ACTION_HOLD: LeaseEndAction.ValueType  # 1
 """Hover at the position each vehicle had when the lease ended, until a new lease holder
-commands it or its battery runs low (then it lands).
+commands it or its battery runs low (then it lands). A vehicle still TAKING_OFF finishes
+its takeoff and hovers at the takeoff height.
 """
 LEASE_END_ACTION_LAND: LeaseEndAction.ValueType  # 2
 """Land each vehicle where it is, with the table-driven landing routine."""
