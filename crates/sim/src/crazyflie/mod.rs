@@ -705,7 +705,15 @@ impl Crazyflie {
         // conjugates the quaternion by that turn: its y and z components flip.
         let q = crate::Quat::from_euler(f64::from(a[0]), f64::from(a[1]), f64::from(a[2]));
         t.attitude_enu_quat = [q.x as f32, -q.y as f32, -q.z as f32, q.w as f32];
-        let tg = self.target.unwrap_or([0.0; 4]);
+        // ctrltarget is what the controller tracks: the ground station's port-12 setpoint while
+        // it owns the core's setpoint, else the emulated stock commander's target.
+        let ground_owns = self.ground_setpoint_until.is_some_and(|u| now < u);
+        let tg = if ground_owns {
+            let [x, y, z, yaw] = c.setpoint.map(f64::from);
+            [x, -y, -z, -yaw]
+        } else {
+            self.target.unwrap_or([0.0; 4])
+        };
         t.target_enu = [
             tg[0] as f32,
             tg[1] as f32,

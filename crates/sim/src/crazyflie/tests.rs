@@ -993,3 +993,54 @@ fn a_ground_station_on_port_12_owns_the_core_setpoint_and_an_estop_refuses_it() 
     c.handle_uplink(SimTime::from_millis(910), &up(sp));
     assert_eq!(c.counters().setpoints_refused_estop, 1);
 }
+
+/// A core whose controller tracks a fixed setpoint, to see what `ctrltarget` reports.
+struct TrackingCore(CoreLog);
+
+impl OnboardCore for TrackingCore {
+    fn handle_packet(&mut self, _: SimTime, _: u8, _: u8, _: &[u8]) -> CoreReply {
+        CoreReply::default()
+    }
+    fn step_500hz(&mut self, _: SimTime, _: &ImuSample, _: f32) -> [u16; 4] {
+        [0; 4]
+    }
+    fn computation_step(&mut self, _: SimTime) -> Option<Payload> {
+        None
+    }
+    fn set_range(&mut self, _: SimTime, _: f32) {}
+    fn log(&self) -> CoreLog {
+        self.0
+    }
+}
+
+#[test]
+fn ctrltarget_is_the_ground_setpoint_while_the_ground_station_owns_it() {
+    use crtp::thesis::ThesisCommander;
+    let log = CoreLog {
+        setpoint: [0.25, 0.5, -0.75, 0.5],
+        ..CoreLog::default()
+    };
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(TrackingCore(log)));
+    while c.poll_downlink().is_some() {}
+    // The stock commander has no target: zeros.
+    run(&mut c, 0, 100);
+    assert_eq!(c.telemetry().target_enu, [0.0; 4]);
+    // A port-12 setpoint: the core's setpoint, turned to ENU (y, z and yaw negated, yaw in °).
+    let sp = Message::ThesisCommander(ThesisCommander::Setpoint {
+        x_m: 0.25,
+        y_m: 0.5,
+        z_m: -0.75,
+        yaw_rad: 0.5,
+        base_thrust: 40000,
+        reset_controllers: false,
+        reserved_flags: 0,
+    });
+    c.handle_uplink(SimTime::from_millis(100), &up(sp));
+    run(&mut c, 100, 200);
+    let t = c.telemetry().target_enu;
+    assert_eq!(&t[..3], &[0.25, -0.5, 0.75]);
+    assert!((t[3] + 0.5f32.to_degrees()).abs() < 1e-4, "{t:?}");
+    // The ground's hold runs out: the stock commander's target again.
+    run(&mut c, 200, 800);
+    assert_eq!(c.telemetry().target_enu, [0.0; 4]);
+}
