@@ -124,6 +124,16 @@ impl Daemon {
         serde_json::from_str(&text).unwrap_or_else(|e| panic!("{e}: {text}"))
     }
 
+    /// `--json` output of one object per line.
+    fn json_lines(&self, args: &[&str]) -> Vec<Value> {
+        let mut all = vec!["--json"];
+        all.extend_from_slice(args);
+        self.ok(&all)
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+            .collect()
+    }
+
     fn states(&self) -> Vec<(String, String)> {
         let v = self.json(&["status"]);
         v["cfs"]
@@ -204,6 +214,44 @@ fn fleet_status_flight_and_errors_against_sim_4() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("NotFound") && err.contains("nope"), "{err}");
     let bad = d.run(&["status", "cf9"]);
+    assert_eq!(code(&bad), Some(4), "{bad:?}");
+
+    // The controllers and computations, one Crazyflie at a time for `all`.
+    let shown = d.json_lines(&["controller", "show", "all"]);
+    let active: Vec<_> = shown
+        .iter()
+        .map(|v| (v["cf"].clone(), v["active"].clone()))
+        .collect();
+    assert_eq!(active.len(), 4, "{shown:?}");
+    assert!(
+        active.iter().all(|(_, a)| a == "CONTROLLER_TYPE_PID"),
+        "{shown:?}"
+    );
+    d.ok(&["controller", "select", "sgsf", "cf4"]);
+    let cf4 = d.json_lines(&["controller", "show", "cf4"]);
+    assert_eq!(cf4[0]["active"], "CONTROLLER_TYPE_SGSF", "{cf4:?}");
+    d.ok(&["controller", "select", "pid", "cf4"]);
+    d.ok(&["compute", "rate", "50", "cf2", "cf3"]);
+    let comp = d.json_lines(&["compute", "show", "all"]);
+    let rates: Vec<_> = comp
+        .iter()
+        .map(|v| {
+            (
+                v["cf"].as_str().unwrap_or("").to_owned(),
+                v["rate_hz"].clone(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        rates,
+        [("cf1", 100), ("cf2", 50), ("cf3", 50), ("cf4", 100)]
+            .map(|(n, r)| (n.to_owned(), Value::from(r)))
+            .to_vec(),
+        "{comp:?}"
+    );
+    let bad = d.run(&["compute", "show", "cf1", "cf9"]);
+    assert_eq!(code(&bad), Some(4), "{bad:?}");
+    let bad = d.run(&["controller", "show", "@nobody"]);
     assert_eq!(code(&bad), Some(4), "{bad:?}");
 
     // Take off all four: crazyctl waits until they fly, then releases its lease with HOLD.

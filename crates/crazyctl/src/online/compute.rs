@@ -7,15 +7,19 @@ use radiod_api::v1 as pb;
 use serde_json::json;
 use tokio_stream::StreamExt;
 
-use super::{print_json, print_text, render, rpc, status_error, target, CmdLease, Conn, LeaseArgs};
+use super::{
+    names, print_json, print_text, render, rpc, status_error, target, CmdLease, Conn, LeaseArgs,
+};
 use crate::CliError;
 
 #[derive(Debug, Subcommand)]
 pub(crate) enum ComputeCommand {
-    /// The installed computation, whether it runs, its rate and parameters.
+    /// The installed computation, whether it runs, its rate and parameters (with `--json`, one
+    /// object per Crazyflie and line).
     Show {
-        /// The Crazyflie.
-        cf: String,
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(value_name = "TARGET", required = true, num_args = 1..)]
+        target: Vec<String>,
     },
     /// Start the computation.
     Enable {
@@ -118,36 +122,11 @@ async fn enable(
 
 pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError> {
     match cmd {
-        ComputeCommand::Show { cf } => {
-            let r = conn
-                .computation()
-                .get_computation(pb::GetComputationRequest { cf: cf.clone() })
-                .await
-                .map_err(rpc("GetComputation"))?
-                .into_inner();
-            let loc = r.localization.as_ref().map(|p| {
-                json!({"step_h": p.step_h, "k1": p.k1, "k2": p.k2, "k3": p.k3,
-                    "agent": p.agent, "tdma_slot": p.tdma_slot})
-            });
-            if conn.json {
-                return print_json(&json!({
-                    "cf": cf, "type": r.r#type().as_str_name(), "enabled": r.enabled,
-                    "rate_hz": r.rate_hz, "localization": loc,
-                }));
+        ComputeCommand::Show { target } => {
+            for cf in names(conn, &target).await? {
+                show(conn, &cf).await?;
             }
-            let mut text = format!(
-                "{cf}: {} {}, {} Hz\n",
-                render::short(r.r#type().as_str_name(), "COMPUTATION_TYPE_"),
-                if r.enabled { "running" } else { "stopped" },
-                r.rate_hz
-            );
-            if let Some(p) = &r.localization {
-                text.push_str(&format!(
-                    "  h={} k1={} k2={} k3={} agent={} slot={}\n",
-                    p.step_h, p.k1, p.k2, p.k3, p.agent, p.tdma_slot
-                ));
-            }
-            print_text(&text)
+            Ok(())
         }
         ComputeCommand::Enable { target, lease } => enable(conn, &target, &lease, true).await,
         ComputeCommand::Disable { target, lease } => enable(conn, &target, &lease, false).await,
@@ -271,4 +250,38 @@ fn print_event(conn: &Conn, ev: &pb::StreamComputationResponse) -> Result<(), Cl
         format!(" -> {}", ev.dst)
     };
     print_text(&format!("{kind:<9} {}{dst}  {what}\n", ev.src))
+}
+
+/// One Crazyflie's computation (`compute show`).
+async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
+    let cf = cf.to_owned();
+    let r = conn
+        .computation()
+        .get_computation(pb::GetComputationRequest { cf: cf.clone() })
+        .await
+        .map_err(rpc("GetComputation"))?
+        .into_inner();
+    let loc = r.localization.as_ref().map(|p| {
+        json!({"step_h": p.step_h, "k1": p.k1, "k2": p.k2, "k3": p.k3,
+            "agent": p.agent, "tdma_slot": p.tdma_slot})
+    });
+    if conn.json {
+        return print_json(&json!({
+            "cf": cf, "type": r.r#type().as_str_name(), "enabled": r.enabled,
+            "rate_hz": r.rate_hz, "localization": loc,
+        }));
+    }
+    let mut text = format!(
+        "{cf}: {} {}, {} Hz\n",
+        render::short(r.r#type().as_str_name(), "COMPUTATION_TYPE_"),
+        if r.enabled { "running" } else { "stopped" },
+        r.rate_hz
+    );
+    if let Some(p) = &r.localization {
+        text.push_str(&format!(
+            "  h={} k1={} k2={} k3={} agent={} slot={}\n",
+            p.step_h, p.k1, p.k2, p.k3, p.agent, p.tdma_slot
+        ));
+    }
+    print_text(&text)
 }

@@ -6,7 +6,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use radiod_api::v1 as pb;
 use serde_json::json;
 
-use super::{print_json, print_text, render, rpc, target, CmdLease, Conn, LeaseArgs};
+use super::{names, print_json, print_text, render, rpc, target, CmdLease, Conn, LeaseArgs};
 use crate::CliError;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -63,10 +63,12 @@ pub(crate) enum OnOff {
 
 #[derive(Debug, Subcommand)]
 pub(crate) enum ControllerCommand {
-    /// Which controller a Crazyflie runs (a fresh port-10 query).
+    /// Which controller each Crazyflie runs (a fresh port-10 query; with `--json`, one object
+    /// per Crazyflie and line).
     Show {
-        /// The Crazyflie.
-        cf: String,
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(value_name = "TARGET", required = true, num_args = 1..)]
+        target: Vec<String>,
     },
     /// Write one PID loop's gains (firmware units, see controller.proto).
     Pid(PidArgs),
@@ -165,29 +167,11 @@ fn changed(conn: &Conn, what: &str, names: &[String]) -> Result<(), CliError> {
 
 pub(crate) async fn run(conn: &Conn, cmd: ControllerCommand) -> Result<(), CliError> {
     match cmd {
-        ControllerCommand::Show { cf } => {
-            let r = conn
-                .controller()
-                .get_controller(pb::GetControllerRequest { cf: cf.clone() })
-                .await
-                .map_err(rpc("GetController"))?
-                .into_inner();
-            if conn.json {
-                return print_json(&json!({
-                    "cf": cf,
-                    "active": r.active().as_str_name(),
-                    "thrust_controller_enabled": r.thrust_controller_enabled,
-                }));
+        ControllerCommand::Show { target } => {
+            for cf in names(conn, &target).await? {
+                show(conn, &cf).await?;
             }
-            let thrust = match r.thrust_controller_enabled {
-                Some(true) => "on",
-                Some(false) => "off",
-                None => "not set since connecting",
-            };
-            print_text(&format!(
-                "{cf}: controller {}, thrust controller {thrust}\n",
-                render::short(r.active().as_str_name(), "CONTROLLER_TYPE_")
-            ))
+            Ok(())
         }
         ControllerCommand::Pid(a) => {
             let t = target(&a.target)?;
@@ -270,6 +254,33 @@ pub(crate) async fn run(conn: &Conn, cmd: ControllerCommand) -> Result<(), CliEr
             changed(conn, "thrust controller changed", &r?.into_inner().names)
         }
     }
+}
+
+/// One Crazyflie's controller (`controller show`).
+async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
+    let cf = cf.to_owned();
+    let r = conn
+        .controller()
+        .get_controller(pb::GetControllerRequest { cf: cf.clone() })
+        .await
+        .map_err(rpc("GetController"))?
+        .into_inner();
+    if conn.json {
+        return print_json(&json!({
+            "cf": cf,
+            "active": r.active().as_str_name(),
+            "thrust_controller_enabled": r.thrust_controller_enabled,
+        }));
+    }
+    let thrust = match r.thrust_controller_enabled {
+        Some(true) => "on",
+        Some(false) => "off",
+        None => "not set since connecting",
+    };
+    print_text(&format!(
+        "{cf}: controller {}, thrust controller {thrust}\n",
+        render::short(r.active().as_str_name(), "CONTROLLER_TYPE_")
+    ))
 }
 
 #[cfg(test)]

@@ -228,6 +228,24 @@ pub(crate) fn target(words: &[String]) -> Result<pb::Target, CliError> {
     })
 }
 
+/// The Crazyflie names `words` (`all`, `@GROUP` or names) stand for, for commands that ask one
+/// Crazyflie at a time. Plain names are taken as given (radiod says NOT_FOUND for an unknown
+/// one); `all` and a group are resolved with `Fleet.ListCfs`.
+pub(crate) async fn names(conn: &Conn, words: &[String]) -> Result<Vec<String>, CliError> {
+    let t = target(words)?;
+    if let Some(pb::target::Selector::Names(n)) = &t.selector {
+        return Ok(n.names.clone());
+    }
+    let cfs = conn
+        .fleet()
+        .list_cfs(pb::ListCfsRequest { target: Some(t) })
+        .await
+        .map_err(rpc("ListCfs"))?
+        .into_inner()
+        .cfs;
+    Ok(cfs.into_iter().map(|c| c.name).collect())
+}
+
 /// Lease options of a commanding subcommand.
 #[derive(Debug, Clone, Args)]
 pub(crate) struct LeaseArgs {
