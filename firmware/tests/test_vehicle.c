@@ -198,9 +198,12 @@ static void test_thrust_controller_enable(void)
     b[0] = 1;
     CHECK(send(&veh, now, 10, 2, b, 1, r, &rl) == RFW_OK && r[0] == 1 && r[1] == 0);
     step_n(&veh, &now, 1, &imu, &m);
-    CHECK(max_motor_jump(&prev, &m) <= 2);
+    /* The loop's output is added from a clean state (no seed): 10 cm low at
+     * kp = -10000 per m is +1000 on the base thrust, at once. */
+    CHECK_NEAR(veh.u.u_t, 36000.0f, 20.0);
+    CHECK(max_motor_jump(&prev, &m) > 500);
     step_n(&veh, &now, 100, &imu, &m);
-    CHECK(veh.u.u_t > 35000.0f); /* the height loop now adds thrust */
+    CHECK(veh.u.u_t > 36000.0f); /* the integrator adds to it */
 }
 
 static void test_reset_flag(void)

@@ -116,7 +116,14 @@ fn load(args: &Args) -> anyhow::Result<Config> {
             if *n == 0 {
                 anyhow::bail!("--sim needs at least one Crazyflie");
             }
-            Config::sim(*n)
+            let mut c = Config::sim(*n);
+            // The embedded fleet's takeoff ends at the simulated vehicle's hover thrust, as a
+            // lab trims its own (table 4.1's 50000 is the thesis vehicle's).
+            let profile =
+                sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let trim = radiod::sim_fleet::hover_trim(&profile, &sim::BatteryConfig::default());
+            radiod::sim_fleet::trim_takeoff(&mut c, trim);
+            c
         }
         (None, Some(path)) => {
             if args.check_config {

@@ -527,13 +527,17 @@ static int port10_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
     }
     if (p[0] != v->thrust_ctrl_enabled) {
         v->thrust_ctrl_enabled = p[0];
-        /* Turning the height loop on mid-air must not kick the thrust: its
-         * integrator takes over the difference on the next step. */
+        /* The height loop starts from a clean state and its output is added
+         * to the base thrust (thesis B, port 10 ch 2). No bumpless seed: this
+         * is the takeoff's hand-over, where the vehicle is still climbing on
+         * the table's thrust; a seed would cancel the loop's braking and
+         * hold the climb thrust in the integrator (a 0.3 m overshoot that
+         * takes seconds to unwind). The final step's base thrust is the
+         * ground station's hover trim. */
         if (v->thrust_ctrl_enabled) {
             rfw_pid_reset(&v->pid[RFW_PID_Z]);
             v->sgsf.integ[RFW_S_Z] = 0.0f;
             v->outer_phase = 0;
-            v->seed_pending = (uint8_t)(v->ctrl != RFW_CTRL_BYPASS);
         }
     }
     return reply2(r, rl, v->thrust_ctrl_enabled, RFW_OK);

@@ -401,6 +401,31 @@ impl SimAir {
     }
 }
 
+/// The base thrust that hovers the simulated vehicle of `profile` at the start of a run (its
+/// battery at `battery`'s initial charge), as a lab trims its vehicles' takeoff tables.
+pub fn hover_trim(profile: &Profile, battery: &sim::BatteryConfig) -> u16 {
+    let ocv = match profile.power {
+        sim::params::PowerSource::Bench { voltage_v } => voltage_v,
+        sim::params::PowerSource::Lipo(_) => {
+            sim::battery::open_circuit_voltage_v(battery.initial_soc.clamp(0.0, 1.0))
+        }
+    };
+    sim::crazyflie::fleet::hover_base_thrust(profile, ocv)
+}
+
+/// Trim the final (closed-loop) step of every takeoff routine to `base_thrust`. Table 4.1's
+/// 50000 was the thesis vehicle's (with its deck, mount and battery); the base thrust is what
+/// the z loop adds to, so on a vehicle that hovers at a lower command it is a constant upward
+/// bias the integrator takes seconds to cancel (an overshoot of a quarter metre on
+/// `thesis-240mah`). `radiod --sim` trims its embedded config with [`hover_trim`].
+pub fn trim_takeoff(config: &mut Config, base_thrust: u16) {
+    for routine in config.takeoff.values_mut() {
+        if let Some(last) = routine.steps.last_mut().filter(|s| s.until.is_none()) {
+            last.base_thrust = base_thrust;
+        }
+    }
+}
+
 /// The frame the firmware behind `format` wants its positions in (the sim world is NED).
 pub fn frame_for(format: PositionFormat) -> FrameMap {
     match format {

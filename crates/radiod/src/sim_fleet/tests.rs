@@ -462,3 +462,34 @@ mod unit {
         assert!(lock(&w).take_mocap(0).is_none());
     }
 }
+
+#[test]
+fn the_takeoff_trim_sets_only_final_steps_and_follows_the_vehicle() {
+    use crate::config::{TakeoffRoutine, TakeoffStep, Until};
+    let battery = sim::BatteryConfig::default();
+    let light = hover_trim(&sim::params::THESIS_240MAH, &battery);
+    let heavy = hover_trim(&sim::params::THESIS_380MAH, &battery);
+    assert!(light < heavy, "{light} {heavy}");
+    assert!(heavy < 50_000, "table 4.1's 50000 is above both: {heavy}");
+    let mut c = Config::sim(2);
+    c.takeoff.insert(
+        "open".to_owned(),
+        TakeoffRoutine {
+            steps: vec![TakeoffStep {
+                base_thrust: 30_000,
+                until: Some(Until::ElapsedS(1.0)),
+            }],
+        },
+    );
+    trim_takeoff(&mut c, light);
+    let table: Vec<u16> = c.takeoff["default"]
+        .steps
+        .iter()
+        .map(|s| s.base_thrust)
+        .collect();
+    assert_eq!(table, vec![19_000, 54_000, light]);
+    assert_eq!(
+        c.takeoff["open"].steps[0].base_thrust, 30_000,
+        "no final step, untouched"
+    );
+}
