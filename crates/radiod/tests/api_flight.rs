@@ -320,6 +320,33 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     assert_eq!(h.state(), SessionState::Flying);
     let sp = h.status().borrow().setpoint.expect("a setpoint");
     assert!((sp.pos_m[2] + 0.7).abs() < 1e-3, "holds {sp:?}");
+    // A go-to whose lease ends (HOLD) stops where its path had got to.
+    let lease = s.lease(&["cf1"], "flight test").await;
+    let from = s.truth_world("cf1");
+    let goal = [from[0] + 0.6, from[1], 0.7];
+    f.go_to(go_to("cf1", &lease, vec3(goal[0], goal[1], goal[2]), 4.0))
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let release = pb::ReleaseLeaseRequest {
+        lease_id: lease,
+        end_action: pb::LeaseEndAction::Hold as i32,
+    };
+    leases.release_lease(release).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let stopped = h.status().borrow().setpoint.expect("a setpoint");
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let later = h.status().borrow().setpoint.expect("a setpoint");
+    assert_eq!(
+        stopped.pos_m, later.pos_m,
+        "the go-to went on after its lease ended"
+    );
+    let done = f64::from(stopped.pos_m[0]) - from[0];
+    assert!(
+        (0.05..0.45).contains(&done),
+        "stopped {done} m along a 0.6 m path"
+    );
+
     let lease = s.lease(&["cf1"], "flight test").await;
     f.land(pb::LandRequest {
         target: Some(target(&["cf1"])),

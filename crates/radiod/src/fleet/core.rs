@@ -622,6 +622,19 @@ impl SessionCore {
         Ok(())
     }
 
+    /// Stay where it was told to be: the current setpoint (the takeoff height, a go-to's goal
+    /// or the point its path had reached, a stream's last setpoint). The high-level commander
+    /// keeps flying a go-to on board, so there it stops at the vehicle's position
+    /// ([`SessionCore::hover`]).
+    pub fn hold(&mut self, now: Duration) -> Result<(), SessionError> {
+        if self.hlc() {
+            return self.hover(now);
+        }
+        self.require_flying()?;
+        self.emit_setpoint(false);
+        Ok(())
+    }
+
     fn require_flying(&self) -> Result<(), SessionError> {
         match self.state {
             SessionState::Flying => Ok(()),

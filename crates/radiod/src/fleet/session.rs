@@ -286,6 +286,7 @@ enum Op {
     SgsfGains(Box<SgsfMatrix>),
     Localization(u8, LocalizationParams),
     Hover,
+    Hold,
     LocalFrame(bool),
     PidGains(PidIndex, PidGains),
     SelectController(ControllerKind),
@@ -336,6 +337,7 @@ impl std::fmt::Debug for Op {
             Op::SgsfGains(_) => "SgsfGains",
             Op::Localization(..) => "Localization",
             Op::Hover => "Hover",
+            Op::Hold => "Hold",
             Op::LocalFrame(_) => "LocalFrame",
             Op::PidGains(..) => "PidGains",
             Op::SelectController(_) => "SelectController",
@@ -472,6 +474,11 @@ impl SessionHandle {
 
     pub async fn hover(&self) -> Result<(), SessionError> {
         self.op(Op::Hover).await
+    }
+
+    /// Keep the current setpoint ([`SessionCore::hold`]).
+    pub async fn hold(&self) -> Result<(), SessionError> {
+        self.op(Op::Hold).await
     }
 
     pub async fn set_local_frame(&self, on: bool) -> Result<(), SessionError> {
@@ -909,6 +916,7 @@ impl Session {
             Op::GoTo { pos_m, yaw_rad } => self.core.go_to(now, pos_m, yaw_rad),
             Op::LocalOrigin(o) => self.core.set_local_origin(now, o),
             Op::Hover => self.core.hover(now),
+            Op::Hold => self.core.hold(now),
             Op::LocalFrame(on) => self.core.set_local_frame(now, on),
             op => {
                 if let Err(e) = self.connected() {

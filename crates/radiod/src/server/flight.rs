@@ -268,18 +268,22 @@ impl FlightService {
         check_geofence(self.fence(), world(global), what)
     }
 
-    /// Fly `h` from `from` to `to` (NED, current frame) over `secs`, one go-to a step.
+    /// Fly `h` from `from` to `to` (NED, current frame) over `secs`, one go-to a step, while
+    /// `lease_id` holds it: when the lease ends the motion stops where its path had got to
+    /// (the end action then holds or lands the vehicle).
     fn spawn_motion(
         &self,
         h: SessionHandle,
         from: ([f32; 3], f32),
         to: ([f32; 3], f32),
         secs: f64,
+        lease_id: String,
     ) {
         let name = h.name().to_owned();
         let (id, token) = self.motions.start(&name);
         let motions = Arc::clone(&self.motions);
         let shutdown = self.api.daemon.shutdown_token().clone();
+        let api = self.api.clone();
         tokio::spawn(async move {
             let steps = (secs / GOTO_STEP.as_secs_f64()).ceil().max(1.0) as u32;
             let dyaw = wrap(f64::from(to.1 - from.1)) as f32;
@@ -299,6 +303,13 @@ impl FlightService {
                     a + (b - a) * f
                 });
                 let yaw = if i == steps { to.1 } else { from.1 + dyaw * f };
+                if api
+                    .check_lease(&lease_id, std::slice::from_ref(&name))
+                    .is_err()
+                {
+                    tracing::info!(cf = %name, "go-to stopped: its lease ended");
+                    break;
+                }
                 if let Err(e) = h.go_to(p, yaw).await {
                     tracing::info!(cf = %name, %e, "go-to interrupted");
                     break;
@@ -347,10 +358,10 @@ impl Slot {
     }
 }
 
-/// Hold `h` where it is, if it is flying.
+/// Hold `h` at its last setpoint, if it is flying.
 async fn hold(h: &SessionHandle) {
     if h.state() == SessionState::Flying {
-        if let Err(e) = h.hover().await {
+        if let Err(e) = h.hold().await {
             tracing::warn!(cf = %h.name(), %e, "hold after the setpoint stream failed");
         }
     }
@@ -713,7 +724,7 @@ impl Flight for FlightService {
                 r.cf
             )));
         }
-        self.spawn_motion(h, from, (to_p, to_yaw), secs);
+        self.spawn_motion(h, from, (to_p, to_yaw), secs, r.lease_id.clone());
         Ok(Response::new(pb::GoToResponse {}))
     }
 

@@ -399,7 +399,7 @@ impl Api {
             let name = n.clone();
             tokio::spawn(async move {
                 let r = match action {
-                    EndAction::Hold => h.hover().await,
+                    EndAction::Hold => h.hold().await,
                     EndAction::Land => h.land().await,
                 };
                 if let Err(e) = r {

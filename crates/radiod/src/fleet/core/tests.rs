@@ -572,3 +572,26 @@ fn a_local_origin_is_set_moved_and_cleared_without_moving_the_vehicle() {
         Err(SessionError::FailedPrecondition(_))
     ));
 }
+
+#[test]
+fn hold_keeps_the_setpoint_and_hover_moves_it_to_the_pose() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.go_to(t, [0.5, 0.0, -0.8], 0.0).unwrap();
+    drain(&mut c);
+    // On its way: 20 cm short.
+    c.handle_event(t + ms(10), Event::Pose(pose(t + ms(10), -0.6)));
+    drain(&mut c);
+    c.hold(t + ms(20)).unwrap();
+    let (p, _, _) = last_setpoint(&drain(&mut c)).expect("hold re-sends the setpoint");
+    assert_eq!(p, [0.5, 0.0, -0.8], "hold keeps where it was sent");
+    c.hover(t + ms(30)).unwrap();
+    let (p, _, _) = last_setpoint(&drain(&mut c)).unwrap();
+    assert_eq!(p[2], -0.6, "hover stops where it is");
+    // Neither is possible on the ground.
+    let mut g = ready();
+    assert!(matches!(
+        g.hold(ms(0)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+}

@@ -131,8 +131,9 @@ class FlightServicer:
         """Stream setpoints. Each message addresses one Crazyflie, so one stream can drive several.
         radiod keeps only the newest setpoint per Crazyflie (a slow radio skips stale ones; it
         never queues them). When a Crazyflie gets no new setpoint for the server's
-        `setpoint_timeout` (0.5 s by default), radiod holds it at its current position. The
-        response comes when the client half-closes the stream.
+        `setpoint_timeout` (0.5 s by default), radiod holds it at its last setpoint (with the
+        stock firmware's high-level commander: at its current position). The response comes when
+        the client half-closes the stream.
 
         A setpoint that fails validation ends the stream with its error (INVALID_ARGUMENT,
         PERMISSION_DENIED, FAILED_PRECONDITION for a Crazyflie that is not FLYING); the vehicles

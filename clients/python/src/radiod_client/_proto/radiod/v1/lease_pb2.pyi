@@ -60,9 +60,11 @@ class _LeaseEndActionEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_LeaseE
     LEASE_END_ACTION_UNSPECIFIED: _LeaseEndAction.ValueType  # 0
     """The server's default, which is LAND (radiod's `lease.default_end_action` setting)."""
     LEASE_END_ACTION_HOLD: _LeaseEndAction.ValueType  # 1
-    """Hover at the position each vehicle had when the lease ended, until a new lease holder
-    commands it or its battery runs low (then it lands). A vehicle still TAKING_OFF finishes
-    its takeoff and hovers at the takeoff height.
+    """Hover where each vehicle was told to be, until a new lease holder commands it or its
+    battery runs low (then it lands): a vehicle still TAKING_OFF finishes its takeoff and
+    hovers at the takeoff height; a go-to in progress stops where its path had got to; a
+    setpoint stream's last setpoint is kept. With the stock firmware's high-level commander,
+    it stops at the vehicle's position instead.
     """
     LEASE_END_ACTION_LAND: _LeaseEndAction.ValueType  # 2
     """Land each vehicle where it is, with the table-driven landing routine."""
@@ -73,9 +75,11 @@ class LeaseEndAction(_LeaseEndAction, metaclass=_LeaseEndActionEnumTypeWrapper):
 LEASE_END_ACTION_UNSPECIFIED: LeaseEndAction.ValueType  # 0
 """The server's default, which is LAND (radiod's `lease.default_end_action` setting)."""
 LEASE_END_ACTION_HOLD: LeaseEndAction.ValueType  # 1
-"""Hover at the position each vehicle had when the lease ended, until a new lease holder
-commands it or its battery runs low (then it lands). A vehicle still TAKING_OFF finishes
-its takeoff and hovers at the takeoff height.
+"""Hover where each vehicle was told to be, until a new lease holder commands it or its
+battery runs low (then it lands): a vehicle still TAKING_OFF finishes its takeoff and
+hovers at the takeoff height; a go-to in progress stops where its path had got to; a
+setpoint stream's last setpoint is kept. With the stock firmware's high-level commander,
+it stops at the vehicle's position instead.
 """
 LEASE_END_ACTION_LAND: LeaseEndAction.ValueType  # 2
 """Land each vehicle where it is, with the table-driven landing routine."""
