@@ -27,7 +27,7 @@ export CRAZYCTL="$BIN/crazyctl" RADIOD_BIN="$BIN/radiod"
 echo "== conformance against real peers (pytest)"
 .venv/bin/python -m pytest -q tests/python
 
-echo "== Python client (stubs, Fleet/Crazyflie/Lease API, examples): mypy --strict, pytest"
+echo "== Python client (stubs, Fleet/Crazyflie/Lease API, examples run against radiod --sim): mypy --strict, pytest"
 (cd clients/python && ../../.venv/bin/python -m mypy)
 .venv/bin/python -m pytest -q clients/python/tests
 
