@@ -254,6 +254,16 @@ fn fleet_status_flight_and_errors_against_sim_4() {
     let bad = d.run(&["controller", "show", "@nobody"]);
     assert_eq!(code(&bad), Some(4), "{bad:?}");
 
+    // Parameters: write on two, read back fresh from each.
+    d.ok(&["param", "set", "comp.k1", "0.5", "cf1", "cf2"]);
+    for cf in ["cf1", "cf2", "cf3"] {
+        let v = d.ok(&["param", "get", cf, "comp.k1"]);
+        let want = if cf == "cf3" { "1.0" } else { "0.5" };
+        assert_eq!(v.trim(), want, "{cf}");
+    }
+    let bad = d.run(&["param", "set", "comp.nope", "1", "cf1"]);
+    assert_eq!(code(&bad), Some(3), "{bad:?}");
+
     // Take off all four: crazyctl waits until they fly, then releases its lease with HOLD.
     d.ok(&["takeoff", "all", "--height", "0.5"]);
     let states = d.states();
@@ -356,6 +366,20 @@ fn an_unreachable_radiod_is_exit_code_9() {
     let out = crazyctl(&format!("http://127.0.0.1:{port}"), &["status"]);
     assert_eq!(code(&out), Some(9), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot connect"));
+}
+
+#[test]
+fn param_arguments_in_the_wrong_order_are_a_usage_error_before_connecting() {
+    // Nothing listens on port 9 here: a usage error must come before any connection.
+    for args in [
+        ["param", "set", "cf1", "comp.k1", "0.5"].as_slice(),
+        ["param", "get", "comp.k1", "cf1"].as_slice(),
+    ] {
+        let out = crazyctl("http://127.0.0.1:9", args);
+        assert_eq!(code(&out), Some(2), "{args:?}: {out:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("NAME VALUE TARGET"), "{err}");
+    }
 }
 
 #[test]

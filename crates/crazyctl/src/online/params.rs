@@ -19,6 +19,7 @@ pub(crate) enum ParamCommand {
         /// The Crazyflie.
         cf: String,
         /// "group.name".
+        #[arg(value_parser = param_name)]
         name: String,
     },
     /// Write one parameter on one or more Crazyflies (needs a lease).
@@ -29,6 +30,7 @@ pub(crate) enum ParamCommand {
 #[command(allow_negative_numbers = true)]
 pub(crate) struct SetArgs {
     /// "group.name".
+    #[arg(value_parser = param_name)]
     name: String,
     /// The value: an integer for integer parameters, a number for float ones.
     value: String,
@@ -37,6 +39,19 @@ pub(crate) struct SetArgs {
     target: Vec<String>,
     #[command(flatten)]
     lease: LeaseArgs,
+}
+
+/// A parameter name is `group.name`. Checked before connecting, so that `param set cf1 x.y 1`
+/// (the order of `param get`) is a usage error that says the order, not a NOT_FOUND about "1".
+fn param_name(s: &str) -> Result<String, String> {
+    match s.split_once('.') {
+        Some((g, n)) if !g.is_empty() && !n.is_empty() => Ok(s.to_owned()),
+        _ => Err(
+            "not a parameter name (group.name, e.g. comp.k1); `param get` takes CF NAME, \
+                  `param set` takes NAME VALUE TARGET..."
+                .to_owned(),
+        ),
+    }
 }
 
 fn value_json(v: Option<&pb::ParamValue>) -> serde_json::Value {
