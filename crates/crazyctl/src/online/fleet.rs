@@ -40,13 +40,7 @@ pub(crate) async fn status(conn: &Conn, args: StatusArgs) -> Result<(), CliError
         )
         .await?;
     }
-    let cfs = conn
-        .fleet()
-        .list_cfs(pb::ListCfsRequest { target: Some(t) })
-        .await
-        .map_err(rpc("ListCfs"))?
-        .into_inner()
-        .cfs;
+    let cfs = conn.list_cfs(Some(t)).await?;
     if conn.json {
         print_json(&json!({"cfs": cfs.iter().map(render::cf).collect::<Vec<_>>()}))
     } else {
@@ -165,13 +159,7 @@ pub(crate) struct ScanArgs {}
 /// radiod.v1 has no scan RPC (radiod owns the radios and connects to the configured fleet
 /// itself), so `scan` lists the radios and Crazyflies radiod serves, from Fleet.ListCfs.
 pub(crate) async fn scan(conn: &Conn, _args: ScanArgs) -> Result<(), CliError> {
-    let cfs = conn
-        .fleet()
-        .list_cfs(pb::ListCfsRequest { target: None })
-        .await
-        .map_err(rpc("ListCfs"))?
-        .into_inner()
-        .cfs;
+    let cfs = conn.list_cfs(None).await?;
     // Radio URI: radio://<dongle>/<channel>/<rate>/<address>.
     let mut radios: BTreeMap<String, Vec<String>> = BTreeMap::new();
     for c in &cfs {

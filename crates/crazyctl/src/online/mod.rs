@@ -102,6 +102,20 @@ macro_rules! client {
 }
 
 impl Conn {
+    /// `Fleet.ListCfs`: the Crazyflies `target` names (all with `None`), sorted by name.
+    pub(crate) async fn list_cfs(
+        &self,
+        target: Option<pb::Target>,
+    ) -> Result<Vec<pb::Cf>, CliError> {
+        Ok(self
+            .fleet()
+            .list_cfs(pb::ListCfsRequest { target })
+            .await
+            .map_err(rpc("ListCfs"))?
+            .into_inner()
+            .cfs)
+    }
+
     pub(crate) async fn open(args: &ConnArgs) -> Result<Conn, CliError> {
         let addr = if args.addr.contains("://") {
             args.addr.clone()
@@ -236,13 +250,7 @@ pub(crate) async fn names(conn: &Conn, words: &[String]) -> Result<Vec<String>, 
     if let Some(pb::target::Selector::Names(n)) = &t.selector {
         return Ok(n.names.clone());
     }
-    let cfs = conn
-        .fleet()
-        .list_cfs(pb::ListCfsRequest { target: Some(t) })
-        .await
-        .map_err(rpc("ListCfs"))?
-        .into_inner()
-        .cfs;
+    let cfs = conn.list_cfs(Some(t)).await?;
     Ok(cfs.into_iter().map(|c| c.name).collect())
 }
 
@@ -403,16 +411,8 @@ pub(crate) async fn wait_for(
         .into_inner();
     // The names come from ListCfs, so that the wait knows how many to expect before the
     // snapshot events have all arrived.
-    let list = conn
-        .fleet()
-        .list_cfs(pb::ListCfsRequest {
-            target: Some(target.clone()),
-        })
-        .await
-        .map_err(rpc("ListCfs"))?
-        .into_inner();
-    let mut cfs: BTreeMap<String, pb::Cf> =
-        list.cfs.into_iter().map(|c| (c.name.clone(), c)).collect();
+    let list = conn.list_cfs(Some(target.clone())).await?;
+    let mut cfs: BTreeMap<String, pb::Cf> = list.into_iter().map(|c| (c.name.clone(), c)).collect();
     let mut bar = Progress::new(label, cfs.len());
     let deadline = tokio::time::Instant::now() + timeout;
     loop {

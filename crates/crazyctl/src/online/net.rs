@@ -241,12 +241,8 @@ pub(crate) async fn run(conn: &Conn, cmd: NetCommand) -> Result<(), CliError> {
         }
         NetCommand::Complete { model, seed } => {
             let names: Vec<String> = conn
-                .fleet()
-                .list_cfs(pb::ListCfsRequest { target: None })
-                .await
-                .map_err(rpc("ListCfs"))?
-                .into_inner()
-                .cfs
+                .list_cfs(None)
+                .await?
                 .into_iter()
                 .map(|c| c.name)
                 .collect();

@@ -147,14 +147,8 @@ async fn set(conn: &Conn, a: SetArgs) -> Result<(), CliError> {
     // The value's kind follows the parameter's type in the TOC (of the first Crazyflie:
     // radiod checks every one against its own TOC before writing).
     let first = conn
-        .fleet()
-        .list_cfs(pb::ListCfsRequest {
-            target: Some(t.clone()),
-        })
-        .await
-        .map_err(rpc("ListCfs"))?
-        .into_inner()
-        .cfs
+        .list_cfs(Some(t.clone()))
+        .await?
         .into_iter()
         .next()
         .map(|c| c.name)
