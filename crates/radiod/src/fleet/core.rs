@@ -622,11 +622,14 @@ impl SessionCore {
         Ok(())
     }
 
-    /// Stay where it was told to be: the current setpoint (the takeoff height, a go-to's goal
-    /// or the point its path had reached, a stream's last setpoint). The high-level commander
-    /// keeps flying a go-to on board, so there it stops at the vehicle's position
-    /// ([`SessionCore::hover`]).
+    /// Stay where it was told to be: the current setpoint (a go-to's goal or the point its path
+    /// had reached, a stream's last setpoint); a takeoff in progress goes on to its height. The
+    /// high-level commander keeps flying a go-to on board, so there it stops at the vehicle's
+    /// position ([`SessionCore::hover`]).
     pub fn hold(&mut self, now: Duration) -> Result<(), SessionError> {
+        if self.state == SessionState::TakingOff {
+            return Ok(());
+        }
         if self.hlc() {
             return self.hover(now);
         }

@@ -386,15 +386,8 @@ impl Api {
             let Ok(h) = self.daemon.session(n) else {
                 continue;
             };
-            match (h.state(), action) {
-                (SessionState::Flying, _) | (SessionState::TakingOff, EndAction::Land) => {}
-                (SessionState::TakingOff, EndAction::Hold) => {
-                    // Holding mid-climb would leave it short of its height: the takeoff
-                    // finishes and it hovers there (lease.proto).
-                    tracing::info!(cf = %n, "lease ended during takeoff; it hovers at its height");
-                    continue;
-                }
-                _ => continue,
+            if !matches!(h.state(), SessionState::TakingOff | SessionState::Flying) {
+                continue;
             }
             let name = n.clone();
             tokio::spawn(async move {

@@ -595,3 +595,14 @@ fn hold_keeps_the_setpoint_and_hover_moves_it_to_the_pose() {
         Err(SessionError::FailedPrecondition(_))
     ));
 }
+
+#[test]
+fn hold_during_a_takeoff_lets_it_reach_its_height() {
+    let mut c = ready();
+    climb(&mut c);
+    c.hold(ms(3000)).unwrap();
+    assert_eq!(c.state(), SessionState::TakingOff);
+    assert!((c.status().setpoint.unwrap().pos_m[2] + 0.5).abs() < 1e-6);
+    c.handle_event(ms(3100), Event::Pose(pose(ms(3100), -0.49)));
+    assert_eq!(c.state(), SessionState::Flying);
+}
