@@ -990,6 +990,7 @@ fn truth_pose(
 
 #[cfg(test)]
 mod udp_tests {
+    use super::tests::config;
     use super::*;
 
     fn sample(vals: &[(&str, f64)]) -> Vec<(String, f64)> {
@@ -1038,9 +1039,7 @@ mod udp_tests {
     #[tokio::test]
     async fn a_runtime_udp_add_starts_the_udp_scheduler_and_remove_frees_the_uri() {
         let dir = tempfile::tempdir().unwrap();
-        let mut c = Config::sim(1);
-        c.daemon.recording_dir = dir.path().join("rec");
-        c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+        let mut c = config(1, dir.path());
         c.network = Default::default();
         let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
             .await
@@ -1085,9 +1084,7 @@ mod udp_tests {
     #[tokio::test]
     async fn a_runtime_udp_add_is_refused_when_a_radio_is_named_udp() {
         let dir = tempfile::tempdir().unwrap();
-        let mut c = Config::sim(1);
-        c.daemon.recording_dir = dir.path().join("rec");
-        c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+        let mut c = config(1, dir.path());
         c.network = Default::default();
         c.radios[0].name = UDP_RADIO.to_owned();
         c.crazyflies[0].radio = None;
@@ -1104,22 +1101,8 @@ mod udp_tests {
     #[tokio::test]
     async fn udp_crazyflies_get_their_own_scheduler_and_a_udp_radio_name_is_refused() {
         let dir = tempfile::tempdir().unwrap();
-        let mut c = Config::sim(1);
-        c.daemon.recording_dir = dir.path().join("rec");
-        c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
-        let mut u = c.crazyflies[0].clone();
-        u.name = "u1".to_owned();
-        u.uri = "udp://127.0.0.1:9".parse().unwrap();
-        u.radio = None;
-        u.agent = None;
-        u.rigid_body = None;
-        u.computation = Default::default();
-        u.log.push(crate::config::LogBlock {
-            name: "truth".to_owned(),
-            period_ms: 10,
-            variables: vec!["sim.x".into(), "sim.y".into(), "sim.z".into()],
-        });
-        c.crazyflies.push(u);
+        let mut c = config(1, dir.path());
+        c.crazyflies.push(udp_cf("u1", 9));
         c.network = Default::default();
         c.validate().unwrap();
         let shutdown = CancellationToken::new();

@@ -7,7 +7,7 @@ use super::*;
 use crate::fleet::SessionState;
 use crate::sim_fleet::world::lock;
 
-fn config(n: usize, dir: &std::path::Path) -> Config {
+pub(super) fn config(n: usize, dir: &std::path::Path) -> Config {
     let mut c = Config::sim(n);
     c.daemon.recording_dir = dir.join("rec");
     c.daemon.toc_cache_dir = Some(dir.join("toc"));

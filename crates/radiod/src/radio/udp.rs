@@ -323,6 +323,28 @@ fn open_socket(name: &str, peer: SocketAddr) -> Result<UdpSocket, UdpAirError> {
     Ok(socket)
 }
 
+/// A URI already on the air is refused (one link per vehicle).
+fn refuse_duplicate(links: &Mutex<Links>, uri: &UdpUri) -> Result<(), UdpAirError> {
+    if lock(links).values().any(|l| &l.uri == uri) {
+        return Err(UdpAirError::Duplicate { uri: uri_name(uri) });
+    }
+    Ok(())
+}
+
+/// The first address a lookup of `uri`'s host gave.
+fn first_address(
+    uri: &UdpUri,
+    found: std::io::Result<impl Iterator<Item = SocketAddr>>,
+) -> Result<SocketAddr, UdpAirError> {
+    found
+        .map_err(|source| UdpAirError::Resolve {
+            uri: uri_name(uri),
+            source,
+        })?
+        .next()
+        .ok_or_else(|| UdpAirError::NoAddress { uri: uri_name(uri) })
+}
+
 /// Open a socket to `peer` and put the link in the table under the lowest free target.
 fn insert_link(
     links: &Mutex<Links>,
@@ -386,18 +408,9 @@ impl UdpAirHandle {
     /// to it and give it the lowest free synthetic target, which is returned. The scheduler
     /// reaches the vehicle by that target from now on.
     pub async fn add(&self, uri: &UdpUri) -> Result<Target, UdpAirError> {
-        let name = uri_name(uri);
-        if lock(&self.links).values().any(|l| &l.uri == uri) {
-            return Err(UdpAirError::Duplicate { uri: name });
-        }
-        let peer = tokio::net::lookup_host((uri.host(), uri.port()))
-            .await
-            .map_err(|source| UdpAirError::Resolve {
-                uri: name.clone(),
-                source,
-            })?
-            .next()
-            .ok_or(UdpAirError::NoAddress { uri: name })?;
+        refuse_duplicate(&self.links, uri)?;
+        let found = tokio::net::lookup_host((uri.host(), uri.port())).await;
+        let peer = first_address(uri, found)?;
         insert_link(&self.links, self.max_links, uri, peer)
     }
 
@@ -480,18 +493,8 @@ impl UdpAir {
     /// returned. Resolves the host once, here, synchronously (a name lookup may block
     /// briefly: use [`UdpAirHandle::add`] on a runtime).
     pub fn add(&mut self, uri: &UdpUri) -> Result<Target, UdpAirError> {
-        let name = uri_name(uri);
-        if lock(&self.links).values().any(|l| &l.uri == uri) {
-            return Err(UdpAirError::Duplicate { uri: name });
-        }
-        let peer = (uri.host(), uri.port())
-            .to_socket_addrs()
-            .map_err(|source| UdpAirError::Resolve {
-                uri: name.clone(),
-                source,
-            })?
-            .next()
-            .ok_or(UdpAirError::NoAddress { uri: name })?;
+        refuse_duplicate(&self.links, uri)?;
+        let peer = first_address(uri, (uri.host(), uri.port()).to_socket_addrs())?;
         insert_link(&self.links, self.config.max_links, uri, peer)
     }
 

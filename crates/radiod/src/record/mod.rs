@@ -645,8 +645,8 @@ mod tests {
         }
     }
 
-    #[tokio::test(flavor = "current_thread")]
-    async fn a_full_disk_is_reported_once_and_later_events_are_counted_dropped() {
+    /// A recorder (512-byte chunks, no compression) writing to a disk with room for 4 KiB.
+    fn full_disk_recorder() -> (RecorderHandle, JoinHandle<()>) {
         let config = RecorderConfig {
             chunk_size: 512,
             compression: Compression::None,
@@ -663,7 +663,12 @@ mod tests {
             };
             Sink::new(Box::new(disk), opts)
         };
-        let (rec, task) = Recorder::start_with(config, PathBuf::from("full.mcap"), open);
+        Recorder::start_with(config, PathBuf::from("full.mcap"), open)
+    }
+
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_full_disk_is_reported_once_and_later_events_are_counted_dropped() {
+        let (rec, task) = full_disk_recorder();
         let payload = vec![0u8; 100];
         let packet = |i: u64| event::ComputationPacket {
             source_agent: (i % 7) as u8,
@@ -706,23 +711,7 @@ mod tests {
     /// the invariant above failed whenever a loaded machine batched events).
     #[tokio::test(flavor = "current_thread")]
     async fn a_disk_that_fills_mid_batch_loses_nothing_from_the_counts() {
-        let config = RecorderConfig {
-            chunk_size: 512,
-            compression: Compression::None,
-            ..RecorderConfig::default()
-        };
-        let opts = SinkOptions {
-            chunk_size: config.chunk_size,
-            compression: config.compression,
-        };
-        let open = move || {
-            let disk = FullDisk {
-                inner: Cursor::new(Vec::new()),
-                room: 4096,
-            };
-            Sink::new(Box::new(disk), opts)
-        };
-        let (rec, task) = Recorder::start_with(config, PathBuf::from("full.mcap"), open);
+        let (rec, task) = full_disk_recorder();
         // All queued before the actor runs once: they reach it as one batch.
         const N: u64 = 60;
         for i in 0..N {
