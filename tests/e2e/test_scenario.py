@@ -123,7 +123,13 @@ def test_scenario(tmp_path: Path) -> None:
             events = stream.take(40, timeout=15)
             fleet.set_computation_enabled(CFS, False)
             sent = [e for e in events if e.kind == computation_pb2.COMPUTATION_EVENT_KIND_SENT]
-            assert sent, events
+            if not sent:
+                # Say why: what each vehicle runs, what the network saw, what radiod logged.
+                why = [fleet[n].computation() for n in CFS]
+                pytest.fail(
+                    f"no computation packets in 15 s ({len(events)} events)\n{why}\n"
+                    f"{fleet.network_stats()}\n{daemon.log()[-6000:]}"
+                )
             assert {e.src for e in sent} <= set(CFS)
 
             lease.land()
