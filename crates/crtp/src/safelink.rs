@@ -663,6 +663,125 @@ impl Safelink {
     }
 }
 
+/// The Crazyflie's side of Safelink: what its radio chip (the nRF51) does with each packet
+/// that reaches it, for the simulated and emulated Crazyflies that answer [`Safelink`].
+///
+/// The rules (`docs/crtp.md`, "The radio link and Safelink"): `FF 05 01` / `FF 05 00` turn
+/// Safelink on or off, are echoed as the ack and restart both bits at 1. With Safelink on, an
+/// uplink packet is new only if its up bit differs from the last new one's, and the ack
+/// payload moves on to the next downlink packet only if the down bit differs from the last
+/// one's (otherwise the last ack is repeated, since the host did not get it); the ack is
+/// stamped with the down bit. With Safelink off every packet is new and every ack moves on.
+///
+/// The caller owns the downlink queue and the last ack: [`Responder::handle_packet`] says what
+/// to do, and [`Responder::stamp`] marks a frame chosen as the next ack. No state grows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Responder {
+    enabled: bool,
+    up: bool,
+    down: bool,
+}
+
+impl Default for Responder {
+    fn default() -> Self {
+        Responder::new()
+    }
+}
+
+/// What [`Responder::handle_packet`] found in one packet.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Received {
+    /// An empty packet: nothing changes and the last ack is repeated.
+    Empty,
+    /// Safelink's enable or disable request: the ack is these same bytes.
+    Control,
+    /// A data packet or a null poll.
+    Packet {
+        /// The host got the last ack: the next ack is the next downlink packet (or the null
+        /// `F3` when none waits), passed through [`Responder::stamp`]. Otherwise the last ack
+        /// is repeated.
+        next_ack: bool,
+        uplink: Uplink,
+    },
+}
+
+/// What a packet brings up the link.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Uplink {
+    /// A new CRTP packet, its link bits cleared: deliver it.
+    Packet(Frame),
+    /// A new null poll: no data.
+    Poll,
+    /// A data packet already delivered (its ack was lost): drop it.
+    Duplicate,
+    /// A null poll repeated: nothing.
+    RepeatedPoll,
+}
+
+impl Responder {
+    /// Safelink off, both bits at 1 (the state after a reset).
+    pub const fn new() -> Responder {
+        Responder {
+            enabled: false,
+            up: true,
+            down: true,
+        }
+    }
+
+    /// Whether Safelink is on.
+    pub const fn enabled(&self) -> bool {
+        self.enabled
+    }
+
+    /// One packet that reached the radio chip.
+    pub fn handle_packet(&mut self, bytes: &[u8]) -> Received {
+        let Some((&h, rest)) = bytes.split_first() else {
+            return Received::Empty;
+        };
+        if is_null(h) {
+            if let [0x05, on] = rest {
+                self.enabled = *on != 0;
+                self.up = true;
+                self.down = true;
+                return Received::Control;
+            }
+        }
+        let bit_up = h & UP_BIT != 0;
+        let bit_down = h & DOWN_BIT != 0;
+        let next_ack = !self.enabled || bit_down != self.down;
+        if next_ack {
+            self.down = bit_down;
+        }
+        let new = !self.enabled || bit_up != self.up;
+        if new {
+            self.up = bit_up;
+        }
+        let uplink = match (new, is_null(h)) {
+            (true, true) => Uplink::Poll,
+            (true, false) => {
+                let mut f: Frame = bytes.iter().copied().collect();
+                if let Some(b) = f.first_mut() {
+                    *b &= NOT_LINK_BITS;
+                }
+                Uplink::Packet(f)
+            }
+            (false, true) => Uplink::RepeatedPoll,
+            (false, false) => Uplink::Duplicate,
+        };
+        Received::Packet { next_ack, uplink }
+    }
+
+    /// Marks `frame`, the next ack payload, with the current down bit (with Safelink on; off,
+    /// the frame goes out as it is).
+    pub fn stamp(&self, frame: &mut [u8]) {
+        if self.enabled {
+            if let Some(b) = frame.first_mut() {
+                *b = (*b & NOT_LINK_BITS) | if self.down { DOWN_BIT } else { 0 };
+            }
+        }
+    }
+}
+
 /// A null header: port 15 channel 3, whatever the link bits.
 fn is_null(header: u8) -> bool {
     header & NOT_LINK_BITS == NOT_LINK_BITS
@@ -681,14 +800,10 @@ mod tests {
         b.iter().copied().collect()
     }
 
-    /// The Crazyflie's side of Safelink, from the rules in reference §3.2: an uplink packet is
-    /// new if its bit 3 differs from `up`; the next downlink packet is sent if bit 2 differs
-    /// from `down`, otherwise the previous ack payload is repeated.
+    /// A Crazyflie: a [`Responder`] in front of a downlink queue.
     #[derive(Debug)]
     struct FakeCrazyflie {
-        safelink: bool,
-        up: bool,
-        down: bool,
+        nrf: Responder,
         delivered: Vec<Vec<u8>>,
         downlink: std::collections::VecDeque<Vec<u8>>,
         last_ack: Vec<u8>,
@@ -697,9 +812,7 @@ mod tests {
     impl FakeCrazyflie {
         fn new(downlink: Vec<Vec<u8>>) -> Self {
             FakeCrazyflie {
-                safelink: false,
-                up: true,
-                down: true,
+                nrf: Responder::new(),
                 delivered: vec![],
                 downlink: downlink.into(),
                 last_ack: vec![0xF3],
@@ -708,29 +821,116 @@ mod tests {
 
         /// The ack payload for a received packet.
         fn receive(&mut self, pk: &[u8]) -> Vec<u8> {
-            if pk.len() == 3 && is_null(pk[0]) && pk[1] == 0x05 {
-                self.safelink = pk[2] != 0;
-                self.up = true;
-                self.down = true;
-                self.last_ack = pk.to_vec();
-                return pk.to_vec();
-            }
-            let bit_up = pk[0] & UP_BIT != 0;
-            if (!self.safelink || bit_up != self.up) && !is_null(pk[0]) {
-                self.delivered.push(pk.to_vec());
-            }
-            if !self.safelink || bit_up != self.up {
-                self.up = bit_up;
-            }
-            let bit_down = pk[0] & DOWN_BIT != 0;
-            if !self.safelink || bit_down != self.down {
-                self.down = bit_down;
-                let mut next = self.downlink.pop_front().unwrap_or_else(|| vec![0xF3]);
-                next[0] = (next[0] & NOT_LINK_BITS) | if self.down { DOWN_BIT } else { 0 };
-                self.last_ack = next;
+            match self.nrf.handle_packet(pk) {
+                Received::Empty => {}
+                Received::Control => self.last_ack = pk.to_vec(),
+                Received::Packet { next_ack, uplink } => {
+                    if let Uplink::Packet(f) = uplink {
+                        self.delivered.push(f.to_vec());
+                    }
+                    if next_ack {
+                        let mut next = self.downlink.pop_front().unwrap_or_else(|| vec![0xF3]);
+                        self.nrf.stamp(&mut next);
+                        self.last_ack = next;
+                    }
+                }
             }
             self.last_ack.clone()
         }
+    }
+
+    #[test]
+    fn responder_echoes_control_and_restarts_its_bits() {
+        let mut nrf = Responder::new();
+        assert_eq!(nrf.handle_packet(&[]), Received::Empty);
+        assert_eq!(nrf.handle_packet(&SAFELINK_ENABLE), Received::Control);
+        assert!(nrf.enabled());
+        // Bits restart at 1/1: a packet with up = 1 is a repeat, one with up = 0 is new.
+        assert_eq!(
+            nrf.handle_packet(&[0x3C, 7]),
+            Received::Packet {
+                next_ack: false,
+                uplink: Uplink::Duplicate
+            }
+        );
+        assert_eq!(
+            nrf.handle_packet(&[0x30, 7]),
+            Received::Packet {
+                next_ack: true,
+                uplink: Uplink::Packet(frame(&[0x30, 7]))
+            }
+        );
+        let mut ack = [0xF3];
+        nrf.stamp(&mut ack);
+        assert_eq!(ack, [0xF3], "down bit 0");
+        assert_eq!(nrf.handle_packet(&SAFELINK_DISABLE), Received::Control);
+        assert!(!nrf.enabled());
+        // A 3-byte null packet that is not `FF 05 xx` is a poll, not a control request.
+        assert_eq!(
+            nrf.handle_packet(&[0xFF, 0x06, 0x01]),
+            Received::Packet {
+                next_ack: true,
+                uplink: Uplink::Poll
+            }
+        );
+    }
+
+    #[test]
+    fn responder_without_safelink_takes_everything_and_stamps_nothing() {
+        let mut nrf = Responder::new();
+        for _ in 0..2 {
+            assert_eq!(
+                nrf.handle_packet(&[0x3C, 1]),
+                Received::Packet {
+                    next_ack: true,
+                    uplink: Uplink::Packet(frame(&[0x30, 1]))
+                }
+            );
+        }
+        let mut ack = [0x50, 9];
+        nrf.stamp(&mut ack);
+        assert_eq!(ack, [0x50, 9]);
+    }
+
+    #[test]
+    fn responder_repeats_on_unchanged_bits() {
+        let mut nrf = Responder::new();
+        nrf.handle_packet(&SAFELINK_ENABLE);
+        // up 0, down 0: new packet, next ack (stamped down = 0).
+        let first = nrf.handle_packet(&[0x30, 1]);
+        assert_eq!(
+            first,
+            Received::Packet {
+                next_ack: true,
+                uplink: Uplink::Packet(frame(&[0x30, 1]))
+            }
+        );
+        // The same bits again (the host lost the ack): a duplicate, and the ack repeats.
+        assert_eq!(
+            nrf.handle_packet(&[0x30, 1]),
+            Received::Packet {
+                next_ack: false,
+                uplink: Uplink::Duplicate
+            }
+        );
+        // A null poll with up 1, down 1: new poll, next ack stamped down = 1.
+        assert_eq!(
+            nrf.handle_packet(&[0xFF]),
+            Received::Packet {
+                next_ack: true,
+                uplink: Uplink::Poll
+            }
+        );
+        let mut ack = [0x50, 9];
+        nrf.stamp(&mut ack);
+        assert_eq!(ack, [0x54, 9]);
+        assert_eq!(
+            nrf.handle_packet(&[0xFF]),
+            Received::Packet {
+                next_ack: false,
+                uplink: Uplink::RepeatedPoll
+            }
+        );
     }
 
     fn connect(now: Timestamp) -> Safelink {

@@ -29,24 +29,24 @@ use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use crtp::safelink::Frame;
+use crtp::safelink::{Frame, Received, Responder, Uplink};
 use crtp::uri::{Address, DataRate, RadioChannel};
 
 use super::sim::Air;
 
-/// Bits of the CRTP header (reference §3.2).
-const UP_BIT: u8 = 0x08;
-const DOWN_BIT: u8 = 0x04;
+/// The CRTP header without Safelink's two link bits (the bits themselves are
+/// `crtp::safelink::Responder`'s).
 const NOT_LINK_BITS: u8 = 0xF3;
+/// Safelink's sequence bits, for the tests' hand-made headers.
+#[cfg(test)]
+const UP_BIT: u8 = 0x08;
+#[cfg(test)]
+const DOWN_BIT: u8 = 0x04;
 /// The firmware's shared TX queue holds 200 packets; a full queue drops the new packet.
 const FAKE_TX_QUEUE: usize = 200;
 /// At most this many periodic packets are generated at once when a fake catches up after a long
 /// silence (the firmware's log blocks would have overflowed the TX queue anyway).
 const MAX_CATCH_UP: usize = 8;
-
-fn is_null(b: u8) -> bool {
-    b & NOT_LINK_BITS == NOT_LINK_BITS
-}
 
 /// How a position reached a fake Crazyflie.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -96,9 +96,7 @@ pub struct FakeCf {
     /// six zero bytes).
     pub log_data: (u8, Vec<u8>),
     // --- nRF side of Safelink.
-    safelink: bool,
-    up: bool,
-    down: bool,
+    nrf: Responder,
     last_ack: Frame,
     tx: VecDeque<Frame>,
     next_log_at: Duration,
@@ -158,9 +156,7 @@ impl FakeCf {
             toc_item_requests: 0,
             log_blocks: Vec::new(),
             log_data: (1, vec![0; 6]),
-            safelink: false,
-            up: true,
-            down: true,
+            nrf: Responder::new(),
             last_ack: Frame::new(),
             tx: VecDeque::new(),
             next_log_at: Duration::ZERO,
@@ -234,22 +230,17 @@ impl FakeCf {
     /// One unicast packet on the air: returns the ack payload.
     pub fn receive(&mut self, now: Duration, bytes: &[u8]) -> Frame {
         self.generate(now);
-        let Some(&h) = bytes.first() else {
-            return self.last_ack.clone();
+        let (next_ack, uplink) = match self.nrf.handle_packet(bytes) {
+            Received::Empty => return self.last_ack.clone(),
+            Received::Control => {
+                self.last_ack = bytes.iter().copied().collect();
+                return self.last_ack.clone();
+            }
+            Received::Packet { next_ack, uplink } => (next_ack, uplink),
         };
-        if bytes.len() == 3 && is_null(h) && bytes.get(1) == Some(&0x05) {
-            // Safelink enable/disable: echo, reset counters.
-            self.safelink = bytes.get(2) != Some(&0);
-            self.up = true;
-            self.down = true;
-            self.last_ack = bytes.iter().copied().collect();
-            return self.last_ack.clone();
-        }
         // The nRF loads an ack payload before the packet arrives, so whatever this packet
         // makes the firmware answer goes out in a later ack: pick the ack first, deliver after.
-        let bit_down = h & DOWN_BIT != 0;
-        if !self.safelink || bit_down != self.down {
-            self.down = bit_down;
+        if next_ack {
             let mut next = match self.tx.pop_front() {
                 Some(p) => {
                     self.tx_sent += 1;
@@ -257,26 +248,13 @@ impl FakeCf {
                 }
                 None => [0xF3].into_iter().collect(),
             };
-            if self.safelink {
-                if let Some(b) = next.first_mut() {
-                    *b = (*b & NOT_LINK_BITS) | if self.down { DOWN_BIT } else { 0 };
-                }
-            }
+            self.nrf.stamp(&mut next);
             self.last_ack = next;
         }
-        let bit_up = h & UP_BIT != 0;
-        let new_up = !self.safelink || bit_up != self.up;
-        if new_up {
-            self.up = bit_up;
-            if !is_null(h) {
-                let mut f: Frame = bytes.iter().copied().collect();
-                if let Some(b) = f.first_mut() {
-                    *b &= NOT_LINK_BITS;
-                }
-                self.deliver(now, &f, PositionVia::Unicast);
-            }
-        } else if !is_null(h) {
-            self.duplicates += 1;
+        match uplink {
+            Uplink::Packet(f) => self.deliver(now, &f, PositionVia::Unicast),
+            Uplink::Duplicate => self.duplicates += 1,
+            Uplink::Poll | Uplink::RepeatedPoll => {}
         }
         self.last_ack.clone()
     }

@@ -63,16 +63,20 @@ use std::net::{SocketAddr, ToSocketAddrs, UdpSocket};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 use std::time::Duration;
 
-use crtp::safelink::Frame;
+use crtp::safelink::{Frame, Received, Responder, Uplink};
 use crtp::uri::{Address, DataRate, RadioChannel, UdpUri};
 
 use super::sim::{Air, SimDongle, SimTiming};
 use super::Target;
 
-/// Header bits of Safelink (reference §3.2).
-const UP_BIT: u8 = 0x08;
-const DOWN_BIT: u8 = 0x04;
+/// The CRTP header without Safelink's two link bits (the bits themselves are
+/// `crtp::safelink::Responder`'s).
 const NOT_LINK_BITS: u8 = 0xF3;
+/// Safelink's sequence bits, for the tests' hand-made headers.
+#[cfg(test)]
+const UP_BIT: u8 = 0x08;
+#[cfg(test)]
+const DOWN_BIT: u8 = 0x04;
 /// The null packet the "nRF" answers with when nothing waits.
 const NULL_ACK: u8 = 0xF3;
 /// Datagrams read per socket and call beyond the queue's capacity, so that a flooding peer
@@ -175,9 +179,7 @@ struct UdpLink {
     last_heard: Option<Duration>,
     last_sent: Option<Duration>,
     // The nRF side of Safelink.
-    safelink: bool,
-    up: bool,
-    down: bool,
+    nrf: Responder,
     last_ack: Frame,
     stats: UdpLinkStats,
 }
@@ -242,51 +244,35 @@ impl UdpLink {
             f.push(NULL_ACK);
             f
         });
-        if self.safelink {
-            if let Some(b) = f.first_mut() {
-                *b = (*b & NOT_LINK_BITS) | if self.down { DOWN_BIT } else { 0 };
-            }
-        }
+        self.nrf.stamp(&mut f);
         f
     }
 
     /// A packet that reached the "nRF": forward it (unless it is a repeat or a poll) and
     /// return the ack payload.
     fn receive(&mut self, now: Duration, bytes: &[u8], probe_interval: Duration) -> Frame {
-        let Some(&h) = bytes.first() else {
-            return self.last_ack.clone();
+        let (next_ack, uplink) = match self.nrf.handle_packet(bytes) {
+            Received::Empty => return self.last_ack.clone(),
+            Received::Control => {
+                self.last_ack = bytes.iter().copied().collect();
+                return self.last_ack.clone();
+            }
+            Received::Packet { next_ack, uplink } => (next_ack, uplink),
         };
-        if bytes.len() == 3 && is_null(h) && bytes.get(1) == Some(&0x05) {
-            // Safelink enable/disable: the nRF echoes it and restarts its bits at 1/1.
-            self.safelink = bytes.get(2) != Some(&0);
-            self.up = true;
-            self.down = true;
-            self.last_ack = bytes.iter().copied().collect();
-            return self.last_ack.clone();
-        }
-        let new_up = !self.safelink || ((h & UP_BIT != 0) != self.up);
-        if new_up {
-            self.up = h & UP_BIT != 0;
-            if is_null(h) {
+        match uplink {
+            Uplink::Packet(f) => self.send(now, &f),
+            Uplink::Poll => {
                 let quiet = self
                     .last_sent
                     .is_none_or(|t| now.saturating_sub(t) >= probe_interval);
                 if quiet {
                     self.probe(now);
                 }
-            } else {
-                let mut f: Frame = bytes.iter().copied().collect();
-                if let Some(b) = f.first_mut() {
-                    *b &= NOT_LINK_BITS;
-                }
-                self.send(now, &f);
             }
-        } else if !is_null(h) {
-            self.stats.duplicates += 1;
+            Uplink::Duplicate => self.stats.duplicates += 1,
+            Uplink::RepeatedPoll => {}
         }
-        let bit_down = h & DOWN_BIT != 0;
-        if !self.safelink || bit_down != self.down {
-            self.down = bit_down;
+        if next_ack {
             self.last_ack = self.next_ack();
         }
         self.last_ack.clone()
@@ -378,9 +364,7 @@ fn insert_link(
             queue: VecDeque::new(),
             last_heard: None,
             last_sent: None,
-            safelink: false,
-            up: true,
-            down: true,
+            nrf: Responder::new(),
             last_ack: Frame::new(),
             stats: UdpLinkStats::default(),
         },
