@@ -5,12 +5,12 @@
 //! - SGSF: K_s and K_i of section 7.2.3 in the firmware's default form (`firmware/core/src/
 //!   sgsf.c`): columns `[u v w p q r x y z φ θ ψ]` (thesis-errata item 3), and K_i(u_A, φ) =
 //!   −1000 rather than the printed +1000, which `docs/firmware.md` shows is unstable by Routh.
-//! - Takeoff: table 4.1.
 //!
-//! Each table is also its type's `Default`.
+//! Each table is also its type's `Default`. The takeoff of table 4.1 is
+//! [`TakeoffRoutine::table_4_1`](crate::fleet::core::TakeoffRoutine::table_4_1), beside its type.
 
 pub use super::schema::{computation_rate_hz, stale_ms};
-use super::schema::{PidGains, PidTable, SgsfGains, TakeoffRoutine, TakeoffStep, Until};
+use super::schema::{PidGains, PidTable, SgsfGains};
 
 const fn g(kp: f64, ki: f64, kd: f64, i_limit: f64) -> PidGains {
     PidGains {
@@ -81,26 +81,6 @@ pub fn sgsf_thesis() -> SgsfGains {
     }
 }
 
-/// Table 4.1: 19000 for 1 s; 54000 until 0.3 m above the floor; 50000 final.
-pub fn takeoff_table_4_1() -> TakeoffRoutine {
-    TakeoffRoutine {
-        steps: vec![
-            TakeoffStep {
-                base_thrust: 19000,
-                until: Some(Until::ElapsedS(1.0)),
-            },
-            TakeoffStep {
-                base_thrust: 54000,
-                until: Some(Until::HeightM(0.3)),
-            },
-            TakeoffStep {
-                base_thrust: 50000,
-                until: None,
-            },
-        ],
-    }
-}
-
 impl Default for PidTable {
     fn default() -> Self {
         pid_table_7_1()
@@ -110,11 +90,5 @@ impl Default for PidTable {
 impl Default for SgsfGains {
     fn default() -> Self {
         sgsf_thesis()
-    }
-}
-
-impl Default for TakeoffRoutine {
-    fn default() -> Self {
-        takeoff_table_4_1()
     }
 }

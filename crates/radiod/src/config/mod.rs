@@ -48,6 +48,9 @@
 //! min < max; a non-loopback listen address has a token; TLS has both halves.
 //!
 //! # Invariants
+//! - Link tables parse into `netemu::LinkModel` ([`link_keys`]), refusing negative or
+//!   non-finite delays and a zero bandwidth as they parse; the rest of a model (its
+//!   probabilities) is checked by [`validate`] like every other value.
 //! - Loading is two passes. serde rejects unknown keys, wrong types and missing keys; then
 //!   [`validate`] checks what relates values to each other (unique names and agents,
 //!   references, ranges, finite numbers, matrix shapes, graph edges). A [`Config`] that
@@ -60,6 +63,7 @@
 
 pub mod defaults;
 pub mod error;
+pub mod link_keys;
 pub mod schema;
 pub mod validate;
 

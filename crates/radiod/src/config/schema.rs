@@ -18,8 +18,9 @@ use serde::{Deserialize, Deserializer, Serialize};
 /// core's own types (serde derives beside them), which know nothing of this module.
 pub use crate::fleet::core::{Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until};
 
-// Scalar defaults of single fields. The thesis's tables (PID, SGSF, takeoff) are the
-// `Default`s of their types, in `super::defaults`, which imports this module (not back).
+// Scalar defaults of single fields. The thesis's tables (PID, SGSF) are the `Default`s of
+// their types, in `super::defaults`, which imports this module (not back); table 4.1's
+// takeoff is `TakeoffRoutine`'s, beside it in the session core.
 
 /// The thesis's computation rate (section 4.2.3, 8.4.2).
 pub fn computation_rate_hz() -> u16 {
@@ -634,8 +635,10 @@ pub struct NetworkConfig {
     /// thesis prints it in figure 4.1).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub adjacency: Option<Vec<Vec<u8>>>,
-    /// The link model of every edge without an override.
-    pub default_link: LinkModel,
+    /// The link model of every edge without an override (`None`: ideal), written with the
+    /// keys of [`super::link_keys`].
+    #[serde(with = "super::link_keys", skip_serializing_if = "Option::is_none")]
+    pub default_link: Option<netemu::LinkModel>,
     /// `[[network.edge_link]]`: per-edge link models.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub edge_link: Vec<EdgeLink>,
@@ -656,32 +659,6 @@ pub enum Topology {
     Knn,
 }
 
-/// How one directed link delivers packets (netemu's link model).
-///
-/// A thin config form of `netemu::LinkModel`, kept because its keys are not netemu's fields:
-/// `bandwidth_bps` is bits per second that radiod turns into a byte token bucket charging a
-/// whole 32-byte CRTP frame per packet (`network::link_model`), a radiod rule netemu does not
-/// know; `loss` and `burst` are two keys for netemu's one `Loss`; and an all-default model
-/// means "no model" (the router's fast path). `burst` already is netemu's own type.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LinkModel {
-    /// Fixed one-way delay.
-    pub delay_ms: f64,
-    /// Uniform extra delay in `[0, jitter_ms)`.
-    pub jitter_ms: f64,
-    /// Independent loss probability, 0–1 (applies when `burst` is absent).
-    pub loss: f64,
-    /// Gilbert–Elliott bursty loss; replaces `loss` when present.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub burst: Option<GilbertElliott>,
-    /// Probability a delivered packet is delivered twice, 0–1.
-    pub duplicate: f64,
-    /// Link capacity; absent means unlimited.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub bandwidth_bps: Option<u64>,
-}
-
 /// `network.*.burst`: netemu's two-state bursty loss, as netemu (de)serializes it.
 pub use netemu::GilbertElliott;
 
@@ -694,7 +671,9 @@ pub struct EdgeLink {
     /// Also apply to `to → from`.
     #[serde(default)]
     pub both_ways: bool,
-    pub link: LinkModel,
+    /// `None`: this edge is ideal whatever `default_link` says.
+    #[serde(with = "super::link_keys")]
+    pub link: Option<netemu::LinkModel>,
 }
 
 /// `[[network.partitions]]`: during `[start_s, end_s)`, no packet crosses between `agents`

@@ -75,7 +75,7 @@ fn lab_example_has_what_it_says() {
     assert_eq!(c.crazyflies[0].rigid_body(), "CF_01");
     assert_eq!(
         c.takeoff_for(&c.crazyflies[0]),
-        Some(defaults::takeoff_table_4_1())
+        Some(TakeoffRoutine::table_4_1())
     );
     let m = &c.mocap[0];
     assert_eq!(m.kind, MocapKind::Natnet);
@@ -183,7 +183,13 @@ fn every_variant_round_trips() {
         c.takeoff_for(&c.crazyflies[2]).unwrap().steps[0].base_thrust,
         20000
     );
-    let burst = c.network.edge_link[0].link.burst.unwrap();
+    let Some(netemu::LinkModel {
+        loss: netemu::Loss::GilbertElliott(burst),
+        ..
+    }) = c.network.edge_link[0].link
+    else {
+        panic!("a burst link: {:?}", c.network.edge_link[0].link);
+    };
     assert_eq!(
         burst.loss_bad, 1.0,
         "default: the bad state loses everything"
@@ -226,7 +232,7 @@ fn a_minimal_crazyflie_gets_thesis_defaults() {
     assert_eq!(cf.computation.rate_hz, 100);
     assert!(cf.computation.enabled);
     assert_eq!(cf.takeoff_name(), Some(DEFAULT_TAKEOFF));
-    assert_eq!(c.takeoff_for(cf), Some(defaults::takeoff_table_4_1()));
+    assert_eq!(c.takeoff_for(cf), Some(TakeoffRoutine::table_4_1()));
 }
 
 #[test]
@@ -249,7 +255,7 @@ fn table_7_1_and_4_1_defaults() {
         let g = t.get(idx);
         assert_eq!((g.kp, g.ki, g.kd, g.i_limit), (kp, ki, kd, il), "{idx:?}");
     }
-    let steps = defaults::takeoff_table_4_1().steps;
+    let steps = TakeoffRoutine::table_4_1().steps;
     assert_eq!(steps.len(), 3);
     assert_eq!(steps[0].base_thrust, 19000);
     assert_eq!(steps[0].until, Some(Until::ElapsedS(1.0)));
@@ -327,7 +333,7 @@ fn sim_n_for_1_4_24() {
         assert_eq!(c.mocap[0].kind, MocapKind::Sim);
         assert_eq!(
             c.takeoff_for(&Config::sim(1).crazyflies[0]),
-            Some(defaults::takeoff_table_4_1())
+            Some(TakeoffRoutine::table_4_1())
         );
         assert_eq!(c.daemon.listen.to_string(), "127.0.0.1:50051");
         // Ring over the agents, both ways.
@@ -868,4 +874,71 @@ fn scheduler_keys_are_optional_and_checked() {
     );
     let e = err(&format!("[scheduler]\nburts = 4\n\n{}", one_cf("")));
     assert!(e.contains("burts"), "{e}");
+}
+
+// ---------------------------------------------------------------- network links
+
+/// `[network]` over agents 0 and 1 with `extra` lines appended.
+fn two_agents_network(extra: &str) -> String {
+    format!(
+        "{}agent = 0\n[[crazyflie]]\nname = \"c2\"\nuri = \"sim://2\"\nradio = \"s\"\nagent = 1\n\
+         [network]\nedges = [[0, 1]]\n{extra}",
+        one_cf("radio = \"s\"\n")
+    )
+}
+
+#[test]
+fn link_keys_parse_into_netemu_models() {
+    let c = load(&two_agents_network(
+        "default_link = { delay_ms = 2.5, loss = 0.1, bandwidth_bps = 80 }\n\
+         [[network.edge_link]]\nfrom = 0\nto = 1\nlink = {}\n",
+    ))
+    .unwrap_or_else(|e| panic!("{e}"));
+    let m = c.network.default_link.clone().expect("a model");
+    assert_eq!(m.delay, std::time::Duration::from_micros(2500));
+    assert_eq!(m.loss, netemu::Loss::Bernoulli(0.1));
+    assert_eq!(m.bandwidth, Some(netemu::Bandwidth::bytes_per_sec(10, 32)));
+    assert_eq!(c.network.edge_link[0].link, None, "an empty table is ideal");
+    assert_eq!(load(&c.to_toml().unwrap()).unwrap(), c);
+}
+
+#[test]
+fn bad_link_keys_name_the_key() {
+    let line = 17;
+    let e = err(&two_agents_network("default_link = { delay_ms = -1.0 }\n"));
+    assert_eq!(
+        e,
+        format!("t.toml:{line}:29: [network] default_link.delay_ms: -1 is out of range: ≥ 0 ms")
+    );
+    let e = err(&two_agents_network("default_link = { jitter_ms = nan }\n"));
+    assert_eq!(
+        e,
+        format!("t.toml:{line}:30: [network] default_link.jitter_ms: must be finite, got NaN")
+    );
+    let e = err(&two_agents_network(
+        "default_link = { bandwidth_bps = 0 }\n",
+    ));
+    assert_eq!(
+        e,
+        format!(
+            "t.toml:{line}:34: [network] default_link.bandwidth_bps: 0 is out of range: > 0 \
+             (leave it out for unlimited)"
+        )
+    );
+    let e = err(&two_agents_network("default_link = { loss = 1.5 }\n"));
+    assert_eq!(
+        e,
+        format!("t.toml:{line}:18: [network] default_link.loss: 1.5 is out of range: a probability, 0-1")
+    );
+    let e = err(&two_agents_network(
+        "[[network.edge_link]]\nfrom = 0\nto = 1\nlink = { burst = { p_good_to_bad = 2.0, p_bad_to_good = 0.5 } }\n",
+    ));
+    assert_eq!(
+        e,
+        format!(
+            "t.toml:{}:20: [network] edge_link[0].link.burst.p_good_to_bad: 2 is out of range: \
+             a probability, 0-1",
+            line + 3
+        )
+    );
 }

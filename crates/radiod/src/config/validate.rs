@@ -837,11 +837,11 @@ impl Validator {
                 }
             }
         }
-        self.link(&p.key("default_link"), &n.default_link);
+        self.link(&p.key("default_link"), n.default_link.as_ref());
         for (i, e) in n.edge_link.iter().enumerate() {
             let ep = p.key("edge_link").index(i);
             self.edge(ep.clone(), e.from, e.to, &agents);
-            self.link(&ep.key("link"), &e.link);
+            self.link(&ep.key("link"), e.link.as_ref());
         }
         for (i, part) in n.partitions.iter().enumerate() {
             let pp = p.key("partitions").index(i);
@@ -903,31 +903,28 @@ impl Validator {
         );
     }
 
-    fn link(&mut self, p: &KeyPath, l: &LinkModel) {
-        for (k, v) in [("delay_ms", l.delay_ms), ("jitter_ms", l.jitter_ms)] {
-            if self.finite(p.key(k), v) && v < 0.0 {
-                self.push(p.key(k), range(v, "≥ 0 ms"));
+    /// The probabilities of a parsed link model, under the keys that set them (delays and
+    /// the bandwidth were checked as they parsed, `super::link_keys`).
+    fn link(&mut self, p: &KeyPath, l: Option<&netemu::LinkModel>) {
+        let Some(l) = l else {
+            return;
+        };
+        match l.loss {
+            netemu::Loss::None => {}
+            netemu::Loss::Bernoulli(v) => self.probability(p.key("loss"), v),
+            netemu::Loss::GilbertElliott(b) => {
+                let bp = p.key("burst");
+                for (k, v) in [
+                    ("p_good_to_bad", b.p_good_to_bad),
+                    ("p_bad_to_good", b.p_bad_to_good),
+                    ("loss_good", b.loss_good),
+                    ("loss_bad", b.loss_bad),
+                ] {
+                    self.probability(bp.key(k), v);
+                }
             }
         }
-        self.probability(p.key("loss"), l.loss);
         self.probability(p.key("duplicate"), l.duplicate);
-        if let Some(b) = &l.burst {
-            let bp = p.key("burst");
-            for (k, v) in [
-                ("p_good_to_bad", b.p_good_to_bad),
-                ("p_bad_to_good", b.p_bad_to_good),
-                ("loss_good", b.loss_good),
-                ("loss_bad", b.loss_bad),
-            ] {
-                self.probability(bp.key(k), v);
-            }
-        }
-        if l.bandwidth_bps == Some(0) {
-            self.push(
-                p.key("bandwidth_bps"),
-                range(0, "> 0 (leave it out for unlimited)"),
-            );
-        }
     }
 
     fn probability(&mut self, p: KeyPath, v: f64) {

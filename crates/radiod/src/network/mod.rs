@@ -531,10 +531,10 @@ pub fn graph_from_config(
             config::NetworkConfig::knn_edges(k, pos)
         }
     };
-    let default = link_model(&net.default_link);
+    let default = net.default_link.clone();
     let mut overrides: BTreeMap<(u8, u8), Option<netemu::LinkModel>> = BTreeMap::new();
     for el in &net.edge_link {
-        let m = link_model(&el.link);
+        let m = el.link.clone();
         overrides.insert((el.from, el.to), m.clone());
         if el.both_ways {
             overrides.insert((el.to, el.from), m);
@@ -568,29 +568,5 @@ pub fn graph_from_config(
     Ok(GraphSpec { edges, partitions })
 }
 
-/// The config's link model as netemu's; an all-default one is `None` (the ideal fast path).
-pub fn link_model(m: &config::LinkModel) -> Option<netemu::LinkModel> {
-    if *m == config::LinkModel::default() {
-        return None;
-    }
-    let ms = |v: f64| Duration::from_secs_f64(if v.is_finite() { v.max(0.0) } else { 0.0 } / 1e3);
-    let loss = match m.burst {
-        Some(ge) => netemu::Loss::GilbertElliott(ge),
-        None if m.loss > 0.0 => netemu::Loss::Bernoulli(m.loss),
-        None => netemu::Loss::None,
-    };
-    Some(netemu::LinkModel {
-        delay: ms(m.delay_ms),
-        jitter: ms(m.jitter_ms),
-        reorder: false,
-        loss,
-        duplicate: m.duplicate,
-        // Each packet counts as a full 32-byte CRTP frame (see the task's packet length).
-        bandwidth: m
-            .bandwidth_bps
-            .map(|bps| netemu::Bandwidth::bytes_per_sec((bps / 8).max(1), FRAME_BYTES)),
-    })
-}
-
 /// What a bandwidth cap charges per packet: a whole CRTP frame, as `network.proto` says.
-pub(crate) const FRAME_BYTES: u64 = crtp::MAX_PACKET as u64;
+pub(crate) use config::link_keys::FRAME_BYTES;

@@ -630,15 +630,12 @@ async fn spawn_from_config_builds_the_configured_ring_with_links() {
     let shutdown = CancellationToken::new();
     let mut config = Config::sim(4);
     let agents = config.agents();
-    config.network.default_link.delay_ms = 5.0;
+    config.network.default_link = Some(netemu::LinkModel::delay(ms(5)));
     config.network.edge_link.push(config::EdgeLink {
         from: agents[1],
         to: agents[2],
         both_ways: true,
-        link: config::LinkModel {
-            loss: 0.25,
-            ..config::LinkModel::default()
-        },
+        link: Some(netemu::LinkModel::lossy(0.25)),
     });
     let (net, _join) = Network::spawn_from_config(
         &config,

@@ -22,6 +22,35 @@ pub struct TakeoffRoutine {
     pub steps: Vec<TakeoffStep>,
 }
 
+impl TakeoffRoutine {
+    /// The thesis's table 4.1: 19000 for 1 s; 54000 until 0.3 m above the floor; 50000 final.
+    pub fn table_4_1() -> TakeoffRoutine {
+        TakeoffRoutine {
+            steps: vec![
+                TakeoffStep {
+                    base_thrust: 19000,
+                    until: Some(Until::ElapsedS(1.0)),
+                },
+                TakeoffStep {
+                    base_thrust: 54000,
+                    until: Some(Until::HeightM(0.3)),
+                },
+                TakeoffStep {
+                    base_thrust: 50000,
+                    until: None,
+                },
+            ],
+        }
+    }
+}
+
+/// Table 4.1 ([`TakeoffRoutine::table_4_1`]).
+impl Default for TakeoffRoutine {
+    fn default() -> Self {
+        TakeoffRoutine::table_4_1()
+    }
+}
+
 /// One takeoff step.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
