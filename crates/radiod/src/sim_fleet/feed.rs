@@ -2,6 +2,17 @@
 //! source, for scheduler-level runs that have no sessions (the localization experiment, this
 //! module's flight tests).
 //!
+//! # Why it stays (and is not behind `test-util`)
+//! Its users fly without sessions on purpose: the thesis's localization experiment
+//! (`network::localization::run`, its example and test, under feature `sim` as a library
+//! function, not a test double) measures the schedulers and the computation network, with no
+//! client, lease or flight API in the loop; the doctor's and this module's tests do the same.
+//! Routing them through sessions would put the whole fleet layer under a scheduler-level
+//! experiment to apply a local frame these runs do not have. The scheduler bench does not use
+//! it (it drives `radio::fake_air`). It is private to `sim_fleet`: nothing outside
+//! `SimFleet::start` can build one, so no daemon path can reach the schedulers around the
+//! sessions.
+//!
 //! The daemon never uses it: there every source, the simulated one included, feeds the
 //! `PoseRouter`, and poses reach the schedulers only through the sessions, which apply the
 //! local frame. A `SimFleet` has no sessions and no local frame (world and firmware frame are
@@ -17,7 +28,7 @@ use crate::scheduler::{CfId, Position, SchedulerHandle};
 
 /// How a pose (NED) is mapped into the firmware's frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum FrameMap {
+pub(super) enum FrameMap {
     /// NED stays NED (thesis firmware).
     #[default]
     Identity,
@@ -27,7 +38,7 @@ pub enum FrameMap {
 
 /// Rigid body → (scheduler, CF); see the module docs.
 #[derive(Debug)]
-pub struct SchedulerFeed {
+pub(super) struct SchedulerFeed {
     handles: Vec<SchedulerHandle>,
     /// Body name → (index into `handles`, CF).
     targets: BTreeMap<String, (usize, CfId)>,
@@ -37,7 +48,7 @@ pub struct SchedulerFeed {
 }
 
 impl SchedulerFeed {
-    pub fn new(
+    pub(super) fn new(
         handles: Vec<SchedulerHandle>,
         targets: BTreeMap<String, (usize, CfId)>,
         frame: FrameMap,

@@ -17,8 +17,10 @@
 //!   driver, its one owner, which advances it to the radios' clock every step.
 //! - [`air`]: [`FleetAir`], the [`crate::radio::sim::Air`] that puts each radio's packets
 //!   on the simulated air (addresses, channels, rates).
-//! - [`feed`]: [`SchedulerFeed`], the pose sink of [`SimFleet`]'s scheduler-level runs, which
-//!   have no sessions (the daemon never uses it).
+//! - `feed`: `SchedulerFeed`, the pose sink of [`SimFleet`]'s scheduler-level runs, which
+//!   have no sessions. It is private to this module: only [`SimFleet::start`] builds one, and
+//!   the daemon (which starts [`SimRadios`], not a `SimFleet`) never does;
+//!   see `feed` for why it stays.
 //! - [`SimFleet::start`]: everything wired together the way [`crate::config::Config::sim`]
 //!   lays the fleet out: `cf1..cfN` (`sim://k` is vehicle `k − 1`, address
 //!   `sim::crazyflie::fleet::address_of(k − 1)`), four per simulated radio, each radio on
@@ -29,7 +31,7 @@
 //! world, bit for bit (see the determinism test).
 
 pub mod air;
-pub mod feed;
+mod feed;
 pub mod world;
 
 #[cfg(test)]
@@ -45,7 +47,7 @@ use sim::{Profile, WorldConfig};
 use tokio_util::sync::CancellationToken;
 
 pub use self::air::FleetAir;
-pub use self::feed::{FrameMap, SchedulerFeed};
+use self::feed::{FrameMap, SchedulerFeed};
 pub use self::world::{
     AdvanceError, SharedWorld, SimFleetDriver, SimWorld, SimWorldStats, VehicleAir, DRIVER_TICK,
     MAX_CATCH_UP,
@@ -89,7 +91,7 @@ pub struct SimFleetConfig {
     pub link: RadioLoss,
     /// How each CF wants its positions (thesis packed broadcast by default).
     pub position_format: PositionFormat,
-    /// The mocap source's rate. Its poses reach the schedulers through a [`SchedulerFeed`] in
+    /// The mocap source's rate. Its poses reach the schedulers through `SchedulerFeed` in
     /// the frame of `position_format` (NED for the thesis formats, ENU for the stock ones).
     pub mocap: SimMocapConfig,
     pub driver_tick: Duration,
@@ -433,7 +435,7 @@ pub fn trim_takeoff(config: &mut Config, base_thrust: u16) {
 }
 
 /// The frame the firmware behind `format` wants its positions in (the sim world is NED).
-pub fn frame_for(format: PositionFormat) -> FrameMap {
+fn frame_for(format: PositionFormat) -> FrameMap {
     match format {
         PositionFormat::ThesisUnicast | PositionFormat::ThesisPacked => FrameMap::Identity,
         PositionFormat::StockPacked | PositionFormat::StockPosePacked => FrameMap::NedToEnu,
