@@ -4,16 +4,19 @@ PyUSB's `usb.core.Device` talks to the OS through a backend object (`usb.backend
 descriptors, open/close, configuration, interface claims, control and bulk transfers. This one
 has no OS behind it. It answers like a Crazyradio (VID:PID 1915:7777, `bcdDevice` = firmware
 version, configuration 1, interface 0, bulk EP 0x01 OUT and 0x81 IN, 64 bytes) and keeps a
-small model of the dongle, the same one `crates/radiod/examples/usb_trace.rs` gives radiod's
-driver:
+small model of the dongle that answers as radiod's fake Crazyradio (`radiod::radio::fake`,
+which `crates/radiod/examples/usb_trace.rs` gives radiod's driver) does for these requests:
 
-- EP0 vendor requests set its registers (channel, data rate, address, ack enable, and on a
+- EP0 vendor requests set its registers (channel, data rate, address, ack enable, auto-retry
+  count, and on a
   Crazyradio 2.0 the inline and radio modes; values those two requests do not have stall);
   the firmware scan (0x21) probes its channel range and answers the IN request with the
   channels that acked;
 - a packet written to EP 0x01 is acked when a listener (a Crazyflie) sits on the channel, data
   rate and address the registers (or, in inline mode, the frame) name; the reply (status byte,
-  then the listener's ack payload) waits on EP 0x81, or nothing does when ack is off;
+  then the listener's ack payload) waits on EP 0x81, or nothing does when ack is off. A packet
+  nobody acks spent every retry: its status byte carries the ARC count in bits 4-7, as the
+  nRF's retransmit counter does;
 - a read of EP 0x81 with nothing waiting times out, as on the real dongle.
 
 `trace` holds every call in the order made, as dicts in the JSON form `usb_trace` prints:
@@ -35,6 +38,7 @@ EP_OUT, EP_IN = 0x01, 0x81
 SET_RADIO_CHANNEL = 0x01
 SET_RADIO_ADDRESS = 0x02
 SET_DATA_RATE = 0x03
+SET_RADIO_ARC = 0x06
 ACK_ENABLE = 0x10
 SCAN_CHANNELS = 0x21
 SET_INLINE_MODE = 0x23
@@ -69,6 +73,7 @@ class DongleState:
     rate: int = 2
     address: bytes = b"\xe7" * 5
     ack: bool = True
+    arc: int = 3
     inline: int = 0
     pending: list = field(default_factory=list)
     scan_result: bytes = b""
@@ -204,6 +209,8 @@ class FakeCrazyradioBackend(usb.backend.IBackend):
             s.rate = value
         elif request == ACK_ENABLE:
             s.ack = value != 0
+        elif request == SET_RADIO_ARC:
+            s.arc = value & 0x0F
         elif request == SET_INLINE_MODE:
             if not s.is_crazyradio2 or value > 2:
                 raise stall
@@ -228,7 +235,7 @@ class FakeCrazyradioBackend(usb.backend.IBackend):
         if s.inline == 0:
             if s.ack:
                 acked = s.air(s.channel, s.rate, s.address)
-                reply = b"\x00" if acked is None else b"\x01" + acked
+                reply = bytes([s.arc << 4]) if acked is None else b"\x01" + acked
                 s.pending.append(reply)
             return len(payload)
         # Inline frame: [len, flags, channel, address x5, payload]; always answered.
@@ -237,6 +244,8 @@ class FakeCrazyradioBackend(usb.backend.IBackend):
         invalid = s.is_crazyradio2 and (rate == 0 or channel > 100)
         acked = s.air(channel, rate, address) if ack and not invalid else None
         status = (1 if acked is not None else 0) | (0x04 if invalid else 0)
+        if ack and not invalid and acked is None:
+            status |= s.arc << 4
         reply = bytearray([0, status])
         if s.inline == 2:
             reply.append(40 if acked is not None else 0)

@@ -25,14 +25,13 @@
 //! "endpoint", "data"}`, `{"kind": "bulk_in", "endpoint", "data"}` or `{..., "timeout": true}`,
 //! `{"kind": "reset"}` or `{"kind": "claim_interface", "interface"}`. Bytes are lower-case hex.
 //!
-//! The device is a small model of the dongle, the same one the Python backend plays: EP0
-//! requests set its registers; a packet on EP 0x01 is acked when a `--crazyflie` listens on
-//! the channel, rate and address the registers (or, in inline mode, the frame) name, and the
-//! reply (`status`, then the Crazyflie's ack payload) waits on EP 0x81 unless ack is off. A
-//! read with nothing waiting times out, as on the real dongle.
+//! The device is radiod's fake Crazyradio ([`radiod::radio::fake`], feature `test-util`, which
+//! the example gets through the crate's dev-dependency) behind a recorder that logs each call
+//! and what it returned. Each `--crazyflie` is a [`FakeCrazyflie`] on that channel, rate and
+//! address that acks at once with the given payload, without the power-detector bit. A read
+//! with nothing waiting times out, as on the real dongle.
 
 use std::cell::RefCell;
-use std::collections::VecDeque;
 use std::io::Read as _;
 use std::rc::Rc;
 use std::time::Duration;
@@ -40,142 +39,30 @@ use std::time::Duration;
 use anyhow::{anyhow, bail, Context as _};
 use serde_json::{json, Value};
 
+use crtp::safelink::Frame;
 use crtp::uri::{Address, DataRate, RadioChannel};
-use crtp::usb::{request as r, Ard, AutoRetry, InlineMode, Power};
+use crtp::usb::{Ard, AutoRetry, InlineMode, Power};
+use radiod::radio::fake::{FakeCrazyflie, FakeCrazyradio};
 use radiod::radio::{
     BroadcastTarget, Crazyradio, OpenConfig, RadioConfig, ScanMethod, ScanRequest, Target,
     UsbDevice,
 };
 
-/// A Crazyflie on the air, as the model sees it.
+/// The log of every call, shared so that it can be read while the driver owns the device.
+type Log = Rc<RefCell<Vec<Value>>>;
+
+/// The [`UsbDevice`] the driver is given: the fake dongle, with every call logged.
 #[derive(Debug, Clone)]
-struct Listener {
-    channel: u8,
-    rate: u8,
-    address: [u8; 5],
-    ack_payload: Vec<u8>,
+struct Recorder {
+    dongle: FakeCrazyradio,
+    log: Log,
 }
 
-/// The dongle's registers and queues, and the log of every call.
-#[derive(Debug)]
-struct Dongle {
-    bcd: u16,
-    channel: u8,
-    rate: u8,
-    address: [u8; 5],
-    ack: bool,
-    inline: u8,
-    listeners: Vec<Listener>,
-    /// IN transfers waiting on EP 0x81. Bounded by the driver: one per OUT at most.
-    pending: VecDeque<Vec<u8>>,
-    /// The channels that acked the last firmware scan (request 0x21), for its IN request.
-    scan_result: Vec<u8>,
-    log: Vec<Value>,
-}
-
-impl Dongle {
-    fn is_crazyradio2(&self) -> bool {
-        let major = self.bcd >> 8;
-        major != 0 && major != 0x99
-    }
-
-    /// The status byte and payload of one packet sent with these settings.
-    fn air(&self, channel: u8, rate: u8, address: [u8; 5]) -> Option<Vec<u8>> {
-        // A Crazyradio 2.0 sends nothing at 250K or above channel 100.
-        if self.is_crazyradio2() && (rate == 0 || channel > 100) {
-            return None;
-        }
-        self.listeners
-            .iter()
-            .find(|l| l.channel == channel && l.rate == rate && l.address == address)
-            .map(|l| l.ack_payload.clone())
-    }
-
-    fn control_out(
-        &mut self,
-        request: u8,
-        value: u16,
-        index: u16,
-        data: &[u8],
-    ) -> rusb::Result<()> {
-        let cr2 = self.is_crazyradio2();
-        match request {
-            r::SET_RADIO_CHANNEL => self.channel = value as u8,
-            r::SET_RADIO_ADDRESS => {
-                self.address = data.try_into().map_err(|_| rusb::Error::Pipe)?;
-            }
-            r::SET_DATA_RATE => self.rate = value as u8,
-            r::ACK_ENABLE => self.ack = value != 0,
-            r::SET_INLINE_MODE if cr2 && value <= 2 => self.inline = value as u8,
-            r::SET_RADIO_MODE if cr2 && value <= 1 => {}
-            r::SET_INLINE_MODE | r::SET_RADIO_MODE => return Err(rusb::Error::Pipe),
-            r::SCAN_CHANNELS => {
-                // The firmware's scan: the probe on start..=stop (by 2 at 2M), keep what acks;
-                // the radio stays on the last channel scanned.
-                let (start, stop) = (value as u8, index as u8);
-                let step = if self.rate == 2 { 2 } else { 1 };
-                let channels: Vec<u8> = (start..=stop).step_by(step).collect();
-                self.scan_result = channels
-                    .iter()
-                    .copied()
-                    .filter(|&c| self.air(c, self.rate, self.address).is_some())
-                    .collect();
-                self.channel = channels.last().copied().unwrap_or(start);
-            }
-            _ => {}
-        }
-        // Setting a per-frame register by EP0 leaves inline mode (the 2.0's documented rule).
-        if matches!(
-            request,
-            r::SET_RADIO_CHANNEL | r::SET_RADIO_ADDRESS | r::SET_DATA_RATE | r::ACK_ENABLE
-        ) {
-            self.inline = 0;
-        }
-        Ok(())
-    }
-
-    fn bulk_out(&mut self, data: &[u8]) {
-        if self.inline == 0 {
-            if !self.ack {
-                return;
-            }
-            let reply = match self.air(self.channel, self.rate, self.address) {
-                Some(payload) => [vec![0x01], payload].concat(),
-                None => vec![0x00],
-            };
-            self.pending.push_back(reply);
-            return;
-        }
-        // Inline: [len, flags, channel, address×5, payload]; always answered.
-        let (Some(&flags), Some(&channel), Some(addr)) = (data.get(1), data.get(2), data.get(3..8))
-        else {
-            return;
-        };
-        let address: [u8; 5] = addr.try_into().unwrap_or_default();
-        let rate = flags & 0x03;
-        let ack = flags & 0x10 != 0;
-        let invalid = self.is_crazyradio2() && (rate == 0 || channel > 100);
-        let acked = if ack && !invalid {
-            self.air(channel, rate, address)
-        } else {
-            None
-        };
-        let status = u8::from(acked.is_some()) | if invalid { 0x04 } else { 0 };
-        let payload = acked.unwrap_or_default();
-        let mut reply = vec![0, status];
-        if self.inline == 2 {
-            reply.push(if status & 1 != 0 { 40 } else { 0 });
-        }
-        reply.extend(payload);
-        reply[0] = reply.len() as u8;
-        self.pending.push_back(reply);
+impl Recorder {
+    fn push(&self, entry: Value) {
+        self.log.borrow_mut().push(entry);
     }
 }
-
-/// The [`UsbDevice`] the driver is given: a shared handle on the model, so that the log can
-/// be read while the driver owns the device.
-#[derive(Debug, Clone)]
-struct Recorder(Rc<RefCell<Dongle>>);
 
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
@@ -203,15 +90,14 @@ impl UsbDevice for Recorder {
         value: u16,
         index: u16,
         data: &[u8],
-        _timeout: Duration,
+        timeout: Duration,
     ) -> rusb::Result<usize> {
-        let mut d = self.0.borrow_mut();
-        d.log.push(json!({
+        self.push(json!({
             "kind": "control", "request_type": request_type, "request": request,
             "value": value, "index": index, "data": hex(data),
         }));
-        d.control_out(request, value, index, data)?;
-        Ok(data.len())
+        self.dongle
+            .write_control(request_type, request, value, index, data, timeout)
     }
 
     fn read_control(
@@ -221,78 +107,70 @@ impl UsbDevice for Recorder {
         value: u16,
         index: u16,
         buf: &mut [u8],
-        _timeout: Duration,
+        timeout: Duration,
     ) -> rusb::Result<usize> {
-        // The one IN request the driver makes is the firmware scan's result.
-        let mut d = self.0.borrow_mut();
-        let answer = if request == r::SCAN_CHANNELS {
-            d.scan_result.clone()
-        } else {
-            Vec::new()
-        };
-        let n = answer.len().min(buf.len());
-        buf[..n].copy_from_slice(&answer[..n]);
-        d.log.push(json!({
+        let r = self
+            .dongle
+            .read_control(request_type, request, value, index, buf, timeout);
+        let n = *r.as_ref().unwrap_or(&0);
+        self.push(json!({
             "kind": "control", "request_type": request_type, "request": request,
-            "value": value, "index": index, "length": buf.len(), "data": hex(&answer[..n]),
+            "value": value, "index": index, "length": buf.len(),
+            "data": hex(buf.get(..n).unwrap_or(&[])),
         }));
-        Ok(n)
+        r
     }
 
-    fn write_bulk(&mut self, endpoint: u8, data: &[u8], _timeout: Duration) -> rusb::Result<usize> {
-        let mut d = self.0.borrow_mut();
-        d.log
-            .push(json!({"kind": "bulk_out", "endpoint": endpoint, "data": hex(data)}));
-        d.bulk_out(data);
-        Ok(data.len())
+    fn write_bulk(&mut self, endpoint: u8, data: &[u8], timeout: Duration) -> rusb::Result<usize> {
+        self.push(json!({"kind": "bulk_out", "endpoint": endpoint, "data": hex(data)}));
+        self.dongle.write_bulk(endpoint, data, timeout)
     }
 
     fn read_bulk(
         &mut self,
         endpoint: u8,
         buf: &mut [u8],
-        _timeout: Duration,
+        timeout: Duration,
     ) -> rusb::Result<usize> {
-        let mut d = self.0.borrow_mut();
-        let Some(reply) = d.pending.pop_front() else {
-            d.log
-                .push(json!({"kind": "bulk_in", "endpoint": endpoint, "timeout": true}));
-            return Err(rusb::Error::Timeout);
-        };
-        let n = reply.len().min(buf.len());
-        buf[..n].copy_from_slice(&reply[..n]);
-        d.log
-            .push(json!({"kind": "bulk_in", "endpoint": endpoint, "data": hex(&reply[..n])}));
-        Ok(n)
+        let r = self.dongle.read_bulk(endpoint, buf, timeout);
+        match r {
+            Ok(n) => self.push(json!({
+                "kind": "bulk_in", "endpoint": endpoint, "data": hex(buf.get(..n).unwrap_or(&[])),
+            })),
+            Err(rusb::Error::Timeout) => {
+                self.push(json!({"kind": "bulk_in", "endpoint": endpoint, "timeout": true}))
+            }
+            Err(e) => {
+                self.push(json!({"kind": "bulk_in", "endpoint": endpoint, "error": e.to_string()}))
+            }
+        }
+        r
     }
 
     fn reset(&mut self) -> rusb::Result<()> {
-        self.0.borrow_mut().log.push(json!({"kind": "reset"}));
-        Ok(())
+        self.push(json!({"kind": "reset"}));
+        self.dongle.reset()
     }
 
     fn claim_interface(&mut self, interface: u8) -> rusb::Result<()> {
-        self.0
-            .borrow_mut()
-            .log
-            .push(json!({"kind": "claim_interface", "interface": interface}));
-        Ok(())
+        self.push(json!({"kind": "claim_interface", "interface": interface}));
+        self.dongle.claim_interface(interface)
     }
 
     fn bcd_device(&self) -> rusb::Result<u16> {
         // A descriptor read: the OS has it cached, no transfer.
-        Ok(self.0.borrow().bcd)
+        self.dongle.bcd_device()
     }
 
     fn serial_number(&mut self) -> rusb::Result<Option<String>> {
-        Ok(Some("C0FFEE0001".to_owned()))
+        self.dongle.serial_number()
     }
 }
 
 struct Args {
     bcd: u16,
     inline: InlineMode,
-    listeners: Vec<Listener>,
+    listeners: Vec<FakeCrazyflie>,
 }
 
 fn parse_args() -> anyhow::Result<Args> {
@@ -328,12 +206,14 @@ fn parse_args() -> anyhow::Result<Args> {
                 };
                 let rate: DataRate = rate.parse().map_err(|e| anyhow!("{v}: {e}"))?;
                 let addr: Address = addr.parse().map_err(|e| anyhow!("{v}: {e}"))?;
-                args.listeners.push(Listener {
-                    channel: ch.parse().with_context(|| v.clone())?,
-                    rate: rate as u8,
-                    address: addr.to_bytes(),
-                    ack_payload: unhex(parts.get(3).copied().unwrap_or(""))?,
-                });
+                let ch: u8 = ch.parse().with_context(|| v.clone())?;
+                let ch = RadioChannel::new(ch).ok_or_else(|| anyhow!("{v}: channel 0-125"))?;
+                let payload = unhex(parts.get(3).copied().unwrap_or(""))?;
+                let mut cf = FakeCrazyflie::new(ch, rate, addr);
+                cf.power_detector = false;
+                cf.idle_payload = Frame::try_from(payload.as_slice())
+                    .map_err(|_| anyhow!("{v}: an ack payload is at most 32 bytes"))?;
+                args.listeners.push(cf);
             }
             other => bail!("unknown argument {other}"),
         }
@@ -439,8 +319,8 @@ fn run_op(
     Ok(result.map_err(|e| e.to_string()))
 }
 
-fn emit(dongle: &Rc<RefCell<Dongle>>, op: &str, result: Result<Value, String>) {
-    let transfers = std::mem::take(&mut dongle.borrow_mut().log);
+fn emit(log: &Log, op: &str, result: Result<Value, String>) {
+    let transfers = std::mem::take(&mut *log.borrow_mut());
     let mut line = json!({"op": op, "transfers": transfers});
     match result {
         Ok(v) => line["result"] = v,
@@ -458,19 +338,15 @@ fn main() -> anyhow::Result<()> {
     } else {
         serde_json::from_str(&input).context("stdin: a JSON array of operations")?
     };
-    let dongle = Rc::new(RefCell::new(Dongle {
-        bcd: args.bcd,
-        // The dongle's power-on registers (it boots on channel 2, 2M, E7E7E7E7E7, ack on).
-        channel: 2,
-        rate: 2,
-        address: [0xE7; 5],
-        ack: true,
-        inline: 0,
-        listeners: args.listeners,
-        pending: VecDeque::new(),
-        scan_result: Vec::new(),
-        log: Vec::new(),
-    }));
+    let dongle = args.listeners.into_iter().fold(
+        FakeCrazyradio::new(args.bcd),
+        FakeCrazyradio::with_crazyflie,
+    );
+    let log = Log::default();
+    let device = Recorder {
+        dongle,
+        log: log.clone(),
+    };
     let mut config = RadioConfig::default();
     let open = OpenConfig {
         // cflib resets on Linux, and so does radiod by default there: trace the same on
@@ -480,7 +356,7 @@ fn main() -> anyhow::Result<()> {
         radio: config,
         ..OpenConfig::default()
     };
-    let mut radio = match Crazyradio::open(Recorder(dongle.clone()), open) {
+    let mut radio = match Crazyradio::open(device, open) {
         Ok(radio) => {
             let info = radio.info();
             let result = json!({
@@ -488,17 +364,17 @@ fn main() -> anyhow::Result<()> {
                 "outdated": info.outdated,
                 "inline_mode": format!("{:?}", info.inline_mode),
             });
-            emit(&dongle, "open", Ok(result));
+            emit(&log, "open", Ok(result));
             radio
         }
         Err(e) => {
-            emit(&dongle, "open", Err(e.to_string()));
+            emit(&log, "open", Err(e.to_string()));
             return Ok(());
         }
     };
     for op in &ops {
         let result = run_op(&mut radio, &mut config, op)?;
-        emit(&dongle, str_field(op, "op")?, result);
+        emit(&log, str_field(op, "op")?, result);
     }
     Ok(())
 }
