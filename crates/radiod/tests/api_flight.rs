@@ -274,16 +274,12 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     assert_eq!(code(r, "setpoint outside"), Code::InvalidArgument);
 
     // Land, and landing a landed Crazyflie is refused.
+    s.land_and_wait("cf1", &lease).await;
     let land = pb::LandRequest {
         target: Some(target(&["cf1"])),
         lease_id: lease.clone(),
         ..Default::default()
     };
-    f.land(land.clone()).await.unwrap();
-    s.wait_state("cf1", Duration::from_secs(20), |s| {
-        s == SessionState::Landed
-    })
-    .await;
     assert!(s.truth_world("cf1")[2] < 0.1);
     let e = status(f.land(land).await, "landing a landed CF");
     assert_eq!(e.code(), Code::FailedPrecondition);
@@ -350,17 +346,7 @@ async fn takeoff_go_to_stream_and_land_with_a_lease() {
     );
 
     let lease = s.lease(&["cf1"], "flight test").await;
-    f.land(pb::LandRequest {
-        target: Some(target(&["cf1"])),
-        lease_id: lease,
-        ..Default::default()
-    })
-    .await
-    .unwrap();
-    s.wait_state("cf1", Duration::from_secs(20), |s| {
-        s == SessionState::Landed
-    })
-    .await;
+    s.land_and_wait("cf1", &lease).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -180,15 +180,5 @@ async fn stock_velocity_setpoints_fly_and_a_quiet_stream_holds() {
     let off = ((at[0] - start[0]).powi(2) + (at[1] - start[1]).powi(2)).sqrt();
     assert!(off < 0.2, "back at {start:?}: {at:?}");
 
-    f.land(pb::LandRequest {
-        target: Some(target(&["cf1"])),
-        lease_id: lease,
-        ..Default::default()
-    })
-    .await
-    .unwrap();
-    s.wait_state("cf1", Duration::from_secs(20), |s| {
-        s == SessionState::Landed
-    })
-    .await;
+    s.land_and_wait("cf1", &lease).await;
 }

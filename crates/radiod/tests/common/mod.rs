@@ -333,6 +333,21 @@ impl TestServer {
         }
     }
 
+    /// Land `name` under `lease` through the Flight API and wait (20 s at most) until its
+    /// session is Landed.
+    pub async fn land_and_wait(&self, name: &str, lease: &str) {
+        let mut f = pb::flight_client::FlightClient::new(self.authed().await);
+        f.land(pb::LandRequest {
+            target: Some(target(&[name])),
+            lease_id: lease.to_owned(),
+            ..Default::default()
+        })
+        .await
+        .expect("land accepted");
+        self.wait_state(name, Duration::from_secs(20), |s| s == SessionState::Landed)
+            .await;
+    }
+
     /// `name`'s true position in the simulated world, z up (world frame), metres.
     pub fn truth_world(&self, name: &str) -> [f64; 3] {
         let k: usize = name
