@@ -43,9 +43,7 @@ use tokio::net::UdpSocket;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::net::{
-    prepare, reconnect, resolve, Ended, NedTransform, NetTuning, Prepared, Source, StatsKeeper,
-};
+use super::net::{resolve, spawn_source, Base, Ended, NetTuning, Source};
 use super::{BodyPose, MocapError, MocapSource, PoseSink};
 use crate::config::{MocapConfig, MocapKind};
 
@@ -68,58 +66,35 @@ pub fn spawn_with(
     sink: Arc<dyn PoseSink>,
     shutdown: CancellationToken,
 ) -> Result<MocapSource, MocapError> {
-    let Prepared {
-        host,
-        port,
-        transform,
-        runtime,
-        keeper,
-        stats,
-    } = prepare(
+    spawn_source(
         config,
         MocapKind::Natnet,
         natnet::COMMAND_PORT,
-        &tuning,
         "natnet",
-    )?;
-    let task = Task {
-        host,
-        port,
-        multicast_group: config.multicast_group,
-        interface: config.interface,
-        transform,
         tuning,
         sink,
-        keeper,
-    };
-    Ok(MocapSource {
-        task: runtime.spawn(reconnect(task, shutdown)),
-        stats,
-    })
+        shutdown,
+        |base| Task {
+            base,
+            multicast_group: config.multicast_group,
+            interface: config.interface,
+        },
+    )
 }
 
 struct Task {
-    host: String,
-    port: u16,
+    base: Base,
     multicast_group: Option<Ipv4Addr>,
     interface: Option<Ipv4Addr>,
-    transform: NedTransform,
-    tuning: NetTuning,
-    sink: Arc<dyn PoseSink>,
-    keeper: StatsKeeper,
 }
 
 impl Source for Task {
-    fn keeper(&mut self) -> &mut StatsKeeper {
-        &mut self.keeper
-    }
-
-    fn tuning(&self) -> &NetTuning {
-        &self.tuning
+    fn base(&mut self) -> &mut Base {
+        &mut self.base
     }
 
     async fn session(&mut self, shutdown: &CancellationToken, got_frames: &mut bool) -> Ended {
-        let server = match resolve(&self.host, self.port).await {
+        let server = match resolve(&self.base.host, self.base.port).await {
             Ok(a) => a,
             Err(e) => return Ended::Io(e),
         };
@@ -152,17 +127,17 @@ impl Source for Task {
                 }
             }
             if client.server_info().is_none() {
-                if now.saturating_duration_since(origin) > self.tuning.connect_timeout {
+                if now.saturating_duration_since(origin) > self.base.tuning.connect_timeout {
                     return Ended::Lost("no SERVERINFO");
                 }
-            } else if now.saturating_duration_since(last_rx) > self.tuning.silence_timeout {
+            } else if now.saturating_duration_since(last_rx) > self.base.tuning.silence_timeout {
                 return Ended::Lost("server silent");
             }
             let wake = client
                 .poll_timeout()
-                .map_or(now + self.tuning.stats_interval, |t| origin + t)
-                .min(self.keeper.next_publish())
-                .min(now + self.tuning.stats_interval)
+                .map_or(now + self.base.tuning.stats_interval, |t| origin + t)
+                .min(self.base.keeper.next_publish())
+                .min(now + self.base.tuning.stats_interval)
                 .max(now + Duration::from_millis(1));
             let received = tokio::select! {
                 () = shutdown.cancelled() => {
@@ -186,13 +161,13 @@ impl Source for Task {
             if let Some(bytes) = received {
                 last_rx = now;
                 if let Err(e) = client.handle_datagram(since(now), bytes) {
-                    self.keeper.decode_error(&e);
+                    self.base.keeper.decode_error(&e);
                 }
             }
             while let Some(ev) = client.poll_event() {
                 match ev {
                     ClientEvent::ServerInfo(info) => {
-                        self.keeper.connected();
+                        self.base.keeper.connected();
                         if data.is_none() {
                             data = self.open_data_socket(&info).await;
                         }
@@ -208,8 +183,8 @@ impl Source for Task {
                         poses.clear();
                         self.frame_poses(&f, models, clock_hz, now, &mut poses);
                         *got_frames = true;
-                        self.sink.poses(&poses);
-                        self.keeper.frame(now, &poses);
+                        self.base.sink.poses(&poses);
+                        self.base.keeper.frame(now, &poses);
                     }
                     ClientEvent::ModelDef(m) => {
                         tracing::debug!(
@@ -223,7 +198,7 @@ impl Source for Task {
                     ClientEvent::Response(_) => {}
                 }
             }
-            self.keeper.maybe_publish(now);
+            self.base.keeper.maybe_publish(now);
         }
     }
 }
@@ -253,7 +228,7 @@ impl Task {
             }
             Err(e) => {
                 tracing::warn!(port, ?group, error = %e, "natnet data socket unavailable; only the command socket listens");
-                self.keeper.io_error(&e);
+                self.base.keeper.io_error(&e);
                 None
             }
         }
@@ -271,9 +246,10 @@ impl Task {
             .checked_sub(reported_latency(f, clock_hz))
             .unwrap_or(now);
         for np in mocap::mapping::natnet_poses(f, models) {
-            if let Some(p) = self
-                .transform
-                .to_ned(&np.name, np.pose.pos, np.pose.quat, captured)
+            if let Some(p) =
+                self.base
+                    .transform
+                    .to_ned(&np.name, np.pose.pos, np.pose.quat, captured)
             {
                 out.push(p);
             }

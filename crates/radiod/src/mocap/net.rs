@@ -1,10 +1,12 @@
-//! What the NatNet and VRPN tasks share: parsing `host[:port]`, the config's frame transform
-//! as the `mocap` crate's [`mapping::FrameTransform`], the reconnect loop with its backoff
-//! ([`reconnect`]), and the statistics keeper behind each source's [`watch`].
+//! What the NatNet and VRPN tasks share: their start ([`spawn_source`] and the task's
+//! [`Base`]), parsing `host[:port]`, the config's frame transform as the `mocap` crate's
+//! [`mapping::FrameTransform`], the reconnect loop with its backoff ([`reconnect`]), and the
+//! statistics keeper behind each source's [`watch`].
 
 use std::collections::BTreeMap;
 use std::future::Future;
 use std::net::SocketAddr;
+use std::sync::Arc;
 use std::time::Duration;
 
 use mocap::mapping::{self, MappingError, Pose, RateMonitor};
@@ -12,7 +14,7 @@ use tokio::sync::watch;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::{BodyPose, MocapError, MocapStats};
+use super::{BodyPose, MocapError, MocapSource, MocapStats, PoseSink};
 use crate::config;
 
 /// Bodies given per-body statistics; beyond this their poses are still delivered but only
@@ -85,25 +87,29 @@ impl Backoff {
     }
 }
 
-/// What a network source builds from its config before its task starts.
-pub(crate) struct Prepared {
+/// What every network source's task holds beside its protocol's own settings.
+pub(crate) struct Base {
     pub(crate) host: String,
     pub(crate) port: u16,
     pub(crate) transform: NedTransform,
-    pub(crate) runtime: tokio::runtime::Handle,
+    pub(crate) tuning: NetTuning,
+    pub(crate) sink: Arc<dyn PoseSink>,
     pub(crate) keeper: StatsKeeper,
-    pub(crate) stats: watch::Receiver<MocapStats>,
 }
 
-/// Checks `config` for a source of `kind` (the kind, an address, the frame transform, a
-/// running tokio runtime) and sets up its statistics, named `source`.
-pub(crate) fn prepare(
+/// Starts a network source: checks `config` for a source of `kind` (the kind, an address,
+/// the frame transform, a running tokio runtime), sets up its statistics, named `source`,
+/// and runs the task `task` builds from the [`Base`] under [`reconnect`] until `shutdown`.
+pub(crate) fn spawn_source<T: Source + Send + 'static>(
     config: &config::MocapConfig,
     kind: config::MocapKind,
     default_port: u16,
-    tuning: &NetTuning,
     source: &'static str,
-) -> Result<Prepared, MocapError> {
+    tuning: NetTuning,
+    sink: Arc<dyn PoseSink>,
+    shutdown: CancellationToken,
+    task: impl FnOnce(Base) -> T,
+) -> Result<MocapSource, MocapError> {
     if config.kind != kind {
         return Err(MocapError::WrongKind {
             expected: kind,
@@ -118,13 +124,17 @@ pub(crate) fn prepare(
     let transform = NedTransform::from_config(&config.frame)?;
     let runtime = tokio::runtime::Handle::try_current().map_err(|_| MocapError::NoRuntime)?;
     let stale = Duration::from_millis(u64::from(config.stale_after_ms));
-    let (keeper, stats) = StatsKeeper::new(source, tuning, stale);
-    Ok(Prepared {
+    let (keeper, stats) = StatsKeeper::new(source, &tuning, stale);
+    let task = task(Base {
         host,
         port,
         transform,
-        runtime,
+        tuning,
+        sink,
         keeper,
+    });
+    Ok(MocapSource {
+        task: runtime.spawn(reconnect(task, shutdown)),
         stats,
     })
 }
@@ -141,8 +151,7 @@ pub(crate) enum Ended {
 
 /// A network source as [`reconnect`] runs it: one connection session at a time.
 pub(crate) trait Source {
-    fn keeper(&mut self) -> &mut StatsKeeper;
-    fn tuning(&self) -> &NetTuning;
+    fn base(&mut self) -> &mut Base;
     /// Connects and delivers poses until the session ends; sets `delivered` once a pose has
     /// reached the sink (a session that delivered restarts the backoff from its minimum).
     fn session(
@@ -155,18 +164,18 @@ pub(crate) trait Source {
 /// Runs `source`'s sessions until `shutdown`: each end is counted in the statistics, then the
 /// task waits out the bounded exponential [`Backoff`] and connects again.
 pub(crate) async fn reconnect(mut source: impl Source, shutdown: CancellationToken) {
-    let mut backoff = Backoff::new(source.tuning());
+    let mut backoff = Backoff::new(&source.base().tuning);
     loop {
         let mut delivered = false;
         let why = match source.session(&shutdown, &mut delivered).await {
             Ended::Shutdown => return,
             Ended::Lost(why) => why.to_owned(),
             Ended::Io(e) => {
-                source.keeper().io_error(&e);
+                source.base().keeper.io_error(&e);
                 e.to_string()
             }
         };
-        source.keeper().disconnected(&why);
+        source.base().keeper.disconnected(&why);
         if delivered {
             backoff.reset();
         }

@@ -45,9 +45,7 @@ use tokio::net::TcpStream;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::net::{
-    prepare, reconnect, resolve, Ended, NedTransform, NetTuning, Prepared, Source, StatsKeeper,
-};
+use super::net::{resolve, spawn_source, Base, Ended, NetTuning, Source};
 use super::{BodyPose, MocapError, MocapSource, PoseSink};
 use crate::config::{MocapConfig, MocapKind};
 
@@ -69,54 +67,35 @@ pub fn spawn_with(
     sink: Arc<dyn PoseSink>,
     shutdown: CancellationToken,
 ) -> Result<MocapSource, MocapError> {
-    let Prepared {
-        host,
-        port,
-        transform,
-        runtime,
-        keeper,
-        stats,
-    } = prepare(config, MocapKind::Vrpn, vrpn::DEFAULT_PORT, &tuning, "vrpn")?;
-    let task = Task {
-        host,
-        port,
-        transform,
+    spawn_source(
+        config,
+        MocapKind::Vrpn,
+        vrpn::DEFAULT_PORT,
+        "vrpn",
         tuning,
         sink,
-        keeper,
-    };
-    Ok(MocapSource {
-        task: runtime.spawn(reconnect(task, shutdown)),
-        stats,
-    })
+        shutdown,
+        |base| Task { base },
+    )
 }
 
 struct Task {
-    host: String,
-    port: u16,
-    transform: NedTransform,
-    tuning: NetTuning,
-    sink: Arc<dyn PoseSink>,
-    keeper: StatsKeeper,
+    base: Base,
 }
 
 impl Source for Task {
-    fn keeper(&mut self) -> &mut StatsKeeper {
-        &mut self.keeper
-    }
-
-    fn tuning(&self) -> &NetTuning {
-        &self.tuning
+    fn base(&mut self) -> &mut Base {
+        &mut self.base
     }
 
     async fn session(&mut self, shutdown: &CancellationToken, got_poses: &mut bool) -> Ended {
-        let addr = match resolve(&self.host, self.port).await {
+        let addr = match resolve(&self.base.host, self.base.port).await {
             Ok(a) => a,
             Err(e) => return Ended::Io(e),
         };
         let stream = tokio::select! {
             () = shutdown.cancelled() => return Ended::Shutdown,
-            r = tokio::time::timeout(self.tuning.connect_timeout, TcpStream::connect(addr)) => match r {
+            r = tokio::time::timeout(self.base.tuning.connect_timeout, TcpStream::connect(addr)) => match r {
                 Ok(Ok(s)) => s,
                 Ok(Err(e)) => return Ended::Io(e),
                 Err(_) => return Ended::Io(std::io::Error::new(
@@ -142,13 +121,14 @@ impl Source for Task {
                 }
             }
             let now = Instant::now();
-            if now.saturating_duration_since(last_rx) > self.tuning.silence_timeout {
+            if now.saturating_duration_since(last_rx) > self.base.tuning.silence_timeout {
                 return Ended::Lost("server silent");
             }
             let wake = self
+                .base
                 .keeper
                 .next_publish()
-                .min(now + self.tuning.stats_interval)
+                .min(now + self.base.tuning.stats_interval)
                 .max(now + Duration::from_millis(1));
             let n = tokio::select! {
                 () = shutdown.cancelled() => {
@@ -172,7 +152,7 @@ impl Source for Task {
             if let Some(bytes) = n.and_then(|n| buf.get(..n)) {
                 last_rx = now;
                 if let Err(e) = session.handle_bytes(bytes) {
-                    self.keeper.decode_error(&e);
+                    self.base.keeper.decode_error(&e);
                     framing_lost = true;
                 }
             }
@@ -184,10 +164,13 @@ impl Source for Task {
                         if minor_mismatch {
                             tracing::info!("vrpn server speaks another minor version");
                         }
-                        self.keeper.connected();
+                        self.base.keeper.connected();
                     }
                     VrpnEvent::Update(u) if u.sensor == 0 => {
-                        let Some(p) = self.transform.to_ned(&u.sender_name, u.pos, u.quat, now)
+                        let Some(p) =
+                            self.base
+                                .transform
+                                .to_ned(&u.sender_name, u.pos, u.quat, now)
                         else {
                             continue;
                         };
@@ -197,7 +180,7 @@ impl Source for Task {
                         }
                     }
                     VrpnEvent::Update(_) => {}
-                    VrpnEvent::Rejected(e) => self.keeper.decode_error(&e),
+                    VrpnEvent::Rejected(e) => self.base.keeper.decode_error(&e),
                     VrpnEvent::Disconnected => closed = true,
                     VrpnEvent::RemoteSender(name) => tracing::debug!(%name, "vrpn sender"),
                     VrpnEvent::PeerUdp { .. } => {}
@@ -205,8 +188,8 @@ impl Source for Task {
             }
             if !batch.is_empty() {
                 *got_poses = true;
-                self.sink.poses(&batch);
-                self.keeper.frame(now, &batch);
+                self.base.sink.poses(&batch);
+                self.base.keeper.frame(now, &batch);
             }
             if framing_lost {
                 return Ended::Lost("stream framing lost");
@@ -214,7 +197,7 @@ impl Source for Task {
             if closed {
                 return Ended::Lost("server closed the connection");
             }
-            self.keeper.maybe_publish(now);
+            self.base.keeper.maybe_publish(now);
         }
     }
 }
