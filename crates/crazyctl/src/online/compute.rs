@@ -8,7 +8,8 @@ use serde_json::json;
 use tokio_stream::StreamExt;
 
 use super::{
-    names, print_json, print_text, render, rpc, status_error, target, CmdLease, Conn, LeaseArgs,
+    changed, leased_change, names, print_json, print_text, render, rpc, status_error, target,
+    CmdLease, Conn, LeaseArgs,
 };
 use crate::CliError;
 
@@ -87,37 +88,30 @@ pub(crate) struct ParamsArgs {
     lease: LeaseArgs,
 }
 
-fn changed(conn: &Conn, what: &str, names: &[String]) -> Result<(), CliError> {
-    if conn.json {
-        print_json(&json!({ "names": names }))
-    } else {
-        print_text(&format!("{what}: {}\n", render::names(names)))
-    }
-}
-
 async fn enable(
     conn: &Conn,
     words: &[String],
     lease: &LeaseArgs,
     on: bool,
 ) -> Result<(), CliError> {
-    let t = target(words)?;
-    let l = CmdLease::take(conn, lease, &t).await?;
-    let r = conn
-        .computation()
-        .set_computation_enabled(pb::SetComputationEnabledRequest {
-            target: Some(t),
-            lease_id: l.id.clone(),
-            enabled: on,
-        })
-        .await
-        .map_err(rpc("SetComputationEnabled"));
-    l.finish().await?;
-    changed(
+    leased_change(
         conn,
+        words,
+        lease,
         if on { "enabled" } else { "disabled" },
-        &r?.into_inner().names,
+        async |t, lease_id| {
+            conn.computation()
+                .set_computation_enabled(pb::SetComputationEnabledRequest {
+                    target: Some(t),
+                    lease_id,
+                    enabled: on,
+                })
+                .await
+                .map_err(rpc("SetComputationEnabled"))
+                .map(|r| r.into_inner().names)
+        },
     )
+    .await
 }
 
 pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError> {
@@ -135,19 +129,24 @@ pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError
             target: words,
             lease,
         } => {
-            let t = target(&words)?;
-            let l = CmdLease::take(conn, &lease, &t).await?;
-            let r = conn
-                .computation()
-                .set_computation_rate(pb::SetComputationRateRequest {
-                    target: Some(t),
-                    lease_id: l.id.clone(),
-                    rate_hz: hz,
-                })
-                .await
-                .map_err(rpc("SetComputationRate"));
-            l.finish().await?;
-            changed(conn, &format!("rate {hz} Hz"), &r?.into_inner().names)
+            leased_change(
+                conn,
+                &words,
+                &lease,
+                &format!("rate {hz} Hz"),
+                async |t, lease_id| {
+                    conn.computation()
+                        .set_computation_rate(pb::SetComputationRateRequest {
+                            target: Some(t),
+                            lease_id,
+                            rate_hz: hz,
+                        })
+                        .await
+                        .map_err(rpc("SetComputationRate"))
+                        .map(|r| r.into_inner().names)
+                },
+            )
+            .await
         }
         ComputeCommand::Params(a) => {
             let t = target(std::slice::from_ref(&a.cf))?;

@@ -6,7 +6,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use radiod_api::v1 as pb;
 use serde_json::json;
 
-use super::{names, print_json, print_text, render, rpc, target, CmdLease, Conn, LeaseArgs};
+use super::{leased_change, names, print_json, print_text, render, rpc, Conn, LeaseArgs};
 use crate::CliError;
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -157,14 +157,6 @@ fn read_matrix(text: &str) -> Result<Vec<f64>, CliError> {
     Ok(k)
 }
 
-fn changed(conn: &Conn, what: &str, names: &[String]) -> Result<(), CliError> {
-    if conn.json {
-        print_json(&json!({ "names": names }))
-    } else {
-        print_text(&format!("{what}: {}\n", render::names(names)))
-    }
-}
-
 pub(crate) async fn run(conn: &Conn, cmd: ControllerCommand) -> Result<(), CliError> {
     match cmd {
         ControllerCommand::Show { target } => {
@@ -174,84 +166,98 @@ pub(crate) async fn run(conn: &Conn, cmd: ControllerCommand) -> Result<(), CliEr
             Ok(())
         }
         ControllerCommand::Pid(a) => {
-            let t = target(&a.target)?;
-            let lease = CmdLease::take(conn, &a.lease, &t).await?;
-            let r = conn
-                .controller()
-                .set_pid_gains(pb::SetPidGainsRequest {
-                    target: Some(t),
-                    lease_id: lease.id.clone(),
-                    gains: vec![pb::PidGains {
-                        r#loop: pb::PidLoop::from(a.pid_loop) as i32,
-                        kp: a.kp,
-                        ki: a.ki,
-                        kd: a.kd,
-                        i_limit: a.i_limit,
-                    }],
-                    preload: a.preload,
-                })
-                .await
-                .map_err(rpc("SetPidGains"));
-            lease.finish().await?;
-            changed(conn, "gains written", &r?.into_inner().names)
+            leased_change(
+                conn,
+                &a.target,
+                &a.lease,
+                "gains written",
+                async |t, lease_id| {
+                    conn.controller()
+                        .set_pid_gains(pb::SetPidGainsRequest {
+                            target: Some(t),
+                            lease_id,
+                            gains: vec![pb::PidGains {
+                                r#loop: pb::PidLoop::from(a.pid_loop) as i32,
+                                kp: a.kp,
+                                ki: a.ki,
+                                kd: a.kd,
+                                i_limit: a.i_limit,
+                            }],
+                            preload: a.preload,
+                        })
+                        .await
+                        .map_err(rpc("SetPidGains"))
+                        .map(|r| r.into_inner().names)
+                },
+            )
+            .await
         }
         ControllerCommand::Sgsf(a) => {
             let text = std::fs::read_to_string(&a.file).map_err(|e| {
                 CliError::io(anyhow::anyhow!("cannot read {}: {e}", a.file.display()))
             })?;
             let k = read_matrix(&text)?;
-            let t = target(&a.target)?;
-            let lease = CmdLease::take(conn, &a.lease, &t).await?;
-            let r = conn
-                .controller()
-                .set_sgsf_gains(pb::SetSgsfGainsRequest {
-                    target: Some(t),
-                    lease_id: lease.id.clone(),
-                    matrix: Some(pb::SgsfMatrix { k }),
-                    preload: a.preload,
-                })
-                .await
-                .map_err(rpc("SetSgsfGains"));
-            lease.finish().await?;
-            changed(conn, "matrix written", &r?.into_inner().names)
+            leased_change(
+                conn,
+                &a.target,
+                &a.lease,
+                "matrix written",
+                async |t, lease_id| {
+                    conn.controller()
+                        .set_sgsf_gains(pb::SetSgsfGainsRequest {
+                            target: Some(t),
+                            lease_id,
+                            matrix: Some(pb::SgsfMatrix { k }),
+                            preload: a.preload,
+                        })
+                        .await
+                        .map_err(rpc("SetSgsfGains"))
+                        .map(|r| r.into_inner().names)
+                },
+            )
+            .await
         }
         ControllerCommand::Select {
             kind,
             target: words,
             lease,
         } => {
-            let t = target(&words)?;
-            let l = CmdLease::take(conn, &lease, &t).await?;
-            let r = conn
-                .controller()
-                .select_controller(pb::SelectControllerRequest {
-                    target: Some(t),
-                    lease_id: l.id.clone(),
-                    r#type: pb::ControllerType::from(kind) as i32,
-                })
-                .await
-                .map_err(rpc("SelectController"));
-            l.finish().await?;
-            changed(conn, "switched", &r?.into_inner().names)
+            leased_change(conn, &words, &lease, "switched", async |t, lease_id| {
+                conn.controller()
+                    .select_controller(pb::SelectControllerRequest {
+                        target: Some(t),
+                        lease_id,
+                        r#type: pb::ControllerType::from(kind) as i32,
+                    })
+                    .await
+                    .map_err(rpc("SelectController"))
+                    .map(|r| r.into_inner().names)
+            })
+            .await
         }
         ControllerCommand::Thrust {
             state,
             target: words,
             lease,
         } => {
-            let t = target(&words)?;
-            let l = CmdLease::take(conn, &lease, &t).await?;
-            let r = conn
-                .controller()
-                .set_thrust_controller(pb::SetThrustControllerRequest {
-                    target: Some(t),
-                    lease_id: l.id.clone(),
-                    enabled: matches!(state, OnOff::On),
-                })
-                .await
-                .map_err(rpc("SetThrustController"));
-            l.finish().await?;
-            changed(conn, "thrust controller changed", &r?.into_inner().names)
+            leased_change(
+                conn,
+                &words,
+                &lease,
+                "thrust controller changed",
+                async |t, lease_id| {
+                    conn.controller()
+                        .set_thrust_controller(pb::SetThrustControllerRequest {
+                            target: Some(t),
+                            lease_id,
+                            enabled: matches!(state, OnOff::On),
+                        })
+                        .await
+                        .map_err(rpc("SetThrustController"))
+                        .map(|r| r.into_inner().names)
+                },
+            )
+            .await
         }
     }
 }

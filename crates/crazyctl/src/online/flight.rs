@@ -66,35 +66,15 @@ pub(crate) async fn takeoff(conn: &Conn, args: TakeoffArgs) -> Result<(), CliErr
             routine: pb::FlightRoutine::from(args.routine) as i32,
         })
         .await
-        .map_err(rpc("Takeoff"));
-    let names = match names {
-        Ok(r) => r.into_inner().names,
-        Err(e) => {
-            // Nothing moved: give the lease back before reporting.
-            let _ = lease.finish().await;
-            return Err(e);
-        }
+        .map_err(rpc("Takeoff"))
+        .map(|r| r.into_inner().names);
+    let goal = Goal {
+        // Not READY: the first snapshot may predate the routine's start.
+        states: &[pb::FlightState::Flying],
+        doing: "taking off",
+        reached: "flying",
     };
-    if lease.owned() {
-        use pb::FlightState as S;
-        wait_for(
-            conn,
-            &t,
-            &[S::Flying],
-            // Not READY: the first snapshot may predate the routine's start.
-            &[S::Emergency, S::Lost],
-            Duration::from_secs_f64(args.timeout.max(0.0)),
-            "taking off",
-        )
-        .await?;
-    }
-    let what = if lease.owned() {
-        "flying"
-    } else {
-        "taking off"
-    };
-    lease.finish().await?;
-    done(conn, what, &names)
+    settle(conn, &t, lease, names, goal, args.timeout).await
 }
 
 #[derive(Debug, Args)]
@@ -127,9 +107,37 @@ pub(crate) async fn land(conn: &Conn, args: LandArgs) -> Result<(), CliError> {
             routine: pb::FlightRoutine::from(args.routine) as i32,
         })
         .await
-        .map_err(rpc("Land"));
+        .map_err(rpc("Land"))
+        .map(|r| r.into_inner().names);
+    let goal = Goal {
+        states: &[pb::FlightState::Landed, pb::FlightState::Ready],
+        doing: "landing",
+        reached: "landed",
+    };
+    settle(conn, &t, lease, names, goal, args.timeout).await
+}
+
+/// Where a takeoff or a landing ends, and how the report words it.
+struct Goal {
+    states: &'static [pb::FlightState],
+    /// Under way (also the report when the lease was not ours, so nothing waited).
+    doing: &'static str,
+    reached: &'static str,
+}
+
+/// After a takeoff or land request: refused, the lease goes back and the error is reported;
+/// accepted under a lease of our own, waits (`timeout_s` at most) until every vehicle is in
+/// one of `goal`'s states (EMERGENCY or LOST fail); then reports.
+async fn settle(
+    conn: &Conn,
+    t: &pb::Target,
+    lease: CmdLease,
+    names: Result<Vec<String>, CliError>,
+    goal: Goal,
+    timeout_s: f64,
+) -> Result<(), CliError> {
     let names = match names {
-        Ok(r) => r.into_inner().names,
+        Ok(names) => names,
         Err(e) => {
             // Nothing moved: give the lease back before reporting.
             let _ = lease.finish().await;
@@ -140,15 +148,19 @@ pub(crate) async fn land(conn: &Conn, args: LandArgs) -> Result<(), CliError> {
         use pb::FlightState as S;
         wait_for(
             conn,
-            &t,
-            &[S::Landed, S::Ready],
+            t,
+            goal.states,
             &[S::Emergency, S::Lost],
-            Duration::from_secs_f64(args.timeout.max(0.0)),
-            "landing",
+            Duration::from_secs_f64(timeout_s.max(0.0)),
+            goal.doing,
         )
         .await?;
     }
-    let what = if lease.owned() { "landed" } else { "landing" };
+    let what = if lease.owned() {
+        goal.reached
+    } else {
+        goal.doing
+    };
     lease.finish().await?;
     done(conn, what, &names)
 }

@@ -220,6 +220,33 @@ pub(crate) struct TargetArgs {
     pub(crate) target: Vec<String>,
 }
 
+/// Reports the Crazyflies a change reached: `{"names": [...]}` with `--json`, else
+/// `WHAT: names`.
+pub(crate) fn changed(conn: &Conn, what: &str, names: &[String]) -> Result<(), CliError> {
+    if conn.json {
+        print_json(&serde_json::json!({ "names": names }))
+    } else {
+        print_text(&format!("{what}: {}\n", render::names(names)))
+    }
+}
+
+/// One change under a lease: takes the lease on `words`' target (`lease`: our own for the
+/// command, or the one given), runs `call` with the target and the lease id, gives our lease
+/// back whatever the call did, then reports the names the call returns as [`changed`].
+pub(crate) async fn leased_change(
+    conn: &Conn,
+    words: &[String],
+    lease: &LeaseArgs,
+    what: &str,
+    call: impl AsyncFnOnce(pb::Target, String) -> Result<Vec<String>, CliError>,
+) -> Result<(), CliError> {
+    let t = target(words)?;
+    let l = CmdLease::take(conn, lease, &t).await?;
+    let r = call(t, l.id.clone()).await;
+    l.finish().await?;
+    changed(conn, what, &r?)
+}
+
 /// Turn `all`, `@group` or names into a Target.
 pub(crate) fn target(words: &[String]) -> Result<pb::Target, CliError> {
     use pb::target::Selector;
