@@ -673,13 +673,16 @@ impl Safelink {
 /// one's (otherwise the last ack is repeated, since the host did not get it); the ack is
 /// stamped with the down bit. With Safelink off every packet is new and every ack moves on.
 ///
-/// The caller owns the downlink queue and the last ack: [`Responder::handle_packet`] says what
-/// to do, and [`Responder::stamp`] marks a frame chosen as the next ack. No state grows.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// The caller owns the downlink queue: [`Responder::handle_packet`] says what to do with a
+/// packet, [`Responder::set_next_ack`] stamps the frame the caller picks as the next ack, and
+/// [`Responder::last_ack`] is what goes back in the ack (the last one until the host has it).
+/// No state grows.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Responder {
     enabled: bool,
     up: bool,
     down: bool,
+    last_ack: Frame,
 }
 
 impl Default for Responder {
@@ -693,13 +696,14 @@ impl Default for Responder {
 pub enum Received {
     /// An empty packet: nothing changes and the last ack is repeated.
     Empty,
-    /// Safelink's enable or disable request: the ack is these same bytes.
+    /// Safelink's enable or disable request: the ack ([`Responder::last_ack`]) is now these
+    /// same bytes.
     Control,
     /// A data packet or a null poll.
     Packet {
         /// The host got the last ack: the next ack is the next downlink packet (or the null
-        /// `F3` when none waits), passed through [`Responder::stamp`]. Otherwise the last ack
-        /// is repeated.
+        /// `F3` when none waits), handed to [`Responder::set_next_ack`]. Otherwise the last
+        /// ack is repeated.
         next_ack: bool,
         uplink: Uplink,
     },
@@ -719,13 +723,19 @@ pub enum Uplink {
 }
 
 impl Responder {
-    /// Safelink off, both bits at 1 (the state after a reset).
+    /// Safelink off, both bits at 1, no ack yet (the state after a reset).
     pub const fn new() -> Responder {
         Responder {
             enabled: false,
             up: true,
             down: true,
+            last_ack: Frame::new_const(),
         }
+    }
+
+    /// What the ack of the packet just handled carries.
+    pub fn last_ack(&self) -> &Frame {
+        &self.last_ack
     }
 
     /// Whether Safelink is on.
@@ -743,6 +753,7 @@ impl Responder {
                 self.enabled = *on != 0;
                 self.up = true;
                 self.down = true;
+                self.last_ack = bytes.iter().copied().collect();
                 return Received::Control;
             }
         }
@@ -771,14 +782,15 @@ impl Responder {
         Received::Packet { next_ack, uplink }
     }
 
-    /// Marks `frame`, the next ack payload, with the current down bit (with Safelink on; off,
-    /// the frame goes out as it is).
-    pub fn stamp(&self, frame: &mut [u8]) {
+    /// Makes `frame` the ack from now on, marked with the current down bit (with Safelink on;
+    /// off, the frame goes out as it is).
+    pub fn set_next_ack(&mut self, mut frame: Frame) {
         if self.enabled {
             if let Some(b) = frame.first_mut() {
                 *b = (*b & NOT_LINK_BITS) | if self.down { DOWN_BIT } else { 0 };
             }
         }
+        self.last_ack = frame;
     }
 }
 
@@ -806,7 +818,6 @@ mod tests {
         nrf: Responder,
         delivered: Vec<Vec<u8>>,
         downlink: std::collections::VecDeque<Vec<u8>>,
-        last_ack: Vec<u8>,
     }
 
     impl FakeCrazyflie {
@@ -815,27 +826,21 @@ mod tests {
                 nrf: Responder::new(),
                 delivered: vec![],
                 downlink: downlink.into(),
-                last_ack: vec![0xF3],
             }
         }
 
         /// The ack payload for a received packet.
         fn receive(&mut self, pk: &[u8]) -> Vec<u8> {
-            match self.nrf.handle_packet(pk) {
-                Received::Empty => {}
-                Received::Control => self.last_ack = pk.to_vec(),
-                Received::Packet { next_ack, uplink } => {
-                    if let Uplink::Packet(f) = uplink {
-                        self.delivered.push(f.to_vec());
-                    }
-                    if next_ack {
-                        let mut next = self.downlink.pop_front().unwrap_or_else(|| vec![0xF3]);
-                        self.nrf.stamp(&mut next);
-                        self.last_ack = next;
-                    }
+            if let Received::Packet { next_ack, uplink } = self.nrf.handle_packet(pk) {
+                if let Uplink::Packet(f) = uplink {
+                    self.delivered.push(f.to_vec());
+                }
+                if next_ack {
+                    let next = self.downlink.pop_front().unwrap_or_else(|| vec![0xF3]);
+                    self.nrf.set_next_ack(frame(&next));
                 }
             }
-            self.last_ack.clone()
+            self.nrf.last_ack().to_vec()
         }
     }
 
@@ -845,6 +850,7 @@ mod tests {
         assert_eq!(nrf.handle_packet(&[]), Received::Empty);
         assert_eq!(nrf.handle_packet(&SAFELINK_ENABLE), Received::Control);
         assert!(nrf.enabled());
+        assert_eq!(nrf.last_ack().as_slice(), SAFELINK_ENABLE, "echoed");
         // Bits restart at 1/1: a packet with up = 1 is a repeat, one with up = 0 is new.
         assert_eq!(
             nrf.handle_packet(&[0x3C, 7]),
@@ -860,9 +866,8 @@ mod tests {
                 uplink: Uplink::Packet(frame(&[0x30, 7]))
             }
         );
-        let mut ack = [0xF3];
-        nrf.stamp(&mut ack);
-        assert_eq!(ack, [0xF3], "down bit 0");
+        nrf.set_next_ack(frame(&[0xF7]));
+        assert_eq!(nrf.last_ack().as_slice(), [0xF3], "down bit 0");
         assert_eq!(nrf.handle_packet(&SAFELINK_DISABLE), Received::Control);
         assert!(!nrf.enabled());
         // A 3-byte null packet that is not `FF 05 xx` is a poll, not a control request.
@@ -887,9 +892,8 @@ mod tests {
                 }
             );
         }
-        let mut ack = [0x50, 9];
-        nrf.stamp(&mut ack);
-        assert_eq!(ack, [0x50, 9]);
+        nrf.set_next_ack(frame(&[0x54, 9]));
+        assert_eq!(nrf.last_ack().as_slice(), [0x54, 9], "sent as it is");
     }
 
     #[test]
@@ -921,9 +925,8 @@ mod tests {
                 uplink: Uplink::Poll
             }
         );
-        let mut ack = [0x50, 9];
-        nrf.stamp(&mut ack);
-        assert_eq!(ack, [0x54, 9]);
+        nrf.set_next_ack(frame(&[0x50, 9]));
+        assert_eq!(nrf.last_ack().as_slice(), [0x54, 9]);
         assert_eq!(
             nrf.handle_packet(&[0xFF]),
             Received::Packet {

@@ -97,7 +97,6 @@ pub struct FakeCf {
     pub log_data: (u8, Vec<u8>),
     // --- nRF side of Safelink.
     nrf: Responder,
-    last_ack: Frame,
     tx: VecDeque<Frame>,
     next_log_at: Duration,
     next_comp_at: Duration,
@@ -157,7 +156,6 @@ impl FakeCf {
             log_blocks: Vec::new(),
             log_data: (1, vec![0; 6]),
             nrf: Responder::new(),
-            last_ack: Frame::new(),
             tx: VecDeque::new(),
             next_log_at: Duration::ZERO,
             next_comp_at: Duration::ZERO,
@@ -230,13 +228,8 @@ impl FakeCf {
     /// One unicast packet on the air: returns the ack payload.
     pub fn receive(&mut self, now: Duration, bytes: &[u8]) -> Frame {
         self.generate(now);
-        let (next_ack, uplink) = match self.nrf.handle_packet(bytes) {
-            Received::Empty => return self.last_ack.clone(),
-            Received::Control => {
-                self.last_ack = bytes.iter().copied().collect();
-                return self.last_ack.clone();
-            }
-            Received::Packet { next_ack, uplink } => (next_ack, uplink),
+        let Received::Packet { next_ack, uplink } = self.nrf.handle_packet(bytes) else {
+            return self.nrf.last_ack().clone();
         };
         // The nRF loads an ack payload before the packet arrives, so whatever this packet
         // makes the firmware answer goes out in a later ack: pick the ack first, deliver after.
@@ -248,15 +241,14 @@ impl FakeCf {
                 }
                 None => [0xF3].into_iter().collect(),
             };
-            self.nrf.stamp(&mut next);
-            self.last_ack = next;
+            self.nrf.set_next_ack(next);
         }
         match uplink {
             Uplink::Packet(f) => self.deliver(now, &f, PositionVia::Unicast),
             Uplink::Duplicate => self.duplicates += 1,
             Uplink::Poll | Uplink::RepeatedPoll => {}
         }
-        self.last_ack.clone()
+        self.nrf.last_ack().clone()
     }
 
     /// A CRTP packet that made it to the "STM32", link bits cleared.

@@ -180,7 +180,6 @@ struct UdpLink {
     last_sent: Option<Duration>,
     // The nRF side of Safelink.
     nrf: Responder,
-    last_ack: Frame,
     stats: UdpLinkStats,
 }
 
@@ -237,27 +236,20 @@ impl UdpLink {
             .is_some_and(|t| now.saturating_sub(t) <= timeout)
     }
 
-    /// The next ack payload: the oldest waiting packet or a null, stamped with the down bit.
+    /// The next ack payload: the oldest waiting packet or a null (the Responder stamps it).
     fn next_ack(&mut self) -> Frame {
-        let mut f = self.queue.pop_front().unwrap_or_else(|| {
+        self.queue.pop_front().unwrap_or_else(|| {
             let mut f = Frame::new();
             f.push(NULL_ACK);
             f
-        });
-        self.nrf.stamp(&mut f);
-        f
+        })
     }
 
     /// A packet that reached the "nRF": forward it (unless it is a repeat or a poll) and
     /// return the ack payload.
     fn receive(&mut self, now: Duration, bytes: &[u8], probe_interval: Duration) -> Frame {
-        let (next_ack, uplink) = match self.nrf.handle_packet(bytes) {
-            Received::Empty => return self.last_ack.clone(),
-            Received::Control => {
-                self.last_ack = bytes.iter().copied().collect();
-                return self.last_ack.clone();
-            }
-            Received::Packet { next_ack, uplink } => (next_ack, uplink),
+        let Received::Packet { next_ack, uplink } = self.nrf.handle_packet(bytes) else {
+            return self.nrf.last_ack().clone();
         };
         match uplink {
             Uplink::Packet(f) => self.send(now, &f),
@@ -273,9 +265,10 @@ impl UdpLink {
             Uplink::RepeatedPoll => {}
         }
         if next_ack {
-            self.last_ack = self.next_ack();
+            let next = self.next_ack();
+            self.nrf.set_next_ack(next);
         }
-        self.last_ack.clone()
+        self.nrf.last_ack().clone()
     }
 }
 
@@ -365,7 +358,6 @@ fn insert_link(
             last_heard: None,
             last_sent: None,
             nrf: Responder::new(),
-            last_ack: Frame::new(),
             stats: UdpLinkStats::default(),
         },
     );
