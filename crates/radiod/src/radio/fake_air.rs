@@ -234,7 +234,7 @@ impl FakeCf {
         // The nRF loads an ack payload before the packet arrives, so whatever this packet
         // makes the firmware answer goes out in a later ack: pick the ack first, deliver after.
         if next_ack {
-            let mut next = match self.tx.pop_front() {
+            let next = match self.tx.pop_front() {
                 Some(p) => {
                     self.tx_sent += 1;
                     p
