@@ -43,12 +43,18 @@ use tokio::net::UdpSocket;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::net::{resolve, spawn_source, Base, Ended, NetTuning, Source};
+use super::net::{resolve, spawn_source, Base, Ended, NetTuning, Protocol, Source};
 use super::{BodyPose, MocapError, MocapSource, PoseSink};
 use crate::config::{MocapConfig, MocapKind};
 
 /// Longest server-reported latency believed; anything larger is a clock glitch.
 const MAX_REPORTED_LATENCY: Duration = Duration::from_secs(1);
+
+const PROTOCOL: Protocol = Protocol {
+    kind: MocapKind::Natnet,
+    default_port: natnet::COMMAND_PORT,
+    name: "natnet",
+};
 
 /// Starts a NatNet source with [`NetTuning::default`].
 pub fn spawn(
@@ -66,20 +72,11 @@ pub fn spawn_with(
     sink: Arc<dyn PoseSink>,
     shutdown: CancellationToken,
 ) -> Result<MocapSource, MocapError> {
-    spawn_source(
-        config,
-        MocapKind::Natnet,
-        natnet::COMMAND_PORT,
-        "natnet",
-        tuning,
-        sink,
-        shutdown,
-        |base| Task {
-            base,
-            multicast_group: config.multicast_group,
-            interface: config.interface,
-        },
-    )
+    spawn_source(config, &PROTOCOL, tuning, sink, shutdown, |base| Task {
+        base,
+        multicast_group: config.multicast_group,
+        interface: config.interface,
+    })
 }
 
 struct Task {

@@ -97,22 +97,28 @@ pub(crate) struct Base {
     pub(crate) keeper: StatsKeeper,
 }
 
-/// Starts a network source: checks `config` for a source of `kind` (the kind, an address,
-/// the frame transform, a running tokio runtime), sets up its statistics, named `source`,
-/// and runs the task `task` builds from the [`Base`] under [`reconnect`] until `shutdown`.
+/// Which network source: its config kind, the port an address without one means, and the
+/// name its statistics and logs carry.
+pub(crate) struct Protocol {
+    pub(crate) kind: config::MocapKind,
+    pub(crate) default_port: u16,
+    pub(crate) name: &'static str,
+}
+
+/// Starts a network source: checks `config` for a source of `protocol`'s kind (the kind, an
+/// address, the frame transform, a running tokio runtime), sets up its statistics, and runs
+/// the task `task` builds from the [`Base`] under [`reconnect`] until `shutdown`.
 pub(crate) fn spawn_source<T: Source + Send + 'static>(
     config: &config::MocapConfig,
-    kind: config::MocapKind,
-    default_port: u16,
-    source: &'static str,
+    protocol: &Protocol,
     tuning: NetTuning,
     sink: Arc<dyn PoseSink>,
     shutdown: CancellationToken,
     task: impl FnOnce(Base) -> T,
 ) -> Result<MocapSource, MocapError> {
-    if config.kind != kind {
+    if config.kind != protocol.kind {
         return Err(MocapError::WrongKind {
-            expected: kind,
+            expected: protocol.kind,
             found: config.kind,
         });
     }
@@ -120,11 +126,11 @@ pub(crate) fn spawn_source<T: Source + Send + 'static>(
         .address
         .as_deref()
         .ok_or(MocapError::MissingAddress { kind: config.kind })?;
-    let (host, port) = split_host_port(address, default_port)?;
+    let (host, port) = split_host_port(address, protocol.default_port)?;
     let transform = NedTransform::from_config(&config.frame)?;
     let runtime = tokio::runtime::Handle::try_current().map_err(|_| MocapError::NoRuntime)?;
     let stale = Duration::from_millis(u64::from(config.stale_after_ms));
-    let (keeper, stats) = StatsKeeper::new(source, &tuning, stale);
+    let (keeper, stats) = StatsKeeper::new(protocol.name, &tuning, stale);
     let task = task(Base {
         host,
         port,

@@ -45,11 +45,17 @@ use tokio::net::TcpStream;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use super::net::{resolve, spawn_source, Base, Ended, NetTuning, Source};
+use super::net::{resolve, spawn_source, Base, Ended, NetTuning, Protocol, Source};
 use super::{BodyPose, MocapError, MocapSource, PoseSink};
 use crate::config::{MocapConfig, MocapKind};
 
 const READ_BUF: usize = 16 * 1024;
+
+const PROTOCOL: Protocol = Protocol {
+    kind: MocapKind::Vrpn,
+    default_port: vrpn::DEFAULT_PORT,
+    name: "vrpn",
+};
 
 /// Starts a VRPN source with [`NetTuning::default`].
 pub fn spawn(
@@ -67,16 +73,9 @@ pub fn spawn_with(
     sink: Arc<dyn PoseSink>,
     shutdown: CancellationToken,
 ) -> Result<MocapSource, MocapError> {
-    spawn_source(
-        config,
-        MocapKind::Vrpn,
-        vrpn::DEFAULT_PORT,
-        "vrpn",
-        tuning,
-        sink,
-        shutdown,
-        |base| Task { base },
-    )
+    spawn_source(config, &PROTOCOL, tuning, sink, shutdown, |base| Task {
+        base,
+    })
 }
 
 struct Task {
