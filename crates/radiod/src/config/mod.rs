@@ -10,7 +10,7 @@
 //! | `[[mocap]]` | `kind` (`natnet`, `vrpn`, `sim`), `address`, `multicast_group`, `interface`, `frame`, `stale_after_ms` |
 //! | `[network]` | `topology` (+ `columns`, `k`, `hub`) or `edges` or `adjacency`; `default_link`, `[[network.edge_link]]`, `[[network.partitions]]` |
 //! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame), `max_speed_mps` (go-to and setpoint speed limit) |
-//! | `[safety]` | `mocap_stale_ms`, `on_stale`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms` |
+//! | `[safety]` | `mocap_stale_ms`, `on_stale`, `stale_hold_ms`, `on_airborne`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms` |
 //! | `[scheduler]` | `burst`, `defer_switch_max_ms`, `coalesce_window_ms`, `poll_idle_ms`, `poll_busy_ms` (all optional) |
 //!
 //! A `udp://host:port` Crazyflie (a `cfsim` vehicle) needs no `[[radio]]` and may not name

@@ -16,7 +16,7 @@ use serde::{Deserialize, Deserializer, Serialize};
 
 /// `[takeoff.<name>]`, `[geofence]` and `safety.on_stale` deserialize straight into the session
 /// core's own types (serde derives beside them), which know nothing of this module.
-pub use crate::fleet::core::{Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until};
+pub use crate::fleet::core::{Geofence, OnAirborne, OnStale, TakeoffRoutine, TakeoffStep, Until};
 
 // Scalar defaults of single fields. The thesis's tables (PID, SGSF, takeoff) are the
 // `Default`s of their types, in `super::defaults`, which imports this module (not back).
@@ -718,6 +718,14 @@ pub struct SafetyConfig {
     /// the firmware's own 2 s watchdog, after which the motors stop anyway.
     pub mocap_stale_ms: u32,
     pub on_stale: OnStale,
+    /// `on_stale = "hold"` holds for at most this long past `mocap_stale_ms`, then lands.
+    /// The default 50 ms starts the landing at 250 ms of mocap age, before the thesis
+    /// firmware's own fallback at 300 ms; `mocap_stale_ms + stale_hold_ms` must stay below
+    /// the firmware's 2 s cut.
+    pub stale_hold_ms: u32,
+    /// What to do with a Crazyflie that is already airborne when radiod connects to it
+    /// (after a restart): `"land"` it (the default) or `"take_over"` (hold it where it is).
+    pub on_airborne: OnAirborne,
     /// How many times an emergency stop is sent (it is unacknowledged on broadcast).
     pub estop_repeats: u8,
     /// Reconnect backoff, doubling from min to max.
@@ -730,6 +738,8 @@ impl Default for SafetyConfig {
         SafetyConfig {
             mocap_stale_ms: stale_ms(),
             on_stale: OnStale::Land,
+            stale_hold_ms: crate::fleet::core::DEFAULT_STALE_HOLD.as_millis() as u32,
+            on_airborne: OnAirborne::Land,
             estop_repeats: 5,
             reconnect_backoff_min_ms: 100,
             reconnect_backoff_max_ms: 5000,

@@ -167,6 +167,8 @@ end_s = 12.5
 
 [safety]
 on_stale = "hold"
+stale_hold_ms = 80
+on_airborne = "take_over"
 "#;
 
 #[test]
@@ -209,7 +211,21 @@ fn an_empty_file_is_all_defaults() {
     assert_eq!(c.geofence.max_speed_mps, 1.5);
     assert_eq!(c.safety.mocap_stale_ms, 200);
     assert_eq!(c.safety.on_stale, OnStale::Land);
+    assert_eq!(c.safety.stale_hold_ms, 50);
+    assert_eq!(c.safety.on_airborne, OnAirborne::Land);
     assert_eq!(c.network_edges(), Some(vec![]));
+}
+
+#[test]
+fn a_hold_that_outlasts_the_firmware_cut_is_refused_by_line_and_key() {
+    let c = load(KITCHEN_SINK).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(c.safety.stale_hold_ms, 80);
+    assert_eq!(c.safety.on_airborne, OnAirborne::TakeOver);
+    let e = err("[safety]\nmocap_stale_ms = 500\nstale_hold_ms = 1500\n");
+    assert!(e.contains(":3:") && e.contains("stale_hold_ms"), "{e}");
+    assert!(e.contains("< 1500 ms"), "{e}");
+    let e = err("[safety]\non_airborne = \"hover\"\n");
+    assert!(e.contains("on_airborne"), "{e}");
 }
 
 #[test]

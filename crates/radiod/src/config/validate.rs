@@ -1029,6 +1029,20 @@ impl Validator {
                 ),
             );
         }
+        let hold_end = u64::from(s.mocap_stale_ms) + u64::from(s.stale_hold_ms);
+        if hold_end >= 2000 {
+            self.push(
+                p.key("stale_hold_ms"),
+                range(
+                    s.stale_hold_ms,
+                    &format!(
+                        "< {} ms (2000 − mocap_stale_ms): the firmware cuts the motors 2 s \
+                         after its last position, so the landing must start before that",
+                        2000u32.saturating_sub(s.mocap_stale_ms)
+                    ),
+                ),
+            );
+        }
         if s.estop_repeats == 0 {
             self.push(p.key("estop_repeats"), range(0, "≥ 1"));
         }

@@ -51,9 +51,15 @@ use crtp::thesis::ThesisCommander;
 use crate::scheduler::Position;
 
 mod domain;
+mod health;
 mod motion;
 pub use self::domain::{
-    Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until, DEFAULT_MOCAP_STALE,
+    Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until, DEFAULT_MOCAP_STALE, DEFAULT_STALE_HOLD,
+};
+pub use self::health::{
+    Fault, FirmwareState, OnAirborne, FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT,
+    MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
+    SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
 };
 pub use self::motion::{
     wrap_angle, GoTo, LeaseEnd, Motion, MotionKind, StreamSetpoint, Trajectory,
@@ -178,6 +184,9 @@ pub enum Event {
     Pose(Position),
     /// A thrust-control request finished.
     ThrustControlDone { enable: bool, ok: bool },
+    /// The firmware's report of its own state (`health.rs`). Before [`Event::Initialized`],
+    /// the startup's first report: it decides whether the vehicle is airborne at connect.
+    Firmware(FirmwareState),
     /// Time passed: advance takeoff and landing, check mocap age.
     Tick,
 }
@@ -196,6 +205,10 @@ pub struct SessionCoreConfig {
     /// A pose older than this, in flight, triggers `on_stale`.
     pub mocap_stale: Duration,
     pub on_stale: OnStale,
+    /// `OnStale::Hold` holds for at most this long after `mocap_stale`, then lands.
+    pub stale_hold: Duration,
+    /// What to do with a vehicle found airborne at connect.
+    pub on_airborne: OnAirborne,
     pub commander: FlightCommander,
     /// High-level commander: go-to speed, which sets each manoeuvre's duration.
     pub hlc_speed_mps: f32,
@@ -213,6 +226,8 @@ impl Default for SessionCoreConfig {
             landed_height_m: 0.05,
             mocap_stale: DEFAULT_MOCAP_STALE,
             on_stale: OnStale::Land,
+            stale_hold: DEFAULT_STALE_HOLD,
+            on_airborne: OnAirborne::Land,
             commander: FlightCommander::Thesis,
             hlc_speed_mps: 0.5,
             max_speed_mps: 1.5,
@@ -248,6 +263,11 @@ pub struct CoreStatus {
     /// Finite poses accepted since the session started (a counter, so a reader that samples
     /// the status can tell the pose rate however many updates it missed).
     pub poses_accepted: u64,
+    /// Why the state is not what radiod last asked for (a firmware watchdog, an airborne
+    /// vehicle at connect, an expired hold); cleared by the next takeoff.
+    pub fault: Option<Fault>,
+    /// The firmware's latest report of its own state.
+    pub firmware: Option<FirmwareState>,
 }
 
 /// The sans-IO state machine (module docs).
@@ -276,6 +296,11 @@ pub struct SessionCore {
     /// The firmware's CRTP protocol version, once the startup has read it: it picks the
     /// generic setpoint types (legacy ones before 9).
     protocol_version: Option<i32>,
+    /// The firmware's latest report of itself, and what it made of the flight (`health.rs`).
+    firmware: Option<FirmwareState>,
+    fault: Option<Fault>,
+    /// The stock supervisor said "flying" since the takeoff (so "not flying" means down).
+    airborne_seen: bool,
     commands: VecDeque<Command>,
 }
 
@@ -334,6 +359,9 @@ impl SessionCore {
             motion: Motion::Idle,
             generic: None,
             protocol_version: None,
+            firmware: None,
+            fault: None,
+            airborne_seen: false,
             commands: VecDeque::new(),
         }
     }
@@ -356,6 +384,8 @@ impl SessionCore {
             mocap_stale: self.stale_handled,
             motion: self.motion.kind(),
             poses_accepted: self.poses_accepted,
+            fault: self.fault,
+            firmware: self.firmware,
         }
     }
 
@@ -588,6 +618,9 @@ impl SessionCore {
         });
         self.stale_handled = false;
         self.landed_at = None;
+        // A new flight: whatever the firmware did to the last one is over.
+        self.fault = None;
+        self.airborne_seen = false;
         self.set_state(SessionState::TakingOff);
         if self.hlc() {
             self.takeoff = None;
@@ -889,7 +922,11 @@ impl SessionCore {
             }
             Event::Initialized => {
                 if self.state == SessionState::Initializing {
-                    self.set_state(SessionState::Ready);
+                    if self.firmware.is_some_and(FirmwareState::airborne) {
+                        self.handle_airborne_at_connect(now);
+                    } else {
+                        self.set_state(SessionState::Ready);
+                    }
                 }
             }
             Event::InitFailed => {
@@ -907,6 +944,8 @@ impl SessionCore {
                 self.setpoint = None;
                 self.push(Command::ClearSetpoint);
                 self.cleared = true;
+                // The next startup reads the firmware afresh.
+                self.firmware = None;
                 self.set_state(SessionState::Lost);
             }
             Event::Pose(p) => {
@@ -915,7 +954,9 @@ impl SessionCore {
                 }
                 self.pose = Some(p);
                 self.poses_accepted = self.poses_accepted.wrapping_add(1);
-                if !self.state.is_airborne() {
+                let fresh = now.saturating_sub(p.t_mocap) <= self.config.mocap_stale;
+                if !self.state.is_airborne() || (fresh && self.state == SessionState::Flying) {
+                    // Back in flight: a later loss is handled again.
                     self.stale_handled = false;
                 }
                 self.emit_position();
@@ -930,23 +971,29 @@ impl SessionCore {
                     }
                 }
             }
+            Event::Firmware(fw) => {
+                if fw.airborne() && self.state.is_airborne() {
+                    self.airborne_seen = true;
+                }
+                self.handle_firmware(now, fw);
+            }
             Event::Tick => self.step(now),
         }
     }
 
     fn step(&mut self, now: Duration) {
         self.check_stale(now);
+        self.check_presumed_cut(now);
         self.advance_motion(now);
         if self.hlc() {
             if self.hlc_until.is_some_and(|t| now >= t) {
-                self.hlc_until = None;
                 match self.state {
-                    SessionState::TakingOff => self.set_state(SessionState::Flying),
-                    SessionState::Landing => {
-                        self.landed_at = Some(now);
-                        self.set_state(SessionState::Landed);
+                    SessionState::TakingOff => {
+                        self.hlc_until = None;
+                        self.set_state(SessionState::Flying);
                     }
-                    _ => {}
+                    SessionState::Landing => self.hlc_landing_over(now),
+                    _ => self.hlc_until = None,
                 }
             }
             return;
@@ -967,17 +1014,48 @@ impl SessionCore {
         }
     }
 
-    fn check_stale(&mut self, now: Duration) {
-        if !matches!(self.state, SessionState::TakingOff | SessionState::Flying)
-            || self.stale_handled
-        {
+    /// The high-level commander's landing time is over. With supervisor reports it is down
+    /// once the supervisor says it is not flying; without them, or if that does not come
+    /// within [`LANDING_FLOOR_TIMEOUT`], the landing time decides (with a warning).
+    fn hlc_landing_over(&mut self, now: Duration) {
+        let Some(until) = self.hlc_until else { return };
+        let reports = matches!(self.firmware, Some(FirmwareState::Stock { .. }));
+        if reports && now.saturating_sub(until) < LANDING_FLOOR_TIMEOUT {
+            // `handle_firmware` ends it on the first "not flying".
             return;
         }
-        let stale = match self.pose {
-            Some(p) => now.saturating_sub(p.t_mocap) > self.config.mocap_stale,
-            None => true,
-        };
-        if !stale {
+        if reports {
+            tracing::warn!(
+                "landing: the supervisor still says flying {LANDING_FLOOR_TIMEOUT:?} after the \
+                 landing time; reporting landed"
+            );
+        }
+        self.hlc_until = None;
+        self.landed_at = Some(now);
+        self.set_state(SessionState::Landed);
+    }
+
+    fn check_stale(&mut self, now: Duration) {
+        if !matches!(self.state, SessionState::TakingOff | SessionState::Flying) {
+            return;
+        }
+        let age = self.mocap_age(now).unwrap_or(Duration::MAX);
+        if self.stale_handled {
+            // Holding: only until the hold time is over; then land while the firmware can
+            // still be told where to go if positions come back.
+            if age
+                > self
+                    .config
+                    .mocap_stale
+                    .saturating_add(self.config.stale_hold)
+            {
+                tracing::warn!(hold = ?self.config.stale_hold, "mocap stale past the hold time: landing");
+                self.fault = Some(Fault::StaleHoldExpired);
+                self.start_landing(now);
+            }
+            return;
+        }
+        if age <= self.config.mocap_stale {
             return;
         }
         self.stale_handled = true;
@@ -1086,14 +1164,15 @@ impl SessionCore {
         let down = self
             .fresh_pose(now)
             .is_some_and(|p| p.z > -self.config.landed_height_m);
-        if down || now.saturating_sub(since) >= LANDING_FLOOR_TIMEOUT {
-            sp.base_thrust = 0;
-            self.setpoint = Some(sp);
-            self.emit_setpoint(false);
-            self.push(Command::ThrustControl { enable: false });
-            self.landed_at = Some(now);
-            self.at_floor_since = None;
-            self.set_state(SessionState::Landed);
+        let timed_out = now.saturating_sub(since) >= LANDING_FLOOR_TIMEOUT;
+        if timed_out && !down {
+            tracing::warn!(
+                "landing: no pose confirmed touchdown {LANDING_FLOOR_TIMEOUT:?} after the ramp \
+                 reached the floor; reporting landed"
+            );
+        }
+        if down || timed_out {
+            self.touched_down(now);
         }
     }
 }

@@ -44,8 +44,8 @@ use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 use super::core::{
-    Command, Event, FlightCommander, GoTo, LeaseEnd, MotionKind, PositionSetpoint, SessionCore,
-    SessionCoreConfig, SessionError, SessionState, StreamSetpoint,
+    Command, Event, Fault, FirmwareState, FlightCommander, GoTo, LeaseEnd, MotionKind,
+    PositionSetpoint, SessionCore, SessionCoreConfig, SessionError, SessionState, StreamSetpoint,
 };
 pub use super::startup::SgsfMatrix;
 use super::startup::{self, BlockLayout, InitError, InitReport, InitStage, Startup};
@@ -139,6 +139,8 @@ impl SessionConfig {
             geofence: config.geofence.clone(),
             mocap_stale: Duration::from_millis(u64::from(config.safety.mocap_stale_ms)),
             on_stale: config.safety.on_stale,
+            stale_hold: Duration::from_millis(u64::from(config.safety.stale_hold_ms)),
+            on_airborne: config.safety.on_airborne,
             max_speed_mps: config.geofence.max_speed_mps as f32,
             ..SessionCoreConfig::default()
         };
@@ -228,6 +230,11 @@ pub struct SessionStatus {
     pub init_attempts: u32,
     /// What radiod last wrote to ports 10 and 11 since the last startup.
     pub configured: Configured,
+    /// Why the state is not what radiod last asked for (a firmware watchdog, a vehicle found
+    /// airborne at connect, an expired hold); cleared by the next takeoff.
+    pub fault: Option<Fault>,
+    /// The firmware's latest report of its own state (startup's health block).
+    pub firmware: Option<FirmwareState>,
 }
 
 /// The controller and computation settings radiod last wrote (and the Crazyflie accepted)
@@ -902,9 +909,17 @@ impl Session {
                             .iter()
                             .map(|b| (b.block_id, b.clone()))
                             .collect();
+                        // A vehicle found airborne kept its controller as it was.
+                        let airborne = report.firmware.is_some_and(|f| f.airborne());
+                        self.published.configured = if airborne {
+                            Configured::default()
+                        } else {
+                            Configured::from_startup(&self.config.crazyflie)
+                        };
+                        if let Some(fw) = report.firmware {
+                            self.core.handle_event(now, Event::Firmware(fw));
+                        }
                         self.report.send_replace(Some(Arc::new(report)));
-                        self.published.configured =
-                            Configured::from_startup(&self.config.crazyflie);
                         self.backoff = self.config.backoff_min;
                         self.core.handle_event(now, Event::Initialized);
                     }
@@ -1105,6 +1120,9 @@ impl Session {
                     }
                     return;
                 };
+                if let Some(fw) = startup::firmware_state(&values) {
+                    self.core.handle_event(at, Event::Firmware(fw));
+                }
                 for (name, v) in &values {
                     match name.as_str() {
                         "pm.vbat" => self.published.battery_v = Some(*v as f32),
@@ -1255,6 +1273,8 @@ impl Session {
         p.motion = c.motion;
         p.mocap_age = self.core.mocap_age(now);
         p.poses_accepted = c.poses_accepted;
+        p.fault = c.fault;
+        p.firmware = c.firmware;
         p.mocap_stale = p
             .mocap_age
             .is_some_and(|a| a > self.config.core.mocap_stale);

@@ -3,9 +3,15 @@
 //! 1. platform protocol version (port 13 ch 1), refused below [`MIN_PROTOCOL_VERSION`];
 //! 2. log RESET (blocks outlive a lost link);
 //! 3. log TOC and param TOC: info first, then the items unless the [`TocCache`] has the CRC;
-//! 4. thesis firmware: controller gains (port 10 ch 1), controller select (ch 0), thrust
-//!    controller off (ch 2), then the computation's parameters, rate and enable (port 11 ch 2);
-//! 5. log blocks: CREATE (+ APPEND past 9 variables), START_BLOCK_V2.
+//! 4. the firmware's own state: the [`HEALTH_BLOCK`] log block (`rfw.mode` and the watchdog
+//!    counters on the thesis firmware, `supervisor.info` on stock), created and started, and
+//!    its first sample awaited; a vehicle that is airborne ([`FirmwareState::airborne`]) is
+//!    reported so in [`InitReport::firmware`] and step 4 is skipped (nothing reconfigures the
+//!    controller of a vehicle in the air). A TOC without those variables skips this step;
+//! 5. thesis firmware on the ground: controller gains (port 10 ch 1), controller select
+//!    (ch 0), thrust controller off (ch 2), then the computation's parameters, rate and enable
+//!    (port 11 ch 2);
+//! 6. log blocks: CREATE (+ APPEND past 9 variables), START_BLOCK_V2.
 //!
 //! Every step is a scheduler request (reliable, with retries); the first failure ends the
 //! sequence with a typed [`InitError`], and the session retries after its backoff. Progress
@@ -24,6 +30,7 @@ use crtp::toc::{Toc, TocEntry, TocInfo};
 use crtp::value::{LogType, ParamType};
 use tokio::sync::watch;
 
+use super::core::FirmwareState;
 use super::toc_cache::{CachedToc, TocCache};
 use crate::config::{
     ComputationKind, ControllerConfig, ControllerKind, CrazyflieConfig, FirmwareKind,
@@ -38,6 +45,22 @@ pub type SgsfMatrix = [[f32; crtp::thesis::SGSF_COLS as usize]; crtp::thesis::SG
 pub const MIN_PROTOCOL_VERSION: i32 = 4;
 /// `EEXIST` from a log CREATE: the block is already there (cflib treats it as success).
 const EEXIST: u8 = 17;
+
+/// The log block startup adds after the config's: the firmware's own state, which the
+/// session hands to its core (`fleet::core`'s `health`).
+pub const HEALTH_BLOCK: &str = "radiod.health";
+/// Its period: a cut or a fallback is known within this (plus the link's latency).
+pub const HEALTH_PERIOD_MS: u16 = 100;
+/// Waiting for its first sample: three periods per attempt, three attempts (each re-sends the
+/// START, which the firmware accepts again).
+const HEALTH_FIRST_SAMPLE: RequestOptions = RequestOptions {
+    timeout: std::time::Duration::from_millis(300),
+    retries: 2,
+};
+/// The thesis core's variables, in block order; `rfw.mode` is the one that must be there.
+const THESIS_HEALTH: [&str; 3] = ["rfw.mode", "rfw.wdFallbacks", "rfw.wdCuts"];
+/// The stock supervisor's.
+const STOCK_HEALTH: [&str; 1] = ["supervisor.info"];
 
 /// Where startup is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -94,6 +117,9 @@ pub struct InitReport {
     pub log_toc_cached: bool,
     pub param_toc_cached: bool,
     pub blocks: Vec<BlockLayout>,
+    /// The firmware's state when startup read it (step 4); `None` when its TOC has no such
+    /// variables.
+    pub firmware: Option<FirmwareState>,
 }
 
 /// Everything the sequence needs.
@@ -170,7 +196,20 @@ impl Startup {
             .await?;
         let (log_toc, log_toc_cached) = self.toc::<LogType>().await?;
         let (param_toc, param_toc_cached) = self.toc::<ParamType>().await?;
-        if self.crazyflie.firmware == FirmwareKind::Thesis {
+        self.progress.send_replace(InitStage::LogBlocks);
+        let health_id =
+            u8::try_from(self.crazyflie.log.len() + 1).map_err(|_| InitError::Config {
+                step: "log blocks",
+                reason: "too many log blocks".into(),
+            })?;
+        let health = self.health_block(health_id, &log_toc).await?;
+        let firmware = health.as_ref().map(|(_, fw)| *fw);
+        let airborne = firmware.is_some_and(FirmwareState::airborne);
+        if airborne {
+            tracing::warn!(cf = %self.crazyflie.name, ?firmware,
+                "airborne at connect: the controller is left as it is");
+        }
+        if self.crazyflie.firmware == FirmwareKind::Thesis && !airborne {
             self.progress.send_replace(InitStage::Controller);
             send_controller(self, &self.crazyflie.controller).await?;
             set_thrust_controller(self, false).await?;
@@ -186,6 +225,7 @@ impl Startup {
             })?;
             blocks.push(self.log_block(block_id, b, &log_toc).await?);
         }
+        blocks.extend(health.map(|(b, _)| b));
         self.progress.send_replace(InitStage::Done);
         Ok(InitReport {
             protocol_version,
@@ -194,7 +234,71 @@ impl Startup {
             log_toc_cached,
             param_toc_cached,
             blocks,
+            firmware,
         })
+    }
+
+    /// Step 4 (module docs): create and start the [`HEALTH_BLOCK`] and read its first sample.
+    async fn health_block(
+        &self,
+        block_id: u8,
+        toc: &Toc<LogType>,
+    ) -> Result<Option<(BlockLayout, FirmwareState)>, InitError> {
+        let step = "firmware state";
+        let names: &[&str] = match self.crazyflie.firmware {
+            FirmwareKind::Thesis => &THESIS_HEALTH,
+            FirmwareKind::Stock => &STOCK_HEALTH,
+        };
+        let found: Vec<(String, TocEntry<LogType>)> = names
+            .iter()
+            .filter_map(|n| toc.find(n).map(|e| ((*n).to_owned(), e.clone())))
+            .collect();
+        if found.first().map(|(n, _)| n.as_str()) != names.first().copied() {
+            tracing::warn!(cf = %self.crazyflie.name, "the log TOC has no {}: the firmware's \
+                watchdog state is not read, and an airborne vehicle is not recognised at connect",
+                names.join("/"));
+            return Ok(None);
+        }
+        let m = Log::CreateBlockV2 {
+            block_id,
+            variables: found
+                .iter()
+                .map(|(_, e)| LogVariable::toc(e.id, e.ty))
+                .collect(),
+            trailing: Default::default(),
+        };
+        self.log_control(&m, true).await?;
+        let layout = BlockLayout {
+            block_id,
+            name: HEALTH_BLOCK.to_owned(),
+            variables: found.iter().map(|(n, e)| (n.clone(), e.ty)).collect(),
+        };
+        // The START's reply is not what is awaited: the block's first data packet is.
+        let start = bytes(
+            &Log::StartBlockV2 {
+                block_id,
+                period_ms: HEALTH_PERIOD_MS,
+            },
+            step,
+        )?;
+        let matcher = crate::scheduler::ReplyMatcher::Custom {
+            port: crtp::header::Port::LOG,
+            channel: crtp::header::Channel::C2,
+            matches: std::sync::Arc::new(move |p: &[u8]| p.first() == Some(&block_id)),
+        };
+        let f = self
+            .scheduler
+            .request(self.id, &start, matcher, HEALTH_FIRST_SAMPLE)
+            .await
+            .map_err(|source| InitError::Request { step, source })?;
+        let blocks = BTreeMap::from([(block_id, layout.clone())]);
+        let fw = decode_block(&blocks, &f)
+            .and_then(|v| firmware_state(&v))
+            .ok_or_else(|| InitError::BadReply {
+                step,
+                reply: f.to_vec(),
+            })?;
+        Ok(Some((layout, fw)))
     }
 
     async fn protocol_version(&self) -> Result<i32, InitError> {
@@ -579,6 +683,21 @@ pub(crate) async fn send_localization_params(
         tdma_slot: p.tdma_slot.unwrap_or(agent),
     };
     s.configure("computation params", &m, 1).await
+}
+
+/// The firmware's state in a block's decoded values, if they carry it: `rfw.mode` (with the
+/// watchdog counters when present) or `supervisor.info`.
+pub fn firmware_state(values: &[(String, f64)]) -> Option<FirmwareState> {
+    let get = |name: &str| values.iter().find(|(n, _)| n == name).map(|(_, v)| *v);
+    // Log values are integers of their TOC type here; the casts cannot truncate.
+    if let Some(mode) = get("rfw.mode") {
+        return Some(FirmwareState::Thesis {
+            mode: mode as u8,
+            fallbacks: get("rfw.wdFallbacks").map(|v| v as u32),
+            cuts: get("rfw.wdCuts").map(|v| v as u32),
+        });
+    }
+    get("supervisor.info").map(|v| FirmwareState::Stock { info: v as u16 })
 }
 
 /// Decode one log data packet of a known block into `(name, value)` pairs.

@@ -311,13 +311,17 @@ async fn mocap_stale_in_flight_lands() {
 }
 
 #[tokio::test(start_paused = true)]
-async fn mocap_stale_in_flight_holds_when_configured() {
+async fn mocap_stale_in_flight_holds_when_configured_then_lands_when_the_hold_is_over() {
     let (r, h, z, _dir) = fly_one(OnStale::Hold).await;
     let sp = h.status().borrow().setpoint;
     *z.lock().unwrap() = None;
-    tokio::time::sleep(Duration::from_millis(600)).await;
+    // Stale at 200 ms, held until 200 + 50 (the default `stale_hold_ms`).
+    tokio::time::sleep(Duration::from_millis(225)).await;
     assert_eq!(h.state(), SessionState::Flying);
     assert_eq!(h.status().borrow().setpoint, sp);
+    assert!(h.status().borrow().mocap_stale);
+    // Then it lands, before the firmware's own fallback at 300 ms.
+    wait_state(&h, SessionState::Landing, Duration::from_millis(75)).await;
     r.shutdown.cancel();
 }
 

@@ -93,8 +93,17 @@ pub fn health(s: &SessionStatus) -> pb::Health {
     if let Some(e) = &s.last_error {
         issues.push(e.clone());
     }
+    // The firmware's own word (fleet::core's health): why the state is what it is.
+    if let Some(f) = s.fault {
+        issues.push(f.describe().to_owned());
+    }
+    let cut = s.firmware.is_some_and(|f| f.motors_cut());
+    if cut && s.fault.is_none() {
+        issues.push("the firmware reports its motors cut or locked".to_owned());
+    }
     let status = match s.state {
         SessionState::Lost | SessionState::Emergency => pb::HealthStatus::Failed,
+        _ if cut => pb::HealthStatus::Failed,
         _ if issues.is_empty() => pb::HealthStatus::Ok,
         _ => pb::HealthStatus::Degraded,
     };
@@ -503,6 +512,40 @@ mod tests {
         // On battery (0) or with no pm.state logged: not charging.
         s.pm_state = None;
         assert!(!health(&s).battery.unwrap().charging);
+    }
+
+    #[test]
+    fn health_says_why_the_firmware_stopped_the_flight() {
+        use crate::fleet::core::{Fault, FirmwareState, MODE_CUT};
+        let mut s = SessionStatus {
+            state: SessionState::Landed,
+            fault: Some(Fault::WatchdogCut),
+            firmware: Some(FirmwareState::Thesis {
+                mode: MODE_CUT,
+                fallbacks: Some(1),
+                cuts: Some(1),
+            }),
+            ..SessionStatus::default()
+        };
+        s.health.link_up = true;
+        let h = health(&s);
+        assert_eq!(h.status, pb::HealthStatus::Failed as i32);
+        assert!(
+            h.issues.iter().any(|i| i.contains("cut the motors")),
+            "{:?}",
+            h.issues
+        );
+        // Airborne at connect, being landed: degraded, and said.
+        s.fault = Some(Fault::AirborneAtConnect);
+        s.firmware = None;
+        s.state = SessionState::Landing;
+        let h = health(&s);
+        assert_eq!(h.status, pb::HealthStatus::Degraded as i32);
+        assert!(
+            h.issues.iter().any(|i| i.contains("airborne")),
+            "{:?}",
+            h.issues
+        );
     }
 
     #[tokio::test(start_paused = true)]

@@ -640,6 +640,7 @@ mod tests {
                     variables: vec![("pm.vbat".into(), LogType::F32)],
                 })
                 .collect(),
+            firmware: None,
         })
     }
 

@@ -90,6 +90,9 @@ pub struct SimWorld {
     air: Vec<VehicleAir>,
     /// Latest-wins: one frame per vehicle; an unread frame is overwritten (counted).
     mocap: Vec<Option<MocapFrame>>,
+    /// Vehicles whose mocap frames are dropped before the mocap source sees them (a test's
+    /// mocap cut; [`SimWorld::set_mocap_blocked`]).
+    mocap_blocked: Vec<bool>,
     epoch: tokio::time::Instant,
     stats: SimWorldStats,
     failed: Option<WorldError>,
@@ -114,6 +117,7 @@ impl SimWorld {
             fleet,
             air,
             mocap: vec![None; n],
+            mocap_blocked: vec![false; n],
             epoch: tokio::time::Instant::now(),
             stats: SimWorldStats::default(),
             failed: None,
@@ -167,6 +171,19 @@ impl SimWorld {
         self.fleet.world().state_hash()
     }
 
+    /// Cut (or restore) vehicle `index`'s mocap: while blocked, its frames never reach the
+    /// mocap source, as if the body were occluded. An unknown index does nothing.
+    pub fn set_mocap_blocked(&mut self, index: usize, blocked: bool) {
+        if let Some(b) = self.mocap_blocked.get_mut(index) {
+            *b = blocked;
+        }
+        if blocked {
+            if let Some(slot) = self.mocap.get_mut(index) {
+                *slot = None;
+            }
+        }
+    }
+
     /// The latest mocap frame of `index` not yet taken.
     pub fn take_mocap(&mut self, index: usize) -> Option<MocapFrame> {
         self.mocap.get_mut(index).and_then(Option::take)
@@ -211,6 +228,9 @@ impl SimWorld {
                 self.fleet
                     .crazyflie_mut(i)?
                     .handle_mocap(now, &frame, false);
+                if self.mocap_blocked.get(i).copied().unwrap_or(false) {
+                    continue;
+                }
                 if let Some(slot) = self.mocap.get_mut(i) {
                     if slot.replace(frame).is_some() {
                         self.stats.mocap_superseded += 1;

@@ -13,6 +13,13 @@ use serde::{Deserialize, Serialize};
 /// `safety.mocap_stale_ms` and of [`super::SessionCoreConfig::mocap_stale`], stated once.
 pub const DEFAULT_MOCAP_STALE: Duration = Duration::from_millis(200);
 
+/// How long `on_stale = "hold"` holds past [`DEFAULT_MOCAP_STALE`] before it lands: the default
+/// of `safety.stale_hold_ms`. The thesis core can hold a position only until its watchdog's
+/// fallback, 300 ms after its last position; 200 + 50 = 250 ms starts the landing before
+/// that, so the setpoint radiod leaves in the firmware is a descent, never a hold to climb
+/// back to if positions return during the fallback.
+pub const DEFAULT_STALE_HOLD: Duration = Duration::from_millis(50);
+
 /// `[takeoff.<name>]`: base-thrust steps with the z controller off (thesis 4.1.4.2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -97,12 +104,13 @@ impl Geofence {
     }
 }
 
-/// `safety.on_stale`.
+/// `safety.on_stale`. Either way the firmware's watchdog falls back 300 ms after its last
+/// position and cuts the motors at 2 s.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum OnStale {
-    /// Keep the last setpoint and wait for mocap (the firmware's own fallback takes over at
-    /// its position timeout).
+    /// Keep the last setpoint and wait for mocap, for at most `safety.stale_hold_ms`; then
+    /// land.
     Hold,
     /// Land where it is.
     Land,

@@ -1,0 +1,305 @@
+//! Health: what the firmware says about itself, and what the core does about it.
+//!
+//! radiod's own view of a flight (the state machine in `core.rs`) is only what it asked for.
+//! The firmware can disagree: the thesis core's position watchdog falls back (level attitude,
+//! thrust ramping down) 300 ms after its last position and cuts the motors at 2 s, and the
+//! stock supervisor locks the motors after a crash, a tumble or 2 s without setpoints. The
+//! session reads the firmware's own report of that (a log block set up at startup:
+//! `rfw.mode`, `rfw.wdFallbacks`, `rfw.wdCuts` on the thesis firmware, `supervisor.info` on
+//! stock firmware) and hands it in as [`Event::Firmware`]; this module makes the reported
+//! state follow it:
+//!
+//! - a **cut** (thesis mode CUT, or the cut counter went up since the last report; stock: the
+//!   supervisor locked, crashed or tumbled) in the air ends the flight: the state becomes
+//!   `Landed` with [`Fault::WatchdogCut`] / [`Fault::SupervisorLocked`], the setpoint's base
+//!   thrust becomes 0 and its stream stops after a few repeats. The thesis core re-arms on any
+//!   setpoint with a base thrust, so from then on nothing that could spin the motors is sent
+//!   until a client takes off again (no re-arm when mocap comes back);
+//! - a **fallback** (thesis mode FALLBACK, or the fallback counter went up) while taking off
+//!   or flying starts a landing ([`Fault::WatchdogFallback`]): the firmware is descending on
+//!   its own, and if positions come back it follows radiod's landing ramp instead of climbing
+//!   back to the old setpoint;
+//! - a landing ends (`Landed`) when the firmware says its motors have stopped;
+//! - at connect, a vehicle the firmware reports airborne is never `Ready`:
+//!   [`SessionCore::handle_airborne_at_connect`] takes it over or lands it
+//!   ([`OnAirborne`]).
+//!
+//! Without any report (a firmware whose TOC lacks the variables), the thesis core's cut is
+//! presumed once mocap has been stale for its cutoff ([`FIRMWARE_POSITION_CUTOFF`]).
+
+use super::*;
+
+/// The thesis core's position watchdog: fallback after this long without a position...
+pub const FIRMWARE_POSITION_TIMEOUT: Duration = Duration::from_millis(300);
+/// ...and motors cut (until re-armed by a setpoint) after this long.
+pub const FIRMWARE_POSITION_CUTOFF: Duration = Duration::from_secs(2);
+
+/// `rfw.mode` values (the thesis core's `rfw_mode`).
+pub const MODE_IDLE: u8 = 0;
+pub const MODE_FLY: u8 = 1;
+pub const MODE_FALLBACK: u8 = 2;
+pub const MODE_CUT: u8 = 3;
+
+/// `supervisor.info` bits (the stock firmware's `supervisor.c`; bit n − 1 is info n).
+pub const SUPERVISOR_IS_FLYING: u16 = 1 << 4;
+pub const SUPERVISOR_IS_TUMBLED: u16 = 1 << 5;
+pub const SUPERVISOR_IS_LOCKED: u16 = 1 << 6;
+pub const SUPERVISOR_IS_CRASHED: u16 = 1 << 7;
+
+/// One report of the firmware's own state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FirmwareState {
+    /// The thesis core: `rfw.mode` and, when the block carries them, its watchdog counters.
+    Thesis {
+        mode: u8,
+        fallbacks: Option<u32>,
+        cuts: Option<u32>,
+    },
+    /// The stock supervisor's `supervisor.info` bitfield.
+    Stock { info: u16 },
+}
+
+impl FirmwareState {
+    /// The motors are off and stay off until re-armed or recovered.
+    pub fn motors_cut(self) -> bool {
+        match self {
+            FirmwareState::Thesis { mode, .. } => mode == MODE_CUT,
+            FirmwareState::Stock { info } => {
+                info & (SUPERVISOR_IS_LOCKED | SUPERVISOR_IS_CRASHED | SUPERVISOR_IS_TUMBLED) != 0
+            }
+        }
+    }
+
+    /// The thesis core's fallback: no positions, level attitude, thrust ramping down.
+    pub fn in_fallback(self) -> bool {
+        matches!(self, FirmwareState::Thesis { mode, .. } if mode == MODE_FALLBACK)
+    }
+
+    /// The motors are running: flying, falling back, or (stock) the supervisor says flying.
+    pub fn airborne(self) -> bool {
+        match self {
+            FirmwareState::Thesis { mode, .. } => mode == MODE_FLY || mode == MODE_FALLBACK,
+            FirmwareState::Stock { info } => info & SUPERVISOR_IS_FLYING != 0 && !self.motors_cut(),
+        }
+    }
+
+    fn counters(self) -> (Option<u32>, Option<u32>) {
+        match self {
+            FirmwareState::Thesis {
+                fallbacks, cuts, ..
+            } => (fallbacks, cuts),
+            FirmwareState::Stock { .. } => (None, None),
+        }
+    }
+}
+
+/// Why the reported state is not what radiod last asked for (the status's reason).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Fault {
+    /// The firmware's position watchdog fell back in flight (no positions for 300 ms).
+    WatchdogFallback,
+    /// The firmware's position watchdog cut the motors (no positions for 2 s).
+    WatchdogCut,
+    /// The stock supervisor locked the motors (crash, tumble, or no setpoints).
+    SupervisorLocked,
+    /// The vehicle was already airborne when radiod connected to it.
+    AirborneAtConnect,
+    /// Mocap stayed stale past the hold time (`safety.stale_hold_ms`): landing blind.
+    StaleHoldExpired,
+}
+
+impl Fault {
+    /// The sentence the API's health issues carry.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Fault::WatchdogFallback => {
+                "the firmware's position watchdog fell back (no positions for 300 ms): landing"
+            }
+            Fault::WatchdogCut => {
+                "the firmware's position watchdog cut the motors; take off again to fly"
+            }
+            Fault::SupervisorLocked => {
+                "the firmware's supervisor locked the motors (crash, tumble or no setpoints)"
+            }
+            Fault::AirborneAtConnect => "already airborne when radiod connected",
+            Fault::StaleHoldExpired => "mocap stale past the hold time: landing without positions",
+        }
+    }
+}
+
+/// `safety.on_airborne`: what radiod does with a vehicle that is already in the air when it
+/// connects (after a restart of radiod, or a link back after a long loss).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum OnAirborne {
+    /// Land it where it is.
+    #[default]
+    Land,
+    /// Hold it where it is, under control (FLYING); a client may then fly it.
+    TakeOver,
+}
+
+impl SessionCore {
+    /// The firmware's latest report of itself.
+    pub fn firmware(&self) -> Option<FirmwareState> {
+        self.firmware
+    }
+
+    /// Why the state is not what radiod last asked for, if it is not.
+    pub fn fault(&self) -> Option<Fault> {
+        self.fault
+    }
+
+    /// A report of the firmware's own state (module docs).
+    pub(super) fn handle_firmware(&mut self, now: Duration, fw: FirmwareState) {
+        let prev = self.firmware.replace(fw);
+        let grew = |a: Option<u32>, b: Option<u32>| matches!((a, b), (Some(a), Some(b)) if b > a);
+        let (new_fallback, new_cut) = match prev {
+            Some(p) => {
+                let (f0, c0) = p.counters();
+                let (f1, c1) = fw.counters();
+                (grew(f0, f1), grew(c0, c1))
+            }
+            None => (false, false),
+        };
+        match self.state {
+            SessionState::TakingOff | SessionState::Flying | SessionState::Landing
+                if fw.motors_cut() || new_cut =>
+            {
+                let fault = match fw {
+                    FirmwareState::Thesis { .. } => Fault::WatchdogCut,
+                    FirmwareState::Stock { .. } => Fault::SupervisorLocked,
+                };
+                self.firmware_cut(now, fault);
+            }
+            SessionState::TakingOff | SessionState::Flying if fw.in_fallback() || new_fallback => {
+                tracing::warn!(state = ?self.state, "the firmware's watchdog fell back: landing");
+                self.fault = Some(Fault::WatchdogFallback);
+                self.start_landing(now);
+            }
+            // The motors have stopped: whatever the landing ramp says, it is down.
+            SessionState::Landing if !fw.airborne() && self.landing_started_reported(fw) => {
+                self.touched_down(now);
+            }
+            _ => {}
+        }
+    }
+
+    /// A stock vehicle reports "not flying" until its motors have run a while, so a landing
+    /// begun right after the takeoff command must not end on a report from before it.
+    fn landing_started_reported(&self, fw: FirmwareState) -> bool {
+        match fw {
+            FirmwareState::Thesis { mode, .. } => mode == MODE_IDLE,
+            FirmwareState::Stock { .. } => self.airborne_seen,
+        }
+    }
+
+    /// The firmware stopped the motors in the air: the flight is over, and nothing that could
+    /// re-arm them goes out until the next takeoff.
+    pub(super) fn firmware_cut(&mut self, now: Duration, fault: Fault) {
+        tracing::warn!(state = ?self.state, ?fault, "{}", fault.describe());
+        self.fault = Some(fault);
+        self.takeoff = None;
+        self.motion = Motion::Idle;
+        self.hlc_until = None;
+        self.at_floor_since = None;
+        if self.hlc() {
+            self.end_generic();
+            self.push(Command::ClearSetpoint);
+            self.cleared = true;
+        } else if let Some(mut sp) = self.setpoint {
+            // A zero base thrust arms nothing that can fly; it repeats for `LANDED_HOLD` so
+            // the firmware sees it, then the stream stops.
+            sp.base_thrust = 0;
+            self.setpoint = Some(sp);
+            self.emit_setpoint(false);
+        } else {
+            self.push(Command::ClearSetpoint);
+            self.cleared = true;
+        }
+        self.landed_at = Some(now);
+        self.set_state(SessionState::Landed);
+    }
+
+    /// The landing is over: motors to zero and the thrust controller off for the next
+    /// takeoff's table.
+    pub(super) fn touched_down(&mut self, now: Duration) {
+        self.hlc_until = None;
+        if !self.hlc() {
+            if let Some(mut sp) = self.setpoint {
+                sp.base_thrust = 0;
+                self.setpoint = Some(sp);
+                self.emit_setpoint(false);
+            }
+            self.push(Command::ThrustControl { enable: false });
+        }
+        self.landed_at = Some(now);
+        self.at_floor_since = None;
+        self.set_state(SessionState::Landed);
+    }
+
+    /// Called on every step: what the firmware must have done even if it did not say so.
+    pub(super) fn check_presumed_cut(&mut self, now: Duration) {
+        if self.hlc() || self.firmware.is_some() || !self.state.is_airborne() {
+            return;
+        }
+        let age = self.mocap_age(now).unwrap_or(Duration::MAX);
+        if age >= FIRMWARE_POSITION_CUTOFF {
+            tracing::warn!("no firmware report, and no positions for the firmware's cutoff");
+            self.firmware_cut(now, Fault::WatchdogCut);
+        }
+    }
+
+    /// The startup found the vehicle in the air (`firmware().airborne()`): take it over or
+    /// land it, as `on_airborne` says; it is never `Ready`.
+    pub(super) fn handle_airborne_at_connect(&mut self, now: Duration) {
+        tracing::warn!(on_airborne = ?self.config.on_airborne, "airborne at connect");
+        self.fault = Some(Fault::AirborneAtConnect);
+        self.stale_handled = false;
+        self.airborne_seen = true;
+        let hover_thrust = self
+            .config
+            .takeoff
+            .steps
+            .last()
+            .map(|s| s.base_thrust)
+            .unwrap_or(0);
+        let Some(p) = self.fresh_pose(now) else {
+            // Nothing to hold it at: the firmware's own fallback brings it down; report the
+            // landing and end it when the firmware says its motors stopped.
+            self.setpoint = None;
+            self.push(Command::ClearSetpoint);
+            self.cleared = true;
+            self.at_floor_since = None;
+            self.ramp_at = now;
+            self.set_state(SessionState::Landing);
+            return;
+        };
+        let here = [p.x, p.y, p.z.min(0.0)];
+        self.setpoint = Some(PositionSetpoint {
+            pos_m: here,
+            yaw_rad: p.yaw,
+            base_thrust: hover_thrust,
+        });
+        self.set_state(SessionState::Flying);
+        if !self.hlc() {
+            // Closed loop in z: the thrust controller's state after a restart is unknown.
+            self.push(Command::ThrustControl { enable: true });
+        }
+        match self.config.on_airborne {
+            OnAirborne::Land => self.start_landing(now),
+            OnAirborne::TakeOver => {
+                if self.hlc() {
+                    self.emit_hlc_go_to(here, here, p.yaw);
+                } else {
+                    self.emit_setpoint(false);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

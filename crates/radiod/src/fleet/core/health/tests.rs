@@ -1,0 +1,309 @@
+//! Unit tests of the firmware-report handling: state is truth, no re-arm, the stale hold's
+//! limit, and a vehicle airborne at connect.
+
+use super::super::tests::{drain, fly, last_setpoint, ms, pose, ready};
+use super::*;
+
+fn thesis(mode: u8, fallbacks: u32, cuts: u32) -> Event {
+    Event::Firmware(FirmwareState::Thesis {
+        mode,
+        fallbacks: Some(fallbacks),
+        cuts: Some(cuts),
+    })
+}
+
+fn holding() -> SessionCore {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        on_stale: OnStale::Hold,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    c
+}
+
+/// What the scheduler's setpoint slot streams after `cmds`: the last setpoint, unless a clear
+/// came after it.
+fn streaming(cmds: &[Command]) -> Option<u16> {
+    cmds.iter().rev().find_map(|c| match c {
+        Command::ClearSetpoint => Some(None),
+        Command::SetSetpoint(_) => Some(last_setpoint(std::slice::from_ref(c)).map(|s| s.1)),
+        _ => None,
+    })?
+}
+
+/// Issue 14, problem 1: with `on_stale = "hold"`, mocap cut in flight; the firmware's watchdog
+/// falls back at 300 ms and cuts at 2 s; mocap comes back. The vehicle must not be FLYING
+/// after the cut, and no setpoint with a base thrust (which re-arms the thesis core) may be
+/// streaming when positions return.
+#[test]
+fn a_watchdog_cut_ends_the_flight_and_nothing_re_arms_when_mocap_returns() {
+    let mut c = holding();
+    c.handle_event(ms(0), thesis(MODE_IDLE, 0, 0));
+    let t = fly(&mut c);
+    c.handle_event(t, thesis(MODE_FLY, 0, 0));
+    let mut cmds = Vec::new();
+    // Mocap gone: ticks only, and the firmware's reports as its watchdog sees it.
+    for k in 1..=250u64 {
+        let now = t + ms(10 * k);
+        c.handle_event(now, Event::Tick);
+        if k % 10 == 0 {
+            let age = ms(10 * k);
+            let fw = if age >= FIRMWARE_POSITION_CUTOFF {
+                thesis(MODE_CUT, 1, 1)
+            } else if age >= FIRMWARE_POSITION_TIMEOUT {
+                thesis(MODE_FALLBACK, 1, 0)
+            } else {
+                thesis(MODE_FLY, 0, 0)
+            };
+            c.handle_event(now, fw);
+        }
+        cmds.extend(drain(&mut c));
+        if ms(10 * k) >= FIRMWARE_POSITION_CUTOFF {
+            assert_ne!(
+                c.state(),
+                SessionState::Flying,
+                "FLYING with the motors cut"
+            );
+        }
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+    // Mocap returns: poses flow, the core sends nothing that could spin the motors.
+    let back = t + ms(2600);
+    for k in 0..100u64 {
+        let now = back + ms(10 * k);
+        c.handle_event(now, Event::Pose(pose(now, 0.0)));
+        c.handle_event(now, thesis(MODE_CUT, 1, 1));
+        cmds.extend(drain(&mut c));
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(streaming(&cmds), None, "a setpoint is still streaming");
+    // After the cut, every setpoint sent has a zero base thrust.
+    let cut_at = cmds
+        .iter()
+        .position(|c| matches!(last_setpoint(std::slice::from_ref(c)), Some((_, 0, _))))
+        .expect("a zero-thrust setpoint at the cut");
+    assert!(cmds[cut_at..]
+        .iter()
+        .filter_map(|c| last_setpoint(std::slice::from_ref(c)))
+        .all(|(_, thrust, _)| thrust == 0));
+    // A client taking off again is the only way back into the air.
+    c.takeoff(back + ms(1000)).unwrap();
+    assert_eq!(c.state(), SessionState::TakingOff);
+    assert_eq!(c.status().fault, None);
+}
+
+#[test]
+fn a_cut_counted_between_reports_is_a_cut() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.handle_event(t, thesis(MODE_FLY, 0, 0));
+    // The report that said CUT was lost; the next one is already back in FLY (re-armed by
+    // someone else's setpoint), but the counter says it happened.
+    c.handle_event(t + ms(100), thesis(MODE_FLY, 1, 1));
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+}
+
+#[test]
+fn a_fallback_in_flight_starts_a_landing_and_is_reported() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.handle_event(t, thesis(MODE_FLY, 0, 0));
+    c.handle_event(t + ms(10), thesis(MODE_FALLBACK, 1, 0));
+    assert_eq!(c.state(), SessionState::Landing);
+    assert_eq!(c.status().fault, Some(Fault::WatchdogFallback));
+    // The firmware then cuts: the landing ends there, reported as the cut it is.
+    c.handle_event(t + ms(1700), thesis(MODE_CUT, 1, 1));
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+}
+
+#[test]
+fn the_stock_supervisor_locking_in_flight_is_not_flying() {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        commander: FlightCommander::HighLevel,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    let t = fly(&mut c);
+    assert_eq!(c.state(), SessionState::Flying);
+    c.handle_event(
+        t,
+        Event::Firmware(FirmwareState::Stock {
+            info: 0x0B | SUPERVISOR_IS_FLYING,
+        }),
+    );
+    assert_eq!(c.state(), SessionState::Flying);
+    c.handle_event(
+        t + ms(100),
+        Event::Firmware(FirmwareState::Stock {
+            info: SUPERVISOR_IS_LOCKED,
+        }),
+    );
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(Fault::SupervisorLocked));
+    assert!(drain(&mut c).contains(&Command::ClearSetpoint));
+}
+
+#[test]
+fn a_stock_landing_is_landed_when_the_supervisor_says_not_flying() {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        commander: FlightCommander::HighLevel,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    let t = fly(&mut c);
+    c.handle_event(
+        t,
+        Event::Firmware(FirmwareState::Stock {
+            info: SUPERVISOR_IS_FLYING,
+        }),
+    );
+    c.handle_event(t, Event::Pose(pose(t, -0.5)));
+    c.land(t).unwrap();
+    assert_eq!(c.state(), SessionState::Landing);
+    // The landing time (≥ 1 s) is over but the supervisor still says flying: not yet.
+    let late = t + ms(2000);
+    c.handle_event(late, Event::Pose(pose(late, -0.1)));
+    c.handle_event(
+        late,
+        Event::Firmware(FirmwareState::Stock {
+            info: SUPERVISOR_IS_FLYING,
+        }),
+    );
+    assert_eq!(c.state(), SessionState::Landing);
+    c.handle_event(
+        late + ms(100),
+        Event::Firmware(FirmwareState::Stock { info: 0x0B }),
+    );
+    assert_eq!(c.state(), SessionState::Landed);
+}
+
+#[test]
+fn without_reports_a_cut_is_presumed_at_the_firmware_cutoff() {
+    let mut c = holding();
+    let t = fly(&mut c);
+    c.handle_event(t + FIRMWARE_POSITION_CUTOFF - ms(10), Event::Tick);
+    assert!(c.state().is_airborne());
+    c.handle_event(t + FIRMWARE_POSITION_CUTOFF + ms(10), Event::Tick);
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+}
+
+/// Issue 14, problem 2: HOLD lasts only `stale_hold` past `mocap_stale`, ending before the
+/// firmware's 300 ms fallback; then it lands.
+#[test]
+fn hold_lands_when_the_hold_time_is_over_before_the_firmware_falls_back() {
+    let mut c = holding();
+    let t = fly(&mut c);
+    let stale = c.config().mocap_stale;
+    let limit = stale + c.config().stale_hold;
+    assert!(limit < FIRMWARE_POSITION_TIMEOUT);
+    c.handle_event(t + stale + ms(10), Event::Tick);
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!(c.status().mocap_stale);
+    c.handle_event(t + limit, Event::Tick);
+    assert_eq!(c.state(), SessionState::Flying);
+    c.handle_event(t + limit + ms(10), Event::Tick);
+    assert_eq!(c.state(), SessionState::Landing);
+    assert_eq!(c.status().fault, Some(Fault::StaleHoldExpired));
+}
+
+#[test]
+fn mocap_back_during_the_hold_keeps_flying_and_a_second_loss_is_handled_again() {
+    let mut c = holding();
+    let t = fly(&mut c);
+    c.handle_event(t + ms(220), Event::Tick);
+    assert!(c.status().mocap_stale);
+    let back = t + ms(240);
+    c.handle_event(back, Event::Pose(pose(back, -0.5)));
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!(!c.status().mocap_stale);
+    // Lost again: held again, then landed at the hold's end.
+    c.handle_event(back + ms(220), Event::Tick);
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!(c.status().mocap_stale);
+    c.handle_event(back + ms(300), Event::Tick);
+    assert_eq!(c.state(), SessionState::Landing);
+}
+
+fn connect_airborne(on_airborne: OnAirborne, commander: FlightCommander) -> SessionCore {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        on_airborne,
+        commander,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(5), Event::Pose(pose(ms(5), -0.8)));
+    let fw = match commander {
+        FlightCommander::Thesis => thesis(MODE_FALLBACK, 1, 0),
+        FlightCommander::HighLevel => Event::Firmware(FirmwareState::Stock {
+            info: 0x0B | SUPERVISOR_IS_FLYING,
+        }),
+    };
+    c.handle_event(ms(10), fw);
+    drain(&mut c);
+    c.handle_event(ms(10), Event::Initialized);
+    c
+}
+
+/// Issue 14, problem 8: a vehicle in the air at connect is never READY.
+#[test]
+fn airborne_at_connect_lands_by_default() {
+    let mut c = connect_airborne(OnAirborne::Land, FlightCommander::Thesis);
+    assert_eq!(c.state(), SessionState::Landing);
+    assert_eq!(c.status().fault, Some(Fault::AirborneAtConnect));
+    let cmds = drain(&mut c);
+    assert!(cmds.contains(&Command::ThrustControl { enable: true }));
+    // The ramp starts where the vehicle is, with the hover thrust, not at the floor.
+    let (pos, thrust, _) = last_setpoint(&cmds).unwrap();
+    assert!((pos[2] + 0.8).abs() < 1e-6, "{pos:?}");
+    assert!(thrust > 0);
+    // And descends.
+    c.handle_event(ms(510), Event::Pose(pose(ms(510), -0.7)));
+    let (pos, _, _) = last_setpoint(&drain(&mut c)).unwrap();
+    assert!(pos[2] > -0.8);
+}
+
+#[test]
+fn airborne_at_connect_can_be_taken_over() {
+    let mut c = connect_airborne(OnAirborne::TakeOver, FlightCommander::Thesis);
+    assert_eq!(c.state(), SessionState::Flying);
+    let (pos, thrust, _) = last_setpoint(&drain(&mut c)).unwrap();
+    assert!((pos[2] + 0.8).abs() < 1e-6);
+    assert_eq!(thrust, c.config().takeoff.steps.last().unwrap().base_thrust);
+    c.handle_event(ms(20), Event::Pose(pose(ms(20), -0.8)));
+    c.go_to(ms(20), [0.0, 0.0, -1.0], 0.0).unwrap();
+}
+
+#[test]
+fn airborne_at_connect_on_stock_firmware_lands_through_the_high_level_commander() {
+    let mut c = connect_airborne(OnAirborne::Land, FlightCommander::HighLevel);
+    assert_eq!(c.state(), SessionState::Landing);
+    let landed = drain(&mut c).iter().any(|c| match c {
+        Command::SendOnly(b) => matches!(
+            HighLevel::decode(
+                crtp::header::Direction::Uplink,
+                crtp::header::Channel::C0,
+                b.get(1..).unwrap_or(&[])
+            ),
+            Ok(HighLevel::Land2 { .. })
+        ),
+        _ => false,
+    });
+    assert!(landed);
+}
+
+#[test]
+fn on_the_ground_at_connect_is_ready_even_after_an_old_cut() {
+    let mut c = SessionCore::new(SessionCoreConfig::default());
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(10), thesis(MODE_CUT, 3, 1));
+    c.handle_event(ms(10), Event::Initialized);
+    assert_eq!(c.state(), SessionState::Ready);
+    assert_eq!(c.status().fault, None);
+}
