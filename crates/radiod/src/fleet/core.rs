@@ -76,8 +76,11 @@ pub const MAX_PENDING_COMMANDS: usize = 32;
 /// (so the vehicle sees a few of them even if some are lost).
 const LANDED_HOLD: Duration = Duration::from_millis(500);
 /// Landing gives up waiting for the pose to confirm touchdown after the ramp has sat at the
-/// floor this long (no mocap, or a floor that is not at z = 0).
+/// floor this long without mocap, or the vehicle has sat still this long at a floor that is
+/// not at z = 0.
 const LANDING_FLOOR_TIMEOUT: Duration = Duration::from_secs(2);
+/// A landing vehicle moving less than this in z counts as sitting still.
+const LANDING_STILL_M: f32 = 0.02;
 /// The takeoff has arrived (TakingOff → Flying) once the pose is this close to the hover
 /// height in z, in the table's final, closed-loop step.
 pub const TAKEOFF_ARRIVAL_M: f32 = 0.05;
@@ -281,6 +284,8 @@ pub struct SessionCore {
     takeoff: Option<TakeoffProgress>,
     /// When the landing ramp reached the floor.
     at_floor_since: Option<Duration>,
+    /// The z the landing vehicle was at when `at_floor_since` last restarted.
+    floor_z: Option<f32>,
     landed_at: Option<Duration>,
     /// Last time the landing ramp moved.
     ramp_at: Duration,
@@ -350,6 +355,7 @@ impl SessionCore {
             origin: None,
             takeoff: None,
             at_floor_since: None,
+            floor_z: None,
             landed_at: None,
             ramp_at: Duration::ZERO,
             cleared: true,
@@ -726,6 +732,7 @@ impl SessionCore {
             base_thrust: base,
         });
         self.at_floor_since = None;
+        self.floor_z = None;
         self.ramp_at = now;
         self.set_state(SessionState::Landing);
         self.emit_setpoint(false);
@@ -1160,15 +1167,30 @@ impl SessionCore {
             self.emit_setpoint(false);
             return;
         }
-        let since = *self.at_floor_since.get_or_insert(now);
-        let down = self
-            .fresh_pose(now)
-            .is_some_and(|p| p.z > -self.config.landed_height_m);
+        let fresh = self.fresh_pose(now);
+        // With a fresh pose the timeout counts from when the vehicle last moved by
+        // [`LANDING_STILL_M`], so motors are never stopped while it is still coming down (a
+        // slow z loop) and only once it sits still (a raised floor); without one, from when
+        // the ramp reached the floor.
+        let since = match (fresh, self.at_floor_since) {
+            (Some(p), _)
+                if self
+                    .floor_z
+                    .is_none_or(|z| (p.z - z).abs() > LANDING_STILL_M) =>
+            {
+                self.floor_z = Some(p.z);
+                self.at_floor_since = Some(now);
+                now
+            }
+            (_, Some(t)) => t,
+            (_, None) => *self.at_floor_since.insert(now),
+        };
+        let down = fresh.is_some_and(|p| p.z > -self.config.landed_height_m);
         let timed_out = now.saturating_sub(since) >= LANDING_FLOOR_TIMEOUT;
         if timed_out && !down {
             tracing::warn!(
-                "landing: no pose confirmed touchdown {LANDING_FLOOR_TIMEOUT:?} after the ramp \
-                 reached the floor; reporting landed"
+                "landing: no pose confirmed touchdown {LANDING_FLOOR_TIMEOUT:?} after the \
+                 vehicle stopped moving (or mocap went); reporting landed"
             );
         }
         if down || timed_out {

@@ -58,7 +58,12 @@ const HEALTH_FIRST_SAMPLE: RequestOptions = RequestOptions {
     retries: 2,
 };
 /// The thesis core's variables, in block order; `rfw.mode` is the one that must be there.
-const THESIS_HEALTH: [&str; 3] = ["rfw.mode", "rfw.wdFallbacks", "rfw.wdCuts"];
+const THESIS_HEALTH: [&str; 4] = [
+    "rfw.mode",
+    "rfw.wdFallbacks",
+    "rfw.wdCuts",
+    "rfw.baseThrust",
+];
 /// The stock supervisor's.
 const STOCK_HEALTH: [&str; 1] = ["supervisor.info"];
 
@@ -695,6 +700,7 @@ pub fn firmware_state(values: &[(String, f64)]) -> Option<FirmwareState> {
             mode: mode as u8,
             fallbacks: get("rfw.wdFallbacks").map(|v| v as u32),
             cuts: get("rfw.wdCuts").map(|v| v as u32),
+            base_thrust: get("rfw.baseThrust").map(|v| v as u16),
         });
     }
     get("supervisor.info").map(|v| FirmwareState::Stock { info: v as u16 })

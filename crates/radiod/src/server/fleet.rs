@@ -524,6 +524,7 @@ mod tests {
                 mode: MODE_CUT,
                 fallbacks: Some(1),
                 cuts: Some(1),
+                base_thrust: Some(0),
             }),
             ..SessionStatus::default()
         };

@@ -54,6 +54,8 @@ pub enum FirmwareState {
         mode: u8,
         fallbacks: Option<u32>,
         cuts: Option<u32>,
+        /// `rfw.baseThrust`: the base thrust of the setpoint it is flying.
+        base_thrust: Option<u16>,
     },
     /// The stock supervisor's `supervisor.info` bitfield.
     Stock { info: u16 },
@@ -259,13 +261,21 @@ impl SessionCore {
         self.fault = Some(Fault::AirborneAtConnect);
         self.stale_handled = false;
         self.airborne_seen = true;
-        let hover_thrust = self
-            .config
-            .takeoff
-            .steps
-            .last()
-            .map(|s| s.base_thrust)
-            .unwrap_or(0);
+        // The base thrust it is flying with, so taking over changes nothing in z; else the
+        // takeoff table's final (hover) step.
+        let hover_thrust = match self.firmware {
+            Some(FirmwareState::Thesis {
+                base_thrust: Some(b),
+                ..
+            }) if b > 0 => b,
+            _ => self
+                .config
+                .takeoff
+                .steps
+                .last()
+                .map(|s| s.base_thrust)
+                .unwrap_or(0),
+        };
         let Some(p) = self.fresh_pose(now) else {
             // Nothing to hold it at: the firmware's own fallback brings it down; report the
             // landing and end it when the firmware says its motors stopped.
@@ -273,6 +283,7 @@ impl SessionCore {
             self.push(Command::ClearSetpoint);
             self.cleared = true;
             self.at_floor_since = None;
+            self.floor_z = None;
             self.ramp_at = now;
             self.set_state(SessionState::Landing);
             return;

@@ -9,6 +9,11 @@ fn thesis(mode: u8, fallbacks: u32, cuts: u32) -> Event {
         mode,
         fallbacks: Some(fallbacks),
         cuts: Some(cuts),
+        base_thrust: Some(if mode == MODE_FLY || mode == MODE_FALLBACK {
+            41000
+        } else {
+            0
+        }),
     })
 }
 
@@ -275,7 +280,8 @@ fn airborne_at_connect_can_be_taken_over() {
     assert_eq!(c.state(), SessionState::Flying);
     let (pos, thrust, _) = last_setpoint(&drain(&mut c)).unwrap();
     assert!((pos[2] + 0.8).abs() < 1e-6);
-    assert_eq!(thrust, c.config().takeoff.steps.last().unwrap().base_thrust);
+    // The base thrust it was flying with (the firmware's report), not the table's.
+    assert_eq!(thrust, 41000);
     c.handle_event(ms(20), Event::Pose(pose(ms(20), -0.8)));
     c.go_to(ms(20), [0.0, 0.0, -1.0], 0.0).unwrap();
 }
@@ -306,4 +312,34 @@ fn on_the_ground_at_connect_is_ready_even_after_an_old_cut() {
     c.handle_event(ms(10), Event::Initialized);
     assert_eq!(c.state(), SessionState::Ready);
     assert_eq!(c.status().fault, None);
+}
+
+/// Issue 14, problem 2: the floor timeout stopped the motors of a vehicle still 0.36 m up
+/// (its z loop lagging the ramp). With a fresh pose it waits while the vehicle is descending.
+#[test]
+fn the_landing_timeout_never_stops_a_vehicle_that_is_still_coming_down() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.handle_event(t, Event::Pose(pose(t, -0.5)));
+    c.land(t).unwrap();
+    // The ramp is at the floor after ~1.7 s; the vehicle lags, 2 cm per 100 ms.
+    let mut z = -0.5f32;
+    let mut now = t;
+    for _ in 0..60 {
+        now += ms(100);
+        z = (z + 0.025).min(-0.06);
+        c.handle_event(now, Event::Pose(pose(now, z)));
+        assert_eq!(c.state(), SessionState::Landing, "landed at z = {z}");
+        if z >= -0.06 {
+            break;
+        }
+    }
+    // Now it sits still above the floor (a raised floor): landed after the timeout.
+    let still = now;
+    while c.state() == SessionState::Landing {
+        now += ms(100);
+        c.handle_event(now, Event::Pose(pose(now, z)));
+        assert!(now - still <= ms(2100));
+    }
+    assert_eq!(c.state(), SessionState::Landed);
 }
