@@ -361,3 +361,51 @@ proptest::proptest! {
         let _ = fw.log();
     }
 }
+
+/// Positions cut while hovering at 1 m: the fastest the vehicle hits the floor, and when, under
+/// the watchdog's fallback ramp and cut (`docs/firmware.md`, "Watchdog").
+fn touchdown_after_a_cut_at_1_m(cfg: FirmwareConfig) -> (f64, SimTime) {
+    let (mut s, _) = hovering(cfg, quiet(), -1.0);
+    s.run_until(SimTime::from_millis(2000)).unwrap();
+    s.set_position_feed(0, false).unwrap();
+    let mut vz_max: f64 = 0.0;
+    while s.now() < SimTime::from_millis(12_000) {
+        s.step().unwrap();
+        let t = s.world().truth(0).unwrap();
+        vz_max = vz_max.max(t.velocity_ned_m_s.z);
+        if t.body.position_ned_m.z > -0.01 {
+            return (vz_max, s.now());
+        }
+    }
+    panic!("never touched down");
+}
+
+/// The numbers `docs/firmware.md` ("Watchdog") quotes. With the defaults (2 %/s down to 90 %,
+/// cut at 2 s) a vehicle cut off at 1 m has sunk only a little when the motors stop, and falls
+/// the rest: about 4 m/s. No ramp of this shape lands 1 m at 0.5 m/s before a 2 s cut (the
+/// average speed alone would be 0.59 m/s); a 99 % floor with the cut at 8 s does (0.43 m/s).
+#[test]
+fn a_1_m_fall_under_the_watchdog_is_measured() {
+    let (v, at) = touchdown_after_a_cut_at_1_m(FirmwareConfig::default());
+    assert!(v > 3.5 && v < 4.5, "defaults: {v:.2} m/s at {at:?}");
+    let (v, at) = touchdown_after_a_cut_at_1_m(FirmwareConfig {
+        fallback_decay_per_s: 0.05,
+        fallback_min_frac: 0.90,
+        ..FirmwareConfig::default()
+    });
+    assert!(
+        v > 2.5,
+        "a steeper ramp before a 2 s cut: {v:.2} m/s at {at:?}"
+    );
+    let (v, at) = touchdown_after_a_cut_at_1_m(FirmwareConfig {
+        fallback_decay_per_s: 0.02,
+        fallback_min_frac: 0.99,
+        position_cutoff_ms: 8000,
+        ..FirmwareConfig::default()
+    });
+    assert!(v <= 0.5, "99 % floor, cut at 8 s: {v:.2} m/s at {at:?}");
+    assert!(
+        at < SimTime::from_millis(2000 + 8000),
+        "cut before touchdown: {at:?}"
+    );
+}

@@ -150,6 +150,9 @@ pub struct FirmwareConfig {
     pub position_timeout_ms: u32,
     /// Motors cut (ms without position data).
     pub position_cutoff_ms: u32,
+    /// The fallback's thrust ramp: `T(t) = T₀ · max(min_frac, 1 − decay · t)`.
+    pub fallback_decay_per_s: f32,
+    pub fallback_min_frac: f32,
     /// Table 7.1, indexed by [`pid_index`].
     pub pid: [PidGains; 9],
     /// `K = [K_s | K_i]`, rows `u_T u_A u_E u_R`, columns as [`sgsf_col`].
@@ -185,6 +188,8 @@ impl FirmwareConfig {
             thrust_controller: c.thrust_ctrl_enabled != 0,
             position_timeout_ms: c.position_timeout_ms,
             position_cutoff_ms: c.position_cutoff_ms,
+            fallback_decay_per_s: c.fallback_decay_per_s,
+            fallback_min_frac: c.fallback_min_frac,
             pid: c.pid.map(|g| PidGains {
                 kp: g.kp,
                 ki: g.ki,
@@ -208,6 +213,8 @@ impl FirmwareConfig {
         c.thrust_ctrl_enabled = u8::from(self.thrust_controller);
         c.position_timeout_ms = self.position_timeout_ms;
         c.position_cutoff_ms = self.position_cutoff_ms;
+        c.fallback_decay_per_s = self.fallback_decay_per_s;
+        c.fallback_min_frac = self.fallback_min_frac;
         c.pid = self.pid.map(|g| ffi::RfwPidGains {
             kp: g.kp,
             ki: g.ki,
