@@ -9,8 +9,9 @@
 //! stock firmware) and hands it in as [`Event::Firmware`]; this module makes the reported
 //! state follow it:
 //!
-//! - a **cut** (thesis mode CUT, or the cut counter went up since the last report; stock: the
-//!   supervisor locked, crashed or tumbled) in the air ends the flight: the state becomes
+//! - a **cut** (thesis mode CUT after a report that was not, or the cut counter went up since
+//!   the last report; stock: the supervisor locked, crashed or tumbled) in the air ends the
+//!   flight: the state becomes
 //!   `Landed` with [`Fault::WatchdogCut`] / [`Fault::SupervisorLocked`], the setpoint's base
 //!   thrust becomes 0 and its stream stops after a few repeats. The thesis core re-arms on any
 //!   setpoint with a base thrust, so from then on nothing that could spin the motors is sent
@@ -166,9 +167,12 @@ impl SessionCore {
             }
             None => (false, false),
         };
+        // Only a change into the cut counts: a takeoff after a cut re-arms the firmware, and
+        // the reports sampled before its first setpoint arrived still say CUT.
+        let entered_cut = fw.motors_cut() && !prev.is_some_and(FirmwareState::motors_cut);
         match self.state {
             SessionState::TakingOff | SessionState::Flying | SessionState::Landing
-                if fw.motors_cut() || new_cut =>
+                if entered_cut || new_cut =>
             {
                 let fault = match fw {
                     FirmwareState::Thesis { .. } => Fault::WatchdogCut,

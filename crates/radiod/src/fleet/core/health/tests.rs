@@ -343,3 +343,23 @@ fn the_landing_timeout_never_stops_a_vehicle_that_is_still_coming_down() {
     }
     assert_eq!(c.state(), SessionState::Landed);
 }
+
+#[test]
+fn a_takeoff_after_a_cut_is_not_ended_by_the_reports_from_before_it() {
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.handle_event(t, thesis(MODE_FLY, 0, 0));
+    c.handle_event(t + ms(100), thesis(MODE_CUT, 1, 1));
+    assert_eq!(c.state(), SessionState::Landed);
+    // On the floor, mocap back; a client takes off again.
+    let now = t + ms(3000);
+    c.handle_event(now, Event::Pose(pose(now, 0.0)));
+    c.takeoff(now).unwrap();
+    // The firmware has not seen the new setpoint yet: still CUT in the next reports.
+    c.handle_event(now + ms(50), thesis(MODE_CUT, 1, 1));
+    c.handle_event(now + ms(150), thesis(MODE_FLY, 1, 1));
+    assert_eq!(c.state(), SessionState::TakingOff);
+    // A second cut in this flight still counts.
+    c.handle_event(now + ms(250), thesis(MODE_CUT, 1, 2));
+    assert_eq!(c.state(), SessionState::Landed);
+}
