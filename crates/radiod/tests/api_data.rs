@@ -455,8 +455,9 @@ async fn the_log_budget_runs_out_cleanly_and_comes_back() {
     let s = server();
     let _serial = serial().await;
     let mut c = pb::log_client::LogClient::new(s.authed().await);
-    // Startup holds two of cf4's sixteen blocks; fourteen streams of one different variable
-    // each (so no two share a block), at 1 Hz to keep the air quiet, take the rest.
+    // Startup holds three of cf4's sixteen blocks (the config's two and radiod.health);
+    // thirteen streams of one different variable each (so no two share a block), at 1 Hz to
+    // keep the air quiet, take the rest.
     let vars = [
         "pm.vbat",
         "stateEstimate.x",
@@ -471,7 +472,6 @@ async fn the_log_budget_runs_out_cleanly_and_comes_back() {
         "stateEstimate.qx",
         "stateEstimate.qy",
         "stateEstimate.qz",
-        "stateEstimate.qw",
     ];
     let req = |v: &str| pb::SubscribeLogRequest {
         target: Some(target(&["cf4"])),
