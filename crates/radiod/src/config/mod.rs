@@ -9,8 +9,8 @@
 //! | `[takeoff.<name>]` | `steps = [{ base_thrust, until = { elapsed_s } \| { height_m } }, …, { base_thrust }]` |
 //! | `[[mocap]]` | `kind` (`natnet`, `vrpn`, `sim`), `address`, `multicast_group`, `interface`, `frame`, `stale_after_ms` |
 //! | `[network]` | `topology` (+ `columns`, `k`, `hub`) or `edges` or `adjacency`; `default_link`, `[[network.edge_link]]`, `[[network.partitions]]` |
-//! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame), `max_speed_mps` (go-to and setpoint speed limit) |
-//! | `[safety]` | `mocap_stale_ms`, `on_stale`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms` |
+//! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame), `max_speed_mps` (go-to and setpoint speed limit), `margin_m` (0–1, default 0.1), `on_breach` (`land` or `return`) |
+//! | `[safety]` | `mocap_stale_ms`, `on_stale`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms`, `battery_warn_v`/`battery_land_v` (2.8–4.2 V, warn ≥ land; defaults 3.3/3.2), `link_lost_ms` (100–1900, default 500) |
 //! | `[scheduler]` | `burst`, `defer_switch_max_ms`, `coalesce_window_ms`, `poll_idle_ms`, `poll_busy_ms` (all optional) |
 //!
 //! A `udp://host:port` Crazyflie (a `cfsim` vehicle) needs no `[[radio]]` and may not name

@@ -710,8 +710,17 @@ pub struct Partition {
     pub end_s: f64,
 }
 
+/// Default `safety.link_lost_ms` (docs/daemon.md, "Link quality", has the arithmetic): the
+/// thesis firmware falls back 300 ms after its last position and the stock commander levels
+/// out at 500 ms. LOST at 300 ms would be reported under 30 % loss each way every few minutes
+/// of a healthy flight (an exchange fails with p = 0.51, and the scheduler's backoff leaves
+/// about 14 attempts in 300 ms: 0.51^14 ≈ 8e-5 per run of failures, about 30 runs a second);
+/// at 500 ms (about 18 attempts) once in hours. A false LOST clears the setpoint, so 500 ms:
+/// at most 200 ms after the firmware's own fallback, far before its 2 s cut.
+pub const DEFAULT_LINK_LOST_MS: u32 = 500;
+
 /// `[safety]`.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {
     /// A flying Crazyflie whose pose is older than this triggers `on_stale`. Must be below
@@ -723,6 +732,13 @@ pub struct SafetyConfig {
     /// Reconnect backoff, doubling from min to max.
     pub reconnect_backoff_min_ms: u32,
     pub reconnect_backoff_max_ms: u32,
+    /// In flight, `pm.vbat` below this for a second sets the "battery low" reason.
+    pub battery_warn_v: f64,
+    /// In flight, `pm.vbat` below this for a second lands the vehicle, whatever its lease's
+    /// end action; a takeoff below it is refused.
+    pub battery_land_v: f64,
+    /// A link without an ack for this long is LOST (docs/daemon.md, "Link quality").
+    pub link_lost_ms: u32,
 }
 
 impl Default for SafetyConfig {
@@ -733,6 +749,9 @@ impl Default for SafetyConfig {
             estop_repeats: 5,
             reconnect_backoff_min_ms: 100,
             reconnect_backoff_max_ms: 5000,
+            battery_warn_v: f64::from(crate::fleet::core::DEFAULT_BATTERY_WARN_V),
+            battery_land_v: f64::from(crate::fleet::core::DEFAULT_BATTERY_LAND_V),
+            link_lost_ms: DEFAULT_LINK_LOST_MS,
         }
     }
 }

@@ -869,3 +869,51 @@ fn scheduler_keys_are_optional_and_checked() {
     let e = err(&format!("[scheduler]\nburts = 4\n\n{}", one_cf("")));
     assert!(e.contains("burts"), "{e}");
 }
+
+#[test]
+fn guard_and_link_keys_have_defaults_and_ranges() {
+    let c = load("").unwrap();
+    assert_eq!(c.safety.battery_warn_v, f64::from(3.3f32));
+    assert_eq!(c.safety.battery_land_v, f64::from(3.2f32));
+    assert_eq!(c.safety.link_lost_ms, 500);
+    assert_eq!(c.geofence.margin_m, 0.1);
+    assert_eq!(c.geofence.on_breach, crate::fleet::core::OnBreach::Land);
+    let c = load(
+        "[safety]\nbattery_warn_v = 3.5\nbattery_land_v = 3.4\nlink_lost_ms = 300\n\
+         [geofence]\nmargin_m = 0.25\non_breach = \"return\"\n",
+    )
+    .unwrap();
+    assert_eq!(
+        (
+            c.safety.battery_warn_v,
+            c.safety.battery_land_v,
+            c.safety.link_lost_ms
+        ),
+        (3.5, 3.4, 300)
+    );
+    assert_eq!(c.geofence.on_breach, crate::fleet::core::OnBreach::Return);
+    let e = err("[safety]\nbattery_warn_v = 3.1\nbattery_land_v = 3.2\n");
+    assert!(
+        e.starts_with("t.toml:2:1: [safety] battery_warn_v: 3.1 is out of range: ≥ battery_land_v"),
+        "{e}"
+    );
+    let e = err("[safety]\nbattery_land_v = 5.0\n");
+    assert!(
+        e.contains("[safety] battery_land_v: 5 is out of range: 2.8-4.2 V"),
+        "{e}"
+    );
+    let e = err("[safety]\nbattery_land_v = nan\n");
+    assert!(e.contains("battery_land_v: must be finite"), "{e}");
+    let e = err("[safety]\nlink_lost_ms = 2500\n");
+    assert!(
+        e.starts_with("t.toml:2:1: [safety] link_lost_ms: 2500 is out of range: 100-1900 ms"),
+        "{e}"
+    );
+    let e = err("[geofence]\nmargin_m = -0.1\n");
+    assert!(
+        e.contains("[geofence] margin_m: -0.1 is out of range: 0-1 m"),
+        "{e}"
+    );
+    let e = err("[geofence]\non_breach = \"ignore\"\n");
+    assert!(e.contains("on_breach"), "{e}");
+}

@@ -18,6 +18,15 @@ pub const MAX_AGENTS: u8 = 16;
 pub const MAX_SPEED_LIMIT_MPS: f64 = 5.0;
 /// UWB TDMA slots (docs/protocol.md).
 pub const MAX_TDMA_SLOTS: u8 = 8;
+/// `safety.battery_*_v` range: a 1S LiPo's brown-out to full charge.
+pub const BATTERY_MIN_V: f64 = 2.8;
+pub const BATTERY_MAX_V: f64 = 4.2;
+/// `safety.link_lost_ms` range: under 100 ms ordinary loss trips it; 2000 ms and beyond, the
+/// firmware has cut its motors before radiod says anything.
+pub const LINK_LOST_MIN_MS: u32 = 100;
+pub const LINK_LOST_MAX_MS: u32 = 1900;
+/// `geofence.margin_m` at most (the margin is for tracking error, not a second box).
+pub const MAX_FENCE_MARGIN_M: f64 = 1.0;
 /// Most Crazyflies one radio carries. The scheduler packs four poses per broadcast packet;
 /// beyond two such packets per cycle each vehicle's pose rate drops below what the thesis
 /// flew with.
@@ -966,6 +975,15 @@ impl Validator {
                 other("the top of the box must be above the floor (z up)"),
             );
         }
+        let margin = p.key("margin_m");
+        if self.finite(margin.clone(), g.margin_m)
+            && !(0.0..=MAX_FENCE_MARGIN_M).contains(&g.margin_m)
+        {
+            self.push(
+                margin,
+                range(g.margin_m, &format!("0-{MAX_FENCE_MARGIN_M} m")),
+            );
+        }
         let speed = p.key("max_speed_mps");
         if self.finite(speed.clone(), g.max_speed_mps)
             && !(g.max_speed_mps > 0.0 && g.max_speed_mps <= MAX_SPEED_LIMIT_MPS)
@@ -1031,6 +1049,45 @@ impl Validator {
         }
         if s.estop_repeats == 0 {
             self.push(p.key("estop_repeats"), range(0, "≥ 1"));
+        }
+        let warn = p.key("battery_warn_v");
+        let land = p.key("battery_land_v");
+        let warn_ok = self.finite(warn.clone(), s.battery_warn_v);
+        let land_ok = self.finite(land.clone(), s.battery_land_v);
+        if land_ok && !(BATTERY_MIN_V..=BATTERY_MAX_V).contains(&s.battery_land_v) {
+            self.push(
+                land,
+                range(
+                    s.battery_land_v,
+                    &format!("{BATTERY_MIN_V}-{BATTERY_MAX_V} V (a 1S LiPo under load)"),
+                ),
+            );
+        } else if warn_ok
+            && land_ok
+            && !(s.battery_land_v..=BATTERY_MAX_V).contains(&s.battery_warn_v)
+        {
+            self.push(
+                warn,
+                range(
+                    s.battery_warn_v,
+                    &format!(
+                        "≥ battery_land_v ({}) and ≤ {BATTERY_MAX_V} V",
+                        s.battery_land_v
+                    ),
+                ),
+            );
+        }
+        if !(LINK_LOST_MIN_MS..=LINK_LOST_MAX_MS).contains(&s.link_lost_ms) {
+            self.push(
+                p.key("link_lost_ms"),
+                range(
+                    s.link_lost_ms,
+                    &format!(
+                        "{LINK_LOST_MIN_MS}-{LINK_LOST_MAX_MS} ms: shorter trips on ordinary \
+                         loss, longer is past the firmware's 2 s motor cut"
+                    ),
+                ),
+            );
         }
         if s.reconnect_backoff_min_ms == 0 {
             self.push(p.key("reconnect_backoff_min_ms"), range(0, "> 0 ms"));

@@ -51,9 +51,14 @@ use crtp::thesis::ThesisCommander;
 use crate::scheduler::Position;
 
 mod domain;
+mod guard;
 mod motion;
 pub use self::domain::{
     Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until, DEFAULT_MOCAP_STALE,
+};
+pub use self::guard::{
+    clamp_into_ned, outside_by_m, GuardConfig, GuardReason, OnBreach, BATTERY_SUSTAIN,
+    DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
 };
 pub use self::motion::{
     wrap_angle, GoTo, LeaseEnd, Motion, MotionKind, StreamSetpoint, Trajectory,
@@ -176,6 +181,8 @@ pub enum Event {
     LinkLost,
     /// A mocap pose, global NED, stamped on the scheduler's clock.
     Pose(Position),
+    /// A battery reading (`pm.vbat`), volts.
+    Battery { volts: f32 },
     /// A thrust-control request finished.
     ThrustControlDone { enable: bool, ok: bool },
     /// Time passed: advance takeoff and landing, check mocap age.
@@ -201,6 +208,8 @@ pub struct SessionCoreConfig {
     pub hlc_speed_mps: f32,
     /// The highest mean speed a go-to may ask for (`[geofence] max_speed_mps`).
     pub max_speed_mps: f32,
+    /// Battery thresholds (`[safety] battery_warn_v`, `battery_land_v`).
+    pub guard: GuardConfig,
 }
 
 impl Default for SessionCoreConfig {
@@ -216,6 +225,7 @@ impl Default for SessionCoreConfig {
             commander: FlightCommander::Thesis,
             hlc_speed_mps: 0.5,
             max_speed_mps: 1.5,
+            guard: GuardConfig::default(),
         }
     }
 }
@@ -248,6 +258,8 @@ pub struct CoreStatus {
     /// Finite poses accepted since the session started (a counter, so a reader that samples
     /// the status can tell the pose rate however many updates it missed).
     pub poses_accepted: u64,
+    /// Why the core acted on its own (battery, geofence), kept until the next takeoff.
+    pub reason: Option<GuardReason>,
 }
 
 /// The sans-IO state machine (module docs).
@@ -277,6 +289,7 @@ pub struct SessionCore {
     /// generic setpoint types (legacy ones before 9).
     protocol_version: Option<i32>,
     commands: VecDeque<Command>,
+    guard: guard::Guard,
 }
 
 fn finite3(p: [f32; 3]) -> bool {
@@ -335,6 +348,7 @@ impl SessionCore {
             generic: None,
             protocol_version: None,
             commands: VecDeque::new(),
+            guard: guard::Guard::default(),
         }
     }
 
@@ -356,6 +370,7 @@ impl SessionCore {
             mocap_stale: self.stale_handled,
             motion: self.motion.kind(),
             poses_accepted: self.poses_accepted,
+            reason: self.guard_reason(),
         }
     }
 
@@ -563,6 +578,7 @@ impl SessionCore {
                 "no fresh mocap pose to take off from".into(),
             ));
         };
+        self.check_battery_for_takeoff()?;
         let Some(first) = self.config.takeoff.steps.first().copied() else {
             return Err(SessionError::FailedPrecondition(
                 "the takeoff routine has no steps".into(),
@@ -588,6 +604,7 @@ impl SessionCore {
         });
         self.stale_handled = false;
         self.landed_at = None;
+        self.guard_new_flight();
         self.set_state(SessionState::TakingOff);
         if self.hlc() {
             self.takeoff = None;
@@ -920,7 +937,9 @@ impl SessionCore {
                 }
                 self.emit_position();
                 self.step(now);
+                self.guard_pose(now, p);
             }
+            Event::Battery { volts } => self.handle_battery(now, volts),
             Event::ThrustControlDone { enable, ok } => {
                 if !ok {
                     tracing::warn!(enable, "thrust control request failed");

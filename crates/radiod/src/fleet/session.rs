@@ -140,12 +140,18 @@ impl SessionConfig {
             mocap_stale: Duration::from_millis(u64::from(config.safety.mocap_stale_ms)),
             on_stale: config.safety.on_stale,
             max_speed_mps: config.geofence.max_speed_mps as f32,
+            guard: crate::fleet::core::GuardConfig {
+                battery_warn_v: config.safety.battery_warn_v as f32,
+                battery_land_v: config.safety.battery_land_v as f32,
+            },
             ..SessionCoreConfig::default()
         };
         if let Some(t) = config.takeoff_for(cf) {
             core.takeoff = t;
         }
         let mut cfc = CfConfig::new(target);
+        cfc.link.loss.max_silence =
+            Some(Duration::from_millis(u64::from(config.safety.link_lost_ms)));
         cfc.downlink_busy =
             !cf.log.is_empty() || cf.computation.kind != crate::config::ComputationKind::None;
         match cf.firmware {
@@ -176,7 +182,8 @@ impl SessionConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Health {
     pub link_up: bool,
-    /// Acked / attempted exchanges, 0–1, since the CF was added.
+    /// Acked / attempted exchanges, 0–1, over the last full second; `None` before the first
+    /// second, or when that second had no exchange.
     pub ack_rate: Option<f32>,
     /// The radio's retransmissions over acked transfers.
     pub retries: u64,
@@ -213,6 +220,8 @@ pub struct SessionStatus {
     pub health: Health,
     /// `pm.vbat`, volts, if a log block carries it.
     pub battery_v: Option<f32>,
+    /// Why the core acted on its own (battery, geofence), until the next takeoff.
+    pub reason: Option<crate::fleet::core::GuardReason>,
     /// The stock firmware's power-management state `pm.state` (0 on battery, 1 charging,
     /// 2 charged, 3 low power, 4 shut down), if a log block carries it.
     pub pm_state: Option<i8>,
@@ -675,6 +684,8 @@ pub struct Session {
     downlink_window: (Duration, u32),
     /// Start of the retry window and the Safelink resends and acks counted by then.
     retry_window: (Duration, u64, u64),
+    /// Start of the ack-rate window and the transfer and ack counts then.
+    ack_window: (Duration, u64, u64),
     next_echo: Duration,
     echo_in_flight: bool,
 }
@@ -739,6 +750,7 @@ impl Session {
             console_backlog,
             downlink_window: (now, 0),
             retry_window: (now, 0, 0),
+            ack_window: (now, 0, 0),
             next_echo: now,
             echo_in_flight: false,
         };
@@ -1107,7 +1119,12 @@ impl Session {
                 };
                 for (name, v) in &values {
                     match name.as_str() {
-                        "pm.vbat" => self.published.battery_v = Some(*v as f32),
+                        "pm.vbat" => {
+                            let volts = *v as f32;
+                            self.published.battery_v = Some(volts);
+                            let now = self.scheduler.now();
+                            self.core.handle_event(now, Event::Battery { volts });
+                        }
                         // An i8 in the block: the cast cannot truncate.
                         "pm.state" => self.published.pm_state = Some(*v as i8),
                         _ => {}
@@ -1178,7 +1195,15 @@ impl Session {
         h.link_up = self.link_up;
         if let Some(c) = s.cfs.get(&self.config.id) {
             let l = &c.link;
-            h.ack_rate = (l.transfers > 0).then(|| l.acks as f32 / l.transfers as f32);
+            // Over the last full second, as LinkHealth.ack_rate promises: a rate since the
+            // start would hide a link that has just gone bad behind its good past.
+            let (since, transfers, acks) = self.ack_window;
+            if now.saturating_sub(since) >= Duration::from_secs(1) {
+                let n = l.transfers.saturating_sub(transfers);
+                let a = l.acks.saturating_sub(acks);
+                h.ack_rate = (n > 0).then(|| a as f32 / n as f32);
+                self.ack_window = (now, l.transfers, l.acks);
+            }
             h.retries = l.retries;
             h.link_quality = l.link_quality;
             h.rssi_dbm = l.rssi_dbm;
@@ -1255,6 +1280,7 @@ impl Session {
         p.motion = c.motion;
         p.mocap_age = self.core.mocap_age(now);
         p.poses_accepted = c.poses_accepted;
+        p.reason = c.reason;
         p.mocap_stale = p
             .mocap_age
             .is_some_and(|a| a > self.config.core.mocap_stale);

@@ -646,3 +646,176 @@ async fn failed_startup_retries_with_backoff_and_reports_the_error() {
     wait_state(&h, SessionState::Ready, Duration::from_secs(2)).await;
     r.shutdown.cancel();
 }
+
+/// An air in front of the fake fleet that loses every `n`-th exchange (0: none) while the
+/// test says so: a link that goes bad part-way through a run.
+struct Lossy {
+    inner: Arc<Mutex<FakeFleetAir>>,
+    every: Arc<std::sync::atomic::AtomicU32>,
+    count: u32,
+}
+
+impl crate::radio::sim::Air for Lossy {
+    fn uplink(
+        &mut self,
+        now: Duration,
+        address: crtp::uri::Address,
+        channel: crtp::uri::RadioChannel,
+        rate: crtp::uri::DataRate,
+        bytes: &[u8],
+    ) -> Option<crtp::safelink::Frame> {
+        let n = self.every.load(std::sync::atomic::Ordering::Relaxed);
+        self.count = self.count.wrapping_add(1);
+        if n > 0 && self.count % n == 0 {
+            return None;
+        }
+        self.inner.uplink(now, address, channel, rate, bytes)
+    }
+
+    fn broadcast(
+        &mut self,
+        now: Duration,
+        channel: crtp::uri::RadioChannel,
+        rate: crtp::uri::DataRate,
+        bytes: &[u8],
+        reaches: &mut dyn FnMut(crtp::uri::Address) -> bool,
+    ) {
+        self.inner.broadcast(now, channel, rate, bytes, reaches)
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_ack_rate_is_measured_over_the_last_second() {
+    let dir = tempfile::tempdir().unwrap();
+    let fake = air_with(&[1]);
+    let every = Arc::new(std::sync::atomic::AtomicU32::new(0));
+    let lossy = Lossy {
+        inner: fake.clone(),
+        every: every.clone(),
+        count: 0,
+    };
+    let config = Config::sim(1);
+    let shutdown = CancellationToken::new();
+    let radio = SimRadio::new(SimRadioConfig::default(), Box::new(lossy));
+    let (sched, _join) =
+        scheduler::spawn(radio, SchedulerConfig::default(), shutdown.child_token());
+    let schedulers = BTreeMap::from([("sim0".to_owned(), sched.clone())]);
+    let cache = dir.path().to_owned();
+    let fleet = Sessions::start_with(
+        &config,
+        &schedulers,
+        shutdown.clone(),
+        |cf| default_target(&cf.uri),
+        |sc| sc.toc_cache = Some(TocCache::new(&cache)),
+    )
+    .await;
+    let h = fleet.session("cf1").unwrap().clone();
+    fleet.wait_started(Duration::from_secs(5)).await;
+    let _z = pose_feeder(h.clone(), sched.clone());
+    // Ten clean seconds, then every other exchange lost.
+    tokio::time::sleep(Duration::from_secs(10)).await;
+    let clean = h.status().borrow().health.ack_rate.unwrap();
+    assert!(clean > 0.99, "{clean}");
+    every.store(2, std::sync::atomic::Ordering::Relaxed);
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    let s = h.status().borrow().clone();
+    let bad = s.health.ack_rate.unwrap();
+    // Since the start this would still read above 0.8.
+    assert!((0.4..=0.6).contains(&bad), "{:?}", s.health);
+    assert_eq!(
+        s.state,
+        SessionState::Ready,
+        "half the acks is not a lost link"
+    );
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn no_ack_for_link_lost_ms_is_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let every = Arc::new(std::sync::atomic::AtomicU32::new(0));
+    let fake = air_with(&[1]);
+    let lossy = Lossy {
+        inner: fake.clone(),
+        every: every.clone(),
+        count: 0,
+    };
+    let mut config = Config::sim(1);
+    config.safety.link_lost_ms = 300;
+    let shutdown = CancellationToken::new();
+    let radio = SimRadio::new(SimRadioConfig::default(), Box::new(lossy));
+    let (sched, _join) =
+        scheduler::spawn(radio, SchedulerConfig::default(), shutdown.child_token());
+    let schedulers = BTreeMap::from([("sim0".to_owned(), sched.clone())]);
+    let cache = dir.path().to_owned();
+    let fleet = Sessions::start_with(
+        &config,
+        &schedulers,
+        shutdown.clone(),
+        |cf| default_target(&cf.uri),
+        |sc| sc.toc_cache = Some(TocCache::new(&cache)),
+    )
+    .await;
+    let h = fleet.session("cf1").unwrap().clone();
+    fleet.wait_started(Duration::from_secs(5)).await;
+    assert_eq!(h.state(), SessionState::Ready);
+    // Every exchange lost from now on.
+    every.store(1, std::sync::atomic::Ordering::Relaxed);
+    let t0 = Instant::now();
+    // Sampled every 10 ms (the session publishes on its own ticks).
+    while h.state() != SessionState::Lost {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        assert!(t0.elapsed() < Duration::from_secs(2), "never lost");
+    }
+    let took = t0.elapsed();
+    // The configured 300 ms since the last ack, plus at most one stats publication (100 ms)
+    // and a session tick; the default would be 500 ms, the 100-failure count longer still.
+    assert!(
+        (Duration::from_millis(200)..Duration::from_millis(450)).contains(&took),
+        "{took:?}"
+    );
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_flat_battery_in_flight_lands_and_says_why() {
+    let (r, h, _z, _dir) = fly_one(OnStale::Land).await;
+    {
+        let mut a = r.air.lock().unwrap();
+        let cf = a.cf_mut(target(1).address).unwrap();
+        // Block 1 is the sim config's "battery" block: pm.vbat, f32.
+        cf.log_data = (1, 3.0f32.to_le_bytes().to_vec());
+        cf.log_rate_hz = 20.0;
+    }
+    wait_state(&h, SessionState::Landing, Duration::from_secs(2)).await;
+    let s = h.status().borrow().clone();
+    assert!(
+        matches!(s.reason, Some(crate::fleet::core::GuardReason::BatteryLand { volts }) if volts == 3.0),
+        "{:?}",
+        s.reason
+    );
+    // Nothing brings it back up.
+    assert!(h.go_to([0.0, 0.0, -1.0], 0.0).await.is_err());
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_vehicle_measured_outside_the_fence_is_landed_inside() {
+    let (r, h, z, _dir) = fly_one(OnStale::Land).await;
+    // The vehicle drifts 0.2 m above the 2.5 m top (it was told nothing of the kind).
+    *z.lock().unwrap() = Some(-2.7);
+    wait_state(&h, SessionState::Landing, Duration::from_millis(100)).await;
+    let s = h.status().borrow().clone();
+    assert!(
+        matches!(
+            s.reason,
+            Some(crate::fleet::core::GuardReason::OutsideFence { .. })
+        ),
+        "{:?}",
+        s.reason
+    );
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let sp = fake_last_setpoint(&r.air, 1).unwrap().0;
+    assert!(sp[2] >= -2.5, "the ramp starts inside the box: {sp:?}");
+    r.shutdown.cancel();
+}

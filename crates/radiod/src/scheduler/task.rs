@@ -553,7 +553,10 @@ impl Task {
                     fatal
                 }
                 Action::Idle { until } => {
-                    let deadline = self.shared.epoch + until;
+                    // Idle no longer than the next publication: a link the core has just
+                    // declared lost (in the step that returned this) is published on time,
+                    // not after a reconnect pause.
+                    let deadline = self.shared.epoch + until.min(next_stats);
                     tokio::select! {
                         biased;
                         _ = shutdown.cancelled() => {}

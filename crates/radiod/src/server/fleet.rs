@@ -90,6 +90,9 @@ pub fn health(s: &SessionStatus) -> pb::Health {
     if low {
         issues.push("battery low".to_owned());
     }
+    if let Some(r) = &s.reason {
+        issues.push(r.to_string());
+    }
     if let Some(e) = &s.last_error {
         issues.push(e.clone());
     }
@@ -139,6 +142,7 @@ pub fn cf_message(
         health: Some(health(&s)),
         lease_holder,
         agent: config.agent.map(u32::from),
+        state_reason: s.reason.map(|r| r.to_string()).unwrap_or_default(),
     }
 }
 

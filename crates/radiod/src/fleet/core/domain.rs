@@ -67,6 +67,11 @@ pub struct Geofence {
     pub max_m: [f64; 3],
     /// The highest mean speed a go-to and the highest speed a setpoint may ask for, m/s.
     pub max_speed_mps: f64,
+    /// A vehicle measured outside the box by more than this (metres, any axis) is acted on
+    /// (`on_breach`); commanded points must lie inside the box itself.
+    pub margin_m: f64,
+    /// What to do then.
+    pub on_breach: super::OnBreach,
 }
 
 impl Default for Geofence {
@@ -76,6 +81,8 @@ impl Default for Geofence {
             min_m: [-2.0, -2.0, 0.0],
             max_m: [2.0, 2.0, 2.5],
             max_speed_mps: 1.5,
+            margin_m: super::DEFAULT_FENCE_MARGIN_M,
+            on_breach: super::OnBreach::default(),
         }
     }
 }

@@ -136,6 +136,7 @@ class Cf(_message.Message):
     HEALTH_FIELD_NUMBER: _builtins.int
     LEASE_HOLDER_FIELD_NUMBER: _builtins.int
     AGENT_FIELD_NUMBER: _builtins.int
+    STATE_REASON_FIELD_NUMBER: _builtins.int
     name: _builtins.str
     """Unique name, the key every other call uses: 1 to 32 characters of lower-case letters,
     digits, '-' and '_', starting with a letter (e.g. "cf1").
@@ -156,6 +157,14 @@ class Cf(_message.Message):
     agent: _builtins.int
     """The Crazyflie's agent number in the distributed computation (0-15), as last configured
     through Computation.SetComputationParams; unset before that.
+    """
+    state_reason: _builtins.str
+    """Why radiod moved this Crazyflie on its own, when it did, kept until its next takeoff:
+    e.g. "battery 3.15 V below the landing voltage: landing" (safety.battery_land_v) or
+    "measured 0.12 m outside the geofence (more than its margin): landing inside"
+    (geofence.margin_m, geofence.on_breach). Empty when radiod has not acted on its own.
+    A warning that has not moved it yet ("battery low: 3.25 V in flight") also shows here
+    and in health.issues.
     """
     @_builtins.property
     def groups(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
@@ -181,10 +190,11 @@ class Cf(_message.Message):
         health: Global___Health | None = ...,
         lease_holder: _builtins.str = ...,
         agent: _builtins.int | None = ...,
+        state_reason: _builtins.str = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "health", b"health", "state_time", b"state_time"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "rigid_body", b"rigid_body", "state", b"state", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__agent: _TypeAlias = _typing.Literal["agent"]  # noqa: Y015
     _WhichOneofArgType__agent: _TypeAlias = _typing.Literal["_agent", b"_agent"]  # noqa: Y015
