@@ -150,6 +150,10 @@ impl SessionConfig {
             core.takeoff = t;
         }
         let mut cfc = CfConfig::new(target);
+        if matches!(cf.uri, crtp::uri::Uri::Udp(_)) {
+            // No acks over UDP, so no retries: re-sends alone must survive loss.
+            cfc.setpoint_keepalive = crate::scheduler::core::SETPOINT_KEEPALIVE_UNACKED;
+        }
         cfc.link.loss.max_silence =
             Some(Duration::from_millis(u64::from(config.safety.link_lost_ms)));
         cfc.downlink_busy =

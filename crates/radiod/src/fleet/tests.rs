@@ -666,7 +666,7 @@ impl crate::radio::sim::Air for Lossy {
     ) -> Option<crtp::safelink::Frame> {
         let n = self.every.load(std::sync::atomic::Ordering::Relaxed);
         self.count = self.count.wrapping_add(1);
-        if n > 0 && self.count % n == 0 {
+        if n > 0 && self.count.is_multiple_of(n) {
             return None;
         }
         self.inner.uplink(now, address, channel, rate, bytes)
@@ -818,4 +818,20 @@ async fn a_vehicle_measured_outside_the_fence_is_landed_inside() {
     let sp = fake_last_setpoint(&r.air, 1).unwrap().0;
     assert!(sp[2] >= -2.5, "the ramp starts inside the box: {sp:?}");
     r.shutdown.cancel();
+}
+
+#[test]
+fn a_udp_crazyflie_re_sends_its_setpoint_four_times_as_often() {
+    // docs/daemon.md, "Re-sends under loss": UDP has no acks, so no Safelink retries.
+    let config = Config::sim(1);
+    let mut cf = config.crazyflies[0].clone();
+    let acked = SessionConfig::new(&config, &cf, crate::scheduler::CfId(1), target(1));
+    assert_eq!(acked.cf.setpoint_keepalive, Duration::from_millis(100));
+    assert_eq!(
+        acked.cf.link.loss.max_silence,
+        Some(Duration::from_millis(500))
+    );
+    cf.uri = crtp::uri::Uri::Udp(crtp::uri::UdpUri::new("127.0.0.1", 19850).unwrap());
+    let udp = SessionConfig::new(&config, &cf, crate::scheduler::CfId(1), target(1));
+    assert_eq!(udp.cf.setpoint_keepalive, Duration::from_millis(25));
 }

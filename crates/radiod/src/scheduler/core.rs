@@ -339,6 +339,17 @@ impl Default for CoreConfig {
     }
 }
 
+/// The default [`CfConfig::setpoint_keepalive`]: on an acked link (a Crazyradio, the simulated
+/// radio) Safelink re-sends a setpoint that was not acked, so 100 ms leaves five periods
+/// before the commander watchdog's 500 ms, each with many retries (docs/daemon.md, "Re-sends
+/// under loss").
+pub const SETPOINT_KEEPALIVE: Duration = Duration::from_millis(100);
+/// [`CfConfig::setpoint_keepalive`] on a link without acknowledgements (`udp://`): nothing is
+/// retried, so only re-sends survive loss. At 30 % uplink loss, 500 ms / 25 ms = 20 re-sends
+/// must all be lost to trip the 500 ms watchdog: 0.3^20 ≈ 3.5e-11 (at 100 ms, 0.3^5 ≈ 2.4e-3:
+/// about once a minute).
+pub const SETPOINT_KEEPALIVE_UNACKED: Duration = Duration::from_millis(25);
+
 /// One Crazyflie's configuration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CfConfig {
@@ -365,7 +376,7 @@ impl CfConfig {
             target,
             link: LinkConfig::default(),
             position_format: PositionFormat::default(),
-            setpoint_keepalive: Duration::from_millis(100),
+            setpoint_keepalive: SETPOINT_KEEPALIVE,
             estop_watchdog: None,
             downlink_busy: false,
             send_only_capacity: 32,

@@ -284,6 +284,46 @@ async fn hovers_through_a_lossy_link() {
     f.stop(&shutdown).await;
 }
 
+/// What would show a watchdog on board tripping: the core's position-watchdog fallbacks and
+/// cuts, and gaps in the ground's port-12 setpoints long enough for the stock-input emulation
+/// to take over (`ground_setpoint_lapses`).
+fn watchdog_trips(f: &SimFleet) -> Vec<(u32, u32, u64)> {
+    let w = lock(&f.world);
+    f.cfs
+        .iter()
+        .map(|cf| {
+            let c = w.fleet().crazyflie(cf.vehicle).unwrap();
+            let log = c.core().log();
+            (
+                log.watchdog_fallbacks,
+                log.watchdog_cuts,
+                c.counters().ground_setpoint_lapses,
+            )
+        })
+        .collect()
+}
+
+#[tokio::test(start_paused = true)]
+async fn thirty_percent_loss_each_way_never_trips_a_watchdog_on_board() {
+    // docs/daemon.md, "Re-sends under loss", has the arithmetic this checks.
+    let shutdown = CancellationToken::new();
+    let mut cfg = SimFleetConfig::new(4, 11, THESIS_240MAH, SimDongle::Pa);
+    cfg.link = RadioLoss {
+        packet_loss: 0.3,
+        ack_loss: 0.3,
+    };
+    let f = SimFleet::start_with(cfg, shutdown.clone()).await.unwrap();
+    let _ = takeoff(&f, 0.5).await;
+    // A minute of hover on held setpoints (nothing new is set: only re-sends keep them).
+    tokio::time::sleep(ms(60_000)).await;
+    let trips = watchdog_trips(&f);
+    assert!(trips.iter().all(|t| *t == (0, 0, 0)), "{trips:?}");
+    for cf in &f.cfs {
+        assert!(truth(&f, cf.vehicle)[2] < -0.4, "{} came down", cf.name);
+    }
+    f.stop(&shutdown).await;
+}
+
 /// `radiod --sim N` runs the same code on the real clock.
 #[tokio::test]
 async fn runs_in_real_time_too() {

@@ -158,6 +158,10 @@ pub struct Counters {
     pub setpoints_yielded: u64,
     /// Ground port-12 setpoints dropped after an emergency stop (it latches until reboot).
     pub setpoints_refused_estop: u64,
+    /// Ground port-12 setpoints that arrived after the previous one's
+    /// [`GROUND_SETPOINT_HOLD`] had run out: each is a gap in which the stock-input emulation
+    /// could take the core's setpoint over (a ground station's re-sends did not survive).
+    pub ground_setpoint_lapses: u64,
     pub tx_packets: u64,
     /// Log data dropped because the TX queue was full.
     pub tx_log_dropped: u64,
@@ -468,6 +472,9 @@ impl Crazyflie {
                     // Motors stay off after an emergency stop, whoever asks.
                     self.counters.setpoints_refused_estop += 1;
                     return;
+                }
+                if self.ground_setpoint_until.is_some_and(|t| now >= t) {
+                    self.counters.ground_setpoint_lapses += 1;
                 }
                 self.ground_setpoint_until = Some(now.saturating_add_nanos(GROUND_SETPOINT_HOLD));
             }
