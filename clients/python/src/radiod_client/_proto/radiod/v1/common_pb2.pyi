@@ -314,8 +314,9 @@ Global___Target: _TypeAlias = Target  # noqa: Y015
 
 @_typing.final
 class LinkHealth(_message.Message):
-    """How well radiod is reaching one Crazyflie, measured over a sliding window of the last
-    second of traffic. Values are zero until the first window completes.
+    """How well radiod is reaching one Crazyflie. Rates are measured over the last full second of
+    traffic (a window renewed every second). Values are zero until the first window completes.
+    Over udp:// (no acknowledgements) ack_rate shows liveness, not loss.
     """
 
     DESCRIPTOR: _descriptor.Descriptor
