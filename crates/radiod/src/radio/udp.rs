@@ -19,19 +19,25 @@
 //!   uplink packets (a resend after an ack the scheduler did not get) and the down bit repeats
 //!   the previous ack payload, exactly as over the air. The link bits are cleared before a
 //!   packet goes out as a datagram, so the vehicle sees plain CRTP.
-//! - **Null polls** are answered from the FIFO and not forwarded, except one every
-//!   [`UdpAirConfig::probe_interval`] when nothing else went to the vehicle: cfsim answers a
-//!   bare null packet with `0xF3`, which proves it is there, and counts it as link activity
-//!   (its log blocks stop after 1 s without uplink, like the firmware's). The `0xF3` answers
-//!   are not queued.
+//! - **Null polls** are answered from the FIFO and never forwarded.
 //!
-//! # "No ack"
-//! UDP has no acknowledgement, so liveness stands in for it: an exchange is acked when a
-//! datagram came from that vehicle within [`UdpAirConfig::silence_timeout`] (500 ms); otherwise
-//! the packet is not delivered, a null probe goes out instead (at most every
-//! [`SILENT_PROBE_INTERVAL`]), and [`Air::uplink`] returns
-//! `None`. When cfsim is not running (or stops), the scheduler sees unacked exchanges and then
-//! a lost link, reconnects with a new handshake, and the session goes `Lost` and back.
+//! # "No ack": measured round trips
+//! UDP has no acknowledgement. The air measures the link instead: every
+//! [`UdpAirConfig::probe_interval`] (10 ms) it sends the vehicle a link echo (port 15 ch 0,
+//! which cfsim and the firmware answer with the same bytes) carrying [`PROBE_MAGIC`] and a
+//! sequence number; an echo that comes back resolves its probe as answered, one that has not
+//! come back after [`UdpAirConfig::probe_timeout`] (20 ms) as lost. At most
+//! [`MAX_PROBES_IN_FLIGHT`] are outstanding (beyond, the oldest counts as lost). An exchange
+//! is acked, and its packet delivered, while the latest resolved probe was answered;
+//! otherwise the packet is not delivered and [`Air::uplink`] returns `None`, so Safelink sends
+//! it again, as after a lost radio packet. With loss p up and q down, a probe comes back with
+//! (1 − p)(1 − q), and the link state alternates at that rate: the scheduler's ack rate over
+//! UDP is that measured round-trip rate (a packet sent while the state is good can still be
+//! lost, unseen, on its way up). The probes are also the uplink activity that keeps cfsim's log
+//! blocks running (they stop after 1 s without any, like the firmware's); the echo answers are
+//! not queued. When cfsim is not running (or stops), every probe is lost, the scheduler sees
+//! unacked exchanges and then a lost link, reconnects with a new handshake, and the session
+//! goes `Lost` and back.
 //!
 //! # Timing
 //! [`UdpAir::timing`] is the [`SimTiming`] to give the radio: about 50 µs per exchange (a
@@ -80,9 +86,13 @@ const NULL_ACK: u8 = 0xF3;
 pub const MAX_DRAIN_EXTRA: usize = 64;
 /// Most Crazyflies one air carries: the synthetic addresses use the low byte, 1–255.
 pub const MAX_UDP_CRAZYFLIES: usize = 255;
-/// While a vehicle is silent, probes go out at most this often (its exchanges keep failing
-/// meanwhile, and the scheduler backs them off).
-pub const SILENT_PROBE_INTERVAL: Duration = Duration::from_millis(10);
+/// The first payload bytes of the air's own link-echo probes: an echo answer that starts so
+/// is the air's, not the session's (whose latency echoes are forwarded and queued as usual).
+pub const PROBE_MAGIC: [u8; 3] = *b"rdq";
+/// Probes outstanding per link at most (bounds the table; the oldest beyond counts as lost).
+pub const MAX_PROBES_IN_FLIGHT: usize = 4;
+/// The link-echo header (port 15, channel 0).
+const ECHO_HEADER: u8 = 0xF0;
 /// The channel and rate of every synthetic target (any valid pair would do).
 const CHANNEL: u8 = 80;
 
@@ -95,9 +105,10 @@ fn is_null(header: u8) -> bool {
 pub struct UdpAirConfig {
     /// Downlink packets waiting per Crazyflie; drop-oldest beyond.
     pub queue_capacity: usize,
-    /// No datagram from a vehicle for longer than this: its exchanges are not acked.
-    pub silence_timeout: Duration,
-    /// Forward a null poll (a liveness probe) when nothing went to the vehicle for this long.
+    /// A probe not answered within this is lost (loopback and cfsim's loop answer in a few
+    /// ms).
+    pub probe_timeout: Duration,
+    /// Send a probe this often.
     pub probe_interval: Duration,
     /// Most links at once; more is [`UdpAirError::Full`]. Capped at [`MAX_UDP_CRAZYFLIES`].
     pub max_links: usize,
@@ -107,8 +118,8 @@ impl Default for UdpAirConfig {
     fn default() -> Self {
         UdpAirConfig {
             queue_capacity: 200,
-            silence_timeout: Duration::from_millis(500),
-            probe_interval: Duration::from_millis(100),
+            probe_timeout: Duration::from_millis(20),
+            probe_interval: Duration::from_millis(10),
             max_links: MAX_UDP_CRAZYFLIES,
         }
     }
@@ -147,11 +158,14 @@ pub enum UdpAirError {
 pub struct UdpLinkStats {
     /// Datagrams sent to the vehicle (packets and probes).
     pub sent: u64,
-    /// Of those, null probes.
+    /// Of those, link-echo probes.
     pub probes: u64,
+    /// Probes whose echo came back in time, and probes resolved as lost.
+    pub probes_answered: u64,
+    pub probes_lost: u64,
     /// Datagrams received from the vehicle.
     pub received: u64,
-    /// Received null packets (probe answers): liveness only, not queued.
+    /// Received null packets: liveness only, not queued.
     pub nulls_received: u64,
     /// Downlink packets dropped because the queue was full (the oldest goes).
     pub downlink_dropped: u64,
@@ -159,7 +173,7 @@ pub struct UdpLinkStats {
     pub malformed: u64,
     /// Uplink packets Safelink recognised as repeats (not sent again).
     pub duplicates: u64,
-    /// Exchanges answered "no ack" because the vehicle was silent.
+    /// Exchanges answered "no ack" because the latest resolved probe was lost.
     pub not_acked: u64,
     /// `send` failures (an ICMP port unreachable from a vehicle that is not there, …).
     pub send_errors: u64,
@@ -174,6 +188,12 @@ struct UdpLink {
     queue: VecDeque<Frame>,
     last_heard: Option<Duration>,
     last_sent: Option<Duration>,
+    /// Probes in flight: sequence number and when sent, oldest first.
+    probes: VecDeque<(u32, Duration)>,
+    next_probe_seq: u32,
+    last_probe_at: Option<Duration>,
+    /// The latest resolved probe was answered.
+    good: bool,
     // The nRF side of Safelink.
     safelink: bool,
     up: bool,
@@ -191,9 +211,61 @@ impl UdpLink {
         self.last_sent = Some(now);
     }
 
-    fn probe(&mut self, now: Duration) {
+    /// Resolve overdue probes and send the next one when due.
+    fn tick(&mut self, now: Duration, cfg: &UdpAirConfig) {
+        while let Some(&(_, at)) = self.probes.front() {
+            if now.saturating_sub(at) <= cfg.probe_timeout {
+                break;
+            }
+            self.probes.pop_front();
+            self.stats.probes_lost += 1;
+            self.good = false;
+        }
+        let due = self
+            .last_probe_at
+            .is_none_or(|t| now.saturating_sub(t) >= cfg.probe_interval);
+        if !due {
+            return;
+        }
+        if self.probes.len() >= MAX_PROBES_IN_FLIGHT {
+            self.probes.pop_front();
+            self.stats.probes_lost += 1;
+            self.good = false;
+        }
+        let seq = self.next_probe_seq;
+        self.next_probe_seq = seq.wrapping_add(1);
+        let mut bytes = [0u8; 8];
+        bytes[0] = ECHO_HEADER;
+        bytes[1..4].copy_from_slice(&PROBE_MAGIC);
+        bytes[4..8].copy_from_slice(&seq.to_le_bytes());
         self.stats.probes += 1;
-        self.send(now, &[crtp::safelink::NULL_POLL]);
+        self.send(now, &bytes);
+        self.probes.push_back((seq, now));
+        self.last_probe_at = Some(now);
+    }
+
+    /// An echo of one of our probes: resolve it. `false`: not a probe echo.
+    fn probe_answer(&mut self, bytes: &[u8]) -> bool {
+        let is_probe = bytes.len() == 8
+            && bytes
+                .first()
+                .is_some_and(|h| h & NOT_LINK_BITS == ECHO_HEADER)
+            && bytes.get(1..4) == Some(&PROBE_MAGIC[..]);
+        if !is_probe {
+            return false;
+        }
+        let seq = bytes
+            .get(4..8)
+            .and_then(|b| <[u8; 4]>::try_from(b).ok())
+            .map(u32::from_le_bytes);
+        if let Some(i) = self.probes.iter().position(|(s, _)| Some(*s) == seq) {
+            // Older probes still in flight were overtaken: lost or late, either way resolved
+            // by their timeout, not here.
+            self.probes.remove(i);
+            self.stats.probes_answered += 1;
+            self.good = true;
+        }
+        true
     }
 
     /// Read what the vehicle sent since the last call (bounded; see the module invariants).
@@ -222,17 +294,15 @@ impl UdpLink {
                 self.stats.nulls_received += 1;
                 continue;
             }
+            if self.probe_answer(&frame) {
+                continue;
+            }
             if self.queue.len() >= capacity.max(1) {
                 self.queue.pop_front();
                 self.stats.downlink_dropped += 1;
             }
             self.queue.push_back(frame);
         }
-    }
-
-    fn alive(&self, now: Duration, timeout: Duration) -> bool {
-        self.last_heard
-            .is_some_and(|t| now.saturating_sub(t) <= timeout)
     }
 
     /// The next ack payload: the oldest waiting packet or a null, stamped with the down bit.
@@ -252,7 +322,7 @@ impl UdpLink {
 
     /// A packet that reached the "nRF": forward it (unless it is a repeat or a poll) and
     /// return the ack payload.
-    fn receive(&mut self, now: Duration, bytes: &[u8], probe_interval: Duration) -> Frame {
+    fn receive(&mut self, now: Duration, bytes: &[u8]) -> Frame {
         let Some(&h) = bytes.first() else {
             return self.last_ack.clone();
         };
@@ -267,14 +337,7 @@ impl UdpLink {
         let new_up = !self.safelink || ((h & UP_BIT != 0) != self.up);
         if new_up {
             self.up = h & UP_BIT != 0;
-            if is_null(h) {
-                let quiet = self
-                    .last_sent
-                    .is_none_or(|t| now.saturating_sub(t) >= probe_interval);
-                if quiet {
-                    self.probe(now);
-                }
-            } else {
+            if !is_null(h) {
                 let mut f: Frame = bytes.iter().copied().collect();
                 if let Some(b) = f.first_mut() {
                     *b &= NOT_LINK_BITS;
@@ -378,6 +441,10 @@ fn insert_link(
             queue: VecDeque::new(),
             last_heard: None,
             last_sent: None,
+            probes: VecDeque::new(),
+            next_probe_seq: 0,
+            last_probe_at: None,
+            good: false,
             safelink: false,
             up: true,
             down: true,
@@ -535,19 +602,14 @@ impl Air for UdpAir {
             return None;
         }
         link.drain(now, cfg.queue_capacity);
-        if !link.alive(now, cfg.silence_timeout) {
-            // Nobody has answered lately: the packet is not delivered (no ack), and a probe
-            // asks whether the vehicle is back.
-            let quiet = link
-                .last_sent
-                .is_none_or(|t| now.saturating_sub(t) >= SILENT_PROBE_INTERVAL);
-            if quiet {
-                link.probe(now);
-            }
+        link.tick(now, &cfg);
+        if !link.good {
+            // The latest probe did not come back: the packet is not delivered (no ack), as
+            // over a radio link that is losing packets now.
             link.stats.not_acked += 1;
             return None;
         }
-        Some(link.receive(now, bytes, cfg.probe_interval))
+        Some(link.receive(now, bytes))
     }
 
     fn broadcast(
@@ -619,12 +681,23 @@ mod tests {
         air.uplink(now, t.address, t.channel, t.rate, bytes)
     }
 
+    fn probe_bytes(seq: u32) -> Vec<u8> {
+        let mut v = vec![0xF0];
+        v.extend_from_slice(&PROBE_MAGIC);
+        v.extend_from_slice(&seq.to_le_bytes());
+        v
+    }
+
     #[test]
     fn silent_vehicle_is_not_acked_and_gets_a_probe() {
         let (peer, mut air, t) = pair();
         assert_eq!(up(&mut air, t, ms(0), &[0xFF, 0x05, 0x01]), None);
         let (probe, _) = recv(&peer);
-        assert_eq!(probe, vec![0xFF]);
+        assert_eq!(
+            probe,
+            probe_bytes(0),
+            "a link echo with the magic and sequence 0"
+        );
         let s = air.stats(t.address).unwrap();
         assert_eq!((s.not_acked, s.probes), (1, 1));
         // An unknown address or the wrong channel is nobody.
@@ -638,9 +711,9 @@ mod tests {
     fn safelink_handshake_downlink_queue_and_dedup() {
         let (peer, mut air, t) = pair();
         up(&mut air, t, ms(0), &[0xFF, 0x05, 0x01]);
-        let (_, from) = recv(&peer);
-        // The vehicle answers the probe: alive.
-        deliver(&peer, from, &[0xF3], &mut air, t);
+        let (probe, from) = recv(&peer);
+        // The vehicle echoes the probe: the link is good.
+        deliver(&peer, from, &probe, &mut air, t);
         let ack = up(&mut air, t, ms(1), &[0xFF, 0x05, 0x01]).unwrap();
         assert_eq!(ack.as_slice(), &[0xFF, 0x05, 0x01]);
         // Two downlink packets arrive; the host's first packet (up=0, down=0) is new data.
@@ -672,7 +745,8 @@ mod tests {
         });
         let t = air.add(&UdpUri::new("127.0.0.1", port).unwrap()).unwrap();
         up(&mut air, t, ms(0), &[0xFF]);
-        let (_, from) = recv(&peer);
+        let (probe, from) = recv(&peer);
+        deliver(&peer, from, &probe, &mut air, t);
         for k in 1..=3u8 {
             deliver(&peer, from, &[0x52, k], &mut air, t);
         }
@@ -686,28 +760,46 @@ mod tests {
             up(&mut air, t, ms(2), &[0xFF]).unwrap().as_slice(),
             &[0x52, 3]
         );
-        // Last heard at 0 ms: still acked at 500 ms, not after.
-        assert!(up(&mut air, t, ms(500), &[0xFF]).is_some());
-        assert_eq!(up(&mut air, t, ms(501), &[0xFF]), None);
+        // The probe answered at 0 ms keeps the link good; the next, sent at 15 ms and never
+        // answered, is lost after the 20 ms timeout, and the link is not acked from then on.
+        assert!(up(&mut air, t, ms(15), &[0xFF]).is_some());
+        assert!(up(&mut air, t, ms(35), &[0xFF]).is_some());
+        assert_eq!(up(&mut air, t, ms(36), &[0xFF]), None);
+        let s = air.stats(t.address).unwrap();
+        assert_eq!((s.probes, s.probes_answered, s.probes_lost), (3, 1, 1));
         // Duplicate URIs are refused.
         let e = air.add(&UdpUri::new("127.0.0.1", port).unwrap());
         assert!(matches!(e, Err(UdpAirError::Duplicate { .. })), "{e:?}");
     }
 
     #[test]
-    fn polls_are_forwarded_only_as_probes() {
+    fn polls_stay_local_and_probes_go_every_10_ms_measuring_the_round_trip() {
         let (peer, mut air, t) = pair();
-        up(&mut air, t, ms(0), &[0xFF]);
-        let (_, from) = recv(&peer);
-        deliver(&peer, from, &[0xF3], &mut air, t);
-        for k in 1..50 {
+        // 50 ms of polls; the vehicle echoes every other probe (a lossy round trip).
+        for k in 0..50u64 {
             up(&mut air, t, ms(k), &[0xFF]);
+            if k % 10 == 0 {
+                let (probe, from) = recv(&peer);
+                assert_eq!(
+                    probe,
+                    probe_bytes(u32::try_from(k / 10).unwrap()),
+                    "no null forwarded"
+                );
+                if k % 20 == 0 {
+                    deliver(&peer, from, &probe, &mut air, t);
+                }
+            }
         }
-        // First probe at 0; the next poll forwarded is the one 100 ms after it, none here.
-        assert_eq!(air.stats(t.address).unwrap().probes, 1);
-        up(&mut air, t, ms(100), &[0xFF]);
-        assert_eq!(air.stats(t.address).unwrap().probes, 2);
-        assert_eq!(recv(&peer).0, vec![0xFF]);
+        up(&mut air, t, ms(61), &[0xFF]);
+        let s = air.stats(t.address).unwrap();
+        // Probes at 0, 10, 20, 30, 40 and 61; answered 0, 20, 40; 10 and 30 timed out (61 is
+        // still in flight).
+        assert_eq!((s.probes, s.probes_answered, s.probes_lost), (6, 3, 2));
+        // Polls while the latest resolved probe was lost were not acked.
+        assert!(s.not_acked > 0, "{s:?}");
+        // The echo answers were not queued as downlink.
+        assert!(lock(&air.links).get(&t.address).unwrap().queue.is_empty());
+        assert_eq!(s.received, 3);
     }
 
     fn local(port: u16) -> UdpUri {
@@ -827,12 +919,15 @@ mod tests {
                 if buf[0] & 0xF3 == 0xF3 {
                     peer.send_to(&[0xF3], from).unwrap();
                 } else {
-                    // Link echo (port 15 ch 0): answer with the same bytes.
+                    // Link echo (port 15 ch 0): answer with the same bytes, the air's probes
+                    // included.
                     assert_eq!(buf[0], 0xF0, "link bits must be cleared");
                     peer.send_to(&buf[..n], from).unwrap();
-                    echoed += 1;
-                    if echoed == 1 {
-                        return echoed;
+                    if buf.get(1..4) != Some(&PROBE_MAGIC[..]) {
+                        echoed += 1;
+                        if echoed == 1 {
+                            return echoed;
+                        }
                     }
                 }
             }

@@ -316,7 +316,7 @@ Global___Target: _TypeAlias = Target  # noqa: Y015
 class LinkHealth(_message.Message):
     """How well radiod is reaching one Crazyflie. Rates are measured over the last full second of
     traffic (a window renewed every second). Values are zero until the first window completes.
-    Over udp:// (no acknowledgements) ack_rate shows liveness, not loss.
+    Over udp:// (no acknowledgements) ack_rate is the measured rate of echo round trips.
     """
 
     DESCRIPTOR: _descriptor.Descriptor
