@@ -1210,7 +1210,8 @@ impl Session {
             }
             h.retries = l.retries;
             h.link_quality = l.link_quality;
-            h.rssi_dbm = l.rssi_dbm;
+            // The dongle's reading of the ack first; else the nRF's `null 01 rssi` reports.
+            h.rssi_dbm = c.ack_rssi_dbm.or(l.rssi_dbm);
             h.request_timeouts = c.request_timeouts;
             h.downlink_dropped = c.downlink_dropped;
             let (since, resends, acks) = self.retry_window;

@@ -1807,6 +1807,14 @@ impl Core {
                     ActionResult::Broadcast(Ok(())) => None,
                 };
                 self.stats.exchanges += 1;
+                if let (Some(r), Some(cf)) = (
+                    reply
+                        .as_ref()
+                        .and_then(|r| r.rssi_dbm.filter(|_| r.acked())),
+                    self.cfs.get_mut(&id),
+                ) {
+                    cf.stats.ack_rssi_dbm = Some(r);
+                }
                 let ack = reply.as_ref().map_or_else(Ack::lost, AckReply::to_link_ack);
                 self.handle_ack(now, id, work, raw, &ack);
             }

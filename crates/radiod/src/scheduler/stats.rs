@@ -125,6 +125,10 @@ pub struct CfStats {
     pub poll_interval: Duration,
     pub link_state: Option<LinkState>,
     pub link: LinkStats,
+    /// |dBm| of the latest acked exchange as the dongle measured it (a Crazyradio 2.0 in
+    /// inline mode with RSSI); `None` from a PA, the simulated radio and UDP, which give none.
+    /// `link.rssi_dbm` is the other way round: the uplink as the Crazyflie's nRF measured it.
+    pub ack_rssi_dbm: Option<u8>,
 }
 
 /// Counters for the radio as a whole.

@@ -42,6 +42,8 @@ struct Harness {
     refuse_broadcast: bool,
     /// Charged per settings control transfer the core counts (a PA: 1 ms; zero: inline mode).
     control_cost: Duration,
+    /// The RSSI every acked exchange reports (a Crazyradio 2.0 in inline mode with RSSI).
+    rssi: Option<u8>,
 }
 
 impl Harness {
@@ -56,6 +58,7 @@ impl Harness {
             counter: 0,
             refuse_broadcast: false,
             control_cost: Duration::ZERO,
+            rssi: None,
         }
     }
 
@@ -119,12 +122,10 @@ impl Harness {
                         payload: Frame::new(),
                     },
                 };
+                let rssi_dbm = if ack.status.acked { self.rssi } else { None };
                 self.core.handle_result(
                     self.now,
-                    ActionResult::Exchange(Ok(AckReply {
-                        ack,
-                        rssi_dbm: None,
-                    })),
+                    ActionResult::Exchange(Ok(AckReply { ack, rssi_dbm })),
                 );
             }
             Action::Broadcast { target, bytes } => {
@@ -1105,4 +1106,16 @@ fn computation_goes_before_requests_before_polls_and_requests_are_not_starved() 
         .filter(|e| matches!(e, Event::RequestDone { result: Ok(_), .. }))
         .count();
     assert_eq!(done, 2);
+}
+
+#[test]
+fn the_dongles_ack_rssi_reaches_the_stats() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |_| {});
+    settle(&mut h);
+    assert_eq!(h.core.stats(h.now).cfs[&CfId(1)].ack_rssi_dbm, None);
+    h.rssi = Some(48);
+    h.run_until(h.now + ms(300));
+    assert_eq!(h.core.stats(h.now).cfs[&CfId(1)].ack_rssi_dbm, Some(48));
 }
