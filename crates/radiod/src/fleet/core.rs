@@ -52,6 +52,7 @@ use crate::scheduler::Position;
 
 mod domain;
 mod health;
+mod guard;
 mod motion;
 pub use self::domain::{
     Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until, DEFAULT_MOCAP_STALE, DEFAULT_STALE_HOLD,
@@ -60,6 +61,10 @@ pub use self::health::{
     Fault, FirmwareState, OnAirborne, FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT,
     MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
     SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
+};
+pub use self::guard::{
+    clamp_into_ned, outside_by_m, GuardConfig, GuardReason, OnBreach, BATTERY_SUSTAIN,
+    DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
 };
 pub use self::motion::{
     wrap_angle, GoTo, LeaseEnd, Motion, MotionKind, StreamSetpoint, Trajectory,
@@ -185,6 +190,8 @@ pub enum Event {
     LinkLost,
     /// A mocap pose, global NED, stamped on the scheduler's clock.
     Pose(Position),
+    /// A battery reading (`pm.vbat`), volts.
+    Battery { volts: f32 },
     /// A thrust-control request finished.
     ThrustControlDone { enable: bool, ok: bool },
     /// The firmware's report of its own state (`health.rs`). Before [`Event::Initialized`],
@@ -217,6 +224,8 @@ pub struct SessionCoreConfig {
     pub hlc_speed_mps: f32,
     /// The highest mean speed a go-to may ask for (`[geofence] max_speed_mps`).
     pub max_speed_mps: f32,
+    /// Battery thresholds (`[safety] battery_warn_v`, `battery_land_v`).
+    pub guard: GuardConfig,
 }
 
 impl Default for SessionCoreConfig {
@@ -234,6 +243,7 @@ impl Default for SessionCoreConfig {
             commander: FlightCommander::Thesis,
             hlc_speed_mps: 0.5,
             max_speed_mps: 1.5,
+            guard: GuardConfig::default(),
         }
     }
 }
@@ -271,6 +281,8 @@ pub struct CoreStatus {
     pub fault: Option<Fault>,
     /// The firmware's latest report of its own state.
     pub firmware: Option<FirmwareState>,
+    /// Why the core acted on its own (battery, geofence), kept until the next takeoff.
+    pub reason: Option<GuardReason>,
 }
 
 /// The sans-IO state machine (module docs).
@@ -307,6 +319,7 @@ pub struct SessionCore {
     /// The stock supervisor said "flying" since the takeoff (so "not flying" means down).
     airborne_seen: bool,
     commands: VecDeque<Command>,
+    guard: guard::Guard,
 }
 
 fn finite3(p: [f32; 3]) -> bool {
@@ -369,6 +382,7 @@ impl SessionCore {
             fault: None,
             airborne_seen: false,
             commands: VecDeque::new(),
+            guard: guard::Guard::default(),
         }
     }
 
@@ -392,6 +406,7 @@ impl SessionCore {
             poses_accepted: self.poses_accepted,
             fault: self.fault,
             firmware: self.firmware,
+            reason: self.guard_reason(),
         }
     }
 
@@ -599,6 +614,7 @@ impl SessionCore {
                 "no fresh mocap pose to take off from".into(),
             ));
         };
+        self.check_battery_for_takeoff()?;
         let Some(first) = self.config.takeoff.steps.first().copied() else {
             return Err(SessionError::FailedPrecondition(
                 "the takeoff routine has no steps".into(),
@@ -627,6 +643,7 @@ impl SessionCore {
         // A new flight: whatever the firmware did to the last one is over.
         self.fault = None;
         self.airborne_seen = false;
+        self.guard_new_flight();
         self.set_state(SessionState::TakingOff);
         if self.hlc() {
             self.takeoff = None;
@@ -968,7 +985,9 @@ impl SessionCore {
                 }
                 self.emit_position();
                 self.step(now);
+                self.guard_pose(now, p);
             }
+            Event::Battery { volts } => self.handle_battery(now, volts),
             Event::ThrustControlDone { enable, ok } => {
                 if !ok {
                     tracing::warn!(enable, "thrust control request failed");

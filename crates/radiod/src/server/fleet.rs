@@ -90,6 +90,9 @@ pub fn health(s: &SessionStatus) -> pb::Health {
     if low {
         issues.push("battery low".to_owned());
     }
+    if let Some(r) = &s.reason {
+        issues.push(r.to_string());
+    }
     if let Some(e) = &s.last_error {
         issues.push(e.clone());
     }
@@ -148,6 +151,13 @@ pub fn cf_message(
         health: Some(health(&s)),
         lease_holder,
         agent: config.agent.map(u32::from),
+        // What radiod did on its own (battery, geofence) first, else what the firmware did
+        // (a watchdog, an airborne vehicle at connect): either way, why the state is what it is.
+        state_reason: s
+            .reason
+            .map(|r| r.to_string())
+            .or_else(|| s.fault.map(|f| f.describe().to_owned()))
+            .unwrap_or_default(),
     }
 }
 
