@@ -584,3 +584,139 @@ async fn flushes_run_on_tokio_virtual_time() {
     rec.finish().await.unwrap();
     task.await.unwrap();
 }
+
+/// Every message of a file the daemon was killed in the middle of, read with the `mcap`
+/// crate's record-by-record reader. Unlike [`readable_prefix`], any record that does not parse
+/// (such as a chunk whose header still holds the writer's placeholder length) fails the test:
+/// the file must be a complete MCAP as its last write left it.
+fn every_message_of_a_killed_file(bytes: &[u8]) -> Vec<mcap::Message<'static>> {
+    MessageStream::new(bytes)
+        .expect("the file starts with the MCAP magic")
+        .enumerate()
+        .map(|(i, m)| m.unwrap_or_else(|e| panic!("record {i} does not parse: {e}")))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn radiod_killed_mid_flight_leaves_every_flushed_message_readable() {
+    use radiod_api::v1 as pb;
+
+    let dir = tempfile::tempdir().unwrap();
+    let addr = {
+        let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        probe.local_addr().unwrap()
+    };
+    let mut child = Command::new(env!("CARGO_BIN_EXE_radiod"))
+        .args(["--sim", "1", "--listen", &addr.to_string()])
+        .arg("--recording-dir")
+        .arg(dir.path())
+        .env_remove("RADIOD_TOKEN")
+        .env_remove("RADIOD_LISTEN")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut channel = None;
+    for _ in 0..300 {
+        let ep = tonic::transport::Endpoint::from_shared(format!("http://{addr}")).unwrap();
+        if let Ok(c) = ep.connect().await {
+            channel = Some(c);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let Some(channel) = channel else {
+        child.kill().unwrap();
+        panic!("radiod did not serve within 30 s");
+    };
+    let mut fleet = pb::fleet_client::FleetClient::new(channel.clone());
+    let mut lease = pb::lease_client::LeaseClient::new(channel.clone());
+    let mut flight = pb::flight_client::FlightClient::new(channel.clone());
+    let mut recording = pb::recording_client::RecordingClient::new(channel);
+    let target = || {
+        Some(pb::Target {
+            selector: Some(pb::target::Selector::Names(pb::CfNames {
+                names: vec!["cf1".to_owned()],
+            })),
+        })
+    };
+
+    // Wait for the vehicle, take it off, let it fly for a while.
+    let mut ready = false;
+    for _ in 0..300 {
+        let cf = fleet
+            .get_cf(pb::GetCfRequest {
+                cf: "cf1".to_owned(),
+            })
+            .await
+            .ok()
+            .and_then(|r| r.into_inner().cf);
+        if cf.is_some_and(|c| c.state() == pb::FlightState::Ready) {
+            ready = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(ready, "cf1 never became ready");
+    let lease_id = lease
+        .acquire_lease(pb::AcquireLeaseRequest {
+            target: target(),
+            holder: "crash test".to_owned(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap()
+        .lease_id;
+    flight
+        .takeoff(pb::TakeoffRequest {
+            target: target(),
+            lease_id,
+            height: 0.5,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_secs(4)).await;
+
+    // What had been written by now is flushed within the 1 s flush interval: kill after 2.5 s.
+    let before = recording
+        .get_recording(pb::GetRecordingRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .recording
+        .expect("the startup recording");
+    assert!(before.active && before.messages > 0, "{before:?}");
+    tokio::time::sleep(Duration::from_millis(2500)).await;
+    // SIGKILL: no signal handler, no finish, no summary.
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    // The path is relative to the recording directory.
+    let path = dir.path().join(&before.path);
+    let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    // A footer without a summary: the data section is read linearly.
+    assert!(matches!(mcap::Summary::read(&bytes), Ok(None)));
+    let messages = every_message_of_a_killed_file(&bytes);
+    assert!(
+        messages.len() as u64 >= before.messages,
+        "{} readable < {} written 2.5 s before the kill",
+        messages.len(),
+        before.messages
+    );
+    // The flight is in it: poses, and the transition to flying.
+    let flying = messages
+        .iter()
+        .filter(|m| m.channel.topic == "/cf/cf1/state")
+        .map(|m| v1::StateTransition::decode(&m.data[..]).unwrap())
+        .any(|t| t.to.eq_ignore_ascii_case("flying"));
+    assert!(flying, "no transition to flying in the file");
+    let pose = messages
+        .iter()
+        .find(|m| m.channel.topic == "/cf/cf1/pose")
+        .expect("poses");
+    fg::PoseInFrame::decode(&pose.data[..]).unwrap();
+}

@@ -34,8 +34,10 @@
 //!   for room, since it must not be lost.
 //! - **Crash loss is bounded by the flush interval.** The actor ends the current chunk and
 //!   pushes it to the OS at least every [`RecorderConfig::flush_interval`] while there is
-//!   unflushed data (and whenever a chunk reaches [`RecorderConfig::chunk_size`]). A killed
-//!   process leaves a file readable up to its last complete chunk.
+//!   unflushed data (and whenever a chunk reaches [`RecorderConfig::chunk_size`]). Chunks are
+//!   built in memory and written whole, each write followed by a provisional end (DataEnd, a
+//!   footer without a summary, the magic) that the next write overwrites, so a process killed
+//!   at any moment leaves a complete MCAP, without a summary, holding every flushed message.
 //! - **File IO never blocks the runtime.** Encoding and writing run on tokio's blocking pool,
 //!   one batch of queued events at a time.
 //! - **A recorder records.** Values are written as given (a NaN stays a NaN). An IO error
@@ -151,6 +153,13 @@ impl RecordError {
         RecordError::Create {
             path: path.to_owned(),
             kind: e.kind(),
+            message: e.to_string(),
+        }
+    }
+
+    fn io(e: io::Error) -> Self {
+        RecordError::Write {
+            kind: Some(e.kind()),
             message: e.to_string(),
         }
     }
