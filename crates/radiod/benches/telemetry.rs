@@ -134,6 +134,7 @@ fn main() {
             listen: addr,
             tls: None,
             token: None,
+            limits: Default::default(),
         };
         serve(api, opts, listener, token).await
     });

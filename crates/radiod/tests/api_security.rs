@@ -270,3 +270,105 @@ async fn tls_is_really_tls() {
         }
     }
 }
+
+/// A server of its own with small limits: 2 streams per connection, 3 in total, and a short
+/// handshake timeout.
+fn limited() -> OwnServer {
+    start_own(ServerOptions {
+        cfs: 1,
+        ready: false,
+        limits: radiod::config::ServerLimits {
+            max_streams_per_connection: 2,
+            max_streams_total: 3,
+            handshake_timeout_ms: 300,
+            ..Default::default()
+        },
+        ..Default::default()
+    })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn streams_over_the_caps_are_resource_exhausted_and_a_closed_one_frees_its_place() {
+    let s = limited();
+    let open = |c: tonic::transport::Channel| async move {
+        let mut t = pb::telemetry_client::TelemetryClient::new(c);
+        t.stream_state(pb::StreamStateRequest {
+            target: None,
+            rate_hz: 1,
+        })
+        .await
+    };
+    let (a, b) = (s.channel().await, s.channel().await);
+    let a1 = open(a.clone()).await.expect("first stream");
+    let _a2 = open(a.clone()).await.expect("second stream");
+    let e = status(open(a.clone()).await, "a third stream on one connection");
+    assert_eq!(e.code(), Code::ResourceExhausted);
+    assert!(e.message().contains("max_streams_per_connection"), "{e:?}");
+    // Another connection has room of its own, up to the total.
+    let _b1 = open(b.clone())
+        .await
+        .expect("a stream on another connection");
+    let e = status(open(b.clone()).await, "a fourth stream in total");
+    assert_eq!(e.code(), Code::ResourceExhausted);
+    assert!(e.message().contains("max_streams_total"), "{e:?}");
+    // A stream the client drops frees its place once the server sees it go.
+    drop(a1);
+    let mut reopened = None;
+    for _ in 0..100 {
+        match open(b.clone()).await {
+            Ok(r) => {
+                reopened = Some(r);
+                break;
+            }
+            Err(e) => assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}"),
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(
+        reopened.is_some(),
+        "the dropped stream's place was never freed"
+    );
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_connection_that_never_speaks_http2_is_closed_after_the_handshake_timeout() {
+    use tokio::io::AsyncReadExt;
+    let s = limited();
+    let mut idle = tokio::net::TcpStream::connect(s.addr).await.unwrap();
+    let mut buf = [0u8; 64];
+    // Bounded so that a regression fails instead of hanging; no claim about speed.
+    let closed = tokio::time::timeout(Duration::from_secs(30), async {
+        loop {
+            match idle.read(&mut buf).await {
+                Ok(0) | Err(_) => return,
+                Ok(_) => {}
+            }
+        }
+    })
+    .await;
+    assert!(
+        closed.is_ok(),
+        "the idle connection is still open after 30 s"
+    );
+    // The server still serves a client that speaks.
+    let mut f = pb::flight_client::FlightClient::new(s.channel().await);
+    f.get_geofence(pb::GetGeofenceRequest {}).await.unwrap();
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_over_the_size_limit_is_refused() {
+    let s = limited();
+    let mut f = pb::flight_client::FlightClient::new(s.channel().await);
+    let e = status(
+        f.emergency_stop(pb::EmergencyStopRequest {
+            target: None,
+            reason: "x".repeat(2 << 20),
+        })
+        .await,
+        "a 2 MiB request",
+    );
+    assert_eq!(e.code(), Code::OutOfRange, "{e:?}");
+    s.stop();
+}

@@ -96,6 +96,60 @@ pub struct DaemonConfig {
     pub toc_cache_dir: Option<PathBuf>,
     /// A tracing filter: `info`, or directives like `info,radiod::radio=debug`.
     pub log_level: String,
+    /// `[daemon.limits]`: what the gRPC server holds for its clients.
+    #[serde(skip_serializing_if = "ServerLimits::is_default")]
+    pub limits: ServerLimits,
+}
+
+/// `[daemon.limits]`: the gRPC server's bounds, so that no client (and no number of them)
+/// can make radiod hold unbounded memory or sockets. What happens when each is reached is in
+/// `docs/api.md` ("Limits").
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServerLimits {
+    /// TCP connections held at once; one more is accepted and closed at once.
+    pub max_connections: u32,
+    /// Server streams (watches, telemetry, logs, console, keep-alives, …) open at once on one
+    /// connection; one more is RESOURCE_EXHAUSTED.
+    pub max_streams_per_connection: u32,
+    /// Server streams open at once over all connections; one more is RESOURCE_EXHAUSTED.
+    pub max_streams_total: u32,
+    /// HTTP/2 streams (calls of any kind) in flight on one connection: the SETTINGS value
+    /// radiod announces; a client waits for a free one.
+    pub max_http2_streams_per_connection: u32,
+    /// The largest request message radiod decodes, in bytes; a larger one is OUT_OF_RANGE.
+    pub max_request_bytes: u32,
+    /// The largest HTTP/2 header list (metadata) accepted, in bytes.
+    pub max_header_list_bytes: u32,
+    /// A connection must send its first bytes (the HTTP/2 preface, or a TLS handshake)
+    /// within this time, or it is closed.
+    pub handshake_timeout_ms: u32,
+    /// HTTP/2 PING interval on a connection that has been quiet this long.
+    pub keepalive_interval_ms: u32,
+    /// A PING not answered within this time closes the connection.
+    pub keepalive_timeout_ms: u32,
+}
+
+impl Default for ServerLimits {
+    fn default() -> Self {
+        ServerLimits {
+            max_connections: 256,
+            max_streams_per_connection: 64,
+            max_streams_total: 512,
+            max_http2_streams_per_connection: 200,
+            max_request_bytes: 1 << 20,
+            max_header_list_bytes: 64 << 10,
+            handshake_timeout_ms: 10_000,
+            keepalive_interval_ms: 30_000,
+            keepalive_timeout_ms: 10_000,
+        }
+    }
+}
+
+impl ServerLimits {
+    fn is_default(&self) -> bool {
+        *self == ServerLimits::default()
+    }
 }
 
 impl Default for DaemonConfig {
@@ -108,6 +162,7 @@ impl Default for DaemonConfig {
             recording_dir: PathBuf::from("recordings"),
             toc_cache_dir: None,
             log_level: "info".to_owned(),
+            limits: ServerLimits::default(),
         }
     }
 }

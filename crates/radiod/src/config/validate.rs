@@ -123,6 +123,28 @@ impl Validator {
 
     fn daemon(&mut self, d: &DaemonConfig) {
         let p = KeyPath::root().key("daemon");
+        let l = &d.limits;
+        for (key, value) in [
+            ("max_connections", l.max_connections),
+            ("max_streams_per_connection", l.max_streams_per_connection),
+            ("max_streams_total", l.max_streams_total),
+            (
+                "max_http2_streams_per_connection",
+                l.max_http2_streams_per_connection,
+            ),
+            ("max_request_bytes", l.max_request_bytes),
+            ("max_header_list_bytes", l.max_header_list_bytes),
+            ("handshake_timeout_ms", l.handshake_timeout_ms),
+            ("keepalive_interval_ms", l.keepalive_interval_ms),
+            ("keepalive_timeout_ms", l.keepalive_timeout_ms),
+        ] {
+            if value == 0 {
+                self.push(
+                    p.key("limits").key(key),
+                    range(value, "at least 1 (a zero limit would refuse every client)"),
+                );
+            }
+        }
         if d.tls_cert.is_some() != d.tls_key.is_some() {
             let missing = if d.tls_cert.is_some() {
                 "tls_key"

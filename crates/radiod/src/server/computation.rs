@@ -291,6 +291,8 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::StreamComputationRequest>,
     ) -> Result<Response<Self::StreamComputationStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let r = request.into_inner();
         let follow = !matches!(
             r.target.as_ref().and_then(|t| t.selector.as_ref()),
@@ -299,7 +301,7 @@ impl Computation for ComputationService {
         let names = resolve(&self.api, r.target.as_ref(), true)?;
         let (tx, rx) = stream::channel(STREAM_CAPACITY, stamp);
         tokio::spawn(stream_task(self.api.clone(), r.target, follow, names, tx));
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 }
 

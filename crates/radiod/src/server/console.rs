@@ -187,6 +187,8 @@ impl Console for ConsoleService {
         &self,
         request: Request<pb::StreamConsoleRequest>,
     ) -> Result<Response<Self::StreamConsoleStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let r = request.into_inner();
         let backlog = usize::try_from(r.backlog_lines).unwrap_or(usize::MAX);
         if backlog > BACKLOG_LINES {
@@ -232,7 +234,7 @@ impl Console for ConsoleService {
                 }
             }
         });
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 }
 

@@ -194,6 +194,8 @@ impl Fleet for FleetService {
         &self,
         request: Request<pb::WatchFleetRequest>,
     ) -> Result<Response<Self::WatchFleetStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let target = request.into_inner().target;
         // Resolved once for the names and groups it names; `all` (or no target) also follows
         // Crazyflies added later.
@@ -205,7 +207,7 @@ impl Fleet for FleetService {
         let (tx, rx) = stream::channel(WATCH_CAPACITY, stamp_watch);
         let api = self.api.clone();
         tokio::spawn(watch_task(api, names, follow_all, tx));
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 
     async fn add_cf(

@@ -501,6 +501,8 @@ impl Lease for LeaseService {
         &self,
         request: Request<Streaming<pb::KeepAliveRequest>>,
     ) -> Result<Response<Self::KeepAliveStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let mut input = request.into_inner();
         let first = input
             .next()
@@ -584,7 +586,7 @@ impl Lease for LeaseService {
                 }
             }
         });
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 
     async fn release_lease(

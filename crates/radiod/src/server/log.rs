@@ -412,6 +412,8 @@ impl Log for LogService {
         &self,
         request: Request<pb::SubscribeLogRequest>,
     ) -> Result<Response<Self::SubscribeLogStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let r = request.into_inner();
         if r.variables.is_empty() {
             return Err(Status::invalid_argument("variables: name at least one"));
@@ -505,7 +507,7 @@ impl Log for LogService {
                 tx.clone(),
             ));
         }
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 }
 

@@ -26,6 +26,7 @@ pub mod convert;
 pub mod fleet;
 pub mod flight;
 pub mod lease;
+pub mod limits;
 pub mod log;
 pub mod network;
 pub mod params;
@@ -40,7 +41,7 @@ use std::sync::Arc;
 use radiod_api::v1 as pb;
 use tokio_util::sync::CancellationToken;
 
-use crate::config::{Config, DaemonConfig};
+use crate::config::{Config, DaemonConfig, ServerLimits};
 use crate::daemon::{Daemon, DaemonOptions, StartError};
 
 pub use self::auth::Auth;
@@ -73,6 +74,8 @@ pub struct ServeOptions {
     pub listen: SocketAddr,
     pub tls: Option<tonic::transport::ServerTlsConfig>,
     pub token: Option<String>,
+    /// Connections, streams, message sizes, keep-alive (`[daemon.limits]`).
+    pub limits: ServerLimits,
 }
 
 impl ServeOptions {
@@ -104,6 +107,7 @@ impl ServeOptions {
             listen: daemon.listen,
             tls,
             token,
+            limits: daemon.limits.clone(),
         })
     }
 }
@@ -113,6 +117,8 @@ impl ServeOptions {
 pub struct Api {
     pub daemon: Arc<Daemon>,
     pub leases: lease::Leases,
+    /// The server-stream caps every streaming handler takes a permit from.
+    pub streams: limits::StreamLimits,
 }
 
 impl Api {
@@ -120,6 +126,7 @@ impl Api {
         Api {
             daemon,
             leases: lease::Leases::default(),
+            streams: limits::StreamLimits::default(),
         }
     }
 }
@@ -153,12 +160,14 @@ pub async fn run(
 
 /// Serve `api` on `listener` until `shutdown`.
 pub async fn serve(
-    api: Api,
+    mut api: Api,
     options: ServeOptions,
     listener: tokio::net::TcpListener,
     shutdown: CancellationToken,
 ) -> Result<(), ServeError> {
     let auth = Auth::new(options.token.as_deref());
+    let limits = options.limits;
+    api.streams = limits::StreamLimits::new(&limits);
     let (health_reporter, health) = tonic_health::server::health_reporter();
     for name in radiod_api::SERVICE_NAMES {
         health_reporter
@@ -173,7 +182,14 @@ pub async fn serve(
             tracing::error!(%e, "reflection");
             e
         });
-    let mut builder = tonic::transport::Server::builder();
+    let ms = |v: u32| std::time::Duration::from_millis(u64::from(v));
+    let mut builder = tonic::transport::Server::builder()
+        .max_concurrent_streams(limits.max_http2_streams_per_connection)
+        .http2_max_header_list_size(limits.max_header_list_bytes)
+        .http2_keepalive_interval(Some(ms(limits.keepalive_interval_ms)))
+        .http2_keepalive_timeout(Some(ms(limits.keepalive_timeout_ms)))
+        // Dead peers behind a silent network: the kernel's probes end them.
+        .tcp_keepalive(Some(ms(limits.keepalive_interval_ms)));
     if let Some(tls) = options.tls {
         builder = builder.tls_config(tls)?;
     }
@@ -182,52 +198,60 @@ pub async fn serve(
         router = router.add_service(r);
     }
     let expiry = api.spawn_expiry();
+    let max_request = limits.max_request_bytes as usize;
+    // Each radiod service: its size limit, behind the auth interceptor.
+    macro_rules! service {
+        ($server:ident, $svc:expr) => {
+            tonic::service::interceptor::InterceptedService::new(
+                $server::new($svc).max_decoding_message_size(max_request),
+                auth.clone(),
+            )
+        };
+    }
+    use pb::{
+        computation_server::ComputationServer, console_server::ConsoleServer,
+        controller_server::ControllerServer, fleet_server::FleetServer,
+        flight_server::FlightServer, lease_server::LeaseServer, log_server::LogServer,
+        network_server::NetworkServer, params_server::ParamsServer,
+        recording_server::RecordingServer, telemetry_server::TelemetryServer,
+    };
     let router = router
-        .add_service(pb::fleet_server::FleetServer::with_interceptor(
-            fleet::FleetService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(FleetServer, fleet::FleetService::new(api.clone())))
+        .add_service(service!(LeaseServer, lease::LeaseService::new(api.clone())))
+        .add_service(service!(
+            FlightServer,
+            flight::FlightService::new(api.clone())
         ))
-        .add_service(pb::lease_server::LeaseServer::with_interceptor(
-            lease::LeaseService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(
+            ControllerServer,
+            controller::ControllerService::new(api.clone())
         ))
-        .add_service(pb::flight_server::FlightServer::with_interceptor(
-            flight::FlightService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(
+            ComputationServer,
+            computation::ComputationService::new(api.clone())
         ))
-        .add_service(pb::controller_server::ControllerServer::with_interceptor(
-            controller::ControllerService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(
+            NetworkServer,
+            network::NetworkService::new(api.clone())
         ))
-        .add_service(pb::computation_server::ComputationServer::with_interceptor(
-            computation::ComputationService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(
+            ParamsServer,
+            params::ParamsService::new(api.clone())
         ))
-        .add_service(pb::network_server::NetworkServer::with_interceptor(
-            network::NetworkService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(LogServer, log::LogService::new(api.clone())))
+        .add_service(service!(
+            TelemetryServer,
+            telemetry::TelemetryService::new(api.clone())
         ))
-        .add_service(pb::params_server::ParamsServer::with_interceptor(
-            params::ParamsService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(
+            ConsoleServer,
+            console::ConsoleService::new(api.clone())
         ))
-        .add_service(pb::log_server::LogServer::with_interceptor(
-            log::LogService::new(api.clone()),
-            auth.clone(),
-        ))
-        .add_service(pb::telemetry_server::TelemetryServer::with_interceptor(
-            telemetry::TelemetryService::new(api.clone()),
-            auth.clone(),
-        ))
-        .add_service(pb::console_server::ConsoleServer::with_interceptor(
-            console::ConsoleService::new(api.clone()),
-            auth.clone(),
-        ))
-        .add_service(pb::recording_server::RecordingServer::with_interceptor(
-            recording::RecordingService::new(api.clone()),
-            auth.clone(),
+        .add_service(service!(
+            RecordingServer,
+            recording::RecordingService::new(api.clone())
         ));
-    let incoming = incoming(listener);
+    let incoming = limits::incoming(listener, &limits);
     let token = shutdown.clone();
     router
         .serve_with_incoming_shutdown(incoming, async move { token.cancelled().await })
@@ -239,17 +263,6 @@ pub async fn serve(
     Ok(())
 }
 
-/// The accepted connections of `listener`, with `TCP_NODELAY`.
-///
-/// Streams are many small writes: without it, Nagle's algorithm holds each one back until the
-/// client's delayed ACK (up to 40 ms; this was the telemetry bench's p99). tonic sets it only
-/// on listeners it binds itself.
-fn incoming(listener: tokio::net::TcpListener) -> tonic::transport::server::TcpIncoming {
-    tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true))
-}
-
-/// An [`Api`] over a simulated fleet of `n` Crazyflies that has finished starting (for the
-/// services' unit tests; run them with tokio's clock paused).
 #[cfg(test)]
 pub(crate) async fn sim_api(n: usize, dir: &std::path::Path) -> Api {
     let mut c = Config::sim(n);
@@ -266,19 +279,4 @@ pub(crate) async fn sim_api(n: usize, dir: &std::path::Path) -> Api {
         "{states:?}"
     );
     Api::new(Arc::new(d))
-}
-
-#[cfg(test)]
-mod tests {
-    use tokio_stream::StreamExt;
-
-    #[tokio::test]
-    async fn accepted_connections_do_not_wait_for_acks() {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let mut incoming = super::incoming(listener);
-        let _client = tokio::net::TcpStream::connect(addr).await.unwrap();
-        let accepted = incoming.next().await.unwrap().unwrap();
-        assert!(accepted.nodelay().unwrap());
-    }
 }

@@ -73,6 +73,16 @@ pub type Stamp<T> = fn(&mut T, u64);
 pub struct DropOldestStream<T> {
     shared: Shared<T>,
     stamp: Stamp<T>,
+    /// The stream's place under the server's stream caps, freed with the stream.
+    permit: Option<super::limits::StreamPermit>,
+}
+
+impl<T> DropOldestStream<T> {
+    /// This stream holds `permit` until tonic drops it (the client cancelled or went away).
+    pub fn holding(mut self, permit: super::limits::StreamPermit) -> Self {
+        self.permit = Some(permit);
+        self
+    }
 }
 
 impl<T> Drop for DropOldestStream<T> {
@@ -97,7 +107,11 @@ pub fn channel<T>(capacity: usize, stamp: Stamp<T>) -> (DropOldest<T>, DropOldes
         DropOldest {
             shared: Arc::clone(&shared),
         },
-        DropOldestStream { shared, stamp },
+        DropOldestStream {
+            shared,
+            stamp,
+            permit: None,
+        },
     )
 }
 

@@ -297,6 +297,8 @@ impl Telemetry for TelemetryService {
         &self,
         request: Request<pb::StreamStateRequest>,
     ) -> Result<Response<Self::StreamStateStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let r = request.into_inner();
         let rate_hz = match r.rate_hz {
             0 => DEFAULT_RATE_HZ,
@@ -342,7 +344,7 @@ impl Telemetry for TelemetryService {
                 }
             }
         });
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 }
 

@@ -48,6 +48,8 @@ pub struct ServerOptions {
     pub configure: fn(&mut Config),
     /// Edit the daemon's options (the simulated world: UWB, seed, …).
     pub daemon: fn(&mut DaemonOptions),
+    /// The server's limits (`[daemon.limits]`).
+    pub limits: radiod::config::ServerLimits,
 }
 
 impl Default for ServerOptions {
@@ -60,6 +62,7 @@ impl Default for ServerOptions {
             ready: true,
             configure: |_| {},
             daemon: |_| {},
+            limits: Default::default(),
         }
     }
 }
@@ -111,6 +114,7 @@ pub async fn start(options: ServerOptions) -> TestServer {
         listen: addr,
         tls: ca.as_ref().map(TestCa::server_tls),
         token: options.token.clone(),
+        limits: options.limits.clone(),
     };
     let served = api.clone();
     let token = shutdown.clone();
