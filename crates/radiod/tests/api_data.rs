@@ -777,7 +777,16 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
         .unwrap()
         .into_inner();
     assert!(none.recording.is_none());
-    for bad in ["/abs.mcap", "../up.mcap", "x.txt"] {
+    // A NUL and a 300-byte name used to return OK and `active: true` with no file, and the
+    // next StopRecording failed INTERNAL.
+    let long = format!("{}.mcap", "n".repeat(300));
+    for bad in [
+        "/abs.mcap",
+        "../up.mcap",
+        "x.txt",
+        "nul\0.mcap",
+        long.as_str(),
+    ] {
         let r = c
             .start_recording(pb::StartRecordingRequest {
                 path: bad.into(),
@@ -785,6 +794,12 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
             })
             .await;
         assert_eq!(code(r, bad), Code::InvalidArgument, "{bad}");
+        let now = c
+            .get_recording(pb::GetRecordingRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        assert!(now.recording.is_none(), "{bad}: {now:?}");
     }
     for bad in [
         std::collections::HashMap::from([(String::new(), "v".to_owned())]),

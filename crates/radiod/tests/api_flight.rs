@@ -390,6 +390,46 @@ async fn flight_requests_on_the_ground_fail_with_the_right_code() {
     assert!(e.message().contains("max z = 2.5"), "{}", e.message());
     let e = status(f.takeoff(takeoff("cf9", &lease, 0.5)).await, "unknown");
     assert_eq!(e.code(), Code::NotFound);
+    // A 500 kB name (under the 1 MiB request limit) is NOT_FOUND with a short message (it
+    // used to be echoed whole into the trailer; at 1 MB the client refused that trailer as
+    // RESOURCE_EXHAUSTED).
+    let huge = "n".repeat(500_000);
+    let e = status(
+        f.takeoff(takeoff(&huge, &lease, 0.5)).await,
+        "a 500 kB name",
+    );
+    assert_eq!(e.code(), Code::NotFound);
+    assert!(e.message().len() < 200, "{} bytes", e.message().len());
+    // Bad numbers and durations are refused before the state is looked at.
+    let mut far_yaw = go_to("cf3", &lease, vec3(0.0, 0.0, 0.5), 2.0);
+    far_yaw.yaw = 1e300;
+    let e = status(f.go_to(far_yaw).await, "yaw 1e300");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("yaw"), "{}", e.message());
+    let mut bad_nanos = go_to("cf3", &lease, vec3(0.0, 0.0, 0.5), 2.0);
+    bad_nanos.duration = Some(prost_types::Duration {
+        seconds: 1,
+        nanos: 2_000_000_000,
+    });
+    let e = status(f.go_to(bad_nanos).await, "nanos 2e9");
+    assert_eq!(e.code(), Code::InvalidArgument);
+    assert!(e.message().contains("nanos"), "{}", e.message());
+    // The ttl is checked before who holds cf3.
+    let mut l = pb::lease_client::LeaseClient::new(s.authed().await);
+    let e = status(
+        l.acquire_lease(pb::AcquireLeaseRequest {
+            target: Some(target(&["cf3"])),
+            holder: "bad ttl".to_owned(),
+            ttl: Some(prost_types::Duration {
+                seconds: 1,
+                nanos: 2_000_000_000,
+            }),
+            ..Default::default()
+        })
+        .await,
+        "ttl nanos 2e9",
+    );
+    assert_eq!(e.code(), Code::InvalidArgument);
     let e = status(f.takeoff(takeoff("cf3", "", 0.5)).await, "no lease");
     assert_eq!(e.code(), Code::PermissionDenied);
     // The group holds cf3 and cf4; the lease covers only cf3: nothing moves.

@@ -313,6 +313,20 @@ async fn a_missing_directory_is_a_typed_error_not_a_panic() {
     assert_eq!(rec.finish().await.unwrap_err(), err);
     rec.record(at(11), computation(11));
     assert_eq!(rec.stats().dropped, 11);
+    // `opened` says so too (StartRecording waits for it before reporting anything active).
+    assert_eq!(rec.opened().await.unwrap_err(), err);
+    assert!(!rec.stats().opened);
+}
+
+#[tokio::test(flavor = "current_thread")]
+async fn opened_waits_until_the_file_exists() {
+    let dir = tempfile::tempdir().unwrap();
+    let (rec, task) = Recorder::start(config(dir.path()), T0);
+    rec.opened().await.unwrap();
+    assert!(rec.stats().opened);
+    assert!(rec.current_file().exists());
+    rec.finish().await.unwrap();
+    task.await.unwrap();
 }
 
 #[tokio::test(flavor = "current_thread")]

@@ -139,6 +139,14 @@ impl Recording {
             },
             started,
         );
+        // Running only once the file exists: a name the file system refuses (too long, a
+        // NUL) is this call's error, not an active recording without a file.
+        if let Err(e) = handle.opened().await {
+            // The actor drains and ends by itself once the handle is gone.
+            drop(handle);
+            let _ = task.await;
+            return Err(RecordingError::Record(e));
+        }
         let mut slot = self.lock();
         if let Some(r) = slot.as_ref() {
             // Another start won the race; this one's file is abandoned empty.

@@ -194,6 +194,8 @@ pub struct RecorderStats {
     pub dropped: u64,
     /// When the last flush completed (tokio's clock).
     pub last_flush: Option<Instant>,
+    /// The file has been created and has its header ([`RecorderHandle::opened`]).
+    pub opened: bool,
     /// The file has its summary and footer.
     pub finished: bool,
     /// The first error, if any; after it nothing more is written.
@@ -240,6 +242,7 @@ struct WriterStatus {
     messages_flushed: u64,
     bytes_written: u64,
     last_flush: Option<Instant>,
+    opened: bool,
     finished: bool,
     error: Option<RecordError>,
 }
@@ -349,8 +352,29 @@ impl RecorderHandle {
             bytes_written: s.bytes_written,
             dropped: self.shared.dropped.load(Ordering::Relaxed),
             last_flush: s.last_flush,
+            opened: s.opened,
             finished: s.finished,
             error: s.error,
+        }
+    }
+
+    /// Waits until the actor has created the file (Ok) or failed to (the error, which also
+    /// stays in the stats). A caller that reports a recording as running waits for this
+    /// first, so that a name the file system refuses is an error, not an active recording
+    /// with no file.
+    pub async fn opened(&self) -> Result<(), RecordError> {
+        let mut rx = self.shared.status.clone();
+        let st = rx
+            .wait_for(|st| st.opened || st.error.is_some())
+            .await
+            .map(|st| st.clone());
+        match st {
+            Ok(st) => match st.error {
+                Some(e) if !st.opened => Err(e),
+                _ => Ok(()),
+            },
+            // The actor is gone without saying: it stopped.
+            Err(_) => Err(RecordError::Stopped),
         }
     }
 
@@ -417,7 +441,14 @@ impl Actor {
     async fn run(mut self, open: impl FnOnce() -> Result<Sink, RecordError> + Send + 'static) {
         let created = tokio::task::spawn_blocking(open).await;
         let mut sink = match created {
-            Ok(Ok(s)) => Some(Box::new(s)),
+            Ok(Ok(s)) => {
+                let bytes = s.bytes();
+                self.status.send_modify(|st| {
+                    st.opened = true;
+                    st.bytes_written = bytes;
+                });
+                Some(Box::new(s))
+            }
             Ok(Err(e)) => {
                 self.fail(e);
                 None
@@ -609,6 +640,7 @@ impl Actor {
                 bytes_written: st.bytes_written,
                 dropped: self.shared.dropped.load(Ordering::Relaxed),
                 last_flush: st.last_flush,
+                opened: st.opened,
                 finished: st.finished,
                 error: None,
             }),

@@ -82,16 +82,17 @@ fn localization_to_pb(agent: u8, p: &LocalizationParams) -> pb::LocalizationPara
 
 /// The parameters of a request, validated: (agent, parameters with their slot).
 fn localization_from_pb(p: &pb::LocalizationParams) -> Result<(u8, LocalizationParams), Status> {
-    if !(p.step_h.is_finite() && p.step_h > 0.0) {
+    // The firmware takes them as f32.
+    if super::convert::finite(p.step_h, "localization.step_h")? <= 0.0 {
         return Err(Status::invalid_argument(format!(
-            "localization.step_h must be finite and above 0, got {}",
+            "localization.step_h must be above 0, got {}",
             p.step_h
         )));
     }
     for (v, f) in [(p.k1, "k1"), (p.k2, "k2"), (p.k3, "k3")] {
-        if !(v.is_finite() && v >= 0.0) {
+        if super::convert::finite(v, &format!("localization.{f}"))? < 0.0 {
             return Err(Status::invalid_argument(format!(
-                "localization.{f} must be finite and at least 0, got {v}"
+                "localization.{f} must be at least 0, got {v}"
             )));
         }
     }

@@ -94,11 +94,7 @@ fn pid_gains(gains: &[pb::PidGains]) -> Result<Vec<(PidIndex, PidGains)>, Status
             (g.kd, "kd"),
             (g.i_limit, "i_limit"),
         ] {
-            if !v.is_finite() || (v.abs() > f64::from(f32::MAX)) {
-                return Err(Status::invalid_argument(format!(
-                    "gains {index:?}: {f} must be finite, got {v}"
-                )));
-            }
+            super::convert::finite(v, &format!("gains {index:?}: {f}"))?;
         }
         if g.i_limit < 0.0 {
             return Err(Status::invalid_argument(format!(
@@ -130,11 +126,7 @@ fn sgsf_matrix(m: Option<&pb::SgsfMatrix>) -> Result<SgsfMatrix, Status> {
     }
     let mut out: SgsfMatrix = [[0.0; SGSF_COLS as usize]; SGSF_ROWS as usize];
     for (i, v) in k.iter().enumerate() {
-        if !v.is_finite() || v.abs() > f64::from(f32::MAX) {
-            return Err(Status::invalid_argument(format!(
-                "matrix.k[{i}] must be finite (as an f32), got {v}"
-            )));
-        }
+        super::convert::finite(*v, &format!("matrix.k[{i}]"))?;
         let (row, col) = (i / usize::from(SGSF_COLS), i % usize::from(SGSF_COLS));
         if let Some(c) = out.get_mut(row).and_then(|r| r.get_mut(col)) {
             *c = *v as f32;

@@ -32,29 +32,126 @@ pub fn yaw_flip(yaw: f64) -> f64 {
     -yaw
 }
 
-/// A vector from a request, which must be present and finite.
+/// The largest yaw (or yaw offset) accepted, in magnitude: two turns. Any heading is within
+/// one turn of zero either way; beyond two, the number is a units mistake (degrees for
+/// radians) or garbage, and wrapping it would fly an arbitrary heading.
+pub const MAX_YAW_RAD: f64 = 2.0 * std::f64::consts::TAU;
+/// The largest acceleration component accepted in a full-state setpoint: 5 g, well past
+/// what a Crazyflie can follow.
+pub const MAX_ACCEL_MPS2: f64 = 50.0;
+/// The largest angular rate (yaw rates, full-state body rates): the gyro's ±2000 °/s.
+pub const MAX_RATE_RPS: f64 = 35.0;
+/// Client-given names are quoted in error messages up to this many characters (a 1 MB name
+/// would make a 1 MB status trailer).
+pub const MAX_NAME_SHOWN: usize = 64;
+
+/// `name` as an error message quotes it: Debug-quoted, cut to [`MAX_NAME_SHOWN`] characters
+/// with its full length said.
+pub fn shown(name: &str) -> String {
+    let n = name.chars().count();
+    if n <= MAX_NAME_SHOWN {
+        format!("{name:?}")
+    } else {
+        let head: String = name.chars().take(MAX_NAME_SHOWN).collect();
+        format!("{head:?}… ({n} characters)")
+    }
+}
+
+/// True for a number radiod can pass on: finite, and finite once narrowed to the f32 the
+/// firmware and the setpoint packets carry.
+fn fits_f32(v: f64) -> bool {
+    v.is_finite() && v.abs() <= f64::from(f32::MAX)
+}
+
 pub fn finite_vector(v: Option<&pb::Vector3>, field: &str) -> Result<[f64; 3], Status> {
     let v = v.ok_or_else(|| Status::invalid_argument(format!("{field} is required")))?;
     let a = [v.x, v.y, v.z];
-    if a.iter().all(|c| c.is_finite()) {
+    if a.iter().all(|c| fits_f32(*c)) {
         Ok(a)
     } else {
         Err(Status::invalid_argument(format!(
-            "{field} must be finite, got ({}, {}, {})",
+            "{field} must be finite (as an f32), got ({}, {}, {})",
             v.x, v.y, v.z
         )))
     }
 }
 
-/// A scalar from a request, which must be finite.
 pub fn finite(v: f64, field: &str) -> Result<f64, Status> {
-    if v.is_finite() {
+    if fits_f32(v) {
         Ok(v)
     } else {
         Err(Status::invalid_argument(format!(
-            "{field} must be finite, got {v}"
+            "{field} must be finite (as an f32), got {v}"
         )))
     }
+}
+
+/// A finite `v` of magnitude at most `max` (`unit` for the message).
+pub fn within(v: f64, field: &str, max: f64, unit: &str) -> Result<f64, Status> {
+    let v = finite(v, field)?;
+    if v.abs() <= max {
+        Ok(v)
+    } else {
+        Err(Status::invalid_argument(format!(
+            "{field} {v} {unit} is outside -{max}..{max} {unit}"
+        )))
+    }
+}
+
+/// A required vector whose every component is finite and of magnitude at most `max`.
+pub fn within_vector(
+    v: Option<&pb::Vector3>,
+    field: &str,
+    max: f64,
+    unit: &str,
+) -> Result<[f64; 3], Status> {
+    let a = finite_vector(v, field)?;
+    if a.iter().all(|c| c.abs() <= max) {
+        Ok(a)
+    } else {
+        Err(Status::invalid_argument(format!(
+            "{field} ({}, {}, {}) {unit}: each component must be within -{max}..{max} {unit}",
+            a[0], a[1], a[2]
+        )))
+    }
+}
+
+/// A heading or heading offset: finite and within ±[`MAX_YAW_RAD`].
+pub fn yaw(v: f64, field: &str) -> Result<f64, Status> {
+    within(v, field, MAX_YAW_RAD, "rad")
+}
+
+/// An angular rate: finite and within ±[`MAX_RATE_RPS`].
+pub fn rate(v: f64, field: &str) -> Result<f64, Status> {
+    within(v, field, MAX_RATE_RPS, "rad/s")
+}
+
+/// A `google.protobuf.Duration` as the proto defines it: nanos within ±999 999 999 and of
+/// the seconds' sign, and not negative. A nanos field of 2e9 is not "2 s more": it is a
+/// malformed message, INVALID_ARGUMENT.
+pub fn duration(d: &prost_types::Duration, field: &str) -> Result<std::time::Duration, Status> {
+    if !(-999_999_999..=999_999_999).contains(&d.nanos) {
+        return Err(Status::invalid_argument(format!(
+            "{field}: nanos {} is outside -999999999..999999999",
+            d.nanos
+        )));
+    }
+    if (d.seconds > 0 && d.nanos < 0) || (d.seconds < 0 && d.nanos > 0) {
+        return Err(Status::invalid_argument(format!(
+            "{field}: seconds {} and nanos {} have different signs",
+            d.seconds, d.nanos
+        )));
+    }
+    if d.seconds < 0 || d.nanos < 0 {
+        return Err(Status::invalid_argument(format!(
+            "{field} must not be negative"
+        )));
+    }
+    // Both non-negative and nanos below one second: exact.
+    Ok(std::time::Duration::new(
+        d.seconds.unsigned_abs(),
+        d.nanos.unsigned_abs(),
+    ))
 }
 
 pub fn state_to_pb(s: SessionState) -> pb::FlightState {
@@ -74,7 +171,7 @@ pub fn state_to_pb(s: SessionState) -> pb::FlightState {
 /// A session's error as a gRPC status (the codes the protos promise).
 pub fn session_status(e: SessionError) -> Status {
     match e {
-        SessionError::NotFound(m) => Status::not_found(format!("no Crazyflie named {m:?}")),
+        SessionError::NotFound(m) => Status::not_found(format!("no Crazyflie named {}", shown(&m))),
         SessionError::InvalidArgument(m) => Status::invalid_argument(m),
         SessionError::FailedPrecondition(m) => Status::failed_precondition(m),
         SessionError::Unavailable(m) => Status::unavailable(m),
@@ -117,7 +214,10 @@ pub fn resolve(
             let mut out = BTreeSet::new();
             for name in &n.names {
                 if !names.contains(name) {
-                    return Err(Status::not_found(format!("no Crazyflie named {name:?}")));
+                    return Err(Status::not_found(format!(
+                        "no Crazyflie named {}",
+                        shown(name)
+                    )));
                 }
                 out.insert(name.clone());
             }
@@ -129,7 +229,10 @@ pub fn resolve(
                 .filter(|n| roster.groups_of(n).iter().any(|x| x == g))
                 .collect();
             if out.is_empty() {
-                Err(Status::not_found(format!("no Crazyflie in group {g:?}")))
+                Err(Status::not_found(format!(
+                    "no Crazyflie in group {}",
+                    shown(g)
+                )))
             } else {
                 Ok(out)
             }
@@ -207,5 +310,68 @@ mod tests {
             finite_vector(Some(&bad), "goal").unwrap_err().code(),
             tonic::Code::InvalidArgument
         );
+    }
+
+    #[test]
+    fn values_finite_in_f64_but_not_in_f32_are_invalid() {
+        for v in [1e300, -1e39, f64::NAN, f64::INFINITY] {
+            let e = finite(v, "x").unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{v}");
+        }
+        assert_eq!(finite(3.0e38, "x").unwrap(), 3.0e38);
+        let big = pb::Vector3 {
+            x: 0.0,
+            y: 1e300,
+            z: 0.0,
+        };
+        assert!(finite_vector(Some(&big), "v").is_err());
+    }
+
+    #[test]
+    fn yaw_and_rates_outside_their_range_are_invalid() {
+        assert!(yaw(1e300, "yaw").is_err());
+        assert!(yaw(-13.0, "yaw").is_err());
+        assert_eq!(yaw(-12.0, "yaw").unwrap(), -12.0);
+        assert!(rate(36.0, "r").is_err());
+        let a = pb::Vector3 {
+            x: 0.0,
+            y: 0.0,
+            z: 1e300,
+        };
+        let e = within_vector(Some(&a), "acc", MAX_ACCEL_MPS2, "m/s^2").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    }
+
+    #[test]
+    fn durations_are_taken_only_in_their_normal_form() {
+        let d = |seconds, nanos| prost_types::Duration { seconds, nanos };
+        assert_eq!(
+            duration(&d(1, 500_000_000), "d").unwrap(),
+            std::time::Duration::from_millis(1500)
+        );
+        // 2e9 nanos used to be taken as 2 s more.
+        for bad in [
+            d(1, 2_000_000_000),
+            d(0, -1_000_000_000),
+            d(1, -1),
+            d(-1, 0),
+        ] {
+            let e = duration(&bad, "d").unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn long_names_are_cut_in_messages() {
+        let long = "x".repeat(1 << 20);
+        let e = resolve(&R, Some(&names(&[long.as_str()])), false).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::NotFound);
+        assert!(e.message().len() < 200, "{} bytes", e.message().len());
+        assert!(
+            e.message().contains("1048576 characters"),
+            "{}",
+            e.message()
+        );
+        assert_eq!(shown("cf1"), "\"cf1\"");
     }
 }

@@ -42,7 +42,10 @@ use radiod_api::v1::flight_server::Flight;
 use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
-use super::convert::{finite, finite_vector, resolve, session_status, world_to_ned};
+use super::convert::{
+    self, finite, finite_vector, rate, resolve, session_status, within_vector, world_to_ned, yaw,
+    MAX_ACCEL_MPS2, MAX_RATE_RPS,
+};
 use super::Api;
 use crate::config::FirmwareKind;
 use crate::fleet::{GoTo, MotionKind, SessionError, SessionHandle, SessionState, StreamSetpoint};
@@ -103,7 +106,7 @@ fn duration_in(
     range: (f64, f64),
 ) -> Result<Option<f64>, Status> {
     let Some(d) = d else { return Ok(None) };
-    let s = d.seconds as f64 + f64::from(d.nanos) * 1e-9;
+    let s = convert::duration(&d, field)?.as_secs_f64();
     if !(range.0..=range.1).contains(&s) {
         return Err(Status::invalid_argument(format!(
             "{field} {s} s is outside {}-{} s",
@@ -166,7 +169,7 @@ impl FlightService {
         match kind {
             Kind::Position(p) => {
                 let pos = finite_vector(p.position.as_ref(), "setpoint.position.position")?;
-                let yaw = finite(p.yaw, "setpoint.position.yaw")?;
+                let yaw = yaw(p.yaw, "setpoint.position.yaw")?;
                 Ok(StreamSetpoint::Position {
                     pos_m: world_to_ned(pos),
                     yaw_rad: -(wrap(yaw) as f32),
@@ -174,7 +177,7 @@ impl FlightService {
             }
             Kind::Velocity(v) => {
                 let vel = finite_vector(v.velocity.as_ref(), "setpoint.velocity.velocity")?;
-                let yaw_rate = finite(v.yaw_rate, "setpoint.velocity.yaw_rate")?;
+                let yaw_rate = rate(v.yaw_rate, "setpoint.velocity.yaw_rate")?;
                 speed(vel, "setpoint.velocity.velocity")?;
                 Ok(StreamSetpoint::Velocity {
                     vel_mps: world_to_ned(vel),
@@ -191,6 +194,7 @@ impl FlightService {
                 ] {
                     finite(v, f)?;
                 }
+                rate(hv.yaw_rate, "setpoint.hover.yaw_rate")?;
                 speed([hv.vx, hv.vy, 0.0], "setpoint.hover")?;
                 // The heading frame: x forward, y left (z up) → y right (NED).
                 Ok(StreamSetpoint::Hover {
@@ -203,11 +207,17 @@ impl FlightService {
             Kind::FullState(fs) => {
                 let pos = finite_vector(fs.position.as_ref(), "setpoint.full_state.position")?;
                 let vel = finite_vector(fs.velocity.as_ref(), "setpoint.full_state.velocity")?;
-                let acc =
-                    finite_vector(fs.acceleration.as_ref(), "setpoint.full_state.acceleration")?;
-                let rates = finite_vector(
+                let acc = within_vector(
+                    fs.acceleration.as_ref(),
+                    "setpoint.full_state.acceleration",
+                    MAX_ACCEL_MPS2,
+                    "m/s^2",
+                )?;
+                let rates = within_vector(
                     fs.angular_velocity.as_ref(),
                     "setpoint.full_state.angular_velocity",
+                    MAX_RATE_RPS,
+                    "rad/s",
                 )?;
                 let q = fs.orientation.as_ref().ok_or_else(|| {
                     Status::invalid_argument("setpoint.full_state.orientation is required")
@@ -412,7 +422,7 @@ impl Flight for FlightService {
     ) -> Result<Response<pb::GoToResponse>, Status> {
         let r = request.into_inner();
         let goal = finite_vector(r.position.as_ref(), "position")?;
-        let yaw = finite(r.yaw, "yaw")?;
+        let yaw = yaw(r.yaw, "yaw")?;
         let secs = duration_in(r.duration, "duration", (0.1, 60.0))?;
         if r.cf.is_empty() {
             return Err(Status::invalid_argument("cf: a Crazyflie name is required"));

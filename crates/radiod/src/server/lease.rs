@@ -457,8 +457,7 @@ impl Lease for LeaseService {
         let ttl = match r.ttl {
             None => DEFAULT_TTL,
             Some(d) => {
-                let d = Duration::try_from(d)
-                    .map_err(|_| Status::invalid_argument("ttl must be positive"))?;
+                let d = super::convert::duration(&d, "ttl")?;
                 if d < TTL_RANGE.0 || d > TTL_RANGE.1 {
                     return Err(Status::invalid_argument(format!(
                         "ttl {d:?} is outside 1-60 s"

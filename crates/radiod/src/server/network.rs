@@ -89,8 +89,7 @@ fn delay(d: Option<&prost_types::Duration>, field: &str) -> Result<Duration, Sta
     let Some(d) = d else {
         return Ok(Duration::ZERO);
     };
-    let d = Duration::try_from(*d)
-        .map_err(|_| Status::invalid_argument(format!("{field} must not be negative")))?;
+    let d = super::convert::duration(d, field)?;
     if d > MAX_DELAY {
         return Err(Status::invalid_argument(format!(
             "{field} {d:?} is over the 10 s limit"

@@ -13,10 +13,12 @@ use radiod_api::v1 as pb;
 use radiod_api::v1::recording_server;
 use tonic::{Request, Response, Status};
 
+use super::convert::shown;
 use super::fleet::{duration, timestamp};
 use super::Api;
 use crate::daemon::{RecordingError, RecordingInfo};
 use crate::record::event::WallTime;
+use crate::record::RecordError;
 
 /// The longest mark label, bytes.
 pub const MARK_LABEL_MAX: usize = 256;
@@ -92,6 +94,15 @@ fn recording_status(e: RecordingError) -> Status {
         RecordingError::AlreadyRunning(_) | RecordingError::NotRunning => {
             Status::failed_precondition(e.to_string())
         }
+        RecordingError::Record(RecordError::Create {
+            kind: std::io::ErrorKind::AlreadyExists,
+            ..
+        }) => Status::already_exists(e.to_string()),
+        // The file system refused the file (permissions, a full disk, a name it will not
+        // take): nothing is running, and the message says why.
+        RecordingError::Record(RecordError::Create { .. }) => {
+            Status::failed_precondition(e.to_string())
+        }
         RecordingError::Directory { .. } | RecordingError::Record(_) => {
             Status::internal(e.to_string())
         }
@@ -115,10 +126,25 @@ pub fn check_metadata(m: &HashMap<String, String>) -> Result<(), Status> {
     Ok(())
 }
 
-/// A StartRecording path: relative, no `..`, ending in `.mcap`. Returns the directory under
+/// The longest StartRecording path, bytes.
+pub const PATH_MAX_BYTES: usize = 1024;
+/// The longest directory or file name in it, bytes (what Linux file systems take).
+pub const NAME_MAX_BYTES: usize = 255;
+
+/// A StartRecording path: relative, no `..`, no control characters or backslashes, at most
+/// [`PATH_MAX_BYTES`] with each part at most [`NAME_MAX_BYTES`], ending in `.mcap`. Returns the directory under
 /// the recording directory and the file name.
 pub fn check_path(path: &str) -> Result<(PathBuf, String), Status> {
-    let bad = |why: &str| Status::invalid_argument(format!("path {path:?}: {why}"));
+    let bad = |why: &str| Status::invalid_argument(format!("path {}: {why}", shown(path)));
+    if path.len() > PATH_MAX_BYTES {
+        return Err(bad(&format!("at most {PATH_MAX_BYTES} bytes")));
+    }
+    if path.chars().any(char::is_control) {
+        return Err(bad("must not contain a NUL or other control character"));
+    }
+    if path.contains('\\') {
+        return Err(bad("separate directories with \"/\", not \"\\\""));
+    }
     let p = Path::new(path);
     if p.is_absolute() || path.starts_with('/') || path.starts_with('\\') {
         return Err(bad("must be relative to radiod's recording directory"));
@@ -133,6 +159,13 @@ pub fn check_path(path: &str) -> Result<(PathBuf, String), Status> {
                 return Err(bad("must be relative to radiod's recording directory"))
             }
         }
+    }
+    if let Some(long) = parts.iter().find(|c| c.len() > NAME_MAX_BYTES) {
+        return Err(bad(&format!(
+            "each directory or file name at most {NAME_MAX_BYTES} bytes, {} has {}",
+            shown(long),
+            long.len()
+        )));
     }
     let Some(name) = parts.pop() else {
         return Err(bad("names no file"));
@@ -168,7 +201,7 @@ impl recording_server::Recording for RecordingService {
             if file.exists() {
                 return Err(Status::already_exists(format!(
                     "{} exists: recordings are never overwritten",
-                    r.path
+                    shown(&r.path)
                 )));
             }
             rec.start_named(Some(&dir), Some(&name), metadata).await
@@ -262,6 +295,9 @@ mod tests {
             "x.txt",
             ".mcap",
             "dir/",
+            "nul\0.mcap",
+            "tab\t.mcap",
+            "a\\b.mcap",
         ] {
             assert_eq!(
                 check_path(bad).unwrap_err().code(),
@@ -269,5 +305,19 @@ mod tests {
                 "{bad}"
             );
         }
+    }
+
+    #[test]
+    fn long_paths_and_names_are_invalid_and_quoted_short() {
+        let long_name = format!("{}.mcap", "n".repeat(300));
+        let e = check_path(&long_name).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("at most 255 bytes"), "{}", e.message());
+        let long_path = format!("{}x.mcap", "d/".repeat(600));
+        let e = check_path(&long_path).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().len() < 300, "{}", e.message());
+        // 255 bytes is still a name.
+        assert!(check_path(&format!("{}.mcap", "n".repeat(250))).is_ok());
     }
 }

@@ -310,7 +310,9 @@ class GoToRequest(_message.Message):
     lease_id: _builtins.str
     """A lease covering it."""
     yaw: _builtins.float
-    """Goal heading, radians about z; with `relative`, an offset from the current heading."""
+    """Goal heading, radians about z, within -4pi..4pi (else INVALID_ARGUMENT); with `relative`,
+    an offset from the current heading.
+    """
     relative: _builtins.bool
     """Interpret `position` and `yaw` as offsets from where the vehicle is."""
     @_builtins.property

@@ -107,9 +107,9 @@ class FlightStub:
     """
     EmergencyStop: _grpc.UnaryUnaryMultiCallable[_flight_pb2.EmergencyStopRequest, _flight_pb2.EmergencyStopResponse]
     """Stop the motors of one Crazyflie, a group, or all, now. The vehicles fall. Never needs a
-    lease (but needs the token, like every call, when tokens are configured), is never refused
-    for the vehicles' state, and is idempotent: stopping a
-    stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
+    lease, but needs the token like every call when radiod has one (an unauthenticated stop
+    would let anyone on the network ground the fleet). Never refused for the vehicles' state,
+    and idempotent: stopping a stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
     until acknowledged and puts the session in FLIGHT_STATE_EMERGENCY; the way out is
     Fleet.ReconnectCf. For a Crazyflie whose link is lost, the call still returns OK and the
     stop is sent the moment the link comes back; `unreachable` lists those.
@@ -182,9 +182,9 @@ class FlightAsyncStub(FlightStub):
     """
     EmergencyStop: _aio.UnaryUnaryMultiCallable[_flight_pb2.EmergencyStopRequest, _flight_pb2.EmergencyStopResponse]  # type: ignore[assignment]
     """Stop the motors of one Crazyflie, a group, or all, now. The vehicles fall. Never needs a
-    lease (but needs the token, like every call, when tokens are configured), is never refused
-    for the vehicles' state, and is idempotent: stopping a
-    stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
+    lease, but needs the token like every call when radiod has one (an unauthenticated stop
+    would let anyone on the network ground the fleet). Never refused for the vehicles' state,
+    and idempotent: stopping a stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
     until acknowledged and puts the session in FLIGHT_STATE_EMERGENCY; the way out is
     Fleet.ReconnectCf. For a Crazyflie whose link is lost, the call still returns OK and the
     stop is sent the moment the link comes back; `unreachable` lists those.
@@ -296,9 +296,9 @@ class FlightServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_flight_pb2.EmergencyStopResponse, _abc.Awaitable[_flight_pb2.EmergencyStopResponse]]:
         """Stop the motors of one Crazyflie, a group, or all, now. The vehicles fall. Never needs a
-        lease (but needs the token, like every call, when tokens are configured), is never refused
-        for the vehicles' state, and is idempotent: stopping a
-        stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
+        lease, but needs the token like every call when radiod has one (an unauthenticated stop
+        would let anyone on the network ground the fleet). Never refused for the vehicles' state,
+        and idempotent: stopping a stopped Crazyflie is OK. radiod sends the supervisor's emergency-stop command repeatedly
         until acknowledged and puts the session in FLIGHT_STATE_EMERGENCY; the way out is
         Fleet.ReconnectCf. For a Crazyflie whose link is lost, the call still returns OK and the
         stop is sent the moment the link comes back; `unreachable` lists those.

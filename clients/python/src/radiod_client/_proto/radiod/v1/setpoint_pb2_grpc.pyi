@@ -17,9 +17,11 @@ frame and to the packet the active controller path needs:
   z; a full-state setpoint is flown as its position and the yaw of its orientation, and its
   velocity, acceleration and angular velocity are not used.
 
-Validation, for every setpoint: each number finite (else INVALID_ARGUMENT); positions inside
-the geofence (Flight.GetGeofence; else INVALID_ARGUMENT); speeds at most the geofence's
-`max_speed`; yaw is wrapped into (-pi, pi] by radiod, so any finite value is accepted.
+Validation, for every setpoint: each number finite, also as a 32-bit float (else
+INVALID_ARGUMENT); positions inside the geofence (Flight.GetGeofence; else INVALID_ARGUMENT);
+speeds at most the geofence's `max_speed`; yaw within -4pi..4pi (two turns), which radiod
+wraps into (-pi, pi]; yaw rates and body rates within -35..35 rad/s (the gyro's range);
+full-state accelerations within -50..50 m/s^2 per axis. Outside these: INVALID_ARGUMENT.
 """
 
 from collections import abc as _abc
