@@ -41,7 +41,23 @@ fn every_example_loads_and_validates() {
 #[test]
 fn sim_example_is_sim_4() {
     let c = Config::load(examples_dir().join("sim.toml")).unwrap();
-    assert_eq!(c, Config::sim(4));
+    // `radiod --sim 4`'s config: Config::sim(4), its takeoff trimmed to the default simulated
+    // vehicle's hover (sim_fleet::tests checks the trim of every simulated example).
+    let mut want = Config::sim(4);
+    #[cfg(feature = "sim")]
+    crate::sim_fleet::trim_takeoff(
+        &mut want,
+        crate::sim_fleet::hover_trim(&sim::params::THESIS_240MAH, &sim::BatteryConfig::default()),
+    );
+    #[cfg(not(feature = "sim"))]
+    if let Some(last) = want
+        .takeoff
+        .get_mut(DEFAULT_TAKEOFF)
+        .and_then(|r| r.steps.last_mut())
+    {
+        last.base_thrust = c.takeoff[DEFAULT_TAKEOFF].steps.last().unwrap().base_thrust;
+    }
+    assert_eq!(c, want);
 }
 
 #[test]

@@ -497,3 +497,26 @@ fn the_takeoff_trim_sets_only_final_steps_and_follows_the_vehicle() {
         "no final step, untouched"
     );
 }
+
+/// The shipped configs that fly simulated vehicles (`sim.toml` with `kind = "sim"` radios,
+/// `cfsim.toml` against cfsim, both the default `thesis-240mah` at a full battery) end their
+/// takeoffs at that vehicle's hover thrust, as `radiod --sim` trims its own: table 4.1's
+/// 50000 made a 0.5 m takeoff hover at 0.87 m. (`lab.toml` flies real vehicles, whose trim
+/// only a first flight's log gives.)
+#[test]
+fn the_shipped_simulated_configs_are_trimmed() {
+    let want = hover_trim(&THESIS_240MAH, &sim::BatteryConfig::default());
+    let examples = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples");
+    for file in ["sim.toml", "cfsim.toml"] {
+        let c = Config::load(examples.join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert!(!c.takeoff.is_empty(), "{file}: no takeoff routine");
+        for (name, routine) in &c.takeoff {
+            let last = routine.steps.last().expect("a step");
+            assert!(last.until.is_none(), "{file}: {name} ends with a condition");
+            assert_eq!(
+                last.base_thrust, want,
+                "{file}: [takeoff.{name}]'s final base_thrust is not the hover trim"
+            );
+        }
+    }
+}
