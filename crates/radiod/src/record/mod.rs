@@ -34,8 +34,10 @@
 //!   for room, since it must not be lost.
 //! - **Crash loss is bounded by the flush interval.** The actor ends the current chunk and
 //!   pushes it to the OS at least every [`RecorderConfig::flush_interval`] while there is
-//!   unflushed data (and whenever a chunk reaches [`RecorderConfig::chunk_size`]). A killed
-//!   process leaves a file readable up to its last complete chunk.
+//!   unflushed data (and whenever a chunk reaches [`RecorderConfig::chunk_size`]). Chunks are
+//!   built in memory and written whole, each write followed by a provisional end (DataEnd, a
+//!   footer without a summary, the magic) that the next write overwrites, so a process killed
+//!   at any moment leaves a complete MCAP, without a summary, holding every flushed message.
 //! - **File IO never blocks the runtime.** Encoding and writing run on tokio's blocking pool,
 //!   one batch of queued events at a time.
 //! - **A recorder records.** Values are written as given (a NaN stays a NaN). An IO error
@@ -155,6 +157,13 @@ impl RecordError {
         }
     }
 
+    fn io(e: io::Error) -> Self {
+        RecordError::Write {
+            kind: Some(e.kind()),
+            message: e.to_string(),
+        }
+    }
+
     fn write(e: mcap::McapError) -> Self {
         match &e {
             // The mcap error's text is generic; the OS error's says what happened.
@@ -185,6 +194,8 @@ pub struct RecorderStats {
     pub dropped: u64,
     /// When the last flush completed (tokio's clock).
     pub last_flush: Option<Instant>,
+    /// The file has been created and has its header ([`RecorderHandle::opened`]).
+    pub opened: bool,
     /// The file has its summary and footer.
     pub finished: bool,
     /// The first error, if any; after it nothing more is written.
@@ -231,6 +242,7 @@ struct WriterStatus {
     messages_flushed: u64,
     bytes_written: u64,
     last_flush: Option<Instant>,
+    opened: bool,
     finished: bool,
     error: Option<RecordError>,
 }
@@ -340,8 +352,29 @@ impl RecorderHandle {
             bytes_written: s.bytes_written,
             dropped: self.shared.dropped.load(Ordering::Relaxed),
             last_flush: s.last_flush,
+            opened: s.opened,
             finished: s.finished,
             error: s.error,
+        }
+    }
+
+    /// Waits until the actor has created the file (Ok) or failed to (the error, which also
+    /// stays in the stats). A caller that reports a recording as running waits for this
+    /// first, so that a name the file system refuses is an error, not an active recording
+    /// with no file.
+    pub async fn opened(&self) -> Result<(), RecordError> {
+        let mut rx = self.shared.status.clone();
+        let st = rx
+            .wait_for(|st| st.opened || st.error.is_some())
+            .await
+            .map(|st| st.clone());
+        match st {
+            Ok(st) => match st.error {
+                Some(e) if !st.opened => Err(e),
+                _ => Ok(()),
+            },
+            // The actor is gone without saying: it stopped.
+            Err(_) => Err(RecordError::Stopped),
         }
     }
 
@@ -408,7 +441,14 @@ impl Actor {
     async fn run(mut self, open: impl FnOnce() -> Result<Sink, RecordError> + Send + 'static) {
         let created = tokio::task::spawn_blocking(open).await;
         let mut sink = match created {
-            Ok(Ok(s)) => Some(Box::new(s)),
+            Ok(Ok(s)) => {
+                let bytes = s.bytes();
+                self.status.send_modify(|st| {
+                    st.opened = true;
+                    st.bytes_written = bytes;
+                });
+                Some(Box::new(s))
+            }
             Ok(Err(e)) => {
                 self.fail(e);
                 None
@@ -600,6 +640,7 @@ impl Actor {
                 bytes_written: st.bytes_written,
                 dropped: self.shared.dropped.load(Ordering::Relaxed),
                 last_flush: st.last_flush,
+                opened: st.opened,
                 finished: st.finished,
                 error: None,
             }),

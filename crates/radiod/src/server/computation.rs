@@ -82,16 +82,17 @@ fn localization_to_pb(agent: u8, p: &LocalizationParams) -> pb::LocalizationPara
 
 /// The parameters of a request, validated: (agent, parameters with their slot).
 fn localization_from_pb(p: &pb::LocalizationParams) -> Result<(u8, LocalizationParams), Status> {
-    if !(p.step_h.is_finite() && p.step_h > 0.0) {
+    // The firmware takes them as f32.
+    if super::convert::finite(p.step_h, "localization.step_h")? <= 0.0 {
         return Err(Status::invalid_argument(format!(
-            "localization.step_h must be finite and above 0, got {}",
+            "localization.step_h must be above 0, got {}",
             p.step_h
         )));
     }
     for (v, f) in [(p.k1, "k1"), (p.k2, "k2"), (p.k3, "k3")] {
-        if !(v.is_finite() && v >= 0.0) {
+        if super::convert::finite(v, &format!("localization.{f}"))? < 0.0 {
             return Err(Status::invalid_argument(format!(
-                "localization.{f} must be finite and at least 0, got {v}"
+                "localization.{f} must be at least 0, got {v}"
             )));
         }
     }
@@ -291,6 +292,8 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::StreamComputationRequest>,
     ) -> Result<Response<Self::StreamComputationStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let r = request.into_inner();
         let follow = !matches!(
             r.target.as_ref().and_then(|t| t.selector.as_ref()),
@@ -299,7 +302,7 @@ impl Computation for ComputationService {
         let names = resolve(&self.api, r.target.as_ref(), true)?;
         let (tx, rx) = stream::channel(STREAM_CAPACITY, stamp);
         tokio::spawn(stream_task(self.api.clone(), r.target, follow, names, tx));
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 }
 

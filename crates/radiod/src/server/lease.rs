@@ -457,8 +457,7 @@ impl Lease for LeaseService {
         let ttl = match r.ttl {
             None => DEFAULT_TTL,
             Some(d) => {
-                let d = Duration::try_from(d)
-                    .map_err(|_| Status::invalid_argument("ttl must be positive"))?;
+                let d = super::convert::duration(&d, "ttl")?;
                 if d < TTL_RANGE.0 || d > TTL_RANGE.1 {
                     return Err(Status::invalid_argument(format!(
                         "ttl {d:?} is outside 1-60 s"
@@ -501,6 +500,8 @@ impl Lease for LeaseService {
         &self,
         request: Request<Streaming<pb::KeepAliveRequest>>,
     ) -> Result<Response<Self::KeepAliveStream>, Status> {
+        // Counted first: a full server starts nothing (docs/api.md, "Limits").
+        let permit = self.api.streams.acquire(request.remote_addr())?;
         let mut input = request.into_inner();
         let first = input
             .next()
@@ -584,7 +585,7 @@ impl Lease for LeaseService {
                 }
             }
         });
-        Ok(Response::new(rx))
+        Ok(Response::new(rx.holding(permit)))
     }
 
     async fn release_lease(
