@@ -95,6 +95,9 @@ pub struct Battery {
     soc: f64,
     load_current_a: f64,
     charge_used_mah: f64,
+    /// An injected fault's extra drop (V, ≥ 0): a damaged cell or a bad connector, as
+    /// `sim::fault`'s battery sag applies it. 0 without a fault.
+    fault_drop_v: f64,
 }
 
 impl Battery {
@@ -120,20 +123,36 @@ impl Battery {
             soc,
             load_current_a: 0.0,
             charge_used_mah: 0.0,
+            fault_drop_v: 0.0,
         }
+    }
+
+    /// Sets the injected fault's extra voltage drop (V) on the terminal voltage, for a bench
+    /// supply too; non-finite or negative values are 0. The charge is not affected: the sag
+    /// is gone when the fault ends.
+    pub fn set_fault_drop_v(&mut self, drop_v: f64) {
+        self.fault_drop_v = if drop_v.is_finite() {
+            drop_v.max(0.0)
+        } else {
+            0.0
+        };
+    }
+
+    /// The injected fault's extra drop now (V).
+    pub fn fault_drop_v(&self) -> f64 {
+        self.fault_drop_v
     }
 
     /// Terminal voltage under the last load (V), never negative.
     pub fn terminal_voltage_v(&self) -> f64 {
-        match self.source {
+        let v = match self.source {
             PowerSource::Bench { voltage_v } => voltage_v,
             PowerSource::Lipo(LipoParams {
                 internal_resistance_ohm,
                 ..
-            }) => (open_circuit_voltage_v(self.soc)
-                - self.load_current_a * internal_resistance_ohm)
-                .max(0.0),
-        }
+            }) => open_circuit_voltage_v(self.soc) - self.load_current_a * internal_resistance_ohm,
+        };
+        (v - self.fault_drop_v).max(0.0)
     }
 
     /// Open-circuit voltage (V): what a voltmeter shows with the motors off.
@@ -237,6 +256,19 @@ mod tests {
         // 2.4 A for 1 s × 60 = 40 mAh of 240.
         assert!((b.charge_used_mah() - 40.0).abs() < 1e-9);
         assert!((b.state_of_charge() - (1.0 - 40.0 / 240.0)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_fault_drop_lowers_the_terminal_voltage_until_it_is_cleared() {
+        let mut b = Battery::new(THESIS_240MAH.power, &BatteryConfig::default());
+        let rest = b.terminal_voltage_v();
+        b.set_fault_drop_v(1.2);
+        assert!((b.terminal_voltage_v() - (rest - 1.2)).abs() < 1e-12);
+        assert_eq!(b.open_circuit_voltage_v(), rest, "the charge is untouched");
+        b.set_fault_drop_v(10.0);
+        assert_eq!(b.terminal_voltage_v(), 0.0, "never negative");
+        b.set_fault_drop_v(f64::NAN);
+        assert_eq!(b.terminal_voltage_v(), rest);
     }
 
     #[test]

@@ -23,6 +23,10 @@
 //!   C core: [`crazyflie::Crazyflie`] (one vehicle's packet interface, half duplex like the
 //!   radio) and [`crazyflie::Fleet`] (a world whose vehicles each carry one). The `cfsim` binary
 //!   serves a fleet to cflib over UDP; it is the crate's only code with a clock or sockets.
+//! - [`fault`]: faults to inject (mocap cuts and garbage, radio loss, USB faults, reboots,
+//!   battery sags), scheduled in simulated time: [`fault::FaultPlan`] (files, the short form,
+//!   seeded random plans) and [`fault::FaultInjector`], which the code owning each simulated
+//!   part asks at the time it is at.
 //! - [`mocap_stream`]: the world's mocap output as a NatNet/VRPN server streams it (bodies
 //!   `cf1`..`cfN`, z up), which `cfsim --natnet/--vrpn` sends.
 //!
@@ -76,6 +80,7 @@
 
 pub mod battery;
 pub mod crazyflie;
+pub mod fault;
 pub mod firmware;
 pub mod ground;
 mod hash;

@@ -302,6 +302,10 @@ impl Vehicle {
         for v in self.battery.state_words() {
             h.f64(v);
         }
+        // Only while a fault sags the battery, so that every run without one keeps its hash.
+        if self.battery.fault_drop_v() != 0.0 {
+            h.f64(self.battery.fault_drop_v());
+        }
         h.u64(u64::from(self.contact == Contact::Grounded));
         h.vec3(self.specific_force_body);
         self.imu.hash_into(h);

@@ -542,6 +542,17 @@ impl World {
         Ok(())
     }
 
+    /// Sets vehicle `index`'s injected battery sag (V): the terminal voltage drops by that much
+    /// (never below 0) until it is set back to 0. See `sim::fault`.
+    pub fn set_battery_fault_drop_v(
+        &mut self,
+        index: usize,
+        drop_v: f64,
+    ) -> Result<(), WorldError> {
+        self.vehicle_mut(index)?.battery.set_fault_drop_v(drop_v);
+        Ok(())
+    }
+
     /// The equal command that would hover vehicle `index` at its present battery voltage.
     pub fn hover_command(&self, index: usize) -> Result<Option<u16>, WorldError> {
         let v = self.vehicle(index)?;

@@ -251,6 +251,23 @@ fn quat_yaw(q: [f32; 4]) -> f64 {
 
 impl Crazyflie {
     pub fn new(cfg: CrazyflieConfig, core: Box<dyn OnboardCore>) -> Self {
+        Self::boot(SimTime::ZERO, cfg, core)
+    }
+
+    /// A power cycle at `now` (a fault the simulator injects, or a brown-out): the vehicle
+    /// starts again as [`Crazyflie::new`] built it. Everything the firmware holds in RAM is
+    /// gone: log blocks, Safelink's sequence bits (the host's next packets look new), params
+    /// back to their defaults, watchdogs, the emergency-stop latch, the arming state, the
+    /// counters, the TX queue; the core reboots too ([`OnboardCore::reboot`]). The motors are
+    /// off until a new setpoint arrives.
+    pub fn reboot(&mut self, now: SimTime) {
+        let cfg = self.cfg.clone();
+        let mut core = core::mem::replace(&mut self.core, Box::new(NullCore::default()));
+        core.reboot();
+        *self = Self::boot(now, cfg, core);
+    }
+
+    fn boot(now: SimTime, cfg: CrazyflieConfig, core: Box<dyn OnboardCore>) -> Self {
         let mut params = ParamService::new();
         params.set_internal("rfw.hoverThrust", f64::from(cfg.hover_thrust));
         params.set_internal("comp.agent", f64::from(cfg.agent));
@@ -280,7 +297,7 @@ impl Crazyflie {
             hl_finished: true,
         };
         // The thrust controller on, as the HLC flights need (the core's default too).
-        cf.send_core(SimTime::ZERO, 10, 2, &[1], false);
+        cf.send_core(now, 10, 2, &[1], false);
         let banner = format!("SYS: Crazyflie sim {} (thesis core)\n", cf.cfg.name);
         cf.console(&banner);
         cf

@@ -102,6 +102,8 @@ pub trait OnboardCore: Send {
     /// This agent's measured range to the localization target (m).
     fn set_range(&mut self, now: SimTime, range_m: f32);
     fn log(&self) -> CoreLog;
+    /// A power cycle: the core forgets everything and starts as it was built.
+    fn reboot(&mut self);
 }
 
 /// A core that never spins the motors and answers nothing: for service tests that do not fly.
@@ -141,6 +143,10 @@ impl OnboardCore for NullCore {
     fn log(&self) -> CoreLog {
         CoreLog::default()
     }
+
+    fn reboot(&mut self) {
+        self.received.clear();
+    }
 }
 
 /// The thesis's C core (firmware-in-the-loop) is the core the sim flies.
@@ -167,6 +173,12 @@ impl OnboardCore for crate::firmware::Firmware {
 
     fn set_range(&mut self, now: SimTime, range_m: f32) {
         crate::firmware::Firmware::set_range(self, now, range_m);
+    }
+
+    fn reboot(&mut self) {
+        // The configuration was accepted when the core was built; a refusal now would keep
+        // the old state, which the core's own log then still shows.
+        let _ = crate::firmware::Firmware::reboot(self);
     }
 
     fn log(&self) -> CoreLog {

@@ -827,6 +827,12 @@ impl OnboardCore for Recorder {
     fn log(&self) -> CoreLog {
         CoreLog::default()
     }
+    fn reboot(&mut self) {
+        self.0
+            .lock()
+            .unwrap()
+            .push((0xFF, 0xFF, b"reboot".to_vec()));
+    }
 }
 
 impl Recorder {
@@ -1011,6 +1017,9 @@ impl OnboardCore for TrackingCore {
     fn log(&self) -> CoreLog {
         self.0
     }
+    fn reboot(&mut self) {
+        self.0 = CoreLog::default();
+    }
 }
 
 #[test]
@@ -1104,4 +1113,56 @@ fn the_firmware_apps_toc_entries_are_in_the_emulated_toc() {
         logs >= 30 && params >= 4,
         "parsed {logs} log and {params} param entries"
     );
+}
+
+#[test]
+fn a_reboot_clears_log_blocks_safelink_the_estop_latch_and_the_core() {
+    use crtp::thesis::ThesisCommander;
+    let rec = Recorder::default();
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(rec.clone()));
+    while c.poll_downlink().is_some() {}
+    let t = SimTime::from_millis(10);
+    let x = logging::var_id("stateEstimate.x").unwrap();
+    let r = one(&mut c, t, create(1, &[(x, LogType::F32)]));
+    assert_eq!(control_result(&r), Errno::Ok);
+    assert_eq!(c.log_service().block_count(), 1);
+    c.handle_uplink(
+        t,
+        &up(Message::Supervisor(
+            crtp::supervisor::Supervisor::EmergencyStop {},
+        )),
+    );
+    assert!(c.is_emergency_stopped());
+    // Safelink on; one packet with up = 0 delivered, its repeat not.
+    let _ = c.exchange(t, &[0xFF, 0x05, 0x01]);
+    let mut req = up(Message::Platform(Platform::ProtocolVersionQuery {})).to_vec();
+    req[0] &= 0xF3;
+    let _ = c.exchange(t, &req);
+    let _ = c.exchange(t, &req);
+    assert_eq!(c.counters().rx_duplicates, 1);
+
+    c.reboot(SimTime::from_millis(20));
+    assert_eq!(c.log_service().block_count(), 0);
+    assert!(!c.is_emergency_stopped());
+    assert!(!c.motors_enabled());
+    assert_eq!(c.counters().rx_duplicates, 0);
+    assert!(rec.0.lock().unwrap().iter().any(|r| r.2 == b"reboot"));
+    // The boot banner again, then Safelink is off: the same bytes are a new packet each time.
+    while c.poll_downlink().is_some() {}
+    let _ = c.exchange(SimTime::from_millis(30), &req);
+    let _ = c.exchange(SimTime::from_millis(30), &req);
+    assert_eq!(c.counters().rx_duplicates, 0);
+    assert_eq!(c.counters().rx_packets, 2);
+    // Ground setpoints are taken again (the estop latch is gone).
+    let sp = Message::ThesisCommander(ThesisCommander::Setpoint {
+        x_m: 0.0,
+        y_m: 0.0,
+        z_m: -0.5,
+        yaw_rad: 0.0,
+        base_thrust: 40000,
+        reset_controllers: false,
+        reserved_flags: 0,
+    });
+    c.handle_uplink(SimTime::from_millis(40), &up(sp));
+    assert_eq!(c.counters().setpoints_refused_estop, 0);
 }

@@ -368,6 +368,8 @@ pub struct Firmware {
     v: ffi::VehicleBuf,
     /// Hint for [`Firmware::computation_due`]: the core keeps the real schedule.
     next_computation_us: u64,
+    /// What it was started with, so that [`Firmware::reboot`] starts it again the same way.
+    config: FirmwareConfig,
 }
 
 fn micros(t: SimTime) -> u64 {
@@ -386,7 +388,20 @@ impl Firmware {
         Ok(Firmware {
             v,
             next_computation_us: 0,
+            config,
         })
+    }
+
+    /// A power cycle: the core starts again from the configuration it was built with, all its
+    /// state (controllers, watchdogs, mode, localization, computation) gone. The configuration
+    /// was accepted once, so `rfw_init` accepts it again; were it ever to refuse, the core
+    /// would keep its state and the refusal is returned.
+    pub fn reboot(&mut self) -> Result<(), FirmwareError> {
+        let v = ffi::VehicleBuf::init(&self.config.to_c())
+            .map_err(|e| FirmwareError::InvalidConfig { status: e.0 })?;
+        self.v = v;
+        self.next_computation_us = 0;
+        Ok(())
     }
 
     /// One CRTP payload for `port`/`channel` (ports 10–12 are the core's; others are
