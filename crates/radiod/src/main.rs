@@ -71,6 +71,17 @@ struct Args {
     #[arg(long, value_parser = parse_xyz, default_value = "1,-1,0")]
     uwb_target: [f64; 3],
     #[cfg(feature = "sim")]
+    /// A fault plan to inject into the simulated air (TOML `[[fault]]` tables or JSON;
+    /// docs/faults.md). Only with --sim or simulated radios.
+    #[arg(long, value_name = "FILE")]
+    fault_plan: Option<PathBuf>,
+    #[cfg(feature = "sim")]
+    /// One fault to inject, in the short form `KIND[:TARGET]@AT[+DURATION][,KEY=VALUE]...`,
+    /// e.g. `mocap-cut:cf2@5s+2s` or `radio-loss@3s+1s,direction=uplink,p=0.3`
+    /// (docs/faults.md). Repeatable; added to --fault-plan's.
+    #[arg(long = "fault", value_name = "SPEC", value_parser = parse_fault)]
+    faults: Vec<sim::fault::ScheduledFault>,
+    #[cfg(feature = "sim")]
     /// No simulated UWB ranging (the localization computation then has nothing to do).
     #[arg(long)]
     no_uwb: bool,
@@ -91,6 +102,11 @@ struct Args {
     /// Tracing filter (overrides `daemon.log_level`), e.g. `info,radiod::scheduler=debug`.
     #[arg(long, env = "RADIOD_LOG")]
     log: Option<String>,
+}
+
+#[cfg(feature = "sim")]
+fn parse_fault(s: &str) -> Result<sim::fault::ScheduledFault, String> {
+    sim::fault::ScheduledFault::parse_spec(s).map_err(|e| e.to_string())
 }
 
 #[cfg(feature = "sim")]
@@ -250,12 +266,23 @@ fn options(args: &Args) -> anyhow::Result<DaemonOptions> {
             ..sim::UwbConfig::default()
         });
     }
+    let mut faults = match &args.fault_plan {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| anyhow::anyhow!("--fault-plan {}: {e}", path.display()))?;
+            sim::fault::FaultPlan::parse(&text)
+                .map_err(|e| anyhow::anyhow!("--fault-plan {}: {e}", path.display()))?
+        }
+        None => sim::fault::FaultPlan::default(),
+    };
+    faults.faults.extend(args.faults.iter().cloned());
     Ok(DaemonOptions {
         sim: SimOptions {
             seed: args.seed,
             profile,
             dongle: args.sim_dongle,
             world,
+            faults,
             ..SimOptions::default()
         },
         record: !args.no_record,

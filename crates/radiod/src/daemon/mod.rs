@@ -104,6 +104,13 @@ pub enum StartError {
          feature `sim`)"
     )]
     NoSimulator,
+    /// Faults are a property of the simulated air only: never injected into real radios.
+    #[cfg(feature = "sim")]
+    #[error(
+        "fault injection needs the simulated air (--sim N or radios of kind sim); this \
+         configuration drives real radios, which faults never touch"
+    )]
+    FaultsNeedSim,
     #[error(
         "simulated Crazyflie {name}: the simulated layout puts {uri} on radio {want}, not {got} \
          (use `radiod --sim N`, or follow examples/sim.toml)"
@@ -190,6 +197,10 @@ impl Daemon {
                 return Err(air::no_simulator());
             }
         } else {
+            #[cfg(feature = "sim")]
+            if !options.sim.faults.faults.is_empty() {
+                return Err(StartError::FaultsNeedSim);
+            }
             air::usb::start(&config, &options, &shutdown).await?
         };
         let air::Started {

@@ -17,6 +17,12 @@
 //! age on the world's clock (the mocap latency, plus up to one period of waiting in its slot),
 //! so the latency a scheduler measures includes the camera latency, as with a real system.
 //!
+//! # Faults
+//! A mocap cut (`sim::fault`) keeps the frames out of the world's slot, so a cut body is
+//! simply not in the round. Garbage is applied here, where the body names are: NaN
+//! positions, stale or out-of-order capture times (`Garbage::garble`), a wrong name, or a
+//! second pose with the same name a metre away.
+//!
 //! # Queues
 //! None: one latest-wins slot per vehicle in the world; the sink must not block.
 
@@ -105,7 +111,9 @@ async fn run(
     let mut stats = SimMocapStats::default();
     let mut interval = tokio::time::interval(config.period);
     interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let mut batch = Vec::with_capacity(tracked.len());
+    let mut batch = Vec::with_capacity(tracked.len() * 2);
+    // Per tracked body, the capture time of its last frame (for out-of-order garbage).
+    let mut previous: Vec<Option<sim::SimTime>> = vec![None; tracked.len()];
     loop {
         tokio::select! {
             () = shutdown.cancelled() => break,
@@ -118,19 +126,35 @@ async fn run(
             let mut w = lock(&world);
             let sim_now = Duration::from_nanos(w.fleet().now().as_nanos());
             let now = tokio::time::Instant::now();
-            for (v, body) in &tracked {
-                let Some(f) = w.take_mocap(*v) else { continue };
-                let captured_at = Duration::from_nanos(f.captured_at.as_nanos());
-                let age = sim_now.saturating_sub(captured_at);
-                let p = f.position_ned_m;
-                let q = f.attitude;
-                batch.push(BodyPose {
-                    body: body.clone(),
-                    position_ned_m: [p.x as f32, p.y as f32, p.z as f32],
-                    quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
-                    yaw_rad: f.yaw_rad as f32,
-                    captured: now.checked_sub(age).unwrap_or(now),
-                });
+            for ((v, body), prev) in tracked.iter().zip(previous.iter_mut()) {
+                let Some(mut f) = w.take_mocap(*v) else {
+                    continue;
+                };
+                let garbage = w.faults().mocap_garbage(w.sim_now(), *v);
+                let mut name = body.clone();
+                let mut twin = None;
+                match garbage {
+                    Some(sim::fault::Garbage::WrongName) => name = sim::fault::wrong_name(body),
+                    Some(sim::fault::Garbage::DuplicateName) => {
+                        twin = Some(sim::fault::duplicate_of(&f));
+                    }
+                    Some(g) => g.garble(&mut f, *prev),
+                    None => {}
+                }
+                *prev = Some(f.captured_at);
+                for f in std::iter::once(f).chain(twin) {
+                    let captured_at = Duration::from_nanos(f.captured_at.as_nanos());
+                    let age = sim_now.saturating_sub(captured_at);
+                    let p = f.position_ned_m;
+                    let q = f.attitude;
+                    batch.push(BodyPose {
+                        body: name.clone(),
+                        position_ned_m: [p.x as f32, p.y as f32, p.z as f32],
+                        quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
+                        yaw_rad: f.yaw_rad as f32,
+                        captured: now.checked_sub(age).unwrap_or(now),
+                    });
+                }
             }
         }
         if !batch.is_empty() {

@@ -156,6 +156,12 @@ pub trait Air: Send {
         bytes: &[u8],
         reaches: &mut dyn FnMut(Address) -> bool,
     );
+
+    /// An injected USB fault (a simulated air's `sim::fault`): while it returns an error,
+    /// every transfer of the radio fails with it. Airs without faults keep the default.
+    fn usb_fault(&mut self) -> Option<RadioError> {
+        None
+    }
 }
 
 /// Share one air between the radio and the test that inspects it.
@@ -184,6 +190,12 @@ impl<T: Air> Air for Arc<Mutex<T>> {
         self.lock()
             .unwrap_or_else(PoisonError::into_inner)
             .broadcast(now, channel, rate, bytes, reaches)
+    }
+
+    fn usb_fault(&mut self) -> Option<RadioError> {
+        self.lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .usb_fault()
     }
 }
 
@@ -330,12 +342,32 @@ impl SimRadio {
         }
     }
 
+    /// Fails the transfer if the air has an injected USB fault, after charging what a failed
+    /// transfer costs (a timeout waits out the retries; the others fail at once).
+    async fn check_usb(&mut self) -> Result<(), RadioError> {
+        let Some(e) = self.air.usb_fault() else {
+            return Ok(());
+        };
+        if matches!(e, RadioError::Timeout) {
+            self.stats.timeouts += 1;
+        }
+        let cost = match e {
+            RadioError::Timeout => {
+                self.config.timing.exchange + self.config.timing.exchange_lost_extra
+            }
+            _ => self.config.timing.exchange,
+        };
+        self.charge(cost).await;
+        Err(e)
+    }
+
     pub async fn exchange(
         &mut self,
         target: Target,
         packet: &[u8],
     ) -> Result<AckReply, RadioError> {
         let frame = to_frame(packet, "radio packet")?;
+        self.check_usb().await?;
         self.check_air(target.channel, target.rate)?;
         self.apply(self.settings_for(target.channel, target.rate, target.address, true))
             .await;
@@ -417,6 +449,7 @@ impl SimRadio {
     ) -> Result<(), RadioError> {
         self.check_broadcast(target)?;
         let frame = to_frame(packet, "broadcast packet")?;
+        self.check_usb().await?;
         self.apply(self.settings_for(target.channel, target.rate, Address::BROADCAST, false))
             .await;
         let cost = self.config.timing.broadcast;
@@ -440,6 +473,7 @@ impl SimRadio {
             to_frame(a, "broadcast packet")?,
             to_frame(b, "broadcast packet")?,
         );
+        self.check_usb().await?;
         self.apply(self.settings_for(target.channel, target.rate, Address::BROADCAST, false))
             .await;
         let t = self.config.timing;

@@ -10,6 +10,11 @@
 //! it is sent to only if the vehicle listens on that channel and rate; otherwise nobody acks
 //! (`None`). A broadcast reaches every vehicle on the channel and rate that the radio's loss
 //! model lets it reach.
+//!
+//! Faults (`sim::fault`, held by the world): a radio-loss fault loses an uplink before the
+//! vehicle sees it, or the ack after it did (`downlink`: acks that carry a packet; `ack`:
+//! every ack), and a broadcast per vehicle; a USB fault (unplugged, timeout, pipe, no
+//! device) fails the radio's transfers ([`Air::usb_fault`]).
 
 use std::time::Duration;
 
@@ -18,6 +23,8 @@ use crtp::uri::{Address, DataRate, RadioChannel};
 
 use super::world::{lock, SharedWorld};
 use crate::radio::sim::Air;
+use crate::radio::RadioError;
+use sim::fault::{LossDirection, UsbErrorKind, UsbFault};
 
 /// One radio's view of the shared world.
 #[derive(Debug, Clone)]
@@ -59,11 +66,28 @@ impl Air for FleetAir {
             w.note_unanswered();
             return None;
         }
-        match w.fleet_mut().exchange(i, bytes) {
-            // `None` is an empty ack: acked, nothing carried.
-            Ok(a) => Some(a.payload.unwrap_or_default()),
-            Err(_) => None,
+        let t = w.sim_now();
+        if w.faults_mut().drop_packet(t, i, LossDirection::Uplink) {
+            w.note_fault_loss();
+            return None;
         }
+        let ack = match w.fleet_mut().exchange(i, bytes) {
+            // `None` is an empty ack: acked, nothing carried.
+            Ok(a) => a.payload.unwrap_or_default(),
+            Err(_) => return None,
+        };
+        // An ack carries a packet unless it is a bare null header (port 15, channel 3).
+        let carries = ack.len() > 1 || ack.first().is_some_and(|h| h & 0xF3 != 0xF3);
+        let direction = if carries {
+            LossDirection::Downlink
+        } else {
+            LossDirection::Ack
+        };
+        if w.faults_mut().drop_packet(t, i, direction) {
+            w.note_fault_loss();
+            return None;
+        }
+        Some(ack)
     }
 
     fn broadcast(
@@ -83,10 +107,25 @@ impl Air for FleetAir {
             if a.channel != channel || a.rate != rate || !reaches(a.address) {
                 continue;
             }
+            if w.faults_mut().drop_packet(t, i, LossDirection::Uplink) {
+                w.note_fault_loss();
+                continue;
+            }
             if let Ok(cf) = w.fleet_mut().crazyflie_mut(i) {
                 cf.broadcast(t, bytes);
             }
             w.note_broadcast_delivery();
         }
+    }
+
+    fn usb_fault(&mut self) -> Option<RadioError> {
+        let w = lock(&self.world);
+        Some(match w.faults().usb(w.sim_now())? {
+            UsbFault::Unplugged | UsbFault::Error(UsbErrorKind::NoDevice) => {
+                RadioError::Disconnected
+            }
+            UsbFault::Error(UsbErrorKind::Timeout) => RadioError::Timeout,
+            UsbFault::Error(UsbErrorKind::Pipe) => RadioError::Usb(rusb::Error::Pipe),
+        })
     }
 }

@@ -76,6 +76,8 @@ pub enum SimFleetError {
     Scheduler(#[from] HandleError),
     #[error(transparent)]
     Mocap(#[from] SimMocapError),
+    #[error("fault plan: {0}")]
+    Fault(#[from] sim::fault::FaultError),
 }
 
 /// How to build the simulated fleet.
@@ -96,6 +98,9 @@ pub struct SimFleetConfig {
     pub scheduler: SchedulerConfig,
     /// The world, but for `vehicle_count`, `seed` and `profile`, which come from above.
     pub world: WorldConfig,
+    /// Faults to inject (`sim::fault`), on the world's clock; its targets must be vehicles
+    /// of the world (`cf1`..`cfN`).
+    pub faults: sim::fault::FaultPlan,
 }
 
 impl SimFleetConfig {
@@ -111,6 +116,7 @@ impl SimFleetConfig {
             driver_tick: DRIVER_TICK,
             scheduler: SchedulerConfig::default(),
             world: WorldConfig::default(),
+            faults: sim::fault::FaultPlan::default(),
         }
     }
 }
@@ -371,7 +377,11 @@ impl SimRadios {
                 };
             }
         }
-        let world = SimWorld::new(fleet, air).into_shared();
+        let mut world = SimWorld::new(fleet, air);
+        for f in &cfg.faults.faults {
+            world.faults_mut().inject(f.clone())?;
+        }
+        let world = world.into_shared();
 
         let driver = SimFleetDriver {
             tick: cfg.driver_tick,

@@ -318,6 +318,196 @@ async fn same_seed_same_world() {
     assert_ne!(a, c);
 }
 
+async fn start_with_faults(n: usize, seed: u64, specs: &[&str]) -> (SimFleet, CancellationToken) {
+    let shutdown = CancellationToken::new();
+    let mut cfg = SimFleetConfig::new(n, seed, THESIS_240MAH, SimDongle::Pa);
+    for s in specs {
+        cfg.faults
+            .faults
+            .push(sim::fault::ScheduledFault::parse_spec(s).unwrap());
+    }
+    let f = SimFleet::start_with(cfg, shutdown.clone()).await.unwrap();
+    (f, shutdown)
+}
+
+async fn positions_sent(f: &SimFleet, k: usize) -> u64 {
+    let cf = &f.cfs[k];
+    let stats = f.handle_of(cf).unwrap().stats_now().await.unwrap();
+    stats.cfs[&cf.id].positions_sent
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_mocap_cut_stops_one_vehicles_positions_for_its_duration() {
+    let (f, shutdown) = start_with_faults(2, 7, &["mocap-cut:cf1@500ms+1s"]).await;
+    tokio::time::sleep(ms(600)).await;
+    let (a1, b1) = (positions_sent(&f, 0).await, positions_sent(&f, 1).await);
+    tokio::time::sleep(ms(800)).await;
+    let (a2, b2) = (positions_sent(&f, 0).await, positions_sent(&f, 1).await);
+    // At most the frame already in the pipeline when the cut began.
+    assert!(
+        a2 - a1 <= 2,
+        "cf1 sent {} positions during its cut",
+        a2 - a1
+    );
+    assert!(b2 - b1 >= 70, "cf2 is not cut: {}", b2 - b1);
+    tokio::time::sleep(ms(500)).await;
+    assert!(positions_sent(&f, 0).await - a2 >= 20, "back after the cut");
+    assert!(lock(&f.world).stats().mocap_frames_cut >= 90);
+    f.stop(&shutdown).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_reboot_and_a_battery_sag_happen_at_their_simulated_time() {
+    let (f, shutdown) =
+        start_with_faults(2, 7, &["reboot:cf2@1s", "battery-sag:cf1@1s+1s,drop_v=1"]).await;
+    let volts = |f: &SimFleet| {
+        lock(&f.world)
+            .fleet()
+            .world()
+            .truth(0)
+            .unwrap()
+            .battery_voltage_v
+    };
+    tokio::time::sleep(ms(900)).await;
+    let before = volts(&f);
+    assert_eq!(lock(&f.world).stats().reboots, 0);
+    tokio::time::sleep(ms(200)).await;
+    assert!(
+        (before - volts(&f) - 1.0).abs() < 0.01,
+        "{before} → {}",
+        volts(&f)
+    );
+    {
+        let w = lock(&f.world);
+        assert_eq!(w.stats().reboots, 1);
+        assert_eq!(w.stats().faults_started, 2);
+        // cf2 rebooted: its counters started again at 1 s.
+        let rx = w.fleet().crazyflie(1).unwrap().counters().rx_packets;
+        let rx_other = w.fleet().crazyflie(0).unwrap().counters().rx_packets;
+        assert!(
+            rx < rx_other / 2,
+            "cf2 {rx} packets since its reboot, cf1 {rx_other}"
+        );
+    }
+    tokio::time::sleep(ms(1000)).await;
+    assert!((volts(&f) - before).abs() < 0.05, "the sag ended");
+    f.stop(&shutdown).await;
+}
+
+fn rx(f: &SimFleet) -> u64 {
+    lock(&f.world)
+        .fleet()
+        .crazyflie(0)
+        .unwrap()
+        .counters()
+        .rx_packets
+}
+
+async fn acks(f: &SimFleet) -> u64 {
+    let s = f.handles[0].stats_now().await.unwrap();
+    s.cfs[&f.cfs[0].id].acks
+}
+
+// The faults start once the link is up (the scheduler's Safelink handshake is done).
+#[tokio::test(start_paused = true)]
+async fn uplink_loss_loses_every_packet_to_its_vehicle() {
+    let (f, shutdown) =
+        start_with_faults(1, 7, &["radio-loss:cf1@500ms+1s,direction=uplink,p=1"]).await;
+    tokio::time::sleep(ms(510)).await;
+    let (rx0, lost0) = (rx(&f), lock(&f.world).stats().packets_lost_to_faults);
+    assert!(rx0 > 10, "the link came up: {rx0}");
+    tokio::time::sleep(ms(900)).await;
+    assert_eq!(rx(&f), rx0, "nothing reached cf1 during the fault");
+    let lost = lock(&f.world).stats().packets_lost_to_faults - lost0;
+    assert!(lost > 10, "{lost}");
+    tokio::time::sleep(ms(1000)).await;
+    assert!(rx(&f) > rx0 + 20, "the link is back: {}", rx(&f));
+    f.stop(&shutdown).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn ack_loss_lets_the_packets_through_but_no_ack_back() {
+    let (f, shutdown) = start_with_faults(1, 7, &["radio-loss@500ms+1s,direction=ack,p=1"]).await;
+    let dups = |f: &SimFleet| {
+        lock(&f.world)
+            .fleet()
+            .crazyflie(0)
+            .unwrap()
+            .counters()
+            .rx_duplicates
+    };
+    tokio::time::sleep(ms(510)).await;
+    let (rx0, dup0, acks0) = (rx(&f), dups(&f), acks(&f).await);
+    tokio::time::sleep(ms(900)).await;
+    // cf1 hears the uplink: its first packet once, then the host's resends of it (no ack
+    // came back, so the Safelink bit never moves on), which Safelink does not deliver again.
+    assert!(rx(&f) <= rx0 + 1, "{} → {}", rx0, rx(&f));
+    assert!(dups(&f) > dup0 + 10, "{} → {}", dup0, dups(&f));
+    assert_eq!(acks(&f).await, acks0, "no ack came back");
+    f.stop(&shutdown).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn usb_faults_fail_the_radio_and_an_unplug_stops_its_scheduler() {
+    let (f, shutdown) = start_with_faults(
+        1,
+        7,
+        &["usb-error@200ms+100ms,error=timeout", "dongle-unplug@1s+1s"],
+    )
+    .await;
+    tokio::time::sleep(ms(500)).await;
+    let s = f.handles[0].stats_now().await.unwrap();
+    assert!(s.dongle.unwrap().timeouts > 0, "{:?}", s.dongle);
+    tokio::time::sleep(ms(1000)).await;
+    // radiod stops a radio's scheduler on a disconnect (a real dongle's handle is gone);
+    // plugging the simulated one back does not bring the scheduler back.
+    let exits = f.stop(&shutdown).await;
+    assert!(
+        matches!(
+            exits.first(),
+            Some(Some(SchedulerExit::Radio(
+                crate::radio::RadioError::Disconnected
+            )))
+        ),
+        "{exits:?}"
+    );
+}
+
+async fn faulty_scenario(seed: u64) -> (u64, SimWorldStats) {
+    let plan = sim::fault::FaultPlan::random(
+        seed,
+        2000,
+        &[
+            sim::fault::FaultKind::MocapCut,
+            sim::fault::FaultKind::MocapGarbage,
+            sim::fault::FaultKind::RadioLoss,
+            sim::fault::FaultKind::Reboot,
+            sim::fault::FaultKind::BatterySag,
+        ],
+        2,
+    );
+    let shutdown = CancellationToken::new();
+    let mut cfg = SimFleetConfig::new(2, seed, THESIS_240MAH, SimDongle::Pa);
+    cfg.faults = plan;
+    let f = SimFleet::start_with(cfg, shutdown.clone()).await.unwrap();
+    let _ = takeoff(&f, 0.4).await;
+    tokio::time::sleep(ms(1000)).await;
+    let (h, stats) = {
+        let w = lock(&f.world);
+        (w.state_hash(), w.stats())
+    };
+    f.stop(&shutdown).await;
+    (h, stats)
+}
+
+#[tokio::test(start_paused = true)]
+async fn same_seed_and_plan_same_world() {
+    let (a, sa) = faulty_scenario(3).await;
+    let (b, sb) = faulty_scenario(3).await;
+    assert!(sa.faults_started > 0);
+    assert_eq!((a, sa), (b, sb));
+}
+
 // ---------------------------------------------------------------------------------------------
 // The pieces on their own.
 

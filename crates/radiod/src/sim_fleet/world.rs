@@ -29,6 +29,14 @@
 //! with the frames also kept in a latest-wins slot per vehicle (the fleet is built with
 //! `mocap_feed = false`, so the vehicle only takes the yaw from them, as the sim's own docs say).
 //!
+//! # Faults
+//! The world holds the run's [`FaultInjector`] (`sim::fault`), on the world's clock: each step
+//! first takes the faults that are due (a reboot power-cycles its vehicle's `Crazyflie`),
+//! applies the battery sags, and keeps a cut vehicle's mocap frames out of its slot (the
+//! vehicle is still flying, the cameras just do not see it). [`super::FleetAir`] asks it for
+//! radio loss and USB faults, the mocap source for garbage. The same seed, plan and calls give
+//! the same run.
+//!
 //! # Queues
 //! One latest-wins mocap slot per vehicle (an unread frame is overwritten and counted in
 //! [`SimWorldStats::mocap_superseded`]). The vehicles' own TX queues are the sim's, bounded at
@@ -44,6 +52,7 @@ use std::time::Duration;
 
 use crtp::uri::{Address, DataRate, RadioChannel};
 use sim::crazyflie::Fleet;
+use sim::fault::FaultInjector;
 use sim::{MocapFrame, WorldError};
 use tokio_util::sync::CancellationToken;
 
@@ -81,6 +90,14 @@ pub struct SimWorldStats {
     pub uplinks_unanswered: u64,
     /// Broadcast deliveries (packet × vehicle that heard it).
     pub broadcast_deliveries: u64,
+    /// Faults that started (each once).
+    pub faults_started: u64,
+    /// Vehicles power-cycled by a reboot fault.
+    pub reboots: u64,
+    /// Mocap frames a cut kept from the mocap source.
+    pub mocap_frames_cut: u64,
+    /// Packets (uplinks, acks, broadcast deliveries) a radio-loss fault lost.
+    pub packets_lost_to_faults: u64,
 }
 
 /// The shared simulated fleet (module docs). Use through [`SharedWorld`].
@@ -93,6 +110,7 @@ pub struct SimWorld {
     epoch: tokio::time::Instant,
     stats: SimWorldStats,
     failed: Option<WorldError>,
+    faults: FaultInjector,
 }
 
 /// What the radios, the driver and the mocap source hold. A `std` mutex: no lock is held
@@ -110,7 +128,12 @@ impl SimWorld {
     /// listens. The epoch is now.
     pub fn new(fleet: Fleet, air: Vec<VehicleAir>) -> SimWorld {
         let n = fleet.len();
+        let names = (0..n)
+            .map(|i| fleet.world().vehicle_name(i).unwrap_or_default().to_owned())
+            .collect();
+        let faults = FaultInjector::new(sim::fault::injector_seed(fleet.world().seed()), names);
         SimWorld {
+            faults,
             fleet,
             air,
             mocap: vec![None; n],
@@ -132,6 +155,21 @@ impl SimWorld {
     /// [`SimWorld::advance_to`], which only the owner ([`SimFleetDriver`]) calls in a run.
     pub fn fleet_mut(&mut self) -> &mut Fleet {
         &mut self.fleet
+    }
+
+    /// The run's faults (module docs).
+    pub fn faults(&self) -> &FaultInjector {
+        &self.faults
+    }
+
+    /// To inject, list and clear faults while the run goes on (`FaultService`, the flags).
+    pub fn faults_mut(&mut self) -> &mut FaultInjector {
+        &mut self.faults
+    }
+
+    /// The world's simulated time as `sim` counts it.
+    pub fn sim_now(&self) -> sim::SimTime {
+        self.fleet.now()
     }
 
     pub fn air(&self) -> &[VehicleAir] {
@@ -202,6 +240,7 @@ impl SimWorld {
 
     /// `Fleet::step`, with the mocap frames also kept for radiod's mocap source (module docs).
     fn step(&mut self) -> Result<(), WorldError> {
+        self.apply_faults()?;
         let stepped = self.fleet.world_mut().step();
         self.stats.steps += 1;
         let now = self.fleet.now();
@@ -211,6 +250,10 @@ impl SimWorld {
                 self.fleet
                     .crazyflie_mut(i)?
                     .handle_mocap(now, &frame, false);
+                if self.faults.mocap_cut(now, i) {
+                    self.stats.mocap_frames_cut += 1;
+                    continue;
+                }
                 if let Some(slot) = self.mocap.get_mut(i) {
                     if slot.replace(frame).is_some() {
                         self.stats.mocap_superseded += 1;
@@ -231,6 +274,30 @@ impl SimWorld {
             }
         }
         stepped.map(|_| ())
+    }
+
+    /// The faults due at the start of a step: reboots, then every vehicle's battery sag.
+    fn apply_faults(&mut self) -> Result<(), WorldError> {
+        let now = self.fleet.now();
+        while let Some((id, f)) = self.faults.poll_due(now) {
+            self.stats.faults_started += 1;
+            tracing::info!(id, fault = %f.to_spec(), "simulated fault starts");
+            if let sim::fault::Fault::Reboot { target } = &f.fault {
+                if let Some(v) = self.faults.vehicle_of(target) {
+                    self.fleet.crazyflie_mut(v)?.reboot(now);
+                    self.stats.reboots += 1;
+                }
+            }
+        }
+        for i in 0..self.fleet.len() {
+            let sag = self.faults.battery_sag_v(now, i);
+            self.fleet.world_mut().set_battery_fault_drop_v(i, sag)?;
+        }
+        Ok(())
+    }
+
+    pub(super) fn note_fault_loss(&mut self) {
+        self.stats.packets_lost_to_faults += 1;
     }
 
     pub(super) fn note_unanswered(&mut self) {

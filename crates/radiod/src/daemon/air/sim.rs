@@ -22,6 +22,9 @@ pub struct SimOptions {
     /// Overrides of the world (sensors, UWB target, start positions); `vehicle_count`, `seed`
     /// and `profile` always come from the fields above and the config.
     pub world: sim::WorldConfig,
+    /// Faults to inject from the start (`--fault-plan`, `--fault`); more can be injected at
+    /// run time through `FaultService`.
+    pub faults: sim::fault::FaultPlan,
 }
 
 impl Default for SimOptions {
@@ -32,6 +35,7 @@ impl Default for SimOptions {
             dongle: crate::radio::sim::SimDongle::Pa,
             link: crate::radio::sim::RadioLoss::default(),
             world: sim::WorldConfig::default(),
+            faults: sim::fault::FaultPlan::default(),
         }
     }
 }
@@ -63,6 +67,7 @@ pub fn start(
     );
     cfg.link = options.sim.link;
     cfg.world = options.sim.world;
+    cfg.faults = options.sim.faults.clone();
     cfg.scheduler = scheduler_config(config, options.scheduler);
     let air = SimRadios::start(cfg, shutdown.child_token())?;
     let mut targets = BTreeMap::new();
