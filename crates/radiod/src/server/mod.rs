@@ -23,6 +23,7 @@ pub mod computation;
 pub mod console;
 pub mod controller;
 pub mod convert;
+pub mod fault;
 pub mod fleet;
 pub mod flight;
 pub mod lease;
@@ -225,6 +226,10 @@ pub async fn serve(
         ))
         .add_service(pb::recording_server::RecordingServer::with_interceptor(
             recording::RecordingService::new(api.clone()),
+            auth.clone(),
+        ))
+        .add_service(pb::fault_server::FaultServer::with_interceptor(
+            fault::FaultService::new(api.clone()),
             auth.clone(),
         ));
     let incoming = incoming(listener);

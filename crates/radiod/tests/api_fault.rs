@@ -1,0 +1,183 @@
+//! radiod.v1.Fault over gRPC: faults injected into the simulated air reach the sessions (a
+//! mocap cut makes the session report stale mocap, and it recovers when the faults are
+//! cleared), bad specs are INVALID_ARGUMENT, the service is behind the token like every other,
+//! and a daemon that drives real radios refuses it (FAILED_PRECONDITION) and refuses a fault
+//! plan at start.
+#![cfg(feature = "sim")]
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use radiod::config::Config;
+use radiod::daemon::{Daemon, DaemonOptions, StartError};
+use radiod_api::v1 as pb;
+use tokio_util::sync::CancellationToken;
+use tonic::Code;
+
+const TOKEN: &str = "fault-test-token";
+
+fn options() -> ServerOptions {
+    ServerOptions {
+        cfs: 2,
+        token: Some(TOKEN.to_owned()),
+        ..ServerOptions::default()
+    }
+}
+
+type Faults = pb::fault_client::FaultClient<Authed>;
+
+async fn issues(s: &TestServer, name: &str) -> Vec<String> {
+    let mut f = pb::fleet_client::FleetClient::new(s.authed().await);
+    let cf = f
+        .get_cf(pb::GetCfRequest { cf: name.into() })
+        .await
+        .expect("get_cf")
+        .into_inner()
+        .cf
+        .expect("cf");
+    cf.health.map(|h| h.issues).unwrap_or_default()
+}
+
+async fn wait_issue(s: &TestServer, name: &str, want: bool, within: Duration) {
+    let deadline = tokio::time::Instant::now() + within;
+    loop {
+        let stale = issues(s, name).await.iter().any(|i| i.contains("mocap"));
+        if stale == want {
+            return;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "{name}: mocap stale is still {stale} after {within:?}: {:?}",
+            issues(s, name).await
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mocap_cut_through_the_api_makes_the_session_report_stale_mocap() {
+    let s = start(options()).await;
+    let mut faults: Faults = pb::fault_client::FaultClient::new(s.authed().await);
+    wait_issue(&s, "cf1", false, Duration::from_secs(5)).await;
+
+    let r = faults
+        .inject_faults(pb::InjectFaultsRequest {
+            specs: vec!["mocap-cut:cf1@0s+30s".into()],
+        })
+        .await
+        .expect("inject")
+        .into_inner();
+    assert_eq!(r.faults.len(), 1);
+    let f = &r.faults[0];
+    assert_eq!((f.kind.as_str(), f.target.as_str()), ("mocap-cut", "cf1"));
+    assert_eq!(f.duration.as_ref().map(|d| d.seconds), Some(30));
+    wait_issue(&s, "cf1", true, Duration::from_secs(5)).await;
+    assert!(
+        !issues(&s, "cf2").await.iter().any(|i| i.contains("mocap")),
+        "cf2 is not cut"
+    );
+
+    let list = faults
+        .list_faults(pb::ListFaultsRequest {})
+        .await
+        .expect("list")
+        .into_inner();
+    assert_eq!(list.faults.len(), 1);
+    assert!(list.faults[0].active);
+    // The listed spec is the --fault form, with the absolute start.
+    let start = list.faults[0].start.clone().expect("start");
+    assert!(list.faults[0].spec.starts_with("mocap-cut:cf1@"));
+    assert!(list.sim_time.expect("sim time").seconds >= start.seconds);
+
+    let cleared = faults
+        .clear_faults(pb::ClearFaultsRequest {})
+        .await
+        .expect("clear")
+        .into_inner();
+    assert_eq!(cleared.cleared, 1);
+    wait_issue(&s, "cf1", false, Duration::from_secs(5)).await;
+    s.stop();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_specs_are_invalid_and_the_service_needs_the_token() {
+    let s = start(ServerOptions {
+        ready: false,
+        ..options()
+    })
+    .await;
+    let mut faults: Faults = pb::fault_client::FaultClient::new(s.authed().await);
+    for (specs, what) in [
+        (vec![], "no specs"),
+        (vec!["mocap-cut:cf1@0s".to_owned()], "no duration"),
+        (vec!["mocap-cut:cf9@0s+1s".to_owned()], "unknown vehicle"),
+        (vec!["client-vanish@0s".to_owned()], "client-side"),
+        (vec!["x".repeat(300)], "too long"),
+        // All or nothing: the good first spec is not injected either.
+        (
+            vec!["mocap-cut@0s+1s".to_owned(), "reboot@1s".to_owned()],
+            "one bad of two",
+        ),
+    ] {
+        let r = faults.inject_faults(pb::InjectFaultsRequest { specs }).await;
+        assert_eq!(code(r, what), Code::InvalidArgument, "{what}");
+    }
+    let list = faults.list_faults(pb::ListFaultsRequest {}).await.unwrap();
+    assert!(list.into_inner().faults.is_empty(), "nothing was injected");
+
+    let mut anon = pb::fault_client::FaultClient::new(s.with_token(None).await);
+    let r = anon.list_faults(pb::ListFaultsRequest {}).await;
+    assert_eq!(code(r, "list without a token"), Code::Unauthenticated);
+    let r = anon
+        .inject_faults(pb::InjectFaultsRequest {
+            specs: vec!["mocap-cut@0s+1s".into()],
+        })
+        .await;
+    assert_eq!(code(r, "inject without a token"), Code::Unauthenticated);
+    s.stop();
+}
+
+/// A daemon without the simulated air: no simulated radio, no Crazyflie (nothing to open).
+fn real_config(c: &mut Config) {
+    c.crazyflies.clear();
+    c.radios.clear();
+    c.mocap.clear();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn real_radios_refuse_faults() {
+    let s = start(ServerOptions {
+        cfs: 1,
+        ready: false,
+        configure: real_config,
+        ..ServerOptions::default()
+    })
+    .await;
+    let mut faults: Faults = pb::fault_client::FaultClient::new(s.authed().await);
+    let r = faults
+        .inject_faults(pb::InjectFaultsRequest {
+            specs: vec!["mocap-cut@0s+1s".into()],
+        })
+        .await;
+    assert_eq!(code(r, "inject on real radios"), Code::FailedPrecondition);
+    let r = faults.list_faults(pb::ListFaultsRequest {}).await;
+    assert_eq!(code(r, "list on real radios"), Code::FailedPrecondition);
+    let r = faults.clear_faults(pb::ClearFaultsRequest {}).await;
+    assert_eq!(code(r, "clear on real radios"), Code::FailedPrecondition);
+    s.stop();
+
+    // A fault plan (radiod --fault) with real radios: the daemon does not start.
+    let mut c = Config::sim(1);
+    real_config(&mut c);
+    let dir = tempfile::tempdir().expect("tempdir");
+    c.daemon.recording_dir = dir.path().join("rec");
+    let mut o = DaemonOptions::default();
+    o.sim
+        .faults
+        .faults
+        .push(sim::fault::ScheduledFault::parse_spec("mocap-cut@1s+1s").unwrap());
+    let e = Daemon::start(c, o, CancellationToken::new()).await.unwrap_err();
+    assert!(matches!(e, StartError::FaultsNeedSim), "{e}");
+}
