@@ -166,6 +166,21 @@ def test_unknown_log_variable_is_invalid_argument(fleet: Fleet) -> None:
     assert "nope.nope" in e.value.details
 
 
+def test_faults_are_injected_listed_and_cleared(fleet: Fleet) -> None:
+    injected = fleet.inject_faults("mocap-cut:cf3@0s+30s", "battery-sag:cf3@1s+2s,drop_v=0.5")
+    assert [(f.kind, f.target) for f in injected] == [("mocap-cut", "cf3"), ("battery-sag", "cf3")]
+    assert injected[0].duration.seconds == 30
+    held = fleet.faults()
+    assert [f.id for f in held] == [f.id for f in injected]
+    assert held[0].spec.startswith("mocap-cut:cf3@")
+    with pytest.raises(RadiodError) as e:
+        fleet.inject_faults("mocap-cut:cf9@0s+1s")
+    assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    assert "cf9" in e.value.details
+    assert fleet.clear_faults() == 2
+    assert fleet.faults() == []
+
+
 # Keep last: it leaves cf4 in EMERGENCY for the rest of the module's radiod.
 def test_emergency_stop_from_a_second_client(fleet: Fleet, radiod: RadiodProcess) -> None:
     with fleet.lease(["cf4"]):

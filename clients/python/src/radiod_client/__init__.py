@@ -85,6 +85,8 @@ class Stubs:
     """radiod.v1.Console: the Crazyflies' console lines."""
     recording: v1.recording_pb2_grpc.RecordingStub
     """radiod.v1.Recording: MCAP recordings and marks."""
+    fault: v1.fault_pb2_grpc.FaultStub
+    """radiod.v1.Fault: faults injected into the simulated air (sim only)."""
 
     def close(self) -> None:
         """Close the channel."""
@@ -134,6 +136,8 @@ class AioStubs:
     """radiod.v1.Console: the Crazyflies' console lines."""
     recording: v1.recording_pb2_grpc.RecordingAsyncStub
     """radiod.v1.Recording: MCAP recordings and marks."""
+    fault: v1.fault_pb2_grpc.FaultAsyncStub
+    """radiod.v1.Fault: faults injected into the simulated air (sim only)."""
 
     async def close(self) -> None:
         """Close the channel."""
@@ -164,6 +168,7 @@ def _stub_kwargs(channel: Any) -> dict[str, Any]:
         telemetry=v1.telemetry_pb2_grpc.TelemetryStub(channel),
         console=v1.console_pb2_grpc.ConsoleStub(channel),
         recording=v1.recording_pb2_grpc.RecordingStub(channel),
+        fault=v1.fault_pb2_grpc.FaultStub(channel),
     )
 
 

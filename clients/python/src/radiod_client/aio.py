@@ -60,6 +60,7 @@ from radiod_client.v1 import (
     computation_pb2,
     console_pb2,
     controller_pb2,
+    fault_pb2,
     fleet_pb2,
     flight_pb2,
     lease_pb2,
@@ -1010,3 +1011,30 @@ class AsyncFleet:
             self.stubs.recording.AddMark,
             recording_pb2.AddMarkRequest(label=label, note=note),
         )
+
+    # -- faults (simulated air only) ---------------------------------------------------------
+
+    async def inject_faults(self, *specs: str) -> list[fault_pb2.InjectedFault]:
+        """Inject faults into the simulated air, each in the short form of docs/faults.md
+        (e.g. ``"mocap-cut:cf2@0s+2s"``), their times counted from now. All or nothing.
+        A daemon on real radios refuses (``FAILED_PRECONDITION``)."""
+        r: fault_pb2.InjectFaultsResponse = await self._unary(
+            "InjectFaults",
+            self.stubs.fault.InjectFaults,
+            fault_pb2.InjectFaultsRequest(specs=list(specs)),
+        )
+        return list(r.faults)
+
+    async def faults(self) -> list[fault_pb2.InjectedFault]:
+        """Every fault the simulated air holds, pending or active, in injection order."""
+        r: fault_pb2.ListFaultsResponse = await self._unary(
+            "ListFaults", self.stubs.fault.ListFaults, fault_pb2.ListFaultsRequest()
+        )
+        return list(r.faults)
+
+    async def clear_faults(self) -> int:
+        """Drop every fault (cuts, losses and sags end at once); returns how many."""
+        r: fault_pb2.ClearFaultsResponse = await self._unary(
+            "ClearFaults", self.stubs.fault.ClearFaults, fault_pb2.ClearFaultsRequest()
+        )
+        return int(r.cleared)

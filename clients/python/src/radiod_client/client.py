@@ -54,6 +54,7 @@ from radiod_client.v1 import (
     computation_pb2,
     console_pb2,
     controller_pb2,
+    fault_pb2,
     fleet_pb2,
     flight_pb2,
     lease_pb2,
@@ -686,3 +687,17 @@ class Fleet:
     @_doc(AsyncFleet.mark)
     def mark(self, label: str, note: str = "") -> None:
         self._run(self._a.mark(label, note))
+
+    # -- faults (simulated air only) ---------------------------------------------------------
+
+    @_doc(AsyncFleet.inject_faults)
+    def inject_faults(self, *specs: str) -> list[fault_pb2.InjectedFault]:
+        return self._run(self._a.inject_faults(*specs))
+
+    @_doc(AsyncFleet.faults)
+    def faults(self) -> list[fault_pb2.InjectedFault]:
+        return self._run(self._a.faults())
+
+    @_doc(AsyncFleet.clear_faults)
+    def clear_faults(self) -> int:
+        return self._run(self._a.clear_faults())
