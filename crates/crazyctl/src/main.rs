@@ -1,7 +1,7 @@
 //! `crazyctl`: the command-line client for radiod.
 //!
 //! The online subcommands mirror radiod's gRPC services (`status`, `watch`, `takeoff`, `land`,
-//! `goto`, `estop`, `param`, `log`, `controller`, `compute`, `net`, `record`, `scan`, `doctor`; see
+//! `goto`, `estop`, `param`, `log`, `controller`, `compute`, `net`, `record`, `fault`, `scan`, `doctor`; see
 //! [`online`] for leases and exit codes); `crtp decode|encode` is the offline CRTP packet
 //! inspector; `completions` prints a shell completion script.
 
@@ -60,6 +60,9 @@ enum Command {
     /// MCAP recordings: start, stop, mark, status.
     #[command(subcommand)]
     Record(online::record::RecordCommand),
+    /// Faults in the simulated air (radiod --sim only): inject, list, clear.
+    #[command(subcommand)]
+    Fault(online::fault::FaultCommand),
     /// The radios and Crazyflies radiod serves (radiod.v1 has no scan RPC).
     Scan(online::fleet::ScanArgs),
     /// Per-vehicle readiness of a running radiod: link, startup, thesis app (port 10),
@@ -121,6 +124,7 @@ fn run_online(conn_args: &online::ConnArgs, command: Command) -> Result<(), CliE
             Command::Compute(c) => online::compute::run(&conn, c).await,
             Command::Net(c) => online::net::run(&conn, c).await,
             Command::Record(c) => online::record::run(&conn, c).await,
+            Command::Fault(c) => online::fault::run(&conn, c).await,
             Command::Crtp(_) | Command::Completions { .. } => Ok(()),
         }
     })

@@ -25,6 +25,7 @@
 pub(crate) mod compute;
 pub(crate) mod controller;
 pub(crate) mod doctor;
+pub(crate) mod fault;
 pub(crate) mod fleet;
 pub(crate) mod flight;
 pub(crate) mod log;
@@ -165,6 +166,7 @@ impl Conn {
     client!(params, params_client, ParamsClient);
     client!(log, log_client, LogClient);
     client!(recording, recording_client, RecordingClient);
+    client!(fault, fault_client, FaultClient);
 }
 
 fn source_chain(e: &dyn std::error::Error) -> String {
