@@ -16,6 +16,13 @@
 //! With `--natnet ADDR` and/or `--vrpn ADDR` the same mocap frames (true pose plus the
 //! world's mocap noise, latency and dropouts) are also streamed as rigid bodies `cf1`..`cfN`,
 //! z up, by a NatNet and a VRPN server ([`mocap_net`], [`sim::mocap_stream`]).
+//!
+//! `--fault-plan FILE` and `--fault SPEC` inject the faults that make sense without a dongle
+//! (`sim::fault`, `docs/faults.md`), on the world's clock: mocap cuts and NaN, stale or
+//! out-of-order garbage on the NatNet/VRPN output (the vehicles' own `--mocap-feed` is not
+//! cut), radio loss as UDP loss (`uplink`: datagrams to the vehicle, `downlink`/`ack`:
+//! datagrams from it), reboots and battery sags. The other kinds (dongle, USB, names, a client
+//! vanishing) are refused at start.
 
 mod mocap_net;
 
@@ -23,6 +30,7 @@ use anyhow::{bail, Context, Result};
 use clap::Parser;
 use sim::crazyflie::fleet::{address_of, agent_of, tdma_slot_of};
 use sim::crazyflie::{Fleet, FleetConfig};
+use sim::fault::{FaultInjector, FaultPlan, LossDirection, ScheduledFault};
 use sim::firmware::{Firmware, FirmwareConfig};
 use sim::mocap_stream::MocapStream;
 use sim::{Profile, SimTime, UwbConfig, Vec3, WorldConfig};
@@ -72,6 +80,57 @@ struct Args {
     /// e.g. `127.0.0.1:3883`): trackers `cf1`..`cfN`.
     #[arg(long, value_name = "ADDR")]
     vrpn: Option<SocketAddr>,
+    /// A fault plan (TOML `[[fault]]` tables or JSON; docs/faults.md).
+    #[arg(long, value_name = "FILE")]
+    fault_plan: Option<std::path::PathBuf>,
+    /// One fault, `KIND[:TARGET]@AT[+DURATION][,KEY=VALUE]...` (docs/faults.md), e.g.
+    /// `mocap-cut:cf2@5s+2s`. Repeatable; added to --fault-plan's.
+    #[arg(long = "fault", value_name = "SPEC", value_parser = parse_fault)]
+    faults: Vec<ScheduledFault>,
+}
+
+fn parse_fault(s: &str) -> Result<ScheduledFault, String> {
+    ScheduledFault::parse_spec(s).map_err(|e| e.to_string())
+}
+
+/// The faults cfsim can apply (no dongle here, and its stream's body names are fixed).
+fn check_fault(f: &ScheduledFault) -> Result<()> {
+    use sim::fault::{Fault, Garbage};
+    match &f.fault {
+        Fault::DongleUnplug | Fault::UsbError { .. } => {
+            bail!(
+                "{}: cfsim has no dongle (radiod --sim injects it)",
+                f.to_spec()
+            )
+        }
+        Fault::ClientVanish => bail!("{}: a client's action, not cfsim's", f.to_spec()),
+        Fault::MocapGarbage {
+            garbage: Garbage::WrongName | Garbage::DuplicateName,
+            ..
+        } => bail!(
+            "{}: cfsim's mocap stream names its bodies cf1..cfN (radiod --sim injects it)",
+            f.to_spec()
+        ),
+        _ => Ok(()),
+    }
+}
+
+/// Reboots due and every vehicle's battery sag, at the start of a step.
+fn apply_faults(faults: &mut FaultInjector, fleet: &mut Fleet) -> Result<()> {
+    let now = fleet.now();
+    while let Some((id, f)) = faults.poll_due(now) {
+        eprintln!("cfsim: fault {id} at {now}: {}", f.to_spec());
+        if let sim::fault::Fault::Reboot { target } = &f.fault {
+            if let Some(v) = faults.vehicle_of(target) {
+                fleet.crazyflie_mut(v)?.reboot(now);
+            }
+        }
+    }
+    for i in 0..fleet.len() {
+        let sag = faults.battery_sag_v(now, i);
+        fleet.world_mut().set_battery_fault_drop_v(i, sag)?;
+    }
+    Ok(())
 }
 
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
@@ -151,6 +210,21 @@ fn main() -> Result<()> {
     let names = (0..fleet.len())
         .map(|i| fleet.world().vehicle_name(i).map(str::to_owned))
         .collect::<Result<Vec<_>, _>>()?;
+    let mut plan = match &args.fault_plan {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("--fault-plan {}", path.display()))?;
+            FaultPlan::parse(&text).with_context(|| format!("--fault-plan {}", path.display()))?
+        }
+        None => FaultPlan::default(),
+    };
+    plan.faults.extend(args.faults.iter().cloned());
+    for f in &plan.faults {
+        check_fault(f)?;
+    }
+    let mut faults =
+        FaultInjector::with_plan(sim::fault::injector_seed(args.seed), names.clone(), &plan)?;
+    let mut previous_capture: Vec<Option<SimTime>> = vec![None; fleet.len()];
     let mut stream = MocapStream::new(names.clone());
     let mut natnet = match args.natnet {
         Some(addr) => {
@@ -189,11 +263,16 @@ fn main() -> Result<()> {
                 match s.recv_from(&mut buf) {
                     Ok((n, from)) => {
                         let Some(bytes) = buf.get(..n) else { break };
+                        if faults.drop_packet(fleet.now(), i, LossDirection::Uplink) {
+                            continue;
+                        }
                         if let (Some(p), Some(peer)) = (peers.get_mut(i), Some(from)) {
                             *p = Some(peer);
                         }
                         if let Some(reply) = handle_datagram(&mut fleet, i, bytes)? {
-                            let _ = s.send_to(&reply, from);
+                            if !faults.drop_packet(fleet.now(), i, LossDirection::Downlink) {
+                                let _ = s.send_to(&reply, from);
+                            }
                         }
                     }
                     Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
@@ -212,8 +291,23 @@ fn main() -> Result<()> {
         let wall_ns = (wall.as_secs_f64() * args.speed * 1e9) as u64;
         let mut steps = 0;
         while fleet.now() < SimTime(wall_ns) && steps < MAX_STEPS_PER_TURN {
+            apply_faults(&mut faults, &mut fleet)?;
+            let t = fleet.now();
+            let (faults, previous) = (&faults, &mut previous_capture);
             fleet
-                .step_with_mocap(|i, f| stream.handle_frame(i, f))
+                .step_with_mocap(|i, f| {
+                    if faults.mocap_cut(t, i) {
+                        return;
+                    }
+                    let mut f = *f;
+                    if let Some(g) = faults.mocap_garbage(t, i) {
+                        g.garble(&mut f, previous.get(i).copied().flatten());
+                    }
+                    if let Some(p) = previous.get_mut(i) {
+                        *p = Some(f.captured_at);
+                    }
+                    stream.handle_frame(i, &f);
+                })
                 .context("simulation diverged")?;
             steps += 1;
             // One stream frame per capture, sent when the world delivers it.
@@ -231,6 +325,9 @@ fn main() -> Result<()> {
                 continue; // nobody to send to: packets wait in the vehicle's bounded queue
             };
             while let Some(p) = fleet.poll_downlink(i)? {
+                if faults.drop_packet(fleet.now(), i, LossDirection::Downlink) {
+                    continue;
+                }
                 if s.send_to(&p.to_bytes(), peer).is_err() {
                     send_errors += 1;
                 }
@@ -342,5 +439,50 @@ mod tests {
             let blocks = f.crazyflie(0).unwrap().log_service().block_count();
             assert_eq!(blocks, usize::from(nulls), "nulls sent: {nulls}");
         }
+    }
+
+    #[test]
+    fn faults_without_a_dongle_are_refused_and_reboots_and_sags_apply() {
+        for spec in [
+            "dongle-unplug@1s+1s",
+            "usb-error@1s+1s,error=pipe",
+            "client-vanish@1s",
+            "mocap-garbage@1s+1s,garbage=wrong-name",
+        ] {
+            assert!(
+                check_fault(&ScheduledFault::parse_spec(spec).unwrap()).is_err(),
+                "{spec}"
+            );
+        }
+        let cfg = FleetConfig {
+            world: WorldConfig {
+                vehicle_count: 2,
+                ..WorldConfig::default()
+            },
+            ..FleetConfig::default()
+        };
+        let mut fleet = Fleet::new(cfg, |_| Box::new(sim::crazyflie::NullCore::default())).unwrap();
+        let plan = FaultPlan {
+            faults: ["reboot:cf2@5ms", "battery-sag:cf1@5ms+1s,drop_v=0.5"]
+                .iter()
+                .map(|s| ScheduledFault::parse_spec(s).unwrap())
+                .collect(),
+        };
+        for f in &plan.faults {
+            check_fault(f).unwrap();
+        }
+        let names = vec!["cf1".to_owned(), "cf2".to_owned()];
+        let mut faults = FaultInjector::with_plan(1, names, &plan).unwrap();
+        let rest = fleet.world().truth(0).unwrap().battery_voltage_v;
+        for _ in 0..20 {
+            apply_faults(&mut faults, &mut fleet).unwrap();
+            fleet.step().unwrap();
+        }
+        let sagged = fleet.world().truth(0).unwrap().battery_voltage_v;
+        assert!((rest - sagged - 0.5).abs() < 0.01, "{rest} → {sagged}");
+        assert!(faults
+            .list(fleet.now())
+            .iter()
+            .all(|h| h.fault.fault.kind() != sim::fault::FaultKind::Reboot));
     }
 }
