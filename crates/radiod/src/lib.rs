@@ -39,6 +39,8 @@
     )
 )]
 
+#[cfg(feature = "sim")]
+pub mod chaos;
 pub mod config;
 pub mod daemon;
 pub mod doctor;

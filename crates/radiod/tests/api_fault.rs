@@ -87,7 +87,7 @@ async fn a_mocap_cut_through_the_api_makes_the_session_report_stale_mocap() {
     assert_eq!(list.faults.len(), 1);
     assert!(list.faults[0].active);
     // The listed spec is the --fault form, with the absolute start.
-    let start = list.faults[0].start.clone().expect("start");
+    let start = list.faults[0].start.expect("start");
     assert!(list.faults[0].spec.starts_with("mocap-cut:cf1@"));
     assert!(list.sim_time.expect("sim time").seconds >= start.seconds);
 
@@ -121,7 +121,9 @@ async fn bad_specs_are_invalid_and_the_service_needs_the_token() {
             "one bad of two",
         ),
     ] {
-        let r = faults.inject_faults(pb::InjectFaultsRequest { specs }).await;
+        let r = faults
+            .inject_faults(pb::InjectFaultsRequest { specs })
+            .await;
         assert_eq!(code(r, what), Code::InvalidArgument, "{what}");
     }
     let list = faults.list_faults(pb::ListFaultsRequest {}).await.unwrap();
@@ -178,6 +180,8 @@ async fn real_radios_refuse_faults() {
         .faults
         .faults
         .push(sim::fault::ScheduledFault::parse_spec("mocap-cut@1s+1s").unwrap());
-    let e = Daemon::start(c, o, CancellationToken::new()).await.unwrap_err();
+    let e = Daemon::start(c, o, CancellationToken::new())
+        .await
+        .unwrap_err();
     assert!(matches!(e, StartError::FaultsNeedSim), "{e}");
 }
