@@ -33,10 +33,25 @@ fn server() -> &'static TestServer {
     shared(options)
 }
 
+/// Cut `name`'s mocap until further notice (a `mocap-cut` fault with no end in sight), or end
+/// every fault.
 fn block_mocap(name: &str, blocked: bool) {
-    let k: usize = name.trim_start_matches("cf").parse().unwrap();
     let world = server().daemon().sim_world().expect("sim world");
-    radiod::sim_fleet::world::lock(world).set_mocap_blocked(k - 1, blocked);
+    let mut w = radiod::sim_fleet::world::lock(world);
+    let at = w.sim_now();
+    if blocked {
+        w.faults_mut()
+            .inject(sim::fault::ScheduledFault {
+                at,
+                duration_ns: u64::MAX / 2,
+                fault: sim::fault::Fault::MocapCut {
+                    target: Some(name.to_owned()),
+                },
+            })
+            .expect("a mocap cut");
+    } else {
+        w.faults_mut().clear();
+    }
 }
 
 async fn take_off(name: &str, lease: &str) {

@@ -23,6 +23,7 @@ pub mod computation;
 pub mod console;
 pub mod controller;
 pub mod convert;
+pub mod fault;
 pub mod fleet;
 pub mod flight;
 pub mod lease;
@@ -210,7 +211,7 @@ pub async fn serve(
     }
     use pb::{
         computation_server::ComputationServer, console_server::ConsoleServer,
-        controller_server::ControllerServer, fleet_server::FleetServer,
+        controller_server::ControllerServer, fault_server::FaultServer, fleet_server::FleetServer,
         flight_server::FlightServer, lease_server::LeaseServer, log_server::LogServer,
         network_server::NetworkServer, params_server::ParamsServer,
         recording_server::RecordingServer, telemetry_server::TelemetryServer,
@@ -250,6 +251,10 @@ pub async fn serve(
         .add_service(service!(
             RecordingServer,
             recording::RecordingService::new(api.clone())
+        ))
+        .add_service(service!(
+            FaultServer,
+            fault::FaultService::new(api.clone())
         ));
     let incoming = limits::incoming(listener, &limits);
     let token = shutdown.clone();

@@ -78,6 +78,8 @@ pub enum SimFleetError {
     Scheduler(#[from] HandleError),
     #[error(transparent)]
     Mocap(#[from] SimMocapError),
+    #[error("fault plan: {0}")]
+    Fault(#[from] sim::fault::FaultError),
 }
 
 /// How to build the simulated fleet.
@@ -98,6 +100,9 @@ pub struct SimFleetConfig {
     pub scheduler: SchedulerConfig,
     /// The world, but for `vehicle_count`, `seed` and `profile`, which come from above.
     pub world: WorldConfig,
+    /// Faults to inject (`sim::fault`), on the world's clock; its targets must be vehicles
+    /// of the world (`cf1`..`cfN`).
+    pub faults: sim::fault::FaultPlan,
 }
 
 impl SimFleetConfig {
@@ -113,6 +118,7 @@ impl SimFleetConfig {
             driver_tick: DRIVER_TICK,
             scheduler: SchedulerConfig::default(),
             world: WorldConfig::default(),
+            faults: sim::fault::FaultPlan::default(),
         }
     }
 }
@@ -373,7 +379,11 @@ impl SimRadios {
                 };
             }
         }
-        let world = SimWorld::new(fleet, air).into_shared();
+        let mut world = SimWorld::new(fleet, air);
+        for f in &cfg.faults.faults {
+            world.faults_mut().inject(f.clone())?;
+        }
+        let world = world.into_shared();
 
         let driver = SimFleetDriver {
             tick: cfg.driver_tick,
