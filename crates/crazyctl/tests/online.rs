@@ -520,11 +520,17 @@ fn fault_inject_list_clear_against_sim_4() {
     assert_eq!(faults[0]["duration_s"], 30.0, "{v}");
     assert_eq!(faults[1]["target"], "cf3", "{v}");
     let list = d.ok(&["fault", "list"]);
-    assert!(list.contains("2 fault(s)") && list.contains("mocap-cut:cf2@"), "{list}");
+    assert!(
+        list.contains("2 fault(s)") && list.contains("mocap-cut:cf2@"),
+        "{list}"
+    );
     // A bad spec is the server's INVALID_ARGUMENT, not a panic or a usage error.
     let bad = d.run(&["fault", "inject", "mocap-cut:cf9@0s+1s"]);
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("cf9"), "{bad:?}");
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("cf9"),
+        "{bad:?}"
+    );
     assert_eq!(d.json(&["fault", "clear"])["cleared"], 2);
     assert!(d.ok(&["fault", "list"]).contains("0 fault(s)"));
 }

@@ -10,7 +10,7 @@ mod common;
 use std::time::Duration;
 
 use common::*;
-use radiod::fleet::core::Fault;
+use radiod::fleet::core::FirmwareFault;
 use radiod::fleet::SessionState;
 use radiod_api::v1 as pb;
 
@@ -107,7 +107,7 @@ async fn a_mocap_cut_while_holding_lands_and_nothing_re_arms_when_mocap_returns(
         "landed before the firmware cut? {:?}",
         st.firmware
     );
-    assert_eq!(st.fault, Some(Fault::WatchdogCut));
+    assert_eq!(st.fault, Some(FirmwareFault::WatchdogCut));
     assert!(issues("cf1").await.iter().any(|i| i.contains("cut")));
     // Mocap back: the vehicle stays down, and the session says so.
     block_mocap("cf1", false);
@@ -144,7 +144,10 @@ async fn a_vehicle_flying_when_its_session_starts_is_landed_not_ready() {
         matches!(first, SessionState::Landing | SessionState::Landed),
         "{first:?}"
     );
-    assert_eq!(h.status().borrow().fault, Some(Fault::AirborneAtConnect));
+    assert_eq!(
+        h.status().borrow().fault,
+        Some(FirmwareFault::AirborneAtConnect)
+    );
     assert!(issues("cf2").await.iter().any(|i| i.contains("airborne")));
     // Under control all the way down: slowly, as the sim's default table's untrimmed hover
     // thrust (50 000) is what the firmware was flying with and the z loop has to unwind it.

@@ -51,20 +51,20 @@ use crtp::thesis::ThesisCommander;
 use crate::scheduler::Position;
 
 mod domain;
-mod health;
 mod guard;
+mod health;
 mod motion;
 pub use self::domain::{
     Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until, DEFAULT_MOCAP_STALE, DEFAULT_STALE_HOLD,
 };
-pub use self::health::{
-    Fault, FirmwareState, OnAirborne, FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT,
-    MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
-    SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
-};
 pub use self::guard::{
     clamp_into_ned, outside_by_m, GuardConfig, GuardReason, OnBreach, BATTERY_SUSTAIN,
     DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
+};
+pub use self::health::{
+    FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT,
+    MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
+    SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
 };
 pub use self::motion::{
     wrap_angle, GoTo, LeaseEnd, Motion, MotionKind, StreamSetpoint, Trajectory,
@@ -278,7 +278,7 @@ pub struct CoreStatus {
     pub poses_accepted: u64,
     /// Why the state is not what radiod last asked for (a firmware watchdog, an airborne
     /// vehicle at connect, an expired hold); cleared by the next takeoff.
-    pub fault: Option<Fault>,
+    pub fault: Option<FirmwareFault>,
     /// The firmware's latest report of its own state.
     pub firmware: Option<FirmwareState>,
     /// Why the core acted on its own (battery, geofence), kept until the next takeoff.
@@ -315,7 +315,7 @@ pub struct SessionCore {
     protocol_version: Option<i32>,
     /// The firmware's latest report of itself, and what it made of the flight (`health.rs`).
     firmware: Option<FirmwareState>,
-    fault: Option<Fault>,
+    fault: Option<FirmwareFault>,
     /// The stock supervisor said "flying" since the takeoff (so "not flying" means down).
     airborne_seen: bool,
     commands: VecDeque<Command>,
@@ -1076,7 +1076,7 @@ impl SessionCore {
                     .saturating_add(self.config.stale_hold)
             {
                 tracing::warn!(hold = ?self.config.stale_hold, "mocap stale past the hold time: landing");
-                self.fault = Some(Fault::StaleHoldExpired);
+                self.fault = Some(FirmwareFault::StaleHoldExpired);
                 self.start_landing(now);
             }
             return;

@@ -44,7 +44,7 @@ use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 use super::core::{
-    Command, Event, Fault, FirmwareState, FlightCommander, GoTo, LeaseEnd, MotionKind,
+    Command, Event, FirmwareFault, FirmwareState, FlightCommander, GoTo, LeaseEnd, MotionKind,
     PositionSetpoint, SessionCore, SessionCoreConfig, SessionError, SessionState, StreamSetpoint,
 };
 pub use super::startup::SgsfMatrix;
@@ -245,7 +245,7 @@ pub struct SessionStatus {
     pub configured: Configured,
     /// Why the state is not what radiod last asked for (a firmware watchdog, a vehicle found
     /// airborne at connect, an expired hold); cleared by the next takeoff.
-    pub fault: Option<Fault>,
+    pub fault: Option<FirmwareFault>,
     /// The firmware's latest report of its own state (startup's health block).
     pub firmware: Option<FirmwareState>,
 }

@@ -528,10 +528,10 @@ mod tests {
 
     #[test]
     fn health_says_why_the_firmware_stopped_the_flight() {
-        use crate::fleet::core::{Fault, FirmwareState, MODE_CUT};
+        use crate::fleet::core::{FirmwareFault, FirmwareState, MODE_CUT};
         let mut s = SessionStatus {
             state: SessionState::Landed,
-            fault: Some(Fault::WatchdogCut),
+            fault: Some(FirmwareFault::WatchdogCut),
             firmware: Some(FirmwareState::Thesis {
                 mode: MODE_CUT,
                 fallbacks: Some(1),
@@ -549,7 +549,7 @@ mod tests {
             h.issues
         );
         // Airborne at connect, being landed: degraded, and said.
-        s.fault = Some(Fault::AirborneAtConnect);
+        s.fault = Some(FirmwareFault::AirborneAtConnect);
         s.firmware = None;
         s.state = SessionState::Landing;
         let h = health(&s);

@@ -252,10 +252,7 @@ pub async fn serve(
             RecordingServer,
             recording::RecordingService::new(api.clone())
         ))
-        .add_service(service!(
-            FaultServer,
-            fault::FaultService::new(api.clone())
-        ));
+        .add_service(service!(FaultServer, fault::FaultService::new(api.clone())));
     let incoming = limits::incoming(listener, &limits);
     let token = shutdown.clone();
     router

@@ -12,12 +12,12 @@
 //! - a **cut** (thesis mode CUT after a report that was not, or the cut counter went up since
 //!   the last report; stock: the supervisor locked, crashed or tumbled) in the air ends the
 //!   flight: the state becomes
-//!   `Landed` with [`Fault::WatchdogCut`] / [`Fault::SupervisorLocked`], the setpoint's base
+//!   `Landed` with [`FirmwareFault::WatchdogCut`] / [`FirmwareFault::SupervisorLocked`], the setpoint's base
 //!   thrust becomes 0 and its stream stops after a few repeats. The thesis core re-arms on any
 //!   setpoint with a base thrust, so from then on nothing that could spin the motors is sent
 //!   until a client takes off again (no re-arm when mocap comes back);
 //! - a **fallback** (thesis mode FALLBACK, or the fallback counter went up) while taking off
-//!   or flying starts a landing ([`Fault::WatchdogFallback`]): the firmware is descending on
+//!   or flying starts a landing ([`FirmwareFault::WatchdogFallback`]): the firmware is descending on
 //!   its own, and if positions come back it follows radiod's landing ramp instead of climbing
 //!   back to the old setpoint;
 //! - a landing ends (`Landed`) when the firmware says its motors have stopped;
@@ -98,7 +98,7 @@ impl FirmwareState {
 
 /// Why the reported state is not what radiod last asked for (the status's reason).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Fault {
+pub enum FirmwareFault {
     /// The firmware's position watchdog fell back in flight (no positions for 300 ms).
     WatchdogFallback,
     /// The firmware's position watchdog cut the motors (no positions for 2 s).
@@ -111,21 +111,23 @@ pub enum Fault {
     StaleHoldExpired,
 }
 
-impl Fault {
+impl FirmwareFault {
     /// The sentence the API's health issues carry.
     pub fn describe(self) -> &'static str {
         match self {
-            Fault::WatchdogFallback => {
+            FirmwareFault::WatchdogFallback => {
                 "the firmware's position watchdog fell back (no positions for 300 ms): landing"
             }
-            Fault::WatchdogCut => {
+            FirmwareFault::WatchdogCut => {
                 "the firmware's position watchdog cut the motors; take off again to fly"
             }
-            Fault::SupervisorLocked => {
+            FirmwareFault::SupervisorLocked => {
                 "the firmware's supervisor locked the motors (crash, tumble or no setpoints)"
             }
-            Fault::AirborneAtConnect => "already airborne when radiod connected",
-            Fault::StaleHoldExpired => "mocap stale past the hold time: landing without positions",
+            FirmwareFault::AirborneAtConnect => "already airborne when radiod connected",
+            FirmwareFault::StaleHoldExpired => {
+                "mocap stale past the hold time: landing without positions"
+            }
         }
     }
 }
@@ -151,7 +153,7 @@ impl SessionCore {
     }
 
     /// Why the state is not what radiod last asked for, if it is not.
-    pub fn fault(&self) -> Option<Fault> {
+    pub fn fault(&self) -> Option<FirmwareFault> {
         self.fault
     }
 
@@ -175,14 +177,14 @@ impl SessionCore {
                 if entered_cut || new_cut =>
             {
                 let fault = match fw {
-                    FirmwareState::Thesis { .. } => Fault::WatchdogCut,
-                    FirmwareState::Stock { .. } => Fault::SupervisorLocked,
+                    FirmwareState::Thesis { .. } => FirmwareFault::WatchdogCut,
+                    FirmwareState::Stock { .. } => FirmwareFault::SupervisorLocked,
                 };
                 self.firmware_cut(now, fault);
             }
             SessionState::TakingOff | SessionState::Flying if fw.in_fallback() || new_fallback => {
                 tracing::warn!(state = ?self.state, "the firmware's watchdog fell back: landing");
-                self.fault = Some(Fault::WatchdogFallback);
+                self.fault = Some(FirmwareFault::WatchdogFallback);
                 self.start_landing(now);
             }
             // The motors have stopped: whatever the landing ramp says, it is down.
@@ -204,7 +206,7 @@ impl SessionCore {
 
     /// The firmware stopped the motors in the air: the flight is over, and nothing that could
     /// re-arm them goes out until the next takeoff.
-    pub(super) fn firmware_cut(&mut self, now: Duration, fault: Fault) {
+    pub(super) fn firmware_cut(&mut self, now: Duration, fault: FirmwareFault) {
         tracing::warn!(state = ?self.state, ?fault, "{}", fault.describe());
         self.fault = Some(fault);
         self.takeoff = None;
@@ -254,7 +256,7 @@ impl SessionCore {
         let age = self.mocap_age(now).unwrap_or(Duration::MAX);
         if age >= FIRMWARE_POSITION_CUTOFF {
             tracing::warn!("no firmware report, and no positions for the firmware's cutoff");
-            self.firmware_cut(now, Fault::WatchdogCut);
+            self.firmware_cut(now, FirmwareFault::WatchdogCut);
         }
     }
 
@@ -262,7 +264,7 @@ impl SessionCore {
     /// land it, as `on_airborne` says; it is never `Ready`.
     pub(super) fn handle_airborne_at_connect(&mut self, now: Duration) {
         tracing::warn!(on_airborne = ?self.config.on_airborne, "airborne at connect");
-        self.fault = Some(Fault::AirborneAtConnect);
+        self.fault = Some(FirmwareFault::AirborneAtConnect);
         self.stale_handled = false;
         self.airborne_seen = true;
         // The base thrust it is flying with, so taking over changes nothing in z; else the

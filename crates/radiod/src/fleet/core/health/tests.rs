@@ -73,7 +73,7 @@ fn a_watchdog_cut_ends_the_flight_and_nothing_re_arms_when_mocap_returns() {
         }
     }
     assert_eq!(c.state(), SessionState::Landed);
-    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+    assert_eq!(c.status().fault, Some(FirmwareFault::WatchdogCut));
     // Mocap returns: poses flow, the core sends nothing that could spin the motors.
     let back = t + ms(2600);
     for k in 0..100u64 {
@@ -108,7 +108,7 @@ fn a_cut_counted_between_reports_is_a_cut() {
     // someone else's setpoint), but the counter says it happened.
     c.handle_event(t + ms(100), thesis(MODE_FLY, 1, 1));
     assert_eq!(c.state(), SessionState::Landed);
-    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+    assert_eq!(c.status().fault, Some(FirmwareFault::WatchdogCut));
 }
 
 #[test]
@@ -118,11 +118,11 @@ fn a_fallback_in_flight_starts_a_landing_and_is_reported() {
     c.handle_event(t, thesis(MODE_FLY, 0, 0));
     c.handle_event(t + ms(10), thesis(MODE_FALLBACK, 1, 0));
     assert_eq!(c.state(), SessionState::Landing);
-    assert_eq!(c.status().fault, Some(Fault::WatchdogFallback));
+    assert_eq!(c.status().fault, Some(FirmwareFault::WatchdogFallback));
     // The firmware then cuts: the landing ends there, reported as the cut it is.
     c.handle_event(t + ms(1700), thesis(MODE_CUT, 1, 1));
     assert_eq!(c.state(), SessionState::Landed);
-    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+    assert_eq!(c.status().fault, Some(FirmwareFault::WatchdogCut));
 }
 
 #[test]
@@ -149,7 +149,7 @@ fn the_stock_supervisor_locking_in_flight_is_not_flying() {
         }),
     );
     assert_eq!(c.state(), SessionState::Landed);
-    assert_eq!(c.status().fault, Some(Fault::SupervisorLocked));
+    assert_eq!(c.status().fault, Some(FirmwareFault::SupervisorLocked));
     assert!(drain(&mut c).contains(&Command::ClearSetpoint));
 }
 
@@ -196,7 +196,7 @@ fn without_reports_a_cut_is_presumed_at_the_firmware_cutoff() {
     assert!(c.state().is_airborne());
     c.handle_event(t + FIRMWARE_POSITION_CUTOFF + ms(10), Event::Tick);
     assert_eq!(c.state(), SessionState::Landed);
-    assert_eq!(c.status().fault, Some(Fault::WatchdogCut));
+    assert_eq!(c.status().fault, Some(FirmwareFault::WatchdogCut));
 }
 
 /// Issue 14, problem 2: HOLD lasts only `stale_hold` past `mocap_stale`, ending before the
@@ -215,7 +215,7 @@ fn hold_lands_when_the_hold_time_is_over_before_the_firmware_falls_back() {
     assert_eq!(c.state(), SessionState::Flying);
     c.handle_event(t + limit + ms(10), Event::Tick);
     assert_eq!(c.state(), SessionState::Landing);
-    assert_eq!(c.status().fault, Some(Fault::StaleHoldExpired));
+    assert_eq!(c.status().fault, Some(FirmwareFault::StaleHoldExpired));
 }
 
 #[test]
@@ -261,7 +261,7 @@ fn connect_airborne(on_airborne: OnAirborne, commander: FlightCommander) -> Sess
 fn airborne_at_connect_lands_by_default() {
     let mut c = connect_airborne(OnAirborne::Land, FlightCommander::Thesis);
     assert_eq!(c.state(), SessionState::Landing);
-    assert_eq!(c.status().fault, Some(Fault::AirborneAtConnect));
+    assert_eq!(c.status().fault, Some(FirmwareFault::AirborneAtConnect));
     let cmds = drain(&mut c);
     assert!(cmds.contains(&Command::ThrustControl { enable: true }));
     // The ramp starts where the vehicle is, with the hover thrust, not at the floor.

@@ -162,7 +162,9 @@ class Cf(_message.Message):
     """Why radiod moved this Crazyflie on its own, when it did, kept until its next takeoff:
     e.g. "battery 3.15 V below the landing voltage: landing" (safety.battery_land_v) or
     "measured 0.12 m outside the geofence (more than its margin): landing inside"
-    (geofence.margin_m, geofence.on_breach). Empty when radiod has not acted on its own.
+    (geofence.margin_m, geofence.on_breach); failing that, what the firmware did to it,
+    e.g. "the firmware's position watchdog cut the motors ..." or a vehicle found airborne
+    at connect. Empty when neither radiod nor the firmware has acted on its own.
     A warning that has not moved it yet ("battery low: 3.25 V in flight") also shows here
     and in health.issues.
     """
