@@ -45,6 +45,7 @@ pub const SERVICE_NAMES: &[&str] = &[
     "radiod.v1.Telemetry",
     "radiod.v1.Console",
     "radiod.v1.Recording",
+    "radiod.v1.Fault",
 ];
 
 #[cfg(test)]
@@ -249,6 +250,7 @@ mod tests {
             v1::telemetry_server::SERVICE_NAME,
             v1::console_server::SERVICE_NAME,
             v1::recording_server::SERVICE_NAME,
+            v1::fault_server::SERVICE_NAME,
         ];
         assert_eq!(generated, SERVICE_NAMES);
         // And the client half exists for each (crazyctl and tests/ use it).
