@@ -3,7 +3,7 @@
 #![cfg(feature = "sim")]
 
 #[tokio::test(start_paused = true)]
-#[ignore = "runs once issue 14's fixes are merged"]
+#[ignore = "not verified yet: no chaos seed has finished a run; see issue 14"]
 async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
     let mut failures = Vec::new();
     for seed in 1..=3 {
