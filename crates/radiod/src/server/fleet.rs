@@ -12,8 +12,9 @@ use super::Api;
 use crate::config::CrazyflieConfig;
 use crate::fleet::{SessionHandle, SessionState, SessionStatus};
 
-/// Below this the battery counts as low (a 1S LiPo under load; the thesis lands at 3.2 V).
-pub const BATTERY_LOW_V: f32 = 3.3;
+/// Below this the battery counts as low in `Health` (a 1S LiPo under load; the thesis lands at
+/// 3.2 V): the session core's default warning voltage, stated once there.
+pub const BATTERY_LOW_V: f32 = crate::fleet::core::DEFAULT_BATTERY_WARN_V;
 
 #[derive(Debug, Clone)]
 pub struct FleetService {
