@@ -81,6 +81,7 @@ pub mod error;
 pub mod graph;
 pub mod id;
 pub mod model;
+mod partition;
 mod rng;
 mod router;
 pub mod stats;
@@ -90,8 +91,7 @@ pub use error::{Error, ParseReason};
 pub use graph::Graph;
 pub use id::{AgentId, Edge};
 pub use model::{Bandwidth, GilbertElliott, LinkModel, Loss, RateUnit};
-pub use router::{
-    Delivery, OverflowPolicy, Partition, PartitionId, Router, RouterConfig, MAX_FIFO_CAPACITY,
-};
+pub use partition::{Partition, PartitionId, PartitionSpec};
+pub use router::{Delivery, OverflowPolicy, Router, RouterConfig, MAX_FIFO_CAPACITY};
 pub use stats::{AgentStats, EdgeStats, Latency, LatencyHistogram, RouterStats};
 pub use trace::{DropReason, TraceEvent, TraceHook, TraceRecord};

@@ -4,6 +4,7 @@ use crate::error::Error;
 use crate::graph::Graph;
 use crate::id::{AgentId, Edge};
 use crate::model::{nanos, Departure, Fate, LinkModel, LinkState};
+use crate::partition::{Partition, PartitionId};
 use crate::rng::for_edge;
 use crate::stats::{AgentStats, EdgeStats, RouterStats};
 use crate::trace::{DropReason, TraceEvent, TraceHook, TraceRecord, Tracer};
@@ -63,18 +64,6 @@ pub struct Delivery<P> {
     pub sent_at: Duration,
     /// The `now` of the poll that returned it.
     pub delivered_at: Duration,
-}
-
-/// Handle for a scheduled partition.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
-pub struct PartitionId(pub u64);
-
-/// A set of agents cut off from all the others during `[start, end)`.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Partition {
-    pub agents: BTreeSet<AgentId>,
-    pub start: Duration,
-    pub end: Duration,
 }
 
 #[derive(Debug, Clone)]

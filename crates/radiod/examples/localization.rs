@@ -62,7 +62,7 @@ fn scenarios() -> Vec<(&'static str, ExperimentConfig)> {
     let partition = {
         let mut c = exact.clone();
         c.partition = Some(PartitionSpec {
-            agents: [0, 1].into(),
+            agents: [netemu::AgentId(0), netemu::AgentId(1)].into(),
             start_after: secs(2),
             duration: secs(4),
         });

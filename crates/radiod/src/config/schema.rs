@@ -697,9 +697,10 @@ pub struct NetworkConfig {
     /// `[[network.edge_link]]`: per-edge link models.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub edge_link: Vec<EdgeLink>,
-    /// `[[network.partitions]]`: agents cut off from the rest for a while.
+    /// `[[network.partitions]]`: agents cut off from the rest for a while, timed from when the
+    /// network is installed, in netemu's serde form (`agents`, `start_s`, `end_s`).
     #[serde(skip_serializing_if = "Vec::is_empty")]
-    pub partitions: Vec<Partition>,
+    pub partitions: Vec<netemu::PartitionSpec>,
 }
 
 /// `network.topology`.
@@ -729,19 +730,6 @@ pub struct EdgeLink {
     /// `None`: this edge is ideal whatever `default_link` says.
     #[serde(with = "super::link_keys")]
     pub link: Option<netemu::LinkModel>,
-}
-
-/// `[[network.partitions]]`: during `[start_s, end_s)`, no packet crosses between `agents`
-/// and the other agents.
-///
-/// Not `netemu::Partition`: its times are seconds after the network is installed (netemu's
-/// are absolute router times, known only then) and its agents are the config's agent numbers.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Partition {
-    pub agents: Vec<u8>,
-    pub start_s: f64,
-    pub end_s: f64,
 }
 
 /// Default `safety.link_lost_ms` (docs/daemon.md, "Link quality", has the arithmetic): the

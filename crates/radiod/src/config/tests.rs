@@ -976,6 +976,69 @@ fn bad_link_keys_name_the_key() {
 }
 
 #[test]
+fn partitions_parse_into_netemu_specs() {
+    let c = load(&two_agents_network(
+        "[[network.partitions]]\nagents = [1, 0, 1]\nstart_s = 0.5\nend_s = 2.0\n",
+    ))
+    .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(
+        c.network.partitions,
+        [netemu::PartitionSpec {
+            agents: [netemu::AgentId(0), netemu::AgentId(1)].into(),
+            start_after: std::time::Duration::from_millis(500),
+            duration: std::time::Duration::from_millis(1500),
+        }]
+    );
+    assert_eq!(load(&c.to_toml().unwrap()).unwrap(), c);
+}
+
+#[test]
+fn bad_partitions_name_the_key() {
+    let part = |body: &str| {
+        err(&two_agents_network(&format!(
+            "[[network.partitions]]\n{body}"
+        )))
+    };
+    let pin = |body: &str, want: &str| assert_eq!(part(body), format!("t.toml:{want}"));
+    pin(
+        "agents = []\nstart_s = 0\nend_s = 1\n",
+        "18:10: [network] partitions[0].agents: a partition needs at least one agent",
+    );
+    pin(
+        "agents = [0]\nstart_s = -1.0\nend_s = 1\n",
+        "19:11: [network] partitions[0].start_s: -1 is out of range: ≥ 0 s",
+    );
+    pin(
+        "agents = [0]\nstart_s = nan\nend_s = 1\n",
+        "19:11: [network] partitions[0].start_s: must be finite, got NaN",
+    );
+    pin(
+        "agents = [0]\nstart_s = 1\nend_s = 1e30\n",
+        "20:9: [network] partitions[0].end_s: 1000000000000000000000000000000 is out of range: \
+         ≥ 0 s and at most 1.8e19 s",
+    );
+    // The window is a relation between two keys: the error names both, at the table.
+    pin(
+        "agents = [0]\nstart_s = 2.0\nend_s = 1.5\n",
+        "17:1: [network] partitions[0]: end_s = 1.5 is out of range: > start_s (2)",
+    );
+    pin(
+        "agents = [0]\nstart_s = 1\nend_s = 1.0000000000000001\n",
+        "17:1: [network] partitions[0]: end_s = 1 is out of range: > start_s (1)",
+    );
+    pin(
+        "agents = [0, 7]\nstart_s = 1\nend_s = 2\n",
+        "18:1: [network] partitions[0].agents: refers to agent \"7\", which is not defined \
+         (agents: 0, 1)",
+    );
+    pin(
+        "agents = [0]\nstart_s = 1\nend_s = 2\nlabel = \"x\"\n",
+        "21:1: unknown key \"label\" in [network] partitions[0] (expected one of: agents, \
+         start_s, end_s)",
+    );
+}
+
+#[test]
 fn guard_and_link_keys_have_defaults_and_ranges() {
     let c = load("").unwrap();
     assert_eq!(c.safety.battery_warn_v, f64::from(3.3f32));

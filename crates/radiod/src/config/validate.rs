@@ -874,29 +874,13 @@ impl Validator {
             self.edge(ep.clone(), e.from, e.to, &agents);
             self.link(&ep.key("link"), e.link.as_ref());
         }
+        // netemu's serde form has refused an empty list and an empty or negative window.
         for (i, part) in n.partitions.iter().enumerate() {
             let pp = p.key("partitions").index(i);
-            if part.agents.is_empty() {
-                self.push(
-                    pp.key("agents"),
-                    other("a partition needs at least one agent"),
-                );
-            }
-            for (j, a) in part.agents.iter().enumerate() {
-                if !agents.contains(a) {
-                    self.unknown_agent(pp.key("agents").index(j), *a, &agents);
+            for a in &part.agents {
+                if !u8::try_from(a.0).is_ok_and(|a| agents.contains(&a)) {
+                    self.unknown_agent(pp.key("agents"), a.0, &agents);
                 }
-            }
-            let ok = self.finite(pp.key("start_s"), part.start_s)
-                & self.finite(pp.key("end_s"), part.end_s);
-            if ok && part.start_s < 0.0 {
-                self.push(pp.key("start_s"), range(part.start_s, "≥ 0 s"));
-            }
-            if ok && part.end_s <= part.start_s {
-                self.push(
-                    pp.key("end_s"),
-                    range(part.end_s, &format!("> start_s ({})", part.start_s)),
-                );
             }
         }
     }
@@ -918,7 +902,7 @@ impl Validator {
         }
     }
 
-    fn unknown_agent(&mut self, p: KeyPath, a: u8, agents: &BTreeSet<u8>) {
+    fn unknown_agent(&mut self, p: KeyPath, a: impl ToString, agents: &BTreeSet<u8>) {
         let known: Vec<String> = agents.iter().map(u8::to_string).collect();
         self.push(
             p,

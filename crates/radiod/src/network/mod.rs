@@ -167,13 +167,9 @@ impl EdgeSpec {
 
 /// A partition: during `[start_after, start_after + duration)`, counted from the call that
 /// installs it, nothing crosses between `agents` and the rest (netemu's rule: packets sent
-/// across the cut in that window are dropped; ones already in the air still arrive).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct PartitionSpec {
-    pub agents: BTreeSet<u8>,
-    pub start_after: Duration,
-    pub duration: Duration,
-}
+/// across the cut in that window are dropped; ones already in the air still arrive). Its
+/// agents are the agent numbers as netemu ids (`AgentId(n)`).
+pub use netemu::PartitionSpec;
 
 /// A whole network to install atomically.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -551,21 +547,10 @@ pub fn graph_from_config(
                 .unwrap_or_else(|| default.clone()),
         })
         .collect();
-    let mut partitions = Vec::new();
-    for p in &net.partitions {
-        let ok = p.start_s.is_finite() && p.end_s.is_finite() && p.start_s >= 0.0;
-        if !ok || p.end_s <= p.start_s {
-            return Err(NetworkError::InvalidPartition(
-                "start_s must be >= 0 and end_s after it",
-            ));
-        }
-        partitions.push(PartitionSpec {
-            agents: p.agents.iter().copied().collect(),
-            start_after: Duration::from_secs_f64(p.start_s),
-            duration: Duration::from_secs_f64(p.end_s - p.start_s),
-        });
-    }
-    Ok(GraphSpec { edges, partitions })
+    Ok(GraphSpec {
+        edges,
+        partitions: net.partitions.clone(),
+    })
 }
 
 /// What a bandwidth cap charges per packet: a whole CRTP frame, as `network.proto` says.

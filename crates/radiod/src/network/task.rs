@@ -38,7 +38,7 @@ pub(super) struct Routed {
 #[derive(Debug)]
 struct InstalledPartition {
     id: PartitionId,
-    agents: BTreeSet<u8>,
+    spec: PartitionSpec,
     start: Duration,
     end: Duration,
 }
@@ -418,7 +418,13 @@ impl Task {
         if p.duration.is_zero() {
             return Err(NetworkError::InvalidPartition("its duration must be > 0"));
         }
-        p.agents.iter().try_for_each(|&a| self.known(a))
+        p.agents.iter().try_for_each(|&a| {
+            if self.router.has_agent(a) {
+                Ok(())
+            } else {
+                Err(NetworkError::UnknownAgent(agent_u8(a)))
+            }
+        })
     }
 
     fn live_partitions(&self) -> usize {
@@ -427,21 +433,17 @@ impl Task {
     }
 
     fn schedule(&mut self, p: &PartitionSpec, base: Duration) -> Result<(), NetworkError> {
-        let start = base.saturating_add(p.start_after);
-        let end = start.saturating_add(p.duration);
+        let window = p.at(base);
+        let (start, end) = (window.start, window.end);
         let id = self
             .router
-            .schedule_partition(netemu::Partition {
-                agents: p.agents.iter().map(|&a| id(a)).collect(),
-                start,
-                end,
-            })
+            .schedule_partition(window)
             .map_err(router_error)?;
         let now = self.now();
         self.partitions.retain(|q| q.end > now);
         self.partitions.push(InstalledPartition {
             id,
-            agents: p.agents.clone(),
+            spec: p.clone(),
             start,
             end,
         });
@@ -596,7 +598,7 @@ impl Task {
             .iter()
             .filter(|p| p.end > now)
             .map(|p| PartitionSpec {
-                agents: p.agents.clone(),
+                agents: p.spec.agents.clone(),
                 start_after: p.start.saturating_sub(self.installed_at),
                 duration: p.end.saturating_sub(p.start),
             })

@@ -567,7 +567,7 @@ async fn a_partition_drops_across_the_cut_then_heals() {
     let graph = GraphSpec {
         edges: vec![EdgeSpec::ideal(1, 2)],
         partitions: vec![PartitionSpec {
-            agents: [1].into(),
+            agents: [netemu::AgentId(1)].into(),
             start_after: ms(100),
             duration: ms(100),
         }],

@@ -73,6 +73,14 @@ impl Agents {
             .cloned()
             .unwrap_or_else(|| format!("agent{agent}"))
     }
+
+    /// [`Self::name`] for a netemu id (a partition's member).
+    fn name_of_id(&self, agent: netemu::AgentId) -> String {
+        match u8::try_from(agent.0) {
+            Ok(a) => self.name(a),
+            Err(_) => format!("agent{agent}"),
+        }
+    }
 }
 
 fn probability(v: f64, field: &str) -> Result<f64, Status> {
@@ -205,7 +213,7 @@ fn graph_to_pb(g: &GraphSnapshot, agents: &Agents) -> pb::Graph {
                 label: String::new(),
                 start_after: Some(duration(p.start_after)),
                 duration: Some(duration(p.duration)),
-                members: p.agents.iter().map(|a| agents.name(*a)).collect(),
+                members: p.agents.iter().map(|a| agents.name_of_id(*a)).collect(),
             })
             .collect(),
         seed: g.seed,
@@ -293,7 +301,8 @@ impl Network for NetworkService {
                 .members
                 .iter()
                 .map(|m| agents.agent(m, &format!("partitions[{i}].members")))
-                .collect::<Result<BTreeSet<u8>, Status>>()?;
+                .map(|a| a.map(|a| netemu::AgentId(a.into())))
+                .collect::<Result<BTreeSet<_>, Status>>()?;
             let length = delay(p.duration.as_ref(), &format!("partitions[{i}].duration"))?;
             if length.is_zero() {
                 return Err(Status::invalid_argument(format!(
