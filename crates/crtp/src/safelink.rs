@@ -694,7 +694,8 @@ impl Default for Responder {
 /// What [`Responder::handle_packet`] found in one packet.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Received {
-    /// An empty packet: nothing changes and the last ack is repeated.
+    /// An empty packet, or one longer than a radio frame (which no radio carries): nothing
+    /// changes and the last ack is repeated.
     Empty,
     /// Safelink's enable or disable request: the ack ([`Responder::last_ack`]) is now these
     /// same bytes.
@@ -748,6 +749,9 @@ impl Responder {
         let Some((&h, rest)) = bytes.split_first() else {
             return Received::Empty;
         };
+        if bytes.len() > MAX_PACKET {
+            return Received::Empty;
+        }
         if is_null(h) {
             if let [0x05, on] = rest {
                 self.enabled = *on != 0;
@@ -848,6 +852,7 @@ mod tests {
     fn responder_echoes_control_and_restarts_its_bits() {
         let mut nrf = Responder::new();
         assert_eq!(nrf.handle_packet(&[]), Received::Empty);
+        assert_eq!(nrf.handle_packet(&[0x30; MAX_PACKET + 1]), Received::Empty);
         assert_eq!(nrf.handle_packet(&SAFELINK_ENABLE), Received::Control);
         assert!(nrf.enabled());
         assert_eq!(nrf.last_ack().as_slice(), SAFELINK_ENABLE, "echoed");
