@@ -195,46 +195,54 @@ pub const THESIS_COMMANDS: CommandLimits = CommandLimits {
 };
 
 /// Thesis, no battery (table 6.2b), on a 3.7 V bench supply (the nominal voltage of §5.3.1).
-pub const THESIS_NONE: Profile = Profile {
-    name: "thesis-none",
-    mass_kg: 0.0211,
-    inertia_kg_m2: Vec3::new(1.310e-5, 1.290e-5, 2.175e-5),
-    geometry: THESIS_GEOMETRY,
-    rotor: THESIS_ROTOR,
-    motor: MotorModel::DcMotor(THESIS_MOTOR),
-    commands: THESIS_COMMANDS,
-    power: PowerSource::Bench { voltage_v: 3.7 },
-};
+pub const THESIS_NONE: Profile = thesis_profile(
+    "thesis-none",
+    0.0211,
+    Vec3::new(1.310e-5, 1.290e-5, 2.175e-5),
+    PowerSource::Bench { voltage_v: 3.7 },
+);
+
+/// A thesis vehicle: table 6.2's mass and inertia for one battery option, on the airframe,
+/// rotors, motors and commands all its options share.
+const fn thesis_profile(
+    name: &'static str,
+    mass_kg: f64,
+    inertia_kg_m2: Vec3,
+    power: PowerSource,
+) -> Profile {
+    Profile {
+        name,
+        mass_kg,
+        inertia_kg_m2,
+        geometry: THESIS_GEOMETRY,
+        rotor: THESIS_ROTOR,
+        motor: MotorModel::DcMotor(THESIS_MOTOR),
+        commands: THESIS_COMMANDS,
+        power,
+    }
+}
 
 /// Thesis, standard 240 mAh battery (table 6.2c).
-pub const THESIS_240MAH: Profile = Profile {
-    name: "thesis-240mah",
-    mass_kg: 0.0284,
-    inertia_kg_m2: Vec3::new(1.329e-5, 1.333e-5, 2.640e-5),
-    geometry: THESIS_GEOMETRY,
-    rotor: THESIS_ROTOR,
-    motor: MotorModel::DcMotor(THESIS_MOTOR),
-    commands: THESIS_COMMANDS,
-    power: PowerSource::Lipo(LipoParams {
+pub const THESIS_240MAH: Profile = thesis_profile(
+    "thesis-240mah",
+    0.0284,
+    Vec3::new(1.329e-5, 1.333e-5, 2.640e-5),
+    PowerSource::Lipo(LipoParams {
         capacity_mah: 240.0,
         internal_resistance_ohm: 0.1,
     }),
-};
+);
 
 /// Thesis, 380 mAh battery (table 6.2d).
-pub const THESIS_380MAH: Profile = Profile {
-    name: "thesis-380mah",
-    mass_kg: 0.0317,
-    inertia_kg_m2: Vec3::new(1.433e-5, 1.473e-5, 2.670e-5),
-    geometry: THESIS_GEOMETRY,
-    rotor: THESIS_ROTOR,
-    motor: MotorModel::DcMotor(THESIS_MOTOR),
-    commands: THESIS_COMMANDS,
-    power: PowerSource::Lipo(LipoParams {
+pub const THESIS_380MAH: Profile = thesis_profile(
+    "thesis-380mah",
+    0.0317,
+    Vec3::new(1.433e-5, 1.473e-5, 2.670e-5),
+    PowerSource::Lipo(LipoParams {
         capacity_mah: 380.0,
         internal_resistance_ohm: 0.1,
     }),
-};
+);
 
 /// The widely used Crazyflie 2.x model of gym-pybullet-drones (`assets/cf2x.urdf`), for
 /// comparison with the thesis:

@@ -28,20 +28,24 @@ impl Crazyflie {
                 vy_mps,
                 vz_mps,
                 yawrate_dps,
-            } if finite(&[vx_mps, vy_mps, vz_mps, yawrate_dps]) => Stream::Velocity {
-                vel: [vx_mps, vy_mps, vz_mps].map(f64::from),
-                yaw_rate: f64::from(yawrate_dps).to_radians(),
-            },
-            // Protocol ≤ 8 clients send the yaw rate negated; the firmware inverts it back.
-            G::VelocityWorldLegacy {
+            }
+            | G::VelocityWorldLegacy {
                 vx_mps,
                 vy_mps,
                 vz_mps,
                 yawrate_dps,
-            } if finite(&[vx_mps, vy_mps, vz_mps, yawrate_dps]) => Stream::Velocity {
-                vel: [vx_mps, vy_mps, vz_mps].map(f64::from),
-                yaw_rate: -f64::from(yawrate_dps).to_radians(),
-            },
+            } if finite(&[vx_mps, vy_mps, vz_mps, yawrate_dps]) => {
+                // Protocol ≤ 8 clients send the yaw rate negated; the firmware inverts it back.
+                let sign = if matches!(g, G::VelocityWorldLegacy { .. }) {
+                    -1.0
+                } else {
+                    1.0
+                };
+                Stream::Velocity {
+                    vel: [vx_mps, vy_mps, vz_mps].map(f64::from),
+                    yaw_rate: sign * f64::from(yawrate_dps).to_radians(),
+                }
+            }
             G::Hover {
                 vx_mps,
                 vy_mps,
@@ -171,13 +175,18 @@ impl Crazyflie {
                 height_m,
                 duration_s,
                 ..
+            }
+            | H::Land {
+                height_m,
+                duration_s,
+                ..
             } => self.vertical(
                 now,
                 cur,
                 f64::from(height_m),
                 cur[3],
                 f64::from(duration_s),
-                false,
+                matches!(h, H::Land { .. }),
             ),
             H::Takeoff2 {
                 height_m,
@@ -185,27 +194,8 @@ impl Crazyflie {
                 use_current_yaw,
                 duration_s,
                 ..
-            } => self.vertical(
-                now,
-                cur,
-                f64::from(height_m),
-                yaw_or(yaw_rad, use_current_yaw),
-                f64::from(duration_s),
-                false,
-            ),
-            H::Land {
-                height_m,
-                duration_s,
-                ..
-            } => self.vertical(
-                now,
-                cur,
-                f64::from(height_m),
-                cur[3],
-                f64::from(duration_s),
-                true,
-            ),
-            H::Land2 {
+            }
+            | H::Land2 {
                 height_m,
                 yaw_rad,
                 use_current_yaw,
@@ -217,7 +207,7 @@ impl Crazyflie {
                 f64::from(height_m),
                 yaw_or(yaw_rad, use_current_yaw),
                 f64::from(duration_s),
-                true,
+                matches!(h, H::Land2 { .. }),
             ),
             H::TakeoffWithVelocity {
                 height_m,
