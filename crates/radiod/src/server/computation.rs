@@ -24,12 +24,12 @@ use tokio::sync::broadcast::error::RecvError;
 use tonic::{Request, Response, Status};
 
 use super::controller::thesis_session;
-use super::convert::{resolve, session_status};
+use super::convert::{in_turn, named, resolve, session_status};
 use super::fleet::timestamp;
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
 use crate::config::LocalizationParams;
-use crate::fleet::{CfEvent, SessionError, SessionHandle};
+use crate::fleet::{CfEvent, SessionHandle};
 use crtp::message::Message;
 use crtp::thesis::ComputationType;
 
@@ -57,16 +57,6 @@ pub fn type_to_pb(t: ComputationType) -> pb::ComputationType {
         ComputationType::Localization => pb::ComputationType::Localization,
         ComputationType::Other(_) => pb::ComputationType::Unspecified,
     }
-}
-
-fn partial(e: SessionError, name: &str, done: &[String]) -> Status {
-    let s = session_status(e);
-    let already = if done.is_empty() {
-        String::new()
-    } else {
-        format!(" (already written: {})", done.join(", "))
-    };
-    Status::new(s.code(), format!("{name}: {}{already}", s.message()))
 }
 
 fn localization_to_pb(agent: u8, p: &LocalizationParams) -> pb::LocalizationParams {
@@ -139,9 +129,7 @@ impl ComputationService {
     }
 
     async fn installed(&self, h: &SessionHandle) -> Result<(ComputationType, bool, u16), Status> {
-        h.query_computation()
-            .await
-            .map_err(|e| partial(e, h.name(), &[]))
+        h.query_computation().await.map_err(|e| named(e, h.name()))
     }
 
     /// The agent number `name` runs as: the one radiod last wrote, else its config's.
@@ -205,16 +193,8 @@ impl Computation for ComputationService {
                 }
             }
         }
-        let mut done = Vec::new();
-        for h in &hs {
-            h.set_computation_enabled(r.enabled)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
-            done.push(h.name().to_owned());
-        }
-        Ok(Response::new(pb::SetComputationEnabledResponse {
-            names: done,
-        }))
+        let names = in_turn(&hs, "written", |h| h.set_computation_enabled(r.enabled)).await?;
+        Ok(Response::new(pb::SetComputationEnabledResponse { names }))
     }
 
     async fn set_computation_rate(
@@ -229,16 +209,8 @@ impl Computation for ComputationService {
                 Status::invalid_argument(format!("rate_hz {} is outside 1-1000", r.rate_hz))
             })?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
-        let mut done = Vec::new();
-        for h in &hs {
-            h.set_computation_rate(rate)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
-            done.push(h.name().to_owned());
-        }
-        Ok(Response::new(pb::SetComputationRateResponse {
-            names: done,
-        }))
+        let names = in_turn(&hs, "written", |h| h.set_computation_rate(rate)).await?;
+        Ok(Response::new(pb::SetComputationRateResponse { names }))
     }
 
     async fn set_computation_params(
@@ -282,7 +254,7 @@ impl Computation for ComputationService {
         }
         h.set_localization(agent, params)
             .await
-            .map_err(|e| partial(e, &r.cf, &[]))?;
+            .map_err(|e| named(e, &r.cf))?;
         Ok(Response::new(pb::SetComputationParamsResponse {}))
     }
 

@@ -9,12 +9,12 @@ use radiod_api::v1 as pb;
 use radiod_api::v1::controller_server::Controller;
 use tonic::{Request, Response, Status};
 
-use super::convert::{resolve, session_status};
+use super::convert::{in_turn, named, resolve, session_status};
 use super::flight::check_state;
 use super::Api;
 use crate::config::{ControllerKind, FirmwareKind, PidGains};
 use crate::fleet::session::SgsfMatrix;
-use crate::fleet::{SessionError, SessionHandle, SessionState};
+use crate::fleet::{SessionHandle, SessionState};
 use crate::record::event::{ControllerChange, PidGain, SgsfRow};
 use crtp::thesis::{ControllerType, PidIndex, SGSF_COLS, SGSF_ROWS};
 
@@ -51,17 +51,6 @@ fn kind_from_pb(v: i32) -> Result<ControllerKind, Status> {
             "type {v} is not a controller type"
         ))),
     }
-}
-
-/// A refusal after some Crazyflies were written.
-fn partial(e: SessionError, name: &str, done: &[String]) -> Status {
-    let s = session_status(e);
-    let already = if done.is_empty() {
-        String::new()
-    } else {
-        format!(" (already written: {})", done.join(", "))
-    };
-    Status::new(s.code(), format!("{name}: {}{already}", s.message()))
 }
 
 /// The nine loops' gains from a request, validated.
@@ -160,15 +149,49 @@ pub fn thesis_session(api: &Api, name: &str, port: u8) -> Result<SessionHandle, 
     Ok(h)
 }
 
+/// The record of a change to `h`'s controller, with nothing else changed.
+fn change(h: &SessionHandle, controller: ControllerType) -> ControllerChange {
+    ControllerChange {
+        cf: h.name().to_owned(),
+        controller,
+        pid_gains: Vec::new(),
+        sgsf_rows: Vec::new(),
+        thrust_controller_enabled: None,
+    }
+}
+
 impl ControllerService {
     fn ready(&self, name: &str) -> Result<SessionHandle, Status> {
         thesis_session(&self.api, name, 10)
     }
 
     async fn active(&self, h: &SessionHandle) -> Result<ControllerType, Status> {
-        h.query_controller()
-            .await
-            .map_err(|e| partial(e, h.name(), &[]))
+        h.query_controller().await.map_err(|e| named(e, h.name()))
+    }
+
+    /// The active controller of each of `hs`, in order. Gains for `want` (called `label`)
+    /// would not take effect under another, so that is refused unless the request preloads
+    /// them.
+    async fn active_for_gains(
+        &self,
+        hs: &[SessionHandle],
+        (want, label): (ControllerType, &str),
+        preload: bool,
+    ) -> Result<Vec<ControllerType>, Status> {
+        let mut active = Vec::with_capacity(hs.len());
+        for h in hs {
+            let a = self.active(h).await?;
+            if a != want && !preload {
+                return Err(Status::failed_precondition(format!(
+                    "{}: {a:?} is the active controller, so {label} gains would not take \
+                     effect (select {label} first, or set preload to load them before a \
+                     switch)",
+                    h.name()
+                )));
+            }
+            active.push(a);
+        }
+        Ok(active)
     }
 
     fn record(&self, change: ControllerChange) {
@@ -214,28 +237,15 @@ impl Controller for ControllerService {
         let r = request.into_inner();
         let gains = pid_gains(&r.gains)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
-        let mut active = Vec::new();
-        for h in &hs {
-            let a = self.active(h).await?;
-            if a != ControllerType::Pid && !r.preload {
-                return Err(Status::failed_precondition(format!(
-                    "{}: {a:?} is the active controller, so PID gains would not take effect \
-                     (select PID first, or set preload to load them before a switch)",
-                    h.name()
-                )));
-            }
-            active.push(a);
-        }
-        let mut done = Vec::new();
-        for (h, a) in hs.iter().zip(active) {
-            for (index, g) in &gains {
-                h.set_pid_gains(*index, *g)
-                    .await
-                    .map_err(|e| partial(e, h.name(), &done))?;
+        let active = self
+            .active_for_gains(&hs, (ControllerType::Pid, "PID"), r.preload)
+            .await?;
+        let gains = &gains;
+        let names = in_turn(hs.iter().zip(active), "written", |(h, a)| async move {
+            for (index, g) in gains {
+                h.set_pid_gains(*index, *g).await?;
             }
             self.record(ControllerChange {
-                cf: h.name().to_owned(),
-                controller: a,
                 pid_gains: gains
                     .iter()
                     .map(|(i, g)| PidGain {
@@ -246,12 +256,12 @@ impl Controller for ControllerService {
                         i_limit: g.i_limit,
                     })
                     .collect(),
-                sgsf_rows: Vec::new(),
-                thrust_controller_enabled: None,
+                ..change(h, a)
             });
-            done.push(h.name().to_owned());
-        }
-        Ok(Response::new(pb::SetPidGainsResponse { names: done }))
+            Ok(())
+        })
+        .await?;
+        Ok(Response::new(pb::SetPidGainsResponse { names }))
     }
 
     async fn set_sgsf_gains(
@@ -261,27 +271,12 @@ impl Controller for ControllerService {
         let r = request.into_inner();
         let k = sgsf_matrix(r.matrix.as_ref())?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
-        let mut active = Vec::new();
-        for h in &hs {
-            let a = self.active(h).await?;
-            if a != ControllerType::Sgsf && !r.preload {
-                return Err(Status::failed_precondition(format!(
-                    "{}: {a:?} is the active controller, so SGSF gains would not take effect \
-                     (select SGSF first, or set preload to load them before a switch)",
-                    h.name()
-                )));
-            }
-            active.push(a);
-        }
-        let mut done = Vec::new();
-        for (h, a) in hs.iter().zip(active) {
-            h.set_sgsf_gains(k)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
+        let active = self
+            .active_for_gains(&hs, (ControllerType::Sgsf, "SGSF"), r.preload)
+            .await?;
+        let names = in_turn(hs.iter().zip(active), "written", |(h, a)| async move {
+            h.set_sgsf_gains(k).await?;
             self.record(ControllerChange {
-                cf: h.name().to_owned(),
-                controller: a,
-                pid_gains: Vec::new(),
                 sgsf_rows: k
                     .iter()
                     .enumerate()
@@ -291,11 +286,12 @@ impl Controller for ControllerService {
                         values: values.iter().map(|v| f64::from(*v)).collect(),
                     })
                     .collect(),
-                thrust_controller_enabled: None,
+                ..change(h, a)
             });
-            done.push(h.name().to_owned());
-        }
-        Ok(Response::new(pb::SetSgsfGainsResponse { names: done }))
+            Ok(())
+        })
+        .await?;
+        Ok(Response::new(pb::SetSgsfGainsResponse { names }))
     }
 
     async fn select_controller(
@@ -314,21 +310,13 @@ impl Controller for ControllerService {
                 )));
             }
         }
-        let mut done = Vec::new();
-        for h in &hs {
-            h.select_controller(kind)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
-            self.record(ControllerChange {
-                cf: h.name().to_owned(),
-                controller: kind.into(),
-                pid_gains: Vec::new(),
-                sgsf_rows: Vec::new(),
-                thrust_controller_enabled: None,
-            });
-            done.push(h.name().to_owned());
-        }
-        Ok(Response::new(pb::SelectControllerResponse { names: done }))
+        let names = in_turn(&hs, "written", |h| async move {
+            h.select_controller(kind).await?;
+            self.record(change(h, kind.into()));
+            Ok(())
+        })
+        .await?;
+        Ok(Response::new(pb::SelectControllerResponse { names }))
     }
 
     async fn set_thrust_controller(
@@ -345,11 +333,9 @@ impl Controller for ControllerService {
                 )));
             }
         }
-        let mut done = Vec::new();
-        for h in &hs {
-            h.set_thrust_controller(r.enabled)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
+        let enabled = r.enabled;
+        let names = in_turn(&hs, "written", |h| async move {
+            h.set_thrust_controller(enabled).await?;
             let controller = h
                 .status()
                 .borrow()
@@ -357,17 +343,13 @@ impl Controller for ControllerService {
                 .controller
                 .map_or(ControllerType::Other(u8::MAX), ControllerType::from);
             self.record(ControllerChange {
-                cf: h.name().to_owned(),
-                controller,
-                pid_gains: Vec::new(),
-                sgsf_rows: Vec::new(),
-                thrust_controller_enabled: Some(r.enabled),
+                thrust_controller_enabled: Some(enabled),
+                ..change(h, controller)
             });
-            done.push(h.name().to_owned());
-        }
-        Ok(Response::new(pb::SetThrustControllerResponse {
-            names: done,
-        }))
+            Ok(())
+        })
+        .await?;
+        Ok(Response::new(pb::SetThrustControllerResponse { names }))
     }
 }
 

@@ -7,11 +7,12 @@
 //! in the server converts frames.
 
 use std::collections::BTreeSet;
+use std::future::Future;
 
 use radiod_api::v1 as pb;
 use tonic::Status;
 
-use crate::fleet::{SessionError, SessionState};
+use crate::fleet::{SessionError, SessionHandle, SessionState};
 
 /// A world (z up) point in NED.
 pub fn world_to_ned(v: [f64; 3]) -> [f32; 3] {
@@ -176,6 +177,75 @@ pub fn session_status(e: SessionError) -> Status {
         SessionError::FailedPrecondition(m) => Status::failed_precondition(m),
         SessionError::Unavailable(m) => Status::unavailable(m),
     }
+}
+
+/// A session's error as a status that names its Crazyflie.
+pub fn named(e: SessionError, name: &str) -> Status {
+    partial(e, name, &[], "")
+}
+
+/// A session's refusal for `name` after a command had already reached the Crazyflies in
+/// `done`: the status says which (`verb` is what happened to them: "commanded", "written").
+pub fn partial(e: SessionError, name: &str, done: &[String], verb: &str) -> Status {
+    let s = session_status(e);
+    let already = if done.is_empty() {
+        String::new()
+    } else {
+        format!(" (already {verb}: {})", done.join(", "))
+    };
+    Status::new(s.code(), format!("{name}: {}{already}", s.message()))
+}
+
+/// One step of a multi-Crazyflie command: the session it goes to, perhaps with what was
+/// worked out for that Crazyflie while the plan was checked.
+pub trait Planned {
+    fn session(&self) -> &SessionHandle;
+}
+
+impl Planned for SessionHandle {
+    fn session(&self) -> &SessionHandle {
+        self
+    }
+}
+
+impl Planned for &SessionHandle {
+    fn session(&self) -> &SessionHandle {
+        self
+    }
+}
+
+impl<T> Planned for (SessionHandle, T) {
+    fn session(&self) -> &SessionHandle {
+        &self.0
+    }
+}
+
+impl<T> Planned for (&SessionHandle, T) {
+    fn session(&self) -> &SessionHandle {
+        self.0
+    }
+}
+
+/// Runs `op` on each step of a plan in turn, once every target has been checked. The first
+/// refusal stops the rest, and its status names the Crazyflies already `verb` ([`partial`]).
+/// Returns the names reached, in the plan's order.
+pub async fn in_turn<P, F, Fut>(
+    plan: impl IntoIterator<Item = P>,
+    verb: &str,
+    mut op: F,
+) -> Result<Vec<String>, Status>
+where
+    P: Planned,
+    F: FnMut(P) -> Fut,
+    Fut: Future<Output = Result<(), SessionError>>,
+{
+    let mut done = Vec::new();
+    for step in plan {
+        let name = step.session().name().to_owned();
+        op(step).await.map_err(|e| partial(e, &name, &done, verb))?;
+        done.push(name);
+    }
+    Ok(done)
 }
 
 /// What a Target resolves against: every Crazyflie's name and groups.

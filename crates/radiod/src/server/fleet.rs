@@ -25,6 +25,20 @@ impl FleetService {
     pub fn new(api: Api) -> FleetService {
         FleetService { api }
     }
+
+    /// `cf`'s session, once the lease allows it and the Crazyflie is on the ground (`why`:
+    /// what being airborne would make the request do).
+    fn grounded(&self, cf: &str, lease_id: &str, why: &str) -> Result<SessionHandle, Status> {
+        let h = self.api.daemon.session(cf).map_err(session_status)?;
+        self.api
+            .check_lease(lease_id, std::slice::from_ref(&cf.to_owned()))?;
+        if h.state().is_airborne() {
+            return Err(Status::failed_precondition(format!(
+                "{cf} is airborne: {why}"
+            )));
+        }
+        Ok(h)
+    }
 }
 
 impl Roster for Api {
@@ -253,18 +267,7 @@ impl Fleet for FleetService {
         request: Request<pb::RemoveCfRequest>,
     ) -> Result<Response<pb::RemoveCfResponse>, Status> {
         let r = request.into_inner();
-        let h = self.api.daemon.session(&r.cf).map_err(session_status)?;
-        self.api
-            .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;
-        if matches!(
-            h.state(),
-            SessionState::TakingOff | SessionState::Flying | SessionState::Landing
-        ) {
-            return Err(Status::failed_precondition(format!(
-                "{} is airborne: land it before removing it",
-                r.cf
-            )));
-        }
+        self.grounded(&r.cf, &r.lease_id, "land it before removing it")?;
         self.api
             .daemon
             .remove_cf(&r.cf)
@@ -279,18 +282,7 @@ impl Fleet for FleetService {
         request: Request<pb::ReconnectCfRequest>,
     ) -> Result<Response<pb::ReconnectCfResponse>, Status> {
         let r = request.into_inner();
-        let h = self.api.daemon.session(&r.cf).map_err(session_status)?;
-        self.api
-            .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;
-        if matches!(
-            h.state(),
-            SessionState::TakingOff | SessionState::Flying | SessionState::Landing
-        ) {
-            return Err(Status::failed_precondition(format!(
-                "{} is airborne: a reconnect would drop its setpoints",
-                r.cf
-            )));
-        }
+        self.grounded(&r.cf, &r.lease_id, "a reconnect would drop its setpoints")?;
         // Re-add the same configuration: a fresh session runs the whole startup again.
         let config = self
             .api

@@ -43,12 +43,15 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{
-    self, finite, finite_vector, rate, resolve, session_status, within_vector, world_to_ned, yaw,
-    MAX_ACCEL_MPS2, MAX_RATE_RPS,
+    self, finite, finite_vector, in_turn, named, rate, resolve, session_status, within_vector,
+    world_to_ned, yaw, MAX_ACCEL_MPS2, MAX_RATE_RPS,
 };
 use super::Api;
 use crate::config::FirmwareKind;
 use crate::fleet::{GoTo, MotionKind, SessionError, SessionHandle, SessionState, StreamSetpoint};
+
+/// What a partial failure says happened to the Crazyflies a command reached first.
+const COMMANDED: &str = "commanded";
 
 /// A pose older than this does not count as tracked for a takeoff.
 pub const POSE_FRESH: Duration = Duration::from_millis(300);
@@ -87,17 +90,6 @@ pub fn check_state(
     Err(Status::failed_precondition(format!(
         "{name} is {state:?}: {what}"
     )))
-}
-
-/// A session's refusal after others were already commanded: the status says which.
-fn partial(e: SessionError, name: &str, done: &[String]) -> Status {
-    let s = session_status(e);
-    let already = if done.is_empty() {
-        String::new()
-    } else {
-        format!(" (already commanded: {})", done.join(", "))
-    };
-    Status::new(s.code(), format!("{name}: {}{already}", s.message()))
 }
 
 fn duration_in(
@@ -297,13 +289,8 @@ impl Flight for FlightService {
             }
             plan.push(h);
         }
-        let mut done = Vec::new();
-        for h in plan {
-            arm_one(&h, r.armed)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
-            done.push(h.name().to_owned());
-        }
+        let armed = r.armed;
+        in_turn(plan, COMMANDED, |h| async move { arm_one(&h, armed).await }).await?;
         Ok(Response::new(pb::ArmResponse { names }))
     }
 
@@ -373,16 +360,13 @@ impl Flight for FlightService {
             // The session core's own checks (state, fresh pose, geofence), changing nothing.
             h.check_takeoff_to(height as f32)
                 .await
-                .map_err(|e| partial(e, n, &[]))?;
+                .map_err(|e| named(e, n))?;
             plan.push(h);
         }
-        let mut done = Vec::new();
-        for h in plan {
-            h.takeoff_to(height as f32)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
-            done.push(h.name().to_owned());
-        }
+        in_turn(plan, COMMANDED, |h| async move {
+            h.takeoff_to(height as f32).await
+        })
+        .await?;
         Ok(Response::new(pb::TakeoffResponse { names }))
     }
 
@@ -408,11 +392,7 @@ impl Flight for FlightService {
             )?;
             plan.push(h);
         }
-        let mut done = Vec::new();
-        for h in plan {
-            h.land().await.map_err(|e| partial(e, h.name(), &done))?;
-            done.push(h.name().to_owned());
-        }
+        in_turn(plan, COMMANDED, |h| async move { h.land().await }).await?;
         Ok(Response::new(pb::LandResponse { names }))
     }
 
@@ -448,7 +428,7 @@ impl Flight for FlightService {
             relative: r.relative,
             duration: secs.map(Duration::from_secs_f64),
         };
-        h.fly_to(goal).await.map_err(|e| partial(e, &r.cf, &[]))?;
+        h.fly_to(goal).await.map_err(|e| named(e, &r.cf))?;
         Ok(Response::new(pb::GoToResponse {}))
     }
 
@@ -503,7 +483,7 @@ impl Flight for FlightService {
             for (cf, sp) in batch {
                 let Some(s) = driven.get(&cf) else { continue };
                 if let Err(e) = s.handle.stream_setpoint(sp).await {
-                    break 'stream Err(partial(e, &cf, &[]));
+                    break 'stream Err(named(e, &cf));
                 }
             }
             if let Some(r) = end {
@@ -569,13 +549,10 @@ impl Flight for FlightService {
             };
             plan.push((h, o));
         }
-        let mut done = Vec::new();
-        for (h, o) in plan {
-            h.set_local_origin(o)
-                .await
-                .map_err(|e| partial(e, h.name(), &done))?;
-            done.push(h.name().to_owned());
-        }
+        in_turn(plan, COMMANDED, |(h, o)| async move {
+            h.set_local_origin(o).await
+        })
+        .await?;
         Ok(Response::new(pb::SetLocalFrameResponse { names }))
     }
 
