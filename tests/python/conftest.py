@@ -1,4 +1,5 @@
-"""Shared fixtures for the real-peer conformance tests.
+"""Shared fixtures for the real-peer conformance tests (helpers that are not fixtures are in
+peers.py).
 
 `crazyctl` is the bridge to the Rust codec: `crazyctl crtp decode --json` turns bytes into
 our typed messages, and `crazyctl crtp encode -` turns messages back into bytes. cflib (from
@@ -62,6 +63,21 @@ class Codec:
 
     def encode_one(self, message):
         return self.encode([message])[0]
+
+
+@pytest.fixture(scope="session")
+def cfsim_exe():
+    """The simulator binary `cfsim`, built once per session (release)."""
+    target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
+    subprocess.run(
+        ["cargo", "build", "-q", "--release", "-p", "sim", "--bin", "cfsim"],
+        cwd=ROOT,
+        check=True,
+        timeout=900,
+    )
+    exe = target / "release" / "cfsim"
+    assert exe.exists(), exe
+    return exe
 
 
 @pytest.fixture(scope="session")

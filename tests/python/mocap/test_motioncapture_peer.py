@@ -12,18 +12,15 @@ socket to 0.0.0.0:<data port from SERVERINFO>, where the emitter sends frames. M
 exercised: it needs a multicast route, which a loopback-only sandbox need not have.
 """
 
-import json
 import os
-import socket
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
 pytest.importorskip("motioncapture", reason="pip install -r tests/requirements.txt")
+from peers import LoggedProcess, free_port, free_port_pair, run_motioncapture  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[3]
 EXPECTED = {
@@ -32,24 +29,6 @@ EXPECTED = {
 }
 BUILD_TIMEOUT_S = 900
 READY_TIMEOUT_S = 20
-CLIENT_TIMEOUT_S = 30
-
-# Runs in a child process: connect, collect bodies over several frames, print them as JSON.
-CLIENT = r"""
-import json, sys, time
-import motioncapture
-kind, cfg = sys.argv[1], json.loads(sys.argv[2])
-mc = motioncapture.connect(kind, cfg)
-seen = {}
-deadline = time.time() + float(sys.argv[3])
-while time.time() < deadline and len(seen) < 2:
-    mc.waitForNextFrame()
-    for name, rb in mc.rigidBodies.items():
-        q = rb.rotation
-        seen[name] = {"pos": [float(v) for v in rb.position],
-                      "quat": [float(q.x), float(q.y), float(q.z), float(q.w)]}
-print("RESULT " + json.dumps(seen), flush=True)
-"""
 
 
 @pytest.fixture(scope="session")
@@ -66,71 +45,12 @@ def emit_bin():
     return exe
 
 
-def free_port():
-    """A port free for both TCP and UDP on 127.0.0.1 (VRPN listens on both)."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                try:
-                    u.bind(("127.0.0.1", port))
-                except OSError:
-                    continue
-        return port
-    raise RuntimeError("no free port")
-
-
-class Emitter:
-    def __init__(self, exe, args):
-        self.proc = subprocess.Popen(
-            [str(exe), *args, "--duration-s", "60"],
-            stderr=subprocess.PIPE,
-            stdout=subprocess.DEVNULL,
-            text=True,
-        )
-        self.lines = []
-        self.ready = threading.Event()
-        threading.Thread(target=self._read, daemon=True).start()
-        if not self.ready.wait(READY_TIMEOUT_S):
-            self.stop()
-            pytest.fail("emitter did not start:\n" + "".join(self.lines))
-
-    def _read(self):
-        for line in self.proc.stderr:
-            self.lines.append(line)
-            if line.strip() == "ready":
-                self.ready.set()
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-
-    def log(self):
-        return "".join(self.lines)
+def start_emitter(exe, args):
+    return LoggedProcess([exe, *args, "--duration-s", "60"], "ready", READY_TIMEOUT_S, "emitter")
 
 
 def run_client(kind, cfg, emitter):
-    try:
-        out = subprocess.run(
-            [sys.executable, "-c", CLIENT, kind, json.dumps(cfg), "10"],
-            capture_output=True,
-            text=True,
-            timeout=CLIENT_TIMEOUT_S,
-        )
-    except subprocess.TimeoutExpired as e:
-        pytest.fail(f"motioncapture client hung ({e}); emitter log:\n{emitter.log()}")
-    lines = [l for l in out.stdout.splitlines() if l.startswith("RESULT ")]
-    assert out.returncode == 0 and lines, (
-        f"client failed rc={out.returncode}\nstdout:{out.stdout}\nstderr:{out.stderr}\n"
-        f"emitter:\n{emitter.log()}"
-    )
-    return json.loads(lines[-1][len("RESULT "):])
+    return run_motioncapture(kind, cfg, emitter, want=len(EXPECTED), seconds=10)["bodies"]
 
 
 def check_bodies(seen):
@@ -147,11 +67,8 @@ def check_bodies(seen):
 
 @pytest.mark.parametrize("version", ["3.0", "3.1", "4.0", "4.1"])
 def test_natnet_unicast(emit_bin, version):
-    cmd = free_port()
-    data = free_port()
-    while data == cmd:
-        data = free_port()
-    em = Emitter(
+    cmd, data = free_port_pair()
+    em = start_emitter(
         emit_bin,
         ["--natnet", f"127.0.0.1:{cmd}", "--natnet-data-port", str(data),
          "--natnet-version", version],
@@ -188,7 +105,7 @@ def wait_for(em, text, timeout_s=3.0):
 )
 def test_vrpn(emit_bin, style, prefix, extra, log_line):
     port = free_port()
-    em = Emitter(emit_bin, ["--vrpn", f"127.0.0.1:{port}", *extra])
+    em = start_emitter(emit_bin, ["--vrpn", f"127.0.0.1:{port}", *extra])
     try:
         seen = run_client("vrpn", {"hostname": f"{prefix}127.0.0.1:{port}"}, em)
         check_bodies(seen)

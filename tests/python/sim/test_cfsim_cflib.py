@@ -11,7 +11,6 @@ import socket
 import struct
 import subprocess
 import time
-from pathlib import Path
 
 import pytest
 
@@ -22,50 +21,14 @@ from cflib.crazyflie.log import LogConfig  # noqa: E402
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie  # noqa: E402
 from cflib.crazyflie.syncLogger import SyncLogger  # noqa: E402
 from cflib.crtp.crtpstack import CRTPPacket, CRTPPort  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[3]
-CFSIM = ROOT / "target" / "release" / "cfsim"
+from peers import free_udp_base  # noqa: E402
 
 cflib.crtp.init_drivers()
 
 
-@pytest.fixture(scope="session")
-def cfsim_exe():
-    subprocess.run(
-        ["cargo", "build", "-q", "--release", "-p", "sim", "--bin", "cfsim"],
-        cwd=ROOT,
-        check=True,
-        timeout=600,
-    )
-    return str(CFSIM)
-
-
-def free_udp_ports(n):
-    """`n` consecutive free UDP ports on 127.0.0.1, never the same base twice."""
-    for _ in range(50):
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-            s.bind(("127.0.0.1", 0))
-            base = s.getsockname()[1]
-        if base + n > 65535:
-            continue
-        held = []
-        try:
-            for p in range(base, base + n):
-                u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                held.append(u)
-                u.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for u in held:
-                u.close()
-    raise RuntimeError("no free UDP port range")
-
-
 class Sim:
     def __init__(self, exe, *extra, count=1):
-        self.port = free_udp_ports(count)
+        self.port = free_udp_base(count)
         self.proc = subprocess.Popen(
             [exe, "--count", str(count), "--seed", "1", "--profile", "thesis-240mah",
              "--base-port", str(self.port), *extra],
