@@ -9,7 +9,10 @@ use radiod_api::v1 as pb;
 use serde_json::json;
 use tokio_stream::StreamExt;
 
-use super::{print_json, print_text, render, rpc, status_error, target, wait_for, Conn};
+use super::{
+    apply_fleet_event, fleet_stream_closed, print_json, print_text, render, rpc, status_error,
+    target, wait_for, Conn,
+};
 use crate::CliError;
 
 #[derive(Debug, Args)]
@@ -99,9 +102,7 @@ pub(crate) async fn watch(conn: &Conn, args: WatchArgs) -> Result<(), CliError> 
                 }
             }
             ev = stream.next() => match ev {
-                None => {
-                    return Err(CliError { code: 9, error: anyhow::anyhow!("radiod closed the fleet stream") });
-                }
+                None => return Err(fleet_stream_closed()),
                 Some(Err(s)) => return Err(status_error("WatchFleet", &s)),
                 Some(Ok(ev)) => {
                     dropped = ev.dropped;
@@ -113,14 +114,7 @@ pub(crate) async fn watch(conn: &Conn, args: WatchArgs) -> Result<(), CliError> 
                             "dropped": ev.dropped,
                         }))?;
                     }
-                    let removed = ev.kind() == pb::FleetEventKind::Removed;
-                    if let Some(cf) = ev.cf {
-                        if removed {
-                            cfs.remove(&cf.name);
-                        } else {
-                            cfs.insert(cf.name.clone(), cf);
-                        }
-                    }
+                    apply_fleet_event(&mut cfs, ev);
                     dirty = true;
                 }
             }

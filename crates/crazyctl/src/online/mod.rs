@@ -484,26 +484,34 @@ pub(crate) async fn wait_for(
             }
             Ok(None) => {
                 bar.clear();
-                return Err(CliError {
-                    code: 9,
-                    error: anyhow::anyhow!("radiod closed the fleet stream"),
-                });
+                return Err(fleet_stream_closed());
             }
             Ok(Some(Err(s))) => {
                 bar.clear();
                 return Err(status_error("WatchFleet", &s));
             }
-            Ok(Some(Ok(ev))) => {
-                let removed = ev.kind() == pb::FleetEventKind::Removed;
-                if let Some(cf) = ev.cf {
-                    if removed {
-                        cfs.remove(&cf.name);
-                    } else {
-                        cfs.insert(cf.name.clone(), cf);
-                    }
-                }
-            }
+            Ok(Some(Ok(ev))) => apply_fleet_event(&mut cfs, ev),
         }
+    }
+}
+
+/// One WatchFleet event applied to the fleet as last seen, by name.
+pub(crate) fn apply_fleet_event(cfs: &mut BTreeMap<String, pb::Cf>, ev: pb::WatchFleetResponse) {
+    let removed = ev.kind() == pb::FleetEventKind::Removed;
+    if let Some(cf) = ev.cf {
+        if removed {
+            cfs.remove(&cf.name);
+        } else {
+            cfs.insert(cf.name.clone(), cf);
+        }
+    }
+}
+
+/// WatchFleet ended while the command still needed it.
+pub(crate) fn fleet_stream_closed() -> CliError {
+    CliError {
+        code: 9,
+        error: anyhow::anyhow!("radiod closed the fleet stream"),
     }
 }
 
