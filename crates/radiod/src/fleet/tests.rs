@@ -50,21 +50,37 @@ async fn rig_on(
     cache: &std::path::Path,
     tune: impl Fn(&mut SessionConfig),
 ) -> Rig {
-    let config = Config::sim(n);
+    let through = Box::new(air.clone());
+    rig_over(&Config::sim(n), air, through, radio, cache, |sc| {
+        sc.connect_timeout = Duration::from_secs(2);
+        tune(sc);
+    })
+    .await
+}
+
+/// `config`'s sessions over one scheduler whose radio reaches `air` through `through`
+/// (`air` itself, or a wrapper around it), with a TOC cache in `cache`.
+async fn rig_over(
+    config: &Config,
+    air: Arc<Mutex<FakeFleetAir>>,
+    through: Box<dyn crate::radio::sim::Air>,
+    radio: SimRadioConfig,
+    cache: &std::path::Path,
+    tune: impl Fn(&mut SessionConfig),
+) -> Rig {
     let shutdown = CancellationToken::new();
-    let radio = SimRadio::new(radio, Box::new(air.clone()));
+    let radio = SimRadio::new(radio, through);
     let (sched, _join) =
         scheduler::spawn(radio, SchedulerConfig::default(), shutdown.child_token());
     let schedulers = BTreeMap::from([("sim0".to_owned(), sched.clone())]);
     let cache = cache.to_owned();
     let fleet = Sessions::start_with(
-        &config,
+        config,
         &schedulers,
         shutdown.clone(),
         |cf| default_target(&cf.uri),
         |sc| {
             sc.toc_cache = Some(TocCache::new(&cache));
-            sc.connect_timeout = Duration::from_secs(2);
             tune(sc);
         },
     )
@@ -688,9 +704,12 @@ impl crate::radio::sim::Air for Lossy {
     }
 }
 
-#[tokio::test(start_paused = true)]
-async fn the_ack_rate_is_measured_over_the_last_second() {
-    let dir = tempfile::tempdir().unwrap();
+/// `config`'s one Crazyflie behind a [`Lossy`] air that loses nothing until the returned
+/// knob is set.
+async fn lossy_rig(
+    config: Config,
+    cache: &std::path::Path,
+) -> (Rig, Arc<std::sync::atomic::AtomicU32>) {
     let fake = air_with(&[1]);
     let every = Arc::new(std::sync::atomic::AtomicU32::new(0));
     let lossy = Lossy {
@@ -698,24 +717,18 @@ async fn the_ack_rate_is_measured_over_the_last_second() {
         every: every.clone(),
         count: 0,
     };
-    let config = Config::sim(1);
-    let shutdown = CancellationToken::new();
-    let radio = SimRadio::new(SimRadioConfig::default(), Box::new(lossy));
-    let (sched, _join) =
-        scheduler::spawn(radio, SchedulerConfig::default(), shutdown.child_token());
-    let schedulers = BTreeMap::from([("sim0".to_owned(), sched.clone())]);
-    let cache = dir.path().to_owned();
-    let fleet = Sessions::start_with(
-        &config,
-        &schedulers,
-        shutdown.clone(),
-        |cf| default_target(&cf.uri),
-        |sc| sc.toc_cache = Some(TocCache::new(&cache)),
-    )
-    .await;
-    let h = fleet.session("cf1").unwrap().clone();
-    fleet.wait_started(Duration::from_secs(5)).await;
-    let _z = pose_feeder(h.clone(), sched.clone());
+    let radio = SimRadioConfig::default();
+    let r = rig_over(&config, fake, Box::new(lossy), radio, cache, |_| {}).await;
+    (r, every)
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_ack_rate_is_measured_over_the_last_second() {
+    let dir = tempfile::tempdir().unwrap();
+    let (r, every) = lossy_rig(Config::sim(1), dir.path()).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    let _z = pose_feeder(h.clone(), r.sched.clone());
     // Ten clean seconds, then every other exchange lost.
     tokio::time::sleep(Duration::from_secs(10)).await;
     let clean = h.status().borrow().health.ack_rate.unwrap();
@@ -731,37 +744,17 @@ async fn the_ack_rate_is_measured_over_the_last_second() {
         SessionState::Ready,
         "half the acks is not a lost link"
     );
-    shutdown.cancel();
+    r.shutdown.cancel();
 }
 
 #[tokio::test(start_paused = true)]
 async fn no_ack_for_link_lost_ms_is_lost() {
     let dir = tempfile::tempdir().unwrap();
-    let every = Arc::new(std::sync::atomic::AtomicU32::new(0));
-    let fake = air_with(&[1]);
-    let lossy = Lossy {
-        inner: fake.clone(),
-        every: every.clone(),
-        count: 0,
-    };
     let mut config = Config::sim(1);
     config.safety.link_lost_ms = 300;
-    let shutdown = CancellationToken::new();
-    let radio = SimRadio::new(SimRadioConfig::default(), Box::new(lossy));
-    let (sched, _join) =
-        scheduler::spawn(radio, SchedulerConfig::default(), shutdown.child_token());
-    let schedulers = BTreeMap::from([("sim0".to_owned(), sched.clone())]);
-    let cache = dir.path().to_owned();
-    let fleet = Sessions::start_with(
-        &config,
-        &schedulers,
-        shutdown.clone(),
-        |cf| default_target(&cf.uri),
-        |sc| sc.toc_cache = Some(TocCache::new(&cache)),
-    )
-    .await;
-    let h = fleet.session("cf1").unwrap().clone();
-    fleet.wait_started(Duration::from_secs(5)).await;
+    let (r, every) = lossy_rig(config, dir.path()).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
     assert_eq!(h.state(), SessionState::Ready);
     // Every exchange lost from now on.
     every.store(1, std::sync::atomic::Ordering::Relaxed);
@@ -778,7 +771,7 @@ async fn no_ack_for_link_lost_ms_is_lost() {
         (Duration::from_millis(200)..Duration::from_millis(450)).contains(&took),
         "{took:?}"
     );
-    shutdown.cancel();
+    r.shutdown.cancel();
 }
 
 #[tokio::test(start_paused = true)]
