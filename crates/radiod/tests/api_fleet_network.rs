@@ -99,18 +99,15 @@ async fn fleet_lists_gets_and_refuses_what_it_should() {
     // INVALID_ARGUMENT: no name, a bad name, a bad URI.
     let r = f.get_cf(pb::GetCfRequest { cf: String::new() }).await;
     assert_eq!(code(r, "empty name"), Code::InvalidArgument);
-    for (name, uri) in [("bad name!", "sim://6"), ("cf6", "not-a-uri")] {
-        let r = f
-            .add_cf(pb::AddCfRequest {
-                name: name.into(),
-                uri: uri.into(),
-                ..Default::default()
-            })
-            .await;
-        assert_eq!(code(r, "bad add"), Code::InvalidArgument, "{name} {uri}");
-    }
     // ALREADY_EXISTS: a name or a URI already in the fleet.
-    for (name, uri) in [("cf1", "sim://5"), ("cf9", "sim://2")] {
+    // FAILED_PRECONDITION: a simulated vehicle the world does not have.
+    for (name, uri, want) in [
+        ("bad name!", "sim://6", Code::InvalidArgument),
+        ("cf6", "not-a-uri", Code::InvalidArgument),
+        ("cf1", "sim://5", Code::AlreadyExists),
+        ("cf9", "sim://2", Code::AlreadyExists),
+        ("cf9", "sim://9", Code::FailedPrecondition),
+    ] {
         let r = f
             .add_cf(pb::AddCfRequest {
                 name: name.into(),
@@ -118,21 +115,8 @@ async fn fleet_lists_gets_and_refuses_what_it_should() {
                 ..Default::default()
             })
             .await;
-        assert_eq!(
-            code(r, "duplicate add"),
-            Code::AlreadyExists,
-            "{name} {uri}"
-        );
+        assert_eq!(code(r, "a refused add"), want, "{name} {uri}");
     }
-    // FAILED_PRECONDITION: a simulated vehicle the world does not have.
-    let r = f
-        .add_cf(pb::AddCfRequest {
-            name: "cf9".into(),
-            uri: "sim://9".into(),
-            ..Default::default()
-        })
-        .await;
-    assert_eq!(code(r, "no such vehicle"), Code::FailedPrecondition);
     // PERMISSION_DENIED: removing without a lease.
     let r = f
         .remove_cf(pb::RemoveCfRequest {

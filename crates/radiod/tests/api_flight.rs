@@ -356,13 +356,7 @@ async fn flight_requests_on_the_ground_fail_with_the_right_code() {
     let mut f = flight().await;
     let lease = s.lease(&["cf3"], "ground test").await;
 
-    let geofence = f
-        .get_geofence(pb::GetGeofenceRequest {})
-        .await
-        .unwrap()
-        .into_inner()
-        .geofence
-        .unwrap();
+    let geofence = geofence(&mut f).await;
     assert_eq!(geofence.max.unwrap().z, 2.5);
     assert!(geofence.max_speed > 0.0);
 

@@ -88,13 +88,7 @@ async fn stock_velocity_setpoints_fly_and_a_quiet_stream_holds() {
     let s = server();
     let mut f = pb::flight_client::FlightClient::new(s.authed().await);
     // The limit is the config's.
-    let g = f
-        .get_geofence(pb::GetGeofenceRequest {})
-        .await
-        .unwrap()
-        .into_inner()
-        .geofence
-        .unwrap();
+    let g = geofence(&mut f).await;
     assert_eq!(g.max_speed, 1.2);
 
     let lease = s.lease(&["cf1"], "setpoint test").await;

@@ -402,6 +402,16 @@ pub fn vec3(x: f64, y: f64, z: f64) -> pb::Vector3 {
     pb::Vector3 { x, y, z }
 }
 
+/// The geofence the server reports (GetGeofence).
+pub async fn geofence(f: &mut pb::flight_client::FlightClient<Authed>) -> pb::Geofence {
+    f.get_geofence(pb::GetGeofenceRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .geofence
+        .unwrap()
+}
+
 /// The status code of a failed call (panics on success, naming `what`).
 pub fn code<T: std::fmt::Debug>(r: Result<T, tonic::Status>, what: &str) -> tonic::Code {
     match r {
