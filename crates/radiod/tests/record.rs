@@ -427,6 +427,18 @@ fn crash_child(dir: std::ffi::OsString) {
     });
 }
 
+/// This test binary again, running only `test` with `env` set to `dir` (so that the test
+/// plays its child's part), its stdout piped to the caller.
+fn spawn_child(test: &str, env: &str, dir: &std::path::Path) -> std::process::Child {
+    Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", test, "--nocapture", "--test-threads=1"])
+        .env(env, dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 #[test]
 fn a_killed_recorder_leaves_a_file_readable_up_to_its_last_flush() {
     if let Some(dir) = std::env::var_os(CRASH_ENV) {
@@ -434,18 +446,11 @@ fn a_killed_recorder_leaves_a_file_readable_up_to_its_last_flush() {
         return;
     }
     let dir = tempfile::tempdir().unwrap();
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args([
-            "--exact",
-            "a_killed_recorder_leaves_a_file_readable_up_to_its_last_flush",
-            "--nocapture",
-            "--test-threads=1",
-        ])
-        .env(CRASH_ENV, dir.path())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_child(
+        "a_killed_recorder_leaves_a_file_readable_up_to_its_last_flush",
+        CRASH_ENV,
+        dir.path(),
+    );
     let stdout = BufReader::new(child.stdout.take().unwrap());
     let mut path = None;
     let mut flushes = 0;
@@ -539,18 +544,11 @@ fn sigterm_and_sigint_finish_the_file_cleanly() {
     }
     for sig in ["-TERM", "-INT"] {
         let dir = tempfile::tempdir().unwrap();
-        let mut child = Command::new(std::env::current_exe().unwrap())
-            .args([
-                "--exact",
-                "sigterm_and_sigint_finish_the_file_cleanly",
-                "--nocapture",
-                "--test-threads=1",
-            ])
-            .env(SIGNAL_ENV, dir.path())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
+        let mut child = spawn_child(
+            "sigterm_and_sigint_finish_the_file_cleanly",
+            SIGNAL_ENV,
+            dir.path(),
+        );
         let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
         let path = lines
             .by_ref()
