@@ -54,6 +54,22 @@ async fn first<T>(
     }
 }
 
+/// The code a server stream answers with: OK when its first message comes.
+async fn first_code<T: std::fmt::Debug>(
+    r: Result<tonic::Response<tonic::Streaming<T>>, tonic::Status>,
+    what: &str,
+) -> Code {
+    code(first(r).await, what)
+}
+
+/// A GetParam request.
+fn get(cf: &str, name: &str) -> pb::GetParamRequest {
+    pb::GetParamRequest {
+        cf: cf.into(),
+        name: name.into(),
+    }
+}
+
 fn int(v: i64) -> Option<pb::ParamValue> {
     Some(pb::ParamValue {
         kind: Some(pb::param_value::Kind::Integer(v)),
@@ -90,10 +106,7 @@ async fn params_read_write_and_every_error() {
     assert_ne!(toc.crc, 0);
 
     let got = c
-        .get_param(pb::GetParamRequest {
-            cf: "cf1".into(),
-            name: "hlCommander.vtoff".into(),
-        })
+        .get_param(get("cf1", "hlCommander.vtoff"))
         .await
         .unwrap()
         .into_inner();
@@ -123,10 +136,7 @@ async fn params_read_write_and_every_error() {
     // Rounded to f32 on the way.
     assert_eq!(echoed.value, real(f64::from(0.7f32)));
     let read_back = c
-        .get_param(pb::GetParamRequest {
-            cf: "cf3".into(),
-            name: "hlCommander.vtoff".into(),
-        })
+        .get_param(get("cf3", "hlCommander.vtoff"))
         .await
         .unwrap()
         .into_inner();
@@ -148,22 +158,14 @@ async fn params_read_write_and_every_error() {
     }
     assert_eq!(
         code(
-            c.get_param(pb::GetParamRequest {
-                cf: "cf1".into(),
-                name: "no.such".into(),
-            })
-            .await,
+            c.get_param(get("cf1", "no.such")).await,
             "an unknown parameter"
         ),
         Code::InvalidArgument
     );
     assert_eq!(
         code(
-            c.get_param(pb::GetParamRequest {
-                cf: "cf9".into(),
-                name: "hlCommander.vtoff".into(),
-            })
-            .await,
+            c.get_param(get("cf9", "hlCommander.vtoff")).await,
             "an unknown Crazyflie"
         ),
         Code::NotFound
@@ -189,10 +191,7 @@ async fn params_read_write_and_every_error() {
         Code::InvalidArgument
     );
     let vland = c
-        .get_param(pb::GetParamRequest {
-            cf: "cf3".into(),
-            name: "hlCommander.vland".into(),
-        })
+        .get_param(get("cf3", "hlCommander.vland"))
         .await
         .unwrap()
         .into_inner();
@@ -210,10 +209,7 @@ async fn params_read_write_and_every_error() {
         .into_inner();
     assert_eq!(done.names, vec!["cf3"]);
     let hl = c
-        .get_param(pb::GetParamRequest {
-            cf: "cf3".into(),
-            name: "commander.enHighLevel".into(),
-        })
+        .get_param(get("cf3", "commander.enHighLevel"))
         .await
         .unwrap()
         .into_inner();
@@ -300,10 +296,11 @@ async fn connecting_and_lost_crazyflies_are_refused_with_their_codes() {
         rate_hz: 10,
     };
     assert_eq!(
-        code(
-            first(log.subscribe_log(sub.clone()).await).await,
+        first_code(
+            log.subscribe_log(sub.clone()).await,
             "a log stream from a connecting CF"
-        ),
+        )
+        .await,
         Code::FailedPrecondition
     );
     let h = s.daemon().session("cf1").unwrap();
@@ -322,21 +319,13 @@ async fn connecting_and_lost_crazyflies_are_refused_with_their_codes() {
     );
     assert_eq!(
         code(
-            params
-                .get_param(pb::GetParamRequest {
-                    cf: "cf1".into(),
-                    name: "cpu.flash".into(),
-                })
-                .await,
+            params.get_param(get("cf1", "cpu.flash")).await,
             "a parameter of a lost CF"
         ),
         Code::Unavailable
     );
     assert_eq!(
-        code(
-            first(log.subscribe_log(sub).await).await,
-            "a log stream from a lost CF"
-        ),
+        first_code(log.subscribe_log(sub).await, "a log stream from a lost CF").await,
         Code::Unavailable
     );
     s.stop();
@@ -409,7 +398,7 @@ async fn log_toc_subscriptions_and_their_errors() {
         (req(None, &["pm.vbat"], 10), "no target"),
     ] {
         assert_eq!(
-            code(first(c.subscribe_log(r).await).await, why),
+            first_code(c.subscribe_log(r).await, why).await,
             Code::InvalidArgument,
             "{why}"
         );
@@ -529,6 +518,28 @@ async fn read_for<T>(
     (n, d)
 }
 
+/// Reads `fast` for `window`, then `slow` (opened over [`small_windows`] and not read
+/// meanwhile) for half of it: the slow stream has dropped the oldest, the fast one lost no
+/// `items` and read more. `context` is printed beside the counts.
+async fn slow_drops_while_fast_keeps_up<T>(
+    fast: &mut tonic::Streaming<T>,
+    slow: &mut tonic::Streaming<T>,
+    window: Duration,
+    dropped: impl Fn(&T) -> u64 + Copy,
+    items: &str,
+    context: impl FnOnce() -> String,
+) {
+    let (fast_n, fast_dropped) = read_for(fast, window, dropped).await;
+    let (slow_n, slow_dropped) = read_for(slow, window / 2, dropped).await;
+    eprintln!(
+        "fast {fast_n} (dropped {fast_dropped}), slow {slow_n} (dropped {slow_dropped}){}",
+        context()
+    );
+    assert!(slow_dropped > 0, "the slow stream never dropped");
+    assert_eq!(fast_dropped, 0, "the fast stream lost {items}");
+    assert!(fast_n > slow_n, "fast {fast_n} vs slow {slow_n}");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_slow_log_consumer_loses_the_oldest_while_a_fast_one_keeps_up() {
     let _serial = serial().await;
@@ -554,15 +565,20 @@ async fn a_slow_log_consumer_loses_the_oldest_while_a_fast_one_keeps_up() {
         .unwrap()
         .into_inner();
     // The slow client reads nothing for a while; the fast one reads everything meanwhile.
-    let (fast_n, fast_dropped) = read_for(&mut fast, Duration::from_secs(6), |m| m.dropped).await;
-    let (slow_n, slow_dropped) = read_for(&mut slow, Duration::from_secs(3), |m| m.dropped).await;
-    let world = radiod::sim_fleet::world::lock(s.daemon().sim_world().unwrap()).stats();
-    eprintln!(
-        "fast {fast_n} (dropped {fast_dropped}), slow {slow_n} (dropped {slow_dropped}); {world:?}"
-    );
-    assert!(slow_dropped > 0, "the slow stream never dropped");
-    assert_eq!(fast_dropped, 0, "the fast stream lost samples");
-    assert!(fast_n > slow_n, "fast {fast_n} vs slow {slow_n}");
+    let world = || {
+        let stats = radiod::sim_fleet::world::lock(s.daemon().sim_world().unwrap()).stats();
+        format!("; {stats:?}")
+    };
+    let window = Duration::from_secs(6);
+    slow_drops_while_fast_keeps_up(
+        &mut fast,
+        &mut slow,
+        window,
+        |m| m.dropped,
+        "samples",
+        world,
+    )
+    .await;
     drop((fast, slow));
     s.stop();
 }
@@ -611,50 +627,20 @@ async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
     assert!(full.setpoint.is_none(), "no setpoint on the ground");
     drop(st);
 
+    let req = |target, rate_hz| pb::StreamStateRequest { target, rate_hz };
+    let no_selector = Some(pb::Target { selector: None });
     for (r, want) in [
-        (
-            pb::StreamStateRequest {
-                target: None,
-                rate_hz: 101,
-            },
-            Code::InvalidArgument,
-        ),
-        (
-            pb::StreamStateRequest {
-                target: Some(pb::Target { selector: None }),
-                rate_hz: 10,
-            },
-            Code::InvalidArgument,
-        ),
-        (
-            pb::StreamStateRequest {
-                target: Some(target(&["cf7"])),
-                rate_hz: 10,
-            },
-            Code::NotFound,
-        ),
+        (req(None, 101), Code::InvalidArgument),
+        (req(no_selector, 10), Code::InvalidArgument),
+        (req(Some(target(&["cf7"])), 10), Code::NotFound),
     ] {
-        assert_eq!(
-            code(
-                first(c.stream_state(r).await).await,
-                "a bad state stream request"
-            ),
-            want
-        );
+        let r = c.stream_state(r).await;
+        assert_eq!(first_code(r, "a bad state stream request").await, want);
     }
     let mut anon = pb::telemetry_client::TelemetryClient::new(s.channel().await);
+    let r = anon.stream_state(req(None, 10)).await;
     assert_eq!(
-        code(
-            first(
-                anon.stream_state(pb::StreamStateRequest {
-                    target: None,
-                    rate_hz: 10
-                })
-                .await
-            )
-            .await,
-            "without the token"
-        ),
+        first_code(r, "without the token").await,
         Code::Unauthenticated
     );
 
@@ -673,12 +659,16 @@ async fn telemetry_streams_state_and_a_slow_consumer_drops_the_oldest() {
         .await
         .unwrap()
         .into_inner();
-    let (fast_n, fast_dropped) = read_for(&mut fast, Duration::from_secs(4), |m| m.dropped).await;
-    let (slow_n, slow_dropped) = read_for(&mut slow, Duration::from_secs(2), |m| m.dropped).await;
-    eprintln!("fast {fast_n} (dropped {fast_dropped}), slow {slow_n} (dropped {slow_dropped})");
-    assert!(slow_dropped > 0, "the slow stream never dropped");
-    assert_eq!(fast_dropped, 0, "the fast stream lost batches");
-    assert!(fast_n > slow_n, "fast {fast_n} vs slow {slow_n}");
+    let window = Duration::from_secs(4);
+    slow_drops_while_fast_keeps_up(
+        &mut fast,
+        &mut slow,
+        window,
+        |m| m.dropped,
+        "batches",
+        String::new,
+    )
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -703,50 +693,23 @@ async fn console_lines_with_backlog_and_errors() {
     assert_eq!(line.cf, "cf1");
     assert!(line.line.contains("Crazyflie sim"), "{line:?}");
     assert!(line.backlog);
+    let req = |target, backlog_lines| pb::StreamConsoleRequest {
+        target,
+        backlog_lines,
+    };
+    let no_selector = Some(pb::Target { selector: None });
     for (r, want) in [
-        (
-            pb::StreamConsoleRequest {
-                target: None,
-                backlog_lines: 1001,
-            },
-            Code::InvalidArgument,
-        ),
-        (
-            pb::StreamConsoleRequest {
-                target: Some(pb::Target { selector: None }),
-                backlog_lines: 0,
-            },
-            Code::InvalidArgument,
-        ),
-        (
-            pb::StreamConsoleRequest {
-                target: Some(target(&["cf5"])),
-                backlog_lines: 0,
-            },
-            Code::NotFound,
-        ),
+        (req(None, 1001), Code::InvalidArgument),
+        (req(no_selector, 0), Code::InvalidArgument),
+        (req(Some(target(&["cf5"])), 0), Code::NotFound),
     ] {
-        assert_eq!(
-            code(
-                first(c.stream_console(r).await).await,
-                "a bad console stream request"
-            ),
-            want
-        );
+        let r = c.stream_console(r).await;
+        assert_eq!(first_code(r, "a bad console stream request").await, want);
     }
     let mut anon = pb::console_client::ConsoleClient::new(s.channel().await);
+    let r = anon.stream_console(req(None, 0)).await;
     assert_eq!(
-        code(
-            first(
-                anon.stream_console(pb::StreamConsoleRequest {
-                    target: None,
-                    backlog_lines: 0
-                })
-                .await
-            )
-            .await,
-            "without the token"
-        ),
+        first_code(r, "without the token").await,
         Code::Unauthenticated
     );
 }
