@@ -185,3 +185,45 @@ async fn real_radios_refuse_faults() {
         .unwrap_err();
     assert!(matches!(e, StartError::FaultsNeedSim), "{e}");
 }
+
+/// Health's battery-low flag follows the configured `[safety] battery_warn_v` (it was a fixed
+/// 3.3 V): a sag to about 3.6 V is low under a 3.8 V warning voltage.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_battery_is_low_below_the_configured_warning_voltage() {
+    let s = start_own(ServerOptions {
+        cfs: 1,
+        configure: |c| c.safety.battery_warn_v = 3.8,
+        ..ServerOptions::default()
+    });
+    let mut faults = pb::fault_client::FaultClient::new(s.channel().await);
+    faults
+        .inject_faults(pb::InjectFaultsRequest {
+            specs: vec!["battery-sag:cf1@0s+120s,drop_v=0.6".into()],
+        })
+        .await
+        .expect("inject");
+    let mut f = pb::fleet_client::FleetClient::new(s.channel().await);
+    // Bounded wait for a pm.vbat sample taken during the sag.
+    let mut seen = None;
+    for _ in 0..200 {
+        let cf = f
+            .get_cf(pb::GetCfRequest { cf: "cf1".into() })
+            .await
+            .expect("get_cf")
+            .into_inner()
+            .cf
+            .expect("cf");
+        let h = cf.health.expect("health");
+        if let Some(b) = h.battery.filter(|b| b.voltage < 3.8) {
+            seen = Some((b, h.issues));
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let (battery, issues) = seen.expect("no battery sample under 3.8 V during the sag");
+    // Above the old fixed 3.3 V, under the configured 3.8 V.
+    assert!(battery.voltage > 3.3, "{battery:?}");
+    assert!(battery.low, "{battery:?}");
+    assert!(issues.iter().any(|i| i == "battery low"), "{issues:?}");
+    s.stop();
+}

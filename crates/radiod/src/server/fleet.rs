@@ -12,10 +12,6 @@ use super::Api;
 use crate::config::CrazyflieConfig;
 use crate::fleet::{SessionHandle, SessionState, SessionStatus};
 
-/// Below this the battery counts as low in `Health` (a 1S LiPo under load; the thesis lands at
-/// 3.2 V): the session core's default warning voltage, stated once there.
-pub const BATTERY_LOW_V: f32 = crate::fleet::core::DEFAULT_BATTERY_WARN_V;
-
 #[derive(Debug, Clone)]
 pub struct FleetService {
     api: Api,
@@ -71,8 +67,9 @@ pub fn battery_level(v: f32) -> f64 {
 const PM_CHARGING: i8 = 1;
 const PM_LOW_POWER: i8 = 3;
 
-/// A session's health as the API shows it.
-pub fn health(s: &SessionStatus) -> pb::Health {
+/// A session's health as the API shows it; the battery is low below `battery_low_v` (the
+/// configured `[safety] battery_warn_v`, [`Api::battery_low_v`]) or when the firmware says so.
+pub fn health(s: &SessionStatus, battery_low_v: f32) -> pb::Health {
     let h = &s.health;
     let mut issues = Vec::new();
     if !h.link_up && !matches!(s.state, SessionState::Connecting) {
@@ -87,7 +84,7 @@ pub fn health(s: &SessionStatus) -> pb::Health {
     if s.mocap_stale {
         issues.push("mocap stale".to_owned());
     }
-    let low = s.battery_v.is_some_and(|v| v < BATTERY_LOW_V) || s.pm_state == Some(PM_LOW_POWER);
+    let low = s.battery_v.is_some_and(|v| v < battery_low_v) || s.pm_state == Some(PM_LOW_POWER);
     if low {
         issues.push("battery low".to_owned());
     }
@@ -137,6 +134,7 @@ pub fn cf_message(
     h: &SessionHandle,
     lease_holder: String,
     state_time: SystemTime,
+    battery_low_v: f32,
 ) -> pb::Cf {
     let s = h.status().borrow().clone();
     pb::Cf {
@@ -149,7 +147,7 @@ pub fn cf_message(
         groups: config.groups.clone(),
         state: state_to_pb(s.state) as i32,
         state_time: Some(timestamp(state_time)),
-        health: Some(health(&s)),
+        health: Some(health(&s, battery_low_v)),
         lease_holder,
         agent: config.agent.map(u32::from),
         // What radiod did on its own (battery, geofence) first, else what the firmware did
@@ -163,6 +161,12 @@ pub fn cf_message(
 }
 
 impl Api {
+    /// Below this the API reports a battery low and refuses a takeoff: the configured
+    /// `[safety] battery_warn_v`, the voltage at which the session core warns in flight.
+    pub fn battery_low_v(&self) -> f32 {
+        self.daemon.config().safety.battery_warn_v as f32
+    }
+
     /// `name` as the API shows it, or NOT_FOUND.
     pub fn cf(&self, name: &str) -> Result<pb::Cf, Status> {
         let fleet = self.daemon.fleet();
@@ -173,6 +177,7 @@ impl Api {
             &h,
             self.lease_holder(name),
             SystemTime::now(),
+            self.battery_low_v(),
         ))
     }
 }
@@ -486,6 +491,7 @@ async fn watch_task(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::fleet::core::DEFAULT_BATTERY_WARN_V;
     use tokio_stream::StreamExt;
 
     #[test]
@@ -511,7 +517,7 @@ mod tests {
         };
         s.health.link_up = true;
         s.health.retries_per_packet = Some(0.25);
-        let h = health(&s);
+        let h = health(&s, DEFAULT_BATTERY_WARN_V);
         let link = h.link.unwrap();
         assert_eq!(link.retries_per_packet, 0.25);
         let b = h.battery.unwrap();
@@ -520,11 +526,28 @@ mod tests {
         assert_eq!(b.level, 0.6);
         // The firmware's low-power state is low whatever the voltage says.
         s.pm_state = Some(PM_LOW_POWER);
-        let b = health(&s).battery.unwrap();
+        let b = health(&s, DEFAULT_BATTERY_WARN_V).battery.unwrap();
         assert!(b.low && !b.charging);
         // On battery (0) or with no pm.state logged: not charging.
         s.pm_state = None;
-        assert!(!health(&s).battery.unwrap().charging);
+        assert!(!health(&s, DEFAULT_BATTERY_WARN_V).battery.unwrap().charging);
+    }
+
+    #[test]
+    fn the_battery_is_low_below_the_voltage_given() {
+        let s = SessionStatus {
+            state: SessionState::Ready,
+            battery_v: Some(3.5),
+            ..SessionStatus::default()
+        };
+        assert!(!health(&s, 3.3).battery.unwrap().low);
+        let h = health(&s, 3.6);
+        assert!(h.battery.unwrap().low);
+        assert!(
+            h.issues.iter().any(|i| i == "battery low"),
+            "{:?}",
+            h.issues
+        );
     }
 
     #[test]
@@ -542,7 +565,7 @@ mod tests {
             ..SessionStatus::default()
         };
         s.health.link_up = true;
-        let h = health(&s);
+        let h = health(&s, DEFAULT_BATTERY_WARN_V);
         assert_eq!(h.status, pb::HealthStatus::Failed as i32);
         assert!(
             h.issues.iter().any(|i| i.contains("cut the motors")),
@@ -553,7 +576,7 @@ mod tests {
         s.fault = Some(FirmwareFault::AirborneAtConnect);
         s.firmware = None;
         s.state = SessionState::Landing;
-        let h = health(&s);
+        let h = health(&s, DEFAULT_BATTERY_WARN_V);
         assert_eq!(h.status, pb::HealthStatus::Degraded as i32);
         assert!(
             h.issues.iter().any(|i| i.contains("airborne")),

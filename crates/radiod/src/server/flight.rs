@@ -361,10 +361,7 @@ impl Flight for FlightService {
                     )))
                 }
             };
-            if st
-                .battery_v
-                .is_some_and(|v| v < super::fleet::BATTERY_LOW_V)
-            {
+            if st.battery_v.is_some_and(|v| v < self.api.battery_low_v()) {
                 return Err(Status::failed_precondition(format!(
                     "{n}: the battery is low ({:.2} V)",
                     st.battery_v.unwrap_or(0.0)
@@ -456,6 +453,9 @@ impl Flight for FlightService {
         &self,
         request: Request<Streaming<pb::StreamSetpointsRequest>>,
     ) -> Result<Response<pb::StreamSetpointsResponse>, Status> {
+        // A client stream counts against the stream caps like a server stream (docs/api.md,
+        // "Limits"): held until this call returns, refused with nothing started when full.
+        let _permit = self.api.streams.acquire(request.remote_addr())?;
         let mut input = request.into_inner();
         let mut driven: BTreeMap<String, Streamed> = BTreeMap::new();
         let mut received = 0u64;

@@ -10,10 +10,11 @@
 //! - **Handshake**: a connection whose first [`HANDSHAKE_BYTES`] have not arrived within
 //!   `handshake_timeout_ms` fails its next read, and hyper closes it. Afterwards HTTP/2 PINGs
 //!   (tonic's keep-alive) close a connection whose peer stops answering.
-//! - **Streams**: every server-streaming handler takes a [`StreamPermit`] from
-//!   [`StreamLimits::acquire`] before it starts, and the response stream holds it until tonic
-//!   drops the stream (the client cancelled, or went away). Over either cap the call is
-//!   RESOURCE_EXHAUSTED and nothing is started.
+//! - **Streams**: every streaming handler (server streams, `KeepAlive` both ways, the
+//!   client stream `StreamSetpoints`) takes a [`StreamPermit`] from [`StreamLimits::acquire`]
+//!   before it starts. A response stream holds it until tonic drops the stream (the client
+//!   cancelled, or went away); `StreamSetpoints` holds it until the call returns. Over either
+//!   cap the call is RESOURCE_EXHAUSTED and nothing is started.
 
 use std::collections::HashMap;
 use std::future::Future;

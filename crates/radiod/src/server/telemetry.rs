@@ -204,6 +204,7 @@ pub fn cf_state(
     estimate: Option<&Estimate>,
     sched_now: Duration,
     wall_now: SystemTime,
+    battery_low_v: f32,
 ) -> pb::CfState {
     let origin = s.local_origin.unwrap_or([0.0; 3]);
     let local = |p: [f32; 3]| [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]];
@@ -230,7 +231,7 @@ pub fn cf_state(
             yaw: -f64::from(sp.yaw_rad),
         })),
     });
-    let h = health(s);
+    let h = health(s, battery_low_v);
     pb::CfState {
         cf: name.to_owned(),
         state: state_to_pb(s.state) as i32,
@@ -268,6 +269,7 @@ impl Sampler {
 
     fn batch(&self) -> pb::StreamStateResponse {
         let wall_now = SystemTime::now();
+        let battery_low_v = self.api.battery_low_v();
         let estimates = self
             .estimates
             .lock()
@@ -278,7 +280,14 @@ impl Sampler {
             .map(|(n, h)| {
                 let status = h.status();
                 let s = status.borrow();
-                cf_state(n, &s, estimates.get(n), h.scheduler().now(), wall_now)
+                cf_state(
+                    n,
+                    &s,
+                    estimates.get(n),
+                    h.scheduler().now(),
+                    wall_now,
+                    battery_low_v,
+                )
             })
             .collect();
         pb::StreamStateResponse {
@@ -401,7 +410,14 @@ mod tests {
             ..SessionStatus::default()
         };
         let wall = SystemTime::UNIX_EPOCH + Duration::from_secs(100);
-        let c = cf_state("cf1", &s, Some(&e), Duration::from_secs(1), wall);
+        let c = cf_state(
+            "cf1",
+            &s,
+            Some(&e),
+            Duration::from_secs(1),
+            wall,
+            crate::fleet::core::DEFAULT_BATTERY_WARN_V,
+        );
         let pos = c.pose.unwrap().position.unwrap();
         assert_eq!((pos.x, pos.y, pos.z), (1.0, -2.0, 0.5));
         let a = c.attitude.unwrap();
