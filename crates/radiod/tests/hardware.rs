@@ -7,8 +7,12 @@
 //! ```
 
 use crtp::uri::{Address, Dongle};
+use std::time::Duration;
+
+use radiod::radio::usb_backend::open_reopenable;
 use radiod::radio::{
-    list_dongles, open_crazyradio, open_dongle, OpenConfig, RadioThread, ScanRequest,
+    list_dongles, open_crazyradio, open_dongle, OpenConfig, RadioError, RadioThread, ScanRequest,
+    Target,
 };
 
 fn context() -> rusb::Context {
@@ -57,6 +61,54 @@ async fn first_dongle_through_the_radio_thread() {
     println!("{} channel(s) answered", hits.len());
     let stats = radio.stats().await.expect("stats");
     assert!(stats.exchanges > 0);
+}
+
+/// The reopen-by-serial path on a real dongle. Needs a person: unplug the first Crazyradio
+/// when the test says so, and plug it back (into any port) when it says so, within 30 s each.
+#[tokio::test]
+#[ignore = "needs a Crazyradio and someone to unplug and replug it: cargo test -p radiod \
+            --test hardware -- --ignored --nocapture a_replugged"]
+async fn a_replugged_dongle_is_found_again_by_serial() {
+    let ctx = context();
+    let (mut radio, info) = open_reopenable(&ctx, &Dongle::Index(0), OpenConfig::default())
+        .await
+        .expect("open");
+    let serial = radio.info().serial.clone();
+    assert!(radio.can_reopen());
+    let target = Target {
+        channel: crtp::uri::RadioChannel::DEFAULT,
+        rate: crtp::uri::DataRate::Rate2M,
+        address: Address::DEFAULT,
+    };
+    println!("opened {}: unplug it now", info.describe());
+    let mut gone = false;
+    for _ in 0..300 {
+        if radio.exchange(target, &[0xFF]).await == Err(RadioError::Disconnected) {
+            gone = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    assert!(gone, "the dongle was not unplugged within 30 s");
+    println!("gone: plug it back now");
+    let mut back = None;
+    for _ in 0..60 {
+        match radio.reopen().await {
+            Ok(()) => {
+                back = Some(());
+                break;
+            }
+            Err(e) => println!("not back yet: {e}"),
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+    assert!(back.is_some(), "the dongle did not come back within 30 s");
+    assert_eq!(radio.info().serial, serial, "the same dongle");
+    radio
+        .exchange(target, &[0xFF])
+        .await
+        .expect("exchanges again");
+    println!("back: {:?}", radio.stats().await.expect("stats"));
 }
 
 /// With a USB bus but no Crazyradio, enumeration works and finds none, and opening says so.

@@ -7,7 +7,8 @@
 //! Crazyradio 2.0 inline mode (per-frame settings, a response to every frame, RSSI in mode 2,
 //! the invalid-settings flag, EP0 channel/address/rate/ack turning inline mode off), the
 //! firmware channel scan, 2.0 limits (no 250K, nothing sent above channel 100), stale IN data
-//! left by a previous user, and unplugging (`rusb::Error::NoDevice` from then on).
+//! left by a previous user, unplugging (`rusb::Error::NoDevice` from then on) and plugging back
+//! in (a new device with the same serial and power-on registers), and transient bulk errors.
 //!
 //! Crazyflies on the air are [`FakeCrazyflie`]s: an address on a channel and rate that acks
 //! after a configured number of retries, with queued ack payloads.
@@ -22,14 +23,15 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, PoisonError};
 use std::time::Duration;
 
 use crtp::safelink::Frame;
-use crtp::uri::{Address, DataRate, RadioChannel};
+use crtp::uri::{Address, DataRate, Dongle, RadioChannel};
 use crtp::usb::{
     self, decode_inline_request, encode_inline_response, split_broadcast_transfer, AckStatus, Ard,
     AutoRetry, Capabilities, FirmwareVersion, InlineMode, InlineResponse, InlineStatus, Power,
     RadioSettings, EP_IN, EP_OUT, MAX_TRANSFER, REQUEST_TYPE_IN, REQUEST_TYPE_OUT, USB_INTERFACE,
 };
 
-use super::UsbDevice;
+use super::usb_backend::select_dongle;
+use super::{DongleInfo, RadioError, UsbDevice};
 
 /// The firmware versions worth testing against.
 pub mod versions {
@@ -134,6 +136,8 @@ pub struct FakeState {
     /// `(bRequest, wValue)` pairs to STALL whatever the firmware version says, to model
     /// firmware variants (an inline mode without RSSI, say).
     pub stall: Vec<(u8, u16)>,
+    /// Errors the next bulk OUTs fail with, one each, before anything is sent.
+    pub bulk_out_errors: VecDeque<rusb::Error>,
 }
 
 #[derive(Debug)]
@@ -182,6 +186,7 @@ impl FakeCrazyradio {
             scan_result: Vec::new(),
             bootloader_launched: false,
             stall: Vec::new(),
+            bulk_out_errors: VecDeque::new(),
         };
         FakeCrazyradio {
             shared: Arc::new(Shared {
@@ -222,6 +227,30 @@ impl FakeCrazyradio {
         self.shared.released.notify_all();
     }
 
+    /// Pull the plug and put the dongle back: this handle stays dead (`NoDevice`, as a libusb
+    /// handle of an unplugged device does), and the returned one is the same dongle enumerated
+    /// afresh: same firmware, serial, stalls and Crazyflies on the air, power-on registers,
+    /// nothing claimed, nothing left to read.
+    pub fn replugged(&self) -> FakeCrazyradio {
+        self.unplug();
+        let old = self.state().clone();
+        let fresh = FakeCrazyradio::new(old.bcd_device);
+        {
+            let mut st = fresh.state();
+            st.serial = old.serial;
+            st.stall = old.stall;
+            st.crazyflies = old.crazyflies;
+        }
+        fresh
+    }
+
+    /// The next `n` bulk OUTs fail with `error` (a timeout, a stall) without sending anything.
+    pub fn fail_next_bulk_out(&self, n: usize, error: rusb::Error) {
+        self.state()
+            .bulk_out_errors
+            .extend(std::iter::repeat_n(error, n));
+    }
+
     /// Let the next bulk OUT through, then vanish before its reply can be read.
     pub fn unplug_during_next_exchange(&self) {
         self.state().unplug_after_next_bulk_out = true;
@@ -247,6 +276,40 @@ impl FakeCrazyradio {
     /// thread) still holds its one.
     pub fn other_handles(&self) -> usize {
         Arc::strong_count(&self.shared).saturating_sub(1)
+    }
+}
+
+/// A USB bus of fake dongles, in port order, searched as `usb_backend::open_dongle` searches
+/// a real one (through the same `select_dongle`): what a reopen after an unplug finds.
+#[derive(Debug, Clone, Default)]
+pub struct FakeBus(Arc<Mutex<Vec<FakeCrazyradio>>>);
+
+impl FakeBus {
+    /// The dongles plugged in, in port order: push, insert or remove to plug and unplug.
+    pub fn dongles(&self) -> MutexGuard<'_, Vec<FakeCrazyradio>> {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// The dongle `wanted` names, by index (port order) or serial.
+    pub fn find(&self, wanted: &Dongle) -> Result<FakeCrazyradio, RadioError> {
+        let dongles = self.dongles();
+        let infos: Vec<DongleInfo> = dongles
+            .iter()
+            .enumerate()
+            .map(|(i, d)| {
+                let st = d.state();
+                DongleInfo {
+                    index: u32::try_from(i).unwrap_or(u32::MAX),
+                    serial: st.serial.clone(),
+                    version: st.version(),
+                    bus: 1,
+                    ports: vec![u8::try_from(i + 1).unwrap_or(u8::MAX)],
+                    accessible: true,
+                }
+            })
+            .collect();
+        let i = select_dongle(&infos, wanted)?;
+        dongles.get(i).cloned().ok_or(RadioError::Disconnected)
     }
 }
 
@@ -563,6 +626,9 @@ impl UsbDevice for FakeCrazyradio {
         }
         if st.unplugged {
             return Err(rusb::Error::NoDevice);
+        }
+        if let Some(e) = st.bulk_out_errors.pop_front() {
+            return Err(e);
         }
         if endpoint != EP_OUT || data.len() > MAX_TRANSFER {
             return Err(rusb::Error::InvalidParam);

@@ -67,7 +67,7 @@ pub enum RadioError {
     #[error("Crazyradio {device} is in use by another program")]
     Busy { device: String },
     /// The dongle went away (unplugged, or reset into something else). The radio thread exits
-    /// after reporting this; every later command gets it too.
+    /// after reporting this; every later command gets it too, until [`Radio::reopen`].
     #[error("Crazyradio disconnected")]
     Disconnected,
     /// A USB transfer did not complete in time.
@@ -120,9 +120,26 @@ impl RadioError {
         }
     }
 
-    /// After this error the dongle is gone and the radio thread stops.
+    /// After this error the dongle is gone and the radio thread stops: only a
+    /// [`Radio::reopen`] brings it back.
     pub fn is_fatal(&self) -> bool {
         matches!(self, RadioError::Disconnected)
+    }
+
+    /// A USB error that may pass if the transfer is tried again: a timeout, a stall (pipe), an
+    /// overflow, an I/O error or an interrupted call. The scheduler retries these a bounded
+    /// number of times and treats a run of them as an unplug (`scheduler::task`).
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            RadioError::Timeout
+                | RadioError::Usb(
+                    rusb::Error::Pipe
+                        | rusb::Error::Overflow
+                        | rusb::Error::Io
+                        | rusb::Error::Interrupted
+                )
+        )
     }
 }
 
@@ -283,9 +300,9 @@ pub struct RadioInfo {
 /// A half-duplex radio, as the per-radio scheduler sees it. One owner at a time (`&mut self`):
 /// the scheduler decides what goes on the air and in which order.
 ///
-/// Every method may fail with [`RadioError::Disconnected`], after which the radio is gone.
-/// Dropping a returned future before it completes does not take a command back: it may still
-/// go on the air.
+/// Every method may fail with [`RadioError::Disconnected`], after which the radio is gone until
+/// [`Radio::reopen`] succeeds. Dropping a returned future before it completes does not take a
+/// command back: it may still go on the air.
 pub trait Radio: Send {
     /// Send `packet` (1–32 bytes) to `target` with acks on and return the ack.
     fn exchange(
@@ -326,6 +343,15 @@ pub trait Radio: Send {
     fn stats(&mut self) -> impl Future<Output = Result<RadioStats, RadioError>> + Send;
 
     fn info(&self) -> &RadioInfo;
+
+    /// Open the same dongle again after it was lost ([`RadioError::Disconnected`], or a run of
+    /// transient errors): let go of the old handle, find the dongle (a real one by its serial
+    /// number, a simulated one is the same simulated dongle), open it and configure it as
+    /// before (power, ARC and ARD; channel, rate and address are set again by the next
+    /// transfer). Fails with `Disconnected` while it is not back, or with the open's own error;
+    /// the caller decides when to try again. The dongle's counters ([`Radio::stats`]) start
+    /// again from zero, as they count since the open.
+    fn reopen(&mut self) -> impl Future<Output = Result<(), RadioError>> + Send;
 }
 
 /// Copy a packet into a [`Frame`], refusing empty and oversize ones.

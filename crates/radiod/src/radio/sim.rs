@@ -490,6 +490,26 @@ impl SimRadio {
         Ok(())
     }
 
+    /// The same simulated dongle, plugged back: refused with `Disconnected` while the air
+    /// still has a USB fault, else its registers are the power-on defaults again, its counters
+    /// start from zero, and the power, ARC and ARD of the last `configure` are applied (the
+    /// control transfers that costs, as on a real dongle).
+    pub async fn reopen(&mut self) -> Result<(), RadioError> {
+        if self.air.usb_fault().is_some() {
+            return Err(RadioError::Disconnected);
+        }
+        self.settings = RadioSettings::default();
+        self.stats = RadioStats::default();
+        let configured = RadioSettings {
+            power: self.radio.power,
+            arc: self.radio.arc,
+            ard: self.radio.ard,
+            ..self.settings
+        };
+        self.apply(configured).await;
+        Ok(())
+    }
+
     pub async fn scan(&mut self, request: ScanRequest) -> Result<Vec<ScanHit>, RadioError> {
         if request.first > request.last {
             return Err(RadioError::Framing(UsbError::Invalid {
@@ -583,6 +603,10 @@ impl Radio for SimRadio {
 
     fn info(&self) -> &RadioInfo {
         &self.info
+    }
+
+    fn reopen(&mut self) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
+        SimRadio::reopen(self)
     }
 }
 

@@ -19,7 +19,19 @@
 //! first), or right after a command reports [`RadioError::Disconnected`]. In both cases it drops
 //! the USB handle and then publishes a [`ThreadExit`]. Commands still queued at that point are
 //! dropped unrun, and their callers get `Disconnected`, as does every later call.
+//!
+//! # Reopen
+//! A handle from [`RadioThread::open_with`] keeps the function that found its dongle (the
+//! daemon's finds it by serial number) and the open settings. [`RadioHandle::reopen`] closes
+//! the old thread's queue, waits for it to let go of the USB handle (at most the command it is
+//! running, one USB timeout), and opens the dongle again on a new thread with the power, ARC
+//! and ARD of the last `configure`. A handle from [`RadioThread::open`] or
+//! [`RadioThread::spawn`] has no way to find its dongle again: its `reopen` fails with
+//! `Disconnected`.
 
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::Arc;
 use std::thread;
 
 use tokio::sync::{mpsc, oneshot, watch};
@@ -85,6 +97,18 @@ pub enum ThreadExit {
 #[derive(Debug)]
 pub struct RadioThread;
 
+/// What a reopen returns: a new handle on a new thread.
+type Opening = Pin<Box<dyn Future<Output = Result<RadioHandle, RadioError>> + Send>>;
+
+/// How a handle opens its dongle again (see the module docs).
+struct Reopener(Box<dyn Fn(OpenConfig) -> Opening + Send + Sync>);
+
+impl core::fmt::Debug for Reopener {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("Reopener")
+    }
+}
+
 impl RadioThread {
     /// Move an already open dongle onto its own thread.
     pub fn spawn<D: UsbDevice + Send + 'static>(
@@ -98,6 +122,8 @@ impl RadioThread {
             commands,
             info,
             exit,
+            open: OpenConfig::default(),
+            reopener: None,
         })
     }
 
@@ -107,33 +133,64 @@ impl RadioThread {
         device: D,
         config: OpenConfig,
     ) -> Result<RadioHandle, RadioError> {
+        Self::start(move || Ok(device), config).await
+    }
+
+    /// Open the dongle `find` returns, like [`RadioThread::open`], and keep `find` for
+    /// [`RadioHandle::reopen`]. `find` runs on the radio's thread (listing the bus blocks) and
+    /// must return the same dongle every time (the daemon's looks it up by serial number);
+    /// while the dongle is not there it fails, with `Disconnected` or `NotFound`.
+    pub async fn open_with<D, F>(find: F, config: OpenConfig) -> Result<RadioHandle, RadioError>
+    where
+        D: UsbDevice + Send + 'static,
+        F: Fn() -> Result<D, RadioError> + Send + Sync + 'static,
+    {
+        let find = Arc::new(find);
+        let first = Arc::clone(&find);
+        let mut handle = Self::start(move || first(), config).await?;
+        handle.reopener = Some(Reopener(Box::new(move |config| {
+            let find = Arc::clone(&find);
+            Box::pin(Self::start(move || find(), config))
+        })));
+        Ok(handle)
+    }
+
+    async fn start<D, F>(find: F, config: OpenConfig) -> Result<RadioHandle, RadioError>
+    where
+        D: UsbDevice + Send + 'static,
+        F: FnOnce() -> Result<D, RadioError> + Send + 'static,
+    {
         let (commands, rx) = mpsc::channel(COMMAND_QUEUE_CAPACITY);
         let (exit_tx, exit) = watch::channel(None);
         let (ready_tx, ready) = oneshot::channel();
         let name = "radio".to_owned();
         thread::Builder::new()
             .name(name)
-            .spawn(move || match Crazyradio::open(device, config) {
-                Ok(radio) => {
-                    if ready_tx.send(Ok(radio.info().clone())).is_ok() {
-                        serve(radio, rx, exit_tx);
-                    } else {
-                        // Nobody is waiting for this radio any more.
-                        drop(radio);
-                        exit_tx.send_replace(Some(ThreadExit::HandleDropped));
+            .spawn(
+                move || match find().and_then(|d| Crazyradio::open(d, config)) {
+                    Ok(radio) => {
+                        if ready_tx.send(Ok(radio.info().clone())).is_ok() {
+                            serve(radio, rx, exit_tx);
+                        } else {
+                            // Nobody is waiting for this radio any more.
+                            drop(radio);
+                            exit_tx.send_replace(Some(ThreadExit::HandleDropped));
+                        }
                     }
-                }
-                Err(e) => {
-                    let _ = ready_tx.send(Err(e));
-                    exit_tx.send_replace(Some(ThreadExit::OpenFailed));
-                }
-            })
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                        exit_tx.send_replace(Some(ThreadExit::OpenFailed));
+                    }
+                },
+            )
             .map_err(|e| RadioError::ThreadSpawn(e.to_string()))?;
         let info = ready.await.map_err(|_| RadioError::Disconnected)??;
         Ok(RadioHandle {
             commands,
             info,
             exit,
+            open: config,
+            reopener: None,
         })
     }
 }
@@ -206,6 +263,9 @@ pub struct RadioHandle {
     commands: mpsc::Sender<Command>,
     info: RadioInfo,
     exit: watch::Receiver<Option<ThreadExit>>,
+    /// The open settings, `radio` kept equal to the last `configure`: what a reopen uses.
+    open: OpenConfig,
+    reopener: Option<Reopener>,
 }
 
 impl RadioHandle {
@@ -261,7 +321,9 @@ impl RadioHandle {
         .await
     }
 
-    pub async fn configure(&self, config: RadioConfig) -> Result<(), RadioError> {
+    /// Kept for a reopen even if this call fails: the settings are what the caller wants.
+    pub async fn configure(&mut self, config: RadioConfig) -> Result<(), RadioError> {
+        self.open.radio = config;
         self.call(|reply| Command::Configure { config, reply })
             .await
     }
@@ -281,6 +343,31 @@ impl RadioHandle {
     /// Free command slots right now (0 means the next call waits).
     pub fn queue_free(&self) -> usize {
         self.commands.capacity()
+    }
+
+    /// Whether [`RadioHandle::reopen`] can find the dongle again (see the module docs).
+    pub fn can_reopen(&self) -> bool {
+        self.reopener.is_some()
+    }
+
+    /// Let go of the dongle and open it again on a new thread (see the module docs). On
+    /// failure the handle stays closed: every call fails with `Disconnected` until a reopen
+    /// succeeds.
+    pub async fn reopen(&mut self) -> Result<(), RadioError> {
+        let exited = self.exited();
+        // A sender whose receiver is gone: the old thread's queue closes, and calls made
+        // before the new thread is up fail at once.
+        let (closed, _) = mpsc::channel(1);
+        drop(core::mem::replace(&mut self.commands, closed));
+        exited.await;
+        let Some(reopener) = &self.reopener else {
+            return Err(RadioError::Disconnected);
+        };
+        let fresh = (reopener.0)(self.open).await?;
+        self.commands = fresh.commands;
+        self.info = fresh.info;
+        self.exit = fresh.exit;
+        Ok(())
     }
 
     /// Why the thread stopped, if it has.
@@ -351,6 +438,10 @@ impl Radio for RadioHandle {
     fn info(&self) -> &RadioInfo {
         RadioHandle::info(self)
     }
+
+    fn reopen(&mut self) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
+        RadioHandle::reopen(self)
+    }
 }
 
 #[cfg(test)]
@@ -359,9 +450,10 @@ mod tests {
     use std::time::Duration;
 
     use super::*;
-    use crate::radio::fake::{FakeCrazyflie, FakeCrazyradio};
-    use crtp::uri::{Address, DataRate, RadioChannel};
-    use crtp::usb::InlineMode;
+    use crate::radio::fake::{FakeBus, FakeCrazyflie, FakeCrazyradio};
+    use crate::radio::usb_backend::{first_then, replug_target};
+    use crtp::uri::{Address, DataRate, Dongle, RadioChannel};
+    use crtp::usb::{Ard, AutoRetry, InlineMode, Power};
 
     const A: u64 = 0xE7E7E7E701;
 
@@ -484,6 +576,89 @@ mod tests {
             Err(RadioError::Disconnected)
         );
         assert_eq!(handle.stats().await, Err(RadioError::Disconnected));
+    }
+
+    #[tokio::test]
+    async fn an_unplugged_dongle_is_found_again_by_serial_and_configured_as_before() {
+        let other = FakeCrazyradio::pa();
+        other.state().serial = Some("OTHER002".to_owned());
+        let ours = fake();
+        let bus = FakeBus::default();
+        bus.dongles().extend([other.clone(), ours.clone()]);
+        let wanted = Dongle::Index(1);
+        let first = bus.find(&wanted).expect("on the bus");
+        let again = replug_target(&wanted, Some("FAKE0001"));
+        let b = bus.clone();
+        let mut handle =
+            RadioThread::open_with(first_then(first, move || b.find(&again)), config())
+                .await
+                .expect("opens");
+        assert!(handle.can_reopen());
+        let radio = RadioConfig {
+            power: Power::Neg12Dbm,
+            arc: AutoRetry::new(7).expect("arc"),
+            ard: Ard::DEFAULT,
+        };
+        handle.configure(radio).await.expect("configure");
+
+        let exited = handle.exited();
+        ours.unplug_during_next_exchange();
+        assert_eq!(
+            handle.exchange(target(), &[0xFF]).await,
+            Err(RadioError::Disconnected)
+        );
+        assert_eq!(within(exited).await, ThreadExit::Disconnected);
+        bus.dongles()
+            .retain(|d| d.state().serial.as_deref() != Some("FAKE0001"));
+        // Gone: the other dongle, now the only one, is never taken for it.
+        assert!(matches!(
+            handle.reopen().await,
+            Err(RadioError::NotFound { found: 1, .. })
+        ));
+        assert_eq!(
+            handle.exchange(target(), &[0xFF]).await,
+            Err(RadioError::Disconnected)
+        );
+        // Plugged back into the first port: a new index, the same serial.
+        let back = ours.replugged();
+        bus.dongles().insert(0, back.clone());
+        handle.reopen().await.expect("back");
+        assert_eq!(handle.info().serial.as_deref(), Some("FAKE0001"));
+        assert!(handle
+            .exchange(target(), &[0xFF])
+            .await
+            .expect("exchange")
+            .acked());
+        {
+            let st = back.state();
+            assert!(st.claimed);
+            assert_eq!(
+                (st.settings.power, st.settings.arc),
+                (radio.power, radio.arc)
+            );
+        }
+        assert!(!other.state().claimed, "the other dongle was left alone");
+        assert_eq!(
+            handle.stats().await.expect("stats").exchanges,
+            1,
+            "counted afresh"
+        );
+    }
+
+    #[tokio::test]
+    async fn a_handle_opened_from_one_device_cannot_reopen() {
+        let fake = fake();
+        let mut handle = RadioThread::open(fake.clone(), config())
+            .await
+            .expect("opens");
+        assert!(!handle.can_reopen());
+        assert_eq!(handle.reopen().await, Err(RadioError::Disconnected));
+        // The old thread let go of the dongle, and the handle is closed.
+        wait_until(|| fake.other_handles() == 0).await;
+        assert_eq!(
+            handle.exchange(target(), &[0xFF]).await,
+            Err(RadioError::Disconnected)
+        );
     }
 
     #[tokio::test]

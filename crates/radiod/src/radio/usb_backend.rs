@@ -293,6 +293,51 @@ pub fn open_dongle(
     Err(last)
 }
 
+/// Which dongle to look for after `wanted`'s was unplugged: the one with its serial number
+/// when it has one (indexes follow USB ports, so a dongle plugged back into another port
+/// keeps its serial but not its index; and a second dongle must never be taken for it), else
+/// `wanted` again.
+pub fn replug_target(wanted: &Dongle, serial: Option<&str>) -> Dongle {
+    match serial.and_then(|s| crtp::uri::Serial::new(s).ok()) {
+        Some(s) => Dongle::Serial(s),
+        None => wanted.clone(),
+    }
+}
+
+/// A `find` for [`super::RadioThread::open_with`]: `first`, already open, the first time it is
+/// called, and whatever `again` finds on every later call (the reopens after an unplug).
+pub fn first_then<D: Send>(
+    first: D,
+    again: impl Fn() -> Result<D, RadioError> + Send + Sync,
+) -> impl Fn() -> Result<D, RadioError> + Send + Sync {
+    let first = std::sync::Mutex::new(Some(first));
+    move || {
+        let taken = first
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .take();
+        match taken {
+            Some(d) => Ok(d),
+            None => again(),
+        }
+    }
+}
+
+/// Open the dongle `wanted` names on its own thread, able to find it again after an unplug
+/// (by serial, [`replug_target`]): what the daemon does for each `[[radio]]`.
+pub async fn open_reopenable(
+    ctx: &rusb::Context,
+    wanted: &Dongle,
+    config: super::OpenConfig,
+) -> Result<(super::RadioHandle, DongleInfo), RadioError> {
+    let (handle, info) = open_dongle(ctx, wanted)?;
+    let again = replug_target(wanted, info.serial.as_deref());
+    let ctx = ctx.clone();
+    let find = first_then(handle, move || open_dongle(&ctx, &again).map(|(h, _)| h));
+    let radio = super::RadioThread::open_with(find, config).await?;
+    Ok((radio, info))
+}
+
 /// Find, open and initialise the dongle `wanted` names: [`open_dongle`] then
 /// [`super::Crazyradio::open`]. Blocking; call it from the radio's thread or before the runtime
 /// starts (or hand the raw handle to [`super::RadioThread::open`] instead).

@@ -52,20 +52,15 @@ pub async fn start(
                     },
                 })?,
         };
-        let (handle, info) =
-            crate::radio::usb_backend::open_dongle(&ctx, &wanted).map_err(|source| {
-                StartError::Radio {
+        // Opened so that its scheduler can find it again, by serial, after an unplug.
+        let (radio, info) =
+            crate::radio::usb_backend::open_reopenable(&ctx, &wanted, open_config(r))
+                .await
+                .map_err(|source| StartError::Radio {
                     name: r.name.clone(),
                     source,
-                }
-            })?;
-        tracing::info!(radio = %r.name, dongle = %info.describe(), "opening");
-        let radio = crate::radio::RadioThread::open(handle, open_config(r))
-            .await
-            .map_err(|source| StartError::Radio {
-                name: r.name.clone(),
-                source,
-            })?;
+                })?;
+        tracing::info!(radio = %r.name, dongle = %info.describe(), "opened");
         let (h, _join) = crate::scheduler::spawn(
             radio,
             scheduler_config(config, options.scheduler),
