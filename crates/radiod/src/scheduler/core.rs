@@ -49,6 +49,16 @@
 //! cannot take the air from the others; its link is declared lost by Safelink's own rules and
 //! reconnected after [`CoreConfig::reconnect_after`].
 //!
+//! # The dongle gone
+//! [`Core::radio_lost`] (the task calls it when the dongle is unplugged or fails persistently)
+//! loses every link at once: pending requests fail with [`RequestError::LinkLost`], setpoints,
+//! positions and send-only packets are dropped, and until [`Core::radio_back`] the core asks
+//! for no action, keeps no setpoint or position, fails new requests at once and reports every
+//! link as `Lost` (the radio-wide [`RadioSchedStats::unplugged`] says why). Emergency stops
+//! are kept and go out first once the dongle is back. `radio_back` starts every link afresh
+//! (a new Safelink handshake: the dongle's and each Crazyflie's sequence bits start over), so
+//! nothing queued before the loss reaches a vehicle after it.
+//!
 //! # Positions
 //! A CF's [`PositionFormat`] decides the bytes. Packed formats (`StockPacked`: 4 per packet;
 //! `StockPosePacked`: 2; `ThesisPacked`: 3, port 12 ch 2 with yaw) are broadcast when the radio can broadcast and at least two CFs share
@@ -746,6 +756,8 @@ pub struct Core {
     events: VecDeque<Event>,
     next_request: u64,
     stats: RadioSchedStats,
+    /// Between [`Core::radio_lost`] and [`Core::radio_back`].
+    radio_down: bool,
 }
 
 fn ts(now: Duration) -> Timestamp {
@@ -771,7 +783,66 @@ impl Core {
             events: VecDeque::new(),
             next_request: 0,
             stats: RadioSchedStats::default(),
+            radio_down: false,
         }
+    }
+
+    /// The dongle is gone: every link is lost at once (module docs, "The dongle gone").
+    /// Idempotent. The outcome of an action in flight is dropped.
+    pub fn radio_lost(&mut self, now: Duration) {
+        if self.radio_down {
+            return;
+        }
+        self.radio_down = true;
+        self.stats.unplugs += 1;
+        self.stats.unplugged = true;
+        self.in_flight = None;
+        self.planned.clear();
+        self.served.clear();
+        self.turn = None;
+        // What the dongle's registers will hold when it is back is not known.
+        self.tuned = None;
+        let mut done = Vec::new();
+        for (&id, cf) in self.cfs.iter_mut() {
+            cf.link_down_at = Some(now);
+            cf.resend = None;
+            cf.setpoint = None;
+            cf.setpoint_fresh = false;
+            cf.setpoint_last_sent = None;
+            cf.position_fresh = false;
+            cf.stats.send_only_dropped += cf.send_only.len() as u64;
+            cf.send_only.clear();
+            cf.send_only_streak = 0;
+            fail_all(cf, id, RequestError::LinkLost, &mut done);
+        }
+        for (cf, id, result) in done {
+            self.push_event(Event::RequestDone { cf, id, result });
+        }
+    }
+
+    /// The dongle is open again: every link starts afresh (module docs). No-op unless
+    /// [`Core::radio_lost`] came first.
+    pub fn radio_back(&mut self, now: Duration) {
+        if !self.radio_down {
+            return;
+        }
+        self.radio_down = false;
+        self.stats.replugs += 1;
+        self.stats.unplugged = false;
+        for cf in self.cfs.values_mut() {
+            cf.link = Safelink::new(cf.config.link, ts(now));
+            cf.link_down_at = None;
+            cf.consecutive_failures = 0;
+            cf.not_before = Duration::ZERO;
+            cf.last_exchange = None;
+            cf.watchdog_last_sent = None;
+            cf.poll_interval = self.config.poll.min_interval;
+        }
+    }
+
+    /// Between [`Core::radio_lost`] and [`Core::radio_back`].
+    pub fn radio_down(&self) -> bool {
+        self.radio_down
     }
 
     pub fn config(&self) -> &CoreConfig {
@@ -842,6 +913,10 @@ impl Core {
     /// Latest wins. A position older (by mocap time) than the last accepted one is refused.
     pub fn set_position(&mut self, now: Duration, id: CfId, p: Position) -> Result<(), CoreError> {
         let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
+        if self.radio_down {
+            // Nobody to send it to; the next one after the replug is fresher anyway.
+            return Ok(());
+        }
         if cf.position.is_some_and(|old| p.t_mocap < old.t_mocap) {
             cf.stats.positions_stale += 1;
             return Ok(());
@@ -865,7 +940,9 @@ impl Core {
     ) -> Result<(), CoreError> {
         let frame = checked_frame(packet)?;
         let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
-        if cf.estopped {
+        if cf.estopped || self.radio_down {
+            // After a replug the session starts over; a setpoint kept from the outage could
+            // spin up a vehicle whose firmware has cut its motors meanwhile.
             return Ok(());
         }
         if cf.setpoint_fresh {
@@ -890,6 +967,10 @@ impl Core {
     pub fn send_only(&mut self, id: CfId, packet: &[u8]) -> Result<(), CoreError> {
         let frame = checked_frame(packet)?;
         let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
+        if self.radio_down {
+            cf.stats.send_only_dropped += 1;
+            return Ok(());
+        }
         if cf.send_only.len() >= cf.config.send_only_capacity.max(1) {
             cf.send_only.pop_front();
             cf.stats.send_only_dropped += 1;
@@ -912,6 +993,10 @@ impl Core {
         let result = match (checked_frame(packet), self.cfs.get_mut(&id)) {
             (Err(_), _) => Err(RequestError::Invalid("empty or longer than 32 bytes")),
             (_, None) => Err(RequestError::UnknownCf),
+            (Ok(_), Some(cf)) if self.radio_down => {
+                cf.stats.requests_failed += 1;
+                Err(RequestError::LinkLost)
+            }
             (Ok(_), Some(cf)) if cf.requests.len() >= cf.config.request_capacity.max(1) => {
                 cf.stats.requests_busy += 1;
                 Err(RequestError::Busy)
@@ -1042,7 +1127,14 @@ impl Core {
                     s.send_only_depth = cf.send_only.len();
                     s.request_depth = cf.requests.len() + cf.awaiting.len();
                     s.poll_interval = cf.poll_interval.min(cf.poll_cap(now, &self.config.poll));
-                    s.link_state = Some(cf.link.state());
+                    s.link_state = Some(if self.radio_down {
+                        // No ack since the dongle went: lost, whatever Safelink last saw.
+                        LinkState::Lost {
+                            reason: crtp::safelink::LossReason::Silence,
+                        }
+                    } else {
+                        cf.link.state()
+                    });
                     s.link = cf.link.stats();
                     (id, s)
                 })
@@ -1058,6 +1150,11 @@ impl Core {
     pub fn poll_action(&mut self, now: Duration) -> Action {
         if self.in_flight.is_some() {
             return Action::Idle { until: now };
+        }
+        if self.radio_down {
+            return Action::Idle {
+                until: now + MAX_IDLE,
+            };
         }
         self.housekeeping(now);
         if let Some(a) = self.next_estop(now).or_else(|| self.next_broadcast(now)) {

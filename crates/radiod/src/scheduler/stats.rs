@@ -153,6 +153,19 @@ pub struct RadioSchedStats {
     pub switches_deferred: u64,
     /// Radio operations that returned an error.
     pub radio_errors: u64,
+    /// Transient USB errors (timeout, pipe, overflow, I/O: `RadioError::is_transient`) the
+    /// task saw, each counted once, retried or not.
+    pub usb_transient_errors: u64,
+    /// Exchanges the task sent again after a transient error.
+    pub usb_retries: u64,
+    /// Times the dongle was lost (unplugged, or a persistent run of transient errors).
+    pub unplugs: u64,
+    /// Times it was opened again after a loss.
+    pub replugs: u64,
+    /// Reopen attempts made while it was gone, successful or not.
+    pub reopen_attempts: u64,
+    /// The dongle is gone right now; every link reads `Lost` meanwhile.
+    pub unplugged: bool,
     /// Core events lost because nobody drained them (a task bug; should stay 0).
     pub events_dropped: u64,
     /// Time from `Position::t_mocap` to the end of the transfer that carried it.

@@ -30,6 +30,26 @@
 //! Shutdown: cancel the token; the task stops between two radio operations (each a few ms at
 //! most), fails pending requests with `Shutdown`, closes the downlink rings and publishes final
 //! stats.
+//!
+//! # USB errors and unplugs
+//! - A **transient** error (`RadioError::is_transient`: timeout, pipe/stall, overflow, I/O) is
+//!   counted (`RadioSchedStats::usb_transient_errors`) and followed by a pause of 1 ms,
+//!   doubling with each further error in a row up to 16 ms. A failed exchange is sent again
+//!   with the same bytes (Safelink makes a repeat harmless; counted in `usb_retries`) unless an
+//!   emergency stop is waiting, which goes first; a failed broadcast is not repeated (its
+//!   positions are dropped, as the core documents), since the Crazyflies may have heard it.
+//! - More than [`TRANSIENT_ERROR_LIMIT`] transient errors in a row (about 80 ms of pauses) are
+//!   **persistent** and handled as an unplug, as is `RadioError::Disconnected`.
+//! - **Unplugged**: one warning; `Core::radio_lost` makes every link `Lost` at once (the
+//!   sessions see it in the next stats, published at once) and the task keeps serving its
+//!   handle: commands, requests (which fail with `LinkLost`), estops (kept for later) and
+//!   stats (`unplugged`, `unplugs`). Nothing else in the fleet is touched: each radio has its
+//!   own task. Every [`SchedulerConfig::reopen_backoff_min`] (100 ms), doubling up to
+//!   [`SchedulerConfig::reopen_backoff_max`] (500 ms), it tries `Radio::reopen` (the same
+//!   dongle, by serial); attempts are counted (`reopen_attempts`) and failures logged at debug
+//!   level only. It tries for as long as it runs.
+//! - **Back**: one info line; `Core::radio_back` starts every link with a fresh Safelink
+//!   handshake, and the sessions run their startup again as after any lost link.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -52,6 +72,13 @@ use crate::radio::{Radio, RadioError};
 /// stop for more CFs than asked is the safe side).
 pub const ESTOP_LIST_CAPACITY: usize = 64;
 
+/// Transient USB errors in a row that are still retried; one more is persistent, and the
+/// dongle is handled as unplugged (module docs).
+pub const TRANSIENT_ERROR_LIMIT: u32 = 8;
+/// The pause after the first transient error in a row; it doubles with each further one.
+const TRANSIENT_PAUSE_MIN: Duration = Duration::from_millis(1);
+const TRANSIENT_PAUSE_MAX: Duration = Duration::from_millis(16);
+
 /// Task-level settings.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SchedulerConfig {
@@ -64,6 +91,11 @@ pub struct SchedulerConfig {
     pub stats_interval: Duration,
     /// Commands handled per cycle at most, so a command flood cannot delay the air.
     pub max_commands_per_cycle: usize,
+    /// After the dongle is lost, the first reopen is tried this long after; each failure
+    /// doubles the wait…
+    pub reopen_backoff_min: Duration,
+    /// …up to this.
+    pub reopen_backoff_max: Duration,
 }
 
 impl Default for SchedulerConfig {
@@ -75,6 +107,8 @@ impl Default for SchedulerConfig {
             downlink_capacity: 64,
             stats_interval: Duration::from_millis(100),
             max_commands_per_cycle: 64,
+            reopen_backoff_min: Duration::from_millis(100),
+            reopen_backoff_max: Duration::from_millis(500),
         }
     }
 }
@@ -85,8 +119,6 @@ pub enum SchedulerExit {
     Shutdown,
     /// Every handle was dropped: nobody can talk to the scheduler any more.
     HandlesDropped,
-    /// The radio reported a fatal error (unplugged).
-    Radio(RadioError),
 }
 
 /// Errors from the handle.
@@ -475,6 +507,7 @@ pub fn spawn<R: Radio + 'static>(
         config,
         inbox_counters: BTreeMap::new(),
         dongle: None,
+        usb: UsbWatch::default(),
     };
     let join = tokio::spawn(task.run(radio, shutdown));
     (
@@ -505,6 +538,63 @@ struct Task {
     config: SchedulerConfig,
     inbox_counters: BTreeMap<CfId, InboxCounters>,
     dongle: Option<crate::radio::RadioStats>,
+    usb: UsbWatch,
+}
+
+/// The task's view of the dongle's health (module docs, "USB errors and unplugs").
+#[derive(Debug, Default)]
+struct UsbWatch {
+    /// Transient errors since the last operation that did not fail with one.
+    in_a_row: u32,
+    transient_errors: u64,
+    retries: u64,
+    reopen_attempts: u64,
+    down: Option<Down>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Down {
+    since: Duration,
+    next_try: Duration,
+    backoff: Duration,
+}
+
+/// What one radio operation's result says about the dongle.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Usb {
+    /// Done, or failed for a reason that is not the USB link's (a refused setting, say).
+    Fine,
+    /// A transient error, within the limit.
+    Transient,
+    /// Unplugged, or transient errors past the limit.
+    Gone,
+}
+
+impl UsbWatch {
+    fn judge<T>(&mut self, r: &Result<T, RadioError>) -> Usb {
+        match r {
+            Err(e) if e.is_fatal() => Usb::Gone,
+            Err(e) if e.is_transient() => {
+                self.transient_errors += 1;
+                self.in_a_row = self.in_a_row.saturating_add(1);
+                if self.in_a_row > TRANSIENT_ERROR_LIMIT {
+                    Usb::Gone
+                } else {
+                    Usb::Transient
+                }
+            }
+            _ => {
+                self.in_a_row = 0;
+                Usb::Fine
+            }
+        }
+    }
+
+    /// The pause after the latest transient error.
+    fn pause(&self) -> Duration {
+        let n = self.in_a_row.saturating_sub(1).min(8);
+        (TRANSIENT_PAUSE_MIN * (1u32 << n)).min(TRANSIENT_PAUSE_MAX)
+    }
 }
 
 impl Task {
@@ -529,28 +619,54 @@ impl Task {
             self.drain_inbox(now);
             // An estop that arrived while commands were handled still goes first.
             self.take_estops();
+            if let Some(down) = self.usb.down {
+                if now >= down.next_try {
+                    self.try_reopen(&mut radio, now, down).await;
+                } else {
+                    let deadline = self.shared.epoch + down.next_try.min(next_stats);
+                    tokio::select! {
+                        biased;
+                        _ = shutdown.cancelled() => {}
+                        _ = self.shared.wake.notified() => {}
+                        c = self.commands.recv() => match c {
+                            Some(c) => self.command(self.shared.now(), c),
+                            None => {
+                                self.dispatch();
+                                return self.finish(SchedulerExit::HandlesDropped);
+                            }
+                        },
+                        _ = tokio::time::sleep_until(deadline) => {}
+                    }
+                }
+                self.dispatch();
+                let now = self.shared.now();
+                if now >= next_stats {
+                    self.publish(now);
+                    next_stats = now + self.config.stats_interval;
+                }
+                continue;
+            }
             let action = self.core.poll_action(now);
-            let fatal = match action {
+            let gone = match action {
                 Action::Exchange { target, bytes, .. } => {
-                    let r = radio.exchange(target, &bytes).await;
-                    let fatal = fatal_error(&r);
+                    let (r, usb) = self.exchange(&mut radio, target, &bytes).await;
                     self.core
-                        .handle_result(self.shared.now(), ActionResult::Exchange(r));
-                    fatal
+                        .handle_result(self.shared.now(), ActionResult::Exchange(r.clone()));
+                    (usb == Usb::Gone).then(|| r.err()).flatten()
                 }
                 Action::Broadcast { target, bytes } => {
                     let r = radio.broadcast(target, &bytes).await;
-                    let fatal = fatal_error(&r);
+                    let usb = self.after_one(&r).await;
                     self.core
-                        .handle_result(self.shared.now(), ActionResult::Broadcast(r));
-                    fatal
+                        .handle_result(self.shared.now(), ActionResult::Broadcast(r.clone()));
+                    (usb == Usb::Gone).then(|| r.err()).flatten()
                 }
                 Action::BroadcastPair { target, a, b } => {
                     let r = radio.broadcast_pair(target, &a, &b).await;
-                    let fatal = fatal_error(&r);
+                    let usb = self.after_one(&r).await;
                     self.core
-                        .handle_result(self.shared.now(), ActionResult::Broadcast(r));
-                    fatal
+                        .handle_result(self.shared.now(), ActionResult::Broadcast(r.clone()));
+                    (usb == Usb::Gone).then(|| r.err()).flatten()
                 }
                 Action::Idle { until } => {
                     // Idle no longer than the next publication: a link the core has just
@@ -574,10 +690,13 @@ impl Task {
                 }
             };
             self.dispatch();
-            if let Some(e) = fatal {
-                break SchedulerExit::Radio(e);
-            }
             let now = self.shared.now();
+            if let Some(e) = gone {
+                self.lose_radio(now, &e);
+                self.publish(now);
+                next_stats = now + self.config.stats_interval;
+                continue;
+            }
             if now >= next_stats {
                 self.dongle = radio.stats().await.ok().or(self.dongle);
                 self.publish(now);
@@ -585,6 +704,78 @@ impl Task {
             }
         };
         self.finish(exit)
+    }
+
+    /// One exchange, sent again after each transient error while within the limit and no
+    /// emergency stop waits (module docs).
+    async fn exchange<R: Radio>(
+        &mut self,
+        radio: &mut R,
+        target: crate::radio::Target,
+        bytes: &[u8],
+    ) -> (Result<crate::radio::AckReply, RadioError>, Usb) {
+        loop {
+            let r = radio.exchange(target, bytes).await;
+            let usb = self.after_one(&r).await;
+            if usb != Usb::Transient || self.shared.estop_pending.load(Ordering::Acquire) {
+                return (r, usb);
+            }
+            self.usb.retries += 1;
+        }
+    }
+
+    /// Judge one operation's result, and pause after a transient error.
+    async fn after_one<T>(&mut self, r: &Result<T, RadioError>) -> Usb {
+        let usb = self.usb.judge(r);
+        if usb == Usb::Transient {
+            tokio::time::sleep(self.usb.pause()).await;
+        }
+        usb
+    }
+
+    fn lose_radio(&mut self, now: Duration, e: &RadioError) {
+        let backoff = self.config.reopen_backoff_min;
+        tracing::warn!(
+            error = %e,
+            cfs = self.core.cf_ids().count(),
+            retry_ms_min = backoff.as_millis() as u64,
+            retry_ms_max = self.config.reopen_backoff_max.as_millis() as u64,
+            "radio unplugged: every link on it is lost; looking for the same dongle"
+        );
+        self.core.radio_lost(now);
+        self.usb.in_a_row = 0;
+        self.usb.down = Some(Down {
+            since: now,
+            next_try: now + backoff,
+            backoff,
+        });
+    }
+
+    async fn try_reopen<R: Radio>(&mut self, radio: &mut R, now: Duration, down: Down) {
+        self.usb.reopen_attempts += 1;
+        match radio.reopen().await {
+            Ok(()) => {
+                let back = self.shared.now();
+                tracing::info!(
+                    after_ms = back.saturating_sub(down.since).as_millis() as u64,
+                    serial = radio.info().serial.as_deref().unwrap_or("?"),
+                    "radio back: dongle reopened and configured; links start afresh"
+                );
+                self.core.radio_back(back);
+                self.usb.down = None;
+                self.usb.in_a_row = 0;
+                self.dongle = radio.stats().await.ok().or(self.dongle);
+            }
+            Err(e) => {
+                tracing::debug!(error = %e, "dongle not back yet");
+                let backoff = (down.backoff * 2).min(self.config.reopen_backoff_max);
+                self.usb.down = Some(Down {
+                    next_try: self.shared.now().max(now) + backoff,
+                    backoff,
+                    ..down
+                });
+            }
+        }
     }
 
     fn finish(mut self, exit: SchedulerExit) -> SchedulerExit {
@@ -695,6 +886,9 @@ impl Task {
     fn snapshot(&self, now: Duration) -> SchedulerStats {
         let mut s = self.core.stats(now);
         s.dongle = self.dongle;
+        s.radio.usb_transient_errors = self.usb.transient_errors;
+        s.radio.usb_retries = self.usb.retries;
+        s.radio.reopen_attempts = self.usb.reopen_attempts;
         for (id, cf) in s.cfs.iter_mut() {
             if let Some(q) = self.downlinks.get(id) {
                 cf.downlink_dropped = q.dropped();
@@ -714,9 +908,5 @@ impl Task {
     }
 }
 
-fn fatal_error<T>(r: &Result<T, RadioError>) -> Option<RadioError> {
-    match r {
-        Err(e) if e.is_fatal() => Some(e.clone()),
-        _ => None,
-    }
-}
+#[cfg(test)]
+mod tests;

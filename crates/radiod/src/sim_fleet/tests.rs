@@ -487,30 +487,52 @@ async fn ack_loss_lets_the_packets_through_but_no_ack_back() {
     f.stop(&shutdown).await;
 }
 
+fn link_of(
+    s: &crate::scheduler::SchedulerStats,
+    f: &SimFleet,
+) -> Option<crtp::safelink::LinkState> {
+    s.cfs.get(&f.cfs[0].id).and_then(|c| c.link_state)
+}
+
 #[tokio::test(start_paused = true)]
-async fn usb_faults_fail_the_radio_and_an_unplug_stops_its_scheduler() {
+async fn a_short_usb_error_is_retried_and_an_unplugged_dongle_is_reopened() {
+    use crtp::safelink::LinkState;
     let (f, shutdown) = start_with_faults(
         1,
         7,
-        &["usb-error@200ms+100ms,error=timeout", "dongle-unplug@1s+1s"],
+        &["usb-error@500ms+20ms,error=pipe", "dongle-unplug@1s+1s"],
     )
     .await;
-    tokio::time::sleep(ms(500)).await;
+    tokio::time::sleep(ms(800)).await;
     let s = f.handles[0].stats_now().await.unwrap();
-    assert!(s.dongle.unwrap().timeouts > 0, "{:?}", s.dongle);
-    tokio::time::sleep(ms(1000)).await;
-    // radiod stops a radio's scheduler on a disconnect (a real dongle's handle is gone);
-    // plugging the simulated one back does not bring the scheduler back.
-    let exits = f.stop(&shutdown).await;
-    assert!(
-        matches!(
-            exits.first(),
-            Some(Some(SchedulerExit::Radio(
-                crate::radio::RadioError::Disconnected
-            )))
-        ),
-        "{exits:?}"
+    assert!(s.radio.usb_transient_errors > 0, "{:?}", s.radio);
+    assert!(s.radio.usb_retries > 0, "{:?}", s.radio);
+    assert_eq!(
+        s.radio.unplugs, 0,
+        "20 ms of errors is retried, not an unplug"
     );
+    assert_eq!(link_of(&s, &f), Some(LinkState::Connected));
+
+    tokio::time::sleep(ms(400)).await;
+    let s = f.handles[0].stats_now().await.unwrap();
+    assert!(s.radio.unplugged, "{:?}", s.radio);
+    assert_eq!(s.radio.unplugs, 1);
+    assert!(
+        matches!(link_of(&s, &f), Some(LinkState::Lost { .. })),
+        "{:?}",
+        link_of(&s, &f)
+    );
+
+    // Plugged back at 2 s; looked for at most every 500 ms, then a fresh handshake.
+    tokio::time::sleep(ms(1300)).await;
+    let s = f.handles[0].stats_now().await.unwrap();
+    assert!(!s.radio.unplugged, "{:?}", s.radio);
+    assert_eq!((s.radio.unplugs, s.radio.replugs), (1, 1));
+    assert!(s.radio.reopen_attempts >= 2, "{:?}", s.radio);
+    assert_eq!(link_of(&s, &f), Some(LinkState::Connected));
+    // The scheduler never stopped.
+    let exits = f.stop(&shutdown).await;
+    assert_eq!(exits, vec![Some(SchedulerExit::Shutdown)]);
 }
 
 async fn faulty_scenario(seed: u64) -> (u64, SimWorldStats) {
