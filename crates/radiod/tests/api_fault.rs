@@ -1,8 +1,8 @@
 //! radiod.v1.Fault over gRPC: faults injected into the simulated air reach the sessions (a
 //! mocap cut makes the session report stale mocap, and it recovers when the faults are
-//! cleared), bad specs are INVALID_ARGUMENT, the service is behind the token like every other,
-//! and a daemon that drives real radios refuses it (FAILED_PRECONDITION) and refuses a fault
-//! plan at start.
+//! cleared), a dongle unplugged in flight is found again and every state stays true, bad specs
+//! are INVALID_ARGUMENT, the service is behind the token like every other, and a daemon that
+//! drives real radios refuses it (FAILED_PRECONDITION) and refuses a fault plan at start.
 #![cfg(feature = "sim")]
 
 mod common;
@@ -12,6 +12,7 @@ use std::time::Duration;
 use common::*;
 use radiod::config::Config;
 use radiod::daemon::{Daemon, DaemonOptions, StartError};
+use radiod::fleet::SessionState;
 use radiod_api::v1 as pb;
 use tokio_util::sync::CancellationToken;
 use tonic::Code;
@@ -98,6 +99,116 @@ async fn a_mocap_cut_through_the_api_makes_the_session_report_stale_mocap() {
         .into_inner();
     assert_eq!(cleared.cleared, 1);
     wait_issue(&s, "cf1", false, Duration::from_secs(5)).await;
+    s.stop();
+}
+
+async fn get_cf(s: &TestServer, name: &str) -> pb::Cf {
+    let mut f = pb::fleet_client::FleetClient::new(s.authed().await);
+    f.get_cf(pb::GetCfRequest { cf: name.into() })
+        .await
+        .expect("get_cf")
+        .into_inner()
+        .cf
+        .expect("cf")
+}
+
+/// Issue 14: the dongle unplugged for 1.5 s while cf1 flies and cf2 waits on the ground.
+/// Before the fix the scheduler stopped at the disconnect and never came back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dongle_unplugged_in_flight_is_found_again_and_every_state_stays_true() {
+    let s = start(options()).await;
+    let lease = s.lease(&["cf1"], "replug").await;
+    let mut flight = pb::flight_client::FlightClient::new(s.authed().await);
+    flight
+        .takeoff(pb::TakeoffRequest {
+            target: Some(target(&["cf1"])),
+            lease_id: lease.clone(),
+            height: 0.5,
+            ..Default::default()
+        })
+        .await
+        .expect("takeoff");
+    s.wait_state("cf1", Duration::from_secs(20), |st| {
+        st == SessionState::Flying
+    })
+    .await;
+    let scheduler = s
+        .daemon()
+        .schedulers()
+        .into_values()
+        .next()
+        .expect("the simulated radio's scheduler");
+
+    let mut faults: Faults = pb::fault_client::FaultClient::new(s.authed().await);
+    faults
+        .inject_faults(pb::InjectFaultsRequest {
+            specs: vec!["dongle-unplug@0s+1500ms".into()],
+        })
+        .await
+        .expect("inject");
+    // At once: both links are lost, and the API says why.
+    for name in ["cf1", "cf2"] {
+        s.wait_state(name, Duration::from_secs(1), |st| st == SessionState::Lost)
+            .await;
+    }
+    let cf = get_cf(&s, "cf1").await;
+    assert_eq!(cf.state_reason, "radio unplugged");
+    let health = cf.health.expect("health");
+    assert_eq!(health.status, pb::HealthStatus::Failed as i32);
+    assert!(
+        health.issues.iter().any(|i| i == "radio unplugged"),
+        "{:?}",
+        health.issues
+    );
+    assert!(scheduler.stats().borrow().radio.unplugged);
+
+    // Plugged back: the idle vehicle is Ready again; the flying one is down or coming down,
+    // as its firmware says (cut by its watchdog, or still in its fallback and landed).
+    s.wait_state("cf2", Duration::from_secs(15), |st| {
+        st == SessionState::Ready
+    })
+    .await;
+    let after = s
+        .wait_state("cf1", Duration::from_secs(15), |st| {
+            !matches!(
+                st,
+                SessionState::Lost | SessionState::Connecting | SessionState::Initializing
+            )
+        })
+        .await;
+    assert!(
+        matches!(after, SessionState::Landed | SessionState::Landing),
+        "cf1 after the replug: {after:?}"
+    );
+    s.wait_state("cf1", Duration::from_secs(15), |st| {
+        st == SessionState::Landed
+    })
+    .await;
+    let status = s
+        .daemon()
+        .session("cf1")
+        .expect("cf1")
+        .status()
+        .borrow()
+        .clone();
+    assert!(status.fault.is_some(), "why it is down: {status:?}");
+    let radio = scheduler.stats().borrow().radio.clone();
+    assert_eq!((radio.unplugs, radio.replugs), (1, 1), "{radio:?}");
+    assert!(!radio.unplugged);
+
+    // Nothing re-arms it: it stays on the floor, Landed, until a client takes off again.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    for _ in 0..30 {
+        let z = s.truth_world("cf1")[2];
+        assert!(z < 0.1, "cf1 re-armed and climbed to z = {z:.2} m");
+        assert_eq!(
+            s.daemon().session("cf1").expect("cf1").state(),
+            SessionState::Landed
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let reason = get_cf(&s, "cf1").await.state_reason;
+    assert!(!reason.is_empty(), "cf1 is Landed and the API says why");
     s.stop();
 }
 

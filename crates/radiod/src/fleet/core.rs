@@ -318,6 +318,9 @@ pub struct SessionCore {
     fault: Option<FirmwareFault>,
     /// The stock supervisor said "flying" since the takeoff (so "not flying" means down).
     airborne_seen: bool,
+    /// The link was lost while the vehicle was airborne (a dongle unplugged in flight, say):
+    /// after the reconnect it is found airborne or it is down, never Ready.
+    lost_airborne: bool,
     commands: VecDeque<Command>,
     guard: guard::Guard,
 }
@@ -381,6 +384,7 @@ impl SessionCore {
             firmware: None,
             fault: None,
             airborne_seen: false,
+            lost_airborne: false,
             commands: VecDeque::new(),
             guard: guard::Guard::default(),
         }
@@ -946,8 +950,11 @@ impl SessionCore {
             }
             Event::Initialized => {
                 if self.state == SessionState::Initializing {
+                    let lost_airborne = core::mem::take(&mut self.lost_airborne);
                     if self.firmware.is_some_and(FirmwareState::airborne) {
                         self.handle_airborne_at_connect(now);
+                    } else if lost_airborne {
+                        self.down_after_lost_flight(now);
                     } else {
                         self.set_state(SessionState::Ready);
                     }
@@ -959,6 +966,7 @@ impl SessionCore {
                 }
             }
             Event::LinkLost => {
+                self.lost_airborne |= self.state.is_airborne();
                 // The firmware's own watchdogs take over in the air; our setpoints would only
                 // be stale on reconnect.
                 self.takeoff = None;

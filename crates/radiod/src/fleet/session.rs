@@ -188,6 +188,9 @@ impl SessionConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Health {
     pub link_up: bool,
+    /// The dongle this Crazyflie is scheduled on is gone (unplugged, or failing): why the link
+    /// is down. The scheduler is looking for it again.
+    pub radio_unplugged: bool,
     /// Acked / attempted exchanges, 0–1, over the last full second; `None` before the first
     /// second, or when that second had no exchange.
     pub ack_rate: Option<f32>,
@@ -1215,6 +1218,7 @@ impl Session {
         let s = stats.borrow();
         let h = &mut self.published.health;
         h.link_up = self.link_up;
+        h.radio_unplugged = s.radio.unplugged;
         if let Some(c) = s.cfs.get(&self.config.id) {
             let l = &c.link;
             // Over the last full second, as LinkHealth.ack_rate promises: a rate since the

@@ -71,11 +71,17 @@ pub fn battery_level(v: f32) -> f64 {
 const PM_CHARGING: i8 = 1;
 const PM_LOW_POWER: i8 = 3;
 
+/// Why a link is down while its dongle is gone: in `Health.issues` and, while LOST,
+/// `Cf.state_reason`.
+pub const RADIO_UNPLUGGED: &str = "radio unplugged";
+
 /// A session's health as the API shows it.
 pub fn health(s: &SessionStatus) -> pb::Health {
     let h = &s.health;
     let mut issues = Vec::new();
-    if !h.link_up && !matches!(s.state, SessionState::Connecting) {
+    if h.radio_unplugged {
+        issues.push(RADIO_UNPLUGGED.to_owned());
+    } else if !h.link_up && !matches!(s.state, SessionState::Connecting) {
         issues.push("link down".to_owned());
     }
     if h.ack_rate.is_some_and(|a| a < 0.8) {
@@ -158,6 +164,10 @@ pub fn cf_message(
             .reason
             .map(|r| r.to_string())
             .or_else(|| s.fault.map(|f| f.describe().to_owned()))
+            .or_else(|| {
+                (s.state == SessionState::Lost && s.health.radio_unplugged)
+                    .then(|| RADIO_UNPLUGGED.to_owned())
+            })
             .unwrap_or_default(),
     }
 }

@@ -176,11 +176,7 @@ impl SessionCore {
             SessionState::TakingOff | SessionState::Flying | SessionState::Landing
                 if entered_cut || new_cut =>
             {
-                let fault = match fw {
-                    FirmwareState::Thesis { .. } => FirmwareFault::WatchdogCut,
-                    FirmwareState::Stock { .. } => FirmwareFault::SupervisorLocked,
-                };
-                self.firmware_cut(now, fault);
+                self.firmware_cut(now, cut_fault(fw));
             }
             SessionState::TakingOff | SessionState::Flying if fw.in_fallback() || new_fallback => {
                 tracing::warn!(state = ?self.state, "the firmware's watchdog fell back: landing");
@@ -227,6 +223,19 @@ impl SessionCore {
             self.push(Command::ClearSetpoint);
             self.cleared = true;
         }
+        self.landed_at = Some(now);
+        self.set_state(SessionState::Landed);
+    }
+
+    /// Reconnected after the link was lost in flight, and the vehicle is not airborne any
+    /// more: its firmware cut the motors (the fault says so), or it is down some other way
+    /// (rebooted, say). The flight is over: Landed, never Ready, and nothing is sent that
+    /// could spin a motor until a client takes off again.
+    pub(super) fn down_after_lost_flight(&mut self, now: Duration) {
+        if let Some(fw) = self.firmware.filter(|f| f.motors_cut()) {
+            self.fault = Some(cut_fault(fw));
+        }
+        tracing::warn!(fault = ?self.fault, "reconnected after a lost flight: down");
         self.landed_at = Some(now);
         self.set_state(SessionState::Landed);
     }
@@ -315,6 +324,14 @@ impl SessionCore {
                 }
             }
         }
+    }
+}
+
+/// How a firmware that has cut its motors names it.
+fn cut_fault(fw: FirmwareState) -> FirmwareFault {
+    match fw {
+        FirmwareState::Thesis { .. } => FirmwareFault::WatchdogCut,
+        FirmwareState::Stock { .. } => FirmwareFault::SupervisorLocked,
     }
 }
 

@@ -340,6 +340,66 @@ fn link_lost_and_reconnect() {
     assert_eq!(c.state(), SessionState::Connecting);
     c.handle_event(ms(9700), Event::Connected);
     c.handle_event(ms(9800), Event::Initialized);
+    // It was flying when the link went, and nothing says it still is: the flight is over.
+    assert_eq!(c.state(), SessionState::Landed);
+    assert!(!drain(&mut c)
+        .iter()
+        .any(|cmd| matches!(cmd, Command::SetSetpoint(_))));
+    // A link lost on the ground comes back Ready.
+    c.handle_event(ms(9900), Event::LinkLost);
+    c.handle_event(ms(9950), Event::Connected);
+    c.handle_event(ms(9990), Event::Initialized);
+    assert_eq!(c.state(), SessionState::Ready);
+}
+
+fn thesis_mode(mode: u8) -> Event {
+    Event::Firmware(health::FirmwareState::Thesis {
+        mode,
+        fallbacks: Some(0),
+        cuts: Some(0),
+        base_thrust: Some(0),
+    })
+}
+
+/// A dongle unplugged in flight and plugged back: what the vehicle's firmware did meanwhile
+/// decides the state after the reconnect, never the state before the loss.
+#[test]
+fn after_a_link_lost_in_flight_the_firmware_decides_the_state() {
+    use health::{MODE_CUT, MODE_FALLBACK, MODE_IDLE};
+    // Cut by its watchdog: Landed, with the fault; nothing that could spin a motor.
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.handle_event(t, Event::LinkLost);
+    c.handle_event(t + ms(2500), Event::Connected);
+    c.handle_event(t + ms(2600), thesis_mode(MODE_CUT));
+    c.handle_event(t + ms(2600), Event::Initialized);
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(FirmwareFault::WatchdogCut));
+    assert!(!drain(&mut c)
+        .iter()
+        .any(|cmd| matches!(cmd, Command::SetSetpoint(_))));
+    // No re-arm: only a new takeoff flies it.
+    for k in 0..50 {
+        c.handle_event(t + ms(2700 + 10 * k), Event::Tick);
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    assert!(drain(&mut c).is_empty());
+
+    // Still in its fallback: taken over or landed as `on_airborne` says (Land by default).
+    let mut c = ready();
+    let t = fly(&mut c);
+    c.handle_event(t, Event::LinkLost);
+    c.handle_event(t + ms(1000), Event::Connected);
+    c.handle_event(t + ms(1100), thesis_mode(MODE_FALLBACK));
+    c.handle_event(t + ms(1100), Event::Initialized);
+    assert_eq!(c.state(), SessionState::Landing);
+
+    // Idle on the ground when the link went: Ready again.
+    let mut c = ready();
+    c.handle_event(ms(100), Event::LinkLost);
+    c.handle_event(ms(1000), Event::Connected);
+    c.handle_event(ms(1100), thesis_mode(MODE_IDLE));
+    c.handle_event(ms(1100), Event::Initialized);
     assert_eq!(c.state(), SessionState::Ready);
 }
 
