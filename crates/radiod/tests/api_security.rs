@@ -335,8 +335,6 @@ async fn streams_over_the_caps_are_resource_exhausted_and_a_closed_one_frees_its
 /// same connection is over the per-connection cap (it took no permit, and a client could hold
 /// any number).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "its one run (debug, load 14) did not finish in 10 minutes; where it waits is not \
-            found yet, so it cannot gate the fix"]
 async fn setpoint_streams_count_against_the_stream_caps() {
     let s = limited();
     let a = s.channel().await;
