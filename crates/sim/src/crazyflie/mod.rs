@@ -75,7 +75,6 @@ use crtp::hlc::HighLevel;
 use crtp::link::Link;
 use crtp::localization::Localization;
 use crtp::platform::Platform;
-use crtp::safelink::{Received, Responder, Uplink};
 use crtp::supervisor::{Supervisor, SupervisorInfo};
 use crtp::value::Errno;
 use crtp::{Direction, Header, Message, RawPacket, MAX_PACKET};
@@ -195,6 +194,13 @@ enum Source {
     High(Segment),
 }
 
+#[derive(Clone, Debug)]
+struct Safelink {
+    up: u8,
+    down: u8,
+    last: Option<Frame>,
+}
+
 /// One simulated Crazyflie's CRTP side. See the module docs.
 pub struct Crazyflie {
     cfg: CrazyflieConfig,
@@ -202,8 +208,7 @@ pub struct Crazyflie {
     log: LogService,
     params: ParamService,
     tx: VecDeque<RawPacket>,
-    /// The radio chip's side of Safelink (the same code radiod's fake and UDP Crazyflies use).
-    nrf: Responder,
+    safelink: Option<Safelink>,
     counters: Counters,
     source: Source,
     /// The position target (ENU m, yaw rad) the core was last given, when motors are on.
@@ -278,7 +283,7 @@ impl Crazyflie {
             core,
             log: LogService::new(),
             params,
-            nrf: Responder::new(),
+            safelink: None,
             counters: Counters::default(),
             source: Source::None,
             target: None,
@@ -391,31 +396,61 @@ impl Crazyflie {
     /// One radio transaction: `uplink` arrives, and the ack carries at most one queued
     /// downlink packet. Safelink's sequence bits are handled like the nRF51 does.
     pub fn exchange(&mut self, now: SimTime, uplink: &[u8]) -> Ack {
-        if uplink.is_empty() || uplink.len() > MAX_PACKET {
-            // No radio carries it.
+        let Some(&first) = uplink.first() else {
             self.counters.rx_decode_errors += 1;
             return Ack::default();
-        }
+        };
         self.last_rx = Some(now);
-        if let Received::Packet { next_ack, uplink } = self.nrf.handle_packet(uplink) {
-            match uplink {
-                Uplink::Packet(frame) => self.deliver(now, &frame),
-                Uplink::Duplicate => self.counters.rx_duplicates += 1,
-                Uplink::Poll | Uplink::RepeatedPoll => {}
+        let header = Header::from_byte(first);
+        if header.is_null() {
+            if let Ok(Message::Link(Link::Safelink { enable })) =
+                Message::decode(Direction::Uplink, uplink)
+            {
+                // The nRF51 answers with the same three bytes and restarts its counters.
+                self.safelink = enable.then_some(Safelink {
+                    up: 1,
+                    down: 1,
+                    last: None,
+                });
+                let mut f = Frame::new();
+                let _ = f.try_extend_from_slice(uplink);
+                return Ack { payload: Some(f) };
             }
-            if next_ack {
-                match self.poll_downlink() {
-                    Some(p) => self.nrf.set_next_ack(p.to_bytes()),
-                    // Without Safelink an empty ack carries nothing.
-                    None if !self.nrf.enabled() => return Ack::default(),
-                    None => self.nrf.set_next_ack(Frame::from_iter([0xF3])),
+        }
+        let Some(mut sl) = self.safelink.take() else {
+            self.deliver(now, uplink);
+            return Ack {
+                payload: self.poll_downlink().map(|p| p.to_bytes()),
+            };
+        };
+        let up = (first >> 3) & 1;
+        let down = (first >> 2) & 1;
+        if up != sl.up {
+            sl.up = up;
+            // Delivering may not touch Safelink state; put it back first all the same.
+            self.safelink = Some(sl.clone());
+            self.deliver(now, uplink);
+        } else {
+            self.counters.rx_duplicates += 1;
+        }
+        if down != sl.down || sl.last.is_none() {
+            sl.down = down;
+            let mut frame = match self.poll_downlink() {
+                Some(p) => p.to_bytes(),
+                None => {
+                    let mut f = Frame::new();
+                    f.push(0xF3);
+                    f
                 }
+            };
+            if let Some(b) = frame.first_mut() {
+                *b = (*b & 0xF3) | (sl.down << 2);
             }
+            sl.last = Some(frame);
         }
-        // Safelink's control echo, or the ack the host has not had yet.
-        Ack {
-            payload: Some(self.nrf.last_ack().clone()),
-        }
+        let payload = sl.last.clone();
+        self.safelink = Some(sl);
+        Ack { payload }
     }
 
     /// A no-ack packet (the broadcast address): delivered, never answered, outside Safelink.
