@@ -146,8 +146,8 @@ pub fn spawn_source(
     shutdown: CancellationToken,
 ) -> Result<MocapSource, MocapError> {
     match config.kind {
-        MocapKind::Natnet => natnet::spawn(config, sink, shutdown),
-        MocapKind::Vrpn => vrpn::spawn(config, sink, shutdown),
+        MocapKind::Natnet => natnet::spawn(config, net::NetTuning::default(), sink, shutdown),
+        MocapKind::Vrpn => vrpn::spawn(config, net::NetTuning::default(), sink, shutdown),
         MocapKind::Sim => Err(MocapError::SimKind),
     }
 }

@@ -56,17 +56,9 @@ const PROTOCOL: Protocol = Protocol {
     name: "natnet",
 };
 
-/// Starts a NatNet source with [`NetTuning::default`].
+/// Starts a NatNet source with `tuning` ([`super::spawn_source`] starts one with
+/// [`NetTuning::default`]).
 pub fn spawn(
-    config: &MocapConfig,
-    sink: Arc<dyn PoseSink>,
-    shutdown: CancellationToken,
-) -> Result<MocapSource, MocapError> {
-    spawn_with(config, NetTuning::default(), sink, shutdown)
-}
-
-/// Starts a NatNet source with explicit timing.
-pub fn spawn_with(
     config: &MocapConfig,
     tuning: NetTuning,
     sink: Arc<dyn PoseSink>,

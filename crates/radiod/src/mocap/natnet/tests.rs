@@ -14,7 +14,7 @@ use mocap::natnet::{
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
-use super::spawn_with;
+use super::spawn;
 use crate::config::{FrameTransform, MocapConfig, MocapKind};
 use crate::mocap::net::NetTuning;
 use crate::mocap::{BodyPose, MocapStats, PoseSink};
@@ -223,7 +223,7 @@ async fn unicast_names_positions_ned_and_yaw_in_3_0_and_4_1() {
         let em = Emitter::start(0, data_port, version).await;
         let sink = Arc::new(Collect::default());
         let stop = CancellationToken::new();
-        let mut src = spawn_with(&config(em.cmd), tuning(), sink.clone(), stop.clone()).unwrap();
+        let mut src = spawn(&config(em.cmd), tuning(), sink.clone(), stop.clone()).unwrap();
         let s = wait_stats(&mut src.stats, "both bodies at 100 Hz-ish", |s| {
             s.connected
                 && s.bodies.len() == 2
@@ -248,7 +248,7 @@ async fn garbage_datagrams_are_counted_and_survived() {
     let em = Emitter::start(0, data_port, Version::V4_1).await;
     let sink = Arc::new(Collect::default());
     let stop = CancellationToken::new();
-    let mut src = spawn_with(&config(em.cmd), tuning(), sink.clone(), stop.clone()).unwrap();
+    let mut src = spawn(&config(em.cmd), tuning(), sink.clone(), stop.clone()).unwrap();
     let before = wait_stats(&mut src.stats, "first frames", |s| s.frames >= 5).await;
     let junk = UdpSocket::bind((Ipv4Addr::LOCALHOST, 0)).await.unwrap();
     let garbage: [&[u8]; 5] = [
@@ -290,7 +290,7 @@ async fn reconnects_after_a_server_restart() {
     let cmd = em.cmd;
     let sink = Arc::new(Collect::default());
     let stop = CancellationToken::new();
-    let mut src = spawn_with(&config(cmd), tuning(), sink.clone(), stop.clone()).unwrap();
+    let mut src = spawn(&config(cmd), tuning(), sink.clone(), stop.clone()).unwrap();
     wait_stats(&mut src.stats, "first session", |s| {
         s.connected && s.frames >= 5
     })
@@ -320,10 +320,10 @@ async fn refuses_what_it_cannot_serve() {
     let sink: Arc<dyn PoseSink> = Arc::new(Collect::default());
     let mut c = config("127.0.0.1:1510".parse().unwrap());
     c.address = None;
-    let e = spawn_with(&c, tuning(), sink.clone(), CancellationToken::new()).unwrap_err();
+    let e = spawn(&c, tuning(), sink.clone(), CancellationToken::new()).unwrap_err();
     assert!(matches!(e, crate::mocap::MocapError::MissingAddress { .. }));
     c.address = Some("host:notaport".into());
-    let e = spawn_with(&c, tuning(), sink.clone(), CancellationToken::new()).unwrap_err();
+    let e = spawn(&c, tuning(), sink.clone(), CancellationToken::new()).unwrap_err();
     assert!(matches!(e, crate::mocap::MocapError::BadAddress { .. }));
     c.kind = MocapKind::Sim;
     let e = crate::mocap::spawn_source(&c, sink.clone(), CancellationToken::new()).unwrap_err();
@@ -334,6 +334,6 @@ async fn refuses_what_it_cannot_serve() {
 fn refuses_without_a_runtime() {
     let sink: Arc<dyn PoseSink> = Arc::new(Collect::default());
     let c = config("127.0.0.1:1510".parse().unwrap());
-    let e = spawn_with(&c, tuning(), sink, CancellationToken::new()).unwrap_err();
+    let e = spawn(&c, tuning(), sink, CancellationToken::new()).unwrap_err();
     assert_eq!(e, crate::mocap::MocapError::NoRuntime);
 }

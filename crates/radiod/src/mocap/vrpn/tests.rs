@@ -10,7 +10,7 @@ use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
 use tokio_util::sync::CancellationToken;
 
-use super::spawn_with;
+use super::spawn;
 use crate::config::{FrameTransform, MocapConfig, MocapKind};
 use crate::mocap::natnet::tests::{check_ned, tuning, wait_stats, Collect};
 
@@ -157,7 +157,7 @@ async fn names_positions_ned_and_yaw() {
     let server = Server::start(0, vec![Behaviour::Normal]).await;
     let sink = Arc::new(Collect::default());
     let stop = CancellationToken::new();
-    let mut src = spawn_with(&config(server.addr), tuning(), sink.clone(), stop.clone()).unwrap();
+    let mut src = spawn(&config(server.addr), tuning(), sink.clone(), stop.clone()).unwrap();
     let s = wait_stats(&mut src.stats, "both bodies", |s| {
         s.connected && s.bodies.len() == 2 && s.bodies.values().all(|b| b.poses >= 20)
     })
@@ -187,7 +187,7 @@ async fn garbage_bytes_are_counted_and_the_source_reconnects() {
     .await;
     let sink = Arc::new(Collect::default());
     let stop = CancellationToken::new();
-    let mut src = spawn_with(&config(server.addr), tuning(), sink.clone(), stop.clone()).unwrap();
+    let mut src = spawn(&config(server.addr), tuning(), sink.clone(), stop.clone()).unwrap();
     // The bad cookie and the bad length are both decode errors; the third connection works.
     let s = wait_stats(&mut src.stats, "third connection streaming", |s| {
         s.decode_errors >= 2 && s.connected && s.connects >= 2 && s.frames >= 30
@@ -211,7 +211,7 @@ async fn reconnects_after_a_server_restart() {
     let addr = server.addr;
     let sink = Arc::new(Collect::default());
     let stop = CancellationToken::new();
-    let mut src = spawn_with(&config(addr), tuning(), sink.clone(), stop.clone()).unwrap();
+    let mut src = spawn(&config(addr), tuning(), sink.clone(), stop.clone()).unwrap();
     wait_stats(&mut src.stats, "first session", |s| {
         s.connected && s.frames >= 5
     })
@@ -241,7 +241,7 @@ async fn bad_reports_are_counted_and_the_session_goes_on() {
     let server = Server::start(0, vec![Behaviour::NanReports]).await;
     let sink = Arc::new(Collect::default());
     let stop = CancellationToken::new();
-    let mut src = spawn_with(&config(server.addr), tuning(), sink.clone(), stop.clone()).unwrap();
+    let mut src = spawn(&config(server.addr), tuning(), sink.clone(), stop.clone()).unwrap();
     let s = wait_stats(&mut src.stats, "three NaN reports refused", |s| {
         s.decode_errors >= 3 && s.bodies.len() == 2
     })
