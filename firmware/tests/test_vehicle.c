@@ -229,46 +229,65 @@ static void test_reset_flag(void)
     }
 }
 
-/* No position for 300 ms: level and descend; for 2 s: motors stop. */
-static void test_watchdog_fallback_and_cut(void)
+/* Hovers 1 s at 1 m with mocap at 100 Hz, 2 cm off (the loops hold some trim,
+ * but with no physics in the loop nothing winds up to its integral limit),
+ * then steps until the watchdog falls back; returns the last position time. */
+static uint64_t hover_then_fall_back(rfw_vehicle *v, const rfw_config *cfg, uint64_t *now,
+                                     const rfw_imu_sample *imu, rfw_motor_out *m)
+{
+    rfw_motor_out prev;
+    uint64_t last;
+    int i;
+    fly_setup(v, cfg, 40000);
+    for (i = 0; i < 100; i++) {
+        send_position(v, *now, 0.02f, 0.0f, -1.0f, 0.0f);
+        step_n(v, now, 5, imu, m);
+    }
+    last = v->pos_rx_us;
+    while (*now + 2000u < last + 300000u) {
+        step_n(v, now, 1, imu, m);
+    }
+    CHECK(v->mode == RFW_MODE_FLY);
+    prev = *m;
+    step_n(v, now, 1, imu, m);
+    CHECK(v->mode == RFW_MODE_FALLBACK);
+    printf("  fallback entry jump %d\n", max_motor_jump(&prev, m));
+    CHECK(max_motor_jump(&prev, m) < 100); /* entering fallback is smooth */
+    CHECK_NEAR(v->roll_ref_deg, 0.0f, 0.0);
+    CHECK_NEAR(v->pitch_ref_deg, 0.0f, 0.0);
+    CHECK(v->hover_u_t > 39000.0f && v->hover_u_t < 41000.0f);
+    return last;
+}
+
+/* No position for 300 ms: level, descend under control; an IMU that says
+ * "not moving" while the command is under hover is the floor: motors off,
+ * disarmed, counted as a landing, and no restart without a new setpoint. */
+static void test_watchdog_fallback_touchdown(void)
 {
     rfw_config cfg;
     rfw_imu_sample imu;
-    rfw_motor_out m, prev;
-    uint64_t now = 0, last;
-    float t0;
-    int i;
+    rfw_motor_out m;
+    uint64_t now = 0, entry;
     rfw_config_default(&cfg);
-    fly_setup(&veh, &cfg, 40000);
     imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
-    /* 1 s of mocap at 100 Hz, 2 cm off: the loops hold some trim, but with
-     * no physics in the loop nothing winds up to its integral limit */
-    for (i = 0; i < 100; i++) {
-        send_position(&veh, now, 0.02f, 0.0f, -1.0f, 0.0f);
-        step_n(&veh, &now, 5, &imu, &m);
-    }
-    last = veh.pos_rx_us;
-    while (now + 2000u < last + 300000u) {
+    (void)hover_then_fall_back(&veh, &cfg, &now, &imu, &m);
+    entry = veh.fb.t0_us;
+    /* 1 m at 0.3 m/s: a budget of 1.5 x 1 / 0.3 + 2 = 7 s */
+    CHECK_NEAR((double)(veh.fb.deadline_us - entry) * 1e-6, 7.0, 0.05);
+    step_n(&veh, &now, 250, &imu, &m);
+    /* standing still at first: the loop takes thrust off to start descending */
+    CHECK(veh.mode == RFW_MODE_FALLBACK && veh.fb.delta < 0.0f);
+    CHECK(veh.u.u_t < veh.fb.hover_u_t && m.m[0] > 0);
+    /* the estimate never moves (no physics): past the settle time it reads
+     * as standing on the floor */
+    while (veh.mode == RFW_MODE_FALLBACK && now < entry + 6000000u) {
         step_n(&veh, &now, 1, &imu, &m);
     }
-    CHECK(veh.mode == RFW_MODE_FLY);
-    prev = m;
-    step_n(&veh, &now, 1, &imu, &m);
-    CHECK(veh.mode == RFW_MODE_FALLBACK);
-    printf("  fallback entry jump %d\n", max_motor_jump(&prev, &m));
-    CHECK(max_motor_jump(&prev, &m) < 100); /* entering fallback is smooth */
-    CHECK_NEAR(veh.roll_ref_deg, 0.0f, 0.0);
-    CHECK_NEAR(veh.pitch_ref_deg, 0.0f, 0.0);
-    t0 = veh.fallback_thrust0;
-    step_n(&veh, &now, 500, &imu, &m); /* 1 s later: 2 % less thrust */
-    CHECK_NEAR(veh.u.u_t, t0 * 0.98f, t0 * 0.001f);
-    while (now + 2000u < last + 2000000u) {
-        step_n(&veh, &now, 1, &imu, &m);
-    }
-    CHECK(veh.mode == RFW_MODE_FALLBACK && m.m[0] > 0);
-    step_n(&veh, &now, 1, &imu, &m);
-    CHECK(veh.mode == RFW_MODE_CUT);
+    CHECK(veh.mode == RFW_MODE_IDLE && !veh.armed);
+    CHECK(now >= entry + RFW_FB_SETTLE_US + RFW_FB_STILL_US);
+    CHECK(now <= entry + RFW_FB_SETTLE_US + RFW_FB_STILL_US + 4000u);
     CHECK(m.m[0] == 0 && m.m[1] == 0 && m.m[2] == 0 && m.m[3] == 0);
+    CHECK(veh.count.watchdog_landings == 1 && veh.count.watchdog_cuts == 0);
     /* position comes back: stays off until a new setpoint re-arms */
     send_position(&veh, now, 0.1f, 0.0f, -1.0f, 0.0f);
     step_n(&veh, &now, 1, &imu, &m);
@@ -276,7 +295,93 @@ static void test_watchdog_fallback_and_cut(void)
     send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, 0);
     step_n(&veh, &now, 1, &imu, &m);
     CHECK(veh.mode == RFW_MODE_FLY && m.m[0] > 0);
-    CHECK(veh.count.watchdog_fallbacks == 1 && veh.count.watchdog_cuts == 1);
+    CHECK(veh.count.watchdog_fallbacks == 1);
+}
+
+/* An IMU that says "falling" (0.8 g of specific force): the loop adds thrust,
+ * up to its limit, and never sees a touchdown; the budget cuts the motors at
+ * 7 s (1 m), and position_cutoff_ms caps it sooner when smaller. */
+static void test_watchdog_budget_cut(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu, falling;
+    rfw_motor_out m;
+    uint64_t now = 0, entry, last;
+    int i;
+    rfw_config_default(&cfg);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    falling = imu;
+    for (i = 0; i < 3; i++) {
+        falling.acc_g[i] *= 0.8f;
+    }
+    (void)hover_then_fall_back(&veh, &cfg, &now, &imu, &m);
+    entry = veh.fb.t0_us;
+    step_n(&veh, &now, 450, &falling, &m);
+    CHECK(veh.vz.vz_m_s > 1.7f && veh.vz.z_m < -0.1f); /* 0.2 g for 0.9 s */
+    CHECK_NEAR(veh.fb.delta, RFW_FB_DELTA_MAX, 1e-6);
+    CHECK(veh.u.u_t > veh.fb.hover_u_t && veh.fb.probes == 0);
+    while (now + 2000u < entry + 7000000u) {
+        step_n(&veh, &now, 1, &falling, &m);
+    }
+    CHECK(veh.mode == RFW_MODE_FALLBACK && m.m[0] > 0);
+    /* the estimate passed the floor long ago: probed, and each time the
+     * accelerometer said "in the air" */
+    CHECK(veh.vz.z_m > 0.0f && veh.fb.probes > 2);
+    step_n(&veh, &now, 1, &falling, &m);
+    CHECK(veh.mode == RFW_MODE_CUT && !veh.armed);
+    CHECK(m.m[0] == 0 && m.m[1] == 0 && m.m[2] == 0 && m.m[3] == 0);
+    CHECK(veh.count.watchdog_cuts == 1 && veh.count.watchdog_landings == 0);
+
+    rfw_config_default(&cfg);
+    cfg.position_cutoff_ms = 3000;
+    now = 0;
+    last = hover_then_fall_back(&veh, &cfg, &now, &imu, &m);
+    while (now + 2000u < last + 3000000u) {
+        step_n(&veh, &now, 1, &falling, &m);
+    }
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    step_n(&veh, &now, 1, &falling, &m);
+    CHECK(veh.mode == RFW_MODE_CUT);
+}
+
+/* The vertical estimator learns a constant accelerometer bias from the
+ * positions while they come, and holds speed zero in a steady hover. */
+static void test_vertical_estimator_learns_the_bias(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    /* 0.05 m/s^2 more specific force than gravity: reads as climbing */
+    for (i = 0; i < 3; i++) {
+        imu.acc_g[i] *= 1.0f + 0.05f / RFW_GRAVITY_M_S2;
+    }
+    for (i = 0; i < 1000; i++) { /* 10 s */
+        send_position(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f);
+        step_n(&veh, &now, 5, &imu, &m);
+    }
+    CHECK_NEAR(veh.vz.bias_m_s2, -0.05f, 0.002);
+    CHECK_NEAR(veh.vz.vz_m_s, 0.0f, 0.002);
+    CHECK_NEAR(veh.vz.z_m, -1.0f, 0.002);
+    CHECK_NEAR(veh.vz.az_m_s2, 0.0f, 0.002);
+
+    /* Tilted at rest (roll 10, pitch -5 deg): the rotation to the world z
+     * axis takes gravity out exactly, so nothing is taken for a bias. */
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, DEG(10.0f), DEG(-5.0f), 0.0f, 0.0f, 0.0f);
+    now = 0;
+    for (i = 0; i < 1000; i++) {
+        send_position(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f);
+        step_n(&veh, &now, 5, &imu, &m);
+    }
+    CHECK_NEAR(veh.att.roll, DEG(10.0f), DEG(0.2f));
+    CHECK_NEAR(veh.vz.bias_m_s2, 0.0f, 0.005);
+    CHECK_NEAR(veh.vz.vz_m_s, 0.0f, 0.002);
 }
 
 /* Position returning during the fallback resumes control without a jump. */
@@ -347,6 +452,11 @@ static void test_init_rejects_bad_config(void)
     rfw_config_default(&cfg);
     cfg.position_cutoff_ms = 100;
     CHECK(rfw_init(&veh, &cfg) == RFW_EINVAL);
+    rfw_config_default(&cfg);
+    cfg.fallback_descent_m_s = 0.0f;
+    CHECK(rfw_init(&veh, &cfg) == RFW_EINVAL);
+    cfg.fallback_descent_m_s = 0.0f / 0.0f;
+    CHECK(rfw_init(&veh, &cfg) == RFW_EINVAL);
 }
 
 static void test_default_gains_table_7_1(void)
@@ -371,7 +481,9 @@ void suite_vehicle(void)
     RUN(test_bumpless_switch_in_hover);
     RUN(test_thrust_controller_enable);
     RUN(test_reset_flag);
-    RUN(test_watchdog_fallback_and_cut);
+    RUN(test_watchdog_fallback_touchdown);
+    RUN(test_watchdog_budget_cut);
+    RUN(test_vertical_estimator_learns_the_bias);
     RUN(test_watchdog_recovery);
     RUN(test_bypass);
     RUN(test_computation_hooks);

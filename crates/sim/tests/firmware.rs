@@ -162,43 +162,52 @@ fn takes_off_from_the_floor_with_the_table_4_1_routine() {
 }
 
 #[test]
-fn watchdog_descends_after_300_ms_and_cuts_after_2_s() {
+fn watchdog_descends_after_300_ms_and_lands_on_its_own() {
     let (mut s, _) = hovering(FirmwareConfig::default(), WorldConfig::default(), -1.5);
-    s.run_until(SimTime::from_millis(2000)).unwrap();
+    s.run_until(SimTime::from_millis(5000)).unwrap();
     s.set_position_feed(0, false).unwrap();
     let last = s.positions_sent(0);
     let z0 = pos(&s).z;
-    s.run_until(SimTime::from_millis(2250)).unwrap();
+    s.run_until(SimTime::from_millis(5250)).unwrap();
     assert_eq!(s.log(0).unwrap().mode, FlightMode::Fly);
-    s.run_until(SimTime::from_millis(2400)).unwrap();
+    s.run_until(SimTime::from_millis(5400)).unwrap();
     assert_eq!(s.log(0).unwrap().mode, FlightMode::Fallback);
-    s.run_until(SimTime::from_millis(3900)).unwrap();
+    // Past the thesis's 2 s cut: still descending under control.
+    s.run_until(SimTime::from_millis(7100)).unwrap();
     let l = s.log(0).unwrap();
     assert_eq!(l.mode, FlightMode::Fallback);
     assert!(l.motors.iter().all(|&m| m > 20_000), "{:?}", l.motors);
     let t = s.world().truth(0).unwrap();
-    // Level, and sinking slowly: the ramp loses 2 % of thrust command per second.
     assert!(t.state12.phi.abs() < 0.1 && t.state12.theta.abs() < 0.1);
     assert!(
-        t.body.position_ned_m.z > z0 + 0.05,
+        t.body.position_ned_m.z > z0 + 0.1,
         "not descending: {}",
         t.body.position_ned_m.z
     );
     assert!(
-        t.velocity_ned_m_s.z < 1.5,
-        "falling fast: {}",
+        t.velocity_ned_m_s.z > 0.1 && t.velocity_ned_m_s.z < 0.5,
+        "descent rate: {}",
         t.velocity_ned_m_s.z
     );
-    s.run_until(SimTime::from_millis(4100)).unwrap();
+    // It ends on the floor with a touchdown, well inside its budget (1.5 m: 9.5 s).
+    while s.log(0).unwrap().mode == FlightMode::Fallback {
+        assert!(s.now() < SimTime::from_millis(15_000), "no touchdown");
+        s.step().unwrap();
+    }
     let l = s.log(0).unwrap();
-    assert_eq!(l.mode, FlightMode::Cut);
+    assert_eq!(l.mode, FlightMode::Idle);
     assert_eq!(l.motors, [0; 4]);
+    assert!(pos(&s).z > -0.01, "touchdown in the air: {}", pos(&s).z);
     assert_eq!(l.counters.watchdog_fallbacks, 1);
-    assert_eq!(l.counters.watchdog_cuts, 1);
+    assert_eq!(
+        (l.counters.watchdog_landings, l.counters.watchdog_cuts),
+        (1, 0)
+    );
     assert_eq!(s.positions_sent(0), last);
     // Positions coming back do not restart the motors without a new setpoint.
     s.set_position_feed(0, true).unwrap();
-    s.run_until(SimTime::from_millis(4300)).unwrap();
+    let back = s.now();
+    s.run_until(SimTime(back.0 + 300_000_000)).unwrap();
     assert_eq!(s.log(0).unwrap().motors, [0; 4]);
 }
 
@@ -362,50 +371,88 @@ proptest::proptest! {
     }
 }
 
-/// Positions cut while hovering at 1 m: the fastest the vehicle hits the floor, and when, under
-/// the watchdog's fallback ramp and cut (`docs/firmware.md`, "Watchdog").
-fn touchdown_after_a_cut_at_1_m(cfg: FirmwareConfig) -> (f64, SimTime) {
-    let (mut s, _) = hovering(cfg, quiet(), -1.0);
-    s.run_until(SimTime::from_millis(2000)).unwrap();
-    s.set_position_feed(0, false).unwrap();
-    let mut vz_max: f64 = 0.0;
-    while s.now() < SimTime::from_millis(12_000) {
-        s.step().unwrap();
-        let t = s.world().truth(0).unwrap();
-        vz_max = vz_max.max(t.velocity_ned_m_s.z);
-        if t.body.position_ned_m.z > -0.01 {
-            return (vz_max, s.now());
-        }
-    }
-    panic!("never touched down");
+/// How a fallback ended: the fastest descent before touchdown, when the vehicle touched the
+/// floor, and what the firmware said afterwards.
+struct Touchdown {
+    speed: f64,
+    at: SimTime,
+    mode: FlightMode,
+    landings: u32,
+    cuts: u32,
 }
 
-/// The numbers `docs/firmware.md` ("Watchdog") quotes. With the defaults (2 %/s down to 90 %,
-/// cut at 2 s) a vehicle cut off at 1 m has sunk only a little when the motors stop, and falls
-/// the rest: about 4 m/s. No ramp of this shape lands 1 m at 0.5 m/s before a 2 s cut (the
-/// average speed alone would be 0.59 m/s); a 99 % floor with the cut at 8 s does (0.43 m/s).
+/// Positions cut while hovering at `height` m (at t = 6 s, after the vertical estimator has
+/// had the time it has on a vehicle that sat on the floor and took off under mocap): the fastest the vehicle moves down
+/// before it touches the floor, and what the watchdog did (`docs/firmware.md`, "Port 12 and
+/// the position watchdog").
+fn touchdown_after_a_cut(cfg: FirmwareConfig, world: WorldConfig, height: f64) -> Touchdown {
+    let (mut s, _) = hovering(cfg, world, -height);
+    s.run_until(SimTime::from_millis(6000)).unwrap();
+    s.set_position_feed(0, false).unwrap();
+    let mut vz_max: f64 = 0.0;
+    let mut touched: Option<SimTime> = None;
+    while s.now() < SimTime::from_millis(24_000) {
+        s.step().unwrap();
+        let t = s.world().truth(0).unwrap();
+        if touched.is_none() {
+            vz_max = vz_max.max(t.velocity_ned_m_s.z);
+            if t.body.position_ned_m.z > -0.01 {
+                touched = Some(s.now());
+            }
+        }
+        let log = s.log(0).unwrap();
+        if let Some(at) = touched {
+            if log.mode != FlightMode::Fallback || s.now().0 > at.0 + 3_000_000_000 {
+                return Touchdown {
+                    speed: vz_max,
+                    at,
+                    mode: log.mode,
+                    landings: log.counters.watchdog_landings,
+                    cuts: log.counters.watchdog_cuts,
+                };
+            }
+        }
+    }
+    panic!("never touched down from {height} m");
+}
+
+/// The numbers `docs/firmware.md` ("Port 12 and the position watchdog") quotes: the fallback's
+/// closed-loop descent brings a vehicle whose positions stop at 0.5, 1 or 2 m down at or under
+/// 0.5 m/s, with the default (noisy, biased) IMU and mocap, over 8 seeds, and ends in a
+/// touchdown (motors off, a landing counted), not a cut.
 #[test]
-fn a_1_m_fall_under_the_watchdog_is_measured() {
-    let (v, at) = touchdown_after_a_cut_at_1_m(FirmwareConfig::default());
-    assert!(v > 3.5 && v < 4.5, "defaults: {v:.2} m/s at {at:?}");
-    let (v, at) = touchdown_after_a_cut_at_1_m(FirmwareConfig {
-        fallback_decay_per_s: 0.05,
-        fallback_min_frac: 0.90,
-        ..FirmwareConfig::default()
-    });
-    assert!(
-        v > 2.5,
-        "a steeper ramp before a 2 s cut: {v:.2} m/s at {at:?}"
-    );
-    let (v, at) = touchdown_after_a_cut_at_1_m(FirmwareConfig {
-        fallback_decay_per_s: 0.02,
-        fallback_min_frac: 0.99,
-        position_cutoff_ms: 8000,
-        ..FirmwareConfig::default()
-    });
-    assert!(v <= 0.5, "99 % floor, cut at 8 s: {v:.2} m/s at {at:?}");
-    assert!(
-        at < SimTime::from_millis(2000 + 8000),
-        "cut before touchdown: {at:?}"
-    );
+fn a_fall_under_the_watchdog_touches_down_slowly() {
+    for height in [0.5, 1.0, 2.0] {
+        let mut worst: f64 = 0.0;
+        let mut latest = SimTime::ZERO;
+        for seed in 0..8 {
+            let world = WorldConfig {
+                seed,
+                ..WorldConfig::default()
+            };
+            let t = touchdown_after_a_cut(FirmwareConfig::default(), world, height);
+            assert!(
+                t.speed <= 0.5,
+                "{height} m, seed {seed}: {:.3} m/s at {:?}",
+                t.speed,
+                t.at
+            );
+            assert_eq!(t.mode, FlightMode::Idle, "{height} m, seed {seed}");
+            assert_eq!((t.landings, t.cuts), (1, 0), "{height} m, seed {seed}");
+            worst = worst.max(t.speed);
+            latest = latest.max(t.at);
+        }
+        println!("{height} m: worst {worst:.3} m/s over 8 seeds, last touchdown at {latest:?}");
+    }
+}
+
+/// The same with an ideal IMU and mocap, for the docs' noise-free figure, and the old ramp's
+/// failure mode kept out: a vehicle never touches down faster than the target plus 0.15 m/s.
+#[test]
+fn a_1_m_fall_without_noise_touches_down_near_the_target_rate() {
+    let t = touchdown_after_a_cut(FirmwareConfig::default(), quiet(), 1.0);
+    println!("1 m, quiet: {:.3} m/s at {:?}", t.speed, t.at);
+    assert!(t.speed <= 0.45, "{:.3} m/s at {:?}", t.speed, t.at);
+    assert!(t.speed >= 0.2, "{:.3} m/s at {:?}", t.speed, t.at);
+    assert_eq!((t.mode, t.landings), (FlightMode::Idle, 1));
 }

@@ -51,9 +51,8 @@ void rfw_config_default(rfw_config *c)
     c->thrust_comp = RFW_THRUST_COMP_SCALE;
     c->thrust_ctrl_enabled = 1;
     c->position_timeout_ms = 300;
-    c->position_cutoff_ms = 2000;
-    c->fallback_decay_per_s = 0.02f;
-    c->fallback_min_frac = 0.90f;
+    c->position_cutoff_ms = 10000;
+    c->fallback_descent_m_s = 0.3f;
     c->mahony_kp = 0.8f;
     c->mahony_ki = 0.002f;
     rfw_pid_default_gains(c->pid);
@@ -78,9 +77,8 @@ int rfw_init(rfw_vehicle *v, const rfw_config *cfg)
         (unsigned)cfg->thrust_comp > 2u ||
         cfg->thrust_ctrl_enabled > 1 || cfg->position_timeout_ms == 0 ||
         cfg->position_cutoff_ms < cfg->position_timeout_ms ||
-        !rfw_is_finite(cfg->fallback_decay_per_s) || cfg->fallback_decay_per_s < 0.0f ||
-        !rfw_is_finite(cfg->fallback_min_frac) || cfg->fallback_min_frac < 0.0f ||
-        cfg->fallback_min_frac > 1.0f || !rfw_is_finite(cfg->mahony_kp) ||
+        !rfw_is_finite(cfg->fallback_descent_m_s) || cfg->fallback_descent_m_s < 0.05f ||
+        cfg->fallback_descent_m_s > 2.0f || !rfw_is_finite(cfg->mahony_kp) ||
         !rfw_is_finite(cfg->mahony_ki) || (unsigned)cfg->computation > 1u ||
         cfg->computation_rate_hz < 1 ||
         cfg->computation_rate_hz > 1000 || !rfw_loc_params_valid(&cfg->loc) ||
@@ -264,18 +262,179 @@ static void transfer(rfw_vehicle *v, rfw_mixer_in *u, int pid_inner_only)
     }
 }
 
+/* -------------------------------------------------- vertical estimator */
+
+static float clampf(float x, float lo, float hi)
+{
+    return x < lo ? lo : (x > hi ? hi : x);
+}
+
+/* The third row of R (body to NED) from the Mahony quaternion: no trig.
+ * Its z component is cos(roll) cos(pitch). */
+static rfw_vec3 world_z_row(const rfw_vehicle *v)
+{
+    const rfw_quat q = v->mahony.q;
+    rfw_vec3 r;
+    r.x = 2.0f * (q.x * q.z - q.w * q.y);
+    r.y = 2.0f * (q.w * q.x + q.y * q.z);
+    r.z = q.w * q.w - q.x * q.x - q.y * q.y + q.z * q.z;
+    return r;
+}
+
+/* World-z (NED, down) acceleration from the body specific force and the
+ * attitude: the third row of R times f, plus gravity. */
+static float world_az(const rfw_vehicle *v)
+{
+    rfw_vec3 r = world_z_row(v);
+    float fz = r.x * v->acc_g.x + r.y * v->acc_g.y + r.z * v->acc_g.z;
+    float az = RFW_GRAVITY_M_S2 * (fz + 1.0f);
+    return rfw_is_finite(az) ? clampf(az, -4.0f * RFW_GRAVITY_M_S2, 4.0f * RFW_GRAVITY_M_S2)
+                             : 0.0f;
+}
+
+/* Predict with the accelerometer every step; correct with each new position
+ * (a fixed-gain observer on z, vz and the bias, gains from a triple pole). */
+static void vz_update(rfw_vehicle *v)
+{
+    rfw_vz_est *e = &v->vz;
+    const float w = RFW_VZ_OBSERVER_W;
+    e->az_m_s2 = world_az(v) - e->bias_m_s2;
+    if (e->valid) {
+        e->z_m += e->vz_m_s * RFW_INNER_DT_S + 0.5f * e->az_m_s2 * RFW_INNER_DT_S * RFW_INNER_DT_S;
+        e->vz_m_s += e->az_m_s2 * RFW_INNER_DT_S;
+    }
+    if (!v->have_pos || v->pos_rx_us == e->fused_us) {
+        return;
+    }
+    if (!e->valid || v->pos_rx_us < e->fused_us ||
+        v->pos_rx_us - e->fused_us > (uint64_t)v->cfg.position_timeout_ms * 1000u) {
+        /* First position, or back after a gap: take the height, keep what
+         * was learnt of the speed and bias only if it was valid. */
+        e->z_m = v->pos_m.z;
+        if (!e->valid) {
+            e->vz_m_s = 0.0f;
+            e->bias_m_s2 = 0.0f;
+        }
+        e->valid = 1;
+    } else {
+        float dt = clampf((float)(v->pos_rx_us - e->fused_us) * 1e-6f, 0.0f, 0.05f);
+        float r = v->pos_m.z - e->z_m;
+        e->z_m += 3.0f * w * dt * r;
+        e->vz_m_s += 3.0f * w * w * dt * r;
+        e->bias_m_s2 -= w * w * w * dt * r;
+        e->bias_m_s2 = clampf(e->bias_m_s2, -2.0f, 2.0f);
+    }
+    e->fused_us = v->pos_rx_us;
+}
+
+/* The hover command, learnt in FLY: u_T scaled to 1 g of specific force
+ * along the body z axis (thrust ~ command^2), low-passed. */
+static void learn_hover(rfw_vehicle *v)
+{
+    float f = clampf(-v->acc_g.z, 0.5f, 2.0f);
+    float h = v->u.u_t / sqrtf(f);
+    const float a = RFW_INNER_DT_S / RFW_HOVER_TAU_S;
+    if (!rfw_is_finite(h) || h <= 0.0f) {
+        return;
+    }
+    v->hover_u_t = v->hover_u_t > 0.0f ? v->hover_u_t + a * (h - v->hover_u_t) : h;
+}
+
+/* Entering FALLBACK: seed the descent controller so that its first command
+ * is the thrust applied on the last step, and set the descent budget from
+ * the height the estimator holds (floor at z = 0). */
+static void fallback_enter(rfw_vehicle *v, uint64_t now_us)
+{
+    rfw_fallback *f = &v->fb;
+    float rate = v->cfg.fallback_descent_m_s;
+    float height = v->vz.valid ? clampf(-v->vz.z_m, 0.0f, RFW_FB_HEIGHT_MAX_M) : RFW_FB_HEIGHT_MAX_M;
+    float budget_s = RFW_FB_BUDGET_FACTOR * height / rate + RFW_FB_BUDGET_EXTRA_S;
+    memset(f, 0, sizeof *f);
+    f->t0_us = now_us;
+    f->deadline_us = now_us + (uint64_t)(budget_s * 1e6f);
+    f->thrust0 = v->u.u_t;
+    f->force_g = 1.0f;
+    f->hover_u_t = v->hover_u_t > 0.0f ? v->hover_u_t : v->u.u_t;
+    if (f->hover_u_t > 0.0f) {
+        float e = v->vz.vz_m_s - rate;
+        f->integral = clampf(f->thrust0 / f->hover_u_t - 1.0f - RFW_FB_KP * e,
+                             -RFW_FB_INTEGRAL_MAX, RFW_FB_INTEGRAL_MAX);
+    }
+}
+
+/* The floor probe: once the estimated height reaches the floor (z >= 0),
+ * take thrust off at a fixed rate and ask the accelerometer. Under thrust
+ * below the weight a vehicle in the air accelerates down (its specific
+ * force falls with the command); one on the floor does not (the floor
+ * carries the rest: 1 g). Returns 1 while the probe commands the thrust. */
+static int fallback_probe(rfw_vehicle *v, uint64_t now_us)
+{
+    rfw_fallback *f = &v->fb;
+    if (f->probe_us == 0) {
+        if (!v->vz.valid || v->vz.z_m < 0.0f || now_us < f->next_probe_us) {
+            return 0;
+        }
+        f->probe_us = now_us;
+        f->probe_delta0 = f->delta;
+        f->probes++;
+    }
+    f->delta = clampf(f->probe_delta0 - RFW_FB_PROBE_RATE * (float)(now_us - f->probe_us) * 1e-6f,
+                      -RFW_FB_DELTA_MAX, RFW_FB_DELTA_MAX);
+    if (f->force_g < RFW_FB_PROBE_AIR_G) {
+        /* Still flying: back to the rate loop from this command, bumplessly. */
+        float e = v->vz.vz_m_s - v->cfg.fallback_descent_m_s;
+        f->integral = clampf(f->delta - RFW_FB_KP * e, -RFW_FB_INTEGRAL_MAX, RFW_FB_INTEGRAL_MAX);
+        f->probe_us = 0;
+        f->still_since_us = 0;
+        f->next_probe_us = now_us + RFW_FB_REPROBE_US;
+        return 0;
+    }
+    if (f->delta <= RFW_FB_PROBE_DELTA && f->force_g > RFW_FB_PROBE_GROUND_G) {
+        /* Thrust at most 0.81 of the weight and no fall: on the floor. */
+        if (f->still_since_us == 0) {
+            f->still_since_us = now_us;
+        }
+        if (now_us - f->still_since_us >= RFW_FB_PROBE_US) {
+            f->touchdown = 1;
+        }
+    }
+    return 1;
+}
+
+/* Level attitude through the PID attitude and rate loops, and a PI loop on
+ * the estimated descent rate around the hover command. Also keeps the
+ * touchdown condition: the estimate says stopped while the command is under
+ * hover (in the air that would accelerate it down within a few steps), or
+ * the floor probe's verdict. */
 static void fallback_control(rfw_vehicle *v, uint64_t now_us, rfw_mixer_in *u)
 {
-    float t = (float)(now_us - v->fallback_t0_us) * 1e-6f;
-    float frac = 1.0f - v->cfg.fallback_decay_per_s * t;
-    if (frac < v->cfg.fallback_min_frac) {
-        frac = v->cfg.fallback_min_frac;
+    rfw_fallback *f = &v->fb;
+    float rate = v->cfg.fallback_descent_m_s;
+    float e = v->vz.vz_m_s - rate;
+    float tilt = clampf(world_z_row(v).z, 0.7f, 1.0f);
+    float force = rfw_is_finite(v->acc_g.z) ? -v->acc_g.z : 1.0f;
+    f->force_g += (RFW_INNER_DT_S / RFW_FB_FORCE_TAU_S) * (force - f->force_g);
+    if (v->vz.vz_m_s > 0.5f * rate) {
+        f->descending = 1;
+    }
+    if (!fallback_probe(v, now_us)) {
+        f->integral = clampf(f->integral + RFW_FB_KI * e * RFW_INNER_DT_S, -RFW_FB_INTEGRAL_MAX,
+                             RFW_FB_INTEGRAL_MAX);
+        f->delta = clampf(RFW_FB_KP * e + f->integral, -RFW_FB_DELTA_MAX, RFW_FB_DELTA_MAX);
+        if ((f->descending || now_us - f->t0_us >= RFW_FB_SETTLE_US) &&
+            v->vz.vz_m_s < RFW_FB_STILL_FRAC * rate && f->delta < 0.0f) {
+            if (f->still_since_us == 0) {
+                f->still_since_us = now_us;
+            }
+        } else {
+            f->still_since_us = 0;
+        }
     }
     v->roll_ref_deg = 0.0f;
     v->pitch_ref_deg = 0.0f;
     v->yaw_rate_ref_dps = 0.0f;
     run_inner_pid(v, u);
-    u->u_t = v->fallback_thrust0 * frac;
+    u->u_t = f->hover_u_t * (1.0f + f->delta) / sqrtf(tilt);
 }
 
 /* ---------------------------------------------------------------- stepping */
@@ -312,8 +471,7 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
             v->mode = RFW_MODE_IDLE;
         } else if (age_us >= timeout_us) {
             v->mode = RFW_MODE_FALLBACK;
-            v->fallback_t0_us = now_us;
-            v->fallback_thrust0 = v->u.u_t;
+            fallback_enter(v, now_us);
             v->count.watchdog_fallbacks++;
             if (v->ctrl != RFW_CTRL_PID) {
                 reset_pids(v);
@@ -324,10 +482,6 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
     case RFW_MODE_FALLBACK:
         if (!can_fly) {
             v->mode = RFW_MODE_IDLE;
-        } else if (age_us >= cutoff_us) {
-            v->mode = RFW_MODE_CUT;
-            v->armed = 0;
-            v->count.watchdog_cuts++;
         } else if (age_us < timeout_us) {
             v->mode = RFW_MODE_FLY;
             if (v->ctrl != RFW_CTRL_PID) {
@@ -335,6 +489,17 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
             }
             v->outer_phase = 0;
             v->seed_pending = 1;
+        } else if (v->fb.touchdown || (v->fb.still_since_us != 0 &&
+                                       now_us - v->fb.still_since_us >= RFW_FB_STILL_US)) {
+            /* On the floor: motors off and disarmed, as after a cut, but
+             * this one is a landing. */
+            v->mode = RFW_MODE_IDLE;
+            v->armed = 0;
+            v->count.watchdog_landings++;
+        } else if (age_us >= cutoff_us || now_us >= v->fb.deadline_us) {
+            v->mode = RFW_MODE_CUT;
+            v->armed = 0;
+            v->count.watchdog_cuts++;
         }
         break;
     }
@@ -369,6 +534,7 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
     }
     v->att = rfw_quat_to_euler(v->mahony.q);
     v->vbat_v = imu->vbat_v;
+    vz_update(v);
 
     update_mode(v, now_us);
     if (v->mode == RFW_MODE_IDLE || v->mode == RFW_MODE_CUT) {
@@ -394,6 +560,9 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
         }
     }
     v->u = u;
+    if (v->mode == RFW_MODE_FLY) {
+        learn_hover(v);
+    }
 
     /* Thrust compensation (5.3.1) and mixing (5.3.2). */
     v->thrust_scale = 1.0f;

@@ -69,13 +69,17 @@ static void power_distribution(void)
     ratios[3] = clamp_ratio(control.thrust + r + p - y);
 }
 
+/* The accelerometer's z reading (g): 1 level at rest or hovering; a
+ * scenario sets less to make the core believe it is falling. */
+static float fake_acc_z = 1.0f;
+
 static void stabilizer_tick(void)
 {
     sensorData_t sensors;
     state_t state;
     memset(&sensors, 0, sizeof sensors);
     memset(&state, 0, sizeof state);
-    sensors.acc.z = 1.0f; /* level, at rest */
+    sensors.acc.z = fake_acc_z;
     supervisorUpdate(&sensors, &fake_commander_setpoint, step);
     controllerOutOfTree(&control, &fake_commander_setpoint, &sensors, &state, step);
     if (supervisorAreMotorsAllowedToRun()) {
@@ -201,21 +205,35 @@ static void keepalive_while_the_core_flies(void)
     EXPECT(obs.u[0] > 0.0f && obs.wd_cuts == 0);
 }
 
-/* The ground station goes quiet at 5 s: the core's watchdog falls back at
- * 300 ms and cuts the motors at 2 s, while the supervisor still allows them
- * (the core cuts, not the supervisor); the keep-alive stops at the cut. */
-static void core_cuts_two_seconds_after_the_last_packet(void)
+/* watch_cut, and the accelerometer reads 0.8 g once the ground station is quiet. */
+static void falling_when_quiet(void)
+{
+    if (fake_tick >= gs_quiet_from) {
+        fake_acc_z = 0.8f;
+    }
+    watch_cut();
+}
+
+/* The ground station goes quiet at 5 s and the accelerometer reads 0.8 g
+ * (falling, as far as the core can tell): the core's watchdog falls back at
+ * 300 ms, descends (never seeing the floor) and cuts the motors when its
+ * budget from its height estimate (1 m: 1.5 x 1 / 0.3 + 2 = 7 s) is spent, while
+ * the supervisor still allows them (the core cuts, not the supervisor); the
+ * keep-alive stops at the cut. */
+static void core_cuts_when_its_descent_budget_is_spent(void)
 {
     const uint32_t last_packet = 4990; /* the last position before 5000 */
+    const uint32_t entry = last_packet + 300;
     boot();
     gs_quiet_from = 5000;
-    run_app_until(5000 + 1900, watch_cut);
+    run_app_until(entry + 6300, falling_when_quiet);
     EXPECT(vehicle.mode == RFW_MODE_FALLBACK);
     EXPECT(control.thrust > 0.0f);
     EXPECT(supervisorAreMotorsAllowedToRun());
-    run_app_until(5000 + 6000, watch_cut);
+    run_app_until(entry + 9000, falling_when_quiet);
     EXPECT(cut_tick != 0);
-    EXPECT(cut_tick >= last_packet + 2000 && cut_tick <= last_packet + 2000 + 2);
+    /* 1 m less what it "fell" in the 300 ms before the fallback: 0.92 m, 6.6 s */
+    EXPECT(cut_tick >= entry + 6400 && cut_tick <= entry + 7000);
     EXPECT(allowed_at_cut); /* the supervisor had not stopped the motors */
     EXPECT(vehicle.mode == RFW_MODE_CUT);
     EXPECT(control.thrust == 0.0f);
@@ -227,6 +245,26 @@ static void core_cuts_two_seconds_after_the_last_packet(void)
     EXPECT(obs.wd_fallbacks == 1 && obs.wd_cuts == 1);
     /* With no keep-alive the stock supervisor then stops the motors too. */
     EXPECT(!supervisorAreMotorsAllowedToRun());
+    fake_acc_z = 1.0f;
+}
+
+/* The same quiet ground station with the accelerometer at rest (1 g): the
+ * core's descent loop takes thrust off and the IMU says it is not moving,
+ * which is the floor: motors off (IDLE, disarmed, a landing counted, not a
+ * cut), and the keep-alive goes on as before a take-off. */
+static void core_lands_when_the_imu_says_it_stopped(void)
+{
+    const uint32_t entry = 4990 + 300;
+    boot();
+    gs_quiet_from = 5000;
+    run_app_until(entry + 1000, ground_station);
+    EXPECT(vehicle.mode == RFW_MODE_FALLBACK && control.thrust > 0.0f);
+    run_app_until(entry + 2500, ground_station);
+    EXPECT(vehicle.mode == RFW_MODE_IDLE && !vehicle.armed);
+    EXPECT(vehicle.count.watchdog_landings == 1 && vehicle.count.watchdog_cuts == 0);
+    EXPECT(control.thrust == 0.0f);
+    EXPECT(obs.mode == RFW_MODE_IDLE && obs.keepalive == 1);
+    EXPECT(supervisorAreMotorsAllowedToRun() && !supervisorIsLocked());
 }
 
 /* The control case: the same flight with the keep-alive dropped locks the
@@ -296,7 +334,8 @@ int main(void)
     static const scenario all[] = {
         {"boot_self_test_passes_before_app_main", boot_self_test_passes_before_app_main},
         {"keepalive_while_the_core_flies", keepalive_while_the_core_flies},
-        {"core_cuts_two_seconds_after_the_last_packet", core_cuts_two_seconds_after_the_last_packet},
+        {"core_cuts_when_its_descent_budget_is_spent", core_cuts_when_its_descent_budget_is_spent},
+        {"core_lands_when_the_imu_says_it_stopped", core_lands_when_the_imu_says_it_stopped},
         {"without_keepalive_the_supervisor_locks", without_keepalive_the_supervisor_locks},
         {"params_are_forwarded_to_the_core", params_are_forwarded_to_the_core},
         {"keepalive_rate_is_bounded_at_a_fast_computation",

@@ -64,8 +64,7 @@ pub(crate) struct RfwConfig {
     pub(crate) thrust_ctrl_enabled: u8,
     pub(crate) position_timeout_ms: u32,
     pub(crate) position_cutoff_ms: u32,
-    pub(crate) fallback_decay_per_s: f32,
-    pub(crate) fallback_min_frac: f32,
+    pub(crate) fallback_descent_m_s: f32,
     pub(crate) mahony_kp: f32,
     pub(crate) mahony_ki: f32,
     pub(crate) pid: [RfwPidGains; PID_COUNT],
@@ -86,8 +85,7 @@ impl RfwConfig {
             thrust_ctrl_enabled: 0,
             position_timeout_ms: 0,
             position_cutoff_ms: 0,
-            fallback_decay_per_s: 0.0,
-            fallback_min_frac: 0.0,
+            fallback_descent_m_s: 0.0,
             mahony_kp: 0.0,
             mahony_ki: 0.0,
             pid: [RfwPidGains::default(); PID_COUNT],
@@ -214,6 +212,7 @@ pub(crate) struct RfwCounters {
     pub(crate) neighbour_rx: u32,
     pub(crate) watchdog_fallbacks: u32,
     pub(crate) watchdog_cuts: u32,
+    pub(crate) watchdog_landings: u32,
 }
 
 /// Opaque `rfw_vehicle`: only ever behind a pointer into [`VehicleBuf`].
@@ -482,7 +481,7 @@ mod tests {
         assert_eq!(c.controller, 1); // PID
         assert_eq!(c.thrust_comp, 1); // eq 5.2
         assert_eq!(c.position_timeout_ms, 300);
-        assert_eq!(c.position_cutoff_ms, 2000);
+        assert_eq!(c.position_cutoff_ms, 10_000);
         assert_eq!(c.address_id, 0xE7);
         assert_eq!(c.pid[2].kp, -10000.0); // table 7.1, z
         assert_eq!(c.sgsf_k[3][11], 40000.0); // K_s(u_R, ψ)

@@ -148,11 +148,11 @@ pub struct FirmwareConfig {
     pub thrust_controller: bool,
     /// Start of the watchdog fallback (ms without position data).
     pub position_timeout_ms: u32,
-    /// Motors cut (ms without position data).
+    /// The longest flight without position data (ms): motors cut if still airborne. The
+    /// fallback's own budget, from the height at its start, usually ends it sooner.
     pub position_cutoff_ms: u32,
-    /// The fallback's thrust ramp: `T(t) = T₀ · max(min_frac, 1 − decay · t)`.
-    pub fallback_decay_per_s: f32,
-    pub fallback_min_frac: f32,
+    /// The fallback's target descent rate (m/s), held closed-loop on the IMU's vertical speed.
+    pub fallback_descent_m_s: f32,
     /// Table 7.1, indexed by [`pid_index`].
     pub pid: [PidGains; 9],
     /// `K = [K_s | K_i]`, rows `u_T u_A u_E u_R`, columns as [`sgsf_col`].
@@ -188,8 +188,7 @@ impl FirmwareConfig {
             thrust_controller: c.thrust_ctrl_enabled != 0,
             position_timeout_ms: c.position_timeout_ms,
             position_cutoff_ms: c.position_cutoff_ms,
-            fallback_decay_per_s: c.fallback_decay_per_s,
-            fallback_min_frac: c.fallback_min_frac,
+            fallback_descent_m_s: c.fallback_descent_m_s,
             pid: c.pid.map(|g| PidGains {
                 kp: g.kp,
                 ki: g.ki,
@@ -213,8 +212,7 @@ impl FirmwareConfig {
         c.thrust_ctrl_enabled = u8::from(self.thrust_controller);
         c.position_timeout_ms = self.position_timeout_ms;
         c.position_cutoff_ms = self.position_cutoff_ms;
-        c.fallback_decay_per_s = self.fallback_decay_per_s;
-        c.fallback_min_frac = self.fallback_min_frac;
+        c.fallback_descent_m_s = self.fallback_descent_m_s;
         c.pid = self.pid.map(|g| ffi::RfwPidGains {
             kp: g.kp,
             ki: g.ki,
@@ -366,7 +364,10 @@ pub struct FirmwareCounters {
     pub setpoint_rx: u32,
     pub neighbour_rx: u32,
     pub watchdog_fallbacks: u32,
+    /// Fallbacks that ended in the air (the descent budget spent): motors cut.
     pub watchdog_cuts: u32,
+    /// Fallbacks that ended on the floor (touchdown): motors off, disarmed.
+    pub watchdog_landings: u32,
 }
 
 /// One vehicle's firmware core. See the module docs.
@@ -543,6 +544,7 @@ impl Firmware {
                     neighbour_rx: c.neighbour_rx,
                     watchdog_fallbacks: c.watchdog_fallbacks,
                     watchdog_cuts: c.watchdog_cuts,
+                    watchdog_landings: c.watchdog_landings,
                 }
             },
         }

@@ -38,6 +38,29 @@ enum {
 #define RFW_OUTER_DT_S 0.01f  /* 100 Hz: yaw angle and x, y, z position */
 #define RFW_OUTER_DIVIDER 5u
 
+/* The position watchdog's fallback descent (docs/firmware.md, "Port 12 and
+ * the position watchdog"). */
+#define RFW_GRAVITY_M_S2 9.80665f
+#define RFW_VZ_OBSERVER_W 2.0f     /* rad/s: the vertical estimator's triple pole */
+#define RFW_FB_KP 0.15f            /* command fraction per m/s of descent-rate error */
+#define RFW_FB_KI 0.3f             /* the same per m/s per s */
+#define RFW_FB_INTEGRAL_MAX 0.15f  /* |integral|, command fraction */
+#define RFW_FB_DELTA_MAX 0.30f     /* |command offset| from hover, fraction */
+#define RFW_FB_BUDGET_FACTOR 1.5f  /* descent budget: factor x height / rate ... */
+#define RFW_FB_BUDGET_EXTRA_S 2.0f /* ... plus this */
+#define RFW_FB_HEIGHT_MAX_M 3.0f   /* height taken at most, for the budget */
+#define RFW_FB_STILL_FRAC 0.25f    /* touchdown: speed under this x the rate ... */
+#define RFW_FB_STILL_US 300000u    /* ... with the command under hover, this long */
+#define RFW_FB_SETTLE_US 1500000u  /* touchdown counts after this even if never descending */
+#define RFW_FB_PROBE_RATE 0.5f     /* past the estimated floor: command fraction off per s */
+#define RFW_FB_PROBE_DELTA -0.1f   /* a probe judges at or under this offset (0.81 g) ... */
+#define RFW_FB_PROBE_GROUND_G 0.97f /* ... floor if the specific force stays over this */
+#define RFW_FB_PROBE_AIR_G 0.95f   /* ... air if it falls under this: probe again later */
+#define RFW_FB_PROBE_US 200000u    /* the floor verdict needs this long */
+#define RFW_FB_REPROBE_US 500000u  /* wait after an "in the air" verdict */
+#define RFW_FB_FORCE_TAU_S 0.02f   /* low-pass of the measured specific force */
+#define RFW_HOVER_TAU_S 1.0f       /* the hover command's low-pass in FLY */
+
 /* Setpoint flags (port 12 channel 1). */
 #define RFW_SP_FLAG_RESET 0x01u
 
@@ -49,8 +72,8 @@ enum {
 typedef enum {
     RFW_MODE_IDLE = 0,     /* not armed, no position, or base thrust 0: motors off */
     RFW_MODE_FLY = 1,      /* normal control */
-    RFW_MODE_FALLBACK = 2, /* position stale: level attitude, thrust ramp down */
-    RFW_MODE_CUT = 3       /* position lost for the cutoff time: motors off until re-armed */
+    RFW_MODE_FALLBACK = 2, /* position stale: level attitude, closed-loop descent */
+    RFW_MODE_CUT = 3       /* descent budget spent in the air: motors off until re-armed */
 } rfw_mode;
 
 typedef struct {
@@ -58,9 +81,9 @@ typedef struct {
     rfw_thrust_comp thrust_comp;    /* SCALE (eq. 5.2) */
     uint8_t thrust_ctrl_enabled;    /* 1: u_T = base + controller thrust */
     uint32_t position_timeout_ms;   /* 300: start of the fallback */
-    uint32_t position_cutoff_ms;    /* 2000: the thesis's watchdog */
-    float fallback_decay_per_s;     /* 0.02: command lost per second, fraction of entry thrust */
-    float fallback_min_frac;        /* 0.90: floor of the ramp, fraction of entry thrust */
+    uint32_t position_cutoff_ms;    /* 10000: the longest blind flight; the fallback's own
+                                     * budget (from the last known height) ends it sooner */
+    float fallback_descent_m_s;     /* 0.3: the fallback's target descent rate */
     float mahony_kp, mahony_ki;     /* 0.8, 0.002 */
     rfw_pid_gains pid[RFW_PID_COUNT]; /* table 7.1 */
     float sgsf_k[RFW_SGSF_INPUTS][RFW_SGSF_COLS];
@@ -105,8 +128,40 @@ typedef struct {
     uint32_t setpoint_rx;
     uint32_t neighbour_rx;
     uint32_t watchdog_fallbacks;
-    uint32_t watchdog_cuts;
+    uint32_t watchdog_cuts;      /* fallback ended in the air: budget spent, motors cut */
+    uint32_t watchdog_landings;  /* fallback ended on the floor: touchdown, motors off */
 } rfw_counters;
+
+/* The fallback's vertical estimator: height, vertical speed and the
+ * accelerometer's world-z bias, NED. It runs on every step; positions,
+ * while they come, correct it (a fixed-gain observer, triple pole at
+ * RFW_VZ_OBSERVER_W rad/s), so at a position loss it holds the speed the
+ * vehicle had and a bias learnt in flight. */
+typedef struct {
+    uint8_t valid;      /* a position has been fused since start */
+    uint64_t fused_us;  /* receive time of the last position fused */
+    float z_m, vz_m_s;  /* NED: z < 0 above the floor, vz > 0 descending */
+    float bias_m_s2;    /* accelerometer world-z bias */
+    float az_m_s2;      /* last world-z acceleration, bias removed */
+} rfw_vz_est;
+
+/* The fallback's descent controller state (rfw_step_500hz, FALLBACK). */
+typedef struct {
+    uint64_t t0_us;         /* entry */
+    uint64_t deadline_us;   /* budget from the height at entry: CUT if still airborne */
+    float thrust0;          /* u_T applied at entry */
+    float hover_u_t;        /* hover command at entry (learnt in FLY) */
+    float integral;         /* PI integral, fraction of hover_u_t */
+    float delta;            /* last command offset, fraction of hover_u_t */
+    uint8_t descending;     /* the estimate has seen half the target rate */
+    uint64_t still_since_us; /* touchdown condition held since (0: not holding) */
+    float force_g;          /* low-passed specific force along body -z, g */
+    uint64_t probe_us;      /* probing for the floor since (0: not probing) */
+    float probe_delta0;     /* command offset when the probe began */
+    uint64_t next_probe_us; /* no probe before this */
+    uint32_t probes;        /* probes begun in this fallback */
+    uint8_t touchdown;      /* the probe found the floor */
+} rfw_fallback;
 
 typedef struct {
     rfw_config cfg;
@@ -144,8 +199,9 @@ typedef struct {
     float thrust_scale;
     float motor_cmd[4];      /* after compensation, before clamping */
     rfw_motor_out motors;
-    uint64_t fallback_t0_us;
-    float fallback_thrust0;
+    float hover_u_t;         /* hover command learnt in FLY (0: none yet) */
+    rfw_vz_est vz;
+    rfw_fallback fb;
     uint32_t steps;
 
     /* computation (port 11) */
