@@ -328,10 +328,15 @@ static void vz_update(rfw_vehicle *v)
 }
 
 /* The hover command, learnt in FLY: u_T scaled to 1 g of specific force
- * along the body z axis (thrust ~ command^2), low-passed. */
+ * along the body z axis (thrust ~ command^2), low-passed. Only off the floor
+ * (mocap 5 cm up at least): on it the floor carries what the rotors do not,
+ * and the accelerometer reads 1 g whatever the command. */
 static void learn_hover(rfw_vehicle *v)
 {
     float f = clampf(-v->acc_g.z, 0.5f, 2.0f);
+    if (!v->have_pos || v->pos_m.z > -RFW_HOVER_MIN_HEIGHT_M) {
+        return;
+    }
     float h = v->u.u_t / sqrtf(f);
     const float a = RFW_INNER_DT_S / RFW_HOVER_TAU_S;
     if (!rfw_is_finite(h) || h <= 0.0f) {
@@ -362,8 +367,9 @@ static void fallback_enter(rfw_vehicle *v, uint64_t now_us)
     }
 }
 
-/* The floor probe: once the estimated height reaches the floor (z >= 0),
- * take thrust off at a fixed rate and ask the accelerometer. Under thrust
+/* The floor probe: once the estimated height reaches the floor (z >= 0), or
+ * the speed estimate has stood still under a command below hover, take
+ * thrust off at a fixed rate and ask the accelerometer. Under thrust
  * below the weight a vehicle in the air accelerates down (its specific
  * force falls with the command); one on the floor does not (the floor
  * carries the rest: 1 g). Returns 1 while the probe commands the thrust. */
@@ -371,7 +377,9 @@ static int fallback_probe(rfw_vehicle *v, uint64_t now_us)
 {
     rfw_fallback *f = &v->fb;
     if (f->probe_us == 0) {
-        if (!v->vz.valid || v->vz.z_m < 0.0f || now_us < f->next_probe_us) {
+        int still = f->still_since_us != 0 && now_us - f->still_since_us >= RFW_FB_STILL_US;
+        int at_floor = v->vz.valid && v->vz.z_m >= 0.0f;
+        if (!(still || at_floor) || now_us < f->next_probe_us) {
             return 0;
         }
         f->probe_us = now_us;
@@ -389,8 +397,9 @@ static int fallback_probe(rfw_vehicle *v, uint64_t now_us)
         f->next_probe_us = now_us + RFW_FB_REPROBE_US;
         return 0;
     }
-    if (f->delta <= RFW_FB_PROBE_DELTA && f->force_g > RFW_FB_PROBE_GROUND_G) {
-        /* Thrust at most 0.81 of the weight and no fall: on the floor. */
+    if (f->delta <= -RFW_FB_DELTA_MAX && f->force_g > RFW_FB_PROBE_GROUND_G) {
+        /* The command at its floor (0.49 of the hover thrust) and no fall: the
+         * floor carries the rest. */
         if (f->still_since_us == 0) {
             f->still_since_us = now_us;
         }
@@ -403,9 +412,10 @@ static int fallback_probe(rfw_vehicle *v, uint64_t now_us)
 
 /* Level attitude through the PID attitude and rate loops, and a PI loop on
  * the estimated descent rate around the hover command. Also keeps the
- * touchdown condition: the estimate says stopped while the command is under
- * hover (in the air that would accelerate it down within a few steps), or
- * the floor probe's verdict. */
+ * condition that starts a floor probe besides the height: the estimate says
+ * stopped while the command is under hover (a landing's impact stops the
+ * estimate; a hover command learnt too high does the same in the air, so
+ * only the probe decides). */
 static void fallback_control(rfw_vehicle *v, uint64_t now_us, rfw_mixer_in *u)
 {
     rfw_fallback *f = &v->fb;
@@ -489,8 +499,7 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
             }
             v->outer_phase = 0;
             v->seed_pending = 1;
-        } else if (v->fb.touchdown || (v->fb.still_since_us != 0 &&
-                                       now_us - v->fb.still_since_us >= RFW_FB_STILL_US)) {
+        } else if (v->fb.touchdown) {
             /* On the floor: motors off and disarmed, as after a cut, but
              * this one is a landing. */
             v->mode = RFW_MODE_IDLE;

@@ -259,7 +259,7 @@ static void core_lands_when_the_imu_says_it_stopped(void)
     gs_quiet_from = 5000;
     run_app_until(entry + 1000, ground_station);
     EXPECT(vehicle.mode == RFW_MODE_FALLBACK && control.thrust > 0.0f);
-    run_app_until(entry + 2500, ground_station);
+    run_app_until(entry + 3500, ground_station);
     EXPECT(vehicle.mode == RFW_MODE_IDLE && !vehicle.armed);
     EXPECT(vehicle.count.watchdog_landings == 1 && vehicle.count.watchdog_cuts == 0);
     EXPECT(control.thrust == 0.0f);

@@ -44,22 +44,22 @@ enum {
 #define RFW_VZ_OBSERVER_W 2.0f     /* rad/s: the vertical estimator's triple pole */
 #define RFW_FB_KP 0.15f            /* command fraction per m/s of descent-rate error */
 #define RFW_FB_KI 0.3f             /* the same per m/s per s */
-#define RFW_FB_INTEGRAL_MAX 0.15f  /* |integral|, command fraction */
-#define RFW_FB_DELTA_MAX 0.30f     /* |command offset| from hover, fraction */
+#define RFW_FB_INTEGRAL_MAX 0.3f   /* |integral|, command fraction */
+#define RFW_FB_DELTA_MAX 0.5f      /* |command offset| from hover, fraction */
 #define RFW_FB_BUDGET_FACTOR 1.5f  /* descent budget: factor x height / rate ... */
 #define RFW_FB_BUDGET_EXTRA_S 2.0f /* ... plus this */
 #define RFW_FB_HEIGHT_MAX_M 3.0f   /* height taken at most, for the budget */
-#define RFW_FB_STILL_FRAC 0.25f    /* touchdown: speed under this x the rate ... */
+#define RFW_FB_STILL_FRAC 0.25f    /* probe when the speed is under this x the rate ... */
 #define RFW_FB_STILL_US 300000u    /* ... with the command under hover, this long */
-#define RFW_FB_SETTLE_US 1500000u  /* touchdown counts after this even if never descending */
-#define RFW_FB_PROBE_RATE 0.5f     /* past the estimated floor: command fraction off per s */
-#define RFW_FB_PROBE_DELTA -0.1f   /* a probe judges at or under this offset (0.81 g) ... */
-#define RFW_FB_PROBE_GROUND_G 0.97f /* ... floor if the specific force stays over this */
-#define RFW_FB_PROBE_AIR_G 0.95f   /* ... air if it falls under this: probe again later */
+#define RFW_FB_SETTLE_US 1500000u  /* ... (counted after this even if never descending) */
+#define RFW_FB_PROBE_RATE 0.5f     /* probe: command fraction off per s, down to -DELTA_MAX */
+#define RFW_FB_PROBE_GROUND_G 0.97f /* floor if the specific force stays over this there */
+#define RFW_FB_PROBE_AIR_G 0.95f   /* air as soon as it falls under this: probe again later */
 #define RFW_FB_PROBE_US 200000u    /* the floor verdict needs this long */
 #define RFW_FB_REPROBE_US 500000u  /* wait after an "in the air" verdict */
 #define RFW_FB_FORCE_TAU_S 0.02f   /* low-pass of the measured specific force */
-#define RFW_HOVER_TAU_S 1.0f       /* the hover command's low-pass in FLY */
+#define RFW_HOVER_TAU_S 1.0f       /* the hover command's low-pass in FLY ... */
+#define RFW_HOVER_MIN_HEIGHT_M 0.05f /* ... learnt only this far off the floor */
 
 /* Setpoint flags (port 12 channel 1). */
 #define RFW_SP_FLAG_RESET 0x01u
