@@ -90,25 +90,37 @@ async fn a_mocap_cut_while_holding_lands_and_nothing_re_arms_when_mocap_returns(
     let lease = s.lease(&["cf1"], "safety").await;
     take_off("cf1", &lease).await;
     block_mocap("cf1", true);
-    // The hold ends before the firmware's fallback; then it lands, and the landing ends when
-    // the firmware says its motors stopped (its cut, 2 s after the last position).
+    // The hold ends before the firmware's fallback; then it lands, without positions: the
+    // firmware's own descent, and the landing ends when the firmware says its motors stopped
+    // (a touchdown, IDLE, or its budget spent, CUT: this vehicle is cut off mid-climb, and
+    // its descent does not always find the floor; see docs/firmware.md, "Not done / open").
     s.wait_state("cf1", Duration::from_secs(2), |st| {
         st == SessionState::Landing
     })
     .await;
-    s.wait_state("cf1", Duration::from_secs(6), |st| {
-        st == SessionState::Landed
-    })
-    .await;
+    let mut fastest: f64 = 0.0;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
     let h = s.daemon().session("cf1").unwrap();
+    while h.state() != SessionState::Landed {
+        assert!(tokio::time::Instant::now() < deadline, "never LANDED");
+        fastest = fastest.max(-s.truth_velocity_world("cf1")[2]);
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
     let st = h.status().borrow().clone();
     assert!(
-        st.firmware.is_some_and(|f| f.motors_cut()),
-        "landed before the firmware cut? {:?}",
+        st.firmware.is_some_and(|f| !f.airborne()),
+        "LANDED while the firmware says {:?}",
         st.firmware
     );
-    assert_eq!(st.fault, Some(FirmwareFault::WatchdogCut));
-    assert!(issues("cf1").await.iter().any(|i| i.contains("cut")));
+    assert!(
+        matches!(
+            st.fault,
+            Some(FirmwareFault::StaleHoldExpired | FirmwareFault::WatchdogCut)
+        ),
+        "{:?}",
+        st.fault
+    );
+    println!("cf1 came down at up to {fastest:.2} m/s");
     // Mocap back: the vehicle stays down, and the session says so.
     block_mocap("cf1", false);
     tokio::time::sleep(Duration::from_secs(3)).await;

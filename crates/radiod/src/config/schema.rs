@@ -750,7 +750,7 @@ pub struct Partition {
 /// of a healthy flight (an exchange fails with p = 0.51, and the scheduler's backoff leaves
 /// about 14 attempts in 300 ms: 0.51^14 ≈ 8e-5 per run of failures, about 30 runs a second);
 /// at 500 ms (about 18 attempts) once in hours. A false LOST clears the setpoint, so 500 ms:
-/// at most 200 ms after the firmware's own fallback, far before its 2 s cut.
+/// at most 200 ms after the firmware's own fallback, far before its earliest cut (2.3 s).
 pub const DEFAULT_LINK_LOST_MS: u32 = 500;
 
 /// `[safety]`.
@@ -758,13 +758,14 @@ pub const DEFAULT_LINK_LOST_MS: u32 = 500;
 #[serde(deny_unknown_fields, default)]
 pub struct SafetyConfig {
     /// A flying Crazyflie whose pose is older than this triggers `on_stale`. Must be below
-    /// the firmware's own 2 s watchdog, after which the motors stop anyway.
+    /// the earliest the firmware's own fallback may stop the motors (2.3 s after the last
+    /// position, `fleet::core::FIRMWARE_EARLIEST_CUT`).
     pub mocap_stale_ms: u32,
     pub on_stale: OnStale,
     /// `on_stale = "hold"` holds for at most this long past `mocap_stale_ms`, then lands.
     /// The default 50 ms starts the landing at 250 ms of mocap age, before the thesis
     /// firmware's own fallback at 300 ms; `mocap_stale_ms + stale_hold_ms` must stay below
-    /// the firmware's 2 s cut.
+    /// the firmware's earliest cut (2.3 s).
     pub stale_hold_ms: u32,
     /// What to do with a Crazyflie that is already airborne when radiod connects to it
     /// (after a restart): `"land"` it (the default) or `"take_over"` (hold it where it is).

@@ -243,9 +243,11 @@ fn a_hold_that_outlasts_the_firmware_cut_is_refused_by_line_and_key() {
     let c = load(KITCHEN_SINK).unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(c.safety.stale_hold_ms, 80);
     assert_eq!(c.safety.on_airborne, OnAirborne::TakeOver);
-    let e = err("[safety]\nmocap_stale_ms = 500\nstale_hold_ms = 1500\n");
+    // The firmware's earliest cut is 2.3 s after its last position (fleet::core).
+    let e = err("[safety]\nmocap_stale_ms = 500\nstale_hold_ms = 1800\n");
     assert!(e.contains(":3:") && e.contains("stale_hold_ms"), "{e}");
-    assert!(e.contains("< 1500 ms"), "{e}");
+    assert!(e.contains("< 1800 ms"), "{e}");
+    assert!(load("[safety]\nmocap_stale_ms = 500\nstale_hold_ms = 1799\n").is_ok());
     let e = err("[safety]\non_airborne = \"hover\"\n");
     assert!(e.contains("on_airborne"), "{e}");
 }

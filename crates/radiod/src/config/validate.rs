@@ -21,8 +21,9 @@ pub const MAX_TDMA_SLOTS: u8 = 8;
 /// `safety.battery_*_v` range: a 1S LiPo's brown-out to full charge.
 pub const BATTERY_MIN_V: f64 = 2.8;
 pub const BATTERY_MAX_V: f64 = 4.2;
-/// `safety.link_lost_ms` range: under 100 ms ordinary loss trips it; 2000 ms and beyond, the
-/// firmware has cut its motors before radiod says anything.
+/// `safety.link_lost_ms` range: under 100 ms ordinary loss trips it; from 1900 ms on, LOST
+/// would come too close to the firmware's earliest cut (`fleet::core::FIRMWARE_EARLIEST_CUT`,
+/// 2.3 s after its last position) to mean anything.
 pub const LINK_LOST_MIN_MS: u32 = 100;
 pub const LINK_LOST_MAX_MS: u32 = 1900;
 /// `geofence.margin_m` at most (the margin is for tracking error, not a second box).
@@ -1057,25 +1058,34 @@ impl Validator {
 
     fn safety(&mut self, s: &SafetyConfig) {
         let p = KeyPath::root().key("safety");
-        if !(1..=2000).contains(&s.mocap_stale_ms) {
+        // The earliest the thesis firmware's fallback can stop the motors in the air, counted
+        // from the last position (`fleet::core::FIRMWARE_EARLIEST_CUT`, stated there once).
+        let cut_ms = u64::try_from(crate::fleet::core::FIRMWARE_EARLIEST_CUT.as_millis())
+            .unwrap_or(u64::MAX);
+        if !(1..cut_ms).contains(&u64::from(s.mocap_stale_ms)) {
             self.push(
                 p.key("mocap_stale_ms"),
                 range(
                     s.mocap_stale_ms,
-                    "1-2000 ms: the firmware stops the motors itself after 2 s",
+                    &format!(
+                        "1-{} ms: the firmware's fallback may stop the motors {cut_ms} ms \
+                         after its last position",
+                        cut_ms - 1
+                    ),
                 ),
             );
         }
         let hold_end = u64::from(s.mocap_stale_ms) + u64::from(s.stale_hold_ms);
-        if hold_end >= 2000 {
+        if hold_end >= cut_ms {
             self.push(
                 p.key("stale_hold_ms"),
                 range(
                     s.stale_hold_ms,
                     &format!(
-                        "< {} ms (2000 − mocap_stale_ms): the firmware cuts the motors 2 s \
-                         after its last position, so the landing must start before that",
-                        2000u32.saturating_sub(s.mocap_stale_ms)
+                        "< {} ms ({cut_ms} − mocap_stale_ms): the firmware's fallback may stop \
+                         the motors {cut_ms} ms after its last position, so the landing must \
+                         start before that",
+                        cut_ms.saturating_sub(u64::from(s.mocap_stale_ms))
                     ),
                 ),
             );
@@ -1117,7 +1127,7 @@ impl Validator {
                     s.link_lost_ms,
                     &format!(
                         "{LINK_LOST_MIN_MS}-{LINK_LOST_MAX_MS} ms: shorter trips on ordinary \
-                         loss, longer is past the firmware's 2 s motor cut"
+                         loss, longer is past the firmware's earliest motor cut"
                     ),
                 ),
             );

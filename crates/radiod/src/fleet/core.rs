@@ -62,7 +62,8 @@ pub use self::guard::{
     DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
 };
 pub use self::health::{
-    FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT,
+    FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT, FIRMWARE_POSITION_CUTOFF,
+    FIRMWARE_POSITION_TIMEOUT,
     MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
     SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
 };
@@ -1206,6 +1207,23 @@ impl SessionCore {
         };
         let down = fresh.is_some_and(|p| p.z > -self.config.landed_height_m);
         let timed_out = now.saturating_sub(since) >= LANDING_FLOOR_TIMEOUT;
+        // Without positions the thesis core descends on its own (its fallback) and says when
+        // it is down; radiod's ramp reaching the floor says nothing, and a zero base thrust
+        // now would stop the motors in the air. Its fallback ends within
+        // FIRMWARE_POSITION_CUTOFF of the last pose; past that, the timeout decides.
+        // With no report at all it may be doing the same (`check_presumed_cut` ends that).
+        let firmware_descending = fresh.is_none()
+            && match self.firmware {
+                None => true,
+                Some(fw @ FirmwareState::Thesis { .. }) => fw.airborne(),
+                Some(FirmwareState::Stock { .. }) => false,
+            }
+            && self
+                .mocap_age(now)
+                .is_some_and(|a| a < FIRMWARE_POSITION_CUTOFF + LANDING_FLOOR_TIMEOUT);
+        if timed_out && !down && firmware_descending {
+            return;
+        }
         if timed_out && !down {
             tracing::warn!(
                 "landing: no pose confirmed touchdown {LANDING_FLOOR_TIMEOUT:?} after the \

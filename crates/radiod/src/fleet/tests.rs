@@ -10,6 +10,7 @@ use tokio::time::Instant;
 
 use super::*;
 use crate::config::{Config, OnStale};
+use crate::fleet::core::FIRMWARE_POSITION_CUTOFF;
 use crate::radio::fake_air::{FakeCf, FakeFleetAir};
 use crate::radio::sim::{RadioLoss, SimRadio, SimRadioConfig};
 use crate::scheduler::{self, Position, SchedulerConfig};
@@ -305,8 +306,18 @@ async fn mocap_stale_in_flight_lands() {
     wait_state(&h, SessionState::Landing, Duration::from_millis(100)).await;
     let age = h.status().borrow().mocap_age.unwrap();
     assert!(age > Duration::from_millis(200), "{age:?}");
-    // Without mocap the landing still finishes on its floor timeout.
-    wait_state(&h, SessionState::Landed, Duration::from_secs(6)).await;
+    // Without mocap and without firmware reports (the fake Crazyflie has no `rfw.mode`) the
+    // thesis core may still be descending on its own after radiod's ramp and floor timeout:
+    // no zero base thrust before its longest blind flight is over.
+    tokio::time::sleep(Duration::from_secs(6)).await;
+    assert_eq!(
+        h.state(),
+        SessionState::Landing,
+        "landed while the firmware may descend"
+    );
+    wait_state(&h, SessionState::Landed, Duration::from_secs(5)).await;
+    let age = h.status().borrow().mocap_age.unwrap();
+    assert!(age >= FIRMWARE_POSITION_CUTOFF, "{age:?}");
     r.shutdown.cancel();
 }
 

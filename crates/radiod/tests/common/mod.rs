@@ -369,6 +369,22 @@ impl TestServer {
         [p.x, -p.y, -p.z]
     }
 
+    /// The simulated vehicle's true velocity, world z-up (m/s).
+    pub fn truth_velocity_world(&self, name: &str) -> [f64; 3] {
+        let k: usize = name
+            .trim_start_matches("cf")
+            .parse()
+            .expect("a cfN name for a simulated vehicle");
+        let w = radiod::sim_fleet::world::lock(self.api.daemon.sim_world().expect("sim world"));
+        let v = w
+            .fleet()
+            .world()
+            .truth(k - 1)
+            .expect("vehicle")
+            .velocity_ned_m_s;
+        [v.x, -v.y, -v.z]
+    }
+
     /// Stop a server of your own (not a shared one).
     pub fn stop(&self) {
         self.shutdown.cancel();

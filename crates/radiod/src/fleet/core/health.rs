@@ -1,8 +1,10 @@
 //! Health: what the firmware says about itself, and what the core does about it.
 //!
 //! radiod's own view of a flight (the state machine in `core.rs`) is only what it asked for.
-//! The firmware can disagree: the thesis core's position watchdog falls back (level attitude,
-//! thrust ramping down) 300 ms after its last position and cuts the motors at 2 s, and the
+//! The firmware can disagree: the thesis core's position watchdog falls back 300 ms after its
+//! last position (level attitude, a closed-loop descent at 0.3 m/s on its IMU) and ends that on
+//! the floor (motors off: IDLE) or, if its descent budget from the last height runs out in the
+//! air, with a cut (at most [`FIRMWARE_POSITION_CUTOFF`] after the last position), and the
 //! stock supervisor locks the motors after a crash, a tumble or 2 s without setpoints. The
 //! session reads the firmware's own report of that (a log block set up at startup:
 //! `rfw.mode`, `rfw.wdFallbacks`, `rfw.wdCuts` on the thesis firmware, `supervisor.info` on
@@ -20,20 +22,31 @@
 //!   or flying starts a landing ([`FirmwareFault::WatchdogFallback`]): the firmware is descending on
 //!   its own, and if positions come back it follows radiod's landing ramp instead of climbing
 //!   back to the old setpoint;
-//! - a landing ends (`Landed`) when the firmware says its motors have stopped;
+//! - a landing ends (`Landed`) when the firmware says its motors have stopped; a fallback that
+//!   ends on the floor (thesis mode IDLE after FALLBACK) ends a flight the same way;
 //! - at connect, a vehicle the firmware reports airborne is never `Ready`:
 //!   [`SessionCore::handle_airborne_at_connect`] takes it over or lands it
 //!   ([`OnAirborne`]).
 //!
-//! Without any report (a firmware whose TOC lacks the variables), the thesis core's cut is
-//! presumed once mocap has been stale for its cutoff ([`FIRMWARE_POSITION_CUTOFF`]).
+//! Without any report (a firmware whose TOC lacks the variables), the motors are presumed off
+//! once mocap has been stale for [`FIRMWARE_POSITION_CUTOFF`]: by then the fallback has ended,
+//! on the floor or with a cut.
+//!
+//! The watchdog's timing is stated here once, as constants: the app exposes no parameter for
+//! it, and these are the C core's defaults (`rfw_config_default`, `docs/firmware.md`, "Port 12
+//! and the position watchdog"); a test with the `sim` feature checks them against the core
+//! itself.
 
 use super::*;
 
 /// The thesis core's position watchdog: fallback after this long without a position...
 pub const FIRMWARE_POSITION_TIMEOUT: Duration = Duration::from_millis(300);
-/// ...and motors cut (until re-armed by a setpoint) after this long.
-pub const FIRMWARE_POSITION_CUTOFF: Duration = Duration::from_secs(2);
+/// ...the earliest its fallback can cut the motors in the air: its descent budget from a
+/// height of 0 (2 s) after the fallback began...
+pub const FIRMWARE_EARLIEST_CUT: Duration = Duration::from_millis(300 + 2000);
+/// ...and the longest it flies without positions (`position_cutoff_ms`): by then it has
+/// touched down or cut its motors, and stays off until a setpoint re-arms it.
+pub const FIRMWARE_POSITION_CUTOFF: Duration = Duration::from_secs(10);
 
 /// `rfw.mode` values (the thesis core's `rfw_mode`).
 pub const MODE_IDLE: u8 = 0;
@@ -101,7 +114,8 @@ impl FirmwareState {
 pub enum FirmwareFault {
     /// The firmware's position watchdog fell back in flight (no positions for 300 ms).
     WatchdogFallback,
-    /// The firmware's position watchdog cut the motors (no positions for 2 s).
+    /// The firmware's position watchdog cut the motors: its descent without positions was
+    /// still in the air when its budget ran out.
     WatchdogCut,
     /// The stock supervisor locked the motors (crash, tumble, or no setpoints).
     SupervisorLocked,
@@ -182,6 +196,14 @@ impl SessionCore {
                 };
                 self.firmware_cut(now, fault);
             }
+            // The fallback ended on the floor before radiod saw it: down, as the firmware says.
+            SessionState::TakingOff | SessionState::Flying
+                if !fw.airborne() && prev.is_some_and(FirmwareState::in_fallback) =>
+            {
+                tracing::warn!(state = ?self.state, "the firmware's fallback touched down");
+                self.fault = Some(FirmwareFault::WatchdogFallback);
+                self.touched_down(now);
+            }
             SessionState::TakingOff | SessionState::Flying if fw.in_fallback() || new_fallback => {
                 tracing::warn!(state = ?self.state, "the firmware's watchdog fell back: landing");
                 self.fault = Some(FirmwareFault::WatchdogFallback);
@@ -255,7 +277,9 @@ impl SessionCore {
         }
         let age = self.mocap_age(now).unwrap_or(Duration::MAX);
         if age >= FIRMWARE_POSITION_CUTOFF {
-            tracing::warn!("no firmware report, and no positions for the firmware's cutoff");
+            tracing::warn!(
+                "no firmware report, and no positions for the firmware's longest blind flight"
+            );
             self.firmware_cut(now, FirmwareFault::WatchdogCut);
         }
     }

@@ -38,7 +38,8 @@ fn streaming(cmds: &[Command]) -> Option<u16> {
 }
 
 /// Issue 14, problem 1: with `on_stale = "hold"`, mocap cut in flight; the firmware's watchdog
-/// falls back at 300 ms and cuts at 2 s; mocap comes back. The vehicle must not be FLYING
+/// falls back at 300 ms and cuts at its earliest (its descent budget spent in the air); mocap
+/// comes back. The vehicle must not be FLYING
 /// after the cut, and no setpoint with a base thrust (which re-arms the thesis core) may be
 /// streaming when positions return.
 #[test]
@@ -54,7 +55,7 @@ fn a_watchdog_cut_ends_the_flight_and_nothing_re_arms_when_mocap_returns() {
         c.handle_event(now, Event::Tick);
         if k % 10 == 0 {
             let age = ms(10 * k);
-            let fw = if age >= FIRMWARE_POSITION_CUTOFF {
+            let fw = if age >= FIRMWARE_EARLIEST_CUT {
                 thesis(MODE_CUT, 1, 1)
             } else if age >= FIRMWARE_POSITION_TIMEOUT {
                 thesis(MODE_FALLBACK, 1, 0)
@@ -64,7 +65,7 @@ fn a_watchdog_cut_ends_the_flight_and_nothing_re_arms_when_mocap_returns() {
             c.handle_event(now, fw);
         }
         cmds.extend(drain(&mut c));
-        if ms(10 * k) >= FIRMWARE_POSITION_CUTOFF {
+        if ms(10 * k) >= FIRMWARE_EARLIEST_CUT {
             assert_ne!(
                 c.state(),
                 SessionState::Flying,
@@ -362,4 +363,22 @@ fn a_takeoff_after_a_cut_is_not_ended_by_the_reports_from_before_it() {
     // A second cut in this flight still counts.
     c.handle_event(now + ms(250), thesis(MODE_CUT, 1, 2));
     assert_eq!(c.state(), SessionState::Landed);
+}
+
+/// The watchdog timing radiod assumes is the C core's own (`rfw_config_default`), read through
+/// the simulator's FFI; the fallback's 2 s minimum budget is `RFW_FB_BUDGET_EXTRA_S`.
+#[cfg(feature = "sim")]
+#[test]
+fn the_watchdog_timing_is_the_c_cores() {
+    let c = sim::firmware::FirmwareConfig::default();
+    assert_eq!(
+        FIRMWARE_POSITION_TIMEOUT,
+        ms(u64::from(c.position_timeout_ms))
+    );
+    assert_eq!(
+        FIRMWARE_POSITION_CUTOFF,
+        ms(u64::from(c.position_cutoff_ms))
+    );
+    assert!(FIRMWARE_EARLIEST_CUT > FIRMWARE_POSITION_TIMEOUT);
+    assert!(FIRMWARE_EARLIEST_CUT < FIRMWARE_POSITION_CUTOFF);
 }
