@@ -773,12 +773,18 @@ impl Session {
         let mut tick = tokio::time::interval(self.config.tick);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut stats = self.scheduler.stats();
+        // A closed watch answers `changed()` at once, every time: its branch is switched off
+        // when it closes, or the loop would spin (and, under a paused clock, stop time).
+        let mut stats_open = true;
+        let mut estop_open = true;
         loop {
             tokio::select! {
                 biased;
                 _ = shutdown.cancelled() => break,
-                r = self.estop.changed() => {
-                    if r.is_ok() && *self.estop.borrow_and_update() {
+                r = self.estop.changed(), if estop_open => {
+                    if r.is_err() {
+                        estop_open = false;
+                    } else if *self.estop.borrow_and_update() {
                         let now = self.scheduler.now();
                         self.core.emergency_stop(now);
                     }
@@ -799,9 +805,10 @@ impl Session {
                     Some((op, reply)) => self.handle_op(op, reply),
                     None => break,
                 },
-                r = stats.changed() => {
+                r = stats.changed(), if stats_open => {
                     if r.is_err() {
                         // The scheduler stopped: the link is gone for good.
+                        stats_open = false;
                         self.link_changed(false);
                     } else {
                         let up = stats

@@ -839,3 +839,55 @@ fn a_udp_crazyflie_re_sends_its_setpoint_four_times_as_often() {
     let udp = SessionConfig::new(&config, &cf, crate::scheduler::CfId(1), target(1));
     assert_eq!(udp.cf.setpoint_keepalive, Duration::from_millis(25));
 }
+
+/// A scheduler that stops closes its stats watch; the session must stop listening to it
+/// rather than spin on a `changed()` that is ready at once forever. A spinning task keeps a
+/// paused clock from ever advancing, so the check is that virtual time still moves: the body
+/// runs on its own thread, and a run that never finishes is reported, not waited for.
+#[test]
+fn a_stopped_scheduler_does_not_make_its_sessions_spin() {
+    let (done_tx, done_rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .start_paused(true)
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let dir = tempfile::tempdir().unwrap();
+            let config = Config::sim(1);
+            let shutdown = CancellationToken::new();
+            let sched_stop = CancellationToken::new();
+            let radio = SimRadio::new(SimRadioConfig::default(), Box::new(air_with(&[1])));
+            let (sched, join) =
+                scheduler::spawn(radio, SchedulerConfig::default(), sched_stop.clone());
+            let schedulers = BTreeMap::from([("sim0".to_owned(), sched)]);
+            let cache = dir.path().to_owned();
+            let fleet = Sessions::start_with(
+                &config,
+                &schedulers,
+                shutdown.clone(),
+                |cf| default_target(&cf.uri),
+                |sc| sc.toc_cache = Some(TocCache::new(&cache)),
+            )
+            .await;
+            fleet.wait_started(Duration::from_secs(5)).await;
+            let h = fleet.session("cf1").unwrap().clone();
+            assert_eq!(h.state(), SessionState::Ready);
+            sched_stop.cancel();
+            let _ = join.await;
+            drop(schedulers);
+            let t0 = Instant::now();
+            tokio::time::sleep(Duration::from_secs(2)).await;
+            assert!(t0.elapsed() >= Duration::from_secs(2));
+            assert!(!h.status().borrow().health.link_up);
+            shutdown.cancel();
+        });
+        let _ = done_tx.send(());
+    });
+    // A liveness bound, not a speed figure: the body takes milliseconds when time moves.
+    assert!(
+        done_rx.recv_timeout(Duration::from_secs(120)).is_ok(),
+        "virtual time stopped: a session spins on its stopped scheduler"
+    );
+}
