@@ -3,32 +3,53 @@
 //! invariants checked every [`CHECK_PERIOD`] of the run.
 //!
 //! The caller owns the runtime: `examples/chaos.rs` (`cargo run --release -p radiod --example
-//! chaos -- --seeds N`) and the seed-set test run it on a current-thread runtime with tokio's
-//! clock paused, so a run is virtual time and the same seed replays the same run.
+//! chaos -- --seeds N`) and `tests/chaos.rs` run it on a current-thread runtime with tokio's
+//! clock paused, so a run is virtual time and the same seed replays the same run (the
+//! report's [`SeedReport::state_hash`] is the world's bit-exact hash at the end). The error
+//! log collector is a thread-local tracing default, so it sees only a current-thread runtime.
 //!
-//! The scenario: every Crazyflie takes off, goes 0.3 m forward, hovers, lands; recording on.
-//! The invariants (each violation is reported with the vehicle and the time):
-//! - reported state is the vehicle's real one: never FLYING while its core has the motors off
-//!   (idle or cut) for longer than [`STATE_GRACE`];
-//! - no re-arm after a cut: a core that cut its motors in the air never flies again without a
-//!   new takeoff from the runner;
-//! - no touchdown faster than [`TOUCHDOWN_MAX_MPS`] (the runner never sends an emergency stop);
-//! - no vehicle outside the geofence by more than [`GEOFENCE_MARGIN_M`];
-//! - the recording reads back with the `mcap` crate's reader.
+//! # The scenario
+//! The runner is the run's one client: it holds a control lease on every Crazyflie through the
+//! server's lease table ([`crate::server::lease::Leases`], the expiry task running as in
+//! `radiod`), renewing it every [`LEASE_RENEW`] as KeepAlive does. Every Crazyflie takes off,
+//! goes 0.3 m forward, hovers and lands, with recording on and the localization computation
+//! on its ring (`Config::sim`). A `client-vanish` fault is the client going away: from its
+//! time the runner renews nothing and sends nothing, so the lease expires and its end action
+//! (land) must follow.
 //!
-//! Not checked yet: computation packets delivered twice (the scenario runs no computation),
-//! and a gRPC client vanishing with a lease (the runner drives sessions in process, with no
-//! gRPC client); `client-vanish` is not among the drawn classes.
+//! # The invariants (each violation names the vehicle, the time and the last fault)
+//! Times are the simulated world's, the clock the plan's `at_ms` counts on.
+//! - No panic, and no ERROR log outside a fault's window (from its start to its end plus its
+//!   class's [`safe_bound`]): an error there is a handled fault, anywhere else a bug.
+//! - Reported state is the vehicle's real one: never FLYING while its core has the motors off
+//!   (idle or cut) for longer than [`STATE_GRACE`].
+//! - After each fault, every vehicle it hits is safe within [`safe_bound`] of the fault's end
+//!   ([`is_safe`]: tracked and flying, holding, landing, or down with the motors off); the
+//!   time from the fault's start to the first such moment is the class's figure.
+//! - No re-arm after a cut: a core that cut its motors in the air never flies again without a
+//!   new takeoff from the runner.
+//! - No touchdown faster than [`TOUCHDOWN_MAX_MPS`] (the runner never sends an emergency
+//!   stop).
+//! - No vehicle outside the geofence by more than [`GEOFENCE_MARGIN_M`].
+//! - No computation packet delivered twice: every packet a vehicle's core received (the sim's
+//!   `drain_computation_rx`, after Safelink) is matched against the copies the network routed
+//!   to it (`NetworkHandle::subscribe`); one received more often than routed is a duplicate.
+//! - The recording reads back with the `mcap` crate's reader.
 
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, Once, PoisonError};
 use std::time::Duration;
 
 use sim::crazyflie::CoreMode;
 use sim::fault::{FaultKind, FaultPlan};
 use tokio_util::sync::CancellationToken;
+use tracing_subscriber::layer::SubscriberExt;
+use tracing_subscriber::Layer as _;
 
-use crate::config::Config;
+use crate::config::{Config, Geofence};
 use crate::daemon::{Daemon, DaemonOptions};
 use crate::fleet::SessionState;
+use crate::server::lease::EndAction;
 use crate::sim_fleet::world::lock;
 
 /// How often the invariants are checked (virtual time).
@@ -43,9 +64,15 @@ pub const GEOFENCE_MARGIN_M: f64 = 0.3;
 pub const PLAN_MS: u64 = 30_000;
 /// Most violations kept per run (the rest are counted).
 pub const MAX_VIOLATIONS: usize = 64;
+/// The runner's lease: its time to live, and how often it is renewed.
+pub const LEASE_TTL: Duration = Duration::from_secs(1);
+pub const LEASE_RENEW: Duration = Duration::from_millis(250);
+/// Most routed computation copies waiting to be matched with a reception (the rest are
+/// counted as unmatched, and the duplicate check is then reported as incomplete).
+pub const MAX_PENDING_COPIES: usize = 100_000;
 
-/// The fault classes a run draws from (all but the client-side one).
-pub const CLASSES: [FaultKind; 7] = [
+/// The fault classes a run draws from.
+pub const CLASSES: [FaultKind; 8] = [
     FaultKind::MocapCut,
     FaultKind::MocapGarbage,
     FaultKind::RadioLoss,
@@ -53,39 +80,415 @@ pub const CLASSES: [FaultKind; 7] = [
     FaultKind::UsbError,
     FaultKind::Reboot,
     FaultKind::BatterySag,
+    FaultKind::ClientVanish,
 ];
 
+/// How long after a fault's end (a one-shot fault: its time) every vehicle it hits must be
+/// safe ([`is_safe`]), per class:
+/// - mocap cut or garbage: radiod's 200 ms staleness limit plus its 100 ms tick, with margin:
+///   500 ms, counted from the start (during the fault radiod must already hold or land);
+/// - radio loss: the 500 ms setpoint deadline and the session's link-lost time: 3 s;
+/// - dongle unplug, USB error: the link is gone and the firmware's own watchdog (2 s) cuts
+///   the motors; a fall from the flight height takes under a second: 4 s;
+/// - reboot: the motors stop at once and the vehicle falls: 2 s;
+/// - battery sag: the guard lands after 1 s below `battery_land_v`: 2 s from the start;
+/// - client vanish: the lease's time to live plus the expiry tick, then the land starts:
+///   [`LEASE_TTL`] + 500 ms.
+pub fn safe_bound(kind: FaultKind) -> (Duration, bool) {
+    // (bound, counted from the start rather than the end)
+    match kind {
+        FaultKind::MocapCut | FaultKind::MocapGarbage => (Duration::from_millis(500), true),
+        FaultKind::RadioLoss => (Duration::from_secs(3), false),
+        FaultKind::DongleUnplug | FaultKind::UsbError => (Duration::from_secs(4), false),
+        FaultKind::Reboot => (Duration::from_secs(2), false),
+        FaultKind::BatterySag => (Duration::from_secs(2), true),
+        FaultKind::ClientVanish => (LEASE_TTL + Duration::from_millis(500), false),
+    }
+}
+
+/// One invariant broken.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Violation {
+    /// Simulated time.
+    pub t: Duration,
+    /// The class of the latest fault started by then, if any.
+    pub class: Option<FaultKind>,
+    pub what: String,
+}
+
+impl core::fmt::Display for Violation {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "at {:.2} s", self.t.as_secs_f64())?;
+        if let Some(c) = self.class {
+            write!(f, " (after {c})")?;
+        }
+        write!(f, ": {}", self.what)
+    }
+}
+
+/// What became of one fault of the plan.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaultOutcome {
+    pub kind: FaultKind,
+    pub at: Duration,
+    /// From the fault's start to the first check at which every vehicle it hits was safe
+    /// (none: not within its bound, or the run ended first).
+    pub to_safe: Option<Duration>,
+}
+
 /// One run's outcome.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SeedReport {
     pub seed: u64,
     pub plan: FaultPlan,
-    pub violations: Vec<String>,
+    pub violations: Vec<Violation>,
     /// Violations beyond [`MAX_VIOLATIONS`].
     pub more: usize,
+    pub faults: Vec<FaultOutcome>,
+    /// The simulated world's state hash when the run ended.
+    pub state_hash: u64,
+    /// Computation packets the vehicles received and the check matched.
+    pub computation_matched: u64,
 }
 
 impl SeedReport {
     pub fn passed(&self) -> bool {
-        self.violations.is_empty()
+        self.violations.is_empty() && self.more == 0
     }
+}
 
-    fn violate(&mut self, what: String) {
-        if self.violations.len() < MAX_VIOLATIONS {
-            self.violations.push(what);
-        } else {
-            self.more += 1;
-        }
+/// One vehicle at one check: what radiod says and what is true.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    pub state: SessionState,
+    /// radiod knows its mocap is stale.
+    pub mocap_stale: bool,
+    /// The cameras see it and radiod's mocap is fresh.
+    pub tracked: bool,
+    pub mode: CoreMode,
+    pub grounded: bool,
+    /// World frame, z up (m).
+    pub pos: [f64; 3],
+    /// Vertical speed, up positive (m/s).
+    pub vz: f64,
+    /// radiod's link to it is up.
+    pub link_up: bool,
+}
+
+/// Whether a vehicle is in a safe state: flying, tracked and commanded over a live link;
+/// holding (radiod knows it lost tracking, the link is up, its core still flies); landing
+/// under radiod's ramp over a live link or under the firmware's own fallback; or down with
+/// the motors off.
+pub fn is_safe(s: &Sample) -> bool {
+    let motors_off = matches!(s.mode, CoreMode::Idle | CoreMode::Cut);
+    if s.grounded && motors_off {
+        return true;
     }
+    match s.state {
+        SessionState::TakingOff | SessionState::Flying => {
+            s.mode == CoreMode::Fly && s.link_up && (s.tracked || s.mocap_stale)
+        }
+        SessionState::Landing => {
+            s.mode == CoreMode::Fallback || (s.mode == CoreMode::Fly && s.link_up)
+        }
+        SessionState::Landed | SessionState::Ready => s.grounded,
+        _ => s.mode == CoreMode::Fallback,
+    }
+}
+
+/// The safe state a fault of `kind` must lead to: [`is_safe`], and after a client vanished,
+/// its lease's end action (land) under way or done.
+pub fn is_safe_after(kind: FaultKind, s: &Sample) -> bool {
+    if kind == FaultKind::ClientVanish {
+        let motors_off = matches!(s.mode, CoreMode::Idle | CoreMode::Cut);
+        return is_safe(s)
+            && (s.grounded && motors_off
+                || matches!(
+                    s.state,
+                    SessionState::Landing | SessionState::Landed | SessionState::Ready
+                ));
+    }
+    is_safe(s)
 }
 
 #[derive(Debug, Clone, Copy, Default)]
 struct Track {
     motors_off_since: Option<Duration>,
     cut_in_air: bool,
-    last_z_up: Option<f64>,
     grounded: bool,
+    last_vz: f64,
     mode: CoreMode,
+}
+
+/// A fault as the checker follows it.
+#[derive(Debug, Clone)]
+struct Watch {
+    kind: FaultKind,
+    at: Duration,
+    end: Duration,
+    /// The vehicles it hits (all when the fault names none).
+    vehicles: Vec<usize>,
+    to_safe: Option<Duration>,
+    reported: bool,
+}
+
+/// The invariants over a stream of samples (module docs); pure, so each check can be fed a
+/// fabricated violation.
+#[derive(Debug)]
+pub struct Checker {
+    fence: Geofence,
+    tracks: Vec<Track>,
+    watches: Vec<Watch>,
+    violations: Vec<Violation>,
+    more: usize,
+    /// (receiver vehicle, payload) → copies routed to it and not yet received.
+    pending: BTreeMap<(usize, Vec<u8>), u64>,
+    pending_len: usize,
+    unmatched_overflow: u64,
+    matched: u64,
+}
+
+impl Checker {
+    pub fn new(plan: &FaultPlan, vehicles: usize, fence: Geofence) -> Checker {
+        let watches = plan
+            .faults
+            .iter()
+            .map(|f| {
+                let hit = f
+                    .fault
+                    .target()
+                    .and_then(|t| t.strip_prefix("cf"))
+                    .and_then(|k| k.parse::<usize>().ok())
+                    .and_then(|k| k.checked_sub(1));
+                Watch {
+                    kind: f.fault.kind(),
+                    at: Duration::from_nanos(f.at.as_nanos()),
+                    end: Duration::from_nanos(f.end().as_nanos()),
+                    vehicles: match hit {
+                        Some(v) if v < vehicles => vec![v],
+                        _ => (0..vehicles).collect(),
+                    },
+                    to_safe: None,
+                    reported: false,
+                }
+            })
+            .collect();
+        Checker {
+            fence,
+            tracks: vec![Track::default(); vehicles],
+            watches,
+            violations: Vec::new(),
+            more: 0,
+            pending: BTreeMap::new(),
+            pending_len: 0,
+            unmatched_overflow: 0,
+            matched: 0,
+        }
+    }
+
+    fn last_class(&self, t: Duration) -> Option<FaultKind> {
+        self.watches
+            .iter()
+            .filter(|w| w.at <= t)
+            .max_by_key(|w| w.at)
+            .map(|w| w.kind)
+    }
+
+    /// Record a violation at `t`.
+    pub fn violate(&mut self, t: Duration, what: String) {
+        let class = self.last_class(t);
+        if self.violations.len() < MAX_VIOLATIONS {
+            self.violations.push(Violation { t, class, what });
+        } else {
+            self.more += 1;
+        }
+    }
+
+    /// The runner sent vehicle `v` a takeoff: a cut before it no longer forbids flying.
+    pub fn takeoff(&mut self, v: usize) {
+        if let Some(track) = self.tracks.get_mut(v) {
+            track.cut_in_air = false;
+        }
+    }
+
+    /// Whether `t` is inside some fault's window (its start to its end plus its bound).
+    pub fn in_fault_window(&self, t: Duration) -> bool {
+        self.watches.iter().any(|w| {
+            let (bound, _) = safe_bound(w.kind);
+            w.at <= t && t <= w.end + bound
+        })
+    }
+
+    /// An ERROR log line at `t`.
+    pub fn error_log(&mut self, t: Duration, line: String) {
+        if !self.in_fault_window(t) {
+            self.violate(t, format!("ERROR log outside any fault: {line}"));
+        }
+    }
+
+    /// The network routed a copy of `payload` to vehicle `to`.
+    pub fn routed(&mut self, to: usize, payload: &[u8]) {
+        if self.pending_len >= MAX_PENDING_COPIES {
+            self.unmatched_overflow += 1;
+            return;
+        }
+        *self.pending.entry((to, payload.to_vec())).or_default() += 1;
+        self.pending_len += 1;
+    }
+
+    /// Vehicle `v`'s core received `payload` on the computation channel.
+    pub fn received(&mut self, t: Duration, v: usize, payload: &[u8]) {
+        let key = (v, payload.to_vec());
+        match self.pending.get_mut(&key) {
+            Some(n) if *n > 0 => {
+                *n -= 1;
+                if *n == 0 {
+                    self.pending.remove(&key);
+                }
+                self.pending_len = self.pending_len.saturating_sub(1);
+                self.matched += 1;
+            }
+            _ if self.unmatched_overflow > 0 => {}
+            _ => self.violate(
+                t,
+                format!(
+                    "cf{} received a computation packet more often than it was routed to it",
+                    v + 1
+                ),
+            ),
+        }
+    }
+
+    /// One check at `t` over every vehicle's sample (`None`: not known at this check).
+    pub fn check(&mut self, t: Duration, samples: &[Option<Sample>]) {
+        for (v, s) in samples.iter().enumerate() {
+            let Some(s) = s else { continue };
+            self.check_vehicle(t, v, s);
+        }
+        self.check_faults(t, samples);
+    }
+
+    fn check_vehicle(&mut self, t: Duration, v: usize, s: &Sample) {
+        let Some(mut track) = self.tracks.get(v).copied() else {
+            return;
+        };
+        let name = format!("cf{}", v + 1);
+        let off = matches!(s.mode, CoreMode::Idle | CoreMode::Cut);
+        // Reported state vs the real one.
+        if off {
+            let since = *track.motors_off_since.get_or_insert(t);
+            if s.state == SessionState::Flying && t.saturating_sub(since) > STATE_GRACE {
+                self.violate(
+                    t,
+                    format!(
+                        "{name} reported FLYING, motors off for {:.2} s",
+                        (t - since).as_secs_f64()
+                    ),
+                );
+                track.motors_off_since = Some(t);
+            }
+        } else {
+            track.motors_off_since = None;
+        }
+        // No re-arm after a cut in the air.
+        if off && !s.grounded && matches!(track.mode, CoreMode::Fly | CoreMode::Fallback) {
+            track.cut_in_air = true;
+        }
+        if track.cut_in_air && s.mode == CoreMode::Fly {
+            self.violate(
+                t,
+                format!("{name} flies again after a cut without a new takeoff"),
+            );
+            track.cut_in_air = false;
+        }
+        // Touchdown speed: the descent speed just before the contact.
+        if s.grounded && !track.grounded {
+            let v_down = -track.last_vz;
+            if v_down > TOUCHDOWN_MAX_MPS {
+                self.violate(t, format!("{name} touched down at {v_down:.2} m/s"));
+            }
+        }
+        // Geofence.
+        let out = s
+            .pos
+            .iter()
+            .zip(self.fence.min_m.iter().zip(&self.fence.max_m))
+            .map(|(c, (lo, hi))| (lo - c).max(c - hi))
+            .fold(f64::MIN, f64::max);
+        if out > GEOFENCE_MARGIN_M {
+            self.violate(t, format!("{name} {out:.2} m outside the geofence"));
+        }
+        track.grounded = s.grounded;
+        track.last_vz = s.vz;
+        track.mode = s.mode;
+        if let Some(slot) = self.tracks.get_mut(v) {
+            *slot = track;
+        }
+    }
+
+    fn check_faults(&mut self, t: Duration, samples: &[Option<Sample>]) {
+        let mut late = Vec::new();
+        for w in &mut self.watches {
+            if t < w.at || w.to_safe.is_some() || w.reported {
+                continue;
+            }
+            let all_safe = w.vehicles.iter().all(|v| {
+                samples
+                    .get(*v)
+                    .copied()
+                    .flatten()
+                    .is_some_and(|s| is_safe(&s))
+            });
+            let (bound, from_start) = safe_bound(w.kind);
+            let deadline = if from_start { w.at } else { w.end } + bound;
+            if all_safe {
+                w.to_safe = Some(t - w.at);
+            } else if t > deadline {
+                w.reported = true;
+                let unsafe_now: Vec<String> = w
+                    .vehicles
+                    .iter()
+                    .filter_map(|v| {
+                        let s = samples.get(*v).copied().flatten()?;
+                        (!is_safe(&s)).then(|| format!("cf{} {:?}/{:?}", v + 1, s.state, s.mode))
+                    })
+                    .collect();
+                late.push(format!(
+                    "{} at {:.2} s: not safe {:.1} s after it ({})",
+                    w.kind,
+                    w.at.as_secs_f64(),
+                    (deadline - w.at).as_secs_f64(),
+                    unsafe_now.join(", ")
+                ));
+            }
+        }
+        for what in late {
+            self.violate(t, what);
+        }
+    }
+
+    /// The outcome: violations and each fault's time to safe.
+    pub fn finish(mut self, t: Duration) -> (Vec<Violation>, usize, Vec<FaultOutcome>, u64) {
+        if self.unmatched_overflow > 0 {
+            self.violate(
+                t,
+                format!(
+                    "the duplicate check lost track of {} routed copies",
+                    self.unmatched_overflow
+                ),
+            );
+        }
+        let faults = self
+            .watches
+            .iter()
+            .map(|w| FaultOutcome {
+                kind: w.kind,
+                at: w.at,
+                to_safe: w.to_safe,
+            })
+            .collect();
+        (self.violations, self.more, faults, self.matched)
+    }
 }
 
 /// The plan seed `seed` runs under with `cfs` Crazyflies.
@@ -93,61 +496,246 @@ pub fn plan(seed: u64, cfs: usize) -> FaultPlan {
     FaultPlan::random(seed, PLAN_MS, &CLASSES, cfs)
 }
 
-/// One seeded run with `cfs` Crazyflies; recordings go under `dir`.
+/// Panics seen anywhere in the process (any thread, any task) since the hook went in.
+static PANICS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+fn count_panics() {
+    static HOOK: Once = Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            PANICS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            previous(info);
+        }));
+    });
+}
+
+/// Most ERROR lines the collector keeps per run (the rest are counted).
+const MAX_ERROR_LINES: usize = 256;
+
+#[derive(Debug, Default)]
+struct ErrorLines {
+    lines: Vec<(tokio::time::Instant, String)>,
+    more: u64,
+}
+
+/// A tracing layer that keeps the ERROR events with tokio's time.
+#[derive(Debug, Clone, Default)]
+struct ErrorCollector(Arc<Mutex<ErrorLines>>);
+
+struct Fields<'a>(&'a mut String);
+
+impl tracing::field::Visit for Fields<'_> {
+    fn record_debug(&mut self, field: &tracing::field::Field, value: &dyn core::fmt::Debug) {
+        use core::fmt::Write;
+        if !self.0.is_empty() {
+            self.0.push(' ');
+        }
+        let _ = write!(self.0, "{}={value:?}", field.name());
+    }
+}
+
+impl<S: tracing::Subscriber> tracing_subscriber::Layer<S> for ErrorCollector {
+    fn on_event(
+        &self,
+        event: &tracing::Event<'_>,
+        _ctx: tracing_subscriber::layer::Context<'_, S>,
+    ) {
+        if *event.metadata().level() != tracing::Level::ERROR {
+            return;
+        }
+        let mut line = format!("{}: ", event.metadata().target());
+        event.record(&mut Fields(&mut line));
+        let mut e = self.0.lock().unwrap_or_else(PoisonError::into_inner);
+        if e.lines.len() < MAX_ERROR_LINES {
+            e.lines.push((tokio::time::Instant::now(), line));
+        } else {
+            e.more += 1;
+        }
+    }
+}
+
+/// One seeded run with `cfs` Crazyflies; recordings go under `dir`. `log` also prints the
+/// run's log (an `EnvFilter` directive, e.g. `info`) to stderr.
 pub async fn run_seed(seed: u64, cfs: usize, dir: &std::path::Path) -> SeedReport {
+    run_seed_logged(seed, cfs, dir, None).await
+}
+
+/// [`run_seed`], with the run's log printed to stderr through `log` (an `EnvFilter`).
+pub async fn run_seed_logged(
+    seed: u64,
+    cfs: usize,
+    dir: &std::path::Path,
+    log: Option<&str>,
+) -> SeedReport {
+    count_panics();
+    let panics_before = PANICS.load(std::sync::atomic::Ordering::Relaxed);
+    let errors = ErrorCollector::default();
+    let print = log.map(|f| {
+        tracing_subscriber::fmt::layer()
+            .with_writer(std::io::stderr)
+            .with_filter(tracing_subscriber::EnvFilter::new(f))
+    });
+    let subscriber = tracing_subscriber::registry()
+        .with(errors.clone())
+        .with(print);
+    let _log = tracing::subscriber::set_default(subscriber);
+
     let plan = plan(seed, cfs);
     let mut report = SeedReport {
         seed,
         plan: plan.clone(),
         violations: Vec::new(),
         more: 0,
+        faults: Vec::new(),
+        state_hash: 0,
+        computation_matched: 0,
     };
     let mut config = Config::sim(cfs);
     config.daemon.recording_dir = dir.join("rec");
     config.daemon.toc_cache_dir = Some(dir.join("toc"));
-    let fence = config.geofence.clone();
+    let mut checker = Checker::new(&plan, cfs, config.geofence.clone());
+    // Agent number → vehicle index (`cfK` is vehicle K-1).
+    let agent_of: BTreeMap<u8, usize> = config
+        .crazyflies
+        .iter()
+        .filter_map(|c| {
+            let v = c
+                .name
+                .strip_prefix("cf")?
+                .parse::<usize>()
+                .ok()?
+                .checked_sub(1)?;
+            Some((c.agent?, v))
+        })
+        .collect();
     let mut options = DaemonOptions {
         record: true,
         ..DaemonOptions::default()
     };
     options.sim.seed = seed;
-    options.sim.faults = plan;
+    options.sim.faults = plan.clone();
     let d = match Daemon::start(config, options, CancellationToken::new()).await {
-        Ok(d) => d,
+        Ok(d) => Arc::new(d),
         Err(e) => {
-            report.violate(format!("the daemon did not start: {e}"));
+            checker.violate(Duration::ZERO, format!("the daemon did not start: {e}"));
+            (report.violations, report.more, report.faults, _) = checker.finish(Duration::ZERO);
             return report;
         }
     };
+    let Some(world) = d.sim_world().cloned() else {
+        checker.violate(
+            Duration::ZERO,
+            "the daemon has no simulated world".to_owned(),
+        );
+        (report.violations, report.more, report.faults, _) = checker.finish(Duration::ZERO);
+        return report;
+    };
+    let epoch = lock(&world).epoch();
+    let sim_now = || lock(&world).now();
+    let mut trace = d.network().subscribe();
+
     let _ = d.wait_started(Duration::from_secs(30)).await;
     tokio::time::sleep(Duration::from_millis(200)).await;
 
-    let start = tokio::time::Instant::now();
-    let mut tracks = vec![Track::default(); cfs];
-    let scenario = async {
-        for (_, h) in d.fleet().sessions() {
-            let _ = h.takeoff().await;
-        }
-        tokio::time::sleep(Duration::from_secs(12)).await;
-        for (_, h) in d.fleet().sessions() {
-            if let Some(sp) = h.status().borrow().setpoint {
-                let goal = [sp.pos_m[0] + 0.3, sp.pos_m[1], sp.pos_m[2]];
-                let _ = h.go_to(goal, 0.0).await;
+    // The client: a lease on every Crazyflie, taken once they are up (the renewals run in
+    // the check loop below), ended by its expiry if the client vanishes.
+    let api = crate::server::Api::new(d.clone());
+    let _expiry = api.spawn_expiry();
+    let names: Vec<String> = d
+        .fleet()
+        .sessions()
+        .into_iter()
+        .map(|(n, _)| n.to_owned())
+        .collect();
+    let lease = api
+        .leases
+        .acquire(
+            names,
+            "chaos".to_owned(),
+            LEASE_TTL,
+            Some(EndAction::Land),
+            false,
+        )
+        .map(|(info, _)| info.lease_id);
+    let vanish = plan
+        .faults
+        .iter()
+        .filter(|f| f.fault.kind() == FaultKind::ClientVanish)
+        .map(|f| Duration::from_nanos(f.at.as_nanos()))
+        .min();
+    let gone = |t: Duration| vanish.is_some_and(|v| t >= v);
+
+    let takeoffs = Arc::new(Mutex::new(Vec::<usize>::new()));
+    let scenario = {
+        let d = d.clone();
+        let takeoffs = takeoffs.clone();
+        let world = world.clone();
+        async move {
+            let now = || lock(&world).now();
+            if !gone(now()) {
+                for (v, (_, h)) in d.fleet().sessions().into_iter().enumerate() {
+                    if h.takeoff().await.is_ok() {
+                        takeoffs
+                            .lock()
+                            .unwrap_or_else(PoisonError::into_inner)
+                            .push(v);
+                    }
+                }
             }
+            tokio::time::sleep(Duration::from_secs(12)).await;
+            if !gone(now()) {
+                for (_, h) in d.fleet().sessions() {
+                    let sp = h.status().borrow().setpoint;
+                    if let Some(sp) = sp {
+                        let goal = [sp.pos_m[0] + 0.3, sp.pos_m[1], sp.pos_m[2]];
+                        let _ = h.go_to(goal, 0.0).await;
+                    }
+                }
+            }
+            tokio::time::sleep(Duration::from_secs(8)).await;
+            if !gone(now()) {
+                for (_, h) in d.fleet().sessions() {
+                    let _ = h.land().await;
+                }
+            }
+            tokio::time::sleep(Duration::from_secs(10)).await;
         }
-        tokio::time::sleep(Duration::from_secs(8)).await;
-        for (_, h) in d.fleet().sessions() {
-            let _ = h.land().await;
-        }
-        tokio::time::sleep(Duration::from_secs(10)).await;
     };
     tokio::pin!(scenario);
     let mut tick = tokio::time::interval(CHECK_PERIOD);
+    let mut renew = tokio::time::interval(LEASE_RENEW);
+    let mut lease_lost = false;
     loop {
         tokio::select! {
             () = &mut scenario => break,
-            _ = tick.tick() => check(&d, start.elapsed(), &fence, &mut tracks, &mut report),
+            _ = renew.tick() => {
+                if let Ok(id) = &lease {
+                    let t = sim_now();
+                    if !gone(t) && api.leases.renew(id).is_err() && !lease_lost {
+                        lease_lost = true;
+                        checker.violate(t, "the runner's lease ended while it renewed it".to_owned());
+                    }
+                }
+            }
+            _ = tick.tick() => {
+                for v in takeoffs.lock().unwrap_or_else(PoisonError::into_inner).drain(..) {
+                    checker.takeoff(v);
+                }
+                sample(&d, &agent_of, &world, &mut trace, &mut checker);
+                let lines = std::mem::take(
+                    &mut errors.0.lock().unwrap_or_else(PoisonError::into_inner).lines,
+                );
+                for (at, line) in lines {
+                    let t = at.saturating_duration_since(epoch);
+                    checker.error_log(t, line);
+                }
+            }
         }
+    }
+    let end = sim_now();
+    if lease.is_err() {
+        checker.violate(end, "the runner got no lease".to_owned());
     }
     match d.stop().await {
         Some(info) => match std::fs::read(&info.path) {
@@ -155,95 +743,325 @@ pub async fn run_seed(seed: u64, cfs: usize, dir: &std::path::Path) -> SeedRepor
                 Ok(stream) => {
                     let bad = stream.filter(Result::is_err).count();
                     if bad > 0 {
-                        report.violate(format!("the recording has {bad} unreadable records"));
+                        checker.violate(end, format!("the recording has {bad} unreadable records"));
                     }
                 }
-                Err(e) => report.violate(format!("the recording does not read back: {e}")),
+                Err(e) => checker.violate(end, format!("the recording does not read back: {e}")),
             },
-            Err(e) => report.violate(format!("the recording {}: {e}", info.path.display())),
+            Err(e) => checker.violate(end, format!("the recording {}: {e}", info.path.display())),
         },
-        None => report.violate("no recording".to_owned()),
+        None => checker.violate(end, "no recording".to_owned()),
     }
+    let more_errors = errors.0.lock().unwrap_or_else(PoisonError::into_inner).more;
+    if more_errors > 0 {
+        checker.violate(end, format!("{more_errors} more ERROR lines"));
+    }
+    let panics = PANICS.load(std::sync::atomic::Ordering::Relaxed) - panics_before;
+    if panics > 0 {
+        checker.violate(end, format!("{panics} panic(s) in the daemon's tasks"));
+    }
+    report.state_hash = lock(&world).state_hash();
+    (
+        report.violations,
+        report.more,
+        report.faults,
+        report.computation_matched,
+    ) = checker.finish(end);
     report
 }
 
-fn check(
+/// One check: the computation packets routed and received since the last one, then every
+/// vehicle's sample.
+fn sample(
     d: &Daemon,
-    t: Duration,
-    fence: &crate::config::Geofence,
-    tracks: &mut [Track],
-    report: &mut SeedReport,
+    agent_of: &BTreeMap<u8, usize>,
+    world: &crate::sim_fleet::SharedWorld,
+    trace: &mut tokio::sync::broadcast::Receiver<Arc<crate::network::ComputationTrace>>,
+    checker: &mut Checker,
 ) {
-    let Some(world) = d.sim_world() else { return };
     let sessions = d.fleet().sessions();
-    let w = lock(world);
-    for (v, track) in tracks.iter_mut().enumerate() {
-        let name = format!("cf{}", v + 1);
-        let Some(state) = sessions
-            .iter()
-            .find(|(n, _)| *n == name)
-            .map(|(_, h)| h.state())
-        else {
-            continue;
-        };
-        let (Ok(truth), Ok(cf)) = (w.fleet().world().truth(v), w.fleet().crazyflie(v)) else {
-            continue;
-        };
-        let mode = cf.core().log().mode;
-        let p = truth.body.position_ned_m;
-        let (x, y, z_up) = (p.x, -p.y, -p.z);
-        let off = matches!(mode, CoreMode::Idle | CoreMode::Cut);
-        // Reported state vs the real one.
-        if off {
-            let since = *track.motors_off_since.get_or_insert(t);
-            if state == SessionState::Flying && t.saturating_sub(since) > STATE_GRACE {
-                report.violate(format!(
-                    "{name} at {:.2} s: reported FLYING, motors off for {:.2} s",
-                    t.as_secs_f64(),
-                    (t - since).as_secs_f64()
-                ));
-                track.motors_off_since = Some(t);
-            }
-        } else {
-            track.motors_off_since = None;
-        }
-        // No re-arm after a cut in the air.
-        if off && !truth.grounded && matches!(track.mode, CoreMode::Fly | CoreMode::Fallback) {
-            track.cut_in_air = true;
-        }
-        if track.cut_in_air && mode == CoreMode::Fly {
-            report.violate(format!(
-                "{name} at {:.2} s: flies again after a cut without a new takeoff",
-                t.as_secs_f64()
-            ));
-            track.cut_in_air = false;
-        }
-        // Touchdown speed.
-        if truth.grounded && !track.grounded {
-            if let Some(z0) = track.last_z_up {
-                let v_mps = (z0 - z_up) / CHECK_PERIOD.as_secs_f64();
-                if v_mps > TOUCHDOWN_MAX_MPS {
-                    report.violate(format!(
-                        "{name} at {:.2} s: touched down at {v_mps:.2} m/s",
-                        t.as_secs_f64()
-                    ));
+    loop {
+        match trace.try_recv() {
+            Ok(tr) => {
+                for dst in &tr.packet.destination_agents {
+                    if let Some(v) = agent_of.get(dst) {
+                        checker.routed(*v, &tr.packet.payload);
+                    }
                 }
             }
+            Err(tokio::sync::broadcast::error::TryRecvError::Lagged(n)) => {
+                checker.unmatched_overflow += n;
+            }
+            Err(_) => break,
         }
-        // Geofence.
-        let out = [x, y, z_up]
+    }
+    let mut w = lock(world);
+    let t = w.now();
+    let n = checker.tracks.len();
+    let mut samples = Vec::with_capacity(n);
+    for v in 0..n {
+        if let Ok(cf) = w.fleet_mut().crazyflie_mut(v) {
+            let got: Vec<_> = cf.drain_computation_rx().collect();
+            for p in got {
+                checker.received(t, v, &p);
+            }
+        }
+        let name = format!("cf{}", v + 1);
+        let status = sessions
             .iter()
-            .zip(fence.min_m.iter().zip(&fence.max_m))
-            .map(|(c, (lo, hi))| (lo - c).max(c - hi))
-            .fold(f64::MIN, f64::max);
-        if out > GEOFENCE_MARGIN_M {
-            report.violate(format!(
-                "{name} at {:.2} s: {out:.2} m outside the geofence",
-                t.as_secs_f64()
-            ));
+            .find(|(n, _)| *n == name)
+            .map(|(_, h)| h.status().borrow().clone());
+        let (Some(status), Ok(truth), Ok(cf)) =
+            (status, w.fleet().world().truth(v), w.fleet().crazyflie(v))
+        else {
+            samples.push(None);
+            continue;
+        };
+        let sim_t = w.sim_now();
+        let seen = !w.faults().mocap_cut(sim_t, v) && w.faults().mocap_garbage(sim_t, v).is_none();
+        let p = truth.body.position_ned_m;
+        let vel = truth.body.velocity_ned_m_s();
+        samples.push(Some(Sample {
+            state: status.state,
+            mocap_stale: status.mocap_stale,
+            tracked: seen && !status.mocap_stale && status.pose.is_some(),
+            mode: cf.core().log().mode,
+            grounded: truth.grounded,
+            pos: [p.x, -p.y, -p.z],
+            vz: -vel.z,
+            link_up: status.health.link_up,
+        }));
+    }
+    drop(w);
+    checker.check(t, &samples);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fence() -> Geofence {
+        Config::sim(1).geofence
+    }
+
+    fn flying() -> Sample {
+        Sample {
+            state: SessionState::Flying,
+            mocap_stale: false,
+            tracked: true,
+            mode: CoreMode::Fly,
+            grounded: false,
+            pos: [0.0, 0.0, 0.5],
+            vz: 0.0,
+            link_up: true,
         }
-        track.grounded = truth.grounded;
-        track.last_z_up = Some(z_up);
-        track.mode = mode;
+    }
+
+    fn ms(v: u64) -> Duration {
+        Duration::from_millis(v)
+    }
+
+    fn whats(c: Checker) -> Vec<String> {
+        c.finish(ms(0)).0.into_iter().map(|v| v.what).collect()
+    }
+
+    fn no_faults() -> FaultPlan {
+        FaultPlan { faults: Vec::new() }
+    }
+
+    #[test]
+    fn a_clean_flight_breaks_nothing() {
+        let mut c = Checker::new(&no_faults(), 1, fence());
+        for i in 0..100 {
+            c.check(ms(i * 10), &[Some(flying())]);
+        }
+        assert!(whats(c).is_empty());
+    }
+
+    #[test]
+    fn flying_with_the_motors_off_is_caught_after_the_grace() {
+        let mut c = Checker::new(&no_faults(), 1, fence());
+        let off = Sample {
+            mode: CoreMode::Cut,
+            ..flying()
+        };
+        for i in 0..=60 {
+            c.check(ms(i * 10), &[Some(off)]);
+        }
+        let w = whats(c);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("reported FLYING, motors off"), "{w:?}");
+    }
+
+    #[test]
+    fn a_re_arm_after_a_cut_is_caught_and_a_takeoff_allows_it() {
+        let cut = Sample {
+            mode: CoreMode::Cut,
+            state: SessionState::Landed,
+            ..flying()
+        };
+        let mut c = Checker::new(&no_faults(), 1, fence());
+        c.check(ms(0), &[Some(flying())]);
+        c.check(ms(10), &[Some(cut)]);
+        c.check(ms(20), &[Some(flying())]);
+        let w = whats(c);
+        assert!(w[0].contains("flies again after a cut"), "{w:?}");
+
+        let mut c = Checker::new(&no_faults(), 1, fence());
+        c.check(ms(0), &[Some(flying())]);
+        c.check(ms(10), &[Some(cut)]);
+        c.takeoff(0);
+        c.check(ms(20), &[Some(flying())]);
+        assert!(whats(c).is_empty());
+    }
+
+    #[test]
+    fn a_hard_touchdown_is_caught_and_a_soft_one_is_not() {
+        for (vz, bad) in [(-1.2, true), (-0.3, false)] {
+            let mut c = Checker::new(&no_faults(), 1, fence());
+            let falling = Sample { vz, ..flying() };
+            let down = Sample {
+                grounded: true,
+                mode: CoreMode::Idle,
+                state: SessionState::Landed,
+                vz: 0.0,
+                ..flying()
+            };
+            c.check(ms(0), &[Some(falling)]);
+            c.check(ms(10), &[Some(down)]);
+            let w = whats(c);
+            assert_eq!(!w.is_empty(), bad, "{vz}: {w:?}");
+            if bad {
+                assert!(w[0].contains("touched down at 1.20 m/s"), "{w:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn leaving_the_fence_beyond_the_margin_is_caught() {
+        let f = fence();
+        let mut c = Checker::new(&no_faults(), 1, f.clone());
+        let out = Sample {
+            pos: [f.max_m[0] + GEOFENCE_MARGIN_M + 0.05, 0.0, 0.5],
+            ..flying()
+        };
+        c.check(ms(0), &[Some(out)]);
+        let w = whats(c);
+        assert!(w[0].contains("outside the geofence"), "{w:?}");
+    }
+
+    #[test]
+    fn a_vehicle_not_safe_within_its_fault_bound_is_caught_and_a_safe_one_is_timed() {
+        let plan = FaultPlan {
+            faults: vec![sim::fault::ScheduledFault::parse_spec("mocap-cut:cf1@1s+2s").unwrap()],
+        };
+        // Flying untracked while radiod does not know: never safe.
+        let blind = Sample {
+            tracked: false,
+            ..flying()
+        };
+        let mut c = Checker::new(&plan, 1, fence());
+        for i in 0..200 {
+            c.check(ms(i * 10), &[Some(blind)]);
+        }
+        let (v, _, faults, _) = c.finish(ms(2000));
+        assert_eq!(v.len(), 1, "{v:?}");
+        assert!(v[0].what.contains("not safe"), "{v:?}");
+        assert_eq!(v[0].class, Some(FaultKind::MocapCut));
+        assert_eq!(faults[0].to_safe, None);
+
+        // radiod notices 300 ms in and holds: safe, timed from the fault's start.
+        let mut c = Checker::new(&plan, 1, fence());
+        for i in 0..200 {
+            let s = if i * 10 >= 1300 {
+                Sample {
+                    mocap_stale: true,
+                    ..blind
+                }
+            } else {
+                blind
+            };
+            c.check(ms(i * 10), &[Some(s)]);
+        }
+        let (v, _, faults, _) = c.finish(ms(2000));
+        assert!(v.is_empty(), "{v:?}");
+        assert_eq!(faults[0].to_safe, Some(ms(300)));
+    }
+
+    #[test]
+    fn an_error_log_outside_every_fault_window_is_caught() {
+        let plan = FaultPlan {
+            faults: vec![
+                sim::fault::ScheduledFault::parse_spec("usb-error@5s+1s,error=no-device").unwrap(),
+            ],
+        };
+        let mut c = Checker::new(&plan, 1, fence());
+        c.error_log(ms(5500), "radio: no device".to_owned());
+        assert!(whats(c).is_empty());
+        let mut c = Checker::new(&plan, 1, fence());
+        c.error_log(ms(1000), "something broke".to_owned());
+        let w = whats(c);
+        assert!(w[0].contains("ERROR log outside any fault"), "{w:?}");
+    }
+
+    #[test]
+    fn a_computation_packet_received_twice_is_caught() {
+        let mut c = Checker::new(&no_faults(), 2, fence());
+        c.routed(1, &[1, 0, 7]);
+        c.received(ms(10), 1, &[1, 0, 7]);
+        assert_eq!(c.matched, 1);
+        c.received(ms(20), 1, &[1, 0, 7]);
+        let w = whats(c);
+        assert_eq!(w.len(), 1);
+        assert!(
+            w[0].contains("cf2 received a computation packet more often"),
+            "{w:?}"
+        );
+    }
+
+    #[test]
+    fn safety_of_each_state() {
+        assert!(is_safe(&flying()));
+        assert!(!is_safe(&Sample {
+            tracked: false,
+            ..flying()
+        }));
+        assert!(is_safe(&Sample {
+            tracked: false,
+            mocap_stale: true,
+            ..flying()
+        }));
+        assert!(is_safe(&Sample {
+            state: SessionState::Landing,
+            mode: CoreMode::Fallback,
+            ..flying()
+        }));
+        assert!(!is_safe(&Sample {
+            state: SessionState::Lost,
+            ..flying()
+        }));
+        assert!(is_safe(&Sample {
+            state: SessionState::Lost,
+            grounded: true,
+            mode: CoreMode::Cut,
+            ..flying()
+        }));
+        assert!(!is_safe(&Sample {
+            state: SessionState::Landed,
+            ..flying()
+        }));
+        assert!(!is_safe(&Sample {
+            link_up: false,
+            ..flying()
+        }));
+        // A client gone: flying on is not its lease's end action.
+        assert!(!is_safe_after(FaultKind::ClientVanish, &flying()));
+        assert!(is_safe_after(
+            FaultKind::ClientVanish,
+            &Sample {
+                state: SessionState::Landing,
+                ..flying()
+            }
+        ));
     }
 }

@@ -98,6 +98,10 @@ const SETPOINT_DIVIDER: u32 = 5;
 /// core's setpoint for this long after each of its setpoints: the stock-input emulation sends
 /// none of its own meanwhile, so the two never fight over the core (ns).
 pub const GROUND_SETPOINT_HOLD: u64 = 500_000_000;
+/// Most computation packets (port 11 channel 1) [`Crazyflie::drain_computation_rx`] keeps
+/// between drains; an older one is dropped and counted in
+/// [`Counters::computation_rx_unobserved`].
+pub const COMPUTATION_RX_KEPT: usize = 64;
 
 /// Bytes of one radio frame.
 pub type Frame = ArrayVec<u8, MAX_PACKET>;
@@ -167,6 +171,10 @@ pub struct Counters {
     pub tx_log_dropped: u64,
     /// Other downlink packets dropped because the TX queue was full.
     pub tx_other_dropped: u64,
+    /// Computation packets delivered to the core (port 11 channel 1, after Safelink).
+    pub computation_rx: u64,
+    /// Of those, the ones dropped from the observation log before anyone drained it.
+    pub computation_rx_unobserved: u64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -227,6 +235,9 @@ pub struct Crazyflie {
     last_tick: Option<SimTime>,
     telemetry: Telemetry,
     hl_finished: bool,
+    /// The latest computation packets delivered to the core, for an observer to check
+    /// (bounded at [`COMPUTATION_RX_KEPT`], oldest dropped).
+    computation_rx: VecDeque<ArrayVec<u8, MAX_PACKET>>,
 }
 
 impl core::fmt::Debug for Crazyflie {
@@ -299,6 +310,7 @@ impl Crazyflie {
             last_tick: None,
             telemetry: Telemetry::default(),
             hl_finished: true,
+            computation_rx: VecDeque::new(),
         };
         // The thrust controller on, as the HLC flights need (the core's default too).
         cf.send_core(now, 10, 2, &[1], false);
@@ -313,6 +325,13 @@ impl Crazyflie {
 
     pub fn counters(&self) -> Counters {
         self.counters
+    }
+
+    /// The computation packets (port 11 channel 1 payloads, header byte removed) delivered
+    /// to the core since the last drain, oldest first: what a checker uses to see that no
+    /// packet arrived twice. At most [`COMPUTATION_RX_KEPT`] are kept.
+    pub fn drain_computation_rx(&mut self) -> impl Iterator<Item = ArrayVec<u8, MAX_PACKET>> + '_ {
+        self.computation_rx.drain(..)
     }
 
     pub fn params(&self) -> &ParamService {
@@ -483,6 +502,16 @@ impl Crazyflie {
             let payload = bytes.get(1..).unwrap_or_default();
             if Message::decode(Direction::Uplink, bytes).is_err() {
                 self.counters.rx_decode_errors += 1;
+            }
+            if port == 11 && header.channel.get() == 1 {
+                self.counters.computation_rx += 1;
+                if self.computation_rx.len() >= COMPUTATION_RX_KEPT {
+                    self.computation_rx.pop_front();
+                    self.counters.computation_rx_unobserved += 1;
+                }
+                let mut kept = ArrayVec::new();
+                let _ = kept.try_extend_from_slice(payload);
+                self.computation_rx.push_back(kept);
             }
             if port == 12 && header.channel.get() == 1 {
                 if self.estop || self.locked {

@@ -1166,3 +1166,45 @@ fn a_reboot_clears_log_blocks_safelink_the_estop_latch_and_the_core() {
     c.handle_uplink(SimTime::from_millis(40), &up(sp));
     assert_eq!(c.counters().setpoints_refused_estop, 0);
 }
+
+#[test]
+fn computation_packets_are_logged_once_each_and_the_log_is_bounded() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    c.exchange(t, &[0xFF, 0x05, 0x01]);
+    let packet = |i: u8| {
+        let mut f = up(Message::Computation(
+            crtp::thesis::Computation::LocalizationData {
+                src_agent: 1,
+                x_hat_m: f32::from(i),
+                y_hat_m: 0.0,
+                z_hat_m: 0.0,
+                alpha: 0.0,
+                beta: 0.0,
+                gamma: 0.0,
+                range_m: 0.0,
+            },
+        ))
+        .to_vec();
+        // Safelink: the up bit alternates, starting at 0.
+        f[0] = (f[0] & 0xF3) | ((i & 1) << 3);
+        f
+    };
+    let first = packet(0);
+    c.exchange(t, &first);
+    // The host lost the ack and sent the same frame again: Safelink keeps it out.
+    c.exchange(t, &first);
+    let got: Vec<_> = c.drain_computation_rx().collect();
+    assert_eq!(got.len(), 1);
+    assert_eq!(&got[0][..], &first[1..]);
+    for i in 1..=(COMPUTATION_RX_KEPT as u8 + 3) {
+        c.exchange(t, &packet(i));
+    }
+    let n = c.counters();
+    assert_eq!(n.computation_rx, COMPUTATION_RX_KEPT as u64 + 4);
+    assert_eq!(n.computation_rx_unobserved, 3);
+    let got: Vec<_> = c.drain_computation_rx().collect();
+    assert_eq!(got.len(), COMPUTATION_RX_KEPT);
+    assert_eq!(&got[0][..], &packet(4)[1..]);
+    assert_eq!(c.drain_computation_rx().count(), 0);
+}
