@@ -254,8 +254,14 @@ impl SessionCore {
     /// (rebooted, say). The flight is over: Landed, never Ready, and nothing is sent that
     /// could spin a motor until a client takes off again.
     pub(super) fn down_after_lost_flight(&mut self, now: Duration) {
-        if let Some(fw) = self.firmware.filter(|f| f.motors_cut()) {
-            self.fault = Some(cut_fault(fw));
+        match self.firmware {
+            Some(fw) if fw.motors_cut() => self.fault = Some(cut_fault(fw)),
+            // Idle, not cut, and its fallback has run: with no setpoints over the lost link,
+            // that descent is what brought it down (a reboot would have zeroed the counter).
+            Some(FirmwareState::Thesis {
+                fallbacks: Some(n), ..
+            }) if n > 0 => self.fault = Some(FirmwareFault::WatchdogFallback),
+            _ => {}
         }
         tracing::warn!(fault = ?self.fault, "reconnected after a lost flight: down");
         self.landed_at = Some(now);
