@@ -148,6 +148,10 @@ async fn an_unplug_loses_every_link_at_once_and_the_replugged_dongle_is_reopened
     assert_eq!((s.radio.unplugs, s.radio.replugs), (1, 0));
 
     let back = r.ours.replugged();
+    // The same vehicles on the air: count only what reaches them from now on.
+    for cf in back.state().crazyflies.iter_mut() {
+        cf.received.clear();
+    }
     r.bus.dongles().push(back.clone());
     wait_stats(&r.handle, "back", |s| {
         !s.radio.unplugged && s.radio.replugs == 1 && every_link(s, connected)
