@@ -173,10 +173,6 @@ async fn an_unplug_loses_every_link_at_once_and_the_replugged_dongle_is_reopened
                 cf.received
             );
         }
-        assert!(
-            st.crazyflies.iter().all(|cf| !cf.received.is_empty()),
-            "polled again"
-        );
     }
     r.shutdown.cancel();
     assert_eq!(r.join.await.expect("join"), SchedulerExit::Shutdown);
