@@ -624,18 +624,8 @@ impl Task {
                     self.try_reopen(&mut radio, now, down).await;
                 } else {
                     let deadline = self.shared.epoch + down.next_try.min(next_stats);
-                    tokio::select! {
-                        biased;
-                        _ = shutdown.cancelled() => {}
-                        _ = self.shared.wake.notified() => {}
-                        c = self.commands.recv() => match c {
-                            Some(c) => self.command(self.shared.now(), c),
-                            None => {
-                                self.dispatch();
-                                return self.finish(SchedulerExit::HandlesDropped);
-                            }
-                        },
-                        _ = tokio::time::sleep_until(deadline) => {}
+                    if !self.wait(&shutdown, deadline).await {
+                        return self.finish(SchedulerExit::HandlesDropped);
                     }
                 }
                 self.dispatch();
@@ -673,18 +663,8 @@ impl Task {
                     // declared lost (in the step that returned this) is published on time,
                     // not after a reconnect pause.
                     let deadline = self.shared.epoch + until.min(next_stats);
-                    tokio::select! {
-                        biased;
-                        _ = shutdown.cancelled() => {}
-                        _ = self.shared.wake.notified() => {}
-                        c = self.commands.recv() => match c {
-                            Some(c) => self.command(self.shared.now(), c),
-                            None => {
-                                self.dispatch();
-                                return self.finish(SchedulerExit::HandlesDropped);
-                            }
-                        },
-                        _ = tokio::time::sleep_until(deadline) => {}
+                    if !self.wait(&shutdown, deadline).await {
+                        return self.finish(SchedulerExit::HandlesDropped);
                     }
                     None
                 }
@@ -704,6 +684,25 @@ impl Task {
             }
         };
         self.finish(exit)
+    }
+
+    /// Waits until `deadline`, a wake-up, shutdown or a command (handled here). False when
+    /// every handle is gone (after dispatching what is left).
+    async fn wait(&mut self, shutdown: &CancellationToken, deadline: tokio::time::Instant) -> bool {
+        tokio::select! {
+            biased;
+            _ = shutdown.cancelled() => {}
+            _ = self.shared.wake.notified() => {}
+            c = self.commands.recv() => match c {
+                Some(c) => self.command(self.shared.now(), c),
+                None => {
+                    self.dispatch();
+                    return false;
+                }
+            },
+            _ = tokio::time::sleep_until(deadline) => {}
+        }
+        true
     }
 
     /// One exchange, sent again after each transient error while within the limit and no
