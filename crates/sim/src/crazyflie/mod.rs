@@ -11,10 +11,12 @@
 //! it. A downlink packet only ever leaves in such an ack, one per ack, from a bounded TX queue
 //! ([`TX_QUEUE_CAPACITY`] packets shared by every port, like the firmware's; log data is
 //! dropped and counted when it is full, replies too). With Safelink on (`FF 05 01`), the
-//! nRF51's sequence bits are honoured: a repeated uplink packet is not delivered twice and a
-//! repeated poll gets the previous ack payload again. [`Crazyflie::broadcast`] is a no-ack
-//! packet: delivered, never answered. A full-duplex transport (cfsim's UDP) uses
-//! [`Crazyflie::handle_uplink`] and [`Crazyflie::poll_downlink`] instead.
+//! nRF51's sequence bits are honoured, by [`crtp::safelink::Responder`] (the radio chip's side
+//! that radiod's fake and UDP Crazyflies answer with too): a repeated uplink packet is not
+//! delivered twice and a repeated poll gets the previous ack payload again.
+//! [`Crazyflie::broadcast`] is a no-ack packet: delivered, never answered. A full-duplex
+//! transport (cfsim's UDP) uses [`Crazyflie::handle_uplink`] and [`Crazyflie::poll_downlink`]
+//! instead.
 //!
 //! # How stock inputs fly the thesis core
 //! The core knows only port 12: position data and a position setpoint, NED (x forward, y
@@ -75,6 +77,7 @@ use crtp::hlc::HighLevel;
 use crtp::link::Link;
 use crtp::localization::Localization;
 use crtp::platform::Platform;
+use crtp::safelink::{Received, Responder, Uplink};
 use crtp::supervisor::{Supervisor, SupervisorInfo};
 use crtp::value::Errno;
 use crtp::{Direction, Header, Message, RawPacket, MAX_PACKET};
@@ -155,7 +158,8 @@ pub struct Counters {
     pub rx_decode_errors: u64,
     /// Decoded but not flown in the sim (see the module docs).
     pub rx_unsupported: u64,
-    /// Uplink packets Safelink recognised as repeats (not delivered again).
+    /// Uplink packets and null polls Safelink recognised as repeats (the host's resends
+    /// after a lost ack): a packet is not delivered again, a poll gets the previous ack.
     pub rx_duplicates: u64,
     /// The emulation's own port-12 setpoints withheld because the ground station was driving
     /// port 12 itself ([`GROUND_SETPOINT_HOLD`]).
@@ -202,13 +206,6 @@ enum Source {
     High(Segment),
 }
 
-#[derive(Clone, Debug)]
-struct Safelink {
-    up: u8,
-    down: u8,
-    last: Option<Frame>,
-}
-
 /// One simulated Crazyflie's CRTP side. See the module docs.
 pub struct Crazyflie {
     cfg: CrazyflieConfig,
@@ -216,7 +213,8 @@ pub struct Crazyflie {
     log: LogService,
     params: ParamService,
     tx: VecDeque<RawPacket>,
-    safelink: Option<Safelink>,
+    /// The radio chip's side of Safelink (the same code radiod's fake and UDP Crazyflies use).
+    nrf: Responder,
     counters: Counters,
     source: Source,
     /// The position target (ENU m, yaw rad) the core was last given, when motors are on.
@@ -294,7 +292,7 @@ impl Crazyflie {
             core,
             log: LogService::new(),
             params,
-            safelink: None,
+            nrf: Responder::new(),
             counters: Counters::default(),
             source: Source::None,
             target: None,
@@ -415,61 +413,31 @@ impl Crazyflie {
     /// One radio transaction: `uplink` arrives, and the ack carries at most one queued
     /// downlink packet. Safelink's sequence bits are handled like the nRF51 does.
     pub fn exchange(&mut self, now: SimTime, uplink: &[u8]) -> Ack {
-        let Some(&first) = uplink.first() else {
+        if uplink.is_empty() || uplink.len() > MAX_PACKET {
+            // No radio carries it.
             self.counters.rx_decode_errors += 1;
             return Ack::default();
-        };
+        }
         self.last_rx = Some(now);
-        let header = Header::from_byte(first);
-        if header.is_null() {
-            if let Ok(Message::Link(Link::Safelink { enable })) =
-                Message::decode(Direction::Uplink, uplink)
-            {
-                // The nRF51 answers with the same three bytes and restarts its counters.
-                self.safelink = enable.then_some(Safelink {
-                    up: 1,
-                    down: 1,
-                    last: None,
-                });
-                let mut f = Frame::new();
-                let _ = f.try_extend_from_slice(uplink);
-                return Ack { payload: Some(f) };
+        if let Received::Packet { next_ack, uplink } = self.nrf.handle_packet(uplink) {
+            match uplink {
+                Uplink::Packet(frame) => self.deliver(now, &frame),
+                Uplink::Duplicate | Uplink::RepeatedPoll => self.counters.rx_duplicates += 1,
+                Uplink::Poll => {}
             }
-        }
-        let Some(mut sl) = self.safelink.take() else {
-            self.deliver(now, uplink);
-            return Ack {
-                payload: self.poll_downlink().map(|p| p.to_bytes()),
-            };
-        };
-        let up = (first >> 3) & 1;
-        let down = (first >> 2) & 1;
-        if up != sl.up {
-            sl.up = up;
-            // Delivering may not touch Safelink state; put it back first all the same.
-            self.safelink = Some(sl.clone());
-            self.deliver(now, uplink);
-        } else {
-            self.counters.rx_duplicates += 1;
-        }
-        if down != sl.down || sl.last.is_none() {
-            sl.down = down;
-            let mut frame = match self.poll_downlink() {
-                Some(p) => p.to_bytes(),
-                None => {
-                    let mut f = Frame::new();
-                    f.push(0xF3);
-                    f
+            if next_ack {
+                match self.poll_downlink() {
+                    Some(p) => self.nrf.set_next_ack(p.to_bytes()),
+                    // Without Safelink an empty ack carries nothing.
+                    None if !self.nrf.enabled() => return Ack::default(),
+                    None => self.nrf.set_next_ack(Frame::from_iter([0xF3])),
                 }
-            };
-            if let Some(b) = frame.first_mut() {
-                *b = (*b & 0xF3) | (sl.down << 2);
             }
-            sl.last = Some(frame);
         }
-        let payload = sl.last.clone();
-        self.safelink = Some(sl);
-        Ack { payload }
+        // Safelink's control echo, or the ack the host has not had yet.
+        Ack {
+            payload: Some(self.nrf.last_ack().clone()),
+        }
     }
 
     /// A no-ack packet (the broadcast address): delivered, never answered, outside Safelink.

@@ -744,6 +744,22 @@ fn safelink_repeats_are_not_delivered_twice() {
     let a3 = c.exchange(t, &[0xFF | 0x0C]);
     assert_eq!(a3.payload.as_deref(), Some(&[0xF3 | 0x04][..]));
     assert_eq!(c.tx_len(), 0);
+    // A repeated null poll (its ack was lost too) gets the same ack again, and is counted
+    // as a repeat like a repeated packet.
+    assert_eq!(c.exchange(t, &[0xFF | 0x0C]), a3);
+    assert_eq!(c.counters().rx_duplicates, 2);
+}
+
+#[test]
+fn an_uplink_no_radio_carries_is_a_decode_error() {
+    let mut c = cf();
+    let t = SimTime::ZERO;
+    let before = c.counters();
+    assert_eq!(c.exchange(t, &[]), Ack::default());
+    assert_eq!(c.exchange(t, &[0x30; MAX_PACKET + 1]), Ack::default());
+    let after = c.counters();
+    assert_eq!(after.rx_decode_errors, before.rx_decode_errors + 2);
+    assert_eq!(after.rx_packets, before.rx_packets);
 }
 
 #[test]
