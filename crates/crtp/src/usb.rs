@@ -216,6 +216,14 @@ pub struct Capabilities {
     pub max_tx_channel: u8,
 }
 
+impl Capabilities {
+    /// Whether the dongle sends on `channel` at `rate` at all (it accepts some settings it
+    /// then never transmits with: 250K on a 2.0, channels above its highest).
+    pub fn can_transmit(&self, channel: RadioChannel, rate: DataRate) -> bool {
+        (self.rate_250k || rate != DataRate::Rate250K) && channel.get() <= self.max_tx_channel
+    }
+}
+
 impl FirmwareVersion {
     pub const fn from_bcd_device(bcd: u16) -> FirmwareVersion {
         FirmwareVersion(bcd)

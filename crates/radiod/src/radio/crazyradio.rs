@@ -220,7 +220,9 @@ impl<D: UsbDevice> Crazyradio<D> {
 
     /// Send `packet` (1–32 bytes) to `target`, acks on, and return the ack.
     pub fn exchange(&mut self, target: Target, packet: &[u8]) -> Result<AckReply, RadioError> {
-        let settings = self.settings_for(target.channel, target.rate, target.address, true);
+        let settings = self
+            .config
+            .settings(target.channel, target.rate, target.address, true);
         self.exchange_with(settings, packet)
     }
 
@@ -228,9 +230,11 @@ impl<D: UsbDevice> Crazyradio<D> {
     /// nothing is read; ack is switched back on by the settings cache before the next unicast,
     /// not here, so a run of broadcasts costs no ack toggling.
     pub fn broadcast(&mut self, target: BroadcastTarget, packet: &[u8]) -> Result<(), RadioError> {
-        self.check_broadcast(target)?;
+        self.info.check_broadcast(target)?;
         let frame = frame_broadcast(packet).map_err(RadioError::Framing)?;
-        let settings = self.settings_for(target.channel, target.rate, Address::BROADCAST, false);
+        let settings = self
+            .config
+            .settings(target.channel, target.rate, Address::BROADCAST, false);
         self.send_no_ack(settings, &frame, 1)
     }
 
@@ -243,10 +247,12 @@ impl<D: UsbDevice> Crazyradio<D> {
         a: &[u8],
         b: &[u8],
     ) -> Result<(), RadioError> {
-        self.check_broadcast(target)?;
+        self.info.check_broadcast(target)?;
         // Same contract in both modes, so a caller's pairing does not depend on the dongle.
         let pair = frame_broadcast_pair(a, b).map_err(RadioError::Framing)?;
-        let settings = self.settings_for(target.channel, target.rate, Address::BROADCAST, false);
+        let settings = self
+            .config
+            .settings(target.channel, target.rate, Address::BROADCAST, false);
         if self.info.inline_mode == InlineMode::Off {
             self.send_no_ack(settings, &pair, 2)
         } else {
@@ -274,7 +280,7 @@ impl<D: UsbDevice> Crazyradio<D> {
         let mut hits = Vec::new();
         for &rate in &request.rates {
             for ch in self.scan_channels(request, rate) {
-                let mut settings = self.settings_for(ch, rate, request.address, true);
+                let mut settings = self.config.settings(ch, rate, request.address, true);
                 settings.arc = AutoRetry::SCAN;
                 if self.exchange_with(settings, &SCAN_PROBE)?.acked() {
                     hits.push(ScanHit {
@@ -333,7 +339,7 @@ impl<D: UsbDevice> Crazyradio<D> {
             let (Some(&first), Some(&last)) = (channels.first(), channels.last()) else {
                 continue;
             };
-            let mut settings = self.settings_for(first, rate, request.address, true);
+            let mut settings = self.config.settings(first, rate, request.address, true);
             settings.arc = AutoRetry::SCAN;
             self.apply(settings)?;
             let scan = ScanChannels::new(first, last, &SCAN_PROBE).map_err(RadioError::Framing)?;
@@ -357,53 +363,13 @@ impl<D: UsbDevice> Crazyradio<D> {
         Ok(hits)
     }
 
-    fn settings_for(
-        &self,
-        channel: RadioChannel,
-        rate: DataRate,
-        address: Address,
-        ack: bool,
-    ) -> RadioSettings {
-        RadioSettings {
-            channel,
-            rate,
-            address,
-            ack,
-            arc: self.config.arc,
-            ard: self.config.ard,
-            power: self.config.power,
-        }
-    }
-
-    /// Refuse settings the dongle would accept and then not transmit with, before spending a
-    /// transfer on them.
-    fn check_air(&self, channel: RadioChannel, rate: DataRate) -> Result<(), RadioError> {
-        if (rate == DataRate::Rate250K && !self.info.capabilities.rate_250k)
-            || channel.get() > self.info.capabilities.max_tx_channel
-        {
-            Err(RadioError::InvalidSettings { channel, rate })
-        } else {
-            Ok(())
-        }
-    }
-
-    fn check_broadcast(&self, target: BroadcastTarget) -> Result<(), RadioError> {
-        if !self.info.capabilities.broadcast {
-            return Err(RadioError::Unsupported {
-                what: "no-ack broadcast",
-                version: self.info.version,
-            });
-        }
-        self.check_air(target.channel, target.rate)
-    }
-
     fn exchange_with(
         &mut self,
         settings: RadioSettings,
         packet: &[u8],
     ) -> Result<AckReply, RadioError> {
         let packet = to_frame(packet, "radio packet")?;
-        self.check_air(settings.channel, settings.rate)?;
+        self.info.check_air(settings.channel, settings.rate)?;
         self.apply(settings)?;
         let reply = if self.info.inline_mode == InlineMode::Off {
             self.bulk_out(&packet)?;

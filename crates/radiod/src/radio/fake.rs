@@ -323,8 +323,7 @@ impl FakeState {
     }
 
     fn can_transmit(&self, channel: RadioChannel, rate: DataRate) -> bool {
-        let caps = self.caps();
-        (caps.rate_250k || rate != DataRate::Rate250K) && channel.get() <= caps.max_tx_channel
+        self.caps().can_transmit(channel, rate)
     }
 
     /// Put one packet on the air and collect what comes back.

@@ -39,7 +39,7 @@ use core::future::Future;
 
 use crtp::safelink::{Ack, Frame};
 use crtp::uri::{Address, BroadcastUri, DataRate, Dongle, RadioChannel, RadioUri};
-use crtp::usb::{AckResponse, Ard, AutoRetry, FirmwareVersion, Power, UsbError};
+use crtp::usb::{AckResponse, Ard, AutoRetry, FirmwareVersion, Power, RadioSettings, UsbError};
 
 pub use crazyradio::{Crazyradio, OpenConfig, UsbTimeouts};
 pub use thread::{RadioHandle, RadioThread, ThreadExit, COMMAND_QUEUE_CAPACITY};
@@ -187,6 +187,28 @@ pub struct RadioConfig {
     pub ard: Ard,
 }
 
+impl RadioConfig {
+    /// The dongle's settings for one transfer to `address` on `channel`/`rate`, acked or not,
+    /// with this config's power, ARC and ARD.
+    pub fn settings(
+        &self,
+        channel: RadioChannel,
+        rate: DataRate,
+        address: Address,
+        ack: bool,
+    ) -> RadioSettings {
+        RadioSettings {
+            channel,
+            rate,
+            address,
+            ack,
+            arc: self.arc,
+            ard: self.ard,
+            power: self.power,
+        }
+    }
+}
+
 /// What came back from one [`Radio::exchange`].
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct AckReply {
@@ -295,6 +317,30 @@ pub struct RadioInfo {
     pub capabilities: crtp::usb::Capabilities,
     /// Older than 0.4: usable, but worth an update.
     pub outdated: bool,
+}
+
+impl RadioInfo {
+    /// Refuse settings the dongle would accept and then not transmit with, before a transfer
+    /// is spent on them.
+    pub fn check_air(&self, channel: RadioChannel, rate: DataRate) -> Result<(), RadioError> {
+        if self.capabilities.can_transmit(channel, rate) {
+            Ok(())
+        } else {
+            Err(RadioError::InvalidSettings { channel, rate })
+        }
+    }
+
+    /// Refuse a no-ack broadcast on a firmware without them, or where [`RadioInfo::check_air`]
+    /// would.
+    pub fn check_broadcast(&self, target: BroadcastTarget) -> Result<(), RadioError> {
+        if !self.capabilities.broadcast {
+            return Err(RadioError::Unsupported {
+                what: "no-ack broadcast",
+                version: self.version,
+            });
+        }
+        self.check_air(target.channel, target.rate)
+    }
 }
 
 /// A half-duplex radio, as the per-radio scheduler sees it. One owner at a time (`&mut self`):

@@ -315,33 +315,6 @@ impl SimRadio {
         }
     }
 
-    fn check_air(&self, channel: RadioChannel, rate: DataRate) -> Result<(), RadioError> {
-        let caps = self.info.capabilities;
-        if (rate == DataRate::Rate250K && !caps.rate_250k) || channel.get() > caps.max_tx_channel {
-            Err(RadioError::InvalidSettings { channel, rate })
-        } else {
-            Ok(())
-        }
-    }
-
-    fn settings_for(
-        &self,
-        channel: RadioChannel,
-        rate: DataRate,
-        address: Address,
-        ack: bool,
-    ) -> RadioSettings {
-        RadioSettings {
-            channel,
-            rate,
-            address,
-            ack,
-            arc: self.radio.arc,
-            ard: self.radio.ard,
-            power: self.radio.power,
-        }
-    }
-
     /// Fails the transfer if the air has an injected USB fault, after charging what a failed
     /// transfer costs (a timeout waits out the retries; the others fail at once).
     async fn check_usb(&mut self) -> Result<(), RadioError> {
@@ -361,16 +334,32 @@ impl SimRadio {
         Err(e)
     }
 
-    pub async fn exchange(
-        &mut self,
-        target: Target,
-        packet: &[u8],
-    ) -> Result<AckReply, RadioError> {
+    fn deliver_broadcast(&mut self, at: Duration, target: BroadcastTarget, frame: &[u8]) {
+        let rng = &mut self.rng;
+        let links = &self.config.links;
+        let default = self.config.default_link;
+        let mut reaches = |a: Address| {
+            let l = links.get(&a).copied().unwrap_or(default);
+            !rng.chance(l.packet_loss)
+        };
+        self.air
+            .broadcast(at, target.channel, target.rate, frame, &mut reaches);
+        self.stats.broadcast_packets += 1;
+    }
+}
+
+/// The operations live here, not in inherent methods the impl forwards to: use them through
+/// [`Radio`].
+impl Radio for SimRadio {
+    async fn exchange(&mut self, target: Target, packet: &[u8]) -> Result<AckReply, RadioError> {
         let frame = to_frame(packet, "radio packet")?;
         self.check_usb().await?;
-        self.check_air(target.channel, target.rate)?;
-        self.apply(self.settings_for(target.channel, target.rate, target.address, true))
-            .await;
+        self.info.check_air(target.channel, target.rate)?;
+        self.apply(
+            self.radio
+                .settings(target.channel, target.rate, target.address, true),
+        )
+        .await;
         let link = self.link(target.address);
         let lost = self.rng.chance(link.packet_loss);
         let ack_lost = self.rng.chance(link.ack_loss);
@@ -419,39 +408,19 @@ impl SimRadio {
         })
     }
 
-    fn check_broadcast(&self, target: BroadcastTarget) -> Result<(), RadioError> {
-        if !self.info.capabilities.broadcast {
-            return Err(RadioError::Unsupported {
-                what: "no-ack broadcast",
-                version: self.info.version,
-            });
-        }
-        self.check_air(target.channel, target.rate)
-    }
-
-    fn deliver_broadcast(&mut self, at: Duration, target: BroadcastTarget, frame: &[u8]) {
-        let rng = &mut self.rng;
-        let links = &self.config.links;
-        let default = self.config.default_link;
-        let mut reaches = |a: Address| {
-            let l = links.get(&a).copied().unwrap_or(default);
-            !rng.chance(l.packet_loss)
-        };
-        self.air
-            .broadcast(at, target.channel, target.rate, frame, &mut reaches);
-        self.stats.broadcast_packets += 1;
-    }
-
-    pub async fn broadcast(
+    async fn broadcast(
         &mut self,
         target: BroadcastTarget,
         packet: &[u8],
     ) -> Result<(), RadioError> {
-        self.check_broadcast(target)?;
+        self.info.check_broadcast(target)?;
         let frame = to_frame(packet, "broadcast packet")?;
         self.check_usb().await?;
-        self.apply(self.settings_for(target.channel, target.rate, Address::BROADCAST, false))
-            .await;
+        self.apply(
+            self.radio
+                .settings(target.channel, target.rate, Address::BROADCAST, false),
+        )
+        .await;
         let cost = self.config.timing.broadcast;
         let at = self.now() + cost;
         self.deliver_broadcast(at, target, &frame);
@@ -460,13 +429,13 @@ impl SimRadio {
         Ok(())
     }
 
-    pub async fn broadcast_pair(
+    async fn broadcast_pair(
         &mut self,
         target: BroadcastTarget,
         a: &[u8],
         b: &[u8],
     ) -> Result<(), RadioError> {
-        self.check_broadcast(target)?;
+        self.info.check_broadcast(target)?;
         // The same contract as the real driver: two equal halves of 17-32 bytes each.
         crtp::usb::frame_broadcast_pair(a, b).map_err(RadioError::Framing)?;
         let (fa, fb) = (
@@ -474,8 +443,11 @@ impl SimRadio {
             to_frame(b, "broadcast packet")?,
         );
         self.check_usb().await?;
-        self.apply(self.settings_for(target.channel, target.rate, Address::BROADCAST, false))
-            .await;
+        self.apply(
+            self.radio
+                .settings(target.channel, target.rate, Address::BROADCAST, false),
+        )
+        .await;
         let t = self.config.timing;
         let (cost, transfers) = if self.config.dongle == SimDongle::Cr2Inline {
             (t.broadcast * 2, 2)
@@ -490,27 +462,19 @@ impl SimRadio {
         Ok(())
     }
 
-    /// The same simulated dongle, plugged back: refused with `Disconnected` while the air
-    /// still has a USB fault, else its registers are the power-on defaults again, its counters
-    /// start from zero, and the power, ARC and ARD of the last `configure` are applied (the
-    /// control transfers that costs, as on a real dongle).
-    pub async fn reopen(&mut self) -> Result<(), RadioError> {
-        if self.air.usb_fault().is_some() {
-            return Err(RadioError::Disconnected);
-        }
-        self.settings = RadioSettings::default();
-        self.stats = RadioStats::default();
-        let configured = RadioSettings {
-            power: self.radio.power,
-            arc: self.radio.arc,
-            ard: self.radio.ard,
+    async fn configure(&mut self, config: RadioConfig) -> Result<(), RadioError> {
+        self.radio = config;
+        let new = RadioSettings {
+            power: config.power,
+            arc: config.arc,
+            ard: config.ard,
             ..self.settings
         };
-        self.apply(configured).await;
+        self.apply(new).await;
         Ok(())
     }
 
-    pub async fn scan(&mut self, request: ScanRequest) -> Result<Vec<ScanHit>, RadioError> {
+    async fn scan(&mut self, request: ScanRequest) -> Result<Vec<ScanHit>, RadioError> {
         if request.first > request.last {
             return Err(RadioError::Framing(UsbError::Invalid {
                 what: "scan range (first after last)",
@@ -523,7 +487,7 @@ impl SimRadio {
                 let Some(channel) = RadioChannel::new(ch) else {
                     continue;
                 };
-                if self.check_air(channel, rate).is_err() {
+                if self.info.check_air(channel, rate).is_err() {
                     continue;
                 }
                 let target = Target {
@@ -542,71 +506,33 @@ impl SimRadio {
         }
         Ok(hits)
     }
-}
 
-impl Radio for SimRadio {
-    fn exchange(
-        &mut self,
-        target: Target,
-        packet: &[u8],
-    ) -> impl core::future::Future<Output = Result<AckReply, RadioError>> + Send {
-        SimRadio::exchange(self, target, packet)
-    }
-
-    fn broadcast(
-        &mut self,
-        target: BroadcastTarget,
-        packet: &[u8],
-    ) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
-        SimRadio::broadcast(self, target, packet)
-    }
-
-    fn broadcast_pair(
-        &mut self,
-        target: BroadcastTarget,
-        a: &[u8],
-        b: &[u8],
-    ) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
-        SimRadio::broadcast_pair(self, target, a, b)
-    }
-
-    fn configure(
-        &mut self,
-        config: RadioConfig,
-    ) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
-        self.radio = config;
-        let new = RadioSettings {
-            power: config.power,
-            arc: config.arc,
-            ard: config.ard,
-            ..self.settings
-        };
-        async move {
-            self.apply(new).await;
-            Ok(())
-        }
-    }
-
-    fn scan(
-        &mut self,
-        request: ScanRequest,
-    ) -> impl core::future::Future<Output = Result<Vec<ScanHit>, RadioError>> + Send {
-        SimRadio::scan(self, request)
-    }
-
-    fn stats(
-        &mut self,
-    ) -> impl core::future::Future<Output = Result<RadioStats, RadioError>> + Send {
-        let s = self.stats;
-        async move { Ok(s) }
+    async fn stats(&mut self) -> Result<RadioStats, RadioError> {
+        Ok(self.stats)
     }
 
     fn info(&self) -> &RadioInfo {
         &self.info
     }
 
-    fn reopen(&mut self) -> impl core::future::Future<Output = Result<(), RadioError>> + Send {
-        SimRadio::reopen(self)
+    /// The same simulated dongle, plugged back: refused with `Disconnected` while the air
+    /// still has a USB fault, else its registers are the power-on defaults again, its counters
+    /// start from zero, and the power, ARC and ARD of the last `configure` are applied (the
+    /// control transfers that costs, as on a real dongle).
+    async fn reopen(&mut self) -> Result<(), RadioError> {
+        if self.air.usb_fault().is_some() {
+            return Err(RadioError::Disconnected);
+        }
+        self.settings = RadioSettings::default();
+        self.stats = RadioStats::default();
+        let configured = RadioSettings {
+            power: self.radio.power,
+            arc: self.radio.arc,
+            ard: self.radio.ard,
+            ..self.settings
+        };
+        self.apply(configured).await;
+        Ok(())
     }
 }
 
