@@ -24,7 +24,7 @@ use tokio::sync::broadcast::error::RecvError;
 use tonic::{Request, Response, Status};
 
 use super::controller::thesis_session;
-use super::convert::{in_turn, named, resolve, session_status};
+use super::convert::{in_turn, named, required_cf, resolve, session_status};
 use super::fleet::timestamp;
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
@@ -158,9 +158,7 @@ impl Computation for ComputationService {
         request: Request<pb::GetComputationRequest>,
     ) -> Result<Response<pb::GetComputationResponse>, Status> {
         let name = &request.get_ref().cf;
-        if name.is_empty() {
-            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
-        }
+        required_cf(name)?;
         let h = self.ready(name)?;
         let (kind, enabled, rate_hz) = self.installed(&h).await?;
         let localization = h
@@ -225,9 +223,7 @@ impl Computation for ComputationService {
             ));
         };
         let (agent, params) = localization_from_pb(p)?;
-        if r.cf.is_empty() {
-            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
-        }
+        required_cf(&r.cf)?;
         self.api.daemon.session(&r.cf).map_err(session_status)?;
         self.api
             .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;

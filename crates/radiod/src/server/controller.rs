@@ -9,7 +9,7 @@ use radiod_api::v1 as pb;
 use radiod_api::v1::controller_server::Controller;
 use tonic::{Request, Response, Status};
 
-use super::convert::{in_turn, named, resolve, session_status};
+use super::convert::{in_turn, named, required_cf, resolve, session_status};
 use super::flight::check_state;
 use super::Api;
 use crate::config::{ControllerKind, FirmwareKind, PidGains};
@@ -218,9 +218,7 @@ impl Controller for ControllerService {
         request: Request<pb::GetControllerRequest>,
     ) -> Result<Response<pb::GetControllerResponse>, Status> {
         let name = &request.get_ref().cf;
-        if name.is_empty() {
-            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
-        }
+        required_cf(name)?;
         let h = self.ready(name)?;
         let active = self.active(&h).await?;
         let thrust = h.status().borrow().configured.thrust_controller;

@@ -179,6 +179,15 @@ pub fn session_status(e: SessionError) -> Status {
     }
 }
 
+/// A request's `cf` field, which must name a Crazyflie: INVALID_ARGUMENT when it is empty.
+pub fn required_cf(name: &str) -> Result<(), Status> {
+    if name.is_empty() {
+        Err(Status::invalid_argument("cf: a Crazyflie name is required"))
+    } else {
+        Ok(())
+    }
+}
+
 /// A session's error as a status that names its Crazyflie.
 pub fn named(e: SessionError, name: &str) -> Status {
     partial(e, name, &[], "")

@@ -6,7 +6,7 @@ use radiod_api::v1 as pb;
 use radiod_api::v1::fleet_server::Fleet;
 use tonic::{Request, Response, Status};
 
-use super::convert::{resolve, session_status, state_to_pb, Roster};
+use super::convert::{required_cf, resolve, session_status, state_to_pb, Roster};
 use super::stream::{self, DropOldestStream};
 use super::Api;
 use crate::config::CrazyflieConfig;
@@ -229,9 +229,7 @@ impl Fleet for FleetService {
         request: Request<pb::GetCfRequest>,
     ) -> Result<Response<pb::GetCfResponse>, Status> {
         let name = &request.get_ref().cf;
-        if name.is_empty() {
-            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
-        }
+        required_cf(name)?;
         Ok(Response::new(pb::GetCfResponse {
             cf: Some(self.api.cf(name)?),
         }))

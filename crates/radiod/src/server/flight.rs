@@ -43,8 +43,8 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{
-    self, finite, finite_vector, in_turn, named, rate, resolve, session_status, within_vector,
-    world_to_ned, yaw, MAX_ACCEL_MPS2, MAX_RATE_RPS,
+    self, finite, finite_vector, in_turn, named, rate, required_cf, resolve, session_status,
+    within_vector, world_to_ned, yaw, MAX_ACCEL_MPS2, MAX_RATE_RPS,
 };
 use super::Api;
 use crate::config::FirmwareKind;
@@ -401,9 +401,7 @@ impl Flight for FlightService {
         let goal = finite_vector(r.position.as_ref(), "position")?;
         let yaw = yaw(r.yaw, "yaw")?;
         let secs = duration_in(r.duration, "duration", (0.1, 60.0))?;
-        if r.cf.is_empty() {
-            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
-        }
+        required_cf(&r.cf)?;
         let h = self.session(&r.cf)?;
         self.api
             .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;
@@ -622,9 +620,7 @@ impl FlightService {
         m: &pb::StreamSetpointsRequest,
         driven: &mut BTreeMap<String, Streamed>,
     ) -> Result<StreamSetpoint, Status> {
-        if m.cf.is_empty() {
-            return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
-        }
+        required_cf(&m.cf)?;
         let h = self.session(&m.cf)?;
         let lease_id = if m.lease_id.is_empty() {
             driven

@@ -19,7 +19,7 @@ use radiod_api::v1 as pb;
 use radiod_api::v1::params_server::Params;
 use tonic::{Request, Response, Status};
 
-use super::convert::resolve;
+use super::convert::{required_cf, resolve};
 use super::Api;
 use crate::fleet::{InitReport, SessionHandle, SessionState};
 use crate::scheduler::{ReplyMatcher, RequestError, RequestOptions};
@@ -49,9 +49,7 @@ impl ParamsService {
 /// The session of `name` and its startup report, if the TOCs are known; else the status the
 /// protos give (NOT_FOUND, FAILED_PRECONDITION while connecting, UNAVAILABLE when lost).
 pub fn ready_session(api: &Api, name: &str) -> Result<(SessionHandle, Arc<InitReport>), Status> {
-    if name.is_empty() {
-        return Err(Status::invalid_argument("cf: a Crazyflie name is required"));
-    }
+    required_cf(name)?;
     let h = api
         .daemon
         .session(name)
