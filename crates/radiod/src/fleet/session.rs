@@ -405,7 +405,8 @@ impl SessionHandle {
 
     async fn op(&self, op: Op) -> Result<(), SessionError> {
         let (tx, rx) = oneshot::channel();
-        let gone = || SessionError::Unavailable(format!("session {} has stopped", self.name));
+        // Errors name no Crazyflie: whoever reports them does (`server::convert::named`).
+        let gone = || SessionError::Unavailable("its session has stopped".into());
         self.ops.send((op, tx)).await.map_err(|_| gone())?;
         rx.await.map_err(|_| gone())?
     }
@@ -502,10 +503,9 @@ impl SessionHandle {
             .scheduler
             .request(self.id, &packet, matcher, RequestOptions::default())
             .await
-            .map_err(|e| SessionError::Unavailable(format!("{}: {e}", self.name)))?;
-        Message::decode(Direction::Downlink, &reply).map_err(|e| {
-            SessionError::FailedPrecondition(format!("{}: undecodable reply: {e}", self.name))
-        })
+            .map_err(|e| SessionError::Unavailable(e.to_string()))?;
+        Message::decode(Direction::Downlink, &reply)
+            .map_err(|e| SessionError::FailedPrecondition(format!("undecodable reply: {e}")))
     }
 
     pub async fn land(&self) -> Result<(), SessionError> {

@@ -895,3 +895,29 @@ fn a_stopped_scheduler_does_not_make_its_sessions_spin() {
         "virtual time stopped: a session spins on its stopped scheduler"
     );
 }
+
+#[tokio::test(start_paused = true)]
+async fn a_query_without_a_reply_names_its_crazyflie_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig(1, dir.path()).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    let states = r.fleet.wait_started(Duration::from_secs(5)).await;
+    assert_eq!(states.get("cf1"), Some(&SessionState::Ready), "{states:?}");
+    r.air
+        .lock()
+        .unwrap()
+        .cf_mut(target(1).address)
+        .unwrap()
+        .answer_requests = false;
+    // The session's error names nobody; the server's status names the Crazyflie, once.
+    let controller = h.query_controller().await.unwrap_err();
+    let computation = h.query_computation().await.unwrap_err();
+    for e in [controller, computation] {
+        assert!(matches!(e, SessionError::Unavailable(_)), "{e:?}");
+        let s = crate::server::convert::named(e, h.name());
+        assert_eq!(s.code(), tonic::Code::Unavailable);
+        assert!(s.message().starts_with("cf1: "), "{}", s.message());
+        assert_eq!(s.message().matches("cf1").count(), 1, "{}", s.message());
+    }
+    r.shutdown.cancel();
+}

@@ -684,7 +684,7 @@ async fn arm_one(h: &SessionHandle, arm: bool) -> Result<(), SessionError> {
             crate::scheduler::RequestOptions::default(),
         )
         .await
-        .map_err(|e| SessionError::Unavailable(format!("{}: {e}", h.name())))?;
+        .map_err(|e| SessionError::Unavailable(e.to_string()))?;
     let (success, is_armed) = match Message::decode(crtp::Direction::Downlink, &reply) {
         Ok(Message::Supervisor(crtp::supervisor::Supervisor::ArmReply { success, is_armed })) => {
             (success, is_armed)
