@@ -585,6 +585,93 @@ mod tests {
         );
     }
 
+    /// Every reason the code can put in `Cf.state_reason` and `Health.issues` is written out in
+    /// fleet.proto's comments (the sentences with numbers in them by their fixed words).
+    #[test]
+    fn every_reason_is_documented_in_the_proto() {
+        use crate::fleet::core::{FirmwareFault, FirmwareState, GuardReason, OnBreach, MODE_CUT};
+        let proto = include_str!("../../../../proto/radiod/v1/fleet.proto");
+        // The comment text, one line: a sentence may be wrapped over two comment lines.
+        let text: String = proto
+            .lines()
+            .filter_map(|l| l.trim().strip_prefix("//"))
+            .map(str::trim)
+            .collect::<Vec<_>>()
+            .join(" ");
+        let fault = |f: FirmwareFault| match f {
+            // A new variant must be added here, and then to the proto's list.
+            FirmwareFault::WatchdogFallback
+            | FirmwareFault::WatchdogCut
+            | FirmwareFault::SupervisorLocked
+            | FirmwareFault::AirborneAtConnect
+            | FirmwareFault::StaleHoldExpired => f.describe().to_owned(),
+        };
+        let guard = |g: GuardReason| match g {
+            GuardReason::BatteryLow { .. }
+            | GuardReason::BatteryLand { .. }
+            | GuardReason::OutsideFence { .. } => g.to_string(),
+        };
+        let mut reasons: Vec<String> = [
+            FirmwareFault::WatchdogFallback,
+            FirmwareFault::WatchdogCut,
+            FirmwareFault::SupervisorLocked,
+            FirmwareFault::AirborneAtConnect,
+            FirmwareFault::StaleHoldExpired,
+        ]
+        .into_iter()
+        .map(fault)
+        .collect();
+        // The documented examples' numbers, so that the whole sentence must match.
+        reasons.extend(
+            [
+                GuardReason::BatteryLow { volts: 3.25 },
+                GuardReason::BatteryLand { volts: 3.15 },
+                GuardReason::OutsideFence {
+                    by_m: 0.12,
+                    action: OnBreach::Land,
+                },
+            ]
+            .into_iter()
+            .map(guard),
+        );
+        reasons.push(
+            GuardReason::OutsideFence {
+                by_m: 0.12,
+                action: OnBreach::Return,
+            }
+            .to_string()
+            .replace(
+                "measured 0.12 m outside the geofence (more than its margin)",
+                "...",
+            ),
+        );
+        // The fixed issues `health` adds itself.
+        let mut s = SessionStatus {
+            state: SessionState::Ready,
+            battery_v: Some(3.0),
+            mocap_stale: true,
+            firmware: Some(FirmwareState::Thesis {
+                mode: MODE_CUT,
+                fallbacks: None,
+                cuts: None,
+                base_thrust: None,
+            }),
+            ..SessionStatus::default()
+        };
+        s.health.ack_rate = Some(0.62);
+        reasons.extend(health(&s, DEFAULT_BATTERY_WARN_V).issues);
+        s.health.radio_unplugged = true;
+        reasons.extend(health(&s, DEFAULT_BATTERY_WARN_V).issues);
+        assert!(reasons.iter().any(|r| r == RADIO_UNPLUGGED), "{reasons:?}");
+        assert!(reasons.iter().any(|r| r == "link down"), "{reasons:?}");
+        for r in &reasons {
+            assert!(
+                text.contains(&format!("\"{r}\"")),
+                "fleet.proto does not document {r:?}"
+            );
+        }
+    }
+
     #[tokio::test(start_paused = true)]
     async fn a_udp_crazyflie_added_over_grpc_logs_its_ground_truth_under_sim_mocap() {
         let dir = tempfile::tempdir().unwrap();

@@ -95,7 +95,14 @@ class Health(_message.Message):
     """The summary."""
     @_builtins.property
     def issues(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
-        """Human-readable reasons for anything but OK, e.g. "mocap pose 0.4 s old", "ack rate 62 %"."""
+        """Human-readable reasons for anything but OK, in this order: "radio unplugged" (its
+        dongle is gone) or "link down" (no link, once past connecting); "ack rate 62%" (below
+        80 %); "mocap stale"; "battery low" (below safety.battery_warn_v, or the firmware's
+        low-power state); what radiod did or warns of on its own (the battery and geofence
+        sentences of Cf.state_reason); why the last startup failed (e.g. a protocol version
+        too old); the firmware's own word (the firmware sentences of Cf.state_reason); and "the
+        firmware reports its motors cut or locked" when it does without one of those.
+        """
 
     @_builtins.property
     def link(self) -> _common_pb2.LinkHealth:
@@ -159,14 +166,20 @@ class Cf(_message.Message):
     through Computation.SetComputationParams; unset before that.
     """
     state_reason: _builtins.str
-    """Why radiod moved this Crazyflie on its own, when it did, kept until its next takeoff:
-    e.g. "battery 3.15 V below the landing voltage: landing" (safety.battery_land_v) or
-    "measured 0.12 m outside the geofence (more than its margin): landing inside"
-    (geofence.margin_m, geofence.on_breach); failing that, what the firmware did to it,
-    e.g. "the firmware's position watchdog cut the motors ..." or a vehicle found airborne
-    at connect. Empty when neither radiod nor the firmware has acted on its own.
-    A warning that has not moved it yet ("battery low: 3.25 V in flight") also shows here
-    and in health.issues.
+    """Why the state is what it is, when radiod or the firmware acted on its own, kept until
+    the next takeoff. First what radiod did (or warns of):
+      "battery low: 3.25 V in flight" (below safety.battery_warn_v; still flying),
+      "battery 3.15 V below the landing voltage: landing" (safety.battery_land_v),
+      "measured 0.12 m outside the geofence (more than its margin): landing inside" or
+      "...: returning inside" (geofence.margin_m, geofence.on_breach);
+    failing that, what the firmware did:
+      "the firmware's position watchdog fell back (no positions for 300 ms): landing",
+      "the firmware's position watchdog cut the motors; take off again to fly",
+      "the firmware's supervisor locked the motors (crash, tumble or no setpoints)",
+      "already airborne when radiod connected",
+      "mocap stale past the hold time: landing without positions" (safety.stale_hold_ms);
+    failing that, while LOST because its dongle is gone: "radio unplugged". Empty otherwise.
+    Each also shows in health.issues.
     """
     @_builtins.property
     def groups(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
