@@ -40,9 +40,9 @@ mod tests;
 use std::time::Duration;
 
 use crtp::uri::{Address, DataRate, RadioChannel, Uri};
-use sim::crazyflie::fleet::{address_of, agent_of, tdma_slot_of};
+use sim::crazyflie::fleet::{address_of, firmware_config_of};
 use sim::crazyflie::{Fleet, FleetConfig, NullCore, OnboardCore};
-use sim::firmware::{Firmware, FirmwareConfig};
+use sim::firmware::Firmware;
 use sim::{Profile, WorldConfig};
 use tokio_util::sync::CancellationToken;
 
@@ -343,12 +343,7 @@ impl SimRadios {
                 ..FleetConfig::default()
             },
             |i| {
-                let core: Box<dyn OnboardCore> = match Firmware::new(FirmwareConfig {
-                    address_id: (address_of(i) & 0xFF) as u8,
-                    agent: agent_of(i),
-                    tdma_slot: tdma_slot_of(i),
-                    ..FirmwareConfig::default()
-                }) {
+                let core: Box<dyn OnboardCore> = match Firmware::new(firmware_config_of(i)) {
                     Ok(fw) => Box::new(fw),
                     Err(e) => {
                         build_error.get_or_insert(e.to_string());

@@ -8,6 +8,7 @@
 //! [`Fleet::handle_uplink`] and go out through acks or [`Fleet::poll_downlink`].
 
 use super::{Ack, Crazyflie, CrazyflieConfig, OnboardCore};
+use crate::firmware::FirmwareConfig;
 use crate::params::{PowerSource, Profile};
 use crate::powertrain::Powertrain;
 use crate::sensors::MocapFrame;
@@ -51,6 +52,18 @@ pub fn tdma_slot_of(index: usize) -> u8 {
     (index % 8) as u8
 }
 
+/// The C core's settings for vehicle `index` as [`Fleet::new`] wants them: address byte
+/// `address_of(index) & 0xFF`, agent [`agent_of`] and slot [`tdma_slot_of`], everything else
+/// the core's defaults.
+pub fn firmware_config_of(index: usize) -> FirmwareConfig {
+    FirmwareConfig {
+        address_id: (address_of(index) & 0xFF) as u8,
+        agent: agent_of(index),
+        tdma_slot: tdma_slot_of(index),
+        ..FirmwareConfig::default()
+    }
+}
+
 /// The base thrust that hovers a `profile` vehicle whose battery rests at `ocv_v`, as a ground
 /// station trims it for the thesis core: the equal-speed hover command at the voltage the
 /// battery sags to under the hover current, divided by eq 5.2's scale (the core's default
@@ -86,9 +99,8 @@ pub struct Fleet {
 }
 
 impl Fleet {
-    /// A fleet whose vehicle `i` runs `make_core(i)`, which should configure the core with
-    /// address byte `address_of(i) & 0xFF`, agent [`agent_of`]`(i)` and slot
-    /// [`tdma_slot_of`]`(i)` (the vehicle's params report those).
+    /// A fleet whose vehicle `i` runs `make_core(i)`, which should configure the core as
+    /// [`firmware_config_of`]`(i)` does (the vehicle's params report its agent and slot).
     pub fn new(
         cfg: FleetConfig,
         mut make_core: impl FnMut(usize) -> Box<dyn OnboardCore>,

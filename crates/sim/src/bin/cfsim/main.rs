@@ -28,10 +28,10 @@ mod mocap_net;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
-use sim::crazyflie::fleet::{address_of, agent_of, tdma_slot_of};
+use sim::crazyflie::fleet::firmware_config_of;
 use sim::crazyflie::{Fleet, FleetConfig};
 use sim::fault::{FaultInjector, FaultPlan, LossDirection, ScheduledFault};
-use sim::firmware::{Firmware, FirmwareConfig};
+use sim::firmware::Firmware;
 use sim::mocap_stream::MocapStream;
 use sim::{Profile, SimTime, UwbConfig, Vec3, WorldConfig};
 use std::net::{SocketAddr, UdpSocket};
@@ -175,12 +175,7 @@ fn main() -> Result<()> {
             mocap_feed: !args.no_mocap_feed,
             ..FleetConfig::default()
         },
-        |i| match Firmware::new(FirmwareConfig {
-            address_id: (address_of(i) & 0xFF) as u8,
-            agent: agent_of(i),
-            tdma_slot: tdma_slot_of(i),
-            ..FirmwareConfig::default()
-        }) {
+        |i| match Firmware::new(firmware_config_of(i)) {
             Ok(fw) => Box::new(fw),
             Err(e) => {
                 build_error.get_or_insert(e);
