@@ -158,7 +158,8 @@ fn load(args: &Args) -> anyhow::Result<Config> {
             }
             let mut c = Config::sim(*n);
             // The embedded fleet's takeoff ends at the simulated vehicle's hover thrust, as a
-            // lab trims its own (table 4.1's 50000 is the thesis vehicle's).
+            // lab trims its own: Config::sim's is the default profile's, this one follows
+            // --profile (table 4.1's 50000 is the thesis vehicle's).
             let profile =
                 sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
             let trim = radiod::sim_fleet::hover_trim(&profile, &sim::BatteryConfig::default());

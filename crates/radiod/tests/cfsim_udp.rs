@@ -241,8 +241,7 @@ async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
             .all(|((_, h), s)| climbed(h, s) > 0.3)
     })
     .await;
-    // Hover: table 4.1's final 50000 is above this profile's hover thrust, so the vehicles
-    // overshoot before the z integrator settles them; they stay up and over their start.
+    // Hover: the takeoff ends at the vehicles' hover trim; they stay up and over their start.
     tokio::time::sleep(Duration::from_secs(3)).await;
     for ((name, h), s) in sessions.iter().zip(&starts) {
         let p = pose(h);

@@ -84,6 +84,24 @@ pub use schema::*;
 /// [`validate::MAX_CRAZYFLIES_PER_RADIO`], leaves room to add more by hand).
 pub const SIM_CRAZYFLIES_PER_RADIO: usize = 4;
 
+/// The final (closed-loop) base thrust of [`Config::sim`]'s takeoff and of the shipped
+/// simulated configs (`examples/sim.toml`, `examples/cfsim.toml`): the hover trim of the
+/// default simulated vehicle, `thesis-240mah` at a full battery, as
+/// `sim_fleet::hover_trim` works it out (`docs/sim.md`, "Hover trim"; a test checks the two
+/// agree, and another that a 0.5 m takeoff on it hovers within 5 cm). Table 4.1's 50000 was
+/// the thesis vehicle's: here it is a constant upward bias that made a 0.5 m takeoff climb
+/// to about 0.9 m before the z integrator brought it down.
+pub const SIM_HOVER_BASE_THRUST: u16 = 43_805;
+
+/// Table 4.1 with its final step at the simulated vehicle's hover ([`SIM_HOVER_BASE_THRUST`]).
+fn sim_takeoff() -> TakeoffRoutine {
+    let mut t = TakeoffRoutine::table_4_1();
+    if let Some(last) = t.steps.last_mut() {
+        last.base_thrust = SIM_HOVER_BASE_THRUST;
+    }
+    t
+}
+
 impl Config {
     /// Reads, parses and validates a file; errors name the file as given.
     pub fn load(path: impl AsRef<Path>) -> Result<Config, ConfigError> {
@@ -162,7 +180,7 @@ impl Config {
 
     /// The embedded config of `radiod --sim N`: `cf1..cfN` on `sim://1..N`, four per
     /// simulated radio (`sim0`, `sim1`, …), thesis firmware, PID with table 7.1, simulated
-    /// mocap, the default geofence, table-4.1 takeoff, and the localization computation on a
+    /// mocap, the default geofence, table-4.1 takeoff ending at [`SIM_HOVER_BASE_THRUST`], and the localization computation on a
     /// ring. Localization ranges in one of 8 TDMA slots, so the first 8 Crazyflies are agents
     /// 0–7 on the ring and any further ones fly without a computation.
     pub fn sim(n: usize) -> Config {
@@ -225,7 +243,7 @@ impl Config {
             daemon: DaemonConfig::default(),
             radios,
             crazyflies,
-            takeoff: BTreeMap::from([(DEFAULT_TAKEOFF.to_owned(), TakeoffRoutine::default())]),
+            takeoff: BTreeMap::from([(DEFAULT_TAKEOFF.to_owned(), sim_takeoff())]),
             mocap: vec![MocapConfig {
                 kind: MocapKind::Sim,
                 address: None,

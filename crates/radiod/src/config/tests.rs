@@ -41,23 +41,9 @@ fn every_example_loads_and_validates() {
 #[test]
 fn sim_example_is_sim_4() {
     let c = Config::load(examples_dir().join("sim.toml")).unwrap();
-    // `radiod --sim 4`'s config: Config::sim(4), its takeoff trimmed to the default simulated
-    // vehicle's hover (sim_fleet::tests checks the trim of every simulated example).
-    let mut want = Config::sim(4);
-    #[cfg(feature = "sim")]
-    crate::sim_fleet::trim_takeoff(
-        &mut want,
-        crate::sim_fleet::hover_trim(&sim::params::THESIS_240MAH, &sim::BatteryConfig::default()),
-    );
-    #[cfg(not(feature = "sim"))]
-    if let Some(last) = want
-        .takeoff
-        .get_mut(DEFAULT_TAKEOFF)
-        .and_then(|r| r.steps.last_mut())
-    {
-        last.base_thrust = c.takeoff[DEFAULT_TAKEOFF].steps.last().unwrap().base_thrust;
-    }
-    assert_eq!(c, want);
+    // `radiod --sim 4`'s config, its takeoff trimmed to the default simulated vehicle's hover
+    // (sim_fleet::tests checks the trim against the simulator).
+    assert_eq!(c, Config::sim(4));
 }
 
 #[test]
@@ -365,10 +351,12 @@ fn sim_n_for_1_4_24() {
             assert_eq!(cf.agent, u8::try_from(i).ok().filter(|a| *a < 8));
         }
         assert_eq!(c.mocap[0].kind, MocapKind::Sim);
-        assert_eq!(
-            c.takeoff_for(&Config::sim(1).crazyflies[0]),
-            Some(TakeoffRoutine::table_4_1())
-        );
+        // Table 4.1, its final step at the simulated vehicle's hover.
+        let mut table = TakeoffRoutine::table_4_1();
+        if let Some(last) = table.steps.last_mut() {
+            last.base_thrust = SIM_HOVER_BASE_THRUST;
+        }
+        assert_eq!(c.takeoff_for(&Config::sim(1).crazyflies[0]), Some(table));
         assert_eq!(c.daemon.listen.to_string(), "127.0.0.1:50051");
         // Ring over the agents, both ways.
         let agents = n.min(8);

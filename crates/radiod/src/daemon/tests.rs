@@ -38,25 +38,33 @@ async fn all_reach(d: &Daemon, want: SessionState, within: Duration) {
     assert!(states.iter().all(|(_, s)| *s == want), "{states:?}");
 }
 
-#[tokio::test(start_paused = true)]
-async fn four_simulated_crazyflies_fly_end_to_end() {
-    let dir = tempfile::tempdir().unwrap();
-    let shutdown = CancellationToken::new();
-    let d = Daemon::start(
-        config(4, dir.path()),
-        DaemonOptions {
-            record: true,
-            ..DaemonOptions::default()
-        },
-        shutdown.clone(),
-    )
-    .await
-    .unwrap();
+/// The daemon over `config(n, dir)`, once every Crazyflie is Ready.
+async fn ready(
+    n: usize,
+    dir: &std::path::Path,
+    options: DaemonOptions,
+    shutdown: &CancellationToken,
+) -> Daemon {
+    let d = Daemon::start(config(n, dir), options, shutdown.clone())
+        .await
+        .unwrap();
     let states = d.wait_started(Duration::from_secs(30)).await;
     assert!(
         states.values().all(|s| *s == SessionState::Ready),
         "{states:?}"
     );
+    d
+}
+
+#[tokio::test(start_paused = true)]
+async fn four_simulated_crazyflies_fly_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let shutdown = CancellationToken::new();
+    let options = DaemonOptions {
+        record: true,
+        ..DaemonOptions::default()
+    };
+    let d = ready(4, dir.path(), options, &shutdown).await;
     // Wait for poses to arrive, then take all four off with the table-driven routine.
     tokio::time::sleep(Duration::from_millis(200)).await;
     let starts: Vec<[f64; 3]> = (0..4).map(|v| truth(&d, v)).collect();
@@ -64,8 +72,8 @@ async fn four_simulated_crazyflies_fly_end_to_end() {
         h.takeoff().await.unwrap();
     }
     all_reach(&d, SessionState::Flying, Duration::from_secs(20)).await;
-    // Table 4.1's final 50000 is above this profile's hover thrust: the vehicles overshoot and
-    // the core's z integrator settles them in about 15 s (see sim_fleet's tests).
+    // Config::sim's takeoff ends at the vehicle's hover trim; the 16 s are what the untrimmed
+    // table 4.1 needed for the z integrator to settle, kept as a margin.
     tokio::time::sleep(Duration::from_secs(16)).await;
     for (v, s) in starts.iter().enumerate() {
         let p = truth(&d, v);
@@ -111,6 +119,35 @@ async fn four_simulated_crazyflies_fly_end_to_end() {
             "no {t} in {topics:?}"
         );
     }
+}
+
+/// A 0.5 m takeoff on `Config::sim`'s table (its final step at the vehicle's hover trim,
+/// `config::SIM_HOVER_BASE_THRUST`) settles at its setpoint: from 7 s after the takeoff on, the
+/// true height is within 5 cm of 0.5 m (measured: 2.1 cm), and the climb's overshoot stays
+/// under 0.7 m (measured: 0.66 m; the open-loop 54000 step leaves it climbing fast).
+#[tokio::test(start_paused = true)]
+async fn a_half_metre_takeoff_hovers_at_half_a_metre() {
+    let dir = tempfile::tempdir().unwrap();
+    let shutdown = CancellationToken::new();
+    let d = ready(1, dir.path(), DaemonOptions::default(), &shutdown).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (_, h) = d.fleet().sessions().into_iter().next().unwrap();
+    h.takeoff_to(0.5).await.unwrap();
+    let (mut peak, mut worst) = (0.0f64, 0.0f64);
+    // 10 s sampled every 50 ms: heights above the floor (the world is NED).
+    for i in 0..200 {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let up = -truth(&d, 0)[2];
+        peak = peak.max(up);
+        if i >= 140 {
+            worst = worst.max((up - 0.5).abs());
+        }
+    }
+    eprintln!("0.5 m takeoff: peak {peak:.3} m, hover error {worst:.3} m over 7-10 s");
+    assert_eq!(h.state(), SessionState::Flying);
+    assert!(worst < 0.05, "hover error {worst:.3} m");
+    assert!(peak < 0.7, "climbed to {peak:.3} m");
+    shutdown.cancel();
 }
 
 #[tokio::test(start_paused = true)]

@@ -205,7 +205,10 @@ async fn full_cycle_with_takeoff_table_on_time_and_height() {
     );
     *z.lock().unwrap() = Some(-0.35);
     tokio::time::sleep(Duration::from_millis(100)).await;
-    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().1, 50000);
+    assert_eq!(
+        fake_last_setpoint(&r.air, 1).unwrap().1,
+        crate::config::SIM_HOVER_BASE_THRUST
+    );
     // Thrust controller: off at startup and at takeoff, on at the final step.
     assert_eq!(thrust_control_packets(&r.air, 1), vec![0, 0, 1]);
     // The final step climbs under the thrust controller; FLYING once at 0.5 m (±5 cm).

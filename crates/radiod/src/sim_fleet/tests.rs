@@ -750,18 +750,19 @@ fn the_takeoff_trim_sets_only_final_steps_and_follows_the_vehicle() {
     );
 }
 
-/// The shipped config that flies simulated vehicles in process (`sim.toml`, `kind = "sim"`
-/// radios, the default `thesis-240mah` at a full battery) ends its takeoffs at that vehicle's
-/// hover thrust, as `radiod --sim` trims its own: table 4.1's 50000 made a 0.5 m takeoff hover
-/// at 0.87 m. (`cfsim.toml` still ends at 50000: with the trim, `tests/cfsim_udp.rs`'s go-to
-/// over UDP in real time ends 0.12–0.13 m from its goal, past that test's 0.12 m, and why is
-/// not understood yet. `lab.toml` flies real vehicles, whose trim only a first flight's log
-/// gives.)
+/// `Config::sim` and the shipped configs that fly simulated vehicles (`sim.toml` in process,
+/// `cfsim.toml` over UDP; both the default `thesis-240mah` at a full battery) end their
+/// takeoffs at that vehicle's hover thrust, as `radiod --sim` trims its own: table 4.1's 50000
+/// made a 0.5 m takeoff climb to about 0.9 m. (`lab.toml` flies real vehicles, whose trim only
+/// a first flight's log gives.)
 #[test]
 fn the_shipped_simulated_configs_are_trimmed() {
     let want = hover_trim(&THESIS_240MAH, &sim::BatteryConfig::default());
+    assert_eq!(crate::config::SIM_HOVER_BASE_THRUST, want);
+    let routine = &Config::sim(1).takeoff[crate::config::DEFAULT_TAKEOFF];
+    assert_eq!(routine.steps.last().map(|s| s.base_thrust), Some(want));
     let examples = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../examples");
-    for file in ["sim.toml"] {
+    for file in ["sim.toml", "cfsim.toml"] {
         let c = Config::load(examples.join(file)).unwrap_or_else(|e| panic!("{file}: {e}"));
         assert!(!c.takeoff.is_empty(), "{file}: no takeoff routine");
         for (name, routine) in &c.takeoff {
