@@ -369,56 +369,43 @@ void appMain(void)
 
 /* ---- params: forwarded to the core as port 10/11 packets --------------- */
 
-static void forward_locked(uint8_t port, uint8_t channel, const uint8_t *payload, size_t len)
+/* Every param callback: the new value goes to the core as the port 10/11
+ * packet a ground station would send, and the mirrors are read back from
+ * the core, so a value it refused reads back as the one in use. */
+static void forward_param(uint8_t port, uint8_t channel, const uint8_t *payload, size_t len)
 {
     uint8_t reply[RFW_MAX_PAYLOAD];
     size_t reply_len = 0;
+    xSemaphoreTake(lock, portMAX_DELAY);
     (void)rfw_handle_packet(&vehicle, usecTimestamp(), port, channel, payload, len, reply,
                             &reply_len);
+    refresh_params_locked();
+    xSemaphoreGive(lock);
 }
 
 static void on_param_ctrl_type(void)
 {
-    uint8_t p[2];
-    p[0] = 0x01; /* select */
-    p[1] = prm.ctrl_type;
-    xSemaphoreTake(lock, portMAX_DELAY);
-    forward_locked(RFW_PORT_CONTROLLER, 0, p, sizeof p);
-    refresh_params_locked(); /* a refused type reads back as the one in use */
-    xSemaphoreGive(lock);
+    const uint8_t p[2] = {0x01 /* select */, prm.ctrl_type};
+    forward_param(RFW_PORT_CONTROLLER, 0, p, sizeof p);
 }
 
 static void on_param_thrust_ctrl(void)
 {
-    uint8_t p[1];
-    p[0] = prm.thrust_ctrl;
-    xSemaphoreTake(lock, portMAX_DELAY);
-    forward_locked(RFW_PORT_CONTROLLER, 2, p, sizeof p);
-    refresh_params_locked();
-    xSemaphoreGive(lock);
+    const uint8_t p[1] = {prm.thrust_ctrl};
+    forward_param(RFW_PORT_CONTROLLER, 2, p, sizeof p);
 }
 
 static void on_param_comp_enable(void)
 {
-    uint8_t p[2];
-    p[0] = 0x00; /* opcode 0: enable */
-    p[1] = prm.comp_enable;
-    xSemaphoreTake(lock, portMAX_DELAY);
-    forward_locked(RFW_PORT_COMPUTATION, 2, p, sizeof p);
-    refresh_params_locked();
-    xSemaphoreGive(lock);
+    const uint8_t p[2] = {0x00 /* opcode 0: enable */, prm.comp_enable};
+    forward_param(RFW_PORT_COMPUTATION, 2, p, sizeof p);
 }
 
 static void on_param_comp_rate(void)
 {
-    uint8_t p[3];
-    p[0] = 0x02; /* opcode 2: rate, u16 little-endian */
-    p[1] = (uint8_t)(prm.comp_rate & 0xFFu);
-    p[2] = (uint8_t)(prm.comp_rate >> 8);
-    xSemaphoreTake(lock, portMAX_DELAY);
-    forward_locked(RFW_PORT_COMPUTATION, 2, p, sizeof p);
-    refresh_params_locked();
-    xSemaphoreGive(lock);
+    /* opcode 2: rate, u16 little-endian */
+    const uint8_t p[3] = {0x02, (uint8_t)(prm.comp_rate & 0xFFu), (uint8_t)(prm.comp_rate >> 8)};
+    forward_param(RFW_PORT_COMPUTATION, 2, p, sizeof p);
 }
 
 /* ---- TOC: the same groups, names and types as the simulator's
