@@ -389,6 +389,8 @@ impl RadioHandle {
     }
 }
 
+/// Forwards to the inherent methods, which take `&self` (but `configure` and `reopen`): a
+/// shared handle can queue calls from several tasks, which the trait's `&mut self` cannot.
 impl Radio for RadioHandle {
     fn exchange(
         &mut self,
