@@ -205,7 +205,10 @@ async fn full_cycle_with_takeoff_table_on_time_and_height() {
     );
     *z.lock().unwrap() = Some(-0.35);
     tokio::time::sleep(Duration::from_millis(100)).await;
-    assert_eq!(fake_last_setpoint(&r.air, 1).unwrap().1, 50000);
+    assert_eq!(
+        fake_last_setpoint(&r.air, 1).unwrap().1,
+        crate::config::SIM_HOVER_BASE_THRUST
+    );
     // Thrust controller: off at startup and at takeoff, on at the final step.
     assert_eq!(thrust_control_packets(&r.air, 1), vec![0, 0, 1]);
     // The final step climbs under the thrust controller; FLYING once at 0.5 m (±5 cm).
@@ -894,4 +897,30 @@ fn a_stopped_scheduler_does_not_make_its_sessions_spin() {
         done_rx.recv_timeout(Duration::from_secs(120)).is_ok(),
         "virtual time stopped: a session spins on its stopped scheduler"
     );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_query_without_a_reply_names_its_crazyflie_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let r = rig(1, dir.path()).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    let states = r.fleet.wait_started(Duration::from_secs(5)).await;
+    assert_eq!(states.get("cf1"), Some(&SessionState::Ready), "{states:?}");
+    r.air
+        .lock()
+        .unwrap()
+        .cf_mut(target(1).address)
+        .unwrap()
+        .answer_requests = false;
+    // The session's error names nobody; the server's status names the Crazyflie, once.
+    let controller = h.query_controller().await.unwrap_err();
+    let computation = h.query_computation().await.unwrap_err();
+    for e in [controller, computation] {
+        assert!(matches!(e, SessionError::Unavailable(_)), "{e:?}");
+        let s = crate::server::convert::named(e, h.name());
+        assert_eq!(s.code(), tonic::Code::Unavailable);
+        assert!(s.message().starts_with("cf1: "), "{}", s.message());
+        assert_eq!(s.message().matches("cf1").count(), 1, "{}", s.message());
+    }
+    r.shutdown.cancel();
 }
