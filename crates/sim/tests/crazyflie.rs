@@ -5,7 +5,7 @@ use crtp::generic::GenericSetpoint;
 use crtp::hlc::{GroupMask, HighLevel};
 use crtp::localization::Localization;
 use crtp::Message;
-use sim::crazyflie::{fleet::address_of, Fleet, FleetConfig};
+use sim::crazyflie::{fleet::address_of, CoreMode, Fleet, FleetConfig};
 use sim::firmware::{Firmware, FirmwareConfig};
 use sim::{SimTime, WorldConfig};
 
@@ -401,4 +401,90 @@ fn state_estimate_quaternion_matches_the_logged_yaw() {
     // And the truth agrees: NED yaw −0.6.
     let truth_yaw = f.world().truth(0).unwrap().body.attitude.yaw();
     assert!((truth_yaw + 0.6).abs() < 0.05, "{truth_yaw}");
+}
+
+/// Issue 14's hard touchdowns after a dongle fault: a ground station flies the C core on
+/// port 12 (positions on channel 0, setpoints on channel 1, as radiod does) and then goes
+/// quiet, as when its dongle is unplugged. What follows is the core's own watchdog: the
+/// fallback's closed-loop descent to a touchdown, never motors off in the air. (The stock-input
+/// emulation used to take the core's setpoint back 500 ms after the ground's last one and
+/// switch the motors off: a free fall from the fallback's height, about 3 m/s at the floor.)
+#[test]
+fn a_ground_station_gone_quiet_leaves_the_core_to_descend_on_its_own() {
+    use crtp::thesis::ThesisCommander;
+    use sim::powertrain::Powertrain;
+    let mut f = fleet(1, false);
+    let z = -1.0;
+    let profile = WorldConfig::default().profile;
+    f.world_mut()
+        .place_vehicle(
+            0,
+            sim::RigidBodyState::at_rest(sim::Vec3::new(0.0, 0.0, z), 0.0),
+        )
+        .unwrap();
+    let pt = Powertrain::new(&profile);
+    let v = f.world().truth(0).unwrap().battery_voltage_v;
+    let cmd = pt.hover_command(profile.mass_kg, v).unwrap();
+    f.world_mut()
+        .set_rotor_speeds(0, [pt.steady_state_speed_rad_s(cmd, v); 4])
+        .unwrap();
+    let base_thrust = f.crazyflie(0).unwrap().config().hover_thrust;
+    let quiet_at = SimTime::from_millis(5000);
+    let mut next_setpoint = SimTime::ZERO;
+    let mut vz_max: f64 = 0.0;
+    while f.now() < SimTime::from_millis(15_000) {
+        let mut frames = Vec::new();
+        f.step_with_mocap(|_, m| frames.push(*m)).unwrap();
+        while f.poll_downlink(0).unwrap().is_some() {}
+        let now = f.now();
+        if now < quiet_at {
+            for m in frames {
+                let p = m.position_ned_m;
+                let position = ThesisCommander::PositionData {
+                    x_m: p.x as f32,
+                    y_m: p.y as f32,
+                    z_m: p.z as f32,
+                    yaw_rad: m.yaw_rad as f32,
+                };
+                send(&mut f, 0, Message::ThesisCommander(position));
+            }
+            if now >= next_setpoint {
+                let sp = ThesisCommander::Setpoint {
+                    x_m: 0.0,
+                    y_m: 0.0,
+                    z_m: z as f32,
+                    yaw_rad: 0.0,
+                    base_thrust,
+                    reset_controllers: false,
+                    reserved_flags: 0,
+                };
+                send(&mut f, 0, Message::ThesisCommander(sp));
+                next_setpoint = SimTime(now.0 + 10_000_000);
+            }
+            continue;
+        }
+        let t = f.world().truth(0).unwrap();
+        let height = -t.body.position_ned_m.z;
+        let log = f.crazyflie(0).unwrap().core().log();
+        if height > 0.05 {
+            vz_max = vz_max.max(t.velocity_ned_m_s.z);
+            assert!(
+                log.motors.iter().any(|&m| m > 0),
+                "motors off at {height:.2} m, {:?} after the ground went quiet ({:?})",
+                SimTime(now.0 - quiet_at.0),
+                log.mode
+            );
+        }
+        if log.mode == CoreMode::Idle && height < 0.01 {
+            println!(
+                "down {:?} after the ground went quiet, at up to {vz_max:.3} m/s",
+                SimTime(now.0 - quiet_at.0)
+            );
+            assert!(vz_max <= 0.5, "descended at up to {vz_max:.2} m/s");
+            assert_eq!((log.watchdog_fallbacks, log.watchdog_cuts), (1, 0));
+            assert_eq!(f.crazyflie(0).unwrap().counters().ground_setpoint_lapses, 0);
+            return;
+        }
+    }
+    panic!("no touchdown by 15 s");
 }

@@ -188,16 +188,14 @@ async fn thesis_takeoff_climbs_and_hovers() {
     tokio::time::sleep(ms(16_000)).await;
     let worst = worst_error(&f, &sps, ms(3000)).await;
     assert!(worst < 0.05, "hover error {worst} m");
-    // The emulation yielded the core's setpoint to the ground while it flew.
-    assert!(
-        lock(&f.world)
-            .fleet_mut()
-            .crazyflie_mut(0)
-            .unwrap()
-            .counters()
-            .setpoints_yielded
-            > 0
-    );
+    // The ground's setpoints flew it: the stock-input emulation never switched the motors on
+    // itself, and no gap in the ground's setpoints left it room to.
+    {
+        let mut w = lock(&f.world);
+        let c = w.fleet_mut().crazyflie_mut(0).unwrap();
+        assert!(!c.motors_enabled());
+        assert_eq!(c.counters().ground_setpoint_lapses, 0);
+    }
     shutdown.cancel();
 }
 
@@ -285,8 +283,8 @@ async fn hovers_through_a_lossy_link() {
 }
 
 /// What would show a watchdog on board tripping: the core's position-watchdog fallbacks and
-/// cuts, and gaps in the ground's port-12 setpoints long enough for the stock-input emulation
-/// to take over (`ground_setpoint_lapses`).
+/// cuts, and gaps of more than 500 ms in the ground's port-12 setpoints
+/// (`ground_setpoint_lapses`).
 fn watchdog_trips(f: &SimFleet) -> Vec<(u32, u32, u64)> {
     let w = lock(&f.world);
     f.cfs

@@ -29,9 +29,14 @@
 //! base thrust 0, which puts the core in its idle mode (motors off).
 //!
 //! A ground station that speaks port 12 channel 1 itself (radiod with thesis firmware) owns the
-//! core's setpoint: for [`GROUND_SETPOINT_HOLD`] after each of its setpoints the emulation sends
-//! none of its own (counted in `setpoints_yielded`), and after an emergency stop its setpoints are
-//! refused, so the motors stay off as on the real firmware.
+//! core's setpoint: each of its setpoints ends whatever stock command was active, for
+//! [`GROUND_SETPOINT_HOLD`] after it the emulation sends none of its own even for a new stock
+//! command (counted in `setpoints_yielded`), and after an emergency stop its setpoints are
+//! refused, so the motors stay off as on the real firmware. The emulation sends the core
+//! setpoints only for an active stock command (and once as the motors go on or off), never a
+//! stream of idle ones: when the ground station goes quiet the core keeps its last setpoint and
+//! its own position watchdog decides (fallback descent, touchdown or cut), as on a real
+//! Crazyflie, where the stock commander never reaches the thesis core.
 //!
 //! Not flown in the sim (decoded, counted in [`Counters::rx_unsupported`], ignored): legacy
 //! RPYT (port 3), manual, CPPM, altitude-hold and z-distance setpoints (they command
@@ -46,11 +51,15 @@
 //!   [`logging::MAX_BLOCKS`] / [`logging::MAX_OPS`].
 //!
 //! # Watchdogs (virtual time)
-//! Streamed setpoints (ports 3/7): none for [`WDT_LEVEL_OUT`] → hold the last position target
-//! with zero velocity ("level out"); none for [`WDT_SHUTDOWN`] → motors off and Locked (only a
-//! new `Crazyflie` clears it, as only a reboot does on the real one). The emergency-stop
-//! watchdog: after the first keep-alive, [`ESTOP_WDT`] without one is an emergency stop, which
-//! latches the motors off.
+//! The stock supervisor's commander watchdog, on stock streamed setpoints (ports 3/7) only:
+//! none for [`WDT_LEVEL_OUT`] → hold the last position target with zero velocity ("level
+//! out"; the real one levels the attitude and keeps z, letting x/y drift: the core has no
+//! attitude-only input); none for [`WDT_SHUTDOWN`] → motors off and Locked (only a new
+//! `Crazyflie` clears it, as only a reboot does on the real one). It never acts on a ground
+//! station's port-12 setpoints: on the real firmware the thesis app keeps the stock watchdog
+//! fed while its core is not cut (`docs/sim.md`, "Who owns the core's setpoint, and the stock
+//! watchdogs"). The emergency-stop watchdog: after the first keep-alive, [`ESTOP_WDT`] without
+//! one is an emergency stop, which latches the motors off.
 
 mod commander;
 pub mod fleet;
@@ -163,8 +172,9 @@ pub struct Counters {
     /// Ground port-12 setpoints dropped after an emergency stop (it latches until reboot).
     pub setpoints_refused_estop: u64,
     /// Ground port-12 setpoints that arrived after the previous one's
-    /// [`GROUND_SETPOINT_HOLD`] had run out: each is a gap in which the stock-input emulation
-    /// could take the core's setpoint over (a ground station's re-sends did not survive).
+    /// [`GROUND_SETPOINT_HOLD`] had run out: each is a gap of more than 500 ms in the ground's
+    /// setpoints (its re-sends did not survive), in which a stock command could have taken the
+    /// core's setpoint over.
     pub ground_setpoint_lapses: u64,
     pub tx_packets: u64,
     /// Log data dropped because the TX queue was full.
@@ -523,6 +533,13 @@ impl Crazyflie {
                     self.counters.ground_setpoint_lapses += 1;
                 }
                 self.ground_setpoint_until = Some(now.saturating_add_nanos(GROUND_SETPOINT_HOLD));
+                // The newest command wins: whatever stock command came before is over, so
+                // the emulation has nothing of its own to resume when the ground goes quiet
+                // (the core's watchdog decides then, as on the real firmware).
+                self.source = Source::None;
+                self.hl_finished = true;
+                self.target = None;
+                self.motors_on = false;
             }
             self.send_core(now, port, header.channel.get(), payload, true);
             return;
@@ -684,11 +701,19 @@ impl Crazyflie {
             self.target = target;
             self.ticks = self.ticks.wrapping_add(1);
             let ground_owns = self.ground_setpoint_until.is_some_and(|t| now < t);
+            // The emulation refreshes the core's setpoint only while a stock command is
+            // active (and once on a motors on/off change). Without one it sends nothing: a
+            // stream of its own "motors off" setpoints would switch off a core that a ground
+            // station left in its position-watchdog fallback, 500 ms after the ground's last
+            // setpoint (a free fall from the fallback's height).
+            let due = changed
+                || (self.ticks.is_multiple_of(SETPOINT_DIVIDER)
+                    && !matches!(self.source, Source::None));
             if ground_owns {
-                if changed || self.ticks.is_multiple_of(SETPOINT_DIVIDER) {
+                if due {
                     self.counters.setpoints_yielded += 1;
                 }
-            } else if changed || self.ticks.is_multiple_of(SETPOINT_DIVIDER) {
+            } else if due {
                 self.send_setpoint(now, on);
             }
             motors = Some(self.core.step_500hz(now, imu, battery_v));

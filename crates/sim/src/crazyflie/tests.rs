@@ -965,11 +965,8 @@ fn enu_inputs_reach_the_core_in_ned_with_yaw_negated() {
     assert_eq!(u16::from_le_bytes([raw[16], raw[17]]), 0);
 }
 
-#[test]
-fn a_ground_station_on_port_12_owns_the_core_setpoint_and_an_estop_refuses_it() {
-    use crtp::thesis::ThesisCommander;
-    let mut c = cf();
-    let sp = Message::ThesisCommander(ThesisCommander::Setpoint {
+fn ground_setpoint() -> Message {
+    Message::ThesisCommander(crtp::thesis::ThesisCommander::Setpoint {
         x_m: 0.0,
         y_m: 0.0,
         z_m: -0.5,
@@ -977,18 +974,43 @@ fn a_ground_station_on_port_12_owns_the_core_setpoint_and_an_estop_refuses_it() 
         base_thrust: 40000,
         reset_controllers: false,
         reserved_flags: 0,
-    });
-    // Without ground setpoints the emulation streams its own (motors off) setpoints.
+    })
+}
+
+impl Recorder {
+    /// The base thrust of every port-12 setpoint the core got, oldest first.
+    fn setpoint_thrusts(&self) -> Vec<u16> {
+        let v = self.0.lock().unwrap();
+        v.iter()
+            .filter(|(po, ch, p)| (*po, *ch) == (12, 1) && p.len() >= 18)
+            .map(|(_, _, p)| u16::from_le_bytes([p[16], p[17]]))
+            .collect()
+    }
+}
+
+#[test]
+fn a_ground_station_on_port_12_owns_the_core_setpoint_and_an_estop_refuses_it() {
+    let rec = Recorder::default();
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(rec.clone()));
+    // No stock command: the emulation sends the core nothing of its own.
     run(&mut c, 0, 100);
-    assert_eq!(c.counters().setpoints_yielded, 0);
-    // One ground setpoint: for the next 500 ms the emulation withholds its own.
-    c.handle_uplink(SimTime::from_millis(100), &up(sp.clone()));
+    assert_eq!(rec.setpoint_thrusts(), Vec::<u16>::new());
+    // One ground setpoint, then a stock one inside the hold: withheld.
+    c.handle_uplink(SimTime::from_millis(100), &up(ground_setpoint()));
+    let stock = Message::GenericSetpoint(GenericSetpoint::Position {
+        x_m: 0.0,
+        y_m: 0.0,
+        z_m: 1.0,
+        yaw_deg: 0.0,
+    });
+    c.handle_uplink(SimTime::from_millis(200), &up(stock.clone()));
     run(&mut c, 100, 590);
-    let yielded = c.counters().setpoints_yielded;
-    assert!(yielded >= 40, "{yielded}");
-    // After the hold it streams again.
-    run(&mut c, 700, 900);
-    assert_eq!(c.counters().setpoints_yielded, yielded);
+    assert!(c.counters().setpoints_yielded >= 30, "{:?}", c.counters());
+    assert_eq!(rec.setpoint_thrusts(), [40000]);
+    // After the hold the newer stock command flies.
+    run(&mut c, 600, 700);
+    let thrusts = rec.setpoint_thrusts();
+    assert!(thrusts.len() > 5 && thrusts[1..].iter().all(|&t| t == 40000));
     // An emergency stop latches: ground setpoints are refused from then on.
     c.handle_uplink(
         SimTime::from_millis(900),
@@ -996,8 +1018,44 @@ fn a_ground_station_on_port_12_owns_the_core_setpoint_and_an_estop_refuses_it() 
             crtp::supervisor::Supervisor::EmergencyStop {},
         )),
     );
-    c.handle_uplink(SimTime::from_millis(910), &up(sp));
+    c.handle_uplink(SimTime::from_millis(910), &up(ground_setpoint()));
     assert_eq!(c.counters().setpoints_refused_estop, 1);
+    assert_eq!(rec.setpoint_thrusts().last(), Some(&0));
+}
+
+/// The dongle-unplug touchdowns of issue 14: a ground station flying the core on port 12 goes
+/// quiet. The core's own watchdog must decide what happens next; the emulation used to take
+/// the setpoint back after the hold and stream motors-off setpoints into the core, which
+/// switched off a vehicle in its fallback descent 0.5 s after the ground's last setpoint.
+#[test]
+fn a_quiet_ground_station_leaves_the_core_its_last_setpoint() {
+    let rec = Recorder::default();
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(rec.clone()));
+    for t in (0..1000).step_by(10) {
+        c.handle_uplink(SimTime::from_millis(t), &up(ground_setpoint()));
+        run(&mut c, t, t + 10);
+    }
+    run(&mut c, 1000, 5000);
+    assert_eq!(rec.setpoint_thrusts(), vec![40000; 100]);
+    assert_eq!(c.counters().ground_setpoint_lapses, 0);
+    // A stock flight before the ground took over does not resume either.
+    let rec = Recorder::default();
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(rec.clone()));
+    let takeoff = HighLevel::Takeoff2 {
+        group_mask: GroupMask::ALL,
+        height_m: 1.0,
+        yaw_rad: 0.0,
+        use_current_yaw: false,
+        duration_s: 2.0,
+    };
+    c.handle_uplink(SimTime::ZERO, &up(Message::HighLevel(takeoff)));
+    run(&mut c, 0, 500);
+    let before = rec.setpoint_thrusts().len();
+    assert!(before > 10);
+    c.handle_uplink(SimTime::from_millis(500), &up(ground_setpoint()));
+    run(&mut c, 500, 3000);
+    assert_eq!(rec.setpoint_thrusts().len(), before + 1);
+    assert!(!c.motors_enabled());
 }
 
 /// A core whose controller tracks a fixed setpoint, to see what `ctrltarget` reports.
