@@ -409,6 +409,46 @@ static void test_watchdog_recovery(void)
     CHECK(max_motor_jump(&prev, &m) <= 2);
 }
 
+/* Position returning during the fallback with no setpoint since it began: the
+ * old setpoint is stale (the ground station went quiet before the fallback),
+ * so the vehicle holds where the position says it is. A setpoint sent during
+ * the fallback is flown as usual, without a derivative kick. */
+static void test_watchdog_recovery_holds_without_a_new_setpoint(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 250, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    send_position(&veh, now, -0.6f, 0.1f, -0.4f, 0.2f);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY);
+    CHECK_NEAR(veh.sp.x, -0.6f, 1e-6);
+    CHECK_NEAR(veh.sp.y, 0.1f, 1e-6);
+    CHECK_NEAR(veh.sp.z, -0.4f, 1e-6);
+    CHECK_NEAR(veh.sp.yaw, 0.2f, 1e-6);
+    CHECK(veh.sp.base_thrust == 40000);
+
+    fly_setup(&veh, &cfg, 40000);
+    now = 0;
+    step_n(&veh, &now, 250, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    send_setpoint(&veh, now, 0.3f, 0.0f, -0.8f, 0.0f, 40000, 0);
+    send_position(&veh, now, -0.6f, 0.1f, -0.4f, 0.2f);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY);
+    CHECK_NEAR(veh.sp.x, 0.3f, 1e-6);
+    CHECK_NEAR(veh.sp.z, -0.8f, 1e-6);
+    /* The outer loops' derivative skips the error from before the fallback:
+     * 0.9 m of x error is the proportional term's 18 deg, not a 2000-deg kick. */
+    printf("  pitch reference after the fallback %.1f deg\n", (double)veh.pitch_ref_deg);
+    CHECK(veh.pitch_ref_deg > -30.0f && veh.pitch_ref_deg < 0.0f);
+}
+
 static void test_bypass(void)
 {
     rfw_config cfg;
@@ -491,6 +531,7 @@ void suite_vehicle(void)
     RUN(test_watchdog_budget_cut);
     RUN(test_vertical_estimator_learns_the_bias);
     RUN(test_watchdog_recovery);
+    RUN(test_watchdog_recovery_holds_without_a_new_setpoint);
     RUN(test_bypass);
     RUN(test_computation_hooks);
     RUN(test_init_rejects_bad_config);

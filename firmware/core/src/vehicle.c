@@ -494,9 +494,26 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
             v->mode = RFW_MODE_IDLE;
         } else if (age_us < timeout_us) {
             v->mode = RFW_MODE_FLY;
+            if (!v->fb.fresh_sp) {
+                /* No setpoint since the fallback began: the last one is from before
+                 * the ground station went quiet, and the vehicle has drifted and
+                 * descended since. Hold where it is instead of flying back to it
+                 * (a low vehicle thrown at a stale point can hit the floor). */
+                v->sp.x = v->pos_m.x;
+                v->sp.y = v->pos_m.y;
+                v->sp.z = v->pos_m.z;
+                v->sp.yaw = rfw_wrap_pi(v->yaw_mocap);
+            }
             if (v->ctrl != RFW_CTRL_PID) {
                 rfw_sgsf_reset(&v->sgsf);
             }
+            /* The outer loops' last errors are from before the fallback: a
+             * derivative against them is a kick (it saturated the motors in
+             * the sim); the first step after the fallback skips it. */
+            v->pid[RFW_PID_X].has_prev = 0;
+            v->pid[RFW_PID_Y].has_prev = 0;
+            v->pid[RFW_PID_Z].has_prev = 0;
+            v->pid[RFW_PID_YAW].has_prev = 0;
             v->outer_phase = 0;
             v->seed_pending = 1;
         } else if (v->fb.touchdown) {
@@ -916,6 +933,9 @@ static int port12(rfw_vehicle *v, uint64_t now_us, uint8_t ch, const uint8_t *p,
     v->sp.flags = p[18];
     v->have_sp = 1;
     v->armed = 1;
+    if (v->mode == RFW_MODE_FALLBACK) {
+        v->fb.fresh_sp = 1;
+    }
     if (p[18] & RFW_SP_FLAG_RESET) {
         reset_controllers(v);
         v->seed_pending = 0;
@@ -1069,6 +1089,9 @@ void rfw_set_setpoint(rfw_vehicle *v, const rfw_setpoint *sp)
     v->sp.z = sp->z;
     v->sp.yaw = rfw_wrap_pi(sp->yaw);
     v->sp.base_thrust = sp->base_thrust;
+    if (v->mode == RFW_MODE_FALLBACK) {
+        v->fb.fresh_sp = 1;
+    }
 }
 
 void rfw_get_mixer_input(const rfw_vehicle *v, rfw_mixer_in *u)

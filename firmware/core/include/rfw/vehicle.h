@@ -161,6 +161,7 @@ typedef struct {
     uint64_t next_probe_us; /* no probe before this */
     uint32_t probes;        /* probes begun in this fallback */
     uint8_t touchdown;      /* the probe found the floor */
+    uint8_t fresh_sp;       /* a setpoint arrived since the fallback began */
 } rfw_fallback;
 
 typedef struct {
