@@ -456,3 +456,39 @@ fn a_1_m_fall_without_noise_touches_down_near_the_target_rate() {
     assert!(t.speed >= 0.2, "{:.3} m/s at {:?}", t.speed, t.at);
     assert_eq!((t.mode, t.landings), (FlightMode::Idle, 1));
 }
+
+/// Open (issue 14, chaos seed 8): positions lost in the middle of a manoeuvre. The vehicle is
+/// pitched about 13° forward when the fallback begins, and it does not level: the pitch-rate
+/// loop's integrator, seeded by the bumpless entry, cancels most of its proportional term, so
+/// the attitude comes back only slowly. Meanwhile Mahony's accelerometer correction pulls the
+/// *estimate* to level: without drag, a tilted vehicle's accelerometer reads only its thrust, along
+/// body z. The estimate then says level while the vehicle is still pitched about 7°. It
+/// accelerates the whole way down and touches the floor about 3 m from where positions stopped
+/// (x = 3.4 m here; in the chaos runner it left the geofence). What would fix it is not settled:
+/// an unseeded rate integrator at entry, trusting the gyro alone during the fallback, a
+/// horizontal velocity estimate to brake on, or a drag model in the sim.
+#[test]
+#[ignore = "open: a fallback entered while pitched drifts ~3 m (see the doc comment)"]
+fn a_fallback_entered_mid_manoeuvre_levels_and_stays_near() {
+    let (mut s, base) = hovering(FirmwareConfig::default(), WorldConfig::default(), -0.5);
+    s.run_until(SimTime::from_millis(3000)).unwrap();
+    s.set_setpoint(0, setpoint([0.3, 0.0, -0.5], 0.0, base))
+        .unwrap();
+    s.run_until(SimTime::from_millis(3050)).unwrap();
+    s.set_position_feed(0, false).unwrap();
+    let x0 = pos(&s).x;
+    let mut tilt_late: f64 = 0.0;
+    while s.now() < SimTime::from_millis(8000) {
+        s.step().unwrap();
+        let t = s.world().truth(0).unwrap();
+        if s.now() > SimTime::from_millis(4000) && !t.grounded {
+            tilt_late = tilt_late.max(t.state12.theta.abs().max(t.state12.phi.abs()));
+        }
+    }
+    let drift = (pos(&s).x - x0).abs();
+    assert!(
+        drift < 0.5 && tilt_late < 3f64.to_radians(),
+        "drifted {drift:.2} m, tilted up to {:.1}° from 0.65 s into the fallback",
+        tilt_late.to_degrees()
+    );
+}
