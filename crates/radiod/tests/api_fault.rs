@@ -184,14 +184,28 @@ async fn a_dongle_unplugged_in_flight_is_found_again_and_every_state_stays_true(
         st == SessionState::Landed
     })
     .await;
-    let status = s
-        .daemon()
-        .session("cf1")
-        .expect("cf1")
-        .status()
-        .borrow()
-        .clone();
-    // Cut (the fault says so), or brought down by its own fallback and idle on the floor.
+    // Cut (the fault says so), or brought down by its own fallback and idle on the floor, or
+    // (positions back while its fallback was still descending: it holds where it is) landed by
+    // radiod. In that last case the landing can end on the floor a little before the next
+    // firmware report (every 100 ms) shows the motors off: wait for that report, boundedly.
+    let mut status = None;
+    for _ in 0..20 {
+        let st = s
+            .daemon()
+            .session("cf1")
+            .expect("cf1")
+            .status()
+            .borrow()
+            .clone();
+        let down = st.firmware.is_some_and(|fw| !fw.airborne());
+        status = Some(st);
+        if down {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let status = status.expect("a status");
+    assert_eq!(status.state, SessionState::Landed);
     let fw = status.firmware.expect("the firmware's report");
     assert!(!fw.airborne(), "Landed while airborne: {status:?}");
     assert!(
