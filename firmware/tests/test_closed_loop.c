@@ -149,7 +149,7 @@ static float fly(uint8_t ctrl, int soften_xy, float seconds, float *yaw_err, flo
         rfw_step_500hz(&cv, now, &imu, &m);
     }
     /* hover thrust of the model: 9.81 / 0.0003 */
-    send_setpoint(&cv, now, sx, sy, sz, syaw, 32700, RFW_SP_FLAG_RESET);
+    send_setpoint(&cv, now, sx, sy, sz, syaw, 32700, RFW_SP_FLAG_RESET | RFW_SP_FLAG_ARM);
     *max_tilt = 0.0f;
     for (i = 0; i < n; i++) {
         if (i % 5 == 0) {

@@ -166,7 +166,7 @@ static void test_a67_yaw_and_xy_mapping(void)
     rfw_config_default(&cfg);
     rfw_init(&v, &cfg);
     send_position(&v, 0, 0.0f, 0.0f, -1.0f, 0.0f);
-    send_setpoint(&v, 0, 1.0f, 0.0f, -1.0f, 0.2f, 40000, RFW_SP_FLAG_RESET);
+    send_setpoint(&v, 0, 1.0f, 0.0f, -1.0f, 0.2f, 40000, RFW_SP_FLAG_RESET | RFW_SP_FLAG_ARM);
     imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
     rfw_step_500hz(&v, 2000, &imu, &m);
     CHECK(v.yaw_rate_ref_dps > 0.0f); /* target yaw to the right: yaw right */

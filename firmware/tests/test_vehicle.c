@@ -57,8 +57,50 @@ static void test_idle_until_armed(void)
     step_n(&veh, &now, 1, &imu, &m);
     CHECK(m.m[0] == 0 && veh.mode == RFW_MODE_IDLE); /* base thrust 0 */
     send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 30000, 0);
+    step_n(&veh, &now, 10, &imu, &m);
+    CHECK(m.m[0] == 0 && veh.mode == RFW_MODE_IDLE && !veh.armed); /* no ARM flag */
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 30000, RFW_SP_FLAG_ARM);
     step_n(&veh, &now, 1, &imu, &m);
     CHECK(veh.mode == RFW_MODE_FLY && m.m[0] > 29000);
+    /* an armed vehicle is steered by setpoints without the flag */
+    send_setpoint(&veh, now, 0.1f, 0.0f, -1.0f, 0.0f, 31000, 0);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY && veh.sp.base_thrust == 31000);
+    /* base thrust 0 is "on the ground": off and disarmed, and the stream
+     * that follows does not restart it */
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 0, 0);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_IDLE && !veh.armed && m.m[0] == 0);
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 30000, 0);
+    step_n(&veh, &now, 10, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_IDLE && m.m[0] == 0);
+}
+
+/* A reboot in flight (rfw_init again, as the boot does) while the ground
+ * station goes on streaming positions and the flight's setpoints: the
+ * motors stay off until a setpoint asks for a takeoff (RFW_SP_FLAG_ARM). */
+static void test_no_arm_after_boot_without_a_takeoff(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 10, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY && m.m[0] > 0);
+    rfw_init(&veh, &cfg);
+    for (i = 0; i < 50; i++) {
+        send_position(&veh, now, 0.0f, 0.0f, -0.8f, 0.0f);
+        send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, 0);
+        step_n(&veh, &now, 5, &imu, &m);
+        CHECK(veh.mode == RFW_MODE_IDLE && !veh.armed && m.m[0] == 0);
+    }
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, RFW_SP_FLAG_ARM);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY && m.m[0] > 0);
 }
 
 /* Rate and roll/pitch loops every step, yaw and x y z every 5th. */
@@ -98,7 +140,7 @@ static void test_pid_yaw_rotation(void)
     rfw_config_default(&cfg);
     rfw_init(&veh, &cfg);
     send_position(&veh, 0, 0.0f, 0.0f, -1.0f, PI_F / 2.0f);
-    send_setpoint(&veh, 0, 0.0f, 0.5f, -1.0f, PI_F / 2.0f, 40000, RFW_SP_FLAG_RESET);
+    send_setpoint(&veh, 0, 0.0f, 0.5f, -1.0f, PI_F / 2.0f, 40000, RFW_SP_FLAG_RESET | RFW_SP_FLAG_ARM);
     imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
     step_n(&veh, &now, 1, &imu, &m);
     CHECK_NEAR(veh.pitch_ref_deg, -20.0f * 0.5f + -1.0f * 0.5f * 0.01f, 1e-3);
@@ -117,7 +159,7 @@ static void test_yaw_wrap_no_kick(void)
     rfw_init(&veh, &cfg);
     imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
     send_position(&veh, 0, 0.0f, 0.0f, -1.0f, DEG(-1.5f));
-    send_setpoint(&veh, 0, 0.0f, 0.0f, -1.0f, DEG(179.0f), 40000, RFW_SP_FLAG_RESET);
+    send_setpoint(&veh, 0, 0.0f, 0.0f, -1.0f, DEG(179.0f), 40000, RFW_SP_FLAG_RESET | RFW_SP_FLAG_ARM);
     step_n(&veh, &now, 5, &imu, &m); /* error -179.5 deg (wrapped) */
     send_position(&veh, now, 0.0f, 0.0f, -1.0f, DEG(0.5f));
     step_n(&veh, &now, 5, &imu, &m); /* error +178.5 deg: moved 2 deg */
@@ -294,11 +336,16 @@ static void test_watchdog_fallback_touchdown(void)
     CHECK(now <= entry + 3000000u);
     CHECK(m.m[0] == 0 && m.m[1] == 0 && m.m[2] == 0 && m.m[3] == 0);
     CHECK(veh.count.watchdog_landings == 1 && veh.count.watchdog_cuts == 0);
-    /* position comes back: stays off until a new setpoint re-arms */
+    /* position comes back: stays off; a setpoint of the old flight (a ground
+     * station that has not yet seen the touchdown) does not re-arm it, a
+     * takeoff does */
     send_position(&veh, now, 0.1f, 0.0f, -1.0f, 0.0f);
     step_n(&veh, &now, 1, &imu, &m);
     CHECK(m.m[0] == 0);
-    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, 0);
+    send_setpoint(&veh, now, 0.0f, 0.0f, -0.9f, 0.0f, 40000, 0);
+    step_n(&veh, &now, 5, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_IDLE && !veh.armed && m.m[0] == 0);
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, RFW_SP_FLAG_ARM);
     step_n(&veh, &now, 1, &imu, &m);
     CHECK(veh.mode == RFW_MODE_FLY && m.m[0] > 0);
     CHECK(veh.count.watchdog_fallbacks == 1);
@@ -337,6 +384,11 @@ static void test_watchdog_budget_cut(void)
     CHECK(veh.mode == RFW_MODE_CUT && !veh.armed);
     CHECK(m.m[0] == 0 && m.m[1] == 0 && m.m[2] == 0 && m.m[3] == 0);
     CHECK(veh.count.watchdog_cuts == 1 && veh.count.watchdog_landings == 0);
+    /* positions and the old flight's setpoints back: still off */
+    send_position(&veh, now, 0.0f, 0.0f, -0.5f, 0.0f);
+    send_setpoint(&veh, now, 0.0f, 0.0f, -1.0f, 0.0f, 40000, 0);
+    step_n(&veh, &now, 5, &falling, &m);
+    CHECK(veh.mode == RFW_MODE_CUT && m.m[0] == 0);
 
     rfw_config_default(&cfg);
     cfg.position_cutoff_ms = 3000;
@@ -437,9 +489,10 @@ static void test_computation_hooks(void)
     rfw_get_setpoint(&veh, &sp);
     CHECK(sp.base_thrust == 40000);
     sp.x = 0.5f;
-    sp.flags = RFW_SP_FLAG_RESET;
+    sp.flags = 0;
     rfw_set_setpoint(&veh, &sp);
-    CHECK(veh.sp.x == 0.5f && veh.sp.flags == RFW_SP_FLAG_RESET);
+    /* the target changes; the flags stay the packet's (the hook neither arms nor resets) */
+    CHECK(veh.sp.x == 0.5f && veh.sp.flags == (RFW_SP_FLAG_RESET | RFW_SP_FLAG_ARM));
     sp.y = 0.0f / 0.0f;
     rfw_set_setpoint(&veh, &sp);
     CHECK(veh.sp.y == 0.0f && veh.count.nonfinite == 1);
@@ -481,6 +534,7 @@ static void test_default_gains_table_7_1(void)
 void suite_vehicle(void)
 {
     RUN(test_idle_until_armed);
+    RUN(test_no_arm_after_boot_without_a_takeoff);
     RUN(test_loop_rates);
     RUN(test_pid_yaw_rotation);
     RUN(test_yaw_wrap_no_kick);

@@ -69,5 +69,5 @@ void fly_setup(rfw_vehicle *v, const rfw_config *cfg, uint16_t thrust)
 {
     rfw_init(v, cfg);
     send_position(v, 0, 0.0f, 0.0f, -1.0f, 0.0f);
-    send_setpoint(v, 0, 0.0f, 0.0f, -1.0f, 0.0f, thrust, RFW_SP_FLAG_RESET);
+    send_setpoint(v, 0, 0.0f, 0.0f, -1.0f, 0.0f, thrust, RFW_SP_FLAG_RESET | RFW_SP_FLAG_ARM);
 }

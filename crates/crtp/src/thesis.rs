@@ -706,6 +706,11 @@ impl Service for Computation {
 
 /// Bit 0 of the setpoint flags: reset every controller's integrators.
 pub const FLAG_RESET_CONTROLLERS: u8 = 0x01;
+/// Bit 1 of the setpoint flags: this setpoint may arm a disarmed vehicle (a takeoff). Without
+/// it a setpoint only steers a vehicle that is armed already (`docs/protocol.md`).
+pub const FLAG_ARM: u8 = 0x02;
+/// The flags this codec names; the others are reserved.
+const KNOWN_FLAGS: u8 = FLAG_RESET_CONTROLLERS | FLAG_ARM;
 
 /// Port 12 (send-only, NED frame).
 #[derive(Debug, Clone, PartialEq)]
@@ -728,7 +733,11 @@ pub enum ThesisCommander {
         base_thrust: u16,
         /// Flags bit 0: clear integrators and skip the derivative on the next step.
         reset_controllers: bool,
-        /// Flags bits 1–7 in place (bit 0 clear); reserved, normally 0, kept so bytes
+        /// Flags bit 1 ([`FLAG_ARM`]): a takeoff; only such a setpoint arms a disarmed
+        /// vehicle.
+        #[cfg_attr(feature = "serde", serde(default))]
+        arm: bool,
+        /// Flags bits 2–7 in place (bits 0 and 1 clear); reserved, normally 0, kept so bytes
         /// round-trip.
         #[cfg_attr(feature = "serde", serde(default))]
         reserved_flags: u8,
@@ -823,7 +832,8 @@ impl Service for ThesisCommander {
                     yaw_rad,
                     base_thrust,
                     reset_controllers: flags & FLAG_RESET_CONTROLLERS != 0,
-                    reserved_flags: flags & !FLAG_RESET_CONTROLLERS,
+                    arm: flags & FLAG_ARM != 0,
+                    reserved_flags: flags & !KNOWN_FLAGS,
                 }
             }
             2 => {
@@ -900,12 +910,13 @@ impl Service for ThesisCommander {
                 yaw_rad,
                 base_thrust,
                 reset_controllers,
+                arm,
                 reserved_flags,
             } => {
-                if reserved_flags & FLAG_RESET_CONTROLLERS != 0 {
+                if reserved_flags & KNOWN_FLAGS != 0 {
                     return Err(EncodeError::Invalid {
                         field: "reserved_flags",
-                        reason: "bit 0 is reset_controllers",
+                        reason: "bit 0 is reset_controllers and bit 1 arm",
                     });
                 }
                 w.f32_finite(x_m, "x_m")?;
@@ -913,7 +924,11 @@ impl Service for ThesisCommander {
                 w.f32_finite(z_m, "z_m")?;
                 w.f32_finite(yaw_rad, "yaw_rad")?;
                 w.u16(base_thrust)?;
-                w.u8(reserved_flags | u8::from(reset_controllers))
+                let mut flags = reserved_flags | u8::from(reset_controllers);
+                if arm {
+                    flags |= FLAG_ARM;
+                }
+                w.u8(flags)
             }
         }
     }
@@ -1276,7 +1291,7 @@ mod tests {
         };
         check(UP, m, &f(&[1.0, -2.0, -0.3, 0.5]));
         let mut sp = f(&[0.0, 0.0, -1.0, 0.0]);
-        sp.extend([0x30, 0x75, 0x81]);
+        sp.extend([0x30, 0x75, 0x83]);
         let m = ThesisCommander::Setpoint {
             x_m: 0.0,
             y_m: 0.0,
@@ -1284,6 +1299,7 @@ mod tests {
             yaw_rad: 0.0,
             base_thrust: 30000,
             reset_controllers: true,
+            arm: true,
             reserved_flags: 0x80,
         };
         check(UP, m.clone(), &sp);
@@ -1339,7 +1355,20 @@ mod tests {
             yaw_rad: 0.0,
             base_thrust: 0,
             reset_controllers: false,
+            arm: false,
             reserved_flags: 1,
+        };
+        assert!(bad.to_raw().is_err());
+        // Bit 1 is `arm`, not a reserved bit.
+        let bad = ThesisCommander::Setpoint {
+            x_m: 0.0,
+            y_m: 0.0,
+            z_m: 0.0,
+            yaw_rad: 0.0,
+            base_thrust: 0,
+            reset_controllers: false,
+            arm: false,
+            reserved_flags: FLAG_ARM,
         };
         assert!(bad.to_raw().is_err());
     }
@@ -1540,7 +1569,8 @@ mod tests {
                     yaw_rad: v[3],
                     base_thrust,
                     reset_controllers: flags & 1 != 0,
-                    reserved_flags: flags & 0xFE
+                    arm: flags & 2 != 0,
+                    reserved_flags: flags & 0xFC
                 }
             ),
             prop::collection::vec(

@@ -59,6 +59,7 @@ fn bypass_motor_command(
     let sp = Port12Setpoint {
         position_ned_m: [0.0, 0.0, -1.0],
         base_thrust: cmd.max(1),
+        flags: crtp::thesis::FLAG_ARM,
         ..Port12Setpoint::default()
     };
     fw.handle_packet(now, 12, 1, &sp.encode());

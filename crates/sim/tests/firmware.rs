@@ -51,7 +51,8 @@ fn setpoint(p: [f32; 3], yaw: f32, base: u16) -> Port12Setpoint {
         position_ned_m: p,
         yaw_rad: yaw,
         base_thrust: base,
-        flags: 0,
+        // Every flight here is one the test asks for: the first setpoint arms.
+        flags: crtp::thesis::FLAG_ARM,
     }
 }
 

@@ -135,6 +135,7 @@ fn stock_remap_ceiling_lifts_37_g_and_eq_5_2_lifts_49_g_at_3v7() {
         let sp = Port12Setpoint {
             position_ned_m: [0.0, 0.0, -1.0],
             base_thrust: u16::MAX,
+            flags: crtp::thesis::FLAG_ARM,
             ..Port12Setpoint::default()
         };
         fw.handle_packet(now, 12, 1, &sp.encode());

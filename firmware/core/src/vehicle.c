@@ -915,7 +915,15 @@ static int port12(rfw_vehicle *v, uint64_t now_us, uint8_t ch, const uint8_t *p,
     v->sp.base_thrust = rfw_get_u16(p + 16);
     v->sp.flags = p[18];
     v->have_sp = 1;
-    v->armed = 1;
+    /* Only an explicit takeoff arms (RFW_SP_FLAG_ARM): a stream that goes on
+     * after a reboot, a cut or a fallback touchdown must not restart the
+     * motors. A base thrust of 0 is "on the ground" and disarms. */
+    if (p[18] & RFW_SP_FLAG_ARM) {
+        v->armed = 1;
+    }
+    if (v->sp.base_thrust == 0) {
+        v->armed = 0;
+    }
     if (p[18] & RFW_SP_FLAG_RESET) {
         reset_controllers(v);
         v->seed_pending = 0;

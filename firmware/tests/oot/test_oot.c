@@ -148,7 +148,7 @@ static void ground_station(void)
     enc_position(b, 0.0f, 0.0f, -1.0f, 0.0f);
     gs_send(12, 0, b, 16);
     if (fake_tick % 100 == 0) {
-        enc_setpoint(b, 0.0f, 0.0f, -1.0f, 0.0f, 40000, fake_tick == 100 ? RFW_SP_FLAG_RESET : 0);
+        enc_setpoint(b, 0.0f, 0.0f, -1.0f, 0.0f, 40000, fake_tick == 100 ? RFW_SP_FLAG_RESET | RFW_SP_FLAG_ARM : 0);
         gs_send(12, 1, b, 19);
     }
 }

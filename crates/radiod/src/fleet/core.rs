@@ -444,6 +444,9 @@ impl SessionCore {
     }
 
     /// Encode and queue the current setpoint, translated into the local frame if it is on.
+    /// Only a takeoff's setpoints carry the arm flag: the firmware arms on nothing else, so
+    /// one that rebooted, cut or touched down under its fallback stays off whatever else
+    /// this core still streams.
     fn emit_setpoint(&mut self, reset: bool) {
         let Some(sp) = self.setpoint else { return };
         let o = self.origin_or_zero();
@@ -454,6 +457,7 @@ impl SessionCore {
             yaw_rad: sp.yaw_rad,
             base_thrust: sp.base_thrust,
             reset_controllers: reset,
+            arm: self.state == SessionState::TakingOff,
             reserved_flags: 0,
         };
         match msg.to_raw() {

@@ -177,14 +177,16 @@ async fn configure(
     }
 }
 
-fn setpoint(p: [f64; 3], base_thrust: u16, reset: bool) -> Option<Vec<u8>> {
+/// `takeoff`: the flight's first setpoint, which resets the controllers and arms.
+fn setpoint(p: [f64; 3], base_thrust: u16, takeoff: bool) -> Option<Vec<u8>> {
     let msg = ThesisCommander::Setpoint {
         x_m: p[0] as f32,
         y_m: p[1] as f32,
         z_m: p[2] as f32,
         yaw_rad: 0.0,
         base_thrust,
-        reset_controllers: reset,
+        reset_controllers: takeoff,
+        arm: takeoff,
         reserved_flags: 0,
     };
     msg.to_raw().ok().map(|r| r.to_bytes().to_vec())

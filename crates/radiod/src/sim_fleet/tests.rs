@@ -52,6 +52,8 @@ fn setpoint(xyz: [f32; 3], base_thrust: u16) -> Vec<u8> {
         yaw_rad: 0.0,
         base_thrust,
         reset_controllers: false,
+        // The test's climb is a takeoff: every setpoint may arm.
+        arm: true,
         reserved_flags: 0,
     }))
 }

@@ -322,7 +322,10 @@ impl Crazyflie {
         }
         let thrust = if on { self.cfg.hover_thrust } else { 0 };
         let _ = buf.try_extend_from_slice(&thrust.to_le_bytes());
-        buf.push(u8::from(reset));
+        // The emulated stock commander decides itself when to fly (arming, locks, estop):
+        // every setpoint that spins the motors may arm the core.
+        let arm = if on { crtp::thesis::FLAG_ARM } else { 0 };
+        buf.push(u8::from(reset) | arm);
         self.send_core(now, 12, 1, &buf, false);
     }
 

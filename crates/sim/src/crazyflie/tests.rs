@@ -976,6 +976,7 @@ fn a_ground_station_on_port_12_owns_the_core_setpoint_and_an_estop_refuses_it() 
         yaw_rad: 0.0,
         base_thrust: 40000,
         reset_controllers: false,
+        arm: false,
         reserved_flags: 0,
     });
     // Without ground setpoints the emulation streams its own (motors off) setpoints.
@@ -1042,6 +1043,7 @@ fn ctrltarget_is_the_ground_setpoint_while_the_ground_station_owns_it() {
         yaw_rad: 0.5,
         base_thrust: 40000,
         reset_controllers: false,
+        arm: false,
         reserved_flags: 0,
     });
     c.handle_uplink(SimTime::from_millis(100), &up(sp));
@@ -1161,6 +1163,7 @@ fn a_reboot_clears_log_blocks_safelink_the_estop_latch_and_the_core() {
         yaw_rad: 0.0,
         base_thrust: 40000,
         reset_controllers: false,
+        arm: false,
         reserved_flags: 0,
     });
     c.handle_uplink(SimTime::from_millis(40), &up(sp));

@@ -28,7 +28,8 @@ pub struct Port12Setpoint {
     pub yaw_rad: f32,
     /// Base thrust (motor-command units); 0 means "on the ground", motors off.
     pub base_thrust: u16,
-    /// Bit 0: reset every controller.
+    /// Bit 0: reset every controller; bit 1: arm (a takeoff: only a setpoint with it arms
+    /// a disarmed vehicle, `crtp::thesis::FLAG_ARM`).
     pub flags: u8,
 }
 
@@ -287,7 +288,7 @@ impl Scenario {
     }
 
     /// Puts vehicle `index` in the air at `position_ned_m` (yaw 0), rotors at hover speed, and
-    /// queues a setpoint there with [`Scenario::hover_base_thrust`] and the reset flag. Returns
+    /// queues a setpoint there with [`Scenario::hover_base_thrust`] and the reset and arm flags. Returns
     /// the base thrust. The first position packet arrives after the mocap latency; until then
     /// the firmware keeps the motors off (its watchdog), which costs a few millimetres.
     pub fn start_hovering(
@@ -311,7 +312,7 @@ impl Scenario {
                 position_ned_m: [p.x as f32, p.y as f32, p.z as f32],
                 yaw_rad: 0.0,
                 base_thrust: base,
-                flags: 1,
+                flags: crtp::thesis::FLAG_RESET_CONTROLLERS | crtp::thesis::FLAG_ARM,
             },
         )?;
         Ok(base)

@@ -179,7 +179,7 @@ pub fn step_response(e: &StepExperiment) -> Result<StepRun, ScenarioError> {
                 position_ned_m: [h.x as f32, h.y as f32, h.z as f32],
                 yaw_rad: 0.0,
                 base_thrust: b,
-                flags: 1,
+                flags: crtp::thesis::FLAG_RESET_CONTROLLERS | crtp::thesis::FLAG_ARM,
             },
         )?;
     }

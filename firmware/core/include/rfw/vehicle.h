@@ -61,8 +61,13 @@ enum {
 #define RFW_HOVER_TAU_S 1.0f       /* the hover command's low-pass in FLY ... */
 #define RFW_HOVER_MIN_HEIGHT_M 0.05f /* ... learnt only this far off the floor */
 
-/* Setpoint flags (port 12 channel 1). */
+/* Setpoint flags (port 12 channel 1). ARM: this setpoint may arm a disarmed
+ * vehicle (a takeoff). Without it a setpoint only steers a vehicle that is
+ * armed already, so a vehicle that boots, cuts or lands under its fallback
+ * stays off whatever setpoints keep arriving, until a ground station asks for
+ * a new takeoff. */
 #define RFW_SP_FLAG_RESET 0x01u
+#define RFW_SP_FLAG_ARM 0x02u
 
 /* Port 12 channel 2: packed position data, up to 3 vehicles per (broadcast) packet. */
 #define RFW_PACKED_POS_BYTES 9u

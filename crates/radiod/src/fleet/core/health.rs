@@ -15,9 +15,11 @@
 //!   the last report; stock: the supervisor locked, crashed or tumbled) in the air ends the
 //!   flight: the state becomes
 //!   `Landed` with [`FirmwareFault::WatchdogCut`] / [`FirmwareFault::SupervisorLocked`], the setpoint's base
-//!   thrust becomes 0 and its stream stops after a few repeats. The thesis core re-arms on any
-//!   setpoint with a base thrust, so from then on nothing that could spin the motors is sent
-//!   until a client takes off again (no re-arm when mocap comes back);
+//!   thrust becomes 0 and its stream stops after a few repeats, and from then on nothing that
+//!   could spin the motors is sent until a client takes off again (no re-arm when mocap comes
+//!   back). The thesis core also arms only on a takeoff's setpoints (the arm flag, set only
+//!   while `TakingOff`), so a setpoint that goes out before radiod has seen the cut, or a
+//!   fallback's touchdown, or a reboot, does not restart it;
 //! - a **fallback** (thesis mode FALLBACK, or the fallback counter went up) while taking off
 //!   or flying starts a landing ([`FirmwareFault::WatchdogFallback`]): the firmware is descending on
 //!   its own, and if positions come back it follows radiod's landing ramp instead of climbing

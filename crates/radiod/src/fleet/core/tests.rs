@@ -42,6 +42,18 @@ fn decode_sp(bytes: &[u8]) -> ([f32; 3], u16, bool) {
     }
 }
 
+/// Whether an encoded setpoint carries the arm flag (a takeoff's).
+pub(super) fn arms(bytes: &[u8]) -> bool {
+    matches!(
+        ThesisCommander::decode(
+            Direction::Uplink,
+            crtp::header::Channel::C1,
+            bytes.get(1..).unwrap(),
+        ),
+        Ok(ThesisCommander::Setpoint { arm: true, .. })
+    )
+}
+
 pub(super) fn last_setpoint(cmds: &[Command]) -> Option<([f32; 3], u16, bool)> {
     cmds.iter().rev().find_map(|c| match c {
         Command::SetSetpoint(b) => Some(decode_sp(b)),
@@ -676,4 +688,70 @@ fn hold_during_a_takeoff_lets_it_reach_its_height() {
     assert!((c.status().setpoint.unwrap().pos_m[2] + 0.5).abs() < 1e-6);
     c.handle_event(ms(3100), Event::Pose(pose(ms(3100), -0.49)));
     assert_eq!(c.state(), SessionState::Flying);
+}
+
+/// Only a takeoff may arm the thesis core: its setpoints carry the arm flag, and nothing sent
+/// after it does (the hover, a go-to, the landing ramp, the zero thrust after touchdown), so a
+/// core that rebooted, cut or touched down under its fallback is not restarted by the rest of
+/// the stream.
+#[test]
+fn only_the_takeoffs_setpoints_carry_the_arm_flag() {
+    let mut c = ready();
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.takeoff(ms(0)).unwrap();
+    let mut during = Vec::new();
+    let mut t = ms(0);
+    while c.state() == SessionState::TakingOff {
+        t += ms(10);
+        let z = if t > ms(2000) {
+            -0.48
+        } else if t > ms(1500) {
+            -0.35
+        } else {
+            0.0
+        };
+        c.handle_event(t, Event::Pose(pose(t, z)));
+        during.extend(drain(&mut c));
+        assert!(t < ms(5000));
+    }
+    let sps: Vec<&crtp::safelink::Frame> = during
+        .iter()
+        .filter_map(|c| match c {
+            Command::SetSetpoint(b) => Some(b),
+            _ => None,
+        })
+        .collect();
+    assert!(sps.len() > 1, "{during:?}");
+    assert!(
+        sps.iter().all(|b| arms(b)),
+        "a takeoff setpoint without the arm flag"
+    );
+    let mut after = drain(&mut c);
+    c.go_to(t, [0.3, -0.2, -0.5], 0.0).unwrap();
+    for k in 1..=400u64 {
+        let now = t + ms(10 * k);
+        if k == 100 {
+            c.land(now).unwrap();
+        }
+        let z = if k < 100 {
+            -0.5
+        } else {
+            (-0.5 + 0.003 * (k - 100) as f32).min(0.0)
+        };
+        c.handle_event(now, Event::Pose(pose(now, z)));
+        after.extend(drain(&mut c));
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    let n = after
+        .iter()
+        .filter(|c| matches!(c, Command::SetSetpoint(_)))
+        .count();
+    assert!(n > 10, "{after:?}");
+    assert!(
+        after.iter().all(|c| match c {
+            Command::SetSetpoint(b) => !arms(b),
+            _ => true,
+        }),
+        "a setpoint after the takeoff carries the arm flag"
+    );
 }
