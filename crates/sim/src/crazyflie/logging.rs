@@ -228,6 +228,9 @@ impl Block {
 pub struct LogService {
     blocks: Vec<Block>,
     crc: u32,
+    /// When the firmware booted: data timestamps count from here, as the firmware's tick
+    /// count does, so a reboot shows as a clock that went back.
+    booted_ns: u64,
 }
 
 fn name(s: &str) -> TocName {
@@ -250,9 +253,15 @@ fn value_of(ty: LogType, v: f64) -> LogValue {
 
 impl LogService {
     pub fn new() -> Self {
+        Self::booted_at(SimTime::ZERO)
+    }
+
+    /// A log service whose firmware booted at `now` (its data timestamps start there).
+    pub fn booted_at(now: SimTime) -> Self {
         Self {
             blocks: Vec::new(),
             crc: toc_crc(),
+            booted_ns: now.as_nanos(),
         }
     }
 
@@ -428,7 +437,8 @@ impl LogService {
 
     /// The data packets due at `now` (each block at most once per call).
     pub fn poll(&mut self, now: SimTime, t: &Telemetry, out: &mut impl FnMut(Log)) {
-        let ms = (now.as_nanos() / 1_000_000) as u32 & 0x00FF_FFFF;
+        // The firmware's 24-bit millisecond clock since boot.
+        let ms = (now.as_nanos().saturating_sub(self.booted_ns) / 1_000_000) as u32 & 0x00FF_FFFF;
         for b in &mut self.blocks {
             let Some(period) = b.period_ns else { continue };
             if now.as_nanos() < b.next_ns {

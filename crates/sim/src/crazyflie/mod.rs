@@ -273,8 +273,9 @@ impl Crazyflie {
     /// starts again as [`Crazyflie::new`] built it. Everything the firmware holds in RAM is
     /// gone: log blocks, Safelink's sequence bits (the host's next packets look new), params
     /// back to their defaults, watchdogs, the emergency-stop latch, the arming state, the
-    /// counters, the TX queue; the core reboots too ([`OnboardCore::reboot`]). The motors are
-    /// off until a new setpoint arrives.
+    /// counters, the TX queue; the core reboots too ([`OnboardCore::reboot`]), and the log
+    /// timestamps count from the reboot again. The motors are off, and the thesis core arms
+    /// again only on a takeoff's setpoint (`crtp::thesis::FLAG_ARM`).
     pub fn reboot(&mut self, now: SimTime) {
         let cfg = self.cfg.clone();
         let mut core = core::mem::replace(&mut self.core, Box::new(NullCore::default()));
@@ -292,7 +293,7 @@ impl Crazyflie {
             tx: VecDeque::with_capacity(cfg.tx_queue_capacity.min(TX_QUEUE_CAPACITY)),
             cfg,
             core,
-            log: LogService::new(),
+            log: LogService::booted_at(now),
             params,
             safelink: None,
             counters: Counters::default(),
