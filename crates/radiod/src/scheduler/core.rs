@@ -840,6 +840,34 @@ impl Core {
         }
     }
 
+    /// Start one CF's link afresh, as after a lost link: a new Safelink handshake, its
+    /// requests failed with `LinkLost`, its setpoint slot and send-only queue emptied (nothing
+    /// from before may spin up a vehicle that restarted meanwhile). Counted in
+    /// `CfStats::link_restarts`. The session asks for it when its Crazyflie has gone quiet
+    /// while the link still reads up: a Crazyflie that rebooted starts with Safelink off and
+    /// would never be heard again through the old sequence bits.
+    pub fn restart_link(&mut self, now: Duration, id: CfId) -> Result<(), CoreError> {
+        let cf = self.cfs.get_mut(&id).ok_or(CoreError::UnknownCf(id))?;
+        cf.stats.link_restarts += 1;
+        cf.link = Safelink::new(cf.config.link, ts(now));
+        cf.link_down_at = None;
+        cf.resend = None;
+        cf.consecutive_failures = 0;
+        cf.not_before = Duration::ZERO;
+        cf.setpoint = None;
+        cf.setpoint_fresh = false;
+        cf.setpoint_last_sent = None;
+        cf.stats.send_only_dropped += cf.send_only.len() as u64;
+        cf.send_only.clear();
+        cf.send_only_streak = 0;
+        let mut done = Vec::new();
+        fail_all(cf, id, RequestError::LinkLost, &mut done);
+        for (cf, id, result) in done {
+            self.push_event(Event::RequestDone { cf, id, result });
+        }
+        Ok(())
+    }
+
     /// Between [`Core::radio_lost`] and [`Core::radio_back`].
     pub fn radio_down(&self) -> bool {
         self.radio_down

@@ -123,6 +123,8 @@ pub struct CfStats {
     pub downlink_dropped: u64,
     /// The adaptive poll interval now in force.
     pub poll_interval: Duration,
+    /// Links started afresh at the session's request ([`super::Core::restart_link`]).
+    pub link_restarts: u64,
     pub link_state: Option<LinkState>,
     pub link: LinkStats,
     /// |dBm| of the latest acked exchange as the dongle measured it (a Crazyradio 2.0 in

@@ -15,6 +15,8 @@
 //! - **Send-only**: a bounded FIFO per CF in the inbox ([`SchedulerConfig::inbox_capacity`])
 //!   and another in the core ([`super::CfConfig::send_only_capacity`]); both drop the oldest
 //!   packet when full and count it. `send_only` never blocks.
+//! - **Link restart** ([`SchedulerHandle::restart_link`]): a flag in the inbox, taken on the
+//!   next cycle; asking twice before then is one restart. Never blocks.
 //! - **Emergency stop**: no queue. A flag and a short list of targets (collapsed to "all" if it
 //!   would grow past [`ESTOP_LIST_CAPACITY`]), read before anything else every cycle, and a
 //!   wake-up for an idle task. The only wait is for the radio operation already on the air
@@ -149,6 +151,8 @@ struct Inbox {
     positions_superseded: u64,
     setpoints_superseded: u64,
     send_only_dropped: u64,
+    /// [`SchedulerHandle::restart_link`] asked since the last cycle.
+    restart_link: bool,
 }
 
 #[derive(Debug, Default)]
@@ -395,6 +399,13 @@ impl SchedulerHandle {
     /// Stop streaming (and keeping alive) setpoints for this CF.
     pub fn clear_setpoint(&self, id: CfId) -> Result<(), HandleError> {
         self.with_inbox(id, |i| i.setpoint = SetpointSlot::Clear)
+    }
+
+    /// Start this CF's link afresh ([`Core::restart_link`](super::Core::restart_link)): for a
+    /// session that has stopped hearing its Crazyflie although the link still reads up (a
+    /// Crazyflie that rebooted has reset its Safelink bits and its log blocks). Never blocks.
+    pub fn restart_link(&self, id: CfId) -> Result<(), HandleError> {
+        self.with_inbox(id, |i| i.restart_link = true)
     }
 
     /// Send once, no reply expected. Never blocks; drop-oldest (counted) when full.
@@ -841,6 +852,10 @@ impl Task {
             c.positions_superseded += std::mem::take(&mut inbox.positions_superseded);
             c.setpoints_superseded += std::mem::take(&mut inbox.setpoints_superseded);
             c.send_only_dropped += std::mem::take(&mut inbox.send_only_dropped);
+            if std::mem::take(&mut inbox.restart_link) {
+                // First, so that a setpoint from before the restart does not outlive it.
+                let _ = self.core.restart_link(now, id);
+            }
             // An entry may exist before the core knows the CF (add in flight): its values wait
             // in the inbox, except those the core refuses as unknown, which are dropped.
             if let Some(p) = inbox.position.take() {

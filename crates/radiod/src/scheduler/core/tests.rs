@@ -1119,3 +1119,62 @@ fn the_dongles_ack_rssi_reaches_the_stats() {
     h.run_until(h.now + ms(300));
     assert_eq!(h.core.stats(h.now).cfs[&CfId(1)].ack_rssi_dbm, Some(48));
 }
+
+/// A session whose Crazyflie went quiet asks for its link afresh: a new Safelink handshake
+/// (the Crazyflie answers it and the link is up again), its waiting requests fail with
+/// `LinkLost`, and its setpoint is no longer streamed (one from before could spin up a
+/// vehicle that rebooted meanwhile). Its neighbour's link is untouched.
+#[test]
+fn restarting_one_link_handshakes_again_and_drops_what_was_waiting() {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    let b = target(80, 2);
+    h.add(1, a, |_| {});
+    h.add(2, b, |_| {});
+    h.fake_mut(a).answer_requests = false;
+    settle(&mut h);
+    h.core
+        .set_setpoint(h.now, CfId(1), &[0xC1, 1, 2, 3])
+        .unwrap();
+    let pkt = [0xA2, 1];
+    h.core.request(
+        CfId(1),
+        &pkt,
+        ReplyMatcher::echo_prefix(&pkt, 1).unwrap(),
+        RequestOptions::default(),
+    );
+    h.run_until(h.now + ms(30));
+    h.events.clear();
+    h.core.restart_link(h.now, CfId(1)).unwrap();
+    assert!(matches!(
+        h.core.cfs[&CfId(1)].link.state(),
+        LinkState::Handshaking { .. }
+    ));
+    assert_eq!(h.core.cfs[&CfId(2)].link.state(), LinkState::Connected);
+    while let Some(e) = h.core.poll_event() {
+        h.events.push(e);
+    }
+    assert!(h.events.iter().any(|e| matches!(
+        e,
+        Event::RequestDone {
+            cf: CfId(1),
+            result: Err(RequestError::LinkLost),
+            ..
+        }
+    )));
+    h.log.clear();
+    h.run_until(h.now + ms(300));
+    assert_eq!(h.core.cfs[&CfId(1)].link.state(), LinkState::Connected);
+    let sent_setpoint = h.log.iter().any(|(_, k)| {
+        matches!(k, Kind::Exchange(CfId(1), f) if f.first().is_some_and(|b| b & 0xF3 == 0xC1))
+    });
+    assert!(
+        !sent_setpoint,
+        "the setpoint from before the restart went out"
+    );
+    assert_eq!(h.core.stats(h.now).cfs[&CfId(1)].link_restarts, 1);
+    assert!(matches!(
+        h.core.restart_link(h.now, CfId(9)),
+        Err(CoreError::UnknownCf(CfId(9)))
+    ));
+}
