@@ -1149,6 +1149,10 @@ impl SessionCore {
                         }
                         self.takeoff = None;
                         self.set_state(SessionState::Flying);
+                        // The same setpoint without the arm flag: the scheduler re-sends the
+                        // slot's last one as its keepalive, and a takeoff's would re-arm a
+                        // vehicle that reboots or cuts from now on.
+                        self.emit_setpoint(false);
                     } else {
                         self.takeoff = Some(t);
                     }

@@ -721,10 +721,17 @@ fn only_the_takeoffs_setpoints_carry_the_arm_flag() {
             _ => None,
         })
         .collect();
-    assert!(sps.len() > 1, "{during:?}");
+    // Every setpoint of the takeoff arms, but not the one the slot keeps once it is Flying:
+    // the scheduler re-sends that one as its keepalive for as long as the hover lasts.
+    let (last, takeoff) = sps.split_last().expect("setpoints");
+    assert!(takeoff.len() > 1, "{during:?}");
     assert!(
-        sps.iter().all(|b| arms(b)),
+        takeoff.iter().all(|b| arms(b)),
         "a takeoff setpoint without the arm flag"
+    );
+    assert!(
+        !arms(last),
+        "the hover's keepalive would re-arm a rebooted vehicle"
     );
     let mut after = drain(&mut c);
     c.go_to(t, [0.3, -0.2, -0.5], 0.0).unwrap();
