@@ -1,6 +1,7 @@
 //! radiod.v1.Fault over gRPC: faults injected into the simulated air reach the sessions (a
 //! mocap cut makes the session report stale mocap, and it recovers when the faults are
-//! cleared), a dongle unplugged in flight is found again and every state stays true, bad specs
+//! cleared), a dongle unplugged in flight is found again and every state stays true, a reboot
+//! in flight is reported and never re-armed, bad specs
 //! are INVALID_ARGUMENT, the service is behind the token like every other, and a daemon that
 //! drives real radios refuses it (FAILED_PRECONDITION) and refuses a fault plan at start.
 #![cfg(feature = "sim")]
@@ -213,6 +214,96 @@ async fn a_dongle_unplugged_in_flight_is_found_again_and_every_state_stays_true(
         );
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+    s.stop();
+}
+
+/// Issue 14, chaos seeds 3 and 6: cf1 reboots in flight. Its motors stop and it falls; its log
+/// blocks and Safelink bits are gone, so its reports stop. radiod must notice (the report's
+/// silence, then the firmware's clock gone back at the startup that follows), say so (Landed,
+/// "vehicle rebooted", counted), re-create the log blocks so the firmware's report resumes,
+/// and never re-arm it: the rebooted core stays on the floor until a client takes off again,
+/// which then flies.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reboot_in_flight_is_reported_landed_and_nothing_re_arms_it() {
+    let s = start(options()).await;
+    let lease = s.lease(&["cf1"], "reboot").await;
+    let mut flight = pb::flight_client::FlightClient::new(s.authed().await);
+    let takeoff = pb::TakeoffRequest {
+        target: Some(target(&["cf1"])),
+        lease_id: lease.clone(),
+        height: 0.5,
+        ..Default::default()
+    };
+    flight.takeoff(takeoff.clone()).await.expect("takeoff");
+    s.wait_state("cf1", Duration::from_secs(20), |st| {
+        st == SessionState::Flying
+    })
+    .await;
+    let session = s.daemon().session("cf1").expect("cf1");
+    let attempts = session.status().borrow().init_attempts;
+
+    let mut faults: Faults = pb::fault_client::FaultClient::new(s.authed().await);
+    faults
+        .inject_faults(pb::InjectFaultsRequest {
+            specs: vec!["reboot:cf1@0s".into()],
+        })
+        .await
+        .expect("inject");
+    // Off FLYING within the firmware report's silence and a tick or two.
+    s.wait_state("cf1", Duration::from_secs(2), |st| {
+        st != SessionState::Flying
+    })
+    .await;
+    s.wait_state("cf1", Duration::from_secs(15), |st| {
+        st == SessionState::Landed
+    })
+    .await;
+    let status = session.status().borrow().clone();
+    assert_eq!(status.reboots, 1, "{status:?}");
+    assert!(status.report_losses >= 1, "{status:?}");
+    assert!(status.init_attempts > attempts, "{status:?}");
+    let cf = get_cf(&s, "cf1").await;
+    assert!(
+        cf.state_reason.contains("rebooted"),
+        "{:?}",
+        cf.state_reason
+    );
+
+    // The log blocks are back: the firmware's report arrives again.
+    let mut events = session.subscribe();
+    let report = tokio::time::timeout(Duration::from_secs(3), async {
+        loop {
+            match events.recv().await {
+                Ok(radiod::fleet::CfEvent::Log { block, .. })
+                    if block == radiod::fleet::startup::HEALTH_BLOCK =>
+                {
+                    return;
+                }
+                Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
+                Err(e) => panic!("events: {e}"),
+            }
+        }
+    })
+    .await;
+    assert!(report.is_ok(), "no firmware report after the reboot");
+
+    // Nothing re-arms it.
+    for _ in 0..30 {
+        let z = s.truth_world("cf1")[2];
+        assert!(z < 0.1, "cf1 re-armed and climbed to z = {z:.2} m");
+        assert_eq!(session.state(), SessionState::Landed);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // A client's takeoff is a new flight: it arms and flies.
+    flight
+        .takeoff(takeoff)
+        .await
+        .expect("takeoff after the reboot");
+    s.wait_state("cf1", Duration::from_secs(20), |st| {
+        st == SessionState::Flying
+    })
+    .await;
+    assert!(s.truth_world("cf1")[2] > 0.3);
     s.stop();
 }
 

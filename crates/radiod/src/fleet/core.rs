@@ -62,9 +62,10 @@ pub use self::guard::{
     DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
 };
 pub use self::health::{
-    FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT, FIRMWARE_POSITION_CUTOFF,
-    FIRMWARE_POSITION_TIMEOUT, MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED,
-    SUPERVISOR_IS_FLYING, SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
+    firmware_restarted, FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT,
+    FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT, FIRMWARE_SILENCE, FIRMWARE_SILENCE_UDP,
+    MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
+    SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
 };
 pub use self::motion::{
     wrap_angle, GoTo, LeaseEnd, Motion, MotionKind, StreamSetpoint, Trajectory,
@@ -197,6 +198,9 @@ pub enum Event {
     /// The firmware's report of its own state (`health.rs`). Before [`Event::Initialized`],
     /// the startup's first report: it decides whether the vehicle is airborne at connect.
     Firmware(FirmwareState),
+    /// The firmware restarted since its last report (`health.rs`): before
+    /// [`Event::Initialized`], from the startup that followed.
+    Rebooted,
     /// Time passed: advance takeoff and landing, check mocap age.
     Tick,
 }
@@ -1015,6 +1019,7 @@ impl SessionCore {
                 }
                 self.handle_firmware(now, fw);
             }
+            Event::Rebooted => self.handle_reboot(now),
             Event::Tick => self.step(now),
         }
     }

@@ -32,6 +32,14 @@
 //! again after a backoff that doubles from `backoff_min` to `backoff_max` with every loss or
 //! failed startup and resets after a successful one. A Crazyflie that never answers becomes
 //! `Lost` after `connect_timeout` and keeps being retried, without holding anyone else up.
+//!
+//! A Crazyflie that goes quiet while the link still reads up (no sample of the startup's
+//! health block for [`SessionConfig::firmware_silence`]: it rebooted, say, and lost its log blocks and its
+//! Safelink bits) is treated the same way: `Lost`, the scheduler restarts its link
+//! ([`SchedulerHandle::restart_link`]) and the startup runs again, re-creating the log blocks.
+//! The startup's first health sample, against the last one before, tells whether the firmware
+//! restarted meanwhile ([`firmware_restarted`]): then the core hears [`Event::Rebooted`] and
+//! [`SessionStatus::reboots`] counts it.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -44,8 +52,9 @@ use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
 use super::core::{
-    Command, Event, FirmwareFault, FirmwareState, FlightCommander, GoTo, LeaseEnd, MotionKind,
-    PositionSetpoint, SessionCore, SessionCoreConfig, SessionError, SessionState, StreamSetpoint,
+    firmware_restarted, Command, Event, FirmwareFault, FirmwareState, FlightCommander, GoTo,
+    LeaseEnd, MotionKind, PositionSetpoint, SessionCore, SessionCoreConfig, SessionError,
+    SessionState, StreamSetpoint, FIRMWARE_SILENCE, FIRMWARE_SILENCE_UDP,
 };
 pub use super::startup::SgsfMatrix;
 use super::startup::{self, BlockLayout, InitError, InitReport, InitStage, Startup};
@@ -129,6 +138,9 @@ pub struct SessionConfig {
     pub tick: Duration,
     /// How often a link echo measures the round trip; `None`: never.
     pub echo_interval: Option<Duration>,
+    /// No firmware report for this long with the link up: the link is restarted (module
+    /// docs); [`FIRMWARE_SILENCE`], or [`FIRMWARE_SILENCE_UDP`] over `udp://`.
+    pub firmware_silence: Duration,
     pub command_capacity: usize,
 }
 
@@ -152,7 +164,8 @@ impl SessionConfig {
             core.takeoff = t;
         }
         let mut cfc = CfConfig::new(target);
-        if matches!(cf.uri, crtp::uri::Uri::Udp(_)) {
+        let udp = matches!(cf.uri, crtp::uri::Uri::Udp(_));
+        if udp {
             // No acks over UDP, so no retries: re-sends alone must survive loss.
             cfc.setpoint_keepalive = crate::scheduler::core::SETPOINT_KEEPALIVE_UNACKED;
         }
@@ -179,6 +192,11 @@ impl SessionConfig {
             backoff_max: Duration::from_millis(u64::from(config.safety.reconnect_backoff_max_ms)),
             tick: Duration::from_millis(10),
             echo_interval: Some(Duration::from_secs(1)),
+            firmware_silence: if udp {
+                FIRMWARE_SILENCE_UDP
+            } else {
+                FIRMWARE_SILENCE
+            },
             command_capacity: 32,
         }
     }
@@ -251,6 +269,11 @@ pub struct SessionStatus {
     pub fault: Option<FirmwareFault>,
     /// The firmware's latest report of its own state (startup's health block).
     pub firmware: Option<FirmwareState>,
+    /// Times the firmware's report stopped for [`SessionConfig::firmware_silence`] while the link read up,
+    /// and the link was restarted (module docs).
+    pub report_losses: u32,
+    /// Reboots of the Crazyflie found since the session started (module docs).
+    pub reboots: u32,
 }
 
 /// The controller and computation settings radiod last wrote (and the Crazyflie accepted)
@@ -702,6 +725,11 @@ pub struct Session {
     ack_window: (Duration, u64, u64),
     next_echo: Duration,
     echo_in_flight: bool,
+    /// The latest sample of the health block: its arrival and the firmware's log timestamp.
+    /// Kept across startups: the next startup's first sample is compared with it.
+    health_last: Option<(Duration, u32)>,
+    /// The health block exists since the last startup, so its silence means something.
+    health_live: bool,
 }
 
 impl Session {
@@ -767,6 +795,8 @@ impl Session {
             ack_window: (now, 0, 0),
             next_echo: now,
             echo_in_flight: false,
+            health_last: None,
+            health_live: false,
         };
         tokio::spawn(session.run(shutdown));
         Ok(handle)
@@ -863,6 +893,7 @@ impl Session {
             return;
         }
         tracing::info!(cf = %self.config.name, state = ?self.core.state(), "link down");
+        self.health_live = false;
         if let Some(h) = self.init.take() {
             h.abort();
         }
@@ -883,6 +914,7 @@ impl Session {
             self.handle_downlink(&p);
         }
         self.core.handle_event(now, Event::Tick);
+        self.check_firmware_silence(now);
         let state = self.core.state();
         if state == SessionState::Connecting
             && now.saturating_sub(self.connecting_since) >= self.config.connect_timeout
@@ -899,6 +931,39 @@ impl Session {
             self.start_init();
         }
         self.maybe_echo(now);
+    }
+
+    /// No health sample for [`SessionConfig::firmware_silence`] while the link reads up (module docs): the
+    /// link is not to be trusted any more. Lost (the core stops the setpoint stream), the
+    /// scheduler starts the link afresh, and the startup runs again after the backoff.
+    fn check_firmware_silence(&mut self, now: Duration) {
+        let Some((at, _)) = self.health_last else {
+            return;
+        };
+        let watched = matches!(
+            self.core.state(),
+            SessionState::Ready
+                | SessionState::TakingOff
+                | SessionState::Flying
+                | SessionState::Landing
+                | SessionState::Landed
+        );
+        if !self.health_live || !self.link_up || !watched {
+            return;
+        }
+        let silent = now.saturating_sub(at);
+        if silent < self.config.firmware_silence {
+            return;
+        }
+        tracing::warn!(cf = %self.config.name, state = ?self.core.state(), ?silent,
+            "no firmware report although the link is up (a reboot?): restarting the link");
+        self.health_live = false;
+        self.published.report_losses = self.published.report_losses.saturating_add(1);
+        self.core.handle_event(now, Event::LinkLost);
+        if let Err(e) = self.scheduler.restart_link(self.config.id) {
+            tracing::warn!(cf = %self.config.name, %e, "link restart refused");
+        }
+        self.grow_backoff(now);
     }
 
     fn start_init(&mut self) {
@@ -945,6 +1010,19 @@ impl Session {
                         if let Some(fw) = report.firmware {
                             self.core.handle_event(now, Event::Firmware(fw));
                         }
+                        if let Some(clock) = report.firmware_clock {
+                            let restarted = self
+                                .health_last
+                                .and_then(|last| firmware_restarted(last, clock));
+                            if restarted == Some(true) {
+                                tracing::warn!(cf = %self.config.name, last = ?self.health_last,
+                                    ?clock, "the firmware's clock went back: it rebooted");
+                                self.published.reboots = self.published.reboots.saturating_add(1);
+                                self.core.handle_event(now, Event::Rebooted);
+                            }
+                            self.health_last = Some(clock);
+                        }
+                        self.health_live = report.firmware_clock.is_some();
                         self.report.send_replace(Some(Arc::new(report)));
                         self.backoff = self.config.backoff_min;
                         self.core.handle_event(now, Event::Initialized);
@@ -1176,6 +1254,12 @@ impl Session {
                     ),
                     _ => return,
                 };
+                // Only once the startup that made the block is over: until then the startup's
+                // own first sample is the one to compare with the last before (a reboot's
+                // samples would otherwise hide it).
+                if block == startup::HEALTH_BLOCK && self.health_live {
+                    self.health_last = Some((at, timestamp_ms));
+                }
                 let _ = self.events.send(CfEvent::Log {
                     block,
                     timestamp_ms,

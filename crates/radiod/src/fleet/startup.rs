@@ -125,6 +125,10 @@ pub struct InitReport {
     /// The firmware's state when startup read it (step 4); `None` when its TOC has no such
     /// variables.
     pub firmware: Option<FirmwareState>,
+    /// That sample's arrival on the scheduler's clock and its log timestamp (the firmware's
+    /// milliseconds since boot): with the last report before, it tells a reboot
+    /// (`fleet::core::firmware_restarted`).
+    pub firmware_clock: Option<(std::time::Duration, u32)>,
 }
 
 /// Everything the sequence needs.
@@ -208,7 +212,8 @@ impl Startup {
                 reason: "too many log blocks".into(),
             })?;
         let health = self.health_block(health_id, &log_toc).await?;
-        let firmware = health.as_ref().map(|(_, fw)| *fw);
+        let firmware = health.as_ref().map(|(_, fw, _)| *fw);
+        let firmware_clock = health.as_ref().map(|(_, _, clock)| *clock);
         let airborne = firmware.is_some_and(FirmwareState::airborne);
         if airborne {
             tracing::warn!(cf = %self.crazyflie.name, ?firmware,
@@ -230,7 +235,7 @@ impl Startup {
             })?;
             blocks.push(self.log_block(block_id, b, &log_toc).await?);
         }
-        blocks.extend(health.map(|(b, _)| b));
+        blocks.extend(health.map(|(b, _, _)| b));
         self.progress.send_replace(InitStage::Done);
         Ok(InitReport {
             protocol_version,
@@ -240,15 +245,17 @@ impl Startup {
             param_toc_cached,
             blocks,
             firmware,
+            firmware_clock,
         })
     }
 
-    /// Step 4 (module docs): create and start the [`HEALTH_BLOCK`] and read its first sample.
+    /// Step 4 (module docs): create and start the [`HEALTH_BLOCK`] and read its first sample:
+    /// the firmware's state, and its arrival and log timestamp.
     async fn health_block(
         &self,
         block_id: u8,
         toc: &Toc<LogType>,
-    ) -> Result<Option<(BlockLayout, FirmwareState)>, InitError> {
+    ) -> Result<Option<(BlockLayout, FirmwareState, (std::time::Duration, u32))>, InitError> {
         let step = "firmware state";
         let names: &[&str] = match self.crazyflie.firmware {
             FirmwareKind::Thesis => &THESIS_HEALTH,
@@ -296,14 +303,21 @@ impl Startup {
             .request(self.id, &start, matcher, HEALTH_FIRST_SAMPLE)
             .await
             .map_err(|source| InitError::Request { step, source })?;
+        let at = self.scheduler.now();
         let blocks = BTreeMap::from([(block_id, layout.clone())]);
+        let bad = || InitError::BadReply {
+            step,
+            reply: f.to_vec(),
+        };
         let fw = decode_block(&blocks, &f)
             .and_then(|v| firmware_state(&v))
-            .ok_or_else(|| InitError::BadReply {
-                step,
-                reply: f.to_vec(),
-            })?;
-        Ok(Some((layout, fw)))
+            .ok_or_else(bad)?;
+        let Ok(Message::Log(Log::Data { timestamp_ms, .. })) =
+            Message::decode(Direction::Downlink, &f)
+        else {
+            return Err(bad());
+        };
+        Ok(Some((layout, fw, (at, timestamp_ms))))
     }
 
     async fn protocol_version(&self) -> Result<i32, InitError> {

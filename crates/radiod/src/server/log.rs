@@ -643,6 +643,7 @@ mod tests {
                 })
                 .collect(),
             firmware: None,
+            firmware_clock: None,
         })
     }
 

@@ -28,7 +28,14 @@
 //!   ends on the floor (thesis mode IDLE after FALLBACK) ends a flight the same way;
 //! - at connect, a vehicle the firmware reports airborne is never `Ready`:
 //!   [`SessionCore::handle_airborne_at_connect`] takes it over or lands it
-//!   ([`OnAirborne`]).
+//!   ([`OnAirborne`]);
+//! - a **reboot** ([`Event::Rebooted`]: the session found the firmware's log clock gone back
+//!   since its last report, [`firmware_restarted`]) is [`FirmwareFault::Rebooted`]: its motors
+//!   stopped, so a flight it was in is over (`Landed`, or airborne if the firmware says so), and
+//!   nothing that could spin them goes out until a client takes off again. The session notices
+//!   a reboot in flight because the report stops: a rebooted Crazyflie has lost its log blocks
+//!   and its Safelink bits, so after [`FIRMWARE_SILENCE`] without a report it treats the link as
+//!   lost, restarts it and runs the startup again, which compares the clocks.
 //!
 //! Without any report (a firmware whose TOC lacks the variables), the motors are presumed off
 //! once mocap has been stale for [`FIRMWARE_POSITION_CUTOFF`]: by then the fallback has ended,
@@ -49,6 +56,35 @@ pub const FIRMWARE_EARLIEST_CUT: Duration = Duration::from_millis(300 + 2000);
 /// ...and the longest it flies without positions (`position_cutoff_ms`): by then it has
 /// touched down or cut its motors, and stays off until a setpoint re-arms it.
 pub const FIRMWARE_POSITION_CUTOFF: Duration = Duration::from_secs(10);
+
+/// No firmware report (the startup's health block, every 100 ms) for this long while the link
+/// reads up: the session stops trusting the link (module docs). Four periods: a report or
+/// two lost to a full TX queue do not trip it, and a reboot in flight is off FLYING well
+/// within half a second.
+pub const FIRMWARE_SILENCE: Duration = Duration::from_millis(400);
+/// The same over `udp://` (cfsim): a simulation under load runs slower than real time, and
+/// the report's period with it, so ten periods there.
+pub const FIRMWARE_SILENCE_UDP: Duration = Duration::from_millis(1000);
+
+/// The log clock (`Log::Data::timestamp_ms`) counts milliseconds in 24 bits.
+const LOG_CLOCK_WRAP_MS: u64 = 1 << 24;
+/// How far the firmware's clock may stray from radiod's between two reports (the downlink's
+/// queueing delays) before it counts as restarted.
+const LOG_CLOCK_TOLERANCE_MS: u64 = 1000;
+
+/// Whether the firmware restarted between two of its log samples, each `(arrival on radiod's
+/// clock, the firmware's log timestamp)`: its clock did not advance by the time that passed
+/// here (within [`LOG_CLOCK_TOLERANCE_MS`], modulo the clock's 24-bit wrap). `None` when it
+/// cannot tell: the samples are a wrap period (4.7 h) or more apart, or out of order.
+pub fn firmware_restarted(earlier: (Duration, u32), later: (Duration, u32)) -> Option<bool> {
+    let elapsed_ms = u64::try_from(later.0.checked_sub(earlier.0)?.as_millis()).ok()?;
+    if elapsed_ms.saturating_add(LOG_CLOCK_TOLERANCE_MS) >= LOG_CLOCK_WRAP_MS {
+        return None;
+    }
+    let advanced_ms =
+        u64::from(later.1).wrapping_sub(u64::from(earlier.1)) & (LOG_CLOCK_WRAP_MS - 1);
+    Some(advanced_ms.abs_diff(elapsed_ms) > LOG_CLOCK_TOLERANCE_MS)
+}
 
 /// `rfw.mode` values (the thesis core's `rfw_mode`).
 pub const MODE_IDLE: u8 = 0;
@@ -125,6 +161,9 @@ pub enum FirmwareFault {
     AirborneAtConnect,
     /// Mocap stayed stale past the hold time (`safety.stale_hold_ms`): landing blind.
     StaleHoldExpired,
+    /// The firmware restarted (its log clock went back): the motors stopped, and it is
+    /// configured and armed as after a boot.
+    Rebooted,
 }
 
 impl FirmwareFault {
@@ -143,6 +182,9 @@ impl FirmwareFault {
             FirmwareFault::AirborneAtConnect => "already airborne when radiod connected",
             FirmwareFault::StaleHoldExpired => {
                 "mocap stale past the hold time: landing without positions"
+            }
+            FirmwareFault::Rebooted => {
+                "vehicle rebooted: its motors stopped; take off again to fly"
             }
         }
     }
@@ -249,6 +291,18 @@ impl SessionCore {
         }
         self.landed_at = Some(now);
         self.set_state(SessionState::Landed);
+    }
+
+    /// The firmware restarted since its last report ([`Event::Rebooted`]). Normally seen by
+    /// the startup after the link was given up (module docs), so the flight, if any, is
+    /// already over here (`Initialized` then ends it as Landed, or airborne if the firmware
+    /// says so); seen in the air, it ends the flight like a cut.
+    pub(super) fn handle_reboot(&mut self, now: Duration) {
+        tracing::warn!(state = ?self.state, "{}", FirmwareFault::Rebooted.describe());
+        if self.state.is_airborne() {
+            self.firmware_cut(now, FirmwareFault::Rebooted);
+        }
+        self.fault = Some(FirmwareFault::Rebooted);
     }
 
     /// Reconnected after the link was lost in flight, and the vehicle is not airborne any

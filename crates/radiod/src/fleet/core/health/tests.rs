@@ -1,7 +1,7 @@
 //! Unit tests of the firmware-report handling: state is truth, no re-arm, the stale hold's
 //! limit, and a vehicle airborne at connect.
 
-use super::super::tests::{drain, fly, last_setpoint, ms, pose, ready};
+use super::super::tests::{arms, drain, fly, last_setpoint, ms, pose, ready};
 use super::*;
 
 fn thesis(mode: u8, fallbacks: u32, cuts: u32) -> Event {
@@ -381,4 +381,105 @@ fn the_watchdog_timing_is_the_c_cores() {
     );
     assert!(FIRMWARE_EARLIEST_CUT > FIRMWARE_POSITION_TIMEOUT);
     assert!(FIRMWARE_EARLIEST_CUT < FIRMWARE_POSITION_CUTOFF);
+}
+
+/// Chaos seeds 3 and 6: a vehicle rebooted in flight. The session gave the link up (its
+/// reports stopped), and the startup that followed found the firmware's clock gone back: the
+/// flight is over. Landed with the reason, never Flying, and nothing that could spin a motor
+/// is streamed until a client takes off again; that takeoff arms again.
+#[test]
+fn a_reboot_found_after_a_silent_link_is_landed_and_nothing_re_arms() {
+    let mut c = ready();
+    c.handle_event(ms(0), thesis(MODE_IDLE, 0, 0));
+    let t = fly(&mut c);
+    c.handle_event(t, thesis(MODE_FLY, 0, 0));
+    assert_eq!(c.state(), SessionState::Flying);
+    // The report stopped: the session takes the link for lost.
+    c.handle_event(t + ms(400), Event::LinkLost);
+    assert_eq!(c.state(), SessionState::Lost);
+    c.handle_event(t + ms(600), Event::Connected);
+    // The rebooted core: idle, counters back at zero.
+    c.handle_event(t + ms(900), thesis(MODE_IDLE, 0, 0));
+    c.handle_event(t + ms(900), Event::Rebooted);
+    c.handle_event(t + ms(900), Event::Initialized);
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(FirmwareFault::Rebooted));
+    assert!(FirmwareFault::Rebooted.describe().contains("rebooted"));
+    let mut cmds = drain(&mut c);
+    for k in 1..=200u64 {
+        let now = t + ms(900 + 10 * k);
+        c.handle_event(now, Event::Pose(pose(now, -0.1)));
+        c.handle_event(now, Event::Tick);
+        if k % 10 == 0 {
+            c.handle_event(now, thesis(MODE_IDLE, 0, 0));
+        }
+        cmds.extend(drain(&mut c));
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    assert!(
+        cmds.iter().all(|c| !matches!(c, Command::SetSetpoint(_))),
+        "{cmds:?}"
+    );
+    assert_eq!(streaming(&cmds), None);
+    // A client takes off again: that is a new flight, and it may arm.
+    let now = t + ms(3000);
+    c.handle_event(now, Event::Pose(pose(now, 0.0)));
+    c.takeoff(now).unwrap();
+    assert_eq!(c.status().fault, None);
+    let sp = drain(&mut c)
+        .into_iter()
+        .find_map(|c| match c {
+            Command::SetSetpoint(b) => Some(b),
+            _ => None,
+        })
+        .unwrap();
+    assert!(arms(&sp));
+}
+
+/// A reboot reported while radiod still thinks it flies (no silent link before it) ends the
+/// flight like a cut: Landed, zero thrust, then the stream stops.
+#[test]
+fn a_reboot_in_the_air_ends_the_flight() {
+    let mut c = ready();
+    c.handle_event(ms(0), thesis(MODE_IDLE, 0, 0));
+    let t = fly(&mut c);
+    c.handle_event(t, Event::Rebooted);
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().fault, Some(FirmwareFault::Rebooted));
+    let mut cmds = drain(&mut c);
+    assert_eq!(last_setpoint(&cmds).map(|s| s.1), Some(0));
+    for k in 1..=60u64 {
+        c.handle_event(t + ms(10 * k), Event::Tick);
+        cmds.extend(drain(&mut c));
+    }
+    assert_eq!(streaming(&cmds), None);
+}
+
+#[test]
+fn the_firmware_clock_tells_a_reboot() {
+    let s = Duration::from_secs;
+    // Advanced as radiod's clock did, give or take the downlink's delays: no reboot.
+    assert_eq!(
+        firmware_restarted((s(10), 5_000), (s(12), 7_300)),
+        Some(false)
+    );
+    assert_eq!(
+        firmware_restarted((s(10), 5_000), (s(10), 5_000)),
+        Some(false)
+    );
+    // Across the 24-bit wrap.
+    let near_wrap = (1 << 24) - 500;
+    assert_eq!(
+        firmware_restarted((s(10), near_wrap), (s(11), 500)),
+        Some(false)
+    );
+    // Gone back, or advanced far less than the time that passed: restarted.
+    assert_eq!(firmware_restarted((s(10), 9_000), (s(11), 800)), Some(true));
+    assert_eq!(
+        firmware_restarted((s(10), 3_000), (s(20), 4_000)),
+        Some(true)
+    );
+    // A wrap period apart, or out of order: cannot tell.
+    assert_eq!(firmware_restarted((s(0), 0), (s(20_000), 10)), None);
+    assert_eq!(firmware_restarted((s(10), 0), (s(9), 0)), None);
 }
