@@ -1,6 +1,7 @@
 //! radiod's fleet through the real `cfsim` binary over UDP, in real time: startup, takeoff by
 //! the table-driven routine (table 4.1), hover, go-to and landing, for four Crazyflies on
-//! `examples/cfsim.toml`; a lost link; and udp:// Crazyflies added and removed at run time.
+//! `examples/cfsim.toml`; a lost link; udp:// Crazyflies added and removed at run time; and a
+//! stock-firmware vehicle found already flying when radiod starts.
 //!
 //! cfsim is a binary of crate `sim`, so Cargo gives this test no `CARGO_BIN_EXE_cfsim`: the
 //! test builds it with the Cargo that builds the test, into the same target directory and
@@ -433,5 +434,84 @@ async fn udp_crazyflies_added_at_run_time_start_up_and_can_be_removed_and_added_
     );
     assert_eq!(handles[1].state(), SessionState::Ready, "cf2 is unaffected");
     assert_eq!(d.fleet().sessions().len(), 2);
+    d.stop().await;
+}
+
+/// Issue 14, "Restart", on stock firmware: radiod stops while a stock-firmware vehicle hovers
+/// under its high-level commander, and a new radiod starts. The supervisor's `supervisor.info`
+/// says "flying", so the vehicle is recognised as airborne at connect: never `Ready`, and
+/// landed as `[safety] on_airborne` says by default. cfsim feeds the vehicle its own positions
+/// here (a lab whose vehicles position themselves on board), so it is still in the air when
+/// the second radiod connects.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stock_vehicle_flying_when_radiod_starts_is_landed_and_never_ready() {
+    let _serial = SERIAL.lock().await;
+    let exe = build_cfsim();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let base = free_base_port(1);
+    let _cfsim = KillOnDrop(
+        Command::new(&exe)
+            .args(["--count", "1", "--base-port"])
+            .arg(base.to_string())
+            .stdin(Stdio::null())
+            .spawn()
+            .expect("starting cfsim"),
+    );
+    let stock = || {
+        let mut c = config(base, dir.path());
+        c.crazyflies.truncate(1);
+        c.crazyflies[0].firmware = radiod::config::FirmwareKind::Stock;
+        c
+    };
+    let d = Daemon::start(stock(), DaemonOptions::default(), CancellationToken::new())
+        .await
+        .expect("daemon starts");
+    let h = d.session("cf1").expect("cf1");
+    reach(&h, SessionState::Ready, Duration::from_secs(20)).await;
+    h.takeoff().await.expect("takeoff");
+    reach(&h, SessionState::Flying, Duration::from_secs(20)).await;
+    wait_until(Duration::from_secs(10), "cf1 at its hover height", || {
+        -pose(&h)[2] > 0.4
+    })
+    .await;
+    d.stop().await;
+    drop(h);
+    drop(d);
+
+    // The vehicle hovers on alone; a new radiod connects to it.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let d = Daemon::start(stock(), DaemonOptions::default(), CancellationToken::new())
+        .await
+        .expect("second daemon starts");
+    let h = d.session("cf1").expect("cf1");
+    let mut rx = h.status();
+    let mut seen = Vec::new();
+    let end = tokio::time::timeout(Duration::from_secs(30), async {
+        loop {
+            let s = rx.borrow_and_update().clone();
+            if seen.last() != Some(&s.state) {
+                seen.push(s.state);
+            }
+            if s.state == SessionState::Landed {
+                return s;
+            }
+            if rx.changed().await.is_err() {
+                panic!("the session stopped: {seen:?}");
+            }
+        }
+    })
+    .await;
+    let status = end.unwrap_or_else(|_| panic!("not Landed within 30 s: {seen:?}"));
+    assert!(!seen.contains(&SessionState::Ready), "{seen:?}");
+    assert!(seen.contains(&SessionState::Landing), "{seen:?}");
+    assert_eq!(
+        status.fault,
+        Some(radiod::fleet::core::FirmwareFault::AirborneAtConnect),
+        "{status:?}"
+    );
+    wait_until(Duration::from_secs(5), "cf1 on the floor", || {
+        -pose(&h)[2] < 0.05
+    })
+    .await;
     d.stop().await;
 }

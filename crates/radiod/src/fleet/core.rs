@@ -722,10 +722,14 @@ impl SessionCore {
     fn start_landing(&mut self, now: Duration) {
         self.motion = Motion::Idle;
         if self.hlc() {
+            // With neither a pose nor a setpoint (airborne at connect, say), the highest it
+            // may be: the geofence's top, so the descent is never faster than the landing
+            // speed.
             let z = self
                 .fresh_pose(now)
                 .map(|p| p.z)
                 .or(self.setpoint.map(|s| s.pos_m[2]))
+                .or(self.config.geofence.max_m.get(2).map(|z| -(*z as f32)))
                 .unwrap_or(0.0);
             let duration_s = (-z / self.config.landing_speed_mps.max(0.05)).max(1.0);
             self.hlc_until = Some(now + Duration::from_secs_f32(duration_s));

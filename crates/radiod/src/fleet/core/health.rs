@@ -378,6 +378,14 @@ impl SessionCore {
                 .unwrap_or(0),
         };
         let Some(p) = self.fresh_pose(now) else {
+            if self.hlc() {
+                // Stock firmware has no fallback of its own, but its high-level commander
+                // lands on the vehicle's own estimate, which needs no pose from here: land,
+                // whatever `on_airborne` says (there is nothing to take it over at).
+                self.setpoint = None;
+                self.start_landing(now);
+                return;
+            }
             // Nothing to hold it at: the firmware's own fallback brings it down; report the
             // landing and end it when the firmware says its motors stopped.
             self.setpoint = None;

@@ -305,6 +305,51 @@ fn airborne_at_connect_on_stock_firmware_lands_through_the_high_level_commander(
     assert!(landed);
 }
 
+/// radiod restarted while a stock vehicle hovers: the startup's report says "flying" before
+/// any pose has come (the pose block starts after it). Its high-level commander lands it on
+/// its own estimate, over the time the geofence's top would take at the landing speed, and
+/// the landing ends on the supervisor's "not flying"; whatever `on_airborne` says, since
+/// there is nothing to hold it at.
+#[test]
+fn airborne_at_connect_on_stock_firmware_without_a_pose_lands_through_the_high_level_commander() {
+    for on_airborne in [OnAirborne::Land, OnAirborne::TakeOver] {
+        let mut c = SessionCore::new(SessionCoreConfig {
+            on_airborne,
+            commander: FlightCommander::HighLevel,
+            ..SessionCoreConfig::default()
+        });
+        c.handle_event(ms(0), Event::Connected);
+        let flying = FirmwareState::Stock {
+            info: 0x0B | SUPERVISOR_IS_FLYING,
+        };
+        c.handle_event(ms(10), Event::Firmware(flying));
+        c.handle_event(ms(10), Event::Initialized);
+        assert_eq!(c.state(), SessionState::Landing, "{on_airborne:?}");
+        assert_eq!(c.status().fault, Some(FirmwareFault::AirborneAtConnect));
+        let duration = drain(&mut c).iter().find_map(|c| match c {
+            Command::SendOnly(b) => match HighLevel::decode(
+                crtp::header::Direction::Uplink,
+                crtp::header::Channel::C0,
+                b.get(1..).unwrap_or(&[]),
+            ) {
+                Ok(HighLevel::Land2 { duration_s, .. }) => Some(duration_s),
+                _ => None,
+            },
+            _ => None,
+        });
+        let top = SessionCoreConfig::default().geofence.max_m[2] as f32;
+        let speed = SessionCoreConfig::default().landing_speed_mps;
+        assert_eq!(duration, Some((top / speed).max(1.0)), "{on_airborne:?}");
+        c.handle_event(ms(500), Event::Firmware(flying));
+        assert_eq!(c.state(), SessionState::Landing);
+        c.handle_event(
+            ms(600),
+            Event::Firmware(FirmwareState::Stock { info: 0x0B }),
+        );
+        assert_eq!(c.state(), SessionState::Landed, "{on_airborne:?}");
+    }
+}
+
 #[test]
 fn on_the_ground_at_connect_is_ready_even_after_an_old_cut() {
     let mut c = SessionCore::new(SessionCoreConfig::default());
