@@ -75,6 +75,8 @@ fn hover_thrust_command_and_rotor_speed_agree_with_table_6_2() {
         Port12Setpoint {
             position_ned_m: [0.0, 0.0, -1.0],
             base_thrust: 42_000,
+            // It replaces start_hovering's setpoint before that one goes out: the takeoff.
+            flags: crtp::thesis::FLAG_ARM,
             ..Port12Setpoint::default()
         },
     )

@@ -952,9 +952,11 @@ fn enu_inputs_reach_the_core_in_ned_with_yaw_negated() {
     let raw = rec.last_raw(12, 1);
     assert_eq!(raw.len(), 19);
     assert_eq!(u16::from_le_bytes([raw[16], raw[17]]), 41_000);
-    assert_eq!(raw[18], 1, "reset flag as the motors start");
+    let (reset, arm) = (crtp::thesis::FLAG_RESET_CONTROLLERS, crtp::thesis::FLAG_ARM);
+    assert_eq!(raw[18], reset | arm, "reset and arm as the motors start");
     run(&mut c, 2, 20);
-    assert_eq!(rec.last_raw(12, 1)[18], 0);
+    // Then arm alone: the emulated commander decides itself when the motors run.
+    assert_eq!(rec.last_raw(12, 1)[18], arm);
     // Stop: base thrust 0.
     c.handle_uplink(
         SimTime::from_millis(20),
@@ -963,6 +965,7 @@ fn enu_inputs_reach_the_core_in_ned_with_yaw_negated() {
     run(&mut c, 20, 22);
     let raw = rec.last_raw(12, 1);
     assert_eq!(u16::from_le_bytes([raw[16], raw[17]]), 0);
+    assert_eq!(raw[18], 0, "motors off: no arm flag");
 }
 
 #[test]
