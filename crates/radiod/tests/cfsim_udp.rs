@@ -468,6 +468,12 @@ async fn a_stock_vehicle_flying_when_radiod_starts_is_landed_and_never_ready() {
         .expect("daemon starts");
     let h = d.session("cf1").expect("cf1");
     reach(&h, SessionState::Ready, Duration::from_secs(20)).await;
+    // Ready can come before the first pose (its log block starts last).
+    wait_until(Duration::from_secs(10), "a fresh pose for cf1", || {
+        let s = h.status().borrow().clone();
+        s.pose.is_some() && !s.mocap_stale
+    })
+    .await;
     h.takeoff().await.expect("takeoff");
     reach(&h, SessionState::Flying, Duration::from_secs(20)).await;
     wait_until(Duration::from_secs(10), "cf1 at its hover height", || {
