@@ -62,9 +62,10 @@ pub use self::guard::{
     DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
 };
 pub use self::health::{
-    FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT, FIRMWARE_POSITION_CUTOFF,
-    FIRMWARE_POSITION_TIMEOUT, MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED,
-    SUPERVISOR_IS_FLYING, SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
+    firmware_restarted, FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT,
+    FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT, FIRMWARE_SILENCE, FIRMWARE_SILENCE_UDP,
+    MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
+    SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
 };
 pub use self::motion::{
     wrap_angle, GoTo, LeaseEnd, Motion, MotionKind, StreamSetpoint, Trajectory,
@@ -197,6 +198,9 @@ pub enum Event {
     /// The firmware's report of its own state (`health.rs`). Before [`Event::Initialized`],
     /// the startup's first report: it decides whether the vehicle is airborne at connect.
     Firmware(FirmwareState),
+    /// The firmware restarted since its last report (`health.rs`): before
+    /// [`Event::Initialized`], from the startup that followed.
+    Rebooted,
     /// Time passed: advance takeoff and landing, check mocap age.
     Tick,
 }
@@ -444,6 +448,9 @@ impl SessionCore {
     }
 
     /// Encode and queue the current setpoint, translated into the local frame if it is on.
+    /// Only a takeoff's setpoints carry the arm flag: the firmware arms on nothing else, so
+    /// one that rebooted, cut or touched down under its fallback stays off whatever else
+    /// this core still streams.
     fn emit_setpoint(&mut self, reset: bool) {
         let Some(sp) = self.setpoint else { return };
         let o = self.origin_or_zero();
@@ -454,6 +461,7 @@ impl SessionCore {
             yaw_rad: sp.yaw_rad,
             base_thrust: sp.base_thrust,
             reset_controllers: reset,
+            arm: self.state == SessionState::TakingOff,
             reserved_flags: 0,
         };
         match msg.to_raw() {
@@ -714,10 +722,14 @@ impl SessionCore {
     fn start_landing(&mut self, now: Duration) {
         self.motion = Motion::Idle;
         if self.hlc() {
+            // With neither a pose nor a setpoint (airborne at connect, say), the highest it
+            // may be: the geofence's top, so the descent is never faster than the landing
+            // speed.
             let z = self
                 .fresh_pose(now)
                 .map(|p| p.z)
                 .or(self.setpoint.map(|s| s.pos_m[2]))
+                .or(self.config.geofence.max_m.get(2).map(|z| -(*z as f32)))
                 .unwrap_or(0.0);
             let duration_s = (-z / self.config.landing_speed_mps.max(0.05)).max(1.0);
             self.hlc_until = Some(now + Duration::from_secs_f32(duration_s));
@@ -1011,6 +1023,7 @@ impl SessionCore {
                 }
                 self.handle_firmware(now, fw);
             }
+            Event::Rebooted => self.handle_reboot(now),
             Event::Tick => self.step(now),
         }
     }
@@ -1145,6 +1158,10 @@ impl SessionCore {
                         }
                         self.takeoff = None;
                         self.set_state(SessionState::Flying);
+                        // The same setpoint without the arm flag: the scheduler re-sends the
+                        // slot's last one as its keepalive, and a takeoff's would re-arm a
+                        // vehicle that reboots or cuts from now on.
+                        self.emit_setpoint(false);
                     } else {
                         self.takeoff = Some(t);
                     }
