@@ -409,6 +409,34 @@ static void test_watchdog_recovery(void)
     CHECK(max_motor_jump(&prev, &m) <= 2);
 }
 
+/* Position returning after the fallback has come down 20 cm: the first
+ * step's z error is 20 cm away from the last one before the gap. A derivative
+ * across the gap (0.2 m in one 10 ms step) would be a kick of 300000 units,
+ * folded into the z integrator by the bumpless transfer, and the thrust would
+ * collapse on the next step. Below its setpoint, the vehicle must push up. */
+static void test_watchdog_recovery_after_a_descent(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    rfw_config_default(&cfg);
+    cfg.thrust_comp = RFW_THRUST_COMP_NONE;
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    fly_n(&veh, &now, 100, &imu, &m, 0.0f, 0.0f, -1.0f, 0.0f);
+    step_n(&veh, &now, 250, &imu, &m); /* 0.5 s without position */
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    fly_n(&veh, &now, 50, &imu, &m, 0.0f, 0.0f, -0.8f, 0.0f);
+    CHECK(veh.mode == RFW_MODE_FLY);
+    printf("  back 20 cm low: u_T %.0f, z integral %.3f\n", (double)veh.u.u_t,
+           (double)veh.pid[RFW_PID_Z].integ);
+    /* Bumpless from the fallback's last command (near the 40000 hover), then
+     * up with the integrator; not a collapse towards 0 nor a jump to full. */
+    CHECK(veh.u.u_t > 0.9f * 40000.0f);
+    CHECK(veh.u.u_t < 1.2f * 40000.0f);
+}
+
 static void test_bypass(void)
 {
     rfw_config cfg;
@@ -491,6 +519,7 @@ void suite_vehicle(void)
     RUN(test_watchdog_budget_cut);
     RUN(test_vertical_estimator_learns_the_bias);
     RUN(test_watchdog_recovery);
+    RUN(test_watchdog_recovery_after_a_descent);
     RUN(test_bypass);
     RUN(test_computation_hooks);
     RUN(test_init_rejects_bad_config);

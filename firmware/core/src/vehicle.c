@@ -138,6 +138,19 @@ static void reset_controllers(rfw_vehicle *v)
     rfw_sgsf_reset(&v->sgsf);
 }
 
+/* Back from a gap in the positions: the position loops' last errors are from
+ * before it, so a derivative across it would see the whole distance flown
+ * blind as one 10 ms step (15000 thrust units per cm in z), and the bumpless
+ * transfer would then fold that kick into the z integrator, where it stays
+ * after the derivative has gone. The first step back skips the derivative. */
+static void forget_position_errors(rfw_vehicle *v)
+{
+    v->pid[RFW_PID_X].has_prev = 0;
+    v->pid[RFW_PID_Y].has_prev = 0;
+    v->pid[RFW_PID_Z].has_prev = 0;
+    v->pid[RFW_PID_YAW].has_prev = 0;
+}
+
 static void run_outer_pid(rfw_vehicle *v)
 {
     float cy = cosf(v->yaw_mocap), sy = sinf(v->yaw_mocap);
@@ -497,6 +510,7 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
             if (v->ctrl != RFW_CTRL_PID) {
                 rfw_sgsf_reset(&v->sgsf);
             }
+            forget_position_errors(v);
             v->outer_phase = 0;
             v->seed_pending = 1;
         } else if (v->fb.touchdown) {
