@@ -3,7 +3,10 @@
 //! A source (the simulated one, NatNet, VRPN) calls [`PoseRouter::route`] once per frame with
 //! every body it saw, already in radiod's NED world frame. Each body is matched to a Crazyflie
 //! by its `rigid_body` name (default: the Crazyflie's name); unknown bodies are counted and
-//! ignored. The pose goes to the session (latest wins: [`crate::fleet::SessionHandle::set_pose`])
+//! ignored, and so is a body whose name comes twice (finite poses) in one frame: which of
+//! them is the vehicle is not known, so that vehicle gets none from this frame (its
+//! positions go stale, and its session handles them as such) and every other body's pose
+//! is routed as usual. The pose goes to the session (latest wins: [`crate::fleet::SessionHandle::set_pose`])
 //! and to the recording.
 //!
 //! # Queues
@@ -25,6 +28,8 @@ pub struct PoseStats {
     pub routed: u64,
     pub unknown_body: u64,
     pub not_finite: u64,
+    /// Poses refused because their body's name came more than once in the frame.
+    pub duplicate_body: u64,
 }
 
 #[derive(Debug, Default)]
@@ -32,6 +37,11 @@ struct Counters {
     routed: AtomicU64,
     unknown_body: AtomicU64,
     not_finite: AtomicU64,
+    duplicate_body: AtomicU64,
+}
+
+fn finite(b: &BodyPose) -> bool {
+    b.position_ned_m.iter().all(|v| v.is_finite()) && b.yaw_rad.is_finite()
 }
 
 /// Cheap to clone; see the module docs.
@@ -53,15 +63,23 @@ impl PoseRouter {
 
     /// Hand one frame's bodies to their sessions and to the recording. Never waits.
     pub fn route(&self, frame: &[BodyPose]) {
-        for b in frame {
+        for (i, b) in frame.iter().enumerate() {
             let Some(h) = self.fleet.by_body(&b.body) else {
                 self.counters.unknown_body.fetch_add(1, Ordering::Relaxed);
                 continue;
             };
-            let finite = b.position_ned_m.iter().all(|v| v.is_finite()) && b.yaw_rad.is_finite();
-            if !finite {
+            if !finite(b) {
                 // A tracking glitch: flying on it would be worse than a stale pose.
                 self.counters.not_finite.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            // A frame holds a few bodies: the quadratic scan costs less than a map.
+            let twin = frame
+                .iter()
+                .enumerate()
+                .any(|(j, o)| j != i && o.body == b.body && finite(o));
+            if twin {
+                self.counters.duplicate_body.fetch_add(1, Ordering::Relaxed);
                 continue;
             }
             let [x, y, z] = b.position_ned_m;
@@ -88,6 +106,7 @@ impl PoseRouter {
             routed: self.counters.routed.load(Ordering::Relaxed),
             unknown_body: self.counters.unknown_body.load(Ordering::Relaxed),
             not_finite: self.counters.not_finite.load(Ordering::Relaxed),
+            duplicate_body: self.counters.duplicate_body.load(Ordering::Relaxed),
         }
     }
 }

@@ -160,6 +160,40 @@ async fn network_mocap_poses_reach_their_session_by_rigid_body() {
     d.stop().await;
 }
 
+/// Mocap garbage: a second body with cf1's name a metre away (chaos `duplicate-name`). Which
+/// one is cf1 is not known, so cf1 gets neither (its positions go stale, handled as such);
+/// cf2, in the same frame, keeps its pose.
+#[tokio::test(start_paused = true)]
+async fn a_body_seen_twice_in_a_frame_gets_no_pose_and_the_others_keep_theirs() {
+    use crate::mocap::{BodyPose, PoseSink};
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = config(2, dir.path());
+    c.mocap.clear();
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .unwrap();
+    let pose = |body: &str, x: f32| BodyPose {
+        body: body.to_owned(),
+        position_ned_m: [x, 0.5, -0.1],
+        quaternion: [0.0, 0.0, 0.0, 1.0],
+        yaw_rad: 0.0,
+        captured: tokio::time::Instant::now(),
+    };
+    let sink: &dyn PoseSink = d.poses();
+    sink.poses(&[pose("cf1", 1.0), pose("cf2", 3.0), pose("cf1", 2.0)]);
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let x = |n: &str| d.session(n).unwrap().status().borrow().pose.map(|p| p.x);
+    assert_eq!(x("cf1"), None);
+    assert_eq!(x("cf2"), Some(3.0));
+    let s = d.poses().stats();
+    assert_eq!((s.routed, s.duplicate_body), (1, 2), "{s:?}");
+    // The next frame with one cf1 is routed again.
+    sink.poses(&[pose("cf1", 1.1)]);
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    assert_eq!(x("cf1"), Some(1.1));
+    d.stop().await;
+}
+
 #[test]
 fn the_files_scheduler_keys_and_estop_repeats_reach_every_scheduler() {
     let base = SchedulerConfig::default();
