@@ -86,6 +86,35 @@ const LANDED_HOLD: Duration = Duration::from_millis(500);
 const LANDING_FLOOR_TIMEOUT: Duration = Duration::from_secs(2);
 /// A landing vehicle moving less than this in z counts as sitting still.
 const LANDING_STILL_M: f32 = 0.02;
+/// The landing ramp moves on only with a pose this young (a few mocap frames): without
+/// positions the firmware holds its last one, and a ramp moving on would be a growing error
+/// it flies blind (`docs/daemon.md`, "Landing").
+pub const RAMP_POSE_MAX_AGE: Duration = Duration::from_millis(60);
+/// The final approach (`docs/daemon.md`, "Landing"): once the ramp is at the floor and the
+/// pose below `landed_height_m`, the base thrust is taken down by this fraction of itself
+/// per second ("pressing" the vehicle onto the floor, as the setpoint may not go below it)...
+pub const PRESS_RATE_PER_S: f32 = 0.5;
+/// ...to this fraction below it. In the air the z loop would need 1 m of error (10 000
+/// units per metre) to make up for it, so a vehicle that stays within the band and still
+/// under the full press is on the floor.
+pub const PRESS_DEPTH: f32 = 0.2;
+/// Still: the pose stays within this much in z...
+pub const TOUCHDOWN_STILL_M: f32 = 0.005;
+/// ...for this long under the full press: then it has touched down and the motors stop.
+/// Stopped earlier, at the band's top (5 cm) with the descent's 0.3 m/s, a vehicle fell onto
+/// the floor at 0.64 m/s (chaos seeds 2 and 5); hovering still 2 cm up (the z loop settling
+/// on a setpoint at the floor), at 0.54 m/s.
+pub const TOUCHDOWN_DWELL: Duration = Duration::from_millis(250);
+
+/// The final approach's press onto the floor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Press {
+    since: Duration,
+    /// The base thrust before the press.
+    base: u16,
+    /// When the press reached [`PRESS_DEPTH`].
+    full_at: Option<Duration>,
+}
 /// The takeoff has arrived (TakingOff → Flying) once the pose is this close to the hover
 /// height in z, in the table's final, closed-loop step.
 pub const TAKEOFF_ARRIVAL_M: f32 = 0.05;
@@ -301,6 +330,13 @@ pub struct SessionCore {
     landed_at: Option<Duration>,
     /// Last time the landing ramp moved.
     ramp_at: Duration,
+    /// The ramp stood still without fresh positions (it moves only with them); the first
+    /// fresh pose after that moves it down to the vehicle if the vehicle is below it.
+    ramp_blind: bool,
+    /// Near the floor in a landing: the z the pose has stayed within
+    /// [`TOUCHDOWN_STILL_M`] of, and since when.
+    touch_ref: Option<(f32, Duration)>,
+    press: Option<Press>,
     cleared: bool,
     /// High-level commander: when the running takeoff or landing is done.
     hlc_until: Option<Duration>,
@@ -374,6 +410,9 @@ impl SessionCore {
             floor_z: None,
             landed_at: None,
             ramp_at: Duration::ZERO,
+            ramp_blind: false,
+            touch_ref: None,
+            press: None,
             cleared: true,
             hlc_until: None,
             stale_handled: false,
@@ -755,6 +794,9 @@ impl SessionCore {
         self.at_floor_since = None;
         self.floor_z = None;
         self.ramp_at = now;
+        self.ramp_blind = false;
+        self.touch_ref = None;
+        self.press = None;
         self.set_state(SessionState::Landing);
         self.emit_setpoint(false);
     }
@@ -984,6 +1026,14 @@ impl SessionCore {
                 if !(p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.yaw.is_finite()) {
                     return;
                 }
+                // Garbage in time: a pose captured before the one already taken (out of
+                // order), or older than the staleness limit, says where the vehicle was, not
+                // where it is. It is neither kept nor sent: the vehicle's positions are
+                // stale, handled as such (`on_stale`, the firmware's own fallback).
+                let out_of_order = self.pose.is_some_and(|q| p.t_mocap < q.t_mocap);
+                if out_of_order || now.saturating_sub(p.t_mocap) > self.config.mocap_stale {
+                    return;
+                }
                 self.pose = Some(p);
                 self.poses_accepted = self.poses_accepted.wrapping_add(1);
                 let fresh = now.saturating_sub(p.t_mocap) <= self.config.mocap_stale;
@@ -1187,14 +1237,43 @@ impl SessionCore {
         // often ticks and poses arrive.
         let dt = now.saturating_sub(self.ramp_at).as_secs_f32();
         self.ramp_at = now;
+        let fresh = self.fresh_pose(now);
+        // Without positions the firmware holds its last one: a ramp moving on would be a
+        // growing error it flies blind for up to 300 ms, pulling thrust off (chaos seeds 2
+        // and 7: 0.7 m/s by the time its fallback took over). So the ramp waits once the
+        // pose is older than RAMP_POSE_MAX_AGE, until its firmware falls back (300 ms), from
+        // when it descends on its own at the landing's rate, and the ramp with it, so that
+        // positions coming back find the setpoint near the vehicle. A stock firmware (no
+        // fallback of its own) keeps the ramp going.
+        let age = self.mocap_age(now);
+        let blind = age.is_none_or(|a| a > RAMP_POSE_MAX_AGE)
+            && !matches!(self.firmware, Some(FirmwareState::Stock { .. }));
+        let hold = blind && age.is_some_and(|a| a < FIRMWARE_POSITION_TIMEOUT);
+        if blind {
+            self.ramp_blind = true;
+        } else if let Some(p) = fresh.filter(|_| core::mem::take(&mut self.ramp_blind)) {
+            // Back after the wait: the firmware's fallback may have brought the vehicle
+            // below the ramp; start again from there rather than climb back.
+            sp.pos_m[2] = sp.pos_m[2].max(p.z.min(0.0));
+            self.at_floor_since = None;
+            self.floor_z = None;
+        }
         if sp.pos_m[2] < 0.0 {
-            let dz = self.config.landing_speed_mps * dt;
-            sp.pos_m[2] = (sp.pos_m[2] + dz).min(0.0);
+            if !hold {
+                let dz = self.config.landing_speed_mps * dt;
+                sp.pos_m[2] = (sp.pos_m[2] + dz).min(0.0);
+            }
             self.setpoint = Some(sp);
             self.emit_setpoint(false);
-            return;
+            if fresh.is_some() {
+                return;
+            }
+        } else if let Some(p) = fresh {
+            if self.press_onto_floor(now, p, sp) {
+                self.touched_down(now);
+                return;
+            }
         }
-        let fresh = self.fresh_pose(now);
         // With a fresh pose the timeout counts from when the vehicle last moved by
         // [`LANDING_STILL_M`], so motors are never stopped while it is still coming down (a
         // slow z loop) and only once it sits still (a raised floor); without one, from when
@@ -1212,7 +1291,6 @@ impl SessionCore {
             (_, Some(t)) => t,
             (_, None) => *self.at_floor_since.insert(now),
         };
-        let down = fresh.is_some_and(|p| p.z > -self.config.landed_height_m);
         let timed_out = now.saturating_sub(since) >= LANDING_FLOOR_TIMEOUT;
         // Without positions the thesis core descends on its own (its fallback) and says when
         // it is down; radiod's ramp reaching the floor says nothing, and a zero base thrust
@@ -1228,18 +1306,57 @@ impl SessionCore {
             && self
                 .mocap_age(now)
                 .is_some_and(|a| a < FIRMWARE_POSITION_CUTOFF + LANDING_FLOOR_TIMEOUT);
-        if timed_out && !down && firmware_descending {
+        if timed_out && firmware_descending {
             return;
         }
-        if timed_out && !down {
+        if timed_out {
             tracing::warn!(
                 "landing: no pose confirmed touchdown {LANDING_FLOOR_TIMEOUT:?} after the \
                  vehicle stopped moving (or mocap went); reporting landed"
             );
-        }
-        if down || timed_out {
             self.touched_down(now);
         }
+    }
+
+    /// The final approach, with the ramp at the floor: below `landed_height_m` the base
+    /// thrust goes down to [`PRESS_DEPTH`] below itself (back up if the pose leaves the band);
+    /// whether the vehicle has then sat still (within [`TOUCHDOWN_STILL_M`]) for
+    /// [`TOUCHDOWN_DWELL`] under the full press: on the floor.
+    fn press_onto_floor(&mut self, now: Duration, p: Position, mut sp: PositionSetpoint) -> bool {
+        if p.z <= -self.config.landed_height_m {
+            self.touch_ref = None;
+            if let Some(press) = self.press.take() {
+                sp.base_thrust = press.base;
+                self.setpoint = Some(sp);
+                self.emit_setpoint(false);
+            }
+            return false;
+        }
+        let mut press = *self.press.get_or_insert(Press {
+            since: now,
+            base: sp.base_thrust,
+            full_at: None,
+        });
+        let depth =
+            (PRESS_RATE_PER_S * now.saturating_sub(press.since).as_secs_f32()).min(PRESS_DEPTH);
+        // At least 1: a zero base thrust is the firmware's "motors off".
+        let base = (f32::from(press.base) * (1.0 - depth)).round().max(1.0) as u16;
+        if base != sp.base_thrust {
+            sp.base_thrust = base;
+            self.setpoint = Some(sp);
+            self.emit_setpoint(false);
+        }
+        if depth >= PRESS_DEPTH && press.full_at.is_none() {
+            press.full_at = Some(now);
+        }
+        self.press = Some(press);
+        let still_since = match self.touch_ref {
+            Some((z, since)) if (p.z - z).abs() <= TOUCHDOWN_STILL_M => since,
+            _ => self.touch_ref.insert((p.z, now)).1,
+        };
+        press
+            .full_at
+            .is_some_and(|full| now.saturating_sub(still_since.max(full)) >= TOUCHDOWN_DWELL)
     }
 }
 

@@ -282,6 +282,8 @@ impl SessionCore {
         }
         self.landed_at = Some(now);
         self.at_floor_since = None;
+        self.touch_ref = None;
+        self.press = None;
         self.set_state(SessionState::Landed);
     }
 

@@ -149,8 +149,9 @@ fn full_cycle_takeoff_table_advances_on_time_then_height() {
         assert!(t < 10_000, "landing never finished");
     }
     assert_eq!(c.state(), SessionState::Landed);
-    // 0.46 m at 0.3 m/s: about a second and a half.
-    assert!((4950..=5600).contains(&t), "{t}");
+    // 0.46 m at 0.3 m/s (about a second and a half), then the press onto the floor (0.4 s)
+    // and the dwell (0.25 s).
+    assert!((5600..=6000).contains(&t), "{t}");
     // The zero-thrust setpoint keeps streaming briefly, then the slot is cleared.
     c.handle_event(ms(t + 600), Event::Tick);
     assert!(drain(&mut c).contains(&Command::ClearSetpoint));
@@ -676,4 +677,170 @@ fn hold_during_a_takeoff_lets_it_reach_its_height() {
     assert!((c.status().setpoint.unwrap().pos_m[2] + 0.5).abs() < 1e-6);
     c.handle_event(ms(3100), Event::Pose(pose(ms(3100), -0.49)));
     assert_eq!(c.state(), SessionState::Flying);
+}
+
+/// Chaos seeds 2 and 5: the vehicle follows the ramp 8 cm behind at 0.3 m/s. Its motors
+/// stopped as its pose crossed 5 cm, still descending, and it fell onto the floor at
+/// 0.64–0.67 m/s. Now, with the ramp at the floor, the base thrust is pressed down (never
+/// to 0), and the motors stop only once the vehicle has sat still under the full press.
+#[test]
+fn a_landing_stops_the_motors_only_once_the_vehicle_sits_on_the_floor() {
+    let mut c = ready();
+    let mut t = fly(&mut c);
+    c.land(t).unwrap();
+    let base = last_setpoint(&drain(&mut c)).unwrap().1;
+    let mut z: f32 = -0.48;
+    let mut on_floor_at = None;
+    let mut lowest = base;
+    while c.state() == SessionState::Landing {
+        t += ms(10);
+        z = (z + 0.003).min(0.0);
+        if z == 0.0 {
+            on_floor_at.get_or_insert(t);
+        }
+        c.handle_event(t, Event::Pose(pose(t, z)));
+        if let Some((_, thr, _)) = last_setpoint(&drain(&mut c)) {
+            if c.state() == SessionState::Landing {
+                assert!(
+                    thr > 0,
+                    "a zero base thrust at z = {z} before the touchdown"
+                );
+                lowest = lowest.min(thr);
+            } else {
+                assert_eq!(thr, 0);
+            }
+        }
+        assert!(
+            c.state() == SessionState::Landing || on_floor_at.is_some(),
+            "landed at z = {z} while still descending"
+        );
+        assert!(t < ms(10_000), "never landed");
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    let on_floor_at = on_floor_at.unwrap();
+    assert_eq!(
+        lowest,
+        (f32::from(base) * (1.0 - PRESS_DEPTH)).round() as u16,
+        "pressed to its depth"
+    );
+    let press = Duration::from_secs_f32(PRESS_DEPTH / PRESS_RATE_PER_S);
+    let after = t - on_floor_at;
+    assert!(
+        after + ms(20) >= press + TOUCHDOWN_DWELL && after <= press + TOUCHDOWN_DWELL + ms(30),
+        "landed {after:?} after reaching the floor"
+    );
+}
+
+/// A vehicle whose pose, inside the band, moves again under the press (it was in the air, 2 cm
+/// up) is not down: the still time starts again.
+#[test]
+fn a_vehicle_that_moves_under_the_press_is_not_down() {
+    let mut c = ready();
+    let mut t = fly(&mut c);
+    c.land(t).unwrap();
+    let mut z: f32 = -0.48;
+    while z < -0.02 {
+        t += ms(10);
+        z += 0.003;
+        c.handle_event(t, Event::Pose(pose(t, z)));
+    }
+    // Hovering 2 cm up until the ramp is at the floor and the press is full.
+    for _ in 0..60 {
+        t += ms(10);
+        c.handle_event(t, Event::Pose(pose(t, -0.02)));
+    }
+    assert_eq!(c.state(), SessionState::Landing);
+    // Pushed down by the press: it moves, and the dwell starts again once it is still.
+    for k in 0..4 {
+        t += ms(10);
+        c.handle_event(t, Event::Pose(pose(t, -0.02 + 0.005 * (k + 1) as f32)));
+    }
+    let moved = t;
+    while c.state() == SessionState::Landing {
+        t += ms(10);
+        c.handle_event(t, Event::Pose(pose(t, 0.0)));
+        assert!(t < moved + ms(1000), "never landed");
+    }
+    assert!(t >= moved + TOUCHDOWN_DWELL - ms(10), "{:?}", t - moved);
+}
+
+/// Chaos seeds 2 (a wrong name) and 7 (out-of-order frames): positions stopped mid-landing
+/// and the ramp went on, so the firmware flew blind for 300 ms towards a setpoint running
+/// away from its last position, pulling thrust off: 0.7 m/s by its fallback. The ramp now
+/// waits for positions, and when they come back below it (the fallback went on down) it
+/// starts again from the vehicle instead of pulling it back up.
+#[test]
+fn the_landing_ramp_waits_without_positions_and_resumes_from_the_vehicle() {
+    let mut c = ready();
+    let mut t = fly(&mut c);
+    c.land(t).unwrap();
+    for _ in 0..20 {
+        t += ms(10);
+        c.handle_event(t, Event::Pose(pose(t, -0.45)));
+    }
+    drain(&mut c);
+    let last_pose = t;
+    // No pose: the setpoint waits from 60 ms to the firmware's fallback at 300 ms...
+    let mut held = None;
+    for _ in 0..60 {
+        t += ms(10);
+        c.handle_event(t, Event::Tick);
+        let z = c.status().setpoint.unwrap().pos_m[2];
+        let age = t - last_pose;
+        if age > RAMP_POSE_MAX_AGE && age < FIRMWARE_POSITION_TIMEOUT {
+            let h = *held.get_or_insert(z);
+            assert_eq!(z, h, "the ramp moved at {age:?} without positions");
+        }
+    }
+    // ...then descends with the fallback, at the landing's rate.
+    let waited = c.status().setpoint.unwrap().pos_m[2];
+    let moved = waited - held.unwrap();
+    assert!(
+        (0.08..0.1).contains(&moved),
+        "{moved:.3} m in 300 ms of fallback"
+    );
+    assert_eq!(c.state(), SessionState::Landing);
+    // Back, 15 cm lower than the ramp: it goes on from the vehicle.
+    let low = waited + 0.15;
+    t += ms(10);
+    c.handle_event(t, Event::Pose(pose(t, low)));
+    let (p, thr, _) = last_setpoint(&drain(&mut c)).unwrap();
+    assert!(
+        p[2] >= low,
+        "the setpoint {:.3} is above the vehicle {low:.3}",
+        p[2]
+    );
+    assert!(thr > 0);
+    t += ms(100);
+    c.handle_event(t, Event::Pose(pose(t, low + 0.02)));
+    let (p2, _, _) = last_setpoint(&drain(&mut c)).unwrap();
+    assert!(p2[2] > p[2], "the ramp goes on down with positions");
+}
+
+/// Mocap garbage in time (chaos `out-of-order`, `stale`): a pose captured before the last
+/// one taken, or older than the staleness limit, is not the vehicle's position now. It is
+/// neither kept nor sent; the next good one is.
+#[test]
+fn poses_out_of_order_or_older_than_the_limit_are_refused() {
+    let mut c = ready();
+    // Stale before any other: captured 2.5 s ago.
+    c.handle_event(ms(3000), Event::Pose(pose(ms(500), -0.1)));
+    assert_eq!(c.status().pose, None);
+    assert!(drain(&mut c).is_empty());
+    c.handle_event(ms(3000), Event::Pose(pose(ms(3000), -0.1)));
+    assert!(drain(&mut c)
+        .iter()
+        .any(|m| matches!(m, Command::SetPosition(_))));
+    // Out of order: captured 50 ms before the one taken.
+    c.handle_event(ms(3010), Event::Pose(pose(ms(2950), -0.2)));
+    // Captured 2 s ago: out of order and stale.
+    c.handle_event(ms(3020), Event::Pose(pose(ms(1020), -0.3)));
+    assert!(drain(&mut c).is_empty());
+    assert_eq!(c.status().pose.map(|p| p.z), Some(-0.1));
+    assert_eq!(c.mocap_age(ms(3020)), Some(ms(20)));
+    c.handle_event(ms(3030), Event::Pose(pose(ms(3025), -0.4)));
+    assert_eq!(c.status().pose.map(|p| p.z), Some(-0.4));
+    assert!(drain(&mut c)
+        .iter()
+        .any(|m| matches!(m, Command::SetPosition(_))));
 }
