@@ -604,7 +604,8 @@ mod tests {
             | FirmwareFault::WatchdogCut
             | FirmwareFault::SupervisorLocked
             | FirmwareFault::AirborneAtConnect
-            | FirmwareFault::StaleHoldExpired => f.describe().to_owned(),
+            | FirmwareFault::StaleHoldExpired
+            | FirmwareFault::Rebooted => f.describe().to_owned(),
         };
         let guard = |g: GuardReason| match g {
             GuardReason::BatteryLow { .. }
@@ -617,6 +618,7 @@ mod tests {
             FirmwareFault::SupervisorLocked,
             FirmwareFault::AirborneAtConnect,
             FirmwareFault::StaleHoldExpired,
+            FirmwareFault::Rebooted,
         ]
         .into_iter()
         .map(fault)

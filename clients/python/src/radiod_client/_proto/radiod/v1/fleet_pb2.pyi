@@ -177,7 +177,8 @@ class Cf(_message.Message):
       "the firmware's position watchdog cut the motors; take off again to fly",
       "the firmware's supervisor locked the motors (crash, tumble or no setpoints)",
       "already airborne when radiod connected",
-      "mocap stale past the hold time: landing without positions" (safety.stale_hold_ms);
+      "mocap stale past the hold time: landing without positions" (safety.stale_hold_ms),
+      "vehicle rebooted: its motors stopped; take off again to fly";
     failing that, while LOST because its dongle is gone: "radio unplugged". Empty otherwise.
     Each also shows in health.issues.
     """
