@@ -334,10 +334,15 @@ async fn streams_over_the_caps_are_resource_exhausted_and_a_closed_one_frees_its
 /// `StreamSetpoints` is a stream too: while a client holds its two, a server stream on the
 /// same connection is over the per-connection cap (it took no permit, and a client could hold
 /// any number).
+///
+/// The two calls send nothing: tonic's client sends a call's headers before its first message,
+/// so the server's handler runs, and takes its permit, at once (the server's count reaches 2
+/// with no message sent). The test waits for that count before it opens anything else. An
+/// earlier version probed with telemetry streams it opened and dropped meanwhile; a dropped
+/// probe keeps its place until the server sees the reset, so a setpoint call arriving then is
+/// refused and ends, and the probes after it find room: the likely cause of that version's
+/// failures (most runs), which this one does not race.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "unreliable, cause not found: it passed once alone and failed with the permit taken \
-            out of StreamSetpoints, but most runs (alone or not) see the two open setpoint calls, \
-            which have sent no message, hold no place within 5 s; see issue 14"]
 async fn setpoint_streams_count_against_the_stream_caps() {
     let s = limited();
     let a = s.channel().await;
@@ -353,27 +358,33 @@ async fn setpoint_streams_count_against_the_stream_caps() {
                 .await
         }));
     }
-    let mut t = pb::telemetry_client::TelemetryClient::new(a.clone());
-    // The setpoint calls reach the server in their own time: retried (bounded) until they
-    // hold their places; a stream opened meanwhile is dropped at once.
-    let mut refused = None;
-    for _ in 0..100 {
-        match t
-            .stream_state(pb::StreamStateRequest {
-                target: None,
-                rate_hz: 1,
-            })
-            .await
-        {
-            Ok(open) => drop(open),
-            Err(e) => {
-                refused = Some(e);
-                break;
-            }
+    // Bounded so that a regression fails instead of hanging; no claim about speed.
+    let mut held = false;
+    for _ in 0..1000 {
+        if s.api.streams.open() == 2 {
+            held = true;
+            break;
         }
-        tokio::time::sleep(Duration::from_millis(50)).await;
+        if let Some(i) = calls.iter().position(|c| c.is_finished()) {
+            let r = calls.remove(i).await.unwrap();
+            panic!("an idle setpoint call ended before the server held both: {r:?}");
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
     }
-    let e = refused.expect("two open StreamSetpoints calls left room for a third stream");
+    assert!(
+        held,
+        "two open StreamSetpoints calls hold {} places after 10 s",
+        s.api.streams.open()
+    );
+    let mut t = pb::telemetry_client::TelemetryClient::new(a.clone());
+    let e = status(
+        t.stream_state(pb::StreamStateRequest {
+            target: None,
+            rate_hz: 1,
+        })
+        .await,
+        "a server stream beside two setpoint streams",
+    );
     assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
     assert!(e.message().contains("max_streams_per_connection"), "{e:?}");
     // A third setpoint stream is refused the same way, with nothing started.
@@ -384,28 +395,36 @@ async fn setpoint_streams_count_against_the_stream_caps() {
         "a third stream on one connection",
     );
     assert_eq!(e.code(), Code::ResourceExhausted, "{e:?}");
+    assert!(e.message().contains("max_streams_per_connection"), "{e:?}");
+    assert!(calls.iter().all(|c| !c.is_finished()), "a held call ended");
     // Half-closing one returns it, and frees its place.
     senders.pop();
     let r = calls.pop().unwrap().await.unwrap();
     assert!(r.is_ok(), "{r:?}");
-    let mut reopened = false;
-    for _ in 0..100 {
-        if t.stream_state(pb::StreamStateRequest {
+    let mut freed = false;
+    for _ in 0..1000 {
+        if s.api.streams.open() == 1 {
+            freed = true;
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(
+        freed,
+        "the finished setpoint stream's place was never freed"
+    );
+    let open = t
+        .stream_state(pb::StreamStateRequest {
             target: None,
             rate_hz: 1,
         })
-        .await
-        .is_ok()
-        {
-            reopened = true;
-            break;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+        .await;
     assert!(
-        reopened,
-        "the finished setpoint stream's place was never freed"
+        open.is_ok(),
+        "the freed place was refused: {:?}",
+        open.err()
     );
+    drop(open);
     drop(senders);
     s.stop();
 }

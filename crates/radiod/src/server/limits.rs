@@ -42,17 +42,19 @@ pub const HANDSHAKE_BYTES: usize = 24;
 
 #[derive(Debug, Default)]
 struct Counts {
+    /// The caps: `max_streams_per_connection`, `max_streams_total`.
+    per_connection_cap: u32,
+    total_cap: u32,
     total: u32,
     /// Open streams per connection (by peer address); entries at zero are removed, so the map
     /// holds at most `max_streams_total` entries.
     per_connection: HashMap<Option<SocketAddr>, u32>,
 }
 
-/// The server-stream counts, shared by every handler.
+/// The server-stream counts, shared by every handler and by every clone (an `Api` cloned
+/// before [`super::serve`] sets the caps counts the server's streams).
 #[derive(Debug, Clone)]
 pub struct StreamLimits {
-    per_connection: u32,
-    total: u32,
     counts: Arc<Mutex<Counts>>,
 }
 
@@ -65,33 +67,45 @@ impl Default for StreamLimits {
 impl StreamLimits {
     /// Counts against `limits`' stream caps.
     pub fn new(limits: &ServerLimits) -> StreamLimits {
-        StreamLimits {
-            per_connection: limits.max_streams_per_connection,
-            total: limits.max_streams_total,
+        let s = StreamLimits {
             counts: Arc::default(),
-        }
+        };
+        s.set_caps(limits);
+        s
+    }
+
+    /// Count against `limits`' caps from now on (streams already open keep their places).
+    pub fn set_caps(&self, limits: &ServerLimits) {
+        let mut c = self.lock();
+        c.per_connection_cap = limits.max_streams_per_connection;
+        c.total_cap = limits.max_streams_total;
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Counts> {
+        self.counts.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
     /// A permit for one more server stream from the connection at `peer` (`None` when the
     /// transport gives no address: those calls share one count). RESOURCE_EXHAUSTED, saying
     /// which cap, when either is reached.
     pub fn acquire(&self, peer: Option<SocketAddr>) -> Result<StreamPermit, Status> {
-        let mut c = self.counts.lock().unwrap_or_else(PoisonError::into_inner);
-        if c.total >= self.total {
+        let mut c = self.lock();
+        if c.total >= c.total_cap {
             return Err(Status::resource_exhausted(format!(
                 "radiod holds {} server streams, its limit (daemon.limits.max_streams_total); \
                  close one first",
                 c.total
             )));
         }
-        let mine = c.per_connection.entry(peer).or_insert(0);
-        if *mine >= self.per_connection {
+        // Looked up, not inserted, before the check: a refused call adds no entry.
+        let mine = c.per_connection.get(&peer).copied().unwrap_or(0);
+        if mine >= c.per_connection_cap {
             return Err(Status::resource_exhausted(format!(
                 "this connection holds {mine} server streams, the limit per connection \
                  (daemon.limits.max_streams_per_connection); close one first"
             )));
         }
-        *mine += 1;
+        *c.per_connection.entry(peer).or_insert(0) += 1;
         c.total += 1;
         Ok(StreamPermit {
             peer,
@@ -101,10 +115,7 @@ impl StreamLimits {
 
     /// Server streams open now (for tests and stats).
     pub fn open(&self) -> u32 {
-        self.counts
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .total
+        self.lock().total
     }
 }
 
@@ -297,6 +308,38 @@ mod tests {
         assert_eq!(l.open(), 0);
         // Nothing is left behind per connection either.
         assert!(l.counts.lock().unwrap().per_connection.is_empty());
+    }
+
+    #[test]
+    fn refused_calls_from_many_connections_leave_nothing_behind() {
+        // A connection refused at a cap of 0 (or at the total) must not leave a count of 0
+        // behind: a map keyed by peer address would grow with every new connection.
+        let l = limits(0, 10);
+        for port in 0..100 {
+            let e = l
+                .acquire(Some(SocketAddr::from(([127, 0, 0, 1], 4000 + port))))
+                .unwrap_err();
+            assert!(e.message().contains("max_streams_per_connection"), "{e}");
+        }
+        assert!(l.counts.lock().unwrap().per_connection.is_empty());
+    }
+
+    #[test]
+    fn caps_set_on_one_clone_hold_for_every_clone() {
+        // The server sets the caps on the Api it was given; clones made before (a test's
+        // handle) count the same streams.
+        let before = StreamLimits::default();
+        let server = before.clone();
+        server.set_caps(&ServerLimits {
+            max_streams_per_connection: 1,
+            max_streams_total: 5,
+            ..ServerLimits::default()
+        });
+        let a: Option<SocketAddr> = Some("127.0.0.1:1000".parse().unwrap());
+        let _p = server.acquire(a).unwrap();
+        assert_eq!(before.open(), 1);
+        let e = before.acquire(a).unwrap_err();
+        assert!(e.message().contains("max_streams_per_connection"), "{e}");
     }
 
     async fn serve_raw(limits: ServerLimits) -> (SocketAddr, tokio::task::JoinHandle<()>) {

@@ -161,14 +161,14 @@ pub async fn run(
 
 /// Serve `api` on `listener` until `shutdown`.
 pub async fn serve(
-    mut api: Api,
+    api: Api,
     options: ServeOptions,
     listener: tokio::net::TcpListener,
     shutdown: CancellationToken,
 ) -> Result<(), ServeError> {
     let auth = Auth::new(options.token.as_deref());
     let limits = options.limits;
-    api.streams = limits::StreamLimits::new(&limits);
+    api.streams.set_caps(&limits);
     let (health_reporter, health) = tonic_health::server::health_reporter();
     for name in radiod_api::SERVICE_NAMES {
         health_reporter
