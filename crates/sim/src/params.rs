@@ -322,6 +322,25 @@ impl Profile {
             })
     }
 
+    /// This profile with its LiPo's capacity set to `capacity_mah`, and nothing else changed
+    /// (mass, inertia and internal resistance stay the profile's): a pack that lasts a long
+    /// run, not a real one. Refused for a bench supply and for a capacity that is not finite
+    /// and > 0.
+    pub fn with_capacity_mah(mut self, capacity_mah: f64) -> Result<Profile, InvalidProfile> {
+        match &mut self.power {
+            PowerSource::Lipo(l) => l.capacity_mah = capacity_mah,
+            PowerSource::Bench { .. } => {
+                return Err(InvalidProfile {
+                    field: "power.capacity_mah",
+                    value: capacity_mah,
+                    expected: "a profile with a battery; this one runs on a bench supply",
+                })
+            }
+        }
+        self.validate()?;
+        Ok(self)
+    }
+
     /// Weight (N).
     pub fn weight_n(&self) -> f64 {
         self.mass_kg * GRAVITY_M_S2
@@ -407,6 +426,31 @@ mod tests {
         }
         let err = Profile::by_name("cf3").unwrap_err();
         assert_eq!(err.name, "cf3");
+    }
+
+    #[test]
+    fn a_larger_capacity_changes_the_capacity_only() {
+        let big = THESIS_240MAH.with_capacity_mah(6000.0).unwrap();
+        let PowerSource::Lipo(l) = big.power else {
+            panic!("still a LiPo: {:?}", big.power)
+        };
+        assert_eq!(l.capacity_mah, 6000.0);
+        let back = big.with_capacity_mah(240.0).unwrap();
+        assert_eq!(back, THESIS_240MAH);
+        // The thesis profile itself keeps its table's pack.
+        assert_eq!(
+            THESIS_240MAH.power,
+            PowerSource::Lipo(LipoParams {
+                capacity_mah: 240.0,
+                internal_resistance_ohm: 0.1,
+            })
+        );
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            let e = THESIS_240MAH.with_capacity_mah(bad).unwrap_err();
+            assert_eq!(e.field, "power.capacity_mah");
+        }
+        let e = THESIS_NONE.with_capacity_mah(6000.0).unwrap_err();
+        assert!(e.to_string().contains("bench supply"), "{e}");
     }
 
     #[test]
