@@ -15,6 +15,12 @@ use radiod::daemon::SimOptions;
 use radiod::server::{self, ServeOptions};
 use tokio_util::sync::CancellationToken;
 
+/// jemalloc gives freed memory back to the kernel within seconds; glibc's malloc kept it, so
+/// the daemon's RSS grew about 100 kB a minute with a flat heap and a heavy client's memory
+/// stayed after it left (ARCHITECTURE.md's library table, docs/BENCHMARKS.md "Soak").
+#[global_allocator]
+static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 /// The ground-station daemon for a Crazyflie swarm.
 ///
 /// `radiod --sim 4` flies four simulated Crazyflies (no hardware, no file);
@@ -56,6 +62,12 @@ struct Args {
     /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x.
     #[arg(long, default_value = "thesis-240mah")]
     profile: String,
+    #[cfg(feature = "sim")]
+    /// The simulated battery's capacity in mAh, instead of the profile's (its mass and
+    /// inertia stay the profile's): a pack that lasts a long run, as the soak bench flies
+    /// (scripts/soak.py). Not for a bench-supply profile (thesis-none).
+    #[arg(long, value_name = "MAH")]
+    battery_mah: Option<f64>,
     #[cfg(feature = "sim")]
     /// The simulated dongles: cr2-inline (Crazyradio 2.0 in inline mode: settings travel in
     /// every frame), cr2 (2.0 in legacy mode), pa (Crazyradio PA with broadcast), pa-old (PA
@@ -159,8 +171,7 @@ fn load(args: &Args) -> anyhow::Result<Config> {
             let mut c = Config::sim(*n);
             // The embedded fleet's takeoff ends at the simulated vehicle's hover thrust, as a
             // lab trims its own (table 4.1's 50000 is the thesis vehicle's).
-            let profile =
-                sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let profile = sim_profile(args)?;
             let trim = radiod::sim_fleet::hover_trim(&profile, &sim::BatteryConfig::default());
             radiod::sim_fleet::trim_takeoff(&mut c, trim);
             c
@@ -253,10 +264,22 @@ fn run(args: Args) -> anyhow::Result<()> {
     })
 }
 
+/// The simulated vehicle: `--profile`, with `--battery-mah`'s capacity if given.
+#[cfg(feature = "sim")]
+fn sim_profile(args: &Args) -> anyhow::Result<sim::Profile> {
+    let profile = sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+    match args.battery_mah {
+        None => Ok(profile),
+        Some(mah) => profile.with_capacity_mah(mah).map_err(|e| {
+            anyhow::anyhow!("--battery-mah {mah} with --profile {}: {e}", args.profile)
+        }),
+    }
+}
+
 /// The daemon's options from the flags (the simulated world's among them).
 #[cfg(feature = "sim")]
 fn options(args: &Args) -> anyhow::Result<DaemonOptions> {
-    let profile = sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let profile = sim_profile(args)?;
     let mut world = sim::WorldConfig::default();
     if !args.no_uwb {
         let [x, y, z] = args.uwb_target;
