@@ -10,15 +10,22 @@ What runs (docs/BENCHMARKS.md, "Soak"):
 - three subscriber clients, each in a loop: connect (a new channel), open telemetry, fleet
   watch, log, console and computation streams, read them for 10-60 s (seeded), then either
   cancel them and close, or drop the channel without cancelling anything; pause; again;
-- every `--interval` seconds a sample from /proc/PID: VmRSS, Threads, the entries of fd/,
-  utime+stime; written to the CSV as it is taken.
+- every `--interval` seconds a sample from /proc/PID: VmRSS (and its RssAnon and RssFile
+  parts), Threads, the entries of fd/, utime+stime; written to the CSV as it is taken.
+
+The vehicles fly on a `--battery-mah` pack (6000 mAh by default) so that the fleet flies the
+whole run. To find which part of the load grows, parts can be switched off: `--subscribers N`,
+`--ground` (no takeoff, no go-tos), `--no-gotos` (hover), `--no-localization`, `--no-record`.
 
 At the end it fits a least-squares line to each series after `--warmup-minutes` and prints
 slope +- standard error, with the bounds:
 
-- RSS: slope + 2 SE under `--rss-bound-kb-per-min` (default 16 kB/min, i.e. under 1 MB per
-  hour or 23 MB per day of running: a leak per stream, per client or per recorded chunk
-  would be far above it);
+- RSS: the slope + 2 SE of its anonymous part (RssAnon: the heap and the stacks) under
+  `--rss-bound-kb-per-min` (default 16 kB/min, i.e. under 1 MB per hour or 23 MB per day of
+  running: a leak per stream, per client or per recorded chunk would be far above it). The
+  rest of VmRSS is file pages, the binary's code as the kernel keeps it in memory: it can
+  grow only to the binary's size and the kernel takes it back under pressure, so its slope
+  says nothing about the daemon (it is fitted and printed too);
 - threads and open files: the fitted change over the window (slope x window + 2 SE x window)
   under 1, i.e. not one thread or file more per run.
 
@@ -56,6 +63,10 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 # The localization's exchange rate: steady load, below what fills four vehicles' downlink on
 # one radio beside telemetry and log blocks (at 100 Hz parameter replies time out there).
 COMPUTATION_HZ = 25
+# The simulated battery the soak flies on (mAh): the thesis's 240 mAh pack reaches
+# battery_warn_v about 4 minutes after takeoff, and the fleet lands; 6000 mAh lasts the hour
+# with room to spare (radiod --battery-mah changes the capacity only, not the mass).
+SOAK_BATTERY_MAH = 6000.0
 
 
 # -- /proc -----------------------------------------------------------------------------------
@@ -65,6 +76,10 @@ COMPUTATION_HZ = 25
 class Sample:
     t_s: float
     rss_kb: int
+    # VmRSS's two parts: anonymous memory (the heap, stacks) and file pages (the binary's
+    # code and data as they are first touched, which grows towards the text size and stops).
+    rss_anon_kb: int
+    rss_file_kb: int
     threads: int
     fds: int
     cpu_s: float
@@ -73,11 +88,15 @@ class Sample:
 
 def sample(pid: int, t0: float) -> Sample:
     """One reading of the process's memory, threads, open files and CPU time."""
-    rss = threads = 0
+    rss = anon = file = threads = 0
     with open(f"/proc/{pid}/status") as f:
         for line in f:
             if line.startswith("VmRSS:"):
                 rss = int(line.split()[1])
+            elif line.startswith("RssAnon:"):
+                anon = int(line.split()[1])
+            elif line.startswith("RssFile:"):
+                file = int(line.split()[1])
             elif line.startswith("Threads:"):
                 threads = int(line.split()[1])
     fds = len(os.listdir(f"/proc/{pid}/fd"))
@@ -85,7 +104,8 @@ def sample(pid: int, t0: float) -> Sample:
         # Fields after the command name (which may hold spaces) start after the last ')'.
         rest = f.read().rsplit(")", 1)[1].split()
     cpu = (int(rest[11]) + int(rest[12])) / CLK_TCK  # utime, stime
-    return Sample(time.monotonic() - t0, rss, threads, fds, cpu, os.getloadavg()[0])
+    return Sample(time.monotonic() - t0, rss, anon, file, threads, fds, cpu,
+                  os.getloadavg()[0])
 
 
 # -- the fit ---------------------------------------------------------------------------------
@@ -203,26 +223,39 @@ def retry(c: Counters, what: str, call, attempts: int = 5, fatal: bool = True) -
             time.sleep(1.0)
 
 
-def pilot(addr: str, stop: threading.Event, flying: threading.Event, c: Counters) -> None:
-    """Take off, start the localization, fly squares until told to stop, land."""
+@dataclass
+class Parts:
+    """Which parts of the load run (each switch turns one off, to find what grows)."""
+
+    fly: bool = True
+    gotos: bool = True
+    localization: bool = True
+
+
+def pilot(addr: str, stop: threading.Event, flying: threading.Event, c: Counters,
+          parts: Parts) -> None:
+    """Take off, start the localization, fly squares until told to stop, land (each step
+    only if `parts` has it)."""
     side = 0.3
     corners = [(side, 0.0), (side, side), (0.0, side), (0.0, 0.0)]
     with Fleet.connect(addr) as f:
         f.wait_ready(timeout=300)
         cfs = f.cfs()
         names = [cf.name for cf in cfs]
-        agents = [cf for cf in cfs if cf.HasField("agent")]
+        agents = [cf for cf in cfs if cf.HasField("agent")] if parts.localization else []
         with f.lease(names, end="land") as lease:
-            lease.takeoff(height=0.8)
-            f.wait_state(names, "flying", timeout=120)
-            # Each vehicle's square starts where it hovers (absolute go-tos: relative ones are
-            # taken from the measured pose, so a long run of them would drift).
-            batch = f.telemetry(None, 10).take(1, timeout=10)
-            if not batch:
-                raise RuntimeError("no telemetry batch after takeoff")
-            home = {
-                st.cf: (st.pose.position.x, st.pose.position.y) for st in batch[0].states
-            }
+            home = {}
+            if parts.fly:
+                lease.takeoff(height=0.8)
+                f.wait_state(names, "flying", timeout=120)
+                # Each vehicle's square starts where it hovers (absolute go-tos: relative ones
+                # are taken from the measured pose, so a long run of them would drift).
+                batch = f.telemetry(None, 10).take(1, timeout=10)
+                if not batch:
+                    raise RuntimeError("no telemetry batch after takeoff")
+                home = {
+                    st.cf: (st.pose.position.x, st.pose.position.y) for st in batch[0].states
+                }
             for cf in agents:
                 retry(c, f"localization params {cf.name}", lambda cf=cf: lease[cf.name]
                       .set_localization_params(step_h=0.01, k1=1.0, k2=1.0, k3=1.0,
@@ -232,6 +265,8 @@ def pilot(addr: str, stop: threading.Event, flying: threading.Event, c: Counters
                 retry(c, "computation rate", lambda: f.set_computation_rate(an, COMPUTATION_HZ, lease=lease))
                 retry(c, "computation on", lambda: f.set_computation_enabled(an, True, lease=lease))
             flying.set()
+            if not (parts.fly and parts.gotos):
+                stop.wait()
             leg = 0
             while not stop.is_set():
                 dx, dy = corners[leg % 4]
@@ -249,8 +284,9 @@ def pilot(addr: str, stop: threading.Event, flying: threading.Event, c: Counters
             if an:
                 retry(c, "computation off",
                       lambda: f.set_computation_enabled(an, False, lease=lease), fatal=False)
-            lease.land()
-            f.wait_state(names, ["landed", "ready"], timeout=120)
+            if parts.fly:
+                lease.land()
+                f.wait_state(names, ["landed", "ready"], timeout=120)
 
 
 # -- the run ---------------------------------------------------------------------------------
@@ -272,7 +308,30 @@ def main() -> int:
     p.add_argument("--no-record", action="store_true",
                    help="run without the recording (a control run, to see what it costs)")
     p.add_argument("--json", type=Path, default=None, help="also write the summary as JSON")
+    # Parts switched off one at a time, to find which one grows (docs/BENCHMARKS.md, "Soak").
+    p.add_argument("--subscribers", type=int, default=3,
+                   help="subscriber clients (0: none)")
+    p.add_argument("--ground", action="store_true",
+                   help="the fleet stays on the ground: no takeoff and no go-tos (the "
+                        "lease and the localization still run)")
+    p.add_argument("--no-gotos", action="store_true",
+                   help="the fleet takes off and hovers: no go-tos")
+    p.add_argument("--no-localization", action="store_true",
+                   help="no localization parameters, no computation")
+    p.add_argument("--profile", default=None,
+                   help="radiod's simulated vehicle profile (default: radiod's own)")
+    p.add_argument("--battery-mah", type=float, default=SOAK_BATTERY_MAH,
+                   help="the simulated battery's capacity (radiod --battery-mah; default "
+                        f"{SOAK_BATTERY_MAH:.0f}, so the fleet flies the whole run; 0: the "
+                        "profile's own)")
     args = p.parse_args()
+    parts = Parts(fly=not args.ground, gotos=not args.no_gotos,
+                  localization=not args.no_localization)
+    extra: list[str] = []
+    if args.profile:
+        extra += ["--profile", args.profile]
+    if args.battery_mah > 0:
+        extra += ["--battery-mah", f"{args.battery_mah:g}"]
     warmup = args.warmup_minutes
     if warmup is None:
         warmup = min(5.0, args.minutes * 0.1)
@@ -291,14 +350,15 @@ def main() -> int:
     samples: list[Sample] = []
     args.csv.parent.mkdir(parents=True, exist_ok=True)
     with spawn_radiod(sim=args.sim, binary=args.radiod, recording_dir=rec_dir,
-                      record=not args.no_record, seed=args.seed, ready_timeout=120) as d:
+                      record=not args.no_record, seed=args.seed, ready_timeout=120,
+                      extra_args=extra) as d:
         pid = d.process.pid
         t0 = time.monotonic()
         pilot_err: list[BaseException] = []
 
         def run_pilot() -> None:
             try:
-                pilot(d.addr, stop, flying, c)
+                pilot(d.addr, stop, flying, c, parts)
             except BaseException as e:  # noqa: BLE001 (reported below)
                 pilot_err.append(e)
                 flying.set()
@@ -317,14 +377,16 @@ def main() -> int:
         def run_sub(i: int) -> None:
             asyncio.run(subscriber(i, d.addr, names, stop, c, args.seed))
 
-        subs = [threading.Thread(target=run_sub, args=(i,), name=f"sub{i}") for i in range(3)]
+        subs = [threading.Thread(target=run_sub, args=(i,), name=f"sub{i}")
+                for i in range(args.subscribers)]
         for s in subs:
             s.start()
         t0 = time.monotonic()
         end = t0 + args.minutes * 60.0
         with open(args.csv, "w", newline="") as out:
             w = csv.writer(out)
-            w.writerow(["t_s", "rss_kb", "threads", "fds", "cpu_s", "load1",
+            w.writerow(["t_s", "rss_kb", "rss_anon_kb", "rss_file_kb", "threads", "fds",
+                        "cpu_s", "load1",
                         "client_cycles", "laps"])
             while True:
                 if d.process.poll() is not None:
@@ -336,7 +398,8 @@ def main() -> int:
                 samples.append(s)
                 with c.lock:
                     cycles, laps = c.cycles, c.laps
-                w.writerow([f"{s.t_s:.1f}", s.rss_kb, s.threads, s.fds, f"{s.cpu_s:.2f}",
+                w.writerow([f"{s.t_s:.1f}", s.rss_kb, s.rss_anon_kb, s.rss_file_kb,
+                            s.threads, s.fds, f"{s.cpu_s:.2f}",
                             f"{s.load1:.2f}", cycles, laps])
                 out.flush()
                 now = time.monotonic()
@@ -356,22 +419,32 @@ def main() -> int:
     tm = [s.t_s / 60.0 for s in win]
     span = (tm[-1] - tm[0]) if len(tm) > 1 else 0.0
     rss = fit(tm, [s.rss_kb for s in win])
+    anon = fit(tm, [s.rss_anon_kb for s in win])
+    file = fit(tm, [s.rss_file_kb for s in win])
     thr = fit(tm, [s.threads for s in win])
     fds = fit(tm, [s.fds for s in win])
     cpu = (samples[-1].cpu_s - samples[0].cpu_s) / max(1e-9, samples[-1].t_s - samples[0].t_s)
-    rss_ok = rss.slope + 2 * rss.se < args.rss_bound_kb_per_min
+    rss_ok = anon.slope + 2 * anon.se < args.rss_bound_kb_per_min
     thr_ok = (thr.slope + 2 * thr.se) * span < 1.0
     fds_ok = (fds.slope + 2 * fds.se) * span < 1.0
     summary = {
         "minutes": args.minutes,
         "sim": args.sim,
         "record": not args.no_record,
+        "parts": {"fly": parts.fly, "gotos": parts.gotos, "localization": parts.localization,
+                  "subscribers": args.subscribers},
+        "radiod_args": extra,
         "samples": len(samples),
         "warmup_minutes": warmup,
         "rss_kb": {"start": samples[0].rss_kb, "after_warmup": win[0].rss_kb if win else None,
                    "end": samples[-1].rss_kb, "max": max(s.rss_kb for s in samples),
                    "slope_kb_per_min": rss.slope, "se_kb_per_min": rss.se,
-                   "bound_kb_per_min": args.rss_bound_kb_per_min, "ok": rss_ok},
+                   "bound_kb_per_min": args.rss_bound_kb_per_min,
+                   "ok": rss_ok, "bound_on": "rss_anon_kb"},
+        "rss_anon_kb": {"start": samples[0].rss_anon_kb, "end": samples[-1].rss_anon_kb,
+                        "slope_kb_per_min": anon.slope, "se_kb_per_min": anon.se},
+        "rss_file_kb": {"start": samples[0].rss_file_kb, "end": samples[-1].rss_file_kb,
+                        "slope_kb_per_min": file.slope, "se_kb_per_min": file.se},
         "threads": {"min": min(s.threads for s in win), "max": max(s.threads for s in win),
                     "slope_per_min": thr.slope, "se_per_min": thr.se, "ok": thr_ok},
         "fds": {"min": min(s.fds for s in win), "max": max(s.fds for s in win),
@@ -394,8 +467,9 @@ def main() -> int:
         args.json.write_text(text + "\n")
     print(
         f"RSS {samples[0].rss_kb / 1024:.1f} -> {samples[-1].rss_kb / 1024:.1f} MB, "
-        f"slope {rss.slope:+.2f} +- {rss.se:.2f} kB/min (bound {args.rss_bound_kb_per_min}): "
-        f"{'ok' if rss_ok else 'FAIL'}; threads {summary['threads']['min']}-"
+        f"slope {rss.slope:+.2f} +- {rss.se:.2f} kB/min: anonymous {anon.slope:+.2f} +- "
+        f"{anon.se:.2f} (bound {args.rss_bound_kb_per_min}: {'ok' if rss_ok else 'FAIL'}), "
+        f"file {file.slope:+.2f} +- {file.se:.2f}; threads {summary['threads']['min']}-"
         f"{summary['threads']['max']} ({'ok' if thr_ok else 'FAIL'}); fds "
         f"{summary['fds']['min']}-{summary['fds']['max']} ({'ok' if fds_ok else 'FAIL'})"
     )
