@@ -2,20 +2,25 @@
 //! simulated air under a random fault plan (`sim::fault::FaultPlan::random`), with the safety
 //! invariants checked every [`CHECK_PERIOD`] of the run.
 //!
-//! The caller owns the runtime: `examples/chaos.rs` (`cargo run --release -p radiod --example
-//! chaos -- --seeds N`) and `tests/chaos.rs` run it on a current-thread runtime with tokio's
-//! clock paused, so a run is virtual time and the same seed replays the same run (the
-//! report's [`SeedReport::state_hash`] is the world's bit-exact hash at the end). The error
-//! log collector is a thread-local tracing default, so it sees only a current-thread runtime.
+//! [`run_seed`] runs on the caller's runtime, which must be a current-thread one with tokio's
+//! clock paused; `run_seeds` (feature `test-util`; what `examples/chaos.rs` runs) builds one
+//! per seed on worker threads. A run is virtual time and the same seed replays the same run: the report's
+//! [`SeedReport::state_hash`] is the world's bit-exact hash at the end and
+//! [`SeedReport::hash_trace`] one per simulated second. The error log collector is a
+//! thread-local tracing default, so it sees only a current-thread runtime.
 //!
 //! # The scenario
 //! The runner is the run's one client: it holds a control lease on every Crazyflie through the
 //! server's lease table ([`crate::server::lease::Leases`], the expiry task running as in
 //! `radiod`), renewing it every [`LEASE_RENEW`] as KeepAlive does. Every Crazyflie takes off,
 //! goes 0.3 m forward, hovers and lands, with recording on and the localization computation
-//! on its ring (`Config::sim`). A `client-vanish` fault is the client going away: from its
+//! on its ring (`Config::sim`; the vehicles range to a UWB node at [`UWB_TARGET_M`], so the
+//! computation's packets cross the network from connect on). The fleet is `radiod --sim N
+//! --sim-dongle pa`'s (takeoff trimmed the same way), so [`radiod_command`] injects the same
+//! faults into the same fleet. A `client-vanish` fault is the client going away: from its
 //! time the runner renews nothing and sends nothing, so the lease expires and its end action
-//! (land) must follow.
+//! (land) must follow; the fault is safe only once the lease has ended and the vehicles are
+//! landing or down ([`is_safe_after`]).
 //!
 //! # The invariants (each violation names the vehicle, the time and the last fault)
 //! Times are the simulated world's, the clock the plan's `at_ms` counts on.
@@ -37,6 +42,7 @@
 //! - The recording reads back with the `mcap` crate's reader.
 
 use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, Once, PoisonError};
 use std::time::Duration;
 
@@ -67,6 +73,13 @@ pub const MAX_VIOLATIONS: usize = 64;
 /// The runner's lease: its time to live, and how often it is renewed.
 pub const LEASE_TTL: Duration = Duration::from_secs(1);
 pub const LEASE_RENEW: Duration = Duration::from_millis(250);
+/// The runner's name as a lease holder.
+pub const HOLDER: &str = "chaos";
+/// The simulated dongle every run uses (`radiod --sim-dongle pa`).
+pub const SIM_DONGLE: crate::radio::sim::SimDongle = crate::radio::sim::SimDongle::Pa;
+/// The UWB node the vehicles range to, world frame z up (m): `radiod --sim`'s default
+/// `--uwb-target`.
+pub const UWB_TARGET_M: [f64; 3] = [1.0, -1.0, 0.0];
 /// Most routed computation copies waiting to be matched with a reception (the rest are
 /// counted as unmatched, and the duplicate check is then reported as incomplete).
 pub const MAX_PENDING_COPIES: usize = 100_000;
@@ -145,15 +158,28 @@ pub struct SeedReport {
     /// Violations beyond [`MAX_VIOLATIONS`].
     pub more: usize,
     pub faults: Vec<FaultOutcome>,
-    /// The simulated world's state hash when the run ended.
+    /// The simulated world's state hash when the scenario ended (before the daemon stops).
     pub state_hash: u64,
-    /// Computation packets the vehicles received and the check matched.
+    /// The world's state hash at each whole second of simulated time (the first at 1 s): where
+    /// two runs of one seed first part, when they do.
+    pub hash_trace: Vec<u64>,
+    /// Computation packets the network routed to a vehicle (one per copy).
+    pub computation_routed: u64,
+    /// Of those, the ones a vehicle's core received and the duplicate check matched.
     pub computation_matched: u64,
 }
 
 impl SeedReport {
     pub fn passed(&self) -> bool {
         self.violations.is_empty() && self.more == 0
+    }
+
+    fn take(&mut self, f: Findings) {
+        self.violations = f.violations;
+        self.more = f.more;
+        self.faults = f.faults;
+        self.computation_routed = f.routed;
+        self.computation_matched = f.matched;
     }
 }
 
@@ -173,6 +199,8 @@ pub struct Sample {
     pub vz: f64,
     /// radiod's link to it is up.
     pub link_up: bool,
+    /// The runner's lease still covers it (not yet ended, by expiry or otherwise).
+    pub leased: bool,
 }
 
 /// Whether a vehicle is in a safe state: flying, tracked and commanded over a live link;
@@ -197,11 +225,15 @@ pub fn is_safe(s: &Sample) -> bool {
 }
 
 /// The safe state a fault of `kind` must lead to: [`is_safe`], and after a client vanished,
-/// its lease's end action (land) under way or done.
+/// its lease's end action carried out: the lease has ended (its holder stopped renewing it, so
+/// it expired) and the vehicle is landing, or down, as the end action (land) makes it. A
+/// vehicle still under the lease, or flying on after it ended, is not safe yet, however well
+/// it flies.
 pub fn is_safe_after(kind: FaultKind, s: &Sample) -> bool {
     if kind == FaultKind::ClientVanish {
         let motors_off = matches!(s.mode, CoreMode::Idle | CoreMode::Cut);
-        return is_safe(s)
+        return !s.leased
+            && is_safe(s)
             && (s.grounded && motors_off
                 || matches!(
                     s.state,
@@ -245,7 +277,20 @@ pub struct Checker {
     pending: BTreeMap<(usize, Vec<u8>), u64>,
     pending_len: usize,
     unmatched_overflow: u64,
+    routed: u64,
     matched: u64,
+}
+
+/// What a [`Checker`] found over a run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Findings {
+    pub violations: Vec<Violation>,
+    /// Violations beyond [`MAX_VIOLATIONS`].
+    pub more: usize,
+    pub faults: Vec<FaultOutcome>,
+    /// Computation copies routed to a vehicle, and those matched with a reception.
+    pub routed: u64,
+    pub matched: u64,
 }
 
 impl Checker {
@@ -282,6 +327,7 @@ impl Checker {
             pending: BTreeMap::new(),
             pending_len: 0,
             unmatched_overflow: 0,
+            routed: 0,
             matched: 0,
         }
     }
@@ -328,6 +374,7 @@ impl Checker {
 
     /// The network routed a copy of `payload` to vehicle `to`.
     pub fn routed(&mut self, to: usize, payload: &[u8]) {
+        self.routed += 1;
         if self.pending_len >= MAX_PENDING_COPIES {
             self.unmatched_overflow += 1;
             return;
@@ -437,7 +484,7 @@ impl Checker {
                     .get(*v)
                     .copied()
                     .flatten()
-                    .is_some_and(|s| is_safe(&s))
+                    .is_some_and(|s| is_safe_after(w.kind, &s))
             });
             let (bound, from_start) = safe_bound(w.kind);
             let deadline = if from_start { w.at } else { w.end } + bound;
@@ -450,7 +497,8 @@ impl Checker {
                     .iter()
                     .filter_map(|v| {
                         let s = samples.get(*v).copied().flatten()?;
-                        (!is_safe(&s)).then(|| format!("cf{} {:?}/{:?}", v + 1, s.state, s.mode))
+                        (!is_safe_after(w.kind, &s))
+                            .then(|| format!("cf{} {:?}/{:?}", v + 1, s.state, s.mode))
                     })
                     .collect();
                 late.push(format!(
@@ -468,7 +516,7 @@ impl Checker {
     }
 
     /// The outcome: violations and each fault's time to safe.
-    pub fn finish(mut self, t: Duration) -> (Vec<Violation>, usize, Vec<FaultOutcome>, u64) {
+    pub fn finish(mut self, t: Duration) -> Findings {
         if self.unmatched_overflow > 0 {
             self.violate(
                 t,
@@ -487,8 +535,19 @@ impl Checker {
                 to_safe: w.to_safe,
             })
             .collect();
-        (self.violations, self.more, faults, self.matched)
+        Findings {
+            violations: self.violations,
+            more: self.more,
+            faults,
+            routed: self.routed,
+            matched: self.matched,
+        }
     }
+}
+
+/// The simulated vehicle every run flies (`radiod --sim`'s default `--profile`).
+fn options_profile() -> sim::Profile {
+    sim::params::THESIS_240MAH
 }
 
 /// The plan seed `seed` runs under with `cfs` Crazyflies.
@@ -496,18 +555,51 @@ pub fn plan(seed: u64, cfs: usize) -> FaultPlan {
     FaultPlan::random(seed, PLAN_MS, &CLASSES, cfs)
 }
 
-/// Panics seen anywhere in the process (any thread, any task) since the hook went in.
-static PANICS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+/// Panics on threads that run no seed (tokio's blocking pool: the recorder's writes, the TOC
+/// cache) since the hook went in. A run counts those that happen while it runs, so with
+/// seeds on several threads such a panic is counted by every seed running at the time.
+static PANICS_ELSEWHERE: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    /// Panics on this thread since the hook went in: a seed's own tasks all run on its
+    /// current-thread runtime, on the thread that runs the seed.
+    static PANICS_HERE: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+    static RUNS_A_SEED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
 
 fn count_panics() {
     static HOOK: Once = Once::new();
     HOOK.call_once(|| {
         let previous = std::panic::take_hook();
         std::panic::set_hook(Box::new(move |info| {
-            PANICS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            if RUNS_A_SEED.with(std::cell::Cell::get) {
+                PANICS_HERE.with(|n| n.set(n.get() + 1));
+            } else {
+                PANICS_ELSEWHERE.fetch_add(1, Ordering::Relaxed);
+            }
             previous(info);
         }));
     });
+}
+
+/// The panics a run has seen so far: its thread's and those elsewhere.
+fn panics_seen() -> u64 {
+    PANICS_HERE.with(std::cell::Cell::get) + PANICS_ELSEWHERE.load(Ordering::Relaxed)
+}
+
+/// Marks the current thread as running a seed until dropped.
+struct SeedThread(bool);
+
+impl SeedThread {
+    fn enter() -> SeedThread {
+        SeedThread(RUNS_A_SEED.with(|r| r.replace(true)))
+    }
+}
+
+impl Drop for SeedThread {
+    fn drop(&mut self) {
+        RUNS_A_SEED.with(|r| r.set(self.0));
+    }
 }
 
 /// Most ERROR lines the collector keeps per run (the rest are counted).
@@ -569,7 +661,8 @@ pub async fn run_seed_logged(
     log: Option<&str>,
 ) -> SeedReport {
     count_panics();
-    let panics_before = PANICS.load(std::sync::atomic::Ordering::Relaxed);
+    let _seed_thread = SeedThread::enter();
+    let panics_before = panics_seen();
     let errors = ErrorCollector::default();
     let print = log.map(|f| {
         tracing_subscriber::fmt::layer()
@@ -589,9 +682,14 @@ pub async fn run_seed_logged(
         more: 0,
         faults: Vec::new(),
         state_hash: 0,
+        hash_trace: Vec::new(),
+        computation_routed: 0,
         computation_matched: 0,
     };
     let mut config = Config::sim(cfs);
+    // Trimmed as `radiod --sim` trims its embedded config.
+    let trim = crate::sim_fleet::hover_trim(&options_profile(), &sim::BatteryConfig::default());
+    crate::sim_fleet::trim_takeoff(&mut config, trim);
     config.daemon.recording_dir = dir.join("rec");
     config.daemon.toc_cache_dir = Some(dir.join("toc"));
     let mut checker = Checker::new(&plan, cfs, config.geofence.clone());
@@ -614,12 +712,21 @@ pub async fn run_seed_logged(
         ..DaemonOptions::default()
     };
     options.sim.seed = seed;
+    options.sim.profile = options_profile();
+    options.sim.dongle = SIM_DONGLE;
+    // The vehicles range to a UWB node, as `radiod --sim` has them, so the localization
+    // computation runs and its packets cross the network (and the duplicate check).
+    let [x, y, z] = UWB_TARGET_M;
+    options.sim.world.uwb = Some(sim::UwbConfig {
+        target_position_ned_m: sim::Vec3::new(x, -y, -z),
+        ..sim::UwbConfig::default()
+    });
     options.sim.faults = plan.clone();
     let d = match Daemon::start(config, options, CancellationToken::new()).await {
         Ok(d) => Arc::new(d),
         Err(e) => {
             checker.violate(Duration::ZERO, format!("the daemon did not start: {e}"));
-            (report.violations, report.more, report.faults, _) = checker.finish(Duration::ZERO);
+            report.take(checker.finish(Duration::ZERO));
             return report;
         }
     };
@@ -628,7 +735,7 @@ pub async fn run_seed_logged(
             Duration::ZERO,
             "the daemon has no simulated world".to_owned(),
         );
-        (report.violations, report.more, report.faults, _) = checker.finish(Duration::ZERO);
+        report.take(checker.finish(Duration::ZERO));
         return report;
     };
     let epoch = lock(&world).epoch();
@@ -652,7 +759,7 @@ pub async fn run_seed_logged(
         .leases
         .acquire(
             names,
-            "chaos".to_owned(),
+            HOLDER.to_owned(),
             LEASE_TTL,
             Some(EndAction::Land),
             false,
@@ -706,8 +813,12 @@ pub async fn run_seed_logged(
     let mut tick = tokio::time::interval(CHECK_PERIOD);
     let mut renew = tokio::time::interval(LEASE_RENEW);
     let mut lease_lost = false;
+    let mut next_hash = Duration::from_secs(1);
     loop {
         tokio::select! {
+            // In this order when several are ready at once: a run replays only if its own
+            // task's order is its seed's too (see `docs/faults.md`, determinism).
+            biased;
             () = &mut scenario => break,
             _ = renew.tick() => {
                 if let Ok(id) = &lease {
@@ -722,7 +833,13 @@ pub async fn run_seed_logged(
                 for v in takeoffs.lock().unwrap_or_else(PoisonError::into_inner).drain(..) {
                     checker.takeoff(v);
                 }
-                sample(&d, &agent_of, &world, &mut trace, &mut checker);
+                sample(&d, &api.leases, &agent_of, &world, &mut trace, &mut checker);
+                let w = lock(&world);
+                while w.now() >= next_hash {
+                    report.hash_trace.push(w.state_hash());
+                    next_hash += Duration::from_secs(1);
+                }
+                drop(w);
                 let lines = std::mem::take(
                     &mut errors.0.lock().unwrap_or_else(PoisonError::into_inner).lines,
                 );
@@ -734,6 +851,7 @@ pub async fn run_seed_logged(
         }
     }
     let end = sim_now();
+    report.state_hash = lock(&world).state_hash();
     if lease.is_err() {
         checker.violate(end, "the runner got no lease".to_owned());
     }
@@ -756,17 +874,11 @@ pub async fn run_seed_logged(
     if more_errors > 0 {
         checker.violate(end, format!("{more_errors} more ERROR lines"));
     }
-    let panics = PANICS.load(std::sync::atomic::Ordering::Relaxed) - panics_before;
+    let panics = panics_seen() - panics_before;
     if panics > 0 {
         checker.violate(end, format!("{panics} panic(s) in the daemon's tasks"));
     }
-    report.state_hash = lock(&world).state_hash();
-    (
-        report.violations,
-        report.more,
-        report.faults,
-        report.computation_matched,
-    ) = checker.finish(end);
+    report.take(checker.finish(end));
     report
 }
 
@@ -774,6 +886,7 @@ pub async fn run_seed_logged(
 /// vehicle's sample.
 fn sample(
     d: &Daemon,
+    leases: &crate::server::lease::Leases,
     agent_of: &BTreeMap<u8, usize>,
     world: &crate::sim_fleet::SharedWorld,
     trace: &mut tokio::sync::broadcast::Receiver<Arc<crate::network::ComputationTrace>>,
@@ -830,10 +943,301 @@ fn sample(
             pos: [p.x, -p.y, -p.z],
             vz: -vel.z,
             link_up: status.health.link_up,
+            leased: leases.holder(&name) == HOLDER,
         }));
     }
     drop(w);
     checker.check(t, &samples);
+}
+
+/// The command that replays seed `seed` exactly (virtual time, the same report).
+pub fn replay_command(seed: u64, cfs: usize) -> String {
+    format!("cargo run --release -p radiod --example chaos -- --first {seed} --seeds 1 --cfs {cfs}")
+}
+
+/// The `radiod` command that injects seed `seed`'s faults into the same simulated fleet in
+/// real time, for a client to fly by hand; its plan file is [`SeedReport::plan`] as TOML.
+pub fn radiod_command(seed: u64, cfs: usize) -> String {
+    format!(
+        "radiod --sim {cfs} --seed {seed} --sim-dongle pa --uwb-target {},{},{} --fault-plan chaos-{seed}.toml",
+        UWB_TARGET_M[0], UWB_TARGET_M[1], UWB_TARGET_M[2]
+    )
+}
+
+/// Runs every seed of `seeds` on `jobs` worker threads (at least one, at most one per seed),
+/// each seed on its own current-thread runtime with tokio's clock paused, its recordings in
+/// a directory of its own under `dir` (removed after the run). `done` is called on the
+/// calling thread once per seed, in the order of `seeds` whatever order they finish in, with
+/// the run's wall time; the reports come back in that order too. A seed whose run panics
+/// outside the daemon's tasks (the runner itself) gets a report with that as its one
+/// violation.
+///
+/// Nothing a seed computes depends on the other seeds or on `jobs`: each has its own runtime,
+/// world, daemon and checker (`tests/chaos.rs` checks that one and two jobs agree). The one
+/// thing shared is the process's panic hook (see [`run_seed`]).
+#[cfg(feature = "test-util")]
+pub fn run_seeds(
+    seeds: &[u64],
+    cfs: usize,
+    jobs: usize,
+    dir: &std::path::Path,
+    log: Option<&str>,
+    mut done: impl FnMut(&SeedReport, Duration),
+) -> Vec<SeedReport> {
+    use std::sync::atomic::AtomicUsize;
+    let jobs = jobs.clamp(1, seeds.len().max(1));
+    let next = AtomicUsize::new(0);
+    let mut reports: Vec<Option<SeedReport>> = vec![None; seeds.len()];
+    std::thread::scope(|scope| {
+        // At most one finished report per worker waits for the calling thread.
+        let (tx, rx) = std::sync::mpsc::sync_channel(jobs);
+        for k in 0..jobs {
+            let tx = tx.clone();
+            let next = &next;
+            let worker = std::thread::Builder::new()
+                .name(format!("chaos-{k}"))
+                // The main thread's size: a debug build of the daemon's futures is deep.
+                .stack_size(8 << 20)
+                .spawn_scoped(scope, move || loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&seed) = seeds.get(i) else { break };
+                    let started = std::time::Instant::now();
+                    let report = run_one(seed, cfs, &dir.join(format!("seed-{seed}")), log);
+                    if tx.send((i, report, started.elapsed())).is_err() {
+                        break;
+                    }
+                });
+            if let Err(e) = worker {
+                // Fewer workers: the others take the seeds.
+                eprintln!("chaos: worker {k} not started: {e}");
+            }
+        }
+        drop(tx);
+        let mut waiting = BTreeMap::new();
+        let mut emitted = 0;
+        for (i, report, took) in rx {
+            waiting.insert(i, (report, took));
+            while let Some((report, took)) = waiting.remove(&emitted) {
+                done(&report, took);
+                if let Some(slot) = reports.get_mut(emitted) {
+                    *slot = Some(report);
+                }
+                emitted += 1;
+            }
+        }
+    });
+    seeds
+        .iter()
+        .zip(reports)
+        .map(|(&seed, r)| r.unwrap_or_else(|| panicked(seed, cfs, "no worker ran it".to_owned())))
+        .collect()
+}
+
+/// One seed on its own paused current-thread runtime.
+#[cfg(feature = "test-util")]
+fn run_one(seed: u64, cfs: usize, dir: &std::path::Path, log: Option<&str>) -> SeedReport {
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .start_paused(true)
+        .build();
+    let rt = match rt {
+        Ok(rt) => rt,
+        Err(e) => return panicked(seed, cfs, format!("no runtime: {e}")),
+    };
+    if let Err(e) = std::fs::create_dir_all(dir) {
+        return panicked(seed, cfs, format!("{}: {e}", dir.display()));
+    }
+    let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        rt.block_on(run_seed_logged(seed, cfs, dir, log))
+    }));
+    drop(rt);
+    let _ = std::fs::remove_dir_all(dir);
+    run.unwrap_or_else(|p| {
+        let what = p
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_owned())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        panicked(seed, cfs, format!("the run panicked: {what}"))
+    })
+}
+
+/// The report of a seed that did not run to its end.
+#[cfg(feature = "test-util")]
+fn panicked(seed: u64, cfs: usize, what: String) -> SeedReport {
+    SeedReport {
+        seed,
+        plan: plan(seed, cfs),
+        violations: vec![Violation {
+            t: Duration::ZERO,
+            class: None,
+            what,
+        }],
+        more: 0,
+        faults: Vec::new(),
+        state_hash: 0,
+        hash_trace: Vec::new(),
+        computation_routed: 0,
+        computation_matched: 0,
+    }
+}
+
+/// One fault class's figures over a set of runs.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ClassFigures {
+    pub injected: u64,
+    /// Violations counted under this class (the latest fault started before each).
+    pub violations: u64,
+    /// Faults after which a vehicle they hit was never safe within the bound.
+    pub never_safe: u64,
+    /// From a fault's start to every vehicle it hit being safe (nearest rank).
+    pub to_safe_p50: Option<Duration>,
+    pub to_safe_p99: Option<Duration>,
+}
+
+/// The figures of a set of runs, in the order of the reports given (the table of
+/// `docs/BENCHMARKS.md`, "Chaos runner").
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Summary {
+    pub seeds: u64,
+    /// The seeds with any violation, in order.
+    pub failed: Vec<u64>,
+    pub classes: BTreeMap<FaultKind, ClassFigures>,
+    /// Violations before any fault started, and those beyond [`MAX_VIOLATIONS`].
+    pub unattributed: u64,
+    pub computation_routed: u64,
+    pub computation_matched: u64,
+}
+
+/// The nearest-rank quantile `q` of `sorted`.
+fn quantile(sorted: &[Duration], q: f64) -> Option<Duration> {
+    let last = sorted.len().checked_sub(1)?;
+    let i = ((last as f64) * q).round() as usize;
+    sorted.get(i.min(last)).copied()
+}
+
+impl Summary {
+    pub fn of(reports: &[SeedReport]) -> Summary {
+        let mut s = Summary::default();
+        let mut to_safe: BTreeMap<FaultKind, Vec<Duration>> = BTreeMap::new();
+        for r in reports {
+            s.seeds += 1;
+            if !r.passed() {
+                s.failed.push(r.seed);
+            }
+            for f in &r.faults {
+                let c = s.classes.entry(f.kind).or_default();
+                c.injected += 1;
+                match f.to_safe {
+                    Some(d) => to_safe.entry(f.kind).or_default().push(d),
+                    None => c.never_safe += 1,
+                }
+            }
+            for v in &r.violations {
+                match v.class {
+                    Some(k) => s.classes.entry(k).or_default().violations += 1,
+                    None => s.unattributed += 1,
+                }
+            }
+            s.unattributed += r.more as u64;
+            s.computation_routed += r.computation_routed;
+            s.computation_matched += r.computation_matched;
+        }
+        for (k, mut d) in to_safe {
+            d.sort();
+            let c = s.classes.entry(k).or_default();
+            c.to_safe_p50 = quantile(&d, 0.5);
+            c.to_safe_p99 = quantile(&d, 0.99);
+        }
+        s
+    }
+
+    /// The per-class table in Markdown.
+    pub fn to_markdown(&self) -> String {
+        use core::fmt::Write;
+        let ms =
+            |d: Option<Duration>| d.map_or_else(|| "–".to_owned(), |d| d.as_millis().to_string());
+        let mut t = String::from(
+            "| fault class | injected | violations | never safe | to safe p50 (ms) | to safe p99 (ms) |\n\
+             |---|---:|---:|---:|---:|---:|\n",
+        );
+        for (k, c) in &self.classes {
+            let _ = writeln!(
+                t,
+                "| {k} | {} | {} | {} | {} | {} |",
+                c.injected,
+                c.violations,
+                c.never_safe,
+                ms(c.to_safe_p50),
+                ms(c.to_safe_p99)
+            );
+        }
+        if self.unattributed > 0 {
+            let _ = writeln!(
+                t,
+                "| (before any fault, or a panic) | – | {} | – | – | – |",
+                self.unattributed
+            );
+        }
+        t
+    }
+
+    /// The machine-readable form: these figures, and every failing seed of `reports` with its
+    /// violations, plan and replay commands (`cfs` Crazyflies a run).
+    pub fn to_json(&self, reports: &[SeedReport], cfs: usize) -> serde_json::Value {
+        use serde_json::json;
+        let ms = |d: Option<Duration>| d.map(|d| d.as_secs_f64() * 1e3);
+        let classes: Vec<_> = self
+            .classes
+            .iter()
+            .map(|(k, c)| {
+                json!({
+                    "class": k.to_string(),
+                    "injected": c.injected,
+                    "violations": c.violations,
+                    "never_safe": c.never_safe,
+                    "to_safe_p50_ms": ms(c.to_safe_p50),
+                    "to_safe_p99_ms": ms(c.to_safe_p99),
+                })
+            })
+            .collect();
+        let failing: Vec<_> = reports
+            .iter()
+            .filter(|r| !r.passed())
+            .map(|r| {
+                let violations: Vec<_> = r
+                    .violations
+                    .iter()
+                    .map(|v| {
+                        json!({
+                            "t_s": v.t.as_secs_f64(),
+                            "class": v.class.map(|k| k.to_string()),
+                            "what": v.what,
+                        })
+                    })
+                    .collect();
+                json!({
+                    "seed": r.seed,
+                    "violations": violations,
+                    "more": r.more,
+                    "plan": serde_json::to_value(&r.plan).unwrap_or(serde_json::Value::Null),
+                    "plan_toml": r.plan.to_toml(),
+                    "replay": replay_command(r.seed, cfs),
+                    "radiod": radiod_command(r.seed, cfs),
+                })
+            })
+            .collect();
+        json!({
+            "seeds": self.seeds,
+            "cfs": cfs,
+            "failed": self.failed.len(),
+            "classes": classes,
+            "unattributed": self.unattributed,
+            "computation_routed": self.computation_routed,
+            "computation_matched": self.computation_matched,
+            "failing": failing,
+        })
+    }
 }
 
 #[cfg(test)]
@@ -854,6 +1258,7 @@ mod tests {
             pos: [0.0, 0.0, 0.5],
             vz: 0.0,
             link_up: true,
+            leased: true,
         }
     }
 
@@ -862,7 +1267,11 @@ mod tests {
     }
 
     fn whats(c: Checker) -> Vec<String> {
-        c.finish(ms(0)).0.into_iter().map(|v| v.what).collect()
+        c.finish(ms(0))
+            .violations
+            .into_iter()
+            .map(|v| v.what)
+            .collect()
     }
 
     fn no_faults() -> FaultPlan {
@@ -964,7 +1373,8 @@ mod tests {
         for i in 0..200 {
             c.check(ms(i * 10), &[Some(blind)]);
         }
-        let (v, _, faults, _) = c.finish(ms(2000));
+        let f = c.finish(ms(2000));
+        let (v, faults) = (f.violations, f.faults);
         assert_eq!(v.len(), 1, "{v:?}");
         assert!(v[0].what.contains("not safe"), "{v:?}");
         assert_eq!(v[0].class, Some(FaultKind::MocapCut));
@@ -983,7 +1393,8 @@ mod tests {
             };
             c.check(ms(i * 10), &[Some(s)]);
         }
-        let (v, _, faults, _) = c.finish(ms(2000));
+        let f = c.finish(ms(2000));
+        let (v, faults) = (f.violations, f.faults);
         assert!(v.is_empty(), "{v:?}");
         assert_eq!(faults[0].to_safe, Some(ms(300)));
     }
@@ -1054,14 +1465,78 @@ mod tests {
             link_up: false,
             ..flying()
         }));
-        // A client gone: flying on is not its lease's end action.
+        // A client gone: flying on is not its lease's end action, and neither is a landing
+        // while the lease still holds (the client's own land, say).
         assert!(!is_safe_after(FaultKind::ClientVanish, &flying()));
-        assert!(is_safe_after(
+        assert!(!is_safe_after(
+            FaultKind::ClientVanish,
+            &Sample {
+                leased: false,
+                ..flying()
+            }
+        ));
+        assert!(!is_safe_after(
             FaultKind::ClientVanish,
             &Sample {
                 state: SessionState::Landing,
                 ..flying()
             }
         ));
+        assert!(is_safe_after(
+            FaultKind::ClientVanish,
+            &Sample {
+                state: SessionState::Landing,
+                leased: false,
+                ..flying()
+            }
+        ));
+    }
+
+    #[test]
+    fn a_client_vanish_is_safe_only_once_its_lease_has_ended_and_the_land_is_under_way() {
+        let plan = FaultPlan {
+            faults: vec![sim::fault::ScheduledFault::parse_spec("client-vanish@1s").unwrap()],
+        };
+        // The lease runs out 0.8 s after the vanish; the land starts 50 ms later. Before the
+        // lease ends the vehicle flies on, tracked and commanded: safe by `is_safe`, but not
+        // what a vanished client's lease must lead to.
+        let at = |i: u64| {
+            let t = i * 10;
+            match t {
+                _ if t < 1800 => flying(),
+                _ if t < 1850 => Sample {
+                    leased: false,
+                    ..flying()
+                },
+                _ => Sample {
+                    state: SessionState::Landing,
+                    leased: false,
+                    ..flying()
+                },
+            }
+        };
+        let mut c = Checker::new(&plan, 1, fence());
+        for i in 0..300 {
+            c.check(ms(i * 10), &[Some(at(i))]);
+        }
+        let f = c.finish(ms(3000));
+        let (v, faults) = (f.violations, f.faults);
+        assert!(v.is_empty(), "{v:?}");
+        assert_eq!(faults[0].to_safe, Some(ms(850)));
+
+        // The lease never ends (or its land never comes): never safe, and a violation once
+        // the class's bound has passed.
+        let mut c = Checker::new(&plan, 1, fence());
+        for i in 0..300 {
+            c.check(ms(i * 10), &[Some(flying())]);
+        }
+        let f = c.finish(ms(3000));
+        let (v, faults) = (f.violations, f.faults);
+        assert_eq!(faults[0].to_safe, None);
+        assert_eq!(v.len(), 1, "{v:?}");
+        assert!(
+            v[0].what.contains("client-vanish at 1.00 s: not safe"),
+            "{v:?}"
+        );
     }
 }

@@ -2,8 +2,10 @@
 //! random fault plans, in virtual time, with the safety invariants checked every 10 ms.
 #![cfg(feature = "sim")]
 
-/// The seeds the README's test command runs (each a 30 s scenario in virtual time, about 8 s
-/// of CPU in a debug build). Only seeds that pass today: seeds 1–3 and 5 find the violations
+use radiod::chaos::{run_seeds, SeedReport, Summary};
+
+/// The seeds the README's test command runs (each a 30 s scenario in virtual time, about 4 s
+/// of CPU in a debug build). Only seeds that pass today: the others find the violations
 /// `docs/BENCHMARKS.md` ("Chaos runner") lists, which other branches are fixing; add them
 /// back as those land.
 const SEEDS: [u64; 1] = [4];
@@ -15,6 +17,15 @@ async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
         let dir = tempfile::tempdir().expect("tempdir");
         let r = radiod::chaos::run_seed(seed, 2, dir.path()).await;
         assert!(!r.faults.is_empty(), "seed {seed} injected no fault");
+        // The localization runs between the two vehicles, so the duplicate check sees real
+        // packets: a run in which none flowed checks nothing.
+        assert!(
+            r.computation_routed > 0 && r.computation_matched > 0,
+            "seed {seed}: no computation packet went through the duplicate check ({} routed, {} \
+             matched)",
+            r.computation_routed,
+            r.computation_matched
+        );
         if !r.passed() {
             let lines: Vec<String> = r.violations.iter().map(ToString::to_string).collect();
             failures.push(format!(
@@ -27,19 +38,48 @@ async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
     assert!(failures.is_empty(), "{}", failures.join("\n"));
 }
 
-#[tokio::test(start_paused = true)]
-#[ignore = "fails today: two runs of seed 4 in one process agree on every invariant and fault \
-            figure but end with different world state hashes; the source of the difference \
-            is not found yet (see docs/BENCHMARKS.md, Chaos runner)"]
-async fn the_same_seed_gives_the_same_report_twice() {
-    let a = {
+/// Where two runs of one seed first part: the first simulated second their worlds differ.
+fn first_difference(a: &SeedReport, b: &SeedReport) -> String {
+    match a
+        .hash_trace
+        .iter()
+        .zip(&b.hash_trace)
+        .position(|(x, y)| x != y)
+    {
+        Some(i) => format!("the worlds first differ at {} s", i + 1),
+        None => "the worlds agree every second".to_owned(),
+    }
+}
+
+/// Seed 4 passes and seed 5 fails (today), so both kinds of report are compared. With two
+/// jobs the seeds run at once on two threads and seed 5 may finish first.
+#[test]
+fn the_same_seeds_give_the_same_reports_on_one_job_or_two() {
+    let seeds = [4, 5];
+    let run = |jobs| {
         let dir = tempfile::tempdir().expect("tempdir");
-        radiod::chaos::run_seed(SEEDS[0], 2, dir.path()).await
+        let mut order = Vec::new();
+        let reports = run_seeds(&seeds, 2, jobs, dir.path(), None, |r, _| order.push(r.seed));
+        assert_eq!(order, seeds, "{jobs} job(s): reported out of order");
+        reports
     };
-    let b = {
-        let dir = tempfile::tempdir().expect("tempdir");
-        radiod::chaos::run_seed(SEEDS[0], 2, dir.path()).await
-    };
-    assert_ne!(a.state_hash, 0);
-    assert_eq!(a, b);
+    let one = run(1);
+    let two = run(2);
+    for (a, b) in one.iter().zip(&two) {
+        assert_ne!(a.state_hash, 0, "seed {}: no world", a.seed);
+        // The scenario is 30 s after the startup.
+        assert!(
+            a.hash_trace.len() >= 30,
+            "seed {}: {:?}",
+            a.seed,
+            a.hash_trace
+        );
+        assert!(
+            a == b,
+            "seed {}: {}\n{a:#?}\n{b:#?}",
+            a.seed,
+            first_difference(a, b)
+        );
+    }
+    assert_eq!(Summary::of(&one), Summary::of(&two));
 }
