@@ -456,6 +456,8 @@ fn a_ground_station_gone_quiet_leaves_the_core_to_descend_on_its_own() {
                     yaw_rad: 0.0,
                     base_thrust,
                     reset_controllers: false,
+                    // Placed in the air: this stream stands for the takeoff that armed it.
+                    arm: true,
                     reserved_flags: 0,
                 };
                 send(&mut f, 0, Message::ThesisCommander(sp));
