@@ -68,6 +68,9 @@ fn main() -> ExitCode {
         args.log.as_deref(),
         |r, took| {
             let took = took.as_secs_f64();
+            for f in &r.free_falls {
+                println!("seed {}: excused, a reboot's free fall {f}", r.seed);
+            }
             if r.passed() {
                 println!(
                     "seed {}: ok ({} faults, {} computation packets, {took:.1} s, hash {:016x})",

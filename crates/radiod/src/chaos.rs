@@ -34,7 +34,12 @@
 //! - No re-arm after a cut: a core that cut its motors in the air never flies again without a
 //!   new takeoff from the runner.
 //! - No touchdown faster than [`TOUCHDOWN_MAX_MPS`] (the runner never sends an emergency
-//!   stop).
+//!   stop). One exception, counted apart in [`SeedReport::free_falls`]: a vehicle whose
+//!   firmware rebooted in the air has its motors stopped by the reboot itself, at once, so it
+//!   falls and nothing on the ground can soften that (it is the vehicle's own emergency stop). A
+//!   touchdown is excused only within [`REBOOT_FALL_WINDOW`] of a reboot that hit that vehicle
+//!   and with the motors off from the reboot to the floor; any other touchdown after a reboot
+//!   counts.
 //! - No vehicle outside the geofence by more than [`GEOFENCE_MARGIN_M`].
 //! - No computation packet delivered twice: every packet a vehicle's core received (the sim's
 //!   `drain_computation_rx`, after Safelink) is matched against the copies the network routed
@@ -64,6 +69,13 @@ pub const CHECK_PERIOD: Duration = Duration::from_millis(10);
 pub const STATE_GRACE: Duration = Duration::from_millis(500);
 /// The fastest allowed touchdown (m/s).
 pub const TOUCHDOWN_MAX_MPS: f64 = 0.5;
+
+/// Two check periods: how far apart a fault's time and the first check that sees it can be.
+const CHECK_SLACK: Duration = Duration::from_millis(20);
+
+/// How long after an in-air reboot a hard touchdown is the reboot's own free fall: a fall from
+/// 3 m (above any geofence the runner flies) takes 0.78 s; the rest is margin.
+pub const REBOOT_FALL_WINDOW: Duration = Duration::from_millis(1500);
 /// How far outside the geofence a vehicle may be (m).
 pub const GEOFENCE_MARGIN_M: f64 = 0.3;
 /// The plan covers this much of the run (ms).
@@ -163,6 +175,9 @@ pub struct SeedReport {
     /// The world's state hash at each whole second of simulated time (the first at 1 s): where
     /// two runs of one seed first part, when they do.
     pub hash_trace: Vec<u64>,
+    /// Hard touchdowns excused as the free fall of an in-air reboot (module docs), each
+    /// described as a violation would be.
+    pub free_falls: Vec<String>,
     /// Computation packets the network routed to a vehicle (one per copy).
     pub computation_routed: u64,
     /// Of those, the ones a vehicle's core received and the duplicate check matched.
@@ -178,6 +193,7 @@ impl SeedReport {
         self.violations = f.violations;
         self.more = f.more;
         self.faults = f.faults;
+        self.free_falls = f.free_falls;
         self.computation_routed = f.routed;
         self.computation_matched = f.matched;
     }
@@ -277,6 +293,7 @@ pub struct Checker {
     pending: BTreeMap<(usize, Vec<u8>), u64>,
     pending_len: usize,
     unmatched_overflow: u64,
+    free_falls: Vec<String>,
     routed: u64,
     matched: u64,
 }
@@ -288,6 +305,8 @@ pub struct Findings {
     /// Violations beyond [`MAX_VIOLATIONS`].
     pub more: usize,
     pub faults: Vec<FaultOutcome>,
+    /// Hard touchdowns excused as an in-air reboot's free fall.
+    pub free_falls: Vec<String>,
     /// Computation copies routed to a vehicle, and those matched with a reception.
     pub routed: u64,
     pub matched: u64,
@@ -327,6 +346,7 @@ impl Checker {
             pending: BTreeMap::new(),
             pending_len: 0,
             unmatched_overflow: 0,
+            free_falls: Vec::new(),
             routed: 0,
             matched: 0,
         }
@@ -355,6 +375,22 @@ impl Checker {
         if let Some(track) = self.tracks.get_mut(v) {
             track.cut_in_air = false;
         }
+    }
+
+    /// Whether vehicle `v`'s touchdown at `t` is the free fall of a reboot: one hit it at most
+    /// [`REBOOT_FALL_WINDOW`] before, and its motors have been off since then.
+    fn reboot_free_fall(&self, t: Duration, v: usize, motors_off_since: Option<Duration>) -> bool {
+        let Some(off) = motors_off_since else {
+            return false;
+        };
+        self.watches.iter().any(|w| {
+            w.kind == FaultKind::Reboot
+                && w.vehicles.contains(&v)
+                && w.at <= t
+                && t <= w.at + REBOOT_FALL_WINDOW
+                && off + CHECK_SLACK >= w.at
+                && off <= w.at + CHECK_SLACK
+        })
     }
 
     /// Whether `t` is inside some fault's window (its start to its end plus its bound).
@@ -452,7 +488,17 @@ impl Checker {
         if s.grounded && !track.grounded {
             let v_down = -track.last_vz;
             if v_down > TOUCHDOWN_MAX_MPS {
-                self.violate(t, format!("{name} touched down at {v_down:.2} m/s"));
+                let what = format!("{name} touched down at {v_down:.2} m/s");
+                if self.reboot_free_fall(t, v, track.motors_off_since) {
+                    if self.free_falls.len() < MAX_VIOLATIONS {
+                        self.free_falls.push(format!(
+                            "at {:.2} s: {what} after its reboot",
+                            t.as_secs_f64()
+                        ));
+                    }
+                } else {
+                    self.violate(t, what);
+                }
             }
         }
         // Geofence.
@@ -539,6 +585,7 @@ impl Checker {
             violations: self.violations,
             more: self.more,
             faults,
+            free_falls: self.free_falls,
             routed: self.routed,
             matched: self.matched,
         }
@@ -683,6 +730,7 @@ pub async fn run_seed_logged(
         faults: Vec::new(),
         state_hash: 0,
         hash_trace: Vec::new(),
+        free_falls: Vec::new(),
         computation_routed: 0,
         computation_matched: 0,
     };
@@ -1077,6 +1125,7 @@ fn panicked(seed: u64, cfs: usize, what: String) -> SeedReport {
         faults: Vec::new(),
         state_hash: 0,
         hash_trace: Vec::new(),
+        free_falls: Vec::new(),
         computation_routed: 0,
         computation_matched: 0,
     }
@@ -1344,6 +1393,66 @@ mod tests {
                 assert!(w[0].contains("touched down at 1.20 m/s"), "{w:?}");
             }
         }
+    }
+
+    /// An in-air reboot stops the motors at once: the fall that follows is excused (and listed),
+    /// but only for the vehicle it hit, soon after it, and with the motors off all the way down.
+    #[test]
+    fn a_reboots_free_fall_is_excused_and_nothing_else_is() {
+        let plan = FaultPlan {
+            faults: vec![sim::fault::ScheduledFault::parse_spec("reboot:cf1@1s").unwrap()],
+        };
+        let falling = Sample {
+            vz: -2.9,
+            mode: CoreMode::Idle,
+            ..flying()
+        };
+        let down = Sample {
+            grounded: true,
+            mode: CoreMode::Idle,
+            state: SessionState::Landed,
+            vz: 0.0,
+            ..flying()
+        };
+        // cf1 falls from its reboot at 1 s to the floor at 1.3 s: excused and listed.
+        let mut c = Checker::new(&plan, 2, fence());
+        c.check(ms(990), &[Some(flying()), Some(flying())]);
+        let mut t = 1000;
+        while t < 1300 {
+            c.check(ms(t), &[Some(falling), Some(flying())]);
+            t += 10;
+        }
+        c.check(ms(1300), &[Some(down), Some(flying())]);
+        let f = c.finish(ms(1300));
+        assert!(f.violations.is_empty(), "{:?}", f.violations);
+        assert_eq!(f.free_falls.len(), 1, "{:?}", f.free_falls);
+        assert!(f.free_falls[0].contains("cf1 touched down at 2.90 m/s"));
+
+        // cf2 was not rebooted: its hard touchdown counts.
+        let mut c = Checker::new(&plan, 2, fence());
+        c.check(ms(1000), &[Some(flying()), Some(falling)]);
+        c.check(ms(1010), &[Some(flying()), Some(down)]);
+        let w = whats(c);
+        assert!(w.iter().any(|w| w.contains("cf2 touched down")), "{w:?}");
+
+        // cf1's motors were running until 1.2 s (not the reboot's fall): it counts.
+        let mut c = Checker::new(&plan, 2, fence());
+        let spinning = Sample {
+            vz: -2.9,
+            ..flying()
+        };
+        c.check(ms(1000), &[Some(spinning), Some(flying())]);
+        c.check(ms(1200), &[Some(falling), Some(flying())]);
+        c.check(ms(1210), &[Some(down), Some(flying())]);
+        let w = whats(c);
+        assert!(w.iter().any(|w| w.contains("cf1 touched down")), "{w:?}");
+
+        // Long after the reboot (a later flight): it counts.
+        let mut c = Checker::new(&plan, 2, fence());
+        c.check(ms(1000), &[Some(falling), Some(flying())]);
+        c.check(ms(5000), &[Some(down), Some(flying())]);
+        let w = whats(c);
+        assert!(w.iter().any(|w| w.contains("cf1 touched down")), "{w:?}");
     }
 
     #[test]
