@@ -940,14 +940,7 @@ impl Session {
         let Some((at, _)) = self.health_last else {
             return;
         };
-        let watched = matches!(
-            self.core.state(),
-            SessionState::Ready
-                | SessionState::TakingOff
-                | SessionState::Flying
-                | SessionState::Landing
-                | SessionState::Landed
-        );
+        let watched = started(self.core.state());
         if !self.health_live || !self.link_up || !watched {
             return;
         }
@@ -1347,17 +1340,7 @@ impl Session {
         let Some(every) = self.config.echo_interval else {
             return;
         };
-        if self.echo_in_flight
-            || now < self.next_echo
-            || !matches!(
-                self.core.state(),
-                SessionState::Ready
-                    | SessionState::TakingOff
-                    | SessionState::Flying
-                    | SessionState::Landing
-                    | SessionState::Landed
-            )
-        {
+        if self.echo_in_flight || now < self.next_echo || !started(self.core.state()) {
             return;
         }
         self.next_echo = now + every;
@@ -1436,4 +1419,17 @@ fn init_to_session(e: InitError) -> SessionError {
             SessionError::FailedPrecondition(e.to_string())
         }
     }
+}
+
+/// Past the startup and not lost: the states in which the session watches its Crazyflie's
+/// health report and echoes its link.
+fn started(state: SessionState) -> bool {
+    matches!(
+        state,
+        SessionState::Ready
+            | SessionState::TakingOff
+            | SessionState::Flying
+            | SessionState::Landing
+            | SessionState::Landed
+    )
 }

@@ -639,6 +639,19 @@ struct CfState {
 }
 
 impl CfState {
+    /// Drop everything waiting to go out to this CF, as when its link is lost or restarted:
+    /// the frame to resend, the setpoint slot (nothing from before may spin up a vehicle that
+    /// restarted meanwhile) and the send-only queue (counted as dropped).
+    fn forget_output(&mut self) {
+        self.resend = None;
+        self.setpoint = None;
+        self.setpoint_fresh = false;
+        self.setpoint_last_sent = None;
+        self.stats.send_only_dropped += self.send_only.len() as u64;
+        self.send_only.clear();
+        self.send_only_streak = 0;
+    }
+
     fn poll_cap(&self, now: Duration, p: &PollConfig) -> Duration {
         if !self.awaiting.is_empty() {
             p.awaiting_reply_interval
@@ -805,14 +818,8 @@ impl Core {
         let mut done = Vec::new();
         for (&id, cf) in self.cfs.iter_mut() {
             cf.link_down_at = Some(now);
-            cf.resend = None;
-            cf.setpoint = None;
-            cf.setpoint_fresh = false;
-            cf.setpoint_last_sent = None;
             cf.position_fresh = false;
-            cf.stats.send_only_dropped += cf.send_only.len() as u64;
-            cf.send_only.clear();
-            cf.send_only_streak = 0;
+            cf.forget_output();
             fail_all(cf, id, RequestError::LinkLost, &mut done);
         }
         for (cf, id, result) in done {
@@ -851,15 +858,9 @@ impl Core {
         cf.stats.link_restarts += 1;
         cf.link = Safelink::new(cf.config.link, ts(now));
         cf.link_down_at = None;
-        cf.resend = None;
         cf.consecutive_failures = 0;
         cf.not_before = Duration::ZERO;
-        cf.setpoint = None;
-        cf.setpoint_fresh = false;
-        cf.setpoint_last_sent = None;
-        cf.stats.send_only_dropped += cf.send_only.len() as u64;
-        cf.send_only.clear();
-        cf.send_only_streak = 0;
+        cf.forget_output();
         let mut done = Vec::new();
         fail_all(cf, id, RequestError::LinkLost, &mut done);
         for (cf, id, result) in done {
