@@ -283,7 +283,7 @@ async fn a_stock_firmware_without_the_app_fails_the_app_check() {
     // (the session's own retries give up first, or the doctor's limit does on a loaded machine)
     let silent = |port: &str| {
         app.detail
-            .contains(&format!("port {port}: unavailable: stock: no reply"))
+            .contains(&format!("port {port}: unavailable: no reply"))
             || app.detail.contains(&format!("port {port}: no answer in"))
     };
     assert!(silent("10") && silent("11"), "{}", app.detail);
