@@ -162,7 +162,7 @@ pub struct FaultOutcome {
 }
 
 /// One run's outcome.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct SeedReport {
     pub seed: u64,
     pub plan: FaultPlan,
@@ -725,14 +725,7 @@ pub async fn run_seed_logged(
     let mut report = SeedReport {
         seed,
         plan: plan.clone(),
-        violations: Vec::new(),
-        more: 0,
-        faults: Vec::new(),
-        state_hash: 0,
-        hash_trace: Vec::new(),
-        free_falls: Vec::new(),
-        computation_routed: 0,
-        computation_matched: 0,
+        ..SeedReport::default()
     };
     let mut config = Config::sim(cfs);
     // Trimmed as `radiod --sim` trims its embedded config.
@@ -1121,13 +1114,7 @@ fn panicked(seed: u64, cfs: usize, what: String) -> SeedReport {
             class: None,
             what,
         }],
-        more: 0,
-        faults: Vec::new(),
-        state_hash: 0,
-        hash_trace: Vec::new(),
-        free_falls: Vec::new(),
-        computation_routed: 0,
-        computation_matched: 0,
+        ..SeedReport::default()
     }
 }
 

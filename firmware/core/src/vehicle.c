@@ -520,9 +520,6 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
             if (v->ctrl != RFW_CTRL_PID) {
                 rfw_sgsf_reset(&v->sgsf);
             }
-            /* The outer loops' last errors are from before the fallback: a
-             * derivative against them is a kick (it saturated the motors in
-             * the sim); the first step after the fallback skips it. */
             forget_position_errors(v);
             v->outer_phase = 0;
             v->seed_pending = 1;

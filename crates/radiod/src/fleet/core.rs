@@ -1048,8 +1048,8 @@ impl SessionCore {
                 }
                 self.pose = Some(p);
                 self.poses_accepted = self.poses_accepted.wrapping_add(1);
-                let fresh = now.saturating_sub(p.t_mocap) <= self.config.mocap_stale;
-                if !self.state.is_airborne() || (fresh && self.state == SessionState::Flying) {
+                // Fresh (a stale one returned above).
+                if !self.state.is_airborne() || self.state == SessionState::Flying {
                     // Back in flight: a later loss is handled again.
                     self.stale_handled = false;
                 }

@@ -940,8 +940,7 @@ impl Session {
         let Some((at, _)) = self.health_last else {
             return;
         };
-        let watched = started(self.core.state());
-        if !self.health_live || !self.link_up || !watched {
+        if !self.health_live || !self.link_up || !started(self.core.state()) {
             return;
         }
         let silent = now.saturating_sub(at);

@@ -316,17 +316,22 @@ impl Crazyflie {
         }
         let t = self.target.unwrap_or_else(|| self.current_pose());
         let ned = enu_to_ned([t[0], t[1], t[2]]);
-        let mut buf: ArrayVec<u8, 19> = ArrayVec::new();
-        for v in [ned[0], ned[1], ned[2], -t[3]] {
-            let _ = buf.try_extend_from_slice(&(v as f32).to_le_bytes());
+        let sp = crtp::thesis::ThesisCommander::Setpoint {
+            x_m: ned[0] as f32,
+            y_m: ned[1] as f32,
+            z_m: ned[2] as f32,
+            yaw_rad: -t[3] as f32,
+            base_thrust: if on { self.cfg.hover_thrust } else { 0 },
+            reset_controllers: reset,
+            // The emulated stock commander decides itself when to fly (arming, locks,
+            // estop): every setpoint that spins the motors may arm the core.
+            arm: on,
+            reserved_flags: 0,
+        };
+        // Only a non-finite pose fails to encode; the core is better without it.
+        if let Ok(raw) = crtp::message::Service::to_raw(&sp) {
+            self.send_core(now, 12, 1, &raw.payload, false);
         }
-        let thrust = if on { self.cfg.hover_thrust } else { 0 };
-        let _ = buf.try_extend_from_slice(&thrust.to_le_bytes());
-        // The emulated stock commander decides itself when to fly (arming, locks, estop):
-        // every setpoint that spins the motors may arm the core.
-        let arm = if on { crtp::thesis::FLAG_ARM } else { 0 };
-        buf.push(u8::from(reset) | arm);
-        self.send_core(now, 12, 1, &buf, false);
     }
 
     /// The commander's decision for this tick: the position target, or `None` for motors off.
