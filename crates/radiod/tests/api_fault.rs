@@ -255,6 +255,8 @@ async fn a_reboot_in_flight_is_reported_landed_and_nothing_re_arms_it() {
     .await;
     let session = s.daemon().session("cf1").expect("cf1");
     let attempts = session.status().borrow().init_attempts;
+    let before = get_cf(&s, "cf1").await;
+    assert_eq!((before.reboots, before.report_losses), (0, 0), "{before:?}");
 
     let mut faults: Faults = pb::fault_client::FaultClient::new(s.authed().await);
     faults
@@ -282,6 +284,11 @@ async fn a_reboot_in_flight_is_reported_landed_and_nothing_re_arms_it() {
         "{:?}",
         cf.state_reason
     );
+    // The API counts it too (Cf.reboots, Cf.report_losses), and only for cf1.
+    assert_eq!(cf.reboots, 1, "{cf:?}");
+    assert_eq!(cf.report_losses, status.report_losses, "{cf:?}");
+    let cf2 = get_cf(&s, "cf2").await;
+    assert_eq!((cf2.reboots, cf2.report_losses), (0, 0), "{cf2:?}");
 
     // The log blocks are back: the firmware's report arrives again.
     let mut events = session.subscribe();

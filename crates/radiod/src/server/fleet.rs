@@ -181,6 +181,8 @@ pub fn cf_message(
                     .then(|| RADIO_UNPLUGGED.to_owned())
             })
             .unwrap_or_default(),
+        reboots: s.reboots,
+        report_losses: s.report_losses,
     }
 }
 

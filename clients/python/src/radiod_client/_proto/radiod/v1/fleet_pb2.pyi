@@ -144,6 +144,8 @@ class Cf(_message.Message):
     LEASE_HOLDER_FIELD_NUMBER: _builtins.int
     AGENT_FIELD_NUMBER: _builtins.int
     STATE_REASON_FIELD_NUMBER: _builtins.int
+    REBOOTS_FIELD_NUMBER: _builtins.int
+    REPORT_LOSSES_FIELD_NUMBER: _builtins.int
     name: _builtins.str
     """Unique name, the key every other call uses: 1 to 32 characters of lower-case letters,
     digits, '-' and '_', starting with a letter (e.g. "cf1").
@@ -182,6 +184,18 @@ class Cf(_message.Message):
     failing that, while LOST because its dongle is gone: "radio unplugged". Empty otherwise.
     Each also shows in health.issues.
     """
+    reboots: _builtins.int
+    """Reboots of the Crazyflie that radiod found since its session started (radiod's start or
+    the AddCf): the firmware's report went silent while the link read up, and at the next
+    startup the firmware's clock had gone back. A reboot cuts the motors and the firmware
+    forgets its log blocks and configuration; radiod configures it again. Never reset.
+    """
+    report_losses: _builtins.int
+    """Times the firmware's report (the startup's health log block) stopped for the silence
+    limit while the link read up, so that radiod restarted the link and ran the startup
+    again: every reboot found is one, but so is a firmware that stopped sending without
+    rebooting. Never reset.
+    """
     @_builtins.property
     def groups(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
         """Groups it belongs to, usable in Target.group. Sorted."""
@@ -207,10 +221,12 @@ class Cf(_message.Message):
         lease_holder: _builtins.str = ...,
         agent: _builtins.int | None = ...,
         state_reason: _builtins.str = ...,
+        reboots: _builtins.int = ...,
+        report_losses: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "health", b"health", "state_time", b"state_time"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "reboots", b"reboots", "report_losses", b"report_losses", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__agent: _TypeAlias = _typing.Literal["agent"]  # noqa: Y015
     _WhichOneofArgType__agent: _TypeAlias = _typing.Literal["_agent", b"_agent"]  # noqa: Y015
