@@ -65,7 +65,7 @@ pub use self::health::{
     firmware_restarted, FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT,
     FIRMWARE_POSITION_CUTOFF, FIRMWARE_POSITION_TIMEOUT, FIRMWARE_SILENCE, FIRMWARE_SILENCE_UDP,
     MODE_CUT, MODE_FALLBACK, MODE_FLY, MODE_IDLE, SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_FLYING,
-    SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED,
+    SUPERVISOR_IS_LOCKED, SUPERVISOR_IS_TUMBLED, TAKEOFF_ARM_CONFIRM,
 };
 pub use self::motion::{
     wrap_angle, GoTo, LeaseEnd, Motion, MotionKind, StreamSetpoint, Trajectory,
@@ -288,6 +288,12 @@ struct TakeoffProgress {
     /// In the final step: the thrust controller has z and the vehicle climbs to the hover
     /// height under closed-loop control.
     closed: bool,
+    /// When the takeoff began.
+    began: Duration,
+    /// The firmware has reported its motors running in this takeoff ([`TAKEOFF_ARM_CONFIRM`]):
+    /// from then on the takeoff's setpoints go without the arm flag, so a core that reboots
+    /// later in the takeoff stays off although radiod streams on until it notices.
+    armed: bool,
 }
 
 /// What the core knows, for the session's status `watch`.
@@ -487,9 +493,10 @@ impl SessionCore {
     }
 
     /// Encode and queue the current setpoint, translated into the local frame if it is on.
-    /// Only a takeoff's setpoints carry the arm flag: the firmware arms on nothing else, so
-    /// one that rebooted, cut or touched down under its fallback stays off whatever else
-    /// this core still streams.
+    /// Only a takeoff's setpoints carry the arm flag, and only until the firmware reports its
+    /// motors running (`TakeoffProgress::armed`): the firmware arms on nothing else, so one
+    /// that rebooted, cut or touched down under its fallback stays off whatever else this
+    /// core still streams.
     fn emit_setpoint(&mut self, reset: bool) {
         let Some(sp) = self.setpoint else { return };
         let o = self.origin_or_zero();
@@ -500,7 +507,7 @@ impl SessionCore {
             yaw_rad: sp.yaw_rad,
             base_thrust: sp.base_thrust,
             reset_controllers: reset,
-            arm: self.state == SessionState::TakingOff,
+            arm: self.state == SessionState::TakingOff && self.takeoff.is_some_and(|t| !t.armed),
             reserved_flags: 0,
         };
         match msg.to_raw() {
@@ -688,6 +695,8 @@ impl SessionCore {
             step: 0,
             step_started: now,
             closed: false,
+            began: now,
+            armed: false,
         });
         self.stale_handled = false;
         self.landed_at = None;
@@ -1233,6 +1242,7 @@ impl SessionCore {
                 step: t.step + 1,
                 step_started: now,
                 closed: false,
+                ..t
             };
             self.takeoff = Some(t);
             if let (Some(next), Some(sp)) = (

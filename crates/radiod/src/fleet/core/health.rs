@@ -66,6 +66,14 @@ pub const FIRMWARE_SILENCE: Duration = Duration::from_millis(400);
 /// the report's period with it, so ten periods there.
 pub const FIRMWARE_SILENCE_UDP: Duration = Duration::from_millis(1000);
 
+/// A report of motors running confirms that a takeoff armed the core (its setpoints then stop
+/// carrying the arm flag, `TakeoffProgress::armed`) only if it arrives at least this long after
+/// the takeoff began: a report sampled before the takeoff's first setpoint reached the core
+/// (one still in flight from the flight before) says nothing about this takeoff. It covers the
+/// uplink and downlink latency together (a few ms on a Crazyradio, tens over a loaded udp://
+/// loopback); the report comes every 100 ms, so a takeoff arms for 0.2-0.3 s.
+pub const TAKEOFF_ARM_CONFIRM: Duration = Duration::from_millis(200);
+
 /// The log clock (`Log::Data::timestamp_ms`) counts milliseconds in 24 bits.
 const LOG_CLOCK_WRAP_MS: u64 = 1 << 24;
 /// How far the firmware's clock may stray from radiod's between two reports (the downlink's
@@ -227,6 +235,7 @@ impl SessionCore {
             }
             None => (false, false),
         };
+        self.confirm_takeoff_armed(now, fw);
         // Only a change into the cut counts: a takeoff after a cut re-arms the firmware, and
         // the reports sampled before its first setpoint arrived still say CUT.
         let entered_cut = fw.motors_cut() && !prev.is_some_and(FirmwareState::motors_cut);
@@ -255,6 +264,25 @@ impl SessionCore {
             }
             _ => {}
         }
+    }
+
+    /// The firmware says its motors run, late enough in a takeoff to be this takeoff's doing
+    /// ([`TAKEOFF_ARM_CONFIRM`]): the takeoff has armed it, and its setpoints stop carrying the
+    /// arm flag. Until then a core that rebooted would re-arm on them; after it, one that
+    /// reboots stays off until radiod notices (the report's silence) and a client takes off
+    /// again. The current setpoint goes out again without the flag at once, as the scheduler
+    /// repeats the last one as its keepalive.
+    fn confirm_takeoff_armed(&mut self, now: Duration, fw: FirmwareState) {
+        if self.state != SessionState::TakingOff || self.hlc() || !fw.airborne() {
+            return;
+        }
+        let Some(mut t) = self.takeoff else { return };
+        if t.armed || now.saturating_sub(t.began) < TAKEOFF_ARM_CONFIRM {
+            return;
+        }
+        t.armed = true;
+        self.takeoff = Some(t);
+        self.emit_setpoint(false);
     }
 
     /// A stock vehicle reports "not flying" until its motors have run a while, so a landing

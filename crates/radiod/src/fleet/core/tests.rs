@@ -764,6 +764,75 @@ fn only_the_takeoffs_setpoints_carry_the_arm_flag() {
     );
 }
 
+/// A takeoff arms only until the firmware says its motors run, in a report that arrives at
+/// least `TAKEOFF_ARM_CONFIRM` into the takeoff (an earlier one may be from before the first
+/// setpoint arrived): then the current setpoint goes out again without the flag, and so does
+/// every later one, so a core that reboots in the rest of the takeoff is not re-armed.
+#[test]
+fn a_takeoff_stops_arming_once_the_firmware_reports_its_motors_running() {
+    let mut c = ready();
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.takeoff(ms(0)).unwrap();
+    let first = drain(&mut c);
+    assert!(last_setpoint_arms(&first), "{first:?}");
+    // Too early to be this takeoff's doing: the takeoff goes on arming.
+    c.handle_event(ms(100), thesis_mode(MODE_FLY));
+    c.handle_event(ms(100), Event::Pose(pose(ms(100), 0.0)));
+    let early = drain(&mut c);
+    assert!(
+        early
+            .iter()
+            .all(|c| !matches!(c, Command::SetSetpoint(b) if !arms(b))),
+        "{early:?}"
+    );
+    // Idle, late enough: not armed yet, still arming.
+    c.handle_event(TAKEOFF_ARM_CONFIRM, thesis_mode(MODE_IDLE));
+    assert!(drain(&mut c)
+        .iter()
+        .all(|c| !matches!(c, Command::SetSetpoint(b) if !arms(b))));
+    // Flying, late enough: confirmed. The slot's setpoint is replaced by one without the flag.
+    let t = TAKEOFF_ARM_CONFIRM + ms(100);
+    c.handle_event(t, thesis_mode(MODE_FLY));
+    let confirmed = drain(&mut c);
+    assert!(!last_setpoint_arms(&confirmed), "{confirmed:?}");
+    assert_eq!(c.state(), SessionState::TakingOff);
+    // The rest of the takeoff (the next step at 1 s, the climb) arms nothing.
+    let mut rest = Vec::new();
+    let mut now = t;
+    while c.state() == SessionState::TakingOff {
+        now += ms(10);
+        let z = if now > ms(2000) {
+            -0.48
+        } else if now > ms(1500) {
+            -0.35
+        } else {
+            0.0
+        };
+        c.handle_event(now, Event::Pose(pose(now, z)));
+        rest.extend(drain(&mut c));
+        assert!(now < ms(5000));
+    }
+    let sps: Vec<_> = rest
+        .iter()
+        .filter_map(|c| match c {
+            Command::SetSetpoint(b) => Some(b),
+            _ => None,
+        })
+        .collect();
+    assert!(sps.len() > 1, "{rest:?}");
+    assert!(sps.iter().all(|b| !arms(b)), "{rest:?}");
+}
+
+fn last_setpoint_arms(cmds: &[Command]) -> bool {
+    cmds.iter()
+        .rev()
+        .find_map(|c| match c {
+            Command::SetSetpoint(b) => Some(arms(b)),
+            _ => None,
+        })
+        .expect("a setpoint")
+}
+
 /// Chaos seeds 2 and 5: the vehicle follows the ramp 8 cm behind at 0.3 m/s. Its motors
 /// stopped as its pose crossed 5 cm, still descending, and it fell onto the floor at
 /// 0.64–0.67 m/s. Now, with the ramp at the floor, the base thrust is pressed down (never
