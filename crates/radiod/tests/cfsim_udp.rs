@@ -263,10 +263,27 @@ async fn four_crazyflies_fly_through_cfsim_over_udp_in_real_time() {
         h.go_to(goal, 0.0).await.expect("go-to");
         goals.push((name.clone(), h.clone(), goal));
     }
+    // Settled at the goals: all within 0.1 m at every sample for a whole second. A 0.5 m go-to
+    // at its default 0.5 m/s overshoots by 0.14-0.18 m (table 7.1's position gains; radiod's
+    // in-process simulator in virtual time shows the same) and swings back through the goal
+    // over about 1.5 s, so the first sample within 0.1 m can be a vehicle on its way out, and
+    // a second later it could be 0.09-0.12 m past the goal (and 2-3 cm low, the z sag of the
+    // tilt), depending on where in the swing the wait happened to end.
     let err = |h: &SessionHandle, g: &[f32; 3]| dist(pose(h), *g);
-    wait_until(Duration::from_secs(20), "all at their go-to goals", || {
-        goals.iter().all(|(_, h, g)| err(h, g) < 0.1)
-    })
+    let mut inside_since: Option<std::time::Instant> = None;
+    wait_until(
+        Duration::from_secs(20),
+        "all settled at their go-to goals",
+        || {
+            if goals.iter().all(|(_, h, g)| err(h, g) < 0.1) {
+                let since = *inside_since.get_or_insert_with(std::time::Instant::now);
+                since.elapsed() >= Duration::from_secs(1)
+            } else {
+                inside_since = None;
+                false
+            }
+        },
+    )
     .await;
     // And they stay there.
     tokio::time::sleep(Duration::from_secs(1)).await;
