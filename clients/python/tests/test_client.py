@@ -181,6 +181,22 @@ def test_faults_are_injected_listed_and_cleared(fleet: Fleet) -> None:
     assert fleet.faults() == []
 
 
+def test_a_reboot_is_counted_in_the_crazyflies_info(fleet: Fleet) -> None:
+    before = fleet["cf3"].info()
+    assert (before.reboots, before.report_losses) == (0, 0)
+    fleet.inject_faults("reboot:cf3@0s")
+    # radiod notices within the report's silence limit (0.4 s), then reconnects.
+    deadline = time.monotonic() + 20.0
+    info = fleet["cf3"].info()
+    while info.reboots == 0 and time.monotonic() < deadline:
+        time.sleep(0.1)
+        info = fleet["cf3"].info()
+    assert info.reboots == 1, info
+    assert info.report_losses >= 1, info
+    assert "rebooted" in info.state_reason, info
+    assert fleet["cf2"].info().reboots == 0
+
+
 # Keep last: it leaves cf4 in EMERGENCY for the rest of the module's radiod.
 def test_emergency_stop_from_a_second_client(fleet: Fleet, radiod: RadiodProcess) -> None:
     with fleet.lease(["cf4"]):

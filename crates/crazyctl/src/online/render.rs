@@ -145,6 +145,9 @@ pub(crate) fn cf(c: &pb::Cf) -> Value {
         },
         "lease_holder": c.lease_holder,
         "agent": c.agent,
+        "state_reason": c.state_reason,
+        "reboots": c.reboots,
+        "report_losses": c.report_losses,
     })
 }
 
@@ -180,6 +183,7 @@ pub(crate) fn cf_row(c: &pb::Cf) -> Vec<String> {
         ack,
         mocap,
         lease,
+        c.reboots.to_string(),
         c.uri.clone(),
         issues,
     ]
@@ -193,6 +197,7 @@ pub(crate) const CF_HEADER: &[&str] = &[
     "ACK",
     "MOCAP AGE",
     "LEASE",
+    "REBOOTS",
     "URI",
     "ISSUES",
 ];
@@ -260,6 +265,28 @@ mod tests {
     fn short_names() {
         assert_eq!(state(pb::FlightState::TakingOff), "taking-off");
         assert_eq!(health_status(pb::HealthStatus::Unspecified), "-");
+    }
+
+    #[test]
+    fn a_crazyflies_reboots_are_in_its_row_and_its_json() {
+        let c = pb::Cf {
+            name: "cf1".into(),
+            reboots: 2,
+            report_losses: 3,
+            ..Default::default()
+        };
+        let row = cf_row(&c);
+        let at = CF_HEADER
+            .iter()
+            .position(|h| *h == "REBOOTS")
+            .expect("a REBOOTS column");
+        assert_eq!(row.len(), CF_HEADER.len());
+        assert_eq!(row[at], "2");
+        let v = cf(&c);
+        assert_eq!(
+            (v["reboots"].as_u64(), v["report_losses"].as_u64()),
+            (Some(2), Some(3))
+        );
     }
 
     #[test]
