@@ -244,7 +244,8 @@ static void test_thrust_controller_enable(void)
      * kp = -10000 per m is +1000 on the base thrust, at once. */
     CHECK_NEAR(veh.u.u_t, 36000.0f, 20.0);
     CHECK(max_motor_jump(&prev, &m) > 500);
-    step_n(&veh, &now, 100, &imu, &m);
+    fly_n(&veh, &now, 100, &imu, &m, 0.0f, 0.0f, -0.9f, 0.0f);
+    CHECK(veh.mode == RFW_MODE_FLY);
     CHECK(veh.u.u_t > 36000.0f); /* the integrator adds to it */
 }
 
@@ -294,7 +295,11 @@ static uint64_t hover_then_fall_back(rfw_vehicle *v, const rfw_config *cfg, uint
     step_n(v, now, 1, imu, m);
     CHECK(v->mode == RFW_MODE_FALLBACK);
     printf("  fallback entry jump %d\n", max_motor_jump(&prev, m));
-    CHECK(max_motor_jump(&prev, m) < 100); /* entering fallback is smooth */
+    /* The descent loop starts at the hover command, its proportional term on
+     * the speed error at once: standing still, 0.3 m/s short of the descent
+     * rate, that is 0.15 x 0.3 = 4.5 % under hover, 1800 units of 40000. */
+    CHECK(m->m[0] < prev.m[0]);
+    CHECK(max_motor_jump(&prev, m) > 1500 && max_motor_jump(&prev, m) < 2100);
     CHECK_NEAR(v->roll_ref_deg, 0.0f, 0.0);
     CHECK_NEAR(v->pitch_ref_deg, 0.0f, 0.0);
     CHECK(v->hover_u_t > 39000.0f && v->hover_u_t < 41000.0f);
@@ -400,6 +405,89 @@ static void test_watchdog_budget_cut(void)
     CHECK(veh.mode == RFW_MODE_FALLBACK);
     step_n(&veh, &now, 1, &falling, &m);
     CHECK(veh.mode == RFW_MODE_CUT);
+}
+
+/* Hovers 1 s at 1 m at the 40000 hover (learnt), then steps with no
+ * positions until the step before the fallback. */
+static void hover_until_fallback_is_due(rfw_vehicle *v, uint64_t *now, const rfw_imu_sample *imu,
+                                        rfw_motor_out *m, uint16_t last_base)
+{
+    rfw_config cfg;
+    uint64_t last;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(v, &cfg, 40000);
+    for (i = 0; i < 100; i++) {
+        send_position(v, *now, 0.0f, 0.0f, -1.0f, 0.0f);
+        step_n(v, now, 5, imu, m);
+    }
+    send_setpoint(v, *now, v->sp.x, v->sp.y, v->sp.z, v->sp.yaw, last_base, 0);
+    last = v->pos_rx_us;
+    while (*now + 2000u < last + 300000u) {
+        step_n(v, now, 1, imu, m);
+    }
+    CHECK(v->mode == RFW_MODE_FLY);
+}
+
+/* Chaos seed 2: positions lost 9 cm over the floor, descending at 0.44 m/s,
+ * the last command 11 % under hover (a z loop on a stale position, and one
+ * step's noise). The descent loop starts from the hover command and brakes
+ * towards its 0.3 m/s at once; taking over the last command (as it did) kept
+ * it under hover, and the vehicle reached the floor at 0.67 m/s. */
+static void test_watchdog_fallback_starts_at_the_hover_command(void)
+{
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    hover_until_fallback_is_due(&veh, &now, &imu, &m, 36000);
+    CHECK_NEAR(veh.u.u_t, 36000.0f, 0.0);
+    veh.vz.vz_m_s = 0.44f; /* what the estimator held in seed 2 */
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    /* learnt: 1 s at 40000, then 0.3 s at 36000 (1 s low-pass) */
+    CHECK(veh.fb.hover_u_t > 38500.0f && veh.fb.hover_u_t < 39200.0f);
+    printf("  entry command %.0f, hover %.0f\n", (double)veh.u.u_t, (double)veh.fb.hover_u_t);
+    /* hover x (1 + 0.15 x (0.44 - 0.3)) */
+    CHECK_NEAR(veh.u.u_t / veh.fb.hover_u_t, 1.021f, 0.002);
+    step_n(&veh, &now, 50, &imu, &m);
+    CHECK(veh.u.u_t > veh.fb.hover_u_t); /* still braking 0.1 s later */
+}
+
+/* Positions lost while the vehicle still climbs at 1.5 m/s (cut off right
+ * after a take-off): the proportional term brakes at once (0.73 of hover);
+ * while the climb slows (the accelerometer says 0.7 g) the integral holds
+ * instead of winding down to its limit; and the budget grows with the height
+ * the vehicle climbs to after the entry, so it does not run out in the air. */
+static void test_watchdog_fallback_entered_in_a_climb(void)
+{
+    rfw_imu_sample imu, braking;
+    rfw_motor_out m;
+    uint64_t now = 0, deadline0;
+    float z0;
+    int i;
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    braking = imu;
+    for (i = 0; i < 3; i++) {
+        braking.acc_g[i] *= 0.7f;
+    }
+    hover_until_fallback_is_due(&veh, &now, &imu, &m, 40000);
+    veh.vz.vz_m_s = -1.5f;
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    CHECK_NEAR(veh.u.u_t / veh.fb.hover_u_t, 1.0f + RFW_FB_KP * (-1.5f - 0.3f), 0.002);
+    deadline0 = veh.fb.deadline_us;
+    z0 = veh.vz.z_m;
+    step_n(&veh, &now, 200, &braking, &m); /* 0.4 s: from -1.5 to about -0.3 m/s */
+    CHECK(veh.vz.vz_m_s < 0.0f && veh.vz.vz_m_s > -0.5f);
+    /* one step integrated at the entry (the accelerometer still at 1 g) */
+    CHECK(fabsf(veh.fb.integral) < RFW_FB_KI * 1.8f * RFW_INNER_DT_S * 1.01f);
+    printf("  climbed %.2f m after the entry; budget +%.2f s\n", (double)(z0 - veh.vz.z_m),
+           (double)(veh.fb.deadline_us - deadline0) * 1e-6);
+    /* 1.5 x (height gained) / 0.3 m/s */
+    CHECK_NEAR((double)(veh.fb.deadline_us - deadline0) * 1e-6, 5.0 * (double)(z0 - veh.vz.z_m),
+               0.05);
+    CHECK(veh.fb.deadline_us > deadline0 + 1000000u);
 }
 
 /* The vertical estimator learns a constant accelerometer bias from the
@@ -611,6 +699,8 @@ void suite_vehicle(void)
     RUN(test_reset_flag);
     RUN(test_watchdog_fallback_touchdown);
     RUN(test_watchdog_budget_cut);
+    RUN(test_watchdog_fallback_starts_at_the_hover_command);
+    RUN(test_watchdog_fallback_entered_in_a_climb);
     RUN(test_vertical_estimator_learns_the_bias);
     RUN(test_watchdog_recovery);
     RUN(test_watchdog_recovery_holds_without_a_new_setpoint);

@@ -358,26 +358,31 @@ static void learn_hover(rfw_vehicle *v)
     v->hover_u_t = v->hover_u_t > 0.0f ? v->hover_u_t + a * (h - v->hover_u_t) : h;
 }
 
-/* Entering FALLBACK: seed the descent controller so that its first command
- * is the thrust applied on the last step, and set the descent budget from
- * the height the estimator holds (floor at z = 0). */
+/* The descent budget for a fallback that has seen the height `height` (m
+ * above the floor, taken in 0..RFW_FB_HEIGHT_MAX_M), counted from its entry. */
+static uint64_t fallback_deadline(const rfw_fallback *f, float height, float rate)
+{
+    float budget_s = RFW_FB_BUDGET_FACTOR * height / rate + RFW_FB_BUDGET_EXTRA_S;
+    return f->t0_us + (uint64_t)(budget_s * 1e6f);
+}
+
+/* Entering FALLBACK: the descent loop starts from rest at the hover command,
+ * its proportional term acting on the speed error at once. It does not take
+ * over the last command applied: that came from a z loop flying a position
+ * up to 300 ms old, plus one step's noise (chaos seed 2: 11 % under hover,
+ * 9 cm up, and the loop too slow to undo it before the floor), and a vehicle
+ * still climbing out of its take-off kept climbing on it. The budget is set
+ * from the height the estimator holds (floor at z = 0). */
 static void fallback_enter(rfw_vehicle *v, uint64_t now_us)
 {
     rfw_fallback *f = &v->fb;
-    float rate = v->cfg.fallback_descent_m_s;
     float height = v->vz.valid ? clampf(-v->vz.z_m, 0.0f, RFW_FB_HEIGHT_MAX_M) : RFW_FB_HEIGHT_MAX_M;
-    float budget_s = RFW_FB_BUDGET_FACTOR * height / rate + RFW_FB_BUDGET_EXTRA_S;
     memset(f, 0, sizeof *f);
     f->t0_us = now_us;
-    f->deadline_us = now_us + (uint64_t)(budget_s * 1e6f);
+    f->deadline_us = fallback_deadline(f, height, v->cfg.fallback_descent_m_s);
     f->thrust0 = v->u.u_t;
     f->force_g = 1.0f;
     f->hover_u_t = v->hover_u_t > 0.0f ? v->hover_u_t : v->u.u_t;
-    if (f->hover_u_t > 0.0f) {
-        float e = v->vz.vz_m_s - rate;
-        f->integral = clampf(f->thrust0 / f->hover_u_t - 1.0f - RFW_FB_KP * e,
-                             -RFW_FB_INTEGRAL_MAX, RFW_FB_INTEGRAL_MAX);
-    }
 }
 
 /* The floor probe: once the estimated height reaches the floor (z >= 0), or
@@ -437,12 +442,28 @@ static void fallback_control(rfw_vehicle *v, uint64_t now_us, rfw_mixer_in *u)
     float tilt = clampf(world_z_row(v).z, 0.7f, 1.0f);
     float force = rfw_is_finite(v->acc_g.z) ? -v->acc_g.z : 1.0f;
     f->force_g += (RFW_INNER_DT_S / RFW_FB_FORCE_TAU_S) * (force - f->force_g);
+    if (v->vz.valid && v->vz.vz_m_s < 0.0f) {
+        /* Still climbing after the entry (cut off in a take-off's climb): the
+         * budget is for the highest point, or it runs out in the air. */
+        uint64_t d = fallback_deadline(f, clampf(-v->vz.z_m, 0.0f, RFW_FB_HEIGHT_MAX_M), rate);
+        f->deadline_us = d > f->deadline_us ? d : f->deadline_us;
+    }
     if (v->vz.vz_m_s > 0.5f * rate) {
         f->descending = 1;
     }
     if (!fallback_probe(v, now_us)) {
-        f->integral = clampf(f->integral + RFW_FB_KI * e * RFW_INNER_DT_S, -RFW_FB_INTEGRAL_MAX,
-                             RFW_FB_INTEGRAL_MAX);
+        /* The integral is for the hover command's error. While the speed
+         * error already shrinks at RFW_FB_AZ_CLOSING_M_S2 or more (the
+         * proportional term braking a climb, say) it holds: integrated there,
+         * a 1.5 m/s climb wound it to its limit and the descent after the
+         * apex reached 0.84 m/s. */
+        float az = v->vz.az_m_s2;
+        int closing = (e < 0.0f && az > RFW_FB_AZ_CLOSING_M_S2) ||
+                      (e > 0.0f && az < -RFW_FB_AZ_CLOSING_M_S2);
+        if (!closing) {
+            f->integral = clampf(f->integral + RFW_FB_KI * e * RFW_INNER_DT_S,
+                                 -RFW_FB_INTEGRAL_MAX, RFW_FB_INTEGRAL_MAX);
+        }
         f->delta = clampf(RFW_FB_KP * e + f->integral, -RFW_FB_DELTA_MAX, RFW_FB_DELTA_MAX);
         if ((f->descending || now_us - f->t0_us >= RFW_FB_SETTLE_US) &&
             v->vz.vz_m_s < RFW_FB_STILL_FRAC * rate && f->delta < 0.0f) {

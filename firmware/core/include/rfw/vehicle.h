@@ -45,6 +45,7 @@ enum {
 #define RFW_FB_KP 0.15f            /* command fraction per m/s of descent-rate error */
 #define RFW_FB_KI 0.3f             /* the same per m/s per s */
 #define RFW_FB_INTEGRAL_MAX 0.3f   /* |integral|, command fraction */
+#define RFW_FB_AZ_CLOSING_M_S2 0.5f /* integral held while the speed error closes this fast */
 #define RFW_FB_DELTA_MAX 0.5f      /* |command offset| from hover, fraction */
 #define RFW_FB_BUDGET_FACTOR 1.5f  /* descent budget: factor x height / rate ... */
 #define RFW_FB_BUDGET_EXTRA_S 2.0f /* ... plus this */
@@ -153,7 +154,7 @@ typedef struct {
 /* The fallback's descent controller state (rfw_step_500hz, FALLBACK). */
 typedef struct {
     uint64_t t0_us;         /* entry */
-    uint64_t deadline_us;   /* budget from the height at entry: CUT if still airborne */
+    uint64_t deadline_us;   /* budget from the highest height: CUT if still airborne */
     float thrust0;          /* u_T applied at entry */
     float hover_u_t;        /* hover command at entry (learnt in FLY) */
     float integral;         /* PI integral, fraction of hover_u_t */
