@@ -493,3 +493,63 @@ fn a_fallback_entered_mid_manoeuvre_levels_and_stays_near() {
         tilt_late.to_degrees()
     );
 }
+
+/// Positions cut during a take-off's climb (`docs/firmware.md`, "The fallback's descent"):
+/// table 4.1's routine (19000 for 1 s, 54000 to 0.3 m, then the z loop to 0.5 m on the final
+/// base thrust), positions gone 0, 100 or 300 ms after the vehicle came within 5 cm of the
+/// hover height, still climbing at up to 1.2 m/s. With the final base thrust trimmed (43805,
+/// `radiod`'s `Config::sim`) and untrimmed (50000, the thesis's), every one touches down at
+/// or under 0.5 m/s and ends in a landing. Before the descent loop started at the hover
+/// command, the trimmed take-off came down at 0.51 m/s and the untrimmed at 0.54–0.64 m/s,
+/// each in a budget cut (the budget was for the height at the entry, and the vehicle climbed
+/// on the last command for up to 0.8 m more).
+#[test]
+fn a_mocap_cut_in_the_take_off_climb_touches_down_slowly() {
+    for base in [43_805u16, 50_000] {
+        for cut_after_ms in [0u64, 100, 300] {
+            let mut s =
+                Scenario::new(WorldConfig::default(), |_| FirmwareConfig::default()).unwrap();
+            let target = [0.0, 0.0, -0.5];
+            send(&mut s, 10, 2, &[0]).unwrap();
+            s.set_setpoint(0, setpoint(target, 0.0, 19_000)).unwrap();
+            s.run_until(SimTime::from_millis(1000)).unwrap();
+            s.set_setpoint(0, setpoint(target, 0.0, 54_000)).unwrap();
+            while pos(&s).z > -0.3 {
+                s.step().unwrap();
+            }
+            s.set_setpoint(0, setpoint(target, 0.0, base)).unwrap();
+            send(&mut s, 10, 2, &[1]).unwrap();
+            while (pos(&s).z + 0.5).abs() > 0.05 {
+                s.step().unwrap();
+            }
+            let climb = -s.world().truth(0).unwrap().velocity_ned_m_s.z;
+            let at = s.now().saturating_add_nanos(cut_after_ms * 1_000_000);
+            s.run_until(at).unwrap();
+            s.set_position_feed(0, false).unwrap();
+            let mut fastest: f64 = 0.0;
+            let mut touched = None;
+            while s.now() < at.saturating_add_nanos(15_000_000_000) {
+                s.step().unwrap();
+                let t = s.world().truth(0).unwrap();
+                if touched.is_none() {
+                    fastest = fastest.max(t.velocity_ned_m_s.z);
+                    if t.grounded {
+                        touched = Some(s.now());
+                    }
+                }
+                if touched.is_some() && s.log(0).unwrap().mode != FlightMode::Fallback {
+                    break;
+                }
+            }
+            let log = s.log(0).unwrap();
+            let case =
+                format!("base {base}, cut {cut_after_ms} ms after arrival ({climb:.2} m/s up)");
+            println!("{case}: down at up to {fastest:.3} m/s, touched at {touched:?}");
+            assert!(touched.is_some(), "{case}: never touched down");
+            assert!(fastest <= 0.5, "{case}: {fastest:.3} m/s");
+            assert_eq!(log.mode, FlightMode::Idle, "{case}");
+            let c = log.counters;
+            assert_eq!((c.watchdog_landings, c.watchdog_cuts), (1, 0), "{case}");
+        }
+    }
+}
