@@ -500,9 +500,9 @@ fn a_fallback_entered_mid_manoeuvre_levels_and_stays_near() {
 /// hover height, still climbing at up to 1.2 m/s. With the final base thrust trimmed (43805,
 /// `radiod`'s `Config::sim`) and untrimmed (50000, the thesis's), every one touches down at
 /// or under 0.5 m/s and ends in a landing. Before the descent loop started at the hover
-/// command, the trimmed take-off came down at 0.51 m/s and the untrimmed at 0.54–0.64 m/s,
-/// each in a budget cut (the budget was for the height at the entry, and the vehicle climbed
-/// on the last command for up to 0.8 m more).
+/// command, the trimmed take-off cut off at arrival came down at 0.51 m/s and the untrimmed
+/// ones at 0.56–0.64 m/s, each in a budget cut (the budget was for the height at the entry,
+/// and the vehicle climbed on the last command for up to 0.8 m more).
 #[test]
 fn a_mocap_cut_in_the_take_off_climb_touches_down_slowly() {
     for base in [43_805u16, 50_000] {
