@@ -597,6 +597,98 @@ async fn flushes_run_on_tokio_virtual_time() {
     task.await.unwrap();
 }
 
+/// The bound on the recorder's memory. The `mcap` writer keeps one chunk index (an entry per
+/// channel of the chunk) for every chunk of a file until it writes that file's summary, and the
+/// recorder ends a chunk at every flush, once a second: before the recording was split, an
+/// hour's file held 3600 of them (about 2 kB each for 65 channels; docs/BENCHMARKS.md, "Soak").
+/// The summary's chunk indexes are exactly what the writer held, so counting them in each file
+/// counts what the recorder ever held at once. 20 minutes of the default settings (one flush
+/// a second, a file every 5 minutes), on tokio's paused clock.
+#[tokio::test(start_paused = true)]
+async fn a_long_recording_is_split_so_the_chunk_index_held_stays_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = RecorderConfig {
+        dir: dir.path().to_owned(),
+        metadata: BTreeMap::from([(
+            "experiment".to_owned(),
+            BTreeMap::from([("operator".to_owned(), "ada".to_owned())]),
+        )]),
+        ..RecorderConfig::default()
+    };
+    let per_file = cfg.split_after.as_secs() / cfg.flush_interval.as_secs();
+    let (rec, task) = Recorder::start(cfg, T0);
+    const SECONDS: u64 = 1200;
+    for s in 0..SECONDS {
+        for cf in CFS {
+            for ev in cf_events(cf, s) {
+                assert!(rec.record(at(s * 100), ev));
+            }
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+    let first = rec.first_file().to_owned();
+    let stats = rec.finish().await.unwrap();
+    task.await.unwrap();
+    assert_eq!(stats.dropped, 0);
+
+    // The files are the first name and then `_0001`, `_0002`, … beside it, nothing else.
+    let mut on_disk: Vec<PathBuf> = std::fs::read_dir(dir.path())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    on_disk.sort();
+    let expected: Vec<PathBuf> = (0..stats.files)
+        .map(|i| radiod::record::part_path(&first, i))
+        .collect();
+    assert_eq!(on_disk, expected);
+    assert_eq!(
+        expected[1].file_name().unwrap(),
+        "radiod-20231114-221320_0001.mcap"
+    );
+    assert!(stats.files >= 4, "{} files", stats.files);
+
+    let mut total_bytes = 0;
+    let mut messages = 0;
+    let mut sequences: BTreeMap<String, u32> = BTreeMap::new();
+    let mut last_time = 0;
+    for path in &expected {
+        let bytes = std::fs::read(path).unwrap();
+        total_bytes += bytes.len() as u64;
+        let summary = mcap::Summary::read(&bytes)
+            .unwrap()
+            .expect("a summary in every file");
+        // The bound: a file's chunks are its flushes (no chunk reaches 1 MiB here).
+        let chunks = summary.chunk_indexes.len() as u64;
+        assert!(
+            (1..=per_file + 1).contains(&chunks),
+            "{}: {chunks} chunk indexes, more than {per_file} + 1",
+            path.display()
+        );
+        // Each file reads alone: its metadata, and every message with its channel and schema.
+        let names: Vec<_> = summary.metadata_indexes.iter().map(|m| &m.name).collect();
+        assert_eq!(names, ["experiment"], "{}", path.display());
+        for m in MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            assert!(m.channel.schema.is_some());
+            // Sequence numbers go on across files; time never goes back.
+            let next = sequences.entry(m.channel.topic.clone()).or_insert(0);
+            assert_eq!(
+                m.sequence,
+                *next,
+                "{} in {}",
+                m.channel.topic,
+                path.display()
+            );
+            *next += 1;
+            assert!(m.log_time >= last_time);
+            last_time = m.log_time;
+            messages += 1;
+        }
+    }
+    assert_eq!(messages, stats.messages_written);
+    assert_eq!(total_bytes, stats.bytes_written);
+}
+
 /// Every message of a file the daemon was killed in the middle of, read with the `mcap`
 /// crate's record-by-record reader. Unlike [`readable_prefix`], any record that does not parse
 /// (such as a chunk whose header still holds the writer's placeholder length) fails the test:

@@ -1,6 +1,7 @@
-//! The run recorder: one MCAP file per run, holding everything radiod saw and did.
+//! The run recorder: MCAP files holding everything radiod saw and did, one run split into
+//! files of bounded length.
 //!
-//! A [`Recorder`] actor owns the file. Anything in the daemon holds a cheap, cloneable
+//! A [`Recorder`] actor owns the file being written. Anything in the daemon holds a cheap, cloneable
 //! [`RecorderHandle`] and calls [`RecorderHandle::record`] with a timestamped
 //! [`Event`]; the actor maps each event to a channel and a protobuf message (see
 //! [`encode`]) and writes it with the `mcap` crate, chunked and optionally compressed.
@@ -48,6 +49,16 @@
 //!   SIGTERM/SIGINT path) writes the summary and footer; later calls return the same outcome.
 //!   If every handle is dropped first, the actor finishes the file itself, and if the runtime
 //!   drops the actor mid-run, the `mcap` writer's own `Drop` writes the summary (best effort).
+//! - **Memory is bounded whatever the recording's length.** The `mcap` writer keeps one
+//!   chunk index per chunk (an entry per channel in it, about 2 kB for 65 channels) until it
+//!   writes the file's summary, and nothing in its options stops that. So the recording is
+//!   split: at the first flush after a file has been open [`RecorderConfig::split_after`]
+//!   (tokio's clock), holds [`RecorderConfig::split_after_bytes`] or
+//!   [`MAX_CHUNKS_PER_FILE`] chunks, that file gets its summary and footer, and the next
+//!   message opens the next file, named by [`part_path`], with the same metadata records and
+//!   its own schemas (each file reads alone); the sequence numbers go on. A split comes right
+//!   after a flush, so it cuts no chunk and adds nothing to what a crash loses; the old file is
+//!   complete before the new one is created, and no file is left without messages.
 //! - **No clock inside.** Events carry their [`WallTime`], and the file name's
 //!   timestamp is an argument to [`Recorder::start`].
 
@@ -69,7 +80,9 @@ use tokio::time::{Instant, MissedTickBehavior};
 
 use event::{Event, WallTime};
 use schema::SchemaError;
-use sink::{Sink, SinkOptions};
+use sink::{Opener, Sink, SinkOptions};
+
+pub use sink::MAX_CHUNKS_PER_FILE;
 
 /// Chunk compression.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -100,9 +113,14 @@ pub struct RecorderConfig {
     pub queue_capacity: usize,
     /// Chunk compression.
     pub compression: Compression,
-    /// MCAP metadata records written at the start of the file, by record name (e.g. the
+    /// MCAP metadata records written at the start of every file, by record name (e.g. the
     /// experiment's description under `experiment`).
     pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// A file is finished and the next one started at the first flush after it has been
+    /// open this long (tokio's clock). See [`part_path`] for the names.
+    pub split_after: Duration,
+    /// … or once it holds this many bytes, whichever comes first.
+    pub split_after_bytes: u64,
 }
 
 impl Default for RecorderConfig {
@@ -115,8 +133,35 @@ impl Default for RecorderConfig {
             queue_capacity: 4096,
             compression: Compression::Zstd,
             metadata: BTreeMap::new(),
+            split_after: DEFAULT_SPLIT_AFTER,
+            split_after_bytes: DEFAULT_SPLIT_AFTER_BYTES,
         }
     }
+}
+
+/// [`RecorderConfig::split_after`]'s default: five minutes, at most 300 chunk indexes held
+/// (about 600 kB for 65 channels) at the recorder's one flush a second.
+pub const DEFAULT_SPLIT_AFTER: Duration = Duration::from_secs(300);
+/// [`RecorderConfig::split_after_bytes`]'s default: 512 MiB.
+pub const DEFAULT_SPLIT_AFTER_BYTES: u64 = 512 << 20;
+
+/// The path of file `index` of a recording whose first file is `first`: `first` itself for
+/// 0, then `<stem>_0001.mcap`, `<stem>_0002.mcap`, … beside it (at least four digits, so a
+/// listing sorts the files in order: `.` sorts before `_`). A name without the `.mcap`
+/// extension gets the suffix at its end.
+pub fn part_path(first: &Path, index: u32) -> PathBuf {
+    if index == 0 {
+        return first.to_owned();
+    }
+    let name = first
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let name = match name.strip_suffix(".mcap") {
+        Some(stem) => format!("{stem}_{index:04}.mcap"),
+        None => format!("{name}_{index:04}"),
+    };
+    first.with_file_name(name)
 }
 
 /// Why a recording failed. Cloneable so the stats can carry it to every handle.
@@ -188,8 +233,11 @@ pub struct RecorderStats {
     pub messages_written: u64,
     /// Messages on disk as of the last flush: what a crash now would keep.
     pub messages_flushed: u64,
-    /// The file's size so far.
+    /// The size of every file so far, added up.
     pub bytes_written: u64,
+    /// Files started so far: 1 once the first is open, one more at each split. File `i` is
+    /// [`part_path`]`(first, i)`; all but the last are finished, each with its summary.
+    pub files: u32,
     /// Events not recorded: the queue was full, or the recorder had failed or finished.
     pub dropped: u64,
     /// When the last flush completed (tokio's clock).
@@ -241,6 +289,7 @@ struct WriterStatus {
     messages_written: u64,
     messages_flushed: u64,
     bytes_written: u64,
+    files: u32,
     last_flush: Option<Instant>,
     opened: bool,
     finished: bool,
@@ -249,6 +298,7 @@ struct WriterStatus {
 
 #[derive(Debug)]
 struct Shared {
+    /// The first file.
     path: PathBuf,
     /// Counted by the handles (queue full or closed) and by the actor (after a failure).
     dropped: AtomicU64,
@@ -273,15 +323,23 @@ impl Recorder {
             chunk_size: config.chunk_size,
             compression: config.compression,
         };
-        let open_path = path.clone();
-        let metadata = config.metadata.clone();
-        Self::start_with(config, path, move || {
-            let mut sink = Sink::create(&open_path, opts)?;
-            for (name, entries) in metadata {
-                sink.write_metadata(name, entries)?;
+        let first = path.clone();
+        let open: Opener = Box::new(move |index| {
+            let path = part_path(&first, index);
+            // A new recording's later files must be free too: one would otherwise fail the
+            // recording at its first split.
+            let next = part_path(&first, 1);
+            if index == 0 && next.exists() {
+                let e = io::Error::new(
+                    io::ErrorKind::AlreadyExists,
+                    format!("{} of an earlier recording is there", next.display()),
+                );
+                return Err(RecordError::create(&path, &e));
             }
-            Ok(sink)
-        })
+            sink::create(&path)
+        });
+        let metadata = config.metadata.clone();
+        Self::start_with(config, path, move || Sink::start(open, opts, metadata))
     }
 
     /// [`Self::start`] with the file opened by `open` (on the blocking pool): tests use it to
@@ -299,10 +357,13 @@ impl Recorder {
             dropped: AtomicU64::new(0),
             status: status_rx,
         });
+        // A zero interval would spin; a millisecond is already far below any use.
+        let flush_interval = config.flush_interval.max(Duration::from_millis(1));
         let actor = Actor {
             rx,
-            // A zero interval would spin; a millisecond is already far below any use.
-            flush_interval: config.flush_interval.max(Duration::from_millis(1)),
+            flush_interval,
+            split_after: config.split_after,
+            split_after_bytes: config.split_after_bytes,
             status: status_tx,
             shared: Arc::clone(&shared),
         };
@@ -337,8 +398,14 @@ impl RecorderHandle {
         self.record(at, Event::Mark(label.into()))
     }
 
-    /// The file being written.
-    pub fn current_file(&self) -> &Path {
+    /// The file being written (the last one, once finished).
+    pub fn current_file(&self) -> PathBuf {
+        let files = self.shared.status.borrow().files;
+        part_path(&self.shared.path, files.saturating_sub(1))
+    }
+
+    /// The recording's first file: the name it was started with.
+    pub fn first_file(&self) -> &Path {
         &self.shared.path
     }
 
@@ -350,6 +417,7 @@ impl RecorderHandle {
             messages_written: s.messages_written,
             messages_flushed: s.messages_flushed,
             bytes_written: s.bytes_written,
+            files: s.files,
             dropped: self.shared.dropped.load(Ordering::Relaxed),
             last_flush: s.last_flush,
             opened: s.opened,
@@ -405,6 +473,8 @@ const BATCH: usize = 256;
 struct Actor {
     rx: mpsc::Receiver<Command>,
     flush_interval: Duration,
+    split_after: Duration,
+    split_after_bytes: u64,
     status: watch::Sender<WriterStatus>,
     shared: Arc<Shared>,
 }
@@ -425,6 +495,7 @@ struct Tally {
     counts: BTreeMap<String, u64>,
     written: u64,
     bytes: u64,
+    files: u32,
 }
 
 impl Tally {
@@ -433,6 +504,7 @@ impl Tally {
             counts: s.counts.clone(),
             written: s.written,
             bytes: s.bytes(),
+            files: s.files(),
         }
     }
 }
@@ -446,6 +518,7 @@ impl Actor {
                 self.status.send_modify(|st| {
                     st.opened = true;
                     st.bytes_written = bytes;
+                    st.files = 1;
                 });
                 Some(Box::new(s))
             }
@@ -463,6 +536,8 @@ impl Actor {
             tokio::time::interval_at(Instant::now() + self.flush_interval, self.flush_interval);
         ticker.set_missed_tick_behavior(MissedTickBehavior::Delay);
         let mut dirty = false;
+        // When the file being written was opened, for `split_after`.
+        let mut file_started = Instant::now();
         let mut batch = Vec::with_capacity(BATCH);
         let mut finish_replies = Vec::new();
 
@@ -485,8 +560,13 @@ impl Actor {
                         }
                     }
                     if !events.is_empty() {
+                        let files = self.status.borrow().files;
                         sink = self.write(sink, events).await;
                         dirty = sink.is_some();
+                        // The first message after a split opened the next file.
+                        if self.status.borrow().files != files {
+                            file_started = Instant::now();
+                        }
                     }
                     if !finish_replies.is_empty() {
                         break;
@@ -494,7 +574,8 @@ impl Actor {
                 }
                 _ = ticker.tick() => {
                     if dirty {
-                        sink = self.flush(sink).await;
+                        let old = file_started.elapsed() >= self.split_after;
+                        sink = self.flush(sink, old).await;
                         dirty = false;
                     }
                 }
@@ -552,21 +633,34 @@ impl Actor {
         self.land(trip, total, false)
     }
 
-    async fn flush(&self, sink: Option<Box<Sink>>) -> Option<Box<Sink>> {
+    /// Flushes, then splits the recording if the file is `old` ([`RecorderConfig::split_after`]),
+    /// large ([`RecorderConfig::split_after_bytes`]) or holds [`MAX_CHUNKS_PER_FILE`] chunks:
+    /// the file is finished, and the next message opens the next one.
+    async fn flush(&self, sink: Option<Box<Sink>>, old: bool) -> Option<Box<Sink>> {
         let mut s = sink?;
-        let trip = tokio::task::spawn_blocking(move || match s.flush() {
-            Ok(()) => Trip {
-                sink: Some(s),
-                error: None,
-                unwritten: 0,
-                last: None,
-            },
-            Err(e) => Trip {
-                last: Some(Tally::of(&s)),
-                sink: None,
-                error: Some(e),
-                unwritten: 0,
-            },
+        let max_bytes = self.split_after_bytes;
+        let trip = tokio::task::spawn_blocking(move || {
+            let outcome = s.flush().and_then(|()| {
+                if old || s.file_bytes() >= max_bytes || s.file_chunks() >= MAX_CHUNKS_PER_FILE {
+                    s.split()
+                } else {
+                    Ok(())
+                }
+            });
+            match outcome {
+                Ok(()) => Trip {
+                    sink: Some(s),
+                    error: None,
+                    unwritten: 0,
+                    last: None,
+                },
+                Err(e) => Trip {
+                    last: Some(Tally::of(&s)),
+                    sink: None,
+                    error: Some(e),
+                    unwritten: 0,
+                },
+            }
         })
         .await;
         self.land(trip, 0, true)
@@ -596,6 +690,7 @@ impl Actor {
                 st.messages.clone_from(&s.counts);
                 st.messages_written = s.written;
                 st.bytes_written = s.bytes();
+                st.files = s.files();
                 if flushed {
                     st.messages_flushed = s.written;
                     st.last_flush = Some(Instant::now());
@@ -606,6 +701,7 @@ impl Actor {
                 st.messages = t.counts;
                 st.messages_written = t.written;
                 st.bytes_written = t.bytes;
+                st.files = t.files;
             });
         }
         trip.sink
@@ -638,6 +734,7 @@ impl Actor {
                 messages_written: st.messages_written,
                 messages_flushed: st.messages_flushed,
                 bytes_written: st.bytes_written,
+                files: st.files,
                 dropped: self.shared.dropped.load(Ordering::Relaxed),
                 last_flush: st.last_flush,
                 opened: st.opened,
@@ -698,11 +795,13 @@ mod tests {
             compression: config.compression,
         };
         let open = move || {
-            let disk = FullDisk {
-                inner: Cursor::new(Vec::new()),
-                room: 4096,
-            };
-            Sink::new(Box::new(disk), opts)
+            let disk: Opener = Box::new(|_| {
+                Ok(Box::new(FullDisk {
+                    inner: Cursor::new(Vec::new()),
+                    room: 4096,
+                }))
+            });
+            Sink::start(disk, opts, BTreeMap::new())
         };
         Recorder::start_with(config, PathBuf::from("full.mcap"), open)
     }

@@ -69,54 +69,40 @@ const PROVISIONAL_END: [u8; 50] = [
 
 type McapWriter = mcap::Writer<NoSeek<Staging>>;
 
-/// One open recording.
-pub(super) struct Sink {
+/// Opens file number `index` of a recording (0 is the first): the recorder's way to start the
+/// next file of a split recording without the sink knowing paths.
+pub(super) type Opener = Box<dyn FnMut(u32) -> Result<Box<dyn Output>, RecordError> + Send>;
+
+/// A file holds at most this many chunks: the `mcap` writer keeps one `ChunkIndex` (with an
+/// entry per channel in the chunk, about 2 kB for 65 channels) per chunk until the file's
+/// summary is written, so this bounds what a file can hold in memory whatever the split
+/// settings and the data rate. At one chunk a second it is more than an hour.
+pub const MAX_CHUNKS_PER_FILE: u32 = 4096;
+
+/// One file of a recording: its writer and what only this file knows (channel ids, length).
+struct Part {
     writer: McapWriter,
     staging: Staging,
     out: Box<dyn Output>,
     schemas: HashMap<SchemaKind, u16>,
-    /// Topic → (channel id, next sequence number).
-    channels: HashMap<String, (u16, u32)>,
-    /// Messages written per topic.
-    pub(super) counts: BTreeMap<String, u64>,
-    /// Messages written in total; at a flush, all of them are on disk.
-    pub(super) written: u64,
+    /// Topic → channel id in this file.
+    channels: HashMap<String, u16>,
     /// The length of the data written to `out`: where the provisional end starts.
     data_end: u64,
+    /// Chunks written to this file.
+    chunks: u32,
     /// `finish` has run (successfully or not): `Drop` leaves the file alone.
     finished: bool,
 }
 
-impl std::fmt::Debug for Sink {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Sink")
-            .field("channels", &self.channels.len())
-            .field("written", &self.written)
-            .finish_non_exhaustive()
-    }
-}
-
-/// How the file is written.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct SinkOptions {
-    pub(super) chunk_size: u64,
-    pub(super) compression: Compression,
-}
-
-impl Sink {
-    /// Creates `path`, refusing to overwrite an existing file (a recording is never
-    /// clobbered by a second run started in the same second).
-    pub(super) fn create(path: &Path, opts: SinkOptions) -> Result<Self, RecordError> {
-        let file = File::options()
-            .write(true)
-            .create_new(true)
-            .open(path)
-            .map_err(|e| RecordError::create(path, &e))?;
-        Self::new(Box::new(file), opts)
-    }
-
-    /// Starts a recording on `out`.
-    pub(super) fn new(out: Box<dyn Output>, opts: SinkOptions) -> Result<Self, RecordError> {
+impl Part {
+    /// Starts a file on `out`: the header and magic, then the metadata records, on disk before
+    /// this returns.
+    fn new(
+        out: Box<dyn Output>,
+        opts: SinkOptions,
+        metadata: &BTreeMap<String, BTreeMap<String, String>>,
+    ) -> Result<Self, RecordError> {
         let staging = Staging::default();
         let compression = match opts.compression {
             Compression::None => None,
@@ -131,29 +117,38 @@ impl Sink {
             .disable_seeking(true)
             .create(NoSeek::new(staging.clone()))
             .map_err(RecordError::write)?;
-        let mut sink = Self {
+        let mut part = Self {
             writer,
             staging,
             out,
             schemas: HashMap::new(),
             channels: HashMap::new(),
-            counts: BTreeMap::new(),
-            written: 0,
             data_end: 0,
+            chunks: 0,
             finished: false,
         };
-        sink.pass_on(true)?;
-        Ok(sink)
+        part.pass_on(true)?;
+        for (name, entries) in metadata {
+            part.writer
+                .write_metadata(&mcap::records::Metadata {
+                    name: name.clone(),
+                    metadata: entries.clone(),
+                })
+                .map_err(RecordError::write)?;
+            part.pass_on(true)?;
+        }
+        Ok(part)
     }
 
     /// Hands what the writer has produced (whole records: the header and magic, a metadata
     /// record, a finished chunk and its indexes, or the summary and footer) to the output, in
     /// one `write_all` over the provisional end, followed by a new provisional end unless
-    /// `provisional` is false (the writer has written its own footer).
-    fn pass_on(&mut self, provisional: bool) -> Result<(), RecordError> {
+    /// `provisional` is false (the writer has written its own footer). Returns whether there
+    /// was anything to pass on.
+    fn pass_on(&mut self, provisional: bool) -> Result<bool, RecordError> {
         let mut bytes = self.staging.take();
         if bytes.is_empty() {
-            return Ok(());
+            return Ok(false);
         }
         let data = bytes.len() as u64;
         if provisional {
@@ -164,28 +159,11 @@ impl Sink {
             .map_err(RecordError::io)?;
         self.out.write_all(&bytes).map_err(RecordError::io)?;
         self.data_end += data;
-        Ok(())
-    }
-
-    /// Writes one MCAP metadata record.
-    pub(super) fn write_metadata(
-        &mut self,
-        name: String,
-        metadata: BTreeMap<String, String>,
-    ) -> Result<(), RecordError> {
-        self.writer
-            .write_metadata(&mcap::records::Metadata { name, metadata })
-            .map_err(RecordError::write)?;
-        self.pass_on(true)
-    }
-
-    /// The data written to the file so far (without the provisional end).
-    pub(super) fn bytes(&self) -> u64 {
-        self.data_end
+        Ok(true)
     }
 
     fn channel(&mut self, topic: &str, schema: SchemaKind) -> Result<u16, RecordError> {
-        if let Some((id, _)) = self.channels.get(topic) {
+        if let Some(id) = self.channels.get(topic) {
             return Ok(*id);
         }
         let schema_id = match self.schemas.get(&schema) {
@@ -204,32 +182,159 @@ impl Sink {
             .writer
             .add_channel(schema_id, topic, MESSAGE_ENCODING, &BTreeMap::new())
             .map_err(RecordError::write)?;
-        self.channels.insert(topic.to_owned(), (id, 0));
+        self.channels.insert(topic.to_owned(), id);
         Ok(id)
     }
 
-    /// Writes one message; its channel (and schema) are added on first use.
+    fn write(&mut self, header: &MessageHeader, data: &[u8]) -> Result<(), RecordError> {
+        self.writer
+            .write_to_known_channel(header, data)
+            .map_err(RecordError::write)?;
+        // A chunk that reached `chunk_size` was finished by this call: write it out now.
+        if self.pass_on(true)? {
+            self.chunks = self.chunks.saturating_add(1);
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<(), RecordError> {
+        self.writer.flush().map_err(RecordError::write)?;
+        if self.pass_on(true)? {
+            self.chunks = self.chunks.saturating_add(1);
+        }
+        self.out.flush().map_err(RecordError::io)
+    }
+
+    /// Writes the summary section and footer; afterwards the writer takes nothing more.
+    fn finish(&mut self) -> Result<(), RecordError> {
+        self.finished = true;
+        self.writer.finish().map_err(RecordError::write)?;
+        // The summary, footer and magic are at least as long as the provisional end they
+        // overwrite (50 bytes), so nothing of it is left behind.
+        self.pass_on(false)?;
+        self.out.flush().map_err(RecordError::io)
+    }
+}
+
+impl Drop for Part {
+    /// A file dropped without `finish` (the runtime dropped the actor mid-run) still gets
+    /// its summary and footer, best effort: errors have nowhere to go.
+    fn drop(&mut self) {
+        if !self.finished && self.writer.finish().is_ok() {
+            let _ = self.pass_on(false);
+            let _ = self.out.flush();
+        }
+    }
+}
+
+/// One open recording: the file being written, and what carries over from file to file when
+/// the recording is split (the metadata every file repeats, the sequence numbers and counts).
+pub(super) struct Sink {
+    /// The file being written; `None` after a split until the next message opens the next
+    /// file, so that a recording never ends in a file without messages.
+    part: Option<Part>,
+    open: Opener,
+    opts: SinkOptions,
+    metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// The file being written, or the last one: 0 for the first.
+    index: u32,
+    /// Topic → the next sequence number, continued across files.
+    sequences: HashMap<String, u32>,
+    /// Messages written per topic.
+    pub(super) counts: BTreeMap<String, u64>,
+    /// Messages written in total; at a flush, all of them are on disk.
+    pub(super) written: u64,
+    /// The lengths of the finished files, added up.
+    done_bytes: u64,
+}
+
+impl std::fmt::Debug for Sink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Sink")
+            .field("file", &self.index)
+            .field("open", &self.part.is_some())
+            .field("written", &self.written)
+            .finish_non_exhaustive()
+    }
+}
+
+/// How the file is written.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct SinkOptions {
+    pub(super) chunk_size: u64,
+    pub(super) compression: Compression,
+}
+
+/// Creates `path`, refusing to overwrite an existing file (a recording is never clobbered by
+/// a second run started in the same second).
+pub(super) fn create(path: &Path) -> Result<Box<dyn Output>, RecordError> {
+    let file = File::options()
+        .write(true)
+        .create_new(true)
+        .open(path)
+        .map_err(|e| RecordError::create(path, &e))?;
+    Ok(Box::new(file))
+}
+
+impl Sink {
+    /// Starts a recording on `open(0)`, each file beginning with `metadata`.
+    pub(super) fn start(
+        mut open: Opener,
+        opts: SinkOptions,
+        metadata: BTreeMap<String, BTreeMap<String, String>>,
+    ) -> Result<Self, RecordError> {
+        let part = Part::new(open(0)?, opts, &metadata)?;
+        Ok(Self {
+            part: Some(part),
+            open,
+            opts,
+            metadata,
+            index: 0,
+            sequences: HashMap::new(),
+            counts: BTreeMap::new(),
+            written: 0,
+            done_bytes: 0,
+        })
+    }
+
+    /// The data written so far, over every file (without the provisional end).
+    pub(super) fn bytes(&self) -> u64 {
+        self.done_bytes + self.file_bytes()
+    }
+
+    /// The data written to the current file so far.
+    pub(super) fn file_bytes(&self) -> u64 {
+        self.part.as_ref().map_or(0, |p| p.data_end)
+    }
+
+    /// Chunks written to the current file so far.
+    pub(super) fn file_chunks(&self) -> u32 {
+        self.part.as_ref().map_or(0, |p| p.chunks)
+    }
+
+    /// The files started so far (the first is file 0).
+    pub(super) fn files(&self) -> u32 {
+        self.index + 1
+    }
+
+    /// Writes one message; its channel (and schema) are added to the file on first use.
     pub(super) fn write(&mut self, at: WallTime, msg: &Encoded) -> Result<(), RecordError> {
-        let channel_id = self.channel(&msg.topic, msg.schema)?;
-        let sequence = match self.channels.get_mut(&msg.topic) {
-            Some((_, seq)) => {
-                let s = *seq;
-                *seq = seq.wrapping_add(1);
-                s
-            }
-            None => 0,
+        let part = match self.part.take() {
+            Some(p) => p,
+            None => self.open_next()?,
         };
+        let part = self.part.insert(part);
+        let channel_id = part.channel(&msg.topic, msg.schema)?;
+        let next = self.sequences.entry(msg.topic.clone()).or_insert(0);
+        let sequence = *next;
+        *next = next.wrapping_add(1);
         let header = MessageHeader {
             channel_id,
             sequence,
             log_time: at.unix_ns,
             publish_time: at.unix_ns,
         };
-        self.writer
-            .write_to_known_channel(&header, &msg.data)
-            .map_err(RecordError::write)?;
-        // A chunk that reached `chunk_size` was finished by this call: write it out now.
-        self.pass_on(true)?;
+        part.write(&header, &msg.data)?;
         *self.counts.entry(msg.topic.clone()).or_insert(0) += 1;
         self.written += 1;
         Ok(())
@@ -239,31 +344,58 @@ impl Sink {
     /// point loses nothing written before it. (Surviving power loss would also need an fsync;
     /// a recording is not worth that latency.)
     pub(super) fn flush(&mut self) -> Result<(), RecordError> {
-        self.writer.flush().map_err(RecordError::write)?;
-        self.pass_on(true)?;
-        self.out.flush().map_err(RecordError::io)
-    }
-
-    /// Writes the summary section and footer. The caller drops the sink afterwards: the mcap
-    /// writer must not be written to after `finish`. Returns the file's final length.
-    pub(super) fn finish(mut self) -> Result<u64, RecordError> {
-        self.finished = true;
-        self.writer.finish().map_err(RecordError::write)?;
-        // The summary, footer and magic are at least as long as the provisional end they
-        // overwrite (50 bytes), so nothing of it is left behind.
-        self.pass_on(false)?;
-        self.out.flush().map_err(RecordError::io)?;
-        Ok(self.data_end)
-    }
-}
-
-impl Drop for Sink {
-    /// A sink dropped without `finish` (the runtime dropped the actor mid-run) still gets
-    /// its summary and footer, best effort: errors have nowhere to go.
-    fn drop(&mut self) {
-        if !self.finished && self.writer.finish().is_ok() {
-            let _ = self.pass_on(false);
-            let _ = self.out.flush();
+        match &mut self.part {
+            Some(p) => p.flush(),
+            None => Ok(()),
         }
+    }
+
+    /// Finishes the current file (summary and footer); the next message starts the next
+    /// file, with the same metadata. The caller flushes first, so a split never cuts a chunk.
+    /// The sequence numbers go on where they were; channel ids start afresh in the new file.
+    ///
+    /// The old file is complete before the new one is created, so a crash in between loses
+    /// nothing. A new file that cannot be created fails the recording, as a write would.
+    pub(super) fn split(&mut self) -> Result<(), RecordError> {
+        if let Some(mut p) = self.part.take() {
+            p.finish()?;
+            self.done_bytes += p.data_end;
+        }
+        Ok(())
+    }
+
+    /// Creates the file after the current one and writes its start.
+    fn open_next(&mut self) -> Result<Part, RecordError> {
+        let index = self
+            .index
+            .checked_add(1)
+            .ok_or_else(|| RecordError::Write {
+                kind: None,
+                message: "the recording has as many files as it can number".to_owned(),
+            })?;
+        let out = (self.open)(index).map_err(|e| match e {
+            RecordError::Create {
+                path,
+                kind,
+                message,
+            } => RecordError::Write {
+                kind: Some(kind),
+                message: format!("cannot start the next file {}: {message}", path.display()),
+            },
+            other => other,
+        })?;
+        let next = Part::new(out, self.opts, &self.metadata)?;
+        self.index = index;
+        Ok(next)
+    }
+
+    /// Writes the current file's summary section and footer. The caller drops the sink
+    /// afterwards. Returns the length of every file together.
+    pub(super) fn finish(mut self) -> Result<u64, RecordError> {
+        if let Some(mut p) = self.part.take() {
+            p.finish()?;
+            self.done_bytes += p.data_end;
+        }
+        Ok(self.bytes())
     }
 }
