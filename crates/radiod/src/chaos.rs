@@ -897,18 +897,34 @@ pub async fn run_seed_logged(
         checker.violate(end, "the runner got no lease".to_owned());
     }
     match d.stop().await {
-        Some(info) => match std::fs::read(&info.path) {
-            Ok(bytes) => match mcap::MessageStream::new(&bytes) {
-                Ok(stream) => {
-                    let bad = stream.filter(Result::is_err).count();
-                    if bad > 0 {
-                        checker.violate(end, format!("the recording has {bad} unreadable records"));
+        // Every file of it: a run longer than `split_after` has several.
+        Some(info) => {
+            for path in info.files() {
+                match std::fs::read(&path) {
+                    Ok(bytes) => match mcap::MessageStream::new(&bytes) {
+                        Ok(stream) => {
+                            let bad = stream.filter(Result::is_err).count();
+                            if bad > 0 {
+                                checker.violate(
+                                    end,
+                                    format!(
+                                        "the recording {} has {bad} unreadable records",
+                                        path.display()
+                                    ),
+                                );
+                            }
+                        }
+                        Err(e) => checker.violate(
+                            end,
+                            format!("the recording {} does not read back: {e}", path.display()),
+                        ),
+                    },
+                    Err(e) => {
+                        checker.violate(end, format!("the recording {}: {e}", path.display()))
                     }
                 }
-                Err(e) => checker.violate(end, format!("the recording does not read back: {e}")),
-            },
-            Err(e) => checker.violate(end, format!("the recording {}: {e}", info.path.display())),
-        },
+            }
+        }
         None => checker.violate(end, "no recording".to_owned()),
     }
     let more_errors = errors.0.lock().unwrap_or_else(PoisonError::into_inner).more;

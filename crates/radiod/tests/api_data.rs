@@ -791,6 +791,7 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
         .unwrap();
     assert!(started.active);
     assert_eq!(started.path, "runs/first.mcap");
+    assert_eq!(started.files, ["runs/first.mcap"]);
     assert_eq!(
         code(
             c.start_recording(pb::StartRecordingRequest {
@@ -851,6 +852,8 @@ async fn recording_start_mark_stop_and_the_file_reads_back() {
         .recording
         .unwrap();
     assert_eq!(last.path, "runs/first.mcap");
+    // Two seconds stay in one file (a file lasts `split_after_s`, 300 s by default).
+    assert_eq!(last.files, ["runs/first.mcap"]);
     assert!(!last.active);
     // The same file again is refused; the file is never overwritten.
     assert_eq!(

@@ -54,6 +54,13 @@ fn show(conn: &Conn, r: Option<&pb::RecordingInfo>) -> Result<(), CliError> {
         r.messages,
         r.marks
     );
+    // A long recording is split into files (radiod's `[daemon.recording]`).
+    if r.files.len() > 1 {
+        text.push_str(&format!("  {} files:\n", r.files.len()));
+        for f in &r.files {
+            text.push_str(&format!("    {f}\n"));
+        }
+    }
     if !r.error.is_empty() {
         text.push_str(&format!("  error: {}\n", r.error));
     }

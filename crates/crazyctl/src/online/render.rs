@@ -209,6 +209,7 @@ pub(crate) fn recording(r: &pb::RecordingInfo) -> Value {
     json!({
         "active": r.active,
         "path": r.path,
+        "files": r.files,
         "start_time": time(r.start_time.as_ref()),
         "duration_s": dur_s(r.duration.as_ref()),
         "size_bytes": r.size_bytes,

@@ -100,6 +100,53 @@ pub struct DaemonConfig {
     /// `[daemon.limits]`: what the gRPC server holds for its clients.
     #[serde(skip_serializing_if = "ServerLimits::is_default")]
     pub limits: ServerLimits,
+    /// `[daemon.recording]`: how a recording is split into files.
+    #[serde(skip_serializing_if = "RecordingSection::is_default")]
+    pub recording: RecordingSection,
+}
+
+/// `[daemon.recording]`: a recording is a series of files, each a complete MCAP with its own
+/// summary, so that what the recorder holds in memory (the writer's index of every chunk in
+/// the file) is bounded however long it runs. A file ends at the first flush after either
+/// limit (`docs/daemon.md`, "Recording").
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordingSection {
+    /// The longest a file stays open, seconds: 1 to 3600 (default 300).
+    pub split_after_s: u32,
+    /// The largest a file grows, MiB: 1 to 4096 (default 512).
+    pub split_after_mb: u32,
+}
+
+/// The largest [`RecordingSection::split_after_s`]: an hour of chunk indexes at one chunk a
+/// second is about 7 MB for 65 channels.
+pub const SPLIT_AFTER_S_MAX: u32 = 3600;
+/// The largest [`RecordingSection::split_after_mb`].
+pub const SPLIT_AFTER_MB_MAX: u32 = 4096;
+
+impl Default for RecordingSection {
+    fn default() -> Self {
+        RecordingSection {
+            split_after_s: 300,
+            split_after_mb: 512,
+        }
+    }
+}
+
+impl RecordingSection {
+    fn is_default(&self) -> bool {
+        *self == RecordingSection::default()
+    }
+
+    /// [`crate::record::RecorderConfig::split_after`].
+    pub fn split_after(&self) -> std::time::Duration {
+        std::time::Duration::from_secs(u64::from(self.split_after_s))
+    }
+
+    /// [`crate::record::RecorderConfig::split_after_bytes`].
+    pub fn split_after_bytes(&self) -> u64 {
+        u64::from(self.split_after_mb) << 20
+    }
 }
 
 /// `[daemon.limits]`: the gRPC server's bounds, so that no client (and no number of them)
@@ -164,6 +211,7 @@ impl Default for DaemonConfig {
             toc_cache_dir: None,
             log_level: "info".to_owned(),
             limits: ServerLimits::default(),
+            recording: RecordingSection::default(),
         }
     }
 }

@@ -1,5 +1,6 @@
 use super::*;
 use std::path::PathBuf;
+use std::time::Duration;
 
 fn examples_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../examples")
@@ -236,6 +237,26 @@ fn a_hold_that_outlasts_the_firmware_cut_is_refused_by_line_and_key() {
     assert!(load("[safety]\nmocap_stale_ms = 500\nstale_hold_ms = 1799\n").is_ok());
     let e = err("[safety]\non_airborne = \"hover\"\n");
     assert!(e.contains("on_airborne"), "{e}");
+}
+
+#[test]
+fn recording_split_limits_default_and_are_range_checked() {
+    let c = load("").unwrap();
+    assert_eq!(c.daemon.recording.split_after(), Duration::from_secs(300));
+    assert_eq!(c.daemon.recording.split_after_bytes(), 512 << 20);
+    let c = load("[daemon.recording]\nsplit_after_s = 60\nsplit_after_mb = 64\n").unwrap();
+    assert_eq!(c.daemon.recording.split_after(), Duration::from_secs(60));
+    assert_eq!(c.daemon.recording.split_after_bytes(), 64 << 20);
+    let e = err("[daemon.recording]\nsplit_after_s = 0\n");
+    assert!(e.contains(":2:") && e.contains("split_after_s"), "{e}");
+    assert!(e.contains("1 to 3600"), "{e}");
+    let e = err("[daemon.recording]\nsplit_after_mb = 5000\n");
+    assert!(
+        e.contains("split_after_mb") && e.contains("1 to 4096"),
+        "{e}"
+    );
+    let e = err("[daemon.recording]\nsplit_after = 5\n");
+    assert!(e.contains("split_after"), "{e}");
 }
 
 #[test]

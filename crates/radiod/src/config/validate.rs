@@ -197,6 +197,19 @@ impl Validator {
         if d.recording_dir.as_os_str().is_empty() {
             self.push(p.key("recording_dir"), other("must not be empty"));
         }
+        let r = &d.recording;
+        if !(1..=SPLIT_AFTER_S_MAX).contains(&r.split_after_s) {
+            self.push(
+                p.key("recording").key("split_after_s"),
+                range(r.split_after_s, &format!("1 to {SPLIT_AFTER_S_MAX} s")),
+            );
+        }
+        if !(1..=SPLIT_AFTER_MB_MAX).contains(&r.split_after_mb) {
+            self.push(
+                p.key("recording").key("split_after_mb"),
+                range(r.split_after_mb, &format!("1 to {SPLIT_AFTER_MB_MAX} MiB")),
+            );
+        }
     }
 
     fn radios(&mut self, radios: &[RadioSection]) {

@@ -181,7 +181,10 @@ impl Daemon {
         if sim_radios != 0 && sim_radios != config.radios.len() {
             return Err(StartError::MixedRadios);
         }
-        let recording = Recording::new(&config.daemon.recording_dir);
+        let recording = Recording::new(
+            &config.daemon.recording_dir,
+            config.daemon.recording.clone(),
+        );
         if options.record {
             recording.start(None).await?;
         }

@@ -22,11 +22,14 @@ use tokio::sync::broadcast::error::RecvError;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
+use crate::config::RecordingSection;
 use crate::fleet::{CfEvent, SessionHandle, SessionState, Sessions};
 use crate::record::event::{
     ConsoleLine, Event, LogLevel, LogSample, RadioHealth, SetpointSent, StateTransition, WallTime,
 };
-use crate::record::{RecordError, Recorder, RecorderConfig, RecorderHandle, RecorderStats};
+use crate::record::{
+    part_path, RecordError, Recorder, RecorderConfig, RecorderHandle, RecorderStats,
+};
 
 /// Why a recording call failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -41,12 +44,21 @@ pub enum RecordingError {
     Record(#[from] RecordError),
 }
 
-/// A recording's file and what has gone into it.
+/// A recording's files and what has gone into them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecordingInfo {
+    /// The first file (the name the recording was started with).
     pub path: PathBuf,
     pub started: WallTime,
     pub stats: RecorderStats,
+}
+
+impl RecordingInfo {
+    /// Every file of the recording so far, in order; the last is being written while the
+    /// recording runs. Built from the count, so a long recording holds no list of names.
+    pub fn files(&self) -> impl Iterator<Item = PathBuf> + '_ {
+        (0..self.stats.files.max(1)).map(|i| part_path(&self.path, i))
+    }
 }
 
 #[derive(Debug)]
@@ -59,6 +71,7 @@ struct Running {
 #[derive(Debug)]
 struct Inner {
     dir: PathBuf,
+    split: RecordingSection,
     anchor_wall: SystemTime,
     anchor: tokio::time::Instant,
     running: Mutex<Option<Running>>,
@@ -71,11 +84,12 @@ pub struct Recording {
 }
 
 impl Recording {
-    /// Recordings go to `dir` unless a start names another.
-    pub fn new(dir: &Path) -> Recording {
+    /// Recordings go to `dir` unless a start names another, split into files as `split` says.
+    pub fn new(dir: &Path, split: RecordingSection) -> Recording {
         Recording {
             inner: Arc::new(Inner {
                 dir: dir.to_owned(),
+                split,
                 anchor_wall: SystemTime::now(),
                 anchor: tokio::time::Instant::now(),
                 running: Mutex::new(None),
@@ -135,6 +149,8 @@ impl Recording {
                     |n| n.replace(['{', '}'], "_"),
                 ),
                 metadata: metadata(experiment),
+                split_after: self.inner.split.split_after(),
+                split_after_bytes: self.inner.split.split_after_bytes(),
                 ..RecorderConfig::default()
             },
             started,
@@ -156,7 +172,7 @@ impl Recording {
             ));
         }
         let info = RecordingInfo {
-            path: handle.current_file().to_owned(),
+            path: handle.first_file().to_owned(),
             started,
             stats: handle.stats(),
         };
@@ -176,18 +192,18 @@ impl Recording {
         };
         let stats = r.handle.finish().await?;
         let _ = r.task.await;
-        tracing::info!(file = %r.handle.current_file().display(), messages = stats.messages_written, "recording finished");
+        tracing::info!(file = %r.handle.first_file().display(), files = stats.files, messages = stats.messages_written, "recording finished");
         Ok(Some(RecordingInfo {
-            path: r.handle.current_file().to_owned(),
+            path: r.handle.first_file().to_owned(),
             started: r.started,
             stats,
         }))
     }
 
-    /// The file being written, if any.
+    /// The recording running, if any.
     pub fn current(&self) -> Option<RecordingInfo> {
         self.lock().as_ref().map(|r| RecordingInfo {
-            path: r.handle.current_file().to_owned(),
+            path: r.handle.first_file().to_owned(),
             started: r.started,
             stats: r.handle.stats(),
         })
@@ -367,5 +383,58 @@ pub fn state_name(s: SessionState) -> &'static str {
 impl crate::network::daemon::TraceSink for Recording {
     fn record_packet(&self, packet: crate::record::event::ComputationPacket) -> bool {
         self.record(packet)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test(start_paused = true)]
+    async fn a_split_recording_reports_every_file_in_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let split = RecordingSection {
+            split_after_s: 1,
+            split_after_mb: 512,
+        };
+        let rec = Recording::new(dir.path(), split);
+        let started = rec
+            .start_named(None, Some("run.mcap"), BTreeMap::new())
+            .await
+            .unwrap();
+        let first = dir.path().join("run.mcap");
+        assert_eq!(started.files().collect::<Vec<_>>(), [first.clone()]);
+        const MARKS: u64 = 35;
+        for i in 0..MARKS {
+            assert!(rec.record(Event::Mark(format!("m{i}"))));
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert!(rec.current().unwrap().stats.files >= 3);
+        let info = rec.stop().await.unwrap().unwrap();
+        let files: Vec<PathBuf> = info.files().collect();
+        assert_eq!(files.len() as u32, info.stats.files);
+        assert_eq!(files[0], first);
+        assert_eq!(files[1], dir.path().join("run_0001.mcap"));
+        // What is on disk is those files, and nothing else.
+        let mut on_disk: Vec<PathBuf> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        on_disk.sort();
+        assert_eq!(on_disk, files);
+        // Each is finished with its summary and the radiod metadata; together they hold every
+        // mark once.
+        let mut marks = 0;
+        let mut bytes_total = 0;
+        for f in &files {
+            let bytes = std::fs::read(f).unwrap();
+            bytes_total += bytes.len() as u64;
+            let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+            marks += summary.stats.unwrap().message_count;
+            assert_eq!(summary.metadata_indexes.len(), 1);
+            assert_eq!(summary.metadata_indexes[0].name, RADIOD_METADATA);
+        }
+        assert_eq!(marks, MARKS);
+        assert_eq!(info.stats.bytes_written, bytes_total);
     }
 }

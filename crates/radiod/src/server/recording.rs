@@ -59,7 +59,7 @@ impl RecordingService {
             SystemTime::now()
         };
         let dir = self.api.daemon.recording().dir();
-        let path = r.path.strip_prefix(dir).unwrap_or(&r.path);
+        let relative = |p: &Path| p.strip_prefix(dir).unwrap_or(p).display().to_string();
         let error = r.stats.error.as_ref().map(ToString::to_string);
         let stop_reason = match (active, &error) {
             (true, _) => pb::RecordingStopReason::Unspecified,
@@ -71,7 +71,7 @@ impl RecordingService {
         };
         pb::RecordingInfo {
             active,
-            path: path.display().to_string(),
+            path: relative(&r.path),
             start_time: Some(timestamp(started)),
             duration: Some(duration(
                 end.duration_since(started).unwrap_or(Duration::ZERO),
@@ -81,6 +81,7 @@ impl RecordingService {
             marks,
             stop_reason: stop_reason as i32,
             error: error.unwrap_or_default(),
+            files: r.files().map(|f| relative(&f)).collect(),
         }
     }
 }
@@ -130,9 +131,13 @@ pub fn check_metadata(m: &HashMap<String, String>) -> Result<(), Status> {
 pub const PATH_MAX_BYTES: usize = 1024;
 /// The longest directory or file name in it, bytes (what Linux file systems take).
 pub const NAME_MAX_BYTES: usize = 255;
+/// What a split recording's later file names add to the first's: `_` and up to five digits
+/// (99 999 files, about a year at five minutes a file).
+pub const SPLIT_SUFFIX_BYTES: usize = 6;
 
 /// A StartRecording path: relative, no `..`, no control characters or backslashes, at most
-/// [`PATH_MAX_BYTES`] with each part at most [`NAME_MAX_BYTES`], ending in `.mcap`. Returns the directory under
+/// [`PATH_MAX_BYTES`] with each part at most [`NAME_MAX_BYTES`] (the file's name
+/// [`SPLIT_SUFFIX_BYTES`] fewer, room for its later files' suffix), ending in `.mcap`. Returns the directory under
 /// the recording directory and the file name.
 pub fn check_path(path: &str) -> Result<(PathBuf, String), Status> {
     let bad = |why: &str| Status::invalid_argument(format!("path {}: {why}", shown(path)));
@@ -172,6 +177,13 @@ pub fn check_path(path: &str) -> Result<(PathBuf, String), Status> {
     };
     if !name.ends_with(".mcap") || name.len() <= ".mcap".len() {
         return Err(bad("must end in \".mcap\""));
+    }
+    let name_max = NAME_MAX_BYTES - SPLIT_SUFFIX_BYTES;
+    if name.len() > name_max {
+        return Err(bad(&format!(
+            "the file name at most {name_max} bytes (its later files add \"_NNNN\"), it has {}",
+            name.len()
+        )));
     }
     Ok((parts.iter().collect(), name))
 }
@@ -317,7 +329,11 @@ mod tests {
         let e = check_path(&long_path).unwrap_err();
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
         assert!(e.message().len() < 300, "{}", e.message());
-        // 255 bytes is still a name.
-        assert!(check_path(&format!("{}.mcap", "n".repeat(250))).is_ok());
+        // 249 bytes is still a file name (255 for a directory), 250 leaves no room for the
+        // suffix of a split recording's later files.
+        assert!(check_path(&format!("{}.mcap", "n".repeat(244))).is_ok());
+        let e = check_path(&format!("{}.mcap", "n".repeat(245))).unwrap_err();
+        assert!(e.message().contains("at most 249 bytes"), "{}", e.message());
+        assert!(check_path(&format!("{}/x.mcap", "d".repeat(255))).is_ok());
     }
 }

@@ -67,12 +67,13 @@ class RecordingInfo(_message.Message):
     MARKS_FIELD_NUMBER: _builtins.int
     STOP_REASON_FIELD_NUMBER: _builtins.int
     ERROR_FIELD_NUMBER: _builtins.int
+    FILES_FIELD_NUMBER: _builtins.int
     active: _builtins.bool
     """True while it is running."""
     path: _builtins.str
-    """The file, relative to radiod's recording directory."""
+    """The first file (the name it was started with), relative to radiod's recording directory."""
     size_bytes: _builtins.int
-    """Bytes written so far."""
+    """Bytes written so far, every file together."""
     messages: _builtins.int
     """Messages written so far."""
     marks: _builtins.int
@@ -89,6 +90,16 @@ class RecordingInfo(_message.Message):
     def duration(self) -> _duration_pb2.Duration:
         """How long it has run (or ran)."""
 
+    @_builtins.property
+    def files(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """Every file of the recording so far, in order, relative to radiod's recording directory:
+        `path`, then "<stem>_0001.mcap", "<stem>_0002.mcap", ... beside it. radiod ends a file and
+        starts the next after `[daemon.recording] split_after_s` or `split_after_mb` (by default
+        5 minutes or 512 MiB), so that a recording of any length holds bounded memory. Each file
+        is a complete MCAP with its own summary, schemas and metadata records; the last one is
+        being written while `active`.
+        """
+
     def __init__(
         self,
         *,
@@ -101,10 +112,11 @@ class RecordingInfo(_message.Message):
         marks: _builtins.int = ...,
         stop_reason: Global___RecordingStopReason.ValueType = ...,
         error: _builtins.str = ...,
+        files: _abc.Iterable[_builtins.str] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["duration", b"duration", "start_time", b"start_time"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["active", b"active", "duration", b"duration", "error", b"error", "marks", b"marks", "messages", b"messages", "path", b"path", "size_bytes", b"size_bytes", "start_time", b"start_time", "stop_reason", b"stop_reason"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["active", b"active", "duration", b"duration", "error", b"error", "files", b"files", "marks", b"marks", "messages", b"messages", "path", b"path", "size_bytes", b"size_bytes", "start_time", b"start_time", "stop_reason", b"stop_reason"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

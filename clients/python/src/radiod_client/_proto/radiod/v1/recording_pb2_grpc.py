@@ -26,7 +26,8 @@ if _version_not_supported:
 
 
 class RecordingStub:
-    """Start and stop recordings, and mark moments in them.
+    """Start and stop recordings, and mark moments in them. A long recording is a series of files
+    (RecordingInfo.files).
     """
 
     def __init__(self, channel):
@@ -58,7 +59,8 @@ class RecordingStub:
 
 
 class RecordingServicer:
-    """Start and stop recordings, and mark moments in them.
+    """Start and stop recordings, and mark moments in them. A long recording is a series of files
+    (RecordingInfo.files).
     """
 
     def StartRecording(self, request, context):
@@ -133,7 +135,8 @@ def add_RecordingServicer_to_server(servicer, server):
 
  # This class is part of an EXPERIMENTAL API.
 class Recording:
-    """Start and stop recordings, and mark moments in them.
+    """Start and stop recordings, and mark moments in them. A long recording is a series of files
+    (RecordingInfo.files).
     """
 
     @staticmethod

@@ -30,7 +30,9 @@ GRPC_GENERATED_VERSION: str
 GRPC_VERSION: str
 
 class RecordingStub:
-    """Start and stop recordings, and mark moments in them."""
+    """Start and stop recordings, and mark moments in them. A long recording is a series of files
+    (RecordingInfo.files).
+    """
 
     @_typing.overload
     def __new__(cls, channel: _grpc.Channel) -> _Self: ...
@@ -63,7 +65,9 @@ class RecordingStub:
 
 @_typing.type_check_only
 class RecordingAsyncStub(RecordingStub):
-    """Start and stop recordings, and mark moments in them."""
+    """Start and stop recordings, and mark moments in them. A long recording is a series of files
+    (RecordingInfo.files).
+    """
 
     def __init__(self, channel: _aio.Channel) -> None: ...
     StartRecording: _aio.UnaryUnaryMultiCallable[_recording_pb2.StartRecordingRequest, _recording_pb2.StartRecordingResponse]  # type: ignore[assignment]
@@ -92,7 +96,9 @@ class RecordingAsyncStub(RecordingStub):
     """
 
 class RecordingServicer(metaclass=_abc_1.ABCMeta):
-    """Start and stop recordings, and mark moments in them."""
+    """Start and stop recordings, and mark moments in them. A long recording is a series of files
+    (RecordingInfo.files).
+    """
 
     @_abc_1.abstractmethod
     def StartRecording(
