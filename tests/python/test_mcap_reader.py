@@ -44,20 +44,37 @@ def _expected_schemas():
     return out
 
 
+def _record_demo(out, *flags):
+    """Runs the demo writer; returns ([files], {topic: count printed by the writer})."""
+    exe = os.environ.get("RECORD_DEMO")
+    cmd = [exe] if exe else ["cargo", "run", "-q", "-p", "radiod", "--example", "record_demo", "--"]
+    done = subprocess.run(
+        cmd + [*flags, str(out)], cwd=ROOT, check=True, capture_output=True, text=True
+    )
+    counts, files = {}, []
+    for line in done.stdout.splitlines():
+        key, value = line.split("\t")
+        if key == "@file":
+            files.append(Path(value))
+        else:
+            counts[key] = int(value)
+    return files, counts
+
+
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     """Writes the demo recording; returns (path, {topic: count printed by the writer})."""
     out = tmp_path_factory.mktemp("record") / "demo.mcap"
-    exe = os.environ.get("RECORD_DEMO")
-    cmd = [exe] if exe else ["cargo", "run", "-q", "-p", "radiod", "--example", "record_demo", "--"]
-    done = subprocess.run(
-        cmd + [str(out)], cwd=ROOT, check=True, capture_output=True, text=True
-    )
-    counts = {}
-    for line in done.stdout.splitlines():
-        topic, n = line.split("\t")
-        counts[topic] = int(n)
+    files, counts = _record_demo(out)
+    assert files == [out]
     return out, counts
+
+
+@pytest.fixture(scope="module")
+def split_demo(tmp_path_factory):
+    """The same run written as a split recording: a new file every 500 ms of its 2 s."""
+    out = tmp_path_factory.mktemp("record-split") / "split.mcap"
+    return _record_demo(out, "--split-after-ms", "500")
 
 
 def test_summary_has_every_channel_with_its_schema(demo):
@@ -139,3 +156,47 @@ def test_radiod_schemas_decode_too(demo):
     assert comp.source_agent == 1
     assert list(comp.destination_agents) == [0, 2]
     assert [m.label for m in by_topic["/marks"]] == ["takeoff", "land"]
+
+
+def test_a_split_recording_is_files_that_each_read_alone(split_demo):
+    files, counts = split_demo
+    # The first file has the name asked for, the next ones a four-digit suffix beside it.
+    assert len(files) >= 3, files
+    assert [f.name for f in files] == ["split.mcap"] + [
+        f"split_{i:04}.mcap" for i in range(1, len(files))
+    ]
+    assert sorted(p.name for p in files[0].parent.iterdir()) == [f.name for f in files]
+    expected = _expected_schemas()
+    seen, sequences, last_time = {}, {}, 0
+    for path in files:
+        with open(path, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            summary = reader.get_summary()
+            # Finished with its own summary, footer and chunk index.
+            assert summary is not None, path
+            assert summary.chunk_indexes, path
+            assert summary.statistics.message_count > 0, path
+            # Self-describing: every channel it uses has its schema in this file.
+            for channel in summary.channels.values():
+                assert summary.schemas[channel.schema_id].name == expected[channel.topic]
+            in_file = 0
+            for _schema, channel, message, decoded in reader.iter_decoded_messages(
+                log_time_order=False
+            ):
+                in_file += 1
+                seen[channel.topic] = seen.get(channel.topic, 0) + 1
+                # Sequence numbers go on from file to file, and time never goes back.
+                assert message.sequence == sequences.get(channel.topic, 0), (path, channel.topic)
+                sequences[channel.topic] = message.sequence + 1
+                assert message.log_time >= last_time
+                last_time = message.log_time
+                if channel.topic == "/cf/cf1/pose":
+                    assert decoded.frame_id == "world"
+            assert in_file == summary.statistics.message_count, path
+        with open(path, "rb") as f:
+            metadata = [(m.name, dict(m.metadata)) for m in make_reader(f).iter_metadata()]
+        assert metadata == [
+            ("experiment", {"description": "record_demo: three CFs flying circles"})
+        ], path
+    # Together they hold the whole run, nothing twice.
+    assert seen == counts

@@ -5,13 +5,18 @@
 //! pose, setpoint, log sample, console line and radio health per CF, plus a computation packet,
 //! with controller changes and state transitions at the start and the end, and marks. It
 //! prints `TOPIC<TAB>COUNT` per channel, which `tests/python/test_mcap_reader.py` checks the
-//! file against.
+//! file against, then `@file<TAB>PATH` for each file.
+//!
+//! `record_demo --split-after-ms MS OUT.mcap` writes the same run as a split recording: the
+//! rounds 20 ms apart on tokio's paused clock, a flush every 100 ms, and a new file after
+//! `MS` (`OUT.mcap`, then `OUT_0001.mcap`, …).
 
 use std::path::PathBuf;
+use std::time::Duration;
 
 use crtp::thesis::ControllerType;
 use radiod::record::event::*;
-use radiod::record::{Recorder, RecorderConfig};
+use radiod::record::{part_path, Recorder, RecorderConfig};
 
 const CFS: [&str; 3] = ["cf1", "cf2", "cf3"];
 const ROUNDS: u64 = 100;
@@ -19,13 +24,26 @@ const ROUNDS: u64 = 100;
 const T0_NS: u64 = 1_704_067_200 * 1_000_000_000;
 const DT_NS: u64 = 20_000_000;
 
-#[tokio::main(flavor = "current_thread")]
+const USAGE: &str = "usage: record_demo [--split-after-ms MS] OUT.mcap";
+
+// The clock is paused so that a split recording's timing is the same every run; the plain
+// demo never waits on it.
+#[tokio::main(flavor = "current_thread", start_paused = true)]
 async fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let out = PathBuf::from(
-        std::env::args()
-            .nth(1)
-            .ok_or("usage: record_demo OUT.mcap")?,
-    );
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    let split = match args.iter().position(|a| a == "--split-after-ms") {
+        Some(i) => {
+            let ms: u64 = args
+                .get(i + 1)
+                .ok_or(USAGE)?
+                .parse()
+                .map_err(|e| format!("--split-after-ms: {e}"))?;
+            args.drain(i..i + 2);
+            Some(Duration::from_millis(ms))
+        }
+        None => None,
+    };
+    let out = PathBuf::from(args.first().ok_or(USAGE)?);
     let dir = out.parent().map(PathBuf::from).unwrap_or_default();
     let dir = if dir.as_os_str().is_empty() {
         PathBuf::from(".")
@@ -38,18 +56,34 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
         .ok_or("OUT must name a file")?
         .to_owned();
     // The recorder never overwrites a file; the demo is asked for this one by name.
-    if out.exists() {
-        std::fs::remove_file(&out)?;
+    for i in 0.. {
+        let f = part_path(&out, i);
+        if !f.exists() {
+            break;
+        }
+        std::fs::remove_file(&f)?;
     }
-    let config = RecorderConfig {
+    let mut config = RecorderConfig {
         dir,
         file_name_template: name,
         // Small enough that the demo spans several chunks.
         chunk_size: 16 * 1024,
         // The demo outruns the actor on a current-thread runtime; it should lose nothing.
         queue_capacity: 1 << 16,
+        // Every file of a split recording repeats it.
+        metadata: std::collections::BTreeMap::from([(
+            "experiment".to_owned(),
+            std::collections::BTreeMap::from([(
+                "description".to_owned(),
+                "record_demo: three CFs flying circles".to_owned(),
+            )]),
+        )]),
         ..RecorderConfig::default()
     };
+    if let Some(after) = split {
+        config.split_after = after;
+        config.flush_interval = Duration::from_millis(100);
+    }
     let (rec, task) = Recorder::start(config, WallTime::from_unix_ns(T0_NS));
     let at = |i: u64| WallTime::from_unix_ns(T0_NS + i * DT_NS);
 
@@ -150,6 +184,9 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
                 localization: None,
             },
         );
+        if split.is_some() {
+            tokio::time::sleep(Duration::from_nanos(DT_NS)).await;
+        }
     }
     rec.mark(at(ROUNDS), "land");
 
@@ -160,6 +197,9 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     for (topic, n) in &stats.messages {
         println!("{topic}\t{n}");
+    }
+    for i in 0..stats.files {
+        println!("@file\t{}", part_path(&out, i).display());
     }
     Ok(())
 }
