@@ -600,8 +600,8 @@ async fn flushes_run_on_tokio_virtual_time() {
 /// The bound on the recorder's memory. The `mcap` writer keeps one chunk index (an entry per
 /// channel of the chunk) for every chunk of a file until it writes that file's summary, and the
 /// recorder ends a chunk at every flush, once a second: before the recording was split, an
-/// hour's file held 3600 of them (about 2 kB each for 65 channels; docs/BENCHMARKS.md, "Soak").
-/// The summary's chunk indexes are exactly what the writer held, so counting them in each file
+/// hour's file held 3600 of them (about 1.5 kB each for 65 channels; docs/BENCHMARKS.md,
+/// "The recording's growth"). The summary's chunk indexes are exactly what the writer held, so counting them in each file
 /// counts what the recorder ever held at once. 20 minutes of the default settings (one flush
 /// a second, a file every 5 minutes), on tokio's paused clock.
 #[tokio::test(start_paused = true)]

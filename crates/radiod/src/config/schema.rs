@@ -119,7 +119,7 @@ pub struct RecordingSection {
 }
 
 /// The largest [`RecordingSection::split_after_s`]: an hour of chunk indexes at one chunk a
-/// second is about 7 MB for 65 channels.
+/// second is about 5.4 MB for 65 channels.
 pub const SPLIT_AFTER_S_MAX: u32 = 3600;
 /// The largest [`RecordingSection::split_after_mb`].
 pub const SPLIT_AFTER_MB_MAX: u32 = 4096;

@@ -50,7 +50,7 @@
 //!   If every handle is dropped first, the actor finishes the file itself, and if the runtime
 //!   drops the actor mid-run, the `mcap` writer's own `Drop` writes the summary (best effort).
 //! - **Memory is bounded whatever the recording's length.** The `mcap` writer keeps one
-//!   chunk index per chunk (an entry per channel in it, about 2 kB for 65 channels) until it
+//!   chunk index per chunk (an entry per channel in it, about 1.5 kB for 65 channels) until it
 //!   writes the file's summary, and nothing in its options stops that. So the recording is
 //!   split: at the first flush after a file has been open [`RecorderConfig::split_after`]
 //!   (tokio's clock), holds [`RecorderConfig::split_after_bytes`] or
@@ -140,7 +140,7 @@ impl Default for RecorderConfig {
 }
 
 /// [`RecorderConfig::split_after`]'s default: five minutes, at most 300 chunk indexes held
-/// (about 600 kB for 65 channels) at the recorder's one flush a second.
+/// (about 450 kB for 65 channels) at the recorder's one flush a second.
 pub const DEFAULT_SPLIT_AFTER: Duration = Duration::from_secs(300);
 /// [`RecorderConfig::split_after_bytes`]'s default: 512 MiB.
 pub const DEFAULT_SPLIT_AFTER_BYTES: u64 = 512 << 20;

@@ -74,7 +74,7 @@ type McapWriter = mcap::Writer<NoSeek<Staging>>;
 pub(super) type Opener = Box<dyn FnMut(u32) -> Result<Box<dyn Output>, RecordError> + Send>;
 
 /// A file holds at most this many chunks: the `mcap` writer keeps one `ChunkIndex` (with an
-/// entry per channel in the chunk, about 2 kB for 65 channels) per chunk until the file's
+/// entry per channel in the chunk, about 1.5 kB for 65 channels) per chunk until the file's
 /// summary is written, so this bounds what a file can hold in memory whatever the split
 /// settings and the data rate. At one chunk a second it is more than an hour.
 pub const MAX_CHUNKS_PER_FILE: u32 = 4096;
