@@ -403,7 +403,10 @@ mod tests {
             .await
             .unwrap();
         let first = dir.path().join("run.mcap");
-        assert_eq!(started.files().collect::<Vec<_>>(), [first.clone()]);
+        assert_eq!(
+            started.files().collect::<Vec<_>>(),
+            std::slice::from_ref(&first)
+        );
         const MARKS: u64 = 35;
         for i in 0..MARKS {
             assert!(rec.record(Event::Mark(format!("m{i}"))));
