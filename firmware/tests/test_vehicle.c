@@ -294,7 +294,11 @@ static uint64_t hover_then_fall_back(rfw_vehicle *v, const rfw_config *cfg, uint
     step_n(v, now, 1, imu, m);
     CHECK(v->mode == RFW_MODE_FALLBACK);
     printf("  fallback entry jump %d\n", max_motor_jump(&prev, m));
-    CHECK(max_motor_jump(&prev, m) < 100); /* entering fallback is smooth */
+    /* PID's own loops fly the fallback, unseeded: what moves the motors is
+     * the rate loop's P response to the attitude reference going from the
+     * position loop's 0.43 deg to the hold's 0 (6 x 250 x 0.43 / 2 = 320),
+     * with no derivative kick; and the thrust, seeded, does not jump. */
+    CHECK(max_motor_jump(&prev, m) < 400);
     CHECK_NEAR(v->roll_ref_deg, 0.0f, 0.0);
     CHECK_NEAR(v->pitch_ref_deg, 0.0f, 0.0);
     CHECK(v->hover_u_t > 39000.0f && v->hover_u_t < 41000.0f);
@@ -501,6 +505,56 @@ static void test_watchdog_recovery_holds_without_a_new_setpoint(void)
     CHECK(veh.pitch_ref_deg > -30.0f && veh.pitch_ref_deg < 0.0f);
 }
 
+/* Positions stop while the vehicle moves forward at 0.5 m/s (mocap says so;
+ * the level, still IMU says it does not accelerate). The horizontal
+ * estimator carries the speed into the fallback, which holds the point it
+ * entered at: nose up, to brake, on the estimated heading (yaw 90 deg: the
+ * motion north is to the vehicle's left, so it rolls right). In the
+ * fallback the accelerometer no longer corrects the attitude: one that
+ * reads a 10-degree tilt (all a manoeuvre's thrust, seen without drag)
+ * leaves the estimate where the gyro keeps it. */
+static void test_fallback_brakes_and_trusts_the_gyro(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    float x = 0.0f;
+    const float yaw = 1.5707963f;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    send_setpoint(&veh, 0, 0.0f, 0.0f, -1.0f, yaw, 40000, 0);
+    /* 10 s: the estimator (poles at 2 rad/s) has settled from the start */
+    for (i = 0; i < 5000; i++) {
+        if (i % 5 == 0) {
+            send_position(&veh, now, x, 0.0f, -1.0f, yaw);
+            x += 0.5f * 0.01f;
+        }
+        step_n(&veh, &now, 1, &imu, &m);
+    }
+    CHECK_NEAR(veh.xy.v_m_s[0], 0.5f, 0.02);
+    CHECK_NEAR(veh.xy.v_m_s[1], 0.0f, 0.02);
+    while (veh.mode == RFW_MODE_FLY) {
+        step_n(&veh, &now, 1, &imu, &m);
+    }
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    /* it went on at 0.5 m/s for the 300 ms the core flew blind */
+    CHECK_NEAR(veh.xy.hold_m[0], x - 0.005f + 0.15f, 0.02);
+    printf("  fallback entry: roll ref %.2f, pitch ref %.2f deg\n", (double)veh.roll_ref_deg,
+           (double)veh.pitch_ref_deg);
+    /* at the hold point, 0.5 m/s too fast: 3 x 0.5 = 1.5 m/s^2, atan(1.5 / g) */
+    CHECK_NEAR(veh.roll_ref_deg, 8.69f, 0.2);
+    CHECK_NEAR(veh.pitch_ref_deg, 0.0f, 0.5);
+    imu_at(&imu, 0.0f, DEG(10.0f), 0.0f, 0.0f, 0.0f);
+    step_n(&veh, &now, 250, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    printf("  estimated pitch after 0.5 s of a 10-degree accelerometer: %.3f deg\n",
+           (double)(veh.att.pitch * 57.29578f));
+    CHECK_NEAR(veh.att.pitch, 0.0f, DEG(0.05f));
+}
+
 /* Position returning after the fallback has come down 20 cm: the first
  * step's z error is 20 cm away from the last one before the gap. A derivative
  * across the gap (0.2 m in one 10 ms step) would be a kick of 300000 units,
@@ -614,6 +668,7 @@ void suite_vehicle(void)
     RUN(test_vertical_estimator_learns_the_bias);
     RUN(test_watchdog_recovery);
     RUN(test_watchdog_recovery_holds_without_a_new_setpoint);
+    RUN(test_fallback_brakes_and_trusts_the_gyro);
     RUN(test_watchdog_recovery_after_a_descent);
     RUN(test_bypass);
     RUN(test_computation_hooks);

@@ -33,6 +33,9 @@ void rfw_mahony_init(rfw_mahony *m, float kp, float ki)
     m->integ.x = 0.0f;
     m->integ.y = 0.0f;
     m->integ.z = 0.0f;
+    m->corr_lp.x = 0.0f;
+    m->corr_lp.y = 0.0f;
+    m->corr_lp.z = 0.0f;
 }
 
 rfw_vec3 rfw_quat_gravity(rfw_quat q)
@@ -67,10 +70,27 @@ void rfw_mahony_update(rfw_mahony *m, rfw_vec3 w, rfw_vec3 g, float dt_s)
             m->integ.y += m->ki * e.y * dt_s;
             m->integ.z += m->ki * e.z * dt_s;
         }
-        w.x += m->kp * e.x + m->integ.x;
-        w.y += m->kp * e.y + m->integ.y;
-        w.z += m->kp * e.z + m->integ.z;
+        w.x += m->kp * e.x;
+        w.y += m->kp * e.y;
+        w.z += m->kp * e.z;
+        {
+            const float a = dt_s / RFW_MAHONY_CORR_TAU_S;
+            m->corr_lp.x += a * (m->kp * e.x - m->corr_lp.x);
+            m->corr_lp.y += a * (m->kp * e.y - m->corr_lp.y);
+            m->corr_lp.z += a * (m->kp * e.z - m->corr_lp.z);
+        }
+    } else {
+        /* No correction: what the proportional term cancelled on average
+         * (the gyro bias the integral has not learnt yet) is still there. */
+        w.x += m->corr_lp.x;
+        w.y += m->corr_lp.y;
+        w.z += m->corr_lp.z;
     }
+    /* The integral is the gyro bias learnt so far: it applies with or
+     * without a correction on this step. */
+    w.x += m->integ.x;
+    w.y += m->integ.y;
+    w.z += m->integ.z;
 
     /* q_dot = 1/2 q (x) p(omega + delta), eq. 5.1c, forward Euler */
     d.w = 0.5f * (-q.x * w.x - q.y * w.y - q.z * w.z);

@@ -108,6 +108,7 @@ int rfw_init(rfw_vehicle *v, const rfw_config *cfg)
     rfw_sgsf_init(&v->sgsf);
     memcpy(v->sgsf.k, cfg->sgsf_k, sizeof v->sgsf.k);
     v->thrust_scale = 1.0f;
+    v->xy.cos_off = 1.0f; /* no yaw offset known until the first position */
     v->mode = RFW_MODE_IDLE;
     v->comp = cfg->computation;
     v->comp_rate_hz = cfg->computation_rate_hz;
@@ -340,6 +341,68 @@ static void vz_update(rfw_vehicle *v)
     e->fused_us = v->pos_rx_us;
 }
 
+/* World x/y specific force (m/s^2, bias not removed): the first two rows of
+ * R (body to the Mahony frame) times f, turned by the yaw offset into the
+ * mocap frame. Gravity has no horizontal part, so this is the horizontal
+ * acceleration, drag included (the accelerometer feels it). */
+static void world_axy(const rfw_vehicle *v, float a[2])
+{
+    const rfw_quat q = v->mahony.q;
+    const rfw_vec3 f = v->acc_g;
+    float mx = (1.0f - 2.0f * (q.y * q.y + q.z * q.z)) * f.x + 2.0f * (q.x * q.y - q.w * q.z) * f.y +
+               2.0f * (q.x * q.z + q.w * q.y) * f.z;
+    float my = 2.0f * (q.x * q.y + q.w * q.z) * f.x + (1.0f - 2.0f * (q.x * q.x + q.z * q.z)) * f.y +
+               2.0f * (q.y * q.z - q.w * q.x) * f.z;
+    float ax = RFW_GRAVITY_M_S2 * (v->xy.cos_off * mx + v->xy.sin_off * my);
+    float ay = RFW_GRAVITY_M_S2 * (-v->xy.sin_off * mx + v->xy.cos_off * my);
+    const float lim = 4.0f * RFW_GRAVITY_M_S2;
+    a[0] = rfw_is_finite(ax) ? clampf(ax, -lim, lim) : 0.0f;
+    a[1] = rfw_is_finite(ay) ? clampf(ay, -lim, lim) : 0.0f;
+}
+
+/* The horizontal twin of vz_update: predict with the accelerometer every
+ * step, correct with each new position. */
+static void xy_update(rfw_vehicle *v)
+{
+    rfw_xy_est *e = &v->xy;
+    const float w = RFW_XY_OBSERVER_W;
+    float a[2];
+    int i;
+    world_axy(v, a);
+    if (e->valid) {
+        for (i = 0; i < 2; i++) {
+            float ai = a[i] - e->bias_m_s2[i];
+            e->p_m[i] += e->v_m_s[i] * RFW_INNER_DT_S + 0.5f * ai * RFW_INNER_DT_S * RFW_INNER_DT_S;
+            e->v_m_s[i] += ai * RFW_INNER_DT_S;
+        }
+    }
+    if (!v->have_pos || v->pos_rx_us == e->fused_us) {
+        return;
+    }
+    if (!e->valid || v->pos_rx_us < e->fused_us ||
+        v->pos_rx_us - e->fused_us > (uint64_t)v->cfg.position_timeout_ms * 1000u) {
+        e->p_m[0] = v->pos_m.x;
+        e->p_m[1] = v->pos_m.y;
+        if (!e->valid) {
+            e->v_m_s[0] = e->v_m_s[1] = 0.0f;
+            e->bias_m_s2[0] = e->bias_m_s2[1] = 0.0f;
+        }
+        e->valid = 1;
+    } else {
+        float dt = clampf((float)(v->pos_rx_us - e->fused_us) * 1e-6f, 0.0f, 0.05f);
+        float meas[2];
+        meas[0] = v->pos_m.x;
+        meas[1] = v->pos_m.y;
+        for (i = 0; i < 2; i++) {
+            float r = meas[i] - e->p_m[i];
+            e->p_m[i] += 3.0f * w * dt * r;
+            e->v_m_s[i] += 3.0f * w * w * dt * r;
+            e->bias_m_s2[i] = clampf(e->bias_m_s2[i] - w * w * w * dt * r, -3.0f, 3.0f);
+        }
+    }
+    e->fused_us = v->pos_rx_us;
+}
+
 /* The hover command, learnt in FLY: u_T scaled to 1 g of specific force
  * along the body z axis (thrust ~ command^2), low-passed. Only off the floor
  * (mocap 5 cm up at least): on it the floor carries what the rotors do not,
@@ -423,7 +486,56 @@ static int fallback_probe(rfw_vehicle *v, uint64_t now_us)
     return 1;
 }
 
-/* Level attitude through the PID attitude and rate loops, and a PI loop on
+/* Entering FALLBACK: hold the point the horizontal estimator is at. */
+static void hold_enter(rfw_vehicle *v)
+{
+    v->xy.hold_m[0] = v->xy.p_m[0];
+    v->xy.hold_m[1] = v->xy.p_m[1];
+}
+
+/* The fallback's attitude references: a PD on the dead-reckoned position
+ * and velocity back to the hold point, as an acceleration turned into a
+ * roll/pitch reference on the estimated heading (nose down to go forward,
+ * right side down to go right), at most RFW_FB_TILT_MAX_DEG. Level instead
+ * at the floor (the height estimate within RFW_HOVER_MIN_HEIGHT_M of it, or
+ * a floor probe running): a vehicle that may be standing must not be tilted
+ * against the floor by a dead-reckoned speed the floor has already taken
+ * away. A vehicle that was never positioned (it cannot have flown) gets
+ * level too. */
+static void hold_attitude(rfw_vehicle *v)
+{
+    const rfw_xy_est *e = &v->xy;
+    const float a_max = RFW_GRAVITY_M_S2 * tanf(RFW_FB_TILT_MAX_DEG * DEG2RAD);
+    float ax, ay, n, heading, c, s;
+    v->roll_ref_deg = 0.0f;
+    v->pitch_ref_deg = 0.0f;
+    if (!e->valid || v->fb.probe_us != 0 ||
+        (v->vz.valid && v->vz.z_m > -RFW_HOVER_MIN_HEIGHT_M)) {
+        return;
+    }
+    ax = -RFW_FB_HOLD_KP * (e->p_m[0] - e->hold_m[0]) - RFW_FB_HOLD_KD * e->v_m_s[0];
+    ay = -RFW_FB_HOLD_KP * (e->p_m[1] - e->hold_m[1]) - RFW_FB_HOLD_KD * e->v_m_s[1];
+    /* The specific force the estimated attitude must show for that: the
+     * bias is what it shows at no acceleration (the tilt error's share). */
+    ax += e->bias_m_s2[0];
+    ay += e->bias_m_s2[1];
+    n = sqrtf(ax * ax + ay * ay);
+    if (!rfw_is_finite(n)) {
+        return;
+    }
+    if (n > a_max) {
+        ax *= a_max / n;
+        ay *= a_max / n;
+    }
+    /* Mahony yaw less its offset: the mocap heading, carried on by the gyro. */
+    heading = v->att.yaw - atan2f(e->sin_off, e->cos_off);
+    c = cosf(heading);
+    s = sinf(heading);
+    v->pitch_ref_deg = -atanf((c * ax + s * ay) / RFW_GRAVITY_M_S2) * RAD2DEG;
+    v->roll_ref_deg = atanf((-s * ax + c * ay) / RFW_GRAVITY_M_S2) * RAD2DEG;
+}
+
+/* The hold's attitude through the PID attitude and rate loops, and a PI loop on
  * the estimated descent rate around the hover command. Also keeps the
  * condition that starts a floor probe besides the height: the estimate says
  * stopped while the command is under hover (a landing's impact stops the
@@ -453,8 +565,7 @@ static void fallback_control(rfw_vehicle *v, uint64_t now_us, rfw_mixer_in *u)
             f->still_since_us = 0;
         }
     }
-    v->roll_ref_deg = 0.0f;
-    v->pitch_ref_deg = 0.0f;
+    hold_attitude(v);
     v->yaw_rate_ref_dps = 0.0f;
     run_inner_pid(v, u);
     u->u_t = f->hover_u_t * (1.0f + f->delta) / sqrtf(tilt);
@@ -495,11 +606,23 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
         } else if (age_us >= timeout_us) {
             v->mode = RFW_MODE_FALLBACK;
             fallback_enter(v, now_us);
+            hold_enter(v);
             v->count.watchdog_fallbacks++;
+            /* PID flies the fallback's attitude and rate loops itself: their
+             * integrators go on holding the trim, and a seed would only
+             * cancel the new attitude reference (at a manoeuvre's tilt it
+             * held the vehicle over for seconds). Another controller's
+             * output is taken over by seeding the reset rate loops. */
             if (v->ctrl != RFW_CTRL_PID) {
                 reset_pids(v);
+                v->seed_pending = 1;
+            } else {
+                /* The reference changes at once: no derivative kick from it
+                 * (a 13-degree change was 97 000 units for one step). */
+                v->pid[RFW_PID_ROLL_RATE].has_prev = 0;
+                v->pid[RFW_PID_PITCH_RATE].has_prev = 0;
+                v->pid[RFW_PID_YAW_RATE].has_prev = 0;
             }
-            v->seed_pending = 1;
         }
         break;
     case RFW_MODE_FALLBACK:
@@ -538,6 +661,26 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
     }
 }
 
+/* In the air the accelerometer reads gravity only when the vehicle does not
+ * accelerate; in a manoeuvre it reads mostly thrust, along body z (all of
+ * it without drag), and Mahony's correction pulls the estimate towards
+ * level while the vehicle is still over. With positions the error stays
+ * bounded (the position loops close around it, and the horizontal
+ * estimator's bias takes in its steady part); without them nothing would:
+ * in a fallback entered at 13 degrees the estimate read level with the
+ * vehicle still 7 degrees over. So once positions are RFW_TILT_ACC_MAX_AGE_US
+ * old the gyro alone carries the attitude, less the bias the filter holds,
+ * until they are back. On the ground (IDLE, CUT) the vehicle is at rest
+ * and the correction always runs. */
+static int tilt_from_accelerometer(const rfw_vehicle *v, uint64_t now_us)
+{
+    if (v->mode != RFW_MODE_FLY && v->mode != RFW_MODE_FALLBACK) {
+        return 1;
+    }
+    return v->have_pos && now_us >= v->pos_rx_us &&
+           now_us - v->pos_rx_us < RFW_TILT_ACC_MAX_AGE_US;
+}
+
 void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
                     rfw_motor_out *out)
 {
@@ -559,6 +702,9 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
     if (!rfw_is_finite(g.x) || !rfw_is_finite(g.y) || !rfw_is_finite(g.z)) {
         g.x = g.y = g.z = 0.0f;
     }
+    if (!tilt_from_accelerometer(v, now_us)) {
+        g.x = g.y = g.z = 0.0f;
+    }
     if (rfw_is_finite(v->gyro_rad_s.x) && rfw_is_finite(v->gyro_rad_s.y) &&
         rfw_is_finite(v->gyro_rad_s.z)) {
         rfw_mahony_update(&v->mahony, v->gyro_rad_s, g, RFW_INNER_DT_S);
@@ -568,6 +714,7 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
     v->att = rfw_quat_to_euler(v->mahony.q);
     v->vbat_v = imu->vbat_v;
     vz_update(v);
+    xy_update(v);
 
     update_mode(v, now_us);
     if (v->mode == RFW_MODE_IDLE || v->mode == RFW_MODE_CUT) {
@@ -875,6 +1022,11 @@ static void accept_position(rfw_vehicle *v, uint64_t now_us, rfw_vec3 pos, float
     }
     v->pos_m = pos;
     v->yaw_mocap = rfw_wrap_pi(yaw);
+    {
+        float off = rfw_wrap_pi(v->att.yaw - v->yaw_mocap);
+        v->xy.cos_off = cosf(off);
+        v->xy.sin_off = sinf(off);
+    }
     v->have_pos = 1;
     v->pos_rx_us = now_us;
     v->count.position_rx++;

@@ -31,7 +31,11 @@ typedef struct {
     float ki;           /* integral gain, 1/s^2 */
     rfw_quat q;         /* body -> NED */
     rfw_vec3 integ;     /* integral of the error, rad/s after ki */
+    rfw_vec3 corr_lp;   /* the proportional correction, low-passed (RFW_MAHONY_CORR_TAU_S):
+                         * at rest it is what cancels the gyro bias */
 } rfw_mahony;
+
+#define RFW_MAHONY_CORR_TAU_S 2.0f
 
 /* Euler angles (rad), aerospace ZYX sequence. */
 typedef struct {
@@ -47,8 +51,11 @@ rfw_vec3 rfw_sensor_to_body_stock(const float s[3]);
 /* Resets the filter to level attitude with the given gains. */
 void rfw_mahony_init(rfw_mahony *m, float kp, float ki);
 /* One update. gyro_rad_s: body rates p,q,r (rad/s). gravity: measured
- * gravity direction in the body frame (any length; zero skips the
- * correction), i.e. the negated accelerometer. dt_s > 0. */
+ * gravity direction in the body frame (any length), i.e. the negated
+ * accelerometer. Zero skips the correction: the gyro alone propagates,
+ * less the gyro bias the filter holds (the integral, and the proportional
+ * correction's low-passed part as it was when the correction stopped).
+ * dt_s > 0. */
 void rfw_mahony_update(rfw_mahony *m, rfw_vec3 gyro_rad_s, rfw_vec3 gravity, float dt_s);
 /* Gravity direction predicted by q, in the body frame: R(q)^T [0 0 1]. */
 rfw_vec3 rfw_quat_gravity(rfw_quat q);

@@ -61,6 +61,15 @@ enum {
 #define RFW_HOVER_TAU_S 1.0f       /* the hover command's low-pass in FLY ... */
 #define RFW_HOVER_MIN_HEIGHT_M 0.05f /* ... learnt only this far off the floor */
 
+/* The fallback's horizontal side (docs/firmware.md, "The fallback's attitude
+ * and position hold"). */
+#define RFW_TILT_ACC_MAX_AGE_US 50000u /* airborne, the accelerometer corrects the tilt
+                                        * only while a position is this fresh */
+#define RFW_XY_OBSERVER_W 2.0f   /* rad/s: the horizontal estimator's triple pole */
+#define RFW_FB_HOLD_KP 2.0f      /* m/s^2 per m off the hold point */
+#define RFW_FB_HOLD_KD 3.0f      /* m/s^2 per m/s */
+#define RFW_FB_TILT_MAX_DEG 20.0f /* the hold's attitude reference at most */
+
 /* Setpoint flags (port 12 channel 1). ARM: this setpoint may arm a disarmed
  * vehicle (a takeoff). Without it a setpoint only steers a vehicle that is
  * armed already, so a vehicle that boots, cuts or lands under its fallback
@@ -77,7 +86,7 @@ enum {
 typedef enum {
     RFW_MODE_IDLE = 0,     /* not armed, no position, or base thrust 0: motors off */
     RFW_MODE_FLY = 1,      /* normal control */
-    RFW_MODE_FALLBACK = 2, /* position stale: level attitude, closed-loop descent */
+    RFW_MODE_FALLBACK = 2, /* position stale: hold on dead reckoning, closed-loop descent */
     RFW_MODE_CUT = 3       /* descent budget spent in the air: motors off until re-armed */
 } rfw_mode;
 
@@ -150,6 +159,23 @@ typedef struct {
     float az_m_s2;      /* last world-z acceleration, bias removed */
 } rfw_vz_est;
 
+/* The fallback's horizontal estimator: position, velocity and the world
+ * x/y specific-force bias (NED x, y). The accelerometer, rotated by the
+ * Mahony attitude and the heading, predicts; positions, while they come,
+ * correct (triple pole at RFW_XY_OBSERVER_W rad/s). The bias takes in
+ * what the attitude estimate gets wrong in flight (g times the tilt error)
+ * as well as the accelerometer's own. The Mahony yaw is free (the
+ * accelerometer cannot see it): yaw_off is its offset from the mocap yaw at
+ * the last position, so the heading goes on with the gyro in a fallback. */
+typedef struct {
+    uint8_t valid;          /* a position has been fused since start */
+    uint64_t fused_us;      /* receive time of the last position fused */
+    float p_m[2], v_m_s[2]; /* NED x, y */
+    float bias_m_s2[2];
+    float cos_off, sin_off; /* of (Mahony yaw - mocap yaw) */
+    float hold_m[2];        /* the fallback holds this point (its entry) */
+} rfw_xy_est;
+
 /* The fallback's descent controller state (rfw_step_500hz, FALLBACK). */
 typedef struct {
     uint64_t t0_us;         /* entry */
@@ -207,6 +233,7 @@ typedef struct {
     rfw_motor_out motors;
     float hover_u_t;         /* hover command learnt in FLY (0: none yet) */
     rfw_vz_est vz;
+    rfw_xy_est xy;
     rfw_fallback fb;
     uint32_t steps;
 
