@@ -458,38 +458,66 @@ fn a_1_m_fall_without_noise_touches_down_near_the_target_rate() {
     assert_eq!((t.mode, t.landings), (FlightMode::Idle, 1));
 }
 
-/// Open (issue 14, chaos seed 8): positions lost in the middle of a manoeuvre. The vehicle is
-/// pitched about 13° forward when the fallback begins, and it does not level: the pitch-rate
-/// loop's integrator, seeded by the bumpless entry, cancels most of its proportional term, so
-/// the attitude comes back only slowly. Meanwhile Mahony's accelerometer correction pulls the
-/// *estimate* to level: without drag, a tilted vehicle's accelerometer reads only its thrust, along
-/// body z. The estimate then says level while the vehicle is still pitched about 7°. It
-/// accelerates the whole way down and touches the floor about 3 m from where positions stopped
-/// (x = 3.4 m here; in the chaos runner it left the geofence). What would fix it is not settled:
-/// an unseeded rate integrator at entry, trusting the gyro alone during the fallback, a
-/// horizontal velocity estimate to brake on, or a drag model in the sim.
+/// Issue 14, chaos seed 8: positions lost in the middle of a manoeuvre. A 0.3 m step forward
+/// pitches the vehicle about 13° and it is still accelerating (0.5 m/s) when the positions stop,
+/// 50 ms in; the fallback starts 300 ms later. The old fallback commanded level on an estimate
+/// that Mahony's accelerometer correction pulled level while the vehicle was still over (drag-free,
+/// the accelerometer reads only thrust along body z), and it touched down 3.3-3.5 m away over
+/// these seeds. Now the gyro alone carries the attitude once positions are stale, and the
+/// fallback brakes back to its entry point on the dead-reckoned position and velocity
+/// (`docs/firmware.md`, "The fallback's attitude and position hold").
+///
+/// The bound, 0.6 m from where the positions stopped, over 8 seeds of the default noisy IMU and
+/// mocap: the core flies the manoeuvre blind for 300 ms before the fallback (about 0.1 m), the
+/// hold brakes about 0.6 m/s at up to 20° after the attitude loop turns round (about 0.15 m),
+/// and what is left is the attitude error the estimate brings in from FLY (0.7° in the worst
+/// seed: 0.1 m/s² over the 2 s down, a quarter of a metre). Measured: 0.28-0.54 m. The
+/// vehicle must also be level once it has braked: at most 3° from 1.5 s into the fallback until
+/// it touches down (measured: up to 1.7°); the old one was still 7° over at the floor.
 #[test]
-#[ignore = "open: a fallback entered while pitched drifts ~3 m (see the doc comment)"]
 fn a_fallback_entered_mid_manoeuvre_levels_and_stays_near() {
-    let (mut s, base) = hovering(FirmwareConfig::default(), WorldConfig::default(), -0.5);
-    s.run_until(SimTime::from_millis(3000)).unwrap();
-    s.set_setpoint(0, setpoint([0.3, 0.0, -0.5], 0.0, base))
-        .unwrap();
-    s.run_until(SimTime::from_millis(3050)).unwrap();
-    s.set_position_feed(0, false).unwrap();
-    let x0 = pos(&s).x;
-    let mut tilt_late: f64 = 0.0;
-    while s.now() < SimTime::from_millis(8000) {
-        s.step().unwrap();
-        let t = s.world().truth(0).unwrap();
-        if s.now() > SimTime::from_millis(4000) && !t.grounded {
-            tilt_late = tilt_late.max(t.state12.theta.abs().max(t.state12.phi.abs()));
+    for seed in 0..8 {
+        let world = WorldConfig {
+            seed,
+            ..WorldConfig::default()
+        };
+        let (mut s, base) = hovering(FirmwareConfig::default(), world, -0.5);
+        s.run_until(SimTime::from_millis(3000)).unwrap();
+        s.set_setpoint(0, setpoint([0.3, 0.0, -0.5], 0.0, base))
+            .unwrap();
+        s.run_until(SimTime::from_millis(3050)).unwrap();
+        s.set_position_feed(0, false).unwrap();
+        let p0 = pos(&s);
+        let mut fallback_at = None;
+        let mut tilt_late: f64 = 0.0;
+        while s.now() < SimTime::from_millis(8000) {
+            s.step().unwrap();
+            let t = s.world().truth(0).unwrap();
+            if fallback_at.is_none() && s.log(0).unwrap().mode == FlightMode::Fallback {
+                fallback_at = Some(s.now());
+            }
+            let braked = fallback_at.is_some_and(|at| s.now().0 > at.0 + 1_500_000_000);
+            if braked && !t.grounded {
+                tilt_late = tilt_late.max(t.state12.theta.abs().max(t.state12.phi.abs()));
+            }
         }
+        let log = s.log(0).unwrap();
+        let d = pos(&s) - p0;
+        let drift = (d.x * d.x + d.y * d.y).sqrt();
+        println!(
+            "seed {seed}: {drift:.2} m from where positions stopped, up to {:.1}° once braked",
+            tilt_late.to_degrees()
+        );
+        assert!(fallback_at.is_some(), "seed {seed}: no fallback");
+        assert_eq!(
+            (log.mode, log.counters.watchdog_landings),
+            (FlightMode::Idle, 1),
+            "seed {seed}: the fallback did not end in a touchdown"
+        );
+        assert!(
+            drift < 0.6 && tilt_late < 3f64.to_radians(),
+            "seed {seed}: drifted {drift:.2} m, tilted up to {:.1}° from 1.5 s into the fallback",
+            tilt_late.to_degrees()
+        );
     }
-    let drift = (pos(&s).x - x0).abs();
-    assert!(
-        drift < 0.5 && tilt_late < 3f64.to_radians(),
-        "drifted {drift:.2} m, tilted up to {:.1}° from 0.65 s into the fallback",
-        tilt_late.to_degrees()
-    );
 }
