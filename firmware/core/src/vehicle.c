@@ -379,6 +379,8 @@ static void xy_update(rfw_vehicle *v)
     if (!v->have_pos || v->pos_rx_us == e->fused_us) {
         return;
     }
+    e->cos_off = cosf(e->yaw_off);
+    e->sin_off = sinf(e->yaw_off);
     if (!e->valid || v->pos_rx_us < e->fused_us ||
         v->pos_rx_us - e->fused_us > (uint64_t)v->cfg.position_timeout_ms * 1000u) {
         e->p_m[0] = v->pos_m.x;
@@ -528,7 +530,7 @@ static void hold_attitude(rfw_vehicle *v)
         ay *= a_max / n;
     }
     /* Mahony yaw less its offset: the mocap heading, carried on by the gyro. */
-    heading = v->att.yaw - atan2f(e->sin_off, e->cos_off);
+    heading = v->att.yaw - e->yaw_off;
     c = cosf(heading);
     s = sinf(heading);
     v->pitch_ref_deg = -atanf((c * ax + s * ay) / RFW_GRAVITY_M_S2) * RAD2DEG;
@@ -1022,11 +1024,10 @@ static void accept_position(rfw_vehicle *v, uint64_t now_us, rfw_vec3 pos, float
     }
     v->pos_m = pos;
     v->yaw_mocap = rfw_wrap_pi(yaw);
-    {
-        float off = rfw_wrap_pi(v->att.yaw - v->yaw_mocap);
-        v->xy.cos_off = cosf(off);
-        v->xy.sin_off = sinf(off);
-    }
+    /* No trig here: this runs in the CRTP and param tasks, whose stacks a
+     * cosf's argument reduction would take over the budget (81-82 %); the
+     * stabilizer step turns it into cos/sin when it fuses the position. */
+    v->xy.yaw_off = rfw_wrap_pi(v->att.yaw - v->yaw_mocap);
     v->have_pos = 1;
     v->pos_rx_us = now_us;
     v->count.position_rx++;

@@ -172,7 +172,8 @@ typedef struct {
     uint64_t fused_us;      /* receive time of the last position fused */
     float p_m[2], v_m_s[2]; /* NED x, y */
     float bias_m_s2[2];
-    float cos_off, sin_off; /* of (Mahony yaw - mocap yaw) */
+    float yaw_off;          /* Mahony yaw - mocap yaw at the last position */
+    float cos_off, sin_off; /* of yaw_off, as of the last position fused */
     float hold_m[2];        /* the fallback holds this point (its entry) */
 } rfw_xy_est;
 
