@@ -1275,6 +1275,16 @@ impl SessionCore {
             self.at_floor_since = None;
             self.floor_z = None;
         }
+        if hold {
+            // While it waits, the firmware's z loop flies on the last position it got, with
+            // no speed to damp it: a setpoint below that position is a push down it keeps
+            // for up to 300 ms (chaos seed 266: the ramp 3 cm under the vehicle's last
+            // pose took it from 0.52 to 0.97 m/s down before its fallback, and it touched
+            // down at 1.32 m/s). The wait holds no lower than the last pose.
+            if let Some(p) = self.pose {
+                sp.pos_m[2] = sp.pos_m[2].min(p.z.min(0.0));
+            }
+        }
         if sp.pos_m[2] < 0.0 {
             if !hold {
                 let dz = self.config.landing_speed_mps * dt;

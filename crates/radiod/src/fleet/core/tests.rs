@@ -902,6 +902,50 @@ fn the_landing_ramp_waits_without_positions_and_resumes_from_the_vehicle() {
     assert!(p2[2] > p[2], "the ramp goes on down with positions");
 }
 
+/// Chaos seed 266: mocap cut while the vehicle came down 3 cm behind the ramp. The ramp's
+/// wait held the setpoint below the last position the firmware had, and its z loop, blind,
+/// pushed down on that error for 300 ms (0.52 to 0.97 m/s down; 1.32 m/s at the floor).
+/// The wait holds at the last pose when the ramp is below it, and the ramp still descends
+/// with the fallback after the firmware's position timeout.
+#[test]
+fn the_landing_ramp_waits_no_lower_than_the_last_pose() {
+    let mut c = ready();
+    let mut t = fly(&mut c);
+    c.land(t).unwrap();
+    // The vehicle lags the ramp: 3 cm above it when the poses stop.
+    let mut last_z = 0.0;
+    for _ in 0..30 {
+        t += ms(10);
+        c.handle_event(t, Event::Tick);
+        last_z = c.status().setpoint.unwrap().pos_m[2] - 0.03;
+        c.handle_event(t, Event::Pose(pose(t, last_z)));
+    }
+    drain(&mut c);
+    let last_pose = t;
+    let mut seen = 0;
+    for _ in 0..40 {
+        t += ms(10);
+        c.handle_event(t, Event::Tick);
+        let age = t - last_pose;
+        if age > RAMP_POSE_MAX_AGE && age < FIRMWARE_POSITION_TIMEOUT {
+            let z = c.status().setpoint.unwrap().pos_m[2];
+            assert!(
+                z <= last_z + 1e-6,
+                "at {age:?} the setpoint {z:.3} is below the last pose {last_z:.3}"
+            );
+            seen += 1;
+        }
+    }
+    assert!(seen > 10);
+    // The fallback's descent: the ramp goes on down from the last pose.
+    let z = c.status().setpoint.unwrap().pos_m[2];
+    assert!(
+        z > last_z + 0.02,
+        "the ramp {z:.3} did not descend with the fallback"
+    );
+    assert_eq!(c.state(), SessionState::Landing);
+}
+
 /// Mocap garbage in time (chaos `out-of-order`, `stale`): a pose captured before the last
 /// one taken, or older than the staleness limit, is not the vehicle's position now. It is
 /// neither kept nor sent; the next good one is.
