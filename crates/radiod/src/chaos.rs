@@ -70,6 +70,10 @@ pub const STATE_GRACE: Duration = Duration::from_millis(500);
 /// The fastest allowed touchdown (m/s).
 pub const TOUCHDOWN_MAX_MPS: f64 = 0.5;
 
+/// A vehicle this close to the floor (world z, m) is on it: the sim's floor is z = 0, where it
+/// puts a vehicle that reaches it.
+const FLOOR_CONTACT_M: f64 = 0.001;
+
 /// Two check periods: how far apart a fault's time and the first check that sees it can be.
 const CHECK_SLACK: Duration = Duration::from_millis(20);
 
@@ -484,8 +488,13 @@ impl Checker {
             );
             track.cut_in_air = false;
         }
-        // Touchdown speed: the descent speed just before the contact.
-        if s.grounded && !track.grounded {
+        // Touchdown speed: the descent speed just before the contact. The contact is the
+        // floor reached, not only the sim's `grounded`: a vehicle that hits the floor with
+        // its thrust above its weight is put back on it still airborne (`sim::ground`), so
+        // `grounded` comes later, at rest (seed 13: a 0.64 m/s impact at full thrust after a
+        // battery sag, `grounded` 70 ms later at 0.02 m/s).
+        let on_floor = s.grounded || s.pos[2] <= FLOOR_CONTACT_M;
+        if on_floor && !track.grounded {
             let v_down = -track.last_vz;
             if v_down > TOUCHDOWN_MAX_MPS {
                 let what = format!("{name} touched down at {v_down:.2} m/s");
@@ -511,7 +520,7 @@ impl Checker {
         if out > GEOFENCE_MARGIN_M {
             self.violate(t, format!("{name} {out:.2} m outside the geofence"));
         }
-        track.grounded = s.grounded;
+        track.grounded = on_floor;
         track.last_vz = s.vz;
         track.mode = s.mode;
         if let Some(slot) = self.tracks.get_mut(v) {
@@ -975,6 +984,25 @@ fn sample(
         let seen = !w.faults().mocap_cut(sim_t, v) && w.faults().mocap_garbage(sim_t, v).is_none();
         let p = truth.body.position_ned_m;
         let vel = truth.body.velocity_ned_m_s();
+        let core = cf.core().log();
+        // What a diagnosis needs at each check (`--log radiod::chaos::trace=debug`).
+        tracing::debug!(
+            target: "radiod::chaos::trace",
+            t_ms = t.as_millis() as u64,
+            cf = %name,
+            state = ?status.state,
+            reason = status.reason.map(|r| r.to_string()).unwrap_or_default(),
+            mode = ?core.mode,
+            z_m = -p.z,
+            vz_m_s = -vel.z,
+            vbat_v = truth.battery_voltage_v,
+            reported_vbat_v = status.battery_v.unwrap_or(f32::NAN),
+            motors = ?core.motors,
+            u_t = core.mixer_in[0],
+            base_thrust = core.base_thrust,
+            sp_z_m = -core.setpoint[2],
+            grounded = truth.grounded,
+        );
         samples.push(Some(Sample {
             state: status.state,
             mocap_stale: status.mocap_stale,
@@ -1380,6 +1408,35 @@ mod tests {
                 assert!(w[0].contains("touched down at 1.20 m/s"), "{w:?}");
             }
         }
+    }
+
+    /// Seed 13: a vehicle at full thrust hits the floor and is held on it, still airborne in
+    /// the sim (thrust above its weight); `grounded` follows at rest. The impact counts.
+    #[test]
+    fn a_hard_touchdown_under_thrust_is_caught_at_the_floor() {
+        let mut c = Checker::new(&no_faults(), 1, fence());
+        let falling = Sample {
+            state: SessionState::Landing,
+            vz: -0.64,
+            pos: [0.0, 0.0, 0.02],
+            ..flying()
+        };
+        let at_floor = Sample {
+            vz: 0.004,
+            pos: [0.0, 0.0, 0.0],
+            ..falling
+        };
+        let at_rest = Sample {
+            grounded: true,
+            vz: -0.02,
+            ..at_floor
+        };
+        c.check(ms(0), &[Some(falling)]);
+        c.check(ms(10), &[Some(at_floor)]);
+        c.check(ms(20), &[Some(at_rest)]);
+        let w = whats(c);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("touched down at 0.64 m/s"), "{w:?}");
     }
 
     /// An in-air reboot stops the motors at once: the fall that follows is excused (and listed),
