@@ -58,8 +58,9 @@ pub use self::domain::{
     Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until, DEFAULT_MOCAP_STALE, DEFAULT_STALE_HOLD,
 };
 pub use self::guard::{
-    clamp_into_ned, outside_by_m, GuardConfig, GuardReason, OnBreach, BATTERY_SUSTAIN,
-    DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
+    clamp_into_ned, outside_by_m, GuardConfig, GuardReason, OnBreach,
+    BATTERY_CRITICAL_BELOW_LAND_V, BATTERY_SUSTAIN, DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V,
+    DEFAULT_FENCE_MARGIN_M,
 };
 pub use self::health::{
     firmware_restarted, FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT,

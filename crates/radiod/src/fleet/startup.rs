@@ -58,14 +58,18 @@ const HEALTH_FIRST_SAMPLE: RequestOptions = RequestOptions {
     retries: 2,
 };
 /// The thesis core's variables, in block order; `rfw.mode` is the one that must be there.
-const THESIS_HEALTH: [&str; 4] = [
+/// `pm.vbat` rides along (for both kinds) so that the battery guard sees a sag within a
+/// health period, with or without a battery block in the config (chaos seeds 3, 13, 44: a
+/// 500 ms battery block let a vehicle sink for up to half a second before radiod knew).
+const THESIS_HEALTH: [&str; 5] = [
     "rfw.mode",
     "rfw.wdFallbacks",
     "rfw.wdCuts",
     "rfw.baseThrust",
+    "pm.vbat",
 ];
 /// The stock supervisor's.
-const STOCK_HEALTH: [&str; 1] = ["supervisor.info"];
+const STOCK_HEALTH: [&str; 2] = ["supervisor.info", "pm.vbat"];
 
 /// Where startup is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -3,7 +3,9 @@
 //!
 //! - **Battery.** `pm.vbat` in flight below [`GuardConfig::battery_warn_v`] for
 //!   [`BATTERY_SUSTAIN`] sets a warning reason; below [`GuardConfig::battery_land_v`] for as
-//!   long starts a landing. A landing is not undone by anything but an emergency stop (a go-to,
+//!   long starts a landing; one reading [`BATTERY_CRITICAL_BELOW_LAND_V`] under the landing
+//!   voltage starts it at once (a sag that deep is a failing pack or connector, not a
+//!   manoeuvre, and the thrust it leaves is falling away). A landing is not undone by anything but an emergency stop (a go-to,
 //!   a hold or a lease's end all need `Flying`), and a takeoff is refused while the last
 //!   reading is below the landing voltage.
 //! - **Geofence on measured positions.** A pose outside the box by more than
@@ -28,6 +30,16 @@ use crate::scheduler::Position;
 /// one low sample must not land a vehicle. The stock firmware waits 5 s for its own low-power
 /// state; 1 s reacts sooner while still ignoring a manoeuvre's sag.
 pub const BATTERY_SUSTAIN: Duration = Duration::from_secs(1);
+
+/// A reading this far under [`GuardConfig::battery_land_v`] in flight lands at once, without
+/// [`BATTERY_SUSTAIN`]: 3.0 V with the defaults, the stock firmware's critical level (its
+/// `CRITICAL_LOW_VOLTAGE`, below which it shuts down after 5 s). A manoeuvre does not sag a
+/// pack that far: full thrust draws about 5.5 A against a hover's 2.7 A, 0.3 V more across
+/// the cell's 0.1 Ω, so a pack at the warning voltage in hover reads about 3.0 V at full
+/// thrust. A step that deep costs the motors a quarter of their thrust or more (thrust goes
+/// with the square of the voltage they get), so the second of [`BATTERY_SUSTAIN`] is flown
+/// with next to no margin, and radiod would report FLYING while the vehicle sinks.
+pub const BATTERY_CRITICAL_BELOW_LAND_V: f32 = 0.2;
 
 /// Default warning voltage, loaded (in flight). The sim's LiPo and the firmware's charge curve
 /// put a resting cell's last 10 % between 3.65 V and 3.30 V; a hovering Crazyflie sags about
@@ -172,7 +184,8 @@ impl SessionCore {
         let held = |since: Option<Duration>| {
             since.is_some_and(|t| now.saturating_sub(t) >= BATTERY_SUSTAIN)
         };
-        if held(self.guard.below_land_since) {
+        let critical = volts < cfg.battery_land_v - BATTERY_CRITICAL_BELOW_LAND_V;
+        if critical || held(self.guard.below_land_since) {
             tracing::warn!(
                 volts,
                 land_v = cfg.battery_land_v,

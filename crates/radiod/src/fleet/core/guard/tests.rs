@@ -175,3 +175,25 @@ fn outside_helpers() {
     assert_eq!(clamp_into_ned(&f, [3.0, 3.0, -3.0]), [2.0, 2.0, -2.5]);
     assert_eq!(clamp_into_ned(&f, [0.5, -0.5, -1.0]), [0.5, -0.5, -1.0]);
 }
+
+/// Chaos seeds 3, 13 and 44: a 0.9–1.1 V sag read 2.6–2.8 V in hover, and the guard waited
+/// its second while the vehicle sank at full thrust, reported FLYING. A reading that far
+/// under the landing voltage lands at once; one just under it still waits.
+#[test]
+fn a_reading_far_under_the_landing_voltage_lands_at_once() {
+    let (mut c, t0) = flying();
+    let land_v = GuardConfig::default().battery_land_v;
+    hover_on(
+        &mut c,
+        t0,
+        t0,
+        land_v - BATTERY_CRITICAL_BELOW_LAND_V + 0.01,
+    );
+    assert_eq!(c.state(), SessionState::Flying);
+    hover_on(&mut c, t0 + ms(100), t0 + ms(100), 2.6);
+    assert_eq!(c.state(), SessionState::Landing);
+    assert!(matches!(
+        c.status().reason,
+        Some(GuardReason::BatteryLand { volts }) if (volts - 2.6).abs() < 1e-6
+    ));
+}
