@@ -92,6 +92,16 @@ const LANDING_STILL_M: f32 = 0.02;
 /// positions the firmware holds its last one, and a ramp moving on would be a growing error
 /// it flies blind (`docs/daemon.md`, "Landing").
 pub const RAMP_POSE_MAX_AGE: Duration = Duration::from_millis(60);
+/// The landing ramp waits while the vehicle sinks faster than the landing speed by this
+/// much (m/s). Such a vehicle is not following the ramp, it cannot hold itself up (a battery
+/// sag with the motors at full command); a setpoint moving on down beside it only tells its
+/// z loop to push less (chaos seed 13: a ramp leading by 1–2 cm let a sagged vehicle reach
+/// 0.65 m/s; with its setpoint held it settled at 0.3 m/s). A normal descent follows the
+/// ramp within a few cm/s.
+pub const RAMP_SINK_MARGIN_MPS: f32 = 0.1;
+/// The sink speed is measured over at least this long (mocap noise over one 10 ms frame is
+/// about 0.1 m/s).
+const SINK_WINDOW: Duration = Duration::from_millis(50);
 /// The final approach (`docs/daemon.md`, "Landing"): once the ramp is at the floor and the
 /// pose below `landed_height_m`, the base thrust is taken down by this fraction of itself
 /// per second ("pressing" the vehicle onto the floor, as the setpoint may not go below it)...
@@ -341,6 +351,11 @@ pub struct SessionCore {
     /// Near the floor in a landing: the z the pose has stayed within
     /// [`TOUCHDOWN_STILL_M`] of, and since when.
     touch_ref: Option<(f32, Duration)>,
+    /// A landing's reference pose for the sink speed: (z, mocap time), at least
+    /// [`SINK_WINDOW`] before the latest.
+    sink_ref: Option<(f32, Duration)>,
+    /// The latest sink speed measured over it (m/s, down positive).
+    sink_mps: Option<f32>,
     press: Option<Press>,
     cleared: bool,
     /// High-level commander: when the running takeoff or landing is done.
@@ -417,6 +432,8 @@ impl SessionCore {
             ramp_at: Duration::ZERO,
             ramp_blind: false,
             touch_ref: None,
+            sink_ref: None,
+            sink_mps: None,
             press: None,
             cleared: true,
             hlc_until: None,
@@ -793,9 +810,26 @@ impl SessionCore {
         self.takeoff = None;
         let base = self.setpoint.map(|s| s.base_thrust).unwrap_or(0);
         // Start the ramp where the vehicle is (if known) so it does not first climb back to
-        // an old setpoint.
+        // an old setpoint. One exception: a flying vehicle more than TAKEOFF_ARRIVAL_M (a
+        // tracking error) below the height it is holding starts from that height. It is low
+        // because it cannot hold it (a battery sag leaves
+        // the motors at full command with the z loop pushing up); a ramp from where it is
+        // would take that push away at once and it would sink faster than before (chaos
+        // seed 13: 0.26 m/s before the guard's landing, 0.56 m/s at the touchdown). The ramp
+        // comes down to it at the landing speed instead. A takeoff is not flying yet: its
+        // setpoint is the height it was climbing to, which a landing must not go on to.
+        let hold_z = self
+            .setpoint
+            .filter(|_| self.state == SessionState::Flying)
+            .map(|s| s.pos_m[2]);
         let (pos, yaw) = match (self.fresh_pose(now), self.setpoint) {
-            (Some(p), _) => ([p.x, p.y, p.z.min(0.0)], p.yaw),
+            (Some(p), _) => {
+                let z = match hold_z {
+                    Some(h) if h + TAKEOFF_ARRIVAL_M < p.z => h,
+                    _ => p.z,
+                };
+                ([p.x, p.y, z.min(0.0)], p.yaw)
+            }
             (None, Some(s)) => (s.pos_m, s.yaw_rad),
             (None, None) => ([0.0; 3], 0.0),
         };
@@ -809,6 +843,8 @@ impl SessionCore {
         self.ramp_at = now;
         self.ramp_blind = false;
         self.touch_ref = None;
+        self.sink_ref = None;
+        self.sink_mps = None;
         self.press = None;
         self.set_state(SessionState::Landing);
         self.emit_setpoint(false);
@@ -1249,6 +1285,22 @@ impl SessionCore {
         }
     }
 
+    /// Whether a landing vehicle at pose `p` sinks faster than the ramp by more than
+    /// [`RAMP_SINK_MARGIN_MPS`], measured over [`SINK_WINDOW`] of mocap time.
+    fn sinking_fast(&mut self, p: Position) -> bool {
+        match self.sink_ref {
+            Some((z, t)) if p.t_mocap >= t + SINK_WINDOW => {
+                let dt = (p.t_mocap - t).as_secs_f32();
+                self.sink_mps = Some((p.z - z) / dt);
+                self.sink_ref = Some((p.z, p.t_mocap));
+            }
+            Some((_, t)) if p.t_mocap >= t => {}
+            _ => self.sink_ref = Some((p.z, p.t_mocap)),
+        }
+        self.sink_mps
+            .is_some_and(|v| v > self.config.landing_speed_mps + RAMP_SINK_MARGIN_MPS)
+    }
+
     fn advance_landing(&mut self, now: Duration) {
         let Some(mut sp) = self.setpoint else { return };
         // The ramp moves by speed × time since the last step, so it does not depend on how
@@ -1266,7 +1318,8 @@ impl SessionCore {
         let age = self.mocap_age(now);
         let blind = age.is_none_or(|a| a > RAMP_POSE_MAX_AGE)
             && !matches!(self.firmware, Some(FirmwareState::Stock { .. }));
-        let hold = blind && age.is_some_and(|a| a < FIRMWARE_POSITION_TIMEOUT);
+        let sinking = fresh.is_some_and(|p| self.sinking_fast(p));
+        let hold = (blind && age.is_some_and(|a| a < FIRMWARE_POSITION_TIMEOUT)) || sinking;
         if blind {
             self.ramp_blind = true;
         } else if let Some(p) = fresh.filter(|_| core::mem::take(&mut self.ramp_blind)) {

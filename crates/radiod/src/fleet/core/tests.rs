@@ -929,3 +929,88 @@ fn poses_out_of_order_or_older_than_the_limit_are_refused() {
         .iter()
         .any(|m| matches!(m, Command::SetPosition(_))));
 }
+
+/// Chaos seed 13: a 1.11 V battery sag left the motors at full command and the vehicle sank
+/// at 0.26 m/s, 35 cm below its 0.5 m hover, with the z loop pushing up. A ramp started
+/// where the vehicle was took that push away and it touched down at 0.56 m/s. A flying
+/// vehicle more than a tracking error below the height it holds starts the ramp from that
+/// height; one within it or above it, or a takeoff still climbing, starts from where it is.
+#[test]
+fn a_landing_from_below_the_held_height_starts_the_ramp_at_that_height() {
+    let start = |c: &mut SessionCore, t: Duration, z: f32| {
+        c.handle_event(t, Event::Pose(pose(t, z)));
+        drain(c);
+        c.land(t).unwrap();
+        last_setpoint(&drain(c)).unwrap().0[2]
+    };
+    // Sunk below the hover: the ramp starts at the hover height, above the vehicle...
+    let mut c = ready();
+    let t = fly(&mut c);
+    let held = c.status().setpoint.unwrap().pos_m[2];
+    let z0 = start(&mut c, t + ms(10), -0.134);
+    assert_eq!(z0, held, "the ramp starts at {z0}, not at the held {held}");
+    // ...and comes down at the landing speed, without jumping to the vehicle.
+    let mut t = t + ms(10);
+    let mut last = z0;
+    for _ in 0..50 {
+        t += ms(10);
+        c.handle_event(t, Event::Pose(pose(t, -0.134)));
+        if let Some((p, _, _)) = last_setpoint(&drain(&mut c)) {
+            assert!(p[2] >= last && p[2] - last < 0.01, "{last} -> {}", p[2]);
+            last = p[2];
+        }
+    }
+    assert!(
+        last < -0.134,
+        "the ramp reached the vehicle too soon: {last}"
+    );
+    // A tracking error under the hover: from where it is.
+    let mut c = ready();
+    let t = fly(&mut c);
+    let z0 = start(&mut c, t + ms(10), held + 0.04);
+    assert_eq!(z0, held + 0.04);
+    // Above the hover: from where it is, not pulled down first.
+    let mut c = ready();
+    let t = fly(&mut c);
+    let z0 = start(&mut c, t + ms(10), -0.55);
+    assert_eq!(z0, -0.55);
+    // A takeoff's climb: from where it is, not on up to the takeoff height.
+    let mut c = ready();
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.takeoff(ms(0)).unwrap();
+    assert_eq!(c.state(), SessionState::TakingOff);
+    let z0 = start(&mut c, ms(100), -0.1);
+    assert_eq!(z0, -0.1);
+}
+
+/// Chaos seed 13 after the guard's immediate landing: the ramp led a vehicle sinking under a
+/// battery sag by 1–2 cm and its z loop pushed less, 0.65 m/s at the floor. The ramp waits
+/// while the vehicle sinks faster than the landing speed by the margin, and goes on with a
+/// vehicle that follows it.
+#[test]
+fn the_landing_ramp_waits_while_the_vehicle_sinks_faster_than_it() {
+    let run = |sink_mps: f32| {
+        let mut c = ready();
+        let mut t = fly(&mut c);
+        c.land(t).unwrap();
+        let top = c.status().setpoint.unwrap().pos_m[2];
+        let mut z = top;
+        for _ in 0..40 {
+            t += ms(10);
+            z += sink_mps * 0.01;
+            c.handle_event(t, Event::Pose(pose(t, z)));
+        }
+        c.status().setpoint.unwrap().pos_m[2] - top
+    };
+    let speed = SessionCoreConfig::default().landing_speed_mps;
+    let fast = run(speed + RAMP_SINK_MARGIN_MPS + 0.2);
+    assert!(
+        fast < 0.03,
+        "the ramp moved {fast:.3} m beside a sinking vehicle"
+    );
+    let follows = run(speed);
+    assert!(
+        (0.1..0.13).contains(&follows),
+        "the ramp moved {follows:.3} m in 0.4 s with a vehicle following it"
+    );
+}
