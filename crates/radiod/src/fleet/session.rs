@@ -730,6 +730,11 @@ pub struct Session {
     health_last: Option<(Duration, u32)>,
     /// The health block exists since the last startup, so its silence means something.
     health_live: bool,
+    /// What the silence watch counts from: the latest health sample since the last startup
+    /// ended, or that end itself. Not the startup's first sample: the log blocks, the
+    /// controller and the computation steps that follow it take their time, and a sample that
+    /// old at the startup's end would make a healthy link look silent at once.
+    health_heard: Duration,
 }
 
 impl Session {
@@ -797,6 +802,7 @@ impl Session {
             echo_in_flight: false,
             health_last: None,
             health_live: false,
+            health_heard: Duration::ZERO,
         };
         tokio::spawn(session.run(shutdown));
         Ok(handle)
@@ -933,17 +939,15 @@ impl Session {
         self.maybe_echo(now);
     }
 
-    /// No health sample for [`SessionConfig::firmware_silence`] while the link reads up (module docs): the
-    /// link is not to be trusted any more. Lost (the core stops the setpoint stream), the
+    /// No health sample for [`SessionConfig::firmware_silence`] since the last one (or since the
+    /// startup ended) while the link reads up (module docs): the link is not to be trusted any
+    /// more. Lost (the core stops the setpoint stream), the
     /// scheduler starts the link afresh, and the startup runs again after the backoff.
     fn check_firmware_silence(&mut self, now: Duration) {
-        let Some((at, _)) = self.health_last else {
-            return;
-        };
         if !self.health_live || !self.link_up || !started(self.core.state()) {
             return;
         }
-        let silent = now.saturating_sub(at);
+        let silent = now.saturating_sub(self.health_heard);
         if silent < self.config.firmware_silence {
             return;
         }
@@ -1015,6 +1019,7 @@ impl Session {
                             self.health_last = Some(clock);
                         }
                         self.health_live = report.firmware_clock.is_some();
+                        self.health_heard = now;
                         self.report.send_replace(Some(Arc::new(report)));
                         self.backoff = self.config.backoff_min;
                         self.core.handle_event(now, Event::Initialized);
@@ -1251,6 +1256,7 @@ impl Session {
                 // samples would otherwise hide it).
                 if block == startup::HEALTH_BLOCK && self.health_live {
                     self.health_last = Some((at, timestamp_ms));
+                    self.health_heard = at;
                 }
                 let _ = self.events.send(CfEvent::Log {
                     block,

@@ -924,3 +924,109 @@ async fn a_query_without_a_reply_names_its_crazyflie_once() {
     }
     r.shutdown.cancel();
 }
+
+/// An air that stops answering port 10/11 requests for `mute` from the moment the startup
+/// creates the health block (`health_id`): the startup's steps after its first health sample
+/// (the controller's requests) wait for a retry, so the startup ends well after that sample.
+struct MuteAfterHealth {
+    inner: Arc<Mutex<FakeFleetAir>>,
+    health_id: u8,
+    mute: Duration,
+    muted_at: Option<Duration>,
+}
+
+impl crate::radio::sim::Air for MuteAfterHealth {
+    fn uplink(
+        &mut self,
+        now: Duration,
+        address: crtp::uri::Address,
+        channel: crtp::uri::RadioChannel,
+        rate: crtp::uri::DataRate,
+        bytes: &[u8],
+    ) -> Option<crtp::safelink::Frame> {
+        if let Some(cf) = self.inner.lock().unwrap().cf_mut(address) {
+            match self.muted_at {
+                None if cf.log_blocks.contains(&self.health_id) => {
+                    self.muted_at = Some(now);
+                    cf.answer_requests = false;
+                }
+                Some(at) if now >= at + self.mute => cf.answer_requests = true,
+                _ => {}
+            }
+        }
+        self.inner.uplink(now, address, channel, rate, bytes)
+    }
+
+    fn broadcast(
+        &mut self,
+        now: Duration,
+        channel: crtp::uri::RadioChannel,
+        rate: crtp::uri::DataRate,
+        bytes: &[u8],
+        reaches: &mut dyn FnMut(crtp::uri::Address) -> bool,
+    ) {
+        self.inner.broadcast(now, channel, rate, bytes, reaches)
+    }
+}
+
+/// Chaos seed 51: after a USB error the startup ran again, and its first health sample was
+/// more than the silence limit old when the startup ended (the controller and log-block steps
+/// after it took that long). The silence watch counted from that sample, so a healthy link,
+/// its report arriving every 100 ms, was declared silent the tick after Ready: Lost, a link
+/// restart and two more startups while the vehicle flew on. The watch counts from the
+/// startup's end.
+#[tokio::test(start_paused = true)]
+async fn a_slow_startup_is_not_mistaken_for_a_silent_firmware() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = Config::sim(1);
+    let health_id = u8::try_from(config.crazyflies[0].log.len() + 1).unwrap();
+    let t = target(1);
+    let mut cf = FakeCf::new(t.address, t.channel, t.rate);
+    for (ty, name) in [
+        (1, "mode"),
+        (3, "wdFallbacks"),
+        (3, "wdCuts"),
+        (2, "baseThrust"),
+    ] {
+        cf.log_toc.push((ty, "rfw".to_owned(), name.to_owned()));
+    }
+    // The health block's report, every 100 ms: Idle, no fallbacks or cuts, no thrust.
+    cf.log_data = (health_id, vec![0; 11]);
+    cf.log_rate_hz = 10.0;
+    let mut air = FakeFleetAir::new();
+    air.add(cf);
+    let air = air.shared();
+    let mute = MuteAfterHealth {
+        inner: air.clone(),
+        health_id,
+        mute: Duration::from_millis(200),
+        muted_at: None,
+    };
+    let request = crate::scheduler::RequestOptions {
+        timeout: Duration::from_millis(450),
+        retries: 3,
+    };
+    let r = rig_over(
+        &config,
+        air,
+        Box::new(mute),
+        SimRadioConfig::default(),
+        dir.path(),
+        |sc| {
+            sc.connect_timeout = Duration::from_secs(2);
+            sc.request = request;
+        },
+    )
+    .await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(10)).await;
+    assert_eq!(h.state(), SessionState::Ready);
+    let ready = h.status().borrow().clone();
+    assert!(ready.firmware.is_some(), "no health block: {ready:?}");
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let s = h.status().borrow().clone();
+    assert_eq!(h.state(), SessionState::Ready, "{s:?}");
+    assert_eq!(s.report_losses, 0, "{s:?}");
+    assert_eq!(s.init_attempts, 1, "{s:?}");
+    r.shutdown.cancel();
+}
