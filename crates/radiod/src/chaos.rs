@@ -40,7 +40,8 @@
 //!   touchdown is excused only within [`REBOOT_FALL_WINDOW`] of a reboot that hit that vehicle
 //!   and with the motors off from the reboot to the floor; any other touchdown after a reboot
 //!   counts.
-//! - No vehicle outside the geofence by more than [`GEOFENCE_MARGIN_M`].
+//! - No vehicle outside the geofence by more than [`GEOFENCE_MARGIN_M`]; one excursion (from
+//!   crossing the margin until back inside it) is one violation, reported at its worst.
 //! - No computation packet delivered twice: every packet a vehicle's core received (the sim's
 //!   `drain_computation_rx`, after Safelink) is matched against the copies the network routed
 //!   to it (`NetworkHandle::subscribe`); one received more often than routed is a duplicate.
@@ -266,6 +267,9 @@ pub fn is_safe_after(kind: FaultKind, s: &Sample) -> bool {
 #[derive(Debug, Clone, Copy, Default)]
 struct Track {
     motors_off_since: Option<Duration>,
+    /// The geofence excursion under way: its violation's index in `violations` (if it was
+    /// kept) and the worst distance outside so far. One excursion is one violation.
+    outside: Option<(Option<usize>, f64)>,
     cut_in_air: bool,
     grounded: bool,
     last_vz: f64,
@@ -518,7 +522,24 @@ impl Checker {
             .map(|(c, (lo, hi))| (lo - c).max(c - hi))
             .fold(f64::MIN, f64::max);
         if out > GEOFENCE_MARGIN_M {
-            self.violate(t, format!("{name} {out:.2} m outside the geofence"));
+            let what = |worst: f64| format!("{name} {worst:.2} m outside the geofence");
+            match track.outside {
+                None => {
+                    let kept = self.violations.len();
+                    self.violate(t, what(out));
+                    let kept = (self.violations.len() > kept).then_some(kept);
+                    track.outside = Some((kept, out));
+                }
+                Some((kept, worst)) if out > worst => {
+                    if let Some(v) = kept.and_then(|i| self.violations.get_mut(i)) {
+                        v.what = what(out);
+                    }
+                    track.outside = Some((kept, out));
+                }
+                Some(_) => {}
+            }
+        } else {
+            track.outside = None;
         }
         track.grounded = on_floor;
         track.last_vz = s.vz;
@@ -1255,7 +1276,7 @@ impl Summary {
         if self.unattributed > 0 {
             let _ = writeln!(
                 t,
-                "| (before any fault, or a panic) | – | {} | – | – | – |",
+                "| (before any fault, beyond a seed's first {MAX_VIOLATIONS}, or a panic) | – | {} | – | – | – |",
                 self.unattributed
             );
         }
@@ -1524,8 +1545,32 @@ mod tests {
             ..flying()
         };
         c.check(ms(0), &[Some(out)]);
+        // Further out, then back inside the margin: one excursion, one violation, at its worst.
+        let further = Sample {
+            pos: [f.max_m[0] + GEOFENCE_MARGIN_M + 0.25, 0.0, 0.5],
+            ..flying()
+        };
+        c.check(ms(10), &[Some(further)]);
+        c.check(ms(20), &[Some(out)]);
+        c.check(ms(30), &[Some(flying())]);
+        // A second excursion is a second violation.
+        c.check(ms(40), &[Some(out)]);
         let w = whats(c);
-        assert!(w[0].contains("outside the geofence"), "{w:?}");
+        assert_eq!(w.len(), 2, "{w:?}");
+        assert!(
+            w[0].contains(&format!(
+                "{:.2} m outside the geofence",
+                GEOFENCE_MARGIN_M + 0.25
+            )),
+            "{w:?}"
+        );
+        assert!(
+            w[1].contains(&format!(
+                "{:.2} m outside the geofence",
+                GEOFENCE_MARGIN_M + 0.05
+            )),
+            "{w:?}"
+        );
     }
 
     #[test]
