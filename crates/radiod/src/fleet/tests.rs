@@ -990,8 +990,11 @@ async fn a_slow_startup_is_not_mistaken_for_a_silent_firmware() {
     ] {
         cf.log_toc.push((ty, "rfw".to_owned(), name.to_owned()));
     }
-    // The health block's report, every 100 ms: Idle, no fallbacks or cuts, no thrust.
-    cf.log_data = (health_id, vec![0; 11]);
+    // The health block's report, every 100 ms: Idle, no fallbacks or cuts, no thrust (11
+    // bytes), and `pm.vbat` (from the fake's stock TOC) at 4.0 V.
+    let mut report = vec![0; 11];
+    report.extend_from_slice(&4.0f32.to_le_bytes());
+    cf.log_data = (health_id, report);
     cf.log_rate_hz = 10.0;
     let mut air = FakeFleetAir::new();
     air.add(cf);
