@@ -821,12 +821,12 @@ impl SessionCore {
         // Start the ramp where the vehicle is (if known) so it does not first climb back to
         // an old setpoint. One exception: a flying vehicle more than TAKEOFF_ARRIVAL_M (a
         // tracking error) below the height it is holding starts from that height. It is low
-        // because it cannot hold it (a battery sag leaves
-        // the motors at full command with the z loop pushing up); a ramp from where it is
-        // would take that push away at once and it would sink faster than before (chaos
-        // seed 13: 0.26 m/s before the guard's landing, 0.56 m/s at the touchdown). The ramp
-        // comes down to it at the landing speed instead. A takeoff is not flying yet: its
-        // setpoint is the height it was climbing to, which a landing must not go on to.
+        // because it cannot hold it (a battery sag leaves the motors at full command with the
+        // z loop pushing up); a ramp from where it is would take that push away at once and
+        // it would sink faster than before (chaos seed 13: 0.26 m/s before the guard's
+        // landing, 0.56 m/s at the touchdown). The ramp comes down to it at the landing speed
+        // instead. A takeoff is not flying yet: its setpoint is the height it was climbing
+        // to, which a landing must not go on to.
         let hold_z = self
             .setpoint
             .filter(|_| self.state == SessionState::Flying)

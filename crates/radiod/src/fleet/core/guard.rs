@@ -5,9 +5,9 @@
 //!   [`BATTERY_SUSTAIN`] sets a warning reason; below [`GuardConfig::battery_land_v`] for as
 //!   long starts a landing; one reading [`BATTERY_CRITICAL_BELOW_LAND_V`] under the landing
 //!   voltage starts it at once (a sag that deep is a failing pack or connector, not a
-//!   manoeuvre, and the thrust it leaves is falling away). A landing is not undone by anything but an emergency stop (a go-to,
-//!   a hold or a lease's end all need `Flying`), and a takeoff is refused while the last
-//!   reading is below the landing voltage.
+//!   manoeuvre, and the thrust it leaves is falling away). A landing is not undone by
+//!   anything but an emergency stop (a go-to, a hold or a lease's end all need `Flying`), and
+//!   a takeoff is refused while the last reading is below the landing voltage.
 //! - **Geofence on measured positions.** A pose outside the box by more than
 //!   [`Geofence::margin_m`] (on any axis) while taking off or flying stops the running motion
 //!   and, per [`Geofence::on_breach`], either sets the setpoint to the nearest point inside the
