@@ -930,28 +930,8 @@ pub async fn run_seed_logged(
         // Every file of it: a run longer than `split_after` has several.
         Some(info) => {
             for path in info.files() {
-                match std::fs::read(&path) {
-                    Ok(bytes) => match mcap::MessageStream::new(&bytes) {
-                        Ok(stream) => {
-                            let bad = stream.filter(Result::is_err).count();
-                            if bad > 0 {
-                                checker.violate(
-                                    end,
-                                    format!(
-                                        "the recording {} has {bad} unreadable records",
-                                        path.display()
-                                    ),
-                                );
-                            }
-                        }
-                        Err(e) => checker.violate(
-                            end,
-                            format!("the recording {} does not read back: {e}", path.display()),
-                        ),
-                    },
-                    Err(e) => {
-                        checker.violate(end, format!("the recording {}: {e}", path.display()))
-                    }
+                if let Err(what) = read_back(&path) {
+                    checker.violate(end, format!("the recording {}{what}", path.display()));
                 }
             }
         }
@@ -1338,6 +1318,18 @@ impl Summary {
             "computation_matched": self.computation_matched,
             "failing": failing,
         })
+    }
+}
+
+/// Reads one recording file back with the `mcap` crate's reader: `Err` says what is wrong,
+/// as the end of a sentence that starts with the file's name.
+fn read_back(path: &std::path::Path) -> Result<(), String> {
+    let bytes = std::fs::read(path).map_err(|e| format!(": {e}"))?;
+    let stream =
+        mcap::MessageStream::new(&bytes).map_err(|e| format!(" does not read back: {e}"))?;
+    match stream.filter(Result::is_err).count() {
+        0 => Ok(()),
+        bad => Err(format!(" has {bad} unreadable records")),
     }
 }
 
