@@ -581,3 +581,40 @@ fn a_mocap_cut_in_the_take_off_climb_touches_down_slowly() {
         }
     }
 }
+
+/// The PID→SGSF switch in a hover with the default world's mocap noise (0.5 mm) and IMU
+/// noise and bias. With noisy positions PID's attitude commands swing by hundreds of units
+/// from one 500 Hz step to the next. A transfer that matched the last step's command kept
+/// that one sample in SGSF's integrators as a steady offset: seeds 0 and 1 tilted 8.2° and
+/// 11.6° within 0.5 s (PID alone: 0.4° at most). The transfer matches the attitude commands
+/// smoothed over about 0.1 s (`RFW_TRANSFER_LP_TAU_S`): 5.7° at most. What is left is SGSF's own
+/// response to the noisy velocity (`docs/firmware.md`, "SGSF").
+#[test]
+fn a_switch_to_sgsf_with_mocap_noise_does_not_keep_one_noisy_command() {
+    let mut worst: f64 = 0.0;
+    for seed in 0..6 {
+        let world = WorldConfig {
+            seed,
+            ..WorldConfig::default()
+        };
+        let cfg = FirmwareConfig::default().with_sgsf_xy_halved();
+        let (mut s, _) = hovering(cfg, world, -0.6);
+        s.run_until(SimTime::from_millis(3000)).unwrap();
+        let r = send(&mut s, 10, 0, &[1, 2]).unwrap();
+        assert_eq!(r.payload.as_slice(), &[1, 2, 0]);
+        let mut tilt: f64 = 0.0;
+        while s.now() < SimTime::from_millis(3500) {
+            s.step().unwrap();
+            let t = s.world().truth(0).unwrap();
+            tilt = tilt.max(t.state12.theta.abs().max(t.state12.phi.abs()));
+        }
+        assert_eq!(s.log(0).unwrap().controller, ControllerType::Sgsf);
+        println!("seed {seed}: up to {:.1}° in the 0.5 s after the switch", tilt.to_degrees());
+        worst = worst.max(tilt);
+    }
+    assert!(
+        worst < 7f64.to_radians(),
+        "tilted up to {:.1}° in the 0.5 s after a switch",
+        worst.to_degrees()
+    );
+}

@@ -245,12 +245,37 @@ static void run_controller(rfw_vehicle *v, rfw_mixer_in *u)
     }
 }
 
+/* An alpha-beta tracker of one attitude command: level and trend per step,
+ * so a ramp is followed without lag and step-to-step noise is smoothed. */
+static void track_one(float x, float *level, float *trend)
+{
+    const float alpha = RFW_INNER_DT_S / RFW_TRANSFER_LP_TAU_S;
+    const float beta = 0.5f * alpha * alpha;
+    float pred = *level + *trend;
+    float r = x - pred;
+    *level = pred + alpha * r;
+    *trend += beta * r;
+}
+
+static void track_command(rfw_vehicle *v, const rfw_mixer_in *u)
+{
+    track_one(u->u_a, &v->u_lp.u_a, &v->u_trend.u_a);
+    track_one(u->u_e, &v->u_lp.u_e, &v->u_trend.u_e);
+    track_one(u->u_r, &v->u_lp.u_r, &v->u_trend.u_r);
+}
+
 /* Bumpless transfer: move the new controller's integrators so that its
- * output equals what was applied on the previous step. Only integrators of
+ * output equals what was applied: the thrust of the previous step, the
+ * attitude commands low-passed (RFW_TRANSFER_LP_TAU_S). Only integrators of
  * loops that feed the mixer directly are touched. */
 static void transfer(rfw_vehicle *v, rfw_mixer_in *u, int pid_inner_only)
 {
-    const rfw_mixer_in *prev = &v->u;
+    rfw_mixer_in matched;
+    const rfw_mixer_in *prev = &matched;
+    matched.u_t = v->u.u_t;
+    matched.u_a = v->u_lp.u_a + v->u_trend.u_a;
+    matched.u_e = v->u_lp.u_e + v->u_trend.u_e;
+    matched.u_r = v->u_lp.u_r + v->u_trend.u_r;
     if (v->ctrl == RFW_CTRL_PID || pid_inner_only) {
         if (!pid_inner_only && v->thrust_ctrl_enabled) {
             v->z_thrust += rfw_pid_absorb(&v->pid[RFW_PID_Z], prev->u_t - u->u_t);
@@ -274,6 +299,10 @@ static void transfer(rfw_vehicle *v, rfw_mixer_in *u, int pid_inner_only)
         u->u_e = v->sgsf.u[2];
         u->u_r = v->sgsf.u[3];
     }
+    /* The new controller starts from the matched commands, with a trend of
+     * its own still to learn. */
+    v->u_lp = matched;
+    memset(&v->u_trend, 0, sizeof v->u_trend);
 }
 
 /* -------------------------------------------------- vertical estimator */
@@ -600,6 +629,8 @@ static void motors_off(rfw_vehicle *v, rfw_motor_out *out)
 {
     int i;
     memset(&v->u, 0, sizeof v->u);
+    memset(&v->u_lp, 0, sizeof v->u_lp);
+    memset(&v->u_trend, 0, sizeof v->u_trend);
     memset(&v->u_raw, 0, sizeof v->u_raw);
     for (i = 0; i < 4; i++) {
         v->motor_cmd[i] = 0.0f;
@@ -763,6 +794,7 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
         }
     }
     v->u = u;
+    track_command(v, &u);
     if (v->mode == RFW_MODE_FLY) {
         learn_hover(v);
     }

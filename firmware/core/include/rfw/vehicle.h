@@ -35,6 +35,12 @@ enum {
 };
 
 #define RFW_INNER_DT_S 0.002f /* 500 Hz: rate loops, roll/pitch angle, SGSF */
+/* A controller switch matches the attitude commands (u_A, u_E, u_R) as they
+ * were on average over about this long, not on the last step: in flight
+ * with mocap noise PID's commands swing by hundreds of units from one step
+ * to the next, and an integrator seeded with one such sample keeps it as a
+ * steady offset. */
+#define RFW_TRANSFER_LP_TAU_S 0.1f
 #define RFW_OUTER_DT_S 0.01f  /* 100 Hz: yaw angle and x, y, z position */
 #define RFW_OUTER_DIVIDER 5u
 
@@ -230,6 +236,8 @@ typedef struct {
     uint8_t seed_pending;    /* bumpless transfer on the next step */
     rfw_mixer_in u_raw;      /* controller output before the transfer */
     rfw_mixer_in u;          /* mixer input applied (before compensation) */
+    rfw_mixer_in u_lp;       /* u smoothed (RFW_TRANSFER_LP_TAU_S) and its trend per */
+    rfw_mixer_in u_trend;    /* step: what a transfer matches on the attitude axes */
     float thrust_scale;
     float motor_cmd[4];      /* after compensation, before clamping */
     rfw_motor_out motors;
