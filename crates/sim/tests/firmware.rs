@@ -609,7 +609,10 @@ fn a_switch_to_sgsf_with_mocap_noise_does_not_keep_one_noisy_command() {
             tilt = tilt.max(t.state12.theta.abs().max(t.state12.phi.abs()));
         }
         assert_eq!(s.log(0).unwrap().controller, ControllerType::Sgsf);
-        println!("seed {seed}: up to {:.1}° in the 0.5 s after the switch", tilt.to_degrees());
+        println!(
+            "seed {seed}: up to {:.1}° in the 0.5 s after the switch",
+            tilt.to_degrees()
+        );
         worst = worst.max(tilt);
     }
     assert!(
