@@ -635,6 +635,10 @@ struct CfState {
     not_before: Duration,
     /// Send-only packets emitted in a row while a request waited (see class 5).
     send_only_streak: u8,
+    /// In a broadcast group (`Core::groups`): its positions go by broadcast, not unicast.
+    broadcast_member: bool,
+    /// The last acked exchange brought a downlink packet: more may be queued (see class 5).
+    downlink_pending: bool,
     stats: CfStats,
 }
 
@@ -758,6 +762,9 @@ pub struct Core {
     estop_steps: VecDeque<EstopStep>,
     /// At most one entry per group per plan; refilled only when empty.
     planned: VecDeque<Planned>,
+    /// The broadcast groups, key → members. Membership depends only on the CFs' configs and
+    /// `config.broadcast`, so it is rebuilt when those change (`regroup`), not per decision.
+    groups: BTreeMap<GroupKey, Vec<CfId>>,
     /// Class-5 round: CFs served in the current round.
     served: BTreeSet<CfId>,
     /// The class-5 turn in progress: whose, and how many exchanges so far.
@@ -789,6 +796,7 @@ impl Core {
             in_flight: None,
             estop_steps: VecDeque::new(),
             planned: VecDeque::new(),
+            groups: BTreeMap::new(),
             served: BTreeSet::new(),
             turn: None,
             tuned: None,
@@ -915,9 +923,12 @@ impl Core {
                 consecutive_failures: 0,
                 not_before: Duration::ZERO,
                 send_only_streak: 0,
+                broadcast_member: false,
+                downlink_pending: false,
                 stats: CfStats::default(),
             },
         );
+        self.regroup();
         Ok(())
     }
 
@@ -936,6 +947,7 @@ impl Core {
             });
         }
         self.served.remove(&id);
+        self.regroup();
         Ok(())
     }
 
@@ -1319,8 +1331,22 @@ impl Core {
         None
     }
 
+    /// Rebuild the broadcast groups and each CF's membership flag. Called when a CF is added
+    /// or removed and when broadcasting is turned off; O(CFs · log CFs).
+    fn regroup(&mut self) {
+        self.groups = self.compute_groups();
+        for cf in self.cfs.values_mut() {
+            cf.broadcast_member = false;
+        }
+        for id in self.groups.values().flatten() {
+            if let Some(cf) = self.cfs.get_mut(id) {
+                cf.broadcast_member = true;
+            }
+        }
+    }
+
     /// Broadcast groups: key → members (ids), for CFs that can be broadcast to.
-    fn groups(&self) -> BTreeMap<GroupKey, Vec<CfId>> {
+    fn compute_groups(&self) -> BTreeMap<GroupKey, Vec<CfId>> {
         let mut groups: BTreeMap<GroupKey, Vec<CfId>> = BTreeMap::new();
         if !self.config.broadcast {
             return groups;
@@ -1354,10 +1380,6 @@ impl Core {
         }
         groups.retain(|_, m| m.len() >= 2);
         groups
-    }
-
-    fn broadcast_member(&self, id: CfId, groups: &BTreeMap<GroupKey, Vec<CfId>>) -> bool {
-        groups.values().any(|m| m.contains(&id))
     }
 
     fn next_broadcast(&mut self, now: Duration) -> Option<Action> {
@@ -1454,12 +1476,13 @@ impl Core {
     /// Plan every group that is ready: all members with a position have a fresh one, or the
     /// oldest fresh one has waited the coalescing window.
     fn plan_broadcasts(&mut self, now: Duration) {
-        let groups = self.groups();
-        for (key, members) in groups {
+        // Taken for the loop (it pushes to `self.planned`) and put back after it.
+        let groups = std::mem::take(&mut self.groups);
+        for (&key, members) in &groups {
             let mut fresh = Vec::new();
             let mut stale_holders = 0;
             let mut oldest = None::<Duration>;
-            for id in &members {
+            for id in members {
                 if let Some(cf) = self.cfs.get(id) {
                     if cf.position.is_none() {
                         continue;
@@ -1509,13 +1532,22 @@ impl Core {
                 self.planned.push_back(Planned { key, chunks: pair });
             }
         }
+        self.groups = groups;
     }
 
     fn next_unicast(&mut self, now: Duration) -> Option<Action> {
-        let groups = self.groups();
         let here = self.tuned.map(|t| (t.channel, t.rate));
         let slack = self.config.affinity_slack;
         let poll = self.config.poll;
+        let turn = self.turn;
+        let burst = self.config.burst;
+        // May this CF's turn go on with a poll right after an ack that carried data? Only
+        // where an address change costs a settings transfer (module docs, "Polling").
+        let drains = |id: CfId, cf: &CfState| {
+            !self.config.inline_mode
+                && cf.downlink_pending
+                && turn.is_some_and(|(t, n)| t == id && n < burst)
+        };
         // Classes 3-4: EDF with channel affinity; class 5 collected for the round robin.
         let mut urgent: Vec<(u8, Duration, bool, CfId, Work)> = Vec::new();
         let mut class5: Vec<(CfId, bool, Work)> = Vec::new();
@@ -1537,7 +1569,7 @@ impl Core {
                     continue;
                 }
             } else {
-                if cf.position_fresh && !self.broadcast_member(id, &groups) {
+                if cf.position_fresh && !cf.broadcast_member {
                     if let Some(p) = cf.position {
                         cands.push((cf.position_arrived, Work::Position { t_mocap: p.t_mocap }));
                     }
@@ -1570,7 +1602,9 @@ impl Core {
                 (Some(_), Some(r)) if yield_to_request => Some(r),
                 (Some(s), _) => Some(s),
                 (None, Some(r)) => Some(r),
-                (None, None) => (cf.poll_due(now, &poll) <= now).then_some(Work::Poll),
+                (None, None) => {
+                    (cf.poll_due(now, &poll) <= now || drains(id, cf)).then_some(Work::Poll)
+                }
             };
             if let Some(w) = work {
                 class5.push((id, same, w));
@@ -1625,11 +1659,18 @@ impl Core {
                 return self.emit(now, id, w);
             }
         }
-        // A turn goes on while the CF has traffic and the burst allows.
+        // A turn goes on while the CF has traffic and the burst allows (a poll counts as
+        // traffic while the CF's queue is being drained).
         if let Some((last, n)) = self.turn {
-            let again = class5
-                .iter()
-                .find(|(id, _, w)| *id == last && !matches!(w, Work::Poll | Work::Handshake));
+            let draining = self.cfs.get(&last).is_some_and(|cf| drains(last, cf));
+            let again = class5.iter().find(|(id, _, w)| {
+                *id == last
+                    && match w {
+                        Work::Handshake => false,
+                        Work::Poll => draining,
+                        _ => true,
+                    }
+            });
             if let Some(&(id, _, w)) = again.filter(|_| n < self.config.burst) {
                 self.turn = Some((id, n + 1));
                 return self.emit(now, id, w);
@@ -1904,6 +1945,7 @@ impl Core {
                             // Fall back to unicast for good; the positions go again that way.
                             self.config.broadcast = false;
                             self.planned.clear();
+                            self.regroup();
                         }
                         // Only a refusal as unsupported re-arms the positions (they go by
                         // unicast now); any other error drops them, so that a radio failing
@@ -2011,6 +2053,7 @@ impl Core {
                 // Same bytes next time (Safelink); remember what they carry.
                 cf.resend = Some(work);
             }
+            cf.downlink_pending = ack.acked && downlink.is_some();
             if ack.acked {
                 match &downlink {
                     Some(_) => cf.poll_interval = (cf.poll_interval / 2).max(poll.min_interval),
