@@ -79,6 +79,21 @@
 //! (the floor rate: 10 Hz by default). Polls are class 5, so round robin keeps a chatty CF from
 //! starving the others.
 //!
+//! Outside inline mode a CF's turn also goes on with a poll right after an ack that carried a
+//! downlink packet (up to [`CoreConfig::burst`] exchanges, and until an ack comes back
+//! empty): the dongle is on that CF's address, so each packet still queued on board costs one
+//! exchange now and an address change as well later. On a PA with 32 CFs streaming 10 Hz log
+//! this is what makes the log fit: one packet per visit costs 1.7 ms and only 3 visits fit
+//! between two position broadcasts (9.6 Hz per CF); draining takes about 1.8 packets per visit,
+//! and the queues regulate it (a CF visited later has more queued). In inline mode an address
+//! change is free and turns stay as they were.
+//!
+//! # Broadcast groups
+//! Which CFs share a broadcast group depends only on their configs and on
+//! [`CoreConfig::broadcast`], so the groups (and each CF's membership) are rebuilt when a CF is
+//! added or removed and when broadcasting is turned off, not per decision: a decision walks the
+//! CFs once (O(CFs), plus the planning of a frame's broadcasts).
+//!
 //! # Invariants
 //! - Latest wins for positions and setpoints: a slot holds one value; a stale value is never
 //!   sent after a fresh one (older mocap times are refused, a slot is consumed when sent, and a
@@ -317,9 +332,10 @@ pub struct CoreConfig {
     pub max_cfs: usize,
     /// Class-5 turns may run up to this many exchanges back to back while the CF still has
     /// traffic: the dongle is already on its address, so each costs no settings transfer
-    /// (about 1 ms saved per exchange on a PA). A poll never extends a turn, except while an
-    /// address change is deferred (`defer_switch_max`). Also the longest run of send-only
-    /// packets a CF's waiting request sits behind.
+    /// (about 1 ms saved per exchange on a PA). A poll extends a turn only while an address
+    /// change is deferred (`defer_switch_max`) or, outside inline mode, right after an ack
+    /// that carried data (module docs, "Polling"). Also the longest run of send-only packets a
+    /// CF's waiting request sits behind.
     pub burst: u8,
     /// Outside inline mode, while positions are being broadcast on this radio, class-5 work
     /// for a CF other than the one the dongle is addressed to waits for the next broadcast

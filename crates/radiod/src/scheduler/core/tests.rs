@@ -1273,7 +1273,10 @@ fn a_pa_delivers_positions_and_10_hz_log_to_32_cfs() {
     let (positions, logs, p99) = log_run(32, false, ms(4000));
     assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
     let mean = logs.iter().sum::<f64>() / logs.len() as f64;
-    assert!(mean >= 9.95 && logs.iter().all(|&r| r >= 9.5), "{mean} {logs:?}");
+    assert!(
+        mean >= 9.95 && logs.iter().all(|&r| r >= 9.5),
+        "{mean} {logs:?}"
+    );
     assert!(p99 < ms(10), "{p99:?}");
 }
 
@@ -1285,6 +1288,9 @@ fn a_2_0_in_inline_mode_delivers_positions_and_10_hz_log_to_48_cfs() {
     let (positions, logs, p99) = log_run(48, true, ms(4000));
     assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
     let mean = logs.iter().sum::<f64>() / logs.len() as f64;
-    assert!(mean >= 9.95 && logs.iter().all(|&r| r >= 9.5), "{mean} {logs:?}");
+    assert!(
+        mean >= 9.95 && logs.iter().all(|&r| r >= 9.5),
+        "{mean} {logs:?}"
+    );
     assert!(p99 < ms(5), "{p99:?}");
 }
