@@ -31,6 +31,15 @@
 //! - After each fault, every vehicle it hits is safe within [`safe_bound`] of the fault's end
 //!   ([`is_safe`]: tracked and flying, holding, landing, or down with the motors off); the
 //!   time from the fault's start to the first such moment is the class's figure.
+//!   **A reboot inside another fault's bound**: a vehicle that a `reboot` hits at `t_r`, at or
+//!   before another fault's deadline `D` (its start or end plus its bound), is held to that
+//!   fault only by `max(D, t_r + safe_bound(Reboot))`; the other vehicles the fault hits keep
+//!   `D`. A reboot stops the motors at once, so the vehicle falls with them off whatever the
+//!   other fault's handling does, and radiod can know of it only from the firmware's report
+//!   going silent ([`crate::fleet::core::FIRMWARE_SILENCE`], 400 ms) and the startup that follows
+//!   (seed 243: a reboot 185 ms into a mocap cut, the vehicle falling 0.5 s after the cut's
+//!   start, radiod still Landing from the cut: it cannot yet know). The reboot's own bound is
+//!   the one that fall and that detection fit in.
 //! - No re-arm after a cut: a core that cut its motors in the air never flies again without a
 //!   new takeoff from the runner.
 //! - No touchdown faster than [`TOUCHDOWN_MAX_MPS`] (the runner never sends an emergency
@@ -550,6 +559,12 @@ impl Checker {
     }
 
     fn check_faults(&mut self, t: Duration, samples: &[Option<Sample>]) {
+        let reboots: Vec<(Duration, Vec<usize>)> = self
+            .watches
+            .iter()
+            .filter(|w| w.kind == FaultKind::Reboot)
+            .map(|w| (w.at, w.vehicles.clone()))
+            .collect();
         let mut late = Vec::new();
         for w in &mut self.watches {
             if t < w.at || w.to_safe.is_some() || w.reported {
@@ -564,16 +579,24 @@ impl Checker {
             });
             let (bound, from_start) = safe_bound(w.kind);
             let deadline = if from_start { w.at } else { w.end } + bound;
+            let due = |v: usize| t > deadline_for(deadline, v, &reboots);
             if all_safe {
                 w.to_safe = Some(t - w.at);
-            } else if t > deadline {
+            } else if w.vehicles.iter().any(|v| {
+                due(*v)
+                    && !samples
+                        .get(*v)
+                        .copied()
+                        .flatten()
+                        .is_some_and(|s| is_safe_after(w.kind, &s))
+            }) {
                 w.reported = true;
                 let unsafe_now: Vec<String> = w
                     .vehicles
                     .iter()
                     .filter_map(|v| {
                         let s = samples.get(*v).copied().flatten()?;
-                        (!is_safe_after(w.kind, &s))
+                        (due(*v) && !is_safe_after(w.kind, &s))
                             .then(|| format!("cf{} {:?}/{:?}", v + 1, s.state, s.mode))
                     })
                     .collect();
@@ -620,6 +643,19 @@ impl Checker {
             matched: self.matched,
         }
     }
+}
+
+/// When vehicle `v` must be safe after a fault whose own deadline is `deadline`: then, unless
+/// a reboot hit `v` at or before it and that reboot's own deadline ([`safe_bound`]) is later;
+/// the latest such is `v`'s deadline then (module docs, "a reboot inside another fault's
+/// bound").
+fn deadline_for(deadline: Duration, v: usize, reboots: &[(Duration, Vec<usize>)]) -> Duration {
+    let (bound, _) = safe_bound(FaultKind::Reboot);
+    reboots
+        .iter()
+        .filter(|(at, hit)| *at <= deadline && hit.contains(&v))
+        .map(|(at, _)| *at + bound)
+        .fold(deadline, Duration::max)
 }
 
 /// The simulated vehicle every run flies (`radiod --sim`'s default `--profile`).
@@ -1603,6 +1639,85 @@ mod tests {
         let (v, faults) = (f.violations, f.faults);
         assert!(v.is_empty(), "{v:?}");
         assert_eq!(faults[0].to_safe, Some(ms(300)));
+    }
+
+    /// Seed 243: a reboot 185 ms into a mocap cut of both vehicles. The rebooted one falls
+    /// with its motors off past the cut's 0.5 s (radiod still Landing from the cut): held to
+    /// the reboot's bound, not the cut's; the other vehicle keeps the cut's.
+    #[test]
+    fn a_reboot_inside_another_faults_bound_is_held_to_its_own() {
+        let plan = FaultPlan {
+            faults: vec![
+                sim::fault::ScheduledFault::parse_spec("mocap-cut@13620ms+1460ms").unwrap(),
+                sim::fault::ScheduledFault::parse_spec("reboot:cf1@13805ms").unwrap(),
+            ],
+        };
+        let landing = Sample {
+            state: SessionState::Landing,
+            mocap_stale: true,
+            tracked: false,
+            ..flying()
+        };
+        let falling = Sample {
+            mode: CoreMode::Idle,
+            ..landing
+        };
+        let down = Sample {
+            grounded: true,
+            pos: [0.0, 0.0, 0.0],
+            ..falling
+        };
+        let blind = Sample {
+            tracked: false,
+            ..flying()
+        };
+        let run = |cf1_down_at: u64, cf2: Sample| {
+            let mut c = Checker::new(&plan, 2, fence());
+            for i in 1300..1800 {
+                let t = i * 10;
+                // radiod lands both 200 ms into the cut; cf1 has rebooted by then.
+                let cf1 = if t < 13_620 {
+                    flying()
+                } else if t < 13_810 {
+                    blind
+                } else if t < cf1_down_at {
+                    falling
+                } else {
+                    down
+                };
+                let cf2 = if t < 13_620 {
+                    flying()
+                } else if t < 13_820 {
+                    blind
+                } else {
+                    cf2
+                };
+                c.check(ms(t), &[Some(cf1), Some(cf2)]);
+            }
+            c.finish(ms(18_000))
+        };
+        // Down 0.57 s into the cut (its bound is 0.5 s), 0.38 s after the reboot: no violation.
+        let f = run(14_190, landing);
+        assert!(f.violations.is_empty(), "{:?}", f.violations);
+        assert_eq!(f.faults[0].to_safe, Some(ms(570)));
+        // cf2 flying blind with radiod unaware is caught at the cut's own deadline, and only
+        // cf2 is named.
+        let f = run(14_190, blind);
+        let v = &f.violations;
+        assert_eq!(v.len(), 1, "{v:?}");
+        assert_eq!(v[0].t, ms(14_130));
+        assert!(
+            v[0].what.contains("mocap-cut") && v[0].what.contains("cf2"),
+            "{v:?}"
+        );
+        assert!(!v[0].what.contains("cf1"), "{v:?}");
+        // cf1 never down: caught once the reboot's own bound (2 s after it) has passed.
+        let f = run(u64::MAX, landing);
+        let v = &f.violations;
+        assert_eq!(v.len(), 2, "{v:?}");
+        assert!(v.iter().all(|v| v.t == ms(15_810)), "{v:?}");
+        assert!(v.iter().any(|v| v.what.starts_with("mocap-cut")), "{v:?}");
+        assert!(v.iter().any(|v| v.what.starts_with("reboot")), "{v:?}");
     }
 
     #[test]
