@@ -535,6 +535,64 @@ static void test_vertical_estimator_learns_the_bias(void)
     CHECK_NEAR(veh.vz.vz_m_s, 0.0f, 0.002);
 }
 
+/* Positions stop while the vehicle sinks (chaos seeds 200, 207, 471, 869):
+ * for the 300 ms before the fallback the z loop flew the last position,
+ * whose error no longer changed, so the command froze while the vehicle sped
+ * up. Once the position is 50 ms old the loop flies the vertical estimate:
+ * the accelerometer says it falls, and the command rises, without a kick at
+ * the switch. */
+static void test_z_loop_flies_the_estimate_on_stale_positions(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu, sinking;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    float u0, prev, jump = 0.0f;
+    int i;
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    sinking = imu;
+    for (i = 0; i < 3; i++) {
+        sinking.acc_g[i] *= 0.9f; /* 1 m/s^2 down */
+    }
+    fly_n(&veh, &now, 500, &imu, &m, veh.sp.x, veh.sp.y, veh.sp.z, veh.sp.yaw);
+    u0 = prev = veh.u.u_t;
+    for (i = 0; i < 100; i++) { /* 4 ms after the last position, then 200 ms blind */
+        step_n(&veh, &now, 1, &sinking, &m);
+        if (fabsf(veh.u.u_t - prev) > jump) {
+            jump = fabsf(veh.u.u_t - prev);
+        }
+        prev = veh.u.u_t;
+    }
+    CHECK(veh.mode == RFW_MODE_FLY);
+    CHECK(veh.z_blind);
+    printf("  command %.0f -> %.0f after 0.2 s sinking blind (largest step %.0f)\n", (double)u0,
+           (double)veh.u.u_t, (double)jump);
+    /* 0.15 m/s down after 0.15 s blind: the derivative alone is 2250 */
+    CHECK(veh.u.u_t > u0 + 2000.0f);
+    CHECK(jump < 1000.0f);
+    /* A fresh position: back on it. */
+    send_position(&veh, now, veh.sp.x, veh.sp.y, veh.sp.z, veh.sp.yaw);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(!veh.z_blind);
+
+    /* Positions lost 1 cm over the floor at 0.37 m/s down, then at rest on
+     * it (the accelerometer at 1 g): the estimate sinks on through the
+     * floor, and the loop must not push up after it (a 10 cm hop). */
+    rfw_config_default(&cfg);
+    fly_setup(&veh, &cfg, 40000);
+    send_setpoint(&veh, now, 0.0f, 0.0f, -0.1f, 0.0f, 40000, 0);
+    fly_n(&veh, &now, 500, &imu, &m, 0.0f, 0.0f, -0.01f, 0.0f);
+    veh.vz.vz_m_s = 0.37f;
+    u0 = veh.u.u_t;
+    step_n(&veh, &now, 140, &imu, &m); /* 0.28 s, short of the fallback */
+    CHECK(veh.mode == RFW_MODE_FLY);
+    CHECK(veh.vz.z_m > 0.05f); /* the estimate is under the floor */
+    printf("  on the floor: command %.0f -> %.0f\n", (double)u0, (double)veh.u.u_t);
+    CHECK(veh.u.u_t < u0 + 500.0f);
+}
+
 /* Position returning during the fallback resumes control without a jump. */
 static void test_watchdog_recovery(void)
 {
@@ -757,6 +815,7 @@ void suite_vehicle(void)
     RUN(test_watchdog_fallback_starts_at_the_hover_command);
     RUN(test_watchdog_fallback_entered_in_a_climb);
     RUN(test_vertical_estimator_learns_the_bias);
+    RUN(test_z_loop_flies_the_estimate_on_stale_positions);
     RUN(test_watchdog_recovery);
     RUN(test_watchdog_recovery_holds_without_a_new_setpoint);
     RUN(test_fallback_brakes_and_trusts_the_gyro);

@@ -152,12 +152,23 @@ static void forget_position_errors(rfw_vehicle *v)
     v->pid[RFW_PID_YAW].has_prev = 0;
 }
 
+/* The height the z loop flies on stale positions (choose_z_feedback): the
+ * vertical estimate, no lower than the floor (z = 0, as the fallback takes
+ * it). The sim's floor, like a landing that ends at rest, stops the vehicle
+ * without an impact in the accelerometer, so the estimate goes on sinking
+ * through it; flown as it is, that pushed a vehicle that had touched down
+ * at 0.38 m/s 10 cm back up (chaos seed 200, cf2, with the dongle gone). */
+static float blind_height(const rfw_vehicle *v)
+{
+    return v->vz.z_m < 0.0f ? v->vz.z_m : 0.0f;
+}
+
 static void run_outer_pid(rfw_vehicle *v)
 {
     float cy = cosf(v->yaw_mocap), sy = sinf(v->yaw_mocap);
     float ex = v->sp.x - v->pos_m.x;
     float ey = v->sp.y - v->pos_m.y;
-    float ez = v->sp.z - v->pos_m.z;
+    float ez = v->sp.z - (v->z_blind ? blind_height(v) : v->pos_m.z);
     float eyaw = rfw_wrap_pi(v->sp.yaw - v->yaw_mocap) * RAD2DEG;
     /* Eq. 7.3 prints R_z(psi); projecting an inertial error on the body axes
      * needs its transpose (docs/firmware.md, "Yaw rotation"). */
@@ -227,6 +238,10 @@ static void run_controller(rfw_vehicle *v, rfw_mixer_in *u)
         float out[RFW_SGSF_INPUTS];
         s.pos_m = v->pos_m;
         s.vel_m_s = v->vel_m_s;
+        if (v->z_blind) {
+            s.pos_m.z = blind_height(v);
+            s.vel_m_s.z = v->vz.z_m < 0.0f ? v->vz.vz_m_s : 0.0f;
+        }
         s.rate_rad_s = v->gyro_rad_s;
         s.roll = v->att.roll;
         s.pitch = v->att.pitch;
@@ -726,13 +741,40 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
  * old the gyro alone carries the attitude, less the bias the filter holds,
  * until they are back. On the ground (IDLE, CUT) the vehicle is at rest
  * and the correction always runs. */
+static int position_fresh(const rfw_vehicle *v, uint64_t now_us)
+{
+    return v->have_pos && now_us >= v->pos_rx_us &&
+           now_us - v->pos_rx_us < RFW_TILT_ACC_MAX_AGE_US;
+}
+
 static int tilt_from_accelerometer(const rfw_vehicle *v, uint64_t now_us)
 {
     if (v->mode != RFW_MODE_FLY && v->mode != RFW_MODE_FALLBACK) {
         return 1;
     }
-    return v->have_pos && now_us >= v->pos_rx_us &&
-           now_us - v->pos_rx_us < RFW_TILT_ACC_MAX_AGE_US;
+    return position_fresh(v, now_us);
+}
+
+/* In FLY the z loop flies the last position until the watchdog's fallback,
+ * 300 ms later. A position that no longer moves holds the loop's error, so
+ * its derivative, which brakes a descent, drops to zero and its command
+ * freezes: a vehicle sinking at 0.36 m/s 14 cm up (radiod's landing when a
+ * dongle was unplugged, chaos seed 200), or under a battery sag with the
+ * derivative holding it up (seeds 207, 471, 869: 0.5 m/s, the command fell
+ * by 7000 units), sped up unseen and met the floor at 0.5-0.7 m/s before the
+ * fallback could brake. So once the last position is as old as the tilt
+ * filter's limit, the z loop flies the vertical estimator's height (the
+ * accelerometer, dead-reckoned from the last position fused) until a fresh
+ * position comes. Both switches skip one derivative: the two heights differ
+ * by what was flown since the last position, and a derivative across that
+ * would be a kick (15000 units per cm). With positions nothing changes. */
+static void choose_z_feedback(rfw_vehicle *v, uint64_t now_us)
+{
+    uint8_t blind = v->mode == RFW_MODE_FLY && v->vz.valid && !position_fresh(v, now_us);
+    if (blind != v->z_blind) {
+        v->pid[RFW_PID_Z].has_prev = 0;
+        v->z_blind = blind;
+    }
 }
 
 void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
@@ -786,6 +828,7 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
             v->seed_pending = 0;
         }
     } else {
+        choose_z_feedback(v, now_us);
         run_controller(v, &u);
         v->u_raw = u;
         if (v->seed_pending) {

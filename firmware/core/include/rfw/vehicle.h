@@ -234,6 +234,7 @@ typedef struct {
     rfw_sgsf sgsf;
     uint32_t outer_phase;    /* outer loops run when it is 0 (mod 5) */
     uint8_t seed_pending;    /* bumpless transfer on the next step */
+    uint8_t z_blind;         /* the z loop flies the vertical estimate, not the stale position */
     rfw_mixer_in u_raw;      /* controller output before the transfer */
     rfw_mixer_in u;          /* mixer input applied (before compensation) */
     rfw_mixer_in u_lp;       /* u smoothed (RFW_TRANSFER_LP_TAU_S) and its trend per */
