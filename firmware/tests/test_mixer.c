@@ -62,6 +62,19 @@ static void test_thrust_scale_eq_5_2(void)
     CHECK(rfw_motor_clamp(65535.0f * rfw_thrust_scale(3.7f)) == 65535u);
 }
 
+/* Below eq. 5.2's range (a deep sag) the scale goes as 1/V from its value at
+ * 3.2 V, so scale times voltage, what a motor's speed follows, holds. */
+static void test_thrust_scale_below_its_range(void)
+{
+    float s32 = rfw_thrust_scale(3.2f);
+    float vb;
+    for (vb = 2.0f; vb < 3.2f; vb += 0.1f) {
+        CHECK_NEAR(rfw_thrust_scale(vb) * vb, s32 * 3.2f, 1e-4);
+    }
+    CHECK_NEAR(rfw_thrust_scale(2.6f), 1.397090f, 1e-5);
+    CHECK_NEAR(rfw_thrust_scale(3.19999f), s32, 1e-4); /* continuous at 3.2 V */
+}
+
 /* The stock curve of 5.3.1, and its ceiling below full thrust. */
 static void test_thrust_stock_remap(void)
 {
@@ -114,6 +127,7 @@ void suite_mixer(void)
 {
     RUN(test_mixer_eq_5_3);
     RUN(test_thrust_scale_eq_5_2);
+    RUN(test_thrust_scale_below_its_range);
     RUN(test_thrust_stock_remap);
     RUN(test_thrust_comp_flag_in_vehicle);
     RUN(test_motor_clamp);

@@ -621,3 +621,39 @@ fn a_switch_to_sgsf_with_mocap_noise_does_not_keep_one_noisy_command() {
         worst.to_degrees()
     );
 }
+
+/// The worst sink speed (m/s, down positive), the height lost (m) and the lowest hover
+/// command over the `ms` after a sag of `drop_v` hits a vehicle hovering at 0.5 m.
+fn sink_under_a_sag(drop_v: f64, ms: u64) -> (f64, f64, Option<u16>) {
+    let (mut s, _) = hovering(FirmwareConfig::default(), WorldConfig::default(), -0.5);
+    s.run_until(SimTime::from_millis(2000)).unwrap();
+    let z0 = pos(&s).z;
+    s.world_mut().set_battery_fault_drop_v(0, drop_v).unwrap();
+    let (mut sink, mut lost, mut hover) = (0.0f64, 0.0f64, Some(u16::MAX));
+    while s.now() < SimTime::from_millis(2000 + ms) {
+        s.step().unwrap();
+        let t = s.world().truth(0).unwrap();
+        sink = sink.max(t.velocity_ned_m_s.z);
+        lost = lost.max(t.body.position_ned_m.z - z0);
+        hover = hover.min(s.world().hover_command(0).unwrap());
+    }
+    (sink, lost, hover)
+}
+
+/// A sag that leaves full command just able to carry the weight (chaos seeds 60 and 898: 1.18 V
+/// off a 4.0 V pack, 2.5-2.6 V loaded, hover at 95 % of full command): eq. 5.2's line, below its
+/// 3.2 V range, gave 1.30 where the motors needed 1.40 to keep their thrust, the z loop had to
+/// make up 8 % of the hover thrust on its own, and the vehicle sank at 0.4 m/s before the
+/// motors saturated (in a landing at 0.3 m/s it was then past 0.5 m/s with no thrust left to
+/// brake). The scale goes on as 1/V below 3.2 V: a 1.1 V sag at 0.5 m then cost 0.32 m at up
+/// to 0.28 m/s, now 0.11 m at 0.10 m/s.
+#[test]
+fn a_deep_sag_that_full_command_can_carry_costs_only_a_few_cm() {
+    let (sink, lost, hover) = sink_under_a_sag(1.1, 1500);
+    assert!(
+        hover.is_some_and(|h| h < u16::MAX),
+        "hover possible: {hover:?}"
+    );
+    assert!(sink < 0.15, "sank at {sink:.3} m/s, lost {lost:.3} m");
+    assert!(lost < 0.15, "lost {lost:.3} m (sank at {sink:.3} m/s)");
+}

@@ -15,6 +15,14 @@ float rfw_thrust_scale(float vbat_v)
     if (!(vbat_v > 0.0f)) {
         return 1.0f;
     }
+    if (vbat_v < RFW_THRUST_SCALE_LINEAR_MIN_V) {
+        /* Below the line's range a motor needs its duty in proportion to
+         * 1/V to keep its speed (thrust ~ (duty V)^2), and the line falls
+         * behind: at 2.6 V it gives 1.30 where 1.40 keeps the thrust of
+         * 3.2 V. Continue from the line's last point with 1/V. */
+        return (1.0f + (RFW_NOMINAL_VBAT_V - RFW_THRUST_SCALE_LINEAR_MIN_V) / RFW_NOMINAL_VBAT_V) *
+               (RFW_THRUST_SCALE_LINEAR_MIN_V / vbat_v);
+    }
     return 1.0f + (RFW_NOMINAL_VBAT_V - vbat_v) / RFW_NOMINAL_VBAT_V;
 }
 

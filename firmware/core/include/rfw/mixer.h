@@ -39,7 +39,12 @@ typedef struct {
  * matrix. The factor only rescales the roll/pitch gains, and table 7.1 and
  * K_s were tuned with it, so it is kept. Outputs are not clamped. */
 void rfw_mix(const rfw_mixer_in *in, float m[4]);
-/* Eq. 5.2a: s = 1 + (3.7 - V_b) / 3.7. Returns 1 for vbat_v <= 0 (unknown). */
+/* The lowest voltage of the range eq. 5.2a is given for (5.3.1: 3.2-4.1 V). */
+#define RFW_THRUST_SCALE_LINEAR_MIN_V 3.2f
+
+/* Eq. 5.2a: s = 1 + (3.7 - V_b) / 3.7 from 3.2 V up; below, s(3.2) * 3.2 / V_b
+ * (a deep sag: the duty that keeps a motor's speed goes as 1/V). Returns 1 for
+ * vbat_v <= 0 (unknown). */
 float rfw_thrust_scale(float vbat_v);
 /* Stock remap of one motor command (0..65535) for a supply voltage:
  * thrust = c/65536*60, volts = -0.0006239 t^2 + 0.088 t, ratio = min(volts/V,1).
