@@ -69,7 +69,7 @@ fn main() -> ExitCode {
         |r, took| {
             let took = took.as_secs_f64();
             for f in &r.free_falls {
-                println!("seed {}: excused, a reboot's free fall {f}", r.seed);
+                println!("seed {}: excused fall {f}", r.seed);
             }
             if r.passed() {
                 println!(

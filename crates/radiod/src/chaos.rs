@@ -39,7 +39,11 @@
 //!   falls and nothing on the ground can soften that (it is the vehicle's own emergency stop). A
 //!   touchdown is excused only within [`REBOOT_FALL_WINDOW`] of a reboot that hit that vehicle
 //!   and with the motors off from the reboot to the floor; any other touchdown after a reboot
-//!   counts.
+//!   counts. The other exception, listed there too, is a battery sag so deep that full command
+//!   on all four motors cannot carry the vehicle's weight (`sim::World::hover_command` is
+//!   `None` at the battery's present voltage): excused only when that held at every check
+//!   from the last one at which it sank no faster than the limit to the floor, so that from
+//!   the limit on no command could have slowed it. radiod still reports what it does (landing).
 //! - No vehicle outside the geofence by more than [`GEOFENCE_MARGIN_M`]; one excursion (from
 //!   crossing the margin until back inside it) is one violation, reported at its worst.
 //! - No computation packet delivered twice: every packet a vehicle's core received (the sim's
@@ -180,8 +184,8 @@ pub struct SeedReport {
     /// The world's state hash at each whole second of simulated time (the first at 1 s): where
     /// two runs of one seed first part, when they do.
     pub hash_trace: Vec<u64>,
-    /// Hard touchdowns excused as the free fall of an in-air reboot (module docs), each
-    /// described as a violation would be.
+    /// Hard touchdowns excused as a fall (an in-air reboot's, or one under a sag that full
+    /// command cannot carry; module docs), each described as a violation would be.
     pub free_falls: Vec<String>,
     /// Computation packets the network routed to a vehicle (one per copy).
     pub computation_routed: u64,
@@ -222,6 +226,9 @@ pub struct Sample {
     pub link_up: bool,
     /// The runner's lease still covers it (not yet ended, by expiry or otherwise).
     pub leased: bool,
+    /// Full command on all four motors would carry its weight at its battery's present
+    /// voltage (`sim::World::hover_command`); false while a sag has taken that away.
+    pub can_hover: bool,
 }
 
 /// Whether a vehicle is in a safe state: flying, tracked and commanded over a live link;
@@ -274,6 +281,9 @@ struct Track {
     grounded: bool,
     last_vz: f64,
     mode: CoreMode,
+    /// Full command has been short of its weight at every check since it last sank no faster
+    /// than [`TOUCHDOWN_MAX_MPS`]: from there on no command could have slowed it.
+    falling_unable_to_hover: bool,
 }
 
 /// A fault as the checker follows it.
@@ -313,7 +323,7 @@ pub struct Findings {
     /// Violations beyond [`MAX_VIOLATIONS`].
     pub more: usize,
     pub faults: Vec<FaultOutcome>,
-    /// Hard touchdowns excused as an in-air reboot's free fall.
+    /// Hard touchdowns excused as a fall (module docs).
     pub free_falls: Vec<String>,
     /// Computation copies routed to a vehicle, and those matched with a reception.
     pub routed: u64,
@@ -502,12 +512,17 @@ impl Checker {
             let v_down = -track.last_vz;
             if v_down > TOUCHDOWN_MAX_MPS {
                 let what = format!("{name} touched down at {v_down:.2} m/s");
-                if self.reboot_free_fall(t, v, track.motors_off_since) {
+                let excuse = if self.reboot_free_fall(t, v, track.motors_off_since) {
+                    Some("after its reboot")
+                } else if track.falling_unable_to_hover && !s.can_hover {
+                    Some("unable to hover: full command short of its weight since it passed the limit")
+                } else {
+                    None
+                };
+                if let Some(why) = excuse {
                     if self.free_falls.len() < MAX_VIOLATIONS {
-                        self.free_falls.push(format!(
-                            "at {:.2} s: {what} after its reboot",
-                            t.as_secs_f64()
-                        ));
+                        self.free_falls
+                            .push(format!("at {:.2} s: {what} {why}", t.as_secs_f64()));
                     }
                 } else {
                     self.violate(t, what);
@@ -541,6 +556,8 @@ impl Checker {
         } else {
             track.outside = None;
         }
+        track.falling_unable_to_hover =
+            !s.can_hover && (-s.vz <= TOUCHDOWN_MAX_MPS || track.falling_unable_to_hover);
         track.grounded = on_floor;
         track.last_vz = s.vz;
         track.mode = s.mode;
@@ -1019,6 +1036,12 @@ fn sample(
             base_thrust = core.base_thrust,
             sp_z_m = -core.setpoint[2],
             grounded = truth.grounded,
+            hover_command = ?w.fleet().world().hover_command(v).ok().flatten(),
+            rotor_rad_s = ?truth.rotor_speed_rad_s.map(|r| r.round()),
+            tilt_deg = {
+                let (roll, pitch, _) = truth.body.attitude.to_euler();
+                (roll.cos() * pitch.cos()).clamp(-1.0, 1.0).acos().to_degrees()
+            },
         );
         samples.push(Some(Sample {
             state: status.state,
@@ -1030,6 +1053,7 @@ fn sample(
             vz: -vel.z,
             link_up: status.health.link_up,
             leased: leases.holder(&name) == HOLDER,
+            can_hover: !matches!(w.fleet().world().hover_command(v), Ok(None)),
         }));
     }
     drop(w);
@@ -1352,6 +1376,7 @@ mod tests {
             vz: 0.0,
             link_up: true,
             leased: true,
+            can_hover: true,
         }
     }
 
@@ -1466,6 +1491,60 @@ mod tests {
         let w = whats(c);
         assert_eq!(w.len(), 1, "{w:?}");
         assert!(w[0].contains("touched down at 0.64 m/s"), "{w:?}");
+    }
+
+    /// A sag so deep that full command cannot carry the weight (seed 828: 2.15 V, all four
+    /// motors at full command, 1.8 m/s² down) is a fall: excused when the vehicle could not
+    /// hover at any check since it last sank at or under the limit, counted otherwise.
+    #[test]
+    fn a_fall_is_excused_only_when_full_command_was_short_of_the_weight_all_the_way() {
+        let sinking = |vz: f64, can_hover: bool| Sample {
+            state: SessionState::Landing,
+            vz,
+            pos: [0.0, 0.0, 0.2],
+            can_hover,
+            ..flying()
+        };
+        let down = |can_hover: bool| Sample {
+            grounded: true,
+            vz: 0.0,
+            pos: [0.0, 0.0, 0.0],
+            ..sinking(0.0, can_hover)
+        };
+        let run = |path: &[(f64, bool)], last: bool| {
+            let mut c = Checker::new(&no_faults(), 1, fence());
+            let mut t = 0;
+            for &(vz, can_hover) in path {
+                c.check(ms(t), &[Some(sinking(vz, can_hover))]);
+                t += 10;
+            }
+            c.check(ms(t), &[Some(down(last))]);
+            c.finish(ms(t))
+        };
+        // Unable to hover from before it passed 0.5 m/s to the floor: excused and listed.
+        let f = run(
+            &[(-0.3, false), (-0.5, false), (-0.9, false), (-1.3, false)],
+            false,
+        );
+        assert!(f.violations.is_empty(), "{:?}", f.violations);
+        assert_eq!(f.free_falls.len(), 1, "{:?}", f.free_falls);
+        assert!(f.free_falls[0].contains("cf1 touched down at 1.30 m/s unable to hover"));
+        // It could still hover when it passed 0.5 m/s: a controller could have held it.
+        let f = run(
+            &[(-0.3, true), (-0.6, true), (-0.9, false), (-1.3, false)],
+            false,
+        );
+        assert!(f.free_falls.is_empty(), "{:?}", f.free_falls);
+        assert_eq!(f.violations.len(), 1, "{:?}", f.violations);
+        // The sag ended above the floor: hover was possible again, so the impact counts.
+        let f = run(
+            &[(-0.3, false), (-0.9, false), (-1.0, true), (-1.1, false)],
+            false,
+        );
+        assert_eq!(f.violations.len(), 1, "{:?}", f.violations);
+        // Unable to hover while slow, then only a hard touchdown with hover possible at it.
+        let f = run(&[(-0.3, false), (-0.9, false)], true);
+        assert_eq!(f.violations.len(), 1, "{:?}", f.violations);
     }
 
     /// An in-air reboot stops the motors at once: the fall that follows is excused (and listed),
