@@ -8,9 +8,10 @@ use radiod::chaos::{run_seeds, SeedReport, Summary};
 /// of CPU in a debug build). Each was a failing seed once and holds what fixed it: 1 (a USB
 /// pipe error mid-flight), 2 (mocap garbage in a landing: the firmware's fallback entered
 /// 9 cm up under the hover command), 6 (an in-air reboot: no re-arm, the free fall excused), 7
-/// and 8 (dongle unplugs, a return from the fallback, mocap garbage) and 4 (the first to pass).
-/// Seed 3 still fails (`docs/BENCHMARKS.md`, "Chaos runner"); add it once it is fixed.
-const SEEDS: [u64; 6] = [1, 2, 4, 6, 7, 8];
+/// and 8 (dongle unplugs, a return from the fallback, mocap garbage), 4 (the first to pass)
+/// and 3 (a 1.14 V battery sag in flight: 0.53 m/s at the floor until the firmware's thrust
+/// scale went as 1/V below 3.2 V; its in-air reboot's free fall is excused).
+const SEEDS: [u64; 7] = [1, 2, 3, 4, 6, 7, 8];
 
 #[tokio::test(start_paused = true)]
 async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
