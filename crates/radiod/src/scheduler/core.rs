@@ -38,12 +38,16 @@
 //! and a position broadcast costs two of them each way (address and ack), so the dongle is on
 //! the broadcast address once per mocap frame and must change address after it anyway. While
 //! positions are being broadcast, class-5 work for a CF other than the one the dongle is
-//! addressed to therefore waits for the next broadcast (the round robin picks the next CF
-//! then, at no extra cost) instead of paying an address change now; the CF the dongle is on
-//! keeps its turn past the burst in the meantime, or the core idles. A CF whose last exchange
-//! is older than [`CoreConfig::defer_switch_max`] is not deferred, and neither is anything in
-//! classes 1–4. On a PA with a 4-CF ring at 100 Hz this is what makes the computation fit:
-//! one CF per 10 ms window, 8 exchanges, no address change (`docs/BENCHMARKS.md`).
+//! addressed to for its class-5 turn therefore waits for the next broadcast (the round robin
+//! picks the next CF then, at no extra cost) instead of paying an address change now; the CF
+//! the dongle is on keeps its turn past the burst in the meantime, or the core idles. A CF
+//! whose last exchange is older than [`CoreConfig::defer_switch_max`] is not deferred, and
+//! neither is anything in classes 1–4. A class 3–4 exchange keeps the turn of its own CF and
+//! ends anyone else's: a CF the dongle reached for a position or setpoint holds no turn, and
+//! nothing waits for it (a neighbour's fresh setpoint after every broadcast, as in a landing,
+//! would otherwise take each "next broadcast" the deferred CF waits for). On a PA with a 4-CF
+//! ring at 100 Hz this is what makes the computation fit: one CF per 10 ms window, 8
+//! exchanges, no address change (`docs/BENCHMARKS.md`).
 //!
 //! A CF whose exchanges keep failing is backed off (exponentially, capped), so a dead vehicle
 //! cannot take the air from the others; its link is declared lost by Safelink's own rules and
@@ -322,9 +326,9 @@ pub struct CoreConfig {
     /// packets a CF's waiting request sits behind.
     pub burst: u8,
     /// Outside inline mode, while positions are being broadcast on this radio, class-5 work
-    /// for a CF other than the one the dongle is addressed to waits for the next broadcast
-    /// (after which the dongle must change address anyway), unless that CF's last exchange
-    /// is older than this. `Duration::ZERO` turns the deferral off. See the module docs,
+    /// for a CF other than the one the dongle is addressed to for its class-5 turn waits for
+    /// the next broadcast (after which the dongle must change address anyway), unless that
+    /// CF's last exchange is older than this. `Duration::ZERO` turns the deferral off. See the module docs,
     /// "Address changes".
     pub defer_switch_max: Duration,
 }
@@ -1588,7 +1592,10 @@ impl Core {
                 other => other,
             };
             if let Some(&(_, _, _, id, work)) = pick {
-                self.turn = None;
+                // The dongle leaves the turn's CF (or stays on it: its turn goes on).
+                if self.turn.is_some_and(|t| t.0 != id) {
+                    self.turn = None;
+                }
                 return self.emit(now, id, work);
             }
         }
@@ -1661,8 +1668,14 @@ impl Core {
 
     /// The address the dongle is on, if class-5 switches away from it should wait for the next
     /// broadcast: settings changes cost a control transfer (not inline mode), the dongle is
-    /// on a CF's address, and positions were broadcast recently (another broadcast, and with
-    /// it an address change, is coming anyway).
+    /// on the address of the CF whose class-5 turn it is, and positions were broadcast
+    /// recently (another broadcast, and with it an address change, is coming anyway).
+    ///
+    /// Only the turn's CF keeps the dongle: one brought there by class 3–4 work (a setpoint)
+    /// holds no turn. Deferring for it would wait for a broadcast whose next setpoint takes
+    /// the dongle back again, so a CF with class-5 work got one exchange per
+    /// `defer_switch_max` while a neighbour landed (a fresh setpoint every few ms), its
+    /// downlink queue filled and its health reports stalled (chaos seeds 181, 324, 784).
     fn switch_deferral(&self, now: Duration) -> Option<Address> {
         if self.config.inline_mode || self.config.defer_switch_max.is_zero() {
             return None;
@@ -1670,8 +1683,14 @@ impl Core {
         let recent = self
             .last_position_broadcast
             .is_some_and(|t| now < t + BROADCAST_EXPECTED_FOR);
+        let turn = self
+            .turn
+            .and_then(|(id, _)| self.cfs.get(&id))
+            .map(|cf| cf.config.target.address);
         self.tuned
-            .filter(|t| recent && t.ack && t.address != Address::BROADCAST)
+            .filter(|t| {
+                recent && t.ack && t.address != Address::BROADCAST && Some(t.address) == turn
+            })
             .map(|t| t.address)
     }
 

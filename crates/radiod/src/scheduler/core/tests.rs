@@ -1065,6 +1065,48 @@ fn a_deferred_address_change_waits_at_most_defer_switch_max() {
 }
 
 #[test]
+fn a_landing_neighbours_setpoints_do_not_starve_a_busy_cf_of_its_polls() {
+    // Chaos seeds 181, 324, 784: one vehicle of a broadcast group lands (a fresh setpoint every
+    // 5 ms, class 4) while the other flies with 100 Hz computation and 10 Hz log downlink. After
+    // every broadcast the landing CF's setpoint puts the dongle on its address, and the busy
+    // CF's polls were deferred "to the next broadcast", which the next setpoint took again:
+    // the busy CF got one exchange per `defer_switch_max` (20 a second), its TX queue filled,
+    // its health reports stalled and its session restarted the link in flight.
+    let mut h = Harness::new(CoreConfig::default());
+    h.control_cost = ms(1);
+    let (a, b) = (target(80, 1), target(80, 2));
+    h.add(1, a, |_| {});
+    h.add(2, b, |c| c.downlink_busy = true);
+    let f = h.fake_mut(b);
+    f.computation_rate_hz = 100.0;
+    f.log_rate_hz = 10.0;
+    settle(&mut h);
+    let start = h.now;
+    let end = start + ms(2000);
+    h.run_with(end, ms(5), |h, k| {
+        let t = h.now;
+        if k % 2 == 0 {
+            for i in 1..=2 {
+                h.core.set_position(t, CfId(i), pos(0.1, t)).unwrap();
+            }
+        }
+        h.core.set_setpoint(t, CfId(1), &[0xC1, k as u8]).unwrap();
+    });
+    // The busy CF is polled fast enough to carry its 110 packets a second, so its queue stays
+    // short; the landing CF's setpoints all go out.
+    let fb = h.fake(b);
+    assert!(fb.tx_sent >= 200, "{} downlink packets in 2 s", fb.tx_sent);
+    assert!(fb.tx_queue_len() < 10, "{} queued", fb.tx_queue_len());
+    assert_eq!(fb.tx_dropped, 0);
+    assert!(
+        h.fake(a).setpoints.len() >= 390,
+        "{}",
+        h.fake(a).setpoints.len()
+    );
+    assert!(h.fake(a).positions.len() >= 195 && fb.positions.len() >= 195);
+}
+
+#[test]
 fn computation_goes_before_requests_before_polls_and_requests_are_not_starved() {
     let mut h = Harness::new(CoreConfig::default());
     let (a, b) = (target(80, 1), target(80, 2));
