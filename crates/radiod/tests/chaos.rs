@@ -8,9 +8,11 @@ use radiod::chaos::{run_seeds, SeedReport, Summary};
 /// of CPU in a debug build). Each was a failing seed once and holds what fixed it: 1 (a USB
 /// pipe error mid-flight), 2 (mocap garbage in a landing: the firmware's fallback entered
 /// 9 cm up under the hover command), 6 (an in-air reboot: no re-arm, the free fall excused), 7
-/// and 8 (dongle unplugs, a return from the fallback, mocap garbage) and 4 (the first to pass).
+/// and 8 (dongle unplugs, a return from the fallback, mocap garbage), 4 (the first to pass)
+/// and 181 (a neighbour landing after mocap garbage starved a flying vehicle's downlink on the
+/// shared dongle, and its session restarted the link in flight).
 /// Seed 3 still fails (`docs/BENCHMARKS.md`, "Chaos runner"); add it once it is fixed.
-const SEEDS: [u64; 6] = [1, 2, 4, 6, 7, 8];
+const SEEDS: [u64; 7] = [1, 2, 4, 6, 7, 8, 181];
 
 #[tokio::test(start_paused = true)]
 async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
