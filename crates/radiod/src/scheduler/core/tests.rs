@@ -1312,14 +1312,7 @@ fn a_pa_delivers_positions_and_10_hz_log_to_32_cfs() {
     // (about 1.8 packets per visit) fits them all.
     // A visit takes what has queued up, so a CF's count over the window moves in steps of
     // about two packets: the mean is held to 10 Hz, each CF to within two packets of it.
-    let (positions, logs, p99) = log_run(32, false, ms(4000));
-    assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
-    let mean = logs.iter().sum::<f64>() / logs.len() as f64;
-    assert!(
-        mean >= 9.95 && logs.iter().all(|&r| r >= 9.5),
-        "{mean} {logs:?}"
-    );
-    assert!(p99 < ms(10), "{p99:?}");
+    assert_positions_and_10_hz_log(log_run(32, false, ms(4000)), ms(10));
 }
 
 #[test]
@@ -1327,12 +1320,19 @@ fn a_2_0_in_inline_mode_delivers_positions_and_10_hz_log_to_48_cfs() {
     // 12 broadcast packets (4.2 ms) per frame and 4.8 log packets (3.4 ms): fits without
     // draining, and the position latency stays under 5 ms (the last packet ends 4.2 ms after
     // the frame, plus at most one exchange in flight when the frame arrives).
-    let (positions, logs, p99) = log_run(48, true, ms(4000));
+    assert_positions_and_10_hz_log(log_run(48, true, ms(4000)), ms(5));
+}
+
+/// Issue 15's targets for a `log_run`: every CF at least 99 % of the 100 Hz positions, the
+/// log's mean at 10 Hz and each CF within two packets of it, position latency p99 under
+/// `p99_max`.
+fn assert_positions_and_10_hz_log(run: (Vec<f64>, Vec<f64>, Duration), p99_max: Duration) {
+    let (positions, logs, p99) = run;
     assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
     let mean = logs.iter().sum::<f64>() / logs.len() as f64;
     assert!(
         mean >= 9.95 && logs.iter().all(|&r| r >= 9.5),
         "{mean} {logs:?}"
     );
-    assert!(p99 < ms(5), "{p99:?}");
+    assert!(p99 < p99_max, "{p99:?}");
 }
