@@ -2,7 +2,7 @@
 //!
 //! `cargo bench -p radiod --bench scheduler` prints two tables (`-- FILTER` runs only the
 //! rows whose label, e.g. `PA ring 4`, contains FILTER; several filters are or-ed):
-//! 1. For 1, 4, 8, 16 and 24 CFs per radio with 100 Hz mocap: the delivered position rate per
+//! 1. For 1, 4, 8, 16, 24 (and, without the ring, 32 and 48) CFs per radio with 100 Hz mocap: the delivered position rate per
 //!    CF (at the fake Crazyflies, minimum and mean), mocap-to-air latency p50/p99 (exact radio
 //!    clock), telemetry and computation delivery, for three loads: positions only; plus 10 Hz
 //!    log downlink per CF; plus 100 Hz computation on a ring, routed by the real
@@ -616,7 +616,13 @@ fn main() {
     let mut runs = Vec::new();
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for load in [Load::Positions, Load::Telemetry, Load::Ring] {
-            for n in [1u32, 4, 8, 16, 24] {
+            // 32 and 48: issue 15's positions targets (48 on a 2.0 inline, 32 on a PA).
+            let sizes: &[u32] = if load == Load::Ring {
+                &[1, 4, 8, 16, 24]
+            } else {
+                &[1, 4, 8, 16, 24, 32, 48]
+            };
+            for &n in sizes {
                 runs.push((dongle, load, n, RadioLoss::default()));
             }
         }
@@ -675,7 +681,7 @@ fn main() {
     println!("|---|---|---|---|---|---|---|---|---|");
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for load in [Load::Positions, Load::Telemetry, Load::Ring] {
-            for n in [4u32, 24] {
+            for n in [4u32, 24, 48] {
                 let label = format!("core {} {} {n}", dongle_name(dongle), load.short());
                 if !wanted(&label) {
                     continue;

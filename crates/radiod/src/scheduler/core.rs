@@ -83,6 +83,21 @@
 //! (the floor rate: 10 Hz by default). Polls are class 5, so round robin keeps a chatty CF from
 //! starving the others.
 //!
+//! Outside inline mode a CF's turn also goes on with a poll right after an ack that carried a
+//! downlink packet (up to [`CoreConfig::burst`] exchanges, and until an ack comes back
+//! empty): the dongle is on that CF's address, so each packet still queued on board costs one
+//! exchange now and an address change as well later. On a PA with 32 CFs streaming 10 Hz log
+//! this is what makes the log fit: one packet per visit costs 1.7 ms and only 3 visits fit
+//! between two position broadcasts (9.6 Hz per CF); draining takes about 1.8 packets per visit,
+//! and the queues regulate it (a CF visited later has more queued). In inline mode an address
+//! change is free and turns stay as they were.
+//!
+//! # Broadcast groups
+//! Which CFs share a broadcast group depends only on their configs and on
+//! [`CoreConfig::broadcast`], so the groups (and each CF's membership) are rebuilt when a CF is
+//! added or removed and when broadcasting is turned off, not per decision: a decision walks the
+//! CFs once (O(CFs), plus the planning of a frame's broadcasts).
+//!
 //! # Invariants
 //! - Latest wins for positions and setpoints: a slot holds one value; a stale value is never
 //!   sent after a fresh one (older mocap times are refused, a slot is consumed when sent, and a
@@ -321,9 +336,10 @@ pub struct CoreConfig {
     pub max_cfs: usize,
     /// Class-5 turns may run up to this many exchanges back to back while the CF still has
     /// traffic: the dongle is already on its address, so each costs no settings transfer
-    /// (about 1 ms saved per exchange on a PA). A poll never extends a turn, except while an
-    /// address change is deferred (`defer_switch_max`). Also the longest run of send-only
-    /// packets a CF's waiting request sits behind.
+    /// (about 1 ms saved per exchange on a PA). A poll extends a turn only while an address
+    /// change is deferred (`defer_switch_max`) or, outside inline mode, right after an ack
+    /// that carried data (module docs, "Polling"). Also the longest run of send-only packets a
+    /// CF's waiting request sits behind.
     pub burst: u8,
     /// Outside inline mode, while positions are being broadcast on this radio, class-5 work
     /// for a CF other than the one the dongle is addressed to for its class-5 turn waits for
@@ -639,6 +655,10 @@ struct CfState {
     not_before: Duration,
     /// Send-only packets emitted in a row while a request waited (see class 5).
     send_only_streak: u8,
+    /// In a broadcast group (`Core::groups`): its positions go by broadcast, not unicast.
+    broadcast_member: bool,
+    /// The last acked exchange brought a downlink packet: more may be queued (see class 5).
+    downlink_pending: bool,
     stats: CfStats,
 }
 
@@ -762,6 +782,9 @@ pub struct Core {
     estop_steps: VecDeque<EstopStep>,
     /// At most one entry per group per plan; refilled only when empty.
     planned: VecDeque<Planned>,
+    /// The broadcast groups, key → members. Membership depends only on the CFs' configs and
+    /// `config.broadcast`, so it is rebuilt when those change (`regroup`), not per decision.
+    groups: BTreeMap<GroupKey, Vec<CfId>>,
     /// Class-5 round: CFs served in the current round.
     served: BTreeSet<CfId>,
     /// The class-5 turn in progress: whose, and how many exchanges so far.
@@ -793,6 +816,7 @@ impl Core {
             in_flight: None,
             estop_steps: VecDeque::new(),
             planned: VecDeque::new(),
+            groups: BTreeMap::new(),
             served: BTreeSet::new(),
             turn: None,
             tuned: None,
@@ -919,9 +943,12 @@ impl Core {
                 consecutive_failures: 0,
                 not_before: Duration::ZERO,
                 send_only_streak: 0,
+                broadcast_member: false,
+                downlink_pending: false,
                 stats: CfStats::default(),
             },
         );
+        self.regroup();
         Ok(())
     }
 
@@ -940,6 +967,7 @@ impl Core {
             });
         }
         self.served.remove(&id);
+        self.regroup();
         Ok(())
     }
 
@@ -1323,8 +1351,22 @@ impl Core {
         None
     }
 
+    /// Rebuild the broadcast groups and each CF's membership flag. Called when a CF is added
+    /// or removed and when broadcasting is turned off; O(CFs · log CFs).
+    fn regroup(&mut self) {
+        self.groups = self.compute_groups();
+        for cf in self.cfs.values_mut() {
+            cf.broadcast_member = false;
+        }
+        for id in self.groups.values().flatten() {
+            if let Some(cf) = self.cfs.get_mut(id) {
+                cf.broadcast_member = true;
+            }
+        }
+    }
+
     /// Broadcast groups: key → members (ids), for CFs that can be broadcast to.
-    fn groups(&self) -> BTreeMap<GroupKey, Vec<CfId>> {
+    fn compute_groups(&self) -> BTreeMap<GroupKey, Vec<CfId>> {
         let mut groups: BTreeMap<GroupKey, Vec<CfId>> = BTreeMap::new();
         if !self.config.broadcast {
             return groups;
@@ -1358,10 +1400,6 @@ impl Core {
         }
         groups.retain(|_, m| m.len() >= 2);
         groups
-    }
-
-    fn broadcast_member(&self, id: CfId, groups: &BTreeMap<GroupKey, Vec<CfId>>) -> bool {
-        groups.values().any(|m| m.contains(&id))
     }
 
     fn next_broadcast(&mut self, now: Duration) -> Option<Action> {
@@ -1458,12 +1496,13 @@ impl Core {
     /// Plan every group that is ready: all members with a position have a fresh one, or the
     /// oldest fresh one has waited the coalescing window.
     fn plan_broadcasts(&mut self, now: Duration) {
-        let groups = self.groups();
-        for (key, members) in groups {
+        // Taken for the loop (it pushes to `self.planned`) and put back after it.
+        let groups = std::mem::take(&mut self.groups);
+        for (&key, members) in &groups {
             let mut fresh = Vec::new();
             let mut stale_holders = 0;
             let mut oldest = None::<Duration>;
-            for id in &members {
+            for id in members {
                 if let Some(cf) = self.cfs.get(id) {
                     if cf.position.is_none() {
                         continue;
@@ -1513,13 +1552,22 @@ impl Core {
                 self.planned.push_back(Planned { key, chunks: pair });
             }
         }
+        self.groups = groups;
     }
 
     fn next_unicast(&mut self, now: Duration) -> Option<Action> {
-        let groups = self.groups();
         let here = self.tuned.map(|t| (t.channel, t.rate));
         let slack = self.config.affinity_slack;
         let poll = self.config.poll;
+        let turn = self.turn;
+        let burst = self.config.burst;
+        // May this CF's turn go on with a poll right after an ack that carried data? Only
+        // where an address change costs a settings transfer (module docs, "Polling").
+        let drains = |id: CfId, cf: &CfState| {
+            !self.config.inline_mode
+                && cf.downlink_pending
+                && turn.is_some_and(|(t, n)| t == id && n < burst)
+        };
         // Classes 3-4: EDF with channel affinity; class 5 collected for the round robin.
         let mut urgent: Vec<(u8, Duration, bool, CfId, Work)> = Vec::new();
         let mut class5: Vec<(CfId, bool, Work)> = Vec::new();
@@ -1541,7 +1589,7 @@ impl Core {
                     continue;
                 }
             } else {
-                if cf.position_fresh && !self.broadcast_member(id, &groups) {
+                if cf.position_fresh && !cf.broadcast_member {
                     if let Some(p) = cf.position {
                         cands.push((cf.position_arrived, Work::Position { t_mocap: p.t_mocap }));
                     }
@@ -1574,7 +1622,9 @@ impl Core {
                 (Some(_), Some(r)) if yield_to_request => Some(r),
                 (Some(s), _) => Some(s),
                 (None, Some(r)) => Some(r),
-                (None, None) => (cf.poll_due(now, &poll) <= now).then_some(Work::Poll),
+                (None, None) => {
+                    (cf.poll_due(now, &poll) <= now || drains(id, cf)).then_some(Work::Poll)
+                }
             };
             if let Some(w) = work {
                 class5.push((id, same, w));
@@ -1632,11 +1682,18 @@ impl Core {
                 return self.emit(now, id, w);
             }
         }
-        // A turn goes on while the CF has traffic and the burst allows.
+        // A turn goes on while the CF has traffic and the burst allows (a poll counts as
+        // traffic while the CF's queue is being drained).
         if let Some((last, n)) = self.turn {
-            let again = class5
-                .iter()
-                .find(|(id, _, w)| *id == last && !matches!(w, Work::Poll | Work::Handshake));
+            let draining = self.cfs.get(&last).is_some_and(|cf| drains(last, cf));
+            let again = class5.iter().find(|(id, _, w)| {
+                *id == last
+                    && match w {
+                        Work::Handshake => false,
+                        Work::Poll => draining,
+                        _ => true,
+                    }
+            });
             if let Some(&(id, _, w)) = again.filter(|_| n < self.config.burst) {
                 self.turn = Some((id, n + 1));
                 return self.emit(now, id, w);
@@ -1923,6 +1980,7 @@ impl Core {
                             // Fall back to unicast for good; the positions go again that way.
                             self.config.broadcast = false;
                             self.planned.clear();
+                            self.regroup();
                         }
                         // Only a refusal as unsupported re-arms the positions (they go by
                         // unicast now); any other error drops them, so that a radio failing
@@ -2030,6 +2088,7 @@ impl Core {
                 // Same bytes next time (Safelink); remember what they carry.
                 cf.resend = Some(work);
             }
+            cf.downlink_pending = ack.acked && downlink.is_some();
             if ack.acked {
                 match &downlink {
                     Some(_) => cf.poll_interval = (cf.poll_interval / 2).max(poll.min_interval),

@@ -44,6 +44,8 @@ struct Harness {
     control_cost: Duration,
     /// The RSSI every acked exchange reports (a Crazyradio 2.0 in inline mode with RSSI).
     rssi: Option<u8>,
+    /// Charged per broadcast pair: one USB transfer on a PA, two in inline mode.
+    pair_cost: Duration,
 }
 
 impl Harness {
@@ -59,6 +61,7 @@ impl Harness {
             refuse_broadcast: false,
             control_cost: Duration::ZERO,
             rssi: None,
+            pair_cost: PAIR,
         }
     }
 
@@ -146,7 +149,7 @@ impl Harness {
             }
             Action::BroadcastPair { target, a, b } => {
                 self.log.push((self.now, Kind::Pair(a.clone(), b.clone())));
-                self.now += PAIR;
+                self.now += self.pair_cost;
                 self.air
                     .broadcast(self.now, target.channel, target.rate, &a, &mut |_| true);
                 self.air
@@ -1219,4 +1222,117 @@ fn restarting_one_link_handshakes_again_and_drops_what_was_waiting() {
         h.core.restart_link(h.now, CfId(9)),
         Err(CoreError::UnknownCf(CfId(9)))
     ));
+}
+
+/// `n` CFs on one channel, each streaming a 10 Hz log block, with 100 Hz mocap for all of them
+/// (broadcast, 4 per packet). A PA (`inline` false) pays 1 ms per settings transfer, a 2.0 in
+/// inline mode none but two transfers per broadcast pair, as the simulated radio's timing
+/// model does. Returns, over the last `measure` of the run, the positions and log packets
+/// each CF delivered per second, and the mocap-to-air latency p99 of the positions (from the
+/// frame time to the end of the transfer that carried them).
+fn log_run(n: u32, inline: bool, measure: Duration) -> (Vec<f64>, Vec<f64>, Duration) {
+    let mut h = Harness::new(CoreConfig {
+        inline_mode: inline,
+        ..CoreConfig::default()
+    });
+    if inline {
+        h.pair_cost = BROADCAST * 2;
+    } else {
+        h.control_cost = ms(1);
+    }
+    for i in 1..=n {
+        let t = target(80, i as u8);
+        h.add(i, t, |c| c.downlink_busy = true);
+        h.fake_mut(t).log_rate_hz = 10.0;
+    }
+    // The handshakes take one exchange each; `settle`'s 20 ms is too short for 48.
+    let t = h.now + ms(200);
+    h.run_until(t);
+    let connected = h.core.cfs.values().filter(|c| c.connected()).count();
+    assert_eq!(connected, n as usize);
+    let start = h.now + ms(1000);
+    let end = start + measure;
+    let mut next = h.now;
+    let mut logs = vec![0u64; n as usize];
+    let mut frame_at = BTreeMap::new();
+    let mut k = 0u32;
+    while h.now < end {
+        if h.now >= next {
+            // x carries the frame number (mm), so that a reception names its frame.
+            frame_at.insert(k, next);
+            for i in 1..=n {
+                h.core
+                    .set_position(next, CfId(i), pos(k as f32 / 1000.0, next))
+                    .unwrap();
+            }
+            k += 1;
+            next += ms(10);
+        }
+        h.step(next.min(end));
+        for e in std::mem::take(&mut h.events) {
+            if let Event::Downlink { cf, packet } = e {
+                let counted = h.now >= start && packet.first().map(|b| b & 0xF3) == Some(0x52);
+                if let (true, Some(c)) = (counted, logs.get_mut(cf.0 as usize - 1)) {
+                    *c += 1;
+                }
+            }
+        }
+    }
+    let secs = measure.as_secs_f64();
+    let in_window = |t: Duration| t >= start && t < end;
+    let mut latencies = Vec::new();
+    let positions = (1..=n)
+        .map(|i| {
+            let f = h.fake(target(80, i as u8));
+            let got: Vec<_> = f.positions.iter().filter(|p| in_window(p.at)).collect();
+            for p in &got {
+                let frame = (p.xyz[0] * 1000.0).round() as u32;
+                if let Some(t) = frame_at.get(&frame) {
+                    latencies.push(p.at.saturating_sub(*t));
+                }
+            }
+            got.len() as f64 / secs
+        })
+        .collect();
+    latencies.sort();
+    let p99 = latencies
+        .get((latencies.len() * 99).div_ceil(100).saturating_sub(1))
+        .copied()
+        .unwrap_or(Duration::MAX);
+    let logs = logs.iter().map(|&c| c as f64 / secs).collect();
+    (positions, logs, p99)
+}
+
+#[test]
+fn a_pa_delivers_positions_and_10_hz_log_to_32_cfs() {
+    // The PA's budget (docs/BENCHMARKS.md): each 10 ms frame spends 5.8 ms on the position
+    // broadcast and the four settings transfers around it, leaving 4.2 ms for the 3.2 log
+    // packets due. One poll per visit costs 1 ms of address change + 0.7 ms per packet and
+    // fits 3 (9.4 Hz per CF); draining a CF's queue while the dongle is on its address
+    // (about 1.8 packets per visit) fits them all.
+    // A visit takes what has queued up, so a CF's count over the window moves in steps of
+    // about two packets: the mean is held to 10 Hz, each CF to within two packets of it.
+    assert_positions_and_10_hz_log(log_run(32, false, ms(4000)), ms(10));
+}
+
+#[test]
+fn a_2_0_in_inline_mode_delivers_positions_and_10_hz_log_to_48_cfs() {
+    // 12 broadcast packets (4.2 ms) per frame and 4.8 log packets (3.4 ms): fits without
+    // draining, and the position latency stays under 5 ms (the last packet ends 4.2 ms after
+    // the frame, plus at most one exchange in flight when the frame arrives).
+    assert_positions_and_10_hz_log(log_run(48, true, ms(4000)), ms(5));
+}
+
+/// Issue 15's targets for a `log_run`: every CF at least 99 % of the 100 Hz positions, the
+/// log's mean at 10 Hz and each CF within two packets of it, position latency p99 under
+/// `p99_max`.
+fn assert_positions_and_10_hz_log(run: (Vec<f64>, Vec<f64>, Duration), p99_max: Duration) {
+    let (positions, logs, p99) = run;
+    assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
+    let mean = logs.iter().sum::<f64>() / logs.len() as f64;
+    assert!(
+        mean >= 9.95 && logs.iter().all(|&r| r >= 9.5),
+        "{mean} {logs:?}"
+    );
+    assert!(p99 < p99_max, "{p99:?}");
 }
