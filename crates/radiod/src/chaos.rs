@@ -1055,6 +1055,7 @@ fn sample(
         let p = truth.body.position_ned_m;
         let vel = truth.body.velocity_ned_m_s();
         let core = cf.core().log();
+        let hover_command = w.fleet().world().hover_command(v);
         // What a diagnosis needs at each check (`--log radiod::chaos::trace=debug`).
         tracing::debug!(
             target: "radiod::chaos::trace",
@@ -1072,7 +1073,7 @@ fn sample(
             base_thrust = core.base_thrust,
             sp_z_m = -core.setpoint[2],
             grounded = truth.grounded,
-            hover_command = ?w.fleet().world().hover_command(v).ok().flatten(),
+            hover_command = ?hover_command.as_ref().ok().copied().flatten(),
             rotor_rad_s = ?truth.rotor_speed_rad_s.map(|r| r.round()),
             tilt_deg = {
                 let (roll, pitch, _) = truth.body.attitude.to_euler();
@@ -1083,13 +1084,13 @@ fn sample(
             state: status.state,
             mocap_stale: status.mocap_stale,
             tracked: seen && !status.mocap_stale && status.pose.is_some(),
-            mode: cf.core().log().mode,
+            mode: core.mode,
             grounded: truth.grounded,
             pos: [p.x, -p.y, -p.z],
             vz: -vel.z,
             link_up: status.health.link_up,
             leased: leases.holder(&name) == HOLDER,
-            can_hover: !matches!(w.fleet().world().hover_command(v), Ok(None)),
+            can_hover: !matches!(hover_command, Ok(None)),
         }));
     }
     drop(w);

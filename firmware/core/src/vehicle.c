@@ -281,31 +281,30 @@ static void track_command(rfw_vehicle *v, const rfw_mixer_in *u)
 
 /* Bumpless transfer: move the new controller's integrators so that its
  * output equals what was applied: the thrust of the previous step, the
- * attitude commands low-passed (RFW_TRANSFER_LP_TAU_S). Only integrators of
+ * attitude commands as track_command sees them. Only integrators of
  * loops that feed the mixer directly are touched. */
 static void transfer(rfw_vehicle *v, rfw_mixer_in *u, int pid_inner_only)
 {
     rfw_mixer_in matched;
-    const rfw_mixer_in *prev = &matched;
     matched.u_t = v->u.u_t;
     matched.u_a = v->u_lp.u_a + v->u_trend.u_a;
     matched.u_e = v->u_lp.u_e + v->u_trend.u_e;
     matched.u_r = v->u_lp.u_r + v->u_trend.u_r;
     if (v->ctrl == RFW_CTRL_PID || pid_inner_only) {
         if (!pid_inner_only && v->thrust_ctrl_enabled) {
-            v->z_thrust += rfw_pid_absorb(&v->pid[RFW_PID_Z], prev->u_t - u->u_t);
+            v->z_thrust += rfw_pid_absorb(&v->pid[RFW_PID_Z], matched.u_t - u->u_t);
             u->u_t = base_thrust(v) + v->z_thrust;
         }
-        u->u_a += rfw_pid_absorb(&v->pid[RFW_PID_ROLL_RATE], prev->u_a - u->u_a);
-        u->u_e += rfw_pid_absorb(&v->pid[RFW_PID_PITCH_RATE], prev->u_e - u->u_e);
-        u->u_r += rfw_pid_absorb(&v->pid[RFW_PID_YAW_RATE], prev->u_r - u->u_r);
+        u->u_a += rfw_pid_absorb(&v->pid[RFW_PID_ROLL_RATE], matched.u_a - u->u_a);
+        u->u_e += rfw_pid_absorb(&v->pid[RFW_PID_PITCH_RATE], matched.u_e - u->u_e);
+        u->u_r += rfw_pid_absorb(&v->pid[RFW_PID_YAW_RATE], matched.u_r - u->u_r);
     } else if (v->ctrl == RFW_CTRL_SGSF) {
         float target[RFW_SGSF_INPUTS];
         float base = base_thrust(v);
-        target[0] = v->thrust_ctrl_enabled ? prev->u_t - base : v->sgsf.u[0];
-        target[1] = prev->u_a;
-        target[2] = prev->u_e;
-        target[3] = prev->u_r;
+        target[0] = v->thrust_ctrl_enabled ? matched.u_t - base : v->sgsf.u[0];
+        target[1] = matched.u_a;
+        target[2] = matched.u_e;
+        target[3] = matched.u_r;
         rfw_sgsf_absorb(&v->sgsf, target);
         if (v->thrust_ctrl_enabled) {
             u->u_t = base + v->sgsf.u[0];

@@ -344,8 +344,8 @@ pub struct CoreConfig {
     /// Outside inline mode, while positions are being broadcast on this radio, class-5 work
     /// for a CF other than the one the dongle is addressed to for its class-5 turn waits for
     /// the next broadcast (after which the dongle must change address anyway), unless that
-    /// CF's last exchange is older than this. `Duration::ZERO` turns the deferral off. See the module docs,
-    /// "Address changes".
+    /// CF's last exchange is older than this. `Duration::ZERO` turns the deferral off. See the
+    /// module docs, "Address changes".
     pub defer_switch_max: Duration,
 }
 
