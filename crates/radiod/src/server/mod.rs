@@ -1,5 +1,6 @@
 //! The gRPC server: every `radiod.v1` service over one [`Daemon`], plus the standard health
-//! service and server reflection (so `grpcurl` works without the proto).
+//! service and server reflection, v1 and v1alpha (so grpcurl, Postman, evans and Python's
+//! `grpcio-reflection` work without the proto).
 //!
 //! - [`ServeOptions::from_config`] decides whether radiod may listen where it was asked:
 //!   loopback is always allowed; any other address needs TLS and a token, else radiod refuses
@@ -67,6 +68,9 @@ pub enum ServeError {
     Start(#[from] StartError),
     #[error("the gRPC server failed: {0}")]
     Transport(#[from] tonic::transport::Error),
+    /// The embedded descriptor sets did not decode (a build fault, not a lab's).
+    #[error("server reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
 }
 
 /// Where and how to serve.
@@ -159,6 +163,22 @@ pub async fn run(
     served
 }
 
+/// Server reflection's registry, for both protocol versions radiod serves: `grpc.reflection.v1`
+/// (grpcurl, current grpc tools) and `grpc.reflection.v1alpha` (Python's `grpcio-reflection`,
+/// older grpcurl, Postman, evans). The two carry the same messages under two package names; each
+/// describes every radiod service, health, and both reflection services, so either lists the
+/// same set.
+fn reflection() -> tonic_reflection::server::Builder<'static> {
+    tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(radiod_api::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        // Registered here, not by each build_*: v1 would otherwise list only itself, and
+        // v1alpha only itself.
+        .include_reflection_service(false)
+        .register_encoded_file_descriptor_set(tonic_reflection::pb::v1::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_reflection::pb::v1alpha::FILE_DESCRIPTOR_SET)
+}
+
 /// Serve `api` on `listener` until `shutdown`.
 pub async fn serve(
     api: Api,
@@ -175,14 +195,8 @@ pub async fn serve(
             .set_service_status(*name, tonic_health::ServingStatus::Serving)
             .await;
     }
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(radiod_api::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| {
-            tracing::error!(%e, "reflection");
-            e
-        });
+    let reflection_v1 = reflection().build_v1()?;
+    let reflection_v1alpha = reflection().build_v1alpha()?;
     let ms = |v: u32| std::time::Duration::from_millis(u64::from(v));
     let mut builder = tonic::transport::Server::builder()
         .max_concurrent_streams(limits.max_http2_streams_per_connection)
@@ -194,10 +208,10 @@ pub async fn serve(
     if let Some(tls) = options.tls {
         builder = builder.tls_config(tls)?;
     }
-    let mut router = builder.add_service(health);
-    if let Ok(r) = reflection {
-        router = router.add_service(r);
-    }
+    let router = builder
+        .add_service(health)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha);
     let expiry = api.spawn_expiry();
     let max_request = limits.max_request_bytes as usize;
     // Each radiod service: its size limit, behind the auth interceptor.
