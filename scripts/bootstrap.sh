@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Install everything the test suite needs on a fresh Debian machine. Idempotent: each step is
 # skipped when its tool is already there, so a second run costs seconds.
-#   - Debian: gcc-arm-none-eabi (firmware Cortex-M4F build check), python3-venv.
+#   - Debian: gcc-arm-none-eabi (firmware Cortex-M4F build check), python3-venv, systemd
+#     (systemd-analyze, which checks examples/radiod.service).
 #   - Python: a venv in .venv with pytest, and the real peers we check byte-compatibility
 #     against (cflib from PyPI), and clients/python (radiod-client) installed editable.
 #   - Rust: the toolchain pinned in rust-toolchain.toml (rustup installs it on first use).
@@ -15,6 +16,8 @@ need_apt=()
 command -v arm-none-eabi-gcc >/dev/null 2>&1 || need_apt+=(gcc-arm-none-eabi libnewlib-arm-none-eabi)
 command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
 command -v make >/dev/null 2>&1 || need_apt+=(make)
+# systemd-analyze verifies examples/radiod.service (crates/radiod/tests/deploy.rs).
+command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "bootstrap: apt-get install ${need_apt[*]}"

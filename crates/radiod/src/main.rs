@@ -4,7 +4,7 @@
 //! only turns flags into a [`radiod::config::Config`] and waits for SIGINT/SIGTERM.
 
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Parser;
@@ -100,7 +100,9 @@ struct Args {
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
-    /// Check the configuration (every error, with line and key) and exit.
+    /// Check the configuration and exit: every error in the file with its line and key, then
+    /// (flags and environment applied) the log filter, the listen rule and the TLS files. Exit
+    /// code 0 when it would start, 2 otherwise. With --sim, prints the effective config.
     #[arg(long)]
     check_config: bool,
     /// Run the day-one hardware check and exit (docs/bringup.md): dongles, USB permissions,
@@ -177,26 +179,19 @@ fn load(args: &Args) -> anyhow::Result<Config> {
             radiod::sim_fleet::trim_takeoff(&mut c, trim);
             c
         }
-        (None, Some(path)) => {
-            if args.check_config {
-                let text = std::fs::read_to_string(path)
-                    .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-                let (_, errors) = Config::check(&text, &path.display().to_string());
-                if errors.is_empty() {
-                    println!("{}: ok", path.display());
-                    std::process::exit(0);
-                }
-                for e in &errors {
-                    eprintln!("{e}");
-                }
-                anyhow::bail!("{} error(s) in {}", errors.len(), path.display());
-            }
-            Config::load(path)?
-        }
+        (None, Some(path)) => Config::load(path)?,
         (None, None) => anyhow::bail!(
             "nothing to run: give --sim N (a simulated fleet) or --config FILE (a lab)"
         ),
     };
+    apply_flags(args, &mut config);
+    config.validate()?;
+    Ok(config)
+}
+
+/// The flags (and their environment variables: `RADIOD_TOKEN`, `RADIOD_LISTEN`, `RADIOD_LOG`)
+/// over the file's `[daemon]`.
+fn apply_flags(args: &Args, config: &mut Config) {
     if let Some(l) = args.listen {
         config.daemon.listen = l;
     }
@@ -213,11 +208,41 @@ fn load(args: &Args) -> anyhow::Result<Config> {
     if let Some(l) = &args.log {
         config.daemon.log_level = l.clone();
     }
+}
+
+/// `--check-config --config FILE` (a service's `ExecStartPre`): every error in the file, each
+/// with its line and key; then, with the flags and their environment applied, what the start
+/// itself would refuse before touching a radio: the log filter, the listen address without TLS
+/// or a token, a TLS file the running user cannot read. `FILE: ok` and exit 0, or each problem
+/// on stderr and exit 2.
+fn check_config(args: &Args, path: &Path) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    let (config, errors) = Config::check(&text, &path.display().to_string());
+    let Some(mut config) = config else {
+        for e in &errors {
+            eprintln!("{e}");
+        }
+        anyhow::bail!("{} error(s) in {}", errors.len(), path.display());
+    };
+    apply_flags(args, &mut config);
     config.validate()?;
-    Ok(config)
+    log_filter(&config.daemon.log_level)?;
+    ServeOptions::from_config(&config.daemon)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    println!("{}: ok", path.display());
+    Ok(())
+}
+
+fn log_filter(level: &str) -> anyhow::Result<tracing_subscriber::EnvFilter> {
+    tracing_subscriber::EnvFilter::try_new(level)
+        .map_err(|e| anyhow::anyhow!("bad log filter {level:?}: {e}"))
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
+    if let (true, Some(path)) = (args.check_config, &args.config) {
+        return check_config(&args, path);
+    }
     let config = load(&args)?;
     if args.print_config || args.check_config {
         print!("{}", config.to_toml()?);
@@ -228,8 +253,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         (true, None) => "warn",
         _ => config.daemon.log_level.as_str(),
     };
-    let filter = tracing_subscriber::EnvFilter::try_new(log_level)
-        .map_err(|e| anyhow::anyhow!("bad log filter {log_level:?}: {e}"))?;
+    let filter = log_filter(log_level)?;
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
