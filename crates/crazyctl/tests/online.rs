@@ -404,6 +404,58 @@ fn completions_for_every_shell() {
     }
 }
 
+/// The bash script, installed where bash-completion looks (README, docs/deploy.md), loads in a
+/// plain bash and completes: a subcommand from its prefix, a nested one, a flag.
+#[test]
+fn the_bash_completion_script_loads_and_completes() {
+    let Ok(bash) = Command::new("bash").arg("--version").output() else {
+        eprintln!("no bash here: skipping the completion run");
+        return;
+    };
+    assert!(bash.status.success());
+    let dir = tempfile::tempdir().unwrap();
+    let script = dir.path().join("crazyctl");
+    let out = Command::new(crazyctl_exe())
+        .args(["completions", "bash"])
+        .output()
+        .expect("runs");
+    assert!(out.status.success(), "{out:?}");
+    std::fs::write(&script, &out.stdout).unwrap();
+    // What bash does on TAB: COMP_WORDS/COMP_CWORD set, the registered function called with
+    // (command, word, previous word); COMPREPLY holds the candidates.
+    let complete = |words: &[&str]| -> Vec<String> {
+        let cword = words.len() - 1;
+        let line = words.join(" ");
+        let quoted: Vec<String> = words.iter().map(|w| format!("'{w}'")).collect();
+        let prev = if cword > 0 { words[cword - 1] } else { "" };
+        let program = format!(
+            "source '{}' && complete -p crazyctl >/dev/null && \
+             COMP_WORDS=({}) COMP_CWORD={cword} COMP_LINE='{line}' COMP_POINT={} && \
+             \"$(complete -p crazyctl | sed -E 's/.*-F ([^ ]+).*/\\1/')\" crazyctl '{}' '{prev}' && \
+             printf '%s\\n' \"${{COMPREPLY[@]}}\"",
+            script.display(),
+            quoted.join(" "),
+            line.len(),
+            words[cword],
+        );
+        let out = Command::new("bash")
+            .args(["--norc", "--noprofile", "-c", &program])
+            .output()
+            .expect("bash runs");
+        assert!(out.status.success(), "{words:?}: {out:?}");
+        String::from_utf8_lossy(&out.stdout)
+            .split_whitespace()
+            .map(str::to_owned)
+            .collect()
+    };
+    assert_eq!(complete(&["crazyctl", "tak"]), ["takeoff"]);
+    let record = complete(&["crazyctl", "record", ""]);
+    for sub in ["start", "stop", "mark", "status"] {
+        assert!(record.iter().any(|c| c == sub), "{sub} in {record:?}");
+    }
+    assert!(complete(&["crazyctl", "takeoff", "--he"]).contains(&"--height".to_owned()));
+}
+
 #[test]
 fn a_token_is_sent_from_the_flag_or_the_environment() {
     let d = Daemon::start_with(&["--token", "s3cret-token-for-tests"]);
