@@ -84,11 +84,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Crtp(cmd) => crtp_cmd::run(cmd, cli.conn.json),
-        Command::Completions { shell } => {
-            let mut cmd = Cli::command();
-            clap_complete::generate(shell, &mut cmd, "crazyctl", &mut std::io::stdout());
-            Ok(())
-        }
+        Command::Completions { shell } => completions(shell),
         online_cmd => run_online(&cli.conn, online_cmd),
     };
     match result {
@@ -100,6 +96,18 @@ fn main() -> ExitCode {
             ExitCode::from(e.exit_code())
         }
     }
+}
+
+/// The script is built in memory and then written: clap_complete panics on a failed write,
+/// and a reader that goes away (`crazyctl completions bash | head`) is not an error.
+fn completions(shell: clap_complete::Shell) -> Result<(), CliError> {
+    use std::io::Write;
+    let mut script = Vec::new();
+    clap_complete::generate(shell, &mut Cli::command(), "crazyctl", &mut script);
+    let mut out = std::io::stdout().lock();
+    out.write_all(&script)
+        .and_then(|()| out.flush())
+        .map_err(CliError::io)
 }
 
 fn run_online(conn_args: &online::ConnArgs, command: Command) -> Result<(), CliError> {

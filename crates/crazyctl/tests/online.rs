@@ -404,6 +404,26 @@ fn completions_for_every_shell() {
     }
 }
 
+/// A reader that stops early (`| head`) ends crazyctl quietly, with status 0, not a panic.
+#[test]
+fn completions_into_a_closed_pipe_exit_quietly() {
+    let mut child = Command::new(crazyctl_exe())
+        .args(["completions", "zsh"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("runs");
+    // Close the read end before crazyctl writes: its first write fails with EPIPE.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("exits");
+    assert_eq!(out.status.code(), Some(0), "{out:?}");
+    assert!(
+        out.stderr.is_empty(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// The bash script, installed where bash-completion looks (README, docs/deploy.md), loads in a
 /// plain bash and completes: a subcommand from its prefix, a nested one, a flag.
 #[test]
