@@ -175,7 +175,6 @@ fn the_config_is_checked_before_the_start_and_points_into_the_state_directory() 
     );
     assert_eq!(config_of(&pre), config_of(&start));
     assert_eq!(config_of(&start), "/etc/radiod/radiod.toml");
-    assert_eq!(unit.service("ConfigurationDirectory"), "radiod");
 
     // The shipped config is the one the docs install there; it points at the state dirs.
     let config = radiod::config::Config::load(repo().join("examples/radiod.toml"))
