@@ -101,8 +101,9 @@ struct Args {
     #[arg(long)]
     print_config: bool,
     /// Check the configuration and exit: every error in the file with its line and key, then
-    /// (flags and environment applied) the log filter, the listen rule and the TLS files. Exit
-    /// code 0 when it would start, 2 otherwise. With --sim, prints the effective config.
+    /// (flags and environment applied) the log filter, the listen rule, the TLS files and the
+    /// recording directory. Exit code 0 when it would start, 2 otherwise. With --sim, prints
+    /// the effective config.
     #[arg(long)]
     check_config: bool,
     /// Run the day-one hardware check and exit (docs/bringup.md): dongles, USB permissions,
@@ -213,8 +214,8 @@ fn apply_flags(args: &Args, config: &mut Config) {
 /// `--check-config --config FILE` (a service's `ExecStartPre`): every error in the file, each
 /// with its line and key; then, with the flags and their environment applied, what the start
 /// itself would refuse before touching a radio: the log filter, the listen address without TLS
-/// or a token, a TLS file the running user cannot read. `FILE: ok` and exit 0, or each problem
-/// on stderr and exit 2.
+/// or a token, a TLS file the running user cannot read, a recording directory it cannot write.
+/// `FILE: ok` and exit 0, or each problem on stderr and exit 2.
 fn check_config(args: &Args, path: &Path) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
@@ -230,7 +231,50 @@ fn check_config(args: &Args, path: &Path) -> anyhow::Result<()> {
     log_filter(&config.daemon.log_level)?;
     ServeOptions::from_config(&config.daemon)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    // The start creates the directory and fails if it cannot (unless nothing is recorded).
+    if !args.no_record {
+        writable_dir(&config.daemon.recording_dir)
+            .map_err(|e| anyhow::anyhow!("{}: [daemon] recording_dir: {e}", path.display()))?;
+    }
     println!("{}: ok", path.display());
+    Ok(())
+}
+
+/// Whether `dir` can hold radiod's files: the directory, or the nearest ancestor that exists
+/// when it does not yet (the start creates it), takes a new file. Probed with a file created
+/// and removed at once, since permission bits alone miss a read-only mount (a service's
+/// `ProtectSystem=strict`) and what the running user may do.
+fn writable_dir(dir: &Path) -> anyhow::Result<()> {
+    let dir = if dir.is_absolute() {
+        dir.to_owned()
+    } else {
+        std::env::current_dir()?.join(dir)
+    };
+    let existing = dir
+        .ancestors()
+        .find(|a| a.exists())
+        .ok_or_else(|| anyhow::anyhow!("{}: no part of it exists", dir.display()))?;
+    if !existing.is_dir() {
+        anyhow::bail!(
+            "{}: {} is not a directory",
+            dir.display(),
+            existing.display()
+        );
+    }
+    let probe = existing.join(format!(".radiod-check-config-{}", std::process::id()));
+    std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+        .map_err(|e| {
+            anyhow::anyhow!(
+                "{}: cannot write in {}: {e}",
+                dir.display(),
+                existing.display()
+            )
+        })?;
+    std::fs::remove_file(&probe)
+        .map_err(|e| anyhow::anyhow!("cannot remove the probe {}: {e}", probe.display()))?;
     Ok(())
 }
 

@@ -235,9 +235,23 @@ fn systemd_analyze_verifies_the_unit_without_a_warning() {
     );
 }
 
+/// `radiod --check-config --config FILE`, recording into a fresh directory (the unit's state
+/// directory does not exist here, and a test may not write where it would).
 fn check_config(config: &Path, env: &[(&str, &str)]) -> Output {
+    let recordings = tempfile::tempdir().unwrap();
+    check_config_args(
+        config,
+        env,
+        &["--recording-dir".as_ref(), recordings.path().as_os_str()],
+    )
+}
+
+fn check_config_args(config: &Path, env: &[(&str, &str)], args: &[&std::ffi::OsStr]) -> Output {
     let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
-    c.arg("--check-config").arg("--config").arg(config);
+    c.arg("--check-config")
+        .arg("--config")
+        .arg(config)
+        .args(args);
     for var in ["RADIOD_TOKEN", "RADIOD_LISTEN", "RADIOD_LOG"] {
         c.env_remove(var);
     }
@@ -347,6 +361,48 @@ fn check_config_refuses_what_the_start_would_refuse() {
     let out = check_config(&path, &[]);
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     assert!(text(&out.stderr).contains("log filter"), "{out:?}");
+
+    // A recording directory that cannot be made (radiod would not start its recording); the
+    // probe leaves nothing behind where it can write.
+    std::fs::write(&path, &base).unwrap();
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "").unwrap();
+    let under_a_file = file.join("recordings");
+    let out = check_config_args(
+        &path,
+        &[],
+        &["--recording-dir".as_ref(), under_a_file.as_os_str()],
+    );
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    assert!(text(&out.stderr).contains("recording_dir"), "{out:?}");
+    assert!(text(&out.stderr).contains("not a directory"), "{out:?}");
+    let out = check_config_args(
+        &path,
+        &[],
+        &[
+            "--no-record".as_ref(),
+            "--recording-dir".as_ref(),
+            under_a_file.as_os_str(),
+        ],
+    );
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "--no-record records nothing: {out:?}"
+    );
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let out = check_config_args(
+        &path,
+        &[],
+        &["--recording-dir".as_ref(), empty.join("new").as_os_str()],
+    );
+    assert_eq!(out.status.code(), Some(0), "{out:?}");
+    assert_eq!(
+        std::fs::read_dir(&empty).unwrap().count(),
+        0,
+        "nothing left in {empty:?}"
+    );
 
     // A file that is not there.
     let out = check_config(&dir.path().join("missing.toml"), &[]);
