@@ -28,8 +28,9 @@ static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
 #[derive(Parser, Debug)]
 #[command(version, about, long_about = None)]
 struct Args {
-    /// Simulate N Crazyflies (cf1..cfN) with simulated radios and mocap; needs no file. (A
-    /// build without the `sim` feature refuses it.)
+    /// Simulate N Crazyflies (cf1..cfN) with simulated radios and mocap; needs no file. They
+    /// are laid out on as few radios as their load allows (--print-config shows the layout
+    /// and each radio's air time). (A build without the `sim` feature refuses it.)
     #[arg(long, value_name = "N", conflicts_with = "config")]
     sim: Option<usize>,
     /// The lab's TOML configuration (see examples/lab.toml).
@@ -133,6 +134,35 @@ fn parse_dongle(s: &str) -> Result<radiod::radio::sim::SimDongle, String> {
     }
 }
 
+/// `--print-config`'s header for `--sim N`: each simulated radio's modelled air time per
+/// mocap frame, which is what placed the Crazyflies on it.
+#[cfg(feature = "sim")]
+fn sim_layout_comment(config: &Config, dongle: radiod::radio::sim::SimDongle) -> String {
+    use std::fmt::Write;
+    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+    let mut out = format!(
+        "# The layout of --sim {} behind {dongle:?} dongles, by the air-time model \
+         (docs/daemon.md, \"The simulated fleet's layout\"): per 10 ms mocap frame\n",
+        config.crazyflies.len()
+    );
+    for (name, b) in radiod::radio::budget::sim_radio_budgets(config, dongle) {
+        let _ = writeln!(
+            out,
+            "#   {name}: {} Crazyflies, {:.2} ms ({:.0} %): control {:.2}, positions {:.2}, \
+             computation {:.2}, log {:.2}; positions out {:.2} ms after the frame",
+            b.cfs,
+            ms(b.total()),
+            b.share() * 100.0,
+            ms(b.control),
+            ms(b.positions),
+            ms(b.computation),
+            ms(b.log),
+            ms(b.positions_end),
+        );
+    }
+    out
+}
+
 #[cfg(feature = "sim")]
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> = s
@@ -168,7 +198,7 @@ fn load(args: &Args) -> anyhow::Result<Config> {
             if *n == 0 {
                 anyhow::bail!("--sim needs at least one Crazyflie");
             }
-            let mut c = Config::sim(*n);
+            let mut c = Config::sim_by_load(*n, args.sim_dongle);
             // The embedded fleet's takeoff ends at the simulated vehicle's hover thrust, as a
             // lab trims its own: Config::sim's is the default profile's, this one follows
             // --profile and --battery-mah (table 4.1's 50000 is the thesis vehicle's).
@@ -220,6 +250,10 @@ fn load(args: &Args) -> anyhow::Result<Config> {
 fn run(args: Args) -> anyhow::Result<()> {
     let config = load(&args)?;
     if args.print_config || args.check_config {
+        #[cfg(feature = "sim")]
+        if args.sim.is_some() {
+            print!("{}", sim_layout_comment(&config, args.sim_dongle));
+        }
         print!("{}", config.to_toml()?);
         return Ok(());
     }

@@ -37,7 +37,7 @@
 //! Names (radios, Crazyflies, log blocks, takeoff routines, groups) are identifiers and
 //! unique; agent numbers are unique and < 16; a Crazyflie's radio exists, fits its URI's
 //! scheme and does not contradict the URI's dongle; no two Crazyflies share a link or a
-//! rigid body; at most 8 per radio; takeoff routines exist, end in one final step and have
+//! rigid body; at most 48 per radio; takeoff routines exist, end in one final step and have
 //! positive conditions below the geofence top; a udp:// Crazyflie names no radio and, under a
 //! sim mocap source, logs `sim.x/y/z`; rates are 1–1000 Hz; every float is finite
 //! and fits an f32; `i_limit ≥ 0`; SGSF K_s and K_i are 4×12; thesis-only features are not
@@ -100,6 +100,17 @@ fn sim_takeoff() -> TakeoffRoutine {
         last.base_thrust = SIM_HOVER_BASE_THRUST;
     }
     t
+}
+
+/// Simulated radio `r` of [`Config::sim`] and [`Config::sim_by_load`].
+fn sim_radio(r: usize) -> RadioSection {
+    RadioSection {
+        name: format!("sim{r}"),
+        dongle: None,
+        kind: RadioKind::Sim,
+        power_dbm: 0,
+        arc: Default::default(),
+    }
 }
 
 impl Config {
@@ -178,20 +189,14 @@ impl Config {
         })
     }
 
-    /// The embedded config of `radiod --sim N`: `cf1..cfN` on `sim://1..N`, four per
-    /// simulated radio (`sim0`, `sim1`, …), thesis firmware, PID with table 7.1, simulated
+    /// The fixed simulated fleet of the tests and the chaos runner: `cf1..cfN` on
+    /// `sim://1..N`, four per simulated radio (`sim0`, `sim1`, …), thesis firmware, PID with table 7.1, simulated
     /// mocap, the default geofence, table-4.1 takeoff ending at [`SIM_HOVER_BASE_THRUST`], and the localization computation on a
     /// ring. Localization ranges in one of 8 TDMA slots, so the first 8 Crazyflies are agents
     /// 0–7 on the ring and any further ones fly without a computation.
     pub fn sim(n: usize) -> Config {
         let radios = (0..n.div_ceil(SIM_CRAZYFLIES_PER_RADIO))
-            .map(|r| RadioSection {
-                name: format!("sim{r}"),
-                dongle: None,
-                kind: RadioKind::Sim,
-                power_dbm: 0,
-                arc: Default::default(),
-            })
+            .map(sim_radio)
             .collect();
         let crazyflies = (1..=n)
             .map(|k| {
@@ -276,6 +281,40 @@ impl Config {
                 }
             }
         }
+    }
+
+    /// The embedded config of `radiod --sim N`: [`Config::sim`]'s fleet, laid out on as few
+    /// simulated radios behind `dongle`s as its load allows. Crazyflies go onto `sim0` in
+    /// order until the next one would take the radio past [`crate::radio::budget::HEADROOM`] of a
+    /// frame or its positions past the latency target ([`crate::radio::budget::latency_target`]),
+    /// then onto `sim1`, and so on; a radio always takes at least one. The localization
+    /// agents (the first eight) cost the most (two deliveries per 10 ms each on the ring),
+    /// so they fill the first radios.
+    pub fn sim_by_load(n: usize, dongle: crate::radio::sim::SimDongle) -> Config {
+        use crate::radio::budget::{budget, cf_loads, latency_target, sim_positions, HEADROOM};
+        let mut c = Config::sim(n);
+        let loads = cf_loads(&c);
+        let timing = crate::radio::sim::SimTiming::default();
+        let latency = latency_target(dongle);
+        let mut radio = 0usize;
+        let mut on: Vec<crate::radio::budget::CfLoad> = Vec::new();
+        for (cf, load) in c.crazyflies.iter_mut().zip(loads) {
+            on.push(load);
+            if on.len() > 1
+                && !budget(dongle, &timing, sim_positions(cf), &on).fits(HEADROOM, latency)
+            {
+                radio += 1;
+                on = vec![load];
+            }
+            cf.radio = Some(format!("sim{radio}"));
+        }
+        let radios = if c.crazyflies.is_empty() {
+            0
+        } else {
+            radio + 1
+        };
+        c.radios = (0..radios).map(sim_radio).collect();
+        c
     }
 
     /// The agent numbers in use, ascending.

@@ -353,6 +353,85 @@ fn frame_presets_are_orthonormal_and_zup_flips_y_and_z() {
     );
 }
 
+// ---------------------------------------------------------------- sim_by_load(n)
+
+#[test]
+fn sim_by_load_fills_each_radio_as_far_as_its_air_allows() {
+    use crate::radio::budget::{
+        budget, cf_loads, latency_target, sim_positions, sim_radio_budgets, HEADROOM,
+    };
+    use crate::radio::sim::{SimDongle, SimTiming};
+    for dongle in [SimDongle::Cr2Inline, SimDongle::Pa] {
+        for n in [1usize, 4, 8, 16, 48, 100] {
+            let c = Config::sim_by_load(n, dongle);
+            c.validate()
+                .unwrap_or_else(|e| panic!("sim_by_load({n}, {dongle:?}): {e}"));
+            assert_eq!(c.crazyflies.len(), n);
+            // Same fleet as sim(n), only the radios differ.
+            let fixed = Config::sim(n);
+            for (a, b) in c.crazyflies.iter().zip(&fixed.crazyflies) {
+                assert_eq!((&a.name, &a.uri, a.agent), (&b.name, &b.uri, b.agent));
+            }
+            let budgets = sim_radio_budgets(&c, dongle);
+            assert_eq!(budgets.len(), c.radios.len());
+            assert_eq!(budgets.iter().map(|(_, b)| b.cfs).sum::<usize>(), n);
+            let loads = cf_loads(&c);
+            let mut first = 0;
+            for (k, (name, b)) in budgets.iter().enumerate() {
+                assert_eq!(name, &format!("sim{k}"));
+                assert!(b.cfs >= 1);
+                // Each radio fits (or carries one CF)...
+                assert!(
+                    b.cfs == 1 || b.fits(HEADROOM, latency_target(dongle)),
+                    "{dongle:?} {n}: {name} {b:?}"
+                );
+                // ... and the next CF would not have fitted: the radios are full.
+                let next = first + b.cfs;
+                if next < n {
+                    let more = budget(
+                        dongle,
+                        &SimTiming::default(),
+                        sim_positions(&c.crazyflies[next]),
+                        &loads[first..=next],
+                    );
+                    assert!(
+                        !more.fits(HEADROOM, latency_target(dongle)),
+                        "{dongle:?} {n}: {name}"
+                    );
+                }
+                first = next;
+            }
+        }
+    }
+    // The localization agents cost the most: fewer share a radio than other CFs do.
+    let c = Config::sim_by_load(48, SimDongle::Cr2Inline);
+    let b = sim_radio_budgets(&c, SimDongle::Cr2Inline);
+    assert!(b[0].1.cfs < b[b.len() - 1].1.cfs || b.len() == 1, "{b:?}");
+    assert!(
+        c.radios.len() < 48usize.div_ceil(SIM_CRAZYFLIES_PER_RADIO),
+        "{b:?}"
+    );
+}
+
+#[test]
+fn sim_by_load_round_trips_through_its_toml() {
+    let c = Config::sim_by_load(20, crate::radio::sim::SimDongle::Cr2Inline);
+    let text = c.to_toml().unwrap();
+    assert_eq!(Config::from_str_with_origin(&text, "<t>").unwrap(), c);
+}
+
+#[test]
+fn a_radio_takes_at_most_48_crazyflies() {
+    let mut c = Config::sim(49);
+    for cf in &mut c.crazyflies {
+        cf.radio = Some("sim0".to_owned());
+    }
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("at most 48 per radio"), "{e}");
+    c.crazyflies.pop();
+    c.validate().unwrap();
+}
+
 // ---------------------------------------------------------------- sim(n)
 
 #[test]

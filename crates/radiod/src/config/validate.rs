@@ -28,10 +28,13 @@ pub const LINK_LOST_MIN_MS: u32 = 100;
 pub const LINK_LOST_MAX_MS: u32 = 1900;
 /// `geofence.margin_m` at most (the margin is for tracking error, not a second box).
 pub const MAX_FENCE_MARGIN_M: f64 = 1.0;
-/// Most Crazyflies one radio carries. The scheduler packs four poses per broadcast packet;
-/// beyond two such packets per cycle each vehicle's pose rate drops below what the thesis
-/// flew with.
-pub const MAX_CRAZYFLIES_PER_RADIO: usize = 8;
+/// Most Crazyflies one radio carries: with the stock packed positions (four to a packet)
+/// 48 CFs' positions go out within 4.9 ms of a mocap frame on a Crazyradio 2.0 in inline mode
+/// (the position latency target is 5 ms), and on a PA within its 10 ms; beyond 48 no dongle
+/// keeps every vehicle's positions at 100 Hz within its target (`docs/BENCHMARKS.md`, "48 CFs
+/// on a 2.0 in inline mode"). Whether a radio's whole load fits its air is the daemon's
+/// warning at start (`radio::budget`), not a validation error: the model is a model.
+pub const MAX_CRAZYFLIES_PER_RADIO: usize = 48;
 
 /// The log variables a udp:// Crazyflie's poses come from under a sim mocap source
 /// (cfsim's ground truth, ENU).

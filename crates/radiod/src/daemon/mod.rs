@@ -15,9 +15,10 @@
 //! # Simulated radios
 //! A config whose radios are all `kind = "sim"` runs over [`crate::sim_fleet::SimRadios`]: one
 //! simulated world with the C firmware core in every vehicle, in tokio's clock (virtual under a
-//! paused test runtime, real in the binary). Its layout is [`Config::sim`]'s: `sim://k` is
-//! vehicle `k − 1`, four per radio, radio `r` named `sim<r>`; a config that puts a `sim://`
-//! Crazyflie elsewhere is refused with [`StartError::SimLayout`]. The simulated mocap source
+//! paused test runtime, real in the binary). `sim://k` is vehicle `k − 1`, and it listens on
+//! the channel of the simulated radio its `radio` names (radio `r` of the config's simulated
+//! radios on channel `SIM_BASE_CHANNEL + 2r`): the config's layout is the air's, whatever it
+//! is. `radiod --sim N` lays its fleet out by load ([`Config::sim_by_load`]). The simulated mocap source
 //! (`kind = "sim"`) reads the world's motion-capture model and feeds the [`PoseRouter`] like
 //! any other source. All of this is the `sim` backend ([`air`]), built with the `sim` feature
 //! only: without it such a config is refused with [`StartError::NoSimulator`].
@@ -111,16 +112,6 @@ pub enum StartError {
          configuration drives real radios, which faults never touch"
     )]
     FaultsNeedSim,
-    #[error(
-        "simulated Crazyflie {name}: the simulated layout puts {uri} on radio {want}, not {got} \
-         (use `radiod --sim N`, or follow examples/sim.toml)"
-    )]
-    SimLayout {
-        name: String,
-        uri: String,
-        want: String,
-        got: String,
-    },
     #[error("radio {name}: {source}")]
     Radio {
         name: String,

@@ -151,15 +151,60 @@ async fn a_half_metre_takeoff_hovers_at_half_a_metre() {
 }
 
 #[tokio::test(start_paused = true)]
-async fn a_sim_crazyflie_on_the_wrong_radio_is_refused() {
+async fn a_sim_crazyflie_flies_on_the_radio_its_config_names() {
+    // Config::sim puts cf5 on sim1; moved to sim0, it is served there (the air follows the
+    // config's layout) and sim1 carries nothing.
     let dir = tempfile::tempdir().unwrap();
     let mut c = config(5, dir.path());
     c.crazyflies[4].radio = Some("sim0".to_owned());
-    let e = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
         .await
-        .unwrap_err();
-    assert!(matches!(e, StartError::SimLayout { .. }), "{e}");
-    assert!(e.to_string().contains("sim1"), "{e}");
+        .unwrap();
+    let states = d.wait_started(Duration::from_secs(30)).await;
+    assert!(
+        states.values().all(|s| *s == SessionState::Ready),
+        "{states:?}"
+    );
+    let schedulers = d.schedulers();
+    let sim0 = schedulers["sim0"].stats_now().await.unwrap();
+    let sim1 = schedulers["sim1"].stats_now().await.unwrap();
+    assert_eq!((sim0.cfs.len(), sim1.cfs.len()), (5, 0));
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_load_layout_of_radiod_sim_12_connects_every_crazyflie_on_its_radio() {
+    use crate::radio::sim::SimDongle;
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = Config::sim_by_load(12, SimDongle::Cr2Inline);
+    c.daemon.recording_dir = dir.path().join("rec");
+    c.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+    // Five agents on sim0, the other seven beside three agents on sim1.
+    let on = |r: &str| {
+        c.crazyflies
+            .iter()
+            .filter(|cf| cf.radio.as_deref() == Some(r))
+            .count()
+    };
+    assert_eq!((c.radios.len(), on("sim0"), on("sim1")), (2, 5, 7));
+    let options = DaemonOptions {
+        sim: SimOptions {
+            dongle: SimDongle::Cr2Inline,
+            ..SimOptions::default()
+        },
+        ..DaemonOptions::default()
+    };
+    let d = Daemon::start(c, options, CancellationToken::new())
+        .await
+        .unwrap();
+    let states = d.wait_started(Duration::from_secs(30)).await;
+    assert!(
+        states.values().all(|s| *s == SessionState::Ready),
+        "{states:?}"
+    );
+    let schedulers = d.schedulers();
+    let sim0 = schedulers["sim0"].stats_now().await.unwrap();
+    let sim1 = schedulers["sim1"].stats_now().await.unwrap();
+    assert_eq!((sim0.cfs.len(), sim1.cfs.len()), (5, 7));
 }
 
 #[tokio::test(start_paused = true)]

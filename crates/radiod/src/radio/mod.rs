@@ -25,6 +25,7 @@
 //! arrives in the ack of something the host sent. So the one primitive is
 //! [`Radio::exchange`]: send a packet to a Crazyflie, get its ack (or the lack of one) back.
 
+pub mod budget;
 pub mod crazyradio;
 #[cfg(any(test, feature = "test-util"))]
 pub mod fake;

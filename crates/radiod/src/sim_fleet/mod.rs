@@ -21,10 +21,10 @@
 //!   have no sessions. It is private to this module: only [`SimFleet::start`] builds one, and
 //!   the daemon (which starts [`SimRadios`], not a `SimFleet`) never does;
 //!   see `feed` for why it stays.
-//! - [`SimFleet::start`]: everything wired together the way [`crate::config::Config::sim`]
-//!   lays the fleet out: `cf1..cfN` (`sim://k` is vehicle `k − 1`, address
-//!   `sim::crazyflie::fleet::address_of(k − 1)`), four per simulated radio, each radio on
-//!   its own channel.
+//! - [`SimRadios::start`]: the world and one scheduler per simulated radio of a config, each
+//!   `sim://k` Crazyflie (vehicle `k − 1`, address `sim::crazyflie::fleet::address_of(k − 1)`)
+//!   on the channel of the radio it names. [`SimFleet::start`] wires it together the way
+//!   [`crate::config::Config::sim`] lays the fleet out: `cf1..cfN`, four per simulated radio.
 //!
 //! Everything runs on tokio's clock, so under `#[tokio::test(start_paused = true)]` a flight of
 //! seconds takes the CPU time of its physics and nothing else, and the same seed gives the same
@@ -52,7 +52,7 @@ pub use self::world::{
     AdvanceError, SharedWorld, SimFleetDriver, SimWorld, SimWorldStats, VehicleAir, DRIVER_TICK,
     MAX_CATCH_UP,
 };
-use crate::config::Config;
+use crate::config::{Config, RadioKind};
 use crate::mocap::sim::{SimBody, SimMocapConfig, SimMocapError, SimMocapStats};
 use crate::radio::sim::{RadioLoss, SimDongle, SimRadio, SimRadioConfig};
 use crate::radio::Target;
@@ -170,7 +170,8 @@ impl SimFleet {
     ) -> Result<SimFleet, SimFleetError> {
         let position_format = cfg.position_format;
         let mocap_cfg = cfg.mocap;
-        let air = SimRadios::start(cfg, shutdown.clone())?;
+        let layout = Config::sim(cfg.count);
+        let air = SimRadios::start(cfg, &layout, shutdown.clone())?;
         let SimRadios {
             handles,
             cfs,
@@ -270,7 +271,7 @@ pub struct SimRadiosCf {
 /// scheduler per simulated radio ([`SimRadios::start`]).
 #[derive(Debug)]
 pub struct SimRadios {
-    /// `sim0`, `sim1`, …: the radio names of [`Config::sim`].
+    /// The layout's simulated radios (`sim0`, `sim1`, … in [`Config::sim`]).
     pub radio_names: Vec<String>,
     pub handles: Vec<SchedulerHandle>,
     pub cfs: Vec<SimRadiosCf>,
@@ -280,17 +281,25 @@ pub struct SimRadios {
 }
 
 impl SimRadios {
-    /// The world, its driver and one scheduler per simulated radio, laid out as
-    /// [`Config::sim`] does, with no Crazyflie added to any scheduler yet and no mocap:
-    /// what the daemon runs its sessions over.
+    /// The world, its driver and one scheduler per simulated radio of `layout` (its
+    /// `kind = "sim"` radios, in order; radio `r` on channel `SIM_BASE_CHANNEL + 2r`), each
+    /// `sim://` Crazyflie of `layout` listening on its radio's channel, with no Crazyflie added
+    /// to any scheduler yet and no mocap: what the daemon runs its sessions over. Crazyflies
+    /// on other links are skipped.
     pub fn start(
         cfg: SimFleetConfig,
+        layout: &Config,
         shutdown: CancellationToken,
     ) -> Result<SimRadios, SimFleetError> {
-        let layout = Config::sim(cfg.count);
-        let radio_names: Vec<&str> = layout.radios.iter().map(|r| r.name.as_str()).collect();
+        let radio_names: Vec<&str> = layout
+            .radios
+            .iter()
+            .filter(|r| r.kind == RadioKind::Sim)
+            .map(|r| r.name.as_str())
+            .collect();
 
-        // Where each vehicle listens, from the layout: sim://k is vehicle k-1.
+        // Where each vehicle listens, from the layout: sim://k is vehicle k-1. Crazyflies on
+        // other links (udp://, radio://) are not the simulated air's.
         let mut cfs = Vec::with_capacity(layout.crazyflies.len());
         for c in &layout.crazyflies {
             let layout_err = |what| SimFleetError::Layout {
@@ -298,17 +307,22 @@ impl SimRadios {
                 what,
             };
             let Uri::Sim(k) = c.uri else {
-                return Err(layout_err("not a sim:// Crazyflie"));
+                continue;
             };
             let vehicle = usize::try_from(k)
                 .ok()
                 .and_then(|k| k.checked_sub(1))
                 .ok_or_else(|| layout_err("sim:// numbers start at 1"))?;
-            let radio = c
-                .radio
-                .as_deref()
-                .and_then(|r| radio_names.iter().position(|n| *n == r))
-                .ok_or_else(|| layout_err("no simulated radio"))?;
+            // A config with one simulated radio may leave `radio` out.
+            let radio = match (c.radio.as_deref(), radio_names.as_slice()) {
+                (Some(r), names) => names.iter().position(|n| *n == r),
+                (None, [_]) => Some(0),
+                (None, _) => None,
+            }
+            .ok_or_else(|| layout_err("no simulated radio"))?;
+            if vehicle >= cfg.count {
+                return Err(layout_err("sim:// number past the world's vehicles"));
+            }
             let step = u8::try_from(radio % 23).unwrap_or(0) * 2;
             let channel = RadioChannel::new(SIM_BASE_CHANNEL.saturating_add(step))
                 .ok_or_else(|| layout_err("no radio channel"))?;

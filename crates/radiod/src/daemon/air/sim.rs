@@ -40,8 +40,9 @@ impl Default for SimOptions {
     }
 }
 
-/// The simulated air ([`crate::sim_fleet::SimRadios`]) laid out as [`Config::sim`] does, and
-/// the targets and `sim://` slots of the config's simulated Crazyflies.
+/// The simulated air ([`crate::sim_fleet::SimRadios`]) laid out as the config says (each
+/// `sim://` Crazyflie on its `radio`), and the targets and `sim://` slots of the config's
+/// simulated Crazyflies.
 pub fn start(
     config: &Config,
     options: &DaemonOptions,
@@ -69,7 +70,7 @@ pub fn start(
     cfg.world = options.sim.world;
     cfg.faults = options.sim.faults.clone();
     cfg.scheduler = scheduler_config(config, options.scheduler);
-    let air = SimRadios::start(cfg, shutdown.child_token())?;
+    let air = SimRadios::start(cfg, config, shutdown.child_token())?;
     let mut targets = BTreeMap::new();
     for c in &config.crazyflies {
         let crtp::uri::Uri::Sim(k) = c.uri else {
@@ -82,16 +83,6 @@ pub fn start(
         else {
             continue;
         };
-        let want = air.radio_names.get(slot.radio).cloned().unwrap_or_default();
-        let got = c.radio.clone().unwrap_or_default();
-        if want != got && !(got.is_empty() && air.radio_names.len() == 1) {
-            return Err(StartError::SimLayout {
-                name: c.name.clone(),
-                uri: c.uri.to_string(),
-                want,
-                got,
-            });
-        }
         targets.insert(c.name.clone(), slot.target);
     }
     let schedulers = air
