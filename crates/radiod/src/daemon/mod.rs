@@ -172,6 +172,7 @@ impl Daemon {
         if sim_radios != 0 && sim_radios != config.radios.len() {
             return Err(StartError::MixedRadios);
         }
+        warn_overloaded_radios(&config, &options);
         let recording = Recording::new(
             &config.daemon.recording_dir,
             config.daemon.recording.clone(),
@@ -611,4 +612,35 @@ pub fn scheduler_config(config: &Config, base: SchedulerConfig) -> SchedulerConf
         core.poll.busy_interval = ms(v);
     }
     out
+}
+
+/// A radio whose modelled load (`radio::budget`) does not fit in a 10 ms mocap frame still
+/// flies, but something gives: computation packets are dropped oldest first, log comes late,
+/// requests wait. Said once at start, with the figures.
+fn warn_overloaded_radios(config: &Config, options: &DaemonOptions) {
+    #[cfg(feature = "sim")]
+    let sim = options.sim.dongle;
+    #[cfg(not(feature = "sim"))]
+    let sim = {
+        let _ = options;
+        crate::radio::sim::SimDongle::default()
+    };
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    for (radio, dongle, b) in crate::radio::budget::overloaded(config, sim) {
+        tracing::warn!(
+            radio,
+            ?dongle,
+            crazyflies = b.cfs,
+            air_ms = format!("{:.2}", ms(b.total())),
+            positions_out_ms = format!("{:.2}", ms(b.positions_end)),
+            "this radio's load needs more than a 10 ms mocap frame of air time in the model \
+             (control {:.2}, positions {:.2}, computation {:.2}, log {:.2} ms): expect \
+             dropped computation packets, late log and slow requests; put some Crazyflies on \
+             another radio (docs/daemon.md, \"The simulated fleet's layout\")",
+            ms(b.control),
+            ms(b.positions),
+            ms(b.computation),
+            ms(b.log),
+        );
+    }
 }

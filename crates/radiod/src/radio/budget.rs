@@ -36,7 +36,7 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use super::sim::{SimDongle, SimTiming};
-use crate::config::{ComputationKind, Config, CrazyflieConfig, FirmwareKind};
+use crate::config::{ComputationKind, Config, CrazyflieConfig, FirmwareKind, RadioKind};
 
 /// One mocap frame: the window the budget is for.
 pub const FRAME: Duration = Duration::from_millis(10);
@@ -62,6 +62,9 @@ pub struct CfLoad {
     pub computation_tx_hz: f64,
     /// Computation packets delivered to it, one exchange each (unicast delivery).
     pub computation_rx_hz: f64,
+    /// Its positions go to it alone, one exchange per frame (the thesis's port 12 ch 0, which
+    /// the daemon sends thesis-firmware vehicles on real radios), not in a packed broadcast.
+    pub unicast_positions: bool,
 }
 
 /// How positions reach the Crazyflies of one radio.
@@ -69,7 +72,8 @@ pub struct CfLoad {
 pub struct PositionLoad {
     /// Mocap frames per second (one packed broadcast round per frame).
     pub rate_hz: u16,
-    /// Positions per broadcast packet: 4 for the stock packed format, 3 for the thesis's.
+    /// Positions per broadcast packet: 4 for the stock packed format, 3 for the thesis's (for
+    /// the CFs whose positions are broadcast).
     pub per_packet: usize,
 }
 
@@ -132,48 +136,49 @@ pub fn budget(dongle: SimDongle, t: &SimTiming, positions: PositionLoad, cfs: &[
     }
     let per_frame = |hz: f64| hz * FRAME.as_secs_f64();
     let control = control_transfer(dongle, t);
-    let frames_per_position = f64::from(positions.rate_hz.max(1)) * FRAME.as_secs_f64();
+    let frames_per_position = per_frame(f64::from(positions.rate_hz));
+    let unicast = |cf: &CfLoad| cf.unicast_positions || dongle == SimDongle::PaNoBroadcast;
     let mut b = Budget {
         cfs: n,
         ..Budget::default()
     };
 
-    // Positions.
+    // Packed position broadcasts, then the unicast ones.
+    let broadcast_cfs = cfs.iter().filter(|c| !unicast(c)).count();
     let mut visits = 0.0;
-    match dongle {
-        SimDongle::PaNoBroadcast => {
-            // One exchange per CF, each at its own address.
-            b.positions = t.exchange.mul_f64(n as f64 * frames_per_position);
-            visits += n as f64 * frames_per_position;
-            b.positions_end = b.positions;
-        }
-        _ => {
-            let packets = n.div_ceil(positions.per_packet.max(1));
-            let air = if dongle == SimDongle::Cr2Inline {
-                t.broadcast * packets as u32
-            } else {
-                t.broadcast_pair * (packets / 2) as u32 + t.broadcast * (packets % 2) as u32
-            };
-            b.positions = air.mul_f64(frames_per_position);
-            let switch = control.map_or(Duration::ZERO, |c| c * 2);
-            b.control += (switch * 2).mul_f64(frames_per_position);
-            // The frame waits for an exchange in flight, then leaves the CF's address.
-            b.positions_end = t.exchange + switch + air;
-        }
+    let mut end = t.exchange; // an exchange in flight when the frame arrives
+    if broadcast_cfs > 0 {
+        let packets = broadcast_cfs.div_ceil(positions.per_packet.max(1));
+        let air = if dongle == SimDongle::Cr2Inline {
+            t.broadcast * packets as u32
+        } else {
+            t.broadcast_pair * (packets / 2) as u32 + t.broadcast * (packets % 2) as u32
+        };
+        b.positions += air.mul_f64(frames_per_position);
+        let switch = control.map_or(Duration::ZERO, |c| c * 2);
+        b.control += (switch * 2).mul_f64(frames_per_position);
+        end += switch + air;
+        // The first visit after the broadcasts is the return from the broadcast address,
+        // which the switch already paid.
+        visits -= 1.0;
     }
+    let unicast_cfs = n - broadcast_cfs;
+    b.positions += t.exchange.mul_f64(unicast_cfs as f64 * frames_per_position);
+    visits += unicast_cfs as f64 * frames_per_position;
+    end += (t.exchange + control.unwrap_or(Duration::ZERO)) * unicast_cfs as u32;
+    b.positions_end = end;
 
-    // Unicast: each CF's exchanges, and the visits that cost an address change.
-    // Without broadcast, what comes down first rides on the acks of the position exchanges.
-    let on_positions = if dongle == SimDongle::PaNoBroadcast {
-        frames_per_position
-    } else {
-        0.0
-    };
+    // Each CF's exchanges, and the visits that cost an address change.
     for cf in cfs {
+        // What comes down first rides on the acks of its position exchanges.
+        let on_positions = if unicast(cf) {
+            frames_per_position
+        } else {
+            0.0
+        };
         let up = per_frame(cf.computation_rx_hz);
         let down = (per_frame(cf.log_hz + cf.computation_tx_hz) - on_positions).max(0.0);
-        let exchanges = up.max(down);
-        let air = t.exchange.mul_f64(exchanges);
+        let air = t.exchange.mul_f64(up.max(down));
         if up > 0.0 {
             b.computation += air;
         } else {
@@ -186,14 +191,7 @@ pub fn budget(dongle: SimDongle, t: &SimTiming, positions: PositionLoad, cfs: &[
         };
     }
     if let Some(c) = control {
-        // The first visit after the broadcasts is the return from the broadcast address,
-        // which the switch above already paid.
-        let first = if dongle == SimDongle::PaNoBroadcast {
-            0.0
-        } else {
-            1.0
-        };
-        b.control += c.mul_f64((visits - first).max(0.0));
+        b.control += c.mul_f64(visits.max(0.0));
     }
     b
 }
@@ -242,6 +240,7 @@ pub fn cf_loads(config: &Config) -> Vec<CfLoad> {
                 log_hz,
                 computation_tx_hz: agent.and_then(|a| rate_of.get(&a)).copied().unwrap_or(0.0),
                 computation_rx_hz: agent.and_then(|a| rx.get(&a)).copied().unwrap_or(0.0),
+                unicast_positions: false,
             }
         })
         .collect()
@@ -262,13 +261,35 @@ pub fn sim_positions(cf: &CrazyflieConfig) -> PositionLoad {
 
 /// The budget of each of `config`'s simulated radios behind `dongle`s, in config order.
 pub fn sim_radio_budgets(config: &Config, dongle: SimDongle) -> Vec<(String, Budget)> {
+    radio_budgets(config, dongle)
+        .into_iter()
+        .filter(|(name, _, _)| {
+            config
+                .radios
+                .iter()
+                .any(|r| r.name == *name && r.kind == RadioKind::Sim)
+        })
+        .map(|(name, _, b)| (name, b))
+        .collect()
+}
+
+/// The budget of each of `config`'s radios, in config order, with the dongle it was worked
+/// out for: a PA's, a Crazyradio 2.0's in inline mode (which radiod uses where the dongle has
+/// it), and `sim` for the simulated ones. On a simulated radio every vehicle's positions are
+/// broadcast ([`sim_positions`]); on a real one a thesis-firmware vehicle's go unicast and a
+/// stock one's in the stock packed broadcast.
+pub fn radio_budgets(config: &Config, sim: SimDongle) -> Vec<(String, SimDongle, Budget)> {
     let loads = cf_loads(config);
     let timing = SimTiming::default();
     config
         .radios
         .iter()
-        .filter(|r| r.kind == crate::config::RadioKind::Sim)
         .map(|r| {
+            let dongle = match r.kind {
+                RadioKind::Sim => sim,
+                RadioKind::Pa => SimDongle::Pa,
+                RadioKind::Crazyradio2 => SimDongle::Cr2Inline,
+            };
             let on: Vec<(&CrazyflieConfig, CfLoad)> = config
                 .crazyflies
                 .iter()
@@ -276,16 +297,44 @@ pub fn sim_radio_budgets(config: &Config, dongle: SimDongle) -> Vec<(String, Bud
                 .filter(|(c, _)| c.radio.as_deref() == Some(r.name.as_str()))
                 .map(|(c, l)| (c, *l))
                 .collect();
-            let positions = on.first().map_or(
-                PositionLoad {
+            let (positions, cfs) = if r.kind == RadioKind::Sim {
+                let positions = on.first().map_or(
+                    PositionLoad {
+                        rate_hz: 100,
+                        per_packet: crtp::thesis::MAX_PACKED_POSITIONS,
+                    },
+                    |(c, _)| sim_positions(c),
+                );
+                (positions, on.iter().map(|(_, l)| *l).collect::<Vec<_>>())
+            } else {
+                let positions = PositionLoad {
                     rate_hz: 100,
-                    per_packet: crtp::thesis::MAX_PACKED_POSITIONS,
-                },
-                |(c, _)| sim_positions(c),
-            );
-            let cfs: Vec<CfLoad> = on.iter().map(|(_, l)| *l).collect();
-            (r.name.clone(), budget(dongle, &timing, positions, &cfs))
+                    per_packet: crtp::localization::MAX_PACKED_POSITIONS,
+                };
+                let cfs = on
+                    .iter()
+                    .map(|(c, l)| CfLoad {
+                        unicast_positions: c.firmware == FirmwareKind::Thesis,
+                        ..*l
+                    })
+                    .collect();
+                (positions, cfs)
+            };
+            (
+                r.name.clone(),
+                dongle,
+                budget(dongle, &timing, positions, &cfs),
+            )
         })
+        .collect()
+}
+
+/// Radios whose modelled load does not fit in a frame, or whose positions are not all out
+/// within it: what the daemon warns about at start.
+pub fn overloaded(config: &Config, sim: SimDongle) -> Vec<(String, SimDongle, Budget)> {
+    radio_budgets(config, sim)
+        .into_iter()
+        .filter(|(_, _, b)| !b.fits(1.0, FRAME))
         .collect()
 }
 
@@ -304,6 +353,7 @@ mod tests {
                 log_hz,
                 computation_tx_hz: 100.0,
                 computation_rx_hz: 200.0,
+                unicast_positions: false,
             };
             n
         ]
@@ -370,6 +420,50 @@ mod tests {
             budget(SimDongle::Pa, &SimTiming::default(), STOCK, &[]),
             Budget::default()
         );
+    }
+
+    #[test]
+    fn unicast_positions_cost_an_exchange_each_and_carry_the_log_down() {
+        let unicast: Vec<CfLoad> = log_only(8)
+            .into_iter()
+            .map(|l| CfLoad {
+                unicast_positions: true,
+                ..l
+            })
+            .collect();
+        let b = budget(SimDongle::Cr2Inline, &SimTiming::default(), STOCK, &unicast);
+        assert_eq!(b.positions, Duration::from_micros(5600));
+        // 10 Hz log rides on the 100 Hz position exchanges.
+        assert_eq!(b.log, Duration::ZERO);
+        assert_eq!(b.positions_end, Duration::from_micros(6300));
+        // Unicast, the last of 15 positions leaves 11.2 ms after its frame; broadcast, all
+        // are out within 2.45 ms.
+        let many: Vec<CfLoad> = (0..15).map(|_| unicast[0]).collect();
+        assert!(!fits(SimDongle::Cr2Inline, &many));
+        assert!(fits(SimDongle::Cr2Inline, &log_only(15)));
+    }
+
+    #[test]
+    fn four_ring_agents_with_50_hz_log_overload_a_pa_but_not_a_2_0_inline() {
+        // Config::sim's fixed layout: four localization agents per radio.
+        let c = Config::sim(8);
+        let over: Vec<String> = overloaded(&c, SimDongle::Pa)
+            .into_iter()
+            .map(|(name, _, _)| name)
+            .collect();
+        assert_eq!(over, ["sim0", "sim1"]);
+        assert!(overloaded(&c, SimDongle::Cr2Inline).is_empty());
+        // A real PA with eight thesis vehicles: unicast positions alone take 8 × 1.7 ms.
+        let mut lab = Config::sim(8);
+        lab.radios.truncate(1);
+        lab.radios[0].kind = RadioKind::Pa;
+        for cf in &mut lab.crazyflies {
+            cf.radio = Some("sim0".to_owned());
+        }
+        let (_, dongle, b) = &radio_budgets(&lab, SimDongle::Cr2Inline)[0];
+        assert_eq!(*dongle, SimDongle::Pa);
+        assert_eq!(b.positions, Duration::from_micros(5600));
+        assert_eq!(overloaded(&lab, SimDongle::Cr2Inline).len(), 1);
     }
 
     #[test]
