@@ -15,9 +15,10 @@
 //! # Simulated radios
 //! A config whose radios are all `kind = "sim"` runs over [`crate::sim_fleet::SimRadios`]: one
 //! simulated world with the C firmware core in every vehicle, in tokio's clock (virtual under a
-//! paused test runtime, real in the binary). Its layout is [`Config::sim`]'s: `sim://k` is
-//! vehicle `k − 1`, four per radio, radio `r` named `sim<r>`; a config that puts a `sim://`
-//! Crazyflie elsewhere is refused with [`StartError::SimLayout`]. The simulated mocap source
+//! paused test runtime, real in the binary). `sim://k` is vehicle `k − 1`, and it listens on
+//! the channel of the simulated radio its `radio` names (radio `r` of the config's simulated
+//! radios on channel `SIM_BASE_CHANNEL + 2r`): the config's layout is the air's, whatever it
+//! is. `radiod --sim N` lays its fleet out by load ([`Config::sim_by_load`]). The simulated mocap source
 //! (`kind = "sim"`) reads the world's motion-capture model and feeds the [`PoseRouter`] like
 //! any other source. All of this is the `sim` backend ([`air`]), built with the `sim` feature
 //! only: without it such a config is refused with [`StartError::NoSimulator`].
@@ -111,16 +112,6 @@ pub enum StartError {
          configuration drives real radios, which faults never touch"
     )]
     FaultsNeedSim,
-    #[error(
-        "simulated Crazyflie {name}: the simulated layout puts {uri} on radio {want}, not {got} \
-         (use `radiod --sim N`, or follow examples/sim.toml)"
-    )]
-    SimLayout {
-        name: String,
-        uri: String,
-        want: String,
-        got: String,
-    },
     #[error("radio {name}: {source}")]
     Radio {
         name: String,
@@ -181,6 +172,7 @@ impl Daemon {
         if sim_radios != 0 && sim_radios != config.radios.len() {
             return Err(StartError::MixedRadios);
         }
+        warn_overloaded_radios(&config, &options);
         let recording = Recording::new(
             &config.daemon.recording_dir,
             config.daemon.recording.clone(),
@@ -620,4 +612,35 @@ pub fn scheduler_config(config: &Config, base: SchedulerConfig) -> SchedulerConf
         core.poll.busy_interval = ms(v);
     }
     out
+}
+
+/// A radio whose modelled load (`radio::budget`) does not fit in a 10 ms mocap frame still
+/// flies, but something gives: computation packets are dropped oldest first, log comes late,
+/// requests wait. Said once at start, with the figures.
+fn warn_overloaded_radios(config: &Config, options: &DaemonOptions) {
+    #[cfg(feature = "sim")]
+    let sim = options.sim.dongle;
+    #[cfg(not(feature = "sim"))]
+    let sim = {
+        let _ = options;
+        crate::radio::sim::SimDongle::default()
+    };
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    for (radio, dongle, b) in crate::radio::budget::overloaded(config, sim) {
+        tracing::warn!(
+            radio,
+            ?dongle,
+            crazyflies = b.cfs,
+            air_ms = format!("{:.2}", ms(b.total())),
+            positions_out_ms = format!("{:.2}", ms(b.positions_end)),
+            "this radio's load needs more than a 10 ms mocap frame of air time in the model \
+             (control {:.2}, positions {:.2}, computation {:.2}, log {:.2} ms): expect \
+             dropped computation packets, late log and slow requests; put some Crazyflies on \
+             another radio (docs/daemon.md, \"The simulated fleet's layout\")",
+            ms(b.control),
+            ms(b.positions),
+            ms(b.computation),
+            ms(b.log),
+        );
+    }
 }
