@@ -27,7 +27,10 @@
 //! | 2 | up | `[0x01, 0x01, step_h, k1, k2, k3 f32, agent, tdma_slot]` | 20 | `update_localization` |
 //! | 2 | up | `[0x01, type ≠ 1, data ≤ 28]` | 2 + n | `update` |
 //! | 2 | up | `[0x02, rate_hz u16]`, 1–1000 | 3 | `set_rate` |
+//! | 2 | up | `[0x03, type, encoding, scale_exp i8]` | 4 | `set_encoding` |
 //! | 2 | down | `[opcode, status]` | 2 | `configure_reply` |
+//! | 3 | down | `[0x01, encoding, scale_exp, src, x̂, ŷ, ẑ, α, β, γ, range]` (16-bit) | 18 | `localization_compact` |
+//! | 3 | up | `[0x01, encoding, scale_exp, n × {src, x̂, ŷ, ẑ, α, β, γ}]` (16-bit), n = 1–2 | 3 + 13n | `localization_packed` |
 //!
 //! Port 12, thesis commander ([`ThesisCommander`], send-only, NED frame, m and rad):
 //!
@@ -475,8 +478,269 @@ pub enum Computation {
     },
     /// Ch 2 up, opcode 2: 1–1000 Hz.
     SetRate { rate_hz: u16 },
+    /// Ch 2 up, opcode 3: how the installed computation sends its state from now on.
+    SetEncoding {
+        computation: ComputationType,
+        encoding: StateEncoding,
+    },
     /// Ch 2 down: the reply to any opcode.
     ConfigureReply { opcode: u8, status: Status },
+    /// Ch 3 down: one agent's localization state in a 16-bit [`StateEncoding`], with its
+    /// range (for logging) in the same encoding. Every value is finite.
+    LocalizationCompact {
+        encoding: StateEncoding,
+        state: LocState,
+        range_m: f32,
+    },
+    /// Ch 3 up: one or two agents' states in one packet, each with its source agent, so that
+    /// a ring vehicle gets both neighbours' states in one exchange.
+    LocalizationPacked {
+        encoding: StateEncoding,
+        items: ArrayVec<LocState, MAX_PACKED_STATES>,
+    },
+}
+
+/// States in one [`Computation::LocalizationPacked`]: 3 + 2 × 13 bytes fit in 30.
+pub const MAX_PACKED_STATES: usize = 2;
+/// Bytes of one packed localization state: `src u8` and six 16-bit values.
+pub const PACKED_STATE_BYTES: usize = 13;
+/// Scale exponents a scaled-i16 encoding may name: a step of 2^-24 to 2^8.
+pub const SCALE_EXP: std::ops::RangeInclusive<i8> = -24..=8;
+
+/// How a computation's shared values go on the wire: `f32` on channel 1 as the thesis has it,
+/// or a 16-bit form on channel 3 (IEEE binary16, or an `i16` times `2^scale_exp`). Wire bytes
+/// `[encoding u8, scale_exp i8]`: 0 `f32`, 1 `f16`, 2 `i16`; `scale_exp` is 0 except for
+/// `i16`, where it lies in [`SCALE_EXP`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum StateEncoding {
+    /// 0: IEEE binary32 on channel 1 (30 bytes per state).
+    #[default]
+    F32,
+    /// 1: IEEE binary16, rounded to nearest even: 11 significant bits, at most ±65504.
+    F16,
+    /// 2: `i16 × 2^scale_exp`: a fixed step, at most ±32767 steps.
+    I16 { scale_exp: i8 },
+}
+
+impl StateEncoding {
+    /// The wire bytes `[encoding, scale_exp]`.
+    pub fn to_bytes(self) -> [u8; 2] {
+        match self {
+            StateEncoding::F32 => [0, 0],
+            StateEncoding::F16 => [1, 0],
+            StateEncoding::I16 { scale_exp } => [2, scale_exp.to_le_bytes()[0]],
+        }
+    }
+
+    /// From the wire bytes; `None` for an unknown encoding, a nonzero exponent outside `i16`,
+    /// or an exponent outside [`SCALE_EXP`].
+    pub fn from_bytes(encoding: u8, scale_exp: u8) -> Option<StateEncoding> {
+        let e = i8::from_le_bytes([scale_exp]);
+        match (encoding, e) {
+            (0, 0) => Some(StateEncoding::F32),
+            (1, 0) => Some(StateEncoding::F16),
+            (2, e) if SCALE_EXP.contains(&e) => Some(StateEncoding::I16 { scale_exp: e }),
+            _ => None,
+        }
+    }
+
+    /// True for the 16-bit encodings, which travel on channel 3.
+    pub fn is_compact(self) -> bool {
+        self != StateEncoding::F32
+    }
+
+    /// One 16-bit wire value as f32 (exact: every code is representable). `None` for a
+    /// non-finite binary16 code, or for `F32`, which has no 16-bit form.
+    pub fn decode16(self, code: u16) -> Option<f32> {
+        match self {
+            StateEncoding::F32 => None,
+            StateEncoding::F16 => {
+                Some(half::f16::from_bits(code).to_f32()).filter(|v| v.is_finite())
+            }
+            StateEncoding::I16 { scale_exp } => {
+                let raw = i16::from_le_bytes(code.to_le_bytes());
+                Some(f32::from(raw) * pow2(scale_exp))
+            }
+        }
+    }
+
+    /// One value in the 16-bit form, rounded (binary16: to nearest even; `i16`: to the nearest
+    /// step, halves away from zero). `None` for a non-finite value, one the form cannot carry
+    /// (beyond ±65504, or ±32767 steps), or `F32`.
+    pub fn encode16(self, v: f32) -> Option<u16> {
+        if !v.is_finite() {
+            return None;
+        }
+        match self {
+            StateEncoding::F32 => None,
+            StateEncoding::F16 => {
+                let h = half::f16::from_f32(v);
+                h.is_finite().then(|| h.to_bits())
+            }
+            StateEncoding::I16 { scale_exp } => {
+                let s = (v / pow2(scale_exp)).round();
+                (s.abs() <= f32::from(i16::MAX))
+                    .then(|| u16::from_le_bytes((s as i16).to_le_bytes()))
+            }
+        }
+    }
+}
+
+/// 2^e for |e| ≤ 24, exact.
+fn pow2(e: i8) -> f32 {
+    f32::from_bits(((127 + i32::from(e)) as u32) << 23)
+}
+
+/// One agent's six shared localization values (thesis 8.4.2), NED m, with its agent number.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct LocState {
+    pub src_agent: u8,
+    pub x_hat_m: f32,
+    pub y_hat_m: f32,
+    pub z_hat_m: f32,
+    pub alpha: f32,
+    pub beta: f32,
+    pub gamma: f32,
+}
+
+impl LocState {
+    fn values(&self) -> [f32; 6] {
+        [
+            self.x_hat_m,
+            self.y_hat_m,
+            self.z_hat_m,
+            self.alpha,
+            self.beta,
+            self.gamma,
+        ]
+    }
+
+    fn read(r: &mut Reader, enc: StateEncoding) -> Result<LocState, DecodeError> {
+        let src_agent = r.u8("src_agent")?;
+        let mut v = [0.0f32; 6];
+        for (slot, field) in v.iter_mut().zip(LOC_FIELDS) {
+            *slot = read16(r, enc, field)?;
+        }
+        Ok(LocState {
+            src_agent,
+            x_hat_m: v[0],
+            y_hat_m: v[1],
+            z_hat_m: v[2],
+            alpha: v[3],
+            beta: v[4],
+            gamma: v[5],
+        })
+    }
+
+    fn write(&self, w: &mut Writer, enc: StateEncoding) -> Result<(), EncodeError> {
+        w.u8(self.src_agent)?;
+        for (v, field) in self.values().into_iter().zip(LOC_FIELDS) {
+            write16(w, enc, v, field)?;
+        }
+        Ok(())
+    }
+
+    /// Every value survives `enc` unchanged (the state was decoded from it, or is exact in it).
+    pub fn fits(&self, enc: StateEncoding) -> bool {
+        self.values()
+            .into_iter()
+            .all(|v| enc.encode16(v).and_then(|c| enc.decode16(c)) == Some(v))
+    }
+}
+
+const LOC_FIELDS: [&str; 6] = ["x_hat_m", "y_hat_m", "z_hat_m", "alpha", "beta", "gamma"];
+
+fn read16(r: &mut Reader, enc: StateEncoding, field: &'static str) -> Result<f32, DecodeError> {
+    let code = r.u16(field)?;
+    enc.decode16(code).ok_or(DecodeError::NonFinite { field })
+}
+
+fn write16(
+    w: &mut Writer,
+    enc: StateEncoding,
+    v: f32,
+    field: &'static str,
+) -> Result<(), EncodeError> {
+    if !v.is_finite() {
+        return Err(EncodeError::NonFinite { field });
+    }
+    let code = enc.encode16(v).ok_or(EncodeError::Invalid {
+        field,
+        reason: "beyond what the 16-bit encoding can carry",
+    })?;
+    w.u16(code)
+}
+
+fn read_encoding(r: &mut Reader, compact: bool) -> Result<StateEncoding, DecodeError> {
+    let (e, x) = (r.u8("encoding")?, r.u8("scale_exp")?);
+    let enc = StateEncoding::from_bytes(e, x).ok_or(DecodeError::Invalid {
+        field: "encoding",
+        reason: "must be 0 f32, 1 f16 (scale_exp 0) or 2 i16 (scale_exp -24..=8)",
+    })?;
+    if compact && !enc.is_compact() {
+        return Err(DecodeError::Invalid {
+            field: "encoding",
+            reason: "channel 3 carries only the 16-bit encodings",
+        });
+    }
+    Ok(enc)
+}
+
+fn write_encoding(w: &mut Writer, enc: StateEncoding, compact: bool) -> Result<(), EncodeError> {
+    let [e, x] = enc.to_bytes();
+    if StateEncoding::from_bytes(e, x).is_none() {
+        return Err(EncodeError::Invalid {
+            field: "scale_exp",
+            reason: "must be -24..=8",
+        });
+    }
+    if compact && !enc.is_compact() {
+        return Err(EncodeError::Invalid {
+            field: "encoding",
+            reason: "channel 3 carries only the 16-bit encodings",
+        });
+    }
+    w.u8(e)?;
+    w.u8(x)
+}
+
+/// The packed delivery of a compact state: `frame` is a CRTP frame (header byte first) a
+/// vehicle sent, [`Computation::LocalizationCompact`] on port 11 channel 3. Returns the state
+/// and its encoding, which [`pack_states`] puts into the packet a receiver gets.
+pub fn compact_state(frame: &[u8]) -> Option<(StateEncoding, LocState)> {
+    let (&h, payload) = frame.split_first()?;
+    let header = crate::header::Header::from_byte(h);
+    if header.port != Port::COMPUTATION || header.channel != Channel::C3 {
+        return None;
+    }
+    match Computation::decode(Direction::Downlink, Channel::C3, payload) {
+        Ok(Computation::LocalizationCompact {
+            encoding, state, ..
+        }) => Some((encoding, state)),
+        _ => None,
+    }
+}
+
+/// The CRTP frame (header byte first, cflib's link bits) of one
+/// [`Computation::LocalizationPacked`] carrying `items` (1 to [`MAX_PACKED_STATES`], all
+/// representable in `encoding`).
+pub fn pack_states(
+    encoding: StateEncoding,
+    items: &[LocState],
+) -> Result<ArrayVec<u8, { crate::header::MAX_PACKET }>, EncodeError> {
+    let too_long = EncodeError::TooLong {
+        what: "packed states",
+        len: 3 + PACKED_STATE_BYTES * items.len(),
+        max: crate::header::MAX_PAYLOAD,
+    };
+    let items: ArrayVec<LocState, MAX_PACKED_STATES> =
+        ArrayVec::try_from(items).map_err(|_| too_long)?;
+    Ok(Computation::LocalizationPacked { encoding, items }
+        .to_raw()?
+        .to_bytes())
 }
 
 /// Most agents and TDMA slots the localization update may name.
@@ -584,11 +848,47 @@ impl Service for Computation {
                         .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
                     Computation::SetRate { rate_hz }
                 }
+                3 => Computation::SetEncoding {
+                    computation: r.u8("computation type")?.into(),
+                    encoding: read_encoding(&mut r, false)?,
+                },
                 v => return Err(unknown(Self::PORT, "configure opcode", v)),
             },
             2 => Computation::ConfigureReply {
                 opcode: r.u8("opcode")?,
                 status: r.u8("status")?.into(),
+            },
+            3 => match r.u8("computation type")? {
+                1 => {
+                    let encoding = read_encoding(&mut r, true)?;
+                    if up {
+                        let mut items = ArrayVec::new();
+                        while r.remaining() > 0 {
+                            let s = LocState::read(&mut r, encoding)?;
+                            items.try_push(s).map_err(|_| DecodeError::TooLong {
+                                what: "packed states",
+                                len: payload.len(),
+                                max: 3 + PACKED_STATE_BYTES * MAX_PACKED_STATES,
+                            })?;
+                        }
+                        if items.is_empty() {
+                            return Err(DecodeError::Truncated {
+                                what: "packed states",
+                                needed: 3 + PACKED_STATE_BYTES,
+                                got: payload.len(),
+                            });
+                        }
+                        Computation::LocalizationPacked { encoding, items }
+                    } else {
+                        let state = LocState::read(&mut r, encoding)?;
+                        Computation::LocalizationCompact {
+                            encoding,
+                            state,
+                            range_m: read16(&mut r, encoding, "range_m")?,
+                        }
+                    }
+                }
+                v => return Err(unknown(Self::PORT, "compact computation type", v)),
             },
             _ => return Err(unknown_channel(Self::PORT, channel)),
         };
@@ -605,7 +905,9 @@ impl Service for Computation {
             | UpdateLocalization { .. }
             | Update { .. }
             | SetRate { .. }
+            | SetEncoding { .. }
             | ConfigureReply { .. } => Channel::C2,
+            LocalizationCompact { .. } | LocalizationPacked { .. } => Channel::C3,
         }
     }
 
@@ -696,9 +998,38 @@ impl Service for Computation {
                 w.u8(2)?;
                 w.u16(*rate_hz)
             }
+            SetEncoding {
+                computation,
+                encoding,
+            } => {
+                w.u8(3)?;
+                w.u8((*computation).into())?;
+                write_encoding(w, *encoding, false)
+            }
             ConfigureReply { opcode, status } => {
                 w.u8(*opcode)?;
                 w.u8((*status).into())
+            }
+            LocalizationCompact {
+                encoding,
+                state,
+                range_m,
+            } => {
+                w.u8(1)?;
+                write_encoding(w, *encoding, true)?;
+                state.write(w, *encoding)?;
+                write16(w, *encoding, *range_m, "range_m")
+            }
+            LocalizationPacked { encoding, items } => {
+                if items.is_empty() {
+                    return Err(EncodeError::Invalid {
+                        field: "items",
+                        reason: "a packed packet carries at least one state",
+                    });
+                }
+                w.u8(1)?;
+                write_encoding(w, *encoding, true)?;
+                items.iter().try_for_each(|s| s.write(w, *encoding))
             }
         }
     }
@@ -1195,6 +1526,192 @@ mod tests {
         );
     }
 
+    /// The 16-bit layouts, against bytes from an independent packer: CPython's `struct`
+    /// (`'<6e'` for binary16, `'<6h'` for the scaled integers), not our encoder.
+    #[test]
+    fn golden_compact_states() {
+        use Computation::*;
+        let state = |src_agent| LocState {
+            src_agent,
+            x_hat_m: 1.0,
+            y_hat_m: 2.0,
+            z_hat_m: -0.5,
+            alpha: 0.1,
+            beta: 0.2,
+            gamma: 0.3,
+        };
+        // struct.pack('<6e', 1.0, 2.0, -0.5, 0.1, 0.2, 0.3), struct.pack('<e', 4.5)
+        let f16_vals = [0, 60, 0, 64, 0, 184, 102, 46, 102, 50, 205, 52];
+        let mut compact = vec![1, 1, 0, 3];
+        compact.extend(f16_vals);
+        compact.extend([128, 68]);
+        assert_eq!(compact.len(), 18);
+        let m = Computation::decode(DOWN, Channel::C3, &compact).unwrap();
+        let LocalizationCompact {
+            encoding,
+            state: s,
+            range_m,
+        } = m.clone()
+        else {
+            panic!("{m:?}")
+        };
+        assert_eq!(encoding, StateEncoding::F16);
+        assert_eq!(
+            (s.src_agent, s.x_hat_m, s.z_hat_m, range_m),
+            (3, 1.0, -0.5, 4.5)
+        );
+        // binary16 of 0.1 is 0.0999755859375: within half a step (2^-14 here).
+        assert!((s.alpha - 0.1).abs() <= 2f32.powi(-14));
+        assert_eq!(m.to_raw().unwrap().payload.as_slice(), compact.as_slice());
+        // Two states packed: [type, encoding, scale_exp, 2 x {src, 6 values}].
+        let mut packed = vec![1, 1, 0, 3];
+        packed.extend(f16_vals);
+        packed.push(9);
+        packed.extend(f16_vals);
+        assert_eq!(packed.len(), 29);
+        let frame = pack_states(StateEncoding::F16, &[state(3), state(9)]).unwrap();
+        assert_eq!(frame[0] & 0xF3, 0xB3, "port 11 channel 3");
+        assert_eq!(&frame[1..], packed.as_slice());
+        let Ok(LocalizationPacked { items, .. }) = Computation::decode(UP, Channel::C3, &packed)
+        else {
+            panic!()
+        };
+        assert_eq!(
+            items.iter().map(|s| s.src_agent).collect::<Vec<_>>(),
+            [3, 9]
+        );
+        // struct.pack('<6h', 1024, 2048, -512, 102, 205, 307): steps of 2^-10 m.
+        let i16_vals = [0, 4, 0, 8, 0, 254, 102, 0, 205, 0, 51, 1];
+        let mut packed = vec![1, 2, 0xF6, 3];
+        packed.extend(i16_vals);
+        let enc = StateEncoding::I16 { scale_exp: -10 };
+        let frame = pack_states(enc, &[state(3)]).unwrap();
+        assert_eq!(&frame[1..], packed.as_slice());
+        check(
+            UP,
+            SetEncoding {
+                computation: ComputationType::Localization,
+                encoding: enc,
+            },
+            &[3, 1, 2, 0xF6],
+        );
+        check(
+            UP,
+            SetEncoding {
+                computation: ComputationType::Localization,
+                encoding: StateEncoding::F32,
+            },
+            &[3, 1, 0, 0],
+        );
+        // What a compact vehicle sent becomes the receiver's packed item unchanged.
+        let mut sent = vec![0xBF];
+        sent.extend(&compact);
+        let (e, got) = compact_state(&sent).unwrap();
+        assert_eq!(e, StateEncoding::F16);
+        assert!(got.fits(e));
+        assert_eq!(&pack_states(e, &[got]).unwrap()[4..], &compact[3..16]);
+        assert!(compact_state(&[0xB1, 1, 1]).is_none());
+    }
+
+    #[test]
+    fn compact_state_errors() {
+        let d = |dir, p: &[u8]| Computation::decode(dir, Channel::C3, p);
+        let mut p = vec![1, 1, 0, 3];
+        p.extend([0u8; 14]);
+        assert!(d(DOWN, &p).is_ok());
+        assert!(matches!(
+            d(DOWN, &p[..17]),
+            Err(DecodeError::Truncated { .. })
+        ));
+        let mut long = p.clone();
+        long.push(0);
+        assert!(matches!(d(DOWN, &long), Err(DecodeError::TooLong { .. })));
+        // f32 has no 16-bit form; f16 with an exponent; i16 beyond the exponents; unknown.
+        for (e, x) in [(0u8, 0u8), (1, 1), (2, 9), (2, 0xE7), (3, 0)] {
+            let mut q = p.clone();
+            q[1] = e;
+            q[2] = x;
+            assert!(
+                matches!(
+                    d(DOWN, &q),
+                    Err(DecodeError::Invalid {
+                        field: "encoding",
+                        ..
+                    })
+                ),
+                "{e} {x}"
+            );
+        }
+        // A binary16 infinity (0x7C00) in x_hat is refused.
+        let mut inf = p.clone();
+        inf[4..6].copy_from_slice(&[0x00, 0x7C]);
+        assert!(matches!(
+            d(DOWN, &inf),
+            Err(DecodeError::NonFinite { field: "x_hat_m" })
+        ));
+        // Packed: one or two whole items, nothing else.
+        let mut up = vec![1, 1, 0];
+        assert!(matches!(d(UP, &up), Err(DecodeError::Truncated { .. })));
+        up.extend([0u8; 13]);
+        assert!(d(UP, &up).is_ok());
+        up.extend([0u8; 5]);
+        assert!(matches!(d(UP, &up), Err(DecodeError::Truncated { .. })));
+        up.extend([0u8; 8]);
+        assert!(d(UP, &up).is_ok());
+        up.extend([0u8; 1]);
+        assert!(d(UP, &up).is_err());
+        assert!(matches!(
+            d(UP, &[2, 1, 0, 0]),
+            Err(DecodeError::UnknownType { .. })
+        ));
+        // The encoder refuses what the form cannot carry instead of saturating.
+        let big = LocState {
+            src_agent: 1,
+            x_hat_m: 70000.0,
+            y_hat_m: 0.0,
+            z_hat_m: 0.0,
+            alpha: 0.0,
+            beta: 0.0,
+            gamma: 0.0,
+        };
+        assert!(pack_states(StateEncoding::F16, &[big]).is_err());
+        assert!(pack_states(StateEncoding::I16 { scale_exp: -10 }, &[big]).is_err());
+        assert!(pack_states(StateEncoding::I16 { scale_exp: 4 }, &[big]).is_ok());
+        assert!(pack_states(StateEncoding::F16, &[]).is_err());
+        assert!(pack_states(StateEncoding::F16, &[big; 3]).is_err());
+        assert!(pack_states(StateEncoding::F32, &[big]).is_err());
+        let bad = Computation::SetEncoding {
+            computation: ComputationType::Localization,
+            encoding: StateEncoding::I16 { scale_exp: 9 },
+        };
+        assert!(bad.to_raw().is_err());
+        assert!(matches!(
+            Computation::decode(UP, Channel::C2, &[3, 1, 1, 2]),
+            Err(DecodeError::Invalid {
+                field: "encoding",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn encodings_round_values() {
+        let f16 = StateEncoding::F16;
+        // Round to nearest even: 1 + 2^-11 lies halfway between 1 and 1 + 2^-10.
+        assert_eq!(f16.encode16(1.0 + 2f32.powi(-11)), Some(0x3C00));
+        assert_eq!(f16.encode16(1.0 + 3.0 * 2f32.powi(-11)), Some(0x3C02));
+        assert_eq!(f16.encode16(65504.0), Some(0x7BFF));
+        assert_eq!(f16.encode16(65520.0), None);
+        assert_eq!(f16.encode16(f32::NAN), None);
+        let i = StateEncoding::I16 { scale_exp: -10 };
+        assert_eq!(i.encode16(0.5 / 1024.0), Some(1), "halves away from zero");
+        assert_eq!(i.encode16(-0.5 / 1024.0), Some(0xFFFF));
+        assert_eq!(i.decode16(0x8000), Some(-32.0));
+        assert_eq!(i.encode16(32767.0 / 1024.0), Some(0x7FFF));
+        assert_eq!(i.encode16(32767.6 / 1024.0), None);
+        assert_eq!(StateEncoding::F32.encode16(1.0), None);
+    }
+
     #[test]
     fn computation_errors() {
         let d = |dir, ch, p: &[u8]| Computation::decode(dir, Channel::new(ch).unwrap(), p);
@@ -1210,8 +1727,8 @@ mod tests {
             Err(DecodeError::Invalid { .. })
         ));
         assert!(matches!(
-            d(UP, 2, &[3]),
-            Err(DecodeError::UnknownType { value: 3, .. })
+            d(UP, 2, &[4]),
+            Err(DecodeError::UnknownType { value: 4, .. })
         ));
         assert!(matches!(
             d(UP, 0, &[1]),
@@ -1268,10 +1785,7 @@ mod tests {
             Err(DecodeError::Truncated { .. })
         ));
         assert!(matches!(d(UP, 1, &[5]), Err(DecodeError::Truncated { .. })));
-        assert!(matches!(
-            d(UP, 3, &[]),
-            Err(DecodeError::UnknownChannel { .. })
-        ));
+        assert!(matches!(d(UP, 3, &[]), Err(DecodeError::Truncated { .. })));
         let m = Computation::Data {
             computation: ComputationType::Localization,
             src_agent: 0,
@@ -1550,7 +2064,66 @@ mod tests {
                     status: s.into()
                 }
             )),
+            (any::<u8>(), arb_encoding(true)).prop_map(|(t, encoding)| (
+                UP,
+                SetEncoding {
+                    computation: t.into(),
+                    encoding
+                }
+            )),
+            (arb_encoding(false), any::<u8>(), any::<u16>()).prop_map(|(encoding, src, c)| {
+                let v = |k: u16| encoding.decode16(c.wrapping_add(k) & 0x3FFF).unwrap_or(0.0);
+                (
+                    DOWN,
+                    LocalizationCompact {
+                        encoding,
+                        state: arb_state(src, v),
+                        range_m: v(7),
+                    },
+                )
+            }),
+            (
+                arb_encoding(false),
+                prop::collection::vec((any::<u8>(), any::<u16>()), 1..=2)
+            )
+                .prop_map(|(encoding, items)| (
+                    UP,
+                    LocalizationPacked {
+                        encoding,
+                        items: items
+                            .into_iter()
+                            .map(|(src, c)| arb_state(src, |k: u16| encoding
+                                .decode16(c.wrapping_add(k) & 0x3FFF)
+                                .unwrap_or(0.0)))
+                            .collect(),
+                    }
+                )),
         ]
+    }
+
+    fn arb_encoding(with_f32: bool) -> impl Strategy<Value = StateEncoding> + Clone {
+        let compact = prop_oneof![
+            Just(StateEncoding::F16),
+            SCALE_EXP.prop_map(|scale_exp| StateEncoding::I16 { scale_exp }),
+        ];
+        if with_f32 {
+            prop_oneof![Just(StateEncoding::F32), compact].boxed()
+        } else {
+            compact.boxed()
+        }
+    }
+
+    /// A state whose values are 16-bit codes (`v(k)` decodes the k-th), so it round-trips.
+    fn arb_state(src_agent: u8, v: impl Fn(u16) -> f32) -> LocState {
+        LocState {
+            src_agent,
+            x_hat_m: v(1),
+            y_hat_m: v(2),
+            z_hat_m: v(3),
+            alpha: v(4),
+            beta: v(5),
+            gamma: v(6),
+        }
     }
 
     fn arb_commander() -> impl Strategy<Value = ThesisCommander> {
