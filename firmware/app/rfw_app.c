@@ -352,7 +352,8 @@ void appMain(void)
             }
         }
         if (send_it && len > 0) {
-            send_reply(RFW_PORT_COMPUTATION, 1, pkt, len);
+            /* the core names the channel: 1 for f32, 3 for a compact state */
+            send_reply(RFW_PORT_COMPUTATION, (uint8_t)send_it, pkt, len);
         }
         /* The core decides when a step is due; waking at its period (at most
          * RFW_APP_TICK_MS, at least one tick) keeps it on time. */

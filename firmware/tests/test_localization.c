@@ -1,6 +1,7 @@
 #include "test.h"
 #include "util.h"
 
+#include <stdio.h>
 #include <string.h>
 
 /* The worked example used by the two tests below. Agent i at p = (1, 2, -1)
@@ -167,20 +168,36 @@ static void test_loc_example_through_vehicle(void)
     CHECK(v.loc.prm.tdma_slot == 2);
 }
 
+static int set_encoding(rfw_vehicle *v, uint8_t enc, int8_t scale_exp)
+{
+    uint8_t b[4] = {3, 1, 0, 0}, r[RFW_MAX_PAYLOAD];
+    size_t rl = 0;
+    int st;
+    b[2] = enc;
+    b[3] = (uint8_t)scale_exp;
+    st = send(v, 0, 11, 2, b, 4, r, &rl);
+    CHECK(rl == 2 && r[0] == 3 && r[1] == (uint8_t)st);
+    return st;
+}
+
 /* Section 8.5.1: four agents on the ring of eq. 8.11, exact ranges,
- * h = 0.01, k1 = k2 = k3 = 1, exchanging port 11 channel 1 packets. Agents
- * sit at the vertices of a tetrahedron (+-0.8 m on each axis) around the
- * target, so they are not coplanar; each starts at its own position. */
+ * h = 0.01, k1 = k2 = k3 = 1. Agents sit at the vertices of a tetrahedron
+ * (+-0.8 m on each axis) around the target, so they are not coplanar; each
+ * starts at its own position. With enc F32 they exchange port 11 channel 1
+ * packets, one per neighbour; with a 16-bit encoding each agent gets one
+ * channel-3 packet per cycle carrying both neighbours' states, built from
+ * what they sent on channel 3 as the ground station builds it (the range
+ * left out). Returns the final max error (m). */
 static rfw_vehicle ring[4];
 
-static void test_loc_ring_converges(void)
+static float ring_run(uint8_t enc, int8_t scale_exp)
 {
     const rfw_vec3 target = {0.3f, -0.2f, -1.0f};
     const float d = 0.8f;
     const float off[4][3] = {{d, d, d}, {d, -d, -d}, {-d, d, -d}, {-d, -d, d}};
     uint8_t pkt[4][RFW_MAX_PAYLOAD], r[RFW_MAX_PAYLOAD];
     size_t len[4], rl;
-    int i, n, converged_at = -1;
+    int i, n, ch[4], converged_at = -1;
     rfw_config cfg;
     float err_max = 0.0f;
 
@@ -194,6 +211,7 @@ static void test_loc_ring_converges(void)
         range = sqrtf(3.0f) * d;
         rfw_init(&ring[i], &cfg);
         CHECK(configure(&ring[i], 0.01f, 1.0f, 1.0f, 1.0f, (uint8_t)i, (uint8_t)i) == RFW_OK);
+        CHECK(set_encoding(&ring[i], enc, scale_exp) == RFW_OK);
         send_position(&ring[i], 0, p.x, p.y, p.z, 0.0f);
         rfw_set_range(&ring[i], 0, range);
         enable(&ring[i], 0);
@@ -204,12 +222,21 @@ static void test_loc_ring_converges(void)
         uint64_t now = (uint64_t)n * 10000u;
         for (i = 0; i < 4; i++) {
             len[i] = 0;
-            rfw_computation_step(&ring[i], now, pkt[i], &len[i]);
+            ch[i] = rfw_computation_step(&ring[i], now, pkt[i], &len[i]);
+            CHECK(ch[i] == (enc == RFW_ENC_F32 ? 1 : 3));
         }
         for (i = 0; i < 4; i++) {
-            if (len[i] == 30) {
-                send(&ring[(i + 1) % 4], now, 11, 1, pkt[i], 30, r, &rl);
-                send(&ring[(i + 3) % 4], now, 11, 1, pkt[i], 30, r, &rl);
+            int prev = (i + 3) % 4, next = (i + 1) % 4;
+            if (enc == RFW_ENC_F32) {
+                send(&ring[i], now, 11, 1, pkt[prev], 30, r, &rl);
+                send(&ring[i], now, 11, 1, pkt[next], 30, r, &rl);
+            } else {
+                uint8_t both[3 + 2 * RFW_PACKED_STATE_BYTES];
+                CHECK(len[prev] == RFW_COMPACT_STATE_BYTES && len[next] == len[prev]);
+                memcpy(both, pkt[prev], 3 + RFW_PACKED_STATE_BYTES);
+                memcpy(both + 3 + RFW_PACKED_STATE_BYTES, pkt[next] + 3,
+                       RFW_PACKED_STATE_BYTES);
+                CHECK(send(&ring[i], now, 11, 3, both, sizeof both, r, &rl) == RFW_OK);
             }
         }
         err_max = 0.0f;
@@ -226,14 +253,138 @@ static void test_loc_ring_converges(void)
             converged_at = -1;
         }
     }
-    printf("  ring: within 1 cm from t = %.2f s, final max error %.2e m\n",
-           (double)converged_at * 0.01, (double)err_max);
+    printf("  ring, encoding %u (scale 2^%d): within 1 cm from t = %.2f s, final max error "
+           "%.2e m\n",
+           (unsigned)enc, (int)scale_exp, (double)converged_at * 0.01, (double)err_max);
     CHECK(converged_at >= 0 && converged_at < 1000);
     CHECK(err_max < 0.01f);
     CHECK(ring[0].loc.degree == 2.0f);
     for (i = 0; i < 4; i++) {
         CHECK(ring[i].comp_steps == 1000);
+        CHECK(ring[i].count.neighbour_rx == 2000u);
     }
+    return err_max;
+}
+
+static void test_loc_ring_converges(void)
+{
+    float f32 = ring_run(RFW_ENC_F32, 0);
+    float f16 = ring_run(RFW_ENC_F16, 0);
+    float i16 = ring_run(RFW_ENC_I16, -12);
+    /* The 16-bit forms land within a few of their steps of the f32 result. */
+    CHECK(f16 < f32 + 4e-3f);
+    CHECK(i16 < f32 + 1e-3f);
+}
+
+/* The 16-bit encodings against bytes from an independent packer (CPython's
+ * struct module: '<e' for binary16, '<h' for int16), and their edges. */
+static void test_encodings(void)
+{
+    static const float vals[6] = {1.0f, 2.0f, -0.5f, 0.1f, 0.2f, 0.3f};
+    /* struct.pack('<6e', 1.0, 2.0, -0.5, 0.1, 0.2, 0.3) */
+    static const uint8_t f16[12] = {0, 60, 0, 64, 0, 184, 102, 46, 102, 50, 205, 52};
+    /* struct.pack('<6h', 1024, 2048, -512, 102, 205, 307): steps of 2^-10 */
+    static const uint8_t i16[12] = {0, 4, 0, 8, 0, 254, 102, 0, 205, 0, 51, 1};
+    uint16_t c = 0;
+    float f = 0.0f;
+    int k;
+    for (k = 0; k < 6; k++) {
+        CHECK(rfw_encode16(RFW_ENC_F16, 0, vals[k], &c) && c == rfw_get_u16(f16 + 2 * k));
+        CHECK(rfw_encode16(RFW_ENC_I16, -10, vals[k], &c) && c == rfw_get_u16(i16 + 2 * k));
+    }
+    /* decoding is exact: 0.1 as binary16 is 1638/16384 */
+    CHECK(rfw_decode16(RFW_ENC_F16, 0, 0x2E66, &f) && f == 1638.0f / 16384.0f);
+    CHECK(rfw_decode16(RFW_ENC_I16, -10, 0x8000, &f) && f == -32.0f);
+    /* round to nearest even, overflow, subnormals */
+    CHECK(rfw_encode16(RFW_ENC_F16, 0, 1.0f + 1.0f / 2048.0f, &c) && c == 0x3C00);
+    CHECK(rfw_encode16(RFW_ENC_F16, 0, 1.0f + 3.0f / 2048.0f, &c) && c == 0x3C02);
+    CHECK(rfw_encode16(RFW_ENC_F16, 0, 65504.0f, &c) && c == 0x7BFF);
+    CHECK(!rfw_encode16(RFW_ENC_F16, 0, 65520.0f, &c));
+    CHECK(rfw_encode16(RFW_ENC_F16, 0, -5.9604645e-8f, &c) && c == 0x8001);
+    CHECK(rfw_encode16(RFW_ENC_F16, 0, 2.9802322e-8f, &c) && c == 0x0000);
+    CHECK(rfw_encode16(RFW_ENC_F16, 0, 1.5f * 5.9604645e-8f, &c) && c == 0x0002);
+    CHECK(rfw_decode16(RFW_ENC_F16, 0, 0x0001, &f) && f == 5.9604645e-8f);
+    CHECK(!rfw_decode16(RFW_ENC_F16, 0, 0x7C00, &f) && !rfw_decode16(RFW_ENC_F16, 0, 0xFE00, &f));
+    /* int16: halves away from zero, +-32767 steps at most */
+    CHECK(rfw_encode16(RFW_ENC_I16, -10, 0.5f / 1024.0f, &c) && c == 1);
+    CHECK(rfw_encode16(RFW_ENC_I16, -10, -0.5f / 1024.0f, &c) && c == 0xFFFF);
+    CHECK(rfw_encode16(RFW_ENC_I16, -10, 32767.0f / 1024.0f, &c) && c == 0x7FFF);
+    CHECK(!rfw_encode16(RFW_ENC_I16, -10, 32767.6f / 1024.0f, &c));
+    CHECK(!rfw_encode16(RFW_ENC_F32, 0, 1.0f, &c));
+    CHECK(!rfw_encoding_valid(RFW_ENC_F16, 1) && !rfw_encoding_valid(RFW_ENC_I16, 9));
+    CHECK(!rfw_encoding_valid(RFW_ENC_I16, -25) && !rfw_encoding_valid(3, 0));
+}
+
+/* Channel 3 to the vehicle: the packed layout, our own item skipped, a bad
+ * item refusing the whole packet; opcode 3's checks; a state the encoding
+ * cannot carry going out as f32. */
+static void test_loc_packed_states(void)
+{
+    static rfw_vehicle v;
+    rfw_config cfg;
+    uint8_t b[30], r[RFW_MAX_PAYLOAD], out[RFW_MAX_PAYLOAD];
+    size_t rl, ol;
+    const uint8_t f16[12] = {0, 60, 0, 64, 0, 184, 102, 46, 102, 50, 205, 52};
+    rfw_config_default(&cfg);
+    rfw_init(&v, &cfg);
+    CHECK(configure(&v, 0.01f, 1.0f, 1.0f, 1.0f, 3, 0) == RFW_OK);
+    /* opcode 3: bad pairs and a wrong type change nothing */
+    CHECK(set_encoding(&v, RFW_ENC_F16, 2) == RFW_EINVAL);
+    CHECK(set_encoding(&v, RFW_ENC_I16, 9) == RFW_EINVAL);
+    CHECK(set_encoding(&v, 7, 0) == RFW_EINVAL);
+    {
+        uint8_t t[4] = {3, 2, 1, 0};
+        CHECK(send(&v, 0, 11, 2, t, 4, r, &rl) == RFW_EINVAL && r[1] == RFW_EINVAL);
+        CHECK(send(&v, 0, 11, 2, t, 3, r, &rl) == RFW_EINVAL);
+    }
+    CHECK(v.comp_encoding == RFW_ENC_F32);
+    /* two items: agents 5 and 3 (ourselves) */
+    b[0] = 1;
+    b[1] = RFW_ENC_F16;
+    b[2] = 0;
+    b[3] = 5;
+    memcpy(b + 4, f16, 12);
+    b[16] = 3;
+    memcpy(b + 17, f16, 12);
+    CHECK(send(&v, 7, 11, 3, b, 29, r, &rl) == RFW_OK && rl == 0);
+    CHECK(v.nb[5].valid && v.nb[5].last_rx_us == 7 && v.nb[5].s.y_hat == 2.0f);
+    CHECK(v.nb[5].s.alpha == 1638.0f / 16384.0f && v.nb[5].range_m == -1.0f);
+    CHECK(!v.nb[3].valid && v.count.neighbour_rx == 1);
+    /* one item is a whole packet too */
+    b[3] = 6;
+    CHECK(send(&v, 8, 11, 3, b, 16, r, &rl) == RFW_OK && v.nb[6].valid);
+    /* refused whole: a partial item, three items, agent >= 16, an infinity,
+     * f32 or a bad pair on channel 3, another computation type */
+    memset(&v.nb, 0, sizeof v.nb);
+    b[3] = 5;
+    CHECK(send(&v, 9, 11, 3, b, 28, r, &rl) == RFW_EINVAL);
+    CHECK(send(&v, 9, 11, 3, b, 15, r, &rl) == RFW_EINVAL);
+    b[16] = 16;
+    CHECK(send(&v, 9, 11, 3, b, 29, r, &rl) == RFW_EINVAL);
+    b[16] = 4;
+    b[17] = 0x00;
+    b[18] = 0x7C;
+    CHECK(send(&v, 9, 11, 3, b, 29, r, &rl) == RFW_EINVAL && v.count.nonfinite == 1);
+    CHECK(!v.nb[5].valid && !v.nb[4].valid);
+    b[1] = RFW_ENC_F32;
+    CHECK(send(&v, 9, 11, 3, b, 16, r, &rl) == RFW_EINVAL);
+    b[1] = RFW_ENC_F16;
+    b[2] = 1;
+    CHECK(send(&v, 9, 11, 3, b, 16, r, &rl) == RFW_EINVAL);
+    b[2] = 0;
+    b[0] = 2;
+    CHECK(send(&v, 9, 11, 3, b, 16, r, &rl) == RFW_EINVAL);
+    CHECK(!v.nb[5].valid);
+    /* out: compact while the state fits, f32 on channel 1 when it does not */
+    CHECK(set_encoding(&v, RFW_ENC_I16, -10) == RFW_OK);
+    send_position(&v, 0, 1.0f, 2.0f, -1.0f, 0.0f);
+    rfw_set_range(&v, 0, 1.5f);
+    enable(&v, 0);
+    CHECK(rfw_computation_step(&v, 1000, out, &ol) == 3 && ol == RFW_COMPACT_STATE_BYTES);
+    CHECK(out[0] == 1 && out[1] == RFW_ENC_I16 && out[2] == 0xF6 && out[3] == 3);
+    CHECK(rfw_get_u16(out + 16) == 1536); /* range 1.5 m in 2^-10 m steps */
+    v.loc.s.x_hat = 40.0f; /* beyond +-32 m */
+    CHECK(rfw_computation_step(&v, 11000, out, &ol) == 1 && ol == 30 && out[1] == 3);
 }
 
 /* Neighbours silent for more than 1 s leave the table (8.4.2). */
@@ -267,5 +418,7 @@ void suite_localization(void)
     RUN(test_loc_eq_8_9_term_by_term);
     RUN(test_loc_example_through_vehicle);
     RUN(test_loc_ring_converges);
+    RUN(test_encodings);
+    RUN(test_loc_packed_states);
     RUN(test_loc_neighbour_timeout);
 }

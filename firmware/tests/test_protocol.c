@@ -198,7 +198,7 @@ static void test_port11_rejects(void)
 {
     static const uint8_t empty[1] = {0}, q_bad[1] = {1}, q_long[2] = {0, 0};
     static const uint8_t en_bad[2] = {0, 2}, en_short[1] = {0};
-    static const uint8_t op_bad[1] = {3}, op_bad2[3] = {0x7F, 1, 2};
+    static const uint8_t op_bad[1] = {4}, op_bad2[3] = {0x7F, 1, 2};
     static const uint8_t rate0[3] = {2, 0, 0}, rate1001[3] = {2, 0xE9, 0x03};
     static const uint8_t rate_short[2] = {2, 5};
     uint8_t u[20], u19[19], data[30];
@@ -216,7 +216,7 @@ static void test_port11_rejects(void)
     REJECT(11, 0, q_long, RFW_EINVAL, 0, RFW_EINVAL);
     REJECT(11, 2, en_bad, RFW_EINVAL, 0, RFW_EINVAL);
     REJECT(11, 2, en_short, RFW_EINVAL, 0, RFW_EINVAL);
-    REJECT(11, 2, op_bad, RFW_ENOEXEC, 3, RFW_ENOEXEC);
+    REJECT(11, 2, op_bad, RFW_ENOEXEC, 4, RFW_ENOEXEC);
     REJECT(11, 2, op_bad2, RFW_ENOEXEC, 0x7F, RFW_ENOEXEC);
     REJECT(11, 2, rate0, RFW_ERANGE, 2, RFW_ERANGE);
     REJECT(11, 2, rate1001, RFW_ERANGE, 2, RFW_ERANGE);
@@ -318,7 +318,7 @@ static void test_other_ports_and_oversize(void)
     fresh();
     REJECT_SILENT(13, 0, b, 1, RFW_ENOENT);
     REJECT_SILENT(10, 3, b, 1, RFW_ENOENT);
-    REJECT_SILENT(11, 3, b, 1, RFW_ENOENT);
+    REJECT_SILENT(11, 3, b, 1, RFW_EINVAL); /* too short for packed states */
     REJECT_SILENT(10, 0, b, 31, RFW_E2BIG);
     {
         /* a NULL payload of length 0 is an empty packet, not a crash */

@@ -112,6 +112,8 @@ int rfw_init(rfw_vehicle *v, const rfw_config *cfg)
     v->mode = RFW_MODE_IDLE;
     v->comp = cfg->computation;
     v->comp_rate_hz = cfg->computation_rate_hz;
+    v->comp_encoding = RFW_ENC_F32;
+    v->comp_scale_exp = 0;
     rfw_loc_init(&v->loc, &cfg->loc, v->pos_m);
     return RFW_OK;
 }
@@ -1053,6 +1055,62 @@ static int port11_ch1(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t 
     return RFW_OK;
 }
 
+/* Channel 3 to the vehicle: 1-2 neighbours' states in a 16-bit encoding. The
+ * whole packet is checked before any state is stored, so a bad item changes
+ * nothing. */
+static int port11_ch3(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t len)
+{
+    rfw_loc_shared st[RFW_PACKED_STATES_MAX];
+    uint8_t src[RFW_PACKED_STATES_MAX];
+    float f[6];
+    size_t n, i, k;
+    int8_t e;
+    if (len < 3 || p[0] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION) {
+        return RFW_EINVAL;
+    }
+    e = (int8_t)p[2];
+    if (p[1] == RFW_ENC_F32 || !rfw_encoding_valid(p[1], e)) {
+        return RFW_EINVAL;
+    }
+    if (len < 3 + RFW_PACKED_STATE_BYTES || (len - 3) % RFW_PACKED_STATE_BYTES != 0) {
+        return RFW_EINVAL;
+    }
+    n = (len - 3) / RFW_PACKED_STATE_BYTES;
+    if (n > RFW_PACKED_STATES_MAX) {
+        return RFW_EINVAL;
+    }
+    for (i = 0; i < n; i++) {
+        const uint8_t *it = p + 3 + i * RFW_PACKED_STATE_BYTES;
+        if (it[0] >= RFW_MAX_AGENTS) {
+            return RFW_EINVAL;
+        }
+        for (k = 0; k < 6; k++) {
+            if (!rfw_decode16(p[1], e, rfw_get_u16(it + 1 + 2 * k), &f[k])) {
+                v->count.nonfinite++;
+                return RFW_EINVAL;
+            }
+        }
+        src[i] = it[0];
+        st[i].x_hat = f[0];
+        st[i].y_hat = f[1];
+        st[i].z_hat = f[2];
+        st[i].alpha = f[3];
+        st[i].beta = f[4];
+        st[i].gamma = f[5];
+    }
+    for (i = 0; i < n; i++) {
+        if (src[i] == v->loc.prm.agent) {
+            continue; /* our own state echoed back: not a neighbour */
+        }
+        v->nb[src[i]].valid = 1;
+        v->nb[src[i]].last_rx_us = now_us;
+        v->nb[src[i]].s = st[i];
+        v->nb[src[i]].range_m = -1.0f;
+        v->count.neighbour_rx++;
+    }
+    return RFW_OK;
+}
+
 static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, size_t *rl)
 {
     uint8_t op = len > 0 ? p[0] : NO_BYTE;
@@ -1094,6 +1152,19 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
             return reply2(r, rl, op, RFW_ERANGE);
         }
         v->comp_rate_hz = hz;
+        return reply2(r, rl, op, RFW_OK);
+    }
+    case 0x03: {
+        int8_t e;
+        if (len != 4 || p[1] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        e = (int8_t)p[3];
+        if (!rfw_encoding_valid(p[2], e)) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        v->comp_encoding = p[2];
+        v->comp_scale_exp = e;
         return reply2(r, rl, op, RFW_OK);
     }
     default:
@@ -1240,6 +1311,8 @@ int rfw_handle_packet(rfw_vehicle *v, uint64_t now_us, uint8_t port, uint8_t cha
             st = port11_ch1(v, now_us, payload, len);
         } else if (channel == 2) {
             st = port11_ch2(v, payload, len, reply_buf, reply_len);
+        } else if (channel == 3) {
+            st = port11_ch3(v, now_us, payload, len);
         } else {
             st = RFW_ENOENT;
         }
@@ -1271,6 +1344,36 @@ void rfw_set_range(rfw_vehicle *v, uint64_t now_us, float range_m)
         v->range_m = range_m;
         v->have_range = 1;
     }
+}
+
+/* This vehicle's state in its 16-bit encoding (channel 3); 0 when a value
+ * does not fit, and then the caller sends f32 on channel 1 instead. */
+static int put_compact(const rfw_vehicle *v, uint8_t *out)
+{
+    const rfw_loc_shared *s = &v->loc.s;
+    float f[7];
+    uint16_t c[7];
+    int k;
+    f[0] = s->x_hat;
+    f[1] = s->y_hat;
+    f[2] = s->z_hat;
+    f[3] = s->alpha;
+    f[4] = s->beta;
+    f[5] = s->gamma;
+    f[6] = v->range_m;
+    for (k = 0; k < 7; k++) {
+        if (!rfw_encode16(v->comp_encoding, v->comp_scale_exp, f[k], &c[k])) {
+            return 0;
+        }
+    }
+    out[0] = (uint8_t)RFW_COMP_LOCALIZATION;
+    out[1] = v->comp_encoding;
+    out[2] = (uint8_t)v->comp_scale_exp;
+    out[3] = v->loc.prm.agent;
+    for (k = 0; k < 7; k++) {
+        rfw_put_u16(out + 4 + 2 * k, c[k]);
+    }
+    return 1;
 }
 
 int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *out_len)
@@ -1309,6 +1412,10 @@ int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *
     }
     rfw_loc_step(&v->loc, v->pos_m, v->range_m, nb, n);
     v->comp_steps++;
+    if (v->comp_encoding != RFW_ENC_F32 && put_compact(v, out)) {
+        *out_len = RFW_COMPACT_STATE_BYTES;
+        return 3;
+    }
     out[0] = (uint8_t)RFW_COMP_LOCALIZATION;
     out[1] = v->loc.prm.agent;
     rfw_put_f32(out + 2, v->loc.s.x_hat);

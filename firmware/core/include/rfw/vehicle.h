@@ -85,6 +85,13 @@ enum {
 #define RFW_SP_FLAG_RESET 0x01u
 #define RFW_SP_FLAG_ARM 0x02u
 
+/* Port 11 channel 3: a compact localization state (docs/protocol.md). From the
+ * vehicle: [type, encoding, scale_exp, src, 6 values, range] (18 bytes); to it:
+ * [type, encoding, scale_exp] and 1-2 items {src, 6 values} of 13 bytes. */
+#define RFW_COMPACT_STATE_BYTES 18u
+#define RFW_PACKED_STATE_BYTES 13u
+#define RFW_PACKED_STATES_MAX 2u
+
 /* Port 12 channel 2: packed position data, up to 3 vehicles per (broadcast) packet. */
 #define RFW_PACKED_POS_BYTES 9u
 #define RFW_PACKED_POS_MAX 3u
@@ -138,7 +145,8 @@ typedef struct {
     uint8_t valid;
     uint64_t last_rx_us;
     rfw_loc_shared s;
-    float range_m;
+    float range_m; /* as the neighbour sent it on channel 1; -1 from packed
+                    * states, which do not carry it */
 } rfw_neighbour;
 
 /* Counters of rejected input, for logging. */
@@ -255,6 +263,8 @@ typedef struct {
     uint8_t comp_started;
     uint64_t comp_next_us;
     uint32_t comp_steps;
+    uint8_t comp_encoding;   /* RFW_ENC_*: how this vehicle sends its state (F32) */
+    int8_t comp_scale_exp;   /* I16's step is 2^comp_scale_exp (0 otherwise) */
     rfw_localization loc;
     uint8_t have_range;
     float range_m;
@@ -292,9 +302,11 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
                     rfw_motor_out *out);
 
 /* Runs the installed computation if it is enabled and due at now_us (its
- * own rate, independent of packet arrival). Returns 1 and fills out_packet
- * (port 11 channel 1 payload, RFW_MAX_PAYLOAD bytes) when a packet should be
- * sent to the neighbours, else 0. */
+ * own rate, independent of packet arrival). When a packet should be sent to
+ * the neighbours, fills out_packet (RFW_MAX_PAYLOAD bytes) and returns its
+ * port-11 channel: 1 for the f32 layout, 3 for the compact one (the
+ * encoding set by opcode 3; a state that encoding cannot carry goes as f32
+ * on channel 1). Else returns 0. */
 int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out_packet,
                          size_t *out_len);
 /* Microseconds between computation steps at the current rate. */
