@@ -490,3 +490,122 @@ fn a_ground_station_gone_quiet_leaves_the_core_to_descend_on_its_own() {
     }
     panic!("no touchdown by 15 s");
 }
+
+/// A ring of four vehicles on the C core, each set to a 16-bit state encoding over port 11
+/// opcode 3: what comes down is the 18-byte compact state on channel 3, and one packed
+/// channel-3 packet per cycle carrying both neighbours' states (as radiod's scheduler packs
+/// them) fills each core's neighbour table, so the estimates agree with an f32 run.
+#[test]
+fn a_compact_ring_gets_both_neighbours_in_one_packet() {
+    use crtp::thesis::StateEncoding;
+    use crtp::thesis::{compact_state, pack_states, Computation, ComputationType, LocState};
+    let run_ring = |encoding: StateEncoding| {
+        let n = 4;
+        let mut f = Fleet::new(
+            FleetConfig {
+                world: WorldConfig {
+                    vehicle_count: n,
+                    seed: 5,
+                    uwb: Some(sim::UwbConfig {
+                        target_position_ned_m: sim::Vec3::new(1.0, 1.0, -0.5),
+                        ..sim::UwbConfig::default()
+                    }),
+                    ..WorldConfig::default()
+                },
+                ..FleetConfig::default()
+            },
+            |i| {
+                Box::new(
+                    Firmware::new(FirmwareConfig {
+                        address_id: (address_of(i) & 0xFF) as u8,
+                        agent: sim::crazyflie::fleet::agent_of(i),
+                        tdma_slot: sim::crazyflie::fleet::tdma_slot_of(i),
+                        ..FirmwareConfig::default()
+                    })
+                    .unwrap(),
+                )
+            },
+        )
+        .unwrap();
+        for i in 0..n {
+            send(
+                &mut f,
+                i,
+                Message::Computation(Computation::SetEncoding {
+                    computation: ComputationType::Localization,
+                    encoding,
+                }),
+            );
+            send(
+                &mut f,
+                i,
+                Message::Computation(Computation::Enable { enable: true }),
+            );
+        }
+        let (mut compact, mut wide, mut packed_sent) = (0u32, 0u32, 0u32);
+        let mut latest: Vec<Option<LocState>> = vec![None; n];
+        let mut wide_latest: Vec<Option<Vec<u8>>> = vec![None; n];
+        while f.now() < SimTime::from_millis(3000) {
+            f.step().unwrap();
+            for i in 0..n {
+                f.handle_uplink(i, &[0xFF]).unwrap();
+                while let Some(p) = f.poll_downlink(i).unwrap() {
+                    if p.header.port != crtp::Port::COMPUTATION {
+                        continue;
+                    }
+                    let bytes = p.to_bytes();
+                    if let Some((e, s)) = compact_state(&bytes) {
+                        assert_eq!(e, encoding);
+                        assert_eq!(bytes.len(), 19, "header + 18");
+                        compact += 1;
+                        latest[i] = Some(s);
+                    } else if p.header.channel == crtp::Channel::C1 {
+                        wide += 1;
+                        wide_latest[i] = Some(bytes.to_vec());
+                    }
+                }
+            }
+            // Every 10 ms, each vehicle gets its two ring neighbours' latest states.
+            if f.now().as_nanos().is_multiple_of(10_000_000) {
+                for i in 0..n {
+                    let nb = [(i + n - 1) % n, (i + 1) % n];
+                    if encoding.is_compact() {
+                        let items: Vec<LocState> = nb.iter().filter_map(|&j| latest[j]).collect();
+                        if !items.is_empty() {
+                            let frame = pack_states(encoding, &items).unwrap();
+                            f.handle_uplink(i, &frame).unwrap();
+                            packed_sent += 1;
+                        }
+                    } else {
+                        for &j in &nb {
+                            if let Some(b) = wide_latest[j].clone() {
+                                f.handle_uplink(i, &b).unwrap();
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let t: Vec<_> = (0..n)
+            .map(|i| f.crazyflie(i).unwrap().telemetry().core)
+            .collect();
+        (compact, wide, packed_sent, t)
+    };
+    let (c32, w32, _, t32) = run_ring(StateEncoding::F32);
+    assert_eq!(c32, 0);
+    assert!(w32 > 4 * 250, "{w32}");
+    let (c16, w16, sent, t16) = run_ring(StateEncoding::F16);
+    assert_eq!(w16, 0, "every state fits binary16");
+    assert!(c16 > 4 * 250 && sent > 4 * 250, "{c16} {sent}");
+    for (a, b) in t32.iter().zip(&t16) {
+        assert_eq!(
+            b.loc_neighbours, 2,
+            "both neighbours from one packet each cycle"
+        );
+        assert_eq!(a.loc_neighbours, 2);
+        for k in 0..3 {
+            let d = (a.loc_estimate_ned_m[k] - b.loc_estimate_ned_m[k]).abs();
+            assert!(d < 0.02, "f16 vs f32 estimate {k}: {d}");
+        }
+    }
+}

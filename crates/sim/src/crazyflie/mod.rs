@@ -686,14 +686,14 @@ impl Crazyflie {
                 self.send_setpoint(now, on);
             }
             motors = Some(self.core.step_500hz(now, imu, battery_v));
-            if let Some(out) = self.core.computation_step(now) {
+            if let Some((channel, out)) = self.core.computation_step(now) {
                 let mut pl = ArrayVec::new();
                 let _ = pl.try_extend_from_slice(&out);
                 self.push_raw(
                     RawPacket {
                         header: Header {
                             port: crtp::Port::COMPUTATION,
-                            channel: crtp::Channel::C1,
+                            channel: crtp::Channel::new(channel).unwrap_or(crtp::Channel::C1),
                             link_bits: 0,
                         },
                         payload: pl,

@@ -97,8 +97,9 @@ pub trait OnboardCore: Send {
     fn handle_packet(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply;
     /// One 500 Hz stabilizer tick; returns the motor commands `[m1, m2, m3, m4]`.
     fn step_500hz(&mut self, now: SimTime, imu: &ImuSample, battery_v: f32) -> [u16; 4];
-    /// The computation task's tick: a port-11 channel-1 payload for the neighbours, if due.
-    fn computation_step(&mut self, now: SimTime) -> Option<Payload>;
+    /// The computation task's tick: the port-11 channel (1: f32, 3: compact) and payload for
+    /// the neighbours, if due.
+    fn computation_step(&mut self, now: SimTime) -> Option<(u8, Payload)>;
     /// This agent's measured range to the localization target (m).
     fn set_range(&mut self, now: SimTime, range_m: f32);
     fn log(&self) -> CoreLog;
@@ -134,7 +135,7 @@ impl OnboardCore for NullCore {
         [0; 4]
     }
 
-    fn computation_step(&mut self, _now: SimTime) -> Option<Payload> {
+    fn computation_step(&mut self, _now: SimTime) -> Option<(u8, Payload)> {
         None
     }
 
@@ -164,11 +165,12 @@ impl OnboardCore for crate::firmware::Firmware {
         crate::firmware::Firmware::step_500hz(self, now, imu, battery_v)
     }
 
-    fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
+    fn computation_step(&mut self, now: SimTime) -> Option<(u8, Payload)> {
         if !self.computation_due(now) {
             return None;
         }
-        crate::firmware::Firmware::computation_step(self, now).map(|p| p.iter().copied().collect())
+        crate::firmware::Firmware::computation_step(self, now)
+            .map(|(channel, p)| (channel, p.iter().copied().collect()))
     }
 
     fn set_range(&mut self, now: SimTime, range_m: f32) {

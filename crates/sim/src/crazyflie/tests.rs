@@ -836,7 +836,7 @@ impl OnboardCore for Recorder {
     fn step_500hz(&mut self, _now: SimTime, _imu: &ImuSample, _battery_v: f32) -> [u16; 4] {
         [0; 4]
     }
-    fn computation_step(&mut self, _now: SimTime) -> Option<Payload> {
+    fn computation_step(&mut self, _now: SimTime) -> Option<(u8, Payload)> {
         None
     }
     fn set_range(&mut self, _now: SimTime, _range_m: f32) {}
@@ -1088,7 +1088,7 @@ impl OnboardCore for TrackingCore {
     fn step_500hz(&mut self, _: SimTime, _: &ImuSample, _: f32) -> [u16; 4] {
         [0; 4]
     }
-    fn computation_step(&mut self, _: SimTime) -> Option<Payload> {
+    fn computation_step(&mut self, _: SimTime) -> Option<(u8, Payload)> {
         None
     }
     fn set_range(&mut self, _: SimTime, _: f32) {}

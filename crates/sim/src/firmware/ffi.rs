@@ -375,18 +375,20 @@ impl VehicleBuf {
         out
     }
 
-    /// `rfw_computation_step`: `Some(len)` when a packet of `len` bytes was written to `out`.
+    /// `rfw_computation_step`: `Some((channel, len))` when a packet of `len` bytes for port 11
+    /// `channel` (1 or 3) was written to `out`.
     pub(crate) fn computation_step(
         &mut self,
         now_us: u64,
         out: &mut [u8; MAX_PAYLOAD],
-    ) -> Option<usize> {
+    ) -> Option<(u8, usize)> {
         let mut len = 0usize;
         // SAFETY: initialised, exclusively borrowed vehicle; out holds RFW_MAX_PAYLOAD bytes
         // as the header requires; len is a live usize.
         let sent =
             unsafe { rfw_computation_step(self.ptr_mut(), now_us, out.as_mut_ptr(), &mut len) };
-        (sent != 0).then_some(len.min(MAX_PAYLOAD))
+        let channel = u8::try_from(sent).ok().filter(|c| matches!(c, 1 | 3))?;
+        Some((channel, len.min(MAX_PAYLOAD)))
     }
 
     pub(crate) fn computation_period_us(&self) -> u32 {

@@ -464,14 +464,14 @@ impl Firmware {
         micros(now) >= self.next_computation_us
     }
 
-    /// Runs the installed computation if enabled and due; returns the port 11 ch 1 payload
-    /// to send to the neighbours.
-    pub fn computation_step(&mut self, now: SimTime) -> Option<Payload> {
+    /// Runs the installed computation if enabled and due; returns the port-11 channel (1 for
+    /// f32, 3 for a compact state) and the payload to send to the neighbours.
+    pub fn computation_step(&mut self, now: SimTime) -> Option<(u8, Payload)> {
         let now_us = micros(now);
         self.next_computation_us = now_us.saturating_add(u64::from(self.v.computation_period_us()));
         let mut buf = [0u8; MAX_PAYLOAD];
-        let len = self.v.computation_step(now_us, &mut buf)?;
-        Some(buf.iter().take(len).copied().collect())
+        let (channel, len) = self.v.computation_step(now_us, &mut buf)?;
+        Some((channel, buf.iter().take(len).copied().collect()))
     }
 
     /// Microseconds between computation steps at the present rate.
@@ -669,9 +669,9 @@ impl FlightController for FirmwareController {
 
     fn tick(&mut self, now: SimTime) {
         if self.fw.computation_due(now) {
-            if let Some(p) = self.fw.computation_step(now) {
+            if let Some((channel, p)) = self.fw.computation_step(now) {
                 self.counters.computation_packets += 1;
-                self.push(11, 1, &p);
+                self.push(11, channel, &p);
             }
         }
     }
