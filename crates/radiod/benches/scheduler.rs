@@ -25,6 +25,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use crtp::safelink::Frame;
+use crtp::thesis::{compact_state, pack_states, StateEncoding};
 use crtp::uri::{Address, DataRate, RadioChannel};
 use netemu::{AgentId, Graph, Router, RouterConfig};
 use radiod::radio::fake_air::{FakeCf, FakeFleetAir};
@@ -49,6 +50,25 @@ enum Load {
     Positions,
     Telemetry,
     Ring,
+    /// The ring with each CF sending its state as a binary16 compact state (port 11 ch 3):
+    /// the router hands each copy on as a one-item packed packet and the scheduler merges
+    /// both neighbours' into one exchange.
+    PackedRing,
+}
+
+impl Load {
+    fn ring(self) -> bool {
+        matches!(self, Load::Ring | Load::PackedRing)
+    }
+}
+
+/// What a CF receives for a computation packet it sent: a compact state becomes a one-item
+/// packed packet (as radiod's network hands it on), anything else goes unchanged.
+fn delivery(packet: Frame) -> Frame {
+    match compact_state(&packet).map(|(e, s)| pack_states(e, &[s])) {
+        Some(Ok(p)) => p,
+        _ => packet,
+    }
 }
 
 impl Load {
@@ -57,6 +77,7 @@ impl Load {
             Load::Positions => "positions",
             Load::Telemetry => "+10 Hz log",
             Load::Ring => "+100 Hz ring comp",
+            Load::PackedRing => "+100 Hz ring comp, packed f16",
         }
     }
 
@@ -65,6 +86,7 @@ impl Load {
             Load::Positions => "positions",
             Load::Telemetry => "log",
             Load::Ring => "ring",
+            Load::PackedRing => "packed",
         }
     }
 }
@@ -220,8 +242,11 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
         if load != Load::Positions {
             f.log_rate_hz = 10.0;
         }
-        if load == Load::Ring {
+        if load.ring() {
             f.computation_rate_hz = 100.0;
+        }
+        if load == Load::PackedRing {
+            f.computation_encoding = StateEncoding::F16;
         }
         air.add(f);
     }
@@ -263,7 +288,7 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
             while let Some(p) = rx.recv().await {
                 match p.first().map(|b| b & 0xF3) {
                     Some(0x52) => *logs.lock().unwrap_or_else(|e| e.into_inner()) += 1,
-                    Some(0xB1) if to_router.try_send((i, Instant::now(), p)).is_err() => {
+                    Some(0xB1 | 0xB3) if to_router.try_send((i, Instant::now(), p)).is_err() => {
                         *dropped.lock().unwrap_or_else(|e| e.into_inner()) += 1;
                     }
                     _ => {}
@@ -282,7 +307,9 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
         };
         while let Some((from, t0, p)) = router_rx.recv().await {
             let now = h2.now();
-            if r.handle_packet(now, AgentId(from as u16), p).is_err() {
+            if r.handle_packet(now, AgentId(from as u16), delivery(p))
+                .is_err()
+            {
                 continue;
             }
             while let Some(d) = r.poll_any(now) {
@@ -450,7 +477,10 @@ fn core_cpu(n: u32, load: Load, dongle: SimDongle) -> CoreCpu {
         let tg = target(i);
         let mut f = FakeCf::new(tg.address, tg.channel, tg.rate);
         f.log_rate_hz = if load == Load::Positions { 0.0 } else { 10.0 };
-        f.computation_rate_hz = if load == Load::Ring { 100.0 } else { 0.0 };
+        f.computation_rate_hz = if load.ring() { 100.0 } else { 0.0 };
+        if load == Load::PackedRing {
+            f.computation_encoding = StateEncoding::F16;
+        }
         air.add(f);
         let mut c = CfConfig::new(tg);
         c.downlink_busy = load != Load::Positions;
@@ -543,12 +573,14 @@ fn core_cpu(n: u32, load: Load, dongle: SimDongle) -> CoreCpu {
             let (Event::Downlink { cf, packet }, Some(r)) = (e, router.as_mut()) else {
                 continue;
             };
-            if packet.first() != Some(&0xB1) {
+            if !matches!(packet.first(), Some(0xB1 | 0xB3)) {
                 continue;
             }
             let t2 = Instant::now();
             let mut k = 0u32;
-            if r.handle_packet(now, AgentId(cf.0 as u16), packet).is_ok() {
+            if r.handle_packet(now, AgentId(cf.0 as u16), delivery(packet))
+                .is_ok()
+            {
                 while let Some(dl) = r.poll_any(now) {
                     let _ = core.send_only(CfId(u32::from(dl.to.0)), &dl.payload);
                     k += 1;
@@ -626,6 +658,10 @@ fn main() {
                 runs.push((dongle, load, n, RadioLoss::default()));
             }
         }
+        // Issue 15's computation targets: 12 CFs on a 2.0 inline, 6 on a PA.
+        for n in [4, 6, 8, 12, 16] {
+            runs.push((dongle, Load::PackedRing, n, RadioLoss::default()));
+        }
     }
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for (load, n) in [(Load::Telemetry, 24), (Load::Ring, 4)] {
@@ -644,7 +680,7 @@ fn main() {
             continue;
         }
         let r = rt.block_on(scenario(n, load, dongle, loss));
-        let ring = load == Load::Ring && n > 1;
+        let ring = load.ring() && n > 1;
         println!(
             "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.1} / {:.1} |",
             dongle_name(dongle),
@@ -680,8 +716,13 @@ fn main() {
     println!("| dongle | load | CFs | actions | mean (µs) | p50 (µs) | p99 (µs) | routed | route p99 (µs/packet) |");
     println!("|---|---|---|---|---|---|---|---|---|");
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
-        for load in [Load::Positions, Load::Telemetry, Load::Ring] {
-            for n in [4u32, 24, 48] {
+        for load in [
+            Load::Positions,
+            Load::Telemetry,
+            Load::Ring,
+            Load::PackedRing,
+        ] {
+            for n in [4u32, 12, 24, 48] {
                 let label = format!("core {} {} {n}", dongle_name(dongle), load.short());
                 if !wanted(&label) {
                     continue;
@@ -696,7 +737,7 @@ fn main() {
                     c.p50_us,
                     c.p99_us,
                     c.routed,
-                    fmt_opt(load == Load::Ring, c.route_p99_us, 2),
+                    fmt_opt(load.ring(), c.route_p99_us, 2),
                 );
             }
         }

@@ -4,7 +4,9 @@
 //! ```text
 //! cargo run -p radiod --example localization -- target/localization
 //! python3 scripts/plot-localization.py target/localization docs/img
+//! cargo run -p radiod --example localization -- target/localization static-exact static-exact-f16
 //! ```
+//! (names after the directory run only those scenarios).
 //!
 //! Each scenario writes `<dir>/<name>.csv` (one row per agent per 10 ms: `t_s, agent, x_hat,
 //! y_hat, z_hat, range, x, y, z, error`, NED metres) and one line of `<dir>/summary.csv`.
@@ -14,6 +16,7 @@ use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use crtp::thesis::StateEncoding;
 use radiod::network::localization::{run, ExperimentConfig, ExperimentResult, Flight};
 use radiod::network::{PartitionSpec, Topology};
 
@@ -68,8 +71,23 @@ fn scenarios() -> Vec<(&'static str, ExperimentConfig)> {
         });
         c
     };
+    let encoded = |mut c: ExperimentConfig, e: StateEncoding| {
+        c.encoding = e;
+        c
+    };
+    let i16 = StateEncoding::I16 { scale_exp: -12 };
     vec![
         ("static-exact", exact.clone()),
+        (
+            "static-exact-f16",
+            encoded(exact.clone(), StateEncoding::F16),
+        ),
+        ("static-exact-i16", encoded(exact.clone(), i16)),
+        (
+            "static-bias-f16",
+            encoded(biased.clone(), StateEncoding::F16),
+        ),
+        ("static-bias-i16", encoded(biased.clone(), i16)),
         ("static-bias", biased.clone()),
         ("static-nobias", unbiased_noisy.clone()),
         ("flight-exact", flight(exact.clone())),
@@ -127,7 +145,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         summary,
         "scenario,range_bias_m,range_noise_m,time_to_2cm_s,time_to_10cm_s,consensus_2cm_s,consensus_10cm_s,final_error_worst_m,final_error_mean_m,delivered,dropped_loss,dropped_partition,p99_added_latency_ms"
     )?;
+    let only: Vec<String> = std::env::args().skip(2).collect();
     for (name, cfg) in scenarios() {
+        if !only.is_empty() && !only.iter().any(|o| o == name) {
+            continue;
+        }
         let r = rt.block_on(run(&cfg))?;
         write_run(&dir, name, &r)?;
         let mean = r.final_error_m.values().sum::<f64>() / r.final_error_m.len().max(1) as f64;

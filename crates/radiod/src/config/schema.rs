@@ -494,6 +494,53 @@ pub struct ComputationConfig {
     /// Parameters for `type = "localization"`; absent means [`LocalizationParams::default`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub localization: Option<LocalizationParams>,
+    /// How the vehicle sends its state (port 11 opcode 3, `docs/protocol.md` "State
+    /// encodings"): `"f32"` (the default, one 30-byte packet per neighbour), `"f16"` or
+    /// `"i16"` (16-bit states, both neighbours' in one packet).
+    #[serde(default, skip_serializing_if = "EncodingKind::is_f32")]
+    pub encoding: EncodingKind,
+    /// `encoding = "i16"` only: the step is 2^scale_exp (-24..=8; default
+    /// [`DEFAULT_SCALE_EXP`], 0.24 mm over ±8 m).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_exp: Option<i8>,
+}
+
+/// `computation.scale_exp` when `encoding = "i16"` does not set it.
+pub const DEFAULT_SCALE_EXP: i8 = -12;
+
+/// `computation.encoding`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncodingKind {
+    #[default]
+    F32,
+    F16,
+    I16,
+}
+
+impl EncodingKind {
+    fn is_f32(&self) -> bool {
+        *self == EncodingKind::F32
+    }
+}
+
+impl ComputationConfig {
+    /// The wire encoding these keys name, or `None` when `scale_exp` is out of range or set
+    /// for an encoding without one (the validator reports those).
+    pub fn state_encoding(&self) -> Option<crtp::thesis::StateEncoding> {
+        use crtp::thesis::StateEncoding;
+        match (self.encoding, self.scale_exp) {
+            (EncodingKind::F32, None) => Some(StateEncoding::F32),
+            (EncodingKind::F16, None) => Some(StateEncoding::F16),
+            (EncodingKind::I16, e) => {
+                let scale_exp = e.unwrap_or(DEFAULT_SCALE_EXP);
+                crtp::thesis::SCALE_EXP
+                    .contains(&scale_exp)
+                    .then_some(StateEncoding::I16 { scale_exp })
+            }
+            _ => None,
+        }
+    }
 }
 
 impl Default for ComputationConfig {
@@ -503,6 +550,8 @@ impl Default for ComputationConfig {
             rate_hz: computation_rate_hz(),
             enabled: true,
             localization: None,
+            encoding: EncodingKind::F32,
+            scale_exp: None,
         }
     }
 }

@@ -544,6 +544,20 @@ impl Validator {
         if !(1..=1000).contains(&comp.rate_hz) {
             self.push(p.key("rate_hz"), range(comp.rate_hz, "1-1000 Hz"));
         }
+        if comp.state_encoding().is_none() {
+            let why = if comp.encoding == EncodingKind::I16 {
+                range(comp.scale_exp.unwrap_or_default(), "-24..=8")
+            } else {
+                other("scale_exp is for encoding = \"i16\" only")
+            };
+            self.push(p.key("scale_exp"), why);
+        }
+        if comp.kind == ComputationKind::None && comp.encoding != EncodingKind::F32 {
+            self.push(
+                p.key("encoding"),
+                other("an encoding with type = \"none\" (did you mean type = \"localization\"?)"),
+            );
+        }
         match comp.kind {
             ComputationKind::None => {
                 if comp.localization.is_some() {

@@ -104,7 +104,8 @@ pub enum CfEvent {
     },
     /// One complete console line, without its newline.
     Console { at: Duration, line: String },
-    /// A computation packet (port 11, channel 1), the whole CRTP packet, header first.
+    /// A computation packet (port 11, channel 1, or 3 for a compact state), the whole CRTP
+    /// packet, header first.
     Computation { at: Duration, packet: Vec<u8> },
     /// One log data packet of a block startup did not create (the API's log subscriptions
     /// create their own), undecoded: only its creator knows the layout.
@@ -1266,7 +1267,7 @@ impl Session {
                 });
             }
             (Port::CONSOLE, _) => self.console_text(at, payload),
-            (Port::COMPUTATION, Channel::C1) => {
+            (Port::COMPUTATION, Channel::C1 | Channel::C3) => {
                 let _ = self.events.send(CfEvent::Computation {
                     at,
                     packet: packet.to_vec(),

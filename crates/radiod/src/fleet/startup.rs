@@ -409,6 +409,9 @@ impl Startup {
         }
         if c.kind != ComputationKind::None {
             set_computation_rate(self, c.rate_hz).await?;
+            if let Some(encoding) = c.state_encoding() {
+                set_computation_encoding(self, encoding).await?;
+            }
             set_computation_enabled(self, c.enabled).await?;
         }
         Ok(())
@@ -683,6 +686,18 @@ pub(crate) async fn set_thrust_controller(s: &Startup, enable: bool) -> Result<(
 pub(crate) async fn set_computation_enabled(s: &Startup, enable: bool) -> Result<(), InitError> {
     s.configure("computation enable", &Computation::Enable { enable }, 1)
         .await
+}
+
+/// Port 11 ch 2 opcode 3, for the localization (the only computation with a state encoding).
+pub(crate) async fn set_computation_encoding(
+    s: &Startup,
+    encoding: crtp::thesis::StateEncoding,
+) -> Result<(), InitError> {
+    let m = Computation::SetEncoding {
+        computation: crtp::thesis::ComputationType::Localization,
+        encoding,
+    };
+    s.configure("computation encoding", &m, 1).await
 }
 
 /// Port 11 ch 2 opcode 2.

@@ -21,7 +21,7 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use crtp::message::Service;
-use crtp::thesis::{Computation, ThesisCommander};
+use crtp::thesis::{Computation, ComputationType, StateEncoding, ThesisCommander};
 use sim::crazyflie::fleet::{agent_of, hover_base_thrust, tdma_slot_of};
 use sim::params::THESIS_240MAH;
 use sim::{UwbConfig, Vec3};
@@ -67,6 +67,9 @@ pub struct ExperimentConfig {
     pub step_h: f32,
     pub gains: [f32; 3],
     pub rate_hz: u16,
+    /// How each agent sends its state (port 11 opcode 3): f32 as the thesis, or a 16-bit
+    /// form whose states the schedulers pack two to a packet.
+    pub encoding: StateEncoding,
     /// How long the computation runs.
     pub duration: Duration,
     /// The distance the convergence times are measured against, m.
@@ -94,6 +97,7 @@ impl ExperimentConfig {
             step_h: 0.01,
             gains: [1.0; 3],
             rate_hz: 100,
+            encoding: StateEncoding::F32,
             duration,
             tolerance_m: 0.02,
         }
@@ -270,8 +274,9 @@ async fn run_on(
                 tokio::select! {
                     () = stop.cancelled() => break,
                     f = rx.recv() => match f {
-                        // What a session does with port 11 channel 1; the rest is not ours.
-                        Some(f) if f.first() == Some(&0xB1) => {
+                        // What a session does with port 11 channels 1 and 3 (a compact
+                        // state); the rest is not ours.
+                        Some(f) if matches!(f.first(), Some(0xB1 | 0xB3)) => {
                             let _ = net.submit(agent, &f);
                         }
                         Some(_) => {}
@@ -335,6 +340,11 @@ async fn run_on(
             rate_hz: cfg.rate_hz,
         };
         configure(sched, *cf, *agent, &rate).await?;
+        let encoding = Computation::SetEncoding {
+            computation: ComputationType::Localization,
+            encoding: cfg.encoding,
+        };
+        configure(sched, *cf, *agent, &encoding).await?;
     }
     // Enable all at once (each restarts at its own position), then start the clock.
     let mut enables = Vec::new();

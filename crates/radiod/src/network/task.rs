@@ -4,10 +4,10 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::time::Duration;
 
-use crtp::header::{Channel, Direction, Header, Port};
+use crtp::header::{Direction, Header, Port};
 use crtp::message::Service;
 use crtp::safelink::Frame;
-use crtp::thesis::Computation;
+use crtp::thesis::{compact_state, pack_states, Computation};
 use netemu::{AgentId, DropReason, Edge, PartitionId, Router, TraceRecord};
 use tokio::sync::{broadcast, mpsc};
 use tokio::time::Instant;
@@ -28,10 +28,14 @@ use crate::record::RecorderHandle;
 /// Overflow would drop the oldest and be counted ([`NetworkStats::trace_dropped`]).
 const TRACE_BUFFER: usize = 8192;
 
-/// What the router carries: the frame, and when it was submitted (for the added latency).
+/// What the router carries: the frame as the vehicle sent it (traced and recorded), the frame
+/// each receiver gets (the same, except that a compact state becomes a one-item packed packet,
+/// which the receiver's scheduler may merge with another: `scheduler::core`, "Computation
+/// packing"), and when it was submitted (for the added latency).
 #[derive(Debug, Clone)]
 pub(super) struct Routed {
     frame: Frame,
+    deliver: Frame,
     submitted_at: Instant,
 }
 
@@ -88,15 +92,16 @@ fn router_error(e: netemu::Error) -> NetworkError {
     }
 }
 
-/// The packet's localization fields if it is a well-formed port 11 channel 1 packet from
-/// agent `from` (`Ok(None)` for another computation type); `Err` if radiod must refuse it.
+/// The packet's localization fields if it is a well-formed port 11 channel 1 packet, or a
+/// channel 3 compact state, from agent `from` (`Ok(None)` for another computation type);
+/// `Err` if radiod must refuse it.
 fn check_packet(frame: &[u8], from: u8) -> Result<Option<Localization>, ()> {
     let (&h, payload) = frame.split_first().ok_or(())?;
     let header = Header::from_byte(h);
-    if header.port != Port::COMPUTATION || header.channel != Channel::C1 {
+    if header.port != Port::COMPUTATION || !matches!(header.channel.get(), 1 | 3) {
         return Err(());
     }
-    match Computation::decode(Direction::Downlink, Channel::C1, payload) {
+    match Computation::decode(Direction::Downlink, header.channel, payload) {
         Ok(Computation::LocalizationData {
             src_agent,
             x_hat_m,
@@ -116,8 +121,30 @@ fn check_packet(frame: &[u8], from: u8) -> Result<Option<Localization>, ()> {
             gamma: gamma.into(),
             range_m: range_m.into(),
         })),
+        Ok(Computation::LocalizationCompact { state, range_m, .. }) if state.src_agent == from => {
+            Ok(Some(Localization {
+                src_agent: state.src_agent,
+                x_hat_m: state.x_hat_m.into(),
+                y_hat_m: state.y_hat_m.into(),
+                z_hat_m: state.z_hat_m.into(),
+                alpha: state.alpha.into(),
+                beta: state.beta.into(),
+                gamma: state.gamma.into(),
+                range_m: range_m.into(),
+            }))
+        }
         Ok(Computation::Data { src_agent, .. }) if src_agent == from => Ok(None),
         _ => Err(()),
+    }
+}
+
+/// What a receiver gets for `frame` (checked by [`check_packet`]): a compact state as a
+/// one-item packed packet (port 11 channel 3 towards the vehicle: the state without the range,
+/// which only the ground logs), anything else unchanged.
+fn delivery_frame(frame: &Frame) -> Frame {
+    match compact_state(frame).map(|(enc, s)| pack_states(enc, &[s])) {
+        Some(Ok(packed)) => packed,
+        _ => frame.clone(),
     }
 }
 
@@ -215,6 +242,7 @@ impl Task {
             return;
         }
         let routed = Routed {
+            deliver: delivery_frame(&i.frame),
             frame: i.frame,
             submitted_at: i.submitted_at,
         };
@@ -233,7 +261,7 @@ impl Task {
             let ok = self
                 .routes
                 .get(&dst)
-                .is_some_and(|r| r.scheduler.send_only(r.cf, &d.payload.frame).is_ok());
+                .is_some_and(|r| r.scheduler.send_only(r.cf, &d.payload.deliver).is_ok());
             let edge = self.books.edge(src, dst);
             if ok {
                 let latency = Instant::now().saturating_duration_since(d.payload.submitted_at);
@@ -664,5 +692,62 @@ async fn sleep_until(at: Option<Instant>) {
     match at {
         Some(at) => tokio::time::sleep_until(at).await,
         None => std::future::pending().await,
+    }
+}
+
+#[cfg(test)]
+mod compact_tests {
+    use super::*;
+    use crtp::thesis::{LocState, StateEncoding};
+
+    fn state(src_agent: u8) -> LocState {
+        LocState {
+            src_agent,
+            x_hat_m: 1.5,
+            y_hat_m: -0.25,
+            z_hat_m: 0.0,
+            alpha: 0.125,
+            beta: 0.0,
+            gamma: 0.0,
+        }
+    }
+
+    fn compact(src: u8) -> Frame {
+        let m = Computation::LocalizationCompact {
+            encoding: StateEncoding::F16,
+            state: state(src),
+            range_m: 2.0,
+        };
+        m.to_raw().unwrap().to_bytes()
+    }
+
+    #[test]
+    fn a_compact_state_is_checked_logged_and_delivered_as_one_packed_item() {
+        let f = compact(3);
+        let l = check_packet(&f, 3).unwrap().unwrap();
+        assert_eq!((l.src_agent, l.x_hat_m, l.range_m), (3, 1.5, 2.0));
+        // Another agent's state under this agent's name is refused, as on channel 1.
+        assert!(check_packet(&f, 4).is_err());
+        let d = delivery_frame(&f);
+        assert_eq!(d, pack_states(StateEncoding::F16, &[state(3)]).unwrap());
+        assert_eq!(d.len(), 1 + 3 + 13, "the range stays on the ground");
+        // Channel 1 goes unchanged.
+        let wide = Computation::LocalizationData {
+            src_agent: 3,
+            x_hat_m: 1.0,
+            y_hat_m: 0.0,
+            z_hat_m: 0.0,
+            alpha: 0.0,
+            beta: 0.0,
+            gamma: 0.0,
+            range_m: 1.0,
+        }
+        .to_raw()
+        .unwrap()
+        .to_bytes();
+        assert!(check_packet(&wide, 3).unwrap().is_some());
+        assert_eq!(delivery_frame(&wide), wide);
+        // A packed packet (what goes to a vehicle) is not something a vehicle sends.
+        assert!(check_packet(&d, 3).is_err());
     }
 }

@@ -29,7 +29,9 @@ use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use crtp::message::Service;
 use crtp::safelink::{Frame, Received, Responder, Uplink};
+use crtp::thesis::{Computation, LocState, StateEncoding};
 use crtp::uri::{Address, DataRate, RadioChannel};
 
 use super::sim::Air;
@@ -75,6 +77,10 @@ pub struct FakeCf {
     pub log_rate_hz: f64,
     /// Emit a 30-byte computation packet (port 11 ch 1) at this rate; 0 = off.
     pub computation_rate_hz: f64,
+    /// `F32`: the computation packets are 30-byte type-2 ("other") packets on ch 1. A 16-bit
+    /// encoding: 18-byte localization compact states on ch 3 (`crtp::thesis`), whose values
+    /// count the packets sent, as the thesis firmware sends with that encoding set.
+    pub computation_encoding: StateEncoding,
     /// Answer port 10/11 requests (ch 0 and 2) and link echo (port 15 ch 0).
     pub answer_requests: bool,
     /// Agent number written into computation packets.
@@ -115,7 +121,8 @@ pub struct FakeCf {
     pub watchdog_keepalives: Vec<Duration>,
     /// Setpoints (ports 3, 7, 8 and 12 ch 1) delivered.
     pub setpoints: Vec<(Duration, Frame)>,
-    /// Computation packets (port 11 ch 1) delivered, with the source agent.
+    /// Computation packets (port 11 ch 1) delivered, with the source agent; for packed states
+    /// (ch 3), one entry per state.
     pub computation_received: Vec<(Duration, u8)>,
     /// Downlink packets dropped because the TX queue was full.
     pub tx_dropped: u64,
@@ -131,6 +138,7 @@ impl FakeCf {
             rate,
             log_rate_hz: 0.0,
             computation_rate_hz: 0.0,
+            computation_encoding: StateEncoding::F32,
             answer_requests: true,
             agent: address.low_byte(),
             protocol_version: 12,
@@ -208,7 +216,40 @@ impl FakeCf {
         if self.computation_rate_hz > 0.0 {
             let period = Duration::from_secs_f64(1.0 / self.computation_rate_hz);
             let mut n = 0;
-            while self.next_comp_at <= now && n < MAX_CATCH_UP {
+            while self.next_comp_at <= now
+                && n < MAX_CATCH_UP
+                && self.computation_encoding.is_compact()
+            {
+                // The sequence number modulo 2048 is exact in every 16-bit form.
+                let v = (self.comp_seq % 2048) as f32 * 2f32.powi(-6);
+                let m = Computation::LocalizationCompact {
+                    encoding: self.computation_encoding,
+                    state: LocState {
+                        src_agent: self.agent,
+                        x_hat_m: v,
+                        y_hat_m: 0.0,
+                        z_hat_m: 0.0,
+                        alpha: 0.0,
+                        beta: 0.0,
+                        gamma: 0.0,
+                    },
+                    range_m: 1.0,
+                };
+                if let Ok(raw) = m.to_raw() {
+                    let mut b = raw.to_bytes();
+                    if let Some(h) = b.first_mut() {
+                        *h &= 0xF3; // link bits as the nRF leaves them to Safelink
+                    }
+                    self.push_downlink(&b);
+                }
+                self.comp_seq = self.comp_seq.wrapping_add(1);
+                self.next_comp_at += period;
+                n += 1;
+            }
+            while self.next_comp_at <= now
+                && n < MAX_CATCH_UP
+                && !self.computation_encoding.is_compact()
+            {
                 let mut p = [0u8; 31];
                 p[0] = 0xB1; // port 11, ch 1
                 p[1] = 2; // computation type "other"
@@ -321,6 +362,15 @@ impl FakeCf {
             (11, 1) => {
                 self.computation_received
                     .push((now, payload.get(1).copied().unwrap_or(0)));
+            }
+            (11, 3) => {
+                if let Ok(Computation::LocalizationPacked { items, .. }) =
+                    Computation::decode(crtp::Direction::Uplink, crtp::Channel::C3, payload)
+                {
+                    for s in items {
+                        self.computation_received.push((now, s.src_agent));
+                    }
+                }
             }
             _ => {
                 if via == PositionVia::Unicast {

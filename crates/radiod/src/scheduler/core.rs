@@ -74,6 +74,16 @@
 //! USB transfer per two packets; items are spread evenly over ⌈n/k⌉ packets so that pairs are
 //! possible. Only fresh positions are sent: a CF's estimator never fuses one measurement twice.
 //!
+//! # Computation packing
+//! A send-only packet that carries packed computation states (port 11 channel 3 towards the
+//! vehicle: one or two agents' states in a 16-bit encoding, `docs/protocol.md`) is merged, when
+//! it is its turn, with the first later one in the same CF's queue that has the same encoding,
+//! room for its states and no source in common: one exchange then delivers both neighbours'
+//! states on a ring, instead of one each. The partner leaves the queue (the order of the other
+//! packets is kept); a packet without a partner goes alone, at once: nothing waits to be
+//! merged. Counted in [`super::stats::CfStats::send_only_merged`]. Every other send-only packet
+//! goes as it came.
+//!
 //! # Polling (adaptive)
 //! Every unicast exchange is a poll (the ack carries downlink). A CF's poll interval halves when
 //! an ack carries data and grows by a quarter when it comes back empty, between
@@ -114,9 +124,12 @@ use std::time::Duration;
 
 use arrayvec::ArrayVec;
 use crtp::localization::{Localization, PackedPose, PackedPosition};
+use crtp::message::Service;
 use crtp::safelink::{Ack, Frame, LinkConfig, LinkEvent, LinkState, Safelink, Timestamp};
 use crtp::supervisor::Supervisor;
-use crtp::thesis::ThesisCommander;
+use crtp::thesis::{
+    pack_states, Computation, LocState, StateEncoding, ThesisCommander, MAX_PACKED_STATES,
+};
 use crtp::uri::{Address, DataRate, RadioChannel};
 use crtp::{Channel, Direction, Message, Port, MAX_PACKET};
 
@@ -1801,7 +1814,11 @@ impl Core {
                 if cf.sendable_request().is_some() {
                     cf.send_only_streak = cf.send_only_streak.saturating_add(1);
                 }
-                cf.send_only.pop_front()
+                let (frame, merged) = pop_send_only(&mut cf.send_only)?;
+                if merged {
+                    cf.stats.send_only_merged += 1;
+                }
+                Some(frame)
             }
         };
         if let Work::Request(_) = work {
@@ -2160,6 +2177,52 @@ fn fail_all(
     {
         cf.stats.requests_failed += 1;
         done.push((id, r.id, Err(err.clone())));
+    }
+}
+
+/// The packed computation states a send-only frame carries (port 11 channel 3 towards the
+/// vehicle), if it is one.
+fn packed_states(frame: &Frame) -> Option<(StateEncoding, ArrayVec<LocState, MAX_PACKED_STATES>)> {
+    let (&h, payload) = frame.split_first()?;
+    if h & 0xF3 != 0xB3 {
+        return None;
+    }
+    match Computation::decode(Direction::Uplink, Channel::C3, payload) {
+        Ok(Computation::LocalizationPacked { encoding, items }) => Some((encoding, items)),
+        _ => None,
+    }
+}
+
+/// The next send-only frame, and whether it was merged (module docs, "Computation packing"):
+/// a packed-states frame with room takes the states of the first later one in the queue with
+/// the same encoding, room for them, and no source in common, which leaves the queue.
+fn pop_send_only(queue: &mut VecDeque<Frame>) -> Option<(Frame, bool)> {
+    let first = queue.pop_front()?;
+    let Some((encoding, mut items)) = packed_states(&first) else {
+        return Some((first, false));
+    };
+    if items.is_full() {
+        return Some((first, false));
+    }
+    let partner = queue.iter().enumerate().find_map(|(i, f)| {
+        let (e, more) = packed_states(f)?;
+        let fits = items.len() + more.len() <= MAX_PACKED_STATES;
+        let disjoint = more
+            .iter()
+            .all(|s| items.iter().all(|t| t.src_agent != s.src_agent));
+        (e == encoding && fits && disjoint).then_some((i, more))
+    });
+    let Some((i, more)) = partner else {
+        return Some((first, false));
+    };
+    items.extend(more);
+    match pack_states(encoding, &items) {
+        Ok(merged) => {
+            queue.remove(i);
+            Some((merged, true))
+        }
+        // Cannot happen (both decoded from this encoding, and they fit); send the first alone.
+        Err(_) => Some((first, false)),
     }
 }
 

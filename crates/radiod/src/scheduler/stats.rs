@@ -106,6 +106,9 @@ pub struct CfStats {
     pub send_only_sent: u64,
     /// Dropped from the send-only FIFO (drop-oldest when full).
     pub send_only_dropped: u64,
+    /// Send-only packets of packed computation states that took a later one's states along
+    /// (`core`, "Computation packing"): each saved one exchange.
+    pub send_only_merged: u64,
     pub send_only_depth: usize,
     pub request_depth: usize,
     pub requests_completed: u64,

@@ -282,7 +282,24 @@ fn stamp(m: &mut pb::StreamComputationResponse, d: u64) {
 pub fn computation_message(src: &str, packet: &[u8]) -> Option<pb::StreamComputationResponse> {
     use crtp::thesis::Computation as C;
     use pb::stream_computation_response::Data;
-    let data = match Message::decode(crtp::Direction::Downlink, packet).ok()? {
+    let m = match Message::decode(crtp::Direction::Downlink, packet).ok()? {
+        // A compact state (port 11 channel 3) shows as the same localization data, its values
+        // as the 16-bit encoding carried them.
+        Message::Computation(C::LocalizationCompact { state, range_m, .. }) => {
+            Message::Computation(C::LocalizationData {
+                src_agent: state.src_agent,
+                x_hat_m: state.x_hat_m,
+                y_hat_m: state.y_hat_m,
+                z_hat_m: state.z_hat_m,
+                alpha: state.alpha,
+                beta: state.beta,
+                gamma: state.gamma,
+                range_m,
+            })
+        }
+        m => m,
+    };
+    let data = match m {
         Message::Computation(C::LocalizationData {
             src_agent,
             x_hat_m,

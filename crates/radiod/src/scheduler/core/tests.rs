@@ -4,6 +4,7 @@
 use super::*;
 use crate::radio::fake_air::{FakeCf, FakeFleetAir, PositionVia};
 use crate::radio::sim::Air;
+use crtp::thesis::compact_state;
 use crtp::usb::{AckResponse, AckStatus};
 
 const EXCHANGE: Duration = Duration::from_micros(700);
@@ -910,8 +911,26 @@ fn ring_run(
     control_cost: Duration,
     measure: Duration,
 ) -> (Vec<f64>, Vec<f64>, u64) {
+    ring_run_with(config, n, control_cost, measure, StateEncoding::F32).0
+}
+
+/// [`ring_run`] with the fakes sending their states in `encoding`: a 16-bit one goes as a
+/// compact state (port 11 ch 3), which the router hands on as a one-item packed packet, as
+/// radiod's network does. Also returns the log packets received per CF per second and the
+/// merges the core made.
+fn ring_run_with(
+    config: CoreConfig,
+    n: u32,
+    control_cost: Duration,
+    measure: Duration,
+    encoding: StateEncoding,
+) -> ((Vec<f64>, Vec<f64>, u64), Vec<f64>, u64) {
+    let inline = config.inline_mode;
     let mut h = Harness::new(config);
     h.control_cost = control_cost;
+    if inline {
+        h.pair_cost = BROADCAST * 2;
+    }
     for i in 1..=n {
         let t = target(80, i as u8);
         h.add(i, t, |c| {
@@ -920,8 +939,10 @@ fn ring_run(
         });
         let f = h.fake_mut(t);
         f.computation_rate_hz = 100.0;
+        f.computation_encoding = encoding;
         f.log_rate_hz = 10.0;
     }
+    let mut logs = vec![0u64; n as usize];
     settle(&mut h);
     let start = h.now + ms(500);
     let end = start + measure;
@@ -937,12 +958,22 @@ fn ring_run(
         h.step(next.min(end));
         for e in std::mem::take(&mut h.events) {
             if let Event::Downlink { cf, packet } = e {
-                if packet.first() == Some(&0xB1) {
-                    let left = if cf.0 == 1 { n } else { cf.0 - 1 };
-                    let right = if cf.0 == n { 1 } else { cf.0 + 1 };
-                    for nb in [left, right] {
-                        h.core.send_only(CfId(nb), &packet).unwrap();
+                let header = packet.first().map(|b| b & 0xF3);
+                if header == Some(0x52) && h.now >= start && h.now < end {
+                    logs[cf.0 as usize - 1] += 1;
+                }
+                let deliver = match header {
+                    Some(0xB1) => packet.clone(),
+                    Some(0xB3) => {
+                        let (e, s) = compact_state(&packet).unwrap();
+                        pack_states(e, &[s]).unwrap()
                     }
+                    _ => continue,
+                };
+                let left = if cf.0 == 1 { n } else { cf.0 - 1 };
+                let right = if cf.0 == n { 1 } else { cf.0 + 1 };
+                for nb in [left, right] {
+                    h.core.send_only(CfId(nb), &deliver).unwrap();
                 }
             }
         }
@@ -963,14 +994,102 @@ fn ring_run(
             c.filter(|p| in_window(p.at)).count() as f64 / secs
         })
         .collect();
-    let dropped = h
-        .core
-        .stats(h.now)
-        .cfs
-        .values()
-        .map(|c| c.send_only_dropped)
-        .sum();
-    (comp, positions, dropped)
+    let stats = h.core.stats(h.now);
+    let dropped = stats.cfs.values().map(|c| c.send_only_dropped).sum();
+    let merged = stats.cfs.values().map(|c| c.send_only_merged).sum();
+    let logs = logs.iter().map(|&c| c as f64 / secs).collect();
+    ((comp, positions, dropped), logs, merged)
+}
+
+#[test]
+fn a_packed_ring_reaches_twelve_cfs_on_a_2_0_in_inline_mode() {
+    // Issue 15: 12 CFs, 100 Hz positions, a 100 Hz ring and 10 Hz log per radio. Unicast f32
+    // costs two exchanges per CF per 10 ms, 16.8 ms of air for 12 CFs: the ring cannot get
+    // near 200 packets/s. With both neighbours' states in one packet it is one exchange per
+    // CF per 10 ms plus the log's: 12 x 1.1 x 0.7 ms = 9.24 ms beside 1.05 ms of position
+    // broadcasts, 3 % over the air (docs/BENCHMARKS.md has the budget), so the target is
+    // nearly, not fully, met: each CF keeps its positions, and the mean computation rate is
+    // 93 % of 200 states/s (186 when this was written; 195 is the target).
+    let inline = CoreConfig {
+        inline_mode: true,
+        ..CoreConfig::default()
+    };
+    let f32_run = ring_run_with(
+        inline.clone(),
+        12,
+        Duration::ZERO,
+        ms(2000),
+        StateEncoding::F32,
+    );
+    let ((comp, positions, dropped), logs, merged) =
+        ring_run_with(inline, 12, Duration::ZERO, ms(2000), StateEncoding::F16);
+    assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
+    let mean = comp.iter().sum::<f64>() / comp.len() as f64;
+    let mean32 = f32_run.0 .0.iter().sum::<f64>() / 12.0;
+    let log_mean = logs.iter().sum::<f64>() / logs.len() as f64;
+    eprintln!(
+        "12 CFs inline: packed f16 {mean:.1} states/s per CF (dropped {dropped}, merged \
+         {merged}, log {log_mean:.2} Hz), unicast f32 {mean32:.1}"
+    );
+    assert!(mean >= 180.0, "{mean} {comp:?} dropped {dropped}");
+    assert!(mean32 < 140.0, "unicast f32: {mean32}");
+    assert!(merged > 0);
+    assert!(log_mean >= 9.0, "{log_mean} {logs:?}");
+    assert_eq!(f32_run.2, 0, "f32 packets are never merged");
+}
+
+#[test]
+fn packed_states_merge_only_with_another_source_of_the_same_encoding() {
+    let state = |src_agent| LocState {
+        src_agent,
+        x_hat_m: 1.0,
+        y_hat_m: 0.0,
+        z_hat_m: 0.0,
+        alpha: 0.0,
+        beta: 0.0,
+        gamma: 0.0,
+    };
+    let f16 = StateEncoding::F16;
+    let i16 = StateEncoding::I16 { scale_exp: -10 };
+    let one = |e, s| pack_states(e, &[state(s)]).unwrap();
+    let mut q: VecDeque<Frame> = VecDeque::new();
+    let other: Frame = [0xB1, 2, 7, 0, 0, 0].into_iter().collect();
+    q.extend([
+        one(f16, 3),
+        other.clone(),
+        one(f16, 3),
+        one(i16, 4),
+        one(f16, 5),
+        one(f16, 6),
+    ]);
+    let (first, merged) = pop_send_only(&mut q).unwrap();
+    assert!(merged);
+    let (_, items) = packed_states(&first).unwrap();
+    assert_eq!(
+        items.iter().map(|s| s.src_agent).collect::<Vec<_>>(),
+        [3, 5]
+    );
+    // The rest keep their order; f32 and other packets go as they came.
+    assert_eq!(pop_send_only(&mut q), Some((other, false)));
+    let (f, merged) = pop_send_only(&mut q).unwrap();
+    assert!(merged, "3 with 6 (4 is i16)");
+    assert_eq!(
+        packed_states(&f)
+            .unwrap()
+            .1
+            .iter()
+            .map(|s| s.src_agent)
+            .collect::<Vec<_>>(),
+        [3, 6]
+    );
+    assert_eq!(pop_send_only(&mut q), Some((one(i16, 4), false)));
+    assert!(q.is_empty());
+    // A full packet and a lone one go alone.
+    let full = pack_states(f16, &[state(1), state(2)]).unwrap();
+    q.extend([full.clone(), one(f16, 3)]);
+    assert_eq!(pop_send_only(&mut q), Some((full, false)));
+    assert_eq!(pop_send_only(&mut q), Some((one(f16, 3), false)));
+    assert_eq!(pop_send_only(&mut q), None);
 }
 
 #[test]
