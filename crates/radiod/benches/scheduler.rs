@@ -288,7 +288,10 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
             while let Some(p) = rx.recv().await {
                 match p.first().map(|b| b & 0xF3) {
                     Some(0x52) => *logs.lock().unwrap_or_else(|e| e.into_inner()) += 1,
-                    Some(0xB1 | 0xB3) if to_router.try_send((i, Instant::now(), p)).is_err() => {
+                    Some(h)
+                        if (h == 0xB1 || h == 0xB3)
+                            && to_router.try_send((i, Instant::now(), p)).is_err() =>
+                    {
                         *dropped.lock().unwrap_or_else(|e| e.into_inner()) += 1;
                     }
                     _ => {}
