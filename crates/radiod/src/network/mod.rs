@@ -14,13 +14,16 @@
 //! ```
 //!
 //! # What goes in and out
-//! A computation packet is the CRTP frame a Crazyflie sent on port 11 channel 1, header byte
-//! first (as a [`crate::scheduler::DownlinkReceiver`] yields it), with the sender's agent
+//! A computation packet is the CRTP frame a Crazyflie sent on port 11 channel 1 (or channel 3:
+//! a compact state in a 16-bit encoding), header byte first (as a [`crate::scheduler::DownlinkReceiver`] yields it), with the sender's agent
 //! number. The task checks it (port and channel, a layout `crtp::thesis::Computation`
 //! decodes, finite estimates, and a `src_agent` byte equal to the sender's agent) and refuses
 //! anything else, counting it in [`AgentReport::rejected`]. An accepted packet goes through the
 //! router unchanged and each copy is handed, still unchanged, to the receiver's slot on its
-//! own radio's scheduler with [`SchedulerHandle::send_only`]. Agents on different radios are
+//! own radio's scheduler with [`SchedulerHandle::send_only`]; a compact state is handed on as a
+//! one-item packed packet instead (port 11 channel 3 towards the vehicle, its range left out),
+//! which the receiver's scheduler merges with another neighbour's (`scheduler::core`,
+//! "Computation packing"). The trace and the recorder get the packet as it was sent. Agents on different radios are
 //! no different from agents on the same one: the destination map knows each agent's
 //! scheduler, so a packet from radio 0 to radio 1 simply goes to radio 1's handle.
 //!
@@ -64,7 +67,10 @@
 //! graph. A broadcast would therefore make every vehicle on the channel a neighbour of the
 //! sender, which is the complete graph, not the configured one. So every copy is unicast to
 //! its receiver (each through that receiver's scheduler slot and Safelink), which keeps the
-//! topology exact, keeps per-edge link models meaningful, and costs one air slot per copy.
+//! topology exact, keeps per-edge link models meaningful, and costs one air slot per copy (or
+//! half of one, for packed states). The design for broadcast delivery with an in-neighbour
+//! filter on board, and why the ring does not need it, is in `docs/BENCHMARKS.md` ("12 CFs per
+//! 2.0 inline and 6 per PA").
 //!
 //! # Graph changes
 //! A change (edge, model, whole graph, named topology) applies to the packets submitted after
