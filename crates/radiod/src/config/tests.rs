@@ -1105,7 +1105,11 @@ fn the_computation_encoding_is_a_key_checked_by_line() {
             "agent = 0\n\n[crazyflie.computation]\ntype = \"localization\"\n{extra}"
         ))
     };
-    let enc = |extra: &str| load(&c(extra)).unwrap().crazyflies[0].computation.state_encoding();
+    let enc = |extra: &str| {
+        load(&c(extra)).unwrap().crazyflies[0]
+            .computation
+            .state_encoding()
+    };
     assert_eq!(enc(""), Some(StateEncoding::F32));
     assert_eq!(enc("encoding = \"f16\"\n"), Some(StateEncoding::F16));
     assert_eq!(
@@ -1117,11 +1121,19 @@ fn the_computation_encoding_is_a_key_checked_by_line() {
         Some(StateEncoding::I16 { scale_exp: -10 })
     );
     let e = err(&c("encoding = \"i16\"\nscale_exp = 9\n"));
-    assert!(e.contains("computation.scale_exp: 9 is out of range: -24..=8"), "{e}");
+    assert!(
+        e.contains("computation.scale_exp: 9 is out of range: -24..=8"),
+        "{e}"
+    );
     let e = err(&c("encoding = \"f16\"\nscale_exp = -3\n"));
-    assert!(e.contains("scale_exp is for encoding = \"i16\" only"), "{e}");
+    assert!(
+        e.contains("scale_exp is for encoding = \"i16\" only"),
+        "{e}"
+    );
     let e = err(&c("encoding = \"f8\"\n"));
     assert!(e.contains("f8"), "{e}");
-    let e = err(&one_cf("[crazyflie.computation]\ntype = \"none\"\nencoding = \"f16\"\n"));
+    let e = err(&one_cf(
+        "[crazyflie.computation]\ntype = \"none\"\nencoding = \"f16\"\n",
+    ));
     assert!(e.contains("computation.encoding"), "{e}");
 }

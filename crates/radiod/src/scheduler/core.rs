@@ -1814,11 +1814,12 @@ impl Core {
                 if cf.sendable_request().is_some() {
                     cf.send_only_streak = cf.send_only_streak.saturating_add(1);
                 }
-                let (frame, merged) = pop_send_only(&mut cf.send_only)?;
-                if merged {
-                    cf.stats.send_only_merged += 1;
-                }
-                Some(frame)
+                pop_send_only(&mut cf.send_only).map(|(frame, merged)| {
+                    if merged {
+                        cf.stats.send_only_merged += 1;
+                    }
+                    frame
+                })
             }
         };
         if let Work::Request(_) = work {

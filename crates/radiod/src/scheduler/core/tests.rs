@@ -914,6 +914,9 @@ fn ring_run(
     ring_run_with(config, n, control_cost, measure, StateEncoding::F32).0
 }
 
+/// Per CF, computation and position rates; and the send-only drops.
+type RingRun = (Vec<f64>, Vec<f64>, u64);
+
 /// [`ring_run`] with the fakes sending their states in `encoding`: a 16-bit one goes as a
 /// compact state (port 11 ch 3), which the router hands on as a one-item packed packet, as
 /// radiod's network does. Also returns the log packets received per CF per second and the
@@ -924,7 +927,7 @@ fn ring_run_with(
     control_cost: Duration,
     measure: Duration,
     encoding: StateEncoding,
-) -> ((Vec<f64>, Vec<f64>, u64), Vec<f64>, u64) {
+) -> (RingRun, Vec<f64>, u64) {
     let inline = config.inline_mode;
     let mut h = Harness::new(config);
     h.control_cost = control_cost;
@@ -1014,13 +1017,7 @@ fn a_packed_ring_reaches_twelve_cfs_on_a_2_0_in_inline_mode() {
         inline_mode: true,
         ..CoreConfig::default()
     };
-    let f32_run = ring_run_with(
-        inline.clone(),
-        12,
-        Duration::ZERO,
-        ms(2000),
-        StateEncoding::F32,
-    );
+    let f32_run = ring_run_with(inline, 12, Duration::ZERO, ms(2000), StateEncoding::F32);
     let ((comp, positions, dropped), logs, merged) =
         ring_run_with(inline, 12, Duration::ZERO, ms(2000), StateEncoding::F16);
     assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
