@@ -36,7 +36,9 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use super::sim::{SimDongle, SimTiming};
-use crate::config::{ComputationKind, Config, CrazyflieConfig, FirmwareKind, RadioKind};
+use crate::config::{
+    ComputationKind, Config, CrazyflieConfig, EncodingKind, FirmwareKind, RadioKind,
+};
 
 /// One mocap frame: the window the budget is for.
 pub const FRAME: Duration = Duration::from_millis(10);
@@ -60,7 +62,9 @@ pub struct CfLoad {
     pub log_hz: f64,
     /// Computation packets it sends (its own, once per computation step).
     pub computation_tx_hz: f64,
-    /// Computation packets delivered to it, one exchange each (unicast delivery).
+    /// Exchanges per second that deliver computation to it: one per in-neighbour's packet
+    /// (unicast delivery), or one per two compact states (`computation.encoding` f16 or
+    /// i16: the scheduler packs two neighbours' states into one packet).
     pub computation_rx_hz: f64,
     /// Its positions go to it alone, one exchange per frame (the thesis's port 12 ch 0, which
     /// the daemon sends thesis-firmware vehicles on real radios), not in a packed broadcast.
@@ -236,10 +240,16 @@ pub fn cf_loads(config: &Config) -> Vec<CfLoad> {
                 .map(|b| 1000.0 / f64::from(b.period_ms.max(1)))
                 .sum();
             let agent = c.agent.filter(|a| rate_of.contains_key(a));
+            let per_exchange = if c.computation.encoding == EncodingKind::F32 {
+                1.0
+            } else {
+                crtp::thesis::MAX_PACKED_STATES as f64
+            };
             CfLoad {
                 log_hz,
                 computation_tx_hz: agent.and_then(|a| rate_of.get(&a)).copied().unwrap_or(0.0),
-                computation_rx_hz: agent.and_then(|a| rx.get(&a)).copied().unwrap_or(0.0),
+                computation_rx_hz: agent.and_then(|a| rx.get(&a)).copied().unwrap_or(0.0)
+                    / per_exchange,
                 unicast_positions: false,
             }
         })
@@ -390,6 +400,25 @@ mod tests {
     fn a_4_cf_ring_fits_a_2_0_inline_and_an_8_cf_ring_does_not() {
         assert!(fits(SimDongle::Cr2Inline, &ring(4, 10.0)));
         assert!(!fits(SimDongle::Cr2Inline, &ring(8, 10.0)));
+    }
+
+    #[test]
+    fn a_packed_12_cf_ring_on_a_2_0_inline_is_bound_by_what_the_cfs_send() {
+        // Two compact states per exchange: 100 exchanges/s deliver 200 states, but each CF
+        // sends 110 packets/s (states and 10 Hz log), one per ack. The bench measured 189 of
+        // 200 states/s per CF.
+        let packed: Vec<CfLoad> = ring(12, 10.0)
+            .into_iter()
+            .map(|l| CfLoad {
+                computation_rx_hz: 100.0,
+                ..l
+            })
+            .collect();
+        let b = budget(SimDongle::Cr2Inline, &SimTiming::default(), STOCK, &packed);
+        assert_eq!(b.positions, Duration::from_micros(1050));
+        assert_eq!(b.computation, Duration::from_micros(9240));
+        assert!(!fits(SimDongle::Cr2Inline, &packed));
+        assert!(fits(SimDongle::Cr2Inline, &packed[..11]));
     }
 
     #[test]
