@@ -82,9 +82,11 @@ pub const MAX_PENDING_COMMANDS: usize = 32;
 /// How long a zero-thrust setpoint keeps streaming after touchdown before the slot is cleared
 /// (so the vehicle sees a few of them even if some are lost).
 const LANDED_HOLD: Duration = Duration::from_millis(500);
-/// Landing gives up waiting for the pose to confirm touchdown after the ramp has sat at the
-/// floor this long without mocap, or the vehicle has sat still this long at a floor that is
-/// not at z = 0.
+/// Without mocap, landing gives up waiting for the pose to confirm touchdown after the ramp
+/// has sat at the floor this long. With mocap, a vehicle that has sat still this long with
+/// the ramp at the floor, above the press band, is pressed to tell a raised floor from a
+/// hover ([`SessionCore::advance_landing`]); and one that has sat still this long under the
+/// full press is down.
 const LANDING_FLOOR_TIMEOUT: Duration = Duration::from_secs(2);
 /// A landing vehicle moving less than this in z counts as sitting still.
 const LANDING_STILL_M: f32 = 0.02;
@@ -104,8 +106,15 @@ pub const RAMP_SINK_MARGIN_MPS: f32 = 0.1;
 const SINK_WINDOW: Duration = Duration::from_millis(50);
 /// The final approach (`docs/daemon.md`, "Landing"): once the ramp is at the floor and the
 /// pose below `landed_height_m`, the base thrust is taken down by this fraction of itself
-/// per second ("pressing" the vehicle onto the floor, as the setpoint may not go below it)...
+/// per second ("pressing" the vehicle onto the floor, as the setpoint may not go below it),
+/// while the vehicle sinks no faster than [`PRESS_SINK_MPS`]; it is held while it sinks
+/// faster, and eased off at the same rate while it sinks faster than the landing speed...
 pub const PRESS_RATE_PER_S: f32 = 0.5;
+/// The press deepens only while the vehicle sinks no faster than this (m/s). A vehicle in
+/// the air comes down under the press; deepening it further would only speed that up (from
+/// 11 cm under the full press it would meet the floor at about 0.5 m/s, the z loop's
+/// braking being 15 000 units per m/s against 8 800 of press).
+pub const PRESS_SINK_MPS: f32 = 0.1;
 /// ...to this fraction below it. In the air the z loop would need 1 m of error (10 000
 /// units per metre) to make up for it, so a vehicle that stays within the band and still
 /// under the full press is on the floor.
@@ -121,10 +130,13 @@ pub const TOUCHDOWN_DWELL: Duration = Duration::from_millis(250);
 /// The final approach's press onto the floor.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Press {
-    since: Duration,
+    /// When `depth` was last updated.
+    at: Duration,
+    /// The fraction of `base` taken off, 0 to [`PRESS_DEPTH`].
+    depth: f32,
     /// The base thrust before the press.
     base: u16,
-    /// When the press reached [`PRESS_DEPTH`].
+    /// Since when the press has been at [`PRESS_DEPTH`].
     full_at: Option<Duration>,
 }
 /// The takeoff has arrived (TakingOff → Flying) once the pose is this close to the hover
@@ -363,6 +375,9 @@ pub struct SessionCore {
     /// The latest sink speed measured over it (m/s, down positive).
     sink_mps: Option<f32>,
     press: Option<Press>,
+    /// The vehicle sat still above the press band for [`LANDING_FLOOR_TIMEOUT`] with the
+    /// ramp at the floor: pressed wherever it is, until it is down.
+    press_aloft: bool,
     cleared: bool,
     /// High-level commander: when the running takeoff or landing is done.
     hlc_until: Option<Duration>,
@@ -441,6 +456,7 @@ impl SessionCore {
             sink_ref: None,
             sink_mps: None,
             press: None,
+            press_aloft: false,
             cleared: true,
             hlc_until: None,
             stale_handled: false,
@@ -855,6 +871,7 @@ impl SessionCore {
         self.sink_ref = None;
         self.sink_mps = None;
         self.press = None;
+        self.press_aloft = false;
         self.set_state(SessionState::Landing);
         self.emit_setpoint(false);
     }
@@ -1383,6 +1400,33 @@ impl SessionCore {
             (_, None) => *self.at_floor_since.insert(now),
         };
         let timed_out = now.saturating_sub(since) >= LANDING_FLOOR_TIMEOUT;
+        if let (true, Some(p)) = (timed_out, fresh) {
+            // Still for the timeout with positions, the ramp at the floor. Still above the
+            // press band, it is hovering or it sits on a raised floor: which, only a press
+            // tells (chaos seed 827: hovering 11 cm up, its z integrator holding it there, it
+            // was taken for a raised floor, its motors stopped, and it fell at 1.25 m/s). So
+            // it is pressed where it is, and the clock starts again. Still under the full
+            // press for the timeout (within LANDING_STILL_M, but not within the dwell's
+            // TOUCHDOWN_STILL_M), it is down.
+            let full_since = self.press.and_then(|p| p.full_at);
+            if full_since.is_some_and(|f| now.saturating_sub(f) >= TOUCHDOWN_DWELL) {
+                tracing::warn!(
+                    "landing: still under the full press for {LANDING_FLOOR_TIMEOUT:?}, \
+                     though not within {TOUCHDOWN_STILL_M} m; reporting landed"
+                );
+                self.touched_down(now);
+            } else if !self.press_aloft {
+                tracing::info!(
+                    z_m = p.z,
+                    "landing: still above the floor with the ramp on it; pressing to tell a \
+                     raised floor from a hover"
+                );
+                self.press_aloft = true;
+                self.at_floor_since = Some(now);
+                self.floor_z = Some(p.z);
+            }
+            return;
+        }
         // Without positions the thesis core descends on its own (its fallback) and says when
         // it is down; radiod's ramp reaching the floor says nothing, and a zero base thrust
         // now would stop the motors in the air. Its fallback ends within
@@ -1409,12 +1453,14 @@ impl SessionCore {
         }
     }
 
-    /// The final approach, with the ramp at the floor: below `landed_height_m` the base
-    /// thrust goes down to [`PRESS_DEPTH`] below itself (back up if the pose leaves the band);
-    /// whether the vehicle has then sat still (within [`TOUCHDOWN_STILL_M`]) for
-    /// [`TOUCHDOWN_DWELL`] under the full press: on the floor.
+    /// The final approach, with the ramp at the floor: below `landed_height_m` (anywhere once
+    /// `press_aloft`) the base thrust goes down to [`PRESS_DEPTH`] below itself, deepening
+    /// only while the vehicle sinks no faster than [`PRESS_SINK_MPS`] and easing off while it
+    /// sinks faster than the landing speed (back up if the pose leaves the band); whether the
+    /// vehicle has then sat still (within [`TOUCHDOWN_STILL_M`]) for [`TOUCHDOWN_DWELL`] under
+    /// the full press: on the floor.
     fn press_onto_floor(&mut self, now: Duration, p: Position, mut sp: PositionSetpoint) -> bool {
-        if p.z <= -self.config.landed_height_m {
+        if p.z <= -self.config.landed_height_m && !self.press_aloft {
             self.touch_ref = None;
             if let Some(press) = self.press.take() {
                 sp.base_thrust = press.base;
@@ -1424,20 +1470,32 @@ impl SessionCore {
             return false;
         }
         let mut press = *self.press.get_or_insert(Press {
-            since: now,
+            at: now,
+            depth: 0.0,
             base: sp.base_thrust,
             full_at: None,
         });
-        let depth =
-            (PRESS_RATE_PER_S * now.saturating_sub(press.since).as_secs_f32()).min(PRESS_DEPTH);
+        let step = PRESS_RATE_PER_S * now.saturating_sub(press.at).as_secs_f32();
+        press.at = now;
+        let sink = self.sink_mps.unwrap_or(0.0);
+        if sink > self.config.landing_speed_mps {
+            press.depth -= step;
+        } else if sink <= PRESS_SINK_MPS {
+            press.depth += step;
+        }
+        press.depth = press.depth.clamp(0.0, PRESS_DEPTH);
         // At least 1: a zero base thrust is the firmware's "motors off".
-        let base = (f32::from(press.base) * (1.0 - depth)).round().max(1.0) as u16;
+        let base = (f32::from(press.base) * (1.0 - press.depth))
+            .round()
+            .max(1.0) as u16;
         if base != sp.base_thrust {
             sp.base_thrust = base;
             self.setpoint = Some(sp);
             self.emit_setpoint(false);
         }
-        if depth >= PRESS_DEPTH && press.full_at.is_none() {
+        if press.depth < PRESS_DEPTH {
+            press.full_at = None;
+        } else if press.full_at.is_none() {
             press.full_at = Some(now);
         }
         self.press = Some(press);

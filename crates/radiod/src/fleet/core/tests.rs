@@ -877,12 +877,55 @@ fn a_landing_stops_the_motors_only_once_the_vehicle_sits_on_the_floor() {
         (f32::from(base) * (1.0 - PRESS_DEPTH)).round() as u16,
         "pressed to its depth"
     );
+    // The press deepens once the sink speed, measured over SINK_WINDOW, has dropped.
     let press = Duration::from_secs_f32(PRESS_DEPTH / PRESS_RATE_PER_S);
     let after = t - on_floor_at;
     assert!(
-        after + ms(20) >= press + TOUCHDOWN_DWELL && after <= press + TOUCHDOWN_DWELL + ms(30),
+        after + ms(20) >= press + TOUCHDOWN_DWELL
+            && after <= press + TOUCHDOWN_DWELL + SINK_WINDOW + ms(30),
         "landed {after:?} after reaching the floor"
     );
+}
+
+/// Chaos seed 827: after a mocap cut the vehicle's z integrator held it hovering still 11 cm
+/// up with the ramp on the floor. The floor timeout took it for one sitting on a raised
+/// floor and stopped its motors there; it fell onto the floor at 1.25 m/s. Now it is pressed
+/// where it is: it comes down under the press (here, at 0.15 m/s once the base thrust is 3 %
+/// under its hover value), no faster than the press allows, and its motors stop only once
+/// it sits on the floor.
+#[test]
+fn a_vehicle_hovering_still_above_the_floor_is_pressed_down_not_dropped() {
+    let mut c = ready();
+    let mut t = fly(&mut c);
+    c.land(t).unwrap();
+    let hover = last_setpoint(&drain(&mut c)).unwrap().1;
+    let mut z: f32 = -0.48;
+    let mut base = hover;
+    let mut fastest: f32 = 0.0;
+    while c.state() == SessionState::Landing {
+        t += ms(10);
+        let before = z;
+        z = if z < -0.11 {
+            z + 0.003
+        } else if f32::from(base) < 0.97 * f32::from(hover) {
+            (z + 0.0015).min(0.0)
+        } else {
+            z
+        };
+        fastest = fastest.max((z - before) / 0.01);
+        c.handle_event(t, Event::Pose(pose(t, z)));
+        if let Some((_, thr, _)) = last_setpoint(&drain(&mut c)) {
+            if c.state() == SessionState::Landing {
+                base = thr;
+            } else {
+                assert_eq!(thr, 0);
+                assert_eq!(z, 0.0, "motors stopped {} m up", -z);
+            }
+        }
+        assert!(t < ms(20_000), "never landed");
+    }
+    assert_eq!(c.state(), SessionState::Landed);
+    assert!(fastest <= 0.3 + 1e-3, "{fastest} m/s");
 }
 
 /// A vehicle whose pose, inside the band, moves again under the press (it was in the air, 2 cm

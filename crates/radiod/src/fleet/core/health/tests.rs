@@ -380,13 +380,21 @@ fn the_landing_timeout_never_stops_a_vehicle_that_is_still_coming_down() {
             break;
         }
     }
-    // Now it sits still above the floor (a raised floor): landed after the timeout.
+    // Now it sits still above the floor (a raised floor): after the timeout it is pressed,
+    // and landed once it has sat still under the full press.
     let still = now;
+    let base = c.status().setpoint.unwrap().base_thrust;
+    let mut pressed = false;
     while c.state() == SessionState::Landing {
         now += ms(100);
         c.handle_event(now, Event::Pose(pose(now, z)));
-        assert!(now - still <= ms(2100));
+        if c.state() == SessionState::Landing {
+            pressed |= c.status().setpoint.unwrap().base_thrust < base;
+        }
+        let press = Duration::from_secs_f32(PRESS_DEPTH / PRESS_RATE_PER_S);
+        assert!(now - still <= LANDING_FLOOR_TIMEOUT + press + TOUCHDOWN_DWELL + ms(200));
     }
+    assert!(pressed, "stopped without a press");
     assert_eq!(c.state(), SessionState::Landed);
 }
 
