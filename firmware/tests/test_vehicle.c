@@ -730,6 +730,46 @@ static void test_watchdog_recovery_after_a_descent(void)
     CHECK(veh.u.u_t < 1.2f * 40000.0f);
 }
 
+/* Position returning during the fallback 14 cm above the ground station's
+ * setpoint (its landing ramp went on while the fallback came down more
+ * slowly): the hand-back is bumpless, but the z integrator keeps the trim
+ * it had in FLY, so once the vehicle has reached its setpoint the command is
+ * back at the base thrust plus that trim. The integrator used to take the first error's
+ * proportional term (-1400) in as +1400, and at its setpoint on the floor the
+ * vehicle hovered 9-11 cm up (chaos seeds 65 and 827). */
+static void test_watchdog_recovery_above_the_setpoint_keeps_the_trim(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    float trim, u_fb, u_back, u_after;
+    rfw_config_default(&cfg);
+    cfg.thrust_comp = RFW_THRUST_COMP_NONE;
+    fly_setup(&veh, &cfg, 40000);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    /* 2 s of hover 2 cm under the setpoint: the integrator takes up a trim */
+    fly_n(&veh, &now, 1000, &imu, &m, 0.0f, 0.0f, -0.98f, 0.0f);
+    trim = veh.pid[RFW_PID_Z].i_term;
+    CHECK(trim > 50.0f);
+    step_n(&veh, &now, 250, &imu, &m); /* 0.5 s without position */
+    CHECK(veh.mode == RFW_MODE_FALLBACK);
+    u_fb = veh.u.u_t;
+    send_setpoint(&veh, now, 0.0f, 0.0f, -0.56f, 0.0f, 40000, 0);
+    send_position(&veh, now, 0.0f, 0.0f, -0.70f, 0.0f);
+    step_n(&veh, &now, 1, &imu, &m);
+    CHECK(veh.mode == RFW_MODE_FLY);
+    u_back = veh.u.u_t;
+    /* Bumpless at the hand-back. */
+    CHECK(fabsf(u_back - u_fb) < 5.0f);
+    /* At its setpoint for 1 s: the base thrust and the trim of before. */
+    fly_n(&veh, &now, 500, &imu, &m, 0.0f, 0.0f, -0.56f, 0.0f);
+    u_after = veh.u.u_t;
+    printf("  trim %.0f, fallback %.0f, hand-back %.0f, 1 s at the setpoint %.0f\n",
+           (double)trim, (double)u_fb, (double)u_back, (double)u_after);
+    CHECK(fabsf(u_after - (40000.0f + trim)) < 60.0f);
+}
+
 static void test_bypass(void)
 {
     rfw_config cfg;
@@ -820,6 +860,7 @@ void suite_vehicle(void)
     RUN(test_watchdog_recovery_holds_without_a_new_setpoint);
     RUN(test_fallback_brakes_and_trusts_the_gyro);
     RUN(test_watchdog_recovery_after_a_descent);
+    RUN(test_watchdog_recovery_above_the_setpoint_keeps_the_trim);
     RUN(test_bypass);
     RUN(test_computation_hooks);
     RUN(test_init_rejects_bad_config);

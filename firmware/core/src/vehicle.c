@@ -130,6 +130,8 @@ static void reset_pids(rfw_vehicle *v)
     v->roll_rate_ref_dps = 0.0f;
     v->pitch_rate_ref_dps = 0.0f;
     v->z_thrust = 0.0f;
+    v->z_bump = 0.0f;
+    v->z_handback = 0;
     v->outer_phase = 0;
 }
 
@@ -230,8 +232,9 @@ static void run_controller(rfw_vehicle *v, rfw_mixer_in *u)
         v->outer_phase = (v->outer_phase + 1u) % RFW_OUTER_DIVIDER;
         run_inner_pid(v, u);
         if (v->thrust_ctrl_enabled) {
-            u->u_t = base + v->z_thrust;
+            u->u_t = base + v->z_thrust + v->z_bump;
         }
+        v->z_bump *= 1.0f - RFW_INNER_DT_S / RFW_HANDBACK_BUMP_TAU_S;
     } else if (v->ctrl == RFW_CTRL_SGSF) {
         rfw_sgsf_state s;
         rfw_sgsf_ref r;
@@ -291,10 +294,23 @@ static void transfer(rfw_vehicle *v, rfw_mixer_in *u, int pid_inner_only)
     matched.u_e = v->u_lp.u_e + v->u_trend.u_e;
     matched.u_r = v->u_lp.u_r + v->u_trend.u_r;
     if (v->ctrl == RFW_CTRL_PID || pid_inner_only) {
-        if (!pid_inner_only && v->thrust_ctrl_enabled) {
+        if (!pid_inner_only && v->thrust_ctrl_enabled && v->z_handback) {
+            /* Back from the fallback: the z integrator still holds the trim it
+             * had in FLY before it (the fallback does not run the z loop), and
+             * keeps it. Folding the step into it would keep the proportional
+             * term of the first error as a lasting offset: the ground
+             * station's landing ramp 14 cm under the vehicle, -1400 units,
+             * became +1400 in the integrator, and with the ramp on the floor
+             * the vehicle hovered 9-11 cm up with its setpoint on the floor,
+             * the integrator unwinding at 2000 units per metre-second (chaos
+             * seeds 65 and 827). The step decays instead. */
+            v->z_bump += matched.u_t - u->u_t;
+            u->u_t = matched.u_t;
+        } else if (!pid_inner_only && v->thrust_ctrl_enabled) {
             v->z_thrust += rfw_pid_absorb(&v->pid[RFW_PID_Z], matched.u_t - u->u_t);
             u->u_t = base_thrust(v) + v->z_thrust;
         }
+        v->z_handback = 0;
         u->u_a += rfw_pid_absorb(&v->pid[RFW_PID_ROLL_RATE], matched.u_a - u->u_a);
         u->u_e += rfw_pid_absorb(&v->pid[RFW_PID_PITCH_RATE], matched.u_e - u->u_e);
         u->u_r += rfw_pid_absorb(&v->pid[RFW_PID_YAW_RATE], matched.u_r - u->u_r);
@@ -714,6 +730,7 @@ static void update_mode(rfw_vehicle *v, uint64_t now_us)
             forget_position_errors(v);
             v->outer_phase = 0;
             v->seed_pending = 1;
+            v->z_handback = v->ctrl == RFW_CTRL_PID;
         } else if (v->fb.touchdown) {
             /* On the floor: motors off and disarmed, as after a cut, but
              * this one is a landing. */

@@ -41,6 +41,9 @@ enum {
  * to the next, and an integrator seeded with one such sample keeps it as a
  * steady offset. */
 #define RFW_TRANSFER_LP_TAU_S 0.1f
+/* Leaving the fallback, the thrust step that makes the hand-back bumpless
+ * decays over this time instead of staying in the z integrator. */
+#define RFW_HANDBACK_BUMP_TAU_S 0.25f
 #define RFW_OUTER_DT_S 0.01f  /* 100 Hz: yaw angle and x, y, z position */
 #define RFW_OUTER_DIVIDER 5u
 
@@ -235,6 +238,8 @@ typedef struct {
     uint32_t outer_phase;    /* outer loops run when it is 0 (mod 5) */
     uint8_t seed_pending;    /* bumpless transfer on the next step */
     uint8_t z_blind;         /* the z loop flies the vertical estimate, not the stale position */
+    uint8_t z_handback;      /* the pending transfer is the fallback's hand-back to FLY */
+    float z_bump;            /* the hand-back's thrust step still added to u_T, decaying */
     rfw_mixer_in u_raw;      /* controller output before the transfer */
     rfw_mixer_in u;          /* mixer input applied (before compensation) */
     rfw_mixer_in u_lp;       /* u smoothed (RFW_TRANSFER_LP_TAU_S) and its trend per */
