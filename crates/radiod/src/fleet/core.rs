@@ -59,8 +59,8 @@ pub use self::domain::{
 };
 pub use self::guard::{
     clamp_into_ned, outside_by_m, GuardConfig, GuardReason, OnBreach,
-    BATTERY_CRITICAL_BELOW_LAND_V, BATTERY_SUSTAIN, DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V,
-    DEFAULT_FENCE_MARGIN_M,
+    BATTERY_CRITICAL_BELOW_LAND_V, BATTERY_LANDING_SPEED_FACTOR, BATTERY_SUSTAIN,
+    DEFAULT_BATTERY_LAND_V, DEFAULT_BATTERY_WARN_V, DEFAULT_FENCE_MARGIN_M,
 };
 pub use self::health::{
     firmware_restarted, FirmwareFault, FirmwareState, OnAirborne, FIRMWARE_EARLIEST_CUT,
@@ -813,7 +813,7 @@ impl SessionCore {
                 .or(self.setpoint.map(|s| s.pos_m[2]))
                 .or(self.config.geofence.max_m.get(2).map(|z| -(*z as f32)))
                 .unwrap_or(0.0);
-            let duration_s = (-z / self.config.landing_speed_mps.max(0.05)).max(1.0);
+            let duration_s = (-z / self.landing_speed_mps().max(0.05)).max(1.0);
             self.hlc_until = Some(now + Duration::from_secs_f32(duration_s));
             if let Some(sp) = &mut self.setpoint {
                 sp.pos_m[2] = 0.0;
@@ -1325,7 +1325,7 @@ impl SessionCore {
             _ => self.sink_ref = Some((p.z, p.t_mocap)),
         }
         self.sink_mps
-            .is_some_and(|v| v > self.config.landing_speed_mps + RAMP_SINK_MARGIN_MPS)
+            .is_some_and(|v| v > self.landing_speed_mps() + RAMP_SINK_MARGIN_MPS)
     }
 
     fn advance_landing(&mut self, now: Duration) {
@@ -1368,7 +1368,7 @@ impl SessionCore {
         }
         if sp.pos_m[2] < 0.0 {
             if !hold {
-                let dz = self.config.landing_speed_mps * dt;
+                let dz = self.landing_speed_mps() * dt;
                 sp.pos_m[2] = (sp.pos_m[2] + dz).min(0.0);
             }
             self.setpoint = Some(sp);
@@ -1478,7 +1478,7 @@ impl SessionCore {
         let step = PRESS_RATE_PER_S * now.saturating_sub(press.at).as_secs_f32();
         press.at = now;
         let sink = self.sink_mps.unwrap_or(0.0);
-        if sink > self.config.landing_speed_mps {
+        if sink > self.landing_speed_mps() {
             press.depth -= step;
         } else if sink <= PRESS_SINK_MPS {
             press.depth += step;

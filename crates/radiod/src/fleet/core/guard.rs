@@ -117,6 +117,14 @@ impl core::fmt::Display for GuardReason {
     }
 }
 
+/// While the battery reads below the landing voltage the landing ramp runs at this fraction
+/// of the landing speed (and the sink rule and the press go by that speed). A sagged battery
+/// leaves the motors the least headroom: at 2.49 V full command carried 1.01 of the weight,
+/// and the ramp leading at 0.3 m/s pulled enough thrust off for the vehicle to reach 0.50
+/// m/s before the sink rule held it, from where full command could not brake it (chaos seed
+/// 99).
+pub const BATTERY_LANDING_SPEED_FACTOR: f32 = 0.5;
+
 /// The guard's state inside a [`SessionCore`].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub(super) struct Guard {
@@ -160,6 +168,21 @@ pub fn clamp_into_ned(fence: &Geofence, p_ned: [f32; 3]) -> [f32; 3] {
 }
 
 impl SessionCore {
+    /// The landing's speed: the configured one, or [`BATTERY_LANDING_SPEED_FACTOR`] of it while
+    /// the battery reads below the landing voltage.
+    pub(super) fn landing_speed_mps(&self) -> f32 {
+        let speed = self.config.landing_speed_mps;
+        if self
+            .guard
+            .volts
+            .is_some_and(|v| v < self.config.guard.battery_land_v)
+        {
+            speed * BATTERY_LANDING_SPEED_FACTOR
+        } else {
+            speed
+        }
+    }
+
     /// A battery reading (`pm.vbat`, volts) at `now`.
     pub fn handle_battery(&mut self, now: Duration, volts: f32) {
         if !volts.is_finite() || self.state == SessionState::Emergency {

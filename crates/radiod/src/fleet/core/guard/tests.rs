@@ -197,3 +197,35 @@ fn a_reading_far_under_the_landing_voltage_lands_at_once() {
         Some(GuardReason::BatteryLand { volts }) if (volts - 2.6).abs() < 1e-6
     ));
 }
+
+/// Chaos seed 99: a 1.16 V sag left full command barely over the weight; the landing's ramp,
+/// leading at the full landing speed, pulled enough thrust off for the vehicle to reach
+/// 0.50 m/s before the sink rule held it, and full command could not brake it. While the
+/// battery reads below the landing voltage, the ramp runs at half the landing speed; once the
+/// reading is back above it, at the full speed again.
+#[test]
+fn a_landing_on_a_sagged_battery_descends_at_half_speed() {
+    let (mut c, t0) = flying();
+    hover_on(&mut c, t0, t0, 2.6);
+    assert_eq!(c.state(), SessionState::Landing);
+    let speed = SessionCoreConfig::default().landing_speed_mps;
+    // The vehicle follows the ramp: 0.5 s of poses at the setpoint.
+    let ramp = |c: &mut SessionCore, from: Duration| {
+        let top = c.status().setpoint.unwrap().pos_m[2];
+        let mut t = from;
+        for _ in 0..50 {
+            t += ms(10);
+            let z = c.status().setpoint.unwrap().pos_m[2];
+            c.handle_event(t, Event::Pose(pose(t, z)));
+        }
+        ((c.status().setpoint.unwrap().pos_m[2] - top) / 0.5, t)
+    };
+    let (sagged, t) = ramp(&mut c, t0);
+    assert!(
+        (sagged - speed * BATTERY_LANDING_SPEED_FACTOR).abs() < 0.02,
+        "{sagged} m/s on a sagged battery"
+    );
+    c.handle_event(t, Event::Battery { volts: 3.7 });
+    let (recovered, _) = ramp(&mut c, t);
+    assert!((recovered - speed).abs() < 0.02, "{recovered} m/s");
+}
