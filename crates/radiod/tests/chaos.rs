@@ -12,8 +12,11 @@ use radiod::chaos::{run_seeds, SeedReport, Summary};
 /// 3 (a 1.14 V battery sag in flight: 0.53 m/s at the floor until the firmware's thrust
 /// scale went as 1/V below 3.2 V; its in-air reboot's free fall is excused) and 181 (a
 /// neighbour landing after mocap garbage starved a flying vehicle's downlink on the shared
-/// dongle, and its session restarted the link in flight).
-const SEEDS: [u64; 8] = [1, 2, 3, 4, 6, 7, 8, 181];
+/// dongle, and its session restarted the link in flight), 827 (a mocap cut in a landing: the
+/// fallback's hand-back left the vehicle hovering 11 cm over its floor setpoint, and the floor
+/// timeout dropped it, 1.25 m/s) and 99 (a 1.16 V sag: the full-speed landing ramp took the
+/// vehicle to 0.50 m/s).
+const SEEDS: [u64; 10] = [1, 2, 3, 4, 6, 7, 8, 181, 827, 99];
 
 #[tokio::test(start_paused = true)]
 async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
