@@ -98,6 +98,19 @@
 //! added or removed and when broadcasting is turned off, not per decision: a decision walks the
 //! CFs once (O(CFs), plus the planning of a frame's broadcasts).
 //!
+//! # Requests
+//! A request's reply timeout ([`RequestOptions::timeout`]) runs from the ack of its uplink. A
+//! reply leaves the Crazyflie behind whatever its TX queue already holds, one packet per ack:
+//! after a lost link that is a hundred or more stale log and computation packets (the vehicle
+//! kept producing them), more than one timeout's worth of exchanges, and a resend only puts
+//! another reply at the end of that queue (chaos seeds 221, 625: a restart's protocol-version
+//! query sent four times and failed while the queue drained). So until an ack comes back
+//! without a downlink packet (the queue was empty then: the reply is behind nothing), each
+//! downlink packet that is not its reply makes a request's timeout count from it, but never
+//! past the time its own attempt and its retries left would have taken; a wait that lasted `k`
+//! timeouts has used `k` attempts. No request waits longer in all than its retries allow;
+//! steady traffic (an empty ack now and then) leaves timeouts and retries as they were.
+//!
 //! # Invariants
 //! - Latest wins for positions and setpoints: a slot holds one value; a stale value is never
 //!   sent after a fresh one (older mocap times are refused, a slot is consumed when sent, and a
@@ -490,7 +503,8 @@ impl ReplyMatcher {
 /// Reply timeout and retries for one request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RequestOptions {
-    /// From the uplink ack to the reply.
+    /// From the uplink ack to the reply (counted from the latest other downlink packet while
+    /// the CF's queue drains: module docs, "Requests").
     pub timeout: Duration,
     /// Sends after the first one, on timeout.
     pub retries: u8,
@@ -616,14 +630,60 @@ struct PendingRequest {
     packet: Frame,
     matcher: ReplyMatcher,
     options: RequestOptions,
+    /// Attempts used: one per send, and one per timeout a draining queue made its wait last.
     attempts: u8,
+    /// Times it went on the air (what a timeout reports).
+    sent: u8,
 }
 
 #[derive(Debug, Clone)]
 struct AwaitingReply {
     req: PendingRequest,
-    /// Set when the uplink was acked.
+    /// Set when the uplink was acked; moved on while the CF's queue drains (module docs,
+    /// "Requests").
     deadline: Option<Duration>,
+    /// When the uplink was acked.
+    acked_at: Option<Duration>,
+    /// An ack since then came back without a downlink packet: the CF's queue was empty, so
+    /// the reply is behind nothing any more.
+    drained: bool,
+}
+
+impl AwaitingReply {
+    /// The latest its deadline may be moved to: the time its own attempt and the retries it
+    /// has left would have taken, counted from its ack.
+    fn budget_end(&self) -> Option<Duration> {
+        let left = u32::from(self.req.options.retries)
+            .saturating_add(2)
+            .saturating_sub(u32::from(self.req.attempts))
+            .max(1);
+        self.acked_at
+            .map(|t| t + self.req.options.timeout.saturating_mul(left))
+    }
+
+    /// A downlink packet that is not its reply came: the reply may be queued on board behind
+    /// it, so the timeout counts from this packet (within [`AwaitingReply::budget_end`]).
+    fn queue_moved(&mut self, now: Duration) {
+        if self.drained {
+            return;
+        }
+        if let (Some(d), Some(end)) = (self.deadline, self.budget_end()) {
+            self.deadline = Some(d.max((now + self.req.options.timeout).min(end)));
+        }
+    }
+
+    /// The attempts its wait has used up at `now`: one per timeout since its ack, at least
+    /// the one it was sent as.
+    fn attempts_used(&self, now: Duration) -> u8 {
+        let Some(acked) = self.acked_at else {
+            return self.req.attempts;
+        };
+        let timeout = self.req.options.timeout.as_nanos().max(1);
+        let waited = now.saturating_sub(acked).as_nanos();
+        let periods = waited.div_ceil(timeout).max(1);
+        let extra = u8::try_from(periods - 1).unwrap_or(u8::MAX);
+        self.req.attempts.saturating_add(extra)
+    }
 }
 
 #[derive(Debug)]
@@ -1069,6 +1129,7 @@ impl Core {
                     matcher,
                     options,
                     attempts: 0,
+                    sent: 0,
                 });
                 Ok(())
             }
@@ -1269,14 +1330,18 @@ impl Core {
                     continue;
                 }
                 let a = cf.awaiting.swap_remove(i);
+                let used = a.attempts_used(now);
                 let mut req = a.req;
+                // A wait moved on by a draining queue spent the retries it lasted.
+                req.attempts = used;
                 if req.attempts <= req.options.retries {
                     cf.stats.request_retries += 1;
                     cf.requests.push_front(req);
                 } else {
                     cf.stats.request_timeouts += 1;
-                    let attempts = req.attempts;
+                    let attempts = req.sent;
                     req.attempts = 0;
+                    req.sent = 0;
                     done.push((id, req.id, Err(RequestError::Timeout { attempts })));
                 }
             }
@@ -1790,10 +1855,13 @@ impl Core {
                 let idx = cf.requests.iter().position(|r| r.id == rid)?;
                 let mut req = cf.requests.remove(idx)?;
                 req.attempts = req.attempts.saturating_add(1);
+                req.sent = req.sent.saturating_add(1);
                 let f = req.packet.clone();
                 cf.awaiting.push(AwaitingReply {
                     req,
                     deadline: None,
+                    acked_at: None,
+                    drained: false,
                 });
                 Some(f)
             }
@@ -2077,6 +2145,7 @@ impl Core {
                     Work::Request(rid) => {
                         if let Some(a) = cf.awaiting.iter_mut().find(|a| a.req.id == rid) {
                             a.deadline = Some(now + a.req.options.timeout);
+                            a.acked_at = Some(now);
                         }
                     }
                     Work::SendOnly => cf.stats.send_only_sent += 1,
@@ -2089,6 +2158,11 @@ impl Core {
                 cf.resend = Some(work);
             }
             cf.downlink_pending = ack.acked && downlink.is_some();
+            if ack.acked && downlink.is_none() {
+                for a in cf.awaiting.iter_mut().filter(|a| a.acked_at.is_some()) {
+                    a.drained = true;
+                }
+            }
             if ack.acked {
                 match &downlink {
                     Some(_) => cf.poll_interval = (cf.poll_interval / 2).max(poll.min_interval),
@@ -2120,6 +2194,9 @@ impl Core {
                     cf.stats.requests_completed += 1;
                     done.push((id, a.req.id, Ok(frame)));
                 } else {
+                    for a in &mut cf.awaiting {
+                        a.queue_moved(now);
+                    }
                     events.push(Event::Downlink {
                         cf: id,
                         packet: frame,

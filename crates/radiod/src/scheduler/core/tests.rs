@@ -823,6 +823,96 @@ fn request_times_out_with_bounded_retries() {
     assert_eq!(h.fake(a).delivered.len(), 3);
 }
 
+/// A request sent while `stale` packets wait in the Crazyflie's TX queue: its reply comes
+/// after them. Returns the fake's receptions of the request and the core's retry count.
+fn request_behind_a_queue(
+    stale: usize,
+    answer: bool,
+    opts: RequestOptions,
+) -> (usize, u64, Vec<Event>) {
+    let mut h = Harness::new(CoreConfig::default());
+    let a = target(80, 1);
+    h.add(1, a, |_| {});
+    settle(&mut h);
+    h.fake_mut(a).answer_requests = answer;
+    for i in 0..stale {
+        // Log data of a block from before a lost link: block 1, a timestamp, one byte.
+        h.fake_mut(a).push_downlink(&[0x52, 1, i as u8, 0, 0, 7]);
+    }
+    let pkt = [0xA2, 1];
+    h.core.request(
+        CfId(1),
+        &pkt,
+        ReplyMatcher::echo_prefix(&pkt, 1).unwrap(),
+        opts,
+    );
+    h.run_until(h.now + ms(600));
+    let sent = h
+        .fake(a)
+        .delivered
+        .iter()
+        .filter(|(_, f)| f[0] == 0xA2)
+        .count();
+    let s = &h.core.stats(h.now).cfs[&CfId(1)];
+    (sent, s.request_retries, std::mem::take(&mut h.events))
+}
+
+fn done(events: &[Event]) -> Vec<Result<Frame, RequestError>> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            Event::RequestDone { result, .. } => Some(result.clone()),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn a_reply_behind_a_draining_queue_is_waited_for_not_sent_for_again() {
+    // Chaos seeds 221, 625: after a lost link a restart's first query waited behind the
+    // packets the vehicle had queued; each timeout sent it again, which only queued another
+    // reply, and in 625 the startup failed after four.
+    let opts = RequestOptions {
+        timeout: ms(20),
+        retries: 3,
+    };
+    let (sent, retries, events) = request_behind_a_queue(40, true, opts);
+    assert_eq!((sent, retries), (1, 0));
+    let d = done(&events);
+    assert_eq!(d.len(), 1);
+    assert!(d[0].is_ok(), "{d:?}");
+    // The queue's packets still go to the caller.
+    let downlink = events
+        .iter()
+        .filter(|e| matches!(e, Event::Downlink { .. }))
+        .count();
+    assert_eq!(downlink, 40);
+}
+
+#[test]
+fn a_reply_that_never_comes_fails_within_the_retries_time_even_while_a_queue_drains() {
+    let opts = RequestOptions {
+        timeout: ms(20),
+        retries: 2,
+    };
+    // The wait moved on while 150 stale packets came down (far more than the 60 ms three
+    // attempts allow): it used those attempts, so nothing is sent again, and it fails.
+    let (sent, retries, events) = request_behind_a_queue(150, false, opts);
+    assert_eq!((sent, retries), (1, 0));
+    let d = done(&events);
+    assert!(
+        matches!(d.as_slice(), [Err(RequestError::Timeout { attempts: 1 })]),
+        "{d:?}"
+    );
+    // With the queue quiet, the timeouts and retries are as they always were.
+    let (sent, retries, events) = request_behind_a_queue(0, false, opts);
+    assert_eq!((sent, retries), (3, 2));
+    assert!(matches!(
+        done(&events).as_slice(),
+        [Err(RequestError::Timeout { attempts: 3 })]
+    ));
+}
+
 #[test]
 fn request_queue_full_is_busy() {
     let mut h = Harness::new(CoreConfig::default());
