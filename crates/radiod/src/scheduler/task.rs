@@ -27,7 +27,9 @@
 //!   decides whether to retry): the scheduler never holds a caller for the air's sake.
 //! - **Downlink**: a ring per CF ([`SchedulerConfig::downlink_capacity`]); when the subscriber
 //!   is slow the oldest packet is dropped and counted. The scheduler never waits on a consumer.
-//! - **Stats**: a `watch`, overwritten every [`SchedulerConfig::stats_interval`].
+//! - **Stats**: a `watch`, overwritten every [`SchedulerConfig::stats_interval`], and at once
+//!   after a link came up or went down (a session learns its link state from them: a restart
+//!   waited up to a whole interval for it, chaos seed 221).
 //!
 //! Shutdown: cancel the token; the task stops between two radio operations (each a few ms at
 //! most), fails pending requests with `Shutdown`, closes the downlink rings and publishes final
@@ -47,7 +49,7 @@
 //!   handle: commands, requests (which fail with `LinkLost`), estops (kept for later) and
 //!   stats (`unplugged`, `unplugs`). Nothing else in the fleet is touched: each radio has its
 //!   own task. Every [`SchedulerConfig::reopen_backoff_min`] (100 ms), doubling up to
-//!   [`SchedulerConfig::reopen_backoff_max`] (500 ms), it tries `Radio::reopen` (the same
+//!   [`SchedulerConfig::reopen_backoff_max`] (by default also 100 ms), it tries `Radio::reopen` (the same
 //!   dongle, by serial); attempts are counted (`reopen_attempts`) and failures logged at debug
 //!   level only. It tries for as long as it runs.
 //! - **Back**: one info line; `Core::radio_back` starts every link with a fresh Safelink
@@ -110,7 +112,11 @@ impl Default for SchedulerConfig {
             stats_interval: Duration::from_millis(100),
             max_commands_per_cycle: 64,
             reopen_backoff_min: Duration::from_millis(100),
-            reopen_backoff_max: Duration::from_millis(500),
+            // Not more: a vehicle lost in flight is recovered only after the reopen, and a
+            // wait of up to 500 ms once the dongle was back used a third of a vanished
+            // client's 1.5 s (chaos seed 221: back, then found 207 ms later). An attempt is
+            // one bus listing on a short-lived thread.
+            reopen_backoff_max: Duration::from_millis(100),
         }
     }
 }
@@ -519,6 +525,7 @@ pub fn spawn<R: Radio + 'static>(
         inbox_counters: BTreeMap::new(),
         dongle: None,
         usb: UsbWatch::default(),
+        link_changed: false,
     };
     let join = tokio::spawn(task.run(radio, shutdown));
     (
@@ -550,6 +557,8 @@ struct Task {
     inbox_counters: BTreeMap<CfId, InboxCounters>,
     dongle: Option<crate::radio::RadioStats>,
     usb: UsbWatch,
+    /// A link came up or went down since the last publication: the stats go out at once.
+    link_changed: bool,
 }
 
 /// The task's view of the dongle's health (module docs, "USB errors and unplugs").
@@ -644,6 +653,8 @@ impl Task {
                 if now >= next_stats {
                     self.publish(now);
                     next_stats = now + self.config.stats_interval;
+                } else if self.link_changed {
+                    self.publish(now);
                 }
                 continue;
             }
@@ -692,6 +703,8 @@ impl Task {
                 self.dongle = radio.stats().await.ok().or(self.dongle);
                 self.publish(now);
                 next_stats = now + self.config.stats_interval;
+            } else if self.link_changed {
+                self.publish(now);
             }
         };
         self.finish(exit)
@@ -892,6 +905,7 @@ impl Task {
                 }
                 Event::Link { cf, event } => {
                     tracing::info!(cf = cf.0, ?event, "link event");
+                    self.link_changed = true;
                 }
             }
         }
@@ -916,7 +930,8 @@ impl Task {
         s
     }
 
-    fn publish(&self, now: Duration) {
+    fn publish(&mut self, now: Duration) {
+        self.link_changed = false;
         let s = self.snapshot(now);
         self.stats.send_replace(s);
     }
