@@ -1,7 +1,8 @@
 //! The startup sequence of one Crazyflie (thesis 4.1.2; reference §12):
 //!
 //! 1. platform protocol version (port 13 ch 1), refused below [`MIN_PROTOCOL_VERSION`];
-//! 2. log RESET (blocks outlive a lost link);
+//! 2. log RESET (blocks outlive a lost link), sent together with step 1 (a log reset means
+//!    the same to every protocol version);
 //! 3. log TOC and param TOC: info first, then the items unless the [`TocCache`] has the CRC;
 //! 4. the firmware's own state: the [`HEALTH_BLOCK`] log block (`rfw.mode` and the watchdog
 //!    counters on the thesis firmware, `supervisor.info` on stock), created and started, and
@@ -198,15 +199,22 @@ impl Startup {
 
     pub async fn run(&self) -> Result<InitReport, InitError> {
         self.progress.send_replace(InitStage::ProtocolVersion);
-        let protocol_version = self.protocol_version().await?;
+        // Blocks from before a lost link are still running; the reply carries no status
+        // worth checking (the firmware always succeeds). The two go out together (their ports
+        // differ): after a lost link both replies wait behind the packets queued on board,
+        // and one after the other the second waited again behind those queued meanwhile
+        // (chaos seed 221: 61 ms of a 1.5 s bound).
+        let reset = bytes(&Log::Reset {}, "log reset")?;
+        let (version, reset) = tokio::join!(
+            self.protocol_version(),
+            self.request("log reset", &reset, 1)
+        );
+        let protocol_version = version?;
         if protocol_version < MIN_PROTOCOL_VERSION {
             return Err(InitError::ProtocolTooOld(protocol_version));
         }
         self.progress.send_replace(InitStage::LogReset);
-        // Blocks from before a lost link are still running; the reply carries no status
-        // worth checking (the firmware always succeeds).
-        self.request("log reset", &bytes(&Log::Reset {}, "log reset")?, 1)
-            .await?;
+        reset?;
         let (log_toc, log_toc_cached) = self.toc::<LogType>().await?;
         let (param_toc, param_toc_cached) = self.toc::<ParamType>().await?;
         self.progress.send_replace(InitStage::LogBlocks);
