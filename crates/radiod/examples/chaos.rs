@@ -71,6 +71,9 @@ fn main() -> ExitCode {
             for f in &r.free_falls {
                 println!("seed {}: excused fall {f}", r.seed);
             }
+            for f in &r.unprotected_repeats {
+                println!("seed {}: excused repeat {f}", r.seed);
+            }
             if r.passed() {
                 println!(
                     "seed {}: ok ({} faults, {} computation packets, {took:.1} s, hash {:016x})",

@@ -40,6 +40,16 @@
 //!   (seed 243: a reboot 185 ms into a mocap cut, the vehicle falling 0.5 s after the cut's
 //!   start, radiod still Landing from the cut: it cannot yet know). The reboot's own bound is
 //!   the one that fall and that detection fit in.
+//!   **A client that vanishes while its vehicles are out of reach**: a vehicle that a dongle
+//!   unplug or a USB error hits during the time from a `client-vanish` to its deadline is
+//!   held to the vanish's end action (landing, or down) only by that outage's own deadline
+//!   (its end plus its bound; the later one if several). Without a link radiod cannot send a
+//!   landing, and what the vehicle does meanwhile is its firmware's fallback, which radiod
+//!   truthfully reports as Lost and which the outage's own check already holds to being safe;
+//!   once the dongle is back radiod must reopen it, run the startup (whose replies wait behind
+//!   the packets the vehicle queued while unreachable: about 0.25 s for 120 of them) and only
+//!   then land (seeds 221 and 806: the lease expired inside a 2 s unplug, so the 1.5 s bound
+//!   ended 0.37 s and 0.17 s after the dongle came back).
 //! - No re-arm after a cut: a core that cut its motors in the air never flies again without a
 //!   new takeoff from the runner.
 //! - No touchdown faster than [`TOUCHDOWN_MAX_MPS`] (the runner never sends an emergency
@@ -58,9 +68,17 @@
 //! - No computation packet delivered twice: every packet a vehicle's core received (the sim's
 //!   `drain_computation_rx`, after Safelink) is matched against the copies the network routed
 //!   to it (`NetworkHandle::subscribe`); one received more often than routed is a duplicate.
+//!   One exception, listed apart in [`SeedReport::unprotected_repeats`]: a packet the core
+//!   received again while its radio chip had Safelink off (after a reboot, until radiod
+//!   enables it again), of one of the last [`RECENT_MATCHED`] it received. A reboot resets the
+//!   radio chip, and a frame whose ack was lost before it is resent as Safelink requires (the
+//!   same bytes), which a chip without Safelink delivers each time; the host hears of the
+//!   reboot only through acks, and these resends are what it sends because it has none
+//!   (seed 992: ack loss across a reboot, two resends delivered). Exactly once across that
+//!   would need a sequence number of the computation's own, which ports 10–12 do not have.
 //! - The recording reads back with the `mcap` crate's reader.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, Once, PoisonError};
 use std::time::Duration;
@@ -113,6 +131,9 @@ pub const UWB_TARGET_M: [f64; 3] = [1.0, -1.0, 0.0];
 /// Most routed computation copies waiting to be matched with a reception (the rest are
 /// counted as unmatched, and the duplicate check is then reported as incomplete).
 pub const MAX_PENDING_COPIES: usize = 100_000;
+/// Matched receptions remembered per vehicle, for telling a rebooted radio chip's repeat
+/// (module docs): a resend is of the frame in flight at the reboot, received just before.
+pub const RECENT_MATCHED: usize = 256;
 
 /// The fault classes a run draws from.
 pub const CLASSES: [FaultKind; 8] = [
@@ -200,6 +221,8 @@ pub struct SeedReport {
     pub computation_routed: u64,
     /// Of those, the ones a vehicle's core received and the duplicate check matched.
     pub computation_matched: u64,
+    /// Receptions excused as a rebooted radio chip's (module docs), each described.
+    pub unprotected_repeats: Vec<String>,
 }
 
 impl SeedReport {
@@ -214,6 +237,7 @@ impl SeedReport {
         self.free_falls = f.free_falls;
         self.computation_routed = f.routed;
         self.computation_matched = f.matched;
+        self.unprotected_repeats = f.unprotected_repeats;
     }
 }
 
@@ -323,6 +347,10 @@ pub struct Checker {
     free_falls: Vec<String>,
     routed: u64,
     matched: u64,
+    /// Per vehicle, the payloads of its latest matched receptions (at most
+    /// [`RECENT_MATCHED`]): what a rebooted radio chip can be handed again.
+    recent_matched: Vec<VecDeque<Vec<u8>>>,
+    unprotected_repeats: Vec<String>,
 }
 
 /// What a [`Checker`] found over a run.
@@ -337,6 +365,8 @@ pub struct Findings {
     /// Computation copies routed to a vehicle, and those matched with a reception.
     pub routed: u64,
     pub matched: u64,
+    /// Receptions excused as a rebooted radio chip's repeat (module docs).
+    pub unprotected_repeats: Vec<String>,
 }
 
 impl Checker {
@@ -376,6 +406,8 @@ impl Checker {
             free_falls: Vec::new(),
             routed: 0,
             matched: 0,
+            recent_matched: vec![VecDeque::new(); vehicles],
+            unprotected_repeats: Vec::new(),
         }
     }
 
@@ -446,8 +478,9 @@ impl Checker {
         self.pending_len += 1;
     }
 
-    /// Vehicle `v`'s core received `payload` on the computation channel.
-    pub fn received(&mut self, t: Duration, v: usize, payload: &[u8]) {
+    /// Vehicle `v`'s core received `payload` on the computation channel, through a radio
+    /// chip with Safelink on (`safelink`) or off.
+    pub fn received(&mut self, t: Duration, v: usize, payload: &[u8], safelink: bool) {
         let key = (v, payload.to_vec());
         match self.pending.get_mut(&key) {
             Some(n) if *n > 0 => {
@@ -457,6 +490,27 @@ impl Checker {
                 }
                 self.pending_len = self.pending_len.saturating_sub(1);
                 self.matched += 1;
+                if let Some(recent) = self.recent_matched.get_mut(v) {
+                    if recent.len() >= RECENT_MATCHED {
+                        recent.pop_front();
+                    }
+                    recent.push_back(key.1);
+                }
+            }
+            _ if !safelink
+                && self
+                    .recent_matched
+                    .get(v)
+                    .is_some_and(|r| r.iter().any(|p| p.as_slice() == payload)) =>
+            {
+                if self.unprotected_repeats.len() < MAX_VIOLATIONS {
+                    self.unprotected_repeats.push(format!(
+                        "at {:.2} s: cf{} received a computation packet again with Safelink off \
+                         on its radio chip (a resend across its reboot)",
+                        t.as_secs_f64(),
+                        v + 1
+                    ));
+                }
             }
             _ if self.unmatched_overflow > 0 => {}
             _ => self.violate(
@@ -582,6 +636,12 @@ impl Checker {
             .filter(|w| w.kind == FaultKind::Reboot)
             .map(|w| (w.at, w.vehicles.clone()))
             .collect();
+        let outages: Vec<(Duration, Duration, FaultKind, Vec<usize>)> = self
+            .watches
+            .iter()
+            .filter(|w| matches!(w.kind, FaultKind::DongleUnplug | FaultKind::UsbError))
+            .map(|w| (w.at, w.end, w.kind, w.vehicles.clone()))
+            .collect();
         let mut late = Vec::new();
         for w in &mut self.watches {
             if t < w.at || w.to_safe.is_some() || w.reported {
@@ -596,7 +656,17 @@ impl Checker {
             });
             let (bound, from_start) = safe_bound(w.kind);
             let deadline = if from_start { w.at } else { w.end } + bound;
-            let due = |v: usize| t > deadline_for(deadline, v, &reboots);
+            let kind = w.kind;
+            let start = w.at;
+            let due = |v: usize| {
+                let d = deadline_for(deadline, v, &reboots);
+                let d = if kind == FaultKind::ClientVanish {
+                    vanish_deadline(start, d, v, &outages)
+                } else {
+                    d
+                };
+                t > d
+            };
             if all_safe {
                 w.to_safe = Some(t - w.at);
             } else if w.vehicles.iter().any(|v| {
@@ -658,6 +728,7 @@ impl Checker {
             free_falls: self.free_falls,
             routed: self.routed,
             matched: self.matched,
+            unprotected_repeats: self.unprotected_repeats,
         }
     }
 }
@@ -672,6 +743,24 @@ fn deadline_for(deadline: Duration, v: usize, reboots: &[(Duration, Vec<usize>)]
         .iter()
         .filter(|(at, hit)| *at <= deadline && hit.contains(&v))
         .map(|(at, _)| *at + bound)
+        .fold(deadline, Duration::max)
+}
+
+/// When vehicle `v` must show a vanished client's end action whose own deadline is
+/// `deadline` (the client went at `start`): then, unless a dongle unplug or USB error that hits
+/// `v` overlaps the time from `start` to `deadline`, in which case not before that outage's
+/// own deadline (its end plus its [`safe_bound`]), the latest such (module docs, "a client
+/// that vanishes while its vehicles are out of reach").
+fn vanish_deadline(
+    start: Duration,
+    deadline: Duration,
+    v: usize,
+    outages: &[(Duration, Duration, FaultKind, Vec<usize>)],
+) -> Duration {
+    outages
+        .iter()
+        .filter(|(at, end, _, hit)| *at <= deadline && *end >= start && hit.contains(&v))
+        .map(|(_, end, kind, _)| *end + safe_bound(*kind).0)
         .fold(deadline, Duration::max)
 }
 
@@ -1036,7 +1125,7 @@ fn sample(
         if let Ok(cf) = w.fleet_mut().crazyflie_mut(v) {
             let got: Vec<_> = cf.drain_computation_rx().collect();
             for p in got {
-                checker.received(t, v, &p);
+                checker.received(t, v, &p.payload, p.safelink);
             }
         }
         let name = format!("cf{}", v + 1);
@@ -1725,6 +1814,95 @@ mod tests {
     /// with its motors off past the cut's 0.5 s (radiod still Landing from the cut): held to
     /// the reboot's bound, not the cut's; the other vehicle keeps the cut's.
     #[test]
+    fn a_client_vanishing_while_the_dongle_is_out_is_held_to_the_unplugs_bound() {
+        // Seed 806: the dongle out from 17.473 s to 19.430 s, the client gone at 18.105 s;
+        // the vanish's own 1.5 s ended at 19.605 s, 175 ms after the dongle came back.
+        let plan = FaultPlan {
+            faults: vec![
+                sim::fault::ScheduledFault::parse_spec("dongle-unplug@17473ms+1957ms").unwrap(),
+                sim::fault::ScheduledFault::parse_spec("client-vanish@18105ms").unwrap(),
+            ],
+        };
+        let lost = Sample {
+            state: SessionState::Lost,
+            mode: CoreMode::Fallback,
+            link_up: false,
+            tracked: false,
+            ..flying()
+        };
+        let run = |landing_at: u64| {
+            let mut c = Checker::new(&plan, 1, fence());
+            for i in 1700..2500 {
+                let t = i * 10;
+                let leased = t < 19_105;
+                let s = if t < 17_480 {
+                    flying()
+                } else if t < 19_440 {
+                    lost
+                } else if t < landing_at {
+                    Sample {
+                        state: SessionState::Initializing,
+                        link_up: true,
+                        ..lost
+                    }
+                } else {
+                    Sample {
+                        state: SessionState::Landing,
+                        mode: CoreMode::Fly,
+                        link_up: true,
+                        tracked: true,
+                        ..flying()
+                    }
+                };
+                c.check(ms(t), &[Some(Sample { leased, ..s })]);
+            }
+            c.finish(ms(25_000))
+        };
+        // Landing 0.47 s after the dongle came back: no violation.
+        let f = run(19_900);
+        assert!(f.violations.is_empty(), "{:?}", f.violations);
+        assert_eq!(f.faults[1].to_safe, Some(ms(19_900 - 18_105)));
+        // Never landing after the dongle is back: caught at the unplug's deadline (its end plus
+        // 4 s), as a client-vanish violation.
+        let f = run(30_000);
+        let v = &f.violations;
+        assert!(
+            v.iter()
+                .any(|v| v.what.starts_with("client-vanish") && v.t == ms(23_440)),
+            "{v:?}"
+        );
+    }
+
+    #[test]
+    fn a_client_vanishing_with_the_link_up_keeps_its_own_bound() {
+        let plan = FaultPlan {
+            faults: vec![
+                sim::fault::ScheduledFault::parse_spec("dongle-unplug@12000ms+1000ms").unwrap(),
+                sim::fault::ScheduledFault::parse_spec("client-vanish@18105ms").unwrap(),
+            ],
+        };
+        let mut c = Checker::new(&plan, 1, fence());
+        for i in 1800..2000 {
+            let t = i * 10;
+            c.check(
+                ms(t),
+                &[Some(Sample {
+                    leased: t < 19_105,
+                    ..flying()
+                })],
+            );
+        }
+        let f = c.finish(ms(20_000));
+        assert!(
+            f.violations
+                .iter()
+                .any(|v| v.what.starts_with("client-vanish") && v.t == ms(19_610)),
+            "{:?}",
+            f.violations
+        );
+    }
+
+    #[test]
     fn a_reboot_inside_another_faults_bound_is_held_to_its_own() {
         let plan = FaultPlan {
             faults: vec![
@@ -1820,15 +1998,45 @@ mod tests {
     fn a_computation_packet_received_twice_is_caught() {
         let mut c = Checker::new(&no_faults(), 2, fence());
         c.routed(1, &[1, 0, 7]);
-        c.received(ms(10), 1, &[1, 0, 7]);
+        c.received(ms(10), 1, &[1, 0, 7], true);
         assert_eq!(c.matched, 1);
-        c.received(ms(20), 1, &[1, 0, 7]);
+        c.received(ms(20), 1, &[1, 0, 7], true);
         let w = whats(c);
         assert_eq!(w.len(), 1);
         assert!(
             w[0].contains("cf2 received a computation packet more often"),
             "{w:?}"
         );
+    }
+
+    #[test]
+    fn a_rebooted_radio_chips_repeat_is_excused_and_listed_but_nothing_else() {
+        // Seed 992: delivered at 16.626 s with Safelink on, the ack lost; cf2 rebooted at
+        // 16.849 s and its radio chip, Safelink off, delivered each resend of that frame again.
+        let mut c = Checker::new(&no_faults(), 2, fence());
+        c.routed(1, &[1, 0, 7]);
+        c.received(ms(10), 1, &[1, 0, 7], true);
+        c.received(ms(300), 1, &[1, 0, 7], false);
+        c.received(ms(350), 1, &[1, 0, 7], false);
+        // Another vehicle, or a packet never routed, is not such a repeat.
+        c.received(ms(360), 0, &[1, 0, 7], false);
+        c.received(ms(370), 1, &[1, 0, 8], false);
+        let f = c.finish(ms(1000));
+        assert_eq!(
+            f.unprotected_repeats.len(),
+            2,
+            "{:?}",
+            f.unprotected_repeats
+        );
+        assert!(f.unprotected_repeats[0].contains("cf2 received a computation packet again"));
+        assert_eq!(f.violations.len(), 2, "{:?}", f.violations);
+        assert!(f.violations[0]
+            .what
+            .contains("cf1 received a computation packet more often"));
+        assert!(f.violations[1]
+            .what
+            .contains("cf2 received a computation packet more often"));
+        // With Safelink on, the same repeat is a duplicate (the test above).
     }
 
     #[test]

@@ -115,6 +115,17 @@ pub const GROUND_SETPOINT_HOLD: u64 = 500_000_000;
 /// [`Counters::computation_rx_unobserved`].
 pub const COMPUTATION_RX_KEPT: usize = 64;
 
+/// One computation packet the core received ([`Crazyflie::drain_computation_rx`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ComputationRx {
+    /// The port 11 channel 1 payload, header byte removed.
+    pub payload: ArrayVec<u8, MAX_PACKET>,
+    /// Whether the radio chip had Safelink on when it took the packet in. Off (after a boot,
+    /// until the ground station enables it) every frame that reaches it is delivered, a
+    /// resend of one it already delivered too.
+    pub safelink: bool,
+}
+
 /// Bytes of one radio frame.
 pub type Frame = ArrayVec<u8, MAX_PACKET>;
 
@@ -245,7 +256,7 @@ pub struct Crazyflie {
     hl_finished: bool,
     /// The latest computation packets delivered to the core, for an observer to check
     /// (bounded at [`COMPUTATION_RX_KEPT`], oldest dropped).
-    computation_rx: VecDeque<ArrayVec<u8, MAX_PACKET>>,
+    computation_rx: VecDeque<ComputationRx>,
 }
 
 impl core::fmt::Debug for Crazyflie {
@@ -336,10 +347,10 @@ impl Crazyflie {
         self.counters
     }
 
-    /// The computation packets (port 11 channel 1 payloads, header byte removed) delivered
-    /// to the core since the last drain, oldest first: what a checker uses to see that no
-    /// packet arrived twice. At most [`COMPUTATION_RX_KEPT`] are kept.
-    pub fn drain_computation_rx(&mut self) -> impl Iterator<Item = ArrayVec<u8, MAX_PACKET>> + '_ {
+    /// The computation packets (port 11 channel 1) delivered to the core since the last
+    /// drain, oldest first: what a checker uses to see that no packet arrived twice. At most
+    /// [`COMPUTATION_RX_KEPT`] are kept.
+    pub fn drain_computation_rx(&mut self) -> impl Iterator<Item = ComputationRx> + '_ {
         self.computation_rx.drain(..)
     }
 
@@ -490,7 +501,10 @@ impl Crazyflie {
                 }
                 let mut kept = ArrayVec::new();
                 let _ = kept.try_extend_from_slice(payload);
-                self.computation_rx.push_back(kept);
+                self.computation_rx.push_back(ComputationRx {
+                    payload: kept,
+                    safelink: self.nrf.enabled(),
+                });
             }
             if port == 12 && header.channel.get() == 1 {
                 if self.estop || self.locked {

@@ -1276,7 +1276,7 @@ fn computation_packets_are_logged_once_each_and_the_log_is_bounded() {
     c.exchange(t, &first);
     let got: Vec<_> = c.drain_computation_rx().collect();
     assert_eq!(got.len(), 1);
-    assert_eq!(&got[0][..], &first[1..]);
+    assert_eq!(&got[0].payload[..], &first[1..]);
     for i in 1..=(COMPUTATION_RX_KEPT as u8 + 3) {
         c.exchange(t, &packet(i));
     }
@@ -1285,6 +1285,47 @@ fn computation_packets_are_logged_once_each_and_the_log_is_bounded() {
     assert_eq!(n.computation_rx_unobserved, 3);
     let got: Vec<_> = c.drain_computation_rx().collect();
     assert_eq!(got.len(), COMPUTATION_RX_KEPT);
-    assert_eq!(&got[0][..], &packet(4)[1..]);
+    assert_eq!(&got[0].payload[..], &packet(4)[1..]);
     assert_eq!(c.drain_computation_rx().count(), 0);
+}
+
+#[test]
+fn after_a_reboot_a_resent_computation_packet_is_delivered_again_and_marked_unprotected() {
+    // Chaos seed 992: the host resent a frame whose ack it had not had; the Crazyflie had
+    // delivered it, rebooted, and its radio chip (Safelink off after the boot) took each resend
+    // as new.
+    let mut c = cf();
+    c.exchange(SimTime::ZERO, &[0xFF, 0x05, 0x01]);
+    let mut f = up(Message::Computation(
+        crtp::thesis::Computation::LocalizationData {
+            src_agent: 1,
+            x_hat_m: 1.0,
+            y_hat_m: 0.0,
+            z_hat_m: 0.0,
+            alpha: 0.0,
+            beta: 0.0,
+            gamma: 0.0,
+            range_m: 0.0,
+        },
+    ))
+    .to_vec();
+    // Up bit 0: new to a chip whose bits restarted at 1.
+    f[0] &= 0xF3;
+    c.exchange(SimTime::from_millis(1), &f);
+    let got: Vec<_> = c.drain_computation_rx().collect();
+    assert_eq!(got.len(), 1);
+    assert!(got[0].safelink);
+    c.reboot(SimTime::from_millis(2));
+    c.exchange(SimTime::from_millis(3), &f);
+    c.exchange(SimTime::from_millis(4), &f);
+    let got: Vec<_> = c.drain_computation_rx().collect();
+    assert_eq!(got.len(), 2, "Safelink off: every resend is delivered");
+    assert!(got.iter().all(|r| !r.safelink && r.payload[..] == f[1..]));
+    // Enabled again, the same frame twice is one packet, protected.
+    c.exchange(SimTime::from_millis(5), &[0xFF, 0x05, 0x01]);
+    c.exchange(SimTime::from_millis(6), &f);
+    c.exchange(SimTime::from_millis(7), &f);
+    let got: Vec<_> = c.drain_computation_rx().collect();
+    assert_eq!(got.len(), 1);
+    assert!(got[0].safelink);
 }
