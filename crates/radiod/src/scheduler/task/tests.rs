@@ -47,6 +47,10 @@ struct Rig {
 }
 
 async fn rig(cfs: u8) -> Rig {
+    rig_with(cfs, Duration::from_millis(5)).await
+}
+
+async fn rig_with(cfs: u8, stats_interval: Duration) -> Rig {
     let mut ours = FakeCrazyradio::pa_dev();
     for i in 1..=cfs {
         let t = target(i);
@@ -63,7 +67,7 @@ async fn rig(cfs: u8) -> Rig {
             .await
             .expect("opens");
     let config = SchedulerConfig {
-        stats_interval: Duration::from_millis(5),
+        stats_interval,
         reopen_backoff_min: Duration::from_millis(10),
         reopen_backoff_max: Duration::from_millis(40),
         ..SchedulerConfig::default()
@@ -113,6 +117,23 @@ fn connected(l: Option<LinkState>) -> bool {
 
 fn lost(l: Option<LinkState>) -> bool {
     matches!(l, Some(LinkState::Lost { .. }))
+}
+
+/// Chaos seed 221: a session learns its link state from the stats, and after the dongle came
+/// back it waited up to a whole interval (100 ms) to hear its link was up. Here the interval
+/// never elapses: every link state the test sees was published by the link event itself.
+#[tokio::test]
+async fn a_link_coming_up_or_going_down_is_published_at_once() {
+    let r = rig_with(2, Duration::from_secs(3600)).await;
+    wait_stats(&r.handle, "connected", |s| every_link(s, connected)).await;
+    r.ours.unplug();
+    r.bus.dongles().clear();
+    wait_stats(&r.handle, "lost", |s| every_link(s, lost)).await;
+    let back = r.ours.replugged();
+    r.bus.dongles().push(back.clone());
+    wait_stats(&r.handle, "back", |s| every_link(s, connected)).await;
+    r.shutdown.cancel();
+    assert_eq!(r.join.await.expect("join"), SchedulerExit::Shutdown);
 }
 
 #[tokio::test]
