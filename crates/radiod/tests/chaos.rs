@@ -12,8 +12,10 @@ use radiod::chaos::{run_seeds, SeedReport, Summary};
 /// 3 (a 1.14 V battery sag in flight: 0.53 m/s at the floor until the firmware's thrust
 /// scale went as 1/V below 3.2 V; its in-air reboot's free fall is excused) and 181 (a
 /// neighbour landing after mocap garbage starved a flying vehicle's downlink on the shared
-/// dongle, and its session restarted the link in flight).
-const SEEDS: [u64; 8] = [1, 2, 3, 4, 6, 7, 8, 181];
+/// dongle, and its session restarted the link in flight), 221 and 806 (a client vanishing
+/// during a 2 s dongle unplug: the reopen, the link-up news, the startup behind the queue the
+/// vehicles built up, then the land, within the unplug's bound).
+const SEEDS: [u64; 10] = [1, 2, 3, 4, 6, 7, 8, 181, 221, 806];
 
 #[tokio::test(start_paused = true)]
 async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
