@@ -49,9 +49,9 @@
 //!   handle: commands, requests (which fail with `LinkLost`), estops (kept for later) and
 //!   stats (`unplugged`, `unplugs`). Nothing else in the fleet is touched: each radio has its
 //!   own task. Every [`SchedulerConfig::reopen_backoff_min`] (100 ms), doubling up to
-//!   [`SchedulerConfig::reopen_backoff_max`] (by default also 100 ms), it tries `Radio::reopen` (the same
-//!   dongle, by serial); attempts are counted (`reopen_attempts`) and failures logged at debug
-//!   level only. It tries for as long as it runs.
+//!   [`SchedulerConfig::reopen_backoff_max`] (by default also 100 ms), it tries
+//!   `Radio::reopen` (the same dongle, by serial); attempts are counted (`reopen_attempts`)
+//!   and failures logged at debug level only. It tries for as long as it runs.
 //! - **Back**: one info line; `Core::radio_back` starts every link with a fresh Safelink
 //!   handshake, and the sessions run their startup again as after any lost link.
 
