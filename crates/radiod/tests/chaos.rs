@@ -14,9 +14,11 @@ use radiod::chaos::{run_seeds, SeedReport, Summary};
 /// neighbour landing after mocap garbage starved a flying vehicle's downlink on the shared
 /// dongle, and its session restarted the link in flight), 827 (a mocap cut in a landing: the
 /// fallback's hand-back left the vehicle hovering 11 cm over its floor setpoint, and the floor
-/// timeout dropped it, 1.25 m/s) and 99 (a 1.16 V sag: the full-speed landing ramp took the
-/// vehicle to 0.50 m/s).
-const SEEDS: [u64; 10] = [1, 2, 3, 4, 6, 7, 8, 181, 827, 99];
+/// timeout dropped it, 1.25 m/s), 99 (a 1.16 V sag: the full-speed landing ramp took the
+/// vehicle to 0.50 m/s), and 221 and 806 (a client vanishing during a 2 s dongle unplug: the
+/// reopen, the link-up news, the startup behind the queue the vehicles built up, then the
+/// land, within the unplug's bound).
+const SEEDS: [u64; 12] = [1, 2, 3, 4, 6, 7, 8, 181, 827, 99, 221, 806];
 
 #[tokio::test(start_paused = true)]
 async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {
