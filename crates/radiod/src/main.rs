@@ -112,6 +112,10 @@ struct Args {
     /// One line per check; exit code 1 when any check fails. Works with --sim N too.
     #[arg(long)]
     check_hardware: bool,
+    /// Print the udev rule that gives group plugdev the Crazyradios and Crazyflies over USB,
+    /// and exit: `radiod --print-udev-rule | sudo tee /etc/udev/rules.d/99-crazyradio.rules`.
+    #[arg(long, exclusive = true)]
+    print_udev_rule: bool,
     /// With --check-hardware: print the report as JSON.
     #[arg(long, requires = "check_hardware")]
     json: bool,
@@ -314,6 +318,10 @@ fn log_filter(level: &str) -> anyhow::Result<tracing_subscriber::EnvFilter> {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
+    if args.print_udev_rule {
+        print!("{}", radiod::radio::UDEV_RULE);
+        return Ok(());
+    }
     if let (true, Some(path)) = (args.check_config, &args.config) {
         return check_config(&args, path);
     }

@@ -409,3 +409,23 @@ fn check_config_refuses_what_the_start_would_refuse() {
     assert_eq!(out.status.code(), Some(2), "{out:?}");
     assert!(text(&out.stderr).contains("missing.toml"), "{out:?}");
 }
+
+#[test]
+fn the_binary_prints_the_shipped_udev_rule() {
+    // What an installed radiod's fix text tells a lab to pipe into /etc/udev/rules.d.
+    let out = Command::new(env!("CARGO_BIN_EXE_radiod"))
+        .arg("--print-udev-rule")
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    assert_eq!(
+        text(&out.stdout),
+        read("crates/radiod/udev/99-crazyradio.rules")
+    );
+    // It is a mode of its own: nothing else may ride along.
+    let both = Command::new(env!("CARGO_BIN_EXE_radiod"))
+        .args(["--print-udev-rule", "--sim", "1"])
+        .output()
+        .unwrap();
+    assert!(!both.status.success(), "{both:?}");
+}

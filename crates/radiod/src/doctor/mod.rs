@@ -47,7 +47,7 @@ use tokio_util::sync::CancellationToken;
 use crate::config::{Config, DongleSpec, RadioKind, RadioSection};
 use crate::daemon::{Daemon, DaemonOptions};
 use crate::radio::usb_backend::select_dongle;
-use crate::radio::{DongleInfo, RadioError, UDEV_RULE_PATH};
+use crate::radio::{DongleInfo, RadioError, UDEV_RULE_INSTALL};
 use crate::scheduler::RequestOptions;
 
 /// How one check came out.
@@ -382,8 +382,7 @@ pub fn check_dongles(
 /// The command that installs the udev rule radiod ships.
 pub fn udev_fix() -> String {
     format!(
-        "install the udev rule: `sudo cp {UDEV_RULE_PATH} /etc/udev/rules.d/ && sudo udevadm \
-         control --reload-rules && sudo udevadm trigger`, `sudo usermod -aG plugdev $USER` (log \
+        "install the udev rule: `{UDEV_RULE_INSTALL}`, `sudo usermod -aG plugdev $USER` (log \
          in again), then replug the dongle"
     )
 }

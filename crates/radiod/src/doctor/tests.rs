@@ -393,7 +393,8 @@ fn a_denied_dongle_fails_with_the_udev_install_command() {
         assert_eq!(c.level, Level::Fail, "{}", r.render());
         let fix = c.fix.as_deref().unwrap();
         assert!(
-            fix.contains("sudo cp crates/radiod/udev/99-crazyradio.rules /etc/udev/rules.d/"),
+            fix.contains("radiod --print-udev-rule | sudo tee")
+                && fix.contains("/etc/udev/rules.d/99-crazyradio.rules"),
             "{fix}"
         );
         assert!(fix.contains("udevadm trigger"), "{fix}");

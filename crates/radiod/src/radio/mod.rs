@@ -46,8 +46,14 @@ pub use crazyradio::{Crazyradio, OpenConfig, UsbTimeouts};
 pub use thread::{RadioHandle, RadioThread, ThreadExit, COMMAND_QUEUE_CAPACITY};
 pub use usb_backend::{list_dongles, open_crazyradio, open_dongle, DongleInfo, UsbDevice};
 
-/// Where the udev rule this crate ships lives, for error messages.
-pub const UDEV_RULE_PATH: &str = "crates/radiod/udev/99-crazyradio.rules";
+/// The udev rule this crate ships, compiled in, so an installed binary can install it
+/// (`radiod --print-udev-rule`) without the source tree.
+pub const UDEV_RULE: &str = include_str!("../../udev/99-crazyradio.rules");
+
+/// The shell command that installs the rule from the binary and makes udev apply it.
+pub const UDEV_RULE_INSTALL: &str = "radiod --print-udev-rule | sudo tee \
+    /etc/udev/rules.d/99-crazyradio.rules >/dev/null && sudo udevadm control --reload-rules && \
+    sudo udevadm trigger";
 
 /// Everything that can go wrong talking to a Crazyradio.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -60,8 +66,7 @@ pub enum RadioError {
     /// The OS would not let us open the dongle: almost always a missing udev rule.
     #[error(
         "permission denied opening Crazyradio {device}: install the udev rule \
-         ({UDEV_RULE_PATH}: `sudo cp {UDEV_RULE_PATH} /etc/udev/rules.d/ && sudo udevadm control \
-         --reload-rules && sudo udevadm trigger`, be in group plugdev) and replug the dongle"
+         (`{UDEV_RULE_INSTALL}`, be in group plugdev) and replug the dongle"
     )]
     PermissionDenied { device: String },
     /// Another process (cfclient, a second radiod) has the dongle open.
