@@ -157,7 +157,16 @@ async fn a_sim_crazyflie_flies_on_the_radio_its_config_names() {
     let dir = tempfile::tempdir().unwrap();
     let mut c = config(5, dir.path());
     c.crazyflies[4].radio = Some("sim0".to_owned());
-    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+    assert_eq!(
+        ready_cfs_per_radio(c, DaemonOptions::default(), &["sim0", "sim1"]).await,
+        [5, 0]
+    );
+}
+
+/// Starts the daemon on `c`, waits until every Crazyflie is Ready, and counts the Crazyflies
+/// each of `radios`' schedulers carries.
+async fn ready_cfs_per_radio(c: Config, options: DaemonOptions, radios: &[&str]) -> Vec<usize> {
+    let d = Daemon::start(c, options, CancellationToken::new())
         .await
         .unwrap();
     let states = d.wait_started(Duration::from_secs(30)).await;
@@ -166,9 +175,11 @@ async fn a_sim_crazyflie_flies_on_the_radio_its_config_names() {
         "{states:?}"
     );
     let schedulers = d.schedulers();
-    let sim0 = schedulers["sim0"].stats_now().await.unwrap();
-    let sim1 = schedulers["sim1"].stats_now().await.unwrap();
-    assert_eq!((sim0.cfs.len(), sim1.cfs.len()), (5, 0));
+    let mut counts = Vec::new();
+    for r in radios {
+        counts.push(schedulers[*r].stats_now().await.unwrap().cfs.len());
+    }
+    counts
 }
 
 #[tokio::test(start_paused = true)]
@@ -193,18 +204,10 @@ async fn the_load_layout_of_radiod_sim_12_connects_every_crazyflie_on_its_radio(
         },
         ..DaemonOptions::default()
     };
-    let d = Daemon::start(c, options, CancellationToken::new())
-        .await
-        .unwrap();
-    let states = d.wait_started(Duration::from_secs(30)).await;
-    assert!(
-        states.values().all(|s| *s == SessionState::Ready),
-        "{states:?}"
+    assert_eq!(
+        ready_cfs_per_radio(c, options, &["sim0", "sim1"]).await,
+        [5, 7]
     );
-    let schedulers = d.schedulers();
-    let sim0 = schedulers["sim0"].stats_now().await.unwrap();
-    let sim1 = schedulers["sim1"].stats_now().await.unwrap();
-    assert_eq!((sim0.cfs.len(), sim1.cfs.len()), (5, 7));
 }
 
 #[tokio::test(start_paused = true)]
