@@ -367,8 +367,9 @@ fn run(args: Args) -> anyhow::Result<()> {
         let listener = tokio::net::TcpListener::bind(config.daemon.listen)
             .await
             .map_err(|e| anyhow::anyhow!("cannot listen on {}: {e}", config.daemon.listen))?;
-        let signals = tokio::spawn(wait_for_signal(shutdown.clone()));
-        let r = server::run(config, options, serve, listener, shutdown.clone()).await;
+        let stop = CancellationToken::new();
+        let signals = tokio::spawn(wait_for_signal(stop.clone(), shutdown.clone()));
+        let r = server::run(config, options, serve, listener, stop, shutdown.clone()).await;
         shutdown.cancel();
         signals.abort();
         r.map_err(anyhow::Error::from)
@@ -433,8 +434,9 @@ fn options(args: &Args) -> anyhow::Result<DaemonOptions> {
     })
 }
 
-/// Cancel `shutdown` on SIGINT or SIGTERM (the recording is finished on the way out).
-async fn wait_for_signal(shutdown: CancellationToken) {
+/// The first SIGINT or SIGTERM cancels `stop` (radiod lands what is in the air, then shuts
+/// down); a second one cancels `shutdown` at once.
+async fn wait_for_signal(stop: CancellationToken, shutdown: CancellationToken) {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{signal, SignalKind};
@@ -447,9 +449,21 @@ async fn wait_for_signal(shutdown: CancellationToken) {
             _ = tokio::signal::ctrl_c() => {}
             _ = term.recv() => {}
         }
+        tracing::info!(
+            "stopping: landing what is in the air (at most {} s; signal again to stop at once)",
+            server::LAND_ON_STOP.as_secs()
+        );
+        stop.cancel();
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => {}
+            _ = term.recv() => {}
+            _ = shutdown.cancelled() => return,
+        }
     }
     #[cfg(not(unix))]
     {
+        let _ = tokio::signal::ctrl_c().await;
+        stop.cancel();
         let _ = tokio::signal::ctrl_c().await;
     }
     tracing::info!("shutting down");

@@ -573,6 +573,48 @@ impl Daemon {
 
     /// Stop every task and finish the recording (if one is running). Returns the file, if any.
     /// A second call finds nothing left to stop.
+    /// Lands every Crazyflie in the air (taking off or flying; one already landing goes on)
+    /// and waits until none is airborne, for at most `within`: what a stop asks before the
+    /// daemon lets go of the radios (`docs/daemon.md`, "Shutdown"). Returns the ones still
+    /// airborne at the end, or out of reach (Lost: in the air or not, such a vehicle is in its
+    /// firmware's hands, as after any link loss), with their state.
+    pub async fn land_airborne(&self, within: Duration) -> Vec<(String, SessionState)> {
+        let sessions = self.fleet.sessions();
+        let started = tokio::time::Instant::now();
+        let mut landing = 0usize;
+        for (name, h) in &sessions {
+            if matches!(h.state(), SessionState::TakingOff | SessionState::Flying) {
+                match h.land().await {
+                    Ok(()) => landing += 1,
+                    Err(e) => {
+                        tracing::warn!(cf = %name, %e, "could not start a landing on the way out")
+                    }
+                }
+            }
+        }
+        if landing > 0 {
+            tracing::info!(crazyflies = landing, "landing before the stop");
+        }
+        let _ = tokio::time::timeout(within, async {
+            for (_, h) in &sessions {
+                h.wait_for(|s| !s.is_airborne()).await;
+            }
+        })
+        .await;
+        let left: Vec<(String, SessionState)> = sessions
+            .into_iter()
+            .map(|(n, h)| (n, h.state()))
+            .filter(|(_, s)| s.is_airborne() || *s == SessionState::Lost)
+            .collect();
+        if landing > 0 && left.is_empty() {
+            tracing::info!(
+                seconds = format!("{:.1}", started.elapsed().as_secs_f64()),
+                "every vehicle is down"
+            );
+        }
+        left
+    }
+
     pub async fn stop(&self) -> Option<RecordingInfo> {
         self.shutdown.cancel();
         let tasks = std::mem::take(

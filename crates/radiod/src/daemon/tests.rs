@@ -151,6 +151,31 @@ async fn a_half_metre_takeoff_hovers_at_half_a_metre() {
 }
 
 #[tokio::test(start_paused = true)]
+async fn a_stop_lands_what_is_in_the_air_before_it_lets_go() {
+    // What SIGTERM does first (server::run): every flying vehicle is landed under control,
+    // not left to its firmware's watchdog.
+    let dir = tempfile::tempdir().unwrap();
+    let shutdown = CancellationToken::new();
+    let d = ready(2, dir.path(), DaemonOptions::default(), &shutdown).await;
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    for (_, h) in d.fleet().sessions() {
+        h.takeoff().await.unwrap();
+    }
+    all_reach(&d, SessionState::Flying, Duration::from_secs(20)).await;
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    assert!((0..2).all(|v| -truth(&d, v)[2] > 0.3));
+    let left = d.land_airborne(crate::server::LAND_ON_STOP).await;
+    assert!(left.is_empty(), "{left:?}");
+    for (name, h) in d.fleet().sessions() {
+        assert_eq!(h.state(), SessionState::Landed, "{name}");
+    }
+    assert!((0..2).all(|v| -truth(&d, v)[2] < 0.05));
+    // Nothing was airborne the second time: nothing to do, at once.
+    assert!(d.land_airborne(Duration::ZERO).await.is_empty());
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
 async fn a_sim_crazyflie_flies_on_the_radio_its_config_names() {
     // Config::sim puts cf5 on sim1; moved to sim0, it is served there (the air follows the
     // config's layout) and sim1 carries nothing.

@@ -136,19 +136,46 @@ impl Api {
     }
 }
 
-/// Start the daemon from `config`, serve the API on `listener` until `shutdown`, then stop the
-/// daemon (the recording is finished on the way out).
+/// How long a stop waits for the fleet to land before it lets go of the radios (a landing from
+/// 2 m at the default 0.3 m/s takes about 7 s, and the unit in `examples/radiod.service` gives
+/// the whole stop 30 s).
+pub const LAND_ON_STOP: std::time::Duration = std::time::Duration::from_secs(15);
+
+/// Start the daemon from `config` and serve the API on `listener`. When `stop` is cancelled,
+/// land every vehicle in the air (at most [`LAND_ON_STOP`], still serving, so clients watch it
+/// happen), then cancel `shutdown`; cancelling `shutdown` directly skips the landing. Then stop
+/// the daemon (the recording is finished on the way out).
 pub async fn run(
     config: Config,
     options: DaemonOptions,
     serve_options: ServeOptions,
     listener: tokio::net::TcpListener,
+    stop: CancellationToken,
     shutdown: CancellationToken,
 ) -> Result<(), ServeError> {
     let daemon = Arc::new(Daemon::start(config, options, shutdown.clone()).await?);
     let local = listener.local_addr().ok();
     tracing::info!(addr = ?local, tls = serve_options.tls.is_some(),
         token = serve_options.token.is_some(), "serving radiod.v1");
+    let lander = {
+        let daemon = Arc::clone(&daemon);
+        let shutdown = shutdown.clone();
+        tokio::spawn(async move {
+            tokio::select! {
+                _ = stop.cancelled() => {}
+                _ = shutdown.cancelled() => return,
+            }
+            tokio::select! {
+                left = daemon.land_airborne(LAND_ON_STOP) => {
+                    for (cf, state) in left {
+                        tracing::warn!(%cf, ?state, "not down when radiod stopped: left to its firmware");
+                    }
+                }
+                _ = shutdown.cancelled() => {}
+            }
+            shutdown.cancel();
+        })
+    };
     let served = serve(
         Api::new(Arc::clone(&daemon)),
         serve_options,
@@ -156,6 +183,7 @@ pub async fn run(
         shutdown.clone(),
     )
     .await;
+    lander.abort();
     shutdown.cancel();
     if let Some(info) = daemon.stop().await {
         tracing::info!(file = %info.path.display(), "recording saved");
