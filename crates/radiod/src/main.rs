@@ -146,26 +146,13 @@ fn parse_dongle(s: &str) -> Result<radiod::radio::sim::SimDongle, String> {
 #[cfg(feature = "sim")]
 fn sim_layout_comment(config: &Config, dongle: radiod::radio::sim::SimDongle) -> String {
     use std::fmt::Write;
-    let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
     let mut out = format!(
         "# The layout of --sim {} behind {dongle:?} dongles, by the air-time model \
          (docs/daemon.md, \"The simulated fleet's layout\"): per 10 ms mocap frame\n",
         config.crazyflies.len()
     );
     for (name, b) in radiod::radio::budget::sim_radio_budgets(config, dongle) {
-        let _ = writeln!(
-            out,
-            "#   {name}: {} Crazyflies, {:.2} ms ({:.0} %): control {:.2}, positions {:.2}, \
-             computation {:.2}, log {:.2}; positions out {:.2} ms after the frame",
-            b.cfs,
-            ms(b.total()),
-            b.share() * 100.0,
-            ms(b.control),
-            ms(b.positions),
-            ms(b.computation),
-            ms(b.log),
-            ms(b.positions_end),
-        );
+        let _ = writeln!(out, "#   {name}: {b}");
     }
     out
 }

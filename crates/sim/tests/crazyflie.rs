@@ -33,6 +33,27 @@ fn fleet(n: usize, mocap_feed: bool) -> Fleet {
     .unwrap()
 }
 
+/// `n` vehicles with the C core as the fleet numbers them (agent, TDMA slot), seed 5, ranging
+/// to a UWB target at (1, 1, -0.5) NED: the localization's setting.
+fn uwb_fleet(n: usize) -> Fleet {
+    Fleet::new(
+        FleetConfig {
+            world: WorldConfig {
+                vehicle_count: n,
+                seed: 5,
+                uwb: Some(sim::UwbConfig {
+                    target_position_ned_m: sim::Vec3::new(1.0, 1.0, -0.5),
+                    ..sim::UwbConfig::default()
+                }),
+                ..WorldConfig::default()
+            },
+            ..FleetConfig::default()
+        },
+        |i| Box::new(Firmware::new(sim::crazyflie::fleet::firmware_config_of(i)).unwrap()),
+    )
+    .unwrap()
+}
+
 fn send(f: &mut Fleet, i: usize, m: Message) {
     f.handle_uplink(i, &m.to_bytes().unwrap()).unwrap();
 }
@@ -226,32 +247,7 @@ fn controller_params_reach_the_c_core() {
 #[test]
 fn computation_params_start_the_cores_localization_and_its_packets_come_down() {
     use crtp::param::Param;
-    let mut f = Fleet::new(
-        FleetConfig {
-            world: WorldConfig {
-                vehicle_count: 2,
-                seed: 5,
-                uwb: Some(sim::UwbConfig {
-                    target_position_ned_m: sim::Vec3::new(1.0, 1.0, -0.5),
-                    ..sim::UwbConfig::default()
-                }),
-                ..WorldConfig::default()
-            },
-            ..FleetConfig::default()
-        },
-        |i| {
-            Box::new(
-                Firmware::new(FirmwareConfig {
-                    address_id: (address_of(i) & 0xFF) as u8,
-                    agent: sim::crazyflie::fleet::agent_of(i),
-                    tdma_slot: sim::crazyflie::fleet::tdma_slot_of(i),
-                    ..FirmwareConfig::default()
-                })
-                .unwrap(),
-            )
-        },
-    )
-    .unwrap();
+    let mut f = uwb_fleet(2);
     assert_eq!(f.crazyflie(1).unwrap().params().get("comp.agent"), 1.0);
     let id = f.crazyflie(0).unwrap().params().id("comp.enable").unwrap();
     send(
@@ -501,32 +497,7 @@ fn a_compact_ring_gets_both_neighbours_in_one_packet() {
     use crtp::thesis::{compact_state, pack_states, Computation, ComputationType, LocState};
     let run_ring = |encoding: StateEncoding| {
         let n = 4;
-        let mut f = Fleet::new(
-            FleetConfig {
-                world: WorldConfig {
-                    vehicle_count: n,
-                    seed: 5,
-                    uwb: Some(sim::UwbConfig {
-                        target_position_ned_m: sim::Vec3::new(1.0, 1.0, -0.5),
-                        ..sim::UwbConfig::default()
-                    }),
-                    ..WorldConfig::default()
-                },
-                ..FleetConfig::default()
-            },
-            |i| {
-                Box::new(
-                    Firmware::new(FirmwareConfig {
-                        address_id: (address_of(i) & 0xFF) as u8,
-                        agent: sim::crazyflie::fleet::agent_of(i),
-                        tdma_slot: sim::crazyflie::fleet::tdma_slot_of(i),
-                        ..FirmwareConfig::default()
-                    })
-                    .unwrap(),
-                )
-            },
-        )
-        .unwrap();
+        let mut f = uwb_fleet(n);
         for i in 0..n {
             send(
                 &mut f,

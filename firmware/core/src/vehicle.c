@@ -1036,9 +1036,29 @@ static int port11_ch0(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
     return RFW_OK;
 }
 
+/* A neighbour's state (x, y, z, alpha, beta, gamma in f[0..5]) and its range
+ * (negative: not carried), unless it is this vehicle's own echoed back. */
+static void store_neighbour(rfw_vehicle *v, uint64_t now_us, uint8_t agent, const float *f,
+                            float range_m)
+{
+    rfw_neighbour *nb = &v->nb[agent];
+    if (agent == v->loc.prm.agent) {
+        return; /* our own state echoed back: not a neighbour */
+    }
+    nb->valid = 1;
+    nb->last_rx_us = now_us;
+    nb->s.x_hat = f[0];
+    nb->s.y_hat = f[1];
+    nb->s.z_hat = f[2];
+    nb->s.alpha = f[3];
+    nb->s.beta = f[4];
+    nb->s.gamma = f[5];
+    nb->range_m = range_m;
+    v->count.neighbour_rx++;
+}
+
 static int port11_ch1(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t len)
 {
-    rfw_neighbour nb;
     float f[7];
     int i;
     if (len < 2 || p[0] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION) {
@@ -1054,21 +1074,7 @@ static int port11_ch1(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t 
             return RFW_EINVAL;
         }
     }
-    if (p[1] == v->loc.prm.agent) {
-        /* our own broadcast echoed back: not a neighbour */
-        return RFW_OK;
-    }
-    nb.valid = 1;
-    nb.last_rx_us = now_us;
-    nb.s.x_hat = f[0];
-    nb.s.y_hat = f[1];
-    nb.s.z_hat = f[2];
-    nb.s.alpha = f[3];
-    nb.s.beta = f[4];
-    nb.s.gamma = f[5];
-    nb.range_m = f[6];
-    v->nb[p[1]] = nb;
-    v->count.neighbour_rx++;
+    store_neighbour(v, now_us, p[1], f, f[6]);
     return RFW_OK;
 }
 
@@ -1077,9 +1083,8 @@ static int port11_ch1(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t 
  * nothing. */
 static int port11_ch3(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t len)
 {
-    rfw_loc_shared st[RFW_PACKED_STATES_MAX];
+    float f[RFW_PACKED_STATES_MAX][6];
     uint8_t src[RFW_PACKED_STATES_MAX];
-    float f[6];
     size_t n, i, k;
     int8_t e;
     if (len < 3 || p[0] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION) {
@@ -1102,28 +1107,15 @@ static int port11_ch3(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t 
             return RFW_EINVAL;
         }
         for (k = 0; k < 6; k++) {
-            if (!rfw_decode16(p[1], e, rfw_get_u16(it + 1 + 2 * k), &f[k])) {
+            if (!rfw_decode16(p[1], e, rfw_get_u16(it + 1 + 2 * k), &f[i][k])) {
                 v->count.nonfinite++;
                 return RFW_EINVAL;
             }
         }
         src[i] = it[0];
-        st[i].x_hat = f[0];
-        st[i].y_hat = f[1];
-        st[i].z_hat = f[2];
-        st[i].alpha = f[3];
-        st[i].beta = f[4];
-        st[i].gamma = f[5];
     }
     for (i = 0; i < n; i++) {
-        if (src[i] == v->loc.prm.agent) {
-            continue; /* our own state echoed back: not a neighbour */
-        }
-        v->nb[src[i]].valid = 1;
-        v->nb[src[i]].last_rx_us = now_us;
-        v->nb[src[i]].s = st[i];
-        v->nb[src[i]].range_m = -1.0f;
-        v->count.neighbour_rx++;
+        store_neighbour(v, now_us, src[i], f[i], -1.0f);
     }
     return RFW_OK;
 }

@@ -667,22 +667,13 @@ fn warn_overloaded_radios(config: &Config, options: &DaemonOptions) {
         let _ = options;
         crate::radio::sim::SimDongle::default()
     };
-    let ms = |d: Duration| d.as_secs_f64() * 1e3;
     for (radio, dongle, b) in crate::radio::budget::overloaded(config, sim) {
         tracing::warn!(
             radio,
             ?dongle,
-            crazyflies = b.cfs,
-            air_ms = format!("{:.2}", ms(b.total())),
-            positions_out_ms = format!("{:.2}", ms(b.positions_end)),
             "this radio's load needs more than a 10 ms mocap frame of air time in the model \
-             (control {:.2}, positions {:.2}, computation {:.2}, log {:.2} ms): expect \
-             dropped computation packets, late log and slow requests; put some Crazyflies on \
-             another radio (docs/daemon.md, \"The simulated fleet's layout\")",
-            ms(b.control),
-            ms(b.positions),
-            ms(b.computation),
-            ms(b.log),
+             ({b}): expect dropped computation packets, late log and slow requests; put some \
+             Crazyflies on another radio (docs/daemon.md, \"The simulated fleet's layout\")"
         );
     }
 }

@@ -7,7 +7,7 @@ use std::time::Duration;
 use crtp::header::{Direction, Header, Port};
 use crtp::message::Service;
 use crtp::safelink::Frame;
-use crtp::thesis::{compact_state, pack_states, Computation};
+use crtp::thesis::{pack_states, Computation};
 use netemu::{AgentId, DropReason, Edge, PartitionId, Router, TraceRecord};
 use tokio::sync::{broadcast, mpsc};
 use tokio::time::Instant;
@@ -92,17 +92,39 @@ fn router_error(e: netemu::Error) -> NetworkError {
     }
 }
 
-/// The packet's localization fields if it is a well-formed port 11 channel 1 packet, or a
-/// channel 3 compact state, from agent `from` (`Ok(None)` for another computation type);
-/// `Err` if radiod must refuse it.
-fn check_packet(frame: &[u8], from: u8) -> Result<Option<Localization>, ()> {
+/// The packet as a computation, if it is a well-formed port 11 channel 1 packet, or a channel 3
+/// compact state, from agent `from`; `Err` if radiod must refuse it.
+fn decode_from(frame: &[u8], from: u8) -> Result<Computation, ()> {
     let (&h, payload) = frame.split_first().ok_or(())?;
     let header = Header::from_byte(h);
     if header.port != Port::COMPUTATION || !matches!(header.channel.get(), 1 | 3) {
         return Err(());
     }
-    match Computation::decode(Direction::Downlink, header.channel, payload) {
-        Ok(Computation::LocalizationData {
+    let c = Computation::decode(Direction::Downlink, header.channel, payload).map_err(|_| ())?;
+    let src = match &c {
+        Computation::LocalizationData { src_agent, .. } | Computation::Data { src_agent, .. } => {
+            *src_agent
+        }
+        Computation::LocalizationCompact { state, .. } => state.src_agent,
+        _ => return Err(()),
+    };
+    if src == from {
+        Ok(c)
+    } else {
+        Err(())
+    }
+}
+
+/// The packet's localization fields if it is a well-formed port 11 channel 1 packet, or a
+/// channel 3 compact state, from agent `from` (`Ok(None)` for another computation type);
+/// `Err` if radiod must refuse it.
+fn check_packet(frame: &[u8], from: u8) -> Result<Option<Localization>, ()> {
+    Ok(localization_of(&decode_from(frame, from)?))
+}
+
+fn localization_of(c: &Computation) -> Option<Localization> {
+    match *c {
+        Computation::LocalizationData {
             src_agent,
             x_hat_m,
             y_hat_m,
@@ -111,7 +133,7 @@ fn check_packet(frame: &[u8], from: u8) -> Result<Option<Localization>, ()> {
             beta,
             gamma,
             range_m,
-        }) if src_agent == from => Ok(Some(Localization {
+        } => Some(Localization {
             src_agent,
             x_hat_m: x_hat_m.into(),
             y_hat_m: y_hat_m.into(),
@@ -120,30 +142,29 @@ fn check_packet(frame: &[u8], from: u8) -> Result<Option<Localization>, ()> {
             beta: beta.into(),
             gamma: gamma.into(),
             range_m: range_m.into(),
-        })),
-        Ok(Computation::LocalizationCompact { state, range_m, .. }) if state.src_agent == from => {
-            Ok(Some(Localization {
-                src_agent: state.src_agent,
-                x_hat_m: state.x_hat_m.into(),
-                y_hat_m: state.y_hat_m.into(),
-                z_hat_m: state.z_hat_m.into(),
-                alpha: state.alpha.into(),
-                beta: state.beta.into(),
-                gamma: state.gamma.into(),
-                range_m: range_m.into(),
-            }))
-        }
-        Ok(Computation::Data { src_agent, .. }) if src_agent == from => Ok(None),
-        _ => Err(()),
+        }),
+        Computation::LocalizationCompact { state, range_m, .. } => Some(Localization {
+            src_agent: state.src_agent,
+            x_hat_m: state.x_hat_m.into(),
+            y_hat_m: state.y_hat_m.into(),
+            z_hat_m: state.z_hat_m.into(),
+            alpha: state.alpha.into(),
+            beta: state.beta.into(),
+            gamma: state.gamma.into(),
+            range_m: range_m.into(),
+        }),
+        _ => None,
     }
 }
 
-/// What a receiver gets for `frame` (checked by [`check_packet`]): a compact state as a
-/// one-item packed packet (port 11 channel 3 towards the vehicle: the state without the range,
-/// which only the ground logs), anything else unchanged.
-fn delivery_frame(frame: &Frame) -> Frame {
-    match compact_state(frame).map(|(enc, s)| pack_states(enc, &[s])) {
-        Some(Ok(packed)) => packed,
+/// What a receiver gets for `frame`, which decoded as `c` ([`decode_from`]): a compact state
+/// as a one-item packed packet (port 11 channel 3 towards the vehicle: the state without the
+/// range, which only the ground logs), anything else unchanged.
+fn delivery_frame(frame: &Frame, c: &Computation) -> Frame {
+    match c {
+        Computation::LocalizationCompact {
+            encoding, state, ..
+        } => pack_states(*encoding, &[*state]).unwrap_or_else(|_| frame.clone()),
         _ => frame.clone(),
     }
 }
@@ -237,12 +258,13 @@ impl Task {
 
     fn input(&mut self, i: Input) {
         let now = self.now();
-        if check_packet(&i.frame, i.from).is_err() || !self.router.has_agent(id(i.from)) {
+        let decoded = decode_from(&i.frame, i.from);
+        let (Ok(c), true) = (&decoded, self.router.has_agent(id(i.from))) else {
             self.books.agent(i.from).rejected += 1;
             return;
-        }
+        };
         let routed = Routed {
-            deliver: delivery_frame(&i.frame),
+            deliver: delivery_frame(&i.frame, c),
             frame: i.frame,
             submitted_at: i.submitted_at,
         };
@@ -728,7 +750,7 @@ mod compact_tests {
         assert_eq!((l.src_agent, l.x_hat_m, l.range_m), (3, 1.5, 2.0));
         // Another agent's state under this agent's name is refused, as on channel 1.
         assert!(check_packet(&f, 4).is_err());
-        let d = delivery_frame(&f);
+        let d = delivery_frame(&f, &decode_from(&f, 3).unwrap());
         assert_eq!(d, pack_states(StateEncoding::F16, &[state(3)]).unwrap());
         assert_eq!(d.len(), 1 + 3 + 13, "the range stays on the ground");
         // Channel 1 goes unchanged.
@@ -746,7 +768,7 @@ mod compact_tests {
         .unwrap()
         .to_bytes();
         assert!(check_packet(&wide, 3).unwrap().is_some());
-        assert_eq!(delivery_frame(&wide), wide);
+        assert_eq!(delivery_frame(&wide, &decode_from(&wide, 3).unwrap()), wide);
         // A packed packet (what goes to a vehicle) is not something a vehicle sends.
         assert!(check_packet(&d, 3).is_err());
     }

@@ -114,6 +114,27 @@ impl Budget {
     }
 }
 
+/// `5 Crazyflies, 7.70 ms (77 %): control 0.00, positions 0.70, computation 7.00, log 0.00;
+/// positions out 1.40 ms after the frame` (what `--print-config` and the daemon's warning say).
+impl std::fmt::Display for Budget {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        write!(
+            f,
+            "{} Crazyflies, {:.2} ms ({:.0} %): control {:.2}, positions {:.2}, computation \
+             {:.2}, log {:.2}; positions out {:.2} ms after the frame",
+            self.cfs,
+            ms(self.total()),
+            self.share() * 100.0,
+            ms(self.control),
+            ms(self.positions),
+            ms(self.computation),
+            ms(self.log),
+            ms(self.positions_end),
+        )
+    }
+}
+
 /// The position latency a layout must keep (issue targets: p99 under 5 ms on a 2.0 in inline
 /// mode, under 10 ms on the others).
 pub fn latency_target(dongle: SimDongle) -> Duration {
@@ -273,13 +294,9 @@ pub fn sim_positions(cf: &CrazyflieConfig) -> PositionLoad {
 pub fn sim_radio_budgets(config: &Config, dongle: SimDongle) -> Vec<(String, Budget)> {
     radio_budgets(config, dongle)
         .into_iter()
-        .filter(|(name, _, _)| {
-            config
-                .radios
-                .iter()
-                .any(|r| r.name == *name && r.kind == RadioKind::Sim)
-        })
-        .map(|(name, _, b)| (name, b))
+        .zip(&config.radios)
+        .filter(|(_, r)| r.kind == RadioKind::Sim)
+        .map(|((name, _, b), _)| (name, b))
         .collect()
 }
 

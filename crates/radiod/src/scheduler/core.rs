@@ -2262,7 +2262,8 @@ fn fail_all(
 /// vehicle), if it is one.
 fn packed_states(frame: &Frame) -> Option<(StateEncoding, ArrayVec<LocState, MAX_PACKED_STATES>)> {
     let (&h, payload) = frame.split_first()?;
-    if h & 0xF3 != 0xB3 {
+    let header = crtp::Header::from_byte(h);
+    if (header.port, header.channel) != (Port::COMPUTATION, Channel::C3) {
         return None;
     }
     match Computation::decode(Direction::Uplink, Channel::C3, payload) {
