@@ -255,6 +255,16 @@ fn fleet_status_flight_and_errors_against_sim_4() {
             .to_vec(),
         "{comp:?}"
     );
+    d.ok(&["compute", "encoding", "i16", "cf2", "--scale-exp", "-10"]);
+    let cf2 = d.json_lines(&["compute", "show", "cf2"]);
+    assert_eq!(
+        (&cf2[0]["encoding"], &cf2[0]["scale_exp"]),
+        (&Value::from("STATE_ENCODING_I16"), &Value::from(-10)),
+        "{cf2:?}"
+    );
+    let bad = d.run(&["compute", "encoding", "f16", "cf2", "--scale-exp", "-10"]);
+    assert_eq!(code(&bad), Some(3), "an exponent for f16: {bad:?}");
+    d.ok(&["compute", "encoding", "f32", "cf2"]);
     let bad = d.run(&["compute", "show", "cf1", "cf9"]);
     assert_eq!(code(&bad), Some(4), "{bad:?}");
     let bad = d.run(&["controller", "show", "@nobody"]);

@@ -766,6 +766,9 @@ async fn computation_settings() {
         .unwrap();
         assert_eq!(get(&c).await.enabled, enabled);
     }
+    let g = get(&c).await;
+    encoding_settings(&mut c, &lease, g).await;
+
     let unknown = pb::StreamComputationRequest {
         target: Some(target(&["cf12"])),
         include_network: false,
@@ -774,6 +777,120 @@ async fn computation_settings() {
         code(c.stream_computation(unknown).await, "unknown"),
         Code::NotFound
     );
+}
+
+/// The encoding part of `computation_settings` (cf4 under `lease`, `g` its state now): bad
+/// requests are refused, and a switch to float16 shows in what the vehicle then sends.
+async fn encoding_settings(c: &mut Computation, lease: &str, g: pb::GetComputationResponse) {
+    assert_eq!(
+        (g.encoding, g.scale_exp),
+        (pb::StateEncoding::F32 as i32, 0),
+        "the startup wrote the config's encoding"
+    );
+    let set =
+        |encoding: pb::StateEncoding, scale_exp: Option<i32>| pb::SetComputationEncodingRequest {
+            target: Some(target(&["cf4"])),
+            lease_id: lease.to_owned(),
+            encoding: encoding as i32,
+            scale_exp,
+        };
+    for (bad, what) in [
+        (set(pb::StateEncoding::Unspecified, None), "no encoding"),
+        (
+            set(pb::StateEncoding::F16, Some(-12)),
+            "an exponent for f16",
+        ),
+        (set(pb::StateEncoding::I16, Some(9)), "an exponent above 8"),
+        (
+            set(pb::StateEncoding::I16, Some(-25)),
+            "an exponent below -24",
+        ),
+    ] {
+        assert_eq!(
+            code(c.set_computation_encoding(bad).await, what),
+            Code::InvalidArgument,
+            "{what}"
+        );
+    }
+    let mut unleased = set(pb::StateEncoding::F16, None);
+    unleased.lease_id = String::new();
+    assert_eq!(
+        code(c.set_computation_encoding(unleased).await, "no lease"),
+        Code::PermissionDenied
+    );
+    let now = |c: &mut Computation| {
+        let mut c = c.clone();
+        async move {
+            let g = c
+                .get_computation(pb::GetComputationRequest {
+                    cf: "cf4".to_owned(),
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            (g.encoding, g.scale_exp)
+        }
+    };
+    let r = c
+        .set_computation_encoding(set(pb::StateEncoding::I16, None))
+        .await
+        .unwrap();
+    assert_eq!(r.into_inner().names, ["cf4"]);
+    assert_eq!(
+        now(c).await,
+        (pb::StateEncoding::I16 as i32, -12),
+        "the default step"
+    );
+
+    // float32 values of the estimate are almost never exact in float16 (13 low mantissa bits
+    // zero); float16 ones always are.
+    let f16_exact = |v: f64| (v as f32).to_bits() & 0x1fff == 0;
+    let sent = |c: &mut Computation| {
+        let mut c = c.clone();
+        async move {
+            let mut s = c
+                .stream_computation(pb::StreamComputationRequest {
+                    target: Some(target(&["cf4"])),
+                    include_network: false,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            let mut values = Vec::new();
+            while values.len() < 60 {
+                let m = next(&mut s).await;
+                if let (Some(pb::stream_computation_response::Data::Localization(l)), true) =
+                    (m.data, m.src == "cf4")
+                {
+                    let e = l.estimate.unwrap();
+                    values.extend([e.x, e.y, e.z]);
+                }
+            }
+            values
+        }
+    };
+    c.set_computation_encoding(set(pb::StateEncoding::F32, None))
+        .await
+        .unwrap();
+    assert_eq!(now(c).await, (pb::StateEncoding::F32 as i32, 0));
+    let before = sent(c).await;
+    assert!(
+        before.iter().any(|v| !f16_exact(*v)),
+        "float32 traffic: {before:?}"
+    );
+    c.set_computation_encoding(set(pb::StateEncoding::F16, None))
+        .await
+        .unwrap();
+    assert_eq!(now(c).await, (pb::StateEncoding::F16 as i32, 0));
+    // The first packets may have left before the switch.
+    let after = sent(c).await;
+    assert!(
+        after[30..].iter().all(|v| f16_exact(*v)),
+        "float16 traffic: {after:?}"
+    );
+    c.set_computation_encoding(set(pb::StateEncoding::F32, None))
+        .await
+        .unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -38,6 +38,7 @@ PidLoopName = Literal[
 ]
 EndActionName = Literal["hold", "land", "default"]
 RoutineName = Literal["default", "table", "high_level"]
+EncodingName = Literal["f32", "f16", "i16"]
 
 
 class RadiodError(Exception):
@@ -137,6 +138,14 @@ def controller_type(
             "sgsf": controller_pb2.CONTROLLER_TYPE_SGSF,
         }[c]
     return c
+
+
+def state_encoding(
+    e: EncodingName | computation_pb2.StateEncoding.ValueType,
+) -> computation_pb2.StateEncoding.ValueType:
+    if isinstance(e, str):
+        return computation_pb2.StateEncoding.Value("STATE_ENCODING_" + e.upper())
+    return e
 
 
 def pid_loop(

@@ -32,6 +32,7 @@ from radiod_client import AioStubs, connect_aio
 from radiod_client._util import (
     READY_OR_BEYOND,
     ControllerName,
+    EncodingName,
     EndActionName,
     LeaseRequired,
     PidLoopName,
@@ -52,6 +53,7 @@ from radiod_client._util import (
     routine,
     rpc_error,
     seconds,
+    state_encoding,
     strip_scheme,
     target,
 )
@@ -885,6 +887,29 @@ class AsyncFleet:
                 target=target(which),
                 lease_id=await self._lease_id(names_of(which), lease),
                 rate_hz=rate_hz,
+            ),
+        )
+        return list(r.names)
+
+    async def set_computation_encoding(
+        self,
+        which: TargetLike,
+        encoding: EncodingName | computation_pb2.StateEncoding.ValueType,
+        *,
+        scale_exp: int | None = None,
+        lease: AsyncLease | str | None = None,
+    ) -> list[str]:
+        """Set how the localization's state goes on the wire: ``"f32"`` (one packet per
+        state), ``"f16"`` or ``"i16"`` (16-bit, both ring neighbours' states in one packet;
+        ``scale_exp``, i16 only: a step of 2**scale_exp, -24 to 8, default -12)."""
+        r = await self._unary(
+            "SetComputationEncoding",
+            self.stubs.computation.SetComputationEncoding,
+            computation_pb2.SetComputationEncodingRequest(
+                target=target(which),
+                lease_id=await self._lease_id(names_of(which), lease),
+                encoding=state_encoding(encoding),
+                scale_exp=scale_exp,
             ),
         )
         return list(r.names)

@@ -40,6 +40,7 @@ import grpc
 from radiod_client import Stubs, connect
 from radiod_client._util import (
     ControllerName,
+    EncodingName,
     EndActionName,
     PidLoopName,
     RadiodError,
@@ -625,6 +626,21 @@ class Fleet:
         self, which: TargetLike, rate_hz: int, *, lease: Lease | str | None = None
     ) -> list[str]:
         return self._run(self._a.set_computation_rate(which, rate_hz, lease=_lease(lease)))
+
+    @_doc(AsyncFleet.set_computation_encoding)
+    def set_computation_encoding(
+        self,
+        which: TargetLike,
+        encoding: EncodingName | computation_pb2.StateEncoding.ValueType,
+        *,
+        scale_exp: int | None = None,
+        lease: Lease | str | None = None,
+    ) -> list[str]:
+        return self._run(
+            self._a.set_computation_encoding(
+                which, encoding, scale_exp=scale_exp, lease=_lease(lease)
+            )
+        )
 
     # -- streams ----------------------------------------------------------------------------
 

@@ -1,8 +1,8 @@
-//! `compute show|enable|disable|rate|params|stream`: the on-board computation on port 11.
+//! `compute show|enable|disable|rate|encoding|params|stream`: the on-board computation on port 11.
 
 use std::time::Duration;
 
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use radiod_api::v1 as pb;
 use serde_json::json;
 use tokio_stream::StreamExt;
@@ -47,6 +47,20 @@ pub(crate) enum ComputeCommand {
         #[command(flatten)]
         lease: LeaseArgs,
     },
+    /// Set how the localization's state goes on the wire: `f32` (the thesis's, one packet per
+    /// state), or `f16` / `i16`, 16-bit forms that carry both ring neighbours' states in one
+    /// packet.
+    Encoding {
+        encoding: Encoding,
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(required = true, num_args = 1..)]
+        target: Vec<String>,
+        /// With `i16`: the step is 2^EXP, -24 to 8 (default -12: 0.24 mm, up to 8 m).
+        #[arg(long, value_name = "EXP", allow_negative_numbers = true)]
+        scale_exp: Option<i32>,
+        #[command(flatten)]
+        lease: LeaseArgs,
+    },
     /// Set one Crazyflie's localization parameters (thesis chapter 8).
     Params(ParamsArgs),
     /// Print computation traffic as it happens.
@@ -63,6 +77,24 @@ pub(crate) enum ComputeCommand {
         #[arg(long)]
         duration: Option<f64>,
     },
+}
+
+/// A state encoding on the command line.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum Encoding {
+    F32,
+    F16,
+    I16,
+}
+
+impl From<Encoding> for pb::StateEncoding {
+    fn from(e: Encoding) -> pb::StateEncoding {
+        match e {
+            Encoding::F32 => pb::StateEncoding::F32,
+            Encoding::F16 => pb::StateEncoding::F16,
+            Encoding::I16 => pb::StateEncoding::I16,
+        }
+    }
 }
 
 #[derive(Debug, Args)]
@@ -146,6 +178,30 @@ pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError
                         .map(|r| r.into_inner().names)
                 },
             )
+            .await
+        }
+        ComputeCommand::Encoding {
+            encoding,
+            target: words,
+            scale_exp,
+            lease,
+        } => {
+            let what = match scale_exp {
+                Some(e) => format!("encoding {encoding:?} 2^{e}"),
+                None => format!("encoding {encoding:?}"),
+            };
+            leased_change(conn, &words, &lease, &what, async |t, lease_id| {
+                conn.computation()
+                    .set_computation_encoding(pb::SetComputationEncodingRequest {
+                        target: Some(t),
+                        lease_id,
+                        encoding: pb::StateEncoding::from(encoding) as i32,
+                        scale_exp,
+                    })
+                    .await
+                    .map_err(rpc("SetComputationEncoding"))
+                    .map(|r| r.into_inner().names)
+            })
             .await
         }
         ComputeCommand::Params(a) => {
@@ -268,10 +324,16 @@ async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
         return print_json(&json!({
             "cf": cf, "type": r.r#type().as_str_name(), "enabled": r.enabled,
             "rate_hz": r.rate_hz, "localization": loc,
+            "encoding": r.encoding().as_str_name(), "scale_exp": r.scale_exp,
         }));
     }
+    let encoding = match r.encoding() {
+        pb::StateEncoding::Unspecified => String::new(),
+        pb::StateEncoding::I16 => format!(", i16 step 2^{}", r.scale_exp),
+        e => format!(", {}", render::short(e.as_str_name(), "STATE_ENCODING_")),
+    };
     let mut text = format!(
-        "{cf}: {} {}, {} Hz\n",
+        "{cf}: {} {}, {} Hz{encoding}\n",
         render::short(r.r#type().as_str_name(), "COMPUTATION_TYPE_"),
         if r.enabled { "running" } else { "stopped" },
         r.rate_hz

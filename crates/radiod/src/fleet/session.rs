@@ -287,6 +287,8 @@ pub struct Configured {
     pub thrust_controller: Option<bool>,
     pub computation_enabled: Option<bool>,
     pub computation_rate_hz: Option<u16>,
+    /// The localization's state encoding (port 11 ch 2 opcode 3).
+    pub computation_encoding: Option<crtp::thesis::StateEncoding>,
     /// The agent number and parameters of the last localization update.
     pub localization: Option<(u8, LocalizationParams)>,
 }
@@ -298,6 +300,7 @@ enum ConfigChange {
     Thrust(bool),
     ComputationEnabled(bool),
     ComputationRate(u16),
+    ComputationEncoding(crtp::thesis::StateEncoding),
     Localization(u8, LocalizationParams),
 }
 
@@ -308,6 +311,7 @@ impl Configured {
             ConfigChange::Thrust(on) => self.thrust_controller = Some(on),
             ConfigChange::ComputationEnabled(on) => self.computation_enabled = Some(on),
             ConfigChange::ComputationRate(hz) => self.computation_rate_hz = Some(hz),
+            ConfigChange::ComputationEncoding(e) => self.computation_encoding = Some(e),
             ConfigChange::Localization(a, p) => self.localization = Some((a, p)),
         }
     }
@@ -324,6 +328,7 @@ impl Configured {
             thrust_controller: Some(false),
             computation_enabled: running.then_some(c.enabled),
             computation_rate_hz: running.then_some(c.rate_hz),
+            computation_encoding: c.state_encoding().filter(|_| running),
             localization: match (c.kind, cf.agent) {
                 (crate::config::ComputationKind::Localization, Some(a)) => {
                     Some((a, c.localization.unwrap_or_default()))
@@ -357,6 +362,7 @@ enum Op {
     ThrustController(bool),
     ComputationEnabled(bool),
     ComputationRate(u16),
+    ComputationEncoding(crtp::thesis::StateEncoding),
     ComputationParams(LocalizationParams),
 }
 
@@ -413,6 +419,7 @@ impl std::fmt::Debug for Op {
             Op::ThrustController(_) => "ThrustController",
             Op::ComputationEnabled(_) => "ComputationEnabled",
             Op::ComputationRate(_) => "ComputationRate",
+            Op::ComputationEncoding(_) => "ComputationEncoding",
             Op::ComputationParams(_) => "ComputationParams",
         })
     }
@@ -610,6 +617,21 @@ impl SessionHandle {
             )));
         }
         self.op(Op::ComputationRate(rate_hz)).await
+    }
+
+    /// Port 11 ch 2 opcode 3: how the localization's state goes on the wire.
+    pub async fn set_computation_encoding(
+        &self,
+        encoding: crtp::thesis::StateEncoding,
+    ) -> Result<(), SessionError> {
+        if let crtp::thesis::StateEncoding::I16 { scale_exp } = encoding {
+            if !crtp::thesis::SCALE_EXP.contains(&scale_exp) {
+                return Err(SessionError::InvalidArgument(format!(
+                    "scale_exp {scale_exp} is outside -24..=8"
+                )));
+            }
+        }
+        self.op(Op::ComputationEncoding(encoding)).await
     }
 
     pub async fn set_computation_params(&self, p: LocalizationParams) -> Result<(), SessionError> {
@@ -1114,6 +1136,7 @@ impl Session {
                     Op::ThrustController(on) => Some(ConfigChange::Thrust(*on)),
                     Op::ComputationEnabled(on) => Some(ConfigChange::ComputationEnabled(*on)),
                     Op::ComputationRate(hz) => Some(ConfigChange::ComputationRate(*hz)),
+                    Op::ComputationEncoding(e) => Some(ConfigChange::ComputationEncoding(*e)),
                     Op::ComputationParams(p) => agent.map(|a| ConfigChange::Localization(a, *p)),
                     Op::Localization(a, p) => Some(ConfigChange::Localization(*a, *p)),
                     _ => None,
@@ -1128,6 +1151,9 @@ impl Session {
                             startup::set_computation_enabled(&s, on).await
                         }
                         Op::ComputationRate(hz) => startup::set_computation_rate(&s, hz).await,
+                        Op::ComputationEncoding(e) => {
+                            startup::set_computation_encoding(&s, e).await
+                        }
                         Op::ComputationParams(p) => match agent {
                             Some(a) => startup::send_localization_params(&s, a, p).await,
                             None => Err(InitError::Config {

@@ -31,7 +31,7 @@ use super::Api;
 use crate::config::LocalizationParams;
 use crate::fleet::{CfEvent, SessionHandle};
 use crtp::message::Message;
-use crtp::thesis::ComputationType;
+use crtp::thesis::{ComputationType, StateEncoding};
 
 /// Messages buffered per StreamComputation stream: about half a second of four agents at
 /// the thesis's 100 Hz, plus what HTTP/2 itself buffers.
@@ -71,6 +71,40 @@ fn localization_to_pb(agent: u8, p: &LocalizationParams) -> pb::LocalizationPara
 }
 
 /// The parameters of a request, validated: (agent, parameters with their slot).
+/// The API's form of a state encoding: the enum and the exponent (0 unless i16).
+pub fn encoding_to_pb(e: StateEncoding) -> (pb::StateEncoding, i32) {
+    match e {
+        StateEncoding::F32 => (pb::StateEncoding::F32, 0),
+        StateEncoding::F16 => (pb::StateEncoding::F16, 0),
+        StateEncoding::I16 { scale_exp } => (pb::StateEncoding::I16, i32::from(scale_exp)),
+    }
+}
+
+/// A request's encoding, checked: the enum set, and an exponent in range for i16 only.
+fn encoding_from_pb(encoding: i32, scale_exp: Option<i32>) -> Result<StateEncoding, Status> {
+    let kind = pb::StateEncoding::try_from(encoding).unwrap_or(pb::StateEncoding::Unspecified);
+    match (kind, scale_exp) {
+        (pb::StateEncoding::Unspecified, _) => Err(Status::invalid_argument(format!(
+            "encoding {encoding}: set STATE_ENCODING_F32, _F16 or _I16"
+        ))),
+        (pb::StateEncoding::F32 | pb::StateEncoding::F16, Some(_)) => Err(
+            Status::invalid_argument("scale_exp is for STATE_ENCODING_I16 only"),
+        ),
+        (pb::StateEncoding::F32, None) => Ok(StateEncoding::F32),
+        (pb::StateEncoding::F16, None) => Ok(StateEncoding::F16),
+        (pb::StateEncoding::I16, e) => {
+            let e = e.unwrap_or(i32::from(crate::config::DEFAULT_SCALE_EXP));
+            i8::try_from(e)
+                .ok()
+                .filter(|e| crtp::thesis::SCALE_EXP.contains(e))
+                .map(|scale_exp| StateEncoding::I16 { scale_exp })
+                .ok_or_else(|| {
+                    Status::invalid_argument(format!("scale_exp {e} is outside -24 to 8"))
+                })
+        }
+    }
+}
+
 fn localization_from_pb(p: &pb::LocalizationParams) -> Result<(u8, LocalizationParams), Status> {
     // The firmware takes them as f32.
     if super::convert::finite(p.step_h, "localization.step_h")? <= 0.0 {
@@ -167,11 +201,16 @@ impl Computation for ComputationService {
             .configured
             .localization
             .map(|(a, p)| localization_to_pb(a, &p));
+        let written = h.status().borrow().configured.computation_encoding;
+        let (encoding, scale_exp) =
+            written.map_or((pb::StateEncoding::Unspecified, 0), encoding_to_pb);
         Ok(Response::new(pb::GetComputationResponse {
             r#type: type_to_pb(kind) as i32,
             enabled,
             rate_hz: u32::from(rate_hz),
             localization,
+            encoding: encoding as i32,
+            scale_exp,
         }))
     }
 
@@ -209,6 +248,27 @@ impl Computation for ComputationService {
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
         let names = in_turn(&hs, "written", |h| h.set_computation_rate(rate)).await?;
         Ok(Response::new(pb::SetComputationRateResponse { names }))
+    }
+
+    async fn set_computation_encoding(
+        &self,
+        request: Request<pb::SetComputationEncodingRequest>,
+    ) -> Result<Response<pb::SetComputationEncodingResponse>, Status> {
+        let r = request.into_inner();
+        let encoding = encoding_from_pb(r.encoding, r.scale_exp)?;
+        let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
+        for h in &hs {
+            let (kind, _, _) = self.installed(h).await?;
+            if kind != ComputationType::Localization {
+                return Err(Status::failed_precondition(format!(
+                    "{}: the installed computation is {kind:?}; only the localization has a \
+                     state encoding",
+                    h.name()
+                )));
+            }
+        }
+        let names = in_turn(&hs, "written", |h| h.set_computation_encoding(encoding)).await?;
+        Ok(Response::new(pb::SetComputationEncodingResponse { names }))
     }
 
     async fn set_computation_params(

@@ -61,6 +61,40 @@ COMPUTATION_TYPE_LOCALIZATION: ComputationType.ValueType  # 2
 """Distributed localization, thesis chapter 8 (wire type 1)."""
 Global___ComputationType: _TypeAlias = ComputationType  # noqa: Y015
 
+class _StateEncoding:
+    ValueType = _typing.NewType("ValueType", _builtins.int)
+    V: _TypeAlias = ValueType  # noqa: Y015
+
+class _StateEncodingEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_StateEncoding.ValueType], _builtins.type):
+    DESCRIPTOR: _descriptor.EnumDescriptor
+    STATE_ENCODING_UNSPECIFIED: _StateEncoding.ValueType  # 0
+    """Not an encoding; never sent by radiod. In GetComputationResponse: not known (radiod has
+    not written one since connecting).
+    """
+    STATE_ENCODING_F32: _StateEncoding.ValueType  # 1
+    """IEEE binary32 on channel 1, one 30-byte packet per state (the thesis's form)."""
+    STATE_ENCODING_F16: _StateEncoding.ValueType  # 2
+    """IEEE binary16 on channel 3: 11 significant bits, at most 65504 in magnitude."""
+    STATE_ENCODING_I16: _StateEncoding.ValueType  # 3
+    """A 16-bit integer times 2^scale_exp on channel 3: a fixed step, at most 32767 steps."""
+
+class StateEncoding(_StateEncoding, metaclass=_StateEncodingEnumTypeWrapper):
+    """How a computation's shared values go on the wire (port 11 channel 2 opcode 3). The wire
+    value is the enum value minus one.
+    """
+
+STATE_ENCODING_UNSPECIFIED: StateEncoding.ValueType  # 0
+"""Not an encoding; never sent by radiod. In GetComputationResponse: not known (radiod has
+not written one since connecting).
+"""
+STATE_ENCODING_F32: StateEncoding.ValueType  # 1
+"""IEEE binary32 on channel 1, one 30-byte packet per state (the thesis's form)."""
+STATE_ENCODING_F16: StateEncoding.ValueType  # 2
+"""IEEE binary16 on channel 3: 11 significant bits, at most 65504 in magnitude."""
+STATE_ENCODING_I16: StateEncoding.ValueType  # 3
+"""A 16-bit integer times 2^scale_exp on channel 3: a fixed step, at most 32767 steps."""
+Global___StateEncoding: _TypeAlias = StateEncoding  # noqa: Y015
+
 class _ComputationEventKind:
     ValueType = _typing.NewType("ValueType", _builtins.int)
     V: _TypeAlias = ValueType  # noqa: Y015
@@ -163,12 +197,20 @@ class GetComputationResponse(_message.Message):
     ENABLED_FIELD_NUMBER: _builtins.int
     RATE_HZ_FIELD_NUMBER: _builtins.int
     LOCALIZATION_FIELD_NUMBER: _builtins.int
+    ENCODING_FIELD_NUMBER: _builtins.int
+    SCALE_EXP_FIELD_NUMBER: _builtins.int
     type: Global___ComputationType.ValueType
     """The installed computation."""
     enabled: _builtins.bool
     """Whether it is running."""
     rate_hz: _builtins.int
     """Its step rate, Hz (1-1000)."""
+    encoding: Global___StateEncoding.ValueType
+    """The state encoding radiod last wrote (the config's at connect, or SetComputationEncoding's
+    since); UNSPECIFIED when it has written none (a computation of type NONE).
+    """
+    scale_exp: _builtins.int
+    """With STATE_ENCODING_I16: the step's exponent, -24 to 8. Otherwise 0."""
     @_builtins.property
     def localization(self) -> Global___LocalizationParams:
         """The localization parameters radiod last wrote, if it has since connecting (the firmware
@@ -182,10 +224,12 @@ class GetComputationResponse(_message.Message):
         enabled: _builtins.bool = ...,
         rate_hz: _builtins.int = ...,
         localization: Global___LocalizationParams | None = ...,
+        encoding: Global___StateEncoding.ValueType = ...,
+        scale_exp: _builtins.int = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["localization", b"localization"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["enabled", b"enabled", "localization", b"localization", "rate_hz", b"rate_hz", "type", b"type"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["enabled", b"enabled", "encoding", b"encoding", "localization", b"localization", "rate_hz", b"rate_hz", "scale_exp", b"scale_exp", "type", b"type"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -355,6 +399,70 @@ class SetComputationParamsResponse(_message.Message):
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___SetComputationParamsResponse: _TypeAlias = SetComputationParamsResponse  # noqa: Y015
+
+@_typing.final
+class SetComputationEncodingRequest(_message.Message):
+    """Request for Computation.SetComputationEncoding."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    TARGET_FIELD_NUMBER: _builtins.int
+    LEASE_ID_FIELD_NUMBER: _builtins.int
+    ENCODING_FIELD_NUMBER: _builtins.int
+    SCALE_EXP_FIELD_NUMBER: _builtins.int
+    lease_id: _builtins.str
+    """A lease covering every one of them."""
+    encoding: Global___StateEncoding.ValueType
+    """The encoding. Required."""
+    scale_exp: _builtins.int
+    """STATE_ENCODING_I16 only: the step is 2^scale_exp, -24 to 8; unset means -12 (0.24 mm,
+    up to 8 m), the config's default.
+    """
+    @_builtins.property
+    def target(self) -> _common_pb2.Target:
+        """Which Crazyflies."""
+
+    def __init__(
+        self,
+        *,
+        target: _common_pb2.Target | None = ...,
+        lease_id: _builtins.str = ...,
+        encoding: Global___StateEncoding.ValueType = ...,
+        scale_exp: _builtins.int | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_scale_exp", b"_scale_exp", "scale_exp", b"scale_exp", "target", b"target"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_scale_exp", b"_scale_exp", "encoding", b"encoding", "lease_id", b"lease_id", "scale_exp", b"scale_exp", "target", b"target"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    _WhichOneofReturnType__scale_exp: _TypeAlias = _typing.Literal["scale_exp"]  # noqa: Y015
+    _WhichOneofArgType__scale_exp: _TypeAlias = _typing.Literal["_scale_exp", b"_scale_exp"]  # noqa: Y015
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__scale_exp) -> _WhichOneofReturnType__scale_exp | None: ...
+
+Global___SetComputationEncodingRequest: _TypeAlias = SetComputationEncodingRequest  # noqa: Y015
+
+@_typing.final
+class SetComputationEncodingResponse(_message.Message):
+    """Response of Computation.SetComputationEncoding."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    NAMES_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def names(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """The Crazyflies changed, sorted."""
+
+    def __init__(
+        self,
+        *,
+        names: _abc.Iterable[_builtins.str] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["names", b"names"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SetComputationEncodingResponse: _TypeAlias = SetComputationEncodingResponse  # noqa: Y015
 
 @_typing.final
 class StreamComputationRequest(_message.Message):

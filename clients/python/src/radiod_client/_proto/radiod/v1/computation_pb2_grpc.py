@@ -55,6 +55,11 @@ class ComputationStub:
                 request_serializer=radiod_dot_v1_dot_computation__pb2.SetComputationParamsRequest.SerializeToString,
                 response_deserializer=radiod_dot_v1_dot_computation__pb2.SetComputationParamsResponse.FromString,
                 _registered_method=True)
+        self.SetComputationEncoding = channel.unary_unary(
+                '/radiod.v1.Computation/SetComputationEncoding',
+                request_serializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingRequest.SerializeToString,
+                response_deserializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingResponse.FromString,
+                _registered_method=True)
         self.StreamComputation = channel.unary_stream(
                 '/radiod.v1.Computation/StreamComputation',
                 request_serializer=radiod_dot_v1_dot_computation__pb2.StreamComputationRequest.SerializeToString,
@@ -106,6 +111,21 @@ class ComputationServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def SetComputationEncoding(self, request, context):
+        """Set how the localization's shared state goes on the wire (port 11 channel 2 opcode 3):
+        float32 on channel 1 as the thesis has it, or a 16-bit encoding on channel 3 that lets
+        radiod deliver both ring neighbours' states in one packet (docs/protocol.md). It takes
+        effect from the computation's next step; radiod routes each packet by the encoding it
+        names, so vehicles may differ. A reconnect writes the config's encoding again.
+
+        Errors: INVALID_ARGUMENT (encoding unset; scale_exp set for an encoding other than
+        STATE_ENCODING_I16, or outside -24 to 8), FAILED_PRECONDITION (the installed computation
+        is not the localization), plus the common ones.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def StreamComputation(self, request, context):
         """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
         emulated network does with it (delivered to a neighbour, or dropped and why). Bounded: a
@@ -140,6 +160,11 @@ def add_ComputationServicer_to_server(servicer, server):
                     servicer.SetComputationParams,
                     request_deserializer=radiod_dot_v1_dot_computation__pb2.SetComputationParamsRequest.FromString,
                     response_serializer=radiod_dot_v1_dot_computation__pb2.SetComputationParamsResponse.SerializeToString,
+            ),
+            'SetComputationEncoding': grpc.unary_unary_rpc_method_handler(
+                    servicer.SetComputationEncoding,
+                    request_deserializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingRequest.FromString,
+                    response_serializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingResponse.SerializeToString,
             ),
             'StreamComputation': grpc.unary_stream_rpc_method_handler(
                     servicer.StreamComputation,
@@ -256,6 +281,33 @@ class Computation:
             '/radiod.v1.Computation/SetComputationParams',
             radiod_dot_v1_dot_computation__pb2.SetComputationParamsRequest.SerializeToString,
             radiod_dot_v1_dot_computation__pb2.SetComputationParamsResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SetComputationEncoding(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/radiod.v1.Computation/SetComputationEncoding',
+            radiod_dot_v1_dot_computation__pb2.SetComputationEncodingRequest.SerializeToString,
+            radiod_dot_v1_dot_computation__pb2.SetComputationEncodingResponse.FromString,
             options,
             channel_credentials,
             insecure,

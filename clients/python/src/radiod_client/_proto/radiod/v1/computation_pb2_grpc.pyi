@@ -72,6 +72,17 @@ class ComputationStub:
     installed), INVALID_ARGUMENT (see LocalizationParams; two Crazyflies given the same agent
     number), plus the common ones.
     """
+    SetComputationEncoding: _grpc.UnaryUnaryMultiCallable[_computation_pb2.SetComputationEncodingRequest, _computation_pb2.SetComputationEncodingResponse]
+    """Set how the localization's shared state goes on the wire (port 11 channel 2 opcode 3):
+    float32 on channel 1 as the thesis has it, or a 16-bit encoding on channel 3 that lets
+    radiod deliver both ring neighbours' states in one packet (docs/protocol.md). It takes
+    effect from the computation's next step; radiod routes each packet by the encoding it
+    names, so vehicles may differ. A reconnect writes the config's encoding again.
+
+    Errors: INVALID_ARGUMENT (encoding unset; scale_exp set for an encoding other than
+    STATE_ENCODING_I16, or outside -24 to 8), FAILED_PRECONDITION (the installed computation
+    is not the localization), plus the common ones.
+    """
     StreamComputation: _grpc.UnaryStreamMultiCallable[_computation_pb2.StreamComputationRequest, _computation_pb2.StreamComputationResponse]
     """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
     emulated network does with it (delivered to a neighbour, or dropped and why). Bounded: a
@@ -109,6 +120,17 @@ class ComputationAsyncStub(ComputationStub):
     Errors: FAILED_PRECONDITION (the parameters are for another computation than the one
     installed), INVALID_ARGUMENT (see LocalizationParams; two Crazyflies given the same agent
     number), plus the common ones.
+    """
+    SetComputationEncoding: _aio.UnaryUnaryMultiCallable[_computation_pb2.SetComputationEncodingRequest, _computation_pb2.SetComputationEncodingResponse]  # type: ignore[assignment]
+    """Set how the localization's shared state goes on the wire (port 11 channel 2 opcode 3):
+    float32 on channel 1 as the thesis has it, or a 16-bit encoding on channel 3 that lets
+    radiod deliver both ring neighbours' states in one packet (docs/protocol.md). It takes
+    effect from the computation's next step; radiod routes each packet by the encoding it
+    names, so vehicles may differ. A reconnect writes the config's encoding again.
+
+    Errors: INVALID_ARGUMENT (encoding unset; scale_exp set for an encoding other than
+    STATE_ENCODING_I16, or outside -24 to 8), FAILED_PRECONDITION (the installed computation
+    is not the localization), plus the common ones.
     """
     StreamComputation: _aio.UnaryStreamMultiCallable[_computation_pb2.StreamComputationRequest, _computation_pb2.StreamComputationResponse]  # type: ignore[assignment]
     """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
@@ -168,6 +190,23 @@ class ComputationServicer(metaclass=_abc_1.ABCMeta):
         Errors: FAILED_PRECONDITION (the parameters are for another computation than the one
         installed), INVALID_ARGUMENT (see LocalizationParams; two Crazyflies given the same agent
         number), plus the common ones.
+        """
+
+    @_abc_1.abstractmethod
+    def SetComputationEncoding(
+        self,
+        request: _computation_pb2.SetComputationEncodingRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_computation_pb2.SetComputationEncodingResponse, _abc.Awaitable[_computation_pb2.SetComputationEncodingResponse]]:
+        """Set how the localization's shared state goes on the wire (port 11 channel 2 opcode 3):
+        float32 on channel 1 as the thesis has it, or a 16-bit encoding on channel 3 that lets
+        radiod deliver both ring neighbours' states in one packet (docs/protocol.md). It takes
+        effect from the computation's next step; radiod routes each packet by the encoding it
+        names, so vehicles may differ. A reconnect writes the config's encoding again.
+
+        Errors: INVALID_ARGUMENT (encoding unset; scale_exp set for an encoding other than
+        STATE_ENCODING_I16, or outside -24 to 8), FAILED_PRECONDITION (the installed computation
+        is not the localization), plus the common ones.
         """
 
     @_abc_1.abstractmethod
