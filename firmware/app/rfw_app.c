@@ -76,6 +76,10 @@
 #define RFW_APP_TICK_MS 10u
 #endif
 
+/* A computation step's packet is queued only while fewer packets than this
+ * wait in the CRTP TX queue (the simulator's COMPUTATION_TX_MAX_QUEUED). */
+#define RFW_COMP_TX_MAX_QUEUED 2
+
 static rfw_vehicle vehicle;
 /* Static, not on a task stack: the config is 588 bytes on the M4. */
 static rfw_config config;
@@ -83,6 +87,9 @@ static SemaphoreHandle_t lock;
 static StaticSemaphore_t lock_buf;
 /* Written once by controllerOutOfTreeInit, read by every task. */
 static volatile bool ready;
+/* The highest free count the CRTP TX queue has shown: its size, once it has
+ * been empty (app task only). */
+static int tx_free_max;
 
 /* What the log and param TOC entries point at (the log task reads these
  * words without the lock; each is a naturally aligned scalar). Refreshed by
@@ -111,6 +118,7 @@ static struct {
     float range_m;
     uint8_t neighbours;
     uint32_t comp_steps;
+    uint32_t comp_tx_skipped;
 } obs;
 /* Param mirrors: what a param read returns; the core stays the owner. */
 static struct {
@@ -352,8 +360,20 @@ void appMain(void)
             }
         }
         if (send_it && len > 0) {
-            /* the core names the channel: 1 for f32, 3 for a compact state */
-            send_reply(RFW_PORT_COMPUTATION, (uint8_t)send_it, pkt, len);
+            /* A state queued behind a backlog (the uplink short of acks) would
+             * reach the neighbours late, up to the whole queue; skip it, and the
+             * next step's, fresher, goes instead. The queue's free count is at its
+             * highest when it is empty. */
+            int free_now = crtpGetFreeTxQueuePackets();
+            if (free_now > tx_free_max) {
+                tx_free_max = free_now;
+            }
+            if (tx_free_max - free_now < RFW_COMP_TX_MAX_QUEUED) {
+                /* the core names the channel: 1 for f32, 3 for a compact state */
+                send_reply(RFW_PORT_COMPUTATION, (uint8_t)send_it, pkt, len);
+            } else {
+                obs.comp_tx_skipped++;
+            }
         }
         /* The core decides when a step is due; waking at its period (at most
          * RFW_APP_TICK_MS, at least one tick) keeps it on time. */
@@ -467,6 +487,7 @@ LOG_ADD(LOG_FLOAT, zHat, &obs.loc[2])
 LOG_ADD(LOG_FLOAT, range, &obs.range_m)
 LOG_ADD(LOG_UINT8, neighbours, &obs.neighbours)
 LOG_ADD(LOG_UINT32, steps, &obs.comp_steps)
+LOG_ADD(LOG_UINT32, txSkipped, &obs.comp_tx_skipped)
 LOG_GROUP_STOP(comp)
 
 PARAM_GROUP_START(rfw)

@@ -233,7 +233,7 @@ static void test_port11_rejects(void)
     REJECT(11, 2, u, RFW_EINVAL, 1, RFW_EINVAL);
     loc_upd(u, 0.01f, 1.0f, 1.0f, 1.0f, 16, 0);
     REJECT(11, 2, u, RFW_EINVAL, 1, RFW_EINVAL);
-    loc_upd(u, 0.01f, 1.0f, 1.0f, 1.0f, 0, 8);
+    loc_upd(u, 0.01f, 1.0f, 1.0f, 1.0f, 0, 16); /* slots 0-15 */
     REJECT(11, 2, u, RFW_EINVAL, 1, RFW_EINVAL);
     loc_upd(u, 0.01f, 1.0f, 1.0f, 1.0f, 0, 0);
     u[1] = 2; /* not the installed computation */

@@ -461,7 +461,7 @@ pub enum Computation {
     /// Ch 2 up, opcode 0. Any non-zero byte decodes as `true`.
     Enable { enable: bool },
     /// Ch 2 up, opcode 1 for type 1. `step_h > 0`, gains finite and `≥ 0`, `agent < 16`,
-    /// `tdma_slot < 8`.
+    /// `tdma_slot < 16`.
     UpdateLocalization {
         step_h: f32,
         k1: f32,
@@ -745,7 +745,7 @@ pub fn pack_states(
 
 /// Most agents and TDMA slots the localization update may name.
 pub const MAX_AGENTS: u8 = 16;
-pub const MAX_TDMA_SLOTS: u8 = 8;
+pub const MAX_TDMA_SLOTS: u8 = 16;
 /// Allowed computation rates.
 pub const RATE_HZ: std::ops::RangeInclusive<u16> = 1..=1000;
 
@@ -765,7 +765,7 @@ fn check_update(
         return Err(("agent", "must be < 16"));
     }
     if tdma_slot >= MAX_TDMA_SLOTS {
-        return Err(("tdma_slot", "must be < 8"));
+        return Err(("tdma_slot", "must be < 16"));
     }
     Ok(())
 }
@@ -1751,7 +1751,9 @@ mod tests {
             Err(DecodeError::Invalid { field: "agent", .. })
         ));
         upd[18] = 0;
-        upd[19] = 8;
+        upd[19] = 15;
+        assert!(d(UP, 2, &upd).is_ok(), "slot 15 is the last");
+        upd[19] = 16;
         assert!(matches!(
             d(UP, 2, &upd),
             Err(DecodeError::Invalid {

@@ -6,15 +6,17 @@
 //! the target in under 10 s of simulated time.
 // They run the daemon over the in-process simulated air.
 #![cfg(feature = "sim")]
-#![cfg(feature = "sim")]
 
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use radiod::config::Config;
+use radiod::config::{
+    ComputationConfig, ComputationKind, Config, EncodingKind, LocalizationParams, Topology,
+};
 use radiod::daemon::{Daemon, DaemonOptions};
 use radiod::fleet::SessionState;
 use radiod::network::localization::{run, ExperimentConfig};
+use radiod::radio::sim::SimDongle;
 use sim::{UwbConfig, Vec3};
 use tokio::sync::broadcast::error::TryRecvError;
 use tokio_util::sync::CancellationToken;
@@ -29,38 +31,50 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
         .sqrt()
 }
 
-#[tokio::test(start_paused = true)]
-async fn four_agents_through_the_daemon_find_the_target_within_2_cm_in_10_s() {
+/// Starts the daemon on `config` with exact UWB ranges to `target` (NED, m), agents on the floor
+/// on a 1 m grid, on simulated Crazyradio(s) of `dongle`, the tags ranging in turn.
+async fn start(config: Config, target: [f64; 3], dongle: SimDongle) -> (Daemon, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
-    let mut config = Config::sim(4);
+    let mut config = config;
     config.daemon.recording_dir = dir.path().join("rec");
     config.daemon.toc_cache_dir = Some(dir.path().join("toc"));
+    config.validate().unwrap();
     let mut options = DaemonOptions::default();
+    options.sim.dongle = dongle;
     options.sim.world.grid_spacing_m = 1.0;
+    // One 4 ms TDMA slot per tag (at least four, as the thesis had): 62.5 Hz each for four,
+    // 20.8 Hz each for twelve.
+    let uwb = UwbConfig::default();
+    let tags = config.agents().len().max(4) as f64;
     options.sim.world.uwb = Some(UwbConfig {
         bias_m: 0.0,
         noise_std_m: 0.0,
-        target_position_ned_m: Vec3::new(TARGET[0], TARGET[1], TARGET[2]),
-        ..UwbConfig::default()
+        target_position_ned_m: Vec3::new(target[0], target[1], target[2]),
+        rate_hz: 1e9 / (tags * uwb.tdma_slot_ns as f64),
+        ..uwb
     });
-    let shutdown = CancellationToken::new();
-    let d = Daemon::start(config, options, shutdown.clone())
+    let d = Daemon::start(config, options, CancellationToken::new())
         .await
         .unwrap();
+    (d, dir)
+}
+
+/// Watches the network's trace until every one of `agents` has been within 2 cm of `target`
+/// for 2 s; returns how long after all were first heard that began. Fails after `limit`.
+async fn converge(d: &Daemon, agents: usize, target: [f64; 3], limit: Duration) -> Duration {
     let mut trace = d.network().subscribe();
-    let states = d.wait_started(Duration::from_secs(30)).await;
+    let states = d.wait_started(Duration::from_secs(60)).await;
     assert!(
         states.values().all(|s| *s == SessionState::Ready),
         "{states:?}"
     );
-
     // Each session enables the computation at the end of its startup; the clock starts when
-    // all four agents are heard from.
+    // every agent is heard from.
     let mut latest: BTreeMap<u8, [f64; 3]> = BTreeMap::new();
     let mut t0 = None;
     let mut within_since = None;
     let mut tick = tokio::time::interval(Duration::from_millis(10));
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(40);
+    let deadline = tokio::time::Instant::now() + limit + Duration::from_secs(30);
     loop {
         tick.tick().await;
         let now = tokio::time::Instant::now();
@@ -76,11 +90,11 @@ async fn four_agents_through_the_daemon_find_the_target_within_2_cm_in_10_s() {
                 Err(_) => break,
             }
         }
-        if latest.len() < 4 {
+        if latest.len() < agents {
             continue;
         }
         let t0 = *t0.get_or_insert(now);
-        let near = latest.values().all(|e| dist(*e, TARGET) <= 0.02);
+        let near = latest.values().all(|e| dist(*e, target) <= 0.02);
         match (near, within_since) {
             (true, None) => within_since = Some(now),
             (false, _) => within_since = None,
@@ -88,14 +102,19 @@ async fn four_agents_through_the_daemon_find_the_target_within_2_cm_in_10_s() {
         }
         // Stay within 2 cm for 2 s to count as converged.
         if within_since.is_some_and(|w| now - w >= Duration::from_secs(2)) {
-            break;
+            return within_since.unwrap() - t0;
         }
         assert!(
-            now - t0 < Duration::from_secs(14),
+            now - t0 < limit + Duration::from_secs(4),
             "not within 2 cm: {latest:?}"
         );
     }
-    let took = within_since.unwrap() - t0.unwrap();
+}
+
+#[tokio::test(start_paused = true)]
+async fn four_agents_through_the_daemon_find_the_target_within_2_cm_in_10_s() {
+    let (d, _dir) = start(Config::sim(4), TARGET, SimDongle::Pa).await;
+    let took = converge(&d, 4, TARGET, Duration::from_secs(10)).await;
     println!("through the daemon: all four within 2 cm {took:?} after all were heard");
     assert!(
         took < Duration::from_secs(10),
@@ -112,6 +131,73 @@ async fn four_agents_through_the_daemon_find_the_target_within_2_cm_in_10_s() {
     assert_eq!(s.input_dropped, 0);
     assert_eq!(s.router.unaccounted(), 0);
     d.stop().await;
+}
+
+/// Issue 15's end-to-end load: twelve agents on one simulated Crazyradio 2.0 (inline), the
+/// localization at 100 Hz in float16 (both ring neighbours' states in one packet), positions
+/// at 100 Hz and a 10 Hz log block each, on `topology`.
+fn twelve_on_one_radio(topology: Topology, k: Option<usize>) -> Config {
+    let mut c = Config::sim(12);
+    c.radios.truncate(1);
+    for (i, cf) in c.crazyflies.iter_mut().enumerate() {
+        let agent = u8::try_from(i).unwrap();
+        cf.radio = Some(c.radios[0].name.clone());
+        cf.agent = Some(agent);
+        cf.computation = ComputationConfig {
+            kind: ComputationKind::Localization,
+            localization: Some(LocalizationParams {
+                tdma_slot: Some(agent),
+                ..LocalizationParams::default()
+            }),
+            encoding: EncodingKind::F16,
+            ..ComputationConfig::default()
+        };
+        cf.log.retain(|b| b.name == "state");
+        cf.log[0].period_ms = 100;
+    }
+    c.network.topology = Some(topology);
+    c.network.k = k;
+    c
+}
+
+/// The target of the twelve-agent runs: inside their 3 × 4 m grid, on no agent's row or column.
+const TARGET_12: [f64; 3] = [1.3, 1.6, 0.0];
+
+async fn twelve_agents_converge(topology: Topology, k: Option<usize>, edges: usize) {
+    let (d, _dir) = start(
+        twelve_on_one_radio(topology, k),
+        TARGET_12,
+        SimDongle::Cr2Inline,
+    )
+    .await;
+    let took = converge(&d, 12, TARGET_12, Duration::from_secs(40)).await;
+    println!(
+        "twelve agents on one Crazyradio 2.0, {topology:?}: within 2 cm {took:?} after all \
+         were heard"
+    );
+    assert!(
+        took < Duration::from_secs(40),
+        "within 2 cm only after {took:?}"
+    );
+    let s = d.network().stats().await.unwrap();
+    assert_eq!(s.edges.len(), edges, "{:?}", s.edges);
+    for e in &s.edges {
+        assert!(e.delivered > 100, "{e:?}");
+        assert_eq!(e.dropped_unreachable + e.dropped_queue, 0, "{e:?}");
+    }
+    assert_eq!(s.router.unaccounted(), 0);
+    d.stop().await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn twelve_agents_on_one_crazyradio_2_0_converge_on_a_ring() {
+    twelve_agents_converge(Topology::Ring, None, 24).await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn twelve_agents_on_one_crazyradio_2_0_converge_on_three_nearest() {
+    // Each agent's three nearest on the 3 × 4 grid, both ways: 42 directed edges.
+    twelve_agents_converge(Topology::Knn, Some(3), 42).await;
 }
 
 /// The same check on the experiment harness that makes docs/localization.md's figures (the

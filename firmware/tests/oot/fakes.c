@@ -95,11 +95,18 @@ void crtpRegisterPortCB(int port, CrtpCallback cb)
     callbacks[port] = cb;
 }
 
+int fake_tx_free = 200;
+uint32_t fake_computation_sent;
+
 int crtpSendPacket(CRTPPacket *p)
 {
-    (void)p;
+    if (p->port == 11 && (p->channel == 1 || p->channel == 3)) {
+        fake_computation_sent++;
+    }
     return pdTRUE;
 }
+
+int crtpGetFreeTxQueuePackets(void) { return fake_tx_free; }
 
 int fake_port_registered(uint8_t port) { return port < 16 && callbacks[port] != NULL; }
 
@@ -131,17 +138,19 @@ void commanderSetSetpoint(setpoint_t *setpoint, int priority)
 uint64_t configblockGetRadioAddress(void) { return 0xE7E7E7E7E7ull; }
 float pmGetBatteryVoltage(void) { return 4.0f; }
 uint64_t usecTimestamp(void) { return (uint64_t)fake_tick * 1000u; }
+int fake_range_deck;
 logVarId_t logGetVarId(const char *group, const char *name)
 {
     (void)group;
     (void)name;
-    return 0xFFFFu; /* no Loco deck: no range */
+    return fake_range_deck ? 1u : 0xFFFFu; /* without the Loco deck: no range */
 }
 float logGetFloat(logVarId_t varid)
 {
-    (void)varid;
-    fake_fail("logGetFloat of an invalid id");
-    return 0.0f;
+    if (!fake_range_deck || varid != 1u) {
+        fake_fail("logGetFloat of an invalid id");
+    }
+    return 1.5f;
 }
 
 /* ---- what supervisor.c reads ---------------------------------------------- */

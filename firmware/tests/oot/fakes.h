@@ -21,5 +21,8 @@ extern int fake_keepalive_priority;
 int fake_port_registered(uint8_t port);
 /* Runs the callback the app registered for p's port (the CRTP rx task). */
 void fake_deliver(CRTPPacket *p);
+extern int fake_tx_free;                /* crtpGetFreeTxQueuePackets; 200 = empty */
+extern uint32_t fake_computation_sent;  /* port 11 ch 1 and 3 packets sent */
+extern int fake_range_deck;             /* 1: a ranging log variable, 1.5 m */
 
 #endif

@@ -324,6 +324,29 @@ static void keepalive_rate_is_bounded_at_a_fast_computation(void)
     EXPECT(supervisorIsFlying() && !supervisorIsLocked());
 }
 
+/* The computation's packet is queued only while fewer than
+ * RFW_COMP_TX_MAX_QUEUED packets wait in the TX queue; otherwise that step is
+ * skipped and counted. */
+static void a_computation_state_never_queues_behind_a_backlog(void)
+{
+    uint32_t sent;
+    boot();
+    fake_range_deck = 1;
+    prm.comp_enable = 1;
+    on_param_comp_enable();
+    fake_tx_free = 200;
+    run_app_until(1000, ground_station);
+    sent = fake_computation_sent;
+    EXPECT(sent >= 80 && obs.comp_tx_skipped == 0);
+    fake_tx_free = 200 - RFW_COMP_TX_MAX_QUEUED; /* the uplink is behind */
+    run_app_until(2000, ground_station);
+    EXPECT(fake_computation_sent == sent && obs.comp_tx_skipped >= 80);
+    fake_tx_free = 200 - RFW_COMP_TX_MAX_QUEUED + 1;
+    run_app_until(3000, ground_station);
+    EXPECT(fake_computation_sent >= sent + 80);
+    fake_range_deck = 0;
+}
+
 typedef struct {
     const char *name;
     void (*fn)(void);
@@ -340,6 +363,8 @@ int main(void)
         {"params_are_forwarded_to_the_core", params_are_forwarded_to_the_core},
         {"keepalive_rate_is_bounded_at_a_fast_computation",
          keepalive_rate_is_bounded_at_a_fast_computation},
+        {"a_computation_state_never_queues_behind_a_backlog",
+         a_computation_state_never_queues_behind_a_backlog},
     };
     int passed = 0, nfailed = 0;
     size_t i;

@@ -41,7 +41,7 @@
 //! positive conditions below the geofence top; a udp:// Crazyflie names no radio and, under a
 //! sim mocap source, logs `sim.x/y/z`; rates are 1–1000 Hz; every float is finite
 //! and fits an f32; `i_limit ≥ 0`; SGSF K_s and K_i are 4×12; thesis-only features are not
-//! asked of stock firmware; localization has an agent and a free TDMA slot (0–7); log periods
+//! asked of stock firmware; localization has an agent and a free TDMA slot (0–15); log periods
 //! are 1–65535 ms (START_BLOCK_V2, so no 10 ms restriction) with `group.name` variables;
 //! mocap addresses and multicast groups fit the kind; the network names only existing
 //! agents, has no self-loops or duplicate edges, and probabilities are 0–1; geofence
@@ -103,6 +103,10 @@ fn sim_takeoff() -> TakeoffRoutine {
 }
 
 /// Simulated radio `r` of [`Config::sim`] and [`Config::sim_by_load`].
+/// How many of [`Config::sim`]'s Crazyflies run the localization (the thesis flew four; eight
+/// keep a ring's air time within two simulated radios).
+pub const SIM_AGENTS: u8 = 8;
+
 fn sim_radio(r: usize) -> RadioSection {
     RadioSection {
         name: format!("sim{r}"),
@@ -192,17 +196,15 @@ impl Config {
     /// The fixed simulated fleet of the tests and the chaos runner: `cf1..cfN` on
     /// `sim://1..N`, four per simulated radio (`sim0`, `sim1`, …), thesis firmware, PID with table 7.1, simulated
     /// mocap, the default geofence, table-4.1 takeoff ending at [`SIM_HOVER_BASE_THRUST`], and the localization computation on a
-    /// ring. Localization ranges in one of 8 TDMA slots, so the first 8 Crazyflies are agents
-    /// 0–7 on the ring and any further ones fly without a computation.
+    /// ring: the first [`SIM_AGENTS`] Crazyflies are agents 0–7 on the ring, and any further
+    /// ones fly without a computation.
     pub fn sim(n: usize) -> Config {
         let radios = (0..n.div_ceil(SIM_CRAZYFLIES_PER_RADIO))
             .map(sim_radio)
             .collect();
         let crazyflies = (1..=n)
             .map(|k| {
-                let agent = u8::try_from(k - 1)
-                    .ok()
-                    .filter(|a| *a < validate::MAX_TDMA_SLOTS);
+                let agent = u8::try_from(k - 1).ok().filter(|a| *a < SIM_AGENTS);
                 let computation = match agent {
                     Some(_) => ComputationConfig {
                         kind: ComputationKind::Localization,

@@ -574,7 +574,7 @@ pub struct LocalizationParams {
     pub k1: f64,
     pub k2: f64,
     pub k3: f64,
-    /// UWB TDMA slot 0–7; defaults to the agent number (which must then be < 8).
+    /// UWB TDMA slot 0–15; defaults to the agent number.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tdma_slot: Option<u8>,
 }

@@ -875,14 +875,15 @@ fn check_lists_every_problem_by_line() {
 
 #[test]
 fn defaulted_key_points_to_its_table() {
-    // tdma_slot is not written (it defaults to agent 9, out of range): the error points to
-    // the computation table's key.
-    let e = load(&one_cf(
-        "agent = 9\n[crazyflie.computation]\ntype = \"localization\"\n",
-    ))
-    .unwrap_err();
-    assert_eq!(e.line(), Some(9), "{e}");
-    assert!(e.to_string().contains("tdma_slot"), "{e}");
+    // tdma_slot is not written (it defaults to agent 16, out of range like the agent): its
+    // error points to the computation table's key.
+    let text = one_cf("agent = 16\n[crazyflie.computation]\ntype = \"localization\"\n");
+    let (_, errors) = Config::check(&text, "t.toml");
+    let slot = errors
+        .iter()
+        .find(|e| e.to_string().contains("tdma_slot"))
+        .unwrap_or_else(|| panic!("{errors:?}"));
+    assert_eq!(slot.line(), Some(9), "{slot}");
 }
 
 #[test]

@@ -17,7 +17,7 @@ pub const MAX_AGENTS: u8 = 16;
 /// under mocap, so a typo (15 for 1.5) is refused rather than flown.
 pub const MAX_SPEED_LIMIT_MPS: f64 = 5.0;
 /// UWB TDMA slots (docs/protocol.md).
-pub const MAX_TDMA_SLOTS: u8 = 8;
+pub const MAX_TDMA_SLOTS: u8 = crtp::thesis::MAX_TDMA_SLOTS;
 /// `safety.battery_*_v` range: a 1S LiPo's brown-out to full charge.
 pub const BATTERY_MIN_V: f64 = 2.8;
 pub const BATTERY_MAX_V: f64 = 4.2;
@@ -596,12 +596,7 @@ impl Validator {
                 }
                 let slot = l.tdma_slot.unwrap_or(agent);
                 if slot >= MAX_TDMA_SLOTS {
-                    let why = if l.tdma_slot.is_some() {
-                        "0-7"
-                    } else {
-                        "0-7: it defaults to the agent number, so set tdma_slot explicitly"
-                    };
-                    self.push(lp.key("tdma_slot"), range(slot, why));
+                    self.push(lp.key("tdma_slot"), range(slot, "0-15"));
                 } else if comp.enabled {
                     // Two decks ranging in one slot collide.
                     self.unique(slots, "TDMA slot", slot.to_string(), lp.key("tdma_slot"));

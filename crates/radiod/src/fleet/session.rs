@@ -478,7 +478,7 @@ impl SessionHandle {
         let slot_ok = p.tdma_slot.unwrap_or(agent) < crtp::thesis::MAX_TDMA_SLOTS;
         if agent >= crtp::thesis::MAX_AGENTS || !slot_ok {
             return Err(SessionError::InvalidArgument(
-                "agent must be 0-15 and the TDMA slot 0-7".into(),
+                "agent must be 0-15 and the TDMA slot 0-15".into(),
             ));
         }
         let ok = p.step_h.is_finite()

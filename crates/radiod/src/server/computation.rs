@@ -131,7 +131,7 @@ fn localization_from_pb(p: &pb::LocalizationParams) -> Result<(u8, LocalizationP
         .filter(|s| *s < crtp::thesis::MAX_TDMA_SLOTS)
         .ok_or_else(|| {
             Status::invalid_argument(format!(
-                "localization.tdma_slot {} is outside 0-7",
+                "localization.tdma_slot {} is outside 0-15",
                 p.tdma_slot
             ))
         })?;
@@ -517,7 +517,10 @@ mod tests {
             pb::LocalizationParams { k2: -1.0, ..ok },
             pb::LocalizationParams { k1: f64::NAN, ..ok },
             pb::LocalizationParams { agent: 16, ..ok },
-            pb::LocalizationParams { tdma_slot: 8, ..ok },
+            pb::LocalizationParams {
+                tdma_slot: 16,
+                ..ok
+            },
         ] {
             assert_eq!(
                 localization_from_pb(&bad).unwrap_err().code(),

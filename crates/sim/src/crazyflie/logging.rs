@@ -41,6 +41,8 @@ pub struct Telemetry {
     pub armed: bool,
     pub core: CoreLog,
     pub tx_dropped: u32,
+    /// Computation steps whose packet was not queued (`comp.txSkipped`).
+    pub computation_tx_skipped: u32,
     pub rx_errors: u32,
     /// Ground truth (ENU m), sim only: what a lab's motion-capture system would measure, for
     /// scripts that must forward positions themselves (`--no-mocap-feed`).
@@ -173,6 +175,7 @@ pub static VARIABLES: &[LogVarDef] = &[
     v!("comp", "range", F32, |t| t.core.loc_range_m),
     v!("comp", "neighbours", U8, |t| t.core.loc_neighbours),
     v!("comp", "steps", U32, |t| t.core.computation_steps),
+    v!("comp", "txSkipped", U32, |t| t.computation_tx_skipped),
     // Sim only: ground truth (not on a real Crazyflie).
     v!("sim", "x", F32, |t| t.truth_enu_m[0]),
     v!("sim", "y", F32, |t| t.truth_enu_m[1]),

@@ -94,6 +94,13 @@ use std::collections::VecDeque;
 
 /// The firmware's shared CRTP TX queue length.
 pub const TX_QUEUE_CAPACITY: usize = 200;
+/// A computation step's own packet (port 11 channel 1 or 3) is queued only while fewer than
+/// this many packets wait in the TX queue, as `firmware/app/rfw_app.c` does: when the uplink
+/// is short of acks, a state queued behind a backlog would reach the neighbours late (up to
+/// the whole queue, 2 s), which slows the localization more than a skipped step does (a
+/// neighbour keeps the last state it got). Skips count in
+/// [`Counters::computation_tx_skipped`] and the `comp.txSkipped` log variable.
+pub const COMPUTATION_TX_MAX_QUEUED: usize = 2;
 /// No streamed setpoint for this long: level out and hold.
 pub const WDT_LEVEL_OUT: u64 = 500_000_000;
 /// No streamed setpoint for this long: motors off, Locked.
@@ -196,6 +203,8 @@ pub struct Counters {
     pub tx_log_dropped: u64,
     /// Other downlink packets dropped because the TX queue was full.
     pub tx_other_dropped: u64,
+    /// Computation steps whose packet was not queued ([`COMPUTATION_TX_MAX_QUEUED`]).
+    pub computation_tx_skipped: u64,
     /// Computation packets delivered to the core (port 11 channel 1, after Safelink).
     pub computation_rx: u64,
     /// Of those, the ones dropped from the observation log before anyone drained it.
@@ -701,19 +710,25 @@ impl Crazyflie {
             }
             motors = Some(self.core.step_500hz(now, imu, battery_v));
             if let Some((channel, out)) = self.core.computation_step(now) {
-                let mut pl = ArrayVec::new();
-                let _ = pl.try_extend_from_slice(&out);
-                self.push_raw(
-                    RawPacket {
-                        header: Header {
-                            port: crtp::Port::COMPUTATION,
-                            channel: crtp::Channel::new(channel).unwrap_or(crtp::Channel::C1),
-                            link_bits: 0,
+                // The app's rule: a state that would wait behind others is stale by the time
+                // it leaves; it is skipped, and the next step's (fresher) goes instead.
+                if self.tx.len() >= COMPUTATION_TX_MAX_QUEUED {
+                    self.counters.computation_tx_skipped += 1;
+                } else {
+                    let mut pl = ArrayVec::new();
+                    let _ = pl.try_extend_from_slice(&out);
+                    self.push_raw(
+                        RawPacket {
+                            header: Header {
+                                port: crtp::Port::COMPUTATION,
+                                channel: crtp::Channel::new(channel).unwrap_or(crtp::Channel::C1),
+                                link_bits: 0,
+                            },
+                            payload: pl,
                         },
-                        payload: pl,
-                    },
-                    true,
-                );
+                        true,
+                    );
+                }
             }
             // Body FRD (NED) to the stock firmware's FLU: y and z flip.
             let (g, a) = (imu.gyro_body_rad_s(), imu.accel_body_m_s2());
@@ -793,6 +808,7 @@ impl Crazyflie {
         t.armed = self.armed;
         t.core = c;
         t.tx_dropped = (self.counters.tx_log_dropped + self.counters.tx_other_dropped) as u32;
+        t.computation_tx_skipped = self.counters.computation_tx_skipped as u32;
         t.rx_errors = self.counters.rx_decode_errors as u32;
         t.supervisor_bits = bits;
     }

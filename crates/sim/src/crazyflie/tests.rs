@@ -1329,3 +1329,61 @@ fn after_a_reboot_a_resent_computation_packet_is_delivered_again_and_marked_unpr
     assert_eq!(got.len(), 1);
     assert!(got[0].safelink);
 }
+
+/// A core whose computation sends a packet every stabilizer tick, numbered.
+#[derive(Default)]
+struct ChattyCore(u32);
+
+impl OnboardCore for ChattyCore {
+    fn handle_packet(&mut self, _: SimTime, _: u8, _: u8, _: &[u8]) -> CoreReply {
+        CoreReply::default()
+    }
+    fn step_500hz(&mut self, _: SimTime, _: &ImuSample, _: f32) -> [u16; 4] {
+        [0; 4]
+    }
+    fn computation_step(&mut self, _: SimTime) -> Option<(u8, Payload)> {
+        self.0 += 1;
+        let mut p = Payload::new();
+        let _ = p.try_extend_from_slice(&self.0.to_le_bytes());
+        Some((1, p))
+    }
+    fn set_range(&mut self, _: SimTime, _: f32) {}
+    fn log(&self) -> CoreLog {
+        CoreLog::default()
+    }
+    fn reboot(&mut self) {}
+}
+
+fn step_number(p: &RawPacket) -> Option<u32> {
+    (p.header.port == crtp::Port::COMPUTATION)
+        .then(|| u32::from_le_bytes(p.payload[..4].try_into().unwrap()))
+}
+
+#[test]
+fn a_computation_state_never_queues_behind_a_backlog() {
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(ChattyCore::default()));
+    while c.poll_downlink().is_some() {}
+    // Nobody drains the queue for a second: 500 steps, and only the first two are queued.
+    run(&mut c, 0, 1000);
+    assert_eq!(c.tx_len(), COMPUTATION_TX_MAX_QUEUED);
+    assert_eq!(c.counters().computation_tx_skipped, 498);
+    assert_eq!(c.telemetry().computation_tx_skipped, 498);
+    let queued: Vec<_> = std::iter::from_fn(|| c.poll_downlink())
+        .filter_map(|p| step_number(&p))
+        .collect();
+    assert_eq!(queued, [1, 2]);
+    // An uplink with one ack per two steps (half what the computation makes): a state
+    // queued behind at most one other leaves within four steps. Without the rule the queue
+    // grows by one every two steps, and so does the age of what leaves.
+    let mut t = 1000;
+    for _ in 0..200 {
+        run(&mut c, t, t + 4);
+        t += 4;
+        let sent = c.poll_downlink().as_ref().and_then(step_number).unwrap();
+        let newest = 500 + (t - 1000) as u32 / 2;
+        assert!(
+            newest - sent <= 2 * COMPUTATION_TX_MAX_QUEUED as u32,
+            "step {sent} sent after step {newest}"
+        );
+    }
+}

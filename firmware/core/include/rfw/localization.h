@@ -22,7 +22,7 @@ extern "C" {
 #endif
 
 #define RFW_MAX_AGENTS 16
-#define RFW_MAX_TDMA_SLOT 8
+#define RFW_MAX_TDMA_SLOT 16
 
 /* The six shared variables of 8.4.2. */
 typedef struct {

@@ -146,7 +146,7 @@ class LocalizationParams(_message.Message):
     agent: _builtins.int
     """This Crazyflie's agent number, 0-15; unique in the fleet."""
     tdma_slot: _builtins.int
-    """Its TDMA slot, 0-7."""
+    """Its UWB TDMA slot, 0-15."""
     def __init__(
         self,
         *,
