@@ -11,7 +11,8 @@
 //! task); the run recorder ([`record`]); the mocap sources ([`mocap`]: NatNet, VRPN, and the
 //! simulated one); the computation network ([`network`]); the daemon that wires them together
 //! ([`daemon`], with one module per air backend in [`daemon::air`]); the day-one hardware
-//! check `radiod --check-hardware` ([`doctor`]); and the gRPC server ([`server`]).
+//! check `radiod --check-hardware` ([`doctor`]); the live Foxglove view ([`live`]); and the
+//! gRPC server ([`server`]).
 //!
 //! # Features
 //! - `sim` (default): the in-process simulated air ([`sim_fleet`]: `sim::crazyflie::Fleet`
@@ -45,6 +46,7 @@ pub mod config;
 pub mod daemon;
 pub mod doctor;
 pub mod fleet;
+pub mod live;
 pub mod mocap;
 pub mod network;
 pub mod radio;

@@ -55,6 +55,14 @@ struct Args {
     /// Do not start recording at startup (a client can still start one).
     #[arg(long)]
     no_record: bool,
+    /// Serve the live view for Foxglove (turns `[daemon.live_view]` on; docs/live-view.md):
+    /// open `ws://127.0.0.1:8765` (the URL is logged at start) in Foxglove's "Open connection".
+    #[arg(long)]
+    live_view: bool,
+    /// The live view's listen address (overrides `daemon.live_view.listen`, turns the view on;
+    /// port 0 takes a free one). Off loopback it needs `allow_remote = true` in the file.
+    #[arg(long, value_name = "ADDR")]
+    live_view_listen: Option<SocketAddr>,
     #[cfg(feature = "sim")]
     /// Seed of the simulated world (noise, biases, loss): the same seed replays the same run.
     #[arg(long, default_value_t = 1)]
@@ -229,6 +237,12 @@ fn apply_flags(args: &Args, config: &mut Config) {
     }
     if let Some(l) = &args.log {
         config.daemon.log_level = l.clone();
+    }
+    if args.live_view || args.live_view_listen.is_some() {
+        config.daemon.live_view.enabled = true;
+    }
+    if let Some(l) = args.live_view_listen {
+        config.daemon.live_view.listen = l;
     }
 }
 

@@ -103,6 +103,53 @@ pub struct DaemonConfig {
     /// `[daemon.recording]`: how a recording is split into files.
     #[serde(skip_serializing_if = "RecordingSection::is_default")]
     pub recording: RecordingSection,
+    /// `[daemon.live_view]`: the Foxglove WebSocket view (off by default).
+    #[serde(skip_serializing_if = "LiveViewSection::is_default")]
+    pub live_view: LiveViewSection,
+}
+
+/// `[daemon.live_view]`: a live view of the run for Foxglove over its WebSocket protocol
+/// (`crate::live`, `docs/live-view.md`). Off unless `enabled`; on loopback unless `listen` names
+/// another address and `allow_remote` says so, since the protocol carries no token.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LiveViewSection {
+    pub enabled: bool,
+    /// Where the WebSocket server listens (default `127.0.0.1:8765`, Foxglove's own default
+    /// port). Port 0 takes a free port; the URL radiod prints at start has the one it got.
+    pub listen: SocketAddr,
+    /// A `listen` off loopback is refused unless this is true: anyone who can reach it sees
+    /// the whole run, and nothing asks who they are.
+    pub allow_remote: bool,
+    /// Events waiting between radiod and the view's task: 64 to 65536 (default 4096). When
+    /// full, the new event is dropped and counted ([`crate::live::LiveViewStats::dropped`]).
+    pub queue: u32,
+    /// Messages the SDK holds per viewer: 16 to 65536 (default 1024). A viewer that falls
+    /// further behind loses its oldest messages (the SDK's own policy; it logs, not counts).
+    pub client_backlog: u32,
+}
+
+/// The bounds of [`LiveViewSection::queue`].
+pub const LIVE_VIEW_QUEUE: std::ops::RangeInclusive<u32> = 64..=65536;
+/// The bounds of [`LiveViewSection::client_backlog`].
+pub const LIVE_VIEW_BACKLOG: std::ops::RangeInclusive<u32> = 16..=65536;
+
+impl Default for LiveViewSection {
+    fn default() -> Self {
+        LiveViewSection {
+            enabled: false,
+            listen: SocketAddr::from(([127, 0, 0, 1], 8765)),
+            allow_remote: false,
+            queue: 4096,
+            client_backlog: 1024,
+        }
+    }
+}
+
+impl LiveViewSection {
+    fn is_default(&self) -> bool {
+        *self == LiveViewSection::default()
+    }
 }
 
 /// `[daemon.recording]`: a recording is a series of files, each a complete MCAP with its own
@@ -212,6 +259,7 @@ impl Default for DaemonConfig {
             log_level: "info".to_owned(),
             limits: ServerLimits::default(),
             recording: RecordingSection::default(),
+            live_view: LiveViewSection::default(),
         }
     }
 }

@@ -260,6 +260,41 @@ fn recording_split_limits_default_and_are_range_checked() {
 }
 
 #[test]
+fn the_live_view_is_off_on_loopback_and_remote_only_when_asked() {
+    let c = load("").unwrap();
+    let v = &c.daemon.live_view;
+    assert!(!v.enabled);
+    assert!(v.listen.ip().is_loopback());
+    assert_eq!(v.listen.port(), 8765);
+    let c = load("[daemon.live_view]\nenabled = true\nlisten = \"127.0.0.1:0\"\n").unwrap();
+    assert!(c.daemon.live_view.enabled);
+    let e = err("[daemon.live_view]\nenabled = true\nlisten = \"0.0.0.0:8765\"\n");
+    assert!(e.contains(":3:") && e.contains("allow_remote"), "{e}");
+    // Checked even while off, so turning it on with a flag later cannot open it silently.
+    let e = err("[daemon.live_view]\nlisten = \"192.168.1.5:8765\"\n");
+    assert!(e.contains("allow_remote"), "{e}");
+    let c = load(
+        "[daemon.live_view]\nenabled = true\nlisten = \"0.0.0.0:8765\"\nallow_remote = true\n",
+    )
+    .unwrap();
+    assert!(c.daemon.live_view.allow_remote);
+    let e = err("[daemon.live_view]\nenabled = true\nlisten = \"127.0.0.1:50051\"\n");
+    assert!(e.contains("gRPC listen address"), "{e}");
+    let e = err("[daemon.live_view]\nqueue = 10\n");
+    assert!(e.contains("queue") && e.contains("64 to 65536"), "{e}");
+    let e = err("[daemon.live_view]\nclient_backlog = 0\n");
+    assert!(
+        e.contains("client_backlog") && e.contains("16 to 65536"),
+        "{e}"
+    );
+    let e = err("[daemon.live_view]\nport = 1\n");
+    assert!(e.contains("port"), "{e}");
+    // A configured view survives the TOML round trip (--print-config).
+    let c = load("[daemon.live_view]\nenabled = true\nqueue = 128\n").unwrap();
+    assert_eq!(load(&c.to_toml().unwrap()).unwrap(), c);
+}
+
+#[test]
 fn a_minimal_crazyflie_gets_thesis_defaults() {
     let c = load(&one_cf("")).unwrap();
     let cf = &c.crazyflies[0];

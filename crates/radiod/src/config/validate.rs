@@ -200,6 +200,33 @@ impl Validator {
         if d.recording_dir.as_os_str().is_empty() {
             self.push(p.key("recording_dir"), other("must not be empty"));
         }
+        let v = &d.live_view;
+        let lv = p.key("live_view");
+        if !v.listen.ip().is_loopback() && !v.allow_remote {
+            self.push(
+                lv.key("listen"),
+                other(format!(
+                    "the live view on {} (not loopback) needs `allow_remote = true`: the \
+                     Foxglove protocol has no token, so anyone who reaches it sees the whole run",
+                    v.listen
+                )),
+            );
+        }
+        if v.enabled && v.listen.port() != 0 && v.listen == d.listen {
+            self.push(
+                lv.key("listen"),
+                other(format!("{} is the gRPC listen address", v.listen)),
+            );
+        }
+        if !LIVE_VIEW_QUEUE.contains(&v.queue) {
+            self.push(lv.key("queue"), range(v.queue, "64 to 65536 events"));
+        }
+        if !LIVE_VIEW_BACKLOG.contains(&v.client_backlog) {
+            self.push(
+                lv.key("client_backlog"),
+                range(v.client_backlog, "16 to 65536 messages"),
+            );
+        }
         let r = &d.recording;
         if !(1..=SPLIT_AFTER_S_MAX).contains(&r.split_after_s) {
             self.push(

@@ -5,6 +5,7 @@
 //!  sessions (one per Crazyflie) ─▶ their radio's scheduler
 //!  mocap source ─▶ PoseRouter ─▶ SessionHandle::set_pose (latest wins) + recorder
 //!  sessions' events ─▶ recorder pump ─▶ Recording (MCAP)
+//!                                        └─▶ live view (Foxglove WebSocket; try_send, counted)
 //! ```
 //!
 //! [`Daemon::start`] builds it all and returns once every session has been started (not once
@@ -128,6 +129,8 @@ pub enum StartError {
     Recording(#[from] RecordingError),
     #[error("the computation network: {0}")]
     Network(#[from] crate::network::NetworkError),
+    #[error(transparent)]
+    LiveView(#[from] crate::live::LiveViewError),
 }
 
 /// The running daemon.
@@ -141,6 +144,8 @@ pub struct Daemon {
     /// The links of the [`UDP_RADIO`] scheduler's air, once it runs.
     udp: Mutex<Option<UdpAirHandle>>,
     recording: Recording,
+    /// The Foxglove view, when `[daemon.live_view] enabled`.
+    live: Option<crate::live::LiveView>,
     poses: PoseRouter,
     network: crate::network::NetworkHandle,
     #[cfg(feature = "sim")]
@@ -278,6 +283,22 @@ impl Daemon {
         let (network, net_tasks) =
             crate::network::daemon::start(&config, &fleet, &recording, None, &shutdown)?;
         tasks.extend(net_tasks);
+        // The live view (off by default): fed through the recording's tap, so from the same
+        // places as the recorder (crate::live).
+        let live = if config.daemon.live_view.enabled {
+            let (view, task) = crate::live::start(
+                &config.daemon.live_view,
+                &config,
+                network.clone(),
+                &recording,
+                shutdown.child_token(),
+            )
+            .await?;
+            tasks.push(task);
+            Some(view)
+        } else {
+            None
+        };
 
         Ok(Daemon {
             config,
@@ -286,6 +307,7 @@ impl Daemon {
             schedulers: RwLock::new(schedulers),
             udp: Mutex::new(udp),
             recording,
+            live,
             poses,
             network,
             #[cfg(feature = "sim")]
@@ -528,6 +550,11 @@ impl Daemon {
 
     pub fn recording(&self) -> &Recording {
         &self.recording
+    }
+
+    /// The live Foxglove view, when it runs (`[daemon.live_view]`).
+    pub fn live_view(&self) -> Option<&crate::live::LiveView> {
+        self.live.as_ref()
     }
 
     pub fn poses(&self) -> &PoseRouter {

@@ -6,7 +6,7 @@
 //!
 //! [`spawn_pump`] starts one small task per session that turns what the session publishes
 //! into recorder events: state transitions, setpoints, log samples, console lines, and radio
-//! health once a second.
+//! health once a second (and, for the live view only, the battery).
 //!
 //! # Queues
 //! The recorder's own bounded queue (drop and count when full, [`RecorderStats::dropped`]);
@@ -24,6 +24,7 @@ use tokio_util::sync::CancellationToken;
 
 use crate::config::RecordingSection;
 use crate::fleet::{CfEvent, SessionHandle, SessionState, Sessions};
+use crate::live::{LiveItem, LiveTap};
 use crate::record::event::{
     ConsoleLine, Event, LogLevel, LogSample, RadioHealth, SetpointSent, StateTransition, WallTime,
 };
@@ -75,6 +76,9 @@ struct Inner {
     anchor_wall: SystemTime,
     anchor: tokio::time::Instant,
     running: Mutex<Option<Running>>,
+    /// The live view's way in, once one runs (`crate::live`): every event recorded is offered
+    /// to it too, whether or not a file is being written.
+    live: std::sync::OnceLock<LiveTap>,
 }
 
 /// See the module docs. Cheap to clone.
@@ -93,6 +97,7 @@ impl Recording {
                 anchor_wall: SystemTime::now(),
                 anchor: tokio::time::Instant::now(),
                 running: Mutex::new(None),
+                live: std::sync::OnceLock::new(),
             }),
         }
     }
@@ -209,18 +214,40 @@ impl Recording {
         })
     }
 
-    /// Record `event` now. `false` if nothing is recording or the queue was full (counted).
+    /// Record `event` now, and offer it to the live view if one runs (its own queue, its own
+    /// drop count). `false` if nothing is recording or the queue was full (counted).
     pub fn record(&self, event: impl Into<Event>) -> bool {
         let at = self.now();
+        let event = event.into();
+        if let Some(live) = self.inner.live.get() {
+            live.offer(LiveItem::Recorded(at, event.clone()));
+        }
         match self.lock().as_ref() {
             Some(r) => r.handle.record(at, event),
             None => false,
         }
     }
 
+    /// Sends every recorded event (and [`Recording::offer_live`]'s) to the live view from now
+    /// on. Once per run: a second call is ignored (one view per daemon).
+    pub fn attach_live(&self, tap: LiveTap) {
+        let _ = self.inner.live.set(tap);
+    }
+
+    /// Offers what only the live view shows; nothing when no view runs.
+    pub fn offer_live(&self, item: impl FnOnce(WallTime) -> LiveItem) {
+        if let Some(live) = self.inner.live.get() {
+            live.offer(item(self.now()));
+        }
+    }
+
     /// A labelled mark on `/marks`.
     pub fn mark(&self, label: impl Into<String>) -> Result<(), RecordingError> {
         let at = self.now();
+        let label = label.into();
+        if let Some(live) = self.inner.live.get() {
+            live.offer(LiveItem::Recorded(at, Event::Mark(label.clone())));
+        }
         match self.lock().as_ref() {
             Some(r) => {
                 r.handle.mark(at, label);
@@ -350,6 +377,14 @@ pub fn spawn_pump_for(
                 },
                 _ = health.tick() => {
                     let s = status.borrow().clone();
+                    if let Some(v) = s.battery_v {
+                        rec.offer_live(|at| LiveItem::Battery {
+                            at,
+                            cf: name.clone(),
+                            voltage_v: f64::from(v),
+                            pm_state: s.pm_state,
+                        });
+                    }
                     rec.record(RadioHealth {
                         cf: name.clone(),
                         ack_rate: f64::from(s.health.ack_rate.unwrap_or(0.0)),

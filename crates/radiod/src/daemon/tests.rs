@@ -385,3 +385,28 @@ async fn a_knn_network_is_built_from_the_agents_first_poses() {
     assert!(got.len() <= 2 * truths.len(), "{got:?}");
     d.stop().await;
 }
+
+#[tokio::test(start_paused = true)]
+async fn the_live_view_is_fed_with_no_recording_running() {
+    let dir = tempfile::tempdir().unwrap();
+    let shutdown = CancellationToken::new();
+    let mut c = config(2, dir.path());
+    c.daemon.live_view.enabled = true;
+    c.daemon.live_view.listen = "127.0.0.1:0".parse().unwrap();
+    let d = Daemon::start(c, DaemonOptions::default(), shutdown.clone())
+        .await
+        .unwrap();
+    d.wait_started(Duration::from_secs(30)).await;
+    let view = d.live_view().expect("the live view runs");
+    assert_ne!(view.addr().port(), 0, "the port the server got");
+    assert!(d.recording().current().is_none());
+    let before = view.stats();
+    assert_eq!(before.url, format!("ws://{}", view.addr()));
+    assert_eq!(before.clients, 0);
+    // Poses (about 100 a second per vehicle) and the once-a-second scenes go out although no
+    // file is written.
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let after = view.stats();
+    assert!(after.published > before.published + 200, "{after:?}");
+    d.stop().await;
+}

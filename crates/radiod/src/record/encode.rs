@@ -35,7 +35,7 @@ fn cf_topic(cf: &str, leaf: &str) -> String {
     format!("/cf/{cf}/{leaf}")
 }
 
-fn timestamp(at: WallTime) -> Option<prost_types::Timestamp> {
+pub(crate) fn timestamp(at: WallTime) -> Option<prost_types::Timestamp> {
     Some(prost_types::Timestamp {
         // Seconds since 1970 fit an i64 for any u64 nanosecond count.
         seconds: i64::try_from(at.unix_secs()).unwrap_or(i64::MAX),

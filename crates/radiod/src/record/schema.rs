@@ -55,11 +55,13 @@ pub enum SchemaKind {
     ComputationPacket,
     /// `radiod.record.v1.Mark`.
     Mark,
+    /// `radiod.record.v1.Battery` (the live view's `/cf/<name>/battery`; not recorded).
+    Battery,
 }
 
 impl SchemaKind {
     /// Every kind, for tests and for documentation tables.
-    pub const ALL: [SchemaKind; 10] = [
+    pub const ALL: [SchemaKind; 11] = [
         SchemaKind::PoseInFrame,
         SchemaKind::FrameTransforms,
         SchemaKind::Log,
@@ -70,6 +72,7 @@ impl SchemaKind {
         SchemaKind::RadioHealth,
         SchemaKind::ComputationPacket,
         SchemaKind::Mark,
+        SchemaKind::Battery,
     ];
 
     /// The fully qualified protobuf name: the MCAP schema name.
@@ -85,6 +88,7 @@ impl SchemaKind {
             SchemaKind::RadioHealth => "radiod.record.v1.RadioHealth",
             SchemaKind::ComputationPacket => "radiod.record.v1.ComputationPacket",
             SchemaKind::Mark => "radiod.record.v1.Mark",
+            SchemaKind::Battery => "radiod.record.v1.Battery",
         }
     }
 
