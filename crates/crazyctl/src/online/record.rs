@@ -123,7 +123,25 @@ pub(crate) async fn run(conn: &Conn, cmd: RecordCommand) -> Result<(), CliError>
                 .await
                 .map_err(rpc("GetRecording"))?
                 .into_inner();
-            show(conn, r.recording.as_ref())
+            if conn.json {
+                return print_json(&json!({
+                    "recording": r.recording.as_ref().map(render::recording),
+                    "live_view": r.live_view.as_ref().map(|v| json!({
+                        "url": v.url,
+                        "clients": v.clients,
+                        "published": v.published,
+                        "dropped": v.dropped,
+                    })),
+                }));
+            }
+            show(conn, r.recording.as_ref())?;
+            match &r.live_view {
+                Some(v) => print_text(&format!(
+                    "live view: {} ({} viewers, {} messages published, {} events dropped)\n",
+                    v.url, v.clients, v.published, v.dropped
+                )),
+                None => Ok(()),
+            }
         }
     }
 }

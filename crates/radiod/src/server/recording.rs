@@ -282,7 +282,19 @@ impl recording_server::Recording for RecordingService {
             }
             None => self.memory().last.clone(),
         };
-        Ok(Response::new(pb::GetRecordingResponse { recording }))
+        let live_view = self.api.daemon.live_view().map(|v| {
+            let s = v.stats();
+            pb::LiveViewInfo {
+                url: s.url,
+                clients: u32::try_from(s.clients).unwrap_or(u32::MAX),
+                published: s.published,
+                dropped: s.dropped,
+            }
+        });
+        Ok(Response::new(pb::GetRecordingResponse {
+            recording,
+            live_view,
+        }))
     }
 }
 

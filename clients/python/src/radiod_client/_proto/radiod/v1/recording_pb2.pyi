@@ -314,21 +314,67 @@ class GetRecordingResponse(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 
     RECORDING_FIELD_NUMBER: _builtins.int
+    LIVE_VIEW_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def recording(self) -> Global___RecordingInfo:
         """The running recording, or the last finished one; unset if none has run since radiod
         started.
         """
 
+    @_builtins.property
+    def live_view(self) -> Global___LiveViewInfo:
+        """The live Foxglove view (`[daemon.live_view]`); unset when it is off."""
+
     def __init__(
         self,
         *,
         recording: Global___RecordingInfo | None = ...,
+        live_view: Global___LiveViewInfo | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["recording", b"recording"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["live_view", b"live_view", "recording", b"recording"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["recording", b"recording"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["live_view", b"live_view", "recording", b"recording"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___GetRecordingResponse: _TypeAlias = GetRecordingResponse  # noqa: Y015
+
+@_typing.final
+class LiveViewInfo(_message.Message):
+    """The live Foxglove view: the recording's topics over the Foxglove WebSocket protocol, fed
+    from the same place as the recorder (docs/live-view.md).
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    URL_FIELD_NUMBER: _builtins.int
+    CLIENTS_FIELD_NUMBER: _builtins.int
+    PUBLISHED_FIELD_NUMBER: _builtins.int
+    DROPPED_FIELD_NUMBER: _builtins.int
+    url: _builtins.str
+    """The address Foxglove opens, "ws://host:port"."""
+    clients: _builtins.int
+    """Viewers connected now."""
+    published: _builtins.int
+    """Messages published since radiod started (each goes to every viewer subscribed to its
+    topic).
+    """
+    dropped: _builtins.int
+    """Events dropped because the view's queue (`[daemon.live_view] queue`) was full. A slow
+    viewer's own backlog drops its oldest messages too; those are not counted here.
+    """
+    def __init__(
+        self,
+        *,
+        url: _builtins.str = ...,
+        clients: _builtins.int = ...,
+        published: _builtins.int = ...,
+        dropped: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["clients", b"clients", "dropped", b"dropped", "published", b"published", "url", b"url"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___LiveViewInfo: _TypeAlias = LiveViewInfo  # noqa: Y015

@@ -95,7 +95,7 @@ class RecordingServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetRecording(self, request, context):
-        """The current (or last) recording.
+        """The current (or last) recording, and the live view's counters when it runs.
 
         Errors: UNAUTHENTICATED.
         """

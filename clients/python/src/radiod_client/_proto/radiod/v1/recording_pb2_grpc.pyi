@@ -58,7 +58,7 @@ class RecordingStub:
     longer than 256 bytes), UNAUTHENTICATED.
     """
     GetRecording: _grpc.UnaryUnaryMultiCallable[_recording_pb2.GetRecordingRequest, _recording_pb2.GetRecordingResponse]
-    """The current (or last) recording.
+    """The current (or last) recording, and the live view's counters when it runs.
 
     Errors: UNAUTHENTICATED.
     """
@@ -90,7 +90,7 @@ class RecordingAsyncStub(RecordingStub):
     longer than 256 bytes), UNAUTHENTICATED.
     """
     GetRecording: _aio.UnaryUnaryMultiCallable[_recording_pb2.GetRecordingRequest, _recording_pb2.GetRecordingResponse]  # type: ignore[assignment]
-    """The current (or last) recording.
+    """The current (or last) recording, and the live view's counters when it runs.
 
     Errors: UNAUTHENTICATED.
     """
@@ -143,7 +143,7 @@ class RecordingServicer(metaclass=_abc_1.ABCMeta):
         request: _recording_pb2.GetRecordingRequest,
         context: _ServicerContext,
     ) -> _typing.Union[_recording_pb2.GetRecordingResponse, _abc.Awaitable[_recording_pb2.GetRecordingResponse]]:
-        """The current (or last) recording.
+        """The current (or last) recording, and the live view's counters when it runs.
 
         Errors: UNAUTHENTICATED.
         """
