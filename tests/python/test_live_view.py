@@ -7,7 +7,9 @@ message) on the `websockets` package, decoding with Foxglove's own published sch
 Against `radiod --sim 2 --live-view-listen 127.0.0.1:PORT`:
 - cf1's pose channel is advertised with the schema the recordings carry (`foxglove.PoseInFrame`,
   a FileDescriptorSet defining it), its messages decode, and they move as cf1 takes off
-  through gRPC;
+  through gRPC; the geofence and the network's edges decode as `foxglove.SceneUpdate`s, the
+  battery (radiod's own schema) through the schema its channel advertises; GetRecording counts
+  the two viewers;
 - a viewer that subscribes to everything and never reads does not stall the one that reads,
   nor gRPC telemetry.
 
@@ -24,7 +26,7 @@ import subprocess
 import pytest
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-from google.protobuf import descriptor_pb2
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from websockets.asyncio.client import connect
 
 from radiod_client import Fleet
@@ -100,6 +102,15 @@ class Viewer:
         return out
 
 
+def _message_class(channel):
+    """The message class a channel's advertised protobuf schema (a FileDescriptorSet) defines."""
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for f in fds.file:
+        pool.Add(f)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+
+
 def _decode_pose(payload):
     m = PoseInFrame()
     m.ParseFromString(payload)
@@ -121,10 +132,11 @@ async def _flight(url, grpc_addr):
     last = fds.file[-1]
     assert (last.package, [m.name for m in last.message_type]) == ("foxglove", ["PoseInFrame"])
 
-    await viewer.until_advertised(["/network"])
-    await viewer.subscribe(["/cf/cf1/pose", "/geofence", "/network"])
+    want = ["/cf/cf1/pose", "/geofence", "/network", "/cf/cf1/battery"]
+    await viewer.until_advertised(want)
+    await viewer.subscribe(want)
     before = []
-    while not {"/cf/cf1/pose", "/geofence", "/network"} <= {t for t, _, _ in before}:
+    while not set(want) <= {t for t, _, _ in before}:
         before += await viewer.messages(20)
     poses = [_decode_pose(p) for t, _, p in before if t == "/cf/cf1/pose"]
     assert all(p.frame_id == "world" for p in poses)
@@ -179,6 +191,11 @@ async def _flight(url, grpc_addr):
     assert live.url == url
     assert live.clients == 2
     assert live.published > seen
+
+    # The battery, radiod's own schema: decoded through the schema the channel advertises.
+    battery_class = _message_class(viewer.channels["/cf/cf1/battery"])
+    battery = battery_class.FromString(next(p for t, _, p in before if t == "/cf/cf1/battery"))
+    assert 3.0 < battery.voltage_v < 4.3, battery
 
     # The computation network's edges (the sim's ring over agents 0 and 1), drawn between the
     # two vehicles with the share delivered over the last second.

@@ -6,7 +6,7 @@
 //!
 //! [`spawn_pump`] starts one small task per session that turns what the session publishes
 //! into recorder events: state transitions, setpoints, log samples, console lines, and radio
-//! health once a second (and, for the live view only, the battery).
+//! health and the battery once a second.
 //!
 //! # Queues
 //! The recorder's own bounded queue (drop and count when full, [`RecorderStats::dropped`]);
@@ -26,7 +26,8 @@ use crate::config::RecordingSection;
 use crate::fleet::{CfEvent, SessionHandle, SessionState, Sessions};
 use crate::live::{LiveItem, LiveTap};
 use crate::record::event::{
-    ConsoleLine, Event, LogLevel, LogSample, RadioHealth, SetpointSent, StateTransition, WallTime,
+    Battery, ConsoleLine, Event, LogLevel, LogSample, RadioHealth, SetpointSent, StateTransition,
+    WallTime,
 };
 use crate::record::{
     part_path, RecordError, Recorder, RecorderConfig, RecorderHandle, RecorderStats,
@@ -220,7 +221,10 @@ impl Recording {
         let at = self.now();
         let event = event.into();
         if let Some(live) = self.inner.live.get() {
-            live.offer(LiveItem::Recorded(at, event.clone()));
+            live.offer(LiveItem {
+                at,
+                event: event.clone(),
+            });
         }
         match self.lock().as_ref() {
             Some(r) => r.handle.record(at, event),
@@ -228,17 +232,10 @@ impl Recording {
         }
     }
 
-    /// Sends every recorded event (and [`Recording::offer_live`]'s) to the live view from now
-    /// on. Once per run: a second call is ignored (one view per daemon).
+    /// Sends every recorded event to the live view from now on. Once per run: a second call is
+    /// ignored (one view per daemon).
     pub fn attach_live(&self, tap: LiveTap) {
         let _ = self.inner.live.set(tap);
-    }
-
-    /// Offers what only the live view shows; nothing when no view runs.
-    pub fn offer_live(&self, item: impl FnOnce(WallTime) -> LiveItem) {
-        if let Some(live) = self.inner.live.get() {
-            live.offer(item(self.now()));
-        }
     }
 
     /// A labelled mark on `/marks`.
@@ -246,7 +243,10 @@ impl Recording {
         let at = self.now();
         let label = label.into();
         if let Some(live) = self.inner.live.get() {
-            live.offer(LiveItem::Recorded(at, Event::Mark(label.clone())));
+            live.offer(LiveItem {
+                at,
+                event: Event::Mark(label.clone()),
+            });
         }
         match self.lock().as_ref() {
             Some(r) => {
@@ -378,8 +378,7 @@ pub fn spawn_pump_for(
                 _ = health.tick() => {
                     let s = status.borrow().clone();
                     if let Some(v) = s.battery_v {
-                        rec.offer_live(|at| LiveItem::Battery {
-                            at,
+                        rec.record(Battery {
                             cf: name.clone(),
                             voltage_v: f64::from(v),
                             pm_state: s.pm_state,

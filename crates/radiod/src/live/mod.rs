@@ -4,17 +4,16 @@
 //! # Where its data comes from
 //! From the same place as the recording's: every event the daemon hands to
 //! [`Recording::record`] (the recorder pumps' state, setpoints, log samples, console lines and
-//! radio health; the pose router's poses; the network's computation packets; controller
-//! changes; marks) is offered to the view as well, whether or not a file is being written. The
-//! pumps add each vehicle's battery once a second ([`LiveItem::Battery`]). The view's own task
-//! adds, once every [`SCENE_PERIOD`], the geofence and the computation network's edges.
+//! radio health and battery; the pose router's poses; the network's computation packets;
+//! controller changes; marks) is offered to the view as well, whether or not a file is being
+//! written. The view's own task adds, once every [`SCENE_PERIOD`], the geofence and the
+//! computation network's edges.
 //!
 //! # Topics and schemas
 //! Whatever the recorder writes goes out under the same topic with the same schema record:
 //! both come from the recorder's [`encode`] and [`SchemaKind::descriptor_set`], so a Foxglove
 //! layout made on a recording works live, byte for byte. What only the live view has:
 //! - `/cf/<name>/setpoint_pose` (`foxglove.PoseInFrame`): the setpoint as a frame beside the pose;
-//! - `/cf/<name>/battery` (`radiod.record.v1.Battery`): volts, for a plot;
 //! - `/geofence` (`foxglove.SceneUpdate`): the box;
 //! - `/network` (`foxglove.SceneUpdate`): one line per edge between its agents' latest poses,
 //!   red (nothing delivered) through yellow to green (everything), grey when idle, over the
@@ -52,7 +51,7 @@ use crate::daemon::Recording;
 use crate::network::NetworkHandle;
 use crate::record::encode::{encode, WORLD_FRAME};
 use crate::record::event::{Event, WallTime};
-use crate::record::schema::{foxglove as fg, v1, SchemaError, SchemaKind, MESSAGE_ENCODING};
+use crate::record::schema::{foxglove as fg, SchemaError, SchemaKind, MESSAGE_ENCODING};
 
 /// How often the geofence and the network's edges are published, and the longest between two
 /// drop warnings.
@@ -63,18 +62,12 @@ pub const GEOFENCE_TOPIC: &str = "/geofence";
 /// The computation network's topic.
 pub const NETWORK_TOPIC: &str = "/network";
 
-/// What the rest of radiod offers the view.
+/// What the rest of radiod offers the view: an event as the recorder gets it, stamped as the
+/// recorder stamps it.
 #[derive(Debug, Clone, PartialEq)]
-pub enum LiveItem {
-    /// An event as the recorder gets it, stamped as the recorder stamps it.
-    Recorded(WallTime, Event),
-    /// A vehicle's battery (`SessionStatus::battery_v`, `pm_state`).
-    Battery {
-        at: WallTime,
-        cf: String,
-        voltage_v: f64,
-        pm_state: Option<i8>,
-    },
+pub struct LiveItem {
+    pub at: WallTime,
+    pub event: Event,
 }
 
 #[derive(Debug, Default)]
@@ -326,39 +319,22 @@ impl Publisher {
     }
 
     fn publish(&mut self, item: &LiveItem) {
-        match item {
-            LiveItem::Recorded(at, event) => {
-                for m in encode(*at, event) {
-                    self.log(&m.topic, m.schema, *at, &m.data);
-                }
-                match event {
-                    Event::Pose(p) => {
-                        if let Some(&agent) = self.agents.get(&p.cf) {
-                            self.positions.insert(agent, p.position_m);
-                        }
-                    }
-                    Event::Setpoint(s) => {
-                        let msg = setpoint_pose(*at, [s.x_m, s.y_m, s.z_m], s.yaw_rad);
-                        let topic = format!("/cf/{}/setpoint_pose", s.cf);
-                        self.log(&topic, SchemaKind::PoseInFrame, *at, &msg.encode_to_vec());
-                    }
-                    _ => {}
+        let LiveItem { at, event } = item;
+        for m in encode(*at, event) {
+            self.log(&m.topic, m.schema, *at, &m.data);
+        }
+        match event {
+            Event::Pose(p) => {
+                if let Some(&agent) = self.agents.get(&p.cf) {
+                    self.positions.insert(agent, p.position_m);
                 }
             }
-            LiveItem::Battery {
-                at,
-                cf,
-                voltage_v,
-                pm_state,
-            } => {
-                let msg = v1::Battery {
-                    timestamp: crate::record::encode::timestamp(*at),
-                    voltage_v: *voltage_v,
-                    pm_state: pm_state.map(i32::from),
-                };
-                let topic = format!("/cf/{cf}/battery");
-                self.log(&topic, SchemaKind::Battery, *at, &msg.encode_to_vec());
+            Event::Setpoint(s) => {
+                let msg = setpoint_pose(*at, [s.x_m, s.y_m, s.z_m], s.yaw_rad);
+                let topic = format!("/cf/{}/setpoint_pose", s.cf);
+                self.log(&topic, SchemaKind::PoseInFrame, *at, &msg.encode_to_vec());
             }
+            _ => {}
         }
     }
 
@@ -434,7 +410,10 @@ mod tests {
             tx,
             shared: Arc::clone(&shared),
         };
-        let item = LiveItem::Recorded(WallTime::default(), Event::Mark("m".to_owned()));
+        let item = LiveItem {
+            at: WallTime::default(),
+            event: Event::Mark("m".to_owned()),
+        };
         assert!(tap.offer(item.clone()));
         assert!(tap.offer(item.clone()));
         assert!(!tap.offer(item.clone()));

@@ -206,6 +206,14 @@ pub fn encode(at: WallTime, event: &Event) -> EncodedEvent {
             };
             one(cf_topic(&r.cf, "radio"), SchemaKind::RadioHealth, &msg)
         }
+        Event::Battery(b) => {
+            let msg = v1::Battery {
+                timestamp: ts,
+                voltage_v: b.voltage_v,
+                pm_state: b.pm_state.map(i32::from),
+            };
+            one(cf_topic(&b.cf, "battery"), SchemaKind::Battery, &msg)
+        }
         Event::Computation(c) => {
             let msg = v1::ComputationPacket {
                 timestamp: ts,
@@ -314,6 +322,33 @@ mod tests {
             (log.name.as_str(), log.message.as_str()),
             ("cf1", "battery low")
         );
+    }
+
+    #[test]
+    fn battery_is_volts_and_the_power_state_when_known() {
+        let out = encode(
+            AT,
+            &Event::Battery(Battery {
+                cf: "cf2".into(),
+                voltage_v: 3.71,
+                pm_state: None,
+            }),
+        );
+        assert_eq!(out.len(), 1);
+        assert_eq!(out[0].topic, "/cf/cf2/battery");
+        assert_eq!(out[0].schema, SchemaKind::Battery);
+        let b = v1::Battery::decode(out[0].data.as_slice()).unwrap();
+        assert_eq!((b.voltage_v, b.pm_state), (3.71, None));
+        let out = encode(
+            AT,
+            &Event::Battery(Battery {
+                cf: "cf2".into(),
+                voltage_v: 3.0,
+                pm_state: Some(3),
+            }),
+        );
+        let b = v1::Battery::decode(out[0].data.as_slice()).unwrap();
+        assert_eq!(b.pm_state, Some(3));
     }
 
     #[test]

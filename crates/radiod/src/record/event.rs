@@ -194,6 +194,17 @@ pub struct RadioHealth {
     pub mocap_age_ms: Option<f64>,
 }
 
+/// A CF's battery as its own log reports it, once a second.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Battery {
+    /// The CF's name.
+    pub cf: String,
+    /// `pm.vbat`, volts.
+    pub voltage_v: f64,
+    /// The stock firmware's `pm.state`, when a log block carries it.
+    pub pm_state: Option<i8>,
+}
+
 /// The decoded fields of a localization computation packet.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Localization {
@@ -246,6 +257,8 @@ pub enum Event {
     State(StateTransition),
     /// `/cf/<name>/radio`.
     Radio(RadioHealth),
+    /// `/cf/<name>/battery`.
+    Battery(Battery),
     /// `/computation`.
     Computation(ComputationPacket),
     /// `/marks`: a labelled point in the timeline.
@@ -270,5 +283,6 @@ event_from!(
     ControllerChange => Controller,
     StateTransition => State,
     RadioHealth => Radio,
+    Battery => Battery,
     ComputationPacket => Computation,
 );

@@ -17,6 +17,7 @@
 //! | `/cf/<name>/controller` | `radiod.record.v1.ControllerChange` |
 //! | `/cf/<name>/state` | `radiod.record.v1.StateTransition` |
 //! | `/cf/<name>/radio` | `radiod.record.v1.RadioHealth` |
+//! | `/cf/<name>/battery` | `radiod.record.v1.Battery` |
 //! | `/computation` | `radiod.record.v1.ComputationPacket` |
 //! | `/marks` | `radiod.record.v1.Mark` |
 //!

@@ -55,7 +55,7 @@ pub enum SchemaKind {
     ComputationPacket,
     /// `radiod.record.v1.Mark`.
     Mark,
-    /// `radiod.record.v1.Battery` (the live view's `/cf/<name>/battery`; not recorded).
+    /// `radiod.record.v1.Battery`.
     Battery,
 }
 
