@@ -137,7 +137,7 @@ pub(crate) async fn run(conn: &Conn, cmd: RecordCommand) -> Result<(), CliError>
             show(conn, r.recording.as_ref())?;
             match &r.live_view {
                 Some(v) => print_text(&format!(
-                    "live view: {} ({} viewers, {} messages published, {} events dropped)\n",
+                    "live view: {}\n  viewers {}, {} messages published, {} events dropped\n",
                     v.url, v.clients, v.published, v.dropped
                 )),
                 None => Ok(()),
