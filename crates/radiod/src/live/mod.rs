@@ -57,6 +57,9 @@ use crate::record::schema::{foxglove as fg, SchemaError, SchemaKind, MESSAGE_ENC
 /// drop warnings.
 pub const SCENE_PERIOD: Duration = Duration::from_secs(1);
 
+/// The longest radiod's shutdown waits for the WebSocket server to close its connections.
+pub const STOP_WAIT: Duration = Duration::from_secs(2);
+
 /// The geofence's topic.
 pub const GEOFENCE_TOPIC: &str = "/geofence";
 /// The computation network's topic.
@@ -270,7 +273,14 @@ async fn run(
         .unwrap_or_else(PoisonError::into_inner)
         .take();
     if let Some(server) = server {
-        server.stop().wait().await;
+        // The SDK closes every connection; a viewer that never answers the close must not hold
+        // radiod's shutdown, so the wait is bounded (the sockets go with the process anyway).
+        if tokio::time::timeout(STOP_WAIT, server.stop().wait())
+            .await
+            .is_err()
+        {
+            tracing::warn!("the live view's server did not stop within {STOP_WAIT:?}; leaving it");
+        }
     }
 }
 
