@@ -6,7 +6,7 @@
 //!
 //! [`spawn_pump`] starts one small task per session that turns what the session publishes
 //! into recorder events: state transitions, setpoints, log samples, console lines, and radio
-//! health once a second.
+//! health and the battery once a second.
 //!
 //! # Queues
 //! The recorder's own bounded queue (drop and count when full, [`RecorderStats::dropped`]);
@@ -24,8 +24,10 @@ use tokio_util::sync::CancellationToken;
 
 use crate::config::RecordingSection;
 use crate::fleet::{CfEvent, SessionHandle, SessionState, Sessions};
+use crate::live::{LiveItem, LiveTap};
 use crate::record::event::{
-    ConsoleLine, Event, LogLevel, LogSample, RadioHealth, SetpointSent, StateTransition, WallTime,
+    Battery, ConsoleLine, Event, LogLevel, LogSample, RadioHealth, SetpointSent, StateTransition,
+    WallTime,
 };
 use crate::record::{
     part_path, RecordError, Recorder, RecorderConfig, RecorderHandle, RecorderStats,
@@ -75,6 +77,9 @@ struct Inner {
     anchor_wall: SystemTime,
     anchor: tokio::time::Instant,
     running: Mutex<Option<Running>>,
+    /// The live view's way in, once one runs (`crate::live`): every event recorded is offered
+    /// to it too, whether or not a file is being written.
+    live: std::sync::OnceLock<LiveTap>,
 }
 
 /// See the module docs. Cheap to clone.
@@ -93,6 +98,7 @@ impl Recording {
                 anchor_wall: SystemTime::now(),
                 anchor: tokio::time::Instant::now(),
                 running: Mutex::new(None),
+                live: std::sync::OnceLock::new(),
             }),
         }
     }
@@ -209,18 +215,39 @@ impl Recording {
         })
     }
 
-    /// Record `event` now. `false` if nothing is recording or the queue was full (counted).
+    /// Record `event` now, and offer it to the live view if one runs (its own queue, its own
+    /// drop count). `false` if nothing is recording or the queue was full (counted).
     pub fn record(&self, event: impl Into<Event>) -> bool {
         let at = self.now();
+        let event = event.into();
+        if let Some(live) = self.inner.live.get() {
+            live.offer(LiveItem {
+                at,
+                event: event.clone(),
+            });
+        }
         match self.lock().as_ref() {
             Some(r) => r.handle.record(at, event),
             None => false,
         }
     }
 
+    /// Sends every recorded event to the live view from now on. Once per run: a second call is
+    /// ignored (one view per daemon).
+    pub fn attach_live(&self, tap: LiveTap) {
+        let _ = self.inner.live.set(tap);
+    }
+
     /// A labelled mark on `/marks`.
     pub fn mark(&self, label: impl Into<String>) -> Result<(), RecordingError> {
         let at = self.now();
+        let label = label.into();
+        if let Some(live) = self.inner.live.get() {
+            live.offer(LiveItem {
+                at,
+                event: Event::Mark(label.clone()),
+            });
+        }
         match self.lock().as_ref() {
             Some(r) => {
                 r.handle.mark(at, label);
@@ -350,6 +377,13 @@ pub fn spawn_pump_for(
                 },
                 _ = health.tick() => {
                     let s = status.borrow().clone();
+                    if let Some(v) = s.battery_v {
+                        rec.record(Battery {
+                            cf: name.clone(),
+                            voltage_v: f64::from(v),
+                            pm_state: s.pm_state,
+                        });
+                    }
                     rec.record(RadioHealth {
                         cf: name.clone(),
                         ack_rate: f64::from(s.health.ack_rate.unwrap_or(0.0)),
