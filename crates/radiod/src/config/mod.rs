@@ -264,6 +264,7 @@ impl Config {
             geofence: Geofence::default(),
             safety: SafetyConfig::default(),
             scheduler: SchedulerSection::default(),
+            gateway: GatewayConfig::default(),
         }
     }
 

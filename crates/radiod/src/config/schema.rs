@@ -70,6 +70,59 @@ pub struct Config {
     /// built-in values.
     #[serde(default, skip_serializing_if = "SchedulerSection::is_empty")]
     pub scheduler: SchedulerSection,
+    /// `[gateway]`: each Crazyflie as a CRTP-over-UDP endpoint for cflib (`docs/gateway.md`).
+    /// Off unless enabled.
+    #[serde(default, skip_serializing_if = "GatewayConfig::is_default")]
+    pub gateway: GatewayConfig,
+}
+
+/// `[gateway]` (`docs/gateway.md`): the cflib gateway, one UDP port per Crazyflie.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GatewayConfig {
+    /// Off by default: nothing listens unless this is `true` (or `radiod --gateway`).
+    pub enabled: bool,
+    /// The address the ports are bound on. Loopback by default; any other address needs
+    /// `allow`, since UDP carries no token.
+    pub bind: std::net::IpAddr,
+    /// The first Crazyflie's port (config order); the next one gets `base_port + 1`, and so
+    /// on. cflib's `udp://` scan probes 19850–19859.
+    pub base_port: u16,
+    /// The only source addresses served (every other datagram is dropped and counted).
+    /// Empty: any source, which is allowed only on a loopback `bind`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub allow: Vec<std::net::IpAddr>,
+    /// A client heard from for this long is gone: its blocks are deleted and a lease it
+    /// holds ends with the vehicle's end action. cflib pings every 100 ms while connected.
+    pub idle_timeout_ms: u32,
+    /// Clients served at once per Crazyflie; a further one is refused on its console port.
+    pub max_clients: u16,
+}
+
+impl Default for GatewayConfig {
+    fn default() -> Self {
+        GatewayConfig {
+            enabled: false,
+            bind: std::net::IpAddr::V4(Ipv4Addr::LOCALHOST),
+            base_port: 19850,
+            allow: Vec::new(),
+            idle_timeout_ms: 2000,
+            max_clients: 4,
+        }
+    }
+}
+
+impl GatewayConfig {
+    fn is_default(&self) -> bool {
+        *self == GatewayConfig::default()
+    }
+
+    /// The port of the `index`th Crazyflie (config order), if it fits in 16 bits.
+    pub fn port_of(&self, index: usize) -> Option<u16> {
+        u16::try_from(index)
+            .ok()
+            .and_then(|i| self.base_port.checked_add(i))
+    }
 }
 
 /// The routine a Crazyflie uses when it names none.

@@ -516,7 +516,7 @@ fn unknown_key_at_top_level() {
     assert_eq!(
         err("[daemon]\nlisten = \"127.0.0.1:1\"\n\n[deamon]\n"),
         "t.toml:4:2: unknown key \"deamon\" in the top level (expected one of: daemon, radio, \
-         crazyflie, takeoff, mocap, network, geofence, safety, scheduler)"
+         crazyflie, takeoff, mocap, network, geofence, safety, scheduler, gateway)"
     );
 }
 
@@ -1215,4 +1215,35 @@ fn the_computation_encoding_is_a_key_checked_by_line() {
         "[crazyflie.computation]\ntype = \"none\"\nencoding = \"f16\"\n",
     ));
     assert!(e.contains("computation.encoding"), "{e}");
+}
+
+#[test]
+fn the_gateway_is_off_and_on_loopback_by_default_and_checked_by_line() {
+    let c = load("").unwrap();
+    assert!(!c.gateway.enabled);
+    assert!(c.gateway.bind.is_loopback());
+    assert_eq!(c.gateway.port_of(3), Some(19853));
+    let c = load(&one_cf("[gateway]\nenabled = true\nbase_port = 20000\n")).unwrap();
+    assert!(c.gateway.enabled);
+    assert_eq!(c.gateway.port_of(0), Some(20000));
+    // Off loopback, the allow list is required: UDP has no token.
+    let e = err("[gateway]\nenabled = true\nbind = \"0.0.0.0\"\n");
+    assert!(
+        e.starts_with("t.toml:3:1: [gateway] bind: 0.0.0.0 is not a loopback address"),
+        "{e}"
+    );
+    let c = load("[gateway]\nbind = \"0.0.0.0\"\nallow = [\"10.0.0.7\"]\n").unwrap();
+    assert_eq!(c.gateway.allow, ["10.0.0.7".parse::<std::net::IpAddr>().unwrap()]);
+    let e = err("[gateway]\nidle_timeout_ms = 50\n");
+    assert!(
+        e.starts_with("t.toml:2:1: [gateway] idle_timeout_ms: 50 is out of range: 1000-60000"),
+        "{e}"
+    );
+    let e = err("[gateway]\nmax_clients = 0\n");
+    assert!(e.contains("[gateway] max_clients: 0 is out of range: 1-8"), "{e}");
+    let two = one_cf("\n[[crazyflie]]\nname = \"cf2\"\nuri = \"sim://2\"\n");
+    let e = err(&format!("{two}[gateway]\nbase_port = 65535\n"));
+    assert!(e.contains("[gateway] base_port: 65535 is out of range"), "{e}");
+    let e = err("[gateway]\nport = 1\n");
+    assert!(e.starts_with("t.toml:2:1: unknown key \"port\" in [gateway]"), "{e}");
 }

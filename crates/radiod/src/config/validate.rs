@@ -36,6 +36,12 @@ pub const MAX_FENCE_MARGIN_M: f64 = 1.0;
 /// warning at start (`radio::budget`), not a validation error: the model is a model.
 pub const MAX_CRAZYFLIES_PER_RADIO: usize = 48;
 
+/// `gateway.idle_timeout_ms` range: from 1 s (the shortest lease, `server::lease::TTL_RANGE`)
+/// to 60 s (the longest).
+pub const GATEWAY_IDLE_MS: (u32, u32) = (1000, 60_000);
+/// `gateway.max_clients` at most: each client may hold log blocks of the vehicle's 16.
+pub const GATEWAY_MAX_CLIENTS: u16 = 8;
+
 /// The log variables a udp:// Crazyflie's poses come from under a sim mocap source
 /// (cfsim's ground truth, ENU).
 pub const UDP_TRUTH_VARIABLES: [&str; 3] = ["sim.x", "sim.y", "sim.z"];
@@ -55,6 +61,7 @@ pub fn validate(c: &Config) -> Vec<Finding> {
     v.geofence(&c.geofence);
     v.safety(&c.safety);
     v.scheduler(&c.scheduler);
+    v.gateway(c);
     v.out
 }
 
@@ -1067,6 +1074,55 @@ impl Validator {
                     range(busy, &format!("≤ poll_idle_ms ({idle})")),
                 );
             }
+        }
+    }
+
+    fn gateway(&mut self, c: &Config) {
+        let g = &c.gateway;
+        let p = KeyPath::root().key("gateway");
+        if !g.bind.is_loopback() && g.allow.is_empty() {
+            self.push(
+                p.key("bind"),
+                other(format!(
+                    "{} is not a loopback address: UDP carries no token, so a gateway off \
+                     loopback needs `allow`, the client addresses it may serve",
+                    g.bind
+                )),
+            );
+        }
+        if g.base_port == 0 {
+            self.push(p.key("base_port"), range(0, "1-65535"));
+        } else if !c.crazyflies.is_empty() && g.port_of(c.crazyflies.len() - 1).is_none() {
+            self.push(
+                p.key("base_port"),
+                range(
+                    g.base_port,
+                    &format!(
+                        "at most {}: {} Crazyflies need one port each",
+                        u16::MAX as usize + 1 - c.crazyflies.len(),
+                        c.crazyflies.len()
+                    ),
+                ),
+            );
+        }
+        if !(GATEWAY_IDLE_MS.0..=GATEWAY_IDLE_MS.1).contains(&g.idle_timeout_ms) {
+            self.push(
+                p.key("idle_timeout_ms"),
+                range(
+                    g.idle_timeout_ms,
+                    &format!(
+                        "{}-{} ms (cflib pings every 100 ms; a lease the client holds is \
+                         renewed for this long)",
+                        GATEWAY_IDLE_MS.0, GATEWAY_IDLE_MS.1
+                    ),
+                ),
+            );
+        }
+        if !(1..=GATEWAY_MAX_CLIENTS).contains(&g.max_clients) {
+            self.push(
+                p.key("max_clients"),
+                range(g.max_clients, &format!("1-{GATEWAY_MAX_CLIENTS}")),
+            );
         }
     }
 
