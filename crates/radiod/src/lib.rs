@@ -45,6 +45,7 @@ pub mod config;
 pub mod daemon;
 pub mod doctor;
 pub mod fleet;
+pub mod gateway;
 pub mod mocap;
 pub mod network;
 pub mod radio;
