@@ -55,6 +55,14 @@ struct Args {
     /// Do not start recording at startup (a client can still start one).
     #[arg(long)]
     no_record: bool,
+    /// Serve every Crazyflie to cflib's `udp://` driver (turns `[gateway]` on; the ports are
+    /// printed at start, docs/gateway.md).
+    #[arg(long)]
+    gateway: bool,
+    /// The first gateway port (overrides `gateway.base_port`, default 19850; cflib's scan
+    /// probes 19850-19859).
+    #[arg(long, value_name = "PORT")]
+    gateway_base_port: Option<u16>,
     #[cfg(feature = "sim")]
     /// Seed of the simulated world (noise, biases, loss): the same seed replays the same run.
     #[arg(long, default_value_t = 1)]
@@ -229,6 +237,12 @@ fn apply_flags(args: &Args, config: &mut Config) {
     }
     if let Some(l) = &args.log {
         config.daemon.log_level = l.clone();
+    }
+    if args.gateway {
+        config.gateway.enabled = true;
+    }
+    if let Some(p) = args.gateway_base_port {
+        config.gateway.base_port = p;
     }
 }
 

@@ -1233,17 +1233,29 @@ fn the_gateway_is_off_and_on_loopback_by_default_and_checked_by_line() {
         "{e}"
     );
     let c = load("[gateway]\nbind = \"0.0.0.0\"\nallow = [\"10.0.0.7\"]\n").unwrap();
-    assert_eq!(c.gateway.allow, ["10.0.0.7".parse::<std::net::IpAddr>().unwrap()]);
+    assert_eq!(
+        c.gateway.allow,
+        ["10.0.0.7".parse::<std::net::IpAddr>().unwrap()]
+    );
     let e = err("[gateway]\nidle_timeout_ms = 50\n");
     assert!(
         e.starts_with("t.toml:2:1: [gateway] idle_timeout_ms: 50 is out of range: 1000-60000"),
         "{e}"
     );
     let e = err("[gateway]\nmax_clients = 0\n");
-    assert!(e.contains("[gateway] max_clients: 0 is out of range: 1-8"), "{e}");
+    assert!(
+        e.contains("[gateway] max_clients: 0 is out of range: 1-8"),
+        "{e}"
+    );
     let two = one_cf("\n[[crazyflie]]\nname = \"cf2\"\nuri = \"sim://2\"\n");
     let e = err(&format!("{two}[gateway]\nbase_port = 65535\n"));
-    assert!(e.contains("[gateway] base_port: 65535 is out of range"), "{e}");
+    assert!(
+        e.contains("[gateway] base_port: 65535 is out of range"),
+        "{e}"
+    );
     let e = err("[gateway]\nport = 1\n");
-    assert!(e.starts_with("t.toml:2:1: unknown key \"port\" in [gateway]"), "{e}");
+    assert!(
+        e.starts_with("t.toml:2:1: unknown key \"port\" in [gateway]"),
+        "{e}"
+    );
 }

@@ -397,6 +397,9 @@ impl GatewayCore {
                 packet,
                 lease: LeaseNeed::Held,
             },
+            // cflib ends every link with a zero setpoint: from a client that never flew it
+            // stops nothing of its own, and it must not stop what another client flies.
+            _ if is_stop(bytes) => Uplink::Ignored,
             Some(_) => Uplink::Refused(Refusal::OtherDriver),
             None => Uplink::Control {
                 packet,
@@ -419,8 +422,8 @@ impl GatewayCore {
                 Some(e) => Param::TocGetItemV2Reply {
                     id: e.id,
                     param_type: e.ty,
-                    group: e.group.clone(),
-                    name: e.name.clone(),
+                    group: e.group,
+                    name: e.name,
                 },
                 None => Param::TocGetItemV2OutOfRange {},
             },
@@ -446,8 +449,8 @@ impl GatewayCore {
                 Some(e) => Log::TocGetItemV2Reply {
                     id: e.id,
                     log_type: e.ty,
-                    group: e.group.clone(),
-                    name: e.name.clone(),
+                    group: e.group,
+                    name: e.name,
                 },
                 None => Log::TocGetItemV2OutOfRange {},
             },
@@ -682,6 +685,22 @@ impl GatewayCore {
             .values()
             .map(|c| c.last_heard + self.config.idle_timeout)
             .min()
+    }
+}
+
+/// A packet that only stops the motors or a stream: a zero-thrust commander setpoint (what
+/// cflib sends as it closes a link), the generic stop setpoint, the notify-setpoint-stop, the
+/// high-level commander's STOP.
+fn is_stop(bytes: &[u8]) -> bool {
+    let Some((&h, p)) = bytes.split_first() else {
+        return false;
+    };
+    let header = Header::from_byte(h);
+    match (header.port, header.channel.get()) {
+        (Port::COMMANDER, 0) => p.len() == 14 && p.get(12..14) == Some(&[0, 0][..]),
+        (Port::GENERIC_SETPOINT, 0 | 1) => p.first() == Some(&0),
+        (Port::HIGH_LEVEL, _) => p.first() == Some(&3),
+        _ => false,
     }
 }
 

@@ -399,7 +399,7 @@ impl Vehicle {
                 false,
             ) {
                 Ok((info, _)) => {
-                    tracing::info!(cf = %name, %from, "gateway: lease taken for a client");
+                    tracing::info!(cf = %name, %from, packet = ?packet, "gateway: lease taken for a client");
                     self.lease = Some(info.lease_id);
                     self.core.lease_taken(from);
                 }

@@ -66,6 +66,8 @@ pub enum ServeError {
     Tls { path: PathBuf, message: String },
     #[error(transparent)]
     Start(#[from] StartError),
+    #[error(transparent)]
+    Gateway(#[from] crate::gateway::GatewayError),
     #[error("the gRPC server failed: {0}")]
     Transport(#[from] tonic::transport::Error),
     /// The embedded descriptor sets did not decode (a build fault, not a lab's).
@@ -124,6 +126,8 @@ pub struct Api {
     pub leases: lease::Leases,
     /// The server-stream caps every streaming handler takes a permit from.
     pub streams: limits::StreamLimits,
+    /// The cflib gateway's ports, once it has started (empty when `[gateway]` is off).
+    pub gateway: Arc<std::sync::OnceLock<crate::gateway::Gateway>>,
 }
 
 impl Api {
@@ -132,7 +136,17 @@ impl Api {
             daemon,
             leases: lease::Leases::default(),
             streams: limits::StreamLimits::default(),
+            gateway: Arc::default(),
         }
+    }
+
+    fn set_gateway(&self, g: crate::gateway::Gateway) {
+        let _ = self.gateway.set(g);
+    }
+
+    /// The gateway port of `cf`, if the gateway serves it.
+    pub fn gateway_port(&self, cf: &str) -> Option<std::net::SocketAddr> {
+        self.gateway.get().and_then(|g| g.port_of(cf))
     }
 }
 
@@ -176,13 +190,22 @@ pub async fn run(
             shutdown.cancel();
         })
     };
-    let served = serve(
-        Api::new(Arc::clone(&daemon)),
-        serve_options,
-        listener,
-        shutdown.clone(),
-    )
-    .await;
+    let api = Api::new(Arc::clone(&daemon));
+    let gateway = match crate::gateway::start(&api, &daemon.config().gateway, &shutdown).await {
+        Ok(g) => g,
+        Err(e) => {
+            lander.abort();
+            shutdown.cancel();
+            daemon.stop().await;
+            return Err(e.into());
+        }
+    };
+    for p in &gateway.ports {
+        // On stdout, one line per Crazyflie, so a script can read where to connect.
+        println!("gateway {} udp://{}", p.cf, p.addr);
+    }
+    api.set_gateway(gateway);
+    let served = serve(api, serve_options, listener, shutdown.clone()).await;
     lander.abort();
     shutdown.cancel();
     if let Some(info) = daemon.stop().await {

@@ -267,7 +267,8 @@ fn moving_packets_need_the_lease_and_one_driver_at_a_time() {
         }
     ));
     c.lease_taken(addr(1));
-    let commander = zeros(h(3, 0), 14);
+    let mut commander = zeros(h(3, 0), 14);
+    commander[13] = 0x30; // thrust 0x3000
     let generic = zeros(h(7, 0), 2);
     let ext_pos = zeros(h(6, 0), 12);
     for pkt in [&takeoff[..], &commander, &generic, &ext_pos] {
