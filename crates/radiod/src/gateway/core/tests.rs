@@ -269,7 +269,8 @@ fn moving_packets_need_the_lease_and_one_driver_at_a_time() {
     c.lease_taken(addr(1));
     let mut commander = zeros(h(3, 0), 14);
     commander[13] = 0x30; // thrust 0x3000
-    let generic = zeros(h(7, 0), 2);
+    let mut generic = zeros(h(7, 0), 2);
+    generic[1] = 1; // a velocity setpoint, not the stop (type 0)
     let ext_pos = zeros(h(6, 0), 12);
     for pkt in [&takeoff[..], &commander, &generic, &ext_pos] {
         assert!(
