@@ -57,6 +57,10 @@ def connect(gw, index, cache=None):
 def test_the_ports_are_printed_at_start(gw):
     lines = [ln for ln in gw.log().splitlines() if ln.startswith("gateway ")]
     assert lines == [f"gateway cf{i + 1} {uri(gw, i)}" for i in range(N)], lines
+    # ... and the Fleet service lists them (crazyctl status shows them).
+    assert [gw.fleet.cf(f"cf{i + 1}").info().gateway_uri for i in range(N)] == [
+        uri(gw, i) for i in range(N)
+    ]
 
 
 def test_connect_gets_both_tocs_as_grpc_sees_them(gw):

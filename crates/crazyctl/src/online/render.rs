@@ -148,6 +148,7 @@ pub(crate) fn cf(c: &pb::Cf) -> Value {
         "state_reason": c.state_reason,
         "reboots": c.reboots,
         "report_losses": c.report_losses,
+        "gateway_uri": c.gateway_uri,
     })
 }
 
@@ -185,6 +186,11 @@ pub(crate) fn cf_row(c: &pb::Cf) -> Vec<String> {
         lease,
         c.reboots.to_string(),
         c.uri.clone(),
+        if c.gateway_uri.is_empty() {
+            "-".to_owned()
+        } else {
+            c.gateway_uri.clone()
+        },
         issues,
     ]
 }
@@ -199,6 +205,7 @@ pub(crate) const CF_HEADER: &[&str] = &[
     "LEASE",
     "REBOOTS",
     "URI",
+    "GATEWAY",
     "ISSUES",
 ];
 
@@ -288,6 +295,22 @@ mod tests {
             (v["reboots"].as_u64(), v["report_losses"].as_u64()),
             (Some(2), Some(3))
         );
+    }
+
+    #[test]
+    fn the_gateway_uri_is_a_column_and_in_the_json() {
+        let mut c = pb::Cf {
+            name: "cf1".into(),
+            ..Default::default()
+        };
+        let at = CF_HEADER
+            .iter()
+            .position(|h| *h == "GATEWAY")
+            .expect("a GATEWAY column");
+        assert_eq!(cf_row(&c)[at], "-");
+        c.gateway_uri = "udp://127.0.0.1:19850".into();
+        assert_eq!(cf_row(&c)[at], "udp://127.0.0.1:19850");
+        assert_eq!(cf(&c)["gateway_uri"], "udp://127.0.0.1:19850");
     }
 
     #[test]

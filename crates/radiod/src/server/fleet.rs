@@ -155,6 +155,7 @@ pub fn cf_message(
     lease_holder: String,
     state_time: SystemTime,
     battery_low_v: f32,
+    gateway: Option<std::net::SocketAddr>,
 ) -> pb::Cf {
     let s = h.status().borrow().clone();
     pb::Cf {
@@ -183,6 +184,7 @@ pub fn cf_message(
             .unwrap_or_default(),
         reboots: s.reboots,
         report_losses: s.report_losses,
+        gateway_uri: gateway.map(|a| format!("udp://{a}")).unwrap_or_default(),
     }
 }
 
@@ -204,6 +206,7 @@ impl Api {
             self.lease_holder(name),
             SystemTime::now(),
             self.battery_low_v(),
+            self.gateway_port(name),
         ))
     }
 }

@@ -146,6 +146,7 @@ class Cf(_message.Message):
     STATE_REASON_FIELD_NUMBER: _builtins.int
     REBOOTS_FIELD_NUMBER: _builtins.int
     REPORT_LOSSES_FIELD_NUMBER: _builtins.int
+    GATEWAY_URI_FIELD_NUMBER: _builtins.int
     name: _builtins.str
     """Unique name, the key every other call uses: 1 to 32 characters of lower-case letters,
     digits, '-' and '_', starting with a letter (e.g. "cf1").
@@ -196,6 +197,11 @@ class Cf(_message.Message):
     again: every reboot found is one, but so is a firmware that stopped sending without
     rebooting. Never reset.
     """
+    gateway_uri: _builtins.str
+    """Where stock cflib clients reach this Crazyflie through radiod's gateway
+    (docs/gateway.md), e.g. "udp://127.0.0.1:19850"; empty when the gateway is off or does
+    not serve it (a Crazyflie added at run time).
+    """
     @_builtins.property
     def groups(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
         """Groups it belongs to, usable in Target.group. Sorted."""
@@ -223,10 +229,11 @@ class Cf(_message.Message):
         state_reason: _builtins.str = ...,
         reboots: _builtins.int = ...,
         report_losses: _builtins.int = ...,
+        gateway_uri: _builtins.str = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "health", b"health", "state_time", b"state_time"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "reboots", b"reboots", "report_losses", b"report_losses", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "gateway_uri", b"gateway_uri", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "reboots", b"reboots", "report_losses", b"report_losses", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__agent: _TypeAlias = _typing.Literal["agent"]  # noqa: Y015
     _WhichOneofArgType__agent: _TypeAlias = _typing.Literal["_agent", b"_agent"]  # noqa: Y015
