@@ -227,6 +227,14 @@ impl Vehicle {
         if let Some(id) = self.lease.take() {
             self.end_lease(&id).await;
         }
+        let s = &self.stats;
+        let n = |c: &AtomicU64| c.load(Ordering::Relaxed);
+        tracing::info!(cf = %self.session.name(), datagrams_in = n(&s.datagrams_in),
+            not_allowed = n(&s.not_allowed), rejected = self.core.rejected,
+            refused = n(&s.refused), requests_dropped = n(&s.requests_dropped),
+            request_failures = n(&s.request_failures), sent = n(&s.sent),
+            sent_dropped = n(&s.sent_dropped), events_lagged = n(&s.events_lagged),
+            orphan_log_data = self.core.orphan_log_data, "gateway: stopped");
     }
 
     fn send(&self, to: SocketAddr, packet: &[u8]) {
