@@ -46,6 +46,7 @@ pub mod config;
 pub mod daemon;
 pub mod doctor;
 pub mod fleet;
+pub mod gateway;
 pub mod live;
 pub mod mocap;
 pub mod network;

@@ -63,6 +63,14 @@ struct Args {
     /// port 0 takes a free one). Off loopback it needs `allow_remote = true` in the file.
     #[arg(long, value_name = "ADDR")]
     live_view_listen: Option<SocketAddr>,
+    /// Serve every Crazyflie to cflib's `udp://` driver (turns `[gateway]` on; the ports are
+    /// printed at start, docs/gateway.md).
+    #[arg(long)]
+    gateway: bool,
+    /// The first gateway port (overrides `gateway.base_port`, default 19850; cflib's scan
+    /// probes 19850-19859).
+    #[arg(long, value_name = "PORT")]
+    gateway_base_port: Option<u16>,
     #[cfg(feature = "sim")]
     /// Seed of the simulated world (noise, biases, loss): the same seed replays the same run.
     #[arg(long, default_value_t = 1)]
@@ -243,6 +251,12 @@ fn apply_flags(args: &Args, config: &mut Config) {
     }
     if let Some(l) = args.live_view_listen {
         config.daemon.live_view.listen = l;
+    }
+    if args.gateway {
+        config.gateway.enabled = true;
+    }
+    if let Some(p) = args.gateway_base_port {
+        config.gateway.base_port = p;
     }
 }
 

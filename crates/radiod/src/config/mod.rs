@@ -267,6 +267,7 @@ impl Config {
             geofence: Geofence::default(),
             safety: SafetyConfig::default(),
             scheduler: SchedulerSection::default(),
+            gateway: GatewayConfig::default(),
         }
     }
 
