@@ -4,16 +4,23 @@
 //! ([`sim::firmware::Scenario`]). The real-time factor is simulated seconds per wall second.
 //!
 //!     cargo bench -p sim --bench firmware -- --warm-up-time 1 --measurement-time 3
+//!
+//! After criterion's groups (on one thread), one summary line per size for 1, 50, 200 and
+//! 1000 vehicles on one thread and on `SIM_BENCH_THREADS` threads (default: the machine's
+//! parallelism; `SIM_BENCH_SIZES=1,1000` picks the sizes), each a `rtf` line
+//! `scripts/crazyflow-bench.sh` reads. Only the real-time
+//! factors, with no criterion groups: `SIM_BENCH_RTF_ONLY=1 cargo bench -p sim --bench firmware`.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use sim::firmware::{FirmwareConfig, Scenario};
 use sim::{SimTime, Vec3, WorldConfig};
 use std::time::Instant;
 
-fn hovering(n: usize) -> Scenario {
+fn hovering(n: usize, threads: usize) -> Scenario {
     let cfg = WorldConfig {
         vehicle_count: n,
         seed: 1,
+        threads,
         ..WorldConfig::default()
     };
     let mut s = Scenario::new(cfg, |_| FirmwareConfig::default()).unwrap();
@@ -32,57 +39,112 @@ fn one_second(s: &mut Scenario) {
 }
 
 fn bench(c: &mut Criterion) {
+    if std::env::var_os("SIM_BENCH_RTF_ONLY").is_none() {
+        criterion_groups(c);
+    }
+    // Summary lines only under `cargo bench`, not when `cargo test --all-targets` smoke-tests
+    // this file.
+    if !std::env::args().any(|a| a == "--bench") {
+        return;
+    }
+    let threads = std::env::var("SIM_BENCH_THREADS")
+        .ok()
+        .and_then(|s| s.parse::<usize>().ok())
+        .or_else(|| std::thread::available_parallelism().ok().map(|n| n.get()))
+        .unwrap_or(1);
+    println!(
+        "load average before: {}",
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
+    );
+    let mut counts = vec![1];
+    if threads > 1 {
+        counts.push(threads);
+    }
+    let sizes: Vec<usize> = std::env::var("SIM_BENCH_SIZES")
+        .ok()
+        .map(|s| s.split(',').filter_map(|n| n.trim().parse().ok()).collect())
+        .unwrap_or_else(|| vec![1, 50, 200, 1000]);
+    for &n in &sizes {
+        for &t in &counts {
+            summary(n, t);
+        }
+    }
+    println!(
+        "load average after: {}",
+        std::fs::read_to_string("/proc/loadavg")
+            .unwrap_or_default()
+            .trim()
+    );
+}
+
+fn criterion_groups(c: &mut Criterion) {
     let mut g = c.benchmark_group("firmware_in_the_loop_1s");
     for n in [1usize, 10, 50] {
         g.throughput(Throughput::Elements((1000 * n) as u64));
         g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
-            b.iter_batched_ref(|| hovering(n), one_second, criterion::BatchSize::LargeInput);
+            b.iter_batched_ref(
+                || hovering(n, 1),
+                one_second,
+                criterion::BatchSize::LargeInput,
+            );
         });
     }
     g.finish();
-
-    // Summary lines (only under `cargo bench`), as in benches/world.rs: best wall time, and
-    // this thread's CPU time, which a loaded machine does not inflate.
-    if !std::env::args().any(|a| a == "--bench") {
-        return;
-    }
-    for n in [1usize, 10, 50] {
-        let reps = (1000 / n).max(10);
-        let mut best_wall = f64::INFINITY;
-        let mut cpu_total = 0.0;
-        let mut cpu_ok = true;
-        for _ in 0..reps {
-            let mut s = hovering(n);
-            let (t0, c0) = (Instant::now(), thread_cpu_s());
-            one_second(&mut s);
-            best_wall = best_wall.min(t0.elapsed().as_secs_f64());
-            match (c0, thread_cpu_s()) {
-                (Some(a), Some(b)) => cpu_total += b - a,
-                _ => cpu_ok = false,
-            }
-            let t = s.world().truth(0).unwrap().body.position_ned_m;
-            assert!((t.z + 1.0).abs() < 0.1, "vehicle 0 left its hover: {t:?}");
-        }
-        let cpu = if cpu_ok {
-            cpu_total / reps as f64
-        } else {
-            f64::NAN
-        };
-        println!(
-            "firmware-in-the-loop real-time factor, {n:>2} vehicle(s): wall (best) {:>6.0}x ({:.3} ms/sim-s), cpu (mean) {:>6.0}x ({:.3} ms/sim-s), {reps} runs",
-            1.0 / best_wall,
-            best_wall * 1e3,
-            1.0 / cpu,
-            cpu * 1e3
-        );
-    }
 }
 
-/// CPU time of this thread (s), if the kernel exposes it.
-fn thread_cpu_s() -> Option<f64> {
-    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
-    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
-    Some(ns * 1e-9)
+/// Best wall time of a few simulated seconds of `n` vehicles on `threads` threads, and the
+/// process's CPU time per simulated second (all threads; /proc/self/stat, tick-granular, so
+/// summed over the runs). Wall time suffers on a shared machine: the best run is reported.
+fn summary(n: usize, threads: usize) {
+    let reps = (1000 / n).clamp(3, 200);
+    let mut best_wall = f64::INFINITY;
+    let mut cpu_total = 0.0;
+    let mut cpu_ok = true;
+    let mut chunks = 0;
+    for _ in 0..reps {
+        let mut s = hovering(n, threads);
+        chunks = s.world().chunk_count();
+        let (t0, c0) = (Instant::now(), process_cpu_s());
+        one_second(&mut s);
+        best_wall = best_wall.min(t0.elapsed().as_secs_f64());
+        match (c0, process_cpu_s()) {
+            (Some(a), Some(b)) => cpu_total += b - a,
+            _ => cpu_ok = false,
+        }
+        let t = s.world().truth(n - 1).unwrap().body.position_ned_m;
+        assert!(
+            (t.z + 1.0).abs() < 0.1,
+            "vehicle {} left its hover: {t:?}",
+            n - 1
+        );
+    }
+    let cpu = if cpu_ok {
+        cpu_total / reps as f64
+    } else {
+        f64::NAN
+    };
+    println!(
+        "rtf vehicles={n} threads={threads} chunks={} wall_best={:.2}x ({:.3} ms/sim-s, {:.3} us/vehicle-step) cpu_mean={:.3} ms/sim-s runs={reps}",
+        chunks,
+        1.0 / best_wall,
+        best_wall * 1e3,
+        best_wall * 1e3 / n as f64,
+        cpu * 1e3,
+    );
+}
+
+/// CPU time of this process, every thread (s), if the kernel exposes it.
+fn process_cpu_s() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // After the command name (in parentheses, may hold spaces): utime and stime are fields
+    // 14 and 15, i.e. the 12th and 13th after it, in clock ticks (100 per second on Linux).
+    let rest = s.get(s.rfind(')')? + 2..)?;
+    let mut f = rest.split_whitespace().skip(11);
+    let utime: f64 = f.next()?.parse().ok()?;
+    let stime: f64 = f.next()?.parse().ok()?;
+    Some((utime + stime) / 100.0)
 }
 
 criterion_group!(benches, bench);

@@ -48,19 +48,25 @@
 //! ```
 //!
 //! # Invariants
-//! - No IO, no wall clock, no threads, no OS randomness. Time is [`SimTime`], advanced only by
+//! - No IO, no wall clock, no OS randomness. Time is [`SimTime`], advanced only by
 //!   [`World::step`] in fixed steps; every random number comes from one seeded
 //!   [`rng::Rng`] per (vehicle, sensor) stream derived from the world seed, so adding a vehicle
 //!   or a sensor leaves every other stream unchanged.
+//! - The only threads are a world's own helpers ([`WorldConfig::threads`], started with it and
+//!   ended with it), and they never change a result: the vehicles are split into contiguous
+//!   chunks stepped in index order, a vehicle's step touches only that vehicle, and whatever
+//!   reads several vehicles happens at the step boundary on the caller's thread
+//!   ([`World::step_each`]).
 //! - The same seed and the same inputs give the same run, bit for bit ([`World::state_hash`]),
-//!   on a given platform and toolchain. (The physics uses only IEEE-exact operations; the noise
+//!   whatever the thread count, on a given platform and toolchain. (The physics uses only IEEE-exact operations; the noise
 //!   and Euler conversions call libm's `exp`/`ln`/`sin`/`atan2`, which other platforms may round
 //!   differently in the last bit.)
 //! - At every step boundary each vehicle's state is finite, its attitude quaternion is unit
 //!   (renormalised each step, checked within [`QUAT_NORM_TOLERANCE`]), its rotor speeds are ≥ 0
 //!   and it is at or above the floor (z ≤ 0). A violation is a [`WorldError::Diverged`], never a
 //!   panic.
-//! - Bad input is a typed error or is clamped, never a panic. Stepping allocates nothing; every
+//! - Bad input is a typed error or is clamped, never a panic. Stepping allocates nothing on one
+//!   thread (on more, one small job per helper thread per step); every
 //!   queue is bounded (mocap [`sensors::MOCAP_PIPELINE`], latest-wins slots for IMU and UWB).
 //!
 //! # Deliberately absent
@@ -103,5 +109,6 @@ pub use sensors::{ImuConfig, ImuSample, MocapConfig, MocapFrame, UwbConfig, UwbR
 pub use time::SimTime;
 pub use vehicle::{Violation, QUAT_NORM_TOLERANCE};
 pub use world::{
-    ConfigError, FlightController, SensorCounters, Truth, World, WorldConfig, WorldError,
+    ConfigError, FlightController, SensorCounters, Truth, VehicleStep, World, WorldConfig,
+    WorldError,
 };

@@ -9,7 +9,17 @@
 //! held) → invariants → sensors due at the new time → the controller, if any, on a new IMU
 //! sample, whose commands apply from the next step (one step of actuation delay, as on the real
 //! vehicle where the motors are written after the stabilizer runs) → the controller's UWB range,
-//! if one is new → the controller's [`FlightController::tick`].
+//! if one is new → the controller's [`FlightController::tick`] → the driver's own per-vehicle
+//! work, if it steps with [`World::step_each`].
+//!
+//! # Threads
+//! With [`WorldConfig::threads`] > 1 the world owns `threads − 1` helper threads (a
+//! `rayon_core` pool, whose scoped jobs may borrow the vehicles) and splits each step's vehicles
+//! into contiguous chunks of at least [`MIN_VEHICLES_PER_THREAD`], the caller's thread taking
+//! the last. Vehicles are independent within a step (UWB ranges to a fixed node, mocap frames
+//! are per vehicle), so the thread count never changes a bit of the result; anything that
+//! reads several vehicles belongs between steps. A step allocates nothing but one small job
+//! per helper chunk.
 //!
 //! # Where the firmware plugs in
 //! The firmware core (C, called at 500 Hz with an IMU sample, returning four motor commands) is
@@ -42,6 +52,11 @@ pub const DT_MIN_NS: u64 = 50_000;
 pub const DT_MAX_NS: u64 = 1_000_000;
 /// Most vehicles in one world (a bound, so that a config cannot ask for unbounded memory).
 pub const MAX_VEHICLES: usize = 1024;
+/// Most threads one world steps its vehicles on.
+pub const MAX_THREADS: usize = 64;
+/// Fewest vehicles a thread is given: below it the hand-over to another thread (a few
+/// microseconds) costs more than the vehicles' step, so a small world stays on fewer threads.
+pub const MIN_VEHICLES_PER_THREAD: usize = 32;
 
 /// The seam for the on-board control loop (the firmware core, later). Implementations must be
 /// deterministic: no clock, no randomness of their own, no IO.
@@ -116,6 +131,9 @@ pub struct WorldConfig {
     pub mocap: Option<MocapConfig>,
     /// `None` (the default) turns UWB ranging off.
     pub uwb: Option<UwbConfig>,
+    /// Threads that step the vehicles, in 1..=[`MAX_THREADS`] (default 1: the caller's thread
+    /// only). Never changes a result: see [`World::step_each`].
+    pub threads: usize,
 }
 
 impl Default for WorldConfig {
@@ -130,6 +148,7 @@ impl Default for WorldConfig {
             imu: ImuConfig::default(),
             mocap: Some(MocapConfig::default()),
             uwb: None,
+            threads: 1,
         }
     }
 }
@@ -151,6 +170,10 @@ pub enum ConfigError {
     },
     #[error("mocap latency {latency_ns} ns at {rate_hz} Hz needs more than {MOCAP_PIPELINE} frames in flight")]
     MocapLatency { latency_ns: u64, rate_hz: f64 },
+    #[error("thread count {threads} is outside 1..={MAX_THREADS}")]
+    Threads { threads: usize },
+    #[error("cannot start the world's {threads} threads: {reason}")]
+    ThreadPool { threads: usize, reason: String },
     #[error("{field} = {value} is out of range ({expected})")]
     Invalid {
         field: &'static str,
@@ -174,6 +197,8 @@ pub enum WorldError {
     InvalidState { reason: &'static str },
     #[error("vehicle {index} has no flight controller attached")]
     NoController { index: usize },
+    #[error("{got} per-vehicle items for {count} vehicles")]
+    PerVehicleCount { got: usize, count: usize },
 }
 
 /// Counters of sensor data that was lost, per vehicle.
@@ -230,6 +255,199 @@ pub struct World {
     outboxes: Vec<Outbox>,
     controllers: Vec<ControllerSlot>,
     uwb_target: Option<Vec3>,
+    threads: usize,
+    /// The `threads - 1` helpers (the caller's thread is the last one); `None` for one thread.
+    pool: Option<Pool>,
+    /// One slot per chunk, reused every step: the chunk's first error.
+    chunk_errors: Vec<Option<WorldError>>,
+}
+
+/// The world's helper threads, started once with it and ended when it is dropped.
+struct Pool(rayon_core::ThreadPool);
+
+impl fmt::Debug for Pool {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "Pool({} helpers)", self.0.current_num_threads())
+    }
+}
+
+/// One vehicle during [`World::step_each`], after its physics, sensors and controller have
+/// run for the step: what the world's `poll_*`/`truth`/`set_*` calls give for this vehicle,
+/// usable from the thread that stepped it.
+#[derive(Debug)]
+pub struct VehicleStep<'a> {
+    index: usize,
+    now: SimTime,
+    vehicle: &'a mut Vehicle,
+    outbox: &'a mut Outbox,
+    controller: &'a mut ControllerSlot,
+}
+
+impl VehicleStep<'_> {
+    pub fn index(&self) -> usize {
+        self.index
+    }
+
+    /// The world's time after this step.
+    pub fn now(&self) -> SimTime {
+        self.now
+    }
+
+    /// As [`World::poll_imu`].
+    pub fn poll_imu(&mut self) -> Option<ImuSample> {
+        self.outbox.imu.take()
+    }
+
+    /// As [`World::poll_mocap`].
+    pub fn poll_mocap(&mut self) -> Option<MocapFrame> {
+        let now = self.now;
+        self.vehicle.mocap.as_mut().and_then(|m| m.poll(now))
+    }
+
+    /// As [`World::poll_uwb`].
+    pub fn poll_uwb(&mut self) -> Option<UwbRange> {
+        self.outbox.uwb.take()
+    }
+
+    /// As [`World::truth`].
+    pub fn truth(&self) -> Truth {
+        truth_of(self.vehicle)
+    }
+
+    /// The true position (NED, m): [`Truth`]'s, without its Euler angles' trigonometry.
+    pub fn position_ned_m(&self) -> Vec3 {
+        self.vehicle.body.position_ned_m
+    }
+
+    /// The battery's terminal voltage under the present load (V), as in [`Truth`].
+    pub fn battery_voltage_v(&self) -> f64 {
+        self.vehicle.battery.terminal_voltage_v()
+    }
+
+    /// As [`World::set_motor_commands`].
+    pub fn set_motor_commands(&mut self, commands: [u16; 4]) {
+        self.vehicle.commands = commands;
+    }
+
+    /// As [`World::handle_packet`].
+    pub fn handle_packet(&mut self, packet: &crtp::RawPacket) -> Result<(), WorldError> {
+        let (now, index) = (self.now, self.index);
+        self.controller
+            .0
+            .as_deref_mut()
+            .ok_or(WorldError::NoController { index })?
+            .handle_packet(now, packet);
+        Ok(())
+    }
+
+    /// As [`World::poll_packet`].
+    pub fn poll_packet(&mut self) -> Result<Option<crtp::RawPacket>, WorldError> {
+        let (now, index) = (self.now, self.index);
+        Ok(self
+            .controller
+            .0
+            .as_deref_mut()
+            .ok_or(WorldError::NoController { index })?
+            .poll_packet(now))
+    }
+}
+
+fn truth_of(v: &Vehicle) -> Truth {
+    let (gyro_bias, accel_bias) = v.imu.biases_body();
+    Truth {
+        body: v.body,
+        state12: v.body.to_state12(),
+        velocity_ned_m_s: v.body.velocity_ned_m_s(),
+        rotor_speed_rad_s: v.omega,
+        motor_commands: v.commands,
+        battery_voltage_v: v.battery.terminal_voltage_v(),
+        battery_open_circuit_v: v.battery.open_circuit_voltage_v(),
+        battery_soc: v.battery.state_of_charge(),
+        battery_current_a: v.battery.load_current_a(),
+        grounded: v.contact == crate::ground::Contact::Grounded,
+        specific_force_body_m_s2: v.specific_force_body,
+        gyro_bias_body_rad_s: gyro_bias,
+        accel_bias_body_m_s2: accel_bias,
+    }
+}
+
+/// One vehicle's step (module docs' order); its violation, if any.
+fn step_vehicle(
+    v: &mut Vehicle,
+    out: &mut Outbox,
+    ctrl: &mut ControllerSlot,
+    now: SimTime,
+    dt_s: f64,
+) -> Result<(), Violation> {
+    v.step_physics(dt_s);
+    let checked = v.check_invariants();
+    let samples = v.step_sensors(now);
+    if let Some(imu) = samples.imu {
+        if out.imu.replace(imu).is_some() {
+            out.imu_overwritten += 1;
+        }
+        if let Some(c) = ctrl.0.as_mut() {
+            v.commands = c.handle_imu(now, &imu, v.battery.terminal_voltage_v() as f32);
+        }
+    }
+    if let Some(r) = samples.uwb {
+        if let Some(c) = ctrl.0.as_mut() {
+            c.handle_uwb(now, &r);
+        }
+        if out.uwb.replace(r).is_some() {
+            out.uwb_overwritten += 1;
+        }
+    }
+    if let Some(c) = ctrl.0.as_mut() {
+        c.tick(now);
+    }
+    checked
+}
+
+/// Steps one contiguous chunk of vehicles (`base` is its first index), each followed by
+/// `after`; the chunk's first error in vehicle order.
+#[allow(clippy::too_many_arguments)]
+fn step_chunk<T, F>(
+    base: usize,
+    now: SimTime,
+    dt_s: f64,
+    vehicles: &mut [Vehicle],
+    outboxes: &mut [Outbox],
+    controllers: &mut [ControllerSlot],
+    extra: &mut [T],
+    after: &F,
+) -> Option<WorldError>
+where
+    F: Fn(&mut VehicleStep<'_>, &mut T) -> Result<(), WorldError>,
+{
+    let mut first = None;
+    let parts = vehicles
+        .iter_mut()
+        .zip(outboxes.iter_mut())
+        .zip(controllers.iter_mut())
+        .zip(extra.iter_mut())
+        .enumerate();
+    for (k, (((vehicle, outbox), controller), x)) in parts {
+        let index = base + k;
+        if let Err(violation) = step_vehicle(vehicle, outbox, controller, now, dt_s) {
+            first.get_or_insert(WorldError::Diverged {
+                index,
+                time: now,
+                violation,
+            });
+        }
+        let mut view = VehicleStep {
+            index,
+            now,
+            vehicle,
+            outbox,
+            controller,
+        };
+        if let Err(e) = after(&mut view, x) {
+            first.get_or_insert(e);
+        }
+    }
+    first
 }
 
 fn period_ns(sensor: &'static str, rate_hz: f64, dt_ns: u64) -> Result<u64, ConfigError> {
@@ -409,6 +627,23 @@ impl World {
         }
         let mut controllers = Vec::with_capacity(n);
         controllers.resize_with(n, || ControllerSlot(None));
+        let threads = config.threads;
+        if !(1..=MAX_THREADS).contains(&threads) {
+            return Err(ConfigError::Threads { threads });
+        }
+        let pool = if threads > 1 {
+            let p = rayon_core::ThreadPoolBuilder::new()
+                .num_threads(threads - 1)
+                .thread_name(|i| format!("sim-world-{}", i + 1))
+                .build()
+                .map_err(|e| ConfigError::ThreadPool {
+                    threads,
+                    reason: e.to_string(),
+                })?;
+            Some(Pool(p))
+        } else {
+            None
+        };
         Ok(World {
             time: SimTime::ZERO,
             dt_ns: config.dt_ns,
@@ -418,55 +653,109 @@ impl World {
             outboxes: vec![Outbox::default(); n],
             controllers,
             uwb_target: config.uwb.map(|u| u.target_position_ned_m),
+            threads,
+            pool,
+            chunk_errors: vec![None; threads],
         })
     }
 
     /// Advances every vehicle by one step. On a failed invariant the step still completes for
     /// every vehicle (time stays consistent) and the first violation is returned.
     pub fn step(&mut self) -> Result<SimTime, WorldError> {
-        let now = self.time.saturating_add_nanos(self.dt_ns);
-        let mut first_error = None;
-        for (index, ((v, out), ctrl)) in self
-            .vehicles
-            .iter_mut()
-            .zip(self.outboxes.iter_mut())
-            .zip(self.controllers.iter_mut())
-            .enumerate()
-        {
-            v.step_physics(self.dt_s);
-            if let Err(violation) = v.check_invariants() {
-                first_error.get_or_insert(WorldError::Diverged {
-                    index,
-                    time: now,
-                    violation,
-                });
-            }
-            let samples = v.step_sensors(now);
-            if let Some(imu) = samples.imu {
-                if out.imu.replace(imu).is_some() {
-                    out.imu_overwritten += 1;
-                }
-                if let Some(c) = ctrl.0.as_mut() {
-                    v.commands = c.handle_imu(now, &imu, v.battery.terminal_voltage_v() as f32);
-                }
-            }
-            if let Some(r) = samples.uwb {
-                if let Some(c) = ctrl.0.as_mut() {
-                    c.handle_uwb(now, &r);
-                }
-                if out.uwb.replace(r).is_some() {
-                    out.uwb_overwritten += 1;
-                }
-            }
-            if let Some(c) = ctrl.0.as_mut() {
-                c.tick(now);
-            }
+        // Zero-sized: this vector never allocates.
+        let mut none = vec![(); self.vehicles.len()];
+        self.step_each(&mut none, |_, _| Ok(()))
+    }
+
+    /// [`World::step`], then `after(vehicle, &mut per_vehicle[i])` for each vehicle `i` on the
+    /// thread that stepped it (`per_vehicle` has one item per vehicle): the per-vehicle work of
+    /// whoever drives the world (a ground station's mocap feed, a vehicle's CRTP side), done in
+    /// parallel with the physics.
+    ///
+    /// # Determinism
+    /// The vehicles are split into contiguous chunks in index order, at most one per thread and
+    /// at least [`MIN_VEHICLES_PER_THREAD`] vehicles each; every chunk is stepped in index
+    /// order. A vehicle's step and its `after` read and write only that vehicle and its item, so
+    /// the result is the same bit for bit on any thread count: work that reads several vehicles
+    /// (forwarding one's packet to another) belongs after this call returns, at the step
+    /// boundary, in a fixed order. The first error in vehicle order is returned (invariant
+    /// violations and `after`'s errors alike); every vehicle is still stepped.
+    pub fn step_each<T, F>(
+        &mut self,
+        per_vehicle: &mut [T],
+        after: F,
+    ) -> Result<SimTime, WorldError>
+    where
+        T: Send,
+        F: Fn(&mut VehicleStep<'_>, &mut T) -> Result<(), WorldError> + Sync,
+    {
+        let n = self.vehicles.len();
+        if per_vehicle.len() != n {
+            return Err(WorldError::PerVehicleCount {
+                got: per_vehicle.len(),
+                count: n,
+            });
         }
+        let now = self.time.saturating_add_nanos(self.dt_ns);
+        let dt_s = self.dt_s;
+        let chunks = self.chunk_count();
+        let first_error = match &self.pool {
+            Some(pool) if chunks > 1 => {
+                let size = n.div_ceil(chunks);
+                let mut parts = self
+                    .vehicles
+                    .chunks_mut(size)
+                    .zip(self.outboxes.chunks_mut(size))
+                    .zip(self.controllers.chunks_mut(size))
+                    .zip(per_vehicle.chunks_mut(size))
+                    .zip(self.chunk_errors.iter_mut())
+                    .enumerate();
+                let after = &after;
+                let last = parts.next_back();
+                pool.0.in_place_scope(|s| {
+                    for (c, ((((v, o), k), x), e)) in parts {
+                        s.spawn(move |_| *e = step_chunk(c * size, now, dt_s, v, o, k, x, after));
+                    }
+                    // The caller's thread takes the last chunk while the helpers run theirs.
+                    if let Some((c, ((((v, o), k), x), e))) = last {
+                        *e = step_chunk(c * size, now, dt_s, v, o, k, x, after);
+                    }
+                });
+                let mut first = None;
+                for e in &mut self.chunk_errors {
+                    if let Some(e) = e.take() {
+                        first.get_or_insert(e);
+                    }
+                }
+                first
+            }
+            _ => step_chunk(
+                0,
+                now,
+                dt_s,
+                &mut self.vehicles,
+                &mut self.outboxes,
+                &mut self.controllers,
+                per_vehicle,
+                &after,
+            ),
+        };
         self.time = now;
         match first_error {
             Some(e) => Err(e),
             None => Ok(now),
         }
+    }
+
+    /// The threads this world was built with ([`WorldConfig::threads`]).
+    pub fn threads(&self) -> usize {
+        self.threads
+    }
+
+    /// How many chunks (threads) a step uses: [`WorldConfig::threads`], fewer for a world too
+    /// small to give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
+    pub fn chunk_count(&self) -> usize {
+        (self.vehicles.len() / MIN_VEHICLES_PER_THREAD).clamp(1, self.threads)
     }
 
     /// Checks every vehicle's invariants now (the same check [`World::step`] makes after each
@@ -645,23 +934,7 @@ impl World {
     }
 
     pub fn truth(&self, index: usize) -> Result<Truth, WorldError> {
-        let v = self.vehicle(index)?;
-        let (gyro_bias, accel_bias) = v.imu.biases_body();
-        Ok(Truth {
-            body: v.body,
-            state12: v.body.to_state12(),
-            velocity_ned_m_s: v.body.velocity_ned_m_s(),
-            rotor_speed_rad_s: v.omega,
-            motor_commands: v.commands,
-            battery_voltage_v: v.battery.terminal_voltage_v(),
-            battery_open_circuit_v: v.battery.open_circuit_voltage_v(),
-            battery_soc: v.battery.state_of_charge(),
-            battery_current_a: v.battery.load_current_a(),
-            grounded: v.contact == crate::ground::Contact::Grounded,
-            specific_force_body_m_s2: v.specific_force_body,
-            gyro_bias_body_rad_s: gyro_bias,
-            accel_bias_body_m_s2: accel_bias,
-        })
+        Ok(truth_of(self.vehicle(index)?))
     }
 
     /// Attaches the on-board control loop of vehicle `index` (replacing any before it).

@@ -166,3 +166,95 @@ proptest! {
         prop_assert!(w.truth(0).unwrap().body.position_ned_m.z <= 0.0);
     }
 }
+
+/// 96 vehicles flying the C core on `threads` threads: the [`sim::firmware::Scenario`] path
+/// (ground-station work beside the physics, UWB on) for 600 ms of hover. Returns the world's
+/// hash and the position packets sent.
+fn firmware_hover_on(threads: usize) -> (u64, u64) {
+    use sim::firmware::{FirmwareConfig, Scenario};
+    let n = 96;
+    let cfg = WorldConfig {
+        vehicle_count: n,
+        seed: 11,
+        uwb: Some(UwbConfig::default()),
+        threads,
+        ..WorldConfig::default()
+    };
+    let mut s = Scenario::new(cfg, |_| FirmwareConfig::default()).unwrap();
+    assert_eq!(
+        s.world().chunk_count(),
+        threads,
+        "every thread gets vehicles"
+    );
+    for i in 0..n {
+        let p = s.world().truth(i).unwrap().body.position_ned_m;
+        let z = -0.6 - 0.01 * i as f64;
+        s.start_hovering(i, Vec3::new(p.x, p.y, z)).unwrap();
+    }
+    s.run_until(SimTime::from_millis(600)).unwrap();
+    let z = s.world().truth(n - 1).unwrap().body.position_ned_m.z;
+    assert!(z < -0.5, "the last vehicle hovers: z = {z}");
+    let sent = (0..n).map(|i| s.positions_sent(i)).sum();
+    (s.world().state_hash(), sent)
+}
+
+/// 96 vehicles of the stock emulation ([`sim::crazyflie::Fleet`], what radiod and cfsim fly)
+/// on `threads` threads: a broadcast high-level takeoff, 800 ms. Returns the world's hash and
+/// an FNV-1a over every downlink packet in vehicle order.
+fn fleet_takeoff_on(threads: usize) -> (u64, u64) {
+    use crtp::hlc::{GroupMask, HighLevel};
+    use sim::crazyflie::{fleet::firmware_config_of, Fleet, FleetConfig};
+    use sim::firmware::Firmware;
+    let n = 96;
+    let mut f = Fleet::new(
+        FleetConfig {
+            world: WorldConfig {
+                vehicle_count: n,
+                seed: 12,
+                uwb: Some(UwbConfig::default()),
+                threads,
+                ..WorldConfig::default()
+            },
+            ..FleetConfig::default()
+        },
+        |i| Box::new(Firmware::new(firmware_config_of(i)).unwrap()),
+    )
+    .unwrap();
+    assert_eq!(f.world().chunk_count(), threads);
+    let takeoff = crtp::Message::HighLevel(HighLevel::Takeoff2 {
+        group_mask: GroupMask::ALL,
+        height_m: 0.5,
+        yaw_rad: 0.0,
+        use_current_yaw: false,
+        duration_s: 0.5,
+    });
+    f.broadcast(&takeoff.to_bytes().unwrap());
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut frames = 0u64;
+    while f.now() < SimTime::from_millis(800) {
+        f.step_with_mocap(|i, _| frames += i as u64 + 1).unwrap();
+        for i in 0..n {
+            while let Some(p) = f.poll_downlink(i).unwrap() {
+                for b in p.to_bytes() {
+                    h = (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3);
+                }
+            }
+        }
+    }
+    assert!(frames > 0, "the tap saw the mocap frames");
+    assert!(
+        !f.world().truth(n - 1).unwrap().grounded,
+        "the fleet took off"
+    );
+    (f.world().state_hash() ^ frames.rotate_left(17), h)
+}
+
+#[test]
+fn the_thread_count_never_changes_the_run() {
+    let one = firmware_hover_on(1);
+    assert_eq!(firmware_hover_on(2), one, "firmware in the loop, 2 threads");
+    assert_eq!(firmware_hover_on(3), one, "firmware in the loop, 3 threads");
+    let one = fleet_takeoff_on(1);
+    assert_eq!(fleet_takeoff_on(2), one, "stock emulation, 2 threads");
+    assert_eq!(fleet_takeoff_on(3), one, "stock emulation, 3 threads");
+}

@@ -11,9 +11,10 @@ use super::{Ack, Crazyflie, CrazyflieConfig, OnboardCore};
 use crate::firmware::FirmwareConfig;
 use crate::params::{PowerSource, Profile};
 use crate::powertrain::Powertrain;
-use crate::sensors::MocapFrame;
+use crate::sensors::{MocapFrame, MOCAP_PIPELINE};
 use crate::time::SimTime;
 use crate::world::{ConfigError, World, WorldConfig, WorldError};
+use arrayvec::ArrayVec;
 use crtp::RawPacket;
 
 /// How to build a fleet.
@@ -94,8 +95,17 @@ pub fn hover_base_thrust(profile: &Profile, ocv_v: f64) -> u16 {
 #[derive(Debug)]
 pub struct Fleet {
     world: World,
-    cfs: Vec<Crazyflie>,
+    cfs: Vec<Slot>,
     mocap_feed: bool,
+}
+
+/// A vehicle's CRTP side and the mocap frames it received in the last step (for the tap of
+/// [`Fleet::step_with_mocap`], called at the step boundary). A step delivers at most the
+/// frames in the mocap pipeline, so `delivered` cannot overflow.
+#[derive(Debug)]
+struct Slot {
+    cf: Crazyflie,
+    delivered: ArrayVec<MocapFrame, MOCAP_PIPELINE>,
 }
 
 impl Fleet {
@@ -112,7 +122,7 @@ impl Fleet {
                     .truth(i)
                     .map(|t| hover_base_thrust(&cfg.world.profile, t.battery_open_circuit_v))
                     .unwrap_or(40_000);
-                Crazyflie::new(
+                let cf = Crazyflie::new(
                     CrazyflieConfig {
                         address: address_of(i),
                         hover_thrust: hover,
@@ -123,7 +133,11 @@ impl Fleet {
                         ..CrazyflieConfig::default()
                     },
                     make_core(i),
-                )
+                );
+                Slot {
+                    cf,
+                    delivered: ArrayVec::new(),
+                }
             })
             .collect();
         Ok(Fleet {
@@ -162,12 +176,15 @@ impl Fleet {
     }
 
     pub fn crazyflie(&self, index: usize) -> Result<&Crazyflie, WorldError> {
-        self.cfs.get(index).ok_or_else(|| self.no_such(index))
+        self.cfs
+            .get(index)
+            .map(|s| &s.cf)
+            .ok_or_else(|| self.no_such(index))
     }
 
     pub fn crazyflie_mut(&mut self, index: usize) -> Result<&mut Crazyflie, WorldError> {
         let e = self.no_such(index);
-        self.cfs.get_mut(index).ok_or(e)
+        self.cfs.get_mut(index).map(|s| &mut s.cf).ok_or(e)
     }
 
     /// One world step, then every vehicle's CRTP side and core.
@@ -177,28 +194,37 @@ impl Fleet {
 
     /// [`Fleet::step`], also showing `tap` every mocap frame delivered this step (vehicle
     /// index, frame), as the vehicles receive it: what a mocap server would stream (`cfsim
-    /// --natnet/--vrpn`).
+    /// --natnet/--vrpn`). Each vehicle's CRTP side and core run beside its physics, on the
+    /// thread that steps it ([`World::step_each`]); `tap` runs after the step, in vehicle
+    /// order.
     pub fn step_with_mocap(
         &mut self,
         mut tap: impl FnMut(usize, &MocapFrame),
     ) -> Result<SimTime, WorldError> {
-        let stepped = self.world.step();
-        let now = self.world.now();
-        for (i, cf) in self.cfs.iter_mut().enumerate() {
-            let imu = self.world.poll_imu(i)?;
-            while let Some(frame) = self.world.poll_mocap(i)? {
-                tap(i, &frame);
-                cf.handle_mocap(now, &frame, self.mocap_feed);
+        let feed = self.mocap_feed;
+        let stepped = self.world.step_each(&mut self.cfs, |v, slot| {
+            let now = v.now();
+            let imu = v.poll_imu();
+            slot.delivered.clear();
+            while let Some(frame) = v.poll_mocap() {
+                // Cannot fail: a step delivers at most MOCAP_PIPELINE frames.
+                let _ = slot.delivered.try_push(frame);
+                slot.cf.handle_mocap(now, &frame, feed);
             }
-            if let Some(r) = self.world.poll_uwb(i)? {
-                cf.set_range(now, r.range_m as f32);
+            if let Some(r) = v.poll_uwb() {
+                slot.cf.set_range(now, r.range_m as f32);
             }
-            let truth = self.world.truth(i)?;
-            let p = truth.body.position_ned_m;
-            cf.set_truth_ned([p.x, p.y, p.z]);
-            let vbat = truth.battery_voltage_v as f32;
-            if let Some(m) = cf.step(now, imu.as_ref(), vbat) {
-                self.world.set_motor_commands(i, m)?;
+            let p = v.position_ned_m();
+            slot.cf.set_truth_ned([p.x, p.y, p.z]);
+            let vbat = v.battery_voltage_v() as f32;
+            if let Some(m) = slot.cf.step(now, imu.as_ref(), vbat) {
+                v.set_motor_commands(m);
+            }
+            Ok(())
+        });
+        for (i, slot) in self.cfs.iter().enumerate() {
+            for frame in &slot.delivered {
+                tap(i, frame);
             }
         }
         stepped
@@ -220,8 +246,8 @@ impl Fleet {
     /// A no-ack packet heard by every vehicle.
     pub fn broadcast(&mut self, bytes: &[u8]) {
         let now = self.world.now();
-        for cf in &mut self.cfs {
-            cf.broadcast(now, bytes);
+        for slot in &mut self.cfs {
+            slot.cf.broadcast(now, bytes);
         }
     }
 

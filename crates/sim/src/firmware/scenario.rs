@@ -76,6 +76,9 @@ struct Link {
     feed_positions: bool,
     last_reply: Option<crtp::RawPacket>,
     positions_sent: u64,
+    /// This step's port 11 ch 1 packets, forwarded at the step boundary. At most the
+    /// controller's TX queue per step (the drain empties it), so it never grows past that.
+    to_forward: Vec<crtp::RawPacket>,
 }
 
 /// See the module docs.
@@ -98,6 +101,10 @@ fn raw(port: crtp::Port, channel: crtp::Channel, payload: &[u8]) -> crtp::RawPac
         .payload
         .try_extend_from_slice(payload.get(..n).unwrap_or_default());
     p
+}
+
+fn is_computation_data(p: &crtp::RawPacket) -> bool {
+    p.header.port == crtp::Port::COMPUTATION && p.header.channel == crtp::Channel::C1
 }
 
 impl Scenario {
@@ -190,7 +197,7 @@ impl Scenario {
 
     fn drain(&mut self, index: usize) -> Result<(), WorldError> {
         while let Some(p) = self.world.poll_packet(index)? {
-            if p.header.port == crtp::Port::COMPUTATION && p.header.channel == crtp::Channel::C1 {
+            if is_computation_data(&p) {
                 for j in (0..self.links.len()).filter(|&j| j != index) {
                     let fwd = raw(p.header.port, p.header.channel, &p.payload);
                     self.world.handle_packet(j, &fwd)?;
@@ -202,35 +209,62 @@ impl Scenario {
         Ok(())
     }
 
-    /// One world step, then the ground station's work for every vehicle.
+    /// One world step with the ground station's work for every vehicle, done beside it on the
+    /// thread that steps the vehicle ([`World::step_each`]); then, at the step boundary and in
+    /// vehicle order, the computation packets each vehicle sent go to every other vehicle.
     pub fn step(&mut self) -> Result<SimTime, ScenarioError> {
-        let now = self.world.step()?;
-        for i in 0..self.links.len() {
-            while let Some(f) = self.world.poll_mocap(i)? {
-                if self.links.get(i).is_some_and(|l| l.feed_positions) {
+        let stepped = self.world.step_each(&mut self.links, |v, link| {
+            while let Some(f) = v.poll_mocap() {
+                if link.feed_positions {
                     let p = f.position_ned_m;
                     let payload =
                         encode_position([p.x as f32, p.y as f32, p.z as f32], f.yaw_rad as f32);
-                    self.world.handle_packet(
-                        i,
-                        &raw(crtp::Port::THESIS_COMMANDER, crtp::Channel::C0, &payload),
-                    )?;
-                    self.link(i)?.positions_sent += 1;
+                    v.handle_packet(&raw(
+                        crtp::Port::THESIS_COMMANDER,
+                        crtp::Channel::C0,
+                        &payload,
+                    ))?;
+                    link.positions_sent += 1;
                 }
             }
-            if let Some(sp) = self.link(i)?.pending_setpoint.take() {
-                self.world.handle_packet(
-                    i,
-                    &raw(
-                        crtp::Port::THESIS_COMMANDER,
-                        crtp::Channel::C1,
-                        &sp.encode(),
-                    ),
-                )?;
+            if let Some(sp) = link.pending_setpoint.take() {
+                v.handle_packet(&raw(
+                    crtp::Port::THESIS_COMMANDER,
+                    crtp::Channel::C1,
+                    &sp.encode(),
+                ))?;
             }
-            self.drain(i)?;
-        }
+            while let Some(p) = v.poll_packet()? {
+                if is_computation_data(&p) {
+                    link.to_forward.push(p);
+                } else {
+                    link.last_reply = Some(p);
+                }
+            }
+            Ok(())
+        });
+        let forwarded = self.forward_computation();
+        let now = stepped?;
+        forwarded?;
         Ok(now)
+    }
+
+    /// Delivers every vehicle's packets of this step to every other vehicle, sources in index
+    /// order (the cross-vehicle part of a step, so it runs on one thread).
+    fn forward_computation(&mut self) -> Result<(), WorldError> {
+        for i in 0..self.links.len() {
+            let mut packets = core::mem::take(&mut self.link(i)?.to_forward);
+            for p in &packets {
+                let fwd = raw(p.header.port, p.header.channel, &p.payload);
+                for j in (0..self.links.len()).filter(|&j| j != i) {
+                    self.world.handle_packet(j, &fwd)?;
+                }
+            }
+            // Keep the buffer's capacity for the next step.
+            packets.clear();
+            self.link(i)?.to_forward = packets;
+        }
+        Ok(())
     }
 
     /// The terminal voltage vehicle `index` will show once it hovers (V): the open-circuit
