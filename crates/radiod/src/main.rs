@@ -98,6 +98,11 @@ struct Args {
     /// No simulated UWB ranging (the localization computation then has nothing to do).
     #[arg(long)]
     no_uwb: bool,
+    #[cfg(feature = "sim")]
+    /// Threads that step the simulated world (default: the machine's parallelism, at most 64).
+    /// A world uses one per 32 vehicles at most; the count never changes the simulation.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u16).range(1..=64))]
+    sim_threads: Option<u16>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -379,7 +384,15 @@ fn sim_profile(args: &Args) -> anyhow::Result<sim::Profile> {
 #[cfg(feature = "sim")]
 fn options(args: &Args) -> anyhow::Result<DaemonOptions> {
     let profile = sim_profile(args)?;
-    let mut world = sim::WorldConfig::default();
+    let mut world = sim::WorldConfig {
+        threads: match args.sim_threads {
+            Some(n) => usize::from(n),
+            None => std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .min(sim::world::MAX_THREADS),
+        },
+        ..sim::WorldConfig::default()
+    };
     if !args.no_uwb {
         let [x, y, z] = args.uwb_target;
         world.uwb = Some(sim::UwbConfig {

@@ -238,41 +238,28 @@ impl SimWorld {
         Ok(steps)
     }
 
-    /// `Fleet::step`, with the mocap frames also kept for radiod's mocap source (module docs).
+    /// `Fleet::step_with_mocap` (the vehicles on the world's threads), with the mocap frames
+    /// also kept for radiod's mocap source (module docs), in vehicle order after the step.
     fn step(&mut self) -> Result<(), WorldError> {
         self.apply_faults()?;
-        let stepped = self.fleet.world_mut().step();
+        // The step's end, when its frames are delivered (what `fleet.now()` reads after it).
+        let now = self
+            .fleet
+            .now()
+            .saturating_add_nanos(self.fleet.world().dt_ns());
+        let (faults, stats, mocap) = (&self.faults, &mut self.stats, &mut self.mocap);
+        let stepped = self.fleet.step_with_mocap(|i, frame| {
+            if faults.mocap_cut(now, i) {
+                stats.mocap_frames_cut += 1;
+                return;
+            }
+            if let Some(slot) = mocap.get_mut(i) {
+                if slot.replace(*frame).is_some() {
+                    stats.mocap_superseded += 1;
+                }
+            }
+        });
         self.stats.steps += 1;
-        let now = self.fleet.now();
-        for i in 0..self.fleet.len() {
-            let imu = self.fleet.world_mut().poll_imu(i)?;
-            while let Some(frame) = self.fleet.world_mut().poll_mocap(i)? {
-                self.fleet
-                    .crazyflie_mut(i)?
-                    .handle_mocap(now, &frame, false);
-                if self.faults.mocap_cut(now, i) {
-                    self.stats.mocap_frames_cut += 1;
-                    continue;
-                }
-                if let Some(slot) = self.mocap.get_mut(i) {
-                    if slot.replace(frame).is_some() {
-                        self.stats.mocap_superseded += 1;
-                    }
-                }
-            }
-            if let Some(r) = self.fleet.world_mut().poll_uwb(i)? {
-                self.fleet
-                    .crazyflie_mut(i)?
-                    .set_range(now, r.range_m as f32);
-            }
-            let truth = self.fleet.world().truth(i)?;
-            let p = truth.body.position_ned_m;
-            let cf = self.fleet.crazyflie_mut(i)?;
-            cf.set_truth_ned([p.x, p.y, p.z]);
-            if let Some(m) = cf.step(now, imu.as_ref(), truth.battery_voltage_v as f32) {
-                self.fleet.world_mut().set_motor_commands(i, m)?;
-            }
-        }
         stepped.map(|_| ())
     }
 

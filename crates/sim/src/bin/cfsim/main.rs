@@ -45,6 +45,10 @@ struct Args {
     /// Number of vehicles (cf1..cfN).
     #[arg(long, default_value_t = 1)]
     count: usize,
+    /// Threads that step the world (default: the machine's parallelism, at most 64). A world
+    /// uses one per 32 vehicles at most; the count never changes the flight.
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..=64))]
+    threads: Option<u16>,
     /// World seed (noise, biases); the same seed and inputs replay the same flight.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -166,6 +170,12 @@ fn main() -> Result<()> {
             target_position_ned_m: Vec3::new(x, -y, -z),
             ..UwbConfig::default()
         }),
+        threads: match args.threads {
+            Some(n) => usize::from(n),
+            None => std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .min(sim::world::MAX_THREADS),
+        },
         ..WorldConfig::default()
     };
     let mut build_error = None;
