@@ -50,8 +50,10 @@ pub const DT_MIN_NS: u64 = 50_000;
 /// Longest step accepted (ns): 1 kHz, the slowest rate at which RK4 resolves the motor lag and
 /// the firmware's 500 Hz loop.
 pub const DT_MAX_NS: u64 = 1_000_000;
-/// Most vehicles in one world (a bound, so that a config cannot ask for unbounded memory).
-pub const MAX_VEHICLES: usize = 1024;
+/// Most vehicles in one world (a bound, so that a config cannot ask for unbounded memory):
+/// about 10 KB of world and C core per vehicle, under 100 KB with the stock emulation and
+/// radiod's side of a simulated Crazyflie (`docs/BENCHMARKS.md`, "sim at swarm scale").
+pub const MAX_VEHICLES: usize = 4096;
 /// Most threads one world steps its vehicles on.
 pub const MAX_THREADS: usize = 64;
 /// Fewest vehicles a thread is given: below it the hand-over to another thread (a few

@@ -373,6 +373,18 @@ fn bad_inputs_are_errors_not_panics() {
         ConfigError::VehicleCount { .. }
     ));
     assert!(matches!(
+        bad(|c| c.vehicle_count = sim::world::MAX_VEHICLES + 1),
+        ConfigError::VehicleCount { .. }
+    ));
+    assert!(matches!(
+        bad(|c| c.threads = 0),
+        ConfigError::Threads { .. }
+    ));
+    assert!(matches!(
+        bad(|c| c.threads = sim::world::MAX_THREADS + 1),
+        ConfigError::Threads { .. }
+    ));
+    assert!(matches!(
         bad(|c| c.imu.rate_hz = 2000.0),
         ConfigError::SensorRate { .. }
     ));
