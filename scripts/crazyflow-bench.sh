@@ -21,10 +21,11 @@ fi
 machine="$(nproc) CPUs, $(lscpu | sed -n 's/^Model name: *//p'), $(rustc --version)"
 echo "machine: $machine"
 echo "load average before: $(cut -d' ' -f1-3 /proc/loadavg)"
-ours=$(SIM_BENCH_RTF_ONLY=1 SIM_BENCH_SIZES="$SIZES" cargo bench -q -p sim --bench firmware 2>/dev/null |
+ours=$(SIM_BENCH_RTF_ONLY=1 SIM_BENCH_SIZES="$SIZES" cargo bench -q -p sim --bench firmware |
   grep -E '^(rtf|load)')
 echo "$ours"
-theirs=$("$VENV/bin/python" scripts/crazyflow_bench.py --sizes "$SIZES" 2>/dev/null | grep '^crazyflow')
+# crazyflow's warnings (MuJoCo spec prefixes) go to stderr, which stays visible for its errors.
+theirs=$("$VENV/bin/python" scripts/crazyflow_bench.py --sizes "$SIZES" | grep '^crazyflow' || true)
 echo "$theirs"
 echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
 
@@ -32,7 +33,7 @@ python3 - "$ours" "$theirs" <<'PY'
 import re, sys
 ours, theirs = sys.argv[1], sys.argv[2]
 sim = {}  # (n, threads) -> rtf
-for m in re.finditer(r"rtf vehicles=(\d+) threads=(\d+) chunks=(\d+) wall_best=([\d.]+)x", ours):
+for m in re.finditer(r"rtf vehicles=(\d+) threads=(\d+) used=(\d+) wall_best=([\d.]+)x", ours):
     sim[(int(m[1]), int(m[2]))] = (float(m[4]), int(m[3]))
 cf = {}  # n -> (rtf, mode)
 for m in re.finditer(r"crazyflow vehicles=(\d+) mode=(\w+) chunk=(\d+) rtf=([\d.]+)", theirs):
@@ -47,7 +48,7 @@ for n in sorted({n for (n, _) in sim}):
     cells = []
     for t in threads:
         r = sim.get((n, t))
-        cells.append(f"{r[0]:.2f}x ({r[1]} chunk(s))" if r else "")
+        cells.append(f"{r[0]:.2f}x ({r[1]} in use)" if r else "")
     best = max((sim[(n, t)][0] for t in threads if (n, t) in sim), default=0.0)
     c = cf.get(n)
     cft = f"{c[0]:.2f}x ({c[1]})" if c else "not run"

@@ -34,7 +34,9 @@ def measure(n_worlds: int, n_drones: int, chunk: int, reps: int, freq: int) -> f
     cmd[..., 12] = 1.0  # qw: level
     sim.state_control(cmd)
     calls = max(1, freq // chunk)  # one simulated second per run
-    for _ in range(calls):  # warm-up and compile
+    # Warm-up: the first call compiles, and so does the second (the first one's output marks
+    # the MuJoCo data stale, a static field, so the step is traced again once).
+    for _ in range(2 * calls):
         sim.step(chunk)
     jax.block_until_ready(sim.data.states.pos)
     best = float("inf")

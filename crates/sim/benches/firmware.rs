@@ -102,10 +102,10 @@ fn summary(n: usize, threads: usize) {
     let mut best_wall = f64::INFINITY;
     let mut cpu_total = 0.0;
     let mut cpu_ok = true;
-    let mut chunks = 0;
+    let mut used = 0;
     for _ in 0..reps {
         let mut s = hovering(n, threads);
-        chunks = s.world().chunk_count();
+        used = s.world().threads_used();
         let (t0, c0) = (Instant::now(), process_cpu_s());
         one_second(&mut s);
         best_wall = best_wall.min(t0.elapsed().as_secs_f64());
@@ -126,8 +126,8 @@ fn summary(n: usize, threads: usize) {
         f64::NAN
     };
     println!(
-        "rtf vehicles={n} threads={threads} chunks={} wall_best={:.2}x ({:.3} ms/sim-s, {:.3} us/vehicle-step) cpu_mean={:.3} ms/sim-s runs={reps}",
-        chunks,
+        "rtf vehicles={n} threads={threads} used={} wall_best={:.2}x ({:.3} ms/sim-s, {:.3} us/vehicle-step) cpu_mean={:.3} ms/sim-s runs={reps}",
+        used,
         1.0 / best_wall,
         best_wall * 1e3,
         best_wall * 1e3 / n as f64,

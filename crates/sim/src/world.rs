@@ -15,11 +15,13 @@
 //! # Threads
 //! With [`WorldConfig::threads`] > 1 the world owns `threads − 1` helper threads (a
 //! `rayon_core` pool, whose scoped jobs may borrow the vehicles) and splits each step's vehicles
-//! into contiguous chunks of at least [`MIN_VEHICLES_PER_THREAD`], the caller's thread taking
-//! the last. Vehicles are independent within a step (UWB ranges to a fixed node, mocap frames
-//! are per vehicle), so the thread count never changes a bit of the result; anything that
-//! reads several vehicles belongs between steps. A step allocates nothing but one small job
-//! per helper chunk.
+//! into contiguous chunks (about four per thread, at least [`MIN_CHUNK_VEHICLES`] each; one
+//! thread per [`MIN_VEHICLES_PER_THREAD`] vehicles at most). The caller's thread and the
+//! helpers each take the next free chunk until none is left, so a helper that the OS runs late
+//! costs the step at most one chunk. Vehicles are independent within a step (UWB ranges to a
+//! fixed node, mocap frames are per vehicle), so neither the thread count nor which thread
+//! steps a chunk changes a bit of the result; anything that reads several vehicles belongs
+//! between steps. A step allocates nothing but one small job per helper.
 //!
 //! # Where the firmware plugs in
 //! The firmware core (C, called at 500 Hz with an IMU sample, returning four motor commands) is
@@ -43,6 +45,7 @@ use crate::sensors::{
 use crate::time::SimTime;
 use crate::vehicle::{Vehicle, Violation};
 use core::fmt;
+use std::sync::Mutex;
 use thiserror::Error;
 
 /// Shortest step accepted (ns): 20 kHz.
@@ -59,6 +62,8 @@ pub const MAX_THREADS: usize = 64;
 /// Fewest vehicles a thread is given: below it the hand-over to another thread (a few
 /// microseconds) costs more than the vehicles' step, so a small world stays on fewer threads.
 pub const MIN_VEHICLES_PER_THREAD: usize = 32;
+/// Fewest vehicles in a chunk handed to a thread (a step's unit of work; module docs).
+pub const MIN_CHUNK_VEHICLES: usize = 16;
 
 /// The seam for the on-board control loop (the firmware core, later). Implementations must be
 /// deterministic: no clock, no randomness of their own, no IO.
@@ -373,6 +378,16 @@ fn truth_of(v: &Vehicle) -> Truth {
     }
 }
 
+fn threads_for(vehicles: usize, threads: usize) -> usize {
+    (vehicles / MIN_VEHICLES_PER_THREAD).clamp(1, threads)
+}
+
+/// Vehicles per chunk on `threads` (> 1) threads: about four chunks per thread, so that the
+/// threads balance, and never under [`MIN_CHUNK_VEHICLES`].
+fn chunk_size(vehicles: usize, threads: usize) -> usize {
+    vehicles.div_ceil(4 * threads).max(MIN_CHUNK_VEHICLES)
+}
+
 /// One vehicle's step (module docs' order); its violation, if any.
 fn step_vehicle(
     v: &mut Vehicle,
@@ -657,7 +672,7 @@ impl World {
             uwb_target: config.uwb.map(|u| u.target_position_ned_m),
             threads,
             pool,
-            chunk_errors: vec![None; threads],
+            chunk_errors: vec![None; n.div_ceil(chunk_size(n, threads_for(n, threads)))],
         })
     }
 
@@ -675,9 +690,10 @@ impl World {
     /// parallel with the physics.
     ///
     /// # Determinism
-    /// The vehicles are split into contiguous chunks in index order, at most one per thread and
-    /// at least [`MIN_VEHICLES_PER_THREAD`] vehicles each; every chunk is stepped in index
-    /// order. A vehicle's step and its `after` read and write only that vehicle and its item, so
+    /// The vehicles are split into contiguous chunks in index order (about four per thread,
+    /// at least [`MIN_CHUNK_VEHICLES`] vehicles each, and a thread only per
+    /// [`MIN_VEHICLES_PER_THREAD`] vehicles); each free thread takes the next chunk and steps
+    /// its vehicles in index order. A vehicle's step and its `after` read and write only that vehicle and its item, so
     /// the result is the same bit for bit on any thread count: work that reads several vehicles
     /// (forwarding one's packet to another) belongs after this call returns, at the step
     /// boundary, in a fixed order. The first error in vehicle order is returned (invariant
@@ -700,11 +716,11 @@ impl World {
         }
         let now = self.time.saturating_add_nanos(self.dt_ns);
         let dt_s = self.dt_s;
-        let chunks = self.chunk_count();
+        let threads = self.threads_used();
         let first_error = match &self.pool {
-            Some(pool) if chunks > 1 => {
-                let size = n.div_ceil(chunks);
-                let mut parts = self
+            Some(pool) if threads > 1 => {
+                let size = chunk_size(n, threads);
+                let parts = self
                     .vehicles
                     .chunks_mut(size)
                     .zip(self.outboxes.chunks_mut(size))
@@ -712,16 +728,26 @@ impl World {
                     .zip(per_vehicle.chunks_mut(size))
                     .zip(self.chunk_errors.iter_mut())
                     .enumerate();
+                // Whichever thread is free takes the next chunk, so a helper the OS has not
+                // scheduled yet (a loaded machine) delays the step by at most the chunk it
+                // holds, not by a fixed share. Who steps a chunk never changes its result.
+                let queue = Mutex::new(parts);
                 let after = &after;
-                let last = parts.next_back();
+                let work = || loop {
+                    let next = match queue.lock() {
+                        Ok(mut q) => q.next(),
+                        Err(poisoned) => poisoned.into_inner().next(),
+                    };
+                    let Some((c, ((((v, o), k), x), e))) = next else {
+                        break;
+                    };
+                    *e = step_chunk(c * size, now, dt_s, v, o, k, x, after);
+                };
                 pool.0.in_place_scope(|s| {
-                    for (c, ((((v, o), k), x), e)) in parts {
-                        s.spawn(move |_| *e = step_chunk(c * size, now, dt_s, v, o, k, x, after));
+                    for _ in 1..threads {
+                        s.spawn(|_| work());
                     }
-                    // The caller's thread takes the last chunk while the helpers run theirs.
-                    if let Some((c, ((((v, o), k), x), e))) = last {
-                        *e = step_chunk(c * size, now, dt_s, v, o, k, x, after);
-                    }
+                    work();
                 });
                 let mut first = None;
                 for e in &mut self.chunk_errors {
@@ -754,10 +780,10 @@ impl World {
         self.threads
     }
 
-    /// How many chunks (threads) a step uses: [`WorldConfig::threads`], fewer for a world too
-    /// small to give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
-    pub fn chunk_count(&self) -> usize {
-        (self.vehicles.len() / MIN_VEHICLES_PER_THREAD).clamp(1, self.threads)
+    /// How many threads a step uses: [`WorldConfig::threads`], fewer for a world too small to
+    /// give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
+    pub fn threads_used(&self) -> usize {
+        threads_for(self.vehicles.len(), self.threads)
     }
 
     /// Checks every vehicle's invariants now (the same check [`World::step`] makes after each

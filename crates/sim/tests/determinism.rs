@@ -182,7 +182,7 @@ fn firmware_hover_on(threads: usize) -> (u64, u64) {
     };
     let mut s = Scenario::new(cfg, |_| FirmwareConfig::default()).unwrap();
     assert_eq!(
-        s.world().chunk_count(),
+        s.world().threads_used(),
         threads,
         "every thread gets vehicles"
     );
@@ -220,7 +220,7 @@ fn fleet_takeoff_on(threads: usize) -> (u64, u64) {
         |i| Box::new(Firmware::new(firmware_config_of(i)).unwrap()),
     )
     .unwrap();
-    assert_eq!(f.world().chunk_count(), threads);
+    assert_eq!(f.world().threads_used(), threads);
     let takeoff = crtp::Message::HighLevel(HighLevel::Takeoff2 {
         group_mask: GroupMask::ALL,
         height_m: 0.5,
