@@ -25,7 +25,9 @@ ours=$(SIM_BENCH_RTF_ONLY=1 SIM_BENCH_SIZES="$SIZES" cargo bench -q -p sim --ben
   grep -E '^(rtf|load)')
 echo "$ours"
 # crazyflow's warnings (MuJoCo spec prefixes) go to stderr, which stays visible for its errors.
-theirs=$("$VENV/bin/python" scripts/crazyflow_bench.py --sizes "$SIZES" | grep '^crazyflow' || true)
+# Run from the venv's folder: MuJoCo writes MUJOCO_LOG.TXT into the working directory.
+bench_py="$PWD/scripts/crazyflow_bench.py"
+theirs=$(cd "$VENV" && bin/python "$bench_py" --sizes "$SIZES" | grep '^crazyflow' || true)
 echo "$theirs"
 echo "load average after: $(cut -d' ' -f1-3 /proc/loadavg)"
 
