@@ -54,8 +54,8 @@ pub const DT_MIN_NS: u64 = 50_000;
 /// the firmware's 500 Hz loop.
 pub const DT_MAX_NS: u64 = 1_000_000;
 /// Most vehicles in one world (a bound, so that a config cannot ask for unbounded memory):
-/// about 10 KB of world and C core per vehicle, under 100 KB with the stock emulation and
-/// radiod's side of a simulated Crazyflie (`docs/BENCHMARKS.md`, "sim at swarm scale").
+/// `cfsim --count 1000` holds 30 MB resident and `radiod --sim 1000` 132 MB, so the bound is
+/// about 120 MB of cfsim or 540 MB of radiod (`docs/BENCHMARKS.md`, "sim at swarm scale").
 pub const MAX_VEHICLES: usize = 4096;
 /// Most threads one world steps its vehicles on.
 pub const MAX_THREADS: usize = 64;
