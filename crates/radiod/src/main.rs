@@ -100,7 +100,7 @@ struct Args {
     no_uwb: bool,
     #[cfg(feature = "sim")]
     /// Threads that step the simulated world (default: the machine's parallelism, at most 64).
-    /// A world uses one per 16 vehicles at most; the count never changes the simulation.
+    /// A world uses one per 32 vehicles at most; the count never changes the simulation.
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u16).range(1..=64))]
     sim_threads: Option<u16>,
     /// Print the effective configuration as TOML and exit.

@@ -61,7 +61,7 @@ pub const MAX_VEHICLES: usize = 4096;
 pub const MAX_THREADS: usize = 64;
 /// Fewest vehicles a thread is given: below it the hand-over to another thread (a few
 /// microseconds) costs more than the vehicles' step, so a small world stays on fewer threads.
-pub const MIN_VEHICLES_PER_THREAD: usize = 16;
+pub const MIN_VEHICLES_PER_THREAD: usize = 32;
 /// Fewest vehicles in a chunk handed to a thread (a step's unit of work; module docs).
 pub const MIN_CHUNK_VEHICLES: usize = 8;
 

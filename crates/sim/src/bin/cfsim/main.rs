@@ -46,7 +46,7 @@ struct Args {
     #[arg(long, default_value_t = 1)]
     count: usize,
     /// Threads that step the world (default: the machine's parallelism, at most 64). A world
-    /// uses one per 16 vehicles at most; the count never changes the flight.
+    /// uses one per 32 vehicles at most; the count never changes the flight.
     #[arg(long, value_parser = clap::value_parser!(u16).range(1..=64))]
     threads: Option<u16>,
     /// World seed (noise, biases); the same seed and inputs replay the same flight.
