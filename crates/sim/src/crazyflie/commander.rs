@@ -105,7 +105,19 @@ impl Crazyflie {
         if let Some(t) = self.target {
             return t;
         }
-        let p = self.last_position_enu.unwrap_or([0.0; 3]);
+        // Positions that came as external positions or the sim's own mocap feed; else what
+        // a ground station sent the core itself on port 12 (radiod does), which the core
+        // keeps as its position: a stock command then starts where the vehicle is, not at 0.
+        let p = self
+            .last_position_enu
+            .or_else(|| {
+                let c = self.core.log();
+                c.have_position.then(|| {
+                    let q = c.position_ned_m.map(f64::from);
+                    [q[0], -q[1], -q[2]]
+                })
+            })
+            .unwrap_or([0.0; 3]);
         [p[0], p[1], p[2], -self.mocap_yaw_ned]
     }
 

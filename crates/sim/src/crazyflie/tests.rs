@@ -1133,6 +1133,25 @@ fn ctrltarget_is_the_ground_setpoint_while_the_ground_station_owns_it() {
     assert_eq!(c.telemetry().target_enu, [0.0; 4]);
 }
 
+/// A ground station feeding the core positions itself on port 12 (radiod) and a stock
+/// high-level takeoff (a cflib script through radiod's gateway): the takeoff starts where the
+/// vehicle is. It used to start from (0, 0), unaware of the core's positions, so the vehicle
+/// flew sideways to the origin as it climbed.
+#[test]
+fn a_stock_takeoff_starts_at_the_position_the_ground_station_gave_the_core() {
+    let log = CoreLog {
+        have_position: true,
+        position_ned_m: [0.5, -0.25, 0.0],
+        ..CoreLog::default()
+    };
+    let mut c = Crazyflie::new(CrazyflieConfig::default(), Box::new(TrackingCore(log)));
+    while c.poll_downlink().is_some() {}
+    c.handle_uplink(SimTime::ZERO, &up(takeoff(GroupMask::ALL)));
+    run(&mut c, 0, 100);
+    let t = c.telemetry().target_enu;
+    assert_eq!(&t[..2], &[0.5, 0.25], "{t:?}");
+}
+
 /// The firmware app (`firmware/app/rfw_app.c`) declares its log and param groups with the
 /// firmware's LOG/PARAM macros; the emulated TOC must hold every one of them with the same
 /// group, name and type, so scripts written against the sim read the same names on a vehicle.
