@@ -54,6 +54,7 @@ mod domain;
 mod guard;
 mod health;
 mod motion;
+mod pilot;
 pub use self::domain::{
     Geofence, OnStale, TakeoffRoutine, TakeoffStep, Until, DEFAULT_MOCAP_STALE, DEFAULT_STALE_HOLD,
 };
@@ -73,6 +74,7 @@ pub use self::motion::{
     GOTO_DEFAULT_SPEED_MPS, GOTO_DURATION_MAX, GOTO_DURATION_MIN, SETPOINT_TIMEOUT,
     VELOCITY_LOOKAHEAD,
 };
+pub use self::pilot::PilotIntent;
 
 /// Commands waiting for [`SessionCore::poll_command`]. The driver drains the queue after every
 /// input, so this is only reached by a driver bug; then superseded setpoints/positions go
@@ -345,6 +347,9 @@ pub struct CoreStatus {
     pub firmware: Option<FirmwareState>,
     /// Why the core acted on its own (battery, geofence), kept until the next takeoff.
     pub reason: Option<GuardReason>,
+    /// Someone else flies it through the stock commanders (`pilot.rs`): radiod sends no
+    /// setpoint of its own, and takes the flight over if it must act.
+    pub piloted: bool,
 }
 
 /// The sans-IO state machine (module docs).
@@ -400,6 +405,8 @@ pub struct SessionCore {
     lost_airborne: bool,
     commands: VecDeque<Command>,
     guard: guard::Guard,
+    /// A flight flown through the stock commanders by a gateway client (`pilot.rs`).
+    pilot: Option<pilot::StockPilot>,
 }
 
 fn finite3(p: [f32; 3]) -> bool {
@@ -470,6 +477,7 @@ impl SessionCore {
             lost_airborne: false,
             commands: VecDeque::new(),
             guard: guard::Guard::default(),
+            pilot: None,
         }
     }
 
@@ -494,6 +502,7 @@ impl SessionCore {
             fault: self.fault,
             firmware: self.firmware,
             reason: self.guard_reason(),
+            piloted: self.piloted(),
         }
     }
 
@@ -691,6 +700,11 @@ impl SessionCore {
 
     /// Start the takeoff table from the current pose.
     pub fn takeoff(&mut self, now: Duration) -> Result<(), SessionError> {
+        if self.piloted() {
+            return Err(SessionError::FailedPrecondition(
+                "a gateway client flies it through the stock commanders".into(),
+            ));
+        }
         match self.state {
             SessionState::Ready | SessionState::Landed => {}
             // No link: the gRPC layer says "try again later".
@@ -802,6 +816,13 @@ impl SessionCore {
     }
 
     fn start_landing(&mut self, now: Duration) {
+        if self.piloted() && self.state.is_airborne() {
+            self.take_over(now);
+            if self.setpoint.is_none() {
+                // No pose to land it from: `take_over` left it to the firmware's watchdog.
+                return;
+            }
+        }
         self.motion = Motion::Idle;
         if self.hlc() {
             // With neither a pose nor a setpoint (airborne at connect, say), the highest it
@@ -1045,6 +1066,7 @@ impl SessionCore {
         self.motion = Motion::Idle;
         self.generic = None;
         self.hlc_until = None;
+        self.pilot = None;
         self.set_state(SessionState::Emergency);
         self.push(Command::EmergencyStop);
         self.push(Command::ClearSetpoint);
@@ -1084,6 +1106,8 @@ impl SessionCore {
             }
             Event::LinkLost => {
                 self.lost_airborne |= self.state.is_airborne();
+                // The next startup turns the thrust controller off again: a pilot begins anew.
+                self.pilot = None;
                 // The firmware's own watchdogs take over in the air; our setpoints would only
                 // be stale on reconnect.
                 self.takeoff = None;
@@ -1131,6 +1155,10 @@ impl SessionCore {
                 }
             }
             Event::Firmware(fw) => {
+                if self.pilot_firmware(now, fw) {
+                    self.firmware = Some(fw);
+                    return;
+                }
                 if fw.airborne() && self.state.is_airborne() {
                     self.airborne_seen = true;
                 }
@@ -1142,6 +1170,12 @@ impl SessionCore {
     }
 
     fn step(&mut self, now: Duration) {
+        if self.piloted() {
+            // The pilot's commanders fly it; without positions the firmware's own watchdog
+            // acts, and its fallback report makes radiod land it (`pilot.rs`).
+            self.advance_pilot(now);
+            return;
+        }
         self.check_stale(now);
         self.check_presumed_cut(now);
         self.advance_motion(now);

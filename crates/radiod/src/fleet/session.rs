@@ -53,8 +53,8 @@ use tokio_util::sync::CancellationToken;
 
 use super::core::{
     firmware_restarted, Command, Event, FirmwareFault, FirmwareState, FlightCommander, GoTo,
-    LeaseEnd, MotionKind, PositionSetpoint, SessionCore, SessionCoreConfig, SessionError,
-    SessionState, StreamSetpoint, FIRMWARE_SILENCE, FIRMWARE_SILENCE_UDP,
+    LeaseEnd, MotionKind, PilotIntent, PositionSetpoint, SessionCore, SessionCoreConfig,
+    SessionError, SessionState, StreamSetpoint, FIRMWARE_SILENCE, FIRMWARE_SILENCE_UDP,
 };
 pub use super::startup::SgsfMatrix;
 use super::startup::{self, BlockLayout, InitError, InitReport, InitStage, Startup};
@@ -234,6 +234,8 @@ pub struct Health {
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct SessionStatus {
     pub state: SessionState,
+    /// A gateway client flies it through the stock commanders (`core/pilot.rs`).
+    pub piloted: bool,
     pub init_stage: Option<InitStage>,
     /// The last startup error, kept until the next success.
     pub last_error: Option<String>,
@@ -364,6 +366,8 @@ enum Op {
     ComputationRate(u16),
     ComputationEncoding(crtp::thesis::StateEncoding),
     ComputationParams(LocalizationParams),
+    PilotBegin,
+    PilotIntent(PilotIntent),
 }
 
 enum Internal {
@@ -403,6 +407,8 @@ impl std::fmt::Debug for Op {
             Op::TakeoffTo(_) => "TakeoffTo",
             Op::CheckTakeoffTo(_) => "CheckTakeoffTo",
             Op::Land => "Land",
+            Op::PilotBegin => "PilotBegin",
+            Op::PilotIntent(_) => "PilotIntent",
             Op::GoTo { .. } => "GoTo",
             Op::FlyTo(_) => "FlyTo",
             Op::Stream(_) => "Stream",
@@ -566,6 +572,17 @@ impl SessionHandle {
     }
 
     /// A lease covering this vehicle ended: stop its motion and hold or land it.
+    /// A gateway client will fly the vehicle through the stock commanders
+    /// (`core/pilot.rs`): refused unless it is on the ground under no flight of radiod's.
+    pub async fn pilot_begin(&self) -> Result<(), SessionError> {
+        self.op(Op::PilotBegin).await
+    }
+
+    /// What the gateway client's latest moving packet asks for.
+    pub async fn pilot_intent(&self, intent: PilotIntent) -> Result<(), SessionError> {
+        self.op(Op::PilotIntent(intent)).await
+    }
+
     pub async fn end_lease(&self, end: LeaseEnd) -> Result<(), SessionError> {
         self.op(Op::LeaseEnd(end)).await
     }
@@ -1114,6 +1131,11 @@ impl Session {
                 Ok(())
             }
             Op::LeaseEnd(end) => self.core.end_lease(now, end),
+            Op::PilotBegin => self.core.pilot_begin(now),
+            Op::PilotIntent(i) => {
+                self.core.pilot_intent(now, i);
+                Ok(())
+            }
             Op::LocalOrigin(o) => self.core.set_local_origin(now, o),
             Op::Hover => self.core.hover(now),
             Op::Hold => self.core.hold(now),
@@ -1416,6 +1438,7 @@ impl Session {
         p.fault = c.fault;
         p.firmware = c.firmware;
         p.reason = c.reason;
+        p.piloted = c.piloted;
         p.mocap_stale = p
             .mocap_age
             .is_some_and(|a| a > self.config.core.mocap_stale);

@@ -270,6 +270,8 @@ impl SessionCore {
             action,
         });
         tracing::warn!(by_m = by, ?action, "vehicle outside the geofence");
+        // A gateway client's flight: radiod's from here on.
+        self.take_over(now);
         self.takeoff = None;
         self.motion = super::Motion::Idle;
         if self.state == SessionState::TakingOff {

@@ -452,7 +452,7 @@ impl SessionCore {
 }
 
 /// How a firmware that has cut its motors names it.
-fn cut_fault(fw: FirmwareState) -> FirmwareFault {
+pub(super) fn cut_fault(fw: FirmwareState) -> FirmwareFault {
     match fw {
         FirmwareState::Thesis { .. } => FirmwareFault::WatchdogCut,
         FirmwareState::Stock { .. } => FirmwareFault::SupervisorLocked,

@@ -530,6 +530,9 @@ impl SessionCore {
     /// what the lease asks. On the ground nothing happens; a takeoff goes on to its height
     /// when held.
     pub fn end_lease(&mut self, now: Duration, end: LeaseEnd) -> Result<(), SessionError> {
+        if self.piloted() {
+            return self.pilot_end(now, end);
+        }
         // Bring the setpoint up to now before stopping, so it stops where the path is.
         self.advance_motion(now);
         let was = std::mem::take(&mut self.motion);

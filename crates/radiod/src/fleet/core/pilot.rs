@@ -1,0 +1,271 @@
+//! A flight flown by someone else through the stock commanders: a gateway client holding the
+//! vehicle's lease (`docs/gateway.md`, "Leases"). radiod sends no setpoint of its own then,
+//! but the session still reports the vehicle's real state and still guards it.
+//!
+//! - [`SessionCore::pilot_begin`] (the gateway took the lease for a client): only on the
+//!   ground (Ready or Landed), never under a flight of radiod's own. With the thesis
+//!   firmware the thrust controller goes on: the stock commanders' setpoints carry the hover
+//!   command as base thrust and leave height to the core's z loop, while radiod's startup
+//!   (and every touchdown of its own) leaves it off for its takeoff table. Off, base thrust
+//!   alone flies the vehicle open loop in z (an HLC takeoff to 0.5 m climbed on to 2.5 m).
+//! - The state follows the firmware's own report ([`Event::Firmware`]): motors running
+//!   (`rfw.mode` FLY/FALLBACK, the stock supervisor's "flying") on the ground is `TakingOff`,
+//!   motors stopped in the air is `Landed`. What the pilot asked for
+//!   ([`SessionCore::pilot_intent`], the gateway reads it from the client's packets) gives
+//!   the phase within the flight: `TakingOff` becomes `Flying` within
+//!   [`TAKEOFF_ARRIVAL_M`] of the takeoff's height (or on a go-to or streamed setpoint, or
+//!   after [`TAKEOFF_CLIMB_TIMEOUT`]); a landing command makes it `Landing`.
+//! - Whenever radiod acts on a piloted vehicle in the air (the battery or geofence guard, the
+//!   firmware's fallback, a stop of radiod, the lease's end), it takes the flight over
+//!   ([`SessionCore::take_over`]): its own setpoint at the vehicle's pose with the base thrust
+//!   the firmware reports flying, and the pilot's control ends ([`CoreStatus::piloted`] goes
+//!   false, so the gateway refuses the client's moving packets from then on).
+//! - [`SessionCore::pilot_end`] (the lease ended): in the air radiod takes over and applies
+//!   the lease's end action; on the ground the thrust controller goes back off.
+
+use super::*;
+
+/// The pilot's flight, as far as the core follows it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub(super) struct StockPilot {
+    /// The height (NED z) the pilot's takeoff asked for, if it sent one.
+    target_z: Option<f32>,
+    /// When the firmware first reported the motors running in this flight.
+    airborne_since: Option<Duration>,
+}
+
+/// What a pilot's packet asks for, as the gateway reads it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PilotIntent {
+    /// A high-level takeoff to `height_m` above the floor (world, up).
+    Takeoff { height_m: f32 },
+    /// A high-level landing.
+    Land,
+    /// Anything else that moves it (a go-to, a streamed setpoint).
+    Move,
+}
+
+impl SessionCore {
+    /// A stock-commander pilot flies the vehicle now.
+    pub fn piloted(&self) -> bool {
+        self.pilot.is_some()
+    }
+
+    /// Someone else will fly the vehicle through the stock commanders (module docs).
+    pub fn pilot_begin(&mut self, _now: Duration) -> Result<(), SessionError> {
+        if self.pilot.is_some() {
+            return Ok(());
+        }
+        match self.state {
+            SessionState::Ready | SessionState::Landed => {}
+            SessionState::Lost => return Err(SessionError::Unavailable("link lost".into())),
+            s if s.is_airborne() => {
+                return Err(SessionError::FailedPrecondition(format!(
+                    "radiod is flying it ({s:?}): land it first"
+                )))
+            }
+            s => {
+                return Err(SessionError::FailedPrecondition(format!(
+                    "cannot be flown while {s:?}"
+                )))
+            }
+        }
+        self.pilot = Some(StockPilot::default());
+        // A new flight: what ended the last one is over.
+        self.fault = None;
+        self.airborne_seen = false;
+        self.guard_new_flight();
+        self.motion = Motion::Idle;
+        if !self.cleared {
+            // radiod's own setpoints (a touchdown's zero thrust) would end the pilot's.
+            self.push(Command::ClearSetpoint);
+            self.cleared = true;
+        }
+        self.setpoint = None;
+        if !self.hlc() {
+            self.push(Command::ThrustControl { enable: true });
+        }
+        Ok(())
+    }
+
+    /// What the pilot's latest moving packet asks for (module docs).
+    pub fn pilot_intent(&mut self, now: Duration, intent: PilotIntent) {
+        let Some(mut pilot) = self.pilot else { return };
+        match intent {
+            PilotIntent::Takeoff { height_m } if height_m.is_finite() => {
+                pilot.target_z = Some(-height_m);
+                if self.state == SessionState::Landing {
+                    // Up again before it was down.
+                    self.set_state(SessionState::TakingOff);
+                }
+            }
+            PilotIntent::Takeoff { .. } => {}
+            PilotIntent::Land => {
+                if matches!(self.state, SessionState::TakingOff | SessionState::Flying) {
+                    self.set_state(SessionState::Landing);
+                }
+            }
+            PilotIntent::Move => {
+                pilot.target_z = None;
+                if matches!(self.state, SessionState::TakingOff | SessionState::Landing) {
+                    self.set_state(SessionState::Flying);
+                }
+            }
+        }
+        self.pilot = Some(pilot);
+        self.advance_pilot(now);
+    }
+
+    /// The pilot's lease ended with `end` (module docs).
+    pub fn pilot_end(&mut self, now: Duration, end: LeaseEnd) -> Result<(), SessionError> {
+        if self.pilot.is_none() {
+            return Ok(());
+        }
+        if self.state.is_airborne() {
+            let was_landing = self.state == SessionState::Landing;
+            self.take_over(now);
+            if self.setpoint.is_none() {
+                // No pose: `take_over` left it to the firmware's watchdog, reported Landing.
+                return Ok(());
+            }
+            return match end {
+                // The pilot was landing it: radiod finishes the landing.
+                _ if was_landing => self.land(now),
+                // Its own setpoint at the pose (`take_over`) is the hold.
+                LeaseEnd::Stop | LeaseEnd::Hold => Ok(()),
+                LeaseEnd::Land => self.land(now),
+            };
+        }
+        self.pilot = None;
+        if !self.hlc() {
+            // Back as the startup leaves it, for radiod's own takeoff table.
+            self.push(Command::ThrustControl { enable: false });
+        }
+        Ok(())
+    }
+
+    /// radiod takes over a piloted flight in the air: its own setpoint where the vehicle is,
+    /// with the base thrust the firmware reports flying (the same z loop, so nothing jumps),
+    /// and the pilot's control ends. A no-op unless a pilot flies it in the air.
+    pub(super) fn take_over(&mut self, now: Duration) {
+        if self.pilot.is_none() || !self.state.is_airborne() {
+            return;
+        }
+        tracing::warn!(state = ?self.state, "radiod takes over a flight flown through the gateway");
+        self.pilot = None;
+        let base = self.flying_base_thrust();
+        let here = self
+            .pose
+            .map(|p| ([p.x, p.y, p.z.min(0.0)], p.yaw))
+            .filter(|(pos, _)| finite3(*pos));
+        match here {
+            Some((pos, yaw)) => {
+                self.setpoint = Some(PositionSetpoint {
+                    pos_m: pos,
+                    yaw_rad: yaw,
+                    base_thrust: base,
+                });
+                if self.state != SessionState::Flying {
+                    // Radiod's landing and hold start from Flying.
+                    self.set_state(SessionState::Flying);
+                }
+                if self.hlc() {
+                    self.emit_hlc_go_to(pos, pos, yaw);
+                } else {
+                    self.emit_setpoint(false);
+                }
+            }
+            None => {
+                // No pose to hold it at: the firmware's own watchdog brings it down; radiod
+                // reports the landing and ends it when the firmware says the motors stopped.
+                self.setpoint = None;
+                self.at_floor_since = None;
+                self.floor_z = None;
+                self.ramp_at = now;
+                self.set_state(SessionState::Landing);
+            }
+        }
+    }
+
+    /// The base thrust the firmware flies with (thesis report), else the takeoff table's
+    /// final (hover) step.
+    fn flying_base_thrust(&self) -> u16 {
+        match self.firmware {
+            Some(FirmwareState::Thesis {
+                base_thrust: Some(b),
+                ..
+            }) if b > 0 => b,
+            _ => self
+                .config
+                .takeoff
+                .steps
+                .last()
+                .map(|s| s.base_thrust)
+                .unwrap_or(0),
+        }
+    }
+
+    /// A firmware report during a piloted flight; `true` when it was handled here.
+    pub(super) fn pilot_firmware(&mut self, now: Duration, fw: FirmwareState) -> bool {
+        let Some(mut pilot) = self.pilot else {
+            return false;
+        };
+        let was = self.state;
+        match was {
+            SessionState::Ready | SessionState::Landed if fw.airborne() => {
+                tracing::info!(
+                    "a flight through the gateway: the firmware reports the motors running"
+                );
+                pilot.airborne_since = Some(now);
+                self.airborne_seen = true;
+                self.landed_at = None;
+                self.set_state(SessionState::TakingOff);
+                self.pilot = Some(pilot);
+                self.advance_pilot(now);
+                true
+            }
+            s if s.is_airborne() && fw.motors_cut() => {
+                // The cut ends the flight as for radiod's own (`firmware_cut`); the pilot keeps
+                // the lease, and only a new takeoff of its own spins the motors again.
+                self.firmware_cut(now, health::cut_fault(fw));
+                true
+            }
+            s if s.is_airborne() && fw.in_fallback() => {
+                // No positions: radiod lands it (the firmware is descending already).
+                self.fault = Some(FirmwareFault::WatchdogFallback);
+                false
+            }
+            s if s.is_airborne() && !fw.airborne() => {
+                tracing::info!(state = ?s, "a flight through the gateway: the motors stopped");
+                pilot.airborne_since = None;
+                pilot.target_z = None;
+                self.pilot = Some(pilot);
+                self.landed_at = Some(now);
+                self.set_state(SessionState::Landed);
+                true
+            }
+            _ => true,
+        }
+    }
+
+    /// A piloted takeoff arrives (module docs).
+    pub(super) fn advance_pilot(&mut self, now: Duration) {
+        let Some(pilot) = self.pilot else { return };
+        if self.state != SessionState::TakingOff {
+            return;
+        }
+        let arrived = match (pilot.target_z, self.fresh_pose(now)) {
+            (Some(z), Some(p)) => (p.z - z).abs() <= TAKEOFF_ARRIVAL_M,
+            _ => false,
+        };
+        let timed_out = pilot
+            .airborne_since
+            .is_some_and(|t| now.saturating_sub(t) >= TAKEOFF_CLIMB_TIMEOUT);
+        if arrived || timed_out {
+            self.set_state(SessionState::Flying);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,191 @@
+//! Unit tests of a flight flown through the stock commanders (a gateway client): the thrust
+//! controller a stock flight needs, the state the firmware's reports show, and radiod taking
+//! the flight over when it must act.
+
+use super::super::tests::{drain, last_setpoint, ms, pose, ready};
+use super::*;
+
+fn fw(mode: u8) -> Event {
+    Event::Firmware(FirmwareState::Thesis {
+        mode,
+        fallbacks: Some(0),
+        cuts: Some(0),
+        base_thrust: Some(if mode == MODE_FLY { 43805 } else { 0 }),
+    })
+}
+
+fn thrust_control(cmds: &[Command]) -> Vec<bool> {
+    cmds.iter()
+        .filter_map(|c| match c {
+            Command::ThrustControl { enable } => Some(*enable),
+            _ => None,
+        })
+        .collect()
+}
+
+/// Piloted, with a pose at the floor and the firmware idle.
+fn piloted() -> SessionCore {
+    let mut c = ready();
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.handle_event(ms(0), fw(MODE_IDLE));
+    c.pilot_begin(ms(0)).unwrap();
+    c
+}
+
+/// A pilot's HLC takeoff to 0.5 m, the firmware and poses following it; returns the time
+/// it is at the height.
+fn takeoff(c: &mut SessionCore) -> Duration {
+    c.pilot_intent(ms(10), PilotIntent::Takeoff { height_m: 0.5 });
+    c.handle_event(ms(100), fw(MODE_FLY));
+    let mut t = ms(100);
+    for k in 1..=30u64 {
+        t = ms(100 + 50 * k);
+        c.handle_event(t, Event::Pose(pose(t, -(0.5f32.min(0.02 * k as f32)))));
+    }
+    t
+}
+
+/// Issue 16: radiod's startup leaves the thesis thrust controller off (its takeoff table
+/// runs open loop in z and turns it on itself), and a stock commander's setpoints leave the
+/// height to it: a gateway client's HLC takeoff climbed past 0.5 m to 2.5 m. The pilot's
+/// flight turns it on, and the lease's end on the ground turns it back off.
+#[test]
+fn a_pilot_gets_the_thrust_controller_on_and_gives_it_back_off() {
+    let mut c = ready();
+    drain(&mut c);
+    c.pilot_begin(ms(0)).unwrap();
+    assert!(c.status().piloted);
+    assert_eq!(thrust_control(&drain(&mut c)), [true]);
+    // A second begin (another moving packet) asks nothing again.
+    c.pilot_begin(ms(5)).unwrap();
+    assert!(thrust_control(&drain(&mut c)).is_empty());
+    c.end_lease(ms(10), LeaseEnd::Land).unwrap();
+    assert!(!c.status().piloted);
+    assert_eq!(thrust_control(&drain(&mut c)), [false]);
+    // radiod's own takeoff is not taken while a pilot flies it.
+    c.pilot_begin(ms(20)).unwrap();
+    c.handle_event(ms(20), Event::Pose(pose(ms(20), 0.0)));
+    assert!(matches!(
+        c.takeoff(ms(20)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+}
+
+#[test]
+fn a_pilot_is_refused_while_radiod_flies_it() {
+    let mut c = ready();
+    super::super::tests::fly(&mut c);
+    assert!(matches!(
+        c.pilot_begin(ms(6000)),
+        Err(SessionError::FailedPrecondition(_))
+    ));
+    assert!(!c.status().piloted);
+}
+
+/// The state is the vehicle's: READY until the firmware says its motors run, TAKING_OFF until
+/// the takeoff's height, FLYING, LANDING on the pilot's land, LANDED when the motors stop.
+/// radiod sends no setpoint of its own meanwhile.
+#[test]
+fn the_state_follows_the_pilots_flight_as_the_firmware_reports_it() {
+    let mut c = piloted();
+    drain(&mut c);
+    c.pilot_intent(ms(10), PilotIntent::Takeoff { height_m: 0.5 });
+    assert_eq!(c.state(), SessionState::Ready, "nothing runs yet");
+    c.handle_event(ms(100), fw(MODE_FLY));
+    assert_eq!(c.state(), SessionState::TakingOff);
+    c.handle_event(ms(200), Event::Pose(pose(ms(200), -0.3)));
+    assert_eq!(c.state(), SessionState::TakingOff);
+    c.handle_event(ms(300), Event::Pose(pose(ms(300), -0.47)));
+    assert_eq!(c.state(), SessionState::Flying);
+    c.pilot_intent(ms(400), PilotIntent::Move);
+    assert_eq!(c.state(), SessionState::Flying);
+    c.pilot_intent(ms(500), PilotIntent::Land);
+    assert_eq!(c.state(), SessionState::Landing);
+    c.handle_event(ms(600), Event::Pose(pose(ms(600), -0.2)));
+    c.handle_event(ms(2000), fw(MODE_IDLE));
+    assert_eq!(c.state(), SessionState::Landed);
+    let cmds = drain(&mut c);
+    assert!(
+        !cmds.iter().any(|c| matches!(
+            c,
+            Command::SetSetpoint(_) | Command::SendOnly(_) | Command::ThrustControl { .. }
+        )),
+        "{cmds:?}"
+    );
+    assert!(c.status().piloted, "the lease is still the pilot's");
+}
+
+/// A low battery lands a piloted flight through radiod: it takes the flight over at the
+/// vehicle's pose with the base thrust the firmware reports, and the pilot's control ends.
+#[test]
+fn the_battery_guard_takes_a_piloted_flight_over_and_lands_it() {
+    let mut c = piloted();
+    let t = takeoff(&mut c);
+    assert_eq!(c.state(), SessionState::Flying);
+    drain(&mut c);
+    let land_v = c.config().guard.battery_land_v;
+    c.handle_event(
+        t,
+        Event::Battery {
+            volts: land_v - 0.5,
+        },
+    );
+    assert_eq!(c.state(), SessionState::Landing);
+    assert!(!c.status().piloted);
+    let (pos, base, _) = last_setpoint(&drain(&mut c)).expect("radiod's landing setpoint");
+    assert_eq!(base, 43805, "the z loop keeps the thrust it flies with");
+    assert!((pos[2] + 0.5).abs() < 0.01, "from where it is: {pos:?}");
+}
+
+#[test]
+fn the_geofence_guard_takes_a_piloted_flight_over() {
+    let mut c = piloted();
+    let t = takeoff(&mut c);
+    drain(&mut c);
+    let top = c.config().geofence.max_m[2] as f32;
+    let margin = c.config().geofence.margin_m as f32;
+    let high = -(top + margin + 0.1);
+    c.handle_event(t + ms(10), Event::Pose(pose(t + ms(10), high)));
+    assert!(!c.status().piloted);
+    assert!(c.state().is_airborne());
+    let (pos, base, _) = last_setpoint(&drain(&mut c)).expect("radiod's setpoint");
+    assert_eq!(base, 43805);
+    assert!(pos[2] >= -top - 1e-3, "inside the fence: {pos:?}");
+}
+
+/// A stop of radiod lands what is in the air (`Daemon::land_airborne` asks `land`), a
+/// piloted flight too; and a lease that ends in the air lands it through radiod.
+#[test]
+fn a_land_or_the_leases_end_in_the_air_lands_a_piloted_flight() {
+    for by_lease in [false, true] {
+        let mut c = piloted();
+        let t = takeoff(&mut c);
+        drain(&mut c);
+        if by_lease {
+            c.end_lease(t, LeaseEnd::Land).unwrap();
+        } else {
+            c.land(t).unwrap();
+        }
+        assert_eq!(c.state(), SessionState::Landing);
+        assert!(!c.status().piloted);
+        let (_, base, _) = last_setpoint(&drain(&mut c)).expect("radiod's landing");
+        assert!(base > 0, "never motors off in the air");
+    }
+}
+
+#[test]
+fn a_cut_in_a_piloted_flight_is_landed_with_its_fault() {
+    let mut c = piloted();
+    takeoff(&mut c);
+    c.handle_event(
+        ms(2000),
+        Event::Firmware(FirmwareState::Thesis {
+            mode: MODE_CUT,
+            fallbacks: Some(1),
+            cuts: Some(1),
+            base_thrust: Some(0),
+        }),
+    );
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.fault(), Some(FirmwareFault::WatchdogCut));
+}
