@@ -33,7 +33,7 @@ use crtp::param::Param;
 use crtp::safelink::Frame;
 use crtp::value::Errno;
 
-use crate::fleet::InitReport;
+use crate::fleet::{InitReport, PilotIntent};
 
 /// Vehicle log block ids the gateway hands out. Startup numbers its blocks from 1 and the
 /// gRPC Log service takes the lowest free id from 0x40 (`server::log::FIRST_API_BLOCK`); a
@@ -701,6 +701,48 @@ fn is_stop(bytes: &[u8]) -> bool {
         (Port::GENERIC_SETPOINT, 0 | 1) => p.first() == Some(&0),
         (Port::HIGH_LEVEL, _) => p.first() == Some(&3),
         _ => false,
+    }
+}
+
+/// What a driver's moving packet asks for, for the session that follows the flight
+/// (`fleet::core` `pilot.rs`); `None` for what moves nothing (stops, arming, positions).
+/// `height_m`: the vehicle's height now (world, up), for a relative takeoff.
+pub fn pilot_intent(bytes: &[u8], height_m: f32) -> Option<PilotIntent> {
+    use crtp::hlc::HighLevel as H;
+    let (&h, _) = bytes.split_first()?;
+    let header = Header::from_byte(h);
+    if is_stop(bytes) {
+        return None;
+    }
+    match header.port {
+        Port::HIGH_LEVEL => {
+            let m = crtp::Message::decode(crtp::Direction::Uplink, bytes).ok()?;
+            let crtp::Message::HighLevel(hl) = m else {
+                return None;
+            };
+            match hl {
+                H::Takeoff { height_m: z, .. } | H::Takeoff2 { height_m: z, .. } => {
+                    Some(PilotIntent::Takeoff { height_m: z })
+                }
+                H::TakeoffWithVelocity {
+                    height_m: z,
+                    height_is_relative,
+                    ..
+                } => Some(PilotIntent::Takeoff {
+                    height_m: if height_is_relative { height_m + z } else { z },
+                }),
+                H::Land { .. } | H::Land2 { .. } | H::LandWithVelocity { .. } => {
+                    Some(PilotIntent::Land)
+                }
+                H::GoTo { .. } | H::GoTo2 { .. } | H::Spiral { .. } => Some(PilotIntent::Move),
+                H::StartTrajectory { .. } | H::StartTrajectory2 { .. } => Some(PilotIntent::Move),
+                _ => None,
+            }
+        }
+        Port::COMMANDER => Some(PilotIntent::Move),
+        // Notify-setpoint-stop (channel 1) hands the vehicle to the high-level commander.
+        Port::GENERIC_SETPOINT if header.channel.get() == 0 => Some(PilotIntent::Move),
+        _ => None,
     }
 }
 

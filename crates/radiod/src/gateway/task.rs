@@ -29,8 +29,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use crtp::hlc::{GroupMask, HighLevel};
-use crtp::message::Service;
 use tokio::net::UdpSocket;
 use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::mpsc;
@@ -42,7 +40,7 @@ use super::core::{
 use crate::config::GatewayConfig;
 use crate::fleet::{CfEvent, SessionHandle};
 use crate::scheduler::{ReplyMatcher, RequestError, RequestOptions};
-use crate::server::lease::{EndAction, TTL_RANGE};
+use crate::server::lease::TTL_RANGE;
 use crate::server::Api;
 
 /// Requests to the vehicle in flight at once per Crazyflie (module docs).
@@ -51,9 +49,6 @@ pub const MAX_IN_FLIGHT: usize = 32;
 const IDLE_TICK: Duration = Duration::from_millis(100);
 /// The patience of a request for a client: as a parameter request's.
 const REQUEST: RequestOptions = crate::server::params::PARAM_REQUEST;
-/// The descent speed of the landing the gateway sends when a driver's lease ends with LAND
-/// (the session's own landing speed).
-const LAND_SPEED_MPS: f32 = 0.3;
 
 /// Why the gateway could not start.
 #[derive(Debug, thiserror::Error)]
@@ -307,7 +302,7 @@ impl Vehicle {
                 self.send(from, &reply);
             }
             Uplink::Send(p) => self.send_only(&p),
-            Uplink::Control { packet, lease } => self.control(from, &packet, lease),
+            Uplink::Control { packet, lease } => self.control(from, &packet, lease).await,
             Uplink::EmergencyStop => {
                 tracing::warn!(cf = %self.session.name(), %from, "gateway: emergency stop");
                 self.session.emergency_stop();
@@ -396,32 +391,62 @@ impl Vehicle {
         }
     }
 
-    fn control(&mut self, from: SocketAddr, packet: &[u8], need: LeaseNeed) {
+    async fn control(&mut self, from: SocketAddr, packet: &[u8], need: LeaseNeed) {
         if need == LeaseNeed::Acquire {
             let name = self.session.name().to_owned();
-            match self.api.leases.acquire(
+            let info = match self.api.leases.acquire(
                 vec![name.clone()],
                 format!("gateway udp client {from}"),
                 self.lease_ttl,
                 None,
                 false,
             ) {
-                Ok((info, _)) => {
-                    tracing::info!(cf = %name, %from, packet = ?packet, "gateway: lease taken for a client");
-                    self.lease = Some(info.lease_id);
-                    self.core.lease_taken(from);
-                }
+                Ok((info, _)) => info,
                 Err(status) => {
                     self.stats.refused.fetch_add(1, Ordering::Relaxed);
                     self.notice(from, &format!("not flown: {}", status.message()));
                     return;
                 }
+            };
+            // The session puts the vehicle in the state a stock-commander flight needs (the
+            // thrust controller on) and follows the flight; it refuses while radiod flies it.
+            if let Err(e) = self.session.pilot_begin().await {
+                let _ = self.api.leases.end(
+                    &info.lease_id,
+                    radiod_api::v1::LeaseEndReason::Released,
+                    None,
+                );
+                self.stats.refused.fetch_add(1, Ordering::Relaxed);
+                self.notice(from, &format!("not flown: {e}"));
+                return;
             }
+            tracing::info!(cf = %name, %from, packet = ?packet, "gateway: lease taken for a client");
+            self.lease = Some(info.lease_id);
+            self.core.lease_taken(from);
         } else if self.core.driver() != Some(from) {
             // Its lease ended in `renew` just now: ask again next packet.
             self.stats.refused.fetch_add(1, Ordering::Relaxed);
             self.notice(from, "not flown: the lease ended");
             return;
+        } else if !self.session.status().borrow().piloted {
+            // radiod took the flight over (a guard, a stop, the firmware's fallback): the
+            // client's packets would fight its landing.
+            self.stats.refused.fetch_add(1, Ordering::Relaxed);
+            self.notice(from, "not flown: radiod took this flight over");
+            if let Some(id) = self.lease.take() {
+                let _ = self
+                    .api
+                    .leases
+                    .end(&id, radiod_api::v1::LeaseEndReason::Released, None);
+            }
+            self.core.lease_lost();
+            return;
+        }
+        let height_m = self.session.status().borrow().pose.map_or(0.0, |p| -p.z);
+        if let Some(intent) = super::core::pilot_intent(packet, height_m) {
+            if let Err(e) = self.session.pilot_intent(intent).await {
+                tracing::debug!(cf = %self.session.name(), %e, "gateway: intent not taken");
+            }
         }
         self.send_only(packet);
     }
@@ -452,9 +477,9 @@ impl Vehicle {
     }
 
     /// The driver went quiet or the gateway stops: its lease ends (RELEASED) with its end
-    /// action. The session hears it as for any lease; and since the client flew the
-    /// vehicle through the stock commanders, which radiod's session does not drive, a LAND
-    /// is also sent as the stock commanders understand it.
+    /// action, which the session applies to the flight it follows (`fleet::core` `pilot.rs`:
+    /// in the air radiod takes it over and lands or holds it; on the ground the thrust
+    /// controller goes back off).
     async fn end_lease(&mut self, id: &str) {
         let Ok(ended) = self
             .api
@@ -463,36 +488,7 @@ impl Vehicle {
         else {
             return;
         };
-        if ended.action == Some(EndAction::Land) {
-            self.stock_land();
-        }
         self.api.apply_end(&ended).await;
-    }
-
-    fn stock_land(&self) {
-        // Streamed setpoints first give way to the high-level commander.
-        let stop = crtp::generic::GenericSetpoint::NotifySetpointsStop { remain_valid_ms: 0 };
-        let height_m = self
-            .session
-            .status()
-            .borrow()
-            .pose
-            .map_or(1.0, |p| (-p.z).max(0.0));
-        let land = HighLevel::Land2 {
-            group_mask: GroupMask::ALL,
-            height_m: 0.0,
-            yaw_rad: 0.0,
-            use_current_yaw: true,
-            duration_s: (height_m / LAND_SPEED_MPS).clamp(1.0, 10.0),
-        };
-        let packets = [
-            stop.to_raw().map(|r| r.to_bytes()),
-            land.to_raw().map(|r| r.to_bytes()),
-        ];
-        for p in packets.into_iter().flatten() {
-            self.send_only(&p);
-        }
-        tracing::info!(cf = %self.session.name(), height_m, "gateway: landing a vehicle its client left");
     }
 
     fn event(&mut self, e: CfEvent) {

@@ -378,3 +378,35 @@ fn junk_never_panics() {
     }
     assert!(c.handle_datagram(MS, addr(1), &[], None).is_ok());
 }
+
+/// What the session is told of a driver's packets: cflib's own high-level commander packets
+/// (the bytes `cflib.crazyflie.high_level_commander` 0.1.34 packs: takeoff2 `<BBff?f`,
+/// land2 `<BBff?f`, go_to2 `<BBBBfffff`).
+#[test]
+fn a_drivers_packets_tell_the_session_what_they_ask_for() {
+    let hl = h(8, 0);
+    let f = |v: f32| v.to_le_bytes();
+    let mut takeoff = vec![hl, 7, 0];
+    takeoff.extend(f(0.5));
+    takeoff.extend(f(0.0));
+    takeoff.push(1);
+    takeoff.extend(f(2.0));
+    assert_eq!(
+        pilot_intent(&takeoff, 0.0),
+        Some(PilotIntent::Takeoff { height_m: 0.5 })
+    );
+    let mut land = takeoff.clone();
+    land[1] = 8;
+    land[3..7].copy_from_slice(&f(0.0));
+    assert_eq!(pilot_intent(&land, 0.5), Some(PilotIntent::Land));
+    let mut go_to = vec![hl, 12, 0, 1, 0];
+    for v in [0.3, 0.0, 0.0, 0.0, 2.0] {
+        go_to.extend(f(v));
+    }
+    assert_eq!(pilot_intent(&go_to, 0.5), Some(PilotIntent::Move));
+    // The high-level STOP, cflib's link-closing zero setpoint and arming move nothing here.
+    assert_eq!(pilot_intent(&[hl, 3, 0], 0.5), None);
+    assert_eq!(pilot_intent(&zeros(h(3, 0), 14), 0.5), None);
+    assert_eq!(pilot_intent(&[h(9, 1), 0x01, 1], 0.5), None);
+    assert_eq!(pilot_intent(&[], 0.5), None);
+}
