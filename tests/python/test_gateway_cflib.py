@@ -172,6 +172,67 @@ def test_a_moving_packet_takes_the_lease_a_reader_needs_none_and_it_ends(gw):
     assert cf4.info().lease_holder == ""
 
 
+def test_a_cflib_hlc_flight_beside_grpc_telemetry_and_a_second_reader(gw):
+    """A stock cflib high-level-commander takeoff, go-to and land through the gateway, while a
+    gRPC client streams the same vehicle's telemetry and a second cflib client reads its logs.
+    The takeoff holds 0.5 m (it used to climb on to 2.5 m: radiod's startup leaves the thesis
+    thrust controller off, and the pilot's flight now turns it on), and radiod reports the
+    flight as it is: FLYING at the height, then LANDED."""
+    cf3 = gw.fleet.cf("cf3")
+    seen = []  # (state, pose x, pose z) from the gRPC telemetry stream
+    stop = threading.Event()
+
+    def watch():
+        with cf3.telemetry(rate_hz=20) as stream:
+            for t in stream:
+                s = t.states[0]
+                seen.append((s.state, s.pose.position.x, s.pose.position.z))
+                if stop.is_set():
+                    return
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    read = []
+    with connect(gw, 2) as driver, connect(gw, 2) as reader:
+        lc = LogConfig("reader", period_in_ms=50)
+        lc.add_variable("stateEstimate.z", "float")
+        lc.data_received_cb.add_callback(lambda ts, d, _lc: read.append(d["stateEstimate.z"]))
+        reader.cf.log.add_config(lc)
+        lc.start()
+        wait_for(lambda: len(seen) > 5)
+        x0 = seen[-1][1]
+        hl = driver.cf.high_level_commander
+        hl.takeoff(0.5, 2.0)
+        wait_for(lambda: cf3.state == common_pb2.FLIGHT_STATE_FLYING, 8)
+        assert cf3.state == common_pb2.FLIGHT_STATE_FLYING, seen[-5:]
+        # It holds the height: no climb past it over the next second and a half.
+        mark = len(seen)
+        time.sleep(1.5)
+        held = [z for _, _, z in seen[mark:]]
+        assert held and all(0.4 < z < 0.6 for z in held), held
+        hl.go_to(0.3, 0.0, 0.0, 0.0, 2.0, relative=True)
+        time.sleep(2.5)
+        assert seen[-1][1] == pytest.approx(x0 + 0.3, abs=0.08), seen[-3:]
+        assert seen[-1][2] == pytest.approx(0.5, abs=0.08), seen[-3:]
+        hl.land(0.0, 2.0)
+        wait_for(lambda: cf3.state in (common_pb2.FLIGHT_STATE_LANDED, common_pb2.FLIGHT_STATE_READY), 8)
+        assert cf3.state in (common_pb2.FLIGHT_STATE_LANDED, common_pb2.FLIGHT_STATE_READY), seen[-5:]
+        lc.stop()
+    stop.set()
+    watcher.join(timeout=3)
+    states = [s for s, _, _ in seen]
+    assert common_pb2.FLIGHT_STATE_FLYING in states
+    assert seen[-1][2] < 0.05, seen[-3:]
+    assert max(z for _, _, z in seen) < 0.65, "no climb past the takeoff height"
+    # The reader saw the same flight, with no lease of its own.
+    assert len(read) > 50 and 0.4 < max(read) < 0.65, read
+    # Both gone: the lease ends (idle timeout, 2 s) and the vehicle is down.
+    deadline = time.time() + 5
+    while cf3.info().lease_holder and time.time() < deadline:
+        time.sleep(0.1)
+    assert cf3.info().lease_holder == ""
+
+
 def test_a_flight_is_refused_while_grpc_holds_the_lease(gw):
     cf1 = gw.fleet.cf("cf1")
     with gw.fleet.lease("cf1", ttl=10.0, holder_name="grpc-pilot"):
