@@ -262,3 +262,35 @@ def test_the_emergency_stop_works_for_any_client(gw):
             while cf2.state != common_pb2.FLIGHT_STATE_EMERGENCY and time.time() < deadline:
                 time.sleep(0.05)
     assert cf2.state == common_pb2.FLIGHT_STATE_EMERGENCY
+
+
+def test_a_stop_of_radiod_lands_a_gateway_flight(gw):
+    """Last in the file: it stops the module's radiod. SIGTERM lands what is in the air before
+    radiod lets go of the radios (`server::LAND_ON_STOP`), a gateway client's flight too:
+    radiod takes it over and lands it, and reports it LANDING, then LANDED."""
+    cf4 = gw.fleet.cf("cf4")
+    flying = common_pb2.FLIGHT_STATE_FLYING
+    with connect(gw, 3) as driver:
+        # An earlier test here disarmed it.
+        driver.cf.supervisor.send_arming_request(True)
+        time.sleep(0.2)
+        driver.cf.high_level_commander.takeoff(0.5, 2.0)
+        wait_for(lambda: cf4.state == flying, 8)
+        assert cf4.state == flying
+        codes = []
+        stopper = threading.Thread(target=lambda: codes.append(gw.stop()), daemon=True)
+        stopper.start()
+        states = []
+        while stopper.is_alive():
+            try:
+                states.append(cf4.state)
+            except Exception:  # radiod has gone
+                break
+            time.sleep(0.05)
+        stopper.join(timeout=25)
+    assert codes == [0], gw.log()[-2000:]
+    assert common_pb2.FLIGHT_STATE_LANDING in states, states
+    assert states[-1] in (common_pb2.FLIGHT_STATE_LANDED, common_pb2.FLIGHT_STATE_LANDING), states
+    log = gw.log()
+    assert "landing before the stop" in log
+    assert "not down when radiod stopped" not in log, log[-2000:]
