@@ -1148,7 +1148,10 @@ impl SessionCore {
             Event::ThrustControlDone { enable, ok } => {
                 if !ok {
                     tracing::warn!(enable, "thrust control request failed");
-                    if enable && self.state == SessionState::Flying {
+                    if enable && self.piloted() {
+                        // A stock-commander flight needs it (`pilot.rs`): none without it.
+                        self.pilot_thrust_control_failed(now);
+                    } else if enable && self.state == SessionState::Flying {
                         // Base thrust alone cannot hold height: come down.
                         self.start_landing(now);
                     }

@@ -20,6 +20,8 @@
 //!   ([`SessionCore::take_over`]): its own setpoint at the vehicle's pose with the base thrust
 //!   the firmware reports flying, and the pilot's control ends ([`CoreStatus::piloted`] goes
 //!   false, so the gateway refuses the client's moving packets from then on).
+//!   If the thrust controller does not turn on, the pilot's control ends (on the ground) or
+//!   radiod lands it (in the air).
 //! - [`SessionCore::pilot_end`] (the lease ended): in the air radiod takes over and applies
 //!   the lease's end action; on the ground the thrust controller goes back off.
 
@@ -142,6 +144,20 @@ impl SessionCore {
             self.push(Command::ThrustControl { enable: false });
         }
         Ok(())
+    }
+
+    /// The thrust controller a pilot's flight needs could not be turned on: on the ground the
+    /// pilot's control ends before it flies (the gateway refuses its packets); in the air radiod
+    /// takes the flight over and lands it.
+    pub(super) fn pilot_thrust_control_failed(&mut self, now: Duration) {
+        if self.state.is_airborne() {
+            self.start_landing(now);
+        } else {
+            tracing::warn!(
+                "the thrust controller did not turn on: the gateway's client may not fly"
+            );
+            self.pilot = None;
+        }
     }
 
     /// radiod takes over a piloted flight in the air: its own setpoint where the vehicle is,

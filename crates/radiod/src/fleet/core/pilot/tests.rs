@@ -189,3 +189,34 @@ fn a_cut_in_a_piloted_flight_is_landed_with_its_fault() {
     assert_eq!(c.state(), SessionState::Landed);
     assert_eq!(c.fault(), Some(FirmwareFault::WatchdogCut));
 }
+
+/// Without the thrust controller a stock flight climbs on base thrust alone: if it does not
+/// turn on, the pilot does not fly (on the ground), or radiod lands it (in the air).
+#[test]
+fn no_thrust_controller_no_pilot() {
+    let mut c = piloted();
+    c.handle_event(
+        ms(50),
+        Event::ThrustControlDone {
+            enable: true,
+            ok: false,
+        },
+    );
+    assert!(!c.status().piloted);
+    assert_eq!(c.state(), SessionState::Ready);
+
+    let mut c = piloted();
+    let t = takeoff(&mut c);
+    drain(&mut c);
+    c.handle_event(
+        t,
+        Event::ThrustControlDone {
+            enable: true,
+            ok: false,
+        },
+    );
+    assert!(!c.status().piloted);
+    assert_eq!(c.state(), SessionState::Landing);
+    let (_, base, _) = last_setpoint(&drain(&mut c)).expect("radiod's landing");
+    assert!(base > 0);
+}
