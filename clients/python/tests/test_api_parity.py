@@ -116,3 +116,8 @@ def test_every_call_of_the_old_sync_api_is_still_there() -> None:
         _public(Lease)
     )
     assert {"cancel", "take", "dropped"} <= set(_public(Stream))
+
+
+def test_the_live_view_has_a_call_on_both_sides() -> None:
+    # GetRecording's `live_view`, added after the calls above.
+    assert "live_view" in _public(Fleet) and "live_view" in _public(AsyncFleet)

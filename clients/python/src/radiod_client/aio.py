@@ -1007,6 +1007,15 @@ class AsyncFleet:
         )
         return r.recording if r.HasField("recording") else None
 
+    async def live_view(self) -> recording_pb2.LiveViewInfo | None:
+        """The live Foxglove view: its ``url``, the viewers connected (``clients``), the
+        messages ``published`` and the events ``dropped`` because its queue was full; ``None``
+        when it is off (``[daemon.live_view]``, ``radiod --live-view``)."""
+        r = await self._unary(
+            "GetRecording", self.stubs.recording.GetRecording, recording_pb2.GetRecordingRequest()
+        )
+        return r.live_view if r.HasField("live_view") else None
+
     async def start_recording(
         self, path: str = "", metadata: dict[str, str] | None = None
     ) -> recording_pb2.RecordingInfo:

@@ -690,6 +690,10 @@ class Fleet:
     def recording(self) -> recording_pb2.RecordingInfo | None:
         return self._run(self._a.recording())
 
+    @_doc(AsyncFleet.live_view)
+    def live_view(self) -> recording_pb2.LiveViewInfo | None:
+        return self._run(self._a.live_view())
+
     @_doc(AsyncFleet.start_recording)
     def start_recording(
         self, path: str = "", metadata: dict[str, str] | None = None
