@@ -11,7 +11,11 @@ Against `radiod --sim 2 --live-view-listen 127.0.0.1:PORT`:
   battery (radiod's own schema) through the schema its channel advertises; GetRecording counts
   the two viewers;
 - a viewer that subscribes to everything and never reads does not stall the one that reads,
-  nor gRPC telemetry.
+  nor gRPC telemetry;
+- `/tf_static` carries the z-up `map` -> `world` transform (a half turn about x), and the run's
+  recording, read with the `mcap` package, has `/geofence`, `/network`, `/tf_static` and
+  `/cf/cf1/setpoint_pose` with the schema names, encodings and schema data the live channels
+  advertised.
 
 Needs the radiod binary (`cargo build -p radiod --bin radiod`, or `$RADIOD_BIN`). Run alone:
 `.venv/bin/python -m pytest -q tests/python/test_live_view.py`.
@@ -26,11 +30,12 @@ import subprocess
 import pytest
 from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
 from websockets.asyncio.client import connect
 
 from radiod_client import Fleet
-from radiod_client._proto.radiod.v1.recording_pb2 import GetRecordingRequest
 from radiod_client.testing import find_radiod, free_port, spawn_radiod
 
 pytestmark = pytest.mark.skipif(
@@ -132,7 +137,7 @@ async def _flight(url, grpc_addr):
     last = fds.file[-1]
     assert (last.package, [m.name for m in last.message_type]) == ("foxglove", ["PoseInFrame"])
 
-    want = ["/cf/cf1/pose", "/geofence", "/network", "/cf/cf1/battery"]
+    want = ["/cf/cf1/pose", "/geofence", "/network", "/cf/cf1/battery", "/tf_static"]
     await viewer.until_advertised(want)
     await viewer.subscribe(want)
     before = []
@@ -151,6 +156,15 @@ async def _flight(url, grpc_addr):
     assert (cube.size.x, cube.size.y, cube.size.z) == (4.0, 4.0, 2.5)
     assert cube.pose.position.z == -1.25
 
+    # Up is up: `map` is the room's z-up frame, `world` (NED) under it by a half turn about x.
+    (static,) = FrameTransforms.FromString(
+        next(p for t, _, p in before if t == "/tf_static")
+    ).transforms
+    assert (static.parent_frame_id, static.child_frame_id) == ("map", "world")
+    q = static.rotation
+    assert (q.x, q.y, q.z, q.w) == (1.0, 0.0, 0.0, 0.0)
+    assert (static.translation.x, static.translation.y, static.translation.z) == (0, 0, 0)
+
     # A second viewer subscribes to everything and never reads a frame.
     stalled = await Viewer.open(url)
     await stalled.until_advertised(["/cf/cf1/pose", "/cf/cf2/pose", "/tf"])
@@ -168,7 +182,7 @@ async def _flight(url, grpc_addr):
                 # gRPC telemetry keeps flowing while the stalled viewer's backlog is full.
                 states = fleet.telemetry(["cf1"], rate_hz=20).take(10, timeout=10)
                 # The view's counters, as the API (and `crazyctl record status`) shows them.
-                live = fleet.stubs.recording.GetRecording(GetRecordingRequest()).live_view
+                live = fleet.live_view()
                 return len(states), live
 
     flying = loop.run_in_executor(None, take_off)
@@ -188,7 +202,7 @@ async def _flight(url, grpc_addr):
     telemetry, live = await flying
     assert climbed is not None, f"cf1 did not climb in the view: z0={z0}"
     assert telemetry == 10
-    assert live.url == url
+    assert live is not None and live.url == url
     assert live.clients == 2
     assert live.published > seen
 
@@ -220,17 +234,49 @@ async def _flight(url, grpc_addr):
     assert any(t == "/cf/cf1/pose" for t, _, _ in after)
     # The stalled viewer's socket is still open: the server dropped its oldest, not it.
     assert stalled.ws.state.name == "OPEN"
+    await viewer.until_advertised(["/cf/cf1/setpoint_pose"])
     await stalled.ws.close()
     await viewer.ws.close()
+    return viewer.channels
+
+
+def _recorded_channels(path):
+    """{topic: (schema name, schema encoding, schema data, message encoding)} of a recording."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None, path
+    out = {}
+    for c in summary.channels.values():
+        schema = summary.schemas[c.schema_id]
+        out[c.topic] = (schema.name, schema.encoding, schema.data, c.message_encoding)
+    return out
+
+
+def _live_channel(channel):
+    return (
+        channel["schemaName"],
+        channel.get("schemaEncoding", "protobuf"),
+        base64.b64decode(channel["schema"]),
+        channel["encoding"],
+    )
 
 
 def test_a_viewer_sees_cf1_fly_and_a_stalled_viewer_stalls_nothing():
     port = free_port()
-    with spawn_radiod(
-        2, record=False, extra_args=["--live-view-listen", f"127.0.0.1:{port}"]
-    ) as radiod:
+    with spawn_radiod(2, extra_args=["--live-view-listen", f"127.0.0.1:{port}"]) as radiod:
         assert f"ws://127.0.0.1:{port}" in radiod.log()
-        asyncio.run(_flight(f"ws://127.0.0.1:{port}", radiod.addr))
+        live = asyncio.run(_flight(f"ws://127.0.0.1:{port}", radiod.addr))
+        # SIGTERM finishes the recording (summary and footer).
+        assert radiod.stop() == 0, radiod.log()
+        (recording,) = radiod.recordings()
+        recorded = _recorded_channels(recording)
+    # What a layout made on the recording needs is there, as the view advertised it.
+    for topic in ["/geofence", "/network", "/tf_static", "/cf/cf1/setpoint_pose"]:
+        assert topic in recorded, sorted(recorded)
+        assert recorded[topic] == _live_channel(live[topic]), topic
+    # And so is everything else the view advertised.
+    for topic, channel in live.items():
+        assert recorded.get(topic) == _live_channel(channel), topic
 
 
 def test_a_remote_live_view_needs_allow_remote():

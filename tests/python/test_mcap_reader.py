@@ -23,6 +23,7 @@ CFS = ["cf1", "cf2", "cf3"]
 CF_CHANNELS = {
     "pose": "foxglove.PoseInFrame",
     "setpoint": "radiod.record.v1.Setpoint",
+    "setpoint_pose": "foxglove.PoseInFrame",
     "log": "radiod.record.v1.LogSample",
     "console": "foxglove.Log",
     "controller": "radiod.record.v1.ControllerChange",
@@ -33,6 +34,9 @@ GLOBAL_CHANNELS = {
     "/tf": "foxglove.FrameTransforms",
     "/computation": "radiod.record.v1.ComputationPacket",
     "/marks": "radiod.record.v1.Mark",
+    "/tf_static": "foxglove.FrameTransforms",
+    "/geofence": "foxglove.SceneUpdate",
+    "/network": "foxglove.SceneUpdate",
 }
 
 
@@ -138,6 +142,37 @@ def test_poses_and_transforms_decode_with_the_embedded_schemas(demo):
     assert {t.parent_frame_id for m in tfs for t in m.transforms} == {"world"}
 
 
+def test_a_z_up_map_frame_and_the_scenes_decode(demo):
+    path, counts = demo
+    assert counts["/tf_static"] == 1
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        decoded = list(
+            reader.iter_decoded_messages(
+                topics=["/tf_static", "/geofence", "/network"], log_time_order=False
+            )
+        )
+    by_topic = {}
+    for _, c, m, d in decoded:
+        by_topic.setdefault(c.topic, []).append((m, d))
+    # One fixed transform, before (and stamped as) the file's first message: `map` is z up,
+    # `world` (NED) under it by a half turn about x.
+    ((message, static),) = by_topic["/tf_static"]
+    assert message.sequence == 0 and message.log_time == 1_704_067_200 * 10**9
+    (t,) = static.transforms
+    assert (t.parent_frame_id, t.child_frame_id) == ("map", "world")
+    assert (t.rotation.x, t.rotation.y, t.rotation.z, t.rotation.w) == (1, 0, 0, 0)
+    # The geofence and the network once a recorded second (the demo runs 2 s).
+    assert counts["/geofence"] == counts["/network"] == 2
+    _, fence = by_topic["/geofence"][0]
+    assert fence.entities[0].id == "geofence"
+    assert fence.entities[0].cubes[0].pose.position.z == -1.25
+    _, network = by_topic["/network"][0]
+    (edge,) = network.entities
+    assert edge.id == "edge/0-1"
+    assert {kv.key: kv.value for kv in edge.metadata}["delivery_rate"] == "0.900"
+
+
 def test_radiod_schemas_decode_too(demo):
     path, _ = demo
     with open(path, "rb") as f:
@@ -183,6 +218,8 @@ def test_a_split_recording_is_files_that_each_read_alone(split_demo):
             for _schema, channel, message, decoded in reader.iter_decoded_messages(
                 log_time_order=False
             ):
+                # Each file opens with its own `map` -> `world` transform.
+                assert (in_file == 0) == (channel.topic == "/tf_static"), (path, channel.topic)
                 in_file += 1
                 seen[channel.topic] = seen.get(channel.topic, 0) + 1
                 # Sequence numbers go on from file to file, and time never goes back.

@@ -3,7 +3,8 @@
 //!
 //! The CFs fly circles (so Foxglove's 3D panel has something to show); each round records a
 //! pose, setpoint, log sample, console line and radio health per CF, plus a computation packet,
-//! with controller changes and state transitions at the start and the end, and marks. It
+//! with controller changes and state transitions at the start and the end, marks, and the
+//! geofence and the network's edges once a (recorded) second. It
 //! prints `TOPIC<TAB>COUNT` per channel, which `tests/python/test_mcap_reader.py` checks the
 //! file against, then `@file<TAB>PATH` for each file.
 //!
@@ -184,6 +185,28 @@ async fn main() -> Result<(), Box<dyn std::error::Error>> {
                 localization: None,
             },
         );
+        // Once a second, as the daemon's scene pump does.
+        if i.is_multiple_of(1_000_000_000 / DT_NS) {
+            rec.record(
+                at(i),
+                Geofence {
+                    min_m: [-2.0, -2.0, 0.0],
+                    max_m: [2.0, 2.0, 2.5],
+                },
+            );
+            rec.record(
+                at(i),
+                NetworkScene {
+                    edges: vec![EdgeRate {
+                        src: 0,
+                        dst: 1,
+                        offered: 50,
+                        delivered: 45,
+                    }],
+                    positions: [(0, [1.0, 0.0, -1.0]), (1, [-0.5, 0.87, -1.0])].into(),
+                },
+            );
+        }
         if split.is_some() {
             tokio::time::sleep(Duration::from_nanos(DT_NS)).await;
         }

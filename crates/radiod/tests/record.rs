@@ -164,6 +164,7 @@ async fn a_run_with_every_event_kind_reads_back() {
         for (leaf, schema) in [
             ("pose", "foxglove.PoseInFrame"),
             ("setpoint", "radiod.record.v1.Setpoint"),
+            ("setpoint_pose", "foxglove.PoseInFrame"),
             ("log", "radiod.record.v1.LogSample"),
             ("console", "foxglove.Log"),
             ("controller", "radiod.record.v1.ControllerChange"),
@@ -182,6 +183,8 @@ async fn a_run_with_every_event_kind_reads_back() {
         (ROUNDS, "radiod.record.v1.ComputationPacket"),
     );
     expected.insert("/marks".into(), (1, "radiod.record.v1.Mark"));
+    // The file's one `map` → `world` transform, before its first message.
+    expected.insert("/tf_static".into(), (1, "foxglove.FrameTransforms"));
 
     let counts: BTreeMap<_, _> = expected.iter().map(|(t, (n, _))| (t.clone(), *n)).collect();
     assert_eq!(stats.messages, counts);
@@ -272,17 +275,18 @@ async fn a_full_queue_drops_and_counts_without_waiting() {
     assert_eq!(rec.stats().dropped, 92);
 
     let stats = rec.finish().await.unwrap();
-    assert_eq!(stats.messages_written, 8);
+    // The 8 marks and the file's `map` → `world` transform.
+    assert_eq!(stats.messages_written, 9);
     assert_eq!(stats.dropped, 92);
     task.await.unwrap();
 
     // After finish: events are dropped, and finish answers the same again.
     assert!(!rec.mark(at(200), "late"));
     let again = rec.finish().await.unwrap();
-    assert_eq!(again.messages_written, 8);
+    assert_eq!(again.messages_written, 9);
     assert_eq!(again.dropped, 93);
     let bytes = std::fs::read(rec.current_file()).unwrap();
-    assert_eq!(readable_prefix(&bytes).len(), 8);
+    assert_eq!(readable_prefix(&bytes).len(), 9);
 }
 
 #[tokio::test(flavor = "current_thread")]
@@ -365,7 +369,8 @@ async fn dropping_every_handle_finishes_the_file() {
     task.await.unwrap();
     let bytes = std::fs::read(path).unwrap();
     let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
-    assert_eq!(summary.stats.unwrap().message_count, 2);
+    // Two marks and the file's `map` → `world` transform.
+    assert_eq!(summary.stats.unwrap().message_count, 3);
 }
 
 #[tokio::test(flavor = "current_thread")]
@@ -383,12 +388,13 @@ async fn unflushed_data_reaches_the_file_within_the_flush_interval() {
     }
     tokio::time::sleep(Duration::from_millis(300)).await;
     let stats = rec.stats();
-    assert_eq!((stats.messages_written, stats.messages_flushed), (20, 20));
+    // 20 packets and the file's `map` → `world` transform.
+    assert_eq!((stats.messages_written, stats.messages_flushed), (21, 21));
     assert!(stats.last_flush.is_some());
     // Not finished, no footer: yet every message is readable.
     let bytes = std::fs::read(rec.current_file()).unwrap();
     assert!(mcap::Summary::read(&bytes).is_err() || !stats.finished);
-    assert_eq!(readable_prefix(&bytes).len(), 20);
+    assert_eq!(readable_prefix(&bytes).len(), 21);
     rec.finish().await.unwrap();
 }
 
@@ -590,9 +596,10 @@ async fn flushes_run_on_tokio_virtual_time() {
     // The default 1 s interval passes in virtual time, instantly.
     tokio::time::sleep(Duration::from_secs(3)).await;
     let stats = rec.stats();
-    assert_eq!((stats.messages_written, stats.messages_flushed), (30, 30));
+    // 30 packets and the file's `map` → `world` transform.
+    assert_eq!((stats.messages_written, stats.messages_flushed), (31, 31));
     let bytes = std::fs::read(rec.current_file()).unwrap();
-    assert_eq!(readable_prefix(&bytes).len(), 30);
+    assert_eq!(readable_prefix(&bytes).len(), 31);
     rec.finish().await.unwrap();
     task.await.unwrap();
 }

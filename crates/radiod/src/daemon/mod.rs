@@ -283,17 +283,20 @@ impl Daemon {
         let (network, net_tasks) =
             crate::network::daemon::start(&config, &fleet, &recording, None, &shutdown)?;
         tasks.extend(net_tasks);
+        // The geofence and the network's edges, once a second, recorded and sent live alike.
+        tasks.push(recording::spawn_scenes(
+            &config,
+            Arc::clone(&fleet),
+            network.clone(),
+            &recording,
+            &shutdown,
+        ));
         // The live view (off by default): fed through the recording's tap, so from the same
         // places as the recorder (crate::live).
         let live = if config.daemon.live_view.enabled {
-            let (view, task) = crate::live::start(
-                &config.daemon.live_view,
-                &config,
-                network.clone(),
-                &recording,
-                shutdown.child_token(),
-            )
-            .await?;
+            let (view, task) =
+                crate::live::start(&config.daemon.live_view, &recording, shutdown.child_token())
+                    .await?;
             tasks.push(task);
             Some(view)
         } else {

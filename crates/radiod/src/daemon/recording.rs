@@ -6,7 +6,8 @@
 //!
 //! [`spawn_pump`] starts one small task per session that turns what the session publishes
 //! into recorder events: state transitions, setpoints, log samples, console lines, and radio
-//! health and the battery once a second.
+//! health and the battery once a second. [`spawn_scenes`] records the geofence and the
+//! computation network's edges once a second.
 //!
 //! # Queues
 //! The recorder's own bounded queue (drop and count when full, [`RecorderStats::dropped`]);
@@ -22,13 +23,16 @@ use tokio::sync::broadcast::error::RecvError;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
-use crate::config::RecordingSection;
+use crate::config::{Config, RecordingSection};
 use crate::fleet::{CfEvent, SessionHandle, SessionState, Sessions};
 use crate::live::{LiveItem, LiveTap};
+use crate::network::NetworkHandle;
 use crate::record::event::{
     Battery, ConsoleLine, Event, LogLevel, LogSample, RadioHealth, SetpointSent, StateTransition,
     WallTime,
 };
+use crate::record::event::{Geofence, NetworkScene};
+use crate::record::scene::{edge_rates, SCENE_PERIOD};
 use crate::record::{
     part_path, RecordError, Recorder, RecorderConfig, RecorderHandle, RecorderStats,
 };
@@ -397,6 +401,67 @@ pub fn spawn_pump_for(
             }
         }
     })
+}
+
+/// The scene pump: every [`SCENE_PERIOD`], the config's geofence (`/geofence`) and the
+/// computation network (`/network`: each edge's traffic over the period, between its two
+/// agents' latest poses) go to [`Recording::record`], so a recording has them as the live
+/// view does. Ends with `shutdown`.
+///
+/// Its one wait is on the network task (its graph and statistics), at most one period per
+/// call; a network that does not answer costs that second's network scene, nothing else.
+pub fn spawn_scenes(
+    config: &Config,
+    fleet: Arc<Sessions>,
+    network: NetworkHandle,
+    recording: &Recording,
+    shutdown: &CancellationToken,
+) -> JoinHandle<()> {
+    let fence = Geofence {
+        min_m: config.geofence.min_m,
+        max_m: config.geofence.max_m,
+    };
+    let rec = recording.clone();
+    let token = shutdown.clone();
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(SCENE_PERIOD);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        // Each edge's counters at the last tick: the window's traffic is the difference.
+        let mut previous = BTreeMap::new();
+        loop {
+            tokio::select! {
+                () = token.cancelled() => return,
+                _ = tick.tick() => {}
+            }
+            rec.record(fence);
+            let asked = tokio::time::timeout(SCENE_PERIOD, async {
+                (network.graph().await, network.stats().await)
+            })
+            .await;
+            let Ok((Ok(graph), Ok(stats))) = asked else {
+                continue;
+            };
+            let edges: Vec<(u8, u8)> = graph.edges.iter().map(|e| (e.src, e.dst)).collect();
+            let edges = edge_rates(&edges, &stats.edges, &mut previous);
+            rec.record(NetworkScene {
+                edges,
+                positions: agent_positions(&fleet),
+            });
+        }
+    })
+}
+
+/// Agent → the latest pose (NED) of its vehicle, for every session with an agent and a pose.
+fn agent_positions(fleet: &Sessions) -> BTreeMap<u8, [f64; 3]> {
+    fleet
+        .sessions()
+        .into_iter()
+        .filter_map(|(name, h)| {
+            let agent = fleet.crazyflie_config(&name).ok()?.agent?;
+            let p = h.status().borrow().pose?;
+            Some((agent, [f64::from(p.x), f64::from(p.y), f64::from(p.z)]))
+        })
+        .collect()
 }
 
 /// A state's name as recorded and as the API shows it.

@@ -113,12 +113,19 @@ async fn four_simulated_crazyflies_fly_end_to_end() {
         "/cf/cf4/state",
         "/cf/cf2/log",
         "/cf/cf3/setpoint",
+        "/cf/cf3/setpoint_pose",
+        // The scene pump's, once a second, and the file's `map` → `world` transform.
+        "/geofence",
+        "/network",
+        "/tf_static",
     ] {
         assert!(
             topics.get(t).copied().unwrap_or(0) > 0,
             "no {t} in {topics:?}"
         );
     }
+    // One file, so one fixed transform.
+    assert_eq!(topics["/tf_static"], 1, "{topics:?}");
 }
 
 /// A 0.5 m takeoff on `Config::sim`'s table (its final step at the vehicle's hover trim,

@@ -1,5 +1,10 @@
 //! Pure mapping from an [`Event`] to the MCAP messages that record it: topic, schema and
 //! protobuf bytes. No IO, so every mapping is unit-tested by decoding it back.
+//!
+//! # Frames
+//! Poses are NED (`x, −y, −z` of the room's z-up frame) under [`WORLD_FRAME`]. [`MAP_FRAME`]
+//! is the room's z-up frame, `world`'s parent by [`static_frames`] (a half turn about x), so a
+//! 3D view that displays `map` shows the fleet above the floor.
 
 use arrayvec::ArrayVec;
 use crtp::thesis::ControllerType;
@@ -10,8 +15,16 @@ use super::schema::{foxglove as fg, v1, SchemaKind};
 
 /// The frame every pose is expressed in, and the parent of every CF's transform.
 pub const WORLD_FRAME: &str = "world";
+/// The z-up root frame: the room's own axes, parent of [`WORLD_FRAME`].
+pub const MAP_FRAME: &str = "map";
 /// The transform channel Foxglove's 3D panel reads.
 pub const TF_TOPIC: &str = "/tf";
+/// The channel of the one fixed transform, `map` → `world` ([`static_frames`]).
+pub const TF_STATIC_TOPIC: &str = "/tf_static";
+/// The geofence's channel.
+pub const GEOFENCE_TOPIC: &str = "/geofence";
+/// The computation network's channel.
+pub const NETWORK_TOPIC: &str = "/network";
 /// The computation log channel.
 pub const COMPUTATION_TOPIC: &str = "/computation";
 /// The marker channel.
@@ -73,6 +86,67 @@ fn one(topic: String, schema: SchemaKind, msg: &impl prost::Message) -> EncodedE
     out
 }
 
+/// The one fixed transform, stamped `at`: `map` (z up) → `world` (NED), a half turn about x,
+/// so `(x, y, z)` in `world` is `(x, −y, −z)` in `map`. The recorder writes it once per file
+/// (before the file's first message), the live view once a second.
+pub fn static_frames(at: WallTime) -> Encoded {
+    let tf = fg::FrameTransforms {
+        transforms: vec![fg::FrameTransform {
+            timestamp: timestamp(at),
+            parent_frame_id: MAP_FRAME.to_owned(),
+            child_frame_id: WORLD_FRAME.to_owned(),
+            translation: Some(fg::Vector3 {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+            }),
+            rotation: Some(fg::Quaternion {
+                x: 1.0,
+                y: 0.0,
+                z: 0.0,
+                w: 0.0,
+            }),
+        }],
+    };
+    Encoded {
+        topic: TF_STATIC_TOPIC.to_owned(),
+        schema: SchemaKind::FrameTransforms,
+        data: tf.encode_to_vec(),
+    }
+}
+
+/// A setpoint as a pose: its position, and its yaw as a rotation about the frame's z axis.
+fn setpoint_pose(at: WallTime, position_m: [f64; 3], yaw_rad: f64) -> fg::PoseInFrame {
+    let [x, y, z] = position_m;
+    let half = yaw_rad / 2.0;
+    fg::PoseInFrame {
+        timestamp: timestamp(at),
+        frame_id: WORLD_FRAME.to_owned(),
+        pose: Some(fg::Pose {
+            position: Some(fg::Vector3 { x, y, z }),
+            orientation: Some(fg::Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: half.sin(),
+                w: half.cos(),
+            }),
+        }),
+    }
+}
+
+/// A scene as its one message; none if the SDK's encoder failed (it cannot on a `Vec`).
+fn scene(topic: &str, update: &foxglove::messages::SceneUpdate) -> EncodedEvent {
+    let mut out = EncodedEvent::new();
+    if let Some(data) = super::scene::encode_scene(update) {
+        out.push(Encoded {
+            topic: topic.to_owned(),
+            schema: SchemaKind::SceneUpdate,
+            data,
+        });
+    }
+    out
+}
+
 /// The messages that record `event`, stamped `at`.
 pub fn encode(at: WallTime, event: &Event) -> EncodedEvent {
     let ts = timestamp(at);
@@ -128,7 +202,15 @@ pub fn encode(at: WallTime, event: &Event) -> EncodedEvent {
                 other_controller: other,
                 raw_packet: s.raw_packet.clone(),
             };
-            one(cf_topic(&s.cf, "setpoint"), SchemaKind::Setpoint, &msg)
+            let mut out = one(cf_topic(&s.cf, "setpoint"), SchemaKind::Setpoint, &msg);
+            // The same setpoint where the 3D panel can draw it, beside the pose.
+            let pose = setpoint_pose(at, [s.x_m, s.y_m, s.z_m], s.yaw_rad);
+            out.push(Encoded {
+                topic: cf_topic(&s.cf, "setpoint_pose"),
+                schema: SchemaKind::PoseInFrame,
+                data: pose.encode_to_vec(),
+            });
+            out
         }
         Event::Log(l) => {
             let msg = v1::LogSample {
@@ -244,6 +326,14 @@ pub fn encode(at: WallTime, event: &Event) -> EncodedEvent {
             };
             one(MARKS_TOPIC.to_owned(), SchemaKind::Mark, &msg)
         }
+        Event::Geofence(g) => scene(
+            GEOFENCE_TOPIC,
+            &super::scene::geofence(at, g.min_m, g.max_m),
+        ),
+        Event::Network(n) => scene(
+            NETWORK_TOPIC,
+            &super::scene::network(at, &n.edges, &n.positions),
+        ),
     }
 }
 
@@ -375,5 +465,117 @@ mod tests {
         let c = v1::ComputationPacket::decode(out[0].data.as_slice()).unwrap();
         assert_eq!(c.destination_agents, [1, 3]);
         assert_eq!(c.localization.unwrap().range_m, 2.5);
+    }
+
+    #[test]
+    fn a_setpoint_is_also_a_pose_turned_by_its_yaw_about_z() {
+        let out = encode(
+            WallTime::from_unix_ns(1_500_000_000),
+            &Event::Setpoint(SetpointSent {
+                cf: "cf2".into(),
+                x_m: 1.0,
+                y_m: 2.0,
+                z_m: -0.5,
+                yaw_rad: std::f64::consts::PI,
+                base_thrust: 0,
+                flags: 0,
+                controller: ControllerType::Pid,
+                raw_packet: Vec::new(),
+            }),
+        );
+        assert_eq!(out.len(), 2);
+        assert_eq!(out[0].topic, "/cf/cf2/setpoint");
+        assert_eq!(
+            (out[1].topic.as_str(), out[1].schema),
+            ("/cf/cf2/setpoint_pose", SchemaKind::PoseInFrame)
+        );
+        let p = fg::PoseInFrame::decode(out[1].data.as_slice()).unwrap();
+        assert_eq!(p.frame_id, "world");
+        let ts = p.timestamp.unwrap();
+        assert_eq!((ts.seconds, ts.nanos), (1, 500_000_000));
+        let pose = p.pose.unwrap();
+        let pos = pose.position.unwrap();
+        assert_eq!((pos.x, pos.y, pos.z), (1.0, 2.0, -0.5));
+        let q = pose.orientation.unwrap();
+        assert!((q.z - 1.0).abs() < 1e-12 && q.w.abs() < 1e-12);
+    }
+
+    /// Rotates `v` by the unit quaternion `q` (x, y, z, w): v + 2w(u × v) + 2u × (u × v).
+    fn rotate(q: fg::Quaternion, v: [f64; 3]) -> [f64; 3] {
+        let u = [q.x, q.y, q.z];
+        let cross = |a: [f64; 3], b: [f64; 3]| {
+            [
+                a[1] * b[2] - a[2] * b[1],
+                a[2] * b[0] - a[0] * b[2],
+                a[0] * b[1] - a[1] * b[0],
+            ]
+        };
+        let t = cross(u, v);
+        let tt = cross(u, t);
+        [0, 1, 2].map(|i| v[i] + 2.0 * q.w * t[i] + 2.0 * tt[i])
+    }
+
+    #[test]
+    fn the_static_frame_puts_world_ned_under_a_z_up_map() {
+        let m = static_frames(AT);
+        assert_eq!(
+            (m.topic.as_str(), m.schema),
+            ("/tf_static", SchemaKind::FrameTransforms)
+        );
+        let tf = fg::FrameTransforms::decode(m.data.as_slice()).unwrap();
+        let [t] = tf.transforms.as_slice() else {
+            panic!("one transform: {tf:?}")
+        };
+        assert_eq!(
+            (t.parent_frame_id.as_str(), t.child_frame_id.as_str()),
+            ("map", "world")
+        );
+        let tr = t.translation.unwrap();
+        assert_eq!((tr.x, tr.y, tr.z), (0.0, 0.0, 0.0));
+        // A vehicle 1.5 m up and 2 m along the room's y is at (1, -2, -1.5) NED in `world`;
+        // in `map` it is back at (1, 2, 1.5).
+        let q = t.rotation.unwrap();
+        assert_eq!(rotate(q, [1.0, -2.0, -1.5]), [1.0, 2.0, 1.5]);
+        assert_eq!(t.timestamp.unwrap().seconds, 1_700_000_000);
+    }
+
+    #[test]
+    fn geofence_and_network_are_the_sdks_scene_updates() {
+        use foxglove::messages::SceneUpdate;
+        use foxglove::Decode as _;
+        let out = encode(
+            AT,
+            &Event::Geofence(Geofence {
+                min_m: [-2.0, -2.0, 0.0],
+                max_m: [2.0, 2.0, 2.5],
+            }),
+        );
+        assert_eq!(
+            (out[0].topic.as_str(), out[0].schema),
+            ("/geofence", SchemaKind::SceneUpdate)
+        );
+        let fence = SceneUpdate::decode(out[0].data.as_slice()).unwrap();
+        let cube = &fence.entities[0].cubes[0];
+        assert_eq!(
+            cube.pose.as_ref().unwrap().position.as_ref().unwrap().z,
+            -1.25
+        );
+
+        let out = encode(
+            AT,
+            &Event::Network(NetworkScene {
+                edges: vec![EdgeRate {
+                    src: 0,
+                    dst: 1,
+                    offered: 10,
+                    delivered: 5,
+                }],
+                positions: [(0, [0.0, 0.0, -1.0]), (1, [1.0, 0.0, -1.0])].into(),
+            }),
+        );
+        assert_eq!(out[0].topic, "/network");
+        let net = SceneUpdate::decode(out[0].data.as_slice()).unwrap();
+        assert_eq!(net.entities.len(), 1);
+        assert_eq!(net.entities[0].id, "edge/0-1");
     }
 }

@@ -5,7 +5,11 @@
 //! kept exactly as radiod saw them; nothing here validates or clamps, because a recording that
 //! hides a NaN setpoint is a recording that cannot explain a crash.
 
+use std::collections::BTreeMap;
+
 use crtp::thesis::ControllerType;
+
+pub use super::scene::EdgeRate;
 
 /// Wall-clock time as nanoseconds since the Unix epoch (UTC).
 ///
@@ -239,13 +243,33 @@ pub struct ComputationPacket {
     pub localization: Option<Localization>,
 }
 
+/// The geofence, as the config's `[geofence]` box says it (world frame, z up), once a second.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Geofence {
+    /// The box's lower corner, m.
+    pub min_m: [f64; 3],
+    /// The box's upper corner, m.
+    pub max_m: [f64; 3],
+}
+
+/// The computation network over the last second: each edge's traffic, and where its two
+/// agents were.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct NetworkScene {
+    /// Every edge of the graph, with what it carried over the window.
+    pub edges: Vec<EdgeRate>,
+    /// Agent → its vehicle's latest pose (the pose frame, NED), for the agents that have one.
+    pub positions: BTreeMap<u8, [f64; 3]>,
+}
+
 /// Anything the recorder records. Each variant is one MCAP channel per CF (or one global
-/// channel for [`Event::Computation`] and [`Event::Mark`]).
+/// channel for [`Event::Computation`], [`Event::Mark`], [`Event::Geofence`] and
+/// [`Event::Network`]); a pose and a setpoint are two.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
     /// `/cf/<name>/pose`, and a transform on `/tf`.
     Pose(Pose),
-    /// `/cf/<name>/setpoint`.
+    /// `/cf/<name>/setpoint`, and the same as a pose on `/cf/<name>/setpoint_pose`.
     Setpoint(SetpointSent),
     /// `/cf/<name>/log`.
     Log(LogSample),
@@ -263,6 +287,10 @@ pub enum Event {
     Computation(ComputationPacket),
     /// `/marks`: a labelled point in the timeline.
     Mark(String),
+    /// `/geofence`: the box as a `foxglove.SceneUpdate`.
+    Geofence(Geofence),
+    /// `/network`: the edges as lines between their agents, a `foxglove.SceneUpdate`.
+    Network(NetworkScene),
 }
 
 macro_rules! event_from {
@@ -285,4 +313,6 @@ event_from!(
     RadioHealth => Radio,
     Battery => Battery,
     ComputationPacket => Computation,
+    Geofence => Geofence,
+    NetworkScene => Network,
 );

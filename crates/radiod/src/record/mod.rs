@@ -12,6 +12,7 @@
 //! | `/cf/<name>/pose` | `foxglove.PoseInFrame` (frame `world`) |
 //! | `/tf` | `foxglove.FrameTransforms` (`world` → `<name>`, one per pose) |
 //! | `/cf/<name>/setpoint` | `radiod.record.v1.Setpoint` |
+//! | `/cf/<name>/setpoint_pose` | `foxglove.PoseInFrame` (the same setpoint as a pose) |
 //! | `/cf/<name>/log` | `radiod.record.v1.LogSample` |
 //! | `/cf/<name>/console` | `foxglove.Log` |
 //! | `/cf/<name>/controller` | `radiod.record.v1.ControllerChange` |
@@ -20,6 +21,9 @@
 //! | `/cf/<name>/battery` | `radiod.record.v1.Battery` |
 //! | `/computation` | `radiod.record.v1.ComputationPacket` |
 //! | `/marks` | `radiod.record.v1.Mark` |
+//! | `/geofence` | `foxglove.SceneUpdate` (the box, once a second) |
+//! | `/network` | `foxglove.SceneUpdate` (the edges, once a second; [`scene`]) |
+//! | `/tf_static` | `foxglove.FrameTransforms` (`map` → `world`, once per file) |
 //!
 //! Metadata records ([`RecorderConfig::metadata`]) open the file: the daemon writes `radiod`
 //! (its version) and, when StartRecording gives one, `experiment` (the client's free-form
@@ -65,6 +69,7 @@
 
 pub mod encode;
 pub mod event;
+pub mod scene;
 pub mod schema;
 mod sink;
 
@@ -784,7 +789,8 @@ mod tests {
         }
     }
 
-    /// A recorder (512-byte chunks, no compression) writing to a disk with room for 4 KiB.
+    /// A recorder (512-byte chunks, no compression) writing to a disk with room for 8 KiB (the
+    /// header, the `map` → `world` transform and its schema record take 1.2 KiB of it).
     fn full_disk_recorder() -> (RecorderHandle, JoinHandle<()>) {
         let config = RecorderConfig {
             chunk_size: 512,
@@ -799,12 +805,17 @@ mod tests {
             let disk: Opener = Box::new(|_| {
                 Ok(Box::new(FullDisk {
                     inner: Cursor::new(Vec::new()),
-                    room: 4096,
+                    room: 8192,
                 }))
             });
             Sink::start(disk, opts, BTreeMap::new())
         };
         Recorder::start_with(config, PathBuf::from("full.mcap"), open)
+    }
+
+    /// The `map` → `world` transforms written: one per file that got a message.
+    fn frames(stats: &RecorderStats) -> u64 {
+        stats.messages.get("/tf_static").copied().unwrap_or(0)
     }
 
     #[tokio::test(flavor = "current_thread")]
@@ -841,9 +852,11 @@ mod tests {
         task.await.unwrap();
         let stats = rec.stats();
         assert_eq!(stats.error, Some(err));
-        assert!(stats.messages_written > 0 && stats.messages_written < 200);
+        // The file's `map` → `world` transform is a message of no event.
+        let events_written = stats.messages_written - frames(&stats);
+        assert!(events_written > 0 && events_written < 200);
         // Every event is either written or counted as dropped: nothing vanishes.
-        assert_eq!(stats.messages_written + stats.dropped, 200);
+        assert_eq!(events_written + stats.dropped, 200);
         assert!(!stats.finished);
     }
 
@@ -868,11 +881,9 @@ mod tests {
         assert!(matches!(&err, RecordError::Write { .. }), "{err:?}");
         task.await.unwrap();
         let stats = rec.stats();
-        assert!(
-            stats.messages_written > 0 && stats.messages_written < N,
-            "{stats:?}"
-        );
-        assert_eq!(stats.messages_written + stats.dropped, N, "{stats:?}");
+        let events_written = stats.messages_written - frames(&stats);
+        assert!(events_written > 0 && events_written < N, "{stats:?}");
+        assert_eq!(events_written + stats.dropped, N, "{stats:?}");
     }
 
     #[test]

@@ -57,11 +57,13 @@ pub enum SchemaKind {
     Mark,
     /// `radiod.record.v1.Battery`.
     Battery,
+    /// `foxglove.SceneUpdate`, the Foxglove SDK's own (the geofence and the network).
+    SceneUpdate,
 }
 
 impl SchemaKind {
     /// Every kind, for tests and for documentation tables.
-    pub const ALL: [SchemaKind; 11] = [
+    pub const ALL: [SchemaKind; 12] = [
         SchemaKind::PoseInFrame,
         SchemaKind::FrameTransforms,
         SchemaKind::Log,
@@ -73,6 +75,7 @@ impl SchemaKind {
         SchemaKind::ComputationPacket,
         SchemaKind::Mark,
         SchemaKind::Battery,
+        SchemaKind::SceneUpdate,
     ];
 
     /// The fully qualified protobuf name: the MCAP schema name.
@@ -89,12 +92,19 @@ impl SchemaKind {
             SchemaKind::ComputationPacket => "radiod.record.v1.ComputationPacket",
             SchemaKind::Mark => "radiod.record.v1.Mark",
             SchemaKind::Battery => "radiod.record.v1.Battery",
+            SchemaKind::SceneUpdate => "foxglove.SceneUpdate",
         }
     }
 
     /// The schema record's data: an encoded FileDescriptorSet holding the file that defines
-    /// this message and everything it imports, imports first.
+    /// this message and everything it imports, imports first. `foxglove.SceneUpdate`'s is
+    /// the Foxglove SDK's (its message type encodes the scenes), the others are built from
+    /// `proto/record/`.
     pub fn descriptor_set(self) -> Result<Vec<u8>, SchemaError> {
+        if self == SchemaKind::SceneUpdate {
+            return super::scene::scene_update_descriptor_set()
+                .ok_or(SchemaError::Missing("foxglove.SceneUpdate"));
+        }
         let all = FileDescriptorSet::decode(DESCRIPTORS).map_err(|_| SchemaError::Corrupt)?;
         let name = self.full_name();
         let defining = all

@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex, PoisonError};
 use mcap::records::MessageHeader;
 use mcap::write::NoSeek;
 
-use super::encode::Encoded;
+use super::encode::{static_frames, Encoded};
 use super::event::WallTime;
 use super::schema::{SchemaKind, MESSAGE_ENCODING, SCHEMA_ENCODING};
 use super::{Compression, RecordError};
@@ -91,6 +91,8 @@ struct Part {
     data_end: u64,
     /// Chunks written to this file.
     chunks: u32,
+    /// The file has its `map` → `world` transform ([`static_frames`]).
+    framed: bool,
     /// `finish` has run (successfully or not): `Drop` leaves the file alone.
     finished: bool,
 }
@@ -125,6 +127,7 @@ impl Part {
             channels: HashMap::new(),
             data_end: 0,
             chunks: 0,
+            framed: false,
             finished: false,
         };
         part.pass_on(true)?;
@@ -317,13 +320,33 @@ impl Sink {
         self.index + 1
     }
 
-    /// Writes one message; its channel (and schema) are added to the file on first use.
+    /// Writes one message; its channel (and schema) are added to the file on first use. A
+    /// file's first message comes after the file's one `map` → `world` transform, stamped as
+    /// that message is, so every file (each reads alone) has it.
     pub(super) fn write(&mut self, at: WallTime, msg: &Encoded) -> Result<(), RecordError> {
-        let part = match self.part.take() {
+        let mut part = match self.part.take() {
             Some(p) => p,
             None => self.open_next()?,
         };
-        let part = self.part.insert(part);
+        let outcome = self.put_framed(&mut part, at, msg);
+        self.part = Some(part);
+        outcome
+    }
+
+    fn put_framed(
+        &mut self,
+        part: &mut Part,
+        at: WallTime,
+        msg: &Encoded,
+    ) -> Result<(), RecordError> {
+        if !part.framed {
+            part.framed = true;
+            self.put(part, at, &static_frames(at))?;
+        }
+        self.put(part, at, msg)
+    }
+
+    fn put(&mut self, part: &mut Part, at: WallTime, msg: &Encoded) -> Result<(), RecordError> {
         let channel_id = part.channel(&msg.topic, msg.schema)?;
         let next = self.sequences.entry(msg.topic.clone()).or_insert(0);
         let sequence = *next;

@@ -1,6 +1,7 @@
-//! The live view's pictures, pure: the geofence as a box and the computation network's edges
-//! as lines coloured by their delivery rate, both as `foxglove.SceneUpdate`s; a setpoint as a
-//! `foxglove.PoseInFrame`. No IO, no clock: the task passes the time in.
+//! The scene pictures, pure: the geofence as a box and the computation network's edges as
+//! lines coloured by their delivery rate, both as `foxglove.SceneUpdate`s in the Foxglove
+//! SDK's own message type, encoding and schema record (the recorder writes them, the live view
+//! sends the same bytes). No IO, no clock: the caller passes the time in.
 
 use std::collections::BTreeMap;
 
@@ -13,10 +14,30 @@ use crate::network::EdgeReport;
 use crate::record::encode::WORLD_FRAME;
 use crate::record::event::WallTime;
 
-/// How long a scene entity stays without a newer one. The task republishes every
-/// [`super::SCENE_PERIOD`], so an edge that is deleted (or a geofence a viewer stops getting)
+/// How often the daemon records the geofence and the network (`daemon::recording`), and so
+/// how often a viewer gets them.
+pub const SCENE_PERIOD: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// How long a scene entity stays without a newer one. Both are recorded every
+/// [`SCENE_PERIOD`], so an edge that is deleted (or a geofence a viewer stops getting)
 /// vanishes within this, and a viewer that connects sees both within one period.
 pub const ENTITY_LIFETIME: std::time::Duration = std::time::Duration::from_secs(3);
+
+/// `scene`'s protobuf bytes, by the SDK's own encoder. `None` only if that encoder refused a
+/// growable buffer, which it cannot.
+pub fn encode_scene(scene: &SceneUpdate) -> Option<Vec<u8>> {
+    use foxglove::Encode as _;
+    let mut buf = Vec::with_capacity(scene.encoded_len().unwrap_or(0));
+    scene.encode(&mut buf).ok()?;
+    Some(buf)
+}
+
+/// The schema record of `foxglove.SceneUpdate` as the SDK advertises it: a FileDescriptorSet
+/// of its defining file and imports.
+pub fn scene_update_descriptor_set() -> Option<Vec<u8>> {
+    use foxglove::Encode as _;
+    SceneUpdate::get_schema().map(|s| s.data.into_owned())
+}
 
 /// The SDK's timestamp of `at`. Seconds past 2106 (u32) saturate.
 pub fn timestamp(at: WallTime) -> Timestamp {
