@@ -154,6 +154,8 @@ def test_streams_telemetry_log_and_recording(fleet: Fleet) -> None:
     fleet.mark("test mark", "from test_client.py")
     after = fleet.recording()
     assert after is not None and after.marks == rec.marks + 1
+    # The live Foxglove view is off unless asked for (`--live-view`).
+    assert fleet.live_view() is None
 
 
 def test_unknown_log_variable_is_invalid_argument(fleet: Fleet) -> None:
