@@ -15,8 +15,9 @@
 //!    out before it.
 //! 2. **Broadcast positions**: packed-position packets for channel groups (see below).
 //! 3. **Unicast positions**, earliest arrival first.
-//! 4. **Setpoints** (fresh ones, and keepalives of the latest one) and **emergency-stop watchdog
-//!    keepalives**, earliest due first.
+//! 4. **Setpoints** (fresh ones, at most one per [`CfConfig::setpoint_min_interval`] per CF, and
+//!    keepalives of the latest one) and **emergency-stop watchdog keepalives**, earliest due
+//!    first.
 //! 5. **Traffic and polls**: send-only packets (computation), requests and null polls, in that
 //!    order, round robin over the CFs that have any (one exchange per CF per round: deficit
 //!    round robin with a quantum of one exchange, since an exchange costs the same whatever
@@ -41,8 +42,10 @@
 //! addressed to for its class-5 turn therefore waits for the next broadcast (the round robin
 //! picks the next CF then, at no extra cost) instead of paying an address change now; the CF
 //! the dongle is on keeps its turn past the burst in the meantime, or the core idles. A CF
-//! whose last exchange is older than [`CoreConfig::defer_switch_max`] is not deferred, and
-//! neither is anything in classes 1–4. A class 3–4 exchange keeps the turn of its own CF and
+//! whose last exchange is older than [`CoreConfig::defer_switch_max`] is not deferred, nor one
+//! whose request's reply may be queued on board behind other packets (see "Requests": each
+//! deferral of the polls that drain that queue makes the reply later, and after a restarted
+//! link the whole startup waits on it; chaos seed 625), and nothing in classes 1–4 is. A class 3–4 exchange keeps the turn of its own CF and
 //! ends anyone else's: a CF the dongle reached for a position or setpoint holds no turn, and
 //! nothing waits for it (a neighbour's fresh setpoint after every broadcast, as in a landing,
 //! would otherwise take each "next broadcast" the deferred CF waits for). On a PA with a 4-CF
@@ -400,6 +403,15 @@ impl Default for CoreConfig {
 /// before the commander watchdog's 500 ms, each with many retries (docs/daemon.md, "Re-sends
 /// under loss").
 pub const SETPOINT_KEEPALIVE: Duration = Duration::from_millis(100);
+/// The default [`CfConfig::setpoint_min_interval`]. Both firmwares fly a position setpoint in
+/// a 100 Hz loop (the thesis core's outer loop, the stock position controller), so a setpoint
+/// fresher than the last one sent by less than a period is not flown any sooner; but every
+/// exchange costs the radio's other CFs air time, and on a PA two address changes. A session
+/// that moves its setpoint on every pose and every tick (a landing ramp: 200 Hz) took so much
+/// that a neighbour restarting its link drained its on-board queue at about 100 packets/s and
+/// its startup timed out (chaos seed 625). 8 ms, not 10, so that a 100 Hz stream whose ticks
+/// jitter by up to 2 ms goes out undelayed.
+pub const SETPOINT_MIN_INTERVAL: Duration = Duration::from_millis(8);
 /// [`CfConfig::setpoint_keepalive`] on a link without acknowledgements (`udp://`): nothing is
 /// retried, so only re-sends survive loss. At 30 % uplink loss, 500 ms / 25 ms = 20 re-sends
 /// must all be lost to trip the 500 ms watchdog: 0.3^20 ≈ 3.5e-11 (at 100 ms, 0.3^5 ≈ 2.4e-3:
@@ -415,6 +427,9 @@ pub struct CfConfig {
     /// Re-send the latest setpoint at least this often (the firmware's commander watchdog
     /// levels out after 500 ms without one).
     pub setpoint_keepalive: Duration,
+    /// Send a fresh setpoint no sooner than this after the last one sent; one that comes
+    /// sooner waits in the slot (latest wins, so a newer one meanwhile replaces it).
+    pub setpoint_min_interval: Duration,
     /// Send the emergency-stop watchdog keepalive this often (the firmware stops after 1 s
     /// without one once armed by the first); `None`: never arm it.
     pub estop_watchdog: Option<Duration>,
@@ -433,6 +448,7 @@ impl CfConfig {
             link: LinkConfig::default(),
             position_format: PositionFormat::default(),
             setpoint_keepalive: SETPOINT_KEEPALIVE,
+            setpoint_min_interval: SETPOINT_MIN_INTERVAL,
             estop_watchdog: None,
             downlink_busy: false,
             send_only_capacity: 32,
@@ -767,7 +783,11 @@ impl CfState {
     fn setpoint_due(&self) -> Option<(Duration, bool)> {
         self.setpoint.as_ref()?;
         if self.setpoint_fresh {
-            return Some((self.setpoint_arrived, false));
+            let due = self.setpoint_last_sent.map_or(self.setpoint_arrived, |t| {
+                self.setpoint_arrived
+                    .max(t + self.config.setpoint_min_interval)
+            });
+            return Some((due, false));
         }
         let last = self.setpoint_last_sent?;
         Some((last + self.config.setpoint_keepalive, true))
@@ -791,6 +811,14 @@ impl CfState {
                 crtp::Header::from_byte(a.req.packet.first().copied().unwrap_or(0)).port == port
             })
         })
+    }
+
+    /// A request's reply may be queued on board behind other packets: its uplink was acked
+    /// and no ack since has come back empty (module docs, "Requests").
+    fn reply_behind_queue(&self) -> bool {
+        self.awaiting
+            .iter()
+            .any(|a| a.acked_at.is_some() && !a.drained)
     }
 
     fn connected(&self) -> bool {
@@ -1736,6 +1764,7 @@ impl Core {
             let deferrable = |id: &CfId| {
                 self.cfs.get(id).is_some_and(|cf| {
                     cf.config.target.address != addressed
+                        && !cf.reply_behind_queue()
                         && cf
                             .last_exchange
                             .is_some_and(|t| now < t + self.config.defer_switch_max)

@@ -1302,17 +1302,83 @@ fn a_landing_neighbours_setpoints_do_not_starve_a_busy_cf_of_its_polls() {
         h.core.set_setpoint(t, CfId(1), &[0xC1, k as u8]).unwrap();
     });
     // The busy CF is polled fast enough to carry its 110 packets a second, so its queue stays
-    // short; the landing CF's setpoints all go out.
+    // short; the landing CF gets a setpoint per `SETPOINT_MIN_INTERVAL` at least as often as
+    // its firmware's 100 Hz loop flies one (the others are replaced in the slot).
     let fb = h.fake(b);
     assert!(fb.tx_sent >= 200, "{} downlink packets in 2 s", fb.tx_sent);
     assert!(fb.tx_queue_len() < 10, "{} queued", fb.tx_queue_len());
     assert_eq!(fb.tx_dropped, 0);
     assert!(
-        h.fake(a).setpoints.len() >= 390,
+        h.fake(a).setpoints.len() >= 199,
         "{}",
         h.fake(a).setpoints.len()
     );
     assert!(h.fake(a).positions.len() >= 195 && fb.positions.len() >= 195);
+}
+
+/// Chaos seed 625: cf1's link is restarted (its firmware had gone quiet inside an ack-loss
+/// burst) with 150 packets queued on board and its startup's first reply behind them, while
+/// cf2 lands, its session moving the setpoint on every pose and every tick (200 Hz); both
+/// vehicles send 110 packets a second and take the ring's 100 states a second. Each of cf2's
+/// setpoints went out at once (class 4), and cf1's polls were deferred to the next broadcast
+/// whenever cf2 held the turn: the reply came after its retries' time and the startup failed.
+#[test]
+fn a_restarted_cf_drains_its_queue_beside_a_landing_neighbour() {
+    let mut h = Harness::new(CoreConfig::default());
+    h.control_cost = ms(1);
+    let (a, b) = (target(80, 1), target(80, 2));
+    for (id, t) in [(1, a), (2, b)] {
+        h.add(id, t, |c| c.downlink_busy = true);
+        let f = h.fake_mut(t);
+        f.computation_rate_hz = 100.0;
+        f.log_rate_hz = 10.0;
+    }
+    settle(&mut h);
+    for i in 0..150u8 {
+        h.fake_mut(a).push_downlink(&[0x52, 1, i, 0, 0, 7]);
+    }
+    let start = h.now;
+    h.core.restart_link(start, CfId(1)).unwrap();
+    let pkt = [0xA2, 1];
+    let rid = h.core.request(
+        CfId(1),
+        &pkt,
+        ReplyMatcher::echo_prefix(&pkt, 1).unwrap(),
+        RequestOptions::default(),
+    );
+    let (setpoints0, positions0) = (h.fake(b).setpoints.len(), h.fake(b).positions.len());
+    let mut replied = None;
+    h.run_with(start + ms(1000), ms(5), |h, k| {
+        let t = h.now;
+        if k % 2 == 0 {
+            for i in 1..=2 {
+                h.core.set_position(t, CfId(i), pos(0.1, t)).unwrap();
+                // The ring's states: each vehicle's goes to the other.
+                h.core.send_only(CfId(i), &[0xB1, 2, k as u8]).unwrap();
+            }
+        }
+        h.core.set_setpoint(t, CfId(2), &[0xC1, k as u8]).unwrap();
+        for e in h.events.drain(..) {
+            if let Event::RequestDone { id, result, .. } = e {
+                if id == rid && replied.is_none() {
+                    replied = Some(result.map(|_| t - start));
+                }
+            }
+        }
+    });
+    // Within the 400 ms its retries allow (it came at 360 ms; before, it timed out and 27
+    // packets were still queued after a second).
+    assert!(matches!(replied, Some(Ok(t)) if t < ms(400)), "{replied:?}");
+    assert!(
+        h.fake(a).tx_queue_len() < 10,
+        "{}",
+        h.fake(a).tx_queue_len()
+    );
+    // The landing vehicle still gets a setpoint per 100 Hz loop period, and every position.
+    let fb = h.fake(b);
+    assert!(fb.setpoints.len() - setpoints0 >= 99);
+    assert!(fb.positions.len() - positions0 >= 99);
+    assert_eq!(fb.tx_dropped, 0);
 }
 
 #[test]
