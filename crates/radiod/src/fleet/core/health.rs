@@ -392,21 +392,8 @@ impl SessionCore {
         self.fault = Some(FirmwareFault::AirborneAtConnect);
         self.stale_handled = false;
         self.airborne_seen = true;
-        // The base thrust it is flying with, so taking over changes nothing in z; else the
-        // takeoff table's final (hover) step.
-        let hover_thrust = match self.firmware {
-            Some(FirmwareState::Thesis {
-                base_thrust: Some(b),
-                ..
-            }) if b > 0 => b,
-            _ => self
-                .config
-                .takeoff
-                .steps
-                .last()
-                .map(|s| s.base_thrust)
-                .unwrap_or(0),
-        };
+        // The base thrust it is flying with, so taking over changes nothing in z.
+        let hover_thrust = self.flying_base_thrust();
         let Some(p) = self.fresh_pose(now) else {
             if self.hlc() {
                 // Stock firmware has no fallback of its own, but its high-level commander

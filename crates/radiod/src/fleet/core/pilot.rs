@@ -204,8 +204,9 @@ impl SessionCore {
     }
 
     /// The base thrust the firmware flies with (thesis report), else the takeoff table's
-    /// final (hover) step.
-    fn flying_base_thrust(&self) -> u16 {
+    /// final (hover) step: what a take-over in the air (here, or of a vehicle found airborne at
+    /// connect) starts from.
+    pub(super) fn flying_base_thrust(&self) -> u16 {
         match self.firmware {
             Some(FirmwareState::Thesis {
                 base_thrust: Some(b),
