@@ -524,15 +524,15 @@ mod tests {
             .collect();
         on_disk.sort();
         assert_eq!(on_disk, files);
-        // Each is finished with its summary and the radiod metadata; together they hold every
-        // mark once.
+        // Each is finished with its summary and the radiod metadata, and opens with its one
+        // `/tf_static` transform; together they hold every mark once.
         let mut marks = 0;
         let mut bytes_total = 0;
         for f in &files {
             let bytes = std::fs::read(f).unwrap();
             bytes_total += bytes.len() as u64;
             let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
-            marks += summary.stats.unwrap().message_count;
+            marks += summary.stats.unwrap().message_count - 1;
             assert_eq!(summary.metadata_indexes.len(), 1);
             assert_eq!(summary.metadata_indexes[0].name, RADIOD_METADATA);
         }
