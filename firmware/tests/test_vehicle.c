@@ -770,58 +770,6 @@ static void test_watchdog_recovery_above_the_setpoint_keeps_the_trim(void)
     CHECK(fabsf(u_after - (40000.0f + trim)) < 60.0f);
 }
 
-/* Chaos seed 924: descending at 0.5 m/s with positions arriving at the outer
- * loop's rate but out of step with it, two in one 10 ms step and none in the
- * next: the z derivative is the speed's, not 0 and twice it in turn (15 000
- * units apart, whose high half a sagged battery clipped). And a ground
- * station's 5 cm setpoint step moves it by at most the bounded setpoint rate
- * (0.5 m/s: 7500 units), not 75 000. */
-static void test_z_derivative_spans_two_steps_and_bounds_a_setpoint_step(void)
-{
-    rfw_config cfg;
-    rfw_imu_sample imu;
-    rfw_motor_out m;
-    uint64_t now = 0;
-    float z = -1.0f, d_min = 1e9f, d_max = -1e9f, sp_z;
-    int i;
-    rfw_config_default(&cfg);
-    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
-    fly_setup(&veh, &cfg, 40000);
-    for (i = 0; i < 200; i++) {
-        if (i % 10 == 0) {
-            /* two 100 Hz samples at once, every 20 ms */
-            z += 0.005f;
-            send_position(&veh, now, 0.0f, 0.0f, z, 0.0f);
-            z += 0.005f;
-            send_position(&veh, now, 0.0f, 0.0f, z, 0.0f);
-        }
-        step_n(&veh, &now, 1, &imu, &m);
-        if (i >= 50 && i % 5 == 0) {
-            float d = veh.pid[RFW_PID_Z].d_term;
-            d_min = d < d_min ? d : d_min;
-            d_max = d > d_max ? d : d_max;
-        }
-    }
-    printf("  z derivative %.0f..%.0f\n", (double)d_min, (double)d_max);
-    /* kd -15000 per m/s on the error; the vehicle sinks at 0.5 m/s (NED z up) */
-    CHECK_NEAR(d_min, 0.5f * 15000.0f, 10.0);
-    CHECK_NEAR(d_max, 0.5f * 15000.0f, 10.0);
-
-    /* hovering still, then a setpoint 5 cm lower */
-    fly_setup(&veh, &cfg, 40000);
-    fly_n(&veh, &now, 50, &imu, &m, 0.0f, 0.0f, -1.0f, 0.0f);
-    sp_z = veh.sp.z + 0.05f;
-    send_setpoint(&veh, now, 0.0f, 0.0f, sp_z, 0.0f, 40000, 0);
-    d_min = 1e9f;
-    for (i = 0; i < 30; i++) {
-        fly_n(&veh, &now, 1, &imu, &m, 0.0f, 0.0f, -1.0f, 0.0f);
-        d_min = veh.pid[RFW_PID_Z].d_term < d_min ? veh.pid[RFW_PID_Z].d_term : d_min;
-    }
-    printf("  z derivative on a 5 cm setpoint step: %.0f\n", (double)d_min);
-    CHECK(d_min >= -RFW_Z_SP_RATE_MAX_M_S * 15000.0f - 1.0f);
-    CHECK(d_min < -RFW_Z_SP_RATE_MAX_M_S * 15000.0f + 1.0f);
-}
-
 static void test_bypass(void)
 {
     rfw_config cfg;
@@ -913,7 +861,6 @@ void suite_vehicle(void)
     RUN(test_fallback_brakes_and_trusts_the_gyro);
     RUN(test_watchdog_recovery_after_a_descent);
     RUN(test_watchdog_recovery_above_the_setpoint_keeps_the_trim);
-    RUN(test_z_derivative_spans_two_steps_and_bounds_a_setpoint_step);
     RUN(test_bypass);
     RUN(test_computation_hooks);
     RUN(test_init_rejects_bad_config);

@@ -167,58 +167,12 @@ static float blind_height(const rfw_vehicle *v)
     return v->vz.z_m < 0.0f ? v->vz.z_m : 0.0f;
 }
 
-static float clampf(float x, float lo, float hi);
-
-/* Table 7.1's z PID, its derivative taken from the error's change over the
- * last two outer steps rather than one. Positions come at about the loop's
- * 100 Hz but not in step with it: with the arrivals near a step boundary,
- * one step holds two new positions and the next none, and a one-step
- * derivative alternated between 0 and twice the speed, +-7500 units at
- * 0.5 m/s. Under a battery sag the high half was clipped at full command,
- * so the mean thrust fell short of what the loop asked for and a vehicle
- * that could just hold itself sank faster (chaos seed 924: 0.36 to
- * 0.59 m/s in 0.6 s with the motors at full every other step). The
- * setpoint's share of that change is taken at most RFW_Z_SP_RATE_MAX_M_S:
- * a ground station that steps its setpoint (radiod resyncing its landing
- * ramp to the vehicle when positions return: 4.7 cm in 924) made a kick of
- * -70 000 units, the motors off for a step. Only a reset or a switch of the
- * height flown (has_prev cleared) starts the window afresh. */
-static float z_loop(rfw_vehicle *v, float sp_z, float z)
-{
-    rfw_pid *p = &v->pid[RFW_PID_Z];
-    float e = sp_z - z;
-    if (!p->has_prev) {
-        v->z_hist_n = 0;
-    }
-    p->integ = clampf(p->integ + RFW_OUTER_DT_S * e, -p->g.i_limit, p->g.i_limit);
-    p->p_term = p->g.kp * e;
-    p->i_term = p->g.ki * p->integ;
-    p->d_term = 0.0f;
-    if (v->z_hist_n > 0) {
-        unsigned k = v->z_hist_n >= 2u ? 1u : 0u;
-        float span = RFW_OUTER_DT_S * (float)(k + 1u);
-        float dsp = clampf(sp_z - v->z_hist_sp[k], -RFW_Z_SP_RATE_MAX_M_S * span,
-                           RFW_Z_SP_RATE_MAX_M_S * span);
-        p->d_term = p->g.kd * (dsp - (z - v->z_hist_z[k])) / span;
-    }
-    v->z_hist_sp[1] = v->z_hist_sp[0];
-    v->z_hist_z[1] = v->z_hist_z[0];
-    v->z_hist_sp[0] = sp_z;
-    v->z_hist_z[0] = z;
-    v->z_hist_n = v->z_hist_n < 2u ? (uint8_t)(v->z_hist_n + 1u) : 2u;
-    p->prev_error = e;
-    p->has_prev = 1;
-    p->error = e;
-    p->output = p->p_term + p->i_term + p->d_term;
-    return p->output;
-}
-
 static void run_outer_pid(rfw_vehicle *v)
 {
     float cy = cosf(v->yaw_mocap), sy = sinf(v->yaw_mocap);
     float ex = v->sp.x - v->pos_m.x;
     float ey = v->sp.y - v->pos_m.y;
-    float z = v->z_blind ? blind_height(v) : v->pos_m.z;
+    float ez = v->sp.z - (v->z_blind ? blind_height(v) : v->pos_m.z);
     float eyaw = rfw_wrap_pi(v->sp.yaw - v->yaw_mocap) * RAD2DEG;
     /* Eq. 7.3 prints R_z(psi); projecting an inertial error on the body axes
      * needs its transpose (docs/firmware.md, "Yaw rotation"). */
@@ -226,7 +180,7 @@ static void run_outer_pid(rfw_vehicle *v)
     float eyb = -sy * ex + cy * ey;
     v->pitch_ref_deg = rfw_pid_update(&v->pid[RFW_PID_X], exb, RFW_OUTER_DT_S);
     v->roll_ref_deg = rfw_pid_update(&v->pid[RFW_PID_Y], eyb, RFW_OUTER_DT_S);
-    v->z_thrust = z_loop(v, v->sp.z, z);
+    v->z_thrust = rfw_pid_update(&v->pid[RFW_PID_Z], ez, RFW_OUTER_DT_S);
     {
         /* The wrapped error jumps by 360 deg when the vehicle passes the
          * point opposite its setpoint; unwrap the previous error so that

@@ -46,12 +46,6 @@ enum {
 #define RFW_HANDBACK_BUMP_TAU_S 0.25f
 #define RFW_OUTER_DT_S 0.01f  /* 100 Hz: yaw angle and x, y, z position */
 #define RFW_OUTER_DIVIDER 5u
-/* The z loop's derivative: over two outer steps (positions arrive at about
- * the loop's rate but not in step with it, so one step often holds two new
- * positions and the next none), with the setpoint's share of it taken at
- * most this fast (a faster change is a step, not a motion; see
- * docs/firmware.md, "The z loop's derivative"). */
-#define RFW_Z_SP_RATE_MAX_M_S 0.5f
 
 /* The position watchdog's fallback descent (docs/firmware.md, "Port 12 and
  * the position watchdog"). */
@@ -254,10 +248,6 @@ typedef struct {
     uint8_t z_blind;         /* the z loop flies the vertical estimate, not the stale position */
     uint8_t z_handback;      /* the pending transfer is the fallback's hand-back to FLY */
     float z_bump;            /* the hand-back's thrust step still added to u_T, decaying */
-    /* The z loop's last two outer steps (setpoint and the height flown), newest
-     * first, for its derivative; z_hist_n of them valid (0 after a reset). */
-    float z_hist_sp[2], z_hist_z[2];
-    uint8_t z_hist_n;
     rfw_mixer_in u_raw;      /* controller output before the transfer */
     rfw_mixer_in u;          /* mixer input applied (before compensation) */
     rfw_mixer_in u_lp;       /* u smoothed (RFW_TRANSFER_LP_TAU_S) and its trend per */
