@@ -24,6 +24,20 @@ def test_cfs_lists_the_sim_fleet(fleet: Fleet) -> None:
     assert fleet["cf2"].info().name == "cf2"
 
 
+def test_the_state_encoding_is_set_and_read_back(fleet: Fleet) -> None:
+    from radiod_client.v1 import computation_pb2
+
+    with fleet.lease(["cf2"]) as lease:
+        assert fleet.set_computation_encoding("cf2", "i16", scale_exp=-9, lease=lease) == ["cf2"]
+        c = fleet["cf2"].computation()
+        assert (c.encoding, c.scale_exp) == (computation_pb2.STATE_ENCODING_I16, -9)
+        with pytest.raises(RadiodError) as e:
+            fleet.set_computation_encoding("cf2", "f16", scale_exp=-9, lease=lease)
+        assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+        fleet.set_computation_encoding("cf2", "f32", lease=lease)
+        assert fleet["cf2"].computation().encoding == computation_pb2.STATE_ENCODING_F32
+
+
 def test_unknown_crazyflie_is_not_found(fleet: Fleet) -> None:
     with pytest.raises(RadiodError) as e:
         fleet["nope"].info()
@@ -239,17 +253,3 @@ def _record_with_metadata(fleet: Fleet) -> None:
         fleet.stop_recording()
     finally:
         fleet.start_recording()  # as radiod --sim left it: recording
-
-
-def test_the_state_encoding_is_set_and_read_back(fleet: Fleet) -> None:
-    from radiod_client.v1 import computation_pb2
-
-    with fleet.lease(["cf2"]) as lease:
-        assert fleet.set_computation_encoding("cf2", "i16", scale_exp=-9, lease=lease) == ["cf2"]
-        c = fleet["cf2"].computation()
-        assert (c.encoding, c.scale_exp) == (computation_pb2.STATE_ENCODING_I16, -9)
-        with pytest.raises(RadiodError) as e:
-            fleet.set_computation_encoding("cf2", "f16", scale_exp=-9, lease=lease)
-        assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
-        fleet.set_computation_encoding("cf2", "f32", lease=lease)
-        assert fleet["cf2"].computation().encoding == computation_pb2.STATE_ENCODING_F32
