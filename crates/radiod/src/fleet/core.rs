@@ -74,7 +74,7 @@ pub use self::motion::{
     GOTO_DEFAULT_SPEED_MPS, GOTO_DURATION_MAX, GOTO_DURATION_MIN, SETPOINT_TIMEOUT,
     VELOCITY_LOOKAHEAD,
 };
-pub use self::pilot::PilotIntent;
+pub use self::pilot::{PilotIntent, TakeOver};
 
 /// Commands waiting for [`SessionCore::poll_command`]. The driver drains the queue after every
 /// input, so this is only reached by a driver bug; then superseded setpoints/positions go
@@ -350,6 +350,9 @@ pub struct CoreStatus {
     /// Someone else flies it through the stock commanders (`pilot.rs`): radiod sends no
     /// setpoint of its own, and takes the flight over if it must act.
     pub piloted: bool,
+    /// radiod took a piloted flight over and brings it down (or back inside, or holds it
+    /// while positions are stale): why. Cleared once it is down or held (`pilot.rs`).
+    pub taken_over: Option<TakeOver>,
 }
 
 /// The sans-IO state machine (module docs).
@@ -407,6 +410,9 @@ pub struct SessionCore {
     guard: guard::Guard,
     /// A flight flown through the stock commanders by a gateway client (`pilot.rs`).
     pilot: Option<pilot::StockPilot>,
+    /// radiod took the pilot's flight over, and why (`pilot.rs`); see
+    /// [`SessionCore::taken_over`].
+    taken_over: Option<TakeOver>,
 }
 
 fn finite3(p: [f32; 3]) -> bool {
@@ -478,6 +484,7 @@ impl SessionCore {
             commands: VecDeque::new(),
             guard: guard::Guard::default(),
             pilot: None,
+            taken_over: None,
         }
     }
 
@@ -503,6 +510,7 @@ impl SessionCore {
             firmware: self.firmware,
             reason: self.guard_reason(),
             piloted: self.piloted(),
+            taken_over: self.taken_over(),
         }
     }
 
@@ -817,7 +825,7 @@ impl SessionCore {
 
     fn start_landing(&mut self, now: Duration) {
         if self.piloted() && self.state.is_airborne() {
-            self.take_over(now);
+            self.take_over(now, self.landing_take_over());
             if self.setpoint.is_none() {
                 // No pose to land it from: `take_over` left it to the firmware's watchdog.
                 return;
@@ -1074,6 +1082,11 @@ impl SessionCore {
     }
 
     pub fn handle_event(&mut self, now: Duration, event: Event) {
+        self.handle(now, event);
+        self.settle_take_over();
+    }
+
+    fn handle(&mut self, now: Duration, event: Event) {
         if self.state == SessionState::Emergency {
             // Keep the pose for the status, nothing else.
             if let Event::Pose(p) = event {
@@ -1173,9 +1186,9 @@ impl SessionCore {
     }
 
     fn step(&mut self, now: Duration) {
-        if self.piloted() {
-            // The pilot's commanders fly it; without positions the firmware's own watchdog
-            // acts, and its fallback report makes radiod land it (`pilot.rs`).
+        // The pilot's commanders fly it, until positions go stale in the air: then radiod
+        // takes it over, and `check_stale` applies `on_stale` as to its own flights.
+        if self.piloted() && !self.pilot_mocap_stale(now) {
             self.advance_pilot(now);
             return;
         }

@@ -49,7 +49,7 @@ use tokio_util::sync::CancellationToken;
 pub use self::core::{
     Command, CoreStatus, Event, FlightCommander, GoTo, LeaseEnd, MotionKind, PilotIntent,
     PositionSetpoint, SessionCore, SessionCoreConfig, SessionError, SessionState, StreamSetpoint,
-    SETPOINT_TIMEOUT,
+    TakeOver, SETPOINT_TIMEOUT,
 };
 pub use self::session::{CfEvent, Health, Session, SessionConfig, SessionHandle, SessionStatus};
 pub use self::startup::{InitError, InitReport, InitStage};

@@ -236,6 +236,9 @@ pub struct SessionStatus {
     pub state: SessionState,
     /// A gateway client flies it through the stock commanders (`core/pilot.rs`).
     pub piloted: bool,
+    /// radiod took a gateway client's flight over and brings it down: why
+    /// (`CoreStatus::taken_over`).
+    pub taken_over: Option<crate::fleet::core::TakeOver>,
     pub init_stage: Option<InitStage>,
     /// The last startup error, kept until the next success.
     pub last_error: Option<String>,
@@ -1439,6 +1442,7 @@ impl Session {
         p.firmware = c.firmware;
         p.reason = c.reason;
         p.piloted = c.piloted;
+        p.taken_over = c.taken_over;
         p.mocap_stale = p
             .mocap_age
             .is_some_and(|a| a > self.config.core.mocap_stale);

@@ -243,6 +243,11 @@ impl SessionCore {
         self.guard.fence_handled = false;
     }
 
+    /// The fence was acted on and the vehicle is not back inside it yet.
+    pub(super) fn guard_fence_handled(&self) -> bool {
+        self.guard.fence_handled
+    }
+
     /// Why the core acted on its own, if it did (kept until the next takeoff).
     pub fn guard_reason(&self) -> Option<GuardReason> {
         self.guard.reason
@@ -271,7 +276,11 @@ impl SessionCore {
         });
         tracing::warn!(by_m = by, ?action, "vehicle outside the geofence");
         // A gateway client's flight: radiod's from here on.
-        self.take_over(now);
+        let why = super::TakeOver::Guard(GuardReason::OutsideFence {
+            by_m: by as f32,
+            action,
+        });
+        self.take_over(now, why);
         self.takeoff = None;
         self.motion = super::Motion::Idle;
         if self.state == SessionState::TakingOff {

@@ -24,6 +24,13 @@
 //!   radiod lands it (in the air).
 //! - [`SessionCore::pilot_end`] (the lease ended): in the air radiod takes over and applies
 //!   the lease's end action; on the ground the thrust controller goes back off.
+//! - Positions stale in the air (older than `mocap_stale`, taking off or flying) make radiod
+//!   take the flight over too, then apply `on_stale` as to a flight of its own: hold for at
+//!   most `stale_hold`, then land (or land at once).
+//! - From a take-over until the vehicle is down (Ready, Landed, Emergency) or held (Flying,
+//!   positions fresh, inside the fence) [`CoreStatus::taken_over`] says why radiod flies it:
+//!   the gateway holds the vehicle's lease under radiod's name meanwhile, so no client can
+//!   command it while radiod brings it down.
 
 use super::*;
 
@@ -45,6 +52,36 @@ pub enum PilotIntent {
     Land,
     /// Anything else that moves it (a go-to, a streamed setpoint).
     Move,
+}
+
+/// Why radiod took a piloted flight over ([`CoreStatus::taken_over`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum TakeOver {
+    /// The battery or geofence guard acted.
+    Guard(GuardReason),
+    /// The firmware's report (its position watchdog's fallback).
+    Fault(FirmwareFault),
+    /// Positions went stale in the air (`on_stale`).
+    MocapStale,
+    /// The thrust controller a stock-commander flight needs did not turn on.
+    ThrustControl,
+    /// The pilot's lease ended in the air (its client went quiet, say).
+    LeaseEnded,
+    /// radiod was asked to land it (a stop of radiod lands everything in the air).
+    Land,
+}
+
+impl core::fmt::Display for TakeOver {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            TakeOver::Guard(r) => write!(f, "{r}"),
+            TakeOver::Fault(x) => f.write_str(x.describe()),
+            TakeOver::MocapStale => f.write_str("mocap stale in flight"),
+            TakeOver::ThrustControl => f.write_str("the thrust controller did not turn on"),
+            TakeOver::LeaseEnded => f.write_str("the pilot's lease ended in the air"),
+            TakeOver::Land => f.write_str("radiod was asked to land it"),
+        }
+    }
 }
 
 impl SessionCore {
@@ -73,6 +110,7 @@ impl SessionCore {
             }
         }
         self.pilot = Some(StockPilot::default());
+        self.taken_over = None;
         // A new flight: what ended the last one is over.
         self.fault = None;
         self.airborne_seen = false;
@@ -125,7 +163,7 @@ impl SessionCore {
         }
         if self.state.is_airborne() {
             let was_landing = self.state == SessionState::Landing;
-            self.take_over(now);
+            self.take_over(now, TakeOver::LeaseEnded);
             if self.setpoint.is_none() {
                 // No pose: `take_over` left it to the firmware's watchdog, reported Landing.
                 return Ok(());
@@ -151,6 +189,7 @@ impl SessionCore {
     /// takes the flight over and lands it.
     pub(super) fn pilot_thrust_control_failed(&mut self, now: Duration) {
         if self.state.is_airborne() {
+            self.take_over(now, TakeOver::ThrustControl);
             self.start_landing(now);
         } else {
             tracing::warn!(
@@ -163,12 +202,13 @@ impl SessionCore {
     /// radiod takes over a piloted flight in the air: its own setpoint where the vehicle is,
     /// with the base thrust the firmware reports flying (the same z loop, so nothing jumps),
     /// and the pilot's control ends. A no-op unless a pilot flies it in the air.
-    pub(super) fn take_over(&mut self, now: Duration) {
+    pub(super) fn take_over(&mut self, now: Duration, why: TakeOver) {
         if self.pilot.is_none() || !self.state.is_airborne() {
             return;
         }
-        tracing::warn!(state = ?self.state, "radiod takes over a flight flown through the gateway");
+        tracing::warn!(state = ?self.state, %why, "radiod takes over a flight flown through the gateway");
         self.pilot = None;
+        self.taken_over = Some(why);
         let base = self.flying_base_thrust();
         let here = self
             .pose
@@ -201,6 +241,55 @@ impl SessionCore {
                 self.set_state(SessionState::Landing);
             }
         }
+    }
+
+    /// Why radiod lands a piloted flight that nothing named a reason for: what the guard or
+    /// the firmware said, else radiod was asked to.
+    pub(super) fn landing_take_over(&self) -> TakeOver {
+        match (self.guard_reason(), self.fault) {
+            (Some(r @ (GuardReason::BatteryLand { .. } | GuardReason::OutsideFence { .. })), _) => {
+                TakeOver::Guard(r)
+            }
+            (_, Some(f)) => TakeOver::Fault(f),
+            _ => TakeOver::Land,
+        }
+    }
+
+    /// Whether the flight radiod took over is down or held, so its lease may go
+    /// (module docs): on the ground, or flying with fresh positions inside the fence.
+    pub(super) fn take_over_settled(&self) -> bool {
+        match self.state {
+            SessionState::Ready | SessionState::Landed | SessionState::Emergency => true,
+            SessionState::Flying => !self.stale_handled && !self.guard_fence_handled(),
+            _ => false,
+        }
+    }
+
+    /// The take-over's reason while it lasts (module docs).
+    pub fn taken_over(&self) -> Option<TakeOver> {
+        self.taken_over.filter(|_| !self.take_over_settled())
+    }
+
+    /// Forget a take-over that is settled, so that it never comes back.
+    pub(super) fn settle_take_over(&mut self) {
+        if self.taken_over.is_some() && self.take_over_settled() {
+            tracing::info!("the flight radiod took over is down or held");
+            self.taken_over = None;
+        }
+    }
+
+    /// Positions stale in a piloted flight in the air: radiod takes it over, and `on_stale`
+    /// applies as to its own flights (`check_stale`). `true` when it did.
+    pub(super) fn pilot_mocap_stale(&mut self, now: Duration) -> bool {
+        if !matches!(self.state, SessionState::TakingOff | SessionState::Flying) {
+            return false;
+        }
+        let age = self.mocap_age(now).unwrap_or(Duration::MAX);
+        if age <= self.config.mocap_stale {
+            return false;
+        }
+        self.take_over(now, TakeOver::MocapStale);
+        true
     }
 
     /// The base thrust the firmware flies with (thesis report), else the takeoff table's

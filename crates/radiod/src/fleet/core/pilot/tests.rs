@@ -220,3 +220,160 @@ fn no_thrust_controller_no_pilot() {
     let (_, base, _) = last_setpoint(&drain(&mut c)).expect("radiod's landing");
     assert!(base > 0);
 }
+
+/// Issue 16: from radiod's take-over in the air until the vehicle is down, the status says
+/// why radiod flies it (the gateway holds the lease under radiod's name meanwhile); it ends
+/// when the firmware reports the motors stopped, and a new pilot starts with none.
+#[test]
+fn a_take_over_lasts_until_the_vehicle_is_down() {
+    let mut c = piloted();
+    let t = takeoff(&mut c);
+    assert_eq!(c.status().taken_over, None, "the pilot flies it");
+    let land_v = c.config().guard.battery_land_v;
+    c.handle_event(
+        t,
+        Event::Battery {
+            volts: land_v - 0.5,
+        },
+    );
+    assert!(matches!(
+        c.status().taken_over,
+        Some(TakeOver::Guard(GuardReason::BatteryLand { .. }))
+    ));
+    let text = c.status().taken_over.unwrap().to_string();
+    assert!(text.contains("below the landing voltage"), "{text}");
+    // Still landing a while later: still radiod's.
+    c.handle_event(t + ms(500), Event::Pose(pose(t + ms(500), -0.35)));
+    assert_eq!(c.state(), SessionState::Landing);
+    assert!(c.status().taken_over.is_some());
+    c.handle_event(t + ms(2000), fw(MODE_IDLE));
+    assert_eq!(c.state(), SessionState::Landed);
+    assert_eq!(c.status().taken_over, None);
+    // It does not come back, and a new pilot's flight starts clean.
+    c.handle_event(t + ms(2100), Event::Tick);
+    assert_eq!(c.status().taken_over, None);
+    c.pilot_begin(t + ms(2200)).unwrap();
+    assert_eq!(c.status().taken_over, None);
+}
+
+/// A lease that ends in the air with HOLD: radiod holds it where it is, and that is settled
+/// at once (a client may lease and fly it); with LAND radiod's until it is down.
+#[test]
+fn a_lease_end_in_the_air_is_radiods_until_held_or_down() {
+    let mut c = piloted();
+    let t = takeoff(&mut c);
+    c.end_lease(t, LeaseEnd::Hold).unwrap();
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!(!c.status().piloted);
+    assert_eq!(c.status().taken_over, None, "held: nothing left to finish");
+
+    let mut c = piloted();
+    let t = takeoff(&mut c);
+    c.end_lease(t, LeaseEnd::Land).unwrap();
+    assert_eq!(c.state(), SessionState::Landing);
+    assert_eq!(c.status().taken_over, Some(TakeOver::LeaseEnded));
+}
+
+/// A geofence return is radiod's until a pose is back inside the box.
+#[test]
+fn a_geofence_return_is_radiods_until_it_is_back_inside() {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        geofence: Geofence {
+            on_breach: OnBreach::Return,
+            ..Geofence::default()
+        },
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.handle_event(ms(0), fw(MODE_IDLE));
+    c.pilot_begin(ms(0)).unwrap();
+    let t = takeoff(&mut c);
+    let top = c.config().geofence.max_m[2] as f32;
+    let margin = c.config().geofence.margin_m as f32;
+    c.handle_event(
+        t + ms(10),
+        Event::Pose(pose(t + ms(10), -(top + margin + 0.1))),
+    );
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!(matches!(
+        c.status().taken_over,
+        Some(TakeOver::Guard(GuardReason::OutsideFence { .. }))
+    ));
+    c.handle_event(t + ms(20), Event::Pose(pose(t + ms(20), -(top - 0.1))));
+    assert_eq!(c.status().taken_over, None, "back inside, held there");
+}
+
+/// Issue 16: radiod's stale-mocap policy applies to a piloted flight as to its own. With
+/// HOLD it takes the flight over at the last pose, holds for at most `stale_hold`, then lands;
+/// with LAND it lands at once.
+#[test]
+fn stale_mocap_in_a_piloted_flight_is_radiods_policy() {
+    for on_stale in [OnStale::Hold, OnStale::Land] {
+        let mut c = SessionCore::new(SessionCoreConfig {
+            on_stale,
+            ..SessionCoreConfig::default()
+        });
+        c.handle_event(ms(0), Event::Connected);
+        c.handle_event(ms(0), Event::Initialized);
+        c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+        c.handle_event(ms(0), fw(MODE_IDLE));
+        c.pilot_begin(ms(0)).unwrap();
+        let t = takeoff(&mut c);
+        drain(&mut c);
+        let stale = c.config().mocap_stale;
+        // Fresh for as long as the limit: still the pilot's.
+        c.handle_event(t + stale, Event::Tick);
+        assert!(c.status().piloted, "{on_stale:?}");
+        c.handle_event(t + stale + ms(10), Event::Tick);
+        assert!(!c.status().piloted, "{on_stale:?}: radiod took it over");
+        assert!(c.status().mocap_stale);
+        let (pos, base, _) = last_setpoint(&drain(&mut c)).expect("radiod's setpoint");
+        assert_eq!(base, 43805, "the thrust it flies with");
+        assert!(
+            (pos[2] + 0.5).abs() < 0.01,
+            "where it was last seen: {pos:?}"
+        );
+        match on_stale {
+            OnStale::Hold => {
+                assert_eq!(c.state(), SessionState::Flying);
+                assert_eq!(c.status().taken_over, Some(TakeOver::MocapStale));
+                let hold = c.config().stale_hold;
+                c.handle_event(t + stale + hold, Event::Tick);
+                assert_eq!(c.state(), SessionState::Flying, "holding");
+                c.handle_event(t + stale + hold + ms(20), Event::Tick);
+                assert_eq!(c.state(), SessionState::Landing, "the hold is over");
+                assert_eq!(c.fault(), Some(FirmwareFault::StaleHoldExpired));
+            }
+            OnStale::Land => {
+                assert_eq!(c.state(), SessionState::Landing);
+                assert_eq!(c.status().taken_over, Some(TakeOver::MocapStale));
+            }
+        }
+        assert!(c.status().taken_over.is_some(), "radiod's until it is down");
+    }
+}
+
+/// Positions coming back during the stale hold: radiod holds it, and the take-over is over
+/// (a client may lease it again).
+#[test]
+fn positions_back_during_the_stale_hold_leave_it_held() {
+    let mut c = SessionCore::new(SessionCoreConfig {
+        on_stale: OnStale::Hold,
+        ..SessionCoreConfig::default()
+    });
+    c.handle_event(ms(0), Event::Connected);
+    c.handle_event(ms(0), Event::Initialized);
+    c.handle_event(ms(0), Event::Pose(pose(ms(0), 0.0)));
+    c.handle_event(ms(0), fw(MODE_IDLE));
+    c.pilot_begin(ms(0)).unwrap();
+    let t = takeoff(&mut c);
+    let later = t + c.config().mocap_stale + ms(50);
+    c.handle_event(later, Event::Tick);
+    assert_eq!(c.status().taken_over, Some(TakeOver::MocapStale));
+    c.handle_event(later + ms(10), Event::Pose(pose(later + ms(10), -0.5)));
+    assert_eq!(c.state(), SessionState::Flying);
+    assert!(!c.status().piloted);
+    assert_eq!(c.status().taken_over, None);
+}
