@@ -7,6 +7,14 @@
 //! applies the end action (hold or land) to an airborne vehicle. No task is spawned for it. [`LeaseService`] is the gRPC face, with the KeepAlive stream that ends the lease as
 //! soon as the client goes away.
 //!
+//! # radiod's own leases
+//! When radiod takes a gateway client's flight over in the air, the gateway turns that
+//! client's lease into radiod's own ([`Leases::hand_to_radiod`], one step under the table's
+//! lock, so no client gets the vehicle in between) and holds it until the vehicle is down or
+//! held (`docs/gateway.md`). Such a lease cannot be taken or preempted: an acquire that names
+//! its Crazyflie is refused with why. Its end applies no action (radiod is flying the vehicle
+//! itself).
+//!
 //! # Bounds
 //! At most [`MAX_LEASES`] leases in force (RESOURCE_EXHAUSTED beyond); ended leases are kept
 //! for [`ENDED_KEPT`] so that a late Release or KeepAlive learns why, then forgotten. Expiry is
@@ -51,6 +59,8 @@ struct Entry {
     acquired: SystemTime,
     end_action: EndAction,
     end_reason: Option<pb::LeaseEndReason>,
+    /// radiod holds it for itself after a take-over (module docs).
+    radiod: bool,
 }
 
 #[derive(Debug, Default)]
@@ -205,6 +215,19 @@ impl Leases {
         others.sort();
         others.dedup();
         let mut ended = Vec::new();
+        let radiods: Vec<String> = others
+            .iter()
+            .filter_map(|id| t.active.get(id))
+            .filter(|e| e.radiod)
+            .map(|e| format!("{} is held by {:?}", e.names.join(","), e.holder))
+            .collect();
+        if !radiods.is_empty() {
+            return Err(Status::failed_precondition(format!(
+                "{}: radiod took over a gateway client's flight and keeps the lease until the \
+                 Crazyflie is down (or held); it cannot be taken or preempted meanwhile",
+                radiods.join("; ")
+            )));
+        }
         if !others.is_empty() {
             if !preempt {
                 let who: Vec<String> = others
@@ -237,6 +260,7 @@ impl Leases {
             acquired: SystemTime::now(),
             end_action: end_action.unwrap_or(self.default_end),
             end_reason: None,
+            radiod: false,
         };
         for n in &names {
             t.owner.insert(n.clone(), id.clone());
@@ -244,6 +268,33 @@ impl Leases {
         let info = e.info(true);
         t.active.insert(id, e);
         Ok((info, ended))
+    }
+
+    /// radiod takes over the flight `lease_id` covers (module docs): the lease becomes
+    /// radiod's, under `holder`, for `ttl` from now (the holder renews it), in one step so
+    /// that no client can take the vehicle in between. Returns the end action the former
+    /// holder's lease had. PERMISSION_DENIED when it is not in force any more.
+    pub fn hand_to_radiod(
+        &self,
+        lease_id: &str,
+        holder: String,
+        ttl: Duration,
+    ) -> Result<EndAction, Status> {
+        let mut t = self.lock();
+        let now = Instant::now();
+        match t.active.get_mut(lease_id) {
+            Some(e) if e.expires > now => {
+                let action = e.end_action;
+                e.holder = holder;
+                e.radiod = true;
+                e.ttl = ttl;
+                e.expires = now + ttl;
+                Ok(action)
+            }
+            _ => Err(Status::permission_denied(format!(
+                "lease {lease_id} is not in force"
+            ))),
+        }
     }
 
     pub fn renew(&self, lease_id: &str) -> Result<pb::LeaseInfo, Status> {
@@ -287,8 +338,8 @@ impl Leases {
     ) -> Result<Ended, Status> {
         let mut t = self.lock();
         if let Some(e) = Self::end_locked(&mut t, lease_id, reason) {
-            let action =
-                (reason != pb::LeaseEndReason::Preempted).then_some(action.unwrap_or(e.end_action));
+            let action = (reason != pb::LeaseEndReason::Preempted && !e.radiod)
+                .then_some(action.unwrap_or(e.end_action));
             return Ok(Ended {
                 names: e.names.clone(),
                 action,
@@ -333,7 +384,7 @@ impl Leases {
             .filter_map(|id| Self::end_locked(&mut t, id, pb::LeaseEndReason::Expired))
             .map(|e| Ended {
                 names: e.names.clone(),
-                action: Some(e.end_action),
+                action: (!e.radiod).then_some(e.end_action),
                 info: e.info(false),
             })
             .collect()
@@ -611,5 +662,92 @@ impl Lease for LeaseService {
         Ok(Response::new(pb::ListLeasesResponse {
             leases: self.api.leases.list(),
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn names(n: &str) -> Vec<String> {
+        vec![n.to_owned()]
+    }
+
+    /// Issue 16: a gateway client's lease handed to radiod after a take-over can be neither
+    /// taken nor preempted, says why, applies no end action when it ends, and frees the
+    /// Crazyflie when it does.
+    #[test]
+    fn radiods_take_over_lease_is_nobodys_else_until_it_ends() {
+        let leases = Leases::default();
+        let ttl = Duration::from_secs(5);
+        let (client, _) = leases
+            .acquire(
+                names("cf1"),
+                "gateway udp client 127.0.0.1:5000".into(),
+                ttl,
+                None,
+                false,
+            )
+            .unwrap();
+        let holder = "radiod: landing after gateway take-over (battery low)".to_owned();
+        let action = leases
+            .hand_to_radiod(&client.lease_id, holder.clone(), ttl)
+            .unwrap();
+        assert_eq!(
+            action,
+            EndAction::Land,
+            "the client's end action, for its caller"
+        );
+        assert_eq!(leases.holder("cf1"), holder);
+        for preempt in [false, true] {
+            let e = leases
+                .acquire(names("cf1"), "grpc".into(), ttl, None, preempt)
+                .unwrap_err();
+            assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+            assert!(e.message().contains("radiod took over"), "{}", e.message());
+            assert!(e.message().contains(&holder), "{}", e.message());
+        }
+        // Others are untouched.
+        assert!(leases
+            .acquire(names("cf2"), "grpc".into(), ttl, None, false)
+            .is_ok());
+        let ended = leases
+            .end(&client.lease_id, pb::LeaseEndReason::Released, None)
+            .unwrap();
+        assert_eq!(ended.action, None, "radiod is flying it: no end action");
+        assert_eq!(leases.holder("cf1"), "");
+        assert!(leases
+            .acquire(names("cf1"), "grpc".into(), ttl, None, false)
+            .is_ok());
+        // A lease no longer in force is not handed over.
+        assert_eq!(
+            leases
+                .hand_to_radiod(&client.lease_id, holder, ttl)
+                .unwrap_err()
+                .code(),
+            tonic::Code::PermissionDenied
+        );
+    }
+
+    #[test]
+    fn radiods_lease_expires_without_an_end_action() {
+        let leases = Leases::default();
+        let ttl = Duration::from_millis(1);
+        let (l, _) = leases
+            .acquire(
+                names("cf1"),
+                "client".into(),
+                Duration::from_secs(5),
+                None,
+                false,
+            )
+            .unwrap();
+        leases
+            .hand_to_radiod(&l.lease_id, "radiod".into(), ttl)
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+        let ended = leases.expire();
+        assert_eq!(ended.len(), 1);
+        assert_eq!(ended[0].action, None);
     }
 }
