@@ -125,6 +125,33 @@ def test_a_param_write_is_seen_over_grpc(gw):
         scf.cf.param.set_value("hlCommander.vland", 0.5)
 
 
+def test_a_write_of_a_param_radiod_owns_is_refused_and_counted(gw):
+    """rfw.ctrlType is radiod's (startup selects the controller over port 10): cflib's write
+    is answered with the value the vehicle still has, so set_value returns and cflib's copy
+    stays the vehicle's; the client is told why on its console, and the Fleet service counts
+    it (Cf.gateway.params_refused)."""
+    cf3 = gw.fleet.cf("cf3")
+    before = cf3.info().gateway
+    was = cf3.get_param("rfw.ctrlType")
+    with connect(gw, 2) as scf:
+        scf.wait_for_params()
+        text = console_text(scf)
+        updated = []
+        scf.cf.param.add_update_callback(
+            group="rfw", name="ctrlType", cb=lambda name, value: updated.append(value)
+        )
+        new = 0 if was else 1
+        scf.cf.param.set_value("rfw.ctrlType", new)
+        wait_for(lambda: updated and "not written" in "".join(text), 3)
+        assert updated and float(updated[-1]) == was, updated
+        assert "rfw.ctrlType is radiod's own: not written" in "".join(text), text
+    assert cf3.get_param("rfw.ctrlType") == was
+    after = cf3.info().gateway
+    assert after.params_refused == before.params_refused + 1, (before, after)
+    assert after.datagrams_in > before.datagrams_in
+    assert after.sent > before.sent
+
+
 def wait_for(done, timeout_s=5.0):
     """Poll until `done()` or the deadline (the caller asserts what it needed)."""
     deadline = time.time() + timeout_s
@@ -281,15 +308,31 @@ def test_a_stop_of_radiod_lands_a_gateway_flight(gw):
         stopper = threading.Thread(target=lambda: codes.append(gw.stop()), daemon=True)
         stopper.start()
         states = []
+        holders = []
+        refusals = []
         while stopper.is_alive():
             try:
-                states.append(cf4.state)
+                info = cf4.info()
+                states.append(info.state)
+                holders.append(info.lease_holder)
+                if info.lease_holder.startswith("radiod:") and not refusals:
+                    # radiod holds the lease while it lands the flight it took over: no
+                    # client can take it, preempting or not, and the refusal says why.
+                    try:
+                        gw.fleet.lease("cf4", ttl=2.0, preempt=True)
+                        refusals.append("granted")
+                    except Exception as e:  # noqa: BLE001 - the refusal is what we test
+                        refusals.append(str(e))
             except Exception:  # radiod has gone
                 break
             time.sleep(0.05)
         stopper.join(timeout=25)
     assert codes == [0], gw.log()[-2000:]
     assert common_pb2.FLIGHT_STATE_LANDING in states, states
+    taken = [h for h in holders if h.startswith("radiod: landing after gateway take-over")]
+    assert taken, holders
+    assert "radiod was asked to land it" in taken[0], taken[0]
+    assert refusals and "radiod took over a gateway client's flight" in refusals[0], refusals
     assert states[-1] in (common_pb2.FLIGHT_STATE_LANDED, common_pb2.FLIGHT_STATE_LANDING), states
     log = gw.log()
     assert "landing before the stop" in log

@@ -1,7 +1,8 @@
 //! The Fleet and Network services over gRPC: their answers, every error code they promise,
 //! and a slow WatchFleet reader that loses the oldest events while the fleet goes on.
 //!
-//! One server (five simulated Crazyflies, a token) is shared by the tests here.
+//! One server (five simulated Crazyflies, a token, the cflib gateway) is shared by the tests
+//! here.
 // They run the daemon over the in-process simulated air.
 #![cfg(feature = "sim")]
 
@@ -24,6 +25,7 @@ fn options() -> ServerOptions {
             c.crazyflies[0].groups = vec!["east".to_owned()];
             c.crazyflies[1].groups = vec!["east".to_owned()];
         },
+        gateway: true,
         ..ServerOptions::default()
     }
 }
@@ -147,6 +149,16 @@ async fn a_crazyflie_removed_and_added_back_comes_back_ready_and_watchers_see_it
         assert_eq!(e.kind, pb::FleetEventKind::Snapshot as i32);
         snapshot += 1;
     }
+    let port = s.gateway_base.unwrap() + 4;
+    let uri = format!("udp://127.0.0.1:{port}");
+    let before = f
+        .get_cf(pb::GetCfRequest { cf: "cf5".into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .cf
+        .unwrap();
+    assert_eq!(before.gateway_uri, uri);
     let lease = s.lease(&["cf5"], "fleet test").await;
     f.remove_cf(pb::RemoveCfRequest {
         cf: "cf5".into(),
@@ -155,6 +167,8 @@ async fn a_crazyflie_removed_and_added_back_comes_back_ready_and_watchers_see_it
     .await
     .unwrap();
     assert!(s.daemon().session("cf5").is_err());
+    // Its gateway port went with it: nothing holds the port any more.
+    drop(std::net::UdpSocket::bind(("127.0.0.1", port)).expect("the port is free"));
     let added = f
         .add_cf(pb::AddCfRequest {
             name: "cf5".into(),
@@ -167,10 +181,21 @@ async fn a_crazyflie_removed_and_added_back_comes_back_ready_and_watchers_see_it
         .cf
         .unwrap();
     assert_eq!(added.name, "cf5");
+    // Back on the port it had, with counters from zero.
+    assert_eq!(added.gateway_uri, uri);
+    assert_eq!(added.gateway.unwrap().datagrams_in, 0);
     s.wait_state("cf5", Duration::from_secs(30), |st| {
         st == SessionState::Ready
     })
     .await;
+    let client = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    client.send_to(&[0xFF], ("127.0.0.1", port)).await.unwrap();
+    let mut buf = [0u8; 64];
+    let (n, _) = tokio::time::timeout(Duration::from_secs(2), client.recv_from(&mut buf))
+        .await
+        .expect("the re-added Crazyflie's port answers")
+        .unwrap();
+    assert_eq!(&buf[..n], &[0xF3]);
     // The watcher saw it go and come back.
     let mut kinds = Vec::new();
     let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
@@ -372,4 +397,87 @@ async fn the_network_shows_changes_and_counts_by_crazyflie_name() {
     let mut anon = pb::network_client::NetworkClient::new(s.with_token(None).await);
     let r = anon.get_graph(pb::GetGraphRequest {}).await;
     assert_eq!(code(r, "no token"), Code::Unauthenticated);
+}
+
+/// Issue 16: the cflib gateway's per-Crazyflie counters are in the Fleet service
+/// (`Cf.gateway`), and move with what a client does: a ping, a packet for radiod's own port,
+/// a write of a param radiod owns (answered with the vehicle's value, not written).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_gateways_counters_are_in_the_fleet_service() {
+    let _serial = serial().await;
+    let s = server();
+    let mut f = pb::fleet_client::FleetClient::new(s.authed().await);
+    let get = |f: &mut pb::fleet_client::FleetClient<Authed>| {
+        let mut f = f.clone();
+        async move {
+            f.get_cf(pb::GetCfRequest { cf: "cf4".into() })
+                .await
+                .unwrap()
+                .into_inner()
+                .cf
+                .unwrap()
+        }
+    };
+    let cf = get(&mut f).await;
+    let port = s.gateway_base.unwrap() + 3;
+    assert_eq!(cf.gateway_uri, format!("udp://127.0.0.1:{port}"));
+    let before = cf.gateway.expect("served, so counted");
+    let report = s.daemon().session("cf4").unwrap().init_report().unwrap();
+    let ctrl = report
+        .param_toc
+        .find("rfw.ctrlType")
+        .expect("in the TOC")
+        .id;
+    let [lo, hi] = ctrl.to_le_bytes();
+    let client = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let mut buf = [0u8; 64];
+    let ask = |packet: Vec<u8>| {
+        let client = &client;
+        async move {
+            client.send_to(&packet, ("127.0.0.1", port)).await.unwrap();
+        }
+    };
+    // cflib's ping (port 15 ch 0): echoed, and the client is made.
+    ask(vec![0xFC, 0x01]).await;
+    // Port 12 is radiod's: refused, with a console notice.
+    ask(vec![0xCD, 0, 0, 0, 0]).await;
+    // rfw.ctrlType = 0: not written; the reply is the write's, with the vehicle's value.
+    ask(vec![0x2E, lo, hi, 0]).await;
+    let mut write_reply = None;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(3);
+    while write_reply.is_none() {
+        let (n, _) = tokio::time::timeout_at(deadline, client.recv_from(&mut buf))
+            .await
+            .expect("the write is answered")
+            .unwrap();
+        let p = &buf[..n];
+        if p.first().map(|h| h & 0xF3) == Some(0x22) && p.get(1..3) == Some(&[lo, hi][..]) {
+            write_reply = Some(p.to_vec());
+        }
+    }
+    let reply = write_reply.unwrap();
+    assert_eq!(reply.len(), 4, "id and the u8 value: {reply:02x?}");
+    let mut p = pb::params_client::ParamsClient::new(s.authed().await);
+    let value = p
+        .get_param(pb::GetParamRequest {
+            cf: "cf4".into(),
+            name: "rfw.ctrlType".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        value.value.and_then(|v| v.kind),
+        Some(pb::param_value::Kind::Integer(i64::from(reply[3]))),
+        "the reply carried the vehicle's value, unchanged: {reply:02x?}"
+    );
+    assert_ne!(reply[3], 0, "the controller radiod selected is still on");
+    let after = get(&mut f).await.gateway.unwrap();
+    assert_eq!(after.datagrams_in, before.datagrams_in + 3);
+    assert_eq!(after.refused, before.refused + 1);
+    assert_eq!(after.params_refused, before.params_refused + 1);
+    assert!(after.sent >= before.sent + 3, "{before:?} {after:?}");
+    // `clients` is sampled every 100 ms.
+    tokio::time::sleep(Duration::from_millis(250)).await;
+    assert_eq!(get(&mut f).await.gateway.unwrap().clients, 1);
 }

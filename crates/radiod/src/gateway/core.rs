@@ -57,6 +57,37 @@ const LOG_CREATE_V2: u8 = 0x06;
 const LOG_APPEND_V2: u8 = 0x07;
 const LOG_START_V2: u8 = 0x08;
 
+/// Params radiod configures and flies by, `group.name`, a trailing `*` matching any rest:
+/// the thesis firmware's controller selection and thrust controller and its computation
+/// (startup writes them over ports 10 and 11), the controller gains (port 10 channel 1), and
+/// the stock firmware's controller, estimator, motor stop and high-level-commander switch,
+/// which radiod's commander and its reported state assume. A client's write of one is not
+/// written (`docs/gateway.md`, "Params radiod owns").
+pub const RADIOD_PARAMS: &[&str] = &[
+    "rfw.ctrlType",
+    "rfw.thrustCtrl",
+    "comp.*",
+    "pid_*",
+    "stabilizer.controller",
+    "stabilizer.estimator",
+    "stabilizer.stop",
+    "commander.enHighLevel",
+    "kalman.resetEstimation",
+];
+
+/// Whether `group.name` is one of [`RADIOD_PARAMS`].
+pub fn is_radiod_param(group: &str, name: &str) -> bool {
+    let full = format!("{group}.{name}");
+    RADIOD_PARAMS.iter().any(|p| match p.strip_suffix('*') {
+        Some(prefix) => full.starts_with(prefix),
+        None => full == *p,
+    })
+}
+
+const PARAM_MISC_SET_BY_NAME: u8 = 0x00;
+const PARAM_MISC_PERSISTENT_STORE: u8 = 0x03;
+const PARAM_MISC_PERSISTENT_CLEAR: u8 = 0x05;
+
 /// The null packet's header as the nRF answers a poll (port 15, channel 3).
 const NULL_REPLY: u8 = 0xF3;
 
@@ -78,6 +109,9 @@ pub enum ReplyKind {
         client_block: u8,
         vehicle_block: u8,
     },
+    /// A param read standing in for a refused write ([`Uplink::ParamRefused`]): its reply
+    /// becomes the write's, carrying the value the vehicle still has.
+    ReadAsWrite,
 }
 
 /// The payload bytes a reply starts with.
@@ -159,6 +193,14 @@ pub enum Uplink {
     },
     /// Stop the motors now (localization's emergency stop): always done.
     EmergencyStop,
+    /// A change to one of [`RADIOD_PARAMS`] (`name`): not made. `then` is what answers the
+    /// client as the firmware would for a write that did not take (the param's value as it
+    /// is, or an `EACCES`), so cflib carries on with the vehicle's value; the client is told
+    /// why on its console.
+    ParamRefused {
+        then: Box<Uplink>,
+        name: String,
+    },
     Refused(Refusal),
     /// Nothing to do (the console port upward, the link's sink).
     Ignored,
@@ -324,9 +366,19 @@ impl GatewayCore {
             Port::PARAM => match ch {
                 0 => self.param_toc(payload, report),
                 // Read [id u16], write [id u16, value]: the reply echoes the id.
-                1 | 2 if payload.len() >= 2 => request(2),
+                1 if payload.len() >= 2 => request(2),
+                2 if payload.len() >= 2 => match report {
+                    None => Uplink::Refused(Refusal::NotReady),
+                    Some(r) => match radiod_param_by_id(r, payload) {
+                        Some(name) => refused_write(bytes, name),
+                        None => request(2),
+                    },
+                },
                 // Misc (set by name, extended types, persistence): the reply echoes the command.
-                3 if !payload.is_empty() => request(1),
+                3 if !payload.is_empty() => match report {
+                    None => Uplink::Refused(Refusal::NotReady),
+                    Some(r) => refused_misc(r, payload).unwrap_or_else(|| request(1)),
+                },
                 _ => Uplink::Refused(Refusal::Malformed),
             },
             Port::COMMANDER | Port::GENERIC_SETPOINT | Port::HIGH_LEVEL => {
@@ -576,6 +628,15 @@ impl GatewayCore {
     pub fn handle_reply(&mut self, from: SocketAddr, kind: ReplyKind, reply: &[u8]) -> Frame {
         match kind {
             ReplyKind::AsIs => frame(reply),
+            // The read's reply [id u16, status, value] as the write's [id u16, value].
+            ReplyKind::ReadAsWrite => match reply {
+                [_, lo, hi, 0, value @ ..] => {
+                    let mut f = frame(&[Header::new(Port::PARAM, Channel::C2).to_byte(), *lo, *hi]);
+                    let _ = f.try_extend_from_slice(value);
+                    f
+                }
+                _ => frame(reply),
+            },
             ReplyKind::LogControl {
                 command,
                 client_block,
@@ -685,6 +746,68 @@ impl GatewayCore {
             .values()
             .map(|c| c.last_heard + self.config.idle_timeout)
             .min()
+    }
+}
+
+/// The `group.name` of the param whose id starts `payload`, if it is one of
+/// [`RADIOD_PARAMS`].
+fn radiod_param_by_id(report: &InitReport, payload: &[u8]) -> Option<String> {
+    let [lo, hi, ..] = payload else { return None };
+    let e = report.param_toc.get(u16::from_le_bytes([*lo, *hi]))?;
+    is_radiod_param(e.group.as_str(), e.name.as_str()).then(|| format!("{}.{}", e.group, e.name))
+}
+
+/// A write (`bytes`: header, id u16, value) of a param radiod owns: the vehicle is asked for
+/// the value instead, and its reply answers the write ([`ReplyKind::ReadAsWrite`]).
+fn refused_write(bytes: &[u8], name: String) -> Uplink {
+    let (lo, hi) = (bytes.get(1).copied(), bytes.get(2).copied());
+    let (Some(lo), Some(hi)) = (lo, hi) else {
+        return Uplink::Refused(Refusal::Malformed);
+    };
+    Uplink::ParamRefused {
+        then: Box::new(Uplink::Request {
+            packet: frame(&[Header::new(Port::PARAM, Channel::C1).to_byte(), lo, hi]),
+            expect: [lo, hi].into_iter().collect(),
+            kind: ReplyKind::ReadAsWrite,
+        }),
+        name,
+    }
+}
+
+/// A misc command (set by name; persistence store or clear) that would change a param radiod
+/// owns: answered with `EACCES` here, as the firmware answers one it may not change.
+fn refused_misc(report: &InitReport, payload: &[u8]) -> Option<Uplink> {
+    let (&command, rest) = payload.split_first()?;
+    let header = Header::new(Port::PARAM, Channel::C3).to_byte();
+    let eacces = Errno::Eacces.code();
+    match command {
+        PARAM_MISC_SET_BY_NAME => {
+            // [group NUL name NUL type value]
+            let mut parts = rest.splitn(3, |b| *b == 0);
+            let group = std::str::from_utf8(parts.next()?).ok()?;
+            let name = std::str::from_utf8(parts.next()?).ok()?;
+            parts.next()?;
+            if !is_radiod_param(group, name) {
+                return None;
+            }
+            let names = group.len() + name.len() + 2;
+            let mut f = frame(&[header, command]);
+            let _ = f.try_extend_from_slice(rest.get(..names)?);
+            let _ = f.try_push(eacces);
+            Some(Uplink::ParamRefused {
+                then: Box::new(Uplink::Reply(f)),
+                name: format!("{group}.{name}"),
+            })
+        }
+        PARAM_MISC_PERSISTENT_STORE | PARAM_MISC_PERSISTENT_CLEAR => {
+            let name = radiod_param_by_id(report, rest)?;
+            let f = frame(&[header, command, *rest.first()?, *rest.get(1)?, eacces]);
+            Some(Uplink::ParamRefused {
+                then: Box::new(Uplink::Reply(f)),
+                name,
+            })
+        }
+        _ => None,
     }
 }
 

@@ -22,4 +22,4 @@ pub mod core;
 pub mod task;
 
 pub use self::core::GatewayCore;
-pub use self::task::{start, Gateway, GatewayError, GatewayPort, GatewayStats};
+pub use self::task::{add, remove, start, Gateway, GatewayError, GatewayPort, GatewayStats};

@@ -38,8 +38,9 @@ use super::core::{
     console_packets, CoreConfig, GatewayCore, LeaseNeed, Rejected, ReplyKind, Uplink,
 };
 use crate::config::GatewayConfig;
-use crate::fleet::{CfEvent, SessionHandle};
+use crate::fleet::{CfEvent, LeaseEnd, SessionHandle, SessionState, TakeOver};
 use crate::scheduler::{ReplyMatcher, RequestError, RequestOptions};
+use crate::server::lease::EndAction;
 use crate::server::lease::TTL_RANGE;
 use crate::server::Api;
 
@@ -49,6 +50,20 @@ pub const MAX_IN_FLIGHT: usize = 32;
 const IDLE_TICK: Duration = Duration::from_millis(100);
 /// The patience of a request for a client: as a parameter request's.
 const REQUEST: RequestOptions = crate::server::params::PARAM_REQUEST;
+/// A client's lease outlives its idle timeout by this much, so that the gateway's own end of
+/// it (`Vehicle::idle`, which hands a flight in the air to radiod first) always comes before
+/// the lease table's expiry.
+const LEASE_SLACK: Duration = Duration::from_secs(1);
+
+/// The lease the gateway holds for its Crazyflie.
+#[derive(Debug, Clone, PartialEq, Eq)]
+enum Held {
+    /// The driving client's.
+    Client(String),
+    /// radiod's own, after it took the client's flight over in the air, until the vehicle is
+    /// down or held (`fleet::core` `pilot.rs`, `server::lease`).
+    Radiod { id: String, why: String },
+}
 
 /// Why the gateway could not start.
 #[derive(Debug, thiserror::Error)]
@@ -63,18 +78,35 @@ pub enum GatewayError {
     NoPort { cf: String },
 }
 
-/// One Crazyflie's counters.
+/// One Crazyflie's counters, since its port opened (the Fleet service's `Cf.gateway`,
+/// `crazyctl gateway`).
 #[derive(Debug, Default)]
 pub struct GatewayStats {
+    /// Datagrams received.
     pub datagrams_in: AtomicU64,
+    /// Datagrams from an address `allow` does not name, dropped.
     pub not_allowed: AtomicU64,
+    /// Datagrams of a new client while `max_clients` were served, dropped.
     pub rejected: AtomicU64,
+    /// Packets refused with a console notice (radiod's ports, radio commands, a moving
+    /// packet without the lease, ...).
     pub refused: AtomicU64,
+    /// Writes of params radiod owns, not written (`core::RADIOD_PARAMS`).
+    pub params_refused: AtomicU64,
+    /// Requests dropped with `MAX_IN_FLIGHT` in flight.
     pub requests_dropped: AtomicU64,
+    /// Requests that got no reply (a full vehicle queue, a timeout).
     pub request_failures: AtomicU64,
+    /// Datagrams sent to clients.
     pub sent: AtomicU64,
+    /// Datagrams to clients the socket could not take now, dropped.
     pub sent_dropped: AtomicU64,
+    /// Session events (log data, console) lost because the gateway lagged.
     pub events_lagged: AtomicU64,
+    /// Log data of a block no client owns any more.
+    pub orphan_log_data: AtomicU64,
+    /// Clients served now.
+    pub clients: AtomicU64,
 }
 
 /// One served Crazyflie.
@@ -85,17 +117,101 @@ pub struct GatewayPort {
     pub stats: Arc<GatewayStats>,
 }
 
-/// The running gateway: its ports, in config order.
-#[derive(Debug, Clone, Default)]
-pub struct Gateway {
-    pub ports: Vec<GatewayPort>,
+/// A port and its task.
+#[derive(Debug)]
+struct Served {
+    port: GatewayPort,
+    cancel: CancellationToken,
+    task: tokio::task::JoinHandle<()>,
 }
 
+#[derive(Debug, Default)]
+struct Ports {
+    /// `None` while `[gateway]` is off.
+    config: Option<GatewayConfig>,
+    shutdown: CancellationToken,
+    served: Vec<Served>,
+    /// The port each Crazyflie was last served on: one removed and added back (a
+    /// `Fleet.ReconnectCf`, say) gets its port again.
+    assigned: std::collections::BTreeMap<String, u16>,
+}
+
+/// The running gateway: its ports, in config order, then those of Crazyflies added at run
+/// time ([`add`], [`remove`]). Cheap to clone.
+#[derive(Debug, Clone, Default)]
+pub struct Gateway {
+    inner: Arc<std::sync::Mutex<Ports>>,
+}
+
+/// Ports tried for a Crazyflie added at run time before it is left without one.
+pub const ADDED_PORT_TRIES: u16 = 16;
+
+/// How long a removal waits for the port's task to let go of its socket.
+const REMOVE_WAIT: Duration = Duration::from_secs(2);
+
 impl Gateway {
-    /// The port of `cf`, if it is served.
-    pub fn port_of(&self, cf: &str) -> Option<SocketAddr> {
-        self.ports.iter().find(|p| p.cf == cf).map(|p| p.addr)
+    fn lock(&self) -> std::sync::MutexGuard<'_, Ports> {
+        self.inner
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
     }
+
+    /// The ports served now.
+    pub fn ports(&self) -> Vec<GatewayPort> {
+        self.lock().served.iter().map(|s| s.port.clone()).collect()
+    }
+
+    /// The port of `cf`, if it is served.
+    pub fn port(&self, cf: &str) -> Option<GatewayPort> {
+        self.lock()
+            .served
+            .iter()
+            .find(|s| s.port.cf == cf)
+            .map(|s| s.port.clone())
+    }
+
+    /// The address of `cf`'s port, if it is served.
+    pub fn port_of(&self, cf: &str) -> Option<SocketAddr> {
+        self.port(cf).map(|p| p.addr)
+    }
+}
+
+async fn bind(cf: &str, addr: SocketAddr) -> Result<(SocketAddr, UdpSocket), GatewayError> {
+    let socket = UdpSocket::bind(addr)
+        .await
+        .map_err(|source| GatewayError::Bind {
+            cf: cf.to_owned(),
+            addr,
+            source,
+        })?;
+    Ok((socket.local_addr().unwrap_or(addr), socket))
+}
+
+/// Start serving `cf` on `socket`: false when it has no session (removed meanwhile).
+fn serve(api: &Api, ports: &mut Ports, cf: &str, addr: SocketAddr, socket: UdpSocket) -> bool {
+    let Some(config) = ports.config.clone() else {
+        return false;
+    };
+    let Ok(session) = api.daemon.session(cf) else {
+        tracing::warn!(%cf, "gateway: no session (removed?); its port is not served");
+        return false;
+    };
+    let stats = Arc::new(GatewayStats::default());
+    let vehicle = Vehicle::new(api.clone(), &config, session, socket, Arc::clone(&stats));
+    let cancel = ports.shutdown.child_token();
+    let task = tokio::spawn(vehicle.run(cancel.clone()));
+    tracing::info!(%cf, %addr, "gateway: serving udp://{addr}");
+    ports.assigned.insert(cf.to_owned(), addr.port());
+    ports.served.push(Served {
+        port: GatewayPort {
+            cf: cf.to_owned(),
+            addr,
+            stats,
+        },
+        cancel,
+        task,
+    });
+    true
 }
 
 /// Bind every Crazyflie's port and start its task (nothing when `[gateway]` is off).
@@ -104,8 +220,9 @@ pub async fn start(
     config: &GatewayConfig,
     shutdown: &CancellationToken,
 ) -> Result<Gateway, GatewayError> {
+    let gateway = Gateway::default();
     if !config.enabled {
-        return Ok(Gateway::default());
+        return Ok(gateway);
     }
     let daemon_config = Arc::clone(api.daemon.config());
     let mut bound = Vec::new();
@@ -113,30 +230,90 @@ pub async fn start(
         let port = config.port_of(i).ok_or_else(|| GatewayError::NoPort {
             cf: cf.name.clone(),
         })?;
-        let addr = SocketAddr::new(config.bind, port);
-        let socket = UdpSocket::bind(addr)
-            .await
-            .map_err(|source| GatewayError::Bind {
-                cf: cf.name.clone(),
-                addr,
-                source,
-            })?;
-        let addr = socket.local_addr().unwrap_or(addr);
+        let (addr, socket) = bind(&cf.name, SocketAddr::new(config.bind, port)).await?;
         bound.push((cf.name.clone(), addr, socket));
     }
-    let mut gateway = Gateway::default();
+    let mut ports = gateway.lock();
+    ports.config = Some(config.clone());
+    ports.shutdown = shutdown.child_token();
     for (cf, addr, socket) in bound {
-        let Ok(session) = api.daemon.session(&cf) else {
-            tracing::warn!(%cf, "gateway: no session (removed?); its port is not served");
+        serve(api, &mut ports, &cf, addr, socket);
+    }
+    drop(ports);
+    Ok(gateway)
+}
+
+/// A Crazyflie added at run time (`Fleet.AddCf`, or the second half of a reconnect) gets a
+/// port: the one it had before if it had one, else the lowest from `base_port` that no other
+/// Crazyflie has had, trying [`ADDED_PORT_TRIES`] of them. `None` when the gateway is off or
+/// no port could be bound (logged: the Crazyflie is served without a gateway port).
+pub async fn add(api: &Api, cf: &str) -> Option<SocketAddr> {
+    let gateway = api.gateway.get()?;
+    let (config, candidates) = {
+        let ports = gateway.lock();
+        let config = ports.config.clone()?;
+        if let Some(s) = ports.served.iter().find(|s| s.port.cf == cf) {
+            return Some(s.port.addr);
+        }
+        let taken: Vec<u16> = ports
+            .assigned
+            .iter()
+            .filter(|(n, _)| n.as_str() != cf)
+            .map(|(_, p)| *p)
+            .chain(ports.served.iter().map(|s| s.port.addr.port()))
+            .collect();
+        let fresh = (0..=u16::MAX - config.base_port)
+            .map(|i| config.base_port + i)
+            .filter(|p| !taken.contains(p))
+            .take(usize::from(ADDED_PORT_TRIES));
+        let candidates: Vec<u16> = ports
+            .assigned
+            .get(cf)
+            .copied()
+            .into_iter()
+            .chain(fresh)
+            .collect();
+        (config, candidates)
+    };
+    for port in candidates {
+        let Ok((addr, socket)) = bind(cf, SocketAddr::new(config.bind, port)).await else {
             continue;
         };
-        let stats = Arc::new(GatewayStats::default());
-        let vehicle = Vehicle::new(api.clone(), config, session, socket, Arc::clone(&stats));
-        tokio::spawn(vehicle.run(shutdown.child_token()));
-        tracing::info!(%cf, %addr, "gateway: serving udp://{addr}");
-        gateway.ports.push(GatewayPort { cf, addr, stats });
+        let mut ports = gateway.lock();
+        return serve(api, &mut ports, cf, addr, socket).then_some(addr);
     }
-    Ok(gateway)
+    tracing::warn!(%cf, "gateway: no free port for a Crazyflie added at run time; not served");
+    None
+}
+
+/// A Crazyflie removed at run time loses its port: its task ends (its client's lease with it)
+/// and lets go of the socket before this returns (at most [`REMOVE_WAIT`]).
+pub async fn remove(api: &Api, cf: &str) {
+    let Some(gateway) = api.gateway.get() else {
+        return;
+    };
+    let served = {
+        let mut ports = gateway.lock();
+        let Some(i) = ports.served.iter().position(|s| s.port.cf == cf) else {
+            return;
+        };
+        ports.served.remove(i)
+    };
+    served.cancel.cancel();
+    if tokio::time::timeout(REMOVE_WAIT, served.task)
+        .await
+        .is_err()
+    {
+        tracing::warn!(%cf, "gateway: the port's task did not end in time");
+    }
+    tracing::info!(%cf, addr = %served.port.addr, "gateway: port closed (Crazyflie removed)");
+}
+
+/// The holder radiod's own lease shows after a take-over (`Cf.lease_holder`, and in the
+/// refusal another client gets).
+fn radiod_holder(landing: bool, why: &str) -> String {
+    let doing = if landing { "landing" } else { "holding" };
+    format!("radiod: {doing} after gateway take-over ({why})")
 }
 
 type Replied = (
@@ -152,8 +329,8 @@ struct Vehicle {
     core: GatewayCore,
     allow: Vec<std::net::IpAddr>,
     lease_ttl: Duration,
-    /// The lease taken for the driver, if one drives.
-    lease: Option<String>,
+    /// The lease taken for the driver, or radiod's after a take-over.
+    lease: Option<Held>,
     in_flight: Arc<()>,
     replies_tx: mpsc::Sender<Replied>,
     replies_rx: mpsc::Receiver<Replied>,
@@ -179,7 +356,7 @@ impl Vehicle {
                 idle_timeout: idle,
             }),
             allow: config.allow.clone(),
-            lease_ttl: idle.clamp(TTL_RANGE.0, TTL_RANGE.1),
+            lease_ttl: idle.max(TTL_RANGE.0) + LEASE_SLACK,
             lease: None,
             in_flight: Arc::new(()),
             replies_tx,
@@ -194,6 +371,9 @@ impl Vehicle {
 
     async fn run(mut self, shutdown: CancellationToken) {
         let mut events = self.session.subscribe();
+        let mut status = self.session.status();
+        // A closed watch answers at once, every time: its branch goes when it closes.
+        let mut status_open = true;
         let mut tick = tokio::time::interval(IDLE_TICK);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut buf = [0u8; 64];
@@ -216,17 +396,24 @@ impl Vehicle {
                     }
                     Err(RecvError::Closed) => break,
                 },
+                r = status.changed(), if status_open => match r {
+                    Ok(()) => self.follow_status(),
+                    Err(_) => status_open = false,
+                },
                 _ = tick.tick() => self.idle().await,
             }
         }
-        if let Some(id) = self.lease.take() {
-            self.end_lease(&id).await;
+        match self.lease.take() {
+            Some(Held::Client(id)) => self.end_lease(&id).await,
+            Some(Held::Radiod { id, .. }) => self.end_radiods(&id),
+            None => {}
         }
         let s = &self.stats;
         let n = |c: &AtomicU64| c.load(Ordering::Relaxed);
         tracing::info!(cf = %self.session.name(), datagrams_in = n(&s.datagrams_in),
             not_allowed = n(&s.not_allowed), rejected = self.core.rejected,
-            refused = n(&s.refused), requests_dropped = n(&s.requests_dropped),
+            refused = n(&s.refused), params_refused = n(&s.params_refused),
+            requests_dropped = n(&s.requests_dropped),
             request_failures = n(&s.request_failures), sent = n(&s.sent),
             sent_dropped = n(&s.sent_dropped), events_lagged = n(&s.events_lagged),
             orphan_log_data = self.core.orphan_log_data, "gateway: stopped");
@@ -311,6 +498,20 @@ impl Vehicle {
                 self.stats.refused.fetch_add(1, Ordering::Relaxed);
                 self.notice(from, &r.message());
             }
+            Uplink::ParamRefused { then, name } => {
+                self.stats.params_refused.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(cf = %self.session.name(), %from, %name, "gateway: a write of a param radiod owns refused");
+                self.notice(from, &format!("{name} is radiod's own: not written"));
+                match *then {
+                    Uplink::Reply(p) => self.send(from, &p),
+                    Uplink::Request {
+                        packet,
+                        expect,
+                        kind,
+                    } => self.request(from, &packet, expect, kind),
+                    _ => {}
+                }
+            }
             Uplink::Ignored => {}
         }
     }
@@ -380,7 +581,7 @@ impl Vehicle {
     /// Keep the driver's lease alive while it is heard; a lease that ended meanwhile
     /// (preempted, expired) leaves nobody driving.
     fn renew(&mut self) {
-        let Some(id) = &self.lease else {
+        let Some(Held::Client(id)) = &self.lease else {
             self.core.lease_lost();
             return;
         };
@@ -392,6 +593,8 @@ impl Vehicle {
     }
 
     async fn control(&mut self, from: SocketAddr, packet: &[u8], need: LeaseNeed) {
+        // A take-over the status watch has not shown yet: radiod's before anything is sent.
+        self.follow_status();
         if need == LeaseNeed::Acquire {
             let name = self.session.name().to_owned();
             let info = match self.api.leases.acquire(
@@ -421,19 +624,27 @@ impl Vehicle {
                 return;
             }
             tracing::info!(cf = %name, %from, packet = ?packet, "gateway: lease taken for a client");
-            self.lease = Some(info.lease_id);
+            self.lease = Some(Held::Client(info.lease_id));
             self.core.lease_taken(from);
         } else if self.core.driver() != Some(from) {
-            // Its lease ended in `renew` just now: ask again next packet.
+            // Its lease ended in `renew` just now (ask again next packet), or radiod took the
+            // flight over in `follow_status`.
             self.stats.refused.fetch_add(1, Ordering::Relaxed);
-            self.notice(from, "not flown: the lease ended");
+            let text = match &self.lease {
+                Some(Held::Radiod { why, .. }) => format!(
+                    "not flown: radiod took this flight over ({why}) and holds the lease until \
+                     it is down"
+                ),
+                _ => "not flown: the lease ended".to_owned(),
+            };
+            self.notice(from, &text);
             return;
         } else if !self.session.status().borrow().piloted {
-            // radiod took the flight over (a guard, a stop, the firmware's fallback): the
-            // client's packets would fight its landing.
+            // The pilot's control ended without a flight to take over (on the ground, or
+            // after the link was lost): the client's lease ends.
             self.stats.refused.fetch_add(1, Ordering::Relaxed);
             self.notice(from, "not flown: radiod took this flight over");
-            if let Some(id) = self.lease.take() {
+            if let Some(Held::Client(id)) = self.lease.take() {
                 let _ = self
                     .api
                     .leases
@@ -466,14 +677,115 @@ impl Vehicle {
                 }
             }
             if gone.was_driver {
-                if let Some(id) = self.lease.take() {
-                    self.end_lease(&id).await;
+                if let Some(Held::Client(id)) = self.lease.clone() {
+                    self.lease = None;
+                    self.end_client_lease(&id).await;
                 }
             }
         }
+        if let Some(Held::Radiod { id, .. }) = &self.lease {
+            if self.api.leases.renew(id).is_err() {
+                // Ended elsewhere (the Crazyflie was removed): nothing left to hold.
+                self.lease = None;
+            }
+        }
+        self.follow_status();
         self.stats
             .rejected
             .store(self.core.rejected, Ordering::Relaxed);
+        self.stats
+            .orphan_log_data
+            .store(self.core.orphan_log_data, Ordering::Relaxed);
+        self.stats
+            .clients
+            .store(self.core.clients().count() as u64, Ordering::Relaxed);
+    }
+
+    /// The driver went quiet: in the air its lease becomes radiod's first (so that nobody
+    /// takes the vehicle between the end and radiod's take-over), then the session applies the
+    /// client's end action (`pilot_end`: radiod lands or holds it); on the ground it simply
+    /// ends.
+    async fn end_client_lease(&mut self, id: &str) {
+        let (piloted, state) = {
+            let s = self.session.status();
+            let s = s.borrow();
+            (s.piloted, s.state)
+        };
+        if !(piloted && state.is_airborne()) {
+            self.end_lease(id).await;
+            return;
+        }
+        let end_action = self.api.leases.info(id).map(|(i, _)| i.end_action);
+        let landing = end_action != Some(radiod_api::v1::LeaseEndAction::Hold as i32);
+        let why = TakeOver::LeaseEnded.to_string();
+        let holder = radiod_holder(landing, &why);
+        // An error: the lease ended meanwhile (preempted, expired), and whoever ended it
+        // applied its end.
+        let Ok(action) = self.api.leases.hand_to_radiod(id, holder, self.lease_ttl) else {
+            return;
+        };
+        tracing::warn!(cf = %self.session.name(), "gateway: the driver went quiet in the air; radiod takes the flight over");
+        self.lease = Some(Held::Radiod {
+            id: id.to_owned(),
+            why,
+        });
+        let end = match action {
+            EndAction::Hold => LeaseEnd::Hold,
+            EndAction::Land => LeaseEnd::Land,
+        };
+        if let Err(e) = self.session.end_lease(end).await {
+            tracing::warn!(cf = %self.session.name(), %e, "gateway: the lease's end action failed");
+        }
+        self.follow_status();
+    }
+
+    /// Follow the session's status: a flight radiod took over (a guard, positions gone stale,
+    /// the firmware's fallback, a stop of radiod) turns the driver's lease into radiod's; once
+    /// the vehicle is down or held radiod's lease ends, with no action.
+    fn follow_status(&mut self) {
+        let (piloted, taken_over, state) = {
+            let s = self.session.status();
+            let s = s.borrow();
+            (s.piloted, s.taken_over, s.state)
+        };
+        match self.lease.clone() {
+            Some(Held::Client(id)) if !piloted => {
+                let Some(why) = taken_over else { return };
+                let why = why.to_string();
+                let holder = radiod_holder(state == SessionState::Landing, &why);
+                match self.api.leases.hand_to_radiod(&id, holder, self.lease_ttl) {
+                    Ok(_) => {
+                        tracing::warn!(cf = %self.session.name(), %why, "gateway: radiod took the client's flight over; it holds the lease until the Crazyflie is down");
+                        if let Some(d) = self.core.driver() {
+                            self.notice(
+                                d,
+                                &format!(
+                                    "radiod took this flight over ({why}) and holds the lease \
+                                     until it is down"
+                                ),
+                            );
+                        }
+                        self.lease = Some(Held::Radiod { id, why });
+                    }
+                    Err(_) => self.lease = None,
+                }
+                self.core.lease_lost();
+            }
+            Some(Held::Radiod { id, .. }) if !piloted && taken_over.is_none() => {
+                tracing::info!(cf = %self.session.name(), ?state, "gateway: the flight radiod took over is down or held; its lease ends");
+                self.end_radiods(&id);
+                self.lease = None;
+            }
+            _ => {}
+        }
+    }
+
+    /// radiod's own lease ends: no end action (radiod flew the vehicle down or holds it).
+    fn end_radiods(&self, id: &str) {
+        let _ = self
+            .api
+            .leases
+            .end(id, radiod_api::v1::LeaseEndReason::Released, None);
     }
 
     /// The driver went quiet or the gateway stops: its lease ends (RELEASED) with its end

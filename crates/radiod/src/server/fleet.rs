@@ -155,7 +155,7 @@ pub fn cf_message(
     lease_holder: String,
     state_time: SystemTime,
     battery_low_v: f32,
-    gateway: Option<std::net::SocketAddr>,
+    gateway: Option<crate::gateway::GatewayPort>,
 ) -> pb::Cf {
     let s = h.status().borrow().clone();
     pb::Cf {
@@ -184,7 +184,30 @@ pub fn cf_message(
             .unwrap_or_default(),
         reboots: s.reboots,
         report_losses: s.report_losses,
-        gateway_uri: gateway.map(|a| format!("udp://{a}")).unwrap_or_default(),
+        gateway_uri: gateway
+            .as_ref()
+            .map(|g| format!("udp://{}", g.addr))
+            .unwrap_or_default(),
+        gateway: gateway.map(|g| gateway_stats(&g.stats)),
+    }
+}
+
+/// The gateway's counters of one Crazyflie as the API shows them.
+pub fn gateway_stats(s: &crate::gateway::GatewayStats) -> pb::GatewayStats {
+    use std::sync::atomic::Ordering::Relaxed;
+    pb::GatewayStats {
+        clients: u32::try_from(s.clients.load(Relaxed)).unwrap_or(u32::MAX),
+        datagrams_in: s.datagrams_in.load(Relaxed),
+        not_allowed: s.not_allowed.load(Relaxed),
+        clients_refused: s.rejected.load(Relaxed),
+        refused: s.refused.load(Relaxed),
+        params_refused: s.params_refused.load(Relaxed),
+        requests_dropped: s.requests_dropped.load(Relaxed),
+        request_failures: s.request_failures.load(Relaxed),
+        sent: s.sent.load(Relaxed),
+        sent_dropped: s.sent_dropped.load(Relaxed),
+        events_lagged: s.events_lagged.load(Relaxed),
+        orphan_log_data: s.orphan_log_data.load(Relaxed),
     }
 }
 
@@ -275,6 +298,7 @@ impl Fleet for FleetService {
             }
             e => session_status(e),
         })?;
+        crate::gateway::add(&self.api, &name).await;
         Ok(Response::new(pb::AddCfResponse {
             cf: Some(self.api.cf(&name)?),
         }))
@@ -291,6 +315,7 @@ impl Fleet for FleetService {
             .remove_cf(&r.cf)
             .await
             .map_err(session_status)?;
+        crate::gateway::remove(&self.api, &r.cf).await;
         self.api.forget_cf(&r.cf);
         Ok(Response::new(pb::RemoveCfResponse {}))
     }
@@ -313,11 +338,15 @@ impl Fleet for FleetService {
             .remove_cf(&r.cf)
             .await
             .map_err(session_status)?;
+        // The gateway's task follows the old session: it goes with it, and a new one serves
+        // the new session on the same port.
+        crate::gateway::remove(&self.api, &r.cf).await;
         self.api
             .daemon
             .add_cf(config)
             .await
             .map_err(session_status)?;
+        crate::gateway::add(&self.api, &r.cf).await;
         Ok(Response::new(pb::ReconnectCfResponse {
             cf: Some(self.api.cf(&r.cf)?),
         }))

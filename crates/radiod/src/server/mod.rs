@@ -140,13 +140,14 @@ impl Api {
         }
     }
 
-    fn set_gateway(&self, g: crate::gateway::Gateway) {
+    /// The gateway started for this API ([`crate::gateway::start`]); a second one is ignored.
+    pub fn set_gateway(&self, g: crate::gateway::Gateway) {
         let _ = self.gateway.set(g);
     }
 
     /// The gateway port of `cf`, if the gateway serves it.
-    pub fn gateway_port(&self, cf: &str) -> Option<std::net::SocketAddr> {
-        self.gateway.get().and_then(|g| g.port_of(cf))
+    pub fn gateway_port(&self, cf: &str) -> Option<crate::gateway::GatewayPort> {
+        self.gateway.get().and_then(|g| g.port(cf))
     }
 }
 
@@ -200,7 +201,7 @@ pub async fn run(
             return Err(e.into());
         }
     };
-    for p in &gateway.ports {
+    for p in gateway.ports() {
         // On stdout, one line per Crazyflie, so a script can read where to connect.
         println!("gateway {} udp://{}", p.cf, p.addr);
     }

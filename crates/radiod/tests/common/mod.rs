@@ -50,6 +50,8 @@ pub struct ServerOptions {
     pub daemon: fn(&mut DaemonOptions),
     /// The server's limits (`[daemon.limits]`).
     pub limits: radiod::config::ServerLimits,
+    /// Serve the cflib gateway too (`[gateway]`, on free loopback ports: `TestServer::gateway_base`).
+    pub gateway: bool,
 }
 
 impl Default for ServerOptions {
@@ -63,6 +65,7 @@ impl Default for ServerOptions {
             configure: |_| {},
             daemon: |_| {},
             limits: Default::default(),
+            gateway: false,
         }
     }
 }
@@ -79,6 +82,27 @@ pub struct TestServer {
     pub shutdown: CancellationToken,
     /// Holds the recording and TOC-cache directories.
     pub dir: Arc<tempfile::TempDir>,
+    /// The gateway's first port, when it serves one.
+    pub gateway_base: Option<u16>,
+}
+
+/// A loopback UDP port from which `n` in a row are free now.
+pub fn free_udp_base(n: u16) -> u16 {
+    for _ in 0..50 {
+        let probe = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let base = probe.local_addr().expect("addr").port();
+        drop(probe);
+        if base.checked_add(n).is_none() {
+            continue;
+        }
+        let all: Vec<_> = (0..n)
+            .map(|i| std::net::UdpSocket::bind(("127.0.0.1", base + i)))
+            .collect();
+        if all.iter().all(Result::is_ok) {
+            return base;
+        }
+    }
+    panic!("no {n} free UDP ports in a row");
 }
 
 /// Start a server on the current runtime (which must be a real-time multi-thread one).
@@ -89,6 +113,15 @@ pub async fn start(options: ServerOptions) -> TestServer {
     config.daemon.recording_dir = dir.path().join("rec");
     config.daemon.toc_cache_dir = Some(dir.path().join("toc"));
     (options.configure)(&mut config);
+    // Room for Crazyflies added at run time too.
+    let gateway_base = options
+        .gateway
+        .then(|| free_udp_base(options.cfs as u16 + 4));
+    if let Some(base) = gateway_base {
+        config.gateway.enabled = true;
+        config.gateway.base_port = base;
+    }
+    let gateway_config = config.gateway.clone();
     let shutdown = CancellationToken::new();
     let mut daemon_options = DaemonOptions {
         record: options.record,
@@ -106,6 +139,12 @@ pub async fn start(options: ServerOptions) -> TestServer {
         );
     }
     let api = Api::new(Arc::new(daemon));
+    if gateway_base.is_some() {
+        let g = radiod::gateway::start(&api, &gateway_config, &shutdown)
+            .await
+            .expect("the gateway starts");
+        api.set_gateway(g);
+    }
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
         .await
         .expect("bind");
@@ -130,6 +169,7 @@ pub async fn start(options: ServerOptions) -> TestServer {
         ca_pem: ca.map(|c| c.ca_pem),
         shutdown,
         dir: Arc::new(dir),
+        gateway_base,
     };
     if options.ready {
         // Poses arrive at 100 Hz; give every session a fresh one before the first takeoff.

@@ -36,15 +36,21 @@ fn report() -> InitReport {
         });
     }
     let mut param_toc = Toc::new(TocInfo {
-        count: 1,
+        count: 3,
         crc: 0x0102_0304,
     });
-    param_toc.insert(TocEntry {
-        id: 0,
-        group: name("commander"),
-        name: name("enHighLevel"),
-        ty: ParamType::plain(ParamKind::U8),
-    });
+    for (id, g, n, kind) in [
+        (0, "commander", "enHighLevel", ParamKind::U8),
+        (1, "hlCommander", "vland", ParamKind::F32),
+        (2, "rfw", "ctrlType", ParamKind::U8),
+    ] {
+        param_toc.insert(TocEntry {
+            id,
+            group: name(g),
+            name: name(n),
+            ty: ParamType::plain(kind),
+        });
+    }
     InitReport {
         protocol_version: 10,
         log_toc,
@@ -126,7 +132,7 @@ fn both_tocs_are_answered_from_the_startup_report() {
     let Uplink::Reply(r) = up(&mut c, MS, 1, &[h(2, 0), 0x03]) else {
         panic!()
     };
-    assert_eq!(&r[1..], &[0x03, 1, 0, 0x04, 0x03, 0x02, 0x01]);
+    assert_eq!(&r[1..], &[0x03, 3, 0, 0x04, 0x03, 0x02, 0x01]);
     let Uplink::Reply(r) = up(&mut c, MS, 1, &[h(2, 0), 0x02, 0, 0]) else {
         panic!()
     };
@@ -297,7 +303,7 @@ fn moving_packets_need_the_lease_and_one_driver_at_a_time() {
         Uplink::Request { .. }
     ));
     assert!(matches!(
-        up(&mut c, MS, 2, &[h(2, 2), 0, 0, 1]),
+        up(&mut c, MS, 2, &[h(2, 2), 1, 0, 0, 0, 0x80, 0x3E]),
         Uplink::Request { .. }
     ));
     // radiod's ports are never the client's.
@@ -409,4 +415,85 @@ fn a_drivers_packets_tell_the_session_what_they_ask_for() {
     assert_eq!(pilot_intent(&zeros(h(3, 0), 14), 0.5), None);
     assert_eq!(pilot_intent(&[h(9, 1), 0x01, 1], 0.5), None);
     assert_eq!(pilot_intent(&[], 0.5), None);
+}
+
+/// Issue 16: a client cannot change the params radiod configures and flies by. A write is
+/// answered with the value the vehicle still has (a read stands in for it), so cflib's
+/// `set_value` returns and its copy is the vehicle's; set-by-name and persistence get
+/// `EACCES`. Other params are written as before.
+#[test]
+fn params_radiod_owns_are_not_written() {
+    assert!(is_radiod_param("rfw", "ctrlType"));
+    assert!(is_radiod_param("comp", "rate"));
+    assert!(is_radiod_param("pid_z", "kp"));
+    assert!(is_radiod_param("stabilizer", "controller"));
+    assert!(is_radiod_param("commander", "enHighLevel"));
+    assert!(!is_radiod_param("hlCommander", "vland"));
+    assert!(!is_radiod_param("rfw", "hoverThrustX"));
+    assert!(!is_radiod_param("stabilizer", "controllerX"));
+    let mut c = core();
+    for (id, full) in [(0u8, "commander.enHighLevel"), (2, "rfw.ctrlType")] {
+        let u = up(&mut c, MS, 1, &[h(2, 2), id, 0, 0]);
+        let Uplink::ParamRefused { then, name } = u else {
+            panic!("{u:?}")
+        };
+        assert_eq!(name, full);
+        let Uplink::Request {
+            packet,
+            expect,
+            kind,
+        } = *then
+        else {
+            panic!()
+        };
+        assert_eq!(packet[0], Header::new(Port::PARAM, Channel::C1).to_byte());
+        assert_eq!(&packet[1..], &[id, 0], "a read of the same id");
+        assert_eq!(&expect[..], &[id, 0]);
+        assert_eq!(kind, ReplyKind::ReadAsWrite);
+        // The read's reply [id, status 0, value] answers the write as [id, value].
+        let reply = c.handle_reply(addr(1), kind, &[h(2, 1), id, 0, 0, 1]);
+        assert_eq!(reply[0] >> 4, 2);
+        assert_eq!(
+            reply[0] & 0x03,
+            2,
+            "on the write channel, where cflib waits"
+        );
+        assert_eq!(&reply[1..], &[id, 0, 1]);
+    }
+    // Set by name: EACCES, names echoed.
+    let mut by_name = vec![h(2, 3), 0x00];
+    by_name.extend_from_slice(b"rfw\0thrustCtrl\0");
+    by_name.extend_from_slice(&[0x08, 0]);
+    let Uplink::ParamRefused { then, name } = up(&mut c, MS, 1, &by_name) else {
+        panic!()
+    };
+    assert_eq!(name, "rfw.thrustCtrl");
+    let Uplink::Reply(r) = *then else { panic!() };
+    let mut want = vec![0x00];
+    want.extend_from_slice(b"rfw\0thrustCtrl\0");
+    want.push(Errno::Eacces.code());
+    assert_eq!(&r[1..], &want[..]);
+    // Persistent store of one: EACCES.
+    let Uplink::ParamRefused { then, .. } = up(&mut c, MS, 1, &[h(2, 3), 0x03, 2, 0]) else {
+        panic!()
+    };
+    assert_eq!(*then, Uplink::Reply(frame(&[h(2, 3), 0x03, 2, 0, 13])));
+    // Others go to the vehicle.
+    let mut other = vec![h(2, 3), 0x00];
+    other.extend_from_slice(b"hlCommander\0vland\0");
+    other.extend_from_slice(&[0x06, 0, 0, 0x80, 0x3E]);
+    assert!(matches!(up(&mut c, MS, 1, &other), Uplink::Request { .. }));
+    assert!(matches!(
+        up(&mut c, MS, 1, &[h(2, 2), 1, 0, 0, 0, 0x80, 0x3E]),
+        Uplink::Request {
+            kind: ReplyKind::AsIs,
+            ..
+        }
+    ));
+    // Before the TOC is known, nothing is written.
+    assert_eq!(
+        c.handle_datagram(MS, addr(1), &[h(2, 2), 1, 0, 0, 0, 0x80, 0x3E], None)
+            .unwrap(),
+        Uplink::Refused(Refusal::NotReady)
+    );
 }

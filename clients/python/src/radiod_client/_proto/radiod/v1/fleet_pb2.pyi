@@ -147,6 +147,7 @@ class Cf(_message.Message):
     REBOOTS_FIELD_NUMBER: _builtins.int
     REPORT_LOSSES_FIELD_NUMBER: _builtins.int
     GATEWAY_URI_FIELD_NUMBER: _builtins.int
+    GATEWAY_FIELD_NUMBER: _builtins.int
     name: _builtins.str
     """Unique name, the key every other call uses: 1 to 32 characters of lower-case letters,
     digits, '-' and '_', starting with a letter (e.g. "cf1").
@@ -200,7 +201,7 @@ class Cf(_message.Message):
     gateway_uri: _builtins.str
     """Where stock cflib clients reach this Crazyflie through radiod's gateway
     (docs/gateway.md), e.g. "udp://127.0.0.1:19850"; empty when the gateway is off or does
-    not serve it (a Crazyflie added at run time).
+    not serve it (no port could be bound for a Crazyflie added at run time).
     """
     @_builtins.property
     def groups(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
@@ -213,6 +214,12 @@ class Cf(_message.Message):
     @_builtins.property
     def health(self) -> Global___Health:
         """Health."""
+
+    @_builtins.property
+    def gateway(self) -> Global___GatewayStats:
+        """The gateway's counters for this Crazyflie, since its port opened; unset when
+        `gateway_uri` is empty.
+        """
 
     def __init__(
         self,
@@ -230,16 +237,87 @@ class Cf(_message.Message):
         reboots: _builtins.int = ...,
         report_losses: _builtins.int = ...,
         gateway_uri: _builtins.str = ...,
+        gateway: Global___GatewayStats | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "health", b"health", "state_time", b"state_time"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "gateway", b"gateway", "health", b"health", "state_time", b"state_time"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "gateway_uri", b"gateway_uri", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "reboots", b"reboots", "report_losses", b"report_losses", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "gateway", b"gateway", "gateway_uri", b"gateway_uri", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "reboots", b"reboots", "report_losses", b"report_losses", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__agent: _TypeAlias = _typing.Literal["agent"]  # noqa: Y015
     _WhichOneofArgType__agent: _TypeAlias = _typing.Literal["_agent", b"_agent"]  # noqa: Y015
     def WhichOneof(self, oneof_group: _WhichOneofArgType__agent) -> _WhichOneofReturnType__agent | None: ...
 
 Global___Cf: _TypeAlias = Cf  # noqa: Y015
+
+@_typing.final
+class GatewayStats(_message.Message):
+    """The cflib gateway's counters for one Crazyflie (docs/gateway.md, "Full policies"). Each
+    counts from the moment the port opened (radiod's start, or the AddCf); none is reset.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    CLIENTS_FIELD_NUMBER: _builtins.int
+    DATAGRAMS_IN_FIELD_NUMBER: _builtins.int
+    NOT_ALLOWED_FIELD_NUMBER: _builtins.int
+    CLIENTS_REFUSED_FIELD_NUMBER: _builtins.int
+    REFUSED_FIELD_NUMBER: _builtins.int
+    PARAMS_REFUSED_FIELD_NUMBER: _builtins.int
+    REQUESTS_DROPPED_FIELD_NUMBER: _builtins.int
+    REQUEST_FAILURES_FIELD_NUMBER: _builtins.int
+    SENT_FIELD_NUMBER: _builtins.int
+    SENT_DROPPED_FIELD_NUMBER: _builtins.int
+    EVENTS_LAGGED_FIELD_NUMBER: _builtins.int
+    ORPHAN_LOG_DATA_FIELD_NUMBER: _builtins.int
+    clients: _builtins.int
+    """Clients (source addresses) served now, at most `[gateway] max_clients`."""
+    datagrams_in: _builtins.int
+    """Datagrams received."""
+    not_allowed: _builtins.int
+    """Datagrams from an address `[gateway] allow` does not name, dropped."""
+    clients_refused: _builtins.int
+    """Datagrams of a new client while `max_clients` clients were served, dropped."""
+    refused: _builtins.int
+    """Packets refused with a console notice to the client: radiod's ports (10-12), radio
+    commands, continuous wave, TOC v1, a moving packet while another holder has the lease.
+    """
+    params_refused: _builtins.int
+    """Changes to params radiod owns (docs/gateway.md, "Params radiod owns"), not made."""
+    requests_dropped: _builtins.int
+    """Requests to the vehicle dropped because 32 were in flight already."""
+    request_failures: _builtins.int
+    """Requests to the vehicle that got no reply (a full queue, a timeout, the link gone)."""
+    sent: _builtins.int
+    """Datagrams sent to clients."""
+    sent_dropped: _builtins.int
+    """Datagrams to clients dropped because the socket could not take them at once."""
+    events_lagged: _builtins.int
+    """Session events (log data, console lines) the gateway lost because it lagged."""
+    orphan_log_data: _builtins.int
+    """Log data of a block no client owns any more (a late sample after its delete)."""
+    def __init__(
+        self,
+        *,
+        clients: _builtins.int = ...,
+        datagrams_in: _builtins.int = ...,
+        not_allowed: _builtins.int = ...,
+        clients_refused: _builtins.int = ...,
+        refused: _builtins.int = ...,
+        params_refused: _builtins.int = ...,
+        requests_dropped: _builtins.int = ...,
+        request_failures: _builtins.int = ...,
+        sent: _builtins.int = ...,
+        sent_dropped: _builtins.int = ...,
+        events_lagged: _builtins.int = ...,
+        orphan_log_data: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["clients", b"clients", "clients_refused", b"clients_refused", "datagrams_in", b"datagrams_in", "events_lagged", b"events_lagged", "not_allowed", b"not_allowed", "orphan_log_data", b"orphan_log_data", "params_refused", b"params_refused", "refused", b"refused", "request_failures", b"request_failures", "requests_dropped", b"requests_dropped", "sent", b"sent", "sent_dropped", b"sent_dropped"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___GatewayStats: _TypeAlias = GatewayStats  # noqa: Y015
 
 @_typing.final
 class ListCfsRequest(_message.Message):
