@@ -35,6 +35,8 @@ enum Command {
     Status(online::fleet::StatusArgs),
     /// A live table of the fleet that refreshes as it changes.
     Watch(online::fleet::WatchArgs),
+    /// The cflib gateway: each Crazyflie's port and its counters.
+    Gateway(online::fleet::GatewayArgs),
     /// Take off and hover (waits until FLYING; see `--lease-id`).
     Takeoff(online::flight::TakeoffArgs),
     /// Land where they are (waits until on the ground).
@@ -119,6 +121,7 @@ fn run_online(conn_args: &online::ConnArgs, command: Command) -> Result<(), CliE
         let conn = online::Conn::open(conn_args).await?;
         match command {
             Command::Status(a) => online::fleet::status(&conn, a).await,
+            Command::Gateway(a) => online::fleet::gateway(&conn, a).await,
             Command::Watch(a) => online::fleet::watch(&conn, a).await,
             Command::Scan(a) => online::fleet::scan(&conn, a).await,
             Command::Doctor(a) => online::doctor::run(&conn, a).await,

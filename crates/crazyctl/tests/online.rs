@@ -208,6 +208,23 @@ fn fleet_status_flight_and_errors_against_sim_4() {
         .count();
     assert_eq!(snapshots, 4, "{watch}");
 
+    // gateway: this radiod serves none, so every row says so, and the JSON has no counters.
+    let gateway = d.ok(&["gateway"]);
+    assert!(gateway.starts_with("NAME"), "{gateway}");
+    assert_eq!(
+        gateway.lines().filter(|l| l.contains("  -  ")).count(),
+        4,
+        "{gateway}"
+    );
+    let gateway: Value = serde_json::from_str(&d.ok(&["--json", "gateway"])).unwrap();
+    let cfs = gateway["cfs"].as_array().expect("cfs");
+    assert_eq!(cfs.len(), 4);
+    assert!(
+        cfs.iter()
+            .all(|c| c["gateway"].is_null() && c["gateway_uri"] == ""),
+        "{gateway}"
+    );
+
     // scan says where the list comes from.
     let scan = d.run(&["scan"]);
     assert_eq!(code(&scan), Some(0));

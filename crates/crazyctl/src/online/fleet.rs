@@ -52,6 +52,28 @@ pub(crate) async fn status(conn: &Conn, args: StatusArgs) -> Result<(), CliError
 }
 
 #[derive(Debug, Args)]
+pub(crate) struct GatewayArgs {
+    /// Crazyflies: names, `@GROUP` or `all` (the default).
+    #[arg(value_name = "TARGET")]
+    target: Vec<String>,
+}
+
+/// The cflib gateway: each Crazyflie's port and its counters (`Cf.gateway`).
+pub(crate) async fn gateway(conn: &Conn, args: GatewayArgs) -> Result<(), CliError> {
+    let t = target(&args.target)?;
+    let cfs = conn.list_cfs(Some(t)).await?;
+    if conn.json {
+        print_json(&json!({"cfs": cfs.iter().map(|c| json!({
+            "name": c.name,
+            "gateway_uri": c.gateway_uri,
+            "gateway": c.gateway.as_ref().map(render::gateway_stats),
+        })).collect::<Vec<_>>()}))
+    } else {
+        print_text(&render::gateway_table(&cfs))
+    }
+}
+
+#[derive(Debug, Args)]
 pub(crate) struct WatchArgs {
     /// Crazyflies: names, `@GROUP` or `all` (the default).
     #[arg(value_name = "TARGET")]

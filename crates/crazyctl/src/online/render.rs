@@ -149,7 +149,76 @@ pub(crate) fn cf(c: &pb::Cf) -> Value {
         "reboots": c.reboots,
         "report_losses": c.report_losses,
         "gateway_uri": c.gateway_uri,
+        "gateway": c.gateway.as_ref().map(gateway_stats),
     })
+}
+
+/// The gateway's counters of one Crazyflie, as JSON (field names as in the proto).
+pub(crate) fn gateway_stats(g: &pb::GatewayStats) -> Value {
+    json!({
+        "clients": g.clients,
+        "datagrams_in": g.datagrams_in,
+        "not_allowed": g.not_allowed,
+        "clients_refused": g.clients_refused,
+        "refused": g.refused,
+        "params_refused": g.params_refused,
+        "requests_dropped": g.requests_dropped,
+        "request_failures": g.request_failures,
+        "sent": g.sent,
+        "sent_dropped": g.sent_dropped,
+        "events_lagged": g.events_lagged,
+        "orphan_log_data": g.orphan_log_data,
+    })
+}
+
+pub(crate) const GATEWAY_HEADER: &[&str] = &[
+    "NAME",
+    "GATEWAY",
+    "CLIENTS",
+    "IN",
+    "SENT",
+    "REFUSED",
+    "PARAMS REFUSED",
+    "NOT ALLOWED",
+    "CLIENTS REFUSED",
+    "REQ DROPPED",
+    "REQ FAILED",
+    "SENT DROPPED",
+    "EVENTS LOST",
+    "ORPHAN LOG",
+];
+
+/// `crazyctl gateway`: each Crazyflie's gateway port and counters; `-` where it has none.
+pub(crate) fn gateway_table(cfs: &[pb::Cf]) -> String {
+    let mut t = Table::new(GATEWAY_HEADER);
+    for c in cfs {
+        let mut row = vec![c.name.clone()];
+        match (&c.gateway, c.gateway_uri.is_empty()) {
+            (Some(g), false) => {
+                row.push(c.gateway_uri.clone());
+                row.extend(
+                    [
+                        u64::from(g.clients),
+                        g.datagrams_in,
+                        g.sent,
+                        g.refused,
+                        g.params_refused,
+                        g.not_allowed,
+                        g.clients_refused,
+                        g.requests_dropped,
+                        g.request_failures,
+                        g.sent_dropped,
+                        g.events_lagged,
+                        g.orphan_log_data,
+                    ]
+                    .map(|v| v.to_string()),
+                );
+            }
+            _ => row.extend((1..GATEWAY_HEADER.len()).map(|_| "-".to_owned())),
+        }
+        t.row(row);
+    }
+    t.render()
 }
 
 /// The status table's columns for one Crazyflie.
@@ -311,6 +380,33 @@ mod tests {
         c.gateway_uri = "udp://127.0.0.1:19850".into();
         assert_eq!(cf_row(&c)[at], "udp://127.0.0.1:19850");
         assert_eq!(cf(&c)["gateway_uri"], "udp://127.0.0.1:19850");
+    }
+
+    #[test]
+    fn the_gateway_counters_are_a_table_and_in_the_json() {
+        let mut c = pb::Cf {
+            name: "cf1".into(),
+            ..Default::default()
+        };
+        let none = gateway_table(std::slice::from_ref(&c));
+        let row: Vec<&str> = none.lines().nth(1).unwrap().split_whitespace().collect();
+        assert_eq!(row.len(), GATEWAY_HEADER.len(), "{none}");
+        assert!(row[1..].iter().all(|c| *c == "-"), "{none}");
+        assert!(cf(&c)["gateway"].is_null());
+        c.gateway_uri = "udp://127.0.0.1:19850".into();
+        c.gateway = Some(pb::GatewayStats {
+            clients: 2,
+            params_refused: 7,
+            ..Default::default()
+        });
+        let text = gateway_table(std::slice::from_ref(&c));
+        let row: Vec<&str> = text.lines().nth(1).unwrap().split_whitespace().collect();
+        assert_eq!(row.len(), GATEWAY_HEADER.len(), "{text}");
+        assert_eq!(
+            (row[1], row[2], row[6]),
+            ("udp://127.0.0.1:19850", "2", "7")
+        );
+        assert_eq!(cf(&c)["gateway"]["params_refused"], 7);
     }
 
     #[test]
