@@ -18,6 +18,7 @@ import cflib.crtp
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.log import LogConfig
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
+from cflib.crtp.crtpstack import CRTPPort
 
 from peers import free_udp_base
 from radiod_client import Fleet
@@ -221,6 +222,12 @@ def test_a_cflib_hlc_flight_beside_grpc_telemetry_and_a_second_reader(gw):
     watcher.start()
     read = []
     with connect(gw, 2) as driver, connect(gw, 2) as reader:
+        # The high-level commander's results (port 8) go to the client that asked only.
+        results = {"driver": [], "reader": []}
+        for who, scf in (("driver", driver), ("reader", reader)):
+            scf.cf.add_port_callback(
+                CRTPPort.SETPOINT_HL, lambda pk, who=who: results[who].append(bytes(pk.data))
+            )
         lc = LogConfig("reader", period_in_ms=50)
         lc.add_variable("stateEstimate.z", "float")
         lc.data_received_cb.add_callback(lambda ts, d, _lc: read.append(d["stateEstimate.z"]))
@@ -232,6 +239,9 @@ def test_a_cflib_hlc_flight_beside_grpc_telemetry_and_a_second_reader(gw):
         hl.takeoff(0.5, 2.0)
         wait_for(lambda: cf3.state == common_pb2.FLIGHT_STATE_FLYING, 8)
         assert cf3.state == common_pb2.FLIGHT_STATE_FLYING, seen[-5:]
+        # The takeoff's result (command 7, TAKEOFF_2: [command, two request bytes, result 0]).
+        assert any(r[0] == 7 and r[3] == 0 for r in results["driver"]), results
+        assert results["reader"] == [], results
         # It holds the height: no climb past it over the next second and a half.
         mark = len(seen)
         time.sleep(1.5)

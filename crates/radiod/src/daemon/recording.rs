@@ -374,6 +374,8 @@ pub fn spawn_pump_for(
                     Ok(CfEvent::Computation { .. }) => {}
                     // The API's own log blocks: their subscribers decode them.
                     Ok(CfEvent::LogRaw { .. }) => {}
+                    // A gateway client's business (the high-level commander's results).
+                    Ok(CfEvent::HighLevelReply { .. }) => {}
                     Err(RecvError::Lagged(n)) => {
                         tracing::warn!(cf = %name, lost = n, "recording fell behind a session's events");
                     }

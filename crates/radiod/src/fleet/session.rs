@@ -118,6 +118,9 @@ pub enum CfEvent {
         /// The packed values, at most 26 bytes.
         data: Vec<u8>,
     },
+    /// A high-level commander reply (port 8, downlink: a command's result), the whole CRTP
+    /// packet, header first. The gateway forwards it to the client that drives the vehicle.
+    HighLevelReply { at: Duration, packet: Vec<u8> },
 }
 
 /// One session's settings.
@@ -1320,6 +1323,12 @@ impl Session {
             (Port::CONSOLE, _) => self.console_text(at, payload),
             (Port::COMPUTATION, Channel::C1 | Channel::C3) => {
                 let _ = self.events.send(CfEvent::Computation {
+                    at,
+                    packet: packet.to_vec(),
+                });
+            }
+            (Port::HIGH_LEVEL, _) => {
+                let _ = self.events.send(CfEvent::HighLevelReply {
                     at,
                     packet: packet.to_vec(),
                 });

@@ -7,7 +7,7 @@
 //!                                      │                └─ reply ─▶ bounded mpsc ─▶ core ─▶ cflib
 //!                                      ├─ control ─▶ lease check/renew ─▶ SchedulerHandle::send_only
 //!                                      └─ estop ───▶ SessionHandle::emergency_stop
-//!  session events (log data, console) ─▶ core ─▶ the client that owns the block / every client
+//!  session events (log data, console, HLC results) ─▶ core ─▶ the block's owner / every client / the driver
 //! ```
 //!
 //! # Full policies
@@ -748,6 +748,15 @@ impl Vehicle {
             let s = s.borrow();
             (s.piloted, s.taken_over, s.state)
         };
+        // Called on every status change: most of them change nothing here.
+        let due = match &self.lease {
+            Some(Held::Client(_)) => !piloted && taken_over.is_some(),
+            Some(Held::Radiod { .. }) => !piloted && taken_over.is_none(),
+            None => false,
+        };
+        if !due {
+            return;
+        }
         match self.lease.clone() {
             Some(Held::Client(id)) if !piloted => {
                 let Some(why) = taken_over else { return };
@@ -822,6 +831,13 @@ impl Vehicle {
                     for p in &packets {
                         self.send(to, p);
                     }
+                }
+            }
+            // The result of a high-level command: only the driver sends those (another
+            // client's are refused), so it goes to the driver alone.
+            CfEvent::HighLevelReply { packet, .. } => {
+                if let Some(to) = self.core.driver() {
+                    self.send(to, &packet);
                 }
             }
             CfEvent::Log { .. } | CfEvent::Computation { .. } => {}
