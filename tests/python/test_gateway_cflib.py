@@ -272,6 +272,7 @@ def test_a_cflib_hlc_flight_beside_grpc_telemetry_and_a_second_reader(gw):
 
 def test_a_flight_is_refused_while_grpc_holds_the_lease(gw):
     cf1 = gw.fleet.cf("cf1")
+    refused = cf1.info().gateway.refused
     with gw.fleet.lease("cf1", ttl=10.0, holder_name="grpc-pilot"):
         with connect(gw, 0) as scf:
             text = console_text(scf)
@@ -287,6 +288,8 @@ def test_a_flight_is_refused_while_grpc_holds_the_lease(gw):
         assert "not flown" in "".join(text) and "grpc-pilot" in "".join(text), text
         assert z and max(z) < 0.05, z
         assert cf1.info().lease_holder == "grpc-pilot"
+        # The Fleet service counted the refused takeoff (Cf.gateway.refused).
+        assert cf1.info().gateway.refused > refused
 
 
 def test_the_emergency_stop_works_for_any_client(gw):
