@@ -770,6 +770,53 @@ static void test_watchdog_recovery_above_the_setpoint_keeps_the_trim(void)
     CHECK(fabsf(u_after - (40000.0f + trim)) < 60.0f);
 }
 
+/* Descending at 0.5 m/s, one 100 Hz position per outer step: once in step
+ * with the loop, and once out of step with it (two positions 2 ms apart in
+ * one 10 ms step, none in the next), as radiod's broadcasts met the loop in
+ * chaos seed 924. Both give the z derivative of the speed (kd 15000 units
+ * per m/s); the printed one-step form gave 0 and twice it in turn, 15 000
+ * units apart. */
+static void z_derivative_range(int out_of_step, float *d_min, float *d_max)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    float z = -1.0f;
+    int i;
+    rfw_config_default(&cfg);
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    fly_setup(&veh, &cfg, 40000);
+    *d_min = 1e9f;
+    *d_max = -1e9f;
+    for (i = 0; i < 400; i++) {
+        int due = out_of_step ? (i % 10 == 3 || i % 10 == 4) : (i % 5 == 0);
+        if (due) {
+            z += 0.005f;
+            send_position(&veh, now, 0.0f, 0.0f, z, 0.0f);
+        }
+        step_n(&veh, &now, 1, &imu, &m);
+        if (i >= 200 && i % 5 == 0) {
+            float d = veh.pid[RFW_PID_Z].d_term;
+            *d_min = d < *d_min ? d : *d_min;
+            *d_max = d > *d_max ? d : *d_max;
+        }
+    }
+}
+
+static void test_z_derivative_is_the_speed_whatever_the_arrival_phase(void)
+{
+    float lo, hi;
+    z_derivative_range(0, &lo, &hi);
+    printf("  z derivative in step %.0f..%.0f\n", (double)lo, (double)hi);
+    CHECK_NEAR(lo, 7500.0f, 1.0);
+    CHECK_NEAR(hi, 7500.0f, 1.0);
+    z_derivative_range(1, &lo, &hi);
+    printf("  z derivative out of step %.0f..%.0f\n", (double)lo, (double)hi);
+    CHECK_NEAR(lo, 7500.0f, 150.0);
+    CHECK_NEAR(hi, 7500.0f, 150.0);
+}
+
 static void test_bypass(void)
 {
     rfw_config cfg;
@@ -861,6 +908,7 @@ void suite_vehicle(void)
     RUN(test_fallback_brakes_and_trusts_the_gyro);
     RUN(test_watchdog_recovery_after_a_descent);
     RUN(test_watchdog_recovery_above_the_setpoint_keeps_the_trim);
+    RUN(test_z_derivative_is_the_speed_whatever_the_arrival_phase);
     RUN(test_bypass);
     RUN(test_computation_hooks);
     RUN(test_init_rejects_bad_config);

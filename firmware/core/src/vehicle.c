@@ -108,6 +108,7 @@ int rfw_init(rfw_vehicle *v, const rfw_config *cfg)
     rfw_sgsf_init(&v->sgsf);
     memcpy(v->sgsf.k, cfg->sgsf_k, sizeof v->sgsf.k);
     v->thrust_scale = 1.0f;
+    v->frame_period_s = RFW_OUTER_DT_S;
     v->xy.cos_off = 1.0f; /* no yaw offset known until the first position */
     v->mode = RFW_MODE_IDLE;
     v->comp = cfg->computation;
@@ -167,12 +168,54 @@ static float blind_height(const rfw_vehicle *v)
     return v->vz.z_m < 0.0f ? v->vz.z_m : 0.0f;
 }
 
+/* Table 7.1's z PID with its derivative split in two: the setpoint's change
+ * over one outer step, as printed, and the vehicle's speed measured on the
+ * positions themselves. Positions come at about the loop's 100 Hz but not in
+ * step with it: with their arrivals near a step boundary, one step holds two
+ * new positions and the next none, and the printed one-step derivative of the
+ * error alternated between 0 and twice the speed (+-7500 units at 0.5 m/s).
+ * Under a battery sag the high half was clipped at full command, so the mean
+ * thrust fell short of what the loop asked for and a vehicle that could just
+ * hold itself sank faster (chaos seed 924: 0.36 to 0.59 m/s, the motors at
+ * full every other step). Here the height change is divided by the number of
+ * positions it spans times their mean interval, and a step without a new
+ * position keeps the last speed. With one position per step at 100 Hz this is
+ * the printed derivative. The vertical estimate (z_blind) moves every step, so
+ * it keeps the printed form; each switch between the two starts afresh. */
+static float z_loop(rfw_vehicle *v, float z)
+{
+    rfw_pid *p = &v->pid[RFW_PID_Z];
+    uint32_t seen = v->count.position_rx;
+    uint32_t frames = seen - v->z_frames_seen;
+    int had_prev = p->has_prev;
+    float out;
+    v->z_frames_seen = seen;
+    if (v->z_blind) {
+        return rfw_pid_update(p, v->sp.z - z, RFW_OUTER_DT_S);
+    }
+    if (!had_prev) {
+        v->z_speed_m_s = 0.0f;
+        v->z_frame_m = z;
+    } else if (frames > 0u) {
+        v->z_speed_m_s = (z - v->z_frame_m) / ((float)frames * v->frame_period_s);
+        v->z_frame_m = z;
+    }
+    out = rfw_pid_update(p, v->sp.z - z, RFW_OUTER_DT_S);
+    if (had_prev) {
+        p->d_term = p->g.kd * ((v->sp.z - v->z_sp_prev) / RFW_OUTER_DT_S - v->z_speed_m_s);
+        out = p->p_term + p->i_term + p->d_term;
+        p->output = out;
+    }
+    v->z_sp_prev = v->sp.z;
+    return out;
+}
+
 static void run_outer_pid(rfw_vehicle *v)
 {
     float cy = cosf(v->yaw_mocap), sy = sinf(v->yaw_mocap);
     float ex = v->sp.x - v->pos_m.x;
     float ey = v->sp.y - v->pos_m.y;
-    float ez = v->sp.z - (v->z_blind ? blind_height(v) : v->pos_m.z);
+    float z = v->z_blind ? blind_height(v) : v->pos_m.z;
     float eyaw = rfw_wrap_pi(v->sp.yaw - v->yaw_mocap) * RAD2DEG;
     /* Eq. 7.3 prints R_z(psi); projecting an inertial error on the body axes
      * needs its transpose (docs/firmware.md, "Yaw rotation"). */
@@ -180,7 +223,7 @@ static void run_outer_pid(rfw_vehicle *v)
     float eyb = -sy * ex + cy * ey;
     v->pitch_ref_deg = rfw_pid_update(&v->pid[RFW_PID_X], exb, RFW_OUTER_DT_S);
     v->roll_ref_deg = rfw_pid_update(&v->pid[RFW_PID_Y], eyb, RFW_OUTER_DT_S);
-    v->z_thrust = rfw_pid_update(&v->pid[RFW_PID_Z], ez, RFW_OUTER_DT_S);
+    v->z_thrust = z_loop(v, z);
     {
         /* The wrapped error jumps by 360 deg when the vehicle passes the
          * point opposite its setpoint; unwrap the previous error so that
@@ -1194,6 +1237,9 @@ static void accept_position(rfw_vehicle *v, uint64_t now_us, rfw_vec3 pos, float
         v->vel_m_s.x = (pos.x - v->pos_m.x) / dt;
         v->vel_m_s.y = (pos.y - v->pos_m.y) / dt;
         v->vel_m_s.z = (pos.z - v->pos_m.z) / dt;
+        v->frame_period_s += RFW_FRAME_PERIOD_GAIN *
+                             (clampf(dt, RFW_FRAME_PERIOD_MIN_S, RFW_FRAME_PERIOD_MAX_S) -
+                              v->frame_period_s);
     } else {
         v->vel_m_s.x = v->vel_m_s.y = v->vel_m_s.z = 0.0f;
     }

@@ -46,6 +46,13 @@ enum {
 #define RFW_HANDBACK_BUMP_TAU_S 0.25f
 #define RFW_OUTER_DT_S 0.01f  /* 100 Hz: yaw angle and x, y, z position */
 #define RFW_OUTER_DIVIDER 5u
+/* The mean interval between positions, which the z loop's measured speed
+ * divides by: a running mean of the receive intervals with this gain, each
+ * interval clamped to [MIN, MAX] first (docs/firmware.md, "The z loop's
+ * derivative"). */
+#define RFW_FRAME_PERIOD_GAIN 0.015625f
+#define RFW_FRAME_PERIOD_MIN_S 0.001f
+#define RFW_FRAME_PERIOD_MAX_S 0.1f
 
 /* The position watchdog's fallback descent (docs/firmware.md, "Port 12 and
  * the position watchdog"). */
@@ -248,6 +255,13 @@ typedef struct {
     uint8_t z_blind;         /* the z loop flies the vertical estimate, not the stale position */
     uint8_t z_handback;      /* the pending transfer is the fallback's hand-back to FLY */
     float z_bump;            /* the hand-back's thrust step still added to u_T, decaying */
+    /* The z loop's derivative on positions (z_loop): the height of the last
+     * position it used, the speed measured over the positions since, the
+     * position count it last saw (count.position_rx), its previous setpoint,
+     * and the mean interval between positions. */
+    float z_frame_m, z_speed_m_s, z_sp_prev;
+    uint32_t z_frames_seen;
+    float frame_period_s;
     rfw_mixer_in u_raw;      /* controller output before the transfer */
     rfw_mixer_in u;          /* mixer input applied (before compensation) */
     rfw_mixer_in u_lp;       /* u smoothed (RFW_TRANSFER_LP_TAU_S) and its trend per */
