@@ -110,5 +110,5 @@ pub use time::SimTime;
 pub use vehicle::{Violation, QUAT_NORM_TOLERANCE};
 pub use world::{
     ConfigError, FlightController, SensorCounters, Truth, VehicleStep, World, WorldConfig,
-    WorldError,
+    WorldError, MAX_STEPS_PER_CALL,
 };

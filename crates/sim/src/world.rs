@@ -16,12 +16,18 @@
 //! With [`WorldConfig::threads`] > 1 the world owns `threads − 1` helper threads (a
 //! `rayon_core` pool, whose scoped jobs may borrow the vehicles) and splits each step's vehicles
 //! into contiguous chunks (about four per thread, at least [`MIN_CHUNK_VEHICLES`] each; one
-//! thread per [`MIN_VEHICLES_PER_THREAD`] vehicles at most). The caller's thread and the
-//! helpers each take the next free chunk until none is left, so a helper that the OS runs late
-//! costs the step at most one chunk. Vehicles are independent within a step (UWB ranges to a
-//! fixed node, mocap frames are per vehicle), so neither the thread count nor which thread
-//! steps a chunk changes a bit of the result; anything that reads several vehicles belongs
-//! between steps. A step allocates nothing but one small job per helper.
+//! thread per [`MIN_VEHICLES_PER_THREAD`] vehicle-steps of a call at most). The caller's
+//! thread and the helpers each take the next free chunk until none is left, so a helper that
+//! the OS runs late costs the step at most one chunk. Vehicles are independent within a step
+//! (UWB ranges to a fixed node, mocap frames are per vehicle), so neither the thread count nor
+//! which thread steps a chunk changes a bit of the result; anything that reads several
+//! vehicles belongs between steps. A call allocates nothing but one small job per helper.
+//!
+//! The threads meet once per call. [`World::step_each_n`] takes up to
+//! [`MAX_STEPS_PER_CALL`] steps in one call, each chunk stepping each of its vehicles through
+//! all of them before the next vehicle, for a driver that knows nothing crosses between
+//! vehicles in between ([`FlightController::quiet_until`]): the same result as one step per
+//! call, with one meeting instead of several and a vehicle's state kept in cache.
 //!
 //! # Where the firmware plugs in
 //! The firmware core (C, called at 500 Hz with an IMU sample, returning four motor commands) is
@@ -59,11 +65,16 @@ pub const DT_MAX_NS: u64 = 1_000_000;
 pub const MAX_VEHICLES: usize = 4096;
 /// Most threads one world steps its vehicles on.
 pub const MAX_THREADS: usize = 64;
-/// Fewest vehicles a thread is given: below it the hand-over to another thread (a few
-/// microseconds) costs more than the vehicles' step, so a small world stays on fewer threads.
+/// Fewest vehicle-steps a thread is given in one call (vehicles × steps of a
+/// [`World::step_each_n`]): below it the hand-over to another thread (a few microseconds)
+/// costs more than the work, so a small world stepped one step at a time stays on fewer
+/// threads, and the same world stepped several steps per call uses more.
 pub const MIN_VEHICLES_PER_THREAD: usize = 32;
 /// Fewest vehicles in a chunk handed to a thread (a step's unit of work; module docs).
 pub const MIN_CHUNK_VEHICLES: usize = 8;
+/// Most steps one [`World::step_each_n`] call takes: a bound on what a driver collects per
+/// vehicle over one call (a [`crate::crazyflie::Fleet`]'s mocap frames, for instance).
+pub const MAX_STEPS_PER_CALL: u32 = 32;
 
 /// The seam for the on-board control loop (the firmware core, later). Implementations must be
 /// deterministic: no clock, no randomness of their own, no IO.
@@ -100,6 +111,15 @@ pub trait FlightController: Send {
     /// ignores it.
     fn handle_uwb(&mut self, now: SimTime, range: &UwbRange) {
         let _ = (now, range);
+    }
+
+    /// The earliest time at which this controller may queue a packet for the ground by itself
+    /// (from [`FlightController::tick`] or [`FlightController::handle_imu`]), if no packet
+    /// reaches it before then: a driver that passes packets between vehicles at step
+    /// boundaries may step the world up to that time in one [`World::step_each_n`] call. The
+    /// default, [`SimTime::ZERO`], promises nothing (the driver looks after every step).
+    fn quiet_until(&self) -> SimTime {
+        SimTime::ZERO
     }
 
     /// The controller as [`Any`](core::any::Any), so that [`World::controller_as`] can hand a
@@ -206,6 +226,8 @@ pub enum WorldError {
     NoController { index: usize },
     #[error("{got} per-vehicle items for {count} vehicles")]
     PerVehicleCount { got: usize, count: usize },
+    #[error("{steps} steps in one call is outside 1..={MAX_STEPS_PER_CALL}")]
+    StepCount { steps: u32 },
 }
 
 /// Counters of sensor data that was lost, per vehicle.
@@ -266,7 +288,7 @@ pub struct World {
     /// The `threads - 1` helpers (the caller's thread is the last one); `None` for one thread.
     pool: Option<Pool>,
     /// One slot per chunk, reused every step: the chunk's first error.
-    chunk_errors: Vec<Option<WorldError>>,
+    chunk_errors: Vec<Option<ChunkError>>,
 }
 
 /// The world's helper threads, started once with it and ended when it is dropped.
@@ -378,8 +400,9 @@ fn truth_of(v: &Vehicle) -> Truth {
     }
 }
 
-fn threads_for(vehicles: usize, threads: usize) -> usize {
-    (vehicles / MIN_VEHICLES_PER_THREAD).clamp(1, threads)
+/// Threads for one call of `vehicle_steps` (vehicles × steps) on a world of `threads`.
+fn threads_for(vehicle_steps: usize, threads: usize) -> usize {
+    (vehicle_steps / MIN_VEHICLES_PER_THREAD).clamp(1, threads)
 }
 
 /// Vehicles per chunk on `threads` (> 1) threads: about four chunks per thread, so that the
@@ -421,19 +444,46 @@ fn step_vehicle(
     checked
 }
 
-/// Steps one contiguous chunk of vehicles (`base` is its first index), each followed by
-/// `after`; the chunk's first error in vehicle order.
+/// The first error of a chunk over one call: the step (1-based within the call) and the
+/// vehicle it was found at, so that chunks combine into the call's first error in (step,
+/// vehicle) order.
+#[derive(Clone, Debug)]
+struct ChunkError {
+    step: u32,
+    index: usize,
+    error: WorldError,
+}
+
+impl ChunkError {
+    /// Keeps the earlier of `self` and (`step`, `index`, `error`) in (step, vehicle) order.
+    fn keep_first(slot: &mut Option<ChunkError>, step: u32, index: usize, error: WorldError) {
+        let earlier = match slot {
+            Some(c) => (step, index) < (c.step, c.index),
+            None => true,
+        };
+        if earlier {
+            *slot = Some(ChunkError { step, index, error });
+        }
+    }
+}
+
+/// Steps one contiguous chunk of vehicles (`base` is its first index) `steps` times from
+/// `start`, each step of a vehicle followed by `after`; vehicle by vehicle, all of one
+/// vehicle's steps before the next vehicle's (its state stays in cache). The chunk's first
+/// error in (step, vehicle) order.
 #[allow(clippy::too_many_arguments)]
 fn step_chunk<T, F>(
     base: usize,
-    now: SimTime,
+    start: SimTime,
+    steps: u32,
+    dt_ns: u64,
     dt_s: f64,
     vehicles: &mut [Vehicle],
     outboxes: &mut [Outbox],
     controllers: &mut [ControllerSlot],
     extra: &mut [T],
     after: &F,
-) -> Option<WorldError>
+) -> Option<ChunkError>
 where
     F: Fn(&mut VehicleStep<'_>, &mut T) -> Result<(), WorldError>,
 {
@@ -446,22 +496,27 @@ where
         .enumerate();
     for (k, (((vehicle, outbox), controller), x)) in parts {
         let index = base + k;
-        if let Err(violation) = step_vehicle(vehicle, outbox, controller, now, dt_s) {
-            first.get_or_insert(WorldError::Diverged {
+        let mut now = start;
+        for step in 1..=steps {
+            now = now.saturating_add_nanos(dt_ns);
+            if let Err(violation) = step_vehicle(vehicle, outbox, controller, now, dt_s) {
+                let error = WorldError::Diverged {
+                    index,
+                    time: now,
+                    violation,
+                };
+                ChunkError::keep_first(&mut first, step, index, error);
+            }
+            let mut view = VehicleStep {
                 index,
-                time: now,
-                violation,
-            });
-        }
-        let mut view = VehicleStep {
-            index,
-            now,
-            vehicle,
-            outbox,
-            controller,
-        };
-        if let Err(e) = after(&mut view, x) {
-            first.get_or_insert(e);
+                now,
+                vehicle,
+                outbox,
+                controller,
+            };
+            if let Err(e) = after(&mut view, x) {
+                ChunkError::keep_first(&mut first, step, index, e);
+            }
         }
     }
     first
@@ -672,7 +727,8 @@ impl World {
             uwb_target: config.uwb.map(|u| u.target_position_ned_m),
             threads,
             pool,
-            chunk_errors: vec![None; n.div_ceil(chunk_size(n, threads_for(n, threads)))],
+            // The most chunks a call makes: on every thread (chunk_size shrinks with threads).
+            chunk_errors: vec![None; n.div_ceil(chunk_size(n, threads))],
         })
     }
 
@@ -707,6 +763,31 @@ impl World {
         T: Send,
         F: Fn(&mut VehicleStep<'_>, &mut T) -> Result<(), WorldError> + Sync,
     {
+        self.step_each_n(1, per_vehicle, after)
+    }
+
+    /// `steps` calls of [`World::step_each`] (1..=[`MAX_STEPS_PER_CALL`]) with nothing
+    /// between them, in one hand-over to the threads: each chunk steps each of its vehicles
+    /// `steps` times (with `after` after each step) before the next vehicle. The result is bit
+    /// for bit that of `steps` calls of [`World::step_each`] whenever nothing between those
+    /// calls would have read or written a vehicle, which is what a driver must know before it
+    /// asks for more than one step (a [`FlightController::quiet_until`] in the future, no
+    /// packet from the ground due). The threads meet once per call instead of once per step,
+    /// and a vehicle's state stays in cache over its steps.
+    ///
+    /// Errors: the first in (step, vehicle) order; every vehicle is still stepped `steps`
+    /// times, so after an error the world is `steps` steps on (the error carries its own
+    /// time).
+    pub fn step_each_n<T, F>(
+        &mut self,
+        steps: u32,
+        per_vehicle: &mut [T],
+        after: F,
+    ) -> Result<SimTime, WorldError>
+    where
+        T: Send,
+        F: Fn(&mut VehicleStep<'_>, &mut T) -> Result<(), WorldError> + Sync,
+    {
         let n = self.vehicles.len();
         if per_vehicle.len() != n {
             return Err(WorldError::PerVehicleCount {
@@ -714,12 +795,20 @@ impl World {
                 count: n,
             });
         }
-        let now = self.time.saturating_add_nanos(self.dt_ns);
-        let dt_s = self.dt_s;
-        let threads = self.threads_used();
+        if !(1..=MAX_STEPS_PER_CALL).contains(&steps) {
+            return Err(WorldError::StepCount { steps });
+        }
+        let start = self.time;
+        let (dt_ns, dt_s) = (self.dt_ns, self.dt_s);
+        let threads = self.threads_used_n(steps);
         let first_error = match &self.pool {
             Some(pool) if threads > 1 => {
                 let size = chunk_size(n, threads);
+                let chunks = n.div_ceil(size);
+                if self.chunk_errors.len() < chunks {
+                    // Sized in `new` for the most chunks; this only guards the zip below.
+                    self.chunk_errors.resize(chunks, None);
+                }
                 let parts = self
                     .vehicles
                     .chunks_mut(size)
@@ -741,7 +830,7 @@ impl World {
                     let Some((c, ((((v, o), k), x), e))) = next else {
                         break;
                     };
-                    *e = step_chunk(c * size, now, dt_s, v, o, k, x, after);
+                    *e = step_chunk(c * size, start, steps, dt_ns, dt_s, v, o, k, x, after);
                 };
                 pool.0.in_place_scope(|s| {
                     for _ in 1..threads {
@@ -749,17 +838,20 @@ impl World {
                     }
                     work();
                 });
-                let mut first = None;
+                // Chunks are in vehicle order, so the first of equal steps is the lower index.
+                let mut first: Option<ChunkError> = None;
                 for e in &mut self.chunk_errors {
                     if let Some(e) = e.take() {
-                        first.get_or_insert(e);
+                        ChunkError::keep_first(&mut first, e.step, e.index, e.error);
                     }
                 }
                 first
             }
             _ => step_chunk(
                 0,
-                now,
+                start,
+                steps,
+                dt_ns,
                 dt_s,
                 &mut self.vehicles,
                 &mut self.outboxes,
@@ -768,11 +860,21 @@ impl World {
                 &after,
             ),
         };
+        let now = (1..=steps).fold(start, |t, _| t.saturating_add_nanos(dt_ns));
         self.time = now;
         match first_error {
-            Some(e) => Err(e),
+            Some(e) => Err(e.error),
             None => Ok(now),
         }
+    }
+
+    /// The earliest [`FlightController::quiet_until`] of the attached controllers (`None`
+    /// with none attached): until then no controller queues a packet by itself.
+    pub fn quiet_until(&self) -> Option<SimTime> {
+        self.controllers
+            .iter()
+            .filter_map(|c| c.0.as_deref().map(|c| c.quiet_until()))
+            .min()
     }
 
     /// The threads this world was built with ([`WorldConfig::threads`]).
@@ -780,10 +882,17 @@ impl World {
         self.threads
     }
 
-    /// How many threads a step uses: [`WorldConfig::threads`], fewer for a world too small to
-    /// give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
+    /// How many threads a one-step call uses: [`WorldConfig::threads`], fewer for a world too
+    /// small to give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
     pub fn threads_used(&self) -> usize {
-        threads_for(self.vehicles.len(), self.threads)
+        self.threads_used_n(1)
+    }
+
+    /// How many threads a [`World::step_each_n`] call of `steps` steps uses: one per
+    /// [`MIN_VEHICLES_PER_THREAD`] vehicle-steps, at most [`WorldConfig::threads`].
+    pub fn threads_used_n(&self, steps: u32) -> usize {
+        let work = self.vehicles.len().saturating_mul(steps.max(1) as usize);
+        threads_for(work, self.threads)
     }
 
     /// Checks every vehicle's invariants now (the same check [`World::step`] makes after each

@@ -258,3 +258,145 @@ fn the_thread_count_never_changes_the_run() {
     assert_eq!(fleet_takeoff_on(2), one, "stock emulation, 2 threads");
     assert_eq!(fleet_takeoff_on(3), one, "stock emulation, 3 threads");
 }
+
+/// 40 vehicles flying the C core with the port-11 computation on (every vehicle's packets
+/// forwarded to the others at step boundaries), on two threads: `Scenario::run_until`, which
+/// hands the world several steps at a time between computation packets, against one
+/// `Scenario::step` at a time. Returns the hash, the positions sent, the computation packets
+/// the cores produced and every core's log (the localization's estimates, which the world's
+/// hash does not see).
+fn computation_run(batched: bool) -> (u64, u64, u64, Vec<sim::firmware::FirmwareLog>) {
+    use sim::firmware::{FirmwareConfig, FirmwareController, Scenario};
+    let n = 40;
+    let cfg = WorldConfig {
+        vehicle_count: n,
+        seed: 21,
+        uwb: Some(UwbConfig::default()),
+        threads: 2,
+        ..WorldConfig::default()
+    };
+    let mut s = Scenario::new(cfg, |_| FirmwareConfig::default()).unwrap();
+    for i in 0..n {
+        let p = s.world().truth(i).unwrap().body.position_ned_m;
+        s.start_hovering(i, Vec3::new(p.x, p.y, -0.8)).unwrap();
+        // Port 11 ch 2, op 0: enable the computation.
+        let r = s
+            .send(i, crtp::Port::COMPUTATION, crtp::Channel::C2, &[0x00, 1])
+            .unwrap()
+            .unwrap();
+        assert_eq!(r.payload.as_slice(), &[0, 0], "computation enabled");
+    }
+    let end = SimTime::from_millis(300);
+    if batched {
+        s.run_until(end).unwrap();
+    } else {
+        while s.now() < end {
+            s.step().unwrap();
+        }
+    }
+    let sent = (0..n).map(|i| s.positions_sent(i)).sum();
+    let computed = (0..n)
+        .map(|i| {
+            s.world_mut()
+                .controller_as::<FirmwareController>(i)
+                .unwrap()
+                .counters()
+                .computation_packets
+        })
+        .sum();
+    let logs = (0..n).map(|i| s.log(i).unwrap()).collect();
+    (s.world().state_hash(), sent, computed, logs)
+}
+
+#[test]
+fn several_steps_per_hand_over_are_the_steps_one_by_one() {
+    let one_by_one = computation_run(false);
+    assert!(
+        one_by_one.2 > 40 * 20,
+        "the computation ran: {}",
+        one_by_one.2
+    );
+    assert_eq!(computation_run(true), one_by_one, "Scenario::run_until");
+
+    // The stock emulation: Fleet::step_n_with_mocap against step_with_mocap, the tap's
+    // frames in the same order with the same times.
+    use sim::crazyflie::{fleet::firmware_config_of, Fleet, FleetConfig};
+    use sim::firmware::Firmware;
+    let fleet = |threads: usize| {
+        Fleet::new(
+            FleetConfig {
+                world: WorldConfig {
+                    vehicle_count: 50,
+                    seed: 22,
+                    threads,
+                    ..WorldConfig::default()
+                },
+                ..FleetConfig::default()
+            },
+            |i| Box::new(Firmware::new(firmware_config_of(i)).unwrap()),
+        )
+        .unwrap()
+    };
+    let takeoff = crtp::Message::HighLevel(crtp::hlc::HighLevel::Takeoff2 {
+        group_mask: crtp::hlc::GroupMask::ALL,
+        height_m: 0.5,
+        yaw_rad: 0.0,
+        use_current_yaw: false,
+        duration_s: 0.2,
+    })
+    .to_bytes()
+    .unwrap();
+    let mut a = fleet(1);
+    let mut b = fleet(2);
+    a.broadcast(&takeoff);
+    b.broadcast(&takeoff);
+    let (mut ta, mut tb) = (Vec::new(), Vec::new());
+    for _ in 0..300 {
+        let t = a
+            .step_with_mocap(|i, f| ta.push((i, f.captured_at)))
+            .unwrap();
+        ta.push((usize::MAX, t));
+    }
+    for k in 0..20 {
+        // 1, 2, … 20 steps per call: 210 steps, then the last 90 in one-step calls.
+        let t = b
+            .step_n_with_mocap(k + 1, |at, i, f| tb.push((i, f.captured_at, at)))
+            .unwrap();
+        assert_eq!(t, b.now());
+    }
+    while b.now() < a.now() {
+        b.step_n_with_mocap(1, |at, i, f| tb.push((i, f.captured_at, at)))
+            .unwrap();
+    }
+    assert!(!a.world().truth(49).unwrap().grounded, "the fleet took off");
+    assert_eq!(a.world().state_hash(), b.world().state_hash());
+    // Rebuild a's tap as (vehicle, capture, delivered_at) from the step ends it recorded.
+    let mut tagged = Vec::new();
+    let mut pending = Vec::new();
+    for (i, c) in ta {
+        if i == usize::MAX {
+            tagged.extend(pending.drain(..).map(|(i, f)| (i, f, c)));
+        } else {
+            pending.push((i, c));
+        }
+    }
+    assert!(tagged.len() > 50 * 20, "{} frames", tagged.len());
+    assert_eq!(tb, tagged);
+}
+
+#[test]
+fn a_call_takes_one_to_the_most_steps() {
+    let mut w = World::new(WorldConfig::default()).unwrap();
+    let mut none = [()];
+    for steps in [0, sim::MAX_STEPS_PER_CALL + 1] {
+        assert_eq!(
+            w.step_each_n(steps, &mut none, |_, _| Ok(())),
+            Err(sim::WorldError::StepCount { steps })
+        );
+    }
+    assert_eq!(w.now(), SimTime::ZERO);
+    let t = w
+        .step_each_n(sim::MAX_STEPS_PER_CALL, &mut none, |_, _| Ok(()))
+        .unwrap();
+    assert_eq!(t, SimTime::from_millis(u64::from(sim::MAX_STEPS_PER_CALL)));
+}

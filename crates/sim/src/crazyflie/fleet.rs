@@ -11,10 +11,9 @@ use super::{Ack, Crazyflie, CrazyflieConfig, OnboardCore};
 use crate::firmware::FirmwareConfig;
 use crate::params::{PowerSource, Profile};
 use crate::powertrain::Powertrain;
-use crate::sensors::{MocapFrame, MOCAP_PIPELINE};
+use crate::sensors::MocapFrame;
 use crate::time::SimTime;
 use crate::world::{ConfigError, World, WorldConfig, WorldError};
-use arrayvec::ArrayVec;
 use crtp::RawPacket;
 
 /// How to build a fleet.
@@ -99,15 +98,19 @@ pub struct Fleet {
     mocap_feed: bool,
 }
 
-/// A vehicle's CRTP side and the mocap frames it received in the last step (for the tap of
-/// [`Fleet::step_with_mocap`], called at the step boundary). A step delivers at most the
-/// frames in the mocap pipeline, so `delivered` cannot overflow.
+/// A vehicle's CRTP side and the mocap frames it received in the last call's steps (for the
+/// tap of [`Fleet::step_n_with_mocap`], called at the end of the call), each with the step's
+/// end. A step delivers at most the frames in the mocap pipeline, and the world captures at
+/// most one frame per step, so one call delivers at most `MOCAP_PIPELINE +
+/// MAX_STEPS_PER_CALL` frames: `delivered` stays under that (cleared at each call, its
+/// capacity kept, so a step allocates nothing once it has grown).
 #[derive(Debug)]
 struct Slot {
     cf: Crazyflie,
-    delivered: ArrayVec<MocapFrame, MOCAP_PIPELINE>,
+    delivered: Vec<(SimTime, MocapFrame)>,
+    /// How many of `delivered` the tap has seen (while a call sorts them into step order).
+    tapped: usize,
 }
-
 impl Fleet {
     /// A fleet whose vehicle `i` runs `make_core(i)`, which should configure the core as
     /// [`firmware_config_of`]`(i)` does (the vehicle's params report its agent and slot).
@@ -136,7 +139,8 @@ impl Fleet {
                 );
                 Slot {
                     cf,
-                    delivered: ArrayVec::new(),
+                    delivered: Vec::new(),
+                    tapped: 0,
                 }
             })
             .collect();
@@ -201,14 +205,29 @@ impl Fleet {
         &mut self,
         mut tap: impl FnMut(usize, &MocapFrame),
     ) -> Result<SimTime, WorldError> {
+        self.step_n_with_mocap(1, |_, i, f| tap(i, f))
+    }
+
+    /// `steps` calls of [`Fleet::step_with_mocap`] (1..=[`MAX_STEPS_PER_CALL`](crate::world::MAX_STEPS_PER_CALL)) as one
+    /// [`World::step_each_n`], for a driver that has nothing to send or receive between them
+    /// (no uplink, broadcast or downlink poll due): the same run bit for bit, with the
+    /// threads meeting once. `tap(delivered_at, vehicle, frame)` sees every frame after the
+    /// last step, in (step, vehicle) order, `delivered_at` being the end of the step that
+    /// delivered it.
+    pub fn step_n_with_mocap(
+        &mut self,
+        steps: u32,
+        mut tap: impl FnMut(SimTime, usize, &MocapFrame),
+    ) -> Result<SimTime, WorldError> {
         let feed = self.mocap_feed;
-        let stepped = self.world.step_each(&mut self.cfs, |v, slot| {
+        for slot in &mut self.cfs {
+            slot.delivered.clear();
+        }
+        let stepped = self.world.step_each_n(steps, &mut self.cfs, |v, slot| {
             let now = v.now();
             let imu = v.poll_imu();
-            slot.delivered.clear();
             while let Some(frame) = v.poll_mocap() {
-                // Cannot fail: a step delivers at most MOCAP_PIPELINE frames.
-                let _ = slot.delivered.try_push(frame);
+                slot.delivered.push((now, frame));
                 slot.cf.handle_mocap(now, &frame, feed);
             }
             if let Some(r) = v.poll_uwb() {
@@ -222,9 +241,31 @@ impl Fleet {
             }
             Ok(())
         });
-        for (i, slot) in self.cfs.iter().enumerate() {
-            for frame in &slot.delivered {
-                tap(i, frame);
+        if steps == 1 {
+            for (i, slot) in self.cfs.iter().enumerate() {
+                for (at, frame) in &slot.delivered {
+                    tap(*at, i, frame);
+                }
+            }
+        } else {
+            // (step, vehicle) order: a cursor per vehicle into its time-ordered frames.
+            let dt = self.world.dt_ns();
+            let back = dt.saturating_mul(u64::from(steps - 1));
+            let mut at = SimTime(self.world.now().as_nanos().saturating_sub(back));
+            for slot in &mut self.cfs {
+                slot.tapped = 0;
+            }
+            for _ in 0..steps {
+                for (i, slot) in self.cfs.iter_mut().enumerate() {
+                    while let Some((t, frame)) = slot.delivered.get(slot.tapped) {
+                        if *t != at {
+                            break;
+                        }
+                        tap(*t, i, frame);
+                        slot.tapped += 1;
+                    }
+                }
+                at = at.saturating_add_nanos(dt);
             }
         }
         stepped

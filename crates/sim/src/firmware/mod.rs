@@ -464,6 +464,12 @@ impl Firmware {
         micros(now) >= self.next_computation_us
     }
 
+    /// The first time at which [`Firmware::computation_due`] is true (it stays false before,
+    /// unless a packet changes the computation's rate or enable).
+    pub fn next_computation_at(&self) -> SimTime {
+        SimTime::from_micros(self.next_computation_us)
+    }
+
     /// Runs the installed computation if enabled and due; returns the port-11 channel (1 for
     /// f32, 3 for a compact state) and the payload to send to the neighbours.
     pub fn computation_step(&mut self, now: SimTime) -> Option<(u8, Payload)> {
@@ -678,6 +684,12 @@ impl FlightController for FirmwareController {
 
     fn handle_uwb(&mut self, now: SimTime, range: &UwbRange) {
         self.fw.set_range(now, range.range_m as f32);
+    }
+
+    /// Only the computation task queues packets by itself (replies follow packets), and only
+    /// when it is due.
+    fn quiet_until(&self) -> SimTime {
+        self.fw.next_computation_at()
     }
 
     fn as_any_mut(&mut self) -> Option<&mut dyn core::any::Any> {

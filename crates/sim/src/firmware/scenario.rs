@@ -17,7 +17,7 @@ use crate::params::{PowerSource, Profile};
 use crate::powertrain::Powertrain;
 use crate::rigid_body::RigidBodyState;
 use crate::time::SimTime;
-use crate::world::{ConfigError, World, WorldConfig, WorldError};
+use crate::world::{ConfigError, World, WorldConfig, WorldError, MAX_STEPS_PER_CALL};
 use thiserror::Error;
 
 /// A position setpoint as the ground station sends it (port 12 ch 1).
@@ -213,7 +213,15 @@ impl Scenario {
     /// thread that steps the vehicle ([`World::step_each`]); then, at the step boundary and in
     /// vehicle order, the computation packets each vehicle sent go to every other vehicle.
     pub fn step(&mut self) -> Result<SimTime, ScenarioError> {
-        let stepped = self.world.step_each(&mut self.links, |v, link| {
+        self.step_n(1)
+    }
+
+    /// `steps` calls of [`Scenario::step`] (1..=[`MAX_STEPS_PER_CALL`]) as one
+    /// [`World::step_each_n`]: the same run bit for bit as long as no vehicle sends a
+    /// computation packet before the last of them, which [`Scenario::run_until`] makes sure of
+    /// ([`World::quiet_until`]). A packet sent earlier is forwarded late, at the end.
+    fn step_n(&mut self, steps: u32) -> Result<SimTime, ScenarioError> {
+        let stepped = self.world.step_each_n(steps, &mut self.links, |v, link| {
             while let Some(f) = v.poll_mocap() {
                 if link.feed_positions {
                     let p = f.position_ned_m;
@@ -352,10 +360,25 @@ impl Scenario {
         Ok(base)
     }
 
-    /// Steps until `until`.
+    /// Steps until `until`: the same run as [`Scenario::step`] until then, taken in as few
+    /// hand-overs to the world's threads as the vehicles' computation packets allow. Between
+    /// two of them no vehicle can send one ([`World::quiet_until`]: the C core's computation
+    /// task is the only thing that sends unasked), so nothing has to cross between vehicles
+    /// before the last step of each, which may be the one a computation sends on. On an
+    /// error the world has stepped to the end of the hand-over that found it (at most
+    /// [`MAX_STEPS_PER_CALL`] steps on; the error carries its own time).
     pub fn run_until(&mut self, until: SimTime) -> Result<SimTime, ScenarioError> {
+        let dt = self.world.dt_ns().max(1);
         while self.world.now() < until {
-            self.step()?;
+            let now = self.world.now().as_nanos();
+            let left = (until.as_nanos() - now).div_ceil(dt);
+            // Steps until the first one that ends at or after the earliest quiet_until.
+            let quiet = self
+                .world
+                .quiet_until()
+                .map_or(u64::MAX, |q| q.as_nanos().saturating_sub(now).div_ceil(dt));
+            let steps = left.min(quiet).clamp(1, u64::from(MAX_STEPS_PER_CALL));
+            self.step_n(u32::try_from(steps).unwrap_or(1))?;
         }
         Ok(self.world.now())
     }
