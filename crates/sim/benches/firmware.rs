@@ -105,10 +105,7 @@ fn summary(n: usize, threads: usize) {
     let mut used = 0;
     for _ in 0..reps {
         let mut s = hovering(n, threads);
-        // Scenario::run_until hands the world ten steps at a time here (the firmware's 100 Hz
-        // computation schedule is the only thing that bounds a call), so that is the call the
-        // thread count is for.
-        used = s.world().threads_used_n(10);
+        used = s.world().threads_used();
         let (t0, c0) = (Instant::now(), process_cpu_s());
         one_second(&mut s);
         best_wall = best_wall.min(t0.elapsed().as_secs_f64());

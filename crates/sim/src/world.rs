@@ -16,7 +16,7 @@
 //! With [`WorldConfig::threads`] > 1 the world owns `threads − 1` helper threads (a
 //! `rayon_core` pool, whose scoped jobs may borrow the vehicles) and splits each step's vehicles
 //! into contiguous chunks (about four per thread, at least [`MIN_CHUNK_VEHICLES`] each; one
-//! thread per [`MIN_VEHICLES_PER_THREAD`] vehicle-steps of a call at most). The caller's
+//! thread per [`MIN_VEHICLES_PER_THREAD`] vehicles at most). The caller's
 //! thread and the helpers each take the next free chunk until none is left, so a helper that
 //! the OS runs late costs the step at most one chunk. Vehicles are independent within a step
 //! (UWB ranges to a fixed node, mocap frames are per vehicle), so neither the thread count nor
@@ -65,10 +65,12 @@ pub const DT_MAX_NS: u64 = 1_000_000;
 pub const MAX_VEHICLES: usize = 4096;
 /// Most threads one world steps its vehicles on.
 pub const MAX_THREADS: usize = 64;
-/// Fewest vehicle-steps a thread is given in one call (vehicles × steps of a
-/// [`World::step_each_n`]): below it the hand-over to another thread (a few microseconds)
-/// costs more than the work, so a small world stepped one step at a time stays on fewer
-/// threads, and the same world stepped several steps per call uses more.
+/// Fewest vehicles a thread is given: below it the hand-over to another thread (a few
+/// microseconds on a quiet machine, up to a scheduler time slice on a loaded one, since a call
+/// waits for every helper it handed a job to) costs more than the vehicles' steps, so a small
+/// world stays on fewer threads. Per vehicle, not per vehicle-step: a call of ten steps of 50
+/// vehicles on two threads measured slower than on one on the loaded 2-vCPU machine
+/// (docs/BENCHMARKS.md, "sim at swarm scale").
 pub const MIN_VEHICLES_PER_THREAD: usize = 32;
 /// Fewest vehicles in a chunk handed to a thread (a step's unit of work; module docs).
 pub const MIN_CHUNK_VEHICLES: usize = 8;
@@ -400,9 +402,8 @@ fn truth_of(v: &Vehicle) -> Truth {
     }
 }
 
-/// Threads for one call of `vehicle_steps` (vehicles × steps) on a world of `threads`.
-fn threads_for(vehicle_steps: usize, threads: usize) -> usize {
-    (vehicle_steps / MIN_VEHICLES_PER_THREAD).clamp(1, threads)
+fn threads_for(vehicles: usize, threads: usize) -> usize {
+    (vehicles / MIN_VEHICLES_PER_THREAD).clamp(1, threads)
 }
 
 /// Vehicles per chunk on `threads` (> 1) threads: about four chunks per thread, so that the
@@ -800,7 +801,7 @@ impl World {
         }
         let start = self.time;
         let (dt_ns, dt_s) = (self.dt_ns, self.dt_s);
-        let threads = self.threads_used_n(steps);
+        let threads = self.threads_used();
         let first_error = match &self.pool {
             Some(pool) if threads > 1 => {
                 let size = chunk_size(n, threads);
@@ -882,17 +883,10 @@ impl World {
         self.threads
     }
 
-    /// How many threads a one-step call uses: [`WorldConfig::threads`], fewer for a world too
-    /// small to give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
+    /// How many threads a call uses: [`WorldConfig::threads`], fewer for a world too small to
+    /// give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
     pub fn threads_used(&self) -> usize {
-        self.threads_used_n(1)
-    }
-
-    /// How many threads a [`World::step_each_n`] call of `steps` steps uses: one per
-    /// [`MIN_VEHICLES_PER_THREAD`] vehicle-steps, at most [`WorldConfig::threads`].
-    pub fn threads_used_n(&self, steps: u32) -> usize {
-        let work = self.vehicles.len().saturating_mul(steps.max(1) as usize);
-        threads_for(work, self.threads)
+        threads_for(self.vehicles.len(), self.threads)
     }
 
     /// Checks every vehicle's invariants now (the same check [`World::step`] makes after each
