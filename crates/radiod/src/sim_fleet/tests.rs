@@ -706,8 +706,28 @@ mod unit {
         assert_eq!(g.advance_to(Duration::from_secs(1)), Ok(0));
     }
 
+    /// On a multi-threaded runtime the owner is a thread of its own: the world keeps stepping
+    /// to the clock while the runtime's only worker is blocked (a task could not), and the
+    /// owner ends on shutdown.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 1)]
+    async fn on_a_multi_threaded_runtime_the_world_steps_beside_a_blocked_worker() {
+        let w = world(2);
+        let shutdown = tokio_util::sync::CancellationToken::new();
+        let driver = SimFleetDriver::default().spawn(w.clone(), shutdown.clone());
+        std::thread::sleep(Duration::from_millis(300));
+        let now = lock(&w).fleet().now();
+        assert!(now >= SimTime::from_millis(200), "{now}");
+        shutdown.cancel();
+        tokio::time::timeout(Duration::from_secs(5), driver)
+            .await
+            .expect("the owner ends on shutdown")
+            .expect("the owner did not panic");
+    }
+
     #[tokio::test(start_paused = true)]
     async fn stepping_matches_fleet_step_bit_for_bit() {
+        // One advance_to of 700 steps: calls of up to 32 steps (no fault held), against one
+        // step per call.
         let w = world(2);
         let mut reference = fleet(2, 1);
         lock(&w).advance_to(Duration::from_millis(700)).unwrap();

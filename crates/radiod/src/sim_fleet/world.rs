@@ -12,7 +12,10 @@
 //!
 //! Under `#[tokio::test(start_paused = true)]` this all runs in virtual time, and the run is a
 //! function of the seed and the order of the calls, which tokio's paused clock makes
-//! deterministic on a current-thread runtime.
+//! deterministic on a current-thread runtime. On a multi-threaded runtime (the daemon) the
+//! owner is a thread of its own instead of a task ([`SimFleetDriver::spawn`]): stepping 1000
+//! vehicles takes a large part of every millisecond, which on a runtime worker would leave the
+//! schedulers, sessions and the gRPC server one worker fewer.
 //!
 //! # Bounded catch-up
 //! One tick steps at most [`MAX_CATCH_UP`] of simulated time, so the owner never holds the
@@ -111,6 +114,8 @@ pub struct SimWorld {
     stats: SimWorldStats,
     failed: Option<WorldError>,
     faults: FaultInjector,
+    /// Every vehicle's battery sag is 0 and no fault is held ([`SimWorld::apply_faults`]).
+    sags_clear: bool,
 }
 
 /// What the radios, the driver and the mocap source hold. A `std` mutex: no lock is held
@@ -140,6 +145,7 @@ impl SimWorld {
             epoch: tokio::time::Instant::now(),
             stats: SimWorldStats::default(),
             failed: None,
+            sags_clear: false,
         }
     }
 
@@ -213,6 +219,12 @@ impl SimWorld {
     /// Step until the world's time reaches `t` (tokio's clock since the epoch), at most
     /// [`MAX_CATCH_UP`] per call. Returns the number of steps. In a run only the owner calls
     /// this ([`SimFleetDriver`]); tests call it to step a world they hold.
+    ///
+    /// Several steps due at once (the owner's tick came late, or the world is catching up)
+    /// are handed to the world's threads together, up to `sim::MAX_STEPS_PER_CALL` per
+    /// hand-over, while no fault is held: nothing reaches a vehicle between them anyway (the
+    /// radios wait for the lock), and the faults are what a step reads from outside. With a
+    /// fault held, one step per hand-over, each applying the faults due.
     pub fn advance_to(&mut self, t: Duration) -> Result<u64, AdvanceError> {
         if let Some(e) = &self.failed {
             return Err(AdvanceError::World(e.clone()));
@@ -228,28 +240,33 @@ impl SimWorld {
                 tracing::warn!(?behind, "simulated world is behind the clock; catching up");
                 return Err(AdvanceError::Behind { behind });
             }
-            if let Err(e) = self.step() {
+            let due = (target - self.fleet.now().as_nanos()) / dt;
+            let n = if self.faults.is_empty() {
+                due.min(budget - steps)
+                    .clamp(1, u64::from(sim::MAX_STEPS_PER_CALL))
+            } else {
+                1
+            };
+            if let Err(e) = self.step_n(u32::try_from(n).unwrap_or(1)) {
                 tracing::error!(error = %e, "simulated world stopped");
                 self.failed = Some(e.clone());
                 return Err(AdvanceError::World(e));
             }
-            steps += 1;
+            steps += n;
         }
         Ok(steps)
     }
 
-    /// `Fleet::step_with_mocap` (the vehicles on the world's threads), with the mocap frames
-    /// also kept for radiod's mocap source (module docs), in vehicle order after the step.
-    fn step(&mut self) -> Result<(), WorldError> {
+    /// `Fleet::step_n_with_mocap` (the vehicles on the world's threads), with the mocap frames
+    /// also kept for radiod's mocap source (module docs), in (step, vehicle) order after the
+    /// steps. More than one step only while no fault is held ([`SimWorld::advance_to`]).
+    fn step_n(&mut self, steps: u32) -> Result<(), WorldError> {
         self.apply_faults()?;
-        // The step's end, when its frames are delivered (what `fleet.now()` reads after it).
-        let now = self
-            .fleet
-            .now()
-            .saturating_add_nanos(self.fleet.world().dt_ns());
         let (faults, stats, mocap) = (&self.faults, &mut self.stats, &mut self.mocap);
-        let stepped = self.fleet.step_with_mocap(|i, frame| {
-            if faults.mocap_cut(now, i) {
+        // `at` is the end of the step that delivered the frame (what `fleet.now()` read after
+        // it when the world took one step per call).
+        let stepped = self.fleet.step_n_with_mocap(steps, |at, i, frame| {
+            if faults.mocap_cut(at, i) {
                 stats.mocap_frames_cut += 1;
                 return;
             }
@@ -259,12 +276,24 @@ impl SimWorld {
                 }
             }
         });
-        self.stats.steps += 1;
+        self.stats.steps += u64::from(steps);
         stepped.map(|_| ())
     }
 
     /// The faults due at the start of a step: reboots, then every vehicle's battery sag.
+    /// Without a fault held, once: the sags go to 0 (a fault just cleared or ended), and later
+    /// steps skip the pass over every vehicle.
     fn apply_faults(&mut self) -> Result<(), WorldError> {
+        if self.faults.is_empty() {
+            if !self.sags_clear {
+                for i in 0..self.fleet.len() {
+                    self.fleet.world_mut().set_battery_fault_drop_v(i, 0.0)?;
+                }
+                self.sags_clear = true;
+            }
+            return Ok(());
+        }
+        self.sags_clear = false;
         let now = self.fleet.now();
         while let Some((id, f)) = self.faults.poll_due(now) {
             self.stats.faults_started += 1;
@@ -314,17 +343,26 @@ impl Default for SimFleetDriver {
 }
 
 impl SimFleetDriver {
-    /// Every `tick` of tokio's clock, advance the world to now, until `shutdown` is
-    /// cancelled. A tick missed because the runtime was busy is not replayed (`Delay`): the
-    /// next one catches the world up anyway (at most [`MAX_CATCH_UP`] per tick).
+    /// Runs the driver where it keeps up best: on a multi-threaded runtime (the daemon), on a
+    /// thread of its own ([`SimFleetDriver::run_blocking`] on tokio's blocking pool), so that
+    /// stepping a large world every millisecond never occupies a runtime worker that the
+    /// schedulers, sessions and the gRPC server need; on a current-thread runtime (tests,
+    /// whose paused clock only that flavour allows), as a task ([`SimFleetDriver::run`]), so
+    /// that virtual time drives it.
     pub fn spawn(
         self,
         world: SharedWorld,
         shutdown: CancellationToken,
     ) -> tokio::task::JoinHandle<()> {
-        tokio::spawn(self.run(world, shutdown))
+        match tokio::runtime::Handle::current().runtime_flavor() {
+            tokio::runtime::RuntimeFlavor::CurrentThread => tokio::spawn(self.run(world, shutdown)),
+            _ => tokio::task::spawn_blocking(move || self.run_blocking(&world, &shutdown)),
+        }
     }
 
+    /// Every `tick` of tokio's clock, advance the world to now, until `shutdown` is
+    /// cancelled. A tick missed because the runtime was busy is not replayed (`Delay`): the
+    /// next one catches the world up anyway (at most [`MAX_CATCH_UP`] per tick).
     pub async fn run(self, world: SharedWorld, shutdown: CancellationToken) {
         let mut interval = tokio::time::interval(self.tick.max(Duration::from_millis(1)));
         interval.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -342,4 +380,59 @@ impl SimFleetDriver {
             }
         }
     }
+
+    /// [`SimFleetDriver::run`] on the calling thread, blocking it, on the real clock (tokio's
+    /// clock outside a paused runtime): every `tick`, advance the world to now, taking the
+    /// lock for at most `sim::MAX_STEPS_PER_CALL` steps at a time so that the radios'
+    /// exchanges get in between while the world catches up. A late tick is not replayed (the
+    /// next one steps what is due). Until `shutdown` is cancelled (seen within a tick).
+    ///
+    /// How far the world lags the clock after a tick is logged (a warning at most every
+    /// [`LAG_REPORT_EVERY`], while it is over [`LAG_REPORT_OVER`]): a world too large for the
+    /// machine shows up as a growing lag. It also stops when nothing else holds the world
+    /// any more (a runtime shut down without cancelling `shutdown` dropped everything else),
+    /// since a blocking task would otherwise hold that runtime's shutdown up for ever.
+    pub fn run_blocking(self, world: &SharedWorld, shutdown: &CancellationToken) {
+        let tick = self.tick.max(Duration::from_millis(1));
+        let mut next = std::time::Instant::now();
+        let mut reported: Option<std::time::Instant> = None;
+        while !shutdown.is_cancelled() && Arc::strong_count(world) > 1 {
+            let lag = loop {
+                let mut w = lock(world);
+                let t = w.elapsed();
+                let dt = Duration::from_nanos(w.fleet().world().dt_ns().max(1));
+                let piece = w
+                    .now()
+                    .saturating_add(dt.saturating_mul(sim::MAX_STEPS_PER_CALL));
+                // Errors are logged and counted where they happen (as in `run`); a stopped
+                // world has no lag to report.
+                let (stepped, lag) = match w.advance_to(t.min(piece)) {
+                    Ok(n) => (n, t.saturating_sub(w.now())),
+                    Err(AdvanceError::Behind { .. }) => (0, t.saturating_sub(w.now())),
+                    Err(AdvanceError::World(_)) => (0, Duration::ZERO),
+                };
+                if stepped == 0 || lag < dt || shutdown.is_cancelled() {
+                    break lag;
+                }
+                drop(w);
+                // Let a radio waiting for the lock in before the next piece.
+                std::thread::yield_now();
+            };
+            let now = std::time::Instant::now();
+            if lag > LAG_REPORT_OVER && reported.is_none_or(|r| now - r >= LAG_REPORT_EVERY) {
+                tracing::warn!(?lag, "simulated world lags the clock");
+                reported = Some(now);
+            }
+            next += tick;
+            match next.checked_duration_since(now) {
+                Some(wait) if !wait.is_zero() => std::thread::sleep(wait),
+                _ => next = now,
+            }
+        }
+    }
 }
+
+/// [`SimFleetDriver::run_blocking`] warns of a lag over this...
+pub const LAG_REPORT_OVER: Duration = Duration::from_millis(100);
+/// ...at most this often.
+pub const LAG_REPORT_EVERY: Duration = Duration::from_secs(5);
