@@ -271,9 +271,17 @@ impl Fleet {
         stepped
     }
 
+    /// Steps until `until`, up to [`MAX_STEPS_PER_CALL`](crate::world::MAX_STEPS_PER_CALL)
+    /// steps per [`Fleet::step_n_with_mocap`]: nothing reaches the vehicles in between, so
+    /// the run is that of one [`Fleet::step`] at a time. On an error the world is at the end
+    /// of the call that found it.
     pub fn run_until(&mut self, until: SimTime) -> Result<SimTime, WorldError> {
+        let dt = self.world.dt_ns().max(1);
+        let most = u64::from(crate::world::MAX_STEPS_PER_CALL);
         while self.world.now() < until {
-            self.step()?;
+            let left = (until.as_nanos() - self.world.now().as_nanos()).div_ceil(dt);
+            let steps = u32::try_from(left.clamp(1, most)).unwrap_or(1);
+            self.step_n_with_mocap(steps, |_, _, _| {})?;
         }
         Ok(self.world.now())
     }
