@@ -817,6 +817,51 @@ static void test_z_derivative_is_the_speed_whatever_the_arrival_phase(void)
     CHECK_NEAR(hi, 7500.0f, 150.0);
 }
 
+/* Chaos seed 924: a sagged battery leaves little thrust above the hover
+ * command to brake a descent, so the fallback descends slower, and its
+ * budget (1.5 x height / rate + 2 s) grows with it and never shrinks. */
+static double expected_budget_s(const rfw_vehicle *v, float height)
+{
+    float margin = 1.0f - v->fb.hover_u_t * v->thrust_scale / 65535.0f;
+    float frac = margin / RFW_FB_MARGIN_FULL;
+    frac = frac > 1.0f ? 1.0f : frac < RFW_FB_RATE_MIN_FRAC ? RFW_FB_RATE_MIN_FRAC : frac;
+    return 1.5 * (double)height / (0.3 * (double)frac) + 2.0;
+}
+
+static void test_fallback_descends_slower_without_thrust_margin(void)
+{
+    rfw_config cfg;
+    rfw_imu_sample imu;
+    rfw_motor_out m;
+    uint64_t now = 0;
+    double at_full, at_sag, at_deep;
+    rfw_config_default(&cfg);
+    cfg.thrust_comp = RFW_THRUST_COMP_SCALE;
+    imu_at(&imu, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f);
+    (void)hover_then_fall_back(&veh, &cfg, &now, &imu, &m);
+    step_n(&veh, &now, 5, &imu, &m);
+    /* 3.7 V: plenty of margin, the configured rate, 7 s for 1 m */
+    at_full = (double)(veh.fb.deadline_us - veh.fb.t0_us) * 1e-6;
+    CHECK(veh.thrust_scale >= 1.0f && veh.thrust_scale < 1.2f);
+    CHECK_NEAR(at_full, 7.0, 0.05);
+    imu.vbat_v = 2.6f;
+    step_n(&veh, &now, 5, &imu, &m);
+    at_sag = (double)(veh.fb.deadline_us - veh.fb.t0_us) * 1e-6;
+    printf("  budget %.2f s at 3.7 V, %.2f s at 2.6 V (scale %.2f)\n", at_full, at_sag,
+           (double)veh.thrust_scale);
+    CHECK(veh.thrust_scale > 1.35f);
+    CHECK(at_sag > at_full + 0.5);
+    CHECK_NEAR(at_sag, expected_budget_s(&veh, 1.0f), 0.05);
+    imu.vbat_v = 2.0f;
+    step_n(&veh, &now, 5, &imu, &m);
+    at_deep = (double)(veh.fb.deadline_us - veh.fb.t0_us) * 1e-6;
+    /* the floor of the rate: a quarter of it, 1.5 / 0.075 + 2 = 22 s */
+    CHECK_NEAR(at_deep, 22.0, 0.05);
+    imu.vbat_v = 3.7f;
+    step_n(&veh, &now, 5, &imu, &m);
+    CHECK_NEAR((double)(veh.fb.deadline_us - veh.fb.t0_us) * 1e-6, at_deep, 1e-6);
+}
+
 static void test_bypass(void)
 {
     rfw_config cfg;
@@ -909,6 +954,7 @@ void suite_vehicle(void)
     RUN(test_watchdog_recovery_after_a_descent);
     RUN(test_watchdog_recovery_above_the_setpoint_keeps_the_trim);
     RUN(test_z_derivative_is_the_speed_whatever_the_arrival_phase);
+    RUN(test_fallback_descends_slower_without_thrust_margin);
     RUN(test_bypass);
     RUN(test_computation_hooks);
     RUN(test_init_rejects_bad_config);

@@ -17,10 +17,10 @@ use radiod::chaos::{run_seeds, SeedReport, Summary};
 /// timeout dropped it, 1.25 m/s), 99 (a 1.16 V sag: the full-speed landing ramp took the
 /// vehicle to 0.50 m/s), and 221 and 806 (a client vanishing during a 2 s dongle unplug: the
 /// reopen, the link-up news, the startup behind the queue the vehicles built up, then the
-/// land, within the unplug's bound). Seed 924 (a 1.12 V sag inside a mocap cut) passed with
-/// the firmware's two-step z derivative alone, but fails again with everything merged (0.53
-/// m/s at 16.02 s), so it is not in the set until it passes on main.
-const SEEDS: [u64; 12] = [1, 2, 3, 4, 6, 7, 8, 181, 827, 99, 221, 806];
+/// land, within the unplug's bound), and 924 (a 1.12 V sag inside a mocap cut: with the
+/// fallback at its full descent rate the hover command was 90-95 % of full, nothing was left
+/// to brake, 0.51 m/s at the floor; the fallback's rate now shrinks with the thrust margin).
+const SEEDS: [u64; 13] = [1, 2, 3, 4, 6, 7, 8, 181, 827, 99, 221, 806, 924];
 
 #[tokio::test(start_paused = true)]
 async fn a_fixed_set_of_chaos_seeds_keeps_every_invariant() {

@@ -548,6 +548,7 @@ static void fallback_enter(rfw_vehicle *v, uint64_t now_us)
     float height = v->vz.valid ? clampf(-v->vz.z_m, 0.0f, RFW_FB_HEIGHT_MAX_M) : RFW_FB_HEIGHT_MAX_M;
     memset(f, 0, sizeof *f);
     f->t0_us = now_us;
+    f->height_m = height;
     f->deadline_us = fallback_deadline(f, height, v->cfg.fallback_descent_m_s);
     f->thrust0 = v->u.u_t;
     f->force_g = 1.0f;
@@ -652,10 +653,28 @@ static void hold_attitude(rfw_vehicle *v)
  * stopped while the command is under hover (a landing's impact stops the
  * estimate; a hover command learnt too high does the same in the air, so
  * only the probe decides). */
+/* The fallback's descent rate. A descent can only be braked with the thrust
+ * above the hover command, and a sagging battery takes that away: in chaos
+ * seed 924 the hover command, scaled for 2.6 V, was 90-95 % of full, the
+ * fallback reached its 0.34 m/s, and from the hand-back on all four motors at
+ * full could not stop it: 0.51 m/s at the floor, where a descent begun
+ * slowly would have met it at about 0.4. So the rate is the configured one
+ * while RFW_FB_MARGIN_FULL of the range is left above the hover command, and
+ * shrinks in proportion below that, to RFW_FB_RATE_MIN_FRAC of it. */
+static float fallback_rate(const rfw_vehicle *v)
+{
+    float rate = v->cfg.fallback_descent_m_s;
+    float margin = 1.0f - v->fb.hover_u_t * v->thrust_scale / 65535.0f;
+    if (!rfw_is_finite(margin)) {
+        return rate;
+    }
+    return rate * clampf(margin / RFW_FB_MARGIN_FULL, RFW_FB_RATE_MIN_FRAC, 1.0f);
+}
+
 static void fallback_control(rfw_vehicle *v, uint64_t now_us, rfw_mixer_in *u)
 {
     rfw_fallback *f = &v->fb;
-    float rate = v->cfg.fallback_descent_m_s;
+    float rate = fallback_rate(v);
     float e = v->vz.vz_m_s - rate;
     float tilt = clampf(world_z_row(v).z, 0.7f, 1.0f);
     float force = rfw_is_finite(v->acc_g.z) ? -v->acc_g.z : 1.0f;
@@ -663,7 +682,13 @@ static void fallback_control(rfw_vehicle *v, uint64_t now_us, rfw_mixer_in *u)
     if (v->vz.valid && v->vz.vz_m_s < 0.0f) {
         /* Still climbing after the entry (cut off in a take-off's climb): the
          * budget is for the highest point, or it runs out in the air. */
-        uint64_t d = fallback_deadline(f, clampf(-v->vz.z_m, 0.0f, RFW_FB_HEIGHT_MAX_M), rate);
+        float h = clampf(-v->vz.z_m, 0.0f, RFW_FB_HEIGHT_MAX_M);
+        f->height_m = h > f->height_m ? h : f->height_m;
+    }
+    {
+        /* A slower descent needs a longer budget: the budget is for the
+         * highest height at the slowest rate yet, never shortened. */
+        uint64_t d = fallback_deadline(f, f->height_m, rate);
         f->deadline_us = d > f->deadline_us ? d : f->deadline_us;
     }
     if (v->vz.vz_m_s > 0.5f * rate) {

@@ -75,6 +75,12 @@ enum {
 #define RFW_FB_PROBE_US 200000u    /* the floor verdict needs this long */
 #define RFW_FB_REPROBE_US 500000u  /* wait after an "in the air" verdict */
 #define RFW_FB_FORCE_TAU_S 0.02f   /* low-pass of the measured specific force */
+/* The descent rate shrinks with the thrust left to brake it (fallback_rate):
+ * the configured rate while the hover command, scaled for the battery, leaves
+ * this fraction of the motors' range free; in proportion below it, down to
+ * RFW_FB_RATE_MIN_FRAC of the rate. */
+#define RFW_FB_MARGIN_FULL 0.2f
+#define RFW_FB_RATE_MIN_FRAC 0.25f
 #define RFW_HOVER_TAU_S 1.0f       /* the hover command's low-pass in FLY ... */
 #define RFW_HOVER_MIN_HEIGHT_M 0.05f /* ... learnt only this far off the floor */
 
@@ -206,6 +212,7 @@ typedef struct {
 typedef struct {
     uint64_t t0_us;         /* entry */
     uint64_t deadline_us;   /* budget from the highest height: CUT if still airborne */
+    float height_m;         /* the highest height the budget was set from */
     float thrust0;          /* u_T applied at entry */
     float hover_u_t;        /* hover command at entry (learnt in FLY) */
     float integral;         /* PI integral, fraction of hover_u_t */
