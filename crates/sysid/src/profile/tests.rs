@@ -144,6 +144,7 @@ fn the_step_rule_recovers_the_sims_rotor_inertia_and_the_thesis_rule_does_not() 
     let truth = THESIS_NONE.rotor.inertia_kg_m2;
     let m = motor::identify(&sim_step(&THESIS_NONE, 5), None).unwrap();
     // The thesis model's own motor answers this step much faster than table 6.2a's 0.0703 s.
+    println!("tau of the sim's own step: {} s", m.time_constant_s);
     assert!(m.time_constant_s < 0.035, "tau {}", m.time_constant_s);
     let mut r = Results {
         motor: Some(m),
