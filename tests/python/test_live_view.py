@@ -11,7 +11,7 @@ Against `radiod --sim 2 --live-view-listen 127.0.0.1:PORT`:
   battery (radiod's own schema) through the schema its channel advertises; GetRecording counts
   the two viewers;
 - a viewer that subscribes to everything and never reads does not stall the one that reads,
-  nor gRPC telemetry;
+  nor gRPC telemetry, and what its queue drops is counted, for it and in total;
 - `/tf_static` carries the z-up `map` -> `world` transform (a half turn about x), and the run's
   recording, read with the `mcap` package, has `/geofence`, `/network`, `/tf_static` and
   `/cf/cf1/setpoint_pose` with the schema names, encodings and schema data the live channels
@@ -24,6 +24,7 @@ Needs the radiod binary (`cargo build -p radiod --bin radiod`, or `$RADIOD_BIN`)
 import asyncio
 import base64
 import json
+import socket
 import struct
 import subprocess
 
@@ -57,8 +58,19 @@ class Viewer:
         self.server_info = None
 
     @classmethod
-    async def open(cls, url):
-        ws = await connect(url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10)
+    async def open(cls, url, stalled=False):
+        if not stalled:
+            ws = await connect(url, subprotocols=SUBPROTOCOLS, max_size=None, open_timeout=10)
+            return cls(ws)
+        # A viewer that stops reading soon: a small receive buffer and a one-frame queue, so
+        # what it leaves unread backs up into radiod's queue for it within seconds.
+        host, port = url.removeprefix("ws://").rsplit(":", 1)
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.connect((host, int(port)))
+        ws = await connect(
+            url, sock=sock, subprotocols=SUBPROTOCOLS, max_size=None, max_queue=1, open_timeout=10
+        )
         return cls(ws)
 
     def _on_text(self, text):
@@ -166,7 +178,7 @@ async def _flight(url, grpc_addr):
     assert (static.translation.x, static.translation.y, static.translation.z) == (0, 0, 0)
 
     # A second viewer subscribes to everything and never reads a frame.
-    stalled = await Viewer.open(url)
+    stalled = await Viewer.open(url, stalled=True)
     await stalled.until_advertised(["/cf/cf1/pose", "/cf/cf2/pose", "/tf"])
     await stalled.subscribe(sorted(stalled.channels))
 
@@ -234,6 +246,25 @@ async def _flight(url, grpc_addr):
     assert any(t == "/cf/cf1/pose" for t, _, _ in after)
     # The stalled viewer's socket is still open: the server dropped its oldest, not it.
     assert stalled.ws.state.name == "OPEN"
+
+    # And what was dropped for it is counted: for it, and in the total, which is the sum of
+    # the two viewers' own counts while both are connected.
+    def counters():
+        with Fleet.connect(grpc_addr) as fleet:
+            return fleet.live_view()
+
+    for _ in range(60):
+        live = await loop.run_in_executor(None, counters)
+        by_subs = sorted(live.viewers, key=lambda v: v.subscriptions)
+        if len(by_subs) == 2 and by_subs[-1].dropped > 0:
+            break
+        await viewer.messages(50)
+    assert len(live.viewers) == 2, live
+    reader, stalled_stats = sorted(live.viewers, key=lambda v: v.subscriptions)
+    assert stalled_stats.subscriptions == len(stalled.channels) > reader.subscriptions
+    assert stalled_stats.dropped > 0, live
+    assert live.viewer_dropped == reader.dropped + stalled_stats.dropped, live
+    assert reader.sent > 0 and live.refused == 0, live
     await viewer.until_advertised(["/cf/cf1/setpoint_pose"])
     await stalled.ws.close()
     await viewer.ws.close()

@@ -1009,8 +1009,10 @@ class AsyncFleet:
 
     async def live_view(self) -> recording_pb2.LiveViewInfo | None:
         """The live Foxglove view: its ``url``, the viewers connected (``clients``), the
-        messages ``published`` and the events ``dropped`` because its queue was full; ``None``
-        when it is off (``[daemon.live_view]``, ``radiod --live-view``)."""
+        messages ``published``, the events ``dropped`` because its queue was full, the frames
+        dropped for slow viewers (``viewer_dropped``, and each viewer's own in ``viewers``),
+        the connections ``refused`` over ``max_viewers``; ``None`` when it is off
+        (``[daemon.live_view]``, ``radiod --live-view``)."""
         r = await self._unary(
             "GetRecording", self.stubs.recording.GetRecording, recording_pb2.GetRecordingRequest()
         )

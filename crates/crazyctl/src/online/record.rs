@@ -131,15 +131,21 @@ pub(crate) async fn run(conn: &Conn, cmd: RecordCommand) -> Result<(), CliError>
                         "clients": v.clients,
                         "published": v.published,
                         "dropped": v.dropped,
+                        "viewer_dropped": v.viewer_dropped,
+                        "refused": v.refused,
+                        "disconnected_slow": v.disconnected_slow,
+                        "viewers": v.viewers.iter().map(|w| json!({
+                            "addr": w.addr,
+                            "subscriptions": w.subscriptions,
+                            "sent": w.sent,
+                            "dropped": w.dropped,
+                        })).collect::<Vec<_>>(),
                     })),
                 }));
             }
             show(conn, r.recording.as_ref())?;
             match &r.live_view {
-                Some(v) => print_text(&format!(
-                    "live view: {}\n  viewers {}, {} messages published, {} events dropped\n",
-                    v.url, v.clients, v.published, v.dropped
-                )),
+                Some(v) => print_text(&render::live_view(v)),
                 None => Ok(()),
             }
         }

@@ -301,6 +301,22 @@ pub(crate) fn recording(r: &pb::RecordingInfo) -> Value {
     })
 }
 
+/// `crazyctl record status`'s lines for the live view: the totals, then one line per viewer.
+pub(crate) fn live_view(v: &pb::LiveViewInfo) -> String {
+    let mut out = format!(
+        "live view: {}\n  viewers {}, {} messages published, {} events dropped, \
+         {} frames dropped for slow viewers, {} refused, {} disconnected\n",
+        v.url, v.clients, v.published, v.dropped, v.viewer_dropped, v.refused, v.disconnected_slow
+    );
+    for w in &v.viewers {
+        out.push_str(&format!(
+            "  {}: {} subscriptions, {} sent, {} dropped\n",
+            w.addr, w.subscriptions, w.sent, w.dropped
+        ));
+    }
+    out
+}
+
 pub(crate) fn link_model(m: &pb::LinkModel) -> Value {
     json!({
         "delay_s": dur_s(m.delay.as_ref()),
@@ -326,6 +342,43 @@ pub(crate) fn names(v: &[String]) -> String {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn the_live_view_shows_each_viewers_drops() {
+        let v = pb::LiveViewInfo {
+            url: "ws://127.0.0.1:8765".into(),
+            clients: 2,
+            published: 100,
+            dropped: 1,
+            viewer_dropped: 40,
+            refused: 3,
+            disconnected_slow: 0,
+            viewers: vec![
+                pb::LiveViewer {
+                    addr: "127.0.0.1:5000".into(),
+                    subscriptions: 4,
+                    sent: 60,
+                    dropped: 40,
+                },
+                pb::LiveViewer {
+                    addr: "127.0.0.1:5001".into(),
+                    subscriptions: 1,
+                    sent: 100,
+                    dropped: 0,
+                },
+            ],
+        };
+        let text = live_view(&v);
+        assert!(
+            text.contains("40 frames dropped for slow viewers, 3 refused"),
+            "{text}"
+        );
+        assert!(
+            text.contains("127.0.0.1:5000: 4 subscriptions, 60 sent, 40 dropped"),
+            "{text}"
+        );
+        assert_eq!(text.lines().count(), 4, "{text}");
+    }
     use super::*;
 
     #[test]

@@ -3,7 +3,7 @@
 //! # Sections
 //! | section | what |
 //! |---|---|
-//! | `[daemon]` | gRPC `listen` (default `127.0.0.1:50051`), `tls_cert`/`tls_key`, `token`, `recording_dir`, `log_level`; `[daemon.limits]`; `[daemon.recording]` `split_after_s` (1–3600, default 300), `split_after_mb` (1–4096, default 512); `[daemon.live_view]` `enabled` (default false), `listen` (default `127.0.0.1:8765`), `allow_remote`, `queue` (64–65536, default 4096), `client_backlog` (16–65536, default 1024) |
+//! | `[daemon]` | gRPC `listen` (default `127.0.0.1:50051`), `tls_cert`/`tls_key`, `token`, `recording_dir`, `log_level`; `[daemon.limits]`; `[daemon.recording]` `split_after_s` (1–3600, default 300), `split_after_mb` (1–4096, default 512); `[daemon.live_view]` `enabled` (default false), `listen` (default `127.0.0.1:8765`), `allow_remote`, `queue` (64–65536, default 4096), `client_backlog` (16–65536, default 1024), `max_viewers` (1–64, default 8) |
 //! | `[[radio]]` | `name`, `dongle` (index or USB serial), `kind` (`"pa"`, `"2.0"`, `"sim"`), `power_dbm`, `arc` |
 //! | `[[crazyflie]]` | `name`, `uri`, `radio`, `agent`, `rigid_body`, `firmware`, `controller`, `computation`, `takeoff`, `[[crazyflie.log]]`, `groups` |
 //! | `[takeoff.<name>]` | `steps = [{ base_thrust, until = { elapsed_s } \| { height_m } }, …, { base_thrust }]` |

@@ -177,15 +177,21 @@ pub struct LiveViewSection {
     /// Events waiting between radiod and the view's task: 64 to 65536 (default 4096). When
     /// full, the new event is dropped and counted ([`crate::live::LiveViewStats::dropped`]).
     pub queue: u32,
-    /// Messages the SDK holds per viewer: 16 to 65536 (default 1024). A viewer that falls
-    /// further behind loses its oldest messages (the SDK's own policy; it logs, not counts).
+    /// Frames each viewer's queue holds: 16 to 65536 (default 1024). A viewer that falls
+    /// further behind loses its oldest messages, counted for it and in total
+    /// ([`crate::live::LiveViewStats::viewer_dropped`]).
     pub client_backlog: u32,
+    /// Viewers connected at once: 1 to 64 (default 8). One more is refused (HTTP 503) and
+    /// counted.
+    pub max_viewers: u32,
 }
 
 /// The bounds of [`LiveViewSection::queue`].
 pub const LIVE_VIEW_QUEUE: std::ops::RangeInclusive<u32> = 64..=65536;
 /// The bounds of [`LiveViewSection::client_backlog`].
 pub const LIVE_VIEW_BACKLOG: std::ops::RangeInclusive<u32> = 16..=65536;
+/// The bounds of [`LiveViewSection::max_viewers`].
+pub const LIVE_VIEW_VIEWERS: std::ops::RangeInclusive<u32> = 1..=64;
 
 impl Default for LiveViewSection {
     fn default() -> Self {
@@ -195,6 +201,7 @@ impl Default for LiveViewSection {
             allow_remote: false,
             queue: 4096,
             client_backlog: 1024,
+            max_viewers: 8,
         }
     }
 }

@@ -287,6 +287,8 @@ fn the_live_view_is_off_on_loopback_and_remote_only_when_asked() {
         e.contains("client_backlog") && e.contains("16 to 65536"),
         "{e}"
     );
+    let e = err("[daemon.live_view]\nmax_viewers = 0\n");
+    assert!(e.contains("max_viewers") && e.contains("1 to 64"), "{e}");
     let e = err("[daemon.live_view]\nport = 1\n");
     assert!(e.contains("port"), "{e}");
     // A configured view survives the TOML round trip (--print-config).

@@ -234,6 +234,12 @@ impl Validator {
                 range(v.client_backlog, "16 to 65536 messages"),
             );
         }
+        if !LIVE_VIEW_VIEWERS.contains(&v.max_viewers) {
+            self.push(
+                lv.key("max_viewers"),
+                range(v.max_viewers, "1 to 64 viewers"),
+            );
+        }
         let r = &d.recording;
         if !(1..=SPLIT_AFTER_S_MAX).contains(&r.split_after_s) {
             self.push(

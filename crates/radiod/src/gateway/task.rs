@@ -469,22 +469,10 @@ impl Vehicle {
 
     async fn act(&mut self, from: SocketAddr, uplink: Uplink) {
         match uplink {
-            Uplink::Reply(p) => self.send(from, &p),
-            Uplink::Request {
-                packet,
-                expect,
-                kind,
-            } => self.request(from, &packet, expect, kind),
+            Uplink::Reply(_) | Uplink::Request { .. } => self.forward(from, uplink),
             Uplink::Reset { deletes, reply } => {
                 for d in deletes {
-                    if let Uplink::Request {
-                        packet,
-                        expect,
-                        kind,
-                    } = d
-                    {
-                        self.request(from, &packet, expect, kind);
-                    }
+                    self.forward(from, d);
                 }
                 self.send(from, &reply);
             }
@@ -502,17 +490,24 @@ impl Vehicle {
                 self.stats.params_refused.fetch_add(1, Ordering::Relaxed);
                 tracing::info!(cf = %self.session.name(), %from, %name, "gateway: a write of a param radiod owns refused");
                 self.notice(from, &format!("{name} is radiod's own: not written"));
-                match *then {
-                    Uplink::Reply(p) => self.send(from, &p),
-                    Uplink::Request {
-                        packet,
-                        expect,
-                        kind,
-                    } => self.request(from, &packet, expect, kind),
-                    _ => {}
-                }
+                self.forward(from, *then);
             }
             Uplink::Ignored => {}
+        }
+    }
+
+    /// The plain half of [`Self::act`]: a reply the gateway answers itself, or a request it
+    /// passes to the vehicle. Nothing else is forwarded (a reset's deletes and a refused
+    /// param write's follow-up are one of these two by construction).
+    fn forward(&mut self, from: SocketAddr, uplink: Uplink) {
+        match uplink {
+            Uplink::Reply(p) => self.send(from, &p),
+            Uplink::Request {
+                packet,
+                expect,
+                kind,
+            } => self.request(from, &packet, expect, kind),
+            _ => {}
         }
     }
 

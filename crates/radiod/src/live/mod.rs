@@ -1,5 +1,6 @@
-//! The live view: the run in Foxglove while it happens, over the Foxglove SDK's WebSocket
-//! server (`[daemon.live_view]`, `radiod --live-view`; `docs/live-view.md`).
+//! The live view: the run in Foxglove while it happens, over the Foxglove WebSocket protocol
+//! ([`server`]: the SDK's protocol types, radiod's own per-viewer queues;
+//! `[daemon.live_view]`, `radiod --live-view`; `docs/live-view.md`).
 //!
 //! # Where its data comes from
 //! From the same place as the recording's: every event the daemon hands to
@@ -21,22 +22,22 @@
 //! 1. Offer → the view's task: a tokio mpsc of `queue` items, `try_send` only. When full the
 //!    item is dropped and counted ([`LiveViewStats::dropped`]); the task logs a warning with
 //!    the count at most once per [`SCENE_PERIOD`].
-//! 2. The task → each viewer: the SDK's own queue of `client_backlog` messages per client.
-//!    When full the SDK drops that viewer's oldest message (and logs, throttled). The SDK
-//!    0.30.3 offers no way to learn of it: its per-client `Sink::log` returns `Ok(())`
-//!    whatever its lossy send did, and its `ServerListener` has no callback for it. So radiod
-//!    cannot count those drops; `docs/live-view.md` says what is counted where.
+//! 2. The task → each viewer: the viewer's own queue of `client_backlog` frames
+//!    ([`server::Hub`]). When full the viewer's oldest frame is dropped and counted, for that
+//!    viewer and in total ([`LiveViewStats::viewer_dropped`]).
 //!
-//! The task waits on nothing a viewer does: `log` hands each message to the SDK's per-client
-//! queues without blocking.
+//! The task waits on nothing a viewer does: publishing appends to the viewers' queues under a
+//! short lock, and each viewer's writer drains its own.
+
+pub mod server;
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::Arc;
 use std::time::Duration;
 
-use foxglove::{Context, PartialMetadata, RawChannel, Schema, WebSocketServer};
+use foxglove::ws_protocol::schema::Schema;
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
@@ -59,11 +60,11 @@ pub struct LiveItem {
     pub event: Event,
 }
 
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Shared {
     dropped: AtomicU64,
     published: AtomicU64,
-    server: Mutex<Option<foxglove::WebSocketServerHandle>>,
+    hub: Arc<server::Hub>,
 }
 
 /// The way into the view: cheap to clone, never waits.
@@ -94,10 +95,18 @@ pub struct LiveViewStats {
     pub url: String,
     /// Viewers connected now.
     pub clients: usize,
-    /// Messages handed to the SDK (each goes to every viewer subscribed to its topic).
+    /// Messages published (each goes to every viewer subscribed to its topic).
     pub published: u64,
     /// Items dropped because the view's queue was full.
     pub dropped: u64,
+    /// Message frames dropped from full viewer queues, all viewers so far together.
+    pub viewer_dropped: u64,
+    /// Connections refused because `max_viewers` were connected.
+    pub refused: u64,
+    /// Viewers disconnected because they fell too far behind on channel advertisements.
+    pub disconnected_slow: u64,
+    /// Each connected viewer.
+    pub viewers: Vec<server::ViewerStats>,
 }
 
 /// The running view (held by the daemon).
@@ -119,18 +128,16 @@ impl LiveView {
     }
 
     pub fn stats(&self) -> LiveViewStats {
-        let clients = self
-            .shared
-            .server
-            .lock()
-            .unwrap_or_else(PoisonError::into_inner)
-            .as_ref()
-            .map_or(0, foxglove::WebSocketServerHandle::client_count);
+        let hub = self.shared.hub.stats();
         LiveViewStats {
             url: self.url(),
-            clients,
+            clients: hub.viewers.len(),
             published: self.shared.published.load(Ordering::Relaxed),
             dropped: self.shared.dropped.load(Ordering::Relaxed),
+            viewer_dropped: hub.viewer_dropped,
+            refused: hub.refused,
+            disconnected_slow: hub.disconnected_slow,
+            viewers: hub.viewers,
         }
     }
 }
@@ -153,27 +160,28 @@ pub async fn start(
     shutdown: CancellationToken,
 ) -> Result<(LiveView, JoinHandle<()>), LiveViewError> {
     let listen = section.listen;
-    let ctx = Context::new();
-    let host = match listen.ip() {
-        std::net::IpAddr::V4(ip) => ip.to_string(),
-        std::net::IpAddr::V6(ip) => format!("[{ip}]"),
-    };
-    let backlog = usize::try_from(section.client_backlog).unwrap_or(usize::MAX);
-    let server = WebSocketServer::new()
-        .name(format!("radiod {}", env!("CARGO_PKG_VERSION")))
-        .bind(host, listen.port())
-        .message_backlog_size(backlog)
-        .context(&ctx)
-        .start()
-        .await
-        .map_err(|e| LiveViewError::Bind {
-            addr: listen,
-            message: e.to_string(),
-        })?;
-    let addr = SocketAddr::new(listen.ip(), server.port());
+    let listener =
+        tokio::net::TcpListener::bind(listen)
+            .await
+            .map_err(|e| LiveViewError::Bind {
+                addr: listen,
+                message: e.to_string(),
+            })?;
+    let addr = listener.local_addr().map_err(|e| LiveViewError::Bind {
+        addr: listen,
+        message: e.to_string(),
+    })?;
+    let hub = Arc::new(server::Hub::new(
+        format!("radiod {}", env!("CARGO_PKG_VERSION")),
+        server::Limits {
+            backlog: usize::try_from(section.client_backlog).unwrap_or(usize::MAX),
+            max_viewers: usize::try_from(section.max_viewers).unwrap_or(usize::MAX),
+        },
+    ));
     let shared = Arc::new(Shared {
-        server: Mutex::new(Some(server)),
-        ..Shared::default()
+        dropped: AtomicU64::new(0),
+        published: AtomicU64::new(0),
+        hub: Arc::clone(&hub),
     });
     let capacity = usize::try_from(section.queue).unwrap_or(usize::MAX);
     let (tx, rx) = mpsc::channel(capacity);
@@ -183,7 +191,6 @@ pub async fn start(
     });
     let publisher = Publisher {
         channels: BTreeMap::new(),
-        ctx,
         shared: Arc::clone(&shared),
     };
     let view = LiveView {
@@ -191,7 +198,15 @@ pub async fn start(
         shared: Arc::clone(&shared),
     };
     tracing::info!(url = %view.url(), "live view: in Foxglove, Open connection, Foxglove WebSocket, this URL");
-    let task = tokio::spawn(run(publisher, rx, recording.clone(), shared, shutdown));
+    let accept = tokio::spawn(server::serve(hub, listener, shutdown.clone(), STOP_WAIT));
+    let task = tokio::spawn(run(
+        publisher,
+        rx,
+        recording.clone(),
+        shared,
+        shutdown,
+        accept,
+    ));
     Ok((view, task))
 }
 
@@ -201,6 +216,7 @@ async fn run(
     clock: Recording,
     shared: Arc<Shared>,
     shutdown: CancellationToken,
+    accept: JoinHandle<()>,
 ) {
     let mut tick = tokio::time::interval(SCENE_PERIOD);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -229,58 +245,43 @@ async fn run(
             }
         }
     }
-    // Take the handle out first: the lock is not held across the wait.
-    let server = shared
-        .server
-        .lock()
-        .unwrap_or_else(PoisonError::into_inner)
-        .take();
-    if let Some(server) = server {
-        // The SDK closes every connection; a viewer that never answers the close must not hold
-        // radiod's shutdown, so the wait is bounded (the sockets go with the process anyway).
-        if tokio::time::timeout(STOP_WAIT, server.stop().wait())
-            .await
-            .is_err()
-        {
-            tracing::warn!("the live view's server did not stop within {STOP_WAIT:?}; leaving it");
-        }
+    // The server closes every connection, each bounded (a viewer that never answers the close
+    // must not hold radiod's shutdown), and all of them within STOP_WAIT.
+    shutdown.cancel();
+    if tokio::time::timeout(STOP_WAIT + STOP_WAIT, accept)
+        .await
+        .is_err()
+    {
+        tracing::warn!("the live view's server did not stop in time; leaving it");
     }
 }
 
-/// The task's state: one SDK channel per topic, created on its first message.
+/// The task's state: one channel per topic, created on its first message.
 struct Publisher {
-    ctx: Arc<Context>,
     shared: Arc<Shared>,
     /// Bounded by the vehicles' names times the kinds of event, plus the global topics.
-    channels: BTreeMap<String, Arc<RawChannel>>,
+    channels: BTreeMap<String, u64>,
 }
 
 impl Publisher {
     fn put(&mut self, at: WallTime, m: &Encoded) {
         let channel = match self.channels.get(&m.topic) {
-            Some(c) => Arc::clone(c),
+            Some(&c) => c,
             None => {
                 // The schemas are tested to hold every kind; a build where they did not would
                 // show the topic without a schema rather than stop the view.
-                let schema = m
-                    .schema
-                    .descriptor_set()
-                    .ok()
+                let data = m.schema.descriptor_set().ok();
+                let schema = data
+                    .as_deref()
                     .map(|d| Schema::new(m.schema.full_name(), "protobuf", d));
-                let Ok(c) = self
-                    .ctx
-                    .channel_builder(&m.topic)
-                    .message_encoding(MESSAGE_ENCODING)
-                    .schema(schema)
-                    .build_raw()
-                else {
+                let Some(c) = self.shared.hub.channel(&m.topic, MESSAGE_ENCODING, schema) else {
                     return;
                 };
-                self.channels.insert(m.topic.clone(), Arc::clone(&c));
+                self.channels.insert(m.topic.clone(), c);
                 c
             }
         };
-        channel.log_with_meta(&m.data, PartialMetadata::with_log_time(at.unix_ns));
+        self.shared.hub.publish(channel, at.unix_ns, &m.data);
         self.shared.published.fetch_add(1, Ordering::Relaxed);
     }
 
@@ -298,7 +299,15 @@ mod tests {
     #[tokio::test]
     async fn a_full_queue_drops_and_counts() {
         let (tx, _rx) = mpsc::channel(2);
-        let shared = Arc::new(Shared::default());
+        let limits = server::Limits {
+            backlog: 16,
+            max_viewers: 1,
+        };
+        let shared = Arc::new(Shared {
+            dropped: AtomicU64::new(0),
+            published: AtomicU64::new(0),
+            hub: Arc::new(server::Hub::new(String::new(), limits)),
+        });
         let tap = LiveTap {
             tx,
             shared: Arc::clone(&shared),

@@ -289,6 +289,19 @@ impl recording_server::Recording for RecordingService {
                 clients: u32::try_from(s.clients).unwrap_or(u32::MAX),
                 published: s.published,
                 dropped: s.dropped,
+                viewer_dropped: s.viewer_dropped,
+                refused: s.refused,
+                disconnected_slow: s.disconnected_slow,
+                viewers: s
+                    .viewers
+                    .iter()
+                    .map(|v| pb::LiveViewer {
+                        addr: v.addr.to_string(),
+                        subscriptions: u32::try_from(v.subscriptions).unwrap_or(u32::MAX),
+                        sent: v.sent,
+                        dropped: v.dropped,
+                    })
+                    .collect(),
             }
         });
         Ok(Response::new(pb::GetRecordingResponse {

@@ -26,7 +26,7 @@ from google.protobuf import duration_pb2 as google_dot_protobuf_dot_duration__pb
 from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19radiod/v1/recording.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\"\x92\x02\n\rRecordingInfo\x12\x0e\n\x06\x61\x63tive\x18\x01 \x01(\x08\x12\x0c\n\x04path\x18\x02 \x01(\t\x12.\n\nstart_time\x18\x03 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12+\n\x08\x64uration\x18\x04 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x12\n\nsize_bytes\x18\x05 \x01(\x04\x12\x10\n\x08messages\x18\x06 \x01(\x04\x12\r\n\x05marks\x18\x07 \x01(\r\x12\x33\n\x0bstop_reason\x18\x08 \x01(\x0e\x32\x1e.radiod.v1.RecordingStopReason\x12\r\n\x05\x65rror\x18\t \x01(\t\x12\r\n\x05\x66iles\x18\n \x03(\t\"\x98\x01\n\x15StartRecordingRequest\x12\x0c\n\x04path\x18\x01 \x01(\t\x12@\n\x08metadata\x18\x02 \x03(\x0b\x32..radiod.v1.StartRecordingRequest.MetadataEntry\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"E\n\x16StartRecordingResponse\x12+\n\trecording\x18\x01 \x01(\x0b\x32\x18.radiod.v1.RecordingInfo\"\x16\n\x14StopRecordingRequest\"D\n\x15StopRecordingResponse\x12+\n\trecording\x18\x01 \x01(\x0b\x32\x18.radiod.v1.RecordingInfo\"-\n\x0e\x41\x64\x64MarkRequest\x12\r\n\x05label\x18\x01 \x01(\t\x12\x0c\n\x04note\x18\x02 \x01(\t\";\n\x0f\x41\x64\x64MarkResponse\x12(\n\x04time\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"\x15\n\x13GetRecordingRequest\"o\n\x14GetRecordingResponse\x12+\n\trecording\x18\x01 \x01(\x0b\x32\x18.radiod.v1.RecordingInfo\x12*\n\tlive_view\x18\x02 \x01(\x0b\x32\x17.radiod.v1.LiveViewInfo\"P\n\x0cLiveViewInfo\x12\x0b\n\x03url\x18\x01 \x01(\t\x12\x0f\n\x07\x63lients\x18\x02 \x01(\r\x12\x11\n\tpublished\x18\x03 \x01(\x04\x12\x0f\n\x07\x64ropped\x18\x04 \x01(\x04*\xad\x01\n\x13RecordingStopReason\x12%\n!RECORDING_STOP_REASON_UNSPECIFIED\x10\x00\x12#\n\x1fRECORDING_STOP_REASON_REQUESTED\x10\x01\x12&\n\"RECORDING_STOP_REASON_WRITE_FAILED\x10\x02\x12\"\n\x1eRECORDING_STOP_REASON_SHUTDOWN\x10\x03\x32\xc9\x02\n\tRecording\x12U\n\x0eStartRecording\x12 .radiod.v1.StartRecordingRequest\x1a!.radiod.v1.StartRecordingResponse\x12R\n\rStopRecording\x12\x1f.radiod.v1.StopRecordingRequest\x1a .radiod.v1.StopRecordingResponse\x12@\n\x07\x41\x64\x64Mark\x12\x19.radiod.v1.AddMarkRequest\x1a\x1a.radiod.v1.AddMarkResponse\x12O\n\x0cGetRecording\x12\x1e.radiod.v1.GetRecordingRequest\x1a\x1f.radiod.v1.GetRecordingResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19radiod/v1/recording.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\"\x92\x02\n\rRecordingInfo\x12\x0e\n\x06\x61\x63tive\x18\x01 \x01(\x08\x12\x0c\n\x04path\x18\x02 \x01(\t\x12.\n\nstart_time\x18\x03 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12+\n\x08\x64uration\x18\x04 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x12\n\nsize_bytes\x18\x05 \x01(\x04\x12\x10\n\x08messages\x18\x06 \x01(\x04\x12\r\n\x05marks\x18\x07 \x01(\r\x12\x33\n\x0bstop_reason\x18\x08 \x01(\x0e\x32\x1e.radiod.v1.RecordingStopReason\x12\r\n\x05\x65rror\x18\t \x01(\t\x12\r\n\x05\x66iles\x18\n \x03(\t\"\x98\x01\n\x15StartRecordingRequest\x12\x0c\n\x04path\x18\x01 \x01(\t\x12@\n\x08metadata\x18\x02 \x03(\x0b\x32..radiod.v1.StartRecordingRequest.MetadataEntry\x1a/\n\rMetadataEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"E\n\x16StartRecordingResponse\x12+\n\trecording\x18\x01 \x01(\x0b\x32\x18.radiod.v1.RecordingInfo\"\x16\n\x14StopRecordingRequest\"D\n\x15StopRecordingResponse\x12+\n\trecording\x18\x01 \x01(\x0b\x32\x18.radiod.v1.RecordingInfo\"-\n\x0e\x41\x64\x64MarkRequest\x12\r\n\x05label\x18\x01 \x01(\t\x12\x0c\n\x04note\x18\x02 \x01(\t\";\n\x0f\x41\x64\x64MarkResponse\x12(\n\x04time\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"\x15\n\x13GetRecordingRequest\"o\n\x14GetRecordingResponse\x12+\n\trecording\x18\x01 \x01(\x0b\x32\x18.radiod.v1.RecordingInfo\x12*\n\tlive_view\x18\x02 \x01(\x0b\x32\x17.radiod.v1.LiveViewInfo\"\xbc\x01\n\x0cLiveViewInfo\x12\x0b\n\x03url\x18\x01 \x01(\t\x12\x0f\n\x07\x63lients\x18\x02 \x01(\r\x12\x11\n\tpublished\x18\x03 \x01(\x04\x12\x0f\n\x07\x64ropped\x18\x04 \x01(\x04\x12\x16\n\x0eviewer_dropped\x18\x05 \x01(\x04\x12\x0f\n\x07refused\x18\x06 \x01(\x04\x12\x19\n\x11\x64isconnected_slow\x18\x07 \x01(\x04\x12&\n\x07viewers\x18\x08 \x03(\x0b\x32\x15.radiod.v1.LiveViewer\"P\n\nLiveViewer\x12\x0c\n\x04\x61\x64\x64r\x18\x01 \x01(\t\x12\x15\n\rsubscriptions\x18\x02 \x01(\r\x12\x0c\n\x04sent\x18\x03 \x01(\x04\x12\x0f\n\x07\x64ropped\x18\x04 \x01(\x04*\xad\x01\n\x13RecordingStopReason\x12%\n!RECORDING_STOP_REASON_UNSPECIFIED\x10\x00\x12#\n\x1fRECORDING_STOP_REASON_REQUESTED\x10\x01\x12&\n\"RECORDING_STOP_REASON_WRITE_FAILED\x10\x02\x12\"\n\x1eRECORDING_STOP_REASON_SHUTDOWN\x10\x03\x32\xc9\x02\n\tRecording\x12U\n\x0eStartRecording\x12 .radiod.v1.StartRecordingRequest\x1a!.radiod.v1.StartRecordingResponse\x12R\n\rStopRecording\x12\x1f.radiod.v1.StopRecordingRequest\x1a .radiod.v1.StopRecordingResponse\x12@\n\x07\x41\x64\x64Mark\x12\x19.radiod.v1.AddMarkRequest\x1a\x1a.radiod.v1.AddMarkResponse\x12O\n\x0cGetRecording\x12\x1e.radiod.v1.GetRecordingRequest\x1a\x1f.radiod.v1.GetRecordingResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -35,8 +35,8 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_STARTRECORDINGREQUEST_METADATAENTRY']._loaded_options = None
   _globals['_STARTRECORDINGREQUEST_METADATAENTRY']._serialized_options = b'8\001'
-  _globals['_RECORDINGSTOPREASON']._serialized_start=1029
-  _globals['_RECORDINGSTOPREASON']._serialized_end=1202
+  _globals['_RECORDINGSTOPREASON']._serialized_start=1220
+  _globals['_RECORDINGSTOPREASON']._serialized_end=1393
   _globals['_RECORDINGINFO']._serialized_start=106
   _globals['_RECORDINGINFO']._serialized_end=380
   _globals['_STARTRECORDINGREQUEST']._serialized_start=383
@@ -57,8 +57,10 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_GETRECORDINGREQUEST']._serialized_end=831
   _globals['_GETRECORDINGRESPONSE']._serialized_start=833
   _globals['_GETRECORDINGRESPONSE']._serialized_end=944
-  _globals['_LIVEVIEWINFO']._serialized_start=946
-  _globals['_LIVEVIEWINFO']._serialized_end=1026
-  _globals['_RECORDING']._serialized_start=1205
-  _globals['_RECORDING']._serialized_end=1534
+  _globals['_LIVEVIEWINFO']._serialized_start=947
+  _globals['_LIVEVIEWINFO']._serialized_end=1135
+  _globals['_LIVEVIEWER']._serialized_start=1137
+  _globals['_LIVEVIEWER']._serialized_end=1217
+  _globals['_RECORDING']._serialized_start=1396
+  _globals['_RECORDING']._serialized_end=1725
 # @@protoc_insertion_point(module_scope)

@@ -351,6 +351,10 @@ class LiveViewInfo(_message.Message):
     CLIENTS_FIELD_NUMBER: _builtins.int
     PUBLISHED_FIELD_NUMBER: _builtins.int
     DROPPED_FIELD_NUMBER: _builtins.int
+    VIEWER_DROPPED_FIELD_NUMBER: _builtins.int
+    REFUSED_FIELD_NUMBER: _builtins.int
+    DISCONNECTED_SLOW_FIELD_NUMBER: _builtins.int
+    VIEWERS_FIELD_NUMBER: _builtins.int
     url: _builtins.str
     """The address Foxglove opens, "ws://host:port"."""
     clients: _builtins.int
@@ -360,9 +364,21 @@ class LiveViewInfo(_message.Message):
     topic).
     """
     dropped: _builtins.int
-    """Events dropped because the view's queue (`[daemon.live_view] queue`) was full. A slow
-    viewer's own backlog drops its oldest messages too; those are not counted here.
+    """Events dropped because the view's queue (`[daemon.live_view] queue`) was full."""
+    viewer_dropped: _builtins.int
+    """Message frames dropped from full viewer queues (`client_backlog` frames each, the oldest
+    dropped first), every viewer since radiod started together.
     """
+    refused: _builtins.int
+    """Connections refused because `max_viewers` viewers were connected."""
+    disconnected_slow: _builtins.int
+    """Viewers disconnected because `client_backlog` channel advertisements or status messages
+    waited for them unread.
+    """
+    @_builtins.property
+    def viewers(self) -> _containers.RepeatedCompositeFieldContainer[Global___LiveViewer]:
+        """Each viewer connected now."""
+
     def __init__(
         self,
         *,
@@ -370,11 +386,49 @@ class LiveViewInfo(_message.Message):
         clients: _builtins.int = ...,
         published: _builtins.int = ...,
         dropped: _builtins.int = ...,
+        viewer_dropped: _builtins.int = ...,
+        refused: _builtins.int = ...,
+        disconnected_slow: _builtins.int = ...,
+        viewers: _abc.Iterable[Global___LiveViewer] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["clients", b"clients", "dropped", b"dropped", "published", b"published", "url", b"url"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["clients", b"clients", "disconnected_slow", b"disconnected_slow", "dropped", b"dropped", "published", b"published", "refused", b"refused", "url", b"url", "viewer_dropped", b"viewer_dropped", "viewers", b"viewers"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___LiveViewInfo: _TypeAlias = LiveViewInfo  # noqa: Y015
+
+@_typing.final
+class LiveViewer(_message.Message):
+    """One viewer of the live view."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    ADDR_FIELD_NUMBER: _builtins.int
+    SUBSCRIPTIONS_FIELD_NUMBER: _builtins.int
+    SENT_FIELD_NUMBER: _builtins.int
+    DROPPED_FIELD_NUMBER: _builtins.int
+    addr: _builtins.str
+    """The viewer's address, "ip:port"."""
+    subscriptions: _builtins.int
+    """Subscriptions it holds now."""
+    sent: _builtins.int
+    """Message frames written to its socket."""
+    dropped: _builtins.int
+    """Message frames dropped from its full queue."""
+    def __init__(
+        self,
+        *,
+        addr: _builtins.str = ...,
+        subscriptions: _builtins.int = ...,
+        sent: _builtins.int = ...,
+        dropped: _builtins.int = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["addr", b"addr", "dropped", b"dropped", "sent", b"sent", "subscriptions", b"subscriptions"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___LiveViewer: _TypeAlias = LiveViewer  # noqa: Y015
