@@ -32,6 +32,7 @@ fi
 # Reinstall whenever the pinned requirements change (a stamp holds their hash).
 want=$(sha256sum tests/requirements.txt | cut -d' ' -f1)
 if [ "$(cat .venv/.requirements.sha256 2>/dev/null)" != "$want" ]; then
+  # The real peers, pytest, and python-control with slycot, numpy and scipy (the LQR check).
   echo "bootstrap: pip install -r tests/requirements.txt"
   .venv/bin/pip install -q --disable-pip-version-check -r tests/requirements.txt
   echo "$want" > .venv/.requirements.sha256

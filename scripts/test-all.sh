@@ -26,6 +26,7 @@ cargo build -q --locked -p radiod --bin radiod
 BIN="${CARGO_TARGET_DIR:-$PWD/target}/debug"
 export CRAZYCTL="$BIN/crazyctl" RADIOD_BIN="$BIN/radiod"
 cargo build -q --locked -p radiod --example usb_trace; export USB_TRACE="$BIN/examples/usb_trace"
+cargo build -q --locked -p sysid --bin sysid; export SYSID_BIN="$BIN/sysid"
 
 echo "== conformance against real peers (pytest)"
 .venv/bin/python -m pytest -q tests/python

@@ -11,6 +11,9 @@
 //! - [`motor`]: the motor step of §6.4.4 / figure 6.6: a first-order fit for τ.
 //! - [`profile`]: a TOML profile file for the simulator, its loader, and the conversion to
 //!   `sim::params::Profile`.
+//! - [`lqr`]: the controller design step after them (thesis §7.2): the model linearised at
+//!   hover, an LQR with integral states, and the 4×24 gain the firmware's SGSF takes;
+//!   [`riccati`] is its solver (the continuous algebraic Riccati equation).
 //!
 //! # Invariants
 //! - No IO in the library (the `sysid` binary reads and writes the files), no clock, no
@@ -18,7 +21,9 @@
 //! - Bad input (a missing column, a non-number, time running backwards, too few oscillations, a
 //!   singular design matrix) is a typed error, never a panic.
 //! - Everything is bounded: a CSV has at most [`csv::MAX_ROWS`] rows, every iterative fit at
-//!   most [`fit::MAX_ITERATIONS`] iterations (then [`fit::FitError::NoConvergence`]).
+//!   most [`fit::MAX_ITERATIONS`] iterations (then [`fit::FitError::NoConvergence`]), the
+//!   Riccati solver at most [`riccati::MAX_SIGN_ITERATIONS`] and
+//!   [`riccati::MAX_NEWTON_ITERATIONS`] (then a typed [`riccati::CareError`]).
 // Unlike sim, `indexing_slicing` is not denied: the fits index nalgebra's fixed-size vectors
 // and matrices (`p[2]`, `jtj[(i, i)]`) with indices below their compile-time size, and the
 // sample slices only below the length they were cut to.
@@ -30,8 +35,10 @@
 pub mod csv;
 pub mod fit;
 pub mod inertia;
+pub mod lqr;
 pub mod motor;
 pub mod profile;
+pub mod riccati;
 pub mod thrust;
 
 /// Standard gravity (m/s²), the simulator's own value.

@@ -11,7 +11,7 @@ use serde::{de::DeserializeOwned, Serialize};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use sysid::profile::{combine, MotorFile, ProfileFile, Results, RotorInertiaRule};
-use sysid::{inertia, motor, thrust};
+use sysid::{inertia, lqr, motor, thrust};
 
 /// The largest input file read (a 2-minute record at 1 kHz is a few MB).
 const MAX_FILE_BYTES: u64 = 64 << 20;
@@ -117,6 +117,42 @@ enum Cmd {
     },
     /// Read a profile file as the sim would and print what it implies.
     Check { file: PathBuf },
+    /// LQR design (thesis §7.2): the profile linearised at hover, integral states on x, y, z,
+    /// psi, the 4×24 SGSF gain as a file for `crazyctl controller sgsf --file` or radiod's
+    /// `[crazyflie.controller.sgsf]`.
+    Lqr {
+        /// A profile file (`sysid profile`), or a built-in name (thesis-none, thesis-240mah,
+        /// thesis-380mah, cf2x).
+        #[arg(long)]
+        profile: String,
+        /// Diagonal state weights, `name=value,...` (u v w p q r x y z phi theta psi, and
+        /// int_x int_y int_z int_psi for the integrators; unnamed ones 0, and an integrator
+        /// with weight 0 is left out). SI units: weight = 1/(largest acceptable error)².
+        #[arg(long, default_value = lqr::DEFAULT_Q)]
+        q: String,
+        /// Diagonal input weights, `u_t=..,u_a=..,u_e=..,u_r=..` (1/command units²; all four).
+        #[arg(long, default_value = lqr::DEFAULT_R)]
+        r: String,
+        /// Battery voltage to linearise at (V); default: a bench profile's supply, else 3.7.
+        #[arg(long)]
+        battery_v: Option<f64>,
+        /// The firmware's battery compensation of u_T.
+        #[arg(long, value_enum, default_value_t = Comp::Scale)]
+        compensation: Comp,
+        /// Write the gain file (TOML: k_s, k_i).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Write the linear model, the weights, X and K as JSON (full precision).
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Comp {
+    /// Eq 5.2's scale (the firmware's default).
+    Scale,
+    None,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -322,7 +358,113 @@ fn run(cli: Cli) -> Result<(), Failure> {
             let f = input(ProfileFile::load(&read(&file)?), &file)?;
             summary(&f)
         }
+        Cmd::Lqr {
+            profile,
+            q,
+            r,
+            battery_v,
+            compensation,
+            out,
+            json,
+        } => lqr_command(&profile, &q, &r, battery_v, compensation, out, json),
     }
+}
+
+/// A built-in profile by name, else a profile file.
+fn load_profile(arg: &str) -> Result<sim::Profile, Failure> {
+    if let Ok(p) = sim::Profile::by_name(arg) {
+        return Ok(p);
+    }
+    let path = Path::new(arg);
+    let f = input(ProfileFile::load(&read(path)?), path)?;
+    f.to_sim()
+        .map_err(|e| Failure::Input(anyhow::Error::from(e).context(arg.to_owned())))
+}
+
+fn lqr_command(
+    profile_arg: &str,
+    q: &str,
+    r: &str,
+    battery_v: Option<f64>,
+    compensation: Comp,
+    out: Option<PathBuf>,
+    json: Option<PathBuf>,
+) -> Result<(), Failure> {
+    let bad = |e: anyhow::Error| Failure::Input(e);
+    let profile = load_profile(profile_arg)?;
+    let mut op = lqr::OperatingPoint::for_profile(&profile);
+    if let Some(v) = battery_v {
+        op.battery_v = v;
+    }
+    op.compensation = match compensation {
+        Comp::Scale => lqr::Compensation::Scale,
+        Comp::None => lqr::Compensation::None,
+    };
+    let weights =
+        lqr::weights_from_text(q, r).map_err(|e| bad(anyhow::Error::from(e).context("--q/--r")))?;
+    let model = lqr::linearise(&profile, &op).map_err(|e| bad(e.into()))?;
+    let d = lqr::design(&model, &weights).map_err(|e| bad(e.into()))?;
+    let h = &model.hover;
+    println!(
+        "hover: {:.1} rad/s per rotor, motor command {:.0} at {} V (base thrust {:.0}, eq 5.2 scale {:.4})",
+        h.rotor_speed_rad_s, h.motor_command, h.battery_v, h.base_thrust, h.thrust_scale
+    );
+    println!(
+        "B: w/u_t {:.4e}, p/u_a {:.4e}, q/u_e {:.4e}, r/u_r {:.4e}",
+        model.b[(2, 0)],
+        model.b[(3, 1)],
+        model.b[(4, 2)],
+        model.b[(5, 3)]
+    );
+    let names = lqr::augmented_names(&d.integrated);
+    for (row, input_name) in lqr::INPUT_NAMES.iter().enumerate() {
+        let cells: Vec<String> = (0..d.solution.k.ncols())
+            .filter(|&c| d.solution.k[(row, c)].abs() > 1e-9 * d.solution.k.amax())
+            .map(|c| format!("{} {:.1}", names[c], d.solution.k[(row, c)]))
+            .collect();
+        println!("K {input_name}: {}", cells.join(", "));
+    }
+    println!(
+        "closed loop: slowest decay {:.3} 1/s, fastest pole {:.2} rad/s; Riccati residual {:.1e} ({} sign + {} Newton iterations)",
+        d.slowest_decay_per_s(),
+        d.fastest_pole_rad_s(),
+        d.solution.residual,
+        d.solution.sign_iterations,
+        d.solution.newton_iterations
+    );
+    if d.fastest_pole_rad_s() > 50.0 {
+        eprintln!(
+            "sysid: warning: a closed-loop pole at {:.0} rad/s is not far below the SGSF's 500 Hz: the continuous design may not hold there",
+            d.fastest_pole_rad_s()
+        );
+    }
+    if let Some(path) = json {
+        let report = lqr::Report::new(&model, &op, &d);
+        let text = serde_json::to_string_pretty(&report)
+            .context("encoding the report")
+            .map_err(Failure::Output)?;
+        std::fs::write(&path, text)
+            .with_context(|| format!("writing {}", path.display()))
+            .map_err(Failure::Output)?;
+        println!("wrote {}", path.display());
+    }
+    if let Some(path) = out {
+        let header = format!(
+            "SGSF gains K = [K_s | K_i] from `sysid lqr` (docs/sysid.md); u = -K_s (s - r) - K_i int(r - s).\n\
+             Rows u_T u_A u_E u_R; columns u v w p q r x y z phi theta psi (K_i: their error integrals).\n\
+             profile {profile_arg}, linearised at {} V, compensation {:?}\n\
+             q = {q}\n\
+             r = {r}\n\
+             Load: crazyctl controller sgsf CF --file THIS, or paste into [crazyflie.controller.sgsf].",
+            op.battery_v, op.compensation
+        );
+        let text = lqr::GainFile::from_matrix(&d.gain).to_toml(&header);
+        std::fs::write(&path, text)
+            .with_context(|| format!("writing {}", path.display()))
+            .map_err(Failure::Output)?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
 }
 
 fn summary(f: &ProfileFile) -> Result<(), Failure> {

@@ -166,3 +166,57 @@ fn bad_input_exits_2_with_one_line() {
     let out = sysid(&["check", s(&dir.path().join("missing.toml"))]);
     assert_eq!(out.status.code(), Some(2));
 }
+
+#[test]
+fn lqr_writes_a_gain_file_radiod_and_crazyctl_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // A profile file from `sysid profile`, designed for by path.
+    ok(&[
+        "profile",
+        "--base",
+        "thesis-380mah",
+        "--out",
+        s(&p(d, "p.toml")),
+    ]);
+    let out = ok(&[
+        "lqr",
+        "--profile",
+        s(&p(d, "p.toml")),
+        "--out",
+        s(&p(d, "gains.toml")),
+        "--json",
+        s(&p(d, "design.json")),
+    ]);
+    assert!(out.contains("closed loop: slowest decay -"), "{out}");
+    let text = std::fs::read_to_string(p(d, "gains.toml")).unwrap();
+    let f: sysid::lqr::GainFile = toml::from_str(&text).unwrap();
+    let k = f.to_matrix().expect("4 rows of 12 in k_s and k_i");
+    // The same design through the library.
+    let profile =
+        sysid::profile::ProfileFile::load(&std::fs::read_to_string(p(d, "p.toml")).unwrap())
+            .unwrap()
+            .to_sim()
+            .unwrap();
+    let op = sysid::lqr::OperatingPoint::for_profile(&profile);
+    let model = sysid::lqr::linearise(&profile, &op).unwrap();
+    let w = sysid::lqr::weights_from_text(sysid::lqr::DEFAULT_Q, sysid::lqr::DEFAULT_R).unwrap();
+    assert_eq!(k, sysid::lqr::design(&model, &w).unwrap().gain);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p(d, "design.json")).unwrap()).unwrap();
+    assert_eq!(json["k"].as_array().unwrap().len(), 4);
+    assert_eq!(json["a"].as_array().unwrap().len(), 16);
+
+    // Bad weights and an unreachable integrator: status 2, one line naming the culprit.
+    for (q, what) in [
+        ("x=1,bogus=1", "bogus"),
+        ("x=1,y=1,z=1,psi=1,int_theta=1", "int_theta"),
+    ] {
+        let out = sysid(&["lqr", "--profile", "thesis-240mah", "--q", q]);
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(what) && err.lines().count() == 1, "{err}");
+    }
+    let out = sysid(&["lqr", "--profile", s(&p(d, "missing.toml"))]);
+    assert_eq!(out.status.code(), Some(2));
+}
