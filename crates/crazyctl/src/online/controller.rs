@@ -128,7 +128,8 @@ pub(crate) struct SgsfArgs {
     /// Crazyflies: names, `@GROUP` or `all`.
     #[arg(required = true, num_args = 1..)]
     target: Vec<String>,
-    /// The matrix file.
+    /// The matrix file: `sysid lqr`'s gain file (TOML with `k_s`, `k_i`: 4 rows of 12), or
+    /// 96 numbers, row-major, separated by whitespace or commas.
     #[arg(long)]
     file: PathBuf,
     /// Write even though SGSF is not the active controller.
@@ -138,8 +139,46 @@ pub(crate) struct SgsfArgs {
     lease: LeaseArgs,
 }
 
-/// Read 96 numbers separated by whitespace or commas.
+/// The gain file `sysid lqr` writes, and the table radiod's config takes as
+/// `[crazyflie.controller.sgsf]`: `k_s` and `k_i`, 4 rows of 12 each.
+#[derive(Debug, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GainTables {
+    k_s: Vec<Vec<f64>>,
+    k_i: Vec<Vec<f64>>,
+}
+
+/// The 96 values `K[row][col]`, row-major, from either form of the file: TOML with `k_s` and
+/// `k_i` (4 × 12 each; `#` comments allowed), or 96 numbers separated by whitespace or commas.
 fn read_matrix(text: &str) -> Result<Vec<f64>, CliError> {
+    let is_toml = text
+        .lines()
+        .map(str::trim)
+        .any(|l| l.starts_with("k_s") || l.starts_with("k_i"));
+    if is_toml {
+        let t: GainTables = toml::from_str(text)
+            .map_err(|e| CliError::usage(anyhow::anyhow!("the SGSF gain file: {e}")))?;
+        for (name, table) in [("k_s", &t.k_s), ("k_i", &t.k_i)] {
+            if table.len() != 4 {
+                return Err(CliError::usage(anyhow::anyhow!(
+                    "{name} has {} rows; the SGSF needs 4 (u_T u_A u_E u_R)",
+                    table.len()
+                )));
+            }
+            if let Some((i, r)) = table.iter().enumerate().find(|(_, r)| r.len() != 12) {
+                return Err(CliError::usage(anyhow::anyhow!(
+                    "{name} row {i} has {} values; each row has 12",
+                    r.len()
+                )));
+            }
+        }
+        return Ok(t
+            .k_s
+            .iter()
+            .zip(&t.k_i)
+            .flat_map(|(s, i)| s.iter().chain(i).copied())
+            .collect());
+    }
     let k = text
         .split(|c: char| c.is_whitespace() || c == ',')
         .filter(|s| !s.is_empty())
@@ -299,5 +338,33 @@ mod tests {
         assert_eq!(read_matrix(&ok).unwrap().len(), 96);
         assert!(read_matrix("1 2 3").is_err());
         assert!(read_matrix(&format!("{ok} x")).is_err());
+    }
+
+    #[test]
+    fn a_gain_file_is_k_s_then_k_i_per_row() {
+        // The form `sysid lqr` writes: comments, then k_s and k_i, 4 rows of 12.
+        let row = |base: usize| -> String {
+            let cells: Vec<String> = (0..12).map(|c| format!("{}.5", base + c)).collect();
+            format!("  [{}],\n", cells.join(", "))
+        };
+        let mut text = String::from("# from sysid lqr\nk_s = [\n");
+        for r in 0..4 {
+            text += &row(r * 24);
+        }
+        text += "]\nk_i = [\n";
+        for r in 0..4 {
+            text += &row(r * 24 + 12);
+        }
+        text += "]\n";
+        let k = read_matrix(&text).unwrap();
+        let want: Vec<f64> = (0..96).map(|i| i as f64 + 0.5).collect();
+        assert_eq!(k, want);
+        // A short row, a missing table and an unknown key are refused with what is wrong.
+        let short = text.replacen("0.5, 1.5, ", "", 1);
+        let e = read_matrix(&short).unwrap_err();
+        assert!(format!("{e:?}").contains("k_s row 0 has 10"), "{e:?}");
+        let e = read_matrix(&text[..text.find("k_i").unwrap()]).unwrap_err();
+        assert!(format!("{e:?}").contains("k_i"), "{e:?}");
+        assert!(read_matrix(&format!("{text}extra = 1\n")).is_err());
     }
 }
