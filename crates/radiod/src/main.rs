@@ -76,7 +76,8 @@ struct Args {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     #[cfg(feature = "sim")]
-    /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x.
+    /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x, or a
+    /// profile file (`sysid profile`'s TOML; a name is looked up first).
     #[arg(long, default_value = "thesis-240mah")]
     profile: String,
     #[cfg(feature = "sim")]
@@ -399,13 +400,31 @@ fn run(args: Args) -> anyhow::Result<()> {
 /// The simulated vehicle: `--profile`, with `--battery-mah`'s capacity if given.
 #[cfg(feature = "sim")]
 fn sim_profile(args: &Args) -> anyhow::Result<sim::Profile> {
-    let profile = sim::Profile::by_name(&args.profile).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let profile = sim::profile_file::profile_from_arg(&args.profile, read_profile_file)
+        .map_err(|e| anyhow::anyhow!("--profile: {e}"))?;
     match args.battery_mah {
         None => Ok(profile),
         Some(mah) => profile.with_capacity_mah(mah).map_err(|e| {
             anyhow::anyhow!("--battery-mah {mah} with --profile {}: {e}", args.profile)
         }),
     }
+}
+
+/// A profile file's text, at most `sim::profile_file::MAX_FILE_BYTES`.
+#[cfg(feature = "sim")]
+fn read_profile_file(path: &Path) -> std::io::Result<String> {
+    use std::io::Read;
+    let mut text = String::new();
+    std::fs::File::open(path)?
+        .take(sim::profile_file::MAX_FILE_BYTES + 1)
+        .read_to_string(&mut text)?;
+    if text.len() as u64 > sim::profile_file::MAX_FILE_BYTES {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            "too large for a profile file",
+        ));
+    }
+    Ok(text)
 }
 
 /// The daemon's options from the flags (the simulated world's among them).

@@ -7,6 +7,8 @@
 //!
 //! # Map
 //! - [`params`]: named vehicle profiles (`thesis-none`, `thesis-240mah`, `thesis-380mah`, `cf2x`).
+//! - [`profile_file`]: a vehicle's parameters as a TOML file (what `sysid profile` writes), its
+//!   checked loader, and `--profile`'s name-or-file rule for the binaries.
 //! - [`rigid_body`]: eq 3.6 with a quaternion attitude, RK4.
 //! - [`powertrain`]: PWM command → DC motor (§3.3.2) → thrust and drag torque; the mixer of
 //!   eq 5.3 and the thrust compensations of §5.3.1 as reference functions.
@@ -94,6 +96,7 @@ pub mod math;
 pub mod mocap_stream;
 pub mod params;
 pub mod powertrain;
+pub mod profile_file;
 pub mod rigid_body;
 pub mod rng;
 pub mod sensors;

@@ -18,17 +18,12 @@
 
 use crate::motor::{self, MotorResult, StepRecord};
 use crate::{inertia::InertiaResult, thrust::ThrustResult};
-use serde::{Deserialize, Serialize};
-use sim::params::{
-    CommandLimits, DcMotorParams, Geometry, InvalidProfile, LipoParams, MotorModel, PowerSource,
-    Profile, RotorParams,
+use sim::params::{DcMotorParams, InvalidProfile, Profile};
+pub use sim::profile_file::{
+    CommandsFile, Estimate, GeometryFile, Identified, InertiaFile, MotorFile, PowerFile,
+    ProfileFile, ProfileFileError, RotorFile, RotorInertiaRule, PROFILE_NAME,
 };
-use sim::Vec3;
 use thiserror::Error;
-
-/// The name every profile converted from a file carries in the sim (the sim's profile names are
-/// static); the file's own name stays in [`ProfileFile::name`].
-pub const PROFILE_NAME: &str = "sysid";
 
 /// The most samples the J_r step simulation takes.
 pub const MAX_STEP_SAMPLES: usize = 200_000;
@@ -37,232 +32,13 @@ pub const MAX_STEP_SAMPLES: usize = 200_000;
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum ProfileError {
     #[error("profile file: {0}")]
-    Toml(String),
+    File(#[from] ProfileFileError),
     #[error("the sim refuses this profile: {0}")]
     Invalid(#[from] InvalidProfile),
-    #[error("base profile {0:?} has no DC motor model; sysid identifies the thesis's DC motor")]
-    NotDcMotor(String),
     #[error("the inertia results were measured with different masses ({0} kg and {1} kg): give the mass")]
     MassDisagrees(f64, f64),
     #[error("the J_r step simulation failed: {0}")]
     Step(#[from] motor::MotorError),
-}
-
-/// A value with its standard error.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Estimate {
-    pub value: f64,
-    pub standard_error: f64,
-}
-
-/// How J_r follows from the measured τ.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum RotorInertiaRule {
-    /// J_r = τ/(R_m·K_v·K_Q), drag neglected (thesis §6.4.4, table 6.2a).
-    Thesis,
-    /// The J_r with which the sim's DC motor reproduces the recorded step's τ.
-    #[default]
-    Step,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct InertiaFile {
-    pub xx_kg_m2: f64,
-    pub yy_kg_m2: f64,
-    pub zz_kg_m2: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct GeometryFile {
-    pub hub_offset_x_m: f64,
-    pub hub_offset_y_m: f64,
-    pub hub_offset_z_m: f64,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RotorFile {
-    pub thrust_coeff_n_per_rad2_s2: f64,
-    pub drag_coeff_nm_per_rad2_s2: f64,
-    pub inertia_kg_m2: f64,
-}
-
-/// The motor model; only the thesis's DC motor (§3.3.2) so far.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "model", rename_all = "snake_case", deny_unknown_fields)]
-pub enum MotorFile {
-    Dc {
-        kv_rad_per_v_s: f64,
-        kq_a_per_nm: f64,
-        winding_resistance_ohm: f64,
-        no_load_current_a: f64,
-    },
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct CommandsFile {
-    pub min_to_spin: u16,
-    pub min: u16,
-    pub full_scale: u32,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum PowerFile {
-    Bench {
-        voltage_v: f64,
-    },
-    Lipo {
-        capacity_mah: f64,
-        internal_resistance_ohm: f64,
-    },
-}
-
-/// What was identified, with standard errors: a record for the reader; the sim uses only the
-/// values above it.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Identified {
-    pub inertia_xx_kg_m2: Option<Estimate>,
-    pub inertia_yy_kg_m2: Option<Estimate>,
-    pub inertia_zz_kg_m2: Option<Estimate>,
-    pub thrust_coeff_n_per_rad2_s2: Option<Estimate>,
-    pub drag_coeff_nm_per_rad2_s2: Option<Estimate>,
-    pub motor_time_constant_s: Option<Estimate>,
-    pub rotor_inertia_rule: Option<RotorInertiaRule>,
-    /// The base profile the rest came from.
-    pub base: Option<String>,
-}
-
-/// A profile file.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ProfileFile {
-    pub name: String,
-    pub mass_kg: f64,
-    pub inertia: InertiaFile,
-    pub geometry: GeometryFile,
-    pub rotor: RotorFile,
-    pub motor: MotorFile,
-    pub commands: CommandsFile,
-    pub power: PowerFile,
-    #[serde(default)]
-    pub identified: Identified,
-}
-
-impl ProfileFile {
-    /// Parses and checks a profile file (its numbers through the sim's validation).
-    pub fn load(text: &str) -> Result<ProfileFile, ProfileError> {
-        let f: ProfileFile = toml::from_str(text).map_err(|e| ProfileError::Toml(e.to_string()))?;
-        f.to_sim()?;
-        Ok(f)
-    }
-
-    pub fn to_toml(&self) -> Result<String, ProfileError> {
-        toml::to_string(self).map_err(|e| ProfileError::Toml(e.to_string()))
-    }
-
-    /// A built-in sim profile as a file (DC-motor profiles only).
-    pub fn from_sim(p: &Profile, name: &str) -> Result<ProfileFile, ProfileError> {
-        let MotorModel::DcMotor(m) = p.motor else {
-            return Err(ProfileError::NotDcMotor(p.name.to_owned()));
-        };
-        Ok(ProfileFile {
-            name: name.to_owned(),
-            mass_kg: p.mass_kg,
-            inertia: InertiaFile {
-                xx_kg_m2: p.inertia_kg_m2.x,
-                yy_kg_m2: p.inertia_kg_m2.y,
-                zz_kg_m2: p.inertia_kg_m2.z,
-            },
-            geometry: GeometryFile {
-                hub_offset_x_m: p.geometry.hub_offset_x_m,
-                hub_offset_y_m: p.geometry.hub_offset_y_m,
-                hub_offset_z_m: p.geometry.hub_offset_z_m,
-            },
-            rotor: RotorFile {
-                thrust_coeff_n_per_rad2_s2: p.rotor.thrust_coeff_n_per_rad2_s2,
-                drag_coeff_nm_per_rad2_s2: p.rotor.drag_coeff_nm_per_rad2_s2,
-                inertia_kg_m2: p.rotor.inertia_kg_m2,
-            },
-            motor: MotorFile::Dc {
-                kv_rad_per_v_s: m.kv_rad_per_v_s,
-                kq_a_per_nm: m.kq_a_per_nm,
-                winding_resistance_ohm: m.winding_resistance_ohm,
-                no_load_current_a: m.no_load_current_a,
-            },
-            commands: CommandsFile {
-                min_to_spin: p.commands.min_to_spin,
-                min: p.commands.min,
-                full_scale: p.commands.full_scale,
-            },
-            power: match p.power {
-                PowerSource::Bench { voltage_v } => PowerFile::Bench { voltage_v },
-                PowerSource::Lipo(l) => PowerFile::Lipo {
-                    capacity_mah: l.capacity_mah,
-                    internal_resistance_ohm: l.internal_resistance_ohm,
-                },
-            },
-            identified: Identified::default(),
-        })
-    }
-
-    /// The sim's parameter struct, named [`PROFILE_NAME`], checked by `Profile::validate`.
-    pub fn to_sim(&self) -> Result<Profile, ProfileError> {
-        let MotorFile::Dc {
-            kv_rad_per_v_s,
-            kq_a_per_nm,
-            winding_resistance_ohm,
-            no_load_current_a,
-        } = self.motor;
-        let p = Profile {
-            name: PROFILE_NAME,
-            mass_kg: self.mass_kg,
-            inertia_kg_m2: Vec3::new(
-                self.inertia.xx_kg_m2,
-                self.inertia.yy_kg_m2,
-                self.inertia.zz_kg_m2,
-            ),
-            geometry: Geometry {
-                hub_offset_x_m: self.geometry.hub_offset_x_m,
-                hub_offset_y_m: self.geometry.hub_offset_y_m,
-                hub_offset_z_m: self.geometry.hub_offset_z_m,
-            },
-            rotor: RotorParams {
-                thrust_coeff_n_per_rad2_s2: self.rotor.thrust_coeff_n_per_rad2_s2,
-                drag_coeff_nm_per_rad2_s2: self.rotor.drag_coeff_nm_per_rad2_s2,
-                inertia_kg_m2: self.rotor.inertia_kg_m2,
-            },
-            motor: MotorModel::DcMotor(DcMotorParams {
-                kv_rad_per_v_s,
-                kq_a_per_nm,
-                winding_resistance_ohm,
-                no_load_current_a,
-            }),
-            commands: CommandLimits {
-                min_to_spin: self.commands.min_to_spin,
-                min: self.commands.min,
-                full_scale: self.commands.full_scale,
-            },
-            power: match self.power {
-                PowerFile::Bench { voltage_v } => PowerSource::Bench { voltage_v },
-                PowerFile::Lipo {
-                    capacity_mah,
-                    internal_resistance_ohm,
-                } => PowerSource::Lipo(LipoParams {
-                    capacity_mah,
-                    internal_resistance_ohm,
-                }),
-            },
-        };
-        p.validate()?;
-        Ok(p)
-    }
 }
 
 /// What [`combine`] puts together.

@@ -3,6 +3,7 @@ use crate::inertia::{Geometry as Pendulum, InertiaResult, Signal};
 use seedrng::Xoshiro256StarStar;
 use sim::params::{THESIS_240MAH, THESIS_NONE};
 use sim::powertrain::Powertrain;
+use sim::Vec3;
 
 #[test]
 fn a_built_in_profile_survives_the_file_round_trip() {
@@ -22,7 +23,7 @@ fn a_built_in_profile_survives_the_file_round_trip() {
     }
     assert!(matches!(
         ProfileFile::from_sim(&sim::params::CF2X, "x"),
-        Err(ProfileError::NotDcMotor(_))
+        Err(ProfileFileError::NotDcMotor(_))
     ));
 }
 
@@ -34,14 +35,17 @@ fn bad_files_are_typed_errors() {
         .unwrap();
     let typo = good.replace("mass_kg", "mas_kg");
     let e = ProfileFile::load(&typo).unwrap_err();
-    assert!(matches!(e, ProfileError::Toml(_)), "{e}");
+    assert!(
+        matches!(&e, ProfileFileError::Parse { field: Some(f), .. } if f == "mas_kg"),
+        "{e}"
+    );
     let negative = good.replace("mass_kg = 0.0284", "mass_kg = -0.0284");
     assert_ne!(negative, good);
     let e = ProfileFile::load(&negative).unwrap_err();
     assert!(
         matches!(
             e,
-            ProfileError::Invalid(InvalidProfile {
+            ProfileFileError::Invalid(InvalidProfile {
                 field: "mass_kg",
                 ..
             })

@@ -33,7 +33,7 @@ use sim::crazyflie::{Fleet, FleetConfig};
 use sim::fault::{FaultInjector, FaultPlan, LossDirection, ScheduledFault};
 use sim::firmware::Firmware;
 use sim::mocap_stream::MocapStream;
-use sim::{Profile, SimTime, UwbConfig, Vec3, WorldConfig};
+use sim::{SimTime, UwbConfig, Vec3, WorldConfig};
 use std::net::{SocketAddr, UdpSocket};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
@@ -52,7 +52,8 @@ struct Args {
     /// World seed (noise, biases); the same seed and inputs replay the same flight.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x.
+    /// Vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x, or a profile file
+    /// (`sysid profile`'s TOML; a name is looked up first).
     #[arg(long, default_value = "thesis-240mah")]
     profile: String,
     /// Localization target for UWB ranging, `x,y,z` in metres, cflib's frame (z up).
@@ -137,6 +138,22 @@ fn apply_faults(faults: &mut FaultInjector, fleet: &mut Fleet) -> Result<()> {
     Ok(())
 }
 
+/// A profile file's text, at most `sim::profile_file::MAX_FILE_BYTES`.
+fn read_profile_file(path: &std::path::Path) -> std::io::Result<String> {
+    use std::io::Read;
+    let mut text = String::new();
+    std::fs::File::open(path)?
+        .take(sim::profile_file::MAX_FILE_BYTES + 1)
+        .read_to_string(&mut text)?;
+    if text.len() as u64 > sim::profile_file::MAX_FILE_BYTES {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            "too large for a profile file",
+        ));
+    }
+    Ok(text)
+}
+
 fn parse_xyz(s: &str) -> Result<[f64; 3], String> {
     let v: Vec<f64> = s
         .split(',')
@@ -160,7 +177,13 @@ fn main() -> Result<()> {
     if !(args.speed.is_finite() && args.speed > 0.0) {
         bail!("--speed must be a positive number");
     }
-    let profile = Profile::by_name(&args.profile)?;
+    let profile = sim::profile_file::profile_from_arg(&args.profile, read_profile_file)?;
+    eprintln!(
+        "cfsim: profile {}: {} kg, hover at {:.1} rad/s per rotor",
+        args.profile,
+        profile.mass_kg,
+        profile.hover_rotor_speed_rad_s()
+    );
     let world = WorldConfig {
         profile,
         vehicle_count: args.count,
