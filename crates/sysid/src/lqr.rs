@@ -32,8 +32,8 @@
 //! # Continuous, not discrete
 //! The SGSF runs at 500 Hz; the design is continuous (as the thesis's and python-control's
 //! `lqr`), and [`Design::fastest_pole_rad_s`] tells how far the closed loop is from that rate:
-//! the design is only valid well below it (the tool warns above 50 rad/s, a tenth of the
-//! Nyquist rate, 1571 rad/s).
+//! the design is only valid well below it (the tool warns above 50 rad/s; the Nyquist rate is
+//! 1571 rad/s).
 
 use crate::riccati::{self, CareError, CareSolution};
 use nalgebra::{DMatrix, SMatrix, SVector};
@@ -567,9 +567,12 @@ pub fn q_names() -> Vec<String> {
     augmented_names(&(0..STATES).collect::<Vec<_>>())
 }
 
-/// The state weights of the default design (the one flown in `docs/sim.md`; `docs/sysid.md`
-/// gives the reasoning).
-pub const DEFAULT_Q: &str = "u=4,v=4,w=4,p=0.01,q=0.01,r=0.01,x=100,y=100,z=100,phi=1,theta=1,psi=10,int_x=10,int_y=10,int_z=10,int_psi=1";
+/// The state weights of the default design, the one flown in `docs/sim.md`. By Bryson's rule
+/// (weight = 1/largest²): 1 m of x/y error, 0.32 m of z, 0.32 rad of yaw, 2 m/s horizontally
+/// and 1 m/s vertically, the tilt left almost free (3 rad) for the position loops to use, and
+/// slow integrators (10 m·s on x/y, 1 m·s on z): the gains come out near the thesis's
+/// hand-tuned K_s and K_i (K(u_A, y) 10 740 against 5 119, K_i(u_A, y) −1 000 against −1 000).
+pub const DEFAULT_Q: &str = "u=0.25,v=0.25,w=1,x=1,y=1,z=10,phi=0.1,theta=0.1,psi=10,int_x=0.01,int_y=0.01,int_z=1,int_psi=1";
 /// The input weights of the default design: 1/(10 000 command units)² on each.
 pub const DEFAULT_R: &str = "u_t=1e-8,u_a=1e-8,u_e=1e-8,u_r=1e-8";
 

@@ -20,8 +20,8 @@
 //! 4. The answer is accepted only if the closed loop `A − BK` has every eigenvalue in the open
 //!    left half-plane and the relative residual is below [`RESIDUAL_TOLERANCE`].
 //!
-//! The Lyapunov equation is solved through its Kronecker form, an n² × n² LU (n ≤ 24 here: at
-//! most 576², a few milliseconds); the sizes are run-time ones (12 states plus the integrators
+//! The Lyapunov equation is solved through its Kronecker form, an n² × n² LU (n = 16 for the
+//! default design: 256 × 256); the sizes are run-time ones (12 states plus the integrators
 //! chosen), hence `DMatrix`.
 
 use nalgebra::DMatrix;

@@ -256,10 +256,8 @@ fn integrators_the_inputs_cannot_reach_are_refused_by_name() {
         assert_eq!(got, name, "{e}");
     }
     // No weight on x: its mode at 0 is invisible, so there is no stabilising solution.
-    let q = DEFAULT_Q
-        .replace("x=100", "x=0")
-        .replace("int_x=10", "int_x=0");
-    let e = design(&m, &weights_from_text(&q, DEFAULT_R).unwrap()).unwrap_err();
+    let q = "u=1,v=1,w=1,y=1,z=1,phi=1,theta=1,psi=1,int_y=1,int_z=1,int_psi=1";
+    let e = design(&m, &weights_from_text(q, DEFAULT_R).unwrap()).unwrap_err();
     assert!(matches!(e, LqrError::Undetectable { .. }), "{e:?}");
 }
 
