@@ -12,6 +12,8 @@
 //! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame), `max_speed_mps` (go-to and setpoint speed limit), `margin_m` (0–1, default 0.1), `on_breach` (`land` or `return`) |
 //! | `[safety]` | `mocap_stale_ms`, `on_stale`, `stale_hold_ms`, `on_airborne`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms`, `battery_warn_v`/`battery_land_v` (2.8–4.2 V, warn ≥ land; defaults 3.3/3.2), `link_lost_ms` (100–1900, default 500) |
 //! | `[scheduler]` | `burst`, `defer_switch_max_ms`, `coalesce_window_ms`, `poll_idle_ms`, `poll_busy_ms` (all optional) |
+//! | `[gateway]` | `enabled`, `bind`, `base_port`, `allow`, `idle_timeout_ms`, `max_clients` (`docs/gateway.md`) |
+//! | `[federation]` | `enabled` (default false), `lab` (default `lab`), `host`, `mode` (`peer` or `client`), `listen`, `connect` (`tcp/<host>:<port>`), `multicast_scouting` (default false), `allow_remote`, `lease_ms` (500–60000, default 3000), `state_rate_hz` (1–100, default 10) (`docs/federation.md`) |
 //!
 //! A `udp://host:port` Crazyflie (a `cfsim` vehicle) needs no `[[radio]]` and may not name
 //! one: all of them run on the daemon's own `udp` scheduler, next to any radios. With a
@@ -46,7 +48,10 @@
 //! mocap addresses and multicast groups fit the kind; the network names only existing
 //! agents, has no self-loops or duplicate edges, and probabilities are 0–1; geofence
 //! min < max; a non-loopback listen address has a token; TLS has both halves; a non-loopback
-//! live view has `allow_remote = true`, and listens elsewhere than the gRPC address.
+//! live view has `allow_remote = true`, and listens elsewhere than the gRPC address; federation
+//! names its host when enabled, its lab and host are identifiers, its endpoints are
+//! `tcp/<host>:<port>` (listen ones on a loopback IP unless `allow_remote`), a client has
+//! somewhere to connect and a peer some way to reach another host.
 //!
 //! # Invariants
 //! - Link tables parse into `netemu::LinkModel` ([`link_keys`]), refusing negative or
@@ -268,6 +273,7 @@ impl Config {
             safety: SafetyConfig::default(),
             scheduler: SchedulerSection::default(),
             gateway: GatewayConfig::default(),
+            federation: FederationConfig::default(),
         }
     }
 

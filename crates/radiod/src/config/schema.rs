@@ -74,6 +74,78 @@ pub struct Config {
     /// Off unless enabled.
     #[serde(default, skip_serializing_if = "GatewayConfig::is_default")]
     pub gateway: GatewayConfig,
+    /// `[federation]`: several radiod hosts sharing one fleet view over Zenoh
+    /// (`docs/federation.md`). Off unless enabled.
+    #[serde(default, skip_serializing_if = "FederationConfig::is_default")]
+    pub federation: FederationConfig,
+}
+
+/// `[federation]` (`docs/federation.md`): this host's place in a lab of radiod hosts.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FederationConfig {
+    /// Off by default: no Zenoh session is opened unless this is `true` (or
+    /// `radiod --federation-host`).
+    pub enabled: bool,
+    /// The lab's name, the second chunk of every key (`radiod/<lab>/…`): hosts of one lab
+    /// share it, and two labs on one network never see each other's keys.
+    pub lab: String,
+    /// This host's name, unique in the lab (`radiod/<lab>/host/<host>`). Required when
+    /// enabled.
+    pub host: String,
+    /// Zenoh's mode: `peer` (the default; hosts connect to each other) or `client` (through
+    /// a Zenoh router or peer named in `connect`).
+    pub mode: FederationMode,
+    /// Zenoh endpoints to listen on, `tcp/<ip>:<port>`. Loopback unless `allow_remote`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub listen: Vec<String>,
+    /// Zenoh endpoints to connect to, `tcp/<host>:<port>` (other hosts, or a router).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub connect: Vec<String>,
+    /// Zenoh's multicast scouting (peers finding each other on the LAN). Off unless asked
+    /// for: a lab names its hosts.
+    pub multicast_scouting: bool,
+    /// Listening off loopback: this build's Zenoh has neither TLS nor authentication, so
+    /// anyone who reaches the port reads the fleet's state.
+    pub allow_remote: bool,
+    /// How long a silent peer keeps its session (Zenoh's lease): the bound, together with
+    /// one tick, on how long a host that vanished without closing its socket still counts
+    /// as alive.
+    pub lease_ms: u32,
+    /// How often each local Crazyflie's state is published (`radiod/<lab>/cf/<name>/state`).
+    pub state_rate_hz: u32,
+}
+
+/// `[federation] mode`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FederationMode {
+    #[default]
+    Peer,
+    Client,
+}
+
+impl Default for FederationConfig {
+    fn default() -> Self {
+        FederationConfig {
+            enabled: false,
+            lab: "lab".to_owned(),
+            host: String::new(),
+            mode: FederationMode::Peer,
+            listen: Vec::new(),
+            connect: Vec::new(),
+            multicast_scouting: false,
+            allow_remote: false,
+            lease_ms: 3000,
+            state_rate_hz: 10,
+        }
+    }
+}
+
+impl FederationConfig {
+    fn is_default(&self) -> bool {
+        *self == FederationConfig::default()
+    }
 }
 
 /// `[gateway]` (`docs/gateway.md`): the cflib gateway, one UDP port per Crazyflie.

@@ -551,7 +551,7 @@ fn unknown_key_at_top_level() {
     assert_eq!(
         err("[daemon]\nlisten = \"127.0.0.1:1\"\n\n[deamon]\n"),
         "t.toml:4:2: unknown key \"deamon\" in the top level (expected one of: daemon, radio, \
-         crazyflie, takeoff, mocap, network, geofence, safety, scheduler, gateway)"
+         crazyflie, takeoff, mocap, network, geofence, safety, scheduler, gateway, federation)"
     );
 }
 
@@ -1292,6 +1292,90 @@ fn the_gateway_is_off_and_on_loopback_by_default_and_checked_by_line() {
     let e = err("[gateway]\nport = 1\n");
     assert!(
         e.starts_with("t.toml:2:1: unknown key \"port\" in [gateway]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn federation_is_off_by_default_and_checked_by_line() {
+    let c = load("").unwrap();
+    assert!(!c.federation.enabled);
+    assert!(!c.federation.multicast_scouting);
+    assert_eq!(c.federation.lab, "lab");
+    let ok = "[federation]\nenabled = true\nlab = \"flight-room\"\nhost = \"ground-a\"\n\
+              listen = [\"tcp/127.0.0.1:7447\"]\nconnect = [\"tcp/ground-b.lab:7447\"]\n";
+    let c = load(ok).unwrap();
+    assert!(c.federation.enabled);
+    assert_eq!(c.federation.mode, FederationMode::Peer);
+    assert_eq!(
+        validate::TcpEndpoint::parse(&c.federation.connect[0]).unwrap(),
+        validate::TcpEndpoint {
+            host: "ground-b.lab".to_owned(),
+            port: 7447
+        }
+    );
+    // A config that says it round-trips.
+    assert_eq!(
+        Config::from_str_with_origin(&c.to_toml().unwrap(), "t").unwrap(),
+        c
+    );
+
+    let e = err("[federation]\nenabled = true\nlisten = [\"tcp/127.0.0.1:7447\"]\n");
+    assert!(
+        e.starts_with("t.toml:1:2: [federation] host: federation needs this host's name"),
+        "{e}"
+    );
+    let e = err("[federation]\nhost = \"a/b\"\n");
+    assert!(
+        e.starts_with("t.toml:2:1: [federation] host: \"a/b\" is not a valid name"),
+        "{e}"
+    );
+    let e = err("[federation]\nlab = \"**\"\n");
+    assert!(
+        e.contains("[federation] lab: \"**\" is not a valid name"),
+        "{e}"
+    );
+    let e = err("[federation]\nlisten = [\"udp/127.0.0.1:7447\"]\n");
+    assert!(e.contains("only tcp/<host>:<port> endpoints"), "{e}");
+    let e = err("[federation]\nconnect = [\"tcp/127.0.0.1\"]\n");
+    assert!(e.contains("no port"), "{e}");
+    let e = err("[federation]\nconnect = [\"tcp/127.0.0.1:70000\"]\n");
+    assert!(e.contains("is not 0-65535"), "{e}");
+    let e = err("[federation]\nlisten = [\"tcp/a b:1\"]\n");
+    assert!(e.contains("is not an address or host name"), "{e}");
+    let e = err("[federation]\nlisten = [\"tcp/somehost:7447\"]\n");
+    assert!(e.contains("listen on an IP address"), "{e}");
+    // Off loopback only when asked for: no TLS, no authentication.
+    let e = err("[federation]\nlisten = [\"tcp/0.0.0.0:7447\"]\n");
+    assert!(e.contains("needs `allow_remote = true`"), "{e}");
+    load("[federation]\nlisten = [\"tcp/0.0.0.0:7447\"]\nallow_remote = true\n").unwrap();
+    load("[federation]\nlisten = [\"tcp/[::1]:7447\"]\n").unwrap();
+    let e = err("[federation]\nenabled = true\nhost = \"a\"\nmode = \"client\"\n");
+    assert!(
+        e.contains("[federation] connect: mode = \"client\" needs an endpoint"),
+        "{e}"
+    );
+    let e = err("[federation]\nenabled = true\nhost = \"a\"\n");
+    assert!(
+        e.starts_with("t.toml:2:1: [federation] enabled: a peer with no listen or connect"),
+        "{e}"
+    );
+    load("[federation]\nenabled = true\nhost = \"a\"\nmulticast_scouting = true\n").unwrap();
+    let e = err("[federation]\nmode = \"router\"\n");
+    assert!(e.contains("router"), "{e}");
+    let e = err("[federation]\nlease_ms = 100\n");
+    assert!(
+        e.starts_with("t.toml:2:1: [federation] lease_ms: 100 is out of range: 500-60000 ms"),
+        "{e}"
+    );
+    let e = err("[federation]\nstate_rate_hz = 0\n");
+    assert!(
+        e.contains("[federation] state_rate_hz: 0 is out of range: 1-100"),
+        "{e}"
+    );
+    let e = err("[federation]\nscouting = true\n");
+    assert!(
+        e.starts_with("t.toml:2:1: unknown key \"scouting\" in [federation]"),
         "{e}"
     );
 }

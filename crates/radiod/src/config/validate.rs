@@ -42,6 +42,66 @@ pub const GATEWAY_IDLE_MS: (u32, u32) = (1000, 60_000);
 /// `gateway.max_clients` at most: each client may hold log blocks of the vehicle's 16.
 pub const GATEWAY_MAX_CLIENTS: u16 = 8;
 
+/// `federation.lease_ms` range: under 500 ms a loaded host's keep-alives (a quarter of the
+/// lease) miss it; over 60 s a vanished host would stay "reachable" for a minute.
+pub const FEDERATION_LEASE_MS: (u32, u32) = (500, 60_000);
+/// `federation.state_rate_hz` at most: the telemetry API's highest rate.
+pub const FEDERATION_MAX_STATE_RATE_HZ: u32 = 100;
+/// Endpoints per `federation.listen` / `federation.connect` list at most.
+pub const FEDERATION_MAX_ENDPOINTS: usize = 16;
+
+/// A `tcp/<host>:<port>` Zenoh endpoint, as `[federation]` takes it: the only transport this
+/// build's Zenoh has. `host` is an IP address or a DNS name (IPv6 in brackets).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TcpEndpoint {
+    pub host: String,
+    pub port: u16,
+}
+
+impl TcpEndpoint {
+    /// Parses `tcp/<host>:<port>`; the error says what is wrong.
+    pub fn parse(s: &str) -> Result<TcpEndpoint, String> {
+        let Some(rest) = s.strip_prefix("tcp/") else {
+            return Err(format!(
+                "{s:?}: only tcp/<host>:<port> endpoints (this radiod's Zenoh has the TCP \
+                 transport only)"
+            ));
+        };
+        let Some((host, port)) = rest.rsplit_once(':') else {
+            return Err(format!("{s:?}: no port (want tcp/<host>:<port>)"));
+        };
+        let port: u16 = port
+            .parse()
+            .map_err(|_| format!("{s:?}: the port {port:?} is not 0-65535"))?;
+        let bare = host
+            .strip_prefix('[')
+            .and_then(|h| h.strip_suffix(']'))
+            .unwrap_or(host);
+        let name_ok = !bare.is_empty()
+            && bare.len() <= 253
+            && bare
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b"-._:".contains(&b));
+        if !name_ok {
+            return Err(format!("{s:?}: {host:?} is not an address or host name"));
+        }
+        Ok(TcpEndpoint {
+            host: bare.to_owned(),
+            port,
+        })
+    }
+
+    /// The host as an IP address, if it is one.
+    pub fn ip(&self) -> Option<std::net::IpAddr> {
+        self.host.parse().ok()
+    }
+
+    /// Whether only this machine can reach it.
+    pub fn is_loopback(&self) -> bool {
+        self.ip().is_some_and(|ip| ip.is_loopback()) || self.host == "localhost"
+    }
+}
+
 /// The log variables a udp:// Crazyflie's poses come from under a sim mocap source
 /// (cfsim's ground truth, ENU).
 pub const UDP_TRUTH_VARIABLES: [&str; 3] = ["sim.x", "sim.y", "sim.z"];
@@ -62,6 +122,7 @@ pub fn validate(c: &Config) -> Vec<Finding> {
     v.safety(&c.safety);
     v.scheduler(&c.scheduler);
     v.gateway(c);
+    v.federation(&c.federation);
     v.out
 }
 
@@ -1144,6 +1205,88 @@ impl Validator {
             self.push(
                 p.key("max_clients"),
                 range(g.max_clients, &format!("1-{GATEWAY_MAX_CLIENTS}")),
+            );
+        }
+    }
+
+    fn federation(&mut self, f: &FederationConfig) {
+        let p = KeyPath::root().key("federation");
+        // Names are key chunks (`radiod/<lab>/host/<host>`): identifiers hold no `/`, `*`,
+        // `$`, `#` or `?`, which Zenoh gives meaning to.
+        self.name(p.key("lab"), &f.lab);
+        if f.enabled && f.host.is_empty() {
+            self.push(
+                p.key("host"),
+                other("federation needs this host's name, unique in the lab"),
+            );
+        } else if !f.host.is_empty() {
+            self.name(p.key("host"), &f.host);
+        }
+        for (key, list) in [("listen", &f.listen), ("connect", &f.connect)] {
+            if list.len() > FEDERATION_MAX_ENDPOINTS {
+                self.push(
+                    p.key(key),
+                    range(
+                        list.len(),
+                        &format!("at most {FEDERATION_MAX_ENDPOINTS} endpoints"),
+                    ),
+                );
+            }
+            for (i, e) in list.iter().enumerate() {
+                match TcpEndpoint::parse(e) {
+                    Err(why) => self.push(p.key(key).index(i), other(why)),
+                    Ok(ep) if key == "listen" && ep.ip().is_none() => self.push(
+                        p.key(key).index(i),
+                        other(format!("{e:?}: listen on an IP address, not a name")),
+                    ),
+                    Ok(ep) if key == "listen" && !ep.is_loopback() && !f.allow_remote => self.push(
+                        p.key(key).index(i),
+                        other(format!(
+                            "{e:?} is not loopback: this radiod's Zenoh has neither TLS nor \
+                                 authentication, so listening off loopback needs \
+                                 `allow_remote = true`"
+                        )),
+                    ),
+                    Ok(_) => {}
+                }
+            }
+        }
+        if f.enabled {
+            match f.mode {
+                FederationMode::Client if f.connect.is_empty() => self.push(
+                    p.key("connect"),
+                    other("mode = \"client\" needs an endpoint to connect to"),
+                ),
+                FederationMode::Peer
+                    if f.listen.is_empty() && f.connect.is_empty() && !f.multicast_scouting =>
+                {
+                    self.push(
+                        p.key("enabled"),
+                        other(
+                            "a peer with no listen or connect endpoint and no multicast \
+                             scouting reaches no other host",
+                        ),
+                    )
+                }
+                _ => {}
+            }
+        }
+        if !(FEDERATION_LEASE_MS.0..=FEDERATION_LEASE_MS.1).contains(&f.lease_ms) {
+            self.push(
+                p.key("lease_ms"),
+                range(
+                    f.lease_ms,
+                    &format!("{}-{} ms", FEDERATION_LEASE_MS.0, FEDERATION_LEASE_MS.1),
+                ),
+            );
+        }
+        if !(1..=FEDERATION_MAX_STATE_RATE_HZ).contains(&f.state_rate_hz) {
+            self.push(
+                p.key("state_rate_hz"),
+                range(
+                    f.state_rate_hz,
+                    &format!("1-{FEDERATION_MAX_STATE_RATE_HZ}"),
+                ),
             );
         }
     }
