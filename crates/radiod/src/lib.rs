@@ -11,13 +11,17 @@
 //! task); the run recorder ([`record`]); the mocap sources ([`mocap`]: NatNet, VRPN, and the
 //! simulated one); the computation network ([`network`]); the daemon that wires them together
 //! ([`daemon`], with one module per air backend in [`daemon::air`]); the day-one hardware
-//! check `radiod --check-hardware` ([`doctor`]); the live Foxglove view ([`live`]); and the
-//! gRPC server ([`server`]).
+//! check `radiod --check-hardware` ([`doctor`]); the live Foxglove view ([`live`]);
+//! federation with other radiod hosts over Zenoh ([`federation`]); and the gRPC server
+//! ([`server`]).
 //!
 //! # Features
 //! - `sim` (default): the in-process simulated air ([`sim_fleet`]: `sim::crazyflie::Fleet`
 //!   with the C core behind simulated radios) and the simulated mocap source. Without it the
 //!   daemon, the server and the binary build with real Crazyradios and udp:// Crazyflies only.
+//! - `federation` (default): [`federation::session`], the Zenoh side of `[federation]`
+//!   (several hosts sharing one fleet view). Without it the section parses and
+//!   `enabled = true` is refused at start.
 //! - `test-util`: the test doubles (`radio::fake`, a fake dongle; `radio::fake_air`, fake
 //!   Crazyflies), for this crate's own tests and benches.
 //!
@@ -45,6 +49,7 @@ pub mod chaos;
 pub mod config;
 pub mod daemon;
 pub mod doctor;
+pub mod federation;
 pub mod fleet;
 pub mod gateway;
 pub mod live;

@@ -71,6 +71,30 @@ struct Args {
     /// probes 19850-19859).
     #[arg(long, value_name = "PORT")]
     gateway_base_port: Option<u16>,
+    /// This host's name in a federated lab (turns `[federation]` on, overrides
+    /// `federation.host`; docs/federation.md).
+    #[arg(long, value_name = "NAME")]
+    federation_host: Option<String>,
+    /// The federated lab's name (overrides `federation.lab`).
+    #[arg(long, value_name = "NAME")]
+    federation_lab: Option<String>,
+    /// A Zenoh endpoint to listen on, `tcp/<ip>:<port>` (repeatable; replaces
+    /// `federation.listen`).
+    #[arg(long, value_name = "ENDPOINT")]
+    federation_listen: Vec<String>,
+    /// A Zenoh endpoint to connect to, `tcp/<host>:<port>` (repeatable; replaces
+    /// `federation.connect`).
+    #[arg(long, value_name = "ENDPOINT")]
+    federation_connect: Vec<String>,
+    /// How long a silent federated host keeps its session, ms (overrides
+    /// `federation.lease_ms`).
+    #[arg(long, value_name = "MS")]
+    federation_lease_ms: Option<u32>,
+    #[cfg(feature = "sim")]
+    /// With --sim N: name the Crazyflies cfK..cfK+N-1 instead of cf1..cfN (their sim:// URIs
+    /// stay 1..N), so that several simulated hosts of one federated lab have disjoint names.
+    #[arg(long, value_name = "K", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100_000))]
+    sim_first: u32,
     #[cfg(feature = "sim")]
     /// Seed of the simulated world (noise, biases, loss): the same seed replays the same run.
     #[arg(long, default_value_t = 1)]
@@ -220,6 +244,10 @@ fn load(args: &Args) -> anyhow::Result<Config> {
             let profile = sim_profile(args)?;
             let trim = radiod::sim_fleet::hover_trim(&profile, &sim::BatteryConfig::default());
             radiod::sim_fleet::trim_takeoff(&mut c, trim);
+            for (i, cf) in c.crazyflies.iter_mut().enumerate() {
+                let k = u64::from(args.sim_first) + i as u64;
+                cf.name = format!("cf{k}");
+            }
             c
         }
         (None, Some(path)) => Config::load(path)?,
@@ -262,6 +290,23 @@ fn apply_flags(args: &Args, config: &mut Config) {
     }
     if let Some(p) = args.gateway_base_port {
         config.gateway.base_port = p;
+    }
+    let f = &mut config.federation;
+    if let Some(h) = &args.federation_host {
+        f.enabled = true;
+        f.host = h.clone();
+    }
+    if let Some(l) = &args.federation_lab {
+        f.lab = l.clone();
+    }
+    if !args.federation_listen.is_empty() {
+        f.listen = args.federation_listen.clone();
+    }
+    if !args.federation_connect.is_empty() {
+        f.connect = args.federation_connect.clone();
+    }
+    if let Some(ms) = args.federation_lease_ms {
+        f.lease_ms = ms;
     }
 }
 

@@ -150,6 +150,10 @@ pub(crate) fn cf(c: &pb::Cf) -> Value {
         "report_losses": c.report_losses,
         "gateway_uri": c.gateway_uri,
         "gateway": c.gateway.as_ref().map(gateway_stats),
+        "federation": c.federation.as_ref().map(|f| json!({
+            "host": f.host, "remote": f.remote, "reachable": f.reachable,
+            "claimed_by": f.claimed_by, "state_age_s": dur_s(f.state_age.as_ref()),
+        })),
     })
 }
 
@@ -254,7 +258,11 @@ pub(crate) fn cf_row(c: &pb::Cf) -> Vec<String> {
         mocap,
         lease,
         c.reboots.to_string(),
-        c.uri.clone(),
+        // Another federated host's vehicle has no URI here: where it is flown from instead.
+        match &c.federation {
+            Some(f) if f.remote => format!("remote: host {}", f.host),
+            _ => c.uri.clone(),
+        },
         if c.gateway_uri.is_empty() {
             "-".to_owned()
         } else {
@@ -363,6 +371,34 @@ mod tests {
         assert_eq!(
             (v["reboots"].as_u64(), v["report_losses"].as_u64()),
             (Some(2), Some(3))
+        );
+    }
+
+    #[test]
+    fn a_remote_crazyflie_shows_its_host_for_a_uri_and_in_the_json() {
+        let mut c = pb::Cf {
+            name: "cf5".into(),
+            uri: "sim://1".into(),
+            ..Default::default()
+        };
+        let at = CF_HEADER
+            .iter()
+            .position(|h| *h == "URI")
+            .expect("a URI column");
+        assert_eq!(cf_row(&c)[at], "sim://1");
+        assert!(cf(&c)["federation"].is_null());
+        c.uri.clear();
+        c.federation = Some(pb::FederationInfo {
+            host: "ground-c".into(),
+            remote: true,
+            reachable: false,
+            ..Default::default()
+        });
+        assert_eq!(cf_row(&c)[at], "remote: host ground-c");
+        let f = &cf(&c)["federation"];
+        assert_eq!(
+            (&f["host"], &f["reachable"]),
+            (&json!("ground-c"), &json!(false))
         );
     }
 

@@ -24,7 +24,7 @@ use tokio::sync::broadcast::error::RecvError;
 use tonic::{Request, Response, Status};
 
 use super::controller::thesis_session;
-use super::convert::{in_turn, named, required_cf, resolve, session_status};
+use super::convert::{in_turn, named, required_cf, resolve};
 use super::fleet::timestamp;
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
@@ -284,7 +284,7 @@ impl Computation for ComputationService {
         };
         let (agent, params) = localization_from_pb(p)?;
         required_cf(&r.cf)?;
-        self.api.daemon.session(&r.cf).map_err(session_status)?;
+        self.api.session(&r.cf)?;
         self.api
             .check_lease(&r.lease_id, std::slice::from_ref(&r.cf))?;
         let h = self.ready(&r.cf)?;

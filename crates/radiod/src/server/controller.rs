@@ -128,7 +128,7 @@ fn sgsf_matrix(m: Option<&pb::SgsfMatrix>) -> Result<SgsfMatrix, Status> {
 /// started: CONNECTING and INITIALIZING are FAILED_PRECONDITION, LOST is UNAVAILABLE.
 pub fn thesis_session(api: &Api, name: &str, port: u8) -> Result<SessionHandle, Status> {
     use SessionState as S;
-    let h = api.daemon.session(name).map_err(session_status)?;
+    let h = api.session(name)?;
     let firmware = api
         .daemon
         .fleet()

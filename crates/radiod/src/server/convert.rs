@@ -261,6 +261,10 @@ where
 pub trait Roster {
     fn names(&self) -> Vec<String>;
     fn groups_of(&self, name: &str) -> Vec<String>;
+    /// The refusal for a name that is not here but another federated host flies.
+    fn remote_refusal(&self, _name: &str) -> Option<Status> {
+        None
+    }
 }
 
 /// Resolve `target` to a sorted set of names. `None` is `default_all` (ListCfs, WatchFleet)
@@ -293,6 +297,9 @@ pub fn resolve(
             let mut out = BTreeSet::new();
             for name in &n.names {
                 if !names.contains(name) {
+                    if let Some(refusal) = roster.remote_refusal(name) {
+                        return Err(refusal);
+                    }
                     return Err(Status::not_found(format!(
                         "no Crazyflie named {}",
                         shown(name)

@@ -25,7 +25,7 @@ impl FleetService {
     /// `cf`'s session, once the lease allows it and the Crazyflie is on the ground (`why`:
     /// what being airborne would make the request do).
     fn grounded(&self, cf: &str, lease_id: &str, why: &str) -> Result<SessionHandle, Status> {
-        let h = self.api.daemon.session(cf).map_err(session_status)?;
+        let h = self.api.session(cf)?;
         self.api
             .check_lease(lease_id, std::slice::from_ref(&cf.to_owned()))?;
         if h.state().is_airborne() {
@@ -47,6 +47,9 @@ impl Roster for Api {
             .crazyflie_config(name)
             .map(|c| c.groups)
             .unwrap_or_default()
+    }
+    fn remote_refusal(&self, name: &str) -> Option<Status> {
+        self.federation.get()?.remote_refusal(name)
     }
 }
 
@@ -189,6 +192,78 @@ pub fn cf_message(
             .map(|g| format!("udp://{}", g.addr))
             .unwrap_or_default(),
         gateway: gateway.map(|g| gateway_stats(&g.stats)),
+        federation: None,
+    }
+}
+
+/// What a local Crazyflie's message says under federation: its host, and a conflict as a
+/// FAILED health with the reason first among the issues.
+fn federate_local(m: &mut pb::Cf, f: &crate::federation::Federation) {
+    let claimed_by = f
+        .view()
+        .conflict(&m.name)
+        .map(<[String]>::to_vec)
+        .unwrap_or_default();
+    if !claimed_by.is_empty() {
+        let why = crate::federation::conflict_sentence(&m.name, &claimed_by);
+        if let Some(h) = m.health.as_mut() {
+            h.status = pb::HealthStatus::Failed as i32;
+            h.issues.insert(0, why);
+        }
+    }
+    m.federation = Some(pb::FederationInfo {
+        host: f.host().to_owned(),
+        remote: false,
+        reachable: true,
+        claimed_by,
+        state_age: None,
+    });
+}
+
+/// Another host's Crazyflie as the API shows it (what that host publishes; fleet.proto's
+/// `Cf.federation`).
+pub fn remote_cf_message(r: &crate::federation::RemoteCf, wall_now: SystemTime) -> pb::Cf {
+    let state = r.state.as_ref();
+    let mut issues = Vec::new();
+    if !r.reachable {
+        issues.push(match r.vanished_for {
+            Some(d) => format!(
+                "host {} unreachable for {:.1} s (its liveliness token dropped): the vehicle \
+                 is in its firmware's hands",
+                r.host,
+                d.as_secs_f64()
+            ),
+            None => format!("host {} no longer announces it", r.host),
+        });
+    }
+    if !r.claimed_by.is_empty() {
+        issues.push(crate::federation::conflict_sentence(&r.name, &r.claimed_by));
+    }
+    let status = if !r.reachable || !r.claimed_by.is_empty() {
+        pb::HealthStatus::Failed
+    } else {
+        pb::HealthStatus::Unspecified
+    };
+    pb::Cf {
+        name: r.name.clone(),
+        state: state.map_or(pb::FlightState::Unspecified as i32, |s| s.state),
+        health: Some(pb::Health {
+            status: status as i32,
+            issues,
+            link: state.and_then(|s| s.link.clone()),
+            battery: state.and_then(|s| s.battery.clone()),
+        }),
+        federation: Some(pb::FederationInfo {
+            host: r.host.clone(),
+            remote: true,
+            reachable: r.reachable,
+            claimed_by: r.claimed_by.clone(),
+            state_age: r.state_age.map(duration),
+        }),
+        state_time: r
+            .state_age
+            .map(|a| timestamp(wall_now.checked_sub(a).unwrap_or(wall_now))),
+        ..pb::Cf::default()
     }
 }
 
@@ -223,14 +298,38 @@ impl Api {
         let fleet = self.daemon.fleet();
         let h = fleet.session(name).map_err(session_status)?;
         let c = fleet.crazyflie_config(name).map_err(session_status)?;
-        Ok(cf_message(
+        let mut m = cf_message(
             &c,
             &h,
             self.lease_holder(name),
             SystemTime::now(),
             self.battery_low_v(),
             self.gateway_port(name),
-        ))
+        );
+        if let Some(f) = self.federation.get() {
+            federate_local(&mut m, f);
+        }
+        Ok(m)
+    }
+
+    /// Another federated host's Crazyflie `name`, if there is one.
+    pub fn remote_cf(&self, name: &str) -> Option<pb::Cf> {
+        let f = self.federation.get()?;
+        let r = f.view().remote(f.now(), name)?;
+        Some(remote_cf_message(&r, SystemTime::now()))
+    }
+
+    /// Every other federated host's Crazyflie, by name (empty without federation).
+    pub fn remote_cfs(&self) -> Vec<pb::Cf> {
+        let Some(f) = self.federation.get() else {
+            return Vec::new();
+        };
+        let remotes = f.view().remotes(f.now());
+        let wall_now = SystemTime::now();
+        remotes
+            .iter()
+            .map(|r| remote_cf_message(r, wall_now))
+            .collect()
     }
 }
 
@@ -247,8 +346,36 @@ impl Fleet for FleetService {
         &self,
         request: Request<pb::ListCfsRequest>,
     ) -> Result<Response<pb::ListCfsResponse>, Status> {
-        let names = resolve(&self.api, request.get_ref().target.as_ref(), true)?;
-        let cfs = names.iter().filter_map(|n| self.api.cf(n).ok()).collect();
+        use pb::target::Selector;
+        let target = request.get_ref().target.as_ref();
+        let selector = target.and_then(|t| t.selector.as_ref());
+        // Another host's names are listed too (marked remote): all of them for every
+        // Crazyflie, those named for names. Groups are each host's own.
+        let mut cfs: Vec<pb::Cf> = match selector {
+            Some(Selector::Names(n)) if !n.names.is_empty() => {
+                let mut out = Vec::new();
+                let mut names: Vec<&String> = n.names.iter().collect();
+                names.sort();
+                names.dedup();
+                for name in names {
+                    match self.api.cf(name) {
+                        Ok(c) => out.push(c),
+                        Err(e) => out.push(self.api.remote_cf(name).ok_or(e)?),
+                    }
+                }
+                out
+            }
+            _ => {
+                let names = resolve(&self.api, target, true)?;
+                let mut out: Vec<pb::Cf> =
+                    names.iter().filter_map(|n| self.api.cf(n).ok()).collect();
+                if matches!(selector, None | Some(Selector::All(true))) {
+                    out.extend(self.api.remote_cfs());
+                }
+                out
+            }
+        };
+        cfs.sort_by(|a, b| a.name.cmp(&b.name));
         Ok(Response::new(pb::ListCfsResponse { cfs }))
     }
 
@@ -258,9 +385,11 @@ impl Fleet for FleetService {
     ) -> Result<Response<pb::GetCfResponse>, Status> {
         let name = &request.get_ref().cf;
         required_cf(name)?;
-        Ok(Response::new(pb::GetCfResponse {
-            cf: Some(self.api.cf(name)?),
-        }))
+        let cf = match self.api.cf(name) {
+            Ok(c) => c,
+            Err(e) => self.api.remote_cf(name).ok_or(e)?,
+        };
+        Ok(Response::new(pb::GetCfResponse { cf: Some(cf) }))
     }
 
     type WatchFleetStream = DropOldestStream<pb::WatchFleetResponse>;
@@ -292,6 +421,10 @@ impl Fleet for FleetService {
         let r = request.into_inner();
         let cf = crazyflie_from_request(&self.api, &r)?;
         let name = cf.name.clone();
+        // Two hosts flying one name is the conflict federation alarms on: not made here.
+        if let Some(refusal) = self.api.remote_refusal(&name) {
+            return Err(refusal);
+        }
         self.api.daemon.add_cf(cf).await.map_err(|e| match e {
             crate::fleet::SessionError::FailedPrecondition(m) if m.contains("already") => {
                 Status::already_exists(m)

@@ -43,8 +43,8 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{
-    self, finite, finite_vector, in_turn, named, rate, required_cf, resolve, session_status,
-    within_vector, world_to_ned, yaw, MAX_ACCEL_MPS2, MAX_RATE_RPS,
+    self, finite, finite_vector, in_turn, named, rate, required_cf, resolve, within_vector,
+    world_to_ned, yaw, MAX_ACCEL_MPS2, MAX_RATE_RPS,
 };
 use super::Api;
 use crate::config::FirmwareKind;
@@ -125,7 +125,7 @@ fn wrap(a: f64) -> f64 {
 
 impl FlightService {
     fn session(&self, name: &str) -> Result<SessionHandle, Status> {
-        self.api.daemon.session(name).map_err(session_status)
+        self.api.session(name)
     }
 
     fn firmware(&self, name: &str) -> FirmwareKind {
@@ -315,6 +315,7 @@ impl Flight for FlightService {
             .map_err(|_| Status::invalid_argument(format!("routine {} is unknown", r.routine)))?;
         let names = resolve(&self.api, r.target.as_ref(), false)?;
         self.api.check_lease(&r.lease_id, &names)?;
+        self.api.check_unclaimed(&names)?;
         let mut plan = Vec::new();
         for n in &names {
             let h = self.session(n)?;

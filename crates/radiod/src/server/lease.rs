@@ -505,6 +505,7 @@ impl Lease for LeaseService {
     ) -> Result<Response<pb::AcquireLeaseResponse>, Status> {
         let r = request.into_inner();
         let names = resolve(&self.api, r.target.as_ref(), false)?;
+        self.api.check_unclaimed(&names)?;
         let ttl = match r.ttl {
             None => DEFAULT_TTL,
             Some(d) => {

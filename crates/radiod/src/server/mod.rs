@@ -68,6 +68,8 @@ pub enum ServeError {
     Start(#[from] StartError),
     #[error(transparent)]
     Gateway(#[from] crate::gateway::GatewayError),
+    #[error(transparent)]
+    Federation(#[from] crate::federation::FederationError),
     #[error("the gRPC server failed: {0}")]
     Transport(#[from] tonic::transport::Error),
     /// The embedded descriptor sets did not decode (a build fault, not a lab's).
@@ -128,6 +130,11 @@ pub struct Api {
     pub streams: limits::StreamLimits,
     /// The cflib gateway's ports, once it has started (empty when `[gateway]` is off).
     pub gateway: Arc<std::sync::OnceLock<crate::gateway::Gateway>>,
+    /// The latest on-board estimate of each Crazyflie, kept by the Telemetry service's
+    /// collector and read by its streams and by federation's publisher.
+    pub estimates: telemetry::Estimates,
+    /// The federated fleet, once federation has started (unset when `[federation]` is off).
+    pub federation: Arc<std::sync::OnceLock<crate::federation::Federation>>,
 }
 
 impl Api {
@@ -137,7 +144,32 @@ impl Api {
             leases: lease::Leases::default(),
             streams: limits::StreamLimits::default(),
             gateway: Arc::default(),
+            estimates: Arc::default(),
+            federation: Arc::default(),
         }
+    }
+
+    /// The federation started for this API; a second one is ignored.
+    pub fn set_federation(&self, f: crate::federation::Federation) {
+        let _ = self.federation.set(f);
+    }
+
+    /// FAILED_PRECONDITION when another host claims one of `names` too (takeoff, leases).
+    pub fn check_unclaimed(&self, names: &[String]) -> Result<(), tonic::Status> {
+        match self.federation.get() {
+            Some(f) => f.check_unclaimed(names),
+            None => Ok(()),
+        }
+    }
+
+    /// `name`'s session; for a name another host flies, FAILED_PRECONDITION saying so.
+    pub fn session(&self, name: &str) -> Result<crate::fleet::SessionHandle, tonic::Status> {
+        self.daemon.session(name).map_err(|e| {
+            self.federation
+                .get()
+                .and_then(|f| f.remote_refusal(name))
+                .unwrap_or_else(|| convert::session_status(e))
+        })
     }
 
     /// The gateway started for this API ([`crate::gateway::start`]); a second one is ignored.
@@ -206,6 +238,16 @@ pub async fn run(
         println!("gateway {} udp://{}", p.cf, p.addr);
     }
     api.set_gateway(gateway);
+    match crate::federation::start(&api, &daemon.config().federation, &shutdown).await {
+        Ok(Some(f)) => api.set_federation(f),
+        Ok(None) => {}
+        Err(e) => {
+            lander.abort();
+            shutdown.cancel();
+            daemon.stop().await;
+            return Err(e.into());
+        }
+    }
     let served = serve(api, serve_options, listener, shutdown.clone()).await;
     lander.abort();
     shutdown.cancel();

@@ -105,7 +105,8 @@ impl Estimate {
     }
 }
 
-type Estimates = Arc<Mutex<BTreeMap<String, Estimate>>>;
+/// Each Crazyflie's latest [`Estimate`], by name.
+pub type Estimates = Arc<Mutex<BTreeMap<String, Estimate>>>;
 
 #[derive(Debug, Clone)]
 pub struct TelemetryService {
@@ -117,8 +118,8 @@ impl TelemetryService {
     /// The service and its collector task (needs a tokio runtime; it ends with the daemon).
     pub fn new(api: Api) -> TelemetryService {
         let s = TelemetryService {
+            estimates: Arc::clone(&api.estimates),
             api,
-            estimates: Arc::default(),
         };
         tokio::spawn(collect(s.clone()));
         s

@@ -5,6 +5,7 @@ The fleet: which Crazyflies radiod manages, their session state and health."""
 
 from collections import abc as _abc
 from google.protobuf import descriptor as _descriptor
+from google.protobuf import duration_pb2 as _duration_pb2
 from google.protobuf import message as _message
 from google.protobuf import timestamp_pb2 as _timestamp_pb2
 from google.protobuf.internal import containers as _containers
@@ -148,6 +149,7 @@ class Cf(_message.Message):
     REPORT_LOSSES_FIELD_NUMBER: _builtins.int
     GATEWAY_URI_FIELD_NUMBER: _builtins.int
     GATEWAY_FIELD_NUMBER: _builtins.int
+    FEDERATION_FIELD_NUMBER: _builtins.int
     name: _builtins.str
     """Unique name, the key every other call uses: 1 to 32 characters of lower-case letters,
     digits, '-' and '_', starting with a letter (e.g. "cf1").
@@ -221,6 +223,16 @@ class Cf(_message.Message):
         `gateway_uri` is empty.
         """
 
+    @_builtins.property
+    def federation(self) -> Global___FederationInfo:
+        """Which radiod host flies it, when `[federation]` is on (docs/federation.md); unset when
+        it is off. A remote Crazyflie (another host's) is listed with what that host publishes:
+        `uri`, `rigid_body`, `groups`, `state_time`, `lease_holder`, `gateway_uri` and the
+        counters are empty or zero, `state`, `health.link` and `health.battery` are its last
+        published state. Commands for it are refused with FAILED_PRECONDITION (this host does
+        not forward them yet); send them to its own host.
+        """
+
     def __init__(
         self,
         *,
@@ -238,16 +250,65 @@ class Cf(_message.Message):
         report_losses: _builtins.int = ...,
         gateway_uri: _builtins.str = ...,
         gateway: Global___GatewayStats | None = ...,
+        federation: Global___FederationInfo | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "gateway", b"gateway", "health", b"health", "state_time", b"state_time"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "federation", b"federation", "gateway", b"gateway", "health", b"health", "state_time", b"state_time"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "gateway", b"gateway", "gateway_uri", b"gateway_uri", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "reboots", b"reboots", "report_losses", b"report_losses", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "federation", b"federation", "gateway", b"gateway", "gateway_uri", b"gateway_uri", "groups", b"groups", "health", b"health", "lease_holder", b"lease_holder", "name", b"name", "reboots", b"reboots", "report_losses", b"report_losses", "rigid_body", b"rigid_body", "state", b"state", "state_reason", b"state_reason", "state_time", b"state_time", "uri", b"uri"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__agent: _TypeAlias = _typing.Literal["agent"]  # noqa: Y015
     _WhichOneofArgType__agent: _TypeAlias = _typing.Literal["_agent", b"_agent"]  # noqa: Y015
     def WhichOneof(self, oneof_group: _WhichOneofArgType__agent) -> _WhichOneofReturnType__agent | None: ...
 
 Global___Cf: _TypeAlias = Cf  # noqa: Y015
+
+@_typing.final
+class FederationInfo(_message.Message):
+    """A Crazyflie's place in a federated lab (docs/federation.md)."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    HOST_FIELD_NUMBER: _builtins.int
+    REMOTE_FIELD_NUMBER: _builtins.int
+    REACHABLE_FIELD_NUMBER: _builtins.int
+    CLAIMED_BY_FIELD_NUMBER: _builtins.int
+    STATE_AGE_FIELD_NUMBER: _builtins.int
+    host: _builtins.str
+    """The host that flies it (`[federation] host` of that radiod)."""
+    remote: _builtins.bool
+    """True when `host` is another radiod than the one answering."""
+    reachable: _builtins.bool
+    """False when its host has vanished (its liveliness token dropped: the process died, or
+    was silent for `[federation] lease_ms`) or the host no longer announces it. An
+    unreachable Crazyflie is in its firmware's hands. Always true for a local one.
+    """
+    @_builtins.property
+    def claimed_by(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """Every live host that claims this name, when two or more do (sorted); empty otherwise.
+        While two hosts claim it neither flies it: takeoff and leases are refused with
+        FAILED_PRECONDITION on both, and health reports it FAILED.
+        """
+
+    @_builtins.property
+    def state_age(self) -> _duration_pb2.Duration:
+        """How long ago its last published state arrived (remote Crazyflies only)."""
+
+    def __init__(
+        self,
+        *,
+        host: _builtins.str = ...,
+        remote: _builtins.bool = ...,
+        reachable: _builtins.bool = ...,
+        claimed_by: _abc.Iterable[_builtins.str] | None = ...,
+        state_age: _duration_pb2.Duration | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["state_age", b"state_age"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["claimed_by", b"claimed_by", "host", b"host", "reachable", b"reachable", "remote", b"remote", "state_age", b"state_age"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___FederationInfo: _TypeAlias = FederationInfo  # noqa: Y015
 
 @_typing.final
 class GatewayStats(_message.Message):

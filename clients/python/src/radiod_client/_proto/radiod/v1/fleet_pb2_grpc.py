@@ -73,7 +73,9 @@ class FleetServicer:
 
     def ListCfs(self, request, context):
         """List the Crazyflies a Target resolves to (all of them when `target` is unset), sorted by
-        name.
+        name. Under federation (docs/federation.md) every host's Crazyflies are listed, other
+        hosts' marked in `Cf.federation`, when the target is unset, `all` or names them; a group
+        selects this host's own only.
 
         Errors: NOT_FOUND (a named Crazyflie or group does not exist), INVALID_ARGUMENT (a Target
         with no selector set), UNAUTHENTICATED (tokens configured, none or a bad one given).
@@ -83,7 +85,7 @@ class FleetServicer:
         raise NotImplementedError('Method not implemented!')
 
     def GetCf(self, request, context):
-        """One Crazyflie.
+        """One Crazyflie (another federated host's too, marked in `Cf.federation`).
 
         Errors: NOT_FOUND (unknown name), UNAUTHENTICATED.
         """
@@ -96,7 +98,8 @@ class FleetServicer:
         an event each time a Crazyflie is added, removed, or changes state, lease or health
         status. It is bounded: a slow client loses its oldest events and `dropped` counts them;
         a client that sees `dropped` grow should call ListCfs to resynchronise. Runs until the
-        client cancels it or radiod shuts down (then UNAVAILABLE).
+        client cancels it or radiod shuts down (then UNAVAILABLE). This host's Crazyflies only:
+        another federated host's are in ListCfs, not (yet) here.
 
         Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
         """
@@ -112,7 +115,8 @@ class FleetServicer:
         Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
         does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
         FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
-        link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
+        link; under federation, another host flies that name), UNAVAILABLE (a udp:// socket
+        cannot be opened), UNAUTHENTICATED.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

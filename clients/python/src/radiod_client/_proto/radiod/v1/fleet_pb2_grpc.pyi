@@ -35,13 +35,15 @@ class FleetStub:
     def __new__(cls, channel: _aio.Channel) -> FleetAsyncStub: ...
     ListCfs: _grpc.UnaryUnaryMultiCallable[_fleet_pb2.ListCfsRequest, _fleet_pb2.ListCfsResponse]
     """List the Crazyflies a Target resolves to (all of them when `target` is unset), sorted by
-    name.
+    name. Under federation (docs/federation.md) every host's Crazyflies are listed, other
+    hosts' marked in `Cf.federation`, when the target is unset, `all` or names them; a group
+    selects this host's own only.
 
     Errors: NOT_FOUND (a named Crazyflie or group does not exist), INVALID_ARGUMENT (a Target
     with no selector set), UNAUTHENTICATED (tokens configured, none or a bad one given).
     """
     GetCf: _grpc.UnaryUnaryMultiCallable[_fleet_pb2.GetCfRequest, _fleet_pb2.GetCfResponse]
-    """One Crazyflie.
+    """One Crazyflie (another federated host's too, marked in `Cf.federation`).
 
     Errors: NOT_FOUND (unknown name), UNAUTHENTICATED.
     """
@@ -50,7 +52,8 @@ class FleetStub:
     an event each time a Crazyflie is added, removed, or changes state, lease or health
     status. It is bounded: a slow client loses its oldest events and `dropped` counts them;
     a client that sees `dropped` grow should call ListCfs to resynchronise. Runs until the
-    client cancels it or radiod shuts down (then UNAVAILABLE).
+    client cancels it or radiod shuts down (then UNAVAILABLE). This host's Crazyflies only:
+    another federated host's are in ListCfs, not (yet) here.
 
     Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
     """
@@ -62,7 +65,8 @@ class FleetStub:
     Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
     does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
     FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
-    link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
+    link; under federation, another host flies that name), UNAVAILABLE (a udp:// socket
+    cannot be opened), UNAUTHENTICATED.
     """
     RemoveCf: _grpc.UnaryUnaryMultiCallable[_fleet_pb2.RemoveCfRequest, _fleet_pb2.RemoveCfResponse]
     """Remove a Crazyflie: close its session and free its radio slot, log blocks and leases.
@@ -88,13 +92,15 @@ class FleetAsyncStub(FleetStub):
     def __init__(self, channel: _aio.Channel) -> None: ...
     ListCfs: _aio.UnaryUnaryMultiCallable[_fleet_pb2.ListCfsRequest, _fleet_pb2.ListCfsResponse]  # type: ignore[assignment]
     """List the Crazyflies a Target resolves to (all of them when `target` is unset), sorted by
-    name.
+    name. Under federation (docs/federation.md) every host's Crazyflies are listed, other
+    hosts' marked in `Cf.federation`, when the target is unset, `all` or names them; a group
+    selects this host's own only.
 
     Errors: NOT_FOUND (a named Crazyflie or group does not exist), INVALID_ARGUMENT (a Target
     with no selector set), UNAUTHENTICATED (tokens configured, none or a bad one given).
     """
     GetCf: _aio.UnaryUnaryMultiCallable[_fleet_pb2.GetCfRequest, _fleet_pb2.GetCfResponse]  # type: ignore[assignment]
-    """One Crazyflie.
+    """One Crazyflie (another federated host's too, marked in `Cf.federation`).
 
     Errors: NOT_FOUND (unknown name), UNAUTHENTICATED.
     """
@@ -103,7 +109,8 @@ class FleetAsyncStub(FleetStub):
     an event each time a Crazyflie is added, removed, or changes state, lease or health
     status. It is bounded: a slow client loses its oldest events and `dropped` counts them;
     a client that sees `dropped` grow should call ListCfs to resynchronise. Runs until the
-    client cancels it or radiod shuts down (then UNAVAILABLE).
+    client cancels it or radiod shuts down (then UNAVAILABLE). This host's Crazyflies only:
+    another federated host's are in ListCfs, not (yet) here.
 
     Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
     """
@@ -115,7 +122,8 @@ class FleetAsyncStub(FleetStub):
     Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
     does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
     FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
-    link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
+    link; under federation, another host flies that name), UNAVAILABLE (a udp:// socket
+    cannot be opened), UNAUTHENTICATED.
     """
     RemoveCf: _aio.UnaryUnaryMultiCallable[_fleet_pb2.RemoveCfRequest, _fleet_pb2.RemoveCfResponse]  # type: ignore[assignment]
     """Remove a Crazyflie: close its session and free its radio slot, log blocks and leases.
@@ -144,7 +152,9 @@ class FleetServicer(metaclass=_abc_1.ABCMeta):
         context: _ServicerContext,
     ) -> _typing.Union[_fleet_pb2.ListCfsResponse, _abc.Awaitable[_fleet_pb2.ListCfsResponse]]:
         """List the Crazyflies a Target resolves to (all of them when `target` is unset), sorted by
-        name.
+        name. Under federation (docs/federation.md) every host's Crazyflies are listed, other
+        hosts' marked in `Cf.federation`, when the target is unset, `all` or names them; a group
+        selects this host's own only.
 
         Errors: NOT_FOUND (a named Crazyflie or group does not exist), INVALID_ARGUMENT (a Target
         with no selector set), UNAUTHENTICATED (tokens configured, none or a bad one given).
@@ -156,7 +166,7 @@ class FleetServicer(metaclass=_abc_1.ABCMeta):
         request: _fleet_pb2.GetCfRequest,
         context: _ServicerContext,
     ) -> _typing.Union[_fleet_pb2.GetCfResponse, _abc.Awaitable[_fleet_pb2.GetCfResponse]]:
-        """One Crazyflie.
+        """One Crazyflie (another federated host's too, marked in `Cf.federation`).
 
         Errors: NOT_FOUND (unknown name), UNAUTHENTICATED.
         """
@@ -171,7 +181,8 @@ class FleetServicer(metaclass=_abc_1.ABCMeta):
         an event each time a Crazyflie is added, removed, or changes state, lease or health
         status. It is bounded: a slow client loses its oldest events and `dropped` counts them;
         a client that sees `dropped` grow should call ListCfs to resynchronise. Runs until the
-        client cancels it or radiod shuts down (then UNAVAILABLE).
+        client cancels it or radiod shuts down (then UNAVAILABLE). This host's Crazyflies only:
+        another federated host's are in ListCfs, not (yet) here.
 
         Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
         """
@@ -189,7 +200,8 @@ class FleetServicer(metaclass=_abc_1.ABCMeta):
         Errors: INVALID_ARGUMENT (bad name or URI, unknown rigid body syntax, a udp:// host that
         does not resolve), ALREADY_EXISTS (the name or the URI is already in the fleet),
         FAILED_PRECONDITION (no Crazyradio serves the URI's channel and data rate; no free udp://
-        link), UNAVAILABLE (a udp:// socket cannot be opened), UNAUTHENTICATED.
+        link; under federation, another host flies that name), UNAVAILABLE (a udp:// socket
+        cannot be opened), UNAUTHENTICATED.
         """
 
     @_abc_1.abstractmethod

@@ -1,0 +1,173 @@
+//! The key expressions of a federated lab, built and parsed in one place (pure).
+//!
+//! | key | what |
+//! |---|---|
+//! | `radiod/<lab>/host/<host>` | liveliness token: the host is up |
+//! | `radiod/<lab>/host/<host>/cf/<name>` | liveliness token: the host flies Crazyflie `<name>` |
+//! | `radiod/<lab>/host/<host>/radio/<name>` | liveliness token: the host drives radio `<name>` |
+//! | `radiod/<lab>/cf/<name>/state` | `radiod.v1.CfState` (protobuf) at `state_rate_hz`, attachment: the publishing host's name |
+//!
+//! Lab, host, Crazyflie and radio names are the config's identifiers (letters, digits, `_`,
+//! `-`), so none of them holds a character Zenoh gives meaning to (`/ * $ # ?`).
+
+/// A liveliness token, parsed.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Token {
+    Host { host: String },
+    Cf { host: String, cf: String },
+    Radio { host: String, radio: String },
+}
+
+/// Why a key is not one of ours.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum KeyError {
+    #[error("{key:?} is not under radiod/{lab}/")]
+    OtherLab { key: String, lab: String },
+    #[error("{key:?} is not a radiod federation key")]
+    Unknown { key: String },
+}
+
+/// Every key of the lab `lab`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Keys {
+    lab: String,
+}
+
+impl Keys {
+    pub fn new(lab: &str) -> Keys {
+        Keys {
+            lab: lab.to_owned(),
+        }
+    }
+
+    pub fn lab(&self) -> &str {
+        &self.lab
+    }
+
+    pub fn host(&self, host: &str) -> String {
+        format!("radiod/{}/host/{host}", self.lab)
+    }
+
+    pub fn cf_token(&self, host: &str, cf: &str) -> String {
+        format!("radiod/{}/host/{host}/cf/{cf}", self.lab)
+    }
+
+    pub fn radio_token(&self, host: &str, radio: &str) -> String {
+        format!("radiod/{}/host/{host}/radio/{radio}", self.lab)
+    }
+
+    pub fn state(&self, cf: &str) -> String {
+        format!("radiod/{}/cf/{cf}/state", self.lab)
+    }
+
+    /// What the liveliness subscriber listens to: every host's tokens.
+    pub fn all_tokens(&self) -> String {
+        format!("radiod/{}/host/**", self.lab)
+    }
+
+    /// What the state subscriber listens to: every Crazyflie's state.
+    pub fn all_states(&self) -> String {
+        format!("radiod/{}/cf/*/state", self.lab)
+    }
+
+    /// The chunks after `radiod/<lab>/`.
+    fn rest<'k>(&self, key: &'k str) -> Result<Vec<&'k str>, KeyError> {
+        let prefix_ok = key
+            .strip_prefix("radiod/")
+            .and_then(|r| r.strip_prefix(self.lab.as_str()))
+            .and_then(|r| r.strip_prefix('/'));
+        match prefix_ok {
+            Some(rest) => Ok(rest.split('/').collect()),
+            None => Err(KeyError::OtherLab {
+                key: key.to_owned(),
+                lab: self.lab.clone(),
+            }),
+        }
+    }
+
+    pub fn parse_token(&self, key: &str) -> Result<Token, KeyError> {
+        let unknown = || KeyError::Unknown {
+            key: key.to_owned(),
+        };
+        let chunks = self.rest(key)?;
+        let ok = |s: &&str| !s.is_empty();
+        match chunks.as_slice() {
+            ["host", host] if ok(host) => Ok(Token::Host {
+                host: (*host).to_owned(),
+            }),
+            ["host", host, "cf", cf] if ok(host) && ok(cf) => Ok(Token::Cf {
+                host: (*host).to_owned(),
+                cf: (*cf).to_owned(),
+            }),
+            ["host", host, "radio", radio] if ok(host) && ok(radio) => Ok(Token::Radio {
+                host: (*host).to_owned(),
+                radio: (*radio).to_owned(),
+            }),
+            _ => Err(unknown()),
+        }
+    }
+
+    /// The Crazyflie a state key is about.
+    pub fn parse_state<'k>(&self, key: &'k str) -> Result<&'k str, KeyError> {
+        match self.rest(key)?.as_slice() {
+            ["cf", cf, "state"] if !cf.is_empty() => Ok(*cf),
+            _ => Err(KeyError::Unknown {
+                key: key.to_owned(),
+            }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_round_trip_and_foreign_keys_are_refused() {
+        let k = Keys::new("room1");
+        assert_eq!(k.host("a"), "radiod/room1/host/a");
+        assert_eq!(
+            k.parse_token(&k.host("a")),
+            Ok(Token::Host { host: "a".into() })
+        );
+        assert_eq!(
+            k.parse_token(&k.cf_token("a", "cf3")),
+            Ok(Token::Cf {
+                host: "a".into(),
+                cf: "cf3".into()
+            })
+        );
+        assert_eq!(
+            k.parse_token(&k.radio_token("a", "sim0")),
+            Ok(Token::Radio {
+                host: "a".into(),
+                radio: "sim0".into()
+            })
+        );
+        assert_eq!(k.parse_state(&k.state("cf3")), Ok("cf3"));
+        assert!(matches!(
+            k.parse_token("radiod/room2/host/a"),
+            Err(KeyError::OtherLab { .. })
+        ));
+        // A lab whose name is a prefix of ours is another lab.
+        assert!(matches!(
+            k.parse_token("radiod/room10/host/a"),
+            Err(KeyError::OtherLab { .. })
+        ));
+        for bad in [
+            "radiod/room1/host",
+            "radiod/room1/host/",
+            "radiod/room1/host/a/cf",
+            "radiod/room1/host/a/cf/x/y",
+            "radiod/room1/host/a/gpu/x",
+            "radiod/room1/cf/x",
+        ] {
+            assert!(
+                matches!(k.parse_token(bad), Err(KeyError::Unknown { .. })),
+                "{bad}"
+            );
+        }
+        assert!(k.parse_state("radiod/room1/cf//state").is_err());
+        assert!(k.parse_state("radiod/room1/cf/x/pose").is_err());
+    }
+}

@@ -1,0 +1,200 @@
+//! Federation: several radiod hosts of one lab sharing one fleet view over Zenoh
+//! (`docs/federation.md`).
+//!
+//! ```text
+//!  this host's fleet ─▶ liveliness tokens radiod/<lab>/host/<host>[/cf/<name> | /radio/<name>]
+//!                    └▶ radiod/<lab>/cf/<name>/state (CfState, state_rate_hz, drop on congestion)
+//!  other hosts' tokens and states ─▶ Zenoh callbacks ─▶ FleetView (a mutex) ◀─ gRPC services
+//! ```
+//!
+//! [`keys`] builds and parses every key, [`view`] is the federated fleet (pure, `now` passed
+//! in); [`session`] (feature `federation`) is the one part with Zenoh: [`start`] opens the
+//! session, declares this host's tokens, subscribes, and runs one tokio task that follows the
+//! fleet (tokens for Crazyflies added or removed at run time), publishes each local
+//! Crazyflie's state at the configured rate and lets time pass in the view.
+//!
+//! # Queues and what happens when they are full
+//! - Incoming (tokens, states): no queue of ours. Zenoh's callbacks update the view under a
+//!   `std` mutex held for one map update; no reader holds it across an `.await`. A state
+//!   replaces the previous one (latest wins).
+//! - Outgoing states: Zenoh's own bounded transmission queue, with congestion control
+//!   `Drop`: a slow or stalled subscriber loses states, never holds up the publisher. What
+//!   `put` refuses is counted ([`FederationStats::publish_errors`]).
+//! - Tokens: one per host, radio and Crazyflie, declared and dropped by the task; Zenoh
+//!   drops all of a host's at once when its session closes or its lease runs out.
+//!
+//! # Invariants
+//! - A remote Crazyflie is never flown from here: commands for it are refused (forwarding is
+//!   a later step), and a name two live hosts claim is refused for takeoff and leases on both
+//!   until one lets go ([`Federation::check_unclaimed`]).
+//! - A vanished host's vehicles are shown unreachable within `lease_ms` of its last word (at
+//!   once when its TCP connection closes, as on a crash); they are in their firmware's hands.
+//! - Nothing here runs without `[federation] enabled = true`.
+
+pub mod keys;
+#[cfg(feature = "federation")]
+pub mod session;
+pub mod view;
+
+use std::sync::atomic::AtomicU64;
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
+use std::time::{Duration, Instant};
+
+use tonic::Status;
+
+use self::keys::Keys;
+pub use self::view::{FleetView, RemoteCf, ViewEvent};
+use crate::config::FederationConfig;
+
+#[cfg(feature = "federation")]
+pub use self::session::start;
+
+/// Why federation did not start.
+#[derive(Debug, thiserror::Error)]
+pub enum FederationError {
+    #[error(
+        "[federation] is enabled, and this radiod was built without federation (cargo feature \
+         `federation`)"
+    )]
+    NotBuilt,
+    #[error("federation: Zenoh config {key}: {message}")]
+    Config { key: String, message: String },
+    #[error("federation: cannot open the Zenoh session: {0}")]
+    Open(String),
+    #[error("federation: cannot declare {what}: {message}")]
+    Declare { what: String, message: String },
+}
+
+/// Counters of this host's publishing.
+#[derive(Debug, Default)]
+pub struct FederationStats {
+    /// States put (one per local Crazyflie per tick).
+    pub published: AtomicU64,
+    /// Puts Zenoh refused.
+    pub publish_errors: AtomicU64,
+    /// Samples under a state key that did not decode, named no host or another Crazyflie.
+    pub bad_states: AtomicU64,
+}
+
+#[derive(Debug)]
+struct Shared {
+    keys: Keys,
+    me: String,
+    epoch: Instant,
+    view: Mutex<FleetView>,
+    stats: FederationStats,
+}
+
+/// The running federation, as the gRPC services ask it. Cheap to clone.
+#[derive(Debug, Clone)]
+pub struct Federation {
+    shared: Arc<Shared>,
+}
+
+impl Federation {
+    /// A federation with an empty view (what [`start`] fills).
+    pub fn new(config: &FederationConfig) -> Federation {
+        Federation {
+            shared: Arc::new(Shared {
+                keys: Keys::new(&config.lab),
+                me: config.host.clone(),
+                epoch: Instant::now(),
+                view: Mutex::new(FleetView::new(&config.host)),
+                stats: FederationStats::default(),
+            }),
+        }
+    }
+
+    /// This host's name.
+    pub fn host(&self) -> &str {
+        &self.shared.me
+    }
+
+    pub fn keys(&self) -> &Keys {
+        &self.shared.keys
+    }
+
+    pub fn stats(&self) -> &FederationStats {
+        &self.shared.stats
+    }
+
+    /// The view's clock: time since this federation was made.
+    pub fn now(&self) -> Duration {
+        self.shared.epoch.elapsed()
+    }
+
+    /// The view, locked (held for a lookup, never across an `.await`).
+    pub fn view(&self) -> MutexGuard<'_, FleetView> {
+        self.shared
+            .view
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// FAILED_PRECONDITION when any of `names` is claimed by two or more hosts.
+    pub fn check_unclaimed(&self, names: &[String]) -> Result<(), Status> {
+        let view = self.view();
+        for n in names {
+            if let Some(hosts) = view.conflict(n) {
+                return Err(Status::failed_precondition(conflict_sentence(n, hosts)));
+            }
+        }
+        Ok(())
+    }
+
+    /// FAILED_PRECONDITION for a command to `name` when another host flies it.
+    pub fn remote_refusal(&self, name: &str) -> Option<Status> {
+        let owner = self.view().owner(name)?;
+        Some(Status::failed_precondition(format!(
+            "{name} is flown by radiod host {owner:?} of lab {:?}: this host does not \
+             forward commands yet; send them to {owner}'s radiod",
+            self.shared.keys.lab()
+        )))
+    }
+
+    /// Log what changed in the view.
+    pub fn log(&self, events: &[ViewEvent]) {
+        for e in events {
+            match e {
+                ViewEvent::HostUp { host } => tracing::info!(%host, "federation: host joined"),
+                ViewEvent::HostVanished { host, cfs } => tracing::warn!(
+                    %host, ?cfs,
+                    "federation: host vanished; its Crazyflies are unreachable, in their \
+                     firmware's hands"
+                ),
+                ViewEvent::CfGone { host, cf } => {
+                    tracing::info!(%host, %cf, "federation: Crazyflie removed by its host")
+                }
+                ViewEvent::Conflict { cf, hosts } => {
+                    tracing::error!(%cf, ?hosts, "federation: {}", conflict_sentence(cf, hosts))
+                }
+                ViewEvent::ConflictCleared { cf } => {
+                    tracing::warn!(%cf, "federation: claimed by one host again; it may fly")
+                }
+            }
+        }
+    }
+}
+
+/// Why a conflicted name does not fly.
+pub fn conflict_sentence(cf: &str, hosts: &[String]) -> String {
+    format!(
+        "{cf} is claimed by radiod hosts {}: neither flies it until all but one take it out \
+         of their fleet (docs/federation.md, \"Conflicts\")",
+        hosts.join(", ")
+    )
+}
+
+/// Starts nothing: this radiod was built without the feature.
+#[cfg(not(feature = "federation"))]
+pub async fn start(
+    _api: &crate::server::Api,
+    config: &FederationConfig,
+    _shutdown: &tokio_util::sync::CancellationToken,
+) -> Result<Option<Federation>, FederationError> {
+    if config.enabled {
+        Err(FederationError::NotBuilt)
+    } else {
+        Ok(None)
+    }
+}

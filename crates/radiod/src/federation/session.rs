@@ -1,0 +1,283 @@
+//! The Zenoh side of [`super::Federation`]: the session, the tokens, the subscribers and the
+//! publishing task (feature `federation`).
+
+use std::collections::BTreeMap;
+use std::sync::PoisonError;
+use std::time::{Duration, SystemTime};
+
+use prost::Message;
+use radiod_api::v1 as pb;
+use tokio_util::sync::CancellationToken;
+use zenoh::liveliness::LivelinessToken;
+use zenoh::pubsub::Publisher;
+use zenoh::qos::CongestionControl;
+use zenoh::sample::{Sample, SampleKind};
+use zenoh::Session;
+
+use super::{Federation, FederationError};
+use crate::config::{FederationConfig, FederationMode};
+use crate::server::Api;
+
+/// The Zenoh config of `c`: only what `[federation]` says, over Zenoh's defaults.
+pub fn zenoh_config(c: &FederationConfig) -> Result<zenoh::Config, FederationError> {
+    fn set(z: &mut zenoh::Config, key: &str, value: String) -> Result<(), FederationError> {
+        z.insert_json5(key, &value)
+            .map_err(|e| FederationError::Config {
+                key: key.to_owned(),
+                message: e.to_string(),
+            })
+    }
+    let json = |v: &[String]| serde_json::to_string(v).unwrap_or_else(|_| "[]".to_owned());
+    let mut z = zenoh::Config::default();
+    let mode = match c.mode {
+        FederationMode::Peer => "\"peer\"",
+        FederationMode::Client => "\"client\"",
+    };
+    set(&mut z, "mode", mode.to_owned())?;
+    // Explicit, even when empty: Zenoh's own default for a peer listens on every interface.
+    set(&mut z, "listen/endpoints", json(&c.listen))?;
+    set(&mut z, "connect/endpoints", json(&c.connect))?;
+    set(
+        &mut z,
+        "scouting/multicast/enabled",
+        c.multicast_scouting.to_string(),
+    )?;
+    set(&mut z, "transport/link/tx/lease", c.lease_ms.to_string())?;
+    Ok(z)
+}
+
+fn declare_error(what: &str) -> impl FnOnce(zenoh::Error) -> FederationError + '_ {
+    move |e| FederationError::Declare {
+        what: what.to_owned(),
+        message: e.to_string(),
+    }
+}
+
+impl Federation {
+    fn count_published(&self, ok: bool) {
+        let c = if ok {
+            &self.shared.stats.published
+        } else {
+            &self.shared.stats.publish_errors
+        };
+        c.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    fn on_token(&self, s: &Sample) {
+        let Ok(token) = self.keys().parse_token(s.key_expr().as_str()) else {
+            tracing::debug!(key = %s.key_expr(), "federation: not a token of ours");
+            return;
+        };
+        let alive = s.kind() == SampleKind::Put;
+        let now = self.now();
+        let events = self.view().handle_token(now, &token, alive);
+        self.log(&events);
+    }
+
+    fn on_state(&self, s: &Sample) {
+        let Ok(cf) = self.keys().parse_state(s.key_expr().as_str()) else {
+            return;
+        };
+        let host = s.attachment().and_then(|a| a.try_to_string().ok());
+        let state = pb::CfState::decode(&*s.payload().to_bytes());
+        match (host, state) {
+            (Some(host), Ok(state)) if state.cf == cf => {
+                let now = self.now();
+                self.view().handle_state(now, cf, &host, state);
+            }
+            _ => {
+                tracing::debug!(key = %s.key_expr(), "federation: a state that does not decode");
+                self.shared
+                    .stats
+                    .bad_states
+                    .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        }
+    }
+}
+
+/// Opens the session of `[federation]` and starts its task, which ends with `shutdown`
+/// (closing the session, so the other hosts see this one go at once). `None` when the
+/// section is off.
+pub async fn start(
+    api: &Api,
+    config: &FederationConfig,
+    shutdown: &CancellationToken,
+) -> Result<Option<Federation>, FederationError> {
+    if !config.enabled {
+        return Ok(None);
+    }
+    let fed = Federation::new(config);
+    let session = zenoh::open(zenoh_config(config)?)
+        .await
+        .map_err(|e| FederationError::Open(e.to_string()))?;
+    let keys = fed.keys().clone();
+    let me = fed.host().to_owned();
+    let f = fed.clone();
+    // History: the tokens already declared arrive first, as puts.
+    let tokens = session
+        .liveliness()
+        .declare_subscriber(keys.all_tokens())
+        .history(true)
+        .callback(move |s| f.on_token(&s))
+        .await
+        .map_err(declare_error("the liveliness subscriber"))?;
+    let f = fed.clone();
+    let states = session
+        .declare_subscriber(keys.all_states())
+        .callback(move |s| f.on_state(&s))
+        .await
+        .map_err(declare_error("the state subscriber"))?;
+    let mut fixed = vec![session
+        .liveliness()
+        .declare_token(keys.host(&me))
+        .await
+        .map_err(declare_error("the host token"))?];
+    for r in &api.daemon.config().radios {
+        fixed.push(
+            session
+                .liveliness()
+                .declare_token(keys.radio_token(&me, &r.name))
+                .await
+                .map_err(declare_error("a radio token"))?,
+        );
+    }
+    tracing::info!(lab = %keys.lab(), host = %me, listen = ?config.listen,
+        connect = ?config.connect, "federation: Zenoh session open");
+    let task = Task {
+        fed: fed.clone(),
+        api: api.clone(),
+        session,
+        local: BTreeMap::new(),
+        period: Duration::from_secs(1) / config.state_rate_hz.clamp(1, 1000),
+    };
+    let shutdown = shutdown.clone();
+    tokio::spawn(async move {
+        task.run(shutdown).await;
+        // Dropped after the session's close, which undeclared them already.
+        drop((tokens, states, fixed));
+    });
+    Ok(Some(fed))
+}
+
+/// One local Crazyflie's token and state publisher.
+struct Local {
+    _token: LivelinessToken,
+    publisher: Publisher<'static>,
+}
+
+struct Task {
+    fed: Federation,
+    api: Api,
+    session: Session,
+    local: BTreeMap<String, Local>,
+    period: Duration,
+}
+
+impl Task {
+    async fn run(mut self, shutdown: CancellationToken) {
+        let mut generation = self.api.daemon.fleet().generation();
+        let mut tick = tokio::time::interval(self.period);
+        // A late tick is taken late, never twice: states are never replayed.
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        self.follow_fleet().await;
+        loop {
+            tokio::select! {
+                () = shutdown.cancelled() => break,
+                r = generation.changed() => {
+                    if r.is_err() {
+                        break;
+                    }
+                    self.follow_fleet().await;
+                }
+                _ = tick.tick() => {
+                    self.publish().await;
+                    let now = self.fed.now();
+                    let events = self.fed.view().poll(now);
+                    self.fed.log(&events);
+                }
+            }
+        }
+        self.local.clear();
+        if let Err(e) = self.session.close().await {
+            tracing::warn!("federation: closing the Zenoh session: {e}");
+        }
+    }
+
+    /// Tokens and publishers for the fleet's Crazyflies now.
+    async fn follow_fleet(&mut self) {
+        let names = self.api.daemon.fleet().names();
+        self.local.retain(|n, _| names.contains(n));
+        let keys = self.fed.keys().clone();
+        let me = self.fed.host().to_owned();
+        for n in &names {
+            if self.local.contains_key(n) {
+                continue;
+            }
+            let token = self
+                .session
+                .liveliness()
+                .declare_token(keys.cf_token(&me, n))
+                .await;
+            let publisher = self
+                .session
+                .declare_publisher(keys.state(n))
+                .congestion_control(CongestionControl::Drop)
+                .await;
+            match (token, publisher) {
+                (Ok(t), Ok(p)) => {
+                    self.local.insert(
+                        n.clone(),
+                        Local {
+                            _token: t,
+                            publisher: p,
+                        },
+                    );
+                }
+                (Err(e), _) | (_, Err(e)) => {
+                    tracing::error!(cf = %n, "federation: cannot announce it: {e}");
+                }
+            }
+        }
+        let events = self.fed.view().set_local(names);
+        self.fed.log(&events);
+    }
+
+    /// Every local Crazyflie's state, as Telemetry.StreamState shows it.
+    async fn publish(&self) {
+        let wall_now = SystemTime::now();
+        let battery_low_v = self.api.battery_low_v();
+        let fleet = self.api.daemon.fleet();
+        let states: Vec<(&Local, Vec<u8>)> = {
+            let estimates = self
+                .api
+                .estimates
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner);
+            self.local
+                .iter()
+                .filter_map(|(n, l)| {
+                    let h = fleet.session(n).ok()?;
+                    let status = h.status().borrow().clone();
+                    let s = crate::server::telemetry::cf_state(
+                        n,
+                        &status,
+                        estimates.get(n),
+                        h.scheduler().now(),
+                        wall_now,
+                        battery_low_v,
+                    );
+                    Some((l, s.encode_to_vec()))
+                })
+                .collect()
+        };
+        for (l, bytes) in states {
+            let r = l
+                .publisher
+                .put(bytes)
+                .attachment(self.fed.host().to_owned())
+                .await;
+            self.fed.count_published(r.is_ok());
+        }
+    }
+}
