@@ -1,0 +1,87 @@
+"""A real Zenoh peer against a federated ``radiod --sim 2`` (docs/federation.md): the Python
+``eclipse-zenoh`` package reads the host's liveliness tokens and subscribes to its state keys,
+decoding each sample with the client's own stubs (``radiod.v1.CfState``)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from radiod_client.testing import RadiodProcess, find_radiod, free_port, spawn_radiod
+from radiod_client.v1 import common_pb2, telemetry_pb2
+
+zenoh = pytest.importorskip(
+    "zenoh", reason="skipped: the eclipse-zenoh package is not installed (scripts/bootstrap.sh)"
+)
+
+LAB = "pytest"
+
+
+@pytest.fixture(scope="module")
+def host() -> Iterator[tuple[RadiodProcess, str]]:
+    if find_radiod() is None:
+        pytest.skip(
+            "radiod is not built (cargo build -p radiod --bin radiod, or set RADIOD_BIN)"
+        )
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    args = ["--federation-host", "ground-a", "--federation-lab", LAB]
+    args += ["--federation-listen", endpoint, "--sim-threads", "1"]
+    with spawn_radiod(sim=2, record=False, extra_args=args) as daemon:
+        yield daemon, endpoint
+
+
+def session(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def test_a_zenoh_peer_decodes_the_hosts_states_with_the_stubs(
+    host: tuple[RadiodProcess, str],
+) -> None:
+    daemon, endpoint = host
+    seen: dict[str, telemetry_pb2.CfState] = {}
+    publishers: set[str] = set()
+    lock = threading.Lock()
+
+    def on_state(sample: zenoh.Sample) -> None:
+        state = telemetry_pb2.CfState.FromString(sample.payload.to_bytes())
+        key = str(sample.key_expr)
+        assert key == f"radiod/{LAB}/cf/{state.cf}/state"
+        with lock:
+            seen[state.cf] = state
+            if sample.attachment is not None:
+                publishers.add(sample.attachment.to_string())
+
+    with session(endpoint) as s:
+        sub = s.declare_subscriber(f"radiod/{LAB}/cf/*/state", on_state)
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            with lock:
+                ready = [
+                    n for n, st in seen.items() if st.state == common_pb2.FLIGHT_STATE_READY
+                ]
+            if sorted(ready) == ["cf1", "cf2"]:
+                break
+            time.sleep(0.1)
+        sub.undeclare()
+        with lock:
+            assert sorted(seen) == ["cf1", "cf2"], (seen, daemon.log())
+            assert all(st.state == common_pb2.FLIGHT_STATE_READY for st in seen.values()), seen
+            assert publishers == {"ground-a"}
+            # A state is the telemetry API's: the simulated vehicle sits on the floor, z up.
+            z = seen["cf1"].pose.position.z
+            assert abs(z) < 0.2, seen["cf1"]
+
+        tokens = sorted(str(r.ok.key_expr) for r in s.liveliness().get(f"radiod/{LAB}/host/**") if r.ok)
+        assert tokens == [
+            f"radiod/{LAB}/host/ground-a",
+            f"radiod/{LAB}/host/ground-a/cf/cf1",
+            f"radiod/{LAB}/host/ground-a/cf/cf2",
+            f"radiod/{LAB}/host/ground-a/radio/sim0",
+        ], tokens

@@ -1,0 +1,386 @@
+//! Federation over Zenoh between real `radiod --sim` processes on loopback (docs/federation.md):
+//! three hosts with disjoint names list each other's vehicles; a command for another host's
+//! vehicle is refused; a name two hosts claim is refused on both until one lets go; a host
+//! that is killed, or goes silent, is marked unreachable on the others within the bound; a
+//! silent host that wakes up rejoins.
+//!
+//! The processes run with `--federation-lease-ms 1000` so that the silent-host phase takes
+//! about a second; everything runs in one test so that the fleets start once.
+#![cfg(all(feature = "sim", feature = "federation"))]
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use radiod_api::v1 as pb;
+use tonic::transport::Channel;
+
+/// The lease the hosts run with.
+const LEASE: Duration = Duration::from_millis(1000);
+
+fn free_port() -> u16 {
+    let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    probe.local_addr().unwrap().port()
+}
+
+/// One radiod process, killed when dropped; its stderr goes to a file printed on failure.
+struct Host {
+    name: &'static str,
+    child: Child,
+    grpc: SocketAddr,
+    zenoh: String,
+    log: PathBuf,
+}
+
+impl Host {
+    fn start(dir: &Path, name: &'static str, first: u32, n: u32, connect: &[&str]) -> Host {
+        let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
+        let zenoh = format!("tcp/127.0.0.1:{}", free_port());
+        let log = dir.join(format!("{name}.log"));
+        let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
+        c.args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
+            .args(["--sim-threads", "1", "--no-record", "--no-uwb"])
+            .args(["--listen", &grpc.to_string()])
+            .args(["--federation-host", name, "--federation-lab", "fedtest"])
+            .args(["--federation-listen", &zenoh])
+            .args(["--federation-lease-ms", &LEASE.as_millis().to_string()])
+            .args(["--log", "info,zenoh=warn"])
+            .arg("--recording-dir")
+            .arg(dir.join(format!("{name}-rec")));
+        for e in connect {
+            c.args(["--federation-connect", e]);
+        }
+        let child = c
+            .env_remove("RADIOD_TOKEN")
+            .env_remove("RADIOD_LISTEN")
+            .env_remove("RADIOD_LOG")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        Host {
+            name,
+            child,
+            grpc,
+            zenoh,
+            log,
+        }
+    }
+
+    async fn fleet(&self) -> pb::fleet_client::FleetClient<Channel> {
+        let ep = tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc)).unwrap();
+        for _ in 0..600 {
+            if let Ok(c) = ep.connect().await {
+                return pb::fleet_client::FleetClient::new(c);
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        panic!(
+            "{} did not serve within 60 s:\n{}",
+            self.name,
+            self.log_text()
+        );
+    }
+
+    async fn channel(&self) -> Channel {
+        tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap()
+    }
+
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([sig, &self.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill {sig} {}", self.name);
+    }
+}
+
+impl Drop for Host {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+async fn list(f: &mut pb::fleet_client::FleetClient<Channel>) -> Vec<pb::Cf> {
+    f.list_cfs(pb::ListCfsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .cfs
+}
+
+/// name → (host, remote, reachable).
+fn summary(cfs: &[pb::Cf]) -> Vec<(String, String, bool, bool)> {
+    cfs.iter()
+        .map(|c| {
+            let f = c.federation.clone().unwrap_or_default();
+            (c.name.clone(), f.host, f.remote, f.reachable)
+        })
+        .collect()
+}
+
+fn names(v: &[&str]) -> Option<pb::Target> {
+    Some(pb::Target {
+        selector: Some(pb::target::Selector::Names(pb::CfNames {
+            names: v.iter().map(|s| s.to_string()).collect(),
+        })),
+    })
+}
+
+/// Polls `check` on every host's list until it holds for all of them, or panics after
+/// `within` with the last lists and the logs. Returns how long it took.
+async fn until(
+    hosts: &[&Host],
+    within: Duration,
+    what: &str,
+    check: impl Fn(&str, &[pb::Cf]) -> bool,
+) -> Duration {
+    let t0 = Instant::now();
+    let mut clients = Vec::new();
+    for h in hosts {
+        clients.push(h.fleet().await);
+    }
+    loop {
+        let mut last = Vec::new();
+        for (h, c) in hosts.iter().zip(clients.iter_mut()) {
+            let cfs = list(c).await;
+            last.push((h.name, check(h.name, &cfs), summary(&cfs)));
+        }
+        if last.iter().all(|(_, ok, _)| *ok) {
+            return t0.elapsed();
+        }
+        if t0.elapsed() > within {
+            let logs: String = hosts
+                .iter()
+                .map(|h| format!("--- {}\n{}", h.name, h.log_text()))
+                .collect();
+            panic!("{what}: not within {within:?}: {last:#?}\n{logs}");
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn expect_fleet(cfs: &[pb::Cf], me: &str, want: &[(&str, &str, bool)]) -> bool {
+    let got = summary(cfs);
+    got.len() == want.len()
+        && got
+            .iter()
+            .zip(want)
+            .all(|((n, h, remote, reach), (wn, wh, wreach))| {
+                n == wn && h == wh && *remote == (*wh != me) && reach == wreach
+            })
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = Host::start(dir.path(), "a", 1, 2, &[]);
+    let b = Host::start(dir.path(), "b", 3, 2, &[&a.zenoh]);
+    let c = Host::start(dir.path(), "c", 5, 2, &[&a.zenoh, &b.zenoh]);
+    let all = [
+        ("cf1", "a", true),
+        ("cf2", "a", true),
+        ("cf3", "b", true),
+        ("cf4", "b", true),
+        ("cf5", "c", true),
+        ("cf6", "c", true),
+    ];
+
+    // Every host lists every vehicle, its own as local, the others' as remote and reachable.
+    until(
+        &[&a, &b, &c],
+        Duration::from_secs(60),
+        "all six on every host",
+        |me, cfs| expect_fleet(cfs, me, &all),
+    )
+    .await;
+    // The remote ones carry their host's published state (READY once connected).
+    until(
+        &[&a],
+        Duration::from_secs(60),
+        "states from b and c",
+        |_, cfs| {
+            cfs.iter()
+                .filter(|c| c.federation.as_ref().is_some_and(|f| f.remote))
+                .all(|c| {
+                    c.state() == pb::FlightState::Ready
+                        && c.federation
+                            .as_ref()
+                            .and_then(|f| f.state_age.as_ref())
+                            .is_some()
+                })
+        },
+    )
+    .await;
+    let mut fa = a.fleet().await;
+    let got = fa
+        .get_cf(pb::GetCfRequest { cf: "cf5".into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .cf
+        .unwrap();
+    assert_eq!(got.federation.unwrap().host, "c");
+    // A names-target lists remote ones too; a group selects local ones only.
+    let named = fa
+        .list_cfs(pb::ListCfsRequest {
+            target: names(&["cf4", "cf1"]),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .cfs;
+    assert_eq!(
+        named.iter().map(|c| c.name.as_str()).collect::<Vec<_>>(),
+        ["cf1", "cf4"]
+    );
+
+    // Commands for another host's vehicle are refused, naming the host.
+    let mut lease_a = pb::lease_client::LeaseClient::new(a.channel().await);
+    let e = lease_a
+        .acquire_lease(pb::AcquireLeaseRequest {
+            target: names(&["cf5"]),
+            holder: "test".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("flown by radiod host \"c\""), "{e:?}");
+    let mut flight_a = pb::flight_client::FlightClient::new(a.channel().await);
+    let e = flight_a
+        .takeoff(pb::TakeoffRequest {
+            target: names(&["cf3"]),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+
+    // A fourth host claiming cf1 too: an alarm on a and on d, and neither leases it.
+    let d = Host::start(dir.path(), "d", 1, 1, &[&a.zenoh]);
+    let conflicted = |cfs: &[pb::Cf]| {
+        cfs.iter().any(|c| {
+            c.name == "cf1"
+                && c.federation
+                    .as_ref()
+                    .is_some_and(|f| f.claimed_by == ["a", "d"])
+                && c.health
+                    .as_ref()
+                    .is_some_and(|h| h.status() == pb::HealthStatus::Failed)
+        })
+    };
+    until(
+        &[&a, &d],
+        Duration::from_secs(60),
+        "cf1 claimed by a and d",
+        |_, cfs| conflicted(cfs),
+    )
+    .await;
+    let mut lease_d = pb::lease_client::LeaseClient::new(d.channel().await);
+    for (host, lease) in [("a", &mut lease_a), ("d", &mut lease_d)] {
+        let e = lease
+            .acquire_lease(pb::AcquireLeaseRequest {
+                target: names(&["cf1"]),
+                holder: "test".into(),
+                ..Default::default()
+            })
+            .await
+            .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{host}: {e:?}");
+        assert!(
+            e.message().contains("claimed by radiod hosts a, d"),
+            "{host}: {e:?}"
+        );
+    }
+    assert!(a.log_text().contains("cf1 is claimed by radiod hosts a, d"));
+    drop(d);
+    until(
+        &[&a],
+        Duration::from_secs(10),
+        "the conflict cleared",
+        |_, cfs| !conflicted(cfs),
+    )
+    .await;
+    let lease = lease_a
+        .acquire_lease(pb::AcquireLeaseRequest {
+            target: names(&["cf1"]),
+            holder: "test".into(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    lease_a
+        .release_lease(pb::ReleaseLeaseRequest {
+            lease_id: lease.lease_id,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+
+    // b goes silent (SIGSTOP: its sockets stay open, its keep-alives stop): after the lease,
+    // a and c mark its vehicles unreachable.
+    let mut silent = all;
+    silent[2].2 = false;
+    silent[3].2 = false;
+    b.signal("-STOP");
+    let took = until(
+        &[&a, &c],
+        LEASE + Duration::from_secs(5),
+        "b silent",
+        |me, cfs| expect_fleet(cfs, me, &silent),
+    )
+    .await;
+    eprintln!("a silent host was marked unreachable after {took:?} (lease {LEASE:?})");
+    // Awake again, it rejoins.
+    b.signal("-CONT");
+    until(
+        &[&a, &b, &c],
+        Duration::from_secs(30),
+        "b back",
+        |me, cfs| expect_fleet(cfs, me, &all),
+    )
+    .await;
+
+    // kill -9 of c: a and b agree that cf5 and cf6 are unreachable, and keep them.
+    let mut killed = all;
+    killed[4].2 = false;
+    killed[5].2 = false;
+    let mut c = c;
+    c.child.kill().unwrap();
+    let took = until(
+        &[&a, &b],
+        LEASE + Duration::from_secs(5),
+        "c killed",
+        |me, cfs| expect_fleet(cfs, me, &killed),
+    )
+    .await;
+    eprintln!("a killed host was marked unreachable after {took:?}");
+    let gone = fa
+        .get_cf(pb::GetCfRequest { cf: "cf6".into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .cf
+        .unwrap();
+    let issues = gone.health.unwrap().issues;
+    assert!(
+        issues.iter().any(|i| i.contains("host c unreachable")),
+        "{issues:?}"
+    );
+    drop(c);
+}
