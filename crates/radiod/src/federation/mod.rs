@@ -31,6 +31,9 @@
 //!   once when its TCP connection closes, as on a crash); they are in their firmware's hands.
 //! - Nothing here runs without `[federation] enabled = true`.
 
+// The refusals are the gRPC API's own `Status`, returned by value as everywhere in `server`.
+#![allow(clippy::result_large_err)]
+
 pub mod keys;
 #[cfg(feature = "federation")]
 pub mod session;

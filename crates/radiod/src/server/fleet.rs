@@ -250,8 +250,8 @@ pub fn remote_cf_message(r: &crate::federation::RemoteCf, wall_now: SystemTime) 
         health: Some(pb::Health {
             status: status as i32,
             issues,
-            link: state.and_then(|s| s.link.clone()),
-            battery: state.and_then(|s| s.battery.clone()),
+            link: state.and_then(|s| s.link),
+            battery: state.and_then(|s| s.battery),
         }),
         federation: Some(pb::FederationInfo {
             host: r.host.clone(),
