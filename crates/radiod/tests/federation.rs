@@ -4,8 +4,9 @@
 //! that is killed, or goes silent, is marked unreachable on the others within the bound; a
 //! silent host that wakes up rejoins.
 //!
-//! The processes run with `--federation-lease-ms 1000` so that the silent-host phase takes
-//! about a second; everything runs in one test so that the fleets start once.
+//! The processes run with `--federation-lease-ms 2000` so that the silent-host phase takes
+//! about two seconds (a shorter lease risks a loaded test machine missing keep-alives of the
+//! hosts that are not stopped); everything runs in one test so that the fleets start once.
 #![cfg(all(feature = "sim", feature = "federation"))]
 
 use std::net::SocketAddr;
@@ -17,7 +18,7 @@ use radiod_api::v1 as pb;
 use tonic::transport::Channel;
 
 /// The lease the hosts run with.
-const LEASE: Duration = Duration::from_millis(1000);
+const LEASE: Duration = Duration::from_millis(2000);
 
 fn free_port() -> u16 {
     let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
