@@ -13,6 +13,7 @@
 //! None of its own: the session's pose slot is a `watch`, the recorder's queue drops (and
 //! counts) when full. `route` never waits.
 
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
@@ -40,6 +41,10 @@ struct Counters {
     duplicate_body: AtomicU64,
 }
 
+/// Frames of at most this many bodies find a body's twins by a scan of the frame; larger
+/// ones count the names first.
+const SCAN_BODIES_MAX: usize = 16;
+
 fn finite(b: &BodyPose) -> bool {
     b.position_ned_m.iter().all(|v| v.is_finite()) && b.yaw_rad.is_finite()
 }
@@ -63,6 +68,16 @@ impl PoseRouter {
 
     /// Hand one frame's bodies to their sessions and to the recording. Never waits.
     pub fn route(&self, frame: &[BodyPose]) {
+        // A body's finite poses in this frame. A lab's frame holds a few bodies, where a
+        // scan of the frame per body is cheapest; a simulated swarm's holds 1000, where that
+        // scan was a million name comparisons per frame (docs/BENCHMARKS.md).
+        let counts: Option<BTreeMap<&str, u32>> = (frame.len() > SCAN_BODIES_MAX).then(|| {
+            let mut counts = BTreeMap::new();
+            for o in frame.iter().filter(|o| finite(o)) {
+                *counts.entry(o.body.as_str()).or_insert(0) += 1;
+            }
+            counts
+        });
         for (i, b) in frame.iter().enumerate() {
             let Some(h) = self.fleet.by_body(&b.body) else {
                 self.counters.unknown_body.fetch_add(1, Ordering::Relaxed);
@@ -73,11 +88,13 @@ impl PoseRouter {
                 self.counters.not_finite.fetch_add(1, Ordering::Relaxed);
                 continue;
             }
-            // A frame holds a few bodies: the quadratic scan costs less than a map.
-            let twin = frame
-                .iter()
-                .enumerate()
-                .any(|(j, o)| j != i && o.body == b.body && finite(o));
+            let twin = match &counts {
+                Some(c) => c.get(b.body.as_str()).is_some_and(|&n| n > 1),
+                None => frame
+                    .iter()
+                    .enumerate()
+                    .any(|(j, o)| j != i && o.body == b.body && finite(o)),
+            };
             if twin {
                 self.counters.duplicate_body.fetch_add(1, Ordering::Relaxed);
                 continue;

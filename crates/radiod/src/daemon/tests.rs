@@ -311,6 +311,43 @@ async fn a_body_seen_twice_in_a_frame_gets_no_pose_and_the_others_keep_theirs() 
     d.stop().await;
 }
 
+/// The same rule in a swarm-sized frame (over `SCAN_BODIES_MAX` bodies, where the router counts
+/// the names instead of scanning the frame per body): cf1 twice gets nothing, cf2 keeps its
+/// pose, a NaN copy of cf2 is no twin, and the unknown bodies are counted.
+#[tokio::test(start_paused = true)]
+async fn a_large_frame_finds_twins_and_unknown_bodies_as_a_small_one_does() {
+    use crate::mocap::{BodyPose, PoseSink};
+    let dir = tempfile::tempdir().unwrap();
+    let mut c = config(2, dir.path());
+    c.mocap.clear();
+    let d = Daemon::start(c, DaemonOptions::default(), CancellationToken::new())
+        .await
+        .unwrap();
+    let pose = |body: &str, x: f32| BodyPose {
+        body: body.to_owned(),
+        position_ned_m: [x, 0.5, -0.1],
+        quaternion: [0.0, 0.0, 0.0, 1.0],
+        yaw_rad: 0.0,
+        captured: tokio::time::Instant::now(),
+    };
+    let mut frame = vec![pose("cf1", 1.0), pose("cf2", 3.0), pose("cf2", f32::NAN)];
+    frame.extend((0..30).map(|i| pose(&format!("ghost{i}"), 0.0)));
+    frame.push(pose("cf1", 2.0));
+    let sink: &dyn PoseSink = d.poses();
+    sink.poses(&frame);
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let x = |n: &str| d.session(n).unwrap().status().borrow().pose.map(|p| p.x);
+    assert_eq!(x("cf1"), None);
+    assert_eq!(x("cf2"), Some(3.0));
+    let s = d.poses().stats();
+    assert_eq!(
+        (s.routed, s.duplicate_body, s.unknown_body, s.not_finite),
+        (1, 2, 30, 1),
+        "{s:?}"
+    );
+    d.stop().await;
+}
+
 #[test]
 fn the_files_scheduler_keys_and_estop_repeats_reach_every_scheduler() {
     let base = SchedulerConfig::default();

@@ -39,7 +39,7 @@ mod tests;
 pub mod toc_cache;
 
 use std::collections::BTreeMap;
-use std::sync::{PoisonError, RwLock};
+use std::sync::{Mutex, PoisonError, RwLock};
 use std::time::Duration;
 
 use crtp::uri::{Address, DataRate, RadioChannel, Uri};
@@ -108,6 +108,10 @@ pub struct Sessions {
     progress: watch::Receiver<FleetProgress>,
     /// Bumped at every add and remove.
     generation: watch::Sender<u64>,
+    /// [`Sessions::by_body`]'s index, as of a `generation` (`u64::MAX`: not built): each
+    /// body's first session in name order. A mocap frame of 1000 bodies looked each one up by
+    /// a pass over the sessions, half a million name comparisons per frame (docs/BENCHMARKS.md).
+    body_index: Mutex<(u64, BTreeMap<String, String>)>,
     /// The next free [`CfId`].
     next_id: std::sync::atomic::AtomicU32,
     shutdown: CancellationToken,
@@ -204,6 +208,7 @@ impl Sessions {
             progress_tx,
             progress,
             generation: watch::channel(0).0,
+            body_index: Mutex::new((u64::MAX, BTreeMap::new())),
             next_id: std::sync::atomic::AtomicU32::new(u32::try_from(n).unwrap_or(u32::MAX)),
             shutdown,
         }
@@ -246,12 +251,29 @@ impl Sessions {
     }
 
     /// The session whose mocap body is `body` (its `rigid_body`, else its name).
+    /// Where two share a body (the config refuses that), the first in name order.
     pub fn by_body(&self, body: &str) -> Option<SessionHandle> {
+        fn body_of(m: &Member) -> &str {
+            m.config.rigid_body.as_deref().unwrap_or(&m.config.name)
+        }
+        let generation = *self.generation.borrow();
         let members = self.read();
-        members
-            .values()
-            .find(|m| m.config.rigid_body.as_deref().unwrap_or(&m.config.name) == body)
-            .map(|m| m.handle.clone())
+        let mut index = self
+            .body_index
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        if index.0 != generation {
+            let mut by_body = BTreeMap::new();
+            for (name, m) in members.iter() {
+                by_body
+                    .entry(body_of(m).to_owned())
+                    .or_insert_with(|| name.clone());
+            }
+            *index = (generation, by_body);
+        }
+        // Checked against the members: one removed since the index was built is not found.
+        let m = members.get(index.1.get(body)?)?;
+        (body_of(m) == body).then(|| m.handle.clone())
     }
 
     pub fn failed(&self) -> BTreeMap<String, SessionError> {

@@ -98,24 +98,7 @@ impl Air for FleetAir {
         bytes: &[u8],
         reaches: &mut dyn FnMut(Address) -> bool,
     ) {
-        let mut w = lock(&self.world);
-        let t = w.fleet().now();
-        for i in 0..w.air().len() {
-            let Some(a) = w.air().get(i).copied() else {
-                continue;
-            };
-            if a.channel != channel || a.rate != rate || !reaches(a.address) {
-                continue;
-            }
-            if w.faults_mut().drop_packet(t, i, LossDirection::Uplink) {
-                w.note_fault_loss();
-                continue;
-            }
-            if let Ok(cf) = w.fleet_mut().crazyflie_mut(i) {
-                cf.broadcast(t, bytes);
-            }
-            w.note_broadcast_delivery();
-        }
+        lock(&self.world).deliver_broadcast(channel, rate, bytes, reaches);
     }
 
     fn usb_fault(&mut self) -> Option<RadioError> {

@@ -50,12 +50,13 @@
 //! stock-input emulation yields to it (`sim::crazyflie::GROUND_SETPOINT_HOLD` after each ground
 //! setpoint), so nothing here needs to filter setpoints.
 //!
+use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use crtp::uri::{Address, DataRate, RadioChannel};
 use sim::crazyflie::Fleet;
-use sim::fault::FaultInjector;
+use sim::fault::{FaultInjector, LossDirection};
 use sim::{MocapFrame, WorldError};
 use tokio_util::sync::CancellationToken;
 
@@ -108,6 +109,13 @@ pub struct SimWorldStats {
 pub struct SimWorld {
     fleet: Fleet,
     air: Vec<VehicleAir>,
+    /// Vehicle by address (the lowest index where two share one, as a search of `air` finds).
+    by_address: BTreeMap<Address, usize>,
+    /// The vehicles listening on each channel and rate, in index order: who hears a
+    /// broadcast. With these two, a radio's packet costs the world's lock a lookup, not a
+    /// pass over every vehicle (1000 of them under `--sim 1000`, for each of the 57 radios'
+    /// exchanges and broadcasts).
+    by_air: BTreeMap<(RadioChannel, DataRate), Vec<usize>>,
     /// Latest-wins: one frame per vehicle; an unread frame is overwritten (counted).
     mocap: Vec<Option<MocapFrame>>,
     epoch: tokio::time::Instant,
@@ -137,10 +145,18 @@ impl SimWorld {
             .map(|i| fleet.world().vehicle_name(i).unwrap_or_default().to_owned())
             .collect();
         let faults = FaultInjector::new(sim::fault::injector_seed(fleet.world().seed()), names);
+        let mut by_address = BTreeMap::new();
+        let mut by_air: BTreeMap<_, Vec<usize>> = BTreeMap::new();
+        for (i, a) in air.iter().enumerate() {
+            by_address.entry(a.address).or_insert(i);
+            by_air.entry((a.channel, a.rate)).or_default().push(i);
+        }
         SimWorld {
             faults,
             fleet,
             air,
+            by_address,
+            by_air,
             mocap: vec![None; n],
             epoch: tokio::time::Instant::now(),
             stats: SimWorldStats::default(),
@@ -203,7 +219,38 @@ impl SimWorld {
 
     /// The vehicle at `address`, if any.
     pub fn vehicle_at(&self, address: Address) -> Option<usize> {
-        self.air.iter().position(|a| a.address == address)
+        self.by_address.get(&address).copied()
+    }
+
+    /// A no-ack packet on `channel`/`rate`: delivered to every vehicle listening there that
+    /// `reaches` lets it reach (asked in index order) and no radio-loss fault loses.
+    pub(super) fn deliver_broadcast(
+        &mut self,
+        channel: RadioChannel,
+        rate: DataRate,
+        bytes: &[u8],
+        reaches: &mut dyn FnMut(Address) -> bool,
+    ) {
+        let Some(listeners) = self.by_air.get(&(channel, rate)) else {
+            return;
+        };
+        let t = self.fleet.now();
+        for &i in listeners {
+            let Some(a) = self.air.get(i) else {
+                continue;
+            };
+            if !reaches(a.address) {
+                continue;
+            }
+            if self.faults.drop_packet(t, i, LossDirection::Uplink) {
+                self.stats.packets_lost_to_faults += 1;
+                continue;
+            }
+            if let Ok(cf) = self.fleet.crazyflie_mut(i) {
+                cf.broadcast(t, bytes);
+            }
+            self.stats.broadcast_deliveries += 1;
+        }
     }
 
     /// The world's bit-exact state hash (`sim::World::state_hash`).
@@ -318,10 +365,6 @@ impl SimWorld {
 
     pub(super) fn note_unanswered(&mut self) {
         self.stats.uplinks_unanswered += 1;
-    }
-
-    pub(super) fn note_broadcast_delivery(&mut self) {
-        self.stats.broadcast_deliveries += 1;
     }
 }
 
