@@ -665,13 +665,20 @@ mod unit {
         let mut air = FleetAir::new(w.clone());
         // Vehicles 0 and 2 are on channel 80; the loss model drops vehicle 2's copy.
         let packet = [0xF3u8, 0x00];
+        let mut asked = Vec::new();
         air.broadcast(
             Duration::from_millis(1),
             ch(80),
             DataRate::Rate2M,
             &packet,
-            &mut |a| a != addr(2),
+            &mut |a| {
+                asked.push(a);
+                a != addr(2)
+            },
         );
+        // The loss model is asked once per listener, in vehicle order (its draws are seeded,
+        // so the order is part of the run), and never for a vehicle on another channel.
+        assert_eq!(asked, [addr(0), addr(2)]);
         let g = lock(&w);
         let heard: Vec<u64> = (0..4)
             .map(|i| g.fleet().crazyflie(i).unwrap().counters().rx_broadcasts)
