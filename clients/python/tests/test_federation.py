@@ -7,11 +7,17 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Iterator
+from typing import TYPE_CHECKING, cast
 
 import pytest
 
 from radiod_client.testing import RadiodProcess, find_radiod, free_port, spawn_radiod
 from radiod_client.v1 import common_pb2, telemetry_pb2
+
+if TYPE_CHECKING:
+    # The module as mypy sees it (eclipse-zenoh ships its stubs); at run time it comes from
+    # importorskip below, which mypy types as a plain module.
+    import zenoh as zenoh_t
 
 zenoh = pytest.importorskip(
     "zenoh", reason="skipped: the eclipse-zenoh package is not installed (scripts/bootstrap.sh)"
@@ -33,12 +39,12 @@ def host() -> Iterator[tuple[RadiodProcess, str]]:
         yield daemon, endpoint
 
 
-def session(endpoint: str) -> zenoh.Session:
+def session(endpoint: str) -> zenoh_t.Session:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
+    return cast("zenoh_t.Session", zenoh.open(conf))
 
 
 def test_a_zenoh_peer_decodes_the_hosts_states_with_the_stubs(
@@ -49,7 +55,7 @@ def test_a_zenoh_peer_decodes_the_hosts_states_with_the_stubs(
     publishers: set[str] = set()
     lock = threading.Lock()
 
-    def on_state(sample: zenoh.Sample) -> None:
+    def on_state(sample: zenoh_t.Sample) -> None:
         state = telemetry_pb2.CfState.FromString(sample.payload.to_bytes())
         key = str(sample.key_expr)
         assert key == f"radiod/{LAB}/cf/{state.cf}/state"
@@ -69,7 +75,7 @@ def test_a_zenoh_peer_decodes_the_hosts_states_with_the_stubs(
             if sorted(ready) == ["cf1", "cf2"]:
                 break
             time.sleep(0.1)
-        sub.undeclare()
+        sub.undeclare()  # type: ignore[no-untyped-call]  # eclipse-zenoh 1.10's stub has no types here
         with lock:
             assert sorted(seen) == ["cf1", "cf2"], (seen, daemon.log())
             assert all(st.state == common_pb2.FLIGHT_STATE_READY for st in seen.values()), seen
