@@ -32,7 +32,7 @@ use std::time::Duration;
 use tokio_util::sync::CancellationToken;
 
 use super::{BodyPose, PoseSink};
-use crate::sim_fleet::world::{lock, SharedWorld};
+use crate::sim_fleet::world::{lock, lock_async, SharedWorld};
 
 /// How the source runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -122,8 +122,9 @@ async fn run(
         stats.rounds += 1;
         {
             // The world's owner (`sim_fleet::SimFleetDriver`) steps it; the source only
-            // takes the frames the steps produced.
-            let mut w = lock(&world);
+            // takes the frames the steps produced. Waited for off the worker's thread: the
+            // owner holds the lock while it steps (`sim_fleet::world`, "The lock").
+            let mut w = lock_async(&world).await;
             let sim_now = Duration::from_nanos(w.fleet().now().as_nanos());
             let now = tokio::time::Instant::now();
             for ((v, body), prev) in tracked.iter().zip(previous.iter_mut()) {

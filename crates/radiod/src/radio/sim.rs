@@ -157,12 +157,22 @@ pub trait Air: Send {
         reaches: &mut dyn FnMut(Address) -> bool,
     );
 
+    /// Resolves when the air can answer without blocking the thread for long: a simulated
+    /// world's lock is free (`sim_fleet::world::released`). The radio awaits it before each
+    /// call into the air. Airs that never wait keep the default, which is ready at once.
+    fn ready(&self) -> AirReady<'_> {
+        Box::pin(std::future::ready(()))
+    }
+
     /// An injected USB fault (a simulated air's `sim::fault`): while it returns an error,
     /// every transfer of the radio fails with it. Airs without faults keep the default.
     fn usb_fault(&mut self) -> Option<RadioError> {
         None
     }
 }
+
+/// What [`Air::ready`] returns.
+pub type AirReady<'a> = std::pin::Pin<Box<dyn std::future::Future<Output = ()> + Send + 'a>>;
 
 /// Share one air between the radio and the test that inspects it.
 impl<T: Air> Air for Arc<Mutex<T>> {
@@ -318,6 +328,7 @@ impl SimRadio {
     /// Fails the transfer if the air has an injected USB fault, after charging what a failed
     /// transfer costs (a timeout waits out the retries; the others fail at once).
     async fn check_usb(&mut self) -> Result<(), RadioError> {
+        self.air.ready().await;
         let Some(e) = self.air.usb_fault() else {
             return Ok(());
         };
@@ -366,6 +377,7 @@ impl Radio for SimRadio {
         let mut cost = self.config.timing.exchange;
         let mut payload = None;
         if !lost {
+            self.air.ready().await;
             let now = self.now() + cost;
             payload = self
                 .air
@@ -422,6 +434,7 @@ impl Radio for SimRadio {
         )
         .await;
         let cost = self.config.timing.broadcast;
+        self.air.ready().await;
         let at = self.now() + cost;
         self.deliver_broadcast(at, target, &frame);
         self.stats.bulk_out += 1;
@@ -454,6 +467,7 @@ impl Radio for SimRadio {
         } else {
             (t.broadcast_pair, 1)
         };
+        self.air.ready().await;
         let at = self.now() + cost;
         self.deliver_broadcast(at, target, &fa);
         self.deliver_broadcast(at, target, &fb);
@@ -520,6 +534,7 @@ impl Radio for SimRadio {
     /// start from zero, and the power, ARC and ARD of the last `configure` are applied (the
     /// control transfers that costs, as on a real dongle).
     async fn reopen(&mut self) -> Result<(), RadioError> {
+        self.air.ready().await;
         if self.air.usb_fault().is_some() {
             return Err(RadioError::Disconnected);
         }

@@ -44,7 +44,7 @@ mod imp {
 
     use super::*;
     use crate::server::fleet::duration;
-    use crate::sim_fleet::world::{lock, SharedWorld};
+    use crate::sim_fleet::world::{lock_async, SharedWorld};
 
     pub(super) fn world(api: &Api) -> Result<&SharedWorld, Status> {
         api.daemon.sim_world().ok_or_else(not_sim)
@@ -69,7 +69,10 @@ mod imp {
         }
     }
 
-    pub(super) fn inject(api: &Api, specs: &[String]) -> Result<Vec<pb::InjectedFault>, Status> {
+    pub(super) async fn inject(
+        api: &Api,
+        specs: &[String],
+    ) -> Result<Vec<pb::InjectedFault>, Status> {
         let world = world(api)?;
         if specs.is_empty() {
             return Err(Status::invalid_argument("specs: give at least one fault"));
@@ -98,7 +101,7 @@ mod imp {
             }
             parsed.push(f);
         }
-        let mut w = lock(world);
+        let mut w = lock_async(world).await;
         let now = w.sim_now();
         let count = w.faults().list(now).len();
         if count + parsed.len() > sim::fault::MAX_FAULTS {
@@ -141,7 +144,7 @@ impl fault_server::Fault for FaultService {
     ) -> Result<Response<pb::InjectFaultsResponse>, Status> {
         #[cfg(feature = "sim")]
         {
-            let faults = imp::inject(&self.api, &request.get_ref().specs)?;
+            let faults = imp::inject(&self.api, &request.get_ref().specs).await?;
             for f in &faults {
                 tracing::info!(id = f.id, spec = %f.spec, "fault injected through the API");
             }
@@ -161,7 +164,7 @@ impl fault_server::Fault for FaultService {
         #[cfg(feature = "sim")]
         {
             let world = imp::world(&self.api)?;
-            let w = crate::sim_fleet::world::lock(world);
+            let w = crate::sim_fleet::world::lock_async(world).await;
             let now = w.sim_now();
             let faults = w.faults().list(now).iter().map(imp::held).collect();
             Ok(Response::new(pb::ListFaultsResponse {
@@ -185,7 +188,10 @@ impl fault_server::Fault for FaultService {
         #[cfg(feature = "sim")]
         {
             let world = imp::world(&self.api)?;
-            let n = crate::sim_fleet::world::lock(world).faults_mut().clear();
+            let n = crate::sim_fleet::world::lock_async(world)
+                .await
+                .faults_mut()
+                .clear();
             tracing::info!(cleared = n, "faults cleared through the API");
             Ok(Response::new(pb::ClearFaultsResponse {
                 cleared: u32::try_from(n).unwrap_or(u32::MAX),

@@ -6,6 +6,10 @@
 //! charge their air time on, every physics step, so a packet meets its vehicle as the world
 //! stands at the radio's time (at most one step earlier; see [`super::world`]).
 //!
+//! The radio awaits [`Air::ready`] before each call, so the call's blocking [`lock`] finds
+//! the world's lock free unless somebody took it in the few instructions between the two
+//! (the window [`super::world::released`] leaves; then it blocks as before).
+//!
 //! The air honours addresses, channels and rates: an uplink reaches the vehicle whose address
 //! it is sent to only if the vehicle listens on that channel and rate; otherwise nobody acks
 //! (`None`). A broadcast reaches every vehicle on the channel and rate that the radio's loss
@@ -21,8 +25,8 @@ use std::time::Duration;
 use crtp::safelink::Frame;
 use crtp::uri::{Address, DataRate, RadioChannel};
 
-use super::world::{lock, SharedWorld};
-use crate::radio::sim::Air;
+use super::world::{lock, released, SharedWorld};
+use crate::radio::sim::{Air, AirReady};
 use crate::radio::RadioError;
 use sim::fault::{LossDirection, UsbErrorKind, UsbFault};
 
@@ -43,6 +47,12 @@ impl FleetAir {
 }
 
 impl Air for FleetAir {
+    /// The world's lock is free (its owner is not stepping): the radio's task waits here,
+    /// not on its worker's thread, while the owner steps (`super::world`, "The lock").
+    fn ready(&self) -> AirReady<'_> {
+        Box::pin(released(&self.world))
+    }
+
     fn uplink(
         &mut self,
         _now: Duration,

@@ -731,6 +731,48 @@ mod unit {
             .expect("the owner did not panic");
     }
 
+    /// A simulated radio whose exchange finds the world locked (its owner stepping, or
+    /// preempted mid-step) waits without holding its worker: on a runtime of one worker,
+    /// another task still runs, and only that task lets the lock go. Were the exchange to
+    /// block the worker on the lock, that task could not run before the holder gives up
+    /// (10 s) and the test fails.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 1)]
+    async fn a_radio_waiting_for_the_world_leaves_its_worker_to_other_tasks() {
+        use crate::radio::sim::{SimRadio, SimRadioConfig};
+        use crate::radio::{Radio, Target};
+
+        let w = world(1);
+        let (held_tx, held_rx) = std::sync::mpsc::channel();
+        let (go_tx, go_rx) = std::sync::mpsc::channel::<()>();
+        let holder = std::thread::spawn({
+            let w = w.clone();
+            move || {
+                let _g = lock(&w);
+                held_tx.send(()).unwrap();
+                go_rx.recv_timeout(Duration::from_secs(10)).is_ok()
+            }
+        });
+        held_rx.recv().unwrap();
+        let air = FleetAir::new(w.clone());
+        let exchange = tokio::spawn(async move {
+            // Runs on the one worker once this task waits (or never, if it blocks).
+            tokio::spawn(async move { go_tx.send(()).ok() });
+            let mut radio = SimRadio::new(SimRadioConfig::default(), Box::new(air));
+            let target = Target {
+                channel: ch(80),
+                rate: DataRate::Rate2M,
+                address: addr(0),
+            };
+            radio.exchange(target, &[0xFF]).await
+        });
+        let reply = exchange.await.unwrap().unwrap();
+        assert!(
+            holder.join().unwrap(),
+            "the exchange blocked the runtime's only worker while the world was locked"
+        );
+        assert!(reply.acked());
+    }
+
     #[tokio::test(start_paused = true)]
     async fn stepping_matches_fleet_step_bit_for_bit() {
         // One advance_to of 700 steps: calls of up to 32 steps (no fault held), against one

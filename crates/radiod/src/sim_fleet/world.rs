@@ -17,6 +17,18 @@
 //! vehicles takes a large part of every millisecond, which on a runtime worker would leave the
 //! schedulers, sessions and the gRPC server one worker fewer.
 //!
+//! # The lock
+//! The owner holds the world's lock while it steps (up to `sim::MAX_STEPS_PER_CALL` steps at a
+//! time), and a preempted owner holds it for as long as the OS leaves it off the CPU. A task
+//! must never wait for it on a runtime worker's thread: with both workers blocked on it, the
+//! whole runtime (every scheduler, session and the server) stops until the owner runs again.
+//! That is what made `radiod --sim 1000` lose its links on a loaded machine. So its users on
+//! the runtime (the simulated radios, the mocap source, the fault service) take it with
+//! [`lock_async`], or wait with [`released`] before a short [`lock`]: every release of the
+//! lock (the [`WorldGuard`]'s drop) wakes the tasks waiting for it. The blocking [`lock`] is
+//! for the owner's thread, set-up, tests and one-off reads. In virtual time (current-thread tests) nobody
+//! holds the lock across an `.await`, so a task never waits and the runs do not change.
+//!
 //! # Bounded catch-up
 //! One tick steps at most [`MAX_CATCH_UP`] of simulated time, so the owner never holds the
 //! world (and the radios waiting on its lock) for seconds of physics. If the clock is further
@@ -51,7 +63,8 @@
 //! setpoint), so nothing here needs to filter setpoints.
 //!
 use std::collections::BTreeMap;
-use std::sync::{Arc, Mutex, PoisonError};
+use std::ops::{Deref, DerefMut};
+use std::sync::{Arc, Mutex, MutexGuard, PoisonError, TryLockError};
 use std::time::Duration;
 
 use crtp::uri::{Address, DataRate, RadioChannel};
@@ -126,14 +139,100 @@ pub struct SimWorld {
     sags_clear: bool,
 }
 
-/// What the radios, the driver and the mocap source hold. A `std` mutex: no lock is held
-/// across an `.await`, and every critical section is a bounded amount of stepping.
-pub type SharedWorld = Arc<Mutex<SimWorld>>;
+/// What the radios, the driver and the mocap source hold (module docs, "The lock").
+pub type SharedWorld = Arc<WorldCell>;
 
-/// Lock, ignoring poison: a panic elsewhere must not take the world down with it (the state
-/// is consistent between steps, which is the only place a panic could not happen anyway).
-pub fn lock(world: &SharedWorld) -> std::sync::MutexGuard<'_, SimWorld> {
-    world.lock().unwrap_or_else(PoisonError::into_inner)
+/// The world behind its lock, and the signal every release of that lock sends: a `std` mutex,
+/// since no lock is held across an `.await` and every critical section is a bounded amount of
+/// stepping; tokio's tasks wait for it with [`lock_async`], without holding their thread.
+#[derive(Debug)]
+pub struct WorldCell {
+    world: Mutex<SimWorld>,
+    released: tokio::sync::Notify,
+}
+
+/// The world, locked; the lock is let go, and then its waiters woken, when this is dropped.
+#[derive(Debug)]
+pub struct WorldGuard<'a> {
+    // Fields drop in their order: the lock is free before `_wake` wakes anyone, so a woken
+    // task's `try_lock` finds it free.
+    guard: MutexGuard<'a, SimWorld>,
+    _wake: WakeOnDrop<'a>,
+}
+
+#[derive(Debug)]
+struct WakeOnDrop<'a>(&'a tokio::sync::Notify);
+
+impl Drop for WakeOnDrop<'_> {
+    fn drop(&mut self) {
+        self.0.notify_waiters();
+    }
+}
+
+impl Deref for WorldGuard<'_> {
+    type Target = SimWorld;
+
+    fn deref(&self) -> &SimWorld {
+        &self.guard
+    }
+}
+
+impl DerefMut for WorldGuard<'_> {
+    fn deref_mut(&mut self) -> &mut SimWorld {
+        &mut self.guard
+    }
+}
+
+/// Lock, blocking the thread until the lock is free, and ignoring poison: a panic elsewhere
+/// must not take the world down with it (the state is consistent between steps, which is the
+/// only place a panic could not happen anyway). For the world's owner, set-up, and code off
+/// tokio's workers; a task on the runtime uses [`lock_async`].
+pub fn lock(world: &SharedWorld) -> WorldGuard<'_> {
+    WorldGuard {
+        guard: world.world.lock().unwrap_or_else(PoisonError::into_inner),
+        _wake: WakeOnDrop(&world.released),
+    }
+}
+
+/// Lock without holding the thread: while the lock is held (the owner stepping, or a preempted
+/// owner mid-step), the task waits for the holder's release instead of blocking a runtime
+/// worker, so the other tasks on that worker (schedulers, sessions, the server) run on.
+pub async fn lock_async(world: &SharedWorld) -> WorldGuard<'_> {
+    loop {
+        if let Some(guard) = try_lock(world) {
+            return guard;
+        }
+        released(world).await;
+    }
+}
+
+/// The lock if it is free now.
+fn try_lock(world: &SharedWorld) -> Option<WorldGuard<'_>> {
+    let guard = match world.world.try_lock() {
+        Ok(g) => g,
+        Err(TryLockError::Poisoned(p)) => p.into_inner(),
+        Err(TryLockError::WouldBlock) => return None,
+    };
+    Some(WorldGuard {
+        guard,
+        _wake: WakeOnDrop(&world.released),
+    })
+}
+
+/// Resolves at once if the lock is free, else at the holder's release (or a later one). For a
+/// task about to take the lock with [`lock`]: that call then blocks only if somebody took the
+/// lock in between, a window of a few instructions against the owner's 1 ms tick.
+pub async fn released(world: &SharedWorld) {
+    let notified = world.released.notified();
+    let mut notified = std::pin::pin!(notified);
+    // Registered before the check, so a release after a failed check is not missed.
+    notified.as_mut().enable();
+    // The check's guard (if it got one) is dropped at the end of this statement, so nothing
+    // is held while waiting.
+    let held = matches!(world.world.try_lock(), Err(TryLockError::WouldBlock));
+    if held {
+        notified.await;
+    }
 }
 
 impl SimWorld {
@@ -166,7 +265,10 @@ impl SimWorld {
     }
 
     pub fn into_shared(self) -> SharedWorld {
-        Arc::new(Mutex::new(self))
+        Arc::new(WorldCell {
+            world: Mutex::new(self),
+            released: tokio::sync::Notify::new(),
+        })
     }
 
     pub fn fleet(&self) -> &Fleet {
