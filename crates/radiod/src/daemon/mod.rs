@@ -18,7 +18,7 @@
 //! simulated world with the C firmware core in every vehicle, in tokio's clock (virtual under a
 //! paused test runtime, real in the binary). `sim://k` is vehicle `k − 1`, and it listens on
 //! the channel of the simulated radio its `radio` names (radio `r` of the config's simulated
-//! radios on channel `SIM_BASE_CHANNEL + 2r`): the config's layout is the air's, whatever it
+//! radios on channel `sim_fleet::sim_channel(r)`, its own): the config's layout is the air's, whatever it
 //! is. `radiod --sim N` lays its fleet out by load ([`Config::sim_by_load`]). The simulated mocap source
 //! (`kind = "sim"`) reads the world's motion-capture model and feeds the [`PoseRouter`] like
 //! any other source. All of this is the `sim` backend ([`air`]), built with the `sim` feature

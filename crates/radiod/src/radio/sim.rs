@@ -62,6 +62,11 @@ impl SimDongle {
         })
     }
 
+    /// The highest channel the dongle transmits on (100 on a Crazyradio 2.0, 125 on a PA).
+    pub fn max_tx_channel(self) -> u8 {
+        self.version().capabilities().max_tx_channel
+    }
+
     fn inline_mode(self) -> InlineMode {
         if self == SimDongle::Cr2Inline {
             InlineMode::On

@@ -61,9 +61,21 @@ use crate::scheduler::{
     SchedulerHandle,
 };
 
-/// Channel of simulated radio 0; radio `r` is on `SIM_BASE_CHANNEL + 2r` (wrapping below 126),
-/// so that one radio's broadcasts do not reach another radio's Crazyflies.
+/// Channel of simulated radio 0 ([`sim_channel`]).
 pub const SIM_BASE_CHANNEL: u8 = 80;
+
+/// The channel of simulated radio `radio` of a layout: every radio its own, so that one radio's
+/// broadcasts never reach another radio's Crazyflies, and each within what `dongle` can
+/// transmit on (a Crazyradio 2.0 up to channel 100, a PA up to 125). The even channels from
+/// [`SIM_BASE_CHANNEL`] up, then the even ones below it, then the odd ones in the same order:
+/// 101 radios on a 2.0, 126 on a PA. `None` past that.
+pub fn sim_channel(radio: usize, dongle: SimDongle) -> Option<RadioChannel> {
+    let max = dongle.max_tx_channel();
+    let base = SIM_BASE_CHANNEL.min(max);
+    let even = (base..=max).step_by(2).chain((0..base).step_by(2));
+    let odd = (base + 1..=max).step_by(2).chain((1..base).step_by(2));
+    even.chain(odd).nth(radio).and_then(RadioChannel::new)
+}
 
 /// Why the simulated fleet would not start.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -282,7 +294,7 @@ pub struct SimRadios {
 
 impl SimRadios {
     /// The world, its driver and one scheduler per simulated radio of `layout` (its
-    /// `kind = "sim"` radios, in order; radio `r` on channel `SIM_BASE_CHANNEL + 2r`), each
+    /// `kind = "sim"` radios, in order; radio `r` on channel [`sim_channel`]`(r)`), each
     /// `sim://` Crazyflie of `layout` listening on its radio's channel, with no Crazyflie added
     /// to any scheduler yet and no mocap: what the daemon runs its sessions over. Crazyflies
     /// on other links are skipped.
@@ -323,9 +335,9 @@ impl SimRadios {
             if vehicle >= cfg.count {
                 return Err(layout_err("sim:// number past the world's vehicles"));
             }
-            let step = u8::try_from(radio % 23).unwrap_or(0) * 2;
-            let channel = RadioChannel::new(SIM_BASE_CHANNEL.saturating_add(step))
-                .ok_or_else(|| layout_err("no radio channel"))?;
+            let channel = sim_channel(radio, cfg.dongle).ok_or_else(|| {
+                layout_err("more simulated radios than the dongle has channels")
+            })?;
             let address =
                 Address::new(address_of(vehicle)).ok_or_else(|| layout_err("no radio address"))?;
             let target = Target {

@@ -773,6 +773,29 @@ mod unit {
         assert!(reply.acked());
     }
 
+    /// Every simulated radio of a layout gets a channel of its own that its dongle transmits
+    /// on (a 2.0 stops at 100), so a large layout (`radiod --sim 1000`: 57 radios) has no
+    /// radio that cannot transmit and no two radios sharing their broadcasts.
+    #[test]
+    fn each_simulated_radio_has_its_own_channel_within_its_dongle() {
+        use crate::radio::sim::SimDongle;
+        for (dongle, count) in [(SimDongle::Cr2Inline, 101), (SimDongle::Pa, 126)] {
+            let max = dongle.max_tx_channel();
+            let chans: Vec<u8> = (0..count)
+                .map(|r| sim_channel(r, dongle).unwrap().get())
+                .collect();
+            let distinct: std::collections::BTreeSet<u8> = chans.iter().copied().collect();
+            assert_eq!(distinct.len(), count, "{dongle:?}");
+            assert!(chans.iter().all(|&c| c <= max), "{dongle:?}: {chans:?}");
+            assert_eq!(sim_channel(count, dongle), None, "{dongle:?}");
+            // The first radios keep the channels small layouts always had: 80, 82, …
+            assert_eq!(&chans[..3], &[80, 82, 84]);
+        }
+        assert_eq!(sim_channel(10, SimDongle::Cr2Inline), Some(ch(100)));
+        assert_eq!(sim_channel(11, SimDongle::Cr2Inline), Some(ch(0)));
+        assert_eq!(sim_channel(22, SimDongle::Pa), Some(ch(124)));
+    }
+
     #[tokio::test(start_paused = true)]
     async fn stepping_matches_fleet_step_bit_for_bit() {
         // One advance_to of 700 steps: calls of up to 32 steps (no fault held), against one

@@ -37,9 +37,15 @@ impl Default for FleetConfig {
     }
 }
 
-/// Radio address of vehicle `index`: the factory base with the low byte `index + 1`.
+/// Radio address of vehicle `index`: the factory base `0xE7E7E7E7xx` with the low byte
+/// `index + 1`, and past 255 vehicles the byte above it counting on from `0xE7`, so every
+/// vehicle of a world (at most `sim::world::MAX_VEHICLES`, 4096) has its own address. The low byte stays
+/// the vehicle's id in packed position packets (`firmware_config_of`), unique among the
+/// vehicles one radio carries.
 pub fn address_of(index: usize) -> u64 {
-    0x00E7_E7E7_E700 | ((index as u64 + 1) & 0xFF)
+    let n = index as u64 + 1;
+    let high = (0xE7 + (n >> 8)) & 0xFF;
+    0x00E7_E7E7_0000 | (high << 8) | (n & 0xFF)
 }
 
 /// Localization agent number of vehicle `index` (the core allows 16).
@@ -310,5 +316,23 @@ impl Fleet {
     /// Full duplex downlink (cfsim's UDP).
     pub fn poll_downlink(&mut self, index: usize) -> Result<Option<RawPacket>, WorldError> {
         Ok(self.crazyflie_mut(index)?.poll_downlink())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_vehicle_of_the_largest_world_has_its_own_address() {
+        // The first 255 keep the factory addresses the tests and configs use.
+        assert_eq!(address_of(0), 0xE7_E7E7_E701);
+        assert_eq!(address_of(254), 0xE7_E7E7_E7FF);
+        assert_eq!(address_of(255), 0xE7_E7E7_E800);
+        let all: std::collections::BTreeSet<u64> =
+            (0..crate::world::MAX_VEHICLES).map(address_of).collect();
+        assert_eq!(all.len(), crate::world::MAX_VEHICLES);
+        // Five bytes, as the radio carries.
+        assert!(all.iter().all(|a| *a < 1 << 40));
     }
 }
