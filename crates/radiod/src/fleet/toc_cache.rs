@@ -104,7 +104,12 @@ impl TocCache {
         };
         std::fs::create_dir_all(&self.dir).map_err(io(&self.dir))?;
         let path = self.path(info);
-        let tmp = path.with_extension("json.tmp");
+        // A temporary file of this call's own: sessions of one firmware store the same TOC at
+        // the same moment (1000 of them under `radiod --sim 1000`), and with one shared name
+        // all but the first rename found it gone. The last rename wins; the contents are equal.
+        static STORES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        let n = STORES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let tmp = path.with_extension(format!("json.{}-{n}.tmp", std::process::id()));
         let bytes = serde_json::to_vec_pretty(toc)?;
         std::fs::write(&tmp, bytes).map_err(io(&tmp))?;
         std::fs::rename(&tmp, &path).map_err(io(&path))?;
@@ -145,5 +150,33 @@ mod tests {
         // A torn file: a miss.
         std::fs::write(dir.path().join("toc/DEADBEEF.json"), b"{").unwrap();
         assert_eq!(c.log(t.info), None);
+    }
+
+    /// Many sessions of one firmware store one TOC at once: every store succeeds, and the file
+    /// is whole.
+    #[test]
+    fn concurrent_stores_of_one_toc_all_succeed() {
+        let dir = tempfile::tempdir().unwrap();
+        let c = std::sync::Arc::new(TocCache::new(dir.path().join("toc")));
+        let t = toc(0x0DCC_41C5);
+        let threads: Vec<_> = (0..8)
+            .map(|_| {
+                let (c, t) = (c.clone(), t.clone());
+                std::thread::spawn(move || {
+                    (0..50)
+                        .map(|_| c.store(&CachedToc::Log(t.clone())))
+                        .collect::<Result<Vec<()>, _>>()
+                })
+            })
+            .collect();
+        for th in threads {
+            th.join().unwrap().unwrap();
+        }
+        assert_eq!(c.log(t.info), Some(t));
+        let left: Vec<_> = std::fs::read_dir(dir.path().join("toc"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(left.len(), 1, "no temporary file is left: {left:?}");
     }
 }

@@ -335,9 +335,8 @@ impl SimRadios {
             if vehicle >= cfg.count {
                 return Err(layout_err("sim:// number past the world's vehicles"));
             }
-            let channel = sim_channel(radio, cfg.dongle).ok_or_else(|| {
-                layout_err("more simulated radios than the dongle has channels")
-            })?;
+            let channel = sim_channel(radio, cfg.dongle)
+                .ok_or_else(|| layout_err("more simulated radios than the dongle has channels"))?;
             let address =
                 Address::new(address_of(vehicle)).ok_or_else(|| layout_err("no radio address"))?;
             let target = Target {

@@ -76,22 +76,34 @@ pub const TAKEOFF_ARM_CONFIRM: Duration = Duration::from_millis(200);
 
 /// The log clock (`Log::Data::timestamp_ms`) counts milliseconds in 24 bits.
 const LOG_CLOCK_WRAP_MS: u64 = 1 << 24;
-/// How far the firmware's clock may stray from radiod's between two reports (the downlink's
-/// queueing delays) before it counts as restarted.
+/// How much less the firmware's clock may advance than radiod's between two reports (the later
+/// sample's delays on the way) before it counts as restarted.
 const LOG_CLOCK_TOLERANCE_MS: u64 = 1000;
+/// How much more it may advance: the earlier sample was late by the difference (it waited in
+/// the firmware's TX queue or the downlink while the link was congested; `radiod --sim 200`
+/// showed samples 3.5 s late). Past this the clock went back and came round the 24-bit wrap.
+const LOG_SAMPLE_MAX_LATE_MS: u64 = 30_000;
 
 /// Whether the firmware restarted between two of its log samples, each `(arrival on radiod's
-/// clock, the firmware's log timestamp)`: its clock did not advance by the time that passed
-/// here (within [`LOG_CLOCK_TOLERANCE_MS`], modulo the clock's 24-bit wrap). `None` when it
-/// cannot tell: the samples are a wrap period (4.7 h) or more apart, or out of order.
+/// clock, the firmware's log timestamp)`. A restarted clock counts again from 0, so it
+/// advanced less than the time that passed here, by at least its uptime at the earlier sample:
+/// that is a restart when the shortfall is over [`LOG_CLOCK_TOLERANCE_MS`], or when the clock
+/// went back (modulo the 24-bit wrap, an advance of more than [`LOG_SAMPLE_MAX_LATE_MS`]
+/// beyond the time that passed). An advance of more than the time that passed, within that
+/// bound, is an earlier sample that arrived late, not a restart. `None` when it cannot tell:
+/// the samples are a wrap period (4.7 h) or more apart, or out of order.
 pub fn firmware_restarted(earlier: (Duration, u32), later: (Duration, u32)) -> Option<bool> {
     let elapsed_ms = u64::try_from(later.0.checked_sub(earlier.0)?.as_millis()).ok()?;
-    if elapsed_ms.saturating_add(LOG_CLOCK_TOLERANCE_MS) >= LOG_CLOCK_WRAP_MS {
+    if elapsed_ms.saturating_add(LOG_SAMPLE_MAX_LATE_MS) >= LOG_CLOCK_WRAP_MS {
         return None;
     }
     let advanced_ms =
         u64::from(later.1).wrapping_sub(u64::from(earlier.1)) & (LOG_CLOCK_WRAP_MS - 1);
-    Some(advanced_ms.abs_diff(elapsed_ms) > LOG_CLOCK_TOLERANCE_MS)
+    Some(if advanced_ms >= elapsed_ms {
+        advanced_ms - elapsed_ms > LOG_SAMPLE_MAX_LATE_MS
+    } else {
+        elapsed_ms - advanced_ms > LOG_CLOCK_TOLERANCE_MS
+    })
 }
 
 /// `rfw.mode` values (the thesis core's `rfw_mode`).

@@ -526,10 +526,24 @@ fn the_firmware_clock_tells_a_reboot() {
         firmware_restarted((s(10), near_wrap), (s(11), 500)),
         Some(false)
     );
+    // Advanced more than the time that passed: the earlier sample came late (3.5 s here, as
+    // `radiod --sim 200` showed on a congested link), not a reboot.
+    assert_eq!(
+        firmware_restarted(
+            (Duration::from_millis(24_788), 21_263),
+            (Duration::from_millis(30_035), 30_013)
+        ),
+        Some(false)
+    );
     // Gone back, or advanced far less than the time that passed: restarted.
     assert_eq!(firmware_restarted((s(10), 9_000), (s(11), 800)), Some(true));
     assert_eq!(
         firmware_restarted((s(10), 3_000), (s(20), 4_000)),
+        Some(true)
+    );
+    // Gone back by little, long after the earlier sample: restarted too.
+    assert_eq!(
+        firmware_restarted((s(10), 40_000), (s(100), 39_000)),
         Some(true)
     );
     // A wrap period apart, or out of order: cannot tell.
