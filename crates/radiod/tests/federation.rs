@@ -1,6 +1,6 @@
 //! Federation over Zenoh between real `radiod --sim` processes on loopback (docs/federation.md):
 //! three hosts with disjoint names list each other's vehicles; a command for another host's
-//! vehicle is refused; a name two hosts claim is refused on both until one lets go; a host
+//! vehicle is refused, but an emergency stop reaches the hosts that fly its targets; a name two hosts claim is refused on both until one lets go; a host
 //! that is killed, or goes silent, is marked unreachable on the others within the bound; a
 //! silent host that wakes up rejoins.
 //!
@@ -170,6 +170,24 @@ async fn until(
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
+}
+
+/// `text` without the terminal's colour codes (`ESC [ … m`).
+fn plain(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d == 'm' {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 fn expect_fleet(cfs: &[pb::Cf], me: &str, want: &[(&str, &str, bool)]) -> bool {
@@ -357,6 +375,45 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
     )
     .await;
 
+    // An emergency stop on a reaches the hosts that fly its targets: a stops cf1, b stops
+    // cf3 and c stops cf6, each on its own radio; cf2, cf4 and cf5 stay as they were.
+    let stop = |target: Option<pb::Target>| pb::EmergencyStopRequest {
+        target,
+        reason: "federation test".into(),
+    };
+    let stopped = flight_a
+        .emergency_stop(stop(names(&["cf6", "cf3", "cf1"])))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stopped.names, ["cf1", "cf3", "cf6"], "{stopped:?}");
+    assert!(stopped.unreachable.is_empty(), "{stopped:?}");
+    let emergency = |cfs: &[pb::Cf], want: &[&str]| {
+        cfs.iter()
+            .filter(|c| c.federation.as_ref().is_some_and(|f| !f.remote))
+            .all(|c| (c.state() == pb::FlightState::Emergency) == want.contains(&c.name.as_str()))
+    };
+    until(
+        &[&a, &b, &c],
+        Duration::from_secs(10),
+        "cf1, cf3 and cf6 stopped on their own hosts",
+        |_, cfs| emergency(cfs, &["cf1", "cf3", "cf6"]),
+    )
+    .await;
+    let b_log = plain(&b.log_text());
+    assert!(
+        b_log
+            .lines()
+            .any(|l| l.contains("emergency stop") && l.contains("from=a")),
+        "b's log names the asking host:\n{b_log}"
+    );
+    // A name no host flies is NOT_FOUND, and nothing is stopped for it.
+    let e = flight_a
+        .emergency_stop(stop(names(&["cf2", "cf9"])))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound, "{e:?}");
+
     // kill -9 of c: a and b agree that cf5 and cf6 are unreachable, and keep them.
     let mut killed = all;
     killed[4].2 = false;
@@ -383,5 +440,28 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
         issues.iter().any(|i| i.contains("host c unreachable")),
         "{issues:?}"
     );
+    // Stopping everything from b now: a and b stop theirs; c's are reported unreachable, not
+    // stopped.
+    let mut flight_b = pb::flight_client::FlightClient::new(b.channel().await);
+    let everything = flight_b
+        .emergency_stop(stop(Some(pb::Target {
+            selector: Some(pb::target::Selector::All(true)),
+        })))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        everything.names,
+        ["cf1", "cf2", "cf3", "cf4"],
+        "{everything:?}"
+    );
+    assert_eq!(everything.unreachable, ["cf5", "cf6"], "{everything:?}");
+    until(
+        &[&a, &b],
+        Duration::from_secs(10),
+        "all of a's and b's stopped",
+        |_, cfs| emergency(cfs, &["cf1", "cf2", "cf3", "cf4"]),
+    )
+    .await;
     drop(c);
 }

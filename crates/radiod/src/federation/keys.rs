@@ -6,6 +6,7 @@
 //! | `radiod/<lab>/host/<host>/cf/<name>` | liveliness token: the host flies Crazyflie `<name>` |
 //! | `radiod/<lab>/host/<host>/radio/<name>` | liveliness token: the host drives radio `<name>` |
 //! | `radiod/<lab>/cf/<name>/state` | `radiod.v1.CfState` (protobuf) at `state_rate_hz`, attachment: the publishing host's name |
+//! | `radiod/<lab>/estop/<host>` | queryable: a `radiod.v1.EmergencyStopRequest` (protobuf) stops the host's part of its target; the reply is a `radiod.v1.EmergencyStopResponse`; parameter `from`: the asking host |
 //!
 //! Lab, host, Crazyflie and radio names are the config's identifiers (letters, digits, `_`,
 //! `-`), so none of them holds a character Zenoh gives meaning to (`/ * $ # ?`).
@@ -68,6 +69,26 @@ impl Keys {
     /// What the state subscriber listens to: every Crazyflie's state.
     pub fn all_states(&self) -> String {
         format!("radiod/{}/cf/*/state", self.lab)
+    }
+
+    /// Host `host`'s emergency-stop queryable.
+    pub fn estop(&self, host: &str) -> String {
+        format!("radiod/{}/estop/{host}", self.lab)
+    }
+
+    /// What an emergency stop asks: every host's queryable.
+    pub fn all_estops(&self) -> String {
+        format!("radiod/{}/estop/*", self.lab)
+    }
+
+    /// The host whose emergency-stop queryable `key` is.
+    pub fn parse_estop<'k>(&self, key: &'k str) -> Result<&'k str, KeyError> {
+        match self.rest(key)?.as_slice() {
+            ["estop", host] if !host.is_empty() => Ok(*host),
+            _ => Err(KeyError::Unknown {
+                key: key.to_owned(),
+            }),
+        }
     }
 
     /// The chunks after `radiod/<lab>/`.
@@ -167,6 +188,10 @@ mod tests {
                 "{bad}"
             );
         }
+        assert_eq!(k.parse_estop(&k.estop("b")), Ok("b"));
+        assert!(k.parse_estop("radiod/room1/estop/").is_err());
+        assert!(k.parse_estop("radiod/room1/estop/b/c").is_err());
+        assert!(k.parse_estop("radiod/room2/estop/b").is_err());
         assert!(k.parse_state("radiod/room1/cf//state").is_err());
         assert!(k.parse_state("radiod/room1/cf/x/pose").is_err());
     }

@@ -13,6 +13,14 @@
 //! fleet (tokens for Crazyflies added or removed at run time), publishes each local
 //! Crazyflie's state at the configured rate and lets time pass in the view.
 //!
+//! # Emergency stop
+//! Flight.EmergencyStop on any host stops that host's part of the target at once, then asks
+//! every other live host's queryable (`radiod/<lab>/estop/<host>`) to stop its part, and waits
+//! at most [`ESTOP_QUERY_TIMEOUT`] for their answers: the response lists every Crazyflie
+//! stopped on any host; those of a host that did not answer in time, or has vanished, are
+//! listed unreachable. A host carries out any stop it is asked for (no lease is needed to
+//! stop, as on one host), logs it with the asking host's name and marks it in its recording.
+//!
 //! # Queues and what happens when they are full
 //! - Incoming (tokens, states): no queue of ours. Zenoh's callbacks update the view under a
 //!   `std` mutex held for one map update; no reader holds it across an `.await`. A state
@@ -25,7 +33,7 @@
 //!
 //! # Invariants
 //! - A remote Crazyflie is never flown from here: commands for it are refused (forwarding is
-//!   a later step), and a name two live hosts claim is refused for takeoff and leases on both
+//!   a later step; the emergency stop is the one command every host passes on), and a name two live hosts claim is refused for takeoff and leases on both
 //!   until one lets go ([`Federation::check_unclaimed`]).
 //! - A vanished host's vehicles are shown unreachable within `lease_ms` of its last word (at
 //!   once when its TCP connection closes, as on a crash); they are in their firmware's hands.
@@ -52,6 +60,9 @@ use crate::config::FederationConfig;
 #[cfg(feature = "federation")]
 pub use self::session::start;
 
+/// How long an emergency stop waits for the other hosts' answers (`docs/federation.md`).
+pub const ESTOP_QUERY_TIMEOUT: Duration = Duration::from_secs(1);
+
 /// Why federation did not start.
 #[derive(Debug, thiserror::Error)]
 pub enum FederationError {
@@ -77,6 +88,10 @@ pub struct FederationStats {
     pub publish_errors: AtomicU64,
     /// Samples under a state key that did not decode, named no host or another Crazyflie.
     pub bad_states: AtomicU64,
+    /// Other hosts' emergency stops this host carried out.
+    pub estops_served: AtomicU64,
+    /// Emergency-stop queries whose payload did not decode (answered with an error).
+    pub bad_estops: AtomicU64,
 }
 
 #[derive(Debug)]
@@ -86,6 +101,9 @@ struct Shared {
     epoch: Instant,
     view: Mutex<FleetView>,
     stats: FederationStats,
+    /// The Zenoh session, once [`start`] has opened it (the emergency stop's queries).
+    #[cfg(feature = "federation")]
+    session: std::sync::OnceLock<zenoh::Session>,
 }
 
 /// The running federation, as the gRPC services ask it. Cheap to clone.
@@ -104,6 +122,8 @@ impl Federation {
                 epoch: Instant::now(),
                 view: Mutex::new(FleetView::new(&config.host)),
                 stats: FederationStats::default(),
+                #[cfg(feature = "federation")]
+                session: std::sync::OnceLock::new(),
             }),
         }
     }

@@ -10,11 +10,12 @@ use radiod_api::v1 as pb;
 use tokio_util::sync::CancellationToken;
 use zenoh::liveliness::LivelinessToken;
 use zenoh::pubsub::Publisher;
-use zenoh::qos::CongestionControl;
-use zenoh::sample::{Sample, SampleKind};
+use zenoh::qos::{CongestionControl, Priority};
+use zenoh::query::{ConsolidationMode, Query, QueryTarget};
+use zenoh::sample::{Locality, Sample, SampleKind};
 use zenoh::Session;
 
-use super::{Federation, FederationError};
+use super::{Federation, FederationError, ESTOP_QUERY_TIMEOUT};
 use crate::config::{FederationConfig, FederationMode};
 use crate::server::Api;
 
@@ -96,6 +97,137 @@ impl Federation {
     }
 }
 
+impl Federation {
+    /// Another host's emergency stop: stop this host's part of its target (at once, on
+    /// Zenoh's thread: the stops are non-blocking sends), then answer on the runtime.
+    fn on_estop(&self, api: &Api, runtime: &tokio::runtime::Handle, query: Query) {
+        let from = query
+            .parameters()
+            .get("from")
+            .unwrap_or("an unnamed host")
+            .to_owned();
+        let request = query
+            .payload()
+            .map(|p| pb::EmergencyStopRequest::decode(&*p.to_bytes()));
+        let answer = match request {
+            Some(Ok(r)) => match crate::server::convert::split(api, r.target.as_ref()) {
+                Ok(part) => {
+                    self.shared
+                        .stats
+                        .estops_served
+                        .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    Ok(crate::server::flight::stop_here(
+                        api,
+                        &part.here,
+                        &r.reason,
+                        Some(&from),
+                    ))
+                }
+                Err(status) => Err(status.message().to_owned()),
+            },
+            Some(Err(e)) => Err(format!("not a radiod.v1.EmergencyStopRequest: {e}")),
+            None => Err("no payload: a radiod.v1.EmergencyStopRequest is needed".to_owned()),
+        };
+        if let Err(why) = &answer {
+            tracing::warn!(%from, "federation: an emergency-stop query refused: {why}");
+            self.shared
+                .stats
+                .bad_estops
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        let key = self.keys().estop(self.host());
+        runtime.spawn(async move {
+            let sent = match answer {
+                Ok(response) => query.reply(key, response.encode_to_vec()).await,
+                Err(why) => query.reply_err(why).await,
+            };
+            if let Err(e) = sent {
+                tracing::warn!("federation: cannot answer an emergency stop: {e}");
+            }
+        });
+    }
+
+    /// Asks every other live host to stop its part of `request`, waits at most
+    /// [`ESTOP_QUERY_TIMEOUT`] for their answers and adds them to `out`: what they stopped,
+    /// and as unreachable the targeted Crazyflies of hosts that did not answer or are gone
+    /// (for a group target only the answers: another host's groups are not known here).
+    pub async fn emergency_stop_others(
+        &self,
+        request: &pb::EmergencyStopRequest,
+        out: &mut pb::EmergencyStopResponse,
+    ) {
+        use pb::target::Selector;
+        let Some(session) = self.shared.session.get() else {
+            return;
+        };
+        let now = self.now();
+        let remotes = self.view().remotes(now);
+        let mut answered = std::collections::BTreeSet::new();
+        let selector = format!("{}?from={}", self.keys().all_estops(), self.host());
+        let replies = session
+            .get(selector)
+            .payload(request.encode_to_vec())
+            .target(QueryTarget::All)
+            .consolidation(ConsolidationMode::None)
+            .allowed_destination(Locality::Remote)
+            .priority(Priority::RealTime)
+            .express(true)
+            .timeout(ESTOP_QUERY_TIMEOUT)
+            .await;
+        match replies {
+            Ok(replies) => {
+                // The channel closes when every queryable has answered or at the timeout.
+                while let Ok(reply) = replies.recv_async().await {
+                    let sample = match reply.result() {
+                        Ok(s) => s,
+                        Err(e) => {
+                            tracing::warn!(
+                                "federation: a host refused the emergency stop: {}",
+                                e.payload().try_to_string().unwrap_or_default()
+                            );
+                            continue;
+                        }
+                    };
+                    let Ok(host) = self.keys().parse_estop(sample.key_expr().as_str()) else {
+                        continue;
+                    };
+                    match pb::EmergencyStopResponse::decode(&*sample.payload().to_bytes()) {
+                        Ok(r) => {
+                            answered.insert(host.to_owned());
+                            out.names.extend(r.names);
+                            out.unreachable.extend(r.unreachable);
+                        }
+                        Err(e) => {
+                            tracing::warn!(%host, "federation: an emergency-stop answer that does not decode: {e}");
+                        }
+                    }
+                }
+            }
+            Err(e) => tracing::error!("federation: cannot send the emergency stop: {e}"),
+        }
+        let selector = request.target.as_ref().and_then(|t| t.selector.as_ref());
+        let targeted = |name: &str| match selector {
+            Some(Selector::All(true)) => true,
+            Some(Selector::Names(n)) => n.names.iter().any(|x| x == name),
+            _ => false,
+        };
+        let silent: Vec<String> = remotes
+            .into_iter()
+            .filter(|r| targeted(&r.name) && !answered.contains(&r.host))
+            .map(|r| r.name)
+            .filter(|n| !out.names.contains(n) && !out.unreachable.contains(n))
+            .collect();
+        if !silent.is_empty() {
+            tracing::error!(
+                cfs = ?silent,
+                "federation: emergency stop not confirmed: their hosts did not answer within \
+                 {ESTOP_QUERY_TIMEOUT:?} or are gone"
+            );
+        }
+        out.unreachable.extend(silent);
+    }
+}
+
 /// Opens the session of `[federation]` and starts its task, which ends with `shutdown`
 /// (closing the session, so the other hosts see this one go at once). `None` when the
 /// section is off.
@@ -128,6 +260,12 @@ pub async fn start(
         .callback(move |s| f.on_state(&s))
         .await
         .map_err(declare_error("the state subscriber"))?;
+    let (f, a, runtime) = (fed.clone(), api.clone(), tokio::runtime::Handle::current());
+    let estops = session
+        .declare_queryable(keys.estop(&me))
+        .callback(move |q| f.on_estop(&a, &runtime, q))
+        .await
+        .map_err(declare_error("the emergency-stop queryable"))?;
     let mut fixed = vec![session
         .liveliness()
         .declare_token(keys.host(&me))
@@ -144,6 +282,7 @@ pub async fn start(
     }
     tracing::info!(lab = %keys.lab(), host = %me, listen = ?config.listen,
         connect = ?config.connect, "federation: Zenoh session open");
+    let _ = fed.shared.session.set(session.clone());
     let task = Task {
         fed: fed.clone(),
         api: api.clone(),
@@ -155,7 +294,7 @@ pub async fn start(
     tokio::spawn(async move {
         task.run(shutdown).await;
         // Dropped after the session's close, which undeclared them already.
-        drop((tokens, states, fixed));
+        drop((tokens, states, estops, fixed));
     });
     Ok(Some(fed))
 }

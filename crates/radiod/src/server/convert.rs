@@ -326,6 +326,54 @@ pub fn resolve(
     }
 }
 
+/// The part of a target this host flies, and the names it gives that this host does not.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Split {
+    /// Sorted.
+    pub here: Vec<String>,
+    /// Names (of a `names` target) that are not here, sorted.
+    pub elsewhere: Vec<String>,
+}
+
+/// [`resolve`] for a command that every federated host carries out on its own part (the
+/// emergency stop): the same checks of the target's form, but names not here and a group with
+/// no member here are not errors; the caller decides what they are.
+pub fn split(roster: &impl Roster, target: Option<&pb::Target>) -> Result<Split, Status> {
+    use pb::target::Selector;
+    let names = roster.names();
+    match target.and_then(|t| t.selector.as_ref()) {
+        None => Err(Status::invalid_argument(
+            "target: set one of names, group or all",
+        )),
+        Some(Selector::All(false)) => Err(Status::invalid_argument(
+            "target.all must be true when it is the selector",
+        )),
+        Some(Selector::All(true)) => Ok(Split {
+            here: names,
+            elsewhere: Vec::new(),
+        }),
+        Some(Selector::Names(n)) if n.names.is_empty() => {
+            Err(Status::invalid_argument("target.names is empty"))
+        }
+        Some(Selector::Names(n)) => {
+            let asked: BTreeSet<&String> = n.names.iter().collect();
+            let (here, elsewhere): (Vec<&String>, Vec<&String>) =
+                asked.into_iter().partition(|a| names.contains(a));
+            Ok(Split {
+                here: here.into_iter().cloned().collect(),
+                elsewhere: elsewhere.into_iter().cloned().collect(),
+            })
+        }
+        Some(Selector::Group(g)) => Ok(Split {
+            here: names
+                .into_iter()
+                .filter(|n| roster.groups_of(n).iter().any(|x| x == g))
+                .collect(),
+            elsewhere: Vec::new(),
+        }),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -380,6 +428,40 @@ mod tests {
             resolve(&R, Some(&g), false).unwrap_err().code(),
             tonic::Code::NotFound
         );
+    }
+
+    #[test]
+    fn a_split_keeps_this_hosts_part_and_the_names_it_does_not_fly() {
+        assert_eq!(
+            split(&R, Some(&names(&["cf9", "cf2", "cf9", "cf1"]))).unwrap(),
+            Split {
+                here: vec!["cf1".into(), "cf2".into()],
+                elsewhere: vec!["cf9".into()],
+            }
+        );
+        let all = pb::Target {
+            selector: Some(pb::target::Selector::All(true)),
+        };
+        assert_eq!(split(&R, Some(&all)).unwrap().here.len(), 3);
+        // A group with no member here is this host's empty part, not NOT_FOUND.
+        let g = pb::Target {
+            selector: Some(pb::target::Selector::Group("west".into())),
+        };
+        assert_eq!(split(&R, Some(&g)).unwrap(), Split::default());
+        // The target's form is checked as resolve checks it.
+        for bad in [
+            None,
+            Some(names(&[])),
+            Some(pb::Target {
+                selector: Some(pb::target::Selector::All(false)),
+            }),
+        ] {
+            assert_eq!(
+                split(&R, bad.as_ref()).unwrap_err().code(),
+                tonic::Code::InvalidArgument,
+                "{bad:?}"
+            );
+        }
     }
 
     #[test]

@@ -43,7 +43,7 @@ use tokio_stream::StreamExt;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::convert::{
-    self, finite, finite_vector, in_turn, named, rate, required_cf, resolve, within_vector,
+    self, finite, finite_vector, in_turn, named, rate, required_cf, resolve, split, within_vector,
     world_to_ned, yaw, MAX_ACCEL_MPS2, MAX_RATE_RPS,
 };
 use super::Api;
@@ -560,37 +560,40 @@ impl Flight for FlightService {
         request: Request<pb::EmergencyStopRequest>,
     ) -> Result<Response<pb::EmergencyStopResponse>, Status> {
         let r = request.into_inner();
-        let targeted = resolve(&self.api, r.target.as_ref(), false)?;
-        let mut names = Vec::new();
-        let mut unreachable = Vec::new();
-        for n in targeted {
-            let Ok(h) = self.api.daemon.session(&n) else {
-                continue;
-            };
-            h.emergency_stop();
-            let link_up = h.status().borrow().health.link_up;
-            if link_up {
-                names.push(n);
-            } else {
-                unreachable.push(n);
+        let federation = self.api.federation.get().cloned();
+        // This host's own part first; the other hosts' after, so a slow network never delays
+        // a local stop.
+        let Some(federation) = federation else {
+            let targeted = resolve(&self.api, r.target.as_ref(), false)?;
+            return Ok(Response::new(stop_here(
+                &self.api, &targeted, &r.reason, None,
+            )));
+        };
+        let part = split(&self.api, r.target.as_ref())?;
+        if let Some(unknown) = part
+            .elsewhere
+            .iter()
+            .find(|n| federation.view().owner(n).is_none())
+        {
+            return Err(Status::not_found(format!(
+                "no Crazyflie named {unknown:?} on this host or any federated one"
+            )));
+        }
+        let mut out = stop_here(&self.api, &part.here, &r.reason, None);
+        #[cfg(feature = "federation")]
+        federation.emergency_stop_others(&r, &mut out).await;
+        if let Some(pb::target::Selector::Group(g)) =
+            r.target.as_ref().and_then(|t| t.selector.as_ref())
+        {
+            if out.names.is_empty() && out.unreachable.is_empty() {
+                return Err(Status::not_found(format!(
+                    "no Crazyflie in group {g:?} on this host or any federated host that answered"
+                )));
             }
         }
-        tracing::warn!(?names, ?unreachable, reason = %r.reason, "emergency stop");
-        // Not recording is fine: the log line above is the record then.
-        let _ = self.api.daemon.recording().mark(format!(
-            "emergency stop {}: {}",
-            names
-                .iter()
-                .chain(&unreachable)
-                .cloned()
-                .collect::<Vec<_>>()
-                .join(","),
-            r.reason
-        ));
-        Ok(Response::new(pb::EmergencyStopResponse {
-            names,
-            unreachable,
-        }))
+        out.names.sort();
+        out.unreachable.sort();
+        Ok(Response::new(out))
     }
 
     async fn get_geofence(
@@ -706,6 +709,49 @@ async fn arm_one(h: &SessionHandle, arm: bool) -> Result<(), SessionError> {
             "the supervisor refused to {} (armed: {is_armed})",
             if arm { "arm" } else { "disarm" }
         )))
+    }
+}
+
+/// Stops `names` (this host's Crazyflies) at once, logs it and marks it in the recording; for
+/// Flight.EmergencyStop and for another federated host's stop (`from`).
+pub(crate) fn stop_here(
+    api: &Api,
+    names: &[String],
+    reason: &str,
+    from: Option<&str>,
+) -> pb::EmergencyStopResponse {
+    let mut stopped = Vec::new();
+    let mut unreachable = Vec::new();
+    for n in names {
+        let Ok(h) = api.daemon.session(n) else {
+            continue;
+        };
+        h.emergency_stop();
+        let link_up = h.status().borrow().health.link_up;
+        if link_up {
+            stopped.push(n.clone());
+        } else {
+            unreachable.push(n.clone());
+        }
+    }
+    let from_text = from
+        .map(|h| format!(" (from federated host {h})"))
+        .unwrap_or_default();
+    tracing::warn!(names = ?stopped, ?unreachable, %reason, from = %from.unwrap_or("this host"),
+        "emergency stop");
+    // Not recording is fine: the log line above is the record then.
+    let _ = api.daemon.recording().mark(format!(
+        "emergency stop{from_text} {}: {reason}",
+        stopped
+            .iter()
+            .chain(&unreachable)
+            .cloned()
+            .collect::<Vec<_>>()
+            .join(","),
+    ));
+    pb::EmergencyStopResponse {
+        names: stopped,
+        unreachable,
     }
 }
 
