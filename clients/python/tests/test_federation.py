@@ -1,9 +1,11 @@
 """A real Zenoh peer against a federated ``radiod --sim 2`` (docs/federation.md): the Python
 ``eclipse-zenoh`` package reads the host's liveliness tokens and subscribes to its state keys,
-decoding each sample with the client's own stubs (``radiod.v1.CfState``)."""
+decoding each sample with the client's own stubs (``radiod.v1.CfState``), and stops a vehicle
+through the host's emergency-stop queryable with a stub-built ``radiod.v1.EmergencyStopRequest``."""
 
 from __future__ import annotations
 
+import re
 import threading
 import time
 from collections.abc import Iterator
@@ -12,7 +14,7 @@ from typing import TYPE_CHECKING, cast
 import pytest
 
 from radiod_client.testing import RadiodProcess, find_radiod, free_port, spawn_radiod
-from radiod_client.v1 import common_pb2, telemetry_pb2
+from radiod_client.v1 import common_pb2, flight_pb2, telemetry_pb2
 
 if TYPE_CHECKING:
     # The module as mypy sees it (eclipse-zenoh ships its stubs); at run time it comes from
@@ -91,3 +93,54 @@ def test_a_zenoh_peer_decodes_the_hosts_states_with_the_stubs(
             f"radiod/{LAB}/host/ground-a/cf/cf2",
             f"radiod/{LAB}/host/ground-a/radio/sim0",
         ], tokens
+
+
+def test_a_zenoh_peer_stops_a_vehicle_through_the_estop_queryable(
+    host: tuple[RadiodProcess, str],
+) -> None:
+    """Runs after the test above (same host): cf1 and cf2 are READY."""
+    daemon, endpoint = host
+    selector = f"radiod/{LAB}/estop/*?from=pytest-peer"
+    request = flight_pb2.EmergencyStopRequest(
+        target=common_pb2.Target(names=common_pb2.CfNames(names=["cf2", "cf9"])),
+        reason="a Python zenoh peer",
+    )
+    with session(endpoint) as s:
+        replies = list(s.get(selector, payload=request.SerializeToString(), timeout=10.0))
+        oks = [r.ok for r in replies if r.ok is not None]
+        assert [str(o.key_expr) for o in oks] == [f"radiod/{LAB}/estop/ground-a"], replies
+        answer = flight_pb2.EmergencyStopResponse.FromString(oks[0].payload.to_bytes())
+        # The host stops its own part of the target; cf9 is nobody's here.
+        assert list(answer.names) == ["cf2"], answer
+        assert list(answer.unreachable) == [], answer
+
+        # Bytes that are not a request get an error reply, and nothing stops.
+        bad = list(s.get(selector, payload=b"\xff\xff\xff", timeout=10.0))
+        errs = [r.err for r in bad if r.err is not None]
+        assert len(errs) == 1 and not [r for r in bad if r.ok is not None], bad
+        assert "EmergencyStopRequest" in errs[0].payload.to_string(), errs[0].payload.to_string()
+
+        # The states the host publishes show it: cf2 stopped, cf1 as it was.
+        states: dict[str, int] = {}
+        lock = threading.Lock()
+
+        def on_state(sample: zenoh_t.Sample) -> None:
+            state = telemetry_pb2.CfState.FromString(sample.payload.to_bytes())
+            with lock:
+                states[state.cf] = state.state
+
+        sub = s.declare_subscriber(f"radiod/{LAB}/cf/*/state", on_state)
+        want = {"cf1": common_pb2.FLIGHT_STATE_READY, "cf2": common_pb2.FLIGHT_STATE_EMERGENCY}
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with lock:
+                if states == want:
+                    break
+            time.sleep(0.1)
+        sub.undeclare()  # type: ignore[no-untyped-call]  # as above
+        with lock:
+            assert states == want, (states, daemon.log())
+    # The host's log names who asked (colour codes aside).
+    log = re.sub(r"\x1b\[[0-9;]*m", "", daemon.log())
+    lines = log.splitlines()
+    assert any("emergency stop" in ln and "from=pytest-peer" in ln for ln in lines), log
