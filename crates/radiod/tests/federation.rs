@@ -1,6 +1,7 @@
 //! Federation over Zenoh between real `radiod --sim` processes on loopback (docs/federation.md):
 //! three hosts with disjoint names list each other's vehicles; a command for another host's
-//! vehicle is refused, but an emergency stop reaches the hosts that fly its targets; a name two hosts claim is refused on both until one lets go; a host
+//! vehicle is refused, but an emergency stop reaches the hosts that fly its targets; a
+//! WatchFleet follows the other hosts' vehicles; a name two hosts claim is refused on both until one lets go; a host
 //! that is killed, or goes silent, is marked unreachable on the others within the bound; a
 //! silent host that wakes up rejoins.
 //!
@@ -242,6 +243,47 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
         },
     )
     .await;
+    // A WatchFleet on a follows the other hosts' vehicles too, from its snapshot on.
+    let events = std::sync::Arc::new(std::sync::Mutex::new(Vec::<pb::WatchFleetResponse>::new()));
+    let mut watch = a
+        .fleet()
+        .await
+        .watch_fleet(pb::WatchFleetRequest::default())
+        .await
+        .unwrap()
+        .into_inner();
+    let watcher = tokio::spawn({
+        let events = events.clone();
+        async move {
+            while let Ok(Some(e)) = watch.message().await {
+                events.lock().unwrap().push(e);
+            }
+        }
+    });
+    let seen = |kind: pb::FleetEventKind, test: &dyn Fn(&pb::Cf) -> bool| {
+        events
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|e| e.kind() == kind && e.cf.as_ref().is_some_and(test))
+    };
+    let t0 = Instant::now();
+    while !(1..=6).all(|k| {
+        seen(pb::FleetEventKind::Snapshot, &|c| {
+            c.name == format!("cf{k}")
+        })
+    }) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "{:#?}",
+            events.lock().unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    assert!(seen(pb::FleetEventKind::Snapshot, &|c| c.name == "cf5"
+        && c.federation
+            .as_ref()
+            .is_some_and(|f| f.remote && f.host == "c")));
     let mut fa = a.fleet().await;
     let got = fa
         .get_cf(pb::GetCfRequest { cf: "cf5".into() })
@@ -400,6 +442,17 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
         |_, cfs| emergency(cfs, &["cf1", "cf3", "cf6"]),
     )
     .await;
+    let t0 = Instant::now();
+    while !seen(pb::FleetEventKind::Updated, &|c| {
+        c.name == "cf6" && c.state() == pb::FlightState::Emergency
+    }) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "{:#?}",
+            events.lock().unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
     let b_log = plain(&b.log_text());
     assert!(
         b_log
@@ -428,6 +481,18 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
     )
     .await;
     eprintln!("a killed host was marked unreachable after {took:?}");
+    let t0 = Instant::now();
+    while !seen(pb::FleetEventKind::Updated, &|c| {
+        c.name == "cf5" && c.federation.as_ref().is_some_and(|f| !f.reachable)
+    }) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "{:#?}",
+            events.lock().unwrap()
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    watcher.abort();
     let gone = fa
         .get_cf(pb::GetCfRequest { cf: "cf6".into() })
         .await

@@ -556,6 +556,8 @@ fn crazyflie_from_request(api: &Api, r: &pb::AddCfRequest) -> Result<CrazyflieCo
 /// as `examples/cfsim.toml` has it).
 const TRUTH_BLOCK: &str = "truth";
 
+/// One WatchFleet stream: polls every 50 ms and sends what changed. With `follow_all` it also
+/// follows the other federated hosts' Crazyflies (`api.remote_cfs()`), as ListCfs lists them.
 async fn watch_task(
     api: Api,
     names: Vec<String>,
@@ -572,24 +574,42 @@ async fn watch_task(
             dropped: 0,
         })
     };
-    // What each watched Crazyflie looked like when last sent: its session (a Crazyflie removed
-    // and added back between two looks is a new session), state, health status and holder.
-    let mut last: BTreeMap<String, (u32, i32, i32, String)> = BTreeMap::new();
-    let session_of = |n: &str| api.daemon.session(n).map_or(u32::MAX, |h| h.id().0);
+    // What each watched Crazyflie looked like when last sent: who has it (this host's session,
+    // a Crazyflie removed and added back between two looks being a new one, or the remote
+    // host's name), state, health status and holder.
+    let mut last: BTreeMap<String, (String, i32, i32, String)> = BTreeMap::new();
     let key = |c: &pb::Cf| {
+        let owner = match c.federation.as_ref().filter(|f| f.remote) {
+            Some(f) => format!("host {}", f.host),
+            None => api
+                .daemon
+                .session(&c.name)
+                .map_or_else(|_| "none".to_owned(), |h| format!("session {}", h.id().0)),
+        };
         (
-            session_of(&c.name),
+            owner,
             c.state,
             c.health.as_ref().map_or(0, |h| h.status),
             c.lease_holder.clone(),
         )
     };
-    for n in &names {
-        if let Ok(c) = api.cf(n) {
-            last.insert(n.clone(), key(&c));
-            if !send(pb::FleetEventKind::Snapshot, c) {
-                return;
+    // The watched Crazyflies now, by name: this host's (gone ones skipped), then the others'.
+    let look = |names: &[String]| -> BTreeMap<String, pb::Cf> {
+        let mut out: BTreeMap<String, pb::Cf> = names
+            .iter()
+            .filter_map(|n| api.cf(n).ok().map(|c| (n.clone(), c)))
+            .collect();
+        if follow_all {
+            for c in api.remote_cfs() {
+                out.entry(c.name.clone()).or_insert(c);
             }
+        }
+        out
+    };
+    for (n, c) in look(&names) {
+        last.insert(n, key(&c));
+        if !send(pb::FleetEventKind::Snapshot, c) {
+            return;
         }
     }
     let mut tick = tokio::time::interval(Duration::from_millis(50));
@@ -607,17 +627,16 @@ async fn watch_task(
             return;
         }
         let current = if follow_all {
-            api.daemon.fleet().names()
+            look(&api.daemon.fleet().names())
         } else {
-            names.clone()
+            look(&names)
         };
-        for n in &current {
-            let Ok(c) = api.cf(n) else { continue };
-            let k = key(&c);
+        for (n, c) in &current {
+            let k = key(c);
             match last.get(n) {
                 None => {
                     last.insert(n.clone(), k);
-                    send(pb::FleetEventKind::Added, c);
+                    send(pb::FleetEventKind::Added, c.clone());
                 }
                 Some(prev) if prev.0 != k.0 => {
                     last.insert(n.clone(), k);
@@ -628,18 +647,18 @@ async fn watch_task(
                             ..pb::Cf::default()
                         },
                     );
-                    send(pb::FleetEventKind::Added, c);
+                    send(pb::FleetEventKind::Added, c.clone());
                 }
                 Some(prev) if *prev != k => {
                     last.insert(n.clone(), k);
-                    send(pb::FleetEventKind::Updated, c);
+                    send(pb::FleetEventKind::Updated, c.clone());
                 }
                 Some(_) => {}
             }
         }
         let gone: Vec<String> = last
             .keys()
-            .filter(|n| !current.contains(n) || api.daemon.session(n).is_err())
+            .filter(|n| !current.contains_key(*n))
             .cloned()
             .collect();
         for n in gone {

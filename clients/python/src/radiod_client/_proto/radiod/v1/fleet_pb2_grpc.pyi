@@ -52,8 +52,10 @@ class FleetStub:
     an event each time a Crazyflie is added, removed, or changes state, lease or health
     status. It is bounded: a slow client loses its oldest events and `dropped` counts them;
     a client that sees `dropped` grow should call ListCfs to resynchronise. Runs until the
-    client cancels it or radiod shuts down (then UNAVAILABLE). This host's Crazyflies only:
-    another federated host's are in ListCfs, not (yet) here.
+    client cancels it or radiod shuts down (then UNAVAILABLE). With the target unset or
+    `all`, another federated host's Crazyflies are watched too (marked in `Cf.federation`, as
+    ListCfs shows them: their state, health and reachability); a Crazyflie that moves to
+    another host is REMOVED and ADDED again. A names or group target watches this host's.
 
     Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
     """
@@ -109,8 +111,10 @@ class FleetAsyncStub(FleetStub):
     an event each time a Crazyflie is added, removed, or changes state, lease or health
     status. It is bounded: a slow client loses its oldest events and `dropped` counts them;
     a client that sees `dropped` grow should call ListCfs to resynchronise. Runs until the
-    client cancels it or radiod shuts down (then UNAVAILABLE). This host's Crazyflies only:
-    another federated host's are in ListCfs, not (yet) here.
+    client cancels it or radiod shuts down (then UNAVAILABLE). With the target unset or
+    `all`, another federated host's Crazyflies are watched too (marked in `Cf.federation`, as
+    ListCfs shows them: their state, health and reachability); a Crazyflie that moves to
+    another host is REMOVED and ADDED again. A names or group target watches this host's.
 
     Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
     """
@@ -181,8 +185,10 @@ class FleetServicer(metaclass=_abc_1.ABCMeta):
         an event each time a Crazyflie is added, removed, or changes state, lease or health
         status. It is bounded: a slow client loses its oldest events and `dropped` counts them;
         a client that sees `dropped` grow should call ListCfs to resynchronise. Runs until the
-        client cancels it or radiod shuts down (then UNAVAILABLE). This host's Crazyflies only:
-        another federated host's are in ListCfs, not (yet) here.
+        client cancels it or radiod shuts down (then UNAVAILABLE). With the target unset or
+        `all`, another federated host's Crazyflies are watched too (marked in `Cf.federation`, as
+        ListCfs shows them: their state, health and reachability); a Crazyflie that moves to
+        another host is REMOVED and ADDED again. A names or group target watches this host's.
 
         Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
         """
