@@ -633,3 +633,83 @@ fn fault_inject_list_clear_against_sim_4() {
     assert_eq!(d.json(&["fault", "clear"])["cleared"], 2);
     assert!(d.ok(&["fault", "list"]).contains("0 fault(s)"));
 }
+
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port()
+}
+
+/// Two federated hosts: `takeoff all` and `land all` on one fly and land that host's vehicle
+/// and wait for it alone; the other host's vehicle, which its status and watch list beside
+/// it, stays where it was (before, the wait counted it too and timed out).
+#[test]
+fn takeoff_and_land_on_a_federated_host_wait_for_its_own_vehicles_only() {
+    let za = format!("tcp/127.0.0.1:{}", free_port());
+    let zb = format!("tcp/127.0.0.1:{}", free_port());
+    let fed = |host: &'static str, listen: &str, connect: Option<&str>| {
+        let mut v = vec![
+            "--federation-host".to_owned(),
+            host.to_owned(),
+            "--federation-lab".to_owned(),
+            "crazyctl-test".to_owned(),
+            "--federation-listen".to_owned(),
+            listen.to_owned(),
+            "--no-uwb".to_owned(),
+        ];
+        if let Some(c) = connect {
+            v.extend(["--federation-connect".to_owned(), c.to_owned()]);
+        }
+        v
+    };
+    let fa = fed("a", &za, None);
+    let fb = fed("b", &zb, Some(&za));
+    let a = Daemon::start_args(
+        &["--sim", "1"],
+        &fa.iter().map(String::as_str).collect::<Vec<_>>(),
+    );
+    let b = Daemon::start_args(
+        &["--sim", "1", "--sim-first", "2"],
+        &fb.iter().map(String::as_str).collect::<Vec<_>>(),
+    );
+    b.ok(&["status", "--wait", "--timeout", "120"]);
+    // a lists b's cf2, READY, beside its own cf1.
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let mut s = a.states();
+        s.sort();
+        let want = [
+            ("cf1".to_owned(), "FLIGHT_STATE_READY".to_owned()),
+            ("cf2".to_owned(), "FLIGHT_STATE_READY".to_owned()),
+        ];
+        if s == want {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "{s:?}\na:\n{}\nb:\n{}",
+            a.log(),
+            b.log()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    a.ok(&["takeoff", "all", "--height", "0.4", "--timeout", "60"]);
+    let own = |d: &Daemon, name: &str| {
+        d.states()
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, s)| s)
+    };
+    assert_eq!(own(&b, "cf2").as_deref(), Some("FLIGHT_STATE_READY"));
+    assert_eq!(own(&a, "cf1").as_deref(), Some("FLIGHT_STATE_FLYING"));
+    a.ok(&["land", "all", "--timeout", "60"]);
+    let landed = own(&a, "cf1");
+    assert!(
+        matches!(
+            landed.as_deref(),
+            Some("FLIGHT_STATE_LANDED" | "FLIGHT_STATE_READY")
+        ),
+        "{landed:?}"
+    );
+}

@@ -440,9 +440,14 @@ pub(crate) async fn wait_for(
         .map_err(rpc("WatchFleet"))?
         .into_inner();
     // The names come from ListCfs, so that the wait knows how many to expect before the
-    // snapshot events have all arrived.
+    // snapshot events have all arrived. Only this host's: the commands waited for apply to
+    // them, and another federated host's vehicles (listed and watched too) never follow.
     let list = conn.list_cfs(Some(target.clone())).await?;
-    let mut cfs: BTreeMap<String, pb::Cf> = list.into_iter().map(|c| (c.name.clone(), c)).collect();
+    let mut cfs: BTreeMap<String, pb::Cf> = list
+        .into_iter()
+        .filter(|c| !remote(c))
+        .map(|c| (c.name.clone(), c))
+        .collect();
     let mut bar = Progress::new(label, cfs.len());
     let deadline = tokio::time::Instant::now() + timeout;
     loop {
@@ -490,9 +495,17 @@ pub(crate) async fn wait_for(
                 bar.clear();
                 return Err(status_error("WatchFleet", &s));
             }
-            Ok(Some(Ok(ev))) => apply_fleet_event(&mut cfs, ev),
+            Ok(Some(Ok(ev))) if !ev.cf.as_ref().is_some_and(remote) => {
+                apply_fleet_event(&mut cfs, ev)
+            }
+            Ok(Some(Ok(_))) => {}
         }
     }
+}
+
+/// Another federated host's Crazyflie (`Cf.federation.remote`).
+fn remote(c: &pb::Cf) -> bool {
+    c.federation.as_ref().is_some_and(|f| f.remote)
 }
 
 /// One WatchFleet event applied to the fleet as last seen, by name.
