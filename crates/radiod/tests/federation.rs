@@ -417,6 +417,20 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
     )
     .await;
 
+    // b's stop outlasted its links' timeout: wait until every host's own vehicles are READY
+    // again, so that the stops below are acknowledged (a stop for a vehicle whose link is down
+    // is answered as unreachable, rightly).
+    until(
+        &[&a, &b, &c],
+        Duration::from_secs(60),
+        "every host's own vehicles ready",
+        |_, cfs| {
+            cfs.iter()
+                .filter(|c| c.federation.as_ref().is_some_and(|f| !f.remote))
+                .all(|c| c.state() == pb::FlightState::Ready)
+        },
+    )
+    .await;
     // An emergency stop on a reaches the hosts that fly its targets: a stops cf1, b stops
     // cf3 and c stops cf6, each on its own radio; cf2, cf4 and cf5 stay as they were.
     let stop = |target: Option<pb::Target>| pb::EmergencyStopRequest {
