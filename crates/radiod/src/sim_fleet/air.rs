@@ -25,7 +25,7 @@ use std::time::Duration;
 use crtp::safelink::Frame;
 use crtp::uri::{Address, DataRate, RadioChannel};
 
-use super::world::{lock, released, SharedWorld};
+use super::world::{held, lock, released, SharedWorld};
 use crate::radio::sim::{Air, AirReady};
 use crate::radio::RadioError;
 use sim::fault::{LossDirection, UsbErrorKind, UsbFault};
@@ -50,6 +50,10 @@ impl Air for FleetAir {
     /// The world's lock is free (its owner is not stepping): the radio's task waits here,
     /// not on its worker's thread, while the owner steps (`super::world`, "The lock").
     fn ready(&self) -> AirReady<'_> {
+        // Free now (the usual case): a ready future, which as a zero-sized one allocates nothing.
+        if !held(&self.world) {
+            return Box::pin(std::future::ready(()));
+        }
         Box::pin(released(&self.world))
     }
 

@@ -219,18 +219,24 @@ fn try_lock(world: &SharedWorld) -> Option<WorldGuard<'_>> {
     })
 }
 
+/// Whether somebody holds the lock now (a probe: if it is free, it is taken for an instant).
+pub(super) fn held(world: &SharedWorld) -> bool {
+    matches!(world.world.try_lock(), Err(TryLockError::WouldBlock))
+}
+
 /// Resolves at once if the lock is free, else at the holder's release (or a later one). For a
 /// task about to take the lock with [`lock`]: that call then blocks only if somebody took the
 /// lock in between, a window of a few instructions against the owner's 1 ms tick.
 pub async fn released(world: &SharedWorld) {
+    // Free (the usual case): nothing to register with.
+    if !held(world) {
+        return;
+    }
     let notified = world.released.notified();
     let mut notified = std::pin::pin!(notified);
-    // Registered before the check, so a release after a failed check is not missed.
     notified.as_mut().enable();
-    // The check's guard (if it got one) is dropped at the end of this statement, so nothing
-    // is held while waiting.
-    let held = matches!(world.world.try_lock(), Err(TryLockError::WouldBlock));
-    if held {
+    // Checked again once registered, so a release between the two checks is not missed.
+    if held(world) {
         notified.await;
     }
 }
