@@ -413,6 +413,160 @@ static void test_loc_neighbour_timeout(void)
     CHECK(v.loc.degree == 0.0f);
 }
 
+/* Four agents on the complete graph stepping eq. 8.9 with bias estimation,
+ * all from rfw_loc_step_bias (no radio). Agent i at agent_pos(i, t); its
+ * range reads 0.3 m long plus a deterministic +-noise_m square wave.
+ * Returns the worst final distance to the target; *bias_err gets the worst
+ * |bias - 0.3| (0.3 when the estimation is off). */
+static rfw_localization bl[4];
+
+static rfw_vec3 agent_pos(int i, float t, int moving)
+{
+    /* The corners of a 1 m square on the floor, the target inside it (the
+     * static test's layout, docs/localization.md); moving: each agent also
+     * flies a 0.4 m circle at its own rate and height, so every agent's
+     * bearing to the target sweeps a cone. */
+    const float cx[4] = {0.0f, 0.0f, 1.0f, 1.0f}, cy[4] = {0.0f, 1.0f, 0.0f, 1.0f};
+    rfw_vec3 p;
+    p.x = cx[i];
+    p.y = cy[i];
+    p.z = 0.0f;
+    if (moving) {
+        float w = 0.5f + 0.15f * (float)i;
+        p.x += 0.4f * cosf(w * t);
+        p.y += 0.4f * sinf(w * t);
+        p.z = -0.6f - 0.3f * (float)i + 0.3f * sinf(0.3f * t + (float)i);
+    }
+    return p;
+}
+
+static float bias_run(uint8_t mode, float gain, int moving, float noise_m, int steps,
+                      float *bias_err)
+{
+    const rfw_vec3 target = {0.3f, 0.6f, 0.0f};
+    rfw_loc_params p;
+    rfw_loc_shared nb[4][3];
+    float nbb[4][3];
+    int i, j, n;
+    float err_max = 0.0f, berr = 0.0f;
+    for (i = 0; i < 4; i++) {
+        rfw_loc_default_params(&p);
+        p.agent = (uint8_t)i;
+        p.bias_mode = mode;
+        p.bias_gain = gain;
+        CHECK(rfw_loc_params_valid(&p));
+        rfw_loc_init(&bl[i], &p, agent_pos(i, 0.0f, moving));
+    }
+    for (n = 0; n < steps; n++) {
+        float t = (float)n * 0.01f;
+        for (i = 0; i < 4; i++) {
+            int k = 0;
+            for (j = 0; j < 4; j++) {
+                if (j != i) {
+                    nbb[i][k] = bl[j].bias;
+                    nb[i][k++] = bl[j].s;
+                }
+            }
+        }
+        for (i = 0; i < 4; i++) {
+            rfw_vec3 q = agent_pos(i, t, moving);
+            float dx = target.x - q.x, dy = target.y - q.y, dz = target.z - q.z;
+            float r = sqrtf(dx * dx + dy * dy + dz * dz) + 0.3f;
+            r += ((n / 3 + i) % 2) ? noise_m : -noise_m;
+            rfw_loc_step_bias(&bl[i], q, r, nb[i], 3, nbb[i]);
+        }
+        err_max = 0.0f;
+        berr = 0.0f;
+        for (i = 0; i < 4; i++) {
+            float ex = bl[i].s.x_hat - target.x;
+            float ey = bl[i].s.y_hat - target.y;
+            float ez = bl[i].s.z_hat - target.z;
+            float e = sqrtf(ex * ex + ey * ey + ez * ez);
+            float eb = fabsf(bl[i].bias - 0.3f);
+            CHECK(e == e && fabsf(bl[i].bias) <= RFW_LOC_BIAS_MAX_M);
+            err_max = e > err_max ? e : err_max;
+            berr = eb > berr ? eb : berr;
+        }
+    }
+    *bias_err = berr;
+    return err_max;
+}
+
+/* Moving agents: the bias is observable (docs/localization.md, "Bias
+ * estimation"). Without estimation the bias stays in the estimate; with it,
+ * the estimates find the target and the biases 0.3 m. */
+static void test_loc_bias_moving_converges(void)
+{
+    float berr, off, own, shared;
+    off = bias_run(RFW_LOC_BIAS_OFF, 0.0f, 1, 0.0f, 6000, &berr);
+    /* One bias per agent is learnt slowly: 300 s here. */
+    own = bias_run(RFW_LOC_BIAS_OWN, 0.1f, 1, 0.0f, 30000, &berr);
+    printf("  moving, +0.3 m bias: final max error %.4f m off (60 s), %.4f m own bias "
+           "(300 s, bias off by %.4f m)\n",
+           (double)off, (double)own, (double)berr);
+    CHECK(off > 0.2f);
+    CHECK(own < 0.03f && berr < 0.03f);
+    shared = bias_run(RFW_LOC_BIAS_SHARED, 0.1f, 1, 0.0f, 6000, &berr);
+    printf("  the same, shared bias, 60 s: %.4f m (bias off by %.4f m)\n", (double)shared,
+           (double)berr);
+    CHECK(shared < 0.01f && berr < 0.01f);
+}
+
+/* Static agents on the floor with the target among them: one bias per agent
+ * is not observable (each agent has one constant range), so the own mode must
+ * merely stay bounded; one shared bias is (4 ranges, x, y and the bias), and
+ * the shared mode finds the target. */
+static void test_loc_bias_static(void)
+{
+    float berr, off, own, shared;
+    int i;
+    off = bias_run(RFW_LOC_BIAS_OFF, 0.0f, 0, 0.0f, 6000, &berr);
+    own = bias_run(RFW_LOC_BIAS_OWN, 1.0f, 0, 0.1f, 6000, &berr);
+    printf("  static, +0.3 m bias, 60 s: final max error %.4f m off, %.4f m own bias "
+           "with +-0.1 m noise (bias off by %.4f m)\n",
+           (double)off, (double)own, (double)berr);
+    CHECK(own < 1.5f);
+    for (i = 0; i < 4; i++) {
+        CHECK(fabsf(bl[i].bias) <= RFW_LOC_BIAS_MAX_M);
+        CHECK(fabsf(bl[i].s.alpha) < 100.0f && fabsf(bl[i].mu) < 100.0f);
+    }
+    shared = bias_run(RFW_LOC_BIAS_SHARED, 0.1f, 0, 0.0f, 6000, &berr);
+    printf("  static, shared bias: %.4f m (bias off by %.4f m)\n", (double)shared,
+           (double)berr);
+    CHECK(off > 0.2f);
+    CHECK(shared < 0.01f && berr < 0.01f);
+}
+
+/* Opcode 4 through the vehicle: the mode and gain land in the params, an
+ * update (opcode 1) keeps them, off clears the bias, and in the shared mode
+ * the f32 state's last field is the bias. */
+static void test_loc_bias_opcode(void)
+{
+    static rfw_vehicle v;
+    rfw_config cfg;
+    uint8_t b[7] = {4, 1, RFW_LOC_BIAS_SHARED, 0, 0, 0, 0}, r[RFW_MAX_PAYLOAD],
+            out[RFW_MAX_PAYLOAD];
+    size_t rl, ol;
+    rfw_config_default(&cfg);
+    rfw_init(&v, &cfg);
+    CHECK(v.loc.prm.bias_mode == RFW_LOC_BIAS_OFF && v.loc.prm.bias_gain == 0.0f);
+    rfw_put_f32(b + 3, 0.25f);
+    CHECK(send(&v, 0, 11, 2, b, 7, r, &rl) == RFW_OK && rl == 2 && r[0] == 4 && r[1] == 0);
+    CHECK(v.loc.prm.bias_mode == RFW_LOC_BIAS_SHARED && v.loc.prm.bias_gain == 0.25f);
+    CHECK(configure(&v, 0.01f, 1.0f, 1.0f, 1.0f, 2, 2) == RFW_OK);
+    CHECK(v.loc.prm.bias_mode == RFW_LOC_BIAS_SHARED && v.loc.prm.bias_gain == 0.25f);
+    send_position(&v, 0, 0.0f, 0.0f, -1.0f, 0.0f);
+    rfw_set_range(&v, 0, 1.5f);
+    enable(&v, 0);
+    CHECK(rfw_computation_step(&v, 1000, out, &ol) == 1 && ol == 30);
+    CHECK(v.loc.bias != 0.0f);
+    CHECK(rfw_get_f32(out + 26) == v.loc.bias);
+    b[2] = RFW_LOC_BIAS_OFF;
+    CHECK(send(&v, 0, 11, 2, b, 7, r, &rl) == RFW_OK);
+    CHECK(v.loc.bias == 0.0f);
+    CHECK(rfw_computation_step(&v, 11000, out, &ol) == 1 && rfw_get_f32(out + 26) == 1.5f);
+}
+
 void suite_localization(void)
 {
     RUN(test_loc_eq_8_9_term_by_term);
@@ -421,4 +575,7 @@ void suite_localization(void)
     RUN(test_encodings);
     RUN(test_loc_packed_states);
     RUN(test_loc_neighbour_timeout);
+    RUN(test_loc_bias_moving_converges);
+    RUN(test_loc_bias_static);
+    RUN(test_loc_bias_opcode);
 }

@@ -198,7 +198,7 @@ static void test_port11_rejects(void)
 {
     static const uint8_t empty[1] = {0}, q_bad[1] = {1}, q_long[2] = {0, 0};
     static const uint8_t en_bad[2] = {0, 2}, en_short[1] = {0};
-    static const uint8_t op_bad[1] = {4}, op_bad2[3] = {0x7F, 1, 2};
+    static const uint8_t op_bad[1] = {5}, op_bad2[3] = {0x7F, 1, 2};
     static const uint8_t rate0[3] = {2, 0, 0}, rate1001[3] = {2, 0xE9, 0x03};
     static const uint8_t rate_short[2] = {2, 5};
     uint8_t u[20], u19[19], data[30];
@@ -216,11 +216,27 @@ static void test_port11_rejects(void)
     REJECT(11, 0, q_long, RFW_EINVAL, 0, RFW_EINVAL);
     REJECT(11, 2, en_bad, RFW_EINVAL, 0, RFW_EINVAL);
     REJECT(11, 2, en_short, RFW_EINVAL, 0, RFW_EINVAL);
-    REJECT(11, 2, op_bad, RFW_ENOEXEC, 4, RFW_ENOEXEC);
+    REJECT(11, 2, op_bad, RFW_ENOEXEC, 5, RFW_ENOEXEC);
     REJECT(11, 2, op_bad2, RFW_ENOEXEC, 0x7F, RFW_ENOEXEC);
     REJECT(11, 2, rate0, RFW_ERANGE, 2, RFW_ERANGE);
     REJECT(11, 2, rate1001, RFW_ERANGE, 2, RFW_ERANGE);
     REJECT(11, 2, rate_short, RFW_EINVAL, 2, RFW_EINVAL);
+    {
+        /* opcode 4, bias estimation: [4, type, mode, gain f32] */
+        uint8_t b[7] = {4, 1, 3, 0, 0, 0, 0}, b6[6] = {4, 1, 1, 0, 0, 0};
+        REJECT(11, 2, b, RFW_EINVAL, 4, RFW_EINVAL); /* mode 3 */
+        REJECT(11, 2, b6, RFW_EINVAL, 4, RFW_EINVAL);
+        b[2] = 1;
+        rfw_put_f32(b + 3, -0.1f);
+        REJECT(11, 2, b, RFW_EINVAL, 4, RFW_EINVAL);
+        rfw_put_f32(b + 3, 10.5f);
+        REJECT(11, 2, b, RFW_EINVAL, 4, RFW_EINVAL);
+        rfw_put_f32(b + 3, NAN);
+        REJECT(11, 2, b, RFW_EINVAL, 4, RFW_EINVAL);
+        b[1] = 2;
+        rfw_put_f32(b + 3, 0.1f);
+        REJECT(11, 2, b, RFW_EINVAL, 4, RFW_EINVAL); /* not the installed type */
+    }
     loc_upd(u, 0.0f, 1.0f, 1.0f, 1.0f, 0, 0); /* h = 0 */
     REJECT(11, 2, u, RFW_EINVAL, 1, RFW_EINVAL);
     loc_upd(u, 0.0f / 0.0f, 1.0f, 1.0f, 1.0f, 0, 0);

@@ -9,6 +9,8 @@ void rfw_loc_default_params(rfw_loc_params *p)
     p->k3 = 1.0f;
     p->agent = 0;
     p->tdma_slot = 0;
+    p->bias_mode = RFW_LOC_BIAS_OFF;
+    p->bias_gain = 0.0f;
 }
 
 void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 g)
@@ -25,6 +27,9 @@ void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 g)
     l->mu = 0.0f;
     l->mu_dot = 0.0f;
     l->a_dot = 0.0f;
+    l->bias = 0.0f;
+    l->bias_dot = 0.0f;
+    l->lb = 0.0f;
     for (i = 0; i < 6; i++) {
         l->d_shared[i] = 0.0f;
     }
@@ -40,20 +45,29 @@ int rfw_loc_params_valid(const rfw_loc_params *p)
     return rfw_is_finite(p->step_h) && p->step_h > 0.0f && rfw_is_finite(p->k1) &&
            p->k1 >= 0.0f && rfw_is_finite(p->k2) && p->k2 >= 0.0f &&
            rfw_is_finite(p->k3) && p->k3 >= 0.0f && p->agent < RFW_MAX_AGENTS &&
-           p->tdma_slot < RFW_MAX_TDMA_SLOT;
+           p->tdma_slot < RFW_MAX_TDMA_SLOT && rfw_is_finite(p->bias_gain) &&
+           p->bias_gain >= 0.0f && p->bias_gain <= RFW_LOC_BIAS_GAIN_MAX &&
+           p->bias_mode <= RFW_LOC_BIAS_SHARED;
 }
 
 void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
                   const rfw_loc_shared *nb, int n_nb)
 {
+    rfw_loc_step_bias(l, own, range_m, nb, n_nb, 0);
+}
+
+void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
+                       const rfw_loc_shared *nb, int n_nb, const float *nb_bias)
+{
     const rfw_loc_shared *me = &l->s;
     float dx = me->x_hat - own.x;
     float dy = me->y_hat - own.y;
     float dz = me->z_hat - own.z;
-    float da = l->a - range_m;
+    /* With bias estimation off, bias stays 0 and this is eq. 8.9 exactly. */
+    float da = l->a - range_m + l->bias;
     float deg = (float)n_nb;
     float sx = 0.0f, sy = 0.0f, sz = 0.0f, sa = 0.0f, sb = 0.0f, sg = 0.0f;
-    float pd, h = l->prm.step_h;
+    float pd, h = l->prm.step_h, lb = 0.0f;
     int j;
 
     for (j = 0; j < n_nb; j++) {
@@ -71,10 +85,20 @@ void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
     l->la[0] = deg * me->alpha - sa;
     l->la[1] = deg * me->beta - sb;
     l->la[2] = deg * me->gamma - sg;
+    if (l->prm.bias_mode == RFW_LOC_BIAS_SHARED && nb_bias) {
+        lb = deg * l->bias;
+        for (j = 0; j < n_nb; j++) {
+            lb -= nb_bias[j];
+        }
+    }
+    l->lb = lb;
 
     l->mu_dot = dx * dx + dy * dy + dz * dz - da * da;
     pd = 2.0f * l->mu_dot + l->mu;
     l->a_dot = 2.0f * pd * da - 2.0f * l->a;
+    l->bias_dot = l->prm.bias_mode == RFW_LOC_BIAS_OFF
+                      ? 0.0f
+                      : l->prm.bias_gain * (2.0f * pd * da - 2.0f * RFW_LOC_BIAS_K * lb);
     l->d_shared[0] = -2.0f * pd * dx - l->la[0] - 2.0f * l->prm.k1 * l->lx[0];
     l->d_shared[1] = -2.0f * pd * dy - l->la[1] - 2.0f * l->prm.k2 * l->lx[1];
     l->d_shared[2] = -2.0f * pd * dz - l->la[2] - 2.0f * l->prm.k3 * l->lx[2];
@@ -84,6 +108,13 @@ void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
 
     l->a += h * l->a_dot;
     l->mu += h * l->mu_dot;
+    if (l->prm.bias_mode != RFW_LOC_BIAS_OFF) {
+        float b = l->bias + h * l->bias_dot;
+        if (!(b <= RFW_LOC_BIAS_MAX_M)) { /* also catches NaN */
+            b = b < -RFW_LOC_BIAS_MAX_M ? -RFW_LOC_BIAS_MAX_M : RFW_LOC_BIAS_MAX_M;
+        }
+        l->bias = b < -RFW_LOC_BIAS_MAX_M ? -RFW_LOC_BIAS_MAX_M : b;
+    }
     l->s.x_hat += h * l->d_shared[0];
     l->s.y_hat += h * l->d_shared[1];
     l->s.z_hat += h * l->d_shared[2];

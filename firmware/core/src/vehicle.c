@@ -1122,6 +1122,7 @@ static void store_neighbour(rfw_vehicle *v, uint64_t now_us, uint8_t agent, cons
     nb->s.beta = f[4];
     nb->s.gamma = f[5];
     nb->range_m = range_m;
+    nb->has_bias = 0;
     v->count.neighbour_rx++;
 }
 
@@ -1143,6 +1144,9 @@ static int port11_ch1(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t 
         }
     }
     store_neighbour(v, now_us, p[1], f, f[6]);
+    /* The shared bias mode is set fleet-wide, so a neighbour's last field is
+     * its bias estimate exactly when ours is sent there too. */
+    v->nb[p[1]].has_bias = v->loc.prm.bias_mode == RFW_LOC_BIAS_SHARED;
     return RFW_OK;
 }
 
@@ -1213,6 +1217,8 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
         prm.k3 = rfw_get_f32(p + 14);
         prm.agent = p[18];
         prm.tdma_slot = p[19];
+        prm.bias_mode = v->loc.prm.bias_mode; /* opcode 4's, kept */
+        prm.bias_gain = v->loc.prm.bias_gain;
         if (!rfw_loc_params_valid(&prm)) {
             return reply2(r, rl, op, RFW_EINVAL);
         }
@@ -1242,6 +1248,25 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
         }
         v->comp_encoding = p[2];
         v->comp_scale_exp = e;
+        return reply2(r, rl, op, RFW_OK);
+    }
+    case 0x04: {
+        rfw_loc_params prm;
+        if (len != 7 || p[1] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        prm = v->loc.prm;
+        prm.bias_mode = p[2];
+        prm.bias_gain = rfw_get_f32(p + 3);
+        if (!rfw_loc_params_valid(&prm)) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        v->loc.prm = prm;
+        if (prm.bias_mode == RFW_LOC_BIAS_OFF) {
+            /* Off is eq. 8.9 exactly, not a frozen correction. */
+            v->loc.bias = 0.0f;
+            v->loc.bias_dot = 0.0f;
+        }
         return reply2(r, rl, op, RFW_OK);
     }
     default:
@@ -1459,6 +1484,7 @@ static int put_compact(const rfw_vehicle *v, uint8_t *out)
 int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *out_len)
 {
     rfw_loc_shared nb[RFW_MAX_AGENTS];
+    float nb_bias[RFW_MAX_AGENTS];
     uint64_t period = rfw_computation_period_us(v);
     uint64_t stale_us = (uint64_t)v->cfg.neighbour_timeout_ms * 1000u;
     int n = 0, i;
@@ -1484,13 +1510,15 @@ int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *
             v->nb[i].valid = 0;
         }
         if (v->nb[i].valid && i != v->loc.prm.agent) {
+            /* A neighbour whose bias we do not have counts as agreeing. */
+            nb_bias[n] = v->nb[i].has_bias ? v->nb[i].range_m : v->loc.bias;
             nb[n++] = v->nb[i].s;
         }
     }
     if (!v->have_pos || !v->have_range) {
         return 0;
     }
-    rfw_loc_step(&v->loc, v->pos_m, v->range_m, nb, n);
+    rfw_loc_step_bias(&v->loc, v->pos_m, v->range_m, nb, n, nb_bias);
     v->comp_steps++;
     if (v->comp_encoding != RFW_ENC_F32 && put_compact(v, out)) {
         *out_len = RFW_COMPACT_STATE_BYTES;
@@ -1504,7 +1532,7 @@ int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *
     rfw_put_f32(out + 14, v->loc.s.alpha);
     rfw_put_f32(out + 18, v->loc.s.beta);
     rfw_put_f32(out + 22, v->loc.s.gamma);
-    rfw_put_f32(out + 26, v->range_m);
+    rfw_put_f32(out + 26, v->loc.prm.bias_mode == RFW_LOC_BIAS_SHARED ? v->loc.bias : v->range_m);
     *out_len = 30;
     return 1;
 }

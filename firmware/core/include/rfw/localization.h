@@ -11,6 +11,17 @@
  * with (L v)_i = e_i^T L v = deg_i v_i - sum over current neighbours v_j,
  * deg_i being the number of neighbours currently in the table. Every
  * derivative is evaluated at step n before any state is advanced.
+ *
+ * Bias estimation (off unless bias_gain > 0): the agent's own constant range
+ * bias b joins eq. 8.7 as one more primal variable, the measured range being
+ * read as r - b, so (a - r) becomes (a - r + b) in 8.9a-e and
+ *   b_dot   = bias_gain * 2 (2 mu_dot + mu)(a - r + b)
+ * (the negated gradient of 8.7 in b; b carries no a^2 cost, so it takes over
+ * the part of the residual that persists while a keeps the fast part). b is
+ * held within +-RFW_LOC_BIAS_MAX_M. Observability (docs/localization.md): b
+ * is told apart from range only where this agent's bearing to the target
+ * changes; with every agent static the biases and the estimate form a family
+ * of equal fits, and b stays where the estimate's drift leaves it.
  */
 #ifndef RFW_LOCALIZATION_H
 #define RFW_LOCALIZATION_H
@@ -23,6 +34,17 @@ extern "C" {
 
 #define RFW_MAX_AGENTS 16
 #define RFW_MAX_TDMA_SLOT 16
+/* The bias estimate is clamped to this magnitude, m: a UWB ranging bias is
+ * tens of cm, and the clamp keeps an unobservable estimate bounded. */
+#define RFW_LOC_BIAS_MAX_M 1.0f
+/* Bias estimation modes (docs/localization.md, "Bias estimation"). */
+#define RFW_LOC_BIAS_OFF 0    /* eq. 8.9 as the thesis has it */
+#define RFW_LOC_BIAS_OWN 1    /* each agent its own bias, from its own ranges */
+#define RFW_LOC_BIAS_SHARED 2 /* one bias for all, agreed with the neighbours */
+/* Consensus penalty on the biases in the shared mode, as k1 for x_hat. */
+#define RFW_LOC_BIAS_K 1.0f
+/* Largest accepted bias_gain (relative to the other primal variables' 1). */
+#define RFW_LOC_BIAS_GAIN_MAX 10.0f
 
 /* The six shared variables of 8.4.2. */
 typedef struct {
@@ -35,31 +57,40 @@ typedef struct {
     float k1, k2, k3; /* consensus penalty gains */
     uint8_t agent;   /* this agent's number, < RFW_MAX_AGENTS */
     uint8_t tdma_slot; /* UWB TDMA slot, < RFW_MAX_TDMA_SLOT */
+    uint8_t bias_mode; /* RFW_LOC_BIAS_*: off (default), own, shared */
+    float bias_gain;   /* the bias's rate, 0 <= g <= RFW_LOC_BIAS_GAIN_MAX */
 } rfw_loc_params;
 
 typedef struct {
     rfw_loc_params prm;
     rfw_loc_shared s;  /* shared with neighbours */
     float a, mu;       /* private primal and dual */
+    float bias;        /* estimate of this agent's range bias, m (0 when off) */
+    float lb;          /* (L bias)_i in the shared mode, else 0 */
     /* Last step's terms, for logging and term-by-term tests. */
-    float mu_dot, a_dot;
+    float mu_dot, a_dot, bias_dot;
     float d_shared[6]; /* derivatives of x y z alpha beta gamma */
     float lx[3];       /* (L x_hat)_i, (L y_hat)_i, (L z_hat)_i */
     float la[3];       /* (L alpha)_i, (L beta)_i, (L gamma)_i */
     float degree;
 } rfw_localization;
 
-/* Defaults: h = 0.01 (8.5.1), k1 = k2 = k3 = 1, agent 0, slot 0. */
+/* Defaults: h = 0.01 (8.5.1), k1 = k2 = k3 = 1, agent 0, slot 0, no bias
+ * estimation. */
 void rfw_loc_default_params(rfw_loc_params *p);
 /* Sets params and restarts the state with the estimate at initial_guess and
- * a = mu = alpha = beta = gamma = 0. */
+ * a = mu = alpha = beta = gamma = bias = 0. */
 void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 initial_guess);
 /* One Euler step. own: this agent's position (m, NED); range_m: its measured
  * distance to the target; nb: the n_nb neighbours' shared variables. */
 void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
                   const rfw_loc_shared *nb, int n_nb);
+/* The same with the neighbours' bias estimates (nb_bias[j] for nb[j]), used
+ * in the shared mode; nb_bias may be 0 (no bias consensus term). */
+void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
+                       const rfw_loc_shared *nb, int n_nb, const float *nb_bias);
 /* Nonzero when the params satisfy docs/protocol.md (h > 0, finite gains
- * >= 0, agent < 16, slot < 8). */
+ * >= 0, agent < 16, slot < 16, 0 <= bias_gain <= RFW_LOC_BIAS_GAIN_MAX). */
 int rfw_loc_params_valid(const rfw_loc_params *p);
 
 #ifdef __cplusplus

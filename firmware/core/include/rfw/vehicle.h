@@ -162,7 +162,10 @@ typedef struct {
     uint64_t last_rx_us;
     rfw_loc_shared s;
     float range_m; /* as the neighbour sent it on channel 1; -1 from packed
-                    * states, which do not carry it */
+                    * states, which do not carry it. In the shared bias mode
+                    * channel 1 carries the sender's bias estimate there
+                    * instead (docs/protocol.md, opcode 4). */
+    uint8_t has_bias; /* range_m is a bias estimate (shared mode, channel 1) */
 } rfw_neighbour;
 
 /* Counters of rejected input, for logging. */
