@@ -483,6 +483,13 @@ pub enum Computation {
         computation: ComputationType,
         encoding: StateEncoding,
     },
+    /// Ch 2 up, opcode 4: bias estimation in the installed computation (localization):
+    /// `[0x04, type u8, mode u8, gain f32]`, `gain` finite in `0..=`[`BIAS_GAIN_MAX`].
+    SetBiasEstimation {
+        computation: ComputationType,
+        mode: BiasMode,
+        gain: f32,
+    },
     /// Ch 2 down: the reply to any opcode.
     ConfigureReply { opcode: u8, status: Status },
     /// Ch 3 down: one agent's localization state in a 16-bit [`StateEncoding`], with its
@@ -498,6 +505,52 @@ pub enum Computation {
         encoding: StateEncoding,
         items: ArrayVec<LocState, MAX_PACKED_STATES>,
     },
+}
+
+/// Largest bias-estimation gain a vehicle accepts (opcode 4).
+pub const BIAS_GAIN_MAX: f32 = 10.0;
+
+/// How a localizing agent treats the constant bias of its ranges (opcode 4; docs/localization.md,
+/// "Bias estimation", for when each is observable).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case"))]
+pub enum BiasMode {
+    /// 0: equation 8.9 as the thesis has it (a vehicle boots so).
+    #[default]
+    Off,
+    /// 1: each agent estimates its own bias from its own ranges.
+    Own,
+    /// 2: one bias for all agents, agreed through the neighbours: the f32 state's last field
+    /// then carries the sender's bias estimate instead of its range.
+    Shared,
+}
+
+impl BiasMode {
+    fn wire(self) -> u8 {
+        match self {
+            BiasMode::Off => 0,
+            BiasMode::Own => 1,
+            BiasMode::Shared => 2,
+        }
+    }
+
+    fn from_wire(b: u8) -> Option<Self> {
+        match b {
+            0 => Some(BiasMode::Off),
+            1 => Some(BiasMode::Own),
+            2 => Some(BiasMode::Shared),
+            _ => None,
+        }
+    }
+}
+
+fn check_bias_gain(gain: f32) -> Result<(), (&'static str, &'static str)> {
+    if (0.0..=BIAS_GAIN_MAX).contains(&gain) {
+        Ok(())
+    } else {
+        Err(("gain", "must be in 0..=10"))
+    }
 }
 
 /// States in one [`Computation::LocalizationPacked`]: 3 + 2 × 13 bytes fit in 30.
@@ -852,6 +905,23 @@ impl Service for Computation {
                     computation: r.u8("computation type")?.into(),
                     encoding: read_encoding(&mut r, false)?,
                 },
+                4 => {
+                    let computation = r.u8("computation type")?.into();
+                    let mode = BiasMode::from_wire(r.u8("bias mode")?).ok_or(
+                        DecodeError::Invalid {
+                            field: "bias mode",
+                            reason: "must be 0, 1 or 2",
+                        },
+                    )?;
+                    let gain = r.f32_finite("gain")?;
+                    check_bias_gain(gain)
+                        .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
+                    Computation::SetBiasEstimation {
+                        computation,
+                        mode,
+                        gain,
+                    }
+                }
                 v => return Err(unknown(Self::PORT, "configure opcode", v)),
             },
             2 => Computation::ConfigureReply {
@@ -906,6 +976,7 @@ impl Service for Computation {
             | Update { .. }
             | SetRate { .. }
             | SetEncoding { .. }
+            | SetBiasEstimation { .. }
             | ConfigureReply { .. } => Channel::C2,
             LocalizationCompact { .. } | LocalizationPacked { .. } => Channel::C3,
         }
@@ -1005,6 +1076,18 @@ impl Service for Computation {
                 w.u8(3)?;
                 w.u8((*computation).into())?;
                 write_encoding(w, *encoding, false)
+            }
+            SetBiasEstimation {
+                computation,
+                mode,
+                gain,
+            } => {
+                check_bias_gain(*gain)
+                    .map_err(|(field, reason)| EncodeError::Invalid { field, reason })?;
+                w.u8(4)?;
+                w.u8((*computation).into())?;
+                w.u8(mode.wire())?;
+                w.f32_finite(*gain, "gain")
             }
             ConfigureReply { opcode, status } => {
                 w.u8(*opcode)?;
@@ -1603,6 +1686,15 @@ mod tests {
             },
             &[3, 1, 0, 0],
         );
+        check(
+            UP,
+            SetBiasEstimation {
+                computation: ComputationType::Localization,
+                mode: BiasMode::Shared,
+                gain: 0.5,
+            },
+            &[4, 1, 2, 0, 0, 0, 0x3F],
+        );
         // What a compact vehicle sent becomes the receiver's packed item unchanged.
         let mut sent = vec![0xBF];
         sent.extend(&compact);
@@ -1727,9 +1819,26 @@ mod tests {
             Err(DecodeError::Invalid { .. })
         ));
         assert!(matches!(
-            d(UP, 2, &[4]),
-            Err(DecodeError::UnknownType { value: 4, .. })
+            d(UP, 2, &[5]),
+            Err(DecodeError::UnknownType { value: 5, .. })
         ));
+        // Opcode 4: a mode beyond 2, a gain outside 0..=10 or not finite, a short packet.
+        assert!(matches!(
+            d(UP, 2, &[4, 1, 3, 0, 0, 0, 0]),
+            Err(DecodeError::Invalid { .. })
+        ));
+        for gain in [-0.5f32, 10.5, f32::NAN] {
+            let mut b = vec![4, 1, 1];
+            b.extend(gain.to_le_bytes());
+            assert!(d(UP, 2, &b).is_err(), "{gain}");
+        }
+        assert!(d(UP, 2, &[4, 1, 1, 0, 0]).is_err());
+        let bad = Computation::SetBiasEstimation {
+            computation: ComputationType::Localization,
+            mode: BiasMode::Own,
+            gain: 11.0,
+        };
+        assert!(bad.to_raw().is_err());
         assert!(matches!(
             d(UP, 0, &[1]),
             Err(DecodeError::UnknownType { .. })
@@ -2064,6 +2173,14 @@ mod tests {
                 ConfigureReply {
                     opcode,
                     status: s.into()
+                }
+            )),
+            (any::<u8>(), 0u8..3, 0.0f32..=10.0).prop_map(|(t, m, gain)| (
+                UP,
+                SetBiasEstimation {
+                    computation: t.into(),
+                    mode: BiasMode::from_wire(m).unwrap_or_default(),
+                    gain
                 }
             )),
             (any::<u8>(), arb_encoding(true)).prop_map(|(t, encoding)| (

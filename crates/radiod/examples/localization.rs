@@ -9,14 +9,18 @@
 //! (names after the directory run only those scenarios).
 //!
 //! Each scenario writes `<dir>/<name>.csv` (one row per agent per 10 ms: `t_s, agent, x_hat,
-//! y_hat, z_hat, range, x, y, z, error`, NED metres) and one line of `<dir>/summary.csv`.
+//! y_hat, z_hat, range, x, y, z, error`, NED metres; in the shared-bias scenarios `range` is the
+//! agent's bias estimate) and one line of `<dir>/summary.csv`. After `static-bias` and
+//! `flight-bias`, the centralised R-LS baseline (`sysid::rangels`) on that run's samples (every
+//! agent's range with its true position, every 10 ms) goes to `<dir>/rls.csv`, without and
+//! with a shared bias in the model.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crtp::thesis::StateEncoding;
+use crtp::thesis::{BiasMode, StateEncoding};
 use radiod::network::localization::{run, ExperimentConfig, ExperimentResult, Flight};
 use radiod::network::{PartitionSpec, Topology};
 
@@ -24,7 +28,7 @@ fn secs(s: u64) -> Duration {
     Duration::from_secs(s)
 }
 
-fn scenarios() -> Vec<(&'static str, ExperimentConfig)> {
+fn scenarios() -> Vec<(String, ExperimentConfig)> {
     let exact = ExperimentConfig::static_exact(secs(20));
     let biased = {
         let mut c = exact.clone();
@@ -76,7 +80,12 @@ fn scenarios() -> Vec<(&'static str, ExperimentConfig)> {
         c
     };
     let i16 = StateEncoding::I16 { scale_exp: -12 };
-    vec![
+    let estimating = |mut c: ExperimentConfig, mode: BiasMode, gain: f32| {
+        c.bias_mode = mode;
+        c.bias_gain = gain;
+        c
+    };
+    let mut v: Vec<(&str, ExperimentConfig)> = vec![
         ("static-exact", exact.clone()),
         (
             "static-exact-f16",
@@ -91,7 +100,23 @@ fn scenarios() -> Vec<(&'static str, ExperimentConfig)> {
         ("static-bias", biased.clone()),
         ("static-nobias", unbiased_noisy.clone()),
         ("flight-exact", flight(exact.clone())),
-        ("flight-bias", flight(biased)),
+        (
+            "static-bias-own",
+            estimating(biased.clone(), BiasMode::Own, 0.1),
+        ),
+        (
+            "static-bias-shared",
+            estimating(biased.clone(), BiasMode::Shared, 0.1),
+        ),
+        ("flight-bias", flight(biased.clone())),
+        (
+            "flight-bias-own",
+            estimating(flight(biased.clone()), BiasMode::Own, 0.1),
+        ),
+        (
+            "flight-bias-shared",
+            estimating(flight(biased.clone()), BiasMode::Shared, 0.1),
+        ),
         ("flight-nobias", flight(unbiased_noisy)),
         ("topology-ring", topo(Topology::Ring)),
         ("topology-line", topo(Topology::Line)),
@@ -99,7 +124,19 @@ fn scenarios() -> Vec<(&'static str, ExperimentConfig)> {
         ("topology-complete", topo(Topology::Complete)),
         ("link-50ms-10pct", lossy),
         ("partition-heals", partition),
-    ]
+    ];
+    let mut v: Vec<(String, ExperimentConfig)> =
+        v.drain(..).map(|(n, c)| (n.to_owned(), c)).collect();
+    // The bias gain against the target: the shared mode at other gains than 0.1.
+    for gain in [0.03f32, 0.05, 0.3, 1.0] {
+        for (test, base) in [("static", biased.clone()), ("flight", flight(biased.clone()))] {
+            v.push((
+                format!("{test}-bias-shared-g{gain}"),
+                estimating(base, BiasMode::Shared, gain),
+            ));
+        }
+    }
+    v
 }
 
 fn opt_s(d: Option<Duration>) -> String {
@@ -129,6 +166,44 @@ fn write_run(dir: &std::path::Path, name: &str, r: &ExperimentResult) -> std::io
     std::fs::write(dir.join(format!("{name}.csv")), out)
 }
 
+/// R-LS on every sample of a run: (true position, range) pairs.
+fn rls(
+    out: &mut std::fs::File,
+    name: &str,
+    r: &ExperimentResult,
+) -> Result<(), Box<dyn std::error::Error>> {
+    use sysid::rangels::{fit, BiasModel, RangeSample};
+    let samples: Vec<RangeSample> = r
+        .samples
+        .iter()
+        .map(|s| RangeSample {
+            sensor_m: s.position_ned_m,
+            range_m: s.range_m,
+        })
+        .collect();
+    for (model, label) in [(BiasModel::None, "none"), (BiasModel::Shared, "shared")] {
+        let f = fit(&samples, model)?;
+        let e = f
+            .position_m
+            .iter()
+            .zip(r.target_ned_m)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum::<f64>()
+            .sqrt();
+        let [x, y, z] = f.position_m;
+        let line = format!(
+            "{name},{label},{},{x:.4},{y:.4},{z:.4},{:.4},{e:.4},{:.4},{:.2e}",
+            samples.len(),
+            f.bias_m,
+            f.rms_residual_m,
+            f.conditioning
+        );
+        println!("rls {line}");
+        writeln!(out, "{line}")?;
+    }
+    Ok(())
+}
+
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let dir = PathBuf::from(
         std::env::args()
@@ -145,11 +220,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         summary,
         "scenario,range_bias_m,range_noise_m,time_to_2cm_s,time_to_10cm_s,consensus_2cm_s,consensus_10cm_s,final_error_worst_m,final_error_mean_m,delivered,dropped_loss,dropped_partition,p99_added_latency_ms"
     )?;
+    let mut rls_out = std::fs::File::create(dir.join("rls.csv"))?;
+    writeln!(
+        rls_out,
+        "scenario,bias_model,ranges,x,y,z,bias_m,error_m,rms_residual_m,conditioning"
+    )?;
     let only: Vec<String> = std::env::args().skip(2).collect();
     for (name, cfg) in scenarios() {
-        if !only.is_empty() && !only.iter().any(|o| o == name) {
+        if !only.is_empty() && !only.iter().any(|o| *o == name) {
             continue;
         }
+        let name = name.as_str();
         let r = rt.block_on(run(&cfg))?;
         write_run(&dir, name, &r)?;
         let mean = r.final_error_m.values().sum::<f64>() / r.final_error_m.len().max(1) as f64;
@@ -177,6 +258,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         );
         println!("{line}");
         writeln!(summary, "{line}")?;
+        if name == "static-bias" || name == "flight-bias" {
+            rls(&mut rls_out, name, &r)?;
+        }
+        if cfg.bias_mode == BiasMode::Shared {
+            // The last field is each agent's bias estimate here: its last value.
+            let mut last = std::collections::BTreeMap::new();
+            for s in &r.samples {
+                last.insert(s.agent, s.range_m);
+            }
+            println!("  {name}: final bias estimates {last:?}");
+        }
     }
     Ok(())
 }

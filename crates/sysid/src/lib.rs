@@ -14,6 +14,9 @@
 //! - [`lqr`]: the controller design step after them (thesis §7.2): the model linearised at
 //!   hover, an LQR with integral states, and the 4×24 gain the firmware's SGSF takes;
 //!   [`riccati`] is its solver (the continuous algebraic Riccati equation).
+//! - [`rangels`]: not a bench step but the same kind of fit: the centralised range
+//!   least-squares (R-LS) position of a ranging target, with an optional shared range bias, the
+//!   baseline of the localization experiment (`docs/localization.md`).
 //!
 //! # Invariants
 //! - No IO in the library (the `sysid` binary reads and writes the files), no clock, no
@@ -38,6 +41,7 @@ pub mod inertia;
 pub mod lqr;
 pub mod motor;
 pub mod profile;
+pub mod rangels;
 pub mod riccati;
 pub mod thrust;
 

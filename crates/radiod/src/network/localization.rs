@@ -9,7 +9,8 @@
 //! ```
 //!
 //! [`run`] starts the fleet, configures the computation over the radio (port 11 ch 2: the
-//! localization update with `h`, `k1..k3`, agent and TDMA slot; the rate; enable), optionally
+//! localization update with `h`, `k1..k3`, agent and TDMA slot; the rate; the encoding; the
+//! bias estimation when it is on; enable), optionally
 //! flies the agents to a hover first (port 12 setpoints through the schedulers), then samples
 //! every agent's estimate from the network's trace every 10 ms of simulated time. Everything
 //! runs on tokio's clock: under a paused runtime, the same config gives the same samples.
@@ -21,7 +22,7 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use crtp::message::Service;
-use crtp::thesis::{Computation, ComputationType, StateEncoding, ThesisCommander};
+use crtp::thesis::{BiasMode, Computation, ComputationType, StateEncoding, ThesisCommander};
 use sim::crazyflie::fleet::{agent_of, hover_base_thrust, tdma_slot_of};
 use sim::params::THESIS_240MAH;
 use sim::{UwbConfig, Vec3};
@@ -70,6 +71,12 @@ pub struct ExperimentConfig {
     /// How each agent sends its state (port 11 opcode 3): f32 as the thesis, or a 16-bit
     /// form whose states the schedulers pack two to a packet.
     pub encoding: StateEncoding,
+    /// Range-bias estimation on board (port 11 opcode 4, `docs/localization.md`, "Bias
+    /// estimation") and its gain. With [`BiasMode::Off`] no opcode 4 is sent at all, so the
+    /// runs without it configure exactly as before. In [`BiasMode::Shared`] the f32 state's
+    /// last field, and so [`Sample::range_m`], is the sender's bias estimate.
+    pub bias_mode: BiasMode,
+    pub bias_gain: f32,
     /// How long the computation runs.
     pub duration: Duration,
     /// The distance the convergence times are measured against, m.
@@ -98,6 +105,8 @@ impl ExperimentConfig {
             gains: [1.0; 3],
             rate_hz: 100,
             encoding: StateEncoding::F32,
+            bias_mode: BiasMode::Off,
+            bias_gain: 0.0,
             duration,
             tolerance_m: 0.02,
         }
@@ -112,7 +121,7 @@ pub struct Sample {
     pub agent: u8,
     /// The agent's latest estimate of the target (NED, m), as it last sent it.
     pub estimate_ned_m: [f64; 3],
-    /// The range it used (m).
+    /// The range it used (m); with [`BiasMode::Shared`], its bias estimate (m) instead.
     pub range_m: f64,
     /// Where the vehicle truly is (NED, m).
     pub position_ned_m: [f64; 3],
@@ -345,6 +354,14 @@ async fn run_on(
             encoding: cfg.encoding,
         };
         configure(sched, *cf, *agent, &encoding).await?;
+        if cfg.bias_mode != BiasMode::Off {
+            let bias = Computation::SetBiasEstimation {
+                computation: ComputationType::Localization,
+                mode: cfg.bias_mode,
+                gain: cfg.bias_gain,
+            };
+            configure(sched, *cf, *agent, &bias).await?;
+        }
     }
     // Enable all at once (each restarts at its own position), then start the clock.
     let mut enables = Vec::new();

@@ -53,6 +53,8 @@ pub(crate) struct RfwLocParams {
     pub(crate) k3: f32,
     pub(crate) agent: u8,
     pub(crate) tdma_slot: u8,
+    pub(crate) bias_mode: u8,
+    pub(crate) bias_gain: f32,
 }
 
 /// `rfw_config` (vehicle.h), mirrored so that [`super::FirmwareConfig`] can set its fields.
