@@ -907,12 +907,11 @@ impl Service for Computation {
                 },
                 4 => {
                     let computation = r.u8("computation type")?.into();
-                    let mode = BiasMode::from_wire(r.u8("bias mode")?).ok_or(
-                        DecodeError::Invalid {
+                    let mode =
+                        BiasMode::from_wire(r.u8("bias mode")?).ok_or(DecodeError::Invalid {
                             field: "bias mode",
                             reason: "must be 0, 1 or 2",
-                        },
-                    )?;
+                        })?;
                     let gain = r.f32_finite("gain")?;
                     check_bias_gain(gain)
                         .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;

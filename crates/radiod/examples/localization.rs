@@ -129,7 +129,10 @@ fn scenarios() -> Vec<(String, ExperimentConfig)> {
         v.drain(..).map(|(n, c)| (n.to_owned(), c)).collect();
     // The bias gain against the target: the shared mode at other gains than 0.1.
     for gain in [0.03f32, 0.05, 0.3, 1.0] {
-        for (test, base) in [("static", biased.clone()), ("flight", flight(biased.clone()))] {
+        for (test, base) in [
+            ("static", biased.clone()),
+            ("flight", flight(biased.clone())),
+        ] {
             v.push((
                 format!("{test}-bias-shared-g{gain}"),
                 estimating(base, BiasMode::Shared, gain),

@@ -219,3 +219,29 @@ async fn the_experiment_harness_converges_within_2_cm_in_10_s() {
         .all(|e| e.delivered > 0 && e.dropped_unreachable == 0));
     assert_eq!(r.network.router.unaccounted(), 0);
 }
+
+/// Issue 18's target for the on-board bias estimation (docs/localization.md, "Bias
+/// estimation"): the flight test with a +0.3 m bias and 0.1 m noise on every range ends within
+/// 10 cm of the target in the shared-bias mode (without the estimation it ends 0.28 m off).
+#[tokio::test(start_paused = true)]
+async fn the_shared_bias_estimate_brings_the_biased_flight_test_within_10_cm() {
+    let mut cfg = ExperimentConfig::static_exact(Duration::from_secs(30));
+    cfg.uwb.bias_m = 0.3;
+    cfg.uwb.noise_std_m = 0.1;
+    cfg.flight = Some(radiod::network::localization::Flight {
+        height_m: 1.0,
+        settle: Duration::from_secs(5),
+        climber: 0,
+        climb_at: Duration::from_secs(10),
+        climb_m: 0.5,
+    });
+    cfg.bias_mode = crtp::thesis::BiasMode::Shared;
+    cfg.bias_gain = 0.03;
+    let r = run(&cfg).await.unwrap();
+    assert!(r.worst_final_error_m() < 0.10, "{:?}", r.final_error_m);
+    // The last field of each state is the agent's bias estimate in this mode.
+    let last = r.samples.iter().rev().take(4);
+    for s in last {
+        assert!((s.range_m - 0.3).abs() < 0.1, "{s:?}");
+    }
+}

@@ -273,13 +273,21 @@ mod tests {
         assert!(f.conditioning > 1e-3, "{f:?}");
         // Without the bias in the model, the same ranges leave a residual and miss.
         let g = fit(&ranges(&s, t, 0.3), BiasModel::None).unwrap();
-        assert!(g.rms_residual_m > 0.01 && dist(g.position_m, t) > 0.01, "{g:?}");
+        assert!(
+            g.rms_residual_m > 0.01 && dist(g.position_m, t) > 0.01,
+            "{g:?}"
+        );
     }
 
     #[test]
     fn the_planar_layout_determines_the_plane_and_the_bias_but_z_only_weakly() {
         // docs/localization.md's static test: four sensors on the floor, the target among them.
-        let s = [[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [1.0, 1.0, 0.0]];
+        let s = [
+            [0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+        ];
         let t = [0.3, 0.6, 0.0];
         let f = fit(&ranges(&s, t, 0.3), BiasModel::Shared).unwrap();
         assert!(dist(f.position_m, t) < 1e-6, "{f:?}");
@@ -330,12 +338,21 @@ mod tests {
         );
         let mut bad = s.clone();
         bad[2].range_m = f64::NAN;
-        assert_eq!(fit(&bad, BiasModel::None), Err(RangeFitError::BadRange { index: 2 }));
+        assert_eq!(
+            fit(&bad, BiasModel::None),
+            Err(RangeFitError::BadRange { index: 2 })
+        );
         let mut bad = s;
         bad[1].sensor_m[0] = f64::INFINITY;
-        assert_eq!(fit(&bad, BiasModel::None), Err(RangeFitError::BadRange { index: 1 }));
+        assert_eq!(
+            fit(&bad, BiasModel::None),
+            Err(RangeFitError::BadRange { index: 1 })
+        );
         bad[1].sensor_m[0] = 0.0;
         bad[0].range_m = -1.0;
-        assert_eq!(fit(&bad, BiasModel::None), Err(RangeFitError::BadRange { index: 0 }));
+        assert_eq!(
+            fit(&bad, BiasModel::None),
+            Err(RangeFitError::BadRange { index: 0 })
+        );
     }
 }

@@ -12,16 +12,20 @@
  * deg_i being the number of neighbours currently in the table. Every
  * derivative is evaluated at step n before any state is advanced.
  *
- * Bias estimation (off unless bias_gain > 0): the agent's own constant range
- * bias b joins eq. 8.7 as one more primal variable, the measured range being
- * read as r - b, so (a - r) becomes (a - r + b) in 8.9a-e and
- *   b_dot   = bias_gain * 2 (2 mu_dot + mu)(a - r + b)
+ * Bias estimation (bias_mode, off by default): a constant range bias b joins
+ * eq. 8.7 as one more primal variable, the measured range being read as
+ * r - b, so (a - r) becomes (a - r + b) in 8.9a-e and
+ *   b_dot   = bias_gain * (2 (2 mu_dot + mu)(a - r + b) - 2 K (L b)_i)
  * (the negated gradient of 8.7 in b; b carries no a^2 cost, so it takes over
- * the part of the residual that persists while a keeps the fast part). b is
- * held within +-RFW_LOC_BIAS_MAX_M. Observability (docs/localization.md): b
- * is told apart from range only where this agent's bearing to the target
- * changes; with every agent static the biases and the estimate form a family
- * of equal fits, and b stays where the estimate's drift leaves it.
+ * the part of the residual that persists while a keeps the fast part). The
+ * consensus term, K = RFW_LOC_BIAS_K, is there only in the shared mode (one
+ * bias for all agents); in the own mode each agent has its own b. b is held
+ * within +-RFW_LOC_BIAS_MAX_M. Observability (docs/localization.md, "Bias
+ * estimation"): an own b is told apart from the range only where the
+ * bearings to the target change in all three directions, never with every
+ * agent static; a shared b whenever the bearings do not all lie on one circle
+ * of the unit sphere (on a planar layout with the target in its plane, the
+ * height is then determined only to second order).
  */
 #ifndef RFW_LOCALIZATION_H
 #define RFW_LOCALIZATION_H
