@@ -230,7 +230,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     )?;
     let only: Vec<String> = std::env::args().skip(2).collect();
     for (name, cfg) in scenarios() {
-        if !only.is_empty() && !only.iter().any(|o| *o == name) {
+        if !only.is_empty() && !only.contains(&name) {
             continue;
         }
         let name = name.as_str();
