@@ -245,6 +245,7 @@ async fn natnet_and_vrpn_read_every_sim_vehicle_in_ned() {
             interface: Some(Ipv4Addr::LOCALHOST),
             frame: FrameTransform::default(),
             stale_after_ms: 200,
+            room: radiod::config::DEFAULT_ROOM.to_owned(),
         };
         let src = spawn_source(&config, sink.clone(), stop.clone()).unwrap();
         sources.push((kind, sink, src));

@@ -7,7 +7,7 @@
 //! | `[[radio]]` | `name`, `dongle` (index or USB serial), `kind` (`"pa"`, `"2.0"`, `"sim"`), `power_dbm`, `arc` |
 //! | `[[crazyflie]]` | `name`, `uri`, `radio`, `agent`, `rigid_body`, `firmware`, `controller`, `computation`, `takeoff`, `[[crazyflie.log]]`, `groups` |
 //! | `[takeoff.<name>]` | `steps = [{ base_thrust, until = { elapsed_s } \| { height_m } }, …, { base_thrust }]` |
-//! | `[[mocap]]` | `kind` (`natnet`, `vrpn`, `sim`), `address`, `multicast_group`, `interface`, `frame`, `stale_after_ms` |
+//! | `[[mocap]]` | `kind` (`natnet`, `vrpn`, `sim`, `federation`), `address`, `multicast_group`, `interface`, `frame`, `stale_after_ms`, `room` (an identifier, default `main`; one source per room) |
 //! | `[network]` | `topology` (+ `columns`, `k`, `hub`) or `edges` or `adjacency`; `default_link`, `[[network.edge_link]]`, `[[network.partitions]]` |
 //! | `[geofence]` | `min_m`, `max_m` (`[x, y, z]`, world frame), `max_speed_mps` (go-to and setpoint speed limit), `margin_m` (0–1, default 0.1), `on_breach` (`land` or `return`) |
 //! | `[safety]` | `mocap_stale_ms`, `on_stale`, `stale_hold_ms`, `on_airborne`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms`, `battery_warn_v`/`battery_land_v` (2.8–4.2 V, warn ≥ land; defaults 3.3/3.2), `link_lost_ms` (100–1900, default 500) |
@@ -264,6 +264,7 @@ impl Config {
                 interface: None,
                 frame: FrameTransform::default(),
                 stale_after_ms: defaults::stale_ms(),
+                room: default_room(),
             }],
             network: NetworkConfig {
                 topology: Some(Topology::Ring),

@@ -835,7 +835,20 @@ pub struct MocapConfig {
     /// A rigid body not reported for this long counts as lost.
     #[serde(default = "stale_ms")]
     pub stale_after_ms: u32,
+    /// The flight room this source covers (an identifier). Under `[federation]`, a NatNet,
+    /// VRPN or sim source publishes its frames as `radiod/<lab>/mocap/<room>/frame`, and a
+    /// `federation` source takes that room's frames from whichever host publishes them.
+    #[serde(default = "default_room")]
+    pub room: String,
 }
+
+/// `mocap.room` when none is given.
+pub fn default_room() -> String {
+    DEFAULT_ROOM.to_owned()
+}
+
+/// The room of a `[[mocap]]` source that names none.
+pub const DEFAULT_ROOM: &str = "main";
 
 /// `mocap.kind`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -844,6 +857,9 @@ pub enum MocapKind {
     Natnet,
     Vrpn,
     Sim,
+    /// The room's frames from another host of the federation (`docs/federation.md`, "Mocap
+    /// across hosts").
+    Federation,
 }
 
 /// `mocap.frame`: a preset name or `{ matrix = [[…], […], […]], offset_m = [x, y, z] }`,

@@ -1381,3 +1381,47 @@ fn federation_is_off_by_default_and_checked_by_line() {
         "{e}"
     );
 }
+
+#[test]
+fn mocap_rooms_and_federation_sources_are_checked_by_line() {
+    let c = load("[[mocap]]\nkind = \"sim\"\n").unwrap();
+    assert_eq!(c.mocap[0].room, DEFAULT_ROOM);
+    let fed = "[federation]\nenabled = true\nhost = \"a\"\nlisten = [\"tcp/127.0.0.1:7447\"]\n";
+    let c = load(&format!(
+        "{fed}[[mocap]]\nkind = \"federation\"\nroom = \"north\"\n"
+    ))
+    .unwrap();
+    assert_eq!(
+        (c.mocap[0].kind, c.mocap[0].room.as_str()),
+        (MocapKind::Federation, "north")
+    );
+    let e = err("[[mocap]]\nkind = \"federation\"\n");
+    assert!(
+        e.starts_with("t.toml:2:8: [[mocap]] #1 kind: a federation source needs `[federation]"),
+        "{e}"
+    );
+    let e = err("[[mocap]]\nkind = \"sim\"\nroom = \"a/b\"\n");
+    assert!(
+        e.contains("[[mocap]] #1 room: \"a/b\" is not a valid name"),
+        "{e}"
+    );
+    let e = err(&format!(
+        "{fed}[[mocap]]\nkind = \"federation\"\naddress = \"10.0.0.1\"\n"
+    ));
+    assert!(
+        e.contains("[[mocap]] #1 address: a federation source has no address"),
+        "{e}"
+    );
+    let e = err(&format!(
+        "{fed}[[mocap]]\nkind = \"federation\"\nframe = \"yup_to_ned\"\n"
+    ));
+    assert!(
+        e.contains("[[mocap]] #1 frame: a federation source's frames"),
+        "{e}"
+    );
+    // Two sources of one room: two streams under one key, refused under federation only.
+    let two = "[[mocap]]\nkind = \"sim\"\n[[mocap]]\nkind = \"natnet\"\naddress = \"10.0.0.1\"\n";
+    assert!(load(two).is_ok());
+    let e = err(&format!("{fed}{two}"));
+    assert!(e.contains("[[mocap]] #2 room"), "{e}");
+}

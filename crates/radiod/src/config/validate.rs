@@ -123,6 +123,7 @@ pub fn validate(c: &Config) -> Vec<Finding> {
     v.scheduler(&c.scheduler);
     v.gateway(c);
     v.federation(&c.federation);
+    v.mocap_rooms(c);
     v.out
 }
 
@@ -823,6 +824,10 @@ impl Validator {
                 (MocapKind::Sim, Some(_)) => {
                     self.push(p.key("address"), other("simulated mocap has no address"))
                 }
+                (MocapKind::Federation, Some(_)) => self.push(
+                    p.key("address"),
+                    other("a federation source has no address: it takes its room's frames from whichever host publishes them"),
+                ),
                 (_, Some(a)) if a.trim().is_empty() || a.contains(char::is_whitespace) => self
                     .push(
                         p.key("address"),
@@ -1212,6 +1217,40 @@ impl Validator {
                 p.key("max_clients"),
                 range(g.max_clients, &format!("1-{GATEWAY_MAX_CLIENTS}")),
             );
+        }
+    }
+
+    /// Rooms: identifiers (a key chunk, `radiod/<lab>/mocap/<room>/frame`), under an enabled
+    /// `[federation]` one source each (two sources of one room would publish two interleaved
+    /// streams under one key), and a
+    /// `federation` source only under an enabled `[federation]`, with the frame its payload
+    /// is in (the API's world frame, z up: the default `zup_to_ned`).
+    fn mocap_rooms(&mut self, c: &Config) {
+        let mut seen = BTreeMap::new();
+        for (i, m) in c.mocap.iter().enumerate() {
+            let p = KeyPath::root().key("mocap").index(i);
+            self.name(p.key("room"), &m.room);
+            if c.federation.enabled {
+                self.unique(&mut seen, "mocap room", m.room.clone(), p.key("room"));
+            }
+            if m.kind != MocapKind::Federation {
+                continue;
+            }
+            if !c.federation.enabled {
+                self.push(
+                    p.key("kind"),
+                    other("a federation source needs `[federation] enabled = true`"),
+                );
+            }
+            if m.frame != FrameTransform::default() {
+                self.push(
+                    p.key("frame"),
+                    other(
+                        "a federation source's frames are in the API's world frame (z up): \
+                         leave `frame` at its default; the publishing host applies its own",
+                    ),
+                );
+            }
         }
     }
 

@@ -106,6 +106,7 @@ async fn a_natnet_server_that_never_answers_fails_the_mocap_check_with_its_state
         interface: None,
         frame: Default::default(),
         stale_after_ms: 200,
+        room: crate::config::DEFAULT_ROOM.to_owned(),
     }];
     let r = run(c, DaemonOptions::default(), quick()).await;
     let m = find(&r, "cf1", "mocap");

@@ -8,6 +8,9 @@
 //!   statistics published through a [`tokio::sync::watch`].
 //! - `sim` (feature `sim`): the simulated source, which reads the sim world's mocap model and
 //!   delivers to a [`PoseSink`] like the other two.
+//! - A `federation` source is another host's frames of the room, over Zenoh
+//!   (`crate::federation::mocap`); under `[federation]` every other source's sink also
+//!   publishes its room's frames.
 //!
 //! The network sources decode with the sans-IO `mocap` crate and hand every frame (all bodies
 //! at once) to a [`PoseSink`]: one [`PoseSink::poses`] call per frame. [`spawn_source`] picks
@@ -102,6 +105,13 @@ pub struct MocapStats {
     pub last_error: Option<String>,
     /// Poses of bodies beyond [`net::MAX_TRACKED_BODIES`], delivered but not in `bodies`.
     pub untracked_poses: u64,
+    /// A `federation` source's frames not newer than the newest taken (duplicates, late
+    /// arrivals), dropped (`federation::mocap`).
+    pub stale_frames: u64,
+    /// A `federation` source's frames skipped by the publisher's sequence (lost on the way).
+    pub lost_frames: u64,
+    /// A `federation` source's samples dropped because its inbox was full.
+    pub queue_drops: u64,
     pub bodies: BTreeMap<String, BodyStats>,
 }
 
@@ -112,6 +122,11 @@ pub enum MocapError {
         "mocap kind `sim` is served by the simulated world (mocap::sim), not a network source"
     )]
     SimKind,
+    #[error(
+        "mocap kind `federation` is served by the federation (federation::mocap), not a \
+         network source"
+    )]
+    FederationKind,
     #[error("mocap source {kind:?} needs an address")]
     MissingAddress { kind: MocapKind },
     #[error("mocap address {address:?} is not host[:port]")]
@@ -149,5 +164,6 @@ pub fn spawn_source(
         MocapKind::Natnet => natnet::spawn(config, net::NetTuning::default(), sink, shutdown),
         MocapKind::Vrpn => vrpn::spawn(config, net::NetTuning::default(), sink, shutdown),
         MocapKind::Sim => Err(MocapError::SimKind),
+        MocapKind::Federation => Err(MocapError::FederationKind),
     }
 }

@@ -385,6 +385,13 @@ impl StatsKeeper {
         self.publish(Instant::now());
     }
 
+    /// A federation source's own counters (`federation::mocap`), published with the rest.
+    pub(crate) fn federation_counts(&mut self, stale: u64, lost: u64, queue_drops: u64) {
+        self.stats.stale_frames = stale;
+        self.stats.lost_frames = lost;
+        self.stats.queue_drops = queue_drops;
+    }
+
     /// When the next periodic publication is due.
     pub(crate) fn next_publish(&self) -> Instant {
         self.last_publish

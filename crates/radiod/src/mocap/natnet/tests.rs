@@ -213,6 +213,7 @@ fn config(cmd: SocketAddr) -> MocapConfig {
         interface: Some(Ipv4Addr::LOCALHOST),
         frame: FrameTransform::default(),
         stale_after_ms: 200,
+        room: crate::config::DEFAULT_ROOM.to_owned(),
     }
 }
 

@@ -149,6 +149,7 @@ fn config(addr: SocketAddr) -> MocapConfig {
         interface: None,
         frame: FrameTransform::default(),
         stale_after_ms: 200,
+        room: crate::config::DEFAULT_ROOM.to_owned(),
     }
 }
 
