@@ -90,6 +90,11 @@ struct Args {
     /// `federation.lease_ms`).
     #[arg(long, value_name = "MS")]
     federation_lease_ms: Option<u32>,
+    /// Take room ROOM's mocap frames from the federation, in place of the config's (or the
+    /// simulator's) mocap sources: a `[[mocap]] kind = "federation"` source of that room
+    /// (docs/federation.md, "Mocap across hosts").
+    #[arg(long, value_name = "ROOM")]
+    mocap_federation: Option<String>,
     #[cfg(feature = "sim")]
     /// With --sim N: name the Crazyflies cfK..cfK+N-1 instead of cf1..cfN (their sim:// URIs
     /// stay 1..N), so that several simulated hosts of one federated lab have disjoint names.
@@ -308,6 +313,21 @@ fn apply_flags(args: &Args, config: &mut Config) {
     }
     if let Some(ms) = args.federation_lease_ms {
         f.lease_ms = ms;
+    }
+    if let Some(room) = &args.mocap_federation {
+        let stale_after_ms = config
+            .mocap
+            .first()
+            .map_or_else(radiod::config::stale_ms, |m| m.stale_after_ms);
+        config.mocap = vec![radiod::config::MocapConfig {
+            kind: radiod::config::MocapKind::Federation,
+            address: None,
+            multicast_group: None,
+            interface: None,
+            frame: radiod::config::FrameTransform::default(),
+            stale_after_ms,
+            room: room.clone(),
+        }];
     }
 }
 

@@ -152,6 +152,8 @@ pub struct Daemon {
     world: Option<crate::sim_fleet::SharedWorld>,
     /// One per network mocap source (NatNet, VRPN), in config order.
     mocap_stats: Vec<tokio::sync::watch::Receiver<crate::mocap::MocapStats>>,
+    /// The mocap sources' ends of the federation (crate::federation::mocap).
+    mocap_links: crate::federation::mocap::MocapLinks,
     /// `sim://k` → (radio name, target), for Crazyflies added at run time.
     sim_slots: BTreeMap<u32, (String, Target)>,
     tasks: std::sync::Mutex<Vec<JoinHandle<()>>>,
@@ -253,9 +255,12 @@ impl Daemon {
         }
 
         let poses = PoseRouter::new(Arc::clone(&fleet), recording.clone());
+        // Under [federation], each local source's frames are published too, and a
+        // `federation` source takes another host's (crate::federation::mocap).
+        let mut mocap_links = crate::federation::mocap::MocapLinks::new(&config);
         #[cfg(feature = "sim")]
         if let Some(w) = &world {
-            air::sim::start_mocap(&config, w, &poses, &shutdown, &mut tasks)?;
+            air::sim::start_mocap(&config, w, &poses, &mocap_links, &shutdown, &mut tasks)?;
         }
         start_udp_truth_poses(&config, &fleet, &poses, &shutdown, &mut tasks);
         let mut mocap_stats = Vec::new();
@@ -263,7 +268,26 @@ impl Daemon {
             if m.kind == MocapKind::Sim {
                 continue;
             }
-            let sink: Arc<dyn crate::mocap::PoseSink> = Arc::new(poses.clone());
+            if m.kind == MocapKind::Federation {
+                let stale = std::time::Duration::from_millis(u64::from(m.stale_after_ms));
+                let (task, stats) = mocap_links
+                    .spawn_inbox(
+                        &m.room,
+                        stale,
+                        Arc::new(poses.clone()),
+                        shutdown.child_token(),
+                    )
+                    .map_err(|e| StartError::Mocap {
+                        index,
+                        what: e.to_string(),
+                    })?;
+                mocap_stats.push(stats);
+                tasks.push(tokio::spawn(async move {
+                    let _ = task.await;
+                }));
+                continue;
+            }
+            let sink = mocap_links.tap(&m.room, Arc::new(poses.clone()));
             let source =
                 crate::mocap::spawn_source(m, sink, shutdown.child_token()).map_err(|e| {
                     StartError::Mocap {
@@ -316,6 +340,7 @@ impl Daemon {
             #[cfg(feature = "sim")]
             world,
             mocap_stats,
+            mocap_links,
             sim_slots,
             tasks: std::sync::Mutex::new(tasks),
             shutdown,
@@ -572,6 +597,11 @@ impl Daemon {
     /// Each network mocap source's rate, age and error counters (config order, sim left out).
     pub fn mocap_stats(&self) -> &[tokio::sync::watch::Receiver<crate::mocap::MocapStats>] {
         &self.mocap_stats
+    }
+
+    /// What the federation connects to publish and take mocap frames.
+    pub fn mocap_links(&self) -> &crate::federation::mocap::MocapLinks {
+        &self.mocap_links
     }
 
     /// Whether the radios are simulated (their Crazyflies then take packed thesis positions).

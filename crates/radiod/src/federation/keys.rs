@@ -6,9 +6,10 @@
 //! | `radiod/<lab>/host/<host>/cf/<name>` | liveliness token: the host flies Crazyflie `<name>` |
 //! | `radiod/<lab>/host/<host>/radio/<name>` | liveliness token: the host drives radio `<name>` |
 //! | `radiod/<lab>/cf/<name>/state` | `radiod.v1.CfState` (protobuf) at `state_rate_hz`, attachment: the publishing host's name |
+//! | `radiod/<lab>/mocap/<room>/frame` | `radiod.v1.MocapFrame` (protobuf): every frame of the room's mocap, from the host whose config has its source (`federation::mocap`) |
 //! | `radiod/<lab>/estop/<host>` | queryable: a `radiod.v1.EmergencyStopRequest` (protobuf) stops the host's part of its target; the reply is a `radiod.v1.EmergencyStopResponse`; parameter `from`: the asking host |
 //!
-//! Lab, host, Crazyflie and radio names are the config's identifiers (letters, digits, `_`,
+//! Lab, host, Crazyflie, radio and room names are the config's identifiers (letters, digits, `_`,
 //! `-`), so none of them holds a character Zenoh gives meaning to (`/ * $ # ?`).
 
 /// A liveliness token, parsed.
@@ -69,6 +70,21 @@ impl Keys {
     /// What the state subscriber listens to: every Crazyflie's state.
     pub fn all_states(&self) -> String {
         format!("radiod/{}/cf/*/state", self.lab)
+    }
+
+    /// Room `room`'s mocap frames.
+    pub fn mocap_frame(&self, room: &str) -> String {
+        format!("radiod/{}/mocap/{room}/frame", self.lab)
+    }
+
+    /// The room a mocap frame key is about.
+    pub fn parse_mocap_frame<'k>(&self, key: &'k str) -> Result<&'k str, KeyError> {
+        match self.rest(key)?.as_slice() {
+            ["mocap", room, "frame"] if !room.is_empty() => Ok(*room),
+            _ => Err(KeyError::Unknown {
+                key: key.to_owned(),
+            }),
+        }
     }
 
     /// Host `host`'s emergency-stop queryable.
@@ -194,5 +210,27 @@ mod tests {
         assert!(k.parse_estop("radiod/room2/estop/b").is_err());
         assert!(k.parse_state("radiod/room1/cf//state").is_err());
         assert!(k.parse_state("radiod/room1/cf/x/pose").is_err());
+    }
+
+    #[test]
+    fn mocap_frame_keys_round_trip() {
+        let k = Keys::new("lab1");
+        assert_eq!(k.mocap_frame("north"), "radiod/lab1/mocap/north/frame");
+        assert_eq!(k.parse_mocap_frame(&k.mocap_frame("north")), Ok("north"));
+        for bad in [
+            "radiod/lab1/mocap//frame",
+            "radiod/lab1/mocap/north",
+            "radiod/lab1/mocap/north/frame/x",
+            "radiod/lab1/mocap/north/pose",
+        ] {
+            assert!(
+                matches!(k.parse_mocap_frame(bad), Err(KeyError::Unknown { .. })),
+                "{bad}"
+            );
+        }
+        assert!(matches!(
+            k.parse_mocap_frame("radiod/lab2/mocap/north/frame"),
+            Err(KeyError::OtherLab { .. })
+        ));
     }
 }

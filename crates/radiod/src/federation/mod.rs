@@ -13,6 +13,10 @@
 //! fleet (tokens for Crazyflies added or removed at run time), publishes each local
 //! Crazyflie's state at the configured rate and lets time pass in the view.
 //!
+//! [`mocap`] shares each room's motion capture: the host with the room's source publishes its
+//! frames (`radiod/<lab>/mocap/<room>/frame`), a `kind = "federation"` source on another host
+//! takes them into its own pose router (its module docs: order, queues, a vanished publisher).
+//!
 //! # Emergency stop
 //! Flight.EmergencyStop on any host stops that host's part of the target at once, then asks
 //! every other live host's queryable (`radiod/<lab>/estop/<host>`) to stop its part, and waits
@@ -28,6 +32,9 @@
 //! - Outgoing states: Zenoh's own bounded transmission queue, with congestion control
 //!   `Drop`: a slow or stalled subscriber loses states, never holds up the publisher. What
 //!   `put` refuses is counted ([`FederationStats::publish_errors`]).
+//! - Mocap frames: bounded queues on both sides of Zenoh, each full one dropping and
+//!   counting the newest frame; real-time priority, express, congestion control `Drop`
+//!   ([`mocap`]).
 //! - Tokens: one per host, radio and Crazyflie, declared and dropped by the task; Zenoh
 //!   drops all of a host's at once when its session closes or its lease runs out.
 //!
@@ -43,6 +50,7 @@
 #![allow(clippy::result_large_err)]
 
 pub mod keys;
+pub mod mocap;
 #[cfg(feature = "federation")]
 pub mod session;
 pub mod view;

@@ -119,10 +119,16 @@ pub fn start_mocap(
     config: &Config,
     world: &crate::sim_fleet::SharedWorld,
     poses: &PoseRouter,
+    links: &crate::federation::mocap::MocapLinks,
     shutdown: &CancellationToken,
     tasks: &mut Vec<JoinHandle<()>>,
 ) -> Result<(), StartError> {
-    let Some(index) = config.mocap.iter().position(|m| m.kind == MocapKind::Sim) else {
+    let Some((index, source)) = config
+        .mocap
+        .iter()
+        .enumerate()
+        .find(|(_, m)| m.kind == MocapKind::Sim)
+    else {
         return Ok(());
     };
     // The world's vehicles are named cf1..cfN after their sim:// number; the config's
@@ -138,7 +144,7 @@ pub fn start_mocap(
             _ => None,
         })
         .collect();
-    let sink: Arc<dyn crate::mocap::PoseSink> = Arc::new(poses.clone());
+    let sink = links.tap(&source.room, Arc::new(poses.clone()));
     let task = crate::mocap::sim::spawn(
         world.clone(),
         &bodies,
