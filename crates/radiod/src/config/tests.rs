@@ -1397,7 +1397,7 @@ fn mocap_rooms_and_federation_sources_are_checked_by_line() {
     );
     let e = err("[[mocap]]\nkind = \"federation\"\n");
     assert!(
-        e.starts_with("t.toml:2:8: [[mocap]] #1 kind: a federation source needs `[federation]"),
+        e.starts_with("t.toml:2:1: [[mocap]] #1 kind: a federation source needs `[federation]"),
         "{e}"
     );
     let e = err("[[mocap]]\nkind = \"sim\"\nroom = \"a/b\"\n");
