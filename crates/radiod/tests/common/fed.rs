@@ -1,0 +1,195 @@
+//! Helpers of the federation tests: `radiod --sim` processes federated over TCP loopback
+//! (included by `#[path]` from each federation test file).
+#![allow(dead_code)]
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use radiod_api::v1 as pb;
+use tonic::transport::Channel;
+
+/// The lease the hosts run with.
+pub const LEASE: Duration = Duration::from_millis(2000);
+
+pub fn free_port() -> u16 {
+    let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    probe.local_addr().unwrap().port()
+}
+
+/// One radiod process, killed when dropped; its stderr goes to a file printed on failure.
+pub struct Host {
+    pub name: &'static str,
+    pub child: Child,
+    pub grpc: SocketAddr,
+    pub zenoh: String,
+    pub log: PathBuf,
+}
+
+impl Host {
+    pub fn start(dir: &Path, name: &'static str, first: u32, n: u32, connect: &[&str]) -> Host {
+        let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
+        let zenoh = format!("tcp/127.0.0.1:{}", free_port());
+        let log = dir.join(format!("{name}.log"));
+        let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
+        c.args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
+            .args(["--sim-threads", "1", "--no-record", "--no-uwb"])
+            .args(["--listen", &grpc.to_string()])
+            .args(["--federation-host", name, "--federation-lab", "fedtest"])
+            .args(["--federation-listen", &zenoh])
+            .args(["--federation-lease-ms", &LEASE.as_millis().to_string()])
+            .args(["--log", "info,zenoh=warn"])
+            .arg("--recording-dir")
+            .arg(dir.join(format!("{name}-rec")));
+        for e in connect {
+            c.args(["--federation-connect", e]);
+        }
+        let child = c
+            .env_remove("RADIOD_TOKEN")
+            .env_remove("RADIOD_LISTEN")
+            .env_remove("RADIOD_LOG")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .unwrap();
+        Host {
+            name,
+            child,
+            grpc,
+            zenoh,
+            log,
+        }
+    }
+
+    pub async fn fleet(&self) -> pb::fleet_client::FleetClient<Channel> {
+        let ep = tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc)).unwrap();
+        for _ in 0..600 {
+            if let Ok(c) = ep.connect().await {
+                return pb::fleet_client::FleetClient::new(c);
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        panic!(
+            "{} did not serve within 60 s:\n{}",
+            self.name,
+            self.log_text()
+        );
+    }
+
+    pub async fn channel(&self) -> Channel {
+        tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc))
+            .unwrap()
+            .connect()
+            .await
+            .unwrap()
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    pub fn signal(&self, sig: &str) {
+        let ok = Command::new("kill")
+            .args([sig, &self.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill {sig} {}", self.name);
+    }
+}
+
+impl Drop for Host {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+pub async fn list(f: &mut pb::fleet_client::FleetClient<Channel>) -> Vec<pb::Cf> {
+    f.list_cfs(pb::ListCfsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .cfs
+}
+
+/// name → (host, remote, reachable).
+pub fn summary(cfs: &[pb::Cf]) -> Vec<(String, String, bool, bool)> {
+    cfs.iter()
+        .map(|c| {
+            let f = c.federation.clone().unwrap_or_default();
+            (c.name.clone(), f.host, f.remote, f.reachable)
+        })
+        .collect()
+}
+
+pub fn names(v: &[&str]) -> Option<pb::Target> {
+    Some(pb::Target {
+        selector: Some(pb::target::Selector::Names(pb::CfNames {
+            names: v.iter().map(|s| s.to_string()).collect(),
+        })),
+    })
+}
+
+/// Polls `check` on every host's list until it holds for all of them, or panics after
+/// `within` with the last lists and the logs. Returns how long it took.
+pub async fn until(
+    hosts: &[&Host],
+    within: Duration,
+    what: &str,
+    check: impl Fn(&str, &[pb::Cf]) -> bool,
+) -> Duration {
+    let t0 = Instant::now();
+    let mut clients = Vec::new();
+    for h in hosts {
+        clients.push(h.fleet().await);
+    }
+    loop {
+        let mut last = Vec::new();
+        for (h, c) in hosts.iter().zip(clients.iter_mut()) {
+            let cfs = list(c).await;
+            last.push((h.name, check(h.name, &cfs), summary(&cfs)));
+        }
+        if last.iter().all(|(_, ok, _)| *ok) {
+            return t0.elapsed();
+        }
+        if t0.elapsed() > within {
+            let logs: String = hosts
+                .iter()
+                .map(|h| format!("--- {}\n{}", h.name, h.log_text()))
+                .collect();
+            panic!("{what}: not within {within:?}: {last:#?}\n{logs}");
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// `text` without the terminal's colour codes (`ESC [ … m`).
+pub fn plain(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for d in chars.by_ref() {
+                if d == 'm' {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+pub fn expect_fleet(cfs: &[pb::Cf], me: &str, want: &[(&str, &str, bool)]) -> bool {
+    let got = summary(cfs);
+    got.len() == want.len()
+        && got
+            .iter()
+            .zip(want)
+            .all(|((n, h, remote, reach), (wn, wh, wreach))| {
+                n == wn && h == wh && *remote == (*wh != me) && reach == wreach
+            })
+}
