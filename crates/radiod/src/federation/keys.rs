@@ -7,6 +7,7 @@
 //! | `radiod/<lab>/host/<host>/radio/<name>` | liveliness token: the host drives radio `<name>` |
 //! | `radiod/<lab>/cf/<name>/state` | `radiod.v1.CfState` (protobuf) at `state_rate_hz`, attachment: the publishing host's name |
 //! | `radiod/<lab>/estop/<host>` | queryable: a `radiod.v1.EmergencyStopRequest` (protobuf) stops the host's part of its target; the reply is a `radiod.v1.EmergencyStopResponse`; parameter `from`: the asking host |
+//! | `radiod/<lab>/cmd/<host>/<Service>/<Method>` | queryable: a forwarded command (e.g. `Flight/Takeoff`); the payload is the method's gRPC request (protobuf), the reply its response or, as an error reply, a `radiod.v1.ForwardError`; parameter `from`: the asking host |
 //!
 //! Lab, host, Crazyflie and radio names are the config's identifiers (letters, digits, `_`,
 //! `-`), so none of them holds a character Zenoh gives meaning to (`/ * $ # ?`).
@@ -88,6 +89,35 @@ impl Keys {
             _ => Err(KeyError::Unknown {
                 key: key.to_owned(),
             }),
+        }
+    }
+
+    /// Host `host`'s command queryable for `method` (`Service/Method`, e.g. `Lease/RenewLease`).
+    pub fn cmd(&self, host: &str, method: &str) -> String {
+        format!("radiod/{}/cmd/{host}/{method}", self.lab)
+    }
+
+    /// What host `host` declares its command queryable on: every method.
+    pub fn cmds_of(&self, host: &str) -> String {
+        format!("radiod/{}/cmd/{host}/*/*", self.lab)
+    }
+
+    /// The host and the `Service/Method` of a command key.
+    pub fn parse_cmd<'k>(&self, key: &'k str) -> Result<(&'k str, &'k str), KeyError> {
+        let prefix = format!("radiod/{}/cmd/", self.lab);
+        let unknown = || KeyError::Unknown {
+            key: key.to_owned(),
+        };
+        let Some(rest) = key.strip_prefix(prefix.as_str()) else {
+            self.rest(key)?;
+            return Err(unknown());
+        };
+        let (host, method) = rest.split_once('/').ok_or_else(unknown)?;
+        match method.split('/').collect::<Vec<_>>().as_slice() {
+            [service, name] if !host.is_empty() && !service.is_empty() && !name.is_empty() => {
+                Ok((host, method))
+            }
+            _ => Err(unknown()),
         }
     }
 
@@ -192,6 +222,27 @@ mod tests {
         assert!(k.parse_estop("radiod/room1/estop/").is_err());
         assert!(k.parse_estop("radiod/room1/estop/b/c").is_err());
         assert!(k.parse_estop("radiod/room2/estop/b").is_err());
+        assert_eq!(
+            k.parse_cmd(&k.cmd("c", "Flight/Takeoff")),
+            Ok(("c", "Flight/Takeoff"))
+        );
+        assert_eq!(k.cmds_of("c"), "radiod/room1/cmd/c/*/*");
+        for bad in [
+            "radiod/room1/cmd/c",
+            "radiod/room1/cmd/c/Flight",
+            "radiod/room1/cmd//Flight/Takeoff",
+            "radiod/room1/cmd/c/Flight/",
+            "radiod/room1/cmd/c/Flight/Takeoff/x",
+        ] {
+            assert!(
+                matches!(k.parse_cmd(bad), Err(KeyError::Unknown { .. })),
+                "{bad}"
+            );
+        }
+        assert!(matches!(
+            k.parse_cmd("radiod/room2/cmd/c/Flight/Takeoff"),
+            Err(KeyError::OtherLab { .. })
+        ));
         assert!(k.parse_state("radiod/room1/cf//state").is_err());
         assert!(k.parse_state("radiod/room1/cf/x/pose").is_err());
     }
