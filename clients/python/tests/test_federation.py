@@ -1,7 +1,8 @@
 """A real Zenoh peer against a federated ``radiod --sim 2`` (docs/federation.md): the Python
 ``eclipse-zenoh`` package reads the host's liveliness tokens and subscribes to its state keys,
 decoding each sample with the client's own stubs (``radiod.v1.CfState``), and stops a vehicle
-through the host's emergency-stop queryable with a stub-built ``radiod.v1.EmergencyStopRequest``."""
+through the host's emergency-stop queryable with a stub-built ``radiod.v1.EmergencyStopRequest``;
+it leases and commands a vehicle through the command queryable."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from typing import TYPE_CHECKING, cast
 import pytest
 
 from radiod_client.testing import RadiodProcess, find_radiod, free_port, spawn_radiod
-from radiod_client.v1 import common_pb2, flight_pb2, telemetry_pb2
+from radiod_client.v1 import common_pb2, flight_pb2, forward_pb2, lease_pb2, telemetry_pb2
 
 if TYPE_CHECKING:
     # The module as mypy sees it (eclipse-zenoh ships its stubs); at run time it comes from
@@ -144,3 +145,46 @@ def test_a_zenoh_peer_stops_a_vehicle_through_the_estop_queryable(
     log = re.sub(r"\x1b\[[0-9;]*m", "", daemon.log())
     lines = log.splitlines()
     assert any("emergency stop" in ln and "from=pytest-peer" in ln for ln in lines), log
+
+
+def test_a_zenoh_peer_sends_commands_through_the_command_queryable(
+    host: tuple[RadiodProcess, str],
+) -> None:
+    """A lease and commands as forwarded commands (docs/federation.md, "Commands and leases
+    across hosts"): the payloads are the gRPC requests, the replies the responses or a
+    ``radiod.v1.ForwardError``. Runs after the tests above: cf1 is READY."""
+    daemon, endpoint = host
+    cmd = f"radiod/{LAB}/cmd/ground-a"
+    cf1 = common_pb2.Target(names=common_pb2.CfNames(names=["cf1"]))
+
+    def ask(s: zenoh_t.Session, method: str, payload: bytes) -> zenoh_t.Reply:
+        replies = list(s.get(f"{cmd}/{method}?from=pytest-peer", payload=payload, timeout=10.0))
+        assert len(replies) == 1, replies
+        return replies[0]
+
+    with session(endpoint) as s:
+        acquire = lease_pb2.AcquireLeaseRequest(target=cf1, holder="pytest-peer")
+        r = ask(s, "Lease/AcquireLease", acquire.SerializeToString())
+        assert r.ok is not None, r.err.payload.to_bytes() if r.err else r
+        lease = lease_pb2.AcquireLeaseResponse.FromString(r.ok.payload.to_bytes()).lease
+        assert list(lease.names) == ["cf1"] and lease.holder == "pytest-peer", lease
+
+        # The owner checks the lease: a wrong one is PERMISSION_DENIED, as a ForwardError.
+        takeoff = flight_pb2.TakeoffRequest(target=cf1, lease_id="not-a-lease")
+        r = ask(s, "Flight/Takeoff", takeoff.SerializeToString())
+        assert r.err is not None, r
+        err = forward_pb2.ForwardError.FromString(r.err.payload.to_bytes())
+        assert err.code == 7 and err.host == "ground-a", err
+        assert "not-a-lease" in err.message, err
+
+        # A second acquire is refused (FAILED_PRECONDITION) naming the holder.
+        r = ask(s, "Lease/AcquireLease", acquire.SerializeToString())
+        assert r.err is not None, r
+        err = forward_pb2.ForwardError.FromString(r.err.payload.to_bytes())
+        assert err.code == 9 and "pytest-peer" in err.message, err
+
+        release = lease_pb2.ReleaseLeaseRequest(lease_id=lease.lease_id)
+        r = ask(s, "Lease/ReleaseLease", release.SerializeToString())
+        assert r.ok is not None, r
+        ended = lease_pb2.ReleaseLeaseResponse.FromString(r.ok.payload.to_bytes()).lease
+        assert ended.end_reason == lease_pb2.LEASE_END_REASON_RELEASED, (ended, daemon.log())

@@ -1,6 +1,6 @@
 //! Federation over Zenoh between real `radiod --sim` processes on loopback (docs/federation.md):
-//! three hosts with disjoint names list each other's vehicles; a command for another host's
-//! vehicle is refused, but an emergency stop reaches the hosts that fly its targets; a
+//! three hosts with disjoint names list each other's vehicles; a command naming two hosts'
+//! vehicles is refused, one for another host's goes there; an emergency stop reaches the hosts that fly its targets; a
 //! WatchFleet follows the other hosts' vehicles; a name two hosts claim is refused on both until one lets go; a host
 //! that is killed, or goes silent, is marked unreachable on the others within the bound; a
 //! silent host that wakes up rejoins.
@@ -123,18 +123,19 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
         ["cf1", "cf4"]
     );
 
-    // Commands for another host's vehicle are refused, naming the host.
+    // A lease or command naming two hosts' vehicles is refused, naming both; one for another
+    // host's vehicle goes to it (tests/federation_commands.rs), whose refusal names it.
     let mut lease_a = pb::lease_client::LeaseClient::new(a.channel().await);
     let e = lease_a
         .acquire_lease(pb::AcquireLeaseRequest {
-            target: names(&["cf5"]),
+            target: names(&["cf1", "cf5"]),
             holder: "test".into(),
             ..Default::default()
         })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
-    assert!(e.message().contains("flown by radiod host \"c\""), "{e:?}");
+    assert!(e.message().contains("c: cf5"), "{e:?}");
     let mut flight_a = pb::flight_client::FlightClient::new(a.channel().await);
     let e = flight_a
         .takeoff(pb::TakeoffRequest {
@@ -143,7 +144,8 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
         })
         .await
         .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+    assert!(e.message().contains("radiod host \"b\""), "{e:?}");
 
     // A fourth host claiming cf1 too: an alarm on a and on d, and neither leases it.
     let d = Host::start(dir.path(), "d", 1, 1, &[&a.zenoh]);

@@ -21,6 +21,13 @@
 //! listed unreachable. A host carries out any stop it is asked for (no lease is needed to
 //! stop, as on one host), logs it with the asking host's name and marks it in its recording.
 //!
+//! # Commands and leases across hosts
+//! A Lease or Flight call (Acquire, Renew, Release, KeepAlive; Arm, Takeoff, Land, GoTo) whose
+//! named Crazyflies are all another host's is forwarded to that host, which runs it through
+//! its own service and lease table and answers ([`forward`]; at most
+//! [`forward::COMMAND_QUERY_TIMEOUT`] per call, [`forward::MAX_FORWARDED_PER_HOST`] in flight
+//! per owner). A target naming several hosts' Crazyflies is refused.
+//!
 //! # Queues and what happens when they are full
 //! - Incoming (tokens, states): no queue of ours. Zenoh's callbacks update the view under a
 //!   `std` mutex held for one map update; no reader holds it across an `.await`. A state
@@ -32,9 +39,11 @@
 //!   drops all of a host's at once when its session closes or its lease runs out.
 //!
 //! # Invariants
-//! - A remote Crazyflie is never flown from here: commands for it are refused (forwarding is
-//!   a later step; the emergency stop is the one command every host passes on), and a name two live hosts claim is refused for takeoff and leases on both
-//!   until one lets go ([`Federation::check_unclaimed`]).
+//! - A remote Crazyflie is flown only through its owner, under the owner's lease: the
+//!   commands [`forward`] passes on are checked there (the owner's table is the only one that
+//!   holds its leases), the others are refused here; the emergency stop goes to every host.
+//!   A name two live hosts claim is refused for takeoff and leases on both until one lets go
+//!   ([`Federation::check_unclaimed`]).
 //! - A vanished host's vehicles are shown unreachable within `lease_ms` of its last word (at
 //!   once when its TCP connection closes, as on a crash); they are in their firmware's hands.
 //! - Nothing here runs without `[federation] enabled = true`.
@@ -42,6 +51,7 @@
 // The refusals are the gRPC API's own `Status`, returned by value as everywhere in `server`.
 #![allow(clippy::result_large_err)]
 
+pub mod forward;
 pub mod keys;
 #[cfg(feature = "federation")]
 pub mod session;
@@ -101,6 +111,8 @@ struct Shared {
     epoch: Instant,
     view: Mutex<FleetView>,
     stats: FederationStats,
+    /// Commands for other hosts' Crazyflies ([`forward`]).
+    forward: forward::Forwarding,
     /// The Zenoh session, once [`start`] has opened it (the emergency stop's queries).
     #[cfg(feature = "federation")]
     session: std::sync::OnceLock<zenoh::Session>,
@@ -122,6 +134,7 @@ impl Federation {
                 epoch: Instant::now(),
                 view: Mutex::new(FleetView::new(&config.host)),
                 stats: FederationStats::default(),
+                forward: forward::Forwarding::default(),
                 #[cfg(feature = "federation")]
                 session: std::sync::OnceLock::new(),
             }),
@@ -169,8 +182,9 @@ impl Federation {
     pub fn remote_refusal(&self, name: &str) -> Option<Status> {
         let owner = self.view().owner(name)?;
         Some(Status::failed_precondition(format!(
-            "{name} is flown by radiod host {owner:?} of lab {:?}: this host does not \
-             forward commands yet; send them to {owner}'s radiod",
+            "{name} is flown by radiod host {owner:?} of lab {:?}: this host forwards only \
+             the Lease calls and Flight Arm, Takeoff, Land, GoTo (and the emergency stop) to \
+             it; send this one to {owner}'s radiod",
             self.shared.keys.lab()
         )))
     }

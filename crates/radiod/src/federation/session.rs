@@ -266,6 +266,7 @@ pub async fn start(
         .callback(move |q| f.on_estop(&a, &runtime, q))
         .await
         .map_err(declare_error("the emergency-stop queryable"))?;
+    let commands = super::forward::declare(&session, &fed, api).await?;
     let mut fixed = vec![session
         .liveliness()
         .declare_token(keys.host(&me))
@@ -294,7 +295,7 @@ pub async fn start(
     tokio::spawn(async move {
         task.run(shutdown).await;
         // Dropped after the session's close, which undeclared them already.
-        drop((tokens, states, estops, fixed));
+        drop((tokens, states, estops, commands, fixed));
     });
     Ok(Some(fed))
 }

@@ -11,6 +11,9 @@
 //! still refuses one after the checks (its state changed in between), the status names the
 //! Crazyflies already commanded.
 //!
+//! A call whose named Crazyflies are all another federated host's is forwarded to that host
+//! first thing (`federation::forward`); the owner validates and checks it.
+//!
 //! # Setpoints by firmware
 //! Every setpoint is validated here (finite, speed at most `max_speed`, a unit quaternion) and
 //! converted to NED; the session core picks the packet (`fleet::core::motion`):
@@ -48,6 +51,7 @@ use super::convert::{
 };
 use super::Api;
 use crate::config::FirmwareKind;
+use crate::federation::forward::{self, Method};
 use crate::fleet::{GoTo, MotionKind, SessionError, SessionHandle, SessionState, StreamSetpoint};
 
 /// What a partial failure says happened to the Crazyflies a command reached first.
@@ -259,6 +263,10 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::ArmRequest>,
     ) -> Result<Response<pb::ArmResponse>, Status> {
+        let names_given = forward::target_names(request.get_ref().target.as_ref());
+        if let Some(r) = forward::forwarded(&self.api, &request, &names_given, Method::Arm).await? {
+            return Ok(Response::new(r));
+        }
         use SessionState as S;
         let r = request.into_inner();
         let names = resolve(&self.api, r.target.as_ref(), false)?;
@@ -298,6 +306,12 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::TakeoffRequest>,
     ) -> Result<Response<pb::TakeoffResponse>, Status> {
+        let names_given = forward::target_names(request.get_ref().target.as_ref());
+        if let Some(r) =
+            forward::forwarded(&self.api, &request, &names_given, Method::Takeoff).await?
+        {
+            return Ok(Response::new(r));
+        }
         use SessionState as S;
         let r = request.into_inner();
         let height = if r.height == 0.0 {
@@ -372,6 +386,11 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::LandRequest>,
     ) -> Result<Response<pb::LandResponse>, Status> {
+        let names_given = forward::target_names(request.get_ref().target.as_ref());
+        if let Some(r) = forward::forwarded(&self.api, &request, &names_given, Method::Land).await?
+        {
+            return Ok(Response::new(r));
+        }
         use SessionState as S;
         let r = request.into_inner();
         duration_in(r.duration, "duration", (0.5, 30.0))?;
@@ -398,6 +417,11 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::GoToRequest>,
     ) -> Result<Response<pb::GoToResponse>, Status> {
+        let names_given = vec![request.get_ref().cf.clone()];
+        if let Some(r) = forward::forwarded(&self.api, &request, &names_given, Method::GoTo).await?
+        {
+            return Ok(Response::new(r));
+        }
         let r = request.into_inner();
         let goal = finite_vector(r.position.as_ref(), "position")?;
         let yaw = yaw(r.yaw, "yaw")?;

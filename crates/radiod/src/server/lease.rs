@@ -15,6 +15,12 @@
 //! its Crazyflie is refused with why. Its end applies no action (radiod is flying the vehicle
 //! itself).
 //!
+//! # Leases on other hosts' Crazyflies
+//! Under federation a lease on another host's Crazyflie lives in that host's table only: the
+//! calls are forwarded to it (`federation::forward`), and a KeepAlive through this host is a
+//! RenewLease per heartbeat there and a ReleaseLease when the stream ends
+//! ([`forward_keep_alive`]).
+//!
 //! # Bounds
 //! At most [`MAX_LEASES`] leases in force (RESOURCE_EXHAUSTED beyond); ended leases are kept
 //! for [`ENDED_KEPT`] so that a late Release or KeepAlive learns why, then forgotten. Expiry is
@@ -35,6 +41,7 @@ use super::convert::resolve;
 use super::fleet::{duration, timestamp};
 use super::stream::{self, DropOldestStream};
 use super::Api;
+use crate::federation::forward::{self, Method};
 use crate::fleet::LeaseEnd;
 
 pub const MAX_LEASES: usize = 256;
@@ -481,6 +488,76 @@ fn end_action(v: i32) -> Result<Option<EndAction>, Status> {
     }
 }
 
+/// A KeepAlive for a lease another host issued through this one: each heartbeat is a
+/// RenewLease forwarded to the owner, the stream's end (half-close, break, client gone) a
+/// ReleaseLease. When this host goes away instead, the owner's lease expires by its TTL.
+async fn forward_keep_alive(
+    f: crate::federation::Federation,
+    owner: String,
+    id: String,
+    mut input: Streaming<pb::KeepAliveRequest>,
+) -> Result<DropOldestStream<pb::KeepAliveResponse>, Status> {
+    let renew = pb::RenewLeaseRequest {
+        lease_id: id.clone(),
+    };
+    let first: pb::RenewLeaseResponse = f.forward(&owner, Method::RenewLease, &renew).await?;
+    let (tx, rx) = stream::channel(16, stamp_keepalive);
+    tx.send(pb::KeepAliveResponse {
+        lease: first.lease,
+        ended: false,
+        dropped: 0,
+    });
+    tokio::spawn(async move {
+        let release = pb::ReleaseLeaseRequest {
+            lease_id: id.clone(),
+            end_action: pb::LeaseEndAction::Unspecified as i32,
+        };
+        let mut poll = tokio::time::interval(EXPIRY_TICK);
+        loop {
+            tokio::select! {
+                m = input.next() => {
+                    match m {
+                        Some(Ok(hb)) => {
+                            if !hb.lease_id.is_empty() && hb.lease_id != id {
+                                tx.fail(Status::invalid_argument("a heartbeat named another lease"));
+                                return;
+                            }
+                            match f.forward::<_, pb::RenewLeaseResponse>(&owner, Method::RenewLease, &renew).await {
+                                Ok(r) => {
+                                    tx.send(pb::KeepAliveResponse { lease: r.lease, ended: false, dropped: 0 });
+                                }
+                                Err(e) => {
+                                    tx.fail(e);
+                                    return;
+                                }
+                            }
+                        }
+                        None | Some(Err(_)) => {
+                            match f.forward::<_, pb::ReleaseLeaseResponse>(&owner, Method::ReleaseLease, &release).await {
+                                Ok(r) => {
+                                    tx.send(pb::KeepAliveResponse { lease: r.lease, ended: true, dropped: 0 });
+                                }
+                                Err(e) => tracing::warn!(%owner, "cannot release a forwarded lease (it expires by its TTL): {e}"),
+                            }
+                            tx.close();
+                            return;
+                        }
+                    }
+                }
+                _ = poll.tick() => {
+                    if tx.is_cancelled() {
+                        if let Err(e) = f.forward::<_, pb::ReleaseLeaseResponse>(&owner, Method::ReleaseLease, &release).await {
+                            tracing::warn!(%owner, "cannot release a forwarded lease (it expires by its TTL): {e}");
+                        }
+                        return;
+                    }
+                }
+            }
+        }
+    });
+    Ok(rx)
+}
+
 /// `radiod.v1.Lease`.
 #[derive(Debug, Clone)]
 pub struct LeaseService {
@@ -503,6 +580,16 @@ impl Lease for LeaseService {
         &self,
         request: Request<pb::AcquireLeaseRequest>,
     ) -> Result<Response<pb::AcquireLeaseResponse>, Status> {
+        let given = forward::target_names(request.get_ref().target.as_ref());
+        if let Some((f, owner)) = forward::destination(&self.api, &request, &given)? {
+            let r: pb::AcquireLeaseResponse = f
+                .forward(&owner, Method::AcquireLease, request.get_ref())
+                .await?;
+            if let Some(l) = &r.lease {
+                f.forwarding().remember(&l.lease_id, &owner);
+            }
+            return Ok(Response::new(r));
+        }
         let r = request.into_inner();
         let names = resolve(&self.api, r.target.as_ref(), false)?;
         self.api.check_unclaimed(&names)?;
@@ -542,6 +629,14 @@ impl Lease for LeaseService {
         &self,
         request: Request<pb::RenewLeaseRequest>,
     ) -> Result<Response<pb::RenewLeaseResponse>, Status> {
+        if let Some((f, owner)) =
+            forward::lease_destination(&self.api, &request, &request.get_ref().lease_id)
+        {
+            let r = f
+                .forward(&owner, Method::RenewLease, request.get_ref())
+                .await?;
+            return Ok(Response::new(r));
+        }
         let info = self.api.leases.renew(&request.get_ref().lease_id)?;
         Ok(Response::new(pb::RenewLeaseResponse { lease: Some(info) }))
     }
@@ -565,6 +660,13 @@ impl Lease for LeaseService {
             ));
         }
         let id = first.lease_id;
+        // A KeepAlive is never forwarded to a host (the owner gets Renew and Release), so no
+        // request here carries `Forwarded`.
+        if let Some((f, owner)) = forward::lease_destination(&self.api, &Request::new(()), &id) {
+            return forward_keep_alive(f, owner, id, input)
+                .await
+                .map(|rx| Response::new(rx.holding(permit)));
+        }
         let info = self.api.leases.renew(&id)?;
         let (tx, rx) = stream::channel(16, stamp_keepalive);
         tx.send(pb::KeepAliveResponse {
@@ -644,6 +746,14 @@ impl Lease for LeaseService {
         &self,
         request: Request<pb::ReleaseLeaseRequest>,
     ) -> Result<Response<pb::ReleaseLeaseResponse>, Status> {
+        if let Some((f, owner)) =
+            forward::lease_destination(&self.api, &request, &request.get_ref().lease_id)
+        {
+            let r = f
+                .forward(&owner, Method::ReleaseLease, request.get_ref())
+                .await?;
+            return Ok(Response::new(r));
+        }
         let r = request.into_inner();
         let action = end_action(r.end_action)?;
         let e = self

@@ -1,6 +1,6 @@
 //! Helpers of the federation tests: `radiod --sim` processes federated over TCP loopback
 //! (included by `#[path]` from each federation test file).
-#![allow(dead_code)]
+#![allow(dead_code, unreachable_pub)]
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};

@@ -1,0 +1,627 @@
+//! Commands for another host's Crazyflies, forwarded to the host that flies them
+//! (`docs/federation.md`, "Commands and leases across hosts").
+//!
+//! ```text
+//!  client ─gRPC─▶ host A ─ Zenoh query radiod/<lab>/cmd/C/Flight/Takeoff (TakeoffRequest) ─▶ host C
+//!                   ◀──────────── reply: TakeoffResponse, or error reply: ForwardError ─────┘
+//! ```
+//!
+//! A command whose named Crazyflies are all another single host's goes to that host (its
+//! owner) as a query whose payload is the gRPC request; the owner runs it through its own
+//! gRPC service, lease checks included, as if its own client had sent it, and answers with the
+//! response or the status. A request an owner serves is marked [`Forwarded`], so it is served
+//! there or refused, never forwarded on. Leases therefore live only in the owner's table; this
+//! host remembers which owner issued the lease ids it passed on ([`Forwarding::remember`]) so
+//! that Renew, Release and KeepAlive for them go there too.
+//!
+//! What is forwarded: [`Method`]. A target that names Crazyflies of several hosts is refused
+//! (FAILED_PRECONDITION, saying which host flies which); a group or `all` target means this
+//! host's own Crazyflies, as before.
+//!
+//! # Bounds
+//! - Each forwarded call waits at most [`COMMAND_QUERY_TIMEOUT`] for its answer, then fails
+//!   UNAVAILABLE naming the owner; a call to a host the view shows vanished fails at once.
+//! - At most [`MAX_FORWARDED_PER_HOST`] calls in flight to one owner; one more is
+//!   RESOURCE_EXHAUSTED at once, naming the owner (nothing waits in a queue).
+//! - An owner serves at most [`MAX_SERVED`] forwarded calls at a time; one more is answered
+//!   RESOURCE_EXHAUSTED at once.
+//! - At most [`LEASES_REMEMBERED`] forwarded lease ids are remembered; beyond, the oldest is
+//!   forgotten (its Renew or Release through this host is then NOT_FOUND / PERMISSION_DENIED
+//!   as for any unknown lease; on the owner it still expires by its TTL).
+
+// The refusals are the gRPC API's own `Status`, returned by value as everywhere in `server`.
+#![allow(clippy::result_large_err)]
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Duration;
+
+use radiod_api::v1 as pb;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tonic::{Request, Status};
+
+use super::Federation;
+use crate::server::Api;
+
+/// How long a forwarded call waits for the owner's answer.
+pub const COMMAND_QUERY_TIMEOUT: Duration = Duration::from_secs(2);
+/// Forwarded calls in flight to one owner, at most.
+pub const MAX_FORWARDED_PER_HOST: usize = 16;
+/// Forwarded calls an owner serves at a time, at most.
+pub const MAX_SERVED: usize = 32;
+/// Forwarded lease ids remembered, at most (as many as one host's lease table holds).
+pub const LEASES_REMEMBERED: usize = crate::server::lease::MAX_LEASES;
+
+/// The gRPC methods a host forwards to the owner (and an owner serves for other hosts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Method {
+    AcquireLease,
+    RenewLease,
+    ReleaseLease,
+    Arm,
+    Takeoff,
+    Land,
+    GoTo,
+}
+
+impl Method {
+    pub const ALL: [Method; 7] = [
+        Method::AcquireLease,
+        Method::RenewLease,
+        Method::ReleaseLease,
+        Method::Arm,
+        Method::Takeoff,
+        Method::Land,
+        Method::GoTo,
+    ];
+
+    /// `Service/Method`, the last two chunks of its key.
+    pub fn path(self) -> &'static str {
+        match self {
+            Method::AcquireLease => "Lease/AcquireLease",
+            Method::RenewLease => "Lease/RenewLease",
+            Method::ReleaseLease => "Lease/ReleaseLease",
+            Method::Arm => "Flight/Arm",
+            Method::Takeoff => "Flight/Takeoff",
+            Method::Land => "Flight/Land",
+            Method::GoTo => "Flight/GoTo",
+        }
+    }
+
+    pub fn parse(path: &str) -> Option<Method> {
+        Method::ALL.into_iter().find(|m| m.path() == path)
+    }
+}
+
+/// In a request's extensions: another host forwarded it here (it is never forwarded on).
+#[derive(Debug, Clone)]
+pub struct Forwarded {
+    /// The host that forwarded it.
+    pub from: String,
+}
+
+/// This host's forwarding state: the bounds and the lease ids it passed on.
+#[derive(Debug)]
+pub struct Forwarding {
+    outgoing: Mutex<BTreeMap<String, Arc<Semaphore>>>,
+    served: Arc<Semaphore>,
+    leases: Mutex<LeaseRoutes>,
+}
+
+#[derive(Debug, Default)]
+struct LeaseRoutes {
+    owner: BTreeMap<String, String>,
+    order: VecDeque<String>,
+}
+
+impl Default for Forwarding {
+    fn default() -> Forwarding {
+        Forwarding {
+            outgoing: Mutex::default(),
+            served: Arc::new(Semaphore::new(MAX_SERVED)),
+            leases: Mutex::default(),
+        }
+    }
+}
+
+impl Forwarding {
+    /// A slot for one more call to `owner`, or RESOURCE_EXHAUSTED.
+    pub fn permit(&self, owner: &str) -> Result<OwnedSemaphorePermit, Status> {
+        let sem = self
+            .outgoing
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .entry(owner.to_owned())
+            .or_insert_with(|| Arc::new(Semaphore::new(MAX_FORWARDED_PER_HOST)))
+            .clone();
+        sem.try_acquire_owned().map_err(|_| {
+            Status::resource_exhausted(format!(
+                "{MAX_FORWARDED_PER_HOST} commands are already on their way to radiod host \
+                 {owner:?}: try again when they are answered"
+            ))
+        })
+    }
+
+    /// A slot to serve one more forwarded call, or RESOURCE_EXHAUSTED.
+    pub fn serve_permit(&self) -> Result<OwnedSemaphorePermit, Status> {
+        self.served.clone().try_acquire_owned().map_err(|_| {
+            Status::resource_exhausted(format!(
+                "this host is already serving {MAX_SERVED} forwarded commands"
+            ))
+        })
+    }
+
+    /// `lease_id` was issued by `owner` through this host.
+    pub fn remember(&self, lease_id: &str, owner: &str) {
+        let mut l = self.leases.lock().unwrap_or_else(PoisonError::into_inner);
+        if l.owner
+            .insert(lease_id.to_owned(), owner.to_owned())
+            .is_none()
+        {
+            l.order.push_back(lease_id.to_owned());
+        }
+        while l.order.len() > LEASES_REMEMBERED {
+            if let Some(old) = l.order.pop_front() {
+                l.owner.remove(&old);
+            }
+        }
+    }
+
+    /// The host that issued `lease_id`, if it went through this host.
+    pub fn lease_owner(&self, lease_id: &str) -> Option<String> {
+        self.leases
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .owner
+            .get(lease_id)
+            .cloned()
+    }
+}
+
+/// Where a command naming `names` goes: `None` is here (every name is here, or unknown
+/// anywhere, which this host's own checks refuse), `Some(owner)` when every one is `owner`'s.
+/// Names of several hosts are FAILED_PRECONDITION.
+pub fn route(
+    local: &[String],
+    owner_of: impl Fn(&str) -> Option<String>,
+    names: &[String],
+) -> Result<Option<String>, Status> {
+    let mut by_host: BTreeMap<Option<String>, BTreeSet<&str>> = BTreeMap::new();
+    for n in names {
+        let to = if local.contains(n) { None } else { owner_of(n) };
+        by_host.entry(to).or_default().insert(n.as_str());
+    }
+    match by_host.len() {
+        0 => Ok(None),
+        1 => Ok(by_host.into_keys().next().flatten()),
+        _ => {
+            let parts: Vec<String> = by_host
+                .iter()
+                .map(|(h, ns)| {
+                    let h = h.as_deref().unwrap_or("this host");
+                    format!("{h}: {}", ns.iter().copied().collect::<Vec<_>>().join(", "))
+                })
+                .collect();
+            Err(Status::failed_precondition(format!(
+                "the target names Crazyflies of several radiod hosts ({}): a command or lease \
+                 covers one host's vehicles; send one per host",
+                parts.join("; ")
+            )))
+        }
+    }
+}
+
+/// The names a target gives (only a `names` target names any; a group or `all` is this
+/// host's own).
+pub fn target_names(target: Option<&pb::Target>) -> Vec<String> {
+    match target.and_then(|t| t.selector.as_ref()) {
+        Some(pb::target::Selector::Names(n)) => n.names.clone(),
+        _ => Vec::new(),
+    }
+}
+
+/// The federation and owner a request naming `names` is forwarded to; `None` when it is
+/// served here (no federation, forwarded here already, or [`route`] says here).
+pub fn destination<T>(
+    api: &Api,
+    request: &Request<T>,
+    names: &[String],
+) -> Result<Option<(Federation, String)>, Status> {
+    if request.extensions().get::<Forwarded>().is_some() {
+        return Ok(None);
+    }
+    let Some(f) = api.federation.get() else {
+        return Ok(None);
+    };
+    let local = api.daemon.fleet().names();
+    let owner = {
+        let view = f.view();
+        route(&local, |n| view.owner(n), names)?
+    };
+    Ok(owner.map(|o| (f.clone(), o)))
+}
+
+/// The federation and owner of a lease id this host does not hold but passed on.
+pub fn lease_destination<T>(
+    api: &Api,
+    request: &Request<T>,
+    lease_id: &str,
+) -> Option<(Federation, String)> {
+    if lease_id.is_empty()
+        || request.extensions().get::<Forwarded>().is_some()
+        || api.leases.info(lease_id).is_some()
+    {
+        return None;
+    }
+    let f = api.federation.get()?;
+    let owner = f.forwarding().lease_owner(lease_id)?;
+    Some((f.clone(), owner))
+}
+
+/// [`destination`], and when it is another host, the call forwarded there.
+pub async fn forwarded<Q, R>(
+    api: &Api,
+    request: &Request<Q>,
+    names: &[String],
+    method: Method,
+) -> Result<Option<R>, Status>
+where
+    Q: prost::Message,
+    R: prost::Message + Default,
+{
+    match destination(api, request, names)? {
+        Some((f, owner)) => f.forward(&owner, method, request.get_ref()).await.map(Some),
+        None => Ok(None),
+    }
+}
+
+/// The status a forwarded call's error reply carries, naming the host that gave it.
+pub fn status_of(e: &pb::ForwardError, owner: &str) -> Status {
+    let host = if e.host.is_empty() { owner } else { &e.host };
+    Status::new(
+        tonic::Code::from(e.code),
+        format!("radiod host {host:?}: {}", e.message),
+    )
+}
+
+impl Federation {
+    pub fn forwarding(&self) -> &Forwarding {
+        &self.shared.forward
+    }
+
+    /// UNAVAILABLE when the view shows `owner` vanished.
+    fn check_alive(&self, owner: &str) -> Result<(), Status> {
+        let alive = self
+            .view()
+            .hosts()
+            .iter()
+            .any(|h| h.name == owner && h.alive);
+        if alive {
+            Ok(())
+        } else {
+            Err(Status::unavailable(format!(
+                "radiod host {owner:?}, which flies this Crazyflie, is unreachable (vanished \
+                 from the federation); its vehicles are in their firmware's hands"
+            )))
+        }
+    }
+}
+
+#[cfg(not(feature = "federation"))]
+impl Federation {
+    /// Without Zenoh nothing is forwarded.
+    pub async fn forward<Q, R>(
+        &self,
+        owner: &str,
+        _method: Method,
+        _request: &Q,
+    ) -> Result<R, Status>
+    where
+        Q: prost::Message,
+        R: prost::Message + Default,
+    {
+        self.check_alive(owner)?;
+        Err(Status::unavailable(
+            "this radiod was built without federation: nothing is forwarded",
+        ))
+    }
+}
+
+#[cfg(feature = "federation")]
+mod zenoh_side {
+    use prost::Message;
+    use radiod_api::v1 as pb;
+    use radiod_api::v1::flight_server::Flight;
+    use radiod_api::v1::lease_server::Lease;
+    use tonic::{Request, Status};
+    use zenoh::qos::Priority;
+    use zenoh::query::{ConsolidationMode, Query, QueryTarget, Queryable};
+    use zenoh::sample::Locality;
+
+    use super::{status_of, Forwarded, Method, COMMAND_QUERY_TIMEOUT};
+    use crate::federation::{Federation, FederationError};
+    use crate::server::flight::FlightService;
+    use crate::server::lease::LeaseService;
+    use crate::server::Api;
+
+    impl Federation {
+        /// `request` sent to `owner` as `method`; its answer, or the owner's status (named),
+        /// or UNAVAILABLE when no answer came within [`COMMAND_QUERY_TIMEOUT`].
+        pub async fn forward<Q, R>(
+            &self,
+            owner: &str,
+            method: Method,
+            request: &Q,
+        ) -> Result<R, Status>
+        where
+            Q: Message,
+            R: Message + Default,
+        {
+            self.check_alive(owner)?;
+            let _permit = self.forwarding().permit(owner)?;
+            let Some(session) = self.shared.session.get() else {
+                return Err(Status::unavailable("federation has not started yet"));
+            };
+            let key = self.keys().cmd(owner, method.path());
+            let unreachable = || {
+                Status::unavailable(format!(
+                    "radiod host {owner:?}, which flies this Crazyflie, did not answer {} \
+                     within {COMMAND_QUERY_TIMEOUT:?}: unreachable",
+                    method.path()
+                ))
+            };
+            let replies = session
+                .get(format!("{key}?from={}", self.host()))
+                .payload(request.encode_to_vec())
+                .target(QueryTarget::BestMatching)
+                .consolidation(ConsolidationMode::None)
+                .allowed_destination(Locality::Remote)
+                .priority(Priority::InteractiveHigh)
+                .timeout(COMMAND_QUERY_TIMEOUT)
+                .await
+                .map_err(|e| Status::unavailable(format!("cannot send to {owner:?}: {e}")))?;
+            // The channel closes at Zenoh's timeout; ours is a backstop a little after it.
+            let first = tokio::time::timeout(
+                COMMAND_QUERY_TIMEOUT + COMMAND_QUERY_TIMEOUT / 4,
+                replies.recv_async(),
+            )
+            .await;
+            let reply = match first {
+                Ok(Ok(reply)) => reply,
+                _ => return Err(unreachable()),
+            };
+            match reply.result() {
+                Ok(sample) => R::decode(&*sample.payload().to_bytes()).map_err(|e| {
+                    Status::internal(format!(
+                        "radiod host {owner:?} answered {} with what does not decode: {e}",
+                        method.path()
+                    ))
+                }),
+                Err(e) => {
+                    let bytes = e.payload().to_bytes();
+                    Err(match pb::ForwardError::decode(&*bytes) {
+                        Ok(fe) => status_of(&fe, owner),
+                        Err(_) => Status::unknown(format!(
+                            "radiod host {owner:?}: {}",
+                            String::from_utf8_lossy(&bytes)
+                        )),
+                    })
+                }
+            }
+        }
+
+        /// A command another host forwarded: served by this host's own gRPC service on the
+        /// runtime (never on Zenoh's thread), answered with its response or status.
+        fn on_command(&self, api: &Api, runtime: &tokio::runtime::Handle, query: Query) {
+            let from = query
+                .parameters()
+                .get("from")
+                .unwrap_or("an unnamed host")
+                .to_owned();
+            let method = self
+                .keys()
+                .parse_cmd(query.key_expr().as_str())
+                .ok()
+                .and_then(|(_, path)| Method::parse(path));
+            let payload = query
+                .payload()
+                .map(|p| p.to_bytes().to_vec())
+                .unwrap_or_default();
+            let permit = self.forwarding().serve_permit();
+            let (api, me) = (api.clone(), self.host().to_owned());
+            runtime.spawn(async move {
+                let answer = match (method, permit) {
+                    (None, _) => Err(Status::unimplemented(format!(
+                        "{} is not a command radiod forwards",
+                        query.key_expr()
+                    ))),
+                    (_, Err(s)) => Err(s),
+                    (Some(m), Ok(_permit)) => serve(&api, m, &from, &payload).await,
+                };
+                let key = query.key_expr().clone();
+                let sent = match answer {
+                    Ok(bytes) => query.reply(key, bytes).await,
+                    Err(s) => {
+                        tracing::info!(%from, code = ?s.code(), "federation: a forwarded command refused: {}", s.message());
+                        let e = pb::ForwardError {
+                            code: s.code() as i32,
+                            message: s.message().to_owned(),
+                            host: me,
+                        };
+                        query.reply_err(e.encode_to_vec()).await
+                    }
+                };
+                if let Err(e) = sent {
+                    tracing::warn!(%from, "federation: cannot answer a forwarded command: {e}");
+                }
+            });
+        }
+    }
+
+    /// `payload` as `method`'s request, run through this host's service.
+    async fn serve(
+        api: &Api,
+        method: Method,
+        from: &str,
+        payload: &[u8],
+    ) -> Result<Vec<u8>, Status> {
+        fn request<Q: Message + Default>(payload: &[u8], from: &str) -> Result<Request<Q>, Status> {
+            let q = Q::decode(payload).map_err(|e| {
+                Status::invalid_argument(format!("the payload is not the method's request: {e}"))
+            })?;
+            let mut r = Request::new(q);
+            r.extensions_mut().insert(Forwarded {
+                from: from.to_owned(),
+            });
+            Ok(r)
+        }
+        let lease = LeaseService::new(api.clone());
+        let flight = FlightService::new(api.clone());
+        let p = payload;
+        let bytes = match method {
+            Method::AcquireLease => lease
+                .acquire_lease(request(p, from)?)
+                .await?
+                .into_inner()
+                .encode_to_vec(),
+            Method::RenewLease => lease
+                .renew_lease(request(p, from)?)
+                .await?
+                .into_inner()
+                .encode_to_vec(),
+            Method::ReleaseLease => lease
+                .release_lease(request(p, from)?)
+                .await?
+                .into_inner()
+                .encode_to_vec(),
+            Method::Arm => flight
+                .arm(request(p, from)?)
+                .await?
+                .into_inner()
+                .encode_to_vec(),
+            Method::Takeoff => flight
+                .takeoff(request(p, from)?)
+                .await?
+                .into_inner()
+                .encode_to_vec(),
+            Method::Land => flight
+                .land(request(p, from)?)
+                .await?
+                .into_inner()
+                .encode_to_vec(),
+            Method::GoTo => flight
+                .go_to(request(p, from)?)
+                .await?
+                .into_inner()
+                .encode_to_vec(),
+        };
+        tracing::info!(%from, method = method.path(), "federation: served a forwarded command");
+        Ok(bytes)
+    }
+
+    /// Declares this host's command queryable (every [`Method`]).
+    pub async fn declare(
+        session: &zenoh::Session,
+        fed: &Federation,
+        api: &Api,
+    ) -> Result<Queryable<()>, FederationError> {
+        let (f, a, runtime) = (fed.clone(), api.clone(), tokio::runtime::Handle::current());
+        session
+            .declare_queryable(fed.keys().cmds_of(fed.host()))
+            .callback(move |q| f.on_command(&a, &runtime, q))
+            .await
+            .map_err(|e| FederationError::Declare {
+                what: "the command queryable".to_owned(),
+                message: e.to_string(),
+            })
+    }
+}
+
+#[cfg(feature = "federation")]
+pub use zenoh_side::declare;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v(s: &[&str]) -> Vec<String> {
+        s.iter().map(|x| x.to_string()).collect()
+    }
+
+    #[test]
+    fn a_command_goes_to_the_one_host_that_flies_every_name_it_gives() {
+        let local = v(&["cf1", "cf2"]);
+        let owner = |n: &str| match n {
+            "cf5" | "cf6" => Some("c".to_owned()),
+            "cf3" => Some("b".to_owned()),
+            _ => None,
+        };
+        assert_eq!(route(&local, owner, &v(&["cf1", "cf2"])).unwrap(), None);
+        assert_eq!(route(&local, owner, &[]).unwrap(), None);
+        // Unknown anywhere: here, where the usual NOT_FOUND comes from.
+        assert_eq!(route(&local, owner, &v(&["cf9"])).unwrap(), None);
+        assert_eq!(
+            route(&local, owner, &v(&["cf5", "cf6"])).unwrap(),
+            Some("c".to_owned())
+        );
+        // A local name another host claims too stays here (the conflict check refuses it).
+        let claimed = |_: &str| Some("d".to_owned());
+        assert_eq!(route(&local, claimed, &v(&["cf1"])).unwrap(), None);
+        for mixed in [v(&["cf1", "cf5"]), v(&["cf3", "cf5"]), v(&["cf9", "cf5"])] {
+            let e = route(&local, owner, &mixed).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{mixed:?}");
+            assert!(e.message().contains("c: cf5"), "{e:?}");
+        }
+    }
+
+    #[test]
+    fn methods_round_trip_through_their_paths() {
+        for m in Method::ALL {
+            assert_eq!(Method::parse(m.path()), Some(m));
+        }
+        assert_eq!(Method::parse("Flight/EmergencyStop"), None);
+        assert_eq!(Method::parse("Flight"), None);
+    }
+
+    #[test]
+    fn bounds_refuse_beyond_and_forget_the_oldest_lease() {
+        let f = Forwarding::default();
+        let held: Vec<_> = (0..MAX_FORWARDED_PER_HOST)
+            .map(|_| f.permit("c").unwrap())
+            .collect();
+        let e = f.permit("c").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+        assert!(e.message().contains("\"c\""), "{e:?}");
+        // Another owner has its own slots.
+        assert!(f.permit("b").is_ok());
+        drop(held);
+        assert!(f.permit("c").is_ok());
+        let served: Vec<_> = (0..MAX_SERVED).map(|_| f.serve_permit().unwrap()).collect();
+        assert_eq!(
+            f.serve_permit().unwrap_err().code(),
+            tonic::Code::ResourceExhausted
+        );
+        drop(served);
+        for i in 0..=LEASES_REMEMBERED {
+            f.remember(&format!("l{i}"), "c");
+        }
+        assert_eq!(f.lease_owner("l0"), None);
+        assert_eq!(f.lease_owner("l1").as_deref(), Some("c"));
+        assert_eq!(
+            f.lease_owner(&format!("l{LEASES_REMEMBERED}")).as_deref(),
+            Some("c")
+        );
+    }
+
+    #[test]
+    fn an_error_reply_names_the_host_and_keeps_the_code() {
+        let e = pb::ForwardError {
+            code: tonic::Code::PermissionDenied as i32,
+            message: "lease x is unknown".into(),
+            host: "c".into(),
+        };
+        let s = status_of(&e, "c");
+        assert_eq!(s.code(), tonic::Code::PermissionDenied);
+        assert_eq!(s.message(), "radiod host \"c\": lease x is unknown");
+    }
+}

@@ -1,0 +1,209 @@
+//! Commands and leases across federated hosts (docs/federation.md, "Commands and leases across
+//! hosts"), between three real `radiod --sim` processes on loopback, one Crazyflie each (a:
+//! cf1, b: cf2, c: cf3): a lease and a takeoff sent to a for c's cf3 fly it on c, and its
+//! state is seen on a and c; a second client's lease on b is refused by c; a bad lease is
+//! refused, naming c; land, renew and release go through a; when b, which forwarded a lease's
+//! KeepAlive heartbeats, is killed, c's own expiry ends the lease and lands cf3; when c is killed, a answers
+//! its vehicle's commands UNAVAILABLE within the bound.
+#![cfg(all(feature = "sim", feature = "federation"))]
+
+#[path = "common/fed.rs"]
+mod fed;
+
+use std::time::{Duration, Instant};
+
+use fed::*;
+use radiod_api::v1 as pb;
+use tonic::transport::Channel;
+
+type Leases = pb::lease_client::LeaseClient<Channel>;
+type Flights = pb::flight_client::FlightClient<Channel>;
+
+/// `name`'s state in `cfs`.
+fn state_of(cfs: &[pb::Cf], name: &str) -> Option<pb::FlightState> {
+    cfs.iter().find(|c| c.name == name).map(|c| c.state())
+}
+
+fn secs(s: i64) -> Option<prost_types::Duration> {
+    Some(prost_types::Duration {
+        seconds: s,
+        nanos: 0,
+    })
+}
+
+async fn acquire(l: &mut Leases, holder: &str, ttl_s: i64) -> Result<pb::LeaseInfo, tonic::Status> {
+    let r = l
+        .acquire_lease(pb::AcquireLeaseRequest {
+            target: names(&["cf3"]),
+            holder: holder.into(),
+            ttl: secs(ttl_s),
+            end_action: pb::LeaseEndAction::Land as i32,
+            ..Default::default()
+        })
+        .await?;
+    Ok(r.into_inner().lease.unwrap())
+}
+
+/// Waits until `name` is in one of `want` on every host of `hosts`; panics after `within` with
+/// the states last seen and the logs.
+async fn until_state(hosts: &[&Host], name: &str, want: &[pb::FlightState], within: Duration) {
+    let t0 = Instant::now();
+    let mut clients = Vec::new();
+    for h in hosts {
+        clients.push(h.fleet().await);
+    }
+    loop {
+        let mut seen = Vec::new();
+        for (h, c) in hosts.iter().zip(clients.iter_mut()) {
+            seen.push((h.name, state_of(&list(c).await, name)));
+        }
+        if seen.iter().all(|(_, s)| s.is_some_and(|s| want.contains(&s))) {
+            return;
+        }
+        if t0.elapsed() > within {
+            let logs: String = hosts
+                .iter()
+                .map(|h| format!("--- {}\n{}", h.name, h.log_text()))
+                .collect();
+            panic!("{name} not {want:?} within {within:?}: {seen:?}\n{logs}");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+async fn takeoff(f: &mut Flights, lease_id: &str) -> Result<pb::TakeoffResponse, tonic::Status> {
+    f.takeoff(pb::TakeoffRequest {
+        target: names(&["cf3"]),
+        lease_id: lease_id.into(),
+        height: 0.5,
+        ..Default::default()
+    })
+    .await
+    .map(|r| r.into_inner())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lease() {
+    use pb::FlightState as S;
+    let dir = tempfile::tempdir().unwrap();
+    let a = Host::start(dir.path(), "a", 1, 1, &[]);
+    let b = Host::start(dir.path(), "b", 2, 1, &[&a.zenoh]);
+    let c = Host::start(dir.path(), "c", 3, 1, &[&a.zenoh, &b.zenoh]);
+    until(
+        &[&a, &b, &c],
+        Duration::from_secs(60),
+        "cf3 READY on every host",
+        |_, cfs| cfs.len() == 3 && state_of(cfs, "cf3") == Some(S::Ready),
+    )
+    .await;
+
+    // A lease for c's cf3 acquired on a is c's: a second client on b is refused by c.
+    let mut lease_a = Leases::new(a.channel().await);
+    let mut lease_b = Leases::new(b.channel().await);
+    let lease = acquire(&mut lease_a, "alice via a", 60).await.unwrap();
+    assert_eq!(lease.names, ["cf3"]);
+    let e = acquire(&mut lease_b, "bob via b", 10).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("radiod host \"c\""), "{e:?}");
+    assert!(e.message().contains("alice via a"), "{e:?}");
+
+    // A bad lease is refused by c, naming it; the right one flies cf3.
+    let mut flight_a = Flights::new(a.channel().await);
+    let e = takeoff(&mut flight_a, "not-a-lease").await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+    assert!(e.message().contains("radiod host \"c\""), "{e:?}");
+    let r = takeoff(&mut flight_a, &lease.lease_id).await.unwrap();
+    assert_eq!(r.names, ["cf3"]);
+    until_state(&[&a, &c], "cf3", &[S::Flying], Duration::from_secs(60)).await;
+
+    // Renew and land through a; a's own lease table never held it.
+    lease_a
+        .renew_lease(pb::RenewLeaseRequest {
+            lease_id: lease.lease_id.clone(),
+        })
+        .await
+        .unwrap();
+    let listed = lease_a
+        .list_leases(pb::ListLeasesRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .leases;
+    assert!(listed.is_empty(), "{listed:?}");
+    flight_a
+        .land(pb::LandRequest {
+            target: names(&["cf3"]),
+            lease_id: lease.lease_id.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    until_state(&[&a, &c], "cf3", &[S::Landed], Duration::from_secs(60)).await;
+    let ended = lease_a
+        .release_lease(pb::ReleaseLeaseRequest {
+            lease_id: lease.lease_id.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    assert_eq!(ended.end_reason(), pb::LeaseEndReason::Released);
+
+    // b leases cf3 (1 s TTL, land at the end), keeps it alive with a KeepAlive stream (each
+    // heartbeat a renewal forwarded to c), flies it, and is killed: c's expiry ends the lease
+    // and lands cf3.
+    let lease = acquire(&mut lease_b, "bob via b", 1).await.unwrap();
+    let beat = pb::KeepAliveRequest {
+        lease_id: lease.lease_id.clone(),
+    };
+    let (hb, rx) = tokio::sync::mpsc::channel(4);
+    hb.send(beat.clone()).await.unwrap();
+    let mut kept = lease_b
+        .keep_alive(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    let first = kept.message().await.unwrap().unwrap();
+    assert!(!first.ended, "{first:?}");
+    let beats = tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(Duration::from_millis(250)).await;
+            if hb.send(beat.clone()).await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut flight_b = Flights::new(b.channel().await);
+    takeoff(&mut flight_b, &lease.lease_id).await.unwrap();
+    until_state(&[&c], "cf3", &[S::Flying], Duration::from_secs(60)).await;
+    b.signal("-KILL");
+    until(
+        &[&c],
+        Duration::from_secs(30),
+        "cf3 landed by c when b's lease expired",
+        |_, cfs| {
+            matches!(state_of(cfs, "cf3"), Some(S::Landing | S::Landed))
+                && cfs.iter().all(|x| x.lease_holder.is_empty())
+        },
+    )
+    .await;
+    beats.abort();
+    assert!(
+        c.log_text().contains("served a forwarded command"),
+        "{}",
+        c.log_text()
+    );
+
+    // c is killed: a answers for cf3 UNAVAILABLE, naming c, within the bound.
+    c.signal("-KILL");
+    let t0 = Instant::now();
+    let e = acquire(&mut lease_a, "alice via a", 10).await.unwrap_err();
+    let took = t0.elapsed();
+    assert_eq!(e.code(), tonic::Code::Unavailable, "{e:?}");
+    assert!(e.message().contains("radiod host \"c\""), "{e:?}");
+    eprintln!("a answered for the killed owner's vehicle after {took:?}");
+    // The forwarded call's timeout (2 s) plus a wide margin for a loaded machine: never hangs.
+    assert!(took < Duration::from_secs(10), "{took:?}");
+}
