@@ -440,12 +440,15 @@ pub(crate) async fn wait_for(
         .map_err(rpc("WatchFleet"))?
         .into_inner();
     // The names come from ListCfs, so that the wait knows how many to expect before the
-    // snapshot events have all arrived. Only this host's: the commands waited for apply to
-    // them, and another federated host's vehicles (listed and watched too) never follow.
+    // snapshot events have all arrived. A group or `all` command applies to this host's own
+    // vehicles only, so another federated host's (listed and watched too) are left out; a
+    // command naming another host's vehicles went to that host, and its state is followed.
+    let named = matches!(target.selector, Some(pb::target::Selector::Names(_)));
+    let follows = |c: &pb::Cf| named || !remote(c);
     let list = conn.list_cfs(Some(target.clone())).await?;
     let mut cfs: BTreeMap<String, pb::Cf> = list
         .into_iter()
-        .filter(|c| !remote(c))
+        .filter(|c| follows(c))
         .map(|c| (c.name.clone(), c))
         .collect();
     let mut bar = Progress::new(label, cfs.len());
@@ -495,7 +498,7 @@ pub(crate) async fn wait_for(
                 bar.clear();
                 return Err(status_error("WatchFleet", &s));
             }
-            Ok(Some(Ok(ev))) if !ev.cf.as_ref().is_some_and(remote) => {
+            Ok(Some(Ok(ev))) if ev.cf.as_ref().is_none_or(follows) => {
                 apply_fleet_event(&mut cfs, ev)
             }
             Ok(Some(Ok(_))) => {}
