@@ -1,7 +1,7 @@
 //! Commands and leases across federated hosts (docs/federation.md, "Commands and leases across
 //! hosts"), between three real `radiod --sim` processes on loopback, one Crazyflie each (a:
 //! cf1, b: cf2, c: cf3): a lease and a takeoff sent to a for c's cf3 fly it on c, and its
-//! state is seen on a and c; a second client's lease on b is refused by c; a bad lease is
+//! state is seen on a (ListCfs, and a WatchFleet naming cf3) and c; a second client's lease on b is refused by c; a bad lease is
 //! refused, naming c; land, renew and release go through a; when b, which forwarded a lease's
 //! KeepAlive heartbeats, is killed, c's own expiry ends the lease and lands cf3; when c is killed, a answers
 //! its vehicle's commands UNAVAILABLE within the bound.
@@ -57,7 +57,10 @@ async fn until_state(hosts: &[&Host], name: &str, want: &[pb::FlightState], with
         for (h, c) in hosts.iter().zip(clients.iter_mut()) {
             seen.push((h.name, state_of(&list(c).await, name)));
         }
-        if seen.iter().all(|(_, s)| s.is_some_and(|s| want.contains(&s))) {
+        if seen
+            .iter()
+            .all(|(_, s)| s.is_some_and(|s| want.contains(&s)))
+        {
             return;
         }
         if t0.elapsed() > within {
@@ -112,9 +115,37 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     let e = takeoff(&mut flight_a, "not-a-lease").await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
     assert!(e.message().contains("radiod host \"c\""), "{e:?}");
+    // A watch on a naming cf3 follows it there (what `crazyctl takeoff --wait` reads).
+    let mut watch = a
+        .fleet()
+        .await
+        .watch_fleet(pb::WatchFleetRequest {
+            target: names(&["cf3"]),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     let r = takeoff(&mut flight_a, &lease.lease_id).await.unwrap();
     assert_eq!(r.names, ["cf3"]);
     until_state(&[&a, &c], "cf3", &[S::Flying], Duration::from_secs(60)).await;
+    let watched = tokio::time::timeout(Duration::from_secs(10), async {
+        let mut seen = Vec::new();
+        while let Some(ev) = watch.message().await.unwrap() {
+            let cf = ev.cf.clone().unwrap_or_default();
+            seen.push((ev.kind(), cf.name.clone(), cf.state()));
+            if cf.state() == S::Flying {
+                break;
+            }
+        }
+        seen
+    })
+    .await
+    .expect("the watch on a saw cf3 FLYING");
+    assert_eq!(
+        watched.first().map(|e| (e.0, e.1.as_str())),
+        Some((pb::FleetEventKind::Snapshot, "cf3")),
+        "{watched:?}"
+    );
 
     // Renew and land through a; a's own lease table never held it.
     lease_a

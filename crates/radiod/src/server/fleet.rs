@@ -407,10 +407,32 @@ impl Fleet for FleetService {
             .as_ref()
             .and_then(|t| t.selector.as_ref())
             .is_none_or(|s| matches!(s, pb::target::Selector::All(true)));
-        let names = resolve(&self.api, target.as_ref(), true)?;
+        // Another host's names, as ListCfs lists them: watched through the view.
+        let named = match target.as_ref().and_then(|t| t.selector.as_ref()) {
+            Some(pb::target::Selector::Names(n)) => Some(n.names.clone()),
+            _ => None,
+        };
+        let (remote, names) = match named {
+            Some(given) => {
+                let local = self.api.daemon.fleet().names();
+                let (here, remote): (Vec<String>, Vec<String>) = given
+                    .into_iter()
+                    .partition(|x| local.contains(x) || self.api.remote_cf(x).is_none());
+                let names = if here.is_empty() && !remote.is_empty() {
+                    Vec::new()
+                } else {
+                    let here = pb::Target {
+                        selector: Some(pb::target::Selector::Names(pb::CfNames { names: here })),
+                    };
+                    resolve(&self.api, Some(&here), true)?
+                };
+                (remote, names)
+            }
+            None => (Vec::new(), resolve(&self.api, target.as_ref(), true)?),
+        };
         let (tx, rx) = stream::channel(WATCH_CAPACITY, stamp_watch);
         let api = self.api.clone();
-        tokio::spawn(watch_task(api, names, follow_all, tx));
+        tokio::spawn(watch_task(api, names, remote, follow_all, tx));
         Ok(Response::new(rx.holding(permit)))
     }
 
@@ -561,6 +583,7 @@ const TRUTH_BLOCK: &str = "truth";
 async fn watch_task(
     api: Api,
     names: Vec<String>,
+    remote: Vec<String>,
     follow_all: bool,
     tx: stream::DropOldest<pb::WatchFleetResponse>,
 ) {
@@ -602,6 +625,11 @@ async fn watch_task(
         if follow_all {
             for c in api.remote_cfs() {
                 out.entry(c.name.clone()).or_insert(c);
+            }
+        }
+        for n in &remote {
+            if let Some(c) = api.remote_cf(n) {
+                out.entry(n.clone()).or_insert(c);
             }
         }
         out

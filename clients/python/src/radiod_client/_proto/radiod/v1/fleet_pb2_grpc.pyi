@@ -55,7 +55,9 @@ class FleetStub:
     client cancels it or radiod shuts down (then UNAVAILABLE). With the target unset or
     `all`, another federated host's Crazyflies are watched too (marked in `Cf.federation`, as
     ListCfs shows them: their state, health and reachability); a Crazyflie that moves to
-    another host is REMOVED and ADDED again. A names or group target watches this host's.
+    another host is REMOVED and ADDED again. A names target watches the names it gives,
+    another host's too (so a client waits here for a command forwarded to their host); a
+    group target watches this host's members.
 
     Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
     """
@@ -114,7 +116,9 @@ class FleetAsyncStub(FleetStub):
     client cancels it or radiod shuts down (then UNAVAILABLE). With the target unset or
     `all`, another federated host's Crazyflies are watched too (marked in `Cf.federation`, as
     ListCfs shows them: their state, health and reachability); a Crazyflie that moves to
-    another host is REMOVED and ADDED again. A names or group target watches this host's.
+    another host is REMOVED and ADDED again. A names target watches the names it gives,
+    another host's too (so a client waits here for a command forwarded to their host); a
+    group target watches this host's members.
 
     Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
     """
@@ -188,7 +192,9 @@ class FleetServicer(metaclass=_abc_1.ABCMeta):
         client cancels it or radiod shuts down (then UNAVAILABLE). With the target unset or
         `all`, another federated host's Crazyflies are watched too (marked in `Cf.federation`, as
         ListCfs shows them: their state, health and reachability); a Crazyflie that moves to
-        another host is REMOVED and ADDED again. A names or group target watches this host's.
+        another host is REMOVED and ADDED again. A names target watches the names it gives,
+        another host's too (so a client waits here for a command forwarded to their host); a
+        group target watches this host's members.
 
         Errors: NOT_FOUND (unknown name or group in the target), UNAUTHENTICATED.
         """
