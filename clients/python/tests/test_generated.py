@@ -42,7 +42,7 @@ def generated_modules() -> list[ModuleType]:
 
 def test_every_generated_module_imports_and_is_reexported() -> None:
     modules = generated_modules()
-    assert len(modules) == 2 * 14, [m.__name__ for m in modules]
+    assert len(modules) == 2 * 15, [m.__name__ for m in modules]
     for module in modules:
         short = module.__name__.rsplit(".", 1)[1]
         assert getattr(v1, short) is module, short
