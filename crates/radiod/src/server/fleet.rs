@@ -927,6 +927,7 @@ mod tests {
         tokio::spawn(watch_task(
             api.clone(),
             vec!["cf1".into(), "cf2".into()],
+            Vec::new(),
             false,
             tx,
         ));
