@@ -1,6 +1,6 @@
 //! Federation over Zenoh between real `radiod --sim` processes on loopback (docs/federation.md):
-//! three hosts with disjoint names list each other's vehicles; a command for another host's
-//! vehicle is refused, but an emergency stop reaches the hosts that fly its targets; a
+//! three hosts with disjoint names list each other's vehicles; a command naming two hosts'
+//! vehicles is refused, one for another host's goes there; an emergency stop reaches the hosts that fly its targets; a
 //! WatchFleet follows the other hosts' vehicles; a name two hosts claim is refused on both until one lets go; a host
 //! that is killed, or goes silent, is marked unreachable on the others within the bound; a
 //! silent host that wakes up rejoins.
@@ -10,197 +10,13 @@
 //! hosts that are not stopped); everything runs in one test so that the fleets start once.
 #![cfg(all(feature = "sim", feature = "federation"))]
 
-use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+#[path = "common/fed.rs"]
+mod fed;
+
 use std::time::{Duration, Instant};
 
+use fed::*;
 use radiod_api::v1 as pb;
-use tonic::transport::Channel;
-
-/// The lease the hosts run with.
-const LEASE: Duration = Duration::from_millis(2000);
-
-fn free_port() -> u16 {
-    let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    probe.local_addr().unwrap().port()
-}
-
-/// One radiod process, killed when dropped; its stderr goes to a file printed on failure.
-struct Host {
-    name: &'static str,
-    child: Child,
-    grpc: SocketAddr,
-    zenoh: String,
-    log: PathBuf,
-}
-
-impl Host {
-    fn start(dir: &Path, name: &'static str, first: u32, n: u32, connect: &[&str]) -> Host {
-        let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
-        let zenoh = format!("tcp/127.0.0.1:{}", free_port());
-        let log = dir.join(format!("{name}.log"));
-        let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
-        c.args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
-            .args(["--sim-threads", "1", "--no-record", "--no-uwb"])
-            .args(["--listen", &grpc.to_string()])
-            .args(["--federation-host", name, "--federation-lab", "fedtest"])
-            .args(["--federation-listen", &zenoh])
-            .args(["--federation-lease-ms", &LEASE.as_millis().to_string()])
-            .args(["--log", "info,zenoh=warn"])
-            .arg("--recording-dir")
-            .arg(dir.join(format!("{name}-rec")));
-        for e in connect {
-            c.args(["--federation-connect", e]);
-        }
-        let child = c
-            .env_remove("RADIOD_TOKEN")
-            .env_remove("RADIOD_LISTEN")
-            .env_remove("RADIOD_LOG")
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(&log).unwrap())
-            .spawn()
-            .unwrap();
-        Host {
-            name,
-            child,
-            grpc,
-            zenoh,
-            log,
-        }
-    }
-
-    async fn fleet(&self) -> pb::fleet_client::FleetClient<Channel> {
-        let ep = tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc)).unwrap();
-        for _ in 0..600 {
-            if let Ok(c) = ep.connect().await {
-                return pb::fleet_client::FleetClient::new(c);
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        panic!(
-            "{} did not serve within 60 s:\n{}",
-            self.name,
-            self.log_text()
-        );
-    }
-
-    async fn channel(&self) -> Channel {
-        tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc))
-            .unwrap()
-            .connect()
-            .await
-            .unwrap()
-    }
-
-    fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-
-    fn signal(&self, sig: &str) {
-        let ok = Command::new("kill")
-            .args([sig, &self.child.id().to_string()])
-            .status()
-            .unwrap()
-            .success();
-        assert!(ok, "kill {sig} {}", self.name);
-    }
-}
-
-impl Drop for Host {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-async fn list(f: &mut pb::fleet_client::FleetClient<Channel>) -> Vec<pb::Cf> {
-    f.list_cfs(pb::ListCfsRequest::default())
-        .await
-        .unwrap()
-        .into_inner()
-        .cfs
-}
-
-/// name → (host, remote, reachable).
-fn summary(cfs: &[pb::Cf]) -> Vec<(String, String, bool, bool)> {
-    cfs.iter()
-        .map(|c| {
-            let f = c.federation.clone().unwrap_or_default();
-            (c.name.clone(), f.host, f.remote, f.reachable)
-        })
-        .collect()
-}
-
-fn names(v: &[&str]) -> Option<pb::Target> {
-    Some(pb::Target {
-        selector: Some(pb::target::Selector::Names(pb::CfNames {
-            names: v.iter().map(|s| s.to_string()).collect(),
-        })),
-    })
-}
-
-/// Polls `check` on every host's list until it holds for all of them, or panics after
-/// `within` with the last lists and the logs. Returns how long it took.
-async fn until(
-    hosts: &[&Host],
-    within: Duration,
-    what: &str,
-    check: impl Fn(&str, &[pb::Cf]) -> bool,
-) -> Duration {
-    let t0 = Instant::now();
-    let mut clients = Vec::new();
-    for h in hosts {
-        clients.push(h.fleet().await);
-    }
-    loop {
-        let mut last = Vec::new();
-        for (h, c) in hosts.iter().zip(clients.iter_mut()) {
-            let cfs = list(c).await;
-            last.push((h.name, check(h.name, &cfs), summary(&cfs)));
-        }
-        if last.iter().all(|(_, ok, _)| *ok) {
-            return t0.elapsed();
-        }
-        if t0.elapsed() > within {
-            let logs: String = hosts
-                .iter()
-                .map(|h| format!("--- {}\n{}", h.name, h.log_text()))
-                .collect();
-            panic!("{what}: not within {within:?}: {last:#?}\n{logs}");
-        }
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
-/// `text` without the terminal's colour codes (`ESC [ … m`).
-fn plain(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut chars = text.chars();
-    while let Some(c) = chars.next() {
-        if c == '\u{1b}' {
-            for d in chars.by_ref() {
-                if d == 'm' {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
-}
-
-fn expect_fleet(cfs: &[pb::Cf], me: &str, want: &[(&str, &str, bool)]) -> bool {
-    let got = summary(cfs);
-    got.len() == want.len()
-        && got
-            .iter()
-            .zip(want)
-            .all(|((n, h, remote, reach), (wn, wh, wreach))| {
-                n == wn && h == wh && *remote == (*wh != me) && reach == wreach
-            })
-}
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
@@ -307,18 +123,19 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
         ["cf1", "cf4"]
     );
 
-    // Commands for another host's vehicle are refused, naming the host.
+    // A lease or command naming two hosts' vehicles is refused, naming both; one for another
+    // host's vehicle goes to it (tests/federation_commands.rs), whose refusal names it.
     let mut lease_a = pb::lease_client::LeaseClient::new(a.channel().await);
     let e = lease_a
         .acquire_lease(pb::AcquireLeaseRequest {
-            target: names(&["cf5"]),
+            target: names(&["cf1", "cf5"]),
             holder: "test".into(),
             ..Default::default()
         })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
-    assert!(e.message().contains("flown by radiod host \"c\""), "{e:?}");
+    assert!(e.message().contains("c: cf5"), "{e:?}");
     let mut flight_a = pb::flight_client::FlightClient::new(a.channel().await);
     let e = flight_a
         .takeoff(pb::TakeoffRequest {
@@ -327,7 +144,8 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
         })
         .await
         .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+    assert!(e.message().contains("radiod host \"b\""), "{e:?}");
 
     // A fourth host claiming cf1 too: an alarm on a and on d, and neither leases it.
     let d = Host::start(dir.path(), "d", 1, 1, &[&a.zenoh]);

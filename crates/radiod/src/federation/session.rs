@@ -268,6 +268,7 @@ pub async fn start(
         .map_err(declare_error("the emergency-stop queryable"))?;
     // The rooms' mocap frames, both ways (super::mocap).
     let mocap = super::mocap::start(&session, &fed, api.daemon.mocap_links(), shutdown).await?;
+    let commands = super::forward::declare(&session, &fed, api).await?;
     let mut fixed = vec![session
         .liveliness()
         .declare_token(keys.host(&me))
@@ -296,7 +297,7 @@ pub async fn start(
     tokio::spawn(async move {
         task.run(shutdown).await;
         // Dropped after the session's close, which undeclared them already.
-        drop((tokens, states, estops, fixed, mocap));
+        drop((tokens, states, estops, commands, fixed, mocap));
     });
     Ok(Some(fed))
 }
