@@ -399,6 +399,8 @@ async fn measure_fanout_latency_and_federation_cpu() {
         let log = dir.path().join("alone.log");
         let child = Command::new(env!("CARGO_BIN_EXE_radiod"))
             .args(["--sim", "50", "--no-record", "--no-uwb", "--listen", &grpc])
+            .arg("--recording-dir")
+            .arg(dir.path().join("alone-rec"))
             .args(["--log", "warn"])
             .stdout(Stdio::null())
             .stderr(std::fs::File::create(&log).unwrap())
