@@ -102,6 +102,9 @@ impl FrameOrder {
 }
 
 /// One frame of a local source, on its way to the publisher task.
+// Read only by the publisher task, which needs Zenoh (feature `federation`); without it no
+// RoomTap is made, since `[federation] enabled = true` is refused at start.
+#[cfg_attr(not(feature = "federation"), allow(dead_code))]
 #[derive(Debug)]
 pub struct OutFrame {
     /// Index into [`MocapLinks::published_rooms`].
