@@ -533,11 +533,8 @@ async fn forward_keep_alive(
                             }
                         }
                         None | Some(Err(_)) => {
-                            match f.forward::<_, pb::ReleaseLeaseResponse>(&owner, Method::ReleaseLease, &release).await {
-                                Ok(r) => {
-                                    tx.send(pb::KeepAliveResponse { lease: r.lease, ended: true, dropped: 0 });
-                                }
-                                Err(e) => tracing::warn!(%owner, "cannot release a forwarded lease (it expires by its TTL): {e}"),
+                            if let Some(r) = release_forwarded(&f, &owner, &release).await {
+                                tx.send(pb::KeepAliveResponse { lease: r.lease, ended: true, dropped: 0 });
                             }
                             tx.close();
                             return;
@@ -546,9 +543,7 @@ async fn forward_keep_alive(
                 }
                 _ = poll.tick() => {
                     if tx.is_cancelled() {
-                        if let Err(e) = f.forward::<_, pb::ReleaseLeaseResponse>(&owner, Method::ReleaseLease, &release).await {
-                            tracing::warn!(%owner, "cannot release a forwarded lease (it expires by its TTL): {e}");
-                        }
+                        release_forwarded(&f, &owner, &release).await;
                         return;
                     }
                 }
@@ -556,6 +551,22 @@ async fn forward_keep_alive(
         }
     });
     Ok(rx)
+}
+
+/// Releases a forwarded lease on its owner at the end of a KeepAlive stream; when the owner
+/// cannot be reached, says so and leaves the lease to expire there by its TTL.
+async fn release_forwarded(
+    f: &crate::federation::Federation,
+    owner: &str,
+    release: &pb::ReleaseLeaseRequest,
+) -> Option<pb::ReleaseLeaseResponse> {
+    match f.forward(owner, Method::ReleaseLease, release).await {
+        Ok(r) => Some(r),
+        Err(e) => {
+            tracing::warn!(%owner, "cannot release a forwarded lease (it expires by its TTL): {e}");
+            None
+        }
+    }
 }
 
 /// `radiod.v1.Lease`.
