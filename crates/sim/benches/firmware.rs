@@ -10,9 +10,19 @@
 //! parallelism; `SIM_BENCH_SIZES=1,1000` picks the sizes), each a `rtf` line
 //! `scripts/crazyflow-bench.sh` reads. Only the real-time
 //! factors, with no criterion groups: `SIM_BENCH_RTF_ONLY=1 cargo bench -p sim --bench firmware`.
+//! `SIM_BENCH_FLEET=1` adds a `fleet` line per size and thread count: the same hover through
+//! the stock emulation ([`sim::crazyflie::Fleet`], radiod's and cfsim's path: the CRTP side,
+//! its commander and two 50 Hz log blocks per vehicle beside the C core).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
-use sim::firmware::{FirmwareConfig, Scenario};
+use crtp::hlc::{GroupMask, HighLevel};
+use crtp::log::{Log, LogVariable};
+use crtp::value::LogType;
+use crtp::Message;
+use sim::crazyflie::fleet::firmware_config_of;
+use sim::crazyflie::logging::var_id;
+use sim::crazyflie::{Fleet, FleetConfig};
+use sim::firmware::{Firmware, FirmwareConfig, Scenario};
 use sim::{SimTime, Vec3, WorldConfig};
 use std::time::Instant;
 
@@ -66,9 +76,13 @@ fn bench(c: &mut Criterion) {
         .ok()
         .map(|s| s.split(',').filter_map(|n| n.trim().parse().ok()).collect())
         .unwrap_or_else(|| vec![1, 50, 200, 1000]);
+    let fleet = std::env::var_os("SIM_BENCH_FLEET").is_some();
     for &n in &sizes {
         for &t in &counts {
             summary(n, t);
+            if fleet {
+                fleet_summary(n, t);
+            }
         }
     }
     println!(
@@ -128,6 +142,137 @@ fn summary(n: usize, threads: usize) {
     println!(
         "rtf vehicles={n} threads={threads} used={} wall_best={:.2}x ({:.3} ms/sim-s, {:.3} us/vehicle-step) cpu_mean={:.3} ms/sim-s runs={reps}",
         used,
+        1.0 / best_wall,
+        best_wall * 1e3,
+        best_wall * 1e3 / n as f64,
+        cpu * 1e3,
+    );
+}
+
+/// `n` vehicles of the stock emulation ([`Fleet`], what `radiod --sim` and `cfsim` fly) on
+/// `threads` threads, hovering near 1 m after a high-level takeoff, each with two 50 Hz log
+/// blocks (the state estimate as radiod's default log asks for it), past the takeoff.
+fn hovering_fleet(n: usize, threads: usize) -> Fleet {
+    let mut f = Fleet::new(
+        FleetConfig {
+            world: WorldConfig {
+                vehicle_count: n,
+                seed: 1,
+                threads,
+                ..WorldConfig::default()
+            },
+            ..FleetConfig::default()
+        },
+        |i| Box::new(Firmware::new(firmware_config_of(i)).unwrap()),
+    )
+    .unwrap();
+    let blocks: [(u8, &[&str]); 2] = [
+        (
+            1,
+            &["stateEstimate.x", "stateEstimate.y", "stateEstimate.z"],
+        ),
+        (
+            2,
+            &[
+                "stateEstimate.qx",
+                "stateEstimate.qy",
+                "stateEstimate.qz",
+                "stateEstimate.qw",
+                "pm.vbat",
+            ],
+        ),
+    ];
+    for i in 0..n {
+        for (block_id, names) in blocks {
+            let variables = names
+                .iter()
+                .map(|v| LogVariable::toc(var_id(v).unwrap(), LogType::F32))
+                .collect();
+            for m in [
+                Log::CreateBlockV2 {
+                    block_id,
+                    variables,
+                    trailing: Default::default(),
+                },
+                Log::StartBlock {
+                    block_id,
+                    period_ms: 20,
+                },
+            ] {
+                f.handle_uplink(i, &Message::Log(m).to_bytes().unwrap())
+                    .unwrap();
+            }
+        }
+    }
+    // The takeoff starts where each vehicle's estimate is: after the first mocap frames.
+    while f.now() < SimTime::from_millis(200) {
+        fleet_steps(&mut f);
+    }
+    let takeoff = Message::HighLevel(HighLevel::Takeoff2 {
+        group_mask: GroupMask::ALL,
+        height_m: 1.0,
+        yaw_rad: 0.0,
+        use_current_yaw: false,
+        duration_s: 1.0,
+    });
+    f.broadcast(&takeoff.to_bytes().unwrap());
+    while f.now() < SimTime::from_millis(2200) {
+        fleet_steps(&mut f);
+    }
+    f
+}
+
+/// Ten steps in one hand-over, then every vehicle's downlink drained (as a ground station
+/// polls it).
+fn fleet_steps(f: &mut Fleet) {
+    f.step_n_with_mocap(10, |_, _, _| {}).unwrap();
+    for i in 0..f.len() {
+        while f.poll_downlink(i).unwrap().is_some() {}
+    }
+}
+
+/// As [`summary`], for the stock emulation ([`hovering_fleet`]); a `fleet` line.
+fn fleet_summary(n: usize, threads: usize) {
+    let reps = (200 / n).clamp(2, 20);
+    let mut best_wall = f64::INFINITY;
+    let mut cpu_total = 0.0;
+    let mut cpu_ok = true;
+    let mut used = 0;
+    for _ in 0..reps {
+        let mut f = hovering_fleet(n, threads);
+        used = f.world().threads_used();
+        let end = f.now().saturating_add_nanos(1_000_000_000);
+        let (t0, c0) = (Instant::now(), process_cpu_s());
+        while f.now() < end {
+            fleet_steps(&mut f);
+        }
+        best_wall = best_wall.min(t0.elapsed().as_secs_f64());
+        match (c0, process_cpu_s()) {
+            (Some(a), Some(b)) => cpu_total += b - a,
+            _ => cpu_ok = false,
+        }
+        // In the air (the stock emulation's takeoff settles within about 0.15 m of 1 m here).
+        let off: Vec<usize> = (0..n)
+            .filter(|&i| f.world().truth(i).unwrap().body.position_ned_m.z > -0.5)
+            .collect();
+        if let Some(&i) = off.first() {
+            let cf = f.crazyflie(i).unwrap();
+            panic!(
+                "{} of {n} vehicles are not hovering, the first {i}: {:?} {:?} {:?}",
+                off.len(),
+                f.world().truth(i).unwrap().body.position_ned_m,
+                cf.counters(),
+                cf.telemetry().core.mode,
+            );
+        }
+    }
+    let cpu = if cpu_ok {
+        cpu_total / reps as f64
+    } else {
+        f64::NAN
+    };
+    println!(
+        "fleet vehicles={n} threads={threads} used={used} wall_best={:.2}x ({:.3} ms/sim-s, {:.3} us/vehicle-step) cpu_mean={:.3} ms/sim-s runs={reps}",
         1.0 / best_wall,
         best_wall * 1e3,
         best_wall * 1e3 / n as f64,

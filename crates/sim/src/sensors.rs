@@ -250,6 +250,10 @@ pub(crate) struct MocapModel {
     queue: Box<[MocapFrame; MOCAP_PIPELINE]>,
     head: usize,
     len: usize,
+    /// When the frame at `head` is due (its capture plus the latency, ns; meaningless while
+    /// `len` is 0), kept beside the ring so that a step with nothing due does not touch the
+    /// ring: at 1000 vehicles each vehicle's ring is a cache miss per step.
+    head_due_ns: u64,
     pub(crate) dropouts: u64,
     pub(crate) overflows: u64,
 }
@@ -263,6 +267,7 @@ impl MocapModel {
             queue: Box::new([MocapFrame::default(); MOCAP_PIPELINE]),
             head: 0,
             len: 0,
+            head_due_ns: 0,
             dropouts: 0,
             overflows: 0,
         }
@@ -296,25 +301,36 @@ impl MocapModel {
             self.head = (self.head + 1) % MOCAP_PIPELINE;
             self.len -= 1;
             self.overflows += 1;
+            self.head_due_ns = self.due_ns(self.head);
         }
         let tail = (self.head + self.len) % MOCAP_PIPELINE;
         if let Some(slot) = self.queue.get_mut(tail) {
             *slot = frame;
             self.len += 1;
+            if self.len == 1 {
+                self.head_due_ns = self.due_ns(self.head);
+            }
         }
+    }
+
+    /// When the frame in ring slot `k` is due (ns).
+    fn due_ns(&self, k: usize) -> u64 {
+        self.queue.get(k).map_or(u64::MAX, |f| {
+            f.captured_at.saturating_add_nanos(self.cfg.latency_ns).0
+        })
     }
 
     /// The oldest frame whose latency has elapsed by `now`.
     pub(crate) fn poll(&mut self, now: SimTime) -> Option<MocapFrame> {
-        if self.len == 0 {
+        if self.len == 0 || self.head_due_ns > now.0 {
             return None;
         }
         let frame = *self.queue.get(self.head)?;
-        if frame.captured_at.saturating_add_nanos(self.cfg.latency_ns) > now {
-            return None;
-        }
         self.head = (self.head + 1) % MOCAP_PIPELINE;
         self.len -= 1;
+        if self.len > 0 {
+            self.head_due_ns = self.due_ns(self.head);
+        }
         Some(frame)
     }
 

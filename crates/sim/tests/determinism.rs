@@ -203,6 +203,8 @@ fn firmware_hover_on(threads: usize) -> (u64, u64) {
 /// an FNV-1a over every downlink packet in vehicle order.
 fn fleet_takeoff_on(threads: usize) -> (u64, u64) {
     use crtp::hlc::{GroupMask, HighLevel};
+    use crtp::log::{Log, LogVariable};
+    use crtp::value::LogType;
     use sim::crazyflie::{fleet::firmware_config_of, Fleet, FleetConfig};
     use sim::firmware::Firmware;
     let n = 96;
@@ -221,6 +223,57 @@ fn fleet_takeoff_on(threads: usize) -> (u64, u64) {
     )
     .unwrap();
     assert_eq!(f.world().threads_used(), threads);
+    // Two 50 Hz log blocks on every vehicle, so the downlink carries the logged state (the
+    // telemetry each 500 Hz tick refreshes) as well as the flight.
+    let blocks: [(u8, &[&str]); 2] = [
+        (
+            1,
+            &[
+                "stateEstimate.x",
+                "stateEstimate.y",
+                "stateEstimate.z",
+                "stateEstimate.roll",
+                "stateEstimate.pitch",
+                "stateEstimate.yaw",
+            ],
+        ),
+        (
+            2,
+            &[
+                "stateEstimate.qx",
+                "stateEstimate.qy",
+                "stateEstimate.qz",
+                "stateEstimate.qw",
+                "ctrltarget.z",
+                "pm.vbat",
+            ],
+        ),
+    ];
+    for i in 0..n {
+        for (block_id, names) in blocks {
+            let variables = names
+                .iter()
+                .map(|v| {
+                    let id = sim::crazyflie::logging::var_id(v).unwrap();
+                    LogVariable::toc(id, LogType::F32)
+                })
+                .collect();
+            for m in [
+                Log::CreateBlockV2 {
+                    block_id,
+                    variables,
+                    trailing: Default::default(),
+                },
+                Log::StartBlock {
+                    block_id,
+                    period_ms: 20,
+                },
+            ] {
+                f.handle_uplink(i, &crtp::Message::Log(m).to_bytes().unwrap())
+                    .unwrap();
+            }
+        }
+    }
     let takeoff = crtp::Message::HighLevel(HighLevel::Takeoff2 {
         group_mask: GroupMask::ALL,
         height_m: 0.5,
@@ -249,12 +302,22 @@ fn fleet_takeoff_on(threads: usize) -> (u64, u64) {
     (f.world().state_hash() ^ frames.rotate_left(17), h)
 }
 
+/// What [`firmware_hover_on`] and [`fleet_takeoff_on`] gave before the per-tick caches (the
+/// param ids the commander reads, the mocap pipeline's due time, the telemetry the log
+/// blocks read in place): work moved out of the tick must not change a bit. A change that
+/// is meant to change the run (the physics, the sensors, the core, the emulation) updates
+/// these and says why in its commit.
+const FIRMWARE_HOVER_GOLDEN: (u64, u64) = (0xd400_4fd9_482d_4de7, 5609);
+const FLEET_TAKEOFF_GOLDEN: (u64, u64) = (0xcb16_5ea9_46aa_325f, 0xd9c8_b931_841e_049c);
+
 #[test]
 fn the_thread_count_never_changes_the_run() {
     let one = firmware_hover_on(1);
+    assert_eq!(one, FIRMWARE_HOVER_GOLDEN, "firmware in the loop, 1 thread");
     assert_eq!(firmware_hover_on(2), one, "firmware in the loop, 2 threads");
     assert_eq!(firmware_hover_on(3), one, "firmware in the loop, 3 threads");
     let one = fleet_takeoff_on(1);
+    assert_eq!(one, FLEET_TAKEOFF_GOLDEN, "stock emulation, 1 thread");
     assert_eq!(fleet_takeoff_on(2), one, "stock emulation, 2 threads");
     assert_eq!(fleet_takeoff_on(3), one, "stock emulation, 3 threads");
 }

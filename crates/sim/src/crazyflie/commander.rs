@@ -124,7 +124,8 @@ impl Crazyflie {
     pub(super) fn high_level(&mut self, now: SimTime, h: HighLevel, (b1, b2): (u8, u8)) {
         use HighLevel as H;
         let command = h.command();
-        let own = crtp::hlc::GroupMask(self.params.get("hlCommander.groupmask") as u8);
+        let own =
+            crtp::hlc::GroupMask(self.params.get_known(self.params.known().hl_group_mask) as u8);
         let result = self.high_level_inner(now, h, own);
         self.push(
             &Message::HighLevel(H::Reply {
@@ -164,7 +165,11 @@ impl Crazyflie {
                 return 0;
             }
         }
-        if self.params.get("commander.enHighLevel") == 0.0 {
+        if self
+            .params
+            .get_known(self.params.known().commander_en_high_level)
+            == 0.0
+        {
             return Errno::Enoexec.code();
         }
         let blocked = self.locked || self.estop || !self.armed;
@@ -247,9 +252,9 @@ impl Crazyflie {
                 let v = if velocity_mps > 0.0 {
                     f64::from(velocity_mps)
                 } else if landing {
-                    self.params.get("hlCommander.vland")
+                    self.params.get_known(self.params.known().hl_vland)
                 } else {
-                    self.params.get("hlCommander.vtoff")
+                    self.params.get_known(self.params.known().hl_vtoff)
                 };
                 let d = (z - cur[2]).abs() / v.max(0.01);
                 self.vertical(now, cur, z, yaw_or(yaw_rad, use_current_yaw), d, landing)
@@ -355,10 +360,10 @@ impl Crazyflie {
             }
         }
         // `stabilizer.stop` is the stock firmware's "motors off while set".
-        if self.locked || self.estop || !self.armed || self.params.get("stabilizer.stop") != 0.0 {
+        let stop = self.params.known().stabilizer_stop;
+        if self.locked || self.estop || !self.armed || self.params.get_known(stop) != 0.0 {
             return None;
         }
-        let cur = self.current_pose();
         match self.source {
             Source::None => None,
             Source::High(seg) => {
@@ -382,6 +387,9 @@ impl Crazyflie {
                     self.source = Source::None;
                     return None;
                 }
+                // The pose now, only where a target is taken from it (it reads the core's
+                // log when no external position has come).
+                let cur = self.current_pose();
                 if age > WDT_LEVEL_OUT {
                     return self.motors_on.then_some(cur);
                 }

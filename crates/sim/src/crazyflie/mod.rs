@@ -745,9 +745,8 @@ impl Crazyflie {
                 self.tx.clear();
             }
         }
-        let telemetry = self.telemetry;
         let mut out = Vec::new();
-        self.log.poll(now, &telemetry, &mut |m| out.push(m));
+        self.log.poll(now, &self.telemetry, &mut |m| out.push(m));
         for m in out {
             self.push(&Message::Log(m), true);
         }

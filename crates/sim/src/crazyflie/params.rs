@@ -163,6 +163,21 @@ pub struct ParamService {
     defs: Vec<ParamDef>,
     values: Vec<ParamValue>,
     crc: u32,
+    known: KnownIds,
+}
+
+/// The ids of the params the emulation itself reads while it flies (`stabilizer.stop` on
+/// every 500 Hz tick, the others per high-level command), resolved once when the service is
+/// built: [`ParamService::id`] scans the TOC comparing names, which cost more than the rest
+/// of a tick's commander. `None` for a param the table does not have (read as 0, as
+/// [`ParamService::get`] reads it).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KnownIds {
+    pub stabilizer_stop: Option<u16>,
+    pub hl_group_mask: Option<u16>,
+    pub commander_en_high_level: Option<u16>,
+    pub hl_vland: Option<u16>,
+    pub hl_vtoff: Option<u16>,
 }
 
 impl Default for ParamService {
@@ -193,11 +208,37 @@ impl ParamService {
         if let Some(g) = open {
             crc.group_stop(g.as_bytes());
         }
-        Self {
+        let mut service = Self {
             defs,
             values,
             crc: crc.finish(),
-        }
+            known: KnownIds {
+                stabilizer_stop: None,
+                hl_group_mask: None,
+                commander_en_high_level: None,
+                hl_vland: None,
+                hl_vtoff: None,
+            },
+        };
+        service.known = KnownIds {
+            stabilizer_stop: service.id("stabilizer.stop"),
+            hl_group_mask: service.id("hlCommander.groupmask"),
+            commander_en_high_level: service.id("commander.enHighLevel"),
+            hl_vland: service.id("hlCommander.vland"),
+            hl_vtoff: service.id("hlCommander.vtoff"),
+        };
+        service
+    }
+
+    /// The ids [`KnownIds`] resolved when this service was built.
+    pub fn known(&self) -> KnownIds {
+        self.known
+    }
+
+    /// The value of the param with id `id` as f64, 0 for `None` or no such param: a known
+    /// id's [`ParamService::get`] without the lookup by name.
+    pub fn get_known(&self, id: Option<u16>) -> f64 {
+        id.map_or(0.0, |id| self.get_id(id))
     }
 
     pub fn crc(&self) -> u32 {
