@@ -185,7 +185,8 @@ impl OnboardCore for crate::firmware::Firmware {
 
     fn log(&self) -> CoreLog {
         use crate::firmware::FlightMode as M;
-        let l = crate::firmware::Firmware::log(self);
+        // Every field CoreLog takes is in the telemetry copy (checked by a test in firmware).
+        let l = crate::firmware::Firmware::telemetry_log(self);
         let u = l.mixer_input;
         CoreLog {
             mode: match l.mode {

@@ -260,6 +260,7 @@ extern "C" {
     fn rfw_sim_thrust_ctrl_enabled(v: *const RfwVehicle) -> u8;
     fn rfw_sim_computation_steps(v: *const RfwVehicle) -> u32;
     fn rfw_sim_counters(v: *const RfwVehicle, out: *mut RfwCounters);
+    fn rfw_sim_telemetry_log(v: *const RfwVehicle, log: *mut RfwLog);
 }
 
 /// What [`layout`] can ask the C compiler (the `case`s of `csrc/rfw_layout.c`).
@@ -436,6 +437,16 @@ impl VehicleBuf {
         // (size checked by the layout test).
         unsafe { rfw_sim_counters(self.ptr(), &mut c) };
         c
+    }
+
+    /// [`VehicleBuf::log`] without the PID terms, the SGSF vectors and the localization's `a`
+    /// and `mu` (left zero), for the telemetry read on every tick (csrc/rfw_layout.c).
+    pub(crate) fn telemetry_log(&self) -> RfwLog {
+        let mut l = RfwLog::default();
+        // SAFETY: initialised vehicle, only read; l is a live RfwLog with the C layout (size
+        // checked by the layout test); the fields the C side leaves alone stay as set here.
+        unsafe { rfw_sim_telemetry_log(self.ptr(), &mut l) };
+        l
     }
 
     pub(crate) fn log(&self) -> RfwLog {

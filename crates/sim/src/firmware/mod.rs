@@ -493,7 +493,17 @@ impl Firmware {
 
     /// A copy of the internals (setpoints, PID terms, mixer inputs, motors, mode, estimates).
     pub fn log(&self) -> FirmwareLog {
-        let l = self.v.log();
+        self.log_from(self.v.log())
+    }
+
+    /// [`Firmware::log`] without the PID terms (`pid_p`, `pid_i`, `pid_d`), the SGSF vectors
+    /// and the localization's `a` and `mu`, which are zero: what the stock emulation's
+    /// telemetry reads on every tick, for less than the whole log's copy.
+    pub(crate) fn telemetry_log(&self) -> FirmwareLog {
+        self.log_from(self.v.telemetry_log())
+    }
+
+    fn log_from(&self, l: ffi::RfwLog) -> FirmwareLog {
         let s = self.v.state();
         let sp = self.v.setpoint();
         FirmwareLog {
@@ -694,5 +704,41 @@ impl FlightController for FirmwareController {
 
     fn as_any_mut(&mut self) -> Option<&mut dyn core::any::Any> {
         Some(self)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{SimTime, UwbConfig, Vec3, WorldConfig};
+
+    /// The stock emulation's per-tick copy has every field of the full log but the ones it
+    /// documents as left out (which are zero), in flight, where those are not.
+    #[test]
+    fn the_telemetry_copy_is_the_log_without_the_terms_it_leaves_out() {
+        let cfg = WorldConfig {
+            vehicle_count: 1,
+            seed: 4,
+            uwb: Some(UwbConfig::default()),
+            ..WorldConfig::default()
+        };
+        let mut s = Scenario::new(cfg, |_| FirmwareConfig::default()).unwrap();
+        let p = s.world().truth(0).unwrap().body.position_ned_m;
+        s.start_hovering(0, Vec3::new(p.x, p.y, -0.5)).unwrap();
+        s.run_until(SimTime::from_millis(300)).unwrap();
+        let fw = s.controller(0).unwrap().firmware();
+        let (mut full, t) = (fw.log(), fw.telemetry_log());
+        assert!(full.pid_p.iter().any(|x| *x != 0.0), "a flight's PID terms");
+        assert_eq!((t.pid_p, t.pid_i, t.pid_d), ([0.0; 9], [0.0; 9], [0.0; 9]));
+        assert!(t.sgsf_u.iter().chain(&t.sgsf_xi).all(|x| *x == 0.0));
+        assert_eq!((t.localization.a, t.localization.mu), (0.0, 0.0));
+        full.pid_p = t.pid_p;
+        full.pid_i = t.pid_i;
+        full.pid_d = t.pid_d;
+        full.sgsf_u = t.sgsf_u;
+        full.sgsf_xi = t.sgsf_xi;
+        full.localization.a = t.localization.a;
+        full.localization.mu = t.localization.mu;
+        assert_eq!(full, t);
     }
 }
