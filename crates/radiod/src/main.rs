@@ -105,8 +105,9 @@ struct Args {
     #[arg(long, default_value_t = 1)]
     seed: u64,
     #[cfg(feature = "sim")]
-    /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x, or a
-    /// profile file (`sysid profile`'s TOML; a name is looked up first).
+    /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x,
+    /// cf2-realistic (the 240 mAh vehicle with rotor drag, ground effect and a seeded motor
+    /// spread), or a profile file (`sysid profile`'s TOML; a name is looked up first).
     #[arg(long, default_value = "thesis-240mah")]
     profile: String,
     #[cfg(feature = "sim")]

@@ -86,6 +86,7 @@
     )
 )]
 
+pub mod aero;
 pub mod battery;
 pub mod crazyflie;
 pub mod fault;

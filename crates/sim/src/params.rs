@@ -7,6 +7,7 @@
 //! | `thesis-240mah` | thesis table 6.1, 6.2a, 6.2c (stock 240 mAh LiPo) | 0.0284 kg |
 //! | `thesis-380mah` | thesis table 6.1, 6.2a, 6.2d (380 mAh LiPo) | 0.0317 kg |
 //! | `cf2x` | gym-pybullet-drones `cf2x.urdf` (+ derived motor lag, see [`CF2X`]) | 0.027 kg |
+//! | `cf2-realistic` | `thesis-240mah` plus rotor drag, ground effect and per-motor variation ([`CF2_REALISTIC`]) | 0.0284 kg |
 //!
 //! Readings of the thesis that `docs/thesis.md` states, and which the tests check:
 //! - K_Q (1466.1) is an *inverse* torque constant: motor torque = current / K_Q. Only then does
@@ -149,6 +150,77 @@ pub enum PowerSource {
     Lipo(LipoParams),
 }
 
+/// Rotor drag as Förster identified it for the Crazyflie 2.0 (J. Förster, "System
+/// Identification of the Crazyflie 2.0 Nano Quadrocopter", BSc thesis, ETH Zürich, 2015): a
+/// body-frame force `F_a = K_aero · ω_sum · ᴮv`, with ω_sum the sum of the four rotor speeds
+/// (rad/s), ᴮv the body velocity relative to still air (m/s) and K_aero diagonal (kg/rad), its
+/// entries ≤ 0 so that the force opposes the motion. Applied at the centre of mass (no drag
+/// moment).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RotorDragParams {
+    /// The diagonal of K_aero (kg/rad), body x, y, z; each finite and ≤ 0.
+    pub k_aero_kg_per_rad: Vec3,
+}
+
+/// Ground effect after Cheeseman and Bennett ("The effect of the ground on a helicopter rotor
+/// in forward flight", ARC R&M 3021, 1955): a rotor at height z above the floor gives
+/// `T_IGE / T_OGE = 1 / (1 − (R/(4z))²)` times its free-air thrust. The formula diverges at
+/// z = R/4, so below `min_height_over_radius`·R the ratio is held at its value there (a bound
+/// chosen to keep the model finite, not a measured saturation). Each rotor's height is its
+/// hub's, from the vehicle's position and attitude; the model's floor is where the centre of
+/// mass rests, so a landed vehicle's rotors are `hub_offset_z_m` above it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GroundEffectParams {
+    /// R: rotor radius (m), finite and > 0.
+    pub rotor_radius_m: f64,
+    /// The lowest z/R the formula is evaluated at; finite and > 0.25 (where it diverges).
+    pub min_height_over_radius: f64,
+}
+
+/// Seeded manufacturing spread between a vehicle's four motors: each rotor's thrust constant
+/// K_t and motor time constant τ are scaled by `1 + σ·n`, n a standard normal drawn from the
+/// vehicle's own stream ([`crate::rng::Stream::Motors`]) and clipped to ±3, so the same world
+/// seed gives the same vehicle. For the DC motor, τ is scaled through the rotor inertia J_r,
+/// which changes the lag and leaves the steady-state speed alone.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MotorVariationParams {
+    /// σ of K_t's relative spread; finite, in [0, 0.2].
+    pub thrust_coeff_rel_std: f64,
+    /// σ of τ's relative spread; finite, in [0, 0.2].
+    pub time_constant_rel_std: f64,
+}
+
+/// The aerodynamic and manufacturing terms that eq 3.6 and §6.5 leave out. Each part is
+/// optional; the thesis profiles have none of them (`Profile::aero` is `None`), so their runs
+/// and state hashes are the thesis model's.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct AeroParams {
+    pub rotor_drag: Option<RotorDragParams>,
+    pub ground_effect: Option<GroundEffectParams>,
+    pub motor_variation: Option<MotorVariationParams>,
+}
+
+/// Förster 2015's identified K_aero (table of the drag identification): −9.1785·10⁻⁷ kg/rad
+/// along body x and y, −10.311·10⁻⁷ kg/rad along z. At the thesis hover (ω_sum = 4 × 1997.9
+/// rad/s) that is 7.34 mN per m/s sideways, a linear damping of 0.26 /s on the 28.4 g vehicle.
+pub const FORSTER_ROTOR_DRAG: RotorDragParams = RotorDragParams {
+    k_aero_kg_per_rad: Vec3::new(-9.1785e-7, -9.1785e-7, -10.311e-7),
+};
+
+/// Ground effect for the Crazyflie 2.x's propellers, R = 0.023 m (a 46 mm disc; the stock
+/// 45 mm propeller rounded up), evaluated down to z = R/2 (ratio 4/3).
+pub const CF2_GROUND_EFFECT: GroundEffectParams = GroundEffectParams {
+    rotor_radius_m: 0.023,
+    min_height_over_radius: 0.5,
+};
+
+/// Chosen, not measured: a few per cent of spread between motors of one vehicle (2 % on K_t,
+/// 5 % on τ), enough that a vehicle needs trim and its yaw is not perfectly balanced.
+pub const CF2_MOTOR_VARIATION: MotorVariationParams = MotorVariationParams {
+    thrust_coeff_rel_std: 0.02,
+    time_constant_rel_std: 0.05,
+};
+
 /// Everything that distinguishes one simulated vehicle type from another.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Profile {
@@ -162,6 +234,9 @@ pub struct Profile {
     pub motor: MotorModel,
     pub commands: CommandLimits,
     pub power: PowerSource,
+    /// Terms beyond the thesis model (drag, ground effect, motor spread); `None` leaves the
+    /// thesis model exactly as it is.
+    pub aero: Option<AeroParams>,
 }
 
 /// Table 6.1 motor constants: K_v from the datasheet (14 000 rpm/V = 1466.1 rad/(V·s)), K_Q set
@@ -219,6 +294,7 @@ const fn thesis_profile(
         motor: MotorModel::DcMotor(THESIS_MOTOR),
         commands: THESIS_COMMANDS,
         power,
+        aero: None,
     }
 }
 
@@ -285,15 +361,36 @@ pub const CF2X: Profile = Profile {
         capacity_mah: 240.0,
         internal_resistance_ohm: 0.1,
     }),
+    aero: None,
+};
+
+/// `thesis-240mah` with the terms the thesis model leaves out: Förster's rotor drag
+/// ([`FORSTER_ROTOR_DRAG`]), ground effect ([`CF2_GROUND_EFFECT`]) and a seeded spread
+/// between the motors ([`CF2_MOTOR_VARIATION`]). Mass, inertia, rotors, motors and battery
+/// are the thesis's, so a difference against `thesis-240mah` is these terms' doing.
+pub const CF2_REALISTIC: Profile = Profile {
+    name: "cf2-realistic",
+    aero: Some(AeroParams {
+        rotor_drag: Some(FORSTER_ROTOR_DRAG),
+        ground_effect: Some(CF2_GROUND_EFFECT),
+        motor_variation: Some(CF2_MOTOR_VARIATION),
+    }),
+    ..THESIS_240MAH
 };
 
 /// Every built-in profile, in the order of [`Profile::NAMES`].
-pub const PROFILES: [Profile; 4] = [THESIS_NONE, THESIS_240MAH, THESIS_380MAH, CF2X];
+pub const PROFILES: [Profile; 5] = [
+    THESIS_NONE,
+    THESIS_240MAH,
+    THESIS_380MAH,
+    CF2X,
+    CF2_REALISTIC,
+];
 
 /// A profile name that is not built in.
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 #[error(
-    "unknown vehicle profile {name:?} (known: thesis-none, thesis-240mah, thesis-380mah, cf2x)"
+    "unknown vehicle profile {name:?} (known: thesis-none, thesis-240mah, thesis-380mah, cf2x, cf2-realistic)"
 )]
 pub struct UnknownProfile {
     pub name: String,
@@ -310,7 +407,13 @@ pub struct InvalidProfile {
 
 impl Profile {
     /// The names [`Profile::by_name`] accepts.
-    pub const NAMES: [&'static str; 4] = ["thesis-none", "thesis-240mah", "thesis-380mah", "cf2x"];
+    pub const NAMES: [&'static str; 5] = [
+        "thesis-none",
+        "thesis-240mah",
+        "thesis-380mah",
+        "cf2x",
+        "cf2-realistic",
+    ];
 
     pub fn by_name(name: &str) -> Result<Profile, UnknownProfile> {
         PROFILES
@@ -409,6 +512,62 @@ impl Profile {
                 non_negative("power.internal_resistance_ohm", l.internal_resistance_ohm)?;
             }
         }
+        if let Some(a) = &self.aero {
+            a.validate()?;
+        }
+        Ok(())
+    }
+}
+
+impl AeroParams {
+    /// Checks each present part's numbers (see the parts' docs for the ranges).
+    pub fn validate(&self) -> Result<(), InvalidProfile> {
+        fn check(
+            field: &'static str,
+            value: f64,
+            ok: bool,
+            expected: &'static str,
+        ) -> Result<(), InvalidProfile> {
+            if value.is_finite() && ok {
+                Ok(())
+            } else {
+                Err(InvalidProfile {
+                    field,
+                    value,
+                    expected,
+                })
+            }
+        }
+        if let Some(d) = &self.rotor_drag {
+            let k = d.k_aero_kg_per_rad;
+            let e = "finite and <= 0 (drag opposes the motion)";
+            check("aero.rotor_drag_x_kg_per_rad", k.x, k.x <= 0.0, e)?;
+            check("aero.rotor_drag_y_kg_per_rad", k.y, k.y <= 0.0, e)?;
+            check("aero.rotor_drag_z_kg_per_rad", k.z, k.z <= 0.0, e)?;
+        }
+        if let Some(g) = &self.ground_effect {
+            let r = g.rotor_radius_m;
+            check(
+                "aero.ground_effect_rotor_radius_m",
+                r,
+                r > 0.0,
+                "finite and > 0",
+            )?;
+            let h = g.min_height_over_radius;
+            check(
+                "aero.ground_effect_min_height_over_radius",
+                h,
+                h > 0.25,
+                "finite and > 0.25 (the formula diverges at z = R/4)",
+            )?;
+        }
+        if let Some(m) = &self.motor_variation {
+            let e = "finite and in [0, 0.2]";
+            let k = m.thrust_coeff_rel_std;
+            check("aero.thrust_coeff_rel_std", k, (0.0..=0.2).contains(&k), e)?;
+            let t = m.time_constant_rel_std;
+            check("aero.time_constant_rel_std", t, (0.0..=0.2).contains(&t), e)?;
+        }
         Ok(())
     }
 }
@@ -490,6 +649,76 @@ mod tests {
         // The URDF's per-rpm² coefficients, converted.
         assert!((CF2X.rotor.thrust_coeff_n_per_rad2_s2 - 2.8816e-8).abs() < 1e-12);
         assert!((CF2X.rotor.drag_coeff_nm_per_rad2_s2 - 7.2404e-10).abs() < 1e-14);
+    }
+
+    #[test]
+    fn the_realistic_profile_is_the_240mah_vehicle_plus_aero_and_the_thesis_ones_have_none() {
+        assert_eq!(
+            Profile {
+                name: THESIS_240MAH.name,
+                aero: None,
+                ..CF2_REALISTIC
+            },
+            THESIS_240MAH
+        );
+        for p in [THESIS_NONE, THESIS_240MAH, THESIS_380MAH, CF2X] {
+            assert_eq!(p.aero, None, "{}", p.name);
+        }
+        // Förster's lateral drag at the thesis hover: K·ω_sum = 9.1785e-7 · 4 · 1997.9.
+        let per_m_s =
+            -FORSTER_ROTOR_DRAG.k_aero_kg_per_rad.x * 4.0 * THESIS_240MAH.hover_rotor_speed_rad_s();
+        assert!((per_m_s - 7.335e-3).abs() < 1e-5, "{per_m_s}");
+        assert!((per_m_s / THESIS_240MAH.mass_kg - 0.258).abs() < 1e-3);
+    }
+
+    #[test]
+    fn validate_rejects_bad_aero_numbers_by_field() {
+        let bad = |a: AeroParams| {
+            Profile {
+                aero: Some(a),
+                ..THESIS_240MAH
+            }
+            .validate()
+            .unwrap_err()
+            .field
+        };
+        let drag = |x| AeroParams {
+            rotor_drag: Some(RotorDragParams {
+                k_aero_kg_per_rad: Vec3::new(-1e-7, x, -1e-7),
+            }),
+            ..AeroParams::default()
+        };
+        assert_eq!(bad(drag(1e-7)), "aero.rotor_drag_y_kg_per_rad");
+        assert_eq!(bad(drag(f64::NAN)), "aero.rotor_drag_y_kg_per_rad");
+        let ge = |r, h| AeroParams {
+            ground_effect: Some(GroundEffectParams {
+                rotor_radius_m: r,
+                min_height_over_radius: h,
+            }),
+            ..AeroParams::default()
+        };
+        assert_eq!(bad(ge(0.0, 0.5)), "aero.ground_effect_rotor_radius_m");
+        assert_eq!(
+            bad(ge(0.023, 0.25)),
+            "aero.ground_effect_min_height_over_radius"
+        );
+        let mv = |k, t| AeroParams {
+            motor_variation: Some(MotorVariationParams {
+                thrust_coeff_rel_std: k,
+                time_constant_rel_std: t,
+            }),
+            ..AeroParams::default()
+        };
+        assert_eq!(bad(mv(-0.01, 0.0)), "aero.thrust_coeff_rel_std");
+        assert_eq!(bad(mv(0.0, 0.5)), "aero.time_constant_rel_std");
+        CF2_REALISTIC.validate().unwrap();
+        // Every part absent is the thesis model, and valid.
+        Profile {
+            aero: Some(AeroParams::default()),
+            ..THESIS_240MAH
+        }
+        .validate()
+        .unwrap();
     }
 
     #[test]

@@ -22,6 +22,7 @@
 
 use crate::math::Vec3;
 use crate::params::{CommandLimits, MotorModel, Profile};
+use crate::rng::Rng;
 
 /// Γ_i · b_z for rotors 1..4: −1 spins about −b_z (CCW from above), +1 about +b_z.
 pub const SPIN_AXIS_Z: [f64; 4] = [-1.0, 1.0, -1.0, 1.0];
@@ -41,20 +42,24 @@ enum Fast {
         inv_kv: f64,
         inv_r: f64,
         i_f: f64,
-        /// 1 / (K_Q·J_r): current → angular acceleration.
-        inv_kq_jr: f64,
-        /// K_d / J_r.
-        kd_over_jr: f64,
+        /// 1 / (K_Q·J_r) per rotor: current → angular acceleration.
+        inv_kq_jr: [f64; 4],
+        /// K_d / J_r per rotor.
+        kd_over_jr: [f64; 4],
     },
     FirstOrder {
-        inv_tau: f64,
+        /// 1/τ per rotor.
+        inv_tau: [f64; 4],
     },
 }
 
 /// One vehicle's four motors and rotors (the constants only; speeds live in the vehicle state).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Powertrain {
-    kt: f64,
+    /// K_t per rotor (equal unless the profile has a motor spread).
+    kt: [f64; 4],
+    /// The profile's K_t.
+    kt_nominal: f64,
     kd: f64,
     motor: MotorModel,
     fast: Fast,
@@ -64,23 +69,49 @@ pub struct Powertrain {
 }
 
 impl Powertrain {
+    /// The profile's nominal powertrain: four identical motors and rotors (a profile's
+    /// `motor_variation` is applied only by [`Powertrain::with_variation`]).
     pub fn new(profile: &Profile) -> Self {
+        Self::with_scales(profile, [1.0; 4], [1.0; 4])
+    }
+
+    /// The powertrain of one vehicle of `profile`: with the profile's per-motor spread
+    /// ([`crate::params::MotorVariationParams`]) drawn from `rng` (eight normals, rotor 1's K_t and τ
+    /// first), else [`Powertrain::new`] without touching `rng`.
+    pub fn with_variation(profile: &Profile, rng: &mut Rng) -> Self {
+        let Some(v) = profile.aero.and_then(|a| a.motor_variation) else {
+            return Self::new(profile);
+        };
+        let (mut kt, mut tau) = ([1.0; 4], [1.0; 4]);
+        for (k, t) in kt.iter_mut().zip(&mut tau) {
+            *k = 1.0 + v.thrust_coeff_rel_std * rng.normal().clamp(-3.0, 3.0);
+            *t = 1.0 + v.time_constant_rel_std * rng.normal().clamp(-3.0, 3.0);
+        }
+        Self::with_scales(profile, kt, tau)
+    }
+
+    /// K_t and τ of each rotor scaled (by factors ≥ 0.4, as `with_variation` draws them).
+    fn with_scales(profile: &Profile, kt_scale: [f64; 4], tau_scale: [f64; 4]) -> Self {
         let jr = profile.rotor.inertia_kg_m2;
         let kd = profile.rotor.drag_coeff_nm_per_rad2_s2;
         let fast = match &profile.motor {
+            // τ = R_m·K_v·K_Q·J_r: the spread goes through J_r, so the steady state is kept.
             MotorModel::DcMotor(m) => Fast::Dc {
                 inv_kv: 1.0 / m.kv_rad_per_v_s,
                 inv_r: 1.0 / m.winding_resistance_ohm,
                 i_f: m.no_load_current_a,
-                inv_kq_jr: 1.0 / (m.kq_a_per_nm * jr),
-                kd_over_jr: kd / jr,
+                inv_kq_jr: tau_scale.map(|s| 1.0 / (m.kq_a_per_nm * jr * s)),
+                kd_over_jr: tau_scale.map(|s| kd / (jr * s)),
             },
             MotorModel::FirstOrder(f) => Fast::FirstOrder {
-                inv_tau: 1.0 / f.time_constant_s,
+                inv_tau: tau_scale.map(|s| 1.0 / (f.time_constant_s * s)),
             },
         };
+        // A scale of 1 multiplies exactly, so a vehicle without a spread has the profile's
+        // constants bit for bit.
         Self {
-            kt: profile.rotor.thrust_coeff_n_per_rad2_s2,
+            kt: kt_scale.map(|s| profile.rotor.thrust_coeff_n_per_rad2_s2 * s),
+            kt_nominal: profile.rotor.thrust_coeff_n_per_rad2_s2,
             kd,
             motor: profile.motor,
             fast,
@@ -119,7 +150,12 @@ impl Powertrain {
                 inv_kq_jr,
                 kd_over_jr,
             } => {
-                for ((o, &omega), &dv) in out.iter_mut().zip(omega_rad_s).zip(&drive.0) {
+                let each = omega_rad_s
+                    .iter()
+                    .zip(&drive.0)
+                    .zip(inv_kq_jr)
+                    .zip(kd_over_jr);
+                for (o, (((&omega, &dv), inv_kq_jr), kd_over_jr)) in out.iter_mut().zip(each) {
                     let w = omega.max(0.0);
                     let i_m = ((dv - w * inv_kv) * inv_r).max(0.0);
                     *o = if w <= 0.0 {
@@ -131,7 +167,8 @@ impl Powertrain {
                 }
             }
             Fast::FirstOrder { inv_tau } => {
-                for ((o, &omega), &target) in out.iter_mut().zip(omega_rad_s).zip(&drive.0) {
+                let each = omega_rad_s.iter().zip(&drive.0).zip(inv_tau);
+                for (o, ((&omega, &target), inv_tau)) in out.iter_mut().zip(each) {
                     *o = (target - omega.max(0.0)) * inv_tau;
                 }
             }
@@ -154,16 +191,49 @@ impl Powertrain {
         }
     }
 
-    /// Thrust of one rotor at `omega` (N).
+    /// Thrust of one rotor with the profile's nominal K_t at `omega` (N); with a motor
+    /// spread, [`Powertrain::rotor_thrust_n`] gives each rotor's own.
     pub fn thrust_n(&self, omega_rad_s: f64) -> f64 {
         let w = omega_rad_s.max(0.0);
-        self.kt * w * w
+        self.kt_nominal * w * w
+    }
+
+    /// Thrust of rotor `index` (0..4, clamped) at `omega` (N).
+    pub fn rotor_thrust_n(&self, index: usize, omega_rad_s: f64) -> f64 {
+        let w = omega_rad_s.max(0.0);
+        self.kt[index.min(3)] * w * w
+    }
+
+    /// K_t of each rotor (N per (rad/s)²).
+    pub fn thrust_coeffs(&self) -> [f64; 4] {
+        self.kt
     }
 
     /// Total thrust of the four rotors (N).
     #[inline]
     pub fn total_thrust_n(&self, omega_rad_s: &[f64; 4]) -> f64 {
-        omega_rad_s.iter().map(|&w| self.thrust_n(w)).sum()
+        omega_rad_s
+            .iter()
+            .zip(self.kt)
+            .map(|(&w, kt)| {
+                let w = w.max(0.0);
+                kt * w * w
+            })
+            .sum()
+    }
+
+    /// [`Powertrain::total_thrust_n`] with rotor `i`'s thrust times `ratio[i]` (ground effect).
+    #[inline]
+    pub fn total_thrust_scaled_n(&self, omega_rad_s: &[f64; 4], ratio: &[f64; 4]) -> f64 {
+        omega_rad_s
+            .iter()
+            .zip(self.kt)
+            .zip(ratio)
+            .map(|((&w, kt), r)| {
+                let w = w.max(0.0);
+                kt * w * w * r
+            })
+            .sum()
     }
 
     /// Body force (thrust only; gravity is the rigid body's) and torque for rotor speeds (rad/s).
@@ -171,11 +241,28 @@ impl Powertrain {
     pub fn wrench(&self, omega_rad_s: &[f64; 4]) -> (Vec3, Vec3) {
         let mut thrust = 0.0;
         let mut torque = Vec3::ZERO;
-        for ((&omega, hub), spin) in omega_rad_s.iter().zip(&self.hubs_body_m).zip(SPIN_AXIS_Z) {
+        let each = omega_rad_s.iter().zip(&self.hubs_body_m).zip(SPIN_AXIS_Z);
+        for (((&omega, hub), spin), kt) in each.zip(self.kt) {
             let w = omega.max(0.0);
-            let t = self.kt * w * w;
+            let t = kt * w * w;
             thrust += t;
             // r × (0, 0, −T) = (−y·T, x·T, 0), plus the drag reaction −K_d·ω²·Γ_i.
+            torque += Vec3::new(-hub.y * t, hub.x * t, -self.kd * w * w * spin);
+        }
+        (Vec3::new(0.0, 0.0, -thrust), torque)
+    }
+
+    /// [`Powertrain::wrench`] with rotor `i`'s thrust times `ratio[i]` (ground effect; the
+    /// drag torque is left at its free-air value).
+    #[inline(always)]
+    pub fn wrench_scaled(&self, omega_rad_s: &[f64; 4], ratio: &[f64; 4]) -> (Vec3, Vec3) {
+        let mut thrust = 0.0;
+        let mut torque = Vec3::ZERO;
+        let each = omega_rad_s.iter().zip(&self.hubs_body_m).zip(SPIN_AXIS_Z);
+        for ((((&omega, hub), spin), kt), r) in each.zip(self.kt).zip(ratio) {
+            let w = omega.max(0.0);
+            let t = kt * w * w * r;
+            thrust += t;
             torque += Vec3::new(-hub.y * t, hub.x * t, -self.kd * w * w * spin);
         }
         (Vec3::new(0.0, 0.0, -thrust), torque)
@@ -258,7 +345,8 @@ impl Powertrain {
 
     /// The equal command on all four motors that hovers `mass_kg` at `v_b`, if reachable.
     pub fn hover_command(&self, mass_kg: f64, v_b: f64) -> Option<u16> {
-        let w = (mass_kg * crate::params::GRAVITY_M_S2 / (4.0 * self.kt)).sqrt();
+        // The nominal K_t: a motor spread is for the vehicle's controller to trim out.
+        let w = (mass_kg * crate::params::GRAVITY_M_S2 / (4.0 * self.kt_nominal)).sqrt();
         self.command_for_speed(w, v_b)
     }
 }
@@ -468,5 +556,47 @@ mod tests {
         assert_eq!(mix_eq_5_3(70_000.0, 0.0, 0.0, 0.0), [u16::MAX; 4]);
         assert_eq!(mix_eq_5_3(-5.0, 0.0, 0.0, 0.0), [0; 4]);
         assert_eq!(mix_eq_5_3(f64::NAN, 0.0, 0.0, 0.0), [0; 4]);
+    }
+
+    #[test]
+    fn the_motor_spread_is_drawn_per_seed_and_leaves_other_profiles_alone() {
+        use crate::params::CF2_REALISTIC;
+        use crate::rng::{Rng, Stream};
+        let draw = |seed, vehicle| {
+            let mut rng = Rng::derived(seed, &[vehicle, Stream::Motors as u64]);
+            Powertrain::with_variation(&CF2_REALISTIC, &mut rng)
+        };
+        let a = draw(7, 1);
+        assert_eq!(a, draw(7, 1));
+        assert_ne!(a.thrust_coeffs(), draw(8, 1).thrust_coeffs());
+        assert_ne!(a.thrust_coeffs(), draw(7, 2).thrust_coeffs());
+        // A few per cent around the nominal K_t (σ = 2 %, clipped at 3σ), and not all equal.
+        let kt0 = CF2_REALISTIC.rotor.thrust_coeff_n_per_rad2_s2;
+        for seed in 0..50 {
+            let k = draw(seed, 1).thrust_coeffs();
+            assert!(
+                k.iter().all(|k| (k / kt0 - 1.0).abs() <= 0.06 + 1e-12),
+                "{k:?}"
+            );
+            assert!(k.iter().any(|&x| x != k[0]), "{k:?}");
+        }
+        // τ through J_r: the same steady state, another lag.
+        let nominal = Powertrain::new(&CF2_REALISTIC);
+        let d = Drive([2.4; 4]);
+        let acc = a.rotor_accelerations(&[1000.0; 4], &d);
+        let acc0 = nominal.rotor_accelerations(&[1000.0; 4], &d);
+        assert!(acc.iter().zip(acc0).all(|(x, y)| x != &y), "{acc:?}");
+        let w_ss = nominal.steady_state_speed_rad_s(40_000, 3.8);
+        let d = nominal.drive(&[40_000; 4], 3.8);
+        for x in a.rotor_accelerations(&[w_ss; 4], &d) {
+            assert!(x.abs() < 1e-6, "{x}");
+        }
+        // A profile without a spread ignores the stream: the nominal powertrain.
+        let mut rng = Rng::from_seed(1);
+        assert_eq!(
+            Powertrain::with_variation(&THESIS_240MAH, &mut rng),
+            Powertrain::new(&THESIS_240MAH)
+        );
+        assert_eq!(rng.next_u64(), Rng::from_seed(1).next_u64());
     }
 }

@@ -10,8 +10,9 @@
 
 use crate::math::Vec3;
 use crate::params::{
-    CommandLimits, DcMotorParams, Geometry, InvalidProfile, LipoParams, MotorModel, PowerSource,
-    Profile, RotorParams, UnknownProfile,
+    AeroParams, CommandLimits, DcMotorParams, Geometry, GroundEffectParams, InvalidProfile,
+    LipoParams, MotorModel, MotorVariationParams, PowerSource, Profile, RotorDragParams,
+    RotorParams, UnknownProfile,
 };
 use serde::{Deserialize, Serialize};
 use std::path::Path;
@@ -121,6 +122,105 @@ pub enum PowerFile {
     },
 }
 
+/// The terms beyond the thesis model ([`AeroParams`]), all optional: a file without an
+/// `[aero]` table, or a part left out of it, is the thesis model there. Rotor drag needs all
+/// three K_aero entries, ground effect its radius (the lowest z/R defaults to 0.5), the motor
+/// spread either σ (the other defaults to 0).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AeroFile {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotor_drag_x_kg_per_rad: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotor_drag_y_kg_per_rad: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rotor_drag_z_kg_per_rad: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground_effect_rotor_radius_m: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground_effect_min_height_over_radius: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thrust_coeff_rel_std: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_constant_rel_std: Option<f64>,
+}
+
+/// The default lowest z/R of ground effect in a file that gives only the radius.
+pub const DEFAULT_GROUND_EFFECT_MIN_HEIGHT_OVER_RADIUS: f64 = 0.5;
+
+/// A file field that needs another one beside it.
+fn incomplete(field: &'static str, expected: &'static str) -> InvalidProfile {
+    InvalidProfile {
+        field,
+        value: f64::NAN,
+        expected,
+    }
+}
+
+impl AeroFile {
+    fn from_sim(a: &AeroParams) -> AeroFile {
+        let d = a.rotor_drag.map(|d| d.k_aero_kg_per_rad);
+        AeroFile {
+            rotor_drag_x_kg_per_rad: d.map(|k| k.x),
+            rotor_drag_y_kg_per_rad: d.map(|k| k.y),
+            rotor_drag_z_kg_per_rad: d.map(|k| k.z),
+            ground_effect_rotor_radius_m: a.ground_effect.map(|g| g.rotor_radius_m),
+            ground_effect_min_height_over_radius: a.ground_effect.map(|g| g.min_height_over_radius),
+            thrust_coeff_rel_std: a.motor_variation.map(|m| m.thrust_coeff_rel_std),
+            time_constant_rel_std: a.motor_variation.map(|m| m.time_constant_rel_std),
+        }
+    }
+
+    fn to_sim(self) -> Result<AeroParams, InvalidProfile> {
+        let rotor_drag = match (
+            self.rotor_drag_x_kg_per_rad,
+            self.rotor_drag_y_kg_per_rad,
+            self.rotor_drag_z_kg_per_rad,
+        ) {
+            (None, None, None) => None,
+            (Some(x), Some(y), Some(z)) => Some(RotorDragParams {
+                k_aero_kg_per_rad: Vec3::new(x, y, z),
+            }),
+            _ => {
+                return Err(incomplete(
+                    "aero.rotor_drag_x_kg_per_rad",
+                    "rotor drag needs all of rotor_drag_x/y/z_kg_per_rad",
+                ))
+            }
+        };
+        let ground_effect = match (
+            self.ground_effect_rotor_radius_m,
+            self.ground_effect_min_height_over_radius,
+        ) {
+            (None, None) => None,
+            (Some(rotor_radius_m), h) => Some(GroundEffectParams {
+                rotor_radius_m,
+                min_height_over_radius: h.unwrap_or(DEFAULT_GROUND_EFFECT_MIN_HEIGHT_OVER_RADIUS),
+            }),
+            (None, Some(_)) => {
+                return Err(incomplete(
+                    "aero.ground_effect_rotor_radius_m",
+                    "ground effect needs ground_effect_rotor_radius_m",
+                ))
+            }
+        };
+        let motor_variation = match (self.thrust_coeff_rel_std, self.time_constant_rel_std) {
+            (None, None) => None,
+            (k, t) => Some(MotorVariationParams {
+                thrust_coeff_rel_std: k.unwrap_or(0.0),
+                time_constant_rel_std: t.unwrap_or(0.0),
+            }),
+        };
+        let a = AeroParams {
+            rotor_drag,
+            ground_effect,
+            motor_variation,
+        };
+        a.validate()?;
+        Ok(a)
+    }
+}
+
 /// What was identified, with standard errors: a record for the reader; the sim uses only the
 /// values above it.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -149,6 +249,9 @@ pub struct ProfileFile {
     pub motor: MotorFile,
     pub commands: CommandsFile,
     pub power: PowerFile,
+    /// Absent for the thesis model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub aero: Option<AeroFile>,
     #[serde(default)]
     pub identified: Identified,
 }
@@ -206,6 +309,7 @@ impl ProfileFile {
                     internal_resistance_ohm: l.internal_resistance_ohm,
                 },
             },
+            aero: p.aero.as_ref().map(AeroFile::from_sim),
             identified: Identified::default(),
         })
     }
@@ -257,6 +361,7 @@ impl ProfileFile {
                     internal_resistance_ohm,
                 }),
             },
+            aero: self.aero.map(AeroFile::to_sim).transpose()?,
         };
         p.validate()?;
         Ok(p)

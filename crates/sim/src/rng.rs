@@ -16,6 +16,8 @@ pub enum Stream {
     Imu = 1,
     Mocap = 2,
     Uwb = 3,
+    /// The per-motor spread of a profile with `motor_variation` (drawn once, at creation).
+    Motors = 4,
 }
 
 #[cfg(test)]

@@ -5,6 +5,7 @@
 //! firmware's PWM and the battery's slow dynamics are); rotor speeds are part of the RK4 state,
 //! so thrust changes smoothly inside the step.
 
+use crate::aero::Aero;
 use crate::battery::Battery;
 use crate::ground::{self, Contact};
 use crate::hash::Fnv;
@@ -12,6 +13,7 @@ use crate::math::{Quat, Vec3};
 use crate::params::{Profile, GRAVITY_M_S2};
 use crate::powertrain::{Drive, Powertrain};
 use crate::rigid_body::{self, InverseMass, MassProperties, RigidBodyState};
+use crate::rng::Rng;
 use crate::sensors::{ImuModel, ImuSample, MocapModel, UwbModel, UwbRange};
 use crate::time::SimTime;
 
@@ -72,6 +74,8 @@ pub(crate) struct Vehicle {
     pub(crate) mass: MassProperties,
     inv_mass: InverseMass,
     pub(crate) powertrain: Powertrain,
+    /// Drag and ground effect, for a profile with them; `None` is the thesis model.
+    aero: Option<Aero>,
     pub(crate) body: RigidBodyState,
     pub(crate) omega: [f64; 4],
     pub(crate) commands: [u16; 4],
@@ -88,6 +92,7 @@ impl Vehicle {
     pub(crate) fn new(
         name: String,
         profile: &Profile,
+        mut motors_rng: Rng,
         start_ned_m: Vec3,
         battery: Battery,
         imu: ImuModel,
@@ -102,7 +107,8 @@ impl Vehicle {
             name,
             mass,
             inv_mass: mass.inverse(),
-            powertrain: Powertrain::new(profile),
+            powertrain: Powertrain::with_variation(profile, &mut motors_rng),
+            aero: profile.aero.and_then(|a| Aero::new(&a, &profile.geometry)),
             body: RigidBodyState::at_rest(start_ned_m, 0.0),
             omega: [0.0; 4],
             commands: [0; 4],
@@ -134,8 +140,14 @@ impl Vehicle {
         self.specific_force_body = self.current_specific_force();
     }
 
+    /// Total rotor thrust at the current state (N), ground effect included.
     fn total_thrust_n(&self, omega: &[f64; 4]) -> f64 {
-        self.powertrain.total_thrust_n(omega)
+        match &self.aero {
+            Some(a) if a.has_ground_effect() => self
+                .powertrain
+                .total_thrust_scaled_n(omega, &a.ground_effect_ratios(&self.body)),
+            _ => self.powertrain.total_thrust_n(omega),
+        }
     }
 
     fn current_specific_force(&self) -> Vec3 {
@@ -145,17 +157,47 @@ impl Vehicle {
                 .body
                 .attitude
                 .rotate_inv(Vec3::new(0.0, 0.0, -GRAVITY_M_S2)),
-            Contact::Airborne => Vec3::new(
-                0.0,
-                0.0,
-                -self.total_thrust_n(&self.omega) * self.inv_mass.inv_mass_per_kg,
-            ),
+            Contact::Airborne => {
+                let thrust = Vec3::new(
+                    0.0,
+                    0.0,
+                    -self.total_thrust_n(&self.omega) * self.inv_mass.inv_mass_per_kg,
+                );
+                match &self.aero {
+                    // Drag is a non-gravitational force: the accelerometer reads it, which is
+                    // what lets it see tilt while the vehicle accelerates.
+                    Some(a) => {
+                        thrust
+                            + a.drag_force_body_n(&self.omega, self.body.velocity_body_m_s)
+                                * self.inv_mass.inv_mass_per_kg
+                    }
+                    None => thrust,
+                }
+            }
         }
+    }
+
+    /// Body force (without gravity) and torque from the rotors at state `x`.
+    #[inline(always)]
+    fn rotor_wrench(&self, x: &Joint) -> (Vec3, Vec3) {
+        let Some(a) = &self.aero else {
+            return self.powertrain.wrench(&x.omega);
+        };
+        let (thrust, torque) = if a.has_ground_effect() {
+            self.powertrain
+                .wrench_scaled(&x.omega, &a.ground_effect_ratios(&x.body))
+        } else {
+            self.powertrain.wrench(&x.omega)
+        };
+        (
+            thrust + a.drag_force_body_n(&x.omega, x.body.velocity_body_m_s),
+            torque,
+        )
     }
 
     #[inline(always)]
     fn derivative(&self, x: &Joint, drive: &Drive) -> Joint {
-        let (thrust, torque) = self.powertrain.wrench(&x.omega);
+        let (thrust, torque) = self.rotor_wrench(x);
         let force =
             thrust + rigid_body::gravity_body_n(x.body.attitude, self.mass.mass_kg, GRAVITY_M_S2);
         Joint {

@@ -691,6 +691,8 @@ impl World {
             vehicles.push(Vehicle::new(
                 format!("cf{}", i + 1),
                 &config.profile,
+                // Read only by a profile with a motor spread.
+                Rng::derived(config.seed, &[id, Stream::Motors as u64]),
                 start,
                 Battery::new(config.profile.power, &config.battery),
                 imu,

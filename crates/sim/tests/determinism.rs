@@ -11,7 +11,18 @@ use sim::{MocapConfig, SimTime, UwbConfig, Vec3, World, WorldConfig};
 /// A scenario that exercises everything: takeoff, manoeuvres, landing, every sensor on. The
 /// commands are a deterministic function of the step and vehicle index.
 fn scenario(seed: u64, vehicles: usize, steps: u64) -> Result<(u64, World), String> {
+    scenario_with(sim::params::THESIS_240MAH, seed, vehicles, steps)
+}
+
+/// [`scenario`] with another vehicle profile.
+fn scenario_with(
+    profile: sim::Profile,
+    seed: u64,
+    vehicles: usize,
+    steps: u64,
+) -> Result<(u64, World), String> {
     let mut w = World::new(WorldConfig {
+        profile,
         vehicle_count: vehicles,
         seed,
         mocap: Some(MocapConfig {
@@ -44,6 +55,43 @@ fn scenario(seed: u64, vehicles: usize, steps: u64) -> Result<(u64, World), Stri
         w.step().map_err(|e| format!("step {k}: {e}"))?;
     }
     Ok((w.state_hash(), w))
+}
+
+#[test]
+fn the_thesis_profiles_keep_their_golden_hashes() {
+    // Recorded on the commit before the aero terms (rotor drag, ground effect, motor spread)
+    // went in: a profile without them must run exactly the thesis model's arithmetic.
+    // The hashes depend on libm's last bits (see the crate docs), so they are pinned for
+    // x86_64 Linux, where CI runs; elsewhere the test only prints them.
+    use sim::params::{CF2X, THESIS_240MAH, THESIS_380MAH, THESIS_NONE};
+    let golden = [
+        (THESIS_NONE, 0xac3f_fda1_4464_7217_u64),
+        (THESIS_240MAH, 0x42cd_afb1_d31d_127d),
+        (THESIS_380MAH, 0xabc4_cd75_b614_0960),
+        (CF2X, 0x7b97_896d_0876_960a),
+    ];
+    for (p, want) in golden {
+        let (h, _) = scenario_with(p, 42, 3, 1500).unwrap();
+        println!("golden {} {h:#018x}", p.name);
+        if cfg!(all(target_arch = "x86_64", target_os = "linux")) {
+            assert_eq!(h, want, "{}: {h:#018x}", p.name);
+        }
+    }
+}
+
+#[test]
+fn the_realistic_profile_replays_per_seed_and_its_vehicles_differ_across_seeds() {
+    use sim::params::{CF2_REALISTIC, THESIS_240MAH};
+    let (a, wa) = scenario_with(CF2_REALISTIC, 42, 3, 1500).unwrap();
+    let (b, _) = scenario_with(CF2_REALISTIC, 42, 3, 1500).unwrap();
+    assert_eq!(a, b);
+    let (c, _) = scenario_with(CF2_REALISTIC, 43, 3, 1500).unwrap();
+    assert_ne!(a, c);
+    // The aero terms change the flight: same seed, same commands, another state.
+    let (t, wt) = scenario_with(THESIS_240MAH, 42, 3, 1500).unwrap();
+    assert_ne!(a, t);
+    let moved = |w: &World| w.truth(0).unwrap().body.position_ned_m;
+    assert_ne!(moved(&wa), moved(&wt));
 }
 
 fn check_seed(seed: u64) -> Result<(), String> {

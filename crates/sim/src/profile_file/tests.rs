@@ -146,3 +146,100 @@ fn the_argument_is_a_name_first_then_a_file() {
         "{msg}"
     );
 }
+
+#[test]
+fn the_aero_terms_survive_the_file_and_are_absent_for_the_thesis_profiles() {
+    use crate::params::CF2_REALISTIC;
+    let text = ProfileFile::from_sim(&CF2_REALISTIC, "real")
+        .unwrap()
+        .to_toml()
+        .unwrap();
+    assert!(text.contains("[aero]"), "{text}");
+    let back = ProfileFile::load(&text).unwrap().to_sim().unwrap();
+    assert_eq!(
+        back,
+        Profile {
+            name: PROFILE_NAME,
+            ..CF2_REALISTIC
+        }
+    );
+    // A thesis profile writes no [aero] table, and a file without one is the thesis model.
+    assert!(!good().contains("aero"), "{}", good());
+    assert_eq!(
+        ProfileFile::load(&good()).unwrap().to_sim().unwrap().aero,
+        None
+    );
+}
+
+#[test]
+fn a_partial_aero_table_turns_on_only_what_it_names() {
+    let text = good() + "\n[aero]\nground_effect_rotor_radius_m = 0.023\n";
+    // `identified` may follow in `good()`; appending a table at the end is valid TOML either way.
+    let p = ProfileFile::load(&text).unwrap().to_sim().unwrap();
+    let a = p.aero.unwrap();
+    assert_eq!(a.rotor_drag, None);
+    assert_eq!(a.motor_variation, None);
+    let g = a.ground_effect.unwrap();
+    assert_eq!(g.rotor_radius_m, 0.023);
+    assert_eq!(
+        g.min_height_over_radius,
+        DEFAULT_GROUND_EFFECT_MIN_HEIGHT_OVER_RADIUS
+    );
+    let text = good() + "\n[aero]\nthrust_coeff_rel_std = 0.03\n";
+    let m = ProfileFile::load(&text)
+        .unwrap()
+        .to_sim()
+        .unwrap()
+        .aero
+        .unwrap();
+    let v = m.motor_variation.unwrap();
+    assert_eq!(
+        (v.thrust_coeff_rel_std, v.time_constant_rel_std),
+        (0.03, 0.0)
+    );
+}
+
+#[test]
+fn bad_aero_values_are_refused_by_field() {
+    let invalid = |extra: &str| match ProfileFile::load(&(good() + "\n[aero]\n" + extra)) {
+        Err(ProfileFileError::Invalid(e)) => e.field,
+        other => panic!("{extra}: {other:?}"),
+    };
+    // Drag that pushes along the motion.
+    let drag = "rotor_drag_x_kg_per_rad = 1e-7\nrotor_drag_y_kg_per_rad = -1e-7\nrotor_drag_z_kg_per_rad = -1e-7\n";
+    assert_eq!(invalid(drag), "aero.rotor_drag_x_kg_per_rad");
+    // Drag on one axis only: all three or none.
+    assert_eq!(
+        invalid("rotor_drag_z_kg_per_rad = -1e-7\n"),
+        "aero.rotor_drag_x_kg_per_rad"
+    );
+    assert_eq!(
+        invalid("ground_effect_min_height_over_radius = 0.5\n"),
+        "aero.ground_effect_rotor_radius_m"
+    );
+    assert_eq!(
+        invalid("ground_effect_rotor_radius_m = -0.02\n"),
+        "aero.ground_effect_rotor_radius_m"
+    );
+    assert_eq!(
+        invalid("time_constant_rel_std = 0.9\n"),
+        "aero.time_constant_rel_std"
+    );
+    let e = ProfileFile::load(&(good() + "\n[aero]\nrotor_drag_x_kg_per_rad = 1e-7\nrotor_drag_y_kg_per_rad = -1e-7\nrotor_drag_z_kg_per_rad = -1e-7\n"))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("aero.rotor_drag_x_kg_per_rad") && e.contains("<= 0"),
+        "{e}"
+    );
+    // A typo is a parse error naming the key.
+    let (field, _) = parse_field(&(good() + "\n[aero]\nground_efect_rotor_radius_m = 0.02\n"));
+    assert_eq!(field.as_deref(), Some("aero.ground_efect_rotor_radius_m"));
+}
+
+#[test]
+fn the_profile_argument_names_the_realistic_profile() {
+    // What `cfsim --profile` and `radiod --profile` do with their argument.
+    let p = profile_from_arg("cf2-realistic", |_| Err::<String, _>("no file read")).unwrap();
+    assert_eq!(p, crate::params::CF2_REALISTIC);
+}

@@ -52,8 +52,9 @@ struct Args {
     /// World seed (noise, biases); the same seed and inputs replay the same flight.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x, or a profile file
-    /// (`sysid profile`'s TOML; a name is looked up first).
+    /// Vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x, cf2-realistic (the
+    /// 240 mAh vehicle with rotor drag, ground effect and a seeded motor spread), or a profile
+    /// file (`sysid profile`'s TOML; a name is looked up first).
     #[arg(long, default_value = "thesis-240mah")]
     profile: String,
     /// Localization target for UWB ranging, `x,y,z` in metres, cflib's frame (z up).
