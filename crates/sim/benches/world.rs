@@ -1,17 +1,23 @@
 //! One simulated second (1000 steps at 1 kHz) of pure physics plus sensors, for 1, 10 and 50
-//! vehicles hovering in the air (the expensive path: full RK4, every sensor on). The real-time
-//! factor is simulated seconds per wall second: 1 / (time per iteration).
+//! vehicles hovering in the air (the expensive path: full RK4, every sensor on), on the thesis
+//! profile (`thesis-240mah`) and on `cf2-realistic` (rotor drag and ground effect in every RK4
+//! stage, a motor spread): the difference is the new terms' cost. The real-time factor is
+//! simulated seconds per wall second: 1 / (time per iteration).
 //!
 //!     cargo bench -p sim --bench world -- --warm-up-time 1 --measurement-time 3
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use sim::params::{CF2_REALISTIC, THESIS_240MAH};
 use sim::powertrain::Powertrain;
-use sim::{RigidBodyState, UwbConfig, Vec3, World, WorldConfig};
+use sim::{Profile, RigidBodyState, UwbConfig, Vec3, World, WorldConfig};
 use std::hint::black_box;
 use std::time::Instant;
 
-fn hovering_world(n: usize) -> World {
+const PROFILES: [Profile; 2] = [THESIS_240MAH, CF2_REALISTIC];
+
+fn hovering_world(profile: Profile, n: usize) -> World {
     let cfg = WorldConfig {
+        profile,
         vehicle_count: n,
         seed: 1,
         uwb: Some(UwbConfig::default()),
@@ -47,15 +53,17 @@ fn one_second(w: &mut World, n: usize) {
 
 fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("world_1s_at_1khz");
-    for n in [1usize, 10, 50] {
-        g.throughput(Throughput::Elements((1000 * n) as u64));
-        g.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, &n| {
-            b.iter_batched_ref(
-                || hovering_world(n),
-                |w| one_second(w, n),
-                criterion::BatchSize::LargeInput,
-            );
-        });
+    for profile in PROFILES {
+        for n in [1usize, 10, 50] {
+            g.throughput(Throughput::Elements((1000 * n) as u64));
+            g.bench_with_input(BenchmarkId::new(profile.name, n), &n, |b, &n| {
+                b.iter_batched_ref(
+                    || hovering_world(profile, n),
+                    |w| one_second(w, n),
+                    criterion::BatchSize::LargeInput,
+                );
+            });
+        }
     }
     g.finish();
 
@@ -67,13 +75,16 @@ fn bench(c: &mut Criterion) {
     if !std::env::args().any(|a| a == "--bench") {
         return;
     }
-    for n in [1usize, 10, 50] {
+    for (profile, n) in PROFILES
+        .into_iter()
+        .flat_map(|p| [1usize, 10, 50].map(|n| (p, n)))
+    {
         let reps = 2000 / n;
         let mut best_wall = f64::INFINITY;
         let mut cpu_total = 0.0;
         let mut cpu_ok = true;
         for _ in 0..reps {
-            let mut w = hovering_world(n);
+            let mut w = hovering_world(profile, n);
             let (t0, c0) = (Instant::now(), thread_cpu_s());
             one_second(&mut w, n);
             best_wall = best_wall.min(t0.elapsed().as_secs_f64());
@@ -88,7 +99,8 @@ fn bench(c: &mut Criterion) {
             f64::NAN
         };
         println!(
-            "real-time factor, {n:>2} vehicle(s): wall (best) {:>6.0}x ({:.3} ms/sim-s), cpu (mean) {:>6.0}x ({:.3} ms/sim-s), {reps} runs",
+            "real-time factor, {:<13} {n:>2} vehicle(s): wall (best) {:>6.0}x ({:.3} ms/sim-s), cpu (mean) {:>6.0}x ({:.3} ms/sim-s), {reps} runs",
+            profile.name,
             1.0 / best_wall,
             best_wall * 1e3,
             1.0 / cpu,

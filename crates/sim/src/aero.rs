@@ -78,7 +78,11 @@ impl Aero {
         );
         let hub_z = row * g.hubs_body_m;
         let p_z = body.position_ned_m.z;
-        core::array::from_fn(|i| g.ratio(-(p_z + hub_z[i])))
+        let mut out = [1.0; 4];
+        for (o, hz) in out.iter_mut().zip(hub_z.iter()) {
+            *o = g.ratio(-(p_z + hz));
+        }
+        out
     }
 
     /// Whether the ratios can differ from 1 (ground effect is on).
@@ -170,7 +174,10 @@ mod tests {
         for i in 0..200 {
             let h = f64::from(i) * 0.001;
             let k = ground_effect_ratio(&g, h);
-            assert!(k <= last && k >= 1.0 && k <= 4.0 / 3.0 + 1e-12, "{h} {k}");
+            assert!(
+                k <= last && (1.0..=4.0 / 3.0 + 1e-12).contains(&k),
+                "{h} {k}"
+            );
             last = k;
         }
         assert!((ground_effect_ratio(&g, 0.0) - 4.0 / 3.0).abs() < 1e-12);

@@ -6,7 +6,11 @@
 //! the mixer of eq 5.3.
 //!
 //! # Map
-//! - [`params`]: named vehicle profiles (`thesis-none`, `thesis-240mah`, `thesis-380mah`, `cf2x`).
+//! - [`params`]: named vehicle profiles (`thesis-none`, `thesis-240mah`, `thesis-380mah`, `cf2x`,
+//!   `cf2-realistic`).
+//! - [`aero`]: what `cf2-realistic` adds to the thesis model: Förster's rotor drag and
+//!   Cheeseman–Bennett ground effect in the RK4 stages (nalgebra's fixed-size types); its seeded
+//!   motor spread is the powertrain's ([`powertrain::Powertrain::with_variation`]).
 //! - [`profile_file`]: a vehicle's parameters as a TOML file (what `sysid profile` writes), its
 //!   checked loader, and `--profile`'s name-or-file rule for the binaries.
 //! - [`rigid_body`]: eq 3.6 with a quaternion attitude, RK4.
@@ -72,10 +76,12 @@
 //!   queue is bounded (mocap [`sensors::MOCAP_PIPELINE`], latest-wins slots for IMU and UWB).
 //!
 //! # Deliberately absent
-//! Aerodynamic drag and blade flapping (K_H = δT = 0, as the thesis sets them, §6.5), rotor
-//! gyroscopic and acceleration-reaction torques (eq 3.6 has none), ground effect, wind,
-//! tip-overs and crashes (landings are legs-down, see [`ground`]), and a CRTP link model (packets
-//! reach the firmware instantly and losslessly).
+//! In the thesis profiles: aerodynamic drag and blade flapping (K_H = δT = 0, as the thesis sets
+//! them, §6.5) and ground effect; `cf2-realistic` adds rotor drag and ground effect
+//! ([`params::AeroParams`]) and nothing else. In every profile: blade flapping, drag moments,
+//! rotor gyroscopic and acceleration-reaction torques (eq 3.6 has none), wind, tip-overs and
+//! crashes (landings are legs-down, see [`ground`]), and a CRTP link model (packets reach the
+//! firmware instantly and losslessly).
 #![cfg_attr(
     not(test),
     deny(

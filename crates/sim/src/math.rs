@@ -2,7 +2,9 @@
 //!
 //! Hand-written rather than taken from `nalgebra`: the model needs a dozen operations, the
 //! arithmetic order is then explicit (which is what bit-for-bit determinism rests on), and the
-//! crate stays quick to build on a 2-core CI machine.
+//! crate stays quick to build on a 2-core CI machine. The optional aerodynamic terms
+//! ([`crate::aero`]: a drag matrix, hub heights) use nalgebra's fixed-size types, which the
+//! workspace builds for sysid anyway; the thesis model's path does not touch them.
 
 use core::ops::{Add, AddAssign, Mul, Neg, Sub};
 

@@ -201,7 +201,12 @@ impl Powertrain {
     /// Thrust of rotor `index` (0..4, clamped) at `omega` (N).
     pub fn rotor_thrust_n(&self, index: usize, omega_rad_s: f64) -> f64 {
         let w = omega_rad_s.max(0.0);
-        self.kt[index.min(3)] * w * w
+        self.kt
+            .get(index.min(3))
+            .copied()
+            .unwrap_or(self.kt_nominal)
+            * w
+            * w
     }
 
     /// K_t of each rotor (N per (rad/s)²).

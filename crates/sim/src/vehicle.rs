@@ -89,6 +89,8 @@ pub(crate) struct Vehicle {
 }
 
 impl Vehicle {
+    // Each argument is one part the world builds from its own config or seeded stream.
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn new(
         name: String,
         profile: &Profile,

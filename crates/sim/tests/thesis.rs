@@ -282,3 +282,41 @@ fn stock_remap_also_holds_height_in_the_dc_motor_model() {
     let w = worst_z_error_after_5_s(&stock);
     assert!(w < 0.05, "stock: {w:.3} m");
 }
+
+/// A step on `cf2-realistic` (Förster's drag, ground effect, seed 7's motor spread).
+fn realistic_step(c: FirmwareConfig, axis: Axis) -> StepRun {
+    let mut e = StepExperiment::new(c, axis);
+    e.world.profile = sim::params::CF2_REALISTIC;
+    step_response(&e).unwrap()
+}
+
+#[test]
+fn sgsf_printed_x_gain_still_diverges_with_forsters_drag() {
+    // docs/sim.md, "The realistic profile": Förster's drag (≈ 0.26 /s at hover) is not the
+    // damping the printed x row needs; it diverges later than without drag, but diverges.
+    let r = realistic_step(sgsf(), Axis::X);
+    let at = r.run.diverged_at_s.expect("x diverges") - r.t_step_s;
+    let drag_free = step(sgsf(), Axis::X);
+    let drag_free_at = drag_free.run.diverged_at_s.unwrap() - drag_free.t_step_s;
+    assert!(at > drag_free_at, "{at} s vs {drag_free_at} s");
+}
+
+#[test]
+fn drag_damps_the_pid_and_halved_sgsf_xy_steps() {
+    // PID x: less overshoot than on the drag-free model (measured 23 % vs 31 %), still rising
+    // within 0.1 s of it. Halved SGSF x: less than half the drag-free overshoot (94 % vs 229 %).
+    let pid = realistic_step(FirmwareConfig::default(), Axis::X).metrics;
+    let pid0 = step(FirmwareConfig::default(), Axis::X).metrics;
+    assert!(pid.overshoot < pid0.overshoot - 0.05, "{pid:?} vs {pid0:?}");
+    assert!((pid.rise_time_s.unwrap() - pid0.rise_time_s.unwrap()).abs() < 0.1);
+    assert!(pid.settling_time_5pct_s.unwrap() < 8.0, "{pid:?}");
+    let half = realistic_step(sgsf().with_sgsf_xy_halved(), Axis::X);
+    let half0 = step(sgsf().with_sgsf_xy_halved(), Axis::X);
+    assert!(half.run.diverged_at_s.is_none());
+    assert!(
+        half.metrics.overshoot < 0.5 * half0.metrics.overshoot,
+        "{:?} vs {:?}",
+        half.metrics,
+        half0.metrics
+    );
+}
