@@ -88,6 +88,13 @@ fn bench(c: &mut Criterion) {
             let (t0, c0) = (Instant::now(), thread_cpu_s());
             one_second(&mut w, n);
             best_wall = best_wall.min(t0.elapsed().as_secs_f64());
+            // Open loop, a motor spread tilts the vehicle; the figure is the airborne path's
+            // cost only while every vehicle is still in the air.
+            assert!(
+                (0..n).all(|i| !w.truth(i).unwrap().grounded),
+                "{}: a vehicle landed within the simulated second",
+                profile.name
+            );
             match (c0, thread_cpu_s()) {
                 (Some(a), Some(b)) => cpu_total += b - a,
                 _ => cpu_ok = false,
