@@ -7,6 +7,10 @@
 //! it, the field (`rotor.thrust_coeff_n_per_rad2_s2`). [`profile_from_arg`] is what the
 //! binaries' `--profile` does with its argument: a built-in name, else a file, read by the
 //! caller (this crate does no IO).
+//!
+//! An optional `[aero]` table ([`AeroFile`]) carries the terms beyond the thesis model (rotor
+//! drag, ground effect, motor spread; `cf2-realistic`'s); a file without it is the thesis model,
+//! and `sysid profile` identifies none of them (it copies its base profile's, if any).
 
 use crate::math::Vec3;
 use crate::params::{
