@@ -200,8 +200,9 @@ pub struct AeroParams {
     pub motor_variation: Option<MotorVariationParams>,
 }
 
-/// Förster 2015's identified K_aero (table of the drag identification): −9.1785·10⁻⁷ kg/rad
-/// along body x and y, −10.311·10⁻⁷ kg/rad along z. At the thesis hover (ω_sum = 4 × 1997.9
+/// Förster 2015's identified K_aero: −9.1785·10⁻⁷ kg/rad along body x and y, −10.311·10⁻⁷
+/// kg/rad along z, in the form `F_a = K_aero·ω_sum·ᴮv` with ω_sum in rad/s (the values and form
+/// as the issue quotes them; the thesis text itself was not at hand to check the table against). At the thesis hover (ω_sum = 4 × 1997.9
 /// rad/s) that is 7.34 mN per m/s sideways, a linear damping of 0.26 /s on the 28.4 g vehicle.
 pub const FORSTER_ROTOR_DRAG: RotorDragParams = RotorDragParams {
     k_aero_kg_per_rad: Vec3::new(-9.1785e-7, -9.1785e-7, -10.311e-7),
