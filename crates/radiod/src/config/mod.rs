@@ -334,10 +334,20 @@ impl Config {
         set.into_iter().collect()
     }
 
+    /// The agents of the computation network's graph: this host's, and with federation
+    /// enabled the lab's (`[federation] agents`, other hosts' among them), ascending.
+    pub fn network_agents(&self) -> Vec<u8> {
+        let mut set: BTreeSet<u8> = self.crazyflies.iter().filter_map(|c| c.agent).collect();
+        if self.federation.enabled {
+            set.extend(self.federation.agents.iter().copied());
+        }
+        set.into_iter().collect()
+    }
+
     /// The directed edges of the computation network, for every topology except `knn`
     /// (which needs positions: [`NetworkConfig::knn_edges`]).
     pub fn network_edges(&self) -> Option<Vec<[u8; 2]>> {
-        self.network.edges_for(&self.agents())
+        self.network.edges_for(&self.network_agents())
     }
 }
 

@@ -114,6 +114,12 @@ pub struct FederationConfig {
     pub lease_ms: u32,
     /// How often each local Crazyflie's state is published (`radiod/<lab>/cf/<name>/state`).
     pub state_rate_hz: u32,
+    /// The lab's computation agents, every host's (`docs/federation.md`, "Computation across
+    /// hosts"): every host of the lab lists the same numbers, so that `[network]` (a generated
+    /// topology, or edges) is the same graph on each. An agent no local Crazyflie has is
+    /// another host's; its packets go to that host over Zenoh. Empty: this host's agents only.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub agents: Vec<u8>,
 }
 
 /// `[federation] mode`.
@@ -138,6 +144,7 @@ impl Default for FederationConfig {
             allow_remote: false,
             lease_ms: 3000,
             state_rate_hz: 10,
+            agents: Vec::new(),
         }
     }
 }

@@ -889,7 +889,7 @@ impl Validator {
     fn network(&mut self, c: &Config) {
         let n = &c.network;
         let p = KeyPath::root().key("network");
-        let agents: BTreeSet<u8> = c.crazyflies.iter().filter_map(|cf| cf.agent).collect();
+        let agents: BTreeSet<u8> = c.network_agents().into_iter().collect();
         let given: Vec<&str> = [
             ("topology", n.topology.is_some()),
             ("edges", n.edges.is_some()),

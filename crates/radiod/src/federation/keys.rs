@@ -7,6 +7,7 @@
 //! | `radiod/<lab>/host/<host>/radio/<name>` | liveliness token: the host drives radio `<name>` |
 //! | `radiod/<lab>/cf/<name>/state` | `radiod.v1.CfState` (protobuf) at `state_rate_hz`, attachment: the publishing host's name |
 //! | `radiod/<lab>/mocap/<room>/frame` | `radiod.v1.MocapFrame` (protobuf): every frame of the room's mocap, from the host whose config has its source (`federation::mocap`) |
+//! | `radiod/<lab>/net/agent/<n>/in` | `radiod.v1.NetPacket` (protobuf): a computation packet for agent `<n>`, after its edge's link model, for the host whose Crazyflie that agent is (it subscribes) |
 //! | `radiod/<lab>/estop/<host>` | queryable: a `radiod.v1.EmergencyStopRequest` (protobuf) stops the host's part of its target; the reply is a `radiod.v1.EmergencyStopResponse`; parameter `from`: the asking host |
 //! | `radiod/<lab>/cmd/<host>/<Service>/<Method>` | queryable: a forwarded command (e.g. `Flight/Takeoff`); the payload is the method's gRPC request (protobuf), the reply its response or, as an error reply, a `radiod.v1.ForwardError`; parameter `from`: the asking host |
 //!
@@ -132,6 +133,31 @@ impl Keys {
         match method.split('/').collect::<Vec<_>>().as_slice() {
             [service, name] if !host.is_empty() && !service.is_empty() && !name.is_empty() => {
                 Ok((host, method))
+            }
+            _ => Err(unknown()),
+        }
+    }
+
+    /// Where computation packets for agent `agent` go (its host subscribes).
+    pub fn net_in(&self, agent: u8) -> String {
+        format!("radiod/{}/net/agent/{agent}/in", self.lab)
+    }
+
+    /// The agent a computation packet's key is for: a decimal `0..=255`, without sign or
+    /// leading zeros, so one agent has one key.
+    pub fn parse_net_in(&self, key: &str) -> Result<u8, KeyError> {
+        let unknown = || KeyError::Unknown {
+            key: key.to_owned(),
+        };
+        match self.rest(key)?.as_slice() {
+            ["net", "agent", n, "in"] => {
+                let canonical = !n.is_empty()
+                    && n.bytes().all(|b| b.is_ascii_digit())
+                    && (*n == "0" || !n.starts_with('0'));
+                n.parse::<u8>()
+                    .ok()
+                    .filter(|_| canonical)
+                    .ok_or_else(unknown)
             }
             _ => Err(unknown()),
         }
@@ -281,6 +307,35 @@ mod tests {
         }
         assert!(matches!(
             k.parse_mocap_frame("radiod/lab2/mocap/north/frame"),
+            Err(KeyError::OtherLab { .. })
+        ));
+    }
+
+    #[test]
+    fn computation_keys_round_trip_and_odd_agents_are_refused() {
+        let k = Keys::new("room1");
+        assert_eq!(k.net_in(3), "radiod/room1/net/agent/3/in");
+        for a in [0u8, 7, 15, 255] {
+            assert_eq!(k.parse_net_in(&k.net_in(a)), Ok(a));
+        }
+        for bad in [
+            "radiod/room1/net/agent/256/in",
+            "radiod/room1/net/agent/-1/in",
+            "radiod/room1/net/agent/+1/in",
+            "radiod/room1/net/agent/03/in",
+            "radiod/room1/net/agent//in",
+            "radiod/room1/net/agent/x/in",
+            "radiod/room1/net/agent/3",
+            "radiod/room1/net/agent/3/out",
+            "radiod/room1/net/host/a/in",
+        ] {
+            assert!(
+                matches!(k.parse_net_in(bad), Err(KeyError::Unknown { .. })),
+                "{bad}"
+            );
+        }
+        assert!(matches!(
+            k.parse_net_in("radiod/room2/net/agent/3/in"),
             Err(KeyError::OtherLab { .. })
         ));
     }

@@ -5,6 +5,8 @@
 //!  this host's fleet ─▶ liveliness tokens radiod/<lab>/host/<host>[/cf/<name> | /radio/<name>]
 //!                    └▶ radiod/<lab>/cf/<name>/state (CfState, state_rate_hz, drop on congestion)
 //!  other hosts' tokens and states ─▶ Zenoh callbacks ─▶ FleetView (a mutex) ◀─ gRPC services
+//!  network copy for another host's agent ─▶ net::Bridge ─▶ radiod/<lab>/net/agent/<n>/in
+//!  radiod/<lab>/net/agent/<mine>/in ─▶ Zenoh callback ─▶ NetworkHandle::deliver_remote
 //! ```
 //!
 //! [`keys`] builds and parses every key, [`view`] is the federated fleet (pure, `now` passed
@@ -32,6 +34,12 @@
 //! [`forward::COMMAND_QUERY_TIMEOUT`] per call, [`forward::MAX_FORWARDED_PER_HOST`] in flight
 //! per owner). A target naming several hosts' Crazyflies is refused.
 //!
+//! # Computation across hosts
+//! [`net`]: every host is given the same graph over the lab's agents (`[federation] agents`);
+//! a copy for another host's agent leaves after its edge's link model, and its owner hands it
+//! to the vehicle as it came. An agent whose host has vanished (no subscriber matches its
+//! key) is unreachable: its copies are counted lost on their edges, until the host is back.
+//!
 //! # Queues and what happens when they are full
 //! - Incoming (tokens, states): no queue of ours. Zenoh's callbacks update the view under a
 //!   `std` mutex held for one map update; no reader holds it across an `.await`. A state
@@ -42,6 +50,8 @@
 //! - Mocap frames: bounded queues on both sides of Zenoh, each full one dropping and
 //!   counting the newest frame; real-time priority, express, congestion control `Drop`
 //!   ([`mocap`]).
+//! - Computation packets: out through Zenoh's queue with congestion control `Drop`; in through
+//!   the network's bounded remote queue, full: dropped and counted ([`net`]).
 //! - Tokens: one per host, radio and Crazyflie, declared and dropped by the task; Zenoh
 //!   drops all of a host's at once when its session closes or its lease runs out.
 //!
@@ -61,6 +71,8 @@
 pub mod forward;
 pub mod keys;
 pub mod mocap;
+#[cfg(feature = "federation")]
+pub mod net;
 #[cfg(feature = "federation")]
 pub mod session;
 pub mod view;

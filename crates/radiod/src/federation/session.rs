@@ -269,6 +269,13 @@ pub async fn start(
     // The rooms' mocap frames, both ways (super::mocap).
     let mocap = super::mocap::start(&session, &fed, api.daemon.mocap_links(), shutdown).await?;
     let commands = super::forward::declare(&session, &fed, api).await?;
+    let fleet = api.daemon.fleet();
+    let agents: Vec<u8> = fleet
+        .names()
+        .iter()
+        .filter_map(|n| fleet.crazyflie_config(n).ok().and_then(|c| c.agent))
+        .collect();
+    let net = super::net::start(&session, &keys, &me, api.daemon.network(), &agents).await?;
     let mut fixed = vec![session
         .liveliness()
         .declare_token(keys.host(&me))
@@ -297,7 +304,7 @@ pub async fn start(
     tokio::spawn(async move {
         task.run(shutdown).await;
         // Dropped after the session's close, which undeclared them already.
-        drop((tokens, states, estops, commands, fixed, mocap));
+        drop((tokens, states, estops, commands, fixed, mocap, net));
     });
     Ok(Some(fed))
 }

@@ -79,6 +79,17 @@
 //! netemu agents are permanent once added: removing a Crazyflie removes its slot in the
 //! destination map, and copies due to it are counted as unreachable.
 //!
+//! # Agents of other hosts
+//! With federation (`docs/federation.md`, "Computation across hosts"), the graph may name
+//! agents that no local Crazyflie has (`[federation] agents`): another host's. A copy for
+//! such an agent goes through its edge's link model here, as any copy, and then, instead of a
+//! scheduler, to the [`RemoteSink`] the federation installs ([`NetworkHandle::set_remote`]),
+//! which publishes it to the host that owns the agent: counted [`EdgeReport::forwarded`], or
+//! [`EdgeReport::dropped_unreachable`] when no host owns it now (its host vanished). The
+//! owning host hands it in with [`NetworkHandle::deliver_remote`] (a bounded queue, full:
+//! dropped and counted in [`NetworkStats::remote_input_dropped`]) and the task gives it to the
+//! vehicle's scheduler as it came: no second link model, no router.
+//!
 //! # Deliberately absent
 //! - Changing the seed at run time: the router's streams are derived from the seed it was
 //!   built with ([`NetworkOptions::router`]); a new seed would need a new router and would
@@ -285,7 +296,38 @@ pub enum NetworkError {
     Closed,
 }
 
+/// Why a [`RemoteSink`] did not take a copy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum RemoteDrop {
+    /// No host owns the agent now (none ever did, or its host vanished).
+    #[error("no federated host owns the agent")]
+    NoOwner,
+    /// The transport refused it (its session closing, say).
+    #[error("the federation's transport refused the packet")]
+    Refused,
+}
+
+/// Where the network hands the copies for agents of other federated hosts
+/// (`federation::net` implements it over Zenoh). Called from the network task: never waits.
+pub trait RemoteSink: Send + Sync + std::fmt::Debug + 'static {
+    /// Hands `frame` (what the receiver's radio gets) from `src` to `dst`'s host; `sent_at`
+    /// is when this host received the source's packet.
+    fn send(&self, src: u8, dst: u8, frame: &[u8], sent_at: WallTime) -> Result<(), RemoteDrop>;
+    /// Whether some other host owns `agent` now.
+    fn reachable(&self, agent: u8) -> bool;
+}
+
+/// A copy from another federated host, for a local agent.
+#[derive(Debug)]
+pub(crate) struct RemoteInput {
+    src: u8,
+    dst: u8,
+    frame: Frame,
+    sent_at: WallTime,
+}
+
 pub(crate) enum Command {
+    SetRemote(Arc<dyn RemoteSink>, oneshot::Sender<()>),
     GetGraph(oneshot::Sender<GraphSnapshot>),
     SetGraph(
         GraphSpec,
@@ -323,9 +365,11 @@ pub(crate) struct Input {
 #[derive(Debug, Clone)]
 pub struct NetworkHandle {
     inputs: mpsc::Sender<Input>,
+    remote_inputs: mpsc::Sender<RemoteInput>,
     commands: mpsc::Sender<Command>,
     trace: broadcast::Sender<Arc<ComputationTrace>>,
     input_dropped: Arc<AtomicU64>,
+    remote_dropped: Arc<AtomicU64>,
 }
 
 impl NetworkHandle {
@@ -349,6 +393,42 @@ impl NetworkHandle {
             }
             Err(mpsc::error::TrySendError::Closed(_)) => Err(SubmitError::Closed),
         }
+    }
+
+    /// A copy another federated host routed to local agent `dst` (`frame`: header byte first,
+    /// what the radio gets). Never waits: a full queue (as big as the input queue) drops it,
+    /// counts it ([`NetworkStats::remote_input_dropped`]) and says [`SubmitError::Full`].
+    pub fn deliver_remote(
+        &self,
+        src: u8,
+        dst: u8,
+        frame: &[u8],
+        sent_at: WallTime,
+    ) -> Result<(), SubmitError> {
+        if frame.is_empty() || frame.len() > crtp::MAX_PACKET {
+            return Err(SubmitError::Length(frame.len()));
+        }
+        let input = RemoteInput {
+            src,
+            dst,
+            frame: frame.iter().copied().collect(),
+            sent_at,
+        };
+        match self.remote_inputs.try_send(input) {
+            Ok(()) => Ok(()),
+            Err(mpsc::error::TrySendError::Full(_)) => {
+                self.remote_dropped.fetch_add(1, Ordering::Relaxed);
+                Err(SubmitError::Full)
+            }
+            Err(mpsc::error::TrySendError::Closed(_)) => Err(SubmitError::Closed),
+        }
+    }
+
+    /// Installs where copies for other hosts' agents go (federation; module docs).
+    pub async fn set_remote(&self, sink: Arc<dyn RemoteSink>) -> Result<(), NetworkError> {
+        self.call(|r| Command::SetRemote(sink, r))
+            .await
+            .ok_or(NetworkError::Closed)
     }
 
     /// Packets `submit` dropped because the input queue was full, since spawn.
@@ -427,6 +507,7 @@ impl NetworkHandle {
             .await
             .ok_or(NetworkError::Closed)?;
         s.input_dropped = self.input_dropped();
+        s.remote_input_dropped = self.remote_dropped.load(Ordering::Relaxed);
         Ok(s)
     }
 
@@ -474,6 +555,7 @@ impl Network {
         shutdown: CancellationToken,
     ) -> Result<(NetworkHandle, tokio::task::JoinHandle<()>), NetworkError> {
         let (in_tx, in_rx) = mpsc::channel(options.input_capacity.max(1));
+        let (remote_tx, remote_rx) = mpsc::channel(options.input_capacity.max(1));
         let (cmd_tx, cmd_rx) = mpsc::channel(options.command_capacity.max(1));
         let (trace_tx, _) = broadcast::channel(options.trace_capacity.max(1));
         let task = task::Task::new(
@@ -483,15 +565,18 @@ impl Network {
             recorder,
             trace_tx.clone(),
             in_rx,
+            remote_rx,
             cmd_rx,
         )?;
         let join = tokio::spawn(task.run(shutdown));
         Ok((
             NetworkHandle {
                 inputs: in_tx,
+                remote_inputs: remote_tx,
                 commands: cmd_tx,
                 trace: trace_tx,
                 input_dropped: Arc::new(AtomicU64::new(0)),
+                remote_dropped: Arc::new(AtomicU64::new(0)),
             },
             join,
         ))
@@ -512,7 +597,7 @@ impl Network {
         let spec = graph_from_config(config, positions_m)?;
         let mut options = options;
         // Agents the config names but that have no route (yet) are still in the graph.
-        options.extra_agents.extend(config.agents());
+        options.extra_agents.extend(config.network_agents());
         Network::spawn(options, spec, agents, recorder, shutdown)
     }
 }
@@ -523,7 +608,7 @@ pub fn graph_from_config(
     positions_m: Option<&BTreeMap<u8, [f64; 3]>>,
 ) -> Result<GraphSpec, NetworkError> {
     let net = &config.network;
-    let pairs = match net.edges_for(&config.agents()) {
+    let pairs = match net.edges_for(&config.network_agents()) {
         Some(p) => p,
         None => {
             let pos = positions_m.ok_or_else(|| {

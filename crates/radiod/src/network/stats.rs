@@ -142,7 +142,11 @@ pub struct EdgeReport {
     /// Dropped because the receiver had no scheduler slot when the packet was due (removed,
     /// or its scheduler stopped).
     pub dropped_unreachable: u64,
-    /// Submit → `send_only`, for the delivered copies.
+    /// Copies handed to another federated host, whose Crazyflie the receiver is, after this
+    /// edge's model (counted on the sending host; that host counts them `delivered`).
+    pub forwarded: u64,
+    /// Submit → `send_only`, for the delivered copies. For a copy from another federated
+    /// host: from the sending host's submit (its wall clock) to this host's `send_only`.
     pub delay: AddedLatency,
     /// Copies of this edge in the router now (in the air or in a FIFO); 0 for an edge that
     /// no longer exists.
@@ -182,6 +186,13 @@ pub struct NetworkStats {
     /// Packets refused by [`super::NetworkHandle::submit`] because the input queue was full.
     /// Never reset (it lives in the handle, outside the task).
     pub input_dropped: u64,
+    /// Over every copy delivered here that came from another federated host: from the
+    /// sending host's submit to this host's `send_only` (wall clocks: one machine, or hosts
+    /// whose clocks agree).
+    pub cross_host_latency: AddedLatency,
+    /// Copies from other federated hosts dropped because the queue into this network was
+    /// full ([`super::NetworkHandle::deliver_remote`]). Never reset, like `input_dropped`.
+    pub remote_input_dropped: u64,
     /// Trace events lost because the router's trace buffer overflowed between two drains;
     /// non-zero means the counters above undercount (it should stay 0).
     pub trace_dropped: u64,
@@ -196,6 +207,7 @@ pub(super) struct Books {
     pub(super) edges: BTreeMap<(u8, u8), EdgeReport>,
     pub(super) agents: BTreeMap<u8, AgentReport>,
     pub(super) added_latency: AddedLatency,
+    pub(super) cross_host_latency: AddedLatency,
 }
 
 impl Books {

@@ -16,7 +16,7 @@ use tokio_util::sync::CancellationToken;
 use super::stats::{Books, NetworkStats};
 use super::{
     AgentRoute, Command, ComputationTrace, EdgeSpec, GraphSnapshot, GraphSpec, Input, NetworkError,
-    NetworkOptions, PartitionSpec, Topology, FRAME_BYTES,
+    NetworkOptions, PartitionSpec, RemoteInput, RemoteSink, Topology, FRAME_BYTES,
 };
 use crate::config;
 use crate::record::event::{ComputationPacket, Localization, WallTime};
@@ -56,6 +56,9 @@ pub(super) struct Task {
     recorder: Option<RecorderHandle>,
     trace: broadcast::Sender<Arc<ComputationTrace>>,
     inputs: mpsc::Receiver<Input>,
+    remote_inputs: mpsc::Receiver<RemoteInput>,
+    /// Where copies for other federated hosts' agents go; `None` without federation.
+    remote: Option<Arc<dyn RemoteSink>>,
     commands: mpsc::Receiver<Command>,
     max_inputs: usize,
     input_capacity: usize,
@@ -177,6 +180,7 @@ impl Task {
         recorder: Option<RecorderHandle>,
         trace: broadcast::Sender<Arc<ComputationTrace>>,
         inputs: mpsc::Receiver<Input>,
+        remote_inputs: mpsc::Receiver<RemoteInput>,
         commands: mpsc::Receiver<Command>,
     ) -> Result<Task, NetworkError> {
         let mut router = Router::new(options.router.clone()).map_err(router_error)?;
@@ -201,6 +205,8 @@ impl Task {
             recorder,
             trace,
             inputs,
+            remote_inputs,
+            remote: None,
             commands,
             max_inputs: options.max_inputs_per_cycle.max(1),
             input_capacity: options.input_capacity.max(1),
@@ -217,6 +223,7 @@ impl Task {
 
     pub(super) async fn run(mut self, shutdown: CancellationToken) {
         let mut inputs_open = true;
+        let mut remote_open = true;
         let mut commands_open = true;
         while inputs_open || commands_open {
             let wake = self.router.poll_timeout().map(|d| self.epoch + d);
@@ -239,6 +246,18 @@ impl Task {
                         self.drain_inputs(self.max_inputs - 1);
                     }
                     None => inputs_open = false,
+                },
+                remote = self.remote_inputs.recv(), if remote_open => match remote {
+                    Some(r) => {
+                        self.remote_input(r);
+                        for _ in 1..self.max_inputs {
+                            match self.remote_inputs.try_recv() {
+                                Ok(r) => self.remote_input(r),
+                                Err(_) => break,
+                            }
+                        }
+                    }
+                    None => remote_open = false,
                 },
                 () = sleep_until(wake), if wake.is_some() => {}
             }
@@ -276,10 +295,53 @@ impl Task {
         self.deliver();
     }
 
+    /// A copy another federated host routed to a local agent: straight to its scheduler (the
+    /// sending host applied the edge's model).
+    fn remote_input(&mut self, r: RemoteInput) {
+        let ok = self
+            .routes
+            .get(&r.dst)
+            .is_some_and(|route| route.scheduler.send_only(route.cf, &r.frame).is_ok());
+        let edge = self.books.edge(r.src, r.dst);
+        if ok {
+            // The cross-host latency needs the sending host's clock: the wall clock (one
+            // machine, or hosts whose clocks agree).
+            let now = WallTime::from_system_time(std::time::SystemTime::now());
+            let latency = Duration::from_nanos(now.unix_ns.saturating_sub(r.sent_at.unix_ns));
+            edge.delivered += 1;
+            edge.delay.record(latency);
+            self.books.agent(r.dst).received += 1;
+            self.books.cross_host_latency.record(latency);
+        } else {
+            edge.dropped_unreachable += 1;
+        }
+    }
+
+    /// The wall-clock time of a tokio instant, from the task's epochs.
+    fn wall_of(&self, at: Instant) -> WallTime {
+        let since = at.saturating_duration_since(self.epoch);
+        WallTime::from_unix_ns(
+            self.wall_epoch
+                .unix_ns
+                .saturating_add(u64::try_from(since.as_nanos()).unwrap_or(u64::MAX)),
+        )
+    }
+
     fn deliver(&mut self) {
         let now = self.now();
         while let Some(d) = self.router.poll_any(now) {
             let (src, dst) = (agent_u8(d.from), agent_u8(d.to));
+            if let (None, Some(remote)) = (self.routes.get(&dst), &self.remote) {
+                let sent_at = self.wall_of(d.payload.submitted_at);
+                let ok = remote.send(src, dst, &d.payload.deliver, sent_at).is_ok();
+                let edge = self.books.edge(src, dst);
+                if ok {
+                    edge.forwarded += 1;
+                } else {
+                    edge.dropped_unreachable += 1;
+                }
+                continue;
+            }
             let ok = self
                 .routes
                 .get(&dst)
@@ -370,6 +432,10 @@ impl Task {
     fn command(&mut self, c: Command) {
         // A dropped reply receiver means the caller gave up: nothing to do.
         match c {
+            Command::SetRemote(sink, r) => {
+                self.remote = Some(sink);
+                let _ = r.send(());
+            }
             Command::GetGraph(r) => {
                 let _ = r.send(self.snapshot());
             }
@@ -677,7 +743,8 @@ impl Task {
             r.agent = a;
         }
         for (a, r) in agents.iter_mut() {
-            r.reachable = self.routes.contains_key(a);
+            r.reachable = self.routes.contains_key(a)
+                || self.remote.as_ref().is_some_and(|s| s.reachable(*a));
         }
         let router = self.router.stats();
         NetworkStats {
@@ -686,7 +753,9 @@ impl Task {
             edges: edges.into_values().collect(),
             agents: agents.into_values().collect(),
             added_latency: self.books.added_latency.clone(),
+            cross_host_latency: self.books.cross_host_latency.clone(),
             input_dropped: 0,
+            remote_input_dropped: 0,
             trace_dropped: router.trace_dropped,
             router,
         }

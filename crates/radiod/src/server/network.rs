@@ -401,6 +401,9 @@ impl Network for NetworkService {
                     delay_mean: e.delay.mean().map(duration),
                     delay_max: e.delay.max().map(duration),
                     in_flight: u32::try_from(e.in_flight).unwrap_or(u32::MAX),
+                    delay_p50: e.delay.p50().map(duration),
+                    delay_p99: e.delay.p99().map(duration),
+                    forwarded: e.forwarded,
                 })
                 .collect(),
             agents: s

@@ -26,15 +26,15 @@ from google.protobuf import duration_pb2 as google_dot_protobuf_dot_duration__pb
 from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17radiod/v1/network.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\"c\n\x0eGilbertElliott\x12\x15\n\rp_good_to_bad\x18\x01 \x01(\x01\x12\x15\n\rp_bad_to_good\x18\x02 \x01(\x01\x12\x11\n\tloss_good\x18\x03 \x01(\x01\x12\x10\n\x08loss_bad\x18\x04 \x01(\x01\"\xd9\x01\n\tLinkModel\x12(\n\x05\x64\x65lay\x18\x01 \x01(\x0b\x32\x19.google.protobuf.Duration\x12)\n\x06jitter\x18\x02 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x0c\n\x04loss\x18\x03 \x01(\x01\x12(\n\x05\x62urst\x18\x04 \x01(\x0b\x32\x19.radiod.v1.GilbertElliott\x12\x11\n\tduplicate\x18\x05 \x01(\x01\x12\x15\n\rbandwidth_bps\x18\x06 \x01(\x04\x12\x15\n\rqueue_packets\x18\x07 \x01(\r\"E\n\x04\x45\x64ge\x12\x0b\n\x03src\x18\x01 \x01(\t\x12\x0b\n\x03\x64st\x18\x02 \x01(\t\x12#\n\x05model\x18\x03 \x01(\x0b\x32\x14.radiod.v1.LinkModel\"\x88\x01\n\tPartition\x12\r\n\x05label\x18\x01 \x01(\t\x12.\n\x0bstart_after\x18\x02 \x01(\x0b\x32\x19.google.protobuf.Duration\x12+\n\x08\x64uration\x18\x03 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x0f\n\x07members\x18\x04 \x03(\t\"_\n\x05Graph\x12\x1e\n\x05\x65\x64ges\x18\x01 \x03(\x0b\x32\x0f.radiod.v1.Edge\x12(\n\npartitions\x18\x02 \x03(\x0b\x32\x14.radiod.v1.Partition\x12\x0c\n\x04seed\x18\x03 \x01(\x04\"\xcd\x02\n\tEdgeStats\x12\x0b\n\x03src\x18\x01 \x01(\t\x12\x0b\n\x03\x64st\x18\x02 \x01(\t\x12\x0f\n\x07offered\x18\x03 \x01(\x04\x12\x11\n\tdelivered\x18\x04 \x01(\x04\x12\x12\n\nduplicated\x18\x05 \x01(\x04\x12\x14\n\x0c\x64ropped_loss\x18\x06 \x01(\x04\x12\x15\n\rdropped_burst\x18\x07 \x01(\x04\x12\x19\n\x11\x64ropped_partition\x18\x08 \x01(\x04\x12\x19\n\x11\x64ropped_bandwidth\x18\t \x01(\x04\x12\x1b\n\x13\x64ropped_unreachable\x18\n \x01(\x04\x12-\n\ndelay_mean\x18\x0b \x01(\x0b\x32\x19.google.protobuf.Duration\x12,\n\tdelay_max\x18\x0c \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x11\n\tin_flight\x18\r \x01(\r\"L\n\nAgentStats\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04sent\x18\x02 \x01(\x04\x12\x10\n\x08received\x18\x03 \x01(\x04\x12\x10\n\x08rejected\x18\x04 \x01(\x04\"\x11\n\x0fGetGraphRequest\"e\n\x10GetGraphResponse\x12\x1f\n\x05graph\x18\x01 \x01(\x0b\x32\x10.radiod.v1.Graph\x12\x30\n\x0cinstall_time\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"2\n\x0fSetGraphRequest\x12\x1f\n\x05graph\x18\x01 \x01(\x0b\x32\x10.radiod.v1.Graph\"3\n\x10SetGraphResponse\x12\x1f\n\x05graph\x18\x01 \x01(\x0b\x32\x10.radiod.v1.Graph\"/\n\x0eSetEdgeRequest\x12\x1d\n\x04\x65\x64ge\x18\x01 \x01(\x0b\x32\x0f.radiod.v1.Edge\"\"\n\x0fSetEdgeResponse\x12\x0f\n\x07\x63reated\x18\x01 \x01(\x08\"-\n\x11\x44\x65leteEdgeRequest\x12\x0b\n\x03src\x18\x01 \x01(\t\x12\x0b\n\x03\x64st\x18\x02 \x01(\t\"\x14\n\x12\x44\x65leteEdgeResponse\"\x18\n\x16GetNetworkStatsRequest\"\x90\x01\n\x17GetNetworkStatsResponse\x12)\n\x05since\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12#\n\x05\x65\x64ges\x18\x02 \x03(\x0b\x32\x14.radiod.v1.EdgeStats\x12%\n\x06\x61gents\x18\x03 \x03(\x0b\x32\x15.radiod.v1.AgentStats\"\x1a\n\x18ResetNetworkStatsRequest\"\x1b\n\x19ResetNetworkStatsResponse*\xb2\x01\n\nDropReason\x12\x1b\n\x17\x44ROP_REASON_UNSPECIFIED\x10\x00\x12\x14\n\x10\x44ROP_REASON_LOSS\x10\x01\x12\x15\n\x11\x44ROP_REASON_BURST\x10\x02\x12\x19\n\x15\x44ROP_REASON_PARTITION\x10\x03\x12\x19\n\x15\x44ROP_REASON_BANDWIDTH\x10\x04\x12$\n DROP_REASON_RECEIVER_UNREACHABLE\x10\x05\x32\xda\x03\n\x07Network\x12\x43\n\x08GetGraph\x12\x1a.radiod.v1.GetGraphRequest\x1a\x1b.radiod.v1.GetGraphResponse\x12\x43\n\x08SetGraph\x12\x1a.radiod.v1.SetGraphRequest\x1a\x1b.radiod.v1.SetGraphResponse\x12@\n\x07SetEdge\x12\x19.radiod.v1.SetEdgeRequest\x1a\x1a.radiod.v1.SetEdgeResponse\x12I\n\nDeleteEdge\x12\x1c.radiod.v1.DeleteEdgeRequest\x1a\x1d.radiod.v1.DeleteEdgeResponse\x12X\n\x0fGetNetworkStats\x12!.radiod.v1.GetNetworkStatsRequest\x1a\".radiod.v1.GetNetworkStatsResponse\x12^\n\x11ResetNetworkStats\x12#.radiod.v1.ResetNetworkStatsRequest\x1a$.radiod.v1.ResetNetworkStatsResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17radiod/v1/network.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\"c\n\x0eGilbertElliott\x12\x15\n\rp_good_to_bad\x18\x01 \x01(\x01\x12\x15\n\rp_bad_to_good\x18\x02 \x01(\x01\x12\x11\n\tloss_good\x18\x03 \x01(\x01\x12\x10\n\x08loss_bad\x18\x04 \x01(\x01\"\xd9\x01\n\tLinkModel\x12(\n\x05\x64\x65lay\x18\x01 \x01(\x0b\x32\x19.google.protobuf.Duration\x12)\n\x06jitter\x18\x02 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x0c\n\x04loss\x18\x03 \x01(\x01\x12(\n\x05\x62urst\x18\x04 \x01(\x0b\x32\x19.radiod.v1.GilbertElliott\x12\x11\n\tduplicate\x18\x05 \x01(\x01\x12\x15\n\rbandwidth_bps\x18\x06 \x01(\x04\x12\x15\n\rqueue_packets\x18\x07 \x01(\r\"E\n\x04\x45\x64ge\x12\x0b\n\x03src\x18\x01 \x01(\t\x12\x0b\n\x03\x64st\x18\x02 \x01(\t\x12#\n\x05model\x18\x03 \x01(\x0b\x32\x14.radiod.v1.LinkModel\"\x88\x01\n\tPartition\x12\r\n\x05label\x18\x01 \x01(\t\x12.\n\x0bstart_after\x18\x02 \x01(\x0b\x32\x19.google.protobuf.Duration\x12+\n\x08\x64uration\x18\x03 \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x0f\n\x07members\x18\x04 \x03(\t\"_\n\x05Graph\x12\x1e\n\x05\x65\x64ges\x18\x01 \x03(\x0b\x32\x0f.radiod.v1.Edge\x12(\n\npartitions\x18\x02 \x03(\x0b\x32\x14.radiod.v1.Partition\x12\x0c\n\x04seed\x18\x03 \x01(\x04\"\xbc\x03\n\tEdgeStats\x12\x0b\n\x03src\x18\x01 \x01(\t\x12\x0b\n\x03\x64st\x18\x02 \x01(\t\x12\x0f\n\x07offered\x18\x03 \x01(\x04\x12\x11\n\tdelivered\x18\x04 \x01(\x04\x12\x12\n\nduplicated\x18\x05 \x01(\x04\x12\x14\n\x0c\x64ropped_loss\x18\x06 \x01(\x04\x12\x15\n\rdropped_burst\x18\x07 \x01(\x04\x12\x19\n\x11\x64ropped_partition\x18\x08 \x01(\x04\x12\x19\n\x11\x64ropped_bandwidth\x18\t \x01(\x04\x12\x1b\n\x13\x64ropped_unreachable\x18\n \x01(\x04\x12-\n\ndelay_mean\x18\x0b \x01(\x0b\x32\x19.google.protobuf.Duration\x12,\n\tdelay_max\x18\x0c \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x11\n\tin_flight\x18\r \x01(\r\x12,\n\tdelay_p50\x18\x0e \x01(\x0b\x32\x19.google.protobuf.Duration\x12,\n\tdelay_p99\x18\x0f \x01(\x0b\x32\x19.google.protobuf.Duration\x12\x11\n\tforwarded\x18\x10 \x01(\x04\"L\n\nAgentStats\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0c\n\x04sent\x18\x02 \x01(\x04\x12\x10\n\x08received\x18\x03 \x01(\x04\x12\x10\n\x08rejected\x18\x04 \x01(\x04\"\x11\n\x0fGetGraphRequest\"e\n\x10GetGraphResponse\x12\x1f\n\x05graph\x18\x01 \x01(\x0b\x32\x10.radiod.v1.Graph\x12\x30\n\x0cinstall_time\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\"2\n\x0fSetGraphRequest\x12\x1f\n\x05graph\x18\x01 \x01(\x0b\x32\x10.radiod.v1.Graph\"3\n\x10SetGraphResponse\x12\x1f\n\x05graph\x18\x01 \x01(\x0b\x32\x10.radiod.v1.Graph\"/\n\x0eSetEdgeRequest\x12\x1d\n\x04\x65\x64ge\x18\x01 \x01(\x0b\x32\x0f.radiod.v1.Edge\"\"\n\x0fSetEdgeResponse\x12\x0f\n\x07\x63reated\x18\x01 \x01(\x08\"-\n\x11\x44\x65leteEdgeRequest\x12\x0b\n\x03src\x18\x01 \x01(\t\x12\x0b\n\x03\x64st\x18\x02 \x01(\t\"\x14\n\x12\x44\x65leteEdgeResponse\"\x18\n\x16GetNetworkStatsRequest\"\x90\x01\n\x17GetNetworkStatsResponse\x12)\n\x05since\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12#\n\x05\x65\x64ges\x18\x02 \x03(\x0b\x32\x14.radiod.v1.EdgeStats\x12%\n\x06\x61gents\x18\x03 \x03(\x0b\x32\x15.radiod.v1.AgentStats\"\x1a\n\x18ResetNetworkStatsRequest\"\x1b\n\x19ResetNetworkStatsResponse\"\x98\x01\n\tNetPacket\x12\x14\n\x0csource_agent\x18\x01 \x01(\r\x12\x19\n\x11\x64\x65stination_agent\x18\x02 \x01(\r\x12\x0f\n\x07\x63hannel\x18\x03 \x01(\r\x12\x0e\n\x06packet\x18\x04 \x01(\x0c\x12+\n\x07sent_at\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0c\n\x04host\x18\x06 \x01(\t*\xb2\x01\n\nDropReason\x12\x1b\n\x17\x44ROP_REASON_UNSPECIFIED\x10\x00\x12\x14\n\x10\x44ROP_REASON_LOSS\x10\x01\x12\x15\n\x11\x44ROP_REASON_BURST\x10\x02\x12\x19\n\x15\x44ROP_REASON_PARTITION\x10\x03\x12\x19\n\x15\x44ROP_REASON_BANDWIDTH\x10\x04\x12$\n DROP_REASON_RECEIVER_UNREACHABLE\x10\x05\x32\xda\x03\n\x07Network\x12\x43\n\x08GetGraph\x12\x1a.radiod.v1.GetGraphRequest\x1a\x1b.radiod.v1.GetGraphResponse\x12\x43\n\x08SetGraph\x12\x1a.radiod.v1.SetGraphRequest\x1a\x1b.radiod.v1.SetGraphResponse\x12@\n\x07SetEdge\x12\x19.radiod.v1.SetEdgeRequest\x1a\x1a.radiod.v1.SetEdgeResponse\x12I\n\nDeleteEdge\x12\x1c.radiod.v1.DeleteEdgeRequest\x1a\x1d.radiod.v1.DeleteEdgeResponse\x12X\n\x0fGetNetworkStats\x12!.radiod.v1.GetNetworkStatsRequest\x1a\".radiod.v1.GetNetworkStatsResponse\x12^\n\x11ResetNetworkStats\x12#.radiod.v1.ResetNetworkStatsRequest\x1a$.radiod.v1.ResetNetworkStatsResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'radiod.v1.network_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_DROPREASON']._serialized_start=1757
-  _globals['_DROPREASON']._serialized_end=1935
+  _globals['_DROPREASON']._serialized_start=2023
+  _globals['_DROPREASON']._serialized_end=2201
   _globals['_GILBERTELLIOTT']._serialized_start=103
   _globals['_GILBERTELLIOTT']._serialized_end=202
   _globals['_LINKMODEL']._serialized_start=205
@@ -46,33 +46,35 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_GRAPH']._serialized_start=634
   _globals['_GRAPH']._serialized_end=729
   _globals['_EDGESTATS']._serialized_start=732
-  _globals['_EDGESTATS']._serialized_end=1065
-  _globals['_AGENTSTATS']._serialized_start=1067
-  _globals['_AGENTSTATS']._serialized_end=1143
-  _globals['_GETGRAPHREQUEST']._serialized_start=1145
-  _globals['_GETGRAPHREQUEST']._serialized_end=1162
-  _globals['_GETGRAPHRESPONSE']._serialized_start=1164
-  _globals['_GETGRAPHRESPONSE']._serialized_end=1265
-  _globals['_SETGRAPHREQUEST']._serialized_start=1267
-  _globals['_SETGRAPHREQUEST']._serialized_end=1317
-  _globals['_SETGRAPHRESPONSE']._serialized_start=1319
-  _globals['_SETGRAPHRESPONSE']._serialized_end=1370
-  _globals['_SETEDGEREQUEST']._serialized_start=1372
-  _globals['_SETEDGEREQUEST']._serialized_end=1419
-  _globals['_SETEDGERESPONSE']._serialized_start=1421
-  _globals['_SETEDGERESPONSE']._serialized_end=1455
-  _globals['_DELETEEDGEREQUEST']._serialized_start=1457
-  _globals['_DELETEEDGEREQUEST']._serialized_end=1502
-  _globals['_DELETEEDGERESPONSE']._serialized_start=1504
-  _globals['_DELETEEDGERESPONSE']._serialized_end=1524
-  _globals['_GETNETWORKSTATSREQUEST']._serialized_start=1526
-  _globals['_GETNETWORKSTATSREQUEST']._serialized_end=1550
-  _globals['_GETNETWORKSTATSRESPONSE']._serialized_start=1553
-  _globals['_GETNETWORKSTATSRESPONSE']._serialized_end=1697
-  _globals['_RESETNETWORKSTATSREQUEST']._serialized_start=1699
-  _globals['_RESETNETWORKSTATSREQUEST']._serialized_end=1725
-  _globals['_RESETNETWORKSTATSRESPONSE']._serialized_start=1727
-  _globals['_RESETNETWORKSTATSRESPONSE']._serialized_end=1754
-  _globals['_NETWORK']._serialized_start=1938
-  _globals['_NETWORK']._serialized_end=2412
+  _globals['_EDGESTATS']._serialized_end=1176
+  _globals['_AGENTSTATS']._serialized_start=1178
+  _globals['_AGENTSTATS']._serialized_end=1254
+  _globals['_GETGRAPHREQUEST']._serialized_start=1256
+  _globals['_GETGRAPHREQUEST']._serialized_end=1273
+  _globals['_GETGRAPHRESPONSE']._serialized_start=1275
+  _globals['_GETGRAPHRESPONSE']._serialized_end=1376
+  _globals['_SETGRAPHREQUEST']._serialized_start=1378
+  _globals['_SETGRAPHREQUEST']._serialized_end=1428
+  _globals['_SETGRAPHRESPONSE']._serialized_start=1430
+  _globals['_SETGRAPHRESPONSE']._serialized_end=1481
+  _globals['_SETEDGEREQUEST']._serialized_start=1483
+  _globals['_SETEDGEREQUEST']._serialized_end=1530
+  _globals['_SETEDGERESPONSE']._serialized_start=1532
+  _globals['_SETEDGERESPONSE']._serialized_end=1566
+  _globals['_DELETEEDGEREQUEST']._serialized_start=1568
+  _globals['_DELETEEDGEREQUEST']._serialized_end=1613
+  _globals['_DELETEEDGERESPONSE']._serialized_start=1615
+  _globals['_DELETEEDGERESPONSE']._serialized_end=1635
+  _globals['_GETNETWORKSTATSREQUEST']._serialized_start=1637
+  _globals['_GETNETWORKSTATSREQUEST']._serialized_end=1661
+  _globals['_GETNETWORKSTATSRESPONSE']._serialized_start=1664
+  _globals['_GETNETWORKSTATSRESPONSE']._serialized_end=1808
+  _globals['_RESETNETWORKSTATSREQUEST']._serialized_start=1810
+  _globals['_RESETNETWORKSTATSREQUEST']._serialized_end=1836
+  _globals['_RESETNETWORKSTATSRESPONSE']._serialized_start=1838
+  _globals['_RESETNETWORKSTATSRESPONSE']._serialized_end=1865
+  _globals['_NETPACKET']._serialized_start=1868
+  _globals['_NETPACKET']._serialized_end=2020
+  _globals['_NETWORK']._serialized_start=2204
+  _globals['_NETWORK']._serialized_end=2678
 # @@protoc_insertion_point(module_scope)

@@ -298,6 +298,9 @@ class EdgeStats(_message.Message):
     DELAY_MEAN_FIELD_NUMBER: _builtins.int
     DELAY_MAX_FIELD_NUMBER: _builtins.int
     IN_FLIGHT_FIELD_NUMBER: _builtins.int
+    DELAY_P50_FIELD_NUMBER: _builtins.int
+    DELAY_P99_FIELD_NUMBER: _builtins.int
+    FORWARDED_FIELD_NUMBER: _builtins.int
     src: _builtins.str
     """Sending Crazyflie."""
     dst: _builtins.str
@@ -320,6 +323,10 @@ class EdgeStats(_message.Message):
     """Dropped because the receiver was unreachable."""
     in_flight: _builtins.int
     """Packets in flight on the edge now."""
+    forwarded: _builtins.int
+    """On the sending host of an edge to another federated host's Crazyflie: packets handed to
+    that host over Zenoh, after this edge's link model (delivered there, not here).
+    """
     @_builtins.property
     def delay_mean(self) -> _duration_pb2.Duration:
         """Mean delay of delivered packets, from radiod's receipt to the receiver's radio."""
@@ -327,6 +334,17 @@ class EdgeStats(_message.Message):
     @_builtins.property
     def delay_max(self) -> _duration_pb2.Duration:
         """Largest such delay."""
+
+    @_builtins.property
+    def delay_p50(self) -> _duration_pb2.Duration:
+        """Median delay of delivered packets (an upper bound within about 9 %, from radiod's
+        latency histogram). On the receiving host of an edge between two federated hosts: from
+        the sending host's receipt to this host's radio (docs/federation.md).
+        """
+
+    @_builtins.property
+    def delay_p99(self) -> _duration_pb2.Duration:
+        """99th percentile of that delay, likewise."""
 
     def __init__(
         self,
@@ -344,10 +362,13 @@ class EdgeStats(_message.Message):
         delay_mean: _duration_pb2.Duration | None = ...,
         delay_max: _duration_pb2.Duration | None = ...,
         in_flight: _builtins.int = ...,
+        delay_p50: _duration_pb2.Duration | None = ...,
+        delay_p99: _duration_pb2.Duration | None = ...,
+        forwarded: _builtins.int = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["delay_max", b"delay_max", "delay_mean", b"delay_mean"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["delay_max", b"delay_max", "delay_mean", b"delay_mean", "delay_p50", b"delay_p50", "delay_p99", b"delay_p99"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["delay_max", b"delay_max", "delay_mean", b"delay_mean", "delivered", b"delivered", "dropped_bandwidth", b"dropped_bandwidth", "dropped_burst", b"dropped_burst", "dropped_loss", b"dropped_loss", "dropped_partition", b"dropped_partition", "dropped_unreachable", b"dropped_unreachable", "dst", b"dst", "duplicated", b"duplicated", "in_flight", b"in_flight", "offered", b"offered", "src", b"src"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["delay_max", b"delay_max", "delay_mean", b"delay_mean", "delay_p50", b"delay_p50", "delay_p99", b"delay_p99", "delivered", b"delivered", "dropped_bandwidth", b"dropped_bandwidth", "dropped_burst", b"dropped_burst", "dropped_loss", b"dropped_loss", "dropped_partition", b"dropped_partition", "dropped_unreachable", b"dropped_unreachable", "dst", b"dst", "duplicated", b"duplicated", "forwarded", b"forwarded", "in_flight", b"in_flight", "offered", b"offered", "src", b"src"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -657,3 +678,55 @@ class ResetNetworkStatsResponse(_message.Message):
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___ResetNetworkStatsResponse: _TypeAlias = ResetNetworkStatsResponse  # noqa: Y015
+
+@_typing.final
+class NetPacket(_message.Message):
+    """One computation packet between two federated hosts (docs/federation.md, "Computation
+    across hosts"), published by the sending host, after the edge's link model, on
+    `radiod/<lab>/net/agent/<destination_agent>/in`; the host whose Crazyflie is that agent
+    hands it to the vehicle's radio as it is.
+    """
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    SOURCE_AGENT_FIELD_NUMBER: _builtins.int
+    DESTINATION_AGENT_FIELD_NUMBER: _builtins.int
+    CHANNEL_FIELD_NUMBER: _builtins.int
+    PACKET_FIELD_NUMBER: _builtins.int
+    SENT_AT_FIELD_NUMBER: _builtins.int
+    HOST_FIELD_NUMBER: _builtins.int
+    source_agent: _builtins.int
+    """The agent that sent it (its `src_agent` byte), 0-255."""
+    destination_agent: _builtins.int
+    """The agent it goes to, 0-255: the key's agent."""
+    channel: _builtins.int
+    """The CRTP port-11 channel of `packet`, the computation's kind: 1 a state in binary32
+    (localization), 3 one or more compact states (a packed packet towards the vehicle).
+    """
+    packet: _builtins.bytes
+    """The CRTP frame to give the vehicle, header byte first, 2-32 bytes."""
+    host: _builtins.str
+    """The sending host's name."""
+    @_builtins.property
+    def sent_at(self) -> _timestamp_pb2.Timestamp:
+        """When the sending host received the source's packet (its wall clock), for the
+        cross-host latency.
+        """
+
+    def __init__(
+        self,
+        *,
+        source_agent: _builtins.int = ...,
+        destination_agent: _builtins.int = ...,
+        channel: _builtins.int = ...,
+        packet: _builtins.bytes = ...,
+        sent_at: _timestamp_pb2.Timestamp | None = ...,
+        host: _builtins.str = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["sent_at", b"sent_at"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["channel", b"channel", "destination_agent", b"destination_agent", "host", b"host", "packet", b"packet", "sent_at", b"sent_at", "source_agent", b"source_agent"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___NetPacket: _TypeAlias = NetPacket  # noqa: Y015

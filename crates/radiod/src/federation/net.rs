@@ -1,0 +1,367 @@
+//! Computation packets across hosts (feature `federation`; `docs/federation.md`,
+//! "Computation across hosts").
+//!
+//! ```text
+//!  sending host:  network task ─ link model ─▶ Bridge::send ─▶ put radiod/<lab>/net/agent/<n>/in
+//!                                                              (NetPacket, congestion control drop)
+//!  owning host:   subscriber on its agents' keys ─▶ NetworkHandle::deliver_remote (bounded)
+//!                 ─▶ network task ─▶ the vehicle's scheduler (send_only, no second model)
+//! ```
+//!
+//! Every host is given the same graph (`[federation] agents` and `[network]`); an agent that
+//! no local Crazyflie has is another host's. The key is per destination agent, so the sender
+//! needs no map of who owns what: Zenoh takes the packet to whoever subscribes. Who owns an
+//! agent is known from Zenoh's matching status of the agent's publisher: with no subscriber
+//! (its host vanished, or none ever had it) a copy is refused with [`RemoteDrop::NoOwner`],
+//! which the network counts as unreachable on its edge; when the host comes back, its new
+//! subscriber matches and the edge carries again.
+//!
+//! # Queues and what happens when they are full
+//! - Out: Zenoh's bounded transmission queue, congestion control `Drop`, so the network task
+//!   never waits on a slow host; what Zenoh drops there is not seen here (it is lost like a
+//!   packet on a lossy link). A refused `put` is counted ([`NetStats::put_errors`]) and the
+//!   copy counted unreachable.
+//! - Publishers: one per remote agent the network has sent to, at most 256 (agents are `u8`).
+//! - In: no queue of ours before the network's: Zenoh's callback checks the packet and
+//!   `try_send`s it into the network's bounded remote queue; full: dropped and counted
+//!   (`NetworkStats::remote_input_dropped`).
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use crtp::header::{Header, Port};
+use prost::Message;
+use radiod_api::v1 as pb;
+use zenoh::pubsub::{Publisher, Subscriber};
+use zenoh::qos::CongestionControl;
+use zenoh::sample::{Locality, Sample};
+use zenoh::{Session, Wait};
+
+use super::keys::Keys;
+use super::FederationError;
+use crate::network::{NetworkHandle, RemoteDrop, RemoteSink};
+use crate::record::event::WallTime;
+
+/// Counters of the cross-host computation traffic.
+#[derive(Debug, Default)]
+pub struct NetStats {
+    /// Copies published to another host.
+    pub published: AtomicU64,
+    /// Puts (or publisher declarations) Zenoh refused.
+    pub put_errors: AtomicU64,
+    /// Copies received for a local agent and handed to the network.
+    pub received: AtomicU64,
+    /// Samples that were not a good `NetPacket` for the key's agent (dropped).
+    pub bad_packets: AtomicU64,
+}
+
+/// One remote agent's publisher, and whether some host subscribes to it.
+struct Remote {
+    publisher: Publisher<'static>,
+    owned: Arc<AtomicBool>,
+}
+
+/// The sending side: the network's [`RemoteSink`] over Zenoh.
+pub struct Bridge {
+    session: Session,
+    keys: Keys,
+    me: String,
+    remotes: Mutex<BTreeMap<u8, Remote>>,
+    stats: Arc<NetStats>,
+}
+
+impl std::fmt::Debug for Bridge {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bridge")
+            .field("host", &self.me)
+            .field("lab", &self.keys.lab())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Bridge {
+    /// Runs `f` on `agent`'s publisher, declaring it (and its matching listener) the first
+    /// time; `None` when Zenoh refuses the declaration.
+    fn with_remote<T>(&self, agent: u8, f: impl FnOnce(&Remote) -> T) -> Option<T> {
+        let mut remotes = self.remotes.lock().unwrap_or_else(PoisonError::into_inner);
+        if !remotes.contains_key(&agent) {
+            let declared = self
+                .session
+                .declare_publisher(self.keys.net_in(agent))
+                .congestion_control(CongestionControl::Drop)
+                .allowed_destination(Locality::Remote)
+                .wait();
+            let publisher = match declared {
+                Ok(p) => p,
+                Err(e) => {
+                    tracing::warn!(agent, "federation: cannot publish to the agent: {e}");
+                    self.stats.put_errors.fetch_add(1, Ordering::Relaxed);
+                    return None;
+                }
+            };
+            let now = publisher
+                .matching_status()
+                .wait()
+                .is_ok_and(|s| s.matching());
+            let owned = Arc::new(AtomicBool::new(now));
+            let flag = owned.clone();
+            let listening = publisher
+                .matching_listener()
+                .callback(move |s| flag.store(s.matching(), Ordering::Relaxed))
+                .background()
+                .wait();
+            if let Err(e) = listening {
+                tracing::warn!(agent, "federation: cannot follow the agent's host: {e}");
+            }
+            remotes.insert(agent, Remote { publisher, owned });
+        }
+        remotes.get(&agent).map(f)
+    }
+}
+
+impl RemoteSink for Bridge {
+    fn send(&self, src: u8, dst: u8, frame: &[u8], sent_at: WallTime) -> Result<(), RemoteDrop> {
+        let channel = frame
+            .first()
+            .map_or(0, |&h| Header::from_byte(h).channel.get());
+        let packet = pb::NetPacket {
+            source_agent: src.into(),
+            destination_agent: dst.into(),
+            channel: channel.into(),
+            packet: frame.to_vec(),
+            sent_at: Some(timestamp(sent_at)),
+            host: self.me.clone(),
+        };
+        let sent = self.with_remote(dst, |r| {
+            if !r.owned.load(Ordering::Relaxed) {
+                return Err(RemoteDrop::NoOwner);
+            }
+            r.publisher
+                .put(packet.encode_to_vec())
+                .wait()
+                .map_err(|_| RemoteDrop::Refused)
+        });
+        match sent {
+            Some(Ok(())) => {
+                self.stats.published.fetch_add(1, Ordering::Relaxed);
+                Ok(())
+            }
+            Some(Err(RemoteDrop::NoOwner)) => Err(RemoteDrop::NoOwner),
+            Some(Err(e)) => {
+                self.stats.put_errors.fetch_add(1, Ordering::Relaxed);
+                Err(e)
+            }
+            None => Err(RemoteDrop::Refused),
+        }
+    }
+
+    fn reachable(&self, agent: u8) -> bool {
+        self.with_remote(agent, |r| r.owned.load(Ordering::Relaxed))
+            .unwrap_or(false)
+    }
+}
+
+fn timestamp(t: WallTime) -> prost_types::Timestamp {
+    let ns = t.unix_ns;
+    prost_types::Timestamp {
+        seconds: i64::try_from(ns / 1_000_000_000).unwrap_or(i64::MAX),
+        nanos: i32::try_from(ns % 1_000_000_000).unwrap_or(0),
+    }
+}
+
+fn wall(t: Option<&prost_types::Timestamp>) -> WallTime {
+    match t {
+        Some(t) if t.seconds >= 0 && t.nanos >= 0 => WallTime::from_unix_ns(
+            u64::try_from(t.seconds)
+                .unwrap_or(0)
+                .saturating_mul(1_000_000_000)
+                .saturating_add(u64::try_from(t.nanos).unwrap_or(0)),
+        ),
+        // No time (or one before 1970): count it as sent now, with no latency.
+        _ => WallTime::from_unix_ns(
+            u64::try_from(
+                SystemTime::now()
+                    .duration_since(UNIX_EPOCH)
+                    .unwrap_or(Duration::ZERO)
+                    .as_nanos(),
+            )
+            .unwrap_or(u64::MAX),
+        ),
+    }
+}
+
+/// Why a received sample is not a packet for `agent`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum BadPacket {
+    #[error("not a radiod.v1.NetPacket: {0}")]
+    Decode(String),
+    #[error("for agent {got}, on agent {key}'s key")]
+    OtherAgent { got: u32, key: u8 },
+    #[error("source agent {0} is not an agent number")]
+    Source(u32),
+    #[error("a computation packet is 2 to 32 bytes, got {0}")]
+    Length(usize),
+    #[error("not a port 11 channel 1 or 3 packet")]
+    NotComputation,
+}
+
+/// A received `NetPacket` for agent `key_agent`, checked: its source, and the frame to give
+/// the vehicle (pure, for the tests).
+pub fn check_packet(bytes: &[u8], key_agent: u8) -> Result<(u8, pb::NetPacket), BadPacket> {
+    let p = pb::NetPacket::decode(bytes).map_err(|e| BadPacket::Decode(e.to_string()))?;
+    if p.destination_agent != u32::from(key_agent) {
+        return Err(BadPacket::OtherAgent {
+            got: p.destination_agent,
+            key: key_agent,
+        });
+    }
+    let src = u8::try_from(p.source_agent).map_err(|_| BadPacket::Source(p.source_agent))?;
+    if !(2..=crtp::MAX_PACKET).contains(&p.packet.len()) {
+        return Err(BadPacket::Length(p.packet.len()));
+    }
+    let h = Header::from_byte(p.packet[0]);
+    if h.port != Port::COMPUTATION || !matches!(h.channel.get(), 1 | 3) {
+        return Err(BadPacket::NotComputation);
+    }
+    Ok((src, p))
+}
+
+/// The cross-host computation traffic of one host: the [`Bridge`] installed in the network,
+/// and the subscribers for its own agents. Dropping it ends the subscriptions.
+pub struct Net {
+    pub stats: Arc<NetStats>,
+    _subscribers: Vec<Subscriber<()>>,
+}
+
+impl std::fmt::Debug for Net {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Net").finish_non_exhaustive()
+    }
+}
+
+/// Installs the bridge in `network` and subscribes to `local_agents`' keys (the agents of this
+/// host's Crazyflies at start).
+pub async fn start(
+    session: &Session,
+    keys: &Keys,
+    me: &str,
+    network: &NetworkHandle,
+    local_agents: &[u8],
+) -> Result<Net, FederationError> {
+    let stats = Arc::new(NetStats::default());
+    let bridge = Arc::new(Bridge {
+        session: session.clone(),
+        keys: keys.clone(),
+        me: me.to_owned(),
+        remotes: Mutex::new(BTreeMap::new()),
+        stats: stats.clone(),
+    });
+    network
+        .set_remote(bridge)
+        .await
+        .map_err(|e| FederationError::Declare {
+            what: "the computation bridge".to_owned(),
+            message: e.to_string(),
+        })?;
+    let mut subscribers = Vec::new();
+    for &agent in local_agents {
+        let (net, st) = (network.clone(), stats.clone());
+        let sub = session
+            .declare_subscriber(keys.net_in(agent))
+            .allowed_origin(Locality::Remote)
+            .callback(move |s: Sample| on_packet(&net, &st, agent, &s))
+            .await
+            .map_err(|e| FederationError::Declare {
+                what: format!("the computation subscriber of agent {agent}"),
+                message: e.to_string(),
+            })?;
+        subscribers.push(sub);
+    }
+    tracing::info!(
+        agents = ?local_agents,
+        "federation: computation packets for this host's agents are taken from the lab"
+    );
+    Ok(Net {
+        stats,
+        _subscribers: subscribers,
+    })
+}
+
+fn on_packet(net: &NetworkHandle, stats: &NetStats, agent: u8, s: &Sample) {
+    match check_packet(&s.payload().to_bytes(), agent) {
+        Ok((src, p)) => {
+            // A full queue is counted by the network (remote_input_dropped).
+            let _ = net.deliver_remote(src, agent, &p.packet, wall(p.sent_at.as_ref()));
+            stats.received.fetch_add(1, Ordering::Relaxed);
+        }
+        Err(e) => {
+            tracing::debug!(key = %s.key_expr(), "federation: a computation packet refused: {e}");
+            stats.bad_packets.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn packet(dst: u32, frame: Vec<u8>) -> Vec<u8> {
+        pb::NetPacket {
+            source_agent: 2,
+            destination_agent: dst,
+            channel: 1,
+            packet: frame,
+            sent_at: Some(timestamp(WallTime::from_unix_ns(1_500_000_000))),
+            host: "a".into(),
+        }
+        .encode_to_vec()
+    }
+
+    fn header(channel: u8) -> u8 {
+        // Port 11 in the high nibble, the channel in the low two bits.
+        (11 << 4) | channel
+    }
+
+    #[test]
+    fn a_good_packet_passes_and_bad_ones_get_their_reason() {
+        let (src, p) = check_packet(&packet(3, vec![header(1), 2, 0, 0]), 3).unwrap();
+        assert_eq!((src, p.packet.len()), (2, 4));
+        assert_eq!(
+            wall(p.sent_at.as_ref()),
+            WallTime::from_unix_ns(1_500_000_000)
+        );
+        assert!(check_packet(&packet(3, vec![header(3), 1]), 3).is_ok());
+        assert_eq!(
+            check_packet(&packet(4, vec![header(1), 2]), 3),
+            Err(BadPacket::OtherAgent { got: 4, key: 3 })
+        );
+        assert_eq!(
+            check_packet(&packet(3, vec![header(1)]), 3),
+            Err(BadPacket::Length(1))
+        );
+        assert_eq!(
+            check_packet(&packet(3, vec![header(1); 33]), 3),
+            Err(BadPacket::Length(33))
+        );
+        assert_eq!(
+            check_packet(&packet(3, vec![header(2), 0]), 3),
+            Err(BadPacket::NotComputation)
+        );
+        assert_eq!(
+            check_packet(&packet(3, vec![0x30, 0]), 3),
+            Err(BadPacket::NotComputation)
+        );
+        let mut big_src = pb::NetPacket::decode(&*packet(3, vec![header(1), 0])).unwrap();
+        big_src.source_agent = 300;
+        assert_eq!(
+            check_packet(&big_src.encode_to_vec(), 3),
+            Err(BadPacket::Source(300))
+        );
+        assert!(matches!(
+            check_packet(&[0xff, 0xff, 0xff], 3),
+            Err(BadPacket::Decode(_))
+        ));
+    }
+}
