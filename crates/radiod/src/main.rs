@@ -78,6 +78,11 @@ struct Args {
     /// The federated lab's name (overrides `federation.lab`).
     #[arg(long, value_name = "NAME")]
     federation_lab: Option<String>,
+    /// The lab's computation agents, every host's, comma-separated (overrides
+    /// `federation.agents`): the network's topology is built over them, and packets for an
+    /// agent no local Crazyflie has go to its host (docs/federation.md).
+    #[arg(long, value_name = "N,N,...", value_delimiter = ',')]
+    federation_agents: Vec<u8>,
     /// A Zenoh endpoint to listen on, `tcp/<ip>:<port>` (repeatable; replaces
     /// `federation.listen`).
     #[arg(long, value_name = "ENDPOINT")]
@@ -97,7 +102,8 @@ struct Args {
     mocap_federation: Option<String>,
     #[cfg(feature = "sim")]
     /// With --sim N: name the Crazyflies cfK..cfK+N-1 instead of cf1..cfN (their sim:// URIs
-    /// stay 1..N), so that several simulated hosts of one federated lab have disjoint names.
+    /// stay 1..N), so that several simulated hosts of one federated lab have disjoint names;
+    /// their computation agents follow the names (cfK is agent K-1, up to agent 15).
     #[arg(long, value_name = "K", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=100_000))]
     sim_first: u32,
     #[cfg(feature = "sim")]
@@ -144,6 +150,15 @@ struct Args {
     /// No simulated UWB ranging (the localization computation then has nothing to do).
     #[arg(long)]
     no_uwb: bool,
+    #[cfg(feature = "sim")]
+    /// Moves every simulated vehicle's start by `x,y,z` metres (mocap world frame, z up; 0 or
+    /// above), so that the vehicles of several simulated hosts of one lab stand apart.
+    #[arg(long, value_parser = parse_xyz, default_value = "0,0,0")]
+    sim_offset: [f64; 3],
+    #[cfg(feature = "sim")]
+    /// Exact simulated UWB ranges (no bias, no noise), as the localization tests range.
+    #[arg(long, conflicts_with = "no_uwb")]
+    uwb_exact: bool,
     #[cfg(feature = "sim")]
     /// Threads that step the simulated world (default: the machine's parallelism, at most 64).
     /// A world uses one per 32 vehicles at most; the count never changes the simulation.
@@ -253,6 +268,9 @@ fn load(args: &Args) -> anyhow::Result<Config> {
             for (i, cf) in c.crazyflies.iter_mut().enumerate() {
                 let k = u64::from(args.sim_first) + i as u64;
                 cf.name = format!("cf{k}");
+                if cf.agent.is_some() {
+                    cf.agent = u8::try_from(k - 1).ok().filter(|a| *a < 16);
+                }
             }
             c
         }
@@ -328,6 +346,9 @@ fn apply_flags(args: &Args, config: &mut Config) {
             stale_after_ms,
             room: room.clone(),
         }];
+    }
+    if !args.federation_agents.is_empty() {
+        f.agents = args.federation_agents.clone();
     }
 }
 
@@ -510,6 +531,16 @@ fn options(args: &Args) -> anyhow::Result<DaemonOptions> {
         world.uwb = Some(sim::UwbConfig {
             // The world is NED; the flag is z up like the API.
             target_position_ned_m: sim::Vec3::new(x, -y, -z),
+            bias_m: if args.uwb_exact {
+                0.0
+            } else {
+                sim::UwbConfig::default().bias_m
+            },
+            noise_std_m: if args.uwb_exact {
+                0.0
+            } else {
+                sim::UwbConfig::default().noise_std_m
+            },
             ..sim::UwbConfig::default()
         });
     }
@@ -530,6 +561,8 @@ fn options(args: &Args) -> anyhow::Result<DaemonOptions> {
             dongle: args.sim_dongle,
             world,
             faults,
+            // The world is NED; the flag is z up like the API.
+            offset_ned_m: [args.sim_offset[0], -args.sim_offset[1], -args.sim_offset[2]],
             ..SimOptions::default()
         },
         record: !args.no_record,

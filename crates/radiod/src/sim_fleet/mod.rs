@@ -92,6 +92,8 @@ pub enum SimFleetError {
     Mocap(#[from] SimMocapError),
     #[error("fault plan: {0}")]
     Fault(#[from] sim::fault::FaultError),
+    #[error("the vehicles' start offset: {0}")]
+    Offset(String),
 }
 
 /// How to build the simulated fleet.
@@ -115,6 +117,9 @@ pub struct SimFleetConfig {
     /// Faults to inject (`sim::fault`), on the world's clock; its targets must be vehicles
     /// of the world (`cf1`..`cfN`).
     pub faults: sim::fault::FaultPlan,
+    /// Added to every vehicle's start position (NED, m): several simulated hosts of one
+    /// federated lab stand their vehicles apart (`radiod --sim-offset`).
+    pub offset_ned_m: [f64; 3],
 }
 
 impl SimFleetConfig {
@@ -131,6 +136,7 @@ impl SimFleetConfig {
             scheduler: SchedulerConfig::default(),
             world: WorldConfig::default(),
             faults: sim::fault::FaultPlan::default(),
+            offset_ned_m: [0.0; 3],
         }
     }
 }
@@ -380,6 +386,19 @@ impl SimRadios {
         )?;
         if let Some(e) = build_error {
             return Err(SimFleetError::Firmware(e));
+        }
+        let mut fleet = fleet;
+        if cfg.offset_ned_m != [0.0; 3] {
+            let [x, y, z] = cfg.offset_ned_m;
+            let offset_error = |e: sim::WorldError| SimFleetError::Offset(e.to_string());
+            for i in 0..fleet.len() {
+                let mut body = fleet.world().truth(i).map_err(offset_error)?.body;
+                body.position_ned_m += sim::Vec3::new(x, y, z);
+                fleet
+                    .world_mut()
+                    .place_vehicle(i, body)
+                    .map_err(offset_error)?;
+            }
         }
         let mut air = vec![
             VehicleAir {

@@ -25,6 +25,8 @@ pub struct SimOptions {
     /// Faults to inject from the start (`--fault-plan`, `--fault`); more can be injected at
     /// run time through `FaultService`.
     pub faults: sim::fault::FaultPlan,
+    /// Added to every vehicle's start position (NED, m; `radiod --sim-offset`).
+    pub offset_ned_m: [f64; 3],
 }
 
 impl Default for SimOptions {
@@ -36,6 +38,7 @@ impl Default for SimOptions {
             link: crate::radio::sim::RadioLoss::default(),
             world: sim::WorldConfig::default(),
             faults: sim::fault::FaultPlan::default(),
+            offset_ned_m: [0.0; 3],
         }
     }
 }
@@ -69,6 +72,7 @@ pub fn start(
     cfg.link = options.sim.link;
     cfg.world = options.sim.world;
     cfg.faults = options.sim.faults.clone();
+    cfg.offset_ned_m = options.sim.offset_ned_m;
     cfg.scheduler = scheduler_config(config, options.scheduler);
     let air = SimRadios::start(cfg, config, shutdown.child_token())?;
     let mut targets = BTreeMap::new();
