@@ -21,14 +21,17 @@
 //!   never waits on a slow host; what Zenoh drops there is not seen here (it is lost like a
 //!   packet on a lossy link). A refused `put` is counted ([`NetStats::put_errors`]) and the
 //!   copy counted unreachable.
-//! - Publishers: one per remote agent the network has sent to, at most 256 (agents are `u8`).
+//! - Out, before Zenoh: a bounded queue ([`OUT_CAPACITY`]) to one publishing thread, so the
+//!   network task never calls Zenoh; full: the copy is refused, counted in
+//!   [`NetStats::put_errors`] and unreachable on its edge.
+//! - Publishers: one per remote agent of `[federation] agents`, at most 256 (agents are `u8`).
 //! - In: no queue of ours before the network's: Zenoh's callback checks the packet and
 //!   `try_send`s it into the network's bounded remote queue; full: dropped and counted
 //!   (`NetworkStats::remote_input_dropped`).
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, PoisonError};
+use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use crtp::header::{Header, Port};
@@ -57,18 +60,14 @@ pub struct NetStats {
     pub bad_packets: AtomicU64,
 }
 
-/// One remote agent's publisher, and whether some host subscribes to it.
-struct Remote {
-    publisher: Publisher<'static>,
-    owned: Arc<AtomicBool>,
-}
-
-/// The sending side: the network's [`RemoteSink`] over Zenoh.
+/// The sending side: the network's [`RemoteSink`]. It never calls Zenoh itself (the network
+/// task must not wait on it): a copy goes into a bounded queue to one publishing thread, and
+/// whether an agent's host is there is a flag that Zenoh's matching listener keeps.
 pub struct Bridge {
-    session: Session,
-    keys: Keys,
+    /// Per remote agent: some host subscribes to its key.
+    owned: BTreeMap<u8, Arc<AtomicBool>>,
+    out: std::sync::mpsc::SyncSender<(u8, Vec<u8>)>,
     me: String,
-    remotes: Mutex<BTreeMap<u8, Remote>>,
     stats: Arc<NetStats>,
 }
 
@@ -76,53 +75,24 @@ impl std::fmt::Debug for Bridge {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Bridge")
             .field("host", &self.me)
-            .field("lab", &self.keys.lab())
+            .field("remote_agents", &self.owned.keys().collect::<Vec<_>>())
             .finish_non_exhaustive()
     }
 }
 
-impl Bridge {
-    /// Runs `f` on `agent`'s publisher, declaring it (and its matching listener) the first
-    /// time; `None` when Zenoh refuses the declaration.
-    fn with_remote<T>(&self, agent: u8, f: impl FnOnce(&Remote) -> T) -> Option<T> {
-        let mut remotes = self.remotes.lock().unwrap_or_else(PoisonError::into_inner);
-        if !remotes.contains_key(&agent) {
-            let declared = self
-                .session
-                .declare_publisher(self.keys.net_in(agent))
-                .congestion_control(CongestionControl::Drop)
-                .allowed_destination(Locality::Remote)
-                .wait();
-            let publisher = match declared {
-                Ok(p) => p,
-                Err(e) => {
-                    tracing::warn!(agent, "federation: cannot publish to the agent: {e}");
-                    self.stats.put_errors.fetch_add(1, Ordering::Relaxed);
-                    return None;
-                }
-            };
-            let now = publisher
-                .matching_status()
-                .wait()
-                .is_ok_and(|s| s.matching());
-            let owned = Arc::new(AtomicBool::new(now));
-            let flag = owned.clone();
-            let listening = publisher
-                .matching_listener()
-                .callback(move |s| flag.store(s.matching(), Ordering::Relaxed))
-                .background()
-                .wait();
-            if let Err(e) = listening {
-                tracing::warn!(agent, "federation: cannot follow the agent's host: {e}");
-            }
-            remotes.insert(agent, Remote { publisher, owned });
-        }
-        remotes.get(&agent).map(f)
-    }
-}
+/// Copies waiting for the publishing thread; full: the copy is refused (counted unreachable
+/// on its edge, and in [`NetStats::put_errors`]).
+pub const OUT_CAPACITY: usize = 1024;
 
 impl RemoteSink for Bridge {
     fn send(&self, src: u8, dst: u8, frame: &[u8], sent_at: WallTime) -> Result<(), RemoteDrop> {
+        if !self
+            .owned
+            .get(&dst)
+            .is_some_and(|o| o.load(Ordering::Relaxed))
+        {
+            return Err(RemoteDrop::NoOwner);
+        }
         let channel = frame
             .first()
             .map_or(0, |&h| Header::from_byte(h).channel.get());
@@ -134,32 +104,39 @@ impl RemoteSink for Bridge {
             sent_at: Some(timestamp(sent_at)),
             host: self.me.clone(),
         };
-        let sent = self.with_remote(dst, |r| {
-            if !r.owned.load(Ordering::Relaxed) {
-                return Err(RemoteDrop::NoOwner);
-            }
-            r.publisher
-                .put(packet.encode_to_vec())
-                .wait()
-                .map_err(|_| RemoteDrop::Refused)
-        });
-        match sent {
-            Some(Ok(())) => {
-                self.stats.published.fetch_add(1, Ordering::Relaxed);
-                Ok(())
-            }
-            Some(Err(RemoteDrop::NoOwner)) => Err(RemoteDrop::NoOwner),
-            Some(Err(e)) => {
+        match self.out.try_send((dst, packet.encode_to_vec())) {
+            Ok(()) => Ok(()),
+            Err(_) => {
                 self.stats.put_errors.fetch_add(1, Ordering::Relaxed);
-                Err(e)
+                Err(RemoteDrop::Refused)
             }
-            None => Err(RemoteDrop::Refused),
         }
     }
 
     fn reachable(&self, agent: u8) -> bool {
-        self.with_remote(agent, |r| r.owned.load(Ordering::Relaxed))
-            .unwrap_or(false)
+        self.owned
+            .get(&agent)
+            .is_some_and(|o| o.load(Ordering::Relaxed))
+    }
+}
+
+/// The publishing thread: one publisher per remote agent, congestion control drop.
+fn publish(
+    publishers: BTreeMap<u8, Publisher<'static>>,
+    rx: std::sync::mpsc::Receiver<(u8, Vec<u8>)>,
+    stats: Arc<NetStats>,
+) {
+    // Ends when the bridge (the sender) is dropped with the network.
+    while let Ok((dst, bytes)) = rx.recv() {
+        let ok = publishers
+            .get(&dst)
+            .is_some_and(|p| p.put(bytes).wait().is_ok());
+        let c = if ok {
+            &stats.published
+        } else {
+            &stats.put_errors
+        };
+        c.fetch_add(1, Ordering::Relaxed);
     }
 }
 
@@ -241,21 +218,59 @@ impl std::fmt::Debug for Net {
     }
 }
 
-/// Installs the bridge in `network` and subscribes to `local_agents`' keys (the agents of this
-/// host's Crazyflies at start).
+/// Declares a publisher for each of `remote_agents` (the lab's agents no local Crazyflie
+/// has), installs the bridge in `network`, and subscribes to `local_agents`' keys (the agents
+/// of this host's Crazyflies at start).
 pub async fn start(
     session: &Session,
     keys: &Keys,
     me: &str,
     network: &NetworkHandle,
     local_agents: &[u8],
+    remote_agents: &[u8],
 ) -> Result<Net, FederationError> {
     let stats = Arc::new(NetStats::default());
+    let declare = |what: String| {
+        move |e: zenoh::Error| FederationError::Declare {
+            what,
+            message: e.to_string(),
+        }
+    };
+    let mut publishers = BTreeMap::new();
+    let mut owned = BTreeMap::new();
+    for &agent in remote_agents {
+        let p = session
+            .declare_publisher(keys.net_in(agent))
+            .congestion_control(CongestionControl::Drop)
+            .allowed_destination(Locality::Remote)
+            .await
+            .map_err(declare(format!(
+                "the computation publisher of agent {agent}"
+            )))?;
+        let now = p.matching_status().await.is_ok_and(|s| s.matching());
+        let flag = Arc::new(AtomicBool::new(now));
+        let f = flag.clone();
+        p.matching_listener()
+            .callback(move |s| f.store(s.matching(), Ordering::Relaxed))
+            .background()
+            .await
+            .map_err(declare(format!("the matching listener of agent {agent}")))?;
+        publishers.insert(agent, p);
+        owned.insert(agent, flag);
+    }
+    let (out, rx) = std::sync::mpsc::sync_channel(OUT_CAPACITY);
+    let st = stats.clone();
+    std::thread::Builder::new()
+        .name("radiod-fed-net".to_owned())
+        .spawn(move || publish(publishers, rx, st))
+        .map_err(|e| FederationError::Declare {
+            what: "the computation publishing thread".to_owned(),
+            message: e.to_string(),
+        })?;
     let bridge = Arc::new(Bridge {
-        session: session.clone(),
-        keys: keys.clone(),
+        owned,
+        out,
         me: me.to_owned(),
-        remotes: Mutex::new(BTreeMap::new()),
         stats: stats.clone(),
     });
     network

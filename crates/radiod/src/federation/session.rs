@@ -275,7 +275,15 @@ pub async fn start(
         .iter()
         .filter_map(|n| fleet.crazyflie_config(n).ok().and_then(|c| c.agent))
         .collect();
-    let net = super::net::start(&session, &keys, &me, api.daemon.network(), &agents).await?;
+    let remote: Vec<u8> = api
+        .daemon
+        .config()
+        .network_agents()
+        .into_iter()
+        .filter(|a| !agents.contains(a))
+        .collect();
+    let net =
+        super::net::start(&session, &keys, &me, api.daemon.network(), &agents, &remote).await?;
     let mut fixed = vec![session
         .liveliness()
         .declare_token(keys.host(&me))
