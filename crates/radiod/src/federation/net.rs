@@ -198,8 +198,8 @@ pub fn check_packet(bytes: &[u8], key_agent: u8) -> Result<(u8, pb::NetPacket), 
     if !(2..=crtp::MAX_PACKET).contains(&p.packet.len()) {
         return Err(BadPacket::Length(p.packet.len()));
     }
-    let h = Header::from_byte(p.packet[0]);
-    if h.port != Port::COMPUTATION || !matches!(h.channel.get(), 1 | 3) {
+    let h = p.packet.first().map(|&b| Header::from_byte(b));
+    if !h.is_some_and(|h| h.port == Port::COMPUTATION && matches!(h.channel.get(), 1 | 3)) {
         return Err(BadPacket::NotComputation);
     }
     Ok((src, p))

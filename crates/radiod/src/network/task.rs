@@ -173,6 +173,8 @@ fn delivery_frame(frame: &Frame, c: &Computation) -> Frame {
 }
 
 impl Task {
+    // The task's parts, each a queue end or a setting: one call site (`Network::spawn`).
+    #[allow(clippy::too_many_arguments)]
     pub(super) fn new(
         options: &NetworkOptions,
         graph: &GraphSpec,
