@@ -7,9 +7,13 @@
 // They run the daemon over the in-process simulated air.
 #![cfg(feature = "sim")]
 
+#[path = "common/settle.rs"]
+mod settle;
+
 use std::collections::BTreeMap;
 use std::time::Duration;
 
+use settle::Settle;
 use radiod::config::{
     ComputationConfig, ComputationKind, Config, EncodingKind, LocalizationParams, Topology,
 };
@@ -22,14 +26,6 @@ use tokio::sync::broadcast::error::TryRecvError;
 use tokio_util::sync::CancellationToken;
 
 const TARGET: [f64; 3] = [0.3, 0.6, 0.0];
-
-fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y) * (x - y))
-        .sum::<f64>()
-        .sqrt()
-}
 
 /// Starts the daemon on `config` with exact UWB ranges to `target` (NED, m), agents on the floor
 /// on a 1 m grid, on simulated Crazyradio(s) of `dongle`, the tags ranging in turn.
@@ -71,8 +67,8 @@ async fn converge(d: &Daemon, agents: usize, target: [f64; 3], limit: Duration) 
     // Each session enables the computation at the end of its startup; the clock starts when
     // every agent is heard from.
     let mut latest: BTreeMap<u8, [f64; 3]> = BTreeMap::new();
-    let mut t0 = None;
-    let mut within_since = None;
+    let mut settle = Settle::new(agents, target);
+    let start = tokio::time::Instant::now();
     let mut tick = tokio::time::interval(Duration::from_millis(10));
     let deadline = tokio::time::Instant::now() + limit + Duration::from_secs(30);
     loop {
@@ -90,22 +86,13 @@ async fn converge(d: &Daemon, agents: usize, target: [f64; 3], limit: Duration) 
                 Err(_) => break,
             }
         }
-        if latest.len() < agents {
-            continue;
-        }
-        let t0 = *t0.get_or_insert(now);
-        let near = latest.values().all(|e| dist(*e, target) <= 0.02);
-        match (near, within_since) {
-            (true, None) => within_since = Some(now),
-            (false, _) => within_since = None,
-            _ => {}
-        }
-        // Stay within 2 cm for 2 s to count as converged.
-        if within_since.is_some_and(|w| now - w >= Duration::from_secs(2)) {
-            return within_since.unwrap() - t0;
+        let at = now - start;
+        // Within 2 cm for 2 s counts as converged.
+        if let Some(took) = settle.observe(at, &latest) {
+            return took;
         }
         assert!(
-            now - t0 < limit + Duration::from_secs(4),
+            settle.since_heard(at) < limit + Duration::from_secs(4),
             "not within 2 cm: {latest:?}"
         );
     }
