@@ -29,12 +29,25 @@ pub struct Host {
 
 impl Host {
     pub fn start(dir: &Path, name: &'static str, first: u32, n: u32, connect: &[&str]) -> Host {
+        Host::start_with(dir, name, first, n, connect, &["--no-uwb"])
+    }
+
+    /// [`Host::start`] with `extra` flags in place of `--no-uwb` (e.g. the simulated UWB's).
+    pub fn start_with(
+        dir: &Path,
+        name: &'static str,
+        first: u32,
+        n: u32,
+        connect: &[&str],
+        extra: &[&str],
+    ) -> Host {
         let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
         let zenoh = format!("tcp/127.0.0.1:{}", free_port());
         let log = dir.join(format!("{name}.log"));
         let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
         c.args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
-            .args(["--sim-threads", "1", "--no-record", "--no-uwb"])
+            .args(["--sim-threads", "1", "--no-record"])
+            .args(extra)
             .args(["--listen", &grpc.to_string()])
             .args(["--federation-host", name, "--federation-lab", "fedtest"])
             .args(["--federation-listen", &zenoh])

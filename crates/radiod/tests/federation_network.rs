@@ -1,0 +1,285 @@
+//! Computation packets across federated hosts (docs/federation.md, "Computation across
+//! hosts"): three `radiod --sim 2` processes on loopback with disjoint names and agents (a:
+//! cf1–cf2, agents 0–1; b: cf3–cf4, agents 2–3; c: cf5–cf6, agents 4–5), their vehicles
+//! standing on one 3 × 2 grid of 0.5 m (`--sim-offset`), each given the lab's agents
+//! (`--federation-agents 0,…,5`), so that each builds the same ring 0–1–2–3–4–5–0, three of
+//! whose six links (1–2, 3–4, 5–0) cross hosts. The chapter 8 localization runs on it with exact UWB ranges
+//! and must converge as on one host (`tests/localization.rs`: every agent within 2 cm of the
+//! target, staying there 2 s, in under 10 s after all are heard). Then host c is killed
+//! (`kill -9`): a and b count the packets of their edges to c's agents as unreachable, and a
+//! and b go on exchanging.
+//!
+//! Ignored for now: it does not pass yet (docs/localization.md, "Across three federated
+//! hosts"). `FEDNET_TRACE=1` prints the estimates' errors every second, `FEDNET_SLACK_S=N`
+//! waits N s longer, and `FEDNET_SOLO=1` runs the same six agents on one host instead (the
+//! baseline).
+//!
+//! It prints each edge's delay p50/p99 as the receiving host measures it: local edges from
+//! the sender's packet reaching radiod to the receiver's radio, cross-host edges from the
+//! sending host's receipt to the owning host's radio (docs/BENCHMARKS.md).
+#![cfg(all(feature = "sim", feature = "federation"))]
+
+#[path = "common/fed.rs"]
+mod fed;
+#[path = "common/settle.rs"]
+mod settle;
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use fed::Host;
+use settle::Settle;
+use radiod_api::v1 as pb;
+
+/// The UWB target, mocap world frame (z up), inside the grid the vehicles stand on (x 0 to
+/// 1 m, y 0 to −0.5 m).
+const TARGET: [f64; 3] = [0.6, -0.3, 0.0];
+/// As on one host: converged within this long after every agent is heard.
+const LIMIT: Duration = Duration::from_secs(10);
+
+/// Extra time to wait, for exploring on a loaded machine (`FEDNET_SLACK_S`).
+fn slack() -> Duration {
+    Duration::from_secs(
+        std::env::var("FEDNET_SLACK_S")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0),
+    )
+}
+
+/// The agent a stats name stands for: `cfK` is agent K−1 here, `agentN` is another host's.
+fn agent_of(name: &str) -> u8 {
+    if let Some(k) = name.strip_prefix("cf") {
+        k.parse::<u8>().unwrap() - 1
+    } else {
+        name.strip_prefix("agent").unwrap().parse().unwrap()
+    }
+}
+
+/// Which host's vehicle an agent is.
+fn host_of(agent: u8) -> &'static str {
+    match agent {
+        0 | 1 => "a",
+        2 | 3 => "b",
+        _ => "c",
+    }
+}
+
+async fn stats(h: &Host) -> BTreeMap<(u8, u8), pb::EdgeStats> {
+    let mut n = pb::network_client::NetworkClient::new(h.channel().await);
+    n.get_network_stats(pb::GetNetworkStatsRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .edges
+        .into_iter()
+        .map(|e| ((agent_of(&e.src), agent_of(&e.dst)), e))
+        .collect()
+}
+
+fn ms(d: Option<&prost_types::Duration>) -> f64 {
+    d.map_or(f64::NAN, |d| {
+        d.seconds as f64 * 1e3 + f64::from(d.nanos) / 1e6
+    })
+}
+
+/// Follows every host's own agents' estimates (what each sends, as each host's
+/// StreamComputation reports it) into `latest`.
+async fn follow(h: &Host, latest: Arc<Mutex<BTreeMap<u8, [f64; 3]>>>) {
+    let mut c = pb::computation_client::ComputationClient::new(h.channel().await);
+    let mut stream = c
+        .stream_computation(pb::StreamComputationRequest {
+            target: None,
+            include_network: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    tokio::spawn(async move {
+        while let Ok(Some(m)) = stream.message().await {
+            if let Some(pb::stream_computation_response::Data::Localization(l)) = m.data {
+                if let (Ok(a), Some(e)) = (u8::try_from(l.src_agent), l.estimate) {
+                    latest.lock().unwrap().insert(a, [e.x, e.y, e.z]);
+                }
+            }
+        }
+    });
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "not passing yet: across the hosts the estimates stop changing soon after the start \
+            (docs/localization.md, \"Across three federated hosts\"); run with --ignored"]
+async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_host_is_counted_lost()
+{
+    let dir = tempfile::tempdir().unwrap();
+    let target = format!("{},{},{}", TARGET[0], TARGET[1], TARGET[2]);
+    let extra = [
+        "--federation-agents",
+        "0,1,2,3,4,5",
+        "--uwb-exact",
+        "--uwb-target",
+        &target,
+    ];
+    let on = |offset: &'static str| {
+        let mut e = extra.to_vec();
+        e.extend(["--sim-offset", offset]);
+        e
+    };
+    if std::env::var_os("FEDNET_SOLO").is_some() {
+        // Exploration: the six on one host, same flags.
+        let solo = Host::start_with(dir.path(), "solo", 1, 6, &[], &on("0,0,0"));
+        drop(solo.fleet().await);
+        let latest = Arc::new(Mutex::new(BTreeMap::new()));
+        follow(&solo, latest.clone()).await;
+        let t = Instant::now();
+        let mut settle = Settle::new(6, TARGET);
+        while t.elapsed() < Duration::from_secs(40) {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            let snapshot = latest.lock().unwrap().clone();
+            if let Some(took) = settle.observe(t.elapsed(), &snapshot) {
+                println!("solo: within 2 cm {took:?} after all were heard");
+                return;
+            }
+            if t.elapsed().as_millis() % 1000 < 20 {
+                let errs: Vec<String> = snapshot
+                    .iter()
+                    .map(|(a, e)| format!("{a}:{:.3}", settle::dist(*e, TARGET)))
+                    .collect();
+                println!("solo {:?} errors {errs:?}", t.elapsed());
+            }
+        }
+        panic!("solo: not converged\n{}", solo.log_text());
+    }
+    let a = Host::start_with(dir.path(), "a", 1, 2, &[], &on("0,0,0"));
+    let b = Host::start_with(dir.path(), "b", 3, 2, &[&a.zenoh], &on("0.5,0,0"));
+    let c = Host::start_with(dir.path(), "c", 5, 2, &[&a.zenoh, &b.zenoh], &on("1,0,0"));
+    let hosts = [&a, &b, &c];
+    for h in hosts {
+        // Waits until it serves.
+        drop(h.fleet().await);
+    }
+    let latest = Arc::new(Mutex::new(BTreeMap::new()));
+    for h in hosts {
+        follow(h, latest.clone()).await;
+    }
+    let logs = || -> String {
+        hosts
+            .iter()
+            .map(|h| format!("--- {}\n{}", h.name, h.log_text()))
+            .collect()
+    };
+
+    // The same criterion as on one host, on the real clock.
+    let t = Instant::now();
+    let mut settle = Settle::new(6, TARGET);
+    let took = loop {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let now = t.elapsed();
+        let snapshot = latest.lock().unwrap().clone();
+        if let Some(took) = settle.observe(now, &snapshot) {
+            break took;
+        }
+        if std::env::var_os("FEDNET_TRACE").is_some() && now.as_millis() % 1000 < 20 {
+            let errs: Vec<String> = snapshot
+                .iter()
+                .map(|(a, e)| format!("{a}:{:.3}", settle::dist(*e, TARGET)))
+                .collect();
+            println!("{now:?} errors {errs:?}");
+        }
+        assert!(
+            now < Duration::from_secs(60),
+            "not every agent heard within 60 s: {snapshot:?}\n{}",
+            logs()
+        );
+        if settle.since_heard(now) >= LIMIT + Duration::from_secs(4) + slack() {
+            for h in hosts {
+                for ((s, d), e) in stats(h).await {
+                    println!(
+                        "{} {s}->{d}: offered {} forwarded {} delivered {} unreachable {} \
+                         p50 {:.3} ms p99 {:.3} ms",
+                        h.name,
+                        e.offered,
+                        e.forwarded,
+                        e.delivered,
+                        e.dropped_unreachable,
+                        ms(e.delay_p50.as_ref()),
+                        ms(e.delay_p99.as_ref())
+                    );
+                }
+            }
+            panic!("not within 2 cm: {snapshot:?}\n{}", logs());
+        }
+    };
+    println!("across three hosts: all six within 2 cm {took:?} after all were heard");
+
+    // Every ring edge carried: on the sending host, a cross-host copy is forwarded; on the
+    // receiving host it is delivered, as a local one is.
+    let ring: Vec<(u8, u8)> = (0..6u8)
+        .flat_map(|i| [(i, (i + 1) % 6), ((i + 1) % 6, i)])
+        .collect();
+    let by_host: BTreeMap<&str, BTreeMap<(u8, u8), pb::EdgeStats>> = [
+        ("a", stats(&a).await),
+        ("b", stats(&b).await),
+        ("c", stats(&c).await),
+    ]
+    .into_iter()
+    .collect();
+    println!("edge     kind        delivered  p50 ms   p99 ms   (on the receiving host)");
+    for &(s, d) in &ring {
+        let (hs, hd) = (host_of(s), host_of(d));
+        let sent = &by_host[hs][&(s, d)];
+        let got = &by_host[hd][&(s, d)];
+        assert!(got.delivered > 100, "{s}->{d} on {hd}: {got:?}");
+        assert_eq!(got.dropped_unreachable, 0, "{s}->{d} on {hd}: {got:?}");
+        let kind = if hs == hd {
+            assert!(sent.delivered > 100, "{sent:?}");
+            "local"
+        } else {
+            assert!(sent.forwarded > 100, "{s}->{d} on {hs}: {sent:?}");
+            assert_eq!(sent.dropped_unreachable, 0, "{s}->{d} on {hs}: {sent:?}");
+            assert_eq!(sent.delivered, 0, "{s}->{d} on {hs}: {sent:?}");
+            "cross-host"
+        };
+        println!(
+            "{s}->{d}     {kind:<10}  {:>9}  {:>7.3}  {:>7.3}",
+            got.delivered,
+            ms(got.delay_p50.as_ref()),
+            ms(got.delay_p99.as_ref())
+        );
+    }
+
+    assert!(took < LIMIT, "within 2 cm only after {took:?}");
+
+    // Host c vanishes: a's edge 0->5 and b's 3->4 now count what they would have sent as
+    // unreachable, while a and b still exchange.
+    let before_a = stats(&a).await;
+    let before_b = stats(&b).await;
+    c.signal("-9");
+    let t = Instant::now();
+    loop {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let (now_a, now_b) = (stats(&a).await, stats(&b).await);
+        let lost_a = now_a[&(0, 5)].dropped_unreachable;
+        let lost_b = now_b[&(3, 4)].dropped_unreachable;
+        let alive = now_a[&(1, 2)].forwarded > before_a[&(1, 2)].forwarded + 10
+            && now_b[&(2, 1)].forwarded > before_b[&(2, 1)].forwarded + 10;
+        if lost_a > 10 && lost_b > 10 && alive {
+            println!(
+                "after kill -9 of c: a counts {lost_a} lost on 0->5, b {lost_b} on 3->4, \
+                 {:?} after the kill",
+                t.elapsed()
+            );
+            // Nothing a sends to b is counted lost.
+            assert_eq!(now_a[&(1, 2)].dropped_unreachable, 0);
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "the lost edges were not counted: a {:?}, b {:?}\n{}",
+            now_a.get(&(0, 5)),
+            now_b.get(&(3, 4)),
+            logs()
+        );
+    }
+}
