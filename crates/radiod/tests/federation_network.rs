@@ -9,10 +9,9 @@
 //! (`kill -9`): a and b count the packets of their edges to c's agents as unreachable, and a
 //! and b go on exchanging.
 //!
-//! Ignored for now: it does not pass yet (docs/localization.md, "Across three federated
-//! hosts"). `FEDNET_TRACE=1` prints the estimates' errors every second, `FEDNET_SLACK_S=N`
-//! waits N s longer, and `FEDNET_SOLO=1` runs the same six agents on one host instead (the
-//! baseline).
+//! `FEDNET_TRACE=1` prints the estimates' errors every second, `FEDNET_SLACK_S=N` waits N s
+//! longer before failing, and `FEDNET_SOLO=1` runs the same six agents on one host instead
+//! (the baseline).
 //!
 //! It prints each edge's delay p50/p99 as the receiving host measures it: local edges from
 //! the sender's packet reaching radiod to the receiver's radio, cross-host edges from the
@@ -108,8 +107,6 @@ async fn follow(h: &Host, latest: Arc<Mutex<BTreeMap<u8, [f64; 3]>>>) {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "not passing yet: across the hosts the estimates stop changing soon after the start \
-            (docs/localization.md, \"Across three federated hosts\"); run with --ignored"]
 async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_host_is_counted_lost()
 {
     let dir = tempfile::tempdir().unwrap();
@@ -194,6 +191,18 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
         );
         if settle.since_heard(now) >= LIMIT + Duration::from_secs(4) + slack() {
             for h in hosts {
+                let mut n = pb::network_client::NetworkClient::new(h.channel().await);
+                let all = n
+                    .get_network_stats(pb::GetNetworkStatsRequest {})
+                    .await
+                    .unwrap()
+                    .into_inner();
+                for a in all.agents {
+                    println!(
+                        "{} agent {}: sent {} received {} rejected {}",
+                        h.name, a.name, a.sent, a.received, a.rejected
+                    );
+                }
                 for ((s, d), e) in stats(h).await {
                     println!(
                         "{} {s}->{d}: offered {} forwarded {} delivered {} unreachable {} \
@@ -214,30 +223,44 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
     println!("across three hosts: all six within 2 cm {took:?} after all were heard");
 
     // Every ring edge carried: on the sending host, a cross-host copy is forwarded; on the
-    // receiving host it is delivered, as a local one is.
+    // receiving host it is delivered, as a local one is. Copies a host sent before the
+    // owner's subscriber was there (the hosts start one after another) are counted
+    // unreachable, rightly; once all are up nothing more is: the counts half a second apart.
     let ring: Vec<(u8, u8)> = (0..6u8)
         .flat_map(|i| [(i, (i + 1) % 6), ((i + 1) % 6, i)])
         .collect();
-    let by_host: BTreeMap<&str, BTreeMap<(u8, u8), pb::EdgeStats>> = [
-        ("a", stats(&a).await),
-        ("b", stats(&b).await),
-        ("c", stats(&c).await),
-    ]
-    .into_iter()
-    .collect();
+    let snapshot = || async {
+        let all: BTreeMap<&str, BTreeMap<(u8, u8), pb::EdgeStats>> = [
+            ("a", stats(&a).await),
+            ("b", stats(&b).await),
+            ("c", stats(&c).await),
+        ]
+        .into_iter()
+        .collect();
+        all
+    };
+    let earlier = snapshot().await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let by_host = snapshot().await;
     println!("edge     kind        delivered  p50 ms   p99 ms   (on the receiving host)");
     for &(s, d) in &ring {
         let (hs, hd) = (host_of(s), host_of(d));
         let sent = &by_host[hs][&(s, d)];
         let got = &by_host[hd][&(s, d)];
+        let (sent_before, got_before) = (&earlier[hs][&(s, d)], &earlier[hd][&(s, d)]);
         assert!(got.delivered > 100, "{s}->{d} on {hd}: {got:?}");
+        assert!(got.delivered > got_before.delivered, "{s}->{d} on {hd}: {got:?}");
         assert_eq!(got.dropped_unreachable, 0, "{s}->{d} on {hd}: {got:?}");
         let kind = if hs == hd {
             assert!(sent.delivered > 100, "{sent:?}");
             "local"
         } else {
             assert!(sent.forwarded > 100, "{s}->{d} on {hs}: {sent:?}");
-            assert_eq!(sent.dropped_unreachable, 0, "{s}->{d} on {hs}: {sent:?}");
+            assert!(sent.forwarded > sent_before.forwarded, "{s}->{d} on {hs}: {sent:?}");
+            assert_eq!(
+                sent.dropped_unreachable, sent_before.dropped_unreachable,
+                "{s}->{d} on {hs}: lost with every host up: {sent:?}"
+            );
             assert_eq!(sent.delivered, 0, "{s}->{d} on {hs}: {sent:?}");
             "cross-host"
         };
@@ -270,8 +293,11 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
                  {:?} after the kill",
                 t.elapsed()
             );
-            // Nothing a sends to b is counted lost.
-            assert_eq!(now_a[&(1, 2)].dropped_unreachable, 0);
+            // Nothing more that a sends to b is counted lost.
+            assert_eq!(
+                now_a[&(1, 2)].dropped_unreachable,
+                before_a[&(1, 2)].dropped_unreachable
+            );
             break;
         }
         assert!(
