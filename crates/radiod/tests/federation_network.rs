@@ -28,8 +28,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use fed::Host;
-use settle::Settle;
 use radiod_api::v1 as pb;
+use settle::Settle;
 
 /// The UWB target, mocap world frame (z up), inside the grid the vehicles stand on (x 0 to
 /// 1 m, y 0 to −0.5 m).
@@ -249,14 +249,20 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
         let got = &by_host[hd][&(s, d)];
         let (sent_before, got_before) = (&earlier[hs][&(s, d)], &earlier[hd][&(s, d)]);
         assert!(got.delivered > 100, "{s}->{d} on {hd}: {got:?}");
-        assert!(got.delivered > got_before.delivered, "{s}->{d} on {hd}: {got:?}");
+        assert!(
+            got.delivered > got_before.delivered,
+            "{s}->{d} on {hd}: {got:?}"
+        );
         assert_eq!(got.dropped_unreachable, 0, "{s}->{d} on {hd}: {got:?}");
         let kind = if hs == hd {
             assert!(sent.delivered > 100, "{sent:?}");
             "local"
         } else {
             assert!(sent.forwarded > 100, "{s}->{d} on {hs}: {sent:?}");
-            assert!(sent.forwarded > sent_before.forwarded, "{s}->{d} on {hs}: {sent:?}");
+            assert!(
+                sent.forwarded > sent_before.forwarded,
+                "{s}->{d} on {hs}: {sent:?}"
+            );
             assert_eq!(
                 sent.dropped_unreachable, sent_before.dropped_unreachable,
                 "{s}->{d} on {hs}: lost with every host up: {sent:?}"
@@ -273,6 +279,43 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
     }
 
     assert!(took < LIMIT, "within 2 cm only after {took:?}");
+
+    // The lab's graph as a reads it (another host's agent n is `agent<n>`) is set back on a
+    // as it is; a name that is no agent of the lab is refused.
+    let mut net_a = pb::network_client::NetworkClient::new(a.channel().await);
+    let graph = net_a
+        .get_graph(pb::GetGraphRequest {})
+        .await
+        .unwrap()
+        .into_inner()
+        .graph
+        .unwrap();
+    assert!(
+        graph
+            .edges
+            .iter()
+            .any(|e| e.src == "cf1" && e.dst == "agent5"),
+        "{graph:?}"
+    );
+    let set = net_a
+        .set_graph(pb::SetGraphRequest {
+            graph: Some(graph.clone()),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .graph
+        .unwrap();
+    assert_eq!(set.edges, graph.edges);
+    let mut stranger = graph.clone();
+    stranger.edges[0].dst = "agent9".to_owned();
+    let refused = net_a
+        .set_graph(pb::SetGraphRequest {
+            graph: Some(stranger),
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(refused.code(), tonic::Code::NotFound, "{refused:?}");
 
     // Host c vanishes: a's edge 0->5 and b's 3->4 now count what they would have sent as
     // unreachable, while a and b still exchange.

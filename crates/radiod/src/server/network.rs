@@ -1,7 +1,9 @@
 //! `radiod.v1.Network`: the emulated agent-to-agent network (netemu inside radiod).
 //!
 //! The API names nodes by Crazyflie name; the router knows agent numbers. The map between them
-//! is each Crazyflie's `agent` in the fleet. Link models translate as follows: `loss` and
+//! is each Crazyflie's `agent` in the fleet; another federated host's agent `n` (one of
+//! `[federation] agents` that no local Crazyflie has) is `agent<n>`, both ways, so a graph read
+//! from one host can be set on another (docs/federation.md, "Computation across hosts"). Link models translate as follows: `loss` and
 //! `burst` map to netemu's independent and Gilbert–Elliott loss (one of them per edge; both at
 //! once is INVALID_ARGUMENT), `bandwidth_bps` to a byte token bucket over 32-byte frames whose
 //! backlog is `queue_packets` frames, and jitter may reorder (as the proto says).
@@ -33,10 +35,14 @@ impl NetworkService {
     }
 }
 
-/// Crazyflie name ↔ agent number, from the fleet as it is now.
+/// Crazyflie name ↔ agent number, from the fleet as it is now; and the agents of other
+/// federated hosts, named `agent<n>` (as the statistics name them).
 struct Agents {
     by_name: BTreeMap<String, u8>,
     by_agent: BTreeMap<u8, String>,
+    /// `[federation] agents` that no local Crazyflie has: other hosts' (docs/federation.md,
+    /// "Computation across hosts").
+    remote: BTreeSet<u8>,
 }
 
 impl Agents {
@@ -50,7 +56,18 @@ impl Agents {
                 by_agent.insert(a, n);
             }
         }
-        Agents { by_name, by_agent }
+        let remote = api
+            .daemon
+            .config()
+            .network_agents()
+            .into_iter()
+            .filter(|a| !by_agent.contains_key(a))
+            .collect();
+        Agents {
+            by_name,
+            by_agent,
+            remote,
+        }
     }
 
     fn agent(&self, name: &str, field: &str) -> Result<u8, Status> {
@@ -59,12 +76,16 @@ impl Agents {
                 "{field}: a name is required"
             )));
         }
-        self.by_name.get(name).copied().ok_or_else(|| {
-            Status::not_found(format!(
+        if let Some(&a) = self.by_name.get(name) {
+            return Ok(a);
+        }
+        match remote_agent(name) {
+            Some(a) if self.remote.contains(&a) => Ok(a),
+            _ => Err(Status::not_found(format!(
                 "{field}: {name:?} is not an agent of the network (no such Crazyflie, or it has \
-                 no `agent`)"
-            ))
-        })
+                 no `agent`; another host's agent is `agent<n>`, n in `[federation] agents`)"
+            ))),
+        }
     }
 
     fn name(&self, agent: u8) -> String {
@@ -81,6 +102,14 @@ impl Agents {
             Err(_) => format!("agent{agent}"),
         }
     }
+}
+
+/// `n` of a name `agent<n>` (decimal, no sign or leading zero: one name per agent).
+fn remote_agent(name: &str) -> Option<u8> {
+    let n = name.strip_prefix("agent")?;
+    let canonical =
+        !n.is_empty() && n.bytes().all(|b| b.is_ascii_digit()) && (n == "0" || !n.starts_with('0'));
+    n.parse().ok().filter(|_| canonical)
 }
 
 fn probability(v: f64, field: &str) -> Result<f64, Status> {
@@ -443,6 +472,18 @@ fn network_wall(at: Duration, now: Duration) -> SystemTime {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn another_hosts_agent_is_named_agent_n_and_only_so() {
+        assert_eq!(remote_agent("agent0"), Some(0));
+        assert_eq!(remote_agent("agent15"), Some(15));
+        assert_eq!(remote_agent("agent255"), Some(255));
+        for bad in [
+            "agent", "agent256", "agent03", "agent+1", "agent-1", "agentx", "cf3", "",
+        ] {
+            assert_eq!(remote_agent(bad), None, "{bad}");
+        }
+    }
 
     #[test]
     fn link_models_translate_both_ways_and_bad_ones_are_refused() {

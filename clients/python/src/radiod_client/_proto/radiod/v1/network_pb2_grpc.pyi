@@ -9,6 +9,12 @@ The network is one for the whole fleet, so these calls take no lease; when token
 configured they need one like every call. Nodes are Crazyflie names. Changes apply to packets
 sent after the call returns; packets already in flight keep the model they were sent under.
 
+Federated hosts (docs/federation.md, "Computation across hosts"): another host's agent n (one
+of `[federation] agents`) is named "agent<n>", here and in the statistics. Each host routes
+the packets of its own Crazyflies only, through its own graph: a graph change made on one
+host changes its Crazyflies' out-edges; to change the lab's graph, make the same call on
+every host.
+
 Errors common to the calls below:
 - UNAUTHENTICATED: tokens are configured and the call carries none or a bad one.
 - INVALID_ARGUMENT: a probability outside [0, 1], a negative duration, a self-loop
