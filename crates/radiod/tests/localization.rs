@@ -13,7 +13,6 @@ mod settle;
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use settle::Settle;
 use radiod::config::{
     ComputationConfig, ComputationKind, Config, EncodingKind, LocalizationParams, Topology,
 };
@@ -21,6 +20,7 @@ use radiod::daemon::{Daemon, DaemonOptions};
 use radiod::fleet::SessionState;
 use radiod::network::localization::{run, ExperimentConfig};
 use radiod::radio::sim::SimDongle;
+use settle::Settle;
 use sim::{UwbConfig, Vec3};
 use tokio::sync::broadcast::error::TryRecvError;
 use tokio_util::sync::CancellationToken;

@@ -50,8 +50,9 @@
 //! - Mocap frames: bounded queues on both sides of Zenoh, each full one dropping and
 //!   counting the newest frame; real-time priority, express, congestion control `Drop`
 //!   ([`mocap`]).
-//! - Computation packets: out through Zenoh's queue with congestion control `Drop`; in through
-//!   the network's bounded remote queue, full: dropped and counted ([`net`]).
+//! - Computation packets: out through a bounded queue to one publishing thread, then Zenoh's
+//!   queue (congestion control `Drop`); in through the network's bounded remote
+//!   queue, full: dropped and counted ([`net`]).
 //! - Tokens: one per host, radio and Crazyflie, declared and dropped by the task; Zenoh
 //!   drops all of a host's at once when its session closes or its lease runs out.
 //!
