@@ -52,44 +52,61 @@ pub const MAX_SERVED: usize = 32;
 /// Forwarded lease ids remembered, at most (as many as one host's lease table holds).
 pub const LEASES_REMEMBERED: usize = crate::server::lease::MAX_LEASES;
 
-/// The gRPC methods a host forwards to the owner (and an owner serves for other hosts).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Method {
-    AcquireLease,
-    RenewLease,
-    ReleaseLease,
-    Arm,
-    Takeoff,
-    Land,
-    GoTo,
+/// One table of the forwarded methods: the enum, [`Method::ALL`] and each key's path.
+macro_rules! methods {
+    ($($m:ident => $path:literal,)*) => {
+        /// The gRPC methods a host forwards to the owner (and an owner serves for other hosts):
+        /// the unary ones that act on or read named Crazyflies (`docs/federation.md`, "What
+        /// goes to the owner"), and `ListLeases`, which a host asks every other host for.
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        pub enum Method {
+            $($m,)*
+        }
+
+        impl Method {
+            pub const ALL: &'static [Method] = &[$(Method::$m,)*];
+
+            /// `Service/Method`, the last two chunks of its key.
+            pub fn path(self) -> &'static str {
+                match self {
+                    $(Method::$m => $path,)*
+                }
+            }
+        }
+    };
+}
+
+methods! {
+    AcquireLease => "Lease/AcquireLease",
+    RenewLease => "Lease/RenewLease",
+    ReleaseLease => "Lease/ReleaseLease",
+    ListLeases => "Lease/ListLeases",
+    Arm => "Flight/Arm",
+    Takeoff => "Flight/Takeoff",
+    Land => "Flight/Land",
+    GoTo => "Flight/GoTo",
+    SetLocalFrame => "Flight/SetLocalFrame",
+    GetParamToc => "Params/GetParamToc",
+    GetParam => "Params/GetParam",
+    SetParam => "Params/SetParam",
+    SetParams => "Params/SetParams",
+    GetController => "Controller/GetController",
+    SetPidGains => "Controller/SetPidGains",
+    SetSgsfGains => "Controller/SetSgsfGains",
+    SelectController => "Controller/SelectController",
+    SetThrustController => "Controller/SetThrustController",
+    GetComputation => "Computation/GetComputation",
+    SetComputationEnabled => "Computation/SetComputationEnabled",
+    SetComputationRate => "Computation/SetComputationRate",
+    SetComputationParams => "Computation/SetComputationParams",
+    SetComputationEncoding => "Computation/SetComputationEncoding",
+    GetLogToc => "Log/GetLogToc",
+    ReconnectCf => "Fleet/ReconnectCf",
 }
 
 impl Method {
-    pub const ALL: [Method; 7] = [
-        Method::AcquireLease,
-        Method::RenewLease,
-        Method::ReleaseLease,
-        Method::Arm,
-        Method::Takeoff,
-        Method::Land,
-        Method::GoTo,
-    ];
-
-    /// `Service/Method`, the last two chunks of its key.
-    pub fn path(self) -> &'static str {
-        match self {
-            Method::AcquireLease => "Lease/AcquireLease",
-            Method::RenewLease => "Lease/RenewLease",
-            Method::ReleaseLease => "Lease/ReleaseLease",
-            Method::Arm => "Flight/Arm",
-            Method::Takeoff => "Flight/Takeoff",
-            Method::Land => "Flight/Land",
-            Method::GoTo => "Flight/GoTo",
-        }
-    }
-
     pub fn parse(path: &str) -> Option<Method> {
-        Method::ALL.into_iter().find(|m| m.path() == path)
+        Method::ALL.iter().copied().find(|m| m.path() == path)
     }
 }
 
@@ -275,6 +292,70 @@ where
     }
 }
 
+/// [`forwarded`] for a request that names one Crazyflie (its `cf` field).
+pub async fn forwarded_cf<Q, R>(
+    api: &Api,
+    request: &Request<Q>,
+    cf: &str,
+    method: Method,
+) -> Result<Option<R>, Status>
+where
+    Q: prost::Message,
+    R: prost::Message + Default,
+{
+    forwarded(api, request, &[cf.to_owned()], method).await
+}
+
+/// [`forwarded`] for a request whose `target` names the Crazyflies.
+pub async fn forwarded_target<Q, R>(
+    api: &Api,
+    request: &Request<Q>,
+    target: Option<&pb::Target>,
+    method: Method,
+) -> Result<Option<R>, Status>
+where
+    Q: prost::Message,
+    R: prost::Message + Default,
+{
+    forwarded(api, request, &target_names(target), method).await
+}
+
+/// Every other host's leases, asked of each live host at once ([`Method::ListLeases`], each
+/// waiting at most [`COMMAND_QUERY_TIMEOUT`]), each marked with its host; and the hosts whose
+/// leases are missing (no answer in time, a refusal, or vanished from the view), sorted.
+pub async fn lab_leases(
+    f: &Federation,
+    request: &pb::ListLeasesRequest,
+) -> (Vec<pb::LeaseInfo>, Vec<String>) {
+    let hosts = f.view().hosts();
+    let mut missing: Vec<String> = hosts
+        .iter()
+        .filter(|h| !h.alive)
+        .map(|h| h.name.clone())
+        .collect();
+    let asks = hosts.iter().filter(|h| h.alive).map(|h| async move {
+        let r = f
+            .forward::<_, pb::ListLeasesResponse>(&h.name, Method::ListLeases, request)
+            .await;
+        (h.name.clone(), r)
+    });
+    let mut leases = Vec::new();
+    for (host, answer) in futures_util::future::join_all(asks).await {
+        match answer {
+            Ok(r) => leases.extend(r.leases.into_iter().map(|mut l| {
+                l.host.clone_from(&host);
+                l
+            })),
+            Err(e) => {
+                tracing::warn!(%host, "federation: no lease list from this host: {}", e.message());
+                missing.push(host);
+            }
+        }
+    }
+    missing.sort();
+    (leases, missing)
+}
+
 /// The status a forwarded call's error reply carries, naming the host that gave it.
 pub fn status_of(e: &pb::ForwardError, owner: &str) -> Status {
     let host = if e.host.is_empty() { owner } else { &e.host };
@@ -331,8 +412,13 @@ impl Federation {
 mod zenoh_side {
     use prost::Message;
     use radiod_api::v1 as pb;
+    use radiod_api::v1::computation_server::Computation;
+    use radiod_api::v1::controller_server::Controller;
+    use radiod_api::v1::fleet_server::Fleet;
     use radiod_api::v1::flight_server::Flight;
     use radiod_api::v1::lease_server::Lease;
+    use radiod_api::v1::log_server::Log;
+    use radiod_api::v1::params_server::Params;
     use tonic::{Request, Status};
     use zenoh::qos::Priority;
     use zenoh::query::{ConsolidationMode, Query, QueryTarget, Queryable};
@@ -340,8 +426,13 @@ mod zenoh_side {
 
     use super::{status_of, Forwarded, Method, COMMAND_QUERY_TIMEOUT};
     use crate::federation::{Federation, FederationError};
+    use crate::server::computation::ComputationService;
+    use crate::server::controller::ControllerService;
+    use crate::server::fleet::FleetService;
     use crate::server::flight::FlightService;
     use crate::server::lease::LeaseService;
+    use crate::server::log::LogService;
+    use crate::server::params::ParamsService;
     use crate::server::Api;
 
     impl Federation {
@@ -465,58 +556,65 @@ mod zenoh_side {
         from: &str,
         payload: &[u8],
     ) -> Result<Vec<u8>, Status> {
-        fn request<Q: Message + Default>(payload: &[u8], from: &str) -> Result<Request<Q>, Status> {
-            let q = Q::decode(payload).map_err(|e| {
-                Status::invalid_argument(format!("the payload is not the method's request: {e}"))
-            })?;
-            let mut r = Request::new(q);
-            r.extensions_mut().insert(Forwarded {
-                from: from.to_owned(),
-            });
-            Ok(r)
-        }
+        use Method as M;
         let lease = LeaseService::new(api.clone());
         let flight = FlightService::new(api.clone());
-        let p = payload;
+        let params = ParamsService::new(api.clone());
+        let controller = ControllerService::new(api.clone());
+        let computation = ComputationService::new(api.clone());
+        let log = LogService::new(api.clone());
+        let fleet = FleetService::new(api.clone());
+        let p = (payload, from);
         let bytes = match method {
-            Method::AcquireLease => lease
-                .acquire_lease(request(p, from)?)
-                .await?
-                .into_inner()
-                .encode_to_vec(),
-            Method::RenewLease => lease
-                .renew_lease(request(p, from)?)
-                .await?
-                .into_inner()
-                .encode_to_vec(),
-            Method::ReleaseLease => lease
-                .release_lease(request(p, from)?)
-                .await?
-                .into_inner()
-                .encode_to_vec(),
-            Method::Arm => flight
-                .arm(request(p, from)?)
-                .await?
-                .into_inner()
-                .encode_to_vec(),
-            Method::Takeoff => flight
-                .takeoff(request(p, from)?)
-                .await?
-                .into_inner()
-                .encode_to_vec(),
-            Method::Land => flight
-                .land(request(p, from)?)
-                .await?
-                .into_inner()
-                .encode_to_vec(),
-            Method::GoTo => flight
-                .go_to(request(p, from)?)
-                .await?
-                .into_inner()
-                .encode_to_vec(),
-        };
+            M::AcquireLease => call(p, |r| lease.acquire_lease(r)).await,
+            M::RenewLease => call(p, |r| lease.renew_lease(r)).await,
+            M::ReleaseLease => call(p, |r| lease.release_lease(r)).await,
+            M::ListLeases => call(p, |r| lease.list_leases(r)).await,
+            M::Arm => call(p, |r| flight.arm(r)).await,
+            M::Takeoff => call(p, |r| flight.takeoff(r)).await,
+            M::Land => call(p, |r| flight.land(r)).await,
+            M::GoTo => call(p, |r| flight.go_to(r)).await,
+            M::SetLocalFrame => call(p, |r| flight.set_local_frame(r)).await,
+            M::GetParamToc => call(p, |r| params.get_param_toc(r)).await,
+            M::GetParam => call(p, |r| params.get_param(r)).await,
+            M::SetParam => call(p, |r| params.set_param(r)).await,
+            M::SetParams => call(p, |r| params.set_params(r)).await,
+            M::GetController => call(p, |r| controller.get_controller(r)).await,
+            M::SetPidGains => call(p, |r| controller.set_pid_gains(r)).await,
+            M::SetSgsfGains => call(p, |r| controller.set_sgsf_gains(r)).await,
+            M::SelectController => call(p, |r| controller.select_controller(r)).await,
+            M::SetThrustController => call(p, |r| controller.set_thrust_controller(r)).await,
+            M::GetComputation => call(p, |r| computation.get_computation(r)).await,
+            M::SetComputationEnabled => call(p, |r| computation.set_computation_enabled(r)).await,
+            M::SetComputationRate => call(p, |r| computation.set_computation_rate(r)).await,
+            M::SetComputationParams => call(p, |r| computation.set_computation_params(r)).await,
+            M::SetComputationEncoding => call(p, |r| computation.set_computation_encoding(r)).await,
+            M::GetLogToc => call(p, |r| log.get_log_toc(r)).await,
+            M::ReconnectCf => call(p, |r| fleet.reconnect_cf(r)).await,
+        }?;
         tracing::info!(%from, method = method.path(), "federation: served a forwarded command");
         Ok(bytes)
+    }
+
+    /// The request in `payload`, marked [`Forwarded`] from `from`, through `method` (one of
+    /// this host's services), its response encoded.
+    async fn call<Q, R, Fut>(
+        (payload, from): (&[u8], &str),
+        method: impl FnOnce(Request<Q>) -> Fut,
+    ) -> Result<Vec<u8>, Status>
+    where
+        Q: Message + Default,
+        R: Message,
+        Fut: std::future::Future<Output = Result<tonic::Response<R>, Status>>,
+    {
+        let q = Q::decode(payload).map_err(|e| {
+            Status::invalid_argument(format!("the payload is not the method's request: {e}"))
+        })?;
+        let mut r = Request::new(q);
+        r.extensions_mut().insert(Forwarded {
+            from: from.to_owned(),
+        });
+        Ok(method(r).await?.into_inner().encode_to_vec())
     }
 
     /// Declares this host's command queryable (every [`Method`]).
@@ -576,7 +674,7 @@ mod tests {
 
     #[test]
     fn methods_round_trip_through_their_paths() {
-        for m in Method::ALL {
+        for &m in Method::ALL {
             assert_eq!(Method::parse(m.path()), Some(m));
         }
         assert_eq!(Method::parse("Flight/EmergencyStop"), None);

@@ -5,6 +5,7 @@
 //! | `radiod/<lab>/host/<host>` | liveliness token: the host is up |
 //! | `radiod/<lab>/host/<host>/cf/<name>` | liveliness token: the host flies Crazyflie `<name>` |
 //! | `radiod/<lab>/host/<host>/radio/<name>` | liveliness token: the host drives radio `<name>` |
+//! | `radiod/<lab>/host/<host>/mocap/<room>` | liveliness token: the host publishes room `<room>`'s mocap |
 //! | `radiod/<lab>/cf/<name>/state` | `radiod.v1.CfState` (protobuf) at `state_rate_hz`, attachment: the publishing host's name |
 //! | `radiod/<lab>/mocap/<room>/frame` | `radiod.v1.MocapFrame` (protobuf): every frame of the room's mocap, from the host whose config has its source (`federation::mocap`) |
 //! | `radiod/<lab>/estop/<host>` | queryable: a `radiod.v1.EmergencyStopRequest` (protobuf) stops the host's part of its target; the reply is a `radiod.v1.EmergencyStopResponse`; parameter `from`: the asking host |
@@ -16,9 +17,22 @@
 /// A liveliness token, parsed.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Token {
-    Host { host: String },
-    Cf { host: String, cf: String },
-    Radio { host: String, radio: String },
+    Host {
+        host: String,
+    },
+    Cf {
+        host: String,
+        cf: String,
+    },
+    Radio {
+        host: String,
+        radio: String,
+    },
+    /// The host publishes the room's mocap frames (one publisher per room: two are an alarm).
+    Mocap {
+        host: String,
+        room: String,
+    },
 }
 
 /// Why a key is not one of ours.
@@ -57,6 +71,10 @@ impl Keys {
 
     pub fn radio_token(&self, host: &str, radio: &str) -> String {
         format!("radiod/{}/host/{host}/radio/{radio}", self.lab)
+    }
+
+    pub fn mocap_token(&self, host: &str, room: &str) -> String {
+        format!("radiod/{}/host/{host}/mocap/{room}", self.lab)
     }
 
     pub fn state(&self, cf: &str) -> String {
@@ -169,6 +187,10 @@ impl Keys {
             ["host", host, "radio", radio] if ok(host) && ok(radio) => Ok(Token::Radio {
                 host: (*host).to_owned(),
                 radio: (*radio).to_owned(),
+            }),
+            ["host", host, "mocap", room] if ok(host) && ok(room) => Ok(Token::Mocap {
+                host: (*host).to_owned(),
+                room: (*room).to_owned(),
             }),
             _ => Err(unknown()),
         }

@@ -26,8 +26,9 @@
 //!
 //! # Queues and what happens when they are full
 //! - Outbox, local source → publisher task: [`OUTBOX_FRAMES`] frames, `try_send`. Full (the
-//!   publisher task is behind): the new frame is not published, counted
-//!   ([`MocapPublishStats::outbox_full`]); the local vehicles got it already. A source never
+//!   publisher task is behind): the new frame is not published, counted per room
+//!   ([`MocapPublishStats::outbox_full`], shown by Fleet.ListCfs); the local vehicles got it
+//!   already. A source never
 //!   waits for the network.
 //! - Zenoh's transmission queue: real-time priority, express, congestion control *drop*: a
 //!   subscriber that stops reading loses frames, the publisher never waits for it.
@@ -114,7 +115,7 @@ pub struct OutFrame {
     poses: Vec<BodyPose>,
 }
 
-/// The publisher's counters.
+/// The publisher's counters, one set per room it publishes (shown by Fleet.ListCfs).
 #[derive(Debug, Default)]
 pub struct MocapPublishStats {
     /// Frames put.
@@ -181,7 +182,8 @@ pub struct MocapLinks {
     outbox_rx: Mutex<Option<mpsc::Receiver<OutFrame>>>,
     /// `(room, inbox)` per `kind = "federation"` source.
     inboxes: Vec<(String, Inbox)>,
-    publish_stats: Arc<MocapPublishStats>,
+    /// One per published room, in the same order.
+    publish_stats: Vec<Arc<MocapPublishStats>>,
 }
 
 impl std::fmt::Debug for RoomTap {
@@ -205,23 +207,24 @@ impl MocapLinks {
             .collect();
         let (tx, rx) = mpsc::channel(OUTBOX_FRAMES);
         MocapLinks {
+            publish_stats: published_rooms.iter().map(|_| Arc::default()).collect(),
             published_rooms,
             outbox_tx: Some(tx),
             outbox_rx: Mutex::new(Some(rx)),
             inboxes: Vec::new(),
-            publish_stats: Arc::default(),
         }
     }
 
     /// The sink for the local source of `room`: `inner` itself when nothing is published.
     pub fn tap(&self, room: &str, inner: Arc<dyn PoseSink>) -> Arc<dyn PoseSink> {
         let index = self.published_rooms.iter().position(|r| r == room);
-        match (index, &self.outbox_tx) {
-            (Some(room), Some(tx)) => Arc::new(RoomTap {
+        let stats = index.and_then(|i| self.publish_stats.get(i));
+        match (index, stats, &self.outbox_tx) {
+            (Some(room), Some(stats), Some(tx)) => Arc::new(RoomTap {
                 inner,
                 room,
                 tx: tx.clone(),
-                stats: Arc::clone(&self.publish_stats),
+                stats: Arc::clone(stats),
             }),
             _ => inner,
         }
@@ -272,7 +275,8 @@ impl MocapLinks {
         &self.inboxes
     }
 
-    pub fn publish_stats(&self) -> &Arc<MocapPublishStats> {
+    /// The publisher's counters of each room of [`MocapLinks::published_rooms`], in order.
+    pub fn publish_stats(&self) -> &[Arc<MocapPublishStats>] {
         &self.publish_stats
     }
 
@@ -553,7 +557,7 @@ mod zenoh_side {
             .duration_since(SystemTime::UNIX_EPOCH)
             .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX));
         let host = fed.host().to_owned();
-        let stats = Arc::clone(links.publish_stats());
+        let stats = links.publish_stats().to_vec();
         let shutdown = shutdown.clone();
         tokio::spawn(async move {
             let mut sequence = vec![0u64; publishers.len()];
@@ -565,9 +569,11 @@ mod zenoh_side {
                         None => break,
                     },
                 };
-                let (Some((room, publisher)), Some(seq)) =
-                    (publishers.get(frame.room), sequence.get_mut(frame.room))
-                else {
+                let (Some((room, publisher)), Some(seq), Some(stats)) = (
+                    publishers.get(frame.room),
+                    sequence.get_mut(frame.room),
+                    stats.get(frame.room),
+                ) else {
                     continue;
                 };
                 *seq += 1;

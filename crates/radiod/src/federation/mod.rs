@@ -26,11 +26,14 @@
 //! stop, as on one host), logs it with the asking host's name and marks it in its recording.
 //!
 //! # Commands and leases across hosts
-//! A Lease or Flight call (Acquire, Renew, Release, KeepAlive; Arm, Takeoff, Land, GoTo) whose
-//! named Crazyflies are all another host's is forwarded to that host, which runs it through
-//! its own service and lease table and answers ([`forward`]; at most
-//! [`forward::COMMAND_QUERY_TIMEOUT`] per call, [`forward::MAX_FORWARDED_PER_HOST`] in flight
-//! per owner). A target naming several hosts' Crazyflies is refused.
+//! A unary call on named Crazyflies (the Lease calls and KeepAlive; Flight Arm, Takeoff, Land,
+//! GoTo, SetLocalFrame; Params, Controller, the Computation settings, Log.GetLogToc,
+//! Fleet.ReconnectCf: [`forward::Method`]) whose Crazyflies are all another host's is
+//! forwarded to that host, which runs it through its own service and lease table and answers
+//! ([`forward`]; at most [`forward::COMMAND_QUERY_TIMEOUT`] per call,
+//! [`forward::MAX_FORWARDED_PER_HOST`] in flight per owner). A target naming several hosts'
+//! Crazyflies is refused; streams on another host's Crazyflies are refused naming the owner.
+//! `ListLeases` asks every live host for its table ([`forward::lab_leases`]).
 //!
 //! # Queues and what happens when they are full
 //! - Incoming (tokens, states): no queue of ours. Zenoh's callbacks update the view under a
@@ -190,9 +193,10 @@ impl Federation {
     pub fn remote_refusal(&self, name: &str) -> Option<Status> {
         let owner = self.view().owner(name)?;
         Some(Status::failed_precondition(format!(
-            "{name} is flown by radiod host {owner:?} of lab {:?}: this host forwards only \
-             the Lease calls and Flight Arm, Takeoff, Land, GoTo (and the emergency stop) to \
-             it; send this one to {owner}'s radiod",
+            "{name} is flown by radiod host {owner:?} of lab {:?}: this host forwards the \
+             unary commands to it (docs/federation.md, \"What goes to the owner\"), not \
+             streams, fleet changes or this host's own settings; send this one to {owner}'s \
+             radiod",
             self.shared.keys.lab()
         )))
     }
@@ -216,6 +220,12 @@ impl Federation {
                 ViewEvent::ConflictCleared { cf } => {
                     tracing::warn!(%cf, "federation: claimed by one host again; it may fly")
                 }
+                ViewEvent::RoomConflict { room, hosts } => tracing::error!(
+                    %room, ?hosts, "federation: {}", room_conflict_sentence(room, hosts)
+                ),
+                ViewEvent::RoomConflictCleared { room } => tracing::warn!(
+                    %room, "federation: room's mocap is published by one host again"
+                ),
             }
         }
     }
@@ -226,6 +236,16 @@ pub fn conflict_sentence(cf: &str, hosts: &[String]) -> String {
     format!(
         "{cf} is claimed by radiod hosts {}: neither flies it until all but one take it out \
          of their fleet (docs/federation.md, \"Conflicts\")",
+        hosts.join(", ")
+    )
+}
+
+/// Why two publishers of one room are an alarm.
+pub fn room_conflict_sentence(room: &str, hosts: &[String]) -> String {
+    format!(
+        "room {room}'s mocap is published by radiod hosts {}: a subscribing host follows \
+         whichever started last, so vehicles may take poses from the wrong system; keep one \
+         mocap source per room in the lab (docs/federation.md, \"One publisher per room\")",
         hosts.join(", ")
     )
 }

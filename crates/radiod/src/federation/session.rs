@@ -240,6 +240,11 @@ pub async fn start(
         return Ok(None);
     }
     let fed = Federation::new(config);
+    // The rooms this host publishes, known before any other host's token arrives (one
+    // publisher per room: the view's room conflicts).
+    let rooms = api.daemon.mocap_links().published_rooms().to_vec();
+    let events = fed.view().set_local_rooms(rooms.iter().cloned());
+    fed.log(&events);
     let session = zenoh::open(zenoh_config(config)?)
         .await
         .map_err(|e| FederationError::Open(e.to_string()))?;
@@ -281,6 +286,15 @@ pub async fn start(
                 .declare_token(keys.radio_token(&me, &r.name))
                 .await
                 .map_err(declare_error("a radio token"))?,
+        );
+    }
+    for room in &rooms {
+        fixed.push(
+            session
+                .liveliness()
+                .declare_token(keys.mocap_token(&me, room))
+                .await
+                .map_err(declare_error("a mocap room token"))?,
         );
     }
     tracing::info!(lab = %keys.lab(), host = %me, listen = ?config.listen,

@@ -14,6 +14,10 @@
 //!   own in one close, in no promised order; the grace keeps them as unreachable instead).
 //! - A name claimed by two or more live hosts (this one counted when it flies the name) is a
 //!   *conflict*: [`FleetView::claims`] lists the hosts, and neither flies it until one lets go.
+//! - A room whose mocap two or more live hosts publish (this one counted when it publishes
+//!   it) is a *room conflict*: [`FleetView::room_conflict`] lists the hosts. Each publisher's
+//!   frames carry their own epoch, so a subscriber would follow whichever started last; the
+//!   alarm says so on every host that sees it, until all but one stop.
 //! - A state is kept only from a host whose token claims that Crazyflie.
 //! - Bounded: at most [`MAX_HOSTS`] remote hosts and [`MAX_REMOTE_CFS`] remote Crazyflies;
 //!   tokens beyond are refused and counted ([`ViewStats::refused`]).
@@ -57,6 +61,14 @@ pub enum ViewEvent {
     ConflictCleared {
         cf: String,
     },
+    /// A room whose mocap two or more hosts publish (sorted).
+    RoomConflict {
+        room: String,
+        hosts: Vec<String>,
+    },
+    RoomConflictCleared {
+        room: String,
+    },
 }
 
 /// Counters since the view was made.
@@ -84,6 +96,8 @@ struct Host {
     vanished_at: Option<Duration>,
     cfs: BTreeMap<String, RemoteEntry>,
     radios: BTreeSet<String>,
+    /// The rooms whose mocap it publishes.
+    rooms: BTreeSet<String>,
 }
 
 /// One remote Crazyflie as the API shows it.
@@ -118,6 +132,9 @@ pub struct FleetView {
     local: BTreeSet<String>,
     hosts: BTreeMap<String, Host>,
     conflicts: BTreeMap<String, Vec<String>>,
+    /// The rooms whose mocap this host publishes.
+    local_rooms: BTreeSet<String>,
+    room_conflicts: BTreeMap<String, Vec<String>>,
     stats: ViewStats,
 }
 
@@ -128,6 +145,8 @@ impl FleetView {
             local: BTreeSet::new(),
             hosts: BTreeMap::new(),
             conflicts: BTreeMap::new(),
+            local_rooms: BTreeSet::new(),
+            room_conflicts: BTreeMap::new(),
             stats: ViewStats::default(),
         }
     }
@@ -146,6 +165,12 @@ impl FleetView {
         self.recheck()
     }
 
+    /// The rooms whose mocap this host publishes.
+    pub fn set_local_rooms(&mut self, rooms: impl IntoIterator<Item = String>) -> Vec<ViewEvent> {
+        self.local_rooms = rooms.into_iter().collect();
+        self.recheck()
+    }
+
     fn remote_cfs(&self) -> usize {
         self.hosts.values().map(|h| h.cfs.len()).sum()
     }
@@ -154,7 +179,10 @@ impl FleetView {
     pub fn handle_token(&mut self, now: Duration, token: &Token, alive: bool) -> Vec<ViewEvent> {
         self.stats.tokens += 1;
         let host_name = match token {
-            Token::Host { host } | Token::Cf { host, .. } | Token::Radio { host, .. } => host,
+            Token::Host { host }
+            | Token::Cf { host, .. }
+            | Token::Radio { host, .. }
+            | Token::Mocap { host, .. } => host,
         };
         // Our own tokens come back to us through our own subscriber.
         if *host_name == self.me {
@@ -187,6 +215,7 @@ impl FleetView {
                 if !alive && host.alive {
                     host.alive = false;
                     host.vanished_at = Some(now);
+                    host.rooms.clear();
                     for c in host.cfs.values_mut() {
                         if c.token {
                             c.token = false;
@@ -218,6 +247,14 @@ impl FleetView {
                     host.radios.insert(radio.clone());
                 } else {
                     host.radios.remove(radio);
+                }
+            }
+            Token::Mocap { room, .. } => {
+                // At most one per room a host's config has; bounded by MAX_HOSTS hosts' rooms.
+                if alive {
+                    host.rooms.insert(room.clone());
+                } else {
+                    host.rooms.remove(room);
                 }
             }
         }
@@ -311,7 +348,51 @@ impl FleetView {
             }
         }
         self.conflicts = now;
+        events.extend(self.recheck_rooms());
         events
+    }
+
+    /// Room conflicts now against those known: events for what started or ended.
+    fn recheck_rooms(&mut self) -> Vec<ViewEvent> {
+        let mut publishers: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+        for r in &self.local_rooms {
+            publishers
+                .entry(r.clone())
+                .or_default()
+                .insert(self.me.clone());
+        }
+        for (n, h) in self.hosts.iter().filter(|(_, h)| h.alive) {
+            for r in &h.rooms {
+                publishers.entry(r.clone()).or_default().insert(n.clone());
+            }
+        }
+        let now: BTreeMap<String, Vec<String>> = publishers
+            .into_iter()
+            .filter(|(_, hosts)| hosts.len() > 1)
+            .map(|(r, hosts)| (r, hosts.into_iter().collect()))
+            .collect();
+        let mut events = Vec::new();
+        for (room, hosts) in &now {
+            if self.room_conflicts.get(room) != Some(hosts) {
+                events.push(ViewEvent::RoomConflict {
+                    room: room.clone(),
+                    hosts: hosts.clone(),
+                });
+            }
+        }
+        for room in self.room_conflicts.keys() {
+            if !now.contains_key(room) {
+                events.push(ViewEvent::RoomConflictCleared { room: room.clone() });
+            }
+        }
+        self.room_conflicts = now;
+        events
+    }
+
+    /// The hosts publishing `room`'s mocap when two or more do (this one included), else
+    /// `None`.
+    pub fn room_conflict(&self, room: &str) -> Option<&[String]> {
+        self.room_conflicts.get(room).map(Vec::as_slice)
     }
 
     /// The hosts claiming `cf` when two or more do (this one included), else `None`.
@@ -494,6 +575,59 @@ mod tests {
         // Our own name going away clears our part.
         a.set_local(Vec::new());
         assert_eq!(a.conflict("cf1"), None);
+    }
+
+    fn room(h: &str, r: &str) -> Token {
+        Token::Mocap {
+            host: h.into(),
+            room: r.into(),
+        }
+    }
+
+    #[test]
+    fn a_room_two_hosts_publish_is_an_alarm_on_both_until_one_stops() {
+        // Host a publishes "north"; b publishes "south", then "north" too.
+        let mut a = FleetView::new("a");
+        let mut b = FleetView::new("b");
+        assert!(a.set_local_rooms(["north".to_owned()]).is_empty());
+        assert!(b.set_local_rooms(["south".to_owned()]).is_empty());
+        a.handle_token(ms(0), &host("b"), true);
+        a.handle_token(ms(0), &room("b", "south"), true);
+        b.handle_token(ms(0), &host("a"), true);
+        b.handle_token(ms(0), &room("a", "north"), true);
+        assert_eq!(a.room_conflict("north"), None);
+        assert_eq!(b.room_conflict("south"), None);
+        let both = vec!["a".to_owned(), "b".to_owned()];
+        let alarm = ViewEvent::RoomConflict {
+            room: "north".into(),
+            hosts: both.clone(),
+        };
+        assert_eq!(
+            a.handle_token(ms(10), &room("b", "north"), true),
+            vec![alarm.clone()]
+        );
+        assert_eq!(
+            b.set_local_rooms(["south".into(), "north".into()]),
+            vec![alarm]
+        );
+        assert_eq!(a.room_conflict("north"), Some(both.as_slice()));
+        assert_eq!(b.room_conflict("north"), Some(both.as_slice()));
+        assert_eq!(a.room_conflict("south"), None);
+        // A third host that publishes neither sees it too.
+        let mut c = FleetView::new("c");
+        c.handle_token(ms(0), &room("a", "north"), true);
+        c.handle_token(ms(0), &room("b", "north"), true);
+        assert_eq!(c.room_conflict("north"), Some(both.as_slice()));
+        // b stops publishing north: cleared on both.
+        let cleared = vec![ViewEvent::RoomConflictCleared {
+            room: "north".into(),
+        }];
+        assert_eq!(a.handle_token(ms(20), &room("b", "north"), false), cleared);
+        assert_eq!(b.set_local_rooms(["south".to_owned()]), cleared);
+        assert_eq!(a.room_conflict("north"), None);
+        // A publisher that vanishes ends the alarm with it.
+        c.handle_token(ms(30), &host("b"), false);
+        assert_eq!(c.room_conflict("north"), None);
     }
 
     #[test]

@@ -29,6 +29,7 @@ use super::fleet::timestamp;
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
 use crate::config::LocalizationParams;
+use crate::federation::forward::{self, Method};
 use crate::fleet::{CfEvent, SessionHandle};
 use crtp::message::Message;
 use crtp::thesis::{ComputationType, StateEncoding};
@@ -191,6 +192,16 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::GetComputationRequest>,
     ) -> Result<Response<pb::GetComputationResponse>, Status> {
+        if let Some(r) = forward::forwarded_cf(
+            &self.api,
+            &request,
+            &request.get_ref().cf,
+            Method::GetComputation,
+        )
+        .await?
+        {
+            return Ok(Response::new(r));
+        }
         let name = &request.get_ref().cf;
         required_cf(name)?;
         let h = self.ready(name)?;
@@ -218,6 +229,16 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationEnabledRequest>,
     ) -> Result<Response<pb::SetComputationEnabledResponse>, Status> {
+        if let Some(r) = forward::forwarded_target(
+            &self.api,
+            &request,
+            request.get_ref().target.as_ref(),
+            Method::SetComputationEnabled,
+        )
+        .await?
+        {
+            return Ok(Response::new(r));
+        }
         let r = request.into_inner();
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
         if r.enabled {
@@ -238,6 +259,16 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationRateRequest>,
     ) -> Result<Response<pb::SetComputationRateResponse>, Status> {
+        if let Some(r) = forward::forwarded_target(
+            &self.api,
+            &request,
+            request.get_ref().target.as_ref(),
+            Method::SetComputationRate,
+        )
+        .await?
+        {
+            return Ok(Response::new(r));
+        }
         let r = request.into_inner();
         let rate = u16::try_from(r.rate_hz)
             .ok()
@@ -254,6 +285,16 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationEncodingRequest>,
     ) -> Result<Response<pb::SetComputationEncodingResponse>, Status> {
+        if let Some(r) = forward::forwarded_target(
+            &self.api,
+            &request,
+            request.get_ref().target.as_ref(),
+            Method::SetComputationEncoding,
+        )
+        .await?
+        {
+            return Ok(Response::new(r));
+        }
         let r = request.into_inner();
         let encoding = encoding_from_pb(r.encoding, r.scale_exp)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
@@ -275,6 +316,16 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationParamsRequest>,
     ) -> Result<Response<pb::SetComputationParamsResponse>, Status> {
+        if let Some(r) = forward::forwarded_cf(
+            &self.api,
+            &request,
+            &request.get_ref().cf,
+            Method::SetComputationParams,
+        )
+        .await?
+        {
+            return Ok(Response::new(r));
+        }
         use pb::set_computation_params_request::Params;
         let r = request.into_inner();
         let Some(Params::Localization(p)) = r.params.as_ref() else {

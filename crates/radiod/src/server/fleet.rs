@@ -1,5 +1,6 @@
 //! `radiod.v1.Fleet`: list, watch, add, remove and reconnect Crazyflies.
 
+use std::sync::atomic::Ordering;
 use std::time::{Duration, SystemTime};
 
 use radiod_api::v1 as pb;
@@ -10,6 +11,7 @@ use super::convert::{required_cf, resolve, session_status, state_to_pb, Roster};
 use super::stream::{self, DropOldestStream};
 use super::Api;
 use crate::config::CrazyflieConfig;
+use crate::federation::forward::{self, Method};
 use crate::fleet::{SessionHandle, SessionState, SessionStatus};
 
 #[derive(Debug, Clone)]
@@ -34,6 +36,33 @@ impl FleetService {
             )));
         }
         Ok(h)
+    }
+}
+
+impl Api {
+    /// The rooms whose mocap this host publishes to the federation, with their counters and
+    /// the alarm when another host publishes one too.
+    fn mocap_publishers(&self) -> Vec<pb::MocapPublisher> {
+        let Some(f) = self.federation.get() else {
+            return Vec::new();
+        };
+        let links = self.daemon.mocap_links();
+        let view = f.view();
+        links
+            .published_rooms()
+            .iter()
+            .zip(links.publish_stats())
+            .map(|(room, s)| pb::MocapPublisher {
+                room: room.clone(),
+                published: s.published.load(Ordering::Relaxed),
+                outbox_full: s.outbox_full.load(Ordering::Relaxed),
+                put_errors: s.put_errors.load(Ordering::Relaxed),
+                conflict_hosts: view
+                    .room_conflict(room)
+                    .map(<[String]>::to_vec)
+                    .unwrap_or_default(),
+            })
+            .collect()
     }
 }
 
@@ -376,7 +405,10 @@ impl Fleet for FleetService {
             }
         };
         cfs.sort_by(|a, b| a.name.cmp(&b.name));
-        Ok(Response::new(pb::ListCfsResponse { cfs }))
+        Ok(Response::new(pb::ListCfsResponse {
+            cfs,
+            mocap_publishers: self.api.mocap_publishers(),
+        }))
     }
 
     async fn get_cf(
@@ -479,6 +511,16 @@ impl Fleet for FleetService {
         &self,
         request: Request<pb::ReconnectCfRequest>,
     ) -> Result<Response<pb::ReconnectCfResponse>, Status> {
+        if let Some(r) = forward::forwarded_cf(
+            &self.api,
+            &request,
+            &request.get_ref().cf,
+            Method::ReconnectCf,
+        )
+        .await?
+        {
+            return Ok(Response::new(r));
+        }
         let r = request.into_inner();
         self.grounded(&r.cf, &r.lease_id, "a reconnect would drop its setpoints")?;
         // Re-add the same configuration: a fresh session runs the whole startup again.

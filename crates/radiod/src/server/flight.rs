@@ -530,6 +530,16 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::SetLocalFrameRequest>,
     ) -> Result<Response<pb::SetLocalFrameResponse>, Status> {
+        if let Some(r) = forward::forwarded_target(
+            &self.api,
+            &request,
+            request.get_ref().target.as_ref(),
+            Method::SetLocalFrame,
+        )
+        .await?
+        {
+            return Ok(Response::new(r));
+        }
         use SessionState as S;
         let r = request.into_inner();
         let origin = match &r.origin {

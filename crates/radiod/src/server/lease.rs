@@ -120,6 +120,7 @@ impl Entry {
             } as i32,
             acquire_time: Some(timestamp(self.acquired)),
             end_reason: self.end_reason.map_or(0, |r| r as i32),
+            host: String::new(),
         }
     }
 }
@@ -779,10 +780,32 @@ impl Lease for LeaseService {
 
     async fn list_leases(
         &self,
-        _request: Request<pb::ListLeasesRequest>,
+        request: Request<pb::ListLeasesRequest>,
     ) -> Result<Response<pb::ListLeasesResponse>, Status> {
+        let mut leases = self.api.leases.list();
+        let Some(f) = self.api.federation.get() else {
+            return Ok(Response::new(pb::ListLeasesResponse {
+                leases,
+                unreachable_hosts: Vec::new(),
+            }));
+        };
+        for l in &mut leases {
+            l.host = f.host().to_owned();
+        }
+        // Asked by another host: this host's own table only (it asks the others itself).
+        if request.extensions().get::<forward::Forwarded>().is_some() {
+            return Ok(Response::new(pb::ListLeasesResponse {
+                leases,
+                unreachable_hosts: Vec::new(),
+            }));
+        }
+        let (others, lab) = forward::lab_leases(f, request.get_ref()).await;
+        leases.extend(others);
+        // Oldest first across hosts (each host's wall clock).
+        leases.sort_by_key(|l| l.acquire_time.map(|t| (t.seconds, t.nanos)));
         Ok(Response::new(pb::ListLeasesResponse {
-            leases: self.api.leases.list(),
+            leases,
+            unreachable_hosts: lab,
         }))
     }
 }

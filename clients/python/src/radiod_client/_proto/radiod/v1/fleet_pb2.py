@@ -25,51 +25,52 @@ _sym_db = _symbol_database.Default()
 from google.protobuf import duration_pb2 as google_dot_protobuf_dot_duration__pb2
 from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__pb2
 from radiod_client._proto.radiod.v1 import common_pb2 as radiod_dot_v1_dot_common__pb2
+from radiod_client._proto.radiod.v1 import mocap_pb2 as radiod_dot_v1_dot_mocap__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15radiod/v1/fleet.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\"\x8b\x01\n\x06Health\x12\'\n\x06status\x18\x01 \x01(\x0e\x32\x17.radiod.v1.HealthStatus\x12\x0e\n\x06issues\x18\x02 \x03(\t\x12#\n\x04link\x18\x03 \x01(\x0b\x32\x15.radiod.v1.LinkHealth\x12#\n\x07\x62\x61ttery\x18\x04 \x01(\x0b\x32\x12.radiod.v1.Battery\"\x9d\x03\n\x02\x43\x66\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0b\n\x03uri\x18\x02 \x01(\t\x12\x12\n\nrigid_body\x18\x03 \x01(\t\x12\x0e\n\x06groups\x18\x04 \x03(\t\x12%\n\x05state\x18\x05 \x01(\x0e\x32\x16.radiod.v1.FlightState\x12.\n\nstate_time\x18\x06 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12!\n\x06health\x18\x07 \x01(\x0b\x32\x11.radiod.v1.Health\x12\x14\n\x0clease_holder\x18\x08 \x01(\t\x12\x12\n\x05\x61gent\x18\t \x01(\rH\x00\x88\x01\x01\x12\x14\n\x0cstate_reason\x18\n \x01(\t\x12\x0f\n\x07reboots\x18\x0b \x01(\r\x12\x15\n\rreport_losses\x18\x0c \x01(\r\x12\x13\n\x0bgateway_uri\x18\r \x01(\t\x12(\n\x07gateway\x18\x0e \x01(\x0b\x32\x17.radiod.v1.GatewayStats\x12-\n\nfederation\x18\x0f \x01(\x0b\x32\x19.radiod.v1.FederationInfoB\x08\n\x06_agent\"\x83\x01\n\x0e\x46\x65\x64\x65rationInfo\x12\x0c\n\x04host\x18\x01 \x01(\t\x12\x0e\n\x06remote\x18\x02 \x01(\x08\x12\x11\n\treachable\x18\x03 \x01(\x08\x12\x12\n\nclaimed_by\x18\x04 \x03(\t\x12,\n\tstate_age\x18\x05 \x01(\x0b\x32\x19.google.protobuf.Duration\"\x94\x02\n\x0cGatewayStats\x12\x0f\n\x07\x63lients\x18\x01 \x01(\r\x12\x14\n\x0c\x64\x61tagrams_in\x18\x02 \x01(\x04\x12\x13\n\x0bnot_allowed\x18\x03 \x01(\x04\x12\x17\n\x0f\x63lients_refused\x18\x04 \x01(\x04\x12\x0f\n\x07refused\x18\x05 \x01(\x04\x12\x16\n\x0eparams_refused\x18\x06 \x01(\x04\x12\x18\n\x10requests_dropped\x18\x07 \x01(\x04\x12\x18\n\x10request_failures\x18\x08 \x01(\x04\x12\x0c\n\x04sent\x18\t \x01(\x04\x12\x14\n\x0csent_dropped\x18\n \x01(\x04\x12\x15\n\revents_lagged\x18\x0b \x01(\x04\x12\x17\n\x0forphan_log_data\x18\x0c \x01(\x04\"3\n\x0eListCfsRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\"-\n\x0fListCfsResponse\x12\x1a\n\x03\x63\x66s\x18\x01 \x03(\x0b\x32\r.radiod.v1.Cf\"\x1a\n\x0cGetCfRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\"*\n\rGetCfResponse\x12\x19\n\x02\x63\x66\x18\x01 \x01(\x0b\x32\r.radiod.v1.Cf\"6\n\x11WatchFleetRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\"\x93\x01\n\x12WatchFleetResponse\x12\'\n\x04kind\x18\x01 \x01(\x0e\x32\x19.radiod.v1.FleetEventKind\x12\x19\n\x02\x63\x66\x18\x02 \x01(\x0b\x32\r.radiod.v1.Cf\x12(\n\x04time\x18\x03 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0f\n\x07\x64ropped\x18\x04 \x01(\x04\"M\n\x0c\x41\x64\x64\x43\x66Request\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0b\n\x03uri\x18\x02 \x01(\t\x12\x12\n\nrigid_body\x18\x03 \x01(\t\x12\x0e\n\x06groups\x18\x04 \x03(\t\"*\n\rAddCfResponse\x12\x19\n\x02\x63\x66\x18\x01 \x01(\x0b\x32\r.radiod.v1.Cf\"/\n\x0fRemoveCfRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12\x10\n\x08lease_id\x18\x02 \x01(\t\"\x12\n\x10RemoveCfResponse\"2\n\x12ReconnectCfRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12\x10\n\x08lease_id\x18\x02 \x01(\t\"0\n\x13ReconnectCfResponse\x12\x19\n\x02\x63\x66\x18\x01 \x01(\x0b\x32\r.radiod.v1.Cf*y\n\x0cHealthStatus\x12\x1d\n\x19HEALTH_STATUS_UNSPECIFIED\x10\x00\x12\x14\n\x10HEALTH_STATUS_OK\x10\x01\x12\x1a\n\x16HEALTH_STATUS_DEGRADED\x10\x02\x12\x18\n\x14HEALTH_STATUS_FAILED\x10\x03*\xa9\x01\n\x0e\x46leetEventKind\x12 \n\x1c\x46LEET_EVENT_KIND_UNSPECIFIED\x10\x00\x12\x1d\n\x19\x46LEET_EVENT_KIND_SNAPSHOT\x10\x01\x12\x1a\n\x16\x46LEET_EVENT_KIND_ADDED\x10\x02\x12\x1c\n\x18\x46LEET_EVENT_KIND_UPDATED\x10\x03\x12\x1c\n\x18\x46LEET_EVENT_KIND_REMOVED\x10\x04\x32\xa1\x03\n\x05\x46leet\x12@\n\x07ListCfs\x12\x19.radiod.v1.ListCfsRequest\x1a\x1a.radiod.v1.ListCfsResponse\x12:\n\x05GetCf\x12\x17.radiod.v1.GetCfRequest\x1a\x18.radiod.v1.GetCfResponse\x12K\n\nWatchFleet\x12\x1c.radiod.v1.WatchFleetRequest\x1a\x1d.radiod.v1.WatchFleetResponse0\x01\x12:\n\x05\x41\x64\x64\x43\x66\x12\x17.radiod.v1.AddCfRequest\x1a\x18.radiod.v1.AddCfResponse\x12\x43\n\x08RemoveCf\x12\x1a.radiod.v1.RemoveCfRequest\x1a\x1b.radiod.v1.RemoveCfResponse\x12L\n\x0bReconnectCf\x12\x1d.radiod.v1.ReconnectCfRequest\x1a\x1e.radiod.v1.ReconnectCfResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15radiod/v1/fleet.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\x1a\x15radiod/v1/mocap.proto\"\x8b\x01\n\x06Health\x12\'\n\x06status\x18\x01 \x01(\x0e\x32\x17.radiod.v1.HealthStatus\x12\x0e\n\x06issues\x18\x02 \x03(\t\x12#\n\x04link\x18\x03 \x01(\x0b\x32\x15.radiod.v1.LinkHealth\x12#\n\x07\x62\x61ttery\x18\x04 \x01(\x0b\x32\x12.radiod.v1.Battery\"\x9d\x03\n\x02\x43\x66\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0b\n\x03uri\x18\x02 \x01(\t\x12\x12\n\nrigid_body\x18\x03 \x01(\t\x12\x0e\n\x06groups\x18\x04 \x03(\t\x12%\n\x05state\x18\x05 \x01(\x0e\x32\x16.radiod.v1.FlightState\x12.\n\nstate_time\x18\x06 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12!\n\x06health\x18\x07 \x01(\x0b\x32\x11.radiod.v1.Health\x12\x14\n\x0clease_holder\x18\x08 \x01(\t\x12\x12\n\x05\x61gent\x18\t \x01(\rH\x00\x88\x01\x01\x12\x14\n\x0cstate_reason\x18\n \x01(\t\x12\x0f\n\x07reboots\x18\x0b \x01(\r\x12\x15\n\rreport_losses\x18\x0c \x01(\r\x12\x13\n\x0bgateway_uri\x18\r \x01(\t\x12(\n\x07gateway\x18\x0e \x01(\x0b\x32\x17.radiod.v1.GatewayStats\x12-\n\nfederation\x18\x0f \x01(\x0b\x32\x19.radiod.v1.FederationInfoB\x08\n\x06_agent\"\x83\x01\n\x0e\x46\x65\x64\x65rationInfo\x12\x0c\n\x04host\x18\x01 \x01(\t\x12\x0e\n\x06remote\x18\x02 \x01(\x08\x12\x11\n\treachable\x18\x03 \x01(\x08\x12\x12\n\nclaimed_by\x18\x04 \x03(\t\x12,\n\tstate_age\x18\x05 \x01(\x0b\x32\x19.google.protobuf.Duration\"\x94\x02\n\x0cGatewayStats\x12\x0f\n\x07\x63lients\x18\x01 \x01(\r\x12\x14\n\x0c\x64\x61tagrams_in\x18\x02 \x01(\x04\x12\x13\n\x0bnot_allowed\x18\x03 \x01(\x04\x12\x17\n\x0f\x63lients_refused\x18\x04 \x01(\x04\x12\x0f\n\x07refused\x18\x05 \x01(\x04\x12\x16\n\x0eparams_refused\x18\x06 \x01(\x04\x12\x18\n\x10requests_dropped\x18\x07 \x01(\x04\x12\x18\n\x10request_failures\x18\x08 \x01(\x04\x12\x0c\n\x04sent\x18\t \x01(\x04\x12\x14\n\x0csent_dropped\x18\n \x01(\x04\x12\x15\n\revents_lagged\x18\x0b \x01(\x04\x12\x17\n\x0forphan_log_data\x18\x0c \x01(\x04\"3\n\x0eListCfsRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\"b\n\x0fListCfsResponse\x12\x1a\n\x03\x63\x66s\x18\x01 \x03(\x0b\x32\r.radiod.v1.Cf\x12\x33\n\x10mocap_publishers\x18\x02 \x03(\x0b\x32\x19.radiod.v1.MocapPublisher\"\x1a\n\x0cGetCfRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\"*\n\rGetCfResponse\x12\x19\n\x02\x63\x66\x18\x01 \x01(\x0b\x32\r.radiod.v1.Cf\"6\n\x11WatchFleetRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\"\x93\x01\n\x12WatchFleetResponse\x12\'\n\x04kind\x18\x01 \x01(\x0e\x32\x19.radiod.v1.FleetEventKind\x12\x19\n\x02\x63\x66\x18\x02 \x01(\x0b\x32\r.radiod.v1.Cf\x12(\n\x04time\x18\x03 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0f\n\x07\x64ropped\x18\x04 \x01(\x04\"M\n\x0c\x41\x64\x64\x43\x66Request\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0b\n\x03uri\x18\x02 \x01(\t\x12\x12\n\nrigid_body\x18\x03 \x01(\t\x12\x0e\n\x06groups\x18\x04 \x03(\t\"*\n\rAddCfResponse\x12\x19\n\x02\x63\x66\x18\x01 \x01(\x0b\x32\r.radiod.v1.Cf\"/\n\x0fRemoveCfRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12\x10\n\x08lease_id\x18\x02 \x01(\t\"\x12\n\x10RemoveCfResponse\"2\n\x12ReconnectCfRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12\x10\n\x08lease_id\x18\x02 \x01(\t\"0\n\x13ReconnectCfResponse\x12\x19\n\x02\x63\x66\x18\x01 \x01(\x0b\x32\r.radiod.v1.Cf*y\n\x0cHealthStatus\x12\x1d\n\x19HEALTH_STATUS_UNSPECIFIED\x10\x00\x12\x14\n\x10HEALTH_STATUS_OK\x10\x01\x12\x1a\n\x16HEALTH_STATUS_DEGRADED\x10\x02\x12\x18\n\x14HEALTH_STATUS_FAILED\x10\x03*\xa9\x01\n\x0e\x46leetEventKind\x12 \n\x1c\x46LEET_EVENT_KIND_UNSPECIFIED\x10\x00\x12\x1d\n\x19\x46LEET_EVENT_KIND_SNAPSHOT\x10\x01\x12\x1a\n\x16\x46LEET_EVENT_KIND_ADDED\x10\x02\x12\x1c\n\x18\x46LEET_EVENT_KIND_UPDATED\x10\x03\x12\x1c\n\x18\x46LEET_EVENT_KIND_REMOVED\x10\x04\x32\xa1\x03\n\x05\x46leet\x12@\n\x07ListCfs\x12\x19.radiod.v1.ListCfsRequest\x1a\x1a.radiod.v1.ListCfsResponse\x12:\n\x05GetCf\x12\x17.radiod.v1.GetCfRequest\x1a\x18.radiod.v1.GetCfResponse\x12K\n\nWatchFleet\x12\x1c.radiod.v1.WatchFleetRequest\x1a\x1d.radiod.v1.WatchFleetResponse0\x01\x12:\n\x05\x41\x64\x64\x43\x66\x12\x17.radiod.v1.AddCfRequest\x1a\x18.radiod.v1.AddCfResponse\x12\x43\n\x08RemoveCf\x12\x1a.radiod.v1.RemoveCfRequest\x1a\x1b.radiod.v1.RemoveCfResponse\x12L\n\x0bReconnectCf\x12\x1d.radiod.v1.ReconnectCfRequest\x1a\x1e.radiod.v1.ReconnectCfResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'radiod.v1.fleet_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_HEALTHSTATUS']._serialized_start=1768
-  _globals['_HEALTHSTATUS']._serialized_end=1889
-  _globals['_FLEETEVENTKIND']._serialized_start=1892
-  _globals['_FLEETEVENTKIND']._serialized_end=2061
-  _globals['_HEALTH']._serialized_start=126
-  _globals['_HEALTH']._serialized_end=265
-  _globals['_CF']._serialized_start=268
-  _globals['_CF']._serialized_end=681
-  _globals['_FEDERATIONINFO']._serialized_start=684
-  _globals['_FEDERATIONINFO']._serialized_end=815
-  _globals['_GATEWAYSTATS']._serialized_start=818
-  _globals['_GATEWAYSTATS']._serialized_end=1094
-  _globals['_LISTCFSREQUEST']._serialized_start=1096
-  _globals['_LISTCFSREQUEST']._serialized_end=1147
-  _globals['_LISTCFSRESPONSE']._serialized_start=1149
-  _globals['_LISTCFSRESPONSE']._serialized_end=1194
-  _globals['_GETCFREQUEST']._serialized_start=1196
-  _globals['_GETCFREQUEST']._serialized_end=1222
-  _globals['_GETCFRESPONSE']._serialized_start=1224
-  _globals['_GETCFRESPONSE']._serialized_end=1266
-  _globals['_WATCHFLEETREQUEST']._serialized_start=1268
-  _globals['_WATCHFLEETREQUEST']._serialized_end=1322
-  _globals['_WATCHFLEETRESPONSE']._serialized_start=1325
-  _globals['_WATCHFLEETRESPONSE']._serialized_end=1472
-  _globals['_ADDCFREQUEST']._serialized_start=1474
-  _globals['_ADDCFREQUEST']._serialized_end=1551
-  _globals['_ADDCFRESPONSE']._serialized_start=1553
-  _globals['_ADDCFRESPONSE']._serialized_end=1595
-  _globals['_REMOVECFREQUEST']._serialized_start=1597
-  _globals['_REMOVECFREQUEST']._serialized_end=1644
-  _globals['_REMOVECFRESPONSE']._serialized_start=1646
-  _globals['_REMOVECFRESPONSE']._serialized_end=1664
-  _globals['_RECONNECTCFREQUEST']._serialized_start=1666
-  _globals['_RECONNECTCFREQUEST']._serialized_end=1716
-  _globals['_RECONNECTCFRESPONSE']._serialized_start=1718
-  _globals['_RECONNECTCFRESPONSE']._serialized_end=1766
-  _globals['_FLEET']._serialized_start=2064
-  _globals['_FLEET']._serialized_end=2481
+  _globals['_HEALTHSTATUS']._serialized_start=1844
+  _globals['_HEALTHSTATUS']._serialized_end=1965
+  _globals['_FLEETEVENTKIND']._serialized_start=1968
+  _globals['_FLEETEVENTKIND']._serialized_end=2137
+  _globals['_HEALTH']._serialized_start=149
+  _globals['_HEALTH']._serialized_end=288
+  _globals['_CF']._serialized_start=291
+  _globals['_CF']._serialized_end=704
+  _globals['_FEDERATIONINFO']._serialized_start=707
+  _globals['_FEDERATIONINFO']._serialized_end=838
+  _globals['_GATEWAYSTATS']._serialized_start=841
+  _globals['_GATEWAYSTATS']._serialized_end=1117
+  _globals['_LISTCFSREQUEST']._serialized_start=1119
+  _globals['_LISTCFSREQUEST']._serialized_end=1170
+  _globals['_LISTCFSRESPONSE']._serialized_start=1172
+  _globals['_LISTCFSRESPONSE']._serialized_end=1270
+  _globals['_GETCFREQUEST']._serialized_start=1272
+  _globals['_GETCFREQUEST']._serialized_end=1298
+  _globals['_GETCFRESPONSE']._serialized_start=1300
+  _globals['_GETCFRESPONSE']._serialized_end=1342
+  _globals['_WATCHFLEETREQUEST']._serialized_start=1344
+  _globals['_WATCHFLEETREQUEST']._serialized_end=1398
+  _globals['_WATCHFLEETRESPONSE']._serialized_start=1401
+  _globals['_WATCHFLEETRESPONSE']._serialized_end=1548
+  _globals['_ADDCFREQUEST']._serialized_start=1550
+  _globals['_ADDCFREQUEST']._serialized_end=1627
+  _globals['_ADDCFRESPONSE']._serialized_start=1629
+  _globals['_ADDCFRESPONSE']._serialized_end=1671
+  _globals['_REMOVECFREQUEST']._serialized_start=1673
+  _globals['_REMOVECFREQUEST']._serialized_end=1720
+  _globals['_REMOVECFRESPONSE']._serialized_start=1722
+  _globals['_REMOVECFRESPONSE']._serialized_end=1740
+  _globals['_RECONNECTCFREQUEST']._serialized_start=1742
+  _globals['_RECONNECTCFREQUEST']._serialized_end=1792
+  _globals['_RECONNECTCFRESPONSE']._serialized_start=1794
+  _globals['_RECONNECTCFRESPONSE']._serialized_end=1842
+  _globals['_FLEET']._serialized_start=2140
+  _globals['_FLEET']._serialized_end=2557
 # @@protoc_insertion_point(module_scope)

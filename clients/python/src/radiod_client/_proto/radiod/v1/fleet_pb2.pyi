@@ -11,6 +11,7 @@ from google.protobuf import timestamp_pb2 as _timestamp_pb2
 from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 from radiod_client._proto.radiod.v1 import common_pb2 as _common_pb2
+from radiod_client._proto.radiod.v1 import mocap_pb2 as _mocap_pb2
 import builtins as _builtins
 import sys
 import typing as _typing
@@ -229,8 +230,11 @@ class Cf(_message.Message):
         it is off. A remote Crazyflie (another host's) is listed with what that host publishes:
         `uri`, `rigid_body`, `groups`, `state_time`, `lease_holder`, `gateway_uri` and the
         counters are empty or zero, `state`, `health.link` and `health.battery` are its last
-        published state. Commands for it are refused with FAILED_PRECONDITION (this host does
-        not forward them yet); send them to its own host.
+        published state. Its unary commands (leases, flight, parameters, controller,
+        computation settings, the log TOC, reconnect) are forwarded to its host, which checks
+        them against its own leases; streams (setpoints, log, console, computation) and fleet
+        changes are refused with FAILED_PRECONDITION naming its host (docs/federation.md, "What
+        goes to the owner").
         """
 
     def __init__(
@@ -411,18 +415,26 @@ class ListCfsResponse(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 
     CFS_FIELD_NUMBER: _builtins.int
+    MOCAP_PUBLISHERS_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def cfs(self) -> _containers.RepeatedCompositeFieldContainer[Global___Cf]:
         """The Crazyflies, sorted by name."""
+
+    @_builtins.property
+    def mocap_publishers(self) -> _containers.RepeatedCompositeFieldContainer[_mocap_pb2.MocapPublisher]:
+        """Under federation, the rooms whose mocap this host publishes to the other hosts, in
+        config order; empty without federation or without a local mocap source.
+        """
 
     def __init__(
         self,
         *,
         cfs: _abc.Iterable[Global___Cf] | None = ...,
+        mocap_publishers: _abc.Iterable[_mocap_pb2.MocapPublisher] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["cfs", b"cfs"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["cfs", b"cfs", "mocap_publishers", b"mocap_publishers"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

@@ -27,39 +27,39 @@ from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__
 from radiod_client._proto.radiod.v1 import common_pb2 as radiod_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15radiod/v1/lease.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\"\xa5\x02\n\tLeaseInfo\x12\x10\n\x08lease_id\x18\x01 \x01(\t\x12\x0e\n\x06holder\x18\x02 \x01(\t\x12\r\n\x05names\x18\x03 \x03(\t\x12&\n\x03ttl\x18\x04 \x01(\x0b\x32\x19.google.protobuf.Duration\x12/\n\x0b\x65xpire_time\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12-\n\nend_action\x18\x06 \x01(\x0e\x32\x19.radiod.v1.LeaseEndAction\x12\x30\n\x0c\x61\x63quire_time\x18\x07 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12-\n\nend_reason\x18\x08 \x01(\x0e\x32\x19.radiod.v1.LeaseEndReason\"\xb0\x01\n\x13\x41\x63quireLeaseRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12&\n\x03ttl\x18\x02 \x01(\x0b\x32\x19.google.protobuf.Duration\x12-\n\nend_action\x18\x03 \x01(\x0e\x32\x19.radiod.v1.LeaseEndAction\x12\x0e\n\x06holder\x18\x04 \x01(\t\x12\x0f\n\x07preempt\x18\x05 \x01(\x08\";\n\x14\x41\x63quireLeaseResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\"%\n\x11RenewLeaseRequest\x12\x10\n\x08lease_id\x18\x01 \x01(\t\"9\n\x12RenewLeaseResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\"$\n\x10KeepAliveRequest\x12\x10\n\x08lease_id\x18\x01 \x01(\t\"X\n\x11KeepAliveResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\x12\r\n\x05\x65nded\x18\x02 \x01(\x08\x12\x0f\n\x07\x64ropped\x18\x03 \x01(\x04\"V\n\x13ReleaseLeaseRequest\x12\x10\n\x08lease_id\x18\x01 \x01(\t\x12-\n\nend_action\x18\x02 \x01(\x0e\x32\x19.radiod.v1.LeaseEndAction\";\n\x14ReleaseLeaseResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\"\x13\n\x11ListLeasesRequest\":\n\x12ListLeasesResponse\x12$\n\x06leases\x18\x01 \x03(\x0b\x32\x14.radiod.v1.LeaseInfo*h\n\x0eLeaseEndAction\x12 \n\x1cLEASE_END_ACTION_UNSPECIFIED\x10\x00\x12\x19\n\x15LEASE_END_ACTION_HOLD\x10\x01\x12\x19\n\x15LEASE_END_ACTION_LAND\x10\x02*\xf3\x01\n\x0eLeaseEndReason\x12 \n\x1cLEASE_END_REASON_UNSPECIFIED\x10\x00\x12\x1c\n\x18LEASE_END_REASON_EXPIRED\x10\x01\x12\x1d\n\x19LEASE_END_REASON_RELEASED\x10\x02\x12\"\n\x1eLEASE_END_REASON_STREAM_BROKEN\x10\x03\x12\x1e\n\x1aLEASE_END_REASON_PREEMPTED\x10\x04\x12\x1f\n\x1bLEASE_END_REASON_CF_REMOVED\x10\x05\x12\x1d\n\x19LEASE_END_REASON_SHUTDOWN\x10\x06\x32\x8b\x03\n\x05Lease\x12O\n\x0c\x41\x63quireLease\x12\x1e.radiod.v1.AcquireLeaseRequest\x1a\x1f.radiod.v1.AcquireLeaseResponse\x12I\n\nRenewLease\x12\x1c.radiod.v1.RenewLeaseRequest\x1a\x1d.radiod.v1.RenewLeaseResponse\x12J\n\tKeepAlive\x12\x1b.radiod.v1.KeepAliveRequest\x1a\x1c.radiod.v1.KeepAliveResponse(\x01\x30\x01\x12O\n\x0cReleaseLease\x12\x1e.radiod.v1.ReleaseLeaseRequest\x1a\x1f.radiod.v1.ReleaseLeaseResponse\x12I\n\nListLeases\x12\x1c.radiod.v1.ListLeasesRequest\x1a\x1d.radiod.v1.ListLeasesResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15radiod/v1/lease.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\"\xb3\x02\n\tLeaseInfo\x12\x10\n\x08lease_id\x18\x01 \x01(\t\x12\x0e\n\x06holder\x18\x02 \x01(\t\x12\r\n\x05names\x18\x03 \x03(\t\x12&\n\x03ttl\x18\x04 \x01(\x0b\x32\x19.google.protobuf.Duration\x12/\n\x0b\x65xpire_time\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12-\n\nend_action\x18\x06 \x01(\x0e\x32\x19.radiod.v1.LeaseEndAction\x12\x30\n\x0c\x61\x63quire_time\x18\x07 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12-\n\nend_reason\x18\x08 \x01(\x0e\x32\x19.radiod.v1.LeaseEndReason\x12\x0c\n\x04host\x18\t \x01(\t\"\xb0\x01\n\x13\x41\x63quireLeaseRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12&\n\x03ttl\x18\x02 \x01(\x0b\x32\x19.google.protobuf.Duration\x12-\n\nend_action\x18\x03 \x01(\x0e\x32\x19.radiod.v1.LeaseEndAction\x12\x0e\n\x06holder\x18\x04 \x01(\t\x12\x0f\n\x07preempt\x18\x05 \x01(\x08\";\n\x14\x41\x63quireLeaseResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\"%\n\x11RenewLeaseRequest\x12\x10\n\x08lease_id\x18\x01 \x01(\t\"9\n\x12RenewLeaseResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\"$\n\x10KeepAliveRequest\x12\x10\n\x08lease_id\x18\x01 \x01(\t\"X\n\x11KeepAliveResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\x12\r\n\x05\x65nded\x18\x02 \x01(\x08\x12\x0f\n\x07\x64ropped\x18\x03 \x01(\x04\"V\n\x13ReleaseLeaseRequest\x12\x10\n\x08lease_id\x18\x01 \x01(\t\x12-\n\nend_action\x18\x02 \x01(\x0e\x32\x19.radiod.v1.LeaseEndAction\";\n\x14ReleaseLeaseResponse\x12#\n\x05lease\x18\x01 \x01(\x0b\x32\x14.radiod.v1.LeaseInfo\"\x13\n\x11ListLeasesRequest\"U\n\x12ListLeasesResponse\x12$\n\x06leases\x18\x01 \x03(\x0b\x32\x14.radiod.v1.LeaseInfo\x12\x19\n\x11unreachable_hosts\x18\x02 \x03(\t*h\n\x0eLeaseEndAction\x12 \n\x1cLEASE_END_ACTION_UNSPECIFIED\x10\x00\x12\x19\n\x15LEASE_END_ACTION_HOLD\x10\x01\x12\x19\n\x15LEASE_END_ACTION_LAND\x10\x02*\xf3\x01\n\x0eLeaseEndReason\x12 \n\x1cLEASE_END_REASON_UNSPECIFIED\x10\x00\x12\x1c\n\x18LEASE_END_REASON_EXPIRED\x10\x01\x12\x1d\n\x19LEASE_END_REASON_RELEASED\x10\x02\x12\"\n\x1eLEASE_END_REASON_STREAM_BROKEN\x10\x03\x12\x1e\n\x1aLEASE_END_REASON_PREEMPTED\x10\x04\x12\x1f\n\x1bLEASE_END_REASON_CF_REMOVED\x10\x05\x12\x1d\n\x19LEASE_END_REASON_SHUTDOWN\x10\x06\x32\x8b\x03\n\x05Lease\x12O\n\x0c\x41\x63quireLease\x12\x1e.radiod.v1.AcquireLeaseRequest\x1a\x1f.radiod.v1.AcquireLeaseResponse\x12I\n\nRenewLease\x12\x1c.radiod.v1.RenewLeaseRequest\x1a\x1d.radiod.v1.RenewLeaseResponse\x12J\n\tKeepAlive\x12\x1b.radiod.v1.KeepAliveRequest\x1a\x1c.radiod.v1.KeepAliveResponse(\x01\x30\x01\x12O\n\x0cReleaseLease\x12\x1e.radiod.v1.ReleaseLeaseRequest\x1a\x1f.radiod.v1.ReleaseLeaseResponse\x12I\n\nListLeases\x12\x1c.radiod.v1.ListLeasesRequest\x1a\x1d.radiod.v1.ListLeasesResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'radiod.v1.lease_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_LEASEENDACTION']._serialized_start=1117
-  _globals['_LEASEENDACTION']._serialized_end=1221
-  _globals['_LEASEENDREASON']._serialized_start=1224
-  _globals['_LEASEENDREASON']._serialized_end=1467
+  _globals['_LEASEENDACTION']._serialized_start=1158
+  _globals['_LEASEENDACTION']._serialized_end=1262
+  _globals['_LEASEENDREASON']._serialized_start=1265
+  _globals['_LEASEENDREASON']._serialized_end=1508
   _globals['_LEASEINFO']._serialized_start=126
-  _globals['_LEASEINFO']._serialized_end=419
-  _globals['_ACQUIRELEASEREQUEST']._serialized_start=422
-  _globals['_ACQUIRELEASEREQUEST']._serialized_end=598
-  _globals['_ACQUIRELEASERESPONSE']._serialized_start=600
-  _globals['_ACQUIRELEASERESPONSE']._serialized_end=659
-  _globals['_RENEWLEASEREQUEST']._serialized_start=661
-  _globals['_RENEWLEASEREQUEST']._serialized_end=698
-  _globals['_RENEWLEASERESPONSE']._serialized_start=700
-  _globals['_RENEWLEASERESPONSE']._serialized_end=757
-  _globals['_KEEPALIVEREQUEST']._serialized_start=759
-  _globals['_KEEPALIVEREQUEST']._serialized_end=795
-  _globals['_KEEPALIVERESPONSE']._serialized_start=797
-  _globals['_KEEPALIVERESPONSE']._serialized_end=885
-  _globals['_RELEASELEASEREQUEST']._serialized_start=887
-  _globals['_RELEASELEASEREQUEST']._serialized_end=973
-  _globals['_RELEASELEASERESPONSE']._serialized_start=975
-  _globals['_RELEASELEASERESPONSE']._serialized_end=1034
-  _globals['_LISTLEASESREQUEST']._serialized_start=1036
-  _globals['_LISTLEASESREQUEST']._serialized_end=1055
-  _globals['_LISTLEASESRESPONSE']._serialized_start=1057
-  _globals['_LISTLEASESRESPONSE']._serialized_end=1115
-  _globals['_LEASE']._serialized_start=1470
-  _globals['_LEASE']._serialized_end=1865
+  _globals['_LEASEINFO']._serialized_end=433
+  _globals['_ACQUIRELEASEREQUEST']._serialized_start=436
+  _globals['_ACQUIRELEASEREQUEST']._serialized_end=612
+  _globals['_ACQUIRELEASERESPONSE']._serialized_start=614
+  _globals['_ACQUIRELEASERESPONSE']._serialized_end=673
+  _globals['_RENEWLEASEREQUEST']._serialized_start=675
+  _globals['_RENEWLEASEREQUEST']._serialized_end=712
+  _globals['_RENEWLEASERESPONSE']._serialized_start=714
+  _globals['_RENEWLEASERESPONSE']._serialized_end=771
+  _globals['_KEEPALIVEREQUEST']._serialized_start=773
+  _globals['_KEEPALIVEREQUEST']._serialized_end=809
+  _globals['_KEEPALIVERESPONSE']._serialized_start=811
+  _globals['_KEEPALIVERESPONSE']._serialized_end=899
+  _globals['_RELEASELEASEREQUEST']._serialized_start=901
+  _globals['_RELEASELEASEREQUEST']._serialized_end=987
+  _globals['_RELEASELEASERESPONSE']._serialized_start=989
+  _globals['_RELEASELEASERESPONSE']._serialized_end=1048
+  _globals['_LISTLEASESREQUEST']._serialized_start=1050
+  _globals['_LISTLEASESREQUEST']._serialized_end=1069
+  _globals['_LISTLEASESRESPONSE']._serialized_start=1071
+  _globals['_LISTLEASESRESPONSE']._serialized_end=1156
+  _globals['_LEASE']._serialized_start=1511
+  _globals['_LEASE']._serialized_end=1906
 # @@protoc_insertion_point(module_scope)

@@ -143,6 +143,7 @@ class LeaseInfo(_message.Message):
     END_ACTION_FIELD_NUMBER: _builtins.int
     ACQUIRE_TIME_FIELD_NUMBER: _builtins.int
     END_REASON_FIELD_NUMBER: _builtins.int
+    HOST_FIELD_NUMBER: _builtins.int
     lease_id: _builtins.str
     """Opaque id, unique for the life of the radiod process. Put it in the `lease_id` field of
     requests that command the covered Crazyflies. Treat it as a secret: whoever has it can
@@ -156,6 +157,10 @@ class LeaseInfo(_message.Message):
     """What happens to the airborne vehicles when the lease ends."""
     end_reason: Global___LeaseEndReason.ValueType
     """Why it ended; LEASE_END_REASON_UNSPECIFIED while it is in force."""
+    host: _builtins.str
+    """In Lease.ListLeases under federation: the radiod host whose lease table holds it (the
+    host that flies its Crazyflies). Blank elsewhere.
+    """
     @_builtins.property
     def names(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
         """The Crazyflies it covers, sorted by name."""
@@ -183,10 +188,11 @@ class LeaseInfo(_message.Message):
         end_action: Global___LeaseEndAction.ValueType = ...,
         acquire_time: _timestamp_pb2.Timestamp | None = ...,
         end_reason: Global___LeaseEndReason.ValueType = ...,
+        host: _builtins.str = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["acquire_time", b"acquire_time", "expire_time", b"expire_time", "ttl", b"ttl"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["acquire_time", b"acquire_time", "end_action", b"end_action", "end_reason", b"end_reason", "expire_time", b"expire_time", "holder", b"holder", "lease_id", b"lease_id", "names", b"names", "ttl", b"ttl"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["acquire_time", b"acquire_time", "end_action", b"end_action", "end_reason", b"end_reason", "expire_time", b"expire_time", "holder", b"holder", "host", b"host", "lease_id", b"lease_id", "names", b"names", "ttl", b"ttl"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -438,20 +444,29 @@ class ListLeasesResponse(_message.Message):
     DESCRIPTOR: _descriptor.Descriptor
 
     LEASES_FIELD_NUMBER: _builtins.int
+    UNREACHABLE_HOSTS_FIELD_NUMBER: _builtins.int
     @_builtins.property
     def leases(self) -> _containers.RepeatedCompositeFieldContainer[Global___LeaseInfo]:
         """Leases in force, oldest first. Their `lease_id` is always blank: listing must not hand
-        out control.
+        out control. Under federation, every host's leases (each names its `host`): the asked
+        host asks every other live host for its table, waiting at most 2 s for each.
+        """
+
+    @_builtins.property
+    def unreachable_hosts(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """Under federation, the hosts whose leases are missing from `leases`: those that did not
+        answer within the 2 s, refused, or have vanished from the federation (sorted).
         """
 
     def __init__(
         self,
         *,
         leases: _abc.Iterable[Global___LeaseInfo] | None = ...,
+        unreachable_hosts: _abc.Iterable[_builtins.str] | None = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["leases", b"leases"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["leases", b"leases", "unreachable_hosts", b"unreachable_hosts"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 

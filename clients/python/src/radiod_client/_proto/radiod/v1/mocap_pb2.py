@@ -27,7 +27,7 @@ from google.protobuf import timestamp_pb2 as google_dot_protobuf_dot_timestamp__
 from radiod_client._proto.radiod.v1 import common_pb2 as radiod_dot_v1_dot_common__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15radiod/v1/mocap.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\"8\n\tMocapBody\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.radiod.v1.Pose\"\xcc\x01\n\nMocapFrame\x12\x0c\n\x04room\x18\x01 \x01(\t\x12\x0c\n\x04host\x18\x02 \x01(\t\x12\x10\n\x08\x65poch_ns\x18\x03 \x01(\x04\x12\x10\n\x08sequence\x18\x04 \x01(\x04\x12,\n\x08received\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12*\n\x07latency\x18\x06 \x01(\x0b\x32\x19.google.protobuf.Duration\x12$\n\x06\x62odies\x18\x07 \x03(\x0b\x32\x14.radiod.v1.MocapBodyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15radiod/v1/mocap.proto\x12\tradiod.v1\x1a\x1egoogle/protobuf/duration.proto\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\"8\n\tMocapBody\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.radiod.v1.Pose\"\xcc\x01\n\nMocapFrame\x12\x0c\n\x04room\x18\x01 \x01(\t\x12\x0c\n\x04host\x18\x02 \x01(\t\x12\x10\n\x08\x65poch_ns\x18\x03 \x01(\x04\x12\x10\n\x08sequence\x18\x04 \x01(\x04\x12,\n\x08received\x18\x05 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12*\n\x07latency\x18\x06 \x01(\x0b\x32\x19.google.protobuf.Duration\x12$\n\x06\x62odies\x18\x07 \x03(\x0b\x32\x14.radiod.v1.MocapBody\"r\n\x0eMocapPublisher\x12\x0c\n\x04room\x18\x01 \x01(\t\x12\x11\n\tpublished\x18\x02 \x01(\x04\x12\x13\n\x0boutbox_full\x18\x03 \x01(\x04\x12\x12\n\nput_errors\x18\x04 \x01(\x04\x12\x16\n\x0e\x63onflict_hosts\x18\x05 \x03(\tb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -38,4 +38,6 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_MOCAPBODY']._serialized_end=181
   _globals['_MOCAPFRAME']._serialized_start=184
   _globals['_MOCAPFRAME']._serialized_end=388
+  _globals['_MOCAPPUBLISHER']._serialized_start=390
+  _globals['_MOCAPPUBLISHER']._serialized_end=504
 # @@protoc_insertion_point(module_scope)
