@@ -2,7 +2,7 @@
 ``eclipse-zenoh`` package reads the host's liveliness tokens and subscribes to its state keys,
 decoding each sample with the client's own stubs (``radiod.v1.CfState``), and stops a vehicle
 through the host's emergency-stop queryable with a stub-built ``radiod.v1.EmergencyStopRequest``;
-it leases and commands a vehicle through the command queryable."""
+it leases and commands a vehicle, and reads a parameter, through the command queryable."""
 
 from __future__ import annotations
 
@@ -15,7 +15,14 @@ from typing import TYPE_CHECKING, cast
 import pytest
 
 from radiod_client.testing import RadiodProcess, find_radiod, free_port, spawn_radiod
-from radiod_client.v1 import common_pb2, flight_pb2, forward_pb2, lease_pb2, telemetry_pb2
+from radiod_client.v1 import (
+    common_pb2,
+    flight_pb2,
+    forward_pb2,
+    lease_pb2,
+    params_pb2,
+    telemetry_pb2,
+)
 
 if TYPE_CHECKING:
     # The module as mypy sees it (eclipse-zenoh ships its stubs); at run time it comes from
@@ -92,6 +99,8 @@ def test_a_zenoh_peer_decodes_the_hosts_states_with_the_stubs(
             f"radiod/{LAB}/host/ground-a",
             f"radiod/{LAB}/host/ground-a/cf/cf1",
             f"radiod/{LAB}/host/ground-a/cf/cf2",
+            # It publishes its simulated mocap's room (one publisher per room).
+            f"radiod/{LAB}/host/ground-a/mocap/main",
             f"radiod/{LAB}/host/ground-a/radio/sim0",
         ], tokens
 
@@ -182,6 +191,14 @@ def test_a_zenoh_peer_sends_commands_through_the_command_queryable(
         assert r.err is not None, r
         err = forward_pb2.ForwardError.FromString(r.err.payload.to_bytes())
         assert err.code == 9 and "pytest-peer" in err.message, err
+
+        # A parameter read is forwarded like any unary command: the firmware's default.
+        get = params_pb2.GetParamRequest(cf="cf1", name="hlCommander.vtoff")
+        r = ask(s, "Params/GetParam", get.SerializeToString())
+        assert r.ok is not None, r.err.payload.to_bytes() if r.err else r
+        got = params_pb2.GetParamResponse.FromString(r.ok.payload.to_bytes())
+        assert got.type == params_pb2.PARAM_TYPE_FLOAT, got
+        assert abs(got.value.real - 0.5) < 1e-6, got
 
         release = lease_pb2.ReleaseLeaseRequest(lease_id=lease.lease_id)
         r = ask(s, "Lease/ReleaseLease", release.SerializeToString())

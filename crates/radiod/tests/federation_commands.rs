@@ -4,7 +4,10 @@
 //! state is seen on a (ListCfs, and a WatchFleet naming cf3) and c; a second client's lease on b is refused by c; a bad lease is
 //! refused, naming c; land, renew and release go through a; when b, which forwarded a lease's
 //! KeepAlive heartbeats, is killed, c's own expiry ends the lease and lands cf3; when c is killed, a answers
-//! its vehicle's commands UNAVAILABLE within the bound.
+//! its vehicle's commands UNAVAILABLE within the bound. On the way: a parameter written and
+//! read through a under c's lease (refused without it), a write naming two hosts' vehicles and
+//! a setpoint stream for cf3 refused on a, and the lease listed lab-wide on a and b as c's
+//! (and, once b and c are gone, a's list names them unreachable).
 #![cfg(all(feature = "sim", feature = "federation"))]
 
 #[path = "common/fed.rs"]
@@ -100,6 +103,37 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     )
     .await;
 
+    // Each simulated host publishes its own room "main": three publishers of one room, the
+    // alarm on a, with a's publisher counters (docs/federation.md, "One publisher per room").
+    let mut fleet_a = a.fleet().await;
+    let t0 = Instant::now();
+    let publisher = loop {
+        let r = fleet_a
+            .list_cfs(pb::ListCfsRequest::default())
+            .await
+            .unwrap();
+        let p = r.into_inner().mocap_publishers;
+        if p.first()
+            .is_some_and(|p| p.conflict_hosts.len() == 3 && p.published > 0)
+        {
+            break p;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "{p:?}\n{}",
+            a.log_text()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(publisher.len(), 1, "{publisher:?}");
+    assert_eq!(publisher[0].room, "main");
+    assert_eq!(publisher[0].conflict_hosts, ["a", "b", "c"]);
+    assert!(
+        plain(&a.log_text()).contains("room main's mocap is published by radiod hosts"),
+        "{}",
+        a.log_text()
+    );
+
     // A lease for c's cf3 acquired on a is c's: a second client on b is refused by c.
     let mut lease_a = Leases::new(a.channel().await);
     let mut lease_b = Leases::new(b.channel().await);
@@ -109,6 +143,66 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     assert!(e.message().contains("radiod host \"c\""), "{e:?}");
     assert!(e.message().contains("alice via a"), "{e:?}");
+
+    // A parameter written and read through a for cf3: c checks the lease and its vehicle
+    // holds the value; without the lease c refuses, naming itself.
+    let mut params_a = pb::params_client::ParamsClient::new(a.channel().await);
+    let vtoff = |lease_id: &str| pb::SetParamRequest {
+        cf: "cf3".into(),
+        lease_id: lease_id.into(),
+        assignment: Some(pb::ParamAssignment {
+            name: "hlCommander.vtoff".into(),
+            value: Some(pb::ParamValue {
+                kind: Some(pb::param_value::Kind::Real(0.7)),
+            }),
+        }),
+    };
+    let e = params_a.set_param(vtoff("")).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+    assert!(e.message().contains("radiod host \"c\""), "{e:?}");
+    let echoed = params_a
+        .set_param(vtoff(&lease.lease_id))
+        .await
+        .unwrap()
+        .into_inner()
+        .value;
+    let got = params_a
+        .get_param(pb::GetParamRequest {
+            cf: "cf3".into(),
+            name: "hlCommander.vtoff".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .value;
+    let written = Some(pb::ParamValue {
+        kind: Some(pb::param_value::Kind::Real(f64::from(0.7f32))),
+    });
+    assert_eq!((echoed, got), (written.clone(), written));
+
+    // Refused, not forwarded: a write naming vehicles of two hosts, and a setpoint stream
+    // for another host's vehicle (each names the hosts to send it to).
+    let e = params_a
+        .set_params(pb::SetParamsRequest {
+            target: names(&["cf1", "cf3"]),
+            lease_id: lease.lease_id.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("c: cf3"), "{e:?}");
+    let setpoint = pb::StreamSetpointsRequest {
+        cf: "cf3".into(),
+        lease_id: lease.lease_id.clone(),
+        ..Default::default()
+    };
+    let e = Flights::new(a.channel().await)
+        .stream_setpoints(tokio_stream::iter([setpoint]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("radiod host \"c\""), "{e:?}");
 
     // A bad lease is refused by c, naming it; the right one flies cf3.
     let mut flight_a = Flights::new(a.channel().await);
@@ -154,13 +248,32 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
         })
         .await
         .unwrap();
-    let listed = lease_a
-        .list_leases(pb::ListLeasesRequest {})
-        .await
-        .unwrap()
-        .into_inner()
-        .leases;
-    assert!(listed.is_empty(), "{listed:?}");
+    // Listed lab-wide, on a and on b, as c's (a's own table never held it).
+    for l in [&mut lease_a, &mut lease_b] {
+        let r = l
+            .list_leases(pb::ListLeasesRequest {})
+            .await
+            .unwrap()
+            .into_inner();
+        let got: Vec<_> = r
+            .leases
+            .iter()
+            .map(|l| {
+                (
+                    l.host.as_str(),
+                    l.names.clone(),
+                    l.holder.as_str(),
+                    l.lease_id.as_str(),
+                )
+            })
+            .collect();
+        assert_eq!(
+            got,
+            [("c", vec!["cf3".to_owned()], "alice via a", "")],
+            "{r:?}"
+        );
+        assert!(r.unreachable_hosts.is_empty(), "{r:?}");
+    }
     flight_a
         .land(pb::LandRequest {
             target: names(&["cf3"]),
@@ -237,4 +350,12 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     eprintln!("a answered for the killed owner's vehicle after {took:?}");
     // The forwarded call's timeout (2 s) plus a wide margin for a loaded machine: never hangs.
     assert!(took < Duration::from_secs(10), "{took:?}");
+    // a's lease list says whose leases it could not get: b's and c's.
+    let r = lease_a
+        .list_leases(pb::ListLeasesRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.unreachable_hosts, ["b", "c"], "{r:?}");
+    assert!(r.leases.is_empty(), "{r:?}");
 }

@@ -12,104 +12,18 @@
 //! docs/BENCHMARKS.md: `cargo test -p radiod --test federation_mocap -- --ignored --nocapture`.
 #![cfg(all(feature = "sim", feature = "federation"))]
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+#[path = "common/fed.rs"]
+mod fed;
+
+use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
+use fed::{free_port, Host, LAB};
 use prost::Message;
 use radiod_api::v1 as pb;
 use tokio_stream::StreamExt;
-
-const LAB: &str = "mocaptest";
-
-fn free_port() -> u16 {
-    let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
-    probe.local_addr().unwrap().port()
-}
-
-/// A `radiod --sim` process with federation on, killed when dropped.
-struct Radiod {
-    name: &'static str,
-    child: Child,
-    grpc: String,
-    zenoh: String,
-    log: PathBuf,
-}
-
-impl Radiod {
-    /// `radiod --sim N` named `name`, listening on fresh loopback ports, connected to
-    /// `connect`, with `extra` flags.
-    fn spawn(dir: &Path, name: &'static str, n: u32, connect: &[&str], extra: &[&str]) -> Radiod {
-        let grpc = format!("127.0.0.1:{}", free_port());
-        let zenoh = format!("tcp/127.0.0.1:{}", free_port());
-        let log = dir.join(format!("{name}.log"));
-        let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
-        c.args(["--sim", &n.to_string(), "--sim-threads", "1"])
-            .args(["--no-record", "--no-uwb", "--listen", &grpc])
-            .args(["--federation-host", name, "--federation-lab", LAB])
-            .args(["--federation-listen", &zenoh])
-            .args(["--log", "info,zenoh=warn"])
-            .args(extra)
-            .arg("--recording-dir")
-            .arg(dir.join(format!("{name}-rec")));
-        for e in connect {
-            c.args(["--federation-connect", e]);
-        }
-        let child = c
-            .env_remove("RADIOD_TOKEN")
-            .env_remove("RADIOD_LISTEN")
-            .env_remove("RADIOD_LOG")
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(&log).unwrap())
-            .spawn()
-            .unwrap();
-        Radiod {
-            name,
-            child,
-            grpc,
-            zenoh,
-            log,
-        }
-    }
-
-    async fn channel(&self) -> tonic::transport::Channel {
-        let ep = tonic::transport::Endpoint::from_shared(format!("http://{}", self.grpc)).unwrap();
-        for _ in 0..600 {
-            if let Ok(c) = ep.connect().await {
-                return c;
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        panic!(
-            "{} did not serve within 60 s:\n{}",
-            self.name,
-            self.log_text()
-        );
-    }
-
-    fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-
-    /// User plus system CPU time so far, from /proc (clock ticks of 10 ms).
-    fn cpu(&self) -> Duration {
-        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
-        // Fields after the command's closing parenthesis; utime and stime are 14 and 15.
-        let rest = stat.rsplit_once(')').unwrap().1;
-        let f: Vec<&str> = rest.split_whitespace().collect();
-        let ticks: u64 = f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap();
-        Duration::from_millis(ticks * 10)
-    }
-}
-
-impl Drop for Radiod {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 /// A frame as a test subscriber saw it: its sequence and when it arrived.
 #[derive(Debug, Clone, Copy)]
@@ -165,7 +79,7 @@ fn key() -> String {
 }
 
 /// `cf1`'s pose times on `host` over `span`, from Telemetry.StreamState at 50 Hz.
-async fn pose_times(host: &Radiod, span: Duration) -> Vec<Duration> {
+async fn pose_times(host: &Host, span: Duration) -> Vec<Duration> {
     let mut t = pb::telemetry_client::TelemetryClient::new(host.channel().await);
     let mut stream = t
         .stream_state(pb::StreamStateRequest {
@@ -207,7 +121,7 @@ fn distinct_poses(times: &[Duration]) -> usize {
 }
 
 /// cf1's health issues on `host`.
-async fn issues(host: &Radiod) -> Vec<String> {
+async fn issues(host: &Host) -> Vec<String> {
     let mut f = pb::fleet_client::FleetClient::new(host.channel().await);
     let r = f
         .get_cf(pb::GetCfRequest { cf: "cf1".into() })
@@ -224,12 +138,12 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
     let dir = tempfile::tempdir().unwrap();
     // 20 bodies: about 1.7 kB a frame at 100 Hz, so a subscriber that stops reading fills
     // its connection's buffers within a few seconds.
-    let a = Radiod::spawn(dir.path(), "a", 20, &[], &[]);
+    let a = Host::start(dir.path(), "a", 1, 20, &[]);
     let from_fed = ["--mocap-federation", "main"];
-    let b = Radiod::spawn(dir.path(), "b", 1, &[&a.zenoh], &from_fed);
-    let c = Radiod::spawn(dir.path(), "c", 1, &[&a.zenoh, &b.zenoh], &from_fed);
+    let b = Host::start_with(dir.path(), "b", 1, 1, &[&a.zenoh], &from_fed);
+    let c = Host::start_with(dir.path(), "c", 1, 1, &[&a.zenoh, &b.zenoh], &from_fed);
     for h in [&a, &b, &c] {
-        h.channel().await;
+        h.fleet().await;
     }
 
     // The test's own two subscribers to a: one reads everything, one stops reading.
@@ -395,10 +309,11 @@ async fn measure_fanout_latency_and_federation_cpu() {
 
     // 1. 50 Crazyflies, no federation: CPU over `span` after `settle`.
     let alone = {
-        let grpc = format!("127.0.0.1:{}", free_port());
+        let grpc: std::net::SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
         let log = dir.path().join("alone.log");
         let child = Command::new(env!("CARGO_BIN_EXE_radiod"))
-            .args(["--sim", "50", "--no-record", "--no-uwb", "--listen", &grpc])
+            .args(["--sim", "50", "--no-record", "--no-uwb", "--listen"])
+            .arg(grpc.to_string())
             .arg("--recording-dir")
             .arg(dir.path().join("alone-rec"))
             .args(["--log", "warn"])
@@ -406,14 +321,14 @@ async fn measure_fanout_latency_and_federation_cpu() {
             .stderr(std::fs::File::create(&log).unwrap())
             .spawn()
             .unwrap();
-        let r = Radiod {
+        let r = Host {
             name: "alone",
             child,
             grpc,
             zenoh: String::new(),
             log,
         };
-        r.channel().await;
+        r.fleet().await;
         tokio::time::sleep(settle).await;
         let c0 = r.cpu();
         tokio::time::sleep(span).await;
@@ -422,16 +337,17 @@ async fn measure_fanout_latency_and_federation_cpu() {
 
     // 2. The same host federated, with one other host taking its room's mocap and a test
     //    subscriber timing each frame.
-    let a = Radiod::spawn(dir.path(), "a", 50, &[], &[]);
-    let b = Radiod::spawn(
+    let a = Host::start(dir.path(), "a", 1, 50, &[]);
+    let b = Host::start_with(
         dir.path(),
         "b",
+        1,
         1,
         &[&a.zenoh],
         &["--mocap-federation", "main"],
     );
-    a.channel().await;
-    b.channel().await;
+    a.fleet().await;
+    b.fleet().await;
     let frames: Arc<Mutex<Vec<Seen>>> = Arc::default();
     let s = session(&a.zenoh, None).await;
     let f = Arc::clone(&frames);

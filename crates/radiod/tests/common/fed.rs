@@ -12,6 +12,8 @@ use tonic::transport::Channel;
 
 /// The lease the hosts run with.
 pub const LEASE: Duration = Duration::from_millis(2000);
+/// The lab the hosts federate in.
+pub const LAB: &str = "fedtest";
 
 pub fn free_port() -> u16 {
     let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
@@ -29,6 +31,18 @@ pub struct Host {
 
 impl Host {
     pub fn start(dir: &Path, name: &'static str, first: u32, n: u32, connect: &[&str]) -> Host {
+        Host::start_with(dir, name, first, n, connect, &[])
+    }
+
+    /// [`Host::start`] with `extra` flags (e.g. `--mocap-federation main`).
+    pub fn start_with(
+        dir: &Path,
+        name: &'static str,
+        first: u32,
+        n: u32,
+        connect: &[&str],
+        extra: &[&str],
+    ) -> Host {
         let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
         let zenoh = format!("tcp/127.0.0.1:{}", free_port());
         let log = dir.join(format!("{name}.log"));
@@ -36,10 +50,11 @@ impl Host {
         c.args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
             .args(["--sim-threads", "1", "--no-record", "--no-uwb"])
             .args(["--listen", &grpc.to_string()])
-            .args(["--federation-host", name, "--federation-lab", "fedtest"])
+            .args(["--federation-host", name, "--federation-lab", LAB])
             .args(["--federation-listen", &zenoh])
             .args(["--federation-lease-ms", &LEASE.as_millis().to_string()])
             .args(["--log", "info,zenoh=warn"])
+            .args(extra)
             .arg("--recording-dir")
             .arg(dir.join(format!("{name}-rec")));
         for e in connect {
@@ -87,6 +102,16 @@ impl Host {
 
     pub fn log_text(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// User plus system CPU time so far, from /proc (clock ticks of 10 ms).
+    pub fn cpu(&self) -> Duration {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
+        // Fields after the command's closing parenthesis; utime and stime are 14 and 15.
+        let rest = stat.rsplit_once(')').unwrap().1;
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        let ticks: u64 = f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap();
+        Duration::from_millis(ticks * 10)
     }
 
     pub fn signal(&self, sig: &str) {
