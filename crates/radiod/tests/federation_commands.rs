@@ -178,7 +178,7 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     let written = Some(pb::ParamValue {
         kind: Some(pb::param_value::Kind::Real(f64::from(0.7f32))),
     });
-    assert_eq!((echoed, got), (written.clone(), written));
+    assert_eq!((echoed, got), (written, written));
 
     // Refused, not forwarded: a write naming vehicles of two hosts, and a setpoint stream
     // for another host's vehicle (each names the hosts to send it to).
