@@ -5,6 +5,7 @@
 //! | `radiod/<lab>/host/<host>` | liveliness token: the host is up |
 //! | `radiod/<lab>/host/<host>/cf/<name>` | liveliness token: the host flies Crazyflie `<name>` |
 //! | `radiod/<lab>/host/<host>/radio/<name>` | liveliness token: the host drives radio `<name>` |
+//! | `radiod/<lab>/host/<host>/mocap/<room>` | liveliness token: the host publishes room `<room>`'s mocap |
 //! | `radiod/<lab>/cf/<name>/state` | `radiod.v1.CfState` (protobuf) at `state_rate_hz`, attachment: the publishing host's name |
 //! | `radiod/<lab>/mocap/<room>/frame` | `radiod.v1.MocapFrame` (protobuf): every frame of the room's mocap, from the host whose config has its source (`federation::mocap`) |
 //! | `radiod/<lab>/net/agent/<n>/in` | `radiod.v1.NetPacket` (protobuf): a computation packet for agent `<n>`, after its edge's link model, for the host whose Crazyflie that agent is (it subscribes) |
@@ -17,9 +18,22 @@
 /// A liveliness token, parsed.
 #[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Token {
-    Host { host: String },
-    Cf { host: String, cf: String },
-    Radio { host: String, radio: String },
+    Host {
+        host: String,
+    },
+    Cf {
+        host: String,
+        cf: String,
+    },
+    Radio {
+        host: String,
+        radio: String,
+    },
+    /// The host publishes the room's mocap frames (one publisher per room: two are an alarm).
+    Mocap {
+        host: String,
+        room: String,
+    },
 }
 
 /// Why a key is not one of ours.
@@ -58,6 +72,10 @@ impl Keys {
 
     pub fn radio_token(&self, host: &str, radio: &str) -> String {
         format!("radiod/{}/host/{host}/radio/{radio}", self.lab)
+    }
+
+    pub fn mocap_token(&self, host: &str, room: &str) -> String {
+        format!("radiod/{}/host/{host}/mocap/{room}", self.lab)
     }
 
     pub fn state(&self, cf: &str) -> String {
@@ -195,6 +213,10 @@ impl Keys {
             ["host", host, "radio", radio] if ok(host) && ok(radio) => Ok(Token::Radio {
                 host: (*host).to_owned(),
                 radio: (*radio).to_owned(),
+            }),
+            ["host", host, "mocap", room] if ok(host) && ok(room) => Ok(Token::Mocap {
+                host: (*host).to_owned(),
+                room: (*room).to_owned(),
             }),
             _ => Err(unknown()),
         }

@@ -12,6 +12,8 @@ use tonic::transport::Channel;
 
 /// The lease the hosts run with.
 pub const LEASE: Duration = Duration::from_millis(2000);
+/// The lab the hosts federate in.
+pub const LAB: &str = "fedtest";
 
 pub fn free_port() -> u16 {
     let probe = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
@@ -32,7 +34,8 @@ impl Host {
         Host::start_with(dir, name, first, n, connect, &["--no-uwb"])
     }
 
-    /// [`Host::start`] with `extra` flags in place of `--no-uwb` (e.g. the simulated UWB's).
+    /// [`Host::start`] with `extra` flags in place of `--no-uwb` (e.g. the simulated UWB's, or
+    /// `--mocap-federation main`).
     pub fn start_with(
         dir: &Path,
         name: &'static str,
@@ -49,10 +52,11 @@ impl Host {
             .args(["--sim-threads", "1", "--no-record"])
             .args(extra)
             .args(["--listen", &grpc.to_string()])
-            .args(["--federation-host", name, "--federation-lab", "fedtest"])
+            .args(["--federation-host", name, "--federation-lab", LAB])
             .args(["--federation-listen", &zenoh])
             .args(["--federation-lease-ms", &LEASE.as_millis().to_string()])
             .args(["--log", "info,zenoh=warn"])
+            .args(extra)
             .arg("--recording-dir")
             .arg(dir.join(format!("{name}-rec")));
         for e in connect {
@@ -100,6 +104,16 @@ impl Host {
 
     pub fn log_text(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// User plus system CPU time so far, from /proc (clock ticks of 10 ms).
+    pub fn cpu(&self) -> Duration {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
+        // Fields after the command's closing parenthesis; utime and stime are 14 and 15.
+        let rest = stat.rsplit_once(')').unwrap().1;
+        let f: Vec<&str> = rest.split_whitespace().collect();
+        let ticks: u64 = f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap();
+        Duration::from_millis(ticks * 10)
     }
 
     pub fn signal(&self, sig: &str) {
