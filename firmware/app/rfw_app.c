@@ -116,6 +116,7 @@ static struct {
     uint8_t keepalive;  /* 1 while the supervisor keep-alive is being sent */
     float loc[3];       /* target estimate (m, NED) */
     float range_m;
+    float bias_m;       /* range-bias estimate (m) */
     uint8_t neighbours;
     uint32_t comp_steps;
     uint32_t comp_tx_skipped;
@@ -301,6 +302,7 @@ static void refresh_log_locked(void)
     obs.loc[1] = log_snap.loc.y_hat;
     obs.loc[2] = log_snap.loc.z_hat;
     obs.range_m = log_snap.loc_range_m;
+    obs.bias_m = log_snap.loc_bias_m;
     obs.neighbours = log_snap.loc_neighbours;
     obs.comp_steps = vehicle.comp_steps;
 }
@@ -485,6 +487,7 @@ LOG_ADD(LOG_FLOAT, xHat, &obs.loc[0])
 LOG_ADD(LOG_FLOAT, yHat, &obs.loc[1])
 LOG_ADD(LOG_FLOAT, zHat, &obs.loc[2])
 LOG_ADD(LOG_FLOAT, range, &obs.range_m)
+LOG_ADD(LOG_FLOAT, bias, &obs.bias_m)
 LOG_ADD(LOG_UINT8, neighbours, &obs.neighbours)
 LOG_ADD(LOG_UINT32, steps, &obs.comp_steps)
 LOG_ADD(LOG_UINT32, txSkipped, &obs.comp_tx_skipped)

@@ -567,6 +567,47 @@ static void test_loc_bias_opcode(void)
     CHECK(rfw_computation_step(&v, 11000, out, &ol) == 1 && rfw_get_f32(out + 26) == 1.5f);
 }
 
+/* The 11-byte opcode 4 sets the hold: the bias stays 0 for the first
+ * bias_hold_s of algorithm time after the enable, then moves; the log
+ * accessor reports it; an update keeps the hold, a bad hold is EINVAL. */
+static void test_loc_bias_hold(void)
+{
+    static rfw_vehicle v;
+    rfw_config cfg;
+    rfw_log log;
+    uint8_t b[11] = {4, 1, RFW_LOC_BIAS_SHARED, 0, 0, 0, 0, 0, 0, 0, 0},
+            r[RFW_MAX_PAYLOAD], out[RFW_MAX_PAYLOAD];
+    size_t rl, ol;
+    int k;
+    uint64_t t = 1000;
+    rfw_config_default(&cfg);
+    rfw_init(&v, &cfg);
+    rfw_put_f32(b + 3, 0.5f);
+    rfw_put_f32(b + 7, -1.0f);
+    CHECK(send(&v, 0, 11, 2, b, 11, r, &rl) == RFW_EINVAL);
+    rfw_put_f32(b + 7, RFW_LOC_BIAS_HOLD_MAX_S + 1.0f);
+    CHECK(send(&v, 0, 11, 2, b, 11, r, &rl) == RFW_EINVAL);
+    CHECK(v.loc.prm.bias_mode == RFW_LOC_BIAS_OFF && v.loc.prm.bias_hold_s == 0.0f);
+    rfw_put_f32(b + 7, 0.045f); /* five steps of h = 0.01 */
+    CHECK(send(&v, 0, 11, 2, b, 11, r, &rl) == RFW_OK && r[1] == 0);
+    CHECK(configure(&v, 0.01f, 1.0f, 1.0f, 1.0f, 2, 2) == RFW_OK);
+    CHECK(v.loc.prm.bias_hold_s == 0.045f && v.loc.prm.bias_gain == 0.5f);
+    send_position(&v, 0, 0.0f, 0.0f, -1.0f, 0.0f);
+    rfw_set_range(&v, 0, 1.5f);
+    enable(&v, 0);
+    for (k = 0; k < 5; k++, t += 10000) {
+        CHECK(rfw_computation_step(&v, t, out, &ol) == 1);
+        CHECK(v.loc.bias == 0.0f && v.loc.bias_dot == 0.0f);
+    }
+    CHECK(rfw_computation_step(&v, t, out, &ol) == 1);
+    CHECK(v.loc.bias != 0.0f);
+    rfw_get_log(&v, &log);
+    CHECK(log.loc_bias_m == v.loc.bias);
+    /* The 7-byte form sets no hold. */
+    CHECK(send(&v, 0, 11, 2, b, 7, r, &rl) == RFW_OK && r[1] == 0);
+    CHECK(v.loc.prm.bias_hold_s == 0.0f);
+}
+
 void suite_localization(void)
 {
     RUN(test_loc_eq_8_9_term_by_term);
@@ -578,4 +619,5 @@ void suite_localization(void)
     RUN(test_loc_bias_moving_converges);
     RUN(test_loc_bias_static);
     RUN(test_loc_bias_opcode);
+    RUN(test_loc_bias_hold);
 }

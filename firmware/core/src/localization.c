@@ -11,6 +11,7 @@ void rfw_loc_default_params(rfw_loc_params *p)
     p->tdma_slot = 0;
     p->bias_mode = RFW_LOC_BIAS_OFF;
     p->bias_gain = 0.0f;
+    p->bias_hold_s = 0.0f;
 }
 
 void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 g)
@@ -30,6 +31,7 @@ void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 g)
     l->bias = 0.0f;
     l->bias_dot = 0.0f;
     l->lb = 0.0f;
+    l->run_s = 0.0f;
     for (i = 0; i < 6; i++) {
         l->d_shared[i] = 0.0f;
     }
@@ -47,7 +49,8 @@ int rfw_loc_params_valid(const rfw_loc_params *p)
            rfw_is_finite(p->k3) && p->k3 >= 0.0f && p->agent < RFW_MAX_AGENTS &&
            p->tdma_slot < RFW_MAX_TDMA_SLOT && rfw_is_finite(p->bias_gain) &&
            p->bias_gain >= 0.0f && p->bias_gain <= RFW_LOC_BIAS_GAIN_MAX &&
-           p->bias_mode <= RFW_LOC_BIAS_SHARED;
+           p->bias_mode <= RFW_LOC_BIAS_SHARED && rfw_is_finite(p->bias_hold_s) &&
+           p->bias_hold_s >= 0.0f && p->bias_hold_s <= RFW_LOC_BIAS_HOLD_MAX_S;
 }
 
 void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
@@ -68,7 +71,7 @@ void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
     float deg = (float)n_nb;
     float sx = 0.0f, sy = 0.0f, sz = 0.0f, sa = 0.0f, sb = 0.0f, sg = 0.0f;
     float pd, h = l->prm.step_h, lb = 0.0f;
-    int j;
+    int j, held;
 
     for (j = 0; j < n_nb; j++) {
         sx += nb[j].x_hat;
@@ -96,9 +99,14 @@ void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
     l->mu_dot = dx * dx + dy * dy + dz * dz - da * da;
     pd = 2.0f * l->mu_dot + l->mu;
     l->a_dot = 2.0f * pd * da - 2.0f * l->a;
-    l->bias_dot = l->prm.bias_mode == RFW_LOC_BIAS_OFF
+    /* While held, the bias keeps its value (0 after a restart). */
+    held = l->run_s < l->prm.bias_hold_s;
+    l->bias_dot = l->prm.bias_mode == RFW_LOC_BIAS_OFF || held
                       ? 0.0f
                       : l->prm.bias_gain * (2.0f * pd * da - 2.0f * RFW_LOC_BIAS_K * lb);
+    if (held) {
+        l->run_s += h;
+    }
     l->d_shared[0] = -2.0f * pd * dx - l->la[0] - 2.0f * l->prm.k1 * l->lx[0];
     l->d_shared[1] = -2.0f * pd * dy - l->la[1] - 2.0f * l->prm.k2 * l->lx[1];
     l->d_shared[2] = -2.0f * pd * dz - l->la[2] - 2.0f * l->prm.k3 * l->lx[2];

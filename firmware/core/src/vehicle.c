@@ -1219,6 +1219,7 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
         prm.tdma_slot = p[19];
         prm.bias_mode = v->loc.prm.bias_mode; /* opcode 4's, kept */
         prm.bias_gain = v->loc.prm.bias_gain;
+        prm.bias_hold_s = v->loc.prm.bias_hold_s;
         if (!rfw_loc_params_valid(&prm)) {
             return reply2(r, rl, op, RFW_EINVAL);
         }
@@ -1252,12 +1253,15 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
     }
     case 0x04: {
         rfw_loc_params prm;
-        if (len != 7 || p[1] != (uint8_t)v->comp || v->comp != RFW_COMP_LOCALIZATION) {
+        /* 7 bytes: no hold; 11: with the hold (docs/protocol.md). */
+        if ((len != 7 && len != 11) || p[1] != (uint8_t)v->comp ||
+            v->comp != RFW_COMP_LOCALIZATION) {
             return reply2(r, rl, op, RFW_EINVAL);
         }
         prm = v->loc.prm;
         prm.bias_mode = p[2];
         prm.bias_gain = rfw_get_f32(p + 3);
+        prm.bias_hold_s = len == 11 ? rfw_get_f32(p + 7) : 0.0f;
         if (!rfw_loc_params_valid(&prm)) {
             return reply2(r, rl, op, RFW_EINVAL);
         }
@@ -1608,6 +1612,7 @@ void rfw_get_log(const rfw_vehicle *v, rfw_log *log)
     log->loc_a = v->loc.a;
     log->loc_mu = v->loc.mu;
     log->loc_range_m = v->range_m;
+    log->loc_bias_m = v->loc.bias;
     for (i = 0; i < RFW_MAX_AGENTS; i++) {
         n += v->nb[i].valid ? 1 : 0;
     }

@@ -173,6 +173,7 @@ pub static VARIABLES: &[LogVarDef] = &[
     v!("comp", "yHat", F32, |t| t.core.loc_estimate_ned_m[1]),
     v!("comp", "zHat", F32, |t| t.core.loc_estimate_ned_m[2]),
     v!("comp", "range", F32, |t| t.core.loc_range_m),
+    v!("comp", "bias", F32, |t| t.core.loc_bias_m),
     v!("comp", "neighbours", U8, |t| t.core.loc_neighbours),
     v!("comp", "steps", U32, |t| t.core.computation_steps),
     v!("comp", "txSkipped", U32, |t| t.computation_tx_skipped),

@@ -82,6 +82,8 @@ pub struct CoreLog {
     /// Localization computation: the target estimate (m, NED) and the measured range (m).
     pub loc_estimate_ned_m: [f32; 3],
     pub loc_range_m: f32,
+    /// The localization's range-bias estimate (m), `comp.bias`.
+    pub loc_bias_m: f32,
     pub loc_neighbours: u8,
     pub computation_steps: u32,
     /// Packets the core rejected or dropped.
@@ -220,6 +222,7 @@ impl OnboardCore for crate::firmware::Firmware {
             motors: l.motors,
             loc_estimate_ned_m: l.localization.target_ned_m,
             loc_range_m: l.localization.range_m,
+            loc_bias_m: l.localization.bias_m,
             loc_neighbours: l.localization.neighbours,
             computation_steps: l.computation_steps,
             rejected: l.counters.rejected,

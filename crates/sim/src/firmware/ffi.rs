@@ -55,6 +55,7 @@ pub(crate) struct RfwLocParams {
     pub(crate) tdma_slot: u8,
     pub(crate) bias_mode: u8,
     pub(crate) bias_gain: f32,
+    pub(crate) bias_hold_s: f32,
 }
 
 /// `rfw_config` (vehicle.h), mirrored so that [`super::FirmwareConfig`] can set its fields.
@@ -200,6 +201,7 @@ pub(crate) struct RfwLog {
     pub(crate) loc_a: f32,
     pub(crate) loc_mu: f32,
     pub(crate) loc_range_m: f32,
+    pub(crate) loc_bias_m: f32,
     pub(crate) loc_neighbours: u8,
 }
 

@@ -309,6 +309,8 @@ pub struct LocalizationEstimate {
     pub a: f32,
     pub mu: f32,
     pub range_m: f32,
+    /// The range-bias estimate (m; 0 with the bias estimation off).
+    pub bias_m: f32,
     pub neighbours: u8,
 }
 
@@ -531,6 +533,7 @@ impl Firmware {
                 a: l.loc_a,
                 mu: l.loc_mu,
                 range_m: l.loc_range_m,
+                bias_m: l.loc_bias_m,
                 neighbours: l.loc_neighbours,
             },
             have_position: s.have_position != 0,

@@ -49,6 +49,8 @@ extern "C" {
 #define RFW_LOC_BIAS_K 1.0f
 /* Largest accepted bias_gain (relative to the other primal variables' 1). */
 #define RFW_LOC_BIAS_GAIN_MAX 10.0f
+/* Longest accepted bias_hold_s, s of the algorithm's own time. */
+#define RFW_LOC_BIAS_HOLD_MAX_S 60.0f
 
 /* The six shared variables of 8.4.2. */
 typedef struct {
@@ -63,6 +65,13 @@ typedef struct {
     uint8_t tdma_slot; /* UWB TDMA slot, < RFW_MAX_TDMA_SLOT */
     uint8_t bias_mode; /* RFW_LOC_BIAS_*: off (default), own, shared */
     float bias_gain;   /* the bias's rate, 0 <= g <= RFW_LOC_BIAS_GAIN_MAX */
+    /* The gain schedule: the bias stays where it is for the first bias_hold_s
+     * of the algorithm's own time (steps times h) after a restart, then moves
+     * at bias_gain. 0 <= hold <= RFW_LOC_BIAS_HOLD_MAX_S. Why: the estimates
+     * start at the agents' own positions, and until they have moved towards
+     * the target the residual is mostly their position error, which an early
+     * bias absorbs (docs/localization.md, "A gain schedule"). */
+    float bias_hold_s;
 } rfw_loc_params;
 
 typedef struct {
@@ -71,6 +80,8 @@ typedef struct {
     float a, mu;       /* private primal and dual */
     float bias;        /* estimate of this agent's range bias, m (0 when off) */
     float lb;          /* (L bias)_i in the shared mode, else 0 */
+    float run_s;       /* algorithm time since the restart, counted up to
+                        * bias_hold_s only (so it cannot lose precision) */
     /* Last step's terms, for logging and term-by-term tests. */
     float mu_dot, a_dot, bias_dot;
     float d_shared[6]; /* derivatives of x y z alpha beta gamma */
@@ -83,7 +94,7 @@ typedef struct {
  * estimation. */
 void rfw_loc_default_params(rfw_loc_params *p);
 /* Sets params and restarts the state with the estimate at initial_guess and
- * a = mu = alpha = beta = gamma = bias = 0. */
+ * a = mu = alpha = beta = gamma = bias = 0 (and the hold's clock at 0). */
 void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 initial_guess);
 /* One Euler step. own: this agent's position (m, NED); range_m: its measured
  * distance to the target; nb: the n_nb neighbours' shared variables. */
@@ -94,7 +105,8 @@ void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
 void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
                        const rfw_loc_shared *nb, int n_nb, const float *nb_bias);
 /* Nonzero when the params satisfy docs/protocol.md (h > 0, finite gains
- * >= 0, agent < 16, slot < 16, 0 <= bias_gain <= RFW_LOC_BIAS_GAIN_MAX). */
+ * >= 0, agent < 16, slot < 16, 0 <= bias_gain <= RFW_LOC_BIAS_GAIN_MAX,
+ * 0 <= bias_hold_s <= RFW_LOC_BIAS_HOLD_MAX_S). */
 int rfw_loc_params_valid(const rfw_loc_params *p);
 
 #ifdef __cplusplus

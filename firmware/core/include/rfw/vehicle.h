@@ -373,6 +373,7 @@ typedef struct {
     uint16_t motors[4];
     rfw_loc_shared loc;
     float loc_a, loc_mu, loc_range_m;
+    float loc_bias_m; /* the range-bias estimate (0 with bias estimation off) */
     uint8_t loc_neighbours;
 } rfw_log;
 void rfw_get_log(const rfw_vehicle *v, rfw_log *log);
