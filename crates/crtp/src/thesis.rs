@@ -484,11 +484,16 @@ pub enum Computation {
         encoding: StateEncoding,
     },
     /// Ch 2 up, opcode 4: bias estimation in the installed computation (localization):
-    /// `[0x04, type u8, mode u8, gain f32]`, `gain` finite in `0..=`[`BIAS_GAIN_MAX`].
+    /// `[0x04, type u8, mode u8, gain f32]`, `gain` finite in `0..=`[`BIAS_GAIN_MAX`], then
+    /// `hold_s f32` (finite, `0..=`[`BIAS_HOLD_MAX_S`]) when it is not 0: the bias stays put
+    /// for the computation's first `hold_s` seconds of its own time after each enable. A
+    /// 7-byte packet is a hold of 0, and a hold of 0 is sent as 7 bytes, so a vehicle from
+    /// before the hold reads it.
     SetBiasEstimation {
         computation: ComputationType,
         mode: BiasMode,
         gain: f32,
+        hold_s: f32,
     },
     /// Ch 2 down: the reply to any opcode.
     ConfigureReply { opcode: u8, status: Status },
@@ -509,6 +514,8 @@ pub enum Computation {
 
 /// Largest bias-estimation gain a vehicle accepts (opcode 4).
 pub const BIAS_GAIN_MAX: f32 = 10.0;
+/// Longest bias hold a vehicle accepts (opcode 4), s of the computation's own time.
+pub const BIAS_HOLD_MAX_S: f32 = 60.0;
 
 /// How a localizing agent treats the constant bias of its ranges (opcode 4; docs/localization.md,
 /// "Bias estimation", for when each is observable).
@@ -545,11 +552,13 @@ impl BiasMode {
     }
 }
 
-fn check_bias_gain(gain: f32) -> Result<(), (&'static str, &'static str)> {
-    if (0.0..=BIAS_GAIN_MAX).contains(&gain) {
-        Ok(())
-    } else {
+fn check_bias_gain(gain: f32, hold_s: f32) -> Result<(), (&'static str, &'static str)> {
+    if !(0.0..=BIAS_GAIN_MAX).contains(&gain) {
         Err(("gain", "must be in 0..=10"))
+    } else if !(0.0..=BIAS_HOLD_MAX_S).contains(&hold_s) {
+        Err(("hold_s", "must be in 0..=60"))
+    } else {
+        Ok(())
     }
 }
 
@@ -913,12 +922,19 @@ impl Service for Computation {
                             reason: "must be 0, 1 or 2",
                         })?;
                     let gain = r.f32_finite("gain")?;
-                    check_bias_gain(gain)
+                    // The hold is optional on the wire (absent: 0); an explicit 0 is legal.
+                    let hold_s = if r.remaining() > 0 {
+                        r.f32_finite("hold_s")?
+                    } else {
+                        0.0
+                    };
+                    check_bias_gain(gain, hold_s)
                         .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
                     Computation::SetBiasEstimation {
                         computation,
                         mode,
                         gain,
+                        hold_s,
                     }
                 }
                 v => return Err(unknown(Self::PORT, "configure opcode", v)),
@@ -1080,13 +1096,19 @@ impl Service for Computation {
                 computation,
                 mode,
                 gain,
+                hold_s,
             } => {
-                check_bias_gain(*gain)
+                check_bias_gain(*gain, *hold_s)
                     .map_err(|(field, reason)| EncodeError::Invalid { field, reason })?;
                 w.u8(4)?;
                 w.u8((*computation).into())?;
                 w.u8(mode.wire())?;
-                w.f32_finite(*gain, "gain")
+                w.f32_finite(*gain, "gain")?;
+                if *hold_s == 0.0 {
+                    Ok(())
+                } else {
+                    w.f32_finite(*hold_s, "hold_s")
+                }
             }
             ConfigureReply { opcode, status } => {
                 w.u8(*opcode)?;
@@ -1691,8 +1713,19 @@ mod tests {
                 computation: ComputationType::Localization,
                 mode: BiasMode::Shared,
                 gain: 0.5,
+                hold_s: 0.0,
             },
             &[4, 1, 2, 0, 0, 0, 0x3F],
+        );
+        check(
+            UP,
+            SetBiasEstimation {
+                computation: ComputationType::Localization,
+                mode: BiasMode::Shared,
+                gain: 0.5,
+                hold_s: 2.0,
+            },
+            &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0x40],
         );
         // What a compact vehicle sent becomes the receiver's packed item unchanged.
         let mut sent = vec![0xBF];
@@ -1832,12 +1865,26 @@ mod tests {
             assert!(d(UP, 2, &b).is_err(), "{gain}");
         }
         assert!(d(UP, 2, &[4, 1, 1, 0, 0]).is_err());
-        let bad = Computation::SetBiasEstimation {
-            computation: ComputationType::Localization,
-            mode: BiasMode::Own,
-            gain: 11.0,
-        };
-        assert!(bad.to_raw().is_err());
+        // The hold: negative, beyond 60 s, not finite, or cut short.
+        for hold in [-1.0f32, 60.5, f32::INFINITY] {
+            let mut b = vec![4, 1, 1, 0, 0, 0, 0];
+            b.extend(hold.to_le_bytes());
+            assert!(d(UP, 2, &b).is_err(), "{hold}");
+        }
+        assert!(d(UP, 2, &[4, 1, 1, 0, 0, 0, 0, 0, 0]).is_err());
+        assert!(d(UP, 2, &[4, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0]).is_err());
+        // An explicit hold of 0 decodes, and is sent in the short form.
+        let zero = d(UP, 2, &[4, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0]).unwrap();
+        assert_eq!(zero.to_raw().unwrap().payload.len(), 7);
+        for (gain, hold_s) in [(11.0, 0.0), (0.1, 61.0)] {
+            let bad = Computation::SetBiasEstimation {
+                computation: ComputationType::Localization,
+                mode: BiasMode::Own,
+                gain,
+                hold_s,
+            };
+            assert!(bad.to_raw().is_err(), "{gain} {hold_s}");
+        }
         assert!(matches!(
             d(UP, 0, &[1]),
             Err(DecodeError::UnknownType { .. })
@@ -2174,14 +2221,21 @@ mod tests {
                     status: s.into()
                 }
             )),
-            (any::<u8>(), 0u8..3, 0.0f32..=10.0).prop_map(|(t, m, gain)| (
-                UP,
-                SetBiasEstimation {
-                    computation: t.into(),
-                    mode: BiasMode::from_wire(m).unwrap_or_default(),
-                    gain
-                }
-            )),
+            (
+                any::<u8>(),
+                0u8..3,
+                0.0f32..=10.0,
+                prop_oneof![Just(0.0f32), 0.0f32..=60.0]
+            )
+                .prop_map(|(t, m, gain, hold_s)| (
+                    UP,
+                    SetBiasEstimation {
+                        computation: t.into(),
+                        mode: BiasMode::from_wire(m).unwrap_or_default(),
+                        gain,
+                        hold_s
+                    }
+                )),
             (any::<u8>(), arb_encoding(true)).prop_map(|(t, encoding)| (
                 UP,
                 SetEncoding {

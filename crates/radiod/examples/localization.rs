@@ -139,6 +139,19 @@ fn scenarios() -> Vec<(String, ExperimentConfig)> {
             ));
         }
     }
+    // The gain schedule: the bias held at 0 for a while, then a larger gain.
+    for gain in [0.1f32, 0.2, 0.3, 1.0] {
+        for hold_s in [3.0f32, 6.0, 10.0, 12.0, 15.0] {
+            for (test, base) in [
+                ("static", biased.clone()),
+                ("flight", flight(biased.clone())),
+            ] {
+                let mut c = estimating(base, BiasMode::Shared, gain);
+                c.bias_hold_s = hold_s;
+                v.push((format!("{test}-bias-shared-g{gain}-hold{hold_s}"), c));
+            }
+        }
+    }
     v
 }
 

@@ -77,6 +77,9 @@ pub struct ExperimentConfig {
     /// last field, and so [`Sample::range_m`], is the sender's bias estimate.
     pub bias_mode: BiasMode,
     pub bias_gain: f32,
+    /// The gain schedule's hold (s of the computation's own time): the bias stays at 0 for
+    /// this long after the enable, then moves at `bias_gain`.
+    pub bias_hold_s: f32,
     /// How long the computation runs.
     pub duration: Duration,
     /// The distance the convergence times are measured against, m.
@@ -107,6 +110,7 @@ impl ExperimentConfig {
             encoding: StateEncoding::F32,
             bias_mode: BiasMode::Off,
             bias_gain: 0.0,
+            bias_hold_s: 0.0,
             duration,
             tolerance_m: 0.02,
         }
@@ -359,6 +363,7 @@ async fn run_on(
                 computation: ComputationType::Localization,
                 mode: cfg.bias_mode,
                 gain: cfg.bias_gain,
+                hold_s: cfg.bias_hold_s,
             };
             configure(sched, *cf, *agent, &bias).await?;
         }
