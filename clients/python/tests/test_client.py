@@ -38,6 +38,27 @@ def test_the_state_encoding_is_set_and_read_back(fleet: Fleet) -> None:
         assert fleet["cf2"].computation().encoding == computation_pb2.STATE_ENCODING_F32
 
 
+def test_the_bias_estimation_is_set_and_read_back(fleet: Fleet) -> None:
+    from radiod_client.v1 import computation_pb2
+
+    with fleet.lease(["cf2"]) as lease:
+        assert fleet.set_bias_estimation("cf2", "shared", gain=0.5, hold_s=4.0, lease=lease) == [
+            "cf2"
+        ]
+        c = fleet["cf2"].computation()
+        assert (c.bias_mode, c.bias_gain, c.bias_hold_s) == (
+            computation_pb2.BIAS_MODE_SHARED,
+            0.5,
+            4.0,
+        )
+        for gain, hold_s in [(0.0, None), (10.5, None), (None, -1.0)]:
+            with pytest.raises(RadiodError) as e:
+                fleet.set_bias_estimation("cf2", "own", gain=gain, hold_s=hold_s, lease=lease)
+            assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT, (gain, hold_s)
+        fleet.set_bias_estimation("cf2", "off", lease=lease)
+        assert fleet["cf2"].computation().bias_mode == computation_pb2.BIAS_MODE_OFF
+
+
 def test_unknown_crazyflie_is_not_found(fleet: Fleet) -> None:
     with pytest.raises(RadiodError) as e:
         fleet["nope"].info()
@@ -253,3 +274,4 @@ def _record_with_metadata(fleet: Fleet) -> None:
         fleet.stop_recording()
     finally:
         fleet.start_recording()  # as radiod --sim left it: recording
+

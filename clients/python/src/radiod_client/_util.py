@@ -39,6 +39,7 @@ PidLoopName = Literal[
 EndActionName = Literal["hold", "land", "default"]
 RoutineName = Literal["default", "table", "high_level"]
 EncodingName = Literal["f32", "f16", "i16"]
+BiasModeName = Literal["off", "own", "shared"]
 
 
 class RadiodError(Exception):
@@ -146,6 +147,14 @@ def state_encoding(
     if isinstance(e, str):
         return computation_pb2.StateEncoding.Value("STATE_ENCODING_" + e.upper())
     return e
+
+
+def bias_mode(
+    m: BiasModeName | computation_pb2.BiasMode.ValueType,
+) -> computation_pb2.BiasMode.ValueType:
+    if isinstance(m, str):
+        return computation_pb2.BiasMode.Value("BIAS_MODE_" + m.upper())
+    return m
 
 
 def pid_loop(

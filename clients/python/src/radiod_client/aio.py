@@ -32,6 +32,7 @@ from radiod_client import AioStubs, connect_aio
 from radiod_client._util import (
     READY_OR_BEYOND,
     ControllerName,
+    BiasModeName,
     EncodingName,
     EndActionName,
     LeaseRequired,
@@ -54,6 +55,7 @@ from radiod_client._util import (
     rpc_error,
     seconds,
     state_encoding,
+    bias_mode,
     strip_scheme,
     target,
 )
@@ -910,6 +912,33 @@ class AsyncFleet:
                 lease_id=await self._lease_id(names_of(which), lease),
                 encoding=state_encoding(encoding),
                 scale_exp=scale_exp,
+            ),
+        )
+        return list(r.names)
+
+    async def set_bias_estimation(
+        self,
+        which: TargetLike,
+        mode: BiasModeName | computation_pb2.BiasMode.ValueType,
+        *,
+        gain: float | None = None,
+        hold_s: float | None = None,
+        lease: AsyncLease | str | None = None,
+    ) -> list[str]:
+        """Set the localization's on-board range-bias estimation: ``"off"``, ``"own"``
+        (each agent its own bias) or ``"shared"`` (one for all agents; set it on every
+        agent). ``gain`` in (0, 10] and ``hold_s`` (the bias stays at 0 this long after each
+        enable, 0 to 60 s) default to radiod's schedule; neither goes with ``"off"``. Each
+        vehicle logs its estimate as ``comp.bias``."""
+        r = await self._unary(
+            "SetBiasEstimation",
+            self.stubs.computation.SetBiasEstimation,
+            computation_pb2.SetBiasEstimationRequest(
+                target=target(which),
+                lease_id=await self._lease_id(names_of(which), lease),
+                mode=bias_mode(mode),
+                gain=gain,
+                hold_s=hold_s,
             ),
         )
         return list(r.names)

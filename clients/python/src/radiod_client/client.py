@@ -40,6 +40,7 @@ import grpc
 from radiod_client import Stubs, connect
 from radiod_client._util import (
     ControllerName,
+    BiasModeName,
     EncodingName,
     EndActionName,
     PidLoopName,
@@ -640,6 +641,20 @@ class Fleet:
             self._a.set_computation_encoding(
                 which, encoding, scale_exp=scale_exp, lease=_lease(lease)
             )
+        )
+
+    @_doc(AsyncFleet.set_bias_estimation)
+    def set_bias_estimation(
+        self,
+        which: TargetLike,
+        mode: BiasModeName | computation_pb2.BiasMode.ValueType,
+        *,
+        gain: float | None = None,
+        hold_s: float | None = None,
+        lease: Lease | str | None = None,
+    ) -> list[str]:
+        return self._run(
+            self._a.set_bias_estimation(which, mode, gain=gain, hold_s=hold_s, lease=_lease(lease))
         )
 
     # -- streams ----------------------------------------------------------------------------

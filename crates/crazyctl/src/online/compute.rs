@@ -1,4 +1,4 @@
-//! `compute show|enable|disable|rate|encoding|params|stream`: the on-board computation on port 11.
+//! `compute show|enable|disable|rate|encoding|bias|params|stream`: the on-board computation on port 11.
 
 use std::time::Duration;
 
@@ -61,6 +61,24 @@ pub(crate) enum ComputeCommand {
         #[command(flatten)]
         lease: LeaseArgs,
     },
+    /// Set the localization's on-board estimation of the ranges' constant bias: `off`, `own`
+    /// (each agent its own) or `shared` (one for all; set it on every agent). Each vehicle
+    /// logs its estimate as `comp.bias`.
+    Bias {
+        mode: BiasModeArg,
+        /// Crazyflies: names, `@GROUP` or `all`.
+        #[arg(required = true, num_args = 1..)]
+        target: Vec<String>,
+        /// The bias's gain, in (0, 10] (default: radiod's, docs/localization.md).
+        #[arg(long)]
+        gain: Option<f64>,
+        /// The gain schedule's hold: the bias stays at 0 for this many seconds of the
+        /// computation's own time after each enable, 0 to 60 (default: radiod's).
+        #[arg(long, value_name = "SECONDS")]
+        hold: Option<f64>,
+        #[command(flatten)]
+        lease: LeaseArgs,
+    },
     /// Set one Crazyflie's localization parameters (thesis chapter 8).
     Params(ParamsArgs),
     /// Print computation traffic as it happens.
@@ -93,6 +111,24 @@ impl From<Encoding> for pb::StateEncoding {
             Encoding::F32 => pb::StateEncoding::F32,
             Encoding::F16 => pb::StateEncoding::F16,
             Encoding::I16 => pb::StateEncoding::I16,
+        }
+    }
+}
+
+/// A bias-estimation mode on the command line.
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub(crate) enum BiasModeArg {
+    Off,
+    Own,
+    Shared,
+}
+
+impl From<BiasModeArg> for pb::BiasMode {
+    fn from(m: BiasModeArg) -> pb::BiasMode {
+        match m {
+            BiasModeArg::Off => pb::BiasMode::Off,
+            BiasModeArg::Own => pb::BiasMode::Own,
+            BiasModeArg::Shared => pb::BiasMode::Shared,
         }
     }
 }
@@ -200,6 +236,35 @@ pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError
                     })
                     .await
                     .map_err(rpc("SetComputationEncoding"))
+                    .map(|r| r.into_inner().names)
+            })
+            .await
+        }
+        ComputeCommand::Bias {
+            mode,
+            target: words,
+            gain,
+            hold,
+            lease,
+        } => {
+            let mut what = format!("bias estimation {mode:?}");
+            if let Some(g) = gain {
+                what.push_str(&format!(" gain {g}"));
+            }
+            if let Some(h) = hold {
+                what.push_str(&format!(" hold {h} s"));
+            }
+            leased_change(conn, &words, &lease, &what, async |t, lease_id| {
+                conn.computation()
+                    .set_bias_estimation(pb::SetBiasEstimationRequest {
+                        target: Some(t),
+                        lease_id,
+                        mode: pb::BiasMode::from(mode) as i32,
+                        gain,
+                        hold_s: hold,
+                    })
+                    .await
+                    .map_err(rpc("SetBiasEstimation"))
                     .map(|r| r.into_inner().names)
             })
             .await
@@ -325,6 +390,8 @@ async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
             "cf": cf, "type": r.r#type().as_str_name(), "enabled": r.enabled,
             "rate_hz": r.rate_hz, "localization": loc,
             "encoding": r.encoding().as_str_name(), "scale_exp": r.scale_exp,
+            "bias_mode": r.bias_mode().as_str_name(), "bias_gain": r.bias_gain,
+            "bias_hold_s": r.bias_hold_s,
         }));
     }
     let encoding = match r.encoding() {
@@ -332,8 +399,18 @@ async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
         pb::StateEncoding::I16 => format!(", i16 step 2^{}", r.scale_exp),
         e => format!(", {}", render::short(e.as_str_name(), "STATE_ENCODING_")),
     };
+    let bias = match r.bias_mode() {
+        pb::BiasMode::Unspecified => String::new(),
+        pb::BiasMode::Off => ", bias estimation off".to_owned(),
+        m => format!(
+            ", {} bias gain {} hold {} s",
+            render::short(m.as_str_name(), "BIAS_MODE_").to_lowercase(),
+            r.bias_gain,
+            r.bias_hold_s
+        ),
+    };
     let mut text = format!(
-        "{cf}: {} {}, {} Hz{encoding}\n",
+        "{cf}: {} {}, {} Hz{encoding}{bias}\n",
         render::short(r.r#type().as_str_name(), "COMPUTATION_TYPE_"),
         if r.enabled { "running" } else { "stopped" },
         r.rate_hz

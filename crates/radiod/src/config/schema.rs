@@ -683,6 +683,92 @@ pub struct ComputationConfig {
     /// [`DEFAULT_SCALE_EXP`], 0.24 mm over ±8 m).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scale_exp: Option<i8>,
+    /// On-board estimation of the ranges' constant bias (port 11 opcode 4,
+    /// `docs/localization.md` "Bias estimation"): `"off"` (the default, eq. 8.9 as the
+    /// thesis has it), `"own"` (each agent its own) or `"shared"` (one for all agents).
+    #[serde(default, skip_serializing_if = "is_bias_off")]
+    pub bias_mode: crtp::thesis::BiasMode,
+    /// The bias's gain, in (0, 10]; absent: [`DEFAULT_BIAS_GAIN`]. Not with `bias_mode = "off"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_gain: Option<f32>,
+    /// The gain schedule's hold, 0–60 s of the computation's own time: the bias stays at 0
+    /// this long after each enable; absent: [`DEFAULT_BIAS_HOLD_S`]. Not with `bias_mode = "off"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_hold_s: Option<f32>,
+}
+
+fn is_bias_off(m: &crtp::thesis::BiasMode) -> bool {
+    *m == crtp::thesis::BiasMode::Off
+}
+
+/// `computation.bias_gain` when a bias mode is on and the key is absent: the gain of the
+/// schedule that met both of issue 18's targets (`docs/localization.md`, "A gain schedule").
+pub const DEFAULT_BIAS_GAIN: f32 = 0.3;
+/// `computation.bias_hold_s` when a bias mode is on and the key is absent (same source).
+pub const DEFAULT_BIAS_HOLD_S: f32 = 6.0;
+
+/// One bias-estimation setting (port 11 opcode 4), checked by [`BiasSetting::new`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BiasSetting {
+    pub mode: crtp::thesis::BiasMode,
+    pub gain: f32,
+    pub hold_s: f32,
+}
+
+/// Why a bias setting was refused (config, API and session share the rules).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BiasSettingError {
+    #[error("bias gain {0} is outside (0, 10] (a gain of 0 never moves the estimate: use mode off)")]
+    Gain(f32),
+    #[error("bias hold {0} s is outside 0-60 s")]
+    Hold(f32),
+    #[error("a bias gain or hold with the bias mode off")]
+    SetWhileOff,
+}
+
+impl BiasSetting {
+    /// Off, as a vehicle boots.
+    pub const OFF: BiasSetting = BiasSetting {
+        mode: crtp::thesis::BiasMode::Off,
+        gain: 0.0,
+        hold_s: 0.0,
+    };
+
+    /// A setting from a mode and optional gain and hold (absent: the defaults). With the mode
+    /// off neither may be given. The gain must be finite in (0, 10]
+    /// ([`crtp::thesis::BIAS_GAIN_MAX`]), the hold finite in 0..=60 s.
+    pub fn new(
+        mode: crtp::thesis::BiasMode,
+        gain: Option<f32>,
+        hold_s: Option<f32>,
+    ) -> Result<BiasSetting, BiasSettingError> {
+        if mode == crtp::thesis::BiasMode::Off {
+            return match (gain, hold_s) {
+                (None, None) => Ok(BiasSetting::OFF),
+                _ => Err(BiasSettingError::SetWhileOff),
+            };
+        }
+        let gain = gain.unwrap_or(DEFAULT_BIAS_GAIN);
+        let hold_s = hold_s.unwrap_or(DEFAULT_BIAS_HOLD_S);
+        // NaN fails both comparisons.
+        if !(gain > 0.0 && gain <= crtp::thesis::BIAS_GAIN_MAX) {
+            return Err(BiasSettingError::Gain(gain));
+        }
+        if !(0.0..=crtp::thesis::BIAS_HOLD_MAX_S).contains(&hold_s) {
+            return Err(BiasSettingError::Hold(hold_s));
+        }
+        Ok(BiasSetting { mode, gain, hold_s })
+    }
+
+    /// The opcode 4 packet for the localization.
+    pub fn message(&self) -> crtp::thesis::Computation {
+        crtp::thesis::Computation::SetBiasEstimation {
+            computation: crtp::thesis::ComputationType::Localization,
+            mode: self.mode,
+            gain: self.gain,
+            hold_s: self.hold_s,
+        }
+    }
 }
 
 /// `computation.scale_exp` when `encoding = "i16"` does not set it.
@@ -721,6 +807,11 @@ impl ComputationConfig {
             _ => None,
         }
     }
+
+    /// The bias estimation these keys name (the validator reports a refused one).
+    pub fn bias_setting(&self) -> Result<BiasSetting, BiasSettingError> {
+        BiasSetting::new(self.bias_mode, self.bias_gain, self.bias_hold_s)
+    }
 }
 
 impl Default for ComputationConfig {
@@ -732,6 +823,9 @@ impl Default for ComputationConfig {
             localization: None,
             encoding: EncodingKind::F32,
             scale_exp: None,
+            bias_mode: crtp::thesis::BiasMode::Off,
+            bias_gain: None,
+            bias_hold_s: None,
         }
     }
 }

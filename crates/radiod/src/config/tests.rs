@@ -1425,3 +1425,46 @@ fn mocap_rooms_and_federation_sources_are_checked_by_line() {
     let e = err(&format!("{fed}{two}"));
     assert!(e.contains("[[mocap]] #2 room"), "{e}");
 }
+
+#[test]
+fn the_bias_estimation_keys_are_checked_by_line() {
+    use crtp::thesis::BiasMode;
+    let c = |extra: &str| {
+        one_cf(&format!(
+            "agent = 0\n\n[crazyflie.computation]\ntype = \"localization\"\n{extra}"
+        ))
+    };
+    let bias = |extra: &str| load(&c(extra)).unwrap().crazyflies[0].computation.bias_setting();
+    assert_eq!(bias(""), Ok(BiasSetting::OFF));
+    // The mode alone takes the documented schedule.
+    assert_eq!(
+        bias("bias_mode = \"shared\"\n"),
+        Ok(BiasSetting {
+            mode: BiasMode::Shared,
+            gain: DEFAULT_BIAS_GAIN,
+            hold_s: DEFAULT_BIAS_HOLD_S,
+        })
+    );
+    assert_eq!(
+        bias("bias_mode = \"own\"\nbias_gain = 0.5\nbias_hold_s = 0.0\n"),
+        Ok(BiasSetting {
+            mode: BiasMode::Own,
+            gain: 0.5,
+            hold_s: 0.0,
+        })
+    );
+    let e = err(&c("bias_mode = \"shared\"\nbias_gain = 0.0\n"));
+    assert!(e.contains("computation.bias_gain: 0 is out of range: (0, 10]"), "{e}");
+    let e = err(&c("bias_mode = \"shared\"\nbias_gain = 10.5\n"));
+    assert!(e.contains("computation.bias_gain"), "{e}");
+    let e = err(&c("bias_mode = \"shared\"\nbias_hold_s = 61.0\n"));
+    assert!(e.contains("computation.bias_hold_s: 61 is out of range: 0-60 s"), "{e}");
+    let e = err(&c("bias_gain = 0.1\n"));
+    assert!(e.contains("computation.bias_gain") && e.contains("off"), "{e}");
+    let e = err(&c("bias_mode = \"both\"\n"));
+    assert!(e.contains("both"), "{e}");
+    let e = err(&one_cf(
+        "[crazyflie.computation]\ntype = \"none\"\nbias_mode = \"own\"\n",
+    ));
+    assert!(e.contains("computation.bias_mode"), "{e}");
+}

@@ -6,6 +6,7 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
+use crtp::thesis::BiasMode;
 use crtp::uri::Uri;
 
 use super::error::{KeyPath, Problem};
@@ -656,6 +657,32 @@ impl Validator {
                 other("scale_exp is for encoding = \"i16\" only")
             };
             self.push(p.key("scale_exp"), why);
+        }
+        match comp.bias_setting() {
+            Err(BiasSettingError::Gain(g)) => {
+                self.push(p.key("bias_gain"), range(g, "(0, 10]"));
+            }
+            Err(BiasSettingError::Hold(h)) => {
+                self.push(p.key("bias_hold_s"), range(h, "0-60 s"));
+            }
+            Err(BiasSettingError::SetWhileOff) => {
+                let key = if comp.bias_gain.is_some() {
+                    "bias_gain"
+                } else {
+                    "bias_hold_s"
+                };
+                self.push(
+                    p.key(key),
+                    other("with bias_mode = \"off\" (set bias_mode = \"own\" or \"shared\")"),
+                );
+            }
+            Ok(b) if b.mode != BiasMode::Off && comp.kind != ComputationKind::Localization => {
+                self.push(
+                    p.key("bias_mode"),
+                    other("bias estimation is for type = \"localization\" only"),
+                );
+            }
+            Ok(_) => {}
         }
         if comp.kind == ComputationKind::None && comp.encoding != EncodingKind::F32 {
             self.push(

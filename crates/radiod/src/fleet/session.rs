@@ -297,6 +297,8 @@ pub struct Configured {
     pub computation_rate_hz: Option<u16>,
     /// The localization's state encoding (port 11 ch 2 opcode 3).
     pub computation_encoding: Option<crtp::thesis::StateEncoding>,
+    /// The localization's bias estimation (port 11 ch 2 opcode 4).
+    pub bias: Option<crate::config::BiasSetting>,
     /// The agent number and parameters of the last localization update.
     pub localization: Option<(u8, LocalizationParams)>,
 }
@@ -309,6 +311,7 @@ enum ConfigChange {
     ComputationEnabled(bool),
     ComputationRate(u16),
     ComputationEncoding(crtp::thesis::StateEncoding),
+    Bias(crate::config::BiasSetting),
     Localization(u8, LocalizationParams),
 }
 
@@ -320,6 +323,7 @@ impl Configured {
             ConfigChange::ComputationEnabled(on) => self.computation_enabled = Some(on),
             ConfigChange::ComputationRate(hz) => self.computation_rate_hz = Some(hz),
             ConfigChange::ComputationEncoding(e) => self.computation_encoding = Some(e),
+            ConfigChange::Bias(b) => self.bias = Some(b),
             ConfigChange::Localization(a, p) => self.localization = Some((a, p)),
         }
     }
@@ -337,6 +341,10 @@ impl Configured {
             computation_enabled: running.then_some(c.enabled),
             computation_rate_hz: running.then_some(c.rate_hz),
             computation_encoding: c.state_encoding().filter(|_| running),
+            bias: c
+                .bias_setting()
+                .ok()
+                .filter(|_| c.kind == crate::config::ComputationKind::Localization),
             localization: match (c.kind, cf.agent) {
                 (crate::config::ComputationKind::Localization, Some(a)) => {
                     Some((a, c.localization.unwrap_or_default()))
@@ -371,6 +379,7 @@ enum Op {
     ComputationEnabled(bool),
     ComputationRate(u16),
     ComputationEncoding(crtp::thesis::StateEncoding),
+    Bias(crate::config::BiasSetting),
     ComputationParams(LocalizationParams),
     PilotBegin,
     PilotIntent(PilotIntent),
@@ -432,6 +441,7 @@ impl std::fmt::Debug for Op {
             Op::ComputationEnabled(_) => "ComputationEnabled",
             Op::ComputationRate(_) => "ComputationRate",
             Op::ComputationEncoding(_) => "ComputationEncoding",
+            Op::Bias(_) => "Bias",
             Op::ComputationParams(_) => "ComputationParams",
         })
     }
@@ -655,6 +665,16 @@ impl SessionHandle {
             }
         }
         self.op(Op::ComputationEncoding(encoding)).await
+    }
+
+    /// Port 11 ch 2 opcode 4: the localization's bias estimation. The setting comes from
+    /// [`crate::config::BiasSetting::new`], so it is in range; it takes effect from the next
+    /// step, and the hold counts from the last enable.
+    pub async fn set_bias_estimation(
+        &self,
+        bias: crate::config::BiasSetting,
+    ) -> Result<(), SessionError> {
+        self.op(Op::Bias(bias)).await
     }
 
     pub async fn set_computation_params(&self, p: LocalizationParams) -> Result<(), SessionError> {
@@ -1165,6 +1185,7 @@ impl Session {
                     Op::ComputationEnabled(on) => Some(ConfigChange::ComputationEnabled(*on)),
                     Op::ComputationRate(hz) => Some(ConfigChange::ComputationRate(*hz)),
                     Op::ComputationEncoding(e) => Some(ConfigChange::ComputationEncoding(*e)),
+                    Op::Bias(b) => Some(ConfigChange::Bias(*b)),
                     Op::ComputationParams(p) => agent.map(|a| ConfigChange::Localization(a, *p)),
                     Op::Localization(a, p) => Some(ConfigChange::Localization(*a, *p)),
                     _ => None,
@@ -1182,6 +1203,7 @@ impl Session {
                         Op::ComputationEncoding(e) => {
                             startup::set_computation_encoding(&s, e).await
                         }
+                        Op::Bias(b) => startup::set_bias_estimation(&s, b).await,
                         Op::ComputationParams(p) => match agent {
                             Some(a) => startup::send_localization_params(&s, a, p).await,
                             None => Err(InitError::Config {

@@ -420,6 +420,15 @@ impl Startup {
             if let Some(encoding) = c.state_encoding() {
                 set_computation_encoding(self, encoding).await?;
             }
+            // Written even when off: a vehicle that was not rebooted keeps what an earlier
+            // session set, and the config's setting is what this session promises.
+            if c.kind == ComputationKind::Localization {
+                let bias = c.bias_setting().map_err(|e| InitError::Config {
+                    step: "computation",
+                    reason: e.to_string(),
+                })?;
+                set_bias_estimation(self, bias).await?;
+            }
             set_computation_enabled(self, c.enabled).await?;
         }
         Ok(())
@@ -706,6 +715,14 @@ pub(crate) async fn set_computation_encoding(
         encoding,
     };
     s.configure("computation encoding", &m, 1).await
+}
+
+/// Port 11 ch 2 opcode 4, for the localization (the only computation with a range bias).
+pub(crate) async fn set_bias_estimation(
+    s: &Startup,
+    bias: crate::config::BiasSetting,
+) -> Result<(), InitError> {
+    s.configure("bias estimation", &bias.message(), 1).await
 }
 
 /// Port 11 ch 2 opcode 2.

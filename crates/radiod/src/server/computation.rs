@@ -28,10 +28,10 @@ use super::convert::{in_turn, named, required_cf, resolve};
 use super::fleet::timestamp;
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
-use crate::config::LocalizationParams;
+use crate::config::{BiasSetting, LocalizationParams};
 use crate::fleet::{CfEvent, SessionHandle};
 use crtp::message::Message;
-use crtp::thesis::{ComputationType, StateEncoding};
+use crtp::thesis::{BiasMode, ComputationType, StateEncoding};
 
 /// Messages buffered per StreamComputation stream: about half a second of four agents at
 /// the thesis's 100 Hz, plus what HTTP/2 itself buffers.
@@ -78,6 +78,39 @@ pub fn encoding_to_pb(e: StateEncoding) -> (pb::StateEncoding, i32) {
         StateEncoding::F16 => (pb::StateEncoding::F16, 0),
         StateEncoding::I16 { scale_exp } => (pb::StateEncoding::I16, i32::from(scale_exp)),
     }
+}
+
+/// The API's form of a bias setting: the mode, gain and hold.
+pub fn bias_to_pb(b: &BiasSetting) -> (pb::BiasMode, f64, f64) {
+    let mode = match b.mode {
+        BiasMode::Off => pb::BiasMode::Off,
+        BiasMode::Own => pb::BiasMode::Own,
+        BiasMode::Shared => pb::BiasMode::Shared,
+    };
+    (mode, f64::from(b.gain), f64::from(b.hold_s))
+}
+
+/// A request's bias setting, checked by the rules the config uses.
+fn bias_from_pb(
+    mode: i32,
+    gain: Option<f64>,
+    hold_s: Option<f64>,
+) -> Result<BiasSetting, Status> {
+    let mode = match pb::BiasMode::try_from(mode).unwrap_or(pb::BiasMode::Unspecified) {
+        pb::BiasMode::Unspecified => {
+            return Err(Status::invalid_argument(format!(
+                "mode {mode}: set BIAS_MODE_OFF, _OWN or _SHARED"
+            )))
+        }
+        pb::BiasMode::Off => BiasMode::Off,
+        pb::BiasMode::Own => BiasMode::Own,
+        pb::BiasMode::Shared => BiasMode::Shared,
+    };
+    // An f64 beyond f32's range becomes infinite, which the check refuses.
+    #[allow(clippy::cast_possible_truncation)]
+    let narrow = |v: f64| v as f32;
+    BiasSetting::new(mode, gain.map(narrow), hold_s.map(narrow))
+        .map_err(|e| Status::invalid_argument(e.to_string()))
 }
 
 /// A request's encoding, checked: the enum set, and an exponent in range for i16 only.
@@ -204,6 +237,10 @@ impl Computation for ComputationService {
         let written = h.status().borrow().configured.computation_encoding;
         let (encoding, scale_exp) =
             written.map_or((pb::StateEncoding::Unspecified, 0), encoding_to_pb);
+        let bias = h.status().borrow().configured.bias;
+        let (bias_mode, bias_gain, bias_hold_s) = bias
+            .as_ref()
+            .map_or((pb::BiasMode::Unspecified, 0.0, 0.0), bias_to_pb);
         Ok(Response::new(pb::GetComputationResponse {
             r#type: type_to_pb(kind) as i32,
             enabled,
@@ -211,6 +248,9 @@ impl Computation for ComputationService {
             localization,
             encoding: encoding as i32,
             scale_exp,
+            bias_mode: bias_mode as i32,
+            bias_gain,
+            bias_hold_s,
         }))
     }
 
@@ -269,6 +309,27 @@ impl Computation for ComputationService {
         }
         let names = in_turn(&hs, "written", |h| h.set_computation_encoding(encoding)).await?;
         Ok(Response::new(pb::SetComputationEncodingResponse { names }))
+    }
+
+    async fn set_bias_estimation(
+        &self,
+        request: Request<pb::SetBiasEstimationRequest>,
+    ) -> Result<Response<pb::SetBiasEstimationResponse>, Status> {
+        let r = request.into_inner();
+        let bias = bias_from_pb(r.mode, r.gain, r.hold_s)?;
+        let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
+        for h in &hs {
+            let (kind, _, _) = self.installed(h).await?;
+            if kind != ComputationType::Localization {
+                return Err(Status::failed_precondition(format!(
+                    "{}: the installed computation is {kind:?}; only the localization has a \
+                     range bias",
+                    h.name()
+                )));
+            }
+        }
+        let names = in_turn(&hs, "written", |h| h.set_bias_estimation(bias)).await?;
+        Ok(Response::new(pb::SetBiasEstimationResponse { names }))
     }
 
     async fn set_computation_params(

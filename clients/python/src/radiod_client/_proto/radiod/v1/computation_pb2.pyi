@@ -61,6 +61,44 @@ COMPUTATION_TYPE_LOCALIZATION: ComputationType.ValueType  # 2
 """Distributed localization, thesis chapter 8 (wire type 1)."""
 Global___ComputationType: _TypeAlias = ComputationType  # noqa: Y015
 
+class _BiasMode:
+    ValueType = _typing.NewType("ValueType", _builtins.int)
+    V: _TypeAlias = ValueType  # noqa: Y015
+
+class _BiasModeEnumTypeWrapper(_enum_type_wrapper._EnumTypeWrapper[_BiasMode.ValueType], _builtins.type):
+    DESCRIPTOR: _descriptor.EnumDescriptor
+    BIAS_MODE_UNSPECIFIED: _BiasMode.ValueType  # 0
+    """Not a mode; never sent by radiod. In GetComputationResponse: not known (radiod has not
+    written one since connecting, as for a computation of type NONE).
+    """
+    BIAS_MODE_OFF: _BiasMode.ValueType  # 1
+    """No estimation: eq. 8.9 as the thesis has it (a vehicle boots so)."""
+    BIAS_MODE_OWN: _BiasMode.ValueType  # 2
+    """Each agent estimates its own bias; observable only when every agent's bearing to the
+    target changes in all three directions.
+    """
+    BIAS_MODE_SHARED: _BiasMode.ValueType  # 3
+    """One bias for all agents, agreed with the neighbours like the estimate."""
+
+class BiasMode(_BiasMode, metaclass=_BiasModeEnumTypeWrapper):
+    """The localization's range-bias estimation (port 11 channel 2 opcode 4). The wire value is
+    the enum value minus one.
+    """
+
+BIAS_MODE_UNSPECIFIED: BiasMode.ValueType  # 0
+"""Not a mode; never sent by radiod. In GetComputationResponse: not known (radiod has not
+written one since connecting, as for a computation of type NONE).
+"""
+BIAS_MODE_OFF: BiasMode.ValueType  # 1
+"""No estimation: eq. 8.9 as the thesis has it (a vehicle boots so)."""
+BIAS_MODE_OWN: BiasMode.ValueType  # 2
+"""Each agent estimates its own bias; observable only when every agent's bearing to the
+target changes in all three directions.
+"""
+BIAS_MODE_SHARED: BiasMode.ValueType  # 3
+"""One bias for all agents, agreed with the neighbours like the estimate."""
+Global___BiasMode: _TypeAlias = BiasMode  # noqa: Y015
+
 class _StateEncoding:
     ValueType = _typing.NewType("ValueType", _builtins.int)
     V: _TypeAlias = ValueType  # noqa: Y015
@@ -199,6 +237,9 @@ class GetComputationResponse(_message.Message):
     LOCALIZATION_FIELD_NUMBER: _builtins.int
     ENCODING_FIELD_NUMBER: _builtins.int
     SCALE_EXP_FIELD_NUMBER: _builtins.int
+    BIAS_MODE_FIELD_NUMBER: _builtins.int
+    BIAS_GAIN_FIELD_NUMBER: _builtins.int
+    BIAS_HOLD_S_FIELD_NUMBER: _builtins.int
     type: Global___ComputationType.ValueType
     """The installed computation."""
     enabled: _builtins.bool
@@ -211,6 +252,13 @@ class GetComputationResponse(_message.Message):
     """
     scale_exp: _builtins.int
     """With STATE_ENCODING_I16: the step's exponent, -24 to 8. Otherwise 0."""
+    bias_mode: Global___BiasMode.ValueType
+    """The bias estimation radiod last wrote (the config's at connect, or SetBiasEstimation's
+    since); UNSPECIFIED when it has written none.
+    """
+    bias_gain: _builtins.float
+    """Its gain and hold (s); 0 with BIAS_MODE_OFF or UNSPECIFIED."""
+    bias_hold_s: _builtins.float
     @_builtins.property
     def localization(self) -> Global___LocalizationParams:
         """The localization parameters radiod last wrote, if it has since connecting (the firmware
@@ -226,10 +274,13 @@ class GetComputationResponse(_message.Message):
         localization: Global___LocalizationParams | None = ...,
         encoding: Global___StateEncoding.ValueType = ...,
         scale_exp: _builtins.int = ...,
+        bias_mode: Global___BiasMode.ValueType = ...,
+        bias_gain: _builtins.float = ...,
+        bias_hold_s: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["localization", b"localization"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["enabled", b"enabled", "encoding", b"encoding", "localization", b"localization", "rate_hz", b"rate_hz", "scale_exp", b"scale_exp", "type", b"type"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["bias_gain", b"bias_gain", "bias_hold_s", b"bias_hold_s", "bias_mode", b"bias_mode", "enabled", b"enabled", "encoding", b"encoding", "localization", b"localization", "rate_hz", b"rate_hz", "scale_exp", b"scale_exp", "type", b"type"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -463,6 +514,81 @@ class SetComputationEncodingResponse(_message.Message):
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
 Global___SetComputationEncodingResponse: _TypeAlias = SetComputationEncodingResponse  # noqa: Y015
+
+@_typing.final
+class SetBiasEstimationRequest(_message.Message):
+    """Request for Computation.SetBiasEstimation."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    TARGET_FIELD_NUMBER: _builtins.int
+    LEASE_ID_FIELD_NUMBER: _builtins.int
+    MODE_FIELD_NUMBER: _builtins.int
+    GAIN_FIELD_NUMBER: _builtins.int
+    HOLD_S_FIELD_NUMBER: _builtins.int
+    lease_id: _builtins.str
+    """A lease covering every one of them."""
+    mode: Global___BiasMode.ValueType
+    """The mode. Required."""
+    gain: _builtins.float
+    """The bias's gain, in (0, 10]; unset: radiod's default (docs/localization.md, "A gain
+    schedule"). Not with BIAS_MODE_OFF.
+    """
+    hold_s: _builtins.float
+    """The schedule's hold: the bias stays at 0 for this long (s of the computation's own time)
+    after each enable, 0 to 60; unset: radiod's default. Not with BIAS_MODE_OFF.
+    """
+    @_builtins.property
+    def target(self) -> _common_pb2.Target:
+        """Which Crazyflies."""
+
+    def __init__(
+        self,
+        *,
+        target: _common_pb2.Target | None = ...,
+        lease_id: _builtins.str = ...,
+        mode: Global___BiasMode.ValueType = ...,
+        gain: _builtins.float | None = ...,
+        hold_s: _builtins.float | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_gain", b"_gain", "_hold_s", b"_hold_s", "gain", b"gain", "hold_s", b"hold_s", "target", b"target"]  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_gain", b"_gain", "_hold_s", b"_hold_s", "gain", b"gain", "hold_s", b"hold_s", "lease_id", b"lease_id", "mode", b"mode", "target", b"target"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    _WhichOneofReturnType__gain: _TypeAlias = _typing.Literal["gain"]  # noqa: Y015
+    _WhichOneofArgType__gain: _TypeAlias = _typing.Literal["_gain", b"_gain"]  # noqa: Y015
+    _WhichOneofReturnType__hold_s: _TypeAlias = _typing.Literal["hold_s"]  # noqa: Y015
+    _WhichOneofArgType__hold_s: _TypeAlias = _typing.Literal["_hold_s", b"_hold_s"]  # noqa: Y015
+    @_typing.overload
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__gain) -> _WhichOneofReturnType__gain | None: ...
+    @_typing.overload
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__hold_s) -> _WhichOneofReturnType__hold_s | None: ...
+
+Global___SetBiasEstimationRequest: _TypeAlias = SetBiasEstimationRequest  # noqa: Y015
+
+@_typing.final
+class SetBiasEstimationResponse(_message.Message):
+    """Response of Computation.SetBiasEstimation."""
+
+    DESCRIPTOR: _descriptor.Descriptor
+
+    NAMES_FIELD_NUMBER: _builtins.int
+    @_builtins.property
+    def names(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
+        """The Crazyflies changed, sorted."""
+
+    def __init__(
+        self,
+        *,
+        names: _abc.Iterable[_builtins.str] | None = ...,
+    ) -> None: ...
+    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["names", b"names"]  # noqa: Y015
+    def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
+    def WhichOneof(self, oneof_group: _Never) -> None: ...
+
+Global___SetBiasEstimationResponse: _TypeAlias = SetBiasEstimationResponse  # noqa: Y015
 
 @_typing.final
 class StreamComputationRequest(_message.Message):

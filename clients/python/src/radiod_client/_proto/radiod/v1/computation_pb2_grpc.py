@@ -60,6 +60,11 @@ class ComputationStub:
                 request_serializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingRequest.SerializeToString,
                 response_deserializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingResponse.FromString,
                 _registered_method=True)
+        self.SetBiasEstimation = channel.unary_unary(
+                '/radiod.v1.Computation/SetBiasEstimation',
+                request_serializer=radiod_dot_v1_dot_computation__pb2.SetBiasEstimationRequest.SerializeToString,
+                response_deserializer=radiod_dot_v1_dot_computation__pb2.SetBiasEstimationResponse.FromString,
+                _registered_method=True)
         self.StreamComputation = channel.unary_stream(
                 '/radiod.v1.Computation/StreamComputation',
                 request_serializer=radiod_dot_v1_dot_computation__pb2.StreamComputationRequest.SerializeToString,
@@ -126,6 +131,22 @@ class ComputationServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def SetBiasEstimation(self, request, context):
+        """Set the localization's on-board estimation of the ranges' constant bias (port 11
+        channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
+        one shared by all agents, with its gain and the gain schedule's hold. It takes effect
+        from the computation's next step; the hold counts from the last enable. In the shared
+        mode every agent must be in it (the state's last field changes meaning). Each vehicle
+        logs its estimate as comp.bias. A reconnect writes the config's setting again.
+
+        Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
+        a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
+        the localization), plus the common ones.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def StreamComputation(self, request, context):
         """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
         emulated network does with it (delivered to a neighbour, or dropped and why). Bounded: a
@@ -165,6 +186,11 @@ def add_ComputationServicer_to_server(servicer, server):
                     servicer.SetComputationEncoding,
                     request_deserializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingRequest.FromString,
                     response_serializer=radiod_dot_v1_dot_computation__pb2.SetComputationEncodingResponse.SerializeToString,
+            ),
+            'SetBiasEstimation': grpc.unary_unary_rpc_method_handler(
+                    servicer.SetBiasEstimation,
+                    request_deserializer=radiod_dot_v1_dot_computation__pb2.SetBiasEstimationRequest.FromString,
+                    response_serializer=radiod_dot_v1_dot_computation__pb2.SetBiasEstimationResponse.SerializeToString,
             ),
             'StreamComputation': grpc.unary_stream_rpc_method_handler(
                     servicer.StreamComputation,
@@ -308,6 +334,33 @@ class Computation:
             '/radiod.v1.Computation/SetComputationEncoding',
             radiod_dot_v1_dot_computation__pb2.SetComputationEncodingRequest.SerializeToString,
             radiod_dot_v1_dot_computation__pb2.SetComputationEncodingResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def SetBiasEstimation(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/radiod.v1.Computation/SetBiasEstimation',
+            radiod_dot_v1_dot_computation__pb2.SetBiasEstimationRequest.SerializeToString,
+            radiod_dot_v1_dot_computation__pb2.SetBiasEstimationResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -83,6 +83,18 @@ class ComputationStub:
     STATE_ENCODING_I16, or outside -24 to 8), FAILED_PRECONDITION (the installed computation
     is not the localization), plus the common ones.
     """
+    SetBiasEstimation: _grpc.UnaryUnaryMultiCallable[_computation_pb2.SetBiasEstimationRequest, _computation_pb2.SetBiasEstimationResponse]
+    """Set the localization's on-board estimation of the ranges' constant bias (port 11
+    channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
+    one shared by all agents, with its gain and the gain schedule's hold. It takes effect
+    from the computation's next step; the hold counts from the last enable. In the shared
+    mode every agent must be in it (the state's last field changes meaning). Each vehicle
+    logs its estimate as comp.bias. A reconnect writes the config's setting again.
+
+    Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
+    a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
+    the localization), plus the common ones.
+    """
     StreamComputation: _grpc.UnaryStreamMultiCallable[_computation_pb2.StreamComputationRequest, _computation_pb2.StreamComputationResponse]
     """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
     emulated network does with it (delivered to a neighbour, or dropped and why). Bounded: a
@@ -131,6 +143,18 @@ class ComputationAsyncStub(ComputationStub):
     Errors: INVALID_ARGUMENT (encoding unset; scale_exp set for an encoding other than
     STATE_ENCODING_I16, or outside -24 to 8), FAILED_PRECONDITION (the installed computation
     is not the localization), plus the common ones.
+    """
+    SetBiasEstimation: _aio.UnaryUnaryMultiCallable[_computation_pb2.SetBiasEstimationRequest, _computation_pb2.SetBiasEstimationResponse]  # type: ignore[assignment]
+    """Set the localization's on-board estimation of the ranges' constant bias (port 11
+    channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
+    one shared by all agents, with its gain and the gain schedule's hold. It takes effect
+    from the computation's next step; the hold counts from the last enable. In the shared
+    mode every agent must be in it (the state's last field changes meaning). Each vehicle
+    logs its estimate as comp.bias. A reconnect writes the config's setting again.
+
+    Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
+    a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
+    the localization), plus the common ones.
     """
     StreamComputation: _aio.UnaryStreamMultiCallable[_computation_pb2.StreamComputationRequest, _computation_pb2.StreamComputationResponse]  # type: ignore[assignment]
     """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
@@ -207,6 +231,24 @@ class ComputationServicer(metaclass=_abc_1.ABCMeta):
         Errors: INVALID_ARGUMENT (encoding unset; scale_exp set for an encoding other than
         STATE_ENCODING_I16, or outside -24 to 8), FAILED_PRECONDITION (the installed computation
         is not the localization), plus the common ones.
+        """
+
+    @_abc_1.abstractmethod
+    def SetBiasEstimation(
+        self,
+        request: _computation_pb2.SetBiasEstimationRequest,
+        context: _ServicerContext,
+    ) -> _typing.Union[_computation_pb2.SetBiasEstimationResponse, _abc.Awaitable[_computation_pb2.SetBiasEstimationResponse]]:
+        """Set the localization's on-board estimation of the ranges' constant bias (port 11
+        channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
+        one shared by all agents, with its gain and the gain schedule's hold. It takes effect
+        from the computation's next step; the hold counts from the last enable. In the shared
+        mode every agent must be in it (the state's last field changes meaning). Each vehicle
+        logs its estimate as comp.bias. A reconnect writes the config's setting again.
+
+        Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
+        a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
+        the localization), plus the common ones.
         """
 
     @_abc_1.abstractmethod
