@@ -283,11 +283,21 @@ fn fleet_status_flight_and_errors_against_sim_4() {
     assert_eq!(code(&bad), Some(3), "an exponent for f16: {bad:?}");
     d.ok(&["compute", "encoding", "f32", "cf2"]);
     // The bias estimation: set, read back, a gain out of range refused before the air.
-    d.ok(&["compute", "bias", "shared", "cf2", "--gain", "0.5", "--hold", "4"]);
+    d.ok(&[
+        "compute", "bias", "shared", "cf2", "--gain", "0.5", "--hold", "4",
+    ]);
     let cf2 = d.json_lines(&["compute", "show", "cf2"]);
     assert_eq!(
-        (&cf2[0]["bias_mode"], &cf2[0]["bias_gain"], &cf2[0]["bias_hold_s"]),
-        (&Value::from("BIAS_MODE_SHARED"), &Value::from(0.5), &Value::from(4.0)),
+        (
+            &cf2[0]["bias_mode"],
+            &cf2[0]["bias_gain"],
+            &cf2[0]["bias_hold_s"]
+        ),
+        (
+            &Value::from("BIAS_MODE_SHARED"),
+            &Value::from(0.5),
+            &Value::from(4.0)
+        ),
         "{cf2:?}"
     );
     let bad = d.run(&["compute", "bias", "own", "cf2", "--gain", "11"]);

@@ -11,7 +11,8 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use radiod::config::{
-    ComputationConfig, ComputationKind, Config, EncodingKind, LocalizationParams, Topology,
+    ComputationConfig, ComputationKind, Config, EncodingKind, LocalizationParams, LogBlock,
+    Topology,
 };
 use radiod::daemon::{Daemon, DaemonOptions};
 use radiod::fleet::SessionState;
@@ -34,6 +35,16 @@ fn dist(a: [f64; 3], b: [f64; 3]) -> f64 {
 /// Starts the daemon on `config` with exact UWB ranges to `target` (NED, m), agents on the floor
 /// on a 1 m grid, on simulated Crazyradio(s) of `dongle`, the tags ranging in turn.
 async fn start(config: Config, target: [f64; 3], dongle: SimDongle) -> (Daemon, tempfile::TempDir) {
+    start_biased(config, target, dongle, 0.0).await
+}
+
+/// [`start`] with a constant `bias_m` on every range (still no noise).
+async fn start_biased(
+    config: Config,
+    target: [f64; 3],
+    dongle: SimDongle,
+    bias_m: f64,
+) -> (Daemon, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
     let mut config = config;
     config.daemon.recording_dir = dir.path().join("rec");
@@ -47,7 +58,7 @@ async fn start(config: Config, target: [f64; 3], dongle: SimDongle) -> (Daemon, 
     let uwb = UwbConfig::default();
     let tags = config.agents().len().max(4) as f64;
     options.sim.world.uwb = Some(UwbConfig {
-        bias_m: 0.0,
+        bias_m,
         noise_std_m: 0.0,
         target_position_ned_m: Vec3::new(target[0], target[1], target[2]),
         rate_hz: 1e9 / (tags * uwb.tdma_slot_ns as f64),
@@ -130,6 +141,75 @@ async fn four_agents_through_the_daemon_find_the_target_within_2_cm_in_10_s() {
     }
     assert_eq!(s.input_dropped, 0);
     assert_eq!(s.router.unaccounted(), 0);
+    d.stop().await;
+}
+
+/// What a lab does with the bias estimation: the config's `computation.bias_mode = "shared"`
+/// with `bias_gain = 0.3` (the default 0.1 is slow on this static layout; the hold is left at
+/// its default, 6 s) on four agents through the daemon, every range
+/// +0.3 m long, and each vehicle's `comp.bias` read over the log path (a 10 Hz log block, as
+/// telemetry, the recorder and cfclient see it). Every agent's estimate must come within 2 cm
+/// of the injected 0.3 m and stay there for 1 s, within 25 s of simulated time; with the mode
+/// off `comp.bias` stays 0, so the check fails when the config's setting is not written.
+#[tokio::test(start_paused = true)]
+async fn the_bias_estimate_read_over_the_log_path_finds_the_injected_bias() {
+    let mut config = Config::sim(4);
+    for cf in &mut config.crazyflies {
+        cf.computation.bias_mode = crtp::thesis::BiasMode::Shared;
+        cf.computation.bias_gain = Some(0.3);
+        cf.log.push(LogBlock {
+            name: "bias".into(),
+            period_ms: 100,
+            variables: vec!["comp.bias".into()],
+        });
+    }
+    let (d, _dir) = start_biased(config, TARGET, SimDongle::Pa, 0.3).await;
+    let states = d.wait_started(Duration::from_secs(60)).await;
+    assert!(
+        states.values().all(|s| *s == SessionState::Ready),
+        "{states:?}"
+    );
+    let mut events: Vec<_> = ["cf1", "cf2", "cf3", "cf4"]
+        .iter()
+        .map(|n| d.session(n).unwrap().subscribe())
+        .collect();
+    let start = tokio::time::Instant::now();
+    let mut latest = [f64::NAN; 4];
+    let mut within_since = None;
+    loop {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        for (i, rx) in events.iter_mut().enumerate() {
+            loop {
+                match rx.try_recv() {
+                    Ok(radiod::fleet::CfEvent::Log { block, values, .. }) if block == "bias" => {
+                        if let Some((_, v)) = values.iter().find(|(n, _)| n == "comp.bias") {
+                            latest[i] = *v;
+                        }
+                    }
+                    Ok(_) | Err(TryRecvError::Lagged(_)) => {}
+                    Err(_) => break,
+                }
+            }
+        }
+        let now = tokio::time::Instant::now();
+        let near = latest.iter().all(|b| (b - 0.3).abs() <= 0.02);
+        match (near, within_since) {
+            (true, None) => within_since = Some(now),
+            (false, _) => within_since = None,
+            _ => {}
+        }
+        if within_since.is_some_and(|w| now - w >= Duration::from_secs(1)) {
+            break;
+        }
+        assert!(
+            now - start < Duration::from_secs(25),
+            "comp.bias not within 2 cm of 0.3 m: {latest:?}"
+        );
+    }
+    println!(
+        "comp.bias over the log path: within 2 cm of 0.3 m after {:?}: {latest:?}",
+        within_since.unwrap() - start
+    );
     d.stop().await;
 }
 
@@ -236,7 +316,8 @@ async fn the_shared_bias_estimate_brings_the_biased_flight_test_within_10_cm() {
         climb_m: 0.5,
     });
     cfg.bias_mode = crtp::thesis::BiasMode::Shared;
-    cfg.bias_gain = 0.03;
+    cfg.bias_gain = radiod::config::DEFAULT_BIAS_GAIN;
+    cfg.bias_hold_s = radiod::config::DEFAULT_BIAS_HOLD_S;
     let r = run(&cfg).await.unwrap();
     assert!(r.worst_final_error_m() < 0.10, "{:?}", r.final_error_m);
     // The last field of each state is the agent's bias estimate in this mode.

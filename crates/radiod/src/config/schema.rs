@@ -701,9 +701,12 @@ fn is_bias_off(m: &crtp::thesis::BiasMode) -> bool {
     *m == crtp::thesis::BiasMode::Off
 }
 
-/// `computation.bias_gain` when a bias mode is on and the key is absent: the gain of the
-/// schedule that met both of issue 18's targets (`docs/localization.md`, "A gain schedule").
-pub const DEFAULT_BIAS_GAIN: f32 = 0.3;
+/// `computation.bias_gain` when a bias mode is on and the key is absent. With
+/// [`DEFAULT_BIAS_HOLD_S`] it brought the biased flight test within 10 cm (5.8 cm) without
+/// settling on the wrong equilibrium, and did better in the static test (0.27 m, still
+/// converging at 20 s) than the constant 0.03 that also meets the flight target (0.38 m);
+/// no gain and hold met both targets (`docs/localization.md`, "A gain schedule").
+pub const DEFAULT_BIAS_GAIN: f32 = 0.1;
 /// `computation.bias_hold_s` when a bias mode is on and the key is absent (same source).
 pub const DEFAULT_BIAS_HOLD_S: f32 = 6.0;
 
@@ -718,7 +721,9 @@ pub struct BiasSetting {
 /// Why a bias setting was refused (config, API and session share the rules).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum BiasSettingError {
-    #[error("bias gain {0} is outside (0, 10] (a gain of 0 never moves the estimate: use mode off)")]
+    #[error(
+        "bias gain {0} is outside (0, 10] (a gain of 0 never moves the estimate: use mode off)"
+    )]
     Gain(f32),
     #[error("bias hold {0} s is outside 0-60 s")]
     Hold(f32),

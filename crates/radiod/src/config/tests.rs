@@ -1434,7 +1434,11 @@ fn the_bias_estimation_keys_are_checked_by_line() {
             "agent = 0\n\n[crazyflie.computation]\ntype = \"localization\"\n{extra}"
         ))
     };
-    let bias = |extra: &str| load(&c(extra)).unwrap().crazyflies[0].computation.bias_setting();
+    let bias = |extra: &str| {
+        load(&c(extra)).unwrap().crazyflies[0]
+            .computation
+            .bias_setting()
+    };
     assert_eq!(bias(""), Ok(BiasSetting::OFF));
     // The mode alone takes the documented schedule.
     assert_eq!(
@@ -1454,13 +1458,22 @@ fn the_bias_estimation_keys_are_checked_by_line() {
         })
     );
     let e = err(&c("bias_mode = \"shared\"\nbias_gain = 0.0\n"));
-    assert!(e.contains("computation.bias_gain: 0 is out of range: (0, 10]"), "{e}");
+    assert!(
+        e.contains("computation.bias_gain: 0 is out of range: (0, 10]"),
+        "{e}"
+    );
     let e = err(&c("bias_mode = \"shared\"\nbias_gain = 10.5\n"));
     assert!(e.contains("computation.bias_gain"), "{e}");
     let e = err(&c("bias_mode = \"shared\"\nbias_hold_s = 61.0\n"));
-    assert!(e.contains("computation.bias_hold_s: 61 is out of range: 0-60 s"), "{e}");
+    assert!(
+        e.contains("computation.bias_hold_s: 61 is out of range: 0-60 s"),
+        "{e}"
+    );
     let e = err(&c("bias_gain = 0.1\n"));
-    assert!(e.contains("computation.bias_gain") && e.contains("off"), "{e}");
+    assert!(
+        e.contains("computation.bias_gain") && e.contains("off"),
+        "{e}"
+    );
     let e = err(&c("bias_mode = \"both\"\n"));
     assert!(e.contains("both"), "{e}");
     let e = err(&one_cf(

@@ -91,11 +91,7 @@ pub fn bias_to_pb(b: &BiasSetting) -> (pb::BiasMode, f64, f64) {
 }
 
 /// A request's bias setting, checked by the rules the config uses.
-fn bias_from_pb(
-    mode: i32,
-    gain: Option<f64>,
-    hold_s: Option<f64>,
-) -> Result<BiasSetting, Status> {
+fn bias_from_pb(mode: i32, gain: Option<f64>, hold_s: Option<f64>) -> Result<BiasSetting, Status> {
     let mode = match pb::BiasMode::try_from(mode).unwrap_or(pb::BiasMode::Unspecified) {
         pb::BiasMode::Unspecified => {
             return Err(Status::invalid_argument(format!(
