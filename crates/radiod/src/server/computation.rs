@@ -103,7 +103,6 @@ fn bias_from_pb(mode: i32, gain: Option<f64>, hold_s: Option<f64>) -> Result<Bia
         pb::BiasMode::Shared => BiasMode::Shared,
     };
     // An f64 beyond f32's range becomes infinite, which the check refuses.
-    #[allow(clippy::cast_possible_truncation)]
     let narrow = |v: f64| v as f32;
     BiasSetting::new(mode, gain.map(narrow), hold_s.map(narrow))
         .map_err(|e| Status::invalid_argument(e.to_string()))
