@@ -102,6 +102,7 @@ methods! {
     SetComputationRate => "Computation/SetComputationRate",
     SetComputationParams => "Computation/SetComputationParams",
     SetComputationEncoding => "Computation/SetComputationEncoding",
+    SetBiasEstimation => "Computation/SetBiasEstimation",
     GetLogToc => "Log/GetLogToc",
     ReconnectCf => "Fleet/ReconnectCf",
 }
@@ -591,6 +592,7 @@ mod zenoh_side {
             M::SetComputationRate => call(p, |r| computation.set_computation_rate(r)).await,
             M::SetComputationParams => call(p, |r| computation.set_computation_params(r)).await,
             M::SetComputationEncoding => call(p, |r| computation.set_computation_encoding(r)).await,
+            M::SetBiasEstimation => call(p, |r| computation.set_bias_estimation(r)).await,
             M::GetLogToc => call(p, |r| log.get_log_toc(r)).await,
             M::ReconnectCf => call(p, |r| fleet.reconnect_cf(r)).await,
         }?;
