@@ -257,8 +257,11 @@ class GetComputationResponse(_message.Message):
     since); UNSPECIFIED when it has written none.
     """
     bias_gain: _builtins.float
-    """Its gain and hold (s); 0 with BIAS_MODE_OFF or UNSPECIFIED."""
+    """Its gain; 0 with BIAS_MODE_OFF or UNSPECIFIED."""
     bias_hold_s: _builtins.float
+    """Its hold (s): how long after an enable the estimate stays at 0; 0 with BIAS_MODE_OFF or
+    UNSPECIFIED.
+    """
     @_builtins.property
     def localization(self) -> Global___LocalizationParams:
         """The localization parameters radiod last wrote, if it has since connecting (the firmware
