@@ -7,14 +7,12 @@
 //! Prints one row per (profile, controller, axis) with rise time, overshoot, settling times,
 //! final error and, if it left the bounds, when; then the lift at full thrust and 3.7 V.
 
-use sim::firmware::thesis::{step_response, Axis, StepExperiment};
-use sim::firmware::{
-    encode_position, ControllerType, Firmware, FirmwareConfig, Port12Setpoint, ThrustCompensation,
-};
+use sim::firmware::thesis::{bypass_motor_commands, step_response, Axis, StepExperiment};
+use sim::firmware::{ControllerType, FirmwareConfig, ThrustCompensation};
 use sim::params::{AeroParams, CF2_REALISTIC, GRAVITY_M_S2, THESIS_240MAH};
 use sim::powertrain::Powertrain;
 use sim::rng::{Rng, Stream};
-use sim::{ImuSample, Profile, SimTime};
+use sim::Profile;
 
 /// The seed every row flies (chapter 7's set-up in docs/sim.md).
 const SEED: u64 = 7;
@@ -26,26 +24,7 @@ fn opt(v: Option<f64>) -> String {
 /// The lift (g) of the four motors at full base thrust through the C core at 3.7 V, with the
 /// given powertrain's steady-state speeds and each rotor's own K_t.
 fn lift_g(pt: &Powertrain, comp: ThrustCompensation) -> Result<f64, Box<dyn std::error::Error>> {
-    let mut fw = Firmware::new(FirmwareConfig {
-        controller: ControllerType::Bypass,
-        thrust_compensation: comp,
-        ..FirmwareConfig::default()
-    })?;
-    let now = SimTime::from_millis(10);
-    fw.handle_packet(now, 12, 0, &encode_position([0.0, 0.0, -1.0], 0.0));
-    let sp = Port12Setpoint {
-        position_ned_m: [0.0, 0.0, -1.0],
-        base_thrust: u16::MAX,
-        flags: crtp::thesis::FLAG_ARM,
-        ..Port12Setpoint::default()
-    };
-    fw.handle_packet(now, 12, 1, &sp.encode());
-    let level = ImuSample {
-        time: now,
-        gyro_sensor_rad_s: [0.0; 3],
-        accel_sensor_m_s2: [0.0, 0.0, 9.81],
-    };
-    let m = fw.step_500hz(now, &level, 3.7);
+    let m = bypass_motor_commands(comp, u16::MAX, 3.7)?;
     let n: f64 = m
         .iter()
         .enumerate()

@@ -8,13 +8,12 @@
 //! `steps.csv` (the metrics table), `fig_5_3.csv` (motor command against commanded thrust for
 //! both compensation methods at 3.2, 3.7 and 4.1 V).
 
-use sim::firmware::thesis::{discharge, step_response, Axis, DischargeExperiment, StepExperiment};
-use sim::firmware::{
-    encode_position, ControllerType, Firmware, FirmwareConfig, Port12Setpoint, Scenario,
-    ThrustCompensation,
+use sim::firmware::thesis::{
+    bypass_motor_commands, discharge, step_response, Axis, DischargeExperiment, StepExperiment,
 };
+use sim::firmware::{ControllerType, FirmwareConfig, Scenario, ThrustCompensation};
 use sim::params::{THESIS_240MAH, THESIS_380MAH};
-use sim::{ImuSample, Profile, SimTime, WorldConfig};
+use sim::{Profile, WorldConfig};
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
@@ -49,27 +48,11 @@ fn bypass_motor_command(
     cmd: u16,
     vbat_v: f32,
 ) -> Result<u16, Box<dyn std::error::Error>> {
-    let mut fw = Firmware::new(FirmwareConfig {
-        controller: ControllerType::Bypass,
-        thrust_compensation: comp,
-        ..FirmwareConfig::default()
-    })?;
-    let now = SimTime::from_millis(10);
-    fw.handle_packet(now, 12, 0, &encode_position([0.0, 0.0, -1.0], 0.0));
-    let sp = Port12Setpoint {
-        position_ned_m: [0.0, 0.0, -1.0],
-        base_thrust: cmd.max(1),
-        flags: crtp::thesis::FLAG_ARM,
-        ..Port12Setpoint::default()
-    };
-    fw.handle_packet(now, 12, 1, &sp.encode());
-    let level = ImuSample {
-        time: now,
-        gyro_sensor_rad_s: [0.0; 3],
-        accel_sensor_m_s2: [0.0, 0.0, 9.81],
-    };
-    let m = fw.step_500hz(now, &level, vbat_v);
-    Ok(if cmd == 0 { 0 } else { m[0] })
+    Ok(if cmd == 0 {
+        0
+    } else {
+        bypass_motor_commands(comp, cmd, vbat_v)?[0]
+    })
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {

@@ -3,15 +3,13 @@
 //! and `docs/sim.md` compares them with the thesis. Times are simulated, never wall time.
 
 use sim::firmware::thesis::{
-    discharge, step_response, Axis, DischargeExperiment, StepExperiment, StepRun,
+    bypass_motor_commands, discharge, step_response, Axis, DischargeExperiment, StepExperiment,
+    StepRun,
 };
-use sim::firmware::{
-    encode_position, ControllerType, Firmware, FirmwareConfig, Port12Setpoint, Scenario,
-    ThrustCompensation,
-};
+use sim::firmware::{ControllerType, FirmwareConfig, Port12Setpoint, Scenario, ThrustCompensation};
 use sim::params::{GRAVITY_M_S2, THESIS_240MAH};
 use sim::powertrain::Powertrain;
-use sim::{ImuConfig, ImuSample, SimTime, Vec3, WorldConfig};
+use sim::{ImuConfig, SimTime, Vec3, WorldConfig};
 
 fn sgsf() -> FirmwareConfig {
     FirmwareConfig {
@@ -126,27 +124,7 @@ fn stock_remap_ceiling_lifts_37_g_and_eq_5_2_lifts_49_g_at_3v7() {
     // with the battery at 3.7V"; with eq 5.2, "49 grams". Full base thrust through the C core
     // (bypass controller), then the motor model's steady-state thrust for that command.
     let lift_g = |comp| {
-        let mut fw = Firmware::new(FirmwareConfig {
-            controller: ControllerType::Bypass,
-            thrust_compensation: comp,
-            ..FirmwareConfig::default()
-        })
-        .unwrap();
-        let now = SimTime::from_millis(10);
-        fw.handle_packet(now, 12, 0, &encode_position([0.0, 0.0, -1.0], 0.0));
-        let sp = Port12Setpoint {
-            position_ned_m: [0.0, 0.0, -1.0],
-            base_thrust: u16::MAX,
-            flags: crtp::thesis::FLAG_ARM,
-            ..Port12Setpoint::default()
-        };
-        fw.handle_packet(now, 12, 1, &sp.encode());
-        let level = ImuSample {
-            time: now,
-            gyro_sensor_rad_s: [0.0; 3],
-            accel_sensor_m_s2: [0.0, 0.0, 9.81],
-        };
-        let m = fw.step_500hz(now, &level, 3.7);
+        let m = bypass_motor_commands(comp, u16::MAX, 3.7).unwrap();
         let pt = Powertrain::new(&THESIS_240MAH);
         m.iter()
             .map(|&c| pt.thrust_n(pt.steady_state_speed_rad_s(c, 3.7)))

@@ -4,9 +4,13 @@
 //! caller's business (`examples/thesis_report.rs`).
 
 use super::metrics::{step_metrics, StepMetrics};
-use super::{FirmwareConfig, Port12Setpoint, Scenario, ScenarioError};
+use super::{
+    encode_position, ControllerType, Firmware, FirmwareConfig, FirmwareError, Port12Setpoint,
+    Scenario, ScenarioError, ThrustCompensation,
+};
 use crate::battery::BatteryConfig;
 use crate::math::Vec3;
+use crate::sensors::ImuSample;
 use crate::time::SimTime;
 use crate::world::WorldConfig;
 
@@ -274,4 +278,35 @@ pub fn discharge(e: &DischargeExperiment) -> Result<Run, ScenarioError> {
         }
     }
     Ok(run)
+}
+
+/// The four motor commands the C core writes for `base_thrust` at `battery_v`, armed, level and
+/// at its position setpoint, with the bypass controller and the given thrust compensation: one
+/// 500 Hz step of a fresh core. Section 5.3.1's lift figures and the thrust-compensation
+/// checks start from it.
+pub fn bypass_motor_commands(
+    thrust_compensation: ThrustCompensation,
+    base_thrust: u16,
+    battery_v: f32,
+) -> Result<[u16; 4], FirmwareError> {
+    let mut fw = Firmware::new(FirmwareConfig {
+        controller: ControllerType::Bypass,
+        thrust_compensation,
+        ..FirmwareConfig::default()
+    })?;
+    let now = SimTime::from_millis(10);
+    fw.handle_packet(now, 12, 0, &encode_position([0.0, 0.0, -1.0], 0.0));
+    let sp = Port12Setpoint {
+        position_ned_m: [0.0, 0.0, -1.0],
+        base_thrust,
+        flags: crtp::thesis::FLAG_ARM,
+        ..Port12Setpoint::default()
+    };
+    fw.handle_packet(now, 12, 1, &sp.encode());
+    let level = ImuSample {
+        time: now,
+        gyro_sensor_rad_s: [0.0; 3],
+        accel_sensor_m_s2: [0.0, 0.0, 9.81],
+    };
+    Ok(fw.step_500hz(now, &level, battery_v))
 }
