@@ -10,7 +10,8 @@
 //! `Crazyflie::exchange` is for radiod's radio model).
 //!
 //! The loop paces the sans-IO [`sim::crazyflie::Fleet`] against the wall clock (`--speed` ×
-//! real time); this binary is the only place with a clock, sockets or signals. Each vehicle's
+//! real time); this binary is the only place with a clock, sockets or signals. A fleet the
+//! machine cannot step that fast runs slower than asked, and says so on stderr ([`pace`]). Each vehicle's
 //! position data comes from the sim's motion-capture model unless `--no-mocap-feed`.
 //!
 //! With `--natnet ADDR` and/or `--vrpn ADDR` the same mocap frames (true pose plus the
@@ -25,6 +26,7 @@
 //! vanishing) are refused at start.
 
 mod mocap_net;
+mod pace;
 
 use anyhow::{bail, Context, Result};
 use clap::Parser;
@@ -283,6 +285,7 @@ fn main() -> Result<()> {
     let dt_ns = fleet.world().dt_ns();
     let mut buf = [0u8; 64];
     let mut send_errors = 0u64;
+    let mut pace = pace::Pace::default();
     loop {
         if stop_rx.try_recv().is_ok() {
             break;
@@ -362,13 +365,23 @@ fn main() -> Result<()> {
                 }
             }
         }
+        let sim_ns = fleet.now().as_nanos();
+        if let Some(e) = pace.observe(wall.as_nanos() as u64, wall_ns, sim_ns) {
+            eprintln!("{}", pace::Pace::message(e, fleet.len(), args.speed));
+        }
         if steps == 0 {
             // Ahead of the wall clock: wait about one step.
             let ns = (dt_ns as f64 / args.speed) as u64;
             std::thread::sleep(Duration::from_nanos(ns.clamp(100_000, 2_000_000)));
         }
     }
-    eprintln!("cfsim: stopped at {}", fleet.now());
+    let wall = start.elapsed().as_secs_f64();
+    eprintln!(
+        "cfsim: stopped at {} after {wall:.1} s of wall time ({:.2}x real time; asked {}x)",
+        fleet.now(),
+        fleet.now().as_nanos() as f64 / 1e9 / wall.max(1e-9),
+        args.speed
+    );
     for i in 0..fleet.len() {
         let c = fleet.crazyflie(i)?.counters();
         eprintln!(
