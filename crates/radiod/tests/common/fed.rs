@@ -56,7 +56,6 @@ impl Host {
             .args(["--federation-listen", &zenoh])
             .args(["--federation-lease-ms", &LEASE.as_millis().to_string()])
             .args(["--log", "info,zenoh=warn"])
-            .args(extra)
             .arg("--recording-dir")
             .arg(dir.join(format!("{name}-rec")));
         for e in connect {
