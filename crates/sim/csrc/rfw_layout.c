@@ -35,7 +35,8 @@ void rfw_sim_counters(const rfw_vehicle *v, rfw_counters *out)
 /* rfw_get_log for the stock emulation's telemetry, which reads the core on every 500 Hz tick:
  * the same fields but the PID terms (p, i, d), the SGSF vectors and the localization's a and
  * mu, which it never reads and which keep what the caller put there; and no clearing of the
- * whole struct first. */
+ * whole struct first. A field added to rfw_log and rfw_get_log must be added here too, or the
+ * telemetry (and the log variables the sim serves from it) reads it as 0. */
 void rfw_sim_telemetry_log(const rfw_vehicle *v, rfw_log *log)
 {
     int i, n = 0;
@@ -58,6 +59,7 @@ void rfw_sim_telemetry_log(const rfw_vehicle *v, rfw_log *log)
     }
     log->loc = v->loc.s;
     log->loc_range_m = v->range_m;
+    log->loc_bias_m = v->loc.bias;
     for (i = 0; i < RFW_MAX_AGENTS; i++) {
         n += v->nb[i].valid ? 1 : 0;
     }
