@@ -11,8 +11,9 @@
 //!
 //! The loop paces the sans-IO [`sim::crazyflie::Fleet`] against the wall clock (`--speed` ×
 //! real time); this binary is the only place with a clock, sockets or signals. A fleet the
-//! machine cannot step that fast runs slower than asked, and says so on stderr ([`pace`]). Each vehicle's
-//! position data comes from the sim's motion-capture model unless `--no-mocap-feed`.
+//! machine cannot step that fast runs slower than asked, and says so on stderr ([`pace`]).
+//! Each vehicle's position data comes from the sim's motion-capture model unless
+//! `--no-mocap-feed`.
 //!
 //! With `--natnet ADDR` and/or `--vrpn ADDR` the same mocap frames (true pose plus the
 //! world's mocap noise, latency and dropouts) are also streamed as rigid bodies `cf1`..`cfN`,
