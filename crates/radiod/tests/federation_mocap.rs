@@ -228,7 +228,12 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
         }
     }
 
-    // Stall one subscriber for 4 s; the other's rate holds.
+    // Stall one subscriber; the other's rate holds. How long a stall takes to fill the stalled
+    // connection's queue depends on the machine's socket buffers (the publisher's send buffer
+    // grows up to the kernel's limit, megabytes on some hosts), so the stall lengthens, 4 s,
+    // then 8 s, then 16 s, until the released subscriber finds frames missing: a dropped them
+    // for it instead of waiting (without a gap the stall never filled its queue, and the
+    // healthy rate proved nothing).
     let rate = |from: Instant, to: Instant| {
         let n = healthy
             .lock()
@@ -238,45 +243,59 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
             .count();
         n as f64 / to.duration_since(from).as_secs_f64()
     };
-    let before_end = Instant::now();
-    let before = rate(before_end - Duration::from_secs(2), before_end);
-    stall.store(true, Ordering::Relaxed);
-    let stall_start = Instant::now();
-    tokio::time::sleep(Duration::from_secs(4)).await;
-    let stall_end = Instant::now();
-    stall.store(false, Ordering::Relaxed);
-    // b still takes the room at full rate while the stall lasts.
-    let tb = pose_times(&b, Duration::from_millis(500)).await;
-    let during = rate(stall_start + Duration::from_secs(1), stall_end);
-    // A publisher that waited for the stalled one would fall to nothing once its queue is
-    // full; 0.7 leaves room for a loaded machine's own unevenness.
-    assert!(
-        during >= 0.7 * before,
-        "a subscriber that stopped reading slowed the others: {before:.0} frames/s before, \
-         {during:.0} during"
-    );
-    assert!(distinct_poses(&tb) >= 2, "{tb:?}");
-    // The stalled one, once released, finds frames missing: a dropped them for it instead
-    // of waiting (without a gap the stall never filled its queue, and proved nothing).
-    tokio::time::sleep(Duration::from_millis(500)).await;
-    {
-        let seen = stalled.lock().unwrap();
-        let gap = seen
+    let last_sequence = |seen: &Mutex<Vec<Seen>>| seen.lock().unwrap().last().map(|s| s.sequence);
+    let mut gap = 0;
+    for stall_s in [4, 8, 16] {
+        let before_end = Instant::now();
+        let before = rate(before_end - Duration::from_secs(2), before_end);
+        let first_unseen = stalled.lock().unwrap().len();
+        stall.store(true, Ordering::Relaxed);
+        let stall_start = Instant::now();
+        tokio::time::sleep(Duration::from_secs(stall_s)).await;
+        let stall_end = Instant::now();
+        let published = last_sequence(&healthy).unwrap_or(0);
+        stall.store(false, Ordering::Relaxed);
+        // b still takes the room at full rate while the stall lasts.
+        let tb = pose_times(&b, Duration::from_millis(500)).await;
+        let during = rate(stall_start + Duration::from_secs(1), stall_end);
+        // A publisher that waited for the stalled one would fall to nothing once its queue is
+        // full; 0.7 leaves room for a loaded machine's own unevenness.
+        assert!(
+            during >= 0.7 * before,
+            "a subscriber that stopped reading slowed the others: {before:.0} frames/s before, \
+             {during:.0} during a {stall_s} s stall"
+        );
+        assert!(distinct_poses(&tb) >= 2, "{tb:?}");
+        // The released subscriber drains what its queue held, then reaches the frames
+        // published after the stall.
+        let deadline = Instant::now() + Duration::from_secs(15);
+        while last_sequence(&stalled).unwrap_or(0) <= published {
+            assert!(
+                Instant::now() < deadline,
+                "the released subscriber did not catch up in 15 s: at {:?}, a published {published}",
+                last_sequence(&stalled)
+            );
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        gap = stalled.lock().unwrap()[first_unseen.saturating_sub(1)..]
             .windows(2)
             .map(|w| w[1].sequence.saturating_sub(w[0].sequence))
             .max()
             .unwrap_or(0);
-        assert!(
-            gap > 1,
-            "the stalled subscriber lost nothing in 4 s ({} frames): the test did not fill \
-             its queue",
-            seen.len()
-        );
         eprintln!(
-            "healthy: {before:.0} frames/s before the stall, {during:.0} during; stalled: \
-             largest sequence gap {gap}"
+            "healthy: {before:.0} frames/s before a {stall_s} s stall, {during:.0} during; \
+             stalled: largest sequence gap {gap}"
         );
+        if gap > 1 {
+            break;
+        }
     }
+    assert!(
+        gap > 1,
+        "the stalled subscriber lost nothing in stalls of 4, 8 and 16 s ({} frames): the test \
+         did not fill its queue",
+        stalled.lock().unwrap().len()
+    );
 
     // a vanishes: b's and c's cf1 go mocap-stale (200 ms), as with a local source gone quiet.
     drop(a);
