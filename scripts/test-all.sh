@@ -24,13 +24,21 @@ if [ -f firmware/Makefile ]; then
 fi
 
 stage "the binaries the Python tests run"
-# The Python tests run the real binaries: crazyctl (codec bridge, CLI) and radiod --sim 4.
-cargo build -q --locked -p crazyctl --bin crazyctl
-cargo build -q --locked -p radiod --bin radiod
+# The Python tests run the real binaries: crazyctl (codec bridge, CLI), radiod --sim 4, cfsim,
+# sysid and the usb_trace, record_demo and mocap emit examples. `cargo test --workspace
+# --all-targets` above built every one of them with the workspace's unified feature set (each of
+# those packages has integration tests, which need its binaries, and --all-targets builds the
+# examples). A `cargo build -p` would resolve features for that package alone and rebuild much of
+# the tree (about 4 minutes in CI), so this asks the same command again with --no-run: a no-op
+# that fails if anything is missing or stale.
+cargo test --workspace --all-targets --locked --no-run -q
 BIN="${CARGO_TARGET_DIR:-$PWD/target}/debug"
-export CRAZYCTL="$BIN/crazyctl" RADIOD_BIN="$BIN/radiod"
-cargo build -q --locked -p radiod --example usb_trace; export USB_TRACE="$BIN/examples/usb_trace"
-cargo build -q --locked -p sysid --bin sysid; export SYSID_BIN="$BIN/sysid"
+export CRAZYCTL="$BIN/crazyctl" RADIOD_BIN="$BIN/radiod" CFSIM="$BIN/cfsim" SYSID_BIN="$BIN/sysid" \
+  USB_TRACE="$BIN/examples/usb_trace" RECORD_DEMO="$BIN/examples/record_demo" \
+  MOCAP_EMIT="$BIN/examples/emit"
+for b in "$CRAZYCTL" "$RADIOD_BIN" "$CFSIM" "$SYSID_BIN" "$USB_TRACE" "$RECORD_DEMO" "$MOCAP_EMIT"; do
+  [ -x "$b" ] || { echo "test-all: $b was not built by cargo test --all-targets" >&2; exit 1; }
+done
 
 stage "conformance against real peers (pytest)"
 .venv/bin/python -m pytest -q tests/python

@@ -67,7 +67,11 @@ class Codec:
 
 @pytest.fixture(scope="session")
 def cfsim_exe():
-    """The simulator binary `cfsim`, built once per session (release)."""
+    """The simulator binary `cfsim`: `$CFSIM` (scripts/test-all.sh sets it to the debug build,
+    whose `sim` crate is optimised), else built once per session (release)."""
+    path = os.environ.get("CFSIM")
+    if path:
+        return Path(path)
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
     subprocess.run(
         ["cargo", "build", "-q", "--release", "-p", "sim", "--bin", "cfsim"],

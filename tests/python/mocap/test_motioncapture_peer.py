@@ -33,6 +33,9 @@ READY_TIMEOUT_S = 20
 
 @pytest.fixture(scope="session")
 def emit_bin():
+    path = os.environ.get("MOCAP_EMIT")
+    if path:
+        return Path(path)
     target = Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target"))
     subprocess.run(
         ["cargo", "build", "-q", "-p", "mocap", "--example", "emit"],
