@@ -323,6 +323,42 @@ where
     forwarded(api, request, &target_names(target), method).await
 }
 
+/// The guard a forwarded gRPC method opens with: when the request is another host's to serve,
+/// the method returns the owner's answer (or its status) from here. `cf` reads the Crazyflie
+/// from the request's `cf` field ([`forwarded_cf`]), `target` from its `target`
+/// ([`forwarded_target`]); the last word names the [`Method`].
+///
+/// ```ignore
+/// forward_or_return!(self.api, request, cf, GetParam);
+/// ```
+macro_rules! forward_or_return {
+    ($api:expr, $request:ident, cf, $method:ident) => {
+        if let Some(r) = $crate::federation::forward::forwarded_cf(
+            &$api,
+            &$request,
+            &$request.get_ref().cf,
+            $crate::federation::forward::Method::$method,
+        )
+        .await?
+        {
+            return Ok(::tonic::Response::new(r));
+        }
+    };
+    ($api:expr, $request:ident, target, $method:ident) => {
+        if let Some(r) = $crate::federation::forward::forwarded_target(
+            &$api,
+            &$request,
+            $request.get_ref().target.as_ref(),
+            $crate::federation::forward::Method::$method,
+        )
+        .await?
+        {
+            return Ok(::tonic::Response::new(r));
+        }
+    };
+}
+pub(crate) use forward_or_return;
+
 /// Every other host's leases, asked of each live host at once ([`Method::ListLeases`], each
 /// waiting at most [`COMMAND_QUERY_TIMEOUT`]), each marked with its host; and the hosts whose
 /// leases are missing (no answer in time, a refusal, or vanished from the view), sorted.

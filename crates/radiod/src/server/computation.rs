@@ -29,7 +29,7 @@ use super::fleet::timestamp;
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
 use crate::config::{BiasSetting, LocalizationParams};
-use crate::federation::forward::{self, Method};
+use crate::federation::forward::forward_or_return;
 use crate::fleet::{CfEvent, SessionHandle};
 use crtp::message::Message;
 use crtp::thesis::{BiasMode, ComputationType, StateEncoding};
@@ -220,16 +220,7 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::GetComputationRequest>,
     ) -> Result<Response<pb::GetComputationResponse>, Status> {
-        if let Some(r) = forward::forwarded_cf(
-            &self.api,
-            &request,
-            &request.get_ref().cf,
-            Method::GetComputation,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, GetComputation);
         let name = &request.get_ref().cf;
         required_cf(name)?;
         let h = self.ready(name)?;
@@ -264,16 +255,7 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationEnabledRequest>,
     ) -> Result<Response<pb::SetComputationEnabledResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetComputationEnabled,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetComputationEnabled);
         let r = request.into_inner();
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
         if r.enabled {
@@ -294,16 +276,7 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationRateRequest>,
     ) -> Result<Response<pb::SetComputationRateResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetComputationRate,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetComputationRate);
         let r = request.into_inner();
         let rate = u16::try_from(r.rate_hz)
             .ok()
@@ -320,16 +293,7 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationEncodingRequest>,
     ) -> Result<Response<pb::SetComputationEncodingResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetComputationEncoding,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetComputationEncoding);
         let r = request.into_inner();
         let encoding = encoding_from_pb(r.encoding, r.scale_exp)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
@@ -351,16 +315,7 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetBiasEstimationRequest>,
     ) -> Result<Response<pb::SetBiasEstimationResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetBiasEstimation,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetBiasEstimation);
         let r = request.into_inner();
         let bias = bias_from_pb(r.mode, r.gain, r.hold_s)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
@@ -382,16 +337,7 @@ impl Computation for ComputationService {
         &self,
         request: Request<pb::SetComputationParamsRequest>,
     ) -> Result<Response<pb::SetComputationParamsResponse>, Status> {
-        if let Some(r) = forward::forwarded_cf(
-            &self.api,
-            &request,
-            &request.get_ref().cf,
-            Method::SetComputationParams,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, SetComputationParams);
         use pb::set_computation_params_request::Params;
         let r = request.into_inner();
         let Some(Params::Localization(p)) = r.params.as_ref() else {

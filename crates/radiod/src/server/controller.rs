@@ -13,7 +13,7 @@ use super::convert::{in_turn, named, required_cf, resolve, session_status};
 use super::flight::check_state;
 use super::Api;
 use crate::config::{ControllerKind, FirmwareKind, PidGains};
-use crate::federation::forward::{self, Method};
+use crate::federation::forward::forward_or_return;
 use crate::fleet::session::SgsfMatrix;
 use crate::fleet::{SessionHandle, SessionState};
 use crate::record::event::{ControllerChange, PidGain, SgsfRow};
@@ -218,16 +218,7 @@ impl Controller for ControllerService {
         &self,
         request: Request<pb::GetControllerRequest>,
     ) -> Result<Response<pb::GetControllerResponse>, Status> {
-        if let Some(r) = forward::forwarded_cf(
-            &self.api,
-            &request,
-            &request.get_ref().cf,
-            Method::GetController,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, GetController);
         let name = &request.get_ref().cf;
         required_cf(name)?;
         let h = self.ready(name)?;
@@ -243,16 +234,7 @@ impl Controller for ControllerService {
         &self,
         request: Request<pb::SetPidGainsRequest>,
     ) -> Result<Response<pb::SetPidGainsResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetPidGains,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetPidGains);
         let r = request.into_inner();
         let gains = pid_gains(&r.gains)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
@@ -287,16 +269,7 @@ impl Controller for ControllerService {
         &self,
         request: Request<pb::SetSgsfGainsRequest>,
     ) -> Result<Response<pb::SetSgsfGainsResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetSgsfGains,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetSgsfGains);
         let r = request.into_inner();
         let k = sgsf_matrix(r.matrix.as_ref())?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
@@ -327,16 +300,7 @@ impl Controller for ControllerService {
         &self,
         request: Request<pb::SelectControllerRequest>,
     ) -> Result<Response<pb::SelectControllerResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SelectController,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SelectController);
         let r = request.into_inner();
         let kind = kind_from_pb(r.r#type)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
@@ -362,16 +326,7 @@ impl Controller for ControllerService {
         &self,
         request: Request<pb::SetThrustControllerRequest>,
     ) -> Result<Response<pb::SetThrustControllerResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetThrustController,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetThrustController);
         let r = request.into_inner();
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
         if !r.enabled {

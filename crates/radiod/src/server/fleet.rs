@@ -11,7 +11,7 @@ use super::convert::{required_cf, resolve, session_status, state_to_pb, Roster};
 use super::stream::{self, DropOldestStream};
 use super::Api;
 use crate::config::CrazyflieConfig;
-use crate::federation::forward::{self, Method};
+use crate::federation::forward::forward_or_return;
 use crate::fleet::{SessionHandle, SessionState, SessionStatus};
 
 #[derive(Debug, Clone)]
@@ -511,16 +511,7 @@ impl Fleet for FleetService {
         &self,
         request: Request<pb::ReconnectCfRequest>,
     ) -> Result<Response<pb::ReconnectCfResponse>, Status> {
-        if let Some(r) = forward::forwarded_cf(
-            &self.api,
-            &request,
-            &request.get_ref().cf,
-            Method::ReconnectCf,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, ReconnectCf);
         let r = request.into_inner();
         self.grounded(&r.cf, &r.lease_id, "a reconnect would drop its setpoints")?;
         // Re-add the same configuration: a fresh session runs the whole startup again.

@@ -51,7 +51,7 @@ use super::convert::{
 };
 use super::Api;
 use crate::config::FirmwareKind;
-use crate::federation::forward::{self, Method};
+use crate::federation::forward::forward_or_return;
 use crate::fleet::{GoTo, MotionKind, SessionError, SessionHandle, SessionState, StreamSetpoint};
 
 /// What a partial failure says happened to the Crazyflies a command reached first.
@@ -263,10 +263,7 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::ArmRequest>,
     ) -> Result<Response<pb::ArmResponse>, Status> {
-        let names_given = forward::target_names(request.get_ref().target.as_ref());
-        if let Some(r) = forward::forwarded(&self.api, &request, &names_given, Method::Arm).await? {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, Arm);
         use SessionState as S;
         let r = request.into_inner();
         let names = resolve(&self.api, r.target.as_ref(), false)?;
@@ -306,12 +303,7 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::TakeoffRequest>,
     ) -> Result<Response<pb::TakeoffResponse>, Status> {
-        let names_given = forward::target_names(request.get_ref().target.as_ref());
-        if let Some(r) =
-            forward::forwarded(&self.api, &request, &names_given, Method::Takeoff).await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, Takeoff);
         use SessionState as S;
         let r = request.into_inner();
         let height = if r.height == 0.0 {
@@ -386,11 +378,7 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::LandRequest>,
     ) -> Result<Response<pb::LandResponse>, Status> {
-        let names_given = forward::target_names(request.get_ref().target.as_ref());
-        if let Some(r) = forward::forwarded(&self.api, &request, &names_given, Method::Land).await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, Land);
         use SessionState as S;
         let r = request.into_inner();
         duration_in(r.duration, "duration", (0.5, 30.0))?;
@@ -417,11 +405,7 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::GoToRequest>,
     ) -> Result<Response<pb::GoToResponse>, Status> {
-        let names_given = vec![request.get_ref().cf.clone()];
-        if let Some(r) = forward::forwarded(&self.api, &request, &names_given, Method::GoTo).await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, GoTo);
         let r = request.into_inner();
         let goal = finite_vector(r.position.as_ref(), "position")?;
         let yaw = yaw(r.yaw, "yaw")?;
@@ -530,16 +514,7 @@ impl Flight for FlightService {
         &self,
         request: Request<pb::SetLocalFrameRequest>,
     ) -> Result<Response<pb::SetLocalFrameResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetLocalFrame,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetLocalFrame);
         use SessionState as S;
         let r = request.into_inner();
         let origin = match &r.origin {

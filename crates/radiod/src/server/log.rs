@@ -44,7 +44,7 @@ use super::fleet::timestamp;
 use super::params::{ready_session, request_status};
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
-use crate::federation::forward::{self, Method};
+use crate::federation::forward::forward_or_return;
 use crate::fleet::{CfEvent, InitReport, SessionHandle};
 use crate::scheduler::{ReplyMatcher, RequestOptions};
 
@@ -392,16 +392,7 @@ impl Log for LogService {
         &self,
         request: Request<pb::GetLogTocRequest>,
     ) -> Result<Response<pb::GetLogTocResponse>, Status> {
-        if let Some(r) = forward::forwarded_cf(
-            &self.api,
-            &request,
-            &request.get_ref().cf,
-            Method::GetLogToc,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, GetLogToc);
         let (_, report) = ready_session(&self.api, &request.get_ref().cf)?;
         let toc = &report.log_toc;
         Ok(Response::new(pb::GetLogTocResponse {

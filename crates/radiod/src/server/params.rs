@@ -21,7 +21,7 @@ use tonic::{Request, Response, Status};
 
 use super::convert::{required_cf, resolve};
 use super::Api;
-use crate::federation::forward::{self, Method};
+use crate::federation::forward::forward_or_return;
 use crate::fleet::{InitReport, SessionHandle, SessionState};
 use crate::scheduler::{ReplyMatcher, RequestError, RequestOptions};
 
@@ -301,16 +301,7 @@ impl Params for ParamsService {
         &self,
         request: Request<pb::GetParamTocRequest>,
     ) -> Result<Response<pb::GetParamTocResponse>, Status> {
-        if let Some(r) = forward::forwarded_cf(
-            &self.api,
-            &request,
-            &request.get_ref().cf,
-            Method::GetParamToc,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, GetParamToc);
         let (_, report) = ready_session(&self.api, &request.get_ref().cf)?;
         let toc = &report.param_toc;
         let params = toc
@@ -335,12 +326,7 @@ impl Params for ParamsService {
         &self,
         request: Request<pb::GetParamRequest>,
     ) -> Result<Response<pb::GetParamResponse>, Status> {
-        if let Some(r) =
-            forward::forwarded_cf(&self.api, &request, &request.get_ref().cf, Method::GetParam)
-                .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, GetParam);
         let r = request.into_inner();
         let (h, report) = ready_session(&self.api, &r.cf)?;
         let (id, ty) = lookup(&r.cf, &report, &r.name)?;
@@ -355,12 +341,7 @@ impl Params for ParamsService {
         &self,
         request: Request<pb::SetParamRequest>,
     ) -> Result<Response<pb::SetParamResponse>, Status> {
-        if let Some(r) =
-            forward::forwarded_cf(&self.api, &request, &request.get_ref().cf, Method::SetParam)
-                .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, cf, SetParam);
         let r = request.into_inner();
         let (h, report) = ready_session(&self.api, &r.cf)?;
         self.api
@@ -380,16 +361,7 @@ impl Params for ParamsService {
         &self,
         request: Request<pb::SetParamsRequest>,
     ) -> Result<Response<pb::SetParamsResponse>, Status> {
-        if let Some(r) = forward::forwarded_target(
-            &self.api,
-            &request,
-            request.get_ref().target.as_ref(),
-            Method::SetParams,
-        )
-        .await?
-        {
-            return Ok(Response::new(r));
-        }
+        forward_or_return!(self.api, request, target, SetParams);
         let r = request.into_inner();
         let names = resolve(&self.api, r.target.as_ref(), false)?;
         if r.assignments.is_empty() || r.assignments.len() > MAX_ASSIGNMENTS {
