@@ -303,8 +303,7 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
     let mut killed = all;
     killed[4].2 = false;
     killed[5].2 = false;
-    let mut c = c;
-    c.child.kill().unwrap();
+    c.kill();
     let took = until(
         &[&a, &b],
         LEASE + Duration::from_secs(5),

@@ -321,13 +321,7 @@ async fn measure_fanout_latency_and_federation_cpu() {
             .stderr(std::fs::File::create(&log).unwrap())
             .spawn()
             .unwrap();
-        let r = Host {
-            name: "alone",
-            child,
-            grpc,
-            zenoh: String::new(),
-            log,
-        };
+        let r = Host::new("alone", child, grpc, String::new(), log);
         r.fleet().await;
         tokio::time::sleep(settle).await;
         let c0 = r.cpu();

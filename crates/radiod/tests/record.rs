@@ -734,6 +734,9 @@ async fn radiod_killed_mid_flight_leaves_every_flushed_message_readable() {
             channel = Some(c);
             break;
         }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("radiod exited ({status}) before it served");
+        }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     let Some(channel) = channel else {
@@ -765,6 +768,9 @@ async fn radiod_killed_mid_flight_leaves_every_flushed_message_readable() {
         if cf.is_some_and(|c| c.state() == pb::FlightState::Ready) {
             ready = true;
             break;
+        }
+        if let Some(status) = child.try_wait().unwrap() {
+            panic!("radiod exited ({status}) before cf1 was ready");
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }

@@ -4,7 +4,8 @@
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use radiod_api::v1 as pb;
@@ -23,13 +24,33 @@ pub fn free_port() -> u16 {
 /// One radiod process, killed when dropped; its stderr goes to a file printed on failure.
 pub struct Host {
     pub name: &'static str,
-    pub child: Child,
+    /// In a mutex so that the waits, which take `&self`, can ask whether it has exited.
+    child: Mutex<Child>,
+    pid: u32,
     pub grpc: SocketAddr,
     pub zenoh: String,
     pub log: PathBuf,
 }
 
 impl Host {
+    /// A host of a radiod the caller spawned with its stderr to `log`.
+    pub fn new(
+        name: &'static str,
+        child: Child,
+        grpc: SocketAddr,
+        zenoh: String,
+        log: PathBuf,
+    ) -> Host {
+        Host {
+            name,
+            pid: child.id(),
+            child: Mutex::new(child),
+            grpc,
+            zenoh,
+            log,
+        }
+    }
+
     pub fn start(dir: &Path, name: &'static str, first: u32, n: u32, connect: &[&str]) -> Host {
         Host::start_with(dir, name, first, n, connect, &["--no-uwb"])
     }
@@ -69,13 +90,32 @@ impl Host {
             .stderr(std::fs::File::create(&log).unwrap())
             .spawn()
             .unwrap();
-        Host {
-            name,
-            child,
-            grpc,
-            zenoh,
-            log,
+        Host::new(name, child, grpc, zenoh, log)
+    }
+
+    /// The radiod's exit status once it has exited (`None` while it runs).
+    pub fn exited(&self) -> Option<ExitStatus> {
+        let mut c = self.child.lock().unwrap_or_else(PoisonError::into_inner);
+        c.try_wait().expect("waitpid on the radiod child")
+    }
+
+    /// Panics at once, with the exit status and the log, when the radiod has exited: a wait
+    /// for it to serve or to agree would otherwise run to its limit for nothing.
+    pub fn assert_running(&self) {
+        if let Some(status) = self.exited() {
+            panic!(
+                "{} exited ({status}) while the test waited for it:\n{}",
+                self.name,
+                self.log_text()
+            );
         }
+    }
+
+    /// Kills the radiod (SIGKILL) and reaps it.
+    pub fn kill(&self) {
+        let mut c = self.child.lock().unwrap_or_else(PoisonError::into_inner);
+        c.kill().unwrap();
+        let _ = c.wait();
     }
 
     pub async fn fleet(&self) -> pb::fleet_client::FleetClient<Channel> {
@@ -84,6 +124,7 @@ impl Host {
             if let Ok(c) = ep.connect().await {
                 return pb::fleet_client::FleetClient::new(c);
             }
+            self.assert_running();
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
         panic!(
@@ -107,7 +148,7 @@ impl Host {
 
     /// User plus system CPU time so far, from /proc (clock ticks of 10 ms).
     pub fn cpu(&self) -> Duration {
-        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.child.id())).unwrap();
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", self.pid)).unwrap();
         // Fields after the command's closing parenthesis; utime and stime are 14 and 15.
         let rest = stat.rsplit_once(')').unwrap().1;
         let f: Vec<&str> = rest.split_whitespace().collect();
@@ -117,7 +158,7 @@ impl Host {
 
     pub fn signal(&self, sig: &str) {
         let ok = Command::new("kill")
-            .args([sig, &self.child.id().to_string()])
+            .args([sig, &self.pid.to_string()])
             .status()
             .unwrap()
             .success();
@@ -127,8 +168,9 @@ impl Host {
 
 impl Drop for Host {
     fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        let c = self.child.get_mut().unwrap_or_else(PoisonError::into_inner);
+        let _ = c.kill();
+        let _ = c.wait();
     }
 }
 
@@ -174,6 +216,7 @@ pub async fn until(
     loop {
         let mut last = Vec::new();
         for (h, c) in hosts.iter().zip(clients.iter_mut()) {
+            h.assert_running();
             let cfs = list(c).await;
             last.push((h.name, check(h.name, &cfs), summary(&cfs)));
         }
