@@ -1582,10 +1582,9 @@ void rfw_get_mixer_input(const rfw_vehicle *v, rfw_mixer_in *u)
     u->u_t *= v->thrust_scale;
 }
 
-void rfw_get_log(const rfw_vehicle *v, rfw_log *log)
+void rfw_get_log_telemetry(const rfw_vehicle *v, rfw_log *log)
 {
     int i, n = 0;
-    memset(log, 0, sizeof *log);
     log->mode = v->mode;
     log->controller = v->ctrl;
     log->setpoint = v->sp;
@@ -1597,24 +1596,33 @@ void rfw_get_log(const rfw_vehicle *v, rfw_log *log)
     log->z_thrust = v->z_thrust;
     for (i = 0; i < RFW_PID_COUNT; i++) {
         log->pid_out[i] = v->pid[i].output;
-        log->pid_p[i] = v->pid[i].p_term;
-        log->pid_i[i] = v->pid[i].i_term;
-        log->pid_d[i] = v->pid[i].d_term;
     }
-    memcpy(log->sgsf_u, v->sgsf.u, sizeof log->sgsf_u);
-    memcpy(log->sgsf_xi, v->sgsf.xi, sizeof log->sgsf_xi);
     log->u = v->u;
     log->thrust_scale = v->thrust_scale;
     for (i = 0; i < 4; i++) {
         log->motors[i] = v->motors.m[i];
     }
     log->loc = v->loc.s;
-    log->loc_a = v->loc.a;
-    log->loc_mu = v->loc.mu;
     log->loc_range_m = v->range_m;
     log->loc_bias_m = v->loc.bias;
     for (i = 0; i < RFW_MAX_AGENTS; i++) {
         n += v->nb[i].valid ? 1 : 0;
     }
     log->loc_neighbours = (uint8_t)n;
+}
+
+void rfw_get_log(const rfw_vehicle *v, rfw_log *log)
+{
+    int i;
+    memset(log, 0, sizeof *log);
+    rfw_get_log_telemetry(v, log);
+    for (i = 0; i < RFW_PID_COUNT; i++) {
+        log->pid_p[i] = v->pid[i].p_term;
+        log->pid_i[i] = v->pid[i].i_term;
+        log->pid_d[i] = v->pid[i].d_term;
+    }
+    memcpy(log->sgsf_u, v->sgsf.u, sizeof log->sgsf_u);
+    memcpy(log->sgsf_xi, v->sgsf.xi, sizeof log->sgsf_xi);
+    log->loc_a = v->loc.a;
+    log->loc_mu = v->loc.mu;
 }

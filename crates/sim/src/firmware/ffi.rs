@@ -258,11 +258,11 @@ extern "C" {
     fn rfw_get_state(v: *const RfwVehicle, s: *mut RfwState);
     fn rfw_get_setpoint(v: *const RfwVehicle, sp: *mut RfwSetpoint);
     fn rfw_get_log(v: *const RfwVehicle, log: *mut RfwLog);
+    fn rfw_get_log_telemetry(v: *const RfwVehicle, log: *mut RfwLog);
     fn rfw_sim_layout(what: u32) -> usize;
     fn rfw_sim_thrust_ctrl_enabled(v: *const RfwVehicle) -> u8;
     fn rfw_sim_computation_steps(v: *const RfwVehicle) -> u32;
     fn rfw_sim_counters(v: *const RfwVehicle, out: *mut RfwCounters);
-    fn rfw_sim_telemetry_log(v: *const RfwVehicle, log: *mut RfwLog);
 }
 
 /// What [`layout`] can ask the C compiler (the `case`s of `csrc/rfw_layout.c`).
@@ -442,12 +442,13 @@ impl VehicleBuf {
     }
 
     /// [`VehicleBuf::log`] without the PID terms, the SGSF vectors and the localization's `a`
-    /// and `mu` (left zero), for the telemetry read on every tick (csrc/rfw_layout.c).
+    /// and `mu` (left zero), for the telemetry read on every tick (the core's
+    /// `rfw_get_log_telemetry`, which `rfw_get_log` builds on).
     pub(crate) fn telemetry_log(&self) -> RfwLog {
         let mut l = RfwLog::default();
         // SAFETY: initialised vehicle, only read; l is a live RfwLog with the C layout (size
         // checked by the layout test); the fields the C side leaves alone stay as set here.
-        unsafe { rfw_sim_telemetry_log(self.ptr(), &mut l) };
+        unsafe { rfw_get_log_telemetry(self.ptr(), &mut l) };
         l
     }
 

@@ -376,7 +376,14 @@ typedef struct {
     float loc_bias_m; /* the range-bias estimate (0 with bias estimation off) */
     uint8_t loc_neighbours;
 } rfw_log;
+/* Every field of rfw_log, the rest of the struct (padding) zeroed first. */
 void rfw_get_log(const rfw_vehicle *v, rfw_log *log);
+/* The fields of rfw_log a reader on every control tick needs (the simulator's
+ * telemetry): all but pid_p/pid_i/pid_d, sgsf_u/sgsf_xi, loc_a and loc_mu,
+ * which keep what the caller put there; nothing is cleared first. rfw_get_log
+ * is this plus those fields, so a new rfw_log field goes here, or, when a
+ * per-tick reader has no use for it and it costs a copy, in rfw_get_log. */
+void rfw_get_log_telemetry(const rfw_vehicle *v, rfw_log *log);
 
 #ifdef __cplusplus
 }
