@@ -58,6 +58,7 @@ async fn until_state(hosts: &[&Host], name: &str, want: &[pb::FlightState], with
     loop {
         let mut seen = Vec::new();
         for (h, c) in hosts.iter().zip(clients.iter_mut()) {
+            h.assert_running();
             seen.push((h.name, state_of(&list(c).await, name)));
         }
         if seen
@@ -358,4 +359,15 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
         .into_inner();
     assert_eq!(r.unreachable_hosts, ["b", "c"], "{r:?}");
     assert!(r.leases.is_empty(), "{r:?}");
+}
+
+/// A radiod that refuses its flags (here `--no-uwb` twice) fails the wait for it with its exit
+/// status and log as soon as it has exited, not with `Host::fleet`'s "did not serve within 60
+/// s" a minute later.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[should_panic(expected = "x exited (exit status: ")]
+async fn a_host_that_refuses_its_flags_fails_the_wait_for_it_with_its_exit_status() {
+    let dir = tempfile::tempdir().unwrap();
+    let h = Host::start_with(dir.path(), "x", 1, 1, &[], &["--no-uwb", "--no-uwb"]);
+    h.fleet().await;
 }

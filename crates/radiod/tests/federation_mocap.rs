@@ -175,6 +175,8 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
     // Frames reach b and c: cf1's pose advances on both, and is fresh.
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
+        b.assert_running();
+        c.assert_running();
         let (tb, tc) = tokio::join!(
             pose_times(&b, Duration::from_millis(1000)),
             pose_times(&c, Duration::from_millis(1000))
@@ -283,6 +285,7 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
     let deadline = Instant::now() + Duration::from_secs(10);
     for h in [&b, &c] {
         loop {
+            h.assert_running();
             let i = issues(h).await;
             if i.iter().any(|s| s.contains("mocap stale")) {
                 break;
