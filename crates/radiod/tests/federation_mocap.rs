@@ -175,6 +175,8 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
     // Frames reach b and c: cf1's pose advances on both, and is fresh.
     let deadline = Instant::now() + Duration::from_secs(60);
     loop {
+        b.assert_running();
+        c.assert_running();
         let (tb, tc) = tokio::join!(
             pose_times(&b, Duration::from_millis(1000)),
             pose_times(&c, Duration::from_millis(1000))
@@ -302,6 +304,7 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
     let deadline = Instant::now() + Duration::from_secs(10);
     for h in [&b, &c] {
         loop {
+            h.assert_running();
             let i = issues(h).await;
             if i.iter().any(|s| s.contains("mocap stale")) {
                 break;
@@ -340,13 +343,7 @@ async fn measure_fanout_latency_and_federation_cpu() {
             .stderr(std::fs::File::create(&log).unwrap())
             .spawn()
             .unwrap();
-        let r = Host {
-            name: "alone",
-            child,
-            grpc,
-            zenoh: String::new(),
-            log,
-        };
+        let r = Host::new("alone", child, grpc, String::new(), log);
         r.fleet().await;
         tokio::time::sleep(settle).await;
         let c0 = r.cpu();
