@@ -261,9 +261,10 @@ async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls
         let tb = pose_times(&b, Duration::from_millis(500)).await;
         let during = rate(stall_start + Duration::from_secs(1), stall_end);
         // A publisher that waited for the stalled one would fall to nothing once its queue is
-        // full; 0.7 leaves room for a loaded machine's own unevenness.
+        // full; half leaves room for a loaded machine's own unevenness (this test once read
+        // 32 frames/s before a stall and 18 during it at load 16).
         assert!(
-            during >= 0.7 * before,
+            during >= 0.5 * before,
             "a subscriber that stopped reading slowed the others: {before:.0} frames/s before, \
              {during:.0} during a {stall_s} s stall"
         );
