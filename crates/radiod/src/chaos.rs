@@ -1165,7 +1165,7 @@ fn sample(
             hover_command = ?hover_command.as_ref().ok().copied().flatten(),
             rotor_rad_s = ?truth.rotor_speed_rad_s.map(|r| r.round()),
             tilt_deg = {
-                let (roll, pitch, _) = truth.body.attitude.to_euler();
+                let (roll, pitch, _) = sim::QuatExt::to_euler(&truth.body.attitude);
                 (roll.cos() * pitch.cos()).clamp(-1.0, 1.0).acos().to_degrees()
             },
         );

@@ -9,10 +9,10 @@
 //!
 //! The matrix arithmetic uses nalgebra's fixed-size types (no allocation; a 3×3 and a 3×4).
 
-use crate::math::{Quat, Vec3};
+use crate::math::Vec3;
 use crate::params::{AeroParams, Geometry, GroundEffectParams};
 use crate::rigid_body::RigidBodyState;
-use nalgebra::{Matrix3, Matrix3x4, RowVector3, Vector3};
+use nalgebra::{Matrix3, Matrix3x4, RowVector3};
 
 /// One vehicle's aerodynamic terms, with the constants laid out for the RK4 stages.
 #[derive(Clone, Debug, PartialEq)]
@@ -32,17 +32,13 @@ struct Ground {
     hubs_body_m: Matrix3x4<f64>,
 }
 
-fn na(v: Vec3) -> Vector3<f64> {
-    Vector3::new(v.x, v.y, v.z)
-}
-
 impl Aero {
     /// The terms of `params` for a vehicle of `geometry`, or `None` when neither drag nor
     /// ground effect is on (the thesis model).
     pub fn new(params: &AeroParams, geometry: &Geometry) -> Option<Aero> {
         let drag_kg_per_rad = params
             .rotor_drag
-            .map(|d| Matrix3::from_diagonal(&na(d.k_aero_kg_per_rad)));
+            .map(|d| Matrix3::from_diagonal(&d.k_aero_kg_per_rad));
         let ground = params.ground_effect.map(|g| Ground::new(&g, geometry));
         (drag_kg_per_rad.is_some() || ground.is_some()).then_some(Aero {
             drag_kg_per_rad,
@@ -55,11 +51,10 @@ impl Aero {
     #[inline]
     pub fn drag_force_body_n(&self, omega_rad_s: &[f64; 4], velocity_body_m_s: Vec3) -> Vec3 {
         let Some(k) = &self.drag_kg_per_rad else {
-            return Vec3::ZERO;
+            return Vec3::zeros();
         };
         let omega_sum: f64 = omega_rad_s.iter().map(|w| w.max(0.0)).sum();
-        let f = k * na(velocity_body_m_s) * omega_sum;
-        Vec3::new(f.x, f.y, f.z)
+        k * velocity_body_m_s * omega_sum
     }
 
     /// Each rotor's thrust ratio T_IGE/T_OGE at the body's position and attitude (1 without
@@ -70,7 +65,12 @@ impl Aero {
             return [1.0; 4];
         };
         // A hub's NED z is p_z + (third row of R_body→NED) · hub; height above the floor is −z.
-        let Quat { w, x, y, z } = body.attitude;
+        let (w, x, y, z) = (
+            body.attitude.w,
+            body.attitude.i,
+            body.attitude.j,
+            body.attitude.k,
+        );
         let row = RowVector3::new(
             2.0 * (x * z - w * y),
             2.0 * (y * z + w * x),
@@ -98,7 +98,7 @@ impl Ground {
         Ground {
             quarter_radius_sq_m2: quarter * quarter,
             min_height_m: g.min_height_over_radius * g.rotor_radius_m,
-            hubs_body_m: Matrix3x4::from_columns(&hubs.map(na)),
+            hubs_body_m: Matrix3x4::from_columns(&hubs),
         }
     }
 
@@ -126,6 +126,7 @@ pub fn ground_effect_ratio(g: &GroundEffectParams, height_m: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::math::{Quat, QuatExt};
     use crate::params::{CF2_GROUND_EFFECT, CF2_REALISTIC, FORSTER_ROTOR_DRAG, THESIS_GEOMETRY};
 
     fn realistic() -> Aero {
@@ -150,9 +151,12 @@ mod tests {
         assert!((f.y - 0.5 * 7.3428e-3).abs() < 1e-9, "{f:?}");
         assert!((f.z + 2.0 * 10.311e-7 * 8000.0).abs() < 1e-9, "{f:?}");
         let v = Vec3::new(0.3, -0.7, 0.2);
-        assert!(a.drag_force_body_n(&w, v).dot(v) < 0.0);
+        assert!(a.drag_force_body_n(&w, v).dot(&v) < 0.0);
         // Proportional to the rotor speeds: stopped rotors, no drag (negative ones count as 0).
-        assert_eq!(a.drag_force_body_n(&[0.0, -5.0, 0.0, 0.0], v), Vec3::ZERO);
+        assert_eq!(
+            a.drag_force_body_n(&[0.0, -5.0, 0.0, 0.0], v),
+            Vec3::zeros()
+        );
         let half = a.drag_force_body_n(&[1000.0; 4], v);
         let full = a.drag_force_body_n(&w, v);
         assert!((full.x - 2.0 * half.x).abs() < 1e-15);

@@ -15,7 +15,7 @@
 //!
 //! So a vehicle can never be below the floor at a step boundary (checked by the invariants).
 
-use crate::math::{Quat, Vec3};
+use crate::math::{Quat, QuatExt, Vec3};
 use crate::rigid_body::RigidBodyState;
 
 /// Whether the vehicle is standing on the floor.
@@ -30,8 +30,8 @@ pub fn settle(s: &mut RigidBodyState) {
     let (_, _, yaw) = s.attitude.to_euler();
     s.position_ned_m.z = 0.0;
     s.attitude = Quat::from_euler(0.0, 0.0, yaw);
-    s.velocity_body_m_s = Vec3::ZERO;
-    s.rate_body_rad_s = Vec3::ZERO;
+    s.velocity_body_m_s = Vec3::zeros();
+    s.rate_body_rad_s = Vec3::zeros();
 }
 
 /// Resolves the end of an airborne step against the floor. Returns the new contact state.
@@ -64,7 +64,7 @@ mod tests {
         assert_eq!(s.position_ned_m, Vec3::new(1.0, 2.0, 0.0));
         let (r, p, y) = s.attitude.to_euler();
         assert!(r.abs() < 1e-12 && p.abs() < 1e-12 && (y - 0.7).abs() < 1e-12);
-        assert_eq!(s.velocity_body_m_s, Vec3::ZERO);
+        assert_eq!(s.velocity_body_m_s, Vec3::zeros());
     }
 
     #[test]

@@ -13,6 +13,9 @@
 //!   motor spread is the powertrain's ([`powertrain::Powertrain::with_variation`]).
 //! - [`profile_file`]: a vehicle's parameters as a TOML file (what `sysid profile` writes), its
 //!   checked loader, and `--profile`'s name-or-file rule for the binaries.
+//! - [`math`]: [`Vec3`] and [`Quat`], nalgebra's `Vector3<f64>` and `Quaternion<f64>`, with
+//!   [`Vec3Ext`] and [`QuatExt`] for what nalgebra lacks in the model's convention (the thesis's
+//!   Euler formulas, the rotation, the attitude kinematics).
 //! - [`rigid_body`]: eq 3.6 with a quaternion attitude, RK4.
 //! - [`powertrain`]: PWM command → DC motor (§3.3.2) → thrust and drag torque; the mixer of
 //!   eq 5.3 and the thrust compensations of §5.3.1 as reference functions.
@@ -112,7 +115,7 @@ mod vehicle;
 pub mod world;
 
 pub use battery::BatteryConfig;
-pub use math::{Quat, Vec3};
+pub use math::{Quat, QuatExt, Vec3, Vec3Ext};
 pub use params::{Profile, UnknownProfile};
 pub use rigid_body::{RigidBodyState, State12};
 pub use sensors::{ImuConfig, ImuSample, MocapConfig, MocapFrame, UwbConfig, UwbRange};

@@ -1,227 +1,129 @@
-//! The little linear algebra the model needs: 3-vectors and Hamilton quaternions, in `f64`.
+//! The model's linear algebra: nalgebra's fixed-size `Vector3<f64>` and `Quaternion<f64>` under
+//! the model's names, plus the few operations nalgebra lacks in the model's convention
+//! ([`Vec3Ext`], [`QuatExt`]).
 //!
-//! Hand-written rather than taken from `nalgebra`: the model needs a dozen operations, the
-//! arithmetic order is then explicit (which is what bit-for-bit determinism rests on), and the
-//! crate stays quick to build on a 2-core CI machine. The optional aerodynamic terms
-//! ([`crate::aero`]: a drag matrix, hub heights) use nalgebra's fixed-size types, which the
-//! workspace builds for sysid anyway; the thesis model's path does not touch them.
+//! [`Quat`] is a plain `Quaternion`, not a `UnitQuaternion`: RK4 adds scaled derivative
+//! quaternions to the attitude, which is not unit between stages, and the model renormalises it
+//! itself at the end of a step ([`QuatExt::normalized`]) and checks the norm as a step invariant.
+//!
+//! One operation stays hand-written: the rotation of a vector ([`QuatExt::rotate`],
+//! [`QuatExt::rotate_inv`]), `v + 2w (u × v) + u × (2 u × v)` with `u` the vector part copied
+//! out. nalgebra's `UnitQuaternion * Vector3` (the same formula over a strided view of the
+//! quaternion) cost 3–11 % of a whole vehicle step in the world bench (four rotations per RK4
+//! step, one more for the specific force), above the 5 % that would justify keeping anything
+//! hand-written; every other operation cost less (`docs/BENCHMARKS.md`, "The sim's math on
+//! nalgebra").
+//!
+//! Determinism rests on a fixed operation order, and nalgebra's 3- and 4-vector operations are
+//! plain unrolled expressions, so a build replays bit for bit as the hand-written types did.
+//! Where nalgebra's order differs from the one this module hand-wrote before, results moved in
+//! their last bits once: the quaternion norm sums `i² + j² + k² + w²` (storage order) and the
+//! normalisation divides by the norm instead of multiplying by its reciprocal. The Hamilton
+//! product, dot and cross products, the Euler construction and the vector norm are the same
+//! expressions in the same order.
 
-use core::ops::{Add, AddAssign, Mul, Neg, Sub};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 /// A 3-vector. Frames are named by the field or variable holding it (`_body`, `_ned`, `_sensor`).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Vec3 {
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
+pub type Vec3 = Vector3<f64>;
+
+/// A Hamilton quaternion `w + i x + j y + k z`, scalar first in [`Quaternion::new`] (the thesis's
+/// `q0..q3`); its vector part is read as `q.i`, `q.j`, `q.k`.
+///
+/// As an attitude it rotates body-frame vectors into the inertial NED frame: `v_ned = q v_body
+/// q*`. Its world-to-body matrix is the one printed in thesis §3.1.2, and [`QuatExt::to_euler`]
+/// uses that section's formulas (yaw → pitch → roll, ψ → θ → φ). `Quat::default()` is nalgebra's
+/// zero quaternion, not the identity: a struct holding an attitude implements `Default` itself.
+pub type Quat = Quaternion<f64>;
+
+/// What the model needs of a 3-vector beyond nalgebra's own operations.
+pub trait Vec3Ext {
+    /// Whether every component is finite.
+    fn is_finite(&self) -> bool;
+    /// Each component rounded to `f32`, the firmware's number type.
+    fn to_f32(&self) -> [f32; 3];
 }
 
-impl Vec3 {
-    pub const ZERO: Vec3 = Vec3::new(0.0, 0.0, 0.0);
-
-    pub const fn new(x: f64, y: f64, z: f64) -> Self {
-        Self { x, y, z }
-    }
-
-    pub fn dot(self, o: Vec3) -> f64 {
-        self.x * o.x + self.y * o.y + self.z * o.z
-    }
-
-    pub fn cross(self, o: Vec3) -> Vec3 {
-        Vec3::new(
-            self.y * o.z - self.z * o.y,
-            self.z * o.x - self.x * o.z,
-            self.x * o.y - self.y * o.x,
-        )
-    }
-
-    pub fn norm(self) -> f64 {
-        self.dot(self).sqrt()
-    }
-
-    /// Element-wise product (a diagonal matrix times a vector).
-    pub fn hadamard(self, o: Vec3) -> Vec3 {
-        Vec3::new(self.x * o.x, self.y * o.y, self.z * o.z)
-    }
-
-    pub fn is_finite(self) -> bool {
+impl Vec3Ext for Vec3 {
+    fn is_finite(&self) -> bool {
         self.x.is_finite() && self.y.is_finite() && self.z.is_finite()
     }
 
-    pub const fn to_array(self) -> [f64; 3] {
-        [self.x, self.y, self.z]
-    }
-
-    /// Each component rounded to `f32`, the firmware's number type.
-    pub fn to_f32(self) -> [f32; 3] {
+    fn to_f32(&self) -> [f32; 3] {
         [self.x as f32, self.y as f32, self.z as f32]
     }
 }
 
-impl Add for Vec3 {
-    type Output = Vec3;
-    fn add(self, o: Vec3) -> Vec3 {
-        Vec3::new(self.x + o.x, self.y + o.y, self.z + o.z)
-    }
+/// What the model needs of an attitude quaternion beyond nalgebra's own operations.
+pub trait QuatExt: Sized {
+    /// From roll φ, pitch θ, yaw ψ (radians), applied yaw first (thesis §3.1.1). This is
+    /// nalgebra's `UnitQuaternion::from_euler_angles`, whose convention is the thesis's.
+    fn from_euler(roll: f64, pitch: f64, yaw: f64) -> Self;
+    /// `(roll φ, pitch θ, yaw ψ)` in radians by the formulas of thesis §3.1.2 (with the minus
+    /// sign on pitch that appendix A's inconsistency 3 restores). The `asin` argument is clamped
+    /// so that rounding at ±90° pitch gives ±π/2, not NaN. (nalgebra's `euler_angles` goes
+    /// through the rotation matrix, a different formula.)
+    fn to_euler(&self) -> (f64, f64, f64);
+    /// Yaw ψ alone (the third formula of [`QuatExt::to_euler`]).
+    fn yaw(&self) -> f64;
+    /// The unit quaternion in the same direction; the identity if the norm is zero or not
+    /// finite (so a corrupted attitude never propagates NaN into the next step).
+    fn normalized(&self) -> Self;
+    /// Whether every component is finite.
+    fn is_finite(&self) -> bool;
+    /// Body → NED: `q v q*`, for a unit `q` (not checked: the model keeps its attitude unit).
+    fn rotate(&self, v: Vec3) -> Vec3;
+    /// NED → body: `q* v q`, for a unit `q`.
+    fn rotate_inv(&self, v: Vec3) -> Vec3;
+    /// `q̇ = ½ q ⊗ (0, ω_body)`: the attitude kinematics for body angular rates.
+    fn derivative(&self, rate_body: Vec3) -> Self;
 }
 
-impl AddAssign for Vec3 {
-    fn add_assign(&mut self, o: Vec3) {
-        *self = *self + o;
-    }
-}
-
-impl Sub for Vec3 {
-    type Output = Vec3;
-    fn sub(self, o: Vec3) -> Vec3 {
-        Vec3::new(self.x - o.x, self.y - o.y, self.z - o.z)
-    }
-}
-
-impl Mul<f64> for Vec3 {
-    type Output = Vec3;
-    fn mul(self, k: f64) -> Vec3 {
-        Vec3::new(self.x * k, self.y * k, self.z * k)
-    }
-}
-
-impl Neg for Vec3 {
-    type Output = Vec3;
-    fn neg(self) -> Vec3 {
-        Vec3::new(-self.x, -self.y, -self.z)
-    }
-}
-
-/// A Hamilton quaternion `w + xi + yj + zk`, scalar first (the thesis's `q0..q3`).
-///
-/// As an attitude it rotates body-frame vectors into the inertial NED frame: `v_ned = q v_body
-/// q*`. Its world-to-body matrix is the one printed in thesis §3.1.2, and [`Quat::to_euler`] uses
-/// that section's formulas (yaw → pitch → roll, ψ → θ → φ).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Quat {
-    pub w: f64,
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-}
-
-impl Default for Quat {
-    fn default() -> Self {
-        Self::IDENTITY
-    }
-}
-
-impl Quat {
-    pub const IDENTITY: Quat = Quat {
-        w: 1.0,
-        x: 0.0,
-        y: 0.0,
-        z: 0.0,
-    };
-
-    pub const fn new(w: f64, x: f64, y: f64, z: f64) -> Self {
-        Self { w, x, y, z }
+impl QuatExt for Quat {
+    fn from_euler(roll: f64, pitch: f64, yaw: f64) -> Quat {
+        UnitQuaternion::from_euler_angles(roll, pitch, yaw).into_inner()
     }
 
-    /// From roll φ, pitch θ, yaw ψ (radians), applied yaw first (thesis §3.1.1).
-    pub fn from_euler(roll: f64, pitch: f64, yaw: f64) -> Quat {
-        let (sr, cr) = (roll * 0.5).sin_cos();
-        let (sp, cp) = (pitch * 0.5).sin_cos();
-        let (sy, cy) = (yaw * 0.5).sin_cos();
-        Quat::new(
-            cr * cp * cy + sr * sp * sy,
-            sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy,
-            cr * cp * sy - sr * sp * cy,
-        )
-    }
-
-    /// `(roll φ, pitch θ, yaw ψ)` in radians by the formulas of thesis §3.1.2 (with the minus sign
-    /// on pitch that appendix A's inconsistency 3 restores). The `asin` argument is clamped so
-    /// that rounding at ±90° pitch gives ±π/2, not NaN.
-    pub fn to_euler(self) -> (f64, f64, f64) {
-        let Quat { w, x, y, z } = self;
+    fn to_euler(&self) -> (f64, f64, f64) {
+        let (w, x, y, z) = (self.w, self.i, self.j, self.k);
         let pitch = (-2.0 * (x * z - w * y)).clamp(-1.0, 1.0).asin();
         let roll = (2.0 * (w * x + y * z)).atan2(w * w - x * x - y * y + z * z);
-        let yaw = (2.0 * (w * z + x * y)).atan2(w * w + x * x - y * y - z * z);
-        (roll, pitch, yaw)
+        (roll, pitch, self.yaw())
     }
 
-    /// Yaw ψ alone (the third formula of [`Quat::to_euler`]).
-    pub fn yaw(self) -> f64 {
-        let Quat { w, x, y, z } = self;
+    fn yaw(&self) -> f64 {
+        let (w, x, y, z) = (self.w, self.i, self.j, self.k);
         (2.0 * (w * z + x * y)).atan2(w * w + x * x - y * y - z * z)
     }
 
-    pub fn norm(self) -> f64 {
-        (self.w * self.w + self.x * self.x + self.y * self.y + self.z * self.z).sqrt()
-    }
-
-    /// The unit quaternion in the same direction; the identity if the norm is zero or not finite
-    /// (so a corrupted attitude never propagates NaN into the next step).
-    pub fn normalized(self) -> Quat {
+    fn normalized(&self) -> Quat {
         let n = self.norm();
         if n > 0.0 && n.is_finite() {
-            self * (1.0 / n)
+            self / n
         } else {
-            Quat::IDENTITY
+            Quat::identity()
         }
     }
 
-    pub fn conjugate(self) -> Quat {
-        Quat::new(self.w, -self.x, -self.y, -self.z)
+    fn is_finite(&self) -> bool {
+        self.w.is_finite() && self.i.is_finite() && self.j.is_finite() && self.k.is_finite()
     }
 
-    pub fn is_finite(self) -> bool {
-        self.w.is_finite() && self.x.is_finite() && self.y.is_finite() && self.z.is_finite()
+    #[inline]
+    fn rotate(&self, v: Vec3) -> Vec3 {
+        // Hand-written (see the module doc): nalgebra's form costs more than 5 % of a step.
+        let u = Vec3::new(self.i, self.j, self.k);
+        let t = u.cross(&v) * 2.0;
+        v + t * self.w + u.cross(&t)
     }
 
-    /// Hamilton product `self ⊗ o`.
-    pub fn mul_quat(self, o: Quat) -> Quat {
-        Quat::new(
-            self.w * o.w - self.x * o.x - self.y * o.y - self.z * o.z,
-            self.w * o.x + self.x * o.w + self.y * o.z - self.z * o.y,
-            self.w * o.y - self.x * o.z + self.y * o.w + self.z * o.x,
-            self.w * o.z + self.x * o.y - self.y * o.x + self.z * o.w,
-        )
-    }
-
-    /// Body → NED: `q v q*`, for a unit `q`.
-    pub fn rotate(self, v: Vec3) -> Vec3 {
-        let u = Vec3::new(self.x, self.y, self.z);
-        let t = u.cross(v) * 2.0;
-        v + t * self.w + u.cross(t)
-    }
-
-    /// NED → body: `q* v q`, for a unit `q`.
-    pub fn rotate_inv(self, v: Vec3) -> Vec3 {
+    #[inline]
+    fn rotate_inv(&self, v: Vec3) -> Vec3 {
         self.conjugate().rotate(v)
     }
 
-    /// `q̇ = ½ q ⊗ (0, ω_body)`: the attitude kinematics for body angular rates.
-    pub fn derivative(self, rate_body: Vec3) -> Quat {
-        let Quat { w, x, y, z } = self;
-        let (p, q, r) = (rate_body.x, rate_body.y, rate_body.z);
-        Quat::new(
-            0.5 * (-x * p - y * q - z * r),
-            0.5 * (w * p + y * r - z * q),
-            0.5 * (w * q - x * r + z * p),
-            0.5 * (w * r + x * q - y * p),
-        )
-    }
-}
-
-impl Add for Quat {
-    type Output = Quat;
-    fn add(self, o: Quat) -> Quat {
-        Quat::new(self.w + o.w, self.x + o.x, self.y + o.y, self.z + o.z)
-    }
-}
-
-impl Mul<f64> for Quat {
-    type Output = Quat;
-    fn mul(self, k: f64) -> Quat {
-        Quat::new(self.w * k, self.x * k, self.y * k, self.z * k)
+    fn derivative(&self, rate_body: Vec3) -> Quat {
+        self * Quat::from_imag(rate_body) * 0.5
     }
 }
 
@@ -245,17 +147,53 @@ mod tests {
     fn rotation_matches_thesis_matrix() {
         // Thesis §3.1.2 prints the NED→body matrix; check its first row against rotate_inv.
         let q = Quat::from_euler(0.3, -0.4, 1.1);
-        let Quat { w, x, y, z } = q;
+        let (w, x, y, z) = (q.w, q.i, q.j, q.k);
         let row0 = Vec3::new(
             w * w + x * x - y * y - z * z,
             2.0 * (x * y + w * z),
             2.0 * (x * z - w * y),
         );
         let e = Vec3::new(0.2, -0.7, 1.3);
-        assert!(close(q.rotate_inv(e).x, row0.dot(e), 1e-12));
+        assert!(close(q.rotate_inv(e).x, row0.dot(&e), 1e-12));
+        // rotate undoes rotate_inv, and agrees with nalgebra's rotation.
+        assert!((q.rotate(q.rotate_inv(e)) - e).norm() < 1e-12);
+        let unit = nalgebra::Unit::new_unchecked(q);
+        assert!((q.rotate(e) - unit * e).norm() < 1e-15);
+        assert!((q.rotate_inv(e) - unit.inverse_transform_vector(&e)).norm() < 1e-15);
         // Yaw of +90° turns body x (forward) into NED y (east).
         let v = Quat::from_euler(0.0, 0.0, core::f64::consts::FRAC_PI_2)
             .rotate(Vec3::new(1.0, 0.0, 0.0));
         assert!(close(v.x, 0.0, 1e-12) && close(v.y, 1.0, 1e-12));
+    }
+
+    #[test]
+    fn derivative_is_the_hamilton_product_with_the_rate() {
+        // The component form of ½ q ⊗ (0, ω), written out, against nalgebra's product.
+        let q = Quat::from_euler(0.3, -0.4, 1.1);
+        let (w, x, y, z) = (q.w, q.i, q.j, q.k);
+        let (p, r_q, r) = (0.7, -1.2, 2.5);
+        let d = q.derivative(Vec3::new(p, r_q, r));
+        let want = [
+            0.5 * (-x * p - y * r_q - z * r),
+            0.5 * (w * p + y * r - z * r_q),
+            0.5 * (w * r_q - x * r + z * p),
+            0.5 * (w * r + x * r_q - y * p),
+        ];
+        for (a, b) in [d.w, d.i, d.j, d.k].into_iter().zip(want) {
+            assert!(close(a, b, 1e-15), "{a} vs {b}");
+        }
+    }
+
+    #[test]
+    fn normalized_falls_back_to_identity() {
+        assert_eq!(Quat::new(0.0, 0.0, 0.0, 0.0).normalized(), Quat::identity());
+        assert_eq!(
+            Quat::new(f64::NAN, 0.0, 0.0, 1.0).normalized(),
+            Quat::identity()
+        );
+        let n = Quat::new(2.0, 0.0, 0.0, 0.0).normalized();
+        assert_eq!(n, Quat::identity());
+        assert!(!Quat::new(1.0, f64::INFINITY, 0.0, 0.0).is_finite());
+        assert!(!Vec3::new(0.0, f64::NAN, 0.0).is_finite());
     }
 }

@@ -38,7 +38,7 @@ pub fn ned_to_zup_position(p: Vec3) -> [f64; 3] {
 
 /// NED attitude (body FRD → world NED) to z up (body FLU → world z up), `[x, y, z, w]`.
 pub fn ned_to_zup_quat(q: Quat) -> [f64; 4] {
-    [q.x, -q.y, -q.z, q.w]
+    [q.i, -q.j, -q.k, q.w]
 }
 
 /// One body's streamed pose, z up.
@@ -227,12 +227,7 @@ mod tests {
         );
         // Yaw +90° in NED (facing east, right) is facing −y in z up: yaw −90°.
         let h = std::f64::consts::FRAC_1_SQRT_2;
-        let q = Quat {
-            w: h,
-            x: 0.0,
-            y: 0.0,
-            z: h,
-        };
+        let q = Quat::new(h, 0.0, 0.0, h);
         let z = ned_to_zup_quat(q);
         let yaw =
             (2.0 * (z[3] * z[2] + z[0] * z[1])).atan2(1.0 - 2.0 * (z[1] * z[1] + z[2] * z[2]));

@@ -245,7 +245,7 @@ impl Powertrain {
     #[inline(always)]
     pub fn wrench(&self, omega_rad_s: &[f64; 4]) -> (Vec3, Vec3) {
         let mut thrust = 0.0;
-        let mut torque = Vec3::ZERO;
+        let mut torque = Vec3::zeros();
         let each = omega_rad_s.iter().zip(&self.hubs_body_m).zip(SPIN_AXIS_Z);
         for (((&omega, hub), spin), kt) in each.zip(self.kt) {
             let w = omega.max(0.0);
@@ -262,7 +262,7 @@ impl Powertrain {
     #[inline(always)]
     pub fn wrench_scaled(&self, omega_rad_s: &[f64; 4], ratio: &[f64; 4]) -> (Vec3, Vec3) {
         let mut thrust = 0.0;
-        let mut torque = Vec3::ZERO;
+        let mut torque = Vec3::zeros();
         let each = omega_rad_s.iter().zip(&self.hubs_body_m).zip(SPIN_AXIS_Z);
         for ((((&omega, hub), spin), kt), r) in each.zip(self.kt).zip(ratio) {
             let w = omega.max(0.0);

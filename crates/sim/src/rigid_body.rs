@@ -10,13 +10,13 @@
 //! The last row is replaced by `q̇ = ½ q ⊗ (0, ᴮΩ)`: a quaternion has no gimbal lock at θ = ±90°
 //! (where A_EB divides by cos θ), its kinematics are polynomial (no trigonometry inside RK4), and
 //! drift off the unit sphere is removed by one cheap renormalisation per step. Euler angles are
-//! read out with the thesis's §3.1.2 formulas ([`Quat::to_euler`]), and [`State12`] gives the
+//! read out with the thesis's §3.1.2 formulas ([`QuatExt::to_euler`]), and [`State12`] gives the
 //! thesis's state vector. [`eq36_derivative`] keeps the Euler-angle form so that tests can check
 //! the two agree.
 //!
 //! ᴮF here includes gravity (m·g along +z NED, rotated into the body frame).
 
-use crate::math::{Quat, Vec3};
+use crate::math::{Quat, QuatExt, Vec3, Vec3Ext};
 
 /// Mass properties (kg, kg·m² diagonal).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -45,12 +45,20 @@ impl MassProperties {
 }
 
 /// The integrated state: NED position, body velocity, attitude (body → NED), body rates.
-#[derive(Clone, Copy, Debug, PartialEq, Default)]
+/// The default is at rest at the origin, level, heading north.
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RigidBodyState {
     pub position_ned_m: Vec3,
     pub velocity_body_m_s: Vec3,
     pub attitude: Quat,
     pub rate_body_rad_s: Vec3,
+}
+
+impl Default for RigidBodyState {
+    // Not derived: nalgebra's default quaternion is zero, not the identity.
+    fn default() -> Self {
+        Self::at_rest(Vec3::zeros(), 0.0)
+    }
 }
 
 /// The thesis's 12-state vector Λ = [u v w p q r x y z φ θ ψ]ᵀ (eq 3.4), SI units, radians.
@@ -84,9 +92,9 @@ impl RigidBodyState {
     pub fn at_rest(position_ned_m: Vec3, yaw_rad: f64) -> Self {
         Self {
             position_ned_m,
-            velocity_body_m_s: Vec3::ZERO,
+            velocity_body_m_s: Vec3::zeros(),
             attitude: Quat::from_euler(0.0, 0.0, yaw_rad),
-            rate_body_rad_s: Vec3::ZERO,
+            rate_body_rad_s: Vec3::zeros(),
         }
     }
 
@@ -143,14 +151,14 @@ impl RigidBodyState {
     pub fn mechanical_energy_j(&self, m: &MassProperties, gravity_m_s2: f64) -> f64 {
         let v = self.velocity_body_m_s;
         let w = self.rate_body_rad_s;
-        0.5 * m.mass_kg * v.dot(v) + 0.5 * w.dot(m.inertia_kg_m2.hadamard(w))
+        0.5 * m.mass_kg * v.dot(&v) + 0.5 * w.dot(&m.inertia_kg_m2.component_mul(&w))
             - m.mass_kg * gravity_m_s2 * self.position_ned_m.z
     }
 
     /// Angular momentum in the NED frame (kg·m²/s).
     pub fn angular_momentum_ned(&self, m: &MassProperties) -> Vec3 {
         self.attitude
-            .rotate(m.inertia_kg_m2.hadamard(self.rate_body_rad_s))
+            .rotate(m.inertia_kg_m2.component_mul(&self.rate_body_rad_s))
     }
 }
 
@@ -159,7 +167,7 @@ impl RigidBodyState {
 #[inline]
 pub fn gravity_body_n(q: Quat, mass_kg: f64, gravity_m_s2: f64) -> Vec3 {
     let mg = mass_kg * gravity_m_s2;
-    let Quat { w, x, y, z } = q;
+    let (w, x, y, z) = (q.w, q.i, q.j, q.k);
     Vec3::new(
         2.0 * (x * z - w * y) * mg,
         2.0 * (y * z + w * x) * mg,
@@ -189,12 +197,12 @@ pub fn derivative_inv(
 ) -> RigidBodyState {
     let v = s.velocity_body_m_s;
     let w = s.rate_body_rad_s;
-    let rhs = torque_body_nm - w.cross(m.inertia_kg_m2.hadamard(w));
+    let rhs = torque_body_nm - w.cross(&m.inertia_kg_m2.component_mul(&w));
     RigidBodyState {
         position_ned_m: s.attitude.rotate(v),
-        velocity_body_m_s: force_body_n * m.inv_mass_per_kg - w.cross(v),
+        velocity_body_m_s: force_body_n * m.inv_mass_per_kg - w.cross(&v),
         attitude: s.attitude.derivative(w),
-        rate_body_rad_s: rhs.hadamard(m.inv_inertia),
+        rate_body_rad_s: rhs.component_mul(&m.inv_inertia),
     }
 }
 
@@ -208,8 +216,8 @@ pub fn eq36_derivative(
     let v = Vec3::new(s.u, s.v, s.w);
     let w = Vec3::new(s.p, s.q, s.r);
     let j = m.inertia_kg_m2;
-    let vdot = force_body_n * (1.0 / m.mass_kg) - w.cross(v);
-    let rhs = torque_body_nm - w.cross(j.hadamard(w));
+    let vdot = force_body_n * (1.0 / m.mass_kg) - w.cross(&v);
+    let rhs = torque_body_nm - w.cross(&j.component_mul(&w));
     let (sf, cf) = s.phi.sin_cos();
     let (st, ct) = s.theta.sin_cos();
     let (sp, cp) = s.psi.sin_cos();
@@ -272,21 +280,10 @@ pub fn combine_rk4(
     dt_s: f64,
 ) -> RigidBodyState {
     let h = dt_s / 6.0;
-    let c = |x: f64, a: f64, b: f64, cc: f64, d: f64| x + h * (a + 2.0 * (b + cc) + d);
-    let v = |x: Vec3, a: Vec3, b: Vec3, cc: Vec3, d: Vec3| {
-        Vec3::new(
-            c(x.x, a.x, b.x, cc.x, d.x),
-            c(x.y, a.y, b.y, cc.y, d.y),
-            c(x.z, a.z, b.z, cc.z, d.z),
-        )
-    };
-    let (q, q1, q2, q3, q4) = (
-        s.attitude,
-        k1.attitude,
-        k2.attitude,
-        k3.attitude,
-        k4.attitude,
-    );
+    // x + h (a + 2 (b + c) + d), the same order for every component; nalgebra's operators are
+    // element-wise, so the vectors and the quaternion share it.
+    let v = |x: Vec3, a: Vec3, b: Vec3, cc: Vec3, d: Vec3| x + (a + (b + cc) * 2.0 + d) * h;
+    let c = |x: Quat, a: Quat, b: Quat, cc: Quat, d: Quat| x + (a + (b + cc) * 2.0 + d) * h;
     RigidBodyState {
         position_ned_m: v(
             s.position_ned_m,
@@ -302,11 +299,12 @@ pub fn combine_rk4(
             k3.velocity_body_m_s,
             k4.velocity_body_m_s,
         ),
-        attitude: Quat::new(
-            c(q.w, q1.w, q2.w, q3.w, q4.w),
-            c(q.x, q1.x, q2.x, q3.x, q4.x),
-            c(q.y, q1.y, q2.y, q3.y, q4.y),
-            c(q.z, q1.z, q2.z, q3.z, q4.z),
+        attitude: c(
+            s.attitude,
+            k1.attitude,
+            k2.attitude,
+            k3.attitude,
+            k4.attitude,
         ),
         rate_body_rad_s: v(
             s.rate_body_rad_s,
@@ -336,7 +334,7 @@ mod tests {
         let mut s = RigidBodyState::at_rest(Vec3::new(0.0, 0.0, -10.0), 0.3);
         let e0 = s.mechanical_energy_j(&m, GRAVITY_M_S2);
         for _ in 0..1000 {
-            s = rk4_step_constant_wrench(&s, &m, Vec3::ZERO, Vec3::ZERO, GRAVITY_M_S2, 0.001);
+            s = rk4_step_constant_wrench(&s, &m, Vec3::zeros(), Vec3::zeros(), GRAVITY_M_S2, 0.001);
         }
         // z(t) = z0 + g t²/2 exactly (RK4 is exact for a quadratic).
         assert!((s.position_ned_m.z - (-10.0 + 0.5 * GRAVITY_M_S2)).abs() < 1e-9);
@@ -348,14 +346,14 @@ mod tests {
     #[test]
     fn torque_free_tumbling_conserves_energy_and_momentum() {
         let m = mass();
-        let mut s = RigidBodyState::at_rest(Vec3::ZERO, 0.0);
+        let mut s = RigidBodyState::at_rest(Vec3::zeros(), 0.0);
         // Spin mostly about the intermediate axis-ish with a mix: a genuinely tumbling body.
         s.rate_body_rad_s = Vec3::new(3.0, -20.0, 7.0);
         s.velocity_body_m_s = Vec3::new(0.5, 0.0, -0.2);
         let e0 = s.mechanical_energy_j(&m, 0.0);
         let h0 = s.angular_momentum_ned(&m);
         for _ in 0..5000 {
-            s = rk4_step_constant_wrench(&s, &m, Vec3::ZERO, Vec3::ZERO, 0.0, 0.001);
+            s = rk4_step_constant_wrench(&s, &m, Vec3::zeros(), Vec3::zeros(), 0.0, 0.001);
             assert!((s.attitude.norm() - 1.0).abs() < 1e-12);
         }
         let e1 = s.mechanical_energy_j(&m, 0.0);
@@ -371,11 +369,11 @@ mod tests {
     fn looping_through_vertical_pitch_has_no_gimbal_lock() {
         // A full loop about b_y (θ passes ±90°, where eq 3.6's A_EB divides by cos θ = 0).
         let m = mass();
-        let mut s = RigidBodyState::at_rest(Vec3::ZERO, 0.5);
+        let mut s = RigidBodyState::at_rest(Vec3::zeros(), 0.5);
         s.rate_body_rad_s = Vec3::new(0.0, core::f64::consts::TAU, 0.0);
         let mut max_pitch: f64 = 0.0;
         for _ in 0..1000 {
-            s = rk4_step_constant_wrench(&s, &m, Vec3::ZERO, Vec3::ZERO, 0.0, 0.001);
+            s = rk4_step_constant_wrench(&s, &m, Vec3::zeros(), Vec3::zeros(), 0.0, 0.001);
             let e = s.to_state12();
             assert!(e.to_array().iter().all(|v| v.is_finite()));
             max_pitch = max_pitch.max(e.theta);
@@ -386,7 +384,7 @@ mod tests {
         );
         // Back where it started after one revolution.
         let q0 = Quat::from_euler(0.0, 0.0, 0.5);
-        let dq = s.attitude.mul_quat(q0.conjugate());
+        let dq = s.attitude * q0.conjugate();
         assert!((dq.w.abs() - 1.0).abs() < 1e-9, "{:?}", s.attitude);
     }
 
@@ -395,7 +393,7 @@ mod tests {
         // Halving dt should cut the error by ≈ 16 against a fine reference.
         let m = mass();
         let run = |dt: f64, n: usize| {
-            let mut s = RigidBodyState::at_rest(Vec3::ZERO, 0.0);
+            let mut s = RigidBodyState::at_rest(Vec3::zeros(), 0.0);
             s.rate_body_rad_s = Vec3::new(4.0, -9.0, 2.0);
             for _ in 0..n {
                 s = rk4_step_constant_wrench(

@@ -18,7 +18,7 @@
 //! datasheet noise densities (gyro 0.01 °/s/√Hz, accel 300 µg/√Hz); bias figures are typical
 //! of consumer MEMS after the firmware's startup calibration, chosen here, not measured.
 
-use crate::math::{Quat, Vec3};
+use crate::math::{Quat, QuatExt, Vec3, Vec3Ext};
 use crate::rng::Rng;
 use crate::time::{Schedule, SimTime};
 
@@ -231,13 +231,25 @@ impl Default for MocapConfig {
 pub const MOCAP_PIPELINE: usize = 64;
 
 /// One rigid-body pose from the mocap system, with the capture time (not delivery time).
-#[derive(Clone, Copy, Debug, PartialEq, Default)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MocapFrame {
     pub captured_at: SimTime,
     pub position_ned_m: Vec3,
     pub attitude: Quat,
     /// Yaw ψ of `attitude` (rad), the angle the thesis's controller takes from the cameras.
     pub yaw_rad: f64,
+}
+
+impl Default for MocapFrame {
+    // Not derived: nalgebra's default quaternion is zero, not the identity.
+    fn default() -> Self {
+        Self {
+            captured_at: SimTime::default(),
+            position_ned_m: Vec3::zeros(),
+            attitude: Quat::identity(),
+            yaw_rad: 0.0,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -288,9 +300,7 @@ impl MocapModel {
         let sa = self.cfg.attitude_noise_std_rad;
         // A small body-frame rotation by the noise vector: no trigonometry needed.
         let h = da * (0.5 * sa);
-        let noisy = attitude
-            .mul_quat(Quat::new(1.0, h.x, h.y, h.z))
-            .normalized();
+        let noisy = (attitude * Quat::new(1.0, h.x, h.y, h.z)).normalized();
         let frame = MocapFrame {
             captured_at: time,
             position_ned_m: position_ned_m + dp * sp,
@@ -343,9 +353,9 @@ impl MocapModel {
                 h.u64(f.captured_at.0);
                 h.vec3(f.position_ned_m);
                 h.f64(f.attitude.w);
-                h.f64(f.attitude.x);
-                h.f64(f.attitude.y);
-                h.f64(f.attitude.z);
+                h.f64(f.attitude.i);
+                h.f64(f.attitude.j);
+                h.f64(f.attitude.k);
             }
         }
     }
@@ -440,13 +450,13 @@ mod tests {
             body_to_sensor(Vec3::new(1.0, 0.0, 0.0)),
             body_to_sensor(Vec3::new(0.0, 1.0, 0.0)),
         );
-        assert_eq!(ex.cross(ey), body_to_sensor(Vec3::new(0.0, 0.0, 1.0)));
+        assert_eq!(ex.cross(&ey), body_to_sensor(Vec3::new(0.0, 0.0, 1.0)));
     }
 
     #[test]
     fn level_at_rest_reads_plus_one_g_on_sensor_z() {
         let mut imu = ImuModel::new(ImuConfig::ideal(), 2_000_000, Rng::from_seed(1));
-        let s = imu.sample(SimTime(0), Vec3::ZERO, Vec3::new(0.0, 0.0, -9.81));
+        let s = imu.sample(SimTime(0), Vec3::zeros(), Vec3::new(0.0, 0.0, -9.81));
         assert_eq!(s.accel_sensor_m_s2, [0.0, 0.0, 9.81]);
         let (_, g) = s.firmware_units();
         assert!((g[2] - 9.81 / 9.80665).abs() < 1e-6);
@@ -462,16 +472,16 @@ mod tests {
         let mut imu = ImuModel::new(cfg, 2_000_000, Rng::from_seed(2024));
         let (gb, ab) = imu.biases_body();
         let n = 50_000;
-        let (mut sum, mut sq) = (Vec3::ZERO, Vec3::ZERO);
+        let (mut sum, mut sq) = (Vec3::zeros(), Vec3::zeros());
         for k in 0..n {
             let s = imu.sample(
                 SimTime(k * 2_000_000),
-                Vec3::ZERO,
+                Vec3::zeros(),
                 Vec3::new(0.0, 0.0, -9.81),
             );
             let g = s.gyro_body_rad_s() - gb;
             sum += g;
-            sq += g.hadamard(g);
+            sq += g.component_mul(&g);
             let _ = ab;
         }
         let mean = sum * (1.0 / n as f64);
@@ -502,10 +512,10 @@ mod tests {
         for seed in 0..seeds {
             let mut imu = ImuModel::new(cfg, 2_000_000, Rng::from_seed(seed));
             for k in 0..steps {
-                imu.sample(SimTime(k * 2_000_000), Vec3::ZERO, Vec3::ZERO);
+                imu.sample(SimTime(k * 2_000_000), Vec3::zeros(), Vec3::zeros());
             }
             let b = imu.biases_body().0;
-            var += b.dot(b) / 3.0;
+            var += b.dot(&b) / 3.0;
         }
         var /= seeds as f64;
         let expected = cfg.gyro_bias_walk_rad_s_per_sqrt_s.powi(2) * 1.0;
@@ -526,7 +536,7 @@ mod tests {
         let frames = 2000u64;
         for k in 0..frames {
             let t = SimTime(k * 10_000_000);
-            m.capture(t, Vec3::new(1.0, 2.0, -0.5), Quat::IDENTITY);
+            m.capture(t, Vec3::new(1.0, 2.0, -0.5), Quat::identity());
             while let Some(f) = m.poll(t) {
                 // Never early: exactly the configured latency after capture here.
                 assert_eq!(t.0 - f.captured_at.0, cfg.latency_ns);
@@ -547,7 +557,7 @@ mod tests {
         };
         let mut m = MocapModel::new(cfg, 10_000_000, Rng::from_seed(3));
         for k in 0..(MOCAP_PIPELINE as u64 + 10) {
-            m.capture(SimTime(k), Vec3::ZERO, Quat::IDENTITY);
+            m.capture(SimTime(k), Vec3::zeros(), Quat::identity());
         }
         assert_eq!(m.overflows, 10);
         assert_eq!(m.poll(SimTime(u64::MAX)).unwrap().captured_at, SimTime(10));

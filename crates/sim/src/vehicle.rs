@@ -9,7 +9,7 @@ use crate::aero::Aero;
 use crate::battery::Battery;
 use crate::ground::{self, Contact};
 use crate::hash::Fnv;
-use crate::math::{Quat, Vec3};
+use crate::math::{QuatExt, Vec3, Vec3Ext};
 use crate::params::{Profile, GRAVITY_M_S2};
 use crate::powertrain::{Drive, Powertrain};
 use crate::rigid_body::{self, InverseMass, MassProperties, RigidBodyState};
@@ -116,7 +116,7 @@ impl Vehicle {
             commands: [0; 4],
             battery,
             contact: Contact::Grounded,
-            specific_force_body: Vec3::ZERO,
+            specific_force_body: Vec3::zeros(),
             imu,
             mocap,
             uwb,
@@ -311,7 +311,7 @@ impl Vehicle {
         }
         // |q|² − 1 ≈ 2(|q| − 1) near 1: the same test without a square root.
         let q = self.body.attitude;
-        let n2 = q.w * q.w + q.x * q.x + q.y * q.y + q.z * q.z;
+        let n2 = q.norm_squared();
         if (n2 - 1.0).abs() > 2.0 * QUAT_NORM_TOLERANCE {
             return Err(Violation::QuaternionNotUnit);
         }
@@ -331,11 +331,11 @@ impl Vehicle {
         let b = &self.body;
         h.vec3(b.position_ned_m);
         h.vec3(b.velocity_body_m_s);
-        let Quat { w, x, y, z } = b.attitude;
-        h.f64(w);
-        h.f64(x);
-        h.f64(y);
-        h.f64(z);
+        let q = b.attitude;
+        h.f64(q.w);
+        h.f64(q.i);
+        h.f64(q.j);
+        h.f64(q.k);
         h.vec3(b.rate_body_rad_s);
         for w in self.omega {
             h.f64(w);

@@ -40,7 +40,7 @@
 
 use crate::battery::{Battery, BatteryConfig};
 use crate::hash::Fnv;
-use crate::math::Vec3;
+use crate::math::{Vec3, Vec3Ext};
 use crate::params::{InvalidProfile, Profile, THESIS_240MAH};
 use crate::rigid_body::{RigidBodyState, State12};
 use crate::rng::{Rng, Stream};

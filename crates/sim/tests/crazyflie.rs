@@ -7,7 +7,7 @@ use crtp::localization::Localization;
 use crtp::Message;
 use sim::crazyflie::{fleet::address_of, CoreMode, Fleet, FleetConfig};
 use sim::firmware::{Firmware, FirmwareConfig};
-use sim::{SimTime, WorldConfig};
+use sim::{QuatExt, SimTime, WorldConfig};
 
 fn fleet(n: usize, mocap_feed: bool) -> Fleet {
     Fleet::new(

@@ -4,8 +4,8 @@
 use sim::params::{CF2X, GRAVITY_M_S2, THESIS_240MAH, THESIS_NONE};
 use sim::powertrain::mix_eq_5_3;
 use sim::{
-    ConfigError, FlightController, ImuConfig, ImuSample, Profile, Quat, RigidBodyState, SimTime,
-    Vec3, World, WorldConfig, WorldError,
+    ConfigError, FlightController, ImuConfig, ImuSample, Profile, Quat, QuatExt, RigidBodyState,
+    SimTime, Vec3, World, WorldConfig, WorldError,
 };
 
 fn quiet(profile: Profile) -> WorldConfig {
@@ -155,7 +155,7 @@ fn dropped_vehicle_stops_at_the_floor() {
     let k = landed_at.expect("never landed");
     assert!((450..=453).contains(&k), "landed at step {k}");
     let t = w.truth(0).unwrap();
-    assert_eq!(t.velocity_ned_m_s, Vec3::ZERO);
+    assert_eq!(t.velocity_ned_m_s, Vec3::zeros());
     assert!(t.state12.phi.abs() < 1e-12 && t.state12.theta.abs() < 1e-12);
     assert!(
         (t.state12.psi - 0.4).abs() < 1e-9,
@@ -349,7 +349,7 @@ fn bad_inputs_are_errors_not_panics() {
         Err(WorldError::NoSuchVehicle { index: 3, count: 1 })
     );
     assert!(w.poll_imu(9).is_err() && w.truth(1).is_err());
-    let mut s = RigidBodyState::at_rest(Vec3::ZERO, 0.0);
+    let mut s = RigidBodyState::at_rest(Vec3::zeros(), 0.0);
     s.position_ned_m.x = f64::NAN;
     assert!(matches!(
         w.place_vehicle(0, s),

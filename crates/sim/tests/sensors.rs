@@ -2,7 +2,8 @@
 
 use sim::params::THESIS_240MAH;
 use sim::{
-    ImuConfig, MocapConfig, Quat, RigidBodyState, SimTime, UwbConfig, Vec3, World, WorldConfig,
+    ImuConfig, MocapConfig, Quat, QuatExt, RigidBodyState, SimTime, UwbConfig, Vec3, World,
+    WorldConfig,
 };
 
 #[test]
@@ -66,7 +67,7 @@ fn imu_noise_matches_its_configuration_with_a_fixed_seed() {
     let n = acc.len() as f64;
     let sigma = imu.accel_noise_density_m_s2_per_sqrt_hz * (imu.rate_hz / 2.0).sqrt();
     for axis in 0..3 {
-        let v: Vec<f64> = acc.iter().map(|a| a.to_array()[axis]).collect();
+        let v: Vec<f64> = acc.iter().map(|a| a[axis]).collect();
         let mean = v.iter().sum::<f64>() / n;
         let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
         // f32 rounding of the output adds ~1e-6 m/s²; the noise is ~0.046 m/s².

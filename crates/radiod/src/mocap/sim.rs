@@ -151,7 +151,7 @@ async fn run(
                     batch.push(BodyPose {
                         body: name.clone(),
                         position_ned_m: [p.x as f32, p.y as f32, p.z as f32],
-                        quaternion: [q.x as f32, q.y as f32, q.z as f32, q.w as f32],
+                        quaternion: [q.i as f32, q.j as f32, q.k as f32, q.w as f32],
                         yaw_rad: f.yaw_rad as f32,
                         captured: now.checked_sub(age).unwrap_or(now),
                     });

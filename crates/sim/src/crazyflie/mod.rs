@@ -778,8 +778,12 @@ impl Crazyflie {
         t.attitude_enu_deg = [a[0].to_degrees(), -a[1].to_degrees(), -a[2].to_degrees()];
         // ENU/FLU is NED/FRD turned half a turn about x, on both sides of the rotation, which
         // conjugates the quaternion by that turn: its y and z components flip.
-        let q = crate::Quat::from_euler(f64::from(a[0]), f64::from(a[1]), f64::from(a[2]));
-        t.attitude_enu_quat = [q.x as f32, -q.y as f32, -q.z as f32, q.w as f32];
+        let q = <crate::Quat as crate::QuatExt>::from_euler(
+            f64::from(a[0]),
+            f64::from(a[1]),
+            f64::from(a[2]),
+        );
+        t.attitude_enu_quat = [q.i as f32, -q.j as f32, -q.k as f32, q.w as f32];
         // ctrltarget is what the controller tracks: the ground station's port-12 setpoint while
         // it owns the core's setpoint, else the emulated stock commander's target.
         let ground_owns = self.ground_setpoint_until.is_some_and(|u| now < u);

@@ -909,7 +909,7 @@ fn enu_inputs_reach_the_core_in_ned_with_yaw_negated() {
         &MocapFrame {
             captured_at: t,
             position_ned_m: crate::Vec3::new(9.0, 9.0, -9.0),
-            attitude: crate::Quat::IDENTITY,
+            attitude: crate::Quat::identity(),
             yaw_rad: 0.3,
         },
         false,

@@ -244,7 +244,7 @@ fn garbage_garbles_frames() {
     let frame = MocapFrame {
         captured_at: SimTime::from_millis(3000),
         position_ned_m: Vec3::new(1.0, 2.0, -0.5),
-        attitude: Quat::IDENTITY,
+        attitude: Quat::identity(),
         yaw_rad: 0.0,
     };
     let mut f = frame;

@@ -209,7 +209,7 @@ pub fn step_response(e: &StepExperiment) -> Result<StepRun, ScenarioError> {
         let end = SimTime::from_millis(((e.settle_s + e.record_s) * 1000.0).round() as u64);
         alive = fly(&mut s, end, target, &mut run)?;
     }
-    let initial = e.axis.of(HOVER_NED_M.to_array());
+    let initial = e.axis.of(HOVER_NED_M.into());
     let goal = initial + e.step_m;
     let t_step_s = t_step.as_secs_f64();
     let series: Vec<(f64, f64)> = run

@@ -5,7 +5,7 @@ use super::*;
 use sim::params::{CF2X, THESIS_240MAH, THESIS_380MAH};
 use sim::powertrain::Powertrain;
 use sim::rigid_body::{eq36_derivative, MassProperties};
-use sim::State12;
+use sim::{QuatExt, State12};
 
 fn thesis_model() -> LinearModel {
     linearise(&THESIS_240MAH, &OperatingPoint::for_profile(&THESIS_240MAH)).unwrap()
