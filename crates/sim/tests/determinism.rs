@@ -59,22 +59,32 @@ fn scenario_with(
 
 #[test]
 fn the_thesis_profiles_keep_their_golden_hashes() {
-    // Recorded on the commit before the aero terms (rotor drag, ground effect, motor spread)
-    // went in: a profile without them must run exactly the thesis model's arithmetic.
+    // A profile without the aero terms (rotor drag, ground effect, motor spread) must run
+    // exactly the thesis model's arithmetic. Recorded before those terms went in, and again
+    // once when the vectors and quaternions moved to nalgebra (issue 18: the quaternion norm's
+    // summation order and the normalisation's division moved last bits).
     // The hashes depend on libm's last bits (see the crate docs), so they are pinned for
     // x86_64 Linux, where CI runs; elsewhere the test only prints them.
     use sim::params::{CF2X, THESIS_240MAH, THESIS_380MAH, THESIS_NONE};
     let golden = [
-        (THESIS_NONE, 0xac3f_fda1_4464_7217_u64),
-        (THESIS_240MAH, 0x42cd_afb1_d31d_127d),
-        (THESIS_380MAH, 0xabc4_cd75_b614_0960),
-        (CF2X, 0x7b97_896d_0876_960a),
+        (THESIS_NONE, 0xd709_9fd4_43e0_9125_u64),
+        (THESIS_240MAH, 0xde7f_6b83_a1ae_26ce),
+        (THESIS_380MAH, 0xdb8e_17ec_8ff8_de1e),
+        (CF2X, 0x3b84_fc43_4b2e_f8c7),
     ];
-    for (p, want) in golden {
-        let (h, _) = scenario_with(p, 42, 3, 1500).unwrap();
-        println!("golden {} {h:#018x}", p.name);
-        if cfg!(all(target_arch = "x86_64", target_os = "linux")) {
-            assert_eq!(h, want, "{}: {h:#018x}", p.name);
+    // Every hash is printed before any is compared, so a change meant to change the run
+    // reads all the new values from one failing run.
+    let got: Vec<_> = golden
+        .iter()
+        .map(|&(p, want)| {
+            let (h, _) = scenario_with(p, 42, 3, 1500).unwrap();
+            println!("golden {} {h:#018x}", p.name);
+            (p.name, h, want)
+        })
+        .collect();
+    if cfg!(all(target_arch = "x86_64", target_os = "linux")) {
+        for (name, h, want) in got {
+            assert_eq!(h, want, "{name}: {h:#018x}");
         }
     }
 }
@@ -354,17 +364,24 @@ fn fleet_takeoff_on(threads: usize) -> (u64, u64) {
 /// param ids the commander reads, the mocap pipeline's due time, the telemetry the log
 /// blocks read in place): work moved out of the tick must not change a bit. A change that
 /// is meant to change the run (the physics, the sensors, the core, the emulation) updates
-/// these and says why in its commit.
-const FIRMWARE_HOVER_GOLDEN: (u64, u64) = (0xd400_4fd9_482d_4de7, 5609);
-const FLEET_TAKEOFF_GOLDEN: (u64, u64) = (0xcb16_5ea9_46aa_325f, 0xd9c8_b931_841e_049c);
+/// these and says why in its commit (last: the move to nalgebra's types, issue 18).
+const FIRMWARE_HOVER_GOLDEN: (u64, u64) = (0xcb7b_ea79_3c73_52d1, 5609);
+const FLEET_TAKEOFF_GOLDEN: (u64, u64) = (0x8a31_96a1_6b8a_3faa, 0xd9c8_b931_841e_049c);
 
 #[test]
 fn the_thread_count_never_changes_the_run() {
     let one = firmware_hover_on(1);
+    let fleet_one = fleet_takeoff_on(1);
+    // Both printed before either is compared (see the thesis profiles' test).
+    println!("golden firmware hover ({:#018x}, {})", one.0, one.1);
+    println!(
+        "golden fleet takeoff ({:#018x}, {:#018x})",
+        fleet_one.0, fleet_one.1
+    );
     assert_eq!(one, FIRMWARE_HOVER_GOLDEN, "firmware in the loop, 1 thread");
     assert_eq!(firmware_hover_on(2), one, "firmware in the loop, 2 threads");
     assert_eq!(firmware_hover_on(3), one, "firmware in the loop, 3 threads");
-    let one = fleet_takeoff_on(1);
+    let one = fleet_one;
     assert_eq!(one, FLEET_TAKEOFF_GOLDEN, "stock emulation, 1 thread");
     assert_eq!(fleet_takeoff_on(2), one, "stock emulation, 2 threads");
     assert_eq!(fleet_takeoff_on(3), one, "stock emulation, 3 threads");
