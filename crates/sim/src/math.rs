@@ -9,10 +9,10 @@
 //! One operation stays hand-written: the rotation of a vector ([`QuatExt::rotate`],
 //! [`QuatExt::rotate_inv`]), `v + 2w (u × v) + u × (2 u × v)` with `u` the vector part copied
 //! out. nalgebra's `UnitQuaternion * Vector3` (the same formula over a strided view of the
-//! quaternion) cost 3–11 % of a whole vehicle step in the world bench (four rotations per RK4
-//! step, one more for the specific force), above the 5 % that would justify keeping anything
-//! hand-written; every other operation cost less (`docs/BENCHMARKS.md`, "The sim's math on
-//! nalgebra").
+//! quaternion) cost 6.7–8.3 % of a `cf2-realistic` vehicle step in the world bench (1–3 % of a
+//! thesis one; four rotations per RK4 step, one more for the specific force), above the 5 %
+//! past which issue 18 keeps the hand-written form; no other operation showed a cost above the
+//! bench's noise (`docs/BENCHMARKS.md`, "The sim's math on nalgebra").
 //!
 //! Determinism rests on a fixed operation order, and nalgebra's 3- and 4-vector operations are
 //! plain unrolled expressions, so a build replays bit for bit as the hand-written types did.
