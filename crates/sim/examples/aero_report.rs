@@ -82,7 +82,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("|---|---|---|---|---|---|---|---|");
     let aero = CF2_REALISTIC.aero.unwrap_or_default();
     let doubled = aero.rotor_drag.map(|mut d| {
-        d.k_aero_kg_per_rad = d.k_aero_kg_per_rad * 2.0;
+        d.k_aero_kg_per_rad *= 2.0;
         d
     });
     let variants = [
