@@ -26,18 +26,18 @@ fi
 stage "the binaries the Python tests run"
 # The Python tests run the real binaries: crazyctl (codec bridge, CLI), radiod --sim 4, cfsim,
 # sysid and the usb_trace, record_demo and mocap emit examples. `cargo test --workspace
-# --all-targets` above built every one of them with the workspace's unified feature set (each of
-# those packages has integration tests, which need its binaries, and --all-targets builds the
-# examples). A `cargo build -p` would resolve features for that package alone and rebuild much of
-# the tree (about 4 minutes in CI), so this asks the same command again with --no-run: a no-op
-# that fails if anything is missing or stale.
-cargo test --workspace --all-targets --locked --no-run -q
+# --all-targets` above compiled every one of them with the workspace's unified feature set, but
+# leaves the examples under hashed names only; `cargo build` of the same targets (dev-dependencies
+# active, as for the tests) reuses those units and links them under their own names in seconds.
+# A `cargo build -p` would resolve features for that package alone and rebuild much of the tree
+# (about 4 minutes in CI).
+cargo build --workspace --all-targets --locked -q
 BIN="${CARGO_TARGET_DIR:-$PWD/target}/debug"
 export CRAZYCTL="$BIN/crazyctl" RADIOD_BIN="$BIN/radiod" CFSIM="$BIN/cfsim" SYSID_BIN="$BIN/sysid" \
   USB_TRACE="$BIN/examples/usb_trace" RECORD_DEMO="$BIN/examples/record_demo" \
   MOCAP_EMIT="$BIN/examples/emit"
 for b in "$CRAZYCTL" "$RADIOD_BIN" "$CFSIM" "$SYSID_BIN" "$USB_TRACE" "$RECORD_DEMO" "$MOCAP_EMIT"; do
-  [ -x "$b" ] || { echo "test-all: $b was not built by cargo test --all-targets" >&2; exit 1; }
+  [ -x "$b" ] || { echo "test-all: $b was not built by cargo build --workspace --all-targets" >&2; exit 1; }
 done
 
 stage "conformance against real peers (pytest)"
