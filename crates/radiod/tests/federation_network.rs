@@ -9,10 +9,13 @@
 //! (`kill -9`): a and b count the packets of their edges to c's agents as unreachable, and a
 //! and b go on exchanging.
 //!
-//! Ignored for now: it passes in about half the runs (docs/localization.md, "Across three
-//! federated hosts"). `FEDNET_TRACE=1` prints the estimates' errors every second, `FEDNET_SLACK_S=N` waits N s
-//! longer before failing, and `FEDNET_SOLO=1` runs the same six agents on one host instead
-//! (the baseline).
+//! It once passed in about half the runs: the three processes wait for a CPU most of the
+//! time on a loaded machine, and the simulated radios lost the air time their tasks waited
+//! (docs/federation.md, "Why the three-host ring stalled"). `FEDNET_TRACE=1` prints the
+//! estimates' errors every second, `FEDNET_PROBE=1` each vehicle's computation steps,
+//! skipped sends and neighbours (its `comp.*` log, twice a second) and each link's downlink
+//! rate, `FEDNET_SLACK_S=N` waits N s longer before failing, and `FEDNET_SOLO=1` runs the
+//! same six agents on one host instead (the baseline).
 //!
 //! It prints each edge's delay p50/p99 as the receiving host measures it: local edges from
 //! the sender's packet reaching radiod to the receiver's radio, cross-host edges from the
@@ -66,6 +69,20 @@ fn host_of(agent: u8) -> &'static str {
     }
 }
 
+/// The embedded config's 50 Hz `state` log block at 10 Hz: the uplink each vehicle needs is
+/// then 100 states and 22 log packets a second instead of 162 packets, which three
+/// CPU-starved processes on a loaded two-core machine drain (docs/federation.md, "Why the
+/// three-host ring stalled"). The ring needs none of the block; `FEDNET_LOG50=1` keeps it
+/// at 50 Hz, to see the stall.
+fn state_log_at_10_hz(config: &str) -> String {
+    if std::env::var_os("FEDNET_LOG50").is_some() {
+        return config.to_owned();
+    }
+    let from = "name = \"state\"\nperiod_ms = 20\n";
+    assert!(config.contains(from), "no 50 Hz state block in:\n{config}");
+    config.replace(from, "name = \"state\"\nperiod_ms = 100\n")
+}
+
 async fn stats(h: &Host) -> BTreeMap<(u8, u8), pb::EdgeStats> {
     let mut n = pb::network_client::NetworkClient::new(h.channel().await);
     n.get_network_stats(pb::GetNetworkStatsRequest {})
@@ -107,9 +124,56 @@ async fn follow(h: &Host, latest: Arc<Mutex<BTreeMap<u8, [f64; 3]>>>) {
     });
 }
 
+/// Exploration (`FEDNET_PROBE=1`): each vehicle's computation steps, skipped sends and
+/// neighbours, twice a second, from its own log.
+async fn probe(h: &Host) {
+    let mut l = pb::log_client::LogClient::new(h.channel().await);
+    let req = pb::SubscribeLogRequest {
+        target: Some(pb::Target {
+            selector: Some(pb::target::Selector::All(true)),
+        }),
+        variables: ["comp.steps", "comp.txSkipped", "comp.neighbours"]
+            .map(String::from)
+            .to_vec(),
+        rate_hz: 2,
+    };
+    let name = h.name;
+    tokio::spawn(async move {
+        // The vehicles' TOCs come a moment after the host serves.
+        let mut stream = loop {
+            match l.subscribe_log(req.clone()).await {
+                Ok(s) => break s.into_inner(),
+                Err(_) => tokio::time::sleep(Duration::from_millis(200)).await,
+            }
+        };
+        while let Ok(Some(m)) = stream.message().await {
+            println!(
+                "probe {name} {} t {} {:?}",
+                m.cf, m.firmware_time_ms, m.values
+            );
+        }
+    });
+    let mut f = h.fleet().await;
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(Duration::from_secs(1)).await;
+            let Ok(cfs) = f.list_cfs(pb::ListCfsRequest::default()).await else {
+                return;
+            };
+            for c in cfs.into_inner().cfs {
+                let remote = c.federation.as_ref().is_some_and(|f| f.remote);
+                if let (false, Some(l)) = (remote, c.health.and_then(|h| h.link)) {
+                    println!(
+                        "link {name} {} ack {:.3} downlink {:.1} Hz",
+                        c.name, l.ack_rate, l.downlink_rate_hz
+                    );
+                }
+            }
+        }
+    });
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-#[ignore = "flaky: in 5 of 11 runs the vehicles stopped sending their states soon after the \
-            start (docs/localization.md, \"Across three federated hosts\"); run with --ignored"]
 async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_host_is_counted_lost()
 {
     let dir = tempfile::tempdir().unwrap();
@@ -151,9 +215,20 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
         }
         panic!("solo: not converged\n{}", solo.log_text());
     }
-    let a = Host::start_with(dir.path(), "a", 1, 2, &[], &on("0,0,0"));
-    let b = Host::start_with(dir.path(), "b", 3, 2, &[&a.zenoh], &on("0.5,0,0"));
-    let c = Host::start_with(dir.path(), "c", 5, 2, &[&a.zenoh, &b.zenoh], &on("1,0,0"));
+    let start = |name, first, connect: &[&str], offset| {
+        Host::start_edited(
+            dir.path(),
+            name,
+            first,
+            2,
+            connect,
+            &on(offset),
+            state_log_at_10_hz,
+        )
+    };
+    let a = start("a", 1, &[], "0,0,0");
+    let b = start("b", 3, &[&a.zenoh], "0.5,0,0");
+    let c = start("c", 5, &[&a.zenoh, &b.zenoh], "1,0,0");
     let hosts = [&a, &b, &c];
     for h in hosts {
         // Waits until it serves.
@@ -162,6 +237,9 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
     let latest = Arc::new(Mutex::new(BTreeMap::new()));
     for h in hosts {
         follow(h, latest.clone()).await;
+        if std::env::var_os("FEDNET_PROBE").is_some() {
+            probe(h).await;
+        }
     }
     let logs = || -> String {
         hosts

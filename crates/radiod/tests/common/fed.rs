@@ -44,11 +44,53 @@ impl Host {
         connect: &[&str],
         extra: &[&str],
     ) -> Host {
+        let sim = [
+            "--sim".to_owned(),
+            n.to_string(),
+            "--sim-first".to_owned(),
+            first.to_string(),
+        ];
+        Host::spawn(dir, name, &sim, connect, extra)
+    }
+
+    /// [`Host::start_with`] from a config file: `radiod --sim N --sim-first K`'s embedded
+    /// config (`--print-config`) passed through `edit`, then started with `--config`.
+    pub fn start_edited(
+        dir: &Path,
+        name: &'static str,
+        first: u32,
+        n: u32,
+        connect: &[&str],
+        extra: &[&str],
+        edit: fn(&str) -> String,
+    ) -> Host {
+        let out = Command::new(env!("CARGO_BIN_EXE_radiod"))
+            .args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
+            .arg("--print-config")
+            .env_remove("RADIOD_TOKEN")
+            .env_remove("RADIOD_LISTEN")
+            .env_remove("RADIOD_LOG")
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "--print-config: {out:?}");
+        let file = dir.join(format!("{name}.toml"));
+        std::fs::write(&file, edit(&String::from_utf8(out.stdout).unwrap())).unwrap();
+        let config = ["--config".to_owned(), file.display().to_string()];
+        Host::spawn(dir, name, &config, connect, extra)
+    }
+
+    fn spawn(
+        dir: &Path,
+        name: &'static str,
+        head: &[String],
+        connect: &[&str],
+        extra: &[&str],
+    ) -> Host {
         let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
         let zenoh = format!("tcp/127.0.0.1:{}", free_port());
         let log = dir.join(format!("{name}.log"));
         let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
-        c.args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
+        c.args(head)
             .args(["--sim-threads", "1", "--no-record"])
             .args(extra)
             .args(["--listen", &grpc.to_string()])
