@@ -9,9 +9,10 @@
 //! (`kill -9`): a and b count the packets of their edges to c's agents as unreachable, and a
 //! and b go on exchanging.
 //!
-//! It once passed in about half the runs: the three processes wait for a CPU most of the
-//! time on a loaded machine, and the simulated radios lost the air time their tasks waited
-//! (docs/federation.md, "Why the three-host ring stalled"). `FEDNET_TRACE=1` prints the
+//! It once passed in about half the runs: on a loaded machine the three processes wait for a
+//! CPU most of the time, their radios drained less uplink than the vehicles' 100 Hz states and
+//! 50 Hz state log needed, and the log took it first (docs/federation.md, "Why the three-host
+//! ring stalled"); the hosts now run that log block at 10 Hz. `FEDNET_TRACE=1` prints the
 //! estimates' errors every second, `FEDNET_PROBE=1` each vehicle's computation steps,
 //! skipped sends and neighbours (its `comp.*` log, twice a second) and each link's downlink
 //! rate, `FEDNET_SLACK_S=N` waits N s longer before failing, and `FEDNET_SOLO=1` runs the
