@@ -387,6 +387,98 @@ static void test_loc_packed_states(void)
     CHECK(rfw_computation_step(&v, 11000, out, &ol) == 1 && ol == 30 && out[1] == 3);
 }
 
+static int set_telemetry(rfw_vehicle *v, uint64_t now_us, uint16_t period_ms)
+{
+    uint8_t b[3] = {5, 0, 0}, r[RFW_MAX_PAYLOAD];
+    size_t rl = 0;
+    int st;
+    rfw_put_u16(b + 1, period_ms);
+    st = send(v, now_us, 11, 2, b, 3, r, &rl);
+    CHECK(rl == 2 && r[0] == 5 && r[1] == (uint8_t)st);
+    return st;
+}
+
+/* Opcode 5: the telemetry record rides on a compact state every period, or
+ * goes alone when no compact state is coming; off by default. */
+static void test_loc_telemetry_record(void)
+{
+    static rfw_vehicle v;
+    rfw_config cfg;
+    uint8_t b[4] = {5, 100, 0, 0}, r[RFW_MAX_PAYLOAD], out[RFW_MAX_PAYLOAD];
+    size_t rl, ol;
+    uint64_t t;
+    int ch, with = 0, without = 0, alone = 0;
+    rfw_config_default(&cfg);
+    rfw_init(&v, &cfg);
+    CHECK(configure(&v, 0.01f, 1.0f, 1.0f, 1.0f, 3, 0) == RFW_OK);
+    CHECK(set_encoding(&v, RFW_ENC_F16, 0) == RFW_OK);
+    send_position(&v, 0, 1.0f, 2.0f, -1.0f, 0.0f);
+    rfw_set_range(&v, 0, 1.5f);
+    enable(&v, 0);
+    /* off at boot: a plain 18-byte state */
+    CHECK(rfw_computation_step(&v, 1000, out, &ol) == 3 && ol == RFW_COMPACT_STATE_BYTES);
+    /* bad lengths and periods change nothing */
+    CHECK(send(&v, 2000, 11, 2, b, 2, r, &rl) == RFW_EINVAL && rl == 2);
+    CHECK(send(&v, 2000, 11, 2, b, 4, r, &rl) == RFW_EINVAL);
+    CHECK(set_telemetry(&v, 2000, 9) == RFW_ERANGE);
+    CHECK(set_telemetry(&v, 2000, 10001) == RFW_ERANGE);
+    CHECK(v.tel_period_ms == 0);
+    CHECK(set_telemetry(&v, 2000, 100) == RFW_OK);
+    v.vbat_v = 3.7004f;
+    v.sp.base_thrust = 41000;
+    v.count.watchdog_fallbacks = 70000; /* saturates */
+    v.count.watchdog_cuts = 3;
+    /* the next state carries it: 30 bytes, the state unchanged before it */
+    CHECK(rfw_computation_step(&v, 11000, out, &ol) == 3 && ol == 30);
+    CHECK(out[0] == 1 && out[1] == RFW_ENC_F16 && out[3] == 3);
+    CHECK(out[18] == 11 && out[19] == 0 && out[20] == 0); /* 11 ms */
+    CHECK(out[21] == (uint8_t)v.mode);
+    CHECK(rfw_get_u16(out + 22) == 0xFFFFu && rfw_get_u16(out + 24) == 3);
+    CHECK(rfw_get_u16(out + 26) == 41000 && rfw_get_u16(out + 28) == 3700);
+    /* 1 s at 500 Hz: 100 states, 10 with the record, none alone */
+    for (t = 13000; t < 1013000; t += 2000) {
+        ch = rfw_computation_step(&v, t, out, &ol);
+        with += ch == 3 && ol == 30;
+        without += ch == 3 && ol == RFW_COMPACT_STATE_BYTES;
+        alone += ch == 3 && ol == RFW_TELEMETRY_ALONE_BYTES;
+    }
+    CHECK(with == 10 && without == 90 && alone == 0);
+    /* computation off: the record alone, once a period */
+    {
+        uint8_t off[2] = {0, 0};
+        send(&v, t, 11, 2, off, 2, r, &rl);
+    }
+    with = without = alone = 0;
+    for (; t < 2013000; t += 2000) {
+        ch = rfw_computation_step(&v, t, out, &ol);
+        if (ch == 3 && ol == RFW_TELEMETRY_ALONE_BYTES) {
+            alone++;
+            CHECK(out[0] == 0 && rfw_get_u16(out + 11) == 3700);
+        } else {
+            CHECK(ch == 0);
+        }
+    }
+    CHECK(alone == 10);
+    /* f32 states fill their packets: the record goes alone beside them */
+    CHECK(set_encoding(&v, RFW_ENC_F32, 0) == RFW_OK);
+    enable(&v, t);
+    with = alone = 0;
+    for (; t < 3013000; t += 2000) {
+        ch = rfw_computation_step(&v, t, out, &ol);
+        with += ch == 1;
+        alone += ch == 3 && ol == RFW_TELEMETRY_ALONE_BYTES;
+    }
+    CHECK(with == 100 && alone == 10);
+    /* period 0: off again */
+    CHECK(set_telemetry(&v, t, 0) == RFW_OK);
+    alone = 0;
+    for (; t < 4013000; t += 2000) {
+        ch = rfw_computation_step(&v, t, out, &ol);
+        alone += ch == 3;
+    }
+    CHECK(alone == 0);
+}
+
 /* Neighbours silent for more than 1 s leave the table (8.4.2). */
 static void test_loc_neighbour_timeout(void)
 {
@@ -615,6 +707,7 @@ void suite_localization(void)
     RUN(test_loc_ring_converges);
     RUN(test_encodings);
     RUN(test_loc_packed_states);
+    RUN(test_loc_telemetry_record);
     RUN(test_loc_neighbour_timeout);
     RUN(test_loc_bias_moving_converges);
     RUN(test_loc_bias_static);

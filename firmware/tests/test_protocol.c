@@ -198,7 +198,8 @@ static void test_port11_rejects(void)
 {
     static const uint8_t empty[1] = {0}, q_bad[1] = {1}, q_long[2] = {0, 0};
     static const uint8_t en_bad[2] = {0, 2}, en_short[1] = {0};
-    static const uint8_t op_bad[1] = {5}, op_bad2[3] = {0x7F, 1, 2};
+    static const uint8_t op_bad[1] = {6}, op_bad2[3] = {0x7F, 1, 2};
+    static const uint8_t tel_short[1] = {5}, tel_fast[3] = {5, 9, 0};
     static const uint8_t rate0[3] = {2, 0, 0}, rate1001[3] = {2, 0xE9, 0x03};
     static const uint8_t rate_short[2] = {2, 5};
     uint8_t u[20], u19[19], data[30];
@@ -216,7 +217,9 @@ static void test_port11_rejects(void)
     REJECT(11, 0, q_long, RFW_EINVAL, 0, RFW_EINVAL);
     REJECT(11, 2, en_bad, RFW_EINVAL, 0, RFW_EINVAL);
     REJECT(11, 2, en_short, RFW_EINVAL, 0, RFW_EINVAL);
-    REJECT(11, 2, op_bad, RFW_ENOEXEC, 5, RFW_ENOEXEC);
+    REJECT(11, 2, op_bad, RFW_ENOEXEC, 6, RFW_ENOEXEC);
+    REJECT(11, 2, tel_short, RFW_EINVAL, 5, RFW_EINVAL);
+    REJECT(11, 2, tel_fast, RFW_ERANGE, 5, RFW_ERANGE);
     REJECT(11, 2, op_bad2, RFW_ENOEXEC, 0x7F, RFW_ENOEXEC);
     REJECT(11, 2, rate0, RFW_ERANGE, 2, RFW_ERANGE);
     REJECT(11, 2, rate1001, RFW_ERANGE, 2, RFW_ERANGE);

@@ -1192,7 +1192,8 @@ static int port11_ch3(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t 
     return RFW_OK;
 }
 
-static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, size_t *rl)
+static int port11_ch2(rfw_vehicle *v, uint64_t now_us, const uint8_t *p, size_t len, uint8_t *r,
+                      size_t *rl)
 {
     uint8_t op = len > 0 ? p[0] : NO_BYTE;
     if (len == 0) {
@@ -1271,6 +1272,21 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
             v->loc.bias = 0.0f;
             v->loc.bias_dot = 0.0f;
         }
+        return reply2(r, rl, op, RFW_OK);
+    }
+    case 0x05: {
+        uint16_t ms;
+        if (len != 3) {
+            return reply2(r, rl, op, RFW_EINVAL);
+        }
+        ms = rfw_get_u16(p + 1);
+        if (ms != 0 && (ms < RFW_TELEMETRY_PERIOD_MIN_MS || ms > RFW_TELEMETRY_PERIOD_MAX_MS)) {
+            return reply2(r, rl, op, RFW_ERANGE);
+        }
+        if (ms != v->tel_period_ms) {
+            v->tel_next_us = now_us; /* the first record at the next chance */
+        }
+        v->tel_period_ms = ms;
         return reply2(r, rl, op, RFW_OK);
     }
     default:
@@ -1419,7 +1435,7 @@ int rfw_handle_packet(rfw_vehicle *v, uint64_t now_us, uint8_t port, uint8_t cha
         } else if (channel == 1) {
             st = port11_ch1(v, now_us, payload, len);
         } else if (channel == 2) {
-            st = port11_ch2(v, payload, len, reply_buf, reply_len);
+            st = port11_ch2(v, now_us, payload, len, reply_buf, reply_len);
         } else if (channel == 3) {
             st = port11_ch3(v, now_us, payload, len);
         } else {
@@ -1485,7 +1501,68 @@ static int put_compact(const rfw_vehicle *v, uint8_t *out)
     return 1;
 }
 
+static uint16_t sat_u16(uint32_t n)
+{
+    return n > 0xFFFFu ? (uint16_t)0xFFFFu : (uint16_t)n;
+}
+
+/* The telemetry record (opcode 5, docs/protocol.md): what radiod's 10 Hz
+ * health log block carries, in 12 bytes so that it fits beside a compact
+ * state. */
+static void put_telemetry(const rfw_vehicle *v, uint64_t now_us, uint8_t *out)
+{
+    uint32_t ms = (uint32_t)((now_us / 1000u) & 0xFFFFFFu);
+    float mv = v->vbat_v * 1000.0f + 0.5f;
+    out[0] = (uint8_t)(ms & 0xFFu);
+    out[1] = (uint8_t)((ms >> 8) & 0xFFu);
+    out[2] = (uint8_t)((ms >> 16) & 0xFFu);
+    out[3] = (uint8_t)v->mode;
+    rfw_put_u16(out + 4, sat_u16(v->count.watchdog_fallbacks));
+    rfw_put_u16(out + 6, sat_u16(v->count.watchdog_cuts));
+    rfw_put_u16(out + 8, v->sp.base_thrust);
+    /* NaN and negative voltages read 0; !(x >= y) is true for NaN */
+    rfw_put_u16(out + 10, !(mv >= 0.0f) ? (uint16_t)0 : mv >= 65535.0f ? (uint16_t)0xFFFFu
+                                                                        : (uint16_t)mv);
+}
+
+static int comp_state(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *out_len);
+
 int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *out_len)
+{
+    int ch = comp_state(v, now_us, out, out_len);
+    uint64_t period, late_us;
+    if (v->tel_period_ms == 0 || now_us < v->tel_next_us) {
+        return ch;
+    }
+    period = (uint64_t)v->tel_period_ms * 1000u;
+    if (ch == 3 && *out_len == RFW_COMPACT_STATE_BYTES) {
+        put_telemetry(v, now_us, out + RFW_COMPACT_STATE_BYTES);
+        *out_len = RFW_COMPACT_STATE_BYTES + RFW_TELEMETRY_BYTES;
+    } else if (ch == 0) {
+        /* No compact state is expected while the computation is off or
+         * sends f32; while one is, wait at most two of its periods. */
+        int compact_expected = v->comp == RFW_COMP_LOCALIZATION && v->comp_enabled &&
+                               v->have_pos && v->have_range &&
+                               v->comp_encoding != RFW_ENC_F32;
+        late_us = compact_expected ? 2u * (uint64_t)rfw_computation_period_us(v) : 0u;
+        if (now_us < v->tel_next_us + late_us) {
+            return 0;
+        }
+        out[0] = (uint8_t)RFW_COMP_NONE;
+        put_telemetry(v, now_us, out + 1);
+        *out_len = RFW_TELEMETRY_ALONE_BYTES;
+        ch = 3;
+    } else {
+        return ch; /* an f32 state fills its packet: the record waits */
+    }
+    v->tel_next_us += period;
+    if (v->tel_next_us <= now_us) {
+        v->tel_next_us = now_us + period; /* behind by a period: no burst */
+    }
+    return ch;
+}
+
+static int comp_state(rfw_vehicle *v, uint64_t now_us, uint8_t *out, size_t *out_len)
 {
     rfw_loc_shared nb[RFW_MAX_AGENTS];
     float nb_bias[RFW_MAX_AGENTS];

@@ -107,6 +107,16 @@ enum {
 #define RFW_COMPACT_STATE_BYTES 18u
 #define RFW_PACKED_STATE_BYTES 13u
 #define RFW_PACKED_STATES_MAX 2u
+/* Port 11 channel 3 from the vehicle, with the telemetry record on (opcode 5):
+ * a compact state followed by the 12-byte record (30 bytes, the CRTP limit),
+ * or, when no compact state can carry it, [0x00, record] (13 bytes). The
+ * record: [timestamp_ms u24, mode u8, wd_fallbacks u16, wd_cuts u16,
+ * base_thrust u16, vbat_mv u16], the counters saturating at 65535. */
+#define RFW_TELEMETRY_BYTES 12u
+#define RFW_TELEMETRY_ALONE_BYTES 13u
+/* Opcode 5's period bounds (ms); 0 turns the record off (the boot default). */
+#define RFW_TELEMETRY_PERIOD_MIN_MS 10u
+#define RFW_TELEMETRY_PERIOD_MAX_MS 10000u
 
 /* Port 12 channel 2: packed position data, up to 3 vehicles per (broadcast) packet. */
 #define RFW_PACKED_POS_BYTES 9u
@@ -298,6 +308,8 @@ typedef struct {
     uint8_t have_range;
     float range_m;
     rfw_neighbour nb[RFW_MAX_AGENTS];
+    uint16_t tel_period_ms;  /* opcode 5: the telemetry record's period (0: off) */
+    uint64_t tel_next_us;    /* when the next record is due */
 
     rfw_counters count;
 } rfw_vehicle;
@@ -335,7 +347,11 @@ void rfw_step_500hz(rfw_vehicle *v, uint64_t now_us, const rfw_imu_sample *imu,
  * the neighbours, fills out_packet (RFW_MAX_PAYLOAD bytes) and returns its
  * port-11 channel: 1 for the f32 layout, 3 for the compact one (the
  * encoding set by opcode 3; a state that encoding cannot carry goes as f32
- * on channel 1). Else returns 0. */
+ * on channel 1). Else returns 0. With the telemetry record on (opcode 5), a
+ * due record rides on the next compact state (30 bytes on channel 3), or
+ * goes alone on channel 3 (13 bytes) when no compact state is coming: the
+ * computation is off or sends f32, or two computation periods passed
+ * without one. So call it at least every 10 ms even with no computation. */
 int rfw_computation_step(rfw_vehicle *v, uint64_t now_us, uint8_t *out_packet,
                          size_t *out_len);
 /* Microseconds between computation steps at the current rate. */
