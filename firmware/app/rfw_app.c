@@ -18,7 +18,8 @@
  *     firmware's legacy power distribution, which implements eq. 5.3 with
  *     the same motor numbering (m1 front-right ... m4 front-left).
  *   - app task (appMain), every RFW_APP_TICK_MS at most: the computation
- *     (its packet goes out on port 11 channel 1), the log mirror, and the
+ *     (its packet goes out on port 11 channel 1 or 3, with the telemetry
+ *     record of opcode 5 when one is due), the log mirror, and the
  *     supervisor keep-alive (below).
  *   - param task: writes to rfw.ctrlType, rfw.thrustCtrl, comp.enable and
  *     comp.rate are forwarded to the core as the port 10/11 packets a ground
@@ -371,7 +372,9 @@ void appMain(void)
                 tx_free_max = free_now;
             }
             if (tx_free_max - free_now < RFW_COMP_TX_MAX_QUEUED) {
-                /* the core names the channel: 1 for f32, 3 for a compact state */
+                /* the core names the channel: 1 for f32, 3 for a compact state
+                 * or a telemetry record (skipped, a record is lost like a log
+                 * packet in a full queue) */
                 send_reply(RFW_PORT_COMPUTATION, (uint8_t)send_it, pkt, len);
             } else {
                 obs.comp_tx_skipped++;
