@@ -28,8 +28,11 @@
 //! | 2 | up | `[0x01, type ≠ 1, data ≤ 28]` | 2 + n | `update` |
 //! | 2 | up | `[0x02, rate_hz u16]`, 1–1000 | 3 | `set_rate` |
 //! | 2 | up | `[0x03, type, encoding, scale_exp i8]` | 4 | `set_encoding` |
+//! | 2 | up | `[0x05, period_ms u16]`, 0 or 10–10 000 | 3 | `set_telemetry` |
 //! | 2 | down | `[opcode, status]` | 2 | `configure_reply` |
 //! | 3 | down | `[0x01, encoding, scale_exp, src, x̂, ŷ, ẑ, α, β, γ, range]` (16-bit) | 18 | `localization_compact` |
+//! | 3 | down | the 18 bytes above, then a [`TelemetryRecord`] (12) | 30 | `localization_compact_telemetry` |
+//! | 3 | down | `[0x00]`, then a [`TelemetryRecord`] (12) | 13 | `telemetry` |
 //! | 3 | up | `[0x01, encoding, scale_exp, n × {src, x̂, ŷ, ẑ, α, β, γ}]` (16-bit), n = 1–2 | 3 + 13n | `localization_packed` |
 //!
 //! Port 12, thesis commander ([`ThesisCommander`], send-only, NED frame, m and rad):
@@ -495,6 +498,10 @@ pub enum Computation {
         gain: f32,
         hold_s: f32,
     },
+    /// Ch 2 up, opcode 5: the vehicle sends a [`TelemetryRecord`] every `period_ms` (0 off,
+    /// the boot default; else [`TELEMETRY_PERIOD_MS`]) on channel 3, with its next compact
+    /// state when one is coming, else alone.
+    SetTelemetry { period_ms: u16 },
     /// Ch 2 down: the reply to any opcode.
     ConfigureReply { opcode: u8, status: Status },
     /// Ch 3 down: one agent's localization state in a 16-bit [`StateEncoding`], with its
@@ -504,12 +511,129 @@ pub enum Computation {
         state: LocState,
         range_m: f32,
     },
+    /// Ch 3 down: [`Computation::LocalizationCompact`]'s 18 bytes and a [`TelemetryRecord`]
+    /// (opcode 5), 30 bytes: the state and the health sample in one uplink packet.
+    LocalizationCompactTelemetry {
+        encoding: StateEncoding,
+        state: LocState,
+        range_m: f32,
+        telemetry: TelemetryRecord,
+    },
+    /// Ch 3 down, type 0: a [`TelemetryRecord`] alone (opcode 5), when no compact state is
+    /// coming to carry it.
+    Telemetry { telemetry: TelemetryRecord },
     /// Ch 3 up: one or two agents' states in one packet, each with its source agent, so that
     /// a ring vehicle gets both neighbours' states in one exchange.
     LocalizationPacked {
         encoding: StateEncoding,
         items: ArrayVec<LocState, MAX_PACKED_STATES>,
     },
+}
+
+/// Periods opcode 5 accepts besides 0 (off), ms.
+pub const TELEMETRY_PERIOD_MS: std::ops::RangeInclusive<u16> = 10..=10_000;
+/// Bytes of a [`TelemetryRecord`] on the wire.
+pub const TELEMETRY_BYTES: usize = 12;
+
+/// The vehicle's health sample in 12 bytes, so that it fits beside a compact state (18 + 12 =
+/// 30): what radiod's health log block (`rfw.mode`, `rfw.wdFallbacks`, `rfw.wdCuts`,
+/// `rfw.baseThrust`, `pm.vbat`) carries, with the block's 24-bit ms timestamp. Wire:
+/// `[timestamp_ms u24, mode u8, wd_fallbacks u16, wd_cuts u16, base_thrust u16, vbat_mv u16]`.
+/// The firmware saturates the counters at 65 535 (the log variables are u32) and rounds the
+/// battery to the mV (the log variable is an f32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct TelemetryRecord {
+    /// The firmware's ms clock, 24 bits as in a log sample.
+    pub timestamp_ms: u32,
+    /// `rfw_mode`: 0 idle, 1 fly, 2 fallback, 3 cut.
+    pub mode: u8,
+    pub watchdog_fallbacks: u16,
+    pub watchdog_cuts: u16,
+    pub base_thrust: u16,
+    pub vbat_mv: u16,
+}
+
+impl TelemetryRecord {
+    fn read(r: &mut Reader) -> Result<TelemetryRecord, DecodeError> {
+        Ok(TelemetryRecord {
+            timestamp_ms: r.u24("telemetry timestamp_ms")?,
+            mode: r.u8("telemetry mode")?,
+            watchdog_fallbacks: r.u16("telemetry wd_fallbacks")?,
+            watchdog_cuts: r.u16("telemetry wd_cuts")?,
+            base_thrust: r.u16("telemetry base_thrust")?,
+            vbat_mv: r.u16("telemetry vbat_mv")?,
+        })
+    }
+
+    fn write(&self, w: &mut Writer) -> Result<(), EncodeError> {
+        if self.timestamp_ms > 0x00FF_FFFF {
+            return Err(EncodeError::Invalid {
+                field: "timestamp_ms",
+                reason: "the telemetry timestamp is 24 bits",
+            });
+        }
+        w.u24(self.timestamp_ms)?;
+        w.u8(self.mode)?;
+        w.u16(self.watchdog_fallbacks)?;
+        w.u16(self.watchdog_cuts)?;
+        w.u16(self.base_thrust)?;
+        w.u16(self.vbat_mv)
+    }
+
+    /// The record as the health block's `(variable, value)` pairs, in the block's order and
+    /// with its names, so that a consumer of log samples sees no difference.
+    pub fn health_values(&self) -> [(&'static str, f64); 5] {
+        [
+            ("rfw.mode", f64::from(self.mode)),
+            ("rfw.wdFallbacks", f64::from(self.watchdog_fallbacks)),
+            ("rfw.wdCuts", f64::from(self.watchdog_cuts)),
+            ("rfw.baseThrust", f64::from(self.base_thrust)),
+            // As the f32 log variable would read: the mV in f32, then widened.
+            ("pm.vbat", f64::from(f32::from(self.vbat_mv) / 1000.0)),
+        ]
+    }
+}
+
+/// What [`split_telemetry`] found in a frame a vehicle sent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SplitTelemetry {
+    pub telemetry: TelemetryRecord,
+    /// The frame without the record: the 18-byte compact state (header first, the header
+    /// byte as it came), or `None` for a record sent alone.
+    pub state: Option<ArrayVec<u8, { crate::header::MAX_PACKET }>>,
+}
+
+/// Takes the [`TelemetryRecord`] out of a port 11 ch 3 frame a vehicle sent (header byte
+/// first): `None` for any other frame, or one that does not decode.
+pub fn split_telemetry(frame: &[u8]) -> Option<SplitTelemetry> {
+    let (&h, payload) = frame.split_first()?;
+    let header = crate::header::Header::from_byte(h);
+    if header.port != Port::COMPUTATION || header.channel != Channel::C3 {
+        return None;
+    }
+    match Computation::decode(Direction::Downlink, Channel::C3, payload) {
+        Ok(Computation::LocalizationCompactTelemetry { telemetry, .. }) => {
+            let n = frame.len().checked_sub(TELEMETRY_BYTES)?;
+            Some(SplitTelemetry {
+                telemetry,
+                state: Some(frame.get(..n)?.iter().copied().collect()),
+            })
+        }
+        Ok(Computation::Telemetry { telemetry }) => Some(SplitTelemetry {
+            telemetry,
+            state: None,
+        }),
+        _ => None,
+    }
+}
+
+fn check_telemetry_period(period_ms: u16) -> Result<(), (&'static str, &'static str)> {
+    if period_ms == 0 || TELEMETRY_PERIOD_MS.contains(&period_ms) {
+        Ok(())
+    } else {
+        Err(("period_ms", "must be 0 or 10-10000 ms"))
+    }
 }
 
 /// Largest bias-estimation gain a vehicle accepts (opcode 4).
@@ -937,6 +1061,12 @@ impl Service for Computation {
                         hold_s,
                     }
                 }
+                5 => {
+                    let period_ms = r.u16("period_ms")?;
+                    check_telemetry_period(period_ms)
+                        .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
+                    Computation::SetTelemetry { period_ms }
+                }
                 v => return Err(unknown(Self::PORT, "configure opcode", v)),
             },
             2 => Computation::ConfigureReply {
@@ -966,13 +1096,26 @@ impl Service for Computation {
                         Computation::LocalizationPacked { encoding, items }
                     } else {
                         let state = LocState::read(&mut r, encoding)?;
-                        Computation::LocalizationCompact {
-                            encoding,
-                            state,
-                            range_m: read16(&mut r, encoding, "range_m")?,
+                        let range_m = read16(&mut r, encoding, "range_m")?;
+                        if r.remaining() > 0 {
+                            Computation::LocalizationCompactTelemetry {
+                                encoding,
+                                state,
+                                range_m,
+                                telemetry: TelemetryRecord::read(&mut r)?,
+                            }
+                        } else {
+                            Computation::LocalizationCompact {
+                                encoding,
+                                state,
+                                range_m,
+                            }
                         }
                     }
                 }
+                0 if !up => Computation::Telemetry {
+                    telemetry: TelemetryRecord::read(&mut r)?,
+                },
                 v => return Err(unknown(Self::PORT, "compact computation type", v)),
             },
             _ => return Err(unknown_channel(Self::PORT, channel)),
@@ -992,8 +1135,12 @@ impl Service for Computation {
             | SetRate { .. }
             | SetEncoding { .. }
             | SetBiasEstimation { .. }
+            | SetTelemetry { .. }
             | ConfigureReply { .. } => Channel::C2,
-            LocalizationCompact { .. } | LocalizationPacked { .. } => Channel::C3,
+            LocalizationCompact { .. }
+            | LocalizationCompactTelemetry { .. }
+            | Telemetry { .. }
+            | LocalizationPacked { .. } => Channel::C3,
         }
     }
 
@@ -1110,9 +1257,31 @@ impl Service for Computation {
                     w.f32_finite(*hold_s, "hold_s")
                 }
             }
+            SetTelemetry { period_ms } => {
+                check_telemetry_period(*period_ms)
+                    .map_err(|(field, reason)| EncodeError::Invalid { field, reason })?;
+                w.u8(5)?;
+                w.u16(*period_ms)
+            }
             ConfigureReply { opcode, status } => {
                 w.u8(*opcode)?;
                 w.u8((*status).into())
+            }
+            LocalizationCompactTelemetry {
+                encoding,
+                state,
+                range_m,
+                telemetry,
+            } => {
+                w.u8(1)?;
+                write_encoding(w, *encoding, true)?;
+                state.write(w, *encoding)?;
+                write16(w, *encoding, *range_m, "range_m")?;
+                telemetry.write(w)
+            }
+            Telemetry { telemetry } => {
+                w.u8(0)?;
+                telemetry.write(w)
             }
             LocalizationCompact {
                 encoding,
@@ -1747,8 +1916,11 @@ mod tests {
             d(DOWN, &p[..17]),
             Err(DecodeError::Truncated { .. })
         ));
+        // One byte more is the start of a telemetry record (opcode 5), 13 more one too many.
         let mut long = p.clone();
         long.push(0);
+        assert!(matches!(d(DOWN, &long), Err(DecodeError::Truncated { .. })));
+        long.extend([0u8; TELEMETRY_BYTES]);
         assert!(matches!(d(DOWN, &long), Err(DecodeError::TooLong { .. })));
         // f32 has no 16-bit form; f16 with an exponent; i16 beyond the exponents; unknown.
         for (e, x) in [(0u8, 0u8), (1, 1), (2, 9), (2, 0xE7), (3, 0)] {
@@ -1851,8 +2023,8 @@ mod tests {
             Err(DecodeError::Invalid { .. })
         ));
         assert!(matches!(
-            d(UP, 2, &[5]),
-            Err(DecodeError::UnknownType { value: 5, .. })
+            d(UP, 2, &[6]),
+            Err(DecodeError::UnknownType { value: 6, .. })
         ));
         // Opcode 4: a mode beyond 2, a gain outside 0..=10 or not finite, a short packet.
         assert!(matches!(
@@ -2254,6 +2426,24 @@ mod tests {
                     },
                 )
             }),
+            (arb_encoding(false), any::<u8>(), any::<u16>(), arb_telemetry()).prop_map(
+                |(encoding, src, c, telemetry)| {
+                    let v =
+                        |k: u16| encoding.decode16(c.wrapping_add(k) & 0x3FFF).unwrap_or(0.0);
+                    (
+                        DOWN,
+                        LocalizationCompactTelemetry {
+                            encoding,
+                            state: arb_state(src, v),
+                            range_m: v(7),
+                            telemetry,
+                        },
+                    )
+                }
+            ),
+            arb_telemetry().prop_map(|telemetry| (DOWN, Telemetry { telemetry })),
+            prop_oneof![Just(0u16), TELEMETRY_PERIOD_MS]
+                .prop_map(|period_ms| (UP, SetTelemetry { period_ms })),
             (
                 arb_encoding(false),
                 prop::collection::vec((any::<u8>(), any::<u16>()), 1..=2)
@@ -2271,6 +2461,107 @@ mod tests {
                     }
                 )),
         ]
+    }
+
+    fn arb_telemetry() -> impl Strategy<Value = TelemetryRecord> + Clone {
+        (
+            0u32..=0x00FF_FFFF,
+            any::<u8>(),
+            any::<u16>(),
+            any::<u16>(),
+            any::<u16>(),
+            any::<u16>(),
+        )
+            .prop_map(
+                |(timestamp_ms, mode, watchdog_fallbacks, watchdog_cuts, base_thrust, vbat_mv)| {
+                    TelemetryRecord {
+                        timestamp_ms,
+                        mode,
+                        watchdog_fallbacks,
+                        watchdog_cuts,
+                        base_thrust,
+                        vbat_mv,
+                    }
+                },
+            )
+    }
+
+    #[test]
+    fn golden_telemetry_record() {
+        use Computation::*;
+        // The firmware host test's packet (test_loc_telemetry_record): f16 state of agent 3,
+        // then 11 ms, mode 0, 65535 fallbacks (saturated), 3 cuts, thrust 41000, 3700 mV.
+        let f16_vals = [0, 60, 0, 64, 0, 184, 102, 46, 102, 50, 205, 52];
+        let mut state = vec![1, 1, 0, 3];
+        state.extend(f16_vals);
+        state.extend([128, 68]);
+        // struct.pack('<I', 11)[:3] + struct.pack('<BHHHH', 0, 65535, 3, 41000, 3700)
+        let record = [11, 0, 0, 0, 255, 255, 3, 0, 0x28, 0xA0, 0x74, 0x0E];
+        let mut with = state.clone();
+        with.extend(record);
+        assert_eq!(with.len(), crate::header::MAX_PAYLOAD, "the CRTP limit, exactly");
+        let t = TelemetryRecord {
+            timestamp_ms: 11,
+            mode: 0,
+            watchdog_fallbacks: 65535,
+            watchdog_cuts: 3,
+            base_thrust: 41000,
+            vbat_mv: 3700,
+        };
+        let m = Computation::decode(DOWN, Channel::C3, &with).unwrap();
+        let LocalizationCompactTelemetry {
+            telemetry,
+            state: s,
+            range_m,
+            ..
+        } = m.clone()
+        else {
+            panic!("{m:?}")
+        };
+        assert_eq!((telemetry, s.src_agent, range_m), (t, 3, 4.5));
+        assert_eq!(m.to_raw().unwrap().payload.as_slice(), with.as_slice());
+        let mut alone = vec![0];
+        alone.extend(record);
+        let m = Computation::decode(DOWN, Channel::C3, &alone).unwrap();
+        assert_eq!(m, Telemetry { telemetry: t });
+        assert_eq!(m.to_raw().unwrap().payload.as_slice(), alone.as_slice());
+        // The health block's names and values; the battery as its f32 reads.
+        let v = t.health_values();
+        assert_eq!(v[0], ("rfw.mode", 0.0));
+        assert_eq!(v[4], ("pm.vbat", f64::from(3.7f32)));
+        // Split: the 18-byte state frame as it came, and the record.
+        let mut frame = vec![0xB3];
+        frame.extend(&with);
+        let sp = split_telemetry(&frame).unwrap();
+        assert_eq!(sp.telemetry, t);
+        assert_eq!(sp.state.as_deref(), Some(&frame[..19]));
+        assert!(compact_state(sp.state.as_deref().unwrap()).is_some());
+        let mut frame = vec![0xB3];
+        frame.extend(&alone);
+        assert_eq!(split_telemetry(&frame).map(|s| s.state), Some(None));
+        // A plain compact state and other frames carry no record.
+        let mut frame = vec![0xB3];
+        frame.extend(&state);
+        assert_eq!(split_telemetry(&frame), None);
+        assert_eq!(split_telemetry(&[0xB1, 0]), None);
+        // Opcode 5: [0x05, period_ms u16]; 0 is off, 10-10000 ms, else invalid both ways.
+        check(UP, SetTelemetry { period_ms: 100 }, &[5, 100, 0]);
+        check(UP, SetTelemetry { period_ms: 0 }, &[5, 0, 0]);
+        assert!(Computation::decode(UP, Channel::C2, &[5, 9, 0]).is_err());
+        assert!(Computation::decode(UP, Channel::C2, &[5, 100]).is_err());
+        assert!(SetTelemetry { period_ms: 10_001 }.to_raw().is_err());
+        // Short, long, an uplink type 0, and a 25-bit timestamp.
+        assert!(Computation::decode(DOWN, Channel::C3, &with[..29]).is_err());
+        assert!(Computation::decode(DOWN, Channel::C3, &alone[..12]).is_err());
+        let mut long = alone.clone();
+        long.push(0);
+        assert!(Computation::decode(DOWN, Channel::C3, &long).is_err());
+        assert!(Computation::decode(UP, Channel::C3, &alone).is_err());
+        let big = TelemetryRecord {
+            timestamp_ms: 1 << 24,
+            ..t
+        };
+        assert!(Telemetry { telemetry: big }.to_raw().is_err());
     }
 
     fn arb_encoding(with_f32: bool) -> impl Strategy<Value = StateEncoding> + Clone {
