@@ -25,7 +25,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use crtp::safelink::Frame;
-use crtp::thesis::{compact_state, pack_states, StateEncoding};
+use crtp::thesis::{compact_state, pack_states, split_telemetry, StateEncoding};
 use crtp::uri::{Address, DataRate, RadioChannel};
 use netemu::{AgentId, Graph, Router, RouterConfig};
 use radiod::radio::fake_air::{FakeCf, FakeFleetAir};
@@ -54,18 +54,27 @@ enum Load {
     /// the router hands each copy on as a one-item packed packet and the scheduler merges
     /// both neighbours' into one exchange.
     PackedRing,
+    /// [`Load::PackedRing`] with each CF's log inside its states (port 11 opcode 5): a
+    /// 12-byte telemetry record on one state in ten, instead of a 10 Hz port 5 packet.
+    PackedRingTelemetry,
 }
 
 impl Load {
     fn ring(self) -> bool {
-        matches!(self, Load::Ring | Load::PackedRing)
+        matches!(
+            self,
+            Load::Ring | Load::PackedRing | Load::PackedRingTelemetry
+        )
     }
 }
 
 /// What a CF receives for a computation packet it sent: a compact state becomes a one-item
-/// packed packet (as radiod's network hands it on), anything else goes unchanged.
+/// packed packet (as radiod's network hands it on, after the session has taken out a
+/// telemetry record), anything else goes unchanged.
 fn delivery(packet: Frame) -> Frame {
-    match compact_state(&packet).map(|(e, s)| pack_states(e, &[s])) {
+    let state = split_telemetry(&packet).and_then(|s| s.state);
+    let state = state.as_deref().unwrap_or(&packet);
+    match compact_state(state).map(|(e, s)| pack_states(e, &[s])) {
         Some(Ok(p)) => p,
         _ => packet,
     }
@@ -78,6 +87,7 @@ impl Load {
             Load::Telemetry => "+10 Hz log",
             Load::Ring => "+100 Hz ring comp",
             Load::PackedRing => "+100 Hz ring comp, packed f16",
+            Load::PackedRingTelemetry => "+100 Hz ring comp, packed f16, log in the state",
         }
     }
 
@@ -87,6 +97,7 @@ impl Load {
             Load::Telemetry => "log",
             Load::Ring => "ring",
             Load::PackedRing => "packed",
+            Load::PackedRingTelemetry => "packed+tel",
         }
     }
 }
@@ -245,9 +256,10 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
         if load.ring() {
             f.computation_rate_hz = 100.0;
         }
-        if load == Load::PackedRing {
+        if matches!(load, Load::PackedRing | Load::PackedRingTelemetry) {
             f.computation_encoding = StateEncoding::F16;
         }
+        f.telemetry_in_state = load == Load::PackedRingTelemetry;
         air.add(f);
     }
     let air = air.shared();
@@ -286,6 +298,15 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
         let dropped = router_inbox_dropped.clone();
         tokio::spawn(async move {
             while let Some(p) = rx.recv().await {
+                // A telemetry record is a log sample (the session makes it one); the state
+                // it rode on goes on to the router, a record alone goes nowhere.
+                let split = split_telemetry(&p);
+                if let Some(sp) = &split {
+                    *logs.lock().unwrap_or_else(|e| e.into_inner()) += 1;
+                    if sp.state.is_none() {
+                        continue;
+                    }
+                }
                 match p.first().map(|b| b & 0xF3) {
                     Some(0x52) => *logs.lock().unwrap_or_else(|e| e.into_inner()) += 1,
                     Some(h)
@@ -481,9 +502,10 @@ fn core_cpu(n: u32, load: Load, dongle: SimDongle) -> CoreCpu {
         let mut f = FakeCf::new(tg.address, tg.channel, tg.rate);
         f.log_rate_hz = if load == Load::Positions { 0.0 } else { 10.0 };
         f.computation_rate_hz = if load.ring() { 100.0 } else { 0.0 };
-        if load == Load::PackedRing {
+        if matches!(load, Load::PackedRing | Load::PackedRingTelemetry) {
             f.computation_encoding = StateEncoding::F16;
         }
+        f.telemetry_in_state = load == Load::PackedRingTelemetry;
         air.add(f);
         let mut c = CfConfig::new(tg);
         c.downlink_busy = load != Load::Positions;
@@ -665,6 +687,9 @@ fn main() {
         for n in [4, 6, 8, 12, 16] {
             runs.push((dongle, Load::PackedRing, n, RadioLoss::default()));
         }
+        for n in [4, 6, 8, 12, 16] {
+            runs.push((dongle, Load::PackedRingTelemetry, n, RadioLoss::default()));
+        }
     }
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for (load, n) in [(Load::Telemetry, 24), (Load::Ring, 4)] {
@@ -724,6 +749,7 @@ fn main() {
             Load::Telemetry,
             Load::Ring,
             Load::PackedRing,
+            Load::PackedRingTelemetry,
         ] {
             for n in [4u32, 12, 24, 48] {
                 let label = format!("core {} {} {n}", dongle_name(dongle), load.short());

@@ -1298,22 +1298,6 @@ impl Session {
                     }
                     return;
                 };
-                if let Some(fw) = startup::firmware_state(&values) {
-                    self.core.handle_event(at, Event::Firmware(fw));
-                }
-                for (name, v) in &values {
-                    match name.as_str() {
-                        "pm.vbat" => {
-                            let volts = *v as f32;
-                            self.published.battery_v = Some(volts);
-                            let now = self.scheduler.now();
-                            self.core.handle_event(now, Event::Battery { volts });
-                        }
-                        // An i8 in the block: the cast cannot truncate.
-                        "pm.state" => self.published.pm_state = Some(*v as i8),
-                        _ => {}
-                    }
-                }
                 let (block, timestamp_ms) = match Message::decode(Direction::Downlink, packet) {
                     Ok(Message::Log(Log::Data {
                         block_id,
@@ -1335,19 +1319,41 @@ impl Session {
                     self.health_last = Some((at, timestamp_ms));
                     self.health_heard = at;
                 }
-                let _ = self.events.send(CfEvent::Log {
-                    block,
-                    timestamp_ms,
-                    at,
-                    values,
-                });
+                self.log_sample(at, block, timestamp_ms, values);
             }
             (Port::CONSOLE, _) => self.console_text(at, payload),
             (Port::COMPUTATION, Channel::C1 | Channel::C3) => {
-                let _ = self.events.send(CfEvent::Computation {
-                    at,
-                    packet: packet.to_vec(),
-                });
+                // A telemetry record (port 11 opcode 5) is the health block's sample: it goes
+                // where a log sample of that block goes, and the state it rode on goes on as
+                // a plain compact state. Only the silence clock hears it: the reboot check
+                // compares log block timestamps, and the core's clock may differ from the log
+                // task's (the simulator's does).
+                let split = (header.channel == Channel::C3)
+                    .then(|| crtp::thesis::split_telemetry(packet))
+                    .flatten();
+                let mut packet = packet.to_vec();
+                if let Some(sp) = split {
+                    if self.health_live {
+                        self.health_heard = at;
+                    }
+                    let values = sp
+                        .telemetry
+                        .health_values()
+                        .iter()
+                        .map(|(n, v)| ((*n).to_owned(), *v))
+                        .collect();
+                    self.log_sample(
+                        at,
+                        startup::HEALTH_BLOCK.to_owned(),
+                        sp.telemetry.timestamp_ms,
+                        values,
+                    );
+                    match sp.state {
+                        Some(state) => packet = state.to_vec(),
+                        None => return,
+                    }
+                }
+                let _ = self.events.send(CfEvent::Computation { at, packet });
             }
             (Port::HIGH_LEVEL, _) => {
                 let _ = self.events.send(CfEvent::HighLevelReply {
@@ -1357,6 +1363,39 @@ impl Session {
             }
             _ => {}
         }
+    }
+
+    /// One decoded sample of a log block, or a telemetry record as the health block's: the
+    /// firmware state and the battery to the core, the sample to the subscribers.
+    fn log_sample(
+        &mut self,
+        at: Duration,
+        block: String,
+        timestamp_ms: u32,
+        values: Vec<(String, f64)>,
+    ) {
+        if let Some(fw) = startup::firmware_state(&values) {
+            self.core.handle_event(at, Event::Firmware(fw));
+        }
+        for (name, v) in &values {
+            match name.as_str() {
+                "pm.vbat" => {
+                    let volts = *v as f32;
+                    self.published.battery_v = Some(volts);
+                    let now = self.scheduler.now();
+                    self.core.handle_event(now, Event::Battery { volts });
+                }
+                // An i8 in the block: the cast cannot truncate.
+                "pm.state" => self.published.pm_state = Some(*v as i8),
+                _ => {}
+            }
+        }
+        let _ = self.events.send(CfEvent::Log {
+            block,
+            timestamp_ms,
+            at,
+            values,
+        });
     }
 
     /// Console text arrives in fragments; complete lines go out one by one.

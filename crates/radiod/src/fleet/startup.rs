@@ -237,6 +237,16 @@ impl Startup {
             set_thrust_controller(self, false).await?;
             self.progress.send_replace(InitStage::Computation);
             self.computation().await?;
+            if let Some((b, _, _)) = &health {
+                if self.telemetry_in_state().await? {
+                    // The states carry the health sample from now on: the block's own
+                    // packets would cost the uplink a tenth of an exchange per 10 ms.
+                    let stop = Log::StopBlock {
+                        block_id: b.block_id,
+                    };
+                    self.log_control(&stop, false).await?;
+                }
+            }
         }
         self.progress.send_replace(InitStage::LogBlocks);
         let mut blocks = Vec::new();
@@ -432,6 +442,36 @@ impl Startup {
             set_computation_enabled(self, c.enabled).await?;
         }
         Ok(())
+    }
+
+    /// Port 11 opcode 5 (`docs/protocol.md`): with the localization on in a 16-bit encoding,
+    /// the vehicle sends the [`HEALTH_BLOCK`]'s values as a telemetry record inside its
+    /// states, every [`HEALTH_PERIOD_MS`]; with any other computation setting, off (written so
+    /// that a vehicle keeps nothing an earlier session set). Whether the vehicle took it on:
+    /// an older firmware answers `ENOEXEC`, and then its health block stays.
+    async fn telemetry_in_state(&self) -> Result<bool, InitError> {
+        let c = &self.crazyflie.computation;
+        if c.kind != ComputationKind::Localization {
+            return Ok(false);
+        }
+        let on = c.enabled && c.state_encoding().is_some_and(|e| e.is_compact());
+        let step = "telemetry in the state";
+        let m = Computation::SetTelemetry {
+            period_ms: if on { HEALTH_PERIOD_MS } else { 0 },
+        };
+        let f = self.request(step, &bytes(&m, step)?, 1).await?;
+        match payload(&f).last() {
+            Some(0) => Ok(on),
+            Some(&status) => {
+                tracing::debug!(cf = %self.crazyflie.name, status,
+                    "the firmware has no telemetry record: the health block stays");
+                Ok(false)
+            }
+            None => Err(InitError::BadReply {
+                step,
+                reply: f.to_vec(),
+            }),
+        }
     }
 
     async fn log_block(

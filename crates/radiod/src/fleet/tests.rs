@@ -546,6 +546,49 @@ async fn health_battery_and_latency() {
 }
 
 #[tokio::test(start_paused = true)]
+async fn a_telemetry_record_in_a_state_is_a_health_sample_and_the_state_goes_on_without_it() {
+    // Port 11 opcode 5: the fake sends its 10 Hz log as a record on one f16 state in ten.
+    let dir = tempfile::tempdir().unwrap();
+    let air = air_with(&[1]);
+    {
+        let mut a = air.lock().unwrap();
+        let cf = a.cf_mut(target(1).address).unwrap();
+        cf.computation_rate_hz = 100.0;
+        cf.computation_encoding = crtp::thesis::StateEncoding::F16;
+        cf.log_rate_hz = 10.0;
+        cf.telemetry_in_state = true;
+    }
+    let r = rig_with(1, air, dir.path(), |_| {}).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    let mut rx = h.subscribe();
+    let (mut health, mut states, mut longer) = (0, 0, 0);
+    let end = Instant::now() + Duration::from_secs(1);
+    while let Ok(Ok(e)) = tokio::time::timeout_at(end, rx.recv()).await {
+        match e {
+            CfEvent::Log { block, values, .. } if block == startup::HEALTH_BLOCK => {
+                health += 1;
+                assert_eq!(values.len(), 5, "{values:?}");
+            }
+            CfEvent::Computation { packet, .. } => {
+                states += 1;
+                longer += usize::from(packet.len() != 19);
+            }
+            _ => {}
+        }
+    }
+    assert!((9..=11).contains(&health), "{health} health samples");
+    assert!(states >= 95, "{states} states");
+    assert_eq!(
+        longer, 0,
+        "every state reaches the network as the 18-byte form"
+    );
+    // The record's battery reached the guard's reading.
+    assert_eq!(h.status().borrow().battery_v, Some(3.7));
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
 async fn health_measures_resends_and_reads_the_power_state() {
     let dir = tempfile::tempdir().unwrap();
     let air = air_with(&[1]);

@@ -31,7 +31,7 @@ use std::time::Duration;
 
 use crtp::message::Service;
 use crtp::safelink::{Frame, Received, Responder, Uplink};
-use crtp::thesis::{Computation, LocState, StateEncoding};
+use crtp::thesis::{Computation, LocState, StateEncoding, TelemetryRecord};
 use crtp::uri::{Address, DataRate, RadioChannel};
 
 use super::sim::Air;
@@ -81,6 +81,11 @@ pub struct FakeCf {
     /// encoding: 18-byte localization compact states on ch 3 (`crtp::thesis`), whose values
     /// count the packets sent, as the thesis firmware sends with that encoding set.
     pub computation_encoding: StateEncoding,
+    /// The log rides in the computation's uplink, as the thesis firmware sends it after port
+    /// 11 opcode 5: with a 16-bit encoding and both rates set, no port 5 packet is sent, and
+    /// the first compact state after each log period carries a 12-byte telemetry record
+    /// (30 bytes, `crtp::thesis::TelemetryRecord`).
+    pub telemetry_in_state: bool,
     /// Answer port 10/11 requests (ch 0 and 2) and link echo (port 15 ch 0).
     pub answer_requests: bool,
     /// Agent number written into computation packets.
@@ -107,6 +112,8 @@ pub struct FakeCf {
     next_log_at: Duration,
     next_comp_at: Duration,
     comp_seq: u32,
+    /// A telemetry record is due on the next compact state (its timestamp, ms).
+    telemetry_due: Option<u32>,
     // --- What arrived.
     /// Positions for this Crazyflie, in arrival order.
     pub positions: Vec<ReceivedPosition>,
@@ -139,6 +146,7 @@ impl FakeCf {
             log_rate_hz: 0.0,
             computation_rate_hz: 0.0,
             computation_encoding: StateEncoding::F32,
+            telemetry_in_state: false,
             answer_requests: true,
             agent: address.low_byte(),
             protocol_version: 12,
@@ -168,6 +176,7 @@ impl FakeCf {
             next_log_at: Duration::ZERO,
             next_comp_at: Duration::ZERO,
             comp_seq: 0,
+            telemetry_due: None,
             positions: Vec::new(),
             delivered: Vec::new(),
             duplicates: 0,
@@ -196,11 +205,22 @@ impl FakeCf {
     }
 
     fn generate(&mut self, now: Duration) {
+        let riding = self.telemetry_in_state
+            && self.computation_rate_hz > 0.0
+            && self.computation_encoding.is_compact();
         if self.log_rate_hz > 0.0 {
             let period = Duration::from_secs_f64(1.0 / self.log_rate_hz);
             let mut n = 0;
             while self.next_log_at <= now && n < MAX_CATCH_UP {
                 let ms = self.next_log_at.as_millis() as u32;
+                if riding {
+                    // One record per period at most, like the firmware's: a missed one is
+                    // superseded, not queued.
+                    self.telemetry_due = Some(ms & 0x00FF_FFFF);
+                    self.next_log_at += period;
+                    n += 1;
+                    continue;
+                }
                 let t = ms.to_le_bytes();
                 // Block id, timestamp u24, the values.
                 let mut p = vec![0x52, self.log_data.0, t[0], t[1], t[2]];
@@ -234,6 +254,26 @@ impl FakeCf {
                         gamma: 0.0,
                     },
                     range_m: 1.0,
+                };
+                let m = match (self.telemetry_due.take(), m) {
+                    (
+                        Some(timestamp_ms),
+                        Computation::LocalizationCompact {
+                            encoding,
+                            state,
+                            range_m,
+                        },
+                    ) => Computation::LocalizationCompactTelemetry {
+                        encoding,
+                        state,
+                        range_m,
+                        telemetry: TelemetryRecord {
+                            timestamp_ms,
+                            vbat_mv: 3700,
+                            ..TelemetryRecord::default()
+                        },
+                    },
+                    (_, m) => m,
                 };
                 if let Ok(raw) = m.to_raw() {
                     let mut b = raw.to_bytes();

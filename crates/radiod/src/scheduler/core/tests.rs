@@ -4,7 +4,7 @@
 use super::*;
 use crate::radio::fake_air::{FakeCf, FakeFleetAir, PositionVia};
 use crate::radio::sim::Air;
-use crtp::thesis::compact_state;
+use crtp::thesis::{compact_state, split_telemetry, SplitTelemetry};
 use crtp::usb::{AckResponse, AckStatus};
 
 const EXCHANGE: Duration = Duration::from_micros(700);
@@ -1001,7 +1001,7 @@ fn ring_run(
     control_cost: Duration,
     measure: Duration,
 ) -> (Vec<f64>, Vec<f64>, u64) {
-    ring_run_with(config, n, control_cost, measure, StateEncoding::F32).0
+    ring_run_with(config, n, control_cost, measure, StateEncoding::F32, false).0
 }
 
 /// Per CF, computation and position rates; and the send-only drops.
@@ -1010,13 +1010,15 @@ type RingRun = (Vec<f64>, Vec<f64>, u64);
 /// [`ring_run`] with the fakes sending their states in `encoding`: a 16-bit one goes as a
 /// compact state (port 11 ch 3), which the router hands on as a one-item packed packet, as
 /// radiod's network does. Also returns the log packets received per CF per second and the
-/// merges the core made.
+/// merges the core made. With `telemetry_in_state` the fakes send the log inside their states
+/// (port 11 opcode 5), and a record counts as a log sample.
 fn ring_run_with(
     config: CoreConfig,
     n: u32,
     control_cost: Duration,
     measure: Duration,
     encoding: StateEncoding,
+    telemetry_in_state: bool,
 ) -> (RingRun, Vec<f64>, u64) {
     let inline = config.inline_mode;
     let mut h = Harness::new(config);
@@ -1034,6 +1036,7 @@ fn ring_run_with(
         f.computation_rate_hz = 100.0;
         f.computation_encoding = encoding;
         f.log_rate_hz = 10.0;
+        f.telemetry_in_state = telemetry_in_state;
     }
     let mut logs = vec![0u64; n as usize];
     settle(&mut h);
@@ -1052,13 +1055,17 @@ fn ring_run_with(
         for e in std::mem::take(&mut h.events) {
             if let Event::Downlink { cf, packet } = e {
                 let header = packet.first().map(|b| b & 0xF3);
-                if header == Some(0x52) && h.now >= start && h.now < end {
+                // A record riding on a state is a log sample, as the session makes it one.
+                let split = split_telemetry(&packet);
+                if (header == Some(0x52) || split.is_some()) && h.now >= start && h.now < end {
                     logs[cf.0 as usize - 1] += 1;
                 }
-                let deliver = match header {
-                    Some(0xB1) => packet.clone(),
-                    Some(0xB3) => {
-                        let (e, s) = compact_state(&packet).unwrap();
+                let deliver = match (header, split) {
+                    (Some(0xB1), _) => packet.clone(),
+                    (Some(0xB3), Some(SplitTelemetry { state: None, .. })) => continue,
+                    (Some(0xB3), sp) => {
+                        let state = sp.and_then(|s| s.state);
+                        let (e, s) = compact_state(state.as_deref().unwrap_or(&packet)).unwrap();
                         pack_states(e, &[s]).unwrap()
                     }
                     _ => continue,
@@ -1098,30 +1105,49 @@ fn ring_run_with(
 fn a_packed_ring_reaches_twelve_cfs_on_a_2_0_in_inline_mode() {
     // Issue 15: 12 CFs, 100 Hz positions, a 100 Hz ring and 10 Hz log per radio. Unicast f32
     // costs two exchanges per CF per 10 ms, 16.8 ms of air for 12 CFs: the ring cannot get
-    // near 200 packets/s. With both neighbours' states in one packet it is one exchange per
-    // CF per 10 ms plus the log's: 12 x 1.1 x 0.7 ms = 9.24 ms beside 1.05 ms of position
-    // broadcasts, 3 % over the air (docs/BENCHMARKS.md has the budget), so the target is
-    // nearly, not fully, met: each CF keeps its positions, and the mean computation rate is
-    // 93 % of 200 states/s (186 when this was written; 195 is the target).
+    // near 200 packets/s. With both neighbours' states in one packet and the log's record in
+    // the CF's state (port 11 opcode 5) it is one exchange per CF per 10 ms each way: 12 x
+    // 0.7 ms = 8.4 ms beside 1.05 ms of position broadcasts, 9.45 of 10 ms
+    // (docs/BENCHMARKS.md has the budget). With the log in its own packets the uplink needed
+    // 1.1 exchanges per CF, 3 % over the air, and this test measured 186 states/s. What is
+    // left of the 5.5 % margin goes to polls whose ack came back empty and lone packets whose
+    // partner had not arrived, so a CF or two stay just under 195.
     let inline = CoreConfig {
         inline_mode: true,
         ..CoreConfig::default()
     };
-    let f32_run = ring_run_with(inline, 12, Duration::ZERO, ms(2000), StateEncoding::F32);
-    let ((comp, positions, dropped), logs, merged) =
-        ring_run_with(inline, 12, Duration::ZERO, ms(2000), StateEncoding::F16);
+    let f32_run = ring_run_with(
+        inline,
+        12,
+        Duration::ZERO,
+        ms(2000),
+        StateEncoding::F32,
+        false,
+    );
+    let ((comp, positions, dropped), logs, merged) = ring_run_with(
+        inline,
+        12,
+        Duration::ZERO,
+        ms(2000),
+        StateEncoding::F16,
+        true,
+    );
     assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
     let mean = comp.iter().sum::<f64>() / comp.len() as f64;
+    let min = comp.iter().copied().fold(f64::INFINITY, f64::min);
     let mean32 = f32_run.0 .0.iter().sum::<f64>() / 12.0;
-    let log_mean = logs.iter().sum::<f64>() / logs.len() as f64;
+    let log_min = logs.iter().copied().fold(f64::INFINITY, f64::min);
     eprintln!(
-        "12 CFs inline: packed f16 {mean:.1} states/s per CF (dropped {dropped}, merged \
-         {merged}, log {log_mean:.2} Hz), unicast f32 {mean32:.1}"
+        "12 CFs inline: packed f16 with the log in the state: {mean:.1} states/s per CF (min \
+         {min:.1}, dropped {dropped}, merged {merged}, log min {log_min:.2} Hz), unicast f32 \
+         {mean32:.1}"
     );
-    assert!(mean >= 180.0, "{mean} {comp:?} dropped {dropped}");
+    // 197.7 per CF and 194.0 at the least when this was written (the target is 195 each).
+    assert!(mean >= 195.0, "{mean} {comp:?} dropped {dropped}");
+    assert!(min >= 190.0, "{min} {comp:?} dropped {dropped}");
     assert!(mean32 < 140.0, "unicast f32: {mean32}");
     assert!(merged > 0);
-    assert!(log_mean >= 9.0, "{log_mean} {logs:?}");
+    assert!(log_min >= 9.5, "{logs:?}");
     assert_eq!(f32_run.2, 0, "f32 packets are never merged");
 }
 
