@@ -99,8 +99,8 @@ pub trait OnboardCore: Send {
     fn handle_packet(&mut self, now: SimTime, port: u8, channel: u8, payload: &[u8]) -> CoreReply;
     /// One 500 Hz stabilizer tick; returns the motor commands `[m1, m2, m3, m4]`.
     fn step_500hz(&mut self, now: SimTime, imu: &ImuSample, battery_v: f32) -> [u16; 4];
-    /// The computation task's tick: the port-11 channel (1: f32, 3: compact) and payload for
-    /// the neighbours, if due.
+    /// The computation task's tick: the port-11 channel (1: f32, 3: compact, with or without
+    /// the telemetry record of opcode 5, or the record alone) and payload, if due.
     fn computation_step(&mut self, now: SimTime) -> Option<(u8, Payload)>;
     /// This agent's measured range to the localization target (m).
     fn set_range(&mut self, now: SimTime, range_m: f32);

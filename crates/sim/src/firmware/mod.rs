@@ -45,6 +45,10 @@ use thiserror::Error;
 
 /// Largest CRTP payload (bytes).
 pub const MAX_PAYLOAD: usize = ffi::MAX_PAYLOAD;
+/// The longest gap between two calls of the core's computation step (µs), whatever its rate:
+/// the core's contract (`rfw_computation_step` in `vehicle.h`), so that a telemetry record
+/// sent alone keeps its period.
+const COMPUTATION_CALL_MAX_US: u32 = 10_000;
 /// A CRTP payload to or from the firmware.
 pub type Payload = ArrayVec<u8, MAX_PAYLOAD>;
 
@@ -476,7 +480,10 @@ impl Firmware {
     /// f32, 3 for a compact state) and the payload to send to the neighbours.
     pub fn computation_step(&mut self, now: SimTime) -> Option<(u8, Payload)> {
         let now_us = micros(now);
-        self.next_computation_us = now_us.saturating_add(u64::from(self.v.computation_period_us()));
+        // The core asks to be called at least every 10 ms: a telemetry record (port 11
+        // opcode 5) goes alone at its own period when no state is coming to carry it.
+        let hint_us = self.v.computation_period_us().min(COMPUTATION_CALL_MAX_US);
+        self.next_computation_us = now_us.saturating_add(u64::from(hint_us));
         let mut buf = [0u8; MAX_PAYLOAD];
         let (channel, len) = self.v.computation_step(now_us, &mut buf)?;
         Some((channel, buf.iter().take(len).copied().collect()))
@@ -743,5 +750,27 @@ mod tests {
         full.localization.a = t.localization.a;
         full.localization.mu = t.localization.mu;
         assert_eq!(full, t);
+    }
+
+    /// Port 11 opcode 5 with the computation off: the core's record goes alone every period,
+    /// even at a 1 Hz computation rate, because the step is called at least every 10 ms.
+    #[test]
+    fn a_telemetry_record_keeps_its_period_whatever_the_computation_rate() {
+        let mut fw = Firmware::new(FirmwareConfig::default()).unwrap();
+        let t0 = SimTime::ZERO;
+        assert_eq!(fw.handle_packet(t0, 11, 2, &[2, 1, 0]).status, Errno::Ok);
+        assert_eq!(fw.handle_packet(t0, 11, 2, &[5, 100, 0]).status, Errno::Ok);
+        let mut records = 0;
+        let mut now = SimTime::from_millis(1);
+        while now < SimTime::from_millis(1001) {
+            if fw.computation_due(now) {
+                if let Some((channel, p)) = fw.computation_step(now) {
+                    assert_eq!((channel, p.len(), p[0]), (3, 13, 0), "{p:?}");
+                    records += 1;
+                }
+            }
+            now = now.saturating_add_nanos(1_000_000);
+        }
+        assert_eq!(records, 10);
     }
 }
