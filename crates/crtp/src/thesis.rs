@@ -2426,10 +2426,14 @@ mod tests {
                     },
                 )
             }),
-            (arb_encoding(false), any::<u8>(), any::<u16>(), arb_telemetry()).prop_map(
-                |(encoding, src, c, telemetry)| {
-                    let v =
-                        |k: u16| encoding.decode16(c.wrapping_add(k) & 0x3FFF).unwrap_or(0.0);
+            (
+                arb_encoding(false),
+                any::<u8>(),
+                any::<u16>(),
+                arb_telemetry()
+            )
+                .prop_map(|(encoding, src, c, telemetry)| {
+                    let v = |k: u16| encoding.decode16(c.wrapping_add(k) & 0x3FFF).unwrap_or(0.0);
                     (
                         DOWN,
                         LocalizationCompactTelemetry {
@@ -2439,8 +2443,7 @@ mod tests {
                             telemetry,
                         },
                     )
-                }
-            ),
+                }),
             arb_telemetry().prop_map(|telemetry| (DOWN, Telemetry { telemetry })),
             prop_oneof![Just(0u16), TELEMETRY_PERIOD_MS]
                 .prop_map(|period_ms| (UP, SetTelemetry { period_ms })),
@@ -2499,7 +2502,11 @@ mod tests {
         let record = [11, 0, 0, 0, 255, 255, 3, 0, 0x28, 0xA0, 0x74, 0x0E];
         let mut with = state.clone();
         with.extend(record);
-        assert_eq!(with.len(), crate::header::MAX_PAYLOAD, "the CRTP limit, exactly");
+        assert_eq!(
+            with.len(),
+            crate::header::MAX_PAYLOAD,
+            "the CRTP limit, exactly"
+        );
         let t = TelemetryRecord {
             timestamp_ms: 11,
             mode: 0,
