@@ -419,6 +419,8 @@ static void test_loc_neighbour_timeout(void)
  * Returns the worst final distance to the target; *bias_err gets the worst
  * |bias - 0.3| (0.3 when the estimation is off). */
 static rfw_localization bl[4];
+/* The gate bias_run sets on every agent (0, 0: none). */
+static float run_gate_v0, run_gate_e0;
 
 static rfw_vec3 agent_pos(int i, float t, int moving)
 {
@@ -454,6 +456,8 @@ static float bias_run(uint8_t mode, float gain, int moving, float noise_m, int s
         p.agent = (uint8_t)i;
         p.bias_mode = mode;
         p.bias_gain = gain;
+        p.bias_gate_speed_m_s = run_gate_v0;
+        p.bias_gate_residual_m = run_gate_e0;
         CHECK(rfw_loc_params_valid(&p));
         rfw_loc_init(&bl[i], &p, agent_pos(i, 0.0f, moving));
     }
@@ -608,6 +612,101 @@ static void test_loc_bias_hold(void)
     CHECK(v.loc.prm.bias_hold_s == 0.0f);
 }
 
+/* The gate: its factor is f_v * f_e of the step's own estimate speed and
+ * range residual, it scales the bias's rate and nothing else, 19-byte opcode
+ * 4 sets it (an update keeps it, 11 bytes clear it, bad values and a 15-byte
+ * packet are EINVAL), and the gated shared mode still finds the target on
+ * both layouts of the tests above. */
+static void test_loc_bias_gate(void)
+{
+    static rfw_vehicle v;
+    rfw_config cfg;
+    rfw_loc_params p;
+    rfw_localization off, on;
+    rfw_loc_shared nb[1];
+    float nbb[1] = {0.2f}, fv, fe, e, v2, berr, shared;
+    const rfw_vec3 own = {0.0f, 0.0f, -1.0f}, guess = {0.5f, 0.2f, -0.4f};
+    uint8_t b[19] = {4, 1, RFW_LOC_BIAS_SHARED, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0},
+            r[RFW_MAX_PAYLOAD];
+    size_t rl;
+    int k;
+
+    rfw_loc_default_params(&p);
+    p.bias_mode = RFW_LOC_BIAS_SHARED;
+    p.bias_gain = 0.5f;
+    rfw_loc_init(&off, &p, guess);
+    p.bias_gate_speed_m_s = 0.1f;
+    p.bias_gate_residual_m = 0.4f;
+    CHECK(rfw_loc_params_valid(&p));
+    rfw_loc_init(&on, &p, guess);
+    CHECK(on.bias_gate == 1.0f);
+    nb[0] = off.s;
+    nb[0].x_hat += 0.1f;
+    for (k = 0; k < 3; k++) {
+        rfw_loc_step_bias(&off, own, 1.3f, nb, 1, nbb);
+        rfw_loc_step_bias(&on, own, 1.3f, nb, 1, nbb);
+        on.bias = off.bias; /* the same state again, so the next step compares too */
+    }
+    /* The last step from equal states: everything but the bias's rate agrees. */
+    CHECK(on.s.x_hat == off.s.x_hat && on.s.z_hat == off.s.z_hat && on.mu == off.mu);
+    v2 = off.d_shared[0] * off.d_shared[0] + off.d_shared[1] * off.d_shared[1] +
+         off.d_shared[2] * off.d_shared[2];
+    fv = 0.01f / (0.01f + v2);
+    /* The residual is the step's, before its update: recompute it from the
+     * state the step started from (x_hat - h * x_hat_dot). */
+    {
+        float x = off.s.x_hat - 0.01f * off.d_shared[0] - own.x;
+        float y = off.s.y_hat - 0.01f * off.d_shared[1] - own.y;
+        float z = off.s.z_hat - 0.01f * off.d_shared[2] - own.z;
+        e = (sqrtf(x * x + y * y + z * z) - (1.3f - (off.bias - 0.01f * off.bias_dot))) / 0.4f;
+    }
+    fe = 1.0f / (1.0f + e * e * e * e);
+    printf("  gate: f_v %.4f, f_e %.4f, factor %.4f\n", (double)fv, (double)fe,
+           (double)on.bias_gate);
+    CHECK(on.bias_gate > 0.0f && on.bias_gate < 1.0f);
+    CHECK(fabsf(on.bias_gate - fv * fe) <= 1e-4f * (fv * fe) + 1e-6f);
+    CHECK(fabsf(on.bias_dot - on.bias_gate * off.bias_dot) <= 1e-5f * fabsf(off.bias_dot));
+    CHECK(off.bias_gate == 1.0f);
+
+    rfw_config_default(&cfg);
+    rfw_init(&v, &cfg);
+    rfw_put_f32(b + 3, 0.3f);
+    rfw_put_f32(b + 11, 0.1f);
+    rfw_put_f32(b + 15, 0.4f);
+    CHECK(send(&v, 0, 11, 2, b, 15, r, &rl) == RFW_EINVAL);
+    CHECK(send(&v, 0, 11, 2, b, 19, r, &rl) == RFW_OK && r[1] == 0);
+    CHECK(v.loc.prm.bias_gate_speed_m_s == 0.1f && v.loc.prm.bias_gate_residual_m == 0.4f);
+    CHECK(configure(&v, 0.01f, 1.0f, 1.0f, 1.0f, 2, 2) == RFW_OK);
+    CHECK(v.loc.prm.bias_gate_speed_m_s == 0.1f && v.loc.prm.bias_gate_residual_m == 0.4f);
+    rfw_put_f32(b + 15, -0.4f);
+    CHECK(send(&v, 0, 11, 2, b, 19, r, &rl) == RFW_EINVAL);
+    rfw_put_f32(b + 15, RFW_LOC_BIAS_GATE_RESIDUAL_MAX_M + 1.0f);
+    CHECK(send(&v, 0, 11, 2, b, 19, r, &rl) == RFW_EINVAL);
+    rfw_put_f32(b + 15, 0.4f);
+    rfw_put_f32(b + 11, (float)NAN);
+    CHECK(send(&v, 0, 11, 2, b, 19, r, &rl) == RFW_EINVAL);
+    CHECK(v.loc.prm.bias_gate_speed_m_s == 0.1f && v.loc.prm.bias_gate_residual_m == 0.4f);
+    CHECK(send(&v, 0, 11, 2, b, 11, r, &rl) == RFW_OK && r[1] == 0);
+    CHECK(v.loc.prm.bias_gate_speed_m_s == 0.0f && v.loc.prm.bias_gate_residual_m == 0.0f);
+
+    /* Static: both factors. Moving: the residual's alone, since agents that
+     * keep moving keep the estimate moving too, and the speed factor then
+     * keeps the bias slow (0.09 m off after 300 s at v0 = 0.1, against 1.2 mm
+     * in 60 s ungated, test_loc_bias_moving_converges). */
+    run_gate_v0 = 0.1f;
+    run_gate_e0 = 0.4f;
+    shared = bias_run(RFW_LOC_BIAS_SHARED, 0.3f, 0, 0.0f, 6000, &berr);
+    printf("  static, shared bias, gated: %.4f m (bias off by %.4f m)\n", (double)shared,
+           (double)berr);
+    CHECK(shared < 0.01f && berr < 0.01f);
+    run_gate_v0 = 0.0f;
+    shared = bias_run(RFW_LOC_BIAS_SHARED, 0.3f, 1, 0.0f, 12000, &berr);
+    printf("  moving, shared bias, residual gate, 120 s: %.4f m (bias off by %.4f m)\n",
+           (double)shared, (double)berr);
+    run_gate_e0 = 0.0f;
+    CHECK(shared < 0.02f && berr < 0.02f); /* 1.3 cm, the bias 1.0 cm off */
+}
+
 void suite_localization(void)
 {
     RUN(test_loc_eq_8_9_term_by_term);
@@ -620,4 +719,5 @@ void suite_localization(void)
     RUN(test_loc_bias_static);
     RUN(test_loc_bias_opcode);
     RUN(test_loc_bias_hold);
+    RUN(test_loc_bias_gate);
 }

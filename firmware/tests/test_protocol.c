@@ -222,15 +222,28 @@ static void test_port11_rejects(void)
     REJECT(11, 2, rate1001, RFW_ERANGE, 2, RFW_ERANGE);
     REJECT(11, 2, rate_short, RFW_EINVAL, 2, RFW_EINVAL);
     {
-        /* opcode 4, bias estimation: [4, type, mode, gain f32 (, hold_s f32)] */
+        /* opcode 4, bias estimation: [4, type, mode, gain f32 (, hold_s f32
+         * (, gate speed f32, gate residual f32))] */
         uint8_t b[7] = {4, 1, 3, 0, 0, 0, 0}, b6[6] = {4, 1, 1, 0, 0, 0};
         uint8_t b9[9] = {4, 1, 1, 0, 0, 0, 0, 0, 0}, b11[11] = {4, 1, 1, 0, 0, 0, 0};
         REJECT(11, 2, b, RFW_EINVAL, 4, RFW_EINVAL); /* mode 3 */
         REJECT(11, 2, b6, RFW_EINVAL, 4, RFW_EINVAL);
-        REJECT(11, 2, b9, RFW_EINVAL, 4, RFW_EINVAL); /* neither 7 nor 11 bytes */
+        REJECT(11, 2, b9, RFW_EINVAL, 4, RFW_EINVAL); /* neither 7, 11 nor 19 bytes */
         rfw_put_f32(b11 + 3, 0.1f);
         rfw_put_f32(b11 + 7, NAN);
         REJECT(11, 2, b11, RFW_EINVAL, 4, RFW_EINVAL);
+        {
+            uint8_t b19[19] = {4, 1, 2, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+            uint8_t b15[15] = {4, 1, 2, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0};
+            rfw_put_f32(b19 + 3, 0.1f);
+            rfw_put_f32(b19 + 15, NAN);
+            REJECT(11, 2, b19, RFW_EINVAL, 4, RFW_EINVAL);
+            rfw_put_f32(b19 + 15, 0.4f);
+            rfw_put_f32(b19 + 11, -1.0f);
+            REJECT(11, 2, b19, RFW_EINVAL, 4, RFW_EINVAL);
+            rfw_put_f32(b15 + 3, 0.1f);
+            REJECT(11, 2, b15, RFW_EINVAL, 4, RFW_EINVAL); /* a gate needs both values */
+        }
         b[2] = 1;
         rfw_put_f32(b + 3, -0.1f);
         REJECT(11, 2, b, RFW_EINVAL, 4, RFW_EINVAL);

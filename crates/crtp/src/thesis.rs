@@ -488,12 +488,16 @@ pub enum Computation {
     /// `hold_s f32` (finite, `0..=`[`BIAS_HOLD_MAX_S`]) when it is not 0: the bias stays put
     /// for the computation's first `hold_s` seconds of its own time after each enable. A
     /// 7-byte packet is a hold of 0, and a hold of 0 is sent as 7 bytes, so a vehicle from
-    /// before the hold reads it.
+    /// before the hold reads it. Then the [`BiasGate`], `speed_m_s f32, residual_m f32`,
+    /// when it is not off (19 bytes, the hold always written); absent: off, and an off gate
+    /// is not sent, so a vehicle from before the gate reads the packet.
     SetBiasEstimation {
         computation: ComputationType,
         mode: BiasMode,
         gain: f32,
         hold_s: f32,
+        #[cfg_attr(feature = "serde", serde(default))]
+        gate: BiasGate,
     },
     /// Ch 2 down: the reply to any opcode.
     ConfigureReply { opcode: u8, status: Status },
@@ -516,6 +520,49 @@ pub enum Computation {
 pub const BIAS_GAIN_MAX: f32 = 10.0;
 /// Longest bias hold a vehicle accepts (opcode 4), s of the computation's own time.
 pub const BIAS_HOLD_MAX_S: f32 = 60.0;
+
+/// Largest [`BiasGate::speed_m_s`] a vehicle accepts (opcode 4).
+pub const BIAS_GATE_SPEED_MAX_M_S: f32 = 10.0;
+/// Largest [`BiasGate::residual_m`] a vehicle accepts (opcode 4).
+pub const BIAS_GATE_RESIDUAL_MAX_M: f32 = 10.0;
+
+/// The bias gain's gate (opcode 4; docs/localization.md, "A gate on the bias"): the bias moves
+/// at `gain · f_v · f_e`, with `f_v = v0² / (v0² + |ẋ̂|²)` on the estimate's own speed
+/// (`v0 = speed_m_s`) and `f_e = 1 / (1 + (e/e0)⁴)` on the range residual
+/// `e = |x̂ − p| − (r − b)` (`e0 = residual_m`). A 0 turns that factor off (1); both 0 is no
+/// gate, the estimation from before the gate.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+pub struct BiasGate {
+    /// m/s of the computation's own time, `0..=`[`BIAS_GATE_SPEED_MAX_M_S`]; 0: no speed factor.
+    pub speed_m_s: f32,
+    /// m, `0..=`[`BIAS_GATE_RESIDUAL_MAX_M`]; 0: no residual factor.
+    pub residual_m: f32,
+}
+
+impl BiasGate {
+    /// No gate: both factors 1.
+    pub const OFF: BiasGate = BiasGate {
+        speed_m_s: 0.0,
+        residual_m: 0.0,
+    };
+
+    /// Whether neither factor is on.
+    pub fn is_off(&self) -> bool {
+        self.speed_m_s == 0.0 && self.residual_m == 0.0
+    }
+
+    /// Both values in range (finite, within their maxima, not negative); the field that is not.
+    pub fn check(&self) -> Result<(), (&'static str, &'static str)> {
+        if !(0.0..=BIAS_GATE_SPEED_MAX_M_S).contains(&self.speed_m_s) {
+            Err(("gate speed_m_s", "must be in 0..=10"))
+        } else if !(0.0..=BIAS_GATE_RESIDUAL_MAX_M).contains(&self.residual_m) {
+            Err(("gate residual_m", "must be in 0..=10"))
+        } else {
+            Ok(())
+        }
+    }
+}
 
 /// How a localizing agent treats the constant bias of its ranges (opcode 4; docs/localization.md,
 /// "Bias estimation", for when each is observable).
@@ -928,13 +975,24 @@ impl Service for Computation {
                     } else {
                         0.0
                     };
+                    // The gate likewise (absent: off), only after a hold.
+                    let gate = if r.remaining() > 0 {
+                        BiasGate {
+                            speed_m_s: r.f32_finite("gate speed_m_s")?,
+                            residual_m: r.f32_finite("gate residual_m")?,
+                        }
+                    } else {
+                        BiasGate::OFF
+                    };
                     check_bias_gain(gain, hold_s)
+                        .and_then(|()| gate.check())
                         .map_err(|(field, reason)| DecodeError::Invalid { field, reason })?;
                     Computation::SetBiasEstimation {
                         computation,
                         mode,
                         gain,
                         hold_s,
+                        gate,
                     }
                 }
                 v => return Err(unknown(Self::PORT, "configure opcode", v)),
@@ -1097,18 +1155,24 @@ impl Service for Computation {
                 mode,
                 gain,
                 hold_s,
+                gate,
             } => {
                 check_bias_gain(*gain, *hold_s)
+                    .and_then(|()| gate.check())
                     .map_err(|(field, reason)| EncodeError::Invalid { field, reason })?;
                 w.u8(4)?;
                 w.u8((*computation).into())?;
                 w.u8(mode.wire())?;
                 w.f32_finite(*gain, "gain")?;
-                if *hold_s == 0.0 {
-                    Ok(())
-                } else {
-                    w.f32_finite(*hold_s, "hold_s")
+                if *hold_s == 0.0 && gate.is_off() {
+                    return Ok(());
                 }
+                w.f32_finite(*hold_s, "hold_s")?;
+                if gate.is_off() {
+                    return Ok(());
+                }
+                w.f32_finite(gate.speed_m_s, "gate speed_m_s")?;
+                w.f32_finite(gate.residual_m, "gate residual_m")
             }
             ConfigureReply { opcode, status } => {
                 w.u8(*opcode)?;
@@ -1714,6 +1778,7 @@ mod tests {
                 mode: BiasMode::Shared,
                 gain: 0.5,
                 hold_s: 0.0,
+                gate: BiasGate::OFF,
             },
             &[4, 1, 2, 0, 0, 0, 0x3F],
         );
@@ -1724,9 +1789,42 @@ mod tests {
                 mode: BiasMode::Shared,
                 gain: 0.5,
                 hold_s: 2.0,
+                gate: BiasGate::OFF,
             },
             &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0x40],
         );
+        check(
+            UP,
+            SetBiasEstimation {
+                computation: ComputationType::Localization,
+                mode: BiasMode::Shared,
+                gain: 0.5,
+                hold_s: 0.0,
+                gate: BiasGate {
+                    speed_m_s: 2.0,
+                    residual_m: 0.5,
+                },
+            },
+            &[
+                4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40, 0, 0, 0, 0x3F,
+            ],
+        );
+        // A gate needs both of its values.
+        assert!(d(UP, 2, &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40]).is_err());
+        assert!(d(
+            UP,
+            2,
+            &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40, 0, 0, 0, 0x3F, 0]
+        )
+        .is_err());
+        // An explicit off gate decodes, and is sent in the short form.
+        let off = d(
+            UP,
+            2,
+            &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+        )
+        .unwrap();
+        assert_eq!(off.to_raw().unwrap().payload.len(), 7);
         // What a compact vehicle sent becomes the receiver's packed item unchanged.
         let mut sent = vec![0xBF];
         sent.extend(&compact);
@@ -1876,14 +1974,27 @@ mod tests {
         // An explicit hold of 0 decodes, and is sent in the short form.
         let zero = d(UP, 2, &[4, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0]).unwrap();
         assert_eq!(zero.to_raw().unwrap().payload.len(), 7);
-        for (gain, hold_s) in [(11.0, 0.0), (0.1, 61.0)] {
+        for (gain, hold_s, speed_m_s, residual_m) in [
+            (11.0, 0.0, 0.0, 0.0),
+            (0.1, 61.0, 0.0, 0.0),
+            (0.1, 0.0, 11.0, 0.0),
+            (0.1, 0.0, 0.0, -0.5),
+            (0.1, 0.0, f32::NAN, 0.5),
+        ] {
             let bad = Computation::SetBiasEstimation {
                 computation: ComputationType::Localization,
                 mode: BiasMode::Own,
                 gain,
                 hold_s,
+                gate: BiasGate {
+                    speed_m_s,
+                    residual_m,
+                },
             };
-            assert!(bad.to_raw().is_err(), "{gain} {hold_s}");
+            assert!(
+                bad.to_raw().is_err(),
+                "{gain} {hold_s} {speed_m_s} {residual_m}"
+            );
         }
         assert!(matches!(
             d(UP, 0, &[1]),
@@ -2225,15 +2336,20 @@ mod tests {
                 any::<u8>(),
                 0u8..3,
                 0.0f32..=10.0,
-                prop_oneof![Just(0.0f32), 0.0f32..=60.0]
+                prop_oneof![Just(0.0f32), 0.0f32..=60.0],
+                prop_oneof![Just((0.0f32, 0.0f32)), (0.0f32..=10.0, 0.0f32..=10.0)]
             )
-                .prop_map(|(t, m, gain, hold_s)| (
+                .prop_map(|(t, m, gain, hold_s, (speed_m_s, residual_m))| (
                     UP,
                     SetBiasEstimation {
                         computation: t.into(),
                         mode: BiasMode::from_wire(m).unwrap_or_default(),
                         gain,
-                        hold_s
+                        hold_s,
+                        gate: BiasGate {
+                            speed_m_s,
+                            residual_m
+                        }
                     }
                 )),
             (any::<u8>(), arb_encoding(true)).prop_map(|(t, encoding)| (

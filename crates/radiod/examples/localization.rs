@@ -6,7 +6,11 @@
 //! python3 scripts/plot-localization.py target/localization docs/img
 //! cargo run -p radiod --example localization -- target/localization static-exact static-exact-f16
 //! ```
-//! (names after the directory run only those scenarios).
+//! (names after the directory run only those scenarios). Besides the named list, any name of
+//! the form `<static|flight>-bias-shared-g<gain>[-hold<s>][-v<speed>][-e<residual>][-seed<n>]`
+//! runs that test (+0.3 m bias, 0.1 m noise) with that shared-bias gain, hold and gate
+//! (`docs/localization.md`, "A gate on the bias"), and `<static|flight>-bias-default[-seed<n>]`
+//! with the setting a lab gets when it names only the mode (`radiod::config::BiasSetting`).
 //!
 //! Each scenario writes `<dir>/<name>.csv` (one row per agent per 10 ms: `t_s, agent, x_hat,
 //! y_hat, z_hat, range, x, y, z, error`, NED metres; in the shared-bias scenarios `range` is the
@@ -155,6 +159,56 @@ fn scenarios() -> Vec<(String, ExperimentConfig)> {
     v
 }
 
+/// A scenario by its name alone, as the module doc gives the forms.
+fn parse_named(name: &str) -> Option<ExperimentConfig> {
+    let (test, rest) = name.split_once("-bias-")?;
+    let mut c = ExperimentConfig::static_exact(secs(20));
+    c.uwb.bias_m = 0.3;
+    c.uwb.noise_std_m = 0.1;
+    match test {
+        "static" => {}
+        "flight" => {
+            c.duration = secs(30);
+            c.flight = Some(Flight {
+                height_m: 1.0,
+                settle: secs(5),
+                climber: 0,
+                climb_at: secs(10),
+                climb_m: 0.5,
+            });
+        }
+        _ => return None,
+    }
+    let mut parts = rest.split('-');
+    match parts.next()? {
+        "default" => {
+            let d = radiod::config::BiasSetting::new(BiasMode::Shared, None, None).ok()?;
+            c.bias_mode = d.mode;
+            c.bias_gain = d.gain;
+            c.bias_hold_s = d.hold_s;
+            c.bias_gate = d.gate;
+        }
+        "shared" => c.bias_mode = BiasMode::Shared,
+        _ => return None,
+    }
+    for p in parts {
+        if let Some(v) = p.strip_prefix("seed") {
+            c.seed = v.parse().ok()?;
+        } else if c.bias_mode == BiasMode::Shared && c.bias_gain == 0.0 {
+            c.bias_gain = p.strip_prefix('g')?.parse().ok()?;
+        } else if let Some(v) = p.strip_prefix("hold") {
+            c.bias_hold_s = v.parse().ok()?;
+        } else if let Some(v) = p.strip_prefix('v') {
+            c.bias_gate.speed_m_s = v.parse().ok()?;
+        } else if let Some(v) = p.strip_prefix('e') {
+            c.bias_gate.residual_m = v.parse().ok()?;
+        } else {
+            return None;
+        }
+    }
+    Some(c)
+}
+
 fn opt_s(d: Option<Duration>) -> String {
     d.map_or_else(|| "never".to_owned(), |d| format!("{:.2}", d.as_secs_f64()))
 }
@@ -242,10 +296,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "scenario,bias_model,ranges,x,y,z,bias_m,error_m,rms_residual_m,conditioning"
     )?;
     let only: Vec<String> = std::env::args().skip(2).collect();
-    for (name, cfg) in scenarios() {
-        if !only.is_empty() && !only.contains(&name) {
-            continue;
+    let mut runs: Vec<(String, ExperimentConfig)> = scenarios()
+        .into_iter()
+        .filter(|(n, _)| only.is_empty() || only.contains(n))
+        .collect();
+    for n in &only {
+        if !runs.iter().any(|(r, _)| r == n) {
+            let cfg = parse_named(n).ok_or_else(|| format!("no scenario named {n}"))?;
+            runs.push((n.clone(), cfg));
         }
+    }
+    for (name, cfg) in runs {
         let name = name.as_str();
         let r = rt.block_on(run(&cfg))?;
         write_run(&dir, name, &r)?;

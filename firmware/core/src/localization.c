@@ -1,6 +1,8 @@
 #include "rfw/localization.h"
 #include "rfw/wire.h"
 
+#include <math.h>
+
 void rfw_loc_default_params(rfw_loc_params *p)
 {
     p->step_h = 0.01f;
@@ -12,6 +14,8 @@ void rfw_loc_default_params(rfw_loc_params *p)
     p->bias_mode = RFW_LOC_BIAS_OFF;
     p->bias_gain = 0.0f;
     p->bias_hold_s = 0.0f;
+    p->bias_gate_speed_m_s = 0.0f;
+    p->bias_gate_residual_m = 0.0f;
 }
 
 void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 g)
@@ -30,6 +34,7 @@ void rfw_loc_init(rfw_localization *l, const rfw_loc_params *p, rfw_vec3 g)
     l->a_dot = 0.0f;
     l->bias = 0.0f;
     l->bias_dot = 0.0f;
+    l->bias_gate = 1.0f;
     l->lb = 0.0f;
     l->run_s = 0.0f;
     for (i = 0; i < 6; i++) {
@@ -50,13 +55,36 @@ int rfw_loc_params_valid(const rfw_loc_params *p)
            p->tdma_slot < RFW_MAX_TDMA_SLOT && rfw_is_finite(p->bias_gain) &&
            p->bias_gain >= 0.0f && p->bias_gain <= RFW_LOC_BIAS_GAIN_MAX &&
            p->bias_mode <= RFW_LOC_BIAS_SHARED && rfw_is_finite(p->bias_hold_s) &&
-           p->bias_hold_s >= 0.0f && p->bias_hold_s <= RFW_LOC_BIAS_HOLD_MAX_S;
+           p->bias_hold_s >= 0.0f && p->bias_hold_s <= RFW_LOC_BIAS_HOLD_MAX_S &&
+           rfw_is_finite(p->bias_gate_speed_m_s) && p->bias_gate_speed_m_s >= 0.0f &&
+           p->bias_gate_speed_m_s <= RFW_LOC_BIAS_GATE_SPEED_MAX_M_S &&
+           rfw_is_finite(p->bias_gate_residual_m) && p->bias_gate_residual_m >= 0.0f &&
+           p->bias_gate_residual_m <= RFW_LOC_BIAS_GATE_RESIDUAL_MAX_M;
 }
 
 void rfw_loc_step(rfw_localization *l, rfw_vec3 own, float range_m,
                   const rfw_loc_shared *nb, int n_nb)
 {
     rfw_loc_step_bias(l, own, range_m, nb, n_nb, 0);
+}
+
+/* The gate's factor, f_v * f_e (localization.h, bias_gate_*): 1 with no
+ * gate, in [0, 1] otherwise; a non-finite speed or residual (a diverged
+ * estimate) closes it. */
+static float bias_gate(const rfw_localization *l, float dx, float dy, float dz, float range_m)
+{
+    float f = 1.0f;
+    float v0 = l->prm.bias_gate_speed_m_s, e0 = l->prm.bias_gate_residual_m;
+    if (v0 > 0.0f) {
+        float v2 = l->d_shared[0] * l->d_shared[0] + l->d_shared[1] * l->d_shared[1] +
+                   l->d_shared[2] * l->d_shared[2];
+        f *= v0 * v0 / (v0 * v0 + v2);
+    }
+    if (e0 > 0.0f) {
+        float e = (sqrtf(dx * dx + dy * dy + dz * dz) - (range_m - l->bias)) / e0;
+        f *= 1.0f / (1.0f + e * e * e * e);
+    }
+    return f >= 0.0f && f <= 1.0f ? f : 0.0f; /* also catches NaN */
 }
 
 void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
@@ -99,20 +127,22 @@ void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
     l->mu_dot = dx * dx + dy * dy + dz * dz - da * da;
     pd = 2.0f * l->mu_dot + l->mu;
     l->a_dot = 2.0f * pd * da - 2.0f * l->a;
-    /* While held, the bias keeps its value (0 after a restart). */
-    held = l->run_s < l->prm.bias_hold_s;
-    l->bias_dot = l->prm.bias_mode == RFW_LOC_BIAS_OFF || held
-                      ? 0.0f
-                      : l->prm.bias_gain * (2.0f * pd * da - 2.0f * RFW_LOC_BIAS_K * lb);
-    if (held) {
-        l->run_s += h;
-    }
     l->d_shared[0] = -2.0f * pd * dx - l->la[0] - 2.0f * l->prm.k1 * l->lx[0];
     l->d_shared[1] = -2.0f * pd * dy - l->la[1] - 2.0f * l->prm.k2 * l->lx[1];
     l->d_shared[2] = -2.0f * pd * dz - l->la[2] - 2.0f * l->prm.k3 * l->lx[2];
     l->d_shared[3] = l->lx[0];
     l->d_shared[4] = l->lx[1];
     l->d_shared[5] = l->lx[2];
+    /* While held, the bias keeps its value (0 after a restart). */
+    held = l->run_s < l->prm.bias_hold_s;
+    l->bias_gate = l->prm.bias_mode == RFW_LOC_BIAS_OFF ? 1.0f : bias_gate(l, dx, dy, dz, range_m);
+    l->bias_dot = l->prm.bias_mode == RFW_LOC_BIAS_OFF || held
+                      ? 0.0f
+                      : l->prm.bias_gain * l->bias_gate *
+                            (2.0f * pd * da - 2.0f * RFW_LOC_BIAS_K * lb);
+    if (held) {
+        l->run_s += h;
+    }
 
     l->a += h * l->a_dot;
     l->mu += h * l->mu_dot;

@@ -1220,6 +1220,8 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
         prm.bias_mode = v->loc.prm.bias_mode; /* opcode 4's, kept */
         prm.bias_gain = v->loc.prm.bias_gain;
         prm.bias_hold_s = v->loc.prm.bias_hold_s;
+        prm.bias_gate_speed_m_s = v->loc.prm.bias_gate_speed_m_s;
+        prm.bias_gate_residual_m = v->loc.prm.bias_gate_residual_m;
         if (!rfw_loc_params_valid(&prm)) {
             return reply2(r, rl, op, RFW_EINVAL);
         }
@@ -1253,15 +1255,18 @@ static int port11_ch2(rfw_vehicle *v, const uint8_t *p, size_t len, uint8_t *r, 
     }
     case 0x04: {
         rfw_loc_params prm;
-        /* 7 bytes: no hold; 11: with the hold (docs/protocol.md). */
-        if ((len != 7 && len != 11) || p[1] != (uint8_t)v->comp ||
+        /* 7 bytes: no hold; 11: with the hold; 19: with the hold and the
+         * gate (docs/protocol.md). */
+        if ((len != 7 && len != 11 && len != 19) || p[1] != (uint8_t)v->comp ||
             v->comp != RFW_COMP_LOCALIZATION) {
             return reply2(r, rl, op, RFW_EINVAL);
         }
         prm = v->loc.prm;
         prm.bias_mode = p[2];
         prm.bias_gain = rfw_get_f32(p + 3);
-        prm.bias_hold_s = len == 11 ? rfw_get_f32(p + 7) : 0.0f;
+        prm.bias_hold_s = len >= 11 ? rfw_get_f32(p + 7) : 0.0f;
+        prm.bias_gate_speed_m_s = len == 19 ? rfw_get_f32(p + 11) : 0.0f;
+        prm.bias_gate_residual_m = len == 19 ? rfw_get_f32(p + 15) : 0.0f;
         if (!rfw_loc_params_valid(&prm)) {
             return reply2(r, rl, op, RFW_EINVAL);
         }

@@ -716,6 +716,8 @@ fn is_bias_off(m: &crtp::thesis::BiasMode) -> bool {
 pub const DEFAULT_BIAS_GAIN: f32 = 0.1;
 /// `computation.bias_hold_s` when a bias mode is on and the key is absent (same source).
 pub const DEFAULT_BIAS_HOLD_S: f32 = 6.0;
+/// The gate every bias setting sends (opcode 4's [`crtp::thesis::BiasGate`]).
+pub const DEFAULT_BIAS_GATE: crtp::thesis::BiasGate = crtp::thesis::BiasGate::OFF;
 
 /// One bias-estimation setting (port 11 opcode 4), checked by [`BiasSetting::new`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -723,6 +725,8 @@ pub struct BiasSetting {
     pub mode: crtp::thesis::BiasMode,
     pub gain: f32,
     pub hold_s: f32,
+    /// The gain's gate: [`DEFAULT_BIAS_GATE`] with a mode on, off with the mode off.
+    pub gate: crtp::thesis::BiasGate,
 }
 
 /// Why a bias setting was refused (config, API and session share the rules).
@@ -744,6 +748,7 @@ impl BiasSetting {
         mode: crtp::thesis::BiasMode::Off,
         gain: 0.0,
         hold_s: 0.0,
+        gate: crtp::thesis::BiasGate::OFF,
     };
 
     /// A setting from a mode and optional gain and hold (absent: the defaults). With the mode
@@ -769,7 +774,12 @@ impl BiasSetting {
         if !(0.0..=crtp::thesis::BIAS_HOLD_MAX_S).contains(&hold_s) {
             return Err(BiasSettingError::Hold(hold_s));
         }
-        Ok(BiasSetting { mode, gain, hold_s })
+        Ok(BiasSetting {
+            mode,
+            gain,
+            hold_s,
+            gate: DEFAULT_BIAS_GATE,
+        })
     }
 
     /// The opcode 4 packet for the localization.
@@ -779,6 +789,7 @@ impl BiasSetting {
             mode: self.mode,
             gain: self.gain,
             hold_s: self.hold_s,
+            gate: self.gate,
         }
     }
 }

@@ -1447,6 +1447,7 @@ fn the_bias_estimation_keys_are_checked_by_line() {
             mode: BiasMode::Shared,
             gain: DEFAULT_BIAS_GAIN,
             hold_s: DEFAULT_BIAS_HOLD_S,
+            gate: DEFAULT_BIAS_GATE,
         })
     );
     assert_eq!(
@@ -1455,6 +1456,7 @@ fn the_bias_estimation_keys_are_checked_by_line() {
             mode: BiasMode::Own,
             gain: 0.5,
             hold_s: 0.0,
+            gate: DEFAULT_BIAS_GATE,
         })
     );
     let e = err(&c("bias_mode = \"shared\"\nbias_gain = 0.0\n"));

@@ -22,7 +22,9 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use crtp::message::Service;
-use crtp::thesis::{BiasMode, Computation, ComputationType, StateEncoding, ThesisCommander};
+use crtp::thesis::{
+    BiasGate, BiasMode, Computation, ComputationType, StateEncoding, ThesisCommander,
+};
 use sim::crazyflie::fleet::{agent_of, hover_base_thrust, tdma_slot_of};
 use sim::params::THESIS_240MAH;
 use sim::{UwbConfig, Vec3};
@@ -80,6 +82,9 @@ pub struct ExperimentConfig {
     /// The gain schedule's hold (s of the computation's own time): the bias stays at 0 for
     /// this long after the enable, then moves at `bias_gain`.
     pub bias_hold_s: f32,
+    /// The gain's gate on the estimate's speed and the range residual (opcode 4,
+    /// `docs/localization.md`, "A gate on the bias"); off: the gain alone.
+    pub bias_gate: BiasGate,
     /// How long the computation runs.
     pub duration: Duration,
     /// The distance the convergence times are measured against, m.
@@ -111,6 +116,7 @@ impl ExperimentConfig {
             bias_mode: BiasMode::Off,
             bias_gain: 0.0,
             bias_hold_s: 0.0,
+            bias_gate: BiasGate::OFF,
             duration,
             tolerance_m: 0.02,
         }
@@ -364,6 +370,7 @@ async fn run_on(
                 mode: cfg.bias_mode,
                 gain: cfg.bias_gain,
                 hold_s: cfg.bias_hold_s,
+                gate: cfg.bias_gate,
             };
             configure(sched, *cf, *agent, &bias).await?;
         }

@@ -56,6 +56,8 @@ pub(crate) struct RfwLocParams {
     pub(crate) bias_mode: u8,
     pub(crate) bias_gain: f32,
     pub(crate) bias_hold_s: f32,
+    pub(crate) bias_gate_speed_m_s: f32,
+    pub(crate) bias_gate_residual_m: f32,
 }
 
 /// `rfw_config` (vehicle.h), mirrored so that [`super::FirmwareConfig`] can set its fields.

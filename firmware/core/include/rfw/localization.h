@@ -15,9 +15,10 @@
  * Bias estimation (bias_mode, off by default): a constant range bias b joins
  * eq. 8.7 as one more primal variable, the measured range being read as
  * r - b, so (a - r) becomes (a - r + b) in 8.9a-e and
- *   b_dot   = bias_gain * (2 (2 mu_dot + mu)(a - r + b) - 2 K (L b)_i)
+ *   b_dot   = bias_gain * gate * (2 (2 mu_dot + mu)(a - r + b) - 2 K (L b)_i)
  * (the negated gradient of 8.7 in b; b carries no a^2 cost, so it takes over
  * the part of the residual that persists while a keeps the fast part). The
+ * gate (1 without one) is below, at bias_gate_*. The
  * consensus term, K = RFW_LOC_BIAS_K, is there only in the shared mode (one
  * bias for all agents); in the own mode each agent has its own b. b is held
  * within +-RFW_LOC_BIAS_MAX_M. Observability (docs/localization.md, "Bias
@@ -51,6 +52,9 @@ extern "C" {
 #define RFW_LOC_BIAS_GAIN_MAX 10.0f
 /* Longest accepted bias_hold_s, s of the algorithm's own time. */
 #define RFW_LOC_BIAS_HOLD_MAX_S 60.0f
+/* Largest accepted gate values (the gate's speed, m/s; its residual, m). */
+#define RFW_LOC_BIAS_GATE_SPEED_MAX_M_S 10.0f
+#define RFW_LOC_BIAS_GATE_RESIDUAL_MAX_M 10.0f
 
 /* The six shared variables of 8.4.2. */
 typedef struct {
@@ -72,6 +76,20 @@ typedef struct {
      * the target the residual is mostly their position error, which an early
      * bias absorbs (docs/localization.md, "A gain schedule"). */
     float bias_hold_s;
+    /* The gate (docs/localization.md, "A gate on the bias"): the bias moves
+     * at bias_gain * f_v * f_e, where
+     *   f_v = v0^2 / (v0^2 + |x_hat_dot|^2),  v0 = bias_gate_speed_m_s,
+     *   f_e = 1 / (1 + (e / e0)^4),           e0 = bias_gate_residual_m,
+     * x_hat_dot being the step's d_shared[0..2] (m/s of algorithm time) and
+     * e = |p_hat - p| - (r - b) the range residual (m). A 0 turns its factor
+     * off. Why: while the estimate still moves, or cannot yet explain the
+     * range to within e0, much of the residual is its own position error, and
+     * a bias that takes it up settles on a wrong fit; with coplanar agents a
+     * target off their plane and a point in it with a larger bias fit the
+     * ranges almost equally. 0 <= v0 <= RFW_LOC_BIAS_GATE_SPEED_MAX_M_S,
+     * 0 <= e0 <= RFW_LOC_BIAS_GATE_RESIDUAL_MAX_M. */
+    float bias_gate_speed_m_s;
+    float bias_gate_residual_m;
 } rfw_loc_params;
 
 typedef struct {
@@ -84,6 +102,7 @@ typedef struct {
                         * bias_hold_s only (so it cannot lose precision) */
     /* Last step's terms, for logging and term-by-term tests. */
     float mu_dot, a_dot, bias_dot;
+    float bias_gate;   /* the gate's factor f_v * f_e, 0-1 (1 without one) */
     float d_shared[6]; /* derivatives of x y z alpha beta gamma */
     float lx[3];       /* (L x_hat)_i, (L y_hat)_i, (L z_hat)_i */
     float la[3];       /* (L alpha)_i, (L beta)_i, (L gamma)_i */
@@ -91,7 +110,7 @@ typedef struct {
 } rfw_localization;
 
 /* Defaults: h = 0.01 (8.5.1), k1 = k2 = k3 = 1, agent 0, slot 0, no bias
- * estimation. */
+ * estimation, no hold, no gate. */
 void rfw_loc_default_params(rfw_loc_params *p);
 /* Sets params and restarts the state with the estimate at initial_guess and
  * a = mu = alpha = beta = gamma = bias = 0 (and the hold's clock at 0). */
@@ -106,7 +125,8 @@ void rfw_loc_step_bias(rfw_localization *l, rfw_vec3 own, float range_m,
                        const rfw_loc_shared *nb, int n_nb, const float *nb_bias);
 /* Nonzero when the params satisfy docs/protocol.md (h > 0, finite gains
  * >= 0, agent < 16, slot < 16, 0 <= bias_gain <= RFW_LOC_BIAS_GAIN_MAX,
- * 0 <= bias_hold_s <= RFW_LOC_BIAS_HOLD_MAX_S). */
+ * 0 <= bias_hold_s <= RFW_LOC_BIAS_HOLD_MAX_S, the gate's values within
+ * 0..RFW_LOC_BIAS_GATE_*_MAX). */
 int rfw_loc_params_valid(const rfw_loc_params *p);
 
 #ifdef __cplusplus
