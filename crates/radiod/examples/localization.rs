@@ -10,7 +10,8 @@
 //! the form `<static|flight>-bias-shared-g<gain>[-hold<s>][-v<speed>][-e<residual>][-seed<n>]`
 //! runs that test (+0.3 m bias, 0.1 m noise) with that shared-bias gain, hold and gate
 //! (`docs/localization.md`, "A gate on the bias"), and `<static|flight>-bias-default[-seed<n>]`
-//! with the setting a lab gets when it names only the mode (`radiod::config::BiasSetting`).
+//! with the setting a lab gets when it names only the mode (`radiod::config::BiasSetting`);
+//! `-rangebias<m>` after either sets the sensor's bias instead of 0.3 m.
 //!
 //! Each scenario writes `<dir>/<name>.csv` (one row per agent per 10 ms: `t_s, agent, x_hat,
 //! y_hat, z_hat, range, x, y, z, error`, NED metres; in the shared-bias scenarios `range` is the
@@ -194,6 +195,8 @@ fn parse_named(name: &str) -> Option<ExperimentConfig> {
     for p in parts {
         if let Some(v) = p.strip_prefix("seed") {
             c.seed = v.parse().ok()?;
+        } else if let Some(v) = p.strip_prefix("rangebias") {
+            c.uwb.bias_m = v.parse().ok()?;
         } else if c.bias_mode == BiasMode::Shared && c.bias_gain == 0.0 {
             c.bias_gain = p.strip_prefix('g')?.parse().ok()?;
         } else if let Some(v) = p.strip_prefix("hold") {

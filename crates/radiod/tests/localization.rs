@@ -132,8 +132,9 @@ async fn four_agents_through_the_daemon_find_the_target_within_2_cm_in_10_s() {
 }
 
 /// What a lab does with the bias estimation: the config's `computation.bias_mode = "shared"`
-/// with `bias_gain = 0.3` (the default 0.1 is slow on this static layout; the hold is left at
-/// its default, 6 s) on four agents through the daemon, every range
+/// with `bias_gain = 0.3` (faster than the default 0.15 on this static layout without noise;
+/// the hold and the gate are left at their defaults, none and the residual's at 0.4 m) on four
+/// agents through the daemon, every range
 /// +0.3 m long, and each vehicle's `comp.bias` read over the log path (a 10 Hz log block, as
 /// telemetry, the recorder and cfclient see it). Every agent's estimate must come within 2 cm
 /// of the injected 0.3 m and stay there for 1 s, within 25 s of simulated time; with the mode
@@ -287,29 +288,43 @@ async fn the_experiment_harness_converges_within_2_cm_in_10_s() {
     assert_eq!(r.network.router.unaccounted(), 0);
 }
 
-/// Issue 18's target for the on-board bias estimation (docs/localization.md, "Bias
-/// estimation"): the flight test with a +0.3 m bias and 0.1 m noise on every range ends within
-/// 10 cm of the target in the shared-bias mode (without the estimation it ends 0.28 m off).
+/// Issue 18's targets for the on-board bias estimation (docs/localization.md, "A gate on the
+/// bias"), with the setting a lab gets when it names only the shared mode: the flight test with
+/// a +0.3 m bias and 0.1 m noise on every range ends within 10 cm of the target (without the
+/// estimation 0.28 m; 6 cm at seed 1), and the static test in the same run of the test ends
+/// within 5 cm (0.68 m without; 3.4 cm at seed 1, against 3.2 cm with the bias ungated from
+/// the start, which the flight test cannot take).
 #[tokio::test(start_paused = true)]
-async fn the_shared_bias_estimate_brings_the_biased_flight_test_within_10_cm() {
+async fn the_default_shared_bias_estimate_meets_both_targets() {
+    let setting = radiod::config::BiasSetting::new(crtp::thesis::BiasMode::Shared, None, None)
+        .expect("the default setting");
     let mut cfg = ExperimentConfig::static_exact(Duration::from_secs(30));
     cfg.uwb.bias_m = 0.3;
     cfg.uwb.noise_std_m = 0.1;
-    cfg.flight = Some(radiod::network::localization::Flight {
+    cfg.bias_mode = setting.mode;
+    cfg.bias_gain = setting.gain;
+    cfg.bias_hold_s = setting.hold_s;
+    cfg.bias_gate = setting.gate;
+    let mut flight = cfg.clone();
+    flight.flight = Some(radiod::network::localization::Flight {
         height_m: 1.0,
         settle: Duration::from_secs(5),
         climber: 0,
         climb_at: Duration::from_secs(10),
         climb_m: 0.5,
     });
-    cfg.bias_mode = crtp::thesis::BiasMode::Shared;
-    cfg.bias_gain = radiod::config::DEFAULT_BIAS_GAIN;
-    cfg.bias_hold_s = radiod::config::DEFAULT_BIAS_HOLD_S;
-    let r = run(&cfg).await.unwrap();
-    assert!(r.worst_final_error_m() < 0.10, "{:?}", r.final_error_m);
+    let r = run(&flight).await.unwrap();
+    assert!(r.worst_final_error_m() < 0.10, "flight: {:?}", r.final_error_m);
     // The last field of each state is the agent's bias estimate in this mode.
     let last = r.samples.iter().rev().take(4);
     for s in last {
         assert!((s.range_m - 0.3).abs() < 0.1, "{s:?}");
+    }
+    let mut fixed = cfg;
+    fixed.duration = Duration::from_secs(20);
+    let r = run(&fixed).await.unwrap();
+    assert!(r.worst_final_error_m() < 0.05, "static: {:?}", r.final_error_m);
+    for s in r.samples.iter().rev().take(4) {
+        assert!((s.range_m - 0.3).abs() < 0.05, "{s:?}");
     }
 }

@@ -708,16 +708,21 @@ fn is_bias_off(m: &crtp::thesis::BiasMode) -> bool {
     *m == crtp::thesis::BiasMode::Off
 }
 
-/// `computation.bias_gain` when a bias mode is on and the key is absent. With
-/// [`DEFAULT_BIAS_HOLD_S`] it brought the biased flight test within 10 cm (5.8 cm) without
-/// settling on the wrong equilibrium, and did better in the static test (0.27 m, still
-/// converging at 20 s) than the constant 0.03 that also meets the flight target (0.38 m);
-/// no gain and hold met both targets (`docs/localization.md`, "A gain schedule").
-pub const DEFAULT_BIAS_GAIN: f32 = 0.1;
-/// `computation.bias_hold_s` when a bias mode is on and the key is absent (same source).
-pub const DEFAULT_BIAS_HOLD_S: f32 = 6.0;
-/// The gate every bias setting sends (opcode 4's [`crtp::thesis::BiasGate`]).
-pub const DEFAULT_BIAS_GATE: crtp::thesis::BiasGate = crtp::thesis::BiasGate::OFF;
+/// `computation.bias_gain` when a bias mode is on and the key is absent. With no hold
+/// ([`DEFAULT_BIAS_HOLD_S`]) and [`DEFAULT_BIAS_GATE`] it met both of issue 18's targets on
+/// seeds 1–5: the biased flight test 5.0–7.0 cm, the static test 2.4–3.9 cm, within 0.2 cm of
+/// the ungated g = 0.1 with no hold, seed by seed (`docs/localization.md`, "A gate on the bias").
+pub const DEFAULT_BIAS_GAIN: f32 = 0.15;
+/// `computation.bias_hold_s` when a bias mode is on and the key is absent (same source): no
+/// hold, the gate doing what the hold did.
+pub const DEFAULT_BIAS_HOLD_S: f32 = 0.0;
+/// The gate every bias setting with a mode on sends (opcode 4's [`crtp::thesis::BiasGate`];
+/// same source): the residual's factor at 0.4 m, no speed factor (agents that keep moving
+/// keep the estimate moving, and it would keep the bias slow). Not a config key yet.
+pub const DEFAULT_BIAS_GATE: crtp::thesis::BiasGate = crtp::thesis::BiasGate {
+    speed_m_s: 0.0,
+    residual_m: 0.4,
+};
 
 /// One bias-estimation setting (port 11 opcode 4), checked by [`BiasSetting::new`].
 #[derive(Debug, Clone, Copy, PartialEq)]
