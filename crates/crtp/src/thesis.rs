@@ -1809,22 +1809,6 @@ mod tests {
                 4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40, 0, 0, 0, 0x3F,
             ],
         );
-        // A gate needs both of its values.
-        assert!(d(UP, 2, &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40]).is_err());
-        assert!(d(
-            UP,
-            2,
-            &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40, 0, 0, 0, 0x3F, 0]
-        )
-        .is_err());
-        // An explicit off gate decodes, and is sent in the short form.
-        let off = d(
-            UP,
-            2,
-            &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
-        )
-        .unwrap();
-        assert_eq!(off.to_raw().unwrap().payload.len(), 7);
         // What a compact vehicle sent becomes the receiver's packed item unchanged.
         let mut sent = vec![0xBF];
         sent.extend(&compact);
@@ -1971,6 +1955,22 @@ mod tests {
         }
         assert!(d(UP, 2, &[4, 1, 1, 0, 0, 0, 0, 0, 0]).is_err());
         assert!(d(UP, 2, &[4, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0]).is_err());
+        // A gate needs both of its values.
+        assert!(d(UP, 2, &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40]).is_err());
+        assert!(d(
+            UP,
+            2,
+            &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0x40, 0, 0, 0, 0x3F, 0]
+        )
+        .is_err());
+        // An explicit off gate decodes, and is sent in the short form.
+        let off = d(
+            UP,
+            2,
+            &[4, 1, 2, 0, 0, 0, 0x3F, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0],
+        )
+        .unwrap();
+        assert_eq!(off.to_raw().unwrap().payload.len(), 7);
         // An explicit hold of 0 decodes, and is sent in the short form.
         let zero = d(UP, 2, &[4, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0]).unwrap();
         assert_eq!(zero.to_raw().unwrap().payload.len(), 7);

@@ -314,7 +314,11 @@ async fn the_default_shared_bias_estimate_meets_both_targets() {
         climb_m: 0.5,
     });
     let r = run(&flight).await.unwrap();
-    assert!(r.worst_final_error_m() < 0.10, "flight: {:?}", r.final_error_m);
+    assert!(
+        r.worst_final_error_m() < 0.10,
+        "flight: {:?}",
+        r.final_error_m
+    );
     // The last field of each state is the agent's bias estimate in this mode.
     let last = r.samples.iter().rev().take(4);
     for s in last {
@@ -323,7 +327,11 @@ async fn the_default_shared_bias_estimate_meets_both_targets() {
     let mut fixed = cfg;
     fixed.duration = Duration::from_secs(20);
     let r = run(&fixed).await.unwrap();
-    assert!(r.worst_final_error_m() < 0.05, "static: {:?}", r.final_error_m);
+    assert!(
+        r.worst_final_error_m() < 0.05,
+        "static: {:?}",
+        r.final_error_m
+    );
     for s in r.samples.iter().rev().take(4) {
         assert!((s.range_m - 0.3).abs() < 0.05, "{s:?}");
     }
