@@ -710,7 +710,7 @@ fn is_bias_off(m: &crtp::thesis::BiasMode) -> bool {
 
 /// `computation.bias_gain` when a bias mode is on and the key is absent. With no hold
 /// ([`DEFAULT_BIAS_HOLD_S`]) and [`DEFAULT_BIAS_GATE`] it met both of issue 18's targets on
-/// seeds 1–5: the biased flight test 5.0–7.0 cm, the static test 2.4–3.9 cm, within 0.2 cm of
+/// seeds 1–5: the biased flight test 5.0–7.0 cm, the static test 2.4–3.9 cm, within 0.3 cm of
 /// the ungated g = 0.1 with no hold, seed by seed (`docs/localization.md`, "A gate on the bias").
 pub const DEFAULT_BIAS_GAIN: f32 = 0.15;
 /// `computation.bias_hold_s` when a bias mode is on and the key is absent (same source): no
