@@ -940,6 +940,19 @@ fn write_encoding(w: &mut Writer, enc: StateEncoding, compact: bool) -> Result<(
     w.u8(x)
 }
 
+/// A vehicle's own compact state on channel 3 (the 18 bytes a telemetry record may follow).
+fn write_compact_state(
+    w: &mut Writer,
+    enc: StateEncoding,
+    state: &LocState,
+    range_m: f32,
+) -> Result<(), EncodeError> {
+    w.u8(1)?;
+    write_encoding(w, enc, true)?;
+    state.write(w, enc)?;
+    write16(w, enc, range_m, "range_m")
+}
+
 /// The packed delivery of a compact state: `frame` is a CRTP frame (header byte first) a
 /// vehicle sent, [`Computation::LocalizationCompact`] on port 11 channel 3. Returns the state
 /// and its encoding, which [`pack_states`] puts into the packet a receiver gets.
@@ -1337,10 +1350,7 @@ impl Service for Computation {
                 range_m,
                 telemetry,
             } => {
-                w.u8(1)?;
-                write_encoding(w, *encoding, true)?;
-                state.write(w, *encoding)?;
-                write16(w, *encoding, *range_m, "range_m")?;
+                write_compact_state(w, *encoding, state, *range_m)?;
                 telemetry.write(w)
             }
             Telemetry { telemetry } => {
@@ -1351,12 +1361,7 @@ impl Service for Computation {
                 encoding,
                 state,
                 range_m,
-            } => {
-                w.u8(1)?;
-                write_encoding(w, *encoding, true)?;
-                state.write(w, *encoding)?;
-                write16(w, *encoding, *range_m, "range_m")
-            }
+            } => write_compact_state(w, *encoding, state, *range_m),
             LocalizationPacked { encoding, items } => {
                 if items.is_empty() {
                     return Err(EncodeError::Invalid {

@@ -33,6 +33,19 @@ fn secs(s: u64) -> Duration {
     Duration::from_secs(s)
 }
 
+/// The flight test: 30 s, the agents hovering 1 m up from 5 s, agent 0 climbing 0.5 m at 10 s.
+fn flight(mut c: ExperimentConfig) -> ExperimentConfig {
+    c.duration = secs(30);
+    c.flight = Some(Flight {
+        height_m: 1.0,
+        settle: secs(5),
+        climber: 0,
+        climb_at: secs(10),
+        climb_m: 0.5,
+    });
+    c
+}
+
 fn scenarios() -> Vec<(String, ExperimentConfig)> {
     let exact = ExperimentConfig::static_exact(secs(20));
     let biased = {
@@ -44,17 +57,6 @@ fn scenarios() -> Vec<(String, ExperimentConfig)> {
     let unbiased_noisy = {
         let mut c = biased.clone();
         c.uwb.bias_m = 0.0;
-        c
-    };
-    let flight = |mut c: ExperimentConfig| {
-        c.duration = secs(30);
-        c.flight = Some(Flight {
-            height_m: 1.0,
-            settle: secs(5),
-            climber: 0,
-            climb_at: secs(10),
-            climb_m: 0.5,
-        });
         c
     };
     let topo = |t: Topology| {
@@ -168,16 +170,7 @@ fn parse_named(name: &str) -> Option<ExperimentConfig> {
     c.uwb.noise_std_m = 0.1;
     match test {
         "static" => {}
-        "flight" => {
-            c.duration = secs(30);
-            c.flight = Some(Flight {
-                height_m: 1.0,
-                settle: secs(5),
-                climber: 0,
-                climb_at: secs(10),
-                climb_m: 0.5,
-            });
-        }
+        "flight" => c = flight(c),
         _ => return None,
     }
     let mut parts = rest.split('-');
