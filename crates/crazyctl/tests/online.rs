@@ -300,6 +300,40 @@ fn fleet_status_flight_and_errors_against_sim_4() {
         ),
         "{cf2:?}"
     );
+    // The gate, given by half: the residual's half keeps its default.
+    assert_eq!(
+        (
+            &cf2[0]["bias_gate_speed_m_s"],
+            &cf2[0]["bias_gate_residual_m"]
+        ),
+        (&Value::from(0.0), &Value::from(0.4f32 as f64)),
+        "the default gate: {cf2:?}"
+    );
+    d.ok(&["compute", "bias", "shared", "cf2", "--gate-speed", "1.5"]);
+    let cf2 = d.json_lines(&["compute", "show", "cf2"]);
+    assert_eq!(
+        (
+            &cf2[0]["bias_gain"],
+            &cf2[0]["bias_gate_speed_m_s"],
+            &cf2[0]["bias_gate_residual_m"]
+        ),
+        (
+            &Value::from(0.15f32 as f64),
+            &Value::from(1.5),
+            &Value::from(0.4f32 as f64)
+        ),
+        "{cf2:?}"
+    );
+    let bad = d.run(&["compute", "bias", "shared", "cf2", "--gate-residual", "12"]);
+    assert_eq!(code(&bad), Some(3), "a gate residual beyond 10: {bad:?}");
+    let bad = d.run(&["compute", "bias", "off", "cf2", "--gate-speed", "1"]);
+    assert_eq!(code(&bad), Some(3), "a gate with the mode off: {bad:?}");
+    let cf2 = d.json_lines(&["compute", "show", "cf2"]);
+    assert_eq!(
+        (&cf2[0]["bias_mode"], &cf2[0]["bias_gate_speed_m_s"]),
+        (&Value::from("BIAS_MODE_SHARED"), &Value::from(1.5)),
+        "a refused setting writes nothing: {cf2:?}"
+    );
     let bad = d.run(&["compute", "bias", "own", "cf2", "--gain", "11"]);
     assert_eq!(code(&bad), Some(3), "a gain beyond 10: {bad:?}");
     let bad = d.run(&["compute", "bias", "off", "cf2", "--gain", "0.1"]);

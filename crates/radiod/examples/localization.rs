@@ -183,7 +183,7 @@ fn parse_named(name: &str) -> Option<ExperimentConfig> {
     let mut parts = rest.split('-');
     match parts.next()? {
         "default" => {
-            let d = radiod::config::BiasSetting::new(BiasMode::Shared, None, None).ok()?;
+            let d = radiod::config::BiasSetting::new(BiasMode::Shared, Default::default()).ok()?;
             c.bias_mode = d.mode;
             c.bias_gain = d.gain;
             c.bias_hold_s = d.hold_s;

@@ -296,8 +296,11 @@ async fn the_experiment_harness_converges_within_2_cm_in_10_s() {
 /// the start, which the flight test cannot take).
 #[tokio::test(start_paused = true)]
 async fn the_default_shared_bias_estimate_meets_both_targets() {
-    let setting = radiod::config::BiasSetting::new(crtp::thesis::BiasMode::Shared, None, None)
-        .expect("the default setting");
+    let setting = radiod::config::BiasSetting::new(
+        crtp::thesis::BiasMode::Shared,
+        radiod::config::BiasRequest::default(),
+    )
+    .expect("the default setting");
     let mut cfg = ExperimentConfig::static_exact(Duration::from_secs(30));
     cfg.uwb.bias_m = 0.3;
     cfg.uwb.noise_std_m = 0.1;

@@ -76,6 +76,14 @@ pub(crate) enum ComputeCommand {
         /// computation's own time after each enable, 0 to 60 (default: radiod's).
         #[arg(long, value_name = "SECONDS")]
         hold: Option<f64>,
+        /// The gain's gate on the estimate's speed: v0 in m/s of the computation's own time,
+        /// 0 to 10; 0 turns the speed factor off (default: radiod's, none).
+        #[arg(long, value_name = "M_PER_S")]
+        gate_speed: Option<f64>,
+        /// The gain's gate on the range residual: e0 in m, 0 to 10; 0 turns the residual factor
+        /// off, and with `--gate-speed 0` there is no gate (default: radiod's, 0.4 m).
+        #[arg(long, value_name = "METRES")]
+        gate_residual: Option<f64>,
         #[command(flatten)]
         lease: LeaseArgs,
     },
@@ -245,6 +253,8 @@ pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError
             target: words,
             gain,
             hold,
+            gate_speed,
+            gate_residual,
             lease,
         } => {
             let mut what = format!("bias estimation {mode:?}");
@@ -254,6 +264,12 @@ pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError
             if let Some(h) = hold {
                 what.push_str(&format!(" hold {h} s"));
             }
+            if let Some(v) = gate_speed {
+                what.push_str(&format!(" gate speed {v} m/s"));
+            }
+            if let Some(e) = gate_residual {
+                what.push_str(&format!(" gate residual {e} m"));
+            }
             leased_change(conn, &words, &lease, &what, async |t, lease_id| {
                 conn.computation()
                     .set_bias_estimation(pb::SetBiasEstimationRequest {
@@ -262,6 +278,8 @@ pub(crate) async fn run(conn: &Conn, cmd: ComputeCommand) -> Result<(), CliError
                         mode: pb::BiasMode::from(mode) as i32,
                         gain,
                         hold_s: hold,
+                        gate_speed_m_s: gate_speed,
+                        gate_residual_m: gate_residual,
                     })
                     .await
                     .map_err(rpc("SetBiasEstimation"))
@@ -391,7 +409,8 @@ async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
             "rate_hz": r.rate_hz, "localization": loc,
             "encoding": r.encoding().as_str_name(), "scale_exp": r.scale_exp,
             "bias_mode": r.bias_mode().as_str_name(), "bias_gain": r.bias_gain,
-            "bias_hold_s": r.bias_hold_s,
+            "bias_hold_s": r.bias_hold_s, "bias_gate_speed_m_s": r.bias_gate_speed_m_s,
+            "bias_gate_residual_m": r.bias_gate_residual_m,
         }));
     }
     let encoding = match r.encoding() {
@@ -403,10 +422,12 @@ async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
         pb::BiasMode::Unspecified => String::new(),
         pb::BiasMode::Off => ", bias estimation off".to_owned(),
         m => format!(
-            ", {} bias gain {} hold {} s",
+            ", {} bias gain {} hold {} s gate {} m/s {} m",
             render::short(m.as_str_name(), "BIAS_MODE_").to_lowercase(),
             r.bias_gain,
-            r.bias_hold_s
+            r.bias_hold_s,
+            r.bias_gate_speed_m_s,
+            r.bias_gate_residual_m
         ),
     };
     let mut text = format!(

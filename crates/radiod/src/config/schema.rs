@@ -702,6 +702,14 @@ pub struct ComputationConfig {
     /// this long after each enable; absent: [`DEFAULT_BIAS_HOLD_S`]. Not with `bias_mode = "off"`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub bias_hold_s: Option<f32>,
+    /// The gate's speed `v0` (m/s of the computation's own time, 0–10; 0: no speed factor);
+    /// absent: [`DEFAULT_BIAS_GATE`]'s. Not with `bias_mode = "off"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_gate_speed_m_s: Option<f32>,
+    /// The gate's range residual `e0` (m, 0–10; 0: no residual factor); absent:
+    /// [`DEFAULT_BIAS_GATE`]'s. Not with `bias_mode = "off"`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_gate_residual_m: Option<f32>,
 }
 
 fn is_bias_off(m: &crtp::thesis::BiasMode) -> bool {
@@ -716,13 +724,32 @@ pub const DEFAULT_BIAS_GAIN: f32 = 0.15;
 /// `computation.bias_hold_s` when a bias mode is on and the key is absent (same source): no
 /// hold, the gate doing what the hold did.
 pub const DEFAULT_BIAS_HOLD_S: f32 = 0.0;
-/// The gate every bias setting with a mode on sends (opcode 4's [`crtp::thesis::BiasGate`];
-/// same source): the residual's factor at 0.4 m, no speed factor (agents that keep moving
-/// keep the estimate moving, and it would keep the bias slow). Not a config key yet.
+/// The gate a bias setting with a mode on sends when neither of its values is given (opcode 4's
+/// [`crtp::thesis::BiasGate`]; same source): the residual's factor at 0.4 m, no speed factor
+/// (agents that keep moving keep the estimate moving, and it would keep the bias slow). Each of
+/// `computation.bias_gate_speed_m_s` and `bias_gate_residual_m` replaces its own half.
 pub const DEFAULT_BIAS_GATE: crtp::thesis::BiasGate = crtp::thesis::BiasGate {
     speed_m_s: 0.0,
     residual_m: 0.4,
 };
+
+/// What a config or a request names besides the mode (port 11 opcode 4); each value absent
+/// takes its default ([`DEFAULT_BIAS_GAIN`], [`DEFAULT_BIAS_HOLD_S`], [`DEFAULT_BIAS_GATE`]'s
+/// half). [`BiasSetting::new`] checks it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct BiasRequest {
+    pub gain: Option<f32>,
+    pub hold_s: Option<f32>,
+    pub gate_speed_m_s: Option<f32>,
+    pub gate_residual_m: Option<f32>,
+}
+
+impl BiasRequest {
+    /// Whether nothing but the mode is named.
+    pub fn is_empty(&self) -> bool {
+        *self == BiasRequest::default()
+    }
+}
 
 /// One bias-estimation setting (port 11 opcode 4), checked by [`BiasSetting::new`].
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -730,7 +757,8 @@ pub struct BiasSetting {
     pub mode: crtp::thesis::BiasMode,
     pub gain: f32,
     pub hold_s: f32,
-    /// The gain's gate: [`DEFAULT_BIAS_GATE`] with a mode on, off with the mode off.
+    /// The gain's gate: what was asked for, by half, else [`DEFAULT_BIAS_GATE`]'s, with a mode
+    /// on; off with the mode off. Both halves 0 is no gate (opcode 4 goes out without it).
     pub gate: crtp::thesis::BiasGate,
 }
 
@@ -743,7 +771,11 @@ pub enum BiasSettingError {
     Gain(f32),
     #[error("bias hold {0} s is outside 0-60 s")]
     Hold(f32),
-    #[error("a bias gain or hold with the bias mode off")]
+    #[error("bias gate speed {0} m/s is outside 0-10 m/s (0 turns the speed factor off)")]
+    GateSpeed(f32),
+    #[error("bias gate residual {0} m is outside 0-10 m (0 turns the residual factor off)")]
+    GateResidual(f32),
+    #[error("a bias gain, hold or gate with the bias mode off")]
     SetWhileOff,
 }
 
@@ -756,34 +788,45 @@ impl BiasSetting {
         gate: crtp::thesis::BiasGate::OFF,
     };
 
-    /// A setting from a mode and optional gain and hold (absent: the defaults). With the mode
-    /// off neither may be given. The gain must be finite in (0, 10]
-    /// ([`crtp::thesis::BIAS_GAIN_MAX`]), the hold finite in 0..=60 s.
+    /// A setting from a mode and what else the request names (absent: the defaults). With the
+    /// mode off nothing else may be named. The gain must be finite in (0, 10]
+    /// ([`crtp::thesis::BIAS_GAIN_MAX`]), the hold finite in 0..=60 s, each gate value finite in
+    /// 0..=10 ([`crtp::thesis::BIAS_GATE_SPEED_MAX_M_S`], [`crtp::thesis::BIAS_GATE_RESIDUAL_MAX_M`]).
     pub fn new(
         mode: crtp::thesis::BiasMode,
-        gain: Option<f32>,
-        hold_s: Option<f32>,
+        r: BiasRequest,
     ) -> Result<BiasSetting, BiasSettingError> {
         if mode == crtp::thesis::BiasMode::Off {
-            return match (gain, hold_s) {
-                (None, None) => Ok(BiasSetting::OFF),
-                _ => Err(BiasSettingError::SetWhileOff),
+            return if r.is_empty() {
+                Ok(BiasSetting::OFF)
+            } else {
+                Err(BiasSettingError::SetWhileOff)
             };
         }
-        let gain = gain.unwrap_or(DEFAULT_BIAS_GAIN);
-        let hold_s = hold_s.unwrap_or(DEFAULT_BIAS_HOLD_S);
-        // NaN fails both comparisons.
+        let gain = r.gain.unwrap_or(DEFAULT_BIAS_GAIN);
+        let hold_s = r.hold_s.unwrap_or(DEFAULT_BIAS_HOLD_S);
+        let gate = crtp::thesis::BiasGate {
+            speed_m_s: r.gate_speed_m_s.unwrap_or(DEFAULT_BIAS_GATE.speed_m_s),
+            residual_m: r.gate_residual_m.unwrap_or(DEFAULT_BIAS_GATE.residual_m),
+        };
+        // NaN fails every comparison.
         if !(gain > 0.0 && gain <= crtp::thesis::BIAS_GAIN_MAX) {
             return Err(BiasSettingError::Gain(gain));
         }
         if !(0.0..=crtp::thesis::BIAS_HOLD_MAX_S).contains(&hold_s) {
             return Err(BiasSettingError::Hold(hold_s));
         }
+        if !(0.0..=crtp::thesis::BIAS_GATE_SPEED_MAX_M_S).contains(&gate.speed_m_s) {
+            return Err(BiasSettingError::GateSpeed(gate.speed_m_s));
+        }
+        if !(0.0..=crtp::thesis::BIAS_GATE_RESIDUAL_MAX_M).contains(&gate.residual_m) {
+            return Err(BiasSettingError::GateResidual(gate.residual_m));
+        }
         Ok(BiasSetting {
             mode,
             gain,
             hold_s,
-            gate: DEFAULT_BIAS_GATE,
+            gate,
         })
     }
 
@@ -838,7 +881,15 @@ impl ComputationConfig {
 
     /// The bias estimation these keys name (the validator reports a refused one).
     pub fn bias_setting(&self) -> Result<BiasSetting, BiasSettingError> {
-        BiasSetting::new(self.bias_mode, self.bias_gain, self.bias_hold_s)
+        BiasSetting::new(
+            self.bias_mode,
+            BiasRequest {
+                gain: self.bias_gain,
+                hold_s: self.bias_hold_s,
+                gate_speed_m_s: self.bias_gate_speed_m_s,
+                gate_residual_m: self.bias_gate_residual_m,
+            },
+        )
     }
 }
 
@@ -854,6 +905,8 @@ impl Default for ComputationConfig {
             bias_mode: crtp::thesis::BiasMode::Off,
             bias_gain: None,
             bias_hold_s: None,
+            bias_gate_speed_m_s: None,
+            bias_gate_residual_m: None,
         }
     }
 }

@@ -1428,7 +1428,7 @@ fn mocap_rooms_and_federation_sources_are_checked_by_line() {
 
 #[test]
 fn the_bias_estimation_keys_are_checked_by_line() {
-    use crtp::thesis::BiasMode;
+    use crtp::thesis::{BiasGate, BiasMode};
     let c = |extra: &str| {
         one_cf(&format!(
             "agent = 0\n\n[crazyflie.computation]\ntype = \"localization\"\n{extra}"
@@ -1474,6 +1474,43 @@ fn the_bias_estimation_keys_are_checked_by_line() {
     let e = err(&c("bias_gain = 0.1\n"));
     assert!(
         e.contains("computation.bias_gain") && e.contains("off"),
+        "{e}"
+    );
+    // The gate: each key replaces its half of the default; both 0 is no gate.
+    let gate = |extra: &str| bias(&format!("bias_mode = \"shared\"\n{extra}")).map(|b| b.gate);
+    assert_eq!(
+        gate("bias_gate_speed_m_s = 0.5\n"),
+        Ok(BiasGate {
+            speed_m_s: 0.5,
+            residual_m: DEFAULT_BIAS_GATE.residual_m,
+        })
+    );
+    assert_eq!(
+        gate("bias_gate_speed_m_s = 2.0\nbias_gate_residual_m = 0.25\n"),
+        Ok(BiasGate {
+            speed_m_s: 2.0,
+            residual_m: 0.25,
+        })
+    );
+    assert_eq!(
+        gate("bias_gate_speed_m_s = 0.0\nbias_gate_residual_m = 0.0\n"),
+        Ok(BiasGate::OFF)
+    );
+    let e = err(&c("bias_mode = \"shared\"\nbias_gate_speed_m_s = 10.5\n"));
+    assert!(
+        e.contains("computation.bias_gate_speed_m_s: 10.5 is out of range: 0-10 m/s"),
+        "{e}"
+    );
+    let e = err(&c("bias_mode = \"own\"\nbias_gate_residual_m = -0.1\n"));
+    assert!(
+        e.contains("computation.bias_gate_residual_m: -0.1 is out of range: 0-10 m"),
+        "{e}"
+    );
+    let e = err(&c("bias_mode = \"own\"\nbias_gate_residual_m = nan\n"));
+    assert!(e.contains("computation.bias_gate_residual_m: NaN"), "{e}");
+    let e = err(&c("bias_gate_residual_m = 0.4\n"));
+    assert!(
+        e.contains("computation.bias_gate_residual_m") && e.contains("off"),
         "{e}"
     );
     let e = err(&c("bias_mode = \"both\"\n"));

@@ -665,12 +665,23 @@ impl Validator {
             Err(BiasSettingError::Hold(h)) => {
                 self.push(p.key("bias_hold_s"), range(h, "0-60 s"));
             }
+            Err(BiasSettingError::GateSpeed(v)) => {
+                self.push(p.key("bias_gate_speed_m_s"), range(v, "0-10 m/s"));
+            }
+            Err(BiasSettingError::GateResidual(v)) => {
+                self.push(p.key("bias_gate_residual_m"), range(v, "0-10 m"));
+            }
             Err(BiasSettingError::SetWhileOff) => {
-                let key = if comp.bias_gain.is_some() {
-                    "bias_gain"
-                } else {
-                    "bias_hold_s"
-                };
+                // The first key given, in the order the reference lists them.
+                let key = [
+                    ("bias_gain", comp.bias_gain),
+                    ("bias_hold_s", comp.bias_hold_s),
+                    ("bias_gate_speed_m_s", comp.bias_gate_speed_m_s),
+                    ("bias_gate_residual_m", comp.bias_gate_residual_m),
+                ]
+                .into_iter()
+                .find_map(|(k, v)| v.map(|_| k))
+                .unwrap_or("bias_mode");
                 self.push(
                     p.key(key),
                     other("with bias_mode = \"off\" (set bias_mode = \"own\" or \"shared\")"),

@@ -28,7 +28,7 @@ use super::convert::{in_turn, named, required_cf, resolve};
 use super::fleet::timestamp;
 use super::stream::{self, DropOldest, DropOldestStream};
 use super::Api;
-use crate::config::{BiasSetting, LocalizationParams};
+use crate::config::{BiasRequest, BiasSetting, LocalizationParams};
 use crate::federation::forward::forward_or_return;
 use crate::fleet::{CfEvent, SessionHandle};
 use crtp::message::Message;
@@ -81,18 +81,33 @@ pub fn encoding_to_pb(e: StateEncoding) -> (pb::StateEncoding, i32) {
     }
 }
 
-/// The API's form of a bias setting: the mode, gain and hold.
-pub fn bias_to_pb(b: &BiasSetting) -> (pb::BiasMode, f64, f64) {
+/// The bias fields of a GetComputationResponse (the others default): what radiod last wrote, or
+/// UNSPECIFIED and zeros when it has written none.
+pub fn bias_to_pb(b: Option<&BiasSetting>) -> pb::GetComputationResponse {
+    let Some(b) = b else {
+        return pb::GetComputationResponse {
+            bias_mode: pb::BiasMode::Unspecified as i32,
+            ..Default::default()
+        };
+    };
     let mode = match b.mode {
         BiasMode::Off => pb::BiasMode::Off,
         BiasMode::Own => pb::BiasMode::Own,
         BiasMode::Shared => pb::BiasMode::Shared,
     };
-    (mode, f64::from(b.gain), f64::from(b.hold_s))
+    pb::GetComputationResponse {
+        bias_mode: mode as i32,
+        bias_gain: f64::from(b.gain),
+        bias_hold_s: f64::from(b.hold_s),
+        bias_gate_speed_m_s: f64::from(b.gate.speed_m_s),
+        bias_gate_residual_m: f64::from(b.gate.residual_m),
+        ..Default::default()
+    }
 }
 
 /// A request's bias setting, checked by the rules the config uses.
-fn bias_from_pb(mode: i32, gain: Option<f64>, hold_s: Option<f64>) -> Result<BiasSetting, Status> {
+fn bias_from_pb(r: &pb::SetBiasEstimationRequest) -> Result<BiasSetting, Status> {
+    let mode = r.mode;
     let mode = match pb::BiasMode::try_from(mode).unwrap_or(pb::BiasMode::Unspecified) {
         pb::BiasMode::Unspecified => {
             return Err(Status::invalid_argument(format!(
@@ -104,9 +119,17 @@ fn bias_from_pb(mode: i32, gain: Option<f64>, hold_s: Option<f64>) -> Result<Bia
         pb::BiasMode::Shared => BiasMode::Shared,
     };
     // An f64 beyond f32's range becomes infinite, which the check refuses.
-    let narrow = |v: f64| v as f32;
-    BiasSetting::new(mode, gain.map(narrow), hold_s.map(narrow))
-        .map_err(|e| Status::invalid_argument(e.to_string()))
+    let narrow = |v: Option<f64>| v.map(|v| v as f32);
+    BiasSetting::new(
+        mode,
+        BiasRequest {
+            gain: narrow(r.gain),
+            hold_s: narrow(r.hold_s),
+            gate_speed_m_s: narrow(r.gate_speed_m_s),
+            gate_residual_m: narrow(r.gate_residual_m),
+        },
+    )
+    .map_err(|e| Status::invalid_argument(e.to_string()))
 }
 
 /// A request's encoding, checked: the enum set, and an exponent in range for i16 only.
@@ -235,9 +258,6 @@ impl Computation for ComputationService {
         let (encoding, scale_exp) =
             written.map_or((pb::StateEncoding::Unspecified, 0), encoding_to_pb);
         let bias = h.status().borrow().configured.bias;
-        let (bias_mode, bias_gain, bias_hold_s) = bias
-            .as_ref()
-            .map_or((pb::BiasMode::Unspecified, 0.0, 0.0), bias_to_pb);
         Ok(Response::new(pb::GetComputationResponse {
             r#type: type_to_pb(kind) as i32,
             enabled,
@@ -245,9 +265,7 @@ impl Computation for ComputationService {
             localization,
             encoding: encoding as i32,
             scale_exp,
-            bias_mode: bias_mode as i32,
-            bias_gain,
-            bias_hold_s,
+            ..bias_to_pb(bias.as_ref())
         }))
     }
 
@@ -317,7 +335,7 @@ impl Computation for ComputationService {
     ) -> Result<Response<pb::SetBiasEstimationResponse>, Status> {
         forward_or_return!(self.api, request, target, SetBiasEstimation);
         let r = request.into_inner();
-        let bias = bias_from_pb(r.mode, r.gain, r.hold_s)?;
+        let bias = bias_from_pb(&r)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
         for h in &hs {
             let (kind, _, _) = self.installed(h).await?;
@@ -590,6 +608,96 @@ mod tests {
                 tonic::Code::InvalidArgument,
                 "{bad:?}"
             );
+        }
+    }
+
+    #[test]
+    fn bias_requests_are_validated_and_written_back_as_sent() {
+        let req = pb::SetBiasEstimationRequest {
+            mode: pb::BiasMode::Shared as i32,
+            gain: Some(0.25),
+            gate_speed_m_s: Some(1.5),
+            gate_residual_m: Some(0.0),
+            ..Default::default()
+        };
+        let b = bias_from_pb(&req).unwrap();
+        assert_eq!(
+            b.gate,
+            crtp::thesis::BiasGate {
+                speed_m_s: 1.5,
+                residual_m: 0.0
+            }
+        );
+        let r = bias_to_pb(Some(&b));
+        assert_eq!(
+            (
+                r.bias_mode(),
+                r.bias_gain,
+                r.bias_hold_s,
+                r.bias_gate_speed_m_s,
+                r.bias_gate_residual_m
+            ),
+            (pb::BiasMode::Shared, 0.25, 0.0, 1.5, 0.0)
+        );
+        // One half given, the other is the default's.
+        let half = pb::SetBiasEstimationRequest {
+            gate_speed_m_s: None,
+            ..req.clone()
+        };
+        assert_eq!(
+            bias_from_pb(&half).unwrap().gate,
+            crtp::thesis::BiasGate {
+                speed_m_s: crate::config::DEFAULT_BIAS_GATE.speed_m_s,
+                residual_m: 0.0
+            }
+        );
+        assert_eq!(
+            bias_to_pb(None).bias_mode(),
+            pb::BiasMode::Unspecified,
+            "nothing written"
+        );
+        for (bad, why) in [
+            (
+                pb::SetBiasEstimationRequest {
+                    gate_speed_m_s: Some(10.5),
+                    ..req.clone()
+                },
+                "gate speed",
+            ),
+            (
+                pb::SetBiasEstimationRequest {
+                    gate_residual_m: Some(-0.1),
+                    ..req.clone()
+                },
+                "gate residual",
+            ),
+            (
+                pb::SetBiasEstimationRequest {
+                    gate_residual_m: Some(f64::NAN),
+                    ..req.clone()
+                },
+                "gate residual",
+            ),
+            (
+                pb::SetBiasEstimationRequest {
+                    gate_residual_m: Some(1e300),
+                    ..req.clone()
+                },
+                "gate residual",
+            ),
+            (
+                pb::SetBiasEstimationRequest {
+                    mode: pb::BiasMode::Off as i32,
+                    gain: None,
+                    gate_speed_m_s: None,
+                    ..req.clone()
+                },
+                "mode off",
+            ),
+        ] {
+            let e = bias_from_pb(&bad).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{bad:?}");
+            assert!(e.message().contains(why), "{bad:?}: {}", e.message());
         }
     }
 }

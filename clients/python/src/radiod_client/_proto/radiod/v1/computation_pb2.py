@@ -27,55 +27,55 @@ from radiod_client._proto.radiod.v1 import common_pb2 as radiod_dot_v1_dot_commo
 from radiod_client._proto.radiod.v1 import network_pb2 as radiod_dot_v1_dot_network__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bradiod/v1/computation.proto\x12\tradiod.v1\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\x1a\x17radiod/v1/network.proto\"j\n\x12LocalizationParams\x12\x0e\n\x06step_h\x18\x01 \x01(\x01\x12\n\n\x02k1\x18\x02 \x01(\x01\x12\n\n\x02k2\x18\x03 \x01(\x01\x12\n\n\x02k3\x18\x04 \x01(\x01\x12\r\n\x05\x61gent\x18\x05 \x01(\r\x12\x11\n\ttdma_slot\x18\x06 \x01(\r\"#\n\x15GetComputationRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\"\xa8\x02\n\x16GetComputationResponse\x12(\n\x04type\x18\x01 \x01(\x0e\x32\x1a.radiod.v1.ComputationType\x12\x0f\n\x07\x65nabled\x18\x02 \x01(\x08\x12\x0f\n\x07rate_hz\x18\x03 \x01(\r\x12\x33\n\x0clocalization\x18\x04 \x01(\x0b\x32\x1d.radiod.v1.LocalizationParams\x12*\n\x08\x65ncoding\x18\x05 \x01(\x0e\x32\x18.radiod.v1.StateEncoding\x12\x11\n\tscale_exp\x18\x06 \x01(\x05\x12&\n\tbias_mode\x18\x07 \x01(\x0e\x32\x13.radiod.v1.BiasMode\x12\x11\n\tbias_gain\x18\x08 \x01(\x01\x12\x13\n\x0b\x62ias_hold_s\x18\t \x01(\x01\"d\n\x1cSetComputationEnabledRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12\x0f\n\x07\x65nabled\x18\x03 \x01(\x08\".\n\x1dSetComputationEnabledResponse\x12\r\n\x05names\x18\x01 \x03(\t\"a\n\x19SetComputationRateRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12\x0f\n\x07rate_hz\x18\x03 \x01(\r\"+\n\x1aSetComputationRateResponse\x12\r\n\x05names\x18\x01 \x03(\t\"|\n\x1bSetComputationParamsRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12\x35\n\x0clocalization\x18\x03 \x01(\x0b\x32\x1d.radiod.v1.LocalizationParamsH\x00\x42\x08\n\x06params\"\x1e\n\x1cSetComputationParamsResponse\"\xa6\x01\n\x1dSetComputationEncodingRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12*\n\x08\x65ncoding\x18\x03 \x01(\x0e\x32\x18.radiod.v1.StateEncoding\x12\x16\n\tscale_exp\x18\x04 \x01(\x05H\x00\x88\x01\x01\x42\x0c\n\n_scale_exp\"/\n\x1eSetComputationEncodingResponse\x12\r\n\x05names\x18\x01 \x03(\t\"\xae\x01\n\x18SetBiasEstimationRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12!\n\x04mode\x18\x03 \x01(\x0e\x32\x13.radiod.v1.BiasMode\x12\x11\n\x04gain\x18\x04 \x01(\x01H\x00\x88\x01\x01\x12\x13\n\x06hold_s\x18\x05 \x01(\x01H\x01\x88\x01\x01\x42\x07\n\x05_gainB\t\n\x07_hold_s\"*\n\x19SetBiasEstimationResponse\x12\r\n\x05names\x18\x01 \x03(\t\"V\n\x18StreamComputationRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x17\n\x0finclude_network\x18\x02 \x01(\x08\"|\n\x10LocalizationData\x12\x11\n\tsrc_agent\x18\x01 \x01(\r\x12$\n\x08\x65stimate\x18\x02 \x01(\x0b\x32\x12.radiod.v1.Vector3\x12 \n\x04\x64ual\x18\x03 \x01(\x0b\x32\x12.radiod.v1.Vector3\x12\r\n\x05range\x18\x04 \x01(\x01\"C\n\x12RawComputationData\x12\x0c\n\x04type\x18\x01 \x01(\r\x12\x11\n\tsrc_agent\x18\x02 \x01(\r\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\xb6\x02\n\x19StreamComputationResponse\x12-\n\x04kind\x18\x01 \x01(\x0e\x32\x1f.radiod.v1.ComputationEventKind\x12(\n\x04time\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0b\n\x03src\x18\x03 \x01(\t\x12\x0b\n\x03\x64st\x18\x04 \x01(\t\x12\x33\n\x0clocalization\x18\x05 \x01(\x0b\x32\x1b.radiod.v1.LocalizationDataH\x00\x12,\n\x03raw\x18\x06 \x01(\x0b\x32\x1d.radiod.v1.RawComputationDataH\x00\x12*\n\x0b\x64rop_reason\x18\x07 \x01(\x0e\x32\x15.radiod.v1.DropReason\x12\x0f\n\x07\x64ropped\x18\x08 \x01(\x04\x42\x06\n\x04\x64\x61ta*q\n\x0f\x43omputationType\x12 \n\x1c\x43OMPUTATION_TYPE_UNSPECIFIED\x10\x00\x12\x19\n\x15\x43OMPUTATION_TYPE_NONE\x10\x01\x12!\n\x1d\x43OMPUTATION_TYPE_LOCALIZATION\x10\x02*a\n\x08\x42iasMode\x12\x19\n\x15\x42IAS_MODE_UNSPECIFIED\x10\x00\x12\x11\n\rBIAS_MODE_OFF\x10\x01\x12\x11\n\rBIAS_MODE_OWN\x10\x02\x12\x14\n\x10\x42IAS_MODE_SHARED\x10\x03*w\n\rStateEncoding\x12\x1e\n\x1aSTATE_ENCODING_UNSPECIFIED\x10\x00\x12\x16\n\x12STATE_ENCODING_F32\x10\x01\x12\x16\n\x12STATE_ENCODING_F16\x10\x02\x12\x16\n\x12STATE_ENCODING_I16\x10\x03*\xa9\x01\n\x14\x43omputationEventKind\x12&\n\"COMPUTATION_EVENT_KIND_UNSPECIFIED\x10\x00\x12\x1f\n\x1b\x43OMPUTATION_EVENT_KIND_SENT\x10\x01\x12$\n COMPUTATION_EVENT_KIND_DELIVERED\x10\x02\x12\"\n\x1e\x43OMPUTATION_EVENT_KIND_DROPPED\x10\x03\x32\xcd\x05\n\x0b\x43omputation\x12U\n\x0eGetComputation\x12 .radiod.v1.GetComputationRequest\x1a!.radiod.v1.GetComputationResponse\x12j\n\x15SetComputationEnabled\x12\'.radiod.v1.SetComputationEnabledRequest\x1a(.radiod.v1.SetComputationEnabledResponse\x12\x61\n\x12SetComputationRate\x12$.radiod.v1.SetComputationRateRequest\x1a%.radiod.v1.SetComputationRateResponse\x12g\n\x14SetComputationParams\x12&.radiod.v1.SetComputationParamsRequest\x1a\'.radiod.v1.SetComputationParamsResponse\x12m\n\x16SetComputationEncoding\x12(.radiod.v1.SetComputationEncodingRequest\x1a).radiod.v1.SetComputationEncodingResponse\x12^\n\x11SetBiasEstimation\x12#.radiod.v1.SetBiasEstimationRequest\x1a$.radiod.v1.SetBiasEstimationResponse\x12`\n\x11StreamComputation\x12#.radiod.v1.StreamComputationRequest\x1a$.radiod.v1.StreamComputationResponse0\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1bradiod/v1/computation.proto\x12\tradiod.v1\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\x1a\x17radiod/v1/network.proto\"j\n\x12LocalizationParams\x12\x0e\n\x06step_h\x18\x01 \x01(\x01\x12\n\n\x02k1\x18\x02 \x01(\x01\x12\n\n\x02k2\x18\x03 \x01(\x01\x12\n\n\x02k3\x18\x04 \x01(\x01\x12\r\n\x05\x61gent\x18\x05 \x01(\r\x12\x11\n\ttdma_slot\x18\x06 \x01(\r\"#\n\x15GetComputationRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\"\xe3\x02\n\x16GetComputationResponse\x12(\n\x04type\x18\x01 \x01(\x0e\x32\x1a.radiod.v1.ComputationType\x12\x0f\n\x07\x65nabled\x18\x02 \x01(\x08\x12\x0f\n\x07rate_hz\x18\x03 \x01(\r\x12\x33\n\x0clocalization\x18\x04 \x01(\x0b\x32\x1d.radiod.v1.LocalizationParams\x12*\n\x08\x65ncoding\x18\x05 \x01(\x0e\x32\x18.radiod.v1.StateEncoding\x12\x11\n\tscale_exp\x18\x06 \x01(\x05\x12&\n\tbias_mode\x18\x07 \x01(\x0e\x32\x13.radiod.v1.BiasMode\x12\x11\n\tbias_gain\x18\x08 \x01(\x01\x12\x13\n\x0b\x62ias_hold_s\x18\t \x01(\x01\x12\x1b\n\x13\x62ias_gate_speed_m_s\x18\n \x01(\x01\x12\x1c\n\x14\x62ias_gate_residual_m\x18\x0b \x01(\x01\"d\n\x1cSetComputationEnabledRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12\x0f\n\x07\x65nabled\x18\x03 \x01(\x08\".\n\x1dSetComputationEnabledResponse\x12\r\n\x05names\x18\x01 \x03(\t\"a\n\x19SetComputationRateRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12\x0f\n\x07rate_hz\x18\x03 \x01(\r\"+\n\x1aSetComputationRateResponse\x12\r\n\x05names\x18\x01 \x03(\t\"|\n\x1bSetComputationParamsRequest\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12\x35\n\x0clocalization\x18\x03 \x01(\x0b\x32\x1d.radiod.v1.LocalizationParamsH\x00\x42\x08\n\x06params\"\x1e\n\x1cSetComputationParamsResponse\"\xa6\x01\n\x1dSetComputationEncodingRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12*\n\x08\x65ncoding\x18\x03 \x01(\x0e\x32\x18.radiod.v1.StateEncoding\x12\x16\n\tscale_exp\x18\x04 \x01(\x05H\x00\x88\x01\x01\x42\x0c\n\n_scale_exp\"/\n\x1eSetComputationEncodingResponse\x12\r\n\x05names\x18\x01 \x03(\t\"\x90\x02\n\x18SetBiasEstimationRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x10\n\x08lease_id\x18\x02 \x01(\t\x12!\n\x04mode\x18\x03 \x01(\x0e\x32\x13.radiod.v1.BiasMode\x12\x11\n\x04gain\x18\x04 \x01(\x01H\x00\x88\x01\x01\x12\x13\n\x06hold_s\x18\x05 \x01(\x01H\x01\x88\x01\x01\x12\x1b\n\x0egate_speed_m_s\x18\x06 \x01(\x01H\x02\x88\x01\x01\x12\x1c\n\x0fgate_residual_m\x18\x07 \x01(\x01H\x03\x88\x01\x01\x42\x07\n\x05_gainB\t\n\x07_hold_sB\x11\n\x0f_gate_speed_m_sB\x12\n\x10_gate_residual_m\"*\n\x19SetBiasEstimationResponse\x12\r\n\x05names\x18\x01 \x03(\t\"V\n\x18StreamComputationRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x17\n\x0finclude_network\x18\x02 \x01(\x08\"|\n\x10LocalizationData\x12\x11\n\tsrc_agent\x18\x01 \x01(\r\x12$\n\x08\x65stimate\x18\x02 \x01(\x0b\x32\x12.radiod.v1.Vector3\x12 \n\x04\x64ual\x18\x03 \x01(\x0b\x32\x12.radiod.v1.Vector3\x12\r\n\x05range\x18\x04 \x01(\x01\"C\n\x12RawComputationData\x12\x0c\n\x04type\x18\x01 \x01(\r\x12\x11\n\tsrc_agent\x18\x02 \x01(\r\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\xb6\x02\n\x19StreamComputationResponse\x12-\n\x04kind\x18\x01 \x01(\x0e\x32\x1f.radiod.v1.ComputationEventKind\x12(\n\x04time\x18\x02 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\x0b\n\x03src\x18\x03 \x01(\t\x12\x0b\n\x03\x64st\x18\x04 \x01(\t\x12\x33\n\x0clocalization\x18\x05 \x01(\x0b\x32\x1b.radiod.v1.LocalizationDataH\x00\x12,\n\x03raw\x18\x06 \x01(\x0b\x32\x1d.radiod.v1.RawComputationDataH\x00\x12*\n\x0b\x64rop_reason\x18\x07 \x01(\x0e\x32\x15.radiod.v1.DropReason\x12\x0f\n\x07\x64ropped\x18\x08 \x01(\x04\x42\x06\n\x04\x64\x61ta*q\n\x0f\x43omputationType\x12 \n\x1c\x43OMPUTATION_TYPE_UNSPECIFIED\x10\x00\x12\x19\n\x15\x43OMPUTATION_TYPE_NONE\x10\x01\x12!\n\x1d\x43OMPUTATION_TYPE_LOCALIZATION\x10\x02*a\n\x08\x42iasMode\x12\x19\n\x15\x42IAS_MODE_UNSPECIFIED\x10\x00\x12\x11\n\rBIAS_MODE_OFF\x10\x01\x12\x11\n\rBIAS_MODE_OWN\x10\x02\x12\x14\n\x10\x42IAS_MODE_SHARED\x10\x03*w\n\rStateEncoding\x12\x1e\n\x1aSTATE_ENCODING_UNSPECIFIED\x10\x00\x12\x16\n\x12STATE_ENCODING_F32\x10\x01\x12\x16\n\x12STATE_ENCODING_F16\x10\x02\x12\x16\n\x12STATE_ENCODING_I16\x10\x03*\xa9\x01\n\x14\x43omputationEventKind\x12&\n\"COMPUTATION_EVENT_KIND_UNSPECIFIED\x10\x00\x12\x1f\n\x1b\x43OMPUTATION_EVENT_KIND_SENT\x10\x01\x12$\n COMPUTATION_EVENT_KIND_DELIVERED\x10\x02\x12\"\n\x1e\x43OMPUTATION_EVENT_KIND_DROPPED\x10\x03\x32\xcd\x05\n\x0b\x43omputation\x12U\n\x0eGetComputation\x12 .radiod.v1.GetComputationRequest\x1a!.radiod.v1.GetComputationResponse\x12j\n\x15SetComputationEnabled\x12\'.radiod.v1.SetComputationEnabledRequest\x1a(.radiod.v1.SetComputationEnabledResponse\x12\x61\n\x12SetComputationRate\x12$.radiod.v1.SetComputationRateRequest\x1a%.radiod.v1.SetComputationRateResponse\x12g\n\x14SetComputationParams\x12&.radiod.v1.SetComputationParamsRequest\x1a\'.radiod.v1.SetComputationParamsResponse\x12m\n\x16SetComputationEncoding\x12(.radiod.v1.SetComputationEncodingRequest\x1a).radiod.v1.SetComputationEncodingResponse\x12^\n\x11SetBiasEstimation\x12#.radiod.v1.SetBiasEstimationRequest\x1a$.radiod.v1.SetBiasEstimationResponse\x12`\n\x11StreamComputation\x12#.radiod.v1.StreamComputationRequest\x1a$.radiod.v1.StreamComputationResponse0\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'radiod.v1.computation_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_COMPUTATIONTYPE']._serialized_start=2055
-  _globals['_COMPUTATIONTYPE']._serialized_end=2168
-  _globals['_BIASMODE']._serialized_start=2170
-  _globals['_BIASMODE']._serialized_end=2267
-  _globals['_STATEENCODING']._serialized_start=2269
-  _globals['_STATEENCODING']._serialized_end=2388
-  _globals['_COMPUTATIONEVENTKIND']._serialized_start=2391
-  _globals['_COMPUTATIONEVENTKIND']._serialized_end=2560
+  _globals['_COMPUTATIONTYPE']._serialized_start=2212
+  _globals['_COMPUTATIONTYPE']._serialized_end=2325
+  _globals['_BIASMODE']._serialized_start=2327
+  _globals['_BIASMODE']._serialized_end=2424
+  _globals['_STATEENCODING']._serialized_start=2426
+  _globals['_STATEENCODING']._serialized_end=2545
+  _globals['_COMPUTATIONEVENTKIND']._serialized_start=2548
+  _globals['_COMPUTATIONEVENTKIND']._serialized_end=2717
   _globals['_LOCALIZATIONPARAMS']._serialized_start=124
   _globals['_LOCALIZATIONPARAMS']._serialized_end=230
   _globals['_GETCOMPUTATIONREQUEST']._serialized_start=232
   _globals['_GETCOMPUTATIONREQUEST']._serialized_end=267
   _globals['_GETCOMPUTATIONRESPONSE']._serialized_start=270
-  _globals['_GETCOMPUTATIONRESPONSE']._serialized_end=566
-  _globals['_SETCOMPUTATIONENABLEDREQUEST']._serialized_start=568
-  _globals['_SETCOMPUTATIONENABLEDREQUEST']._serialized_end=668
-  _globals['_SETCOMPUTATIONENABLEDRESPONSE']._serialized_start=670
-  _globals['_SETCOMPUTATIONENABLEDRESPONSE']._serialized_end=716
-  _globals['_SETCOMPUTATIONRATEREQUEST']._serialized_start=718
-  _globals['_SETCOMPUTATIONRATEREQUEST']._serialized_end=815
-  _globals['_SETCOMPUTATIONRATERESPONSE']._serialized_start=817
-  _globals['_SETCOMPUTATIONRATERESPONSE']._serialized_end=860
-  _globals['_SETCOMPUTATIONPARAMSREQUEST']._serialized_start=862
-  _globals['_SETCOMPUTATIONPARAMSREQUEST']._serialized_end=986
-  _globals['_SETCOMPUTATIONPARAMSRESPONSE']._serialized_start=988
-  _globals['_SETCOMPUTATIONPARAMSRESPONSE']._serialized_end=1018
-  _globals['_SETCOMPUTATIONENCODINGREQUEST']._serialized_start=1021
-  _globals['_SETCOMPUTATIONENCODINGREQUEST']._serialized_end=1187
-  _globals['_SETCOMPUTATIONENCODINGRESPONSE']._serialized_start=1189
-  _globals['_SETCOMPUTATIONENCODINGRESPONSE']._serialized_end=1236
-  _globals['_SETBIASESTIMATIONREQUEST']._serialized_start=1239
-  _globals['_SETBIASESTIMATIONREQUEST']._serialized_end=1413
-  _globals['_SETBIASESTIMATIONRESPONSE']._serialized_start=1415
-  _globals['_SETBIASESTIMATIONRESPONSE']._serialized_end=1457
-  _globals['_STREAMCOMPUTATIONREQUEST']._serialized_start=1459
-  _globals['_STREAMCOMPUTATIONREQUEST']._serialized_end=1545
-  _globals['_LOCALIZATIONDATA']._serialized_start=1547
-  _globals['_LOCALIZATIONDATA']._serialized_end=1671
-  _globals['_RAWCOMPUTATIONDATA']._serialized_start=1673
-  _globals['_RAWCOMPUTATIONDATA']._serialized_end=1740
-  _globals['_STREAMCOMPUTATIONRESPONSE']._serialized_start=1743
-  _globals['_STREAMCOMPUTATIONRESPONSE']._serialized_end=2053
-  _globals['_COMPUTATION']._serialized_start=2563
-  _globals['_COMPUTATION']._serialized_end=3280
+  _globals['_GETCOMPUTATIONRESPONSE']._serialized_end=625
+  _globals['_SETCOMPUTATIONENABLEDREQUEST']._serialized_start=627
+  _globals['_SETCOMPUTATIONENABLEDREQUEST']._serialized_end=727
+  _globals['_SETCOMPUTATIONENABLEDRESPONSE']._serialized_start=729
+  _globals['_SETCOMPUTATIONENABLEDRESPONSE']._serialized_end=775
+  _globals['_SETCOMPUTATIONRATEREQUEST']._serialized_start=777
+  _globals['_SETCOMPUTATIONRATEREQUEST']._serialized_end=874
+  _globals['_SETCOMPUTATIONRATERESPONSE']._serialized_start=876
+  _globals['_SETCOMPUTATIONRATERESPONSE']._serialized_end=919
+  _globals['_SETCOMPUTATIONPARAMSREQUEST']._serialized_start=921
+  _globals['_SETCOMPUTATIONPARAMSREQUEST']._serialized_end=1045
+  _globals['_SETCOMPUTATIONPARAMSRESPONSE']._serialized_start=1047
+  _globals['_SETCOMPUTATIONPARAMSRESPONSE']._serialized_end=1077
+  _globals['_SETCOMPUTATIONENCODINGREQUEST']._serialized_start=1080
+  _globals['_SETCOMPUTATIONENCODINGREQUEST']._serialized_end=1246
+  _globals['_SETCOMPUTATIONENCODINGRESPONSE']._serialized_start=1248
+  _globals['_SETCOMPUTATIONENCODINGRESPONSE']._serialized_end=1295
+  _globals['_SETBIASESTIMATIONREQUEST']._serialized_start=1298
+  _globals['_SETBIASESTIMATIONREQUEST']._serialized_end=1570
+  _globals['_SETBIASESTIMATIONRESPONSE']._serialized_start=1572
+  _globals['_SETBIASESTIMATIONRESPONSE']._serialized_end=1614
+  _globals['_STREAMCOMPUTATIONREQUEST']._serialized_start=1616
+  _globals['_STREAMCOMPUTATIONREQUEST']._serialized_end=1702
+  _globals['_LOCALIZATIONDATA']._serialized_start=1704
+  _globals['_LOCALIZATIONDATA']._serialized_end=1828
+  _globals['_RAWCOMPUTATIONDATA']._serialized_start=1830
+  _globals['_RAWCOMPUTATIONDATA']._serialized_end=1897
+  _globals['_STREAMCOMPUTATIONRESPONSE']._serialized_start=1900
+  _globals['_STREAMCOMPUTATIONRESPONSE']._serialized_end=2210
+  _globals['_COMPUTATION']._serialized_start=2720
+  _globals['_COMPUTATION']._serialized_end=3437
 # @@protoc_insertion_point(module_scope)

@@ -240,6 +240,8 @@ class GetComputationResponse(_message.Message):
     BIAS_MODE_FIELD_NUMBER: _builtins.int
     BIAS_GAIN_FIELD_NUMBER: _builtins.int
     BIAS_HOLD_S_FIELD_NUMBER: _builtins.int
+    BIAS_GATE_SPEED_M_S_FIELD_NUMBER: _builtins.int
+    BIAS_GATE_RESIDUAL_M_FIELD_NUMBER: _builtins.int
     type: Global___ComputationType.ValueType
     """The installed computation."""
     enabled: _builtins.bool
@@ -262,6 +264,14 @@ class GetComputationResponse(_message.Message):
     """Its hold (s): how long after an enable the estimate stays at 0; 0 with BIAS_MODE_OFF or
     UNSPECIFIED.
     """
+    bias_gate_speed_m_s: _builtins.float
+    """Its gate's speed v0 (m/s); 0 when the speed factor is off, and with BIAS_MODE_OFF or
+    UNSPECIFIED.
+    """
+    bias_gate_residual_m: _builtins.float
+    """Its gate's range residual e0 (m); 0 when the residual factor is off, and with BIAS_MODE_OFF
+    or UNSPECIFIED.
+    """
     @_builtins.property
     def localization(self) -> Global___LocalizationParams:
         """The localization parameters radiod last wrote, if it has since connecting (the firmware
@@ -280,10 +290,12 @@ class GetComputationResponse(_message.Message):
         bias_mode: Global___BiasMode.ValueType = ...,
         bias_gain: _builtins.float = ...,
         bias_hold_s: _builtins.float = ...,
+        bias_gate_speed_m_s: _builtins.float = ...,
+        bias_gate_residual_m: _builtins.float = ...,
     ) -> None: ...
     _HasFieldArgType: _TypeAlias = _typing.Literal["localization", b"localization"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["bias_gain", b"bias_gain", "bias_hold_s", b"bias_hold_s", "bias_mode", b"bias_mode", "enabled", b"enabled", "encoding", b"encoding", "localization", b"localization", "rate_hz", b"rate_hz", "scale_exp", b"scale_exp", "type", b"type"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["bias_gain", b"bias_gain", "bias_gate_residual_m", b"bias_gate_residual_m", "bias_gate_speed_m_s", b"bias_gate_speed_m_s", "bias_hold_s", b"bias_hold_s", "bias_mode", b"bias_mode", "enabled", b"enabled", "encoding", b"encoding", "localization", b"localization", "rate_hz", b"rate_hz", "scale_exp", b"scale_exp", "type", b"type"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     def WhichOneof(self, oneof_group: _Never) -> None: ...
 
@@ -529,17 +541,29 @@ class SetBiasEstimationRequest(_message.Message):
     MODE_FIELD_NUMBER: _builtins.int
     GAIN_FIELD_NUMBER: _builtins.int
     HOLD_S_FIELD_NUMBER: _builtins.int
+    GATE_SPEED_M_S_FIELD_NUMBER: _builtins.int
+    GATE_RESIDUAL_M_FIELD_NUMBER: _builtins.int
     lease_id: _builtins.str
     """A lease covering every one of them."""
     mode: Global___BiasMode.ValueType
     """The mode. Required."""
     gain: _builtins.float
-    """The bias's gain, in (0, 10]; unset: radiod's default (docs/localization.md, "A gain
-    schedule"). Not with BIAS_MODE_OFF.
+    """The bias's gain, in (0, 10]; unset: radiod's default (docs/localization.md, "A gate on
+    the bias"). Not with BIAS_MODE_OFF.
     """
     hold_s: _builtins.float
     """The schedule's hold: the bias stays at 0 for this long (s of the computation's own time)
     after each enable, 0 to 60; unset: radiod's default. Not with BIAS_MODE_OFF.
+    """
+    gate_speed_m_s: _builtins.float
+    """The gate's speed v0, 0 to 10 m/s of the computation's own time: the gain is scaled by
+    v0^2/(v0^2 + |v|^2) on the estimate's speed v; 0 turns that factor off; unset: radiod's
+    default (no speed factor). Not with BIAS_MODE_OFF.
+    """
+    gate_residual_m: _builtins.float
+    """The gate's range residual e0, 0 to 10 m: the gain is scaled by 1/(1 + (e/e0)^4) on the
+    range residual e; 0 turns that factor off; unset: radiod's default (0.4 m). Both 0 is no
+    gate. Not with BIAS_MODE_OFF.
     """
     @_builtins.property
     def target(self) -> _common_pb2.Target:
@@ -553,17 +577,27 @@ class SetBiasEstimationRequest(_message.Message):
         mode: Global___BiasMode.ValueType = ...,
         gain: _builtins.float | None = ...,
         hold_s: _builtins.float | None = ...,
+        gate_speed_m_s: _builtins.float | None = ...,
+        gate_residual_m: _builtins.float | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["_gain", b"_gain", "_hold_s", b"_hold_s", "gain", b"gain", "hold_s", b"hold_s", "target", b"target"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_gain", b"_gain", "_gate_residual_m", b"_gate_residual_m", "_gate_speed_m_s", b"_gate_speed_m_s", "_hold_s", b"_hold_s", "gain", b"gain", "gate_residual_m", b"gate_residual_m", "gate_speed_m_s", b"gate_speed_m_s", "hold_s", b"hold_s", "target", b"target"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["_gain", b"_gain", "_hold_s", b"_hold_s", "gain", b"gain", "hold_s", b"hold_s", "lease_id", b"lease_id", "mode", b"mode", "target", b"target"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_gain", b"_gain", "_gate_residual_m", b"_gate_residual_m", "_gate_speed_m_s", b"_gate_speed_m_s", "_hold_s", b"_hold_s", "gain", b"gain", "gate_residual_m", b"gate_residual_m", "gate_speed_m_s", b"gate_speed_m_s", "hold_s", b"hold_s", "lease_id", b"lease_id", "mode", b"mode", "target", b"target"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
     _WhichOneofReturnType__gain: _TypeAlias = _typing.Literal["gain"]  # noqa: Y015
     _WhichOneofArgType__gain: _TypeAlias = _typing.Literal["_gain", b"_gain"]  # noqa: Y015
+    _WhichOneofReturnType__gate_residual_m: _TypeAlias = _typing.Literal["gate_residual_m"]  # noqa: Y015
+    _WhichOneofArgType__gate_residual_m: _TypeAlias = _typing.Literal["_gate_residual_m", b"_gate_residual_m"]  # noqa: Y015
+    _WhichOneofReturnType__gate_speed_m_s: _TypeAlias = _typing.Literal["gate_speed_m_s"]  # noqa: Y015
+    _WhichOneofArgType__gate_speed_m_s: _TypeAlias = _typing.Literal["_gate_speed_m_s", b"_gate_speed_m_s"]  # noqa: Y015
     _WhichOneofReturnType__hold_s: _TypeAlias = _typing.Literal["hold_s"]  # noqa: Y015
     _WhichOneofArgType__hold_s: _TypeAlias = _typing.Literal["_hold_s", b"_hold_s"]  # noqa: Y015
     @_typing.overload
     def WhichOneof(self, oneof_group: _WhichOneofArgType__gain) -> _WhichOneofReturnType__gain | None: ...
+    @_typing.overload
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__gate_residual_m) -> _WhichOneofReturnType__gate_residual_m | None: ...
+    @_typing.overload
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__gate_speed_m_s) -> _WhichOneofReturnType__gate_speed_m_s | None: ...
     @_typing.overload
     def WhichOneof(self, oneof_group: _WhichOneofArgType__hold_s) -> _WhichOneofReturnType__hold_s | None: ...
 

@@ -134,14 +134,16 @@ class ComputationServicer:
     def SetBiasEstimation(self, request, context):
         """Set the localization's on-board estimation of the ranges' constant bias (port 11
         channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
-        one shared by all agents, with its gain and the gain schedule's hold. It takes effect
-        from the computation's next step; the hold counts from the last enable. In the shared
-        mode every agent must be in it (the state's last field changes meaning). Each vehicle
-        logs its estimate as comp.bias. A reconnect writes the config's setting again.
+        one shared by all agents, with its gain, the gain schedule's hold and the gain's gate on the
+        range residual and the estimate's speed (docs/localization.md, "A gate on the bias"). It
+        takes effect from the computation's next step; the hold counts from the last enable. In the
+        shared mode every agent must be in it (the state's last field changes meaning). Each
+        vehicle logs its estimate as comp.bias. A reconnect writes the config's setting again.
 
-        Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
-        a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
-        the localization), plus the common ones.
+        Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10], hold outside 0 to 60 s, or a
+        gate value outside 0 to 10; a gain, hold or gate value with BIAS_MODE_OFF), nothing sent;
+        FAILED_PRECONDITION (the installed computation is not the localization), plus the common
+        ones.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')

@@ -86,14 +86,16 @@ class ComputationStub:
     SetBiasEstimation: _grpc.UnaryUnaryMultiCallable[_computation_pb2.SetBiasEstimationRequest, _computation_pb2.SetBiasEstimationResponse]
     """Set the localization's on-board estimation of the ranges' constant bias (port 11
     channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
-    one shared by all agents, with its gain and the gain schedule's hold. It takes effect
-    from the computation's next step; the hold counts from the last enable. In the shared
-    mode every agent must be in it (the state's last field changes meaning). Each vehicle
-    logs its estimate as comp.bias. A reconnect writes the config's setting again.
+    one shared by all agents, with its gain, the gain schedule's hold and the gain's gate on the
+    range residual and the estimate's speed (docs/localization.md, "A gate on the bias"). It
+    takes effect from the computation's next step; the hold counts from the last enable. In the
+    shared mode every agent must be in it (the state's last field changes meaning). Each
+    vehicle logs its estimate as comp.bias. A reconnect writes the config's setting again.
 
-    Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
-    a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
-    the localization), plus the common ones.
+    Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10], hold outside 0 to 60 s, or a
+    gate value outside 0 to 10; a gain, hold or gate value with BIAS_MODE_OFF), nothing sent;
+    FAILED_PRECONDITION (the installed computation is not the localization), plus the common
+    ones.
     """
     StreamComputation: _grpc.UnaryStreamMultiCallable[_computation_pb2.StreamComputationRequest, _computation_pb2.StreamComputationResponse]
     """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
@@ -147,14 +149,16 @@ class ComputationAsyncStub(ComputationStub):
     SetBiasEstimation: _aio.UnaryUnaryMultiCallable[_computation_pb2.SetBiasEstimationRequest, _computation_pb2.SetBiasEstimationResponse]  # type: ignore[assignment]
     """Set the localization's on-board estimation of the ranges' constant bias (port 11
     channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
-    one shared by all agents, with its gain and the gain schedule's hold. It takes effect
-    from the computation's next step; the hold counts from the last enable. In the shared
-    mode every agent must be in it (the state's last field changes meaning). Each vehicle
-    logs its estimate as comp.bias. A reconnect writes the config's setting again.
+    one shared by all agents, with its gain, the gain schedule's hold and the gain's gate on the
+    range residual and the estimate's speed (docs/localization.md, "A gate on the bias"). It
+    takes effect from the computation's next step; the hold counts from the last enable. In the
+    shared mode every agent must be in it (the state's last field changes meaning). Each
+    vehicle logs its estimate as comp.bias. A reconnect writes the config's setting again.
 
-    Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
-    a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
-    the localization), plus the common ones.
+    Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10], hold outside 0 to 60 s, or a
+    gate value outside 0 to 10; a gain, hold or gate value with BIAS_MODE_OFF), nothing sent;
+    FAILED_PRECONDITION (the installed computation is not the localization), plus the common
+    ones.
     """
     StreamComputation: _aio.UnaryStreamMultiCallable[_computation_pb2.StreamComputationRequest, _computation_pb2.StreamComputationResponse]  # type: ignore[assignment]
     """Watch computation traffic: what each agent sends (port 11 channel 1), and what the
@@ -241,14 +245,16 @@ class ComputationServicer(metaclass=_abc_1.ABCMeta):
     ) -> _typing.Union[_computation_pb2.SetBiasEstimationResponse, _abc.Awaitable[_computation_pb2.SetBiasEstimationResponse]]:
         """Set the localization's on-board estimation of the ranges' constant bias (port 11
         channel 2 opcode 4; docs/localization.md, "Bias estimation"): off, each agent its own, or
-        one shared by all agents, with its gain and the gain schedule's hold. It takes effect
-        from the computation's next step; the hold counts from the last enable. In the shared
-        mode every agent must be in it (the state's last field changes meaning). Each vehicle
-        logs its estimate as comp.bias. A reconnect writes the config's setting again.
+        one shared by all agents, with its gain, the gain schedule's hold and the gain's gate on the
+        range residual and the estimate's speed (docs/localization.md, "A gate on the bias"). It
+        takes effect from the computation's next step; the hold counts from the last enable. In the
+        shared mode every agent must be in it (the state's last field changes meaning). Each
+        vehicle logs its estimate as comp.bias. A reconnect writes the config's setting again.
 
-        Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10] or hold outside 0 to 60 s;
-        a gain or hold with BIAS_MODE_OFF), FAILED_PRECONDITION (the installed computation is not
-        the localization), plus the common ones.
+        Errors: INVALID_ARGUMENT (mode unset; gain outside (0, 10], hold outside 0 to 60 s, or a
+        gate value outside 0 to 10; a gain, hold or gate value with BIAS_MODE_OFF), nothing sent;
+        FAILED_PRECONDITION (the installed computation is not the localization), plus the common
+        ones.
         """
 
     @_abc_1.abstractmethod
