@@ -51,10 +51,30 @@ def test_the_bias_estimation_is_set_and_read_back(fleet: Fleet) -> None:
             0.5,
             4.0,
         )
+        # With no gate given, radiod's default gate went out: no speed factor, 0.4 m.
+        assert (c.bias_gate_speed_m_s, c.bias_gate_residual_m) == pytest.approx((0.0, 0.4))
         for gain, hold_s in [(0.0, None), (10.5, None), (None, -1.0)]:
             with pytest.raises(RadiodError) as e:
                 fleet.set_bias_estimation("cf2", "own", gain=gain, hold_s=hold_s, lease=lease)
             assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT, (gain, hold_s)
+        fleet.set_bias_estimation(
+            "cf2", "shared", gate_speed_m_s=1.5, gate_residual_m=0.25, lease=lease
+        )
+        c = fleet["cf2"].computation()
+        assert (c.bias_gate_speed_m_s, c.bias_gate_residual_m) == (1.5, 0.25)
+        for speed, residual in [(10.5, None), (None, -0.1), (None, float("nan"))]:
+            with pytest.raises(RadiodError) as e:
+                fleet.set_bias_estimation(
+                    "cf2", "own", gate_speed_m_s=speed, gate_residual_m=residual, lease=lease
+                )
+            assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT, (speed, residual)
+            assert "gate" in e.value.details, e.value.details
+        with pytest.raises(RadiodError) as e:
+            fleet.set_bias_estimation("cf2", "off", gate_residual_m=0.4, lease=lease)
+        assert e.value.code == grpc.StatusCode.INVALID_ARGUMENT
+        # Nothing refused was written.
+        c = fleet["cf2"].computation()
+        assert (c.bias_mode, c.bias_gate_speed_m_s) == (computation_pb2.BIAS_MODE_SHARED, 1.5)
         fleet.set_bias_estimation("cf2", "off", lease=lease)
         assert fleet["cf2"].computation().bias_mode == computation_pb2.BIAS_MODE_OFF
 

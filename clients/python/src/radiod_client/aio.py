@@ -923,13 +923,18 @@ class AsyncFleet:
         *,
         gain: float | None = None,
         hold_s: float | None = None,
+        gate_speed_m_s: float | None = None,
+        gate_residual_m: float | None = None,
         lease: AsyncLease | str | None = None,
     ) -> list[str]:
         """Set the localization's on-board range-bias estimation: ``"off"``, ``"own"``
         (each agent its own bias) or ``"shared"`` (one for all agents; set it on every
         agent). ``gain`` in (0, 10] and ``hold_s`` (the bias stays at 0 this long after each
-        enable, 0 to 60 s) default to radiod's schedule; neither goes with ``"off"``. Each
-        vehicle logs its estimate as ``comp.bias``."""
+        enable, 0 to 60 s) default to radiod's schedule. The gain's gate, each value 0 to 10
+        and 0 turning its factor off: ``gate_speed_m_s`` on the estimate's speed (default: no
+        speed factor) and ``gate_residual_m`` on the range residual (default 0.4 m); each one
+        not given is radiod's default. None of these goes with ``"off"``. Each vehicle logs its
+        estimate as ``comp.bias``."""
         r = await self._unary(
             "SetBiasEstimation",
             self.stubs.computation.SetBiasEstimation,
@@ -939,6 +944,8 @@ class AsyncFleet:
                 mode=bias_mode(mode),
                 gain=gain,
                 hold_s=hold_s,
+                gate_speed_m_s=gate_speed_m_s,
+                gate_residual_m=gate_residual_m,
             ),
         )
         return list(r.names)

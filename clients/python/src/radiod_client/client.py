@@ -651,10 +651,20 @@ class Fleet:
         *,
         gain: float | None = None,
         hold_s: float | None = None,
+        gate_speed_m_s: float | None = None,
+        gate_residual_m: float | None = None,
         lease: Lease | str | None = None,
     ) -> list[str]:
         return self._run(
-            self._a.set_bias_estimation(which, mode, gain=gain, hold_s=hold_s, lease=_lease(lease))
+            self._a.set_bias_estimation(
+                which,
+                mode,
+                gain=gain,
+                hold_s=hold_s,
+                gate_speed_m_s=gate_speed_m_s,
+                gate_residual_m=gate_residual_m,
+                lease=_lease(lease),
+            )
         )
 
     # -- streams ----------------------------------------------------------------------------
