@@ -421,13 +421,14 @@ async fn show(conn: &Conn, cf: &str) -> Result<(), CliError> {
     let bias = match r.bias_mode() {
         pb::BiasMode::Unspecified => String::new(),
         pb::BiasMode::Off => ", bias estimation off".to_owned(),
+        // The vehicle holds these as f32: print them so (0.15, not 0.15000000596046448).
         m => format!(
             ", {} bias gain {} hold {} s gate {} m/s {} m",
             render::short(m.as_str_name(), "BIAS_MODE_").to_lowercase(),
-            r.bias_gain,
-            r.bias_hold_s,
-            r.bias_gate_speed_m_s,
-            r.bias_gate_residual_m
+            r.bias_gain as f32,
+            r.bias_hold_s as f32,
+            r.bias_gate_speed_m_s as f32,
+            r.bias_gate_residual_m as f32
         ),
     };
     let mut text = format!(
