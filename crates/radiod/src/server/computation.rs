@@ -218,6 +218,21 @@ impl ComputationService {
         h.query_computation().await.map_err(|e| named(e, h.name()))
     }
 
+    /// Refuses unless every vehicle of `hs` has the localization installed, the one
+    /// computation that has `what`.
+    async fn require_localization(&self, hs: &[SessionHandle], what: &str) -> Result<(), Status> {
+        for h in hs {
+            let (kind, _, _) = self.installed(h).await?;
+            if kind != ComputationType::Localization {
+                return Err(Status::failed_precondition(format!(
+                    "{}: the installed computation is {kind:?}; only the localization has {what}",
+                    h.name()
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// The agent number `name` runs as: the one radiod last wrote, else its config's.
     fn agent_of(&self, name: &str) -> Option<u8> {
         let written = self
@@ -315,16 +330,7 @@ impl Computation for ComputationService {
         let r = request.into_inner();
         let encoding = encoding_from_pb(r.encoding, r.scale_exp)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
-        for h in &hs {
-            let (kind, _, _) = self.installed(h).await?;
-            if kind != ComputationType::Localization {
-                return Err(Status::failed_precondition(format!(
-                    "{}: the installed computation is {kind:?}; only the localization has a \
-                     state encoding",
-                    h.name()
-                )));
-            }
-        }
+        self.require_localization(&hs, "a state encoding").await?;
         let names = in_turn(&hs, "written", |h| h.set_computation_encoding(encoding)).await?;
         Ok(Response::new(pb::SetComputationEncodingResponse { names }))
     }
@@ -337,16 +343,7 @@ impl Computation for ComputationService {
         let r = request.into_inner();
         let bias = bias_from_pb(&r)?;
         let hs = self.targets(r.target.as_ref(), &r.lease_id)?;
-        for h in &hs {
-            let (kind, _, _) = self.installed(h).await?;
-            if kind != ComputationType::Localization {
-                return Err(Status::failed_precondition(format!(
-                    "{}: the installed computation is {kind:?}; only the localization has a \
-                     range bias",
-                    h.name()
-                )));
-            }
-        }
+        self.require_localization(&hs, "a range bias").await?;
         let names = in_turn(&hs, "written", |h| h.set_bias_estimation(bias)).await?;
         Ok(Response::new(pb::SetBiasEstimationResponse { names }))
     }
