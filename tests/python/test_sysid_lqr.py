@@ -127,6 +127,18 @@ def test_other_weights_profile_and_voltage_match_python_control(sysid, tmp_path)
     check_against_python_control(report, gains)
 
 
+def test_the_drag_aware_design_on_cf2_realistic_matches_python_control(sysid, tmp_path):
+    # cf2-realistic's rotor drag is a damping on u, v, w in A (0.26 /s sideways, 0.29 /s
+    # vertically at hover); the rest of the model is thesis-240mah's.
+    report, gains = run_lqr(sysid, tmp_path, "--profile", "cf2-realistic")
+    drag = report["hover"]["drag_per_s"]
+    a_s = np.array(report["a_s"])
+    assert np.allclose(np.diag(a_s)[:3], drag, rtol=0, atol=0)
+    assert abs(drag[0] + 0.2583) < 1e-4 and drag[0] == drag[1]
+    assert abs(drag[2] + 0.2901) < 1e-4
+    check_against_python_control(report, gains)
+
+
 def test_a_profile_file_matches_python_control(sysid, tmp_path):
     # A profile file as `sysid profile` writes it, from the cf2x-free thesis base with a
     # bench supply.

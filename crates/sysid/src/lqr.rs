@@ -19,6 +19,17 @@
 //! follow from the profile (thesis-240mah at 3.7 V gives B(w, u_T) = −3.13·10⁻⁴ against the
 //! printed −0.0003).
 //!
+//! # Rotor drag, when the profile has it (`cf2-realistic`)
+//! A profile with [`sim::params::AeroParams::rotor_drag`] has Förster's body force
+//! `F = K_aero·ω_sum·ᴮv`. At hover ω_sum = 4ω_h and the force's derivative with respect to the
+//! rotor speeds is `K_aero·ᴮv = 0`, so it enters A alone, as a linear damping on the body
+//! velocity: `u̇ += K_x·4ω_h/m · u`, and likewise v (K_y) and w (K_z). For cf2-realistic that
+//! is −0.258 /s on u and v and −0.290 /s on w ([`Hover::drag_per_s`]). The profile's other
+//! terms stay out of the model: ground effect depends on the height, which the hover model
+//! does not fix (at the 1 m of chapter 7 its ratio is 1.00003, its slope 10⁻⁴ /m of thrust),
+//! and the seeded motor spread is one vehicle's, not the type's; the design is for the
+//! nominal vehicle out of ground effect.
+//!
 //! # The control law and the integrators (thesis §7.2.3, `firmware/core`'s sgsf.h)
 //! The firmware computes `u = −K_s(s − r) − K_i ∫(r − s) dt`. For the design the integrator
 //! states are `ξ_i = ∫(r − s)`, so `ξ̇_i = −(s − r)`: the augmented system
@@ -116,6 +127,8 @@ pub struct Hover {
     /// ∂ω/∂m at hover (rad/s per command unit).
     pub rotor_speed_per_command: f64,
     pub battery_v: f64,
+    /// The rotor drag's linear damping at hover on u, v, w (1/s, ≤ 0; 0 without drag).
+    pub drag_per_s: [f64; 3],
 }
 
 /// The linear model at hover.
@@ -228,6 +241,10 @@ pub fn hover(p: &Profile, op: &OperatingPoint) -> Result<Hover, LqrError> {
         Compensation::None => 1.0,
         Compensation::Scale => thrust_scale_eq_5_2(v),
     };
+    // Förster's F = K_aero·ω_sum·v at ω_sum = 4ω_h, per unit mass.
+    let drag_per_s = p.aero.and_then(|a| a.rotor_drag).map_or([0.0; 3], |d| {
+        (d.k_aero_kg_per_rad * (4.0 * w / p.mass_kg)).into()
+    });
     Ok(Hover {
         rotor_speed_rad_s: w,
         motor_command: command,
@@ -235,6 +252,7 @@ pub fn hover(p: &Profile, op: &OperatingPoint) -> Result<Hover, LqrError> {
         base_thrust: command / thrust_scale,
         rotor_speed_per_command: slope,
         battery_v: v,
+        drag_per_s,
     })
 }
 
@@ -251,6 +269,9 @@ pub fn linearise(p: &Profile, op: &OperatingPoint) -> Result<LinearModel, LqrErr
     // Gravity through the tilt.
     a[(0, 10)] = -g;
     a[(1, 9)] = g;
+    // Rotor drag: a damping on the body velocity (module docs).
+    a.fixed_view_mut::<3, 3>(0, 0)
+        .set_diagonal(&SVector::<f64, 3>::from(h.drag_per_s));
 
     // Motor commands from the inputs: the firmware's mixer (eq 5.3, u_A and u_E halved), u_T
     // through the battery compensation.

@@ -416,6 +416,10 @@ fn lqr_command(
         model.b[(4, 2)],
         model.b[(5, 3)]
     );
+    if h.drag_per_s != [0.0; 3] {
+        let [du, dv, dw] = h.drag_per_s;
+        println!("A: rotor drag {du:.4} /s on u, {dv:.4} on v, {dw:.4} on w");
+    }
     let names = lqr::augmented_names(&d.integrated);
     for (row, input_name) in lqr::INPUT_NAMES.iter().enumerate() {
         let cells: Vec<String> = (0..d.solution.k.ncols())

@@ -5,19 +5,24 @@
 //!
 //! The printed SGSF gains diverge in x and y on this drag-free model and table 7.1's PID
 //! overshoots x by about 30 % (`docs/sim.md`); the LQR, designed on the linearised model, flies
-//! both steps. The three 13 s flights take well under a second of test time.
+//! both steps. On `cf2-realistic` (Förster's drag, ground effect, seeded motor spread) the
+//! printed gains still diverge; the LQR designed on that profile's model (drag included) flies
+//! x and y, and so does the drag-free design. The six 13 s flights take well under a second of
+//! test time.
 
 use sim::firmware::thesis::{step_response, Axis, StepExperiment, StepRun};
 use sim::firmware::{ControllerType, FirmwareConfig};
-use sim::params::THESIS_240MAH;
+use sim::params::{CF2_REALISTIC, THESIS_240MAH};
+use sim::Profile;
 use sysid::lqr;
 
 fn lqr_firmware() -> FirmwareConfig {
-    let model = lqr::linearise(
-        &THESIS_240MAH,
-        &lqr::OperatingPoint::for_profile(&THESIS_240MAH),
-    )
-    .unwrap();
+    lqr_firmware_for(&THESIS_240MAH)
+}
+
+/// The default design made on `design`'s linear model.
+fn lqr_firmware_for(design: &Profile) -> FirmwareConfig {
+    let model = lqr::linearise(design, &lqr::OperatingPoint::for_profile(design)).unwrap();
     let w = lqr::weights_from_text(lqr::DEFAULT_Q, lqr::DEFAULT_R).unwrap();
     let d = lqr::design(&model, &w).unwrap();
     let mut fw = FirmwareConfig {
@@ -37,6 +42,50 @@ fn step(fw: FirmwareConfig, axis: Axis) -> StepRun {
     let e = StepExperiment::new(fw, axis);
     assert_eq!(e.world.profile, THESIS_240MAH);
     step_response(&e).unwrap()
+}
+
+/// Chapter 7's step (seed 7) flown on `cf2-realistic`.
+fn realistic_step(fw: FirmwareConfig, axis: Axis) -> StepRun {
+    let mut e = StepExperiment::new(fw, axis);
+    assert_eq!(e.world.seed, 7);
+    e.world.profile = CF2_REALISTIC;
+    step_response(&e).unwrap()
+}
+
+#[test]
+fn on_cf2_realistic_the_drag_aware_lqr_flies_x_and_y_where_the_printed_sgsf_diverges() {
+    let aware = lqr_firmware_for(&CF2_REALISTIC);
+    let x = realistic_step(aware, Axis::X);
+    let y = realistic_step(aware, Axis::Y);
+    // Measured (docs/sim.md, seed 7): x 0.62 s, 5 %, ±5 % after 6.8 s, 3.1 % short after 10 s;
+    // y 2.03 s (the motor spread's trim), 0 %, 4.9 s, 2.7 %.
+    for (name, r, rise_max) in [("x", &x, 1.0), ("y", &y, 3.0)] {
+        let m = r.metrics;
+        assert_eq!(r.run.diverged_at_s, None, "{name}: {m:?}");
+        let rise = m.rise_time_s.unwrap_or(f64::INFINITY);
+        assert!(rise < rise_max, "{name}: rise {rise} s");
+        let settle = m.settling_time_5pct_s.unwrap_or(f64::INFINITY);
+        assert!(settle < 8.5, "{name}: ±5 % after {settle} s");
+        assert!(m.overshoot < 0.15, "{name}: {m:?}");
+        assert!(m.final_error < 0.05, "{name}: {m:?}");
+    }
+    // The drag-free design flies it too, rising later (measured 0.69 s against 0.62 s): the
+    // drag-aware one leaves part of the damping to the drag (K(u_E, u) −7 275 against −7 675).
+    let bare = realistic_step(lqr_firmware_for(&THESIS_240MAH), Axis::X);
+    assert_eq!(bare.run.diverged_at_s, None, "{:?}", bare.metrics);
+    assert!(bare.metrics.final_error < 0.05, "{:?}", bare.metrics);
+    let (ra, rb) = (
+        x.metrics.rise_time_s.unwrap(),
+        bare.metrics.rise_time_s.unwrap_or(f64::INFINITY),
+    );
+    assert!(ra < rb, "drag-aware rise {ra} s, drag-free {rb} s");
+    // Beside them, the printed SGSF on the same vehicle and seed leaves the bounds.
+    let printed = FirmwareConfig {
+        controller: ControllerType::Sgsf,
+        ..FirmwareConfig::default()
+    };
+    let p = realistic_step(printed, Axis::X);
+    assert!(p.run.diverged_at_s.is_some(), "{:?}", p.metrics);
 }
 
 #[test]

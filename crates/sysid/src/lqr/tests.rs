@@ -2,7 +2,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use super::*;
-use sim::params::{CF2X, THESIS_240MAH, THESIS_380MAH};
+use sim::params::{CF2X, CF2_REALISTIC, THESIS_240MAH, THESIS_380MAH};
 use sim::powertrain::Powertrain;
 use sim::rigid_body::{eq36_derivative, MassProperties};
 use sim::{QuatExt, State12};
@@ -15,8 +15,10 @@ fn default_weights() -> Weights {
     weights_from_text(DEFAULT_Q, DEFAULT_R).unwrap()
 }
 
-/// The sim's own model, eq 3.6 in Euler angles with the powertrain's wrench, at motor commands
-/// `m` (each motor at its steady-state speed for its command, as the design assumes).
+/// The sim's own model, eq 3.6 in Euler angles with the powertrain's wrench and, for a profile
+/// with it, the rotor drag of `sim::aero` (the same function the vehicle's RK4 stages call), at
+/// motor commands `m` (each motor at its steady-state speed for its command, as the design
+/// assumes).
 fn sim_derivative(p: &Profile, s: &State12, m: [f64; 4], battery_v: f64) -> [f64; 12] {
     let pt = Powertrain::new(p);
     // The steady-state speed of a non-integer command, by linear interpolation between the
@@ -30,12 +32,18 @@ fn sim_derivative(p: &Profile, s: &State12, m: [f64; 4], battery_v: f64) -> [f64
         w0 + f * (w1 - w0)
     });
     let (thrust, torque) = pt.wrench(&omega);
+    let drag = p
+        .aero
+        .and_then(|a| sim::aero::Aero::new(&a, &p.geometry))
+        .map_or(sim::Vec3::zeros(), |a| {
+            a.drag_force_body_n(&omega, sim::Vec3::new(s.u, s.v, s.w))
+        });
     let mass = MassProperties {
         mass_kg: p.mass_kg,
         inertia_kg_m2: p.inertia_kg_m2,
     };
     let q = sim::Quat::from_euler(s.phi, s.theta, s.psi);
-    let force = thrust + sim::rigid_body::gravity_body_n(q, p.mass_kg, GRAVITY_M_S2);
+    let force = thrust + drag + sim::rigid_body::gravity_body_n(q, p.mass_kg, GRAVITY_M_S2);
     eq36_derivative(s, &mass, force, torque).to_array()
 }
 
@@ -129,6 +137,30 @@ fn the_linear_model_is_the_sims_model_differentiated() {
         },
     );
     check_against_sim(&CF2X, &OperatingPoint::for_profile(&CF2X));
+    check_against_sim(&CF2_REALISTIC, &OperatingPoint::for_profile(&CF2_REALISTIC));
+}
+
+#[test]
+fn rotor_drag_is_a_damping_on_the_body_velocity_and_nothing_else() {
+    let op = OperatingPoint::for_profile(&CF2_REALISTIC);
+    let real = linearise(&CF2_REALISTIC, &op).unwrap();
+    let bare = linearise(&THESIS_240MAH, &op).unwrap();
+    // cf2-realistic is thesis-240mah plus its aero terms: only A's velocity diagonal differs.
+    assert_eq!(real.b, bare.b);
+    assert_eq!(bare.hover.drag_per_s, [0.0; 3]);
+    let mut diff = real.a - bare.a;
+    let d = diff.fixed_view::<3, 3>(0, 0).diagonal();
+    // 0.26 /s sideways (params.rs's figure), 0.29 /s vertically: K_aero·4ω_h/m.
+    assert!((d[0] + 0.2583).abs() < 1e-4 && d[0] == d[1], "{d}");
+    assert!((d[2] + 0.2901).abs() < 1e-4, "{d}");
+    assert_eq!(real.hover.drag_per_s, [d[0], d[1], d[2]]);
+    diff.fixed_view_mut::<3, 3>(0, 0).fill_diagonal(0.0);
+    assert_eq!(diff, StateMatrix::zeros());
+    // The drag-aware design is a different gain, and still stabilises.
+    let w = default_weights();
+    let (dr, db) = (design(&real, &w).unwrap(), design(&bare, &w).unwrap());
+    assert!(dr.slowest_decay_per_s() < 0.0);
+    assert!((dr.gain - db.gain).amax() > 1e-3 * db.gain.amax());
 }
 
 #[test]
