@@ -580,3 +580,50 @@ fn a_compact_ring_gets_both_neighbours_in_one_packet() {
         }
     }
 }
+
+/// Takeoff to 1 m and landing through the HLC on `cf2-realistic` (ground effect at lift-off and
+/// touchdown, the seeded motor spread) over three seeds, beside the thesis profile: no bounce at
+/// lift-off, the takeoff's overshoot and time to ±5 cm near the thesis profile's, and a landing
+/// that reaches the floor before the cut without bouncing off it. Measured (docs/sim.md,
+/// "Takeoff and landing"): overshoot 9.3–10.7 cm (thesis 11.2), within ±5 cm after 4.1–4.6 s
+/// (3.8), touchdown at 0.41–0.42 m/s (thesis 0.52), rebound 0.2–0.3 cm, on the floor at the
+/// cut; with the full hover trim to the end of the landing (before its last 15 % eased the
+/// base thrust down) the rebound was 2.1–2.5 cm and the cut came 1.4–2.0 cm up.
+#[test]
+fn takeoff_and_landing_on_ground_effect_do_not_bounce_or_float() {
+    use sim::crazyflie::takeoff::{takeoff_hover_land, TakeoffExperiment};
+    use sim::params::{CF2_REALISTIC, THESIS_240MAH};
+    let fly = |profile, seed| {
+        let mut e = TakeoffExperiment::new(WorldConfig {
+            profile,
+            seed,
+            ..WorldConfig::default()
+        });
+        e.height_m = 1.0;
+        takeoff_hover_land(&e).unwrap()
+    };
+    let thesis = fly(THESIS_240MAH, 1);
+    for seed in 1..=3 {
+        let r = fly(CF2_REALISTIC, seed);
+        let msg = format!("seed {seed}: {r:?}");
+        assert_eq!(r.contacts_in_flight, 0, "{msg}");
+        assert!(r.overshoot_m < 0.15, "{msg}");
+        assert!(r.within_5cm_s.is_some_and(|t| t < 5.5), "{msg}");
+        assert!(r.touchdown_s.is_some_and(|t| t < 2.0), "{msg}");
+        assert!(r.touchdown_speed_m_s < 0.5, "{msg}");
+        assert!(
+            r.touchdown_speed_m_s < thesis.touchdown_speed_m_s,
+            "{msg} vs {thesis:?}"
+        );
+        assert!(r.rebound_height_m < 0.01, "{msg}");
+        assert!(r.height_at_motors_off_m < 0.005, "{msg}");
+        assert!(r.grounded_at_end, "{msg}");
+        // Ground effect lifts it off sooner than the thesis profile's vehicle.
+        assert!(r.lift_off_s < thesis.lift_off_s, "{msg} vs {thesis:?}");
+    }
+    assert!(thesis.touchdown_speed_m_s < 0.6, "{thesis:?}");
+    assert!(
+        thesis.rebound_height_m < 0.005 && thesis.grounded_at_end,
+        "{thesis:?}"
+    );
+}

@@ -4,6 +4,13 @@
 
 use super::*;
 
+/// The part of a landing (to below 0.1 m, ending with the motors off) over which the base
+/// thrust eases down; see `Crazyflie::base_thrust`.
+const LANDING_EASE_FRACTION: f64 = 0.15;
+/// The fraction of the hover trim the base thrust has eased to at a landing's end: with the
+/// 4/3 of ground effect at the floor, 0.8 of the weight before the z loop's share.
+const LANDING_END_THRUST: f64 = 0.6;
+
 impl Crazyflie {
     pub(super) fn stream(&mut self, now: SimTime, sp: Stream) {
         self.source = Source::Stream { sp, at: now };
@@ -325,6 +332,28 @@ impl Crazyflie {
         Segment::new(now, duration_s, cur, [cur[0], cur[1], z, yaw], finish)
     }
 
+    /// The base thrust of the setpoint at `now`: the hover trim, eased down over the last
+    /// [`LANDING_EASE_FRACTION`] of a landing that ends with the motors off, to
+    /// [`LANDING_END_THRUST`] of it at the end. Near the floor ground effect adds up to a third
+    /// to the thrust (cf2-realistic); with the full trim the z loop's slow integrator left the
+    /// vehicle floating a centimetre or two up, or bouncing off the floor, until the cut, and
+    /// it then fell (`docs/sim.md`, "Takeoff and landing"). The easing starts at 85 % of
+    /// the landing, about when a vehicle without ground effect touches down (87 % of a 2 s
+    /// landing), so it changes that vehicle's touchdown by under 0.01 m/s.
+    fn base_thrust(&self, now: SimTime) -> u16 {
+        let hover = self.cfg.hover_thrust;
+        let Source::High(seg) = self.source else {
+            return hover;
+        };
+        if seg.finish != Finish::MotorsOff || seg.duration_ns == 0 {
+            return hover;
+        }
+        let elapsed = now.as_nanos().saturating_sub(seg.t0.as_nanos()) as f64;
+        let f = elapsed / seg.duration_ns as f64;
+        let ease = ((f - (1.0 - LANDING_EASE_FRACTION)) / LANDING_EASE_FRACTION).clamp(0.0, 1.0);
+        (f64::from(hover) * (1.0 - (1.0 - LANDING_END_THRUST) * ease)).round() as u16
+    }
+
     pub(super) fn send_setpoint(&mut self, now: SimTime, on: bool) {
         let reset = on && !self.motors_on;
         self.motors_on = on;
@@ -338,7 +367,7 @@ impl Crazyflie {
             y_m: ned[1] as f32,
             z_m: ned[2] as f32,
             yaw_rad: -t[3] as f32,
-            base_thrust: if on { self.cfg.hover_thrust } else { 0 },
+            base_thrust: if on { self.base_thrust(now) } else { 0 },
             reset_controllers: reset,
             // The emulated stock commander decides itself when to fly (arming, locks,
             // estop): every setpoint that spins the motors may arm the core.

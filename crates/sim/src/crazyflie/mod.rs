@@ -70,6 +70,7 @@ pub mod onboard;
 pub mod params;
 pub mod planner;
 mod services;
+pub mod takeoff;
 
 pub use self::onboard::{CoreLog, CoreMode, CoreReply, NullCore, OnboardCore, Payload};
 pub use fleet::{Fleet, FleetConfig};
