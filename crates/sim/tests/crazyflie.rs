@@ -586,9 +586,9 @@ fn a_compact_ring_gets_both_neighbours_in_one_packet() {
 /// lift-off, the takeoff's overshoot and time to ±5 cm near the thesis profile's, and a landing
 /// that reaches the floor before the cut without bouncing off it. Measured (docs/sim.md,
 /// "Takeoff and landing"): overshoot 9.3–10.7 cm (thesis 11.2), within ±5 cm after 4.1–4.6 s
-/// (3.8), touchdown at 0.41–0.42 m/s (thesis 0.52), rebound 0.2–0.3 cm, on the floor at the
-/// cut; with the full hover trim to the end of the landing (before its last 15 % eased the
-/// base thrust down) the rebound was 2.1–2.5 cm and the cut came 1.4–2.0 cm up.
+/// (3.8), touchdown at 0.25–0.27 m/s (thesis 0.52), rebound 0.2–0.3 cm, at most 0.1 cm up
+/// at the cut; with the full hover trim to the end of the landing (before the commander eased
+/// the base thrust near the floor) the rebound was 2.1–2.5 cm and the cut came 1.4–2.0 cm up.
 #[test]
 fn takeoff_and_landing_on_ground_effect_do_not_bounce_or_float() {
     use sim::crazyflie::takeoff::{takeoff_hover_land, TakeoffExperiment};
@@ -610,7 +610,7 @@ fn takeoff_and_landing_on_ground_effect_do_not_bounce_or_float() {
         assert!(r.overshoot_m < 0.15, "{msg}");
         assert!(r.within_5cm_s.is_some_and(|t| t < 5.5), "{msg}");
         assert!(r.touchdown_s.is_some_and(|t| t < 2.0), "{msg}");
-        assert!(r.touchdown_speed_m_s < 0.5, "{msg}");
+        assert!(r.touchdown_speed_m_s < 0.4, "{msg}");
         assert!(
             r.touchdown_speed_m_s < thesis.touchdown_speed_m_s,
             "{msg} vs {thesis:?}"

@@ -4,11 +4,14 @@
 
 use super::*;
 
-/// The part of a landing (to below 0.1 m, ending with the motors off) over which the base
-/// thrust eases down; see `Crazyflie::base_thrust`.
+/// The last part of a motors-off landing (by time) in which the base thrust may ease down;
+/// see `Crazyflie::base_thrust`.
 const LANDING_EASE_FRACTION: f64 = 0.15;
-/// The fraction of the hover trim the base thrust has eased to at a landing's end: with the
-/// 4/3 of ground effect at the floor, 0.8 of the weight before the z loop's share.
+/// The height above the landing's end (by the position the vehicle was last given) below which
+/// it eases: ground effect is 2 % of the thrust there (hubs 4 cm up) and a third at the floor.
+const LANDING_EASE_HEIGHT_M: f64 = 0.03;
+/// The fraction of the hover trim the base thrust eases to at the end, on the floor: with the
+/// 4/3 of ground effect there, 0.8 of the weight before the z loop's share.
 const LANDING_END_THRUST: f64 = 0.6;
 
 impl Crazyflie {
@@ -108,23 +111,25 @@ impl Crazyflie {
         self.stream(now, sp);
     }
 
+    /// Where the vehicle was last told it is: positions that came as external positions or the
+    /// sim's own mocap feed; else what a ground station sent the core itself on port 12
+    /// (radiod does), which the core keeps as its position.
+    fn measured_position_enu(&self) -> Option<[f64; 3]> {
+        self.last_position_enu.or_else(|| {
+            let c = self.core.log();
+            c.have_position.then(|| {
+                let q = c.position_ned_m.map(f64::from);
+                [q[0], -q[1], -q[2]]
+            })
+        })
+    }
+
     pub(super) fn current_pose(&self) -> [f64; 4] {
         if let Some(t) = self.target {
             return t;
         }
-        // Positions that came as external positions or the sim's own mocap feed; else what
-        // a ground station sent the core itself on port 12 (radiod does), which the core
-        // keeps as its position: a stock command then starts where the vehicle is, not at 0.
-        let p = self
-            .last_position_enu
-            .or_else(|| {
-                let c = self.core.log();
-                c.have_position.then(|| {
-                    let q = c.position_ned_m.map(f64::from);
-                    [q[0], -q[1], -q[2]]
-                })
-            })
-            .unwrap_or([0.0; 3]);
+        // A stock command starts where the vehicle is, not at 0.
+        let p = self.measured_position_enu().unwrap_or([0.0; 3]);
         [p[0], p[1], p[2], -self.mocap_yaw_ned]
     }
 
@@ -332,14 +337,16 @@ impl Crazyflie {
         Segment::new(now, duration_s, cur, [cur[0], cur[1], z, yaw], finish)
     }
 
-    /// The base thrust of the setpoint at `now`: the hover trim, eased down over the last
-    /// [`LANDING_EASE_FRACTION`] of a landing that ends with the motors off, to
-    /// [`LANDING_END_THRUST`] of it at the end. Near the floor ground effect adds up to a third
-    /// to the thrust (cf2-realistic); with the full trim the z loop's slow integrator left the
-    /// vehicle floating a centimetre or two up, or bouncing off the floor, until the cut, and
-    /// it then fell (`docs/sim.md`, "Takeoff and landing"). The easing starts at 85 % of
-    /// the landing, about when a vehicle without ground effect touches down (87 % of a 2 s
-    /// landing), so it changes that vehicle's touchdown by under 0.01 m/s.
+    /// The base thrust of the setpoint at `now`: the hover trim, except at the end of a landing
+    /// that ends with the motors off, where it eases down to [`LANDING_END_THRUST`] of the
+    /// trim by the product of two ramps, one over the last [`LANDING_EASE_FRACTION`] of the
+    /// landing's time and one over the last [`LANDING_EASE_HEIGHT_M`] above its end. Near the
+    /// floor ground effect adds up to a third to the thrust (cf2-realistic); with the full trim
+    /// the z loop's slow integrator left the vehicle floating a centimetre or more up, or
+    /// bouncing off the floor, until the cut, and it then fell (`docs/sim.md`, "Takeoff and
+    /// landing"). Both ramps, so that neither a vehicle that has already touched down before
+    /// the last part (one without ground effect, slow enough) nor one still high at the end (a
+    /// landing too fast to follow) is pushed down harder.
     fn base_thrust(&self, now: SimTime) -> u16 {
         let hover = self.cfg.hover_thrust;
         let Source::High(seg) = self.source else {
@@ -348,10 +355,15 @@ impl Crazyflie {
         if seg.finish != Finish::MotorsOff || seg.duration_ns == 0 {
             return hover;
         }
+        let Some(height) = self.measured_position_enu().map(|p| p[2] - seg.end[2]) else {
+            return hover;
+        };
         let elapsed = now.as_nanos().saturating_sub(seg.t0.as_nanos()) as f64;
         let f = elapsed / seg.duration_ns as f64;
-        let ease = ((f - (1.0 - LANDING_EASE_FRACTION)) / LANDING_EASE_FRACTION).clamp(0.0, 1.0);
-        (f64::from(hover) * (1.0 - (1.0 - LANDING_END_THRUST) * ease)).round() as u16
+        let by_time = ((f - (1.0 - LANDING_EASE_FRACTION)) / LANDING_EASE_FRACTION).clamp(0.0, 1.0);
+        let by_height = 1.0 - (height / LANDING_EASE_HEIGHT_M).clamp(0.0, 1.0);
+        let cut = (1.0 - LANDING_END_THRUST) * by_time * by_height;
+        (f64::from(hover) * (1.0 - cut)).round() as u16
     }
 
     pub(super) fn send_setpoint(&mut self, now: SimTime, on: bool) {

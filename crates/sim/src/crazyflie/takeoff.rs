@@ -99,7 +99,7 @@ pub fn takeoff_hover_land(e: &TakeoffExperiment) -> Result<TakeoffRun, TakeoffEr
     let mut core = Some(Firmware::new(firmware_config_of(0))?);
     let mut f = Fleet::new(
         FleetConfig {
-            world: e.world.clone(),
+            world: e.world,
             ..FleetConfig::default()
         },
         |_| match core.take() {
