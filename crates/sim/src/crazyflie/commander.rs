@@ -4,6 +4,16 @@
 
 use super::*;
 
+/// The last part of a motors-off landing (by time) in which the base thrust may ease down;
+/// see `Crazyflie::base_thrust`.
+const LANDING_EASE_FRACTION: f64 = 0.15;
+/// The height above the landing's end (by the position the vehicle was last given) below which
+/// it eases: ground effect is 2 % of the thrust there (hubs 4 cm up) and a third at the floor.
+const LANDING_EASE_HEIGHT_M: f64 = 0.03;
+/// The fraction of the hover trim the base thrust eases to at the end, on the floor: with the
+/// 4/3 of ground effect there, 0.8 of the weight before the z loop's share.
+const LANDING_END_THRUST: f64 = 0.6;
+
 impl Crazyflie {
     pub(super) fn stream(&mut self, now: SimTime, sp: Stream) {
         self.source = Source::Stream { sp, at: now };
@@ -101,23 +111,25 @@ impl Crazyflie {
         self.stream(now, sp);
     }
 
+    /// Where the vehicle was last told it is: positions that came as external positions or the
+    /// sim's own mocap feed; else what a ground station sent the core itself on port 12
+    /// (radiod does), which the core keeps as its position.
+    fn measured_position_enu(&self) -> Option<[f64; 3]> {
+        self.last_position_enu.or_else(|| {
+            let c = self.core.log();
+            c.have_position.then(|| {
+                let q = c.position_ned_m.map(f64::from);
+                [q[0], -q[1], -q[2]]
+            })
+        })
+    }
+
     pub(super) fn current_pose(&self) -> [f64; 4] {
         if let Some(t) = self.target {
             return t;
         }
-        // Positions that came as external positions or the sim's own mocap feed; else what
-        // a ground station sent the core itself on port 12 (radiod does), which the core
-        // keeps as its position: a stock command then starts where the vehicle is, not at 0.
-        let p = self
-            .last_position_enu
-            .or_else(|| {
-                let c = self.core.log();
-                c.have_position.then(|| {
-                    let q = c.position_ned_m.map(f64::from);
-                    [q[0], -q[1], -q[2]]
-                })
-            })
-            .unwrap_or([0.0; 3]);
+        // A stock command starts where the vehicle is, not at 0.
+        let p = self.measured_position_enu().unwrap_or([0.0; 3]);
         [p[0], p[1], p[2], -self.mocap_yaw_ned]
     }
 
@@ -325,6 +337,35 @@ impl Crazyflie {
         Segment::new(now, duration_s, cur, [cur[0], cur[1], z, yaw], finish)
     }
 
+    /// The base thrust of the setpoint at `now`: the hover trim, except at the end of a landing
+    /// that ends with the motors off, where it eases down to [`LANDING_END_THRUST`] of the
+    /// trim by the product of two ramps, one over the last [`LANDING_EASE_FRACTION`] of the
+    /// landing's time and one over the last [`LANDING_EASE_HEIGHT_M`] above its end. Near the
+    /// floor ground effect adds up to a third to the thrust (cf2-realistic); with the full trim
+    /// the z loop's slow integrator left the vehicle floating a centimetre or more up, or
+    /// bouncing off the floor, until the cut, and it then fell (`docs/sim.md`, "Takeoff and
+    /// landing"). Both ramps, so that neither a vehicle that has already touched down before
+    /// the last part (one without ground effect, slow enough) nor one still high at the end (a
+    /// landing too fast to follow) is pushed down harder.
+    fn base_thrust(&self, now: SimTime) -> u16 {
+        let hover = self.cfg.hover_thrust;
+        let Source::High(seg) = self.source else {
+            return hover;
+        };
+        if seg.finish != Finish::MotorsOff || seg.duration_ns == 0 {
+            return hover;
+        }
+        let Some(height) = self.measured_position_enu().map(|p| p[2] - seg.end[2]) else {
+            return hover;
+        };
+        let elapsed = now.as_nanos().saturating_sub(seg.t0.as_nanos()) as f64;
+        let f = elapsed / seg.duration_ns as f64;
+        let by_time = ((f - (1.0 - LANDING_EASE_FRACTION)) / LANDING_EASE_FRACTION).clamp(0.0, 1.0);
+        let by_height = 1.0 - (height / LANDING_EASE_HEIGHT_M).clamp(0.0, 1.0);
+        let cut = (1.0 - LANDING_END_THRUST) * by_time * by_height;
+        (f64::from(hover) * (1.0 - cut)).round() as u16
+    }
+
     pub(super) fn send_setpoint(&mut self, now: SimTime, on: bool) {
         let reset = on && !self.motors_on;
         self.motors_on = on;
@@ -338,7 +379,7 @@ impl Crazyflie {
             y_m: ned[1] as f32,
             z_m: ned[2] as f32,
             yaw_rad: -t[3] as f32,
-            base_thrust: if on { self.cfg.hover_thrust } else { 0 },
+            base_thrust: if on { self.base_thrust(now) } else { 0 },
             reset_controllers: reset,
             // The emulated stock commander decides itself when to fly (arming, locks,
             // estop): every setpoint that spins the motors may arm the core.
