@@ -114,7 +114,8 @@ struct Args {
     /// Simulated vehicle profile: thesis-none, thesis-240mah, thesis-380mah, cf2x,
     /// cf2-realistic (the 240 mAh vehicle with rotor drag, ground effect and a seeded motor
     /// spread), or a profile file (`sysid profile`'s TOML; a name is looked up first).
-    #[arg(long, default_value = "thesis-240mah")]
+    /// `--sim-profile` is the same flag.
+    #[arg(long, visible_alias = "sim-profile", default_value = "thesis-240mah")]
     profile: String,
     #[cfg(feature = "sim")]
     /// The simulated battery's capacity in mAh, instead of the profile's (its mass and

@@ -37,6 +37,13 @@ fn a_profile_file_is_the_profile_it_holds_and_a_bad_one_is_named() {
     let from_file = config("lab.toml");
     assert_eq!(from_file, config("thesis-380mah"));
     assert_ne!(from_file, config("thesis-240mah"));
+    // `--sim-profile` is the same flag under the name the simulator's other flags share.
+    let out = radiod(
+        &["--sim", "2", "--sim-profile", "lab.toml", "--print-config"],
+        dir.path(),
+    );
+    assert!(out.status.success(), "{out:?}");
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), from_file);
 
     // A value of the wrong type: exit 2, the path and the field on stderr.
     let broken = text.replace("capacity_mah = 380.0", "capacity_mah = \"big\"");
