@@ -117,12 +117,15 @@ fn summary(n: usize, threads: usize) {
     let mut cpu_total = 0.0;
     let mut cpu_ok = true;
     let mut used = 0;
+    let mut alone = 0;
     for _ in 0..reps {
         let mut s = hovering(n, threads);
         used = s.world().threads_used();
+        let alone_before = s.world().calls_alone();
         let (t0, c0) = (Instant::now(), process_cpu_s());
         one_second(&mut s);
         best_wall = best_wall.min(t0.elapsed().as_secs_f64());
+        alone += s.world().calls_alone() - alone_before;
         match (c0, process_cpu_s()) {
             (Some(a), Some(b)) => cpu_total += b - a,
             _ => cpu_ok = false,
@@ -139,13 +142,16 @@ fn summary(n: usize, threads: usize) {
     } else {
         f64::NAN
     };
+    // `alone`: the timed seconds' calls that ran on one thread although `used` > 1 (the
+    // helpers missed a call before; sim::world, "Threads"), per run.
     println!(
-        "rtf vehicles={n} threads={threads} used={} wall_best={:.2}x ({:.3} ms/sim-s, {:.3} us/vehicle-step) cpu_mean={:.3} ms/sim-s runs={reps}",
+        "rtf vehicles={n} threads={threads} used={} wall_best={:.2}x ({:.3} ms/sim-s, {:.3} us/vehicle-step) cpu_mean={:.3} ms/sim-s runs={reps} alone_calls_mean={:.1}",
         used,
         1.0 / best_wall,
         best_wall * 1e3,
         best_wall * 1e3 / n as f64,
         cpu * 1e3,
+        alone as f64 / reps as f64,
     );
 }
 

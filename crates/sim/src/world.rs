@@ -23,6 +23,14 @@
 //! which thread steps a chunk changes a bit of the result; anything that reads several
 //! vehicles belongs between steps. A call allocates nothing but one small job per helper.
 //!
+//! A call still waits for every helper it handed a job to, even one the OS has not run yet
+//! (up to a scheduler time slice on a loaded machine, longer than a small world's whole
+//! call). So when no helper took a single chunk of a call (the caller stepped every vehicle
+//! itself and then waited), the following calls run on the caller's thread alone: one call
+//! after the first such call, then two, four, … up to [`MAX_CALLS_ALONE`] while they keep
+//! coming; the first call whose helpers take a chunk ends it. What the helpers did decides
+//! only which thread steps a vehicle, never what its step computes.
+//!
 //! The threads meet once per call. [`World::step_each_n`] takes up to
 //! [`MAX_STEPS_PER_CALL`] steps in one call, each chunk stepping each of its vehicles through
 //! all of them before the next vehicle, for a driver that knows nothing crosses between
@@ -66,12 +74,19 @@ pub const MAX_VEHICLES: usize = 4096;
 /// Most threads one world steps its vehicles on.
 pub const MAX_THREADS: usize = 64;
 /// Fewest vehicles a thread is given: below it the hand-over to another thread (a few
-/// microseconds on a quiet machine, up to a scheduler time slice on a loaded one, since a call
-/// waits for every helper it handed a job to) costs more than the vehicles' steps, so a small
-/// world stays on fewer threads. Per vehicle, not per vehicle-step: a call of ten steps of 50
-/// vehicles on two threads measured slower than on one on the loaded 2-vCPU machine
-/// (docs/BENCHMARKS.md, "sim at swarm scale").
-pub const MIN_VEHICLES_PER_THREAD: usize = 32;
+/// microseconds on a quiet machine) costs more than the vehicles' steps, so a small world
+/// stays on fewer threads. 16, so that 50 vehicles use two threads, which on a quiet 2-vCPU
+/// machine steps them 1.8 times as fast as one; on a loaded one, where a helper the OS has
+/// not run yet holds up every call that handed it a job, the world stops handing over for a
+/// while instead ([`MAX_CALLS_ALONE`]; docs/BENCHMARKS.md, "sim at swarm scale").
+pub const MIN_VEHICLES_PER_THREAD: usize = 16;
+/// Most calls in a row a multi-threaded world steps on the caller's thread alone after calls
+/// in which no helper took a chunk (module docs, "Threads"). The calls alone double from one
+/// with each such call in a row, up to this; one call in which a helper takes a chunk ends
+/// them. A bound on how long a world that has given up on its helpers takes to use them again
+/// once the machine is quiet: 256 calls of ten steps of 50 vehicles are about 0.1 s of wall
+/// time there.
+pub const MAX_CALLS_ALONE: u32 = 256;
 /// Fewest vehicles in a chunk handed to a thread (a step's unit of work; module docs).
 pub const MIN_CHUNK_VEHICLES: usize = 8;
 /// Most steps one [`World::step_each_n`] call takes: a bound on what a driver collects per
@@ -291,6 +306,53 @@ pub struct World {
     pool: Option<Pool>,
     /// One slot per chunk, reused every step: the chunk's first error.
     chunk_errors: Vec<Option<ChunkError>>,
+    hand_over: HandOver,
+}
+
+/// Whether the next call hands chunks to the helpers (module docs, "Threads"). Which thread
+/// steps a vehicle never changes its result, so this record is no part of the state (nor of
+/// [`World::state_hash`]).
+#[derive(Clone, Copy, Debug)]
+struct HandOver {
+    /// Calls still to run on the caller's thread alone.
+    alone_left: u32,
+    /// Calls alone after the next call in which no helper takes a chunk (0: none yet).
+    back_off: u32,
+    /// Off: every call hands over (for tests that must exercise the split).
+    enabled: bool,
+    /// Calls run alone so far, for a bench to report.
+    calls_alone: u64,
+}
+
+impl HandOver {
+    const fn new() -> Self {
+        Self {
+            alone_left: 0,
+            back_off: 0,
+            enabled: true,
+            calls_alone: 0,
+        }
+    }
+
+    /// Whether this call is to run on the caller's thread alone (and counts it if so).
+    fn alone(&mut self) -> bool {
+        if self.alone_left == 0 {
+            return false;
+        }
+        self.alone_left -= 1;
+        self.calls_alone += 1;
+        true
+    }
+
+    /// After a call handed to the helpers: whether any of them took a chunk.
+    fn record(&mut self, helpers_took_a_chunk: bool) {
+        if helpers_took_a_chunk || !self.enabled {
+            self.back_off = 0;
+        } else {
+            self.back_off = (self.back_off * 2).clamp(1, MAX_CALLS_ALONE);
+            self.alone_left = self.back_off;
+        }
+    }
 }
 
 /// The world's helper threads, started once with it and ended when it is dropped.
@@ -732,6 +794,7 @@ impl World {
             pool,
             // The most chunks a call makes: on every thread (chunk_size shrinks with threads).
             chunk_errors: vec![None; n.div_ceil(chunk_size(n, threads))],
+            hand_over: HandOver::new(),
         })
     }
 
@@ -804,8 +867,9 @@ impl World {
         let start = self.time;
         let (dt_ns, dt_s) = (self.dt_ns, self.dt_s);
         let threads = self.threads_used();
+        let alone = threads > 1 && self.hand_over.alone();
         let first_error = match &self.pool {
-            Some(pool) if threads > 1 => {
+            Some(pool) if threads > 1 && !alone => {
                 let size = chunk_size(n, threads);
                 let chunks = n.div_ceil(size);
                 if self.chunk_errors.len() < chunks {
@@ -825,22 +889,30 @@ impl World {
                 // holds, not by a fixed share. Who steps a chunk never changes its result.
                 let queue = Mutex::new(parts);
                 let after = &after;
-                let work = || loop {
-                    let next = match queue.lock() {
-                        Ok(mut q) => q.next(),
-                        Err(poisoned) => poisoned.into_inner().next(),
-                    };
-                    let Some((c, ((((v, o), k), x), e))) = next else {
-                        break;
-                    };
-                    *e = step_chunk(c * size, start, steps, dt_ns, dt_s, v, o, k, x, after);
-                };
-                pool.0.in_place_scope(|s| {
-                    for _ in 1..threads {
-                        s.spawn(|_| work());
+                // Returns how many chunks this thread stepped.
+                let work = || {
+                    let mut taken = 0usize;
+                    loop {
+                        let next = match queue.lock() {
+                            Ok(mut q) => q.next(),
+                            Err(poisoned) => poisoned.into_inner().next(),
+                        };
+                        let Some((c, ((((v, o), k), x), e))) = next else {
+                            break taken;
+                        };
+                        *e = step_chunk(c * size, start, steps, dt_ns, dt_s, v, o, k, x, after);
+                        taken += 1;
                     }
-                    work();
+                };
+                let mine = pool.0.in_place_scope(|s| {
+                    for _ in 1..threads {
+                        s.spawn(|_| {
+                            work();
+                        });
+                    }
+                    work()
                 });
+                self.hand_over.record(mine < chunks);
                 // Chunks are in vehicle order, so the first of equal steps is the lower index.
                 let mut first: Option<ChunkError> = None;
                 for e in &mut self.chunk_errors {
@@ -880,13 +952,32 @@ impl World {
             .min()
     }
 
+    /// Calls so far that ran on the caller's thread alone although [`World::threads_used`]
+    /// is more than one, because the helpers took no chunk of a call before (module docs,
+    /// "Threads"). Depends on the machine's load, never on the run.
+    pub fn calls_alone(&self) -> u64 {
+        self.hand_over.calls_alone
+    }
+
+    /// `false` makes every call hand chunks to the helpers, whatever they did in the calls
+    /// before (for a test that must exercise the split); `true`, the default, lets calls run
+    /// alone after calls the helpers missed (module docs, "Threads"). Never changes a result.
+    pub fn set_hand_over_back_off(&mut self, on: bool) {
+        self.hand_over.enabled = on;
+        if !on {
+            self.hand_over.alone_left = 0;
+            self.hand_over.back_off = 0;
+        }
+    }
+
     /// The threads this world was built with ([`WorldConfig::threads`]).
     pub fn threads(&self) -> usize {
         self.threads
     }
 
-    /// How many threads a call uses: [`WorldConfig::threads`], fewer for a world too small to
-    /// give each [`MIN_VEHICLES_PER_THREAD`] vehicles.
+    /// How many threads a call may use: [`WorldConfig::threads`], fewer for a world too small
+    /// to give each [`MIN_VEHICLES_PER_THREAD`] vehicles. A call runs on the caller's thread
+    /// alone after calls the helpers missed ([`World::calls_alone`]).
     pub fn threads_used(&self) -> usize {
         threads_for(self.vehicles.len(), self.threads)
     }

@@ -244,6 +244,8 @@ fn firmware_hover_on(threads: usize) -> (u64, u64) {
         threads,
         "every thread gets vehicles"
     );
+    // Every call split over the threads, however late the OS runs the helpers.
+    s.world_mut().set_hand_over_back_off(false);
     for i in 0..n {
         let p = s.world().truth(i).unwrap().body.position_ned_m;
         let z = -0.6 - 0.01 * i as f64;
@@ -281,6 +283,7 @@ fn fleet_takeoff_on(threads: usize) -> (u64, u64) {
     )
     .unwrap();
     assert_eq!(f.world().threads_used(), threads);
+    f.world_mut().set_hand_over_back_off(false);
     // Two 50 Hz log blocks on every vehicle, so the downlink carries the logged state (the
     // telemetry each 500 Hz tick refreshes) as well as the flight.
     let blocks: [(u8, &[&str]); 2] = [
