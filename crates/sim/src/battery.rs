@@ -50,20 +50,34 @@ const fn ocv_slopes() -> [f64; 11] {
 
 /// The open-circuit voltage at `soc` (clamped to [0, 1]), linearly interpolated.
 pub fn open_circuit_voltage_v(soc: f64) -> f64 {
+    ocv_from(soc, 0).0
+}
+
+/// [`open_circuit_voltage_v`] and the segment of [`OCV_CURVE`] it fell in, trying segment
+/// `hint` first: the first segment whose upper end is at or above `soc`, whichever segment the
+/// search starts from, so the value is the same bit for bit.
+fn ocv_from(soc: f64, hint: usize) -> (f64, usize) {
     let soc = if soc.is_finite() {
         soc.clamp(0.0, 1.0)
     } else {
         0.0
     };
-    for (&(s0, v0), (&(s1, _), &slope)) in OCV_CURVE
-        .iter()
-        .zip(OCV_CURVE.iter().skip(1).zip(&OCV_SLOPE))
+    let upper = |i: usize| OCV_CURVE.get(i + 1).map_or(f64::INFINITY, |p| p.0);
+    // The hint holds if `soc` is above every segment before it.
+    let mut i = if hint < OCV_SLOPE.len() && (hint == 0 || soc > upper(hint - 1)) {
+        hint
+    } else {
+        0
+    };
+    while let (Some(&(s0, v0)), Some(&(s1, _)), Some(&slope)) =
+        (OCV_CURVE.get(i), OCV_CURVE.get(i + 1), OCV_SLOPE.get(i))
     {
         if soc <= s1 {
-            return v0 + (soc - s0) * slope;
+            return (v0 + (soc - s0) * slope, i);
         }
+        i += 1;
     }
-    OCV_FULL_V
+    (OCV_FULL_V, 0)
 }
 
 /// Battery settings a world chooses (the pack itself comes from the profile).
@@ -93,6 +107,10 @@ pub struct Battery {
     /// 1 / capacity (per mAh); 0 for a bench supply, which never empties.
     inv_capacity_per_mah: f64,
     soc: f64,
+    /// [`open_circuit_voltage_v`] of `soc`, kept with it (read several times a step), and the
+    /// curve's segment it fell in, where the next step's search starts.
+    ocv_v: f64,
+    ocv_segment: usize,
     load_current_a: f64,
     charge_used_mah: f64,
     /// An injected fault's extra drop (V, ≥ 0): a damaged cell or a bad connector, as
@@ -116,11 +134,14 @@ impl Battery {
             PowerSource::Lipo(l) if l.capacity_mah > 0.0 => 1.0 / l.capacity_mah,
             _ => 0.0,
         };
+        let (ocv_v, ocv_segment) = ocv_from(soc, 0);
         Self {
             source,
             mah_per_amp_second: speedup * (1000.0 / 3600.0),
             inv_capacity_per_mah,
             soc,
+            ocv_v,
+            ocv_segment,
             load_current_a: 0.0,
             charge_used_mah: 0.0,
             fault_drop_v: 0.0,
@@ -150,7 +171,7 @@ impl Battery {
             PowerSource::Lipo(LipoParams {
                 internal_resistance_ohm,
                 ..
-            }) => open_circuit_voltage_v(self.soc) - self.load_current_a * internal_resistance_ohm,
+            }) => self.ocv_v - self.load_current_a * internal_resistance_ohm,
         };
         (v - self.fault_drop_v).max(0.0)
     }
@@ -159,7 +180,7 @@ impl Battery {
     pub fn open_circuit_voltage_v(&self) -> f64 {
         match self.source {
             PowerSource::Bench { voltage_v } => voltage_v,
-            PowerSource::Lipo(_) => open_circuit_voltage_v(self.soc),
+            PowerSource::Lipo(_) => self.ocv_v,
         }
     }
 
@@ -188,6 +209,7 @@ impl Battery {
         self.charge_used_mah += used_mah;
         // A multiply, not a division: this runs every step for every vehicle.
         self.soc = (self.soc - used_mah * self.inv_capacity_per_mah).max(0.0);
+        (self.ocv_v, self.ocv_segment) = ocv_from(self.soc, self.ocv_segment);
     }
 
     /// Every float of the state (SoC, load current, charge used), for hashing.
@@ -198,6 +220,43 @@ impl Battery {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_search_from_any_segment_finds_the_value_of_the_full_search() {
+        // The value the loop from the first segment gives, whatever segment the cached search
+        // starts from: below, in or above the right one, at the knots and between them.
+        let reference = |soc: f64| {
+            let soc = if soc.is_finite() {
+                soc.clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let i = super::OCV_CURVE
+                .windows(2)
+                .position(|w| soc <= w[1].0)
+                .unwrap();
+            let (s0, v0) = super::OCV_CURVE[i];
+            v0 + (soc - s0) * super::OCV_SLOPE[i]
+        };
+        let socs = (0..=1000).map(|k| f64::from(k) / 1000.0).chain([
+            -0.5,
+            1.5,
+            f64::NAN,
+            f64::INFINITY,
+            0.05 + 1e-17,
+            0.9 - 1e-16,
+        ]);
+        for soc in socs {
+            for hint in 0..14 {
+                let (v, _) = super::ocv_from(soc, hint);
+                assert_eq!(
+                    v.to_bits(),
+                    reference(soc).to_bits(),
+                    "soc {soc}, hint {hint}"
+                );
+            }
+        }
+    }
+
     use super::*;
     use crate::params::THESIS_240MAH;
 

@@ -130,12 +130,29 @@ impl Powertrain {
         }
     }
 
+    /// [`Powertrain::duty`] of each command.
+    pub fn duties(&self, commands: &[u16; 4]) -> [f64; 4] {
+        commands.map(|c| self.duty(c))
+    }
+
     /// The drive of each rotor for `commands` at battery voltage `v_b`, held over a step.
     pub fn drive(&self, commands: &[u16; 4], v_b: f64) -> Drive {
-        Drive(commands.map(|c| match self.fast {
-            Fast::Dc { .. } => self.duty(c) * v_b,
-            Fast::FirstOrder { .. } => self.first_order_target_rad_s(c),
-        }))
+        self.drive_with_duties(commands, &self.duties(commands), v_b)
+    }
+
+    /// [`Powertrain::drive`] with the commands' duties already worked out
+    /// ([`Powertrain::duties`]): a vehicle's step needs them twice, here and for the battery
+    /// current.
+    pub(crate) fn drive_with_duties(
+        &self,
+        commands: &[u16; 4],
+        duties: &[f64; 4],
+        v_b: f64,
+    ) -> Drive {
+        match self.fast {
+            Fast::Dc { .. } => Drive(duties.map(|d| d * v_b)),
+            Fast::FirstOrder { .. } => Drive(commands.map(|c| self.first_order_target_rad_s(c))),
+        }
     }
 
     /// dω/dt of each rotor (rad/s²) at speeds `omega` under `drive`.
@@ -275,10 +292,19 @@ impl Powertrain {
 
     /// Current drawn from the battery by all four motors (A).
     pub fn battery_current_a(&self, omega_rad_s: &[f64; 4], commands: &[u16; 4], v_b: f64) -> f64 {
+        self.battery_current_with_duties_a(omega_rad_s, &self.duties(commands), v_b)
+    }
+
+    /// [`Powertrain::battery_current_a`] with the commands' duties ([`Powertrain::duties`]).
+    pub(crate) fn battery_current_with_duties_a(
+        &self,
+        omega_rad_s: &[f64; 4],
+        duties: &[f64; 4],
+        v_b: f64,
+    ) -> f64 {
         let mut total = 0.0;
-        for (&omega, &command) in omega_rad_s.iter().zip(commands) {
+        for (&omega, &duty) in omega_rad_s.iter().zip(duties) {
             let w = omega.max(0.0);
-            let duty = self.duty(command);
             total += match (&self.motor, self.fast) {
                 (_, Fast::Dc { inv_kv, inv_r, .. }) => {
                     duty * ((duty * v_b - w * inv_kv) * inv_r).max(0.0)

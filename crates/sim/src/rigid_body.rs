@@ -131,6 +131,7 @@ impl RigidBodyState {
     }
 
     /// `a + k·h` component-wise (the RK4 stage combination; `k` is a derivative).
+    #[inline(always)]
     pub fn axpy(&self, k: &RigidBodyState, h: f64) -> RigidBodyState {
         RigidBodyState {
             position_ned_m: self.position_ned_m + k.position_ned_m * h,

@@ -170,7 +170,17 @@ impl ImuModel {
         let gyro = rate_body + self.gyro_bias + normal3(&mut self.rng) * self.gyro_sigma;
         let accel =
             specific_force_body + self.accel_bias + normal3(&mut self.rng) * self.accel_sigma;
-        let sat = |v: Vec3, r: f64| Vec3::new(v.x.clamp(-r, r), v.y.clamp(-r, r), v.z.clamp(-r, r));
+        // `f64::clamp` without its check that −r ≤ r (the world's config has r ≥ 0), which
+        // costs a compare and a branch on each of six values per sample.
+        let clamp = |x: f64, r: f64| {
+            let x = if x < -r { -r } else { x };
+            if x > r {
+                r
+            } else {
+                x
+            }
+        };
+        let sat = |v: Vec3, r: f64| Vec3::new(clamp(v.x, r), clamp(v.y, r), clamp(v.z, r));
         ImuSample {
             time,
             gyro_sensor_rad_s: body_to_sensor(sat(gyro, self.cfg.gyro_range_rad_s)).to_f32(),

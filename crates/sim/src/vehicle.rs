@@ -9,7 +9,7 @@ use crate::aero::Aero;
 use crate::battery::Battery;
 use crate::ground::{self, Contact};
 use crate::hash::Fnv;
-use crate::math::{QuatExt, Vec3, Vec3Ext};
+use crate::math::{QuatExt, Vec3};
 use crate::params::{Profile, GRAVITY_M_S2};
 use crate::powertrain::{Drive, Powertrain};
 use crate::rigid_body::{self, InverseMass, MassProperties, RigidBodyState};
@@ -49,6 +49,7 @@ struct Joint {
 }
 
 impl Joint {
+    #[inline(always)]
     fn axpy(&self, k: &Joint, h: f64) -> Joint {
         let mut omega = self.omega;
         for (o, k) in omega.iter_mut().zip(k.omega) {
@@ -143,6 +144,7 @@ impl Vehicle {
     }
 
     /// Total rotor thrust at the current state (N), ground effect included.
+    #[inline]
     fn total_thrust_n(&self, omega: &[f64; 4]) -> f64 {
         match &self.aero {
             Some(a) if a.has_ground_effect() => self
@@ -153,6 +155,13 @@ impl Vehicle {
     }
 
     fn current_specific_force(&self) -> Vec3 {
+        self.specific_force_with_thrust(None)
+    }
+
+    /// The specific force now, with the total thrust `thrust_n` if the caller has it for the
+    /// present state (else worked out here).
+    #[inline]
+    fn specific_force_with_thrust(&self, thrust_n: Option<f64>) -> Vec3 {
         match self.contact {
             // The floor pushes up with whatever the rotors do not carry: total = m·g up.
             Contact::Grounded => self
@@ -160,11 +169,8 @@ impl Vehicle {
                 .attitude
                 .rotate_inv(Vec3::new(0.0, 0.0, -GRAVITY_M_S2)),
             Contact::Airborne => {
-                let thrust = Vec3::new(
-                    0.0,
-                    0.0,
-                    -self.total_thrust_n(&self.omega) * self.inv_mass.inv_mass_per_kg,
-                );
+                let total = thrust_n.unwrap_or_else(|| self.total_thrust_n(&self.omega));
+                let thrust = Vec3::new(0.0, 0.0, -total * self.inv_mass.inv_mass_per_kg);
                 match &self.aero {
                     // Drag is a non-gravitational force: the accelerometer reads it, which is
                     // what lets it see tilt while the vehicle accelerates.
@@ -215,7 +221,10 @@ impl Vehicle {
     /// Advances the physics by `dt_s`.
     pub(crate) fn step_physics(&mut self, dt_s: f64) {
         let v_b = self.battery.terminal_voltage_v();
-        let drive = self.powertrain.drive(&self.commands, v_b);
+        let duties = self.powertrain.duties(&self.commands);
+        let drive = self
+            .powertrain
+            .drive_with_duties(&self.commands, &duties, v_b);
         let held = self.contact == Contact::Grounded
             && self.total_thrust_n(&self.omega) <= self.weight_n();
         if held {
@@ -270,15 +279,21 @@ impl Vehicle {
                 *w = 0.0;
             }
         }
+        let mut thrust_now = None;
         if self.contact == Contact::Airborne {
             let thrust = self.total_thrust_n(&self.omega);
             let weight = self.weight_n();
             self.contact = ground::resolve(&mut self.body, thrust, weight);
+            // Without aero terms the thrust is the rotor speeds' alone, which `resolve` leaves
+            // alone (ground effect would change with the height it may reset).
+            if self.aero.is_none() {
+                thrust_now = Some(thrust);
+            }
         }
-        self.specific_force_body = self.current_specific_force();
+        self.specific_force_body = self.specific_force_with_thrust(thrust_now);
         let current = self
             .powertrain
-            .battery_current_a(&self.omega, &self.commands, v_b);
+            .battery_current_with_duties_a(&self.omega, &duties, v_b);
         self.battery.draw(current, dt_s);
     }
 
@@ -305,23 +320,56 @@ impl Vehicle {
         out
     }
 
+    #[inline]
     pub(crate) fn check_invariants(&self) -> Result<(), Violation> {
-        if !self.body.is_finite() || !self.specific_force_body.is_finite() {
+        // Run after every step of every vehicle, so the finiteness tests are one expression
+        // each, without a branch per value: `x · 0` is ±0 for a finite `x` and NaN for an
+        // infinite or NaN one, so a sum of those is 0 exactly when every value is finite
+        // (and, a sum of zeros, it cannot overflow).
+        let z = |x: f64| x * 0.0;
+        let b = &self.body;
+        let (p, v, q, r, f) = (
+            b.position_ned_m,
+            b.velocity_body_m_s,
+            b.attitude,
+            b.rate_body_rad_s,
+            self.specific_force_body,
+        );
+        let state = z(p.x)
+            + z(p.y)
+            + z(p.z)
+            + z(v.x)
+            + z(v.y)
+            + z(v.z)
+            + z(q.w)
+            + z(q.i)
+            + z(q.j)
+            + z(q.k)
+            + z(r.x)
+            + z(r.y)
+            + z(r.z)
+            + z(f.x)
+            + z(f.y)
+            + z(f.z);
+        if state != 0.0 {
             return Err(Violation::NonFiniteState);
         }
         // |q|² − 1 ≈ 2(|q| − 1) near 1: the same test without a square root.
-        let q = self.body.attitude;
         let n2 = q.norm_squared();
         if (n2 - 1.0).abs() > 2.0 * QUAT_NORM_TOLERANCE {
             return Err(Violation::QuaternionNotUnit);
         }
-        if self.omega.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+        // Finite and ≥ 0 is 0 ≤ ω < ∞ (a NaN fails both comparisons).
+        let [w1, w2, w3, w4] = self.omega;
+        let ok = |w: f64| (w >= 0.0) & (w < f64::INFINITY);
+        if !(ok(w1) & ok(w2) & ok(w3) & ok(w4)) {
             return Err(Violation::NegativeRotorSpeed);
         }
-        if self.body.position_ned_m.z > 0.0 {
+        if p.z > 0.0 {
             return Err(Violation::BelowFloor);
         }
-        if self.battery.state_words().iter().any(|v| !v.is_finite()) {
+        let [soc, current, used] = self.battery.state_words();
+        if z(soc) + z(current) + z(used) != 0.0 {
             return Err(Violation::NonFiniteBattery);
         }
         Ok(())
