@@ -359,10 +359,11 @@ impl Vehicle {
         if (n2 - 1.0).abs() > 2.0 * QUAT_NORM_TOLERANCE {
             return Err(Violation::QuaternionNotUnit);
         }
-        // Finite and ≥ 0 is 0 ≤ ω < ∞ (a NaN fails both comparisons).
+        // Each speed finite (as above) and none below 0.
         let [w1, w2, w3, w4] = self.omega;
-        let ok = |w: f64| (w >= 0.0) & (w < f64::INFINITY);
-        if !(ok(w1) & ok(w2) & ok(w3) & ok(w4)) {
+        let finite = z(w1) + z(w2) + z(w3) + z(w4) == 0.0;
+        let negative = (w1 < 0.0) | (w2 < 0.0) | (w3 < 0.0) | (w4 < 0.0);
+        if !finite || negative {
             return Err(Violation::NegativeRotorSpeed);
         }
         if p.z > 0.0 {
