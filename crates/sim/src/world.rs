@@ -75,17 +75,18 @@ pub const MAX_VEHICLES: usize = 4096;
 pub const MAX_THREADS: usize = 64;
 /// Fewest vehicles a thread is given: below it the hand-over to another thread (a few
 /// microseconds on a quiet machine) costs more than the vehicles' steps, so a small world
-/// stays on fewer threads. 16, so that 50 vehicles use two threads, which on a quiet 2-vCPU
-/// machine steps them 1.8 times as fast as one; on a loaded one, where a helper the OS has
-/// not run yet holds up every call that handed it a job, the world stops handing over for a
-/// while instead ([`MAX_CALLS_ALONE`]; docs/BENCHMARKS.md, "sim at swarm scale").
+/// stays on fewer threads. 16, so that 50 vehicles use two threads (120–122× real time
+/// against 66× on one in a trial on the quiet 2-vCPU machine); on a loaded one, where a
+/// helper the OS has not run yet holds up every call that handed it a job, the world stops
+/// handing over for a while instead ([`MAX_CALLS_ALONE`]; docs/BENCHMARKS.md, "sim at swarm
+/// scale").
 pub const MIN_VEHICLES_PER_THREAD: usize = 16;
 /// Most calls in a row a multi-threaded world steps on the caller's thread alone after calls
 /// in which no helper took a chunk (module docs, "Threads"). The calls alone double from one
 /// with each such call in a row, up to this; one call in which a helper takes a chunk ends
 /// them. A bound on how long a world that has given up on its helpers takes to use them again
-/// once the machine is quiet: 256 calls of ten steps of 50 vehicles are about 0.1 s of wall
-/// time there.
+/// once the machine is quiet: 256 calls of ten steps of 50 vehicles, at the 40–66× real time
+/// one thread measured, are 40–65 ms of wall time.
 pub const MAX_CALLS_ALONE: u32 = 256;
 /// Fewest vehicles in a chunk handed to a thread (a step's unit of work; module docs).
 pub const MIN_CHUNK_VEHICLES: usize = 8;
@@ -1251,5 +1252,50 @@ impl World {
             h.u64(o.uwb_overwritten);
         }
         h.finish()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{HandOver, MAX_CALLS_ALONE};
+
+    /// Runs `calls` calls, the helpers missing every call that hands over; returns how many
+    /// ran alone.
+    fn alone_of(h: &mut HandOver, calls: u32) -> u32 {
+        (0..calls)
+            .filter(|_| {
+                let alone = h.alone();
+                if !alone {
+                    h.record(false);
+                }
+                alone
+            })
+            .count() as u32
+    }
+
+    #[test]
+    fn missed_calls_back_off_doubling_to_the_bound_and_one_taken_chunk_ends_it() {
+        let mut h = HandOver::new();
+        // Hand over, 1 alone, hand over, 2 alone, hand over, 4 alone: 3 + 7 calls.
+        assert_eq!(alone_of(&mut h, 10), 7);
+        assert_eq!(h.calls_alone, 7);
+        // The back-off stops doubling at the bound.
+        let _ = alone_of(&mut h, 20 * MAX_CALLS_ALONE);
+        assert_eq!(h.back_off, MAX_CALLS_ALONE);
+        // Calls alone until the bound's run ends, then a call whose helpers take a chunk.
+        while h.alone() {}
+        h.record(true);
+        assert_eq!((h.alone_left, h.back_off), (0, 0));
+        assert!(!h.alone());
+        // A miss after that starts again from one call alone.
+        h.record(false);
+        assert_eq!(h.alone_left, 1);
+    }
+
+    #[test]
+    fn with_the_back_off_off_every_call_hands_over() {
+        let mut h = HandOver::new();
+        h.enabled = false;
+        assert_eq!(alone_of(&mut h, 100), 0);
     }
 }
