@@ -99,8 +99,8 @@ def test_a_zenoh_peer_decodes_the_hosts_states_with_the_stubs(
             f"radiod/{LAB}/host/ground-a",
             f"radiod/{LAB}/host/ground-a/cf/cf1",
             f"radiod/{LAB}/host/ground-a/cf/cf2",
-            # It publishes its simulated mocap's room (one publisher per room).
-            f"radiod/{LAB}/host/ground-a/mocap/main",
+            # It publishes its simulated mocap's room, a room of its own: sim-<host>.
+            f"radiod/{LAB}/host/ground-a/mocap/sim-ground-a",
             f"radiod/{LAB}/host/ground-a/radio/sim0",
         ], tokens
 

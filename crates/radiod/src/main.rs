@@ -157,6 +157,15 @@ struct Args {
     #[arg(long, value_parser = parse_xyz, default_value = "0,0,0")]
     sim_offset: [f64; 3],
     #[cfg(feature = "sim")]
+    /// With --sim N: the room the simulated mocap covers, and under `[federation]` publishes
+    /// (`radiod/<lab>/mocap/<room>/frame`). Default: `sim-<host>` when federated (each
+    /// simulated world is a room of its own, so several `--sim` hosts raise no
+    /// one-publisher alarm), `main` otherwise. Name a room to share this world's mocap with
+    /// hosts that take it with `--mocap-federation ROOM` (docs/federation.md, "One publisher
+    /// per room").
+    #[arg(long, value_name = "ROOM", requires = "sim")]
+    sim_mocap_room: Option<String>,
+    #[cfg(feature = "sim")]
     /// Exact simulated UWB ranges (no bias, no noise), as the localization tests range.
     #[arg(long, conflicts_with = "no_uwb")]
     uwb_exact: bool,
@@ -350,6 +359,11 @@ fn apply_flags(args: &Args, config: &mut Config) {
     }
     if !args.federation_agents.is_empty() {
         f.agents = args.federation_agents.clone();
+    }
+    // After the federation flags: the default room is this host's.
+    #[cfg(feature = "sim")]
+    if args.sim.is_some() {
+        config.name_sim_room(args.sim_mocap_room.as_deref());
     }
 }
 

@@ -1,5 +1,6 @@
 //! Mocap across hosts (docs/federation.md, "Mocap across hosts"), between real `radiod --sim`
-//! processes on loopback: host a's simulated mocap (room `main`) reaches hosts b and c, which
+//! processes on loopback: host a's simulated mocap (room `main`, named with `--sim-mocap-room`:
+//! a federated `--sim` host's own room is `sim-<host>` otherwise) reaches hosts b and c, which
 //! take the room from the federation (`--mocap-federation main`), in order; a Zenoh
 //! subscriber that stops reading never slows what the others get; when a vanishes, b's and
 //! c's vehicles go mocap-stale.
@@ -133,12 +134,15 @@ async fn issues(host: &Host) -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// Host a's flags: its simulated world's mocap published as room `main`, which b and c take.
+const SHARED_ROOM: [&str; 3] = ["--no-uwb", "--sim-mocap-room", "main"];
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rooms_frames_reach_two_hosts_in_order_and_a_stalled_subscriber_stalls_nobody() {
     let dir = tempfile::tempdir().unwrap();
     // 20 bodies: about 1.7 kB a frame at 100 Hz, so a subscriber that stops reading fills
     // its connection's buffers within a few seconds.
-    let a = Host::start(dir.path(), "a", 1, 20, &[]);
+    let a = Host::start_with(dir.path(), "a", 1, 20, &[], &SHARED_ROOM);
     let from_fed = ["--no-uwb", "--mocap-federation", "main"];
     let b = Host::start_with(dir.path(), "b", 1, 1, &[&a.zenoh], &from_fed);
     let c = Host::start_with(dir.path(), "c", 1, 1, &[&a.zenoh, &b.zenoh], &from_fed);
@@ -354,7 +358,7 @@ async fn measure_fanout_latency_and_federation_cpu() {
 
     // 2. The same host federated, with one other host taking its room's mocap and a test
     //    subscriber timing each frame.
-    let a = Host::start(dir.path(), "a", 1, 50, &[]);
+    let a = Host::start_with(dir.path(), "a", 1, 50, &[], &SHARED_ROOM);
     let b = Host::start_with(
         dir.path(),
         "b",

@@ -113,6 +113,12 @@ fn sim_takeoff() -> TakeoffRoutine {
 /// keep a ring's air time within two simulated radios).
 pub const SIM_AGENTS: u8 = 8;
 
+/// The room a federated `--sim` host's simulated mocap covers when none is named
+/// ([`Config::name_sim_room`]): `sim-<host>`, an identifier since `host` is one.
+pub fn sim_room(host: &str) -> String {
+    format!("sim-{host}")
+}
+
 fn sim_radio(r: usize) -> RadioSection {
     RadioSection {
         name: format!("sim{r}"),
@@ -275,6 +281,21 @@ impl Config {
             scheduler: SchedulerSection::default(),
             gateway: GatewayConfig::default(),
             federation: FederationConfig::default(),
+        }
+    }
+
+    /// The room of the simulated mocap sources (`kind = "sim"`) of a `--sim` run: `room` when
+    /// given, else, under an enabled `[federation]`, [`sim_room`] of this host (a simulated
+    /// world is a room of its own: two `--sim` hosts never publish one room by default), else
+    /// the config's own (`main`). Call it after the federation flags.
+    pub fn name_sim_room(&mut self, room: Option<&str>) {
+        let room = match room {
+            Some(r) => r.to_owned(),
+            None if self.federation.enabled => sim_room(&self.federation.host),
+            None => return,
+        };
+        for m in self.mocap.iter_mut().filter(|m| m.kind == MocapKind::Sim) {
+            m.room = room.clone();
         }
     }
 

@@ -1427,6 +1427,31 @@ fn mocap_rooms_and_federation_sources_are_checked_by_line() {
 }
 
 #[test]
+fn a_federated_sim_hosts_mocap_is_a_room_of_its_own_unless_one_is_named() {
+    let rooms = |c: &Config| -> Vec<String> { c.mocap.iter().map(|m| m.room.clone()).collect() };
+    // Not federated: the config's room stays.
+    let mut c = Config::sim(2);
+    c.name_sim_room(None);
+    assert_eq!(rooms(&c), [DEFAULT_ROOM]);
+    // Federated: sim-<host>, valid as a room (the config still validates).
+    c.federation.enabled = true;
+    c.federation.host = "ground-b".to_owned();
+    c.federation.listen = vec!["tcp/127.0.0.1:7447".to_owned()];
+    c.name_sim_room(None);
+    assert_eq!(rooms(&c), ["sim-ground-b"]);
+    c.validate().unwrap();
+    // A named room wins, federated or not: two hosts naming one room share it (and raise
+    // the one-publisher alarm if both publish it).
+    c.name_sim_room(Some("main"));
+    assert_eq!(rooms(&c), ["main"]);
+    // Only simulated sources are renamed.
+    c.mocap[0].kind = MocapKind::Natnet;
+    c.mocap[0].address = Some("10.0.0.1".to_owned());
+    c.name_sim_room(None);
+    assert_eq!(rooms(&c), ["main"]);
+}
+
+#[test]
 fn the_bias_estimation_keys_are_checked_by_line() {
     use crtp::thesis::{BiasGate, BiasMode};
     let c = |extra: &str| {

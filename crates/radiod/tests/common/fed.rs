@@ -87,6 +87,8 @@ impl Host {
     ) -> Host {
         let out = Command::new(env!("CARGO_BIN_EXE_radiod"))
             .args(["--sim", &n.to_string(), "--sim-first", &first.to_string()])
+            // The room the federated host's own flags would give it (`sim-<host>`).
+            .args(["--sim-mocap-room", &format!("sim-{name}")])
             .arg("--print-config")
             .env_remove("RADIOD_TOKEN")
             .env_remove("RADIOD_LISTEN")
