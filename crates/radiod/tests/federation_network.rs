@@ -96,6 +96,11 @@ async fn stats(h: &Host) -> BTreeMap<(u8, u8), pb::EdgeStats> {
         .collect()
 }
 
+/// The edge from agent 1 (a's cf2) to agent 2 (b's cf3), as `h` counts it.
+async fn edge_1_2(h: &Host) -> pb::EdgeStats {
+    stats(h).await.remove(&(1, 2)).unwrap()
+}
+
 fn ms(d: Option<&prost_types::Duration>) -> f64 {
     d.map_or(f64::NAN, |d| {
         d.seconds as f64 * 1e3 + f64::from(d.nanos) / 1e6
@@ -362,8 +367,9 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
 
     assert!(took < LIMIT, "within 2 cm only after {took:?}");
 
-    // The lab's graph as a reads it (another host's agent n is `agent<n>`) is set back on a
-    // as it is; a name that is no agent of the lab is refused.
+    // The lab's graph as a reads it (another host's agent by its Crazyflie's name, which
+    // that host's states carry) is set back on a as it is; `agent<n>` names it too; a name
+    // that is no agent of the lab is refused.
     let mut net_a = pb::network_client::NetworkClient::new(a.channel().await);
     let graph = net_a
         .get_graph(pb::GetGraphRequest {})
@@ -373,12 +379,32 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
         .graph
         .unwrap();
     assert!(
-        graph
-            .edges
-            .iter()
-            .any(|e| e.src == "cf1" && e.dst == "agent5"),
+        graph.edges.iter().any(|e| e.src == "cf1" && e.dst == "cf6"),
         "{graph:?}"
     );
+    assert!(
+        !graph.edges.iter().any(|e| e.dst.starts_with("agent")),
+        "{graph:?}"
+    );
+    // The same edge set again by either name replaces it (not new); an unknown name is
+    // NOT_FOUND, saying so.
+    let edge_to = |dst: &str| {
+        let mut e = graph
+            .edges
+            .iter()
+            .find(|e| e.src == "cf1" && e.dst == "cf6")
+            .unwrap()
+            .clone();
+        e.dst = dst.to_owned();
+        pb::SetEdgeRequest { edge: Some(e) }
+    };
+    for dst in ["cf6", "agent5"] {
+        let r = net_a.set_edge(edge_to(dst)).await.unwrap().into_inner();
+        assert!(!r.created, "{dst}: {r:?}");
+    }
+    let e = net_a.set_edge(edge_to("cf42")).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::NotFound, "{e:?}");
+    assert!(e.message().contains("\"cf42\" is not an agent"), "{e:?}");
     let set = net_a
         .set_graph(pb::SetGraphRequest {
             graph: Some(graph.clone()),
@@ -432,5 +458,82 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
             now_b.get(&(3, 4)),
             logs()
         );
+    }
+
+    // b's cf3 (agent 2) removed at run time: b ends agent 2's subscription, and a counts its
+    // edge 1->2 unreachable. Added again (Fleet.AddCf with its agent): b subscribes again,
+    // and the edge carries with nothing more lost, delivered on b.
+    let mut fleet_b = b.fleet().await;
+    let lease = pb::lease_client::LeaseClient::new(b.channel().await)
+        .acquire_lease(pb::AcquireLeaseRequest {
+            target: fed::names(&["cf3"]),
+            holder: "the test".into(),
+            ttl: Some(prost_types::Duration {
+                seconds: 30,
+                nanos: 0,
+            }),
+            end_action: pb::LeaseEndAction::Land as i32,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    fleet_b
+        .remove_cf(pb::RemoveCfRequest {
+            cf: "cf3".into(),
+            lease_id: lease.lease_id,
+        })
+        .await
+        .unwrap();
+    let t = Instant::now();
+    let lost = edge_1_2(&a).await.dropped_unreachable;
+    while edge_1_2(&a).await.dropped_unreachable < lost + 10 {
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "a's edge 1->2 not unreachable after b removed cf3: {:?}\n{}",
+            edge_1_2(&a).await,
+            logs()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    println!(
+        "cf3 removed on b: a's edge 1->2 unreachable after {:?}",
+        t.elapsed()
+    );
+    fleet_b
+        .add_cf(pb::AddCfRequest {
+            name: "cf3".into(),
+            // `--sim-first 3`: b's vehicles keep their sim:// slots 1 and 2.
+            uri: "sim://1".into(),
+            agent: Some(2),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    let t = Instant::now();
+    let delivered = edge_1_2(&b).await.delivered;
+    loop {
+        let (sent, got) = (edge_1_2(&a).await, edge_1_2(&b).await);
+        if got.delivered > delivered + 10 {
+            let settled = sent.dropped_unreachable;
+            tokio::time::sleep(Duration::from_millis(300)).await;
+            let (later, got_later) = (edge_1_2(&a).await, edge_1_2(&b).await);
+            assert_eq!(later.dropped_unreachable, settled, "{later:?}");
+            assert!(later.forwarded > sent.forwarded, "{later:?}");
+            assert!(got_later.delivered > got.delivered, "{got_later:?}");
+            println!(
+                "cf3 added again on b: 1->2 delivered after {:?}",
+                t.elapsed()
+            );
+            break;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(10),
+            "a's edge 1->2 did not carry again after b added cf3: a {sent:?}, b {got:?}\n{}",
+            logs()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
     }
 }

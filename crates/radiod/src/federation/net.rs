@@ -29,7 +29,7 @@
 //!   `try_send`s it into the network's bounded remote queue; full: dropped and counted
 //!   (`NetworkStats::remote_input_dropped`).
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
@@ -206,21 +206,86 @@ pub fn check_packet(bytes: &[u8], key_agent: u8) -> Result<(u8, pb::NetPacket), 
 }
 
 /// The cross-host computation traffic of one host: the [`Bridge`] installed in the network,
-/// and the subscribers for its own agents. Dropping it ends the subscriptions.
+/// and the subscribers for its own agents, one per agent (at most 256: agents are `u8`),
+/// kept in step with the fleet by [`Net::follow`]. Dropping it ends the subscriptions.
 pub struct Net {
     pub stats: Arc<NetStats>,
-    _subscribers: Vec<Subscriber<()>>,
+    session: Session,
+    keys: Keys,
+    network: NetworkHandle,
+    subscribers: BTreeMap<u8, Subscriber<()>>,
 }
 
 impl std::fmt::Debug for Net {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Net").finish_non_exhaustive()
+        f.debug_struct("Net")
+            .field("agents", &self.subscribers.keys().collect::<Vec<_>>())
+            .finish_non_exhaustive()
     }
+}
+
+impl Net {
+    /// The agents whose packets this host takes from the lab now.
+    pub fn agents(&self) -> Vec<u8> {
+        self.subscribers.keys().copied().collect()
+    }
+
+    /// Subscribes to the key of every agent of `agents` not subscribed yet, and ends the
+    /// subscription of every other (the fleet's agents now: a Crazyflie added or removed at
+    /// run time). An agent whose subscriber goes is unreachable for the other hosts at once
+    /// (their publisher's matching status); one that comes is reachable as soon as Zenoh
+    /// tells them. A declaration Zenoh refuses is logged and counted, and tried again at the
+    /// next change of the fleet.
+    pub async fn follow(&mut self, agents: &BTreeSet<u8>) {
+        let (gone, new) = changes(&self.subscribers.keys().copied().collect(), agents);
+        for agent in &gone {
+            // Dropping a subscriber undeclares it.
+            self.subscribers.remove(agent);
+        }
+        let mut added = Vec::new();
+        for agent in new {
+            let (net, st) = (self.network.clone(), self.stats.clone());
+            let sub = self
+                .session
+                .declare_subscriber(self.keys.net_in(agent))
+                .allowed_origin(Locality::Remote)
+                .callback(move |s: Sample| on_packet(&net, &st, agent, &s))
+                .await;
+            match sub {
+                Ok(sub) => {
+                    self.subscribers.insert(agent, sub);
+                    added.push(agent);
+                }
+                Err(e) => {
+                    self.stats.put_errors.fetch_add(1, Ordering::Relaxed);
+                    tracing::error!(
+                        agent,
+                        "federation: cannot take agent {agent}'s computation packets from the \
+                         lab: {e}"
+                    );
+                }
+            }
+        }
+        if !added.is_empty() || !gone.is_empty() {
+            tracing::info!(
+                ?added, ?gone, agents = ?self.agents(),
+                "federation: computation packets for this host's agents are taken from the lab"
+            );
+        }
+    }
+}
+
+/// What [`Net::follow`] changes: the agents to unsubscribe and those to subscribe.
+fn changes(now: &BTreeSet<u8>, want: &BTreeSet<u8>) -> (Vec<u8>, Vec<u8>) {
+    (
+        now.difference(want).copied().collect(),
+        want.difference(now).copied().collect(),
+    )
 }
 
 /// Declares a publisher for each of `remote_agents` (the lab's agents no local Crazyflie
 /// has), installs the bridge in `network`, and subscribes to `local_agents`' keys (the agents
-/// of this host's Crazyflies at start).
+/// of this host's Crazyflies at start; [`Net::follow`] keeps them in step with the fleet).
 pub async fn start(
     session: &Session,
     keys: &Keys,
@@ -280,28 +345,21 @@ pub async fn start(
             what: "the computation bridge".to_owned(),
             message: e.to_string(),
         })?;
-    let mut subscribers = Vec::new();
-    for &agent in local_agents {
-        let (net, st) = (network.clone(), stats.clone());
-        let sub = session
-            .declare_subscriber(keys.net_in(agent))
-            .allowed_origin(Locality::Remote)
-            .callback(move |s: Sample| on_packet(&net, &st, agent, &s))
-            .await
-            .map_err(|e| FederationError::Declare {
-                what: format!("the computation subscriber of agent {agent}"),
-                message: e.to_string(),
-            })?;
-        subscribers.push(sub);
-    }
-    tracing::info!(
-        agents = ?local_agents,
-        "federation: computation packets for this host's agents are taken from the lab"
-    );
-    Ok(Net {
+    let mut net = Net {
         stats,
-        _subscribers: subscribers,
-    })
+        session: session.clone(),
+        keys: keys.clone(),
+        network: network.clone(),
+        subscribers: BTreeMap::new(),
+    };
+    net.follow(&local_agents.iter().copied().collect()).await;
+    if net.subscribers.len() < local_agents.len() {
+        return Err(FederationError::Declare {
+            what: "the computation subscribers of this host's agents".to_owned(),
+            message: "Zenoh refused some (logged above)".to_owned(),
+        });
+    }
+    Ok(net)
 }
 
 fn on_packet(net: &NetworkHandle, stats: &NetStats, agent: u8, s: &Sample) {
@@ -337,6 +395,16 @@ mod tests {
     fn header(channel: u8) -> u8 {
         // Port 11 in the high nibble, the channel in the low two bits.
         (11 << 4) | channel
+    }
+
+    #[test]
+    fn following_the_fleet_subscribes_new_agents_and_ends_the_gone_ones() {
+        let set = |v: &[u8]| v.iter().copied().collect::<BTreeSet<u8>>();
+        // A Crazyflie with agent 7 added, the one with agent 2 removed.
+        assert_eq!(changes(&set(&[2, 3]), &set(&[3, 7])), (vec![2], vec![7]));
+        assert_eq!(changes(&set(&[3]), &set(&[3])), (vec![], vec![]));
+        assert_eq!(changes(&set(&[]), &set(&[0, 255])), (vec![], vec![0, 255]));
+        assert_eq!(changes(&set(&[0, 1]), &set(&[])), (vec![0, 1], vec![]));
     }
 
     #[test]

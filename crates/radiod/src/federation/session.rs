@@ -274,12 +274,7 @@ pub async fn start(
     // The rooms' mocap frames, both ways (super::mocap).
     let mocap = super::mocap::start(&session, &fed, api.daemon.mocap_links(), shutdown).await?;
     let commands = super::forward::declare(&session, &fed, api).await?;
-    let fleet = api.daemon.fleet();
-    let agents: Vec<u8> = fleet
-        .names()
-        .iter()
-        .filter_map(|n| fleet.crazyflie_config(n).ok().and_then(|c| c.agent))
-        .collect();
+    let agents: Vec<u8> = fleet_agents(api).into_iter().collect();
     let remote: Vec<u8> = api
         .daemon
         .config()
@@ -320,21 +315,34 @@ pub async fn start(
         api: api.clone(),
         session,
         local: BTreeMap::new(),
+        net,
         period: Duration::from_secs(1) / config.state_rate_hz.clamp(1, 1000),
     };
     let shutdown = shutdown.clone();
     tokio::spawn(async move {
         task.run(shutdown).await;
         // Dropped after the session's close, which undeclared them already.
-        drop((tokens, states, estops, commands, fixed, mocap, net));
+        drop((tokens, states, estops, commands, fixed, mocap));
     });
     Ok(Some(fed))
+}
+
+/// The computation agents of the fleet's Crazyflies now.
+fn fleet_agents(api: &Api) -> std::collections::BTreeSet<u8> {
+    let fleet = api.daemon.fleet();
+    fleet
+        .names()
+        .iter()
+        .filter_map(|n| fleet.crazyflie_config(n).ok().and_then(|c| c.agent))
+        .collect()
 }
 
 /// One local Crazyflie's token and state publisher.
 struct Local {
     _token: LivelinessToken,
     publisher: Publisher<'static>,
+    /// Its agent number, published in its state.
+    agent: Option<u8>,
 }
 
 struct Task {
@@ -342,6 +350,9 @@ struct Task {
     api: Api,
     session: Session,
     local: BTreeMap<String, Local>,
+    /// The computation subscriptions, one per local agent (a Crazyflie added or removed at
+    /// run time adds or ends its agent's).
+    net: super::net::Net,
     period: Duration,
 }
 
@@ -402,6 +413,8 @@ impl Task {
                         Local {
                             _token: t,
                             publisher: p,
+                            // Set below, with every other's.
+                            agent: None,
                         },
                     );
                 }
@@ -410,8 +423,14 @@ impl Task {
                 }
             }
         }
+        // A name removed and added again between two changes may have a new agent.
+        let fleet = self.api.daemon.fleet();
+        for (n, l) in &mut self.local {
+            l.agent = fleet.crazyflie_config(n).ok().and_then(|c| c.agent);
+        }
         let events = self.fed.view().set_local(names);
         self.fed.log(&events);
+        self.net.follow(&fleet_agents(&self.api)).await;
     }
 
     /// Every local Crazyflie's state, as Telemetry.StreamState shows it.
@@ -430,14 +449,18 @@ impl Task {
                 .filter_map(|(n, l)| {
                     let h = fleet.session(n).ok()?;
                     let status = h.status().borrow().clone();
-                    let s = crate::server::telemetry::cf_state(
-                        n,
-                        &status,
-                        estimates.get(n),
-                        h.scheduler().now(),
-                        wall_now,
-                        battery_low_v,
-                    );
+                    let s = pb::CfState {
+                        // Other hosts' Network services name it by it.
+                        agent: l.agent.map(u32::from),
+                        ..crate::server::telemetry::cf_state(
+                            n,
+                            &status,
+                            estimates.get(n),
+                            h.scheduler().now(),
+                            wall_now,
+                            battery_low_v,
+                        )
+                    };
                     Some((l, s.encode_to_vec()))
                 })
                 .collect()

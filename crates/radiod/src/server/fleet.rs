@@ -542,6 +542,28 @@ impl Fleet for FleetService {
 }
 
 /// A Crazyflie from an AddCf request, validated.
+/// An AddCf's `agent`: in range (as the config's), and no other Crazyflie of the fleet's.
+fn add_agent(api: &Api, agent: u32) -> Result<u8, Status> {
+    let max = crate::config::validate::MAX_AGENTS;
+    let a = u8::try_from(agent)
+        .ok()
+        .filter(|a| *a < max)
+        .ok_or_else(|| {
+            Status::invalid_argument(format!("agent {agent}: an agent number is 0-{}", max - 1))
+        })?;
+    let fleet = api.daemon.fleet();
+    if let Some(n) = fleet
+        .names()
+        .into_iter()
+        .find(|n| fleet.crazyflie_config(n).is_ok_and(|c| c.agent == Some(a)))
+    {
+        return Err(Status::already_exists(format!(
+            "agent {a} is {n}'s: an agent number is unique in the fleet"
+        )));
+    }
+    Ok(a)
+}
+
 fn crazyflie_from_request(api: &Api, r: &pb::AddCfRequest) -> Result<CrazyflieConfig, Status> {
     let name_ok = !r.name.is_empty()
         && r.name.len() <= 64
@@ -571,11 +593,12 @@ fn crazyflie_from_request(api: &Api, r: &pb::AddCfRequest) -> Result<CrazyflieCo
         .or_else(|| config.crazyflies.first().cloned())
         // `Config::sim`'s Crazyflie (thesis firmware).
         .unwrap_or_else(|| crate::config::Config::sim(1).crazyflies.remove(0));
+    let agent = r.agent.map(|a| add_agent(api, a)).transpose()?;
     let mut cf = CrazyflieConfig {
         name: r.name.clone(),
         uri,
         radio: None,
-        agent: None,
+        agent,
         rigid_body: (!r.rigid_body.is_empty()).then(|| r.rigid_body.clone()),
         groups: r.groups.clone(),
         computation: crate::config::ComputationConfig::default(),
@@ -948,6 +971,33 @@ mod tests {
             .log
             .iter()
             .any(|b| b.variables.iter().any(|v| v == "sim.x")));
+    }
+
+    /// An added Crazyflie's agent: in range, and nobody else's (cf1 is agent 0 here).
+    #[tokio::test(start_paused = true)]
+    async fn an_added_crazyflies_agent_is_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let api = super::super::sim_api(1, dir.path()).await;
+        let req = |agent: Option<u32>| pb::AddCfRequest {
+            name: "cf2".into(),
+            uri: "sim://2".into(),
+            agent,
+            ..pb::AddCfRequest::default()
+        };
+        let cf = crazyflie_from_request(&api, &req(Some(5))).unwrap();
+        assert_eq!(cf.agent, Some(5));
+        assert_eq!(
+            crazyflie_from_request(&api, &req(None)).unwrap().agent,
+            None
+        );
+        let e = crazyflie_from_request(&api, &req(Some(0))).unwrap_err();
+        assert_eq!(e.code(), tonic::Code::AlreadyExists, "{e:?}");
+        assert!(e.message().contains("agent 0 is cf1's"), "{e:?}");
+        for bad in [16, 256, u32::MAX] {
+            let e = crazyflie_from_request(&api, &req(Some(bad))).unwrap_err();
+            assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+            assert!(e.message().contains("0-15"), "{e:?}");
+        }
     }
 
     /// A watcher that never reads keeps only the newest events, and the first one it reads

@@ -2,8 +2,10 @@
 //!
 //! The API names nodes by Crazyflie name; the router knows agent numbers. The map between them
 //! is each Crazyflie's `agent` in the fleet; another federated host's agent `n` (one of
-//! `[federation] agents` that no local Crazyflie has) is `agent<n>`, both ways, so a graph read
-//! from one host can be set on another (docs/federation.md, "Computation across hosts"). Link models translate as follows: `loss` and
+//! `[federation] agents` that no local Crazyflie has) is named by its Crazyflie when that
+//! host's published state gives the agent (`CfState.agent`), else `agent<n>`; both names are
+//! taken, so a graph read from one host can be set on another (docs/federation.md,
+//! "Computation across hosts"). Link models translate as follows: `loss` and
 //! `burst` map to netemu's independent and Gilbert–Elliott loss (one of them per edge; both at
 //! once is INVALID_ARGUMENT), `bandwidth_bps` to a byte token bucket over 32-byte frames whose
 //! backlog is `queue_packets` frames, and jitter may reorder (as the proto says).
@@ -36,37 +38,87 @@ impl NetworkService {
 }
 
 /// Crazyflie name ↔ agent number, from the fleet as it is now; and the agents of other
-/// federated hosts, named `agent<n>` (as the statistics name them).
+/// federated hosts, by their Crazyflie's name when its host publishes the agent in its state
+/// (`CfState.agent`), else as `agent<n>` (both names are taken).
 struct Agents {
     by_name: BTreeMap<String, u8>,
     by_agent: BTreeMap<u8, String>,
     /// `[federation] agents` that no local Crazyflie has: other hosts' (docs/federation.md,
     /// "Computation across hosts").
     remote: BTreeSet<u8>,
+    /// Other hosts' Crazyflies: name → (host, the agent its last state gave, if any).
+    remote_cfs: BTreeMap<String, (String, Option<u8>)>,
+    /// The remote agents named by a Crazyflie (the first by name when two claim one).
+    remote_by_agent: BTreeMap<u8, String>,
+}
+
+/// One remote Crazyflie for [`Agents`]: its name, host, and published agent.
+struct RemoteAgent {
+    name: String,
+    host: String,
+    agent: Option<u32>,
 }
 
 impl Agents {
     fn of(api: &Api) -> Agents {
         let fleet = api.daemon.fleet();
-        let mut by_name = BTreeMap::new();
-        let mut by_agent = BTreeMap::new();
+        let mut local = Vec::new();
         for n in fleet.names() {
             if let Some(a) = fleet.crazyflie_config(&n).ok().and_then(|c| c.agent) {
-                by_name.insert(n.clone(), a);
-                by_agent.insert(a, n);
+                local.push((n, a));
             }
         }
-        let remote = api
-            .daemon
-            .config()
-            .network_agents()
-            .into_iter()
+        let remotes: Vec<RemoteAgent> = api
+            .federation
+            .get()
+            .map(|f| {
+                f.view()
+                    .remotes(f.now())
+                    .into_iter()
+                    .map(|r| RemoteAgent {
+                        agent: r.state.as_ref().and_then(|s| s.agent),
+                        name: r.name,
+                        host: r.host,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        Agents::new(local, &api.daemon.config().network_agents(), remotes)
+    }
+
+    /// From this host's `(name, agent)`s, the network's agents (the lab's under
+    /// federation) and the other hosts' Crazyflies (pure, for the tests).
+    fn new(local: Vec<(String, u8)>, network: &[u8], remotes: Vec<RemoteAgent>) -> Agents {
+        let mut by_name = BTreeMap::new();
+        let mut by_agent = BTreeMap::new();
+        for (n, a) in local {
+            by_agent.insert(a, n.clone());
+            by_name.insert(n, a);
+        }
+        let remote: BTreeSet<u8> = network
+            .iter()
+            .copied()
             .filter(|a| !by_agent.contains_key(a))
             .collect();
+        let mut remote_cfs = BTreeMap::new();
+        let mut remote_by_agent = BTreeMap::new();
+        for r in remotes {
+            if by_name.contains_key(&r.name) {
+                continue;
+            }
+            // An agent number beyond u8 is no agent of any network.
+            let agent = r.agent.and_then(|a| u8::try_from(a).ok());
+            if let Some(a) = agent.filter(|a| remote.contains(a)) {
+                remote_by_agent.entry(a).or_insert_with(|| r.name.clone());
+            }
+            remote_cfs.insert(r.name, (r.host, agent));
+        }
         Agents {
             by_name,
             by_agent,
             remote,
+            remote_cfs,
+            remote_by_agent,
         }
     }
 
@@ -79,11 +131,25 @@ impl Agents {
         if let Some(&a) = self.by_name.get(name) {
             return Ok(a);
         }
+        if let Some((host, agent)) = self.remote_cfs.get(name) {
+            return match agent {
+                Some(a) if self.remote.contains(a) => Ok(*a),
+                Some(a) => Err(Status::not_found(format!(
+                    "{field}: {name:?} is radiod host {host:?}'s agent {a}, which is not one of \
+                     this host's `[federation] agents` (give every host the same list)"
+                ))),
+                None => Err(Status::not_found(format!(
+                    "{field}: {name:?} is radiod host {host:?}'s and has no agent number (or \
+                     its host's state has not said it yet): it is no agent of the network"
+                ))),
+            };
+        }
         match remote_agent(name) {
             Some(a) if self.remote.contains(&a) => Ok(a),
             _ => Err(Status::not_found(format!(
-                "{field}: {name:?} is not an agent of the network (no such Crazyflie, or it has \
-                 no `agent`; another host's agent is `agent<n>`, n in `[federation] agents`)"
+                "{field}: {name:?} is not an agent of the network (no such Crazyflie on any \
+                 host, or it has no `agent`; another host's agent n is also `agent<n>`, n in \
+                 `[federation] agents`)"
             ))),
         }
     }
@@ -91,6 +157,7 @@ impl Agents {
     fn name(&self, agent: u8) -> String {
         self.by_agent
             .get(&agent)
+            .or_else(|| self.remote_by_agent.get(&agent))
             .cloned()
             .unwrap_or_else(|| format!("agent{agent}"))
     }
@@ -483,6 +550,58 @@ mod tests {
         ] {
             assert_eq!(remote_agent(bad), None, "{bad}");
         }
+    }
+
+    #[test]
+    fn another_hosts_crazyflie_is_named_by_its_published_agent() {
+        let remote = |name: &str, host: &str, agent: Option<u32>| RemoteAgent {
+            name: name.into(),
+            host: host.into(),
+            agent,
+        };
+        // This host flies cf1 (agent 0); the lab's agents are 0-3. b's cf3 said agent 2, its
+        // cf9 said none; c's cf4 said agent 7 (not in this host's list); c's cf5 claims
+        // agent 2 too (b's cf3 keeps the name, first by name); a remote "cf1" is this
+        // host's name and stays local.
+        let a = Agents::new(
+            vec![("cf1".into(), 0)],
+            &[0, 1, 2, 3],
+            vec![
+                remote("cf3", "b", Some(2)),
+                remote("cf9", "b", None),
+                remote("cf4", "c", Some(7)),
+                remote("cf5", "c", Some(2)),
+                remote("cf1", "c", Some(3)),
+                remote("cfx", "c", Some(300)),
+            ],
+        );
+        assert_eq!(a.agent("cf1", "src").unwrap(), 0);
+        assert_eq!(a.agent("cf3", "src").unwrap(), 2);
+        assert_eq!(a.agent("cf5", "src").unwrap(), 2);
+        assert_eq!(a.agent("agent2", "src").unwrap(), 2);
+        assert_eq!(a.agent("agent3", "src").unwrap(), 3);
+        assert_eq!(
+            (a.name(0), a.name(1), a.name(2), a.name(3)),
+            ("cf1".into(), "agent1".into(), "cf3".into(), "agent3".into())
+        );
+        let e = a.agent("cf9", "dst").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::NotFound, "{e:?}");
+        assert!(
+            e.message().contains("host \"b\"'s and has no agent"),
+            "{e:?}"
+        );
+        let e = a.agent("cf4", "dst").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::NotFound, "{e:?}");
+        assert!(
+            e.message().contains("agent 7, which is not one of"),
+            "{e:?}"
+        );
+        for unknown in ["cf8", "agent9", "agent0x", "cfx"] {
+            let e = a.agent(unknown, "dst").unwrap_err();
+            assert_eq!(e.code(), tonic::Code::NotFound, "{unknown}: {e:?}");
+        }
+        let e = a.agent("", "dst").unwrap_err();
+        assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
     }
 
     #[test]

@@ -247,6 +247,8 @@ pub fn cf_state(
         battery: h.battery,
         setpoint,
         link: h.link,
+        // The caller's: the fleet's config knows it, not the session's status.
+        agent: None,
     }
 }
 
@@ -254,7 +256,8 @@ pub fn cf_state(
 struct Sampler {
     api: Api,
     selection: Selection,
-    handles: Vec<(String, SessionHandle)>,
+    /// Each selected Crazyflie's session and agent number.
+    handles: Vec<(String, SessionHandle, Option<u8>)>,
     estimates: Estimates,
 }
 
@@ -264,7 +267,11 @@ impl Sampler {
         let fleet = self.api.daemon.fleet();
         self.handles = names
             .into_iter()
-            .filter_map(|n| fleet.session(&n).ok().map(|h| (n, h)))
+            .filter_map(|n| {
+                let h = fleet.session(&n).ok()?;
+                let agent = fleet.crazyflie_config(&n).ok().and_then(|c| c.agent);
+                Some((n, h, agent))
+            })
             .collect();
     }
 
@@ -278,17 +285,20 @@ impl Sampler {
         let states = self
             .handles
             .iter()
-            .map(|(n, h)| {
+            .map(|(n, h, agent)| {
                 let status = h.status();
                 let s = status.borrow();
-                cf_state(
-                    n,
-                    &s,
-                    estimates.get(n),
-                    h.scheduler().now(),
-                    wall_now,
-                    battery_low_v,
-                )
+                pb::CfState {
+                    agent: agent.map(u32::from),
+                    ..cf_state(
+                        n,
+                        &s,
+                        estimates.get(n),
+                        h.scheduler().now(),
+                        wall_now,
+                        battery_low_v,
+                    )
+                }
             })
             .collect();
         pb::StreamStateResponse {

@@ -558,12 +558,20 @@ class AddCfRequest(_message.Message):
     URI_FIELD_NUMBER: _builtins.int
     RIGID_BODY_FIELD_NUMBER: _builtins.int
     GROUPS_FIELD_NUMBER: _builtins.int
+    AGENT_FIELD_NUMBER: _builtins.int
     name: _builtins.str
     """Unique name (see Cf.name)."""
     uri: _builtins.str
     """Radio URI (see Cf.uri)."""
     rigid_body: _builtins.str
     """Motion-capture rigid body name; may be empty."""
+    agent: _builtins.int
+    """Its agent number in the distributed computation (0-15, unique in the fleet, and in a
+    federated lab one of `[federation] agents`); unset: it takes no part in the network.
+    Under federation its host then takes the agent's packets from the other hosts
+    (docs/federation.md, "Computation across hosts"). Out of range or taken:
+    INVALID_ARGUMENT / ALREADY_EXISTS.
+    """
     @_builtins.property
     def groups(self) -> _containers.RepeatedScalarFieldContainer[_builtins.str]:
         """Groups to put it in; a group that does not exist yet is created."""
@@ -575,12 +583,15 @@ class AddCfRequest(_message.Message):
         uri: _builtins.str = ...,
         rigid_body: _builtins.str = ...,
         groups: _abc.Iterable[_builtins.str] | None = ...,
+        agent: _builtins.int | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _Never  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["groups", b"groups", "name", b"name", "rigid_body", b"rigid_body", "uri", b"uri"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "groups", b"groups", "name", b"name", "rigid_body", b"rigid_body", "uri", b"uri"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
-    def WhichOneof(self, oneof_group: _Never) -> None: ...
+    _WhichOneofReturnType__agent: _TypeAlias = _typing.Literal["agent"]  # noqa: Y015
+    _WhichOneofArgType__agent: _TypeAlias = _typing.Literal["_agent", b"_agent"]  # noqa: Y015
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__agent) -> _WhichOneofReturnType__agent | None: ...
 
 Global___AddCfRequest: _TypeAlias = AddCfRequest  # noqa: Y015
 

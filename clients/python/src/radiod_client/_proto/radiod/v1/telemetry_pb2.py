@@ -27,7 +27,7 @@ from radiod_client._proto.radiod.v1 import common_pb2 as radiod_dot_v1_dot_commo
 from radiod_client._proto.radiod.v1 import setpoint_pb2 as radiod_dot_v1_dot_setpoint__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19radiod/v1/telemetry.proto\x12\tradiod.v1\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\x1a\x18radiod/v1/setpoint.proto\"\xc8\x02\n\x07\x43\x66State\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12%\n\x05state\x18\x02 \x01(\x0e\x32\x16.radiod.v1.FlightState\x12\x1d\n\x04pose\x18\x03 \x01(\x0b\x32\x0f.radiod.v1.Pose\x12-\n\tpose_time\x18\x04 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12$\n\x08velocity\x18\x05 \x01(\x0b\x32\x12.radiod.v1.Vector3\x12%\n\x08\x61ttitude\x18\x06 \x01(\x0b\x32\x13.radiod.v1.Attitude\x12#\n\x07\x62\x61ttery\x18\x07 \x01(\x0b\x32\x12.radiod.v1.Battery\x12%\n\x08setpoint\x18\x08 \x01(\x0b\x32\x13.radiod.v1.Setpoint\x12#\n\x04link\x18\t \x01(\x0b\x32\x15.radiod.v1.LinkHealth\"H\n\x12StreamStateRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x0f\n\x07rate_hz\x18\x02 \x01(\r\"t\n\x13StreamStateResponse\x12(\n\x04time\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\"\n\x06states\x18\x02 \x03(\x0b\x32\x12.radiod.v1.CfState\x12\x0f\n\x07\x64ropped\x18\x03 \x01(\x04\x32[\n\tTelemetry\x12N\n\x0bStreamState\x12\x1d.radiod.v1.StreamStateRequest\x1a\x1e.radiod.v1.StreamStateResponse0\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x19radiod/v1/telemetry.proto\x12\tradiod.v1\x1a\x1fgoogle/protobuf/timestamp.proto\x1a\x16radiod/v1/common.proto\x1a\x18radiod/v1/setpoint.proto\"\xe6\x02\n\x07\x43\x66State\x12\n\n\x02\x63\x66\x18\x01 \x01(\t\x12%\n\x05state\x18\x02 \x01(\x0e\x32\x16.radiod.v1.FlightState\x12\x1d\n\x04pose\x18\x03 \x01(\x0b\x32\x0f.radiod.v1.Pose\x12-\n\tpose_time\x18\x04 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12$\n\x08velocity\x18\x05 \x01(\x0b\x32\x12.radiod.v1.Vector3\x12%\n\x08\x61ttitude\x18\x06 \x01(\x0b\x32\x13.radiod.v1.Attitude\x12#\n\x07\x62\x61ttery\x18\x07 \x01(\x0b\x32\x12.radiod.v1.Battery\x12%\n\x08setpoint\x18\x08 \x01(\x0b\x32\x13.radiod.v1.Setpoint\x12#\n\x04link\x18\t \x01(\x0b\x32\x15.radiod.v1.LinkHealth\x12\x12\n\x05\x61gent\x18\n \x01(\rH\x00\x88\x01\x01\x42\x08\n\x06_agent\"H\n\x12StreamStateRequest\x12!\n\x06target\x18\x01 \x01(\x0b\x32\x11.radiod.v1.Target\x12\x0f\n\x07rate_hz\x18\x02 \x01(\r\"t\n\x13StreamStateResponse\x12(\n\x04time\x18\x01 \x01(\x0b\x32\x1a.google.protobuf.Timestamp\x12\"\n\x06states\x18\x02 \x03(\x0b\x32\x12.radiod.v1.CfState\x12\x0f\n\x07\x64ropped\x18\x03 \x01(\x04\x32[\n\tTelemetry\x12N\n\x0bStreamState\x12\x1d.radiod.v1.StreamStateRequest\x1a\x1e.radiod.v1.StreamStateResponse0\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -35,11 +35,11 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'radiod.v1.telemetry_pb2', _
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_CFSTATE']._serialized_start=124
-  _globals['_CFSTATE']._serialized_end=452
-  _globals['_STREAMSTATEREQUEST']._serialized_start=454
-  _globals['_STREAMSTATEREQUEST']._serialized_end=526
-  _globals['_STREAMSTATERESPONSE']._serialized_start=528
-  _globals['_STREAMSTATERESPONSE']._serialized_end=644
-  _globals['_TELEMETRY']._serialized_start=646
-  _globals['_TELEMETRY']._serialized_end=737
+  _globals['_CFSTATE']._serialized_end=482
+  _globals['_STREAMSTATEREQUEST']._serialized_start=484
+  _globals['_STREAMSTATEREQUEST']._serialized_end=556
+  _globals['_STREAMSTATERESPONSE']._serialized_start=558
+  _globals['_STREAMSTATERESPONSE']._serialized_end=674
+  _globals['_TELEMETRY']._serialized_start=676
+  _globals['_TELEMETRY']._serialized_end=767
 # @@protoc_insertion_point(module_scope)

@@ -41,10 +41,17 @@ class CfState(_message.Message):
     BATTERY_FIELD_NUMBER: _builtins.int
     SETPOINT_FIELD_NUMBER: _builtins.int
     LINK_FIELD_NUMBER: _builtins.int
+    AGENT_FIELD_NUMBER: _builtins.int
     cf: _builtins.str
     """The Crazyflie."""
     state: _common_pb2.FlightState.ValueType
     """Session state."""
+    agent: _builtins.int
+    """Its agent number in the distributed computation (0-15), as its host's fleet gives it
+    (the config, or Fleet.AddCf); unset when it has none. Federated hosts name another
+    host's agent by its Crazyflie from this (docs/federation.md, "Computation across
+    hosts").
+    """
     @_builtins.property
     def pose(self) -> _common_pb2.Pose:
         """Pose from motion capture, mocap world frame, z up, metres (or the local frame, when on).
@@ -87,12 +94,15 @@ class CfState(_message.Message):
         battery: _common_pb2.Battery | None = ...,
         setpoint: _setpoint_pb2.Setpoint | None = ...,
         link: _common_pb2.LinkHealth | None = ...,
+        agent: _builtins.int | None = ...,
     ) -> None: ...
-    _HasFieldArgType: _TypeAlias = _typing.Literal["attitude", b"attitude", "battery", b"battery", "link", b"link", "pose", b"pose", "pose_time", b"pose_time", "setpoint", b"setpoint", "velocity", b"velocity"]  # noqa: Y015
+    _HasFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "attitude", b"attitude", "battery", b"battery", "link", b"link", "pose", b"pose", "pose_time", b"pose_time", "setpoint", b"setpoint", "velocity", b"velocity"]  # noqa: Y015
     def HasField(self, field_name: _HasFieldArgType) -> _builtins.bool: ...
-    _ClearFieldArgType: _TypeAlias = _typing.Literal["attitude", b"attitude", "battery", b"battery", "cf", b"cf", "link", b"link", "pose", b"pose", "pose_time", b"pose_time", "setpoint", b"setpoint", "state", b"state", "velocity", b"velocity"]  # noqa: Y015
+    _ClearFieldArgType: _TypeAlias = _typing.Literal["_agent", b"_agent", "agent", b"agent", "attitude", b"attitude", "battery", b"battery", "cf", b"cf", "link", b"link", "pose", b"pose", "pose_time", b"pose_time", "setpoint", b"setpoint", "state", b"state", "velocity", b"velocity"]  # noqa: Y015
     def ClearField(self, field_name: _ClearFieldArgType) -> None: ...
-    def WhichOneof(self, oneof_group: _Never) -> None: ...
+    _WhichOneofReturnType__agent: _TypeAlias = _typing.Literal["agent"]  # noqa: Y015
+    _WhichOneofArgType__agent: _TypeAlias = _typing.Literal["_agent", b"_agent"]  # noqa: Y015
+    def WhichOneof(self, oneof_group: _WhichOneofArgType__agent) -> _WhichOneofReturnType__agent | None: ...
 
 Global___CfState: _TypeAlias = CfState  # noqa: Y015
 
