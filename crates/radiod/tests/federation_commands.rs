@@ -5,9 +5,12 @@
 //! refused, naming c; land, renew and release go through a; when b, which forwarded a lease's
 //! KeepAlive heartbeats, is killed, c's own expiry ends the lease and lands cf3; when c is killed, a answers
 //! its vehicle's commands UNAVAILABLE within the bound. On the way: a parameter written and
-//! read through a under c's lease (refused without it), a write naming two hosts' vehicles and
-//! a setpoint stream for cf3 refused on a, and the lease listed lab-wide on a and b as c's
-//! (and, once b and c are gone, a's list names them unreachable).
+//! read through a under c's lease (refused without it), a write naming two hosts' vehicles
+//! split (c's part done and a's refused under c's lease alone, both done with a lease per
+//! host), a lease naming both and a setpoint stream for cf3 refused on a, and the lease listed
+//! lab-wide on a and b as c's (and, once b and c are gone, a's list names them unreachable).
+//! a and c publish one mocap room (`--sim-mocap-room main`), the one-publisher alarm; b's is
+//! its own (`sim-b`), with none.
 #![cfg(all(feature = "sim", feature = "federation"))]
 
 #[path = "common/fed.rs"]
@@ -78,6 +81,17 @@ async fn until_state(hosts: &[&Host], name: &str, want: &[pb::FlightState], with
     }
 }
 
+/// The rooms `h` publishes, with their counters and alarms.
+async fn publishers(h: &Host) -> Vec<pb::MocapPublisher> {
+    h.fleet()
+        .await
+        .list_cfs(pb::ListCfsRequest::default())
+        .await
+        .unwrap()
+        .into_inner()
+        .mocap_publishers
+}
+
 async fn takeoff(f: &mut Flights, lease_id: &str) -> Result<pb::TakeoffResponse, tonic::Status> {
     f.takeoff(pb::TakeoffRequest {
         target: names(&["cf3"]),
@@ -93,29 +107,31 @@ async fn takeoff(f: &mut Flights, lease_id: &str) -> Result<pb::TakeoffResponse,
 async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lease() {
     use pb::FlightState as S;
     let dir = tempfile::tempdir().unwrap();
-    let a = Host::start(dir.path(), "a", 1, 1, &[]);
+    // a and c name one room for their simulated mocap; b's is its own (`sim-b`).
+    let shared = ["--no-uwb", "--sim-mocap-room", "main"];
+    let a = Host::start_with(dir.path(), "a", 1, 1, &[], &shared);
     let b = Host::start(dir.path(), "b", 2, 1, &[&a.zenoh]);
-    let c = Host::start(dir.path(), "c", 3, 1, &[&a.zenoh, &b.zenoh]);
+    let c = Host::start_with(dir.path(), "c", 3, 1, &[&a.zenoh, &b.zenoh], &shared);
     until(
         &[&a, &b, &c],
         Duration::from_secs(60),
-        "cf3 READY on every host",
-        |_, cfs| cfs.len() == 3 && state_of(cfs, "cf3") == Some(S::Ready),
+        "cf1 and cf3 READY on every host",
+        |_, cfs| {
+            cfs.len() == 3
+                && state_of(cfs, "cf1") == Some(S::Ready)
+                && state_of(cfs, "cf3") == Some(S::Ready)
+        },
     )
     .await;
 
-    // Each simulated host publishes its own room "main": three publishers of one room, the
-    // alarm on a, with a's publisher counters (docs/federation.md, "One publisher per room").
-    let mut fleet_a = a.fleet().await;
+    // Two hosts publishing room "main" are an alarm on a, with a's publisher counters; b's
+    // simulated world is a room of its own and raises none (docs/federation.md, "One
+    // publisher per room").
     let t0 = Instant::now();
     let publisher = loop {
-        let r = fleet_a
-            .list_cfs(pb::ListCfsRequest::default())
-            .await
-            .unwrap();
-        let p = r.into_inner().mocap_publishers;
+        let p = publishers(&a).await;
         if p.first()
-            .is_some_and(|p| p.conflict_hosts.len() == 3 && p.published > 0)
+            .is_some_and(|p| p.conflict_hosts.len() == 2 && p.published > 0)
         {
             break p;
         }
@@ -128,12 +144,22 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     };
     assert_eq!(publisher.len(), 1, "{publisher:?}");
     assert_eq!(publisher[0].room, "main");
-    assert_eq!(publisher[0].conflict_hosts, ["a", "b", "c"]);
+    assert_eq!(publisher[0].conflict_hosts, ["a", "c"]);
     assert!(
-        plain(&a.log_text()).contains("room main's mocap is published by radiod hosts"),
+        plain(&a.log_text()).contains("room main's mocap is published by radiod hosts a, c"),
         "{}",
         a.log_text()
     );
+    // b, whose room nobody else publishes, has no alarm of its own (it logs a and c's, as
+    // every host that sees it does).
+    let own = publishers(&b).await;
+    assert_eq!(own.len(), 1, "{own:?}");
+    assert_eq!(own[0].room, "sim-b");
+    assert!(own[0].conflict_hosts.is_empty(), "{own:?}");
+    for h in [&a, &b, &c] {
+        let log = plain(&h.log_text());
+        assert!(!log.contains("room sim-"), "{}: {log}", h.name);
+    }
 
     // A lease for c's cf3 acquired on a is c's: a second client on b is refused by c.
     let mut lease_a = Leases::new(a.channel().await);
@@ -181,18 +207,87 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     });
     assert_eq!((echoed, got), (written, written));
 
-    // Refused, not forwarded: a write naming vehicles of two hosts, and a setpoint stream
-    // for another host's vehicle (each names the hosts to send it to).
+    // A write naming vehicles of two hosts is split, one part per host. Under c's lease
+    // only, c's part is done and a's refused: the error says which (docs/federation.md,
+    // "Several hosts' vehicles in one request").
+    let write = |lease_id: &str, value: f64| pb::SetParamsRequest {
+        target: names(&["cf1", "cf3"]),
+        lease_id: lease_id.into(),
+        assignments: vec![pb::ParamAssignment {
+            name: "hlCommander.vtoff".into(),
+            value: Some(pb::ParamValue {
+                kind: Some(pb::param_value::Kind::Real(value)),
+            }),
+        }],
+    };
     let e = params_a
-        .set_params(pb::SetParamsRequest {
+        .set_params(write(&lease.lease_id, 0.6))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+    assert!(
+        e.message()
+            .contains("done for cf3 (radiod host \"c\"); failed for cf1 (this host)"),
+        "{e:?}"
+    );
+    // With a lease per host, comma-separated, both parts are done.
+    let mine = lease_a
+        .acquire_lease(pb::AcquireLeaseRequest {
+            target: names(&["cf1"]),
+            holder: "alice via a".into(),
+            ttl: secs(60),
+            end_action: pb::LeaseEndAction::Land as i32,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .lease
+        .unwrap();
+    let both = format!("{},{}", mine.lease_id, lease.lease_id);
+    let r = params_a
+        .set_params(write(&both, 0.65))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.names, ["cf1", "cf3"]);
+    for cf in ["cf1", "cf3"] {
+        let got = params_a
+            .get_param(pb::GetParamRequest {
+                cf: cf.into(),
+                name: "hlCommander.vtoff".into(),
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .value;
+        let want = pb::ParamValue {
+            kind: Some(pb::param_value::Kind::Real(f64::from(0.65f32))),
+        };
+        assert_eq!(got, Some(want), "{cf}");
+    }
+    lease_a
+        .release_lease(pb::ReleaseLeaseRequest {
+            lease_id: mine.lease_id.clone(),
+            ..Default::default()
+        })
+        .await
+        .unwrap();
+    // A lease naming two hosts' vehicles is still refused, saying how to hold both.
+    let e = lease_a
+        .acquire_lease(pb::AcquireLeaseRequest {
             target: names(&["cf1", "cf3"]),
-            lease_id: lease.lease_id.clone(),
+            holder: "alice via a".into(),
+            ttl: secs(60),
             ..Default::default()
         })
         .await
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     assert!(e.message().contains("c: cf3"), "{e:?}");
+
+    // Refused, not forwarded: a setpoint stream for another host's vehicle (it names the
+    // host to send it to).
     let setpoint = pb::StreamSetpointsRequest {
         cf: "cf3".into(),
         lease_id: lease.lease_id.clone(),
@@ -370,4 +465,59 @@ async fn a_host_that_refuses_its_flags_fails_the_wait_for_it_with_its_exit_statu
     let dir = tempfile::tempdir().unwrap();
     let h = Host::start_with(dir.path(), "x", 1, 1, &[], &["--no-uwb", "--no-uwb"]);
     h.fleet().await;
+}
+
+/// The cost of forwarding, measured (docs/BENCHMARKS.md, "Across federated hosts"): N
+/// `GetComputation` calls for c's cf3 sent to a (forwarded to c over Zenoh) against the same
+/// call sent to c itself, one after the other in turn so that both see the same load; p50,
+/// p99 and max of each. Not a test: `cargo test -p radiod --test federation_commands --
+/// --ignored --nocapture measure_forwarded_command_latency` (`FEDCMD_N`, default 500).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[ignore = "a measurement: run by hand, on an idle machine"]
+async fn measure_forwarded_command_latency() {
+    let n: usize = std::env::var("FEDCMD_N")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(500);
+    let dir = tempfile::tempdir().unwrap();
+    let a = Host::start(dir.path(), "a", 1, 1, &[]);
+    let c = Host::start(dir.path(), "c", 3, 1, &[&a.zenoh]);
+    until(
+        &[&a, &c],
+        Duration::from_secs(60),
+        "cf3 READY on a and c",
+        |_, cfs| cfs.len() == 2 && state_of(cfs, "cf3") == Some(pb::FlightState::Ready),
+    )
+    .await;
+    let mut via_a = pb::computation_client::ComputationClient::new(a.channel().await);
+    let mut on_c = pb::computation_client::ComputationClient::new(c.channel().await);
+    let ask = || pb::GetComputationRequest { cf: "cf3".into() };
+    // Warm-up: connections, Zenoh routes, the service's first call.
+    for _ in 0..20 {
+        via_a.get_computation(ask()).await.unwrap();
+        on_c.get_computation(ask()).await.unwrap();
+    }
+    let (mut forwarded, mut direct) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for _ in 0..n {
+        let t = Instant::now();
+        let far = via_a.get_computation(ask()).await.unwrap().into_inner();
+        forwarded.push(t.elapsed());
+        let t = Instant::now();
+        let near = on_c.get_computation(ask()).await.unwrap().into_inner();
+        direct.push(t.elapsed());
+        assert_eq!(far, near);
+    }
+    let stats = |v: &mut Vec<Duration>| {
+        v.sort();
+        let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize].as_secs_f64() * 1e3;
+        format!(
+            "p50 {:.3} ms, p99 {:.3} ms, max {:.3} ms",
+            q(0.5),
+            q(0.99),
+            q(1.0)
+        )
+    };
+    println!("{n} GetComputation for c's cf3:");
+    println!("  sent to a, forwarded to c: {}", stats(&mut forwarded));
+    println!("  sent to c directly:        {}", stats(&mut direct));
 }

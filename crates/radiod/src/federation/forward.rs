@@ -34,7 +34,7 @@
 // The refusals are the gRPC API's own `Status`, returned by value as everywhere in `server`.
 #![allow(clippy::result_large_err)]
 
-use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
@@ -198,19 +198,35 @@ impl Forwarding {
     }
 }
 
+/// The names of a target by the host that flies them: `None` is here (this host's, and
+/// names no host flies, which this host's own checks refuse), each in the target's order
+/// without repeats; here first, then the other hosts by name.
+pub fn parts(
+    local: &[String],
+    owner_of: impl Fn(&str) -> Option<String>,
+    names: &[String],
+) -> BTreeMap<Option<String>, Vec<String>> {
+    let mut by_host: BTreeMap<Option<String>, Vec<String>> = BTreeMap::new();
+    for n in names {
+        let to = if local.contains(n) { None } else { owner_of(n) };
+        let part = by_host.entry(to).or_default();
+        if !part.contains(n) {
+            part.push(n.clone());
+        }
+    }
+    by_host
+}
+
 /// Where a command naming `names` goes: `None` is here (every name is here, or unknown
 /// anywhere, which this host's own checks refuse), `Some(owner)` when every one is `owner`'s.
-/// Names of several hosts are FAILED_PRECONDITION.
+/// Names of several hosts are FAILED_PRECONDITION (a lease covers one host's vehicles; the
+/// commands that can be split go through [`forwarded_split`] instead).
 pub fn route(
     local: &[String],
     owner_of: impl Fn(&str) -> Option<String>,
     names: &[String],
 ) -> Result<Option<String>, Status> {
-    let mut by_host: BTreeMap<Option<String>, BTreeSet<&str>> = BTreeMap::new();
-    for n in names {
-        let to = if local.contains(n) { None } else { owner_of(n) };
-        by_host.entry(to).or_default().insert(n.as_str());
-    }
+    let by_host = parts(local, owner_of, names);
     match by_host.len() {
         0 => Ok(None),
         1 => Ok(by_host.into_keys().next().flatten()),
@@ -219,12 +235,13 @@ pub fn route(
                 .iter()
                 .map(|(h, ns)| {
                     let h = h.as_deref().unwrap_or("this host");
-                    format!("{h}: {}", ns.iter().copied().collect::<Vec<_>>().join(", "))
+                    format!("{h}: {}", ns.join(", "))
                 })
                 .collect();
             Err(Status::failed_precondition(format!(
-                "the target names Crazyflies of several radiod hosts ({}): a command or lease \
-                 covers one host's vehicles; send one per host",
+                "the target names Crazyflies of several radiod hosts ({}): a lease covers one \
+                 host's vehicles; acquire one per host (a command naming several hosts' \
+                 vehicles takes them all in its lease_id, comma-separated)",
                 parts.join("; ")
             )))
         }
@@ -309,24 +326,11 @@ where
     forwarded(api, request, &[cf.to_owned()], method).await
 }
 
-/// [`forwarded`] for a request whose `target` names the Crazyflies.
-pub async fn forwarded_target<Q, R>(
-    api: &Api,
-    request: &Request<Q>,
-    target: Option<&pb::Target>,
-    method: Method,
-) -> Result<Option<R>, Status>
-where
-    Q: prost::Message,
-    R: prost::Message + Default,
-{
-    forwarded(api, request, &target_names(target), method).await
-}
-
 /// The guard a forwarded gRPC method opens with: when the request is another host's to serve,
 /// the method returns the owner's answer (or its status) from here. `cf` reads the Crazyflie
-/// from the request's `cf` field ([`forwarded_cf`]), `target` from its `target`
-/// ([`forwarded_target`]); the last word names the [`Method`].
+/// from the request's `cf` field ([`forwarded_cf`]), `target` from its `target`, split by
+/// owner when it names several hosts' vehicles ([`forwarded_split`]); the last word names the
+/// [`Method`].
 ///
 /// ```ignore
 /// forward_or_return!(self.api, request, cf, GetParam);
@@ -345,10 +349,9 @@ macro_rules! forward_or_return {
         }
     };
     ($api:expr, $request:ident, target, $method:ident) => {
-        if let Some(r) = $crate::federation::forward::forwarded_target(
+        if let Some(r) = $crate::federation::forward::forwarded_split(
             &$api,
             &$request,
-            $request.get_ref().target.as_ref(),
             $crate::federation::forward::Method::$method,
         )
         .await?
@@ -358,6 +361,236 @@ macro_rules! forward_or_return {
     };
 }
 pub(crate) use forward_or_return;
+
+/// A command whose target may name several hosts' vehicles: it is split into one request per
+/// host, each naming that host's part, with the lease of that host ([`Split::part`]).
+pub trait Split: prost::Message + Default + Clone {
+    fn target_names(&self) -> Vec<String>;
+    fn lease_id(&self) -> &str;
+    /// This request for `names` only, under `lease_id`.
+    fn part(&self, names: Vec<String>, lease_id: String) -> Self;
+}
+
+/// The answer of a split command: the names it acted on.
+pub trait Names: prost::Message + Default {
+    fn names(&self) -> &[String];
+    fn from_names(names: Vec<String>) -> Self;
+}
+
+macro_rules! split {
+    ($($q:ident => $r:ident,)*) => {
+        $(
+            impl Split for pb::$q {
+                fn target_names(&self) -> Vec<String> {
+                    target_names(self.target.as_ref())
+                }
+                fn lease_id(&self) -> &str {
+                    &self.lease_id
+                }
+                fn part(&self, names: Vec<String>, lease_id: String) -> Self {
+                    pb::$q {
+                        target: Some(pb::Target {
+                            selector: Some(pb::target::Selector::Names(pb::CfNames { names })),
+                        }),
+                        lease_id,
+                        ..self.clone()
+                    }
+                }
+            }
+            impl Names for pb::$r {
+                fn names(&self) -> &[String] {
+                    &self.names
+                }
+                fn from_names(names: Vec<String>) -> Self {
+                    pb::$r { names }
+                }
+            }
+        )*
+    };
+}
+
+split! {
+    ArmRequest => ArmResponse,
+    TakeoffRequest => TakeoffResponse,
+    LandRequest => LandResponse,
+    SetLocalFrameRequest => SetLocalFrameResponse,
+    SetPidGainsRequest => SetPidGainsResponse,
+    SetSgsfGainsRequest => SetSgsfGainsResponse,
+    SelectControllerRequest => SelectControllerResponse,
+    SetThrustControllerRequest => SetThrustControllerResponse,
+    SetComputationEnabledRequest => SetComputationEnabledResponse,
+    SetComputationRateRequest => SetComputationRateResponse,
+    SetComputationEncodingRequest => SetComputationEncodingResponse,
+    SetBiasEstimationRequest => SetBiasEstimationResponse,
+    SetParamsRequest => SetParamsResponse,
+}
+
+/// The lease a part for `host` (`None`: here) is sent with. One lease id goes to every part
+/// as it is (each owner checks it against its own table). A comma-separated list gives each
+/// part the listed id its host issued: here, one in this host's table (`is_local`); another
+/// host, one this host passed on from it (`issued_by`). A part none of the listed ids is
+/// known for gets the one id known for no host, or else the whole list (its owner then
+/// refuses it, naming the lease).
+pub fn lease_for(
+    lease_id: &str,
+    host: Option<&str>,
+    is_local: impl Fn(&str) -> bool,
+    issued_by: impl Fn(&str) -> Option<String>,
+) -> String {
+    let ids: Vec<&str> = lease_id
+        .split(',')
+        .map(str::trim)
+        .filter(|i| !i.is_empty())
+        .collect();
+    if ids.len() <= 1 {
+        return ids.first().map_or_else(String::new, |i| (*i).to_owned());
+    }
+    let whose = |id: &str| {
+        if is_local(id) {
+            Some(None)
+        } else {
+            issued_by(id).map(Some)
+        }
+    };
+    let want = Some(host.map(str::to_owned));
+    if let Some(id) = ids.iter().find(|id| whose(id) == want) {
+        return (*id).to_owned();
+    }
+    let unknown: Vec<&str> = ids.iter().copied().filter(|i| whose(i).is_none()).collect();
+    match unknown.as_slice() {
+        [one] => (*one).to_owned(),
+        _ => lease_id.to_owned(),
+    }
+}
+
+/// One part of a split command: its host (`None`: here), the names it gave, and the names
+/// the host acted on or its status.
+pub type PartOutcome = (Option<String>, Vec<String>, Result<Vec<String>, Status>);
+
+/// How a split command went, from each part's outcome. Every part done: the names acted on,
+/// this host's first. Any part failed: that status (the first failed part's code), its
+/// message saying per host what was done and what failed, so that a client never takes a
+/// refusal for "nothing happened" nor a success for "everything happened". Nothing done is
+/// undone: a part that was done stays done (a vehicle that took off flies, under its lease).
+pub fn split_outcome(results: Vec<PartOutcome>, what: &str) -> Result<Vec<String>, Status> {
+    let host = |h: &Option<String>| {
+        h.as_deref()
+            .map_or_else(|| "this host".to_owned(), |h| format!("radiod host {h:?}"))
+    };
+    let mut done = Vec::new();
+    let mut done_parts = Vec::new();
+    let mut failed = Vec::new();
+    let mut code = None;
+    for (h, names, r) in results {
+        match r {
+            Ok(n) => {
+                done_parts.push(format!("{} ({})", n.join(", "), host(&h)));
+                done.extend(n);
+            }
+            Err(s) => {
+                code.get_or_insert(s.code());
+                failed.push(format!(
+                    "{} ({}): {}",
+                    names.join(", "),
+                    host(&h),
+                    s.message()
+                ));
+            }
+        }
+    }
+    match code {
+        None => Ok(done),
+        Some(code) => {
+            let done = if done_parts.is_empty() {
+                "none".to_owned()
+            } else {
+                done_parts.join("; ")
+            };
+            Err(Status::new(
+                code,
+                format!(
+                    "{what} split across radiod hosts, failed in part: done for {done}; \
+                     failed for {}",
+                    failed.join("; ")
+                ),
+            ))
+        }
+    }
+}
+
+/// The guard of a command with a `target`: [`forwarded`] when it names one host's vehicles;
+/// when it names several hosts', one request per host (here through this host's own service,
+/// elsewhere forwarded to each owner under [`COMMAND_QUERY_TIMEOUT`] and
+/// [`MAX_FORWARDED_PER_HOST`]), all at once, answered per [`split_outcome`].
+pub async fn forwarded_split<Q, R>(
+    api: &Api,
+    request: &Request<Q>,
+    method: Method,
+) -> Result<Option<R>, Status>
+where
+    Q: Split,
+    R: Names,
+{
+    let names = request.get_ref().target_names();
+    let f = match (
+        request.extensions().get::<Forwarded>(),
+        api.federation.get(),
+    ) {
+        (None, Some(f)) => f,
+        _ => return Ok(None),
+    };
+    let by_host = {
+        let local = api.daemon.fleet().names();
+        let view = f.view();
+        parts(&local, |n| view.owner(n), &names)
+    };
+    if by_host.len() <= 1 {
+        return forwarded(api, request, &names, method).await;
+    }
+    let q = request.get_ref();
+    let asks = by_host.into_iter().map(|(host, names)| {
+        let lease = lease_for(
+            q.lease_id(),
+            host.as_deref(),
+            |id| api.leases.info(id).is_some(),
+            |id| f.forwarding().lease_owner(id),
+        );
+        let part = q.part(names.clone(), lease);
+        async move {
+            let r: Result<R, Status> = match &host {
+                Some(owner) => f.forward(owner, method, &part).await,
+                None => serve_here(api, f.host(), method, &part).await,
+            };
+            (host, names, r.map(|r| r.names().to_vec()))
+        }
+    });
+    let results = futures_util::future::join_all(asks).await;
+    split_outcome(results, method.path()).map(|n| Some(R::from_names(n)))
+}
+
+/// This host's part of a split command, through its own service as a forwarded request (so
+/// never forwarded on).
+#[cfg(feature = "federation")]
+async fn serve_here<Q, R>(api: &Api, me: &str, method: Method, part: &Q) -> Result<R, Status>
+where
+    Q: prost::Message,
+    R: prost::Message + Default,
+{
+    let bytes = zenoh_side::serve(api, method, me, &part.encode_to_vec()).await?;
+    R::decode(&*bytes).map_err(|e| Status::internal(format!("{}: {e}", method.path())))
+}
+
+/// Without Zenoh no other host flies anything: never called.
+#[cfg(not(feature = "federation"))]
+async fn serve_here<Q, R>(_: &Api, _: &str, _: Method, _: &Q) -> Result<R, Status>
+where
+    Q: prost::Message,
+    R: prost::Message + Default,
+{
+    Err(Status::unavailable(
+        "this radiod was built without federation: nothing is split",
+    ))
+}
 
 /// Every other host's leases, asked of each live host at once ([`Method::ListLeases`], each
 /// waiting at most [`COMMAND_QUERY_TIMEOUT`]), each marked with its host; and the hosts whose
@@ -589,7 +822,7 @@ mod zenoh_side {
     }
 
     /// `payload` as `method`'s request, run through this host's service.
-    async fn serve(
+    pub(super) async fn serve(
         api: &Api,
         method: Method,
         from: &str,
@@ -710,6 +943,111 @@ mod tests {
             assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{mixed:?}");
             assert!(e.message().contains("c: cf5"), "{e:?}");
         }
+    }
+
+    #[test]
+    fn a_target_of_several_hosts_splits_by_owner_here_first() {
+        let local = v(&["cf1", "cf2"]);
+        let owner = |n: &str| match n {
+            "cf5" | "cf6" => Some("c".to_owned()),
+            "cf3" => Some("b".to_owned()),
+            _ => None,
+        };
+        let p = parts(
+            &local,
+            owner,
+            &v(&["cf5", "cf3", "cf1", "cf9", "cf6", "cf5"]),
+        );
+        let got: Vec<(Option<&str>, Vec<String>)> =
+            p.iter().map(|(h, n)| (h.as_deref(), n.clone())).collect();
+        assert_eq!(
+            got,
+            [
+                // Unknown names go with this host's part: its own NOT_FOUND refuses them.
+                (None, v(&["cf1", "cf9"])),
+                (Some("b"), v(&["cf3"])),
+                (Some("c"), v(&["cf5", "cf6"])),
+            ]
+        );
+        // b's part of a takeoff: b's names and lease, the rest of the request as it was.
+        let q = pb::TakeoffRequest {
+            target: None,
+            lease_id: "l,m".into(),
+            height: 0.5,
+            ..Default::default()
+        };
+        let b = q.part(p[&Some("b".to_owned())].clone(), "l".into());
+        assert_eq!(b.lease_id, "l");
+        assert_eq!(b.target_names(), v(&["cf3"]));
+        assert_eq!(b.height, 0.5);
+    }
+
+    #[test]
+    fn each_part_gets_the_lease_its_host_issued() {
+        let local = |id: &str| id == "la";
+        let issued = |id: &str| match id {
+            "lb" => Some("b".to_owned()),
+            "lc" => Some("c".to_owned()),
+            _ => None,
+        };
+        // One id: every part, as it is.
+        for host in [None, Some("b"), Some("c")] {
+            assert_eq!(lease_for("lx", host, local, issued), "lx");
+            assert_eq!(lease_for("", host, local, issued), "");
+        }
+        let list = "la, lb,lc";
+        assert_eq!(lease_for(list, None, local, issued), "la");
+        assert_eq!(lease_for(list, Some("b"), local, issued), "lb");
+        assert_eq!(lease_for(list, Some("c"), local, issued), "lc");
+        // d issued none this host knows: the one unknown id, else the whole list.
+        assert_eq!(lease_for("la,ld", Some("d"), local, issued), "ld");
+        assert_eq!(lease_for("la,lb", Some("d"), local, issued), "la,lb");
+        assert_eq!(lease_for("lx,ly", Some("d"), local, issued), "lx,ly");
+    }
+
+    #[test]
+    fn a_split_command_says_what_was_done_when_a_part_fails() {
+        let all = split_outcome(
+            vec![
+                (None, v(&["cf1"]), Ok(v(&["cf1"]))),
+                (Some("c".into()), v(&["cf5", "cf6"]), Ok(v(&["cf5", "cf6"]))),
+            ],
+            "Flight/Takeoff",
+        );
+        assert_eq!(all.unwrap(), v(&["cf1", "cf5", "cf6"]));
+        let e = split_outcome(
+            vec![
+                (None, v(&["cf1"]), Ok(v(&["cf1"]))),
+                (
+                    Some("b".into()),
+                    v(&["cf3"]),
+                    Err(Status::permission_denied(
+                        "radiod host \"b\": lease l is unknown",
+                    )),
+                ),
+                (Some("c".into()), v(&["cf5"]), Ok(v(&["cf5"]))),
+                (
+                    Some("d".into()),
+                    v(&["cf7"]),
+                    Err(Status::unavailable("radiod host \"d\" did not answer")),
+                ),
+            ],
+            "Flight/Takeoff",
+        )
+        .unwrap_err();
+        assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+        assert_eq!(
+            e.message(),
+            "Flight/Takeoff split across radiod hosts, failed in part: done for cf1 (this \
+             host); cf5 (radiod host \"c\"); failed for cf3 (radiod host \"b\"): radiod host \
+             \"b\": lease l is unknown; cf7 (radiod host \"d\"): radiod host \"d\" did not answer"
+        );
+        let none = split_outcome(
+            vec![(None, v(&["cf1"]), Err(Status::not_found("cf1?")))],
+            "Flight/Land",
+        )
+        .unwrap_err();
+        assert!(none.message().contains("done for none;"), "{none:?}");
     }
 
     #[test]
