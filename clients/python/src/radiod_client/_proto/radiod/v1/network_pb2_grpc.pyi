@@ -10,7 +10,11 @@ configured they need one like every call. Nodes are Crazyflie names. Changes app
 sent after the call returns; packets already in flight keep the model they were sent under.
 
 Federated hosts (docs/federation.md, "Computation across hosts"): another host's agent n (one
-of `[federation] agents`) is named "agent<n>", here and in the statistics. Each host routes
+of `[federation] agents`) is named by its Crazyflie, as its host's published state gives the
+agent (CfState.agent), here and in the statistics; "agent<n>" names it too, and is its name
+until its host's state has said it. A name that is no agent of the network is NOT_FOUND,
+saying why (another host's Crazyflie with no agent, or one outside `[federation] agents`;
+no such Crazyflie on any host). Each host routes
 the packets of its own Crazyflies only, through its own graph: a graph change made on one
 host changes its Crazyflies' out-edges; to change the lab's graph, make the same call on
 every host.
