@@ -18,6 +18,8 @@ command -v cc >/dev/null 2>&1 || need_apt+=(build-essential)
 command -v make >/dev/null 2>&1 || need_apt+=(make)
 # systemd-analyze verifies examples/radiod.service (crates/radiod/tests/deploy.rs).
 command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
+# The Python federation test makes its TLS certificates with the openssl command.
+command -v openssl >/dev/null 2>&1 || need_apt+=(openssl)
 python3 -c 'import venv, ensurepip' >/dev/null 2>&1 || need_apt+=(python3-venv)
 if [ ${#need_apt[@]} -gt 0 ]; then
   echo "bootstrap: apt-get install ${need_apt[*]}"

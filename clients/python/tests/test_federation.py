@@ -2,14 +2,20 @@
 ``eclipse-zenoh`` package reads the host's liveliness tokens and subscribes to its state keys,
 decoding each sample with the client's own stubs (``radiod.v1.CfState``), and stops a vehicle
 through the host's emergency-stop queryable with a stub-built ``radiod.v1.EmergencyStopRequest``;
-it leases and commands a vehicle, and reads a parameter, through the command queryable."""
+it leases and commands a vehicle, and reads a parameter, through the command queryable. Over
+TLS (a CA and certificates made with the ``openssl`` commands of docs/federation.md), a peer
+with a certificate of the lab's CA decodes the states, and one without is refused."""
 
 from __future__ import annotations
 
+import json
 import re
+import shutil
+import subprocess
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import TYPE_CHECKING, cast
 
 import pytest
@@ -205,3 +211,99 @@ def test_a_zenoh_peer_sends_commands_through_the_command_queryable(
         assert r.ok is not None, r
         ended = lease_pb2.ReleaseLeaseResponse.FromString(r.ok.payload.to_bytes()).lease
         assert ended.end_reason == lease_pb2.LEASE_END_REASON_RELEASED, (ended, daemon.log())
+
+
+def openssl(*args: str, cwd: Path) -> None:
+    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def make_pki(d: Path) -> None:
+    """The lab's CA and two certificates it signs (``ground-t`` for the host, ``peer`` for the
+    Python peer), by docs/federation.md's commands ("Making the lab's certificates")."""
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes"]
+    ca = ["-subj", "/CN=pytest federation CA", "-keyout", "lab-ca.key", "-out", "lab-ca.pem"]
+    ca += ["-addext", "basicConstraints=critical,CA:TRUE"]
+    ca += ["-addext", "keyUsage=critical,keyCertSign,cRLSign"]
+    openssl("req", "-x509", *ec, "-days", "2", *ca, cwd=d)
+    for name in ["ground-t", "peer"]:
+        (d / f"{name}.ext").write_text(
+            "subjectAltName = DNS:localhost, IP:127.0.0.1\n"
+            "extendedKeyUsage = serverAuth, clientAuth\n"
+            "basicConstraints = critical, CA:FALSE\n"
+        )
+        out = ["-keyout", f"{name}.key", "-out", f"{name}.csr"]
+        openssl("req", *ec, "-subj", f"/CN={name}", *out, cwd=d)
+        sign = ["-CA", "lab-ca.pem", "-CAkey", "lab-ca.key", "-CAcreateserial", "-days", "2"]
+        sign += ["-extfile", f"{name}.ext", "-out", f"{name}.pem"]
+        openssl("x509", "-req", "-in", f"{name}.csr", *sign, cwd=d)
+
+
+@pytest.fixture(scope="module")
+def tls_host(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[tuple[RadiodProcess, str, Path]]:
+    if find_radiod() is None:
+        pytest.skip(
+            "radiod is not built (cargo build -p radiod --bin radiod, or set RADIOD_BIN)"
+        )
+    if shutil.which("openssl") is None:
+        pytest.skip("skipped: the openssl command is not installed (scripts/bootstrap.sh)")
+    d = tmp_path_factory.mktemp("pki")
+    make_pki(d)
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    args = ["--federation-host", "ground-t", "--federation-lab", LAB]
+    args += ["--federation-listen", endpoint, "--sim-threads", "1"]
+    args += ["--federation-tls-ca", str(d / "lab-ca.pem")]
+    args += ["--federation-tls-cert", str(d / "ground-t.pem")]
+    args += ["--federation-tls-key", str(d / "ground-t.key")]
+    with spawn_radiod(sim=1, record=False, extra_args=args) as daemon:
+        yield daemon, endpoint, d
+
+
+def tls_session(endpoint: str, d: Path, *, certificate: bool) -> zenoh_t.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    tls = "transport/link/tls"
+    conf.insert_json5(f"{tls}/root_ca_certificate", json.dumps(str(d / "lab-ca.pem")))
+    if certificate:
+        conf.insert_json5(f"{tls}/enable_mtls", "true")
+        conf.insert_json5(f"{tls}/connect_certificate", json.dumps(str(d / "peer.pem")))
+        conf.insert_json5(f"{tls}/connect_private_key", json.dumps(str(d / "peer.key")))
+    return cast("zenoh_t.Session", zenoh.open(conf))
+
+
+def test_a_zenoh_peer_with_the_labs_certificate_decodes_states_over_tls(
+    tls_host: tuple[RadiodProcess, str, Path],
+) -> None:
+    daemon, endpoint, d = tls_host
+    seen: list[telemetry_pb2.CfState] = []
+    got = threading.Event()
+
+    def on_state(sample: zenoh_t.Sample) -> None:
+        seen.append(telemetry_pb2.CfState.FromString(sample.payload.to_bytes()))
+        got.set()
+
+    with tls_session(endpoint, d, certificate=True) as s:
+        sub = s.declare_subscriber(f"radiod/{LAB}/cf/*/state", on_state)
+        assert got.wait(60), daemon.log()
+        sub.undeclare()  # type: ignore[no-untyped-call]  # as above
+    assert seen[0].cf == "cf1", seen[0]
+    assert "federation: mutual TLS" in daemon.log(), daemon.log()
+
+
+def test_a_zenoh_peer_without_a_certificate_is_refused(
+    tls_host: tuple[RadiodProcess, str, Path],
+) -> None:
+    """The host requires a certificate of the lab's CA (tls_client_auth, on by default): a
+    client that trusts the CA but presents none cannot open its session (a client's one
+    connection attempt fails), and the host logs the refused handshake."""
+    daemon, endpoint, d = tls_host
+    with pytest.raises(zenoh.ZError), tls_session(endpoint, d, certificate=False):
+        pass
+    deadline = time.monotonic() + 10
+    while "zenoh_link_tls" not in daemon.log() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    log = re.sub(r"\x1b\[[0-9;]*m", "", daemon.log())
+    assert any("WARN zenoh_link_tls" in ln for ln in log.splitlines()), log

@@ -83,14 +83,25 @@ struct Args {
     /// agent no local Crazyflie has go to its host (docs/federation.md).
     #[arg(long, value_name = "N,N,...", value_delimiter = ',')]
     federation_agents: Vec<u8>,
-    /// A Zenoh endpoint to listen on, `tcp/<ip>:<port>` (repeatable; replaces
+    /// A Zenoh endpoint to listen on, `tcp/<ip>:<port>` or `tls/<ip>:<port>` (repeatable; replaces
     /// `federation.listen`).
     #[arg(long, value_name = "ENDPOINT")]
     federation_listen: Vec<String>,
-    /// A Zenoh endpoint to connect to, `tcp/<host>:<port>` (repeatable; replaces
+    /// A Zenoh endpoint to connect to, `tcp/<host>:<port>` or `tls/…` (repeatable; replaces
     /// `federation.connect`).
     #[arg(long, value_name = "ENDPOINT")]
     federation_connect: Vec<String>,
+    /// The lab's CA for TLS between federated hosts, PEM (overrides `federation.tls_ca`;
+    /// with --federation-tls-cert and --federation-tls-key; docs/federation.md).
+    #[arg(long, value_name = "FILE", requires_all = ["federation_tls_cert", "federation_tls_key"])]
+    federation_tls_ca: Option<PathBuf>,
+    /// This host's certificate for TLS between federated hosts, PEM (overrides
+    /// `federation.tls_cert`).
+    #[arg(long, value_name = "FILE", requires_all = ["federation_tls_ca", "federation_tls_key"])]
+    federation_tls_cert: Option<PathBuf>,
+    /// Its private key, PEM (overrides `federation.tls_key`).
+    #[arg(long, value_name = "FILE", requires_all = ["federation_tls_ca", "federation_tls_cert"])]
+    federation_tls_key: Option<PathBuf>,
     /// How long a silent federated host keeps its session, ms (overrides
     /// `federation.lease_ms`).
     #[arg(long, value_name = "MS")]
@@ -333,6 +344,15 @@ fn apply_flags(args: &Args, config: &mut Config) {
     if let Some(ms) = args.federation_lease_ms {
         f.lease_ms = ms;
     }
+    if let (Some(ca), Some(cert), Some(key)) = (
+        &args.federation_tls_ca,
+        &args.federation_tls_cert,
+        &args.federation_tls_key,
+    ) {
+        f.tls_ca = Some(ca.clone());
+        f.tls_cert = Some(cert.clone());
+        f.tls_key = Some(key.clone());
+    }
     if let Some(room) = &args.mocap_federation {
         let stale_after_ms = config
             .mocap
@@ -373,6 +393,10 @@ fn check_config(args: &Args, path: &Path) -> anyhow::Result<()> {
     log_filter(&config.daemon.log_level)?;
     ServeOptions::from_config(&config.daemon)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    if config.federation.enabled {
+        radiod::federation::tls::check(&config.federation)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    }
     // The start creates the directory and fails if it cannot (unless nothing is recorded).
     if !args.no_record {
         writable_dir(&config.daemon.recording_dir)
@@ -468,8 +492,11 @@ fn run(args: Args) -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    // Refuse an unsafe listen address before touching any radio.
+    // Refuse an unsafe listen address, and federation's TLS files, before touching any radio.
     let serve = ServeOptions::from_config(&config.daemon)?;
+    if config.federation.enabled {
+        radiod::federation::tls::check(&config.federation)?;
+    }
     rt.block_on(async move {
         let shutdown = CancellationToken::new();
         let listener = tokio::net::TcpListener::bind(config.daemon.listen)

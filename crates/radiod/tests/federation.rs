@@ -361,3 +361,71 @@ async fn three_hosts_share_one_fleet_view_and_notice_a_host_that_vanishes() {
     .await;
     drop(c);
 }
+
+/// TLS between hosts (docs/federation.md, "TLS between hosts"), with a CA made at test time:
+/// two hosts with certificates of the lab's CA federate over `tls/127.0.0.1` and list each
+/// other's vehicles; a third whose certificate is another CA's (it has the lab's CA file, which
+/// is no secret) is refused by the listening host's mutual TLS: nobody lists its vehicle nor it
+/// theirs, the listening host logs the refused handshake, and the refused host warns that it
+/// reached nobody.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hosts_with_the_labs_certificates_federate_over_tls_and_another_cas_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (lab, other) = (TestCa::new("lab"), TestCa::new("other"));
+    let flags = |ca: &TestCa, stem: &str| {
+        let mut f = ca.host_flags(dir.path(), stem, &lab);
+        f.push("--no-uwb".to_owned());
+        f
+    };
+    let (fa, fb, fx) = (flags(&lab, "a"), flags(&lab, "b"), flags(&other, "x"));
+    let a = Host::start_with(dir.path(), "a", 1, 1, &[], &strs(&fa));
+    assert!(a.zenoh.starts_with("tls/127.0.0.1:"), "{}", a.zenoh);
+    let b = Host::start_with(dir.path(), "b", 2, 1, &[&a.zenoh], &strs(&fb));
+    let both = [("cf1", "a", true), ("cf2", "b", true)];
+    let t = until(
+        &[&a, &b],
+        Duration::from_secs(60),
+        "cf1 and cf2 on both TLS hosts",
+        |me, cfs| expect_fleet(cfs, me, &both),
+    )
+    .await;
+    eprintln!("two TLS hosts listed each other's vehicles after {t:?}");
+    assert!(plain(&a.log_text()).contains("federation: mutual TLS"));
+
+    let x = Host::start_with(dir.path(), "x", 3, 1, &[&a.zenoh], &strs(&fx));
+    let t0 = Instant::now();
+    while !plain(&x.log_text()).contains("federation: connected to no other host") {
+        x.assert_running();
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "x did not warn:\n{}\n--- a\n{}",
+            x.log_text(),
+            a.log_text()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    // Zenoh's TLS link logs the refused handshake (at warn, under its own target).
+    let a_log = plain(&a.log_text());
+    assert!(
+        a_log
+            .lines()
+            .any(|l| l.contains("WARN zenoh_link_tls") && l.contains("UnknownIssuer")),
+        "{a_log}"
+    );
+    // By now x's connection has been refused at least once: the views are as before.
+    until(
+        &[&a, &b],
+        Duration::from_secs(5),
+        "x's cf3 on neither",
+        |me, cfs| expect_fleet(cfs, me, &both),
+    )
+    .await;
+    until(&[&x], Duration::from_secs(5), "x alone", |me, cfs| {
+        expect_fleet(cfs, me, &[("cf3", "x", true)])
+    })
+    .await;
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}

@@ -13,7 +13,7 @@
 //! | `[safety]` | `mocap_stale_ms`, `on_stale`, `stale_hold_ms`, `on_airborne`, `estop_repeats`, `reconnect_backoff_min_ms`/`_max_ms`, `battery_warn_v`/`battery_land_v` (2.8–4.2 V, warn ≥ land; defaults 3.3/3.2), `link_lost_ms` (100–1900, default 500) |
 //! | `[scheduler]` | `burst`, `defer_switch_max_ms`, `coalesce_window_ms`, `poll_idle_ms`, `poll_busy_ms` (all optional) |
 //! | `[gateway]` | `enabled`, `bind`, `base_port`, `allow`, `idle_timeout_ms`, `max_clients` (`docs/gateway.md`) |
-//! | `[federation]` | `enabled` (default false), `lab` (default `lab`), `host`, `mode` (`peer` or `client`), `listen`, `connect` (`tcp/<host>:<port>`), `multicast_scouting` (default false), `allow_remote`, `lease_ms` (500–60000, default 3000), `state_rate_hz` (1–100, default 10) (`docs/federation.md`) |
+//! | `[federation]` | `enabled` (default false), `lab` (default `lab`), `host`, `mode` (`peer` or `client`), `listen`, `connect` (`tcp/<host>:<port>`, or `tls/…` with TLS), `multicast_scouting` (default false), `allow_remote`, `tls_ca`/`tls_cert`/`tls_key` (TLS between hosts; all three or none), `tls_client_auth` (default true: mutual TLS), `lease_ms` (500–60000, default 3000), `state_rate_hz` (1–100, default 10) (`docs/federation.md`) |
 //!
 //! A `udp://host:port` Crazyflie (a `cfsim` vehicle) needs no `[[radio]]` and may not name
 //! one: all of them run on the daemon's own `udp` scheduler, next to any radios. With a

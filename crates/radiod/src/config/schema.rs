@@ -105,9 +105,27 @@ pub struct FederationConfig {
     /// Zenoh's multicast scouting (peers finding each other on the LAN). Off unless asked
     /// for: a lab names its hosts.
     pub multicast_scouting: bool,
-    /// Listening off loopback: this build's Zenoh has neither TLS nor authentication, so
-    /// anyone who reaches the port reads the fleet's state.
+    /// Listening off loopback where peers are not authenticated (plain `tcp/`, or TLS with
+    /// `tls_client_auth = false`): anyone who reaches the port reads the fleet's state and can
+    /// stop it. Not needed with mutual TLS, which authenticates every peer.
     pub allow_remote: bool,
+    /// TLS (`docs/federation.md`, "TLS between hosts"): the lab's CA, PEM. A peer's
+    /// certificate must chain to it. TLS is on when this, `tls_cert` and `tls_key` are set;
+    /// every endpoint is then `tls/<host>:<port>`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_ca: Option<PathBuf>,
+    /// This host's certificate (chain), PEM, signed by the lab's CA: presented when it listens
+    /// and, with `tls_client_auth`, when it connects.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of `tls_cert`, PEM (PKCS#8, PKCS#1 or SEC1). Only its path is in the
+    /// config: the key itself is never logged or printed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tls_key: Option<PathBuf>,
+    /// Mutual TLS (default true): a host that connects must present a certificate of the
+    /// lab's CA, or its connection is refused. Off, the link is encrypted and the listening
+    /// host authenticated, but anyone may connect.
+    pub tls_client_auth: bool,
     /// How long a silent peer keeps its session (Zenoh's lease): the bound, together with
     /// one tick, on how long a host that vanished without closing its socket still counts
     /// as alive.
@@ -142,6 +160,10 @@ impl Default for FederationConfig {
             connect: Vec::new(),
             multicast_scouting: false,
             allow_remote: false,
+            tls_ca: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_auth: true,
             lease_ms: 3000,
             state_rate_hz: 10,
             agents: Vec::new(),
@@ -152,6 +174,17 @@ impl Default for FederationConfig {
 impl FederationConfig {
     fn is_default(&self) -> bool {
         *self == FederationConfig::default()
+    }
+
+    /// Whether TLS is on: any of `tls_ca`, `tls_cert`, `tls_key` set (validation requires
+    /// all three then, so a half-given TLS is an error, never plain TCP).
+    pub fn tls(&self) -> bool {
+        self.tls_ca.is_some() || self.tls_cert.is_some() || self.tls_key.is_some()
+    }
+
+    /// Whether every peer that connects is authenticated (mutual TLS).
+    pub fn peers_authenticated(&self) -> bool {
+        self.tls() && self.tls_client_auth
     }
 }
 

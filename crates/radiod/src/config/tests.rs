@@ -1313,7 +1313,8 @@ fn federation_is_off_by_default_and_checked_by_line() {
         validate::TcpEndpoint::parse(&c.federation.connect[0]).unwrap(),
         validate::TcpEndpoint {
             host: "ground-b.lab".to_owned(),
-            port: 7447
+            port: 7447,
+            tls: false,
         }
     );
     // A config that says it round-trips.
@@ -1338,7 +1339,10 @@ fn federation_is_off_by_default_and_checked_by_line() {
         "{e}"
     );
     let e = err("[federation]\nlisten = [\"udp/127.0.0.1:7447\"]\n");
-    assert!(e.contains("only tcp/<host>:<port> endpoints"), "{e}");
+    assert!(
+        e.contains("only tcp/<host>:<port> or tls/<host>:<port> endpoints"),
+        "{e}"
+    );
     let e = err("[federation]\nconnect = [\"tcp/127.0.0.1\"]\n");
     assert!(e.contains("no port"), "{e}");
     let e = err("[federation]\nconnect = [\"tcp/127.0.0.1:70000\"]\n");
@@ -1349,7 +1353,11 @@ fn federation_is_off_by_default_and_checked_by_line() {
     assert!(e.contains("listen on an IP address"), "{e}");
     // Off loopback only when asked for: no TLS, no authentication.
     let e = err("[federation]\nlisten = [\"tcp/0.0.0.0:7447\"]\n");
-    assert!(e.contains("needs `allow_remote = true`"), "{e}");
+    assert!(
+        e.contains("plain TCP has neither encryption nor authentication")
+            && e.contains("or say `allow_remote = true`"),
+        "{e}"
+    );
     load("[federation]\nlisten = [\"tcp/0.0.0.0:7447\"]\nallow_remote = true\n").unwrap();
     load("[federation]\nlisten = [\"tcp/[::1]:7447\"]\n").unwrap();
     let e = err("[federation]\nenabled = true\nhost = \"a\"\nmode = \"client\"\n");
@@ -1378,6 +1386,60 @@ fn federation_is_off_by_default_and_checked_by_line() {
     let e = err("[federation]\nscouting = true\n");
     assert!(
         e.starts_with("t.toml:2:1: unknown key \"scouting\" in [federation]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn federation_tls_is_all_three_files_and_tls_endpoints_only() {
+    let files = "tls_ca = \"ca.pem\"\ntls_cert = \"a.pem\"\ntls_key = \"a.key\"\n";
+    let tls = format!(
+        "[federation]\nenabled = true\nhost = \"a\"\n{files}\
+         listen = [\"tls/0.0.0.0:7447\"]\nconnect = [\"tls/ground-b.lab:7447\"]\n"
+    );
+    // Mutual TLS authenticates every peer: off loopback needs no allow_remote.
+    let c = load(&tls).unwrap();
+    assert!(c.federation.tls() && c.federation.tls_client_auth);
+    assert!(c.federation.peers_authenticated());
+    assert!(
+        validate::TcpEndpoint::parse(&c.federation.listen[0])
+            .unwrap()
+            .tls
+    );
+    assert_eq!(
+        Config::from_str_with_origin(&c.to_toml().unwrap(), "t").unwrap(),
+        c
+    );
+    // Without client certificates anyone may connect: allow_remote again.
+    let e = err(&format!("{tls}tls_client_auth = false\n"));
+    assert!(
+        e.contains("[federation] listen[0]: \"tls/0.0.0.0:7447\" is not loopback and with tls_client_auth = false anyone may connect"),
+        "{e}"
+    );
+    load(&format!(
+        "{tls}tls_client_auth = false\nallow_remote = true\n"
+    ))
+    .unwrap();
+    // Half a TLS is an error naming the missing key, not plain TCP.
+    let e = err("[federation]\ntls_ca = \"ca.pem\"\ntls_cert = \"a.pem\"\n");
+    assert!(
+        e.contains("[federation] tls_key: TLS needs all of tls_ca, tls_cert and tls_key"),
+        "{e}"
+    );
+    let e = err("[federation]\ntls_ca = \"\"\ntls_cert = \"a.pem\"\ntls_key = \"a.key\"\n");
+    assert!(e.contains("[federation] tls_ca: must not be empty"), "{e}");
+    // TLS on: a tcp/ endpoint is refused (it would carry the lab in the clear) …
+    let e = err(&format!(
+        "[federation]\n{files}connect = [\"tls/127.0.0.1:1\", \"tcp/127.0.0.1:2\"]\n"
+    ));
+    assert!(
+        e.contains("[federation] connect[1]: \"tcp/127.0.0.1:2\": TLS is on"),
+        "{e}"
+    );
+    // … and TLS off, a tls/ one.
+    let e = err("[federation]\nlisten = [\"tls/127.0.0.1:7447\"]\n");
+    assert!(
+        e.contains("[federation] listen[0]: \"tls/127.0.0.1:7447\": a tls/ endpoint needs tls_ca"),
         "{e}"
     );
 }

@@ -51,22 +51,29 @@ pub const FEDERATION_MAX_STATE_RATE_HZ: u32 = 100;
 /// Endpoints per `federation.listen` / `federation.connect` list at most.
 pub const FEDERATION_MAX_ENDPOINTS: usize = 16;
 
-/// A `tcp/<host>:<port>` Zenoh endpoint, as `[federation]` takes it: the only transport this
-/// build's Zenoh has. `host` is an IP address or a DNS name (IPv6 in brackets).
+/// A `tcp/<host>:<port>` or `tls/<host>:<port>` Zenoh endpoint, as `[federation]` takes it:
+/// the two transports this build's Zenoh has (TLS runs over TCP). `host` is an IP address or a
+/// DNS name (IPv6 in brackets).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TcpEndpoint {
     pub host: String,
     pub port: u16,
+    /// `tls/`: the link is TLS (`[federation] tls_*`).
+    pub tls: bool,
 }
 
 impl TcpEndpoint {
-    /// Parses `tcp/<host>:<port>`; the error says what is wrong.
+    /// Parses `tcp/<host>:<port>` or `tls/<host>:<port>`; the error says what is wrong.
     pub fn parse(s: &str) -> Result<TcpEndpoint, String> {
-        let Some(rest) = s.strip_prefix("tcp/") else {
-            return Err(format!(
-                "{s:?}: only tcp/<host>:<port> endpoints (this radiod's Zenoh has the TCP \
-                 transport only)"
-            ));
+        let (tls, rest) = match (s.strip_prefix("tcp/"), s.strip_prefix("tls/")) {
+            (Some(rest), _) => (false, rest),
+            (None, Some(rest)) => (true, rest),
+            (None, None) => {
+                return Err(format!(
+                    "{s:?}: only tcp/<host>:<port> or tls/<host>:<port> endpoints (this \
+                     radiod's Zenoh has the TCP and TLS transports only)"
+                ))
+            }
         };
         let Some((host, port)) = rest.rsplit_once(':') else {
             return Err(format!("{s:?}: no port (want tcp/<host>:<port>)"));
@@ -89,6 +96,7 @@ impl TcpEndpoint {
         Ok(TcpEndpoint {
             host: bare.to_owned(),
             port,
+            tls,
         })
     }
 
@@ -1318,19 +1326,67 @@ impl Validator {
             for (i, e) in list.iter().enumerate() {
                 match TcpEndpoint::parse(e) {
                     Err(why) => self.push(p.key(key).index(i), other(why)),
+                    // A tcp/ endpoint beside TLS would carry the lab in the clear to whoever
+                    // connects there; a tls/ one without the files could not start.
+                    Ok(ep) if f.tls() && !ep.tls => self.push(
+                        p.key(key).index(i),
+                        other(format!(
+                            "{e:?}: TLS is on (tls_ca, tls_cert, tls_key), so every endpoint is \
+                             tls/<host>:<port>; a tcp/ one would be plain TCP"
+                        )),
+                    ),
+                    Ok(ep) if !f.tls() && ep.tls => self.push(
+                        p.key(key).index(i),
+                        other(format!(
+                            "{e:?}: a tls/ endpoint needs tls_ca, tls_cert and tls_key"
+                        )),
+                    ),
                     Ok(ep) if key == "listen" && ep.ip().is_none() => self.push(
                         p.key(key).index(i),
                         other(format!("{e:?}: listen on an IP address, not a name")),
                     ),
-                    Ok(ep) if key == "listen" && !ep.is_loopback() && !f.allow_remote => self.push(
-                        p.key(key).index(i),
-                        other(format!(
-                            "{e:?} is not loopback: this radiod's Zenoh has neither TLS nor \
-                                 authentication, so listening off loopback needs \
+                    Ok(ep)
+                        if key == "listen"
+                            && !ep.is_loopback()
+                            && !f.allow_remote
+                            && !f.peers_authenticated() =>
+                    {
+                        let why = if f.tls() {
+                            "with tls_client_auth = false anyone may connect"
+                        } else {
+                            "plain TCP has neither encryption nor authentication"
+                        };
+                        self.push(
+                            p.key(key).index(i),
+                            other(format!(
+                                "{e:?} is not loopback and {why}: use mutual TLS (tls_ca, \
+                                 tls_cert, tls_key; docs/federation.md), or say \
                                  `allow_remote = true`"
-                        )),
-                    ),
+                            )),
+                        )
+                    }
                     Ok(_) => {}
+                }
+            }
+        }
+        if f.tls() {
+            for (key, v) in [
+                ("tls_ca", &f.tls_ca),
+                ("tls_cert", &f.tls_cert),
+                ("tls_key", &f.tls_key),
+            ] {
+                match v {
+                    None => self.push(
+                        p.key(key),
+                        other(
+                            "TLS needs all of tls_ca, tls_cert and tls_key (the lab's CA, this \
+                             host's certificate and its key); this one is missing",
+                        ),
+                    ),
+                    Some(path) if path.as_os_str().is_empty() => {
+                        self.push(p.key(key), other("must not be empty"))
+                    }
+                    Some(_) => {}
                 }
             }
         }

@@ -79,6 +79,7 @@ pub mod mocap;
 pub mod net;
 #[cfg(feature = "federation")]
 pub mod session;
+pub mod tls;
 pub mod view;
 
 use std::sync::atomic::AtomicU64;
@@ -107,6 +108,14 @@ pub enum FederationError {
     NotBuilt,
     #[error("federation: Zenoh config {key}: {message}")]
     Config { key: String, message: String },
+    /// A `[federation] tls_*` file that is missing, unreadable or not what its key says
+    /// ([`tls::check`]).
+    #[error("[federation] {key}: {}: {message}", path.display())]
+    TlsFile {
+        key: &'static str,
+        path: std::path::PathBuf,
+        message: String,
+    },
     #[error("federation: cannot open the Zenoh session: {0}")]
     Open(String),
     #[error("federation: cannot declare {what}: {message}")]

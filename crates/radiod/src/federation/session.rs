@@ -44,7 +44,103 @@ pub fn zenoh_config(c: &FederationConfig) -> Result<zenoh::Config, FederationErr
         c.multicast_scouting.to_string(),
     )?;
     set(&mut z, "transport/link/tx/lease", c.lease_ms.to_string())?;
+    if let Some(tls) = super::tls::check(c)? {
+        // One certificate and key for both directions: presented when listening, and (mutual
+        // TLS) when connecting. The server name is checked on connect (Zenoh's default).
+        let path = |p: &std::path::Path| {
+            serde_json::to_string(&p.display().to_string()).unwrap_or_default()
+        };
+        let link = "transport/link/tls";
+        set(
+            &mut z,
+            &format!("{link}/root_ca_certificate"),
+            path(&tls.ca),
+        )?;
+        set(
+            &mut z,
+            &format!("{link}/listen_certificate"),
+            path(&tls.cert),
+        )?;
+        set(
+            &mut z,
+            &format!("{link}/listen_private_key"),
+            path(&tls.key),
+        )?;
+        set(
+            &mut z,
+            &format!("{link}/connect_certificate"),
+            path(&tls.cert),
+        )?;
+        set(
+            &mut z,
+            &format!("{link}/connect_private_key"),
+            path(&tls.key),
+        )?;
+        set(
+            &mut z,
+            &format!("{link}/enable_mtls"),
+            tls.client_auth.to_string(),
+        )?;
+        set(
+            &mut z,
+            &format!("{link}/verify_name_on_connect"),
+            "true".to_owned(),
+        )?;
+    }
     Ok(z)
+}
+
+/// Zenoh retries a refused or failed connection quietly (at debug level): one warning, a lease
+/// after the start, when none of the `connect` endpoints has led to another host.
+async fn warn_if_alone(
+    session: Session,
+    lease_ms: u32,
+    connect: Vec<String>,
+    stop: CancellationToken,
+) {
+    tokio::select! {
+        () = stop.cancelled() => return,
+        () = tokio::time::sleep(Duration::from_millis(u64::from(lease_ms))) => {}
+    }
+    let info = session.info();
+    let peers = info.peers_zid().await.count() + info.routers_zid().await.count();
+    if peers == 0 {
+        tracing::warn!(
+            ?connect,
+            "federation: connected to no other host {lease_ms} ms after start: it is down or \
+             unreachable, or refused this host's certificate (or this host refused its: the \
+             refusing host's log has the TLS link's reason, target zenoh_link_tls)"
+        );
+    }
+}
+
+fn shown(p: Option<&std::path::Path>) -> String {
+    p.map(|p| p.display().to_string()).unwrap_or_default()
+}
+
+/// One line at start saying what protects the link, so that a lab reads it in the log.
+fn log_link_security(c: &FederationConfig) {
+    let remote = c
+        .listen
+        .iter()
+        .any(|e| crate::config::validate::TcpEndpoint::parse(e).is_ok_and(|ep| !ep.is_loopback()));
+    match (c.tls(), c.tls_client_auth) {
+        (true, true) => tracing::info!(
+            ca = %shown(c.tls_ca.as_deref()),
+            cert = %shown(c.tls_cert.as_deref()),
+            "federation: mutual TLS; a peer without a certificate of the lab's CA is refused"
+        ),
+        (true, false) => tracing::warn!(
+            ca = %shown(c.tls_ca.as_deref()),
+            "federation: TLS without client certificates (tls_client_auth = false): the link \
+             is encrypted, and anyone who reaches a listening endpoint may join"
+        ),
+        (false, _) if remote => tracing::warn!(
+            "federation: plain TCP off loopback (allow_remote = true): no encryption and no \
+             authentication; anyone who reaches the port reads the fleet and can stop it"
+        ),
+        (false, _) => {}
+    }
 }
 
 fn declare_error(what: &str) -> impl FnOnce(zenoh::Error) -> FederationError + '_ {
@@ -248,6 +344,7 @@ pub async fn start(
     let session = zenoh::open(zenoh_config(config)?)
         .await
         .map_err(|e| FederationError::Open(e.to_string()))?;
+    log_link_security(config);
     let keys = fed.keys().clone();
     let me = fed.host().to_owned();
     let f = fed.clone();
@@ -315,6 +412,11 @@ pub async fn start(
     tracing::info!(lab = %keys.lab(), host = %me, listen = ?config.listen,
         connect = ?config.connect, "federation: Zenoh session open");
     let _ = fed.shared.session.set(session.clone());
+    if !config.connect.is_empty() {
+        let (s, stop) = (session.clone(), shutdown.clone());
+        let (lease, connect) = (config.lease_ms, config.connect.clone());
+        tokio::spawn(async move { warn_if_alone(s, lease, connect, stop).await });
+    }
     let task = Task {
         fed: fed.clone(),
         api: api.clone(),

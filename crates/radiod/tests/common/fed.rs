@@ -1,5 +1,5 @@
-//! Helpers of the federation tests: `radiod --sim` processes federated over TCP loopback
-//! (included by `#[path]` from each federation test file).
+//! Helpers of the federation tests: `radiod --sim` processes federated over TCP loopback, or
+//! TLS with a CA made at test time (included by `#[path]` from each federation test file).
 #![allow(dead_code, unreachable_pub)]
 
 use std::net::SocketAddr;
@@ -108,7 +108,13 @@ impl Host {
         extra: &[&str],
     ) -> Host {
         let grpc: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
-        let zenoh = format!("tcp/127.0.0.1:{}", free_port());
+        // TLS between hosts when the flags give its files (`tls_files`), plain TCP otherwise.
+        let scheme = if extra.contains(&"--federation-tls-ca") {
+            "tls"
+        } else {
+            "tcp"
+        };
+        let zenoh = format!("{scheme}/127.0.0.1:{}", free_port());
         let log = dir.join(format!("{name}.log"));
         let mut c = Command::new(env!("CARGO_BIN_EXE_radiod"));
         c.args(head)
@@ -303,4 +309,47 @@ pub fn expect_fleet(cfs: &[pb::Cf], me: &str, want: &[(&str, &str, bool)]) -> bo
             .all(|((n, h, remote, reach), (wn, wh, wreach))| {
                 n == wn && h == wh && *remote == (*wh != me) && reach == wreach
             })
+}
+
+/// A CA made at test time (rcgen), and host certificates it signs.
+pub struct TestCa {
+    cert: rcgen::Certificate,
+    key: rcgen::KeyPair,
+}
+
+impl TestCa {
+    pub fn new(name: &str) -> TestCa {
+        let key = rcgen::KeyPair::generate().unwrap();
+        let mut p = rcgen::CertificateParams::new(Vec::<String>::new()).unwrap();
+        p.is_ca = rcgen::IsCa::Ca(rcgen::BasicConstraints::Unconstrained);
+        p.distinguished_name
+            .push(rcgen::DnType::CommonName, format!("{name} federation CA"));
+        TestCa {
+            cert: p.self_signed(&key).unwrap(),
+            key,
+        }
+    }
+
+    /// Writes `<stem>-ca.pem` (this CA), `<stem>.pem` and `<stem>.key` (a host certificate
+    /// for 127.0.0.1 and localhost, with no key-usage limits: it serves and connects) in
+    /// `dir`, and returns the radiod flags that use them with `ca`'s file as the root.
+    pub fn host_flags(&self, dir: &Path, stem: &str, ca: &TestCa) -> Vec<String> {
+        let key = rcgen::KeyPair::generate().unwrap();
+        let p = rcgen::CertificateParams::new(vec!["127.0.0.1".to_owned(), "localhost".to_owned()])
+            .unwrap();
+        let cert = p.signed_by(&key, &self.cert, &self.key).unwrap();
+        let write = |name: String, text: String| {
+            let path = dir.join(name);
+            std::fs::write(&path, text).unwrap();
+            path.display().to_string()
+        };
+        vec![
+            "--federation-tls-ca".to_owned(),
+            write(format!("{stem}-ca.pem"), ca.cert.pem()),
+            "--federation-tls-cert".to_owned(),
+            write(format!("{stem}.pem"), cert.pem()),
+            "--federation-tls-key".to_owned(),
+            write(format!("{stem}.key"), key.serialize_pem()),
+        ]
+    }
 }
