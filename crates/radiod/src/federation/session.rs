@@ -50,42 +50,18 @@ pub fn zenoh_config(c: &FederationConfig) -> Result<zenoh::Config, FederationErr
         let path = |p: &std::path::Path| {
             serde_json::to_string(&p.display().to_string()).unwrap_or_default()
         };
-        let link = "transport/link/tls";
-        set(
-            &mut z,
-            &format!("{link}/root_ca_certificate"),
-            path(&tls.ca),
-        )?;
-        set(
-            &mut z,
-            &format!("{link}/listen_certificate"),
-            path(&tls.cert),
-        )?;
-        set(
-            &mut z,
-            &format!("{link}/listen_private_key"),
-            path(&tls.key),
-        )?;
-        set(
-            &mut z,
-            &format!("{link}/connect_certificate"),
-            path(&tls.cert),
-        )?;
-        set(
-            &mut z,
-            &format!("{link}/connect_private_key"),
-            path(&tls.key),
-        )?;
-        set(
-            &mut z,
-            &format!("{link}/enable_mtls"),
-            tls.client_auth.to_string(),
-        )?;
-        set(
-            &mut z,
-            &format!("{link}/verify_name_on_connect"),
-            "true".to_owned(),
-        )?;
+        let link = [
+            ("root_ca_certificate", path(&tls.ca)),
+            ("listen_certificate", path(&tls.cert)),
+            ("listen_private_key", path(&tls.key)),
+            ("connect_certificate", path(&tls.cert)),
+            ("connect_private_key", path(&tls.key)),
+            ("enable_mtls", tls.client_auth.to_string()),
+            ("verify_name_on_connect", "true".to_owned()),
+        ];
+        for (key, value) in link {
+            set(&mut z, &format!("transport/link/tls/{key}"), value)?;
+        }
     }
     Ok(z)
 }

@@ -107,7 +107,7 @@ fn expect_private_key(key: &'static str, path: &Path) -> Result<(), FederationEr
             SectionKind::PrivateKey | SectionKind::RsaPrivateKey | SectionKind::EcPrivateKey
         )
     };
-    if kinds.len() != 1 || !is_key(&kinds[0]) {
+    if !matches!(kinds.as_slice(), [k] if is_key(k)) {
         return Err(FederationError::TlsFile {
             key,
             path: path.to_owned(),
