@@ -10,7 +10,10 @@
 //!    `send_only`. With the router's added latency (wall clock, from the computation packet
 //!    leaving the CF's downlink receiver to `send_only` having put it in the destination's
 //!    slot), how long a routed copy then waits for its destination's exchange (virtual time),
-//!    where the air time went per 10 ms, and the process's CPU time per radio operation
+//!    where the air time went per 10 ms, what each CF's exchanges carried per 10 ms (packed
+//!    pairs, lone packed states, other packets, null polls with and without data, and the
+//!    acks that brought nothing), log and computation for the least CF beside the mean (the
+//!    targets are per CF), and the process's CPU time per radio operation
 //!    (the runtime is single-threaded, so thread CPU time covers the scheduler task and core,
 //!    the simulated radio, the router, the downlink sinks, the mocap feeder and the fake fleet;
 //!    the time inside the fake fleet is shown next to it). On a PA (legacy USB, 1 ms per
@@ -32,7 +35,7 @@ use radiod::radio::fake_air::{FakeCf, FakeFleetAir};
 use radiod::radio::sim::{Air, RadioLoss, SimDongle, SimRadio, SimRadioConfig, SimTiming};
 use radiod::radio::{AckReply, Target};
 use radiod::scheduler::{
-    spawn, Action, ActionResult, CfConfig, CfId, Core, CoreConfig, Event, Position,
+    spawn, Action, ActionResult, CfConfig, CfId, CfStats, Core, CoreConfig, Event, Position,
     SchedulerConfig, SchedulerStats,
 };
 use tokio::sync::mpsc;
@@ -177,7 +180,13 @@ struct Row {
     p50_ms: f64,
     p99_ms: f64,
     log_hz: f64,
+    /// The least CF's log rate (Hz, counted as `log_hz`).
+    log_hz_min: f64,
     comp_hz: f64,
+    /// The least CF's computation states received per second.
+    comp_hz_min: f64,
+    /// Where each CF's exchanges went, per 10 ms, mean over the CFs.
+    kinds: Kinds,
     comp_dropped: u64,
     router_p50_us: f64,
     router_p99_us: f64,
@@ -189,6 +198,56 @@ struct Row {
     cpu_per_op_us: f64,
     /// Of which wall time inside the fake fleet (inflated when the thread is preempted there).
     fleet_per_op_us: f64,
+}
+
+/// Unicast exchanges per CF per 10 ms by what they carried, the mean over the CFs, from the
+/// scheduler's counters over the measured window. "Up" is towards the vehicle, "back" the ack.
+#[derive(Debug, Default, Clone, Copy)]
+struct Kinds {
+    /// Packed computation packets carrying two states (a merge).
+    pair: f64,
+    /// Packed computation packets carrying one state, with room for another.
+    lone: f64,
+    /// Other send-only packets (unicast f32 computation).
+    other_send: f64,
+    /// Unicast positions, setpoints, requests, keepalives.
+    control: f64,
+    /// Null polls whose ack brought a packet back.
+    poll_data: f64,
+    /// Null polls whose ack brought nothing: the exchange carried nothing either way.
+    poll_empty: f64,
+    /// Exchanges of any kind whose ack brought nothing back.
+    ack_empty: f64,
+}
+
+impl Kinds {
+    fn from(a: &SchedulerStats, b: &SchedulerStats, window: Duration) -> Kinds {
+        let n = b.cfs.len().max(1) as f64;
+        let per10 = 0.01 / window.as_secs_f64() / n;
+        let sum = |f: fn(&CfStats) -> u64| {
+            let total: u64 = b
+                .cfs
+                .iter()
+                .map(|(id, s)| f(s).saturating_sub(a.cfs.get(id).map_or(0, f)))
+                .sum();
+            total as f64 * per10
+        };
+        let exchanges = sum(|s| s.exchanges);
+        let sent = sum(|s| s.send_only_sent);
+        let pair = sum(|s| s.send_only_merged);
+        let lone = sum(|s| s.send_only_lone);
+        let polls = sum(|s| s.polls);
+        let poll_empty = sum(|s| s.polls_empty);
+        Kinds {
+            pair,
+            lone,
+            other_send: (sent - pair - lone).max(0.0),
+            control: (exchanges - sent - polls).max(0.0),
+            poll_data: (polls - poll_empty).max(0.0),
+            poll_empty,
+            ack_empty: sum(|s| s.acks_empty),
+        }
+    }
 }
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
@@ -278,7 +337,7 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
     );
     let shutdown = CancellationToken::new();
     let (h, join) = spawn(sim, SchedulerConfig::default(), shutdown.clone());
-    let log_count = Arc::new(Mutex::new(0u64));
+    let log_count = Arc::new(Mutex::new(vec![0u64; n as usize]));
     let router_lat = Arc::new(Mutex::new(Vec::<f64>::new()));
     // When each copy was handed to the scheduler, by (destination, source), in order.
     type Routed = BTreeMap<(u32, u8), VecDeque<Duration>>;
@@ -294,6 +353,12 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
         };
         // Telemetry sink; computation goes to the router.
         let logs = log_count.clone();
+        let slot = i as usize - 1;
+        let count_log = move || {
+            if let Some(c) = logs.lock().unwrap_or_else(|e| e.into_inner()).get_mut(slot) {
+                *c += 1;
+            }
+        };
         let to_router = to_router.clone();
         let dropped = router_inbox_dropped.clone();
         tokio::spawn(async move {
@@ -302,13 +367,13 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
                 // it rode on goes on to the router, a record alone goes nowhere.
                 let split = split_telemetry(&p);
                 if let Some(sp) = &split {
-                    *logs.lock().unwrap_or_else(|e| e.into_inner()) += 1;
+                    count_log();
                     if sp.state.is_none() {
                         continue;
                     }
                 }
                 match p.first().map(|b| b & 0xF3) {
-                    Some(0x52) => *logs.lock().unwrap_or_else(|e| e.into_inner()) += 1,
+                    Some(0x52) => count_log(),
                     Some(h)
                         if (h == 0xB1 || h == 0xB3)
                             && to_router.try_send((i, Instant::now(), p)).is_err() =>
@@ -389,15 +454,16 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
     let _ = join.await;
     let _ = router.await;
     let window = RUN - WARMUP;
-    let (air_use, radio_ops) = match (&st0, &st) {
+    let (air_use, radio_ops, kinds) = match (&st0, &st) {
         (Some(a), Some(b)) => {
             let ops = |s: &SchedulerStats| s.radio.exchanges + s.radio.broadcasts;
             (
                 AirTime::from(a, b, dongle, window),
                 ops(b).saturating_sub(ops(a)),
+                Kinds::from(a, b, window),
             )
         }
-        _ => (AirTime::default(), 0),
+        _ => (AirTime::default(), 0, Kinds::default()),
     };
     let per_op = |d: Duration| d.as_secs_f64() * 1e6 / radio_ops.max(1) as f64;
     let cpu_per_op_us = match (cpu0, cpu1) {
@@ -408,7 +474,7 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
     let air = air.lock().unwrap_or_else(|e| e.into_inner());
     let mut rates = Vec::new();
     let mut lat = Vec::new();
-    let mut comp = 0u64;
+    let mut comp = Vec::new();
     let in_window = |t: Duration| t >= start + WARMUP && t <= start + RUN;
     for i in 1..=n {
         let Some(f) = air.cf(target(i).address) else {
@@ -422,11 +488,8 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
             lat.push((p.at.saturating_sub(t_frame)).as_secs_f64() * 1000.0);
         }
         rates.push(count as f64 / window.as_secs_f64());
-        comp += f
-            .computation_received
-            .iter()
-            .filter(|c| in_window(c.0))
-            .count() as u64;
+        let got = f.computation_received.iter().filter(|c| in_window(c.0));
+        comp.push(got.count() as f64 / window.as_secs_f64());
     }
     // Match each CF's receptions, per source in order, with the copies routed to it.
     let mut routed = routed.lock().unwrap_or_else(|e| e.into_inner());
@@ -444,7 +507,14 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
             }
         }
     }
-    let logs = *log_count.lock().unwrap_or_else(|e| e.into_inner());
+    let logs: Vec<f64> = log_count
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .iter()
+        .map(|&c| c as f64 / RUN.as_secs_f64())
+        .collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let least = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
     let mut rl = router_lat.lock().unwrap_or_else(|e| e.into_inner()).clone();
     let inbox_dropped = *router_inbox_dropped
         .lock()
@@ -455,12 +525,15 @@ async fn scenario(n: u32, load: Load, dongle: SimDongle, loss: RadioLoss) -> Row
     let comp_wait_ms = (comp_dropped == 0 && !waits.is_empty())
         .then(|| (quantile(&mut waits, 0.5), quantile(&mut waits, 0.99)));
     Row {
-        rate_min: rates.iter().copied().fold(f64::INFINITY, f64::min),
-        rate_mean: rates.iter().sum::<f64>() / rates.len().max(1) as f64,
+        rate_min: least(&rates),
+        rate_mean: mean(&rates),
         p50_ms: quantile(&mut lat, 0.5),
         p99_ms: quantile(&mut lat, 0.99),
-        log_hz: logs as f64 / RUN.as_secs_f64() / f64::from(n),
-        comp_hz: comp as f64 / window.as_secs_f64() / f64::from(n),
+        log_hz: mean(&logs),
+        log_hz_min: least(&logs),
+        comp_hz: mean(&comp),
+        comp_hz_min: least(&comp),
+        kinds,
         comp_dropped,
         comp_wait_ms,
         router_p50_us: quantile(&mut rl, 0.5),
@@ -667,9 +740,9 @@ fn main() {
     println!("radiod scheduler bench: 100 Hz mocap, {RUN:?} virtual per run ({WARMUP:?} warm-up), all CFs on one channel, StockPacked positions");
     println!();
     println!(
-        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx (Hz/CF) | comp rx (Hz/CF, want 200) | send-only dropped | router p50 / p99 (µs) | comp wait p50 / p99 (ms) | air per 10 ms: control / exchanges / broadcast / idle (ms) | CPU per radio op: process / in the fake fleet (µs) |"
+        "| dongle | load | CFs | pos rate min/mean (Hz) | latency p50 / p99 (ms) | log rx min/mean (Hz/CF) | comp rx min/mean (Hz/CF, want 200) | send-only dropped | router p50 / p99 (µs) | comp wait p50 / p99 (ms) | air per 10 ms: control / exchanges / broadcast / idle (ms) | exchanges per CF per 10 ms: pair / lone / other send / control / poll with data / empty poll (empty acks) | CPU per radio op: process / in the fake fleet (µs) |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     let mut runs = Vec::new();
     for dongle in [SimDongle::Pa, SimDongle::Cr2Inline] {
         for load in [Load::Positions, Load::Telemetry, Load::Ring] {
@@ -710,7 +783,7 @@ fn main() {
         let r = rt.block_on(scenario(n, load, dongle, loss));
         let ring = load.ring() && n > 1;
         println!(
-            "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.1} / {:.1} |",
+            "| {} | {}{} | {n} | {:.1} / {:.1} | {:.2} / {:.2} | {} | {} | {} | {} | {} | {:.2} / {:.2} / {:.2} / {:.2} | {:.2} / {:.2} / {:.2} / {:.2} / {:.2} / {:.2} ({:.2}) | {:.1} / {:.1} |",
             dongle_name(dongle),
             load.name(),
             if lossy { ", 10 % loss + 5 % ack loss" } else { "" },
@@ -718,8 +791,13 @@ fn main() {
             r.rate_mean,
             r.p50_ms,
             r.p99_ms,
-            fmt_opt(load != Load::Positions, r.log_hz, 1),
-            fmt_opt(ring, r.comp_hz, 0),
+            fmt_opt(
+                load != Load::Positions,
+                r.log_hz_min,
+                1
+            ) + " / "
+                + &fmt_opt(load != Load::Positions, r.log_hz, 1),
+            fmt_opt(ring, r.comp_hz_min, 0) + " / " + &fmt_opt(ring, r.comp_hz, 0),
             r.comp_dropped,
             if ring {
                 format!("{:.1} / {:.1}", r.router_p50_us, r.router_p99_us)
@@ -734,6 +812,13 @@ fn main() {
             r.air.exchange_ms,
             r.air.broadcast_ms,
             r.air.idle_ms(),
+            r.kinds.pair,
+            r.kinds.lone,
+            r.kinds.other_send,
+            r.kinds.control,
+            r.kinds.poll_data,
+            r.kinds.poll_empty,
+            r.kinds.ack_empty,
             r.cpu_per_op_us,
             r.fleet_per_op_us,
         );

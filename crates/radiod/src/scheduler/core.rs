@@ -83,9 +83,26 @@
 //! it is its turn, with the first later one in the same CF's queue that has the same encoding,
 //! room for its states and no source in common: one exchange then delivers both neighbours'
 //! states on a ring, instead of one each. The partner leaves the queue (the order of the other
-//! packets is kept); a packet without a partner goes alone, at once: nothing waits to be
-//! merged. Counted in [`super::stats::CfStats::send_only_merged`]. Every other send-only packet
-//! goes as it came.
+//! packets is kept). Counted in [`super::stats::CfStats::send_only_merged`]. Every other
+//! send-only packet goes as it came.
+//!
+//! A packed packet at the head of the queue that no queued packet can join (a *lone* state:
+//! its partner, the other neighbour's state, has not come yet) waits for one, for at most
+//! [`CoreConfig::pack_hold`] (5 ms by default, half a 100 Hz period) from the first decision
+//! that saw it. Meanwhile the CF gets no null poll (the held packet's own exchange polls, at
+//! most the hold away, which is shorter than the busy and idle poll caps), but an exchange that
+//! happens anyway takes it along (a poll while a reply is awaited). When the partner comes both go in one exchange; when the hold runs out the
+//! state goes alone (`send_only_lone`, `send_only_hold_expired`), so a silent neighbour delays
+//! the other's states by the hold and never starves them. Only in inline mode: on a PA a CF is
+//! served in turns a few 10 ms windows apart (module docs, "Address changes"), so a held state
+//! waits for a later turn, not for a partner a few ms away; holding there was measured worse
+//! (6 CFs on a ring: 184.6 states/s per CF on the mean, from 192.8), and a PA keeps sending a
+//! lone state at once. Nothing else waits: positions,
+//! setpoints, keepalives and emergency stops are classes 1–4 and never look at the queue, and
+//! requests go ahead of a held packet. Why: on a 2.0 with 12 CFs on a ring each CF's two
+//! neighbour states arrive up to a few ms apart; sent at once, the first went alone and the
+//! air ran out for the others (0.19 lone exchanges per CF per 10 ms, the least CF at 194
+//! states/s); held, nearly every exchange carries both (`docs/BENCHMARKS.md`).
 //!
 //! # Polling (adaptive)
 //! Every unicast exchange is a poll (the ack carries downlink). A CF's poll interval halves when
@@ -169,6 +186,9 @@ const MAX_IDLE: Duration = Duration::from_secs(1);
 /// [`CoreConfig::defer_switch_max`]) for this long after the last position broadcast: two
 /// periods of 100 Hz mocap.
 const BROADCAST_EXPECTED_FOR: Duration = Duration::from_millis(20);
+
+/// The default [`CoreConfig::pack_hold`].
+pub const PACK_HOLD: Duration = Duration::from_millis(5);
 
 /// Identifies one request across [`Core::request`] and [`Event::RequestDone`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -376,6 +396,11 @@ pub struct CoreConfig {
     /// CF's last exchange is older than this. `Duration::ZERO` turns the deferral off. See the
     /// module docs, "Address changes".
     pub defer_switch_max: Duration,
+    /// In inline mode, a packed computation state that no packet in a CF's send-only queue can
+    /// join waits up to this long (from the first decision that saw it) for its partner, so
+    /// that one exchange carries both neighbours' states (module docs, "Computation
+    /// packing"). Outside inline mode nothing waits. `Duration::ZERO`: nothing waits.
+    pub pack_hold: Duration,
 }
 
 impl Default for CoreConfig {
@@ -394,6 +419,7 @@ impl Default for CoreConfig {
             max_cfs: 64,
             burst: 8,
             defer_switch_max: Duration::from_millis(50),
+            pack_hold: PACK_HOLD,
         }
     }
 }
@@ -733,6 +759,11 @@ struct CfState {
     estopped: bool,
     /// Bounded by `config.send_only_capacity`; when full the oldest packet is dropped.
     send_only: VecDeque<Frame>,
+    /// The send-only queue's head is a packet of packed states with room for more that no
+    /// queued packet can join: it may wait for a partner ([`CoreConfig::pack_hold`]).
+    lone_head: bool,
+    /// When a decision first saw `lone_head` (the hold runs from then).
+    lone_since: Option<Duration>,
     /// Bounded by `config.request_capacity`; when full a new request fails with `Busy`.
     requests: VecDeque<PendingRequest>,
     /// At most one per port, so at most 16.
@@ -763,6 +794,21 @@ impl CfState {
         self.stats.send_only_dropped += self.send_only.len() as u64;
         self.send_only.clear();
         self.send_only_streak = 0;
+        self.queue_changed();
+    }
+
+    /// Keep `lone_head` true to the queue.
+    fn queue_changed(&mut self) {
+        self.lone_head = head_partner(&self.send_only) == Some(None);
+        if !self.lone_head {
+            self.lone_since = None;
+        }
+    }
+
+    /// The lone packed state waits for its partner at `now` (module docs, "Computation
+    /// packing").
+    fn held(&self, now: Duration, hold: Duration) -> bool {
+        self.lone_head && !hold.is_zero() && self.lone_since.is_none_or(|t| now < t + hold)
     }
 
     fn poll_cap(&self, now: Duration, p: &PollConfig) -> Duration {
@@ -1036,6 +1082,8 @@ impl Core {
                 watchdog_last_sent: None,
                 estopped: false,
                 send_only: VecDeque::new(),
+                lone_head: false,
+                lone_since: None,
                 requests: VecDeque::new(),
                 awaiting: Vec::new(),
                 last_exchange: None,
@@ -1138,6 +1186,7 @@ impl Core {
             cf.stats.send_only_dropped += 1;
         }
         cf.send_only.push_back(frame);
+        cf.queue_changed();
         Ok(())
     }
 
@@ -1347,6 +1396,9 @@ impl Core {
                     cf.consecutive_failures = 0;
                 }
                 continue;
+            }
+            if cf.lone_head && cf.lone_since.is_none() {
+                cf.lone_since = Some(now);
             }
             cf.link.handle_timeout(ts(now));
             while let Some(ev) = cf.link.poll_event() {
@@ -1667,6 +1719,7 @@ impl Core {
         let poll = self.config.poll;
         let turn = self.turn;
         let burst = self.config.burst;
+        let hold = self.pack_hold();
         // May this CF's turn go on with a poll right after an ack that carried data? Only
         // where an address change costs a settings transfer (module docs, "Polling").
         let drains = |id: CfId, cf: &CfState| {
@@ -1722,14 +1775,27 @@ impl Core {
                 .sendable_request()
                 .and_then(|idx| cf.requests.get(idx))
                 .map(|r| Work::Request(r.id));
-            let send_only = (!cf.send_only.is_empty()).then_some(Work::SendOnly);
+            // A lone packed state waits for its partner (module docs, "Computation packing").
+            let held = cf.held(now, hold);
+            let send_only = (!cf.send_only.is_empty() && !held).then_some(Work::SendOnly);
             let yield_to_request = cf.send_only_streak >= self.config.burst.max(1);
             let work = match (send_only, request) {
                 (Some(_), Some(r)) if yield_to_request => Some(r),
                 (Some(s), _) => Some(s),
                 (None, Some(r)) => Some(r),
                 (None, None) => {
-                    (cf.poll_due(now, &poll) <= now || drains(id, cf)).then_some(Work::Poll)
+                    let draining = drains(id, cf);
+                    let due = cf.poll_due(now, &poll) <= now || draining;
+                    if held {
+                        // The held state's own exchange is a poll, at most `pack_hold` away
+                        // (shorter than every poll cap but a reply's): no exchange now that
+                        // would carry nothing else. One that happens anyway (a poll while a
+                        // reply is awaited; a drain poll, though a PA holds nothing) takes
+                        // the state along.
+                        (draining || (due && !cf.awaiting.is_empty())).then_some(Work::SendOnly)
+                    } else {
+                        due.then_some(Work::Poll)
+                    }
                 }
             };
             if let Some(w) = work {
@@ -1830,6 +1896,16 @@ impl Core {
         self.emit(now, pick.0, pick.1)
     }
 
+    /// The lone-state hold in force: [`CoreConfig::pack_hold`] in inline mode, none outside it
+    /// (module docs, "Computation packing").
+    fn pack_hold(&self) -> Duration {
+        if self.config.inline_mode {
+            self.config.pack_hold
+        } else {
+            Duration::ZERO
+        }
+    }
+
     /// The address the dongle is on, if class-5 switches away from it should wait for the next
     /// broadcast: settings changes cost a control transfer (not inline mode), the dongle is
     /// on the address of the CF whose class-5 turn it is, and positions were broadcast
@@ -1911,12 +1987,27 @@ impl Core {
                 if cf.sendable_request().is_some() {
                     cf.send_only_streak = cf.send_only_streak.saturating_add(1);
                 }
-                pop_send_only(&mut cf.send_only).map(|(frame, merged)| {
+                let hold = if self.config.inline_mode {
+                    self.config.pack_hold
+                } else {
+                    Duration::ZERO
+                };
+                let expired = cf.lone_head
+                    && !hold.is_zero()
+                    && cf.lone_since.is_some_and(|t| now >= t + hold);
+                let frame = pop_send_only(&mut cf.send_only).map(|(frame, merged)| {
                     if merged {
                         cf.stats.send_only_merged += 1;
+                    } else if packed_states(&frame).is_some_and(|(_, items)| !items.is_full()) {
+                        cf.stats.send_only_lone += 1;
+                        if expired {
+                            cf.stats.send_only_hold_expired += 1;
+                        }
                     }
                     frame
-                })
+                });
+                cf.queue_changed();
+                frame
             }
         };
         if let Work::Request(_) = work {
@@ -1967,6 +2058,7 @@ impl Core {
             }
         };
         let poll = &self.config.poll;
+        let hold = self.pack_hold();
         let deferring = self.switch_deferral(now).is_some();
         if deferring {
             if let Some(t) = self.last_position_broadcast {
@@ -1989,6 +2081,9 @@ impl Core {
                 at(due);
             }
             at(cf.poll_due(now, poll));
+            if let Some(t) = cf.lone_since.filter(|_| cf.lone_head && !hold.is_zero()) {
+                at(t + hold);
+            }
             if deferring {
                 // Deferred class-5 work (see `switch_deferral`) goes when its deferral ends.
                 if let Some(t) = cf.last_exchange {
@@ -2173,6 +2268,12 @@ impl Core {
             }
             let handshaking = matches!(cf.link.state(), LinkState::Handshaking { .. });
             let downlink = cf.link.handle_ack(ts(now), ack);
+            if ack.acked && !handshaking && downlink.is_none() {
+                cf.stats.acks_empty += 1;
+                if work == Work::Poll {
+                    cf.stats.polls_empty += 1;
+                }
+            }
             if ack.acked && !handshaking {
                 cf.resend = None;
                 match work {
@@ -2299,6 +2400,24 @@ fn packed_states(frame: &Frame) -> Option<(StateEncoding, ArrayVec<LocState, MAX
         Ok(Computation::LocalizationPacked { encoding, items }) => Some((encoding, items)),
         _ => None,
     }
+}
+
+/// Whether the queue's head is a packet of packed states with room for more (`None` if not),
+/// and then the index of the first later packet whose states it would take along
+/// ([`pop_send_only`]'s rule).
+fn head_partner(queue: &VecDeque<Frame>) -> Option<Option<usize>> {
+    let (encoding, items) = packed_states(queue.front()?)?;
+    if items.is_full() {
+        return None;
+    }
+    Some(queue.iter().enumerate().skip(1).find_map(|(i, f)| {
+        let (e, more) = packed_states(f)?;
+        let fits = items.len() + more.len() <= MAX_PACKED_STATES;
+        let disjoint = more
+            .iter()
+            .all(|s| items.iter().all(|t| t.src_agent != s.src_agent));
+        (e == encoding && fits && disjoint).then_some(i)
+    }))
 }
 
 /// The next send-only frame, and whether it was merged (module docs, "Computation packing"):

@@ -103,12 +103,24 @@ pub struct CfStats {
     pub not_acked: u64,
     /// Null polls (including the Safelink handshake).
     pub polls: u64,
+    /// Acked exchanges (any kind) whose ack carried no downlink packet: the uplink half of the
+    /// exchange brought nothing.
+    pub acks_empty: u64,
+    /// Of those, null polls: an exchange that carried nothing either way.
+    pub polls_empty: u64,
     pub send_only_sent: u64,
     /// Dropped from the send-only FIFO (drop-oldest when full).
     pub send_only_dropped: u64,
     /// Send-only packets of packed computation states that took a later one's states along
     /// (`core`, "Computation packing"): each saved one exchange.
     pub send_only_merged: u64,
+    /// Send-only packets of packed computation states that went with room for another state
+    /// and none merged: a lone state, one exchange for one state (`core`, "Computation
+    /// packing").
+    pub send_only_lone: u64,
+    /// Lone packed states whose hold for a partner ([`super::CoreConfig::pack_hold`]) ran out,
+    /// so they went alone (included in `send_only_lone`).
+    pub send_only_hold_expired: u64,
     pub send_only_depth: usize,
     pub request_depth: usize,
     pub requests_completed: u64,

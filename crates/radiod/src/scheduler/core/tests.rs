@@ -1109,9 +1109,9 @@ fn a_packed_ring_reaches_twelve_cfs_on_a_2_0_in_inline_mode() {
     // the CF's state (port 11 opcode 5) it is one exchange per CF per 10 ms each way: 12 x
     // 0.7 ms = 8.4 ms beside 1.05 ms of position broadcasts, 9.45 of 10 ms
     // (docs/BENCHMARKS.md has the budget). With the log in its own packets the uplink needed
-    // 1.1 exchanges per CF, 3 % over the air, and this test measured 186 states/s. What is
-    // left of the 5.5 % margin goes to polls whose ack came back empty and lone packets whose
-    // partner had not arrived, so a CF or two stay just under 195.
+    // 1.1 exchanges per CF, 3 % over the air, and this test measured 186 states/s. Before a
+    // lone state waited for its partner (`CoreConfig::pack_hold`) a CF or two stayed just
+    // under 195 (194.0 at the least): lone states took the exchanges.
     let inline = CoreConfig {
         inline_mode: true,
         ..CoreConfig::default()
@@ -1142,13 +1142,85 @@ fn a_packed_ring_reaches_twelve_cfs_on_a_2_0_in_inline_mode() {
          {min:.1}, dropped {dropped}, merged {merged}, log min {log_min:.2} Hz), unicast f32 \
          {mean32:.1}"
     );
-    // 197.7 per CF and 194.0 at the least when this was written (the target is 195 each).
-    assert!(mean >= 195.0, "{mean} {comp:?} dropped {dropped}");
-    assert!(min >= 190.0, "{min} {comp:?} dropped {dropped}");
+    // The target is 195 for each CF. Virtual time: the same figures every run.
+    assert!(mean >= 198.0, "{mean} {comp:?} dropped {dropped}");
+    assert!(min >= 197.0, "{min} {comp:?} dropped {dropped}");
+    assert_eq!(dropped, 0);
     assert!(mean32 < 140.0, "unicast f32: {mean32}");
     assert!(merged > 0);
     assert!(log_min >= 9.5, "{logs:?}");
     assert_eq!(f32_run.2, 0, "f32 packets are never merged");
+}
+
+#[test]
+fn a_packed_ring_of_six_cfs_on_a_pa() {
+    // Issue 15's PA target: 6 CFs, positions, a 100 Hz packed ring with the log in the state;
+    // 1 ms per settings transfer. Short of 195: no lone state waits on a PA (module docs,
+    // "Computation packing"), and a turn's lone states and the empty ack that ends it take
+    // the exchanges the states need (docs/BENCHMARKS.md). This pins what it reaches.
+    let ((comp, positions, dropped), logs, _) = ring_run_with(
+        CoreConfig::default(),
+        6,
+        ms(1),
+        ms(2000),
+        StateEncoding::F16,
+        true,
+    );
+    assert!(positions.iter().all(|&r| r >= 99.0), "{positions:?}");
+    let mean = comp.iter().sum::<f64>() / comp.len() as f64;
+    let min = comp.iter().copied().fold(f64::INFINITY, f64::min);
+    let log_min = logs.iter().copied().fold(f64::INFINITY, f64::min);
+    eprintln!("6 CFs on a PA: {mean:.1} states/s per CF (min {min:.1}, dropped {dropped}, log min {log_min:.2} Hz)");
+    // 192.8 on the mean and 186.5 at the least (a hold here made it 184.6 and 182.5).
+    assert!(mean >= 192.0, "{mean} {comp:?} dropped {dropped}");
+    assert!(min >= 185.0, "{min} {comp:?} dropped {dropped}");
+    assert!(log_min >= 9.5, "{logs:?}");
+}
+
+#[test]
+fn a_lone_packed_state_waits_for_its_partner_no_longer_than_the_hold() {
+    // One neighbour silent: the other's states still go, each at most `pack_hold` (and the
+    // exchange) after the core first saw it, and none is dropped.
+    let mut h = Harness::new(CoreConfig {
+        inline_mode: true,
+        ..CoreConfig::default()
+    });
+    let a = target(80, 1);
+    h.add(1, a, |c| c.downlink_busy = true);
+    settle(&mut h);
+    let state = LocState {
+        src_agent: 2,
+        x_hat_m: 1.0,
+        y_hat_m: 0.0,
+        z_hat_m: 0.0,
+        alpha: 0.0,
+        beta: 0.0,
+        gamma: 0.0,
+    };
+    let packet = pack_states(StateEncoding::F16, &[state]).unwrap();
+    let start = h.now;
+    let mut sent = Vec::new();
+    for k in 0..50u32 {
+        let t = start + ms(10) * k;
+        h.run_until(t);
+        h.core.send_only(CfId(1), &packet).unwrap();
+        sent.push(h.now);
+    }
+    h.run_until(h.now + ms(50));
+    let got: Vec<Duration> = h.fake(a).computation_received.iter().map(|c| c.0).collect();
+    assert_eq!(got.len(), sent.len(), "{got:?}");
+    let worst = sent
+        .iter()
+        .zip(&got)
+        .map(|(s, g)| g.saturating_sub(*s))
+        .max()
+        .unwrap();
+    assert!(worst <= PACK_HOLD + ms(2), "{worst:?}");
+    // It did wait: a partner could have come meanwhile.
+    assert!(worst >= PACK_HOLD, "{worst:?}");
+    let s = &h.core.stats(h.now).cfs[&CfId(1)];
+    assert_eq!((s.send_only_lone, s.send_only_hold_expired), (50, 50));
+    assert_eq!(s.send_only_dropped, 0);
 }
 
 #[test]
