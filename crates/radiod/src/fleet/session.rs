@@ -1191,6 +1191,11 @@ impl Session {
                     _ => None,
                 };
                 let internal = self.internal_tx.clone();
+                let health_block = self
+                    .blocks
+                    .values()
+                    .find(|b| b.name == startup::HEALTH_BLOCK)
+                    .map(|b| b.block_id);
                 tokio::spawn(async move {
                     let r = match op {
                         Op::PidGains(i, g) => startup::set_pid_gains(&s, i, g).await,
@@ -1201,7 +1206,7 @@ impl Session {
                         }
                         Op::ComputationRate(hz) => startup::set_computation_rate(&s, hz).await,
                         Op::ComputationEncoding(e) => {
-                            startup::set_computation_encoding(&s, e).await
+                            startup::set_computation_encoding(&s, e, health_block).await
                         }
                         Op::Bias(b) => startup::set_bias_estimation(&s, b).await,
                         Op::ComputationParams(p) => match agent {

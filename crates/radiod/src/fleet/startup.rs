@@ -428,7 +428,7 @@ impl Startup {
         if c.kind != ComputationKind::None {
             set_computation_rate(self, c.rate_hz).await?;
             if let Some(encoding) = c.state_encoding() {
-                set_computation_encoding(self, encoding).await?;
+                set_computation_encoding(self, encoding, None).await?;
             }
             // Written even when off: a vehicle that was not rebooted keeps what an earlier
             // session set, and the config's setting is what this session promises.
@@ -454,7 +454,13 @@ impl Startup {
         if c.kind != ComputationKind::Localization {
             return Ok(false);
         }
-        let on = c.enabled && c.state_encoding().is_some_and(|e| e.is_compact());
+        self.set_telemetry(c.enabled && c.state_encoding().is_some_and(|e| e.is_compact()))
+            .await
+    }
+
+    /// Port 11 opcode 5 on (`on`: every [`HEALTH_PERIOD_MS`]) or off; whether the vehicle
+    /// sends the record now (an older firmware answers `ENOEXEC`: never).
+    async fn set_telemetry(&self, on: bool) -> Result<bool, InitError> {
         let step = "telemetry in the state";
         let m = Computation::SetTelemetry {
             period_ms: if on { HEALTH_PERIOD_MS } else { 0 },
@@ -745,16 +751,36 @@ pub(crate) async fn set_computation_enabled(s: &Startup, enable: bool) -> Result
         .await
 }
 
-/// Port 11 ch 2 opcode 3, for the localization (the only computation with a state encoding).
+/// Port 11 ch 2 opcode 3, for the localization (the only computation with a state encoding),
+/// and with it what the startup chose for that encoding: with `health_block` (the
+/// [`HEALTH_BLOCK`]'s id, when the startup made one) the telemetry record goes on for a
+/// 16-bit encoding of an enabled localization and the block stops, or the record goes off
+/// and the block starts again.
 pub(crate) async fn set_computation_encoding(
     s: &Startup,
     encoding: crtp::thesis::StateEncoding,
+    health_block: Option<u8>,
 ) -> Result<(), InitError> {
     let m = Computation::SetEncoding {
         computation: crtp::thesis::ComputationType::Localization,
         encoding,
     };
-    s.configure("computation encoding", &m, 1).await
+    s.configure("computation encoding", &m, 1).await?;
+    let c = &s.crazyflie.computation;
+    let Some(block_id) = health_block.filter(|_| c.kind == ComputationKind::Localization) else {
+        return Ok(());
+    };
+    let riding = s.set_telemetry(c.enabled && encoding.is_compact()).await?;
+    // Starting a block that runs already only restarts its period: no state to track here.
+    let m = if riding {
+        Log::StopBlock { block_id }
+    } else {
+        Log::StartBlockV2 {
+            block_id,
+            period_ms: HEALTH_PERIOD_MS,
+        }
+    };
+    s.log_control(&m, false).await
 }
 
 /// Port 11 ch 2 opcode 4, for the localization (the only computation with a range bias).

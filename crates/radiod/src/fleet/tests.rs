@@ -589,6 +589,84 @@ async fn a_telemetry_record_in_a_state_is_a_health_sample_and_the_state_goes_on_
 }
 
 #[tokio::test(start_paused = true)]
+async fn a_runtime_encoding_change_turns_the_telemetry_record_and_the_health_block_over() {
+    // Port 11 opcode 5 follows SetComputationEncoding as the startup sets it: on with the
+    // health block stopped for a 16-bit encoding, off with the block started for f32.
+    let dir = tempfile::tempdir().unwrap();
+    let config = Config::sim(1);
+    let health_id = u8::try_from(config.crazyflies[0].log.len() + 1).unwrap();
+    let air = air_with(&[1]);
+    {
+        let mut a = air.lock().unwrap();
+        let cf = a.cf_mut(target(1).address).unwrap();
+        for (ty, name) in [
+            (1, "mode"),
+            (3, "wdFallbacks"),
+            (3, "wdCuts"),
+            (2, "baseThrust"),
+        ] {
+            cf.log_toc.push((ty, "rfw".to_owned(), name.to_owned()));
+        }
+        let mut report = vec![0; 11];
+        report.extend_from_slice(&4.0f32.to_le_bytes());
+        cf.log_data = (health_id, report);
+        cf.log_rate_hz = 10.0;
+    }
+    let r = rig_with(1, air.clone(), dir.path(), |_| {}).await;
+    let h = r.fleet.session("cf1").unwrap().clone();
+    r.fleet.wait_started(Duration::from_secs(5)).await;
+    // What the vehicle was told from `from` on: opcode 5's periods, and the health block's
+    // stops and starts.
+    let told = |from: usize| {
+        let a = air.lock().unwrap();
+        let cf = a.cf(target(1).address).unwrap();
+        let mut out = Vec::new();
+        for (_, f) in cf.delivered.iter().skip(from) {
+            match crtp::Message::decode(Direction::Uplink, f) {
+                Ok(crtp::Message::Computation(crtp::thesis::Computation::SetTelemetry {
+                    period_ms,
+                })) => out.push(format!("telemetry {period_ms}")),
+                Ok(crtp::Message::Log(crtp::log::Log::StopBlock { block_id }))
+                    if block_id == health_id =>
+                {
+                    out.push("stop".to_owned())
+                }
+                Ok(crtp::Message::Log(crtp::log::Log::StartBlockV2 { block_id, .. }))
+                    if block_id == health_id =>
+                {
+                    out.push("start".to_owned())
+                }
+                _ => {}
+            }
+        }
+        (out, cf.delivered.len())
+    };
+    // The sim config's localization is f32: the startup turned the record off.
+    let (at_start, mut seen) = told(0);
+    assert_eq!(
+        at_start.first().map(String::as_str),
+        Some("start"),
+        "{at_start:?}"
+    );
+    assert!(at_start.contains(&"telemetry 0".to_owned()), "{at_start:?}");
+    assert!(!at_start.contains(&"stop".to_owned()), "{at_start:?}");
+    for (encoding, want) in [
+        (crtp::thesis::StateEncoding::F16, ["telemetry 100", "stop"]),
+        (crtp::thesis::StateEncoding::F32, ["telemetry 0", "start"]),
+        (
+            crtp::thesis::StateEncoding::I16 { scale_exp: -10 },
+            ["telemetry 100", "stop"],
+        ),
+    ] {
+        h.set_computation_encoding(encoding).await.unwrap();
+        let (now_told, n) = told(seen);
+        seen = n;
+        assert_eq!(now_told, want, "after {encoding:?}");
+    }
+    r.shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
 async fn health_measures_resends_and_reads_the_power_state() {
     let dir = tempfile::tempdir().unwrap();
     let air = air_with(&[1]);
