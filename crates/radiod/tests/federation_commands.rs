@@ -5,9 +5,11 @@
 //! refused, naming c; land, renew and release go through a; when b, which forwarded a lease's
 //! KeepAlive heartbeats, is killed, c's own expiry ends the lease and lands cf3; when c is killed, a answers
 //! its vehicle's commands UNAVAILABLE within the bound. On the way: a parameter written and
-//! read through a under c's lease (refused without it), a write naming two hosts' vehicles and
-//! a setpoint stream for cf3 refused on a, and the lease listed lab-wide on a and b as c's
-//! (and, once b and c are gone, a's list names them unreachable).
+//! read through a under c's lease (refused without it), a write naming two hosts' vehicles
+//! refused on a, a setpoint stream opened on a flying cf3 on c (a second client's, on b, refused
+//! by c's lease; the first client gone mid-stream, c holds cf3), and the lease listed lab-wide
+//! on a and b as c's (and, once b and c are gone, a's list names them unreachable); a console
+//! stream opened on a for cf3 brings c's lines and ends UNAVAILABLE, naming c, when c is killed.
 #![cfg(all(feature = "sim", feature = "federation"))]
 
 #[path = "common/fed.rs"]
@@ -181,8 +183,8 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     });
     assert_eq!((echoed, got), (written, written));
 
-    // Refused, not forwarded: a write naming vehicles of two hosts, and a setpoint stream
-    // for another host's vehicle (each names the hosts to send it to).
+    // Refused, not forwarded: a write naming vehicles of two hosts (it names the hosts to
+    // send it to).
     let e = params_a
         .set_params(pb::SetParamsRequest {
             target: names(&["cf1", "cf3"]),
@@ -193,17 +195,6 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
         .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     assert!(e.message().contains("c: cf3"), "{e:?}");
-    let setpoint = pb::StreamSetpointsRequest {
-        cf: "cf3".into(),
-        lease_id: lease.lease_id.clone(),
-        ..Default::default()
-    };
-    let e = Flights::new(a.channel().await)
-        .stream_setpoints(tokio_stream::iter([setpoint]))
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
-    assert!(e.message().contains("radiod host \"c\""), "{e:?}");
 
     // A bad lease is refused by c, naming it; the right one flies cf3.
     let mut flight_a = Flights::new(a.channel().await);
@@ -241,6 +232,101 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
         Some((pb::FleetEventKind::Snapshot, "cf3")),
         "{watched:?}"
     );
+
+    // A setpoint stream opened on a for c's cf3 is flown on c: cf3's pose there follows it.
+    // A second client, on b, without c's lease, is refused by c as on one host; when the
+    // first client goes mid-stream, c holds cf3 where it was sent, as a broken local stream.
+    let mut state_c = pb::telemetry_client::TelemetryClient::new(c.channel().await)
+        .stream_state(pb::StreamStateRequest {
+            target: names(&["cf3"]),
+            rate_hz: 20,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let position = |r: pb::StreamStateResponse| {
+        r.states
+            .into_iter()
+            .find(|s| s.cf == "cf3")
+            .and_then(|s| s.pose)
+            .and_then(|p| p.position)
+            .unwrap()
+    };
+    let start = position(state_c.message().await.unwrap().unwrap());
+    let goal = pb::Vector3 {
+        x: start.x + 0.3,
+        ..start
+    };
+    let to = |p: pb::Vector3, lease_id: &str| pb::StreamSetpointsRequest {
+        cf: "cf3".into(),
+        lease_id: lease_id.into(),
+        setpoint: Some(pb::Setpoint {
+            kind: Some(pb::setpoint::Kind::Position(pb::PositionSetpoint {
+                position: Some(p),
+                yaw: 0.0,
+            })),
+        }),
+    };
+    let e = Flights::new(b.channel().await)
+        .stream_setpoints(tokio_stream::iter([to(goal, "")]))
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::PermissionDenied, "{e:?}");
+    assert!(e.message().contains("radiod host \"c\""), "{e:?}");
+    let (sp_tx, sp_rx) = tokio::sync::mpsc::channel(8);
+    let streamer = {
+        let ch = a.channel().await;
+        tokio::spawn(async move {
+            Flights::new(ch)
+                .stream_setpoints(tokio_stream::wrappers::ReceiverStream::new(sp_rx))
+                .await
+        })
+    };
+    let t0 = Instant::now();
+    let mut seen = Vec::new();
+    loop {
+        sp_tx.send(to(goal, &lease.lease_id)).await.unwrap();
+        let p = position(state_c.message().await.unwrap().unwrap());
+        seen.push(p.x);
+        if (p.x - goal.x).abs() < 0.05 && (p.y - goal.y).abs() < 0.05 {
+            break;
+        }
+        assert!(
+            !streamer.is_finished() && t0.elapsed() < Duration::from_secs(20),
+            "cf3 did not follow the stream to {goal:?}: x {seen:?}\n{:?}\n--- a\n{}\n--- c\n{}",
+            streamer.is_finished(),
+            a.log_text(),
+            c.log_text()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    eprintln!(
+        "cf3 followed the stream forwarded from a in {:?}",
+        t0.elapsed()
+    );
+    // The client goes mid-stream (its call dropped; tonic's client ends the request body, so
+    // a sees what a local stream would, and c ends the stream as a local one's end).
+    streamer.abort();
+    let t0 = Instant::now();
+    while !plain(&c.log_text()).contains("a forwarded setpoint stream ended") {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "c did not end the stream\n--- a\n{}\n--- c\n{}",
+            a.log_text(),
+            c.log_text()
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    drop(sp_tx);
+    // Held where it was sent: still FLYING, still there a second later.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let held = position(state_c.message().await.unwrap().unwrap());
+    assert!(
+        (held.x - goal.x).abs() < 0.1 && (held.z - goal.z).abs() < 0.1,
+        "{held:?} vs {goal:?}"
+    );
+    until_state(&[&c], "cf3", &[S::Flying], Duration::from_secs(5)).await;
+    drop(state_c);
 
     // Renew and land through a; a's own lease table never held it.
     lease_a
@@ -341,8 +427,38 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
         c.log_text()
     );
 
+    // A console stream opened on a for c's cf3 is served by c: its boot banner arrives as
+    // backlog; when c is killed the stream ends UNAVAILABLE, naming c.
+    let mut console_a = pb::console_client::ConsoleClient::new(a.channel().await)
+        .stream_console(pb::StreamConsoleRequest {
+            target: names(&["cf3"]),
+            backlog_lines: 5,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let line = tokio::time::timeout(Duration::from_secs(10), console_a.message())
+        .await
+        .expect("a line of cf3's console through a")
+        .unwrap()
+        .unwrap();
+    assert_eq!((line.cf.as_str(), line.backlog), ("cf3", true), "{line:?}");
+
     // c is killed: a answers for cf3 UNAVAILABLE, naming c, within the bound.
     c.signal("-KILL");
+    let ended = tokio::time::timeout(Duration::from_secs(10), async {
+        loop {
+            match console_a.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("the console stream ended OK when c was killed"),
+                Err(e) => break e,
+            }
+        }
+    })
+    .await
+    .expect("the console stream ended after c was killed");
+    assert_eq!(ended.code(), tonic::Code::Unavailable, "{ended:?}");
+    assert!(ended.message().contains("radiod host \"c\""), "{ended:?}");
     let t0 = Instant::now();
     let e = acquire(&mut lease_a, "alice via a", 10).await.unwrap_err();
     let took = t0.elapsed();

@@ -14,8 +14,9 @@
 //! host remembers which owner issued the lease ids it passed on ([`Forwarding::remember`]) so
 //! that Renew, Release and KeepAlive for them go there too.
 //!
-//! What is forwarded: [`Method`], the unary RPCs on named Crazyflies (streams are refused by
-//! the services, naming the owner). A target that names Crazyflies of several hosts is refused
+//! What is forwarded: [`Method`], the unary RPCs on named Crazyflies (a setpoint stream goes
+//! to its owner through `federation::stream`; server streams are refused by the services,
+//! naming the owner). A target that names Crazyflies of several hosts is refused
 //! (FAILED_PRECONDITION, saying which host flies which); a group or `all` target means this
 //! host's own Crazyflies, as before. `ListLeases` is asked of every live host
 //! ([`lab_leases`]), each query under the same bounds as any forwarded call.

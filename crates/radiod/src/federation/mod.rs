@@ -34,7 +34,12 @@
 //! forwarded to that host, which runs it through its own service and lease table and answers
 //! ([`forward`]; at most [`forward::COMMAND_QUERY_TIMEOUT`] per call,
 //! [`forward::MAX_FORWARDED_PER_HOST`] in flight per owner). A target naming several hosts'
-//! Crazyflies is refused; streams on another host's Crazyflies are refused naming the owner.
+//! Crazyflies is refused. A setpoint stream whose first message is for another host's
+//! Crazyflie is flown there, through one publisher per stream ([`stream`]: the owner runs it
+//! through its own stream code, and ends it with a local stream's hold when the client, the
+//! forwarding host or the setpoints go); a console stream naming only another host's
+//! Crazyflies is served there, its lines brought back ([`stream`]); the other server streams
+//! on another host's Crazyflies are refused naming the owner.
 //! `ListLeases` asks every live host for its table ([`forward::lab_leases`]).
 //!
 //! # Computation across hosts
@@ -79,6 +84,7 @@ pub mod mocap;
 pub mod net;
 #[cfg(feature = "federation")]
 pub mod session;
+pub mod stream;
 pub mod view;
 
 use std::sync::atomic::AtomicU64;
@@ -137,6 +143,8 @@ struct Shared {
     stats: FederationStats,
     /// Commands for other hosts' Crazyflies ([`forward`]).
     forward: forward::Forwarding,
+    /// Setpoint streams for other hosts' Crazyflies, both ways ([`stream`]).
+    streams: stream::Streams,
     /// The Zenoh session, once [`start`] has opened it (the emergency stop's queries).
     #[cfg(feature = "federation")]
     session: std::sync::OnceLock<zenoh::Session>,
@@ -159,6 +167,7 @@ impl Federation {
                 view: Mutex::new(FleetView::new(&config.host)),
                 stats: FederationStats::default(),
                 forward: forward::Forwarding::default(),
+                streams: stream::Streams::default(),
                 #[cfg(feature = "federation")]
                 session: std::sync::OnceLock::new(),
             }),
@@ -207,8 +216,9 @@ impl Federation {
         let owner = self.view().owner(name)?;
         Some(Status::failed_precondition(format!(
             "{name} is flown by radiod host {owner:?} of lab {:?}: this host forwards the \
-             unary commands to it (docs/federation.md, \"What goes to the owner\"), not \
-             streams, fleet changes or this host's own settings; send this one to {owner}'s \
+             unary commands, setpoint and console streams to it (docs/federation.md, \
+             \"What goes to the owner\"), not the other streams, fleet changes, a setpoint on a \
+             stream flown elsewhere or this host's own settings; send this one to {owner}'s \
              radiod",
             self.shared.keys.lab()
         )))

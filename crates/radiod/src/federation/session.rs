@@ -274,6 +274,7 @@ pub async fn start(
     // The rooms' mocap frames, both ways (super::mocap).
     let mocap = super::mocap::start(&session, &fed, api.daemon.mocap_links(), shutdown).await?;
     let commands = super::forward::declare(&session, &fed, api).await?;
+    let setpoint_streams = super::stream::declare(&session, &fed, api).await?;
     let fleet = api.daemon.fleet();
     let agents: Vec<u8> = fleet
         .names()
@@ -326,7 +327,16 @@ pub async fn start(
     tokio::spawn(async move {
         task.run(shutdown).await;
         // Dropped after the session's close, which undeclared them already.
-        drop((tokens, states, estops, commands, fixed, mocap, net));
+        drop((
+            tokens,
+            states,
+            estops,
+            commands,
+            setpoint_streams,
+            fixed,
+            mocap,
+            net,
+        ));
     });
     Ok(Some(fed))
 }

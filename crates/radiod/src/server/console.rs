@@ -7,6 +7,9 @@
 //! StreamConsole stream reads that broadcast through its own task into a drop-oldest [`stream`]
 //! buffer.
 //!
+//! A stream whose names are all another federated host's is served by that host and its lines
+//! brought here (`federation::stream`, "Console streams").
+//!
 //! # Queues
 //! - A session's event `broadcast` → collector: a lagging collector loses the oldest events
 //!   (logged); the session never waits.
@@ -189,6 +192,15 @@ impl Console for ConsoleService {
     ) -> Result<Response<Self::StreamConsoleStream>, Status> {
         // Counted first: a full server starts nothing (docs/api.md, "Limits").
         let permit = self.api.streams.acquire(request.remote_addr())?;
+        // Another host's Crazyflies: served by that host, its lines brought here
+        // (`federation::stream`).
+        let target = request.get_ref().target.clone();
+        if let Some((f, owner)) =
+            crate::federation::stream::server_stream_owner(&self.api, &request, target.as_ref())?
+        {
+            let rx = f.forward_console(&owner, request.into_inner()).await?;
+            return Ok(Response::new(rx.holding(permit)));
+        }
         let r = request.into_inner();
         let backlog = usize::try_from(r.backlog_lines).unwrap_or(usize::MAX);
         if backlog > BACKLOG_LINES {

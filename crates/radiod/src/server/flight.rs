@@ -444,70 +444,22 @@ impl Flight for FlightService {
         // "Limits"): held until this call returns, refused with nothing started when full.
         let _permit = self.api.streams.acquire(request.remote_addr())?;
         let mut input = request.into_inner();
-        let mut driven: BTreeMap<String, Streamed> = BTreeMap::new();
-        let mut received = 0u64;
-        let mut superseded = 0u64;
-        let result = 'stream: loop {
-            let mut next = match input.next().await {
-                None => break Ok(()),
-                Some(m) => Some(m),
-            };
-            // Latest-wins: of what has already arrived, only the newest per Crazyflie goes on.
-            let mut batch: BTreeMap<String, StreamSetpoint> = BTreeMap::new();
-            let mut end = None;
-            let mut read = 0;
-            while let Some(m) = next.take() {
-                let m = match m {
-                    Err(e) => {
-                        end = Some(Err(e));
-                        break;
-                    }
-                    Ok(m) => m,
-                };
-                received += 1;
-                read += 1;
-                match self.stream_one(&m, &mut driven) {
-                    Ok(sp) => {
-                        if batch.insert(m.cf, sp).is_some() {
-                            superseded += 1;
-                        }
-                    }
-                    Err(e) => {
-                        end = Some(Err(e));
-                        break;
-                    }
-                }
-                if read >= STREAM_BATCH {
-                    break;
-                }
-                // A zero timeout polls the stream once: a message that is already here.
-                match tokio::time::timeout(Duration::ZERO, input.next()).await {
-                    Ok(None) => end = Some(Ok(())),
-                    Ok(Some(m)) => next = Some(m),
-                    Err(_) => {}
-                }
-            }
-            for (cf, sp) in batch {
-                let Some(s) = driven.get(&cf) else { continue };
-                if let Err(e) = s.handle.stream_setpoint(sp).await {
-                    break 'stream Err(named(e, &cf));
-                }
-            }
-            if let Some(r) = end {
-                break r;
-            }
+        // The first message decides where the stream is flown: here, or (its Crazyflie
+        // another host's) on its owner, through one stream over Zenoh (`federation::stream`).
+        let first = match input.next().await {
+            None => return Ok(Response::new(pb::StreamSetpointsResponse::default())),
+            Some(Err(e)) => return Err(e),
+            Some(Ok(m)) => m,
         };
-        let failed = result.is_err();
-        for s in driven.values() {
-            // A vehicle that has gone (removed, shut down) has nothing left to hold.
-            let _ = s.handle.end_stream(failed).await;
+        if let Some((f, owner)) = crate::federation::stream::owner_of(&self.api, &first.cf) {
+            return f
+                .forward_setpoints(&owner, first, input)
+                .await
+                .map(Response::new);
         }
-        result.map(|()| {
-            Response::new(pb::StreamSetpointsResponse {
-                received,
-                superseded,
-            })
-        })
+        self.run_stream(tokio_stream::iter([Ok(first)]).chain(input))
+            .await
+            .map(Response::new)
     }
 
     async fn set_local_frame(
@@ -626,6 +578,87 @@ impl Flight for FlightService {
 }
 
 impl FlightService {
+    /// A setpoint stream flown here: each message validated and checked (`stream_one`), the
+    /// newest per Crazyflie sent to its session, and at its end (`None`: the client's
+    /// half-close; an error: a broken stream or a refused message) each driven vehicle's
+    /// stream ended, held at once when it failed. A stream another host forwards here
+    /// (`federation::stream`) runs through this too, so it is flown exactly as a local one.
+    pub async fn run_stream(
+        &self,
+        input: impl tokio_stream::Stream<Item = Result<pb::StreamSetpointsRequest, Status>>,
+    ) -> Result<pb::StreamSetpointsResponse, Status> {
+        let mut input = std::pin::pin!(input);
+        let mut driven: BTreeMap<String, Streamed> = BTreeMap::new();
+        let mut received = 0u64;
+        let mut superseded = 0u64;
+        let result = 'stream: loop {
+            let mut next = match input.next().await {
+                None => break Ok(()),
+                Some(m) => Some(m),
+            };
+            // Latest-wins: of what has already arrived, only the newest per Crazyflie goes on.
+            let mut batch: BTreeMap<String, StreamSetpoint> = BTreeMap::new();
+            let mut end = None;
+            let mut read = 0;
+            while let Some(m) = next.take() {
+                let m = match m {
+                    Err(e) => {
+                        end = Some(Err(e));
+                        break;
+                    }
+                    Ok(m) => m,
+                };
+                received += 1;
+                read += 1;
+                match self.stream_one(&m, &mut driven) {
+                    Ok(sp) => {
+                        if batch.insert(m.cf, sp).is_some() {
+                            superseded += 1;
+                        }
+                    }
+                    Err(e) => {
+                        end = Some(Err(e));
+                        break;
+                    }
+                }
+                if read >= STREAM_BATCH {
+                    break;
+                }
+                // A zero timeout polls the stream once: a message that is already here.
+                match tokio::time::timeout(Duration::ZERO, input.next()).await {
+                    Ok(None) => end = Some(Ok(())),
+                    Ok(Some(m)) => next = Some(m),
+                    Err(_) => {}
+                }
+            }
+            for (cf, sp) in batch {
+                let Some(s) = driven.get(&cf) else { continue };
+                if let Err(e) = s.handle.stream_setpoint(sp).await {
+                    break 'stream Err(named(e, &cf));
+                }
+            }
+            if let Some(r) = end {
+                break r;
+            }
+        };
+        let failed = result.is_err();
+        for s in driven.values() {
+            // A vehicle that has gone (removed, shut down) has nothing left to hold.
+            let _ = s.handle.end_stream(failed).await;
+        }
+        result.map(|()| pb::StreamSetpointsResponse {
+            received,
+            superseded,
+        })
+    }
+
+    /// The checks a stream's first message meets (validation, lease, state), without
+    /// sending it: what an owner answers a forwarded stream's opening with
+    /// (`federation::stream`), so that its refusal reaches the client as a local one does.
+    pub fn check_stream_message(&self, m: &pb::StreamSetpointsRequest) -> Result<(), Status> {
+        self.stream_one(m, &mut BTreeMap::new()).map(|_| ())
+    }
+
     /// Validate one message of a setpoint stream and check its lease and state; the setpoint
     /// goes to the session with the batch.
     fn stream_one(
