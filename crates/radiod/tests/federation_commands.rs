@@ -285,7 +285,14 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     let t0 = Instant::now();
     let mut seen = Vec::new();
     loop {
-        sp_tx.send(to(goal, &lease.lease_id)).await.unwrap();
+        if sp_tx.send(to(goal, &lease.lease_id)).await.is_err() {
+            panic!(
+                "the stream on a ended: {:?}\n--- a\n{}\n--- c\n{}",
+                streamer.await,
+                a.log_text(),
+                c.log_text()
+            );
+        }
         let p = position(state_c.message().await.unwrap().unwrap());
         seen.push(p.x);
         if (p.x - goal.x).abs() < 0.05 && (p.y - goal.y).abs() < 0.05 {

@@ -24,8 +24,8 @@
 //! # How a stream ends, on the owner
 //! - The client half-closes: A puts an `end` marker; C ends the stream as a local half-close
 //!   (the last setpoint's own deadline then holds the vehicle).
-//! - The client breaks (killed, cancelled): A puts a `fail` marker; C ends it as a broken
-//!   local stream: held at once.
+//! - The client's stream breaks (a reset, a lost connection): A puts a `fail` marker; C ends
+//!   it as a broken local stream: held at once.
 //! - A's stream, or A itself, goes (its handler dropped, the process killed, its session's
 //!   lease run out): the stream's liveliness token drops, and C ends it as broken.
 //! - No message within [`SERVED_STREAM_IDLE`]: C ends it as broken (the vehicle has been
