@@ -347,6 +347,7 @@ pub async fn start(
     // The rooms' mocap frames, both ways (super::mocap).
     let mocap = super::mocap::start(&session, &fed, api.daemon.mocap_links(), shutdown).await?;
     let commands = super::forward::declare(&session, &fed, api).await?;
+    let setpoint_streams = super::stream::declare(&session, &fed, api).await?;
     let agents: Vec<u8> = fleet_agents(api).into_iter().collect();
     let remote: Vec<u8> = api
         .daemon
@@ -400,7 +401,15 @@ pub async fn start(
     tokio::spawn(async move {
         task.run(shutdown).await;
         // Dropped after the session's close, which undeclared them already.
-        drop((tokens, states, estops, commands, fixed, mocap));
+        drop((
+            tokens,
+            states,
+            estops,
+            commands,
+            setpoint_streams,
+            fixed,
+            mocap,
+        ));
     });
     Ok(Some(fed))
 }
