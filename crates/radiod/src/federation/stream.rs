@@ -78,6 +78,8 @@ use radiod_api::v1 as pb;
 use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
 use tonic::Status;
 
+// Used by the Zenoh side (and the module docs), which a build without federation leaves out.
+#[cfg_attr(not(feature = "federation"), allow(unused_imports))]
 use super::forward::COMMAND_QUERY_TIMEOUT;
 use super::Federation;
 #[cfg(doc)]
