@@ -40,16 +40,7 @@ fn secs(s: i64) -> Option<prost_types::Duration> {
 }
 
 async fn acquire(l: &mut Leases, holder: &str, ttl_s: i64) -> Result<pb::LeaseInfo, tonic::Status> {
-    let r = l
-        .acquire_lease(pb::AcquireLeaseRequest {
-            target: names(&["cf3"]),
-            holder: holder.into(),
-            ttl: secs(ttl_s),
-            end_action: pb::LeaseEndAction::Land as i32,
-            ..Default::default()
-        })
-        .await?;
-    Ok(r.into_inner().lease.unwrap())
+    acquire_lease(l, &["cf3"], holder, ttl_s).await
 }
 
 /// Waits until `name` is in one of `want` on every host of `hosts`; panics after `within` with
@@ -233,18 +224,8 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
         "{e:?}"
     );
     // With a lease per host, comma-separated, both parts are done.
-    let mine = lease_a
-        .acquire_lease(pb::AcquireLeaseRequest {
-            target: names(&["cf1"]),
-            holder: "alice via a".into(),
-            ttl: secs(60),
-            end_action: pb::LeaseEndAction::Land as i32,
-            ..Default::default()
-        })
+    let mine = acquire_lease(&mut lease_a, &["cf1"], "alice via a", 60)
         .await
-        .unwrap()
-        .into_inner()
-        .lease
         .unwrap();
     let both = format!("{},{}", mine.lease_id, lease.lease_id);
     let r = params_a

@@ -464,21 +464,9 @@ async fn the_localization_on_a_ring_across_three_hosts_converges_and_a_killed_ho
     // edge 1->2 unreachable. Added again (Fleet.AddCf with its agent): b subscribes again,
     // and the edge carries with nothing more lost, delivered on b.
     let mut fleet_b = b.fleet().await;
-    let lease = pb::lease_client::LeaseClient::new(b.channel().await)
-        .acquire_lease(pb::AcquireLeaseRequest {
-            target: fed::names(&["cf3"]),
-            holder: "the test".into(),
-            ttl: Some(prost_types::Duration {
-                seconds: 30,
-                nanos: 0,
-            }),
-            end_action: pb::LeaseEndAction::Land as i32,
-            ..Default::default()
-        })
+    let mut leases_b = pb::lease_client::LeaseClient::new(b.channel().await);
+    let lease = fed::acquire_lease(&mut leases_b, &["cf3"], "the test", 30)
         .await
-        .unwrap()
-        .into_inner()
-        .lease
         .unwrap();
     fleet_b
         .remove_cf(pb::RemoveCfRequest {

@@ -638,6 +638,28 @@ pub fn status_of(e: &pb::ForwardError, owner: &str) -> Status {
     )
 }
 
+/// The status in an error reply's payload from `owner`: its `ForwardError`, or UNKNOWN with
+/// the bytes as text when they are none.
+pub fn status_of_reply(bytes: &[u8], owner: &str) -> Status {
+    use prost::Message;
+    match pb::ForwardError::decode(bytes) {
+        Ok(fe) => status_of(&fe, owner),
+        Err(_) => Status::unknown(format!(
+            "radiod host {owner:?}: {}",
+            String::from_utf8_lossy(bytes)
+        )),
+    }
+}
+
+/// `status`, given by this host (`host`), as the `ForwardError` its error reply carries.
+pub fn forward_error(status: &Status, host: &str) -> pb::ForwardError {
+    pb::ForwardError {
+        code: status.code() as i32,
+        message: status.message().to_owned(),
+        host: host.to_owned(),
+    }
+}
+
 impl Federation {
     pub fn forwarding(&self) -> &Forwarding {
         &self.shared.forward
@@ -684,7 +706,6 @@ impl Federation {
 #[cfg(feature = "federation")]
 mod zenoh_side {
     use prost::Message;
-    use radiod_api::v1 as pb;
     use radiod_api::v1::computation_server::Computation;
     use radiod_api::v1::controller_server::Controller;
     use radiod_api::v1::fleet_server::Fleet;
@@ -697,7 +718,7 @@ mod zenoh_side {
     use zenoh::query::{ConsolidationMode, Query, QueryTarget, Queryable};
     use zenoh::sample::Locality;
 
-    use super::{status_of, Forwarded, Method, COMMAND_QUERY_TIMEOUT};
+    use super::{forward_error, status_of_reply, Forwarded, Method, COMMAND_QUERY_TIMEOUT};
     use crate::federation::{Federation, FederationError};
     use crate::server::computation::ComputationService;
     use crate::server::controller::ControllerService;
@@ -761,16 +782,7 @@ mod zenoh_side {
                         method.path()
                     ))
                 }),
-                Err(e) => {
-                    let bytes = e.payload().to_bytes();
-                    Err(match pb::ForwardError::decode(&*bytes) {
-                        Ok(fe) => status_of(&fe, owner),
-                        Err(_) => Status::unknown(format!(
-                            "radiod host {owner:?}: {}",
-                            String::from_utf8_lossy(&bytes)
-                        )),
-                    })
-                }
+                Err(e) => Err(status_of_reply(&e.payload().to_bytes(), owner)),
             }
         }
 
@@ -807,12 +819,7 @@ mod zenoh_side {
                     Ok(bytes) => query.reply(key, bytes).await,
                     Err(s) => {
                         tracing::info!(%from, code = ?s.code(), "federation: a forwarded command refused: {}", s.message());
-                        let e = pb::ForwardError {
-                            code: s.code() as i32,
-                            message: s.message().to_owned(),
-                            host: me,
-                        };
-                        query.reply_err(e.encode_to_vec()).await
+                        query.reply_err(forward_error(&s, &me).encode_to_vec()).await
                     }
                 };
                 if let Err(e) = sent {

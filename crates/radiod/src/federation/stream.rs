@@ -447,7 +447,7 @@ mod zenoh_side {
         owner_of, Inbox, StreamKeys, COMMAND_QUERY_TIMEOUT, CONSOLE, END, ERROR, FAIL, OWNER_CHECK,
         SERVED_STREAM_IDLE, SETPOINTS,
     };
-    use crate::federation::forward::{status_of, Forwarded};
+    use crate::federation::forward::{forward_error, status_of, status_of_reply, Forwarded};
     use crate::federation::{Federation, FederationError};
     use crate::server::console::{ConsoleService, CONSOLE_CAPACITY};
     use crate::server::flight::{FlightService, STREAM_BATCH};
@@ -457,6 +457,16 @@ mod zenoh_side {
 
     fn declare_error(what: &str) -> impl FnOnce(zenoh::Error) -> Status + '_ {
         move |e| Status::unavailable(format!("federation: cannot declare {what}: {e}"))
+    }
+
+    /// The status a stream's end marker from `owner` carries (a `ForwardError`).
+    fn end_status(bytes: &[u8], owner: &str) -> Status {
+        match pb::ForwardError::decode(bytes) {
+            Ok(fe) => status_of(&fe, owner),
+            Err(e) => Status::unknown(format!(
+                "radiod host {owner:?} ended the stream with what does not decode: {e}"
+            )),
+        }
     }
 
     impl Federation {
@@ -487,13 +497,7 @@ mod zenoh_side {
             let _ends = session
                 .declare_subscriber(keys.end())
                 .callback(move |s: Sample| {
-                    let status = match pb::ForwardError::decode(&*s.payload().to_bytes()) {
-                        Ok(fe) => status_of(&fe, &o),
-                        Err(e) => Status::unknown(format!(
-                            "radiod host {o:?} ended the stream with what does not decode: {e}"
-                        )),
-                    };
-                    let _ = ended_tx.try_send(status);
+                    let _ = ended_tx.try_send(end_status(&s.payload().to_bytes(), &o));
                 })
                 .await
                 .map_err(declare_error("the stream's end subscriber"))?;
@@ -649,16 +653,7 @@ mod zenoh_side {
             };
             match reply.result() {
                 Ok(_) => Ok(()),
-                Err(e) => {
-                    let bytes = e.payload().to_bytes();
-                    Err(match pb::ForwardError::decode(&*bytes) {
-                        Ok(fe) => status_of(&fe, owner),
-                        Err(_) => Status::unknown(format!(
-                            "radiod host {owner:?}: {}",
-                            String::from_utf8_lossy(&bytes)
-                        )),
-                    })
-                }
+                Err(e) => Err(status_of_reply(&e.payload().to_bytes(), owner)),
             }
         }
 
@@ -669,49 +664,73 @@ mod zenoh_side {
         fn on_open(&self, api: &Api, runtime: &tokio::runtime::Handle, query: Query) {
             let (f, api) = (self.clone(), api.clone());
             runtime.spawn(async move {
-                let key = query.key_expr().clone();
                 let served = f.serve(&api, &query).await;
-                let sent = match served {
-                    Ok(()) => query.reply(key, Vec::<u8>::new()).await,
-                    Err(s) => {
-                        tracing::info!(code = ?s.code(),
-                            "federation: a forwarded setpoint stream refused: {}", s.message());
-                        let e = pb::ForwardError {
-                            code: s.code() as i32,
-                            message: s.message().to_owned(),
-                            host: f.host().to_owned(),
-                        };
-                        query.reply_err(e.encode_to_vec()).await
-                    }
-                };
-                if let Err(e) = sent {
-                    tracing::warn!("federation: cannot answer a setpoint stream's opening: {e}");
+                if let Err(s) = &served {
+                    tracing::info!(code = ?s.code(),
+                        "federation: a forwarded setpoint stream refused: {}", s.message());
                 }
+                f.answer_opening(&query, served, "a setpoint stream's")
+                    .await;
             });
         }
 
-        async fn serve(&self, api: &Api, query: &Query) -> Result<(), Status> {
+        /// Answers a stream's opening: empty once the stream is set up, or the refusal as a
+        /// `ForwardError`; a reply that cannot be sent is logged (the opener times out).
+        async fn answer_opening(&self, query: &Query, served: Result<(), Status>, what: &str) {
+            let sent = match served {
+                Ok(()) => {
+                    query
+                        .reply(query.key_expr().clone(), Vec::<u8>::new())
+                        .await
+                }
+                Err(s) => {
+                    query
+                        .reply_err(forward_error(&s, self.host()).encode_to_vec())
+                        .await
+                }
+            };
+            if let Err(e) = sent {
+                tracing::warn!("federation: cannot answer {what} opening: {e}");
+            }
+        }
+
+        /// A stream opening's parts: the lab, the opening host and the stream's id from the
+        /// key (of `kind`), and the payload decoded as `M` (`message` names it); both
+        /// INVALID_ARGUMENT when they are not.
+        fn opening<M: Message + Default>(
+            &self,
+            query: &Query,
+            kind: &str,
+            what: &str,
+            message: &str,
+        ) -> Result<(String, String, String, M), Status> {
             let lab = self.keys().lab().to_owned();
             let Some((from, id)) =
-                StreamKeys::parse_open(&lab, SETPOINTS, self.host(), query.key_expr().as_str())
+                StreamKeys::parse_open(&lab, kind, self.host(), query.key_expr().as_str())
             else {
                 return Err(Status::invalid_argument(format!(
-                    "{} is not a setpoint stream's key",
+                    "{} is not {what} key",
                     query.key_expr()
                 )));
             };
             let (from, id) = (from.to_owned(), id.to_owned());
-            let first = pb::StreamSetpointsRequest::decode(
-                &*query
-                    .payload()
-                    .map(|p| p.to_bytes().to_vec())
-                    .unwrap_or_default(),
-            )
-            .map_err(|e| {
-                Status::invalid_argument(format!(
-                    "the payload is not a StreamSetpointsRequest: {e}"
-                ))
+            let bytes = query
+                .payload()
+                .map(|p| p.to_bytes().to_vec())
+                .unwrap_or_default();
+            let m = M::decode(&*bytes).map_err(|e| {
+                Status::invalid_argument(format!("the payload is not a {message}: {e}"))
             })?;
+            Ok((lab, from, id, m))
+        }
+
+        async fn serve(&self, api: &Api, query: &Query) -> Result<(), Status> {
+            let (lab, from, id, first) = self.opening::<pb::StreamSetpointsRequest>(
+                query,
+                SETPOINTS,
+                "a setpoint stream's",
+                "StreamSetpointsRequest",
+            )?;
             if owner_of(api, &first.cf).is_some() {
                 // Never passed on: refused here, naming its owner.
                 return Err(api.session(&first.cf).err().unwrap_or_else(|| {
@@ -792,11 +811,7 @@ mod zenoh_side {
                         tracing::info!(%from, stream = %id, dropped, code = ?s.code(),
                             "federation: a forwarded setpoint stream ended: {}", s.message());
                         if s.code() != tonic::Code::Cancelled {
-                            let e = pb::ForwardError {
-                                code: s.code() as i32,
-                                message: s.message().to_owned(),
-                                host: me,
-                            };
+                            let e = forward_error(s, &me);
                             let _ = ends.put(e.encode_to_vec()).await;
                         }
                     }
@@ -841,13 +856,7 @@ mod zenoh_side {
                     let bytes = s.payload().to_bytes();
                     match marker.as_deref() {
                         Some(END) => t.close(),
-                        Some(ERROR) => t.fail(match pb::ForwardError::decode(&*bytes) {
-                            Ok(fe) => status_of(&fe, &o),
-                            Err(e) => Status::unknown(format!(
-                                "radiod host {o:?} ended the stream with what does not \
-                                 decode: {e}"
-                            )),
-                        }),
+                        Some(ERROR) => t.fail(end_status(&bytes, &o)),
                         Some(seq) => {
                             let Ok(seq) = seq.parse::<u64>() else { return };
                             let want = expected.swap(seq.saturating_add(1), Ordering::Relaxed);
@@ -893,45 +902,19 @@ mod zenoh_side {
         fn on_console(&self, api: &Api, runtime: &tokio::runtime::Handle, query: Query) {
             let (f, api) = (self.clone(), api.clone());
             runtime.spawn(async move {
-                let key = query.key_expr().clone();
-                let sent = match f.serve_console(&api, &query).await {
-                    Ok(()) => query.reply(key, Vec::<u8>::new()).await,
-                    Err(s) => {
-                        let e = pb::ForwardError {
-                            code: s.code() as i32,
-                            message: s.message().to_owned(),
-                            host: f.host().to_owned(),
-                        };
-                        query.reply_err(e.encode_to_vec()).await
-                    }
-                };
-                if let Err(e) = sent {
-                    tracing::warn!("federation: cannot answer a console stream's opening: {e}");
-                }
+                let served = f.serve_console(&api, &query).await;
+                f.answer_opening(&query, served, "a console stream's").await;
             });
         }
 
         async fn serve_console(&self, api: &Api, query: &Query) -> Result<(), Status> {
             use radiod_api::v1::console_server::Console;
-            let lab = self.keys().lab().to_owned();
-            let Some((from, id)) =
-                StreamKeys::parse_open(&lab, CONSOLE, self.host(), query.key_expr().as_str())
-            else {
-                return Err(Status::invalid_argument(format!(
-                    "{} is not a console stream's key",
-                    query.key_expr()
-                )));
-            };
-            let (from, id) = (from.to_owned(), id.to_owned());
-            let request = pb::StreamConsoleRequest::decode(
-                &*query
-                    .payload()
-                    .map(|p| p.to_bytes().to_vec())
-                    .unwrap_or_default(),
-            )
-            .map_err(|e| {
-                Status::invalid_argument(format!("the payload is not a StreamConsoleRequest: {e}"))
-            })?;
+            let (lab, from, id, request) = self.opening::<pb::StreamConsoleRequest>(
+                query,
+                CONSOLE,
+                "a console stream's",
+                "StreamConsoleRequest",
+            )?;
             let permit = self.streams().serve_permit()?;
             let Some(session) = self.shared.session.get() else {
                 return Err(Status::unavailable("federation has not started yet"));
@@ -981,11 +964,7 @@ mod zenoh_side {
                                 }
                             }
                             Some(Err(s)) => {
-                                let e = pb::ForwardError {
-                                    code: s.code() as i32,
-                                    message: s.message().to_owned(),
-                                    host: f.host().to_owned(),
-                                };
+                                let e = forward_error(&s, f.host());
                                 let _ = out.put(e.encode_to_vec()).attachment(ERROR.to_owned()).await;
                                 break "ended by this host";
                             }

@@ -26,6 +26,24 @@ fn target(k: u32) -> Target {
     default_target(&crtp::uri::Uri::Sim(k)).unwrap()
 }
 
+/// Gives `cf` the firmware core's health variables in its log TOC and makes it answer block
+/// `health_id` every 100 ms: Idle, no fallbacks or cuts, no thrust (11 bytes), and `pm.vbat`
+/// (from the fake's stock TOC) at 4.0 V.
+fn give_health_block(cf: &mut FakeCf, health_id: u8) {
+    for (ty, name) in [
+        (1, "mode"),
+        (3, "wdFallbacks"),
+        (3, "wdCuts"),
+        (2, "baseThrust"),
+    ] {
+        cf.log_toc.push((ty, "rfw".to_owned(), name.to_owned()));
+    }
+    let mut report = vec![0; 11];
+    report.extend_from_slice(&4.0f32.to_le_bytes());
+    cf.log_data = (health_id, report);
+    cf.log_rate_hz = 10.0;
+}
+
 fn air_with(present: &[u32]) -> Arc<Mutex<FakeFleetAir>> {
     let mut air = FakeFleetAir::new();
     for k in present {
@@ -598,19 +616,7 @@ async fn a_runtime_encoding_change_turns_the_telemetry_record_and_the_health_blo
     let air = air_with(&[1]);
     {
         let mut a = air.lock().unwrap();
-        let cf = a.cf_mut(target(1).address).unwrap();
-        for (ty, name) in [
-            (1, "mode"),
-            (3, "wdFallbacks"),
-            (3, "wdCuts"),
-            (2, "baseThrust"),
-        ] {
-            cf.log_toc.push((ty, "rfw".to_owned(), name.to_owned()));
-        }
-        let mut report = vec![0; 11];
-        report.extend_from_slice(&4.0f32.to_le_bytes());
-        cf.log_data = (health_id, report);
-        cf.log_rate_hz = 10.0;
+        give_health_block(a.cf_mut(target(1).address).unwrap(), health_id);
     }
     let r = rig_with(1, air.clone(), dir.path(), |_| {}).await;
     let h = r.fleet.session("cf1").unwrap().clone();
@@ -1103,20 +1109,7 @@ async fn a_slow_startup_is_not_mistaken_for_a_silent_firmware() {
     let health_id = u8::try_from(config.crazyflies[0].log.len() + 1).unwrap();
     let t = target(1);
     let mut cf = FakeCf::new(t.address, t.channel, t.rate);
-    for (ty, name) in [
-        (1, "mode"),
-        (3, "wdFallbacks"),
-        (3, "wdCuts"),
-        (2, "baseThrust"),
-    ] {
-        cf.log_toc.push((ty, "rfw".to_owned(), name.to_owned()));
-    }
-    // The health block's report, every 100 ms: Idle, no fallbacks or cuts, no thrust (11
-    // bytes), and `pm.vbat` (from the fake's stock TOC) at 4.0 V.
-    let mut report = vec![0; 11];
-    report.extend_from_slice(&4.0f32.to_le_bytes());
-    cf.log_data = (health_id, report);
-    cf.log_rate_hz = 10.0;
+    give_health_block(&mut cf, health_id);
     let mut air = FakeFleetAir::new();
     air.add(cf);
     let air = air.shared();

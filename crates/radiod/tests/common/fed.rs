@@ -242,6 +242,29 @@ pub fn summary(cfs: &[pb::Cf]) -> Vec<(String, String, bool, bool)> {
         .collect()
 }
 
+/// A lease on `cfs` from `l`'s host for `holder`, `ttl_s` seconds long, that lands them when
+/// it ends.
+pub async fn acquire_lease(
+    l: &mut pb::lease_client::LeaseClient<Channel>,
+    cfs: &[&str],
+    holder: &str,
+    ttl_s: i64,
+) -> Result<pb::LeaseInfo, tonic::Status> {
+    let r = l
+        .acquire_lease(pb::AcquireLeaseRequest {
+            target: names(cfs),
+            holder: holder.into(),
+            ttl: Some(prost_types::Duration {
+                seconds: ttl_s,
+                nanos: 0,
+            }),
+            end_action: pb::LeaseEndAction::Land as i32,
+            ..Default::default()
+        })
+        .await?;
+    Ok(r.into_inner().lease.expect("an acquired lease"))
+}
+
 pub fn names(v: &[&str]) -> Option<pb::Target> {
     Some(pb::Target {
         selector: Some(pb::target::Selector::Names(pb::CfNames {
