@@ -729,6 +729,41 @@ mod zenoh_side {
     use crate::server::params::ParamsService;
     use crate::server::Api;
 
+    /// The first reply of `owner`'s queryable to `selector` with `payload`: UNAVAILABLE when
+    /// the query cannot be sent, or when no answer comes within [`COMMAND_QUERY_TIMEOUT`]
+    /// (`what` names the call in the message).
+    pub(crate) async fn ask_owner(
+        session: &zenoh::Session,
+        selector: String,
+        payload: Vec<u8>,
+        owner: &str,
+        what: &str,
+    ) -> Result<zenoh::query::Reply, Status> {
+        let replies = session
+            .get(selector)
+            .payload(payload)
+            .target(QueryTarget::BestMatching)
+            .consolidation(ConsolidationMode::None)
+            .allowed_destination(Locality::Remote)
+            .priority(Priority::InteractiveHigh)
+            .timeout(COMMAND_QUERY_TIMEOUT)
+            .await
+            .map_err(|e| Status::unavailable(format!("cannot send to {owner:?}: {e}")))?;
+        // The channel closes at Zenoh's timeout; ours is a backstop a little after it.
+        match tokio::time::timeout(
+            COMMAND_QUERY_TIMEOUT + COMMAND_QUERY_TIMEOUT / 4,
+            replies.recv_async(),
+        )
+        .await
+        {
+            Ok(Ok(reply)) => Ok(reply),
+            _ => Err(Status::unavailable(format!(
+                "radiod host {owner:?}, which flies this Crazyflie, did not answer {what} \
+                 within {COMMAND_QUERY_TIMEOUT:?}: unreachable"
+            ))),
+        }
+    }
+
     impl Federation {
         /// `request` sent to `owner` as `method`; its answer, or the owner's status (named),
         /// or UNAVAILABLE when no answer came within [`COMMAND_QUERY_TIMEOUT`].
@@ -748,33 +783,14 @@ mod zenoh_side {
                 return Err(Status::unavailable("federation has not started yet"));
             };
             let key = self.keys().cmd(owner, method.path());
-            let unreachable = || {
-                Status::unavailable(format!(
-                    "radiod host {owner:?}, which flies this Crazyflie, did not answer {} \
-                     within {COMMAND_QUERY_TIMEOUT:?}: unreachable",
-                    method.path()
-                ))
-            };
-            let replies = session
-                .get(format!("{key}?from={}", self.host()))
-                .payload(request.encode_to_vec())
-                .target(QueryTarget::BestMatching)
-                .consolidation(ConsolidationMode::None)
-                .allowed_destination(Locality::Remote)
-                .priority(Priority::InteractiveHigh)
-                .timeout(COMMAND_QUERY_TIMEOUT)
-                .await
-                .map_err(|e| Status::unavailable(format!("cannot send to {owner:?}: {e}")))?;
-            // The channel closes at Zenoh's timeout; ours is a backstop a little after it.
-            let first = tokio::time::timeout(
-                COMMAND_QUERY_TIMEOUT + COMMAND_QUERY_TIMEOUT / 4,
-                replies.recv_async(),
+            let reply = ask_owner(
+                session,
+                format!("{key}?from={}", self.host()),
+                request.encode_to_vec(),
+                owner,
+                method.path(),
             )
-            .await;
-            let reply = match first {
-                Ok(Ok(reply)) => reply,
-                _ => return Err(unreachable()),
-            };
+            .await?;
             match reply.result() {
                 Ok(sample) => R::decode(&*sample.payload().to_bytes()).map_err(|e| {
                     Status::internal(format!(
@@ -916,6 +932,8 @@ mod zenoh_side {
     }
 }
 
+#[cfg(feature = "federation")]
+pub(crate) use zenoh_side::ask_owner;
 #[cfg(feature = "federation")]
 pub use zenoh_side::declare;
 

@@ -78,8 +78,7 @@ use radiod_api::v1 as pb;
 use tokio::sync::{Notify, OwnedSemaphorePermit, Semaphore};
 use tonic::Status;
 
-// Used by the Zenoh side (and the module docs), which a build without federation leaves out.
-#[cfg_attr(not(feature = "federation"), allow(unused_imports))]
+#[cfg(doc)]
 use super::forward::COMMAND_QUERY_TIMEOUT;
 use super::Federation;
 #[cfg(doc)]
@@ -440,14 +439,16 @@ mod zenoh_side {
     use tokio_stream::StreamExt;
     use tonic::Status;
     use zenoh::qos::{CongestionControl, Priority};
-    use zenoh::query::{ConsolidationMode, Query, QueryTarget, Queryable};
+    use zenoh::query::{Query, Queryable};
     use zenoh::sample::{Locality, Sample, SampleKind};
 
     use super::{
-        owner_of, Inbox, StreamKeys, COMMAND_QUERY_TIMEOUT, CONSOLE, END, ERROR, FAIL, OWNER_CHECK,
-        SERVED_STREAM_IDLE, SETPOINTS,
+        owner_of, Inbox, StreamKeys, CONSOLE, END, ERROR, FAIL, OWNER_CHECK, SERVED_STREAM_IDLE,
+        SETPOINTS,
     };
-    use crate::federation::forward::{forward_error, status_of, status_of_reply, Forwarded};
+    use crate::federation::forward::{
+        ask_owner, forward_error, status_of, status_of_reply, Forwarded,
+    };
     use crate::federation::{Federation, FederationError};
     use crate::server::console::{ConsoleService, CONSOLE_CAPACITY};
     use crate::server::flight::{FlightService, STREAM_BATCH};
@@ -627,30 +628,14 @@ mod zenoh_side {
             owner: &str,
             payload: Vec<u8>,
         ) -> Result<(), Status> {
-            let replies = session
-                .get(keys.base.clone())
-                .payload(payload)
-                .target(QueryTarget::BestMatching)
-                .consolidation(ConsolidationMode::None)
-                .allowed_destination(Locality::Remote)
-                .priority(Priority::InteractiveHigh)
-                .timeout(COMMAND_QUERY_TIMEOUT)
-                .await
-                .map_err(|e| Status::unavailable(format!("cannot send to {owner:?}: {e}")))?;
-            let first_reply = tokio::time::timeout(
-                COMMAND_QUERY_TIMEOUT + COMMAND_QUERY_TIMEOUT / 4,
-                replies.recv_async(),
+            let reply = ask_owner(
+                session,
+                keys.base.clone(),
+                payload,
+                owner,
+                "the stream's opening",
             )
-            .await;
-            let reply = match first_reply {
-                Ok(Ok(reply)) => reply,
-                _ => {
-                    return Err(Status::unavailable(format!(
-                        "radiod host {owner:?}, which flies this Crazyflie, did not answer the \
-                         stream's opening within {COMMAND_QUERY_TIMEOUT:?}: unreachable"
-                    )))
-                }
-            };
+            .await?;
             match reply.result() {
                 Ok(_) => Ok(()),
                 Err(e) => Err(status_of_reply(&e.payload().to_bytes(), owner)),
