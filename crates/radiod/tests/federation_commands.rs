@@ -400,13 +400,28 @@ async fn commands_for_another_hosts_vehicle_go_to_its_owner_under_the_owners_lea
     drop(sp_tx);
     // Held where it was sent: still FLYING, still there a second later.
     tokio::time::sleep(Duration::from_secs(1)).await;
-    let held = position(state_c.message().await.unwrap().unwrap());
+    // Read on a fresh stream: the first one's buffer still holds the states of the second
+    // gone, from before the hold settled.
+    drop(state_c);
+    let held = position(
+        pb::telemetry_client::TelemetryClient::new(c.channel().await)
+            .stream_state(pb::StreamStateRequest {
+                target: names(&["cf3"]),
+                rate_hz: 20,
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .message()
+            .await
+            .unwrap()
+            .unwrap(),
+    );
     assert!(
         (held.x - goal.x).abs() < 0.1 && (held.z - goal.z).abs() < 0.1,
         "{held:?} vs {goal:?}"
     );
     until_state(&[&c], "cf3", &[S::Flying], Duration::from_secs(5)).await;
-    drop(state_c);
 
     // Renew and land through a; a's own lease table never held it.
     lease_a
